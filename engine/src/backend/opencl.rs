@@ -1,0 +1,585 @@
+//! The OpenCL backend: the only code in drr that touches `opencl3`.
+//!
+//! One context per platform (so devices of one platform share memory and events), two
+//! in-order profiling queues per device (compute and transfer), and programs built once per
+//! device and build options, then cached.
+
+use std::collections::HashMap;
+use std::ffi::c_void;
+use std::ptr;
+use std::sync::Arc;
+
+use opencl3::command_queue::{self as cq, CL_QUEUE_PROFILING_ENABLE, CommandQueue};
+use opencl3::context::Context;
+use opencl3::device::{
+    CL_DEVICE_TYPE_ACCELERATOR, CL_DEVICE_TYPE_ALL, CL_DEVICE_TYPE_CPU, CL_DEVICE_TYPE_GPU, Device,
+};
+use opencl3::event::Event;
+use opencl3::kernel::Kernel;
+use opencl3::memory::{
+    Buffer, CL_FLOAT, CL_HALF_FLOAT, CL_MEM_OBJECT_IMAGE3D, CL_MEM_READ_WRITE, CL_R, CL_RGBA,
+    CL_SNORM_INT16, CL_UNORM_INT16, ClMem, Image,
+};
+use opencl3::program::Program;
+use opencl3::types::{CL_NON_BLOCKING, cl_event, cl_image_desc, cl_image_format, cl_mem};
+use parking_lot::Mutex;
+
+use super::{Backend, BackendError, DeviceArg, DeviceOp, DeviceTiming};
+use crate::device::{ContextId, DeviceId, DeviceInfo, DeviceKind, Lane};
+use crate::kernel::{KernelDef, build_options};
+use crate::mem::{ImageFormat, MemDesc};
+
+pub enum ClMemory {
+    Buffer(Buffer<u8>),
+    Image(Image),
+}
+
+// SAFETY: OpenCL memory objects may be used from any thread (the API is thread-safe except
+// clSetKernelArg, which we serialise per kernel object).
+unsafe impl Sync for ClMemory {}
+unsafe impl Send for ClMemory {}
+
+impl ClMemory {
+    fn raw(&self) -> cl_mem {
+        match self {
+            ClMemory::Buffer(b) => b.get(),
+            ClMemory::Image(i) => i.get(),
+        }
+    }
+}
+
+struct ClDevice {
+    info: DeviceInfo,
+    device: Device,
+    context: Arc<Context>,
+    compute: CommandQueue,
+    transfer: CommandQueue,
+    /// Programs by (file, build options); kernels by (file, options, entry).
+    programs: Mutex<HashMap<(&'static str, String), Arc<Program>>>,
+    kernels: Mutex<HashMap<(&'static str, String, &'static str), Arc<Mutex<Kernel>>>>,
+}
+
+pub struct OpenClBackend {
+    devices: Vec<ClDevice>,
+    infos: Vec<DeviceInfo>,
+}
+
+/// An OpenCL error code with its name.
+fn cl_error(e: impl std::fmt::Display) -> String {
+    e.to_string()
+}
+
+/// Maps an OpenCL error to what it means for the plan: out of memory is recoverable (fall back
+/// to smaller bricks or other devices); a lost device is re-planned around.
+fn classify(device: &str, what: &str, code: i32, text: String) -> BackendError {
+    match code {
+        // CL_MEM_OBJECT_ALLOCATION_FAILURE, CL_OUT_OF_RESOURCES, CL_OUT_OF_HOST_MEMORY,
+        // CL_INVALID_BUFFER_SIZE, CL_INVALID_IMAGE_SIZE
+        -4 | -5 | -6 | -61 | -40 => BackendError::OutOfMemory {
+            device: device.into(),
+            detail: format!("{what}: {text}"),
+        },
+        // CL_DEVICE_NOT_AVAILABLE
+        -2 => BackendError::DeviceLost {
+            device: device.into(),
+            detail: format!("{what}: {text}"),
+        },
+        _ => BackendError::Other(format!("{what} on {device}: {text}")),
+    }
+}
+
+fn kind_of(t: u64) -> DeviceKind {
+    if t & CL_DEVICE_TYPE_GPU != 0 {
+        DeviceKind::Gpu
+    } else if t & CL_DEVICE_TYPE_CPU != 0 {
+        DeviceKind::Cpu
+    } else if t & CL_DEVICE_TYPE_ACCELERATOR != 0 {
+        DeviceKind::Accelerator
+    } else {
+        DeviceKind::Other
+    }
+}
+
+fn describe(id: DeviceId, context: ContextId, platform: &str, d: &Device) -> DeviceInfo {
+    DeviceInfo {
+        id,
+        context,
+        platform: platform.to_string(),
+        name: d.name().unwrap_or_default().trim().to_string(),
+        vendor: d.vendor().unwrap_or_default().trim().to_string(),
+        version: d.version().unwrap_or_default().trim().to_string(),
+        kind: kind_of(d.dev_type().unwrap_or(0)),
+        compute_units: d.max_compute_units().unwrap_or(1),
+        clock_mhz: d.max_clock_frequency().unwrap_or(0),
+        global_mem_bytes: d.global_mem_size().unwrap_or(0),
+        max_alloc_bytes: d.max_mem_alloc_size().unwrap_or(0),
+        image_support: d.image_support().unwrap_or(false),
+        image3d_max: [
+            d.image3d_max_width().unwrap_or(0),
+            d.image3d_max_height().unwrap_or(0),
+            d.image3d_max_depth().unwrap_or(0),
+        ],
+    }
+}
+
+const NO_RUNTIME: &str = "no OpenCL platform found (is libOpenCL.so.1 installed, with a driver?); on Debian: apt-get install ocl-icd-libopencl1 pocl-opencl-icd";
+
+/// Every OpenCL device on every platform, in platform order, without creating contexts.
+pub fn probe() -> Result<Vec<DeviceInfo>, BackendError> {
+    let platforms = opencl3::platform::get_platforms().unwrap_or_default();
+    if platforms.is_empty() {
+        return Err(BackendError::Other(NO_RUNTIME.into()));
+    }
+    let mut out = Vec::new();
+    for (p, platform) in platforms.iter().enumerate() {
+        let pname = platform.name().unwrap_or_default();
+        for id in platform.get_devices(CL_DEVICE_TYPE_ALL).unwrap_or_default() {
+            let d = Device::new(id);
+            out.push(describe(DeviceId(out.len()), ContextId(p), &pname, &d));
+        }
+    }
+    Ok(out)
+}
+
+#[allow(deprecated)]
+fn make_queue(context: &Context, device: &Device) -> Result<CommandQueue, String> {
+    // SAFETY: the context and device are valid for the duration of the call.
+    unsafe {
+        CommandQueue::create_with_properties(context, device.id(), CL_QUEUE_PROFILING_ENABLE, 0)
+            .or_else(|_| CommandQueue::create(context, device.id(), CL_QUEUE_PROFILING_ENABLE))
+            .map_err(cl_error)
+    }
+}
+
+impl OpenClBackend {
+    /// Opens the devices `keep` selects (by their index in [`probe`]'s list); device ids in
+    /// the backend are renumbered from 0 in that order.
+    pub fn open(keep: &dyn Fn(&DeviceInfo) -> bool) -> Result<OpenClBackend, BackendError> {
+        let all = probe()?;
+        let platforms = opencl3::platform::get_platforms()
+            .map_err(|_| BackendError::Other(NO_RUNTIME.into()))?;
+        let mut devices = Vec::new();
+        let mut next_ctx = 0;
+        // Probe order is platform-major, so walking the platforms again visits `all` in order.
+        let mut global = 0;
+        for platform in &platforms {
+            let pname = platform.name().unwrap_or_default();
+            let ids = platform.get_devices(CL_DEVICE_TYPE_ALL).unwrap_or_default();
+            let mut selected = Vec::new();
+            for id in ids {
+                if all.get(global).is_some_and(keep) {
+                    selected.push(id);
+                }
+                global += 1;
+            }
+            if selected.is_empty() {
+                continue;
+            }
+            let context = Arc::new(
+                Context::from_devices(&selected, &[], None, ptr::null_mut()).map_err(|e| {
+                    BackendError::Other(format!("creating a context on {pname}: {}", cl_error(e)))
+                })?,
+            );
+            let ctx_id = ContextId(next_ctx);
+            next_ctx += 1;
+            for id in selected {
+                let device = Device::new(id);
+                let info = describe(DeviceId(devices.len()), ctx_id, &pname, &device);
+                let label = info.label();
+                let compute = make_queue(&context, &device).map_err(|e| {
+                    BackendError::Other(format!("creating a queue on {label}: {e}"))
+                })?;
+                let transfer = make_queue(&context, &device).map_err(|e| {
+                    BackendError::Other(format!("creating a queue on {label}: {e}"))
+                })?;
+                devices.push(ClDevice {
+                    info,
+                    device,
+                    context: context.clone(),
+                    compute,
+                    transfer,
+                    programs: Mutex::new(HashMap::new()),
+                    kernels: Mutex::new(HashMap::new()),
+                });
+            }
+        }
+        if devices.is_empty() {
+            return Err(BackendError::Other(
+                "no OpenCL device matched the selection".into(),
+            ));
+        }
+        let infos = devices.iter().map(|d| d.info.clone()).collect();
+        Ok(OpenClBackend { devices, infos })
+    }
+
+    fn queue(&self, d: DeviceId, lane: Lane) -> &CommandQueue {
+        let dev = &self.devices[d.0];
+        match lane {
+            Lane::Compute => &dev.compute,
+            Lane::Transfer => &dev.transfer,
+        }
+    }
+
+    /// The kernel for `def` built with `defines` on device `d`, built on first use.
+    fn kernel(
+        &self,
+        d: DeviceId,
+        def: &'static KernelDef,
+        defines: &[(&'static str, String)],
+    ) -> Result<Arc<Mutex<Kernel>>, BackendError> {
+        let dev = &self.devices[d.0];
+        let options = build_options(defines);
+        let key = (def.program.file, options.clone(), def.entry);
+        if let Some(k) = dev.kernels.lock().get(&key) {
+            return Ok(k.clone());
+        }
+        let program = {
+            let mut programs = dev.programs.lock();
+            match programs.get(&(def.program.file, options.clone())) {
+                Some(p) => p.clone(),
+                None => {
+                    let label = dev.info.label();
+                    let mut p = Program::create_from_source(&dev.context, &def.program.labelled())
+                        .map_err(|e| {
+                            BackendError::Other(format!(
+                                "creating program {}: {}",
+                                def.program.file,
+                                cl_error(e)
+                            ))
+                        })?;
+                    if let Err(e) = p.build(&[dev.device.id()], &options) {
+                        let log = p.get_build_log(dev.device.id()).unwrap_or_default();
+                        return Err(BackendError::Build {
+                            file: def.program.file.to_string(),
+                            device: format!("{label} ({})", dev.info.name),
+                            log: if log.trim().is_empty() {
+                                cl_error(e)
+                            } else {
+                                log.trim().to_string()
+                            },
+                        });
+                    }
+                    let p = Arc::new(p);
+                    programs.insert((def.program.file, options.clone()), p.clone());
+                    p
+                }
+            }
+        };
+        let k = Arc::new(Mutex::new(Kernel::create(&program, def.entry).map_err(
+            |e| {
+                BackendError::Other(format!(
+                    "kernel {} in {}: {}",
+                    def.entry,
+                    def.program.file,
+                    cl_error(e)
+                ))
+            },
+        )?));
+        dev.kernels.lock().insert(key, k.clone());
+        Ok(k)
+    }
+}
+
+fn image_format(f: ImageFormat) -> cl_image_format {
+    let (order, ty) = match f {
+        ImageFormat::R32F => (CL_R, CL_FLOAT),
+        ImageFormat::R16Unorm => (CL_R, CL_UNORM_INT16),
+        ImageFormat::R16Snorm => (CL_R, CL_SNORM_INT16),
+        ImageFormat::Rgba16F => (CL_RGBA, CL_HALF_FLOAT),
+    };
+    cl_image_format {
+        image_channel_order: order,
+        image_channel_data_type: ty,
+    }
+}
+
+fn events(wait: &[Arc<Event>]) -> Vec<cl_event> {
+    wait.iter().map(|e| e.get()).collect()
+}
+
+impl Backend for OpenClBackend {
+    type Mem = ClMemory;
+    type Event = Arc<Event>;
+
+    fn name(&self) -> &'static str {
+        "opencl"
+    }
+
+    fn devices(&self) -> &[DeviceInfo] {
+        &self.infos
+    }
+
+    fn alloc(
+        &self,
+        device: DeviceId,
+        desc: &MemDesc,
+        label: &str,
+    ) -> Result<Self::Mem, BackendError> {
+        let dev = &self.devices[device.0];
+        let dlabel = dev.info.label();
+        let what = format!("allocating {label} ({} B)", desc.bytes());
+        match *desc {
+            MemDesc::Buffer { bytes } => {
+                // SAFETY: no host pointer is passed.
+                let b = unsafe {
+                    Buffer::<u8>::create(
+                        &dev.context,
+                        CL_MEM_READ_WRITE,
+                        bytes.max(1),
+                        ptr::null_mut(),
+                    )
+                }
+                .map_err(|e| classify(&dlabel, &what, e.0, cl_error(e)))?;
+                Ok(ClMemory::Buffer(b))
+            }
+            MemDesc::Image3d { dims, format } => {
+                let fmt = image_format(format);
+                let desc = cl_image_desc {
+                    image_type: CL_MEM_OBJECT_IMAGE3D,
+                    image_width: dims[0],
+                    image_height: dims[1],
+                    image_depth: dims[2],
+                    image_array_size: 1,
+                    image_row_pitch: 0,
+                    image_slice_pitch: 0,
+                    num_mip_levels: 0,
+                    num_samples: 0,
+                    buffer: ptr::null_mut(),
+                };
+                // SAFETY: format and descriptor outlive the call; no host pointer.
+                let i = unsafe {
+                    Image::create(
+                        &dev.context,
+                        CL_MEM_READ_WRITE,
+                        &fmt,
+                        &desc,
+                        ptr::null_mut(),
+                    )
+                }
+                .map_err(|e| classify(&dlabel, &what, e.0, cl_error(e)))?;
+                Ok(ClMemory::Image(i))
+            }
+        }
+    }
+
+    unsafe fn enqueue(
+        &self,
+        device: DeviceId,
+        lane: Lane,
+        op: DeviceOp<'_, Self::Mem>,
+        wait: &[Self::Event],
+    ) -> Result<Self::Event, BackendError> {
+        let q = self.queue(device, lane);
+        let dlabel = self.devices[device.0].info.label();
+        let w = events(wait);
+        let wl = if w.is_empty() {
+            ptr::null()
+        } else {
+            w.as_ptr()
+        };
+        let nw = w.len() as u32;
+        let qr = q.get();
+        let cl_err = |what: &str, code: i32| {
+            classify(
+                &dlabel,
+                what,
+                code,
+                opencl3::error_codes::ClError(code).to_string(),
+            )
+        };
+        // SAFETY (all arms): memory objects are alive for the call; host pointers stay valid
+        // until the event completes, as the caller promises. Raw entry points are used because
+        // the safe wrappers want `&mut` to objects the API itself treats as shared handles.
+        let ev: cl_event = unsafe {
+            match op {
+                DeviceOp::Upload {
+                    dst,
+                    dst_desc,
+                    src,
+                    len,
+                } => match (dst, dst_desc) {
+                    (ClMemory::Buffer(_), _) => cq::enqueue_write_buffer(
+                        qr,
+                        dst.raw(),
+                        CL_NON_BLOCKING,
+                        0,
+                        len,
+                        src as *const c_void,
+                        nw,
+                        wl,
+                    )
+                    .map_err(|c| cl_err("upload", c))?,
+                    (ClMemory::Image(_), MemDesc::Image3d { dims, .. }) => {
+                        let origin = [0usize; 3];
+                        cq::enqueue_write_image(
+                            qr,
+                            dst.raw(),
+                            CL_NON_BLOCKING,
+                            origin.as_ptr(),
+                            dims.as_ptr(),
+                            0,
+                            0,
+                            src as *mut c_void,
+                            nw,
+                            wl,
+                        )
+                        .map_err(|c| cl_err("image upload", c))?
+                    }
+                    _ => {
+                        return Err(BackendError::Other(
+                            "upload: image without image description".into(),
+                        ));
+                    }
+                },
+                DeviceOp::Download { src, dst, len } => match src {
+                    ClMemory::Buffer(_) => cq::enqueue_read_buffer(
+                        qr,
+                        src.raw(),
+                        CL_NON_BLOCKING,
+                        0,
+                        len,
+                        dst as *mut c_void,
+                        nw,
+                        wl,
+                    )
+                    .map_err(|c| cl_err("download", c))?,
+                    ClMemory::Image(_) => {
+                        return Err(BackendError::Other(
+                            "downloading a 3D image is not supported".into(),
+                        ));
+                    }
+                },
+                DeviceOp::Copy {
+                    src,
+                    dst,
+                    dst_desc,
+                    bytes,
+                    ..
+                } => match (src, dst) {
+                    (ClMemory::Buffer(_), ClMemory::Buffer(_)) => {
+                        cq::enqueue_copy_buffer(qr, src.raw(), dst.raw(), 0, 0, bytes, nw, wl)
+                            .map_err(|c| cl_err("copy", c))?
+                    }
+                    (ClMemory::Buffer(_), ClMemory::Image(_)) => {
+                        let MemDesc::Image3d { dims, .. } = dst_desc else {
+                            return Err(BackendError::Other(
+                                "copy into an image without image description".into(),
+                            ));
+                        };
+                        let origin = [0usize; 3];
+                        cq::enqueue_copy_buffer_to_image(
+                            qr,
+                            src.raw(),
+                            dst.raw(),
+                            0,
+                            origin.as_ptr(),
+                            dims.as_ptr(),
+                            nw,
+                            wl,
+                        )
+                        .map_err(|c| cl_err("buffer to image copy", c))?
+                    }
+                    _ => {
+                        return Err(BackendError::Other(
+                            "unsupported copy between images".into(),
+                        ));
+                    }
+                },
+                DeviceOp::Launch {
+                    kernel,
+                    defines,
+                    args,
+                    global,
+                    local,
+                } => {
+                    let k = self.kernel(device, kernel, defines)?;
+                    // Arguments and launch under one lock: clSetKernelArg is not thread-safe.
+                    let k = k.lock();
+                    for (i, a) in args.iter().enumerate() {
+                        let i = i as u32;
+                        let r = match a {
+                            DeviceArg::Mem(m, _) => k.set_arg(i, &m.raw()),
+                            DeviceArg::U32(v) => k.set_arg(i, v),
+                            DeviceArg::I32(v) => k.set_arg(i, v),
+                            DeviceArg::F32(v) => k.set_arg(i, v),
+                            DeviceArg::F32x4(v) => k.set_arg(i, v),
+                            DeviceArg::I32x4(v) => k.set_arg(i, v),
+                        };
+                        r.map_err(|e| {
+                            BackendError::Other(format!(
+                                "{} argument {i}: {}",
+                                kernel.entry,
+                                cl_error(e)
+                            ))
+                        })?;
+                    }
+                    let dims = if global[2] > 1 {
+                        3
+                    } else if global[1] > 1 {
+                        2
+                    } else {
+                        1
+                    };
+                    let max_wg = k
+                        .get_work_group_size(self.devices[device.0].device.id())
+                        .unwrap_or(1);
+                    let local = local.filter(|l| l.iter().product::<usize>() <= max_wg);
+                    let mut g = global;
+                    if let Some(l) = local {
+                        for d in 0..3 {
+                            g[d] = g[d].div_ceil(l[d]) * l[d];
+                        }
+                    }
+                    let lp = local.as_ref().map_or(ptr::null(), |l| l.as_ptr());
+                    cq::enqueue_nd_range_kernel(
+                        qr,
+                        k.get(),
+                        dims,
+                        ptr::null(),
+                        g.as_ptr(),
+                        lp,
+                        nw,
+                        wl,
+                    )
+                    .map_err(|c| cl_err(kernel.entry, c))?
+                }
+            }
+        };
+        Ok(Arc::new(Event::new(ev)))
+    }
+
+    fn flush(&self, device: DeviceId, lane: Lane) -> Result<(), BackendError> {
+        self.queue(device, lane)
+            .flush()
+            .map_err(|e| BackendError::Other(format!("flush: {}", cl_error(e))))
+    }
+
+    fn wait(&self, events: &[Self::Event]) -> Result<(), BackendError> {
+        let raw: Vec<cl_event> = events.iter().map(|e| e.get()).collect();
+        if raw.is_empty() {
+            return Ok(());
+        }
+        let r = opencl3::event::wait_for_events(&raw);
+        for e in events {
+            let status = e.command_execution_status().map(|s| s.0).unwrap_or(-1);
+            if status < 0 {
+                return Err(classify(
+                    "device",
+                    "command",
+                    status,
+                    format!("execution status {status}"),
+                ));
+            }
+        }
+        r.map_err(|e| BackendError::Other(format!("waiting for events: {}", cl_error(e))))
+    }
+
+    fn timing(&self, e: &Self::Event) -> Option<DeviceTiming> {
+        Some(DeviceTiming {
+            queued_ns: e.profiling_command_queued().ok()?,
+            submit_ns: e.profiling_command_submit().ok()?,
+            start_ns: e.profiling_command_start().ok()?,
+            end_ns: e.profiling_command_end().ok()?,
+        })
+    }
+}

@@ -1,0 +1,631 @@
+//! RON graph file -> validated [`Graph`]. The file's `version:` is read first; parsing is
+//! strict (unknown fields and variants are errors with ron's line:col and the valid
+//! alternatives); then every semantic problem is collected and reported at once.
+
+use std::collections::{HashMap, HashSet};
+use std::fmt;
+use std::marker::PhantomData;
+
+use petgraph::algo::{tarjan_scc, toposort};
+use petgraph::stable_graph::{NodeIndex, StableDiGraph};
+use petgraph::visit::{EdgeRef, IntoEdgeReferences};
+use serde::de::{DeserializeOwned, MapAccess, Visitor};
+use serde::{Deserialize, Deserializer};
+
+use crate::node::{Node, Port, Role, role_of};
+use crate::source_map::{Position, SourceMap};
+
+/// The graph file version this engine reads.
+pub const GRAPH_VERSION: u32 = 1;
+
+/// One problem in a graph file, with where it is and, when we can tell, what was meant.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Problem {
+    pub pos: Option<Position>,
+    pub message: String,
+    pub help: Option<String>,
+}
+
+impl Problem {
+    fn at(pos: Option<Position>, message: impl Into<String>) -> Problem {
+        Problem {
+            pos,
+            message: message.into(),
+            help: None,
+        }
+    }
+    fn help(mut self, help: Option<String>) -> Problem {
+        self.help = help;
+        self
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum GraphError {
+    #[error("{file}: {source}")]
+    Io {
+        file: String,
+        source: std::io::Error,
+    },
+    #[error("{}", render_problems(.file, .problems))]
+    Invalid {
+        file: String,
+        problems: Vec<Problem>,
+    },
+}
+
+impl GraphError {
+    pub fn problems(&self) -> &[Problem] {
+        match self {
+            GraphError::Invalid { problems, .. } => problems,
+            GraphError::Io { .. } => &[],
+        }
+    }
+}
+
+fn render_problems(file: &str, problems: &[Problem]) -> String {
+    let mut s = String::new();
+    for (i, p) in problems.iter().enumerate() {
+        if i > 0 {
+            s.push('\n');
+        }
+        match p.pos {
+            Some(pos) => s.push_str(&format!("{file}:{pos}: {}", p.message)),
+            None => s.push_str(&format!("{file}: {}", p.message)),
+        }
+        if let Some(h) = &p.help {
+            s.push_str(&format!("\n  help: {h}"));
+        }
+    }
+    if problems.len() > 1 {
+        s.push_str(&format!("\n{} problems in {file}", problems.len()));
+    }
+    s
+}
+
+/// The closest candidate to `word`, if it is close enough to be a likely typo.
+pub fn did_you_mean<'a>(
+    word: &str,
+    candidates: impl IntoIterator<Item = &'a str>,
+) -> Option<String> {
+    candidates
+        .into_iter()
+        .map(|c| {
+            (
+                strsim::jaro_winkler(&word.to_lowercase(), &c.to_lowercase()),
+                c,
+            )
+        })
+        .filter(|(score, _)| *score > 0.8)
+        .max_by(|a, b| a.0.total_cmp(&b.0))
+        .map(|(_, c)| format!("did you mean `{c}`?"))
+}
+
+/// The `nodes: { "name": Kind(...), ... }` map, kept in file order with duplicates visible.
+struct NodeList<N>(Vec<(String, N)>);
+
+impl<'de, N: Deserialize<'de>> Deserialize<'de> for NodeList<N> {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct V<N>(PhantomData<N>);
+        impl<'de, N: Deserialize<'de>> Visitor<'de> for V<N> {
+            type Value = NodeList<N>;
+            fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+                f.write_str("a map from node names to nodes, e.g. { \"march\": RayMarch(...) }")
+            }
+            fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<Self::Value, A::Error> {
+                let mut v = Vec::new();
+                while let Some(entry) = map.next_entry::<String, N>()? {
+                    v.push(entry);
+                }
+                Ok(NodeList(v))
+            }
+        }
+        d.deserialize_map(V(PhantomData))
+    }
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+#[serde(bound = "N: Deserialize<'de>")]
+struct GraphFile<N> {
+    // Checked before the strict parse; kept here so the schema documents it.
+    #[allow(dead_code)]
+    version: u32,
+    #[serde(default)]
+    description: Option<String>,
+    nodes: NodeList<N>,
+    edges: Vec<(String, String)>,
+}
+
+/// Read before anything else, so a file from a newer drr says so instead of failing on fields
+/// this version does not know.
+#[derive(Deserialize)]
+struct VersionProbe {
+    version: Option<serde::de::IgnoredAny>,
+}
+
+#[derive(Deserialize)]
+struct VersionOnly {
+    version: Option<i64>,
+}
+
+#[derive(Clone, Debug)]
+pub struct GraphNode<N> {
+    pub name: String,
+    pub node: N,
+    pub pos: Option<Position>,
+}
+
+/// An edge from output port `from_port` to input port `to_port`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Link {
+    pub from_port: usize,
+    pub to_port: usize,
+}
+
+/// A validated graph: names resolved, ports typed and connected, acyclic, one output.
+#[derive(Debug)]
+pub struct Graph<N> {
+    pub file: String,
+    pub description: Option<String>,
+    pub graph: StableDiGraph<GraphNode<N>, Link>,
+    /// Nodes in a topological order (file order breaks ties).
+    pub order: Vec<NodeIndex>,
+    /// The node whose unconnected image output is the frame.
+    pub output: NodeIndex,
+}
+
+impl<N: Node + DeserializeOwned> Graph<N> {
+    pub fn load(path: &std::path::Path) -> Result<Graph<N>, GraphError> {
+        let file = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|source| GraphError::Io {
+            file: file.clone(),
+            source,
+        })?;
+        Graph::parse(&file, &text)
+    }
+
+    /// Parses and validates `text`, naming it `file` in messages.
+    pub fn parse(file: &str, text: &str) -> Result<Graph<N>, GraphError> {
+        let invalid = |problems: Vec<Problem>| GraphError::Invalid {
+            file: file.to_string(),
+            problems,
+        };
+        let map = SourceMap::new(text);
+        let opts = ron_options();
+
+        // 1. The version, before anything else.
+        match opts.from_str::<VersionProbe>(text) {
+            Err(e) => return Err(invalid(vec![ron_problem(&e)])),
+            Ok(VersionProbe { version: None }) => {
+                return Err(invalid(vec![Problem::at(
+                    Some(Position { line: 1, col: 1 }),
+                    format!(
+                        "missing `version:` field; this drr reads graph files of version {GRAPH_VERSION}"
+                    ),
+                )]));
+            }
+            Ok(_) => {}
+        }
+        let version = opts
+            .from_str::<VersionOnly>(text)
+            .ok()
+            .and_then(|v| v.version);
+        if version != Some(GRAPH_VERSION as i64) {
+            let found = version.map_or_else(|| "not an integer".to_string(), |v| v.to_string());
+            return Err(invalid(vec![Problem::at(
+                map.field("version"),
+                format!("unknown graph version {found}; this drr reads version {GRAPH_VERSION}"),
+            )]));
+        }
+
+        // 2. Strict schema.
+        let parsed: GraphFile<N> = opts
+            .from_str(text)
+            .map_err(|e| invalid(vec![ron_problem(&e)]))?;
+
+        // 3. Semantics, every problem at once.
+        let mut problems = Vec::new();
+        let mut graph = StableDiGraph::new();
+        let mut by_name: HashMap<String, NodeIndex> = HashMap::new();
+        for (name, node) in parsed.nodes.0 {
+            let pos = map.node(&name);
+            for p in node.check() {
+                problems.push(Problem::at(
+                    map.node_field(&name, p.field),
+                    format!("{name}.{}: {}", p.field, p.message),
+                ));
+            }
+            if by_name.contains_key(&name) {
+                problems.push(Problem::at(pos, format!("node `{name}` is declared twice")));
+                continue;
+            }
+            if name.is_empty() || name.contains('.') {
+                problems.push(Problem::at(
+                    pos,
+                    format!("node name `{name}` must be non-empty and contain no `.`"),
+                ));
+            }
+            let idx = graph.add_node(GraphNode {
+                name: name.clone(),
+                node,
+                pos,
+            });
+            by_name.insert(name, idx);
+        }
+        if graph.node_count() == 0 {
+            problems.push(Problem::at(map.field("nodes"), "the graph has no nodes"));
+        }
+
+        let names: Vec<String> = by_name.keys().cloned().collect();
+        let mut fed_by: HashMap<(NodeIndex, usize), String> = HashMap::new();
+        for (i, (from, to)) in parsed.edges.iter().enumerate() {
+            let (from_pos, to_pos) = map
+                .edge(i)
+                .map_or((None, None), |(a, b)| (Some(a), Some(b)));
+            let src = resolve_end(&graph, &by_name, &names, from, from_pos, true);
+            let dst = resolve_end(&graph, &by_name, &names, to, to_pos, false);
+            let (Ok((a, ap)), Ok((b, bp))) = (&src, &dst) else {
+                problems.extend(src.err());
+                problems.extend(dst.err());
+                continue;
+            };
+            let (a, ap, b, bp) = (*a, *ap, *b, *bp);
+            let out_port = graph[a].node.outputs()[ap];
+            let in_port = graph[b].node.inputs()[bp];
+            let (an, bn) = (&graph[a].name, &graph[b].name);
+            if out_port.kind != in_port.kind {
+                problems.push(Problem::at(
+                    from_pos,
+                    format!(
+                        "edge {an}.{} -> {bn}.{}: {an}.{} is a {} but {bn}.{} takes a {}",
+                        out_port.name,
+                        in_port.name,
+                        out_port.name,
+                        out_port.kind,
+                        in_port.name,
+                        in_port.kind
+                    ),
+                ));
+                continue;
+            }
+            let label = format!("{an}.{}", out_port.name);
+            if let Some(prev) = fed_by.get(&(b, bp)) {
+                problems.push(Problem::at(
+                    to_pos,
+                    format!(
+                        "input {bn}.{} is fed twice: by {prev} and by {label}",
+                        in_port.name
+                    ),
+                ));
+                continue;
+            }
+            fed_by.insert((b, bp), label);
+            graph.add_edge(
+                a,
+                b,
+                Link {
+                    from_port: ap,
+                    to_port: bp,
+                },
+            );
+        }
+
+        // Unconnected inputs.
+        let mut splits = Vec::new();
+        for idx in graph.node_indices() {
+            let n = &graph[idx];
+            let (ins, outs) = (n.node.inputs(), n.node.outputs());
+            if role_of(ins, outs) == Role::Split {
+                splits.push(idx);
+            }
+            for (k, p) in ins.iter().enumerate() {
+                if !fed_by.contains_key(&(idx, k)) {
+                    let hint = p.kind.per_part().then(|| {
+                        format!("{} is a per-part node: connect it downstream of the node that splits the volume", n.name)
+                    });
+                    problems.push(
+                        Problem::at(
+                            n.pos,
+                            format!("input {}.{} ({}) is not connected", n.name, p.name, p.kind),
+                        )
+                        .help(hint),
+                    );
+                }
+            }
+        }
+        if splits.len() > 1 {
+            let list: Vec<_> = splits.iter().map(|&i| graph[i].name.as_str()).collect();
+            problems.push(Problem::at(
+                graph[splits[1]].pos,
+                format!(
+                    "only one node may split the volume, found: {}",
+                    list.join(", ")
+                ),
+            ));
+        }
+
+        // Cycles.
+        let mut cyclic = false;
+        for scc in tarjan_scc(&graph) {
+            let self_loop = scc.len() == 1 && graph.find_edge(scc[0], scc[0]).is_some();
+            if scc.len() > 1 || self_loop {
+                cyclic = true;
+                let path = cycle_path(&graph, &scc);
+                let first = path.iter().filter_map(|&i| graph[i].pos).min();
+                let names: Vec<&str> = path.iter().map(|&i| graph[i].name.as_str()).collect();
+                problems.push(Problem::at(
+                    first,
+                    format!("cycle: {} -> {}", names.join(" -> "), names[0]),
+                ));
+            }
+        }
+
+        // Exactly one unconnected output, and it must be the image.
+        let mut open_outputs = Vec::new();
+        for idx in graph.node_indices() {
+            let used: HashSet<usize> = graph.edges(idx).map(|e| e.weight().from_port).collect();
+            for (k, p) in graph[idx].node.outputs().iter().enumerate() {
+                if !used.contains(&k) {
+                    open_outputs.push((idx, *p));
+                }
+            }
+        }
+        let output = match open_outputs.as_slice() {
+            [(idx, p)] if p.kind == crate::node::PortKind::Image => Some(*idx),
+            [] if graph.node_count() > 0 && !cyclic => {
+                problems.push(Problem::at(
+                    map.field("edges"),
+                    "the graph has no output: leave the final image output unconnected",
+                ));
+                None
+            }
+            _ => {
+                for (idx, p) in &open_outputs {
+                    let n = &graph[*idx];
+                    if p.kind != crate::node::PortKind::Image || open_outputs.len() > 1 {
+                        problems.push(Problem::at(
+                            n.pos,
+                            format!(
+                                "output {}.{} ({}) is not connected; a graph ends in exactly one unconnected Image output",
+                                n.name, p.name, p.kind
+                            ),
+                        ));
+                    }
+                }
+                None
+            }
+        };
+
+        problems.sort_by_key(|p| p.pos);
+        if !problems.is_empty() {
+            return Err(invalid(problems));
+        }
+        let order =
+            toposort(&graph, None).map_err(|_| invalid(vec![Problem::at(None, "cycle")]))?;
+        // Stable, file-ordered topological order: Kahn's algorithm with the smallest index first.
+        let order = stable_topo(&graph, order.len());
+        Ok(Graph {
+            file: file.to_string(),
+            description: parsed.description,
+            graph,
+            order,
+            output: output.expect("checked above"),
+        })
+    }
+}
+
+impl<N: Node> Graph<N> {
+    pub fn node(&self, idx: NodeIndex) -> &GraphNode<N> {
+        &self.graph[idx]
+    }
+
+    /// Upstream (node, output port) feeding input `port` of `idx`.
+    pub fn source_of(&self, idx: NodeIndex, port: usize) -> Option<(NodeIndex, usize)> {
+        self.graph
+            .edges_directed(idx, petgraph::Direction::Incoming)
+            .find(|e| e.weight().to_port == port)
+            .map(|e| (e.source(), e.weight().from_port))
+    }
+
+    pub fn role(&self, idx: NodeIndex) -> Role {
+        let n = &self.graph[idx].node;
+        role_of(n.inputs(), n.outputs())
+    }
+
+    pub fn find(&self, name: &str) -> Option<NodeIndex> {
+        self.graph
+            .node_indices()
+            .find(|&i| self.graph[i].name == name)
+    }
+}
+
+impl<N: Node> fmt::Display for Graph<N> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(f, "graph {} (version {GRAPH_VERSION})", self.file)?;
+        if let Some(d) = &self.description {
+            writeln!(f, "  {d}")?;
+        }
+        for &idx in &self.order {
+            let n = &self.graph[idx];
+            let ins: Vec<String> = (0..n.node.inputs().len())
+                .map(|k| {
+                    let p = n.node.inputs()[k];
+                    match self.source_of(idx, k) {
+                        Some((s, sp)) => format!(
+                            "{} <- {}.{}",
+                            p.name,
+                            self.graph[s].name,
+                            self.graph[s].node.outputs()[sp].name
+                        ),
+                        None => format!("{} <- ?", p.name),
+                    }
+                })
+                .collect();
+            let noop = if n.node.is_noop() {
+                "  (no-op: pruned)"
+            } else {
+                ""
+            };
+            writeln!(
+                f,
+                "  {:<10} {:<13} {:?}  {}{}",
+                n.name,
+                n.node.kind(),
+                self.role(idx),
+                ins.join(", "),
+                noop
+            )?;
+        }
+        write!(f, "  output: {}", self.graph[self.output].name)
+    }
+}
+
+fn stable_topo<N>(graph: &StableDiGraph<GraphNode<N>, Link>, n: usize) -> Vec<NodeIndex> {
+    let mut indeg: HashMap<NodeIndex, usize> = graph.node_indices().map(|i| (i, 0)).collect();
+    for e in graph.edge_references() {
+        *indeg.get_mut(&e.target()).expect("node") += 1;
+    }
+    let mut ready: std::collections::BTreeSet<NodeIndex> = indeg
+        .iter()
+        .filter(|(_, d)| **d == 0)
+        .map(|(i, _)| *i)
+        .collect();
+    let mut order = Vec::with_capacity(n);
+    while let Some(i) = ready.pop_first() {
+        order.push(i);
+        for e in graph.edges(i) {
+            let d = indeg.get_mut(&e.target()).expect("node");
+            *d -= 1;
+            if *d == 0 {
+                ready.insert(e.target());
+            }
+        }
+    }
+    order
+}
+
+/// A cycle through the strongly connected component `scc`, starting at its first node in file
+/// order.
+fn cycle_path<N>(graph: &StableDiGraph<GraphNode<N>, Link>, scc: &[NodeIndex]) -> Vec<NodeIndex> {
+    let members: HashSet<NodeIndex> = scc.iter().copied().collect();
+    let start = *scc.iter().min().expect("non-empty");
+    // Breadth-first from start back to start inside the component.
+    let mut prev: HashMap<NodeIndex, NodeIndex> = HashMap::new();
+    let mut queue = std::collections::VecDeque::from([start]);
+    while let Some(u) = queue.pop_front() {
+        for v in graph.neighbors(u) {
+            if !members.contains(&v) {
+                continue;
+            }
+            if v == start {
+                let mut path = vec![u];
+                let mut cur = u;
+                while cur != start {
+                    cur = prev[&cur];
+                    path.push(cur);
+                }
+                path.reverse();
+                return path;
+            }
+            if let std::collections::hash_map::Entry::Vacant(e) = prev.entry(v) {
+                e.insert(u);
+                queue.push_back(v);
+            }
+        }
+    }
+    vec![start]
+}
+
+/// Resolves `node` or `node.port` to (node, port index) on the output side (`outgoing`) or
+/// the input side.
+fn resolve_end<N: Node>(
+    graph: &StableDiGraph<GraphNode<N>, Link>,
+    by_name: &HashMap<String, NodeIndex>,
+    names: &[String],
+    end: &str,
+    pos: Option<Position>,
+    outgoing: bool,
+) -> Result<(NodeIndex, usize), Problem> {
+    let side = if outgoing { "output" } else { "input" };
+    let (node_name, port_name) = match end.split_once('.') {
+        Some((n, p)) => (n, Some(p)),
+        None => (end, None),
+    };
+    let Some(&idx) = by_name.get(node_name) else {
+        return Err(
+            Problem::at(pos, format!("edge names unknown node `{node_name}`"))
+                .help(did_you_mean(node_name, names.iter().map(String::as_str))),
+        );
+    };
+    let node = &graph[idx].node;
+    let ports: &[Port] = if outgoing {
+        node.outputs()
+    } else {
+        node.inputs()
+    };
+    let list = || {
+        ports
+            .iter()
+            .map(|p| format!("{node_name}.{}", p.name))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    match port_name {
+        Some(p) => match ports.iter().position(|q| q.name == p) {
+            Some(k) => Ok((idx, k)),
+            None if ports.is_empty() => Err(Problem::at(
+                pos,
+                format!("{node_name} ({}) has no {side}s", node.kind()),
+            )),
+            None => Err(Problem::at(
+                pos,
+                format!(
+                    "{node_name} ({}) has no {side} `{p}`; its {side}s: {}",
+                    node.kind(),
+                    list()
+                ),
+            )
+            .help(did_you_mean(p, ports.iter().map(|q| q.name)))),
+        },
+        None => match ports.len() {
+            1 => Ok((idx, 0)),
+            0 => Err(Problem::at(
+                pos,
+                format!("{node_name} ({}) has no {side}s", node.kind()),
+            )),
+            _ => Err(Problem::at(
+                pos,
+                format!("{node_name} has several {side}s ({}); name one", list()),
+            )),
+        },
+    }
+}
+
+/// A ron error as a problem, with a suggestion for misspelled variants and fields.
+fn ron_problem(e: &ron::error::SpannedError) -> Problem {
+    let pos = Some(Position {
+        line: e.span.start.line,
+        col: e.span.start.col,
+    });
+    let help = match &e.code {
+        ron::Error::NoSuchEnumVariant {
+            expected, found, ..
+        } => did_you_mean(found, expected.iter().copied()),
+        ron::Error::NoSuchStructField {
+            expected, found, ..
+        } => did_you_mean(found, expected.iter().copied()),
+        _ => None,
+    };
+    Problem::at(pos, e.code.to_string()).help(help)
+}
+
+/// RON as graph files use it: optional fields may be written without `Some(...)`.
+pub fn ron_options() -> ron::Options {
+    ron::Options::default().with_default_extension(ron::extensions::Extensions::IMPLICIT_SOME)
+}
+
+/// Deserialises a value from RON the way graph files are read.
+pub fn from_ron<T: DeserializeOwned>(text: &str) -> Result<T, Problem> {
+    ron_options().from_str(text).map_err(|e| ron_problem(&e))
+}

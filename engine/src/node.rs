@@ -1,0 +1,179 @@
+//! The node trait: what a pipeline vocabulary implements. Small on purpose (see Bevy's
+//! render graph): typed ports, parameter checks, a plan-time `describe`, and `record` steps that
+//! state commands. Deciding dependencies and queues is the engine's job, never the node's.
+
+use std::any::Any;
+use std::fmt;
+use std::sync::Arc;
+
+use serde::Serialize;
+
+use crate::device::DeviceKind;
+use crate::mem::MemDesc;
+use crate::plan::{DescribeCtx, SplitCtx};
+use crate::record::RecordCtx;
+
+/// The resources that flow along edges. Bricks and tiles exist once per part (the engine
+/// instantiates their nodes per part); volumes and images exist once.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize)]
+pub enum PortKind {
+    Volume,
+    Brick,
+    Tile,
+    Image,
+}
+
+impl PortKind {
+    pub fn per_part(self) -> bool {
+        matches!(self, PortKind::Brick | PortKind::Tile)
+    }
+}
+
+impl fmt::Display for PortKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        fmt::Debug::fmt(self, f)
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Port {
+    pub name: &'static str,
+    pub kind: PortKind,
+}
+
+pub const fn port(name: &'static str, kind: PortKind) -> Port {
+    Port { name, kind }
+}
+
+/// How a node is instantiated, derived from its ports.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub enum Role {
+    /// Whole in, parts out: decides the parts (one instance per part).
+    Split,
+    /// Parts in, parts out: one instance per part, on the part's device.
+    PerPart,
+    /// Parts in, whole out: one instance that receives every part.
+    Gather,
+    /// Whole in, whole out: one instance.
+    Whole,
+}
+
+pub fn role_of(inputs: &[Port], outputs: &[Port]) -> Role {
+    let part_in = inputs.iter().any(|p| p.kind.per_part());
+    let part_out = outputs.iter().any(|p| p.kind.per_part());
+    match (part_in, part_out) {
+        (false, true) => Role::Split,
+        (true, true) => Role::PerPart,
+        (true, false) => Role::Gather,
+        (false, false) => Role::Whole,
+    }
+}
+
+/// When a resource is written: once when the scene is loaded (resident across frames) or
+/// every frame.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize)]
+pub enum Stage {
+    Setup,
+    Frame,
+}
+
+/// Where a whole-image node asks to run. Per-part nodes always run on their part's device.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
+pub enum PlacementRequest {
+    Host,
+    Device(DeviceSelector),
+}
+
+/// Chooses a device by index in the device list, by type, or by a substring of its name.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
+pub enum DeviceSelector {
+    Index(usize),
+    Kind(DeviceKind),
+    Name(String),
+}
+
+/// A parameter problem found by [`Node::check`]; the engine adds file:line:col.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ParamProblem {
+    pub field: &'static str,
+    pub message: String,
+}
+
+/// An error a node raises while planning or recording.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+#[error("{0}")]
+pub struct NodeError(pub String);
+
+impl NodeError {
+    pub fn new(msg: impl Into<String>) -> NodeError {
+        NodeError(msg.into())
+    }
+}
+
+/// One part chosen by a split node: the device it lives on and what the vocabulary needs to
+/// know about it (for a DRR, the brick's voxel range).
+#[derive(Clone)]
+pub struct Part {
+    pub device: crate::device::DeviceId,
+    pub info: Arc<dyn Any + Send + Sync>,
+    /// Human-readable summary for plans and traces.
+    pub summary: String,
+}
+
+impl fmt::Debug for Part {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "Part({:?}, {})", self.device, self.summary)
+    }
+}
+
+/// What `describe` returns: a memory description for each output port, and private scratch
+/// resources the node needs (for example a 3D image copy of a brick).
+#[derive(Clone, Debug, Default)]
+pub struct Describe {
+    pub outputs: Vec<(MemDesc, Stage)>,
+    pub scratch: Vec<(&'static str, MemDesc)>,
+}
+
+pub trait Node: Send + Sync + 'static {
+    /// The node's kind as written in RON, e.g. `RayMarch`.
+    fn kind(&self) -> &'static str;
+    fn inputs(&self) -> &'static [Port];
+    fn outputs(&self) -> &'static [Port];
+
+    /// Out-of-range or contradictory parameters; all are reported together.
+    fn check(&self) -> Vec<ParamProblem> {
+        Vec::new()
+    }
+
+    /// A node with nothing to do (a filter with no operations) is pruned from the plan and
+    /// its single input flows straight to its single output.
+    fn is_noop(&self) -> bool {
+        false
+    }
+
+    /// Where a whole or gather node runs.
+    fn placement(&self) -> PlacementRequest {
+        PlacementRequest::Host
+    }
+
+    /// Split nodes decide the parts.
+    fn split(&self, _ctx: &SplitCtx<'_>) -> Result<Vec<Part>, NodeError> {
+        Err(NodeError::new(format!(
+            "{} is not a split node",
+            self.kind()
+        )))
+    }
+
+    /// Sizes the outputs (and scratch) of one instance.
+    fn describe(&self, ctx: &DescribeCtx<'_>) -> Result<Describe, NodeError>;
+
+    /// Commands run once when the scene is loaded (uploads, pre-filters).
+    fn record_setup(&self, _ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+        Ok(())
+    }
+
+    /// Commands run every frame.
+    fn record_frame(&self, _ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+        Ok(())
+    }
+}

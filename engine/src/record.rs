@@ -1,0 +1,209 @@
+//! Recording: each instance states its commands for a stage. Per-frame metadata (how many
+//! bytes of a resource are valid, and what they mean, such as a tile's detector rectangle)
+//! flows along with the resources so transfers move only what was written.
+
+use std::any::Any;
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use crate::command::{Command, HostBytes, Launch, Op};
+use crate::device::{DeviceInfo, Placement};
+use crate::graph::Graph;
+use crate::kernel::{Arg, Defines, KernelDef};
+use crate::mem::{MemDesc, ResourceId};
+use crate::node::{Node, NodeError, Stage};
+use crate::plan::{InstanceKind, Plan, Scene};
+
+#[derive(Clone)]
+pub struct ResMeta {
+    pub valid_bytes: usize,
+    pub value: Option<Arc<dyn Any + Send + Sync>>,
+}
+
+/// Metadata per resource for one recording; setup metadata carries into every frame.
+#[derive(Clone, Default)]
+pub struct Meta {
+    map: HashMap<ResourceId, ResMeta>,
+}
+
+impl Meta {
+    pub fn get(&self, r: ResourceId) -> Option<&ResMeta> {
+        self.map.get(&r)
+    }
+}
+
+pub struct RecordCtx<'a> {
+    plan: &'a Plan,
+    instance: usize,
+    scene: &'a Scene,
+    view: &'a Scene,
+    commands: &'a mut Vec<Command>,
+    meta: &'a mut Meta,
+}
+
+impl<'a> RecordCtx<'a> {
+    fn inst(&self) -> &'a crate::plan::Instance {
+        &self.plan.instances[self.instance]
+    }
+    pub fn label(&self) -> &'a str {
+        &self.inst().label
+    }
+    pub fn placement(&self) -> Placement {
+        self.inst().placement
+    }
+    pub fn device(&self) -> Option<&'a DeviceInfo> {
+        self.inst()
+            .placement
+            .device()
+            .and_then(|d| self.plan.device(d))
+    }
+    pub fn part_index(&self) -> Option<usize> {
+        self.inst().part
+    }
+    pub fn part_info<T: 'static>(&self) -> Result<&'a T, NodeError> {
+        let p = self
+            .inst()
+            .part
+            .ok_or_else(|| NodeError::new(format!("{} is not per-part", self.label())))?;
+        self.plan.parts[p]
+            .info
+            .downcast_ref::<T>()
+            .ok_or_else(|| NodeError::new("part info has the wrong type"))
+    }
+    pub fn scene<T: 'static>(&self) -> Result<&'a T, NodeError> {
+        self.scene
+            .downcast_ref::<T>()
+            .ok_or_else(|| NodeError::new("scene has the wrong type"))
+    }
+    pub fn view<T: 'static>(&self) -> Result<&'a T, NodeError> {
+        self.view
+            .downcast_ref::<T>()
+            .ok_or_else(|| NodeError::new("view has the wrong type"))
+    }
+    pub fn input(&self, port: usize) -> ResourceId {
+        self.inst().inputs[port][0]
+    }
+    pub fn inputs(&self, port: usize) -> &'a [ResourceId] {
+        &self.inst().inputs[port]
+    }
+    pub fn output(&self, port: usize) -> ResourceId {
+        self.inst().outputs[port]
+    }
+    pub fn scratch(&self, i: usize) -> ResourceId {
+        self.inst().scratch[i]
+    }
+    pub fn desc(&self, r: ResourceId) -> MemDesc {
+        self.plan.resources[r.0].desc
+    }
+
+    fn push(&mut self, op: Op) {
+        let label = self.label().to_string();
+        let placement = self.placement();
+        self.commands.push(Command {
+            label,
+            instance: self.instance,
+            placement,
+            op,
+        });
+    }
+
+    pub fn launch(
+        &mut self,
+        kernel: &'static KernelDef,
+        defines: Defines,
+        args: Vec<Arg>,
+        global: [usize; 3],
+        local: Option<[usize; 3]>,
+    ) {
+        self.push(Op::Launch(Launch {
+            kernel,
+            defines,
+            args,
+            global,
+            local,
+        }));
+    }
+    pub fn upload(&mut self, dst: ResourceId, data: HostBytes) {
+        self.push(Op::Upload { dst, data });
+    }
+    pub fn copy(&mut self, src: ResourceId, dst: ResourceId, bytes: usize) {
+        self.push(Op::Copy { src, dst, bytes });
+    }
+
+    /// Says what `r` holds this frame: how many leading bytes are valid (0: nothing, so
+    /// transfers and consumers skip it) and a value downstream nodes can read.
+    pub fn set_meta<T: Any + Send + Sync>(&mut self, r: ResourceId, valid_bytes: usize, value: T) {
+        self.meta.map.insert(
+            r,
+            ResMeta {
+                valid_bytes,
+                value: Some(Arc::new(value)),
+            },
+        );
+    }
+    pub fn meta<T: 'static>(&self, r: ResourceId) -> Option<&T> {
+        self.meta.map.get(&r)?.value.as_ref()?.downcast_ref::<T>()
+    }
+    /// Valid bytes of `r`: as set by its producer, else the whole resource.
+    pub fn valid_bytes(&self, r: ResourceId) -> usize {
+        self.meta
+            .map
+            .get(&r)
+            .map_or_else(|| self.desc(r).bytes(), |m| m.valid_bytes)
+    }
+}
+
+/// Records every instance's commands for `stage`, in plan order (a topological order).
+pub fn record<N: Node>(
+    graph: &Graph<N>,
+    plan: &Plan,
+    stage: Stage,
+    scene: &Scene,
+    view: &Scene,
+    base: &Meta,
+) -> Result<(Vec<Command>, Meta), (String, NodeError)> {
+    let mut commands = Vec::new();
+    let mut meta = base.clone();
+    for (i, inst) in plan.instances.iter().enumerate() {
+        match inst.kind {
+            InstanceKind::Node(n) => {
+                let node = &graph.node(petgraph::stable_graph::NodeIndex::new(n)).node;
+                let mut ctx = RecordCtx {
+                    plan,
+                    instance: i,
+                    scene,
+                    view,
+                    commands: &mut commands,
+                    meta: &mut meta,
+                };
+                let r = match stage {
+                    Stage::Setup => node.record_setup(&mut ctx),
+                    Stage::Frame => node.record_frame(&mut ctx),
+                };
+                r.map_err(|e| (inst.label.clone(), e))?;
+            }
+            InstanceKind::Stage => {
+                let (src, dst) = (inst.inputs[0][0], inst.outputs[0]);
+                if plan.written_in[src.0] != stage {
+                    continue;
+                }
+                let src_meta = meta.map.get(&src).cloned();
+                let bytes = src_meta
+                    .as_ref()
+                    .map_or(plan.resources[src.0].desc.bytes(), |m| m.valid_bytes);
+                if bytes > 0 {
+                    commands.push(Command {
+                        label: inst.label.clone(),
+                        instance: i,
+                        placement: inst.placement,
+                        op: Op::Copy { src, dst, bytes },
+                    });
+                }
+                if let Some(m) = src_meta {
+                    meta.map.insert(dst, m);
+                }
+            }
+        }
+    }
+    Ok((commands, meta))
+}

@@ -1,0 +1,257 @@
+//! Positions of things in a RON graph file, so semantic problems point at `line:col` even
+//! though serde hands us plain values.
+
+use std::fmt;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Default)]
+pub struct Position {
+    pub line: usize,
+    pub col: usize,
+}
+
+impl fmt::Display for Position {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}:{}", self.line, self.col)
+    }
+}
+
+#[derive(Clone, Debug, PartialEq)]
+enum Tok {
+    Str(String),
+    Ident(String),
+    Punct(char),
+    Other,
+}
+
+/// Tokens of a RON file with their positions; comments dropped.
+#[derive(Clone, Debug, Default)]
+pub struct SourceMap {
+    toks: Vec<(Tok, Position)>,
+}
+
+impl SourceMap {
+    pub fn new(text: &str) -> SourceMap {
+        let chars: Vec<char> = text.chars().collect();
+        let mut toks = Vec::new();
+        let (mut i, mut line, mut col) = (0usize, 1usize, 1usize);
+        // Advances over one char, tracking line and column.
+        let step = |i: &mut usize, line: &mut usize, col: &mut usize| {
+            if chars[*i] == '\n' {
+                *line += 1;
+                *col = 1;
+            } else {
+                *col += 1;
+            }
+            *i += 1;
+        };
+        while i < chars.len() {
+            let c = chars[i];
+            let pos = Position { line, col };
+            if c.is_whitespace() {
+                step(&mut i, &mut line, &mut col);
+            } else if c == '/' && chars.get(i + 1) == Some(&'/') {
+                while i < chars.len() && chars[i] != '\n' {
+                    step(&mut i, &mut line, &mut col);
+                }
+            } else if c == '/' && chars.get(i + 1) == Some(&'*') {
+                // RON block comments nest.
+                let mut depth = 0usize;
+                while i < chars.len() {
+                    if chars[i] == '/' && chars.get(i + 1) == Some(&'*') {
+                        depth += 1;
+                        step(&mut i, &mut line, &mut col);
+                    } else if chars[i] == '*' && chars.get(i + 1) == Some(&'/') {
+                        depth -= 1;
+                        step(&mut i, &mut line, &mut col);
+                        if depth == 0 {
+                            step(&mut i, &mut line, &mut col);
+                            break;
+                        }
+                    }
+                    step(&mut i, &mut line, &mut col);
+                }
+            } else if c == '"' {
+                let mut s = String::new();
+                step(&mut i, &mut line, &mut col);
+                while i < chars.len() && chars[i] != '"' {
+                    if chars[i] == '\\' && i + 1 < chars.len() {
+                        step(&mut i, &mut line, &mut col);
+                    }
+                    s.push(chars[i]);
+                    step(&mut i, &mut line, &mut col);
+                }
+                if i < chars.len() {
+                    step(&mut i, &mut line, &mut col);
+                }
+                toks.push((Tok::Str(s), pos));
+            } else if c == 'r' && matches!(chars.get(i + 1), Some('#') | Some('"')) {
+                // Raw string r#"..."#.
+                let mut hashes = 0;
+                step(&mut i, &mut line, &mut col);
+                while i < chars.len() && chars[i] == '#' {
+                    hashes += 1;
+                    step(&mut i, &mut line, &mut col);
+                }
+                step(&mut i, &mut line, &mut col);
+                let mut s = String::new();
+                while i < chars.len() {
+                    if chars[i] == '"' && (1..=hashes).all(|k| chars.get(i + k) == Some(&'#')) {
+                        for _ in 0..=hashes {
+                            step(&mut i, &mut line, &mut col);
+                        }
+                        break;
+                    }
+                    s.push(chars[i]);
+                    step(&mut i, &mut line, &mut col);
+                }
+                toks.push((Tok::Str(s), pos));
+            } else if c.is_alphabetic() || c == '_' {
+                let mut s = String::new();
+                while i < chars.len() && (chars[i].is_alphanumeric() || chars[i] == '_') {
+                    s.push(chars[i]);
+                    step(&mut i, &mut line, &mut col);
+                }
+                toks.push((Tok::Ident(s), pos));
+            } else if "()[]{}:,".contains(c) {
+                toks.push((Tok::Punct(c), pos));
+                step(&mut i, &mut line, &mut col);
+            } else {
+                while i < chars.len()
+                    && !chars[i].is_whitespace()
+                    && !"()[]{}:,\"".contains(chars[i])
+                {
+                    step(&mut i, &mut line, &mut col);
+                }
+                toks.push((Tok::Other, pos));
+            }
+        }
+        SourceMap { toks }
+    }
+
+    /// Index just inside the bracket that opens the value of top-level field `field`.
+    fn section(&self, field: &str) -> Option<usize> {
+        let mut depth = 0i32;
+        for (k, (t, _)) in self.toks.iter().enumerate() {
+            match t {
+                Tok::Punct('(' | '[' | '{') => depth += 1,
+                Tok::Punct(')' | ']' | '}') => depth -= 1,
+                Tok::Ident(name) if depth == 1 && name == field => {
+                    if self.toks.get(k + 1).map(|t| &t.0) == Some(&Tok::Punct(':')) {
+                        return Some(k + 3);
+                    }
+                }
+                _ => {}
+            }
+        }
+        None
+    }
+
+    /// Position of a top-level field's name, e.g. `version`.
+    pub fn field(&self, field: &str) -> Option<Position> {
+        self.section(field).map(|k| self.toks[k - 3].1)
+    }
+
+    /// Keys of the `nodes: { "name": ... }` map, with positions, in file order.
+    fn node_keys(&self) -> Vec<(usize, String, Position)> {
+        let Some(start) = self.section("nodes") else {
+            return Vec::new();
+        };
+        let mut out = Vec::new();
+        let mut depth = 0i32;
+        for k in start..self.toks.len() {
+            match &self.toks[k].0 {
+                Tok::Punct('(' | '[' | '{') => depth += 1,
+                Tok::Punct(')' | ']' | '}') => {
+                    if depth == 0 {
+                        break;
+                    }
+                    depth -= 1
+                }
+                Tok::Str(s) if depth == 0 => {
+                    if self.toks.get(k + 1).map(|t| &t.0) == Some(&Tok::Punct(':')) {
+                        out.push((k, s.clone(), self.toks[k].1));
+                    }
+                }
+                _ => {}
+            }
+        }
+        out
+    }
+
+    /// Position of node `name`'s key in the nodes map.
+    pub fn node(&self, name: &str) -> Option<Position> {
+        self.node_keys()
+            .into_iter()
+            .find(|(_, n, _)| n == name)
+            .map(|(_, _, p)| p)
+    }
+
+    /// Position of `field:` inside the declaration of node `name` (first match, any depth).
+    pub fn node_field(&self, name: &str, field: &str) -> Option<Position> {
+        let keys = self.node_keys();
+        let i = keys.iter().position(|(_, n, _)| n == name)?;
+        let from = keys[i].0;
+        let to = keys.get(i + 1).map_or(self.toks.len(), |k| k.0);
+        (from..to)
+            .find(|&k| {
+                self.toks[k].0 == Tok::Ident(field.to_string())
+                    && self.toks.get(k + 1).map(|t| &t.0) == Some(&Tok::Punct(':'))
+            })
+            .map(|k| self.toks[k].1)
+            .or(Some(keys[i].2))
+    }
+
+    /// Positions of the two endpoint strings of edge `index`.
+    pub fn edge(&self, index: usize) -> Option<(Position, Position)> {
+        let start = self.section("edges")?;
+        let mut strs = Vec::new();
+        let mut depth = 0i32;
+        for k in start..self.toks.len() {
+            match &self.toks[k].0 {
+                Tok::Punct('(' | '[' | '{') => depth += 1,
+                Tok::Punct(')' | ']' | '}') => {
+                    if depth == 0 {
+                        break;
+                    }
+                    depth -= 1
+                }
+                Tok::Str(_) => strs.push(self.toks[k].1),
+                _ => {}
+            }
+        }
+        Some((*strs.get(2 * index)?, *strs.get(2 * index + 1)?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const TEXT: &str = r#"// comment "not a string"
+(
+    version: 1,
+    nodes: {
+        "a": Thing(x: 1, inner: (y: 2)),
+        /* "fake": nested /* deeper */ */
+        "b": Other(y: 3),
+    },
+    edges: [("a.out", "b.in"), ("b", "c")],
+)"#;
+
+    #[test]
+    fn finds_nodes_fields_and_edges() {
+        let m = SourceMap::new(TEXT);
+        assert_eq!(m.field("version"), Some(Position { line: 3, col: 5 }));
+        assert_eq!(m.node("a"), Some(Position { line: 5, col: 9 }));
+        assert_eq!(m.node("b"), Some(Position { line: 7, col: 9 }));
+        assert_eq!(m.node("fake"), None);
+        assert_eq!(m.node_field("a", "y"), Some(Position { line: 5, col: 34 }));
+        assert_eq!(m.node_field("b", "y"), Some(Position { line: 7, col: 20 }));
+        assert_eq!(
+            m.edge(0),
+            Some((Position { line: 9, col: 14 }, Position { line: 9, col: 23 }))
+        );
+        assert_eq!(m.edge(1).unwrap().1, Position { line: 9, col: 38 });
+        assert_eq!(m.edge(2), None);
+    }
+}
