@@ -620,9 +620,12 @@ fn ron_problem(e: &ron::error::SpannedError) -> Problem {
     Problem::at(pos, e.code.to_string()).help(help)
 }
 
-/// RON as graph files use it: optional fields may be written without `Some(...)`.
+/// RON as graph files use it: optional fields without `Some(...)`, and `Kind(field: ..)` for
+/// a variant that wraps a struct.
 pub fn ron_options() -> ron::Options {
-    ron::Options::default().with_default_extension(ron::extensions::Extensions::IMPLICIT_SOME)
+    ron::Options::default()
+        .with_default_extension(ron::extensions::Extensions::IMPLICIT_SOME)
+        .with_default_extension(ron::extensions::Extensions::UNWRAP_VARIANT_NEWTYPES)
 }
 
 /// Deserialises a value from RON the way graph files are read.

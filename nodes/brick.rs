@@ -1,0 +1,193 @@
+//! Bricks: the parts a volume is split into. A brick owns the voxels of its core; it stores one
+//! more voxel on each side where a neighbour exists (the halo trilinear sampling needs), so
+//! samples near a seam read the same voxels as in the unsplit volume.
+
+use serde::{Deserialize, Serialize};
+
+use crate::volume::Volume;
+
+/// How a ray reads the volume between voxel centres.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Model {
+    /// The value of the nearest voxel, sampled at a fixed step.
+    Nearest,
+    /// Trilinear interpolation, sampled at a fixed step.
+    Trilinear,
+}
+
+#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
+pub struct Brick {
+    pub index: usize,
+    pub volume_dims: [usize; 3],
+    /// Voxels this brick owns: [core_start, core_end) per axis.
+    pub core_start: [usize; 3],
+    pub core_end: [usize; 3],
+    /// Voxels it stores (core plus halo, clipped to the volume).
+    pub stored_start: [usize; 3],
+    pub stored_end: [usize; 3],
+}
+
+impl Brick {
+    pub fn new(
+        index: usize,
+        volume_dims: [usize; 3],
+        core_start: [usize; 3],
+        core_end: [usize; 3],
+    ) -> Brick {
+        let mut stored_start = core_start;
+        let mut stored_end = core_end;
+        for a in 0..3 {
+            stored_start[a] = core_start[a].saturating_sub(1);
+            stored_end[a] = (core_end[a] + 1).min(volume_dims[a]);
+        }
+        Brick {
+            index,
+            volume_dims,
+            core_start,
+            core_end,
+            stored_start,
+            stored_end,
+        }
+    }
+
+    pub fn stored_dims(&self) -> [usize; 3] {
+        [0, 1, 2].map(|a| self.stored_end[a] - self.stored_start[a])
+    }
+
+    pub fn stored_voxels(&self) -> usize {
+        self.stored_dims().iter().product()
+    }
+
+    pub fn core_voxels(&self) -> usize {
+        (0..3)
+            .map(|a| self.core_end[a] - self.core_start[a])
+            .product()
+    }
+
+    /// The part of space this brick integrates, in global index coordinates: voxel cells
+    /// [i - 1/2, i + 1/2) of its core; at the volume's outer faces, the whole support of the
+    /// model (trilinear interpolation fades to zero over one more voxel).
+    pub fn region(&self, model: Model) -> ([f32; 3], [f32; 3]) {
+        let outer = match model {
+            Model::Trilinear => 1.0,
+            Model::Nearest => 0.5,
+        };
+        let mut lo = [0f32; 3];
+        let mut hi = [0f32; 3];
+        for a in 0..3 {
+            lo[a] = if self.core_start[a] == 0 {
+                -outer
+            } else {
+                self.core_start[a] as f32 - 0.5
+            };
+            hi[a] = if self.core_end[a] == self.volume_dims[a] {
+                (self.volume_dims[a] as f32 - 1.0) + outer
+            } else {
+                self.core_end[a] as f32 - 0.5
+            };
+        }
+        (lo, hi)
+    }
+
+    /// Copies the stored voxels out of the volume (x fastest).
+    pub fn extract(&self, volume: &Volume) -> Vec<f32> {
+        let [nx, ny, _] = volume.dims;
+        let d = self.stored_dims();
+        let mut out = Vec::with_capacity(self.stored_voxels());
+        for z in self.stored_start[2]..self.stored_end[2] {
+            for y in self.stored_start[1]..self.stored_end[1] {
+                let row = (z * ny + y) * nx;
+                out.extend_from_slice(
+                    &volume.data[row + self.stored_start[0]..row + self.stored_start[0] + d[0]],
+                );
+            }
+        }
+        out
+    }
+}
+
+/// Splits `dims` into `n` bricks along `axis` with sizes proportional to `weights` (equal when
+/// all weights are equal). Each brick gets at least one slice.
+pub fn split_axis(dims: [usize; 3], axis: usize, weights: &[f64]) -> Result<Vec<Brick>, String> {
+    let n = weights.len();
+    let len = dims[axis];
+    if n == 0 {
+        return Err("no bricks requested".into());
+    }
+    if n > len {
+        return Err(format!(
+            "cannot split {len} slices along axis {axis} into {n} bricks"
+        ));
+    }
+    let total: f64 = weights.iter().sum();
+    if !(total > 0.0) || weights.iter().any(|w| !(w.is_finite() && *w >= 0.0)) {
+        return Err(format!(
+            "brick weights {weights:?} must be non-negative with a positive sum"
+        ));
+    }
+    // Cumulative rounding so sizes add up exactly; then make every brick non-empty.
+    let mut cuts = vec![0usize];
+    let mut acc = 0.0;
+    for w in weights {
+        acc += w;
+        cuts.push(((acc / total) * len as f64).round() as usize);
+    }
+    *cuts.last_mut().expect("n >= 1") = len;
+    for i in 1..=n {
+        cuts[i] = cuts[i].max(cuts[i - 1] + 1).min(len - (n - i));
+    }
+    Ok((0..n)
+        .map(|i| {
+            let mut s = [0, 0, 0];
+            let mut e = dims;
+            s[axis] = cuts[i];
+            e[axis] = cuts[i + 1];
+            Brick::new(i, dims, s, e)
+        })
+        .collect())
+}
+
+/// The axis along which a volume's bricks stay most compact: the longest.
+pub fn longest_axis(dims: [usize; 3]) -> usize {
+    (0..3).max_by_key(|&a| (dims[a], a)).expect("three axes")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn splits_cover_the_volume_once() {
+        for n in 1..=9 {
+            let bricks = split_axis([64, 40, 7], 0, &vec![1.0; n]).unwrap();
+            let mut covered = vec![0; 64];
+            for b in &bricks {
+                for x in b.core_start[0]..b.core_end[0] {
+                    covered[x] += 1;
+                }
+                assert!(b.core_end[0] > b.core_start[0]);
+            }
+            assert!(covered.iter().all(|&c| c == 1), "n = {n}: {covered:?}");
+        }
+    }
+
+    #[test]
+    fn weighted_split_follows_weights() {
+        let b = split_axis([100, 1, 1], 0, &[3.0, 1.0]).unwrap();
+        assert_eq!((b[0].core_end[0], b[1].core_end[0]), (75, 100));
+    }
+
+    #[test]
+    fn halo_is_one_voxel_where_a_neighbour_exists() {
+        let b = split_axis([10, 4, 4], 0, &[1.0, 1.0]).unwrap();
+        assert_eq!((b[0].stored_start[0], b[0].stored_end[0]), (0, 6));
+        assert_eq!((b[1].stored_start[0], b[1].stored_end[0]), (4, 10));
+        let (lo, hi) = b[0].region(Model::Trilinear);
+        assert_eq!((lo[0], hi[0], lo[1], hi[1]), (-1.0, 4.5, -1.0, 4.0));
+    }
+
+    #[test]
+    fn too_many_bricks_is_an_error() {
+        assert!(split_axis([3, 5, 5], 0, &[1.0; 4]).is_err());
+    }
+}

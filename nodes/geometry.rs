@@ -1,0 +1,286 @@
+//! Detector and pose geometry, kept apart from ray marching (as in nanodrr). World coordinates
+//! are DICOM patient coordinates: LPS, millimetres.
+
+use serde::{Deserialize, Serialize};
+
+pub type Vec3 = [f64; 3];
+
+pub fn add(a: Vec3, b: Vec3) -> Vec3 {
+    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
+}
+pub fn sub(a: Vec3, b: Vec3) -> Vec3 {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+pub fn scale(a: Vec3, s: f64) -> Vec3 {
+    [a[0] * s, a[1] * s, a[2] * s]
+}
+pub fn dot(a: Vec3, b: Vec3) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+pub fn cross(a: Vec3, b: Vec3) -> Vec3 {
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
+}
+pub fn norm(a: Vec3) -> f64 {
+    dot(a, a).sqrt()
+}
+pub fn normalize(a: Vec3) -> Vec3 {
+    let n = norm(a);
+    if n > 0.0 { scale(a, 1.0 / n) } else { a }
+}
+
+/// An affine map `y = m x + t`; `m` is row-major.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Affine {
+    pub m: [[f64; 3]; 3],
+    pub t: Vec3,
+}
+
+impl Affine {
+    pub const IDENTITY: Affine = Affine {
+        m: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+        t: [0.0; 3],
+    };
+
+    pub fn apply(&self, x: Vec3) -> Vec3 {
+        add(self.linear(x), self.t)
+    }
+    pub fn linear(&self, x: Vec3) -> Vec3 {
+        [dot(self.m[0], x), dot(self.m[1], x), dot(self.m[2], x)]
+    }
+    pub fn then(&self, next: &Affine) -> Affine {
+        // next(self(x)) = next.m (m x + t) + next.t
+        let mut m = [[0.0; 3]; 3];
+        for (r, row) in m.iter_mut().enumerate() {
+            for (c, v) in row.iter_mut().enumerate() {
+                *v = (0..3).map(|k| next.m[r][k] * self.m[k][c]).sum();
+            }
+        }
+        Affine {
+            m,
+            t: next.apply(self.t),
+        }
+    }
+    pub fn determinant(&self) -> f64 {
+        let m = &self.m;
+        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+    }
+    /// None when the map is singular.
+    pub fn inverse(&self) -> Option<Affine> {
+        let d = self.determinant();
+        if d.abs() < 1e-300 || !d.is_finite() {
+            return None;
+        }
+        let m = &self.m;
+        let inv = [
+            [
+                (m[1][1] * m[2][2] - m[1][2] * m[2][1]) / d,
+                (m[0][2] * m[2][1] - m[0][1] * m[2][2]) / d,
+                (m[0][1] * m[1][2] - m[0][2] * m[1][1]) / d,
+            ],
+            [
+                (m[1][2] * m[2][0] - m[1][0] * m[2][2]) / d,
+                (m[0][0] * m[2][2] - m[0][2] * m[2][0]) / d,
+                (m[0][2] * m[1][0] - m[0][0] * m[1][2]) / d,
+            ],
+            [
+                (m[1][0] * m[2][1] - m[1][1] * m[2][0]) / d,
+                (m[0][1] * m[2][0] - m[0][0] * m[2][1]) / d,
+                (m[0][0] * m[1][1] - m[0][1] * m[1][0]) / d,
+            ],
+        ];
+        let lin = Affine {
+            m: inv,
+            t: [0.0; 3],
+        };
+        let t = scale(lin.apply(self.t), -1.0);
+        Some(Affine { m: inv, t })
+    }
+}
+
+/// Where rays come from: a point source (cone beam) or a direction (parallel beam, the limit of
+/// a source at infinity).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub enum Source {
+    Point(Vec3),
+    /// Unit direction from the source side towards the detector.
+    Direction(Vec3),
+}
+
+/// One view, everything in world millimetres: the detector's pixel lattice and the source.
+/// Pixel (row r, col c) has its centre at `pixel00 + c * col_step + r * row_step`.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Projection {
+    pub rows: usize,
+    pub cols: usize,
+    pub source: Source,
+    pub pixel00_in_world: Vec3,
+    pub col_step_in_world: Vec3,
+    pub row_step_in_world: Vec3,
+}
+
+impl Projection {
+    pub fn pixel_centre(&self, row: f64, col: f64) -> Vec3 {
+        add(
+            self.pixel00_in_world,
+            add(
+                scale(self.col_step_in_world, col),
+                scale(self.row_step_in_world, row),
+            ),
+        )
+    }
+
+    /// Detector normal pointing from the detector towards the source.
+    pub fn normal(&self) -> Vec3 {
+        normalize(cross(self.row_step_in_world, self.col_step_in_world))
+    }
+
+    /// (row, col) where the ray through `point_in_world` meets the detector; None if the point
+    /// is not in front of the source.
+    pub fn project(&self, point_in_world: Vec3) -> Option<(f64, f64)> {
+        let n = cross(self.col_step_in_world, self.row_step_in_world);
+        let (origin, dir) = match self.source {
+            Source::Point(s) => (s, sub(point_in_world, s)),
+            Source::Direction(d) => (point_in_world, d),
+        };
+        let denom = dot(n, dir);
+        if denom.abs() < 1e-300 {
+            return None;
+        }
+        let t = dot(n, sub(self.pixel00_in_world, origin)) / denom;
+        if matches!(self.source, Source::Point(_)) && t <= 0.0 {
+            return None;
+        }
+        let hit = sub(add(origin, scale(dir, t)), self.pixel00_in_world);
+        // Solve hit = c * col_step + r * row_step (least squares on the 2D lattice).
+        let (a, b) = (self.col_step_in_world, self.row_step_in_world);
+        let (aa, ab, bb) = (dot(a, a), dot(a, b), dot(b, b));
+        let det = aa * bb - ab * ab;
+        if det.abs() < 1e-300 {
+            return None;
+        }
+        let (ha, hb) = (dot(hit, a), dot(hit, b));
+        let col = (ha * bb - hb * ab) / det;
+        let row = (hb * aa - ha * ab) / det;
+        Some((row, col))
+    }
+
+    /// The 3x4 matrix P with (c*w, r*w, w) = P (x, y, z, 1) for a cone beam: pixel column and
+    /// row of a world point. None for parallel beams (their matrix is affine; see `project`).
+    pub fn matrix(&self) -> Option<[[f64; 4]; 3]> {
+        let Source::Point(s) = self.source else {
+            return None;
+        };
+        // World point x maps to pixel (r,c) when x - s is parallel to p00 + c a + r b - s.
+        // With B = [a b (p00 - s)] (columns), (c, r, 1) * w = B^-1 (x - s).
+        let (a, b, o) = (
+            self.col_step_in_world,
+            self.row_step_in_world,
+            sub(self.pixel00_in_world, s),
+        );
+        let bmat = Affine {
+            m: [[a[0], b[0], o[0]], [a[1], b[1], o[1]], [a[2], b[2], o[2]]],
+            t: [0.0; 3],
+        };
+        let inv = bmat.inverse()?;
+        let ts = inv.linear(s);
+        let mut p = [[0.0; 4]; 3];
+        for r in 0..3 {
+            p[r][..3].copy_from_slice(&inv.m[r]);
+            p[r][3] = -ts[r];
+        }
+        Some(p)
+    }
+}
+
+/// A cone-beam view by plastimatch's `drr` parameters (see README: Geometry).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ConeBeam {
+    /// Source to axis (isocentre) distance, mm.
+    pub sad_mm: f64,
+    /// Source to image (detector) distance, mm.
+    pub sid_mm: f64,
+    /// Detector pixels (rows, cols).
+    pub dim: [usize; 2],
+    /// Detector size (rows, cols), mm.
+    pub detector_size_mm: [f64; 2],
+    /// Pixel (row, col) where the central ray hits; None: the detector centre.
+    pub image_center_px: Option<[f64; 2]>,
+    pub isocenter_mm: Vec3,
+    pub gantry_angle_deg: f64,
+    /// Detector normal (towards the source); overrides the gantry angle when set.
+    pub nrm: Option<Vec3>,
+    /// Direction of the detector's top row.
+    pub vup: Vec3,
+    /// Source at infinity: parallel rays along the central axis.
+    pub parallel: bool,
+}
+
+impl Default for ConeBeam {
+    fn default() -> Self {
+        ConeBeam {
+            sad_mm: 1000.0,
+            sid_mm: 1500.0,
+            dim: [512, 512],
+            detector_size_mm: [600.0, 600.0],
+            image_center_px: None,
+            isocenter_mm: [0.0; 3],
+            gantry_angle_deg: 0.0,
+            nrm: None,
+            vup: [0.0, 0.0, 1.0],
+            parallel: false,
+        }
+    }
+}
+
+impl ConeBeam {
+    /// Unit vector from the isocentre towards the source.
+    pub fn source_direction(&self) -> Vec3 {
+        match self.nrm {
+            Some(n) => normalize(n),
+            None => {
+                // plastimatch's convention: gantry 0 puts the source on the patient's left
+                // (+x in LPS); increasing angles move it to anterior (-y), right, posterior.
+                let a = self.gantry_angle_deg.to_radians();
+                [a.cos(), -a.sin(), 0.0]
+            }
+        }
+    }
+
+    pub fn projection(&self) -> Projection {
+        let n = self.source_direction();
+        let source = add(self.isocenter_mm, scale(n, self.sad_mm));
+        let centre = sub(source, scale(n, self.sid_mm));
+        // Detector axes as plastimatch builds them: up = vup made orthogonal to n, rows run
+        // against it (row 0 at the top), columns along up x n.
+        let up = normalize(sub(self.vup, scale(n, dot(self.vup, n))));
+        let right = cross(up, n);
+        let [rows, cols] = self.dim;
+        let ps_row = self.detector_size_mm[0] / rows as f64;
+        let ps_col = self.detector_size_mm[1] / cols as f64;
+        let [ic_r, ic_c] = self
+            .image_center_px
+            .unwrap_or([(rows as f64 - 1.0) / 2.0, (cols as f64 - 1.0) / 2.0]);
+        let col_step = scale(right, ps_col);
+        let row_step = scale(up, -ps_row);
+        let pixel00 = sub(sub(centre, scale(col_step, ic_c)), scale(row_step, ic_r));
+        let src = if self.parallel {
+            Source::Direction(scale(n, -1.0))
+        } else {
+            Source::Point(source)
+        };
+        Projection {
+            rows,
+            cols,
+            source: src,
+            pixel00_in_world: pixel00,
+            col_step_in_world: col_step,
+            row_step_in_world: row_step,
+        }
+    }
+}

@@ -1,0 +1,194 @@
+//! The facade apps embed: open devices, load a volume, compile a graph, render frames.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use drr_engine::backend::opencl::OpenClBackend;
+use drr_engine::backend::sim::{SimBackend, SimDevice};
+use drr_engine::{
+    Backend, DeviceInfo, Executor, Frame, Graph, GraphError, Plan, PlanError, RunError, Session,
+};
+
+use crate::geometry::{ConeBeam, Projection};
+use crate::vocab::{DrrNode, ImageKind, ImageMeta, Scene, View};
+use crate::volume::{Volume, VolumeError};
+
+pub type DrrGraph = Graph<DrrNode>;
+
+#[derive(Debug, thiserror::Error)]
+pub enum DrrError {
+    #[error(transparent)]
+    Graph(#[from] GraphError),
+    #[error(transparent)]
+    Plan(#[from] PlanError),
+    #[error(transparent)]
+    Run(#[from] RunError),
+    #[error(transparent)]
+    Volume(#[from] VolumeError),
+    #[error("{0}")]
+    Devices(String),
+    #[error("{0}")]
+    Invalid(String),
+    #[error("{path}: {message}")]
+    Io { path: String, message: String },
+}
+
+/// Opens every OpenCL device (or those `keep` selects).
+pub fn open_opencl(
+    keep: &dyn Fn(&DeviceInfo) -> bool,
+) -> Result<Executor<OpenClBackend>, DrrError> {
+    OpenClBackend::open(keep)
+        .map(Executor::new)
+        .map_err(|e| DrrError::Devices(e.to_string()))
+}
+
+/// A simulated workstation for tests and examples: CPU reference kernels, virtual clock.
+pub fn open_simulated(devices: Vec<SimDevice>) -> Executor<SimBackend> {
+    Executor::new(SimBackend::new(devices))
+}
+
+/// Loads and validates a graph file.
+pub fn load_graph(path: &Path) -> Result<DrrGraph, DrrError> {
+    Ok(Graph::load(path)?)
+}
+
+/// Parses a graph from text (`name` labels messages).
+pub fn parse_graph(name: &str, text: &str) -> Result<DrrGraph, DrrError> {
+    Ok(Graph::parse(name, text)?)
+}
+
+/// A rendered image, row-major: `data[row * cols + col]`; row 0 is the detector's top row.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Image {
+    pub rows: usize,
+    pub cols: usize,
+    pub kind: ImageKind,
+    /// The window a 16-bit window op used, when it was fixed.
+    pub window: Option<(f32, f32)>,
+    pub data: Vec<f32>,
+}
+
+impl Image {
+    pub fn at(&self, row: usize, col: usize) -> f32 {
+        self.data[row * self.cols + col]
+    }
+    pub fn max(&self) -> f32 {
+        self.data.iter().copied().fold(f32::NEG_INFINITY, f32::max)
+    }
+    pub fn min(&self) -> f32 {
+        self.data.iter().copied().fold(f32::INFINITY, f32::min)
+    }
+}
+
+/// A graph planned on devices with a volume uploaded: call [`Renderer::render`] per view.
+pub struct Renderer<B: Backend> {
+    session: Session<B, DrrNode>,
+    pub last_frame: Option<FrameStats>,
+}
+
+/// Timing of the last frame.
+#[derive(Clone, Debug)]
+pub struct FrameStats {
+    pub wall_ns: u64,
+    pub commands: usize,
+}
+
+impl<B: Backend> Renderer<B> {
+    /// Plans `graph` over all of the executor's devices and uploads `volume`; frames may use
+    /// detectors up to `max_detector` (rows, cols).
+    pub fn new(
+        exec: &Executor<B>,
+        graph: Arc<DrrGraph>,
+        volume: Arc<Volume>,
+        max_detector: [usize; 2],
+    ) -> Result<Self, DrrError> {
+        let devices: Vec<DeviceInfo> = exec.devices().to_vec();
+        Renderer::on_devices(exec, graph, volume, max_detector, &devices)
+    }
+
+    /// As [`Renderer::new`], placing bricks on `devices` only.
+    pub fn on_devices(
+        exec: &Executor<B>,
+        graph: Arc<DrrGraph>,
+        volume: Arc<Volume>,
+        max_detector: [usize; 2],
+        devices: &[DeviceInfo],
+    ) -> Result<Self, DrrError> {
+        if max_detector.contains(&0) {
+            return Err(DrrError::Invalid(format!(
+                "detector {max_detector:?} has no pixels"
+            )));
+        }
+        let scene: Arc<drr_engine::plan::Scene> = Arc::new(Scene {
+            volume,
+            detector: max_detector,
+        });
+        let weights = vec![1.0; devices.len()];
+        let plan = Plan::build(&graph, devices, &weights, &*scene)?;
+        let session = Session::new(exec, graph, plan, scene)?;
+        Ok(Renderer {
+            session,
+            last_frame: None,
+        })
+    }
+
+    pub fn plan(&self) -> &Plan {
+        self.session.plan()
+    }
+
+    pub fn session(&self) -> &Session<B, DrrNode> {
+        &self.session
+    }
+
+    /// Renders one view and returns the image with every command's record.
+    pub fn render_frame(&mut self, projection: &Projection) -> Result<(Image, Frame), DrrError> {
+        if projection.rows == 0 || projection.cols == 0 {
+            return Err(DrrError::Invalid(format!(
+                "detector {}x{} has no pixels",
+                projection.rows, projection.cols
+            )));
+        }
+        let view = View {
+            projection: *projection,
+        };
+        let frame = self.session.render(&view)?;
+        let meta = frame
+            .output_meta
+            .as_ref()
+            .and_then(|m| m.downcast_ref::<ImageMeta>())
+            .copied()
+            .ok_or_else(|| DrrError::Invalid("the graph's output carries no image shape".into()))?;
+        let n = meta.rows * meta.cols;
+        let data: Vec<f32> = bytemuck::cast_slice(&frame.output.bytes()[..n * 4]).to_vec();
+        if let Some(i) = data.iter().position(|v| !v.is_finite()) {
+            return Err(DrrError::Invalid(format!(
+                "pixel ({}, {}) is {} (not finite)",
+                i / meta.cols,
+                i % meta.cols,
+                data[i]
+            )));
+        }
+        self.last_frame = Some(FrameStats {
+            wall_ns: frame.wall_ns,
+            commands: frame.records.len(),
+        });
+        Ok((
+            Image {
+                rows: meta.rows,
+                cols: meta.cols,
+                kind: meta.kind,
+                window: meta.window,
+                data,
+            },
+            frame,
+        ))
+    }
+
+    pub fn render(&mut self, projection: &Projection) -> Result<Image, DrrError> {
+        self.render_frame(projection).map(|(i, _)| i)
+    }
+
+    pub fn render_cone(&mut self, view: &ConeBeam) -> Result<Image, DrrError> {
+        self.render(&view.projection())
+    }
+}

@@ -1,0 +1,154 @@
+//! CT volumes: voxels on a grid placed in the world (LPS, mm) by an affine map.
+
+use std::sync::Arc;
+
+use crate::geometry::{Affine, Vec3};
+
+/// What voxel values mean.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum Units {
+    /// Hounsfield units: -1000 air, 0 water.
+    Hounsfield,
+    /// Linear attenuation coefficient, 1/mm.
+    MuPerMm,
+}
+
+#[derive(Clone, Debug, thiserror::Error, PartialEq)]
+pub enum VolumeError {
+    #[error("volume field `{field}`: {message}")]
+    Field {
+        field: &'static str,
+        message: String,
+    },
+}
+
+fn field(field: &'static str, message: impl Into<String>) -> VolumeError {
+    VolumeError::Field {
+        field,
+        message: message.into(),
+    }
+}
+
+/// A volume: `data[x + dims[0] * (y + dims[1] * z)]` is voxel (x, y, z).
+#[derive(Clone, Debug)]
+pub struct Volume {
+    pub dims: [usize; 3],
+    pub spacing_mm: [f64; 3],
+    /// World position of the centre of voxel (0, 0, 0).
+    pub origin_mm: Vec3,
+    /// Columns are the world directions of the index axes (unit vectors).
+    pub direction: [[f64; 3]; 3],
+    pub units: Units,
+    pub data: Arc<Vec<f32>>,
+}
+
+impl Volume {
+    /// Checks shape, spacing and data; NaN and infinite voxels are rejected (they would poison
+    /// every ray through them).
+    pub fn new(
+        dims: [usize; 3],
+        spacing_mm: [f64; 3],
+        origin_mm: Vec3,
+        direction: [[f64; 3]; 3],
+        units: Units,
+        data: Vec<f32>,
+    ) -> Result<Volume, VolumeError> {
+        if dims.contains(&0) {
+            return Err(field("dims", format!("{dims:?} has a zero size")));
+        }
+        let count = dims
+            .iter()
+            .try_fold(1usize, |a, &d| a.checked_mul(d))
+            .ok_or_else(|| field("dims", format!("{dims:?} overflows")))?;
+        if data.len() != count {
+            return Err(field(
+                "data",
+                format!("{} voxels for dims {dims:?} ({count} expected)", data.len()),
+            ));
+        }
+        for (k, s) in spacing_mm.iter().enumerate() {
+            if !(s.is_finite() && *s > 0.0) {
+                return Err(field(
+                    "spacing_mm",
+                    format!("axis {k} spacing {s} must be positive and finite"),
+                ));
+            }
+        }
+        if origin_mm.iter().any(|v| !v.is_finite()) {
+            return Err(field("origin_mm", format!("{origin_mm:?} is not finite")));
+        }
+        let v = Volume {
+            dims,
+            spacing_mm,
+            origin_mm,
+            direction,
+            units,
+            data: Arc::new(data),
+        };
+        if v.world_from_index().inverse().is_none() {
+            return Err(field("direction", format!("{direction:?} is singular")));
+        }
+        if let Some(i) = v.data.iter().position(|x| !x.is_finite()) {
+            let (x, y, z) = (
+                i % dims[0],
+                (i / dims[0]) % dims[1],
+                i / (dims[0] * dims[1]),
+            );
+            return Err(field(
+                "data",
+                format!("voxel ({x}, {y}, {z}) is {} (not finite)", v.data[i]),
+            ));
+        }
+        Ok(v)
+    }
+
+    pub fn identity_direction() -> [[f64; 3]; 3] {
+        [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+    }
+
+    pub fn voxel_count(&self) -> usize {
+        self.dims.iter().product()
+    }
+
+    pub fn at(&self, x: usize, y: usize, z: usize) -> f32 {
+        self.data[x + self.dims[0] * (y + self.dims[1] * z)]
+    }
+
+    /// Voxel index -> world mm: origin + direction * diag(spacing) * index.
+    pub fn world_from_index(&self) -> Affine {
+        let mut m = [[0.0; 3]; 3];
+        for (r, row) in m.iter_mut().enumerate() {
+            for (c, v) in row.iter_mut().enumerate() {
+                *v = self.direction[r][c] * self.spacing_mm[c];
+            }
+        }
+        Affine {
+            m,
+            t: self.origin_mm,
+        }
+    }
+
+    pub fn index_from_world(&self) -> Affine {
+        self.world_from_index()
+            .inverse()
+            .expect("checked at construction")
+    }
+
+    /// World position of the volume's centre.
+    pub fn centre_mm(&self) -> Vec3 {
+        let c = [
+            (self.dims[0] as f64 - 1.0) / 2.0,
+            (self.dims[1] as f64 - 1.0) / 2.0,
+            (self.dims[2] as f64 - 1.0) / 2.0,
+        ];
+        self.world_from_index().apply(c)
+    }
+
+    /// Length of the volume's diagonal, mm.
+    pub fn diagonal_mm(&self) -> f64 {
+        (0..3)
+            .map(|k| (self.dims[k] as f64 * self.spacing_mm[k]).powi(2))
+            .sum::<f64>()
+            .sqrt()
+    }
+}
