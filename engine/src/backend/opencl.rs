@@ -12,7 +12,8 @@ use std::sync::Arc;
 use opencl3::command_queue::{self as cq, CL_QUEUE_PROFILING_ENABLE, CommandQueue};
 use opencl3::context::Context;
 use opencl3::device::{
-    CL_DEVICE_TYPE_ACCELERATOR, CL_DEVICE_TYPE_ALL, CL_DEVICE_TYPE_CPU, CL_DEVICE_TYPE_GPU, Device,
+    CL_DEVICE_TYPE_ACCELERATOR, CL_DEVICE_TYPE_ALL, CL_DEVICE_TYPE_CPU, CL_DEVICE_TYPE_GPU,
+    CL_FP_CORRECTLY_ROUNDED_DIVIDE_SQRT, Device,
 };
 use opencl3::event::Event;
 use opencl3::kernel::Kernel;
@@ -50,6 +51,8 @@ impl ClMemory {
 
 struct ClDevice {
     info: DeviceInfo,
+    /// Build options every program gets on this device.
+    base_options: String,
     device: Device,
     context: Arc<Context>,
     compute: CommandQueue,
@@ -192,8 +195,19 @@ impl OpenClBackend {
                 let transfer = make_queue(&context, &device).map_err(|e| {
                     BackendError::Other(format!("creating a queue on {label}: {e}"))
                 })?;
+                // Correctly rounded division and square root (and no contraction, set in each
+                // kernel) make buffer kernels agree with their Rust mirrors to the last bit.
+                let strict = device.single_fp_config().unwrap_or(0)
+                    & CL_FP_CORRECTLY_ROUNDED_DIVIDE_SQRT
+                    != 0;
+                let base_options = if strict {
+                    " -cl-fp32-correctly-rounded-divide-sqrt".to_string()
+                } else {
+                    String::new()
+                };
                 devices.push(ClDevice {
                     info,
+                    base_options,
                     device,
                     context: context.clone(),
                     compute,
@@ -228,7 +242,7 @@ impl OpenClBackend {
         defines: &[(&'static str, String)],
     ) -> Result<Arc<Mutex<Kernel>>, BackendError> {
         let dev = &self.devices[d.0];
-        let options = build_options(defines);
+        let options = build_options(defines) + &dev.base_options;
         let key = (def.program.file, options.clone(), def.entry);
         if let Some(k) = dev.kernels.lock().get(&key) {
             return Ok(k.clone());

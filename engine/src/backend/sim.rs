@@ -134,7 +134,7 @@ impl SimBackend {
                 clock_mhz: 1000,
                 global_mem_bytes: s.memory_bytes,
                 max_alloc_bytes: s.memory_bytes / 2,
-                image_support: s.kind == DeviceKind::Gpu,
+                image_support: true,
                 image3d_max: [2048, 2048, 2048],
             })
             .collect();

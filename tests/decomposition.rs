@@ -1,0 +1,66 @@
+//! Decomposition invariance: 2, 3 and 7 bricks give the image of 1 brick.
+//!
+//! Every brick samples the same global lattice along each ray and owns a disjoint interval of
+//! it (the planes between bricks are computed with the same float expression on both sides),
+//! and bricks store a one-voxel halo, so every sample reads the same voxels as in the unsplit
+//! volume. The only difference is how the float sums are grouped: each brick's Kahan sum is
+//! within 2 ulp of exact and the compositor adds n partial sums, so pixels agree within
+//! (n + 2) ulp of the largest pixel. We allow 4 n ulp.
+
+mod common;
+use common::*;
+
+use drr::ConeBeam;
+
+fn random_volume() -> std::sync::Arc<drr::Volume> {
+    // A smooth positive field plus speckle, so errors at seams would show.
+    volume([29, 23, 19], [1.1, 0.9, 1.7], [-15.0, -9.0, -16.0], |x, y, z| {
+        let h = ((x * 7 + y * 13 + z * 29) % 17) as f32 / 17.0;
+        0.01 + 0.02 * h + 0.005 * ((x as f32 * 0.3).sin() + (z as f32 * 0.2).cos())
+    })
+}
+
+fn views() -> Vec<drr::Projection> {
+    [0.0, 37.0, 90.0, 211.0]
+        .iter()
+        .map(|&a| ConeBeam { dim: [40, 48], detector_size_mm: [120.0, 144.0], gantry_angle_deg: a, sad_mm: 300.0, sid_mm: 500.0, ..ConeBeam::default() }.projection())
+        .collect()
+}
+
+fn check<B: drr::engine::Backend>(exec: &drr::engine::Executor<B>, sampler: &str) {
+    let vol = random_volume();
+    for model in ["Trilinear", "Nearest"] {
+        for axis in ["X", "Y", "Z"] {
+            let graph = |n: usize| march_graph(model, 0.5, n, sampler).replace("Decompose(", &format!("Decompose(axis: {axis}, "));
+            for p in views() {
+                let one = render(exec, &graph(1), &vol, &p);
+                assert!(one.max() > 0.1, "the view must see the volume");
+                for n in [2, 3, 7] {
+                    let many = render(exec, &graph(n), &vol, &p);
+                    let tol = 4.0 * n as f32 * f32::EPSILON * one.max();
+                    let d = max_abs_diff(&one, &many);
+                    assert!(d <= tol, "{model} {sampler} axis {axis}, {n} bricks: max difference {d} > {tol}");
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn bricks_add_up_to_the_whole_cpu_reference() {
+    check(&sim(1), "Buffer");
+}
+
+#[test]
+fn bricks_add_up_to_the_whole_opencl() {
+    if let Some(exec) = opencl_one() {
+        check(&exec, "Buffer");
+    }
+}
+
+#[test]
+fn bricks_add_up_to_the_whole_opencl_images() {
+    if let Some(exec) = opencl_one() {
+        check(&exec, "Image");
+    }
+}
