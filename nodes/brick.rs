@@ -120,7 +120,8 @@ pub fn split_axis(dims: [usize; 3], axis: usize, weights: &[f64]) -> Result<Vec<
         ));
     }
     let total: f64 = weights.iter().sum();
-    if !(total > 0.0) || weights.iter().any(|w| !(w.is_finite() && *w >= 0.0)) {
+    let valid = |w: f64| w.is_finite() && w >= 0.0;
+    if !valid(total) || total == 0.0 || weights.iter().any(|&w| !valid(w)) {
         return Err(format!(
             "brick weights {weights:?} must be non-negative with a positive sum"
         ));
@@ -162,9 +163,9 @@ mod tests {
             let bricks = split_axis([64, 40, 7], 0, &vec![1.0; n]).unwrap();
             let mut covered = vec![0; 64];
             for b in &bricks {
-                for x in b.core_start[0]..b.core_end[0] {
-                    covered[x] += 1;
-                }
+                covered[b.core_start[0]..b.core_end[0]]
+                    .iter_mut()
+                    .for_each(|c| *c += 1);
                 assert!(b.core_end[0] > b.core_start[0]);
             }
             assert!(covered.iter().all(|&c| c == 1), "n = {n}: {covered:?}");

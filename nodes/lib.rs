@@ -33,5 +33,10 @@ pub use render::{
 pub use vocab::{DrrNode, ImageKind};
 pub use volume::{Units, Volume};
 
+/// Compiles the README's Rust examples as doc tests.
+#[cfg(doctest)]
+#[doc = include_str!("../README.md")]
+pub struct ReadmeDoctests;
+
 /// The paper's sort-last pipeline (graphs/default.ron).
 pub const DEFAULT_GRAPH: &str = include_str!("../graphs/default.ron");

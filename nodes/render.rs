@@ -22,7 +22,7 @@ pub enum DrrError {
     #[error(transparent)]
     Plan(#[from] PlanError),
     #[error(transparent)]
-    Run(#[from] RunError),
+    Run(Box<RunError>),
     #[error(transparent)]
     Volume(#[from] VolumeError),
     #[error("{0}")]
@@ -31,6 +31,12 @@ pub enum DrrError {
     Invalid(String),
     #[error("{path}: {message}")]
     Io { path: String, message: String },
+}
+
+impl From<RunError> for DrrError {
+    fn from(e: RunError) -> Self {
+        DrrError::Run(Box::new(e))
+    }
 }
 
 /// Opens every OpenCL device (or those `keep` selects).

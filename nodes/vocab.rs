@@ -354,7 +354,7 @@ impl Node for DrrNode {
                         GlobalOp::Window16 { low, high } => {
                             finite("low", *low, &mut out);
                             finite("high", *high, &mut out);
-                            if !(high > low) {
+                            if high.partial_cmp(low) != Some(std::cmp::Ordering::Greater) {
                                 out.push(problem(
                                     "high",
                                     format!("window high {high} must be above low {low}"),

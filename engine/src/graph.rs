@@ -322,7 +322,7 @@ impl<N: Node + DeserializeOwned> Graph<N> {
             for (k, p) in ins.iter().enumerate() {
                 if !fed_by.contains_key(&(idx, k)) {
                     let hint = p.kind.per_part().then(|| {
-                        format!("{} is a per-part node: connect it downstream of the node that splits the volume", n.name)
+                        format!("{}.{} takes one {} per part: connect it downstream of the node that splits the volume", n.name, p.name, p.kind)
                     });
                     problems.push(
                         Problem::at(

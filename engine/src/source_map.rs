@@ -135,10 +135,12 @@ impl SourceMap {
             match t {
                 Tok::Punct('(' | '[' | '{') => depth += 1,
                 Tok::Punct(')' | ']' | '}') => depth -= 1,
-                Tok::Ident(name) if depth == 1 && name == field => {
-                    if self.toks.get(k + 1).map(|t| &t.0) == Some(&Tok::Punct(':')) {
-                        return Some(k + 3);
-                    }
+                Tok::Ident(name)
+                    if depth == 1
+                        && name == field
+                        && self.toks.get(k + 1).map(|t| &t.0) == Some(&Tok::Punct(':')) =>
+                {
+                    return Some(k + 3);
                 }
                 _ => {}
             }
@@ -167,10 +169,11 @@ impl SourceMap {
                     }
                     depth -= 1
                 }
-                Tok::Str(s) if depth == 0 => {
-                    if self.toks.get(k + 1).map(|t| &t.0) == Some(&Tok::Punct(':')) {
-                        out.push((k, s.clone(), self.toks[k].1));
-                    }
+                Tok::Str(s)
+                    if depth == 0
+                        && self.toks.get(k + 1).map(|t| &t.0) == Some(&Tok::Punct(':')) =>
+                {
+                    out.push((k, s.clone(), self.toks[k].1));
                 }
                 _ => {}
             }

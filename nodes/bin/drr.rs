@@ -122,8 +122,8 @@ fn devices() -> Result<(), DrrError> {
     let list =
         drr::engine::backend::opencl::probe().map_err(|e| DrrError::Devices(e.to_string()))?;
     println!(
-        "{:<4} {:<6} {:<34} {:<28} {:>4} {:>6} {:>10} {:>10}  {}",
-        "idx", "type", "device", "platform", "CUs", "MHz", "memory", "max alloc", "3D image max"
+        "{:<4} {:<6} {:<34} {:<28} {:>4} {:>6} {:>10} {:>10}  3D image max",
+        "idx", "type", "device", "platform", "CUs", "MHz", "memory", "max alloc"
     );
     for d in &list {
         let img = if d.image_support {
@@ -158,9 +158,25 @@ fn truncate(s: &str, n: usize) -> String {
     }
 }
 
-fn validate(path: &PathBuf) -> Result<(), DrrError> {
+fn validate(path: &std::path::Path) -> Result<(), DrrError> {
     let graph = drr::load_graph(path)?;
     println!("{graph}");
+    // The plan on this machine's devices, for the default phantom and detector.
+    let devices = match drr::engine::backend::opencl::probe() {
+        Ok(d) => d,
+        Err(e) => {
+            eprintln!("note: {e}; planning on the CPU reference");
+            drr::open_simulated(vec![SimDevice::cpu("CPU reference")])
+                .devices()
+                .to_vec()
+        }
+    };
+    let scene = drr::vocab::Scene {
+        volume: Arc::new(phantom::thorax([64, 64, 40])),
+        detector: [512, 512],
+    };
+    let plan = drr::engine::Plan::build(&graph, &devices, &vec![1.0; devices.len()], &scene)?;
+    println!("{plan}");
     println!("ok: {} is valid", path.display());
     Ok(())
 }

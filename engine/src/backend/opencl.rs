@@ -49,6 +49,9 @@ impl ClMemory {
     }
 }
 
+/// (program file, build options, entry point).
+type KernelKey = (&'static str, String, &'static str);
+
 struct ClDevice {
     info: DeviceInfo,
     /// Build options every program gets on this device.
@@ -59,7 +62,7 @@ struct ClDevice {
     transfer: CommandQueue,
     /// Programs by (file, build options); kernels by (file, options, entry).
     programs: Mutex<HashMap<(&'static str, String), Arc<Program>>>,
-    kernels: Mutex<HashMap<(&'static str, String, &'static str), Arc<Mutex<Kernel>>>>,
+    kernels: Mutex<HashMap<KernelKey, Arc<Mutex<Kernel>>>>,
 }
 
 pub struct OpenClBackend {
