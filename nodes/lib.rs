@@ -18,6 +18,7 @@
 
 pub mod brick;
 pub mod geometry;
+pub mod io;
 pub mod kernels;
 pub mod output;
 pub mod phantom;
