@@ -1,15 +1,19 @@
 // Ray march of one brick into one tile.
 //
-// Coordinates are voxel indices of the whole volume (voxel (i,j,k) has its centre at
-// (i,j,k)), so every brick samples the same global lattice along a ray and bricks add up to
-// the unsplit volume exactly. Sample k of a ray sits at t_k = (k + 0.5) * dt, t measured from
-// the ray origin; a brick takes the samples with t_k in [t_enter, t_exit) of its region.
+// Positions are in voxel index units of the whole volume, relative to its centre: voxel
+// (i,j,k) has its centre at (i,j,k) - centre. Cell faces are then exact half-integers, and
+// each ray is anchored where it crosses a virtual detector through the volume centre (computed
+// in double precision on the host), so every float stays small and precise. All bricks see the
+// same rays: sample k sits at t_k = (k + 0.5) * dt from the anchor, and a brick takes the
+// samples with t_k in [t_enter, t_exit) of its region, so bricks add up to the unsplit volume.
+// The exact model instead walks the cells of the brick's core (Amanatides-Woo) and adds
+// value x length for each.
 //
 // Specialisation:
-//   MODEL    0 nearest, 1 trilinear
+//   MODEL    0 nearest, 1 trilinear, 2 exact (piecewise-constant voxels, radiological path)
 //   SAMPLER  0 buffer (CPU devices: software image sampling is slow), 1 image3d (GPUs)
 //
-// Rust mirror: nodes/kernels.rs (march_cpu). Keep the arithmetic in the same order: with
+// Rust mirror: nodes/kernels.rs (march_pixel). Keep the arithmetic in the same order: with
 // FP_CONTRACT off and correctly rounded division the two agree to the last bit.
 #pragma OPENCL FP_CONTRACT OFF
 
@@ -24,7 +28,7 @@
 __constant sampler_t vol_sampler = CLK_NORMALIZED_COORDS_FALSE | CLK_ADDRESS_CLAMP |
 #if MODEL == 1
     CLK_FILTER_LINEAR;
-#else
+#else // nearest and exact read voxels whole
     CLK_FILTER_NEAREST;
 #endif
 #define VOLUME_ARG __read_only image3d_t vol
@@ -39,7 +43,8 @@ inline float voxel(__global const float* vol, int4 dims, int x, int y, int z) {
 }
 #endif
 
-// Value at global position p. `origin` is the global index of the brick's first stored voxel.
+// Value at position p (global index coordinates). `origin` is the global index of the brick's
+// first stored voxel.
 inline float sample(VOLUME_ARG, int4 origin, int4 dims, float px, float py, float pz) {
 #if SAMPLER == 1
     float4 q = (float4)(px - (float)origin.x + 0.5f, py - (float)origin.y + 0.5f, pz - (float)origin.z + 0.5f, 0.0f);
@@ -64,6 +69,16 @@ inline float sample(VOLUME_ARG, int4 origin, int4 dims, float px, float py, floa
 #endif
 }
 
+// Value of global voxel (x, y, z), which the caller guarantees is stored in this brick.
+inline float cell(VOLUME_ARG, int4 origin, int4 dims, int x, int y, int z) {
+#if SAMPLER == 1
+    return read_imagef(vol, vol_sampler, (float4)((float)(x - origin.x) + 0.5f, (float)(y - origin.y) + 0.5f,
+                                                   (float)(z - origin.z) + 0.5f, 0.0f)).x;
+#else
+    return voxel(vol, dims, x - origin.x, y - origin.y, z - origin.z);
+#endif
+}
+
 // Entry and exit parameters of the ray o + t d in the slab [lo, hi) of one axis.
 inline void slab(float o, float d, float lo, float hi, float* t0, float* t1) {
     if (d == 0.0f) {
@@ -75,63 +90,111 @@ inline void slab(float o, float d, float lo, float hi, float* t0, float* t1) {
     *t1 = fmin(*t1, fmax(a, b));
 }
 
+inline float kahan_add(float sum, float v, float* comp) {
+    float y = v - *comp;
+    float s = sum + y;
+    *comp = (s - sum) - y;
+    return s;
+}
+
+// First voxel of the walk along one axis: the cell holding the entry point (relative
+// coordinate x), kept inside the brick's core (the entry point lies on the core's face up to
+// rounding).
+inline int first_cell(float x, float centre, int core_lo, int core_hi) {
+    return clamp((int)floor(x + centre + 0.5f), core_lo, core_hi - 1);
+}
+
+// Parameter of the next cell face along one axis, computed afresh each step (no drift); the
+// face of cell i is (i +- 0.5) - centre, exact in float.
+inline float next_boundary(float o, float d, int i, float centre) {
+    if (d == 0.0f) return INFINITY;
+    float b = ((float)i - centre) + (d > 0.0f ? 0.5f : -0.5f);
+    return (b - o) / d;
+}
+
 __kernel void march(
     VOLUME_ARG,
     __global float* tile,
     int4 origin,        // global index of stored voxel (0,0,0)
     int4 dims,          // stored voxels per axis
-    float4 lo,          // brick region, global index coordinates
+    float4 lo,          // brick region, relative to the centre
     float4 hi,
-    float4 src,         // w = 1: ray origin shared by all pixels (cone beam);
-                        // w = 0: ray direction shared by all pixels (parallel beam)
-    float4 p00,         // centre of detector pixel (row 0, col 0)
-    float4 dcol,        // step to the next column
-    float4 drow,        // step to the next row
+    float4 d00,         // ray vector of pixel (0, 0): anchor minus source (cone beam, w = 1; it
+                        //   then steps with the anchor) or the common ray vector (parallel, w = 0)
+    float4 a00,         // anchor of pixel (row 0, col 0) on the virtual detector
+    float4 dcol,        // anchor step to the next column
+    float4 drow,        // anchor step to the next row
     float4 mx,          // rows of the linear part of world_from_index, to turn a
     float4 my,          //   direction in index units into millimetres
     float4 mz,
     int4 rect,          // (first row, first col, rows, cols) of this tile on the detector
-    float step_mm)
+    float step_mm,
+    float4 centre,      // centre of the whole volume in global index coordinates; .x, .y, .z
+    float4 trange,      // ray parameter at the ray's start (x) and at the detector (y)
+    int4 core_lo,       // voxels this brick owns (exact model): [core_lo, core_hi)
+    int4 core_hi)
 {
     int c = get_global_id(0), r = get_global_id(1);
     if (c >= rect.w || r >= rect.z) return;
     float cc = (float)(rect.y + c), rr = (float)(rect.x + r);
-    float px = p00.x + cc * dcol.x + rr * drow.x;
-    float py = p00.y + cc * dcol.y + rr * drow.y;
-    float pz = p00.z + cc * dcol.z + rr * drow.z;
-    float ox, oy, oz, dx, dy, dz;
-    if (src.w != 0.0f) {
-        ox = src.x; oy = src.y; oz = src.z;
-        dx = px - ox; dy = py - oy; dz = pz - oz;
-    } else {
-        dx = src.x; dy = src.y; dz = src.z;
-        ox = px - dx; oy = py - dy; oz = pz - dz;
+    float ox = a00.x + cc * dcol.x + rr * drow.x;
+    float oy = a00.y + cc * dcol.y + rr * drow.y;
+    float oz = a00.z + cc * dcol.z + rr * drow.z;
+    float dx = d00.x, dy = d00.y, dz = d00.z;
+    if (d00.w != 0.0f) {
+        dx = d00.x + cc * dcol.x + rr * drow.x;
+        dy = d00.y + cc * dcol.y + rr * drow.y;
+        dz = d00.z + cc * dcol.z + rr * drow.z;
     }
     float wx = mx.x * dx + mx.y * dy + mx.z * dz;
     float wy = my.x * dx + my.y * dy + my.z * dz;
     float wz = mz.x * dx + mz.y * dy + mz.z * dz;
     float len_mm = sqrt(wx * wx + wy * wy + wz * wz);
-    float dt = step_mm / len_mm;
 
-    // The ray runs from its origin (t = 0) to the detector (t = 1); a parallel ray's origin is
-    // one ray length before the detector and it continues as far beyond (t = 2).
-    float t0 = 0.0f, t1 = src.w != 0.0f ? 1.0f : 2.0f;
+    float t0 = trange.x, t1 = trange.y;
     slab(ox, dx, lo.x, hi.x, &t0, &t1);
     slab(oy, dy, lo.y, hi.y, &t0, &t1);
     slab(oz, dz, lo.z, hi.z, &t0, &t1);
 
     float sum = 0.0f, comp = 0.0f;  // Kahan: rays of thousands of samples stay accurate
+#if MODEL == 2
+    if (t0 < t1) {
+        int ix = first_cell(ox + t0 * dx, centre.x, core_lo.x, core_hi.x);
+        int iy = first_cell(oy + t0 * dy, centre.y, core_lo.y, core_hi.y);
+        int iz = first_cell(oz + t0 * dz, centre.z, core_lo.z, core_hi.z);
+        int sx = dx > 0.0f ? 1 : -1, sy = dy > 0.0f ? 1 : -1, sz = dz > 0.0f ? 1 : -1;
+        float t = t0;
+        // Each step enters a new cell; a ray crosses at most the sum of the core's extents.
+        int steps = (core_hi.x - core_lo.x) + (core_hi.y - core_lo.y) + (core_hi.z - core_lo.z) + 3;
+        for (int n = 0; n < steps; ++n) {
+            float nx = next_boundary(ox, dx, ix, centre.x);
+            float ny = next_boundary(oy, dy, iy, centre.y);
+            float nz = next_boundary(oz, dz, iz, centre.z);
+            float te = fmin(fmin(nx, ny), fmin(nz, t1));
+            if (te > t) {
+                sum = kahan_add(sum, cell(vol, origin, dims, ix, iy, iz) * (te - t), &comp);
+                t = te;
+            }
+            if (te >= t1) break;
+            // Advance every axis whose face is reached here (a corner crosses two or three).
+            if (nx <= te) ix += sx;
+            if (ny <= te) iy += sy;
+            if (nz <= te) iz += sz;
+            if (ix < core_lo.x || ix >= core_hi.x || iy < core_lo.y || iy >= core_hi.y || iz < core_lo.z || iz >= core_hi.z) break;
+        }
+    }
+    tile[r * rect.w + c] = sum * len_mm;
+#else
+    float dt = step_mm / len_mm;
     if (t0 < t1 && dt > 0.0f) {
         int k0 = (int)ceil(t0 / dt - 0.5f);
         int k1 = (int)ceil(t1 / dt - 0.5f);
         for (int k = k0; k < k1; ++k) {
             float t = ((float)k + 0.5f) * dt;
-            float v = sample(vol, origin, dims, ox + t * dx, oy + t * dy, oz + t * dz);
-            float y = v - comp;
-            float s = sum + y;
-            comp = (s - sum) - y;
-            sum = s;
+            float v = sample(vol, origin, dims, (ox + t * dx) + centre.x, (oy + t * dy) + centre.y, (oz + t * dz) + centre.z);
+            sum = kahan_add(sum, v, &comp);
         }
     }
     tile[r * rect.w + c] = sum * step_mm;
+#endif
 }

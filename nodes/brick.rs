@@ -13,6 +13,9 @@ pub enum Model {
     Nearest,
     /// Trilinear interpolation, sampled at a fixed step.
     Trilinear,
+    /// Piecewise-constant voxels, each occupying its whole cell: the radiological path
+    /// (Siddon/Jacobs), exact up to float rounding.
+    Exact,
 }
 
 #[derive(Clone, Debug, PartialEq, Eq, Serialize)]
@@ -70,7 +73,7 @@ impl Brick {
     pub fn region(&self, model: Model) -> ([f32; 3], [f32; 3]) {
         let outer = match model {
             Model::Trilinear => 1.0,
-            Model::Nearest => 0.5,
+            Model::Nearest | Model::Exact => 0.5,
         };
         let mut lo = [0f32; 3];
         let mut hi = [0f32; 3];

@@ -92,8 +92,8 @@ pub struct MarchArgs {
     pub dims: [i32; 4],
     pub lo: [f32; 4],
     pub hi: [f32; 4],
-    pub src: [f32; 4],
-    pub p00: [f32; 4],
+    pub d00: [f32; 4],
+    pub a00: [f32; 4],
     pub dcol: [f32; 4],
     pub drow: [f32; 4],
     pub mx: [f32; 4],
@@ -101,6 +101,18 @@ pub struct MarchArgs {
     pub mz: [f32; 4],
     pub rect: [i32; 4],
     pub step_mm: f32,
+    pub centre: [f32; 4],
+    pub trange: [f32; 4],
+    pub core_lo: [i32; 4],
+    pub core_hi: [i32; 4],
+}
+
+/// The `MODEL` define of march.cl.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MarchModel {
+    Nearest = 0,
+    Trilinear = 1,
+    Exact = 2,
 }
 
 fn voxel(vol: &[f32], dims: [i32; 4], x: i32, y: i32, z: i32) -> f32 {
@@ -151,55 +163,137 @@ fn slab(o: f32, d: f32, lo: f32, hi: f32, t0: &mut f32, t1: &mut f32) {
     *t1 = t1.min(a.max(b));
 }
 
-/// One pixel of the march kernel: the line integral of this brick along the pixel's ray.
-pub fn march_pixel(vol: &[f32], a: &MarchArgs, trilinear: bool, r: i32, c: i32) -> f32 {
-    let (cc, rr) = ((a.rect[1] + c) as f32, (a.rect[0] + r) as f32);
-    let px = a.p00[0] + cc * a.dcol[0] + rr * a.drow[0];
-    let py = a.p00[1] + cc * a.dcol[1] + rr * a.drow[1];
-    let pz = a.p00[2] + cc * a.dcol[2] + rr * a.drow[2];
-    let (ox, oy, oz, dx, dy, dz);
-    if a.src[3] != 0.0 {
-        (ox, oy, oz) = (a.src[0], a.src[1], a.src[2]);
-        (dx, dy, dz) = (px - ox, py - oy, pz - oz);
-    } else {
-        (dx, dy, dz) = (a.src[0], a.src[1], a.src[2]);
-        (ox, oy, oz) = (px - dx, py - dy, pz - dz);
+fn kahan_add(sum: f32, v: f32, comp: &mut f32) -> f32 {
+    let y = v - *comp;
+    let s = sum + y;
+    *comp = (s - sum) - y;
+    s
+}
+
+fn first_cell(x: f32, centre: f32, lo: i32, hi: i32) -> i32 {
+    ((x + centre + 0.5).floor() as i32).clamp(lo, hi - 1)
+}
+
+fn next_boundary(o: f32, d: f32, i: i32, centre: f32) -> f32 {
+    if d == 0.0 {
+        return f32::INFINITY;
     }
+    let b = (i as f32 - centre) + if d > 0.0 { 0.5 } else { -0.5 };
+    (b - o) / d
+}
+
+/// One pixel of the march kernel: the line integral of this brick along the pixel's ray.
+pub fn march_pixel(vol: &[f32], a: &MarchArgs, model: MarchModel, r: i32, c: i32) -> f32 {
+    let (cc, rr) = ((a.rect[1] + c) as f32, (a.rect[0] + r) as f32);
+    let ox = a.a00[0] + cc * a.dcol[0] + rr * a.drow[0];
+    let oy = a.a00[1] + cc * a.dcol[1] + rr * a.drow[1];
+    let oz = a.a00[2] + cc * a.dcol[2] + rr * a.drow[2];
+    let d = a.d00;
+    let (dx, dy, dz) = if d[3] != 0.0 {
+        (
+            d[0] + cc * a.dcol[0] + rr * a.drow[0],
+            d[1] + cc * a.dcol[1] + rr * a.drow[1],
+            d[2] + cc * a.dcol[2] + rr * a.drow[2],
+        )
+    } else {
+        (d[0], d[1], d[2])
+    };
     let wx = a.mx[0] * dx + a.mx[1] * dy + a.mx[2] * dz;
     let wy = a.my[0] * dx + a.my[1] * dy + a.my[2] * dz;
     let wz = a.mz[0] * dx + a.mz[1] * dy + a.mz[2] * dz;
     let len_mm = (wx * wx + wy * wy + wz * wz).sqrt();
-    let dt = a.step_mm / len_mm;
-    let mut t0 = 0.0f32;
-    let mut t1 = if a.src[3] != 0.0 { 1.0f32 } else { 2.0f32 };
+    let (mut t0, mut t1) = (a.trange[0], a.trange[1]);
     slab(ox, dx, a.lo[0], a.hi[0], &mut t0, &mut t1);
     slab(oy, dy, a.lo[1], a.hi[1], &mut t0, &mut t1);
     slab(oz, dz, a.lo[2], a.hi[2], &mut t0, &mut t1);
+    let ctr = a.centre;
     let (mut sum, mut comp) = (0.0f32, 0.0f32);
+    if model == MarchModel::Exact {
+        if t0 < t1 {
+            let (lo, hi) = (a.core_lo, a.core_hi);
+            let mut ix = first_cell(ox + t0 * dx, ctr[0], lo[0], hi[0]);
+            let mut iy = first_cell(oy + t0 * dy, ctr[1], lo[1], hi[1]);
+            let mut iz = first_cell(oz + t0 * dz, ctr[2], lo[2], hi[2]);
+            let step = |d: f32| if d > 0.0 { 1 } else { -1 };
+            let (sx, sy, sz) = (step(dx), step(dy), step(dz));
+            let mut t = t0;
+            let steps = (hi[0] - lo[0]) + (hi[1] - lo[1]) + (hi[2] - lo[2]) + 3;
+            for _ in 0..steps {
+                let nx = next_boundary(ox, dx, ix, ctr[0]);
+                let ny = next_boundary(oy, dy, iy, ctr[1]);
+                let nz = next_boundary(oz, dz, iz, ctr[2]);
+                let te = nx.min(ny).min(nz.min(t1));
+                if te > t {
+                    let v = voxel(
+                        vol,
+                        a.dims,
+                        ix - a.origin[0],
+                        iy - a.origin[1],
+                        iz - a.origin[2],
+                    );
+                    sum = kahan_add(sum, v * (te - t), &mut comp);
+                    t = te;
+                }
+                if te >= t1 {
+                    break;
+                }
+                if nx <= te {
+                    ix += sx;
+                }
+                if ny <= te {
+                    iy += sy;
+                }
+                if nz <= te {
+                    iz += sz;
+                }
+                if ix < lo[0]
+                    || ix >= hi[0]
+                    || iy < lo[1]
+                    || iy >= hi[1]
+                    || iz < lo[2]
+                    || iz >= hi[2]
+                {
+                    break;
+                }
+            }
+        }
+        return sum * len_mm;
+    }
+    let trilinear = model == MarchModel::Trilinear;
+    let dt = a.step_mm / len_mm;
     if t0 < t1 && dt > 0.0 {
         let k0 = (t0 / dt - 0.5).ceil() as i32;
         let k1 = (t1 / dt - 0.5).ceil() as i32;
         for k in k0..k1 {
             let t = (k as f32 + 0.5) * dt;
-            let v = sample(vol, a, trilinear, ox + t * dx, oy + t * dy, oz + t * dz);
-            let y = v - comp;
-            let s = sum + y;
-            comp = (s - sum) - y;
-            sum = s;
+            let v = sample(
+                vol,
+                a,
+                trilinear,
+                (ox + t * dx) + ctr[0],
+                (oy + t * dy) + ctr[1],
+                (oz + t * dz) + ctr[2],
+            );
+            sum = kahan_add(sum, v, &mut comp);
         }
     }
     sum * a.step_mm
 }
 
 fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
-    let trilinear = define_int(l, "MODEL", 1)? == 1;
+    let model = match define_int(l, "MODEL", 1)? {
+        0 => MarchModel::Nearest,
+        1 => MarchModel::Trilinear,
+        2 => MarchModel::Exact,
+        m => return Err(format!("MODEL={m} is not a march model")),
+    };
     let a = MarchArgs {
         origin: l.i32x4(2)?,
         dims: l.i32x4(3)?,
         lo: l.f32x4(4)?,
         hi: l.f32x4(5)?,
-        src: l.f32x4(6)?,
-        p00: l.f32x4(7)?,
+        d00: l.f32x4(6)?,
+        a00: l.f32x4(7)?,
         dcol: l.f32x4(8)?,
         drow: l.f32x4(9)?,
         mx: l.f32x4(10)?,
@@ -207,6 +301,10 @@ fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
         mz: l.f32x4(12)?,
         rect: l.i32x4(13)?,
         step_mm: l.f32(14)?,
+        centre: l.f32x4(15)?,
+        trange: l.f32x4(16)?,
+        core_lo: l.i32x4(17)?,
+        core_hi: l.i32x4(18)?,
     };
     let vol: &[f32] = l.take_f32(0)?;
     let tile = l.take_f32(1)?;
@@ -240,7 +338,7 @@ fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
             s.spawn(move || {
                 for (k, out) in chunk.iter_mut().enumerate() {
                     let r = (chunk_i * rows_per + k / cols) as i32;
-                    *out = march_pixel(vol, a, trilinear, r, (k % cols) as i32);
+                    *out = march_pixel(vol, a, model, r, (k % cols) as i32);
                 }
             });
         }

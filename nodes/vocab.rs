@@ -14,7 +14,7 @@ use drr_engine::{
 use serde::{Deserialize, Serialize};
 
 use crate::brick::{Brick, Model, longest_axis, split_axis};
-use crate::geometry::{Projection, Source, Vec3, scale};
+use crate::geometry::{Projection, Source, Vec3, add, dot, scale, sub};
 use crate::kernels;
 use crate::volume::Volume;
 
@@ -676,8 +676,10 @@ impl Node for DrrNode {
 // ---------------------------------------------------------------------------------------------
 // Ray marching
 
-/// The march kernel's arguments for one brick and view, in the volume's index coordinates, and
-/// the detector rectangle the brick can reach (None: it misses the detector).
+/// The march kernel's arguments for one brick and view, and the detector rectangle the brick
+/// can reach (None: it misses the detector). Computed in f64: positions relative to the volume
+/// centre, each ray anchored where it crosses a virtual detector through the centre (see
+/// kernels/march.cl).
 pub fn march_args(
     volume: &Volume,
     brick: &Brick,
@@ -688,20 +690,48 @@ pub fn march_args(
     let to_index = volume.index_from_world();
     let world = volume.world_from_index();
     let rect = tile_rect(volume, brick, model, proj)?;
+    let vd = volume.dims;
+    let centre = [0, 1, 2].map(|k| (vd[k] as f64 - 1.0) / 2.0);
+    let centre_w = volume.centre_mm();
+    let normal = proj.normal();
+    let rel = |p_w: Vec3| sub(to_index.apply(p_w), centre);
     let f4 = |v: Vec3, w: f32| [v[0] as f32, v[1] as f32, v[2] as f32, w];
-    let src = match proj.source {
-        Source::Point(s) => f4(to_index.apply(s), 1.0),
-        Source::Direction(d) => {
-            // Parallel rays start one ray length before the detector: far enough to cross the
-            // whole volume wherever the detector sits.
-            let centre = proj.pixel_centre(
-                (proj.rows as f64 - 1.0) / 2.0,
-                (proj.cols as f64 - 1.0) / 2.0,
-            );
-            let reach = crate::geometry::norm(crate::geometry::sub(centre, volume.centre_mm()))
-                + volume.diagonal_mm()
-                + 1.0;
-            f4(to_index.linear(scale(d, reach)), 0.0)
+    let p00 = proj.pixel00_in_world;
+    let (d00, a00_w, acol, arow, t_det) = match proj.source {
+        Source::Point(s) => {
+            let along = dot(sub(p00, s), normal);
+            if along.abs() < 1e-12 {
+                return None; // source on the detector plane: no ray reaches it
+            }
+            // The plane through the centre parallel to the detector meets ray (r, c) at
+            // s + m (p(r, c) - s), a lattice with steps m times the detector's. A centre
+            // behind the source falls back to anchors just in front of it.
+            let m = (dot(sub(centre_w, s), normal) / along).max(1e-6);
+            let a00_w = add(s, scale(sub(p00, s), m));
+            let d00 = to_index.linear(sub(a00_w, s));
+            (
+                f4(d00, 1.0),
+                a00_w,
+                scale(proj.col_step_in_world, m),
+                scale(proj.row_step_in_world, m),
+                1.0 / m - 1.0,
+            )
+        }
+        Source::Direction(u) => {
+            let across = dot(u, normal);
+            if across.abs() < 1e-12 {
+                return None; // rays parallel to the detector
+            }
+            let lambda = dot(sub(p00, centre_w), normal) / across;
+            let reach = lambda.abs() + volume.diagonal_mm() + 1.0;
+            let a00_w = sub(p00, scale(u, lambda));
+            (
+                f4(to_index.linear(scale(u, reach)), 0.0),
+                a00_w,
+                proj.col_step_in_world,
+                proj.row_step_in_world,
+                lambda / reach,
+            )
         }
     };
     let (lo, hi) = brick.region(model);
@@ -712,15 +742,18 @@ pub fn march_args(
         .fold(f64::INFINITY, f64::min);
     let st = brick.stored_start;
     let sd = brick.stored_dims();
+    let (cs, ce) = (brick.core_start, brick.core_end);
+    let lo_rel = [0, 1, 2].map(|k| lo[k] as f64 - centre[k]);
+    let hi_rel = [0, 1, 2].map(|k| hi[k] as f64 - centre[k]);
     Some(kernels::MarchArgs {
         origin: [st[0] as i32, st[1] as i32, st[2] as i32, 0],
         dims: [sd[0] as i32, sd[1] as i32, sd[2] as i32, 0],
-        lo: [lo[0], lo[1], lo[2], 0.0],
-        hi: [hi[0], hi[1], hi[2], 0.0],
-        src,
-        p00: f4(to_index.apply(proj.pixel00_in_world), 0.0),
-        dcol: f4(to_index.linear(proj.col_step_in_world), 0.0),
-        drow: f4(to_index.linear(proj.row_step_in_world), 0.0),
+        lo: f4(lo_rel, 0.0),
+        hi: f4(hi_rel, 0.0),
+        d00,
+        a00: f4(rel(a00_w), 0.0),
+        dcol: f4(to_index.linear(acol), 0.0),
+        drow: f4(to_index.linear(arow), 0.0),
         mx: f4(world.m[0], 0.0),
         my: f4(world.m[1], 0.0),
         mz: f4(world.m[2], 0.0),
@@ -731,6 +764,10 @@ pub fn march_args(
             rect.cols as i32,
         ],
         step_mm: (step_voxels as f64 * min_spacing) as f32,
+        centre: f4(centre, 0.0),
+        trange: [-1.0, t_det as f32, 0.0, 0.0],
+        core_lo: [cs[0] as i32, cs[1] as i32, cs[2] as i32, 0],
+        core_hi: [ce[0] as i32, ce[1] as i32, ce[2] as i32, 0],
     })
 }
 
@@ -845,6 +882,7 @@ impl RayMarch {
         let model = match self.model {
             Model::Nearest => "0",
             Model::Trilinear => "1",
+            Model::Exact => "2",
         };
         ctx.launch(
             &kernels::MARCH,
@@ -859,8 +897,8 @@ impl RayMarch {
                 Arg::I32x4(a.dims),
                 Arg::F32x4(a.lo),
                 Arg::F32x4(a.hi),
-                Arg::F32x4(a.src),
-                Arg::F32x4(a.p00),
+                Arg::F32x4(a.d00),
+                Arg::F32x4(a.a00),
                 Arg::F32x4(a.dcol),
                 Arg::F32x4(a.drow),
                 Arg::F32x4(a.mx),
@@ -868,6 +906,10 @@ impl RayMarch {
                 Arg::F32x4(a.mz),
                 Arg::I32x4(a.rect),
                 Arg::F32(a.step_mm),
+                Arg::F32x4(a.centre),
+                Arg::F32x4(a.trange),
+                Arg::I32x4(a.core_lo),
+                Arg::I32x4(a.core_hi),
             ],
             [rect.cols, rect.rows, 1],
             Some([16, 16, 1]),
