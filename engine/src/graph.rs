@@ -438,6 +438,81 @@ impl<N: Node> Graph<N> {
             .node_indices()
             .find(|&i| self.graph[i].name == name)
     }
+
+    pub fn node_mut(&mut self, idx: NodeIndex) -> &mut N {
+        &mut self.graph[idx].node
+    }
+
+    /// Nodes in topological order.
+    pub fn nodes(&self) -> impl Iterator<Item = (NodeIndex, &GraphNode<N>)> {
+        self.order.iter().map(|&i| (i, &self.graph[i]))
+    }
+
+    /// Inserts `node` on output port `port` of `after`: it takes that output as its single
+    /// input and feeds everything the output fed (or becomes the graph's output). The new node
+    /// must have one input and one output of the port's kind.
+    pub fn splice_after(
+        &mut self,
+        after: NodeIndex,
+        port: usize,
+        name: &str,
+        node: N,
+    ) -> Result<NodeIndex, String> {
+        let kind = self.graph[after]
+            .node
+            .outputs()
+            .get(port)
+            .ok_or("no such output port")?
+            .kind;
+        let (ins, outs) = (node.inputs(), node.outputs());
+        if ins.len() != 1 || outs.len() != 1 || ins[0].kind != kind || outs[0].kind != kind {
+            return Err(format!(
+                "{} cannot be inserted on a {kind} edge",
+                node.kind()
+            ));
+        }
+        if self.find(name).is_some() {
+            return Err(format!("a node named `{name}` already exists"));
+        }
+        let fed: Vec<_> = self
+            .graph
+            .edges(after)
+            .filter(|e| e.weight().from_port == port)
+            .map(|e| (e.id(), e.target(), e.weight().to_port))
+            .collect();
+        let was_open = fed.is_empty();
+        for (id, _, _) in &fed {
+            self.graph.remove_edge(*id);
+        }
+        let new = self.graph.add_node(GraphNode {
+            name: name.to_string(),
+            node,
+            pos: None,
+        });
+        self.graph.add_edge(
+            after,
+            new,
+            Link {
+                from_port: port,
+                to_port: 0,
+            },
+        );
+        for (_, target, to_port) in fed {
+            self.graph.add_edge(
+                new,
+                target,
+                Link {
+                    from_port: 0,
+                    to_port,
+                },
+            );
+        }
+        if after == self.output && was_open {
+            self.output = new;
+        }
+        self.order = stable_topo(&self.graph, self.graph.node_count());
+        Ok(new)
+    }
 }
 
 impl<N: Node> fmt::Display for Graph<N> {
