@@ -1,11 +1,28 @@
 //! Writing images. Every file is written to a temporary name beside the target and renamed
 //! into place, so a failure never leaves a partial output.
+//!
+//! The format follows the extension:
+//!
+//! | extension | contents |
+//! |---|---|
+//! | `.png` | 16-bit grayscale, windowed; the window is stated in a `drr:window` text chunk |
+//! | `.tif`, `.tiff` | float32 grayscale, one page, uncompressed |
+//! | `.pfm` | float32 Portable Float Map (`Pf`), little-endian, rows bottom to top |
+//! | `.npy` | NumPy float32 `<f4`, C order, shape `(rows, cols)`; a batch is `(views, rows, cols)` |
+//! | `.raw` | float32 little-endian, rows top to bottom, with a MetaImage header `.mhd` beside it |
+//!
+//! In every format but PFM (whose standard fixes the other order) the first stored row is row 0
+//! of [`Image::data`], the detector's top row.
 
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use crate::render::{DrrError, Image};
 use crate::vocab::ImageKind;
+
+/// Extensions [`write_image`] and [`write_batch`] understand.
+pub const SUPPORTED: &[&str] = &["png", "tif", "tiff", "pfm", "npy", "raw"];
 
 fn io_err(path: &Path, e: impl std::fmt::Display) -> DrrError {
     DrrError::Io {
@@ -14,8 +31,10 @@ fn io_err(path: &Path, e: impl std::fmt::Display) -> DrrError {
     }
 }
 
-/// Writes `bytes` to `path` atomically.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DrrError> {
+/// A temporary name beside `path`, unique within this process (pid + counter) so concurrent
+/// writers of the same target do not share one.
+fn temp_path(path: &Path) -> Result<PathBuf, DrrError> {
+    static NEXT: AtomicU64 = AtomicU64::new(0);
     let dir = path
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
@@ -23,22 +42,63 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DrrError> {
     let name = path
         .file_name()
         .ok_or_else(|| io_err(path, "not a file name"))?;
-    let tmp = dir.join(format!(
-        ".{}.tmp{}",
+    Ok(dir.join(format!(
+        ".{}.tmp{}-{}",
         name.to_string_lossy(),
-        std::process::id()
-    ));
-    let result = (|| -> std::io::Result<()> {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if let Err(e) = result {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(io_err(path, e));
+        std::process::id(),
+        NEXT.fetch_add(1, Ordering::Relaxed)
+    )))
+}
+
+/// Writes `bytes` to `path` atomically.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DrrError> {
+    write_atomic_all(&[(path.to_path_buf(), bytes.to_vec())])
+}
+
+/// Writes several files, each atomically: every temporary file is written and synced before
+/// the first rename, so a failure while writing leaves none of them. The renames happen in
+/// order (for a `.raw` pair the data first, so a reader that finds the header finds its data).
+pub fn write_atomic_all(files: &[(PathBuf, Vec<u8>)]) -> Result<(), DrrError> {
+    let mut temps: Vec<PathBuf> = Vec::with_capacity(files.len());
+    let cleanup = |temps: &[PathBuf]| {
+        for t in temps {
+            let _ = std::fs::remove_file(t);
+        }
+    };
+    for (path, bytes) in files {
+        let tmp = match temp_path(path) {
+            Ok(t) => t,
+            Err(e) => {
+                cleanup(&temps);
+                return Err(e);
+            }
+        };
+        let result = (|| -> std::io::Result<()> {
+            let mut f = std::fs::File::create(&tmp)?;
+            f.write_all(bytes)?;
+            f.sync_all()
+        })();
+        // Created (perhaps partly written) temporaries are removed on failure.
+        temps.push(tmp);
+        if let Err(e) = result {
+            cleanup(&temps);
+            return Err(io_err(path, e));
+        }
+    }
+    for (k, ((path, _), tmp)) in files.iter().zip(&temps).enumerate() {
+        if let Err(e) = std::fs::rename(tmp, path) {
+            cleanup(&temps[k..]);
+            return Err(io_err(path, e));
+        }
     }
     Ok(())
+}
+
+/// Options for the float formats.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct OutputOptions {
+    /// Detector pixel pitch (row, column) in mm; written as the MetaImage `ElementSpacing`.
+    pub pixel_pitch_mm: Option<[f64; 2]>,
 }
 
 /// The window a PNG uses: the image's own for display images, else its [min, max].
@@ -51,7 +111,14 @@ pub fn png_window(image: &Image) -> (f32, f32) {
 
 /// 16-bit grayscale PNG; values are mapped through `png_window`, stated in a text chunk.
 pub fn encode_png16(image: &Image) -> Result<(Vec<u8>, (f32, f32)), String> {
-    let (lo, hi) = png_window(image);
+    encode_png16_window(image, png_window(image))
+}
+
+/// 16-bit grayscale PNG with `window` mapped to [0, 65535] (a batch shares one window).
+pub fn encode_png16_window(
+    image: &Image,
+    (lo, hi): (f32, f32),
+) -> Result<(Vec<u8>, (f32, f32)), String> {
     let span = if hi > lo { hi - lo } else { 1.0 };
     let mut px = Vec::with_capacity(image.data.len() * 2);
     for &v in &image.data {
@@ -77,22 +144,288 @@ pub fn encode_png16(image: &Image) -> Result<(Vec<u8>, (f32, f32)), String> {
     Ok((out, (lo, hi)))
 }
 
-/// Writes the image to `path`; the format follows the extension.
-pub fn write_image(path: &Path, image: &Image) -> Result<String, DrrError> {
+/// Float32 grayscale TIFF, one page, uncompressed; the image kind goes in ImageDescription.
+pub fn encode_tiff(image: &Image) -> Result<Vec<u8>, String> {
+    use tiff::encoder::{TiffEncoder, colortype::Gray32Float};
+    let mut cursor = std::io::Cursor::new(Vec::new());
+    {
+        let mut enc = TiffEncoder::new(&mut cursor).map_err(|e| e.to_string())?;
+        let mut page = enc
+            .new_image::<Gray32Float>(image.cols as u32, image.rows as u32)
+            .map_err(|e| e.to_string())?;
+        page.encoder()
+            .write_tag(
+                tiff::tags::Tag::ImageDescription,
+                format!("drr {:?}", image.kind).as_str(),
+            )
+            .map_err(|e| e.to_string())?;
+        page.write_data(&image.data).map_err(|e| e.to_string())?;
+    }
+    Ok(cursor.into_inner())
+}
+
+/// Portable Float Map, grayscale (`Pf`), little-endian (scale -1.0). The PFM standard stores
+/// rows bottom to top, so the file's first row is the image's last. Plastimatch writes PFM
+/// top to bottom instead: its files read through this convention appear flipped vertically.
+pub fn encode_pfm(image: &Image) -> Vec<u8> {
+    let mut out = format!("Pf\n{} {}\n-1.0\n", image.cols, image.rows).into_bytes();
+    out.reserve(image.data.len() * 4);
+    for row in image.data.chunks_exact(image.cols.max(1)).rev() {
+        for v in row {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    out
+}
+
+/// NPY format 1.0 of float32 `<f4` in C order with `shape`; the header is padded with spaces
+/// so the data starts at a multiple of 64 bytes, as NumPy itself writes.
+pub fn encode_npy(shape: &[usize], data: impl Iterator<Item = f32>) -> Vec<u8> {
+    let dims: Vec<String> = shape.iter().map(usize::to_string).collect();
+    // A one-element tuple needs its trailing comma.
+    let tuple = if dims.len() == 1 {
+        format!("({},)", dims[0])
+    } else {
+        format!("({})", dims.join(", "))
+    };
+    let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {tuple}, }}");
+    // magic (6) + version (2) + header length (2) + header + '\n'
+    let unpadded = 10 + header.len() + 1;
+    header.push_str(&" ".repeat(unpadded.next_multiple_of(64) - unpadded));
+    header.push('\n');
+    let mut out = Vec::with_capacity(10 + header.len() + shape.iter().product::<usize>() * 4);
+    out.extend_from_slice(b"\x93NUMPY\x01\x00");
+    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
+    out.extend_from_slice(header.as_bytes());
+    for v in data {
+        out.extend_from_slice(&v.to_le_bytes());
+    }
+    out
+}
+
+/// Float32 little-endian pixels, rows top to bottom.
+pub fn encode_raw(image: &Image) -> Vec<u8> {
+    image.data.iter().flat_map(|v| v.to_le_bytes()).collect()
+}
+
+/// The MetaImage header for a `.raw` file named `data_file` (a bare file name, found beside the
+/// header).
+pub fn mhd_header(image: &Image, data_file: &str, opts: &OutputOptions) -> String {
+    let mut h = String::new();
+    h.push_str("ObjectType = Image\nNDims = 2\n");
+    h.push_str("BinaryData = True\nBinaryDataByteOrderMSB = False\nCompressedData = False\n");
+    h.push_str(&format!("DimSize = {} {}\n", image.cols, image.rows));
+    if let Some([row_mm, col_mm]) = opts.pixel_pitch_mm {
+        // MetaImage lists x (columns) first.
+        h.push_str(&format!("ElementSpacing = {col_mm} {row_mm}\n"));
+    }
+    h.push_str("ElementType = MET_FLOAT\n");
+    // ElementDataFile must come last: readers take the data to follow it.
+    h.push_str(&format!("ElementDataFile = {data_file}\n"));
+    h
+}
+
+fn extension(path: &Path) -> Result<String, DrrError> {
     let ext = path
         .extension()
         .and_then(|e| e.to_str())
         .map(str::to_ascii_lowercase)
         .unwrap_or_default();
-    match ext.as_str() {
-        "png" => {
-            let (bytes, (lo, hi)) = encode_png16(image).map_err(|e| io_err(path, e))?;
-            write_atomic(path, &bytes)?;
-            Ok(format!("16-bit PNG, window [{lo}, {hi}] -> [0, 65535]"))
-        }
-        other => Err(io_err(
-            path,
-            format!("unsupported output format `.{other}` (supported: .png)"),
-        )),
+    if SUPPORTED.contains(&ext.as_str()) {
+        return Ok(ext);
     }
+    let list: Vec<String> = SUPPORTED.iter().map(|e| format!(".{e}")).collect();
+    let what = if ext.is_empty() {
+        "no extension".to_string()
+    } else {
+        format!("unsupported output format `.{ext}`")
+    };
+    Err(io_err(
+        path,
+        format!("{what} (supported: {})", list.join(", ")),
+    ))
+}
+
+/// Refuses images whose data does not match their shape or holds NaN or infinity.
+fn check(path: &Path, image: &Image) -> Result<(), DrrError> {
+    if image.rows == 0 || image.cols == 0 || image.data.len() != image.rows * image.cols {
+        return Err(io_err(
+            path,
+            format!(
+                "image of {}x{} pixels holds {} values; not written",
+                image.rows,
+                image.cols,
+                image.data.len()
+            ),
+        ));
+    }
+    if let Some(i) = image.data.iter().position(|v| !v.is_finite()) {
+        return Err(io_err(
+            path,
+            format!(
+                "pixel ({}, {}) is {} (not finite); not written",
+                i / image.cols,
+                i % image.cols,
+                image.data[i]
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// The `.mhd` beside a `.raw` path.
+pub fn mhd_path(raw: &Path) -> PathBuf {
+    raw.with_extension("mhd")
+}
+
+/// Files to write: (path, contents).
+type Files = Vec<(PathBuf, Vec<u8>)>;
+
+/// The files for one image in format `ext`, and the description.
+fn encode_one(
+    path: &Path,
+    ext: &str,
+    image: &Image,
+    png_window: (f32, f32),
+    opts: &OutputOptions,
+) -> Result<(Files, String), DrrError> {
+    let p = path.to_path_buf();
+    let float = |what: &str| format!("{what} (values as rendered, {:?}; no window)", image.kind);
+    Ok(match ext {
+        "png" => {
+            let (bytes, (lo, hi)) =
+                encode_png16_window(image, png_window).map_err(|e| io_err(path, e))?;
+            (
+                vec![(p, bytes)],
+                format!("16-bit PNG, window [{lo}, {hi}] -> [0, 65535]"),
+            )
+        }
+        "tif" | "tiff" => {
+            let bytes = encode_tiff(image).map_err(|e| io_err(path, e))?;
+            (vec![(p, bytes)], float("float32 TIFF"))
+        }
+        "pfm" => (
+            vec![(p, encode_pfm(image))],
+            float("float32 PFM, rows bottom to top"),
+        ),
+        "npy" => (
+            vec![(
+                p,
+                encode_npy(&[image.rows, image.cols], image.data.iter().copied()),
+            )],
+            float(&format!("float32 NPY ({}, {})", image.rows, image.cols)),
+        ),
+        "raw" => {
+            let data_file = path
+                .file_name()
+                .ok_or_else(|| io_err(path, "not a file name"))?
+                .to_string_lossy()
+                .into_owned();
+            let mhd = mhd_path(path);
+            let header = mhd_header(image, &data_file, opts);
+            let what = float(&format!("float32 raw + MetaImage {}", mhd.display()));
+            (
+                vec![(p, encode_raw(image)), (mhd, header.into_bytes())],
+                what,
+            )
+        }
+        other => {
+            return Err(io_err(
+                path,
+                format!("unsupported output format `.{other}`"),
+            ));
+        }
+    })
+}
+
+/// Writes the image to `path`; the format follows the extension.
+pub fn write_image(path: &Path, image: &Image) -> Result<String, DrrError> {
+    write_image_with(path, image, &OutputOptions::default())
+}
+
+/// As [`write_image`], with options for the float formats.
+pub fn write_image_with(
+    path: &Path,
+    image: &Image,
+    opts: &OutputOptions,
+) -> Result<String, DrrError> {
+    let ext = extension(path)?;
+    check(path, image)?;
+    let (files, what) = encode_one(path, &ext, image, png_window(image), opts)?;
+    write_atomic_all(&files)?;
+    Ok(what)
+}
+
+/// `dir/stem0003.ext` for view 3 of `dir/stem.ext`.
+pub fn batch_path(path: &Path, index: usize) -> PathBuf {
+    let stem = path.file_stem().unwrap_or_default().to_string_lossy();
+    let name = match path.extension() {
+        Some(e) => format!("{stem}{index:04}.{}", e.to_string_lossy()),
+        None => format!("{stem}{index:04}"),
+    };
+    path.with_file_name(name)
+}
+
+/// Writes several views: `.npy` as one `(views, rows, cols)` file; the other formats as one
+/// file per view, named by [`batch_path`] (`drr.png` -> `drr0000.png`, `drr0001.png`, ...).
+/// PNG views share one window (the union of their own) so they compare visually. Every image
+/// is checked before any file is written.
+pub fn write_batch(
+    path: &Path,
+    images: &[Image],
+    opts: &OutputOptions,
+) -> Result<String, DrrError> {
+    let ext = extension(path)?;
+    let first = images
+        .first()
+        .ok_or_else(|| io_err(path, "no images to write"))?;
+    for (k, image) in images.iter().enumerate() {
+        let at = if ext == "npy" {
+            path.to_path_buf()
+        } else {
+            batch_path(path, k)
+        };
+        check(&at, image)?;
+    }
+    if ext == "npy" {
+        if let Some(k) = images
+            .iter()
+            .position(|i| (i.rows, i.cols) != (first.rows, first.cols))
+        {
+            return Err(io_err(
+                path,
+                format!(
+                    "view {k} is {}x{}, view 0 is {}x{}: one .npy needs one shape",
+                    images[k].rows, images[k].cols, first.rows, first.cols
+                ),
+            ));
+        }
+        let shape = [images.len(), first.rows, first.cols];
+        let bytes = encode_npy(&shape, images.iter().flat_map(|i| i.data.iter().copied()));
+        write_atomic(path, &bytes)?;
+        return Ok(format!(
+            "float32 NPY ({}, {}, {}) (values as rendered; no window)",
+            shape[0], shape[1], shape[2]
+        ));
+    }
+    let window = images
+        .iter()
+        .map(png_window)
+        .reduce(|(a, b), (c, d)| (a.min(c), b.max(d)))
+        .unwrap_or((0.0, 1.0));
+    let mut what = String::new();
+    for (k, image) in images.iter().enumerate() {
+        let at = batch_path(path, k);
+        let (files, w) = encode_one(&at, &ext, image, window, opts)?;
+        write_atomic_all(&files)?;
+        if k == 0 {
+            what = w;
+        }
+    }
+    Ok(format!(
+        "{} views {} .. {}: {what}",
+        images.len(),
+        batch_path(path, 0).display(),
+        batch_path(path, images.len() - 1).display()
+    ))
 }
