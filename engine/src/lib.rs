@@ -17,6 +17,7 @@ pub mod plan;
 pub mod record;
 pub mod schedule;
 pub mod source_map;
+pub mod trace;
 
 pub use backend::{Backend, BackendError, DeviceTiming};
 pub use command::{Command, HostBytes, Op};
@@ -33,3 +34,4 @@ pub use plan::{DescribeCtx, Plan, PlanError, SplitCtx};
 pub use record::RecordCtx;
 pub use schedule::{Schedule, Wait};
 pub use source_map::Position;
+pub use trace::{Profile, Trace, TraceError, TraceEvent, profile};
