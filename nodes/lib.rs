@@ -23,6 +23,7 @@ pub mod kernels;
 pub mod output;
 pub mod phantom;
 pub mod render;
+mod trace_hook;
 pub mod vocab;
 pub mod volume;
 

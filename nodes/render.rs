@@ -90,6 +90,7 @@ impl Image {
 pub struct Renderer<B: Backend> {
     session: Session<B, DrrNode>,
     pub last_frame: Option<FrameStats>,
+    trace: crate::trace_hook::TraceHook,
 }
 
 /// Timing of the last frame.
@@ -133,6 +134,7 @@ impl<B: Backend> Renderer<B> {
         let plan = Plan::build(&graph, devices, &weights, &*scene)?;
         let session = Session::new(exec, graph, plan, scene)?;
         Ok(Renderer {
+            trace: crate::trace_hook::TraceHook::from_env(&session),
             session,
             last_frame: None,
         })
@@ -158,6 +160,7 @@ impl<B: Backend> Renderer<B> {
             projection: *projection,
         };
         let frame = self.session.render(&view)?;
+        self.trace.push(&frame);
         let meta = frame
             .output_meta
             .as_ref()
@@ -196,5 +199,14 @@ impl<B: Backend> Renderer<B> {
 
     pub fn render_cone(&mut self, view: &ConeBeam) -> Result<Image, DrrError> {
         self.render(&view.projection())
+    }
+}
+
+/// Tracing for embedding apps (`DRR_TRACE`, see `trace_hook.rs`).
+impl<B: Backend> Renderer<B> {
+    /// Writes every frame rendered so far to the `DRR_TRACE` path (also done on drop); returns
+    /// the path, or None when `DRR_TRACE` is unset.
+    pub fn flush_trace(&self) -> Result<Option<std::path::PathBuf>, DrrError> {
+        self.trace.flush()
     }
 }
