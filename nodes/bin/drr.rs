@@ -6,7 +6,7 @@ use std::sync::Arc;
 
 use clap::{Args, Parser, Subcommand};
 use drr::engine::backend::sim::SimDevice;
-use drr::engine::{Backend, DeviceInfo, Executor};
+use drr::engine::{Backend, DeviceInfo, Executor, Frame, Trace, profile};
 use drr::{ConeBeam, DrrError, Renderer, output, phantom};
 
 #[derive(Parser)]
@@ -62,6 +62,19 @@ struct RenderArgs {
     /// Print the plan before rendering.
     #[arg(long)]
     plan: bool,
+    #[command(flatten)]
+    profiling: ProfilingArgs,
+}
+
+/// Traces and profiles of the rendered frames.
+#[derive(Args)]
+struct ProfilingArgs {
+    /// Write a Chrome/Perfetto trace of the rendered frames (warm-up and timed) to this file.
+    #[arg(long, value_name = "PATH")]
+    trace: Option<PathBuf>,
+    /// Print each node's share of every device's time in the timed frame.
+    #[arg(long)]
+    profile: bool,
 }
 
 fn numbers<T: std::str::FromStr>(s: &str, n: usize, what: &str) -> Result<Vec<T>, String> {
@@ -202,9 +215,14 @@ fn render_with<B: Backend>(
     }
     let projection = view.projection();
     // One warm-up frame builds the kernels; the second is the frame time we report.
-    let _ = renderer.render(&projection)?;
+    let (_, warm_up) = renderer.render_frame(&projection)?;
     let (image, frame) = renderer.render_frame(&projection)?;
-    let what = output::write_image(&args.output, &image)?;
+    let pitch = [0, 1].map(|k| args.detector_size[k] / args.dim[k] as f64);
+    let opts = output::OutputOptions {
+        pixel_pitch_mm: Some(pitch),
+    };
+    let what = output::write_image_with(&args.output, &image, &opts)?;
+    report_frames(&args.profiling, &renderer, &warm_up, &frame)?;
     let devices: Vec<String> = renderer
         .plan()
         .devices
@@ -229,6 +247,32 @@ fn render_with<B: Backend>(
         renderer.session().setup_wall_ns as f64 / 1e6,
         args.output.display()
     );
+    Ok(())
+}
+
+/// `--trace` and `--profile`.
+fn report_frames<B: Backend>(
+    opts: &ProfilingArgs,
+    renderer: &Renderer<B>,
+    warm_up: &Frame,
+    timed: &Frame,
+) -> Result<(), DrrError> {
+    if let Some(path) = &opts.trace {
+        let mut trace = Trace::for_session(renderer.session());
+        trace.push_frame(warm_up);
+        trace.push_frame(timed);
+        trace.write_chrome(path).map_err(|e| DrrError::Io {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        })?;
+        println!(
+            "drr: trace of 2 frames (0: warm-up, 1: timed) -> {} (open in ui.perfetto.dev)",
+            path.display()
+        );
+    }
+    if opts.profile {
+        println!("{}", profile(renderer.plan(), &[timed.into()]));
+    }
     Ok(())
 }
 
