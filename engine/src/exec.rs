@@ -354,6 +354,8 @@ impl<B: Backend> Job<B> {
                         .iter()
                         .map(|r| host(r).map(|h| h.lock()))
                         .collect::<Result<Vec<_>, _>>()?;
+                    // Host resources are plain buffers; their sizes, read before borrowing.
+                    let sizes: Vec<usize> = guards.iter().map(|g| g.len()).collect();
                     let mut slices: Vec<Option<&mut [u8]>> =
                         guards.iter_mut().map(|g| Some(g.bytes_mut())).collect();
                     let mut k = 0;
@@ -361,16 +363,12 @@ impl<B: Backend> Job<B> {
                         .args
                         .iter()
                         .map(|a| match a {
-                            Arg::Read(r) | Arg::Write(r) | Arg::ReadWrite(r) => {
+                            Arg::Read(_) | Arg::Write(_) | Arg::ReadWrite(_) => {
                                 k += 1;
-                                let desc = match &self.mems[r.0] {
-                                    Backing::Host(h) => MemDesc::Buffer {
-                                        bytes: h.lock_len(),
-                                    },
-                                    Backing::Device(_, d) => *d,
-                                };
                                 CpuArg::Mem {
-                                    desc,
+                                    desc: MemDesc::Buffer {
+                                        bytes: sizes[k - 1],
+                                    },
                                     bytes: slices[k - 1].take(),
                                 }
                             }
@@ -403,18 +401,6 @@ impl<B: Backend> Job<B> {
                 }),
             ),
         }
-    }
-}
-
-/// Lets the host launch path read a host buffer's length while its lock is held elsewhere.
-trait LockLen {
-    fn lock_len(&self) -> usize;
-}
-impl LockLen for Mutex<HostBuf> {
-    fn lock_len(&self) -> usize {
-        // SAFETY-free fallback: the length never changes after creation, so reading it
-        // through a raw pointer while another guard is alive is sound.
-        unsafe { (*self.data_ptr()).len() }
     }
 }
 
