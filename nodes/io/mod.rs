@@ -6,6 +6,7 @@ pub mod dicom;
 pub mod metaimage;
 pub mod nifti;
 pub mod nrrd;
+mod raw;
 
 use std::path::{Path, PathBuf};
 

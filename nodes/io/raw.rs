@@ -1,0 +1,402 @@
+//! Pieces the MetaImage and NRRD readers and writers share: sample types, the payload reader
+//! (bytes to `f32` in one pass, chunk by chunk, so the raw payload is never held whole),
+//! geometry checks, and atomic writes.
+
+use std::fs::{File, OpenOptions};
+use std::io::{self, BufRead, BufReader, BufWriter, Read, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use super::{Progress, ReadError};
+use crate::geometry::Vec3;
+use crate::volume::{Units, Volume, VolumeError};
+
+/// The stored voxel types drr converts to `f32`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Sample {
+    I8,
+    U8,
+    I16,
+    U16,
+    I32,
+    U32,
+    F32,
+    F64,
+}
+
+impl Sample {
+    pub(crate) fn size_bytes(self) -> usize {
+        match self {
+            Sample::I8 | Sample::U8 => 1,
+            Sample::I16 | Sample::U16 => 2,
+            Sample::I32 | Sample::U32 | Sample::F32 => 4,
+            Sample::F64 => 8,
+        }
+    }
+
+    /// The range of an integer type (None for floats), for checking text data.
+    pub(crate) fn int_range(self) -> Option<(i64, i64)> {
+        Some(match self {
+            Sample::I8 => (i8::MIN.into(), i8::MAX.into()),
+            Sample::U8 => (0, u8::MAX.into()),
+            Sample::I16 => (i16::MIN.into(), i16::MAX.into()),
+            Sample::U16 => (0, u16::MAX.into()),
+            Sample::I32 => (i32::MIN.into(), i32::MAX.into()),
+            Sample::U32 => (0, u32::MAX.into()),
+            Sample::F32 | Sample::F64 => return None,
+        })
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Endian {
+    Little,
+    Big,
+}
+
+/// Appends the samples in `bytes` (a whole number of them) to `out` as `f32`.
+fn convert(bytes: &[u8], sample: Sample, endian: Endian, out: &mut Vec<f32>) {
+    macro_rules! wide {
+        ($t:ty, $n:literal) => {{
+            let chunks = bytes.chunks_exact($n);
+            // chunks_exact yields exactly $n bytes, so copy_from_slice cannot panic.
+            let word = |c: &[u8]| {
+                let mut a = [0u8; $n];
+                a.copy_from_slice(c);
+                a
+            };
+            match endian {
+                Endian::Little => out.extend(chunks.map(|c| <$t>::from_le_bytes(word(c)) as f32)),
+                Endian::Big => out.extend(chunks.map(|c| <$t>::from_be_bytes(word(c)) as f32)),
+            }
+        }};
+    }
+    match sample {
+        Sample::I8 => out.extend(bytes.iter().map(|&b| b as i8 as f32)),
+        Sample::U8 => out.extend(bytes.iter().map(|&b| b as f32)),
+        Sample::I16 => wide!(i16, 2),
+        Sample::U16 => wide!(u16, 2),
+        Sample::I32 => wide!(i32, 4),
+        Sample::U32 => wide!(u32, 4),
+        Sample::F32 => wide!(f32, 4),
+        Sample::F64 => wide!(f64, 8),
+    }
+}
+
+/// Bytes converted per step: a multiple of every sample size, small enough to stay in cache.
+const CHUNK_BYTES: usize = 1 << 20;
+
+/// `count * sample size`, or an error naming the field that gave the sizes.
+pub(crate) fn payload_bytes(
+    path: &Path,
+    field: &str,
+    count: usize,
+    sample: Sample,
+) -> Result<usize, ReadError> {
+    count.checked_mul(sample.size_bytes()).ok_or_else(|| {
+        ReadError::field(
+            path,
+            field,
+            format!("{count} voxels of {} bytes overflow", sample.size_bytes()),
+        )
+    })
+}
+
+/// Reads `count` samples from `reader` (positioned at the first) and converts them to `f32`.
+/// `source` names the file read in errors; `what` says what the bytes are (e.g. "zlib data").
+/// Progress counts payload bytes (decompressed ones for compressed data).
+pub(crate) fn read_samples(
+    source: &Path,
+    what: &str,
+    reader: &mut dyn Read,
+    count: usize,
+    sample: Sample,
+    endian: Endian,
+    progress: &dyn Progress,
+) -> Result<Vec<f32>, ReadError> {
+    let total = payload_bytes(source, "dims", count, sample)?;
+    progress.start(&format!("reading {}", source.display()), total as u64);
+    let result = read_samples_inner(source, what, reader, count, total, sample, endian, progress);
+    progress.finish();
+    result
+}
+
+#[allow(clippy::too_many_arguments)]
+fn read_samples_inner(
+    source: &Path,
+    what: &str,
+    reader: &mut dyn Read,
+    count: usize,
+    total: usize,
+    sample: Sample,
+    endian: Endian,
+    progress: &dyn Progress,
+) -> Result<Vec<f32>, ReadError> {
+    let mut out = Vec::new();
+    // try_reserve: a bogus header must give an error, not an allocation abort.
+    out.try_reserve_exact(count)
+        .map_err(|e| ReadError::format(source, format!("cannot allocate {count} voxels: {e}")))?;
+    let mut buf = vec![0u8; CHUNK_BYTES.min(total)];
+    let mut done = 0usize;
+    while done < total {
+        let want = (total - done).min(buf.len());
+        let chunk = &mut buf[..want]; // want <= buf.len()
+        let got = fill(reader, chunk).map_err(|e| {
+            ReadError::format(
+                source,
+                format!(
+                    "{what}: {e} after {} of {total} expected bytes",
+                    done + e.filled
+                ),
+            )
+        })?;
+        if got < want {
+            return Err(ReadError::format(
+                source,
+                format!(
+                    "{what} truncated: expected {total} bytes, found {}",
+                    done + got
+                ),
+            ));
+        }
+        convert(chunk, sample, endian, &mut out);
+        done += want;
+        progress.advance(done as u64);
+    }
+    Ok(out)
+}
+
+struct FillError {
+    filled: usize,
+    error: io::Error,
+}
+
+impl std::fmt::Display for FillError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.error.fmt(f)
+    }
+}
+
+/// Reads until `buf` is full or the input ends; returns the bytes read.
+fn fill(reader: &mut dyn Read, buf: &mut [u8]) -> Result<usize, FillError> {
+    let mut filled = 0;
+    while filled < buf.len() {
+        match reader.read(&mut buf[filled..]) {
+            Ok(0) => break,
+            Ok(n) => filled += n,
+            Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
+            Err(error) => return Err(FillError { filled, error }),
+        }
+    }
+    Ok(filled)
+}
+
+/// Skips `n` bytes of `reader`; returns how many there were (fewer at the end of the input).
+pub(crate) fn skip_bytes(reader: &mut dyn Read, n: u64) -> io::Result<u64> {
+    io::copy(&mut reader.take(n), &mut io::sink())
+}
+
+/// A decoder for zlib or gzip data, told apart by their magic bytes (MetaIO writes zlib, NRRD
+/// gzip, and a few tools swap them).
+pub(crate) fn inflater<'a, R: BufRead + 'a>(mut reader: R) -> io::Result<Box<dyn Read + 'a>> {
+    let head = reader.fill_buf()?;
+    if head.starts_with(&[0x1f, 0x8b]) {
+        Ok(Box::new(flate2::bufread::MultiGzDecoder::new(reader)))
+    } else {
+        Ok(Box::new(flate2::bufread::ZlibDecoder::new(reader)))
+    }
+}
+
+/// One header line (without its line ending), at most `max` bytes; None at the end of input.
+pub(crate) fn read_line(
+    path: &Path,
+    reader: &mut BufReader<File>,
+    max: u64,
+    consumed: &mut u64,
+) -> Result<Option<Vec<u8>>, ReadError> {
+    let mut line = Vec::new();
+    let n = reader
+        .by_ref()
+        .take(max)
+        .read_until(b'\n', &mut line)
+        .map_err(|e| ReadError::io(path, e))?;
+    if n == 0 {
+        return Ok(None);
+    }
+    *consumed += n as u64;
+    if line.last() != Some(&b'\n') && n as u64 == max {
+        return Err(ReadError::format(
+            path,
+            format!("header line longer than {max} bytes (not a header?)"),
+        ));
+    }
+    while matches!(line.last(), Some(b'\n' | b'\r')) {
+        line.pop();
+    }
+    Ok(Some(line))
+}
+
+/// Checks spacings: positive and finite.
+pub(crate) fn check_spacing(path: &Path, field: &str, spacing_mm: &[f64]) -> Result<(), ReadError> {
+    for (axis, s) in spacing_mm.iter().enumerate() {
+        if !(s.is_finite() && *s > 0.0) {
+            return Err(ReadError::field(
+                path,
+                field,
+                format!("axis {axis} spacing {s} must be positive and finite"),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// The product of `dims`, checked.
+pub(crate) fn voxel_count(path: &Path, field: &str, dims: &[usize]) -> Result<usize, ReadError> {
+    dims.iter()
+        .try_fold(1usize, |a, &d| a.checked_mul(d))
+        .ok_or_else(|| {
+            ReadError::field(path, field, format!("{dims:?}: the voxel count overflows"))
+        })
+}
+
+fn det(c: &[Vec3; 3]) -> f64 {
+    c[0][0] * (c[1][1] * c[2][2] - c[1][2] * c[2][1])
+        - c[1][0] * (c[0][1] * c[2][2] - c[0][2] * c[2][1])
+        + c[2][0] * (c[0][1] * c[1][2] - c[0][2] * c[1][1])
+}
+
+pub(crate) fn cross(a: Vec3, b: Vec3) -> Vec3 {
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
+}
+
+/// Splits index-axis vectors (world steps, `columns[k]` for axis k) into unit directions, as
+/// [`Volume::direction`] holds them (columns), and their lengths. Zero, non-finite or nearly
+/// dependent axes are errors naming `field`.
+pub(crate) fn split_columns(
+    path: &Path,
+    field: &str,
+    columns: [Vec3; 3],
+) -> Result<([[f64; 3]; 3], [f64; 3]), ReadError> {
+    let mut unit = [[0.0; 3]; 3];
+    let mut length = [0.0; 3];
+    for (k, c) in columns.iter().enumerate() {
+        let n = c.iter().map(|v| v * v).sum::<f64>().sqrt();
+        if !(n.is_finite() && n > 0.0) {
+            return Err(ReadError::field(
+                path,
+                field,
+                format!("axis {k} direction {c:?} has no usable length"),
+            ));
+        }
+        length[k] = n;
+        unit[k] = c.map(|v| v / n);
+    }
+    // Unit columns: |det| is 1 when orthogonal and near 0 when two axes (almost) coincide.
+    if det(&unit).abs() < 1e-6 {
+        return Err(ReadError::field(
+            path,
+            field,
+            format!("directions {columns:?} are singular (axes not independent)"),
+        ));
+    }
+    let mut direction = [[0.0; 3]; 3];
+    for (r, row) in direction.iter_mut().enumerate() {
+        for (c, v) in row.iter_mut().enumerate() {
+            *v = unit[c][r];
+        }
+    }
+    Ok((direction, length))
+}
+
+/// The columns of a direction matrix (axis k's world direction at `[k]`).
+pub(crate) fn columns_of(direction: &[[f64; 3]; 3]) -> [Vec3; 3] {
+    let mut c = [[0.0; 3]; 3];
+    for (k, col) in c.iter_mut().enumerate() {
+        *col = [direction[0][k], direction[1][k], direction[2][k]];
+    }
+    c
+}
+
+/// [`Volume::new`] with its errors named after `path`. Readers keep stored values as they are;
+/// CT formats hold Hounsfield units.
+pub(crate) fn volume(
+    path: &Path,
+    dims: [usize; 3],
+    spacing_mm: [f64; 3],
+    origin_mm: Vec3,
+    direction: [[f64; 3]; 3],
+    data: Vec<f32>,
+) -> Result<Volume, ReadError> {
+    Volume::new(
+        dims,
+        spacing_mm,
+        origin_mm,
+        direction,
+        Units::Hounsfield,
+        data,
+    )
+    .map_err(|e| {
+        let VolumeError::Field { field, message } = e;
+        ReadError::field(path, field, message)
+    })
+}
+
+/// Writes `data` as little-endian `f32`, converting a chunk at a time.
+pub(crate) fn write_f32_le(w: &mut dyn Write, data: &[f32]) -> io::Result<()> {
+    let mut buf = Vec::with_capacity(CHUNK_BYTES);
+    for chunk in data.chunks(CHUNK_BYTES / 4) {
+        buf.clear();
+        buf.extend(chunk.iter().flat_map(|v| v.to_le_bytes()));
+        w.write_all(&buf)?;
+    }
+    Ok(())
+}
+
+static TEMP_COUNTER: AtomicU64 = AtomicU64::new(0);
+
+/// Writes `path` through a temporary file in the same directory, renamed into place once
+/// complete, so readers never see a half-written volume.
+pub(crate) fn write_atomically(
+    path: &Path,
+    body: impl FnOnce(&mut dyn Write) -> io::Result<()>,
+) -> Result<(), ReadError> {
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    let name = path
+        .file_name()
+        .ok_or_else(|| ReadError::io(path, "not a file name"))?
+        .to_string_lossy()
+        .into_owned();
+    let (temp, file) = loop {
+        let n = TEMP_COUNTER.fetch_add(1, Ordering::Relaxed);
+        let temp = dir.join(format!(".{name}.{}-{n}.tmp", std::process::id()));
+        match OpenOptions::new().write(true).create_new(true).open(&temp) {
+            Ok(f) => break (temp, f),
+            Err(e) if e.kind() == io::ErrorKind::AlreadyExists => continue,
+            Err(e) => {
+                return Err(ReadError::io(
+                    path,
+                    format!("creating {}: {e}", temp.display()),
+                ));
+            }
+        }
+    };
+    let written = (|| {
+        let mut w = BufWriter::new(file);
+        body(&mut w)?;
+        let file = w.into_inner().map_err(|e| e.into_error())?;
+        file.sync_all()?;
+        drop(file);
+        std::fs::rename(&temp, path)
+    })();
+    written.map_err(|e| {
+        let _ = std::fs::remove_file(&temp);
+        ReadError::io(path, e)
+    })
+}
