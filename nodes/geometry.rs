@@ -198,8 +198,10 @@ impl Projection {
     }
 }
 
-/// A cone-beam view by plastimatch's `drr` parameters (see README: Geometry).
+/// A cone-beam view by plastimatch's `drr` parameters (see README: Geometry). In RON, fields
+/// left out take their defaults.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct ConeBeam {
     /// Source to axis (isocentre) distance, mm.
     pub sad_mm: f64,
@@ -282,5 +284,258 @@ impl ConeBeam {
             col_step_in_world: col_step,
             row_step_in_world: row_step,
         }
+    }
+}
+
+/// A rigid pose applied to the volume in the world: `x' = R (x - centre) + centre + t`, with
+/// R = Rz Ry Rx (rotations about the world axes, applied x first), angles in degrees. The
+/// registration loop changes this per frame; the bricks on the devices do not move.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Pose {
+    #[serde(default)]
+    pub rotation_deg: Vec3,
+    #[serde(default)]
+    pub translation_mm: Vec3,
+    /// The fixed point of the rotation; None: the volume's centre.
+    #[serde(default)]
+    pub centre_mm: Option<Vec3>,
+}
+
+pub fn rotation_xyz_deg(r: Vec3) -> [[f64; 3]; 3] {
+    let (a, b, c) = (r[0].to_radians(), r[1].to_radians(), r[2].to_radians());
+    let rx = [
+        [1.0, 0.0, 0.0],
+        [0.0, a.cos(), -a.sin()],
+        [0.0, a.sin(), a.cos()],
+    ];
+    let ry = [
+        [b.cos(), 0.0, b.sin()],
+        [0.0, 1.0, 0.0],
+        [-b.sin(), 0.0, b.cos()],
+    ];
+    let rz = [
+        [c.cos(), -c.sin(), 0.0],
+        [c.sin(), c.cos(), 0.0],
+        [0.0, 0.0, 1.0],
+    ];
+    let lin = |m| Affine { m, t: [0.0; 3] };
+    lin(rx).then(&lin(ry)).then(&lin(rz)).m
+}
+
+impl Pose {
+    /// The pose as a world-to-world map, given the volume's centre.
+    pub fn world_from_volume(&self, volume_centre_mm: Vec3) -> Affine {
+        let c = self.centre_mm.unwrap_or(volume_centre_mm);
+        let r = Affine {
+            m: rotation_xyz_deg(self.rotation_deg),
+            t: [0.0; 3],
+        };
+        let rc = r.linear(c);
+        Affine {
+            m: r.m,
+            t: add(sub(c, rc), self.translation_mm),
+        }
+    }
+
+    pub fn is_identity(&self) -> bool {
+        self.rotation_deg == [0.0; 3] && self.translation_mm == [0.0; 3]
+    }
+}
+
+/// Why a view's geometry cannot be used.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+#[error("geometry: {0}")]
+pub struct GeometryError(pub String);
+
+fn finite_all(name: &str, v: &[f64]) -> Result<(), GeometryError> {
+    match v.iter().find(|x| !x.is_finite()) {
+        Some(x) => Err(GeometryError(format!(
+            "{name} contains {x}, which is not finite"
+        ))),
+        None => Ok(()),
+    }
+}
+
+impl Projection {
+    /// A pinhole camera x ~ K (R X + t) (OpenCV convention: pixel (col, row) = (u, v), pixel
+    /// centres at integer coordinates, row 0 at the top), with its detector placed `sid_mm` in
+    /// front of the camera centre along the optical axis.
+    pub fn from_camera(
+        k: [[f64; 3]; 3],
+        r: [[f64; 3]; 3],
+        t: Vec3,
+        rows: usize,
+        cols: usize,
+        sid_mm: f64,
+    ) -> Result<Projection, GeometryError> {
+        let kr = Affine { m: k, t: [0.0; 3] };
+        let ra = Affine { m: r, t };
+        let m = ra.then(&kr); // x ~ K R X + K t
+        let p = [
+            [m.m[0][0], m.m[0][1], m.m[0][2], m.t[0]],
+            [m.m[1][0], m.m[1][1], m.m[1][2], m.t[1]],
+            [m.m[2][0], m.m[2][1], m.m[2][2], m.t[2]],
+        ];
+        Projection::from_matrix(p, rows, cols, sid_mm)
+    }
+
+    /// A 3x4 projection matrix P with (c w, r w, w) = P (x, y, z, 1); the detector sits
+    /// `sid_mm` in front of the camera centre along the principal axis.
+    pub fn from_matrix(
+        p: [[f64; 4]; 3],
+        rows: usize,
+        cols: usize,
+        sid_mm: f64,
+    ) -> Result<Projection, GeometryError> {
+        finite_all("the projection matrix", &p.concat())?;
+        if rows == 0 || cols == 0 {
+            return Err(GeometryError(format!(
+                "detector {rows}x{cols} has no pixels"
+            )));
+        }
+        if !(sid_mm.is_finite() && sid_mm > 0.0) {
+            return Err(GeometryError(format!("sid_mm {sid_mm} must be positive")));
+        }
+        let mut m = Affine {
+            m: [
+                [p[0][0], p[0][1], p[0][2]],
+                [p[1][0], p[1][1], p[1][2]],
+                [p[2][0], p[2][1], p[2][2]],
+            ],
+            t: [p[0][3], p[1][3], p[2][3]],
+        };
+        // P and -P are the same camera; choose the sign that puts points in front at w > 0.
+        if m.determinant() < 0.0 {
+            m.m = m.m.map(|row| row.map(|v| -v));
+            m.t = scale(m.t, -1.0);
+        }
+        let inv = m
+            .inverse()
+            .ok_or_else(|| GeometryError("the projection matrix's left 3x3 is singular".into()))?;
+        let centre = scale(inv.linear(m.t), -1.0);
+        // Points X = C + w M^-1 (c, r, 1) have depth w / |m3| along the principal axis.
+        let w = sid_mm * norm(m.m[2]);
+        Ok(Projection {
+            rows,
+            cols,
+            source: Source::Point(centre),
+            pixel00_in_world: add(centre, scale(inv.linear([0.0, 0.0, 1.0]), w)),
+            col_step_in_world: scale(inv.linear([1.0, 0.0, 0.0]), w),
+            row_step_in_world: scale(inv.linear([0.0, 1.0, 0.0]), w),
+        })
+    }
+
+    /// Checks that the view can be rendered: finite, non-degenerate, with pixels.
+    pub fn validate(&self) -> Result<(), GeometryError> {
+        if self.rows == 0 || self.cols == 0 {
+            return Err(GeometryError(format!(
+                "detector {}x{} has no pixels",
+                self.rows, self.cols
+            )));
+        }
+        let s = match self.source {
+            Source::Point(s) | Source::Direction(s) => s,
+        };
+        finite_all("the source", &s)?;
+        finite_all(
+            "the detector",
+            &[
+                self.pixel00_in_world,
+                self.col_step_in_world,
+                self.row_step_in_world,
+            ]
+            .concat(),
+        )?;
+        if norm(cross(self.col_step_in_world, self.row_step_in_world)) < 1e-12 {
+            return Err(GeometryError(
+                "detector rows and columns are parallel or zero".into(),
+            ));
+        }
+        if let Source::Direction(d) = self.source {
+            if norm(d) < 1e-12 || dot(normalize(d), self.normal()).abs() < 1e-9 {
+                return Err(GeometryError(
+                    "parallel rays run along the detector plane".into(),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// The geometry of this view as JSON, for other tools to reuse (`--geometry-sidecar`).
+    pub fn sidecar(&self) -> serde_json::Value {
+        let (kind, source) = match self.source {
+            Source::Point(s) => ("cone", serde_json::json!({ "source_mm": s })),
+            Source::Direction(d) => ("parallel", serde_json::json!({ "ray_direction": d })),
+        };
+        let mut v = serde_json::json!({
+            "format": "drr view geometry 1",
+            "frame": "DICOM patient coordinates (LPS), millimetres",
+            "beam": kind,
+            "rows": self.rows,
+            "cols": self.cols,
+            "pixel": "pixel (row r, col c) has its centre at detector_origin_mm + c * u_mm + r * v_mm; row 0 is the top row of the image",
+            "detector_origin_mm": self.pixel00_in_world,
+            "u_mm": self.col_step_in_world,
+            "v_mm": self.row_step_in_world,
+            "detector_normal": self.normal(),
+        });
+        if let (Some(obj), serde_json::Value::Object(src)) = (v.as_object_mut(), source) {
+            obj.extend(src);
+            if let Some(p) = self.matrix() {
+                obj.insert(
+                    "projection_matrix".into(),
+                    serde_json::json!({ "rows": p, "maps": "(c w, r w, w) = P (x, y, z, 1), world mm to pixel column c and row r" }),
+                );
+            }
+        }
+        v
+    }
+}
+
+impl ConeBeam {
+    /// Checks the parameters a user can get wrong, naming the option.
+    pub fn validate(&self) -> Result<(), GeometryError> {
+        let positive = |name: &str, v: f64| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(GeometryError(format!(
+                    "{name} {v} must be positive and finite"
+                )))
+            }
+        };
+        positive("--sad", self.sad_mm)?;
+        positive("--sid", self.sid_mm)?;
+        positive("--detector-size rows", self.detector_size_mm[0])?;
+        positive("--detector-size cols", self.detector_size_mm[1])?;
+        if self.dim.contains(&0) {
+            return Err(GeometryError(format!("--dim {:?} has no pixels", self.dim)));
+        }
+        finite_all("--isocenter", &self.isocenter_mm)?;
+        finite_all("--vup", &self.vup)?;
+        if !self.gantry_angle_deg.is_finite() {
+            return Err(GeometryError(format!(
+                "--gantry-angle {} is not finite",
+                self.gantry_angle_deg
+            )));
+        }
+        if let Some(ic) = self.image_center_px {
+            finite_all("--image-center", &ic)?;
+        }
+        if let Some(n) = self.nrm {
+            finite_all("--nrm", &n)?;
+            if norm(n) == 0.0 {
+                return Err(GeometryError("--nrm must not be the zero vector".into()));
+            }
+        }
+        let n = self.source_direction();
+        if norm(sub(self.vup, scale(n, dot(self.vup, n)))) < 1e-9 {
+            return Err(GeometryError(format!(
+                "--vup {:?} is parallel to the detector normal {n:?}",
+                self.vup
+            )));
+        }
+        Ok(())
     }
 }

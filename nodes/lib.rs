@@ -24,6 +24,7 @@ pub mod output;
 pub mod phantom;
 pub mod reference;
 pub mod render;
+pub mod scene;
 mod trace_hook;
 pub mod vocab;
 pub mod volume;

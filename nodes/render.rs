@@ -9,7 +9,7 @@ use drr_engine::{
     Backend, DeviceInfo, Executor, Frame, Graph, GraphError, Plan, PlanError, RunError, Session,
 };
 
-use crate::geometry::{ConeBeam, Projection};
+use crate::geometry::{ConeBeam, Pose, Projection};
 use crate::vocab::{DrrNode, ImageKind, ImageMeta, Scene, View};
 use crate::volume::{Volume, VolumeError};
 
@@ -148,18 +148,44 @@ impl<B: Backend> Renderer<B> {
         &self.session
     }
 
+    /// The volume this renderer's bricks hold.
+    pub fn volume(&self) -> &Arc<Volume> {
+        let scene: &Scene = self
+            .session
+            .scene()
+            .downcast_ref()
+            .expect("a DRR session's scene");
+        &scene.volume
+    }
+
     /// Renders one view and returns the image with every command's record.
     pub fn render_frame(&mut self, projection: &Projection) -> Result<(Image, Frame), DrrError> {
-        if projection.rows == 0 || projection.cols == 0 {
-            return Err(DrrError::Invalid(format!(
-                "detector {}x{} has no pixels",
-                projection.rows, projection.cols
-            )));
-        }
+        self.render_view_frame(&View::new(*projection))
+    }
+
+    /// Renders the volume in a pose (a registration step): the bricks stay where they are, the
+    /// rays move.
+    pub fn render_posed(
+        &mut self,
+        projection: &Projection,
+        pose: &Pose,
+    ) -> Result<Image, DrrError> {
         let view = View {
             projection: *projection,
+            world_from_volume: pose.world_from_volume(self.volume().centre_mm()),
         };
-        let frame = self.session.render(&view)?;
+        self.render_view_frame(&view).map(|(i, _)| i)
+    }
+
+    /// Renders a view (projection and volume pose) with every command's record.
+    pub fn render_view_frame(&mut self, view: &View) -> Result<(Image, Frame), DrrError> {
+        view.projection
+            .validate()
+            .map_err(|e| DrrError::Invalid(e.to_string()))?;
+        if view.index_transforms(self.volume()).is_none() {
+            return Err(DrrError::Invalid("the volume pose is singular".into()));
+        }
+        let frame = self.session.render(view)?;
         self.trace.push(&frame);
         let meta = frame
             .output_meta

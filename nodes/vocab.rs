@@ -14,7 +14,7 @@ use drr_engine::{
 use serde::{Deserialize, Serialize};
 
 use crate::brick::{Brick, Model, longest_axis, split_axis};
-use crate::geometry::{Projection, Source, Vec3, add, dot, scale, sub};
+use crate::geometry::{Affine, Projection, Source, Vec3, add, dot, scale, sub};
 use crate::kernels;
 use crate::volume::Volume;
 
@@ -25,9 +25,27 @@ pub struct Scene {
     pub detector: [usize; 2],
 }
 
-/// What changes per frame.
+/// What changes per frame: the detector and source, and where the volume is in the world.
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub struct View {
     pub projection: Projection,
+    /// The volume's pose: maps its own world coordinates (as scanned) to where it is now.
+    pub world_from_volume: Affine,
+}
+
+impl View {
+    pub fn new(projection: Projection) -> View {
+        View {
+            projection,
+            world_from_volume: Affine::IDENTITY,
+        }
+    }
+
+    /// Voxel index -> world for this view's pose, and its inverse.
+    pub fn index_transforms(&self, volume: &Volume) -> Option<(Affine, Affine)> {
+        let world = volume.world_from_index().then(&self.world_from_volume);
+        Some((world, world.inverse()?))
+    }
 }
 
 /// The part of the detector a tile covers.
@@ -685,14 +703,14 @@ pub fn march_args(
     brick: &Brick,
     model: Model,
     step_voxels: f32,
-    proj: &Projection,
+    view: &View,
 ) -> Option<kernels::MarchArgs> {
-    let to_index = volume.index_from_world();
-    let world = volume.world_from_index();
-    let rect = tile_rect(volume, brick, model, proj)?;
+    let proj = &view.projection;
+    let (world, to_index) = view.index_transforms(volume)?;
+    let rect = tile_rect(volume, brick, model, view)?;
     let vd = volume.dims;
     let centre = [0, 1, 2].map(|k| (vd[k] as f64 - 1.0) / 2.0);
-    let centre_w = volume.centre_mm();
+    let centre_w = world.apply(centre);
     let normal = proj.normal();
     let rel = |p_w: Vec3| sub(to_index.apply(p_w), centre);
     let f4 = |v: Vec3, w: f32| [v[0] as f32, v[1] as f32, v[2] as f32, w];
@@ -774,12 +792,8 @@ pub fn march_args(
 /// The detector pixels whose rays can cross the brick's region: the bounding box of its
 /// projected corners, one pixel wider for rounding; the whole detector when a corner is not in
 /// front of the source. None when the brick projects off the detector.
-pub fn tile_rect(
-    volume: &Volume,
-    brick: &Brick,
-    model: Model,
-    proj: &Projection,
-) -> Option<TileRect> {
+pub fn tile_rect(volume: &Volume, brick: &Brick, model: Model, view: &View) -> Option<TileRect> {
+    let proj = &view.projection;
     let full = TileRect {
         row0: 0,
         col0: 0,
@@ -787,7 +801,7 @@ pub fn tile_rect(
         cols: proj.cols,
     };
     let (lo, hi) = brick.region(model);
-    let world = volume.world_from_index();
+    let (world, _) = view.index_transforms(volume)?;
     let (mut rmin, mut rmax, mut cmin, mut cmax) = (
         f64::INFINITY,
         f64::NEG_INFINITY,
@@ -858,7 +872,7 @@ impl RayMarch {
                 p.rows, p.cols, scene.detector[0], scene.detector[1]
             )));
         }
-        let Some(a) = march_args(&scene.volume, b, self.model, self.step_voxels, p) else {
+        let Some(a) = march_args(&scene.volume, b, self.model, self.step_voxels, view) else {
             ctx.set_meta(
                 tile,
                 0,

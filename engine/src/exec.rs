@@ -673,6 +673,11 @@ impl<B: Backend, N: Node> Session<B, N> {
         &self.plan
     }
 
+    /// The scene the session was loaded with.
+    pub fn scene(&self) -> &Scene {
+        &*self.scene
+    }
+
     pub fn graph(&self) -> &Graph<N> {
         &self.graph
     }

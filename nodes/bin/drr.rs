@@ -38,32 +38,124 @@ struct RenderArgs {
     /// Pipeline graph (RON).
     #[arg(default_value = "graphs/default.ron")]
     graph: PathBuf,
-    /// Output image; the format follows the extension.
+    /// Output image; the format follows the extension: .png (16-bit, windowed), .tif/.tiff,
+    /// .pfm, .npy, .raw (float32). Several views get a four-digit index (drr0000.png).
     #[arg(short, long, default_value = "drr.png")]
     output: PathBuf,
-    /// Phantom grid "X Y Z" in voxels.
-    #[arg(long, default_value = "256 256 160", value_parser = parse_dims3)]
-    phantom: [usize; 3],
-    /// Source to axis distance, mm.
-    #[arg(long, default_value_t = 1000.0)]
-    sad: f64,
-    /// Source to image distance, mm.
-    #[arg(long, default_value_t = 1500.0)]
-    sid: f64,
-    /// Detector pixels "ROWS COLS".
-    #[arg(long, default_value = "512 512", value_parser = parse_dims2)]
-    dim: [usize; 2],
-    /// Detector size "ROWS COLS", mm.
-    #[arg(long, default_value = "600 600", value_parser = parse_size2)]
-    detector_size: [f64; 2],
-    /// Gantry angle, degrees.
-    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
-    gantry_angle: f64,
+    /// A scene file (RON) giving the volume, physics, pose and views.
+    #[arg(long, value_name = "FILE", conflicts_with_all = ["geometry", "input", "phantom"])]
+    scene: Option<PathBuf>,
+    /// Input volume: NIfTI (.nii, .nii.gz), a DICOM series directory, MetaImage (.mha, .mhd) or
+    /// NRRD (.nrrd, .nhdr). Default: the built-in thorax phantom.
+    #[arg(short = 'I', long, value_name = "PATH", conflicts_with = "phantom")]
+    input: Option<PathBuf>,
+    /// Built-in phantom grid "X Y Z" in voxels [default: 256 256 160].
+    #[arg(long, value_name = "\"X Y Z\"", value_parser = parse_dims3)]
+    phantom: Option<[usize; 3]>,
+    #[command(flatten)]
+    geometry: GeometryArgs,
+    #[command(flatten)]
+    physics: PhysicsArgs,
+    /// Write each view's geometry (source, detector, 3x4 matrix) as JSON beside the image.
+    #[arg(long)]
+    geometry_sidecar: bool,
     /// Print the plan before rendering.
     #[arg(long)]
     plan: bool,
     #[command(flatten)]
     profiling: ProfilingArgs,
+}
+
+/// Geometry, with plastimatch `drr`'s option names and meanings (see README: Geometry).
+#[derive(Args)]
+#[group(id = "geometry", multiple = true)]
+struct GeometryArgs {
+    /// Source to axis (isocentre) distance, mm [default: 1000].
+    #[arg(long, value_parser = parse_positive, allow_negative_numbers = true)]
+    sad: Option<f64>,
+    /// Source to image (detector) distance, mm [default: 1500].
+    #[arg(long, value_parser = parse_positive, allow_negative_numbers = true)]
+    sid: Option<f64>,
+    /// Detector pixels "ROWS COLS" [default: 512 512; plastimatch: 128 128].
+    #[arg(long, value_name = "\"ROWS COLS\"", value_parser = parse_dims2)]
+    dim: Option<[usize; 2]>,
+    /// Detector size "ROWS COLS", mm [default: 600 600].
+    #[arg(long, value_name = "\"ROWS COLS\"", value_parser = parse_size2)]
+    detector_size: Option<[f64; 2]>,
+    /// Pixel "ROW COL" the central ray hits [default: the detector centre].
+    #[arg(long, value_name = "\"ROW COL\"", value_parser = parse_f2)]
+    image_center: Option<[f64; 2]>,
+    /// Isocentre "X Y Z", world (LPS) mm [default: 0 0 0].
+    #[arg(long, value_name = "\"X Y Z\"", value_parser = parse_f3)]
+    isocenter: Option<[f64; 3]>,
+    /// Detector normal "X Y Z", from the isocentre towards the source; overrides the gantry
+    /// angle and gives a single view.
+    #[arg(long, value_name = "\"X Y Z\"", value_parser = parse_f3)]
+    nrm: Option<[f64; 3]>,
+    /// Direction of the detector's top row "X Y Z" [default: 0 0 1].
+    #[arg(long, value_name = "\"X Y Z\"", value_parser = parse_f3)]
+    vup: Option<[f64; 3]>,
+    /// Gantry angle of the first view, degrees: 0 puts the source on the patient's left (+x),
+    /// 90 anterior (-y) [default: 0].
+    #[arg(long, value_parser = parse_finite, allow_negative_numbers = true)]
+    gantry_angle: Option<f64>,
+    /// Number of views, at equal gantry spacing [default: 1].
+    #[arg(long, value_parser = parse_count)]
+    num_angles: Option<usize>,
+    /// Gantry angle between views, degrees [default: 360 / num-angles].
+    #[arg(long, value_parser = parse_finite, allow_negative_numbers = true)]
+    gantry_angle_spacing: Option<f64>,
+    /// Parallel beam: the source at infinity, rays along the central axis.
+    #[arg(long)]
+    parallel: bool,
+    /// Pose of the volume "RX RY RZ TX TY TZ": rotations about world x, y, z in degrees (x
+    /// first) about the volume centre, then a translation in mm.
+    #[arg(long, value_name = "\"RX RY RZ TX TY TZ\"", value_parser = parse_f6, allow_hyphen_values = true)]
+    pose: Option<[f64; 6]>,
+}
+
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+enum Algorithm {
+    /// Radiological path through piecewise-constant voxels (Siddon/Jacobs).
+    Exact,
+    /// Trilinear samples every --step voxels.
+    Trilinear,
+    /// Nearest-voxel samples every --step voxels.
+    Nearest,
+}
+
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+enum HuArg {
+    /// mu = mu_water (1 + HU/1000), clamped at 0.
+    Linear,
+    /// Voxel values are attenuation in 1/mm already.
+    None,
+}
+
+/// Physics and the ray model.
+#[derive(Args)]
+struct PhysicsArgs {
+    /// Ray model [default: the graph's].
+    #[arg(long, value_enum)]
+    algorithm: Option<Algorithm>,
+    /// Sample spacing of the marching models, in voxels (of the smallest spacing).
+    #[arg(long, value_parser = parse_positive_f32)]
+    step: Option<f32>,
+    /// Output the transmitted fraction exp(-line integral) instead of the line integral.
+    #[arg(long, short = 'e')]
+    exponential: bool,
+    /// How voxel values become attenuation [default: the graph's; the default graph: linear].
+    #[arg(long, value_enum)]
+    hu_conversion: Option<HuArg>,
+    /// Attenuation of water, 1/mm, for --hu-conversion linear [default: 0.0194, about 70 keV].
+    #[arg(long, value_parser = parse_positive_f32)]
+    mu_water: Option<f32>,
+    /// Label volume on the same grid; only voxels with --labels contribute.
+    #[arg(long, value_name = "PATH", requires = "labels")]
+    mask: Option<PathBuf>,
+    /// Labels to render, e.g. 1,3,7.
+    #[arg(long, value_parser = drr::scene::parse_labels, requires = "mask")]
+    labels: Option<Vec<i64>>,
 }
 
 /// Traces and profiles of the rendered frames.
@@ -113,6 +205,71 @@ fn parse_dims3(s: &str) -> Result<[usize; 3], String> {
         return Err(format!("\"{s}\": every size must be at least 1"));
     }
     Ok([v[0], v[1], v[2]])
+}
+
+fn finite(v: &[f64], s: &str) -> Result<(), String> {
+    if v.iter().all(|x| x.is_finite()) {
+        Ok(())
+    } else {
+        Err(format!("\"{s}\": values must be finite"))
+    }
+}
+
+fn parse_f2(s: &str) -> Result<[f64; 2], String> {
+    let v: Vec<f64> = numbers(s, 2, "ROW COL")?;
+    finite(&v, s)?;
+    Ok([v[0], v[1]])
+}
+
+fn parse_f3(s: &str) -> Result<[f64; 3], String> {
+    let v: Vec<f64> = numbers(s, 3, "X Y Z")?;
+    finite(&v, s)?;
+    Ok([v[0], v[1], v[2]])
+}
+
+fn parse_f6(s: &str) -> Result<[f64; 6], String> {
+    let v: Vec<f64> = numbers(s, 6, "RX RY RZ TX TY TZ")?;
+    finite(&v, s)?;
+    Ok([v[0], v[1], v[2], v[3], v[4], v[5]])
+}
+
+fn parse_finite(s: &str) -> Result<f64, String> {
+    let v: f64 = s
+        .trim()
+        .parse()
+        .map_err(|_| format!("`{s}` is not a number"))?;
+    finite(&[v], s)?;
+    Ok(v)
+}
+
+fn parse_positive(s: &str) -> Result<f64, String> {
+    let v = parse_finite(s)?;
+    if v > 0.0 {
+        Ok(v)
+    } else {
+        Err(format!("`{s}` must be greater than 0"))
+    }
+}
+
+fn parse_positive_f32(s: &str) -> Result<f32, String> {
+    let v = parse_positive(s)?;
+    if v as f32 > 0.0 && (v as f32).is_finite() {
+        Ok(v as f32)
+    } else {
+        Err(format!("`{s}` is out of range"))
+    }
+}
+
+fn parse_count(s: &str) -> Result<usize, String> {
+    let v: usize = s
+        .trim()
+        .parse()
+        .map_err(|_| format!("`{s}` is not a whole number"))?;
+    if (1..=100_000).contains(&v) {
+        Ok(v)
+    } else {
+        Err(format!("`{s}` must be between 1 and 100000"))
+    }
 }
 
 fn parse_size2(s: &str) -> Result<[f64; 2], String> {
@@ -194,48 +351,273 @@ fn validate(path: &std::path::Path) -> Result<(), DrrError> {
     Ok(())
 }
 
+/// Progress bars on the terminal (hidden when stderr is not one).
+struct Bar(indicatif::ProgressBar);
+
+impl Bar {
+    fn new() -> Bar {
+        Bar(indicatif::ProgressBar::hidden())
+    }
+}
+
+impl drr::io::Progress for Bar {
+    fn start(&self, what: &str, total: u64) {
+        self.0
+            .set_draw_target(indicatif::ProgressDrawTarget::stderr());
+        self.0.set_length(total);
+        self.0.set_position(0);
+        self.0.set_style(
+            indicatif::ProgressStyle::with_template("{msg:>12} [{bar:40}] {percent:>3}% {eta}")
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+                .progress_chars("=> "),
+        );
+        self.0.set_message(what.to_string());
+    }
+    fn advance(&self, done: u64) {
+        self.0.set_position(done);
+    }
+    fn finish(&self) {
+        self.0.finish_and_clear();
+    }
+}
+
+/// Everything `render` needs, resolved from the scene file or the flags.
+struct Job {
+    volume: Arc<drr::Volume>,
+    volume_desc: String,
+    views: Vec<drr::Projection>,
+    pose: drr::geometry::Pose,
+    options: drr::scene::RenderOptions,
+}
+
+fn usage(m: impl Into<String>) -> DrrError {
+    DrrError::Invalid(m.into())
+}
+
+fn resolve(args: &RenderArgs) -> Result<Job, DrrError> {
+    let scene = args
+        .scene
+        .as_deref()
+        .map(drr::scene::SceneFile::load)
+        .transpose()?;
+    let p = &args.physics;
+    // Physics: flags win over the scene file.
+    let mu_water = p.mu_water.unwrap_or(drr::scene::MU_WATER_PER_MM);
+    let hu = match p.hu_conversion {
+        Some(HuArg::Linear) => Some(drr::scene::HuConversion::Linear {
+            mu_water_per_mm: mu_water,
+        }),
+        Some(HuArg::None) => Some(drr::scene::HuConversion::None),
+        None if p.mu_water.is_some() => Some(drr::scene::HuConversion::Linear {
+            mu_water_per_mm: mu_water,
+        }),
+        None => scene.as_ref().and_then(|s| s.hu_conversion),
+    };
+    if p.mu_water.is_some() && matches!(hu, Some(drr::scene::HuConversion::None)) {
+        return Err(usage(
+            "--mu-water applies to --hu-conversion linear, not none",
+        ));
+    }
+    let options = drr::scene::RenderOptions {
+        model: p.algorithm.map(|a| match a {
+            Algorithm::Exact => drr::brick::Model::Exact,
+            Algorithm::Trilinear => drr::brick::Model::Trilinear,
+            Algorithm::Nearest => drr::brick::Model::Nearest,
+        }),
+        step_voxels: p.step,
+        hu_conversion: hu,
+        exponential: p.exponential || scene.as_ref().is_some_and(|s| s.exponential),
+    };
+
+    let bar = Bar::new();
+    let (mut volume, volume_desc) = match (&scene, &args.input) {
+        (Some(s), _) => match &s.volume {
+            drr::scene::VolumeSource::Phantom { dims } => (
+                phantom::thorax(*dims),
+                format!("{}x{}x{} phantom", dims[0], dims[1], dims[2]),
+            ),
+            drr::scene::VolumeSource::File(path) => read_volume(path, &bar)?,
+        },
+        (None, Some(path)) => read_volume(path, &bar)?,
+        (None, None) => {
+            let dims = args.phantom.unwrap_or([256, 256, 160]);
+            (
+                phantom::thorax(dims),
+                format!("{}x{}x{} phantom", dims[0], dims[1], dims[2]),
+            )
+        }
+    };
+    let mask = match (&scene, &p.mask, &p.labels) {
+        (_, Some(path), Some(labels)) => Some((path.clone(), labels.clone())),
+        (Some(s), None, None) => s.mask.as_ref().map(|m| (m.path.clone(), m.labels.clone())),
+        _ => None,
+    };
+    if let Some((path, labels)) = mask {
+        let (m, _) = read_volume(&path, &bar)?;
+        let air = hu
+            .unwrap_or(drr::scene::HuConversion::Linear {
+                mu_water_per_mm: mu_water,
+            })
+            .air_value();
+        volume = drr::scene::apply_mask(&volume, &m, &labels, air)?;
+    }
+
+    let (views, pose) = match &scene {
+        Some(s) => (
+            s.views
+                .iter()
+                .map(|v| v.projection())
+                .collect::<Result<Vec<_>, _>>()?,
+            s.pose.unwrap_or_default(),
+        ),
+        None => {
+            let g = &args.geometry;
+            let base = ConeBeam {
+                sad_mm: g.sad.unwrap_or(1000.0),
+                sid_mm: g.sid.unwrap_or(1500.0),
+                dim: g.dim.unwrap_or([512, 512]),
+                detector_size_mm: g.detector_size.unwrap_or([600.0, 600.0]),
+                image_center_px: g.image_center,
+                isocenter_mm: g.isocenter.unwrap_or([0.0; 3]),
+                gantry_angle_deg: g.gantry_angle.unwrap_or(0.0),
+                nrm: g.nrm,
+                vup: g.vup.unwrap_or([0.0, 0.0, 1.0]),
+                parallel: g.parallel,
+            };
+            base.validate().map_err(|e| usage(e.to_string()))?;
+            let n = if g.nrm.is_some() {
+                1
+            } else {
+                g.num_angles.unwrap_or(1)
+            };
+            if g.nrm.is_some() && g.num_angles.is_some_and(|n| n > 1) {
+                eprintln!(
+                    "note: --nrm fixes the view, so --num-angles gives one image (as in plastimatch)"
+                );
+            }
+            let spacing = g.gantry_angle_spacing.unwrap_or(360.0 / n as f64);
+            let views = (0..n)
+                .map(|i| {
+                    ConeBeam {
+                        gantry_angle_deg: base.gantry_angle_deg + i as f64 * spacing,
+                        ..base.clone()
+                    }
+                    .projection()
+                })
+                .collect();
+            let pose = g
+                .pose
+                .map_or_else(drr::geometry::Pose::default, |v| drr::geometry::Pose {
+                    rotation_deg: [v[0], v[1], v[2]],
+                    translation_mm: [v[3], v[4], v[5]],
+                    centre_mm: None,
+                });
+            (views, pose)
+        }
+    };
+    Ok(Job {
+        volume: Arc::new(volume),
+        volume_desc,
+        views,
+        pose,
+        options,
+    })
+}
+
+fn read_volume(path: &std::path::Path, bar: &Bar) -> Result<(drr::Volume, String), DrrError> {
+    let v = drr::io::read_volume(path, bar).map_err(|e| DrrError::Invalid(e.to_string()))?;
+    let desc = format!(
+        "{}x{}x{} volume {}",
+        v.dims[0],
+        v.dims[1],
+        v.dims[2],
+        path.display()
+    );
+    Ok((v, desc))
+}
+
 fn render_with<B: Backend>(
     exec: &Executor<B>,
     args: &RenderArgs,
+    job: Job,
     fallback: bool,
 ) -> Result<(), DrrError> {
-    let graph = Arc::new(drr::load_graph(&args.graph)?);
-    let volume = Arc::new(phantom::thorax(args.phantom));
-    let view = ConeBeam {
-        sad_mm: args.sad,
-        sid_mm: args.sid,
-        dim: args.dim,
-        detector_size_mm: args.detector_size,
-        gantry_angle_deg: args.gantry_angle,
-        ..ConeBeam::default()
-    };
-    let mut renderer = Renderer::new(exec, graph, volume.clone(), view.dim)?;
+    let mut graph = drr::load_graph(&args.graph)?;
+    for note in drr::scene::apply_options(&mut graph, &job.options)? {
+        eprintln!("note: {note}");
+    }
+    let graph = Arc::new(graph);
+    let max_detector = [
+        job.views.iter().map(|v| v.rows).max().unwrap_or(1),
+        job.views.iter().map(|v| v.cols).max().unwrap_or(1),
+    ];
+    let mut renderer = Renderer::new(exec, graph, job.volume.clone(), max_detector)?;
     if args.plan {
         println!("{}", renderer.plan());
     }
-    let projection = view.projection();
-    // One warm-up frame builds the kernels; the second is the frame time we report.
-    let (_, warm_up) = renderer.render_frame(&projection)?;
-    let (image, frame) = renderer.render_frame(&projection)?;
-    let pitch = [0, 1].map(|k| args.detector_size[k] / args.dim[k] as f64);
+    let pose = job.pose.world_from_volume(job.volume.centre_mm());
+    let view = |p: &drr::Projection| drr::vocab::View {
+        projection: *p,
+        world_from_volume: pose,
+    };
+    // One warm-up frame builds the kernels; the frames after it are the ones we time.
+    let (_, warm_up) = renderer.render_view_frame(&view(&job.views[0]))?;
+    let mut images = Vec::with_capacity(job.views.len());
+    let mut frames = Vec::with_capacity(job.views.len());
+    for p in &job.views {
+        let (image, frame) = renderer.render_view_frame(&view(p))?;
+        images.push(image);
+        frames.push(frame);
+    }
+    let first = &job.views[0];
+    let pitch = [0, 1].map(|k| {
+        let step = if k == 0 {
+            first.row_step_in_world
+        } else {
+            first.col_step_in_world
+        };
+        drr::geometry::norm(step)
+    });
     let opts = output::OutputOptions {
         pixel_pitch_mm: Some(pitch),
     };
-    let what = output::write_image_with(&args.output, &image, &opts)?;
-    report_frames(&args.profiling, &renderer, &warm_up, &frame)?;
+    let what = if images.len() == 1 {
+        output::write_image_with(&args.output, &images[0], &opts)?
+    } else {
+        output::write_batch(&args.output, &images, &opts)?
+    };
+    if args.geometry_sidecar {
+        for (i, p) in job.views.iter().enumerate() {
+            let image_path = if job.views.len() == 1 {
+                args.output.clone()
+            } else {
+                output::batch_path(&args.output, i)
+            };
+            let json = serde_json::to_vec_pretty(&p.sidecar()).map_err(|e| usage(e.to_string()))?;
+            output::write_atomic(&image_path.with_extension("json"), &json)?;
+        }
+    }
+    report_frames(&args.profiling, &renderer, &warm_up, &frames)?;
     let devices: Vec<String> = renderer
         .plan()
         .devices
         .iter()
         .map(|d: &DeviceInfo| format!("{} ({})", d.label(), d.name))
         .collect();
+    let mut ms: Vec<f64> = frames.iter().map(|f| f.wall_ns as f64 / 1e6).collect();
+    ms.sort_by(f64::total_cmp);
+    let out = if images.len() == 1 {
+        args.output.display().to_string()
+    } else {
+        output::batch_path(&args.output, 0).display().to_string() + ", ..."
+    };
     println!(
-        "drr: {}x{} DRR of the {}x{}x{} phantom on {}{}, {} bricks, frame {:.1} ms (setup {:.0} ms) -> {} ({what})",
-        image.rows,
-        image.cols,
-        volume.dims[0],
-        volume.dims[1],
-        volume.dims[2],
+        "drr: {} view{} of {}x{} from the {} on {}{}, {} bricks, frame {:.1} ms{} (setup {:.0} ms) -> {out} ({what})",
+        images.len(),
+        if images.len() == 1 { "" } else { "s" },
+        images[0].rows,
+        images[0].cols,
+        job.volume_desc,
         devices.join(", "),
         if fallback {
             " [CPU reference: no OpenCL]"
@@ -243,9 +625,9 @@ fn render_with<B: Backend>(
             ""
         },
         renderer.plan().parts.len(),
-        frame.wall_ns as f64 / 1e6,
+        ms[ms.len() / 2],
+        if ms.len() > 1 { " median" } else { "" },
         renderer.session().setup_wall_ns as f64 / 1e6,
-        args.output.display()
     );
     Ok(())
 }
@@ -255,36 +637,41 @@ fn report_frames<B: Backend>(
     opts: &ProfilingArgs,
     renderer: &Renderer<B>,
     warm_up: &Frame,
-    timed: &Frame,
+    timed: &[Frame],
 ) -> Result<(), DrrError> {
     if let Some(path) = &opts.trace {
         let mut trace = Trace::for_session(renderer.session());
         trace.push_frame(warm_up);
-        trace.push_frame(timed);
+        for f in timed {
+            trace.push_frame(f);
+        }
         trace.write_chrome(path).map_err(|e| DrrError::Io {
             path: path.display().to_string(),
             message: e.to_string(),
         })?;
         println!(
-            "drr: trace of 2 frames (0: warm-up, 1: timed) -> {} (open in ui.perfetto.dev)",
+            "drr: trace of {} frames (0: warm-up) -> {} (open in ui.perfetto.dev)",
+            timed.len() + 1,
             path.display()
         );
     }
     if opts.profile {
-        println!("{}", profile(renderer.plan(), &[timed.into()]));
+        let frames: Vec<_> = timed.iter().map(|f| f.into()).collect();
+        println!("{}", profile(renderer.plan(), &frames));
     }
     Ok(())
 }
 
 fn render(args: &RenderArgs) -> Result<(), DrrError> {
+    let job = resolve(args)?;
     match drr::open_opencl(&|_| true) {
-        Ok(exec) => render_with(&exec, args, false),
+        Ok(exec) => render_with(&exec, args, job, false),
         Err(e) => {
             eprintln!(
                 "warning: {e}\nwarning: rendering with drr's CPU reference kernels instead (slow)"
             );
             let exec = drr::open_simulated(vec![SimDevice::cpu("CPU reference")]);
-            render_with(&exec, args, true)
+            render_with(&exec, args, job, true)
         }
     }
 }
@@ -300,7 +687,14 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e}");
-            ExitCode::FAILURE
+            // Bad input (flags, graph, scene or volume files) exits 2, as clap does for
+            // malformed flags; failures while running exit 1.
+            match e {
+                DrrError::Graph(_) | DrrError::Invalid(_) | DrrError::Volume(_) => {
+                    ExitCode::from(2)
+                }
+                _ => ExitCode::FAILURE,
+            }
         }
     }
 }
