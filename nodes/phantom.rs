@@ -123,3 +123,158 @@ pub fn thorax(dims: [usize; 3]) -> Volume {
     )
     .expect("valid phantom")
 }
+
+/// An ellipsoid of constant density: points x with |A (x - centre)| <= 1, where A scales by the
+/// inverse semi-axes after rotating the world into the ellipsoid's frame.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Ellipsoid {
+    pub centre_mm: Vec3,
+    pub semi_axes_mm: Vec3,
+    /// Columns: the ellipsoid's axes in the world (a rotation).
+    pub axes: [[f64; 3]; 3],
+    /// Added to whatever lies below (1/mm when rendered with --hu-conversion none).
+    pub density: f64,
+}
+
+impl Ellipsoid {
+    /// The point in the ellipsoid's unit-sphere coordinates.
+    fn local(&self, p: Vec3) -> Vec3 {
+        let d = [
+            p[0] - self.centre_mm[0],
+            p[1] - self.centre_mm[1],
+            p[2] - self.centre_mm[2],
+        ];
+        // axes^T d, then divide by the semi-axes.
+        [0, 1, 2].map(|k| {
+            (self.axes[0][k] * d[0] + self.axes[1][k] * d[1] + self.axes[2][k] * d[2])
+                / self.semi_axes_mm[k]
+        })
+    }
+
+    pub fn contains(&self, p: Vec3) -> bool {
+        let q = self.local(p);
+        q[0] * q[0] + q[1] * q[1] + q[2] * q[2] <= 1.0
+    }
+
+    /// Length (in units of |d|) of the segment of o + t d, t in [t0, t1], inside the ellipsoid.
+    pub fn chord(&self, o: Vec3, d: Vec3, t0: f64, t1: f64) -> f64 {
+        let q0 = self.local(o);
+        let end = self.local([o[0] + d[0], o[1] + d[1], o[2] + d[2]]);
+        let qd = [end[0] - q0[0], end[1] - q0[1], end[2] - q0[2]];
+        let a = qd[0] * qd[0] + qd[1] * qd[1] + qd[2] * qd[2];
+        let b = 2.0 * (q0[0] * qd[0] + q0[1] * qd[1] + q0[2] * qd[2]);
+        let c = q0[0] * q0[0] + q0[1] * q0[1] + q0[2] * q0[2] - 1.0;
+        let disc = b * b - 4.0 * a * c;
+        if a <= 0.0 || disc <= 0.0 {
+            return 0.0;
+        }
+        let s = disc.sqrt();
+        let (ta, tb) = (
+            ((-b - s) / (2.0 * a)).max(t0),
+            ((-b + s) / (2.0 * a)).min(t1),
+        );
+        (tb - ta).max(0.0)
+    }
+}
+
+/// The 3D Shepp-Logan head phantom (Kak and Slaney's ellipsoids with the higher-contrast
+/// "modified" densities), scaled so the skull's semi-axes are `scale_mm` x (0.69, 0.92, 0.81).
+/// Rotations are about the world z axis.
+pub fn shepp_logan_3d(scale_mm: f64) -> Vec<Ellipsoid> {
+    // density, semi-axes (a, b, c), centre (x, y, z), rotation about z in degrees
+    const E: [(f64, [f64; 3], [f64; 3], f64); 10] = [
+        (1.0, [0.69, 0.92, 0.81], [0.0, 0.0, 0.0], 0.0),
+        (-0.8, [0.6624, 0.874, 0.78], [0.0, -0.0184, 0.0], 0.0),
+        (-0.2, [0.11, 0.31, 0.22], [0.22, 0.0, 0.0], -18.0),
+        (-0.2, [0.16, 0.41, 0.28], [-0.22, 0.0, 0.0], 18.0),
+        (0.1, [0.21, 0.25, 0.41], [0.0, 0.35, -0.15], 0.0),
+        (0.1, [0.046, 0.046, 0.05], [0.0, 0.1, 0.25], 0.0),
+        (0.1, [0.046, 0.046, 0.05], [0.0, -0.1, 0.25], 0.0),
+        (0.1, [0.046, 0.023, 0.05], [-0.08, -0.605, 0.0], 0.0),
+        (0.1, [0.023, 0.023, 0.02], [0.0, -0.606, 0.0], 0.0),
+        (0.1, [0.023, 0.046, 0.02], [0.06, -0.605, 0.0], 0.0),
+    ];
+    E.iter()
+        .map(|&(density, axes, c, phi)| {
+            let (s, co) = phi.to_radians().sin_cos();
+            Ellipsoid {
+                centre_mm: c.map(|v| v * scale_mm),
+                semi_axes_mm: axes.map(|v| v * scale_mm),
+                axes: [[co, -s, 0.0], [s, co, 0.0], [0.0, 0.0, 1.0]],
+                // Densities in 1/mm for a head-sized attenuation (water-like skull interior).
+                density: density * 0.02,
+            }
+        })
+        .collect()
+}
+
+/// Ellipsoids sampled on a grid centred on the origin: each voxel is the mean density of
+/// `supersample`^3 points spread over its cell (a partial-volume estimate).
+pub fn voxelize(
+    ellipsoids: &[Ellipsoid],
+    dims: [usize; 3],
+    spacing_mm: [f64; 3],
+    supersample: usize,
+) -> Volume {
+    let n = supersample.max(1);
+    let origin = [0, 1, 2].map(|k| -(dims[k] as f64 - 1.0) / 2.0 * spacing_mm[k]);
+    let mut data = Vec::with_capacity(dims.iter().product());
+    for z in 0..dims[2] {
+        for y in 0..dims[1] {
+            for x in 0..dims[0] {
+                let mut sum = 0.0;
+                for sz in 0..n {
+                    for sy in 0..n {
+                        for sx in 0..n {
+                            let off = |i: usize, s: usize, k: usize| {
+                                origin[k]
+                                    + (i as f64 + (s as f64 + 0.5) / n as f64 - 0.5) * spacing_mm[k]
+                            };
+                            let p = [off(x, sx, 0), off(y, sy, 1), off(z, sz, 2)];
+                            sum += ellipsoids
+                                .iter()
+                                .filter(|e| e.contains(p))
+                                .map(|e| e.density)
+                                .sum::<f64>();
+                        }
+                    }
+                }
+                data.push((sum / (n * n * n) as f64) as f32);
+            }
+        }
+    }
+    Volume::new(
+        dims,
+        spacing_mm,
+        origin,
+        Volume::identity_direction(),
+        Units::MuPerMm,
+        data,
+    )
+    .expect("valid grid")
+}
+
+/// Analytic line integrals (mm x 1/mm) of the ellipsoids for every pixel of `p`: what a
+/// perfect renderer of the continuous phantom gives.
+pub fn analytic_projection(ellipsoids: &[Ellipsoid], p: &crate::geometry::Projection) -> Vec<f64> {
+    use crate::geometry::{Source, norm, scale, sub};
+    let mut out = Vec::with_capacity(p.rows * p.cols);
+    for r in 0..p.rows {
+        for c in 0..p.cols {
+            let q = p.pixel_centre(r as f64, c as f64);
+            let (o, d, t1) = match p.source {
+                Source::Point(s) => (s, sub(q, s), 1.0),
+                // Far enough back to cover any phantom within 10 m.
+                Source::Direction(u) => (sub(q, scale(u, 1e4)), scale(u, 1e4), 2.0),
+            };
+            let len = norm(d);
+            out.push(
+                ellipsoids
+                    .iter()
+                    .map(|e| e.density * e.chord(o, d, 0.0, t1) * len)
+                    .sum(),
+            );
+        }
+    }
+    out
+}
