@@ -86,6 +86,26 @@ impl Image {
     }
 }
 
+/// How a [`Renderer`] is set up.
+pub struct Setup<'a> {
+    /// The largest detector (rows, cols) its frames will use.
+    pub max_detector: [usize; 2],
+    /// Devices to place bricks on (default: all of the executor's).
+    pub devices: Option<&'a [DeviceInfo]>,
+    /// Called with (commands done, total) while bricks are uploaded and pre-filtered.
+    pub progress: Option<&'a dyn Fn(usize, usize)>,
+}
+
+impl Default for Setup<'_> {
+    fn default() -> Self {
+        Setup {
+            max_detector: [512, 512],
+            devices: None,
+            progress: None,
+        }
+    }
+}
+
 /// A graph planned on devices with a volume uploaded: call [`Renderer::render`] per view.
 pub struct Renderer<B: Backend> {
     session: Session<B, DrrNode>,
@@ -121,18 +141,41 @@ impl<B: Backend> Renderer<B> {
         max_detector: [usize; 2],
         devices: &[DeviceInfo],
     ) -> Result<Self, DrrError> {
+        Renderer::with(
+            exec,
+            graph,
+            volume,
+            Setup {
+                max_detector,
+                devices: Some(devices),
+                ..Setup::default()
+            },
+        )
+    }
+
+    /// Plans `graph` and uploads `volume` as `setup` says.
+    pub fn with(
+        exec: &Executor<B>,
+        graph: Arc<DrrGraph>,
+        volume: Arc<Volume>,
+        setup: Setup<'_>,
+    ) -> Result<Self, DrrError> {
+        let max_detector = setup.max_detector;
         if max_detector.contains(&0) {
             return Err(DrrError::Invalid(format!(
                 "detector {max_detector:?} has no pixels"
             )));
         }
+        let devices = setup.devices.unwrap_or(exec.devices());
         let scene: Arc<drr_engine::plan::Scene> = Arc::new(Scene {
             volume,
             detector: max_detector,
         });
         let weights = vec![1.0; devices.len()];
         let plan = Plan::build(&graph, devices, &weights, &*scene)?;
-        let session = Session::new(exec, graph, plan, scene)?;
+        let none = |_: usize, _: usize| {};
+        let session =
+            Session::with_progress(exec, graph, plan, scene, setup.progress.unwrap_or(&none))?;
         Ok(Renderer {
             trace: crate::trace_hook::TraceHook::from_env(&session),
             session,

@@ -141,9 +141,9 @@ fn a_mask_keeps_only_the_chosen_labels() {
     ] {
         let masked = Arc::new(apply_mask(&vol, &mask, &labels, 0.0).unwrap());
         let img = render_with(drr::DEFAULT_GRAPH, &opts, &masked, &p);
-        for k in 0..2 {
+        for (k, w) in want.iter().enumerate() {
             assert!(
-                (img.at(0, k) - want[k]).abs() < 1e-5,
+                (img.at(0, k) - w).abs() < 1e-5,
                 "labels {labels:?}: pixel {k} = {}",
                 img.at(0, k)
             );

@@ -506,12 +506,14 @@ impl<B: Backend> Executor<B> {
         self.inner.epoch.elapsed().as_nanos() as u64
     }
 
-    /// Schedules and runs `commands` to completion.
+    /// Schedules and runs `commands` to completion, calling `progress(done, total)` as they
+    /// complete (in order).
     fn run(
         &self,
         plan: &Plan,
         mems: &Arc<Vec<Backing<B>>>,
         commands: Vec<Command>,
+        progress: &dyn Fn(usize, usize),
     ) -> Result<Vec<CommandRecord>, RunError> {
         let home = |r: ResourceId| plan.placement_of(r);
         let ctx = |d: DeviceId| {
@@ -559,7 +561,9 @@ impl<B: Backend> Executor<B> {
         // Wait for every step, so no command still uses this job's memory when we return.
         let mut first_error: Option<RunError> = None;
         for i in 0..n {
-            if let Err(e) = job.complete(i) {
+            let r = job.complete(i);
+            progress(i + 1, n);
+            if let Err(e) = r {
                 match &first_error {
                     None => first_error = Some(e),
                     Some(prev) if prev.is_cancellation() && !e.is_cancellation() => {
@@ -633,6 +637,17 @@ impl<B: Backend, N: Node> Session<B, N> {
         plan: Plan,
         scene: Arc<Scene>,
     ) -> Result<Self, RunError> {
+        Session::with_progress(exec, graph, plan, scene, &|_, _| {})
+    }
+
+    /// As [`Session::new`], reporting setup commands (uploads, pre-filters) as they complete.
+    pub fn with_progress(
+        exec: &Executor<B>,
+        graph: Arc<Graph<N>>,
+        plan: Plan,
+        scene: Arc<Scene>,
+        progress: &dyn Fn(usize, usize),
+    ) -> Result<Self, RunError> {
         let t0 = Instant::now();
         let mut mems = Vec::with_capacity(plan.resources.len());
         for r in &plan.resources {
@@ -656,7 +671,7 @@ impl<B: Backend, N: Node> Session<B, N> {
         let (commands, setup_meta) =
             record(&graph, &plan, Stage::Setup, &*scene, none, &Meta::default())
                 .map_err(|(label, source)| RunError::Record { label, source })?;
-        let setup_records = exec.run(&plan, &mems, commands)?;
+        let setup_records = exec.run(&plan, &mems, commands, progress)?;
         Ok(Session {
             exec: exec.clone(),
             graph,
@@ -699,7 +714,9 @@ impl<B: Backend, N: Node> Session<B, N> {
             &self.setup_meta,
         )
         .map_err(|(label, source)| RunError::Record { label, source })?;
-        let records = self.exec.run(&self.plan, &self.mems, commands)?;
+        let records = self
+            .exec
+            .run(&self.plan, &self.mems, commands, &|_, _| {})?;
         let out = self.plan.output;
         let output = match &self.mems[out.0] {
             Backing::Host(h) => h.lock().clone(),

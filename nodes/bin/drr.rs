@@ -23,7 +23,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Render a DRR of the built-in thorax phantom through a pipeline graph.
-    Render(RenderArgs),
+    Render(Box<RenderArgs>),
     /// List every OpenCL platform and device.
     Devices,
     /// Check a graph file and print its plan.
@@ -551,7 +551,23 @@ fn render_with<B: Backend>(
         job.views.iter().map(|v| v.rows).max().unwrap_or(1),
         job.views.iter().map(|v| v.cols).max().unwrap_or(1),
     ];
-    let mut renderer = Renderer::new(exec, graph, job.volume.clone(), max_detector)?;
+    let bar = Bar::new();
+    let bytes = job.volume.voxel_count() * 4;
+    let upload = |done: usize, total: usize| {
+        if done == 1 {
+            drr::io::Progress::start(&bar, &format!("setup {} MiB", bytes >> 20), total as u64);
+        }
+        drr::io::Progress::advance(&bar, done as u64);
+        if done == total {
+            drr::io::Progress::finish(&bar);
+        }
+    };
+    let setup = drr::Setup {
+        max_detector,
+        progress: Some(&upload),
+        ..drr::Setup::default()
+    };
+    let mut renderer = Renderer::with(exec, graph, job.volume.clone(), setup)?;
     if args.plan {
         println!("{}", renderer.plan());
     }
