@@ -112,6 +112,36 @@ inline float next_boundary(float o, float d, int i, float centre) {
     return (b - o) / d;
 }
 
+// Largest |value| of each block of 2^blocks.w voxels per side, with the one-voxel apron on the
+// high side that interpolation reads: a block of 0 means every sample whose lower corner voxel
+// lies in it reads only zeros. One work item per block.
+__kernel void occupancy(__global const float* vol, int4 dims, __global float* occ, int4 blocks) {
+    int bx = get_global_id(0), by = get_global_id(1), bz = get_global_id(2);
+    if (bx >= blocks.x || by >= blocks.y || bz >= blocks.z) return;
+    int s = 1 << blocks.w;
+    float m = 0.0f;
+    for (int z = bz * s; z < min(bz * s + s + 1, dims.z); ++z)
+        for (int y = by * s; y < min(by * s + s + 1, dims.y); ++y)
+            for (int x = bx * s; x < min(bx * s + s + 1, dims.x); ++x)
+                m = fmax(m, fabs(vol[((size_t)z * (size_t)dims.y + (size_t)y) * (size_t)dims.x + (size_t)x]));
+    occ[(bz * blocks.y + by) * blocks.x + bx] = m;
+}
+
+// Parameter where the ray o + t d leaves the box [lo, hi) of one axis.
+inline float leave(float o, float d, float lo, float hi) {
+    if (d > 0.0f) return (hi - o) / d;
+    if (d < 0.0f) return (lo - o) / d;
+    return INFINITY;
+}
+
+// Whether the block holding local voxel (x, y, z) is empty.
+inline int block_empty(__global const float* occ, int4 blocks, int4 dims, int x, int y, int z) {
+    int bx = clamp(x, 0, dims.x - 1) >> blocks.w;
+    int by = clamp(y, 0, dims.y - 1) >> blocks.w;
+    int bz = clamp(z, 0, dims.z - 1) >> blocks.w;
+    return occ[(bz * blocks.y + by) * blocks.x + bx] <= 0.0f;
+}
+
 __kernel void march(
     VOLUME_ARG,
     __global float* tile,
@@ -132,7 +162,9 @@ __kernel void march(
     float4 centre,      // centre of the whole volume in global index coordinates; .x, .y, .z
     float4 trange,      // ray parameter at the ray's start (x) and at the detector (y)
     int4 core_lo,       // voxels this brick owns (exact model): [core_lo, core_hi)
-    int4 core_hi)
+    int4 core_hi,
+    __global const float* occ,  // occupancy blocks (see occupancy)
+    int4 blocks)        // blocks per axis; w = log2 of the block size
 {
     int c = get_global_id(0), r = get_global_id(1);
     if (c >= rect.w || r >= rect.z) return;
@@ -164,9 +196,28 @@ __kernel void march(
         int iz = first_cell(oz + t0 * dz, centre.z, core_lo.z, core_hi.z);
         int sx = dx > 0.0f ? 1 : -1, sy = dy > 0.0f ? 1 : -1, sz = dz > 0.0f ? 1 : -1;
         float t = t0;
+        int bs = 1 << blocks.w;
         // Each step enters a new cell; a ray crosses at most the sum of the core's extents.
         int steps = (core_hi.x - core_lo.x) + (core_hi.y - core_lo.y) + (core_hi.z - core_lo.z) + 3;
         for (int n = 0; n < steps; ++n) {
+            // In an empty block: jump to where the ray leaves it (its cell faces) and find the
+            // cell there; a jump that would not advance is not taken.
+            int lx = ix - origin.x, ly = iy - origin.y, lz = iz - origin.z;
+            if (block_empty(occ, blocks, dims, lx, ly, lz)) {
+                float bx0 = (float)(origin.x + (lx >> blocks.w) * bs) - centre.x - 0.5f;
+                float by0 = (float)(origin.y + (ly >> blocks.w) * bs) - centre.y - 0.5f;
+                float bz0 = (float)(origin.z + (lz >> blocks.w) * bs) - centre.z - 0.5f;
+                float tb = fmin(fmin(leave(ox, dx, bx0, bx0 + (float)bs), leave(oy, dy, by0, by0 + (float)bs)),
+                                leave(oz, dz, bz0, bz0 + (float)bs));
+                if (tb >= t1) break;
+                if (tb > t) {
+                    t = tb;
+                    ix = first_cell(ox + t * dx, centre.x, core_lo.x, core_hi.x);
+                    iy = first_cell(oy + t * dy, centre.y, core_lo.y, core_hi.y);
+                    iz = first_cell(oz + t * dz, centre.z, core_lo.z, core_hi.z);
+                    continue;
+                }
+            }
             float nx = next_boundary(ox, dx, ix, centre.x);
             float ny = next_boundary(oy, dy, iy, centre.y);
             float nz = next_boundary(oz, dz, iz, centre.z);
@@ -189,10 +240,26 @@ __kernel void march(
     if (t0 < t1 && dt > 0.0f) {
         int k0 = (int)ceil(t0 / dt - 0.5f);
         int k1 = (int)ceil(t1 / dt - 0.5f);
-        for (int k = k0; k < k1; ++k) {
+        int bs = 1 << blocks.w;
+        for (int k = k0; k < k1;) {
             float t = ((float)k + 0.5f) * dt;
-            float v = sample(vol, origin, dims, (ox + t * dx) + centre.x, (oy + t * dy) + centre.y, (oz + t * dz) + centre.z);
-            sum = kahan_add(sum, v, &comp);
+            float px = (ox + t * dx) + centre.x, py = (oy + t * dy) + centre.y, pz = (oz + t * dz) + centre.z;
+            int lx = (int)floor(px) - origin.x, ly = (int)floor(py) - origin.y, lz = (int)floor(pz) - origin.z;
+            if (block_empty(occ, blocks, dims, lx, ly, lz)) {
+                // Samples whose lower corner lies in this block read zeros: skip to the first
+                // sample past it.
+                int cx = clamp(lx, 0, dims.x - 1) >> blocks.w, cy = clamp(ly, 0, dims.y - 1) >> blocks.w;
+                int cz = clamp(lz, 0, dims.z - 1) >> blocks.w;
+                float bx0 = (float)(origin.x + cx * bs) - centre.x, by0 = (float)(origin.y + cy * bs) - centre.y;
+                float bz0 = (float)(origin.z + cz * bs) - centre.z;
+                float tb = fmin(fmin(leave(ox, dx, bx0, bx0 + (float)bs), leave(oy, dy, by0, by0 + (float)bs)),
+                                leave(oz, dz, bz0, bz0 + (float)bs));
+                int kn = isfinite(tb) ? (int)ceil(tb / dt - 0.5f) : k1;
+                k = max(kn, k + 1);
+                continue;
+            }
+            sum = kahan_add(sum, sample(vol, origin, dims, px, py, pz), &comp);
+            ++k;
         }
     }
     tile[r * rect.w + c] = sum * step_mm;

@@ -37,11 +37,24 @@ impl Brick {
         core_start: [usize; 3],
         core_end: [usize; 3],
     ) -> Brick {
+        Brick::with_halo(index, volume_dims, core_start, core_end, 1)
+    }
+
+    /// A brick storing `halo` voxels beyond its core on each side (at least the one voxel
+    /// trilinear sampling needs).
+    pub fn with_halo(
+        index: usize,
+        volume_dims: [usize; 3],
+        core_start: [usize; 3],
+        core_end: [usize; 3],
+        halo: usize,
+    ) -> Brick {
+        let halo = halo.max(1);
         let mut stored_start = core_start;
         let mut stored_end = core_end;
         for a in 0..3 {
-            stored_start[a] = core_start[a].saturating_sub(1);
-            stored_end[a] = (core_end[a] + 1).min(volume_dims[a]);
+            stored_start[a] = core_start[a].saturating_sub(halo);
+            stored_end[a] = (core_end[a] + halo).min(volume_dims[a]);
         }
         Brick {
             index,
@@ -112,14 +125,30 @@ impl Brick {
 /// Splits `dims` into `n` bricks along `axis` with sizes proportional to `weights` (equal when
 /// all weights are equal). Each brick gets at least one slice.
 pub fn split_axis(dims: [usize; 3], axis: usize, weights: &[f64]) -> Result<Vec<Brick>, String> {
+    Ok(split_axis_aligned(dims, axis, weights, 1)?
+        .into_iter()
+        .enumerate()
+        .map(|(i, (s, e))| Brick::new(i, dims, s, e))
+        .collect())
+}
+
+/// Cores (start, end) of slabs along `axis` sized by `weights`, cut on multiples of `align`.
+pub fn split_axis_aligned(
+    dims: [usize; 3],
+    axis: usize,
+    weights: &[f64],
+    align: usize,
+) -> Result<Vec<([usize; 3], [usize; 3])>, String> {
+    let align = align.max(1);
     let n = weights.len();
     let len = dims[axis];
     if n == 0 {
         return Err("no bricks requested".into());
     }
-    if n > len {
+    let slots = len.div_ceil(align);
+    if n > slots {
         return Err(format!(
-            "cannot split {len} slices along axis {axis} into {n} bricks"
+            "cannot split {len} slices along axis {axis} into {n} bricks (cuts every {align})"
         ));
     }
     let total: f64 = weights.iter().sum();
@@ -129,26 +158,104 @@ pub fn split_axis(dims: [usize; 3], axis: usize, weights: &[f64]) -> Result<Vec<
             "brick weights {weights:?} must be non-negative with a positive sum"
         ));
     }
-    // Cumulative rounding so sizes add up exactly; then make every brick non-empty.
+    // Cumulative rounding (in units of `align`) so sizes add up exactly; then make every brick
+    // non-empty.
     let mut cuts = vec![0usize];
     let mut acc = 0.0;
     for w in weights {
         acc += w;
-        cuts.push(((acc / total) * len as f64).round() as usize);
+        cuts.push(((acc / total) * slots as f64).round() as usize);
     }
-    *cuts.last_mut().expect("n >= 1") = len;
+    *cuts.last_mut().expect("n >= 1") = slots;
     for i in 1..=n {
-        cuts[i] = cuts[i].max(cuts[i - 1] + 1).min(len - (n - i));
+        cuts[i] = cuts[i].max(cuts[i - 1] + 1).min(slots - (n - i));
     }
     Ok((0..n)
         .map(|i| {
             let mut s = [0, 0, 0];
             let mut e = dims;
-            s[axis] = cuts[i];
-            e[axis] = cuts[i + 1];
-            Brick::new(i, dims, s, e)
+            s[axis] = cuts[i] * align;
+            e[axis] = (cuts[i + 1] * align).min(len);
+            (s, e)
         })
         .collect())
+}
+
+/// Cores (start, end) from recursive bisection (a k-d tree): the weights are split into two
+/// groups of about equal sum, keeping their order, and the box is cut along its longest axis
+/// in that ratio, at a multiple of `alignment`. Leaves come back in weight order, so the
+/// bricks of one device (consecutive weights) are neighbours.
+pub fn split_kd(
+    dims: [usize; 3],
+    weights: &[f64],
+    alignment: usize,
+) -> Result<Vec<([usize; 3], [usize; 3])>, String> {
+    let valid = |w: f64| w.is_finite() && w > 0.0;
+    if weights.is_empty() || weights.iter().any(|&w| !valid(w)) {
+        return Err(format!("brick weights {weights:?} must be positive"));
+    }
+    let mut out = Vec::with_capacity(weights.len());
+    kd(([0; 3], dims), weights, alignment.max(1), dims, &mut out)?;
+    Ok(out)
+}
+
+fn kd(
+    (lo, hi): ([usize; 3], [usize; 3]),
+    weights: &[f64],
+    align: usize,
+    dims: [usize; 3],
+    out: &mut Vec<([usize; 3], [usize; 3])>,
+) -> Result<(), String> {
+    if weights.len() == 1 {
+        out.push((lo, hi));
+        return Ok(());
+    }
+    let total: f64 = weights.iter().sum();
+    // The split of the weight list closest to half the total.
+    let mut acc = 0.0;
+    let mut k = 1;
+    let mut best = f64::INFINITY;
+    for (i, w) in weights[..weights.len() - 1].iter().enumerate() {
+        acc += w;
+        if (acc - total / 2.0).abs() < best {
+            best = (acc - total / 2.0).abs();
+            k = i + 1;
+        }
+    }
+    let frac = weights[..k].iter().sum::<f64>() / total;
+    // Longest axis that can still be cut on the alignment grid.
+    let cuttable = |a: usize| {
+        let first = lo[a].div_ceil(align) * align;
+        first + align <= hi[a] || (hi[a] == dims[a] && first < hi[a] && first > lo[a])
+    };
+    let axis = (0..3)
+        .filter(|&a| hi[a] - lo[a] >= 2 && cuttable(a))
+        .max_by_key(|&a| (hi[a] - lo[a], a))
+        .ok_or_else(|| {
+            format!(
+                "cannot split a {:?} brick into {} parts",
+                [0, 1, 2].map(|a| hi[a] - lo[a]),
+                weights.len()
+            )
+        })?;
+    let len = (hi[axis] - lo[axis]) as f64;
+    let want = lo[axis] as f64 + frac * len;
+    // Nearest aligned cut strictly inside the box.
+    let mut cut = ((want / align as f64).round() as usize) * align;
+    let min_cut = (lo[axis] + 1).div_ceil(align) * align;
+    let max_cut = ((hi[axis] - 1) / align) * align;
+    if min_cut > max_cut {
+        return Err(format!(
+            "cannot cut a brick of {} voxels on a {align}-voxel grid",
+            hi[axis] - lo[axis]
+        ));
+    }
+    cut = cut.clamp(min_cut, max_cut);
+    let (mut left_hi, mut right_lo) = (hi, lo);
+    left_hi[axis] = cut;
+    right_lo[axis] = cut;
+    kd((lo, left_hi), &weights[..k], align, dims, out)?;
+    kd((right_lo, hi), &weights[k..], align, dims, out)
 }
 
 /// The axis along which a volume's bricks stay most compact: the longest.
@@ -194,4 +301,12 @@ mod tests {
     fn too_many_bricks_is_an_error() {
         assert!(split_axis([3, 5, 5], 0, &[1.0; 4]).is_err());
     }
+}
+
+/// What per-part DRR nodes know about their part: the brick, and the grid its indices live on
+/// (the volume's, or a coarser one after a downsampling pre-filter).
+#[derive(Clone, Debug)]
+pub struct BrickPart {
+    pub brick: Brick,
+    pub grid: crate::volume::Grid,
 }

@@ -29,6 +29,67 @@ fn field(field: &'static str, message: impl Into<String>) -> VolumeError {
     }
 }
 
+/// Where a voxel grid sits in the world: dims, spacing, origin and direction, without data.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Grid {
+    pub dims: [usize; 3],
+    pub spacing_mm: [f64; 3],
+    /// World position of the centre of voxel (0, 0, 0).
+    pub origin_mm: Vec3,
+    /// Columns are the world directions of the index axes.
+    pub direction: [[f64; 3]; 3],
+}
+
+impl Grid {
+    /// Voxel index -> world mm: origin + direction * diag(spacing) * index.
+    pub fn world_from_index(&self) -> Affine {
+        let mut m = [[0.0; 3]; 3];
+        for (r, row) in m.iter_mut().enumerate() {
+            for (c, v) in row.iter_mut().enumerate() {
+                *v = self.direction[r][c] * self.spacing_mm[c];
+            }
+        }
+        Affine {
+            m,
+            t: self.origin_mm,
+        }
+    }
+
+    /// World position of the grid's centre.
+    pub fn centre_mm(&self) -> Vec3 {
+        let c = [0, 1, 2].map(|k| (self.dims[k] as f64 - 1.0) / 2.0);
+        self.world_from_index().apply(c)
+    }
+
+    /// Length of the grid's diagonal, mm.
+    pub fn diagonal_mm(&self) -> f64 {
+        (0..3)
+            .map(|k| (self.dims[k] as f64 * self.spacing_mm[k]).powi(2))
+            .sum::<f64>()
+            .sqrt()
+    }
+
+    pub fn min_spacing_mm(&self) -> f64 {
+        self.spacing_mm
+            .iter()
+            .copied()
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    /// The grid of voxels `factor` times larger: coarse voxel J covers fine voxels
+    /// [factor J, factor J + factor), so its centre is at fine index factor J + (factor - 1)/2.
+    pub fn coarsened(&self, factor: usize) -> Grid {
+        let f = factor.max(1);
+        let shift = (f as f64 - 1.0) / 2.0;
+        Grid {
+            dims: self.dims.map(|d| d.div_ceil(f)),
+            spacing_mm: self.spacing_mm.map(|s| s * f as f64),
+            origin_mm: self.world_from_index().apply([shift; 3]),
+            direction: self.direction,
+        }
+    }
+}
+
 /// A volume: `data[x + dims[0] * (y + dims[1] * z)]` is voxel (x, y, z).
 #[derive(Clone, Debug)]
 pub struct Volume {
@@ -114,18 +175,18 @@ impl Volume {
         self.data[x + self.dims[0] * (y + self.dims[1] * z)]
     }
 
+    pub fn grid(&self) -> Grid {
+        Grid {
+            dims: self.dims,
+            spacing_mm: self.spacing_mm,
+            origin_mm: self.origin_mm,
+            direction: self.direction,
+        }
+    }
+
     /// Voxel index -> world mm: origin + direction * diag(spacing) * index.
     pub fn world_from_index(&self) -> Affine {
-        let mut m = [[0.0; 3]; 3];
-        for (r, row) in m.iter_mut().enumerate() {
-            for (c, v) in row.iter_mut().enumerate() {
-                *v = self.direction[r][c] * self.spacing_mm[c];
-            }
-        }
-        Affine {
-            m,
-            t: self.origin_mm,
-        }
+        self.grid().world_from_index()
     }
 
     pub fn index_from_world(&self) -> Affine {

@@ -19,9 +19,9 @@ use crate::device::{DeviceId, DeviceInfo, Placement, Queue};
 use crate::graph::Graph;
 use crate::kernel::{Arg, CpuArg};
 use crate::mem::{HostBuf, MemDesc, ResourceId};
-use crate::node::{Node, NodeError, Stage};
+use crate::node::{Node, NodeError};
 use crate::plan::{Plan, Scene};
-use crate::record::{Meta, record};
+use crate::record::{AfterSetupCtx, Meta, Pass, record};
 use crate::schedule::{Schedule, ScheduleError, Wait, schedule};
 
 #[derive(Clone, Debug, thiserror::Error)]
@@ -82,6 +82,8 @@ pub struct CommandRecord {
 enum Backing<B: Backend> {
     Host(Mutex<HostBuf>),
     Device(B::Mem, MemDesc),
+    /// Freed after setup: only setup read it.
+    Released,
 }
 
 enum Slot<E> {
@@ -205,6 +207,7 @@ impl<B: Backend> Job<B> {
         match &self.mems[r.0] {
             Backing::Device(m, d) => Ok((m, *d)),
             Backing::Host(_) => Err(format!("resource {r:?} is on the host")),
+            Backing::Released => Err(format!("resource {r:?} was freed after setup")),
         }
     }
 
@@ -265,6 +268,7 @@ impl<B: Backend> Job<B> {
                     (Backing::Host(_), Backing::Host(_)) => {
                         return Err(bad("host-to-host copy on a device queue".into()));
                     }
+                    _ => return Err(bad("copy of a resource freed after setup".into())),
                 },
                 Op::Launch(l) => {
                     let mut args = Vec::with_capacity(l.args.len());
@@ -320,6 +324,7 @@ impl<B: Backend> Job<B> {
         let host = |r: &ResourceId| match &self.mems[r.0] {
             Backing::Host(h) => Ok(h),
             Backing::Device(..) => Err(format!("resource {r:?} is on a device")),
+            Backing::Released => Err(format!("resource {r:?} was freed after setup")),
         };
         let result = (|| -> Result<(), String> {
             match &cmd.op {
@@ -666,12 +671,46 @@ impl<B: Backend, N: Node> Session<B, N> {
                 }
             });
         }
-        let mems = Arc::new(mems);
+        let mut mems = Arc::new(mems);
         let none: &Scene = &();
-        let (commands, setup_meta) =
-            record(&graph, &plan, Stage::Setup, &*scene, none, &Meta::default())
-                .map_err(|(label, source)| RunError::Record { label, source })?;
-        let setup_records = exec.run(&plan, &mems, commands, progress)?;
+        let (mut setup_meta, setup_records) = if plan.stream_slots.is_some() {
+            // Streamed parts are set up inside every frame.
+            (Meta::default(), Vec::new())
+        } else {
+            let (commands, meta) =
+                record(&graph, &plan, Pass::Setup, &*scene, none, &Meta::default())
+                    .map_err(|(label, source)| RunError::Record { label, source })?;
+            (meta, exec.run(&plan, &mems, commands, progress)?)
+        };
+        if plan.stream_slots.is_none() {
+            // What setup found, read back on the host.
+            let read = |r: ResourceId| match &mems[r.0] {
+                Backing::Host(h) => Some(h.lock().bytes().to_vec()),
+                _ => None,
+            };
+            for (i, inst) in plan.instances.iter().enumerate() {
+                if let Some(n) = inst.node_index() {
+                    let mut ctx = AfterSetupCtx {
+                        plan: &plan,
+                        instance: i,
+                        read: &read,
+                        meta: &mut setup_meta,
+                    };
+                    graph.node(n).node.after_setup(&mut ctx).map_err(|source| {
+                        RunError::Record {
+                            label: inst.label.clone(),
+                            source,
+                        }
+                    })?;
+                }
+            }
+            // Free what only setup needed (the job that used it is gone, so nobody else holds it).
+            if let Some(m) = Arc::get_mut(&mut mems) {
+                for r in &plan.setup_only {
+                    m[r.0] = Backing::Released;
+                }
+            }
+        }
         Ok(Session {
             exec: exec.clone(),
             graph,
@@ -705,10 +744,15 @@ impl<B: Backend, N: Node> Session<B, N> {
     pub fn render(&mut self, view: &Scene) -> Result<Frame, RunError> {
         let started_ns = self.exec.now_ns();
         let t0 = Instant::now();
+        let pass = if self.plan.stream_slots.is_some() {
+            Pass::Streamed
+        } else {
+            Pass::Frame
+        };
         let (commands, meta) = record(
             &self.graph,
             &self.plan,
-            Stage::Frame,
+            pass,
             &*self.scene,
             view,
             &self.setup_meta,
@@ -720,7 +764,7 @@ impl<B: Backend, N: Node> Session<B, N> {
         let out = self.plan.output;
         let output = match &self.mems[out.0] {
             Backing::Host(h) => h.lock().clone(),
-            Backing::Device(..) => unreachable!("the plan puts the output on the host"),
+            _ => unreachable!("the plan puts the output on the host"),
         };
         let output_meta = meta.get(out).and_then(|m| m.value.clone());
         Ok(Frame {

@@ -135,6 +135,17 @@ struct GraphFile<N> {
     description: Option<String>,
     nodes: NodeList<N>,
     edges: Vec<(String, String)>,
+    #[serde(default)]
+    placement: PlacementSpec,
+}
+
+/// Where a graph's parts may go.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlacementSpec {
+    /// Devices that may hold parts, by index, type or name; empty: every device.
+    #[serde(default)]
+    pub devices: Vec<crate::node::DeviceSelector>,
 }
 
 /// Read before anything else, so a file from a newer drr says so instead of failing on fields
@@ -168,6 +179,7 @@ pub struct Link {
 pub struct Graph<N> {
     pub file: String,
     pub description: Option<String>,
+    pub placement: PlacementSpec,
     pub graph: StableDiGraph<GraphNode<N>, Link>,
     /// Nodes in a topological order (file order breaks ties).
     pub order: Vec<NodeIndex>,
@@ -408,6 +420,7 @@ impl<N: Node + DeserializeOwned> Graph<N> {
         Ok(Graph {
             file: file.to_string(),
             description: parsed.description,
+            placement: parsed.placement,
             graph,
             order,
             output: output.expect("checked above"),

@@ -85,7 +85,7 @@ pub enum PlacementRequest {
 }
 
 /// Chooses a device by index in the device list, by type, or by a substring of its name.
-#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, serde::Deserialize)]
 pub enum DeviceSelector {
     Index(usize),
     Kind(DeviceKind),
@@ -131,7 +131,38 @@ impl fmt::Debug for Part {
 #[derive(Clone, Debug, Default)]
 pub struct Describe {
     pub outputs: Vec<(MemDesc, Stage)>,
+    /// Scratch on the instance's device, written during setup.
     pub scratch: Vec<(&'static str, MemDesc)>,
+    /// Scratch on the host, for results the node reads back in [`Node::after_setup`].
+    pub host_scratch: Vec<(&'static str, MemDesc)>,
+    /// Output 0 may reuse the resource of this input port (the node then works in place),
+    /// when nothing else reads that resource.
+    pub in_place: Option<usize>,
+    /// Input ports read only while setting up: once setup is done their resources can be
+    /// freed if no other instance needs them.
+    pub setup_only_inputs: Vec<usize>,
+    /// What this part looks like to the nodes downstream, when this node changes it (for
+    /// example a brick resampled onto a coarser grid).
+    pub part_view: Option<PartView>,
+}
+
+/// Description of a part as a node downstream sees it.
+#[derive(Clone)]
+pub struct PartView(pub Arc<dyn Any + Send + Sync>);
+
+impl fmt::Debug for PartView {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str("PartView")
+    }
+}
+
+/// What a split node decides: the parts, and whether the volume is streamed (each device
+/// holding `slots` parts at a time, uploading, rendering and releasing them in turn each frame)
+/// because it does not fit.
+#[derive(Clone, Debug)]
+pub struct Split {
+    pub parts: Vec<Part>,
+    pub stream_slots: Option<usize>,
 }
 
 pub trait Node: Send + Sync + 'static {
@@ -156,8 +187,19 @@ pub trait Node: Send + Sync + 'static {
         PlacementRequest::Host
     }
 
+    /// How far beyond its part a per-part node reads (in the part's index units): the split
+    /// gives every part at least the largest halo of the nodes downstream.
+    fn halo(&self) -> usize {
+        0
+    }
+
+    /// Part boundaries must fall on multiples of this (for example a downsampling factor).
+    fn alignment(&self) -> usize {
+        1
+    }
+
     /// Split nodes decide the parts.
-    fn split(&self, _ctx: &SplitCtx<'_>) -> Result<Vec<Part>, NodeError> {
+    fn split(&self, _ctx: &SplitCtx<'_>) -> Result<Split, NodeError> {
         Err(NodeError::new(format!(
             "{} is not a split node",
             self.kind()
@@ -174,6 +216,13 @@ pub trait Node: Send + Sync + 'static {
 
     /// Commands run every frame.
     fn record_frame(&self, _ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+        Ok(())
+    }
+
+    /// Runs on the host once setup has completed, with the node's host scratch readable: the
+    /// place to learn what setup found (for example that a brick is empty) and say it as
+    /// metadata for the frames.
+    fn after_setup(&self, _ctx: &mut crate::record::AfterSetupCtx<'_>) -> Result<(), NodeError> {
         Ok(())
     }
 }

@@ -14,6 +14,8 @@ use crate::graph::Graph;
 use crate::mem::{MemDesc, ResourceDecl, ResourceId};
 use crate::node::{DeviceSelector, Node, NodeError, Part, PlacementRequest, Role, Stage};
 
+pub use crate::node::{PartView, Split};
+
 pub type Scene = dyn Any + Send + Sync;
 
 fn downcast<'a, T: 'static>(v: &'a Scene, what: &str) -> Result<&'a T, NodeError> {
@@ -31,6 +33,10 @@ pub struct SplitCtx<'a> {
     /// Relative speed of each device (same order), used to size parts.
     pub weights: &'a [f64],
     pub scene: &'a Scene,
+    /// The largest halo any per-part node downstream reads.
+    pub halo: usize,
+    /// Part boundaries must be multiples of this.
+    pub alignment: usize,
 }
 
 impl SplitCtx<'_> {
@@ -44,9 +50,13 @@ pub struct DescribeCtx<'a> {
     pub label: &'a str,
     pub device: Option<&'a DeviceInfo>,
     pub part: Option<&'a Part>,
+    /// The part as upstream nodes left it (see [`crate::node::Describe::part_view`]).
+    pub view: Option<&'a PartView>,
     pub scene: &'a Scene,
     /// Descriptions of the resources on each input port (several for a gather port).
     pub inputs: Vec<Vec<MemDesc>>,
+    /// The plan streams the parts through a few resident slots per device.
+    pub streaming: bool,
 }
 
 impl DescribeCtx<'_> {
@@ -57,8 +67,11 @@ impl DescribeCtx<'_> {
         let part = self
             .part
             .ok_or_else(|| NodeError::new(format!("{} is not a per-part instance", self.label)))?;
-        part.info
-            .downcast_ref::<T>()
+        let info: &(dyn Any + Send + Sync) = match self.view {
+            Some(v) => &*v.0,
+            None => &*part.info,
+        };
+        info.downcast_ref::<T>()
             .ok_or_else(|| NodeError::new("part info has the wrong type"))
     }
     pub fn input(&self, port: usize) -> Result<MemDesc, NodeError> {
@@ -88,6 +101,10 @@ pub struct Instance {
     pub inputs: Vec<Vec<ResourceId>>,
     pub outputs: Vec<ResourceId>,
     pub scratch: Vec<ResourceId>,
+    pub host_scratch: Vec<ResourceId>,
+    /// The part as this instance sees it, when an upstream node changed it.
+    #[serde(skip)]
+    pub view: Option<PartView>,
 }
 
 impl Instance {
@@ -118,6 +135,8 @@ fn plan_err(label: &str, message: impl fmt::Display) -> PlanError {
 pub struct Plan {
     pub devices: Vec<DeviceInfo>,
     pub parts: Vec<Part>,
+    /// Instances in recording order: whole nodes before the split, then every part's chain of
+    /// per-part instances (part by part, so a streamed slot is reused in order), then the rest.
     pub instances: Vec<Instance>,
     pub resources: Vec<ResourceDecl>,
     /// Which stage writes each resource (indexed by resource id).
@@ -126,6 +145,10 @@ pub struct Plan {
     pub output: ResourceId,
     /// Nodes removed because they have nothing to do.
     pub pruned: Vec<String>,
+    /// Streaming: parts share `slots` resource sets per device and setup runs every frame.
+    pub stream_slots: Option<usize>,
+    /// Resources only setup reads: freed once setup is done.
+    pub setup_only: Vec<ResourceId>,
 }
 
 enum Wire {
@@ -139,6 +162,8 @@ struct Builder<'a> {
     resources: Vec<ResourceDecl>,
     written_in: Vec<Stage>,
     staged: HashMap<(ResourceId, Placement), ResourceId>,
+    /// Streaming: (node, output/scratch key, device, slot) -> shared resource.
+    slots: HashMap<(usize, String, DeviceId, usize), ResourceId>,
 }
 
 impl Builder<'_> {
@@ -168,6 +193,36 @@ impl Builder<'_> {
         });
         self.written_in.push(stage);
         id
+    }
+
+    /// A resource for a streamed part: the slot's, grown to fit, or a new one.
+    fn slot_resource(
+        &mut self,
+        key: (usize, String, DeviceId, usize),
+        label: String,
+        placement: Placement,
+        desc: MemDesc,
+        stage: Stage,
+    ) -> Result<ResourceId, PlanError> {
+        if let Some(&r) = self.slots.get(&key) {
+            let have = &mut self.resources[r.0].desc;
+            match (*have, desc) {
+                (MemDesc::Buffer { bytes: a }, MemDesc::Buffer { bytes: b }) => {
+                    *have = MemDesc::Buffer { bytes: a.max(b) }
+                }
+                (a, b) if a == b => {}
+                _ => {
+                    return Err(plan_err(
+                        &label,
+                        "streamed parts in one slot need equal 3D images",
+                    ));
+                }
+            }
+            return Ok(r);
+        }
+        let r = self.add_resource(format!("{label}@slot{}", key.3), placement, desc, stage);
+        self.slots.insert(key, r);
+        Ok(r)
     }
 
     /// A resource with `res`'s contents that commands at `at` can access, staging through the
@@ -246,9 +301,18 @@ impl Builder<'_> {
             inputs: vec![vec![src]],
             outputs: vec![dst],
             scratch: Vec::new(),
+            host_scratch: Vec::new(),
+            view: None,
         });
         dst
     }
+}
+
+/// Per input resource of an instance: the port it arrived on, and whether the node reads it
+/// only during setup.
+struct Use {
+    instance: usize,
+    setup_only: bool,
 }
 
 impl Plan {
@@ -266,16 +330,46 @@ impl Plan {
             resources: Vec::new(),
             written_in: Vec::new(),
             staged: HashMap::new(),
+            slots: HashMap::new(),
         };
         let mut wires: HashMap<(NodeIndex, usize), Wire> = HashMap::new();
         let mut parts: Vec<Part> = Vec::new();
+        let mut stream_slots = None;
         let mut pruned = Vec::new();
+        let mut uses: HashMap<ResourceId, Vec<Use>> = HashMap::new();
 
-        for &idx in &graph.order {
+        // Nodes in three groups: whole nodes before any per-part node, the per-part nodes,
+        // and the rest; per-part nodes are instantiated part by part.
+        let is_per_part = |idx: NodeIndex| matches!(graph.role(idx), Role::Split | Role::PerPart);
+        let first_part = graph
+            .order
+            .iter()
+            .position(|&i| is_per_part(i))
+            .unwrap_or(graph.order.len());
+        let prefix: Vec<NodeIndex> = graph.order[..first_part].to_vec();
+        let per_part: Vec<NodeIndex> = graph.order[first_part..]
+            .iter()
+            .copied()
+            .filter(|&i| is_per_part(i))
+            .collect();
+        let suffix: Vec<NodeIndex> = graph.order[first_part..]
+            .iter()
+            .copied()
+            .filter(|&i| !is_per_part(i))
+            .collect();
+
+        // Instantiates one node (for `part`, or whole), wiring, staging and describing it.
+        let mut views: HashMap<ResourceId, PartView> = HashMap::new();
+        let mut instantiate = |b: &mut Builder<'_>,
+                               wires: &mut HashMap<(NodeIndex, usize), Wire>,
+                               uses: &mut HashMap<ResourceId, Vec<Use>>,
+                               parts: &[Part],
+                               stream: Option<usize>,
+                               idx: NodeIndex,
+                               part: Option<usize>|
+         -> Result<(), PlanError> {
             let gn = graph.node(idx);
             let node = &gn.node;
-            let role = graph.role(idx);
-
             // Pruned no-ops pass their single input through.
             if node.is_noop()
                 && node.inputs().len() == 1
@@ -285,140 +379,261 @@ impl Plan {
                 let (src, sp) = graph
                     .source_of(idx, 0)
                     .ok_or_else(|| plan_err(&gn.name, "no input"))?;
-                let w = match &wires[&(src, sp)] {
-                    Wire::Whole(r) => Wire::Whole(*r),
-                    Wire::Parts(v) => Wire::Parts(v.clone()),
+                let w = match (&wires[&(src, sp)], part) {
+                    (Wire::Whole(r), _) => Wire::Whole(*r),
+                    (Wire::Parts(v), Some(p)) => Wire::Parts(vec![v[p]]),
+                    (Wire::Parts(v), None) => Wire::Parts(v.clone()),
                 };
-                wires.insert((idx, 0), w);
-                pruned.push(gn.name.clone());
-                continue;
-            }
-
-            if role == Role::Split {
-                if devices.is_empty() {
-                    return Err(plan_err(&gn.name, "no devices to place parts on"));
-                }
-                parts = node
-                    .split(&SplitCtx {
-                        devices,
-                        weights,
-                        scene,
-                    })
-                    .map_err(|e| plan_err(&gn.name, e))?;
-                if parts.is_empty() {
-                    return Err(plan_err(&gn.name, "the split produced no parts"));
-                }
-                for p in &parts {
-                    if !devices.iter().any(|d| d.id == p.device) {
-                        return Err(plan_err(
-                            &gn.name,
-                            format!("part placed on unknown device {:?}", p.device),
-                        ));
+                match (wires.get_mut(&(idx, 0)), w) {
+                    (Some(Wire::Parts(v)), Wire::Parts(mut w)) => v.append(&mut w),
+                    (_, w) => {
+                        wires.insert((idx, 0), w);
                     }
                 }
+                return Ok(());
             }
-
-            let per_part = matches!(role, Role::Split | Role::PerPart);
-            let placements: Vec<(Option<usize>, Placement)> = if per_part {
-                if parts.is_empty() {
-                    return Err(plan_err(&gn.name, "a per-part node needs a split upstream"));
-                }
-                parts
-                    .iter()
-                    .enumerate()
-                    .map(|(i, p)| (Some(i), Placement::Device(p.device)))
-                    .collect()
-            } else {
-                vec![(
-                    None,
-                    resolve_placement(&node.placement(), devices)
-                        .map_err(|e| plan_err(&gn.name, e))?,
-                )]
+            let placement = match part {
+                Some(p) => Placement::Device(parts[p].device),
+                None => resolve_placement(&node.placement(), devices)
+                    .map_err(|e| plan_err(&gn.name, e))?,
             };
-
-            let mut out_parts: Vec<Vec<ResourceId>> = vec![Vec::new(); node.outputs().len()];
-            let mut out_whole: Vec<Option<ResourceId>> = vec![None; node.outputs().len()];
-            for (part, placement) in placements {
-                let label = match part {
-                    Some(p) => format!("{}[{p}]", gn.name),
-                    None => gn.name.clone(),
+            let label = match part {
+                Some(p) => format!("{}[{p}]", gn.name),
+                None => gn.name.clone(),
+            };
+            // Inputs, staged to where this instance runs.
+            let mut inputs = Vec::new();
+            let mut raw_inputs = Vec::new();
+            for k in 0..node.inputs().len() {
+                let (src, sp) = graph
+                    .source_of(idx, k)
+                    .ok_or_else(|| plan_err(&label, format!("input {k} not connected")))?;
+                let raw: Vec<ResourceId> = match (&wires[&(src, sp)], part) {
+                    (Wire::Whole(r), _) => vec![*r],
+                    (Wire::Parts(v), Some(p)) => vec![v[p]],
+                    (Wire::Parts(v), None) => v.clone(),
                 };
-                // Inputs, staged to where this instance runs.
-                let mut inputs = Vec::new();
-                for k in 0..node.inputs().len() {
-                    let (src, sp) = graph
-                        .source_of(idx, k)
-                        .ok_or_else(|| plan_err(&label, format!("input {k} not connected")))?;
-                    let raw: Vec<ResourceId> = match (&wires[&(src, sp)], part) {
-                        (Wire::Whole(r), _) => vec![*r],
-                        (Wire::Parts(v), Some(p)) => vec![v[p]],
-                        (Wire::Parts(v), None) => v.clone(),
-                    };
-                    let mut staged = Vec::new();
-                    for r in raw {
-                        staged.push(b.reach(r, placement)?);
-                    }
-                    inputs.push(staged);
+                let mut staged = Vec::new();
+                for &r in &raw {
+                    staged.push(b.reach(r, placement)?);
                 }
-                let device = placement
-                    .device()
-                    .map(|d| devices.iter().find(|i| i.id == d).expect("device"));
-                let ctx = DescribeCtx {
-                    label: &label,
-                    device,
-                    part: part.map(|p| &parts[p]),
-                    scene,
-                    inputs: inputs
-                        .iter()
-                        .map(|v| v.iter().map(|r| b.resources[r.0].desc).collect())
-                        .collect(),
-                };
-                let d = node.describe(&ctx).map_err(|e| plan_err(&label, e))?;
-                if d.outputs.len() != node.outputs().len() {
-                    return Err(plan_err(
-                        &label,
-                        "describe returned the wrong number of outputs",
-                    ));
-                }
-                let mut outputs = Vec::new();
-                for (k, (desc, stage)) in d.outputs.iter().enumerate() {
-                    let r = b.add_resource(
-                        format!("{label}.{}", node.outputs()[k].name),
-                        placement,
-                        *desc,
-                        *stage,
-                    );
-                    outputs.push(r);
-                    if per_part {
-                        out_parts[k].push(r);
-                    } else {
-                        out_whole[k] = Some(r);
-                    }
-                }
-                let scratch = d
-                    .scratch
+                raw_inputs.push(raw);
+                inputs.push(staged);
+            }
+            let device = placement
+                .device()
+                .map(|d| devices.iter().find(|i| i.id == d).expect("device"));
+            // The part as the first upstream node that changed it left it.
+            let view: Option<PartView> =
+                inputs.iter().flatten().find_map(|r| views.get(r).cloned());
+            let ctx = DescribeCtx {
+                label: &label,
+                device,
+                part: part.map(|p| &parts[p]),
+                view: view.as_ref(),
+                scene,
+                inputs: inputs
                     .iter()
-                    .map(|(name, desc)| {
-                        b.add_resource(format!("{label}.{name}"), placement, *desc, Stage::Setup)
-                    })
-                    .collect();
-                b.instances.push(Instance {
-                    label,
-                    kind: InstanceKind::Node(idx.index()),
-                    part,
-                    placement,
-                    inputs,
-                    outputs,
-                    scratch,
+                    .map(|v| v.iter().map(|r| b.resources[r.0].desc).collect())
+                    .collect(),
+                streaming: stream.is_some(),
+            };
+            let d = node.describe(&ctx).map_err(|e| plan_err(&label, e))?;
+            if d.outputs.len() != node.outputs().len() {
+                return Err(plan_err(
+                    &label,
+                    "describe returned the wrong number of outputs",
+                ));
+            }
+            // The slot of a streamed part: its rank among the parts on its device.
+            let slot = match (stream, part) {
+                (Some(s), Some(p)) => Some(
+                    parts[..p]
+                        .iter()
+                        .filter(|q| q.device == parts[p].device)
+                        .count()
+                        % s.max(1),
+                ),
+                _ => None,
+            };
+            let mut outputs = Vec::new();
+            for (k, (desc, stage)) in d.outputs.iter().enumerate() {
+                let name = format!("{label}.{}", node.outputs()[k].name);
+                // In place: the input's own resource, when it came unstaged from a producer
+                // whose output nothing else reads, written in the same stage.
+                let in_place = d.in_place.filter(|_| k == 0).and_then(|port| {
+                    let r = *inputs.get(port)?.first()?;
+                    let (src, sp) = graph.source_of(idx, port)?;
+                    let consumers = graph
+                        .graph
+                        .edges(src)
+                        .filter(|e| petgraph::visit::EdgeRef::weight(e).from_port == sp)
+                        .count();
+                    let single = consumers == 1 && raw_inputs[port].first() == Some(&r);
+                    (single
+                        && b.written_in[r.0] == *stage
+                        && b.resources[r.0].desc.bytes() >= desc.bytes())
+                    .then_some(r)
+                });
+                let r = match (in_place, slot, stage) {
+                    (Some(r), _, _) => r,
+                    (None, Some(s), Stage::Setup) => {
+                        let dev = placement.device().expect("parts are on devices");
+                        b.slot_resource(
+                            (idx.index(), format!("out{k}"), dev, s),
+                            name,
+                            placement,
+                            *desc,
+                            *stage,
+                        )?
+                    }
+                    _ => b.add_resource(name, placement, *desc, *stage),
+                };
+                outputs.push(r);
+            }
+            let mut scratch = Vec::new();
+            for (name, desc) in &d.scratch {
+                let label = format!("{label}.{name}");
+                scratch.push(match slot {
+                    Some(s) => {
+                        let dev = placement.device().expect("parts are on devices");
+                        b.slot_resource(
+                            (idx.index(), format!("scratch.{name}"), dev, s),
+                            label,
+                            placement,
+                            *desc,
+                            Stage::Setup,
+                        )?
+                    }
+                    None => b.add_resource(label, placement, *desc, Stage::Setup),
                 });
             }
-            for k in 0..node.outputs().len() {
-                let w = if per_part {
-                    Wire::Parts(std::mem::take(&mut out_parts[k]))
-                } else {
-                    Wire::Whole(out_whole[k].expect("output"))
-                };
-                wires.insert((idx, k), w);
+            let host_scratch = d
+                .host_scratch
+                .iter()
+                .map(|(name, desc)| {
+                    b.add_resource(
+                        format!("{label}.{name}"),
+                        Placement::Host,
+                        *desc,
+                        Stage::Setup,
+                    )
+                })
+                .collect();
+            let instance = b.instances.len();
+            for (port, v) in inputs.iter().enumerate() {
+                for &r in v {
+                    uses.entry(r).or_default().push(Use {
+                        instance,
+                        setup_only: d.setup_only_inputs.contains(&port),
+                    });
+                }
+            }
+            let out_view = d.part_view.clone().or_else(|| view.clone());
+            if let Some(v) = &out_view {
+                for &r in &outputs {
+                    views.insert(r, v.clone());
+                }
+            }
+            b.instances.push(Instance {
+                label,
+                kind: InstanceKind::Node(idx.index()),
+                part,
+                placement,
+                inputs,
+                outputs: outputs.clone(),
+                scratch,
+                host_scratch,
+                view,
+            });
+            for (k, r) in outputs.into_iter().enumerate() {
+                match part {
+                    Some(_) => match wires
+                        .entry((idx, k))
+                        .or_insert_with(|| Wire::Parts(Vec::new()))
+                    {
+                        Wire::Parts(v) => v.push(r),
+                        Wire::Whole(_) => unreachable!("per-part outputs are parts"),
+                    },
+                    None => {
+                        wires.insert((idx, k), Wire::Whole(r));
+                    }
+                }
+            }
+            Ok(())
+        };
+
+        for &idx in &prefix {
+            instantiate(&mut b, &mut wires, &mut uses, &parts, None, idx, None)?;
+        }
+        if let Some(&split) = per_part.first() {
+            let gn = graph.node(split);
+            if devices.is_empty() {
+                return Err(plan_err(&gn.name, "no devices to place parts on"));
+            }
+            let halo = per_part
+                .iter()
+                .map(|&i| graph.node(i).node.halo())
+                .max()
+                .unwrap_or(0);
+            let alignment = per_part
+                .iter()
+                .map(|&i| graph.node(i).node.alignment().max(1))
+                .fold(1, lcm);
+            let s = gn
+                .node
+                .split(&SplitCtx {
+                    devices,
+                    weights,
+                    scene,
+                    halo,
+                    alignment,
+                })
+                .map_err(|e| plan_err(&gn.name, e))?;
+            if s.parts.is_empty() {
+                return Err(plan_err(&gn.name, "the split produced no parts"));
+            }
+            if let Some(p) = s
+                .parts
+                .iter()
+                .find(|p| !devices.iter().any(|d| d.id == p.device))
+            {
+                return Err(plan_err(
+                    &gn.name,
+                    format!("part placed on unknown device {:?}", p.device),
+                ));
+            }
+            parts = s.parts;
+            stream_slots = s.stream_slots;
+            for p in 0..parts.len() {
+                for &idx in &per_part {
+                    instantiate(
+                        &mut b,
+                        &mut wires,
+                        &mut uses,
+                        &parts,
+                        stream_slots,
+                        idx,
+                        Some(p),
+                    )?;
+                }
+            }
+        }
+        for &idx in &suffix {
+            instantiate(
+                &mut b,
+                &mut wires,
+                &mut uses,
+                &parts,
+                stream_slots,
+                idx,
+                None,
+            )?;
+        }
+        for &idx in per_part.iter().chain(&suffix).chain(&prefix) {
+            let n = &graph.node(idx).node;
+            if n.is_noop() && !pruned.contains(&graph.node(idx).name) {
+                pruned.push(graph.node(idx).name.clone());
             }
         }
 
@@ -432,6 +647,30 @@ impl Plan {
             }
         };
         let output = b.reach(out, Placement::Host)?;
+        // Setup resources read only during setup (by nodes that say so, or by staging copies
+        // of setup data) need not stay resident, unless setup runs every frame.
+        let mut setup_only = Vec::new();
+        if stream_slots.is_none() {
+            for (r, us) in &uses {
+                let only = us.iter().all(|u| {
+                    u.setup_only
+                        || (b.instances[u.instance].kind == InstanceKind::Stage
+                            && b.written_in[r.0] == Stage::Setup)
+                });
+                let read_by_stage_in_frames = us.iter().any(|u| {
+                    b.instances[u.instance].kind == InstanceKind::Stage
+                        && b.written_in[r.0] == Stage::Frame
+                });
+                if b.written_in[r.0] == Stage::Setup
+                    && only
+                    && !read_by_stage_in_frames
+                    && *r != output
+                {
+                    setup_only.push(*r);
+                }
+            }
+            setup_only.sort();
+        }
         Ok(Plan {
             devices: devices.to_vec(),
             parts,
@@ -440,6 +679,8 @@ impl Plan {
             written_in: b.written_in,
             output,
             pruned,
+            stream_slots,
+            setup_only,
         })
     }
 
@@ -451,7 +692,7 @@ impl Plan {
         self.devices.iter().find(|i| i.id == d)
     }
 
-    /// Bytes of resources on each device.
+    /// Bytes of resources on each device, and of those that stay resident after setup.
     pub fn memory_by_device(&self) -> Vec<(DeviceId, u64)> {
         self.devices
             .iter()
@@ -466,6 +707,32 @@ impl Plan {
             })
             .collect()
     }
+
+    /// Bytes each device keeps once setup-only resources are freed.
+    pub fn resident_by_device(&self) -> Vec<(DeviceId, u64)> {
+        self.devices
+            .iter()
+            .map(|d| {
+                let b = self
+                    .resources
+                    .iter()
+                    .filter(|r| {
+                        r.placement == Placement::Device(d.id) && !self.setup_only.contains(&r.id)
+                    })
+                    .map(|r| r.desc.bytes() as u64)
+                    .sum();
+                (d.id, b)
+            })
+            .collect()
+    }
+}
+
+fn gcd(a: usize, b: usize) -> usize {
+    if b == 0 { a } else { gcd(b, a % b) }
+}
+
+fn lcm(a: usize, b: usize) -> usize {
+    a / gcd(a, b) * b
 }
 
 fn open_output_port<N: Node>(graph: &Graph<N>) -> usize {
@@ -542,12 +809,18 @@ impl fmt::Display for Plan {
                 ins.join(", ")
             )?;
         }
-        for (d, bytes) in self.memory_by_device() {
+        if let Some(s) = self.stream_slots {
+            writeln!(f, "  streamed: {s} slot(s) per device, setup every frame")?;
+        }
+        let resident = self.resident_by_device();
+        for ((d, bytes), (_, kept)) in self.memory_by_device().into_iter().zip(resident) {
             let label = self.device(d).map_or("?".into(), |d| d.label());
+            let mib = |b: u64| b as f64 / (1 << 20) as f64;
             writeln!(
                 f,
-                "  memory on {label}: {:.1} MiB",
-                bytes as f64 / (1 << 20) as f64
+                "  memory on {label}: {:.1} MiB during setup, {:.1} MiB resident",
+                mib(bytes),
+                mib(kept)
             )?;
         }
         write!(f, "  output: {}", self.resources[self.output.0].label)

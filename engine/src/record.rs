@@ -61,14 +61,7 @@ impl<'a> RecordCtx<'a> {
         self.inst().part
     }
     pub fn part_info<T: 'static>(&self) -> Result<&'a T, NodeError> {
-        let p = self
-            .inst()
-            .part
-            .ok_or_else(|| NodeError::new(format!("{} is not per-part", self.label())))?;
-        self.plan.parts[p]
-            .info
-            .downcast_ref::<T>()
-            .ok_or_else(|| NodeError::new("part info has the wrong type"))
+        part_info(self.plan, self.instance)
     }
     pub fn scene<T: 'static>(&self) -> Result<&'a T, NodeError> {
         self.scene
@@ -91,6 +84,17 @@ impl<'a> RecordCtx<'a> {
     }
     pub fn scratch(&self, i: usize) -> ResourceId {
         self.inst().scratch[i]
+    }
+    pub fn host_scratch(&self, i: usize) -> ResourceId {
+        self.inst().host_scratch[i]
+    }
+    /// Whether output 0 is input `port`'s own resource (the node works in place).
+    pub fn in_place(&self, port: usize) -> bool {
+        self.inst().outputs.first() == self.inst().inputs.get(port).and_then(|v| v.first())
+    }
+    /// Whether parts are streamed (setup runs every frame, resources are shared by slots).
+    pub fn streaming(&self) -> bool {
+        self.plan.stream_slots.is_some()
     }
     pub fn desc(&self, r: ResourceId) -> MemDesc {
         self.plan.resources[r.0].desc
@@ -153,57 +157,137 @@ impl<'a> RecordCtx<'a> {
     }
 }
 
-/// Records every instance's commands for `stage`, in plan order (a topological order).
+/// The part as instance `i` sees it: an upstream node's view of it, else the split's.
+fn part_info<T: 'static>(plan: &Plan, i: usize) -> Result<&T, NodeError> {
+    let inst = &plan.instances[i];
+    let p = inst
+        .part
+        .ok_or_else(|| NodeError::new(format!("{} is not per-part", inst.label)))?;
+    let info: &(dyn Any + Send + Sync) = match &inst.view {
+        Some(v) => &*v.0,
+        None => &*plan.parts[p].info,
+    };
+    info.downcast_ref::<T>()
+        .ok_or_else(|| NodeError::new("part info has the wrong type"))
+}
+
+/// Which commands to record.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Pass {
+    Setup,
+    Frame,
+    /// Setup then frame, instance by instance: a streamed part is set up right before it is
+    /// rendered, so the slot it shares is reused in order.
+    Streamed,
+}
+
+/// Records every instance's commands for `pass`, in plan order (a topological order).
 pub fn record<N: Node>(
     graph: &Graph<N>,
     plan: &Plan,
-    stage: Stage,
+    pass: Pass,
     scene: &Scene,
     view: &Scene,
     base: &Meta,
 ) -> Result<(Vec<Command>, Meta), (String, NodeError)> {
     let mut commands = Vec::new();
     let mut meta = base.clone();
+    let stages: &[Stage] = match pass {
+        Pass::Setup => &[Stage::Setup],
+        Pass::Frame => &[Stage::Frame],
+        Pass::Streamed => &[Stage::Setup, Stage::Frame],
+    };
     for (i, inst) in plan.instances.iter().enumerate() {
-        match inst.kind {
-            InstanceKind::Node(n) => {
-                let node = &graph.node(petgraph::stable_graph::NodeIndex::new(n)).node;
-                let mut ctx = RecordCtx {
-                    plan,
-                    instance: i,
-                    scene,
-                    view,
-                    commands: &mut commands,
-                    meta: &mut meta,
-                };
-                let r = match stage {
-                    Stage::Setup => node.record_setup(&mut ctx),
-                    Stage::Frame => node.record_frame(&mut ctx),
-                };
-                r.map_err(|e| (inst.label.clone(), e))?;
-            }
-            InstanceKind::Stage => {
-                let (src, dst) = (inst.inputs[0][0], inst.outputs[0]);
-                if plan.written_in[src.0] != stage {
-                    continue;
-                }
-                let src_meta = meta.map.get(&src).cloned();
-                let bytes = src_meta
-                    .as_ref()
-                    .map_or(plan.resources[src.0].desc.bytes(), |m| m.valid_bytes);
-                if bytes > 0 {
-                    commands.push(Command {
-                        label: inst.label.clone(),
+        for &stage in stages {
+            match inst.kind {
+                InstanceKind::Node(n) => {
+                    let node = &graph.node(petgraph::stable_graph::NodeIndex::new(n)).node;
+                    let mut ctx = RecordCtx {
+                        plan,
                         instance: i,
-                        placement: inst.placement,
-                        op: Op::Copy { src, dst, bytes },
-                    });
+                        scene,
+                        view,
+                        commands: &mut commands,
+                        meta: &mut meta,
+                    };
+                    let r = match stage {
+                        Stage::Setup => node.record_setup(&mut ctx),
+                        Stage::Frame => node.record_frame(&mut ctx),
+                    };
+                    r.map_err(|e| (inst.label.clone(), e))?;
                 }
-                if let Some(m) = src_meta {
-                    meta.map.insert(dst, m);
+                InstanceKind::Stage => {
+                    let (src, dst) = (inst.inputs[0][0], inst.outputs[0]);
+                    if plan.written_in[src.0] != stage {
+                        continue;
+                    }
+                    let src_meta = meta.map.get(&src).cloned();
+                    let bytes = src_meta
+                        .as_ref()
+                        .map_or(plan.resources[src.0].desc.bytes(), |m| m.valid_bytes);
+                    if bytes > 0 {
+                        commands.push(Command {
+                            label: inst.label.clone(),
+                            instance: i,
+                            placement: inst.placement,
+                            op: Op::Copy { src, dst, bytes },
+                        });
+                    }
+                    if let Some(m) = src_meta {
+                        meta.map.insert(dst, m);
+                    }
                 }
             }
         }
     }
     Ok((commands, meta))
+}
+
+/// What a node sees in [`Node::after_setup`]: its instance, the host resources setup wrote,
+/// and the setup metadata it may extend.
+pub struct AfterSetupCtx<'a> {
+    pub(crate) plan: &'a Plan,
+    pub(crate) instance: usize,
+    pub(crate) read: &'a dyn Fn(ResourceId) -> Option<Vec<u8>>,
+    pub(crate) meta: &'a mut Meta,
+}
+
+impl AfterSetupCtx<'_> {
+    fn inst(&self) -> &crate::plan::Instance {
+        &self.plan.instances[self.instance]
+    }
+    pub fn label(&self) -> &str {
+        &self.inst().label
+    }
+    pub fn part_info<T: 'static>(&self) -> Result<&T, NodeError> {
+        part_info(self.plan, self.instance)
+    }
+    pub fn input(&self, port: usize) -> ResourceId {
+        self.inst().inputs[port][0]
+    }
+    pub fn output(&self, port: usize) -> ResourceId {
+        self.inst().outputs[port]
+    }
+    pub fn scratch(&self, i: usize) -> ResourceId {
+        self.inst().scratch[i]
+    }
+    /// The bytes setup left in host scratch `i`.
+    pub fn read_host_scratch(&self, i: usize) -> Result<Vec<u8>, NodeError> {
+        let r = self.inst().host_scratch[i];
+        (self.read)(r).ok_or_else(|| {
+            NodeError::new(format!(
+                "{}: host scratch {i} is not readable",
+                self.label()
+            ))
+        })
+    }
+    pub fn set_meta<T: Any + Send + Sync>(&mut self, r: ResourceId, valid_bytes: usize, value: T) {
+        self.meta.map.insert(
+            r,
+            ResMeta {
+                valid_bytes,
+                value: Some(Arc::new(value)),
+            },
+        );
+    }
 }

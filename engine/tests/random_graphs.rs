@@ -8,7 +8,7 @@
 use std::sync::Arc;
 
 use drr_engine::backend::sim::{Fault, SimBackend, SimDevice};
-use drr_engine::node::{DeviceSelector, PlacementRequest};
+use drr_engine::node::{DeviceSelector, PlacementRequest, Split};
 use drr_engine::{
     Arg, CpuLaunch, Describe, DescribeCtx, Executor, Graph, HostBytes, KernelDef, MemDesc, Node,
     NodeError, Part, Plan, Port, PortKind, ProgramSource, RecordCtx, RunError, Session, SplitCtx,
@@ -118,17 +118,21 @@ impl Node for Toy {
             _ => PlacementRequest::Host,
         }
     }
-    fn split(&self, ctx: &SplitCtx<'_>) -> Result<Vec<Part>, NodeError> {
+    fn split(&self, ctx: &SplitCtx<'_>) -> Result<Split, NodeError> {
         let Toy::Split { per_device } = self else {
             unreachable!()
         };
-        Ok((0..ctx.devices.len() * per_device)
+        let parts = (0..ctx.devices.len() * per_device)
             .map(|i| Part {
                 device: ctx.devices[i / per_device].id,
                 info: Arc::new(i),
                 summary: format!("part {i}"),
             })
-            .collect())
+            .collect();
+        Ok(Split {
+            parts,
+            stream_slots: None,
+        })
     }
     fn describe(&self, _ctx: &DescribeCtx<'_>) -> Result<Describe, NodeError> {
         let stage = match self {
@@ -137,7 +141,7 @@ impl Node for Toy {
         };
         Ok(Describe {
             outputs: vec![(MemDesc::buffer_f32(N), stage)],
-            scratch: vec![],
+            ..Describe::default()
         })
     }
     fn record_setup(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {

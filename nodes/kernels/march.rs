@@ -1,89 +1,8 @@
-//! The OpenCL kernels (kernels/*.cl, embedded and labelled by file name) and their CPU
-//! references. A reference mirrors its kernel operation for operation in f32, so the host queue,
-//! the simulated backend and an OpenCL device compute the same image.
+//! CPU mirror of kernels/march.cl.
 
-use drr_engine::{CpuLaunch, KernelDef, ProgramSource};
+use drr_engine::CpuLaunch;
 
-pub static MARCH_CL: ProgramSource = ProgramSource {
-    file: "march.cl",
-    text: include_str!("../kernels/march.cl"),
-};
-pub static FILTERS_CL: ProgramSource = ProgramSource {
-    file: "filters.cl",
-    text: include_str!("../kernels/filters.cl"),
-};
-pub static COMPOSITE_CL: ProgramSource = ProgramSource {
-    file: "composite.cl",
-    text: include_str!("../kernels/composite.cl"),
-};
-
-pub static MARCH: KernelDef = KernelDef {
-    program: &MARCH_CL,
-    entry: "march",
-    cpu: march_cpu,
-};
-pub static HU_TO_MU: KernelDef = KernelDef {
-    program: &FILTERS_CL,
-    entry: "hu_to_mu",
-    cpu: hu_to_mu_cpu,
-};
-pub static GAIN_OFFSET: KernelDef = KernelDef {
-    program: &FILTERS_CL,
-    entry: "gain_offset",
-    cpu: gain_offset_cpu,
-};
-pub static BEER_LAMBERT: KernelDef = KernelDef {
-    program: &FILTERS_CL,
-    entry: "beer_lambert",
-    cpu: beer_lambert_cpu,
-};
-pub static INVERT: KernelDef = KernelDef {
-    program: &FILTERS_CL,
-    entry: "invert",
-    cpu: invert_cpu,
-};
-pub static WINDOW16: KernelDef = KernelDef {
-    program: &FILTERS_CL,
-    entry: "window16",
-    cpu: window16_cpu,
-};
-pub static MIN_MAX: KernelDef = KernelDef {
-    program: &FILTERS_CL,
-    entry: "min_max",
-    cpu: min_max_cpu,
-};
-pub static ZERO: KernelDef = KernelDef {
-    program: &COMPOSITE_CL,
-    entry: "zero",
-    cpu: zero_cpu,
-};
-pub static ACCUMULATE: KernelDef = KernelDef {
-    program: &COMPOSITE_CL,
-    entry: "accumulate",
-    cpu: accumulate_cpu,
-};
-
-/// Every kernel, for build checks.
-pub static ALL: &[&KernelDef] = &[
-    &MARCH,
-    &HU_TO_MU,
-    &GAIN_OFFSET,
-    &BEER_LAMBERT,
-    &INVERT,
-    &WINDOW16,
-    &MIN_MAX,
-    &ZERO,
-    &ACCUMULATE,
-];
-
-fn define_int(l: &CpuLaunch<'_>, name: &str, default: i64) -> Result<i64, String> {
-    match l.define(name) {
-        None => Ok(default),
-        Some(v) => v
-            .parse()
-            .map_err(|_| format!("define {name}={v} is not an integer")),
-    }
-}
+use super::define_int;
 
 /// Arguments of one ray march, as the kernel receives them (global index coordinates).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -105,6 +24,8 @@ pub struct MarchArgs {
     pub trange: [f32; 4],
     pub core_lo: [i32; 4],
     pub core_hi: [i32; 4],
+    /// Occupancy blocks per axis; w = log2 of the block size.
+    pub blocks: [i32; 4],
 }
 
 /// The `MODEL` define of march.cl.
@@ -182,8 +103,39 @@ fn next_boundary(o: f32, d: f32, i: i32, centre: f32) -> f32 {
     (b - o) / d
 }
 
+fn leave(o: f32, d: f32, lo: f32, hi: f32) -> f32 {
+    if d > 0.0 {
+        (hi - o) / d
+    } else if d < 0.0 {
+        (lo - o) / d
+    } else {
+        f32::INFINITY
+    }
+}
+
+fn block_of(a: &MarchArgs, x: i32, y: i32, z: i32) -> (i32, i32, i32) {
+    let s = a.blocks[3];
+    (
+        x.clamp(0, a.dims[0] - 1) >> s,
+        y.clamp(0, a.dims[1] - 1) >> s,
+        z.clamp(0, a.dims[2] - 1) >> s,
+    )
+}
+
+fn block_empty(occ: &[f32], a: &MarchArgs, x: i32, y: i32, z: i32) -> bool {
+    let (bx, by, bz) = block_of(a, x, y, z);
+    occ[((bz * a.blocks[1] + by) * a.blocks[0] + bx) as usize] <= 0.0
+}
+
 /// One pixel of the march kernel: the line integral of this brick along the pixel's ray.
-pub fn march_pixel(vol: &[f32], a: &MarchArgs, model: MarchModel, r: i32, c: i32) -> f32 {
+pub fn march_pixel(
+    vol: &[f32],
+    occ: &[f32],
+    a: &MarchArgs,
+    model: MarchModel,
+    r: i32,
+    c: i32,
+) -> f32 {
     let (cc, rr) = ((a.rect[1] + c) as f32, (a.rect[0] + r) as f32);
     let ox = a.a00[0] + cc * a.dcol[0] + rr * a.drow[0];
     let oy = a.a00[1] + cc * a.dcol[1] + rr * a.drow[1];
@@ -217,8 +169,30 @@ pub fn march_pixel(vol: &[f32], a: &MarchArgs, model: MarchModel, r: i32, c: i32
             let step = |d: f32| if d > 0.0 { 1 } else { -1 };
             let (sx, sy, sz) = (step(dx), step(dy), step(dz));
             let mut t = t0;
+            let bs = 1i32 << a.blocks[3];
             let steps = (hi[0] - lo[0]) + (hi[1] - lo[1]) + (hi[2] - lo[2]) + 3;
             for _ in 0..steps {
+                // In an empty block: jump to where the ray leaves it (as march.cl does).
+                let (lx, ly, lz) = (ix - a.origin[0], iy - a.origin[1], iz - a.origin[2]);
+                if block_empty(occ, a, lx, ly, lz) {
+                    let s = a.blocks[3];
+                    let bx0 = (a.origin[0] + (lx >> s) * bs) as f32 - ctr[0] - 0.5;
+                    let by0 = (a.origin[1] + (ly >> s) * bs) as f32 - ctr[1] - 0.5;
+                    let bz0 = (a.origin[2] + (lz >> s) * bs) as f32 - ctr[2] - 0.5;
+                    let tb = leave(ox, dx, bx0, bx0 + bs as f32)
+                        .min(leave(oy, dy, by0, by0 + bs as f32))
+                        .min(leave(oz, dz, bz0, bz0 + bs as f32));
+                    if tb >= t1 {
+                        break;
+                    }
+                    if tb > t {
+                        t = tb;
+                        ix = first_cell(ox + t * dx, ctr[0], lo[0], hi[0]);
+                        iy = first_cell(oy + t * dy, ctr[1], lo[1], hi[1]);
+                        iz = first_cell(oz + t * dz, ctr[2], lo[2], hi[2]);
+                        continue;
+                    }
+                }
                 let nx = next_boundary(ox, dx, ix, ctr[0]);
                 let ny = next_boundary(oy, dy, iy, ctr[1]);
                 let nz = next_boundary(oz, dz, iz, ctr[2]);
@@ -264,23 +238,45 @@ pub fn march_pixel(vol: &[f32], a: &MarchArgs, model: MarchModel, r: i32, c: i32
     if t0 < t1 && dt > 0.0 {
         let k0 = (t0 / dt - 0.5).ceil() as i32;
         let k1 = (t1 / dt - 0.5).ceil() as i32;
-        for k in k0..k1 {
+        let bs = 1i32 << a.blocks[3];
+        let mut k = k0;
+        while k < k1 {
             let t = (k as f32 + 0.5) * dt;
-            let v = sample(
-                vol,
-                a,
-                trilinear,
+            let (px, py, pz) = (
                 (ox + t * dx) + ctr[0],
                 (oy + t * dy) + ctr[1],
                 (oz + t * dz) + ctr[2],
             );
-            sum = kahan_add(sum, v, &mut comp);
+            let (lx, ly, lz) = (
+                px.floor() as i32 - a.origin[0],
+                py.floor() as i32 - a.origin[1],
+                pz.floor() as i32 - a.origin[2],
+            );
+            if block_empty(occ, a, lx, ly, lz) {
+                // Skip to the first sample past the empty block (as march.cl does).
+                let (cx, cy, cz) = block_of(a, lx, ly, lz);
+                let bx0 = (a.origin[0] + cx * bs) as f32 - ctr[0];
+                let by0 = (a.origin[1] + cy * bs) as f32 - ctr[1];
+                let bz0 = (a.origin[2] + cz * bs) as f32 - ctr[2];
+                let tb = leave(ox, dx, bx0, bx0 + bs as f32)
+                    .min(leave(oy, dy, by0, by0 + bs as f32))
+                    .min(leave(oz, dz, bz0, bz0 + bs as f32));
+                let kn = if tb.is_finite() {
+                    (tb / dt - 0.5).ceil() as i32
+                } else {
+                    k1
+                };
+                k = kn.max(k + 1);
+                continue;
+            }
+            sum = kahan_add(sum, sample(vol, a, trilinear, px, py, pz), &mut comp);
+            k += 1;
         }
     }
     sum * a.step_mm
 }
 
-fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
+pub(crate) fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     let model = match define_int(l, "MODEL", 1)? {
         0 => MarchModel::Nearest,
         1 => MarchModel::Trilinear,
@@ -305,8 +301,17 @@ fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
         trange: l.f32x4(16)?,
         core_lo: l.i32x4(17)?,
         core_hi: l.i32x4(18)?,
+        blocks: l.i32x4(20)?,
     };
     let vol: &[f32] = l.take_f32(0)?;
+    let occ: &[f32] = l.take_f32(19)?;
+    let nblocks: usize = a.blocks[..3].iter().map(|&b| b.max(0) as usize).product();
+    if occ.len() < nblocks {
+        return Err(format!(
+            "occupancy holds {} blocks, {nblocks} needed",
+            occ.len()
+        ));
+    }
     let tile = l.take_f32(1)?;
     let (rows, cols) = (a.rect[2].max(0) as usize, a.rect[3].max(0) as usize);
     if tile.len() < rows * cols {
@@ -338,7 +343,7 @@ fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
             s.spawn(move || {
                 for (k, out) in chunk.iter_mut().enumerate() {
                     let r = (chunk_i * rows_per + k / cols) as i32;
-                    *out = march_pixel(vol, a, model, r, (k % cols) as i32);
+                    *out = march_pixel(vol, occ, a, model, r, (k % cols) as i32);
                 }
             });
         }
@@ -346,83 +351,40 @@ fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     Ok(())
 }
 
-/// In place over the first `n` values of argument 0, for kernels `(v, n, ...)`.
-fn map(l: &mut CpuLaunch<'_>, f: impl Fn(f32) -> f32) -> Result<(), String> {
-    let n = l.u32(1)? as usize;
-    let v = l.take_f32(0)?;
-    if v.len() < n {
-        return Err(format!("buffer of {} values for n = {n}", v.len()));
-    }
-    v[..n].iter_mut().for_each(|x| *x = f(*x));
-    Ok(())
-}
-
-fn hu_to_mu_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
-    let mu = l.f32(2)?;
-    map(l, |v| 0f32.max(mu * (1.0 + v / 1000.0)))
-}
-fn gain_offset_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
-    let (g, o) = (l.f32(2)?, l.f32(3)?);
-    map(l, |v| v * g + o)
-}
-fn beer_lambert_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
-    map(l, |v| (-v).exp())
-}
-fn invert_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
-    map(l, |v| 1.0 - v)
-}
-fn window16_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
-    let (mut low, mut high) = (l.f32(2)?, l.f32(3)?);
-    let limits = l.take_f32(4)?;
-    if define_int(l, "AUTO_WINDOW", 0)? != 0 {
-        (low, high) = (limits[0], limits[1]);
-    }
-    let span = high - low;
-    map(l, move |v| {
-        let x = if span > 0.0 { (v - low) / span } else { 0.0 };
-        (x.clamp(0.0, 1.0) * 65535.0).round_ties_even()
-    })
-}
-fn min_max_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
-    let n = l.u32(1)? as usize;
-    let src = l.take_f32(0)?;
-    let limits = l.take_f32(2)?;
-    let (mut a, mut b) = (f32::INFINITY, f32::NEG_INFINITY);
-    for &v in &src[..n.min(src.len())] {
-        a = a.min(v);
-        b = b.max(v);
-    }
-    limits[0] = a;
-    limits[1] = b;
-    Ok(())
-}
-fn zero_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
-    let n = l.u32(1)? as usize;
-    let dst = l.take_f32(0)?;
-    let n = n.min(dst.len());
-    dst[..n].iter_mut().for_each(|v| *v = 0.0);
-    Ok(())
-}
-fn accumulate_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
-    let rect = l.i32x4(2)?;
-    let cols = l.u32(3)? as usize;
-    let image = l.take_f32(0)?;
-    let tile = l.take_f32(1)?;
-    let (r0, c0, h, w) = (
-        rect[0] as usize,
-        rect[1] as usize,
-        rect[2] as usize,
-        rect[3] as usize,
+/// CPU mirror of `occupancy` in march.cl.
+pub(crate) fn occupancy_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
+    let dims = l.i32x4(1)?;
+    let blocks = l.i32x4(3)?;
+    let vol: &[f32] = l.take_f32(0)?;
+    let occ = l.take_f32(2)?;
+    let (nx, ny, nz) = (
+        dims[0].max(0) as usize,
+        dims[1].max(0) as usize,
+        dims[2].max(0) as usize,
     );
-    if (r0 + h) * cols > image.len() || c0 + w > cols || h * w > tile.len() {
-        return Err(format!(
-            "tile {rect:?} does not fit an image of {cols} columns"
-        ));
+    let (bx, by, bz) = (
+        blocks[0].max(0) as usize,
+        blocks[1].max(0) as usize,
+        blocks[2].max(0) as usize,
+    );
+    if vol.len() < nx * ny * nz || occ.len() < bx * by * bz {
+        return Err("occupancy: buffers smaller than their dims".into());
     }
-    for r in 0..h {
-        let dst = &mut image[(r0 + r) * cols + c0..(r0 + r) * cols + c0 + w];
-        for (d, s) in dst.iter_mut().zip(&tile[r * w..r * w + w]) {
-            *d += *s;
+    let s = 1usize << blocks[3];
+    for k in 0..bz {
+        for j in 0..by {
+            for i in 0..bx {
+                let mut m = 0f32;
+                for z in k * s..(k * s + s + 1).min(nz) {
+                    for y in j * s..(j * s + s + 1).min(ny) {
+                        let row = (z * ny + y) * nx;
+                        for &v in &vol[row + i * s..row + (i * s + s + 1).min(nx)] {
+                            m = m.max(v.abs());
+                        }
+                    }
+                }
+                occ[(k * by + j) * bx + i] = m;
+            }
         }
     }
     Ok(())

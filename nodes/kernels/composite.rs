@@ -1,0 +1,35 @@
+//! CPU mirrors of kernels/composite.cl.
+
+use drr_engine::CpuLaunch;
+
+pub(crate) fn zero_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
+    let n = l.u32(1)? as usize;
+    let dst = l.take_f32(0)?;
+    let n = n.min(dst.len());
+    dst[..n].iter_mut().for_each(|v| *v = 0.0);
+    Ok(())
+}
+pub(crate) fn accumulate_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
+    let rect = l.i32x4(2)?;
+    let cols = l.u32(3)? as usize;
+    let image = l.take_f32(0)?;
+    let tile = l.take_f32(1)?;
+    let (r0, c0, h, w) = (
+        rect[0] as usize,
+        rect[1] as usize,
+        rect[2] as usize,
+        rect[3] as usize,
+    );
+    if (r0 + h) * cols > image.len() || c0 + w > cols || h * w > tile.len() {
+        return Err(format!(
+            "tile {rect:?} does not fit an image of {cols} columns"
+        ));
+    }
+    for r in 0..h {
+        let dst = &mut image[(r0 + r) * cols + c0..(r0 + r) * cols + c0 + w];
+        for (d, s) in dst.iter_mut().zip(&tile[r * w..r * w + w]) {
+            *d += *s;
+        }
+    }
+    Ok(())
+}

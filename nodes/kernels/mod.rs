@@ -1,0 +1,98 @@
+//! The OpenCL kernels (kernels/*.cl, embedded and labelled by file name) and their CPU
+//! references. A reference mirrors its kernel operation for operation in f32, so the host queue,
+//! the simulated backend and an OpenCL device compute the same image.
+
+pub mod composite;
+pub mod filters;
+pub mod march;
+
+pub use march::{MarchArgs, MarchModel, march_pixel};
+
+use drr_engine::{CpuLaunch, KernelDef, ProgramSource};
+
+pub static MARCH_CL: ProgramSource = ProgramSource {
+    file: "march.cl",
+    text: include_str!("../../kernels/march.cl"),
+};
+pub static FILTERS_CL: ProgramSource = ProgramSource {
+    file: "filters.cl",
+    text: include_str!("../../kernels/filters.cl"),
+};
+pub static COMPOSITE_CL: ProgramSource = ProgramSource {
+    file: "composite.cl",
+    text: include_str!("../../kernels/composite.cl"),
+};
+
+pub static MARCH: KernelDef = KernelDef {
+    program: &MARCH_CL,
+    entry: "march",
+    cpu: march::march_cpu,
+};
+pub static OCCUPANCY: KernelDef = KernelDef {
+    program: &MARCH_CL,
+    entry: "occupancy",
+    cpu: march::occupancy_cpu,
+};
+pub static HU_TO_MU: KernelDef = KernelDef {
+    program: &FILTERS_CL,
+    entry: "hu_to_mu",
+    cpu: filters::hu_to_mu_cpu,
+};
+pub static GAIN_OFFSET: KernelDef = KernelDef {
+    program: &FILTERS_CL,
+    entry: "gain_offset",
+    cpu: filters::gain_offset_cpu,
+};
+pub static BEER_LAMBERT: KernelDef = KernelDef {
+    program: &FILTERS_CL,
+    entry: "beer_lambert",
+    cpu: filters::beer_lambert_cpu,
+};
+pub static INVERT: KernelDef = KernelDef {
+    program: &FILTERS_CL,
+    entry: "invert",
+    cpu: filters::invert_cpu,
+};
+pub static WINDOW16: KernelDef = KernelDef {
+    program: &FILTERS_CL,
+    entry: "window16",
+    cpu: filters::window16_cpu,
+};
+pub static MIN_MAX: KernelDef = KernelDef {
+    program: &FILTERS_CL,
+    entry: "min_max",
+    cpu: filters::min_max_cpu,
+};
+pub static ZERO: KernelDef = KernelDef {
+    program: &COMPOSITE_CL,
+    entry: "zero",
+    cpu: composite::zero_cpu,
+};
+pub static ACCUMULATE: KernelDef = KernelDef {
+    program: &COMPOSITE_CL,
+    entry: "accumulate",
+    cpu: composite::accumulate_cpu,
+};
+
+/// Every kernel, for build checks.
+pub static ALL: &[&KernelDef] = &[
+    &MARCH,
+    &OCCUPANCY,
+    &HU_TO_MU,
+    &GAIN_OFFSET,
+    &BEER_LAMBERT,
+    &INVERT,
+    &WINDOW16,
+    &MIN_MAX,
+    &ZERO,
+    &ACCUMULATE,
+];
+
+pub(crate) fn define_int(l: &CpuLaunch<'_>, name: &str, default: i64) -> Result<i64, String> {
+    match l.define(name) {
+        None => Ok(default),
+        Some(v) => v
+            .parse()
+            .map_err(|_| format!("define {name}={v} is not an integer")),
+    }
+}

@@ -1,0 +1,91 @@
+//! `Composite`: adds the tiles into the image. Line integrals are additive, so the sum of the
+//! bricks' tiles is the whole volume's image. Tiles are added in part order, starting as soon as
+//! the first arrives, so the result is the same bit for bit whatever finishes first.
+
+use drr_engine::{
+    Arg, Describe, DescribeCtx, MemDesc, Node, NodeError, PlacementRequest, Port, RecordCtx, Stage,
+};
+use serde::{Deserialize, Serialize};
+
+use super::{IMAGE_OUT, ImageKind, ImageMeta, On, TILES_IN, TileRect, View, linear_global};
+use crate::kernels;
+
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Composite {
+    #[serde(default)]
+    pub on: On,
+}
+
+impl Node for Composite {
+    fn kind(&self) -> &'static str {
+        "Composite"
+    }
+    fn inputs(&self) -> &'static [Port] {
+        TILES_IN
+    }
+    fn outputs(&self) -> &'static [Port] {
+        IMAGE_OUT
+    }
+    fn placement(&self) -> PlacementRequest {
+        self.on.request()
+    }
+    fn describe(&self, ctx: &DescribeCtx<'_>) -> Result<Describe, NodeError> {
+        let scene: &super::Scene = ctx.scene()?;
+        let [rows, cols] = scene.detector;
+        Ok(Describe {
+            outputs: vec![(MemDesc::buffer_f32(rows * cols), Stage::Frame)],
+            ..Describe::default()
+        })
+    }
+    fn record_frame(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+        let view: &View = ctx.view()?;
+        let (rows, cols) = (view.projection.rows, view.projection.cols);
+        let image = ctx.output(0);
+        let n = rows * cols;
+        ctx.launch(
+            &kernels::ZERO,
+            vec![],
+            vec![Arg::Write(image), Arg::U32(n as u32)],
+            linear_global(n),
+            Some([256, 1, 1]),
+        );
+        for &tile in ctx.inputs(0) {
+            let Some(rect) = ctx.meta::<TileRect>(tile).copied() else {
+                continue;
+            };
+            if rect.is_empty() || ctx.valid_bytes(tile) == 0 {
+                continue;
+            }
+            let r = [
+                rect.row0 as i32,
+                rect.col0 as i32,
+                rect.rows as i32,
+                rect.cols as i32,
+            ];
+            ctx.launch(
+                &kernels::ACCUMULATE,
+                vec![],
+                vec![
+                    Arg::ReadWrite(image),
+                    Arg::Read(tile),
+                    Arg::I32x4(r),
+                    Arg::U32(cols as u32),
+                ],
+                [rect.cols, rect.rows, 1],
+                Some([16, 16, 1]),
+            );
+        }
+        ctx.set_meta(
+            image,
+            n * 4,
+            ImageMeta {
+                rows,
+                cols,
+                kind: ImageKind::LineIntegral,
+                window: None,
+            },
+        );
+        Ok(())
+    }
+}

@@ -1,0 +1,422 @@
+//! `RayMarch`: renders a brick into the detector rectangle it can reach, every frame.
+//!
+//! At setup it fills a 3D image on devices with texture hardware and builds an occupancy grid:
+//! the largest |value| in each 8^3 block of the brick (with the one-voxel apron interpolation
+//! reads). Rays skip empty blocks, and a brick with no occupied block is not rendered at all.
+
+use drr_engine::record::AfterSetupCtx;
+use drr_engine::{
+    Arg, Describe, DescribeCtx, DeviceInfo, DeviceKind, ImageFormat, MemDesc, Node, NodeError,
+    ParamProblem, Port, RecordCtx, Stage,
+};
+use serde::{Deserialize, Serialize};
+
+use super::{BRICK_IN, TILE_OUT, TileRect, View, problem};
+use crate::brick::{Brick, BrickPart, Model};
+use crate::geometry::{Source, Vec3, add, dot, scale, sub};
+use crate::kernels;
+use crate::volume::Grid;
+
+/// Occupancy blocks are 2^OCC_SHIFT voxels on a side.
+pub const OCC_SHIFT: u32 = 3;
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Sampler {
+    /// 3D images on GPUs, buffers on CPUs (whose image sampling is emulated in software).
+    #[default]
+    Auto,
+    Buffer,
+    Image,
+}
+
+fn half() -> f32 {
+    0.5
+}
+
+fn trilinear() -> Model {
+    Model::Trilinear
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RayMarch {
+    #[serde(default = "trilinear")]
+    pub model: Model,
+    /// Distance between samples, in units of the smallest voxel spacing.
+    #[serde(default = "half")]
+    pub step_voxels: f32,
+    #[serde(default)]
+    pub sampler: Sampler,
+}
+
+/// What setup learnt about a brick's contents (metadata of its occupancy grid).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub struct Occupancy {
+    pub occupied_blocks: usize,
+    pub blocks: usize,
+}
+
+impl Occupancy {
+    pub fn empty(&self) -> bool {
+        self.occupied_blocks == 0
+    }
+}
+
+fn blocks(dims: [usize; 3]) -> [usize; 3] {
+    dims.map(|d| d.div_ceil(1 << OCC_SHIFT))
+}
+
+/// The march kernel's arguments for one brick and view, and the detector rectangle the brick
+/// can reach (None: it misses the detector). Computed in f64: positions relative to the grid
+/// centre, each ray anchored where it crosses a virtual detector through the centre (see
+/// kernels/march.cl).
+pub fn march_args(
+    grid: &Grid,
+    brick: &Brick,
+    model: Model,
+    step_voxels: f32,
+    view: &View,
+) -> Option<kernels::MarchArgs> {
+    let proj = &view.projection;
+    let (world, to_index) = view.grid_transforms(grid)?;
+    let rect = tile_rect(grid, brick, model, view)?;
+    let vd = grid.dims;
+    let centre = [0, 1, 2].map(|k| (vd[k] as f64 - 1.0) / 2.0);
+    let centre_w = world.apply(centre);
+    let normal = proj.normal();
+    let rel = |p_w: Vec3| sub(to_index.apply(p_w), centre);
+    let f4 = |v: Vec3, w: f32| [v[0] as f32, v[1] as f32, v[2] as f32, w];
+    let p00 = proj.pixel00_in_world;
+    let (d00, a00_w, acol, arow, t_det) = match proj.source {
+        Source::Point(s) => {
+            let along = dot(sub(p00, s), normal);
+            if along.abs() < 1e-12 {
+                return None; // source on the detector plane: no ray reaches it
+            }
+            // The plane through the centre parallel to the detector meets ray (r, c) at
+            // s + m (p(r, c) - s), a lattice with steps m times the detector's. A centre
+            // behind the source falls back to anchors just in front of it.
+            let m = (dot(sub(centre_w, s), normal) / along).max(1e-6);
+            let a00_w = add(s, scale(sub(p00, s), m));
+            let d00 = to_index.linear(sub(a00_w, s));
+            (
+                f4(d00, 1.0),
+                a00_w,
+                scale(proj.col_step_in_world, m),
+                scale(proj.row_step_in_world, m),
+                1.0 / m - 1.0,
+            )
+        }
+        Source::Direction(u) => {
+            let across = dot(u, normal);
+            if across.abs() < 1e-12 {
+                return None; // rays parallel to the detector
+            }
+            let lambda = dot(sub(p00, centre_w), normal) / across;
+            let reach = lambda.abs() + grid.diagonal_mm() + 1.0;
+            let a00_w = sub(p00, scale(u, lambda));
+            (
+                f4(to_index.linear(scale(u, reach)), 0.0),
+                a00_w,
+                proj.col_step_in_world,
+                proj.row_step_in_world,
+                lambda / reach,
+            )
+        }
+    };
+    let (lo, hi) = brick.region(model);
+    let st = brick.stored_start;
+    let sd = brick.stored_dims();
+    let (cs, ce) = (brick.core_start, brick.core_end);
+    let nb = blocks(sd);
+    let i4 = |v: [usize; 3], w: i32| [v[0] as i32, v[1] as i32, v[2] as i32, w];
+    Some(kernels::MarchArgs {
+        origin: i4(st, 0),
+        dims: i4(sd, 0),
+        lo: f4([0, 1, 2].map(|k| lo[k] as f64 - centre[k]), 0.0),
+        hi: f4([0, 1, 2].map(|k| hi[k] as f64 - centre[k]), 0.0),
+        d00,
+        a00: f4(rel(a00_w), 0.0),
+        dcol: f4(to_index.linear(acol), 0.0),
+        drow: f4(to_index.linear(arow), 0.0),
+        mx: f4(world.m[0], 0.0),
+        my: f4(world.m[1], 0.0),
+        mz: f4(world.m[2], 0.0),
+        rect: [
+            rect.row0 as i32,
+            rect.col0 as i32,
+            rect.rows as i32,
+            rect.cols as i32,
+        ],
+        step_mm: (step_voxels as f64 * grid.min_spacing_mm()) as f32,
+        centre: f4(centre, 0.0),
+        trange: [-1.0, t_det as f32, 0.0, 0.0],
+        core_lo: i4(cs, 0),
+        core_hi: i4(ce, 0),
+        blocks: i4(nb, OCC_SHIFT as i32),
+    })
+}
+
+/// The detector pixels whose rays can cross the brick's region: the bounding box of its
+/// projected corners, one pixel wider for rounding; the whole detector when a corner is not in
+/// front of the source. None when the brick projects off the detector.
+pub fn tile_rect(grid: &Grid, brick: &Brick, model: Model, view: &View) -> Option<TileRect> {
+    let proj = &view.projection;
+    let full = TileRect {
+        row0: 0,
+        col0: 0,
+        rows: proj.rows,
+        cols: proj.cols,
+    };
+    let (lo, hi) = brick.region(model);
+    let (world, _) = view.grid_transforms(grid)?;
+    let (mut rmin, mut rmax, mut cmin, mut cmax) = (
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+    );
+    for corner in 0..8 {
+        let p = [0, 1, 2].map(|a| {
+            if corner >> a & 1 == 1 {
+                hi[a] as f64
+            } else {
+                lo[a] as f64
+            }
+        });
+        match proj.project(world.apply(p)) {
+            Some((r, c)) if r.is_finite() && c.is_finite() => {
+                rmin = rmin.min(r);
+                rmax = rmax.max(r);
+                cmin = cmin.min(c);
+                cmax = cmax.max(c);
+            }
+            _ => return Some(full),
+        }
+    }
+    let r0 = (rmin - 1.0).floor().max(0.0);
+    let c0 = (cmin - 1.0).floor().max(0.0);
+    let r1 = (rmax + 1.0).ceil().min(proj.rows as f64 - 1.0);
+    let c1 = (cmax + 1.0).ceil().min(proj.cols as f64 - 1.0);
+    if r1 < r0 || c1 < c0 {
+        return None;
+    }
+    Some(TileRect {
+        row0: r0 as usize,
+        col0: c0 as usize,
+        rows: (r1 - r0) as usize + 1,
+        cols: (c1 - c0) as usize + 1,
+    })
+}
+
+impl RayMarch {
+    /// Image sampling where the device has hardware for it; buffers otherwise (and always when
+    /// streaming, where slots are reused by bricks of different sizes).
+    pub fn use_image(
+        &self,
+        device: Option<&DeviceInfo>,
+        brick: &Brick,
+        streaming: bool,
+    ) -> Result<bool, NodeError> {
+        let Some(d) = device else { return Ok(false) };
+        let dims = brick.stored_dims();
+        let fits = d.image_support && (0..3).all(|a| dims[a] <= d.image3d_max[a]);
+        match self.sampler {
+            Sampler::Buffer => Ok(false),
+            Sampler::Auto => Ok(fits && d.kind == DeviceKind::Gpu && !streaming),
+            Sampler::Image if streaming => Err(NodeError::new(
+                "sampler Image cannot be used while streaming bricks; use Auto or Buffer",
+            )),
+            Sampler::Image if fits => Ok(true),
+            Sampler::Image => Err(NodeError::new(format!(
+                "sampler Image: {} cannot hold a {dims:?} 3D image (max {:?}, image support {})",
+                d.label(),
+                d.image3d_max,
+                d.image_support
+            ))),
+        }
+    }
+
+    fn model_define(&self) -> &'static str {
+        match self.model {
+            Model::Nearest => "0",
+            Model::Trilinear => "1",
+            Model::Exact => "2",
+        }
+    }
+}
+
+impl Node for RayMarch {
+    fn kind(&self) -> &'static str {
+        "RayMarch"
+    }
+    fn inputs(&self) -> &'static [Port] {
+        BRICK_IN
+    }
+    fn outputs(&self) -> &'static [Port] {
+        TILE_OUT
+    }
+
+    fn check(&self) -> Vec<ParamProblem> {
+        let mut out = Vec::new();
+        if !(self.step_voxels.is_finite() && self.step_voxels > 0.0) {
+            out.push(problem(
+                "step_voxels",
+                format!("{} must be greater than 0", self.step_voxels),
+            ));
+        } else if self.step_voxels > 100.0 {
+            out.push(problem(
+                "step_voxels",
+                format!(
+                    "{} voxels skips nearly everything; use at most 100",
+                    self.step_voxels
+                ),
+            ));
+        }
+        out
+    }
+
+    fn describe(&self, ctx: &DescribeCtx<'_>) -> Result<Describe, NodeError> {
+        let scene: &super::Scene = ctx.scene()?;
+        let [rows, cols] = scene.detector;
+        let b = &ctx.part_info::<BrickPart>()?.brick;
+        let nb = blocks(b.stored_dims());
+        let occ = MemDesc::buffer_f32(nb.iter().product());
+        let mut scratch = vec![("occupancy", occ)];
+        let image = self.use_image(ctx.device, b, ctx.streaming)?;
+        if image {
+            scratch.push((
+                "volume",
+                MemDesc::Image3d {
+                    dims: b.stored_dims(),
+                    format: ImageFormat::R32F,
+                },
+            ));
+        }
+        Ok(Describe {
+            outputs: vec![(MemDesc::buffer_f32(rows * cols), Stage::Frame)],
+            scratch,
+            host_scratch: if ctx.streaming {
+                vec![]
+            } else {
+                vec![("occupancy", occ)]
+            },
+            // With an image the brick buffer is only read to fill it.
+            setup_only_inputs: if image { vec![0] } else { vec![] },
+            ..Describe::default()
+        })
+    }
+
+    fn record_setup(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+        let b = &ctx.part_info::<BrickPart>()?.brick;
+        let src = ctx.input(0);
+        let dims = b.stored_dims();
+        let nb = blocks(dims);
+        let i4 = |v: [usize; 3], w: i32| [v[0] as i32, v[1] as i32, v[2] as i32, w];
+        ctx.launch(
+            &kernels::OCCUPANCY,
+            vec![],
+            vec![
+                Arg::Read(src),
+                Arg::I32x4(i4(dims, 0)),
+                Arg::Write(ctx.scratch(0)),
+                Arg::I32x4(i4(nb, OCC_SHIFT as i32)),
+            ],
+            nb,
+            None,
+        );
+        if !ctx.streaming() {
+            ctx.copy(
+                ctx.scratch(0),
+                ctx.host_scratch(0),
+                nb.iter().product::<usize>() * 4,
+            );
+        }
+        if self.use_image(ctx.device(), b, ctx.streaming())? {
+            ctx.copy(src, ctx.scratch(1), b.stored_voxels() * 4);
+        }
+        Ok(())
+    }
+
+    fn after_setup(&self, ctx: &mut AfterSetupCtx<'_>) -> Result<(), NodeError> {
+        let bytes = ctx.read_host_scratch(0)?;
+        let occ: &[f32] =
+            bytemuck::try_cast_slice(&bytes).map_err(|e| NodeError::new(e.to_string()))?;
+        let o = Occupancy {
+            occupied_blocks: occ.iter().filter(|&&v| v > 0.0).count(),
+            blocks: occ.len(),
+        };
+        ctx.set_meta(ctx.scratch(0), 0, o);
+        Ok(())
+    }
+
+    fn record_frame(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+        let scene: &super::Scene = ctx.scene()?;
+        let view: &View = ctx.view()?;
+        let part = ctx.part_info::<BrickPart>()?;
+        let b = &part.brick;
+        let tile = ctx.output(0);
+        let p = &view.projection;
+        if p.rows * p.cols > scene.detector[0] * scene.detector[1] || p.cols > scene.detector[1] {
+            return Err(NodeError::new(format!(
+                "view detector {}x{} is larger than the session's {}x{}",
+                p.rows, p.cols, scene.detector[0], scene.detector[1]
+            )));
+        }
+        // Nothing to draw: an empty brick, or one the view misses.
+        let empty = ctx
+            .meta::<Occupancy>(ctx.scratch(0))
+            .is_some_and(|o| o.empty());
+        let args = if empty {
+            None
+        } else {
+            march_args(&part.grid, b, self.model, self.step_voxels, view)
+        };
+        let Some(a) = args else {
+            ctx.set_meta(tile, 0, TileRect::EMPTY);
+            return Ok(());
+        };
+        let rect = TileRect {
+            row0: a.rect[0] as usize,
+            col0: a.rect[1] as usize,
+            rows: a.rect[2] as usize,
+            cols: a.rect[3] as usize,
+        };
+        let image = self.use_image(ctx.device(), b, ctx.streaming())?;
+        let volume = if image { ctx.scratch(1) } else { ctx.input(0) };
+        ctx.launch(
+            &kernels::MARCH,
+            vec![
+                ("MODEL", self.model_define().to_string()),
+                ("SAMPLER", if image { "1" } else { "0" }.to_string()),
+            ],
+            vec![
+                Arg::Read(volume),
+                Arg::Write(tile),
+                Arg::I32x4(a.origin),
+                Arg::I32x4(a.dims),
+                Arg::F32x4(a.lo),
+                Arg::F32x4(a.hi),
+                Arg::F32x4(a.d00),
+                Arg::F32x4(a.a00),
+                Arg::F32x4(a.dcol),
+                Arg::F32x4(a.drow),
+                Arg::F32x4(a.mx),
+                Arg::F32x4(a.my),
+                Arg::F32x4(a.mz),
+                Arg::I32x4(a.rect),
+                Arg::F32(a.step_mm),
+                Arg::F32x4(a.centre),
+                Arg::F32x4(a.trange),
+                Arg::I32x4(a.core_lo),
+                Arg::I32x4(a.core_hi),
+                Arg::Read(ctx.scratch(0)),
+                Arg::I32x4(a.blocks),
+            ],
+            [rect.cols, rect.rows, 1],
+            Some([16, 16, 1]),
+        );
+        ctx.set_meta(tile, rect.pixels() * 4, rect);
+        Ok(())
+    }
+}

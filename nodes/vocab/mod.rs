@@ -1,0 +1,235 @@
+//! The DRR vocabulary: the nodes a pipeline graph is written in, as RON reads them.
+//!
+//! `Decompose` splits the volume into bricks, `PreFilter` runs per brick once per volume,
+//! `RayMarch` renders a brick into its tile each frame, `PostFilter` runs per tile,
+//! `Composite` adds the tiles (line integrals are sums) and `GlobalFilter` finishes the image.
+
+mod composite;
+mod decompose;
+mod filters;
+mod march;
+
+use std::sync::Arc;
+
+use drr_engine::node::{DeviceSelector, PlacementRequest, Split};
+use drr_engine::record::AfterSetupCtx;
+use drr_engine::{
+    Describe, DescribeCtx, DeviceKind, Node, NodeError, ParamProblem, Port, PortKind, RecordCtx,
+    SplitCtx, port,
+};
+use serde::{Deserialize, Serialize};
+
+pub use composite::Composite;
+pub use decompose::{Axis, Decompose, Policy};
+pub use filters::{GlobalFilter, GlobalOp, PostFilter, PostOp, PreFilter, PreOp};
+pub use march::{Occupancy, RayMarch, Sampler, march_args, tile_rect};
+
+use crate::geometry::{Affine, Projection};
+use crate::volume::{Grid, Volume};
+
+/// What a session renders: the volume, and the largest detector its frames will use.
+pub struct Scene {
+    pub volume: Arc<Volume>,
+    /// Detector (rows, cols) that tiles and images are sized for.
+    pub detector: [usize; 2],
+}
+
+/// What changes per frame: the detector and source, and where the volume is in the world.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct View {
+    pub projection: Projection,
+    /// The volume's pose: maps its own world coordinates (as scanned) to where it is now.
+    pub world_from_volume: Affine,
+}
+
+impl View {
+    pub fn new(projection: Projection) -> View {
+        View {
+            projection,
+            world_from_volume: Affine::IDENTITY,
+        }
+    }
+
+    /// Voxel index -> world for this view's pose, and its inverse.
+    pub fn index_transforms(&self, volume: &Volume) -> Option<(Affine, Affine)> {
+        self.grid_transforms(&volume.grid())
+    }
+
+    /// As [`View::index_transforms`], for the indices of `grid`.
+    pub fn grid_transforms(&self, grid: &Grid) -> Option<(Affine, Affine)> {
+        let world = grid.world_from_index().then(&self.world_from_volume);
+        Some((world, world.inverse()?))
+    }
+}
+
+/// The part of the detector a tile covers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub struct TileRect {
+    pub row0: usize,
+    pub col0: usize,
+    pub rows: usize,
+    pub cols: usize,
+}
+
+impl TileRect {
+    pub const EMPTY: TileRect = TileRect {
+        row0: 0,
+        col0: 0,
+        rows: 0,
+        cols: 0,
+    };
+    pub fn is_empty(&self) -> bool {
+        self.rows == 0 || self.cols == 0
+    }
+    pub fn pixels(&self) -> usize {
+        self.rows * self.cols
+    }
+}
+
+/// What an image's values are.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ImageKind {
+    /// Line integral of attenuation, dimensionless (mm times 1/mm).
+    LineIntegral,
+    /// Transmitted fraction exp(-line integral), in [0, 1].
+    Transmission,
+    /// Display values in [0, 65535] after a 16-bit window.
+    Display16,
+    /// Anything else (after gain/offset or inversion).
+    Other,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct ImageMeta {
+    pub rows: usize,
+    pub cols: usize,
+    pub kind: ImageKind,
+    /// The window a Window16 mapped to [0, 65535], if known on the host.
+    pub window: Option<(f32, f32)>,
+}
+
+/// Where a whole-image node runs.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum On {
+    /// The host, with the Rust reference kernels (the paper composites on the CPU).
+    #[default]
+    Host,
+    /// The first device of this type (`Gpu`, `Cpu`).
+    Kind(DeviceKind),
+    /// The device with this index in `drr devices`.
+    Index(usize),
+    /// The first device whose name contains this text.
+    Name(String),
+}
+
+impl On {
+    fn request(&self) -> PlacementRequest {
+        match self {
+            On::Host => PlacementRequest::Host,
+            On::Kind(k) => PlacementRequest::Device(DeviceSelector::Kind(*k)),
+            On::Index(i) => PlacementRequest::Device(DeviceSelector::Index(*i)),
+            On::Name(n) => PlacementRequest::Device(DeviceSelector::Name(n.clone())),
+        }
+    }
+}
+
+/// A node of a DRR pipeline graph.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum DrrNode {
+    Decompose(Decompose),
+    PreFilter(PreFilter),
+    RayMarch(RayMarch),
+    PostFilter(PostFilter),
+    Composite(Composite),
+    GlobalFilter(GlobalFilter),
+}
+
+impl DrrNode {
+    fn inner(&self) -> &dyn Node {
+        match self {
+            DrrNode::Decompose(n) => n,
+            DrrNode::PreFilter(n) => n,
+            DrrNode::RayMarch(n) => n,
+            DrrNode::PostFilter(n) => n,
+            DrrNode::Composite(n) => n,
+            DrrNode::GlobalFilter(n) => n,
+        }
+    }
+}
+
+// Every method delegates: the engine sees one node type, each kind keeps its own code.
+impl Node for DrrNode {
+    fn kind(&self) -> &'static str {
+        self.inner().kind()
+    }
+    fn inputs(&self) -> &'static [Port] {
+        self.inner().inputs()
+    }
+    fn outputs(&self) -> &'static [Port] {
+        self.inner().outputs()
+    }
+    fn check(&self) -> Vec<ParamProblem> {
+        self.inner().check()
+    }
+    fn is_noop(&self) -> bool {
+        self.inner().is_noop()
+    }
+    fn placement(&self) -> PlacementRequest {
+        self.inner().placement()
+    }
+    fn halo(&self) -> usize {
+        self.inner().halo()
+    }
+    fn alignment(&self) -> usize {
+        self.inner().alignment()
+    }
+    fn split(&self, ctx: &SplitCtx<'_>) -> Result<Split, NodeError> {
+        self.inner().split(ctx)
+    }
+    fn describe(&self, ctx: &DescribeCtx<'_>) -> Result<Describe, NodeError> {
+        self.inner().describe(ctx)
+    }
+    fn record_setup(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+        self.inner().record_setup(ctx)
+    }
+    fn record_frame(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+        self.inner().record_frame(ctx)
+    }
+    fn after_setup(&self, ctx: &mut AfterSetupCtx<'_>) -> Result<(), NodeError> {
+        self.inner().after_setup(ctx)
+    }
+}
+
+// Ports shared by the nodes.
+pub(crate) const BRICKS_OUT: &[Port] = &[port("bricks", PortKind::Brick)];
+pub(crate) const BRICK_IN: &[Port] = &[port("brick", PortKind::Brick)];
+pub(crate) const BRICK_OUT: &[Port] = &[port("brick", PortKind::Brick)];
+pub(crate) const TILE_IN: &[Port] = &[port("tile", PortKind::Tile)];
+pub(crate) const TILE_OUT: &[Port] = &[port("tile", PortKind::Tile)];
+pub(crate) const TILES_IN: &[Port] = &[port("tiles", PortKind::Tile)];
+pub(crate) const IMAGE_IN: &[Port] = &[port("image", PortKind::Image)];
+pub(crate) const IMAGE_OUT: &[Port] = &[port("image", PortKind::Image)];
+
+pub(crate) fn problem(field: &'static str, message: impl Into<String>) -> ParamProblem {
+    ParamProblem {
+        field,
+        message: message.into(),
+    }
+}
+
+pub(crate) fn finite(field: &'static str, v: f32, out: &mut Vec<ParamProblem>) {
+    if !v.is_finite() {
+        out.push(problem(field, format!("{v} is not a finite number")));
+    }
+}
+
+/// Launch size for element-wise kernels.
+pub(crate) fn linear_global(n: usize) -> [usize; 3] {
+    [n.max(1), 1, 1]
+}
+
+/// The scene of a DRR session, or a clear error.
+pub(crate) fn scene<'a>(v: &'a drr_engine::plan::Scene) -> Result<&'a Scene, NodeError> {
+    v.downcast_ref::<Scene>()
+        .ok_or_else(|| NodeError::new("the scene is not a DRR scene"))
+}
