@@ -132,13 +132,16 @@ pub fn split_axis(dims: [usize; 3], axis: usize, weights: &[f64]) -> Result<Vec<
         .collect())
 }
 
+/// A brick's core: [start, end) voxels per axis.
+pub type Core = ([usize; 3], [usize; 3]);
+
 /// Cores (start, end) of slabs along `axis` sized by `weights`, cut on multiples of `align`.
 pub fn split_axis_aligned(
     dims: [usize; 3],
     axis: usize,
     weights: &[f64],
     align: usize,
-) -> Result<Vec<([usize; 3], [usize; 3])>, String> {
+) -> Result<Vec<Core>, String> {
     let align = align.max(1);
     let n = weights.len();
     let len = dims[axis];
@@ -185,11 +188,7 @@ pub fn split_axis_aligned(
 /// groups of about equal sum, keeping their order, and the box is cut along its longest axis
 /// in that ratio, at a multiple of `alignment`. Leaves come back in weight order, so the
 /// bricks of one device (consecutive weights) are neighbours.
-pub fn split_kd(
-    dims: [usize; 3],
-    weights: &[f64],
-    alignment: usize,
-) -> Result<Vec<([usize; 3], [usize; 3])>, String> {
+pub fn split_kd(dims: [usize; 3], weights: &[f64], alignment: usize) -> Result<Vec<Core>, String> {
     let valid = |w: f64| w.is_finite() && w > 0.0;
     if weights.is_empty() || weights.iter().any(|&w| !valid(w)) {
         return Err(format!("brick weights {weights:?} must be positive"));
@@ -204,7 +203,7 @@ fn kd(
     weights: &[f64],
     align: usize,
     dims: [usize; 3],
-    out: &mut Vec<([usize; 3], [usize; 3])>,
+    out: &mut Vec<Core>,
 ) -> Result<(), String> {
     if weights.len() == 1 {
         out.push((lo, hi));

@@ -22,6 +22,7 @@ pub mod io;
 pub mod kernels;
 pub mod output;
 pub mod phantom;
+pub mod rank;
 pub mod reference;
 pub mod render;
 pub mod scene;

@@ -10,7 +10,7 @@ use drr_engine::{
 };
 
 use crate::geometry::{ConeBeam, Pose, Projection};
-use crate::vocab::{DrrNode, ImageKind, ImageMeta, Scene, View};
+use crate::vocab::{DrrNode, ImageKind, ImageMeta, Policy, Scene, View};
 use crate::volume::{Volume, VolumeError};
 
 pub type DrrGraph = Graph<DrrNode>;
@@ -37,6 +37,39 @@ impl From<RunError> for DrrError {
     fn from(e: RunError) -> Self {
         DrrError::Run(Box::new(e))
     }
+}
+
+/// The devices `selectors` name (by index, type or name; all when empty), in device order.
+pub fn select_devices(
+    all: &[DeviceInfo],
+    selectors: &[drr_engine::DeviceSelector],
+) -> Result<Vec<DeviceInfo>, DrrError> {
+    if selectors.is_empty() {
+        return Ok(all.to_vec());
+    }
+    let mut keep = vec![false; all.len()];
+    for s in selectors {
+        let found = drr_engine::plan::select_devices(s, all);
+        if found.is_empty() {
+            let have: Vec<String> = all
+                .iter()
+                .map(|d| format!("{} ({})", d.label(), d.name))
+                .collect();
+            return Err(DrrError::Invalid(format!(
+                "no device matches {s:?}; devices: {}",
+                have.join(", ")
+            )));
+        }
+        for d in found {
+            keep[all.iter().position(|x| x.id == d.id).expect("listed")] = true;
+        }
+    }
+    Ok(all
+        .iter()
+        .zip(keep)
+        .filter(|(_, k)| *k)
+        .map(|(d, _)| d.clone())
+        .collect())
 }
 
 /// Opens every OpenCL device (or those `keep` selects).
@@ -90,8 +123,11 @@ impl Image {
 pub struct Setup<'a> {
     /// The largest detector (rows, cols) its frames will use.
     pub max_detector: [usize; 2],
-    /// Devices to place bricks on (default: all of the executor's).
+    /// Devices to place bricks on (default: the graph's `placement`, else every device).
     pub devices: Option<&'a [DeviceInfo]>,
+    /// Relative speed of each device (default: measured by a calibration render when the
+    /// graph's policy balances load over several devices; equal otherwise).
+    pub weights: Option<Vec<f64>>,
     /// Called with (commands done, total) while bricks are uploaded and pre-filtered.
     pub progress: Option<&'a dyn Fn(usize, usize)>,
 }
@@ -101,6 +137,7 @@ impl Default for Setup<'_> {
         Setup {
             max_detector: [512, 512],
             devices: None,
+            weights: None,
             progress: None,
         }
     }
@@ -111,6 +148,52 @@ pub struct Renderer<B: Backend> {
     session: Session<B, DrrNode>,
     pub last_frame: Option<FrameStats>,
     trace: crate::trace_hook::TraceHook,
+    /// Device weights the bricks were sized by.
+    weights: Vec<f64>,
+    balancer: Option<Balancer>,
+}
+
+/// The Dynamic policy: watches each device's render time and re-splits the bricks when the
+/// devices finish unevenly for several frames in a row.
+#[derive(Clone, Debug)]
+struct Balancer {
+    threshold: f64,
+    frames: u32,
+    uneven: u32,
+    rebalances: usize,
+}
+
+impl Balancer {
+    /// New weights when it is time to re-split: each device's speed (share / time) from the
+    /// last frame.
+    fn observe(
+        &mut self,
+        weights: &[f64],
+        devices: &[DeviceInfo],
+        frame: &Frame,
+    ) -> Option<Vec<f64>> {
+        let times = crate::rank::march_time_by_device(frame);
+        let time_of = |d: &DeviceInfo| times.iter().find(|(k, _)| *k == d.id.0).map(|t| t.1 as f64);
+        let t: Vec<Option<f64>> = devices.iter().map(time_of).collect();
+        if t.iter().any(|x| x.is_none_or(|v| v <= 0.0)) {
+            return None; // a device did no work this frame: nothing to compare
+        }
+        let t: Vec<f64> = t.into_iter().flatten().collect();
+        let (lo, hi) = t
+            .iter()
+            .fold((f64::INFINITY, 0f64), |(a, b), &x| (a.min(x), b.max(x)));
+        if (hi - lo) / hi <= self.threshold {
+            self.uneven = 0;
+            return None;
+        }
+        self.uneven += 1;
+        if self.uneven < self.frames {
+            return None;
+        }
+        self.uneven = 0;
+        self.rebalances += 1;
+        Some(weights.iter().zip(&t).map(|(w, t)| w / t).collect())
+    }
 }
 
 /// Timing of the last frame.
@@ -166,21 +249,84 @@ impl<B: Backend> Renderer<B> {
                 "detector {max_detector:?} has no pixels"
             )));
         }
-        let devices = setup.devices.unwrap_or(exec.devices());
+        let devices: Vec<DeviceInfo> = match setup.devices {
+            Some(d) => d.to_vec(),
+            None => select_devices(exec.devices(), &graph.placement.devices)?,
+        };
+        let decompose = graph.nodes().find_map(|(_, n)| match &n.node {
+            DrrNode::Decompose(d) => Some(d.clone()),
+            _ => None,
+        });
+        let weights = match setup.weights {
+            Some(w) if w.len() == devices.len() => w,
+            Some(w) => {
+                return Err(DrrError::Invalid(format!(
+                    "{} weights for {} devices",
+                    w.len(),
+                    devices.len()
+                )));
+            }
+            None => {
+                let balances = decompose
+                    .as_ref()
+                    .is_some_and(|d| !matches!(d.policy, Policy::Equal | Policy::MemoryBalanced));
+                if balances && devices.len() > 1 {
+                    crate::rank::weights(&crate::rank::calibrate(exec, &devices))
+                } else {
+                    vec![1.0; devices.len()]
+                }
+            }
+        };
+        let balancer = decompose
+            .and_then(|d| d.rebalances())
+            .map(|(threshold, frames)| Balancer {
+                threshold: threshold as f64,
+                frames,
+                uneven: 0,
+                rebalances: 0,
+            });
         let scene: Arc<drr_engine::plan::Scene> = Arc::new(Scene {
             volume,
             detector: max_detector,
         });
-        let weights = vec![1.0; devices.len()];
-        let plan = Plan::build(&graph, devices, &weights, &*scene)?;
-        let none = |_: usize, _: usize| {};
         let session =
-            Session::with_progress(exec, graph, plan, scene, setup.progress.unwrap_or(&none))?;
+            Renderer::<B>::new_session(exec, graph, &devices, &weights, scene, setup.progress)?;
         Ok(Renderer {
             trace: crate::trace_hook::TraceHook::from_env(&session),
             session,
             last_frame: None,
+            weights,
+            balancer,
         })
+    }
+
+    fn new_session(
+        exec: &Executor<B>,
+        graph: Arc<DrrGraph>,
+        devices: &[DeviceInfo],
+        weights: &[f64],
+        scene: Arc<drr_engine::plan::Scene>,
+        progress: Option<&dyn Fn(usize, usize)>,
+    ) -> Result<Session<B, DrrNode>, DrrError> {
+        let plan = Plan::build(&graph, devices, weights, &*scene)?;
+        let none = |_: usize, _: usize| {};
+        Ok(Session::with_progress(
+            exec,
+            graph,
+            plan,
+            scene,
+            progress.unwrap_or(&none),
+        )?)
+    }
+
+    /// The weights the bricks are sized by (device order as in the plan).
+    pub fn weights(&self) -> &[f64] {
+        &self.weights
+    }
+
+    /// How many times the Dynamic policy re-split the bricks.
+    pub fn rebalances(&self) -> usize {
+        self.balancer.as_ref().map_or(0, |b| b.rebalances)
     }
 
     pub fn plan(&self) -> &Plan {
@@ -230,6 +376,19 @@ impl<B: Backend> Renderer<B> {
         }
         let frame = self.session.render(view)?;
         self.trace.push(&frame);
+        if let Some(b) = &mut self.balancer {
+            let devices = self.session.plan().devices.clone();
+            if let Some(w) = b.observe(&self.weights, &devices, &frame) {
+                // Re-split: plan the new bricks and upload them; this frame's image stands.
+                let total: f64 = w.iter().sum();
+                let w: Vec<f64> = w.iter().map(|x| x / total).collect();
+                let scene = self.session.scene_arc();
+                let exec = self.session.executor().clone();
+                let graph = self.session.graph_arc();
+                self.session = Renderer::<B>::new_session(&exec, graph, &devices, &w, scene, None)?;
+                self.weights = w;
+            }
+        }
         let meta = frame
             .output_meta
             .as_ref()

@@ -167,6 +167,20 @@ impl Volume {
         [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
     }
 
+    /// The volume converted from HU to attenuation: mu = mu_water (1 + HU / 1000), clamped at 0.
+    pub fn mu_from_hu(&self, mu_water_per_mm: f32) -> Volume {
+        let data = self
+            .data
+            .iter()
+            .map(|&h| 0f32.max(mu_water_per_mm * (1.0 + h / 1000.0)))
+            .collect();
+        Volume {
+            data: Arc::new(data),
+            units: Units::MuPerMm,
+            ..self.clone()
+        }
+    }
+
     pub fn voxel_count(&self) -> usize {
         self.dims.iter().product()
     }

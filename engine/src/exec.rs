@@ -732,6 +732,14 @@ impl<B: Backend, N: Node> Session<B, N> {
         &*self.scene
     }
 
+    pub fn scene_arc(&self) -> Arc<Scene> {
+        self.scene.clone()
+    }
+
+    pub fn graph_arc(&self) -> Arc<Graph<N>> {
+        self.graph.clone()
+    }
+
     pub fn graph(&self) -> &Graph<N> {
         &self.graph
     }

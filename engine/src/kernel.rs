@@ -88,6 +88,9 @@ pub struct CpuLaunch<'a> {
     pub global: [usize; 3],
     defines: &'a [(&'static str, String)],
     args: Vec<CpuArg<'a>>,
+    /// Work units the kernel reports (e.g. samples taken); the simulated backend's clock
+    /// charges for them.
+    pub work: std::sync::atomic::AtomicU64,
 }
 
 pub enum CpuArg<'a> {
@@ -112,7 +115,13 @@ impl<'a> CpuLaunch<'a> {
             global,
             defines,
             args,
+            work: std::sync::atomic::AtomicU64::new(0),
         }
+    }
+
+    /// Reports `n` more units of work (thread-safe).
+    pub fn add_work(&self, n: u64) {
+        self.work.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
     }
 
     pub fn define(&self, name: &str) -> Option<&str> {

@@ -59,6 +59,10 @@ struct RenderArgs {
     /// Write each view's geometry (source, detector, 3x4 matrix) as JSON beside the image.
     #[arg(long)]
     geometry_sidecar: bool,
+    /// Devices to render on: indices, types (gpu, cpu, accelerator) or parts of names,
+    /// comma-separated, e.g. "0,2" or "gpu,cpu" [default: the graph's placement, else all].
+    #[arg(long, value_parser = parse_devices)]
+    devices: Option<Devices>,
     /// Print the plan before rendering.
     #[arg(long)]
     plan: bool,
@@ -154,8 +158,8 @@ struct PhysicsArgs {
     #[arg(long, value_name = "PATH", requires = "labels")]
     mask: Option<PathBuf>,
     /// Labels to render, e.g. 1,3,7.
-    #[arg(long, value_parser = drr::scene::parse_labels, requires = "mask")]
-    labels: Option<Vec<i64>>,
+    #[arg(long, value_parser = parse_labels, requires = "mask")]
+    labels: Option<Labels>,
 }
 
 /// Traces and profiles of the rendered frames.
@@ -272,6 +276,40 @@ fn parse_count(s: &str) -> Result<usize, String> {
     }
 }
 
+/// A parsed `--devices` list (a newtype, so clap takes it as one value).
+#[derive(Clone, Debug)]
+struct Devices(Vec<drr::engine::DeviceSelector>);
+
+/// A parsed `--labels` list.
+#[derive(Clone, Debug)]
+struct Labels(Vec<i64>);
+
+fn parse_labels(s: &str) -> Result<Labels, String> {
+    drr::scene::parse_labels(s).map(Labels)
+}
+
+fn parse_devices(s: &str) -> Result<Devices, String> {
+    use drr::engine::{DeviceKind, DeviceSelector};
+    let v: Vec<DeviceSelector> = s
+        .split(',')
+        .map(str::trim)
+        .filter(|p| !p.is_empty())
+        .map(|p| match p.to_ascii_lowercase().as_str() {
+            "gpu" => DeviceSelector::Kind(DeviceKind::Gpu),
+            "cpu" => DeviceSelector::Kind(DeviceKind::Cpu),
+            "accelerator" => DeviceSelector::Kind(DeviceKind::Accelerator),
+            other => other
+                .parse::<usize>()
+                .map_or(DeviceSelector::Name(p.to_string()), DeviceSelector::Index),
+        })
+        .collect();
+    if v.is_empty() {
+        Err(format!("\"{s}\" names no device"))
+    } else {
+        Ok(Devices(v))
+    }
+}
+
 fn parse_size2(s: &str) -> Result<[f64; 2], String> {
     let v: Vec<f64> = numbers(s, 2, "ROWS COLS")?;
     if v.iter().any(|x| !(x.is_finite() && *x > 0.0)) {
@@ -316,6 +354,24 @@ fn devices() -> Result<(), DrrError> {
             fmt_bytes(d.max_alloc_bytes),
             img
         );
+    }
+    // Ranks: a short calibration render on each device alone.
+    if let Ok(exec) = drr::open_opencl(&|_| true) {
+        println!(
+            "\nranks (calibration: 64x64 rays through a 64x64x40 phantom; nominal = compute units x clock x lanes):"
+        );
+        for r in drr::rank::calibrate(&exec, exec.devices()) {
+            let measured = r.rays_per_s.map_or_else(
+                || format!("failed: {}", r.note.clone().unwrap_or_default()),
+                |v| format!("{v:.3e} rays/s"),
+            );
+            println!(
+                "  {:<6} {:<34} {measured:<24} nominal {:.3e}",
+                r.device.label(),
+                truncate(&r.device.name, 34),
+                r.nominal
+            );
+        }
     }
     Ok(())
 }
@@ -448,7 +504,7 @@ fn resolve(args: &RenderArgs) -> Result<Job, DrrError> {
         }
     };
     let mask = match (&scene, &p.mask, &p.labels) {
-        (_, Some(path), Some(labels)) => Some((path.clone(), labels.clone())),
+        (_, Some(path), Some(labels)) => Some((path.clone(), labels.0.clone())),
         (Some(s), None, None) => s.mask.as_ref().map(|m| (m.path.clone(), m.labels.clone())),
         _ => None,
     };
@@ -562,9 +618,14 @@ fn render_with<B: Backend>(
             drr::io::Progress::finish(&bar);
         }
     };
+    let chosen = match &args.devices {
+        Some(sel) => Some(drr::render::select_devices(exec.devices(), &sel.0)?),
+        None => None,
+    };
     let setup = drr::Setup {
         max_detector,
         progress: Some(&upload),
+        devices: chosen.as_deref(),
         ..drr::Setup::default()
     };
     let mut renderer = Renderer::with(exec, graph, job.volume.clone(), setup)?;
@@ -620,6 +681,34 @@ fn render_with<B: Backend>(
         .iter()
         .map(|d: &DeviceInfo| format!("{} ({})", d.label(), d.name))
         .collect();
+    // What the ranking chose, and each device's share of the render time.
+    let total_w: f64 = renderer.weights().iter().sum();
+    let mut time_by_device = vec![0u64; exec.devices().len()];
+    for f in &frames {
+        for (d, ns) in drr::rank::march_time_by_device(f) {
+            time_by_device[d] += ns;
+        }
+    }
+    let total_t: u64 = time_by_device.iter().sum();
+    let shares: Vec<String> = renderer
+        .plan()
+        .devices
+        .iter()
+        .zip(renderer.weights())
+        .map(|(d, w)| {
+            let t = time_by_device[d.id.0];
+            format!(
+                "{} bricks {:.0}%, march {:.2} ms/frame ({:.0}% of render time)",
+                d.label(),
+                100.0 * w / total_w,
+                t as f64 / 1e6 / frames.len() as f64,
+                100.0 * t as f64 / total_t.max(1) as f64
+            )
+        })
+        .collect();
+    if renderer.plan().devices.len() > 1 {
+        println!("drr: {}", shares.join("; "));
+    }
     let mut ms: Vec<f64> = frames.iter().map(|f| f.wall_ns as f64 / 1e6).collect();
     ms.sort_by(f64::total_cmp);
     let out = if images.len() == 1 {

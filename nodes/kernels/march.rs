@@ -127,15 +127,16 @@ fn block_empty(occ: &[f32], a: &MarchArgs, x: i32, y: i32, z: i32) -> bool {
     occ[((bz * a.blocks[1] + by) * a.blocks[0] + bx) as usize] <= 0.0
 }
 
-/// One pixel of the march kernel: the line integral of this brick along the pixel's ray.
-pub fn march_pixel(
+/// One pixel of the march kernel and the samples (or cells) it visited.
+pub fn march_pixel_counted(
     vol: &[f32],
     occ: &[f32],
     a: &MarchArgs,
     model: MarchModel,
     r: i32,
     c: i32,
-) -> f32 {
+) -> (f32, u64) {
+    let mut steps_taken = 0u64;
     let (cc, rr) = ((a.rect[1] + c) as f32, (a.rect[0] + r) as f32);
     let ox = a.a00[0] + cc * a.dcol[0] + rr * a.drow[0];
     let oy = a.a00[1] + cc * a.dcol[1] + rr * a.drow[1];
@@ -206,6 +207,7 @@ pub fn march_pixel(
                         iz - a.origin[2],
                     );
                     sum = kahan_add(sum, v * (te - t), &mut comp);
+                    steps_taken += 1;
                     t = te;
                 }
                 if te >= t1 {
@@ -231,7 +233,7 @@ pub fn march_pixel(
                 }
             }
         }
-        return sum * len_mm;
+        return (sum * len_mm, steps_taken);
     }
     let trilinear = model == MarchModel::Trilinear;
     let dt = a.step_mm / len_mm;
@@ -270,10 +272,23 @@ pub fn march_pixel(
                 continue;
             }
             sum = kahan_add(sum, sample(vol, a, trilinear, px, py, pz), &mut comp);
+            steps_taken += 1;
             k += 1;
         }
     }
-    sum * a.step_mm
+    (sum * a.step_mm, steps_taken)
+}
+
+/// One pixel of the march kernel: the line integral of this brick along the pixel's ray.
+pub fn march_pixel(
+    vol: &[f32],
+    occ: &[f32],
+    a: &MarchArgs,
+    model: MarchModel,
+    r: i32,
+    c: i32,
+) -> f32 {
+    march_pixel_counted(vol, occ, a, model, r, c).0
 }
 
 pub(crate) fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
@@ -333,6 +348,7 @@ pub(crate) fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
         return Ok(());
     }
     // Rows in parallel: the host queue and the simulated backend use this for whole images.
+    let work = &l.work;
     let threads = std::thread::available_parallelism()
         .map_or(1, |n| n.get())
         .min(rows);
@@ -341,10 +357,14 @@ pub(crate) fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
         for (chunk_i, chunk) in tile[..rows * cols].chunks_mut(rows_per * cols).enumerate() {
             let a = &a;
             s.spawn(move || {
+                let mut samples = 0u64;
                 for (k, out) in chunk.iter_mut().enumerate() {
                     let r = (chunk_i * rows_per + k / cols) as i32;
-                    *out = march_pixel(vol, occ, a, model, r, (k % cols) as i32);
+                    let (v, n) = march_pixel_counted(vol, occ, a, model, r, (k % cols) as i32);
+                    *out = v;
+                    samples += n;
                 }
+                work.fetch_add(samples, std::sync::atomic::Ordering::Relaxed);
             });
         }
     });

@@ -108,8 +108,14 @@ fn budget(d: &DeviceInfo, fraction: f32) -> (u64, u64) {
     )
 }
 
-/// Why a set of bricks does not fit, if it does not.
-fn misfit(bricks: &[(Brick, usize)], devices: &[DeviceInfo], fraction: f32) -> Option<String> {
+/// Why a set of bricks does not fit, if it does not. Every brick also has a tile the size of
+/// the detector (`tile_bytes`) on its device.
+fn misfit(
+    bricks: &[(Brick, usize)],
+    devices: &[DeviceInfo],
+    fraction: f32,
+    tile_bytes: u64,
+) -> Option<String> {
     let mut used = vec![0u64; devices.len()];
     for (b, d) in bricks {
         let dev = &devices[*d];
@@ -122,7 +128,7 @@ fn misfit(bricks: &[(Brick, usize)], devices: &[DeviceInfo], fraction: f32) -> O
                 dev.label()
             ));
         }
-        used[*d] += b.stored_voxels() as u64 * bytes_per_voxel(dev);
+        used[*d] += b.stored_voxels() as u64 * bytes_per_voxel(dev) + tile_bytes;
     }
     for (k, dev) in devices.iter().enumerate() {
         let (total, _) = budget(dev, fraction);
@@ -136,6 +142,9 @@ fn misfit(bricks: &[(Brick, usize)], devices: &[DeviceInfo], fraction: f32) -> O
     }
     None
 }
+
+/// Bricks with their device index, streaming slots, and how the layout was chosen.
+type Layout = (Vec<(Brick, usize)>, Option<usize>, String);
 
 impl Decompose {
     pub fn rebalances(&self) -> Option<(f32, u32)> {
@@ -183,12 +192,10 @@ impl Decompose {
         self.bricks(dims, &weights, halo, align)
     }
 
-    fn split_bricks(
-        &self,
-        ctx: &SplitCtx<'_>,
-    ) -> Result<(Vec<(Brick, usize)>, Option<usize>, String), String> {
+    fn split_bricks(&self, ctx: &SplitCtx<'_>) -> Result<Layout, String> {
         let sc = scene(ctx.scene).map_err(|e| e.to_string())?;
         let dims = sc.volume.dims;
+        let tile_bytes = (sc.detector[0] * sc.detector[1] * 4) as u64;
         let devices = ctx.devices;
         let n = devices.len();
         let (halo, align) = (ctx.halo.max(1), ctx.alignment.max(1));
@@ -213,7 +220,7 @@ impl Decompose {
             Policy::LoadBalanced | Policy::Auto | Policy::Dynamic => &ranks,
         };
         let first = self.layout(dims, share, per, halo, align)?;
-        let Some(why) = misfit(&first, devices, self.memory_fraction) else {
+        let Some(why) = misfit(&first, devices, self.memory_fraction, tile_bytes) else {
             return Ok((first, None, format!("{:?}", self.policy)));
         };
         if self.policy != Policy::Auto {
@@ -226,7 +233,7 @@ impl Decompose {
         let mut per_m = per;
         while per_m <= 64 {
             if let Ok(b) = self.layout(dims, &memory, per_m, halo, align) {
-                if misfit(&b, devices, self.memory_fraction).is_none() {
+                if misfit(&b, devices, self.memory_fraction, tile_bytes).is_none() {
                     return Ok((b, None, format!("memory-balanced ({why})")));
                 }
             }
@@ -263,11 +270,24 @@ impl Decompose {
             }
             let weights: Vec<(f64, usize)> = owner.iter().map(|&d| (1.0, d)).collect();
             let bricks = self.bricks(dims, &weights, halo, align)?;
-            let fits = bricks.iter().all(|(b, d)| {
-                let dev = &devices[*d];
+            // A device holds `slots` bricks at a time, and a tile for every brick it renders.
+            let fits = (0..n).all(|k| {
+                let dev = &devices[k];
                 let (total, max_alloc) = budget(dev, self.memory_fraction);
-                b.stored_voxels() as u64 * 4 <= max_alloc
-                    && b.stored_voxels() as u64 * bytes_per_voxel(dev) * slots as u64 <= total
+                let mine: Vec<&Brick> = bricks
+                    .iter()
+                    .filter(|(_, d)| *d == k)
+                    .map(|(b, _)| b)
+                    .collect();
+                let largest = mine
+                    .iter()
+                    .map(|b| b.stored_voxels() as u64)
+                    .max()
+                    .unwrap_or(0);
+                largest * 4 <= max_alloc
+                    && largest * bytes_per_voxel(dev) * slots as u64
+                        + mine.len() as u64 * tile_bytes
+                        <= total
             });
             if fits {
                 return Ok((
@@ -276,9 +296,20 @@ impl Decompose {
                     format!("streamed in {count} bricks ({why})"),
                 ));
             }
-            if count > 1 << 16 {
+            // More bricks only add tiles once bricks are small: stop when the tiles alone would
+            // not fit.
+            let tiles_fit = (0..n).all(|k| {
+                (count as u64 / n as u64 + 1) * tile_bytes
+                    <= budget(&devices[k], self.memory_fraction).0
+            });
+            if count > 1 << 16 || !tiles_fit {
                 return Err(format!(
-                    "the volume does not fit even in {count} streamed bricks: {why}"
+                    "the volume does not fit even streamed in {count} bricks, each with a {tile_bytes} B tile \
+                     (the device budgets are {:?} B); without streaming: {why}",
+                    devices
+                        .iter()
+                        .map(|d| budget(d, self.memory_fraction).0)
+                        .collect::<Vec<_>>()
                 ));
             }
             count *= 2;

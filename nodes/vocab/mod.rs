@@ -229,7 +229,7 @@ pub(crate) fn linear_global(n: usize) -> [usize; 3] {
 }
 
 /// The scene of a DRR session, or a clear error.
-pub(crate) fn scene<'a>(v: &'a drr_engine::plan::Scene) -> Result<&'a Scene, NodeError> {
+pub(crate) fn scene(v: &drr_engine::plan::Scene) -> Result<&Scene, NodeError> {
     v.downcast_ref::<Scene>()
         .ok_or_else(|| NodeError::new("the scene is not a DRR scene"))
 }

@@ -110,14 +110,15 @@ pub trait Backend: Send + Sync + 'static {
     fn timing(&self, event: &Self::Event) -> Option<DeviceTiming>;
 }
 
-/// Runs a kernel's CPU reference over memory the caller has locked. Shared by the host queue
-/// and the simulated backend.
+/// Runs a kernel's CPU reference over memory the caller has locked, returning the work it
+/// reported. Shared by the host queue and the simulated backend.
 pub fn run_cpu_kernel(
     kernel: &KernelDef,
     defines: &[(&'static str, String)],
     global: [usize; 3],
     args: Vec<CpuArg<'_>>,
-) -> Result<(), String> {
+) -> Result<u64, String> {
     let mut launch = CpuLaunch::new(global, defines, args);
-    (kernel.cpu)(&mut launch)
+    (kernel.cpu)(&mut launch)?;
+    Ok(launch.work.load(std::sync::atomic::Ordering::Relaxed))
 }

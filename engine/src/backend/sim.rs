@@ -319,6 +319,7 @@ impl Backend for SimBackend {
                 }
                 let skip = faults.iter().any(|f| matches!(f, Fault::KernelSkips { device, entry } if *device == d && entry == kernel.entry));
                 let items: usize = global.iter().product();
+                let mut work = 0u64;
                 if !skip && late_error.is_none() {
                     // Lock each distinct buffer once, in argument order.
                     let mut mems: Vec<&Arc<SimMem>> = Vec::new();
@@ -361,11 +362,18 @@ impl Backend for SimBackend {
                         })
                         .collect();
                     let _ = local;
-                    super::run_cpu_kernel(kernel, defines, global, cpu_args).map_err(|e| {
-                        BackendError::Other(format!("{} on {}: {e}", kernel.entry, self.label(d)))
-                    })?;
+                    work =
+                        super::run_cpu_kernel(kernel, defines, global, cpu_args).map_err(|e| {
+                            BackendError::Other(format!(
+                                "{} on {}: {e}",
+                                kernel.entry,
+                                self.label(d)
+                            ))
+                        })?;
                 }
-                items as f64 / spec.items_per_ns
+                // A kernel costs its work items, or the work it reports when that is more
+                // (a ray march: its samples).
+                (items as u64).max(work) as f64 / spec.items_per_ns
             }
         };
         let mut st = self.state.lock();
