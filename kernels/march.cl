@@ -58,6 +58,15 @@ inline float sample(VOLUME_ARG, int4 origin, int4 dims, float px, float py, floa
     float fx = floor(px), fy = floor(py), fz = floor(pz);
     float wx = px - fx, wy = py - fy, wz = pz - fz;
     int x = (int)fx - origin.x, y = (int)fy - origin.y, z = (int)fz - origin.z;
+    if (x >= 0 && y >= 0 && z >= 0 && x + 1 < dims.x && y + 1 < dims.y && z + 1 < dims.z) {
+        // The whole 2x2x2 footprint is stored: no bounds checks.
+        size_t sy = (size_t)dims.x, sz = (size_t)dims.x * (size_t)dims.y;
+        __global const float* p = vol + (size_t)z * sz + (size_t)y * sy + (size_t)x;
+        float c00 = p[0] + wx * (p[1] - p[0]), c10 = p[sy] + wx * (p[sy + 1] - p[sy]);
+        float c01 = p[sz] + wx * (p[sz + 1] - p[sz]), c11 = p[sz + sy] + wx * (p[sz + sy + 1] - p[sz + sy]);
+        float c0 = c00 + wy * (c10 - c00), c1 = c01 + wy * (c11 - c01);
+        return c0 + wz * (c1 - c0);
+    }
     float c000 = voxel(vol, dims, x, y, z),         c100 = voxel(vol, dims, x + 1, y, z);
     float c010 = voxel(vol, dims, x, y + 1, z),     c110 = voxel(vol, dims, x + 1, y + 1, z);
     float c001 = voxel(vol, dims, x, y, z + 1),     c101 = voxel(vol, dims, x + 1, y, z + 1);
@@ -69,14 +78,21 @@ inline float sample(VOLUME_ARG, int4 origin, int4 dims, float px, float py, floa
 #endif
 }
 
-// Value of global voxel (x, y, z), which the caller guarantees is stored in this brick.
-inline float cell(VOLUME_ARG, int4 origin, int4 dims, int x, int y, int z) {
+// Value of local voxel (x, y, z), which the caller guarantees is stored in this brick.
+inline float cell(VOLUME_ARG, int4 dims, int x, int y, int z) {
 #if SAMPLER == 1
-    return read_imagef(vol, vol_sampler, (float4)((float)(x - origin.x) + 0.5f, (float)(y - origin.y) + 0.5f,
-                                                   (float)(z - origin.z) + 0.5f, 0.0f)).x;
+    return read_imagef(vol, vol_sampler, (float4)((float)x + 0.5f, (float)y + 0.5f, (float)z + 0.5f, 0.0f)).x;
 #else
-    return voxel(vol, dims, x - origin.x, y - origin.y, z - origin.z);
+    return vol[((size_t)z * (size_t)dims.y + (size_t)y) * (size_t)dims.x + (size_t)x];
 #endif
+}
+
+// Parameter of the next cell face along one axis (r = 1/d), computed afresh (no drift); the
+// face of cell i is (i +- 0.5) - centre, exact in float.
+inline float face(float o, float d, float r, int i, float centre) {
+    if (d == 0.0f) return INFINITY;
+    float b = ((float)i - centre) + (d > 0.0f ? 0.5f : -0.5f);
+    return (b - o) * r;
 }
 
 // Entry and exit parameters of the ray o + t d in the slab [lo, hi) of one axis.
@@ -104,13 +120,6 @@ inline int first_cell(float x, float centre, int core_lo, int core_hi) {
     return clamp((int)floor(x + centre + 0.5f), core_lo, core_hi - 1);
 }
 
-// Parameter of the next cell face along one axis, computed afresh each step (no drift); the
-// face of cell i is (i +- 0.5) - centre, exact in float.
-inline float next_boundary(float o, float d, int i, float centre) {
-    if (d == 0.0f) return INFINITY;
-    float b = ((float)i - centre) + (d > 0.0f ? 0.5f : -0.5f);
-    return (b - o) / d;
-}
 
 // Largest |value| of each block of 2^blocks.w voxels per side, with the one-voxel apron on the
 // high side that interpolation reads: a block of 0 means every sample whose lower corner voxel
@@ -191,46 +200,55 @@ __kernel void march(
     float sum = 0.0f, comp = 0.0f;  // Kahan: rays of thousands of samples stay accurate
 #if MODEL == 2
     if (t0 < t1) {
-        int ix = first_cell(ox + t0 * dx, centre.x, core_lo.x, core_hi.x);
-        int iy = first_cell(oy + t0 * dy, centre.y, core_lo.y, core_hi.y);
-        int iz = first_cell(oz + t0 * dz, centre.z, core_lo.z, core_hi.z);
+        // 1/d once per ray; each step recomputes only the face of the axis it crossed.
+        float rx = 1.0f / dx, ry = 1.0f / dy, rz = 1.0f / dz;
         int sx = dx > 0.0f ? 1 : -1, sy = dy > 0.0f ? 1 : -1, sz = dz > 0.0f ? 1 : -1;
         float t = t0;
         int bs = 1 << blocks.w;
+        int ix = first_cell(ox + t * dx, centre.x, core_lo.x, core_hi.x);
+        int iy = first_cell(oy + t * dy, centre.y, core_lo.y, core_hi.y);
+        int iz = first_cell(oz + t * dz, centre.z, core_lo.z, core_hi.z);
+        float nx = face(ox, dx, rx, ix, centre.x), ny = face(oy, dy, ry, iy, centre.y), nz = face(oz, dz, rz, iz, centre.z);
+        int checked = -1;  // the block last found occupied
         // Each step enters a new cell; a ray crosses at most the sum of the core's extents.
         int steps = (core_hi.x - core_lo.x) + (core_hi.y - core_lo.y) + (core_hi.z - core_lo.z) + 3;
         for (int n = 0; n < steps; ++n) {
-            // In an empty block: jump to where the ray leaves it (its cell faces) and find the
-            // cell there; a jump that would not advance is not taken.
             int lx = ix - origin.x, ly = iy - origin.y, lz = iz - origin.z;
-            if (block_empty(occ, blocks, dims, lx, ly, lz)) {
-                float bx0 = (float)(origin.x + (lx >> blocks.w) * bs) - centre.x - 0.5f;
-                float by0 = (float)(origin.y + (ly >> blocks.w) * bs) - centre.y - 0.5f;
-                float bz0 = (float)(origin.z + (lz >> blocks.w) * bs) - centre.z - 0.5f;
-                float tb = fmin(fmin(leave(ox, dx, bx0, bx0 + (float)bs), leave(oy, dy, by0, by0 + (float)bs)),
-                                leave(oz, dz, bz0, bz0 + (float)bs));
-                if (tb >= t1) break;
-                if (tb > t) {
-                    t = tb;
-                    ix = first_cell(ox + t * dx, centre.x, core_lo.x, core_hi.x);
-                    iy = first_cell(oy + t * dy, centre.y, core_lo.y, core_hi.y);
-                    iz = first_cell(oz + t * dz, centre.z, core_lo.z, core_hi.z);
-                    continue;
+            int b = ((lz >> blocks.w) * blocks.y + (ly >> blocks.w)) * blocks.x + (lx >> blocks.w);
+            if (b != checked) {
+                if (occ[b] <= 0.0f) {
+                    // An empty block: jump to where the ray leaves it (its cell faces) and find
+                    // the cell there; a jump that would not advance is not taken.
+                    float bx0 = (float)(origin.x + (lx >> blocks.w) * bs) - centre.x - 0.5f;
+                    float by0 = (float)(origin.y + (ly >> blocks.w) * bs) - centre.y - 0.5f;
+                    float bz0 = (float)(origin.z + (lz >> blocks.w) * bs) - centre.z - 0.5f;
+                    float tb = fmin(fmin(leave(ox, dx, bx0, bx0 + (float)bs), leave(oy, dy, by0, by0 + (float)bs)),
+                                    leave(oz, dz, bz0, bz0 + (float)bs));
+                    if (tb >= t1) break;
+                    if (tb > t) {
+                        t = tb;
+                        ix = first_cell(ox + t * dx, centre.x, core_lo.x, core_hi.x);
+                        iy = first_cell(oy + t * dy, centre.y, core_lo.y, core_hi.y);
+                        iz = first_cell(oz + t * dz, centre.z, core_lo.z, core_hi.z);
+                        nx = face(ox, dx, rx, ix, centre.x);
+                        ny = face(oy, dy, ry, iy, centre.y);
+                        nz = face(oz, dz, rz, iz, centre.z);
+                        continue;
+                    }
+                } else {
+                    checked = b;
                 }
             }
-            float nx = next_boundary(ox, dx, ix, centre.x);
-            float ny = next_boundary(oy, dy, iy, centre.y);
-            float nz = next_boundary(oz, dz, iz, centre.z);
             float te = fmin(fmin(nx, ny), fmin(nz, t1));
             if (te > t) {
-                sum = kahan_add(sum, cell(vol, origin, dims, ix, iy, iz) * (te - t), &comp);
+                sum = kahan_add(sum, cell(vol, dims, lx, ly, lz) * (te - t), &comp);
                 t = te;
             }
             if (te >= t1) break;
             // Advance every axis whose face is reached here (a corner crosses two or three).
-            if (nx <= te) ix += sx;
-            if (ny <= te) iy += sy;
-            if (nz <= te) iz += sz;
+            if (nx <= te) { ix += sx; nx = face(ox, dx, rx, ix, centre.x); }
+            if (ny <= te) { iy += sy; ny = face(oy, dy, ry, iy, centre.y); }
+            if (nz <= te) { iz += sz; nz = face(oz, dz, rz, iz, centre.z); }
             if (ix < core_lo.x || ix >= core_hi.x || iy < core_lo.y || iy >= core_hi.y || iz < core_lo.z || iz >= core_hi.z) break;
         }
     }

@@ -54,6 +54,18 @@ fn sample(vol: &[f32], a: &MarchArgs, trilinear: bool, px: f32, py: f32, pz: f32
     let (fx, fy, fz) = (px.floor(), py.floor(), pz.floor());
     let (wx, wy, wz) = (px - fx, py - fy, pz - fz);
     let (x, y, z) = (fx as i32 - o[0], fy as i32 - o[1], fz as i32 - o[2]);
+    if x >= 0 && y >= 0 && z >= 0 && x + 1 < d[0] && y + 1 < d[1] && z + 1 < d[2] {
+        // As march.cl: the whole footprint is stored, no bounds checks.
+        let (sy, sz) = (d[0] as usize, d[0] as usize * d[1] as usize);
+        let p = &vol[z as usize * sz + y as usize * sy + x as usize..];
+        let c00 = p[0] + wx * (p[1] - p[0]);
+        let c10 = p[sy] + wx * (p[sy + 1] - p[sy]);
+        let c01 = p[sz] + wx * (p[sz + 1] - p[sz]);
+        let c11 = p[sz + sy] + wx * (p[sz + sy + 1] - p[sz + sy]);
+        let c0 = c00 + wy * (c10 - c00);
+        let c1 = c01 + wy * (c11 - c01);
+        return c0 + wz * (c1 - c0);
+    }
     let c000 = voxel(vol, d, x, y, z);
     let c100 = voxel(vol, d, x + 1, y, z);
     let c010 = voxel(vol, d, x, y + 1, z);
@@ -95,12 +107,12 @@ fn first_cell(x: f32, centre: f32, lo: i32, hi: i32) -> i32 {
     ((x + centre + 0.5).floor() as i32).clamp(lo, hi - 1)
 }
 
-fn next_boundary(o: f32, d: f32, i: i32, centre: f32) -> f32 {
+fn face(o: f32, d: f32, r: f32, i: i32, centre: f32) -> f32 {
     if d == 0.0 {
         return f32::INFINITY;
     }
     let b = (i as f32 - centre) + if d > 0.0 { 0.5 } else { -0.5 };
-    (b - o) / d
+    (b - o) * r
 }
 
 fn leave(o: f32, d: f32, lo: f32, hi: f32) -> f32 {
@@ -163,49 +175,57 @@ pub fn march_pixel_counted(
     let (mut sum, mut comp) = (0.0f32, 0.0f32);
     if model == MarchModel::Exact {
         if t0 < t1 {
+            // As march.cl: 1/d once per ray, one face recomputed per crossing.
             let (lo, hi) = (a.core_lo, a.core_hi);
-            let mut ix = first_cell(ox + t0 * dx, ctr[0], lo[0], hi[0]);
-            let mut iy = first_cell(oy + t0 * dy, ctr[1], lo[1], hi[1]);
-            let mut iz = first_cell(oz + t0 * dz, ctr[2], lo[2], hi[2]);
+            let (rx, ry, rz) = (1.0 / dx, 1.0 / dy, 1.0 / dz);
             let step = |d: f32| if d > 0.0 { 1 } else { -1 };
             let (sx, sy, sz) = (step(dx), step(dy), step(dz));
             let mut t = t0;
-            let bs = 1i32 << a.blocks[3];
+            let shift = a.blocks[3];
+            let bs = 1i32 << shift;
+            let mut ix = first_cell(ox + t * dx, ctr[0], lo[0], hi[0]);
+            let mut iy = first_cell(oy + t * dy, ctr[1], lo[1], hi[1]);
+            let mut iz = first_cell(oz + t * dz, ctr[2], lo[2], hi[2]);
+            let (mut nx, mut ny, mut nz) = (
+                face(ox, dx, rx, ix, ctr[0]),
+                face(oy, dy, ry, iy, ctr[1]),
+                face(oz, dz, rz, iz, ctr[2]),
+            );
+            let mut checked = -1i32;
             let steps = (hi[0] - lo[0]) + (hi[1] - lo[1]) + (hi[2] - lo[2]) + 3;
             for _ in 0..steps {
-                // In an empty block: jump to where the ray leaves it (as march.cl does).
                 let (lx, ly, lz) = (ix - a.origin[0], iy - a.origin[1], iz - a.origin[2]);
-                if block_empty(occ, a, lx, ly, lz) {
-                    let s = a.blocks[3];
-                    let bx0 = (a.origin[0] + (lx >> s) * bs) as f32 - ctr[0] - 0.5;
-                    let by0 = (a.origin[1] + (ly >> s) * bs) as f32 - ctr[1] - 0.5;
-                    let bz0 = (a.origin[2] + (lz >> s) * bs) as f32 - ctr[2] - 0.5;
-                    let tb = leave(ox, dx, bx0, bx0 + bs as f32)
-                        .min(leave(oy, dy, by0, by0 + bs as f32))
-                        .min(leave(oz, dz, bz0, bz0 + bs as f32));
-                    if tb >= t1 {
-                        break;
-                    }
-                    if tb > t {
-                        t = tb;
-                        ix = first_cell(ox + t * dx, ctr[0], lo[0], hi[0]);
-                        iy = first_cell(oy + t * dy, ctr[1], lo[1], hi[1]);
-                        iz = first_cell(oz + t * dz, ctr[2], lo[2], hi[2]);
-                        continue;
+                let b = ((lz >> shift) * a.blocks[1] + (ly >> shift)) * a.blocks[0] + (lx >> shift);
+                if b != checked {
+                    if occ[b as usize] <= 0.0 {
+                        let bx0 = (a.origin[0] + (lx >> shift) * bs) as f32 - ctr[0] - 0.5;
+                        let by0 = (a.origin[1] + (ly >> shift) * bs) as f32 - ctr[1] - 0.5;
+                        let bz0 = (a.origin[2] + (lz >> shift) * bs) as f32 - ctr[2] - 0.5;
+                        let tb = leave(ox, dx, bx0, bx0 + bs as f32)
+                            .min(leave(oy, dy, by0, by0 + bs as f32))
+                            .min(leave(oz, dz, bz0, bz0 + bs as f32));
+                        if tb >= t1 {
+                            break;
+                        }
+                        if tb > t {
+                            t = tb;
+                            ix = first_cell(ox + t * dx, ctr[0], lo[0], hi[0]);
+                            iy = first_cell(oy + t * dy, ctr[1], lo[1], hi[1]);
+                            iz = first_cell(oz + t * dz, ctr[2], lo[2], hi[2]);
+                            nx = face(ox, dx, rx, ix, ctr[0]);
+                            ny = face(oy, dy, ry, iy, ctr[1]);
+                            nz = face(oz, dz, rz, iz, ctr[2]);
+                            continue;
+                        }
+                    } else {
+                        checked = b;
                     }
                 }
-                let nx = next_boundary(ox, dx, ix, ctr[0]);
-                let ny = next_boundary(oy, dy, iy, ctr[1]);
-                let nz = next_boundary(oz, dz, iz, ctr[2]);
                 let te = nx.min(ny).min(nz.min(t1));
                 if te > t {
-                    let v = voxel(
-                        vol,
-                        a.dims,
-                        ix - a.origin[0],
-                        iy - a.origin[1],
-                        iz - a.origin[2],
-                    );
+                    let v = vol[((lz as usize) * a.dims[1] as usize + ly as usize)
+                        * a.dims[0] as usize
+                        + lx as usize];
                     sum = kahan_add(sum, v * (te - t), &mut comp);
                     steps_taken += 1;
                     t = te;
@@ -215,12 +235,15 @@ pub fn march_pixel_counted(
                 }
                 if nx <= te {
                     ix += sx;
+                    nx = face(ox, dx, rx, ix, ctr[0]);
                 }
                 if ny <= te {
                     iy += sy;
+                    ny = face(oy, dy, ry, iy, ctr[1]);
                 }
                 if nz <= te {
                     iz += sz;
+                    nz = face(oz, dz, rz, iz, ctr[2]);
                 }
                 if ix < lo[0]
                     || ix >= hi[0]
