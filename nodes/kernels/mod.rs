@@ -5,6 +5,7 @@
 pub mod composite;
 pub mod filters;
 pub mod march;
+pub mod smooth;
 
 pub use march::{MarchArgs, MarchModel, march_pixel};
 
@@ -17,6 +18,10 @@ pub static MARCH_CL: ProgramSource = ProgramSource {
 pub static FILTERS_CL: ProgramSource = ProgramSource {
     file: "filters.cl",
     text: include_str!("../../kernels/filters.cl"),
+};
+pub static SMOOTH_CL: ProgramSource = ProgramSource {
+    file: "smooth.cl",
+    text: include_str!("../../kernels/smooth.cl"),
 };
 pub static COMPOSITE_CL: ProgramSource = ProgramSource {
     file: "composite.cl",
@@ -63,6 +68,41 @@ pub static MIN_MAX: KernelDef = KernelDef {
     entry: "min_max",
     cpu: filters::min_max_cpu,
 };
+pub static THRESHOLD: KernelDef = KernelDef {
+    program: &FILTERS_CL,
+    entry: "threshold",
+    cpu: filters::threshold_cpu,
+};
+pub static CLAMP_RANGE: KernelDef = KernelDef {
+    program: &FILTERS_CL,
+    entry: "clamp_range",
+    cpu: filters::clamp_range_cpu,
+};
+pub static UNIT_WINDOW: KernelDef = KernelDef {
+    program: &FILTERS_CL,
+    entry: "unit_window",
+    cpu: filters::unit_window_cpu,
+};
+pub static GAMMA_CURVE: KernelDef = KernelDef {
+    program: &FILTERS_CL,
+    entry: "gamma_curve",
+    cpu: filters::gamma_curve_cpu,
+};
+pub static GAUSS3D_PASS: KernelDef = KernelDef {
+    program: &SMOOTH_CL,
+    entry: "gauss3d_pass",
+    cpu: smooth::gauss3d_pass_cpu,
+};
+pub static DOWNSAMPLE3D: KernelDef = KernelDef {
+    program: &SMOOTH_CL,
+    entry: "downsample3d",
+    cpu: smooth::downsample3d_cpu,
+};
+pub static GAUSS2D_PASS: KernelDef = KernelDef {
+    program: &SMOOTH_CL,
+    entry: "gauss2d_pass",
+    cpu: smooth::gauss2d_pass_cpu,
+};
 pub static ZERO: KernelDef = KernelDef {
     program: &COMPOSITE_CL,
     entry: "zero",
@@ -86,6 +126,13 @@ pub static ALL: &[&KernelDef] = &[
     &MIN_MAX,
     &ZERO,
     &ACCUMULATE,
+    &THRESHOLD,
+    &CLAMP_RANGE,
+    &UNIT_WINDOW,
+    &GAMMA_CURVE,
+    &GAUSS3D_PASS,
+    &DOWNSAMPLE3D,
+    &GAUSS2D_PASS,
 ];
 
 pub(crate) fn define_int(l: &CpuLaunch<'_>, name: &str, default: i64) -> Result<i64, String> {
