@@ -105,6 +105,50 @@ impl Brick {
         (lo, hi)
     }
 
+    /// The brick on the grid `factor` times coarser (see [`crate::volume::Grid::coarsened`]):
+    /// coarse voxel J covers fine voxels [factor J, factor J + factor). The core must be cut
+    /// on multiples of `factor` (or end at the volume's end). The stored range keeps only the
+    /// coarse voxels whose fine voxels are all stored or lie outside the volume, so each can be
+    /// averaged exactly.
+    pub fn coarsened(&self, factor: usize) -> Brick {
+        let f = factor.max(1);
+        let dims = self.volume_dims;
+        let mut b = Brick {
+            index: self.index,
+            volume_dims: dims.map(|d| d.div_ceil(f)),
+            core_start: self.core_start.map(|s| s / f),
+            core_end: self.core_end.map(|e| e.div_ceil(f)),
+            stored_start: self.stored_start.map(|s| s.div_ceil(f)),
+            stored_end: self.stored_end,
+        };
+        for (a, end) in b.stored_end.iter_mut().enumerate() {
+            *end = if self.stored_end[a] >= dims[a] {
+                b.volume_dims[a]
+            } else {
+                self.stored_end[a] / f
+            };
+        }
+        b
+    }
+
+    /// Whether the core starts and ends on multiples of `factor` (or at the volume's end).
+    pub fn aligned_to(&self, factor: usize) -> bool {
+        let f = factor.max(1);
+        (0..3).all(|a| {
+            self.core_start[a] % f == 0
+                && (self.core_end[a] % f == 0 || self.core_end[a] == self.volume_dims[a])
+        })
+    }
+
+    /// Whether the brick stores `halo` voxels beyond its core on every side (or up to the
+    /// volume's faces).
+    pub fn stores_halo(&self, halo: usize) -> bool {
+        (0..3).all(|a| {
+            self.stored_start[a] <= self.core_start[a].saturating_sub(halo)
+                && self.stored_end[a] >= (self.core_end[a] + halo).min(self.volume_dims[a])
+        })
+    }
+
     /// Copies the stored voxels out of the volume (x fastest).
     pub fn extract(&self, volume: &Volume) -> Vec<f32> {
         let [nx, ny, _] = volume.dims;
@@ -298,6 +342,30 @@ mod tests {
     }
 
     #[test]
+    fn coarsened_bricks_tile_the_coarse_grid() {
+        // 11 voxels cut at 6 with a 2-voxel halo, coarsened by 2: cores 0..3 and 3..6 of 6.
+        let a = Brick::with_halo(0, [11, 4, 4], [0, 0, 0], [6, 4, 4], 2).coarsened(2);
+        let b = Brick::with_halo(1, [11, 4, 4], [6, 0, 0], [11, 4, 4], 2).coarsened(2);
+        assert_eq!(
+            (
+                a.core_start[0],
+                a.core_end[0],
+                b.core_start[0],
+                b.core_end[0]
+            ),
+            (0, 3, 3, 6)
+        );
+        assert_eq!((a.stored_start[0], a.stored_end[0]), (0, 4));
+        assert_eq!((b.stored_start[0], b.stored_end[0]), (2, 6));
+        assert_eq!(a.volume_dims, [6, 2, 2]);
+        // A halo of 3 fine voxels ends inside a coarse voxel: that one is not stored.
+        let c = Brick::with_halo(1, [12, 4, 4], [6, 0, 0], [12, 4, 4], 3).coarsened(2);
+        assert_eq!((c.stored_start[0], c.stored_end[0]), (2, 6));
+        assert!(Brick::with_halo(0, [11, 4, 4], [0, 0, 0], [6, 4, 4], 2).stores_halo(2));
+        assert!(!Brick::with_halo(0, [11, 4, 4], [0, 0, 0], [6, 4, 4], 2).stores_halo(3));
+    }
+
+    #[test]
     fn too_many_bricks_is_an_error() {
         assert!(split_axis([3, 5, 5], 0, &[1.0; 4]).is_err());
     }
@@ -309,4 +377,14 @@ mod tests {
 pub struct BrickPart {
     pub brick: Brick,
     pub grid: crate::volume::Grid,
+}
+
+impl BrickPart {
+    /// The part after box-averaging by `factor` (see [`Brick::coarsened`]).
+    pub fn coarsened(&self, factor: usize) -> BrickPart {
+        BrickPart {
+            brick: self.brick.coarsened(factor),
+            grid: self.grid.coarsened(factor),
+        }
+    }
 }
