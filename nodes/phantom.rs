@@ -30,9 +30,7 @@ pub fn thorax_hu(p: Vec3) -> f32 {
     if lung(-75.0) < 1.0 || lung(75.0) < 1.0 {
         hu = -850.0;
         // Vessels in the lungs.
-        if ((x.abs() - 60.0).powi(2) + (y - 10.0).powi(2)).sqrt()
-            < 4.0 + 2.0 * (z / 100.0).sin().abs()
-        {
+        if ((x.abs() - 60.0).powi(2) + (y - 10.0).powi(2)).sqrt() < 4.0 + 2.0 * (z / 100.0).sin().abs() {
             hu = 40.0;
         }
     }
@@ -82,11 +80,7 @@ pub fn thorax_hu(p: Vec3) -> f32 {
 /// The thorax sampled on a `dims` grid covering 400 x 400 x 330 mm, centred on the origin.
 pub fn thorax(dims: [usize; 3]) -> Volume {
     let extent = [400.0, 400.0, 330.0];
-    let spacing = [
-        extent[0] / dims[0] as f64,
-        extent[1] / dims[1] as f64,
-        extent[2] / dims[2] as f64,
-    ];
+    let spacing = [extent[0] / dims[0] as f64, extent[1] / dims[1] as f64, extent[2] / dims[2] as f64];
     let origin = [
         -(dims[0] as f64 - 1.0) / 2.0 * spacing[0],
         -(dims[1] as f64 - 1.0) / 2.0 * spacing[1],
@@ -113,15 +107,7 @@ pub fn thorax(dims: [usize; 3]) -> Volume {
             });
         }
     });
-    Volume::new(
-        dims,
-        spacing,
-        origin,
-        Volume::identity_direction(),
-        Units::Hounsfield,
-        data,
-    )
-    .expect("valid phantom")
+    Volume::new(dims, spacing, origin, Volume::identity_direction(), Units::Hounsfield, data).expect("valid phantom")
 }
 
 /// An ellipsoid of constant density: points x with |A (x - centre)| <= 1, where A scales by the
@@ -139,16 +125,10 @@ pub struct Ellipsoid {
 impl Ellipsoid {
     /// The point in the ellipsoid's unit-sphere coordinates.
     fn local(&self, p: Vec3) -> Vec3 {
-        let d = [
-            p[0] - self.centre_mm[0],
-            p[1] - self.centre_mm[1],
-            p[2] - self.centre_mm[2],
-        ];
+        let d = [p[0] - self.centre_mm[0], p[1] - self.centre_mm[1], p[2] - self.centre_mm[2]];
         // axes^T d, then divide by the semi-axes.
-        [0, 1, 2].map(|k| {
-            (self.axes[0][k] * d[0] + self.axes[1][k] * d[1] + self.axes[2][k] * d[2])
-                / self.semi_axes_mm[k]
-        })
+        [0, 1, 2]
+            .map(|k| (self.axes[0][k] * d[0] + self.axes[1][k] * d[1] + self.axes[2][k] * d[2]) / self.semi_axes_mm[k])
     }
 
     pub fn contains(&self, p: Vec3) -> bool {
@@ -169,10 +149,7 @@ impl Ellipsoid {
             return 0.0;
         }
         let s = disc.sqrt();
-        let (ta, tb) = (
-            ((-b - s) / (2.0 * a)).max(t0),
-            ((-b + s) / (2.0 * a)).min(t1),
-        );
+        let (ta, tb) = (((-b - s) / (2.0 * a)).max(t0), ((-b + s) / (2.0 * a)).min(t1));
         (tb - ta).max(0.0)
     }
 }
@@ -210,12 +187,7 @@ pub fn shepp_logan_3d(scale_mm: f64) -> Vec<Ellipsoid> {
 
 /// Ellipsoids sampled on a grid centred on the origin: each voxel is the mean density of
 /// `supersample`^3 points spread over its cell (a partial-volume estimate).
-pub fn voxelize(
-    ellipsoids: &[Ellipsoid],
-    dims: [usize; 3],
-    spacing_mm: [f64; 3],
-    supersample: usize,
-) -> Volume {
+pub fn voxelize(ellipsoids: &[Ellipsoid], dims: [usize; 3], spacing_mm: [f64; 3], supersample: usize) -> Volume {
     let n = supersample.max(1);
     let origin = [0, 1, 2].map(|k| -(dims[k] as f64 - 1.0) / 2.0 * spacing_mm[k]);
     let mut data = Vec::with_capacity(dims.iter().product());
@@ -227,15 +199,10 @@ pub fn voxelize(
                     for sy in 0..n {
                         for sx in 0..n {
                             let off = |i: usize, s: usize, k: usize| {
-                                origin[k]
-                                    + (i as f64 + (s as f64 + 0.5) / n as f64 - 0.5) * spacing_mm[k]
+                                origin[k] + (i as f64 + (s as f64 + 0.5) / n as f64 - 0.5) * spacing_mm[k]
                             };
                             let p = [off(x, sx, 0), off(y, sy, 1), off(z, sz, 2)];
-                            sum += ellipsoids
-                                .iter()
-                                .filter(|e| e.contains(p))
-                                .map(|e| e.density)
-                                .sum::<f64>();
+                            sum += ellipsoids.iter().filter(|e| e.contains(p)).map(|e| e.density).sum::<f64>();
                         }
                     }
                 }
@@ -243,15 +210,7 @@ pub fn voxelize(
             }
         }
     }
-    Volume::new(
-        dims,
-        spacing_mm,
-        origin,
-        Volume::identity_direction(),
-        Units::MuPerMm,
-        data,
-    )
-    .expect("valid grid")
+    Volume::new(dims, spacing_mm, origin, Volume::identity_direction(), Units::MuPerMm, data).expect("valid grid")
 }
 
 /// Analytic line integrals (mm x 1/mm) of the ellipsoids for every pixel of `p`: what a
@@ -268,12 +227,7 @@ pub fn analytic_projection(ellipsoids: &[Ellipsoid], p: &crate::geometry::Projec
                 Source::Direction(u) => (sub(q, scale(u, 1e4)), scale(u, 1e4), 2.0),
             };
             let len = norm(d);
-            out.push(
-                ellipsoids
-                    .iter()
-                    .map(|e| e.density * e.chord(o, d, 0.0, t1) * len)
-                    .sum(),
-            );
+            out.push(ellipsoids.iter().map(|e| e.density * e.chord(o, d, 0.0, t1) * len).sum());
         }
     }
     out

@@ -105,11 +105,7 @@ pub fn box_chords(p: &Projection, volume: &Volume, lo: Vec3, hi: Vec3) -> Vec<f6
                 t0 = t0.max(x.min(y));
                 t1 = t1.min(x.max(y));
             }
-            out.push(if miss || t1 <= t0 {
-                0.0
-            } else {
-                (t1 - t0) * norm(d)
-            });
+            out.push(if miss || t1 <= t0 { 0.0 } else { (t1 - t0) * norm(d) });
         }
     }
     out

@@ -5,9 +5,7 @@ use std::sync::Arc;
 
 use drr_engine::backend::opencl::OpenClBackend;
 use drr_engine::backend::sim::{SimBackend, SimDevice};
-use drr_engine::{
-    Backend, DeviceInfo, Executor, Frame, Graph, GraphError, Plan, PlanError, RunError, Session,
-};
+use drr_engine::{Backend, DeviceInfo, Executor, Frame, Graph, GraphError, Plan, PlanError, RunError, Session};
 
 use crate::geometry::{ConeBeam, Pose, Projection};
 use crate::vocab::{DrrNode, ImageKind, ImageMeta, Policy, Scene, View};
@@ -51,34 +49,19 @@ pub fn select_devices(
     for s in selectors {
         let found = drr_engine::plan::select_devices(s, all);
         if found.is_empty() {
-            let have: Vec<String> = all
-                .iter()
-                .map(|d| format!("{} ({})", d.label(), d.name))
-                .collect();
-            return Err(DrrError::Invalid(format!(
-                "no device matches {s:?}; devices: {}",
-                have.join(", ")
-            )));
+            let have: Vec<String> = all.iter().map(|d| format!("{} ({})", d.label(), d.name)).collect();
+            return Err(DrrError::Invalid(format!("no device matches {s:?}; devices: {}", have.join(", "))));
         }
         for d in found {
             keep[all.iter().position(|x| x.id == d.id).expect("listed")] = true;
         }
     }
-    Ok(all
-        .iter()
-        .zip(keep)
-        .filter(|(_, k)| *k)
-        .map(|(d, _)| d.clone())
-        .collect())
+    Ok(all.iter().zip(keep).filter(|(_, k)| *k).map(|(d, _)| d.clone()).collect())
 }
 
 /// Opens every OpenCL device (or those `keep` selects).
-pub fn open_opencl(
-    keep: &dyn Fn(&DeviceInfo) -> bool,
-) -> Result<Executor<OpenClBackend>, DrrError> {
-    OpenClBackend::open(keep)
-        .map(Executor::new)
-        .map_err(|e| DrrError::Devices(e.to_string()))
+pub fn open_opencl(keep: &dyn Fn(&DeviceInfo) -> bool) -> Result<Executor<OpenClBackend>, DrrError> {
+    OpenClBackend::open(keep).map(Executor::new).map_err(|e| DrrError::Devices(e.to_string()))
 }
 
 /// A simulated workstation for tests and examples: CPU reference kernels, virtual clock.
@@ -134,12 +117,7 @@ pub struct Setup<'a> {
 
 impl Default for Setup<'_> {
     fn default() -> Self {
-        Setup {
-            max_detector: [512, 512],
-            devices: None,
-            weights: None,
-            progress: None,
-        }
+        Setup { max_detector: [512, 512], devices: None, weights: None, progress: None }
     }
 }
 
@@ -166,12 +144,7 @@ struct Balancer {
 impl Balancer {
     /// New weights when it is time to re-split: each device's speed (share / time) from the
     /// last frame.
-    fn observe(
-        &mut self,
-        weights: &[f64],
-        devices: &[DeviceInfo],
-        frame: &Frame,
-    ) -> Option<Vec<f64>> {
+    fn observe(&mut self, weights: &[f64], devices: &[DeviceInfo], frame: &Frame) -> Option<Vec<f64>> {
         let times = crate::rank::march_time_by_device(frame);
         let time_of = |d: &DeviceInfo| times.iter().find(|(k, _)| *k == d.id.0).map(|t| t.1 as f64);
         let t: Vec<Option<f64>> = devices.iter().map(time_of).collect();
@@ -179,9 +152,7 @@ impl Balancer {
             return None; // a device did no work this frame: nothing to compare
         }
         let t: Vec<f64> = t.into_iter().flatten().collect();
-        let (lo, hi) = t
-            .iter()
-            .fold((f64::INFINITY, 0f64), |(a, b), &x| (a.min(x), b.max(x)));
+        let (lo, hi) = t.iter().fold((f64::INFINITY, 0f64), |(a, b), &x| (a.min(x), b.max(x)));
         if (hi - lo) / hi <= self.threshold {
             self.uneven = 0;
             return None;
@@ -224,16 +195,7 @@ impl<B: Backend> Renderer<B> {
         max_detector: [usize; 2],
         devices: &[DeviceInfo],
     ) -> Result<Self, DrrError> {
-        Renderer::with(
-            exec,
-            graph,
-            volume,
-            Setup {
-                max_detector,
-                devices: Some(devices),
-                ..Setup::default()
-            },
-        )
+        Renderer::with(exec, graph, volume, Setup { max_detector, devices: Some(devices), ..Setup::default() })
     }
 
     /// Plans `graph` and uploads `volume` as `setup` says.
@@ -245,9 +207,7 @@ impl<B: Backend> Renderer<B> {
     ) -> Result<Self, DrrError> {
         let max_detector = setup.max_detector;
         if max_detector.contains(&0) {
-            return Err(DrrError::Invalid(format!(
-                "detector {max_detector:?} has no pixels"
-            )));
+            return Err(DrrError::Invalid(format!("detector {max_detector:?} has no pixels")));
         }
         let devices: Vec<DeviceInfo> = match setup.devices {
             Some(d) => d.to_vec(),
@@ -260,16 +220,11 @@ impl<B: Backend> Renderer<B> {
         let weights = match setup.weights {
             Some(w) if w.len() == devices.len() => w,
             Some(w) => {
-                return Err(DrrError::Invalid(format!(
-                    "{} weights for {} devices",
-                    w.len(),
-                    devices.len()
-                )));
+                return Err(DrrError::Invalid(format!("{} weights for {} devices", w.len(), devices.len())));
             }
             None => {
-                let balances = decompose
-                    .as_ref()
-                    .is_some_and(|d| !matches!(d.policy, Policy::Equal | Policy::MemoryBalanced));
+                let balances =
+                    decompose.as_ref().is_some_and(|d| !matches!(d.policy, Policy::Equal | Policy::MemoryBalanced));
                 if balances && devices.len() > 1 {
                     crate::rank::weights(&crate::rank::calibrate(exec, &devices))
                 } else {
@@ -277,20 +232,14 @@ impl<B: Backend> Renderer<B> {
                 }
             }
         };
-        let balancer = decompose
-            .and_then(|d| d.rebalances())
-            .map(|(threshold, frames)| Balancer {
-                threshold: threshold as f64,
-                frames,
-                uneven: 0,
-                rebalances: 0,
-            });
-        let scene: Arc<drr_engine::plan::Scene> = Arc::new(Scene {
-            volume,
-            detector: max_detector,
+        let balancer = decompose.and_then(|d| d.rebalances()).map(|(threshold, frames)| Balancer {
+            threshold: threshold as f64,
+            frames,
+            uneven: 0,
+            rebalances: 0,
         });
-        let session =
-            Renderer::<B>::new_session(exec, graph, &devices, &weights, scene, setup.progress)?;
+        let scene: Arc<drr_engine::plan::Scene> = Arc::new(Scene { volume, detector: max_detector });
+        let session = Renderer::<B>::new_session(exec, graph, &devices, &weights, scene, setup.progress)?;
         Ok(Renderer {
             trace: crate::trace_hook::TraceHook::from_env(&session),
             session,
@@ -310,13 +259,7 @@ impl<B: Backend> Renderer<B> {
     ) -> Result<Session<B, DrrNode>, DrrError> {
         let plan = Plan::build(&graph, devices, weights, &*scene)?;
         let none = |_: usize, _: usize| {};
-        Ok(Session::with_progress(
-            exec,
-            graph,
-            plan,
-            scene,
-            progress.unwrap_or(&none),
-        )?)
+        Ok(Session::with_progress(exec, graph, plan, scene, progress.unwrap_or(&none))?)
     }
 
     /// The weights the bricks are sized by (device order as in the plan).
@@ -339,11 +282,7 @@ impl<B: Backend> Renderer<B> {
 
     /// The volume this renderer's bricks hold.
     pub fn volume(&self) -> &Arc<Volume> {
-        let scene: &Scene = self
-            .session
-            .scene()
-            .downcast_ref()
-            .expect("a DRR session's scene");
+        let scene: &Scene = self.session.scene().downcast_ref().expect("a DRR session's scene");
         &scene.volume
     }
 
@@ -354,23 +293,15 @@ impl<B: Backend> Renderer<B> {
 
     /// Renders the volume in a pose (a registration step): the bricks stay where they are, the
     /// rays move.
-    pub fn render_posed(
-        &mut self,
-        projection: &Projection,
-        pose: &Pose,
-    ) -> Result<Image, DrrError> {
-        let view = View {
-            projection: *projection,
-            world_from_volume: pose.world_from_volume(self.volume().centre_mm()),
-        };
+    pub fn render_posed(&mut self, projection: &Projection, pose: &Pose) -> Result<Image, DrrError> {
+        let view =
+            View { projection: *projection, world_from_volume: pose.world_from_volume(self.volume().centre_mm()) };
         self.render_view_frame(&view).map(|(i, _)| i)
     }
 
     /// Renders a view (projection and volume pose) with every command's record.
     pub fn render_view_frame(&mut self, view: &View) -> Result<(Image, Frame), DrrError> {
-        view.projection
-            .validate()
-            .map_err(|e| DrrError::Invalid(e.to_string()))?;
+        view.projection.validate().map_err(|e| DrrError::Invalid(e.to_string()))?;
         if view.index_transforms(self.volume()).is_none() {
             return Err(DrrError::Invalid("the volume pose is singular".into()));
         }
@@ -405,20 +336,8 @@ impl<B: Backend> Renderer<B> {
                 data[i]
             )));
         }
-        self.last_frame = Some(FrameStats {
-            wall_ns: frame.wall_ns,
-            commands: frame.records.len(),
-        });
-        Ok((
-            Image {
-                rows: meta.rows,
-                cols: meta.cols,
-                kind: meta.kind,
-                window: meta.window,
-                data,
-            },
-            frame,
-        ))
+        self.last_frame = Some(FrameStats { wall_ns: frame.wall_ns, commands: frame.records.len() });
+        Ok((Image { rows: meta.rows, cols: meta.cols, kind: meta.kind, window: meta.window, data }, frame))
     }
 
     pub fn render(&mut self, projection: &Projection) -> Result<Image, DrrError> {

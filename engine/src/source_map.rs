@@ -116,10 +116,7 @@ impl SourceMap {
                 toks.push((Tok::Punct(c), pos));
                 step(&mut i, &mut line, &mut col);
             } else {
-                while i < chars.len()
-                    && !chars[i].is_whitespace()
-                    && !"()[]{}:,\"".contains(chars[i])
-                {
+                while i < chars.len() && !chars[i].is_whitespace() && !"()[]{}:,\"".contains(chars[i]) {
                     step(&mut i, &mut line, &mut col);
                 }
                 toks.push((Tok::Other, pos));
@@ -136,9 +133,7 @@ impl SourceMap {
                 Tok::Punct('(' | '[' | '{') => depth += 1,
                 Tok::Punct(')' | ']' | '}') => depth -= 1,
                 Tok::Ident(name)
-                    if depth == 1
-                        && name == field
-                        && self.toks.get(k + 1).map(|t| &t.0) == Some(&Tok::Punct(':')) =>
+                    if depth == 1 && name == field && self.toks.get(k + 1).map(|t| &t.0) == Some(&Tok::Punct(':')) =>
                 {
                     return Some(k + 3);
                 }
@@ -169,10 +164,7 @@ impl SourceMap {
                     }
                     depth -= 1
                 }
-                Tok::Str(s)
-                    if depth == 0
-                        && self.toks.get(k + 1).map(|t| &t.0) == Some(&Tok::Punct(':')) =>
-                {
+                Tok::Str(s) if depth == 0 && self.toks.get(k + 1).map(|t| &t.0) == Some(&Tok::Punct(':')) => {
                     out.push((k, s.clone(), self.toks[k].1));
                 }
                 _ => {}
@@ -183,10 +175,7 @@ impl SourceMap {
 
     /// Position of node `name`'s key in the nodes map.
     pub fn node(&self, name: &str) -> Option<Position> {
-        self.node_keys()
-            .into_iter()
-            .find(|(_, n, _)| n == name)
-            .map(|(_, _, p)| p)
+        self.node_keys().into_iter().find(|(_, n, _)| n == name).map(|(_, _, p)| p)
     }
 
     /// Position of `field:` inside the declaration of node `name` (first match, any depth).
@@ -250,10 +239,7 @@ mod tests {
         assert_eq!(m.node("fake"), None);
         assert_eq!(m.node_field("a", "y"), Some(Position { line: 5, col: 34 }));
         assert_eq!(m.node_field("b", "y"), Some(Position { line: 7, col: 20 }));
-        assert_eq!(
-            m.edge(0),
-            Some((Position { line: 9, col: 14 }, Position { line: 9, col: 23 }))
-        );
+        assert_eq!(m.edge(0), Some((Position { line: 9, col: 14 }, Position { line: 9, col: 23 })));
         assert_eq!(m.edge(1).unwrap().1, Position { line: 9, col: 38 });
         assert_eq!(m.edge(2), None);
     }

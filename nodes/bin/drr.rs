@@ -10,11 +10,7 @@ use drr::engine::{Backend, DeviceInfo, Executor, Frame, Trace, profile};
 use drr::{ConeBeam, DrrError, Renderer, output, phantom};
 
 #[derive(Parser)]
-#[command(
-    name = "drr",
-    version,
-    about = "Digitally reconstructed radiographs on every OpenCL device at once"
-)]
+#[command(name = "drr", version, about = "Digitally reconstructed radiographs on every OpenCL device at once")]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -174,31 +170,18 @@ struct ProfilingArgs {
 }
 
 fn numbers<T: std::str::FromStr>(s: &str, n: usize, what: &str) -> Result<Vec<T>, String> {
-    let parts: Vec<&str> = s
-        .split(|c: char| c.is_whitespace() || c == ',' || c == 'x')
-        .filter(|p| !p.is_empty())
-        .collect();
+    let parts: Vec<&str> =
+        s.split(|c: char| c.is_whitespace() || c == ',' || c == 'x').filter(|p| !p.is_empty()).collect();
     if parts.len() != n {
-        return Err(format!(
-            "expected {n} numbers \"{what}\", got {} in \"{s}\"",
-            parts.len()
-        ));
+        return Err(format!("expected {n} numbers \"{what}\", got {} in \"{s}\"", parts.len()));
     }
-    parts
-        .iter()
-        .map(|p| {
-            p.parse::<T>()
-                .map_err(|_| format!("`{p}` is not a valid number in \"{s}\""))
-        })
-        .collect()
+    parts.iter().map(|p| p.parse::<T>().map_err(|_| format!("`{p}` is not a valid number in \"{s}\""))).collect()
 }
 
 fn parse_dims2(s: &str) -> Result<[usize; 2], String> {
     let v: Vec<usize> = numbers(s, 2, "ROWS COLS")?;
     if v.contains(&0) {
-        return Err(format!(
-            "\"{s}\": a detector needs at least one pixel in each direction"
-        ));
+        return Err(format!("\"{s}\": a detector needs at least one pixel in each direction"));
     }
     Ok([v[0], v[1]])
 }
@@ -212,11 +195,7 @@ fn parse_dims3(s: &str) -> Result<[usize; 3], String> {
 }
 
 fn finite(v: &[f64], s: &str) -> Result<(), String> {
-    if v.iter().all(|x| x.is_finite()) {
-        Ok(())
-    } else {
-        Err(format!("\"{s}\": values must be finite"))
-    }
+    if v.iter().all(|x| x.is_finite()) { Ok(()) } else { Err(format!("\"{s}\": values must be finite")) }
 }
 
 fn parse_f2(s: &str) -> Result<[f64; 2], String> {
@@ -238,42 +217,24 @@ fn parse_f6(s: &str) -> Result<[f64; 6], String> {
 }
 
 fn parse_finite(s: &str) -> Result<f64, String> {
-    let v: f64 = s
-        .trim()
-        .parse()
-        .map_err(|_| format!("`{s}` is not a number"))?;
+    let v: f64 = s.trim().parse().map_err(|_| format!("`{s}` is not a number"))?;
     finite(&[v], s)?;
     Ok(v)
 }
 
 fn parse_positive(s: &str) -> Result<f64, String> {
     let v = parse_finite(s)?;
-    if v > 0.0 {
-        Ok(v)
-    } else {
-        Err(format!("`{s}` must be greater than 0"))
-    }
+    if v > 0.0 { Ok(v) } else { Err(format!("`{s}` must be greater than 0")) }
 }
 
 fn parse_positive_f32(s: &str) -> Result<f32, String> {
     let v = parse_positive(s)?;
-    if v as f32 > 0.0 && (v as f32).is_finite() {
-        Ok(v as f32)
-    } else {
-        Err(format!("`{s}` is out of range"))
-    }
+    if v as f32 > 0.0 && (v as f32).is_finite() { Ok(v as f32) } else { Err(format!("`{s}` is out of range")) }
 }
 
 fn parse_count(s: &str) -> Result<usize, String> {
-    let v: usize = s
-        .trim()
-        .parse()
-        .map_err(|_| format!("`{s}` is not a whole number"))?;
-    if (1..=100_000).contains(&v) {
-        Ok(v)
-    } else {
-        Err(format!("`{s}` must be between 1 and 100000"))
-    }
+    let v: usize = s.trim().parse().map_err(|_| format!("`{s}` is not a whole number"))?;
+    if (1..=100_000).contains(&v) { Ok(v) } else { Err(format!("`{s}` must be between 1 and 100000")) }
 }
 
 /// A parsed `--devices` list (a newtype, so clap takes it as one value).
@@ -298,16 +259,10 @@ fn parse_devices(s: &str) -> Result<Devices, String> {
             "gpu" => DeviceSelector::Kind(DeviceKind::Gpu),
             "cpu" => DeviceSelector::Kind(DeviceKind::Cpu),
             "accelerator" => DeviceSelector::Kind(DeviceKind::Accelerator),
-            other => other
-                .parse::<usize>()
-                .map_or(DeviceSelector::Name(p.to_string()), DeviceSelector::Index),
+            other => other.parse::<usize>().map_or(DeviceSelector::Name(p.to_string()), DeviceSelector::Index),
         })
         .collect();
-    if v.is_empty() {
-        Err(format!("\"{s}\" names no device"))
-    } else {
-        Ok(Devices(v))
-    }
+    if v.is_empty() { Err(format!("\"{s}\" names no device")) } else { Ok(Devices(v)) }
 }
 
 fn parse_size2(s: &str) -> Result<[f64; 2], String> {
@@ -327,18 +282,14 @@ fn fmt_bytes(b: u64) -> String {
 }
 
 fn devices() -> Result<(), DrrError> {
-    let list =
-        drr::engine::backend::opencl::probe().map_err(|e| DrrError::Devices(e.to_string()))?;
+    let list = drr::engine::backend::opencl::probe().map_err(|e| DrrError::Devices(e.to_string()))?;
     println!(
         "{:<4} {:<6} {:<34} {:<28} {:>4} {:>6} {:>10} {:>10}  3D image max",
         "idx", "type", "device", "platform", "CUs", "MHz", "memory", "max alloc"
     );
     for d in &list {
         let img = if d.image_support {
-            format!(
-                "{}x{}x{}",
-                d.image3d_max[0], d.image3d_max[1], d.image3d_max[2]
-            )
+            format!("{}x{}x{}", d.image3d_max[0], d.image3d_max[1], d.image3d_max[2])
         } else {
             "none".into()
         };
@@ -377,11 +328,7 @@ fn devices() -> Result<(), DrrError> {
 }
 
 fn truncate(s: &str, n: usize) -> String {
-    if s.chars().count() <= n {
-        s.to_string()
-    } else {
-        s.chars().take(n - 1).collect::<String>() + "…"
-    }
+    if s.chars().count() <= n { s.to_string() } else { s.chars().take(n - 1).collect::<String>() + "…" }
 }
 
 fn validate(path: &std::path::Path) -> Result<(), DrrError> {
@@ -392,15 +339,10 @@ fn validate(path: &std::path::Path) -> Result<(), DrrError> {
         Ok(d) => d,
         Err(e) => {
             eprintln!("note: {e}; planning on the CPU reference");
-            drr::open_simulated(vec![SimDevice::cpu("CPU reference")])
-                .devices()
-                .to_vec()
+            drr::open_simulated(vec![SimDevice::cpu("CPU reference")]).devices().to_vec()
         }
     };
-    let scene = drr::vocab::Scene {
-        volume: Arc::new(phantom::thorax([64, 64, 40])),
-        detector: [512, 512],
-    };
+    let scene = drr::vocab::Scene { volume: Arc::new(phantom::thorax([64, 64, 40])), detector: [512, 512] };
     let plan = drr::engine::Plan::build(&graph, &devices, &vec![1.0; devices.len()], &scene)?;
     println!("{plan}");
     println!("ok: {} is valid", path.display());
@@ -418,8 +360,7 @@ impl Bar {
 
 impl drr::io::Progress for Bar {
     fn start(&self, what: &str, total: u64) {
-        self.0
-            .set_draw_target(indicatif::ProgressDrawTarget::stderr());
+        self.0.set_draw_target(indicatif::ProgressDrawTarget::stderr());
         self.0.set_length(total);
         self.0.set_position(0);
         self.0.set_style(
@@ -451,28 +392,18 @@ fn usage(m: impl Into<String>) -> DrrError {
 }
 
 fn resolve(args: &RenderArgs) -> Result<Job, DrrError> {
-    let scene = args
-        .scene
-        .as_deref()
-        .map(drr::scene::SceneFile::load)
-        .transpose()?;
+    let scene = args.scene.as_deref().map(drr::scene::SceneFile::load).transpose()?;
     let p = &args.physics;
     // Physics: flags win over the scene file.
     let mu_water = p.mu_water.unwrap_or(drr::scene::MU_WATER_PER_MM);
     let hu = match p.hu_conversion {
-        Some(HuArg::Linear) => Some(drr::scene::HuConversion::Linear {
-            mu_water_per_mm: mu_water,
-        }),
+        Some(HuArg::Linear) => Some(drr::scene::HuConversion::Linear { mu_water_per_mm: mu_water }),
         Some(HuArg::None) => Some(drr::scene::HuConversion::None),
-        None if p.mu_water.is_some() => Some(drr::scene::HuConversion::Linear {
-            mu_water_per_mm: mu_water,
-        }),
+        None if p.mu_water.is_some() => Some(drr::scene::HuConversion::Linear { mu_water_per_mm: mu_water }),
         None => scene.as_ref().and_then(|s| s.hu_conversion),
     };
     if p.mu_water.is_some() && matches!(hu, Some(drr::scene::HuConversion::None)) {
-        return Err(usage(
-            "--mu-water applies to --hu-conversion linear, not none",
-        ));
+        return Err(usage("--mu-water applies to --hu-conversion linear, not none"));
     }
     let options = drr::scene::RenderOptions {
         model: p.algorithm.map(|a| match a {
@@ -488,19 +419,15 @@ fn resolve(args: &RenderArgs) -> Result<Job, DrrError> {
     let bar = Bar::new();
     let (mut volume, volume_desc) = match (&scene, &args.input) {
         (Some(s), _) => match &s.volume {
-            drr::scene::VolumeSource::Phantom { dims } => (
-                phantom::thorax(*dims),
-                format!("{}x{}x{} phantom", dims[0], dims[1], dims[2]),
-            ),
+            drr::scene::VolumeSource::Phantom { dims } => {
+                (phantom::thorax(*dims), format!("{}x{}x{} phantom", dims[0], dims[1], dims[2]))
+            }
             drr::scene::VolumeSource::File(path) => read_volume(path, &bar)?,
         },
         (None, Some(path)) => read_volume(path, &bar)?,
         (None, None) => {
             let dims = args.phantom.unwrap_or([256, 256, 160]);
-            (
-                phantom::thorax(dims),
-                format!("{}x{}x{} phantom", dims[0], dims[1], dims[2]),
-            )
+            (phantom::thorax(dims), format!("{}x{}x{} phantom", dims[0], dims[1], dims[2]))
         }
     };
     let mask = match (&scene, &p.mask, &p.labels) {
@@ -510,22 +437,12 @@ fn resolve(args: &RenderArgs) -> Result<Job, DrrError> {
     };
     if let Some((path, labels)) = mask {
         let (m, _) = read_volume(&path, &bar)?;
-        let air = hu
-            .unwrap_or(drr::scene::HuConversion::Linear {
-                mu_water_per_mm: mu_water,
-            })
-            .air_value();
+        let air = hu.unwrap_or(drr::scene::HuConversion::Linear { mu_water_per_mm: mu_water }).air_value();
         volume = drr::scene::apply_mask(&volume, &m, &labels, air)?;
     }
 
     let (views, pose) = match &scene {
-        Some(s) => (
-            s.views
-                .iter()
-                .map(|v| v.projection())
-                .collect::<Result<Vec<_>, _>>()?,
-            s.pose.unwrap_or_default(),
-        ),
+        Some(s) => (s.views.iter().map(|v| v.projection()).collect::<Result<Vec<_>, _>>()?, s.pose.unwrap_or_default()),
         None => {
             let g = &args.geometry;
             let base = ConeBeam {
@@ -541,72 +458,42 @@ fn resolve(args: &RenderArgs) -> Result<Job, DrrError> {
                 parallel: g.parallel,
             };
             base.validate().map_err(|e| usage(e.to_string()))?;
-            let n = if g.nrm.is_some() {
-                1
-            } else {
-                g.num_angles.unwrap_or(1)
-            };
+            let n = if g.nrm.is_some() { 1 } else { g.num_angles.unwrap_or(1) };
             if g.nrm.is_some() && g.num_angles.is_some_and(|n| n > 1) {
-                eprintln!(
-                    "note: --nrm fixes the view, so --num-angles gives one image (as in plastimatch)"
-                );
+                eprintln!("note: --nrm fixes the view, so --num-angles gives one image (as in plastimatch)");
             }
             let spacing = g.gantry_angle_spacing.unwrap_or(360.0 / n as f64);
             let views = (0..n)
                 .map(|i| {
-                    ConeBeam {
-                        gantry_angle_deg: base.gantry_angle_deg + i as f64 * spacing,
-                        ..base.clone()
-                    }
-                    .projection()
+                    ConeBeam { gantry_angle_deg: base.gantry_angle_deg + i as f64 * spacing, ..base.clone() }
+                        .projection()
                 })
                 .collect();
-            let pose = g
-                .pose
-                .map_or_else(drr::geometry::Pose::default, |v| drr::geometry::Pose {
-                    rotation_deg: [v[0], v[1], v[2]],
-                    translation_mm: [v[3], v[4], v[5]],
-                    centre_mm: None,
-                });
+            let pose = g.pose.map_or_else(drr::geometry::Pose::default, |v| drr::geometry::Pose {
+                rotation_deg: [v[0], v[1], v[2]],
+                translation_mm: [v[3], v[4], v[5]],
+                centre_mm: None,
+            });
             (views, pose)
         }
     };
-    Ok(Job {
-        volume: Arc::new(volume),
-        volume_desc,
-        views,
-        pose,
-        options,
-    })
+    Ok(Job { volume: Arc::new(volume), volume_desc, views, pose, options })
 }
 
 fn read_volume(path: &std::path::Path, bar: &Bar) -> Result<(drr::Volume, String), DrrError> {
     let v = drr::io::read_volume(path, bar).map_err(|e| DrrError::Invalid(e.to_string()))?;
-    let desc = format!(
-        "{}x{}x{} volume {}",
-        v.dims[0],
-        v.dims[1],
-        v.dims[2],
-        path.display()
-    );
+    let desc = format!("{}x{}x{} volume {}", v.dims[0], v.dims[1], v.dims[2], path.display());
     Ok((v, desc))
 }
 
-fn render_with<B: Backend>(
-    exec: &Executor<B>,
-    args: &RenderArgs,
-    job: Job,
-    fallback: bool,
-) -> Result<(), DrrError> {
+fn render_with<B: Backend>(exec: &Executor<B>, args: &RenderArgs, job: Job, fallback: bool) -> Result<(), DrrError> {
     let mut graph = drr::load_graph(&args.graph)?;
     for note in drr::scene::apply_options(&mut graph, &job.options)? {
         eprintln!("note: {note}");
     }
     let graph = Arc::new(graph);
-    let max_detector = [
-        job.views.iter().map(|v| v.rows).max().unwrap_or(1),
-        job.views.iter().map(|v| v.cols).max().unwrap_or(1),
-    ];
+    let max_detector =
+        [job.views.iter().map(|v| v.rows).max().unwrap_or(1), job.views.iter().map(|v| v.cols).max().unwrap_or(1)];
     let bar = Bar::new();
     let bytes = job.volume.voxel_count() * 4;
     let upload = |done: usize, total: usize| {
@@ -622,21 +509,14 @@ fn render_with<B: Backend>(
         Some(sel) => Some(drr::render::select_devices(exec.devices(), &sel.0)?),
         None => None,
     };
-    let setup = drr::Setup {
-        max_detector,
-        progress: Some(&upload),
-        devices: chosen.as_deref(),
-        ..drr::Setup::default()
-    };
+    let setup =
+        drr::Setup { max_detector, progress: Some(&upload), devices: chosen.as_deref(), ..drr::Setup::default() };
     let mut renderer = Renderer::with(exec, graph, job.volume.clone(), setup)?;
     if args.plan {
         println!("{}", renderer.plan());
     }
     let pose = job.pose.world_from_volume(job.volume.centre_mm());
-    let view = |p: &drr::Projection| drr::vocab::View {
-        projection: *p,
-        world_from_volume: pose,
-    };
+    let view = |p: &drr::Projection| drr::vocab::View { projection: *p, world_from_volume: pose };
     // One warm-up frame builds the kernels; the frames after it are the ones we time.
     let (_, warm_up) = renderer.render_view_frame(&view(&job.views[0]))?;
     let mut images = Vec::with_capacity(job.views.len());
@@ -648,16 +528,10 @@ fn render_with<B: Backend>(
     }
     let first = &job.views[0];
     let pitch = [0, 1].map(|k| {
-        let step = if k == 0 {
-            first.row_step_in_world
-        } else {
-            first.col_step_in_world
-        };
+        let step = if k == 0 { first.row_step_in_world } else { first.col_step_in_world };
         drr::geometry::norm(step)
     });
-    let opts = output::OutputOptions {
-        pixel_pitch_mm: Some(pitch),
-    };
+    let opts = output::OutputOptions { pixel_pitch_mm: Some(pitch) };
     let what = if images.len() == 1 {
         output::write_image_with(&args.output, &images[0], &opts)?
     } else {
@@ -665,22 +539,15 @@ fn render_with<B: Backend>(
     };
     if args.geometry_sidecar {
         for (i, p) in job.views.iter().enumerate() {
-            let image_path = if job.views.len() == 1 {
-                args.output.clone()
-            } else {
-                output::batch_path(&args.output, i)
-            };
+            let image_path =
+                if job.views.len() == 1 { args.output.clone() } else { output::batch_path(&args.output, i) };
             let json = serde_json::to_vec_pretty(&p.sidecar()).map_err(|e| usage(e.to_string()))?;
             output::write_atomic(&image_path.with_extension("json"), &json)?;
         }
     }
     report_frames(&args.profiling, &renderer, &warm_up, &frames)?;
-    let devices: Vec<String> = renderer
-        .plan()
-        .devices
-        .iter()
-        .map(|d: &DeviceInfo| format!("{} ({})", d.label(), d.name))
-        .collect();
+    let devices: Vec<String> =
+        renderer.plan().devices.iter().map(|d: &DeviceInfo| format!("{} ({})", d.label(), d.name)).collect();
     // What the ranking chose, and each device's share of the render time.
     let total_w: f64 = renderer.weights().iter().sum();
     let mut time_by_device = vec![0u64; exec.devices().len()];
@@ -724,11 +591,7 @@ fn render_with<B: Backend>(
         images[0].cols,
         job.volume_desc,
         devices.join(", "),
-        if fallback {
-            " [CPU reference: no OpenCL]"
-        } else {
-            ""
-        },
+        if fallback { " [CPU reference: no OpenCL]" } else { "" },
         renderer.plan().parts.len(),
         ms[ms.len() / 2],
         if ms.len() > 1 { " median" } else { "" },
@@ -750,10 +613,9 @@ fn report_frames<B: Backend>(
         for f in timed {
             trace.push_frame(f);
         }
-        trace.write_chrome(path).map_err(|e| DrrError::Io {
-            path: path.display().to_string(),
-            message: e.to_string(),
-        })?;
+        trace
+            .write_chrome(path)
+            .map_err(|e| DrrError::Io { path: path.display().to_string(), message: e.to_string() })?;
         println!(
             "drr: trace of {} frames (0: warm-up) -> {} (open in ui.perfetto.dev)",
             timed.len() + 1,
@@ -772,9 +634,7 @@ fn render(args: &RenderArgs) -> Result<(), DrrError> {
     match drr::open_opencl(&|_| true) {
         Ok(exec) => render_with(&exec, args, job, false),
         Err(e) => {
-            eprintln!(
-                "warning: {e}\nwarning: rendering with drr's CPU reference kernels instead (slow)"
-            );
+            eprintln!("warning: {e}\nwarning: rendering with drr's CPU reference kernels instead (slow)");
             let exec = drr::open_simulated(vec![SimDevice::cpu("CPU reference")]);
             render_with(&exec, args, job, true)
         }
@@ -795,9 +655,7 @@ fn main() -> ExitCode {
             // Bad input (flags, graph, scene or volume files) exits 2, as clap does for
             // malformed flags; failures while running exit 1.
             match e {
-                DrrError::Graph(_) | DrrError::Invalid(_) | DrrError::Volume(_) => {
-                    ExitCode::from(2)
-                }
+                DrrError::Graph(_) | DrrError::Invalid(_) | DrrError::Volume(_) => ExitCode::from(2),
                 _ => ExitCode::FAILURE,
             }
         }

@@ -19,34 +19,20 @@ pub enum ReadError {
     #[error("{path}: {message}")]
     Io { path: PathBuf, message: String },
     #[error("{path}: field `{field}`: {message}")]
-    Field {
-        path: PathBuf,
-        field: String,
-        message: String,
-    },
+    Field { path: PathBuf, field: String, message: String },
     #[error("{path}: {message}")]
     Format { path: PathBuf, message: String },
 }
 
 impl ReadError {
     pub fn io(path: &Path, e: impl std::fmt::Display) -> ReadError {
-        ReadError::Io {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        }
+        ReadError::Io { path: path.to_path_buf(), message: e.to_string() }
     }
     pub fn field(path: &Path, field: impl Into<String>, message: impl Into<String>) -> ReadError {
-        ReadError::Field {
-            path: path.to_path_buf(),
-            field: field.into(),
-            message: message.into(),
-        }
+        ReadError::Field { path: path.to_path_buf(), field: field.into(), message: message.into() }
     }
     pub fn format(path: &Path, message: impl Into<String>) -> ReadError {
-        ReadError::Format {
-            path: path.to_path_buf(),
-            message: message.into(),
-        }
+        ReadError::Format { path: path.to_path_buf(), message: message.into() }
     }
 }
 
@@ -75,10 +61,7 @@ pub fn format_of(path: &Path) -> Result<Format, ReadError> {
     if path.is_dir() {
         return Ok(Format::Dicom);
     }
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().to_ascii_lowercase())
-        .unwrap_or_default();
+    let name = path.file_name().map(|n| n.to_string_lossy().to_ascii_lowercase()).unwrap_or_default();
     if name.ends_with(".nii") || name.ends_with(".nii.gz") {
         Ok(Format::Nifti)
     } else if name.ends_with(".mha") || name.ends_with(".mhd") {

@@ -127,11 +127,7 @@ fn leave(o: f32, d: f32, lo: f32, hi: f32) -> f32 {
 
 fn block_of(a: &MarchArgs, x: i32, y: i32, z: i32) -> (i32, i32, i32) {
     let s = a.blocks[3];
-    (
-        x.clamp(0, a.dims[0] - 1) >> s,
-        y.clamp(0, a.dims[1] - 1) >> s,
-        z.clamp(0, a.dims[2] - 1) >> s,
-    )
+    (x.clamp(0, a.dims[0] - 1) >> s, y.clamp(0, a.dims[1] - 1) >> s, z.clamp(0, a.dims[2] - 1) >> s)
 }
 
 fn block_empty(occ: &[f32], a: &MarchArgs, x: i32, y: i32, z: i32) -> bool {
@@ -140,14 +136,7 @@ fn block_empty(occ: &[f32], a: &MarchArgs, x: i32, y: i32, z: i32) -> bool {
 }
 
 /// One pixel of the march kernel and the samples (or cells) it visited.
-pub fn march_pixel_counted(
-    vol: &[f32],
-    occ: &[f32],
-    a: &MarchArgs,
-    model: MarchModel,
-    r: i32,
-    c: i32,
-) -> (f32, u64) {
+pub fn march_pixel_counted(vol: &[f32], occ: &[f32], a: &MarchArgs, model: MarchModel, r: i32, c: i32) -> (f32, u64) {
     let mut steps_taken = 0u64;
     let (cc, rr) = ((a.rect[1] + c) as f32, (a.rect[0] + r) as f32);
     let ox = a.a00[0] + cc * a.dcol[0] + rr * a.drow[0];
@@ -186,11 +175,8 @@ pub fn march_pixel_counted(
             let mut ix = first_cell(ox + t * dx, ctr[0], lo[0], hi[0]);
             let mut iy = first_cell(oy + t * dy, ctr[1], lo[1], hi[1]);
             let mut iz = first_cell(oz + t * dz, ctr[2], lo[2], hi[2]);
-            let (mut nx, mut ny, mut nz) = (
-                face(ox, dx, rx, ix, ctr[0]),
-                face(oy, dy, ry, iy, ctr[1]),
-                face(oz, dz, rz, iz, ctr[2]),
-            );
+            let (mut nx, mut ny, mut nz) =
+                (face(ox, dx, rx, ix, ctr[0]), face(oy, dy, ry, iy, ctr[1]), face(oz, dz, rz, iz, ctr[2]));
             let mut checked = -1i32;
             let steps = (hi[0] - lo[0]) + (hi[1] - lo[1]) + (hi[2] - lo[2]) + 3;
             for _ in 0..steps {
@@ -223,9 +209,7 @@ pub fn march_pixel_counted(
                 }
                 let te = nx.min(ny).min(nz.min(t1));
                 if te > t {
-                    let v = vol[((lz as usize) * a.dims[1] as usize + ly as usize)
-                        * a.dims[0] as usize
-                        + lx as usize];
+                    let v = vol[((lz as usize) * a.dims[1] as usize + ly as usize) * a.dims[0] as usize + lx as usize];
                     sum = kahan_add(sum, v * (te - t), &mut comp);
                     steps_taken += 1;
                     t = te;
@@ -245,13 +229,7 @@ pub fn march_pixel_counted(
                     iz += sz;
                     nz = face(oz, dz, rz, iz, ctr[2]);
                 }
-                if ix < lo[0]
-                    || ix >= hi[0]
-                    || iy < lo[1]
-                    || iy >= hi[1]
-                    || iz < lo[2]
-                    || iz >= hi[2]
-                {
+                if ix < lo[0] || ix >= hi[0] || iy < lo[1] || iy >= hi[1] || iz < lo[2] || iz >= hi[2] {
                     break;
                 }
             }
@@ -267,30 +245,22 @@ pub fn march_pixel_counted(
         let mut k = k0;
         while k < k1 {
             let t = (k as f32 + 0.5) * dt;
-            let (px, py, pz) = (
-                (ox + t * dx) + ctr[0],
-                (oy + t * dy) + ctr[1],
-                (oz + t * dz) + ctr[2],
-            );
-            let (lx, ly, lz) = (
-                px.floor() as i32 - a.origin[0],
-                py.floor() as i32 - a.origin[1],
-                pz.floor() as i32 - a.origin[2],
-            );
+            let (px, py, pz) = ((ox + t * dx) + ctr[0], (oy + t * dy) + ctr[1], (oz + t * dz) + ctr[2]);
+            let (lx, ly, lz) =
+                (px.floor() as i32 - a.origin[0], py.floor() as i32 - a.origin[1], pz.floor() as i32 - a.origin[2]);
             if block_empty(occ, a, lx, ly, lz) {
                 // Skip to the first sample past the empty block (as march.cl does).
                 let (cx, cy, cz) = block_of(a, lx, ly, lz);
                 let bx0 = (a.origin[0] + cx * bs) as f32 - ctr[0];
                 let by0 = (a.origin[1] + cy * bs) as f32 - ctr[1];
                 let bz0 = (a.origin[2] + cz * bs) as f32 - ctr[2];
-                let tb = leave(ox, dx, bx0, bx0 + bs as f32)
-                    .min(leave(oy, dy, by0, by0 + bs as f32))
-                    .min(leave(oz, dz, bz0, bz0 + bs as f32));
-                let kn = if tb.is_finite() {
-                    (tb / dt - 0.5).ceil() as i32
-                } else {
-                    k1
-                };
+                let tb = leave(ox, dx, bx0, bx0 + bs as f32).min(leave(oy, dy, by0, by0 + bs as f32)).min(leave(
+                    oz,
+                    dz,
+                    bz0,
+                    bz0 + bs as f32,
+                ));
+                let kn = if tb.is_finite() { (tb / dt - 0.5).ceil() as i32 } else { k1 };
                 k = kn.max(k + 1);
                 continue;
             }
@@ -303,14 +273,7 @@ pub fn march_pixel_counted(
 }
 
 /// One pixel of the march kernel: the line integral of this brick along the pixel's ray.
-pub fn march_pixel(
-    vol: &[f32],
-    occ: &[f32],
-    a: &MarchArgs,
-    model: MarchModel,
-    r: i32,
-    c: i32,
-) -> f32 {
+pub fn march_pixel(vol: &[f32], occ: &[f32], a: &MarchArgs, model: MarchModel, r: i32, c: i32) -> f32 {
     march_pixel_counted(vol, occ, a, model, r, c).0
 }
 
@@ -345,36 +308,23 @@ pub(crate) fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     let occ: &[f32] = l.take_f32(19)?;
     let nblocks: usize = a.blocks[..3].iter().map(|&b| b.max(0) as usize).product();
     if occ.len() < nblocks {
-        return Err(format!(
-            "occupancy holds {} blocks, {nblocks} needed",
-            occ.len()
-        ));
+        return Err(format!("occupancy holds {} blocks, {nblocks} needed", occ.len()));
     }
     let tile = l.take_f32(1)?;
     let (rows, cols) = (a.rect[2].max(0) as usize, a.rect[3].max(0) as usize);
     if tile.len() < rows * cols {
-        return Err(format!(
-            "tile holds {} values, rect needs {}",
-            tile.len(),
-            rows * cols
-        ));
+        return Err(format!("tile holds {} values, rect needs {}", tile.len(), rows * cols));
     }
-    let need =
-        (a.dims[0].max(0) as usize) * (a.dims[1].max(0) as usize) * (a.dims[2].max(0) as usize);
+    let need = (a.dims[0].max(0) as usize) * (a.dims[1].max(0) as usize) * (a.dims[2].max(0) as usize);
     if vol.len() < need {
-        return Err(format!(
-            "brick holds {} voxels, dims need {need}",
-            vol.len()
-        ));
+        return Err(format!("brick holds {} voxels, dims need {need}", vol.len()));
     }
     if rows == 0 || cols == 0 {
         return Ok(());
     }
     // Rows in parallel: the host queue and the simulated backend use this for whole images.
     let work = &l.work;
-    let threads = std::thread::available_parallelism()
-        .map_or(1, |n| n.get())
-        .min(rows);
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(rows);
     let rows_per = rows.div_ceil(threads);
     std::thread::scope(|s| {
         for (chunk_i, chunk) in tile[..rows * cols].chunks_mut(rows_per * cols).enumerate() {
@@ -400,16 +350,8 @@ pub(crate) fn occupancy_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     let blocks = l.i32x4(3)?;
     let vol: &[f32] = l.take_f32(0)?;
     let occ = l.take_f32(2)?;
-    let (nx, ny, nz) = (
-        dims[0].max(0) as usize,
-        dims[1].max(0) as usize,
-        dims[2].max(0) as usize,
-    );
-    let (bx, by, bz) = (
-        blocks[0].max(0) as usize,
-        blocks[1].max(0) as usize,
-        blocks[2].max(0) as usize,
-    );
+    let (nx, ny, nz) = (dims[0].max(0) as usize, dims[1].max(0) as usize, dims[2].max(0) as usize);
+    let (bx, by, bz) = (blocks[0].max(0) as usize, blocks[1].max(0) as usize, blocks[2].max(0) as usize);
     if vol.len() < nx * ny * nz || occ.len() < bx * by * bz {
         return Err("occupancy: buffers smaller than their dims".into());
     }

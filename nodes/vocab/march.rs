@@ -6,8 +6,8 @@
 
 use drr_engine::record::AfterSetupCtx;
 use drr_engine::{
-    Arg, Describe, DescribeCtx, DeviceInfo, DeviceKind, ImageFormat, MemDesc, Node, NodeError,
-    ParamProblem, Port, RecordCtx, Stage,
+    Arg, Describe, DescribeCtx, DeviceInfo, DeviceKind, ImageFormat, MemDesc, Node, NodeError, ParamProblem, Port,
+    RecordCtx, Stage,
 };
 use serde::{Deserialize, Serialize};
 
@@ -99,13 +99,7 @@ pub fn march_args(
             let m = (dot(sub(centre_w, s), normal) / along).max(1e-6);
             let a00_w = add(s, scale(sub(p00, s), m));
             let d00 = to_index.linear(sub(a00_w, s));
-            (
-                f4(d00, 1.0),
-                a00_w,
-                scale(proj.col_step_in_world, m),
-                scale(proj.row_step_in_world, m),
-                1.0 / m - 1.0,
-            )
+            (f4(d00, 1.0), a00_w, scale(proj.col_step_in_world, m), scale(proj.row_step_in_world, m), 1.0 / m - 1.0)
         }
         Source::Direction(u) => {
             let across = dot(u, normal);
@@ -142,12 +136,7 @@ pub fn march_args(
         mx: f4(world.m[0], 0.0),
         my: f4(world.m[1], 0.0),
         mz: f4(world.m[2], 0.0),
-        rect: [
-            rect.row0 as i32,
-            rect.col0 as i32,
-            rect.rows as i32,
-            rect.cols as i32,
-        ],
+        rect: [rect.row0 as i32, rect.col0 as i32, rect.rows as i32, rect.cols as i32],
         step_mm: (step_voxels as f64 * grid.min_spacing_mm()) as f32,
         centre: f4(centre, 0.0),
         trange: [-1.0, t_det as f32, 0.0, 0.0],
@@ -162,28 +151,12 @@ pub fn march_args(
 /// front of the source. None when the brick projects off the detector.
 pub fn tile_rect(grid: &Grid, brick: &Brick, model: Model, view: &View) -> Option<TileRect> {
     let proj = &view.projection;
-    let full = TileRect {
-        row0: 0,
-        col0: 0,
-        rows: proj.rows,
-        cols: proj.cols,
-    };
+    let full = TileRect { row0: 0, col0: 0, rows: proj.rows, cols: proj.cols };
     let (lo, hi) = brick.region(model);
     let (world, _) = view.grid_transforms(grid)?;
-    let (mut rmin, mut rmax, mut cmin, mut cmax) = (
-        f64::INFINITY,
-        f64::NEG_INFINITY,
-        f64::INFINITY,
-        f64::NEG_INFINITY,
-    );
+    let (mut rmin, mut rmax, mut cmin, mut cmax) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
     for corner in 0..8 {
-        let p = [0, 1, 2].map(|a| {
-            if corner >> a & 1 == 1 {
-                hi[a] as f64
-            } else {
-                lo[a] as f64
-            }
-        });
+        let p = [0, 1, 2].map(|a| if corner >> a & 1 == 1 { hi[a] as f64 } else { lo[a] as f64 });
         match proj.project(world.apply(p)) {
             Some((r, c)) if r.is_finite() && c.is_finite() => {
                 rmin = rmin.min(r);
@@ -201,32 +174,22 @@ pub fn tile_rect(grid: &Grid, brick: &Brick, model: Model, view: &View) -> Optio
     if r1 < r0 || c1 < c0 {
         return None;
     }
-    Some(TileRect {
-        row0: r0 as usize,
-        col0: c0 as usize,
-        rows: (r1 - r0) as usize + 1,
-        cols: (c1 - c0) as usize + 1,
-    })
+    Some(TileRect { row0: r0 as usize, col0: c0 as usize, rows: (r1 - r0) as usize + 1, cols: (c1 - c0) as usize + 1 })
 }
 
 impl RayMarch {
     /// Image sampling where the device has hardware for it; buffers otherwise (and always when
     /// streaming, where slots are reused by bricks of different sizes).
-    pub fn use_image(
-        &self,
-        device: Option<&DeviceInfo>,
-        brick: &Brick,
-        streaming: bool,
-    ) -> Result<bool, NodeError> {
+    pub fn use_image(&self, device: Option<&DeviceInfo>, brick: &Brick, streaming: bool) -> Result<bool, NodeError> {
         let Some(d) = device else { return Ok(false) };
         let dims = brick.stored_dims();
         let fits = d.image_support && (0..3).all(|a| dims[a] <= d.image3d_max[a]);
         match self.sampler {
             Sampler::Buffer => Ok(false),
             Sampler::Auto => Ok(fits && d.kind == DeviceKind::Gpu && !streaming),
-            Sampler::Image if streaming => Err(NodeError::new(
-                "sampler Image cannot be used while streaming bricks; use Auto or Buffer",
-            )),
+            Sampler::Image if streaming => {
+                Err(NodeError::new("sampler Image cannot be used while streaming bricks; use Auto or Buffer"))
+            }
             Sampler::Image if fits => Ok(true),
             Sampler::Image => Err(NodeError::new(format!(
                 "sampler Image: {} cannot hold a {dims:?} 3D image (max {:?}, image support {})",
@@ -260,17 +223,11 @@ impl Node for RayMarch {
     fn check(&self) -> Vec<ParamProblem> {
         let mut out = Vec::new();
         if !(self.step_voxels.is_finite() && self.step_voxels > 0.0) {
-            out.push(problem(
-                "step_voxels",
-                format!("{} must be greater than 0", self.step_voxels),
-            ));
+            out.push(problem("step_voxels", format!("{} must be greater than 0", self.step_voxels)));
         } else if self.step_voxels > 100.0 {
             out.push(problem(
                 "step_voxels",
-                format!(
-                    "{} voxels skips nearly everything; use at most 100",
-                    self.step_voxels
-                ),
+                format!("{} voxels skips nearly everything; use at most 100", self.step_voxels),
             ));
         }
         out
@@ -285,22 +242,12 @@ impl Node for RayMarch {
         let mut scratch = vec![("occupancy", occ)];
         let image = self.use_image(ctx.device, b, ctx.streaming)?;
         if image {
-            scratch.push((
-                "volume",
-                MemDesc::Image3d {
-                    dims: b.stored_dims(),
-                    format: ImageFormat::R32F,
-                },
-            ));
+            scratch.push(("volume", MemDesc::Image3d { dims: b.stored_dims(), format: ImageFormat::R32F }));
         }
         Ok(Describe {
             outputs: vec![(MemDesc::buffer_f32(rows * cols), Stage::Frame)],
             scratch,
-            host_scratch: if ctx.streaming {
-                vec![]
-            } else {
-                vec![("occupancy", occ)]
-            },
+            host_scratch: if ctx.streaming { vec![] } else { vec![("occupancy", occ)] },
             // With an image the brick buffer is only read to fill it.
             setup_only_inputs: if image { vec![0] } else { vec![] },
             ..Describe::default()
@@ -326,11 +273,7 @@ impl Node for RayMarch {
             None,
         );
         if !ctx.streaming() {
-            ctx.copy(
-                ctx.scratch(0),
-                ctx.host_scratch(0),
-                nb.iter().product::<usize>() * 4,
-            );
+            ctx.copy(ctx.scratch(0), ctx.host_scratch(0), nb.iter().product::<usize>() * 4);
         }
         if self.use_image(ctx.device(), b, ctx.streaming())? {
             ctx.copy(src, ctx.scratch(1), b.stored_voxels() * 4);
@@ -340,12 +283,8 @@ impl Node for RayMarch {
 
     fn after_setup(&self, ctx: &mut AfterSetupCtx<'_>) -> Result<(), NodeError> {
         let bytes = ctx.read_host_scratch(0)?;
-        let occ: &[f32] =
-            bytemuck::try_cast_slice(&bytes).map_err(|e| NodeError::new(e.to_string()))?;
-        let o = Occupancy {
-            occupied_blocks: occ.iter().filter(|&&v| v > 0.0).count(),
-            blocks: occ.len(),
-        };
+        let occ: &[f32] = bytemuck::try_cast_slice(&bytes).map_err(|e| NodeError::new(e.to_string()))?;
+        let o = Occupancy { occupied_blocks: occ.iter().filter(|&&v| v > 0.0).count(), blocks: occ.len() };
         ctx.set_meta(ctx.scratch(0), 0, o);
         Ok(())
     }
@@ -364,14 +303,8 @@ impl Node for RayMarch {
             )));
         }
         // Nothing to draw: an empty brick, or one the view misses.
-        let empty = ctx
-            .meta::<Occupancy>(ctx.scratch(0))
-            .is_some_and(|o| o.empty());
-        let args = if empty {
-            None
-        } else {
-            march_args(&part.grid, b, self.model, self.step_voxels, view)
-        };
+        let empty = ctx.meta::<Occupancy>(ctx.scratch(0)).is_some_and(|o| o.empty());
+        let args = if empty { None } else { march_args(&part.grid, b, self.model, self.step_voxels, view) };
         let Some(a) = args else {
             ctx.set_meta(tile, 0, TileRect::EMPTY);
             return Ok(());
@@ -386,10 +319,7 @@ impl Node for RayMarch {
         let volume = if image { ctx.scratch(1) } else { ctx.input(0) };
         ctx.launch(
             &kernels::MARCH,
-            vec![
-                ("MODEL", self.model_define().to_string()),
-                ("SAMPLER", if image { "1" } else { "0" }.to_string()),
-            ],
+            vec![("MODEL", self.model_define().to_string()), ("SAMPLER", if image { "1" } else { "0" }.to_string())],
             vec![
                 Arg::Read(volume),
                 Arg::Write(tile),

@@ -65,11 +65,7 @@ impl SimDevice {
 #[derive(Clone, Debug, PartialEq)]
 pub enum Fault {
     /// Kernel `entry` on `device` fails; `late` makes the failure surface at wait, not enqueue.
-    KernelFails {
-        device: usize,
-        entry: String,
-        late: bool,
-    },
+    KernelFails { device: usize, entry: String, late: bool },
     /// The device disappears after `after` more commands.
     DeviceLost { device: usize, after: usize },
     /// Kernel `entry` on `device` leaves its outputs untouched (zeros): a silent wrong result.
@@ -143,11 +139,7 @@ impl SimBackend {
             specs,
             infos,
             faults: Mutex::new(Vec::new()),
-            state: Mutex::new(State {
-                clocks: vec![[0; 2]; n],
-                lost: vec![false; n],
-                commands_left: vec![None; n],
-            }),
+            state: Mutex::new(State { clocks: vec![[0; 2]; n], lost: vec![false; n], commands_left: vec![None; n] }),
             allocated: Arc::new(Mutex::new(vec![0; n])),
         }
     }
@@ -201,19 +193,11 @@ impl Backend for SimBackend {
         &self.infos
     }
 
-    fn alloc(
-        &self,
-        device: DeviceId,
-        desc: &MemDesc,
-        label: &str,
-    ) -> Result<Self::Mem, BackendError> {
+    fn alloc(&self, device: DeviceId, desc: &MemDesc, label: &str) -> Result<Self::Mem, BackendError> {
         let d = device.0;
         let bytes = desc.bytes() as u64;
         if self.state.lock().lost[d] {
-            return Err(BackendError::DeviceLost {
-                device: self.label(d),
-                detail: "lost before allocation".into(),
-            });
+            return Err(BackendError::DeviceLost { device: self.label(d), detail: "lost before allocation".into() });
         }
         let mut allocated = self.allocated.lock();
         let info = &self.infos[d];
@@ -252,10 +236,7 @@ impl Backend for SimBackend {
                 st.commands_left[d] = Some(left.saturating_sub(1));
             }
             if st.lost[d] {
-                return Err(BackendError::DeviceLost {
-                    device: self.label(d),
-                    detail: "simulated loss".into(),
-                });
+                return Err(BackendError::DeviceLost { device: self.label(d), detail: "simulated loss".into() });
             }
         }
         let spec = &self.specs[d];
@@ -277,9 +258,7 @@ impl Backend for SimBackend {
                 unsafe { std::ptr::copy_nonoverlapping(g.bytes().as_ptr(), dst, n) };
                 len as f64 / spec.bytes_per_ns
             }
-            DeviceOp::Copy {
-                src, dst, bytes, ..
-            } => {
+            DeviceOp::Copy { src, dst, bytes, .. } => {
                 if Arc::ptr_eq(src, dst) {
                     return Err(BackendError::Other("copy onto itself".into()));
                 }
@@ -289,21 +268,11 @@ impl Backend for SimBackend {
                 t.bytes_mut()[..n].copy_from_slice(&s.bytes()[..n]);
                 bytes as f64 / spec.bytes_per_ns
             }
-            DeviceOp::Launch {
-                kernel,
-                defines,
-                args,
-                global,
-                local,
-            } => {
+            DeviceOp::Launch { kernel, defines, args, global, local } => {
                 let faults = self.faults.lock().clone();
                 for f in &faults {
                     match f {
-                        Fault::KernelFails {
-                            device,
-                            entry,
-                            late,
-                        } if *device == d && entry == kernel.entry => {
+                        Fault::KernelFails { device, entry, late } if *device == d && entry == kernel.entry => {
                             let e = BackendError::Other(format!(
                                 "simulated failure of kernel {entry} on {}",
                                 self.label(d)
@@ -317,7 +286,9 @@ impl Backend for SimBackend {
                         _ => {}
                     }
                 }
-                let skip = faults.iter().any(|f| matches!(f, Fault::KernelSkips { device, entry } if *device == d && entry == kernel.entry));
+                let skip = faults.iter().any(
+                    |f| matches!(f, Fault::KernelSkips { device, entry } if *device == d && entry == kernel.entry),
+                );
                 let items: usize = global.iter().product();
                 let mut work = 0u64;
                 if !skip && late_error.is_none() {
@@ -341,18 +312,14 @@ impl Backend for SimBackend {
                         }
                     }
                     let mut guards: Vec<_> = mems.iter().map(|m| m.data.lock()).collect();
-                    let mut slices: Vec<Option<&mut [u8]>> =
-                        guards.iter_mut().map(|g| Some(g.bytes_mut())).collect();
+                    let mut slices: Vec<Option<&mut [u8]>> = guards.iter_mut().map(|g| Some(g.bytes_mut())).collect();
                     let mut k = 0;
                     let cpu_args = args
                         .iter()
                         .map(|a| match a {
                             DeviceArg::Mem(_, desc) => {
                                 k += 1;
-                                CpuArg::Mem {
-                                    desc: *desc,
-                                    bytes: slices[k - 1].take(),
-                                }
+                                CpuArg::Mem { desc: *desc, bytes: slices[k - 1].take() }
                             }
                             DeviceArg::U32(v) => CpuArg::U32(*v),
                             DeviceArg::I32(v) => CpuArg::I32(*v),
@@ -362,14 +329,8 @@ impl Backend for SimBackend {
                         })
                         .collect();
                     let _ = local;
-                    work =
-                        super::run_cpu_kernel(kernel, defines, global, cpu_args).map_err(|e| {
-                            BackendError::Other(format!(
-                                "{} on {}: {e}",
-                                kernel.entry,
-                                self.label(d)
-                            ))
-                        })?;
+                    work = super::run_cpu_kernel(kernel, defines, global, cpu_args)
+                        .map_err(|e| BackendError::Other(format!("{} on {}: {e}", kernel.entry, self.label(d))))?;
                 }
                 // A kernel costs its work items, or the work it reports when that is more
                 // (a ray march: its samples).
@@ -383,12 +344,7 @@ impl Backend for SimBackend {
         let end = start + cost_ns.max(1.0).round() as u64;
         *lane_clock = end;
         Ok(Arc::new(SimEvent {
-            timing: DeviceTiming {
-                queued_ns: start,
-                submit_ns: start,
-                start_ns: start,
-                end_ns: end,
-            },
+            timing: DeviceTiming { queued_ns: start, submit_ns: start, start_ns: start, end_ns: end },
             error: late_error,
         }))
     }
