@@ -12,8 +12,10 @@
 // Specialisation:
 //   MODEL    0 nearest, 1 trilinear, 2 exact (piecewise-constant voxels, radiological path)
 //   SAMPLER  0 buffer (CPU devices: software image sampling is slow), 1 image3d (GPUs)
+//   STORAGE  0 float; 1 int16, each brick normalised by its largest |value| (qscale[0]);
+//            2 half
 //
-// Rust mirror: nodes/kernels.rs (march_pixel). Keep the arithmetic in the same order: with
+// Rust mirror: nodes/kernels/march.rs (march_pixel). Keep the arithmetic in the same order: with
 // FP_CONTRACT off and correctly rounded division the two agree to the last bit.
 #pragma OPENCL FP_CONTRACT OFF
 
@@ -22,6 +24,21 @@
 #endif
 #ifndef SAMPLER
 #define SAMPLER 0
+#endif
+#ifndef STORAGE
+#define STORAGE 0
+#endif
+
+// Buffer voxels as float: raw values (int16 ones are scaled after sampling, see vscale).
+#if STORAGE == 1
+#define VOXEL_T short
+#define LD(p, i) ((float)(p)[i])
+#elif STORAGE == 2
+#define VOXEL_T half
+#define LD(p, i) vload_half((i), (p))
+#else
+#define VOXEL_T float
+#define LD(p, i) ((p)[i])
 #endif
 
 #if SAMPLER == 1
@@ -33,13 +50,13 @@ __constant sampler_t vol_sampler = CLK_NORMALIZED_COORDS_FALSE | CLK_ADDRESS_CLA
 #endif
 #define VOLUME_ARG __read_only image3d_t vol
 #else
-#define VOLUME_ARG __global const float* vol
+#define VOLUME_ARG __global const VOXEL_T* vol
 #endif
 
 #if SAMPLER == 0
-inline float voxel(__global const float* vol, int4 dims, int x, int y, int z) {
+inline float voxel(__global const VOXEL_T* vol, int4 dims, int x, int y, int z) {
     if (x < 0 || y < 0 || z < 0 || x >= dims.x || y >= dims.y || z >= dims.z) return 0.0f;
-    return vol[((size_t)z * (size_t)dims.y + (size_t)y) * (size_t)dims.x + (size_t)x];
+    return LD(vol, ((size_t)z * (size_t)dims.y + (size_t)y) * (size_t)dims.x + (size_t)x);
 }
 #endif
 
@@ -61,9 +78,11 @@ inline float sample(VOLUME_ARG, int4 origin, int4 dims, float px, float py, floa
     if (x >= 0 && y >= 0 && z >= 0 && x + 1 < dims.x && y + 1 < dims.y && z + 1 < dims.z) {
         // The whole 2x2x2 footprint is stored: no bounds checks.
         size_t sy = (size_t)dims.x, sz = (size_t)dims.x * (size_t)dims.y;
-        __global const float* p = vol + (size_t)z * sz + (size_t)y * sy + (size_t)x;
-        float c00 = p[0] + wx * (p[1] - p[0]), c10 = p[sy] + wx * (p[sy + 1] - p[sy]);
-        float c01 = p[sz] + wx * (p[sz + 1] - p[sz]), c11 = p[sz + sy] + wx * (p[sz + sy + 1] - p[sz + sy]);
+        size_t i = (size_t)z * sz + (size_t)y * sy + (size_t)x;
+        float v0 = LD(vol, i), v1 = LD(vol, i + 1), v2 = LD(vol, i + sy), v3 = LD(vol, i + sy + 1);
+        float v4 = LD(vol, i + sz), v5 = LD(vol, i + sz + 1), v6 = LD(vol, i + sz + sy), v7 = LD(vol, i + sz + sy + 1);
+        float c00 = v0 + wx * (v1 - v0), c10 = v2 + wx * (v3 - v2);
+        float c01 = v4 + wx * (v5 - v4), c11 = v6 + wx * (v7 - v6);
         float c0 = c00 + wy * (c10 - c00), c1 = c01 + wy * (c11 - c01);
         return c0 + wz * (c1 - c0);
     }
@@ -83,7 +102,7 @@ inline float cell(VOLUME_ARG, int4 dims, int x, int y, int z) {
 #if SAMPLER == 1
     return read_imagef(vol, vol_sampler, (float4)((float)x + 0.5f, (float)y + 0.5f, (float)z + 0.5f, 0.0f)).x;
 #else
-    return vol[((size_t)z * (size_t)dims.y + (size_t)y) * (size_t)dims.x + (size_t)x];
+    return LD(vol, ((size_t)z * (size_t)dims.y + (size_t)y) * (size_t)dims.x + (size_t)x);
 #endif
 }
 
@@ -120,6 +139,28 @@ inline int first_cell(float x, float centre, int core_lo, int core_hi) {
     return clamp((int)floor(x + centre + 0.5f), core_lo, core_hi - 1);
 }
 
+
+// The int16 scale of a brick: its largest |value|, from its occupancy blocks (one work item).
+__kernel void abs_max(__global const float* occ, uint n, __global float* qscale) {
+    if (get_global_id(0) != 0) return;
+    float m = 0.0f;
+    for (uint i = 0; i < n; ++i) m = fmax(m, occ[i]);
+    qscale[0] = m;
+}
+
+// Stores a float brick as int16 (round(v / max|v| * 32767)) or half (round to nearest even).
+__kernel void quantize(__global const float* src, __global VOXEL_T* dst, uint n, __global const float* qscale) {
+    uint i = get_global_id(0);
+    if (i >= n) return;
+#if STORAGE == 1
+    float m = qscale[0];
+    dst[i] = m > 0.0f ? (short)clamp(rint(src[i] / m * 32767.0f), -32767.0f, 32767.0f) : (short)0;
+#elif STORAGE == 2
+    vstore_half_rte(src[i], i, dst);
+#else
+    dst[i] = src[i];
+#endif
+}
 
 // Largest |value| of each block of 2^blocks.w voxels per side, with the one-voxel apron on the
 // high side that interpolation reads: a block of 0 means every sample whose lower corner voxel
@@ -173,8 +214,16 @@ __kernel void march(
     int4 core_lo,       // voxels this brick owns (exact model): [core_lo, core_hi)
     int4 core_hi,
     __global const float* occ,  // occupancy blocks (see occupancy)
-    int4 blocks)        // blocks per axis; w = log2 of the block size
+    int4 blocks,        // blocks per axis; w = log2 of the block size
+    __global const float* qscale)  // STORAGE 1: the brick's largest |value|
 {
+    // What a raw sample is multiplied by: int16 buffers hold value / max * 32767, int16 images
+    // read back as value / max (snorm).
+#if STORAGE == 1 && SAMPLER == 1
+    float vscale = qscale[0];
+#elif STORAGE == 1
+    float vscale = qscale[0] / 32767.0f;
+#endif
     int c = get_global_id(0), r = get_global_id(1);
     if (c >= rect.w || r >= rect.z) return;
     float cc = (float)(rect.y + c), rr = (float)(rect.x + r);
@@ -241,7 +290,11 @@ __kernel void march(
             }
             float te = fmin(fmin(nx, ny), fmin(nz, t1));
             if (te > t) {
-                sum = kahan_add(sum, cell(vol, dims, lx, ly, lz) * (te - t), &comp);
+                float v = cell(vol, dims, lx, ly, lz);
+#if STORAGE == 1
+                v = v * vscale;
+#endif
+                sum = kahan_add(sum, v * (te - t), &comp);
                 t = te;
             }
             if (te >= t1) break;
@@ -276,7 +329,11 @@ __kernel void march(
                 k = max(kn, k + 1);
                 continue;
             }
-            sum = kahan_add(sum, sample(vol, origin, dims, px, py, pz), &comp);
+            float v = sample(vol, origin, dims, px, py, pz);
+#if STORAGE == 1
+            v = v * vscale;
+#endif
+            sum = kahan_add(sum, v, &comp);
             ++k;
         }
     }

@@ -448,12 +448,12 @@ fn split_chains_that_need_more_halo_are_refused() {
 #[test]
 fn streamed_bricks_filter_like_resident_ones() {
     let small =
-        drr::open_simulated(vec![drr::engine::backend::sim::SimDevice::cpu("small").memory(80 << 10).context(0)]);
+        drr::open_simulated(vec![drr::engine::backend::sim::SimDevice::cpu("small").memory(160 << 10).context(0)]);
     let vol = speckled();
     let ps = views([12, 14], [60.0, 72.0]);
     for pre in [CHAINS[0], CHAINS[1], CHAINS[2], "Downsample(factor: 2), Gaussian(sigma_voxels: 0.3)"] {
-        // Decompose budgets bricks only; the filters' work buffers need the rest.
-        let g = graph("memory_fraction: 0.4", pre, "", "");
+        // Decompose budgets bricks and tiles; the filters' work buffers need the rest.
+        let g = graph("memory_fraction: 0.21", pre, "", "");
         let want = renders(&sim(1), &g, &vol, &ps);
         let mut r = renderer(&small, &g, &vol, [12, 14]);
         let n = r.plan().parts.len();

@@ -19,13 +19,15 @@ pub enum ImageFormat {
     R16Snorm,
     /// Four half-float channels; only `.x` carries data. (`CL_R` + half reads garbage on PoCL 3.1.)
     Rgba16F,
+    /// One half-float channel: fine on GPUs; PoCL 3.1 reads garbage from it.
+    R16F,
 }
 
 impl ImageFormat {
     pub fn texel_bytes(self) -> usize {
         match self {
             ImageFormat::R32F => 4,
-            ImageFormat::R16Unorm | ImageFormat::R16Snorm => 2,
+            ImageFormat::R16Unorm | ImageFormat::R16Snorm | ImageFormat::R16F => 2,
             ImageFormat::Rgba16F => 8,
         }
     }

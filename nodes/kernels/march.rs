@@ -136,7 +136,15 @@ fn block_empty(occ: &[f32], a: &MarchArgs, x: i32, y: i32, z: i32) -> bool {
 }
 
 /// One pixel of the march kernel and the samples (or cells) it visited.
-pub fn march_pixel_counted(vol: &[f32], occ: &[f32], a: &MarchArgs, model: MarchModel, r: i32, c: i32) -> (f32, u64) {
+pub fn march_pixel_counted(
+    vol: &[f32],
+    occ: &[f32],
+    a: &MarchArgs,
+    model: MarchModel,
+    r: i32,
+    c: i32,
+    vscale: Option<f32>,
+) -> (f32, u64) {
     let mut steps_taken = 0u64;
     let (cc, rr) = ((a.rect[1] + c) as f32, (a.rect[0] + r) as f32);
     let ox = a.a00[0] + cc * a.dcol[0] + rr * a.drow[0];
@@ -209,7 +217,11 @@ pub fn march_pixel_counted(vol: &[f32], occ: &[f32], a: &MarchArgs, model: March
                 }
                 let te = nx.min(ny).min(nz.min(t1));
                 if te > t {
-                    let v = vol[((lz as usize) * a.dims[1] as usize + ly as usize) * a.dims[0] as usize + lx as usize];
+                    let mut v =
+                        vol[((lz as usize) * a.dims[1] as usize + ly as usize) * a.dims[0] as usize + lx as usize];
+                    if let Some(q) = vscale {
+                        v *= q;
+                    }
                     sum = kahan_add(sum, v * (te - t), &mut comp);
                     steps_taken += 1;
                     t = te;
@@ -264,7 +276,11 @@ pub fn march_pixel_counted(vol: &[f32], occ: &[f32], a: &MarchArgs, model: March
                 k = kn.max(k + 1);
                 continue;
             }
-            sum = kahan_add(sum, sample(vol, a, trilinear, px, py, pz), &mut comp);
+            let mut v = sample(vol, a, trilinear, px, py, pz);
+            if let Some(q) = vscale {
+                v *= q;
+            }
+            sum = kahan_add(sum, v, &mut comp);
             steps_taken += 1;
             k += 1;
         }
@@ -274,7 +290,7 @@ pub fn march_pixel_counted(vol: &[f32], occ: &[f32], a: &MarchArgs, model: March
 
 /// One pixel of the march kernel: the line integral of this brick along the pixel's ray.
 pub fn march_pixel(vol: &[f32], occ: &[f32], a: &MarchArgs, model: MarchModel, r: i32, c: i32) -> f32 {
-    march_pixel_counted(vol, occ, a, model, r, c).0
+    march_pixel_counted(vol, occ, a, model, r, c, None).0
 }
 
 pub(crate) fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
@@ -304,7 +320,31 @@ pub(crate) fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
         core_hi: l.i32x4(18)?,
         blocks: l.i32x4(20)?,
     };
-    let vol: &[f32] = l.take_f32(0)?;
+    let storage = define_int(l, "STORAGE", 0)?;
+    let image = define_int(l, "SAMPLER", 0)? == 1;
+    let qscale = l.take_f32(21)?.first().copied().unwrap_or(0.0);
+    let raw = l.take(0)?;
+    // The voxels as the kernel sees them before scaling: int16 as integers from a buffer, as
+    // value / 32767 (snorm) from an image; half exactly widened.
+    let decoded: Vec<f32>;
+    let (vol, vscale): (&[f32], Option<f32>) = match storage {
+        0 => (bytemuck::try_cast_slice(raw).map_err(|e| format!("brick: {e}"))?, None),
+        1 => {
+            let q: &[i16] = bytemuck::try_cast_slice(raw).map_err(|e| format!("brick: {e}"))?;
+            decoded = if image {
+                q.iter().map(|&v| (v as f32 / 32767.0).max(-1.0)).collect()
+            } else {
+                q.iter().map(|&v| v as f32).collect()
+            };
+            (&decoded, Some(if image { qscale } else { qscale / 32767.0 }))
+        }
+        2 => {
+            let h: &[u16] = bytemuck::try_cast_slice(raw).map_err(|e| format!("brick: {e}"))?;
+            decoded = h.iter().map(|&b| half::f16::from_bits(b).to_f32()).collect();
+            (&decoded, None)
+        }
+        s => return Err(format!("STORAGE={s} is not a storage")),
+    };
     let occ: &[f32] = l.take_f32(19)?;
     let nblocks: usize = a.blocks[..3].iter().map(|&b| b.max(0) as usize).product();
     if occ.len() < nblocks {
@@ -333,7 +373,7 @@ pub(crate) fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
                 let mut samples = 0u64;
                 for (k, out) in chunk.iter_mut().enumerate() {
                     let r = (chunk_i * rows_per + k / cols) as i32;
-                    let (v, n) = march_pixel_counted(vol, occ, a, model, r, (k % cols) as i32);
+                    let (v, n) = march_pixel_counted(vol, occ, a, model, r, (k % cols) as i32, vscale);
                     *out = v;
                     samples += n;
                 }
@@ -370,6 +410,46 @@ pub(crate) fn occupancy_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
                 }
                 occ[(k * by + j) * bx + i] = m;
             }
+        }
+    }
+    Ok(())
+}
+
+/// CPU mirror of `abs_max` in march.cl.
+pub(crate) fn abs_max_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
+    let n = l.u32(1)? as usize;
+    let occ = l.take_f32(0)?;
+    let q = l.take_f32(2)?;
+    q[0] = occ[..n.min(occ.len())].iter().fold(0f32, |m, &v| m.max(v));
+    Ok(())
+}
+
+/// CPU mirror of `quantize` in march.cl.
+pub(crate) fn quantize_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
+    let storage = define_int(l, "STORAGE", 0)?;
+    let n = l.u32(2)? as usize;
+    let src: &[f32] = l.take_f32(0)?;
+    let dst = l.take(1)?;
+    let m = l.take_f32(3)?.first().copied().unwrap_or(0.0);
+    if src.len() < n {
+        return Err(format!("quantize: {} values for n = {n}", src.len()));
+    }
+    match storage {
+        1 => {
+            let d: &mut [i16] = bytemuck::try_cast_slice_mut(dst).map_err(|e| e.to_string())?;
+            for (d, &v) in d.iter_mut().zip(&src[..n]) {
+                *d = if m > 0.0 { (v / m * 32767.0).round_ties_even().clamp(-32767.0, 32767.0) as i16 } else { 0 };
+            }
+        }
+        2 => {
+            let d: &mut [u16] = bytemuck::try_cast_slice_mut(dst).map_err(|e| e.to_string())?;
+            for (d, &v) in d.iter_mut().zip(&src[..n]) {
+                *d = half::f16::from_f32(v).to_bits();
+            }
+        }
+        _ => {
+            let d: &mut [f32] = bytemuck::try_cast_slice_mut(dst).map_err(|e| e.to_string())?;
+            d[..n].copy_from_slice(&src[..n]);
         }
     }
     Ok(())

@@ -21,6 +21,8 @@ pub static COMPOSITE_CL: ProgramSource =
 
 pub static MARCH: KernelDef = KernelDef { program: &MARCH_CL, entry: "march", cpu: march::march_cpu };
 pub static OCCUPANCY: KernelDef = KernelDef { program: &MARCH_CL, entry: "occupancy", cpu: march::occupancy_cpu };
+pub static ABS_MAX: KernelDef = KernelDef { program: &MARCH_CL, entry: "abs_max", cpu: march::abs_max_cpu };
+pub static QUANTIZE: KernelDef = KernelDef { program: &MARCH_CL, entry: "quantize", cpu: march::quantize_cpu };
 pub static HU_TO_MU: KernelDef = KernelDef { program: &FILTERS_CL, entry: "hu_to_mu", cpu: filters::hu_to_mu_cpu };
 pub static GAIN_OFFSET: KernelDef =
     KernelDef { program: &FILTERS_CL, entry: "gain_offset", cpu: filters::gain_offset_cpu };
@@ -50,6 +52,8 @@ pub static ACCUMULATE: KernelDef =
 pub static ALL: &[&KernelDef] = &[
     &MARCH,
     &OCCUPANCY,
+    &ABS_MAX,
+    &QUANTIZE,
     &HU_TO_MU,
     &GAIN_OFFSET,
     &BEER_LAMBERT,

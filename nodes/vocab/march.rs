@@ -29,6 +29,41 @@ pub enum Sampler {
     Image,
 }
 
+/// How a brick's voxels are stored on the device (memory against precision).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Storage {
+    /// 32-bit floats.
+    #[default]
+    F32,
+    /// 16-bit integers scaled to the brick's largest |value| (relative error 1/65534 of it).
+    I16,
+    /// 16-bit floats (relative error 1/2048 of each value).
+    F16,
+}
+
+impl Storage {
+    fn define(self) -> &'static str {
+        match self {
+            Storage::F32 => "0",
+            Storage::I16 => "1",
+            Storage::F16 => "2",
+        }
+    }
+    pub fn bytes(self) -> usize {
+        match self {
+            Storage::F32 => 4,
+            _ => 2,
+        }
+    }
+    fn image_format(self) -> ImageFormat {
+        match self {
+            Storage::F32 => ImageFormat::R32F,
+            Storage::I16 => ImageFormat::R16Snorm,
+            Storage::F16 => ImageFormat::R16F,
+        }
+    }
+}
+
 fn half() -> f32 {
     0.5
 }
@@ -47,6 +82,8 @@ pub struct RayMarch {
     pub step_voxels: f32,
     #[serde(default)]
     pub sampler: Sampler,
+    #[serde(default)]
+    pub storage: Storage,
 }
 
 /// What setup learnt about a brick's contents (metadata of its occupancy grid).
@@ -177,13 +214,18 @@ pub fn tile_rect(grid: &Grid, brick: &Brick, model: Model, view: &View) -> Optio
     Some(TileRect { row0: r0 as usize, col0: c0 as usize, rows: (r1 - r0) as usize + 1, cols: (c1 - c0) as usize + 1 })
 }
 
+/// Scratch descriptions, and the indices of the converted brick and of the image.
+type ScratchLayout = (Vec<(&'static str, MemDesc)>, Option<usize>, Option<usize>);
+
 impl RayMarch {
     /// Image sampling where the device has hardware for it; buffers otherwise (and always when
     /// streaming, where slots are reused by bricks of different sizes).
     pub fn use_image(&self, device: Option<&DeviceInfo>, brick: &Brick, streaming: bool) -> Result<bool, NodeError> {
         let Some(d) = device else { return Ok(false) };
         let dims = brick.stored_dims();
-        let fits = d.image_support && (0..3).all(|a| dims[a] <= d.image3d_max[a]);
+        // PoCL 3.1 reads garbage from one-channel half images.
+        let pocl_half = self.storage == Storage::F16 && d.platform.contains("Portable Computing Language");
+        let fits = d.image_support && (0..3).all(|a| dims[a] <= d.image3d_max[a]) && !pocl_half;
         match self.sampler {
             Sampler::Buffer => Ok(false),
             Sampler::Auto => Ok(fits && d.kind == DeviceKind::Gpu && !streaming),
@@ -198,6 +240,22 @@ impl RayMarch {
                 d.image_support
             ))),
         }
+    }
+
+    /// Scratch resources: occupancy, the int16 scale, then (if used) the converted brick and the
+    /// image, with their indices.
+    fn scratch(&self, device: Option<&DeviceInfo>, b: &Brick, streaming: bool) -> Result<ScratchLayout, NodeError> {
+        let nb = blocks(b.stored_dims());
+        let mut v = vec![("occupancy", MemDesc::buffer_f32(nb.iter().product())), ("qscale", MemDesc::buffer_f32(1))];
+        let stored = (self.storage != Storage::F32).then(|| {
+            v.push(("stored", MemDesc::Buffer { bytes: b.stored_voxels() * self.storage.bytes() }));
+            v.len() - 1
+        });
+        let image = self.use_image(device, b, streaming)?.then(|| {
+            v.push(("volume", MemDesc::Image3d { dims: b.stored_dims(), format: self.storage.image_format() }));
+            v.len() - 1
+        });
+        Ok((v, stored, image))
     }
 
     fn model_define(&self) -> &'static str {
@@ -239,17 +297,15 @@ impl Node for RayMarch {
         let b = &ctx.part_info::<BrickPart>()?.brick;
         let nb = blocks(b.stored_dims());
         let occ = MemDesc::buffer_f32(nb.iter().product());
-        let mut scratch = vec![("occupancy", occ)];
-        let image = self.use_image(ctx.device, b, ctx.streaming)?;
-        if image {
-            scratch.push(("volume", MemDesc::Image3d { dims: b.stored_dims(), format: ImageFormat::R32F }));
-        }
+        let (scratch, stored, image) = self.scratch(ctx.device, b, ctx.streaming)?;
+        let image = image.is_some();
+        // With an image or a converted copy, the float brick is only read during setup.
+        let converted = image || stored.is_some();
         Ok(Describe {
             outputs: vec![(MemDesc::buffer_f32(rows * cols), Stage::Frame)],
             scratch,
             host_scratch: if ctx.streaming { vec![] } else { vec![("occupancy", occ)] },
-            // With an image the brick buffer is only read to fill it.
-            setup_only_inputs: if image { vec![0] } else { vec![] },
+            setup_only_inputs: if converted { vec![0] } else { vec![] },
             ..Describe::default()
         })
     }
@@ -272,11 +328,34 @@ impl Node for RayMarch {
             nb,
             None,
         );
+        let nblocks: usize = nb.iter().product();
         if !ctx.streaming() {
-            ctx.copy(ctx.scratch(0), ctx.host_scratch(0), nb.iter().product::<usize>() * 4);
+            ctx.copy(ctx.scratch(0), ctx.host_scratch(0), nblocks * 4);
         }
-        if self.use_image(ctx.device(), b, ctx.streaming())? {
-            ctx.copy(src, ctx.scratch(1), b.stored_voxels() * 4);
+        let (_, stored, image) = self.scratch(ctx.device(), b, ctx.streaming())?;
+        let n = b.stored_voxels();
+        let mut voxels = src;
+        if let Some(k) = stored {
+            // 16-bit copy: int16 needs the brick's largest |value|, which the occupancy holds.
+            let (q, dst) = (ctx.scratch(1), ctx.scratch(k));
+            ctx.launch(
+                &kernels::ABS_MAX,
+                vec![],
+                vec![Arg::Read(ctx.scratch(0)), Arg::U32(nblocks as u32), Arg::Write(q)],
+                [1, 1, 1],
+                None,
+            );
+            ctx.launch(
+                &kernels::QUANTIZE,
+                vec![("STORAGE", self.storage.define().to_string())],
+                vec![Arg::Read(src), Arg::Write(dst), Arg::U32(n as u32), Arg::Read(q)],
+                [n.max(1), 1, 1],
+                Some([256, 1, 1]),
+            );
+            voxels = dst;
+        }
+        if let Some(k) = image {
+            ctx.copy(voxels, ctx.scratch(k), n * self.storage.bytes());
         }
         Ok(())
     }
@@ -315,11 +394,19 @@ impl Node for RayMarch {
             rows: a.rect[2] as usize,
             cols: a.rect[3] as usize,
         };
-        let image = self.use_image(ctx.device(), b, ctx.streaming())?;
-        let volume = if image { ctx.scratch(1) } else { ctx.input(0) };
+        let (_, stored, image_at) = self.scratch(ctx.device(), b, ctx.streaming())?;
+        let image = image_at.is_some();
+        let volume = match (image_at, stored) {
+            (Some(k), _) | (None, Some(k)) => ctx.scratch(k),
+            (None, None) => ctx.input(0),
+        };
         ctx.launch(
             &kernels::MARCH,
-            vec![("MODEL", self.model_define().to_string()), ("SAMPLER", if image { "1" } else { "0" }.to_string())],
+            vec![
+                ("MODEL", self.model_define().to_string()),
+                ("SAMPLER", if image { "1" } else { "0" }.to_string()),
+                ("STORAGE", self.storage.define().to_string()),
+            ],
             vec![
                 Arg::Read(volume),
                 Arg::Write(tile),
@@ -342,6 +429,7 @@ impl Node for RayMarch {
                 Arg::I32x4(a.core_hi),
                 Arg::Read(ctx.scratch(0)),
                 Arg::I32x4(a.blocks),
+                Arg::Read(ctx.scratch(1)),
             ],
             [rect.cols, rect.rows, 1],
             Some([16, 16, 1]),

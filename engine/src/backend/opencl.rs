@@ -272,6 +272,7 @@ fn image_format(f: ImageFormat) -> cl_image_format {
         ImageFormat::R16Unorm => (CL_R, CL_UNORM_INT16),
         ImageFormat::R16Snorm => (CL_R, CL_SNORM_INT16),
         ImageFormat::Rgba16F => (CL_RGBA, CL_HALF_FLOAT),
+        ImageFormat::R16F => (CL_R, CL_HALF_FLOAT),
     };
     cl_image_format { image_channel_order: order, image_channel_data_type: ty }
 }
