@@ -18,6 +18,9 @@
 // Rust mirror: nodes/kernels/march.rs (march_pixel). Keep the arithmetic in the same order: with
 // FP_CONTRACT off and correctly rounded division the two agree to the last bit.
 #pragma OPENCL FP_CONTRACT OFF
+#if ACC_DOUBLE
+#pragma OPENCL EXTENSION cl_khr_fp64 : enable
+#endif
 
 #ifndef MODEL
 #define MODEL 1
@@ -184,12 +187,42 @@ inline float leave(float o, float d, float lo, float hi) {
     return INFINITY;
 }
 
-// Whether the block holding local voxel (x, y, z) is empty.
-inline int block_empty(__global const float* occ, int4 blocks, int4 dims, int x, int y, int z) {
-    int bx = clamp(x, 0, dims.x - 1) >> blocks.w;
-    int by = clamp(y, 0, dims.y - 1) >> blocks.w;
-    int bz = clamp(z, 0, dims.z - 1) >> blocks.w;
-    return occ[(bz * blocks.y + by) * blocks.x + bx] <= 0.0f;
+// The box (relative coordinates) of the empty blocks a ray in empty block b may skip:
+// occupancy -d says every block within d - 1 of it on each axis is empty (see occ_distance).
+// face_off is 0.5 for cell faces (exact walk), 0 for the sampled models.
+inline void skip_cube(int4 origin, float4 centre, int4 blocks, int4 b, float occ, float face_off, float4* lo, float4* hi) {
+    int h = max((int)(-occ) - 1, 0), bs = 1 << blocks.w;
+    *lo = (float4)((float)(origin.x + (b.x - h) * bs) - centre.x - face_off, (float)(origin.y + (b.y - h) * bs) - centre.y - face_off,
+                   (float)(origin.z + (b.z - h) * bs) - centre.z - face_off, 0.0f);
+    *hi = (float4)((float)(origin.x + (b.x + h + 1) * bs) - centre.x - face_off, (float)(origin.y + (b.y + h + 1) * bs) - centre.y - face_off,
+                   (float)(origin.z + (b.z + h + 1) * bs) - centre.z - face_off, 0.0f);
+}
+
+// Empty-space distances, in place of the empty blocks' zeros: each empty block gets -(the
+// Chebyshev distance, in blocks, to the nearest occupied block), so a ray in it may skip the
+// cube of blocks within that distance - 1 in one jump instead of one block at a time.
+// Separable, one pass per axis: pass 0 reads the occupancy, pass 2 writes the result into it
+// (occupied blocks keep their largest |value|).
+#define FAR_BLOCKS 65536.0f
+__kernel void occ_distance(__global const float* src, __global float* dst, int4 blocks, int axis, int pass) {
+    int x = get_global_id(0), y = get_global_id(1), z = get_global_id(2);
+    if (x >= blocks.x || y >= blocks.y || z >= blocks.z) return;
+    int n = axis == 0 ? blocks.x : axis == 1 ? blocks.y : blocks.z;
+    int p = axis == 0 ? x : axis == 1 ? y : z;
+    int stride = axis == 0 ? 1 : axis == 1 ? blocks.x : blocks.x * blocks.y;
+    int self = (z * blocks.y + y) * blocks.x + x;
+    int base = self - p * stride;
+    float best = FAR_BLOCKS;
+    for (int q = 0; q < n; ++q) {
+        float v = src[base + q * stride];
+        float d = pass == 0 ? (v > 0.0f ? 0.0f : FAR_BLOCKS) : v;
+        best = fmin(best, fmax((float)abs(p - q), d));
+    }
+    if (pass != 2) {
+        dst[self] = best;
+    } else if (!(dst[self] > 0.0f)) {
+        dst[self] = -best;
+    }
 }
 
 __kernel void march(
@@ -246,18 +279,30 @@ __kernel void march(
     slab(oy, dy, lo.y, hi.y, &t0, &t1);
     slab(oz, dz, lo.z, hi.z, &t0, &t1);
 
-    float sum = 0.0f, comp = 0.0f;  // Kahan: rays of thousands of samples stay accurate
+    // Rays of thousands of samples stay accurate: a double accumulator where the device has
+    // fast doubles (CPUs), Kahan-compensated floats elsewhere.
+#if ACC_DOUBLE
+    double acc = 0.0;
+#define ACCUMULATE(x) (acc += (double)(x))
+#define RESULT(scale) ((float)(acc * (double)(scale)))
+#else
+    float sum = 0.0f, comp = 0.0f;
+#define ACCUMULATE(x) (sum = kahan_add(sum, (x), &comp))
+#define RESULT(scale) (sum * (scale))
+#endif
 #if MODEL == 2
     if (t0 < t1) {
-        // 1/d once per ray; each step recomputes only the face of the axis it crossed.
+        // Along each axis the next face is base + k * step after k crossings (no drift, no
+        // division in the loop); the walk takes branch-free steps.
         float rx = 1.0f / dx, ry = 1.0f / dy, rz = 1.0f / dz;
         int sx = dx > 0.0f ? 1 : -1, sy = dy > 0.0f ? 1 : -1, sz = dz > 0.0f ? 1 : -1;
+        float gx = dx == 0.0f ? 0.0f : fabs(rx), gy = dy == 0.0f ? 0.0f : fabs(ry), gz = dz == 0.0f ? 0.0f : fabs(rz);
         float t = t0;
-        int bs = 1 << blocks.w;
         int ix = first_cell(ox + t * dx, centre.x, core_lo.x, core_hi.x);
         int iy = first_cell(oy + t * dy, centre.y, core_lo.y, core_hi.y);
         int iz = first_cell(oz + t * dz, centre.z, core_lo.z, core_hi.z);
-        float nx = face(ox, dx, rx, ix, centre.x), ny = face(oy, dy, ry, iy, centre.y), nz = face(oz, dz, rz, iz, centre.z);
+        float fx = face(ox, dx, rx, ix, centre.x), fy = face(oy, dy, ry, iy, centre.y), fz = face(oz, dz, rz, iz, centre.z);
+        float kx = 0.0f, ky = 0.0f, kz = 0.0f;
         int checked = -1;  // the block last found occupied
         // Each step enters a new cell; a ray crosses at most the sum of the core's extents.
         int steps = (core_hi.x - core_lo.x) + (core_hi.y - core_lo.y) + (core_hi.z - core_lo.z) + 3;
@@ -265,67 +310,66 @@ __kernel void march(
             int lx = ix - origin.x, ly = iy - origin.y, lz = iz - origin.z;
             int b = ((lz >> blocks.w) * blocks.y + (ly >> blocks.w)) * blocks.x + (lx >> blocks.w);
             if (b != checked) {
-                if (occ[b] <= 0.0f) {
-                    // An empty block: jump to where the ray leaves it (its cell faces) and find
-                    // the cell there; a jump that would not advance is not taken.
-                    float bx0 = (float)(origin.x + (lx >> blocks.w) * bs) - centre.x - 0.5f;
-                    float by0 = (float)(origin.y + (ly >> blocks.w) * bs) - centre.y - 0.5f;
-                    float bz0 = (float)(origin.z + (lz >> blocks.w) * bs) - centre.z - 0.5f;
-                    float tb = fmin(fmin(leave(ox, dx, bx0, bx0 + (float)bs), leave(oy, dy, by0, by0 + (float)bs)),
-                                    leave(oz, dz, bz0, bz0 + (float)bs));
+                float o = occ[b];
+                if (o <= 0.0f) {
+                    // An empty block: jump to where the ray leaves the empty blocks around it
+                    // (their cell faces) and find the cell there; a jump that would not
+                    // advance is not taken.
+                    float4 blo, bhi;
+                    skip_cube(origin, centre, blocks, (int4)(lx >> blocks.w, ly >> blocks.w, lz >> blocks.w, 0), o, 0.5f, &blo, &bhi);
+                    float tb = fmin(fmin(leave(ox, dx, blo.x, bhi.x), leave(oy, dy, blo.y, bhi.y)), leave(oz, dz, blo.z, bhi.z));
                     if (tb >= t1) break;
                     if (tb > t) {
                         t = tb;
                         ix = first_cell(ox + t * dx, centre.x, core_lo.x, core_hi.x);
                         iy = first_cell(oy + t * dy, centre.y, core_lo.y, core_hi.y);
                         iz = first_cell(oz + t * dz, centre.z, core_lo.z, core_hi.z);
-                        nx = face(ox, dx, rx, ix, centre.x);
-                        ny = face(oy, dy, ry, iy, centre.y);
-                        nz = face(oz, dz, rz, iz, centre.z);
+                        fx = face(ox, dx, rx, ix, centre.x);
+                        fy = face(oy, dy, ry, iy, centre.y);
+                        fz = face(oz, dz, rz, iz, centre.z);
+                        kx = 0.0f; ky = 0.0f; kz = 0.0f;
                         continue;
                     }
                 } else {
                     checked = b;
                 }
             }
+            float nx = fx + kx * gx, ny = fy + ky * gy, nz = fz + kz * gz;
             float te = fmin(fmin(nx, ny), fmin(nz, t1));
-            if (te > t) {
-                float v = cell(vol, dims, lx, ly, lz);
+            float v = cell(vol, dims, lx, ly, lz);
 #if STORAGE == 1
-                v = v * vscale;
+            v = v * vscale;
 #endif
-                sum = kahan_add(sum, v * (te - t), &comp);
-                t = te;
-            }
+            ACCUMULATE(v * fmax(te - t, 0.0f));
+            t = fmax(t, te);
             if (te >= t1) break;
             // Advance every axis whose face is reached here (a corner crosses two or three).
-            if (nx <= te) { ix += sx; nx = face(ox, dx, rx, ix, centre.x); }
-            if (ny <= te) { iy += sy; ny = face(oy, dy, ry, iy, centre.y); }
-            if (nz <= te) { iz += sz; nz = face(oz, dz, rz, iz, centre.z); }
+            int mx = nx <= te, my = ny <= te, mz = nz <= te;
+            ix += mx * sx; iy += my * sy; iz += mz * sz;
+            kx += (float)mx; ky += (float)my; kz += (float)mz;
             if (ix < core_lo.x || ix >= core_hi.x || iy < core_lo.y || iy >= core_hi.y || iz < core_lo.z || iz >= core_hi.z) break;
         }
     }
-    tile[r * rect.w + c] = sum * len_mm;
+    tile[r * rect.w + c] = RESULT(len_mm);
 #else
     float dt = step_mm / len_mm;
     if (t0 < t1 && dt > 0.0f) {
         int k0 = (int)ceil(t0 / dt - 0.5f);
         int k1 = (int)ceil(t1 / dt - 0.5f);
-        int bs = 1 << blocks.w;
         for (int k = k0; k < k1;) {
             float t = ((float)k + 0.5f) * dt;
             float px = (ox + t * dx) + centre.x, py = (oy + t * dy) + centre.y, pz = (oz + t * dz) + centre.z;
             int lx = (int)floor(px) - origin.x, ly = (int)floor(py) - origin.y, lz = (int)floor(pz) - origin.z;
-            if (block_empty(occ, blocks, dims, lx, ly, lz)) {
-                // Samples whose lower corner lies in this block read zeros: skip to the first
-                // sample past it.
-                int cx = clamp(lx, 0, dims.x - 1) >> blocks.w, cy = clamp(ly, 0, dims.y - 1) >> blocks.w;
-                int cz = clamp(lz, 0, dims.z - 1) >> blocks.w;
-                float bx0 = (float)(origin.x + cx * bs) - centre.x, by0 = (float)(origin.y + cy * bs) - centre.y;
-                float bz0 = (float)(origin.z + cz * bs) - centre.z;
-                float tb = fmin(fmin(leave(ox, dx, bx0, bx0 + (float)bs), leave(oy, dy, by0, by0 + (float)bs)),
-                                leave(oz, dz, bz0, bz0 + (float)bs));
-                int kn = isfinite(tb) ? (int)ceil(tb / dt - 0.5f) : k1;
+            int cx = clamp(lx, 0, dims.x - 1) >> blocks.w, cy = clamp(ly, 0, dims.y - 1) >> blocks.w;
+            int cz = clamp(lz, 0, dims.z - 1) >> blocks.w;
+            float o = occ[(cz * blocks.y + cy) * blocks.x + cx];
+            if (o <= 0.0f) {
+                // Samples whose lower corner lies in an empty block read zeros: skip to the
+                // first sample past the empty blocks around it.
+                float4 blo, bhi;
+                skip_cube(origin, centre, blocks, (int4)(cx, cy, cz, 0), o, 0.0f, &blo, &bhi);
+                float tb = fmin(fmin(leave(ox, dx, blo.x, bhi.x), leave(oy, dy, blo.y, bhi.y)), leave(oz, dz, blo.z, bhi.z));
+                int kn = tb < t1 ? (int)ceil(tb / dt - 0.5f) : k1;  // (a far jump would overflow)
                 k = max(kn, k + 1);
                 continue;
             }
@@ -333,10 +377,187 @@ __kernel void march(
 #if STORAGE == 1
             v = v * vscale;
 #endif
-            sum = kahan_add(sum, v, &comp);
+            ACCUMULATE(v);
             ++k;
         }
     }
-    tile[r * rect.w + c] = sum * step_mm;
+    tile[r * rect.w + c] = RESULT(step_mm);
 #endif
 }
+
+#if MODEL == 2 && SAMPLER == 0 && ACC_DOUBLE
+// The exact walk of eight neighbouring pixels of one row in SIMD lanes, for CPU devices: the
+// scalar walk is bound by its loop-carried chain and by branches that go either way; eight
+// independent rays fill the vector units and hide the latency of the voxel loads. Every lane
+// does what `march` does for its pixel, in the same order and with the same rounding: each
+// iteration is one action per live lane (a jump over an empty block or one cell), and lanes
+// whose ray has ended are masked out.
+typedef float8 fv;
+typedef int8 iv;
+#if IDX64
+typedef long8 xv;
+#define TO_X(v) convert_long8(v)
+#else
+typedef int8 xv;
+#define TO_X(v) (v)
+#endif
+#define GATHER8(p, i) ((fv)(LD(p, (i).s0), LD(p, (i).s1), LD(p, (i).s2), LD(p, (i).s3), \
+                            LD(p, (i).s4), LD(p, (i).s5), LD(p, (i).s6), LD(p, (i).s7)))
+
+inline fv face8(fv o, fv d, fv r, iv i, float centre) {
+    fv b = (convert_float8(i) - centre) + select((fv)(-0.5f), (fv)(0.5f), d > 0.0f);
+    return select((b - o) * r, (fv)INFINITY, d == 0.0f);
+}
+
+inline void slab8(fv o, fv d, float lo, float hi, fv* t0, fv* t1) {
+    fv a = (lo - o) / d, b = (hi - o) / d;
+    iv flat = d == 0.0f, inside = (o >= lo) & (o < hi);
+    *t0 = select(fmax(*t0, fmin(a, b)), select((fv)INFINITY, *t0, inside), flat);
+    *t1 = select(fmin(*t1, fmax(a, b)), select((fv)(-INFINITY), *t1, inside), flat);
+}
+
+inline fv leave8(fv o, fv d, fv lo, fv hi) {
+    return select(select((fv)INFINITY, (lo - o) / d, d < 0.0f), (hi - o) / d, d > 0.0f);
+}
+
+// any() as an OR tree: PoCL's any() branches lane by lane.
+inline int any8(iv m) {
+    int4 a = m.lo | m.hi;
+    int2 b = a.lo | a.hi;
+    return (b.x | b.y) < 0;
+}
+
+inline iv first_cell8(fv x, float centre, int lo, int hi) {
+    return clamp(convert_int8(floor(x + centre + 0.5f)), lo, hi - 1);
+}
+
+__kernel void march_lanes(
+    VOLUME_ARG, __global float* tile, int4 origin, int4 dims, float4 lo, float4 hi, float4 d00,
+    float4 a00, float4 dcol, float4 drow, float4 mx, float4 my, float4 mz, int4 rect, float step_mm,
+    float4 centre, float4 trange, int4 core_lo, int4 core_hi, __global const float* occ, int4 blocks,
+    __global const float* qscale)
+{
+#if STORAGE == 1
+    float vscale = qscale[0] / 32767.0f;
+#endif
+    int c0 = get_global_id(0) * 8, r = get_global_id(1);
+    if (c0 >= rect.w || r >= rect.z) return;
+    iv col = c0 + (iv)(0, 1, 2, 3, 4, 5, 6, 7);
+    fv cc = convert_float8(rect.y + col), rr = (fv)((float)(rect.x + r));
+    fv ox = a00.x + cc * dcol.x + rr * drow.x;
+    fv oy = a00.y + cc * dcol.y + rr * drow.y;
+    fv oz = a00.z + cc * dcol.z + rr * drow.z;
+    fv dx = (fv)d00.x, dy = (fv)d00.y, dz = (fv)d00.z;
+    if (d00.w != 0.0f) {
+        dx = d00.x + cc * dcol.x + rr * drow.x;
+        dy = d00.y + cc * dcol.y + rr * drow.y;
+        dz = d00.z + cc * dcol.z + rr * drow.z;
+    }
+    fv wx = mx.x * dx + mx.y * dy + mx.z * dz;
+    fv wy = my.x * dx + my.y * dy + my.z * dz;
+    fv wz = mz.x * dx + mz.y * dy + mz.z * dz;
+    fv len_mm = sqrt(wx * wx + wy * wy + wz * wz);
+
+    fv t0 = (fv)trange.x, t1 = (fv)trange.y;
+    slab8(ox, dx, lo.x, hi.x, &t0, &t1);
+    slab8(oy, dy, lo.y, hi.y, &t0, &t1);
+    slab8(oz, dz, lo.z, hi.z, &t0, &t1);
+
+    iv live = (col < rect.w) & (t0 < t1);
+    fv rx = 1.0f / dx, ry = 1.0f / dy, rz = 1.0f / dz;
+    iv sx = select((iv)(-1), (iv)1, dx > 0.0f), sy = select((iv)(-1), (iv)1, dy > 0.0f);
+    iv sz = select((iv)(-1), (iv)1, dz > 0.0f);
+    fv gx = select(fabs(rx), (fv)0.0f, dx == 0.0f), gy = select(fabs(ry), (fv)0.0f, dy == 0.0f);
+    fv gz = select(fabs(rz), (fv)0.0f, dz == 0.0f);
+    fv t = t0;
+    int bs = 1 << blocks.w;
+    iv ix = first_cell8(ox + t * dx, centre.x, core_lo.x, core_hi.x);
+    iv iy = first_cell8(oy + t * dy, centre.y, core_lo.y, core_hi.y);
+    iv iz = first_cell8(oz + t * dz, centre.z, core_lo.z, core_hi.z);
+    // Cells left in the core along each axis's direction of travel: the walk stays in the
+    // core while none is negative (`march` compares the cell with both core bounds; a walk
+    // moves one way only, so the two agree).
+    iv px = dx > 0.0f, py = dy > 0.0f, pz = dz > 0.0f;
+    iv qx = select(ix - core_lo.x, core_hi.x - 1 - ix, px), qy = select(iy - core_lo.y, core_hi.y - 1 - iy, py);
+    iv qz = select(iz - core_lo.z, core_hi.z - 1 - iz, pz);
+    fv fx = face8(ox, dx, rx, ix, centre.x), fy = face8(oy, dy, ry, iy, centre.y), fz = face8(oz, dz, rz, iz, centre.z);
+    fv kx = 0.0f, ky = 0.0f, kz = 0.0f;
+    double8 acc = 0.0;
+    // Linear voxel index, stepped with the cells; strides carry each axis's direction.
+    xv i = (TO_X(iz - origin.z) * dims.y + TO_X(iy - origin.y)) * dims.x + TO_X(ix - origin.x);
+    iv one = as_int8((fv)1.0f);
+    xv ex = TO_X(sx), ey = TO_X(sy) * dims.x, ez = TO_X(sz) * dims.x * dims.y;
+    int steps = (core_hi.x - core_lo.x) + (core_hi.y - core_lo.y) + (core_hi.z - core_lo.z) + 3;
+    for (int n = 0; n < steps && ((n & 3) || any8(live)); ++n) {
+        fv v = GATHER8(vol, select((xv)0, i, TO_X(live)));
+        iv cell_step = live;
+        // Occupancy is looked up only where a cell reads zero: a cell of an empty block does,
+        // and skipping it loses nothing, so this takes the jumps `march` takes.
+        iv zero = live & (v == 0.0f);
+        if (any8(zero)) {
+            ix = select(core_lo.x + qx, core_hi.x - 1 - qx, px);
+            iy = select(core_lo.y + qy, core_hi.y - 1 - qy, py);
+            iz = select(core_lo.z + qz, core_hi.z - 1 - qz, pz);
+            iv lx = ix - origin.x, ly = iy - origin.y, lz = iz - origin.z;
+            iv bxi = lx >> blocks.w, byi = ly >> blocks.w, bzi = lz >> blocks.w;
+            iv b = select((iv)0, (bzi * blocks.y + byi) * blocks.x + bxi, zero);
+            fv o = (fv)(occ[b.s0], occ[b.s1], occ[b.s2], occ[b.s3], occ[b.s4], occ[b.s5], occ[b.s6], occ[b.s7]);
+            iv empty = zero & (o <= 0.0f);
+            if (any8(empty)) {
+                iv h = max(convert_int8(-o) - 1, 0);
+                fv bx0 = convert_float8(origin.x + (bxi - h) * bs) - centre.x - 0.5f;
+                fv by0 = convert_float8(origin.y + (byi - h) * bs) - centre.y - 0.5f;
+                fv bz0 = convert_float8(origin.z + (bzi - h) * bs) - centre.z - 0.5f;
+                fv bx1 = convert_float8(origin.x + (bxi + h + 1) * bs) - centre.x - 0.5f;
+                fv by1 = convert_float8(origin.y + (byi + h + 1) * bs) - centre.y - 0.5f;
+                fv bz1 = convert_float8(origin.z + (bzi + h + 1) * bs) - centre.z - 0.5f;
+                fv tb = fmin(fmin(leave8(ox, dx, bx0, bx1), leave8(oy, dy, by0, by1)), leave8(oz, dz, bz0, bz1));
+                iv past = empty & (tb >= t1);
+                iv jump = empty & ~past & (tb > t);
+                live &= ~past;
+                t = select(t, tb, jump);
+                ix = select(ix, first_cell8(ox + t * dx, centre.x, core_lo.x, core_hi.x), jump);
+                iy = select(iy, first_cell8(oy + t * dy, centre.y, core_lo.y, core_hi.y), jump);
+                iz = select(iz, first_cell8(oz + t * dz, centre.z, core_lo.z, core_hi.z), jump);
+                fx = select(fx, face8(ox, dx, rx, ix, centre.x), jump);
+                fy = select(fy, face8(oy, dy, ry, iy, centre.y), jump);
+                fz = select(fz, face8(oz, dz, rz, iz, centre.z), jump);
+                kx = select(kx, (fv)0.0f, jump);
+                ky = select(ky, (fv)0.0f, jump);
+                kz = select(kz, (fv)0.0f, jump);
+                qx = select(qx, select(ix - core_lo.x, core_hi.x - 1 - ix, px), jump);
+                qy = select(qy, select(iy - core_lo.y, core_hi.y - 1 - iy, py), jump);
+                qz = select(qz, select(iz - core_lo.z, core_hi.z - 1 - iz, pz), jump);
+                xv at = (TO_X(iz - origin.z) * dims.y + TO_X(iy - origin.y)) * dims.x + TO_X(ix - origin.x);
+                i = select(i, at, TO_X(jump));
+                cell_step = live & ~jump;
+            }
+        }
+        fv nx = fx + kx * gx, ny = fy + ky * gy, nz = fz + kz * gz;
+        fv te = min(min(nx, ny), min(nz, t1));  // no NaN here: min, not fmin
+#if STORAGE == 1
+        v = v * vscale;
+#endif
+        fv add = as_float8(as_int8(v * max(te - t, 0.0f)) & cell_step);
+        acc += convert_double8(add);
+        t = select(t, max(t, te), cell_step);
+        iv end = cell_step & (te >= t1);
+        iv go = cell_step & ~end;
+        iv ax = go & (nx <= te), ay = go & (ny <= te), az = go & (nz <= te);
+        qx += ax; qy += ay; qz += az;  // masks are -1
+        i += (ex & TO_X(ax)) + (ey & TO_X(ay)) + (ez & TO_X(az));
+        kx += as_float8(ax & one); ky += as_float8(ay & one); kz += as_float8(az & one);
+        iv out = (qx | qy | qz) < 0;
+        live &= ~end & ~(go & out);
+    }
+    fv res = convert_float8(acc * convert_double8(len_mm));
+    __global float* row = tile + r * rect.w;
+    if (c0 + 8 <= rect.w) {
+        vstore8(res, 0, row + c0);
+    } else {
+        float out[8];
+        vstore8(res, 0, out);
+        for (int k = 0; c0 + k < rect.w; ++k) row[c0 + k] = out[k];
+    }
+}
+#endif

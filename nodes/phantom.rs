@@ -79,7 +79,17 @@ pub fn thorax_hu(p: Vec3) -> f32 {
 
 /// The thorax sampled on a `dims` grid covering 400 x 400 x 330 mm, centred on the origin.
 pub fn thorax(dims: [usize; 3]) -> Volume {
-    let extent = [400.0, 400.0, 330.0];
+    thorax_in(dims, [400.0, 400.0, 330.0])
+}
+
+/// The thorax in a clinical field of view: 500 x 500 mm axially (the body fills about a
+/// third of it, the rest is air, as in a real CT) and 400 mm long.
+pub fn body(dims: [usize; 3]) -> Volume {
+    thorax_in(dims, [500.0, 500.0, 400.0])
+}
+
+/// The thorax sampled on a `dims` grid covering `extent` mm, centred on the origin.
+pub fn thorax_in(dims: [usize; 3], extent: [f64; 3]) -> Volume {
     let spacing = [extent[0] / dims[0] as f64, extent[1] / dims[1] as f64, extent[2] / dims[2] as f64];
     let origin = [
         -(dims[0] as f64 - 1.0) / 2.0 * spacing[0],

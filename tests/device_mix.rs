@@ -42,7 +42,14 @@ fn two_devices_render_what_one_renders() {
 
     // Two devices, one brick each, against one device with two bricks: the same bricks and
     // the same kernels, composited in the same order, so the images are bit for bit equal.
-    let mut both = Renderer::on_devices(&exec, graph(1), vol.clone(), view.dim, &devices[..2]).unwrap();
+    // Equal ranks: calibrated ones would move the split with timing noise.
+    let setup = drr::Setup {
+        max_detector: view.dim,
+        devices: Some(&devices[..2]),
+        weights: Some(vec![1.0, 1.0]),
+        ..drr::Setup::default()
+    };
+    let mut both = Renderer::with(&exec, graph(1), vol.clone(), setup).unwrap();
     assert_eq!(both.plan().parts.iter().map(|p| p.device.0).collect::<Vec<_>>(), vec![0, 1]);
     let mut single = Renderer::on_devices(&exec, graph(2), vol.clone(), view.dim, &devices[..1]).unwrap();
     let a = both.render(&p).unwrap();

@@ -36,7 +36,7 @@ fn kernels_match_their_cpu_references() {
     let vol = std::sync::Arc::new(drr::phantom::thorax([36, 32, 28]));
     let p = ConeBeam { dim: [40, 44], gantry_angle_deg: 30.0, ..ConeBeam::default() }.projection();
     for sampler in ["Buffer", "Image"] {
-        for model in ["Trilinear", "Nearest"] {
+        for model in ["Trilinear", "Nearest", "Exact"] {
             // Line integral path: every kernel but exp and the window.
             let g = ops_graph(sampler, model, "GainOffset(gain: 2.0, offset: -0.1), Invert");
             let (a, b) = (render(&cl, &g, &vol, &p), render(&cpu, &g, &vol, &p));

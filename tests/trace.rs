@@ -37,11 +37,14 @@ fn view(angle: f64) -> drr::Projection {
 
 fn renderer<B: Backend>(exec: &drr::engine::Executor<B>, graph: &str) -> Renderer<B> {
     let _env = env_lock();
-    Renderer::new(
+    // Equal ranks: every device gets a brick whatever the calibration says of their speeds.
+    let weights = vec![1.0; exec.devices().len()];
+    let setup = drr::Setup { max_detector: [24, 28], weights: Some(weights), ..drr::Setup::default() };
+    Renderer::with(
         exec,
         Arc::new(drr::parse_graph("trace", graph).unwrap()),
         Arc::new(drr::phantom::thorax([24, 24, 20])),
-        [24, 28],
+        setup,
     )
     .unwrap()
 }

@@ -47,6 +47,8 @@ pub struct DeviceInfo {
     pub image_support: bool,
     /// Largest 3D image, (width, height, depth) in texels.
     pub image3d_max: [usize; 3],
+    /// Double precision arithmetic is available.
+    pub fp64: bool,
 }
 
 impl DeviceInfo {

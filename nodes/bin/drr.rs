@@ -31,9 +31,8 @@ enum Command {
 
 #[derive(Args)]
 struct RenderArgs {
-    /// Pipeline graph (RON).
-    #[arg(default_value = "graphs/default.ron")]
-    graph: PathBuf,
+    /// Pipeline graph (RON). Default: the built-in sort-last pipeline (graphs/default.ron).
+    graph: Option<PathBuf>,
     /// Output image; the format follows the extension: .png (16-bit, windowed), .tif/.tiff,
     /// .pfm, .npy, .raw (float32). Several views get a four-digit index (drr0000.png).
     #[arg(short, long, default_value = "drr.png")]
@@ -487,7 +486,10 @@ fn read_volume(path: &std::path::Path, bar: &Bar) -> Result<(drr::Volume, String
 }
 
 fn render_with<B: Backend>(exec: &Executor<B>, args: &RenderArgs, job: Job, fallback: bool) -> Result<(), DrrError> {
-    let mut graph = drr::load_graph(&args.graph)?;
+    let mut graph = match &args.graph {
+        Some(path) => drr::load_graph(path)?,
+        None => drr::parse_graph("graphs/default.ron", drr::DEFAULT_GRAPH)?,
+    };
     for note in drr::scene::apply_options(&mut graph, &job.options)? {
         eprintln!("note: {note}");
     }

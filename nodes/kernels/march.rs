@@ -96,6 +96,36 @@ fn slab(o: f32, d: f32, lo: f32, hi: f32, t0: &mut f32, t1: &mut f32) {
     *t1 = t1.min(a.max(b));
 }
 
+/// Options of one launch beyond its arguments: the int16 scale and the accumulator.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct PixelOpts {
+    pub vscale: Option<f32>,
+    /// ACC_DOUBLE: accumulate in f64 instead of Kahan-compensated f32.
+    pub acc_double: bool,
+}
+
+/// The ray's sum, as march.cl's ACCUMULATE/RESULT.
+#[derive(Default)]
+struct Acc {
+    double: bool,
+    acc: f64,
+    sum: f32,
+    comp: f32,
+}
+
+impl Acc {
+    fn add(&mut self, x: f32) {
+        if self.double {
+            self.acc += x as f64;
+        } else {
+            self.sum = kahan_add(self.sum, x, &mut self.comp);
+        }
+    }
+    fn result(&self, scale: f32) -> f32 {
+        if self.double { (self.acc * scale as f64) as f32 } else { self.sum * scale }
+    }
+}
+
 fn kahan_add(sum: f32, v: f32, comp: &mut f32) -> f32 {
     let y = v - *comp;
     let s = sum + y;
@@ -130,9 +160,15 @@ fn block_of(a: &MarchArgs, x: i32, y: i32, z: i32) -> (i32, i32, i32) {
     (x.clamp(0, a.dims[0] - 1) >> s, y.clamp(0, a.dims[1] - 1) >> s, z.clamp(0, a.dims[2] - 1) >> s)
 }
 
-fn block_empty(occ: &[f32], a: &MarchArgs, x: i32, y: i32, z: i32) -> bool {
-    let (bx, by, bz) = block_of(a, x, y, z);
-    occ[((bz * a.blocks[1] + by) * a.blocks[0] + bx) as usize] <= 0.0
+/// The box (relative coordinates, per axis) of the empty blocks a ray in empty block `b` may
+/// skip: occupancy -d says every block within d - 1 of it on each axis is empty (see
+/// `occ_distance`). `half` is 0.5 for cell faces, 0 for the sampled models' voxel centres.
+fn skip_cube(a: &MarchArgs, b: [i32; 3], occ: f32, half: f32) -> ([f32; 3], [f32; 3]) {
+    let h = ((-occ) as i32 - 1).max(0);
+    let bs = 1i32 << a.blocks[3];
+    let lo = [0, 1, 2].map(|k| (a.origin[k] + (b[k] - h) * bs) as f32 - a.centre[k] - half);
+    let hi = [0, 1, 2].map(|k| (a.origin[k] + (b[k] + h + 1) * bs) as f32 - a.centre[k] - half);
+    (lo, hi)
 }
 
 /// One pixel of the march kernel and the samples (or cells) it visited.
@@ -143,8 +179,9 @@ pub fn march_pixel_counted(
     model: MarchModel,
     r: i32,
     c: i32,
-    vscale: Option<f32>,
+    opts: PixelOpts,
 ) -> (f32, u64) {
+    let vscale = opts.vscale;
     let mut steps_taken = 0u64;
     let (cc, rr) = ((a.rect[1] + c) as f32, (a.rect[0] + r) as f32);
     let ox = a.a00[0] + cc * a.dcol[0] + rr * a.drow[0];
@@ -169,35 +206,36 @@ pub fn march_pixel_counted(
     slab(oy, dy, a.lo[1], a.hi[1], &mut t0, &mut t1);
     slab(oz, dz, a.lo[2], a.hi[2], &mut t0, &mut t1);
     let ctr = a.centre;
-    let (mut sum, mut comp) = (0.0f32, 0.0f32);
+    let mut acc = Acc { double: opts.acc_double, ..Acc::default() };
     if model == MarchModel::Exact {
         if t0 < t1 {
-            // As march.cl: 1/d once per ray, one face recomputed per crossing.
+            // As march.cl: faces base + k * step, branch-free steps.
             let (lo, hi) = (a.core_lo, a.core_hi);
             let (rx, ry, rz) = (1.0 / dx, 1.0 / dy, 1.0 / dz);
             let step = |d: f32| if d > 0.0 { 1 } else { -1 };
             let (sx, sy, sz) = (step(dx), step(dy), step(dz));
+            let g = |d: f32, r: f32| if d == 0.0 { 0.0 } else { r.abs() };
+            let (gx, gy, gz) = (g(dx, rx), g(dy, ry), g(dz, rz));
             let mut t = t0;
             let shift = a.blocks[3];
-            let bs = 1i32 << shift;
             let mut ix = first_cell(ox + t * dx, ctr[0], lo[0], hi[0]);
             let mut iy = first_cell(oy + t * dy, ctr[1], lo[1], hi[1]);
             let mut iz = first_cell(oz + t * dz, ctr[2], lo[2], hi[2]);
-            let (mut nx, mut ny, mut nz) =
+            let (mut fx, mut fy, mut fz) =
                 (face(ox, dx, rx, ix, ctr[0]), face(oy, dy, ry, iy, ctr[1]), face(oz, dz, rz, iz, ctr[2]));
+            let (mut kx, mut ky, mut kz) = (0f32, 0f32, 0f32);
             let mut checked = -1i32;
             let steps = (hi[0] - lo[0]) + (hi[1] - lo[1]) + (hi[2] - lo[2]) + 3;
             for _ in 0..steps {
                 let (lx, ly, lz) = (ix - a.origin[0], iy - a.origin[1], iz - a.origin[2]);
                 let b = ((lz >> shift) * a.blocks[1] + (ly >> shift)) * a.blocks[0] + (lx >> shift);
                 if b != checked {
-                    if occ[b as usize] <= 0.0 {
-                        let bx0 = (a.origin[0] + (lx >> shift) * bs) as f32 - ctr[0] - 0.5;
-                        let by0 = (a.origin[1] + (ly >> shift) * bs) as f32 - ctr[1] - 0.5;
-                        let bz0 = (a.origin[2] + (lz >> shift) * bs) as f32 - ctr[2] - 0.5;
-                        let tb = leave(ox, dx, bx0, bx0 + bs as f32)
-                            .min(leave(oy, dy, by0, by0 + bs as f32))
-                            .min(leave(oz, dz, bz0, bz0 + bs as f32));
+                    let o = occ[b as usize];
+                    if o <= 0.0 {
+                        let (lo_f, hi_f) = skip_cube(a, [lx >> shift, ly >> shift, lz >> shift], o, 0.5);
+                        let tb = leave(ox, dx, lo_f[0], hi_f[0])
+                            .min(leave(oy, dy, lo_f[1], hi_f[1]))
+                            .min(leave(oz, dz, lo_f[2], hi_f[2]));
                         if tb >= t1 {
                             break;
                         }
@@ -206,73 +244,62 @@ pub fn march_pixel_counted(
                             ix = first_cell(ox + t * dx, ctr[0], lo[0], hi[0]);
                             iy = first_cell(oy + t * dy, ctr[1], lo[1], hi[1]);
                             iz = first_cell(oz + t * dz, ctr[2], lo[2], hi[2]);
-                            nx = face(ox, dx, rx, ix, ctr[0]);
-                            ny = face(oy, dy, ry, iy, ctr[1]);
-                            nz = face(oz, dz, rz, iz, ctr[2]);
+                            fx = face(ox, dx, rx, ix, ctr[0]);
+                            fy = face(oy, dy, ry, iy, ctr[1]);
+                            fz = face(oz, dz, rz, iz, ctr[2]);
+                            (kx, ky, kz) = (0.0, 0.0, 0.0);
                             continue;
                         }
                     } else {
                         checked = b;
                     }
                 }
+                let (nx, ny, nz) = (fx + kx * gx, fy + ky * gy, fz + kz * gz);
                 let te = nx.min(ny).min(nz.min(t1));
-                if te > t {
-                    let mut v =
-                        vol[((lz as usize) * a.dims[1] as usize + ly as usize) * a.dims[0] as usize + lx as usize];
-                    if let Some(q) = vscale {
-                        v *= q;
-                    }
-                    sum = kahan_add(sum, v * (te - t), &mut comp);
-                    steps_taken += 1;
-                    t = te;
+                let mut v = vol[((lz as usize) * a.dims[1] as usize + ly as usize) * a.dims[0] as usize + lx as usize];
+                if let Some(q) = vscale {
+                    v *= q;
                 }
+                acc.add(v * (te - t).max(0.0));
+                steps_taken += 1;
+                t = t.max(te);
                 if te >= t1 {
                     break;
                 }
-                if nx <= te {
-                    ix += sx;
-                    nx = face(ox, dx, rx, ix, ctr[0]);
-                }
-                if ny <= te {
-                    iy += sy;
-                    ny = face(oy, dy, ry, iy, ctr[1]);
-                }
-                if nz <= te {
-                    iz += sz;
-                    nz = face(oz, dz, rz, iz, ctr[2]);
-                }
+                let (mx, my, mz) = ((nx <= te) as i32, (ny <= te) as i32, (nz <= te) as i32);
+                ix += mx * sx;
+                iy += my * sy;
+                iz += mz * sz;
+                kx += mx as f32;
+                ky += my as f32;
+                kz += mz as f32;
                 if ix < lo[0] || ix >= hi[0] || iy < lo[1] || iy >= hi[1] || iz < lo[2] || iz >= hi[2] {
                     break;
                 }
             }
         }
-        return (sum * len_mm, steps_taken);
+        return (acc.result(len_mm), steps_taken);
     }
     let trilinear = model == MarchModel::Trilinear;
     let dt = a.step_mm / len_mm;
     if t0 < t1 && dt > 0.0 {
         let k0 = (t0 / dt - 0.5).ceil() as i32;
         let k1 = (t1 / dt - 0.5).ceil() as i32;
-        let bs = 1i32 << a.blocks[3];
         let mut k = k0;
         while k < k1 {
             let t = (k as f32 + 0.5) * dt;
             let (px, py, pz) = ((ox + t * dx) + ctr[0], (oy + t * dy) + ctr[1], (oz + t * dz) + ctr[2]);
             let (lx, ly, lz) =
                 (px.floor() as i32 - a.origin[0], py.floor() as i32 - a.origin[1], pz.floor() as i32 - a.origin[2]);
-            if block_empty(occ, a, lx, ly, lz) {
-                // Skip to the first sample past the empty block (as march.cl does).
-                let (cx, cy, cz) = block_of(a, lx, ly, lz);
-                let bx0 = (a.origin[0] + cx * bs) as f32 - ctr[0];
-                let by0 = (a.origin[1] + cy * bs) as f32 - ctr[1];
-                let bz0 = (a.origin[2] + cz * bs) as f32 - ctr[2];
-                let tb = leave(ox, dx, bx0, bx0 + bs as f32).min(leave(oy, dy, by0, by0 + bs as f32)).min(leave(
-                    oz,
-                    dz,
-                    bz0,
-                    bz0 + bs as f32,
-                ));
-                let kn = if tb.is_finite() { (tb / dt - 0.5).ceil() as i32 } else { k1 };
+            let (cx, cy, cz) = block_of(a, lx, ly, lz);
+            let o = occ[((cz * a.blocks[1] + cy) * a.blocks[0] + cx) as usize];
+            if o <= 0.0 {
+                // Skip to the first sample past the empty blocks (as march.cl does).
+                let (lo_f, hi_f) = skip_cube(a, [cx, cy, cz], o, 0.0);
+                let tb = leave(ox, dx, lo_f[0], hi_f[0])
+                    .min(leave(oy, dy, lo_f[1], hi_f[1]))
+                    .min(leave(oz, dz, lo_f[2], hi_f[2]));
+                let kn = if tb < t1 { (tb / dt - 0.5).ceil() as i32 } else { k1 };
                 k = kn.max(k + 1);
                 continue;
             }
@@ -280,17 +307,17 @@ pub fn march_pixel_counted(
             if let Some(q) = vscale {
                 v *= q;
             }
-            sum = kahan_add(sum, v, &mut comp);
+            acc.add(v);
             steps_taken += 1;
             k += 1;
         }
     }
-    (sum * a.step_mm, steps_taken)
+    (acc.result(a.step_mm), steps_taken)
 }
 
 /// One pixel of the march kernel: the line integral of this brick along the pixel's ray.
 pub fn march_pixel(vol: &[f32], occ: &[f32], a: &MarchArgs, model: MarchModel, r: i32, c: i32) -> f32 {
-    march_pixel_counted(vol, occ, a, model, r, c, None).0
+    march_pixel_counted(vol, occ, a, model, r, c, PixelOpts::default()).0
 }
 
 pub(crate) fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
@@ -322,6 +349,7 @@ pub(crate) fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     };
     let storage = define_int(l, "STORAGE", 0)?;
     let image = define_int(l, "SAMPLER", 0)? == 1;
+    let acc_double = define_int(l, "ACC_DOUBLE", 0)? != 0;
     let qscale = l.take_f32(21)?.first().copied().unwrap_or(0.0);
     let raw = l.take(0)?;
     // The voxels as the kernel sees them before scaling: int16 as integers from a buffer, as
@@ -345,6 +373,7 @@ pub(crate) fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
         }
         s => return Err(format!("STORAGE={s} is not a storage")),
     };
+    let opts = PixelOpts { vscale, acc_double };
     let occ: &[f32] = l.take_f32(19)?;
     let nblocks: usize = a.blocks[..3].iter().map(|&b| b.max(0) as usize).product();
     if occ.len() < nblocks {
@@ -373,7 +402,7 @@ pub(crate) fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
                 let mut samples = 0u64;
                 for (k, out) in chunk.iter_mut().enumerate() {
                     let r = (chunk_i * rows_per + k / cols) as i32;
-                    let (v, n) = march_pixel_counted(vol, occ, a, model, r, (k % cols) as i32, vscale);
+                    let (v, n) = march_pixel_counted(vol, occ, a, model, r, (k % cols) as i32, opts);
                     *out = v;
                     samples += n;
                 }
@@ -409,6 +438,44 @@ pub(crate) fn occupancy_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
                     }
                 }
                 occ[(k * by + j) * bx + i] = m;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// CPU mirror of `occ_distance` in march.cl: one pass of the separable Chebyshev distance
+/// from empty blocks to the nearest occupied one.
+pub(crate) fn occ_distance_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
+    const FAR_BLOCKS: f32 = 65536.0;
+    let blocks = l.i32x4(2)?;
+    let (axis, pass) = (l.i32(3)?, l.i32(4)?);
+    let src: &[f32] = l.take_f32(0)?;
+    let dst = l.take_f32(1)?;
+    let n3 = [0, 1, 2].map(|k| blocks[k].max(0) as usize);
+    let total = n3[0] * n3[1] * n3[2];
+    if src.len() < total || dst.len() < total || !(0..3).contains(&axis) {
+        return Err("occ_distance: buffers smaller than their blocks, or a bad axis".into());
+    }
+    let a = axis as usize;
+    let stride = [1, n3[0], n3[0] * n3[1]][a];
+    for z in 0..n3[2] {
+        for y in 0..n3[1] {
+            for x in 0..n3[0] {
+                let p = [x, y, z][a];
+                let me = (z * n3[1] + y) * n3[0] + x;
+                let base = me - p * stride;
+                let mut best = FAR_BLOCKS;
+                for q in 0..n3[a] {
+                    let v = src[base + q * stride];
+                    let d = if pass == 0 { if v > 0.0 { 0.0 } else { FAR_BLOCKS } } else { v };
+                    best = best.min((p as f32 - q as f32).abs().max(d));
+                }
+                if pass != 2 {
+                    dst[me] = best;
+                } else if dst[me] <= 0.0 || dst[me].is_nan() {
+                    dst[me] = -best;
+                }
             }
         }
     }

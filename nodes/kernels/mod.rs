@@ -20,7 +20,12 @@ pub static COMPOSITE_CL: ProgramSource =
     ProgramSource { file: "composite.cl", text: include_str!("../../kernels/composite.cl") };
 
 pub static MARCH: KernelDef = KernelDef { program: &MARCH_CL, entry: "march", cpu: march::march_cpu };
+/// The exact walk in eight SIMD lanes (CPU devices with doubles; MODEL=2, SAMPLER=0,
+/// ACC_DOUBLE=1): the same result per pixel as `march`, one work item per eight columns.
+pub static MARCH_LANES: KernelDef = KernelDef { program: &MARCH_CL, entry: "march_lanes", cpu: march::march_cpu };
 pub static OCCUPANCY: KernelDef = KernelDef { program: &MARCH_CL, entry: "occupancy", cpu: march::occupancy_cpu };
+pub static OCC_DISTANCE: KernelDef =
+    KernelDef { program: &MARCH_CL, entry: "occ_distance", cpu: march::occ_distance_cpu };
 pub static ABS_MAX: KernelDef = KernelDef { program: &MARCH_CL, entry: "abs_max", cpu: march::abs_max_cpu };
 pub static QUANTIZE: KernelDef = KernelDef { program: &MARCH_CL, entry: "quantize", cpu: march::quantize_cpu };
 pub static HU_TO_MU: KernelDef = KernelDef { program: &FILTERS_CL, entry: "hu_to_mu", cpu: filters::hu_to_mu_cpu };
@@ -52,6 +57,7 @@ pub static ACCUMULATE: KernelDef =
 pub static ALL: &[&KernelDef] = &[
     &MARCH,
     &OCCUPANCY,
+    &OCC_DISTANCE,
     &ABS_MAX,
     &QUANTIZE,
     &HU_TO_MU,

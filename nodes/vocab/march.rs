@@ -246,7 +246,14 @@ impl RayMarch {
     /// image, with their indices.
     fn scratch(&self, device: Option<&DeviceInfo>, b: &Brick, streaming: bool) -> Result<ScratchLayout, NodeError> {
         let nb = blocks(b.stored_dims());
-        let mut v = vec![("occupancy", MemDesc::buffer_f32(nb.iter().product())), ("qscale", MemDesc::buffer_f32(1))];
+        let n: usize = nb.iter().product();
+        let mut v = vec![
+            ("occupancy", MemDesc::buffer_f32(n)),
+            ("qscale", MemDesc::buffer_f32(1)),
+            // The distance passes' intermediates (see occ_distance in march.cl).
+            ("distance_x", MemDesc::buffer_f32(n)),
+            ("distance_xy", MemDesc::buffer_f32(n)),
+        ];
         let stored = (self.storage != Storage::F32).then(|| {
             v.push(("stored", MemDesc::Buffer { bytes: b.stored_voxels() * self.storage.bytes() }));
             v.len() - 1
@@ -328,6 +335,17 @@ impl Node for RayMarch {
             nb,
             None,
         );
+        // Empty blocks learn how far the empty space around them reaches: one jump skips it.
+        let (occ, dx, dxy) = (ctx.scratch(0), ctx.scratch(2), ctx.scratch(3));
+        for (axis, src, dst) in [(0, occ, dx), (1, dx, dxy), (2, dxy, occ)] {
+            ctx.launch(
+                &kernels::OCC_DISTANCE,
+                vec![],
+                vec![Arg::Read(src), Arg::Write(dst), Arg::I32x4(i4(nb, 0)), Arg::I32(axis), Arg::I32(axis)],
+                nb,
+                None,
+            );
+        }
         let nblocks: usize = nb.iter().product();
         if !ctx.streaming() {
             ctx.copy(ctx.scratch(0), ctx.host_scratch(0), nblocks * 4);
@@ -400,12 +418,24 @@ impl Node for RayMarch {
             (Some(k), _) | (None, Some(k)) => ctx.scratch(k),
             (None, None) => ctx.input(0),
         };
+        // CPUs accumulate in double: one dependent add per sample instead of Kahan's four; their
+        // exact walks run eight pixels in SIMD lanes.
+        let acc_double = ctx.device().is_some_and(|d| d.kind == DeviceKind::Cpu && d.fp64);
+        let lanes = acc_double && self.model == Model::Exact && !image;
+        let (kernel, global, local) = if lanes {
+            (&kernels::MARCH_LANES, [rect.cols.div_ceil(8), rect.rows, 1], Some([4, 8, 1]))
+        } else {
+            (&kernels::MARCH, [rect.cols, rect.rows, 1], Some([16, 16, 1]))
+        };
+        let idx64 = a.dims.iter().take(3).map(|&d| d.max(0) as u64).product::<u64>() >= 1 << 31;
         ctx.launch(
-            &kernels::MARCH,
+            kernel,
             vec![
                 ("MODEL", self.model_define().to_string()),
                 ("SAMPLER", if image { "1" } else { "0" }.to_string()),
                 ("STORAGE", self.storage.define().to_string()),
+                ("ACC_DOUBLE", if acc_double { "1" } else { "0" }.to_string()),
+                ("IDX64", if idx64 { "1" } else { "0" }.to_string()),
             ],
             vec![
                 Arg::Read(volume),
@@ -431,8 +461,8 @@ impl Node for RayMarch {
                 Arg::I32x4(a.blocks),
                 Arg::Read(ctx.scratch(1)),
             ],
-            [rect.cols, rect.rows, 1],
-            Some([16, 16, 1]),
+            global,
+            local,
         );
         ctx.set_meta(tile, rect.pixels() * 4, rect);
         Ok(())

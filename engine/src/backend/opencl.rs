@@ -121,6 +121,7 @@ fn describe(id: DeviceId, context: ContextId, platform: &str, d: &Device) -> Dev
             d.image3d_max_height().unwrap_or(0),
             d.image3d_max_depth().unwrap_or(0),
         ],
+        fp64: d.double_fp_config().unwrap_or(0) != 0,
     }
 }
 

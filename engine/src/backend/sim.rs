@@ -132,6 +132,7 @@ impl SimBackend {
                 max_alloc_bytes: s.memory_bytes / 2,
                 image_support: true,
                 image3d_max: [2048, 2048, 2048],
+                fp64: true,
             })
             .collect();
         let n = specs.len();
