@@ -521,3 +521,55 @@ pub(crate) fn quantize_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use drr_engine::MemDesc;
+    use drr_engine::kernel::CpuArg;
+
+    fn pass(src: &mut [f32], dst: &mut [f32], blocks: [i32; 4], axis: i32) {
+        let n = src.len();
+        let args = vec![
+            CpuArg::Mem { desc: MemDesc::buffer_f32(n), bytes: Some(bytemuck::cast_slice_mut(src)) },
+            CpuArg::Mem { desc: MemDesc::buffer_f32(n), bytes: Some(bytemuck::cast_slice_mut(dst)) },
+            CpuArg::I32x4(blocks),
+            CpuArg::I32(axis),
+            CpuArg::I32(axis),
+        ];
+        occ_distance_cpu(&mut CpuLaunch::new([1, 1, 1], &[], args)).unwrap();
+    }
+
+    /// The three separable passes give every empty block minus its Chebyshev distance to the
+    /// nearest occupied block (brute force), and leave occupied blocks as they were.
+    #[test]
+    fn distances_are_chebyshev() {
+        let b = [7usize, 5, 4];
+        let n = b[0] * b[1] * b[2];
+        let occupied = |i: usize| i % 11 == 3 || i == 17;
+        let mut occ: Vec<f32> = (0..n).map(|i| if occupied(i) { 1.0 + i as f32 } else { 0.0 }).collect();
+        let orig = occ.clone();
+        let (mut dx, mut dxy) = (vec![0f32; n], vec![0f32; n]);
+        let blocks = [b[0] as i32, b[1] as i32, b[2] as i32, 0];
+        pass(&mut occ.clone(), &mut dx, blocks, 0);
+        pass(&mut dx, &mut dxy, blocks, 1);
+        pass(&mut dxy, &mut occ, blocks, 2);
+        let at = |i: usize| [i % b[0], i / b[0] % b[1], i / (b[0] * b[1])];
+        for i in 0..n {
+            if occupied(i) {
+                assert_eq!(occ[i], orig[i]);
+                continue;
+            }
+            let p = at(i);
+            let d = (0..n)
+                .filter(|&j| occupied(j))
+                .map(|j| {
+                    let q = at(j);
+                    (0..3).map(|k| p[k].abs_diff(q[k])).max().unwrap()
+                })
+                .min()
+                .unwrap();
+            assert_eq!(occ[i], -(d as f32), "block {p:?}");
+        }
+    }
+}
