@@ -356,13 +356,15 @@ __kernel void march(
     if (t0 < t1 && dt > 0.0f) {
         int k0 = (int)ceil(t0 / dt - 0.5f);
         int k1 = (int)ceil(t1 / dt - 0.5f);
+        int checked = -1;  // the block last found occupied
         for (int k = k0; k < k1;) {
             float t = ((float)k + 0.5f) * dt;
             float px = (ox + t * dx) + centre.x, py = (oy + t * dy) + centre.y, pz = (oz + t * dz) + centre.z;
             int lx = (int)floor(px) - origin.x, ly = (int)floor(py) - origin.y, lz = (int)floor(pz) - origin.z;
             int cx = clamp(lx, 0, dims.x - 1) >> blocks.w, cy = clamp(ly, 0, dims.y - 1) >> blocks.w;
             int cz = clamp(lz, 0, dims.z - 1) >> blocks.w;
-            float o = occ[(cz * blocks.y + cy) * blocks.x + cx];
+            int b = (cz * blocks.y + cy) * blocks.x + cx;
+            float o = b == checked ? 1.0f : occ[b];
             if (o <= 0.0f) {
                 // Samples whose lower corner lies in an empty block read zeros: skip to the
                 // first sample past the empty blocks around it.
@@ -373,6 +375,7 @@ __kernel void march(
                 k = max(kn, k + 1);
                 continue;
             }
+            checked = b;
             float v = sample(vol, origin, dims, px, py, pz);
 #if STORAGE == 1
             v = v * vscale;
@@ -385,13 +388,13 @@ __kernel void march(
 #endif
 }
 
-#if MODEL == 2 && SAMPLER == 0 && ACC_DOUBLE
-// The exact walk of eight neighbouring pixels of one row in SIMD lanes, for CPU devices: the
-// scalar walk is bound by its loop-carried chain and by branches that go either way; eight
-// independent rays fill the vector units and hide the latency of the voxel loads. Every lane
-// does what `march` does for its pixel, in the same order and with the same rounding: each
-// iteration is one action per live lane (a jump over an empty block or one cell), and lanes
-// whose ray has ended are masked out.
+#if SAMPLER == 0 && ACC_DOUBLE
+// Eight neighbouring pixels of one row in SIMD lanes, for CPU devices: a scalar ray is bound by
+// its loop-carried chain and by branches that go either way; eight independent rays fill the
+// vector units and hide the latency of the voxel loads. Every lane does what `march` does for
+// its pixel, in the same order and with the same rounding: each iteration is one action per
+// live lane (a jump over empty blocks, or one cell or sample), and lanes whose ray has ended
+// are masked out.
 typedef float8 fv;
 typedef int8 iv;
 #if IDX64
@@ -463,6 +466,9 @@ __kernel void march_lanes(
     slab8(oy, dy, lo.y, hi.y, &t0, &t1);
     slab8(oz, dz, lo.z, hi.z, &t0, &t1);
 
+    double8 acc = 0.0;
+    int bs = 1 << blocks.w;
+#if MODEL == 2
     iv live = (col < rect.w) & (t0 < t1);
     fv rx = 1.0f / dx, ry = 1.0f / dy, rz = 1.0f / dz;
     iv sx = select((iv)(-1), (iv)1, dx > 0.0f), sy = select((iv)(-1), (iv)1, dy > 0.0f);
@@ -470,7 +476,6 @@ __kernel void march_lanes(
     fv gx = select(fabs(rx), (fv)0.0f, dx == 0.0f), gy = select(fabs(ry), (fv)0.0f, dy == 0.0f);
     fv gz = select(fabs(rz), (fv)0.0f, dz == 0.0f);
     fv t = t0;
-    int bs = 1 << blocks.w;
     iv ix = first_cell8(ox + t * dx, centre.x, core_lo.x, core_hi.x);
     iv iy = first_cell8(oy + t * dy, centre.y, core_lo.y, core_hi.y);
     iv iz = first_cell8(oz + t * dz, centre.z, core_lo.z, core_hi.z);
@@ -482,7 +487,6 @@ __kernel void march_lanes(
     iv qz = select(iz - core_lo.z, core_hi.z - 1 - iz, pz);
     fv fx = face8(ox, dx, rx, ix, centre.x), fy = face8(oy, dy, ry, iy, centre.y), fz = face8(oz, dz, rz, iz, centre.z);
     fv kx = 0.0f, ky = 0.0f, kz = 0.0f;
-    double8 acc = 0.0;
     // Linear voxel index, stepped with the cells; strides carry each axis's direction.
     xv i = (TO_X(iz - origin.z) * dims.y + TO_X(iy - origin.y)) * dims.x + TO_X(ix - origin.x);
     iv one = as_int8((fv)1.0f);
@@ -551,6 +555,85 @@ __kernel void march_lanes(
         live &= ~end & ~(go & out);
     }
     fv res = convert_float8(acc * convert_double8(len_mm));
+#else
+    // Samples k at t_k = (k + 0.5) dt for t_k in [t0, t1), as `march`.
+    fv dt = step_mm / len_mm;
+    iv k = convert_int8(ceil(t0 / dt - 0.5f)), k1 = convert_int8(ceil(t1 / dt - 0.5f));
+    iv live = (col < rect.w) & (t0 < t1) & (dt > 0.0f);
+    live &= k < k1;
+    xv sy = (xv)dims.x, sz = (xv)dims.x * dims.y;
+    while (any8(live)) {
+        fv t = (convert_float8(k) + 0.5f) * dt;
+        fv px = (ox + t * dx) + centre.x, py = (oy + t * dy) + centre.y, pz = (oz + t * dz) + centre.z;
+        fv flx = floor(px), fly = floor(py), flz = floor(pz);
+        iv lx = convert_int8(flx) - origin.x, ly = convert_int8(fly) - origin.y, lz = convert_int8(flz) - origin.z;
+#if MODEL == 0
+        iv nx = convert_int8(floor(px + 0.5f)) - origin.x, ny = convert_int8(floor(py + 0.5f)) - origin.y;
+        iv nz = convert_int8(floor(pz + 0.5f)) - origin.z;
+        iv in = live & (nx >= 0) & (ny >= 0) & (nz >= 0) & (nx < dims.x) & (ny < dims.y) & (nz < dims.z);
+        xv at = select((xv)0, (TO_X(nz) * dims.y + TO_X(ny)) * dims.x + TO_X(nx), TO_X(in));
+        fv v = as_float8(as_int8(GATHER8(vol, at)) & in);
+#else
+        // The 2x2x2 footprint, zero outside the stored brick (as `voxel`).
+        fv wx = px - flx, wy = py - fly, wz = pz - flz;
+        iv x0 = (lx >= 0) & (lx < dims.x), x1 = (lx + 1 >= 0) & (lx + 1 < dims.x);
+        iv y0 = (ly >= 0) & (ly < dims.y), y1 = (ly + 1 >= 0) & (ly + 1 < dims.y);
+        iv z0 = live & (lz >= 0) & (lz < dims.z), z1 = live & (lz + 1 >= 0) & (lz + 1 < dims.z);
+        xv base = (TO_X(lz) * dims.y + TO_X(ly)) * dims.x + TO_X(lx);
+        fv v0, v1, v2, v3, v4, v5, v6, v7;
+        if (!any8(live & ~(x0 & x1 & y0 & y1 & z0 & z1))) {
+            // Every live lane's footprint is stored: no masks (dead lanes read voxel 0).
+            xv at = select((xv)0, base, TO_X(live));
+            v0 = GATHER8(vol, at); v1 = GATHER8(vol, at + 1);
+            v2 = GATHER8(vol, at + sy); v3 = GATHER8(vol, at + sy + 1);
+            v4 = GATHER8(vol, at + sz); v5 = GATHER8(vol, at + sz + 1);
+            v6 = GATHER8(vol, at + sz + sy); v7 = GATHER8(vol, at + sz + sy + 1);
+        } else {
+#define CORNER(m, off) as_float8(as_int8(GATHER8(vol, select((xv)0, base + (off), TO_X(m)))) & (m))
+            v0 = CORNER(x0 & y0 & z0, 0); v1 = CORNER(x1 & y0 & z0, 1);
+            v2 = CORNER(x0 & y1 & z0, sy); v3 = CORNER(x1 & y1 & z0, sy + 1);
+            v4 = CORNER(x0 & y0 & z1, sz); v5 = CORNER(x1 & y0 & z1, sz + 1);
+            v6 = CORNER(x0 & y1 & z1, sz + sy); v7 = CORNER(x1 & y1 & z1, sz + sy + 1);
+#undef CORNER
+        }
+        fv c00 = v0 + wx * (v1 - v0), c10 = v2 + wx * (v3 - v2);
+        fv c01 = v4 + wx * (v5 - v4), c11 = v6 + wx * (v7 - v6);
+        fv c0 = c00 + wy * (c10 - c00), c1 = c01 + wy * (c11 - c01);
+        fv v = c0 + wz * (c1 - c0);
+#endif
+        // Occupancy only where a sample reads zero: a sample in an empty block does, and
+        // skipping it loses nothing, so this takes the jumps `march` takes.
+        iv jump = (iv)0;
+        iv zero = live & (v == 0.0f);
+        if (any8(zero)) {
+            iv cx = clamp(lx, 0, dims.x - 1) >> blocks.w, cy = clamp(ly, 0, dims.y - 1) >> blocks.w;
+            iv cz = clamp(lz, 0, dims.z - 1) >> blocks.w;
+            iv b = select((iv)0, (cz * blocks.y + cy) * blocks.x + cx, zero);
+            fv o = (fv)(occ[b.s0], occ[b.s1], occ[b.s2], occ[b.s3], occ[b.s4], occ[b.s5], occ[b.s6], occ[b.s7]);
+            jump = zero & (o <= 0.0f);
+            if (any8(jump)) {
+                iv h = max(convert_int8(-o) - 1, 0);
+                fv bx0 = convert_float8(origin.x + (cx - h) * bs) - centre.x - 0.0f;
+                fv by0 = convert_float8(origin.y + (cy - h) * bs) - centre.y - 0.0f;
+                fv bz0 = convert_float8(origin.z + (cz - h) * bs) - centre.z - 0.0f;
+                fv bx1 = convert_float8(origin.x + (cx + h + 1) * bs) - centre.x - 0.0f;
+                fv by1 = convert_float8(origin.y + (cy + h + 1) * bs) - centre.y - 0.0f;
+                fv bz1 = convert_float8(origin.z + (cz + h + 1) * bs) - centre.z - 0.0f;
+                fv tb = fmin(fmin(leave8(ox, dx, bx0, bx1), leave8(oy, dy, by0, by1)), leave8(oz, dz, bz0, bz1));
+                iv kn = select(k1, convert_int8(ceil(tb / dt - 0.5f)), tb < t1);
+                k = select(k, max(kn, k + 1), jump);
+            }
+        }
+#if STORAGE == 1
+        v = v * vscale;
+#endif
+        iv take = live & ~jump;
+        acc += convert_double8(as_float8(as_int8(v) & take));
+        k -= take;  // masks are -1
+        live &= k < k1;
+    }
+    fv res = convert_float8(acc * (double)step_mm);
+#endif
     __global float* row = tile + r * rect.w;
     if (c0 + 8 <= rect.w) {
         vstore8(res, 0, row + c0);

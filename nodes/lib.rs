@@ -16,6 +16,7 @@
 //! # Ok::<(), drr::DrrError>(())
 //! ```
 
+pub mod bench;
 pub mod brick;
 pub mod geometry;
 pub mod io;

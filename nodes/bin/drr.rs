@@ -22,11 +22,80 @@ enum Command {
     Render(Box<RenderArgs>),
     /// List every OpenCL platform and device.
     Devices,
+    /// Benchmark: throughput over volume sizes and device sets, speed against accuracy per ray
+    /// model, an embedded registration loop, and plastimatch on the same scene.
+    Bench(BenchArgs),
     /// Check a graph file and print its plan.
     Validate {
         /// Graph file (RON).
         graph: PathBuf,
     },
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    /// Volume sizes: `paper` (the paper's six, 512^3 to 2048x2048x1024), or a list such as
+    /// `512^3,1024x512x512`.
+    #[arg(long, value_parser = parse_sizes)]
+    sizes: Option<Sizes>,
+    /// Small scenes and the smallest size only: a first look in a minute.
+    #[arg(long)]
+    quick: bool,
+    /// Sections to run (default all): throughput, accuracy, loop, peer.
+    #[arg(long, value_delimiter = ',')]
+    only: Vec<BenchSection>,
+    /// Views in the sweep, evenly over 360 degrees.
+    #[arg(long, default_value_t = 36, value_parser = parse_count)]
+    angles: usize,
+    /// Throughput march: trilinear step in voxels.
+    #[arg(long, default_value_t = 1.0, value_parser = parse_step)]
+    step: f32,
+    /// Poses in the embedded loop.
+    #[arg(long, default_value_t = 1000, value_parser = parse_count)]
+    poses: usize,
+    /// A device set slower than this (seconds) for the sweep renders fewer views.
+    #[arg(long, default_value_t = 60.0, value_parser = parse_seconds)]
+    max_config_seconds: f64,
+    /// Devices to benchmark (as for render); default every device.
+    #[arg(long, value_parser = parse_devices)]
+    devices: Option<Devices>,
+    /// Also write the results as JSON.
+    #[arg(long, value_name = "PATH")]
+    json: Option<PathBuf>,
+    /// Write a Chrome/Perfetto trace of each device set's sweep of the last size into this
+    /// folder.
+    #[arg(long, value_name = "DIR")]
+    trace_dir: Option<PathBuf>,
+}
+
+/// A parsed `--sizes` list (a newtype, so clap takes it as one value).
+#[derive(Clone, Debug)]
+struct Sizes(Vec<[usize; 3]>);
+
+fn parse_sizes(s: &str) -> Result<Sizes, String> {
+    drr::bench::parse_sizes(s).map(Sizes)
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum BenchSection {
+    Throughput,
+    Accuracy,
+    Loop,
+    Peer,
+}
+
+fn parse_step(s: &str) -> Result<f32, String> {
+    match s.trim().parse::<f32>() {
+        Ok(v) if v.is_finite() && v > 0.0 && v <= 100.0 => Ok(v),
+        _ => Err(format!("`{s}` must be a number of voxels in (0, 100]")),
+    }
+}
+
+fn parse_seconds(s: &str) -> Result<f64, String> {
+    match s.trim().parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
+        _ => Err(format!("`{s}` must be a positive number of seconds")),
+    }
 }
 
 #[derive(Args)]
@@ -643,11 +712,58 @@ fn render(args: &RenderArgs) -> Result<(), DrrError> {
     }
 }
 
+fn bench(args: &BenchArgs) -> Result<(), DrrError> {
+    let wants = |s: BenchSection| args.only.is_empty() || args.only.contains(&s);
+    let default = drr::bench::BenchOptions::default();
+    let opts = drr::bench::BenchOptions {
+        sizes: args
+            .sizes
+            .clone()
+            .map(|s| s.0)
+            .unwrap_or_else(|| if args.quick { vec![[256, 256, 256]] } else { default.sizes.clone() }),
+        angles: args.angles,
+        throughput: wants(BenchSection::Throughput),
+        accuracy: wants(BenchSection::Accuracy),
+        embedded: wants(BenchSection::Loop),
+        peer: wants(BenchSection::Peer),
+        quick: args.quick,
+        step_voxels: args.step,
+        poses: args.poses,
+        max_config_s: args.max_config_seconds,
+        trace_dir: args.trace_dir.clone(),
+        ..default
+    };
+    let mut print = |line: &str| println!("{line}");
+    let report = match drr::open_opencl(&|_| true) {
+        Ok(exec) => {
+            let devices = match &args.devices {
+                Some(sel) => drr::render::select_devices(exec.devices(), &sel.0)?,
+                None => exec.devices().to_vec(),
+            };
+            drr::bench::run(&exec, &devices, &opts, &mut print)?
+        }
+        Err(e) => {
+            eprintln!("warning: {e}\nwarning: benchmarking drr's CPU reference kernels instead");
+            let exec = drr::open_simulated(vec![SimDevice::cpu("CPU reference")]);
+            let devices = exec.devices().to_vec();
+            drr::bench::run(&exec, &devices, &opts, &mut print)?
+        }
+    };
+    if let Some(path) = &args.json {
+        let text = serde_json::to_string_pretty(&report).map_err(|e| DrrError::Invalid(e.to_string()))?;
+        drr::output::write_atomic(path, text.as_bytes())
+            .map_err(|e| DrrError::Io { path: path.display().to_string(), message: e.to_string() })?;
+        println!("drr: results -> {}", path.display());
+    }
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Render(a) => render(a),
         Command::Devices => devices(),
+        Command::Bench(a) => bench(a),
         Command::Validate { graph } => validate(graph),
     };
     match result {

@@ -20,8 +20,8 @@ pub static COMPOSITE_CL: ProgramSource =
     ProgramSource { file: "composite.cl", text: include_str!("../../kernels/composite.cl") };
 
 pub static MARCH: KernelDef = KernelDef { program: &MARCH_CL, entry: "march", cpu: march::march_cpu };
-/// The exact walk in eight SIMD lanes (CPU devices with doubles; MODEL=2, SAMPLER=0,
-/// ACC_DOUBLE=1): the same result per pixel as `march`, one work item per eight columns.
+/// `march` in eight SIMD lanes (CPU devices with doubles; SAMPLER=0, ACC_DOUBLE=1): the same
+/// result per pixel, one work item per eight columns.
 pub static MARCH_LANES: KernelDef = KernelDef { program: &MARCH_CL, entry: "march_lanes", cpu: march::march_cpu };
 pub static OCCUPANCY: KernelDef = KernelDef { program: &MARCH_CL, entry: "occupancy", cpu: march::occupancy_cpu };
 pub static OCC_DISTANCE: KernelDef =

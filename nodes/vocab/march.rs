@@ -418,10 +418,10 @@ impl Node for RayMarch {
             (Some(k), _) | (None, Some(k)) => ctx.scratch(k),
             (None, None) => ctx.input(0),
         };
-        // CPUs accumulate in double: one dependent add per sample instead of Kahan's four; their
-        // exact walks run eight pixels in SIMD lanes.
+        // CPUs accumulate in double: one dependent add per sample instead of Kahan's four; they
+        // march eight pixels in SIMD lanes.
         let acc_double = ctx.device().is_some_and(|d| d.kind == DeviceKind::Cpu && d.fp64);
-        let lanes = acc_double && self.model == Model::Exact && !image;
+        let lanes = acc_double && !image;
         let (kernel, global, local) = if lanes {
             (&kernels::MARCH_LANES, [rect.cols.div_ceil(8), rect.rows, 1], Some([4, 8, 1]))
         } else {
