@@ -53,6 +53,9 @@ pub struct BenchOptions {
     pub max_config_s: f64,
     /// Writes a Chrome trace of each device set's sweep of the last size here.
     pub trace_dir: Option<std::path::PathBuf>,
+    /// Throughput pre-filter: average this many voxels per axis into one (a speed mode matched
+    /// to a detector coarser than the voxels); 1: none.
+    pub downsample: u32,
 }
 
 impl Default for BenchOptions {
@@ -72,6 +75,7 @@ impl Default for BenchOptions {
             poses: 1000,
             max_config_s: 60.0,
             trace_dir: None,
+            downsample: 1,
         }
     }
 }
@@ -227,7 +231,23 @@ fn sweep(detector: [usize; 2], angles: usize) -> Vec<Projection> {
 
 /// The benchmark pipeline: HU -> mu once per brick, one march, host composite.
 pub fn graph_text(policy: &str, model: &str, step_voxels: f32, storage: &str, hu: bool) -> String {
-    let mu = if hu { format!("\"mu\": PreFilter(ops: [HuToMu(mu_water_per_mm: {MU_WATER})]),") } else { String::new() };
+    graph_text_with(policy, model, step_voxels, storage, hu, 1)
+}
+
+/// As [`graph_text`], optionally averaging `downsample`³ voxels into one first.
+pub fn graph_text_with(
+    policy: &str,
+    model: &str,
+    step_voxels: f32,
+    storage: &str,
+    hu: bool,
+    downsample: u32,
+) -> String {
+    let down = if downsample > 1 { format!("Downsample(factor: {downsample})") } else { String::new() };
+    let hu_op = if hu { format!("HuToMu(mu_water_per_mm: {MU_WATER})") } else { String::new() };
+    let ops: Vec<String> = [hu_op, down].into_iter().filter(|o| !o.is_empty()).collect();
+    let hu = !ops.is_empty();
+    let mu = if hu { format!("\"mu\": PreFilter(ops: [{}]),", ops.join(", ")) } else { String::new() };
     let edges = if hu { r#"("split", "mu"), ("mu", "march"),"# } else { r#"("split", "march"),"# };
     format!(
         r#"(version: 1, nodes: {{
@@ -299,8 +319,14 @@ fn throughput<B: Backend>(
     out: &mut dyn FnMut(&str),
 ) -> Result<(), DrrError> {
     out(&format!(
-        "\n1. Throughput: body phantom (HU), {} march step {} voxel(s), {} bricks, {}x{} detector, {} views over 360 deg",
-        opts.model, opts.step_voxels, opts.storage, opts.detector[0], opts.detector[1], opts.angles
+        "\n1. Throughput: body phantom (HU), {} march step {} voxel(s), {} bricks{}, {}x{} detector, {} views over 360 deg",
+        opts.model,
+        opts.step_voxels,
+        opts.storage,
+        if opts.downsample > 1 { format!(", downsampled {}x", opts.downsample) } else { String::new() },
+        opts.detector[0],
+        opts.detector[1],
+        opts.angles
     ));
     out(&format!(
         "{:<16} {:<18} {:<15} {:>5} {:>9} {:>9} {:>9} {:>8}  {}",
@@ -324,7 +350,7 @@ fn throughput<B: Backend>(
         }
         let t = Instant::now();
         let volume = Arc::new(phantom::body(size));
-        let samples = estimate_samples(&volume, &views[0], opts.step_voxels);
+        let samples = estimate_samples(&volume, &views[0], opts.step_voxels * opts.downsample as f32);
         out(&format!(
             "{name:<16} (phantom built in {:.1} s; about {:.0} M samples per frame at the first angle)",
             t.elapsed().as_secs_f64(),
@@ -397,8 +423,8 @@ fn throughput_one<B: Backend>(
     opts: &BenchOptions,
     trace: Option<&Path>,
 ) -> Result<ThroughputRow, DrrError> {
-    let graph =
-        Arc::new(crate::parse_graph("bench", &graph_text(policy, opts.model, opts.step_voxels, opts.storage, true))?);
+    let text = graph_text_with(policy, opts.model, opts.step_voxels, opts.storage, true, opts.downsample);
+    let graph = Arc::new(crate::parse_graph("bench", &text)?);
     let t = Instant::now();
     let setup = Setup { max_detector: opts.detector, devices: Some(set), ..Setup::default() };
     let mut r = Renderer::with(exec, graph, volume.clone(), setup)?;
@@ -580,7 +606,7 @@ fn accuracy<B: Backend>(
     out("   body: the phantom in 1/mm against the exact radiological path of its voxels (f64);");
     out("   ellipsoids: 3D Shepp-Logan voxelised (4x supersampled) against its analytic line integrals.");
     out(&format!(
-        "{:<11} {:<10} {:>6} {:<8} {:>9} {:>11} {:>10} {:>8}",
+        "{:<11} {:<12} {:>6} {:<8} {:>9} {:>11} {:>10} {:>8}",
         "scene", "model", "step", "storage", "fps", "max |err|", "RMS rel", "PSNR dB"
     ));
     let body = Arc::new(phantom::body([n, n, n * 2 / 5]).mu_from_hu(MU_WATER as f32));
@@ -590,11 +616,16 @@ fn accuracy<B: Backend>(
     let ell_ref: Vec<Vec<f64>> = views.iter().map(|p| phantom::analytic_projection(&e, p)).collect();
     let storages = ["F32", "I16", "F16"];
     for (scene, volume, truth) in [("body", &body, &body_ref), ("ellipsoids", &ell, &ell_ref)] {
-        for model in ["Exact", "Trilinear", "Nearest"] {
-            let steps: &[f32] = if model == "Exact" { &[1.0] } else { &[0.25, 0.5, 1.0, 2.0] };
+        for (model, down) in [("Exact", 1), ("Trilinear", 1), ("Nearest", 1), ("Trilinear", 2)] {
+            let steps: &[f32] = match (model, down) {
+                ("Exact", _) => &[1.0],
+                (_, 1) => &[0.25, 0.5, 1.0, 2.0],
+                _ => &[0.5, 1.0],
+            };
             for &step in steps {
                 for storage in &storages {
-                    let g = Arc::new(crate::parse_graph("bench", &graph_text("Auto", model, step, storage, false))?);
+                    let text = graph_text_with("Auto", model, step, storage, false, down);
+                    let g = Arc::new(crate::parse_graph("bench", &text)?);
                     let setup = Setup { max_detector: detector, devices: Some(&set), ..Setup::default() };
                     let mut r = Renderer::with(exec, g, volume.clone(), setup)?;
                     r.render(&views[0])?;
@@ -611,12 +642,13 @@ fn accuracy<B: Backend>(
                     let fps = views.len() as f64 / secs;
                     let step_voxels = (model != "Exact").then_some(step);
                     let step_txt = step_voxels.map_or("cells".to_string(), |s| format!("{s}"));
+                    let model = if down > 1 { format!("{model}/{down}") } else { model.to_string() };
                     out(&format!(
-                        "{scene:<11} {model:<10} {step_txt:>6} {storage:<8} {fps:>9.1} {max_abs:>11.3e} {rms_rel:>10.2e} {psnr:>8.1}"
+                        "{scene:<11} {model:<12} {step_txt:>6} {storage:<8} {fps:>9.1} {max_abs:>11.3e} {rms_rel:>10.2e} {psnr:>8.1}"
                     ));
                     report.accuracy.push(AccuracyRow {
                         scene: scene.into(),
-                        model: model.into(),
+                        model,
                         step_voxels,
                         storage: storage.to_string(),
                         devices: label(&set),
@@ -629,7 +661,8 @@ fn accuracy<B: Backend>(
             }
         }
     }
-    out("   (errors: worst view; exact mode's error on the body is float32 rounding, the others' include their model)");
+    out("   (errors: worst view; exact mode's error on the body is float32 rounding, the others' include their model;");
+    out("    Trilinear/2: the volume averaged 2x2x2 first, step in coarse voxels)");
     Ok(())
 }
 

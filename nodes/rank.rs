@@ -19,6 +19,11 @@ pub struct DeviceRank {
     pub note: Option<String>,
 }
 
+/// Whether a launch is a ray march: the scalar kernel or the eight-lane one CPUs run.
+pub fn is_march(what: &str) -> bool {
+    what == "march" || what == "march_lanes"
+}
+
 /// Device time (ns) of each device's ray marching in a frame.
 pub fn march_time_by_device(frame: &Frame) -> Vec<(usize, u64)> {
     let mut out: Vec<(usize, u64)> = Vec::new();
@@ -26,7 +31,7 @@ pub fn march_time_by_device(frame: &Frame) -> Vec<(usize, u64)> {
         let (Queue::Device(d, _), Some(t)) = (r.queue, r.device) else {
             continue;
         };
-        if r.what != "march" {
+        if !is_march(&r.what) {
             continue;
         }
         let dur = t.end_ns.saturating_sub(t.start_ns);

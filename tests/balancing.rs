@@ -182,7 +182,8 @@ fn empty_bricks_and_bricks_out_of_view_are_not_rendered() {
     )
     .unwrap();
     let (img, frame) = r.render_frame(&p).unwrap();
-    let marched: Vec<&str> = frame.records.iter().filter(|c| c.what == "march").map(|c| c.label.as_str()).collect();
+    let marched: Vec<&str> =
+        frame.records.iter().filter(|c| drr::rank::is_march(&c.what)).map(|c| c.label.as_str()).collect();
     assert_eq!(marched, vec!["march[0]", "march[1]"], "only the two bricks with contents are rendered");
     same(&img, &render(&exec, &march_graph("Trilinear", 0.7, 1, "Buffer"), &v, &p), 4);
 
@@ -198,7 +199,7 @@ fn empty_bricks_and_bricks_out_of_view_are_not_rendered() {
     }
     .projection();
     let (img, frame) = r.render_frame(&narrow).unwrap();
-    let marched = frame.records.iter().filter(|c| c.what == "march").count();
+    let marched = frame.records.iter().filter(|c| drr::rank::is_march(&c.what)).count();
     assert_eq!(marched, 1, "the view sees one brick");
     same(&img, &render(&exec, &march_graph("Trilinear", 0.7, 1, "Buffer"), &v, &narrow), 4);
 }

@@ -50,6 +50,9 @@ struct BenchArgs {
     /// Throughput march: trilinear step in voxels.
     #[arg(long, default_value_t = 1.0, value_parser = parse_step)]
     step: f32,
+    /// Throughput speed mode: average F³ voxels into one before marching (1: off).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=16))]
+    downsample: u32,
     /// Poses in the embedded loop.
     #[arg(long, default_value_t = 1000, value_parser = parse_count)]
     poses: usize,
@@ -731,6 +734,7 @@ fn bench(args: &BenchArgs) -> Result<(), DrrError> {
         poses: args.poses,
         max_config_s: args.max_config_seconds,
         trace_dir: args.trace_dir.clone(),
+        downsample: args.downsample,
         ..default
     };
     let mut print = |line: &str| println!("{line}");
