@@ -21,7 +21,7 @@ use crate::kernel::{Arg, CpuArg};
 use crate::mem::{HostBuf, MemDesc, ResourceId};
 use crate::node::{Node, NodeError};
 use crate::plan::{Plan, Scene};
-use crate::record::{AfterSetupCtx, Meta, Pass, record};
+use crate::record::{AfterFrameCtx, AfterSetupCtx, Meta, Pass, record};
 use crate::schedule::{Schedule, ScheduleError, Wait, schedule};
 
 #[derive(Clone, Debug, thiserror::Error)]
@@ -36,6 +36,9 @@ pub enum RunError {
     Alloc { label: String, device: String, source: BackendError },
     #[error("recording {label}: {source}")]
     Record { label: String, source: NodeError },
+    /// A node's check of what the frame produced failed (see [`Node::after_frame`]).
+    #[error("{label} on {device}: {message}")]
+    Check { label: String, device: String, message: String },
     #[error(transparent)]
     Schedule(#[from] ScheduleError),
 }
@@ -636,6 +639,27 @@ impl<B: Backend, N: Node> Session<B, N> {
         let (commands, meta) = record(&self.graph, &self.plan, pass, &*self.scene, view, &self.setup_meta)
             .map_err(|(label, source)| RunError::Record { label, source })?;
         let records = self.exec.run(&self.plan, &self.mems, commands, &|_, _| {})?;
+        // What the frame produced, checked on the host by the nodes that know what to expect.
+        let mems = &self.mems;
+        let read = |r: ResourceId, f: &mut dyn FnMut(&[u8])| match &mems[r.0] {
+            Backing::Host(h) => {
+                f(h.lock().bytes());
+                true
+            }
+            _ => false,
+        };
+        for (i, inst) in self.plan.instances.iter().enumerate() {
+            let Some(n) = inst.node_index() else { continue };
+            let ctx = AfterFrameCtx { plan: &self.plan, instance: i, read: &read, meta: &meta };
+            self.graph.node(n).node.after_frame(&ctx).map_err(|e| RunError::Check {
+                label: inst.label.clone(),
+                device: match inst.placement {
+                    Placement::Host => "host".into(),
+                    Placement::Device(d) => self.plan.device(d).map_or("?".into(), |i| i.label()),
+                },
+                message: e.0,
+            })?;
+        }
         let out = self.plan.output;
         let output = match &self.mems[out.0] {
             Backing::Host(h) => h.lock().clone(),

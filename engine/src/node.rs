@@ -163,6 +163,9 @@ impl fmt::Debug for PartView {
 pub struct Split {
     pub parts: Vec<Part>,
     pub stream_slots: Option<usize>,
+    /// Why the parts depart from the layout the node was asked for (for example bricks that
+    /// did not fit and fell back to another layout), so the app can be warned.
+    pub fallback: Option<String>,
 }
 
 pub trait Node: Send + Sync + 'static {
@@ -220,6 +223,12 @@ pub trait Node: Send + Sync + 'static {
     /// place to learn what setup found (for example that a brick is empty) and say it as
     /// metadata for the frames.
     fn after_setup(&self, _ctx: &mut crate::record::AfterSetupCtx<'_>) -> Result<(), NodeError> {
+        Ok(())
+    }
+
+    /// Runs on the host once a frame has completed: the place to check what the frame produced
+    /// (for example that a tile is not silently zero). An error fails the frame.
+    fn after_frame(&self, _ctx: &crate::record::AfterFrameCtx<'_>) -> Result<(), NodeError> {
         Ok(())
     }
 }

@@ -138,6 +138,8 @@ pub struct Plan {
     pub pruned: Vec<String>,
     /// Streaming: parts share `slots` resource sets per device and setup runs every frame.
     pub stream_slots: Option<usize>,
+    /// Why the split departed from the layout it was asked for (see [`Split::fallback`]).
+    pub fallback: Option<String>,
     /// Resources only setup reads: freed once setup is done.
     pub setup_only: Vec<ResourceId>,
 }
@@ -292,6 +294,7 @@ impl Plan {
         let mut wires: HashMap<(NodeIndex, usize), Wire> = HashMap::new();
         let mut parts: Vec<Part> = Vec::new();
         let mut stream_slots = None;
+        let mut fallback = None;
         let mut pruned = Vec::new();
         let mut uses: HashMap<ResourceId, Vec<Use>> = HashMap::new();
 
@@ -489,6 +492,7 @@ impl Plan {
             }
             parts = s.parts;
             stream_slots = s.stream_slots;
+            fallback = s.fallback;
             for p in 0..parts.len() {
                 for &idx in &per_part {
                     instantiate(&mut b, &mut wires, &mut uses, &parts, stream_slots, idx, Some(p))?;
@@ -539,6 +543,7 @@ impl Plan {
             output,
             pruned,
             stream_slots,
+            fallback,
             setup_only,
         })
     }
@@ -646,6 +651,9 @@ impl fmt::Display for Plan {
         }
         if let Some(s) = self.stream_slots {
             writeln!(f, "  streamed: {s} slot(s) per device, setup every frame")?;
+        }
+        if let Some(why) = &self.fallback {
+            writeln!(f, "  fallback: {why}")?;
         }
         let resident = self.resident_by_device();
         for ((d, bytes), (_, kept)) in self.memory_by_device().into_iter().zip(resident) {

@@ -242,3 +242,78 @@ impl AfterSetupCtx<'_> {
         self.meta.map.insert(r, ResMeta { valid_bytes, value: Some(Arc::new(value)) });
     }
 }
+
+/// Calls the closure with the bytes of a host resource; false when it is not on the host.
+pub(crate) type ReadHost<'a> = dyn Fn(ResourceId, &mut dyn FnMut(&[u8])) -> bool + 'a;
+
+/// What a node sees in [`Node::after_frame`]: its instance, the frame's metadata, and the host
+/// memory the frame wrote.
+pub struct AfterFrameCtx<'a> {
+    pub(crate) plan: &'a Plan,
+    pub(crate) instance: usize,
+    pub(crate) read: &'a ReadHost<'a>,
+    pub(crate) meta: &'a Meta,
+}
+
+impl AfterFrameCtx<'_> {
+    fn inst(&self) -> &crate::plan::Instance {
+        &self.plan.instances[self.instance]
+    }
+    pub fn label(&self) -> &str {
+        &self.inst().label
+    }
+    pub fn device(&self) -> Option<&DeviceInfo> {
+        self.inst().placement.device().and_then(|d| self.plan.device(d))
+    }
+    pub fn part_info<T: 'static>(&self) -> Result<&T, NodeError> {
+        part_info(self.plan, self.instance)
+    }
+    pub fn output(&self, port: usize) -> ResourceId {
+        self.inst().outputs[port]
+    }
+    pub fn scratch(&self, i: usize) -> ResourceId {
+        self.inst().scratch[i]
+    }
+    pub fn host_scratch(&self, i: usize) -> ResourceId {
+        self.inst().host_scratch[i]
+    }
+    /// Whether parts are streamed (no setup results are kept).
+    pub fn streaming(&self) -> bool {
+        self.plan.stream_slots.is_some()
+    }
+    /// What the frame's recording said about `r`.
+    pub fn meta<T: 'static>(&self, r: ResourceId) -> Option<&T> {
+        self.meta.map.get(&r)?.value.as_ref()?.downcast_ref::<T>()
+    }
+    pub fn valid_bytes(&self, r: ResourceId) -> usize {
+        self.meta.map.get(&r).map_or_else(|| self.plan.resources[r.0].desc.bytes(), |m| m.valid_bytes)
+    }
+
+    /// Calls `f` with this frame's host copy of `r` as this instance wrote it: when the plan
+    /// stages `r` to the host, no other instance writes `r` (a node working in place would),
+    /// and the frame copied it. None otherwise.
+    pub fn host_copy<T>(&self, r: ResourceId, f: impl FnOnce(&[u8]) -> T) -> Option<T> {
+        let written_by_others = self
+            .plan
+            .instances
+            .iter()
+            .enumerate()
+            .any(|(i, inst)| i != self.instance && inst.kind != InstanceKind::Stage && inst.outputs.contains(&r));
+        if written_by_others || self.valid_bytes(r) == 0 {
+            return None;
+        }
+        let copy = self.plan.instances.iter().find(|inst| {
+            inst.kind == InstanceKind::Stage
+                && inst.inputs[0][0] == r
+                && self.plan.placement_of(inst.outputs[0]) == Placement::Host
+        })?;
+        let mut f = Some(f);
+        let mut out = None;
+        (self.read)(copy.outputs[0], &mut |bytes| {
+            if let Some(f) = f.take() {
+                out = Some(f(bytes));
+            }
+        });
+        out
+    }
+}

@@ -103,7 +103,7 @@ impl Node for Toy {
         let parts = (0..ctx.devices.len() * per_device)
             .map(|i| Part { device: ctx.devices[i / per_device].id, info: Arc::new(i), summary: format!("part {i}") })
             .collect();
-        Ok(Split { parts, stream_slots: None })
+        Ok(Split { parts, stream_slots: None, fallback: None })
     }
     fn describe(&self, _ctx: &DescribeCtx<'_>) -> Result<Describe, NodeError> {
         let stage = match self {

@@ -294,6 +294,8 @@ impl Node for Decompose {
 
     fn split(&self, ctx: &SplitCtx<'_>) -> Result<Split, NodeError> {
         let (bricks, stream_slots, how) = self.split_bricks(ctx).map_err(NodeError::new)?;
+        // Anything but the policy's own layout is a fallback the app should hear about.
+        let fallback = (how != format!("{:?}", self.policy)).then(|| format!("bricks {how}"));
         let grid = scene(ctx.scene)?.volume.grid();
         let dims = grid.dims;
         let parts = bricks
@@ -313,7 +315,7 @@ impl Node for Decompose {
                 Part { device: ctx.devices[d].id, info: Arc::new(BrickPart { brick: b, grid }), summary }
             })
             .collect();
-        Ok(Split { parts, stream_slots })
+        Ok(Split { parts, stream_slots, fallback })
     }
 
     fn describe(&self, ctx: &DescribeCtx<'_>) -> Result<Describe, NodeError> {

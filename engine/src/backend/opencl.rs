@@ -8,6 +8,7 @@ use std::collections::HashMap;
 use std::ffi::c_void;
 use std::ptr;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 
 use opencl3::command_queue::{self as cq, CL_QUEUE_PROFILING_ENABLE, CommandQueue};
 use opencl3::context::Context;
@@ -31,8 +32,20 @@ use crate::kernel::{KernelDef, build_options};
 use crate::mem::{ImageFormat, MemDesc};
 
 pub enum ClMemory {
-    Buffer(Buffer<u8>),
-    Image(Image),
+    Buffer(Buffer<u8>, Held),
+    Image(Image, Held),
+}
+
+/// Bytes a memory object counts against its device while it lives (for `DRR_FAULT` `oom`).
+pub struct Held {
+    bytes: u64,
+    in_use: Arc<AtomicU64>,
+}
+
+impl Drop for Held {
+    fn drop(&mut self) {
+        self.in_use.fetch_sub(self.bytes, Ordering::Relaxed);
+    }
 }
 
 // SAFETY: OpenCL memory objects may be used from any thread (the API is thread-safe except
@@ -43,8 +56,8 @@ unsafe impl Send for ClMemory {}
 impl ClMemory {
     fn raw(&self) -> cl_mem {
         match self {
-            ClMemory::Buffer(b) => b.get(),
-            ClMemory::Image(i) => i.get(),
+            ClMemory::Buffer(b, _) => b.get(),
+            ClMemory::Image(i, _) => i.get(),
         }
     }
 }
@@ -63,11 +76,99 @@ struct ClDevice {
     /// Programs by (file, build options); kernels by (file, options, entry).
     programs: Mutex<HashMap<(&'static str, String), Arc<Program>>>,
     kernels: Mutex<HashMap<KernelKey, Arc<Mutex<Kernel>>>>,
+    /// Bytes of the memory objects alive on this device.
+    in_use: Arc<AtomicU64>,
+    /// Set once an injected `lost` fault fires: every later call fails.
+    lost: AtomicBool,
 }
 
 pub struct OpenClBackend {
     devices: Vec<ClDevice>,
     infos: Vec<DeviceInfo>,
+    /// Injected faults, each with how many matching commands it has seen.
+    faults: Vec<(InjectedFault, AtomicUsize)>,
+}
+
+/// The environment variable [`OpenClBackend::open`] reads faults from (see [`InjectedFault`]).
+pub const FAULT_ENV: &str = "DRR_FAULT";
+
+/// A fault the OpenCL backend injects, so the recovery paths can be tested on real devices.
+/// `DRR_FAULT` lists them, separated by `;`, each as comma-separated `key=value` or flags:
+///
+/// - `device=1,kernel=march,after=3`: launches of `march` on device 1 fail after 3 that run;
+/// - `device=1,kernel=march,skip`: they do nothing instead (their outputs stay as they were);
+/// - `device=1,lost,after=20`: device 1 is lost after 20 commands (with `kernel=E`: after 20
+///   launches of `E`); every later allocation and command fails with `CL_DEVICE_NOT_AVAILABLE`;
+/// - `device=0,oom=1000000`: allocations that would take device 0's memory objects above
+///   1000000 B fail with `CL_MEM_OBJECT_ALLOCATION_FAILURE`.
+///
+/// Devices are numbered as the opened backend numbers them (`cpu1` is device 1).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct InjectedFault {
+    pub device: usize,
+    pub kind: FaultKind,
+    /// Matching commands that run normally before the fault fires.
+    pub after: usize,
+}
+
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum FaultKind {
+    KernelFails {
+        entry: String,
+    },
+    KernelSkips {
+        entry: String,
+    },
+    /// `entry`: only launches of this kernel count towards `after`.
+    Lost {
+        entry: Option<String>,
+    },
+    OutOfMemory {
+        limit_bytes: u64,
+    },
+}
+
+const FAULT_KEYS: &[&str] = &["device", "kernel", "after", "skip", "lost", "oom"];
+
+impl InjectedFault {
+    /// Parses `DRR_FAULT`'s syntax; the error names the bad entry.
+    pub fn parse_list(text: &str) -> Result<Vec<InjectedFault>, String> {
+        text.split(';').map(str::trim).filter(|f| !f.is_empty()).map(InjectedFault::parse).collect()
+    }
+
+    fn parse(text: &str) -> Result<InjectedFault, String> {
+        let bad = |m: String| format!("{FAULT_ENV} fault `{text}`: {m}");
+        let number = |k: &str, v: Option<&str>| {
+            v.and_then(|v| v.trim().parse::<u64>().ok()).ok_or_else(|| bad(format!("`{k}` needs a whole number")))
+        };
+        let (mut device, mut kernel, mut after, mut skip, mut lost, mut oom) = (None, None, 0, false, false, None);
+        for item in text.split(',').map(str::trim).filter(|i| !i.is_empty()) {
+            let (k, v) = match item.split_once('=') {
+                Some((k, v)) => (k.trim(), Some(v.trim())),
+                None => (item, None),
+            };
+            match k {
+                "device" => device = Some(number(k, v)? as usize),
+                "kernel" => {
+                    kernel = Some(v.filter(|v| !v.is_empty()).ok_or_else(|| bad("`kernel` needs a name".into()))?)
+                }
+                "after" => after = number(k, v)? as usize,
+                "skip" => skip = true,
+                "lost" => lost = true,
+                "oom" => oom = Some(number(k, v)?),
+                _ => return Err(bad(format!("unknown key `{k}`; keys: {}", FAULT_KEYS.join(", ")))),
+            }
+        }
+        let device = device.ok_or_else(|| bad("`device` is missing".into()))?;
+        let kind = match (kernel, skip, lost, oom) {
+            (_, _, true, None) if !skip => FaultKind::Lost { entry: kernel.map(str::to_string) },
+            (None, false, false, Some(limit_bytes)) => FaultKind::OutOfMemory { limit_bytes },
+            (Some(e), true, false, None) => FaultKind::KernelSkips { entry: e.to_string() },
+            (Some(e), false, false, None) => FaultKind::KernelFails { entry: e.to_string() },
+            _ => return Err(bad("give one of `kernel=E` (with `skip` or not), `lost` or `oom=BYTES`".into())),
+        };
+        Ok(InjectedFault { device, kind, after })
+    }
 }
 
 /// An OpenCL error code with its name.
@@ -156,8 +257,21 @@ fn make_queue(context: &Context, device: &Device) -> Result<CommandQueue, String
 
 impl OpenClBackend {
     /// Opens the devices `keep` selects (by their index in [`probe`]'s list); device ids in
-    /// the backend are renumbered from 0 in that order.
+    /// the backend are renumbered from 0 in that order. Faults listed in `DRR_FAULT` are
+    /// injected (see [`InjectedFault`]).
     pub fn open(keep: &dyn Fn(&DeviceInfo) -> bool) -> Result<OpenClBackend, BackendError> {
+        let faults = match std::env::var(FAULT_ENV) {
+            Ok(text) => InjectedFault::parse_list(&text).map_err(BackendError::Other)?,
+            Err(_) => Vec::new(),
+        };
+        OpenClBackend::open_with_faults(keep, faults)
+    }
+
+    /// As [`OpenClBackend::open`], injecting `faults` (and ignoring `DRR_FAULT`).
+    pub fn open_with_faults(
+        keep: &dyn Fn(&DeviceInfo) -> bool,
+        faults: Vec<InjectedFault>,
+    ) -> Result<OpenClBackend, BackendError> {
         let all = probe()?;
         let platforms = opencl3::platform::get_platforms().map_err(|_| BackendError::Other(NO_RUNTIME.into()))?;
         let mut devices = Vec::new();
@@ -205,14 +319,81 @@ impl OpenClBackend {
                     transfer,
                     programs: Mutex::new(HashMap::new()),
                     kernels: Mutex::new(HashMap::new()),
+                    in_use: Arc::new(AtomicU64::new(0)),
+                    lost: AtomicBool::new(false),
                 });
             }
         }
         if devices.is_empty() {
             return Err(BackendError::Other("no OpenCL device matched the selection".into()));
         }
+        if let Some(f) = faults.iter().find(|f| f.device >= devices.len()) {
+            return Err(BackendError::Other(format!(
+                "{FAULT_ENV}: device {} does not exist ({} opened)",
+                f.device,
+                devices.len()
+            )));
+        }
         let infos = devices.iter().map(|d| d.info.clone()).collect();
-        Ok(OpenClBackend { devices, infos })
+        let faults = faults.into_iter().map(|f| (f, AtomicUsize::new(0))).collect();
+        Ok(OpenClBackend { devices, infos, faults })
+    }
+
+    /// Builds `kernel` with `defines` on `device` (as a launch would, cached), so build errors
+    /// can be seen before a frame.
+    pub fn build(
+        &self,
+        device: DeviceId,
+        kernel: &'static KernelDef,
+        defines: &[(&'static str, String)],
+    ) -> Result<(), BackendError> {
+        self.kernel(device, kernel, defines).map(|_| ())
+    }
+
+    /// Bytes of the memory objects alive on `device`.
+    pub fn allocated_bytes(&self, device: DeviceId) -> u64 {
+        self.devices[device.0].in_use.load(Ordering::Relaxed)
+    }
+
+    /// Applies the injected faults to a command on `d` (`entry`: the kernel it launches).
+    /// Ok(true): skip the command.
+    fn inject(&self, d: DeviceId, entry: Option<&str>) -> Result<bool, BackendError> {
+        let dev = &self.devices[d.0];
+        let mut skip = false;
+        for (f, seen) in self.faults.iter().filter(|(f, _)| f.device == d.0) {
+            let fires = |e: &Option<String>| match e {
+                Some(e) => (entry == Some(e.as_str())).then(|| seen.fetch_add(1, Ordering::Relaxed) >= f.after),
+                None => Some(seen.fetch_add(1, Ordering::Relaxed) >= f.after),
+            };
+            match &f.kind {
+                FaultKind::Lost { entry: e } => {
+                    if fires(e) == Some(true) {
+                        dev.lost.store(true, Ordering::Relaxed);
+                    }
+                }
+                FaultKind::KernelFails { entry: e } => {
+                    if fires(&Some(e.clone())) == Some(true) {
+                        return Err(BackendError::Other(format!(
+                            "{e} on {}: failure injected by {FAULT_ENV}",
+                            dev.info.label()
+                        )));
+                    }
+                }
+                FaultKind::KernelSkips { entry: e } => skip |= fires(&Some(e.clone())) == Some(true),
+                FaultKind::OutOfMemory { .. } => {}
+            }
+        }
+        if dev.lost.load(Ordering::Relaxed) {
+            return Err(self.lost_error(d));
+        }
+        Ok(skip)
+    }
+
+    fn lost_error(&self, d: DeviceId) -> BackendError {
+        BackendError::DeviceLost {
+            device: self.devices[d.0].info.label(),
+            detail: format!("CL_DEVICE_NOT_AVAILABLE (injected by {FAULT_ENV})"),
+        }
     }
 
     fn queue(&self, d: DeviceId, lane: Lane) -> &CommandQueue {
@@ -298,12 +479,28 @@ impl Backend for OpenClBackend {
         let dev = &self.devices[device.0];
         let dlabel = dev.info.label();
         let what = format!("allocating {label} ({} B)", desc.bytes());
+        if dev.lost.load(Ordering::Relaxed) {
+            return Err(self.lost_error(device));
+        }
+        let bytes = desc.bytes() as u64;
+        let in_use = dev.in_use.fetch_add(bytes, Ordering::Relaxed);
+        let held = Held { bytes, in_use: dev.in_use.clone() };
+        for (f, _) in self.faults.iter().filter(|(f, _)| f.device == device.0) {
+            if let FaultKind::OutOfMemory { limit_bytes } = f.kind {
+                if in_use + bytes > limit_bytes {
+                    let text = format!(
+                        "CL_MEM_OBJECT_ALLOCATION_FAILURE ({in_use} B in use, {FAULT_ENV} allows {limit_bytes} B)"
+                    );
+                    return Err(classify(&dlabel, &what, -4, text));
+                }
+            }
+        }
         match *desc {
             MemDesc::Buffer { bytes } => {
                 // SAFETY: no host pointer is passed.
                 let b = unsafe { Buffer::<u8>::create(&dev.context, CL_MEM_READ_WRITE, bytes.max(1), ptr::null_mut()) }
                     .map_err(|e| classify(&dlabel, &what, e.0, cl_error(e)))?;
-                Ok(ClMemory::Buffer(b))
+                Ok(ClMemory::Buffer(b, held))
             }
             MemDesc::Image3d { dims, format } => {
                 let fmt = image_format(format);
@@ -322,7 +519,7 @@ impl Backend for OpenClBackend {
                 // SAFETY: format and descriptor outlive the call; no host pointer.
                 let i = unsafe { Image::create(&dev.context, CL_MEM_READ_WRITE, &fmt, &desc, ptr::null_mut()) }
                     .map_err(|e| classify(&dlabel, &what, e.0, cl_error(e)))?;
-                Ok(ClMemory::Image(i))
+                Ok(ClMemory::Image(i, held))
             }
         }
     }
@@ -342,17 +539,27 @@ impl Backend for OpenClBackend {
         let qr = q.get();
         let cl_err =
             |what: &str, code: i32| classify(&dlabel, what, code, opencl3::error_codes::ClError(code).to_string());
+        let entry = match &op {
+            DeviceOp::Launch { kernel, .. } => Some(kernel.entry),
+            _ => None,
+        };
+        if !self.faults.is_empty() && self.inject(device, entry)? {
+            // An injected skip: a marker stands in for the kernel, which never runs.
+            // SAFETY: the wait list holds live events of this context.
+            let ev = unsafe { cq::enqueue_marker_with_wait_list(qr, nw, wl) }.map_err(|c| cl_err("marker", c))?;
+            return Ok(Arc::new(Event::new(ev)));
+        }
         // SAFETY (all arms): memory objects are alive for the call; host pointers stay valid
         // until the event completes, as the caller promises. Raw entry points are used because
         // the safe wrappers want `&mut` to objects the API itself treats as shared handles.
         let ev: cl_event = unsafe {
             match op {
                 DeviceOp::Upload { dst, dst_desc, src, len } => match (dst, dst_desc) {
-                    (ClMemory::Buffer(_), _) => {
+                    (ClMemory::Buffer(..), _) => {
                         cq::enqueue_write_buffer(qr, dst.raw(), CL_NON_BLOCKING, 0, len, src as *const c_void, nw, wl)
                             .map_err(|c| cl_err("upload", c))?
                     }
-                    (ClMemory::Image(_), MemDesc::Image3d { dims, .. }) => {
+                    (ClMemory::Image(..), MemDesc::Image3d { dims, .. }) => {
                         let origin = [0usize; 3];
                         cq::enqueue_write_image(
                             qr,
@@ -373,20 +580,20 @@ impl Backend for OpenClBackend {
                     }
                 },
                 DeviceOp::Download { src, dst, len } => match src {
-                    ClMemory::Buffer(_) => {
+                    ClMemory::Buffer(..) => {
                         cq::enqueue_read_buffer(qr, src.raw(), CL_NON_BLOCKING, 0, len, dst as *mut c_void, nw, wl)
                             .map_err(|c| cl_err("download", c))?
                     }
-                    ClMemory::Image(_) => {
+                    ClMemory::Image(..) => {
                         return Err(BackendError::Other("downloading a 3D image is not supported".into()));
                     }
                 },
                 DeviceOp::Copy { src, dst, dst_desc, bytes, .. } => match (src, dst) {
-                    (ClMemory::Buffer(_), ClMemory::Buffer(_)) => {
+                    (ClMemory::Buffer(..), ClMemory::Buffer(..)) => {
                         cq::enqueue_copy_buffer(qr, src.raw(), dst.raw(), 0, 0, bytes, nw, wl)
                             .map_err(|c| cl_err("copy", c))?
                     }
-                    (ClMemory::Buffer(_), ClMemory::Image(_)) => {
+                    (ClMemory::Buffer(..), ClMemory::Image(..)) => {
                         let MemDesc::Image3d { dims, .. } = dst_desc else {
                             return Err(BackendError::Other("copy into an image without image description".into()));
                         };

@@ -70,6 +70,9 @@ pub enum Fault {
     DeviceLost { device: usize, after: usize },
     /// Kernel `entry` on `device` leaves its outputs untouched (zeros): a silent wrong result.
     KernelSkips { device: usize, entry: String },
+    /// Allocations that would take `device` above `limit_bytes` fail, although it reports more
+    /// memory: what other applications holding memory look like.
+    OutOfMemory { device: usize, limit_bytes: u64 },
 }
 
 pub struct SimMem {
@@ -200,14 +203,19 @@ impl Backend for SimBackend {
         if self.state.lock().lost[d] {
             return Err(BackendError::DeviceLost { device: self.label(d), detail: "lost before allocation".into() });
         }
+        let limit = self.faults.lock().iter().fold(u64::MAX, |m, f| match f {
+            Fault::OutOfMemory { device, limit_bytes } if *device == d => m.min(*limit_bytes),
+            _ => m,
+        });
         let mut allocated = self.allocated.lock();
         let info = &self.infos[d];
-        if bytes > info.max_alloc_bytes || allocated[d] + bytes > info.global_mem_bytes {
+        if bytes > info.max_alloc_bytes || allocated[d] + bytes > info.global_mem_bytes.min(limit) {
             return Err(BackendError::OutOfMemory {
                 device: self.label(d),
                 detail: format!(
                     "{label}: {bytes} B requested, {} B of {} B in use",
-                    allocated[d], info.global_mem_bytes
+                    allocated[d],
+                    info.global_mem_bytes.min(limit)
                 ),
             });
         }
