@@ -4,6 +4,7 @@
 
 pub mod composite;
 pub mod filters;
+pub mod guard;
 pub mod march;
 pub mod smooth;
 
@@ -18,6 +19,7 @@ pub static SMOOTH_CL: ProgramSource =
     ProgramSource { file: "smooth.cl", text: include_str!("../../kernels/smooth.cl") };
 pub static COMPOSITE_CL: ProgramSource =
     ProgramSource { file: "composite.cl", text: include_str!("../../kernels/composite.cl") };
+pub static GUARD_CL: ProgramSource = ProgramSource { file: "guard.cl", text: include_str!("../../kernels/guard.cl") };
 
 pub static MARCH: KernelDef = KernelDef { program: &MARCH_CL, entry: "march", cpu: march::march_cpu };
 /// The exact walk in eight SIMD lanes (CPU devices with doubles; MODEL=2, SAMPLER=0,
@@ -49,6 +51,7 @@ pub static DOWNSAMPLE3D: KernelDef =
     KernelDef { program: &SMOOTH_CL, entry: "downsample3d", cpu: smooth::downsample3d_cpu };
 pub static GAUSS2D_PASS: KernelDef =
     KernelDef { program: &SMOOTH_CL, entry: "gauss2d_pass", cpu: smooth::gauss2d_pass_cpu };
+pub static BLOCK_MIN: KernelDef = KernelDef { program: &GUARD_CL, entry: "block_min", cpu: guard::block_min_cpu };
 pub static ZERO: KernelDef = KernelDef { program: &COMPOSITE_CL, entry: "zero", cpu: composite::zero_cpu };
 pub static ACCUMULATE: KernelDef =
     KernelDef { program: &COMPOSITE_CL, entry: "accumulate", cpu: composite::accumulate_cpu };
@@ -75,6 +78,7 @@ pub static ALL: &[&KernelDef] = &[
     &GAUSS3D_PASS,
     &DOWNSAMPLE3D,
     &GAUSS2D_PASS,
+    &BLOCK_MIN,
 ];
 
 pub(crate) fn define_int(l: &CpuLaunch<'_>, name: &str, default: i64) -> Result<i64, String> {

@@ -11,6 +11,7 @@ use drr_engine::{
 };
 use serde::{Deserialize, Serialize};
 
+use super::guard::{Solid, TileWitnesses, witnesses};
 use super::{BRICK_IN, TILE_OUT, TileRect, View, problem};
 use crate::brick::{Brick, BrickPart, Model};
 use crate::geometry::{Source, Vec3, add, dot, scale, sub};
@@ -254,6 +255,10 @@ impl RayMarch {
             ("distance_x", MemDesc::buffer_f32(n)),
             ("distance_xy", MemDesc::buffer_f32(n)),
         ];
+        if !streaming {
+            // Scratch 4: each block's smallest value, for the guard against silent zeros.
+            v.push(("block_min", MemDesc::buffer_f32(n)));
+        }
         let stored = (self.storage != Storage::F32).then(|| {
             v.push(("stored", MemDesc::Buffer { bytes: b.stored_voxels() * self.storage.bytes() }));
             v.len() - 1
@@ -311,7 +316,7 @@ impl Node for RayMarch {
         Ok(Describe {
             outputs: vec![(MemDesc::buffer_f32(rows * cols), Stage::Frame)],
             scratch,
-            host_scratch: if ctx.streaming { vec![] } else { vec![("occupancy", occ)] },
+            host_scratch: if ctx.streaming { vec![] } else { vec![("occupancy", occ), ("block_min", occ)] },
             setup_only_inputs: if converted { vec![0] } else { vec![] },
             ..Describe::default()
         })
@@ -349,6 +354,19 @@ impl Node for RayMarch {
         let nblocks: usize = nb.iter().product();
         if !ctx.streaming() {
             ctx.copy(ctx.scratch(0), ctx.host_scratch(0), nblocks * 4);
+            ctx.launch(
+                &kernels::BLOCK_MIN,
+                vec![],
+                vec![
+                    Arg::Read(src),
+                    Arg::I32x4(i4(dims, 0)),
+                    Arg::Write(ctx.scratch(4)),
+                    Arg::I32x4(i4(nb, OCC_SHIFT as i32)),
+                ],
+                nb,
+                None,
+            );
+            ctx.copy(ctx.scratch(4), ctx.host_scratch(1), nblocks * 4);
         }
         let (_, stored, image) = self.scratch(ctx.device(), b, ctx.streaming())?;
         let n = b.stored_voxels();
@@ -383,7 +401,25 @@ impl Node for RayMarch {
         let occ: &[f32] = bytemuck::try_cast_slice(&bytes).map_err(|e| NodeError::new(e.to_string()))?;
         let o = Occupancy { occupied_blocks: occ.iter().filter(|&&v| v > 0.0).count(), blocks: occ.len() };
         ctx.set_meta(ctx.scratch(0), 0, o);
+        let mins = ctx.read_host_scratch(1)?;
+        let mins: &[f32] = bytemuck::try_cast_slice(&mins).map_err(|e| NodeError::new(e.to_string()))?;
+        let nb = blocks(ctx.part_info::<BrickPart>()?.brick.stored_dims());
+        if let Some(solid) = Solid::find(mins, occ, nb, self.storage) {
+            ctx.set_meta(ctx.scratch(4), 0, solid);
+        }
         Ok(())
+    }
+
+    fn after_frame(&self, ctx: &drr_engine::record::AfterFrameCtx<'_>) -> Result<(), NodeError> {
+        if ctx.streaming() {
+            return Ok(());
+        }
+        let Some(w) = ctx.meta::<TileWitnesses>(ctx.host_scratch(1)) else { return Ok(()) };
+        let checked = ctx.host_copy(ctx.output(0), |bytes| match bytemuck::try_cast_slice::<u8, f32>(bytes) {
+            Ok(tile) => w.check(tile),
+            Err(e) => Err(e.to_string()),
+        });
+        checked.unwrap_or(Ok(())).map_err(NodeError::new)
     }
 
     fn record_frame(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
@@ -465,6 +501,14 @@ impl Node for RayMarch {
             local,
         );
         ctx.set_meta(tile, rect.pixels() * 4, rect);
+        // Pixels that cannot be zero, checked once the frame is done (see guard.rs).
+        let solid = if ctx.streaming() { None } else { ctx.meta::<Solid>(ctx.scratch(4)) };
+        if let Some(solid) = solid {
+            let w = witnesses(part, self.model, self.step_voxels, view, rect, solid);
+            if !w.is_empty() {
+                ctx.set_meta(ctx.host_scratch(1), 0, TileWitnesses { brick: b.index, rect, witnesses: w });
+            }
+        }
         Ok(())
     }
 }

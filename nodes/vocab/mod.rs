@@ -7,6 +7,7 @@
 mod composite;
 mod decompose;
 mod filters;
+pub mod guard;
 mod march;
 
 use std::sync::Arc;
@@ -21,7 +22,7 @@ use serde::{Deserialize, Serialize};
 pub use composite::Composite;
 pub use decompose::{Axis, Decompose, Policy};
 pub use filters::{GlobalFilter, GlobalOp, PostFilter, PostOp, PreFilter, PreOp};
-pub use march::{Occupancy, RayMarch, Sampler, march_args, tile_rect};
+pub use march::{Occupancy, RayMarch, Sampler, Storage, march_args, tile_rect};
 
 use crate::geometry::{Affine, Projection};
 use crate::volume::{Grid, Volume};
@@ -188,6 +189,9 @@ impl Node for DrrNode {
     }
     fn after_setup(&self, ctx: &mut AfterSetupCtx<'_>) -> Result<(), NodeError> {
         self.inner().after_setup(ctx)
+    }
+    fn after_frame(&self, ctx: &drr_engine::record::AfterFrameCtx<'_>) -> Result<(), NodeError> {
+        self.inner().after_frame(ctx)
     }
 }
 

@@ -1,0 +1,185 @@
+//! The guard against silent zeros: a march that did not run, or read no data, leaves its tile
+//! at zero, and an image with a hole where the anatomy should be is worse than an error.
+//!
+//! A zero tile is often legitimate (a brick whose contents the view's rays miss, a sparse object
+//! between rays), so the guard only looks at pixels that provably cannot be zero. Setup finds
+//! the brick's *solid* blocks: occupancy blocks whose every voxel, with the apron interpolation
+//! reads, is positive, in a brick with no negative voxel (so nothing along a ray cancels). Each
+//! frame the march picks a few *witness* pixels whose rays cross the inner part of a solid block
+//! (a quarter voxel in from its faces and from the brick's region) over more than one sample
+//! step. Such a ray takes a sample inside the block, and every sample or cell there is positive
+//! for each ray model (nearest, trilinear: all eight corners lie in the block; exact: every cell
+//! it crosses), so its pixel is positive. A witness pixel of 0 fails the frame, naming the
+//! instance, its device and the block.
+//!
+//! The check reads the tile where the plan copies it to the host unchanged (the default
+//! pipeline composites on the host); a tile changed in place by a post-filter, composited on a
+//! device, or streamed is not checked.
+
+use serde::Serialize;
+
+use super::march::{OCC_SHIFT, Storage};
+use super::{TileRect, View};
+use crate::brick::{BrickPart, Model};
+use crate::geometry::{Source, Vec3, norm, scale, sub};
+
+/// Witnesses checked per tile: a few, spread over the brick's solid blocks.
+pub const WITNESSES_PER_TILE: usize = 4;
+/// Solid blocks tried per frame when looking for witnesses.
+const CANDIDATES_PER_FRAME: usize = 64;
+/// How far inside a solid block (and the brick's region) a witness ray must pass, in voxels:
+/// a margin for the kernel's f32 ray against this f64 one.
+const MARGIN_VOXELS: f64 = 0.25;
+
+/// What setup found: the blocks every ray that crosses them must see.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Solid {
+    /// Block index and the block's smallest voxel value, spread over the brick.
+    pub blocks: Vec<([usize; 3], f32)>,
+}
+
+impl Solid {
+    /// The solid blocks of a brick from its per-block minima (`block_min` in guard.cl) and
+    /// occupancy maxima; None when the brick has a negative (or NaN) voxel, where values along
+    /// a ray may cancel. `storage` sets how small a value survives as nonzero.
+    pub fn find(block_min: &[f32], occupancy: &[f32], blocks: [usize; 3], storage: Storage) -> Option<Solid> {
+        let n: usize = blocks.iter().product();
+        let (mins, occ) = (block_min.get(..n)?, occupancy.get(..n)?);
+        if mins.iter().any(|v| v.is_nan() || *v < 0.0) {
+            return None;
+        }
+        let largest = occ.iter().copied().fold(0f32, f32::max);
+        // The smallest value that is still nonzero as stored, with a margin.
+        let floor = match storage {
+            Storage::F32 => 1e-30,
+            Storage::I16 => largest / 32767.0 * 1.01,
+            Storage::F16 => 6.2e-5,
+        };
+        let solid: Vec<([usize; 3], f32)> = (0..n)
+            .filter(|&i| mins[i] > floor && mins[i].is_finite())
+            .map(|i| ([i % blocks[0], i / blocks[0] % blocks[1], i / (blocks[0] * blocks[1])], mins[i]))
+            .collect();
+        (!solid.is_empty()).then_some(Solid { blocks: solid })
+    }
+}
+
+/// A pixel of a tile that cannot be zero, and why.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Witness {
+    pub row: usize,
+    pub col: usize,
+    /// The solid block its ray crosses (stored-brick block index) and its smallest value.
+    pub block: [usize; 3],
+    pub min_value: f32,
+    /// Length of the ray inside the block's inner part, mm.
+    pub chord_mm: f64,
+}
+
+/// The witnesses of a brick's tile for this view: pixels of `rect` whose rays cross a solid
+/// block's inner part over more than one sample step (exact walk: over a hundredth of a voxel).
+pub fn witnesses(
+    part: &BrickPart,
+    model: Model,
+    step_voxels: f32,
+    view: &View,
+    rect: TileRect,
+    solid: &Solid,
+) -> Vec<Witness> {
+    let (grid, brick, shift) = (&part.grid, &part.brick, OCC_SHIFT);
+    let mut out: Vec<Witness> = Vec::new();
+    let Some((world, to_index)) = view.grid_transforms(grid) else { return out };
+    let proj = &view.projection;
+    let (lo, hi) = brick.region(model);
+    let step_mm = (step_voxels as f64 * grid.min_spacing_mm()) as f32 as f64;
+    let stride = solid.blocks.len().div_ceil(CANDIDATES_PER_FRAME).max(1);
+    for &(b, min_value) in solid.blocks.iter().step_by(stride) {
+        if out.len() == WITNESSES_PER_TILE {
+            break;
+        }
+        // The block's voxels (as block_min read them), less the margin, inside the region.
+        let mut e_lo = [0f64; 3];
+        let mut e_hi = [0f64; 3];
+        for a in 0..3 {
+            let g0 = (brick.stored_start[a] + (b[a] << shift)) as f64;
+            let g1 = (brick.stored_start[a] + (b[a] << shift) + (1 << shift)).min(brick.stored_end[a] - 1) as f64;
+            e_lo[a] = g0.max(lo[a] as f64) + MARGIN_VOXELS;
+            e_hi[a] = g1.min(hi[a] as f64) - MARGIN_VOXELS;
+        }
+        if (0..3).any(|a| e_lo[a] >= e_hi[a]) {
+            continue;
+        }
+        let centre = [0, 1, 2].map(|a| (e_lo[a] + e_hi[a]) / 2.0);
+        let Some((r, c)) = proj.project(world.apply(centre)) else { continue };
+        let (r, c) = (r.round(), c.round());
+        let inside = r >= rect.row0 as f64
+            && c >= rect.col0 as f64
+            && r < (rect.row0 + rect.rows) as f64
+            && c < (rect.col0 + rect.cols) as f64;
+        if !inside || out.iter().any(|w| w.row as f64 == r && w.col as f64 == c) {
+            continue;
+        }
+        let pixel = proj.pixel_centre(r, c);
+        // The ray as the march runs it: source (or far upstream) to the pixel, A + s B.
+        let (a_w, b_w, s_max): (Vec3, Vec3, f64) = match proj.source {
+            Source::Point(src) => (src, sub(pixel, src), 1.0),
+            Source::Direction(u) => (pixel, scale(u, -1.0), f64::INFINITY),
+        };
+        let (a_i, b_i) = (to_index.apply(a_w), to_index.linear(b_w));
+        let (mut s0, mut s1) = (0f64, s_max);
+        for k in 0..3 {
+            if b_i[k] == 0.0 {
+                if a_i[k] <= e_lo[k] || a_i[k] >= e_hi[k] {
+                    s1 = s0 - 1.0;
+                }
+                continue;
+            }
+            let (t0, t1) = ((e_lo[k] - a_i[k]) / b_i[k], (e_hi[k] - a_i[k]) / b_i[k]);
+            s0 = s0.max(t0.min(t1));
+            s1 = s1.min(t0.max(t1));
+        }
+        if s1.is_nan() || s1 <= s0 || !s1.is_finite() {
+            continue;
+        }
+        let chord_mm = (s1 - s0) * norm(b_w);
+        let enough = match model {
+            Model::Exact => (s1 - s0) * norm(b_i) > 0.01,
+            // An open stretch longer than the sample spacing holds a sample.
+            Model::Trilinear | Model::Nearest => chord_mm > step_mm * 1.01 + 1e-9,
+        };
+        if enough {
+            out.push(Witness { row: r as usize, col: c as usize, block: b, min_value, chord_mm });
+        }
+    }
+    out
+}
+
+/// The witnesses a frame recorded for one tile (metadata between recording and checking).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct TileWitnesses {
+    pub brick: usize,
+    pub rect: TileRect,
+    pub witnesses: Vec<Witness>,
+}
+
+impl TileWitnesses {
+    /// Fails when a witness pixel of `tile` (the rect's pixels, row-major) is 0.
+    pub fn check(&self, tile: &[f32]) -> Result<(), String> {
+        let rect = self.rect;
+        let at = |w: &Witness| (w.row - rect.row0) * rect.cols + (w.col - rect.col0);
+        let Some(w) = self.witnesses.iter().find(|w| tile.get(at(w)).is_some_and(|v| *v == 0.0)) else {
+            return Ok(());
+        };
+        let pixels = &tile[..rect.pixels().min(tile.len())];
+        let zeros = pixels.iter().filter(|v| **v == 0.0).count();
+        let extent = if zeros == pixels.len() {
+            format!("the whole {}x{} tile is 0", rect.rows, rect.cols)
+        } else {
+            format!("{zeros} of its {} pixels are 0", pixels.len())
+        };
+        Err(format!(
+            "silent zeros: pixel (row {}, col {}) of brick {}'s tile is 0, but its ray crosses {:.3} mm of \
+             block {:?}, whose voxels are all at least {:e}; {extent}. The march did not run or read no data",
+            w.row, w.col, self.brick, w.chord_mm, w.block, w.min_value
+        ))
+    }
+}
