@@ -5,7 +5,10 @@ use std::sync::Arc;
 
 use drr_engine::backend::opencl::OpenClBackend;
 use drr_engine::backend::sim::{SimBackend, SimDevice};
-use drr_engine::{Backend, DeviceInfo, Executor, Frame, Graph, GraphError, Plan, PlanError, RunError, Session};
+use drr_engine::{
+    Backend, BackendError, DeviceId, DeviceInfo, Executor, Frame, Graph, GraphError, Placement, Plan, PlanError,
+    RunError, Session,
+};
 
 use crate::geometry::{ConeBeam, Pose, Projection};
 use crate::vocab::{DrrNode, ImageKind, ImageMeta, Policy, Scene, View};
@@ -29,6 +32,156 @@ pub enum DrrError {
     Invalid(String),
     #[error("{path}: {message}")]
     Io { path: String, message: String },
+    /// Every device ran out of memory or was lost: what happened on each, with the bytes the
+    /// plans needed.
+    #[error("no device left to render on: {}", .0.join("; "))]
+    NoDeviceLeft(Vec<String>),
+}
+
+/// Something the renderer worked around; apps can show it ([`Renderer::warnings`]).
+#[derive(Clone, Debug, PartialEq)]
+pub enum Warning {
+    /// The bricks did not fit the graph's layout, and the Auto policy fell back (at plan time).
+    PlanFallback { how: String },
+    /// `device` ran out of memory (setting up bricks, or in a frame): the bricks were re-planned
+    /// as if it had `budget_bytes`.
+    OutOfMemory { device: String, needed_bytes: u64, held_bytes: Option<u64>, budget_bytes: u64, detail: String },
+    /// `device` was lost: the bricks were re-planned on `remaining` (a frame it broke is
+    /// rendered again).
+    DeviceLost { device: String, detail: String, remaining: Vec<String> },
+    /// Nothing could be planned on `device` once it ran out of memory: rendering goes on
+    /// without it.
+    DeviceDropped { device: String, reason: String, remaining: Vec<String> },
+}
+
+impl std::fmt::Display for Warning {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Warning::PlanFallback { how } => write!(f, "the bricks did not fit as the graph asks: {how}"),
+            Warning::OutOfMemory { device, needed_bytes, held_bytes, budget_bytes, detail } => {
+                write!(f, "{device} ran out of memory ({detail}); the plan needed {needed_bytes} B on it")?;
+                if let Some(h) = held_bytes {
+                    write!(f, " and had {h} B of it allocated")?;
+                }
+                write!(f, "; re-planned with {budget_bytes} B for {device}")
+            }
+            Warning::DeviceLost { device, detail, remaining } => {
+                write!(f, "{device} was lost ({detail}); re-planned on {}", remaining.join(", "))
+            }
+            Warning::DeviceDropped { device, reason, remaining } => {
+                write!(f, "{device} left out ({reason}); rendering on {}", remaining.join(", "))
+            }
+        }
+    }
+}
+
+/// What a failed run says about a device that can be planned around.
+enum DeviceFault {
+    Lost {
+        device: DeviceInfo,
+        detail: String,
+    },
+    /// `what`: the resource (or, when the failure surfaced in a command, the instance).
+    OutOfMemory {
+        device: DeviceInfo,
+        what: String,
+        detail: String,
+    },
+}
+
+fn device_fault(e: &RunError, devices: &[DeviceInfo]) -> Option<DeviceFault> {
+    let (what, device, source) = match e {
+        RunError::Alloc { label, device, source } | RunError::Device { label, device, source } => {
+            (label, device, source)
+        }
+        _ => return None,
+    };
+    let device = devices.iter().find(|d| d.label() == *device)?.clone();
+    match source {
+        BackendError::DeviceLost { detail, .. } => Some(DeviceFault::Lost { device, detail: detail.clone() }),
+        BackendError::OutOfMemory { detail, .. } => {
+            Some(DeviceFault::OutOfMemory { device, what: what.clone(), detail: detail.clone() })
+        }
+        _ => None,
+    }
+}
+
+fn labels(devices: &[DeviceInfo]) -> Vec<String> {
+    devices.iter().map(|d| d.label()).collect()
+}
+
+/// The devices a session is re-planned on after faults, and what happened to each.
+struct Recovery<'w> {
+    devices: Vec<DeviceInfo>,
+    weights: Vec<f64>,
+    /// One line per fault, for the error when no device is left.
+    failures: Vec<String>,
+    warnings: &'w mut Vec<Warning>,
+    /// The device whose memory budget was cut last: dropped if nothing fits it any more.
+    cut: Option<(DeviceId, String)>,
+}
+
+impl Recovery<'_> {
+    fn remove(&mut self, d: DeviceId) -> Option<DeviceInfo> {
+        let k = self.devices.iter().position(|x| x.id == d)?;
+        self.weights.remove(k);
+        Some(self.devices.remove(k))
+    }
+
+    /// Takes `fault` into account; `needed` is what the failed plan put on each device and
+    /// `held` what the device had allocated when it failed and the size that failed (if known).
+    fn absorb(&mut self, fault: DeviceFault, needed: &[(DeviceId, u64)], held: Option<(u64, u64)>) {
+        self.cut = None;
+        match fault {
+            DeviceFault::Lost { device, detail } => {
+                self.remove(device.id);
+                self.failures.push(format!("{} was lost ({detail})", device.label()));
+                self.warnings.push(Warning::DeviceLost {
+                    device: device.label(),
+                    detail,
+                    remaining: labels(&self.devices),
+                });
+            }
+            DeviceFault::OutOfMemory { device, what, detail } => {
+                let label = device.label();
+                let needed_bytes = needed.iter().find(|(d, _)| *d == device.id).map_or(0, |x| x.1);
+                self.failures.push(format!(
+                    "{label} ran out of memory at {what} ({detail}); the plan needed {needed_bytes} B on it{}",
+                    held.map_or(String::new(), |h| format!(", {} B were allocated", h.0))
+                ));
+                // Its free memory lies between what it held and that plus the failed request;
+                // shrink by a quarter at least, so re-plans end.
+                let known = device.global_mem_bytes;
+                let guess = held.map_or(needed_bytes / 2, |(held, failed)| held + failed / 2);
+                let budget_bytes = guess.min(known / 4 * 3);
+                if budget_bytes == 0 {
+                    self.remove(device.id);
+                    self.warnings.push(Warning::DeviceDropped {
+                        device: label,
+                        reason: format!("out of memory: {detail}"),
+                        remaining: labels(&self.devices),
+                    });
+                    return;
+                }
+                if let Some(d) = self.devices.iter_mut().find(|x| x.id == device.id) {
+                    d.global_mem_bytes = budget_bytes;
+                    d.max_alloc_bytes = d.max_alloc_bytes.min(budget_bytes);
+                }
+                self.warnings.push(Warning::OutOfMemory {
+                    device: label,
+                    needed_bytes,
+                    held_bytes: held.map(|h| h.0),
+                    budget_bytes,
+                    detail: detail.clone(),
+                });
+                self.cut = Some((device.id, format!("out of memory at {what} ({detail})")));
+            }
+        }
+    }
+
+    fn exhausted(self) -> DrrError {
+        DrrError::NoDeviceLeft(self.failures)
+    }
 }
 
 impl From<RunError> for DrrError {
@@ -61,6 +214,10 @@ pub fn select_devices(
 
 /// Opens every OpenCL device (or those `keep` selects).
 pub fn open_opencl(keep: &dyn Fn(&DeviceInfo) -> bool) -> Result<Executor<OpenClBackend>, DrrError> {
+    // A mistyped DRR_FAULT is bad input, not a missing OpenCL runtime.
+    if let Ok(text) = std::env::var(drr_engine::backend::opencl::FAULT_ENV) {
+        drr_engine::backend::opencl::InjectedFault::parse_list(&text).map_err(DrrError::Invalid)?;
+    }
     OpenClBackend::open(keep).map(Executor::new).map_err(|e| DrrError::Devices(e.to_string()))
 }
 
@@ -129,6 +286,7 @@ pub struct Renderer<B: Backend> {
     /// Device weights the bricks were sized by.
     weights: Vec<f64>,
     balancer: Option<Balancer>,
+    warnings: Vec<Warning>,
 }
 
 /// The Dynamic policy: watches each device's render time and re-splits the bricks when the
@@ -239,27 +397,127 @@ impl<B: Backend> Renderer<B> {
             rebalances: 0,
         });
         let scene: Arc<drr_engine::plan::Scene> = Arc::new(Scene { volume, detector: max_detector });
-        let session = Renderer::<B>::new_session(exec, graph, &devices, &weights, scene, setup.progress)?;
+        let mut warnings = Vec::new();
+        let recovery = Recovery { devices, weights, failures: Vec::new(), warnings: &mut warnings, cut: None };
+        let (session, weights) = Renderer::<B>::open_session(exec, graph, scene, setup.progress, recovery)?;
         Ok(Renderer {
             trace: crate::trace_hook::TraceHook::from_env(&session),
             session,
             last_frame: None,
             weights,
             balancer,
+            warnings,
         })
     }
 
-    fn new_session(
+    /// Plans the graph on `r`'s devices and sets it up. A device that runs out of memory
+    /// meanwhile gets a smaller budget (as much as it held, and at most three quarters of what
+    /// was assumed), so the Auto policy moves bricks to other devices or streams them; when
+    /// nothing fits it any more it is left out, as is a device that is lost. Each step is a
+    /// warning; with no device left, the error says what happened on each.
+    fn open_session(
         exec: &Executor<B>,
         graph: Arc<DrrGraph>,
-        devices: &[DeviceInfo],
-        weights: &[f64],
         scene: Arc<drr_engine::plan::Scene>,
         progress: Option<&dyn Fn(usize, usize)>,
-    ) -> Result<Session<B, DrrNode>, DrrError> {
-        let plan = Plan::build(&graph, devices, weights, &*scene)?;
+        mut r: Recovery<'_>,
+    ) -> Result<(Session<B, DrrNode>, Vec<f64>), DrrError> {
         let none = |_: usize, _: usize| {};
-        Ok(Session::with_progress(exec, graph, plan, scene, progress.unwrap_or(&none))?)
+        // Each fault removes a device or cuts its budget by a quarter at least.
+        for _ in 0..8 * r.devices.len() + 1 {
+            if r.devices.is_empty() {
+                break;
+            }
+            let plan = match Plan::build(&graph, &r.devices, &r.weights, &*scene) {
+                Ok(p) => p,
+                Err(e) => match r.cut.take() {
+                    Some((d, why)) => {
+                        let gone = r.remove(d).map_or("?".into(), |g| g.label());
+                        r.failures.push(format!("{gone}: nothing fits what is left of its memory ({e})"));
+                        r.warnings.push(Warning::DeviceDropped {
+                            device: gone,
+                            reason: format!("{why}; {e}"),
+                            remaining: labels(&r.devices),
+                        });
+                        continue;
+                    }
+                    None if r.failures.is_empty() => return Err(e.into()),
+                    None => {
+                        r.failures.push(e.to_string());
+                        return Err(r.exhausted());
+                    }
+                },
+            };
+            if let Some(how) = &plan.fallback {
+                let w = Warning::PlanFallback { how: how.clone() };
+                if !r.warnings.contains(&w) {
+                    r.warnings.push(w);
+                }
+            }
+            // What the plan allocates, in order, to tell how much a failing device held.
+            let allocs: Vec<(String, Placement, u64)> =
+                plan.resources.iter().map(|x| (x.label.clone(), x.placement, x.desc.bytes() as u64)).collect();
+            let needed = plan.memory_by_device();
+            let e = match Session::with_progress(exec, graph.clone(), plan, scene.clone(), progress.unwrap_or(&none)) {
+                Ok(session) => return Ok((session, r.weights)),
+                Err(e) => e,
+            };
+            let Some(fault) = device_fault(&e, &r.devices) else { return Err(e.into()) };
+            let held = match (&e, &fault) {
+                (RunError::Alloc { label, .. }, DeviceFault::OutOfMemory { device, .. }) => {
+                    let at = allocs.iter().position(|a| a.0 == *label);
+                    at.map(|k| {
+                        let mine = allocs[..k].iter().filter(|a| a.1 == Placement::Device(device.id));
+                        (mine.map(|a| a.2).sum(), allocs[k].2)
+                    })
+                }
+                _ => None,
+            };
+            r.absorb(fault, &needed, held);
+        }
+        Err(r.exhausted())
+    }
+
+    /// Warnings about what the renderer worked around so far (memory fallbacks, lost devices).
+    pub fn warnings(&self) -> &[Warning] {
+        &self.warnings
+    }
+
+    /// The warnings since the last call, for apps that report them as they come.
+    pub fn take_warnings(&mut self) -> Vec<Warning> {
+        std::mem::take(&mut self.warnings)
+    }
+
+    /// Runs a frame; when a device is lost (or runs out of memory) in it, re-plans the bricks
+    /// without it (or with less of it), uploads them again and renders the frame again.
+    fn render_recovering(&mut self, view: &View) -> Result<Frame, DrrError> {
+        let mut failures = Vec::new();
+        loop {
+            let e = match self.session.render(view) {
+                Ok(frame) => return Ok(frame),
+                Err(e) => e,
+            };
+            let plan = self.session.plan();
+            let Some(fault) = device_fault(&e, &plan.devices) else { return Err(e.into()) };
+            if failures.len() > 2 * plan.devices.len() {
+                return Err(e.into());
+            }
+            let needed = plan.memory_by_device();
+            let mut r = Recovery {
+                devices: plan.devices.clone(),
+                weights: self.weights.clone(),
+                failures,
+                warnings: &mut self.warnings,
+                cut: None,
+            };
+            r.absorb(fault, &needed, None);
+            let (exec, graph, scene) =
+                (self.session.executor().clone(), self.session.graph_arc(), self.session.scene_arc());
+            failures = r.failures.clone();
+            let (session, weights) = Renderer::<B>::open_session(&exec, graph, scene, None, r)?;
+            self.session = session;
+            self.weights = weights;
+        }
     }
 
     /// The weights the bricks are sized by (device order as in the plan).
@@ -305,7 +563,7 @@ impl<B: Backend> Renderer<B> {
         if view.index_transforms(self.volume()).is_none() {
             return Err(DrrError::Invalid("the volume pose is singular".into()));
         }
-        let frame = self.session.render(view)?;
+        let frame = self.render_recovering(view)?;
         self.trace.push(&frame);
         if let Some(b) = &mut self.balancer {
             let devices = self.session.plan().devices.clone();
@@ -316,8 +574,8 @@ impl<B: Backend> Renderer<B> {
                 let scene = self.session.scene_arc();
                 let exec = self.session.executor().clone();
                 let graph = self.session.graph_arc();
-                self.session = Renderer::<B>::new_session(&exec, graph, &devices, &w, scene, None)?;
-                self.weights = w;
+                let r = Recovery { devices, weights: w, failures: Vec::new(), warnings: &mut self.warnings, cut: None };
+                (self.session, self.weights) = Renderer::<B>::open_session(&exec, graph, scene, None, r)?;
             }
         }
         let meta = frame

@@ -514,6 +514,9 @@ fn render_with<B: Backend>(exec: &Executor<B>, args: &RenderArgs, job: Job, fall
     let setup =
         drr::Setup { max_detector, progress: Some(&upload), devices: chosen.as_deref(), ..drr::Setup::default() };
     let mut renderer = Renderer::with(exec, graph, job.volume.clone(), setup)?;
+    for w in renderer.take_warnings() {
+        eprintln!("warning: {w}");
+    }
     if args.plan {
         println!("{}", renderer.plan());
     }
@@ -527,6 +530,10 @@ fn render_with<B: Backend>(exec: &Executor<B>, args: &RenderArgs, job: Job, fall
         let (image, frame) = renderer.render_view_frame(&view(p))?;
         images.push(image);
         frames.push(frame);
+    }
+    // Devices lost or out of memory in a frame: the frames were rendered again without them.
+    for w in renderer.take_warnings() {
+        eprintln!("warning: {w}");
     }
     let first = &job.views[0];
     let pitch = [0, 1].map(|k| {
@@ -635,6 +642,7 @@ fn render(args: &RenderArgs) -> Result<(), DrrError> {
     let job = resolve(args)?;
     match drr::open_opencl(&|_| true) {
         Ok(exec) => render_with(&exec, args, job, false),
+        Err(e @ DrrError::Invalid(_)) => Err(e),
         Err(e) => {
             eprintln!("warning: {e}\nwarning: rendering with drr's CPU reference kernels instead (slow)");
             let exec = drr::open_simulated(vec![SimDevice::cpu("CPU reference")]);
