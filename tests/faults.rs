@@ -255,7 +255,14 @@ fn a_failing_march_names_its_instance_and_device_and_is_not_planned_around() {
         let exec = devices(&[1 << 30, 1 << 30]);
         let mut r = Renderer::with(&exec, graph("policy: Equal", "Trilinear"), vol(), setup(&[1.0, 1.0])).unwrap();
         exec.backend().inject(Fault::KernelFails { device: 1, entry: "march".into(), late });
+        let clocks = [0, 1].map(|d| exec.backend().clock_ns(d));
         let e = r.render(&view()).err().unwrap();
+        if !late {
+            // The march failed to enqueue, and its successor on cpu1 (the download of its tile)
+            // was cancelled: nothing ran there. cpu0's march did.
+            assert_eq!(exec.backend().clock_ns(1), clocks[1], "a successor of the failed march ran");
+            assert!(exec.backend().clock_ns(0) > clocks[0]);
+        }
         let run = run_error(&e);
         assert!(!run.is_cancellation(), "late = {late}: the failure itself is reported: {run}");
         let msg = e.to_string();
