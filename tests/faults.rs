@@ -280,10 +280,8 @@ fn a_failing_march_names_its_instance_and_device_and_is_not_planned_around() {
 fn a_march_that_silently_does_nothing_is_an_error_not_an_image() {
     for model in ["Trilinear", "Nearest", "Exact"] {
         let exec = devices(&[1 << 30, 1 << 30]);
-        // (Exact walks on CPUs with doubles run as march_lanes.)
-        for entry in ["march", "march_lanes"] {
-            exec.backend().inject(Fault::KernelSkips { device: 1, entry: entry.into() });
-        }
+        // (Also CPUs' march_lanes, which these simulated CPUs run.)
+        exec.backend().inject(Fault::KernelSkips { device: 1, entry: "march".into() });
         let mut r = Renderer::with(&exec, graph("policy: Equal", model), vol(), setup(&[1.0, 1.0])).unwrap();
         let e = r.render(&view()).err().unwrap();
         let msg = e.to_string();
@@ -318,7 +316,10 @@ fn zero_tiles_the_view_cannot_see_into_are_not_errors() {
     let exec = devices(&[1 << 30, 1 << 30]);
     let mut r = Renderer::with(&exec, g.clone(), v.clone(), s).unwrap();
     let (img, frame) = r.render_frame(&band).unwrap();
-    assert!(frame.records.iter().any(|c| c.label == "march[1]" && c.what == "march"), "the upper brick is marched");
+    assert!(
+        frame.records.iter().any(|c| c.label == "march[1]" && drr::rank::is_march(&c.what)),
+        "the upper brick is marched"
+    );
     assert!(img.max() > 0.0, "the slab is seen");
     // Its tile has no witness: the cube projects off this detector.
     let part = r.plan().parts[1].info.downcast_ref::<BrickPart>().unwrap();

@@ -158,10 +158,13 @@ fn memory_that_fits_nowhere_is_an_error_naming_devices_and_bytes() {
 
 #[test]
 fn a_march_that_silently_does_nothing_is_an_error() {
-    let Some(exec) = two_devices(&["device=1,kernel=march,skip; device=1,kernel=march_lanes,skip"]) else { return };
+    let Some(exec) = two_devices(&["device=1,kernel=march,skip"]) else { return };
     let mut r = renderer(&exec, &setup_on(&exec, None)).unwrap();
-    let msg = r.render(&view()).expect_err("cpu1's tile is all zero").to_string();
-    assert!(msg.starts_with("march[1] on cpu1: silent zeros:") && msg.contains("tile is 0"), "{msg}");
+    // The tile keeps whatever its memory held: zeros if fresh, else stale bytes.
+    let msg = r.render(&view()).expect_err("cpu1's tile was never written").to_string();
+    let zeros = msg.starts_with("march[1] on cpu1: silent zeros:") && msg.contains("tile is 0");
+    let garbage = msg.starts_with("march[1] on cpu1: implausible tile:");
+    assert!(zeros || garbage, "{msg}");
 }
 
 #[test]

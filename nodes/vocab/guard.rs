@@ -36,6 +36,8 @@ const MARGIN_VOXELS: f64 = 0.25;
 pub struct Solid {
     /// Block index and the block's smallest voxel value, spread over the brick.
     pub blocks: Vec<([usize; 3], f32)>,
+    /// The brick's largest voxel value (with the apron), for the upper bound on its pixels.
+    pub max_value: f32,
 }
 
 impl Solid {
@@ -59,7 +61,7 @@ impl Solid {
             .filter(|&i| mins[i] > floor && mins[i].is_finite())
             .map(|i| ([i % blocks[0], i / blocks[0] % blocks[1], i / (blocks[0] * blocks[1])], mins[i]))
             .collect();
-        (!solid.is_empty()).then_some(Solid { blocks: solid })
+        (!solid.is_empty()).then_some(Solid { blocks: solid, max_value: largest })
     }
 }
 
@@ -153,23 +155,54 @@ pub fn witnesses(
     out
 }
 
+/// The largest line integral any ray can collect in a brick: its largest value over the
+/// diagonal of its stored box, plus two sample steps of slack (a sampled march may take one
+/// sample more than the chord holds), and 1% for rounding and int16/half dequantisation.
+pub fn tile_bound(part: &BrickPart, max_value: f32, step_voxels: f32) -> f32 {
+    let sp = part.grid.spacing_mm;
+    let diag_mm = (0..3)
+        .map(|a| {
+            let n = (part.brick.stored_end[a] - part.brick.stored_start[a]) as f64;
+            (n * sp[a]).powi(2)
+        })
+        .sum::<f64>()
+        .sqrt();
+    let slack_mm = 2.0 * step_voxels.max(0.0) as f64 * part.grid.min_spacing_mm();
+    (max_value as f64 * (diag_mm + slack_mm) * 1.01) as f32
+}
+
 /// The witnesses a frame recorded for one tile (metadata between recording and checking).
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct TileWitnesses {
     pub brick: usize,
     pub rect: TileRect,
     pub witnesses: Vec<Witness>,
+    /// No pixel can exceed this (`tile_bound`): more means the tile holds garbage.
+    pub bound: f32,
 }
 
 impl TileWitnesses {
-    /// Fails when a witness pixel of `tile` (the rect's pixels, row-major) is 0.
+    /// Fails when a witness pixel of `tile` (the rect's pixels, row-major) is 0, or a pixel is
+    /// not finite or above the bound (memory the march never wrote).
     pub fn check(&self, tile: &[f32]) -> Result<(), String> {
         let rect = self.rect;
+        let pixels = &tile[..rect.pixels().min(tile.len())];
+        if let Some(i) = pixels.iter().position(|v| !v.is_finite() || *v > self.bound || *v < -self.bound) {
+            return Err(format!(
+                "implausible tile: pixel (row {}, col {}) of brick {}'s tile is {:e}, beyond the largest line \
+                 integral through the brick ({:e}: its largest value over its diagonal). The march did not run \
+                 or wrote garbage",
+                rect.row0 + i / rect.cols.max(1),
+                rect.col0 + i % rect.cols.max(1),
+                self.brick,
+                pixels[i],
+                self.bound
+            ));
+        }
         let at = |w: &Witness| (w.row - rect.row0) * rect.cols + (w.col - rect.col0);
         let Some(w) = self.witnesses.iter().find(|w| tile.get(at(w)).is_some_and(|v| *v == 0.0)) else {
             return Ok(());
         };
-        let pixels = &tile[..rect.pixels().min(tile.len())];
         let zeros = pixels.iter().filter(|v| **v == 0.0).count();
         let extent = if zeros == pixels.len() {
             format!("the whole {}x{} tile is 0", rect.rows, rect.cols)
@@ -181,5 +214,29 @@ impl TileWitnesses {
              block {:?}, whose voxels are all at least {:e}; {extent}. The march did not run or read no data",
             w.row, w.col, self.brick, w.chord_mm, w.block, w.min_value
         ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiles(bound: f32) -> TileWitnesses {
+        let rect = TileRect { row0: 10, col0: 20, rows: 2, cols: 3 };
+        let witnesses = vec![Witness { row: 11, col: 21, block: [0; 3], min_value: 1.0, chord_mm: 2.0 }];
+        TileWitnesses { brick: 0, rect, witnesses, bound }
+    }
+
+    #[test]
+    fn zero_witnesses_and_values_beyond_the_bound_fail() {
+        let t = tiles(5.0);
+        assert!(t.check(&[0.0, 0.0, 0.0, 0.0, 1.0, 5.0]).is_ok());
+        let e = t.check(&[0.0, 0.0, 0.0, 0.0, 0.0, 1.0]).unwrap_err();
+        assert!(e.starts_with("silent zeros: pixel (row 11, col 21)"), "{e}");
+        let e = t.check(&[0.0, 0.0, 5.1, 0.0, 1.0, 0.0]).unwrap_err();
+        assert!(e.starts_with("implausible tile: pixel (row 10, col 22)"), "{e}");
+        for bad in [f32::NAN, f32::INFINITY, -6.0] {
+            assert!(t.check(&[0.0, 0.0, 0.0, bad, 1.0, 0.0]).unwrap_err().starts_with("implausible"));
+        }
     }
 }

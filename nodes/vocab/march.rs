@@ -11,7 +11,7 @@ use drr_engine::{
 };
 use serde::{Deserialize, Serialize};
 
-use super::guard::{Solid, TileWitnesses, witnesses};
+use super::guard::{Solid, TileWitnesses, tile_bound, witnesses};
 use super::{BRICK_IN, TILE_OUT, TileRect, View, problem};
 use crate::brick::{Brick, BrickPart, Model};
 use crate::geometry::{Source, Vec3, add, dot, scale, sub};
@@ -505,9 +505,9 @@ impl Node for RayMarch {
         let solid = if ctx.streaming() { None } else { ctx.meta::<Solid>(ctx.scratch(4)) };
         if let Some(solid) = solid {
             let w = witnesses(part, self.model, self.step_voxels, view, rect, solid);
-            if !w.is_empty() {
-                ctx.set_meta(ctx.host_scratch(1), 0, TileWitnesses { brick: b.index, rect, witnesses: w });
-            }
+            let step = if self.model == Model::Exact { 0.0 } else { self.step_voxels };
+            let bound = tile_bound(part, solid.max_value, step);
+            ctx.set_meta(ctx.host_scratch(1), 0, TileWitnesses { brick: b.index, rect, witnesses: w, bound });
         }
         Ok(())
     }

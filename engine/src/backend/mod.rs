@@ -86,6 +86,12 @@ pub trait Backend: Send + Sync + 'static {
     fn timing(&self, event: &Self::Event) -> Option<DeviceTiming>;
 }
 
+/// Whether an injected fault naming kernel `name` applies to entry point `entry`: the entry
+/// itself and its variants `name_*` (a march runs as `march` or, on CPUs, `march_lanes`).
+pub fn fault_names_entry(name: &str, entry: &str) -> bool {
+    entry.strip_prefix(name).is_some_and(|rest| rest.is_empty() || rest.starts_with('_'))
+}
+
 /// Runs a kernel's CPU reference over memory the caller has locked, returning the work it
 /// reported. Shared by the host queue and the simulated backend.
 pub fn run_cpu_kernel(

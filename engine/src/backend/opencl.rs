@@ -362,7 +362,9 @@ impl OpenClBackend {
         let mut skip = false;
         for (f, seen) in self.faults.iter().filter(|(f, _)| f.device == d.0) {
             let fires = |e: &Option<String>| match e {
-                Some(e) => (entry == Some(e.as_str())).then(|| seen.fetch_add(1, Ordering::Relaxed) >= f.after),
+                Some(e) => entry
+                    .is_some_and(|x| super::fault_names_entry(e, x))
+                    .then(|| seen.fetch_add(1, Ordering::Relaxed) >= f.after),
                 None => Some(seen.fetch_add(1, Ordering::Relaxed) >= f.after),
             };
             match &f.kind {

@@ -281,7 +281,9 @@ impl Backend for SimBackend {
                 let faults = self.faults.lock().clone();
                 for f in &faults {
                     match f {
-                        Fault::KernelFails { device, entry, late } if *device == d && entry == kernel.entry => {
+                        Fault::KernelFails { device, entry, late }
+                            if *device == d && super::fault_names_entry(entry, kernel.entry) =>
+                        {
                             let e = BackendError::Other(format!(
                                 "simulated failure of kernel {entry} on {}",
                                 self.label(d)
@@ -296,7 +298,7 @@ impl Backend for SimBackend {
                     }
                 }
                 let skip = faults.iter().any(
-                    |f| matches!(f, Fault::KernelSkips { device, entry } if *device == d && entry == kernel.entry),
+                    |f| matches!(f, Fault::KernelSkips { device, entry } if *device == d && super::fault_names_entry(entry, kernel.entry)),
                 );
                 let items: usize = global.iter().product();
                 let mut work = 0u64;
