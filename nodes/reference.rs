@@ -110,3 +110,83 @@ pub fn box_chords(p: &Projection, volume: &Volume, lo: Vec3, hi: Vec3) -> Vec<f6
     }
     out
 }
+
+/// Line integral of the trilinear interpolant of the voxels (zero outside the grid, so it
+/// fades to zero over one voxel beyond the outer voxel centres), per pixel (row-major): what the
+/// `Trilinear` model converges to as its step shrinks.
+pub fn trilinear(volume: &Volume, p: &Projection) -> Vec<f64> {
+    let to_index = volume.index_from_world();
+    let world = volume.world_from_index();
+    let mut out = Vec::with_capacity(p.rows * p.cols);
+    for r in 0..p.rows {
+        for c in 0..p.cols {
+            let (o_w, d_w, t_end) = pixel_ray(p, r, c, volume);
+            let o = to_index.apply(o_w);
+            let d = to_index.linear(d_w);
+            out.push(trilinear_ray(volume, o, d, t_end) * norm(world.linear(d)));
+        }
+    }
+    out
+}
+
+/// Integral over t in [0, t_end] of the trilinear interpolant along o + t d (index
+/// coordinates), in units of t. Between crossings of the planes through voxel centres the
+/// interpolant is a product of three linear functions of t, a cubic, which Simpson's rule
+/// integrates exactly.
+pub fn trilinear_ray(volume: &Volume, o: Vec3, d: Vec3, t_end: f64) -> f64 {
+    let n = volume.dims;
+    // The interpolant's support: [-1, n] per axis.
+    let (mut t0, mut t1) = (0.0f64, t_end);
+    for a in 0..3 {
+        let (lo, hi) = (-1.0, n[a] as f64);
+        if d[a] == 0.0 {
+            if !(o[a] > lo && o[a] < hi) {
+                return 0.0;
+            }
+            continue;
+        }
+        let (x, y) = ((lo - o[a]) / d[a], (hi - o[a]) / d[a]);
+        t0 = t0.max(x.min(y));
+        t1 = t1.min(x.max(y));
+    }
+    if t0 >= t1 {
+        return 0.0;
+    }
+    let mut ts = vec![t0, t1];
+    for a in 0..3 {
+        if d[a] == 0.0 {
+            continue;
+        }
+        for k in 0..n[a] {
+            let t = (k as f64 - o[a]) / d[a];
+            if t > t0 && t < t1 {
+                ts.push(t);
+            }
+        }
+    }
+    ts.sort_by(f64::total_cmp);
+    let voxel = |x: i64, y: i64, z: i64| {
+        let inside = x >= 0 && y >= 0 && z >= 0 && (x as usize) < n[0] && (y as usize) < n[1] && (z as usize) < n[2];
+        if inside { volume.at(x as usize, y as usize, z as usize) as f64 } else { 0.0 }
+    };
+    let f = |t: f64| {
+        let q = add(o, scale(d, t));
+        let base = q.map(f64::floor);
+        let w = [q[0] - base[0], q[1] - base[1], q[2] - base[2]];
+        let (x, y, z) = (base[0] as i64, base[1] as i64, base[2] as i64);
+        let mut v = 0.0;
+        for corner in 0..8 {
+            let (i, j, k) = (corner & 1, corner >> 1 & 1, corner >> 2 & 1);
+            let wt = [(i, w[0]), (j, w[1]), (k, w[2])]
+                .iter()
+                .map(|&(s, w)| if s == 1 { w } else { 1.0 - w })
+                .product::<f64>();
+            v += wt * voxel(x + i as i64, y + j as i64, z + k as i64);
+        }
+        v
+    };
+    ts.windows(2)
+        .filter(|w| w[1] > w[0])
+        .map(|w| (w[1] - w[0]) / 6.0 * (f(w[0]) + 4.0 * f(0.5 * (w[0] + w[1])) + f(w[1])))
+        .sum()
+}
