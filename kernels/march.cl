@@ -3,9 +3,11 @@
 // Positions are in voxel index units of the whole volume, relative to its centre: voxel
 // (i,j,k) has its centre at (i,j,k) - centre. Cell faces are then exact half-integers, and
 // each ray is anchored where it crosses a virtual detector through the volume centre (computed
-// in double precision on the host), so every float stays small and precise. All bricks see the
-// same rays: sample k sits at t_k = (k + 0.5) * dt from the anchor, and a brick takes the
-// samples with t_k in [t_enter, t_exit) of its region, so bricks add up to the unsplit volume.
+// in double precision on the host; one farther from the centre than the volume's diagonal then
+// moves along its ray to the point nearest the centre, see reanchor), so every float stays
+// small and precise. All bricks see the same rays: sample k sits at t_k = (k + 0.5) * dt from
+// the anchor, and a brick takes the samples with t_k in [t_enter, t_exit) of its region, so
+// bricks add up to the unsplit volume.
 // The exact model instead walks the cells of the brick's core (Amanatides-Woo) and adds
 // value x length for each.
 //
@@ -128,6 +130,18 @@ inline void slab(float o, float d, float lo, float hi, float* t0, float* t1) {
     *t1 = fmin(*t1, fmax(a, b));
 }
 
+// How far to move the anchor o along the ray o + t d: to the ray's point nearest the volume
+// centre when o lies farther than sqrt(far2) voxels from it, else not at all. The virtual
+// detector is parallel to the real one, so in index units of strongly anisotropic voxels (1e-3
+// by 1e3 mm) it can be nearly parallel to the rays and meet them a million voxels from the
+// volume, where a float parameter cannot resolve a voxel; from the nearest point, parameters
+// stay as small as the volume. (Moving near anchors would only add rounding.)
+inline float reanchor(float ox, float oy, float oz, float dx, float dy, float dz, float far2) {
+    float dd = dx * dx + dy * dy + dz * dz;
+    int far = ox * ox + oy * oy + oz * oz > far2;
+    return far && dd > 0.0f && dd < INFINITY ? -(ox * dx + oy * dy + oz * dz) / dd : 0.0f;
+}
+
 inline float kahan_add(float sum, float v, float* comp) {
     float y = v - *comp;
     float s = sum + y;
@@ -243,7 +257,8 @@ __kernel void march(
     int4 rect,          // (first row, first col, rows, cols) of this tile on the detector
     float step_mm,
     float4 centre,      // centre of the whole volume in global index coordinates; .x, .y, .z
-    float4 trange,      // ray parameter at the ray's start (x) and at the detector (y)
+    float4 trange,      // ray parameter at the ray's start (x) and at the detector (y); z: anchors
+                        //   farther than sqrt(z) voxels from the centre move (see reanchor)
     int4 core_lo,       // voxels this brick owns (exact model): [core_lo, core_hi)
     int4 core_hi,
     __global const float* occ,  // occupancy blocks (see occupancy)
@@ -274,7 +289,11 @@ __kernel void march(
     float wz = mz.x * dx + mz.y * dy + mz.z * dz;
     float len_mm = sqrt(wx * wx + wy * wy + wz * wz);
 
-    float t0 = trange.x, t1 = trange.y;
+    float ts = reanchor(ox, oy, oz, dx, dy, dz, trange.z);
+    ox = ox + ts * dx;
+    oy = oy + ts * dy;
+    oz = oz + ts * dz;
+    float t0 = trange.x - ts, t1 = trange.y - ts;
     slab(ox, dx, lo.x, hi.x, &t0, &t1);
     slab(oy, dy, lo.y, hi.y, &t0, &t1);
     slab(oz, dz, lo.z, hi.z, &t0, &t1);
@@ -458,7 +477,14 @@ __kernel void march_lanes(
     fv wz = mz.x * dx + mz.y * dy + mz.z * dz;
     fv len_mm = sqrt(wx * wx + wy * wy + wz * wz);
 
-    fv t0 = (fv)trange.x, t1 = (fv)trange.y;
+    // reanchor, lane by lane.
+    fv dd = dx * dx + dy * dy + dz * dz;
+    iv far = ox * ox + oy * oy + oz * oz > trange.z;
+    fv ts = select((fv)0.0f, -(ox * dx + oy * dy + oz * dz) / dd, far & (dd > 0.0f) & (dd < INFINITY));
+    ox = ox + ts * dx;
+    oy = oy + ts * dy;
+    oz = oz + ts * dz;
+    fv t0 = trange.x - ts, t1 = trange.y - ts;
     slab8(ox, dx, lo.x, hi.x, &t0, &t1);
     slab8(oy, dy, lo.y, hi.y, &t0, &t1);
     slab8(oz, dz, lo.z, hi.z, &t0, &t1);

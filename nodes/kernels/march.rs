@@ -133,6 +133,13 @@ fn kahan_add(sum: f32, v: f32, comp: &mut f32) -> f32 {
     s
 }
 
+/// How far to move the anchor o along the ray o + t d, as march.cl's `reanchor`.
+fn reanchor(ox: f32, oy: f32, oz: f32, dx: f32, dy: f32, dz: f32, far2: f32) -> f32 {
+    let dd = dx * dx + dy * dy + dz * dz;
+    let far = ox * ox + oy * oy + oz * oz > far2;
+    if far && dd > 0.0 && dd < f32::INFINITY { -(ox * dx + oy * dy + oz * dz) / dd } else { 0.0 }
+}
+
 fn first_cell(x: f32, centre: f32, lo: i32, hi: i32) -> i32 {
     ((x + centre + 0.5).floor() as i32).clamp(lo, hi - 1)
 }
@@ -184,9 +191,9 @@ pub fn march_pixel_counted(
     let vscale = opts.vscale;
     let mut steps_taken = 0u64;
     let (cc, rr) = ((a.rect[1] + c) as f32, (a.rect[0] + r) as f32);
-    let ox = a.a00[0] + cc * a.dcol[0] + rr * a.drow[0];
-    let oy = a.a00[1] + cc * a.dcol[1] + rr * a.drow[1];
-    let oz = a.a00[2] + cc * a.dcol[2] + rr * a.drow[2];
+    let mut ox = a.a00[0] + cc * a.dcol[0] + rr * a.drow[0];
+    let mut oy = a.a00[1] + cc * a.dcol[1] + rr * a.drow[1];
+    let mut oz = a.a00[2] + cc * a.dcol[2] + rr * a.drow[2];
     let d = a.d00;
     let (dx, dy, dz) = if d[3] != 0.0 {
         (
@@ -201,7 +208,12 @@ pub fn march_pixel_counted(
     let wy = a.my[0] * dx + a.my[1] * dy + a.my[2] * dz;
     let wz = a.mz[0] * dx + a.mz[1] * dy + a.mz[2] * dz;
     let len_mm = (wx * wx + wy * wy + wz * wz).sqrt();
-    let (mut t0, mut t1) = (a.trange[0], a.trange[1]);
+    // As march.cl: a far anchor moves to the ray's point nearest the centre.
+    let ts = reanchor(ox, oy, oz, dx, dy, dz, a.trange[2]);
+    ox += ts * dx;
+    oy += ts * dy;
+    oz += ts * dz;
+    let (mut t0, mut t1) = (a.trange[0] - ts, a.trange[1] - ts);
     slab(ox, dx, a.lo[0], a.hi[0], &mut t0, &mut t1);
     slab(oy, dy, a.lo[1], a.hi[1], &mut t0, &mut t1);
     slab(oz, dz, a.lo[2], a.hi[2], &mut t0, &mut t1);

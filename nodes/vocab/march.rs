@@ -176,7 +176,8 @@ pub fn march_args(
         rect: [rect.row0 as i32, rect.col0 as i32, rect.rows as i32, rect.cols as i32],
         step_mm: (step_voxels as f64 * grid.min_spacing_mm()) as f32,
         centre: f4(centre, 0.0),
-        trange: [-1.0, t_det as f32, 0.0, 0.0],
+        // Anchors farther from the centre than the volume's diagonal move nearer (reanchor).
+        trange: [-1.0, t_det as f32, vd.iter().map(|&n| (n * n) as f32).sum(), 0.0],
         core_lo: i4(cs, 0),
         core_hi: i4(ce, 0),
         blocks: i4(nb, OCC_SHIFT as i32),
