@@ -142,10 +142,14 @@ inline float reanchor(float ox, float oy, float oz, float dx, float dy, float dz
     return far && dd > 0.0f && dd < INFINITY ? -(ox * dx + oy * dy + oz * dz) / dd : 0.0f;
 }
 
+// Once the sum overflows, (s - sum) - y is inf - inf or inf: a compensation that is not finite
+// would turn the next sum into NaN (inf - inf), so it is dropped and the sum stays inf, which
+// the renderer refuses by name (and Beer-Lambert takes to 0).
 inline float kahan_add(float sum, float v, float* comp) {
     float y = v - *comp;
     float s = sum + y;
-    *comp = (s - sum) - y;
+    float c = (s - sum) - y;
+    *comp = isfinite(c) ? c : 0.0f;
     return s;
 }
 

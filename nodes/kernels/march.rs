@@ -126,10 +126,13 @@ impl Acc {
     }
 }
 
+/// As march.cl's `kahan_add`: a compensation that is not finite (the sum overflowed) is
+/// dropped, so the sum stays inf rather than turning NaN.
 fn kahan_add(sum: f32, v: f32, comp: &mut f32) -> f32 {
     let y = v - *comp;
     let s = sum + y;
-    *comp = (s - sum) - y;
+    let c = (s - sum) - y;
+    *comp = if c.is_finite() { c } else { 0.0 };
     s
 }
 
@@ -550,6 +553,27 @@ mod tests {
             CpuArg::I32(axis),
         ];
         occ_distance_cpu(&mut CpuLaunch::new([1, 1, 1], &[], args)).unwrap();
+    }
+
+    /// A compensated sum that overflows stays inf; it never turns NaN (the compensation would be
+    /// inf - inf on the next sample), whatever follows.
+    #[test]
+    fn compensated_sum_overflows_to_inf_not_nan() {
+        let mut acc = Acc::default();
+        for _ in 0..10 {
+            acc.add(2e38);
+        }
+        assert_eq!(acc.result(1.0), f32::INFINITY);
+        acc.add(1.0);
+        acc.add(0.0);
+        assert_eq!(acc.result(0.5), f32::INFINITY);
+        // And below overflow it is still compensated: 1 + 1e4 x 1e-8 (a plain f32 sum stays 1).
+        let mut acc = Acc::default();
+        acc.add(1.0);
+        for _ in 0..10_000 {
+            acc.add(1e-8);
+        }
+        assert!((acc.result(1.0) as f64 - 1.0001).abs() < 1e-7, "{}", acc.result(1.0));
     }
 
     /// The three separable passes give every empty block minus its Chebyshev distance to the
