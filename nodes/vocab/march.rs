@@ -420,8 +420,9 @@ impl Node for RayMarch {
             (None, None) => ctx.input(0),
         };
         // CPUs accumulate in double: one dependent add per sample instead of Kahan's four; they
-        // march eight pixels in SIMD lanes.
-        let acc_double = ctx.device().is_some_and(|d| d.kind == DeviceKind::Cpu && d.fp64);
+        // march eight pixels in SIMD lanes. DRR_MARCH_ACC=kahan gives them the GPUs' path, so
+        // that PoCL can test it (tests/extremes.rs).
+        let acc_double = ctx.device().is_some_and(|d| d.kind == DeviceKind::Cpu && d.fp64) && !kahan_forced();
         let lanes = acc_double && !image;
         let (kernel, global, local) = if lanes {
             (&kernels::MARCH_LANES, [rect.cols.div_ceil(8), rect.rows, 1], Some([4, 8, 1]))
@@ -468,4 +469,10 @@ impl Node for RayMarch {
         ctx.set_meta(tile, rect.pixels() * 4, rect);
         Ok(())
     }
+}
+
+/// DRR_MARCH_ACC=kahan: Kahan-compensated float accumulation on every device (read once).
+fn kahan_forced() -> bool {
+    static FORCED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *FORCED.get_or_init(|| std::env::var("DRR_MARCH_ACC").is_ok_and(|v| v == "kahan"))
 }
