@@ -282,6 +282,27 @@ fn events(wait: &[Arc<Event>]) -> Vec<cl_event> {
     wait.iter().map(|e| e.get()).collect()
 }
 
+/// Leak checks for long-running embedders (tests/soak.rs).
+impl OpenClBackend {
+    /// Per device, the OpenCL reference counts of its context and of its compute and transfer
+    /// queues. Memory objects, programs and queues hold their context, and commands in flight
+    /// hold their queue, so counts that stay put over many frames mean no object leaks. (The
+    /// counts are for debugging only: another thread may change them as they are read.)
+    pub fn reference_counts(&self) -> Vec<[u32; 3]> {
+        let count = |r: opencl3::Result<u32>| r.unwrap_or(0);
+        self.devices
+            .iter()
+            .map(|d| {
+                [
+                    count(d.context.reference_count()),
+                    count(d.compute.reference_count()),
+                    count(d.transfer.reference_count()),
+                ]
+            })
+            .collect()
+    }
+}
+
 impl Backend for OpenClBackend {
     type Mem = ClMemory;
     type Event = Arc<Event>;
