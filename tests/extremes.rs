@@ -180,6 +180,7 @@ fn rounding_mm(vol: &Volume) -> f64 {
 }
 
 /// Every pixel within the model's tolerance of its reference (plus `slack`, per pixel).
+#[allow(clippy::too_many_arguments)] // a test helper: the case, its reference and its tolerance
 fn assert_matches(
     img: &Image,
     expected: &[f64],
@@ -315,7 +316,7 @@ fn grazing_views(vol: &Volume) -> Vec<(String, Projection)> {
             // planes) at the box centre.
             let u = normalize(sub([0.0, 1.0, 0.0], scale(dir, dir[1])));
             let v = normalize(sub([0.0, 0.0, -1.0], scale(dir, -dir[2])));
-            out.push((format!("slope {slope:e} in {axis_name}"), parallel_through(&vol, dir, u, v, 25, 29, 0.25)));
+            out.push((format!("slope {slope:e} in {axis_name}"), parallel_through(vol, dir, u, v, 25, 29, 0.25)));
         }
     }
     out
