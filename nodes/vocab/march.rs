@@ -177,7 +177,8 @@ pub fn march_args(
         rect: [rect.row0 as i32, rect.col0 as i32, rect.rows as i32, rect.cols as i32],
         step_mm: (step_voxels as f64 * grid.min_spacing_mm()) as f32,
         centre: f4(centre, 0.0),
-        trange: [-1.0, t_det as f32, 0.0, 0.0],
+        // Anchors farther from the centre than the volume's diagonal move nearer (reanchor).
+        trange: [-1.0, t_det as f32, vd.iter().map(|&n| (n * n) as f32).sum(), 0.0],
         core_lo: i4(cs, 0),
         core_hi: i4(ce, 0),
         blocks: i4(nb, OCC_SHIFT as i32),
@@ -455,8 +456,9 @@ impl Node for RayMarch {
             (None, None) => ctx.input(0),
         };
         // CPUs accumulate in double: one dependent add per sample instead of Kahan's four; they
-        // march eight pixels in SIMD lanes.
-        let acc_double = ctx.device().is_some_and(|d| d.kind == DeviceKind::Cpu && d.fp64);
+        // march eight pixels in SIMD lanes. DRR_MARCH_ACC=kahan gives them the GPUs' path, so
+        // that PoCL can test it (tests/extremes.rs).
+        let acc_double = ctx.device().is_some_and(|d| d.kind == DeviceKind::Cpu && d.fp64) && !kahan_forced();
         let lanes = acc_double && !image;
         let (kernel, global, local) = if lanes {
             (&kernels::MARCH_LANES, [rect.cols.div_ceil(8), rect.rows, 1], Some([4, 8, 1]))
@@ -511,4 +513,10 @@ impl Node for RayMarch {
         }
         Ok(())
     }
+}
+
+/// DRR_MARCH_ACC=kahan: Kahan-compensated float accumulation on every device (read once).
+fn kahan_forced() -> bool {
+    static FORCED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *FORCED.get_or_init(|| std::env::var("DRR_MARCH_ACC").is_ok_and(|v| v == "kahan"))
 }
