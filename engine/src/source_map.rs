@@ -15,6 +15,10 @@ impl fmt::Display for Position {
     }
 }
 
+fn is_ident(c: char) -> bool {
+    c.is_alphanumeric() || c == '_'
+}
+
 #[derive(Clone, Debug, PartialEq)]
 enum Tok {
     Str(String),
@@ -34,9 +38,10 @@ impl SourceMap {
         let chars: Vec<char> = text.chars().collect();
         let mut toks = Vec::new();
         let (mut i, mut line, mut col) = (0usize, 1usize, 1usize);
-        // Advances over one char, tracking line and column.
+        // Advances over one char, tracking line and column; at the end of the text, stays.
         let step = |i: &mut usize, line: &mut usize, col: &mut usize| {
-            if chars[*i] == '\n' {
+            let Some(&c) = chars.get(*i) else { return };
+            if c == '\n' {
                 *line += 1;
                 *col = 1;
             } else {
@@ -76,6 +81,33 @@ impl SourceMap {
                 while i < chars.len() && chars[i] != '"' {
                     if chars[i] == '\\' && i + 1 < chars.len() {
                         step(&mut i, &mut line, &mut col);
+                        // The escapes RON strings share with Rust, so names match serde's.
+                        let escaped = match chars[i] {
+                            'n' => Some('\n'),
+                            'r' => Some('\r'),
+                            't' => Some('\t'),
+                            '0' => Some('\0'),
+                            'x' | 'u' => None,
+                            other => Some(other),
+                        };
+                        if let Some(e) = escaped {
+                            s.push(e);
+                            step(&mut i, &mut line, &mut col);
+                            continue;
+                        }
+                        let hex: String = if chars[i] == 'x' {
+                            chars[i + 1..].iter().take(2).collect()
+                        } else {
+                            chars[i + 1..].iter().skip(1).take_while(|c| **c != '}').collect()
+                        };
+                        let len = if chars[i] == 'x' { hex.chars().count() } else { hex.chars().count() + 2 };
+                        if let Some(c) = u32::from_str_radix(&hex, 16).ok().and_then(char::from_u32) {
+                            s.push(c);
+                        }
+                        for _ in 0..=len {
+                            step(&mut i, &mut line, &mut col);
+                        }
+                        continue;
                     }
                     s.push(chars[i]);
                     step(&mut i, &mut line, &mut col);
@@ -84,6 +116,16 @@ impl SourceMap {
                     step(&mut i, &mut line, &mut col);
                 }
                 toks.push((Tok::Str(s), pos));
+            } else if c == 'r' && chars.get(i + 1) == Some(&'#') && chars.get(i + 2).is_some_and(|c| is_ident(*c)) {
+                // Raw identifier r#name: the name.
+                step(&mut i, &mut line, &mut col);
+                step(&mut i, &mut line, &mut col);
+                let mut s = String::new();
+                while i < chars.len() && is_ident(chars[i]) {
+                    s.push(chars[i]);
+                    step(&mut i, &mut line, &mut col);
+                }
+                toks.push((Tok::Ident(s), pos));
             } else if c == 'r' && matches!(chars.get(i + 1), Some('#') | Some('"')) {
                 // Raw string r#"..."#.
                 let mut hashes = 0;
@@ -107,7 +149,7 @@ impl SourceMap {
                 toks.push((Tok::Str(s), pos));
             } else if c.is_alphabetic() || c == '_' {
                 let mut s = String::new();
-                while i < chars.len() && (chars[i].is_alphanumeric() || chars[i] == '_') {
+                while i < chars.len() && is_ident(chars[i]) {
                     s.push(chars[i]);
                     step(&mut i, &mut line, &mut col);
                 }
@@ -242,5 +284,21 @@ mod tests {
         assert_eq!(m.edge(0), Some((Position { line: 9, col: 14 }, Position { line: 9, col: 23 })));
         assert_eq!(m.edge(1).unwrap().1, Position { line: 9, col: 38 });
         assert_eq!(m.edge(2), None);
+    }
+
+    #[test]
+    fn decodes_escapes_and_raw_identifiers() {
+        let m = SourceMap::new("(nodes: {\n \"a\\u{62}\\n\\\"\": X(r#field: 1),\n \"c\": Y(),\n})");
+        assert_eq!(m.node("ab\n\""), Some(Position { line: 2, col: 2 }));
+        assert_eq!(m.node_field("ab\n\"", "field"), Some(Position { line: 2, col: 19 }));
+        assert_eq!(m.node("c"), Some(Position { line: 3, col: 2 }));
+    }
+
+    #[test]
+    fn unterminated_text_ends_the_tokens() {
+        // Found by fuzzing: a raw string opened at the very end indexed past the text.
+        for text in ["r#", "r##", "(x: r#\"open", "\"abc\\", "/* open /* nested", "\"\\u{", "\"\\x4"] {
+            SourceMap::new(text);
+        }
     }
 }
