@@ -282,6 +282,19 @@ fn read_header(path: &Path) -> Result<Header, ReadError> {
             _ => return Err(f.err(tags::NUMBER_OF_FRAMES, format!("{s:?} is not a count"))),
         },
     };
+    // The frames must fit in the file: checked before anything is sized by the frame count
+    // (a lone frame's size is checked against its PixelData).
+    let file_bytes = std::fs::metadata(path).map_err(|e| ReadError::io(path, e))?.len();
+    let image_bytes = (rows as u64) * (cols as u64) * u64::from(bits_allocated / 8);
+    if frame_count > 1 && image_bytes.checked_mul(frame_count as u64).is_none_or(|n| n > file_bytes) {
+        return Err(f.err(
+            tags::NUMBER_OF_FRAMES,
+            format!(
+                "{frame_count} frames of {rows} x {cols} x {} bytes do not fit in the file's {file_bytes} bytes",
+                bits_allocated / 8
+            ),
+        ));
+    }
     let slice_step_mm = [tags::SPACING_BETWEEN_SLICES, tags::SLICE_THICKNESS].into_iter().find_map(|tag| {
         f.find(tag, tags::PIXEL_MEASURES_SEQUENCE, 0)
             .and_then(|e| e.to_float64().ok())

@@ -364,6 +364,7 @@ impl Payload<'_> {
                 "voxel data",
                 &mut reader,
                 self.count,
+                available,
                 self.sample,
                 self.endian,
                 progress,
@@ -377,7 +378,16 @@ impl Payload<'_> {
             None => available,
         };
         let mut inflate = raw::inflater(reader.take(limit)).map_err(|e| ReadError::io(source, e))?;
-        raw::read_samples(source, "zlib voxel data", &mut inflate, self.count, self.sample, self.endian, progress)
+        raw::read_samples(
+            source,
+            "zlib voxel data",
+            &mut inflate,
+            self.count,
+            raw::inflated_bound(limit),
+            self.sample,
+            self.endian,
+            progress,
+        )
     }
 }
 

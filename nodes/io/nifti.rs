@@ -45,16 +45,36 @@ pub fn read(path: &Path, progress: &dyn Progress) -> Result<Volume, ReadError> {
     progress.start("reading NIfTI", file_bytes);
     let counting = BufReader::new(Counting { inner: file, done: 0, progress });
     let gz = path.file_name().is_some_and(|n| n.to_string_lossy().to_ascii_lowercase().ends_with(".gz"));
-    let result = if gz { read_from(path, GzDecoder::new(counting)) } else { read_from(path, counting) };
+    let result = if gz {
+        read_from(path, GzDecoder::new(counting), Stored::Gzip(file_bytes))
+    } else {
+        read_from(path, counting, Stored::Plain(file_bytes))
+    };
     progress.finish();
     result
 }
 
-fn read_from(path: &Path, mut source: impl Read) -> Result<Volume, ReadError> {
+/// How the file stores the header and voxels, and its length in bytes.
+#[derive(Clone, Copy)]
+enum Stored {
+    Plain(u64),
+    Gzip(u64),
+}
+
+fn read_from(path: &Path, mut source: impl Read, stored: Stored) -> Result<Volume, ReadError> {
     let header = read_header(path, &mut source)?;
     let dims = dims_of(path, &header)?;
     let spatial_unit_mm = spatial_unit_mm(path, header.xyzt_units)?;
     let datatype = supported_datatype(path, header.datatype)?;
+    // The nifti crate sizes the data by bitpix and reads it by datatype: they must agree.
+    let bits = 8 * datatype.size_of();
+    if header.bitpix as i64 != bits as i64 {
+        return Err(ReadError::field(
+            path,
+            "bitpix",
+            format!("{} contradicts datatype {} ({datatype:?}, {bits} bits)", header.bitpix, header.datatype),
+        ));
+    }
 
     // Skip the extensions between the header and the voxels.
     let vox_offset = header.vox_offset;
@@ -82,16 +102,36 @@ fn read_from(path: &Path, mut source: impl Read) -> Result<Volume, ReadError> {
     let data_bytes = voxel_count
         .checked_mul(datatype.size_of())
         .ok_or_else(|| ReadError::field(path, "dim", format!("{dims:?} overflows")))?;
-    let volume = InMemNiftiVolume::from_reader(source, &header).map_err(|e| match e {
-        NiftiError::IncompatibleLength(got, _) => ReadError::field(
+    let truncated = |got: u64| {
+        ReadError::field(
             path,
             "dim",
             format!(
                 "truncated voxel data: {got} of {data_bytes} bytes ({dims:?} voxels of {datatype:?}) after vox_offset {vox_offset}"
             ),
-        ),
-        e => nifti_error(path, e),
-    })?;
+        )
+    };
+    // Reserve no more than the file can hold, so a header claiming 10^12 voxels over a small
+    // file is "truncated", never a huge allocation; past that, memory grows with the data read.
+    let at_most = match stored {
+        Stored::Plain(len) => {
+            let left = len.saturating_sub(vox_offset as u64);
+            if left < data_bytes as u64 {
+                return Err(truncated(left));
+            }
+            left
+        }
+        Stored::Gzip(len) => super::raw::inflated_bound(len),
+    };
+    let mut bytes = Vec::new();
+    bytes
+        .try_reserve_exact(data_bytes.min(usize::try_from(at_most).unwrap_or(usize::MAX)))
+        .map_err(|e| ReadError::format(path, format!("cannot allocate {data_bytes} bytes of voxels: {e}")))?;
+    let got = source.take(data_bytes as u64).read_to_end(&mut bytes).map_err(|e| ReadError::io(path, e))?;
+    if got < data_bytes {
+        return Err(truncated(got as u64));
+    }
+    let volume = InMemNiftiVolume::from_raw_data(&header, bytes).map_err(|e| nifti_error(path, e))?;
 
     let raw = match datatype {
         NiftiType::Uint8 => widen::<u8>(path, volume, |v| v as f64)?,

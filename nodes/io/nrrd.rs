@@ -407,7 +407,7 @@ impl Payload<'_> {
                 )
             })?;
             reader.seek(SeekFrom::Start(from)).map_err(io)?;
-            return self.samples(source, "voxel data", &mut reader, progress);
+            return self.samples(source, "voxel data", &mut reader, total, progress);
         }
         reader.seek(SeekFrom::Start(start)).map_err(io)?;
         let mut at = start;
@@ -432,7 +432,7 @@ impl Payload<'_> {
                     ));
                 }
                 reader.seek(SeekFrom::Start(from)).map_err(io)?;
-                self.samples(source, "voxel data", &mut reader, progress)
+                self.samples(source, "voxel data", &mut reader, found, progress)
             }
             Encoding::Gzip => {
                 let mut inflate = raw::inflater(reader).map_err(io)?;
@@ -445,7 +445,8 @@ impl Payload<'_> {
                         format!("gzip voxel data truncated: byte skip {skip}, found {skipped} bytes"),
                     ));
                 }
-                self.samples(source, "gzip voxel data", &mut inflate, progress)
+                let bound = raw::inflated_bound(len.saturating_sub(at)).saturating_sub(skip);
+                self.samples(source, "gzip voxel data", &mut inflate, bound, progress)
             }
             Encoding::Text => {
                 raw::skip_bytes(&mut reader, skip).map_err(io)?;
@@ -465,9 +466,10 @@ impl Payload<'_> {
         source: &Path,
         what: &str,
         reader: &mut dyn Read,
+        at_most: u64,
         progress: &dyn Progress,
     ) -> Result<Vec<f32>, ReadError> {
-        raw::read_samples(source, what, reader, self.count, self.sample, self.endian, progress)
+        raw::read_samples(source, what, reader, self.count, at_most, self.sample, self.endian, progress)
     }
 
     /// Text data: numbers separated by whitespace (or commas).

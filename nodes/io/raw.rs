@@ -93,21 +93,33 @@ pub(crate) fn payload_bytes(path: &Path, field: &str, count: usize, sample: Samp
     })
 }
 
+/// The most bytes a zlib or gzip stream of `compressed` bytes can inflate to: deflate expands
+/// at most 1032:1 (a 258-byte match in two bits), plus slack for stream headers.
+pub(crate) fn inflated_bound(compressed: u64) -> u64 {
+    compressed.saturating_mul(1032).saturating_add(1024)
+}
+
 /// Reads `count` samples from `reader` (positioned at the first) and converts them to `f32`.
 /// `source` names the file read in errors; `what` says what the bytes are (e.g. "zlib data").
-/// Progress counts payload bytes (decompressed ones for compressed data).
+/// `at_most` bounds the bytes `reader` can yield (what is left of the file, or
+/// [`inflated_bound`] of it): memory is reserved up to that and grows only with data actually
+/// read, so a header claiming 10^12 voxels over a small file gives "truncated", never a huge
+/// allocation. Progress counts payload bytes (decompressed ones for compressed data).
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn read_samples(
     source: &Path,
     what: &str,
     reader: &mut dyn Read,
     count: usize,
+    at_most: u64,
     sample: Sample,
     endian: Endian,
     progress: &dyn Progress,
 ) -> Result<Vec<f32>, ReadError> {
     let total = payload_bytes(source, "dims", count, sample)?;
     progress.start(&format!("reading {}", source.display()), total as u64);
-    let result = read_samples_inner(source, what, reader, count, total, sample, endian, progress);
+    let upfront = count.min(usize::try_from(at_most / sample.size_bytes() as u64).unwrap_or(usize::MAX));
+    let result = read_samples_inner(source, what, reader, count, upfront, total, sample, endian, progress);
     progress.finish();
     result
 }
@@ -118,6 +130,7 @@ fn read_samples_inner(
     what: &str,
     reader: &mut dyn Read,
     count: usize,
+    upfront: usize,
     total: usize,
     sample: Sample,
     endian: Endian,
@@ -125,12 +138,16 @@ fn read_samples_inner(
 ) -> Result<Vec<f32>, ReadError> {
     let mut out = Vec::new();
     // try_reserve: a bogus header must give an error, not an allocation abort.
-    out.try_reserve_exact(count)
-        .map_err(|e| ReadError::format(source, format!("cannot allocate {count} voxels: {e}")))?;
+    let cannot = |e: std::collections::TryReserveError| {
+        ReadError::format(source, format!("cannot allocate {count} voxels: {e}"))
+    };
+    out.try_reserve_exact(upfront).map_err(cannot)?;
     let mut buf = vec![0u8; CHUNK_BYTES.min(total)];
     let mut done = 0usize;
     while done < total {
         let want = (total - done).min(buf.len());
+        // Beyond the upfront reservation, memory grows with the data that actually arrives.
+        out.try_reserve(want / sample.size_bytes()).map_err(cannot)?;
         let chunk = &mut buf[..want]; // want <= buf.len()
         let got = fill(reader, chunk).map_err(|e| {
             ReadError::format(source, format!("{what}: {e} after {} of {total} expected bytes", done + e.filled))
