@@ -48,8 +48,9 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DrrError> {
 }
 
 /// Writes several files, each atomically: every temporary file is written and synced before
-/// the first rename, so a failure while writing leaves none of them. The renames happen in
-/// order (for a `.raw` pair the data first, so a reader that finds the header finds its data).
+/// the first rename, so a failure while writing leaves none of them (nor, should a rename
+/// fail, those renamed before it). The renames happen in order (for a `.raw` pair the data
+/// first, so a reader that finds the header finds its data).
 pub fn write_atomic_all(files: &[(PathBuf, Vec<u8>)]) -> Result<(), DrrError> {
     let mut temps: Vec<PathBuf> = Vec::with_capacity(files.len());
     let cleanup = |temps: &[PathBuf]| {
@@ -79,7 +80,12 @@ pub fn write_atomic_all(files: &[(PathBuf, Vec<u8>)]) -> Result<(), DrrError> {
     }
     for (k, ((path, _), tmp)) in files.iter().zip(&temps).enumerate() {
         if let Err(e) = std::fs::rename(tmp, path) {
+            // The files already renamed go too, so a set (a batch, a .raw and its .mhd)
+            // is never left in part.
             cleanup(&temps[k..]);
+            for (done, _) in &files[..k] {
+                let _ = std::fs::remove_file(done);
+            }
             return Err(io_err(path, e));
         }
     }
@@ -236,7 +242,23 @@ pub fn mhd_path(raw: &Path) -> PathBuf {
 }
 
 /// Files to write: (path, contents).
-type Files = Vec<(PathBuf, Vec<u8>)>;
+pub type Files = Vec<(PathBuf, Vec<u8>)>;
+
+/// Checks, before anything is rendered, that `path` can take an image: a supported extension
+/// and an existing directory. (Whether the disk has room is only known when writing.)
+pub fn check_target(path: &Path) -> Result<(), DrrError> {
+    extension(path)?;
+    check_dir(path)
+}
+
+/// Checks that the directory `path` is to be written in exists.
+pub fn check_dir(path: &Path) -> Result<(), DrrError> {
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    if !dir.is_dir() {
+        return Err(io_err(path, format!("directory {} does not exist", dir.display())));
+    }
+    Ok(())
+}
 
 /// The files for one image in format `ext`, and the description.
 fn encode_one(
@@ -283,11 +305,18 @@ pub fn write_image(path: &Path, image: &Image) -> Result<String, DrrError> {
 
 /// As [`write_image`], with options for the float formats.
 pub fn write_image_with(path: &Path, image: &Image, opts: &OutputOptions) -> Result<String, DrrError> {
-    let ext = extension(path)?;
-    check(path, image)?;
-    let (files, what) = encode_one(path, &ext, image, png_window(image), opts)?;
+    let (files, what) = encode_image(path, image, opts)?;
     write_atomic_all(&files)?;
     Ok(what)
+}
+
+/// The files [`write_image_with`] writes (one, or a `.raw` and its `.mhd`), and their
+/// description, so a caller can write them together with others in one
+/// [`write_atomic_all`].
+pub fn encode_image(path: &Path, image: &Image, opts: &OutputOptions) -> Result<(Files, String), DrrError> {
+    let ext = extension(path)?;
+    check(path, image)?;
+    encode_one(path, &ext, image, png_window(image), opts)
 }
 
 /// `dir/stem0003.ext` for view 3 of `dir/stem.ext`.
@@ -303,8 +332,16 @@ pub fn batch_path(path: &Path, index: usize) -> PathBuf {
 /// Writes several views: `.npy` as one `(views, rows, cols)` file; the other formats as one
 /// file per view, named by [`batch_path`] (`drr.png` -> `drr0000.png`, `drr0001.png`, ...).
 /// PNG views share one window (the union of their own) so they compare visually. Every image
-/// is checked before any file is written.
+/// is checked and encoded, and every file written under a temporary name, before the first
+/// is renamed into place: a failure leaves none of the views.
 pub fn write_batch(path: &Path, images: &[Image], opts: &OutputOptions) -> Result<String, DrrError> {
+    let (files, what) = encode_batch(path, images, opts)?;
+    write_atomic_all(&files)?;
+    Ok(what)
+}
+
+/// The files [`write_batch`] writes, and their description.
+pub fn encode_batch(path: &Path, images: &[Image], opts: &OutputOptions) -> Result<(Files, String), DrrError> {
     let ext = extension(path)?;
     let first = images.first().ok_or_else(|| io_err(path, "no images to write"))?;
     for (k, image) in images.iter().enumerate() {
@@ -323,23 +360,25 @@ pub fn write_batch(path: &Path, images: &[Image], opts: &OutputOptions) -> Resul
         }
         let shape = [images.len(), first.rows, first.cols];
         let bytes = encode_npy(&shape, images.iter().flat_map(|i| i.data.iter().copied()));
-        write_atomic(path, &bytes)?;
-        return Ok(format!("float32 NPY ({}, {}, {}) (values as rendered; no window)", shape[0], shape[1], shape[2]));
+        let what = format!("float32 NPY ({}, {}, {}) (values as rendered; no window)", shape[0], shape[1], shape[2]);
+        return Ok((vec![(path.to_path_buf(), bytes)], what));
     }
     let window = images.iter().map(png_window).reduce(|(a, b), (c, d)| (a.min(c), b.max(d))).unwrap_or((0.0, 1.0));
     let mut what = String::new();
+    let mut all = Files::new();
     for (k, image) in images.iter().enumerate() {
         let at = batch_path(path, k);
         let (files, w) = encode_one(&at, &ext, image, window, opts)?;
-        write_atomic_all(&files)?;
+        all.extend(files);
         if k == 0 {
             what = w;
         }
     }
-    Ok(format!(
+    let what = format!(
         "{} views {} .. {}: {what}",
         images.len(),
         batch_path(path, 0).display(),
         batch_path(path, images.len() - 1).display()
-    ))
+    );
+    Ok((all, what))
 }

@@ -77,6 +77,21 @@ pub fn thorax_hu(p: Vec3) -> f32 {
     hu as f32
 }
 
+/// The largest phantom grid, in voxels: 8 GiB of float32, beyond any clinical CT.
+pub const MAX_VOXELS: usize = 1 << 31;
+
+/// Checks a phantom grid: every size at least 1, at most [`MAX_VOXELS`] in all (the phantom
+/// functions panic on an empty grid and would abort allocating a huge one).
+pub fn check_dims(dims: [usize; 3]) -> Result<(), String> {
+    if dims.contains(&0) {
+        return Err(format!("{dims:?}: every size must be at least 1"));
+    }
+    if dims.iter().try_fold(1usize, |a, &d| a.checked_mul(d)).is_none_or(|n| n > MAX_VOXELS) {
+        return Err(format!("{dims:?}: at most {MAX_VOXELS} voxels"));
+    }
+    Ok(())
+}
+
 /// The thorax sampled on a `dims` grid covering 400 x 400 x 330 mm, centred on the origin.
 pub fn thorax(dims: [usize; 3]) -> Volume {
     thorax_in(dims, [400.0, 400.0, 330.0])

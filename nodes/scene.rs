@@ -260,6 +260,10 @@ impl SceneFile {
         if scene.views.is_empty() {
             return Err(DrrError::Invalid(format!("{file}: the scene has no views")));
         }
+        if let VolumeSource::Phantom { dims } = scene.volume {
+            crate::phantom::check_dims(dims)
+                .map_err(|e| DrrError::Invalid(format!("{file}: volume: Phantom(dims: ...): {e}")))?;
+        }
         Ok(scene)
     }
 }

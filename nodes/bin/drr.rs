@@ -45,7 +45,7 @@ struct RenderArgs {
     #[arg(short = 'I', long, value_name = "PATH", conflicts_with = "phantom")]
     input: Option<PathBuf>,
     /// Built-in phantom grid "X Y Z" in voxels [default: 256 256 160].
-    #[arg(long, value_name = "\"X Y Z\"", value_parser = parse_dims3)]
+    #[arg(long, value_name = "\"X Y Z\"", value_parser = parse_dims3, allow_hyphen_values = true)]
     phantom: Option<[usize; 3]>,
     #[command(flatten)]
     geometry: GeometryArgs,
@@ -70,39 +70,39 @@ struct RenderArgs {
 #[group(id = "geometry", multiple = true)]
 struct GeometryArgs {
     /// Source to axis (isocentre) distance, mm [default: 1000].
-    #[arg(long, value_parser = parse_positive, allow_negative_numbers = true)]
+    #[arg(long, value_parser = parse_positive, allow_hyphen_values = true)]
     sad: Option<f64>,
     /// Source to image (detector) distance, mm [default: 1500].
-    #[arg(long, value_parser = parse_positive, allow_negative_numbers = true)]
+    #[arg(long, value_parser = parse_positive, allow_hyphen_values = true)]
     sid: Option<f64>,
     /// Detector pixels "ROWS COLS" [default: 512 512; plastimatch: 128 128].
-    #[arg(long, value_name = "\"ROWS COLS\"", value_parser = parse_dims2)]
+    #[arg(long, value_name = "\"ROWS COLS\"", value_parser = parse_dims2, allow_hyphen_values = true)]
     dim: Option<[usize; 2]>,
     /// Detector size "ROWS COLS", mm [default: 600 600].
-    #[arg(long, value_name = "\"ROWS COLS\"", value_parser = parse_size2)]
+    #[arg(long, value_name = "\"ROWS COLS\"", value_parser = parse_size2, allow_hyphen_values = true)]
     detector_size: Option<[f64; 2]>,
     /// Pixel "ROW COL" the central ray hits [default: the detector centre].
-    #[arg(long, value_name = "\"ROW COL\"", value_parser = parse_f2)]
+    #[arg(long, value_name = "\"ROW COL\"", value_parser = parse_f2, allow_hyphen_values = true)]
     image_center: Option<[f64; 2]>,
     /// Isocentre "X Y Z", world (LPS) mm [default: 0 0 0].
-    #[arg(long, value_name = "\"X Y Z\"", value_parser = parse_f3)]
+    #[arg(long, value_name = "\"X Y Z\"", value_parser = parse_f3, allow_hyphen_values = true)]
     isocenter: Option<[f64; 3]>,
     /// Detector normal "X Y Z", from the isocentre towards the source; overrides the gantry
     /// angle and gives a single view.
-    #[arg(long, value_name = "\"X Y Z\"", value_parser = parse_f3)]
+    #[arg(long, value_name = "\"X Y Z\"", value_parser = parse_f3, allow_hyphen_values = true)]
     nrm: Option<[f64; 3]>,
     /// Direction of the detector's top row "X Y Z" [default: 0 0 1].
-    #[arg(long, value_name = "\"X Y Z\"", value_parser = parse_f3)]
+    #[arg(long, value_name = "\"X Y Z\"", value_parser = parse_f3, allow_hyphen_values = true)]
     vup: Option<[f64; 3]>,
     /// Gantry angle of the first view, degrees: 0 puts the source on the patient's left (+x),
     /// 90 anterior (-y) [default: 0].
-    #[arg(long, value_parser = parse_finite, allow_negative_numbers = true)]
+    #[arg(long, value_parser = parse_finite, allow_hyphen_values = true)]
     gantry_angle: Option<f64>,
     /// Number of views, at equal gantry spacing [default: 1].
-    #[arg(long, value_parser = parse_count)]
+    #[arg(long, value_parser = parse_count, allow_hyphen_values = true)]
     num_angles: Option<usize>,
     /// Gantry angle between views, degrees [default: 360 / num-angles].
-    #[arg(long, value_parser = parse_finite, allow_negative_numbers = true)]
+    #[arg(long, value_parser = parse_finite, allow_hyphen_values = true)]
     gantry_angle_spacing: Option<f64>,
     /// Parallel beam: the source at infinity, rays along the central axis.
     #[arg(long)]
@@ -138,7 +138,7 @@ struct PhysicsArgs {
     #[arg(long, value_enum)]
     algorithm: Option<Algorithm>,
     /// Sample spacing of the marching models, in voxels (of the smallest spacing).
-    #[arg(long, value_parser = parse_positive_f32)]
+    #[arg(long, value_parser = parse_positive_f32, allow_hyphen_values = true)]
     step: Option<f32>,
     /// Output the transmitted fraction exp(-line integral) instead of the line integral.
     #[arg(long, short = 'e')]
@@ -147,13 +147,13 @@ struct PhysicsArgs {
     #[arg(long, value_enum)]
     hu_conversion: Option<HuArg>,
     /// Attenuation of water, 1/mm, for --hu-conversion linear [default: 0.0194, about 70 keV].
-    #[arg(long, value_parser = parse_positive_f32)]
+    #[arg(long, value_parser = parse_positive_f32, allow_hyphen_values = true)]
     mu_water: Option<f32>,
     /// Label volume on the same grid; only voxels with --labels contribute.
     #[arg(long, value_name = "PATH", requires = "labels")]
     mask: Option<PathBuf>,
     /// Labels to render, e.g. 1,3,7.
-    #[arg(long, value_parser = parse_labels, requires = "mask")]
+    #[arg(long, value_parser = parse_labels, requires = "mask", allow_hyphen_values = true)]
     labels: Option<Labels>,
 }
 
@@ -168,6 +168,9 @@ struct ProfilingArgs {
     profile: bool,
 }
 
+// Every flag that takes numbers allows values starting with `-` (`--isocenter "-10 0 5"`), so a
+// negative number reaches its parser, whose message names the flag, instead of clap taking it
+// for an unknown option.
 fn numbers<T: std::str::FromStr>(s: &str, n: usize, what: &str) -> Result<Vec<T>, String> {
     let parts: Vec<&str> =
         s.split(|c: char| c.is_whitespace() || c == ',' || c == 'x').filter(|p| !p.is_empty()).collect();
@@ -187,10 +190,9 @@ fn parse_dims2(s: &str) -> Result<[usize; 2], String> {
 
 fn parse_dims3(s: &str) -> Result<[usize; 3], String> {
     let v: Vec<usize> = numbers(s, 3, "X Y Z")?;
-    if v.contains(&0) {
-        return Err(format!("\"{s}\": every size must be at least 1"));
-    }
-    Ok([v[0], v[1], v[2]])
+    let dims = [v[0], v[1], v[2]];
+    phantom::check_dims(dims).map_err(|e| format!("\"{s}\": {e}"))?;
+    Ok(dims)
 }
 
 fn finite(v: &[f64], s: &str) -> Result<(), String> {
@@ -508,7 +510,9 @@ fn render_with<B: Backend>(exec: &Executor<B>, args: &RenderArgs, job: Job, fall
         }
     };
     let chosen = match &args.devices {
-        Some(sel) => Some(drr::render::select_devices(exec.devices(), &sel.0)?),
+        Some(sel) => {
+            Some(drr::render::select_devices(exec.devices(), &sel.0).map_err(|e| usage(format!("--devices: {e}")))?)
+        }
         None => None,
     };
     let setup =
@@ -534,20 +538,32 @@ fn render_with<B: Backend>(exec: &Executor<B>, args: &RenderArgs, job: Job, fall
         drr::geometry::norm(step)
     });
     let opts = output::OutputOptions { pixel_pitch_mm: Some(pitch) };
-    let what = if images.len() == 1 {
-        output::write_image_with(&args.output, &images[0], &opts)?
+    // Images, sidecars and trace are written together: all of them or, on a failure, none.
+    let (mut files, what) = if images.len() == 1 {
+        output::encode_image(&args.output, &images[0], &opts)?
     } else {
-        output::write_batch(&args.output, &images, &opts)?
+        output::encode_batch(&args.output, &images, &opts)?
     };
     if args.geometry_sidecar {
         for (i, p) in job.views.iter().enumerate() {
             let image_path =
                 if job.views.len() == 1 { args.output.clone() } else { output::batch_path(&args.output, i) };
             let json = serde_json::to_vec_pretty(&p.sidecar()).map_err(|e| usage(e.to_string()))?;
-            output::write_atomic(&image_path.with_extension("json"), &json)?;
+            files.push((image_path.with_extension("json"), json));
         }
     }
-    report_frames(&args.profiling, &renderer, &warm_up, &frames)?;
+    if let Some(path) = &args.profiling.trace {
+        let mut trace = Trace::for_session(renderer.session());
+        trace.push_frame(&warm_up);
+        for f in &frames {
+            trace.push_frame(f);
+        }
+        let json = serde_json::to_vec(&trace.to_chrome_json())
+            .map_err(|e| DrrError::Io { path: path.display().to_string(), message: e.to_string() })?;
+        files.push((path.clone(), json));
+    }
+    output::write_atomic_all(&files)?;
+    report_frames(&args.profiling, &renderer, &frames);
     let devices: Vec<String> =
         renderer.plan().devices.iter().map(|d: &DeviceInfo| format!("{} ({})", d.label(), d.name)).collect();
     // What the ranking chose, and each device's share of the render time.
@@ -602,22 +618,9 @@ fn render_with<B: Backend>(exec: &Executor<B>, args: &RenderArgs, job: Job, fall
     Ok(())
 }
 
-/// `--trace` and `--profile`.
-fn report_frames<B: Backend>(
-    opts: &ProfilingArgs,
-    renderer: &Renderer<B>,
-    warm_up: &Frame,
-    timed: &[Frame],
-) -> Result<(), DrrError> {
+/// What `--trace` wrote, and `--profile`.
+fn report_frames<B: Backend>(opts: &ProfilingArgs, renderer: &Renderer<B>, timed: &[Frame]) {
     if let Some(path) = &opts.trace {
-        let mut trace = Trace::for_session(renderer.session());
-        trace.push_frame(warm_up);
-        for f in timed {
-            trace.push_frame(f);
-        }
-        trace
-            .write_chrome(path)
-            .map_err(|e| DrrError::Io { path: path.display().to_string(), message: e.to_string() })?;
         println!(
             "drr: trace of {} frames (0: warm-up) -> {} (open in ui.perfetto.dev)",
             timed.len() + 1,
@@ -628,10 +631,20 @@ fn report_frames<B: Backend>(
         let frames: Vec<_> = timed.iter().map(|f| f.into()).collect();
         println!("{}", profile(renderer.plan(), &frames));
     }
+}
+
+/// Output paths that cannot be written are bad input, found before anything is read or
+/// rendered.
+fn check_outputs(args: &RenderArgs) -> Result<(), DrrError> {
+    output::check_target(&args.output).map_err(|e| usage(format!("--output: {e}")))?;
+    if let Some(path) = &args.profiling.trace {
+        output::check_dir(path).map_err(|e| usage(format!("--trace: {e}")))?;
+    }
     Ok(())
 }
 
 fn render(args: &RenderArgs) -> Result<(), DrrError> {
+    check_outputs(args)?;
     let job = resolve(args)?;
     match drr::open_opencl(&|_| true) {
         Ok(exec) => render_with(&exec, args, job, false),
