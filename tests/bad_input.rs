@@ -619,3 +619,77 @@ fn dicom_frame_counts_beyond_the_file_allocate_nothing_for_them() {
         refused_small(&path, &["multi.dcm", "NumberOfFrames", &format!("{frames} frames"), "do not fit"]);
     }
 }
+
+#[test]
+fn rescaling_that_makes_a_voxel_infinite_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    // int16 voxels of 30000 with scl_slope 1e38: 3e42 does not fit a float32.
+    let mut h = nifti([2, 2, 2], 4, 16);
+    h[112..116].copy_from_slice(&1e38f32.to_le_bytes());
+    let mut voxels = vec![0u8; 16];
+    voxels[6..8].copy_from_slice(&30000i16.to_le_bytes());
+    let path = dir.path().join("scaled.nii");
+    std::fs::write(&path, [h, voxels].concat()).unwrap();
+    let e = read_volume(&path, &Quiet).unwrap_err().to_string();
+    assert!(
+        e.contains("scaled.nii") && e.contains("data") && e.contains("(1, 1, 0)") && e.contains("not finite"),
+        "{e}"
+    );
+
+    // The same through DICOM's RescaleSlope.
+    use dicom_core::value::PrimitiveValue;
+    use dicom_core::{DataElement, VR};
+    use dicom_dictionary_std::{tags, uids};
+    use dicom_object::{FileMetaTableBuilder, InMemDicomObject};
+    let mut o = InMemDicomObject::new_empty();
+    let put = |o: &mut InMemDicomObject, tag, vr, v: PrimitiveValue| {
+        o.put(DataElement::new(tag, vr, v));
+    };
+    put(&mut o, tags::SOP_CLASS_UID, VR::UI, uids::CT_IMAGE_STORAGE.into());
+    put(&mut o, tags::SOP_INSTANCE_UID, VR::UI, "2.25.1".into());
+    put(&mut o, tags::MODALITY, VR::CS, "CT".into());
+    put(&mut o, tags::SERIES_INSTANCE_UID, VR::UI, "2.25.2".into());
+    put(&mut o, tags::IMAGE_POSITION_PATIENT, VR::DS, "0\\0\\0".into());
+    put(&mut o, tags::IMAGE_ORIENTATION_PATIENT, VR::DS, "1\\0\\0\\0\\1\\0".into());
+    put(&mut o, tags::ROWS, VR::US, 2u16.into());
+    put(&mut o, tags::COLUMNS, VR::US, 2u16.into());
+    put(&mut o, tags::PIXEL_SPACING, VR::DS, "1\\1".into());
+    put(&mut o, tags::SLICE_THICKNESS, VR::DS, "1".into());
+    put(&mut o, tags::BITS_ALLOCATED, VR::US, 16u16.into());
+    put(&mut o, tags::BITS_STORED, VR::US, 16u16.into());
+    put(&mut o, tags::PIXEL_REPRESENTATION, VR::US, 0u16.into());
+    put(&mut o, tags::RESCALE_SLOPE, VR::DS, "1e300".into());
+    put(&mut o, tags::RESCALE_INTERCEPT, VR::DS, "0".into());
+    put(&mut o, tags::PIXEL_DATA, VR::OW, PrimitiveValue::U16(vec![0, 0, 0, 7].into()));
+    let path = dir.path().join("scaled.dcm");
+    o.with_meta(FileMetaTableBuilder::new().transfer_syntax(uids::EXPLICIT_VR_LITTLE_ENDIAN))
+        .unwrap()
+        .write_to_file(&path)
+        .unwrap();
+    let e = read_volume(&path, &Quiet).unwrap_err().to_string();
+    assert!(e.contains("scaled.dcm") && e.contains("(1, 1, 0)") && e.contains("not finite"), "{e}");
+}
+
+#[test]
+fn a_bad_volume_file_exits_2_naming_file_and_field_and_writes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let header = "ObjectType = Image\nNDims = 3\nBinaryData = True\nBinaryDataByteOrderMSB = False\n\
+                  DimSize = 2 2 2\nElementSpacing = 1 1 1\nElementType = MET_FLOAT\nElementDataFile = LOCAL\n";
+    let mut nan = vec![0u8; 32];
+    nan[20..24].copy_from_slice(&f32::NAN.to_le_bytes());
+    std::fs::write(dir.path().join("nan.mha"), [header.as_bytes(), &nan].concat()).unwrap();
+    std::fs::write(dir.path().join("short.mha"), [header.as_bytes(), &nan[..10]].concat()).unwrap();
+    let zero = header.replace("ElementSpacing = 1 1 1", "ElementSpacing = 1 0 1");
+    std::fs::write(dir.path().join("zero.mha"), [zero.as_bytes(), &[0u8; 32]].concat()).unwrap();
+    for (file, needles) in [
+        ("nan.mha", &["nan.mha", "data", "(1, 0, 1)", "not finite"][..]),
+        ("short.mha", &["short.mha", "truncated"]),
+        ("zero.mha", &["zero.mha", "ElementSpacing"]),
+    ] {
+        let out = drr(dir.path(), &["render", "-I", file, "--dim", "6 8", "-o", "v.png", "--trace", "t.json"]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{file}: {err}");
+        assert!(needles.iter().all(|n| err.contains(n)) && !err.contains("panicked"), "{file}: {err}");
+    }
+    assert_eq!(files_in(dir.path()), ["nan.mha", "short.mha", "zero.mha"]);
+}
