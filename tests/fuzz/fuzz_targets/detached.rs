@@ -1,0 +1,11 @@
+#![no_main]
+//! See drr_fuzz::harness::read("detached", ..).
+
+use std::path::PathBuf;
+use std::sync::LazyLock;
+
+use libfuzzer_sys::fuzz_target;
+
+static DIR: LazyLock<PathBuf> = LazyLock::new(|| drr_fuzz::scratch("detached"));
+
+fuzz_target!(|data: &[u8]| drr_fuzz::harness::run("detached", &DIR, data));
