@@ -693,3 +693,40 @@ fn a_bad_volume_file_exits_2_naming_file_and_field_and_writes_nothing() {
     }
     assert_eq!(files_in(dir.path()), ["nan.mha", "short.mha", "zero.mha"]);
 }
+
+#[test]
+fn dicom_value_lengths_beyond_the_file_allocate_nothing_for_them() {
+    use dicom_core::value::PrimitiveValue;
+    use dicom_core::{DataElement, VR};
+    use dicom_dictionary_std::{tags, uids};
+    use dicom_object::{FileMetaTableBuilder, InMemDicomObject};
+    let dir = tempfile::tempdir().unwrap();
+    let mut o = InMemDicomObject::new_empty();
+    let put = |o: &mut InMemDicomObject, tag, vr, v: PrimitiveValue| {
+        o.put(DataElement::new(tag, vr, v));
+    };
+    put(&mut o, tags::SOP_CLASS_UID, VR::UI, uids::CT_IMAGE_STORAGE.into());
+    put(&mut o, tags::SOP_INSTANCE_UID, VR::UI, "2.25.1".into());
+    put(&mut o, tags::IMAGE_POSITION_PATIENT, VR::DS, "0\\0\\0".into());
+    put(&mut o, tags::ROWS, VR::US, 2u16.into());
+    put(&mut o, tags::COLUMNS, VR::US, 2u16.into());
+    put(&mut o, tags::PIXEL_DATA, VR::OW, PrimitiveValue::U16(vec![0u16; 4].into()));
+    for (ts, name) in [(uids::EXPLICIT_VR_LITTLE_ENDIAN, "le"), (uids::IMPLICIT_VR_LITTLE_ENDIAN, "implicit")] {
+        let path = dir.path().join(format!("{name}.dcm"));
+        o.clone().with_meta(FileMetaTableBuilder::new().transfer_syntax(ts)).unwrap().write_to_file(&path).unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        // PixelData (7FE0,0010) declaring 4,026,531,840 bytes; the file has 8.
+        let pixel = bytes.windows(4).rposition(|w| w == [0xE0, 0x7F, 0x10, 0x00]).unwrap();
+        let len_at = if name == "le" { pixel + 8 } else { pixel + 4 };
+        let mut big = bytes.clone();
+        big[len_at..len_at + 4].copy_from_slice(&0xF000_0000u32.to_le_bytes());
+        std::fs::write(&path, &big).unwrap();
+        refused_small(&path, &[&format!("{name}.dcm"), "PixelData (7FE0,0010)", "declares 4026531840 bytes"]);
+        // The meta group's FileMetaInformationVersion (0002,0001), an OB, the same.
+        let version = bytes.windows(6).position(|w| w == [0x02, 0x00, 0x01, 0x00, b'O', b'B']).unwrap();
+        let mut big = bytes.clone();
+        big[version + 8..version + 12].copy_from_slice(&0xF000_0000u32.to_le_bytes());
+        std::fs::write(&path, &big).unwrap();
+        refused_small(&path, &[&format!("{name}.dcm"), "(0002,0001)", "declares 4026531840 bytes"]);
+    }
+}

@@ -192,10 +192,115 @@ fn is_dicom(path: &Path) -> Result<bool, ReadError> {
     Ok(head.get(128..132) == Some(b"DICM") || head.get(0..4) == Some(b"DICM"))
 }
 
+/// Every value length a DICOM file declares must fit in the bytes that follow it. The parser
+/// (dicom-rs) reserves and zero-fills a buffer of the declared length before reading the
+/// value, so a few bytes declaring a 4 GiB value would take 4 GiB before failing as truncated
+/// (found by the `dicom` fuzz target). This walks the element headers, without reading values:
+/// the file meta group (explicit VR little endian), then the data set in its transfer syntax,
+/// into sequences and items, skipping pixel data fragments. Headers it cannot read are left to
+/// the parser to report. A deflated data set is not walked (it is refused after parsing).
+fn check_declared_lengths(path: &Path) -> Result<(), ReadError> {
+    use std::io::{BufReader, Seek, SeekFrom};
+    let io = |e| ReadError::io(path, e);
+    let file = File::open(path).map_err(io)?;
+    let size = file.metadata().map_err(io)?.len();
+    let mut file = BufReader::new(file);
+    let mut at = |pos: u64, buf: &mut [u8]| -> bool {
+        pos + buf.len() as u64 <= size && file.seek(SeekFrom::Start(pos)).is_ok() && file.read_exact(buf).is_ok()
+    };
+    let mut magic = [0u8; 4];
+    let mut pos = if at(128, &mut magic) && &magic == b"DICM" { 132 } else { 4 };
+    // The data set's encoding (explicit VR, big endian); the meta group is explicit little endian.
+    let (mut ds_explicit, mut ds_big, mut meta) = (true, false, true);
+    let mut fragments = false;
+    let u16_of = |b: [u8; 2], big: bool| if big { u16::from_be_bytes(b) } else { u16::from_le_bytes(b) };
+    let u32_of = |b: [u8; 4], big: bool| if big { u32::from_be_bytes(b) } else { u32::from_le_bytes(b) };
+    loop {
+        let mut head = [0u8; 8];
+        if !at(pos, &mut head) {
+            return Ok(());
+        }
+        meta &= u16::from_le_bytes([head[0], head[1]]) == 0x0002;
+        let (explicit, big) = if meta { (true, false) } else { (ds_explicit, ds_big) };
+        let (g, e) = (u16_of([head[0], head[1]], big), u16_of([head[2], head[3]], big));
+        let tag = Tag(g, e);
+        let (len, header, vr) = if g == 0xFFFE {
+            (u32_of([head[4], head[5], head[6], head[7]], big), 8u64, *b"  ")
+        } else if explicit {
+            let vr = [head[4], head[5]];
+            // PS3.5 7.1.2: these VRs have a 16-bit length; every other one, and an unknown one
+            // (which the parser reads as UN), two reserved bytes and a 32-bit length.
+            let short = [
+                b"AE", b"AS", b"AT", b"CS", b"DA", b"DS", b"DT", b"FL", b"FD", b"IS", b"LO", b"LT", b"PN", b"SH",
+                b"SL", b"SS", b"ST", b"TM", b"UI", b"UL", b"US",
+            ];
+            if short.contains(&&vr) {
+                (u16_of([head[6], head[7]], big) as u32, 8, vr)
+            } else {
+                let mut long = [0u8; 4];
+                if !at(pos + 8, &mut long) {
+                    return Ok(());
+                }
+                (u32_of(long, big), 12, vr)
+            }
+        } else {
+            (u32_of([head[4], head[5], head[6], head[7]], big), 8, *b"  ")
+        };
+        let value = pos + header;
+        if len == u32::MAX {
+            // Undefined length: a sequence, an item or encapsulated pixel data; walk into it.
+            fragments |= tag == tags::PIXEL_DATA;
+            pos = value;
+            continue;
+        }
+        let follow = size.saturating_sub(value);
+        if len as u64 > follow {
+            let what = if g == 0xFFFE { "an item".to_string() } else { tag_label(tag) };
+            return Err(ReadError::field(
+                path,
+                what,
+                format!("declares {len} bytes at byte {value}, but the file has {follow} more (truncated or corrupt)"),
+            ));
+        }
+        if meta && tag == tags::TRANSFER_SYNTAX_UID && len <= 64 {
+            let mut uid = vec![0u8; len as usize];
+            if at(value, &mut uid) {
+                let uid = String::from_utf8_lossy(&uid);
+                match uid.trim_end_matches(['\0', ' ']) {
+                    IMPLICIT_VR_LE => ds_explicit = false,
+                    EXPLICIT_VR_BE => ds_big = true,
+                    "1.2.840.10008.1.2.1.99" => return Ok(()),
+                    _ => {}
+                }
+            }
+        }
+        pos = match (g, e) {
+            // Delimiters: nothing inside.
+            (0xFFFE, 0xE0DD) => {
+                fragments = false;
+                value
+            }
+            // An item: a pixel data fragment is bytes, any other item holds elements.
+            (0xFFFE, 0xE000) if fragments => value + len as u64,
+            (0xFFFE, _) => value,
+            _ if &vr == b"SQ" || (!explicit && starts_with_item(&mut at, value, len, big)) => value,
+            _ => value + len as u64,
+        };
+    }
+}
+
+/// Whether the `len` bytes at `value` begin with an item tag (FFFE,E000): in implicit VR, how a
+/// sequence of defined length is told from other values without a dictionary.
+fn starts_with_item(at: &mut impl FnMut(u64, &mut [u8]) -> bool, value: u64, len: u32, big: bool) -> bool {
+    let mut tag = [0u8; 4];
+    len >= 8 && at(value, &mut tag) && tag == if big { [0xFF, 0xFE, 0xE0, 0x00] } else { [0xFE, 0xFF, 0x00, 0xE0] }
+}
+
 fn read_header(path: &Path) -> Result<Header, ReadError> {
     if !is_dicom(path)? {
         return Ok(Header::NotDicom);
     }
+    check_declared_lengths(path)?;
     let obj = OpenFileOptions::new().read_until(tags::PIXEL_DATA).open_file(path).map_err(|e| {
         let ts = transfer_syntax_of(path).map(|ts| format!(" (transfer syntax {})", ts_label(&ts))).unwrap_or_default();
         ReadError::format(path, format!("cannot parse DICOM file{ts}: {e}"))
