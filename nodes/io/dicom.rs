@@ -247,6 +247,31 @@ fn check_declared_lengths(path: &Path) -> Result<(), ReadError> {
             (u32_of([head[4], head[5], head[6], head[7]], big), 8, *b"  ")
         };
         let value = pos + header;
+        // In implicit VR the parser takes the VR from the dictionary.
+        let vr = if g == 0xFFFE || explicit {
+            vr
+        } else {
+            StandardDataDictionary.by_tag(tag).map(|e| e.vr().relaxed().to_bytes()).unwrap_or(*b"UN")
+        };
+        // The parser reads len / width numbers and goes on from there, not from the end of the
+        // value: a length that is not a multiple of the width (invalid, PS3.5 6.2) would make it
+        // read the rest of the file out of step with this walk.
+        let width = match &vr {
+            b"SS" | b"US" | b"OW" => 2,
+            b"AT" | b"FL" | b"OF" | b"SL" | b"UL" | b"OL" => 4,
+            b"FD" | b"OD" | b"SV" | b"UV" | b"OV" => 8,
+            _ => 1,
+        };
+        if len != u32::MAX && len % width != 0 {
+            return Err(ReadError::field(
+                path,
+                tag_label(tag),
+                format!(
+                    "a value length of {len} bytes is not a multiple of {width} ({}, at byte {value})",
+                    String::from_utf8_lossy(&vr)
+                ),
+            ));
+        }
         if len == u32::MAX {
             // Undefined length: a sequence, an item or encapsulated pixel data; walk into it.
             fragments |= tag == tags::PIXEL_DATA;
