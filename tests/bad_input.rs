@@ -728,5 +728,13 @@ fn dicom_value_lengths_beyond_the_file_allocate_nothing_for_them() {
         big[version + 8..version + 12].copy_from_slice(&0xF000_0000u32.to_le_bytes());
         std::fs::write(&path, &big).unwrap();
         refused_small(&path, &[&format!("{name}.dcm"), "(0002,0001)", "declares 4026531840 bytes"]);
+        // Rows (0028,0010), a US, 3 bytes long: the parser would read one number and go on
+        // out of step with the elements.
+        let rows = bytes.windows(4).position(|w| w == [0x28, 0x00, 0x10, 0x00]).unwrap();
+        let mut odd = bytes.clone();
+        let len_at = if name == "le" { rows + 6 } else { rows + 4 };
+        odd[len_at] = 3;
+        std::fs::write(&path, &odd).unwrap();
+        refused_small(&path, &[&format!("{name}.dcm"), "Rows (0028,0010)", "3 bytes is not a multiple of 2"]);
     }
 }
