@@ -29,7 +29,7 @@ pub use mem::{HostBuf, ImageFormat, MemDesc, ResourceId};
 pub use node::{
     Describe, DeviceSelector, Node, NodeError, ParamProblem, Part, PlacementRequest, Port, PortKind, Role, Stage, port,
 };
-pub use plan::{DescribeCtx, Plan, PlanError, SplitCtx};
+pub use plan::{DescribeCtx, Plan, PlanError, SharedSplit, SplitCtx};
 pub use record::RecordCtx;
 pub use schedule::{Schedule, Wait};
 pub use source_map::Position;

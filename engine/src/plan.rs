@@ -272,6 +272,37 @@ struct Use {
     setup_only: bool,
 }
 
+/// A split shared by several processes (for example MPI ranks, each with its own devices): the
+/// split node sizes the parts over every process's devices, and each process plans only the
+/// parts placed on its own. Every process computes the same split from the same inputs, so
+/// together they hold each part exactly once.
+#[derive(Clone, Debug)]
+pub struct SharedSplit {
+    /// Every process's devices, in the order the split sizes them; ids unique among them.
+    pub devices: Vec<DeviceInfo>,
+    /// Relative speed of each of `devices`.
+    pub weights: Vec<f64>,
+    /// For each of `devices`, the device of this process that holds its parts, if it is ours.
+    pub local: Vec<Option<DeviceId>>,
+}
+
+impl SharedSplit {
+    /// The weights of this process's devices, in `devices` order of the local ids they map to.
+    pub fn local_weights(&self, devices: &[DeviceInfo]) -> Vec<f64> {
+        devices
+            .iter()
+            .map(|d| {
+                self.local
+                    .iter()
+                    .position(|l| *l == Some(d.id))
+                    .and_then(|k| self.weights.get(k))
+                    .copied()
+                    .unwrap_or(0.0)
+            })
+            .collect()
+    }
+}
+
 impl Plan {
     /// Plans `graph` on `devices` (all of them may receive parts), with `weights` the relative
     /// speed of each device.
@@ -280,6 +311,19 @@ impl Plan {
         devices: &[DeviceInfo],
         weights: &[f64],
         scene: &Scene,
+    ) -> Result<Plan, PlanError> {
+        Plan::build_shared(graph, devices, weights, scene, None)
+    }
+
+    /// As [`Plan::build`]; with `shared`, the split is sized over `shared.devices` and only the
+    /// parts on devices that map to ours are planned (possibly none: the gather nodes then
+    /// see no parts).
+    pub fn build_shared<N: Node>(
+        graph: &Graph<N>,
+        devices: &[DeviceInfo],
+        weights: &[f64],
+        scene: &Scene,
+        shared: Option<&SharedSplit>,
     ) -> Result<Plan, PlanError> {
         let mut b = Builder {
             devices,
@@ -477,18 +521,49 @@ impl Plan {
             }
             let halo = per_part.iter().map(|&i| graph.node(i).node.halo()).max().unwrap_or(0);
             let alignment = per_part.iter().map(|&i| graph.node(i).node.alignment().max(1)).fold(1, lcm);
+            let (split_devices, split_weights) = match shared {
+                Some(sh) => {
+                    if sh.local.len() != sh.devices.len() || sh.weights.len() != sh.devices.len() {
+                        return Err(plan_err(&gn.name, "a shared split needs a weight and a mapping per device"));
+                    }
+                    if let Some(d) = sh.local.iter().flatten().find(|d| !devices.iter().any(|i| i.id == **d)) {
+                        return Err(plan_err(&gn.name, format!("shared split maps to unknown device {d:?}")));
+                    }
+                    (&sh.devices[..], &sh.weights[..])
+                }
+                None => (devices, weights),
+            };
             let s = gn
                 .node
-                .split(&SplitCtx { devices, weights, scene, halo, alignment })
+                .split(&SplitCtx { devices: split_devices, weights: split_weights, scene, halo, alignment })
                 .map_err(|e| plan_err(&gn.name, e))?;
             if s.parts.is_empty() {
                 return Err(plan_err(&gn.name, "the split produced no parts"));
             }
-            if let Some(p) = s.parts.iter().find(|p| !devices.iter().any(|d| d.id == p.device)) {
+            if let Some(p) = s.parts.iter().find(|p| !split_devices.iter().any(|d| d.id == p.device)) {
                 return Err(plan_err(&gn.name, format!("part placed on unknown device {:?}", p.device)));
             }
-            parts = s.parts;
+            parts = match shared {
+                // Ours only, moved onto the local device standing for the shared one.
+                Some(sh) => s
+                    .parts
+                    .into_iter()
+                    .filter_map(|p| {
+                        let k = split_devices.iter().position(|d| d.id == p.device)?;
+                        sh.local[k].map(|device| Part { device, ..p })
+                    })
+                    .collect(),
+                None => s.parts,
+            };
             stream_slots = s.stream_slots;
+            if parts.is_empty() {
+                // Nothing here: every per-part output is an empty list of parts.
+                for &idx in &per_part {
+                    for k in 0..graph.node(idx).node.outputs().len() {
+                        wires.insert((idx, k), Wire::Parts(Vec::new()));
+                    }
+                }
+            }
             for p in 0..parts.len() {
                 for &idx in &per_part {
                     instantiate(&mut b, &mut wires, &mut uses, &parts, stream_slots, idx, Some(p))?;
