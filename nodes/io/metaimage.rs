@@ -151,6 +151,16 @@ enum DataFile {
 
 /// Reads a MetaImage volume (`.mha`, or `.mhd` with its data file).
 pub fn read(path: &Path, progress: &dyn Progress) -> Result<Volume, ReadError> {
+    read_region(path, progress, None).map(|(v, _)| v)
+}
+
+/// As [`read`]; with a region, uncompressed data is read only inside it (the other voxels are
+/// 0). Returns whether every voxel was read.
+pub fn read_region(
+    path: &Path,
+    progress: &dyn Progress,
+    region: Option<&super::Region>,
+) -> Result<(Volume, bool), ReadError> {
     let file = File::open(path).map_err(|e| ReadError::io(path, e))?;
     let file_len = file.metadata().map_err(|e| ReadError::io(path, e))?.len();
     let mut reader = BufReader::new(file);
@@ -266,6 +276,8 @@ pub fn read(path: &Path, progress: &dyn Progress) -> Result<Volume, ReadError> {
 
     let count = raw::voxel_count(path, dim_key, &dims3)?;
     let total = raw::payload_bytes(path, dim_key, count, sample)?;
+    // Compressed data cannot be sought: read whole.
+    let region = region.filter(|r| !compressed && **r != super::Region::all(dims3));
     let payload = Payload {
         header_path: path,
         header_size: header_size.map(|(_, n)| n),
@@ -275,6 +287,8 @@ pub fn read(path: &Path, progress: &dyn Progress) -> Result<Volume, ReadError> {
         count,
         sample,
         endian,
+        dims: dims3,
+        region,
     };
     let data = match data_file {
         DataFile::Local => payload.read(path, reader, file_len, h.end, progress)?,
@@ -285,7 +299,7 @@ pub fn read(path: &Path, progress: &dyn Progress) -> Result<Volume, ReadError> {
             payload.read(&data_path, BufReader::new(file), len, 0, progress)?
         }
     };
-    raw::volume(path, dims3, spacing3, origin3, direction, data)
+    Ok((raw::volume(path, dims3, spacing3, origin3, direction, data)?, region.is_none()))
 }
 
 fn parse_dims(path: &Path, key: &str, value: &str, ndims: usize) -> Result<Vec<usize>, ReadError> {
@@ -318,6 +332,9 @@ struct Payload<'a> {
     count: usize,
     sample: Sample,
     endian: Endian,
+    dims: [usize; 3],
+    /// Read only these voxels (uncompressed data).
+    region: Option<&'a super::Region>,
 }
 
 impl Payload<'_> {
@@ -358,6 +375,20 @@ impl Payload<'_> {
         if !self.compressed {
             if available < total {
                 return Err(truncated(from, "voxel data", total));
+            }
+            if let Some(r) = self.region {
+                let (dims, sample, endian) = (self.dims, self.sample, self.endian);
+                return raw::read_region_samples(
+                    source,
+                    "voxel data",
+                    &mut reader,
+                    from,
+                    dims,
+                    r,
+                    sample,
+                    endian,
+                    progress,
+                );
             }
             return raw::read_samples(
                 source,

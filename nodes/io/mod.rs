@@ -90,3 +90,73 @@ pub fn read_volume(path: &Path, progress: &dyn Progress) -> Result<Volume, ReadE
         Format::Nrrd => nrrd::read(path, progress),
     }
 }
+
+/// A box of voxels: `[start, end)` per axis (x, y, z).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Region {
+    pub start: [usize; 3],
+    pub end: [usize; 3],
+}
+
+impl Region {
+    /// No voxels.
+    pub const EMPTY: Region = Region { start: [0; 3], end: [0; 3] };
+
+    /// Every voxel of a grid of `dims`.
+    pub fn all(dims: [usize; 3]) -> Region {
+        Region { start: [0; 3], end: dims }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        (0..3).any(|a| self.end[a] <= self.start[a])
+    }
+
+    pub fn voxels(&self) -> usize {
+        if self.is_empty() { 0 } else { (0..3).map(|a| self.end[a] - self.start[a]).product() }
+    }
+
+    /// The smallest box holding both.
+    pub fn union(&self, other: &Region) -> Region {
+        match (self.is_empty(), other.is_empty()) {
+            (true, _) => *other,
+            (_, true) => *self,
+            _ => Region {
+                start: [0, 1, 2].map(|a| self.start[a].min(other.start[a])),
+                end: [0, 1, 2].map(|a| self.end[a].max(other.end[a])),
+            },
+        }
+    }
+
+    /// Clipped to a grid of `dims`.
+    pub fn clip(&self, dims: [usize; 3]) -> Region {
+        Region {
+            start: [0, 1, 2].map(|a| self.start[a].min(dims[a])),
+            end: [0, 1, 2].map(|a| self.end[a].min(dims[a])),
+        }
+    }
+}
+
+/// A volume read for a region of it: only the region's voxels are read from disk where the
+/// format allows it (uncompressed MetaImage and raw NRRD: the payload is read row run by row
+/// run, seeking past the rest), the others are 0. Compressed payloads, NIfTI and DICOM are
+/// read whole (`whole` says which happened).
+pub struct PartRead {
+    pub volume: Volume,
+    /// Every voxel was read (the format cannot seek, or the region is the whole grid).
+    pub whole: bool,
+}
+
+/// Reads `region` of the volume at `path` (see [`PartRead`]). With [`Region::EMPTY`] a
+/// seekable format reads only its header: the grid, with every voxel 0 (the zeroed memory is
+/// not touched, so it costs no resident memory until written).
+pub fn read_volume_region(path: &Path, progress: &dyn Progress, region: &Region) -> Result<PartRead, ReadError> {
+    if !path.exists() {
+        return Err(ReadError::io(path, "no such file or directory"));
+    }
+    let part = match format_of(path)? {
+        Format::MetaImage => metaimage::read_region(path, progress, Some(region))?,
+        Format::Nrrd => nrrd::read_region(path, progress, Some(region))?,
+        Format::Nifti | Format::Dicom => (read_volume(path, progress)?, true),
+    };
+    Ok(PartRead { volume: part.0, whole: part.1 })
+}

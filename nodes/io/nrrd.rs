@@ -190,6 +190,16 @@ fn vec3(h: &Header, key: &str, v: &[f64]) -> Result<Vec3, ReadError> {
 
 /// Reads a NRRD volume (`.nrrd`, or `.nhdr` with its data file).
 pub fn read(path: &Path, progress: &dyn Progress) -> Result<Volume, ReadError> {
+    read_region(path, progress, None).map(|(v, _)| v)
+}
+
+/// As [`read`]; with a region, raw-encoded data is read only inside it (the other voxels are
+/// 0). Returns whether every voxel was read.
+pub fn read_region(
+    path: &Path,
+    progress: &dyn Progress,
+    region: Option<&super::Region>,
+) -> Result<(Volume, bool), ReadError> {
     let file = File::open(path).map_err(|e| ReadError::io(path, e))?;
     let file_len = file.metadata().map_err(|e| ReadError::io(path, e))?.len();
     let mut reader = BufReader::new(file);
@@ -341,7 +351,10 @@ pub fn read(path: &Path, progress: &dyn Progress) -> Result<Volume, ReadError> {
         Some((_, n)) => n,
         None => 0,
     };
-    let payload = Payload { header_path: path, encoding, line_skip, byte_skip, total, count, sample, endian };
+    // Only raw data can be sought: other encodings are read whole.
+    let region = region.filter(|r| encoding == Encoding::Raw && **r != super::Region::all(dims));
+    let payload =
+        Payload { header_path: path, encoding, line_skip, byte_skip, total, count, sample, endian, dims, region };
     let data = match h.get(&["datafile"]) {
         None => payload.read(path, reader, file_len, h.end, progress)?,
         Some((key, value)) => {
@@ -362,7 +375,7 @@ pub fn read(path: &Path, progress: &dyn Progress) -> Result<Volume, ReadError> {
             payload.read(&data_path, BufReader::new(file), len, 0, progress)?
         }
     };
-    raw::volume(path, dims, spacing_mm, origin_mm, direction, data)
+    Ok((raw::volume(path, dims, spacing_mm, origin_mm, direction, data)?, region.is_none()))
 }
 
 /// How the voxels are stored.
@@ -375,6 +388,9 @@ struct Payload<'a> {
     count: usize,
     sample: Sample,
     endian: Endian,
+    dims: [usize; 3],
+    /// Read only these voxels (raw encoding).
+    region: Option<&'a super::Region>,
 }
 
 impl Payload<'_> {
@@ -407,7 +423,7 @@ impl Payload<'_> {
                 )
             })?;
             reader.seek(SeekFrom::Start(from)).map_err(io)?;
-            return self.samples(source, "voxel data", &mut reader, progress);
+            return self.raw_samples(source, &mut reader, from, progress);
         }
         reader.seek(SeekFrom::Start(start)).map_err(io)?;
         let mut at = start;
@@ -432,7 +448,7 @@ impl Payload<'_> {
                     ));
                 }
                 reader.seek(SeekFrom::Start(from)).map_err(io)?;
-                self.samples(source, "voxel data", &mut reader, progress)
+                self.raw_samples(source, &mut reader, from, progress)
             }
             Encoding::Gzip => {
                 let mut inflate = raw::inflater(reader).map_err(io)?;
@@ -457,6 +473,23 @@ impl Payload<'_> {
                 read.map_err(|e| ReadError::format(source, format!("text voxel data: {e}")))?;
                 self.parse_text(source, &text)
             }
+        }
+    }
+
+    /// Raw samples from byte `from` (where `reader` is): the region's, or all.
+    fn raw_samples(
+        &self,
+        source: &Path,
+        reader: &mut BufReader<File>,
+        from: u64,
+        progress: &dyn Progress,
+    ) -> Result<Vec<f32>, ReadError> {
+        match self.region {
+            Some(r) => {
+                let (dims, sample, endian) = (self.dims, self.sample, self.endian);
+                raw::read_region_samples(source, "voxel data", reader, from, dims, r, sample, endian, progress)
+            }
+            None => self.samples(source, "voxel data", reader, progress),
         }
     }
 

@@ -3,7 +3,7 @@
 //! geometry checks, and atomic writes.
 
 use std::fs::{File, OpenOptions};
-use std::io::{self, BufRead, BufReader, BufWriter, Read, Write};
+use std::io::{self, BufRead, BufReader, BufWriter, Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 
@@ -145,6 +145,91 @@ fn read_samples_inner(
         done += want;
         progress.advance(done as u64);
     }
+    Ok(out)
+}
+
+/// Reads the voxels of `region` of a `dims` grid of samples stored row by row from byte `from`
+/// of `reader`, seeking past the rest; every other voxel is 0. The caller has checked that the
+/// whole payload is present. Progress counts the bytes read.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn read_region_samples<R: Read + Seek>(
+    source: &Path,
+    what: &str,
+    reader: &mut R,
+    from: u64,
+    dims: [usize; 3],
+    region: &super::Region,
+    sample: Sample,
+    endian: Endian,
+    progress: &dyn Progress,
+) -> Result<Vec<f32>, ReadError> {
+    let count = voxel_count(source, "dims", &dims)?;
+    let mut out = Vec::new();
+    // Zeroed memory (calloc): pages outside the region are never touched.
+    out.try_reserve_exact(count)
+        .map_err(|e| ReadError::format(source, format!("cannot allocate {count} voxels: {e}")))?;
+    out.resize(count, 0f32);
+    let r = region.clip(dims);
+    if r.is_empty() {
+        return Ok(out);
+    }
+    let size = sample.size_bytes();
+    let [nx, ny, _] = dims;
+    // Runs of consecutive voxels: whole slices when the region spans x and y, rows spanning x,
+    // else one row segment at a time.
+    let full_x = r.start[0] == 0 && r.end[0] == nx;
+    let full_y = full_x && r.start[1] == 0 && r.end[1] == ny;
+    let mut runs: Vec<(usize, usize)> = Vec::new(); // (first voxel index, voxels)
+    if full_y {
+        runs.push((r.start[2] * nx * ny, (r.end[2] - r.start[2]) * nx * ny));
+    } else {
+        for z in r.start[2]..r.end[2] {
+            if full_x {
+                runs.push(((z * ny + r.start[1]) * nx, (r.end[1] - r.start[1]) * nx));
+            } else {
+                for y in r.start[1]..r.end[1] {
+                    runs.push(((z * ny + y) * nx + r.start[0], r.end[0] - r.start[0]));
+                }
+            }
+        }
+    }
+    let total: usize = runs.iter().map(|r| r.1 * size).sum();
+    progress.start(&format!("reading {} (part)", source.display()), total as u64);
+    let mut buf = vec![0u8; CHUNK_BYTES.min(total)];
+    let mut converted = Vec::with_capacity(buf.len() / size);
+    let mut done = 0usize;
+    let mut at: Option<u64> = None;
+    for (first, n) in runs {
+        let offset = from + (first * size) as u64;
+        match at {
+            Some(pos) if pos == offset => {}
+            // A short gap is read through rather than sought past (a seek drops the buffer).
+            Some(pos) if offset > pos && offset - pos <= 1 << 16 => {
+                skip_bytes(reader, offset - pos).map_err(|e| ReadError::io(source, e))?;
+            }
+            _ => {
+                reader.seek(SeekFrom::Start(offset)).map_err(|e| ReadError::io(source, e))?;
+            }
+        }
+        let mut k = 0;
+        while k < n {
+            let m = (n - k).min(buf.len() / size);
+            let chunk = &mut buf[..m * size];
+            let got = fill(reader, chunk)
+                .map_err(|e| ReadError::format(source, format!("{what}: {e} at byte {offset} + {}", k * size)))?;
+            if got < chunk.len() {
+                return Err(ReadError::format(source, format!("{what} truncated at byte {}", offset + got as u64)));
+            }
+            converted.clear();
+            convert(chunk, sample, endian, &mut converted);
+            out[first + k..first + k + m].copy_from_slice(&converted);
+            k += m;
+            done += m * size;
+            progress.advance(done as u64);
+        }
+        at = Some(offset + (n * size) as u64);
+    }
+    progress.finish();
     Ok(out)
 }
 
