@@ -5,7 +5,9 @@ use std::sync::Arc;
 
 use drr_engine::backend::opencl::OpenClBackend;
 use drr_engine::backend::sim::{SimBackend, SimDevice};
-use drr_engine::{Backend, DeviceInfo, Executor, Frame, Graph, GraphError, Plan, PlanError, RunError, Session};
+use drr_engine::{
+    Backend, DeviceInfo, Executor, Frame, Graph, GraphError, Plan, PlanError, RunError, Session, SharedSplit,
+};
 
 use crate::geometry::{ConeBeam, Pose, Projection};
 use crate::vocab::{DrrNode, ImageKind, ImageMeta, Policy, Scene, View};
@@ -113,11 +115,16 @@ pub struct Setup<'a> {
     pub weights: Option<Vec<f64>>,
     /// Called with (commands done, total) while bricks are uploaded and pre-filtered.
     pub progress: Option<&'a dyn Fn(usize, usize)>,
+    /// Bricks laid out over several processes' devices (MPI ranks, see `cluster.rs`): the split
+    /// sees every process's devices and weights, and this renderer keeps the bricks of its own
+    /// (`devices` are then this process's devices; `weights` are ignored and nothing is
+    /// calibrated or rebalanced here).
+    pub share: Option<SharedSplit>,
 }
 
 impl Default for Setup<'_> {
     fn default() -> Self {
-        Setup { max_detector: [512, 512], devices: None, weights: None, progress: None }
+        Setup { max_detector: [512, 512], devices: None, weights: None, progress: None, share: None }
     }
 }
 
@@ -129,29 +136,50 @@ pub struct Renderer<B: Backend> {
     /// Device weights the bricks were sized by.
     weights: Vec<f64>,
     balancer: Option<Balancer>,
+    /// The bricks are a share of a layout over several processes' devices.
+    share: Option<SharedSplit>,
 }
 
 /// The Dynamic policy: watches each device's render time and re-splits the bricks when the
 /// devices finish unevenly for several frames in a row.
 #[derive(Clone, Debug)]
-struct Balancer {
+pub(crate) struct Balancer {
     threshold: f64,
     frames: u32,
     uneven: u32,
-    rebalances: usize,
+    pub(crate) rebalances: usize,
 }
 
 impl Balancer {
+    /// The balancer of a graph whose split is Dynamic.
+    pub(crate) fn of_graph(graph: &DrrGraph) -> Option<Balancer> {
+        let decompose = graph.nodes().find_map(|(_, n)| match &n.node {
+            DrrNode::Decompose(d) => Some(d.clone()),
+            _ => None,
+        });
+        decompose.and_then(|d| d.rebalances()).map(|(threshold, frames)| Balancer {
+            threshold: threshold as f64,
+            frames,
+            uneven: 0,
+            rebalances: 0,
+        })
+    }
+
     /// New weights when it is time to re-split: each device's speed (share / time) from the
     /// last frame.
     fn observe(&mut self, weights: &[f64], devices: &[DeviceInfo], frame: &Frame) -> Option<Vec<f64>> {
         let times = crate::rank::march_time_by_device(frame);
         let time_of = |d: &DeviceInfo| times.iter().find(|(k, _)| *k == d.id.0).map(|t| t.1 as f64);
         let t: Vec<Option<f64>> = devices.iter().map(time_of).collect();
+        self.observe_times(weights, &t)
+    }
+
+    /// As [`Balancer::observe`], from each device's march time (ns) in the last frame.
+    pub(crate) fn observe_times(&mut self, weights: &[f64], t: &[Option<f64>]) -> Option<Vec<f64>> {
         if t.iter().any(|x| x.is_none_or(|v| v <= 0.0)) {
             return None; // a device did no work this frame: nothing to compare
         }
-        let t: Vec<f64> = t.into_iter().flatten().collect();
+        let t: Vec<f64> = t.iter().flatten().copied().collect();
         let (lo, hi) = t.iter().fold((f64::INFINITY, 0f64), |(a, b), &x| (a.min(x), b.max(x)));
         if (hi - lo) / hi <= self.threshold {
             self.uneven = 0;
@@ -217,12 +245,13 @@ impl<B: Backend> Renderer<B> {
             DrrNode::Decompose(d) => Some(d.clone()),
             _ => None,
         });
-        let weights = match setup.weights {
-            Some(w) if w.len() == devices.len() => w,
-            Some(w) => {
+        let weights = match (&setup.share, setup.weights) {
+            (Some(share), _) => share.local_weights(&devices),
+            (None, Some(w)) if w.len() == devices.len() => w,
+            (None, Some(w)) => {
                 return Err(DrrError::Invalid(format!("{} weights for {} devices", w.len(), devices.len())));
             }
-            None => {
+            (None, None) => {
                 let balances =
                     decompose.as_ref().is_some_and(|d| !matches!(d.policy, Policy::Equal | Policy::MemoryBalanced));
                 if balances && devices.len() > 1 {
@@ -232,20 +261,19 @@ impl<B: Backend> Renderer<B> {
                 }
             }
         };
-        let balancer = decompose.and_then(|d| d.rebalances()).map(|(threshold, frames)| Balancer {
-            threshold: threshold as f64,
-            frames,
-            uneven: 0,
-            rebalances: 0,
-        });
+        // A shared layout is rebalanced by whoever shares it (all processes at once).
+        let balancer = if setup.share.is_some() { None } else { Balancer::of_graph(&graph) };
         let scene: Arc<drr_engine::plan::Scene> = Arc::new(Scene { volume, detector: max_detector });
-        let session = Renderer::<B>::new_session(exec, graph, &devices, &weights, scene, setup.progress)?;
+        let share = setup.share;
+        let session =
+            Renderer::<B>::new_session(exec, graph, &devices, &weights, scene, setup.progress, share.as_ref())?;
         Ok(Renderer {
             trace: crate::trace_hook::TraceHook::from_env(&session),
             session,
             last_frame: None,
             weights,
             balancer,
+            share,
         })
     }
 
@@ -256,8 +284,9 @@ impl<B: Backend> Renderer<B> {
         weights: &[f64],
         scene: Arc<drr_engine::plan::Scene>,
         progress: Option<&dyn Fn(usize, usize)>,
+        share: Option<&SharedSplit>,
     ) -> Result<Session<B, DrrNode>, DrrError> {
-        let plan = Plan::build(&graph, devices, weights, &*scene)?;
+        let plan = Plan::build_shared(&graph, devices, weights, &*scene, share)?;
         let none = |_: usize, _: usize| {};
         Ok(Session::with_progress(exec, graph, plan, scene, progress.unwrap_or(&none))?)
     }
@@ -265,6 +294,32 @@ impl<B: Backend> Renderer<B> {
     /// The weights the bricks are sized by (device order as in the plan).
     pub fn weights(&self) -> &[f64] {
         &self.weights
+    }
+
+    /// The layout shared with other processes, if the bricks are a share of one.
+    pub fn share(&self) -> Option<&SharedSplit> {
+        self.share.as_ref()
+    }
+
+    /// Re-splits a shared layout with new weights for every shared device (all processes must
+    /// do the same): plans the bricks again and uploads this process's.
+    pub fn reshare(&mut self, weights: Vec<f64>) -> Result<(), DrrError> {
+        let Some(share) = &self.share else {
+            return Err(DrrError::Invalid("reshare: the bricks are not shared".into()));
+        };
+        if weights.len() != share.devices.len() {
+            return Err(DrrError::Invalid(format!("{} weights for {} devices", weights.len(), share.devices.len())));
+        }
+        let share = SharedSplit { weights, ..share.clone() };
+        let devices = self.session.plan().devices.clone();
+        let scene = self.session.scene_arc();
+        let exec = self.session.executor().clone();
+        let graph = self.session.graph_arc();
+        let local = share.local_weights(&devices);
+        self.session = Renderer::<B>::new_session(&exec, graph, &devices, &local, scene, None, Some(&share))?;
+        self.weights = local;
+        self.share = Some(share);
+        Ok(())
     }
 
     /// How many times the Dynamic policy re-split the bricks.
@@ -316,7 +371,7 @@ impl<B: Backend> Renderer<B> {
                 let scene = self.session.scene_arc();
                 let exec = self.session.executor().clone();
                 let graph = self.session.graph_arc();
-                self.session = Renderer::<B>::new_session(&exec, graph, &devices, &w, scene, None)?;
+                self.session = Renderer::<B>::new_session(&exec, graph, &devices, &w, scene, None, None)?;
                 self.weights = w;
             }
         }

@@ -114,7 +114,7 @@ pub enum On {
 }
 
 impl On {
-    fn request(&self) -> PlacementRequest {
+    pub(crate) fn request(&self) -> PlacementRequest {
         match self {
             On::Host => PlacementRequest::Host,
             On::Kind(k) => PlacementRequest::Device(DeviceSelector::Kind(*k)),
