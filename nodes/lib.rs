@@ -17,9 +17,12 @@
 //! ```
 
 pub mod brick;
+pub mod cluster;
 pub mod geometry;
 pub mod io;
 pub mod kernels;
+#[cfg(feature = "mpi")]
+pub mod mpi;
 pub mod output;
 pub mod phantom;
 pub mod rank;

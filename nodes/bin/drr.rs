@@ -9,6 +9,10 @@ use drr::engine::backend::sim::SimDevice;
 use drr::engine::{Backend, DeviceInfo, Executor, Frame, Trace, profile};
 use drr::{ConeBeam, DrrError, Renderer, output, phantom};
 
+#[cfg(feature = "mpi")]
+#[path = "drr_mpi.rs"]
+mod drr_mpi;
+
 #[derive(Parser)]
 #[command(name = "drr", version, about = "Digitally reconstructed radiographs on every OpenCL device at once")]
 struct Cli {
@@ -56,8 +60,13 @@ struct RenderArgs {
     geometry_sidecar: bool,
     /// Devices to render on: indices, types (gpu, cpu, accelerator) or parts of names,
     /// comma-separated, e.g. "0,2" or "gpu,cpu" [default: the graph's placement, else all].
+    /// Under mpirun, lists separated by ';' are per rank: "gpu;cpu" gives rank 0 the GPUs and
+    /// rank 1 the CPUs (rank r takes list r modulo their number).
     #[arg(long, value_parser = parse_devices)]
     devices: Option<Devices>,
+    #[cfg(feature = "mpi")]
+    #[command(flatten)]
+    mpi: MpiArgs,
     /// Print the plan before rendering.
     #[arg(long)]
     plan: bool,
@@ -157,6 +166,30 @@ struct PhysicsArgs {
     labels: Option<Labels>,
 }
 
+/// Rendering across MPI ranks (`mpirun -np N drr render ...`).
+#[cfg(feature = "mpi")]
+#[derive(Args)]
+struct MpiArgs {
+    /// Under mpirun: seconds a rank waits for another in a frame before naming it and ending
+    /// the job (setup steps wait at least 600 s).
+    #[arg(long, value_name = "SECS", default_value_t = 60.0, value_parser = parse_positive)]
+    mpi_timeout: f64,
+    /// Under mpirun: how partial images are summed across ranks.
+    #[arg(long, value_enum, default_value_t = CompositingArg::Auto)]
+    compositing: CompositingArg,
+}
+
+#[cfg(feature = "mpi")]
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+enum CompositingArg {
+    /// direct-send for more than two ranks and 512 x 512 pixels or more, else gather.
+    Auto,
+    /// Every rank sends its partial image to rank 0, which adds them.
+    Gather,
+    /// One band of rows per rank: ranks add their band in parallel, then send it to rank 0.
+    DirectSend,
+}
+
 /// Traces and profiles of the rendered frames.
 #[derive(Args)]
 struct ProfilingArgs {
@@ -236,9 +269,17 @@ fn parse_count(s: &str) -> Result<usize, String> {
     if (1..=100_000).contains(&v) { Ok(v) } else { Err(format!("`{s}` must be between 1 and 100000")) }
 }
 
-/// A parsed `--devices` list (a newtype, so clap takes it as one value).
+/// A parsed `--devices` list (a newtype, so clap takes it as one value): one list, or one per
+/// MPI rank.
 #[derive(Clone, Debug)]
-struct Devices(Vec<drr::engine::DeviceSelector>);
+struct Devices(Vec<Vec<drr::engine::DeviceSelector>>);
+
+impl Devices {
+    /// The list of rank `rank` (the only one outside MPI).
+    fn for_rank(&self, rank: usize) -> &[drr::engine::DeviceSelector] {
+        &self.0[rank % self.0.len()]
+    }
+}
 
 /// A parsed `--labels` list.
 #[derive(Clone, Debug)]
@@ -249,6 +290,10 @@ fn parse_labels(s: &str) -> Result<Labels, String> {
 }
 
 fn parse_devices(s: &str) -> Result<Devices, String> {
+    s.split(';').map(parse_device_list).collect::<Result<Vec<_>, _>>().map(Devices)
+}
+
+fn parse_device_list(s: &str) -> Result<Vec<drr::engine::DeviceSelector>, String> {
     use drr::engine::{DeviceKind, DeviceSelector};
     let v: Vec<DeviceSelector> = s
         .split(',')
@@ -261,7 +306,7 @@ fn parse_devices(s: &str) -> Result<Devices, String> {
             other => other.parse::<usize>().map_or(DeviceSelector::Name(p.to_string()), DeviceSelector::Index),
         })
         .collect();
-    if v.is_empty() { Err(format!("\"{s}\" names no device")) } else { Ok(Devices(v)) }
+    if v.is_empty() { Err(format!("\"{s}\" names no device")) } else { Ok(v) }
 }
 
 fn parse_size2(s: &str) -> Result<[f64; 2], String> {
@@ -377,13 +422,57 @@ impl drr::io::Progress for Bar {
     }
 }
 
-/// Everything `render` needs, resolved from the scene file or the flags.
+/// Everything `render` needs, resolved from the scene file or the flags (the volume is read
+/// by [`Job::load`]).
 struct Job {
-    volume: Arc<drr::Volume>,
-    volume_desc: String,
+    source: VolumeSource,
+    /// Mask file, labels, and the value that voxels outside the labels become.
+    mask: Option<(PathBuf, Vec<i64>, f32)>,
     views: Vec<drr::Projection>,
     pose: drr::geometry::Pose,
     options: drr::scene::RenderOptions,
+}
+
+enum VolumeSource {
+    Phantom([usize; 3]),
+    File(PathBuf),
+}
+
+impl Job {
+    /// Reads the volume (and applies the mask): all of it, or with a region as much of it as
+    /// the format allows reading on its own (see `drr::io::read_volume_region`); with a
+    /// description for the summary.
+    fn load(
+        &self,
+        region: Option<&drr::io::Region>,
+        bar: &dyn drr::io::Progress,
+    ) -> Result<(drr::io::PartRead, String), DrrError> {
+        let read = |path: &std::path::Path| -> Result<drr::io::PartRead, DrrError> {
+            let r = match region {
+                None => drr::io::read_volume(path, bar).map(|volume| drr::io::PartRead { volume, whole: true }),
+                Some(r) => drr::io::read_volume_region(path, bar, r),
+            };
+            r.map_err(|e| DrrError::Invalid(e.to_string()))
+        };
+        let (mut part, desc) = match &self.source {
+            VolumeSource::Phantom(dims) => (
+                drr::io::PartRead { volume: phantom::thorax(*dims), whole: true },
+                format!("{}x{}x{} phantom", dims[0], dims[1], dims[2]),
+            ),
+            VolumeSource::File(path) => {
+                let p = read(path)?;
+                let d = p.volume.dims;
+                let desc = format!("{}x{}x{} volume {}", d[0], d[1], d[2], path.display());
+                (p, desc)
+            }
+        };
+        if let Some((path, labels, air)) = &self.mask {
+            let m = read(path)?;
+            part.whole &= m.whole;
+            part.volume = drr::scene::apply_mask(&part.volume, &m.volume, labels, *air)?;
+        }
+        Ok((part, desc))
+    }
 }
 
 fn usage(m: impl Into<String>) -> DrrError {
@@ -415,30 +504,20 @@ fn resolve(args: &RenderArgs) -> Result<Job, DrrError> {
         exponential: p.exponential || scene.as_ref().is_some_and(|s| s.exponential),
     };
 
-    let bar = Bar::new();
-    let (mut volume, volume_desc) = match (&scene, &args.input) {
+    let source = match (&scene, &args.input) {
         (Some(s), _) => match &s.volume {
-            drr::scene::VolumeSource::Phantom { dims } => {
-                (phantom::thorax(*dims), format!("{}x{}x{} phantom", dims[0], dims[1], dims[2]))
-            }
-            drr::scene::VolumeSource::File(path) => read_volume(path, &bar)?,
+            drr::scene::VolumeSource::Phantom { dims } => VolumeSource::Phantom(*dims),
+            drr::scene::VolumeSource::File(path) => VolumeSource::File(path.clone()),
         },
-        (None, Some(path)) => read_volume(path, &bar)?,
-        (None, None) => {
-            let dims = args.phantom.unwrap_or([256, 256, 160]);
-            (phantom::thorax(dims), format!("{}x{}x{} phantom", dims[0], dims[1], dims[2]))
-        }
+        (None, Some(path)) => VolumeSource::File(path.clone()),
+        (None, None) => VolumeSource::Phantom(args.phantom.unwrap_or([256, 256, 160])),
     };
+    let air = hu.unwrap_or(drr::scene::HuConversion::Linear { mu_water_per_mm: mu_water }).air_value();
     let mask = match (&scene, &p.mask, &p.labels) {
-        (_, Some(path), Some(labels)) => Some((path.clone(), labels.0.clone())),
-        (Some(s), None, None) => s.mask.as_ref().map(|m| (m.path.clone(), m.labels.clone())),
+        (_, Some(path), Some(labels)) => Some((path.clone(), labels.0.clone(), air)),
+        (Some(s), None, None) => s.mask.as_ref().map(|m| (m.path.clone(), m.labels.clone(), air)),
         _ => None,
     };
-    if let Some((path, labels)) = mask {
-        let (m, _) = read_volume(&path, &bar)?;
-        let air = hu.unwrap_or(drr::scene::HuConversion::Linear { mu_water_per_mm: mu_water }).air_value();
-        volume = drr::scene::apply_mask(&volume, &m, &labels, air)?;
-    }
 
     let (views, pose) = match &scene {
         Some(s) => (s.views.iter().map(|v| v.projection()).collect::<Result<Vec<_>, _>>()?, s.pose.unwrap_or_default()),
@@ -476,28 +555,59 @@ fn resolve(args: &RenderArgs) -> Result<Job, DrrError> {
             (views, pose)
         }
     };
-    Ok(Job { volume: Arc::new(volume), volume_desc, views, pose, options })
+    Ok(Job { source, mask, views, pose, options })
 }
 
-fn read_volume(path: &std::path::Path, bar: &Bar) -> Result<(drr::Volume, String), DrrError> {
-    let v = drr::io::read_volume(path, bar).map_err(|e| DrrError::Invalid(e.to_string()))?;
-    let desc = format!("{}x{}x{} volume {}", v.dims[0], v.dims[1], v.dims[2], path.display());
-    Ok((v, desc))
-}
-
-fn render_with<B: Backend>(exec: &Executor<B>, args: &RenderArgs, job: Job, fallback: bool) -> Result<(), DrrError> {
+/// The graph to render: the file's or the built-in one, with the flags' options applied.
+fn job_graph(args: &RenderArgs, job: &Job, notes: &mut Vec<String>) -> Result<drr::DrrGraph, DrrError> {
     let mut graph = match &args.graph {
         Some(path) => drr::load_graph(path)?,
         None => drr::parse_graph("graphs/default.ron", drr::DEFAULT_GRAPH)?,
     };
-    for note in drr::scene::apply_options(&mut graph, &job.options)? {
+    notes.extend(drr::scene::apply_options(&mut graph, &job.options)?);
+    Ok(graph)
+}
+
+/// Writes the images (and geometry sidecars); returns what was written.
+fn write_images(args: &RenderArgs, job: &Job, images: &[drr::Image]) -> Result<String, DrrError> {
+    let first = &job.views[0];
+    let pitch = [0, 1].map(|k| {
+        let step = if k == 0 { first.row_step_in_world } else { first.col_step_in_world };
+        drr::geometry::norm(step)
+    });
+    let opts = output::OutputOptions { pixel_pitch_mm: Some(pitch) };
+    let what = if images.len() == 1 {
+        output::write_image_with(&args.output, &images[0], &opts)?
+    } else {
+        output::write_batch(&args.output, images, &opts)?
+    };
+    if args.geometry_sidecar {
+        for (i, p) in job.views.iter().enumerate() {
+            let image_path =
+                if job.views.len() == 1 { args.output.clone() } else { output::batch_path(&args.output, i) };
+            let json = serde_json::to_vec_pretty(&p.sidecar()).map_err(|e| usage(e.to_string()))?;
+            output::write_atomic(&image_path.with_extension("json"), &json)?;
+        }
+    }
+    Ok(what)
+}
+
+fn max_detector(job: &Job) -> [usize; 2] {
+    [job.views.iter().map(|v| v.rows).max().unwrap_or(1), job.views.iter().map(|v| v.cols).max().unwrap_or(1)]
+}
+
+fn render_with<B: Backend>(exec: &Executor<B>, args: &RenderArgs, job: Job, fallback: bool) -> Result<(), DrrError> {
+    let mut notes = Vec::new();
+    let graph = job_graph(args, &job, &mut notes);
+    for note in notes {
         eprintln!("note: {note}");
     }
-    let graph = Arc::new(graph);
-    let max_detector =
-        [job.views.iter().map(|v| v.rows).max().unwrap_or(1), job.views.iter().map(|v| v.cols).max().unwrap_or(1)];
+    let graph = Arc::new(graph?);
+    let max_detector = max_detector(&job);
     let bar = Bar::new();
-    let bytes = job.volume.voxel_count() * 4;
+    let (part, volume_desc) = job.load(None, &bar)?;
+    let volume = Arc::new(part.volume);
+    let bytes = volume.voxel_count() * 4;
     let upload = |done: usize, total: usize| {
         if done == 1 {
             drr::io::Progress::start(&bar, &format!("setup {} MiB", bytes >> 20), total as u64);
@@ -508,16 +618,21 @@ fn render_with<B: Backend>(exec: &Executor<B>, args: &RenderArgs, job: Job, fall
         }
     };
     let chosen = match &args.devices {
-        Some(sel) => Some(drr::render::select_devices(exec.devices(), &sel.0)?),
+        Some(sel) if sel.0.len() > 1 => {
+            return Err(usage(
+                "--devices: per-rank lists (separated by ';') need mpirun and a drr built with --features mpi",
+            ));
+        }
+        Some(sel) => Some(drr::render::select_devices(exec.devices(), sel.for_rank(0))?),
         None => None,
     };
     let setup =
         drr::Setup { max_detector, progress: Some(&upload), devices: chosen.as_deref(), ..drr::Setup::default() };
-    let mut renderer = Renderer::with(exec, graph, job.volume.clone(), setup)?;
+    let mut renderer = Renderer::with(exec, graph, volume.clone(), setup)?;
     if args.plan {
         println!("{}", renderer.plan());
     }
-    let pose = job.pose.world_from_volume(job.volume.centre_mm());
+    let pose = job.pose.world_from_volume(volume.centre_mm());
     let view = |p: &drr::Projection| drr::vocab::View { projection: *p, world_from_volume: pose };
     // One warm-up frame builds the kernels; the frames after it are the ones we time.
     let (_, warm_up) = renderer.render_view_frame(&view(&job.views[0]))?;
@@ -528,25 +643,7 @@ fn render_with<B: Backend>(exec: &Executor<B>, args: &RenderArgs, job: Job, fall
         images.push(image);
         frames.push(frame);
     }
-    let first = &job.views[0];
-    let pitch = [0, 1].map(|k| {
-        let step = if k == 0 { first.row_step_in_world } else { first.col_step_in_world };
-        drr::geometry::norm(step)
-    });
-    let opts = output::OutputOptions { pixel_pitch_mm: Some(pitch) };
-    let what = if images.len() == 1 {
-        output::write_image_with(&args.output, &images[0], &opts)?
-    } else {
-        output::write_batch(&args.output, &images, &opts)?
-    };
-    if args.geometry_sidecar {
-        for (i, p) in job.views.iter().enumerate() {
-            let image_path =
-                if job.views.len() == 1 { args.output.clone() } else { output::batch_path(&args.output, i) };
-            let json = serde_json::to_vec_pretty(&p.sidecar()).map_err(|e| usage(e.to_string()))?;
-            output::write_atomic(&image_path.with_extension("json"), &json)?;
-        }
-    }
+    let what = write_images(args, &job, &images)?;
     report_frames(&args.profiling, &renderer, &warm_up, &frames)?;
     let devices: Vec<String> =
         renderer.plan().devices.iter().map(|d: &DeviceInfo| format!("{} ({})", d.label(), d.name)).collect();
@@ -591,7 +688,7 @@ fn render_with<B: Backend>(exec: &Executor<B>, args: &RenderArgs, job: Job, fall
         if images.len() == 1 { "" } else { "s" },
         images[0].rows,
         images[0].cols,
-        job.volume_desc,
+        volume_desc,
         devices.join(", "),
         if fallback { " [CPU reference: no OpenCL]" } else { "" },
         renderer.plan().parts.len(),
@@ -632,6 +729,10 @@ fn report_frames<B: Backend>(
 }
 
 fn render(args: &RenderArgs) -> Result<(), DrrError> {
+    #[cfg(feature = "mpi")]
+    if drr::mpi::launched() {
+        return drr_mpi::render_mpi(args);
+    }
     let job = resolve(args)?;
     match drr::open_opencl(&|_| true) {
         Ok(exec) => render_with(&exec, args, job, false),
