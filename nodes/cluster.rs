@@ -274,6 +274,8 @@ impl<T: Transport> Comm<T> {
     }
 
     /// Every rank's bytes at every rank, in rank order (gathered at rank 0, then broadcast).
+    /// Rank 0 waits `timeout` for each rank; the others wait twice as long for rank 0, so that
+    /// a missing rank is named by rank 0 rather than rank 0 by everyone.
     pub fn all_gather(&mut self, mine: Vec<u8>, timeout: Duration, what: &str) -> Result<Vec<Vec<u8>>, ClusterError> {
         let (tag, me, n) = (self.next_tag(), self.rank(), self.size());
         if me == 0 {
@@ -292,7 +294,7 @@ impl<T: Transport> Comm<T> {
             Ok(all)
         } else {
             self.exchange(tag, vec![(0, mine)], &[], timeout, what)?;
-            let packed = self.exchange(tag, Vec::new(), &[0], timeout, what)?.remove(0);
+            let packed = self.exchange(tag, Vec::new(), &[0], 2 * timeout, what)?.remove(0);
             unpack(&packed).ok_or_else(|| ClusterError::Protocol("a malformed all-gather".into()))
         }
     }
@@ -364,7 +366,7 @@ impl<T: Transport> Comm<T> {
             Ok(out)
         } else {
             for _ in 0..ROUNDS {
-                self.exchange(tag, Vec::new(), &[0], t, what)?;
+                self.exchange(tag, Vec::new(), &[0], 2 * t, what)?;
                 self.exchange(tag, vec![(0, now().to_le_bytes().to_vec())], &[], t, what)?;
             }
             Ok(Vec::new())
@@ -1391,7 +1393,8 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
             self.comm.exchange(tag, (1..n).map(|r| (r, msg.clone())).collect(), &[], timeout, &what)?;
             s
         } else {
-            let m = self.comm.exchange(tag, Vec::new(), &[0], timeout, &what)?.remove(0);
+            // Longer than rank 0 waits for the others, so that rank 0 names a missing rank.
+            let m = self.comm.exchange(tag, Vec::new(), &[0], 3 * timeout, &what)?.remove(0);
             match decode::<Status>(&m)? {
                 Ok((s, _)) => s,
                 Err(f) => Status { failed: Some(f), rebalance: None },

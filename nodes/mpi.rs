@@ -10,6 +10,7 @@
 
 use std::time::{Duration, Instant};
 
+use mpi::collective::CommunicatorCollectives;
 use mpi::environment::Universe;
 use mpi::point_to_point::{Destination, Source};
 use mpi::topology::{Communicator, SimpleCommunicator};
@@ -45,6 +46,28 @@ pub fn init() -> Result<(Universe, MpiTransport), String> {
 /// otherwise wait for it in `MPI_Finalize`.
 pub fn abort(code: i32) -> ! {
     SimpleCommunicator::world().abort(code)
+}
+
+/// Waits up to `timeout` for every rank to arrive here (a polled `MPI_Ibarrier`): lets every
+/// rank say why it stops before the first one exits (mpirun then ends the others). False when
+/// some rank did not come.
+pub fn barrier(timeout: Duration) -> bool {
+    let world = SimpleCommunicator::world();
+    let deadline = Instant::now() + timeout;
+    let mut req = world.immediate_barrier();
+    let mut idle = 0;
+    loop {
+        match req.test() {
+            Ok(_) => return true,
+            Err(r) if Instant::now() >= deadline => {
+                // SAFETY: a barrier request owns no buffer; the job is ending.
+                let _ = unsafe { r.into_raw() };
+                return false;
+            }
+            Err(r) => req = r,
+        }
+        backoff(&mut idle);
+    }
 }
 
 fn backoff(idle: &mut u32) {

@@ -26,12 +26,15 @@ pub(crate) fn render_mpi(args: &RenderArgs) -> Result<(), DrrError> {
             Ok(())
         }
         Err(e) => {
-            eprintln!("error: drr rank {rank} of {size}: {e}");
+            say(&format!("error: drr rank {rank} of {size}: {e}"));
             if e.is_timeout() {
                 // The missing rank would keep the others waiting in MPI_Finalize.
-                eprintln!("error: drr rank {rank} of {size}: ending the MPI job");
+                say(&format!("error: drr rank {rank} of {size}: ending the MPI job"));
                 drr::mpi::abort(3);
             }
+            // Every rank reports the failure at the same step: let all of them say so before
+            // the first exit ends the job.
+            drr::mpi::barrier(Duration::from_secs(10));
             let code = match e {
                 ClusterError::Local(DrrError::Graph(_) | DrrError::Invalid(_) | DrrError::Volume(_))
                 | ClusterError::Mismatch(_) => 2,
@@ -43,6 +46,12 @@ pub(crate) fn render_mpi(args: &RenderArgs) -> Result<(), DrrError> {
     }
 }
 
+/// One line on stderr in one write, so lines of several ranks do not interleave.
+fn say(line: &str) {
+    use std::io::Write;
+    let _ = std::io::stderr().write_all(format!("{line}\n").as_bytes());
+}
+
 fn run<T: Transport>(args: &RenderArgs, mut comm: Comm<T>) -> Result<(), ClusterError> {
     let job = comm.agree(resolve(args), "reading the arguments")?;
     let opened = drr::open_opencl(&|_| true);
@@ -50,10 +59,7 @@ fn run<T: Transport>(args: &RenderArgs, mut comm: Comm<T>) -> Result<(), Cluster
     match opened {
         Ok(exec) => render_cluster(&exec, args, job, fallback, comm),
         Err(e) => {
-            eprintln!(
-                "warning: drr rank {}: {e}\nwarning: rendering with drr's CPU reference kernels (slow)",
-                comm.rank()
-            );
+            say(&format!("warning: drr rank {}: {e}; rendering with drr's CPU reference kernels (slow)", comm.rank()));
             let exec = drr::open_simulated(vec![SimDevice::cpu("CPU reference")]);
             render_cluster(&exec, args, job, fallback, comm)
         }
@@ -93,7 +99,7 @@ fn render_cluster<B: Backend, T: Transport>(
     let (graph, devices, fault) = comm.agree(prepared, "reading the graph")?;
     if rank == 0 {
         for note in notes {
-            eprintln!("note: {note}");
+            say(&format!("note: {note}"));
         }
     }
     let bar = Bar::new();
@@ -130,7 +136,7 @@ fn render_cluster<B: Backend, T: Transport>(
     let mut cluster = ClusterRenderer::new(exec, &graph, ClusterVolume::Read(&read), setup, comm)?;
     if rank == 0 {
         for note in &cluster.notes {
-            eprintln!("note: {note}");
+            say(&format!("note: {note}"));
         }
     }
     if args.plan && rank == 0 {
@@ -227,7 +233,11 @@ fn render_cluster<B: Backend, T: Transport>(
             format!("rank {} ({}): {}, {} bricks{read}", r.rank, r.host, r.devices.join(", "), r.parts.len())
         })
         .collect();
-    println!("drr: mpi: {}", ranks.join("; "));
+    let rebalanced = match cluster.rebalances() {
+        0 => String::new(),
+        k => format!(" (Dynamic: re-split {k} times; shares are the last split's)"),
+    };
+    println!("drr: mpi: {}{rebalanced}", ranks.join("; "));
     let scheme = stats.first().map_or(Compositing::Gather, |s| s.scheme);
     let med = |f: &dyn Fn(&drr::cluster::CompositeStats) -> u64| median(stats.iter().map(f).collect());
     println!(
