@@ -817,6 +817,13 @@ fn render(args: &RenderArgs) -> Result<(), DrrError> {
 }
 
 fn bench(args: &BenchArgs) -> Result<(), DrrError> {
+    #[cfg(feature = "mpi")]
+    if drr::mpi::launched() {
+        return Err(usage(
+            "drr bench runs in one process (every device of this host); across MPI ranks, time frames with \
+             `mpirun -np N drr render --num-angles K --profile`",
+        ));
+    }
     let wants = |s: BenchSection| args.only.is_empty() || args.only.contains(&s);
     let default = drr::bench::BenchOptions::default();
     let opts = drr::bench::BenchOptions {
@@ -842,7 +849,10 @@ fn bench(args: &BenchArgs) -> Result<(), DrrError> {
     let report = match drr::open_opencl(&|_| true) {
         Ok(exec) => {
             let devices = match &args.devices {
-                Some(sel) => drr::render::select_devices(exec.devices(), &sel.0)?,
+                Some(sel) if sel.0.len() > 1 => {
+                    return Err(usage("--devices: per-rank lists (separated by ';') are for drr render under mpirun"));
+                }
+                Some(sel) => drr::render::select_devices(exec.devices(), sel.for_rank(0))?,
                 None => exec.devices().to_vec(),
             };
             drr::bench::run(&exec, &devices, &opts, &mut print)?
