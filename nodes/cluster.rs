@@ -72,8 +72,11 @@ pub trait Transport {
     ) -> Result<Vec<Vec<u8>>, Missing>;
 }
 
+/// Messages waiting, by (sender, tag), in arrival order.
+type Queues = HashMap<(usize, u32), VecDeque<Vec<u8>>>;
+
 struct Mailbox {
-    queue: Mutex<HashMap<(usize, u32), VecDeque<Vec<u8>>>>,
+    queue: Mutex<Queues>,
     arrived: Condvar,
 }
 
@@ -979,6 +982,9 @@ fn digest(graph: &DrrGraph, detector: [usize; 2]) -> u64 {
     h.finish()
 }
 
+/// A rank's own part of the setup: its renderer, rank 0's global filters, the region it read.
+type LocalSetup<B> = (Renderer<B>, Option<Finish<B>>, Option<Region>);
+
 impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
     /// Every rank calls this with the same graph and detector: exchanges devices and ranks,
     /// lays the bricks out over every rank's devices, reads and uploads this rank's. Frames
@@ -1055,7 +1061,7 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
         let mut notes = graphs.notes.clone();
         let partial = Arc::new(graphs.partial);
         let dynamic = policy == Some(Policy::Dynamic);
-        let setup_local = (|| -> Result<(Renderer<B>, Option<Finish<B>>, Option<Region>), DrrError> {
+        let setup_local = (|| -> Result<LocalSetup<B>, DrrError> {
             let (vol, read) = match volume {
                 ClusterVolume::Whole(v) => (v, None),
                 ClusterVolume::Read(read) => {
@@ -1257,9 +1263,9 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
         if owner {
             acc = vec![0f32; (r1 - r0) * cols];
             let mut msgs = got.iter();
-            for q in 0..n {
+            for (q, info) in infos.iter_mut().enumerate() {
                 if q == me {
-                    infos[q] = RankFrame {
+                    *info = RankFrame {
                         render_ns: t_done - t_start,
                         done_ns: t_done,
                         march_ns: march.clone(),
@@ -1280,7 +1286,7 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
                             return Err(ClusterError::Protocol(format!("rank {q} sent a box outside band {me}")));
                         }
                         add_rect(&mut acc, cols, r0, h.rect, &f32s(body));
-                        infos[q] = h;
+                        *info = h;
                     }
                     Err(f) => {
                         if first_failure.as_ref().is_none_or(|g| f.rank < g.rank) {
