@@ -44,6 +44,12 @@ fn run(mut cmd: Command, dir: &Path, limit: Duration) -> Out {
             break s;
         }
         if t0.elapsed() > limit {
+            // SIGTERM first: mpirun then ends its ranks (SIGKILL would leave them running).
+            let _ = Command::new("kill").args(["-TERM", &child.id().to_string()]).status();
+            let t1 = Instant::now();
+            while child.try_wait().unwrap().is_none() && t1.elapsed() < Duration::from_secs(10) {
+                std::thread::sleep(Duration::from_millis(50));
+            }
             let _ = child.kill();
             let _ = child.wait();
             panic!(
