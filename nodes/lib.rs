@@ -18,9 +18,12 @@
 
 pub mod bench;
 pub mod brick;
+pub mod cluster;
 pub mod geometry;
 pub mod io;
 pub mod kernels;
+#[cfg(feature = "mpi")]
+pub mod mpi;
 pub mod output;
 pub mod phantom;
 pub mod rank;

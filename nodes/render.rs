@@ -7,7 +7,7 @@ use drr_engine::backend::opencl::OpenClBackend;
 use drr_engine::backend::sim::{SimBackend, SimDevice};
 use drr_engine::{
     Backend, BackendError, DeviceId, DeviceInfo, Executor, Frame, Graph, GraphError, Placement, Plan, PlanError,
-    RunError, Session,
+    RunError, Session, SharedSplit,
 };
 
 use crate::geometry::{ConeBeam, Pose, Projection};
@@ -270,11 +270,16 @@ pub struct Setup<'a> {
     pub weights: Option<Vec<f64>>,
     /// Called with (commands done, total) while bricks are uploaded and pre-filtered.
     pub progress: Option<&'a dyn Fn(usize, usize)>,
+    /// Bricks laid out over several processes' devices (MPI ranks, see `cluster.rs`): the split
+    /// sees every process's devices and weights, and this renderer keeps the bricks of its own
+    /// (`devices` are then this process's devices; `weights` are ignored and nothing is
+    /// calibrated or rebalanced here).
+    pub share: Option<SharedSplit>,
 }
 
 impl Default for Setup<'_> {
     fn default() -> Self {
-        Setup { max_detector: [512, 512], devices: None, weights: None, progress: None }
+        Setup { max_detector: [512, 512], devices: None, weights: None, progress: None, share: None }
     }
 }
 
@@ -287,29 +292,50 @@ pub struct Renderer<B: Backend> {
     weights: Vec<f64>,
     balancer: Option<Balancer>,
     warnings: Vec<Warning>,
+    /// The bricks are a share of a layout over several processes' devices.
+    share: Option<SharedSplit>,
 }
 
 /// The Dynamic policy: watches each device's render time and re-splits the bricks when the
 /// devices finish unevenly for several frames in a row.
 #[derive(Clone, Debug)]
-struct Balancer {
+pub(crate) struct Balancer {
     threshold: f64,
     frames: u32,
     uneven: u32,
-    rebalances: usize,
+    pub(crate) rebalances: usize,
 }
 
 impl Balancer {
+    /// The balancer of a graph whose split is Dynamic.
+    pub(crate) fn of_graph(graph: &DrrGraph) -> Option<Balancer> {
+        let decompose = graph.nodes().find_map(|(_, n)| match &n.node {
+            DrrNode::Decompose(d) => Some(d.clone()),
+            _ => None,
+        });
+        decompose.and_then(|d| d.rebalances()).map(|(threshold, frames)| Balancer {
+            threshold: threshold as f64,
+            frames,
+            uneven: 0,
+            rebalances: 0,
+        })
+    }
+
     /// New weights when it is time to re-split: each device's speed (share / time) from the
     /// last frame.
     fn observe(&mut self, weights: &[f64], devices: &[DeviceInfo], frame: &Frame) -> Option<Vec<f64>> {
         let times = crate::rank::march_time_by_device(frame);
         let time_of = |d: &DeviceInfo| times.iter().find(|(k, _)| *k == d.id.0).map(|t| t.1 as f64);
         let t: Vec<Option<f64>> = devices.iter().map(time_of).collect();
+        self.observe_times(weights, &t)
+    }
+
+    /// As [`Balancer::observe`], from each device's march time (ns) in the last frame.
+    pub(crate) fn observe_times(&mut self, weights: &[f64], t: &[Option<f64>]) -> Option<Vec<f64>> {
         if t.iter().any(|x| x.is_none_or(|v| v <= 0.0)) {
             return None; // a device did no work this frame: nothing to compare
         }
-        let t: Vec<f64> = t.into_iter().flatten().collect();
+        let t: Vec<f64> = t.iter().flatten().copied().collect();
         let (lo, hi) = t.iter().fold((f64::INFINITY, 0f64), |(a, b), &x| (a.min(x), b.max(x)));
         if (hi - lo) / hi <= self.threshold {
             self.uneven = 0;
@@ -375,12 +401,13 @@ impl<B: Backend> Renderer<B> {
             DrrNode::Decompose(d) => Some(d.clone()),
             _ => None,
         });
-        let weights = match setup.weights {
-            Some(w) if w.len() == devices.len() => w,
-            Some(w) => {
+        let weights = match (&setup.share, setup.weights) {
+            (Some(share), _) => share.local_weights(&devices),
+            (None, Some(w)) if w.len() == devices.len() => w,
+            (None, Some(w)) => {
                 return Err(DrrError::Invalid(format!("{} weights for {} devices", w.len(), devices.len())));
             }
-            None => {
+            (None, None) => {
                 let balances =
                     decompose.as_ref().is_some_and(|d| !matches!(d.policy, Policy::Equal | Policy::MemoryBalanced));
                 if balances && devices.len() > 1 {
@@ -390,16 +417,23 @@ impl<B: Backend> Renderer<B> {
                 }
             }
         };
-        let balancer = decompose.and_then(|d| d.rebalances()).map(|(threshold, frames)| Balancer {
-            threshold: threshold as f64,
-            frames,
-            uneven: 0,
-            rebalances: 0,
-        });
+        // A shared layout is rebalanced by whoever shares it (all processes at once).
+        let balancer = if setup.share.is_some() { None } else { Balancer::of_graph(&graph) };
         let scene: Arc<drr_engine::plan::Scene> = Arc::new(Scene { volume, detector: max_detector });
         let mut warnings = Vec::new();
-        let recovery = Recovery { devices, weights, failures: Vec::new(), warnings: &mut warnings, cut: None };
-        let (session, weights) = Renderer::<B>::open_session(exec, graph, scene, setup.progress, recovery)?;
+        let share = setup.share;
+        let (session, weights) = match &share {
+            // A layout shared with other processes is planned as they plan it: no re-planning.
+            Some(sh) => {
+                let session =
+                    Renderer::<B>::new_session(exec, graph, &devices, &weights, scene, setup.progress, Some(sh))?;
+                (session, weights)
+            }
+            None => {
+                let recovery = Recovery { devices, weights, failures: Vec::new(), warnings: &mut warnings, cut: None };
+                Renderer::<B>::open_session(exec, graph, scene, setup.progress, recovery)?
+            }
+        };
         Ok(Renderer {
             trace: crate::trace_hook::TraceHook::from_env(&session),
             session,
@@ -407,7 +441,23 @@ impl<B: Backend> Renderer<B> {
             weights,
             balancer,
             warnings,
+            share,
         })
+    }
+
+    /// Plans a share of a layout over several processes' devices and sets it up.
+    fn new_session(
+        exec: &Executor<B>,
+        graph: Arc<DrrGraph>,
+        devices: &[DeviceInfo],
+        weights: &[f64],
+        scene: Arc<drr_engine::plan::Scene>,
+        progress: Option<&dyn Fn(usize, usize)>,
+        share: Option<&SharedSplit>,
+    ) -> Result<Session<B, DrrNode>, DrrError> {
+        let plan = Plan::build_shared(&graph, devices, weights, &*scene, share)?;
+        let none = |_: usize, _: usize| {};
+        Ok(Session::with_progress(exec, graph, plan, scene, progress.unwrap_or(&none))?)
     }
 
     /// Plans the graph on `r`'s devices and sets it up. A device that runs out of memory
@@ -523,6 +573,32 @@ impl<B: Backend> Renderer<B> {
     /// The weights the bricks are sized by (device order as in the plan).
     pub fn weights(&self) -> &[f64] {
         &self.weights
+    }
+
+    /// The layout shared with other processes, if the bricks are a share of one.
+    pub fn share(&self) -> Option<&SharedSplit> {
+        self.share.as_ref()
+    }
+
+    /// Re-splits a shared layout with new weights for every shared device (all processes must
+    /// do the same): plans the bricks again and uploads this process's.
+    pub fn reshare(&mut self, weights: Vec<f64>) -> Result<(), DrrError> {
+        let Some(share) = &self.share else {
+            return Err(DrrError::Invalid("reshare: the bricks are not shared".into()));
+        };
+        if weights.len() != share.devices.len() {
+            return Err(DrrError::Invalid(format!("{} weights for {} devices", weights.len(), share.devices.len())));
+        }
+        let share = SharedSplit { weights, ..share.clone() };
+        let devices = self.session.plan().devices.clone();
+        let scene = self.session.scene_arc();
+        let exec = self.session.executor().clone();
+        let graph = self.session.graph_arc();
+        let local = share.local_weights(&devices);
+        self.session = Renderer::<B>::new_session(&exec, graph, &devices, &local, scene, None, Some(&share))?;
+        self.weights = local;
+        self.share = Some(share);
+        Ok(())
     }
 
     /// How many times the Dynamic policy re-split the bricks.
