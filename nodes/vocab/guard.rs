@@ -183,11 +183,13 @@ pub struct TileWitnesses {
 
 impl TileWitnesses {
     /// Fails when a witness pixel of `tile` (the rect's pixels, row-major) is 0, or a pixel is
-    /// not finite or above the bound (memory the march never wrote).
+    /// NaN or beyond the bound (memory the march never wrote).
     pub fn check(&self, tile: &[f32]) -> Result<(), String> {
         let rect = self.rect;
         let pixels = &tile[..rect.pixels().min(tile.len())];
-        if let Some(i) = pixels.iter().position(|v| !v.is_finite() || *v > self.bound || *v < -self.bound) {
+        // An infinite bound (a brick whose largest line integral overflows f32) lets inf through:
+        // later steps refuse it or take exp(-inf) = 0.
+        if let Some(i) = pixels.iter().position(|v| v.is_nan() || v.abs() > self.bound) {
             return Err(format!(
                 "implausible tile: pixel (row {}, col {}) of brick {}'s tile is {:e}, beyond the largest line \
                  integral through the brick ({:e}: its largest value over its diagonal). The march did not run \
@@ -238,5 +240,9 @@ mod tests {
         for bad in [f32::NAN, f32::INFINITY, -6.0] {
             assert!(t.check(&[0.0, 0.0, 0.0, bad, 1.0, 0.0]).unwrap_err().starts_with("implausible"));
         }
+        // A brick whose line integrals overflow: inf is what it renders, NaN never.
+        let t = tiles(f32::INFINITY);
+        assert!(t.check(&[0.0, 0.0, 0.0, f32::INFINITY, 1.0, 0.0]).is_ok());
+        assert!(t.check(&[0.0, 0.0, 0.0, f32::NAN, 1.0, 0.0]).is_err());
     }
 }
