@@ -326,8 +326,23 @@ impl Node for Decompose {
     fn record_setup(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
         let sc: &super::Scene = ctx.scene()?;
         let b = &ctx.part_info::<BrickPart>()?.brick;
-        let voxels = b.extract(&sc.volume);
-        ctx.upload(ctx.output(0), HostBytes::from_vec(bytemuck::cast_slice(&voxels).to_vec()));
+        // No copies beyond the brick's own: a brick that stores the whole volume uploads it
+        // straight from the volume's memory (gigabytes, for the paper's largest sizes).
+        let bytes = if b.stored_voxels() == sc.volume.data.len() {
+            HostBytes::new(Arc::new(F32Bytes(sc.volume.data.clone())))
+        } else {
+            HostBytes::new(Arc::new(F32Bytes(Arc::new(b.extract(&sc.volume)))))
+        };
+        ctx.upload(ctx.output(0), bytes);
         Ok(())
+    }
+}
+
+/// f32 voxels seen as the bytes an upload sends.
+struct F32Bytes(Arc<Vec<f32>>);
+
+impl AsRef<[u8]> for F32Bytes {
+    fn as_ref(&self) -> &[u8] {
+        bytemuck::cast_slice(self.0.as_slice())
     }
 }
