@@ -26,7 +26,7 @@ use std::path::{Path, PathBuf};
 use dicom_core::Tag;
 use dicom_core::dictionary::{DataDictionary, DataDictionaryEntry};
 use dicom_core::value::{DicomValueType, PrimitiveValue, Value};
-use dicom_dictionary_std::{StandardDataDictionary, tags};
+use dicom_dictionary_std::{StandardDataDictionary, tags, uids};
 use dicom_object::mem::InMemElement;
 use dicom_object::{FileMetaTable, InMemDicomObject, OpenFileOptions};
 
@@ -193,132 +193,272 @@ fn is_dicom(path: &Path) -> Result<bool, ReadError> {
 }
 
 /// Every value length a DICOM file declares must fit in the bytes that follow it. The parser
-/// (dicom-rs) reserves and zero-fills a buffer of the declared length before reading the
+/// (dicom-rs 0.10) reserves and zero-fills a buffer of the declared length before reading the
 /// value, so a few bytes declaring a 4 GiB value would take 4 GiB before failing as truncated
-/// (found by the `dicom` fuzz target). This walks the element headers, without reading values:
-/// the file meta group (explicit VR little endian), then the data set in its transfer syntax,
-/// into sequences and items, skipping pixel data fragments. Headers it cannot read are left to
-/// the parser to report. A deflated data set is not walked (it is refused after parsing).
+/// (found by the `dicom` fuzz target). This walks the file as the parser reads it, without
+/// reading values: the file meta group (explicit VR little endian, as long as its group length
+/// says), then the data set in its transfer syntax, step for step with dicom-parser's
+/// `DataSetReader` (sequences and items of defined and undefined length, item and sequence
+/// delimiters, encapsulated pixel data fragments, an undefined length on any element, VRs from
+/// the dictionary in implicit VR, the PixelRepresentation-dependent VR of US-or-SS elements).
+/// Every length the parser would size a buffer by must fit in what is left of the file and of
+/// every enclosing item or sequence of defined length. Where the parser would fail without
+/// allocating (a header cut short, a stray tag), the walk stops and leaves the parser to report
+/// it. A deflated data set is not walked (dicom-rs is built without deflate and refuses it).
 fn check_declared_lengths(path: &Path) -> Result<(), ReadError> {
+    use dicom_core::VR;
+    use dicom_core::dictionary::VirtualVr;
     use std::io::{BufReader, Seek, SeekFrom};
     let io = |e| ReadError::io(path, e);
     let file = File::open(path).map_err(io)?;
     let size = file.metadata().map_err(io)?.len();
     let mut file = BufReader::new(file);
+    let mut cur = 0u64;
+    // The bytes at `pos`, if the file holds them all.
     let mut at = |pos: u64, buf: &mut [u8]| -> bool {
-        pos + buf.len() as u64 <= size && file.seek(SeekFrom::Start(pos)).is_ok() && file.read_exact(buf).is_ok()
+        if pos.checked_add(buf.len() as u64).is_none_or(|end| end > size) {
+            return false;
+        }
+        let moved = match i64::try_from(pos as i128 - cur as i128) {
+            Ok(delta) => file.seek_relative(delta).is_ok(),
+            Err(_) => file.seek(SeekFrom::Start(pos)).is_ok(),
+        };
+        let ok = moved && file.read_exact(buf).is_ok();
+        cur = pos + buf.len() as u64;
+        ok
+    };
+    let u16_of =
+        |b: &[u8], big: bool| if big { u16::from_be_bytes([b[0], b[1]]) } else { u16::from_le_bytes([b[0], b[1]]) };
+    let u32_of = |b: &[u8], big: bool| {
+        if big { u32::from_be_bytes([b[0], b[1], b[2], b[3]]) } else { u32::from_le_bytes([b[0], b[1], b[2], b[3]]) }
+    };
+    let too_long = |what: String, len: u32, value: u64, limit: u64, within: &str| {
+        ReadError::field(
+            path,
+            what,
+            format!(
+                "declares {len} bytes at byte {value}, but the {within} has {} more (truncated or corrupt)",
+                limit.saturating_sub(value)
+            ),
+        )
     };
     let mut magic = [0u8; 4];
     let mut pos = if at(128, &mut magic) && &magic == b"DICM" { 132 } else { 4 };
-    // The data set's encoding (explicit VR, big endian); the meta group is explicit little endian.
-    let (mut ds_explicit, mut ds_big, mut meta) = (true, false, true);
-    let mut fragments = false;
-    let u16_of = |b: [u8; 2], big: bool| if big { u16::from_be_bytes(b) } else { u16::from_le_bytes(b) };
-    let u32_of = |b: [u8; 4], big: bool| if big { u32::from_be_bytes(b) } else { u32::from_le_bytes(b) };
-    loop {
+    let mut signed_pixels: Option<bool> = None;
+
+    // One element header as dicom-rs's decoders read it: tag, VR, length, header bytes.
+    let element_header = |at: &mut dyn FnMut(u64, &mut [u8]) -> bool,
+                          pos: u64,
+                          explicit: bool,
+                          big: bool,
+                          signed: Option<bool>|
+     -> Option<(Tag, VR, u32, u64)> {
         let mut head = [0u8; 8];
         if !at(pos, &mut head) {
-            return Ok(());
+            return None;
         }
-        meta &= u16::from_le_bytes([head[0], head[1]]) == 0x0002;
-        let (explicit, big) = if meta { (true, false) } else { (ds_explicit, ds_big) };
-        let (g, e) = (u16_of([head[0], head[1]], big), u16_of([head[2], head[3]], big));
-        let tag = Tag(g, e);
-        let (len, header, vr) = if g == 0xFFFE {
-            (u32_of([head[4], head[5], head[6], head[7]], big), 8u64, *b"  ")
-        } else if explicit {
-            let vr = [head[4], head[5]];
-            // PS3.5 7.1.2: these VRs have a 16-bit length; every other one, and an unknown one
-            // (which the parser reads as UN), two reserved bytes and a 32-bit length.
-            let short = [
-                b"AE", b"AS", b"AT", b"CS", b"DA", b"DS", b"DT", b"FL", b"FD", b"IS", b"LO", b"LT", b"PN", b"SH",
-                b"SL", b"SS", b"ST", b"TM", b"UI", b"UL", b"US",
-            ];
-            if short.contains(&&vr) {
-                (u16_of([head[6], head[7]], big) as u32, 8, vr)
+        let tag = Tag(u16_of(&head[0..], big), u16_of(&head[2..], big));
+        let entry = StandardDataDictionary.by_tag(tag);
+        let (vr, len, header) = if !explicit {
+            // Implicit VR: PixelData and OverlayData are OW, anything else is what the
+            // dictionary says (relaxed), or UN.
+            let vr = if tag == tags::PIXEL_DATA || (tag.0 >> 8 == 0x60 && tag.1 == 0x3000) {
+                VR::OW
+            } else {
+                entry.map(|e| e.vr().relaxed()).unwrap_or(VR::UN)
+            };
+            (vr, u32_of(&head[4..], big), 8)
+        } else if tag.0 == 0xFFFE {
+            // Items and delimiters have no VR.
+            (VR::UN, u32_of(&head[4..], big), 8)
+        } else {
+            let vr = VR::from_binary([head[4], head[5]]).unwrap_or(VR::UN);
+            // PS3.5 7.1.2: these VRs have a 16-bit length; every other one, and an unknown
+            // one (read as UN), two reserved bytes and a 32-bit length.
+            use VR::*;
+            if matches!(
+                vr,
+                AE | AS | AT | CS | DA | DS | DT | FL | FD | IS | LO | LT | PN | SH | SL | SS | ST | TM | UI | UL | US
+            ) {
+                (vr, u16_of(&head[6..], big) as u32, 8)
             } else {
                 let mut long = [0u8; 4];
                 if !at(pos + 8, &mut long) {
-                    return Ok(());
+                    return None;
                 }
-                (u32_of(long, big), 12, vr)
+                (vr, u32_of(&long, big), 12)
             }
-        } else {
-            (u32_of([head[4], head[5], head[6], head[7]], big), 8, *b"  ")
         };
+        // The parser reads US-or-SS elements as SS once PixelRepresentation says signed.
+        let vr = if signed == Some(true) && entry.is_some_and(|e| e.vr() == VirtualVr::Xs) { VR::SS } else { vr };
+        Some((tag, vr, len, header))
+    };
+
+    // The file meta group: explicit VR little endian, (0002,0000) first, then elements until
+    // the group length is reached (whatever their group), as dicom-object reads it.
+    let Some((tag, _, 4, header)) = element_header(&mut at, pos, true, false, None) else { return Ok(()) };
+    let mut group_length = [0u8; 4];
+    if tag != Tag(0x0002, 0x0000) || !at(pos + header, &mut group_length) {
+        return Ok(());
+    }
+    let group_length = u32::from_le_bytes(group_length);
+    pos += header + 4;
+    let (mut explicit, mut big) = (true, false);
+    let mut meta_read = 0u32;
+    while meta_read < group_length {
+        let Some((tag, _, len, header)) = element_header(&mut at, pos, true, false, None) else { return Ok(()) };
         let value = pos + header;
-        // In implicit VR the parser takes the VR from the dictionary.
-        let vr = if g == 0xFFFE || explicit {
-            vr
-        } else {
-            StandardDataDictionary.by_tag(tag).map(|e| e.vr().relaxed().to_bytes()).unwrap_or(*b"UN")
-        };
-        // The parser reads len / width numbers and goes on from there, not from the end of the
-        // value: a length that is not a multiple of the width (invalid, PS3.5 6.2) would make it
-        // read the rest of the file out of step with this walk.
-        let width = match &vr {
-            b"SS" | b"US" | b"OW" => 2,
-            b"AT" | b"FL" | b"OF" | b"SL" | b"UL" | b"OL" => 4,
-            b"FD" | b"OD" | b"SV" | b"UV" | b"OV" => 8,
-            _ => 1,
-        };
-        if len != u32::MAX && len % width != 0 {
-            return Err(ReadError::field(
-                path,
-                tag_label(tag),
-                format!(
-                    "a value length of {len} bytes is not a multiple of {width} ({}, at byte {value})",
-                    String::from_utf8_lossy(&vr)
-                ),
-            ));
-        }
         if len == u32::MAX {
-            // Undefined length: a sequence, an item or encapsulated pixel data; walk into it.
-            fragments |= tag == tags::PIXEL_DATA;
-            pos = value;
-            continue;
+            return Ok(());
         }
-        let follow = size.saturating_sub(value);
-        if len as u64 > follow {
-            let what = if g == 0xFFFE { "an item".to_string() } else { tag_label(tag) };
-            return Err(ReadError::field(
-                path,
-                what,
-                format!("declares {len} bytes at byte {value}, but the file has {follow} more (truncated or corrupt)"),
-            ));
+        if len as u64 > size.saturating_sub(value) {
+            return Err(too_long(tag_label(tag), len, value, size, "file"));
         }
-        if meta && tag == tags::TRANSFER_SYNTAX_UID && len <= 64 {
+        if tag == tags::TRANSFER_SYNTAX_UID && len <= 64 {
             let mut uid = vec![0u8; len as usize];
             if at(value, &mut uid) {
-                let uid = String::from_utf8_lossy(&uid);
-                match uid.trim_end_matches(['\0', ' ']) {
-                    IMPLICIT_VR_LE => ds_explicit = false,
-                    EXPLICIT_VR_BE => ds_big = true,
-                    "1.2.840.10008.1.2.1.99" => return Ok(()),
-                    _ => {}
+                match String::from_utf8_lossy(&uid).trim_end_matches(|c: char| c.is_whitespace() || c == '\0') {
+                    IMPLICIT_VR_LE => (explicit, big) = (false, false),
+                    EXPLICIT_VR_BE => (explicit, big) = (true, true),
+                    uids::DEFLATED_EXPLICIT_VR_LITTLE_ENDIAN
+                    | uids::JPIP_REFERENCED_DEFLATE
+                    | uids::JPIPHTJ2K_REFERENCED_DEFLATE => return Ok(()),
+                    _ => (explicit, big) = (true, false),
                 }
             }
         }
-        pos = match (g, e) {
-            // Delimiters: nothing inside.
-            (0xFFFE, 0xE0DD) => {
-                fragments = false;
-                value
-            }
-            // An item: a pixel data fragment is bytes, any other item holds elements.
-            (0xFFFE, 0xE000) if fragments => value + len as u64,
-            (0xFFFE, _) => value,
-            _ if &vr == b"SQ" || (!explicit && starts_with_item(&mut at, value, len, big)) => value,
-            _ => value + len as u64,
-        };
+        pos = value + len as u64;
+        meta_read = meta_read.saturating_add(header as u32).saturating_add(len);
     }
-}
 
-/// Whether the `len` bytes at `value` begin with an item tag (FFFE,E000): in implicit VR, how a
-/// sequence of defined length is told from other values without a dictionary.
-fn starts_with_item(at: &mut impl FnMut(u64, &mut [u8]) -> bool, value: u64, len: u32, big: bool) -> bool {
-    let mut tag = [0u8; 4];
-    len >= 8 && at(value, &mut tag) && tag == if big { [0xFF, 0xFE, 0xE0, 0x00] } else { [0xFE, 0xFF, 0x00, 0xE0] }
+    // The data set, as dicom-parser's DataSetReader steps through it.
+    struct Open {
+        item: bool,
+        pixel_data: bool,
+        /// Where it ends, for a defined length.
+        end: Option<u64>,
+    }
+    let mut open: Vec<Open> = Vec::new();
+    let (mut in_sequence, mut check_ends, mut pixel_sequence_next) = (false, false, false);
+    let defined = |len: u32| (len != u32::MAX).then_some(len as u64);
+    loop {
+        // What is left: the file, or the innermost enclosing sequence or item of defined length.
+        let (limit, within) = match open.iter().filter_map(|o| o.end.map(|e| (e, o.item))).min() {
+            Some((end, item)) if end < size => (end, if item { "enclosing item" } else { "enclosing sequence" }),
+            _ => (size, "file"),
+        };
+        if check_ends {
+            // A sequence or item of defined length ends where its length says.
+            match open.last() {
+                Some(o) if o.end == Some(pos) => {
+                    in_sequence = o.item;
+                    open.pop();
+                    continue;
+                }
+                Some(o) if o.end.is_some_and(|end| end < pos) => return Ok(()),
+                _ => check_ends = false,
+            }
+        }
+        if in_sequence || pixel_sequence_next {
+            // An item header (or a delimiter).
+            if pixel_sequence_next {
+                open.push(Open { item: false, pixel_data: true, end: None });
+            }
+            let mut head = [0u8; 8];
+            if !at(pos, &mut head) {
+                return Ok(());
+            }
+            let (tag, len) = (Tag(u16_of(&head[0..], big), u16_of(&head[2..], big)), u32_of(&head[4..], big));
+            pos += 8;
+            let first_fragment = std::mem::take(&mut pixel_sequence_next);
+            match (tag.1, tag.0 == 0xFFFE) {
+                (0xE000, true) => {
+                    let Some(pixel_data) = open.last().map(|o| o.pixel_data) else { return Ok(()) };
+                    if defined(len).is_some_and(|len| len > limit.saturating_sub(pos)) {
+                        return Err(too_long("an item".into(), len, pos, limit, within));
+                    }
+                    in_sequence = false;
+                    open.push(Open { item: true, pixel_data, end: defined(len).map(|len| pos + len) });
+                    check_ends |= len == 0;
+                }
+                (0xE00D, true) if !first_fragment && len == 0 => {
+                    open.pop();
+                    in_sequence = true;
+                    check_ends = true;
+                }
+                (0xE0DD, true) => {
+                    open.pop();
+                    in_sequence = false;
+                    check_ends |= !first_fragment;
+                }
+                _ => return Ok(()),
+            }
+            continue;
+        }
+        if let Some(Open { item: true, pixel_data: true, end }) = open.last() {
+            // A pixel data fragment (or the offset table): bytes, read whole.
+            let Some(end) = *end else { return Ok(()) };
+            pos = end;
+            check_ends = true;
+            continue;
+        }
+        let Some((tag, vr, len, header)) = element_header(&mut at, pos, explicit, big, signed_pixels) else {
+            return Ok(());
+        };
+        let value = pos + header;
+        pos = value;
+        if vr == VR::SQ || (len == u32::MAX && tag != tags::PIXEL_DATA && tag != Tag(0xFFFE, 0xE00D)) {
+            if defined(len).is_some_and(|len| len > limit.saturating_sub(value)) {
+                return Err(too_long(tag_label(tag), len, value, limit, within));
+            }
+            in_sequence = true;
+            open.push(Open { item: false, pixel_data: false, end: defined(len).map(|len| value + len) });
+            check_ends |= len == 0;
+            continue;
+        }
+        if tag == Tag(0xFFFE, 0xE00D) {
+            // An item delimiter outside any sequence is skipped.
+            if open.pop().is_some() {
+                in_sequence = true;
+                check_ends = true;
+            }
+            continue;
+        }
+        if len == u32::MAX {
+            // Encapsulated pixel data: items of fragments follow.
+            pixel_sequence_next = true;
+            continue;
+        }
+        // A value, read whole: the parser reads len / width numbers and goes on from the end
+        // of the value as if it had read them all; a length that is not a multiple of the
+        // width (invalid, PS3.5 6.2) would put it out of step with the file.
+        let width = match vr {
+            VR::SS | VR::US | VR::OW => 2,
+            VR::AT | VR::FL | VR::OF | VR::SL | VR::UL | VR::OL => 4,
+            VR::FD | VR::OD | VR::SV | VR::UV | VR::OV => 8,
+            _ => 1,
+        };
+        let width = if StandardDataDictionary.by_tag(tag).is_some_and(|e| e.vr() == VirtualVr::Xs) { 2 } else { width };
+        let what = || if tag.0 == 0xFFFE { "an item".to_string() } else { tag_label(tag) };
+        if len % width != 0 {
+            return Err(ReadError::field(
+                path,
+                what(),
+                format!("a value length of {len} bytes is not a multiple of {width} ({vr}, at byte {value})"),
+            ));
+        }
+        if len as u64 > limit.saturating_sub(value) {
+            return Err(too_long(what(), len, value, limit, within));
+        }
+        if tag == tags::PIXEL_REPRESENTATION && matches!(vr, VR::US | VR::OW) && len >= 2 {
+            let mut first = [0u8; 2];
+            if at(value, &mut first) {
+                signed_pixels = Some(u16_of(&first, big) != 0);
+            }
+        }
+        pos = value + len as u64;
+        check_ends = true;
+    }
 }
 
 fn read_header(path: &Path) -> Result<Header, ReadError> {
