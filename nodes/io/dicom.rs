@@ -224,7 +224,8 @@ fn check_declared_lengths(path: &Path) -> Result<(), ReadError> {
             Err(_) => file.seek(SeekFrom::Start(pos)).is_ok(),
         };
         let ok = moved && file.read_exact(buf).is_ok();
-        cur = pos + buf.len() as u64;
+        // After a failed read the position is unknown: seek from the start next time.
+        cur = if ok { pos + buf.len() as u64 } else { u64::MAX };
         ok
     };
     let u16_of =
