@@ -7,6 +7,8 @@
 //! 3. a registration-style loop through the library: poses change, bricks stay resident;
 //! 4. `plastimatch drr` on the same volume and geometry, in the same run.
 //!
+//! Under mpirun ([`run_cluster`]) section 1 spans every rank's devices; the others are skipped.
+//!
 //! A benchmark, not a test: it asserts nothing about speed. Sizes that cannot run are listed
 //! with the reason.
 
@@ -17,10 +19,12 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use drr_engine::{Backend, DeviceInfo, DeviceKind, Executor, Frame, profile};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
+use crate::cluster::{ClusterError, ClusterRenderer, ClusterSetup, ClusterVolume, Comm, Compositing, Transport};
 use crate::geometry::{ConeBeam, Pose, Projection};
 use crate::render::{DrrError, Renderer, Setup};
+use crate::vocab::View;
 use crate::volume::Volume;
 use crate::{phantom, reference};
 
@@ -125,7 +129,7 @@ impl Stats {
     }
 }
 
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct NodeShare {
     pub device: String,
     pub node: String,
@@ -153,6 +157,27 @@ pub struct ThroughputRow {
     pub samples_per_frame: f64,
     pub gsamples_per_s: f64,
     pub note: String,
+    /// Across MPI ranks (`mpirun -np N drr bench`): where the devices are and what compositing
+    /// costs.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mpi: Option<ClusterCost>,
+}
+
+/// A throughput row's cluster side, measured at rank 0.
+#[derive(Clone, Debug, Serialize)]
+pub struct ClusterCost {
+    pub ranks: usize,
+    /// Each device of the set (labels of the whole cluster) and its rank.
+    pub device_ranks: Vec<(String, usize)>,
+    pub scheme: String,
+    /// Per frame, from the last partial image being ready to the sum on rank 0 (ms).
+    pub composite_ms: Stats,
+    /// Rank 0's exchange (waiting included), adding and collecting the bands: medians, ms.
+    pub exchange_ms: f64,
+    pub sum_ms: f64,
+    pub collect_ms: f64,
+    /// Pixel data rank 0 received per frame (median, KiB).
+    pub kib_in: f64,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -214,6 +239,9 @@ pub struct BenchReport {
     pub embedded: Option<LoopReport>,
     pub peer: Vec<PeerRow>,
     pub peer_skipped: Option<String>,
+    /// Sections asked for but not run, and why (under mpirun).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub not_run: Vec<String>,
 }
 
 fn label(devices: &[DeviceInfo]) -> String {
@@ -318,6 +346,44 @@ fn throughput<B: Backend>(
     report: &mut BenchReport,
     out: &mut dyn FnMut(&str),
 ) -> Result<(), DrrError> {
+    throughput_header(opts, out);
+    let views = sweep(opts.detector, opts.angles.max(1));
+    for (si, &size) in opts.sizes.iter().enumerate() {
+        let last = si + 1 == opts.sizes.len();
+        let name = size_name(size);
+        if let Some(reason) = host_memory_short(size) {
+            out(&format!("{name:<16} skipped: {reason}"));
+            report.skipped.push(Skipped { size, devices: "all".into(), reason });
+            continue;
+        }
+        let (volume, samples) = build_phantom(size, &views[0], opts, out);
+        for set in device_sets(devices) {
+            for policy in policies(set.len()) {
+                let trace = opts
+                    .trace_dir
+                    .as_ref()
+                    .filter(|_| last)
+                    .map(|d| d.join(format!("trace-{name}-{}-{policy}.json", label(&set).replace('+', "_"))));
+                match throughput_one(exec, &set, policy, &volume, &views, opts, trace.as_deref()) {
+                    Ok(mut row) => {
+                        row.samples_per_frame = samples;
+                        row.gsamples_per_s = samples * row.fps.median / 1e9;
+                        print_row(&row, out);
+                        report.throughput.push(row);
+                    }
+                    Err(e) => {
+                        let reason = e.to_string();
+                        out(&format!("{name:<16} {:<18} {:<15} skipped: {reason}", label(&set), policy));
+                        report.skipped.push(Skipped { size, devices: format!("{} {policy}", label(&set)), reason });
+                    }
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+fn throughput_header(opts: &BenchOptions, out: &mut dyn FnMut(&str)) {
     out(&format!(
         "\n1. Throughput: body phantom (HU), {} march step {} voxel(s), {} bricks{}, {}x{} detector, {} views over 360 deg",
         opts.model,
@@ -332,86 +398,92 @@ fn throughput<B: Backend>(
         "{:<16} {:<18} {:<15} {:>5} {:>9} {:>9} {:>9} {:>8}  {}",
         "volume", "devices", "policy", "views", "fps med", "min", "max", "upload s", "memory per device; time per node"
     ));
-    let views = sweep(opts.detector, opts.angles.max(1));
-    for (si, &size) in opts.sizes.iter().enumerate() {
-        let last = si + 1 == opts.sizes.len();
-        let voxels: u64 = size.iter().map(|&d| d as u64).product();
-        let name = format!("{}x{}x{}", size[0], size[1], size[2]);
-        // The host holds the float volume; the renderer reads it while uploading.
-        let host_need = voxels * 4 + (256 << 20);
-        if let Some(avail) = mem_available_bytes() {
-            if host_need > avail {
-                let reason =
-                    format!("the volume needs {} MiB of host memory, {} MiB available", host_need >> 20, avail >> 20);
-                out(&format!("{name:<16} skipped: {reason}"));
-                report.skipped.push(Skipped { size, devices: "all".into(), reason });
-                continue;
-            }
-        }
-        let t = Instant::now();
-        let volume = Arc::new(phantom::body(size));
-        let samples = estimate_samples(&volume, &views[0], opts.step_voxels * opts.downsample as f32);
-        out(&format!(
-            "{name:<16} (phantom built in {:.1} s; about {:.0} M samples per frame at the first angle)",
-            t.elapsed().as_secs_f64(),
-            samples / 1e6
-        ));
-        for set in device_sets(devices) {
-            let policies: &[&str] =
-                if set.len() > 1 { &["LoadBalanced", "MemoryBalanced", "Dynamic"] } else { &["Equal"] };
-            for policy in policies {
-                let trace = opts
-                    .trace_dir
-                    .as_ref()
-                    .filter(|_| last)
-                    .map(|d| d.join(format!("trace-{name}-{}-{policy}.json", label(&set).replace('+', "_"))));
-                match throughput_one(exec, &set, policy, &volume, &views, opts, trace.as_deref()) {
-                    Ok(mut row) => {
-                        row.samples_per_frame = samples;
-                        row.gsamples_per_s = samples * row.fps.median / 1e9;
-                        let shares = row
-                            .device_share
-                            .iter()
-                            .map(|(d, f)| format!("{d} {:.0}%", 100.0 * f))
-                            .collect::<Vec<_>>()
-                            .join(" ");
-                        let mem = row
-                            .memory_bytes
-                            .iter()
-                            .map(|(d, b)| format!("{d} {} MiB", b >> 20))
-                            .collect::<Vec<_>>()
-                            .join(", ");
-                        let nodes = row
-                            .nodes
-                            .iter()
-                            .filter(|n| n.share >= 0.01)
-                            .map(|n| format!("{} {} {:.0}%", n.device, n.node, 100.0 * n.share))
-                            .collect::<Vec<_>>()
-                            .join(", ");
-                        out(&format!(
-                            "{name:<16} {:<18} {:<15} {:>5} {:>9.1} {:>9.1} {:>9.1} {:>8.2}  {mem}; render time {shares}; {nodes}; {:.2} G samples/s{}",
-                            row.devices,
-                            row.policy,
-                            row.views,
-                            row.fps.median,
-                            row.fps.min,
-                            row.fps.max,
-                            row.upload_s,
-                            row.gsamples_per_s,
-                            if row.note.is_empty() { String::new() } else { format!(" ({})", row.note) }
-                        ));
-                        report.throughput.push(row);
-                    }
-                    Err(e) => {
-                        let reason = e.to_string();
-                        out(&format!("{name:<16} {:<18} {:<15} skipped: {reason}", label(&set), policy));
-                        report.skipped.push(Skipped { size, devices: format!("{} {policy}", label(&set)), reason });
-                    }
-                }
-            }
-        }
-    }
-    Ok(())
+}
+
+fn size_name(size: [usize; 3]) -> String {
+    format!("{}x{}x{}", size[0], size[1], size[2])
+}
+
+/// Why this host cannot hold the float volume of `size` (the renderer reads it while
+/// uploading), if it cannot.
+fn host_memory_short(size: [usize; 3]) -> Option<String> {
+    let voxels: u64 = size.iter().map(|&d| d as u64).product();
+    let need = voxels * 4 + (256 << 20);
+    let avail = mem_available_bytes()?;
+    (need > avail).then(|| format!("the volume needs {} MiB of host memory, {} MiB available", need >> 20, avail >> 20))
+}
+
+/// The body phantom of `size` and the samples a frame marches at `view`.
+fn build_phantom(
+    size: [usize; 3],
+    view: &Projection,
+    opts: &BenchOptions,
+    out: &mut dyn FnMut(&str),
+) -> (Arc<Volume>, f64) {
+    let t = Instant::now();
+    let volume = Arc::new(phantom::body(size));
+    let samples = estimate_samples(&volume, view, opts.step_voxels * opts.downsample as f32);
+    out(&format!(
+        "{:<16} (phantom built in {:.1} s; about {:.0} M samples per frame at the first angle)",
+        size_name(size),
+        t.elapsed().as_secs_f64(),
+        samples / 1e6
+    ));
+    (volume, samples)
+}
+
+fn print_row(row: &ThroughputRow, out: &mut dyn FnMut(&str)) {
+    let shares = row.device_share.iter().map(|(d, f)| format!("{d} {:.0}%", 100.0 * f)).collect::<Vec<_>>().join(" ");
+    let mem = row.memory_bytes.iter().map(|(d, b)| format!("{d} {} MiB", b >> 20)).collect::<Vec<_>>().join(", ");
+    let nodes = row
+        .nodes
+        .iter()
+        .filter(|n| n.share >= 0.01)
+        .map(|n| format!("{} {} {:.0}%", n.device, n.node, 100.0 * n.share))
+        .collect::<Vec<_>>()
+        .join(", ");
+    let mpi = row.mpi.as_ref().map_or(String::new(), |m| {
+        format!(
+            "; compositing ({}) {:.3} ms/frame median ({:.3}..{:.3}; rank 0: exchange {:.3}, add {:.3}, collect {:.3} ms, {:.1} KiB in)",
+            m.scheme,
+            m.composite_ms.median,
+            m.composite_ms.min,
+            m.composite_ms.max,
+            m.exchange_ms,
+            m.sum_ms,
+            m.collect_ms,
+            m.kib_in
+        )
+    });
+    out(&format!(
+        "{:<16} {:<18} {:<15} {:>5} {:>9.1} {:>9.1} {:>9.1} {:>8.2}  {mem}; render time {shares}; {nodes}; {:.2} G samples/s{mpi}{}",
+        size_name(row.size),
+        row.devices,
+        row.policy,
+        row.views,
+        row.fps.median,
+        row.fps.min,
+        row.fps.max,
+        row.upload_s,
+        row.gsamples_per_s,
+        if row.note.is_empty() { String::new() } else { format!(" ({})", row.note) }
+    ));
+}
+
+/// The policies compared on a set of `devices` devices.
+fn policies(devices: usize) -> &'static [&'static str] {
+    if devices > 1 { &["LoadBalanced", "MemoryBalanced", "Dynamic"] } else { &["Equal"] }
+}
+
+/// The views a set renders within the time budget, its warm-up frame having taken `first_s`:
+/// every `stride`-th of the sweep.
+fn budget_stride(first_s: f64, views: usize, opts: &BenchOptions) -> usize {
+    let budget_views = ((opts.max_config_s / first_s.max(1e-6)) as usize).clamp(1, views);
+    views.div_ceil(budget_views)
+}
+
+fn budget_note(chosen: usize, views: usize, opts: &BenchOptions) -> String {
+    if chosen < views { format!("{chosen} of {views} views within {} s", opts.max_config_s) } else { String::new() }
 }
 
 fn throughput_one<B: Backend>(
@@ -432,8 +504,7 @@ fn throughput_one<B: Backend>(
     // Warm-up: kernels build on first use.
     let (_, first) = r.render_frame(&views[0])?;
     // Slow sets render an even subset of the sweep within the time budget.
-    let budget_views = ((opts.max_config_s / (frame_ms(&first) / 1e3).max(1e-6)) as usize).clamp(1, views.len());
-    let stride = views.len().div_ceil(budget_views);
+    let stride = budget_stride(frame_ms(&first) / 1e3, views.len(), opts);
     let chosen: Vec<&Projection> = views.iter().step_by(stride).collect();
     let mut frames = Vec::with_capacity(chosen.len());
     let mut times = Vec::with_capacity(chosen.len());
@@ -471,11 +542,7 @@ fn throughput_one<B: Backend>(
         .into_iter()
         .map(|(id, b)| (r.plan().device(id).map_or("?".into(), |d| d.label()), b))
         .collect();
-    let note = if chosen.len() < views.len() {
-        format!("{} of {} views within {} s", chosen.len(), views.len(), opts.max_config_s)
-    } else {
-        String::new()
-    };
+    let note = budget_note(chosen.len(), views.len(), opts);
     Ok(ThroughputRow {
         size: volume.dims,
         devices: label(set),
@@ -491,7 +558,251 @@ fn throughput_one<B: Backend>(
         samples_per_frame: 0.0,
         gsamples_per_s: 0.0,
         note,
+        mpi: None,
     })
+}
+
+/// `mpirun -np N drr bench`: every rank calls this with its own devices and the same options.
+/// Throughput renders on every rank's devices at once, the layout spanning them, for each
+/// policy; every rank builds the same phantom. The other sections measure one process and are
+/// skipped. Rank 0 prints and gets the report.
+pub fn run_cluster<B: Backend, T: Transport>(
+    exec: &Executor<B>,
+    devices: &[DeviceInfo],
+    opts: &BenchOptions,
+    compositing: Compositing,
+    mut comm: Comm<T>,
+    out: &mut dyn FnMut(&str),
+) -> Result<Option<BenchReport>, ClusterError> {
+    let (me, n) = (comm.rank(), comm.size());
+    let mut say = |line: &str| {
+        if me == 0 {
+            out(line)
+        }
+    };
+    let slow = comm.timeout.max(crate::cluster::SETUP_TIMEOUT);
+    let host = comm.host().to_string();
+    let mine: Vec<(String, String)> = devices
+        .iter()
+        .map(|d| (d.kind.to_string(), format!("({}, {}) on rank {me} ({host})", d.name, d.platform)))
+        .collect();
+    let mut described = Vec::new();
+    for list in gather::<Vec<(String, String)>, _, _>(&mut comm, &mine, slow, "exchanging devices")? {
+        for (kind, d) in list {
+            described.push(format!("{kind}{} {d}", described.len()));
+        }
+    }
+    let total = described.len();
+    let mut report = BenchReport {
+        date: today(),
+        host: format!("{} (rank 0 of {n} MPI ranks)", host_name()),
+        devices: described,
+        options: format!("{opts:?}"),
+        ..BenchReport::default()
+    };
+    say(&format!("drr bench, {}, on {} MPI ranks; rank 0: {}", report.date, n, host_name()));
+    for d in &report.devices {
+        say(&format!("  {d}"));
+    }
+    for (wanted, section) in [(opts.accuracy, "accuracy"), (opts.embedded, "loop"), (opts.peer, "peer")] {
+        if wanted {
+            let why = format!(
+                "{section}: skipped under mpirun (it measures one process on one host's devices; run `drr bench --only {section}` without mpirun)"
+            );
+            say(&format!("note: {why}"));
+            report.not_run.push(why);
+        }
+    }
+    if !opts.throughput {
+        return Ok((me == 0).then_some(report));
+    }
+    throughput_header(opts, &mut say);
+    let views = sweep(opts.detector, opts.angles.max(1));
+    for (si, &size) in opts.sizes.iter().enumerate() {
+        let last = si + 1 == opts.sizes.len();
+        let name = size_name(size);
+        // Every rank holds the whole phantom: a size one rank cannot hold is skipped by all.
+        let short = gather::<Option<String>, _, _>(&mut comm, &host_memory_short(size), slow, "checking host memory")?;
+        if let Some((r, why)) = short.iter().enumerate().find_map(|(r, w)| w.as_ref().map(|w| (r, w))) {
+            let reason = format!("rank {r}: {why}");
+            say(&format!("{name:<16} skipped: {reason}"));
+            report.skipped.push(Skipped { size, devices: "all".into(), reason });
+            continue;
+        }
+        let (volume, samples) = build_phantom(size, &views[0], opts, &mut say);
+        for policy in policies(total) {
+            let trace = opts
+                .trace_dir
+                .as_ref()
+                .filter(|_| last)
+                .map(|d| d.join(format!("trace-{name}-{n}ranks-{policy}.json")));
+            let (row, back) =
+                throughput_ranks(exec, devices, policy, &volume, &views, opts, compositing, trace.as_deref(), comm)?;
+            comm = back;
+            if let Some(mut row) = row {
+                row.samples_per_frame = samples;
+                row.gsamples_per_s = samples * row.fps.median / 1e9;
+                print_row(&row, &mut say);
+                report.throughput.push(row);
+            }
+        }
+    }
+    Ok((me == 0).then_some(report))
+}
+
+/// Every rank's `mine`, in rank order.
+fn gather<V: serde::de::DeserializeOwned, M: Serialize, T: Transport>(
+    comm: &mut Comm<T>,
+    mine: &M,
+    timeout: std::time::Duration,
+    what: &str,
+) -> Result<Vec<V>, ClusterError> {
+    let bytes = serde_json::to_vec(mine).map_err(|e| ClusterError::Protocol(e.to_string()))?;
+    comm.all_gather(bytes, timeout, what)?
+        .iter()
+        .map(|b| serde_json::from_slice(b).map_err(|e| ClusterError::Protocol(format!("{what}: {e}"))))
+        .collect()
+}
+
+/// What a rank measured in a configuration, in the whole cluster's device labels.
+#[derive(Serialize, Deserialize)]
+struct RankPart {
+    memory: Vec<(String, u64)>,
+    nodes: Vec<NodeShare>,
+    busy: Vec<(String, u64)>,
+}
+
+/// One policy over every rank's devices (all ranks call it); the row comes back on rank 0.
+#[allow(clippy::too_many_arguments)]
+fn throughput_ranks<B: Backend, T: Transport>(
+    exec: &Executor<B>,
+    devices: &[DeviceInfo],
+    policy: &str,
+    volume: &Arc<Volume>,
+    views: &[Projection],
+    opts: &BenchOptions,
+    compositing: Compositing,
+    trace: Option<&Path>,
+    comm: Comm<T>,
+) -> Result<(Option<ThroughputRow>, Comm<T>), ClusterError> {
+    let text = graph_text_with(policy, opts.model, opts.step_voxels, opts.storage, true, opts.downsample);
+    let graph = crate::parse_graph("bench", &text)?;
+    let t = Instant::now();
+    let setup = ClusterSetup {
+        max_detector: opts.detector,
+        devices: Some(devices),
+        compositing,
+        trace: trace.is_some(),
+        ..ClusterSetup::default()
+    };
+    let mut c = ClusterRenderer::new(exec, &graph, ClusterVolume::Whole(volume.clone()), setup, comm)?;
+    let upload_s = t.elapsed().as_secs_f64();
+    let me = c.rank();
+    let slow = c.comm().timeout.max(crate::cluster::SETUP_TIMEOUT);
+    let t = Instant::now();
+    c.render_view(&View::new(views[0]))?;
+    // Rank 0's warm-up frame sets the budget for every rank.
+    let stride = budget_stride(t.elapsed().as_secs_f64(), views.len(), opts);
+    let stride = gather::<usize, _, _>(c.comm(), &stride, slow, "agreeing on the views")?[0];
+    let chosen: Vec<&Projection> = views.iter().step_by(stride.max(1)).collect();
+    let (mut times, mut frames, mut stats) = (Vec::new(), Vec::new(), Vec::new());
+    for p in &chosen {
+        let t = Instant::now();
+        let f = c.render_view(&View::new(**p))?;
+        times.push(t.elapsed().as_secs_f64());
+        frames.push(f.local);
+        stats.extend(f.stats);
+    }
+    if let Some(path) = trace {
+        c.write_trace(path)?;
+    }
+    let share = c.share().clone();
+    let names: std::collections::HashMap<String, String> = share
+        .local
+        .iter()
+        .zip(&share.devices)
+        .filter_map(|(l, g)| Some((devices.iter().find(|d| Some(d.id) == *l)?.label(), g.label())))
+        .collect();
+    let name = |l: &str| names.get(l).cloned().unwrap_or_else(|| format!("{l} (rank {me})"));
+    let plan = c.renderer().plan();
+    let records: Vec<_> = frames.iter().map(|f| f.into()).collect();
+    let prof = profile(plan, &records);
+    let part = RankPart {
+        memory: plan
+            .resident_by_device()
+            .into_iter()
+            .map(|(id, b)| (name(&plan.device(id).map_or("?".into(), |d| d.label())), b))
+            .collect(),
+        nodes: prof
+            .rows
+            .iter()
+            .map(|r| NodeShare { device: name(&r.device), node: r.node.clone(), share: r.share })
+            .collect(),
+        busy: prof
+            .devices
+            .iter()
+            .filter(|d| d.placement.device().is_some())
+            .map(|d| (name(&d.device), d.busy_ns))
+            .collect(),
+    };
+    let parts = gather::<RankPart, _, _>(c.comm(), &part, slow, "collecting the results")?;
+    let device_ranks: Vec<(String, usize)> = share
+        .devices
+        .iter()
+        .enumerate()
+        .map(|(g, d)| (d.label(), c.device_ranges().iter().position(|r| r.contains(&g)).unwrap_or(0)))
+        .collect();
+    let bricks = c.ranks().iter().map(|r| r.parts.len()).sum();
+    let rebalances = c.rebalances();
+    let n = c.size();
+    let comm = c.into_comm();
+    if me != 0 {
+        return Ok((None, comm));
+    }
+    let busy: Vec<(String, u64)> = parts.iter().flat_map(|p| p.busy.clone()).collect();
+    let all_busy: f64 = busy.iter().map(|(_, b)| *b as f64).sum();
+    let ms = |f: &dyn Fn(&crate::cluster::CompositeStats) -> u64| {
+        Stats::of(&stats.iter().map(|s| f(s) as f64 / 1e6).collect::<Vec<_>>())
+    };
+    let mut note = budget_note(chosen.len(), views.len(), opts);
+    if rebalances > 0 {
+        note = [note, format!("re-split {rebalances} times")]
+            .into_iter()
+            .filter(|s| !s.is_empty())
+            .collect::<Vec<_>>()
+            .join("; ");
+    }
+    let cost = ClusterCost {
+        ranks: n,
+        device_ranks,
+        scheme: stats.first().map_or("?".into(), |s| format!("{:?}", s.scheme)),
+        composite_ms: ms(&|s| s.composite_ns),
+        exchange_ms: ms(&|s| s.exchange_ns).median,
+        sum_ms: ms(&|s| s.sum_ns).median,
+        collect_ms: ms(&|s| s.collect_ns).median,
+        kib_in: Stats::of(&stats.iter().map(|s| s.bytes_in as f64 / 1024.0).collect::<Vec<_>>()).median,
+    };
+    let row = ThroughputRow {
+        size: volume.dims,
+        devices: label(&share.devices),
+        policy: policy.to_string(),
+        views: chosen.len(),
+        fps: Stats::of(&times.iter().map(|s| 1.0 / s).collect::<Vec<_>>()),
+        frame_ms: Stats::of(&times.iter().map(|s| s * 1e3).collect::<Vec<_>>()),
+        upload_s,
+        memory_bytes: parts.iter().flat_map(|p| p.memory.clone()).collect(),
+        nodes: parts.iter().flat_map(|p| p.nodes.clone()).collect(),
+        device_share: busy
+            .into_iter()
+            .map(|(d, b)| (d, if all_busy > 0.0 { b as f64 / all_busy } else { 0.0 }))
+            .collect(),
+        bricks,
+        samples_per_frame: 0.0,
+        gsamples_per_s: 0.0,
+        note,
+        mpi: Some(cost),
+    };
+    Ok((Some(row), comm))
 }
 
 /// Samples a sampled march evaluates for `p` (those whose voxel block holds non-air), counted

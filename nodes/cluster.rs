@@ -1481,6 +1481,12 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
     pub fn device_ranges(&self) -> &[std::ops::Range<usize>] {
         &self.device_ranges
     }
+
+    /// Ends this renderer (its bricks freed) and hands back the collectives, for the next
+    /// renderer over the same ranks (all ranks must do the same).
+    pub fn into_comm(self) -> Comm<T> {
+        self.comm
+    }
 }
 
 /// The Chrome thread of a rank's compositing spans (in its host process).

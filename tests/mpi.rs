@@ -275,3 +275,40 @@ fn a_rank_that_exits_ends_the_job() {
     assert!(o.took < Duration::from_secs(60), "took {:?}", o.took);
     assert!(!d.join("x.npy").exists());
 }
+
+#[test]
+fn bench_throughput_spans_both_ranks() {
+    let _one = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let a = ["bench", "--quick", "--only", "throughput", "--sizes", "64^3", "--angles", "3", "--json", "b.json"];
+    let o = run(mpirun(2, &[], &a), d, Duration::from_secs(60));
+    check(&o, "mpirun drr bench");
+    assert!(o.stdout.contains("compositing (Gather)"), "{}", o.stdout);
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(d.join("b.json")).unwrap()).unwrap();
+    let rows = r["throughput"].as_array().unwrap();
+    let policies: Vec<&str> = rows.iter().map(|row| row["policy"].as_str().unwrap()).collect();
+    assert_eq!(policies, ["LoadBalanced", "MemoryBalanced", "Dynamic"], "{}", o.stdout);
+    for row in rows {
+        let ranks: Vec<u64> =
+            row["mpi"]["device_ranks"].as_array().unwrap().iter().map(|p| p[1].as_u64().unwrap()).collect();
+        assert_eq!(ranks, [0, 1], "one device on each rank: {row}");
+        assert_eq!(row["devices"], "cpu0+cpu1", "{row}");
+        let fps = row["fps"]["median"].as_f64().unwrap();
+        assert!(fps.is_finite() && fps > 0.0, "fps {fps}: {row}");
+        assert!(row["mpi"]["composite_ms"]["median"].as_f64().unwrap() >= 0.0, "{row}");
+    }
+    assert!(o.took < Duration::from_secs(30), "took {:?}", o.took);
+}
+
+#[test]
+fn bench_under_mpirun_skips_the_single_process_sections() {
+    let _one = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let o = run(mpirun(2, &[], &["bench", "--only", "accuracy,peer"]), dir.path(), Duration::from_secs(60));
+    check(&o, "mpirun drr bench --only accuracy,peer");
+    for s in ["accuracy", "peer"] {
+        assert!(o.stdout.contains(&format!("note: {s}: skipped under mpirun")), "{}", o.stdout);
+    }
+    assert!(!o.stdout.contains("1. Throughput"), "{}", o.stdout);
+}

@@ -63,9 +63,13 @@ struct BenchArgs {
     /// A device set slower than this (seconds) for the sweep renders fewer views.
     #[arg(long, default_value_t = 60.0, value_parser = parse_seconds)]
     max_config_seconds: f64,
-    /// Devices to benchmark (as for render); default every device.
+    /// Devices to benchmark (as for render); default every device. Under mpirun, lists
+    /// separated by ';' are per rank, as for render.
     #[arg(long, value_parser = parse_devices)]
     devices: Option<Devices>,
+    #[cfg(feature = "mpi")]
+    #[command(flatten)]
+    mpi: MpiArgs,
     /// Also write the results as JSON.
     #[arg(long, value_name = "PATH")]
     json: Option<PathBuf>,
@@ -848,13 +852,6 @@ fn render(args: &RenderArgs) -> Result<(), DrrError> {
 }
 
 fn bench(args: &BenchArgs) -> Result<(), DrrError> {
-    #[cfg(feature = "mpi")]
-    if drr::mpi::launched() {
-        return Err(usage(
-            "drr bench runs in one process (every device of this host); across MPI ranks, time frames with \
-             `mpirun -np N drr render --num-angles K --profile`",
-        ));
-    }
     let wants = |s: BenchSection| args.only.is_empty() || args.only.contains(&s);
     let default = drr::bench::BenchOptions::default();
     let opts = drr::bench::BenchOptions {
@@ -876,12 +873,18 @@ fn bench(args: &BenchArgs) -> Result<(), DrrError> {
         downsample: args.downsample,
         ..default
     };
+    #[cfg(feature = "mpi")]
+    if drr::mpi::launched() {
+        return drr_mpi::bench_mpi(args, &opts);
+    }
     let mut print = |line: &str| println!("{line}");
     let report = match drr::open_opencl(&|_| true) {
         Ok(exec) => {
             let devices = match &args.devices {
                 Some(sel) if sel.0.len() > 1 => {
-                    return Err(usage("--devices: per-rank lists (separated by ';') are for drr render under mpirun"));
+                    return Err(usage(
+                        "--devices: per-rank lists (separated by ';') are for mpirun (a drr built with --features mpi)",
+                    ));
                 }
                 Some(sel) => drr::render::select_devices(exec.devices(), sel.for_rank(0))?,
                 None => exec.devices().to_vec(),
@@ -896,11 +899,16 @@ fn bench(args: &BenchArgs) -> Result<(), DrrError> {
         }
     };
     if let Some(path) = &args.json {
-        let text = serde_json::to_string_pretty(&report).map_err(|e| DrrError::Invalid(e.to_string()))?;
-        drr::output::write_atomic(path, text.as_bytes())
-            .map_err(|e| DrrError::Io { path: path.display().to_string(), message: e.to_string() })?;
-        println!("drr: results -> {}", path.display());
+        write_report(path, &report)?;
     }
+    Ok(())
+}
+
+fn write_report(path: &std::path::Path, report: &drr::bench::BenchReport) -> Result<(), DrrError> {
+    let text = serde_json::to_string_pretty(report).map_err(|e| DrrError::Invalid(e.to_string()))?;
+    drr::output::write_atomic(path, text.as_bytes())
+        .map_err(|e| DrrError::Io { path: path.display().to_string(), message: e.to_string() })?;
+    println!("drr: results -> {}", path.display());
     Ok(())
 }
 

@@ -10,16 +10,67 @@ use drr::engine::backend::sim::SimDevice;
 use drr::engine::{Backend, Executor, profile};
 use drr::io::{PartRead, Region};
 
-use super::{Bar, CompositingArg, DrrError, Job, RenderArgs, job_graph, max_detector, resolve, usage, write_images};
+use super::{
+    Bar, BenchArgs, CompositingArg, DrrError, Job, MpiArgs, RenderArgs, job_graph, max_detector, resolve, usage,
+    write_images, write_report,
+};
 
 /// The test hook that makes one rank fail, hang or exit (see [`Fault::parse`]).
 const FAULT_ENV: &str = "DRR_MPI_FAULT";
 
 pub(crate) fn render_mpi(args: &RenderArgs) -> Result<(), DrrError> {
+    ranks(&args.mpi, |comm| run(args, comm))
+}
+
+/// `mpirun -np N drr bench`: throughput across the ranks (`drr::bench::run_cluster`).
+pub(crate) fn bench_mpi(args: &BenchArgs, opts: &drr::bench::BenchOptions) -> Result<(), DrrError> {
+    ranks(&args.mpi, |comm| match drr::open_opencl(&|_| true) {
+        Ok(exec) => bench_on(&exec, args, opts, comm),
+        Err(e) => {
+            say(&format!("warning: drr rank {}: {e}; benchmarking drr's CPU reference kernels (slow)", comm.rank()));
+            let exec = drr::open_simulated(vec![SimDevice::cpu("CPU reference")]);
+            bench_on(&exec, args, opts, comm)
+        }
+    })
+}
+
+fn bench_on<B: Backend, T: Transport>(
+    exec: &Executor<B>,
+    args: &BenchArgs,
+    opts: &drr::bench::BenchOptions,
+    mut comm: Comm<T>,
+) -> Result<(), ClusterError> {
+    let devices = match &args.devices {
+        Some(sel) => drr::render::select_devices(exec.devices(), sel.for_rank(comm.rank())),
+        None => Ok(exec.devices().to_vec()),
+    };
+    let devices = comm.agree(devices, "choosing devices")?;
+    let mut print = |line: &str| println!("{line}");
+    let report = drr::bench::run_cluster(exec, &devices, opts, compositing(&args.mpi), comm, &mut print)?;
+    if let (Some(report), Some(path)) = (report, &args.json) {
+        write_report(path, &report)?;
+    }
+    Ok(())
+}
+
+fn compositing(args: &MpiArgs) -> Compositing {
+    match args.compositing {
+        CompositingArg::Auto => Compositing::Auto,
+        CompositingArg::Gather => Compositing::Gather,
+        CompositingArg::DirectSend => Compositing::DirectSend,
+    }
+}
+
+/// Runs `body` as this MPI rank; a failure is reported by every rank, a missing rank ends the
+/// job.
+fn ranks(
+    args: &MpiArgs,
+    body: impl FnOnce(Comm<drr::mpi::MpiTransport>) -> Result<(), ClusterError>,
+) -> Result<(), DrrError> {
     let (universe, transport) = drr::mpi::init().map_err(DrrError::Devices)?;
     let (rank, size) = (transport.rank(), transport.size());
-    let comm = Comm::new(transport, Duration::from_secs_f64(args.mpi.mpi_timeout));
-    let result = run(args, comm);
+    let comm = Comm::new(transport, Duration::from_secs_f64(args.mpi_timeout));
+    let result = body(comm);
     match result {
         Ok(()) => {
             drop(universe);
@@ -120,15 +171,10 @@ fn render_cluster<B: Backend, T: Transport>(
             progress.finish();
         }
     };
-    let compositing = match args.mpi.compositing {
-        CompositingArg::Auto => Compositing::Auto,
-        CompositingArg::Gather => Compositing::Gather,
-        CompositingArg::DirectSend => Compositing::DirectSend,
-    };
     let setup = ClusterSetup {
         max_detector: max_detector(&job),
         devices: devices.as_deref(),
-        compositing,
+        compositing: compositing(&args.mpi),
         progress: Some(&upload),
         trace: args.profiling.trace.is_some(),
         fault,
