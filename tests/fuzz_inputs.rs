@@ -8,6 +8,9 @@
 
 #[path = "fuzz/src/harness.rs"]
 mod harness;
+#[path = "common/nifti.rs"]
+mod nifti;
+use nifti::Nii;
 
 use std::path::{Path, PathBuf};
 
@@ -235,10 +238,10 @@ fn seeds_of(target: &str) -> Vec<(String, Vec<u8>)> {
         ],
         "nifti" => {
             let values: Vec<u8> = (0..8).flat_map(|v| (v as f32 * 0.5 - 1.0).to_le_bytes()).collect();
-            let mut sform = Nii::new([2, 2, 2], 16, 32);
+            let mut sform = nii([2, 2, 2], 16, 32);
             sform.sform_code = 1;
             sform.srow = [[-0.8, 0.0, 0.1, 10.0], [0.0, 0.9, 0.0, -5.0], [0.0, 0.0, 2.0, 3.0]];
-            let mut qform = Nii::new([3, 2, 1], 4, 16);
+            let mut qform = nii([3, 2, 1], 4, 16);
             qform.qform_code = 1;
             qform.quatern = [0.0, 0.0, 0.70710677];
             qform.qoffset = [1.0, 2.0, 3.0];
@@ -246,7 +249,7 @@ fn seeds_of(target: &str) -> Vec<(String, Vec<u8>)> {
             qform.scl_slope = 2.0;
             qform.scl_inter = -1024.0;
             let shorts6: Vec<u8> = (0..6i16).flat_map(|v| (v * 7).to_le_bytes()).collect();
-            let mut four_d = Nii::new([2, 1, 2], 2, 8);
+            let mut four_d = nii([2, 1, 2], 2, 8);
             four_d.dim[0] = 4;
             four_d.xyzt_units = 1;
             let gz_file = {
@@ -417,72 +420,11 @@ fn detached(mode: u8, header: &[u8], data: &[u8]) -> Vec<u8> {
     [vec![mode], harness::join_files(&[header, data])].concat()
 }
 
-/// NIfTI-1 header fields the seeds vary, written little-endian at their standard offsets.
-struct Nii {
-    dim: [i16; 8],
-    datatype: i16,
-    bitpix: i16,
-    pixdim: [f32; 8],
-    scl_slope: f32,
-    scl_inter: f32,
-    xyzt_units: u8,
-    qform_code: i16,
-    sform_code: i16,
-    quatern: [f32; 3],
-    qoffset: [f32; 3],
-    srow: [[f32; 4]; 3],
-}
-
-impl Nii {
-    fn new(dims: [usize; 3], datatype: i16, bitpix: i16) -> Nii {
-        Nii {
-            dim: [3, dims[0] as i16, dims[1] as i16, dims[2] as i16, 1, 1, 1, 1],
-            datatype,
-            bitpix,
-            pixdim: [1.0, 1.0, 1.2, 2.5, 0.0, 0.0, 0.0, 0.0],
-            scl_slope: 0.0,
-            scl_inter: 0.0,
-            xyzt_units: 2,
-            qform_code: 0,
-            sform_code: 0,
-            quatern: [0.0; 3],
-            qoffset: [0.0; 3],
-            srow: [[0.0; 4]; 3],
-        }
-    }
-
-    /// Header, an empty extension block, then `data`.
-    fn bytes(&self, data: &[u8]) -> Vec<u8> {
-        let mut h = vec![0u8; 348];
-        let put = |h: &mut Vec<u8>, at: usize, b: &[u8]| h[at..at + b.len()].copy_from_slice(b);
-        put(&mut h, 0, &348i32.to_le_bytes());
-        for (k, d) in self.dim.iter().enumerate() {
-            put(&mut h, 40 + 2 * k, &d.to_le_bytes());
-        }
-        put(&mut h, 70, &self.datatype.to_le_bytes());
-        put(&mut h, 72, &self.bitpix.to_le_bytes());
-        for (k, p) in self.pixdim.iter().enumerate() {
-            put(&mut h, 76 + 4 * k, &p.to_le_bytes());
-        }
-        put(&mut h, 108, &352f32.to_le_bytes());
-        put(&mut h, 112, &self.scl_slope.to_le_bytes());
-        put(&mut h, 116, &self.scl_inter.to_le_bytes());
-        h[123] = self.xyzt_units;
-        put(&mut h, 252, &self.qform_code.to_le_bytes());
-        put(&mut h, 254, &self.sform_code.to_le_bytes());
-        for (k, q) in self.quatern.iter().chain(&self.qoffset).enumerate() {
-            put(&mut h, 256 + 4 * k, &q.to_le_bytes());
-        }
-        for (r, row) in self.srow.iter().enumerate() {
-            for (c, v) in row.iter().enumerate() {
-                put(&mut h, 280 + 16 * r + 4 * c, &v.to_le_bytes());
-            }
-        }
-        put(&mut h, 344, b"n+1\0");
-        h.extend_from_slice(&[0, 0, 0, 0]);
-        h.extend_from_slice(data);
-        h
-    }
+/// The test writer's header with the seeds' anisotropic spacing.
+fn nii(dims: [usize; 3], datatype: i16, bitpix: i16) -> Nii {
+    let mut n = Nii::new(dims, datatype, bitpix);
+    n.pixdim = [1.0, 1.0, 1.2, 2.5, 0.0, 0.0, 0.0, 0.0];
+    n
 }
 
 /// A big-endian NIfTI-1 file: 2x1x1 float64, pixdim only.
