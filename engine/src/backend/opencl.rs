@@ -95,7 +95,8 @@ pub const FAULT_ENV: &str = "DRR_FAULT";
 /// A fault the OpenCL backend injects, so the recovery paths can be tested on real devices.
 /// `DRR_FAULT` lists them, separated by `;`, each as comma-separated `key=value` or flags:
 ///
-/// - `device=1,kernel=march,after=3`: launches of `march` on device 1 fail after 3 that run;
+/// - `device=1,kernel=march,after=3`: launches of `march` (or a variant `march_*`) on device 1
+///   fail after 3 that run;
 /// - `device=1,kernel=march,skip`: they do nothing instead (their outputs stay as they were);
 /// - `device=1,lost,after=20`: device 1 is lost after 20 commands (with `kernel=E`: after 20
 ///   launches of `E`); every later allocation and command fails with `CL_DEVICE_NOT_AVAILABLE`;
