@@ -21,7 +21,9 @@ use std::time::Instant;
 use drr_engine::{Backend, DeviceInfo, DeviceKind, Executor, Frame, profile};
 use serde::{Deserialize, Serialize};
 
-use crate::cluster::{ClusterError, ClusterRenderer, ClusterSetup, ClusterVolume, Comm, Compositing, Transport};
+use crate::cluster::{
+    ClusterError, ClusterRenderer, ClusterSetup, ClusterVolume, Comm, Compositing, Transport,
+};
 use crate::geometry::{ConeBeam, Pose, Projection};
 use crate::render::{DrrError, Renderer, Setup};
 use crate::vocab::View;
@@ -29,8 +31,14 @@ use crate::volume::Volume;
 use crate::{phantom, reference};
 
 /// The paper's volume sizes (x, y, z voxels).
-pub const PAPER_SIZES: [[usize; 3]; 6] =
-    [[512, 512, 512], [1024, 512, 512], [1024, 1024, 512], [1024, 1024, 1024], [2048, 1024, 1024], [2048, 2048, 1024]];
+pub const PAPER_SIZES: [[usize; 3]; 6] = [
+    [512, 512, 512],
+    [1024, 512, 512],
+    [1024, 1024, 512],
+    [1024, 1024, 1024],
+    [2048, 1024, 1024],
+    [2048, 2048, 1024],
+];
 
 /// Attenuation of water used throughout (1/mm at 70 keV, as the default graph).
 const MU_WATER: f64 = 0.0194;
@@ -93,11 +101,16 @@ pub fn parse_sizes(s: &str) -> Result<Vec<[usize; 3]>, String> {
             continue;
         }
         let dims: Vec<usize> = if let Some(n) = part.strip_suffix("^3") {
-            let n = n.parse::<usize>().map_err(|_| format!("\"{part}\": expected N^3 or XxYxZ"))?;
+            let n = n
+                .parse::<usize>()
+                .map_err(|_| format!("\"{part}\": expected N^3 or XxYxZ"))?;
             vec![n; 3]
         } else {
             part.split('x')
-                .map(|v| v.parse::<usize>().map_err(|_| format!("\"{part}\": expected N^3 or XxYxZ")))
+                .map(|v| {
+                    v.parse::<usize>()
+                        .map_err(|_| format!("\"{part}\": expected N^3 or XxYxZ"))
+                })
                 .collect::<Result<_, _>>()?
         };
         if dims.len() != 3 || dims.iter().any(|&d| d == 0 || d > 65536) {
@@ -105,7 +118,11 @@ pub fn parse_sizes(s: &str) -> Result<Vec<[usize; 3]>, String> {
         }
         out.push([dims[0], dims[1], dims[2]]);
     }
-    if out.is_empty() { Err(format!("\"{s}\" names no size")) } else { Ok(out) }
+    if out.is_empty() {
+        Err(format!("\"{s}\" names no size"))
+    } else {
+        Ok(out)
+    }
 }
 
 /// Median, min and max of a sample.
@@ -124,8 +141,16 @@ impl Stats {
         let mut s = v.to_vec();
         s.sort_by(f64::total_cmp);
         let n = s.len();
-        let median = if n % 2 == 1 { s[n / 2] } else { (s[n / 2 - 1] + s[n / 2]) / 2.0 };
-        Stats { median, min: s[0], max: s[n - 1] }
+        let median = if n % 2 == 1 {
+            s[n / 2]
+        } else {
+            (s[n / 2 - 1] + s[n / 2]) / 2.0
+        };
+        Stats {
+            median,
+            min: s[0],
+            max: s[n - 1],
+        }
     }
 }
 
@@ -245,14 +270,22 @@ pub struct BenchReport {
 }
 
 fn label(devices: &[DeviceInfo]) -> String {
-    devices.iter().map(|d| d.label()).collect::<Vec<_>>().join("+")
+    devices
+        .iter()
+        .map(|d| d.label())
+        .collect::<Vec<_>>()
+        .join("+")
 }
 
 fn sweep(detector: [usize; 2], angles: usize) -> Vec<Projection> {
     (0..angles)
         .map(|k| {
-            ConeBeam { dim: detector, gantry_angle_deg: 360.0 * k as f64 / angles as f64, ..ConeBeam::default() }
-                .projection()
+            ConeBeam {
+                dim: detector,
+                gantry_angle_deg: 360.0 * k as f64 / angles as f64,
+                ..ConeBeam::default()
+            }
+            .projection()
         })
         .collect()
 }
@@ -271,12 +304,31 @@ pub fn graph_text_with(
     hu: bool,
     downsample: u32,
 ) -> String {
-    let down = if downsample > 1 { format!("Downsample(factor: {downsample})") } else { String::new() };
-    let hu_op = if hu { format!("HuToMu(mu_water_per_mm: {MU_WATER})") } else { String::new() };
-    let ops: Vec<String> = [hu_op, down].into_iter().filter(|o| !o.is_empty()).collect();
+    let down = if downsample > 1 {
+        format!("Downsample(factor: {downsample})")
+    } else {
+        String::new()
+    };
+    let hu_op = if hu {
+        format!("HuToMu(mu_water_per_mm: {MU_WATER})")
+    } else {
+        String::new()
+    };
+    let ops: Vec<String> = [hu_op, down]
+        .into_iter()
+        .filter(|o| !o.is_empty())
+        .collect();
     let hu = !ops.is_empty();
-    let mu = if hu { format!("\"mu\": PreFilter(ops: [{}]),", ops.join(", ")) } else { String::new() };
-    let edges = if hu { r#"("split", "mu"), ("mu", "march"),"# } else { r#"("split", "march"),"# };
+    let mu = if hu {
+        format!("\"mu\": PreFilter(ops: [{}]),", ops.join(", "))
+    } else {
+        String::new()
+    };
+    let edges = if hu {
+        r#"("split", "mu"), ("mu", "march"),"#
+    } else {
+        r#"("split", "march"),"#
+    };
     format!(
         r#"(version: 1, nodes: {{
             "split": Decompose(policy: {policy}, bricks_per_device: 1),
@@ -294,7 +346,11 @@ fn frame_ms(f: &Frame) -> f64 {
 fn mem_available_bytes() -> Option<u64> {
     let s = std::fs::read_to_string("/proc/meminfo").ok()?;
     let line = s.lines().find(|l| l.starts_with("MemAvailable:"))?;
-    line.split_whitespace().nth(1)?.parse::<u64>().ok().map(|kib| kib * 1024)
+    line.split_whitespace()
+        .nth(1)?
+        .parse::<u64>()
+        .ok()
+        .map(|kib| kib * 1024)
 }
 
 /// Device sets to compare: each device alone, then all together.
@@ -316,7 +372,10 @@ pub fn run<B: Backend>(
     let mut report = BenchReport {
         date: today(),
         host: host_name(),
-        devices: devices.iter().map(|d| format!("{} ({}, {})", d.label(), d.name, d.platform)).collect(),
+        devices: devices
+            .iter()
+            .map(|d| format!("{} ({}, {})", d.label(), d.name, d.platform))
+            .collect(),
         options: format!("{opts:?}"),
         ..BenchReport::default()
     };
@@ -353,17 +412,22 @@ fn throughput<B: Backend>(
         let name = size_name(size);
         if let Some(reason) = host_memory_short(size) {
             out(&format!("{name:<16} skipped: {reason}"));
-            report.skipped.push(Skipped { size, devices: "all".into(), reason });
+            report.skipped.push(Skipped {
+                size,
+                devices: "all".into(),
+                reason,
+            });
             continue;
         }
         let (volume, samples) = build_phantom(size, &views[0], opts, out);
         for set in device_sets(devices) {
             for policy in policies(set.len()) {
-                let trace = opts
-                    .trace_dir
-                    .as_ref()
-                    .filter(|_| last)
-                    .map(|d| d.join(format!("trace-{name}-{}-{policy}.json", label(&set).replace('+', "_"))));
+                let trace = opts.trace_dir.as_ref().filter(|_| last).map(|d| {
+                    d.join(format!(
+                        "trace-{name}-{}-{policy}.json",
+                        label(&set).replace('+', "_")
+                    ))
+                });
                 match throughput_one(exec, &set, policy, &volume, &views, opts, trace.as_deref()) {
                     Ok(mut row) => {
                         row.samples_per_frame = samples;
@@ -373,8 +437,16 @@ fn throughput<B: Backend>(
                     }
                     Err(e) => {
                         let reason = e.to_string();
-                        out(&format!("{name:<16} {:<18} {:<15} skipped: {reason}", label(&set), policy));
-                        report.skipped.push(Skipped { size, devices: format!("{} {policy}", label(&set)), reason });
+                        out(&format!(
+                            "{name:<16} {:<18} {:<15} skipped: {reason}",
+                            label(&set),
+                            policy
+                        ));
+                        report.skipped.push(Skipped {
+                            size,
+                            devices: format!("{} {policy}", label(&set)),
+                            reason,
+                        });
                     }
                 }
             }
@@ -389,14 +461,26 @@ fn throughput_header(opts: &BenchOptions, out: &mut dyn FnMut(&str)) {
         opts.model,
         opts.step_voxels,
         opts.storage,
-        if opts.downsample > 1 { format!(", downsampled {}x", opts.downsample) } else { String::new() },
+        if opts.downsample > 1 {
+            format!(", downsampled {}x", opts.downsample)
+        } else {
+            String::new()
+        },
         opts.detector[0],
         opts.detector[1],
         opts.angles
     ));
     out(&format!(
         "{:<16} {:<18} {:<15} {:>5} {:>9} {:>9} {:>9} {:>8}  {}",
-        "volume", "devices", "policy", "views", "fps med", "min", "max", "upload s", "memory per device; time per node"
+        "volume",
+        "devices",
+        "policy",
+        "views",
+        "fps med",
+        "min",
+        "max",
+        "upload s",
+        "memory per device; time per node"
     ));
 }
 
@@ -410,7 +494,13 @@ fn host_memory_short(size: [usize; 3]) -> Option<String> {
     let voxels: u64 = size.iter().map(|&d| d as u64).product();
     let need = voxels * 4 + (256 << 20);
     let avail = mem_available_bytes()?;
-    (need > avail).then(|| format!("the volume needs {} MiB of host memory, {} MiB available", need >> 20, avail >> 20))
+    (need > avail).then(|| {
+        format!(
+            "the volume needs {} MiB of host memory, {} MiB available",
+            need >> 20,
+            avail >> 20
+        )
+    })
 }
 
 /// The body phantom of `size` and the samples a frame marches at `view`.
@@ -433,8 +523,18 @@ fn build_phantom(
 }
 
 fn print_row(row: &ThroughputRow, out: &mut dyn FnMut(&str)) {
-    let shares = row.device_share.iter().map(|(d, f)| format!("{d} {:.0}%", 100.0 * f)).collect::<Vec<_>>().join(" ");
-    let mem = row.memory_bytes.iter().map(|(d, b)| format!("{d} {} MiB", b >> 20)).collect::<Vec<_>>().join(", ");
+    let shares = row
+        .device_share
+        .iter()
+        .map(|(d, f)| format!("{d} {:.0}%", 100.0 * f))
+        .collect::<Vec<_>>()
+        .join(" ");
+    let mem = row
+        .memory_bytes
+        .iter()
+        .map(|(d, b)| format!("{d} {} MiB", b >> 20))
+        .collect::<Vec<_>>()
+        .join(", ");
     let nodes = row
         .nodes
         .iter()
@@ -466,13 +566,21 @@ fn print_row(row: &ThroughputRow, out: &mut dyn FnMut(&str)) {
         row.fps.max,
         row.upload_s,
         row.gsamples_per_s,
-        if row.note.is_empty() { String::new() } else { format!(" ({})", row.note) }
+        if row.note.is_empty() {
+            String::new()
+        } else {
+            format!(" ({})", row.note)
+        }
     ));
 }
 
 /// The policies compared on a set of `devices` devices.
 fn policies(devices: usize) -> &'static [&'static str] {
-    if devices > 1 { &["LoadBalanced", "MemoryBalanced", "Dynamic"] } else { &["Equal"] }
+    if devices > 1 {
+        &["LoadBalanced", "MemoryBalanced", "Dynamic"]
+    } else {
+        &["Equal"]
+    }
 }
 
 /// The views a set renders within the time budget, its warm-up frame having taken `first_s`:
@@ -483,7 +591,11 @@ fn budget_stride(first_s: f64, views: usize, opts: &BenchOptions) -> usize {
 }
 
 fn budget_note(chosen: usize, views: usize, opts: &BenchOptions) -> String {
-    if chosen < views { format!("{chosen} of {views} views within {} s", opts.max_config_s) } else { String::new() }
+    if chosen < views {
+        format!("{chosen} of {views} views within {} s", opts.max_config_s)
+    } else {
+        String::new()
+    }
 }
 
 fn throughput_one<B: Backend>(
@@ -495,10 +607,21 @@ fn throughput_one<B: Backend>(
     opts: &BenchOptions,
     trace: Option<&Path>,
 ) -> Result<ThroughputRow, DrrError> {
-    let text = graph_text_with(policy, opts.model, opts.step_voxels, opts.storage, true, opts.downsample);
+    let text = graph_text_with(
+        policy,
+        opts.model,
+        opts.step_voxels,
+        opts.storage,
+        true,
+        opts.downsample,
+    );
     let graph = Arc::new(crate::parse_graph("bench", &text)?);
     let t = Instant::now();
-    let setup = Setup { max_detector: opts.detector, devices: Some(set), ..Setup::default() };
+    let setup = Setup {
+        max_detector: opts.detector,
+        devices: Some(set),
+        ..Setup::default()
+    };
     let mut r = Renderer::with(exec, graph, volume.clone(), setup)?;
     let upload_s = t.elapsed().as_secs_f64();
     // Warm-up: kernels build on first use.
@@ -519,7 +642,10 @@ fn throughput_one<B: Backend>(
         for f in &frames {
             t.push_frame(f);
         }
-        t.write_chrome(path).map_err(|e| DrrError::Io { path: path.display().to_string(), message: e.to_string() })?;
+        t.write_chrome(path).map_err(|e| DrrError::Io {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        })?;
     }
     let fps: Vec<f64> = times.iter().map(|s| 1.0 / s).collect();
     let records: Vec<_> = frames.iter().map(|f| f.into()).collect();
@@ -527,14 +653,32 @@ fn throughput_one<B: Backend>(
     let nodes = prof
         .rows
         .iter()
-        .map(|row| NodeShare { device: row.device.clone(), node: row.node.clone(), share: row.share })
+        .map(|row| NodeShare {
+            device: row.device.clone(),
+            node: row.node.clone(),
+            share: row.share,
+        })
         .collect();
-    let busy: f64 = prof.devices.iter().filter(|d| d.placement.device().is_some()).map(|d| d.busy_ns as f64).sum();
+    let busy: f64 = prof
+        .devices
+        .iter()
+        .filter(|d| d.placement.device().is_some())
+        .map(|d| d.busy_ns as f64)
+        .sum();
     let device_share = prof
         .devices
         .iter()
         .filter(|d| d.placement.device().is_some())
-        .map(|d| (d.device.clone(), if busy > 0.0 { d.busy_ns as f64 / busy } else { 0.0 }))
+        .map(|d| {
+            (
+                d.device.clone(),
+                if busy > 0.0 {
+                    d.busy_ns as f64 / busy
+                } else {
+                    0.0
+                },
+            )
+        })
         .collect();
     let memory_bytes = r
         .plan()
@@ -584,10 +728,16 @@ pub fn run_cluster<B: Backend, T: Transport>(
     let host = comm.host().to_string();
     let mine: Vec<(String, String)> = devices
         .iter()
-        .map(|d| (d.kind.to_string(), format!("({}, {}) on rank {me} ({host})", d.name, d.platform)))
+        .map(|d| {
+            (
+                d.kind.to_string(),
+                format!("({}, {}) on rank {me} ({host})", d.name, d.platform),
+            )
+        })
         .collect();
     let mut described = Vec::new();
-    for list in gather::<Vec<(String, String)>, _, _>(&mut comm, &mine, slow, "exchanging devices")? {
+    for list in gather::<Vec<(String, String)>, _, _>(&mut comm, &mine, slow, "exchanging devices")?
+    {
         for (kind, d) in list {
             described.push(format!("{kind}{} {d}", described.len()));
         }
@@ -600,11 +750,20 @@ pub fn run_cluster<B: Backend, T: Transport>(
         options: format!("{opts:?}"),
         ..BenchReport::default()
     };
-    say(&format!("drr bench, {}, on {} MPI ranks; rank 0: {}", report.date, n, host_name()));
+    say(&format!(
+        "drr bench, {}, on {} MPI ranks; rank 0: {}",
+        report.date,
+        n,
+        host_name()
+    ));
     for d in &report.devices {
         say(&format!("  {d}"));
     }
-    for (wanted, section) in [(opts.accuracy, "accuracy"), (opts.embedded, "loop"), (opts.peer, "peer")] {
+    for (wanted, section) in [
+        (opts.accuracy, "accuracy"),
+        (opts.embedded, "loop"),
+        (opts.peer, "peer"),
+    ] {
         if wanted {
             let why = format!(
                 "{section}: skipped under mpirun (it measures one process on one host's devices; run `drr bench --only {section}` without mpirun)"
@@ -622,11 +781,24 @@ pub fn run_cluster<B: Backend, T: Transport>(
         let last = si + 1 == opts.sizes.len();
         let name = size_name(size);
         // Every rank holds the whole phantom: a size one rank cannot hold is skipped by all.
-        let short = gather::<Option<String>, _, _>(&mut comm, &host_memory_short(size), slow, "checking host memory")?;
-        if let Some((r, why)) = short.iter().enumerate().find_map(|(r, w)| w.as_ref().map(|w| (r, w))) {
+        let short = gather::<Option<String>, _, _>(
+            &mut comm,
+            &host_memory_short(size),
+            slow,
+            "checking host memory",
+        )?;
+        if let Some((r, why)) = short
+            .iter()
+            .enumerate()
+            .find_map(|(r, w)| w.as_ref().map(|w| (r, w)))
+        {
             let reason = format!("rank {r}: {why}");
             say(&format!("{name:<16} skipped: {reason}"));
-            report.skipped.push(Skipped { size, devices: "all".into(), reason });
+            report.skipped.push(Skipped {
+                size,
+                devices: "all".into(),
+                reason,
+            });
             continue;
         }
         let (volume, samples) = build_phantom(size, &views[0], opts, &mut say);
@@ -636,8 +808,17 @@ pub fn run_cluster<B: Backend, T: Transport>(
                 .as_ref()
                 .filter(|_| last)
                 .map(|d| d.join(format!("trace-{name}-{n}ranks-{policy}.json")));
-            let (row, back) =
-                throughput_ranks(exec, devices, policy, &volume, &views, opts, compositing, trace.as_deref(), comm)?;
+            let (row, back) = throughput_ranks(
+                exec,
+                devices,
+                policy,
+                &volume,
+                &views,
+                opts,
+                compositing,
+                trace.as_deref(),
+                comm,
+            )?;
             comm = back;
             if let Some(mut row) = row {
                 row.samples_per_frame = samples;
@@ -660,7 +841,9 @@ fn gather<V: serde::de::DeserializeOwned, M: Serialize, T: Transport>(
     let bytes = serde_json::to_vec(mine).map_err(|e| ClusterError::Protocol(e.to_string()))?;
     comm.all_gather(bytes, timeout, what)?
         .iter()
-        .map(|b| serde_json::from_slice(b).map_err(|e| ClusterError::Protocol(format!("{what}: {e}"))))
+        .map(|b| {
+            serde_json::from_slice(b).map_err(|e| ClusterError::Protocol(format!("{what}: {e}")))
+        })
         .collect()
 }
 
@@ -685,7 +868,14 @@ fn throughput_ranks<B: Backend, T: Transport>(
     trace: Option<&Path>,
     comm: Comm<T>,
 ) -> Result<(Option<ThroughputRow>, Comm<T>), ClusterError> {
-    let text = graph_text_with(policy, opts.model, opts.step_voxels, opts.storage, true, opts.downsample);
+    let text = graph_text_with(
+        policy,
+        opts.model,
+        opts.step_voxels,
+        opts.storage,
+        true,
+        opts.downsample,
+    );
     let graph = crate::parse_graph("bench", &text)?;
     let t = Instant::now();
     let setup = ClusterSetup {
@@ -695,7 +885,13 @@ fn throughput_ranks<B: Backend, T: Transport>(
         trace: trace.is_some(),
         ..ClusterSetup::default()
     };
-    let mut c = ClusterRenderer::new(exec, &graph, ClusterVolume::Whole(volume.clone()), setup, comm)?;
+    let mut c = ClusterRenderer::new(
+        exec,
+        &graph,
+        ClusterVolume::Whole(volume.clone()),
+        setup,
+        comm,
+    )?;
     let upload_s = t.elapsed().as_secs_f64();
     let me = c.rank();
     let slow = c.comm().timeout.max(crate::cluster::SETUP_TIMEOUT);
@@ -721,9 +917,19 @@ fn throughput_ranks<B: Backend, T: Transport>(
         .local
         .iter()
         .zip(&share.devices)
-        .filter_map(|(l, g)| Some((devices.iter().find(|d| Some(d.id) == *l)?.label(), g.label())))
+        .filter_map(|(l, g)| {
+            Some((
+                devices.iter().find(|d| Some(d.id) == *l)?.label(),
+                g.label(),
+            ))
+        })
         .collect();
-    let name = |l: &str| names.get(l).cloned().unwrap_or_else(|| format!("{l} (rank {me})"));
+    let name = |l: &str| {
+        names
+            .get(l)
+            .cloned()
+            .unwrap_or_else(|| format!("{l} (rank {me})"))
+    };
     let plan = c.renderer().plan();
     let records: Vec<_> = frames.iter().map(|f| f.into()).collect();
     let prof = profile(plan, &records);
@@ -736,7 +942,11 @@ fn throughput_ranks<B: Backend, T: Transport>(
         nodes: prof
             .rows
             .iter()
-            .map(|r| NodeShare { device: name(&r.device), node: r.node.clone(), share: r.share })
+            .map(|r| NodeShare {
+                device: name(&r.device),
+                node: r.node.clone(),
+                share: r.share,
+            })
             .collect(),
         busy: prof
             .devices
@@ -750,7 +960,15 @@ fn throughput_ranks<B: Backend, T: Transport>(
         .devices
         .iter()
         .enumerate()
-        .map(|(g, d)| (d.label(), c.device_ranges().iter().position(|r| r.contains(&g)).unwrap_or(0)))
+        .map(|(g, d)| {
+            (
+                d.label(),
+                c.device_ranges()
+                    .iter()
+                    .position(|r| r.contains(&g))
+                    .unwrap_or(0),
+            )
+        })
         .collect();
     let bricks = c.ranks().iter().map(|r| r.parts.len()).sum();
     let rebalances = c.rebalances();
@@ -775,12 +993,20 @@ fn throughput_ranks<B: Backend, T: Transport>(
     let cost = ClusterCost {
         ranks: n,
         device_ranks,
-        scheme: stats.first().map_or("?".into(), |s| format!("{:?}", s.scheme)),
+        scheme: stats
+            .first()
+            .map_or("?".into(), |s| format!("{:?}", s.scheme)),
         composite_ms: ms(&|s| s.composite_ns),
         exchange_ms: ms(&|s| s.exchange_ns).median,
         sum_ms: ms(&|s| s.sum_ns).median,
         collect_ms: ms(&|s| s.collect_ns).median,
-        kib_in: Stats::of(&stats.iter().map(|s| s.bytes_in as f64 / 1024.0).collect::<Vec<_>>()).median,
+        kib_in: Stats::of(
+            &stats
+                .iter()
+                .map(|s| s.bytes_in as f64 / 1024.0)
+                .collect::<Vec<_>>(),
+        )
+        .median,
     };
     let row = ThroughputRow {
         size: volume.dims,
@@ -794,7 +1020,16 @@ fn throughput_ranks<B: Backend, T: Transport>(
         nodes: parts.iter().flat_map(|p| p.nodes.clone()).collect(),
         device_share: busy
             .into_iter()
-            .map(|(d, b)| (d, if all_busy > 0.0 { b as f64 / all_busy } else { 0.0 }))
+            .map(|(d, b)| {
+                (
+                    d,
+                    if all_busy > 0.0 {
+                        b as f64 / all_busy
+                    } else {
+                        0.0
+                    },
+                )
+            })
             .collect(),
         bricks,
         samples_per_frame: 0.0,
@@ -817,7 +1052,11 @@ pub fn estimate_samples(volume: &Volume, p: &Projection, step_voxels: f32) -> f6
             for x in 0..d[0] {
                 // HU above air, or any attenuation once converted.
                 let v = volume.data[(z * d[1] + y) * d[0] + x];
-                let air = if volume.units == crate::volume::Units::Hounsfield { -1000.0 } else { 0.0 };
+                let air = if volume.units == crate::volume::Units::Hounsfield {
+                    -1000.0
+                } else {
+                    0.0
+                };
                 if v > air {
                     occupied[((z / B) * nb[1] + y / B) * nb[0] + x / B] = true;
                 }
@@ -864,23 +1103,39 @@ pub fn errors(ours: &[f32], truth: &[f64]) -> (f64, f64, f64) {
         peak = peak.max(b.abs());
     }
     let rms = (sq / n).sqrt();
-    let rms_rel = if ref_sq > 0.0 { rms / (ref_sq / n).sqrt() } else { 0.0 };
-    let psnr = if rms > 0.0 { 20.0 * (peak / rms).log10() } else { f64::INFINITY };
+    let rms_rel = if ref_sq > 0.0 {
+        rms / (ref_sq / n).sqrt()
+    } else {
+        0.0
+    };
+    let psnr = if rms > 0.0 {
+        20.0 * (peak / rms).log10()
+    } else {
+        f64::INFINITY
+    };
     (max_abs, rms_rel, psnr)
 }
 
 /// The f64 exact reference, rows in parallel.
 fn exact_reference(volume: &Volume, p: &Projection) -> Vec<f64> {
-    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(p.rows.max(1));
+    let threads = std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .min(p.rows.max(1));
     let rows_per = p.rows.div_ceil(threads);
     let mut out = vec![0f64; p.rows * p.cols];
     std::thread::scope(|s| {
         for (k, chunk) in out.chunks_mut(rows_per * p.cols).enumerate() {
             s.spawn(move || {
                 let r0 = (k * rows_per) as f64;
-                let pixel00_in_world =
-                    crate::geometry::add(p.pixel00_in_world, crate::geometry::scale(p.row_step_in_world, r0));
-                let sub = Projection { rows: chunk.len() / p.cols, pixel00_in_world, ..*p };
+                let pixel00_in_world = crate::geometry::add(
+                    p.pixel00_in_world,
+                    crate::geometry::scale(p.row_step_in_world, r0),
+                );
+                let sub = Projection {
+                    rows: chunk.len() / p.cols,
+                    pixel00_in_world,
+                    ..*p
+                };
                 chunk.copy_from_slice(&reference::exact(volume, &sub));
             });
         }
@@ -905,7 +1160,14 @@ fn accuracy<B: Backend>(
     let angles = [0.0, 30.0, 75.0, 120.0];
     let views: Vec<Projection> = angles
         .iter()
-        .map(|&a| ConeBeam { dim: detector, gantry_angle_deg: a, ..ConeBeam::default() }.projection())
+        .map(|&a| {
+            ConeBeam {
+                dim: detector,
+                gantry_angle_deg: a,
+                ..ConeBeam::default()
+            }
+            .projection()
+        })
         .collect();
     out(&format!(
         "\n2. Speed/accuracy on {} ({}x{} detector, {} views): error against float64 references",
@@ -915,7 +1177,9 @@ fn accuracy<B: Backend>(
         views.len()
     ));
     out("   body: the phantom in 1/mm against the exact radiological path of its voxels (f64);");
-    out("   ellipsoids: 3D Shepp-Logan voxelised (4x supersampled) against its analytic line integrals.");
+    out(
+        "   ellipsoids: 3D Shepp-Logan voxelised (4x supersampled) against its analytic line integrals.",
+    );
     out(&format!(
         "{:<11} {:<12} {:>6} {:<8} {:>9} {:>11} {:>10} {:>8}",
         "scene", "model", "step", "storage", "fps", "max |err|", "RMS rel", "PSNR dB"
@@ -924,10 +1188,18 @@ fn accuracy<B: Backend>(
     let body_ref: Vec<Vec<f64>> = views.iter().map(|p| exact_reference(&body, p)).collect();
     let e = phantom::shepp_logan_3d(150.0);
     let ell = Arc::new(phantom::voxelize(&e, [n, n, n], [320.0 / n as f64; 3], 4));
-    let ell_ref: Vec<Vec<f64>> = views.iter().map(|p| phantom::analytic_projection(&e, p)).collect();
+    let ell_ref: Vec<Vec<f64>> = views
+        .iter()
+        .map(|p| phantom::analytic_projection(&e, p))
+        .collect();
     let storages = ["F32", "I16", "F16"];
     for (scene, volume, truth) in [("body", &body, &body_ref), ("ellipsoids", &ell, &ell_ref)] {
-        for (model, down) in [("Exact", 1), ("Trilinear", 1), ("Nearest", 1), ("Trilinear", 2)] {
+        for (model, down) in [
+            ("Exact", 1),
+            ("Trilinear", 1),
+            ("Nearest", 1),
+            ("Trilinear", 2),
+        ] {
             let steps: &[f32] = match (model, down) {
                 ("Exact", _) => &[1.0],
                 (_, 1) => &[0.25, 0.5, 1.0, 2.0],
@@ -937,10 +1209,15 @@ fn accuracy<B: Backend>(
                 for storage in &storages {
                     let text = graph_text_with("Auto", model, step, storage, false, down);
                     let g = Arc::new(crate::parse_graph("bench", &text)?);
-                    let setup = Setup { max_detector: detector, devices: Some(&set), ..Setup::default() };
+                    let setup = Setup {
+                        max_detector: detector,
+                        devices: Some(&set),
+                        ..Setup::default()
+                    };
                     let mut r = Renderer::with(exec, g, volume.clone(), setup)?;
                     r.render(&views[0])?;
-                    let (mut max_abs, mut rms_rel, mut psnr, mut secs) = (0f64, 0f64, f64::INFINITY, 0f64);
+                    let (mut max_abs, mut rms_rel, mut psnr, mut secs) =
+                        (0f64, 0f64, f64::INFINITY, 0f64);
                     for (p, t) in views.iter().zip(truth.iter()) {
                         let start = Instant::now();
                         let img = r.render(p)?;
@@ -953,7 +1230,11 @@ fn accuracy<B: Backend>(
                     let fps = views.len() as f64 / secs;
                     let step_voxels = (model != "Exact").then_some(step);
                     let step_txt = step_voxels.map_or("cells".to_string(), |s| format!("{s}"));
-                    let model = if down > 1 { format!("{model}/{down}") } else { model.to_string() };
+                    let model = if down > 1 {
+                        format!("{model}/{down}")
+                    } else {
+                        model.to_string()
+                    };
                     out(&format!(
                         "{scene:<11} {model:<12} {step_txt:>6} {storage:<8} {fps:>9.1} {max_abs:>11.3e} {rms_rel:>10.2e} {psnr:>8.1}"
                     ));
@@ -972,14 +1253,19 @@ fn accuracy<B: Backend>(
             }
         }
     }
-    out("   (errors: worst view; exact mode's error on the body is float32 rounding, the others' include their model;");
+    out(
+        "   (errors: worst view; exact mode's error on the body is float32 rounding, the others' include their model;",
+    );
     out("    Trilinear/2: the volume averaged 2x2x2 first, step in coarse voxels)");
     Ok(())
 }
 
 fn ncc(a: &[f32], b: &[f32]) -> f64 {
     let n = a.len().max(1) as f64;
-    let (ma, mb) = (a.iter().map(|&v| v as f64).sum::<f64>() / n, b.iter().map(|&v| v as f64).sum::<f64>() / n);
+    let (ma, mb) = (
+        a.iter().map(|&v| v as f64).sum::<f64>() / n,
+        b.iter().map(|&v| v as f64).sum::<f64>() / n,
+    );
     let (mut ab, mut aa, mut bb) = (0.0, 0.0, 0.0);
     for (&x, &y) in a.iter().zip(b) {
         let (x, y) = (x as f64 - ma, y as f64 - mb);
@@ -987,7 +1273,11 @@ fn ncc(a: &[f32], b: &[f32]) -> f64 {
         aa += x * x;
         bb += y * y;
     }
-    if aa > 0.0 && bb > 0.0 { ab / (aa * bb).sqrt() } else { 0.0 }
+    if aa > 0.0 && bb > 0.0 {
+        ab / (aa * bb).sqrt()
+    } else {
+        0.0
+    }
 }
 
 fn embedded<B: Backend>(
@@ -1002,7 +1292,11 @@ fn embedded<B: Backend>(
     };
     let n = if opts.quick { 128 } else { 256 };
     let det = if opts.quick { [128, 128] } else { [256, 256] };
-    let poses = if opts.quick { opts.poses.min(200) } else { opts.poses };
+    let poses = if opts.quick {
+        opts.poses.min(200)
+    } else {
+        opts.poses
+    };
     out(&format!(
         "\n3. Embedded loop: {poses} poses through Renderer::render_posed on {}, {n}x{n}x{} body, {}x{} detector",
         label(&set),
@@ -1011,11 +1305,33 @@ fn embedded<B: Backend>(
         det[1]
     ));
     let volume = Arc::new(phantom::body([n, n, n * 2 / 5]));
-    let g =
-        Arc::new(crate::parse_graph("bench", &graph_text("Auto", opts.model, opts.step_voxels, opts.storage, true))?);
-    let mut r = Renderer::with(exec, g, volume, Setup { max_detector: det, devices: Some(&set), ..Setup::default() })?;
-    let view = ConeBeam { dim: det, gantry_angle_deg: 90.0, ..ConeBeam::default() }.projection();
-    let target = r.render_posed(&view, &Pose { rotation_deg: [2.0, -1.0, 3.0], ..Pose::default() })?;
+    let g = Arc::new(crate::parse_graph(
+        "bench",
+        &graph_text("Auto", opts.model, opts.step_voxels, opts.storage, true),
+    )?);
+    let mut r = Renderer::with(
+        exec,
+        g,
+        volume,
+        Setup {
+            max_detector: det,
+            devices: Some(&set),
+            ..Setup::default()
+        },
+    )?;
+    let view = ConeBeam {
+        dim: det,
+        gantry_angle_deg: 90.0,
+        ..ConeBeam::default()
+    }
+    .projection();
+    let target = r.render_posed(
+        &view,
+        &Pose {
+            rotation_deg: [2.0, -1.0, 3.0],
+            ..Pose::default()
+        },
+    )?;
     // A deterministic walk of small rotations and translations, as an optimiser's trials.
     let mut seed = 0x9e37_79b9_7f4a_7c15u64;
     let mut rnd = move || {
@@ -1034,8 +1350,10 @@ fn embedded<B: Backend>(
             centre_mm: None,
         };
         let t = Instant::now();
-        let v =
-            crate::vocab::View { projection: view, world_from_volume: pose.world_from_volume(r.volume().centre_mm()) };
+        let v = crate::vocab::View {
+            projection: view,
+            world_from_volume: pose.world_from_volume(r.volume().centre_mm()),
+        };
         let (img, frame) = r.render_view_frame(&v)?;
         let wall = t.elapsed().as_secs_f64() * 1e3;
         let s = ncc(&img.data, &target.data);
@@ -1082,7 +1400,9 @@ fn busiest_device_ms(frame: &Frame) -> f64 {
 
 fn plastimatch_version() -> Option<String> {
     let o = Command::new("plastimatch").arg("--version").output().ok()?;
-    o.status.success().then(|| String::from_utf8_lossy(&o.stdout).trim().to_string())
+    o.status
+        .success()
+        .then(|| String::from_utf8_lossy(&o.stdout).trim().to_string())
 }
 
 /// Runs `plastimatch drr` over the sweep; returns the median time per frame after the first
@@ -1098,14 +1418,55 @@ fn run_plastimatch(
     let prefix = dir.join(format!("{algorithm}_"));
     let [rows, cols] = detector;
     let mut cmd = Command::new("stdbuf");
-    cmd.args(["-oL", "plastimatch", "drr", "-A", "cpu", "-i", algorithm, "-P", "none", "-t", "pfm"])
-        .args(["--sad", "1000", "--sid", "1500", "-r", &format!("{cols} {rows}"), "-z", "600 600"])
-        .args(["-c", &format!("{} {}", (cols as f64 - 1.0) / 2.0, (rows as f64 - 1.0) / 2.0)])
-        .args(["-y", "0", "-a", &angles.to_string(), "-N", &format!("{}", 360.0 / angles as f64)])
-        .args(["-O", &prefix.display().to_string(), &volume_path.display().to_string()])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped());
-    let mut child = cmd.spawn().map_err(|e| format!("cannot start plastimatch through stdbuf: {e}"))?;
+    cmd.args([
+        "-oL",
+        "plastimatch",
+        "drr",
+        "-A",
+        "cpu",
+        "-i",
+        algorithm,
+        "-P",
+        "none",
+        "-t",
+        "pfm",
+    ])
+    .args([
+        "--sad",
+        "1000",
+        "--sid",
+        "1500",
+        "-r",
+        &format!("{cols} {rows}"),
+        "-z",
+        "600 600",
+    ])
+    .args([
+        "-c",
+        &format!(
+            "{} {}",
+            (cols as f64 - 1.0) / 2.0,
+            (rows as f64 - 1.0) / 2.0
+        ),
+    ])
+    .args([
+        "-y",
+        "0",
+        "-a",
+        &angles.to_string(),
+        "-N",
+        &format!("{}", 360.0 / angles as f64),
+    ])
+    .args([
+        "-O",
+        &prefix.display().to_string(),
+        &volume_path.display().to_string(),
+    ])
+    .stdout(Stdio::piped())
+    .stderr(Stdio::piped());
+    let mut child = cmd
+        .spawn()
+        .map_err(|e| format!("cannot start plastimatch through stdbuf: {e}"))?;
     let stdout = child.stdout.take().ok_or("no stdout")?;
     let mut marks = Vec::new();
     for line in BufReader::new(stdout).lines() {
@@ -1118,13 +1479,20 @@ fn run_plastimatch(
     if !status.success() {
         return Err(format!("plastimatch exited with {status}"));
     }
-    let frames: Vec<f64> = marks.windows(2).skip(1).map(|w| (w[1] - w[0]).as_secs_f64() * 1e3).collect();
+    let frames: Vec<f64> = marks
+        .windows(2)
+        .skip(1)
+        .map(|w| (w[1] - w[0]).as_secs_f64() * 1e3)
+        .collect();
     let mut images = Vec::with_capacity(angles);
     for k in 0..angles {
         let path = dir.join(format!("{algorithm}_{k:04}.pfm"));
         let (r, c, data) = read_pfm(&path).map_err(|e| format!("{}: {e}", path.display()))?;
         if (r, c) != (rows, cols) {
-            return Err(format!("{}: {r}x{c}, expected {rows}x{cols}", path.display()));
+            return Err(format!(
+                "{}: {r}x{c}, expected {rows}x{cols}",
+                path.display()
+            ));
         }
         images.push(data.into_iter().map(|v| 10.0 * v).collect());
     }
@@ -1134,21 +1502,41 @@ fn run_plastimatch(
 /// A PFM image as plastimatch writes it (little-endian, rows top first).
 fn read_pfm(path: &Path) -> Result<(usize, usize, Vec<f32>), String> {
     let bytes = std::fs::read(path).map_err(|e| e.to_string())?;
-    let mut ends = bytes.iter().enumerate().filter(|(_, b)| **b == b'\n').map(|(i, _)| i);
+    let mut ends = bytes
+        .iter()
+        .enumerate()
+        .filter(|(_, b)| **b == b'\n')
+        .map(|(i, _)| i);
     let (_, l2, l3) = (ends.next(), ends.next(), ends.next());
-    let (Some(l2), Some(l3)) = (l2, l3) else { return Err("not a PFM header".into()) };
+    let (Some(l2), Some(l3)) = (l2, l3) else {
+        return Err("not a PFM header".into());
+    };
     let header = std::str::from_utf8(&bytes[..l3]).map_err(|e| e.to_string())?;
-    let dims: Vec<usize> =
-        header[..l2].lines().nth(1).unwrap_or("").split_whitespace().filter_map(|v| v.parse().ok()).collect();
-    let [cols, rows] = dims[..] else { return Err("PFM size line".into()) };
+    let dims: Vec<usize> = header[..l2]
+        .lines()
+        .nth(1)
+        .unwrap_or("")
+        .split_whitespace()
+        .filter_map(|v| v.parse().ok())
+        .collect();
+    let [cols, rows] = dims[..] else {
+        return Err("PFM size line".into());
+    };
     let data = &bytes[l3 + 1..];
     if data.len() < rows * cols * 4 {
-        return Err(format!("PFM holds {} bytes, {rows}x{cols} floats need {}", data.len(), rows * cols * 4));
+        return Err(format!(
+            "PFM holds {} bytes, {rows}x{cols} floats need {}",
+            data.len(),
+            rows * cols * 4
+        ));
     }
     Ok((
         rows,
         cols,
-        data.chunks_exact(4).take(rows * cols).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+        data.chunks_exact(4)
+            .take(rows * cols)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect(),
     ))
 }
 
@@ -1160,8 +1548,16 @@ fn peer<B: Backend>(
     out: &mut dyn FnMut(&str),
 ) -> Result<(), DrrError> {
     // A plastimatch-class CT: 512 x 512 x 133 voxels, 500 mm field of view.
-    let dims = if opts.quick { [256, 256, 67] } else { [512, 512, 133] };
-    let angles = if opts.quick { 8 } else { opts.angles.clamp(2, 36) };
+    let dims = if opts.quick {
+        [256, 256, 67]
+    } else {
+        [512, 512, 133]
+    };
+    let angles = if opts.quick {
+        8
+    } else {
+        opts.angles.clamp(2, 36)
+    };
     out(&format!(
         "\n4. Against plastimatch drr on this machine: {}x{}x{} body in 1/mm, {}x{} detector, {angles} views, time per frame after the first, in one process each",
         dims[0], dims[1], dims[2], opts.detector[0], opts.detector[1]
@@ -1176,25 +1572,44 @@ fn peer<B: Backend>(
     let volume = Arc::new(phantom::body(dims).mu_from_hu(MU_WATER as f32));
     let dir = tempfile_dir()?;
     let path = dir.join("body.mha");
-    crate::io::metaimage::write(&path, &volume, false)
-        .map_err(|e| DrrError::Io { path: path.display().to_string(), message: e.to_string() })?;
+    crate::io::metaimage::write(&path, &volume, false).map_err(|e| DrrError::Io {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    })?;
     let views = sweep(opts.detector, angles);
     // The CPU devices: plastimatch runs on the CPU, so the comparison is CPU against CPU.
-    let cpus: Vec<DeviceInfo> = devices.iter().filter(|d| d.kind == DeviceKind::Cpu).cloned().collect();
-    let set = if cpus.is_empty() { devices.to_vec() } else { cpus };
-    for (ours, model, step, theirs) in
-        [("exact", "Exact", 1.0f32, "exact"), ("trilinear 1 voxel", "Trilinear", 1.0, "uniform")]
-    {
-        let (their_ms, their_images) = match run_plastimatch(&path, &dir, theirs, opts.detector, angles) {
-            Ok(v) => v,
-            Err(e) => {
-                out(&format!("   plastimatch -i {theirs} failed: {e}"));
-                report.peer_skipped = Some(e);
-                continue;
-            }
+    let cpus: Vec<DeviceInfo> = devices
+        .iter()
+        .filter(|d| d.kind == DeviceKind::Cpu)
+        .cloned()
+        .collect();
+    let set = if cpus.is_empty() {
+        devices.to_vec()
+    } else {
+        cpus
+    };
+    for (ours, model, step, theirs) in [
+        ("exact", "Exact", 1.0f32, "exact"),
+        ("trilinear 1 voxel", "Trilinear", 1.0, "uniform"),
+    ] {
+        let (their_ms, their_images) =
+            match run_plastimatch(&path, &dir, theirs, opts.detector, angles) {
+                Ok(v) => v,
+                Err(e) => {
+                    out(&format!("   plastimatch -i {theirs} failed: {e}"));
+                    report.peer_skipped = Some(e);
+                    continue;
+                }
+            };
+        let g = Arc::new(crate::parse_graph(
+            "bench",
+            &graph_text("Auto", model, step, "F32", false),
+        )?);
+        let setup = Setup {
+            max_detector: opts.detector,
+            devices: Some(&set),
+            ..Setup::default()
         };
-        let g = Arc::new(crate::parse_graph("bench", &graph_text("Auto", model, step, "F32", false))?);
-        let setup = Setup { max_detector: opts.detector, devices: Some(&set), ..Setup::default() };
         let mut r = Renderer::with(exec, g, volume.clone(), setup)?;
         r.render(&views[0])?;
         let mut times = Vec::new();
@@ -1243,8 +1658,10 @@ fn peer<B: Backend>(
 
 fn tempfile_dir() -> Result<std::path::PathBuf, DrrError> {
     let dir = std::env::temp_dir().join(format!("drr-bench-{}", std::process::id()));
-    std::fs::create_dir_all(&dir)
-        .map_err(|e| DrrError::Io { path: dir.display().to_string(), message: e.to_string() })?;
+    std::fs::create_dir_all(&dir).map_err(|e| DrrError::Io {
+        path: dir.display().to_string(),
+        message: e.to_string(),
+    })?;
     Ok(dir)
 }
 

@@ -31,7 +31,12 @@ pub struct Brick {
 }
 
 impl Brick {
-    pub fn new(index: usize, volume_dims: [usize; 3], core_start: [usize; 3], core_end: [usize; 3]) -> Brick {
+    pub fn new(
+        index: usize,
+        volume_dims: [usize; 3],
+        core_start: [usize; 3],
+        core_end: [usize; 3],
+    ) -> Brick {
         Brick::with_halo(index, volume_dims, core_start, core_end, 1)
     }
 
@@ -51,7 +56,14 @@ impl Brick {
             stored_start[a] = core_start[a].saturating_sub(halo);
             stored_end[a] = (core_end[a] + halo).min(volume_dims[a]);
         }
-        Brick { index, volume_dims, core_start, core_end, stored_start, stored_end }
+        Brick {
+            index,
+            volume_dims,
+            core_start,
+            core_end,
+            stored_start,
+            stored_end,
+        }
     }
 
     pub fn stored_dims(&self) -> [usize; 3] {
@@ -63,7 +75,9 @@ impl Brick {
     }
 
     pub fn core_voxels(&self) -> usize {
-        (0..3).map(|a| self.core_end[a] - self.core_start[a]).product()
+        (0..3)
+            .map(|a| self.core_end[a] - self.core_start[a])
+            .product()
     }
 
     /// The part of space this brick integrates, in global index coordinates: voxel cells
@@ -77,7 +91,11 @@ impl Brick {
         let mut lo = [0f32; 3];
         let mut hi = [0f32; 3];
         for a in 0..3 {
-            lo[a] = if self.core_start[a] == 0 { -outer } else { self.core_start[a] as f32 - 0.5 };
+            lo[a] = if self.core_start[a] == 0 {
+                -outer
+            } else {
+                self.core_start[a] as f32 - 0.5
+            };
             hi[a] = if self.core_end[a] == self.volume_dims[a] {
                 (self.volume_dims[a] as f32 - 1.0) + outer
             } else {
@@ -104,7 +122,11 @@ impl Brick {
             stored_end: self.stored_end,
         };
         for (a, end) in b.stored_end.iter_mut().enumerate() {
-            *end = if self.stored_end[a] >= dims[a] { b.volume_dims[a] } else { self.stored_end[a] / f };
+            *end = if self.stored_end[a] >= dims[a] {
+                b.volume_dims[a]
+            } else {
+                self.stored_end[a] / f
+            };
         }
         b
     }
@@ -113,7 +135,8 @@ impl Brick {
     pub fn aligned_to(&self, factor: usize) -> bool {
         let f = factor.max(1);
         (0..3).all(|a| {
-            self.core_start[a] % f == 0 && (self.core_end[a] % f == 0 || self.core_end[a] == self.volume_dims[a])
+            self.core_start[a] % f == 0
+                && (self.core_end[a] % f == 0 || self.core_end[a] == self.volume_dims[a])
         })
     }
 
@@ -134,7 +157,9 @@ impl Brick {
         for z in self.stored_start[2]..self.stored_end[2] {
             for y in self.stored_start[1]..self.stored_end[1] {
                 let row = (z * ny + y) * nx;
-                out.extend_from_slice(&volume.data[row + self.stored_start[0]..row + self.stored_start[0] + d[0]]);
+                out.extend_from_slice(
+                    &volume.data[row + self.stored_start[0]..row + self.stored_start[0] + d[0]],
+                );
             }
         }
         out
@@ -155,7 +180,12 @@ pub fn split_axis(dims: [usize; 3], axis: usize, weights: &[f64]) -> Result<Vec<
 pub type Core = ([usize; 3], [usize; 3]);
 
 /// Cores (start, end) of slabs along `axis` sized by `weights`, cut on multiples of `align`.
-pub fn split_axis_aligned(dims: [usize; 3], axis: usize, weights: &[f64], align: usize) -> Result<Vec<Core>, String> {
+pub fn split_axis_aligned(
+    dims: [usize; 3],
+    axis: usize,
+    weights: &[f64],
+    align: usize,
+) -> Result<Vec<Core>, String> {
     let align = align.max(1);
     let n = weights.len();
     let len = dims[axis];
@@ -164,12 +194,16 @@ pub fn split_axis_aligned(dims: [usize; 3], axis: usize, weights: &[f64], align:
     }
     let slots = len.div_ceil(align);
     if n > slots {
-        return Err(format!("cannot split {len} slices along axis {axis} into {n} bricks (cuts every {align})"));
+        return Err(format!(
+            "cannot split {len} slices along axis {axis} into {n} bricks (cuts every {align})"
+        ));
     }
     let total: f64 = weights.iter().sum();
     let valid = |w: f64| w.is_finite() && w >= 0.0;
     if !valid(total) || total == 0.0 || weights.iter().any(|&w| !valid(w)) {
-        return Err(format!("brick weights {weights:?} must be non-negative with a positive sum"));
+        return Err(format!(
+            "brick weights {weights:?} must be non-negative with a positive sum"
+        ));
     }
     // Cumulative rounding (in units of `align`) so sizes add up exactly; then make every brick
     // non-empty.
@@ -237,9 +271,15 @@ fn kd(
         let first = lo[a].div_ceil(align) * align;
         first + align <= hi[a] || (hi[a] == dims[a] && first < hi[a] && first > lo[a])
     };
-    let axis =
-        (0..3).filter(|&a| hi[a] - lo[a] >= 2 && cuttable(a)).max_by_key(|&a| (hi[a] - lo[a], a)).ok_or_else(|| {
-            format!("cannot split a {:?} brick into {} parts", [0, 1, 2].map(|a| hi[a] - lo[a]), weights.len())
+    let axis = (0..3)
+        .filter(|&a| hi[a] - lo[a] >= 2 && cuttable(a))
+        .max_by_key(|&a| (hi[a] - lo[a], a))
+        .ok_or_else(|| {
+            format!(
+                "cannot split a {:?} brick into {} parts",
+                [0, 1, 2].map(|a| hi[a] - lo[a]),
+                weights.len()
+            )
         })?;
     let len = (hi[axis] - lo[axis]) as f64;
     let want = lo[axis] as f64 + frac * len;
@@ -248,7 +288,10 @@ fn kd(
     let min_cut = (lo[axis] + 1).div_ceil(align) * align;
     let max_cut = ((hi[axis] - 1) / align) * align;
     if min_cut > max_cut {
-        return Err(format!("cannot cut a brick of {} voxels on a {align}-voxel grid", hi[axis] - lo[axis]));
+        return Err(format!(
+            "cannot cut a brick of {} voxels on a {align}-voxel grid",
+            hi[axis] - lo[axis]
+        ));
     }
     cut = cut.clamp(min_cut, max_cut);
     let (mut left_hi, mut right_lo) = (hi, lo);
@@ -273,7 +316,9 @@ mod tests {
             let bricks = split_axis([64, 40, 7], 0, &vec![1.0; n]).unwrap();
             let mut covered = vec![0; 64];
             for b in &bricks {
-                covered[b.core_start[0]..b.core_end[0]].iter_mut().for_each(|c| *c += 1);
+                covered[b.core_start[0]..b.core_end[0]]
+                    .iter_mut()
+                    .for_each(|c| *c += 1);
                 assert!(b.core_end[0] > b.core_start[0]);
             }
             assert!(covered.iter().all(|&c| c == 1), "n = {n}: {covered:?}");
@@ -300,7 +345,15 @@ mod tests {
         // 11 voxels cut at 6 with a 2-voxel halo, coarsened by 2: cores 0..3 and 3..6 of 6.
         let a = Brick::with_halo(0, [11, 4, 4], [0, 0, 0], [6, 4, 4], 2).coarsened(2);
         let b = Brick::with_halo(1, [11, 4, 4], [6, 0, 0], [11, 4, 4], 2).coarsened(2);
-        assert_eq!((a.core_start[0], a.core_end[0], b.core_start[0], b.core_end[0]), (0, 3, 3, 6));
+        assert_eq!(
+            (
+                a.core_start[0],
+                a.core_end[0],
+                b.core_start[0],
+                b.core_end[0]
+            ),
+            (0, 3, 3, 6)
+        );
         assert_eq!((a.stored_start[0], a.stored_end[0]), (0, 4));
         assert_eq!((b.stored_start[0], b.stored_end[0]), (2, 6));
         assert_eq!(a.volume_dims, [6, 2, 2]);
@@ -328,6 +381,9 @@ pub struct BrickPart {
 impl BrickPart {
     /// The part after box-averaging by `factor` (see [`Brick::coarsened`]).
     pub fn coarsened(&self, factor: usize) -> BrickPart {
-        BrickPart { brick: self.brick.coarsened(factor), grid: self.grid.coarsened(factor) }
+        BrickPart {
+            brick: self.brick.coarsened(factor),
+            grid: self.grid.coarsened(factor),
+        }
     }
 }

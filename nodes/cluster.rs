@@ -29,8 +29,9 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use drr_engine::{
-    Backend, ContextId, Describe, DescribeCtx, DeviceId, DeviceInfo, DeviceKind, Executor, Frame, Graph, HostBytes,
-    MemDesc, Node, NodeError, ParamProblem, PlacementRequest, Port, RecordCtx, Session, SharedSplit, Stage, Trace,
+    Backend, ContextId, Describe, DescribeCtx, DeviceId, DeviceInfo, DeviceKind, Executor, Frame,
+    Graph, HostBytes, MemDesc, Node, NodeError, ParamProblem, PlacementRequest, Port, RecordCtx,
+    Session, SharedSplit, Stage, Trace,
 };
 use parking_lot::{Condvar, Mutex};
 use serde::de::DeserializeOwned;
@@ -40,7 +41,9 @@ use serde_json::{Value, json};
 use crate::brick::BrickPart;
 use crate::io::Region;
 use crate::render::{Balancer, DrrError, DrrGraph, Image, Renderer, Setup};
-use crate::vocab::{DrrNode, GlobalFilter, IMAGE_OUT, ImageKind, ImageMeta, On, Policy, Scene, View};
+use crate::vocab::{
+    DrrNode, GlobalFilter, IMAGE_OUT, ImageKind, ImageMeta, On, Policy, Scene, View,
+};
 use crate::volume::Volume;
 
 // ---------------------------------------------------------------------------------------------
@@ -88,9 +91,20 @@ pub struct LocalTransport {
 
 /// `n` connected ranks; hand one to each thread.
 pub fn local_group(n: usize) -> Vec<LocalTransport> {
-    let boxes: Arc<Vec<Mailbox>> =
-        Arc::new((0..n).map(|_| Mailbox { queue: Mutex::new(HashMap::new()), arrived: Condvar::new() }).collect());
-    (0..n).map(|rank| LocalTransport { rank, boxes: boxes.clone() }).collect()
+    let boxes: Arc<Vec<Mailbox>> = Arc::new(
+        (0..n)
+            .map(|_| Mailbox {
+                queue: Mutex::new(HashMap::new()),
+                arrived: Condvar::new(),
+            })
+            .collect(),
+    );
+    (0..n)
+        .map(|rank| LocalTransport {
+            rank,
+            boxes: boxes.clone(),
+        })
+        .collect()
 }
 
 impl Transport for LocalTransport {
@@ -112,7 +126,11 @@ impl Transport for LocalTransport {
     ) -> Result<Vec<Vec<u8>>, Missing> {
         for (to, bytes) in sends {
             let b = &self.boxes[to];
-            b.queue.lock().entry((self.rank, tag)).or_default().push_back(bytes);
+            b.queue
+                .lock()
+                .entry((self.rank, tag))
+                .or_default()
+                .push_back(bytes);
             b.arrived.notify_all();
         }
         let me = &self.boxes[self.rank];
@@ -125,7 +143,10 @@ impl Transport for LocalTransport {
                     break;
                 }
                 if me.arrived.wait_until(&mut q, deadline).timed_out() {
-                    return Err(Missing { rank: f, sending: false });
+                    return Err(Missing {
+                        rank: f,
+                        sending: false,
+                    });
                 }
             }
         }
@@ -138,10 +159,20 @@ impl Transport for LocalTransport {
 
 #[derive(Debug, thiserror::Error)]
 pub enum ClusterError {
-    #[error("rank {rank} did not answer within {secs:.0} s while {what} (it may have died or hung)")]
-    Timeout { rank: usize, what: String, secs: f64 },
+    #[error(
+        "rank {rank} did not answer within {secs:.0} s while {what} (it may have died or hung)"
+    )]
+    Timeout {
+        rank: usize,
+        what: String,
+        secs: f64,
+    },
     #[error("rank {rank} ({host}) failed: {message}")]
-    Peer { rank: usize, host: String, message: String },
+    Peer {
+        rank: usize,
+        host: String,
+        message: String,
+    },
     #[error(transparent)]
     Local(#[from] DrrError),
     #[error("ranks disagree: {0}")]
@@ -169,7 +200,11 @@ impl Failure {
     fn error(&self, me: usize, local: &mut Option<DrrError>) -> ClusterError {
         match (self.rank == me, local.take()) {
             (true, Some(e)) => ClusterError::Local(e),
-            _ => ClusterError::Peer { rank: self.rank, host: self.host.clone(), message: self.message.clone() },
+            _ => ClusterError::Peer {
+                rank: self.rank,
+                host: self.host.clone(),
+                message: self.message.clone(),
+            },
         }
     }
 }
@@ -200,17 +235,24 @@ fn decode<H: DeserializeOwned>(bytes: &[u8]) -> Result<Result<(H, &[u8]), Failur
     match bytes.first() {
         Some(&OK) if bytes.len() >= 5 => {
             let n = u32::from_le_bytes([bytes[1], bytes[2], bytes[3], bytes[4]]) as usize;
-            let h = bytes.get(5..5 + n).ok_or_else(|| bad("truncated header".into()))?;
+            let h = bytes
+                .get(5..5 + n)
+                .ok_or_else(|| bad("truncated header".into()))?;
             let header = serde_json::from_slice(h).map_err(|e| bad(format!("header: {e}")))?;
             Ok(Ok((header, &bytes[5 + n..])))
         }
-        Some(&FAILED) => Ok(Err(serde_json::from_slice(&bytes[1..]).map_err(|e| bad(format!("failure: {e}")))?)),
+        Some(&FAILED) => Ok(Err(
+            serde_json::from_slice(&bytes[1..]).map_err(|e| bad(format!("failure: {e}")))?
+        )),
         _ => Err(bad(format!("unknown message of {} bytes", bytes.len()))),
     }
 }
 
 fn f32s(bytes: &[u8]) -> Vec<f32> {
-    bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+    bytes
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
 }
 
 fn f32_bytes(v: &[f32]) -> Vec<u8> {
@@ -236,7 +278,12 @@ pub struct Comm<T: Transport> {
 impl<T: Transport> Comm<T> {
     pub fn new(t: T, timeout: Duration) -> Comm<T> {
         let host = t.host();
-        Comm { t, timeout, tag: 0, host }
+        Comm {
+            t,
+            timeout,
+            tag: 0,
+            host,
+        }
     }
     pub fn rank(&self) -> usize {
         self.t.rank()
@@ -258,7 +305,11 @@ impl<T: Transport> Comm<T> {
     }
 
     fn failure(&self, message: impl Into<String>) -> Failure {
-        Failure { rank: self.rank(), host: self.host.clone(), message: message.into() }
+        Failure {
+            rank: self.rank(),
+            host: self.host.clone(),
+            message: message.into(),
+        }
     }
 
     fn exchange(
@@ -269,17 +320,24 @@ impl<T: Transport> Comm<T> {
         timeout: Duration,
         what: &str,
     ) -> Result<Vec<Vec<u8>>, ClusterError> {
-        self.t.exchange(tag, sends, from, Instant::now() + timeout).map_err(|m| ClusterError::Timeout {
-            rank: m.rank,
-            what: what.to_string(),
-            secs: timeout.as_secs_f64(),
-        })
+        self.t
+            .exchange(tag, sends, from, Instant::now() + timeout)
+            .map_err(|m| ClusterError::Timeout {
+                rank: m.rank,
+                what: what.to_string(),
+                secs: timeout.as_secs_f64(),
+            })
     }
 
     /// Every rank's bytes at every rank, in rank order (gathered at rank 0, then broadcast).
     /// Rank 0 waits `timeout` for each rank; the others wait twice as long for rank 0, so that
     /// a missing rank is named by rank 0 rather than rank 0 by everyone.
-    pub fn all_gather(&mut self, mine: Vec<u8>, timeout: Duration, what: &str) -> Result<Vec<Vec<u8>>, ClusterError> {
+    pub fn all_gather(
+        &mut self,
+        mine: Vec<u8>,
+        timeout: Duration,
+        what: &str,
+    ) -> Result<Vec<Vec<u8>>, ClusterError> {
         let (tag, me, n) = (self.next_tag(), self.rank(), self.size());
         if me == 0 {
             let others: Vec<usize> = (1..n).collect();
@@ -293,11 +351,19 @@ impl<T: Transport> Comm<T> {
             for m in &all {
                 packed.extend_from_slice(m);
             }
-            self.exchange(tag, (1..n).map(|r| (r, packed.clone())).collect(), &[], timeout, what)?;
+            self.exchange(
+                tag,
+                (1..n).map(|r| (r, packed.clone())).collect(),
+                &[],
+                timeout,
+                what,
+            )?;
             Ok(all)
         } else {
             self.exchange(tag, vec![(0, mine)], &[], timeout, what)?;
-            let packed = self.exchange(tag, Vec::new(), &[0], 2 * timeout, what)?.remove(0);
+            let packed = self
+                .exchange(tag, Vec::new(), &[0], 2 * timeout, what)?
+                .remove(0);
             unpack(&packed).ok_or_else(|| ClusterError::Protocol("a malformed all-gather".into()))
         }
     }
@@ -334,7 +400,12 @@ impl<T: Transport> Comm<T> {
             Err(e) => (None, Some(e)),
         };
         let msg = local.as_ref().map(|e| e.to_string());
-        let r = self.all_gather_result(msg.map_or(Ok(&()), Err), &mut local, self.timeout.max(SETUP_TIMEOUT), what);
+        let r = self.all_gather_result(
+            msg.map_or(Ok(&()), Err),
+            &mut local,
+            self.timeout.max(SETUP_TIMEOUT),
+            what,
+        );
         r?;
         ok.ok_or_else(|| ClusterError::Protocol("a failure no rank reported".into()))
     }
@@ -354,9 +425,16 @@ impl<T: Transport> Comm<T> {
                 let mut best: Option<(u64, i64)> = None;
                 for _ in 0..ROUNDS {
                     let t0 = now();
-                    let reply = self.exchange(tag, vec![(r, Vec::new())], &[r], t, what)?.remove(0);
+                    let reply = self
+                        .exchange(tag, vec![(r, Vec::new())], &[r], t, what)?
+                        .remove(0);
                     let t1 = now();
-                    let theirs = u64::from_le_bytes(reply.get(..8).and_then(|b| b.try_into().ok()).unwrap_or([0; 8]));
+                    let theirs = u64::from_le_bytes(
+                        reply
+                            .get(..8)
+                            .and_then(|b| b.try_into().ok())
+                            .unwrap_or([0; 8]),
+                    );
                     let rtt = t1.saturating_sub(t0);
                     let offset = ((t0 as i128 + t1 as i128) / 2 - theirs as i128) as i64;
                     if best.is_none_or(|(b, _)| rtt < b) {
@@ -497,7 +575,11 @@ fn shared_split(hellos: &[Hello], me: usize, local: &[DeviceInfo], balances: boo
     for (r, h) in hellos.iter().enumerate() {
         for s in &h.devices {
             devices.push(s.info(devices.len(), r));
-            map.push((r == me).then(|| local.iter().find(|d| d.id.0 == s.local_id).map(|d| d.id)).flatten());
+            map.push(
+                (r == me)
+                    .then(|| local.iter().find(|d| d.id.0 == s.local_id).map(|d| d.id))
+                    .flatten(),
+            );
             summaries.push(s);
         }
     }
@@ -505,11 +587,18 @@ fn shared_split(hellos: &[Hello], me: usize, local: &[DeviceInfo], balances: boo
     let weights = if !balances || devices.len() < 2 {
         vec![1.0; devices.len()]
     } else if summaries.iter().all(|s| s.rays_per_s.is_some()) {
-        summaries.iter().map(|s| s.rays_per_s.unwrap_or(1.0)).collect()
+        summaries
+            .iter()
+            .map(|s| s.rays_per_s.unwrap_or(1.0))
+            .collect()
     } else {
         summaries.iter().map(|s| s.nominal).collect()
     };
-    SharedSplit { devices, weights, local: map }
+    SharedSplit {
+        devices,
+        weights,
+        local: map,
+    }
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -552,19 +641,29 @@ pub fn rank_graphs(graph: &DrrGraph, devices: &[DeviceInfo]) -> RankGraphs {
         let name = partial.node(idx).name.clone();
         match partial.node_mut(idx) {
             DrrNode::GlobalFilter(g) => {
-                let taken = GlobalFilter { ops: std::mem::take(&mut g.ops), on: std::mem::take(&mut g.on) };
+                let taken = GlobalFilter {
+                    ops: std::mem::take(&mut g.ops),
+                    on: std::mem::take(&mut g.on),
+                };
                 if !taken.ops.is_empty() {
                     filters.push((name, taken));
                 }
             }
             DrrNode::Composite(c) if !placeable(&c.on, devices) => {
-                notes.push(format!("{name}: no {:?} device on this rank; compositing on the host", c.on));
+                notes.push(format!(
+                    "{name}: no {:?} device on this rank; compositing on the host",
+                    c.on
+                ));
                 c.on = On::Host;
             }
             _ => {}
         }
     }
-    RankGraphs { partial, filters, notes }
+    RankGraphs {
+        partial,
+        filters,
+        notes,
+    }
 }
 
 /// The image rank 0 filters: a source node with the summed image.
@@ -610,7 +709,10 @@ impl Node for Summed {
     fn describe(&self, ctx: &DescribeCtx<'_>) -> Result<Describe, NodeError> {
         let s: &FinishScene = ctx.scene()?;
         Ok(Describe {
-            outputs: vec![(MemDesc::buffer_f32(s.detector[0] * s.detector[1]), Stage::Frame)],
+            outputs: vec![(
+                MemDesc::buffer_f32(s.detector[0] * s.detector[1]),
+                Stage::Frame,
+            )],
             ..Describe::default()
         })
     }
@@ -619,7 +721,16 @@ impl Node for Summed {
         let out = ctx.output(0);
         let (rows, cols) = (v.rows, v.cols);
         ctx.upload(out, HostBytes::new(v.data.clone()));
-        ctx.set_meta(out, rows * cols * 4, ImageMeta { rows, cols, kind: ImageKind::LineIntegral, window: None });
+        ctx.set_meta(
+            out,
+            rows * cols * 4,
+            ImageMeta {
+                rows,
+                cols,
+                kind: ImageKind::LineIntegral,
+                window: None,
+            },
+        );
         Ok(())
     }
 }
@@ -686,10 +797,16 @@ impl<B: Backend> Finish<B> {
         for (name, f) in filters {
             let mut on = f.on.clone();
             if !placeable(&on, devices) {
-                notes.push(format!("{name}: no {on:?} device on rank 0; filtering on the host"));
+                notes.push(format!(
+                    "{name}: no {on:?} device on rank 0; filtering on the host"
+                ));
                 on = On::Host;
             }
-            nodes.push_str(&format!("{name:?}: GlobalFilter(ops: {}, on: {}),\n", ron(&f.ops)?, ron(&on)?));
+            nodes.push_str(&format!(
+                "{name:?}: GlobalFilter(ops: {}, on: {}),\n",
+                ron(&f.ops)?,
+                ron(&on)?
+            ));
             edges.push_str(&format!("({prev:?}, {name:?}),\n"));
             prev = name.clone();
         }
@@ -701,8 +818,17 @@ impl<B: Backend> Finish<B> {
         Ok(Some(Finish { session }))
     }
 
-    fn run(&mut self, rows: usize, cols: usize, data: Vec<f32>) -> Result<(Image, Frame), DrrError> {
-        let view = FinishView { rows, cols, data: Arc::new(ImageBytes(f32_bytes(&data))) };
+    fn run(
+        &mut self,
+        rows: usize,
+        cols: usize,
+        data: Vec<f32>,
+    ) -> Result<(Image, Frame), DrrError> {
+        let view = FinishView {
+            rows,
+            cols,
+            data: Arc::new(ImageBytes(f32_bytes(&data))),
+        };
         let frame = self.session.render(&view)?;
         let meta = frame
             .output_meta
@@ -713,9 +839,23 @@ impl<B: Backend> Finish<B> {
         let n = meta.rows * meta.cols;
         let data = f32s(&frame.output.bytes()[..n * 4]);
         if let Some(i) = data.iter().position(|v| !v.is_finite()) {
-            return Err(DrrError::Invalid(format!("pixel ({}, {}) is {} (not finite)", i / cols, i % cols, data[i])));
+            return Err(DrrError::Invalid(format!(
+                "pixel ({}, {}) is {} (not finite)",
+                i / cols,
+                i % cols,
+                data[i]
+            )));
         }
-        Ok((Image { rows: meta.rows, cols: meta.cols, kind: meta.kind, window: meta.window, data }, frame))
+        Ok((
+            Image {
+                rows: meta.rows,
+                cols: meta.cols,
+                kind: meta.kind,
+                window: meta.window,
+                data,
+            },
+            frame,
+        ))
     }
 }
 
@@ -784,7 +924,12 @@ fn nonzero_box(image: &[f32], cols: usize, (r0, r1): (usize, usize)) -> Rect {
     if lo_r == usize::MAX {
         Rect::default()
     } else {
-        Rect { row0: lo_r, col0: lo_c, rows: hi_r - lo_r, cols: hi_c - lo_c }
+        Rect {
+            row0: lo_r,
+            col0: lo_c,
+            rows: hi_r - lo_r,
+            cols: hi_c - lo_c,
+        }
     }
 }
 
@@ -881,9 +1026,15 @@ pub enum FaultKind {
 impl Fault {
     /// `rank=R,frame=F,kind=fail|hang|exit`.
     pub fn parse(s: &str) -> Result<Fault, String> {
-        let mut f = Fault { rank: 0, frame: 0, kind: FaultKind::Fail };
+        let mut f = Fault {
+            rank: 0,
+            frame: 0,
+            kind: FaultKind::Fail,
+        };
         for kv in s.split(',').map(str::trim).filter(|p| !p.is_empty()) {
-            let (k, v) = kv.split_once('=').ok_or_else(|| format!("`{kv}`: expected key=value"))?;
+            let (k, v) = kv
+                .split_once('=')
+                .ok_or_else(|| format!("`{kv}`: expected key=value"))?;
             match k {
                 "rank" => f.rank = v.parse().map_err(|_| format!("rank `{v}`"))?,
                 "frame" => f.frame = v.parse().map_err(|_| format!("frame `{v}`"))?,
@@ -1009,18 +1160,27 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
         let balances = policy.is_some_and(|p| !matches!(p, Policy::Equal | Policy::MemoryBalanced));
         let local: Result<(Vec<DeviceInfo>, Hello), DrrError> = (|| {
             if max_detector.contains(&0) {
-                return Err(DrrError::Invalid(format!("detector {max_detector:?} has no pixels")));
+                return Err(DrrError::Invalid(format!(
+                    "detector {max_detector:?} has no pixels"
+                )));
             }
             let devices = match setup.devices {
                 Some(d) => d.to_vec(),
                 None => crate::render::select_devices(exec.devices(), &graph.placement.devices)?,
             };
             let rates: Vec<Option<f64>> = if balances && (n > 1 || devices.len() > 1) {
-                crate::rank::calibrate(exec, &devices).into_iter().map(|r| r.rays_per_s).collect()
+                crate::rank::calibrate(exec, &devices)
+                    .into_iter()
+                    .map(|r| r.rays_per_s)
+                    .collect()
             } else {
                 vec![None; devices.len()]
             };
-            let summaries = devices.iter().zip(rates).map(|(d, r)| DeviceSummary::of(d, r)).collect();
+            let summaries = devices
+                .iter()
+                .zip(rates)
+                .map(|(d, r)| DeviceSummary::of(d, r))
+                .collect();
             let hello = Hello {
                 host: comm.host().to_string(),
                 pid: std::process::id(),
@@ -1035,10 +1195,14 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
         };
         let mine = match &local {
             Some((_, h)) => Ok(h),
-            None => Err(local_err.as_ref().map(|e| e.to_string()).unwrap_or_default()),
+            None => Err(local_err
+                .as_ref()
+                .map(|e| e.to_string())
+                .unwrap_or_default()),
         };
         let hellos = comm.all_gather_result(mine, &mut local_err, slow, "exchanging devices")?;
-        let (devices, _) = local.ok_or_else(|| ClusterError::Protocol("no devices and no error".into()))?;
+        let (devices, _) =
+            local.ok_or_else(|| ClusterError::Protocol("no devices and no error".into()))?;
         if let Some(r) = hellos.iter().position(|h| h.digest != hellos[0].digest) {
             return Err(ClusterError::Mismatch(format!(
                 "rank {r} ({}) renders another graph or detector than rank 0; every rank must get the same arguments",
@@ -1071,10 +1235,14 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
                     } else if dynamic {
                         // Re-splits move bricks anywhere: every rank needs every voxel.
                         notes.push("policy Dynamic: each rank reads the whole volume".into());
-                        (Arc::new(read(&Region::all(probe.volume.dims))?.volume), None)
+                        (
+                            Arc::new(read(&Region::all(probe.volume.dims))?.volume),
+                            None,
+                        )
                     } else {
                         let probe = Arc::new(probe.volume);
-                        let region = bricks_region(&partial, &devices, &share, &probe, max_detector)?;
+                        let region =
+                            bricks_region(&partial, &devices, &share, &probe, max_detector)?;
                         let part = read(&region)?;
                         (Arc::new(part.volume), (!part.whole).then_some(region))
                     }
@@ -1088,8 +1256,11 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
                 ..Setup::default()
             };
             let renderer = Renderer::with(exec, partial.clone(), vol, s)?;
-            let finish =
-                if me == 0 { Finish::new(exec, &graphs.filters, &devices, max_detector, &mut notes)? } else { None };
+            let finish = if me == 0 {
+                Finish::new(exec, &graphs.filters, &devices, max_detector, &mut notes)?
+            } else {
+                None
+            };
             Ok((renderer, finish, read))
         })();
         let (setup_local, mut local_err) = match setup_local {
@@ -1113,9 +1284,17 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
         });
         let msg = match &ready {
             Some(r) => Ok(r),
-            None => Err(local_err.as_ref().map(|e| e.to_string()).unwrap_or_default()),
+            None => Err(local_err
+                .as_ref()
+                .map(|e| e.to_string())
+                .unwrap_or_default()),
         };
-        let ranks = comm.all_gather_result(msg, &mut local_err, slow, "setting up (reading and uploading bricks)")?;
+        let ranks = comm.all_gather_result(
+            msg,
+            &mut local_err,
+            slow,
+            "setting up (reading and uploading bricks)",
+        )?;
         let (renderer, finish, _) =
             setup_local.ok_or_else(|| ClusterError::Protocol("setup failed silently".into()))?;
         let trace = setup.trace.then(|| Trace::for_session(renderer.session()));
@@ -1152,7 +1331,9 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
     }
     /// The layout over every rank's devices.
     pub fn share(&self) -> &SharedSplit {
-        self.renderer.share().expect("a cluster renderer's bricks are shared")
+        self.renderer
+            .share()
+            .expect("a cluster renderer's bricks are shared")
     }
     /// How many times the Dynamic policy re-split the bricks.
     pub fn rebalances(&self) -> usize {
@@ -1167,7 +1348,13 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
     fn span(&mut self, name: &str, start_ns: u64, bytes: usize) {
         let end_ns = self.renderer.session().executor().now_ns();
         if self.trace.is_some() {
-            self.spans.push(Span { name: name.into(), frame: self.frames, start_ns, end_ns, bytes });
+            self.spans.push(Span {
+                name: name.into(),
+                frame: self.frames,
+                start_ns,
+                end_ns,
+                bytes,
+            });
         }
     }
 
@@ -1190,7 +1377,11 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
         }
         let (rows, cols) = (view.projection.rows, view.projection.cols);
         let scheme = self.compositing.resolve(n, rows * cols);
-        let owners = if scheme == Compositing::DirectSend { n } else { 1 };
+        let owners = if scheme == Compositing::DirectSend {
+            n
+        } else {
+            1
+        };
         let timeout = self.comm.timeout;
         let what = format!("compositing frame {frame_no}");
 
@@ -1199,7 +1390,9 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
         let mut local_err: Option<DrrError> = None;
         let rendered = match self.fault {
             Some(f) if f.rank == me && f.frame == frame_no && f.kind == FaultKind::Fail => {
-                Err(DrrError::Invalid(format!("fault injected at frame {frame_no} (DRR_MPI_FAULT)")))
+                Err(DrrError::Invalid(format!(
+                    "fault injected at frame {frame_no} (DRR_MPI_FAULT)"
+                )))
             }
             _ => self.renderer.render_view_frame(view),
         };
@@ -1215,8 +1408,16 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
             t.push_frame(f);
         }
         let march: Vec<Option<u64>> = {
-            let times = local.as_ref().map(crate::rank::march_time_by_device).unwrap_or_default();
-            self.renderer.plan().devices.iter().map(|d| times.iter().find(|(k, _)| *k == d.id.0).map(|t| t.1)).collect()
+            let times = local
+                .as_ref()
+                .map(crate::rank::march_time_by_device)
+                .unwrap_or_default();
+            self.renderer
+                .plan()
+                .devices
+                .iter()
+                .map(|d| times.iter().find(|(k, _)| *k == d.id.0).map(|t| t.1))
+                .collect()
         };
         let failure = local_err.as_ref().map(|e| self.comm.failure(e.to_string()));
 
@@ -1237,8 +1438,12 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
                     }
                     let body = f32_bytes(&crop(&p.data, cols, rect));
                     moved += body.len();
-                    let header =
-                        RankFrame { render_ns: t_done - t_start, done_ns: t_done, march_ns: march.clone(), rect };
+                    let header = RankFrame {
+                        render_ns: t_done - t_start,
+                        done_ns: t_done,
+                        march_ns: march.clone(),
+                        rect,
+                    };
                     encode(&header, &body)
                 }
                 (_, Some(f)) => encode_failed(f),
@@ -1249,7 +1454,11 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
             }
         }
         let owner = me < owners;
-        let from: Vec<usize> = if owner { (0..n).filter(|&q| q != me).collect() } else { Vec::new() };
+        let from: Vec<usize> = if owner {
+            (0..n).filter(|&q| q != me).collect()
+        } else {
+            Vec::new()
+        };
         let got = self.comm.exchange(tag, sends, &from, timeout, &what)?;
         let bytes_in: usize = got.iter().map(Vec::len).sum();
         self.span("mpi: exchange", t1, moved);
@@ -1259,7 +1468,11 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
         let mut first_failure: Option<Failure> = failure.clone();
         let mut infos: Vec<RankFrame> = vec![RankFrame::default(); n];
         let mut acc: Vec<f32> = Vec::new();
-        let (r0, r1) = if owner { band(me, owners, rows) } else { (0, 0) };
+        let (r0, r1) = if owner {
+            band(me, owners, rows)
+        } else {
+            (0, 0)
+        };
         if owner {
             acc = vec![0f32; (r1 - r0) * cols];
             let mut msgs = got.iter();
@@ -1277,13 +1490,18 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
                     }
                     continue;
                 }
-                let m = msgs.next().ok_or_else(|| ClusterError::Protocol("a message is missing".into()))?;
+                let m = msgs
+                    .next()
+                    .ok_or_else(|| ClusterError::Protocol("a message is missing".into()))?;
                 match decode::<RankFrame>(m)? {
                     Ok((h, body)) => {
                         let r = h.rect;
-                        let inside = r.rows == 0 || (r.row0 >= r0 && r.row0 + r.rows <= r1 && r.col0 + r.cols <= cols);
+                        let inside = r.rows == 0
+                            || (r.row0 >= r0 && r.row0 + r.rows <= r1 && r.col0 + r.cols <= cols);
                         if !inside || r.rows * r.cols * 4 != body.len() {
-                            return Err(ClusterError::Protocol(format!("rank {q} sent a box outside band {me}")));
+                            return Err(ClusterError::Protocol(format!(
+                                "rank {q} sent a box outside band {me}"
+                            )));
                         }
                         add_rect(&mut acc, cols, r0, h.rect, &f32s(body));
                         *info = h;
@@ -1316,7 +1534,11 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
                     Ok((_, body)) if body.len() == (s1 - s0) * cols * 4 => {
                         img[s0 * cols..s1 * cols].copy_from_slice(&f32s(body));
                     }
-                    Ok(_) => return Err(ClusterError::Protocol(format!("rank {b} sent a band of the wrong size"))),
+                    Ok(_) => {
+                        return Err(ClusterError::Protocol(format!(
+                            "rank {b} sent a band of the wrong size"
+                        )));
+                    }
                     Err(f) => {
                         if first_failure.as_ref().is_none_or(|g| f.rank < g.rank) {
                             first_failure = Some(f);
@@ -1328,10 +1550,19 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
         } else if owner {
             let msg = match &first_failure {
                 Some(f) => encode_failed(f),
-                None => encode(&Rect { row0: r0, col0: 0, rows: r1 - r0, cols }, &f32_bytes(&acc)),
+                None => encode(
+                    &Rect {
+                        row0: r0,
+                        col0: 0,
+                        rows: r1 - r0,
+                        cols,
+                    },
+                    &f32_bytes(&acc),
+                ),
             };
             moved += msg.len();
-            self.comm.exchange(tag, vec![(0, msg)], &[], timeout, &what)?;
+            self.comm
+                .exchange(tag, vec![(0, msg)], &[], timeout, &what)?;
         }
         self.span("mpi: collect", t3, collected_in);
         let t_sum = self.now();
@@ -1347,7 +1578,13 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
                 let t4 = self.now();
                 let finished = match &mut self.finish {
                     Some(f) => f.run(rows, cols, data).map(|(i, _)| i),
-                    None => Ok(Image { rows, cols, kind: ImageKind::LineIntegral, window: None, data }),
+                    None => Ok(Image {
+                        rows,
+                        cols,
+                        kind: ImageKind::LineIntegral,
+                        window: None,
+                        data,
+                    }),
                 };
                 filter_ns = self.now() - t4;
                 if self.finish.is_some() {
@@ -1361,11 +1598,15 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
                     }
                 }
             }
-            let march_all: Vec<Option<u64>> = infos.iter().flat_map(|i| i.march_ns.iter().copied()).collect();
+            let march_all: Vec<Option<u64>> = infos
+                .iter()
+                .flat_map(|i| i.march_ns.iter().copied())
+                .collect();
             if first_failure.is_none() {
                 if let Some(b) = &mut self.balancer {
                     let share = self.renderer.share().expect("shared");
-                    let t: Vec<Option<f64>> = march_all.iter().map(|t| t.map(|v| v as f64)).collect();
+                    let t: Vec<Option<f64>> =
+                        march_all.iter().map(|t| t.map(|v| v as f64)).collect();
                     if t.len() == share.weights.len() {
                         if let Some(w) = b.observe_times(&share.weights, &t) {
                             let total: f64 = w.iter().sum();
@@ -1394,16 +1635,31 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
         let tag = self.comm.next_tag();
         let t5 = self.now();
         let status = if me == 0 {
-            let s = Status { failed: first_failure.clone(), rebalance: rebalance.clone() };
+            let s = Status {
+                failed: first_failure.clone(),
+                rebalance: rebalance.clone(),
+            };
             let msg = encode(&s, &[]);
-            self.comm.exchange(tag, (1..n).map(|r| (r, msg.clone())).collect(), &[], timeout, &what)?;
+            self.comm.exchange(
+                tag,
+                (1..n).map(|r| (r, msg.clone())).collect(),
+                &[],
+                timeout,
+                &what,
+            )?;
             s
         } else {
             // Longer than rank 0 waits for the others, so that rank 0 names a missing rank.
-            let m = self.comm.exchange(tag, Vec::new(), &[0], 3 * timeout, &what)?.remove(0);
+            let m = self
+                .comm
+                .exchange(tag, Vec::new(), &[0], 3 * timeout, &what)?
+                .remove(0);
             match decode::<Status>(&m)? {
                 Ok((s, _)) => s,
-                Err(f) => Status { failed: Some(f), rebalance: None },
+                Err(f) => Status {
+                    failed: Some(f),
+                    rebalance: None,
+                },
             }
         };
         self.span("mpi: status", t5, 0);
@@ -1417,8 +1673,13 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
         if let Some(s) = &mut stats {
             s.bytes_moved = moved;
         }
-        let local = local.ok_or_else(|| ClusterError::Protocol("a frame without a render".into()))?;
-        Ok(ClusterFrame { image: out_image, local, stats })
+        let local =
+            local.ok_or_else(|| ClusterError::Protocol("a frame without a render".into()))?;
+        Ok(ClusterFrame {
+            image: out_image,
+            local,
+            stats,
+        })
     }
 
     /// Writes one Perfetto trace of every rank's frames (all ranks call it): each rank is a
@@ -1445,15 +1706,24 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
             }
         }
         let bytes = serde_json::to_vec(&json).map_err(|e| ClusterError::Protocol(e.to_string()))?;
-        let all = self.comm.all_gather(bytes, self.comm.timeout.max(SETUP_TIMEOUT), "collecting traces")?;
+        let all = self.comm.all_gather(
+            bytes,
+            self.comm.timeout.max(SETUP_TIMEOUT),
+            "collecting traces",
+        )?;
         if me != 0 {
             return Ok(None);
         }
         let mut parts = Vec::new();
         for (r, b) in all.iter().enumerate() {
-            let v: Value = serde_json::from_slice(b).map_err(|e| ClusterError::Protocol(e.to_string()))?;
+            let v: Value =
+                serde_json::from_slice(b).map_err(|e| ClusterError::Protocol(e.to_string()))?;
             let host = self.ranks.get(r).map_or("?", |i| i.host.as_str());
-            parts.push((format!("rank {r} ({host})"), self.offsets.get(r).map_or(0, |o| o.0), v));
+            parts.push((
+                format!("rank {r} ({host})"),
+                self.offsets.get(r).map_or(0, |o| o.0),
+                v,
+            ));
         }
         let mut merged = drr_engine::trace::merge_chrome(&parts);
         merged["otherData"]["clock_offsets_to_rank0"] = json!(
@@ -1467,8 +1737,10 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
             "Cristian: ping-pong from rank 0 at setup; offset from the shortest of 5 round trips, error within half of it"
         );
         let out = serde_json::to_vec(&merged).map_err(|e| ClusterError::Protocol(e.to_string()))?;
-        drr_engine::trace::write_atomic(path, &out)
-            .map_err(|e| DrrError::Io { path: path.display().to_string(), message: e.to_string() })?;
+        drr_engine::trace::write_atomic(path, &out).map_err(|e| DrrError::Io {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        })?;
         Ok(Some(path.to_path_buf()))
     }
 
@@ -1500,12 +1772,24 @@ fn bricks_region(
     probe: &Arc<Volume>,
     detector: [usize; 2],
 ) -> Result<Region, DrrError> {
-    let scene = Scene { volume: probe.clone(), detector };
-    let plan = drr_engine::Plan::build_shared(graph, devices, &share.local_weights(devices), &scene, Some(share))?;
+    let scene = Scene {
+        volume: probe.clone(),
+        detector,
+    };
+    let plan = drr_engine::Plan::build_shared(
+        graph,
+        devices,
+        &share.local_weights(devices),
+        &scene,
+        Some(share),
+    )?;
     Ok(plan
         .parts
         .iter()
         .filter_map(|p| p.info.downcast_ref::<BrickPart>())
-        .map(|b| Region { start: b.brick.stored_start, end: b.brick.stored_end })
+        .map(|b| Region {
+            start: b.brick.stored_start,
+            end: b.brick.stored_end,
+        })
         .fold(Region::EMPTY, |a, b| a.union(&b)))
 }

@@ -18,7 +18,11 @@ pub fn dot(a: Vec3, b: Vec3) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 pub fn cross(a: Vec3, b: Vec3) -> Vec3 {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
 }
 pub fn norm(a: Vec3) -> f64 {
     dot(a, a).sqrt()
@@ -36,7 +40,10 @@ pub struct Affine {
 }
 
 impl Affine {
-    pub const IDENTITY: Affine = Affine { m: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], t: [0.0; 3] };
+    pub const IDENTITY: Affine = Affine {
+        m: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+        t: [0.0; 3],
+    };
 
     pub fn apply(&self, x: Vec3) -> Vec3 {
         add(self.linear(x), self.t)
@@ -52,11 +59,15 @@ impl Affine {
                 *v = (0..3).map(|k| next.m[r][k] * self.m[k][c]).sum();
             }
         }
-        Affine { m, t: next.apply(self.t) }
+        Affine {
+            m,
+            t: next.apply(self.t),
+        }
     }
     pub fn determinant(&self) -> f64 {
         let m = &self.m;
-        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
             + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
     }
     /// None when the map is singular.
@@ -83,7 +94,10 @@ impl Affine {
                 (m[0][0] * m[1][1] - m[0][1] * m[1][0]) / d,
             ],
         ];
-        let lin = Affine { m: inv, t: [0.0; 3] };
+        let lin = Affine {
+            m: inv,
+            t: [0.0; 3],
+        };
         let t = scale(lin.apply(self.t), -1.0);
         Some(Affine { m: inv, t })
     }
@@ -112,7 +126,13 @@ pub struct Projection {
 
 impl Projection {
     pub fn pixel_centre(&self, row: f64, col: f64) -> Vec3 {
-        add(self.pixel00_in_world, add(scale(self.col_step_in_world, col), scale(self.row_step_in_world, row)))
+        add(
+            self.pixel00_in_world,
+            add(
+                scale(self.col_step_in_world, col),
+                scale(self.row_step_in_world, row),
+            ),
+        )
     }
 
     /// Detector normal pointing from the detector towards the source.
@@ -158,8 +178,15 @@ impl Projection {
         };
         // World point x maps to pixel (r,c) when x - s is parallel to p00 + c a + r b - s.
         // With B = [a b (p00 - s)] (columns), (c, r, 1) * w = B^-1 (x - s).
-        let (a, b, o) = (self.col_step_in_world, self.row_step_in_world, sub(self.pixel00_in_world, s));
-        let bmat = Affine { m: [[a[0], b[0], o[0]], [a[1], b[1], o[1]], [a[2], b[2], o[2]]], t: [0.0; 3] };
+        let (a, b, o) = (
+            self.col_step_in_world,
+            self.row_step_in_world,
+            sub(self.pixel00_in_world, s),
+        );
+        let bmat = Affine {
+            m: [[a[0], b[0], o[0]], [a[1], b[1], o[1]], [a[2], b[2], o[2]]],
+            t: [0.0; 3],
+        };
         let inv = bmat.inverse()?;
         let ts = inv.linear(s);
         let mut p = [[0.0; 4]; 3];
@@ -238,11 +265,17 @@ impl ConeBeam {
         let [rows, cols] = self.dim;
         let ps_row = self.detector_size_mm[0] / rows as f64;
         let ps_col = self.detector_size_mm[1] / cols as f64;
-        let [ic_r, ic_c] = self.image_center_px.unwrap_or([(rows as f64 - 1.0) / 2.0, (cols as f64 - 1.0) / 2.0]);
+        let [ic_r, ic_c] = self
+            .image_center_px
+            .unwrap_or([(rows as f64 - 1.0) / 2.0, (cols as f64 - 1.0) / 2.0]);
         let col_step = scale(right, ps_col);
         let row_step = scale(up, -ps_row);
         let pixel00 = sub(sub(centre, scale(col_step, ic_c)), scale(row_step, ic_r));
-        let src = if self.parallel { Source::Direction(scale(n, -1.0)) } else { Source::Point(source) };
+        let src = if self.parallel {
+            Source::Direction(scale(n, -1.0))
+        } else {
+            Source::Point(source)
+        };
         Projection {
             rows,
             cols,
@@ -271,9 +304,21 @@ pub struct Pose {
 
 pub fn rotation_xyz_deg(r: Vec3) -> [[f64; 3]; 3] {
     let (a, b, c) = (r[0].to_radians(), r[1].to_radians(), r[2].to_radians());
-    let rx = [[1.0, 0.0, 0.0], [0.0, a.cos(), -a.sin()], [0.0, a.sin(), a.cos()]];
-    let ry = [[b.cos(), 0.0, b.sin()], [0.0, 1.0, 0.0], [-b.sin(), 0.0, b.cos()]];
-    let rz = [[c.cos(), -c.sin(), 0.0], [c.sin(), c.cos(), 0.0], [0.0, 0.0, 1.0]];
+    let rx = [
+        [1.0, 0.0, 0.0],
+        [0.0, a.cos(), -a.sin()],
+        [0.0, a.sin(), a.cos()],
+    ];
+    let ry = [
+        [b.cos(), 0.0, b.sin()],
+        [0.0, 1.0, 0.0],
+        [-b.sin(), 0.0, b.cos()],
+    ];
+    let rz = [
+        [c.cos(), -c.sin(), 0.0],
+        [c.sin(), c.cos(), 0.0],
+        [0.0, 0.0, 1.0],
+    ];
     let lin = |m| Affine { m, t: [0.0; 3] };
     lin(rx).then(&lin(ry)).then(&lin(rz)).m
 }
@@ -282,9 +327,15 @@ impl Pose {
     /// The pose as a world-to-world map, given the volume's centre.
     pub fn world_from_volume(&self, volume_centre_mm: Vec3) -> Affine {
         let c = self.centre_mm.unwrap_or(volume_centre_mm);
-        let r = Affine { m: rotation_xyz_deg(self.rotation_deg), t: [0.0; 3] };
+        let r = Affine {
+            m: rotation_xyz_deg(self.rotation_deg),
+            t: [0.0; 3],
+        };
         let rc = r.linear(c);
-        Affine { m: r.m, t: add(sub(c, rc), self.translation_mm) }
+        Affine {
+            m: r.m,
+            t: add(sub(c, rc), self.translation_mm),
+        }
     }
 
     pub fn is_identity(&self) -> bool {
@@ -299,7 +350,9 @@ pub struct GeometryError(pub String);
 
 fn finite_all(name: &str, v: &[f64]) -> Result<(), GeometryError> {
     match v.iter().find(|x| !x.is_finite()) {
-        Some(x) => Err(GeometryError(format!("{name} contains {x}, which is not finite"))),
+        Some(x) => Err(GeometryError(format!(
+            "{name} contains {x}, which is not finite"
+        ))),
         None => Ok(()),
     }
 }
@@ -329,16 +382,27 @@ impl Projection {
 
     /// A 3x4 projection matrix P with (c w, r w, w) = P (x, y, z, 1); the detector sits
     /// `sid_mm` in front of the camera centre along the principal axis.
-    pub fn from_matrix(p: [[f64; 4]; 3], rows: usize, cols: usize, sid_mm: f64) -> Result<Projection, GeometryError> {
+    pub fn from_matrix(
+        p: [[f64; 4]; 3],
+        rows: usize,
+        cols: usize,
+        sid_mm: f64,
+    ) -> Result<Projection, GeometryError> {
         finite_all("the projection matrix", &p.concat())?;
         if rows == 0 || cols == 0 {
-            return Err(GeometryError(format!("detector {rows}x{cols} has no pixels")));
+            return Err(GeometryError(format!(
+                "detector {rows}x{cols} has no pixels"
+            )));
         }
         if !(sid_mm.is_finite() && sid_mm > 0.0) {
             return Err(GeometryError(format!("sid_mm {sid_mm} must be positive")));
         }
         let mut m = Affine {
-            m: [[p[0][0], p[0][1], p[0][2]], [p[1][0], p[1][1], p[1][2]], [p[2][0], p[2][1], p[2][2]]],
+            m: [
+                [p[0][0], p[0][1], p[0][2]],
+                [p[1][0], p[1][1], p[1][2]],
+                [p[2][0], p[2][1], p[2][2]],
+            ],
             t: [p[0][3], p[1][3], p[2][3]],
         };
         // P and -P are the same camera; choose the sign that puts points in front at w > 0.
@@ -346,7 +410,9 @@ impl Projection {
             m.m = m.m.map(|row| row.map(|v| -v));
             m.t = scale(m.t, -1.0);
         }
-        let inv = m.inverse().ok_or_else(|| GeometryError("the projection matrix's left 3x3 is singular".into()))?;
+        let inv = m
+            .inverse()
+            .ok_or_else(|| GeometryError("the projection matrix's left 3x3 is singular".into()))?;
         let centre = scale(inv.linear(m.t), -1.0);
         // Points X = C + w M^-1 (c, r, 1) have depth w / |m3| along the principal axis.
         let w = sid_mm * norm(m.m[2]);
@@ -363,19 +429,34 @@ impl Projection {
     /// Checks that the view can be rendered: finite, non-degenerate, with pixels.
     pub fn validate(&self) -> Result<(), GeometryError> {
         if self.rows == 0 || self.cols == 0 {
-            return Err(GeometryError(format!("detector {}x{} has no pixels", self.rows, self.cols)));
+            return Err(GeometryError(format!(
+                "detector {}x{} has no pixels",
+                self.rows, self.cols
+            )));
         }
         let s = match self.source {
             Source::Point(s) | Source::Direction(s) => s,
         };
         finite_all("the source", &s)?;
-        finite_all("the detector", &[self.pixel00_in_world, self.col_step_in_world, self.row_step_in_world].concat())?;
+        finite_all(
+            "the detector",
+            &[
+                self.pixel00_in_world,
+                self.col_step_in_world,
+                self.row_step_in_world,
+            ]
+            .concat(),
+        )?;
         if norm(cross(self.col_step_in_world, self.row_step_in_world)) < 1e-12 {
-            return Err(GeometryError("detector rows and columns are parallel or zero".into()));
+            return Err(GeometryError(
+                "detector rows and columns are parallel or zero".into(),
+            ));
         }
         if let Source::Direction(d) = self.source {
             if norm(d) < 1e-12 || dot(normalize(d), self.normal()).abs() < 1e-9 {
-                return Err(GeometryError("parallel rays run along the detector plane".into()));
+                return Err(GeometryError(
+                    "parallel rays run along the detector plane".into(),
+                ));
             }
         }
         Ok(())
@@ -419,7 +500,9 @@ impl ConeBeam {
             if v.is_finite() && v > 0.0 {
                 Ok(())
             } else {
-                Err(GeometryError(format!("{name} {v} must be positive and finite")))
+                Err(GeometryError(format!(
+                    "{name} {v} must be positive and finite"
+                )))
             }
         };
         positive("--sad", self.sad_mm)?;
@@ -432,7 +515,10 @@ impl ConeBeam {
         finite_all("--isocenter", &self.isocenter_mm)?;
         finite_all("--vup", &self.vup)?;
         if !self.gantry_angle_deg.is_finite() {
-            return Err(GeometryError(format!("--gantry-angle {} is not finite", self.gantry_angle_deg)));
+            return Err(GeometryError(format!(
+                "--gantry-angle {} is not finite",
+                self.gantry_angle_deg
+            )));
         }
         if let Some(ic) = self.image_center_px {
             finite_all("--image-center", &ic)?;
@@ -445,7 +531,10 @@ impl ConeBeam {
         }
         let n = self.source_direction();
         if norm(sub(self.vup, scale(n, dot(self.vup, n)))) < 1e-9 {
-            return Err(GeometryError(format!("--vup {:?} is parallel to the detector normal {n:?}", self.vup)));
+            return Err(GeometryError(format!(
+                "--vup {:?} is parallel to the detector normal {n:?}",
+                self.vup
+            )));
         }
         Ok(())
     }

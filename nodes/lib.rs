@@ -37,7 +37,8 @@ pub mod volume;
 pub use drr_engine as engine;
 pub use geometry::{ConeBeam, Projection, Source};
 pub use render::{
-    DrrError, DrrGraph, Image, Renderer, Setup, Warning, load_graph, open_opencl, open_simulated, parse_graph,
+    DrrError, DrrGraph, Image, Renderer, Setup, Warning, load_graph, open_opencl, open_simulated,
+    parse_graph,
 };
 pub use vocab::{DrrNode, ImageKind};
 pub use volume::{Units, Volume};

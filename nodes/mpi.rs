@@ -139,10 +139,19 @@ impl Transport for MpiTransport {
                 }
                 if Instant::now() >= deadline {
                     let missing = match got.iter().position(Option::is_none) {
-                        Some(i) => Missing { rank: from[i], sending: false },
+                        Some(i) => Missing {
+                            rank: from[i],
+                            sending: false,
+                        },
                         None => {
-                            let to = pending.iter().find(|(_, r)| r.is_some()).map_or(0, |(to, _)| *to);
-                            Missing { rank: to, sending: true }
+                            let to = pending
+                                .iter()
+                                .find(|(_, r)| r.is_some())
+                                .map_or(0, |(to, _)| *to);
+                            Missing {
+                                rank: to,
+                                sending: true,
+                            }
                         }
                     };
                     // The job is ending (the caller aborts it): leave unfinished sends to MPI,

@@ -25,15 +25,23 @@ use crate::vocab::ImageKind;
 pub const SUPPORTED: &[&str] = &["png", "tif", "tiff", "pfm", "npy", "raw"];
 
 fn io_err(path: &Path, e: impl std::fmt::Display) -> DrrError {
-    DrrError::Io { path: path.display().to_string(), message: e.to_string() }
+    DrrError::Io {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    }
 }
 
 /// A temporary name beside `path`, unique within this process (pid + counter) so concurrent
 /// writers of the same target do not share one.
 fn temp_path(path: &Path) -> Result<PathBuf, DrrError> {
     static NEXT: AtomicU64 = AtomicU64::new(0);
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let name = path.file_name().ok_or_else(|| io_err(path, "not a file name"))?;
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let name = path
+        .file_name()
+        .ok_or_else(|| io_err(path, "not a file name"))?;
     Ok(dir.join(format!(
         ".{}.tmp{}-{}",
         name.to_string_lossy(),
@@ -113,7 +121,10 @@ pub fn encode_png16(image: &Image) -> Result<(Vec<u8>, (f32, f32)), String> {
 }
 
 /// 16-bit grayscale PNG with `window` mapped to [0, 65535] (a batch shares one window).
-pub fn encode_png16_window(image: &Image, (lo, hi): (f32, f32)) -> Result<(Vec<u8>, (f32, f32)), String> {
+pub fn encode_png16_window(
+    image: &Image,
+    (lo, hi): (f32, f32),
+) -> Result<(Vec<u8>, (f32, f32)), String> {
     let span = if hi > lo { hi - lo } else { 1.0 };
     let mut px = Vec::with_capacity(image.data.len() * 2);
     for &v in &image.data {
@@ -129,8 +140,10 @@ pub fn encode_png16_window(image: &Image, (lo, hi): (f32, f32)) -> Result<(Vec<u
             (ImageKind::Display16, Some(w)) => w,
             _ => (lo, hi),
         };
-        enc.add_text_chunk("drr:window".into(), format!("{wlo} {whi}")).map_err(|e| e.to_string())?;
-        enc.add_text_chunk("drr:kind".into(), format!("{:?}", image.kind)).map_err(|e| e.to_string())?;
+        enc.add_text_chunk("drr:window".into(), format!("{wlo} {whi}"))
+            .map_err(|e| e.to_string())?;
+        enc.add_text_chunk("drr:kind".into(), format!("{:?}", image.kind))
+            .map_err(|e| e.to_string())?;
         let mut w = enc.write_header().map_err(|e| e.to_string())?;
         w.write_image_data(&px).map_err(|e| e.to_string())?;
     }
@@ -143,9 +156,14 @@ pub fn encode_tiff(image: &Image) -> Result<Vec<u8>, String> {
     let mut cursor = std::io::Cursor::new(Vec::new());
     {
         let mut enc = TiffEncoder::new(&mut cursor).map_err(|e| e.to_string())?;
-        let mut page = enc.new_image::<Gray32Float>(image.cols as u32, image.rows as u32).map_err(|e| e.to_string())?;
+        let mut page = enc
+            .new_image::<Gray32Float>(image.cols as u32, image.rows as u32)
+            .map_err(|e| e.to_string())?;
         page.encoder()
-            .write_tag(tiff::tags::Tag::ImageDescription, format!("drr {:?}", image.kind).as_str())
+            .write_tag(
+                tiff::tags::Tag::ImageDescription,
+                format!("drr {:?}", image.kind).as_str(),
+            )
             .map_err(|e| e.to_string())?;
         page.write_data(&image.data).map_err(|e| e.to_string())?;
     }
@@ -171,7 +189,11 @@ pub fn encode_pfm(image: &Image) -> Vec<u8> {
 pub fn encode_npy(shape: &[usize], data: impl Iterator<Item = f32>) -> Vec<u8> {
     let dims: Vec<String> = shape.iter().map(usize::to_string).collect();
     // A one-element tuple needs its trailing comma.
-    let tuple = if dims.len() == 1 { format!("({},)", dims[0]) } else { format!("({})", dims.join(", ")) };
+    let tuple = if dims.len() == 1 {
+        format!("({},)", dims[0])
+    } else {
+        format!("({})", dims.join(", "))
+    };
     let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {tuple}, }}");
     // magic (6) + version (2) + header length (2) + header + '\n'
     let unpadded = 10 + header.len() + 1;
@@ -210,13 +232,24 @@ pub fn mhd_header(image: &Image, data_file: &str, opts: &OutputOptions) -> Strin
 }
 
 fn extension(path: &Path) -> Result<String, DrrError> {
-    let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase).unwrap_or_default();
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase)
+        .unwrap_or_default();
     if SUPPORTED.contains(&ext.as_str()) {
         return Ok(ext);
     }
     let list: Vec<String> = SUPPORTED.iter().map(|e| format!(".{e}")).collect();
-    let what = if ext.is_empty() { "no extension".to_string() } else { format!("unsupported output format `.{ext}`") };
-    Err(io_err(path, format!("{what} (supported: {})", list.join(", "))))
+    let what = if ext.is_empty() {
+        "no extension".to_string()
+    } else {
+        format!("unsupported output format `.{ext}`")
+    };
+    Err(io_err(
+        path,
+        format!("{what} (supported: {})", list.join(", ")),
+    ))
 }
 
 /// Refuses images whose data does not match their shape or holds NaN or infinity.
@@ -224,13 +257,23 @@ fn check(path: &Path, image: &Image) -> Result<(), DrrError> {
     if image.rows == 0 || image.cols == 0 || image.data.len() != image.rows * image.cols {
         return Err(io_err(
             path,
-            format!("image of {}x{} pixels holds {} values; not written", image.rows, image.cols, image.data.len()),
+            format!(
+                "image of {}x{} pixels holds {} values; not written",
+                image.rows,
+                image.cols,
+                image.data.len()
+            ),
         ));
     }
     if let Some(i) = image.data.iter().position(|v| !v.is_finite()) {
         return Err(io_err(
             path,
-            format!("pixel ({}, {}) is {} (not finite); not written", i / image.cols, i % image.cols, image.data[i]),
+            format!(
+                "pixel ({}, {}) is {} (not finite); not written",
+                i / image.cols,
+                i % image.cols,
+                image.data[i]
+            ),
         ));
     }
     Ok(())
@@ -253,9 +296,15 @@ pub fn check_target(path: &Path) -> Result<(), DrrError> {
 
 /// Checks that the directory `path` is to be written in exists.
 pub fn check_dir(path: &Path) -> Result<(), DrrError> {
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
     if !dir.is_dir() {
-        return Err(io_err(path, format!("directory {} does not exist", dir.display())));
+        return Err(io_err(
+            path,
+            format!("directory {} does not exist", dir.display()),
+        ));
     }
     Ok(())
 }
@@ -272,28 +321,47 @@ fn encode_one(
     let float = |what: &str| format!("{what} (values as rendered, {:?}; no window)", image.kind);
     Ok(match ext {
         "png" => {
-            let (bytes, (lo, hi)) = encode_png16_window(image, png_window).map_err(|e| io_err(path, e))?;
-            (vec![(p, bytes)], format!("16-bit PNG, window [{lo}, {hi}] -> [0, 65535]"))
+            let (bytes, (lo, hi)) =
+                encode_png16_window(image, png_window).map_err(|e| io_err(path, e))?;
+            (
+                vec![(p, bytes)],
+                format!("16-bit PNG, window [{lo}, {hi}] -> [0, 65535]"),
+            )
         }
         "tif" | "tiff" => {
             let bytes = encode_tiff(image).map_err(|e| io_err(path, e))?;
             (vec![(p, bytes)], float("float32 TIFF"))
         }
-        "pfm" => (vec![(p, encode_pfm(image))], float("float32 PFM, rows bottom to top")),
+        "pfm" => (
+            vec![(p, encode_pfm(image))],
+            float("float32 PFM, rows bottom to top"),
+        ),
         "npy" => (
-            vec![(p, encode_npy(&[image.rows, image.cols], image.data.iter().copied()))],
+            vec![(
+                p,
+                encode_npy(&[image.rows, image.cols], image.data.iter().copied()),
+            )],
             float(&format!("float32 NPY ({}, {})", image.rows, image.cols)),
         ),
         "raw" => {
-            let data_file =
-                path.file_name().ok_or_else(|| io_err(path, "not a file name"))?.to_string_lossy().into_owned();
+            let data_file = path
+                .file_name()
+                .ok_or_else(|| io_err(path, "not a file name"))?
+                .to_string_lossy()
+                .into_owned();
             let mhd = mhd_path(path);
             let header = mhd_header(image, &data_file, opts);
             let what = float(&format!("float32 raw + MetaImage {}", mhd.display()));
-            (vec![(p, encode_raw(image)), (mhd, header.into_bytes())], what)
+            (
+                vec![(p, encode_raw(image)), (mhd, header.into_bytes())],
+                what,
+            )
         }
         other => {
-            return Err(io_err(path, format!("unsupported output format `.{other}`")));
+            return Err(io_err(
+                path,
+                format!("unsupported output format `.{other}`"),
+            ));
         }
     })
 }
@@ -304,7 +372,11 @@ pub fn write_image(path: &Path, image: &Image) -> Result<String, DrrError> {
 }
 
 /// As [`write_image`], with options for the float formats.
-pub fn write_image_with(path: &Path, image: &Image, opts: &OutputOptions) -> Result<String, DrrError> {
+pub fn write_image_with(
+    path: &Path,
+    image: &Image,
+    opts: &OutputOptions,
+) -> Result<String, DrrError> {
     let (files, what) = encode_image(path, image, opts)?;
     write_atomic_all(&files)?;
     Ok(what)
@@ -313,7 +385,11 @@ pub fn write_image_with(path: &Path, image: &Image, opts: &OutputOptions) -> Res
 /// The files [`write_image_with`] writes (one, or a `.raw` and its `.mhd`), and their
 /// description, so a caller can write them together with others in one
 /// [`write_atomic_all`].
-pub fn encode_image(path: &Path, image: &Image, opts: &OutputOptions) -> Result<(Files, String), DrrError> {
+pub fn encode_image(
+    path: &Path,
+    image: &Image,
+    opts: &OutputOptions,
+) -> Result<(Files, String), DrrError> {
     let ext = extension(path)?;
     check(path, image)?;
     encode_one(path, &ext, image, png_window(image), opts)
@@ -334,22 +410,39 @@ pub fn batch_path(path: &Path, index: usize) -> PathBuf {
 /// PNG views share one window (the union of their own) so they compare visually. Every image
 /// is checked and encoded, and every file written under a temporary name, before the first
 /// is renamed into place: a failure leaves none of the views.
-pub fn write_batch(path: &Path, images: &[Image], opts: &OutputOptions) -> Result<String, DrrError> {
+pub fn write_batch(
+    path: &Path,
+    images: &[Image],
+    opts: &OutputOptions,
+) -> Result<String, DrrError> {
     let (files, what) = encode_batch(path, images, opts)?;
     write_atomic_all(&files)?;
     Ok(what)
 }
 
 /// The files [`write_batch`] writes, and their description.
-pub fn encode_batch(path: &Path, images: &[Image], opts: &OutputOptions) -> Result<(Files, String), DrrError> {
+pub fn encode_batch(
+    path: &Path,
+    images: &[Image],
+    opts: &OutputOptions,
+) -> Result<(Files, String), DrrError> {
     let ext = extension(path)?;
-    let first = images.first().ok_or_else(|| io_err(path, "no images to write"))?;
+    let first = images
+        .first()
+        .ok_or_else(|| io_err(path, "no images to write"))?;
     for (k, image) in images.iter().enumerate() {
-        let at = if ext == "npy" { path.to_path_buf() } else { batch_path(path, k) };
+        let at = if ext == "npy" {
+            path.to_path_buf()
+        } else {
+            batch_path(path, k)
+        };
         check(&at, image)?;
     }
     if ext == "npy" {
-        if let Some(k) = images.iter().position(|i| (i.rows, i.cols) != (first.rows, first.cols)) {
+        if let Some(k) = images
+            .iter()
+            .position(|i| (i.rows, i.cols) != (first.rows, first.cols))
+        {
             return Err(io_err(
                 path,
                 format!(
@@ -360,10 +453,17 @@ pub fn encode_batch(path: &Path, images: &[Image], opts: &OutputOptions) -> Resu
         }
         let shape = [images.len(), first.rows, first.cols];
         let bytes = encode_npy(&shape, images.iter().flat_map(|i| i.data.iter().copied()));
-        let what = format!("float32 NPY ({}, {}, {}) (values as rendered; no window)", shape[0], shape[1], shape[2]);
+        let what = format!(
+            "float32 NPY ({}, {}, {}) (values as rendered; no window)",
+            shape[0], shape[1], shape[2]
+        );
         return Ok((vec![(path.to_path_buf(), bytes)], what));
     }
-    let window = images.iter().map(png_window).reduce(|(a, b), (c, d)| (a.min(c), b.max(d))).unwrap_or((0.0, 1.0));
+    let window = images
+        .iter()
+        .map(png_window)
+        .reduce(|(a, b), (c, d)| (a.min(c), b.max(d)))
+        .unwrap_or((0.0, 1.0));
     let mut what = String::new();
     let mut all = Files::new();
     for (k, image) in images.iter().enumerate() {

@@ -30,7 +30,9 @@ pub fn thorax_hu(p: Vec3) -> f32 {
     if lung(-75.0) < 1.0 || lung(75.0) < 1.0 {
         hu = -850.0;
         // Vessels in the lungs.
-        if ((x.abs() - 60.0).powi(2) + (y - 10.0).powi(2)).sqrt() < 4.0 + 2.0 * (z / 100.0).sin().abs() {
+        if ((x.abs() - 60.0).powi(2) + (y - 10.0).powi(2)).sqrt()
+            < 4.0 + 2.0 * (z / 100.0).sin().abs()
+        {
             hu = 40.0;
         }
     }
@@ -86,7 +88,11 @@ pub fn check_dims(dims: [usize; 3]) -> Result<(), String> {
     if dims.contains(&0) {
         return Err(format!("{dims:?}: every size must be at least 1"));
     }
-    if dims.iter().try_fold(1usize, |a, &d| a.checked_mul(d)).is_none_or(|n| n > MAX_VOXELS) {
+    if dims
+        .iter()
+        .try_fold(1usize, |a, &d| a.checked_mul(d))
+        .is_none_or(|n| n > MAX_VOXELS)
+    {
         return Err(format!("{dims:?}: at most {MAX_VOXELS} voxels"));
     }
     Ok(())
@@ -105,7 +111,11 @@ pub fn body(dims: [usize; 3]) -> Volume {
 
 /// The thorax sampled on a `dims` grid covering `extent` mm, centred on the origin.
 pub fn thorax_in(dims: [usize; 3], extent: [f64; 3]) -> Volume {
-    let spacing = [extent[0] / dims[0] as f64, extent[1] / dims[1] as f64, extent[2] / dims[2] as f64];
+    let spacing = [
+        extent[0] / dims[0] as f64,
+        extent[1] / dims[1] as f64,
+        extent[2] / dims[2] as f64,
+    ];
     let origin = [
         -(dims[0] as f64 - 1.0) / 2.0 * spacing[0],
         -(dims[1] as f64 - 1.0) / 2.0 * spacing[1],
@@ -132,7 +142,15 @@ pub fn thorax_in(dims: [usize; 3], extent: [f64; 3]) -> Volume {
             });
         }
     });
-    Volume::new(dims, spacing, origin, Volume::identity_direction(), Units::Hounsfield, data).expect("valid phantom")
+    Volume::new(
+        dims,
+        spacing,
+        origin,
+        Volume::identity_direction(),
+        Units::Hounsfield,
+        data,
+    )
+    .expect("valid phantom")
 }
 
 /// An ellipsoid of constant density: points x with |A (x - centre)| <= 1, where A scales by the
@@ -150,10 +168,16 @@ pub struct Ellipsoid {
 impl Ellipsoid {
     /// The point in the ellipsoid's unit-sphere coordinates.
     fn local(&self, p: Vec3) -> Vec3 {
-        let d = [p[0] - self.centre_mm[0], p[1] - self.centre_mm[1], p[2] - self.centre_mm[2]];
+        let d = [
+            p[0] - self.centre_mm[0],
+            p[1] - self.centre_mm[1],
+            p[2] - self.centre_mm[2],
+        ];
         // axes^T d, then divide by the semi-axes.
-        [0, 1, 2]
-            .map(|k| (self.axes[0][k] * d[0] + self.axes[1][k] * d[1] + self.axes[2][k] * d[2]) / self.semi_axes_mm[k])
+        [0, 1, 2].map(|k| {
+            (self.axes[0][k] * d[0] + self.axes[1][k] * d[1] + self.axes[2][k] * d[2])
+                / self.semi_axes_mm[k]
+        })
     }
 
     pub fn contains(&self, p: Vec3) -> bool {
@@ -174,7 +198,10 @@ impl Ellipsoid {
             return 0.0;
         }
         let s = disc.sqrt();
-        let (ta, tb) = (((-b - s) / (2.0 * a)).max(t0), ((-b + s) / (2.0 * a)).min(t1));
+        let (ta, tb) = (
+            ((-b - s) / (2.0 * a)).max(t0),
+            ((-b + s) / (2.0 * a)).min(t1),
+        );
         (tb - ta).max(0.0)
     }
 }
@@ -212,7 +239,12 @@ pub fn shepp_logan_3d(scale_mm: f64) -> Vec<Ellipsoid> {
 
 /// Ellipsoids sampled on a grid centred on the origin: each voxel is the mean density of
 /// `supersample`^3 points spread over its cell (a partial-volume estimate).
-pub fn voxelize(ellipsoids: &[Ellipsoid], dims: [usize; 3], spacing_mm: [f64; 3], supersample: usize) -> Volume {
+pub fn voxelize(
+    ellipsoids: &[Ellipsoid],
+    dims: [usize; 3],
+    spacing_mm: [f64; 3],
+    supersample: usize,
+) -> Volume {
     let n = supersample.max(1);
     let origin = [0, 1, 2].map(|k| -(dims[k] as f64 - 1.0) / 2.0 * spacing_mm[k]);
     let mut data = Vec::with_capacity(dims.iter().product());
@@ -224,10 +256,15 @@ pub fn voxelize(ellipsoids: &[Ellipsoid], dims: [usize; 3], spacing_mm: [f64; 3]
                     for sy in 0..n {
                         for sx in 0..n {
                             let off = |i: usize, s: usize, k: usize| {
-                                origin[k] + (i as f64 + (s as f64 + 0.5) / n as f64 - 0.5) * spacing_mm[k]
+                                origin[k]
+                                    + (i as f64 + (s as f64 + 0.5) / n as f64 - 0.5) * spacing_mm[k]
                             };
                             let p = [off(x, sx, 0), off(y, sy, 1), off(z, sz, 2)];
-                            sum += ellipsoids.iter().filter(|e| e.contains(p)).map(|e| e.density).sum::<f64>();
+                            sum += ellipsoids
+                                .iter()
+                                .filter(|e| e.contains(p))
+                                .map(|e| e.density)
+                                .sum::<f64>();
                         }
                     }
                 }
@@ -235,7 +272,15 @@ pub fn voxelize(ellipsoids: &[Ellipsoid], dims: [usize; 3], spacing_mm: [f64; 3]
             }
         }
     }
-    Volume::new(dims, spacing_mm, origin, Volume::identity_direction(), Units::MuPerMm, data).expect("valid grid")
+    Volume::new(
+        dims,
+        spacing_mm,
+        origin,
+        Volume::identity_direction(),
+        Units::MuPerMm,
+        data,
+    )
+    .expect("valid grid")
 }
 
 /// Analytic line integrals (mm x 1/mm) of the ellipsoids for every pixel of `p`: what a
@@ -252,7 +297,12 @@ pub fn analytic_projection(ellipsoids: &[Ellipsoid], p: &crate::geometry::Projec
                 Source::Direction(u) => (sub(q, scale(u, 1e4)), scale(u, 1e4), 2.0),
             };
             let len = norm(d);
-            out.push(ellipsoids.iter().map(|e| e.density * e.chord(o, d, 0.0, t1) * len).sum());
+            out.push(
+                ellipsoids
+                    .iter()
+                    .map(|e| e.density * e.chord(o, d, 0.0, t1) * len)
+                    .sum(),
+            );
         }
     }
     out

@@ -52,9 +52,15 @@ const GRAPH: &str = r#"(version: 1, nodes: {
 /// Ranks `devices` with a calibration render on each (a 64 x 64 x 40 phantom onto 64 x 64
 /// pixels, the median of three frames after a warm-up).
 pub fn calibrate<B: Backend>(exec: &Executor<B>, devices: &[DeviceInfo]) -> Vec<DeviceRank> {
-    let graph = Arc::new(crate::parse_graph("calibration", GRAPH).expect("the calibration graph is valid"));
-    let volume = Arc::new(crate::phantom::thorax([64, 64, 40]).mu_from_hu(crate::scene::MU_WATER_PER_MM));
-    let view = ConeBeam { dim: [64, 64], gantry_angle_deg: 30.0, ..ConeBeam::default() };
+    let graph =
+        Arc::new(crate::parse_graph("calibration", GRAPH).expect("the calibration graph is valid"));
+    let volume =
+        Arc::new(crate::phantom::thorax([64, 64, 40]).mu_from_hu(crate::scene::MU_WATER_PER_MM));
+    let view = ConeBeam {
+        dim: [64, 64],
+        gantry_angle_deg: 30.0,
+        ..ConeBeam::default()
+    };
     let p = view.projection();
     devices
         .iter()
@@ -72,14 +78,30 @@ pub fn calibrate<B: Backend>(exec: &Executor<B>, devices: &[DeviceInfo]) -> Vec<
                 let mut ns = Vec::new();
                 for _ in 0..3 {
                     let (_, f) = r.render_frame(&p)?;
-                    ns.push(march_time_by_device(&f).iter().map(|x| x.1).sum::<u64>().max(1));
+                    ns.push(
+                        march_time_by_device(&f)
+                            .iter()
+                            .map(|x| x.1)
+                            .sum::<u64>()
+                            .max(1),
+                    );
                 }
                 ns.sort_unstable();
                 Ok((view.dim[0] * view.dim[1]) as f64 / (ns[1] as f64 * 1e-9))
             };
             match measure() {
-                Ok(rps) => DeviceRank { device: d.clone(), rays_per_s: Some(rps), nominal, note: None },
-                Err(e) => DeviceRank { device: d.clone(), rays_per_s: None, nominal, note: Some(e.to_string()) },
+                Ok(rps) => DeviceRank {
+                    device: d.clone(),
+                    rays_per_s: Some(rps),
+                    nominal,
+                    note: None,
+                },
+                Err(e) => DeviceRank {
+                    device: d.clone(),
+                    rays_per_s: None,
+                    nominal,
+                    note: Some(e.to_string()),
+                },
             }
         })
         .collect()

@@ -105,7 +105,11 @@ pub fn box_chords(p: &Projection, volume: &Volume, lo: Vec3, hi: Vec3) -> Vec<f6
                 t0 = t0.max(x.min(y));
                 t1 = t1.min(x.max(y));
             }
-            out.push(if miss || t1 <= t0 { 0.0 } else { (t1 - t0) * norm(d) });
+            out.push(if miss || t1 <= t0 {
+                0.0
+            } else {
+                (t1 - t0) * norm(d)
+            });
         }
     }
     out
@@ -166,8 +170,17 @@ pub fn trilinear_ray(volume: &Volume, o: Vec3, d: Vec3, t_end: f64) -> f64 {
     }
     ts.sort_by(f64::total_cmp);
     let voxel = |x: i64, y: i64, z: i64| {
-        let inside = x >= 0 && y >= 0 && z >= 0 && (x as usize) < n[0] && (y as usize) < n[1] && (z as usize) < n[2];
-        if inside { volume.at(x as usize, y as usize, z as usize) as f64 } else { 0.0 }
+        let inside = x >= 0
+            && y >= 0
+            && z >= 0
+            && (x as usize) < n[0]
+            && (y as usize) < n[1]
+            && (z as usize) < n[2];
+        if inside {
+            volume.at(x as usize, y as usize, z as usize) as f64
+        } else {
+            0.0
+        }
     };
     let f = |t: f64| {
         let q = add(o, scale(d, t));

@@ -6,8 +6,8 @@ use std::sync::Arc;
 use drr_engine::backend::opencl::OpenClBackend;
 use drr_engine::backend::sim::{SimBackend, SimDevice};
 use drr_engine::{
-    Backend, BackendError, DeviceId, DeviceInfo, Executor, Frame, Graph, GraphError, Placement, Plan, PlanError,
-    RunError, Session, SharedSplit,
+    Backend, BackendError, DeviceId, DeviceInfo, Executor, Frame, Graph, GraphError, Placement,
+    Plan, PlanError, RunError, Session, SharedSplit,
 };
 
 use crate::geometry::{ConeBeam, Pose, Projection};
@@ -45,31 +45,72 @@ pub enum Warning {
     PlanFallback { how: String },
     /// `device` ran out of memory (setting up bricks, or in a frame): the bricks were re-planned
     /// as if it had `budget_bytes`.
-    OutOfMemory { device: String, needed_bytes: u64, held_bytes: Option<u64>, budget_bytes: u64, detail: String },
+    OutOfMemory {
+        device: String,
+        needed_bytes: u64,
+        held_bytes: Option<u64>,
+        budget_bytes: u64,
+        detail: String,
+    },
     /// `device` was lost: the bricks were re-planned on `remaining` (a frame it broke is
     /// rendered again).
-    DeviceLost { device: String, detail: String, remaining: Vec<String> },
+    DeviceLost {
+        device: String,
+        detail: String,
+        remaining: Vec<String>,
+    },
     /// Nothing could be planned on `device` once it ran out of memory: rendering goes on
     /// without it.
-    DeviceDropped { device: String, reason: String, remaining: Vec<String> },
+    DeviceDropped {
+        device: String,
+        reason: String,
+        remaining: Vec<String>,
+    },
 }
 
 impl std::fmt::Display for Warning {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
-            Warning::PlanFallback { how } => write!(f, "the bricks did not fit as the graph asks: {how}"),
-            Warning::OutOfMemory { device, needed_bytes, held_bytes, budget_bytes, detail } => {
-                write!(f, "{device} ran out of memory ({detail}); the plan needed {needed_bytes} B on it")?;
+            Warning::PlanFallback { how } => {
+                write!(f, "the bricks did not fit as the graph asks: {how}")
+            }
+            Warning::OutOfMemory {
+                device,
+                needed_bytes,
+                held_bytes,
+                budget_bytes,
+                detail,
+            } => {
+                write!(
+                    f,
+                    "{device} ran out of memory ({detail}); the plan needed {needed_bytes} B on it"
+                )?;
                 if let Some(h) = held_bytes {
                     write!(f, " and had {h} B of it allocated")?;
                 }
                 write!(f, "; re-planned with {budget_bytes} B for {device}")
             }
-            Warning::DeviceLost { device, detail, remaining } => {
-                write!(f, "{device} was lost ({detail}); re-planned on {}", remaining.join(", "))
+            Warning::DeviceLost {
+                device,
+                detail,
+                remaining,
+            } => {
+                write!(
+                    f,
+                    "{device} was lost ({detail}); re-planned on {}",
+                    remaining.join(", ")
+                )
             }
-            Warning::DeviceDropped { device, reason, remaining } => {
-                write!(f, "{device} left out ({reason}); rendering on {}", remaining.join(", "))
+            Warning::DeviceDropped {
+                device,
+                reason,
+                remaining,
+            } => {
+                write!(
+                    f,
+                    "{device} left out ({reason}); rendering on {}",
+                    remaining.join(", ")
+                )
             }
         }
     }
@@ -91,17 +132,29 @@ enum DeviceFault {
 
 fn device_fault(e: &RunError, devices: &[DeviceInfo]) -> Option<DeviceFault> {
     let (what, device, source) = match e {
-        RunError::Alloc { label, device, source } | RunError::Device { label, device, source } => {
-            (label, device, source)
+        RunError::Alloc {
+            label,
+            device,
+            source,
         }
+        | RunError::Device {
+            label,
+            device,
+            source,
+        } => (label, device, source),
         _ => return None,
     };
     let device = devices.iter().find(|d| d.label() == *device)?.clone();
     match source {
-        BackendError::DeviceLost { detail, .. } => Some(DeviceFault::Lost { device, detail: detail.clone() }),
-        BackendError::OutOfMemory { detail, .. } => {
-            Some(DeviceFault::OutOfMemory { device, what: what.clone(), detail: detail.clone() })
-        }
+        BackendError::DeviceLost { detail, .. } => Some(DeviceFault::Lost {
+            device,
+            detail: detail.clone(),
+        }),
+        BackendError::OutOfMemory { detail, .. } => Some(DeviceFault::OutOfMemory {
+            device,
+            what: what.clone(),
+            detail: detail.clone(),
+        }),
         _ => None,
     }
 }
@@ -135,16 +188,24 @@ impl Recovery<'_> {
         match fault {
             DeviceFault::Lost { device, detail } => {
                 self.remove(device.id);
-                self.failures.push(format!("{} was lost ({detail})", device.label()));
+                self.failures
+                    .push(format!("{} was lost ({detail})", device.label()));
                 self.warnings.push(Warning::DeviceLost {
                     device: device.label(),
                     detail,
                     remaining: labels(&self.devices),
                 });
             }
-            DeviceFault::OutOfMemory { device, what, detail } => {
+            DeviceFault::OutOfMemory {
+                device,
+                what,
+                detail,
+            } => {
                 let label = device.label();
-                let needed_bytes = needed.iter().find(|(d, _)| *d == device.id).map_or(0, |x| x.1);
+                let needed_bytes = needed
+                    .iter()
+                    .find(|(d, _)| *d == device.id)
+                    .map_or(0, |x| x.1);
                 self.failures.push(format!(
                     "{label} ran out of memory at {what} ({detail}); the plan needed {needed_bytes} B on it{}",
                     held.map_or(String::new(), |h| format!(", {} B were allocated", h.0))
@@ -202,23 +263,38 @@ pub fn select_devices(
     for s in selectors {
         let found = drr_engine::plan::select_devices(s, all);
         if found.is_empty() {
-            let have: Vec<String> = all.iter().map(|d| format!("{} ({})", d.label(), d.name)).collect();
-            return Err(DrrError::Invalid(format!("no device matches {s:?}; devices: {}", have.join(", "))));
+            let have: Vec<String> = all
+                .iter()
+                .map(|d| format!("{} ({})", d.label(), d.name))
+                .collect();
+            return Err(DrrError::Invalid(format!(
+                "no device matches {s:?}; devices: {}",
+                have.join(", ")
+            )));
         }
         for d in found {
             keep[all.iter().position(|x| x.id == d.id).expect("listed")] = true;
         }
     }
-    Ok(all.iter().zip(keep).filter(|(_, k)| *k).map(|(d, _)| d.clone()).collect())
+    Ok(all
+        .iter()
+        .zip(keep)
+        .filter(|(_, k)| *k)
+        .map(|(d, _)| d.clone())
+        .collect())
 }
 
 /// Opens every OpenCL device (or those `keep` selects).
-pub fn open_opencl(keep: &dyn Fn(&DeviceInfo) -> bool) -> Result<Executor<OpenClBackend>, DrrError> {
+pub fn open_opencl(
+    keep: &dyn Fn(&DeviceInfo) -> bool,
+) -> Result<Executor<OpenClBackend>, DrrError> {
     // A mistyped DRR_FAULT is bad input, not a missing OpenCL runtime.
     if let Ok(text) = std::env::var(drr_engine::backend::opencl::FAULT_ENV) {
         drr_engine::backend::opencl::InjectedFault::parse_list(&text).map_err(DrrError::Invalid)?;
     }
-    OpenClBackend::open(keep).map(Executor::new).map_err(|e| DrrError::Devices(e.to_string()))
+    OpenClBackend::open(keep)
+        .map(Executor::new)
+        .map_err(|e| DrrError::Devices(e.to_string()))
 }
 
 /// A simulated workstation for tests and examples: CPU reference kernels, virtual clock.
@@ -279,7 +355,13 @@ pub struct Setup<'a> {
 
 impl Default for Setup<'_> {
     fn default() -> Self {
-        Setup { max_detector: [512, 512], devices: None, weights: None, progress: None, share: None }
+        Setup {
+            max_detector: [512, 512],
+            devices: None,
+            weights: None,
+            progress: None,
+            share: None,
+        }
     }
 }
 
@@ -313,17 +395,24 @@ impl Balancer {
             DrrNode::Decompose(d) => Some(d.clone()),
             _ => None,
         });
-        decompose.and_then(|d| d.rebalances()).map(|(threshold, frames)| Balancer {
-            threshold: threshold as f64,
-            frames,
-            uneven: 0,
-            rebalances: 0,
-        })
+        decompose
+            .and_then(|d| d.rebalances())
+            .map(|(threshold, frames)| Balancer {
+                threshold: threshold as f64,
+                frames,
+                uneven: 0,
+                rebalances: 0,
+            })
     }
 
     /// New weights when it is time to re-split: each device's speed (share / time) from the
     /// last frame.
-    fn observe(&mut self, weights: &[f64], devices: &[DeviceInfo], frame: &Frame) -> Option<Vec<f64>> {
+    fn observe(
+        &mut self,
+        weights: &[f64],
+        devices: &[DeviceInfo],
+        frame: &Frame,
+    ) -> Option<Vec<f64>> {
         let times = crate::rank::march_time_by_device(frame);
         let time_of = |d: &DeviceInfo| times.iter().find(|(k, _)| *k == d.id.0).map(|t| t.1 as f64);
         let t: Vec<Option<f64>> = devices.iter().map(time_of).collect();
@@ -336,7 +425,9 @@ impl Balancer {
             return None; // a device did no work this frame: nothing to compare
         }
         let t: Vec<f64> = t.iter().flatten().copied().collect();
-        let (lo, hi) = t.iter().fold((f64::INFINITY, 0f64), |(a, b), &x| (a.min(x), b.max(x)));
+        let (lo, hi) = t
+            .iter()
+            .fold((f64::INFINITY, 0f64), |(a, b), &x| (a.min(x), b.max(x)));
         if (hi - lo) / hi <= self.threshold {
             self.uneven = 0;
             return None;
@@ -379,7 +470,16 @@ impl<B: Backend> Renderer<B> {
         max_detector: [usize; 2],
         devices: &[DeviceInfo],
     ) -> Result<Self, DrrError> {
-        Renderer::with(exec, graph, volume, Setup { max_detector, devices: Some(devices), ..Setup::default() })
+        Renderer::with(
+            exec,
+            graph,
+            volume,
+            Setup {
+                max_detector,
+                devices: Some(devices),
+                ..Setup::default()
+            },
+        )
     }
 
     /// Plans `graph` and uploads `volume` as `setup` says.
@@ -391,7 +491,9 @@ impl<B: Backend> Renderer<B> {
     ) -> Result<Self, DrrError> {
         let max_detector = setup.max_detector;
         if max_detector.contains(&0) {
-            return Err(DrrError::Invalid(format!("detector {max_detector:?} has no pixels")));
+            return Err(DrrError::Invalid(format!(
+                "detector {max_detector:?} has no pixels"
+            )));
         }
         let devices: Vec<DeviceInfo> = match setup.devices {
             Some(d) => d.to_vec(),
@@ -405,11 +507,16 @@ impl<B: Backend> Renderer<B> {
             (Some(share), _) => share.local_weights(&devices),
             (None, Some(w)) if w.len() == devices.len() => w,
             (None, Some(w)) => {
-                return Err(DrrError::Invalid(format!("{} weights for {} devices", w.len(), devices.len())));
+                return Err(DrrError::Invalid(format!(
+                    "{} weights for {} devices",
+                    w.len(),
+                    devices.len()
+                )));
             }
             (None, None) => {
-                let balances =
-                    decompose.as_ref().is_some_and(|d| !matches!(d.policy, Policy::Equal | Policy::MemoryBalanced));
+                let balances = decompose
+                    .as_ref()
+                    .is_some_and(|d| !matches!(d.policy, Policy::Equal | Policy::MemoryBalanced));
                 if balances && devices.len() > 1 {
                     crate::rank::weights(&crate::rank::calibrate(exec, &devices))
                 } else {
@@ -418,19 +525,39 @@ impl<B: Backend> Renderer<B> {
             }
         };
         // A shared layout is rebalanced by whoever shares it (all processes at once).
-        let balancer = if setup.share.is_some() { None } else { Balancer::of_graph(&graph) };
-        let scene: Arc<drr_engine::plan::Scene> = Arc::new(Scene { volume, detector: max_detector });
+        let balancer = if setup.share.is_some() {
+            None
+        } else {
+            Balancer::of_graph(&graph)
+        };
+        let scene: Arc<drr_engine::plan::Scene> = Arc::new(Scene {
+            volume,
+            detector: max_detector,
+        });
         let mut warnings = Vec::new();
         let share = setup.share;
         let (session, weights) = match &share {
             // A layout shared with other processes is planned as they plan it: no re-planning.
             Some(sh) => {
-                let session =
-                    Renderer::<B>::new_session(exec, graph, &devices, &weights, scene, setup.progress, Some(sh))?;
+                let session = Renderer::<B>::new_session(
+                    exec,
+                    graph,
+                    &devices,
+                    &weights,
+                    scene,
+                    setup.progress,
+                    Some(sh),
+                )?;
                 (session, weights)
             }
             None => {
-                let recovery = Recovery { devices, weights, failures: Vec::new(), warnings: &mut warnings, cut: None };
+                let recovery = Recovery {
+                    devices,
+                    weights,
+                    failures: Vec::new(),
+                    warnings: &mut warnings,
+                    cut: None,
+                };
                 Renderer::<B>::open_session(exec, graph, scene, setup.progress, recovery)?
             }
         };
@@ -457,7 +584,13 @@ impl<B: Backend> Renderer<B> {
     ) -> Result<Session<B, DrrNode>, DrrError> {
         let plan = Plan::build_shared(&graph, devices, weights, &*scene, share)?;
         let none = |_: usize, _: usize| {};
-        Ok(Session::with_progress(exec, graph, plan, scene, progress.unwrap_or(&none))?)
+        Ok(Session::with_progress(
+            exec,
+            graph,
+            plan,
+            scene,
+            progress.unwrap_or(&none),
+        )?)
     }
 
     /// Plans the graph on `r`'s devices and sets it up. A device that runs out of memory
@@ -483,7 +616,9 @@ impl<B: Backend> Renderer<B> {
                 Err(e) => match r.cut.take() {
                     Some((d, why)) => {
                         let gone = r.remove(d).map_or("?".into(), |g| g.label());
-                        r.failures.push(format!("{gone}: nothing fits what is left of its memory ({e})"));
+                        r.failures.push(format!(
+                            "{gone}: nothing fits what is left of its memory ({e})"
+                        ));
                         r.warnings.push(Warning::DeviceDropped {
                             device: gone,
                             reason: format!("{why}; {e}"),
@@ -505,19 +640,32 @@ impl<B: Backend> Renderer<B> {
                 }
             }
             // What the plan allocates, in order, to tell how much a failing device held.
-            let allocs: Vec<(String, Placement, u64)> =
-                plan.resources.iter().map(|x| (x.label.clone(), x.placement, x.desc.bytes() as u64)).collect();
+            let allocs: Vec<(String, Placement, u64)> = plan
+                .resources
+                .iter()
+                .map(|x| (x.label.clone(), x.placement, x.desc.bytes() as u64))
+                .collect();
             let needed = plan.memory_by_device();
-            let e = match Session::with_progress(exec, graph.clone(), plan, scene.clone(), progress.unwrap_or(&none)) {
+            let e = match Session::with_progress(
+                exec,
+                graph.clone(),
+                plan,
+                scene.clone(),
+                progress.unwrap_or(&none),
+            ) {
                 Ok(session) => return Ok((session, r.weights)),
                 Err(e) => e,
             };
-            let Some(fault) = device_fault(&e, &r.devices) else { return Err(e.into()) };
+            let Some(fault) = device_fault(&e, &r.devices) else {
+                return Err(e.into());
+            };
             let held = match (&e, &fault) {
                 (RunError::Alloc { label, .. }, DeviceFault::OutOfMemory { device, .. }) => {
                     let at = allocs.iter().position(|a| a.0 == *label);
                     at.map(|k| {
-                        let mine = allocs[..k].iter().filter(|a| a.1 == Placement::Device(device.id));
+                        let mine = allocs[..k]
+                            .iter()
+                            .filter(|a| a.1 == Placement::Device(device.id));
                         (mine.map(|a| a.2).sum(), allocs[k].2)
                     })
                 }
@@ -548,7 +696,9 @@ impl<B: Backend> Renderer<B> {
                 Err(e) => e,
             };
             let plan = self.session.plan();
-            let Some(fault) = device_fault(&e, &plan.devices) else { return Err(e.into()) };
+            let Some(fault) = device_fault(&e, &plan.devices) else {
+                return Err(e.into());
+            };
             if failures.len() > 2 * plan.devices.len() {
                 return Err(e.into());
             }
@@ -561,8 +711,11 @@ impl<B: Backend> Renderer<B> {
                 cut: None,
             };
             r.absorb(fault, &needed, None);
-            let (exec, graph, scene) =
-                (self.session.executor().clone(), self.session.graph_arc(), self.session.scene_arc());
+            let (exec, graph, scene) = (
+                self.session.executor().clone(),
+                self.session.graph_arc(),
+                self.session.scene_arc(),
+            );
             failures = r.failures.clone();
             let (session, weights) = Renderer::<B>::open_session(&exec, graph, scene, None, r)?;
             self.session = session;
@@ -584,18 +737,28 @@ impl<B: Backend> Renderer<B> {
     /// do the same): plans the bricks again and uploads this process's.
     pub fn reshare(&mut self, weights: Vec<f64>) -> Result<(), DrrError> {
         let Some(share) = &self.share else {
-            return Err(DrrError::Invalid("reshare: the bricks are not shared".into()));
+            return Err(DrrError::Invalid(
+                "reshare: the bricks are not shared".into(),
+            ));
         };
         if weights.len() != share.devices.len() {
-            return Err(DrrError::Invalid(format!("{} weights for {} devices", weights.len(), share.devices.len())));
+            return Err(DrrError::Invalid(format!(
+                "{} weights for {} devices",
+                weights.len(),
+                share.devices.len()
+            )));
         }
-        let share = SharedSplit { weights, ..share.clone() };
+        let share = SharedSplit {
+            weights,
+            ..share.clone()
+        };
         let devices = self.session.plan().devices.clone();
         let scene = self.session.scene_arc();
         let exec = self.session.executor().clone();
         let graph = self.session.graph_arc();
         let local = share.local_weights(&devices);
-        self.session = Renderer::<B>::new_session(&exec, graph, &devices, &local, scene, None, Some(&share))?;
+        self.session =
+            Renderer::<B>::new_session(&exec, graph, &devices, &local, scene, None, Some(&share))?;
         self.weights = local;
         self.share = Some(share);
         Ok(())
@@ -616,7 +779,11 @@ impl<B: Backend> Renderer<B> {
 
     /// The volume this renderer's bricks hold.
     pub fn volume(&self) -> &Arc<Volume> {
-        let scene: &Scene = self.session.scene().downcast_ref().expect("a DRR session's scene");
+        let scene: &Scene = self
+            .session
+            .scene()
+            .downcast_ref()
+            .expect("a DRR session's scene");
         &scene.volume
     }
 
@@ -627,15 +794,23 @@ impl<B: Backend> Renderer<B> {
 
     /// Renders the volume in a pose (a registration step): the bricks stay where they are, the
     /// rays move.
-    pub fn render_posed(&mut self, projection: &Projection, pose: &Pose) -> Result<Image, DrrError> {
-        let view =
-            View { projection: *projection, world_from_volume: pose.world_from_volume(self.volume().centre_mm()) };
+    pub fn render_posed(
+        &mut self,
+        projection: &Projection,
+        pose: &Pose,
+    ) -> Result<Image, DrrError> {
+        let view = View {
+            projection: *projection,
+            world_from_volume: pose.world_from_volume(self.volume().centre_mm()),
+        };
         self.render_view_frame(&view).map(|(i, _)| i)
     }
 
     /// Renders a view (projection and volume pose) with every command's record.
     pub fn render_view_frame(&mut self, view: &View) -> Result<(Image, Frame), DrrError> {
-        view.projection.validate().map_err(|e| DrrError::Invalid(e.to_string()))?;
+        view.projection
+            .validate()
+            .map_err(|e| DrrError::Invalid(e.to_string()))?;
         if view.index_transforms(self.volume()).is_none() {
             return Err(DrrError::Invalid("the volume pose is singular".into()));
         }
@@ -650,8 +825,15 @@ impl<B: Backend> Renderer<B> {
                 let scene = self.session.scene_arc();
                 let exec = self.session.executor().clone();
                 let graph = self.session.graph_arc();
-                let r = Recovery { devices, weights: w, failures: Vec::new(), warnings: &mut self.warnings, cut: None };
-                (self.session, self.weights) = Renderer::<B>::open_session(&exec, graph, scene, None, r)?;
+                let r = Recovery {
+                    devices,
+                    weights: w,
+                    failures: Vec::new(),
+                    warnings: &mut self.warnings,
+                    cut: None,
+                };
+                (self.session, self.weights) =
+                    Renderer::<B>::open_session(&exec, graph, scene, None, r)?;
             }
         }
         let meta = frame
@@ -670,8 +852,20 @@ impl<B: Backend> Renderer<B> {
                 data[i]
             )));
         }
-        self.last_frame = Some(FrameStats { wall_ns: frame.wall_ns, commands: frame.records.len() });
-        Ok((Image { rows: meta.rows, cols: meta.cols, kind: meta.kind, window: meta.window, data }, frame))
+        self.last_frame = Some(FrameStats {
+            wall_ns: frame.wall_ns,
+            commands: frame.records.len(),
+        });
+        Ok((
+            Image {
+                rows: meta.rows,
+                cols: meta.cols,
+                kind: meta.kind,
+                window: meta.window,
+                data,
+            },
+            frame,
+        ))
     }
 
     pub fn render(&mut self, projection: &Projection) -> Result<Image, DrrError> {

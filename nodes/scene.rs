@@ -54,7 +54,9 @@ pub fn apply_options(graph: &mut DrrGraph, opts: &RenderOptions) -> Result<Vec<S
     let invalid = |m: String| DrrError::Invalid(m);
     if let Some(step) = opts.step_voxels {
         if !(step.is_finite() && step > 0.0 && step <= 100.0) {
-            return Err(invalid(format!("--step {step}: must be greater than 0 and at most 100 voxels")));
+            return Err(invalid(format!(
+                "--step {step}: must be greater than 0 and at most 100 voxels"
+            )));
         }
     }
     let ids: Vec<_> = graph.nodes().map(|(i, _)| i).collect();
@@ -74,7 +76,9 @@ pub fn apply_options(graph: &mut DrrGraph, opts: &RenderOptions) -> Result<Vec<S
                 if let Some(hu) = opts.hu_conversion {
                     let before = p.ops.len();
                     match hu {
-                        HuConversion::None => p.ops.retain(|op| !matches!(op, PreOp::HuToMu { .. })),
+                        HuConversion::None => {
+                            p.ops.retain(|op| !matches!(op, PreOp::HuToMu { .. }))
+                        }
                         HuConversion::Linear { mu_water_per_mm } => {
                             for op in &mut p.ops {
                                 if let PreOp::HuToMu { mu_water_per_mm: m } = op {
@@ -93,10 +97,15 @@ pub fn apply_options(graph: &mut DrrGraph, opts: &RenderOptions) -> Result<Vec<S
             _ => {}
         }
     }
-    if let (Some(HuConversion::Linear { mu_water_per_mm }), false) = (opts.hu_conversion, converted) {
+    if let (Some(HuConversion::Linear { mu_water_per_mm }), false) = (opts.hu_conversion, converted)
+    {
         let split = split.ok_or_else(|| invalid("the graph has no Decompose node".into()))?;
-        let node = DrrNode::PreFilter(PreFilter { ops: vec![PreOp::HuToMu { mu_water_per_mm }] });
-        graph.splice_after(split, 0, "hu_to_mu", node).map_err(invalid)?;
+        let node = DrrNode::PreFilter(PreFilter {
+            ops: vec![PreOp::HuToMu { mu_water_per_mm }],
+        });
+        graph
+            .splice_after(split, 0, "hu_to_mu", node)
+            .map_err(invalid)?;
         notes.push("--hu-conversion linear: inserted a HU->mu pre-filter".into());
     }
     if opts.exponential {
@@ -110,7 +119,9 @@ pub fn apply_options(graph: &mut DrrGraph, opts: &RenderOptions) -> Result<Vec<S
                         ops: vec![GlobalOp::BeerLambert],
                         on: Default::default(),
                     });
-                    graph.splice_after(out, 0, "exponential", node).map_err(invalid)?;
+                    graph
+                        .splice_after(out, 0, "exponential", node)
+                        .map_err(invalid)?;
                 }
             }
         }
@@ -120,16 +131,26 @@ pub fn apply_options(graph: &mut DrrGraph, opts: &RenderOptions) -> Result<Vec<S
 
 /// The volume with every voxel whose label is not in `labels` set to `air` (so it attenuates
 /// nothing). The mask must lie on the same grid.
-pub fn apply_mask(volume: &Volume, mask: &Volume, labels: &[i64], air: f32) -> Result<Volume, DrrError> {
+pub fn apply_mask(
+    volume: &Volume,
+    mask: &Volume,
+    labels: &[i64],
+    air: f32,
+) -> Result<Volume, DrrError> {
     let bad = |m: String| DrrError::Invalid(format!("--mask: {m}"));
     if labels.is_empty() {
         return Err(bad("--labels lists no labels".into()));
     }
     if mask.dims != volume.dims {
-        return Err(bad(format!("mask dims {:?} differ from the volume's {:?}", mask.dims, volume.dims)));
+        return Err(bad(format!(
+            "mask dims {:?} differ from the volume's {:?}",
+            mask.dims, volume.dims
+        )));
     }
     let (a, b) = (mask.world_from_index(), volume.world_from_index());
-    let far = (0..3).any(|r| (a.t[r] - b.t[r]).abs() > 1e-3 || (0..3).any(|c| (a.m[r][c] - b.m[r][c]).abs() > 1e-6));
+    let far = (0..3).any(|r| {
+        (a.t[r] - b.t[r]).abs() > 1e-3 || (0..3).any(|c| (a.m[r][c] - b.m[r][c]).abs() > 1e-6)
+    });
     if far {
         return Err(bad(format!(
             "mask grid (origin {:?}, spacing {:?}) differs from the volume's (origin {:?}, spacing {:?})",
@@ -143,17 +164,25 @@ pub fn apply_mask(volume: &Volume, mask: &Volume, labels: &[i64], air: f32) -> R
         }
         data.push(if labels.contains(&(m as i64)) { v } else { air });
     }
-    Ok(Volume { data: Arc::new(data), ..volume.clone() })
+    Ok(Volume {
+        data: Arc::new(data),
+        ..volume.clone()
+    })
 }
 
 /// Parses `--labels 1,3,7`.
 pub fn parse_labels(s: &str) -> Result<Vec<i64>, String> {
-    let v: Result<Vec<i64>, _> =
-        s.split([',', ' ']).filter(|p| !p.is_empty()).map(|p| p.trim().parse::<i64>()).collect();
+    let v: Result<Vec<i64>, _> = s
+        .split([',', ' '])
+        .filter(|p| !p.is_empty())
+        .map(|p| p.trim().parse::<i64>())
+        .collect();
     match v {
         Ok(v) if !v.is_empty() => Ok(v),
         Ok(_) => Err(format!("\"{s}\": no labels")),
-        Err(_) => Err(format!("\"{s}\" is not a list of integer labels like 1,3,7")),
+        Err(_) => Err(format!(
+            "\"{s}\" is not a list of integer labels like 1,3,7"
+        )),
     }
 }
 
@@ -183,9 +212,19 @@ pub enum ViewSpec {
     /// plastimatch's parameters (see README: Geometry).
     ConeBeam(ConeBeam),
     /// A pinhole camera x ~ K (R X + t), pixel (col, row), detector `sid_mm` in front.
-    Camera { k: [[f64; 3]; 3], r: [[f64; 3]; 3], t: Vec3, dim: [usize; 2], sid_mm: f64 },
+    Camera {
+        k: [[f64; 3]; 3],
+        r: [[f64; 3]; 3],
+        t: Vec3,
+        dim: [usize; 2],
+        sid_mm: f64,
+    },
     /// A 3x4 projection matrix (c w, r w, w) = P (x, y, z, 1).
-    Matrix { p: [[f64; 4]; 3], dim: [usize; 2], sid_mm: f64 },
+    Matrix {
+        p: [[f64; 4]; 3],
+        dim: [usize; 2],
+        sid_mm: f64,
+    },
 }
 
 impl ViewSpec {
@@ -196,9 +235,13 @@ impl ViewSpec {
                 c.validate().map_err(invalid)?;
                 Ok(c.projection())
             }
-            ViewSpec::Camera { k, r, t, dim, sid_mm } => {
-                Projection::from_camera(*k, *r, *t, dim[0], dim[1], *sid_mm).map_err(invalid)
-            }
+            ViewSpec::Camera {
+                k,
+                r,
+                t,
+                dim,
+                sid_mm,
+            } => Projection::from_camera(*k, *r, *t, dim[0], dim[1], *sid_mm).map_err(invalid),
             ViewSpec::Matrix { p, dim, sid_mm } => {
                 Projection::from_matrix(*p, dim[0], dim[1], *sid_mm).map_err(invalid)
             }
@@ -227,8 +270,10 @@ impl SceneFile {
     /// resolved against the file's directory.
     pub fn load(path: &Path) -> Result<SceneFile, DrrError> {
         let file = path.display().to_string();
-        let text =
-            std::fs::read_to_string(path).map_err(|e| DrrError::Io { path: file.clone(), message: e.to_string() })?;
+        let text = std::fs::read_to_string(path).map_err(|e| DrrError::Io {
+            path: file.clone(),
+            message: e.to_string(),
+        })?;
         let mut scene = SceneFile::parse(&file, &text)?;
         let dir = path.parent().unwrap_or(Path::new("."));
         if let VolumeSource::File(p) = &mut scene.volume {
@@ -261,8 +306,9 @@ impl SceneFile {
             return Err(DrrError::Invalid(format!("{file}: the scene has no views")));
         }
         if let VolumeSource::Phantom { dims } = scene.volume {
-            crate::phantom::check_dims(dims)
-                .map_err(|e| DrrError::Invalid(format!("{file}: volume: Phantom(dims: ...): {e}")))?;
+            crate::phantom::check_dims(dims).map_err(|e| {
+                DrrError::Invalid(format!("{file}: volume: Phantom(dims: ...): {e}"))
+            })?;
         }
         Ok(scene)
     }

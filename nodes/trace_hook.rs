@@ -37,9 +37,10 @@ impl TraceHook {
         let Some((path, trace)) = &self.sink else {
             return Ok(None);
         };
-        trace
-            .write_chrome(path)
-            .map_err(|e| DrrError::Io { path: path.display().to_string(), message: e.to_string() })?;
+        trace.write_chrome(path).map_err(|e| DrrError::Io {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        })?;
         Ok(Some(path.clone()))
     }
 }

@@ -16,11 +16,17 @@ pub enum Units {
 #[derive(Clone, Debug, thiserror::Error, PartialEq)]
 pub enum VolumeError {
     #[error("volume field `{field}`: {message}")]
-    Field { field: &'static str, message: String },
+    Field {
+        field: &'static str,
+        message: String,
+    },
 }
 
 fn field(field: &'static str, message: impl Into<String>) -> VolumeError {
-    VolumeError::Field { field, message: message.into() }
+    VolumeError::Field {
+        field,
+        message: message.into(),
+    }
 }
 
 /// Where a voxel grid sits in the world: dims, spacing, origin and direction, without data.
@@ -43,7 +49,10 @@ impl Grid {
                 *v = self.direction[r][c] * self.spacing_mm[c];
             }
         }
-        Affine { m, t: self.origin_mm }
+        Affine {
+            m,
+            t: self.origin_mm,
+        }
     }
 
     /// World position of the grid's centre.
@@ -54,11 +63,17 @@ impl Grid {
 
     /// Length of the grid's diagonal, mm.
     pub fn diagonal_mm(&self) -> f64 {
-        (0..3).map(|k| (self.dims[k] as f64 * self.spacing_mm[k]).powi(2)).sum::<f64>().sqrt()
+        (0..3)
+            .map(|k| (self.dims[k] as f64 * self.spacing_mm[k]).powi(2))
+            .sum::<f64>()
+            .sqrt()
     }
 
     pub fn min_spacing_mm(&self) -> f64 {
-        self.spacing_mm.iter().copied().fold(f64::INFINITY, f64::min)
+        self.spacing_mm
+            .iter()
+            .copied()
+            .fold(f64::INFINITY, f64::min)
     }
 
     /// The grid of voxels `factor` times larger: coarse voxel J covers fine voxels
@@ -107,23 +122,43 @@ impl Volume {
             .try_fold(1usize, |a, &d| a.checked_mul(d))
             .ok_or_else(|| field("dims", format!("{dims:?} overflows")))?;
         if data.len() != count {
-            return Err(field("data", format!("{} voxels for dims {dims:?} ({count} expected)", data.len())));
+            return Err(field(
+                "data",
+                format!("{} voxels for dims {dims:?} ({count} expected)", data.len()),
+            ));
         }
         for (k, s) in spacing_mm.iter().enumerate() {
             if !(s.is_finite() && *s > 0.0) {
-                return Err(field("spacing_mm", format!("axis {k} spacing {s} must be positive and finite")));
+                return Err(field(
+                    "spacing_mm",
+                    format!("axis {k} spacing {s} must be positive and finite"),
+                ));
             }
         }
         if origin_mm.iter().any(|v| !v.is_finite()) {
             return Err(field("origin_mm", format!("{origin_mm:?} is not finite")));
         }
-        let v = Volume { dims, spacing_mm, origin_mm, direction, units, data: Arc::new(data) };
+        let v = Volume {
+            dims,
+            spacing_mm,
+            origin_mm,
+            direction,
+            units,
+            data: Arc::new(data),
+        };
         if v.world_from_index().inverse().is_none() {
             return Err(field("direction", format!("{direction:?} is singular")));
         }
         if let Some(i) = v.data.iter().position(|x| !x.is_finite()) {
-            let (x, y, z) = (i % dims[0], (i / dims[0]) % dims[1], i / (dims[0] * dims[1]));
-            return Err(field("data", format!("voxel ({x}, {y}, {z}) is {} (not finite)", v.data[i])));
+            let (x, y, z) = (
+                i % dims[0],
+                (i / dims[0]) % dims[1],
+                i / (dims[0] * dims[1]),
+            );
+            return Err(field(
+                "data",
+                format!("voxel ({x}, {y}, {z}) is {} (not finite)", v.data[i]),
+            ));
         }
         Ok(v)
     }
@@ -134,8 +169,16 @@ impl Volume {
 
     /// The volume converted from HU to attenuation: mu = mu_water (1 + HU / 1000), clamped at 0.
     pub fn mu_from_hu(&self, mu_water_per_mm: f32) -> Volume {
-        let data = self.data.iter().map(|&h| 0f32.max(mu_water_per_mm * (1.0 + h / 1000.0))).collect();
-        Volume { data: Arc::new(data), units: Units::MuPerMm, ..self.clone() }
+        let data = self
+            .data
+            .iter()
+            .map(|&h| 0f32.max(mu_water_per_mm * (1.0 + h / 1000.0)))
+            .collect();
+        Volume {
+            data: Arc::new(data),
+            units: Units::MuPerMm,
+            ..self.clone()
+        }
     }
 
     pub fn voxel_count(&self) -> usize {
@@ -147,7 +190,12 @@ impl Volume {
     }
 
     pub fn grid(&self) -> Grid {
-        Grid { dims: self.dims, spacing_mm: self.spacing_mm, origin_mm: self.origin_mm, direction: self.direction }
+        Grid {
+            dims: self.dims,
+            spacing_mm: self.spacing_mm,
+            origin_mm: self.origin_mm,
+            direction: self.direction,
+        }
     }
 
     /// Voxel index -> world mm: origin + direction * diag(spacing) * index.
@@ -156,18 +204,26 @@ impl Volume {
     }
 
     pub fn index_from_world(&self) -> Affine {
-        self.world_from_index().inverse().expect("checked at construction")
+        self.world_from_index()
+            .inverse()
+            .expect("checked at construction")
     }
 
     /// World position of the volume's centre.
     pub fn centre_mm(&self) -> Vec3 {
-        let c =
-            [(self.dims[0] as f64 - 1.0) / 2.0, (self.dims[1] as f64 - 1.0) / 2.0, (self.dims[2] as f64 - 1.0) / 2.0];
+        let c = [
+            (self.dims[0] as f64 - 1.0) / 2.0,
+            (self.dims[1] as f64 - 1.0) / 2.0,
+            (self.dims[2] as f64 - 1.0) / 2.0,
+        ];
         self.world_from_index().apply(c)
     }
 
     /// Length of the volume's diagonal, mm.
     pub fn diagonal_mm(&self) -> f64 {
-        (0..3).map(|k| (self.dims[k] as f64 * self.spacing_mm[k]).powi(2)).sum::<f64>().sqrt()
+        (0..3)
+            .map(|k| (self.dims[k] as f64 * self.spacing_mm[k]).powi(2))
+            .sum::<f64>()
+            .sqrt()
     }
 }

@@ -9,7 +9,9 @@ use drr::geometry::{Projection, Source};
 
 /// One voxel of 1/mm at the world origin inside a 7^3 grid of 1 mm voxels.
 fn impulse() -> std::sync::Arc<drr::Volume> {
-    volume([7, 7, 7], [1.0, 1.0, 1.0], [-3.0, -3.0, -3.0], |x, y, z| if (x, y, z) == (3, 3, 3) { 1.0 } else { 0.0 })
+    volume([7, 7, 7], [1.0, 1.0, 1.0], [-3.0, -3.0, -3.0], |x, y, z| {
+        if (x, y, z) == (3, 3, 3) { 1.0 } else { 0.0 }
+    })
 }
 
 fn check_impulse<B: drr::engine::Backend>(exec: &drr::engine::Executor<B>, sampler: &str) {
@@ -17,13 +19,24 @@ fn check_impulse<B: drr::engine::Backend>(exec: &drr::engine::Executor<B>, sampl
     // The ray along x through the voxel centre crosses the trilinear tent, whose 1D integral
     // is one voxel: 1 mm x 1/mm = 1. Midpoint sampling of a tent with three kinks errs by at
     // most dt^2/2 (dt in voxels): 5e-7 at dt = 1e-3.
-    let p = parallel([1.0, 0.0, 0.0], [20.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0], 1, 1, 1.0);
+    let p = parallel(
+        [1.0, 0.0, 0.0],
+        [20.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0],
+        [0.0, 0.0, -1.0],
+        1,
+        1,
+        1.0,
+    );
     for model in ["Trilinear", "Nearest"] {
         let img = render(exec, &march_graph(model, 0.001, 1, sampler), &vol, &p);
         let v = img.at(0, 0);
         // Nearest: the cell [-0.5, 0.5) holds 1000 +- 1 samples of 1 um.
         let tol = if model == "Trilinear" { 2e-5 } else { 1.1e-3 };
-        assert!((v - 1.0).abs() < tol, "{model} {sampler}: unit impulse integrates to {v}");
+        assert!(
+            (v - 1.0).abs() < tol,
+            "{model} {sampler}: unit impulse integrates to {v}"
+        );
     }
 }
 
@@ -48,8 +61,21 @@ fn unit_impulse_projection_integrates_to_voxel_volume() {
     let vol = impulse();
     let exec = sim(1);
     let pitch = 0.1;
-    let p = parallel([1.0, 0.0, 0.0], [20.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0], 31, 31, pitch);
-    let img = render(&exec, &march_graph("Trilinear", 0.01, 1, "Buffer"), &vol, &p);
+    let p = parallel(
+        [1.0, 0.0, 0.0],
+        [20.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0],
+        [0.0, 0.0, -1.0],
+        31,
+        31,
+        pitch,
+    );
+    let img = render(
+        &exec,
+        &march_graph("Trilinear", 0.01, 1, "Buffer"),
+        &vol,
+        &p,
+    );
     let total: f64 = img.data.iter().map(|&v| v as f64).sum::<f64>() * pitch * pitch;
     assert!((total - 1.0).abs() < 1e-3, "projection integral {total}");
 }
@@ -59,12 +85,21 @@ fn boxed() -> (std::sync::Arc<drr::Volume>, [usize; 3], [f64; 3], [f64; 3]) {
     let dims = [12, 9, 7];
     let spacing = [1.3, 0.7, 2.1];
     let origin = [-5.17, 2.33, -4.05];
-    (volume(dims, spacing, origin, |_, _, _| 1.0), dims, spacing, origin)
+    (
+        volume(dims, spacing, origin, |_, _, _| 1.0),
+        dims,
+        spacing,
+        origin,
+    )
 }
 
 /// A cone beam whose rays cross the box's two x faces: (projection, per-pixel exact chord
 /// between the x-face planes, per-pixel flag "ray stays where y and z interpolate to 1").
-fn box_view(dims: [usize; 3], spacing: [f64; 3], origin: [f64; 3]) -> (Projection, Vec<f64>, Vec<bool>) {
+fn box_view(
+    dims: [usize; 3],
+    spacing: [f64; 3],
+    origin: [f64; 3],
+) -> (Projection, Vec<f64>, Vec<bool>) {
     let centre = [0, 1, 2].map(|k| origin[k] + (dims[k] as f64 - 1.0) / 2.0 * spacing[k]);
     let source = [centre[0] - 400.0, centre[1] + 0.3, centre[2] - 0.2];
     let (rows, cols) = (9, 11);
@@ -86,28 +121,46 @@ fn box_view(dims: [usize; 3], spacing: [f64; 3], origin: [f64; 3]) -> (Projectio
             let d = [q[0] - source[0], q[1] - source[1], q[2] - source[2]];
             let at_x = |x: f64| {
                 let t = (x - source[0]) / d[0];
-                [source[0] + t * d[0], source[1] + t * d[1], source[2] + t * d[2]]
+                [
+                    source[0] + t * d[0],
+                    source[1] + t * d[1],
+                    source[2] + t * d[2],
+                ]
             };
             // The box's cells span [origin - s/2, origin + (n - 1/2) s].
             let a = at_x(origin[0] - 0.5 * spacing[0]);
             let b = at_x(origin[0] + (dims[0] as f64 - 0.5) * spacing[0]);
-            chord.push(((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2) + (b[2] - a[2]).powi(2)).sqrt());
+            chord.push(
+                ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2) + (b[2] - a[2]).powi(2)).sqrt(),
+            );
             // Trilinear weights in y and z are exactly 1 between the first and last voxel
             // centres; check where the ray crosses the support in x ([-1, n] voxels).
-            let ends = [at_x(origin[0] - spacing[0]), at_x(origin[0] + dims[0] as f64 * spacing[0])];
-            let inside = ends
-                .iter()
-                .all(|e| (1..3).all(|k| e[k] >= origin[k] && e[k] <= origin[k] + (dims[k] as f64 - 1.0) * spacing[k]));
+            let ends = [
+                at_x(origin[0] - spacing[0]),
+                at_x(origin[0] + dims[0] as f64 * spacing[0]),
+            ];
+            let inside = ends.iter().all(|e| {
+                (1..3).all(|k| {
+                    e[k] >= origin[k] && e[k] <= origin[k] + (dims[k] as f64 - 1.0) * spacing[k]
+                })
+            });
             interior.push(inside);
         }
     }
     (p, chord, interior)
 }
 
-fn box_errors<B: drr::engine::Backend>(exec: &drr::engine::Executor<B>, step: f32, sampler: &str) -> f64 {
+fn box_errors<B: drr::engine::Backend>(
+    exec: &drr::engine::Executor<B>,
+    step: f32,
+    sampler: &str,
+) -> f64 {
     let (vol, dims, spacing, origin) = boxed();
     let (p, chord, interior) = box_view(dims, spacing, origin);
-    assert!(interior.iter().filter(|&&i| i).count() > 20, "test geometry must have interior rays");
+    assert!(
+        interior.iter().filter(|&&i| i).count() > 20,
+        "test geometry must have interior rays"
+    );
     let img = render(exec, &march_graph("Trilinear", step, 1, sampler), &vol, &p);
     img.data
         .iter()
@@ -125,12 +178,18 @@ fn box_errors<B: drr::engine::Backend>(exec: &drr::engine::Executor<B>, step: f3
 fn constant_box_gives_exact_chord_and_converges_cpu_reference() {
     let exec = sim(1);
     let steps = [0.8f32, 0.4, 0.2, 0.1, 0.05];
-    let errs: Vec<f64> = steps.iter().map(|&s| box_errors(&exec, s, "Buffer")).collect();
+    let errs: Vec<f64> = steps
+        .iter()
+        .map(|&s| box_errors(&exec, s, "Buffer"))
+        .collect();
     // Kinks at x = -1, 0, n-1, n voxels with slope jumps of 1/voxel: the midpoint rule errs by
     // at most 4 dt^2/8 voxels = dt^2/2 x 1.3 mm over a chord of at least 15.6 mm.
     for (dt, e) in steps.iter().zip(&errs) {
         let bound = 0.5 * (*dt as f64).powi(2) * 1.3 / 15.6 + 1e-6;
-        assert!(*e <= bound, "dt = {dt}: relative chord error {e} above {bound} ({errs:?})");
+        assert!(
+            *e <= bound,
+            "dt = {dt}: relative chord error {e} above {bound} ({errs:?})"
+        );
     }
     // Where rays happen to align with the kinks the error can stall for one halving, but over
     // a 16x smaller step it must fall by far more than 16x.

@@ -76,10 +76,19 @@ fn problems(text: &str) -> (Vec<Problem>, String) {
 #[track_caller]
 fn find<'a>(all: &'a [Problem], message: &str, needle: &str) -> &'a Problem {
     let found: Vec<&Problem> = all.iter().filter(|p| p.message.contains(needle)).collect();
-    assert_eq!(found.len(), 1, "expected one problem with {needle:?} in:\n{message}");
+    assert_eq!(
+        found.len(),
+        1,
+        "expected one problem with {needle:?} in:\n{message}"
+    );
     let p = found[0];
-    let pos = p.pos.unwrap_or_else(|| panic!("no line:col for {needle:?}:\n{message}"));
-    assert!(message.contains(&format!("bad.ron:{pos}: {}", p.message)), "{message}");
+    let pos = p
+        .pos
+        .unwrap_or_else(|| panic!("no line:col for {needle:?}:\n{message}"));
+    assert!(
+        message.contains(&format!("bad.ron:{pos}: {}", p.message)),
+        "{message}"
+    );
     p
 }
 
@@ -91,7 +100,8 @@ fn at(p: &Problem, line: usize, col: usize) {
 
 #[test]
 fn graph_syntax_errors_give_line_and_column() {
-    let (all, message) = problems("(\n    version: 1,\n    nodes: { \"m\": RayMarch( },\n    edges: [],\n)");
+    let (all, message) =
+        problems("(\n    version: 1,\n    nodes: { \"m\": RayMarch( },\n    edges: [],\n)");
     assert_eq!(all.len(), 1, "{message}");
     assert!(message.starts_with("bad.ron:3:"), "{message}");
     let (all, message) = problems("(version: 1, nodes: {}, edges: [(\"a\", \"b\"]");
@@ -108,18 +118,45 @@ fn graph_syntax_errors_give_line_and_column() {
 fn graph_schema_errors_list_the_valid_alternatives_and_suggest_one() {
     let cases = [
         // A node kind.
-        ("\"m\": RayMrch()", "RayMrch", &["`Decompose`", "`RayMarch`", "`GlobalFilter`"][..], "`RayMarch`"),
+        (
+            "\"m\": RayMrch()",
+            "RayMrch",
+            &["`Decompose`", "`RayMarch`", "`GlobalFilter`"][..],
+            "`RayMarch`",
+        ),
         // A node's field.
-        ("\"m\": RayMarch(step_voxel: 0.5)", "step_voxel", &["`step_voxels`", "`model`"], "`step_voxels`"),
+        (
+            "\"m\": RayMarch(step_voxel: 0.5)",
+            "step_voxel",
+            &["`step_voxels`", "`model`"],
+            "`step_voxels`",
+        ),
         // A parameter's value.
-        ("\"m\": RayMarch(model: Trilinar)", "Trilinar", &["`Trilinear`", "`Nearest`"], "`Trilinear`"),
+        (
+            "\"m\": RayMarch(model: Trilinar)",
+            "Trilinar",
+            &["`Trilinear`", "`Nearest`"],
+            "`Trilinear`",
+        ),
         // A filter operation.
-        ("\"f\": PreFilter(ops: [Gausian(sigma_voxels: 1)])", "Gausian", &["`Gaussian`", "`HuToMu`"], "`Gaussian`"),
+        (
+            "\"f\": PreFilter(ops: [Gausian(sigma_voxels: 1)])",
+            "Gausian",
+            &["`Gaussian`", "`HuToMu`"],
+            "`Gaussian`",
+        ),
         // Where a node runs.
-        ("\"s\": Composite(on: Hots)", "Hots", &["`Host`", "`Kind`"], "`Host`"),
+        (
+            "\"s\": Composite(on: Hots)",
+            "Hots",
+            &["`Host`", "`Kind`"],
+            "`Host`",
+        ),
     ];
     for (node, found, expected, suggestion) in cases {
-        let text = format!("(\n    version: 1,\n    nodes: {{\n        {node},\n    }},\n    edges: [],\n)");
+        let text = format!(
+            "(\n    version: 1,\n    nodes: {{\n        {node},\n    }},\n    edges: [],\n)"
+        );
         let (all, message) = problems(&text);
         assert_eq!(all.len(), 1, "{message}");
         assert!(message.starts_with("bad.ron:4:"), "{message}");
@@ -127,11 +164,18 @@ fn graph_schema_errors_list_the_valid_alternatives_and_suggest_one() {
         for e in expected {
             assert!(all[0].message.contains(e), "{message} does not list {e}");
         }
-        assert_eq!(all[0].help.as_deref(), Some(format!("did you mean {suggestion}?").as_str()), "{message}");
+        assert_eq!(
+            all[0].help.as_deref(),
+            Some(format!("did you mean {suggestion}?").as_str()),
+            "{message}"
+        );
     }
     // A top-level field.
     let (all, message) = problems("(\n    version: 1,\n    nodes: {},\n    edgs: [],\n)");
-    assert!(message.starts_with("bad.ron:4:") && message.contains("`edges`"), "{message}");
+    assert!(
+        message.starts_with("bad.ron:4:") && message.contains("`edges`"),
+        "{message}"
+    );
     assert_eq!(all[0].help.as_deref(), Some("did you mean `edges`?"));
 }
 
@@ -139,10 +183,19 @@ fn graph_schema_errors_list_the_valid_alternatives_and_suggest_one() {
 fn graph_versions_are_read_first() {
     // Unknown and malformed versions, before any other field is looked at.
     for (text, needle) in [
-        ("(\n  version: 2,\n  nodes: { \"m\": NoSuchNode() },\n  edges: [],\n)", "unknown graph version 2"),
-        ("(\n  version: -1, nodes: {}, edges: [])", "unknown graph version -1"),
+        (
+            "(\n  version: 2,\n  nodes: { \"m\": NoSuchNode() },\n  edges: [],\n)",
+            "unknown graph version 2",
+        ),
+        (
+            "(\n  version: -1, nodes: {}, edges: [])",
+            "unknown graph version -1",
+        ),
         ("(\n  version: 1.5, nodes: {}, edges: [])", "not an integer"),
-        ("(\n  version: \"1\", nodes: {}, edges: [])", "not an integer"),
+        (
+            "(\n  version: \"1\", nodes: {}, edges: [])",
+            "not an integer",
+        ),
     ] {
         let (all, message) = problems(text);
         assert_eq!(all.len(), 1, "{message}");
@@ -180,28 +233,71 @@ const SEMANTIC: &str = r#"(
 fn graph_semantic_problems_are_reported_together_with_suggestions() {
     let (all, message) = problems(SEMANTIC);
     // Out-of-range parameters, at the parameter.
-    at(find(&all, &message, "split.bricks_per_device: 0 must be between 1 and 4096"), 4, 28);
-    at(find(&all, &message, "march.step_voxels: 0 must be greater than 0"), 5, 43);
-    at(find(&all, &message, "sigma_px: -1 must be greater than 0"), 6, 45);
-    at(find(&all, &message, "film.high: window high 0 must be above low 1"), 8, 53);
+    at(
+        find(
+            &all,
+            &message,
+            "split.bricks_per_device: 0 must be between 1 and 4096",
+        ),
+        4,
+        28,
+    );
+    at(
+        find(
+            &all,
+            &message,
+            "march.step_voxels: 0 must be greater than 0",
+        ),
+        5,
+        43,
+    );
+    at(
+        find(&all, &message, "sigma_px: -1 must be greater than 0"),
+        6,
+        45,
+    );
+    at(
+        find(
+            &all,
+            &message,
+            "film.high: window high 0 must be above low 1",
+        ),
+        8,
+        53,
+    );
     // Unknown node and ports in edges, at the edge's end, with the node's ports listed.
     let p = find(&all, &message, "edge names unknown node `mrch`");
     at(p, 13, 19);
     assert_eq!(p.help.as_deref(), Some("did you mean `march`?"));
-    let p = find(&all, &message, "march (RayMarch) has no output `tiles`; its outputs: march.tile");
+    let p = find(
+        &all,
+        &message,
+        "march (RayMarch) has no output `tiles`; its outputs: march.tile",
+    );
     at(p, 14, 10);
     assert_eq!(p.help.as_deref(), Some("did you mean `tile`?"));
-    let p = find(&all, &message, "sum (Composite) has no input `tile`; its inputs: sum.tiles");
+    let p = find(
+        &all,
+        &message,
+        "sum (Composite) has no input `tile`; its inputs: sum.tiles",
+    );
     assert_eq!(p.help.as_deref(), Some("did you mean `tiles`?"));
     // Port kinds that do not match, naming both ends.
     at(
-        find(&all, &message, "edge split.bricks -> film.image: split.bricks is a Brick but film.image takes a Image"),
+        find(
+            &all,
+            &message,
+            "edge split.bricks -> film.image: split.bricks is a Brick but film.image takes a Image",
+        ),
         16,
         10,
     );
     // The cycle, as a path.
     at(find(&all, &message, "cycle: a -> b -> a"), 9, 9);
-    assert!(message.contains(&format!("{} problems in bad.ron", all.len())), "{message}");
+    assert!(
+        message.contains(&format!("{} problems in bad.ron", all.len())),
+        "{message}"
+    );
     assert!(all.len() >= 10, "{message}");
 }
 
@@ -216,7 +312,13 @@ fn graph_structure_problems_name_what_to_do() {
     );
     let p = find(&all, &message, "input march.brick (Brick) is not connected");
     at(p, 2, 13);
-    assert!(p.help.as_deref().unwrap().contains("downstream of the node that splits the volume"), "{message}");
+    assert!(
+        p.help
+            .as_deref()
+            .unwrap()
+            .contains("downstream of the node that splits the volume"),
+        "{message}"
+    );
     // Two decompositions, a doubly fed input, a duplicate node, and two open outputs.
     let (all, message) = problems(
         r#"(version: 1, nodes: {
@@ -227,8 +329,16 @@ fn graph_structure_problems_name_what_to_do() {
             "sum": Composite(),
         }, edges: [("s1", "m1"), ("s2", "m1")])"#,
     );
-    find(&all, &message, "only one node may split the volume, found: s1, s2");
-    find(&all, &message, "input m1.brick is fed twice: by s1.bricks and by s2.bricks");
+    find(
+        &all,
+        &message,
+        "only one node may split the volume, found: s1, s2",
+    );
+    find(
+        &all,
+        &message,
+        "input m1.brick is fed twice: by s1.bricks and by s2.bricks",
+    );
     find(&all, &message, "node `sum` is declared twice");
     find(&all, &message, "output m1.tile (Tile) is not connected");
     // No nodes at all.
@@ -238,18 +348,49 @@ fn graph_structure_problems_name_what_to_do() {
 
 #[test]
 fn graph_parameter_ranges() {
-    let node = |n: &str| format!("(\n  version: 1,\n  nodes: {{\n    \"n\": {n},\n  }},\n  edges: [],\n)");
+    let node =
+        |n: &str| format!("(\n  version: 1,\n  nodes: {{\n    \"n\": {n},\n  }},\n  edges: [],\n)");
     for (n, needle) in [
-        ("RayMarch(step_voxels: -0.5)", "step_voxels: -0.5 must be greater than 0"),
-        ("RayMarch(step_voxels: NaN)", "step_voxels: NaN must be greater than 0"),
-        ("RayMarch(step_voxels: inf)", "step_voxels: inf must be greater than 0"),
-        ("RayMarch(step_voxels: 500)", "step_voxels: 500 voxels skips nearly everything"),
-        ("Decompose(memory_fraction: 1.5)", "memory_fraction: 1.5 must be in (0, 1]"),
-        ("PreFilter(ops: [Downsample(factor: 0)])", "factor: 0 must be between 1 and"),
-        ("PreFilter(ops: [Gaussian(sigma_voxels: 0)])", "sigma_voxels: 0 must be greater than 0"),
-        ("PreFilter(ops: [HuToMu(mu_water_per_mm: -1)])", "mu_water_per_mm: -1 must be positive"),
-        ("GlobalFilter(ops: [Gamma(gamma: 0)])", "gamma: 0 must be greater than 0"),
-        ("GlobalFilter(ops: [WindowLevel(window: 0, level: 0)])", "window: 0 must be greater than 0"),
+        (
+            "RayMarch(step_voxels: -0.5)",
+            "step_voxels: -0.5 must be greater than 0",
+        ),
+        (
+            "RayMarch(step_voxels: NaN)",
+            "step_voxels: NaN must be greater than 0",
+        ),
+        (
+            "RayMarch(step_voxels: inf)",
+            "step_voxels: inf must be greater than 0",
+        ),
+        (
+            "RayMarch(step_voxels: 500)",
+            "step_voxels: 500 voxels skips nearly everything",
+        ),
+        (
+            "Decompose(memory_fraction: 1.5)",
+            "memory_fraction: 1.5 must be in (0, 1]",
+        ),
+        (
+            "PreFilter(ops: [Downsample(factor: 0)])",
+            "factor: 0 must be between 1 and",
+        ),
+        (
+            "PreFilter(ops: [Gaussian(sigma_voxels: 0)])",
+            "sigma_voxels: 0 must be greater than 0",
+        ),
+        (
+            "PreFilter(ops: [HuToMu(mu_water_per_mm: -1)])",
+            "mu_water_per_mm: -1 must be positive",
+        ),
+        (
+            "GlobalFilter(ops: [Gamma(gamma: 0)])",
+            "gamma: 0 must be greater than 0",
+        ),
+        (
+            "GlobalFilter(ops: [WindowLevel(window: 0, level: 0)])",
+            "window: 0 must be greater than 0",
+        ),
     ] {
         let (all, message) = problems(&node(n));
         let p = find(&all, &message, needle);
@@ -258,12 +399,18 @@ fn graph_parameter_ranges() {
 }
 
 fn drr(dir: &Path, args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_drr")).current_dir(dir).args(args).output().expect("run drr")
+    Command::new(env!("CARGO_BIN_EXE_drr"))
+        .current_dir(dir)
+        .args(args)
+        .output()
+        .expect("run drr")
 }
 
 fn files_in(dir: &Path) -> Vec<String> {
-    let mut v: Vec<String> =
-        std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    let mut v: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
     v.sort();
     v
 }
@@ -276,7 +423,8 @@ fn validate_reports_every_problem_and_exits_2() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "{err}");
     assert!(
-        err.contains("bad.ron:13:19: edge names unknown node `mrch`") && err.contains("cycle: a -> b -> a"),
+        err.contains("bad.ron:13:19: edge names unknown node `mrch`")
+            && err.contains("cycle: a -> b -> a"),
         "{err}"
     );
     let out = drr(dir.path(), &["validate", "missing.ron"]);
@@ -294,19 +442,58 @@ fn every_numeric_flag_refuses_bad_values_naming_the_flag() {
     let cases: &[(&str, &[&str])] = &[
         ("--sad", &["abc", "0", "-5", "-0", "inf", "NaN", "1 2", ""]),
         ("--sid", &["x", "0", "-1500", "-inf", "1e999"]),
-        ("--dim", &["512", "1 2 3", "0 5", "5 0", "-5 5", "5.5 5", "a b", "1e3 5", "99999999999999999999 2", ""]),
-        ("--detector-size", &["300", "0 300", "-300 300", "300 inf", "300 NaN", "x 300"]),
+        (
+            "--dim",
+            &[
+                "512",
+                "1 2 3",
+                "0 5",
+                "5 0",
+                "-5 5",
+                "5.5 5",
+                "a b",
+                "1e3 5",
+                "99999999999999999999 2",
+                "",
+            ],
+        ),
+        (
+            "--detector-size",
+            &["300", "0 300", "-300 300", "300 inf", "300 NaN", "x 300"],
+        ),
         ("--image-center", &["1", "1 2 3", "nan 1", "1 inf", "a b"]),
-        ("--isocenter", &["1 2", "1 2 3 4", "1 2 nan", "-inf 0 0", "x y z"]),
+        (
+            "--isocenter",
+            &["1 2", "1 2 3 4", "1 2 nan", "-inf 0 0", "x y z"],
+        ),
         ("--nrm", &["1 0", "0 0 0", "1 nan 0", "a b c"]),
         ("--vup", &["0 1", "0 0 0", "0 0 inf", "-1 0 0 extra"]),
         ("--gantry-angle", &["ninety", "inf", "-inf", "NaN", "1 2"]),
         ("--gantry-angle-spacing", &["x", "inf", "NaN"]),
-        ("--num-angles", &["0", "-1", "1.5", "x", "inf", "1000000", "1 2"]),
-        ("--pose", &["1 2 3", "1 2 3 4 5 6 7", "0 0 0 0 0 nan", "a 0 0 0 0 0"]),
-        ("--step", &["0", "-1", "-0.5", "inf", "NaN", "1e-50", "1e39", "200", "x"]),
+        (
+            "--num-angles",
+            &["0", "-1", "1.5", "x", "inf", "1000000", "1 2"],
+        ),
+        (
+            "--pose",
+            &["1 2 3", "1 2 3 4 5 6 7", "0 0 0 0 0 nan", "a 0 0 0 0 0"],
+        ),
+        (
+            "--step",
+            &["0", "-1", "-0.5", "inf", "NaN", "1e-50", "1e39", "200", "x"],
+        ),
         ("--mu-water", &["0", "-0.02", "inf", "NaN", "x"]),
-        ("--phantom", &["8 8", "0 8 8", "-8 8 8", "8 8 x", "100000 100000 100000", "99999999999999999999 1 1"]),
+        (
+            "--phantom",
+            &[
+                "8 8",
+                "0 8 8",
+                "-8 8 8",
+                "8 8 x",
+                "100000 100000 100000",
+                "99999999999999999999 1 1",
+            ],
+        ),
         ("--devices", &["", " , "]),
     ];
     for (flag, values) in cases {
@@ -321,13 +508,27 @@ fn every_numeric_flag_refuses_bad_values_naming_the_flag() {
             let out = drr(dir.path(), &args);
             let err = String::from_utf8_lossy(&out.stderr);
             assert_eq!(out.status.code(), Some(2), "{flag} {value:?}: {err}");
-            assert!(err.contains(flag), "{flag} {value:?}: the message must name {flag}: {err}");
+            assert!(
+                err.contains(flag),
+                "{flag} {value:?}: the message must name {flag}: {err}"
+            );
             assert!(!err.contains("panicked"), "{flag} {value:?}: {err}");
         }
     }
     // Labels come with a mask.
     for value in ["", "a", "1,,x", "1.5"] {
-        let out = drr(dir.path(), &["render", "-o", "never.png", "--mask", "m.nii", "--labels", value]);
+        let out = drr(
+            dir.path(),
+            &[
+                "render",
+                "-o",
+                "never.png",
+                "--mask",
+                "m.nii",
+                "--labels",
+                value,
+            ],
+        );
         let err = String::from_utf8_lossy(&out.stderr);
         assert_eq!(out.status.code(), Some(2), "--labels {value:?}: {err}");
         assert!(err.contains("--labels"), "{err}");
@@ -362,9 +563,30 @@ fn negative_values_reach_the_flags_that_take_them() {
         "-5 0 0 -2 0 0",
     ];
     let out = drr(dir.path(), &args);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let out = drr(dir.path(), &["render", "-o", "w.pfm", "--phantom", "8 8 8", "--dim", "6 8", "--nrm", "-1 0 0"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = drr(
+        dir.path(),
+        &[
+            "render",
+            "-o",
+            "w.pfm",
+            "--phantom",
+            "8 8 8",
+            "--dim",
+            "6 8",
+            "--nrm",
+            "-1 0 0",
+        ],
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert_eq!(files_in(dir.path()), ["v.pfm", "w.pfm"]);
 }
 
@@ -377,7 +599,10 @@ fn scene_phantom_sizes_are_checked() {
             format!("(version: 1, volume: Phantom(dims: {dims}), views: [ConeBeam(dim: (8, 8))])"),
         )
         .unwrap();
-        let out = drr(dir.path(), &["render", "--scene", "s.ron", "-o", "never.png"]);
+        let out = drr(
+            dir.path(),
+            &["render", "--scene", "s.ron", "-o", "never.png"],
+        );
         let err = String::from_utf8_lossy(&out.stderr);
         assert_eq!(out.status.code(), Some(2), "{err}");
         assert!(err.contains("s.ron") && err.contains("Phantom"), "{err}");
@@ -439,7 +664,10 @@ fn a_failure_after_parsing_leaves_no_output() {
         ],
     );
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success() && err.contains("no such device"), "{err}");
+    assert!(
+        !out.status.success() && err.contains("no such device"),
+        "{err}"
+    );
     // A batch whose third view cannot be written (a directory holds its name): none is left,
     // nor the sidecars and trace written with them.
     std::fs::create_dir(dir.path().join("b0002.png")).unwrap();
@@ -469,8 +697,13 @@ fn a_failure_after_parsing_leaves_no_output() {
 #[test]
 fn write_batch_is_all_or_nothing() {
     let dir = tempfile::tempdir().unwrap();
-    let image =
-        |v: f32| drr::Image { rows: 2, cols: 3, data: vec![v; 6], kind: drr::ImageKind::LineIntegral, window: None };
+    let image = |v: f32| drr::Image {
+        rows: 2,
+        cols: 3,
+        data: vec![v; 6],
+        kind: drr::ImageKind::LineIntegral,
+        window: None,
+    };
     let images = [image(1.0), image(2.0), image(3.0)];
     std::fs::create_dir(dir.path().join("v0001.raw")).unwrap();
     let r = drr::output::write_batch(&dir.path().join("v.raw"), &images, &Default::default());
@@ -511,7 +744,11 @@ fn refused_small(path: &Path, needles: &[&str]) {
     for n in needles {
         assert!(e.contains(n), "{e:?} does not mention {n:?}");
     }
-    assert!(peak < SMALL_BYTES, "{}: a {peak}-byte allocation for a claim the file cannot hold", path.display());
+    assert!(
+        peak < SMALL_BYTES,
+        "{}: a {peak}-byte allocation for a claim the file cannot hold",
+        path.display()
+    );
 }
 
 #[test]
@@ -524,18 +761,56 @@ fn metaimage_and_nrrd_claims_beyond_the_file_allocate_nothing_for_them() {
             "ObjectType = Image\nNDims = 3\nDimSize = 1000 1000 1000\nElementType = MET_FLOAT\n{extra}ElementDataFile = LOCAL\n"
         )
     };
-    std::fs::write(d.join("raw.mha"), [mha("").into_bytes(), vec![0; 16]].concat()).unwrap();
-    refused_small(&d.join("raw.mha"), &["raw.mha", "truncated", "expected 4000000000 bytes"]);
-    std::fs::write(d.join("z.mha"), [mha("CompressedData = True\n").into_bytes(), zlib(&[0; 16])].concat()).unwrap();
-    refused_small(&d.join("z.mha"), &["z.mha", "truncated", "expected 4000000000 bytes, found 16"]);
+    std::fs::write(
+        d.join("raw.mha"),
+        [mha("").into_bytes(), vec![0; 16]].concat(),
+    )
+    .unwrap();
+    refused_small(
+        &d.join("raw.mha"),
+        &["raw.mha", "truncated", "expected 4000000000 bytes"],
+    );
+    std::fs::write(
+        d.join("z.mha"),
+        [mha("CompressedData = True\n").into_bytes(), zlib(&[0; 16])].concat(),
+    )
+    .unwrap();
+    refused_small(
+        &d.join("z.mha"),
+        &["z.mha", "truncated", "expected 4000000000 bytes, found 16"],
+    );
     let nrrd = |encoding: &str| {
-        format!("NRRD0004\ntype: float\ndimension: 3\nsizes: 1000 1000 1000\nendian: little\nencoding: {encoding}\n\n")
+        format!(
+            "NRRD0004\ntype: float\ndimension: 3\nsizes: 1000 1000 1000\nendian: little\nencoding: {encoding}\n\n"
+        )
     };
-    std::fs::write(d.join("raw.nrrd"), [nrrd("raw").into_bytes(), vec![0; 16]].concat()).unwrap();
-    refused_small(&d.join("raw.nrrd"), &["raw.nrrd", "truncated", "expected 4000000000 bytes"]);
-    std::fs::write(d.join("gz.nrrd"), [nrrd("gzip").into_bytes(), gzip(&[0; 16])].concat()).unwrap();
-    refused_small(&d.join("gz.nrrd"), &["gz.nrrd", "truncated", "expected 4000000000 bytes, found 16"]);
-    std::fs::write(d.join("txt.nrrd"), [nrrd("text").into_bytes(), b"1 2 3".to_vec()].concat()).unwrap();
+    std::fs::write(
+        d.join("raw.nrrd"),
+        [nrrd("raw").into_bytes(), vec![0; 16]].concat(),
+    )
+    .unwrap();
+    refused_small(
+        &d.join("raw.nrrd"),
+        &["raw.nrrd", "truncated", "expected 4000000000 bytes"],
+    );
+    std::fs::write(
+        d.join("gz.nrrd"),
+        [nrrd("gzip").into_bytes(), gzip(&[0; 16])].concat(),
+    )
+    .unwrap();
+    refused_small(
+        &d.join("gz.nrrd"),
+        &[
+            "gz.nrrd",
+            "truncated",
+            "expected 4000000000 bytes, found 16",
+        ],
+    );
+    std::fs::write(
+        d.join("txt.nrrd"),
+        [nrrd("text").into_bytes(), b"1 2 3".to_vec()].concat(),
+    )
+    .unwrap();
     refused_small(&d.join("txt.nrrd"), &["txt.nrrd", "truncated", "found 3"]);
 }
 
@@ -544,7 +819,10 @@ fn nifti(dims: [i16; 3], datatype: i16, bitpix: i16) -> Vec<u8> {
     let mut h = vec![0u8; 352];
     let put = |h: &mut Vec<u8>, at: usize, b: &[u8]| h[at..at + b.len()].copy_from_slice(b);
     put(&mut h, 0, &348i32.to_le_bytes());
-    for (k, d) in [3, dims[0], dims[1], dims[2], 1, 1, 1, 1].iter().enumerate() {
+    for (k, d) in [3, dims[0], dims[1], dims[2], 1, 1, 1, 1]
+        .iter()
+        .enumerate()
+    {
         put(&mut h, 40 + 2 * k, &d.to_le_bytes());
     }
     put(&mut h, 70, &datatype.to_le_bytes());
@@ -565,13 +843,25 @@ fn nifti_claims_beyond_the_file_allocate_nothing_for_them() {
     // 32767^3 float64 voxels: 281 TB claimed.
     let big = [nifti([32767; 3], 64, 64), vec![0; 64]].concat();
     std::fs::write(d.join("big.nii"), &big).unwrap();
-    refused_small(&d.join("big.nii"), &["big.nii", "dim", "truncated voxel data: 64 of"]);
+    refused_small(
+        &d.join("big.nii"),
+        &["big.nii", "dim", "truncated voxel data: 64 of"],
+    );
     std::fs::write(d.join("big.nii.gz"), gzip(&big)).unwrap();
-    refused_small(&d.join("big.nii.gz"), &["big.nii.gz", "dim", "truncated voxel data: 64 of"]);
+    refused_small(
+        &d.join("big.nii.gz"),
+        &["big.nii.gz", "dim", "truncated voxel data: 64 of"],
+    );
     // 1000^3 bytes (1 GB) in a gzip stream of a few KiB: memory follows the data that is there.
     let claim = [nifti([1000; 3], 2, 8), vec![0; 100_000]].concat();
     std::fs::write(d.join("claim.nii.gz"), gzip(&claim)).unwrap();
-    refused_small(&d.join("claim.nii.gz"), &["claim.nii.gz", "truncated voxel data: 100000 of 1000000000 bytes"]);
+    refused_small(
+        &d.join("claim.nii.gz"),
+        &[
+            "claim.nii.gz",
+            "truncated voxel data: 100000 of 1000000000 bytes",
+        ],
+    );
 }
 
 #[test]
@@ -579,9 +869,17 @@ fn nifti_bitpix_must_agree_with_datatype() {
     let dir = tempfile::tempdir().unwrap();
     for (datatype, bitpix) in [(16, 8), (4, 32), (2, 0), (64, -64)] {
         let path = dir.path().join(format!("b{datatype}_{bitpix}.nii"));
-        std::fs::write(&path, [nifti([2, 2, 2], datatype, bitpix), vec![0; 64]].concat()).unwrap();
+        std::fs::write(
+            &path,
+            [nifti([2, 2, 2], datatype, bitpix), vec![0; 64]].concat(),
+        )
+        .unwrap();
         let e = read_volume(&path, &Quiet).unwrap_err().to_string();
-        assert!(e.contains("bitpix") && e.contains(&format!("{bitpix} contradicts datatype {datatype}")), "{e}");
+        assert!(
+            e.contains("bitpix")
+                && e.contains(&format!("{bitpix} contradicts datatype {datatype}")),
+            "{e}"
+        );
     }
 }
 
@@ -597,12 +895,27 @@ fn dicom_frame_counts_beyond_the_file_allocate_nothing_for_them() {
         let put = |o: &mut InMemDicomObject, tag, vr, v: PrimitiveValue| {
             o.put(DataElement::new(tag, vr, v));
         };
-        put(&mut o, tags::SOP_CLASS_UID, VR::UI, uids::CT_IMAGE_STORAGE.into());
+        put(
+            &mut o,
+            tags::SOP_CLASS_UID,
+            VR::UI,
+            uids::CT_IMAGE_STORAGE.into(),
+        );
         put(&mut o, tags::SOP_INSTANCE_UID, VR::UI, "2.25.1".into());
         put(&mut o, tags::MODALITY, VR::CS, "CT".into());
         put(&mut o, tags::SERIES_INSTANCE_UID, VR::UI, "2.25.2".into());
-        put(&mut o, tags::IMAGE_POSITION_PATIENT, VR::DS, "0\\0\\0".into());
-        put(&mut o, tags::IMAGE_ORIENTATION_PATIENT, VR::DS, "1\\0\\0\\0\\1\\0".into());
+        put(
+            &mut o,
+            tags::IMAGE_POSITION_PATIENT,
+            VR::DS,
+            "0\\0\\0".into(),
+        );
+        put(
+            &mut o,
+            tags::IMAGE_ORIENTATION_PATIENT,
+            VR::DS,
+            "1\\0\\0\\0\\1\\0".into(),
+        );
         put(&mut o, tags::SPACING_BETWEEN_SLICES, VR::DS, "1".into());
         put(&mut o, tags::ROWS, VR::US, 2u16.into());
         put(&mut o, tags::COLUMNS, VR::US, 2u16.into());
@@ -610,13 +923,26 @@ fn dicom_frame_counts_beyond_the_file_allocate_nothing_for_them() {
         put(&mut o, tags::BITS_ALLOCATED, VR::US, 16u16.into());
         put(&mut o, tags::PIXEL_REPRESENTATION, VR::US, 0u16.into());
         put(&mut o, tags::NUMBER_OF_FRAMES, VR::IS, frames.into());
-        put(&mut o, tags::PIXEL_DATA, VR::OW, PrimitiveValue::U16(vec![0u16; 4].into()));
+        put(
+            &mut o,
+            tags::PIXEL_DATA,
+            VR::OW,
+            PrimitiveValue::U16(vec![0u16; 4].into()),
+        );
         let path = dir.path().join("multi.dcm");
         o.with_meta(FileMetaTableBuilder::new().transfer_syntax(uids::EXPLICIT_VR_LITTLE_ENDIAN))
             .unwrap()
             .write_to_file(&path)
             .unwrap();
-        refused_small(&path, &["multi.dcm", "NumberOfFrames", &format!("{frames} frames"), "do not fit"]);
+        refused_small(
+            &path,
+            &[
+                "multi.dcm",
+                "NumberOfFrames",
+                &format!("{frames} frames"),
+                "do not fit",
+            ],
+        );
     }
 }
 
@@ -632,7 +958,10 @@ fn rescaling_that_makes_a_voxel_infinite_is_refused() {
     std::fs::write(&path, [h, voxels].concat()).unwrap();
     let e = read_volume(&path, &Quiet).unwrap_err().to_string();
     assert!(
-        e.contains("scaled.nii") && e.contains("data") && e.contains("(1, 1, 0)") && e.contains("not finite"),
+        e.contains("scaled.nii")
+            && e.contains("data")
+            && e.contains("(1, 1, 0)")
+            && e.contains("not finite"),
         "{e}"
     );
 
@@ -645,12 +974,27 @@ fn rescaling_that_makes_a_voxel_infinite_is_refused() {
     let put = |o: &mut InMemDicomObject, tag, vr, v: PrimitiveValue| {
         o.put(DataElement::new(tag, vr, v));
     };
-    put(&mut o, tags::SOP_CLASS_UID, VR::UI, uids::CT_IMAGE_STORAGE.into());
+    put(
+        &mut o,
+        tags::SOP_CLASS_UID,
+        VR::UI,
+        uids::CT_IMAGE_STORAGE.into(),
+    );
     put(&mut o, tags::SOP_INSTANCE_UID, VR::UI, "2.25.1".into());
     put(&mut o, tags::MODALITY, VR::CS, "CT".into());
     put(&mut o, tags::SERIES_INSTANCE_UID, VR::UI, "2.25.2".into());
-    put(&mut o, tags::IMAGE_POSITION_PATIENT, VR::DS, "0\\0\\0".into());
-    put(&mut o, tags::IMAGE_ORIENTATION_PATIENT, VR::DS, "1\\0\\0\\0\\1\\0".into());
+    put(
+        &mut o,
+        tags::IMAGE_POSITION_PATIENT,
+        VR::DS,
+        "0\\0\\0".into(),
+    );
+    put(
+        &mut o,
+        tags::IMAGE_ORIENTATION_PATIENT,
+        VR::DS,
+        "1\\0\\0\\0\\1\\0".into(),
+    );
     put(&mut o, tags::ROWS, VR::US, 2u16.into());
     put(&mut o, tags::COLUMNS, VR::US, 2u16.into());
     put(&mut o, tags::PIXEL_SPACING, VR::DS, "1\\1".into());
@@ -660,14 +1004,22 @@ fn rescaling_that_makes_a_voxel_infinite_is_refused() {
     put(&mut o, tags::PIXEL_REPRESENTATION, VR::US, 0u16.into());
     put(&mut o, tags::RESCALE_SLOPE, VR::DS, "1e300".into());
     put(&mut o, tags::RESCALE_INTERCEPT, VR::DS, "0".into());
-    put(&mut o, tags::PIXEL_DATA, VR::OW, PrimitiveValue::U16(vec![0, 0, 0, 7].into()));
+    put(
+        &mut o,
+        tags::PIXEL_DATA,
+        VR::OW,
+        PrimitiveValue::U16(vec![0, 0, 0, 7].into()),
+    );
     let path = dir.path().join("scaled.dcm");
     o.with_meta(FileMetaTableBuilder::new().transfer_syntax(uids::EXPLICIT_VR_LITTLE_ENDIAN))
         .unwrap()
         .write_to_file(&path)
         .unwrap();
     let e = read_volume(&path, &Quiet).unwrap_err().to_string();
-    assert!(e.contains("scaled.dcm") && e.contains("(1, 1, 0)") && e.contains("not finite"), "{e}");
+    assert!(
+        e.contains("scaled.dcm") && e.contains("(1, 1, 0)") && e.contains("not finite"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -677,19 +1029,42 @@ fn a_bad_volume_file_exits_2_naming_file_and_field_and_writes_nothing() {
                   DimSize = 2 2 2\nElementSpacing = 1 1 1\nElementType = MET_FLOAT\nElementDataFile = LOCAL\n";
     let mut nan = vec![0u8; 32];
     nan[20..24].copy_from_slice(&f32::NAN.to_le_bytes());
-    std::fs::write(dir.path().join("nan.mha"), [header.as_bytes(), &nan].concat()).unwrap();
-    std::fs::write(dir.path().join("short.mha"), [header.as_bytes(), &nan[..10]].concat()).unwrap();
+    std::fs::write(
+        dir.path().join("nan.mha"),
+        [header.as_bytes(), &nan].concat(),
+    )
+    .unwrap();
+    std::fs::write(
+        dir.path().join("short.mha"),
+        [header.as_bytes(), &nan[..10]].concat(),
+    )
+    .unwrap();
     let zero = header.replace("ElementSpacing = 1 1 1", "ElementSpacing = 1 0 1");
-    std::fs::write(dir.path().join("zero.mha"), [zero.as_bytes(), &[0u8; 32]].concat()).unwrap();
+    std::fs::write(
+        dir.path().join("zero.mha"),
+        [zero.as_bytes(), &[0u8; 32]].concat(),
+    )
+    .unwrap();
     for (file, needles) in [
-        ("nan.mha", &["nan.mha", "data", "(1, 0, 1)", "not finite"][..]),
+        (
+            "nan.mha",
+            &["nan.mha", "data", "(1, 0, 1)", "not finite"][..],
+        ),
         ("short.mha", &["short.mha", "truncated"]),
         ("zero.mha", &["zero.mha", "ElementSpacing"]),
     ] {
-        let out = drr(dir.path(), &["render", "-I", file, "--dim", "6 8", "-o", "v.png", "--trace", "t.json"]);
+        let out = drr(
+            dir.path(),
+            &[
+                "render", "-I", file, "--dim", "6 8", "-o", "v.png", "--trace", "t.json",
+            ],
+        );
         let err = String::from_utf8_lossy(&out.stderr);
         assert_eq!(out.status.code(), Some(2), "{file}: {err}");
-        assert!(needles.iter().all(|n| err.contains(n)) && !err.contains("panicked"), "{file}: {err}");
+        assert!(
+            needles.iter().all(|n| err.contains(n)) && !err.contains("panicked"),
+            "{file}: {err}"
+        );
     }
     assert_eq!(files_in(dir.path()), ["nan.mha", "short.mha", "zero.mha"]);
 }
@@ -705,36 +1080,88 @@ fn dicom_value_lengths_beyond_the_file_allocate_nothing_for_them() {
     let put = |o: &mut InMemDicomObject, tag, vr, v: PrimitiveValue| {
         o.put(DataElement::new(tag, vr, v));
     };
-    put(&mut o, tags::SOP_CLASS_UID, VR::UI, uids::CT_IMAGE_STORAGE.into());
+    put(
+        &mut o,
+        tags::SOP_CLASS_UID,
+        VR::UI,
+        uids::CT_IMAGE_STORAGE.into(),
+    );
     put(&mut o, tags::SOP_INSTANCE_UID, VR::UI, "2.25.1".into());
-    put(&mut o, tags::IMAGE_POSITION_PATIENT, VR::DS, "0\\0\\0".into());
+    put(
+        &mut o,
+        tags::IMAGE_POSITION_PATIENT,
+        VR::DS,
+        "0\\0\\0".into(),
+    );
     put(&mut o, tags::ROWS, VR::US, 2u16.into());
     put(&mut o, tags::COLUMNS, VR::US, 2u16.into());
-    put(&mut o, tags::PIXEL_DATA, VR::OW, PrimitiveValue::U16(vec![0u16; 4].into()));
-    for (ts, name) in [(uids::EXPLICIT_VR_LITTLE_ENDIAN, "le"), (uids::IMPLICIT_VR_LITTLE_ENDIAN, "implicit")] {
+    put(
+        &mut o,
+        tags::PIXEL_DATA,
+        VR::OW,
+        PrimitiveValue::U16(vec![0u16; 4].into()),
+    );
+    for (ts, name) in [
+        (uids::EXPLICIT_VR_LITTLE_ENDIAN, "le"),
+        (uids::IMPLICIT_VR_LITTLE_ENDIAN, "implicit"),
+    ] {
         let path = dir.path().join(format!("{name}.dcm"));
-        o.clone().with_meta(FileMetaTableBuilder::new().transfer_syntax(ts)).unwrap().write_to_file(&path).unwrap();
+        o.clone()
+            .with_meta(FileMetaTableBuilder::new().transfer_syntax(ts))
+            .unwrap()
+            .write_to_file(&path)
+            .unwrap();
         let bytes = std::fs::read(&path).unwrap();
         // PixelData (7FE0,0010) declaring 4,026,531,840 bytes; the file has 8.
-        let pixel = bytes.windows(4).rposition(|w| w == [0xE0, 0x7F, 0x10, 0x00]).unwrap();
+        let pixel = bytes
+            .windows(4)
+            .rposition(|w| w == [0xE0, 0x7F, 0x10, 0x00])
+            .unwrap();
         let len_at = if name == "le" { pixel + 8 } else { pixel + 4 };
         let mut big = bytes.clone();
         big[len_at..len_at + 4].copy_from_slice(&0xF000_0000u32.to_le_bytes());
         std::fs::write(&path, &big).unwrap();
-        refused_small(&path, &[&format!("{name}.dcm"), "PixelData (7FE0,0010)", "declares 4026531840 bytes"]);
+        refused_small(
+            &path,
+            &[
+                &format!("{name}.dcm"),
+                "PixelData (7FE0,0010)",
+                "declares 4026531840 bytes",
+            ],
+        );
         // The meta group's FileMetaInformationVersion (0002,0001), an OB, the same.
-        let version = bytes.windows(6).position(|w| w == [0x02, 0x00, 0x01, 0x00, b'O', b'B']).unwrap();
+        let version = bytes
+            .windows(6)
+            .position(|w| w == [0x02, 0x00, 0x01, 0x00, b'O', b'B'])
+            .unwrap();
         let mut big = bytes.clone();
         big[version + 8..version + 12].copy_from_slice(&0xF000_0000u32.to_le_bytes());
         std::fs::write(&path, &big).unwrap();
-        refused_small(&path, &[&format!("{name}.dcm"), "(0002,0001)", "declares 4026531840 bytes"]);
+        refused_small(
+            &path,
+            &[
+                &format!("{name}.dcm"),
+                "(0002,0001)",
+                "declares 4026531840 bytes",
+            ],
+        );
         // Rows (0028,0010), a US, 3 bytes long: the parser would read one number and go on
         // out of step with the elements.
-        let rows = bytes.windows(4).position(|w| w == [0x28, 0x00, 0x10, 0x00]).unwrap();
+        let rows = bytes
+            .windows(4)
+            .position(|w| w == [0x28, 0x00, 0x10, 0x00])
+            .unwrap();
         let mut odd = bytes.clone();
         let len_at = if name == "le" { rows + 6 } else { rows + 4 };
         odd[len_at] = 3;
         std::fs::write(&path, &odd).unwrap();
-        refused_small(&path, &[&format!("{name}.dcm"), "Rows (0028,0010)", "3 bytes is not a multiple of 2"]);
+        refused_small(
+            &path,
+            &[
+                &format!("{name}.dcm"),
+                "Rows (0028,0010)",
+                "3 bytes is not a multiple of 2",
+            ],
+        );
     }
 }

@@ -17,7 +17,12 @@ fn devices(specs: &[(f64, u64)]) -> Executor<SimBackend> {
         specs
             .iter()
             .enumerate()
-            .map(|(i, &(speed, mem))| SimDevice::cpu(&format!("sim{i}")).speed(speed).memory(mem).context(0))
+            .map(|(i, &(speed, mem))| {
+                SimDevice::cpu(&format!("sim{i}"))
+                    .speed(speed)
+                    .memory(mem)
+                    .context(0)
+            })
             .collect(),
     )
 }
@@ -52,19 +57,32 @@ fn view() -> drr::Projection {
 }
 
 fn reference() -> drr::Image {
-    render(&sim(1), &march_graph("Trilinear", 0.7, 1, "Buffer"), &vol(), &view())
+    render(
+        &sim(1),
+        &march_graph("Trilinear", 0.7, 1, "Buffer"),
+        &vol(),
+        &view(),
+    )
 }
 
 fn same(a: &drr::Image, b: &drr::Image, bricks: usize) {
     let tol = 4.0 * bricks.max(1) as f32 * f32::EPSILON * b.max();
-    assert!(max_abs_diff(a, b) <= tol, "difference {} > {tol}", max_abs_diff(a, b));
+    assert!(
+        max_abs_diff(a, b) <= tol,
+        "difference {} > {tol}",
+        max_abs_diff(a, b)
+    );
 }
 
 fn shares(r: &Renderer<SimBackend>) -> Vec<f64> {
     let plan = r.plan();
     let mut v = vec![0.0; plan.devices.len()];
     for p in &plan.parts {
-        let b = &p.info.downcast_ref::<drr::brick::BrickPart>().unwrap().brick;
+        let b = &p
+            .info
+            .downcast_ref::<drr::brick::BrickPart>()
+            .unwrap()
+            .brick;
         v[p.device.0] += b.core_voxels() as f64;
     }
     let t: f64 = v.iter().sum();
@@ -78,7 +96,10 @@ fn load_balanced_bricks_follow_measured_ranks() {
         &exec,
         graph("policy: LoadBalanced"),
         vol(),
-        Setup { max_detector: [40, 44], ..Setup::default() },
+        Setup {
+            max_detector: [40, 44],
+            ..Setup::default()
+        },
     )
     .unwrap();
     // Calibration measured the simulated speeds: 1 : 3.
@@ -94,13 +115,27 @@ fn auto_falls_back_to_memory_balance_then_streams() {
     let bytes = (40 * 36 * 30 * 4) as u64;
     // Load-balanced by speed would put 3/4 on the small device, which cannot hold it.
     let exec = devices(&[(3.0, bytes / 2), (1.0, 4 * bytes)]);
-    let mut r =
-        Renderer::with(&exec, graph("policy: Auto"), vol(), Setup { max_detector: [40, 44], ..Setup::default() })
-            .unwrap();
-    assert!(r.plan().parts[0].summary.contains("memory-balanced"), "{}", r.plan().parts[0].summary);
+    let mut r = Renderer::with(
+        &exec,
+        graph("policy: Auto"),
+        vol(),
+        Setup {
+            max_detector: [40, 44],
+            ..Setup::default()
+        },
+    )
+    .unwrap();
+    assert!(
+        r.plan().parts[0].summary.contains("memory-balanced"),
+        "{}",
+        r.plan().parts[0].summary
+    );
     assert!(r.plan().stream_slots.is_none());
     let s = shares(&r);
-    assert!(s[0] < 0.3, "the small device must get the smaller share: {s:?}");
+    assert!(
+        s[0] < 0.3,
+        "the small device must get the smaller share: {s:?}"
+    );
     same(&r.render(&view()).unwrap(), &reference(), 2);
 
     // Both together smaller than the volume: streamed through two slots per device.
@@ -116,10 +151,22 @@ fn auto_falls_back_to_memory_balance_then_streams() {
         ..ConeBeam::default()
     }
     .projection();
-    let expected = render(&sim(1), &march_graph("Trilinear", 0.7, 1, "Buffer"), &vol(), &small);
-    let mut r =
-        Renderer::with(&exec, graph("policy: Auto"), vol(), Setup { max_detector: [16, 18], ..Setup::default() })
-            .unwrap();
+    let expected = render(
+        &sim(1),
+        &march_graph("Trilinear", 0.7, 1, "Buffer"),
+        &vol(),
+        &small,
+    );
+    let mut r = Renderer::with(
+        &exec,
+        graph("policy: Auto"),
+        vol(),
+        Setup {
+            max_detector: [16, 18],
+            ..Setup::default()
+        },
+    )
+    .unwrap();
     assert_eq!(r.plan().stream_slots, Some(2), "{}", r.plan());
     let n = r.plan().parts.len();
     assert!(n > 2, "streaming needs more bricks than devices");
@@ -144,7 +191,10 @@ fn fixed_policies_that_do_not_fit_say_so() {
         &exec,
         graph("policy: LoadBalanced"),
         vol(),
-        Setup { max_detector: [40, 44], ..Setup::default() },
+        Setup {
+            max_detector: [40, 44],
+            ..Setup::default()
+        },
     )
     .err()
     .unwrap()
@@ -156,14 +206,13 @@ fn fixed_policies_that_do_not_fit_say_so() {
 fn empty_bricks_and_bricks_out_of_view_are_not_rendered() {
     // Air in the upper half of z: its bricks have no occupied block.
     // (Below z = 12, so the third brick's halo, z 15..25, is air too.)
-    let v = volume(
-        [32, 32, 32],
-        [1.0; 3],
-        [-16.0; 3],
-        |x, y, z| {
-            if z < 12 { 0.01 + 0.001 * ((x + y) % 5) as f32 } else { 0.0 }
-        },
-    );
+    let v = volume([32, 32, 32], [1.0; 3], [-16.0; 3], |x, y, z| {
+        if z < 12 {
+            0.01 + 0.001 * ((x + y) % 5) as f32
+        } else {
+            0.0
+        }
+    });
     let exec = sim(1);
     let p = ConeBeam {
         sad_mm: 300.0,
@@ -178,14 +227,29 @@ fn empty_bricks_and_bricks_out_of_view_are_not_rendered() {
         &exec,
         graph("policy: Equal, bricks_per_device: 4, axis: Z"),
         v.clone(),
-        Setup { max_detector: [40, 40], ..Setup::default() },
+        Setup {
+            max_detector: [40, 40],
+            ..Setup::default()
+        },
     )
     .unwrap();
     let (img, frame) = r.render_frame(&p).unwrap();
-    let marched: Vec<&str> =
-        frame.records.iter().filter(|c| drr::rank::is_march(&c.what)).map(|c| c.label.as_str()).collect();
-    assert_eq!(marched, vec!["march[0]", "march[1]"], "only the two bricks with contents are rendered");
-    same(&img, &render(&exec, &march_graph("Trilinear", 0.7, 1, "Buffer"), &v, &p), 4);
+    let marched: Vec<&str> = frame
+        .records
+        .iter()
+        .filter(|c| drr::rank::is_march(&c.what))
+        .map(|c| c.label.as_str())
+        .collect();
+    assert_eq!(
+        marched,
+        vec!["march[0]", "march[1]"],
+        "only the two bricks with contents are rendered"
+    );
+    same(
+        &img,
+        &render(&exec, &march_graph("Trilinear", 0.7, 1, "Buffer"), &v, &p),
+        4,
+    );
 
     // A narrow detector that sees only part of the volume: bricks it misses are skipped.
     let narrow = ConeBeam {
@@ -199,19 +263,40 @@ fn empty_bricks_and_bricks_out_of_view_are_not_rendered() {
     }
     .projection();
     let (img, frame) = r.render_frame(&narrow).unwrap();
-    let marched = frame.records.iter().filter(|c| drr::rank::is_march(&c.what)).count();
+    let marched = frame
+        .records
+        .iter()
+        .filter(|c| drr::rank::is_march(&c.what))
+        .count();
     assert_eq!(marched, 1, "the view sees one brick");
-    same(&img, &render(&exec, &march_graph("Trilinear", 0.7, 1, "Buffer"), &v, &narrow), 4);
+    same(
+        &img,
+        &render(
+            &exec,
+            &march_graph("Trilinear", 0.7, 1, "Buffer"),
+            &v,
+            &narrow,
+        ),
+        4,
+    );
 }
 
 #[test]
 fn dynamic_rebalancing_converges_to_equal_finish_times() {
     let exec = devices(&[(1.0, 1 << 30), (3.0, 1 << 30)]);
     // Start from equal weights, so the fast device idles.
-    let setup = Setup { max_detector: [40, 44], weights: Some(vec![1.0, 1.0]), ..Setup::default() };
-    let mut r =
-        Renderer::with(&exec, graph("policy: Dynamic, rebalance_threshold: 0.1, rebalance_frames: 2"), vol(), setup)
-            .unwrap();
+    let setup = Setup {
+        max_detector: [40, 44],
+        weights: Some(vec![1.0, 1.0]),
+        ..Setup::default()
+    };
+    let mut r = Renderer::with(
+        &exec,
+        graph("policy: Dynamic, rebalance_threshold: 0.1, rebalance_frames: 2"),
+        vol(),
+        setup,
+    )
+    .unwrap();
     let reference = reference();
     let mut imbalance = Vec::new();
     for _ in 0..12 {
@@ -222,8 +307,14 @@ fn dynamic_rebalancing_converges_to_equal_finish_times() {
         imbalance.push((a - b).abs() / a.max(b));
     }
     assert!(r.rebalances() >= 1, "no rebalance happened: {imbalance:?}");
-    assert!(imbalance[0] > 0.3, "equal bricks on a 1:3 pair must start uneven: {imbalance:?}");
-    assert!(*imbalance.last().unwrap() <= 0.1, "did not converge: {imbalance:?}");
+    assert!(
+        imbalance[0] > 0.3,
+        "equal bricks on a 1:3 pair must start uneven: {imbalance:?}"
+    );
+    assert!(
+        *imbalance.last().unwrap() <= 0.1,
+        "did not converge: {imbalance:?}"
+    );
     let w = r.weights();
     assert!((w[1] / w[0] - 3.0).abs() < 0.6, "weights {w:?}");
 }
@@ -235,13 +326,27 @@ fn placement_chooses_the_devices() {
         "split": Decompose(policy: Equal), "march": RayMarch(), "sum": Composite(),
     }, edges: [("split", "march"), ("march", "sum")])"#;
     let g = Arc::new(drr::parse_graph("placed", text).unwrap());
-    let r = Renderer::with(&exec, g, vol(), Setup { max_detector: [40, 44], ..Setup::default() }).unwrap();
+    let r = Renderer::with(
+        &exec,
+        g,
+        vol(),
+        Setup {
+            max_detector: [40, 44],
+            ..Setup::default()
+        },
+    )
+    .unwrap();
     let used: Vec<usize> = r.plan().parts.iter().map(|p| p.device.0).collect();
     assert_eq!(used, vec![0, 2]);
     let bad = r#"(version: 1, placement: (devices: [Kind(Gpu)]), nodes: { "split": Decompose(), "march": RayMarch(), "sum": Composite() }, edges: [("split", "march"), ("march", "sum")])"#;
-    let e = Renderer::with(&exec, Arc::new(drr::parse_graph("bad", bad).unwrap()), vol(), Setup::default())
-        .err()
-        .unwrap()
-        .to_string();
+    let e = Renderer::with(
+        &exec,
+        Arc::new(drr::parse_graph("bad", bad).unwrap()),
+        vol(),
+        Setup::default(),
+    )
+    .err()
+    .unwrap()
+    .to_string();
     assert!(e.contains("no device matches Kind(Gpu)"), "{e}");
 }

@@ -5,38 +5,81 @@ use std::path::Path;
 use std::process::{Command, Output};
 
 fn drr(dir: &Path, args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_drr")).current_dir(dir).args(args).output().expect("run drr")
+    Command::new(env!("CARGO_BIN_EXE_drr"))
+        .current_dir(dir)
+        .args(args)
+        .output()
+        .expect("run drr")
 }
 
 #[test]
 fn bench_reports_every_row_it_ran_and_writes_json() {
     let dir = tempfile::tempdir().unwrap();
-    let args =
-        ["bench", "--quick", "--only", "throughput,loop", "--sizes", "24x20x16", "--angles", "3", "--poses", "4"];
+    let args = [
+        "bench",
+        "--quick",
+        "--only",
+        "throughput,loop",
+        "--sizes",
+        "24x20x16",
+        "--angles",
+        "3",
+        "--poses",
+        "4",
+    ];
     let out = drr(dir.path(), &[&args[..], &["--json", "b.json"]].concat());
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{}\n{stdout}", String::from_utf8_lossy(&out.stderr));
-    assert!(stdout.contains("1. Throughput") && stdout.contains("3. Embedded loop"), "{stdout}");
-    let json: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.path().join("b.json")).unwrap()).unwrap();
+    assert!(
+        out.status.success(),
+        "{}\n{stdout}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        stdout.contains("1. Throughput") && stdout.contains("3. Embedded loop"),
+        "{stdout}"
+    );
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("b.json")).unwrap()).unwrap();
     let rows = json["throughput"].as_array().unwrap();
     assert!(!rows.is_empty(), "a throughput row per device set");
     for row in rows {
         assert_eq!(row["size"], serde_json::json!([24, 20, 16]));
         assert_eq!(row["views"], 3, "{row}");
         let fps = &row["fps"];
-        let (lo, med, hi) =
-            (fps["min"].as_f64().unwrap(), fps["median"].as_f64().unwrap(), fps["max"].as_f64().unwrap());
+        let (lo, med, hi) = (
+            fps["min"].as_f64().unwrap(),
+            fps["median"].as_f64().unwrap(),
+            fps["max"].as_f64().unwrap(),
+        );
         assert!(lo > 0.0 && lo <= med && med <= hi, "{fps}");
-        assert!(row["memory_bytes"].as_array().unwrap().iter().all(|m| m[1].as_u64().unwrap() > 0), "{row}");
-        let share: f64 = row["device_share"].as_array().unwrap().iter().map(|d| d[1].as_f64().unwrap()).sum();
+        assert!(
+            row["memory_bytes"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .all(|m| m[1].as_u64().unwrap() > 0),
+            "{row}"
+        );
+        let share: f64 = row["device_share"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|d| d[1].as_f64().unwrap())
+            .sum();
         assert!((share - 1.0).abs() < 1e-9, "device shares sum to 1: {row}");
     }
     let lp = &json["embedded"];
     assert_eq!(lp["poses"], 4);
     let ncc = lp["ncc_best"].as_f64().unwrap();
-    assert!(ncc > 0.5 && ncc <= 1.0 + 1e-12, "poses near the target correlate with it: {lp}");
+    assert!(
+        ncc > 0.5 && ncc <= 1.0 + 1e-12,
+        "poses near the target correlate with it: {lp}"
+    );
     // Sections that did not run leave their lists empty rather than invented.
-    assert!(json["accuracy"].as_array().unwrap().is_empty() && json["peer"].as_array().unwrap().is_empty());
+    assert!(
+        json["accuracy"].as_array().unwrap().is_empty()
+            && json["peer"].as_array().unwrap().is_empty()
+    );
 }
 
 #[test]
@@ -54,7 +97,22 @@ fn bench_refuses_bad_sizes_naming_the_flag() {
 #[test]
 fn render_needs_no_graph_file() {
     let dir = tempfile::tempdir().unwrap();
-    let out = drr(dir.path(), &["render", "-o", "d.png", "--phantom", "24 24 16", "--dim", "16 16"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = drr(
+        dir.path(),
+        &[
+            "render",
+            "-o",
+            "d.png",
+            "--phantom",
+            "24 24 16",
+            "--dim",
+            "16 16",
+        ],
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert!(dir.path().join("d.png").exists());
 }

@@ -5,11 +5,22 @@ use std::path::Path;
 use std::process::{Command, Output};
 
 fn drr(dir: &Path, args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_drr")).current_dir(dir).args(args).output().expect("run drr")
+    Command::new(env!("CARGO_BIN_EXE_drr"))
+        .current_dir(dir)
+        .args(args)
+        .output()
+        .expect("run drr")
 }
 
 fn small() -> Vec<&'static str> {
-    vec!["--phantom", "24 24 16", "--dim", "20 24", "--detector-size", "300 360"]
+    vec![
+        "--phantom",
+        "24 24 16",
+        "--dim",
+        "20 24",
+        "--detector-size",
+        "300 360",
+    ]
 }
 
 fn graph() -> String {
@@ -23,26 +34,52 @@ fn renders_a_png_and_reports_what_it_did() {
     let mut args = vec!["render", g.as_str(), "-o", "a.png", "--gantry-angle", "90"];
     args.extend(small());
     let out = drr(dir.path(), &args);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(stdout.contains("1 view of 20x24") && stdout.contains("window"), "{stdout}");
-    let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(dir.path().join("a.png")).unwrap()));
+    assert!(
+        stdout.contains("1 view of 20x24") && stdout.contains("window"),
+        "{stdout}"
+    );
+    let decoder = png::Decoder::new(std::io::BufReader::new(
+        std::fs::File::open(dir.path().join("a.png")).unwrap(),
+    ));
     let info = decoder.read_info().unwrap().info().clone();
-    assert_eq!((info.width, info.height, info.bit_depth), (24, 20, png::BitDepth::Sixteen));
+    assert_eq!(
+        (info.width, info.height, info.bit_depth),
+        (24, 20, png::BitDepth::Sixteen)
+    );
 }
 
 #[test]
 fn batches_get_indexed_names_and_sidecars() {
     let dir = tempfile::tempdir().unwrap();
     let g = graph();
-    let mut args = vec!["render", g.as_str(), "-o", "s.tif", "--num-angles", "3", "--geometry-sidecar"];
+    let mut args = vec![
+        "render",
+        g.as_str(),
+        "-o",
+        "s.tif",
+        "--num-angles",
+        "3",
+        "--geometry-sidecar",
+    ];
     args.extend(small());
     let out = drr(dir.path(), &args);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     for i in 0..3 {
         assert!(dir.path().join(format!("s{i:04}.tif")).exists());
-        let json: serde_json::Value =
-            serde_json::from_slice(&std::fs::read(dir.path().join(format!("s{i:04}.json"))).unwrap()).unwrap();
+        let json: serde_json::Value = serde_json::from_slice(
+            &std::fs::read(dir.path().join(format!("s{i:04}.json"))).unwrap(),
+        )
+        .unwrap();
         assert_eq!(json["rows"], 20);
         assert!(json["projection_matrix"]["rows"].as_array().unwrap().len() == 3);
     }
@@ -85,7 +122,11 @@ fn reads_a_volume_file_with_physics_options() {
         "v.pfm",
     ];
     let out = drr(dir.path(), &args);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert!(String::from_utf8_lossy(&out.stdout).contains("12x10x8 volume"));
     assert!(dir.path().join("v.pfm").exists());
 }
@@ -93,7 +134,11 @@ fn reads_a_volume_file_with_physics_options() {
 #[test]
 fn bad_input_names_the_problem_exits_2_and_writes_nothing() {
     let dir = tempfile::tempdir().unwrap();
-    std::fs::write(dir.path().join("bad.ron"), "(version: 1, nodes: { \"m\": RayMrch() }, edges: [])").unwrap();
+    std::fs::write(
+        dir.path().join("bad.ron"),
+        "(version: 1, nodes: { \"m\": RayMrch() }, edges: [])",
+    )
+    .unwrap();
     let g = graph();
     let cases: Vec<(Vec<&str>, &str)> = vec![
         (vec!["--dim", "512"], "--dim"),
@@ -107,7 +152,10 @@ fn bad_input_names_the_problem_exits_2_and_writes_nothing() {
         (vec!["--vup", "1 0 0", "--nrm", "2 0 0"], "--vup"),
         (vec!["-I", "missing.nii"], "missing.nii"),
         (vec!["--mask", "m.nii"], "--labels"),
-        (vec!["--hu-conversion", "none", "--mu-water", "0.02"], "--mu-water"),
+        (
+            vec!["--hu-conversion", "none", "--mu-water", "0.02"],
+            "--mu-water",
+        ),
     ];
     for (extra, needle) in cases {
         let mut args = vec!["render", g.as_str(), "-o", "never.png"];
@@ -115,16 +163,32 @@ fn bad_input_names_the_problem_exits_2_and_writes_nothing() {
         let out = drr(dir.path(), &args);
         let err = String::from_utf8_lossy(&out.stderr);
         assert_eq!(out.status.code(), Some(2), "{extra:?}: {err}");
-        assert!(err.contains(needle), "{extra:?}: the message must name {needle}: {err}");
+        assert!(
+            err.contains(needle),
+            "{extra:?}: the message must name {needle}: {err}"
+        );
         assert!(!err.contains("panicked"), "{extra:?}: {err}");
     }
-    let out = drr(dir.path(), &["render", "bad.ron", "-o", "never.png", "--phantom", "8 8 8"]);
+    let out = drr(
+        dir.path(),
+        &["render", "bad.ron", "-o", "never.png", "--phantom", "8 8 8"],
+    );
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(2));
-    assert!(err.contains("bad.ron:1:") && err.contains("did you mean `RayMarch`"), "{err}");
+    assert!(
+        err.contains("bad.ron:1:") && err.contains("did you mean `RayMarch`"),
+        "{err}"
+    );
     // No output, and no temporary file left behind.
-    let left: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
-    assert_eq!(left, vec![std::ffi::OsString::from("bad.ron")], "files left: {left:?}");
+    let left: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(
+        left,
+        vec![std::ffi::OsString::from("bad.ron")],
+        "files left: {left:?}"
+    );
 }
 
 #[test]
@@ -144,11 +208,21 @@ fn a_scene_file_gives_volume_views_and_pose() {
     )
     .unwrap();
     let g = graph();
-    let out = drr(dir.path(), &["render", g.as_str(), "--scene", "s.ron", "-o", "v.png"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = drr(
+        dir.path(),
+        &["render", g.as_str(), "--scene", "s.ron", "-o", "v.png"],
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert!(dir.path().join("v0000.png").exists() && dir.path().join("v0001.png").exists());
     // Geometry flags and a scene conflict.
-    let out = drr(dir.path(), &["render", g.as_str(), "--scene", "s.ron", "--sad", "900"]);
+    let out = drr(
+        dir.path(),
+        &["render", g.as_str(), "--scene", "s.ron", "--sad", "900"],
+    );
     assert_eq!(out.status.code(), Some(2));
     // Scene mistakes point at line and column.
     std::fs::write(

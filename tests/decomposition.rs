@@ -14,10 +14,15 @@ use drr::ConeBeam;
 
 fn random_volume() -> std::sync::Arc<drr::Volume> {
     // A smooth positive field plus speckle, so errors at seams would show.
-    volume([29, 23, 19], [1.1, 0.9, 1.7], [-15.0, -9.0, -16.0], |x, y, z| {
-        let h = ((x * 7 + y * 13 + z * 29) % 17) as f32 / 17.0;
-        0.01 + 0.02 * h + 0.005 * ((x as f32 * 0.3).sin() + (z as f32 * 0.2).cos())
-    })
+    volume(
+        [29, 23, 19],
+        [1.1, 0.9, 1.7],
+        [-15.0, -9.0, -16.0],
+        |x, y, z| {
+            let h = ((x * 7 + y * 13 + z * 29) % 17) as f32 / 17.0;
+            0.01 + 0.02 * h + 0.005 * ((x as f32 * 0.3).sin() + (z as f32 * 0.2).cos())
+        },
+    )
 }
 
 fn views() -> Vec<drr::Projection> {
@@ -42,7 +47,8 @@ fn check<B: drr::engine::Backend>(exec: &drr::engine::Executor<B>, sampler: &str
     for model in ["Trilinear", "Nearest"] {
         for axis in ["X", "Y", "Z"] {
             let graph = |n: usize| {
-                march_graph(model, 0.5, n, sampler).replace("Decompose(", &format!("Decompose(axis: {axis}, "))
+                march_graph(model, 0.5, n, sampler)
+                    .replace("Decompose(", &format!("Decompose(axis: {axis}, "))
             };
             for p in views() {
                 let one = render(exec, &graph(1), &vol, &p);
@@ -51,7 +57,10 @@ fn check<B: drr::engine::Backend>(exec: &drr::engine::Executor<B>, sampler: &str
                     let many = render(exec, &graph(n), &vol, &p);
                     let tol = 4.0 * n as f32 * f32::EPSILON * one.max();
                     let d = max_abs_diff(&one, &many);
-                    assert!(d <= tol, "{model} {sampler} axis {axis}, {n} bricks: max difference {d} > {tol}");
+                    assert!(
+                        d <= tol,
+                        "{model} {sampler} axis {axis}, {n} bricks: max difference {d} > {tol}"
+                    );
                 }
             }
         }

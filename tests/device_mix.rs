@@ -31,12 +31,17 @@ fn two_devices_render_what_one_renders() {
         Arc::new(
             drr::parse_graph(
                 "mix",
-                &drr::DEFAULT_GRAPH.replace("bricks_per_device: 1", &format!("bricks_per_device: {per}")),
+                &drr::DEFAULT_GRAPH
+                    .replace("bricks_per_device: 1", &format!("bricks_per_device: {per}")),
             )
             .unwrap(),
         )
     };
-    let view = ConeBeam { dim: [48, 56], gantry_angle_deg: 60.0, ..ConeBeam::default() };
+    let view = ConeBeam {
+        dim: [48, 56],
+        gantry_angle_deg: 60.0,
+        ..ConeBeam::default()
+    };
     let p = view.projection();
     let devices = exec.devices().to_vec();
 
@@ -50,16 +55,30 @@ fn two_devices_render_what_one_renders() {
         ..drr::Setup::default()
     };
     let mut both = Renderer::with(&exec, graph(1), vol.clone(), setup).unwrap();
-    assert_eq!(both.plan().parts.iter().map(|p| p.device.0).collect::<Vec<_>>(), vec![0, 1]);
-    let mut single = Renderer::on_devices(&exec, graph(2), vol.clone(), view.dim, &devices[..1]).unwrap();
+    assert_eq!(
+        both.plan()
+            .parts
+            .iter()
+            .map(|p| p.device.0)
+            .collect::<Vec<_>>(),
+        vec![0, 1]
+    );
+    let mut single =
+        Renderer::on_devices(&exec, graph(2), vol.clone(), view.dim, &devices[..1]).unwrap();
     let a = both.render(&p).unwrap();
     let b = single.render(&p).unwrap();
     assert!(a.max() > 0.0);
-    assert_eq!(a.data, b.data, "two devices and one device with the same bricks differ");
+    assert_eq!(
+        a.data, b.data,
+        "two devices and one device with the same bricks differ"
+    );
 
     // And one device with one brick: equal within decomposition tolerance (see
     // decomposition.rs); the windowed output is compared in display units.
     let mut whole = Renderer::on_devices(&exec, graph(1), vol, view.dim, &devices[..1]).unwrap();
     let c = whole.render(&p).unwrap();
-    assert!(max_abs_diff(&a, &c) <= 1.0, "display values differ by more than one unit");
+    assert!(
+        max_abs_diff(&a, &c) <= 1.0,
+        "display values differ by more than one unit"
+    );
 }

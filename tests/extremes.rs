@@ -88,15 +88,26 @@ impl Model {
 
 /// A march graph: `bricks` bricks split along `axis` ("Auto", "X", ...).
 fn graph(model: Model, step_voxels: f32, bricks: usize, axis: &str, sampler: &str) -> String {
-    march_graph(model.name(), step_voxels, bricks, sampler).replace("Decompose(", &format!("Decompose(axis: {axis}, "))
+    march_graph(model.name(), step_voxels, bricks, sampler)
+        .replace("Decompose(", &format!("Decompose(axis: {axis}, "))
 }
 
 /// Renders, refusing nothing: a non-finite pixel is an error of the renderer, so it fails here.
-fn render_ok<B: Backend>(exec: &Executor<B>, graph: &str, vol: &Arc<Volume>, p: &Projection, what: &str) -> Image {
+fn render_ok<B: Backend>(
+    exec: &Executor<B>,
+    graph: &str,
+    vol: &Arc<Volume>,
+    p: &Projection,
+    what: &str,
+) -> Image {
     let g = Arc::new(drr::parse_graph("extremes", graph).unwrap());
-    let mut r = Renderer::new(exec, g, vol.clone(), [p.rows, p.cols]).unwrap_or_else(|e| panic!("{what}: {e}"));
+    let mut r = Renderer::new(exec, g, vol.clone(), [p.rows, p.cols])
+        .unwrap_or_else(|e| panic!("{what}: {e}"));
     let img = r.render(p).unwrap_or_else(|e| panic!("{what}: {e}"));
-    assert!(img.data.iter().all(|v| v.is_finite()), "{what}: non-finite pixel");
+    assert!(
+        img.data.iter().all(|v| v.is_finite()),
+        "{what}: non-finite pixel"
+    );
     img
 }
 
@@ -121,9 +132,18 @@ struct Allow {
 
 impl Allow {
     fn box_of(v: f64, vol: &Volume) -> Allow {
-        let ext = (0..3).map(|k| vol.dims[k] as f64 * vol.spacing_mm[k]).fold(f64::INFINITY, f64::min);
+        let ext = (0..3)
+            .map(|k| vol.dims[k] as f64 * vol.spacing_mm[k])
+            .fold(f64::INFINITY, f64::min);
         let smax = vol.spacing_mm.iter().copied().fold(0.0, f64::max);
-        Allow { v, jumps: 2.0, extent_mm: ext, spacing_mm: smax, cuts: 0.0, jitter_mm: rounding_mm(vol) }
+        Allow {
+            v,
+            jumps: 2.0,
+            extent_mm: ext,
+            spacing_mm: smax,
+            cuts: 0.0,
+            jitter_mm: rounding_mm(vol),
+        }
     }
 
     fn tolerance(&self, model: Model, step_voxels: f32, min_spacing_mm: f64, expected: f64) -> f64 {
@@ -156,7 +176,13 @@ fn shifted(p: &Projection, by_mm: Vec3) -> Projection {
 }
 
 /// Per pixel, how much the reference changes when the ray moves `jitter_mm` along a world axis.
-fn jitter(model: Model, vol: &Volume, p: &Projection, expected: &[f64], jitter_mm: f64) -> Vec<f64> {
+fn jitter(
+    model: Model,
+    vol: &Volume,
+    p: &Projection,
+    expected: &[f64],
+    jitter_mm: f64,
+) -> Vec<f64> {
     let mut out = vec![0.0; expected.len()];
     if jitter_mm == 0.0 {
         return out;
@@ -165,7 +191,10 @@ fn jitter(model: Model, vol: &Volume, p: &Projection, expected: &[f64], jitter_m
         for sign in [-1.0, 1.0] {
             let mut by = [0.0; 3];
             by[axis] = sign * jitter_mm;
-            for (o, (m, e)) in out.iter_mut().zip(model.reference(vol, &shifted(p, by)).iter().zip(expected)) {
+            for (o, (m, e)) in out
+                .iter_mut()
+                .zip(model.reference(vol, &shifted(p, by)).iter().zip(expected))
+            {
                 *o = o.max((m - e).abs());
             }
         }
@@ -233,15 +262,32 @@ fn check_views<B: Backend>(
                 if bricks > vol.dims[["X", "Y", "Z"].iter().position(|a| *a == axis).unwrap_or(0)] {
                     continue;
                 }
-                let what = format!("{backend} {} {name}, {bricks} bricks along {axis}", model.name());
-                let img = render_ok(exec, &graph(model, step, bricks, axis, "Buffer"), vol, p, &what);
+                let what = format!(
+                    "{backend} {} {name}, {bricks} bricks along {axis}",
+                    model.name()
+                );
+                let img = render_ok(
+                    exec,
+                    &graph(model, step, bricks, axis, "Buffer"),
+                    vol,
+                    p,
+                    &what,
+                );
                 assert_matches(&img, &expected, &slack, model, step, vol, allow, &what);
             }
         }
     }
 }
 
-const SPLITS: [(usize, &str); 7] = [(1, "X"), (2, "X"), (3, "X"), (2, "Y"), (3, "Y"), (2, "Z"), (3, "Z")];
+const SPLITS: [(usize, &str); 7] = [
+    (1, "X"),
+    (2, "X"),
+    (3, "X"),
+    (2, "Y"),
+    (3, "Y"),
+    (2, "Z"),
+    (3, "Z"),
+];
 
 /// A volume of constant `value` (1/mm).
 fn constant(dims: [usize; 3], spacing_mm: [f64; 3], origin_mm: Vec3, value: f32) -> Arc<Volume> {
@@ -250,8 +296,19 @@ fn constant(dims: [usize; 3], spacing_mm: [f64; 3], origin_mm: Vec3, value: f32)
 
 /// Parallel rays along `dir` on a lattice of `pitch_mm` centred on the ray through the volume's
 /// centre, with the detector beyond the volume (rays end at the detector).
-fn parallel_through(vol: &Volume, dir: Vec3, u: Vec3, v: Vec3, rows: usize, cols: usize, pitch_mm: f64) -> Projection {
-    let far = add(vol.centre_mm(), scale(normalize(dir), vol.diagonal_mm() + 1.0));
+fn parallel_through(
+    vol: &Volume,
+    dir: Vec3,
+    u: Vec3,
+    v: Vec3,
+    rows: usize,
+    cols: usize,
+    pitch_mm: f64,
+) -> Projection {
+    let far = add(
+        vol.centre_mm(),
+        scale(normalize(dir), vol.diagonal_mm() + 1.0),
+    );
     parallel(dir, far, u, v, rows, cols, pitch_mm)
 }
 
@@ -274,11 +331,21 @@ fn axis_views() -> (Arc<Volume>, Vec<(String, Projection)>) {
         ("-z", neg(z), x, neg(y)),
         // Through voxel corners: x + 0.5 and y + 0.5 integers at once.
         ("xy diagonal", [s, s, 0.0], [-s, s, 0.0], neg(z)),
-        ("space diagonal", [t; 3], [-s, s, 0.0], [-0.408248290463863, -0.408248290463863, 0.816496580927726]),
+        (
+            "space diagonal",
+            [t; 3],
+            [-s, s, 0.0],
+            [-0.408248290463863, -0.408248290463863, 0.816496580927726],
+        ),
     ];
     let views = views
         .into_iter()
-        .map(|(name, dir, u, v)| (name.to_string(), parallel_through(&vol, dir, u, v, 15, 17, 0.5)))
+        .map(|(name, dir, u, v)| {
+            (
+                name.to_string(),
+                parallel_through(&vol, dir, u, v, 15, 17, 0.5),
+            )
+        })
         .collect();
     (vol, views)
 }
@@ -287,9 +354,15 @@ fn axis_rays_on<B: Backend>(exec: &Executor<B>, backend: &str) {
     let (vol, views) = axis_views();
     // Rays exactly on cell faces, corners and seams: each lies on the side the half-open cells
     // [i - 1/2, i + 1/2) give it, with no allowance for moving it.
-    let allow = Allow { jitter_mm: 0.0, ..Allow::box_of(0.7, &vol) };
+    let allow = Allow {
+        jitter_mm: 0.0,
+        ..Allow::box_of(0.7, &vol)
+    };
     for (name, p) in &views {
-        assert!(reference::exact(&vol, p).contains(&0.0), "{name}: some rays must miss");
+        assert!(
+            reference::exact(&vol, p).contains(&0.0),
+            "{name}: some rays must miss"
+        );
     }
     check_views(exec, backend, &vol, &views, &allow, &SPLITS);
 }
@@ -316,7 +389,10 @@ fn grazing_views(vol: &Volume) -> Vec<(String, Projection)> {
             // planes) at the box centre.
             let u = normalize(sub([0.0, 1.0, 0.0], scale(dir, dir[1])));
             let v = normalize(sub([0.0, 0.0, -1.0], scale(dir, -dir[2])));
-            out.push((format!("slope {slope:e} in {axis_name}"), parallel_through(vol, dir, u, v, 25, 29, 0.25)));
+            out.push((
+                format!("slope {slope:e} in {axis_name}"),
+                parallel_through(vol, dir, u, v, 25, 29, 0.25),
+            ));
         }
     }
     out
@@ -325,7 +401,14 @@ fn grazing_views(vol: &Volume) -> Vec<(String, Projection)> {
 fn grazing_on<B: Backend>(exec: &Executor<B>, backend: &str) {
     let vol = constant([8, 6, 5], [1.0; 3], [0.0; 3], 0.3);
     let views = grazing_views(&vol);
-    check_views(exec, backend, &vol, &views, &Allow::box_of(0.3, &vol), &[(1, "X"), (3, "Y"), (2, "Z")]);
+    check_views(
+        exec,
+        backend,
+        &vol,
+        &views,
+        &Allow::box_of(0.3, &vol),
+        &[(1, "X"), (3, "Y"), (2, "Z")],
+    );
 }
 
 #[test]
@@ -376,10 +459,24 @@ fn inside_on<B: Backend>(exec: &Executor<B>, backend: &str) {
     let views = inside_views(&vol);
     for (name, p) in &views {
         let e = reference::exact(&vol, p);
-        assert!(e.iter().all(|&x| x > 0.0), "{name}: every ray starts inside the box");
+        assert!(
+            e.iter().all(|&x| x > 0.0),
+            "{name}: every ray starts inside the box"
+        );
     }
-    let allow = Allow { cuts: 1.0, jumps: 1.0, ..Allow::box_of(0.5, &vol) };
-    check_views(exec, backend, &vol, &views, &allow, &[(1, "X"), (3, "X"), (2, "Y"), (3, "Z")]);
+    let allow = Allow {
+        cuts: 1.0,
+        jumps: 1.0,
+        ..Allow::box_of(0.5, &vol)
+    };
+    check_views(
+        exec,
+        backend,
+        &vol,
+        &views,
+        &allow,
+        &[(1, "X"), (3, "X"), (2, "Y"), (3, "Z")],
+    );
 }
 
 #[test]
@@ -398,7 +495,11 @@ fn sad_views(vol: &Volume) -> Vec<(String, Projection)> {
     for sad in [1.0, 10.0, 100.0, 1e3, 1e4, 1e5, 1e6] {
         let sid = 1.5 * sad;
         // Up close the box fills a wide cone: show 63 degrees either side.
-        let size = if sad < diag { 4.0 * sid } else { 1.4 * diag * sid / sad };
+        let size = if sad < diag {
+            4.0 * sid
+        } else {
+            1.4 * diag * sid / sad
+        };
         for angle in [0.0, 70.0] {
             let view = ConeBeam {
                 sad_mm: sad,
@@ -415,7 +516,11 @@ fn sad_views(vol: &Volume) -> Vec<(String, Projection)> {
             if sad == 1e6 {
                 // The parallel limit, with the cone's pixel pitch at the isocentre.
                 let size = view.detector_size_mm.map(|s| s * sad / sid);
-                let par = ConeBeam { parallel: true, detector_size_mm: size, ..view };
+                let par = ConeBeam {
+                    parallel: true,
+                    detector_size_mm: size,
+                    ..view
+                };
                 out.push((format!("parallel, angle {angle}"), par.projection()));
             }
         }
@@ -432,11 +537,21 @@ fn sad_on<B: Backend>(exec: &Executor<B>, backend: &str) {
         let get = |n: &str| &views.iter().find(|(name, _)| name == n).unwrap().1;
         let cone = reference::exact(&vol, get(&format!("SAD 1e6, angle {angle}")));
         let par = reference::exact(&vol, get(&format!("parallel, angle {angle}")));
-        let d = cone.iter().zip(&par).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
-        assert!(d < 1e-4, "angle {angle}: cone at 1e6 mm and parallel differ by {d}");
+        let d = cone
+            .iter()
+            .zip(&par)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            d < 1e-4,
+            "angle {angle}: cone at 1e6 mm and parallel differ by {d}"
+        );
     }
     // At SAD 1 mm both the source and the detector (1.5 mm from it) lie inside the box.
-    let allow = Allow { cuts: 2.0, ..Allow::box_of(0.4, &vol) };
+    let allow = Allow {
+        cuts: 2.0,
+        ..Allow::box_of(0.4, &vol)
+    };
     check_views(exec, backend, &vol, &views, &allow, &[(1, "X"), (3, "Y")]);
 }
 
@@ -467,7 +582,10 @@ fn scaled_case(spacing_mm: [f64; 3]) -> (Arc<Volume>, Vec<(String, Projection)>)
                 ..ConeBeam::default()
             };
             view.validate().unwrap();
-            (format!("spacing {spacing_mm:?}, angle {angle}, nrm {nrm:?}"), view.projection())
+            (
+                format!("spacing {spacing_mm:?}, angle {angle}, nrm {nrm:?}"),
+                view.projection(),
+            )
         })
         .collect();
     (vol, views)
@@ -478,7 +596,14 @@ fn spacing_on<B: Backend>(exec: &Executor<B>, backend: &str) {
         let (vol, views) = scaled_case([s; 3]);
         // Values are 1/mm, so line integrals scale with the spacing: the tolerances are relative
         // to v x extent, and so scale with it too.
-        check_views(exec, backend, &vol, &views, &Allow::box_of(0.9, &vol), &[(1, "X"), (3, "Z")]);
+        check_views(
+            exec,
+            backend,
+            &vol,
+            &views,
+            &Allow::box_of(0.9, &vol),
+            &[(1, "X"), (3, "Z")],
+        );
     }
 }
 
@@ -495,24 +620,59 @@ fn anisotropic_on<B: Backend>(exec: &Executor<B>, backend: &str) {
     let allow = Allow::box_of(0.9, &vol);
     for (name, p) in &views {
         let expected = reference::exact(&vol, p);
-        assert!(expected.iter().any(|&e| e > 0.0), "{name}: the view must see the volume");
+        assert!(
+            expected.iter().any(|&e| e > 0.0),
+            "{name}: the view must see the volume"
+        );
         let slack = jitter(Model::Exact, &vol, p, &expected, allow.jitter_mm);
         for (bricks, axis) in [(1, "X"), (3, "Y"), (2, "Z")] {
             let what = format!("{backend} Exact {name}, {bricks} bricks along {axis}");
-            let img = render_ok(exec, &graph(Model::Exact, 1.0, bricks, axis, "Buffer"), &vol, p, &what);
-            assert_matches(&img, &expected, &slack, Model::Exact, 1.0, &vol, &allow, &what);
+            let img = render_ok(
+                exec,
+                &graph(Model::Exact, 1.0, bricks, axis, "Buffer"),
+                &vol,
+                p,
+                &what,
+            );
+            assert_matches(
+                &img,
+                &expected,
+                &slack,
+                Model::Exact,
+                1.0,
+                &vol,
+                &allow,
+                &what,
+            );
         }
     }
-    let along_x = parallel_through(&vol, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0], 9, 11, 700.0);
+    let along_x = parallel_through(
+        &vol,
+        [1.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0],
+        [0.0, 0.0, -1.0],
+        9,
+        11,
+        700.0,
+    );
     let views = [("along x".to_string(), along_x)];
     for model in [Model::Nearest, Model::Trilinear] {
         // Trilinear kinks are measured in voxels along the ray: the x spacing.
-        let allow = Allow { spacing_mm: 1e-3, ..allow };
+        let allow = Allow {
+            spacing_mm: 1e-3,
+            ..allow
+        };
         let step = step_of(model);
         let expected = model.reference(&vol, &views[0].1);
         let slack = jitter(model, &vol, &views[0].1, &expected, allow.jitter_mm);
         let what = format!("{backend} {} anisotropic along x", model.name());
-        let img = render_ok(exec, &graph(model, step, 1, "Auto", "Buffer"), &vol, &views[0].1, &what);
+        let img = render_ok(
+            exec,
+            &graph(model, step, 1, "Auto", "Buffer"),
+            &vol,
+            &views[0].1,
+            &what,
+        );
         assert_matches(&img, &expected, &slack, model, step, &vol, &allow, &what);
     }
 }
@@ -529,9 +689,14 @@ const MU_WATER: f32 = 0.0194;
 /// A graph converting HU (optional), marching, and finishing with Beer-Lambert (optional, on
 /// `film_on`: "Host" or a device kind).
 fn pipeline(model: Model, step: f32, bricks: usize, hu: bool, beer_on: Option<&str>) -> String {
-    let mu =
-        if hu { format!(r#""mu": PreFilter(ops: [HuToMu(mu_water_per_mm: {MU_WATER})]),"#) } else { String::new() };
-    let film = beer_on.map_or(String::new(), |on| format!(r#""film": GlobalFilter(ops: [BeerLambert], on: {on}),"#));
+    let mu = if hu {
+        format!(r#""mu": PreFilter(ops: [HuToMu(mu_water_per_mm: {MU_WATER})]),"#)
+    } else {
+        String::new()
+    };
+    let film = beer_on.map_or(String::new(), |on| {
+        format!(r#""film": GlobalFilter(ops: [BeerLambert], on: {on}),"#)
+    });
     let mut edges = vec![];
     let march_in = if hu {
         edges.push(r#"("split", "mu")"#);
@@ -558,40 +723,85 @@ fn pipeline(model: Model, step: f32, bricks: usize, hu: bool, beer_on: Option<&s
     )
 }
 
-const HU_EXTREMES: [f32; 8] = [-3024.0, -1024.0, -1000.0, -200.0, 0.0, 1000.0, 3071.0, 30000.0];
+const HU_EXTREMES: [f32; 8] = [
+    -3024.0, -1024.0, -1000.0, -200.0, 0.0, 1000.0, 3071.0, 30000.0,
+];
 
 /// Voxels drawn from the whole HU range, air to dense metal, in no order.
 fn hu_volume() -> Arc<Volume> {
-    let v = volume([12, 10, 8], [0.9, 0.9, 0.9], [-5.0, -4.0, -3.0], |x, y, z| {
-        HU_EXTREMES[(x * 5 + y * 3 + z * 7 + x * y) % HU_EXTREMES.len()]
-    });
-    Arc::new(Volume { units: drr::Units::Hounsfield, ..(*v).clone() })
+    let v = volume(
+        [12, 10, 8],
+        [0.9, 0.9, 0.9],
+        [-5.0, -4.0, -3.0],
+        |x, y, z| HU_EXTREMES[(x * 5 + y * 3 + z * 7 + x * y) % HU_EXTREMES.len()],
+    );
+    Arc::new(Volume {
+        units: drr::Units::Hounsfield,
+        ..(*v).clone()
+    })
 }
 
 fn hu_on<B: Backend>(exec: &Executor<B>, backend: &str) {
     let hu = hu_volume();
     let mu = Arc::new(hu.mu_from_hu(MU_WATER));
     let v_max = (MU_WATER * 31.0) as f64;
-    let allow = Allow { v: v_max, ..Allow::box_of(v_max, &mu) };
+    let allow = Allow {
+        v: v_max,
+        ..Allow::box_of(v_max, &mu)
+    };
     // Rays along x through voxel centres, one per (y, z) voxel: every model is exact there at
     // a step of half a voxel (nearest takes two samples per cell; the trilinear interpolant is
     // linear between voxel centres, which fall between samples), so all three must give the
     // sum of mu x spacing within the rounding.
     let c = hu.centre_mm();
-    let along_x = parallel_through(&hu, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0], 8, 10, 0.9);
+    let along_x = parallel_through(
+        &hu,
+        [1.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0],
+        [0.0, 0.0, -1.0],
+        8,
+        10,
+        0.9,
+    );
     let expected = reference::exact(&mu, &along_x);
-    assert!(expected.iter().any(|&e| e > 3.0) && expected.iter().filter(|&&e| e > 0.0).count() > 70);
+    assert!(
+        expected.iter().any(|&e| e > 3.0) && expected.iter().filter(|&&e| e > 0.0).count() > 70
+    );
     let no_slack = vec![0.0; expected.len()];
     for model in MODELS {
         for bricks in [1, 3] {
             let what = format!("{backend} {} HU along x, {bricks} bricks", model.name());
-            let img = render_ok(exec, &pipeline(model, 0.5, bricks, true, None), &hu, &along_x, &what);
-            assert_matches(&img, &expected, &no_slack, Model::Exact, 1.0, &mu, &allow, &what);
+            let img = render_ok(
+                exec,
+                &pipeline(model, 0.5, bricks, true, None),
+                &hu,
+                &along_x,
+                &what,
+            );
+            assert_matches(
+                &img,
+                &expected,
+                &no_slack,
+                Model::Exact,
+                1.0,
+                &mu,
+                &allow,
+                &what,
+            );
             // exp of the same within the rounding of both.
             let what = format!("{what}, Beer-Lambert");
-            let img = render_ok(exec, &pipeline(model, 0.5, bricks, true, Some("Host")), &hu, &along_x, &what);
+            let img = render_ok(
+                exec,
+                &pipeline(model, 0.5, bricks, true, Some("Host")),
+                &hu,
+                &along_x,
+                &what,
+            );
             for (v, e) in img.data.iter().zip(&expected) {
-                assert!((*v as f64 - (-e).exp()).abs() <= 1e-6 + 2e-5 * e * (-e).exp(), "{what}: {v} vs exp(-{e})");
+                assert!(
+                    (*v as f64 - (-e).exp()).abs() <= 1e-6 + 2e-5 * e * (-e).exp(),
+                    "{what}: {v} vs exp(-{e})"
+                );
             }
         }
     }
@@ -611,8 +821,23 @@ fn hu_on<B: Backend>(exec: &Executor<B>, backend: &str) {
         let expected = reference::exact(&mu, &p);
         let slack = jitter(Model::Exact, &mu, &p, &expected, allow.jitter_mm);
         let what = format!("{backend} Exact HU, angle {angle}");
-        let img = render_ok(exec, &pipeline(Model::Exact, 1.0, 2, true, None), &hu, &p, &what);
-        assert_matches(&img, &expected, &slack, Model::Exact, 1.0, &mu, &allow, &what);
+        let img = render_ok(
+            exec,
+            &pipeline(Model::Exact, 1.0, 2, true, None),
+            &hu,
+            &p,
+            &what,
+        );
+        assert_matches(
+            &img,
+            &expected,
+            &slack,
+            Model::Exact,
+            1.0,
+            &mu,
+            &allow,
+            &what,
+        );
     }
 }
 
@@ -626,8 +851,21 @@ fn hu_from_minus_3024_to_30000() {
 /// A 1 x 8192 x 1 volume and one ray along it through the voxel centres (y is the long axis).
 fn long_rod(value: impl Fn(usize) -> f32 + 'static) -> (Arc<Volume>, Projection) {
     let n = 8192;
-    let vol = volume([1, n, 1], [0.5, 0.25, 0.5], [3.0, -1000.0, 7.0], move |_, y, _| value(y));
-    let p = parallel_through(&vol, [0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0], 1, 1, 1.0);
+    let vol = volume(
+        [1, n, 1],
+        [0.5, 0.25, 0.5],
+        [3.0, -1000.0, 7.0],
+        move |_, y, _| value(y),
+    );
+    let p = parallel_through(
+        &vol,
+        [0.0, 1.0, 0.0],
+        [1.0, 0.0, 0.0],
+        [0.0, 0.0, -1.0],
+        1,
+        1,
+        1.0,
+    );
     (vol, p)
 }
 
@@ -645,12 +883,27 @@ fn long_rays_on<B: Backend>(exec: &Executor<B>, backend: &str) {
     let sum64: f64 = vol.data.iter().map(|&v| v as f64).sum();
     let expected = 2.0 * step_mm * sum64;
     // What plain f32 accumulation would give: the test's tolerance must be able to tell.
-    let naive = vol.data.iter().flat_map(|&v| [v, v]).fold(0f32, |s, v| s + v) as f64 * step_mm;
+    let naive = vol
+        .data
+        .iter()
+        .flat_map(|&v| [v, v])
+        .fold(0f32, |s, v| s + v) as f64
+        * step_mm;
     let drift = (naive - expected).abs() / expected;
-    assert!(drift > 2e-6, "a plain f32 sum must drift past the tolerance here: {drift:.2e}");
+    assert!(
+        drift > 2e-6,
+        "a plain f32 sum must drift past the tolerance here: {drift:.2e}"
+    );
     for bricks in [1, 3] {
         let what = format!("{backend} Nearest, 16384 samples, {bricks} bricks");
-        let v = render_ok(exec, &graph(Model::Nearest, 0.5, bricks, "Y", "Buffer"), &vol, &p, &what).at(0, 0) as f64;
+        let v = render_ok(
+            exec,
+            &graph(Model::Nearest, 0.5, bricks, "Y", "Buffer"),
+            &vol,
+            &p,
+            &what,
+        )
+        .at(0, 0) as f64;
         assert!(
             (v - expected).abs() <= 1e-6 * expected,
             "{what}: {v} vs {expected} (relative {:.2e})",
@@ -664,10 +917,23 @@ fn long_rays_on<B: Backend>(exec: &Executor<B>, backend: &str) {
     let expected = 0.1f32 as f64 * 8192.0 * 0.25;
     for (model, step) in [(Model::Trilinear, 0.5), (Model::Exact, 1.0)] {
         for bricks in [1, 3] {
-            let what = format!("{backend} {} constant, 8192 voxels, {bricks} bricks", model.name());
-            let v = render_ok(exec, &graph(model, step, bricks, "Y", "Buffer"), &vol, &p, &what).at(0, 0) as f64;
+            let what = format!(
+                "{backend} {} constant, 8192 voxels, {bricks} bricks",
+                model.name()
+            );
+            let v = render_ok(
+                exec,
+                &graph(model, step, bricks, "Y", "Buffer"),
+                &vol,
+                &p,
+                &what,
+            )
+            .at(0, 0) as f64;
             let rel = (v - expected).abs() / expected;
-            assert!(rel <= 1e-6, "{what}: {v} vs {expected} (relative {rel:.2e})");
+            assert!(
+                rel <= 1e-6,
+                "{what}: {v} vs {expected} (relative {rel:.2e})"
+            );
         }
     }
     // Varying voxels, exact walk: cell lengths carry the rounding of positions up to 4096
@@ -675,8 +941,18 @@ fn long_rays_on<B: Backend>(exec: &Executor<B>, backend: &str) {
     let (vol, p) = long_rod(rough);
     let expected = reference::exact(&vol, &p)[0];
     let what = format!("{backend} Exact rough, 8192 voxels");
-    let v = render_ok(exec, &graph(Model::Exact, 1.0, 1, "Y", "Buffer"), &vol, &p, &what).at(0, 0) as f64;
-    assert!((v - expected).abs() <= 1e-5 * expected, "{what}: {v} vs {expected}");
+    let v = render_ok(
+        exec,
+        &graph(Model::Exact, 1.0, 1, "Y", "Buffer"),
+        &vol,
+        &p,
+        &what,
+    )
+    .at(0, 0) as f64;
+    assert!(
+        (v - expected).abs() <= 1e-5 * expected,
+        "{what}: {v} vs {expected}"
+    );
 }
 
 #[test]
@@ -690,7 +966,15 @@ fn long_rays_keep_float64_accuracy() {
 /// models are exact at half-voxel steps (see hu_on): line integrals of 20 mu.
 fn dense(mu: f32) -> (Arc<Volume>, Projection) {
     let vol = constant([20, 20, 20], [1.0; 3], [-9.5; 3], mu);
-    let p = parallel_through(&vol, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0], 3, 4, 2.0);
+    let p = parallel_through(
+        &vol,
+        [1.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0],
+        [0.0, 0.0, -1.0],
+        3,
+        4,
+        2.0,
+    );
     (vol, p)
 }
 
@@ -705,14 +989,27 @@ fn dense_on<B: Backend>(exec: &Executor<B>, backend: &str) {
         for model in MODELS {
             let what = format!("{backend} {} mu {mu:e}", model.name());
             let img = render_ok(exec, &pipeline(model, 0.5, 2, false, None), &vol, &p, &what);
-            assert!(img.data.iter().all(|&v| (v as f64 - x).abs() <= 1e-5 * x), "{what}: {:?}, expected {x}", img.data);
+            assert!(
+                img.data.iter().all(|&v| (v as f64 - x).abs() <= 1e-5 * x),
+                "{what}: {:?}, expected {x}",
+                img.data
+            );
             // Subnormal results are kept to their granularity (1.4e-45), the rest relative.
             for on in ["Host", "Index(0)"] {
                 let what = format!("{what}, Beer-Lambert on {on}");
-                let img = render_ok(exec, &pipeline(model, 0.5, 2, false, Some(on)), &vol, &p, &what);
+                let img = render_ok(
+                    exec,
+                    &pipeline(model, 0.5, 2, false, Some(on)),
+                    &vol,
+                    &p,
+                    &what,
+                );
                 let want = (-x).exp();
                 for &v in &img.data {
-                    assert!(v >= 0.0 && (v as f64 - want).abs() <= 2e-5 * x * want + 3e-45, "{what}: {v} vs {want:e}");
+                    assert!(
+                        v >= 0.0 && (v as f64 - want).abs() <= 2e-5 * x * want + 3e-45,
+                        "{what}: {v} vs {want:e}"
+                    );
                 }
             }
         }
@@ -724,9 +1021,22 @@ fn dense_on<B: Backend>(exec: &Executor<B>, backend: &str) {
     for model in MODELS {
         let what = format!("{backend} {} overflow", model.name());
         let g = Arc::new(drr::parse_graph("x", &pipeline(model, 0.5, 1, false, None)).unwrap());
-        let err = Renderer::new(exec, g, vol.clone(), [p.rows, p.cols]).unwrap().render(&p).unwrap_err().to_string();
-        assert!(err.contains("pixel (0, 0) is inf (not finite)"), "{what}: {err}");
-        let img = render_ok(exec, &pipeline(model, 0.5, 1, false, Some("Host")), &vol, &p, &what);
+        let err = Renderer::new(exec, g, vol.clone(), [p.rows, p.cols])
+            .unwrap()
+            .render(&p)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("pixel (0, 0) is inf (not finite)"),
+            "{what}: {err}"
+        );
+        let img = render_ok(
+            exec,
+            &pipeline(model, 0.5, 1, false, Some("Host")),
+            &vol,
+            &p,
+            &what,
+        );
         assert!(img.data.iter().all(|&v| v == 0.0), "{what}: {:?}", img.data);
     }
 }
@@ -772,8 +1082,10 @@ fn detector_expected(p: &Projection, model: Model) -> Vec<Option<f64>> {
         for c in 0..p.cols {
             let q = p.pixel_centre(r as f64, c as f64);
             let xy = [q[0], q[1]];
-            let inside = (0..2).all(|a| xy[a] >= inner[a].0 + margin && xy[a] <= inner[a].1 - margin);
-            let outside = (0..2).any(|a| xy[a] <= outer[a].0 - margin || xy[a] >= outer[a].1 + margin);
+            let inside =
+                (0..2).all(|a| xy[a] >= inner[a].0 + margin && xy[a] <= inner[a].1 - margin);
+            let outside =
+                (0..2).any(|a| xy[a] <= outer[a].0 - margin || xy[a] >= outer[a].1 + margin);
             out.push(if inside {
                 Some(1.0)
             } else if outside {
@@ -798,30 +1110,67 @@ fn check_detector(img: &Image, p: &Projection, model: Model, what: &str) {
         if let Some(e) = *e {
             checked += 1;
             let tol = if e == 0.0 { 0.0 } else { 1e-5 };
-            assert!((v as f64 - e).abs() <= tol, "{what}: pixel ({}, {}) = {v}, expected {e}", i / p.cols, i % p.cols);
+            assert!(
+                (v as f64 - e).abs() <= tol,
+                "{what}: pixel ({}, {}) = {v}, expected {e}",
+                i / p.cols,
+                i % p.cols
+            );
         }
     }
     // The trilinear fade leaves about 40% of this detector checked; small ones may see 1 pixel.
-    let least = if expected.len() < 100 { 1 } else { expected.len() / 3 };
+    let least = if expected.len() < 100 {
+        1
+    } else {
+        expected.len() / 3
+    };
     assert!(checked >= least, "{what}: only {checked} pixels checked");
 }
 
 fn detectors_on<B: Backend>(exec: &Executor<B>, backend: &str) {
     let vol = constant([4, 3, 2], [1.0; 3], [0.0; 3], 0.5);
     // 1x1 looks at the box's centre; strips of one row or column are 1 x 8192 and 8192 x 1.
-    let sizes = [(1, 1), (1, 2), (2, 1), (1, 8192), (8192, 1), (3, 5), (257, 129), (640, 480)];
+    let sizes = [
+        (1, 1),
+        (1, 2),
+        (2, 1),
+        (1, 8192),
+        (8192, 1),
+        (3, 5),
+        (257, 129),
+        (640, 480),
+    ];
     for (rows, cols) in sizes {
         let p = detector_view(rows, cols);
         for model in MODELS {
             for (bricks, axis) in [(1, "X"), (2, "Z")] {
-                let what = format!("{backend} {} {rows}x{cols}, {bricks} bricks along {axis}", model.name());
-                let img = render_ok(exec, &graph(model, 0.5, bricks, axis, "Buffer"), &vol, &p, &what);
+                let what = format!(
+                    "{backend} {} {rows}x{cols}, {bricks} bricks along {axis}",
+                    model.name()
+                );
+                let img = render_ok(
+                    exec,
+                    &graph(model, 0.5, bricks, axis, "Buffer"),
+                    &vol,
+                    &p,
+                    &what,
+                );
                 check_detector(&img, &p, model, &what);
             }
         }
         if (rows, cols) == (1, 1) {
-            let img = render_ok(exec, &graph(Model::Exact, 1.0, 1, "X", "Buffer"), &vol, &p, "1x1");
-            assert!((img.at(0, 0) as f64 - 1.0).abs() <= 1e-5, "{backend} 1x1: {}", img.at(0, 0));
+            let img = render_ok(
+                exec,
+                &graph(Model::Exact, 1.0, 1, "X", "Buffer"),
+                &vol,
+                &p,
+                "1x1",
+            );
+            assert!(
+                (img.at(0, 0) as f64 - 1.0).abs() <= 1e-5,
+                "{backend} 1x1: {}",
+                img.at(0, 0)
+            );
         }
     }
 }
@@ -839,7 +1188,13 @@ fn detector_of_8192_squared_on_opencl() {
     let Some(exec) = cl() else { return };
     let vol = constant([4, 3, 2], [1.0; 3], [0.0; 3], 0.5);
     let p = detector_view(8192, 8192);
-    let img = render_ok(exec, &graph(Model::Exact, 1.0, 2, "X", "Buffer"), &vol, &p, "opencl Exact 8192x8192");
+    let img = render_ok(
+        exec,
+        &graph(Model::Exact, 1.0, 2, "X", "Buffer"),
+        &vol,
+        &p,
+        "opencl Exact 8192x8192",
+    );
     check_detector(&img, &p, Model::Exact, "opencl Exact 8192x8192");
 }
 
@@ -870,11 +1225,19 @@ fn tiny_volumes_on<B: Backend>(exec: &Executor<B>, backend: &str) {
         for model in MODELS {
             let step = step_of(model);
             let what = format!("{backend} {} 1x1x1 along axis {axis}", model.name());
-            let img = render_ok(exec, &graph(model, step, 1, "Auto", "Buffer"), &one, &p, &what);
+            let img = render_ok(
+                exec,
+                &graph(model, step, 1, "Auto", "Buffer"),
+                &one,
+                &p,
+                &what,
+            );
             for r in 0..5 {
                 for col in 0..5 {
                     let q = p.pixel_centre(r as f64, col as f64);
-                    let inside = (0..3).filter(|&k| k != axis).all(|k| (q[k] - c[k]).abs() < half[k]);
+                    let inside = (0..3)
+                        .filter(|&k| k != axis)
+                        .all(|k| (q[k] - c[k]).abs() < half[k]);
                     let v = img.at(r, col) as f64;
                     if model == Model::Trilinear {
                         // The interpolant of one voxel is a tent: the centre ray integrates its
@@ -888,14 +1251,29 @@ fn tiny_volumes_on<B: Backend>(exec: &Executor<B>, backend: &str) {
                         // Midpoint rule on a tent of base 2 voxels: exact but at its kink (the
                         // peak), h^2/4 x slope; steps of 0.05 of the smallest spacing.
                         let h_vox = 0.05 * 0.5 / one.spacing_mm[axis];
-                        let tol = 1e-5 * 2.0 * one.spacing_mm[axis] + 2.0 * h_vox * h_vox * 2.0 * one.spacing_mm[axis];
-                        assert!((v - e).abs() <= tol, "{what}: ({r}, {col}) = {v}, expected {e}");
+                        let tol = 1e-5 * 2.0 * one.spacing_mm[axis]
+                            + 2.0 * h_vox * h_vox * 2.0 * one.spacing_mm[axis];
+                        assert!(
+                            (v - e).abs() <= tol,
+                            "{what}: ({r}, {col}) = {v}, expected {e}"
+                        );
                     } else {
-                        let e = if inside { 2.0 * one.spacing_mm[axis] } else { 0.0 };
+                        let e = if inside {
+                            2.0 * one.spacing_mm[axis]
+                        } else {
+                            0.0
+                        };
                         // Nearest: the sampled chord misses at most h/2 at each face.
-                        let h = if model == Model::Nearest { step * 0.5 } else { 0.0 };
+                        let h = if model == Model::Nearest {
+                            step * 0.5
+                        } else {
+                            0.0
+                        };
                         let tol = 1e-5 * 2.0 + 2.0 * (h as f64 / 2.0) * 2.0;
-                        assert!((v - e).abs() <= tol, "{what}: ({r}, {col}) = {v}, expected {e}");
+                        assert!(
+                            (v - e).abs() <= tol,
+                            "{what}: ({r}, {col}) = {v}, expected {e}"
+                        );
                     }
                 }
             }
@@ -915,38 +1293,69 @@ fn tiny_volumes_on<B: Backend>(exec: &Executor<B>, backend: &str) {
                 nrm,
                 ..ConeBeam::default()
             };
-            (format!("1x1x1 angle {angle} nrm {nrm:?}"), view.projection())
+            (
+                format!("1x1x1 angle {angle} nrm {nrm:?}"),
+                view.projection(),
+            )
         })
         .collect();
     let lo = [0.75, 1.65, 2.55];
     let hi = [1.25, 2.35, 3.45];
     for (name, p) in &oblique {
         let chords = reference::box_chords(p, &one, lo, hi);
-        assert!(chords.iter().any(|&x| x > 0.0) && chords.contains(&0.0), "{name}");
+        assert!(
+            chords.iter().any(|&x| x > 0.0) && chords.contains(&0.0),
+            "{name}"
+        );
         let exact = reference::exact(&one, p);
         for (e, ch) in exact.iter().zip(&chords) {
-            assert!((e - 2.0 * ch).abs() <= 1e-12, "{name}: the reference must give 2 x the chord");
+            assert!(
+                (e - 2.0 * ch).abs() <= 1e-12,
+                "{name}: the reference must give 2 x the chord"
+            );
         }
     }
-    check_views(exec, backend, &one, &oblique, &Allow::box_of(2.0, &one), &[(1, "X")]);
+    check_views(
+        exec,
+        backend,
+        &one,
+        &oblique,
+        &Allow::box_of(2.0, &one),
+        &[(1, "X")],
+    );
 
     // A row of 37 voxels along y, 0.3 x 1.2 x 0.4 mm, of 0.1 + 0.01 y: along y the ray through
     // it integrates 1.2 x the sum of its voxels; across it (x, z), each ray sees one voxel.
     let n = 37;
-    let row = volume([1, n, 1], [0.3, 1.2, 0.4], [-2.0, 5.0, 0.5], |_, y, _| 0.1 + 0.01 * y as f32);
+    let row = volume([1, n, 1], [0.3, 1.2, 0.4], [-2.0, 5.0, 0.5], |_, y, _| {
+        0.1 + 0.01 * y as f32
+    });
     let sum: f64 = row.data.iter().map(|&v| v as f64).sum();
     let c = row.centre_mm();
     let p = along_axis(&row, 1, c, 0.1);
     for model in [Model::Exact, Model::Nearest] {
         for bricks in [1, 3] {
-            let what = format!("{backend} {} 1x{n}x1 along y, {bricks} bricks", model.name());
-            let img = render_ok(exec, &graph(model, 0.5, bricks, "Y", "Buffer"), &row, &p, &what);
+            let what = format!(
+                "{backend} {} 1x{n}x1 along y, {bricks} bricks",
+                model.name()
+            );
+            let img = render_ok(
+                exec,
+                &graph(model, 0.5, bricks, "Y", "Buffer"),
+                &row,
+                &p,
+                &what,
+            );
             // The centre ray (2, 2) and those 0.1 mm from it lie inside the 0.3 x 0.4 mm cross
             // section. Nearest steps by half the smallest spacing (0.15 mm), 8 samples in each
             // 1.2 mm cell and none on a face: exact.
             for (r, col) in [(2, 2), (1, 2), (3, 2), (2, 1), (2, 3)] {
                 let v = img.at(r, col) as f64;
-                assert!((v - 1.2 * sum).abs() <= 1e-5 * 1.2 * sum, "{what}: ({r}, {col}) = {v} vs {}", 1.2 * sum);
+                assert!(
+                    (v - 1.2 * sum).abs() <= 1e-5 * 1.2 * sum,
+                    "{what}: ({r}, {col}) = {v} vs {}",
+                    1.2 * sum
+                );
             }
             assert_eq!(img.at(0, 0), 0.0, "{what}: a corner ray misses");
         }
@@ -958,11 +1367,18 @@ fn tiny_volumes_on<B: Backend>(exec: &Executor<B>, backend: &str) {
             let p = along_axis(&row, axis, centre, 0.05);
             let e = row.spacing_mm[axis] * (0.1 + 0.01 * k as f32) as f64;
             for model in [Model::Exact, Model::Nearest] {
-                let what = format!("{backend} {} 1x{n}x1 across voxel {k} along axis {axis}", model.name());
+                let what = format!(
+                    "{backend} {} 1x{n}x1 across voxel {k} along axis {axis}",
+                    model.name()
+                );
                 let img = render_ok(exec, &graph(model, 0.5, 3, "Y", "Buffer"), &row, &p, &what);
                 // Nearest at steps of half the smallest spacing (0.15 mm): the chord of one
                 // voxel, sampled, is off by at most a step (h/2 at each face) x its value.
-                let tol = if model == Model::Exact { 1e-5 * e } else { 1e-5 * e + 0.15 * e / row.spacing_mm[axis] };
+                let tol = if model == Model::Exact {
+                    1e-5 * e
+                } else {
+                    1e-5 * e + 0.15 * e / row.spacing_mm[axis]
+                };
                 let v = img.at(2, 2) as f64;
                 assert!((v - e).abs() <= tol, "{what}: {v} vs {e}");
             }
@@ -982,13 +1398,20 @@ fn tiny_volumes_on<B: Backend>(exec: &Executor<B>, backend: &str) {
                 nrm,
                 ..ConeBeam::default()
             };
-            (format!("1x{n}x1 angle {angle} nrm {nrm:?}"), view.projection())
+            (
+                format!("1x{n}x1 angle {angle} nrm {nrm:?}"),
+                view.projection(),
+            )
         })
         .collect();
     // Values jump by 0.01 between neighbours (of at most 0.46): n such jumps count as
     // n x 0.01 / 0.46 full ones, plus the two ends. Trilinear kinks in the thinnest voxels.
     let v_max = 0.1 + 0.01 * (n - 1) as f64;
-    let allow = Allow { jumps: 2.0 + n as f64 * 0.01 / v_max, spacing_mm: 0.3, ..Allow::box_of(v_max, &row) };
+    let allow = Allow {
+        jumps: 2.0 + n as f64 * 0.01 / v_max,
+        spacing_mm: 0.3,
+        ..Allow::box_of(v_max, &row)
+    };
     check_views(exec, backend, &row, &views, &allow, &[(1, "Y"), (3, "Y")]);
 }
 
@@ -1009,11 +1432,21 @@ fn kahan_accumulation_in_the_opencl_kernel() {
         return;
     }
     let out = std::process::Command::new(std::env::current_exe().unwrap())
-        .args(["--exact", "kahan_child", "--include-ignored", "--test-threads", "1"])
+        .args([
+            "--exact",
+            "kahan_child",
+            "--include-ignored",
+            "--test-threads",
+            "1",
+        ])
         .env("DRR_MARCH_ACC", "kahan")
         .output()
         .unwrap();
-    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert!(out.status.success() && text.contains("1 passed"), "{text}");
 }
 

@@ -19,7 +19,11 @@ use proptest::prelude::*;
 
 fn devices(memory: &[u64]) -> Executor<SimBackend> {
     drr::open_simulated(
-        memory.iter().enumerate().map(|(i, &m)| SimDevice::cpu(&format!("sim{i}")).memory(m).context(0)).collect(),
+        memory
+            .iter()
+            .enumerate()
+            .map(|(i, &m)| SimDevice::cpu(&format!("sim{i}")).memory(m).context(0))
+            .collect(),
     )
 }
 
@@ -56,17 +60,30 @@ fn view() -> drr::Projection {
 }
 
 fn setup(weights: &[f64]) -> Setup<'static> {
-    Setup { max_detector: [40, 44], weights: Some(weights.to_vec()), ..Setup::default() }
+    Setup {
+        max_detector: [40, 44],
+        weights: Some(weights.to_vec()),
+        ..Setup::default()
+    }
 }
 
 fn reference() -> drr::Image {
-    render(&sim(1), &march_graph("Trilinear", 0.7, 1, "Buffer"), &vol(), &view())
+    render(
+        &sim(1),
+        &march_graph("Trilinear", 0.7, 1, "Buffer"),
+        &vol(),
+        &view(),
+    )
 }
 
 fn same(a: &drr::Image, b: &drr::Image, bricks: usize) {
     assert!(b.max() > 0.0);
     let tol = 4.0 * bricks.max(1) as f32 * f32::EPSILON * b.max();
-    assert!(max_abs_diff(a, b) <= tol, "difference {} > {tol}", max_abs_diff(a, b));
+    assert!(
+        max_abs_diff(a, b) <= tol,
+        "difference {} > {tol}",
+        max_abs_diff(a, b)
+    );
 }
 
 fn devices_of(r: &Renderer<SimBackend>) -> Vec<usize> {
@@ -88,24 +105,63 @@ fn memory_that_runs_out_in_setup_moves_bricks_to_the_other_device() {
     // its half of the 173 kB volume.
     let exec = devices(&[400_000, 400_000]);
     let limit = 80_000;
-    exec.backend().inject(Fault::OutOfMemory { device: 0, limit_bytes: limit });
-    let mut r = Renderer::with(&exec, graph("policy: Auto", "Trilinear"), vol(), setup(&[1.0, 1.0])).unwrap();
-    let oom: Vec<&Warning> = r.warnings().iter().filter(|w| matches!(w, Warning::OutOfMemory { .. })).collect();
+    exec.backend().inject(Fault::OutOfMemory {
+        device: 0,
+        limit_bytes: limit,
+    });
+    let mut r = Renderer::with(
+        &exec,
+        graph("policy: Auto", "Trilinear"),
+        vol(),
+        setup(&[1.0, 1.0]),
+    )
+    .unwrap();
+    let oom: Vec<&Warning> = r
+        .warnings()
+        .iter()
+        .filter(|w| matches!(w, Warning::OutOfMemory { .. }))
+        .collect();
     assert!(!oom.is_empty(), "{:?}", r.warnings());
-    let Warning::OutOfMemory { device, needed_bytes, budget_bytes, .. } = oom[0] else { unreachable!() };
+    let Warning::OutOfMemory {
+        device,
+        needed_bytes,
+        budget_bytes,
+        ..
+    } = oom[0]
+    else {
+        unreachable!()
+    };
     assert_eq!(device, "cpu0");
-    assert!(*needed_bytes > limit && *budget_bytes < *needed_bytes, "{}", oom[0]);
-    assert!(oom[0].to_string().contains("cpu0 ran out of memory"), "{}", oom[0]);
+    assert!(
+        *needed_bytes > limit && *budget_bytes < *needed_bytes,
+        "{}",
+        oom[0]
+    );
+    assert!(
+        oom[0].to_string().contains("cpu0 ran out of memory"),
+        "{}",
+        oom[0]
+    );
     // Re-planned memory-balanced, still on both devices, within what cpu0 really has.
     assert!(
-        r.warnings().iter().any(|w| matches!(w, Warning::PlanFallback { how } if how.contains("memory-balanced"))),
+        r.warnings()
+            .iter()
+            .any(|w| matches!(w, Warning::PlanFallback { how } if how.contains("memory-balanced"))),
         "{:?}\n{}",
         r.warnings(),
         r.plan()
     );
     assert_eq!(devices_of(&r), vec![0, 1], "{}", r.plan());
-    assert!(exec.backend().allocated_bytes(0) <= limit, "cpu0 holds {} B", exec.backend().allocated_bytes(0));
-    same(&r.render(&view()).unwrap(), &reference(), r.plan().parts.len());
+    assert!(
+        exec.backend().allocated_bytes(0) <= limit,
+        "cpu0 holds {} B",
+        exec.backend().allocated_bytes(0)
+    );
+    same(
+        &r.render(&view()).unwrap(),
+        &reference(),
+        r.plan().parts.len(),
+    );
 }
 
 #[test]
@@ -115,7 +171,10 @@ fn memory_that_runs_out_on_every_device_streams_the_bricks() {
     let limit = 60_000;
     let exec = devices(&[1 << 30, 1 << 30]);
     for d in 0..2 {
-        exec.backend().inject(Fault::OutOfMemory { device: d, limit_bytes: limit });
+        exec.backend().inject(Fault::OutOfMemory {
+            device: d,
+            limit_bytes: limit,
+        });
     }
     let p = ConeBeam {
         sad_mm: 300.0,
@@ -126,15 +185,28 @@ fn memory_that_runs_out_on_every_device_streams_the_bricks() {
         ..ConeBeam::default()
     }
     .projection();
-    let s = Setup { max_detector: [16, 18], weights: Some(vec![1.0, 1.0]), ..Setup::default() };
+    let s = Setup {
+        max_detector: [16, 18],
+        weights: Some(vec![1.0, 1.0]),
+        ..Setup::default()
+    };
     let mut r = Renderer::with(&exec, graph("policy: Auto", "Trilinear"), vol(), s).unwrap();
     assert_eq!(r.plan().stream_slots, Some(2), "{}", r.plan());
     assert!(
-        r.warnings().iter().filter(|w| matches!(w, Warning::OutOfMemory { .. })).count() >= 2,
+        r.warnings()
+            .iter()
+            .filter(|w| matches!(w, Warning::OutOfMemory { .. }))
+            .count()
+            >= 2,
         "{:?}",
         r.warnings()
     );
-    let expected = render(&sim(1), &march_graph("Trilinear", 0.7, 1, "Buffer"), &vol(), &p);
+    let expected = render(
+        &sim(1),
+        &march_graph("Trilinear", 0.7, 1, "Buffer"),
+        &vol(),
+        &p,
+    );
     same(&r.render(&p).unwrap(), &expected, r.plan().parts.len());
     for d in 0..2 {
         assert!(exec.backend().allocated_bytes(d) <= limit);
@@ -144,51 +216,113 @@ fn memory_that_runs_out_on_every_device_streams_the_bricks() {
 #[test]
 fn a_fixed_policy_that_no_longer_fits_leaves_the_device_out() {
     let exec = devices(&[1 << 30, 1 << 30]);
-    exec.backend().inject(Fault::OutOfMemory { device: 0, limit_bytes: 30_000 });
-    let mut r = Renderer::with(&exec, graph("policy: Equal", "Trilinear"), vol(), setup(&[1.0, 1.0])).unwrap();
+    exec.backend().inject(Fault::OutOfMemory {
+        device: 0,
+        limit_bytes: 30_000,
+    });
+    let mut r = Renderer::with(
+        &exec,
+        graph("policy: Equal", "Trilinear"),
+        vol(),
+        setup(&[1.0, 1.0]),
+    )
+    .unwrap();
     assert!(
-        r.warnings().iter().any(|w| matches!(w, Warning::DeviceDropped { device, remaining, .. }
-            if device == "cpu0" && remaining == &["cpu1".to_string()])),
+        r.warnings().iter().any(
+            |w| matches!(w, Warning::DeviceDropped { device, remaining, .. }
+            if device == "cpu0" && remaining == &["cpu1".to_string()])
+        ),
         "{:?}",
         r.warnings()
     );
     assert_eq!(devices_of(&r), vec![1]);
     // The image cpu1 renders on its own, bit for bit: the same single brick.
     let alone = exec.devices()[1..].to_vec();
-    let s = Setup { devices: Some(&alone), ..setup(&[1.0]) };
-    let mut survivor = Renderer::with(&exec, graph("policy: Equal", "Trilinear"), vol(), s).unwrap();
-    assert_eq!(r.render(&view()).unwrap().data, survivor.render(&view()).unwrap().data);
+    let s = Setup {
+        devices: Some(&alone),
+        ..setup(&[1.0])
+    };
+    let mut survivor =
+        Renderer::with(&exec, graph("policy: Equal", "Trilinear"), vol(), s).unwrap();
+    assert_eq!(
+        r.render(&view()).unwrap().data,
+        survivor.render(&view()).unwrap().data
+    );
 }
 
 #[test]
 fn nothing_fits_names_every_device_and_the_bytes_needed() {
     let exec = devices(&[1 << 30, 1 << 30]);
     for d in 0..2 {
-        exec.backend().inject(Fault::OutOfMemory { device: d, limit_bytes: 2_000 });
+        exec.backend().inject(Fault::OutOfMemory {
+            device: d,
+            limit_bytes: 2_000,
+        });
     }
-    let e = Renderer::with(&exec, graph("policy: Auto", "Trilinear"), vol(), setup(&[1.0, 1.0])).err().unwrap();
-    let DrrError::NoDeviceLeft(failures) = &e else { panic!("{e}") };
+    let e = Renderer::with(
+        &exec,
+        graph("policy: Auto", "Trilinear"),
+        vol(),
+        setup(&[1.0, 1.0]),
+    )
+    .err()
+    .unwrap();
+    let DrrError::NoDeviceLeft(failures) = &e else {
+        panic!("{e}")
+    };
     let msg = e.to_string();
     for d in ["cpu0", "cpu1"] {
-        assert!(failures.iter().any(|f| f.starts_with(d) && f.contains("out of memory")), "{msg}");
+        assert!(
+            failures
+                .iter()
+                .any(|f| f.starts_with(d) && f.contains("out of memory")),
+            "{msg}"
+        );
     }
-    assert!(msg.contains("the plan needed") && msg.contains(" B on it"), "{msg}");
+    assert!(
+        msg.contains("the plan needed") && msg.contains(" B on it"),
+        "{msg}"
+    );
 }
 
 #[test]
 fn a_plan_time_fallback_is_a_warning() {
     // Load-balanced by speed would put 3/4 on the small device, which cannot hold it.
     let exec = drr::open_simulated(vec![
-        SimDevice::cpu("small").speed(3.0).memory(VOLUME_BYTES / 2).context(0),
+        SimDevice::cpu("small")
+            .speed(3.0)
+            .memory(VOLUME_BYTES / 2)
+            .context(0),
         SimDevice::cpu("large").memory(4 * VOLUME_BYTES).context(0),
     ]);
-    let r = Renderer::with(&exec, graph("policy: Auto", "Trilinear"), vol(), setup(&[3.0, 1.0])).unwrap();
+    let r = Renderer::with(
+        &exec,
+        graph("policy: Auto", "Trilinear"),
+        vol(),
+        setup(&[3.0, 1.0]),
+    )
+    .unwrap();
     let w = r.warnings();
-    assert!(matches!(w, [Warning::PlanFallback { how }] if how.contains("memory-balanced")), "{w:?}");
-    assert!(r.plan().to_string().contains("fallback: bricks memory-balanced"), "{}", r.plan());
+    assert!(
+        matches!(w, [Warning::PlanFallback { how }] if how.contains("memory-balanced")),
+        "{w:?}"
+    );
+    assert!(
+        r.plan()
+            .to_string()
+            .contains("fallback: bricks memory-balanced"),
+        "{}",
+        r.plan()
+    );
     // A layout that fits as asked says nothing.
     let exec = devices(&[1 << 30, 1 << 30]);
-    let r = Renderer::with(&exec, graph("policy: Auto", "Trilinear"), vol(), setup(&[3.0, 1.0])).unwrap();
+    let r = Renderer::with(
+        &exec,
+        graph("policy: Auto", "Trilinear"),
+        vol(),
+        setup(&[3.0, 1.0]),
+    )
+    .unwrap();
     assert!(r.warnings().is_empty(), "{:?}", r.warnings());
 }
 
@@ -201,26 +335,42 @@ fn a_device_lost_mid_run_is_planned_around_and_the_frame_rendered_again() {
         let before = r.render(&view()).unwrap();
         assert_eq!(devices_of(&r), vec![0, 1]);
         // cpu1 takes one more command (its march), then is gone: its tile never arrives.
-        exec.backend().inject(Fault::DeviceLost { device: 1, after: 1 });
+        exec.backend().inject(Fault::DeviceLost {
+            device: 1,
+            after: 1,
+        });
         let (after, frame) = r.render_frame(&view()).unwrap();
         assert_eq!(devices_of(&r), vec![0]);
-        let lost: Vec<&Warning> = r.warnings().iter().filter(|w| matches!(w, Warning::DeviceLost { .. })).collect();
+        let lost: Vec<&Warning> = r
+            .warnings()
+            .iter()
+            .filter(|w| matches!(w, Warning::DeviceLost { .. }))
+            .collect();
         assert!(
             matches!(lost[..], [Warning::DeviceLost { device, remaining, .. }] if device == "cpu1" && remaining == &["cpu0".to_string()]),
             "{:?}",
             r.warnings()
         );
         // The frame was rendered again on cpu0 alone: no command of it ran on cpu1.
-        assert!(
-            frame
-                .records
-                .iter()
-                .all(|c| c.queue.placement() != drr::engine::Placement::Device(drr::engine::DeviceId(1)))
-        );
+        assert!(frame.records.iter().all(
+            |c| c.queue.placement() != drr::engine::Placement::Device(drr::engine::DeviceId(1))
+        ));
         let alone = exec.devices()[..1].to_vec();
-        let mut survivor = Renderer::with(&exec, g, vol(), Setup { devices: Some(&alone), ..setup(&[1.0]) }).unwrap();
+        let mut survivor = Renderer::with(
+            &exec,
+            g,
+            vol(),
+            Setup {
+                devices: Some(&alone),
+                ..setup(&[1.0])
+            },
+        )
+        .unwrap();
         let expected = survivor.render(&view()).unwrap();
-        assert_eq!(after.data, expected.data, "{model}: the survivor's own image, bit for bit");
+        assert_eq!(
+            after.data, expected.data,
+            "{model}: the survivor's own image, bit for bit"
+        );
         same(&after, &before, 2);
         // And it goes on rendering.
         assert_eq!(r.render(&view()).unwrap().data, expected.data);
@@ -230,43 +380,91 @@ fn a_device_lost_mid_run_is_planned_around_and_the_frame_rendered_again() {
 #[test]
 fn a_device_lost_during_setup_is_left_out() {
     let exec = devices(&[1 << 30, 1 << 30]);
-    exec.backend().inject(Fault::DeviceLost { device: 0, after: 2 });
-    let mut r = Renderer::with(&exec, graph("policy: Auto", "Trilinear"), vol(), setup(&[1.0, 1.0])).unwrap();
+    exec.backend().inject(Fault::DeviceLost {
+        device: 0,
+        after: 2,
+    });
+    let mut r = Renderer::with(
+        &exec,
+        graph("policy: Auto", "Trilinear"),
+        vol(),
+        setup(&[1.0, 1.0]),
+    )
+    .unwrap();
     assert_eq!(devices_of(&r), vec![1]);
-    assert!(r.warnings().iter().any(|w| matches!(w, Warning::DeviceLost { device, .. } if device == "cpu0")));
+    assert!(
+        r.warnings()
+            .iter()
+            .any(|w| matches!(w, Warning::DeviceLost { device, .. } if device == "cpu0"))
+    );
     same(&r.render(&view()).unwrap(), &reference(), 1);
 }
 
 #[test]
 fn losing_every_device_is_an_error_that_says_so() {
     let exec = devices(&[1 << 30, 1 << 30]);
-    let mut r = Renderer::with(&exec, graph("policy: Auto", "Trilinear"), vol(), setup(&[1.0, 1.0])).unwrap();
-    exec.backend().inject(Fault::DeviceLost { device: 0, after: 0 });
-    exec.backend().inject(Fault::DeviceLost { device: 1, after: 0 });
+    let mut r = Renderer::with(
+        &exec,
+        graph("policy: Auto", "Trilinear"),
+        vol(),
+        setup(&[1.0, 1.0]),
+    )
+    .unwrap();
+    exec.backend().inject(Fault::DeviceLost {
+        device: 0,
+        after: 0,
+    });
+    exec.backend().inject(Fault::DeviceLost {
+        device: 1,
+        after: 0,
+    });
     let e = r.render(&view()).err().unwrap();
     let msg = e.to_string();
     assert!(matches!(e, DrrError::NoDeviceLeft(_)), "{msg}");
-    assert!(msg.contains("cpu0 was lost") && msg.contains("cpu1 was lost"), "{msg}");
+    assert!(
+        msg.contains("cpu0 was lost") && msg.contains("cpu1 was lost"),
+        "{msg}"
+    );
 }
 
 #[test]
 fn a_failing_march_names_its_instance_and_device_and_is_not_planned_around() {
     for late in [false, true] {
         let exec = devices(&[1 << 30, 1 << 30]);
-        let mut r = Renderer::with(&exec, graph("policy: Equal", "Trilinear"), vol(), setup(&[1.0, 1.0])).unwrap();
-        exec.backend().inject(Fault::KernelFails { device: 1, entry: "march".into(), late });
+        let mut r = Renderer::with(
+            &exec,
+            graph("policy: Equal", "Trilinear"),
+            vol(),
+            setup(&[1.0, 1.0]),
+        )
+        .unwrap();
+        exec.backend().inject(Fault::KernelFails {
+            device: 1,
+            entry: "march".into(),
+            late,
+        });
         let clocks = [0, 1].map(|d| exec.backend().clock_ns(d));
         let e = r.render(&view()).err().unwrap();
         if !late {
             // The march failed to enqueue, and its successor on cpu1 (the download of its tile)
             // was cancelled: nothing ran there. cpu0's march did.
-            assert_eq!(exec.backend().clock_ns(1), clocks[1], "a successor of the failed march ran");
+            assert_eq!(
+                exec.backend().clock_ns(1),
+                clocks[1],
+                "a successor of the failed march ran"
+            );
             assert!(exec.backend().clock_ns(0) > clocks[0]);
         }
         let run = run_error(&e);
-        assert!(!run.is_cancellation(), "late = {late}: the failure itself is reported: {run}");
+        assert!(
+            !run.is_cancellation(),
+            "late = {late}: the failure itself is reported: {run}"
+        );
         let msg = e.to_string();
-        assert!(msg.starts_with("march[1] on cpu1: ") && msg.contains("simulated failure"), "late = {late}: {msg}");
+        assert!(
+            msg.starts_with("march[1] on cpu1: ") && msg.contains("simulated failure"),
+            "late = {late}: {msg}"
+        );
         // A kernel failure is not a lost device: nothing was re-planned, and with the fault
         // gone the next frame renders.
         assert_eq!(devices_of(&r), vec![0, 1]);
@@ -281,13 +479,31 @@ fn a_march_that_silently_does_nothing_is_an_error_not_an_image() {
     for model in ["Trilinear", "Nearest", "Exact"] {
         let exec = devices(&[1 << 30, 1 << 30]);
         // (Also CPUs' march_lanes, which these simulated CPUs run.)
-        exec.backend().inject(Fault::KernelSkips { device: 1, entry: "march".into() });
-        let mut r = Renderer::with(&exec, graph("policy: Equal", model), vol(), setup(&[1.0, 1.0])).unwrap();
+        exec.backend().inject(Fault::KernelSkips {
+            device: 1,
+            entry: "march".into(),
+        });
+        let mut r = Renderer::with(
+            &exec,
+            graph("policy: Equal", model),
+            vol(),
+            setup(&[1.0, 1.0]),
+        )
+        .unwrap();
         let e = r.render(&view()).err().unwrap();
         let msg = e.to_string();
-        assert!(matches!(run_error(&e), drr::engine::RunError::Check { .. }), "{msg}");
-        assert!(msg.starts_with("march[1] on cpu1: silent zeros:"), "{model}: {msg}");
-        assert!(msg.contains("the whole") && msg.contains("tile is 0"), "{model}: {msg}");
+        assert!(
+            matches!(run_error(&e), drr::engine::RunError::Check { .. }),
+            "{msg}"
+        );
+        assert!(
+            msg.starts_with("march[1] on cpu1: silent zeros:"),
+            "{model}: {msg}"
+        );
+        assert!(
+            msg.contains("the whole") && msg.contains("tile is 0"),
+            "{model}: {msg}"
+        );
     }
 }
 
@@ -312,12 +528,19 @@ fn zero_tiles_the_view_cannot_see_into_are_not_errors() {
     }
     .projection();
     let g = graph("policy: Equal, axis: Z", "Trilinear");
-    let s = Setup { max_detector: [30, 8], weights: Some(vec![1.0, 1.0]), ..Setup::default() };
+    let s = Setup {
+        max_detector: [30, 8],
+        weights: Some(vec![1.0, 1.0]),
+        ..Setup::default()
+    };
     let exec = devices(&[1 << 30, 1 << 30]);
     let mut r = Renderer::with(&exec, g.clone(), v.clone(), s).unwrap();
     let (img, frame) = r.render_frame(&band).unwrap();
     assert!(
-        frame.records.iter().any(|c| c.label == "march[1]" && drr::rank::is_march(&c.what)),
+        frame
+            .records
+            .iter()
+            .any(|c| c.label == "march[1]" && drr::rank::is_march(&c.what)),
         "the upper brick is marched"
     );
     assert!(img.max() > 0.0, "the slab is seen");
@@ -328,8 +551,15 @@ fn zero_tiles_the_view_cannot_see_into_are_not_errors() {
     assert!(witnesses(part, Model::Trilinear, 0.7, &View::new(band), rect, &solid).is_empty());
 
     let exec = devices(&[1 << 30, 1 << 30]);
-    exec.backend().inject(Fault::KernelSkips { device: 1, entry: "march".into() });
-    let s = Setup { max_detector: [30, 8], weights: Some(vec![1.0, 1.0]), ..Setup::default() };
+    exec.backend().inject(Fault::KernelSkips {
+        device: 1,
+        entry: "march".into(),
+    });
+    let s = Setup {
+        max_detector: [30, 8],
+        weights: Some(vec![1.0, 1.0]),
+        ..Setup::default()
+    };
     let mut skipped = Renderer::with(&exec, g, v, s).unwrap();
     assert_eq!(skipped.render(&band).unwrap().data, img.data);
 }
@@ -337,19 +567,25 @@ fn zero_tiles_the_view_cannot_see_into_are_not_errors() {
 #[test]
 fn bricks_that_may_legitimately_sum_to_zero_are_not_guarded() {
     // Sparse voxels can fall between rays; mixed signs can cancel: neither has solid blocks.
-    let sparse =
-        volume(
-            [24, 24, 24],
-            [1.0; 3],
-            [-12.0; 3],
-            |x, y, z| {
-                if x % 4 == 0 && y % 4 == 0 && z % 4 == 0 { 1.0 } else { 0.0 }
-            },
-        );
-    let signed = volume([24, 24, 24], [1.0; 3], [-12.0; 3], |x, _, _| if x % 2 == 0 { 0.5 } else { -0.5 });
+    let sparse = volume([24, 24, 24], [1.0; 3], [-12.0; 3], |x, y, z| {
+        if x % 4 == 0 && y % 4 == 0 && z % 4 == 0 {
+            1.0
+        } else {
+            0.0
+        }
+    });
+    let signed = volume([24, 24, 24], [1.0; 3], [-12.0; 3], |x, _, _| {
+        if x % 2 == 0 { 0.5 } else { -0.5 }
+    });
     for v in [sparse, signed] {
         let exec = sim(1);
-        let r = Renderer::new(&exec, graph("policy: Equal", "Trilinear"), v.clone(), [8, 8]).unwrap();
+        let r = Renderer::new(
+            &exec,
+            graph("policy: Equal", "Trilinear"),
+            v.clone(),
+            [8, 8],
+        )
+        .unwrap();
         let part = r.plan().parts[0].info.downcast_ref::<BrickPart>().unwrap();
         assert_eq!(solid_of(&v, part, Storage::F32), None);
     }
@@ -362,7 +598,10 @@ fn solid_of(v: &drr::Volume, part: &BrickPart, storage: Storage) -> Option<Solid
     let nb = dims.map(|d| d.div_ceil(8));
     let mins = drr::kernels::guard::block_min(&voxels, dims, nb, 3);
     let neg: Vec<f32> = voxels.iter().map(|x| -x.abs()).collect();
-    let occ: Vec<f32> = drr::kernels::guard::block_min(&neg, dims, nb, 3).iter().map(|m| -m).collect();
+    let occ: Vec<f32> = drr::kernels::guard::block_min(&neg, dims, nb, 3)
+        .iter()
+        .map(|m| -m)
+        .collect();
     Solid::find(&mins, &occ, nb, storage)
 }
 

@@ -25,7 +25,10 @@ fn two_devices(faults: &[&str]) -> Option<Executor<OpenClBackend>> {
     static ENV: Once = Once::new();
     // SAFETY: set before any thread of this process touches OpenCL or the environment.
     ENV.call_once(|| unsafe { std::env::set_var("POCL_DEVICES", "pthread pthread") });
-    let faults = faults.iter().flat_map(|f| InjectedFault::parse_list(f).unwrap()).collect();
+    let faults = faults
+        .iter()
+        .flat_map(|f| InjectedFault::parse_list(f).unwrap())
+        .collect();
     // One open at a time: concurrent first calls into the ICD loader can miss PoCL's devices.
     static OPEN: Mutex<()> = Mutex::new(());
     let opened = {
@@ -34,14 +37,19 @@ fn two_devices(faults: &[&str]) -> Option<Executor<OpenClBackend>> {
     };
     match opened {
         Ok(b) => {
-            assert!(b.devices().len() >= 2, "POCL_DEVICES=\"pthread pthread\" should give two devices");
+            assert!(
+                b.devices().len() >= 2,
+                "POCL_DEVICES=\"pthread pthread\" should give two devices"
+            );
             Some(Executor::new(b))
         }
         Err(e) if skip_opencl() => {
             eprintln!("skipped (DRR_SKIP_OPENCL=1): {e}");
             None
         }
-        Err(e) => panic!("no OpenCL device ({e}); install pocl-opencl-icd, or set DRR_SKIP_OPENCL=1 to skip"),
+        Err(e) => panic!(
+            "no OpenCL device ({e}); install pocl-opencl-icd, or set DRR_SKIP_OPENCL=1 to skip"
+        ),
     }
 }
 
@@ -54,12 +62,20 @@ fn vol() -> Arc<drr::Volume> {
 }
 
 fn view() -> drr::Projection {
-    ConeBeam { dim: [48, 56], gantry_angle_deg: 60.0, ..ConeBeam::default() }.projection()
+    ConeBeam {
+        dim: [48, 56],
+        gantry_angle_deg: 60.0,
+        ..ConeBeam::default()
+    }
+    .projection()
 }
 
 /// Both devices with equal weights (calibration would move the split with timing noise),
 /// reporting `memory_bytes` when given.
-fn setup_on(exec: &Executor<OpenClBackend>, memory_bytes: Option<u64>) -> Vec<drr::engine::DeviceInfo> {
+fn setup_on(
+    exec: &Executor<OpenClBackend>,
+    memory_bytes: Option<u64>,
+) -> Vec<drr::engine::DeviceInfo> {
     let mut d = exec.devices()[..2].to_vec();
     if let Some(m) = memory_bytes {
         d.iter_mut().for_each(|d| d.global_mem_bytes = m);
@@ -80,32 +96,54 @@ fn renderer(
     Renderer::with(exec, graph(), vol(), s)
 }
 
-static BROKEN_CL: ProgramSource =
-    ProgramSource { file: "broken.cl", text: "__kernel void broken(__global float* x) {\n    x[0] = 1.0f\n}\n" };
-static BROKEN: KernelDef = KernelDef { program: &BROKEN_CL, entry: "broken", cpu: |_| Ok(()) };
+static BROKEN_CL: ProgramSource = ProgramSource {
+    file: "broken.cl",
+    text: "__kernel void broken(__global float* x) {\n    x[0] = 1.0f\n}\n",
+};
+static BROKEN: KernelDef = KernelDef {
+    program: &BROKEN_CL,
+    entry: "broken",
+    cpu: |_| Ok(()),
+};
 
 #[test]
 fn a_kernel_that_fails_to_build_names_its_file_line_and_device() {
     let Some(exec) = two_devices(&[]) else { return };
-    let e = exec.backend().build(DeviceId(1), &BROKEN, &[]).expect_err("a missing ';' does not build");
-    let BackendError::Build { file, device, log } = &e else { panic!("{e}") };
+    let e = exec
+        .backend()
+        .build(DeviceId(1), &BROKEN, &[])
+        .expect_err("a missing ';' does not build");
+    let BackendError::Build { file, device, log } = &e else {
+        panic!("{e}")
+    };
     assert_eq!(file, "broken.cl");
     let name = &exec.devices()[1].name;
-    assert!(device.starts_with("cpu1") && device.contains(name.as_str()), "{device}");
+    assert!(
+        device.starts_with("cpu1") && device.contains(name.as_str()),
+        "{device}"
+    );
     // The compiler's own message, at the line the #line label gives.
     assert!(log.contains("broken.cl:2:"), "{log}");
     let msg = e.to_string();
-    assert!(msg.starts_with("kernel broken.cl failed to build on cpu1 (") && msg.contains("broken.cl:2:"), "{msg}");
+    assert!(
+        msg.starts_with("kernel broken.cl failed to build on cpu1 (")
+            && msg.contains("broken.cl:2:"),
+        "{msg}"
+    );
     // Every kernel drr ships builds with its defaults on this device.
     for k in drr::kernels::ALL {
-        exec.backend().build(DeviceId(1), k, &[]).unwrap_or_else(|e| panic!("{k:?}: {e}"));
+        exec.backend()
+            .build(DeviceId(1), k, &[])
+            .unwrap_or_else(|e| panic!("{k:?}: {e}"));
     }
 }
 
 #[test]
 fn a_device_lost_mid_run_is_planned_around_and_the_frame_rendered_again() {
     // cpu1 is lost at its second march launch: in the second frame.
-    let Some(exec) = two_devices(&["device=1,lost,kernel=march,after=1"]) else { return };
+    let Some(exec) = two_devices(&["device=1,lost,kernel=march,after=1"]) else {
+        return;
+    };
     let both = setup_on(&exec, None);
     let mut r = renderer(&exec, &both).unwrap();
     r.render(&view()).unwrap();
@@ -127,10 +165,14 @@ fn a_device_lost_mid_run_is_planned_around_and_the_frame_rendered_again() {
 #[test]
 fn memory_that_runs_out_in_setup_moves_bricks_to_the_other_device() {
     // Each device says it has 400 kB; cpu1 really gives 80 kB, less than half the 173 kB volume.
-    let Some(exec) = two_devices(&["device=1,oom=80000"]) else { return };
+    let Some(exec) = two_devices(&["device=1,oom=80000"]) else {
+        return;
+    };
     let mut r = renderer(&exec, &setup_on(&exec, Some(400_000))).unwrap();
     assert!(
-        r.warnings().iter().any(|w| matches!(w, Warning::OutOfMemory { device, .. } if device == "cpu1")),
+        r.warnings()
+            .iter()
+            .any(|w| matches!(w, Warning::OutOfMemory { device, .. } if device == "cpu1")),
         "{:?}",
         r.warnings()
     );
@@ -143,25 +185,44 @@ fn memory_that_runs_out_in_setup_moves_bricks_to_the_other_device() {
     // Re-planned bricks change the summation order only: 4 n ulp of the maximum for n bricks
     // (tests/decomposition.rs).
     let tol = 4.0 * 2.0 * f32::EPSILON * expected.max();
-    assert!(max_abs_diff(&img, &expected) <= tol, "{} > {tol}", max_abs_diff(&img, &expected));
+    assert!(
+        max_abs_diff(&img, &expected) <= tol,
+        "{} > {tol}",
+        max_abs_diff(&img, &expected)
+    );
 }
 
 #[test]
 fn memory_that_fits_nowhere_is_an_error_naming_devices_and_bytes() {
-    let Some(exec) = two_devices(&["device=0,oom=2000; device=1,oom=2000"]) else { return };
-    let e = renderer(&exec, &setup_on(&exec, None)).err().expect("nothing fits in 2 kB");
+    let Some(exec) = two_devices(&["device=0,oom=2000; device=1,oom=2000"]) else {
+        return;
+    };
+    let e = renderer(&exec, &setup_on(&exec, None))
+        .err()
+        .expect("nothing fits in 2 kB");
     let msg = e.to_string();
     assert!(matches!(e, DrrError::NoDeviceLeft(_)), "{msg}");
-    assert!(msg.contains("cpu0 ran out of memory") && msg.contains("cpu1 ran out of memory"), "{msg}");
-    assert!(msg.contains("CL_MEM_OBJECT_ALLOCATION_FAILURE") && msg.contains(" B on it"), "{msg}");
+    assert!(
+        msg.contains("cpu0 ran out of memory") && msg.contains("cpu1 ran out of memory"),
+        "{msg}"
+    );
+    assert!(
+        msg.contains("CL_MEM_OBJECT_ALLOCATION_FAILURE") && msg.contains(" B on it"),
+        "{msg}"
+    );
 }
 
 #[test]
 fn a_march_that_silently_does_nothing_is_an_error() {
-    let Some(exec) = two_devices(&["device=1,kernel=march,skip"]) else { return };
+    let Some(exec) = two_devices(&["device=1,kernel=march,skip"]) else {
+        return;
+    };
     let mut r = renderer(&exec, &setup_on(&exec, None)).unwrap();
     // The tile keeps whatever its memory held: zeros if fresh, else stale bytes.
-    let msg = r.render(&view()).expect_err("cpu1's tile was never written").to_string();
+    let msg = r
+        .render(&view())
+        .expect_err("cpu1's tile was never written")
+        .to_string();
     let zeros = msg.starts_with("march[1] on cpu1: silent zeros:") && msg.contains("tile is 0");
     let garbage = msg.starts_with("march[1] on cpu1: implausible tile:");
     assert!(zeros || garbage, "{msg}");
@@ -169,24 +230,59 @@ fn a_march_that_silently_does_nothing_is_an_error() {
 
 #[test]
 fn a_failing_march_names_its_instance_and_device() {
-    let Some(exec) = two_devices(&["device=1,kernel=march,after=1"]) else { return };
+    let Some(exec) = two_devices(&["device=1,kernel=march,after=1"]) else {
+        return;
+    };
     let mut r = renderer(&exec, &setup_on(&exec, None)).unwrap();
     r.render(&view()).unwrap();
-    let e = r.render(&view()).expect_err("the second march on cpu1 fails");
-    let DrrError::Run(run) = &e else { panic!("{e}") };
+    let e = r
+        .render(&view())
+        .expect_err("the second march on cpu1 fails");
+    let DrrError::Run(run) = &e else {
+        panic!("{e}")
+    };
     assert!(!run.is_cancellation());
     let msg = e.to_string();
-    assert!(msg.starts_with("march[1] on cpu1: ") && msg.contains("injected by DRR_FAULT"), "{msg}");
-    assert_eq!(r.plan().parts.len(), 2, "a failing kernel is not a lost device: nothing is re-planned");
+    assert!(
+        msg.starts_with("march[1] on cpu1: ") && msg.contains("injected by DRR_FAULT"),
+        "{msg}"
+    );
+    assert_eq!(
+        r.plan().parts.len(),
+        2,
+        "a failing kernel is not a lost device: nothing is re-planned"
+    );
 }
 
 #[test]
 fn drr_fault_parses_what_the_readme_shows_and_names_what_it_does_not() {
-    let f = InjectedFault::parse_list("device=1,kernel=march,after=3; device=0,lost,after=20").unwrap();
-    assert_eq!(f[0], InjectedFault { device: 1, kind: FaultKind::KernelFails { entry: "march".into() }, after: 3 });
-    assert_eq!(f[1], InjectedFault { device: 0, kind: FaultKind::Lost { entry: None }, after: 20 });
+    let f =
+        InjectedFault::parse_list("device=1,kernel=march,after=3; device=0,lost,after=20").unwrap();
+    assert_eq!(
+        f[0],
+        InjectedFault {
+            device: 1,
+            kind: FaultKind::KernelFails {
+                entry: "march".into()
+            },
+            after: 3
+        }
+    );
+    assert_eq!(
+        f[1],
+        InjectedFault {
+            device: 0,
+            kind: FaultKind::Lost { entry: None },
+            after: 20
+        }
+    );
     let f = InjectedFault::parse_list("device=2,oom=1000000").unwrap();
-    assert_eq!(f[0].kind, FaultKind::OutOfMemory { limit_bytes: 1_000_000 });
+    assert_eq!(
+        f[0].kind,
+        FaultKind::OutOfMemory {
+            limit_bytes: 1_000_000
+        }
+    );
     for (bad, says) in [
         ("device=1,kernal=march", "unknown key `kernal`"),
         ("kernel=march", "`device` is missing"),
@@ -201,20 +297,37 @@ fn drr_fault_parses_what_the_readme_shows_and_names_what_it_does_not() {
 fn read_npy(path: &Path) -> Vec<f32> {
     let b = std::fs::read(path).unwrap();
     let header_len = u16::from_le_bytes([b[8], b[9]]) as usize;
-    b[10 + header_len..].chunks(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+    b[10 + header_len..]
+        .chunks(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
 }
 
 /// `drr render` of a small phantom with `env`: (exit code, stderr, image).
 fn drr_render(dir: &Path, env: &[(&str, &str)], out: &str) -> (i32, String, Vec<f32>) {
     let mut c = Command::new(env!("CARGO_BIN_EXE_drr"));
-    c.current_dir(dir).args(["render", "-o", out, "--phantom", "40 36 30", "--dim", "48 56", "--gantry-angle", "60"]);
+    c.current_dir(dir).args([
+        "render",
+        "-o",
+        out,
+        "--phantom",
+        "40 36 30",
+        "--dim",
+        "48 56",
+        "--gantry-angle",
+        "60",
+    ]);
     c.env_remove("DRR_FAULT");
     for (k, v) in env {
         c.env(k, v);
     }
     let o = c.output().unwrap();
     let stderr = String::from_utf8_lossy(&o.stderr).to_string();
-    let img = if o.status.success() { read_npy(&dir.join(out)) } else { Vec::new() };
+    let img = if o.status.success() {
+        read_npy(&dir.join(out))
+    } else {
+        Vec::new()
+    };
     (o.status.code().unwrap_or(-1), stderr, img)
 }
 
@@ -227,13 +340,22 @@ fn drr_fault_reaches_the_command_line() {
     let d = dir.path();
     let (code, err, alone) = drr_render(d, &[("POCL_DEVICES", "pthread")], "alone.npy");
     assert_eq!(code, 0, "{err}");
-    let lost = [("POCL_DEVICES", "pthread pthread"), ("DRR_FAULT", "device=1,lost,kernel=march,after=1")];
+    let lost = [
+        ("POCL_DEVICES", "pthread pthread"),
+        ("DRR_FAULT", "device=1,lost,kernel=march,after=1"),
+    ];
     let (code, err, img) = drr_render(d, &lost, "lost.npy");
     assert_eq!(code, 0, "{err}");
-    assert!(err.contains("warning: cpu1 was lost (CL_DEVICE_NOT_AVAILABLE (injected by DRR_FAULT))"), "{err}");
+    assert!(
+        err.contains("warning: cpu1 was lost (CL_DEVICE_NOT_AVAILABLE (injected by DRR_FAULT))"),
+        "{err}"
+    );
     assert_eq!(img, alone, "the survivor renders what one device renders");
     // A mistyped fault is bad input (exit 2), not a reason to fall back to the CPU reference.
-    let typo = [("POCL_DEVICES", "pthread pthread"), ("DRR_FAULT", "device=1,kernal=march")];
+    let typo = [
+        ("POCL_DEVICES", "pthread pthread"),
+        ("DRR_FAULT", "device=1,kernal=march"),
+    ];
     let (code, err, _) = drr_render(d, &typo, "typo.npy");
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("unknown key `kernal`"), "{err}");

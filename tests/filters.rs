@@ -16,10 +16,15 @@ const EPS: f32 = f32::EPSILON;
 
 /// A smooth positive field plus speckle (so seams and halos would show), in 1/mm.
 fn speckled() -> Arc<Volume> {
-    volume([24, 20, 18], [1.1, 0.9, 1.3], [-12.0, -8.5, -11.0], |x, y, z| {
-        let h = ((x * 7 + y * 13 + z * 29) % 17) as f32 / 17.0;
-        0.01 + 0.02 * h + 0.005 * ((x as f32 * 0.3).sin() + (z as f32 * 0.2).cos())
-    })
+    volume(
+        [24, 20, 18],
+        [1.1, 0.9, 1.3],
+        [-12.0, -8.5, -11.0],
+        |x, y, z| {
+            let h = ((x * 7 + y * 13 + z * 29) % 17) as f32 / 17.0;
+            0.01 + 0.02 * h + 0.005 * ((x as f32 * 0.3).sin() + (z as f32 * 0.2).cos())
+        },
+    )
 }
 
 fn views(dim: [usize; 2], size_mm: [f64; 2]) -> Vec<Projection> {
@@ -62,23 +67,44 @@ fn graph(split: &str, pre: &str, post: &str, global: &str) -> String {
         nodes.push(format!(r#""film": GlobalFilter(ops: [{global}])"#));
         chain.push("film");
     }
-    let edges: Vec<String> = chain.windows(2).map(|w| format!(r#"("{}", "{}")"#, w[0], w[1])).collect();
-    format!("(version: 1, nodes: {{ {} }}, edges: [{}])", nodes.join(", "), edges.join(", "))
+    let edges: Vec<String> = chain
+        .windows(2)
+        .map(|w| format!(r#"("{}", "{}")"#, w[0], w[1]))
+        .collect();
+    format!(
+        "(version: 1, nodes: {{ {} }}, edges: [{}])",
+        nodes.join(", "),
+        edges.join(", ")
+    )
 }
 
-fn renderer<B: Backend>(exec: &Executor<B>, g: &str, vol: &Arc<Volume>, dim: [usize; 2]) -> Renderer<B> {
+fn renderer<B: Backend>(
+    exec: &Executor<B>,
+    g: &str,
+    vol: &Arc<Volume>,
+    dim: [usize; 2],
+) -> Renderer<B> {
     let g = Arc::new(drr::parse_graph("test", g).unwrap_or_else(|e| panic!("{e}\n{g}")));
     Renderer::new(exec, g, vol.clone(), dim).unwrap_or_else(|e| panic!("{e}"))
 }
 
-fn renders<B: Backend>(exec: &Executor<B>, g: &str, vol: &Arc<Volume>, ps: &[Projection]) -> Vec<Image> {
+fn renders<B: Backend>(
+    exec: &Executor<B>,
+    g: &str,
+    vol: &Arc<Volume>,
+    ps: &[Projection],
+) -> Vec<Image> {
     let mut r = renderer(exec, g, vol, [ps[0].rows, ps[0].cols]);
     ps.iter().map(|p| r.render(p).unwrap()).collect()
 }
 
 fn assert_close(a: &Image, b: &Image, tol: f32, what: &str) {
     let d = max_abs_diff(a, b);
-    assert!(d <= tol, "{what}: max difference {d} > {tol} (max {})", a.max());
+    assert!(
+        d <= tol,
+        "{what}: max difference {d} > {tol} (max {})",
+        a.max()
+    );
 }
 
 const CHAINS: &[&str] = &[
@@ -102,7 +128,14 @@ fn pre_filters_on_bricks_match_the_whole_volume() {
     let ps = views([30, 36], [60.0, 72.0]);
     for pre in CHAINS {
         for axis in ["X", "Y", "Z", "Auto"] {
-            let g = |n: usize| graph(&format!("bricks_per_device: {n}, axis: {axis}"), pre, "", "");
+            let g = |n: usize| {
+                graph(
+                    &format!("bricks_per_device: {n}, axis: {axis}"),
+                    pre,
+                    "",
+                    "",
+                )
+            };
             let one = renders(&exec, &g(1), &vol, &ps);
             assert!(one[0].max() > 0.1, "{pre}: the view must see the volume");
             for n in [2, 3, 5] {
@@ -118,7 +151,9 @@ fn pre_filters_on_bricks_match_the_whole_volume() {
 /// Zero-padded separable Gaussian in f64, truncated at ceil(3 sigma), normalised weights.
 fn gaussian_f64(dims: [usize; 3], v: &[f64], sigma: f64) -> Vec<f64> {
     let r = (3.0 * sigma).ceil() as i64;
-    let w: Vec<f64> = (-r..=r).map(|k| (-(k * k) as f64 / (2.0 * sigma * sigma)).exp()).collect();
+    let w: Vec<f64> = (-r..=r)
+        .map(|k| (-(k * k) as f64 / (2.0 * sigma * sigma)).exp())
+        .collect();
     let sum: f64 = w.iter().sum();
     let w: Vec<f64> = w.iter().map(|x| x / sum).collect();
     let idx = |p: [usize; 3]| p[0] + dims[0] * (p[1] + dims[1] * p[2]);
@@ -196,13 +231,24 @@ fn pre_filters_match_a_float64_reference() {
     let (_, smooth_coarse) = downsample_f64(vol.dims, &smooth, 2);
     let cases = [
         ("Gaussian(sigma_voxels: 1.3)", volume_on(grid, smooth)),
-        ("Downsample(factor: 2)", volume_on(grid.coarsened(2), coarse)),
-        ("Gaussian(sigma_voxels: 1.3), Downsample(factor: 2)", volume_on(grid.coarsened(2), smooth_coarse)),
+        (
+            "Downsample(factor: 2)",
+            volume_on(grid.coarsened(2), coarse),
+        ),
+        (
+            "Gaussian(sigma_voxels: 1.3), Downsample(factor: 2)",
+            volume_on(grid.coarsened(2), smooth_coarse),
+        ),
     ];
     for (pre, reference) in &cases {
         let want = renders(&exec, &graph("", "", "", ""), reference, &ps);
         for n in [1, 3] {
-            let got = renders(&exec, &graph(&format!("bricks_per_device: {n}"), pre, "", ""), &vol, &ps);
+            let got = renders(
+                &exec,
+                &graph(&format!("bricks_per_device: {n}"), pre, "", ""),
+                &vol,
+                &ps,
+            );
             for (a, b) in want.iter().zip(&got) {
                 assert_close(a, b, 64.0 * EPS * a.max(), &format!("{pre}, {n} bricks"));
             }
@@ -219,10 +265,18 @@ fn pre_filters_match_a_float64_reference() {
 #[test]
 fn downsampling_a_smooth_volume_is_a_close_speed_mode() {
     let exec = sim(1);
-    let vol = volume([36, 34, 32], [1.0, 1.0, 1.0], [-17.5, -16.5, -15.5], |x, y, z| {
-        let d2 = [(x, 17.5), (y, 16.5), (z, 15.5)].iter().map(|&(i, c)| (i as f32 - c).powi(2)).sum::<f32>();
-        0.05 * (-d2 / (2.0 * 36.0)).exp()
-    });
+    let vol = volume(
+        [36, 34, 32],
+        [1.0, 1.0, 1.0],
+        [-17.5, -16.5, -15.5],
+        |x, y, z| {
+            let d2 = [(x, 17.5), (y, 16.5), (z, 15.5)]
+                .iter()
+                .map(|&(i, c)| (i as f32 - c).powi(2))
+                .sum::<f32>();
+            0.05 * (-d2 / (2.0 * 36.0)).exp()
+        },
+    );
     let ps = views([30, 30], [80.0, 80.0]);
     let full = renders(&exec, &graph("bricks_per_device: 2", "", "", ""), &vol, &ps);
     let g = graph("bricks_per_device: 2", "Downsample(factor: 2)", "", "");
@@ -234,15 +288,27 @@ fn downsampling_a_smooth_volume_is_a_close_speed_mode() {
     // The march sees coarse bricks on the coarse grid, stored in smaller buffers.
     let plan = r.plan();
     let mut seen = 0;
-    for inst in plan.instances.iter().filter(|i| i.label.starts_with("march[")) {
+    for inst in plan
+        .instances
+        .iter()
+        .filter(|i| i.label.starts_with("march["))
+    {
         let part = inst.view.as_ref().expect("a coarse view of the brick");
         let bp = part.0.downcast_ref::<BrickPart>().expect("a BrickPart");
-        let fine = plan.parts[inst.part.unwrap()].info.downcast_ref::<BrickPart>().unwrap();
+        let fine = plan.parts[inst.part.unwrap()]
+            .info
+            .downcast_ref::<BrickPart>()
+            .unwrap();
         assert_eq!(bp.grid.dims, [18, 17, 16]);
         assert_eq!(bp.grid.spacing_mm, [2.0, 2.0, 2.0]);
         assert!(bp.brick.stored_voxels() * 6 < fine.brick.stored_voxels());
         let brick = &plan.resources[inst.inputs[0][0].0];
-        assert_eq!(brick.desc.bytes(), bp.brick.stored_voxels() * 4, "{}", brick.label);
+        assert_eq!(
+            brick.desc.bytes(),
+            bp.brick.stored_voxels() * 4,
+            "{}",
+            brick.label
+        );
         seen += 1;
     }
     assert_eq!(seen, 2);
@@ -258,14 +324,25 @@ fn post_filter_blur_per_tile_equals_the_blur_of_the_composite() {
     let exec = sim(2);
     let vol = speckled();
     let ps = views([30, 34], [36.0, 40.0]);
-    for (split, sigma) in [("bricks_per_device: 3", 1.6), ("bricks_per_device: 2, axis: X", 0.7)] {
+    for (split, sigma) in [
+        ("bricks_per_device: 3", 1.6),
+        ("bricks_per_device: 2, axis: X", 0.7),
+    ] {
         let blur = format!("Gaussian2D(sigma_px: {sigma})");
         let tiles = renders(&exec, &graph(split, "", &blur, ""), &vol, &ps);
         let whole = renders(&exec, &graph(split, "", "", &blur), &vol, &ps);
         let plain = renders(&exec, &graph(split, "", "", ""), &vol, &ps);
         for ((t, w), p) in tiles.iter().zip(&whole).zip(&plain) {
-            assert_close(w, t, 16.0 * EPS * w.max(), &format!("{split}, sigma {sigma}"));
-            assert!(max_abs_diff(w, p) > 1e-3 * p.max(), "the blur must change the image");
+            assert_close(
+                w,
+                t,
+                16.0 * EPS * w.max(),
+                &format!("{split}, sigma {sigma}"),
+            );
+            assert!(
+                max_abs_diff(w, p) > 1e-3 * p.max(),
+                "the blur must change the image"
+            );
         }
     }
 }
@@ -297,7 +374,10 @@ fn check_formula(img: &Image, expected: impl Fn(usize, usize) -> f64, tol: f64, 
     for r in 0..img.rows {
         for c in 0..img.cols {
             let (v, e) = (img.at(r, c) as f64, expected(r, c));
-            assert!((v - e).abs() <= tol, "{what}: pixel ({r}, {c}) = {v}, expected {e}");
+            assert!(
+                (v - e).abs() <= tol,
+                "{what}: pixel ({r}, {c}) = {v}, expected {e}"
+            );
         }
     }
 }
@@ -318,14 +398,24 @@ fn global_filters_give_their_formulas() {
         1e-4,
         "WindowLevel",
     );
-    check_formula(&img("Gamma(gamma: 2.2)"), |r, c| x(r, c).powf(2.2), 1e-4, "Gamma");
+    check_formula(
+        &img("Gamma(gamma: 2.2)"),
+        |r, c| x(r, c).powf(2.2),
+        1e-4,
+        "Gamma",
+    );
     check_formula(
         &img("GainOffset(gain: 2.0, offset: -0.5), Gamma(gamma: 0.5)"),
         |r, c| (2.0 * x(r, c) - 0.5).clamp(0.0, 1.0).sqrt(),
         1e-4,
         "Gamma after GainOffset (clamped)",
     );
-    check_formula(&img("Normalise"), |r, c| (x(r, c) - 0.1) / 0.8, 1e-4, "Normalise");
+    check_formula(
+        &img("Normalise"),
+        |r, c| (x(r, c) - 0.1) / 0.8,
+        1e-4,
+        "Normalise",
+    );
     check_formula(&img("Invert"), |r, c| 1.0 - x(r, c), 1e-5, "Invert");
     let flat = slice_image(&exec, [5, 4], |_, _| 0.3, "Normalise");
     check_formula(&flat, |_, _| 0.0, 0.0, "Normalise of a flat image");
@@ -333,12 +423,22 @@ fn global_filters_give_their_formulas() {
     // Gaussian2D of a delta next to the image's edge: the separable kernel itself, truncated
     // at the edge (values outside count as 0; weights are not renormalised).
     let (x0, y0, sigma) = (1usize, 5usize, 1.2f64);
-    let delta =
-        slice_image(&exec, [15, 13], |x, y| if (x, y) == (x0, y0) { 1.0 } else { 0.0 }, "Gaussian2D(sigma_px: 1.2)");
+    let delta = slice_image(
+        &exec,
+        [15, 13],
+        |x, y| if (x, y) == (x0, y0) { 1.0 } else { 0.0 },
+        "Gaussian2D(sigma_px: 1.2)",
+    );
     let r = (3.0 * sigma).ceil() as i64;
-    let sum: f64 = (-r..=r).map(|k| (-(k * k) as f64 / (2.0 * sigma * sigma)).exp()).sum();
+    let sum: f64 = (-r..=r)
+        .map(|k| (-(k * k) as f64 / (2.0 * sigma * sigma)).exp())
+        .sum();
     let w = |k: i64| {
-        if k.abs() > r { 0.0 } else { (-(k * k) as f64 / (2.0 * sigma * sigma)).exp() / sum }
+        if k.abs() > r {
+            0.0
+        } else {
+            (-(k * k) as f64 / (2.0 * sigma * sigma)).exp() / sum
+        }
     };
     check_formula(
         &delta,
@@ -375,7 +475,13 @@ fn new_kernels_match_their_cpu_mirrors_on_opencl() {
             "Buffer",
             1e-6,
         ),
-        ("Downsample(factor: 3)", "", "WindowLevel(window: 0.5, level: 0.6), Gamma(gamma: 1.7)", "Buffer", 1e-5),
+        (
+            "Downsample(factor: 3)",
+            "",
+            "WindowLevel(window: 0.5, level: 0.6), Gamma(gamma: 1.7)",
+            "Buffer",
+            1e-5,
+        ),
         ("Downsample(factor: 2)", "", "", "Image", 1e-5),
     ];
     for (pre, post, global, sampler, tol) in cases {
@@ -390,7 +496,10 @@ fn new_kernels_match_their_cpu_mirrors_on_opencl() {
         let b = renders(&cpu, &g, &vol, &ps);
         for (a, b) in a.iter().zip(&b) {
             let rel = max_abs_diff(a, b) / a.max().abs().max(1e-30);
-            assert!(rel <= tol, "{pre} | {post} | {global} | {sampler}: relative difference {rel}");
+            assert!(
+                rel <= tol,
+                "{pre} | {post} | {global} | {sampler}: relative difference {rel}"
+            );
         }
     }
 }
@@ -405,7 +514,10 @@ fn bad_parameters_are_reported_with_their_position() {
     "sum": Composite(),
     "film": GlobalFilter(ops: [Gamma(gamma: -1.0), WindowLevel(window: 0.0, level: 0.5)]),
 }, edges: [("split", "pre"), ("pre", "march"), ("march", "post"), ("post", "sum"), ("sum", "film")])"#;
-    let e = drr::parse_graph("bad.ron", text).map(|_| ()).expect_err("bad parameters").to_string();
+    let e = drr::parse_graph("bad.ron", text)
+        .map(|_| ())
+        .expect_err("bad parameters")
+        .to_string();
     for want in [
         "bad.ron:3:37: pre.sigma_voxels: 0 must be greater than 0 and at most 50",
         "bad.ron:3:68: pre.factor: 17 must be between 1 and 16",
@@ -417,13 +529,22 @@ fn bad_parameters_are_reported_with_their_position() {
         assert!(e.contains(want), "missing `{want}` in:\n{e}");
     }
     let zero = graph("", "Downsample(factor: 0)", "", "");
-    let e = drr::parse_graph("z.ron", &zero).map(|_| ()).expect_err("factor 0").to_string();
+    let e = drr::parse_graph("z.ron", &zero)
+        .map(|_| ())
+        .expect_err("factor 0")
+        .to_string();
     assert!(e.contains("pre.factor: 0 must be between 1 and 16"), "{e}");
     let nan = graph("", "", "", "Gamma(gamma: NaN)");
-    let e = drr::parse_graph("n.ron", &nan).map(|_| ()).expect_err("NaN gamma").to_string();
+    let e = drr::parse_graph("n.ron", &nan)
+        .map(|_| ())
+        .expect_err("NaN gamma")
+        .to_string();
     assert!(e.contains("film.gamma: NaN must be greater than 0"), "{e}");
     let inf = graph("", "Threshold(below: inf)", "", "");
-    let e = drr::parse_graph("i.ron", &inf).map(|_| ()).expect_err("infinite threshold").to_string();
+    let e = drr::parse_graph("i.ron", &inf)
+        .map(|_| ())
+        .expect_err("infinite threshold")
+        .to_string();
     assert!(e.contains("pre.below: inf is not a finite number"), "{e}");
 }
 
@@ -439,7 +560,10 @@ fn split_chains_that_need_more_halo_are_refused() {
         "sum": Composite(),
     }, edges: [("split", "down"), ("down", "blur"), ("blur", "march"), ("march", "sum")])"#;
     let g = Arc::new(drr::parse_graph("split.ron", g).unwrap());
-    let e = Renderer::new(&sim(1), g, speckled(), [8, 8]).map(|_| ()).expect_err("refused").to_string();
+    let e = Renderer::new(&sim(1), g, speckled(), [8, 8])
+        .map(|_| ())
+        .expect_err("refused")
+        .to_string();
     assert!(e.contains("in one PreFilter"), "{e}");
 }
 
@@ -447,20 +571,37 @@ fn split_chains_that_need_more_halo_are_refused() {
 /// renders bricks through two slots) filter like resident ones, within 4 n ulp of the maximum.
 #[test]
 fn streamed_bricks_filter_like_resident_ones() {
-    let small =
-        drr::open_simulated(vec![drr::engine::backend::sim::SimDevice::cpu("small").memory(160 << 10).context(0)]);
+    let small = drr::open_simulated(vec![
+        drr::engine::backend::sim::SimDevice::cpu("small")
+            .memory(160 << 10)
+            .context(0),
+    ]);
     let vol = speckled();
     let ps = views([12, 14], [60.0, 72.0]);
-    for pre in [CHAINS[0], CHAINS[1], CHAINS[2], "Downsample(factor: 2), Gaussian(sigma_voxels: 0.3)"] {
+    for pre in [
+        CHAINS[0],
+        CHAINS[1],
+        CHAINS[2],
+        "Downsample(factor: 2), Gaussian(sigma_voxels: 0.3)",
+    ] {
         // Decompose budgets bricks and tiles; the filters' work buffers need the rest.
         let g = graph("memory_fraction: 0.21", pre, "", "");
         let want = renders(&sim(1), &g, &vol, &ps);
         let mut r = renderer(&small, &g, &vol, [12, 14]);
         let n = r.plan().parts.len();
-        assert!(r.plan().stream_slots.is_some() && n > 2, "{pre}: {}", r.plan());
+        assert!(
+            r.plan().stream_slots.is_some() && n > 2,
+            "{pre}: {}",
+            r.plan()
+        );
         for (p, w) in ps.iter().zip(&want) {
             let got = r.render(p).unwrap();
-            assert_close(w, &got, 4.0 * n as f32 * EPS * w.max(), &format!("{pre}, streamed"));
+            assert_close(
+                w,
+                &got,
+                4.0 * n as f32 * EPS * w.max(),
+                &format!("{pre}, streamed"),
+            );
         }
     }
 }

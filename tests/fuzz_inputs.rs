@@ -66,7 +66,10 @@ fn fuzz_dir() -> PathBuf {
 fn inputs(kind: &str, target: &str) -> Vec<PathBuf> {
     let dir = fuzz_dir().join(kind).join(target);
     let mut files: Vec<PathBuf> = match std::fs::read_dir(&dir) {
-        Ok(entries) => entries.map(|e| e.unwrap().path()).filter(|p| p.is_file()).collect(),
+        Ok(entries) => entries
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.is_file())
+            .collect(),
         Err(_) => Vec::new(),
     };
     files.sort();
@@ -78,15 +81,26 @@ fn every_seed_and_regression_passes_its_target() {
     let mut seen = 0;
     for target in harness::TARGETS {
         let seeds = inputs("seeds", target);
-        assert!(!seeds.is_empty(), "tests/fuzz/seeds/{target} holds no seeds");
+        assert!(
+            !seeds.is_empty(),
+            "tests/fuzz/seeds/{target} holds no seeds"
+        );
         for path in seeds.iter().chain(&inputs("regressions", target)) {
             let scratch = tempfile::tempdir().unwrap();
             let data = std::fs::read(path).unwrap();
             PEAK_BYTES.with(|p| p.set(0));
             let run = std::panic::catch_unwind(|| harness::run(target, scratch.path(), &data));
-            assert!(run.is_ok(), "{target}: {} fails (replay: cargo fuzz run {target} {0})", path.display());
+            assert!(
+                run.is_ok(),
+                "{target}: {} fails (replay: cargo fuzz run {target} {0})",
+                path.display()
+            );
             let peak = PEAK_BYTES.with(|p| p.get());
-            assert!(peak <= MAX_ALLOC_BYTES, "{target}: {} allocates {peak} bytes at once", path.display());
+            assert!(
+                peak <= MAX_ALLOC_BYTES,
+                "{target}: {} allocates {peak} bytes at once",
+                path.display()
+            );
             seen += 1;
         }
     }
@@ -98,7 +112,10 @@ fn every_seed_and_regression_passes_its_target() {
 #[test]
 fn hand_made_reader_seeds_are_valid_volumes() {
     for target in harness::TARGETS.iter().filter(|t| **t != "graph") {
-        for (name, _) in seeds_of(target).iter().filter(|(n, _)| !n.starts_with("bad-")) {
+        for (name, _) in seeds_of(target)
+            .iter()
+            .filter(|(n, _)| !n.starts_with("bad-"))
+        {
             let path = fuzz_dir().join("seeds").join(target).join(name);
             let data = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
             let scratch = tempfile::tempdir().unwrap();
@@ -127,8 +144,18 @@ fn seeds_of(target: &str) -> Vec<(String, Vec<u8>)> {
     match target {
         "metaimage" => vec![
             s("short", [mha(&[]).into_bytes(), shorts()].concat()),
-            s("zlib-float", via_file("v.mha", |p| drr::io::metaimage::write(p, &small_volume(), true).unwrap())),
-            s("float", via_file("v.mha", |p| drr::io::metaimage::write(p, &small_volume(), false).unwrap())),
+            s(
+                "zlib-float",
+                via_file("v.mha", |p| {
+                    drr::io::metaimage::write(p, &small_volume(), true).unwrap()
+                }),
+            ),
+            s(
+                "float",
+                via_file("v.mha", |p| {
+                    drr::io::metaimage::write(p, &small_volume(), false).unwrap()
+                }),
+            ),
             s(
                 "msb-uchar-2d",
                 [
@@ -154,19 +181,39 @@ fn seeds_of(target: &str) -> Vec<(String, Vec<u8>)> {
                     mha(&[
                         ("ElementType", Some("MET_DOUBLE")),
                         ("CompressedData", Some("True")),
-                        ("CompressedDataSize", Some(&zlib(&doubles()).len().to_string())),
+                        (
+                            "CompressedDataSize",
+                            Some(&zlib(&doubles()).len().to_string()),
+                        ),
                     ])
                     .into_bytes(),
                     zlib(&doubles()),
                 ]
                 .concat(),
             ),
-            s("bad-truncated", [mha(&[("ElementType", Some("MET_INT"))]).into_bytes(), shorts()].concat()),
+            s(
+                "bad-truncated",
+                [
+                    mha(&[("ElementType", Some("MET_INT"))]).into_bytes(),
+                    shorts(),
+                ]
+                .concat(),
+            ),
         ],
         "nrrd" => vec![
             s("short", nrrd(&[], &shorts())),
-            s("gzip-float", via_file("v.nrrd", |p| drr::io::nrrd::write(p, &small_volume(), true).unwrap())),
-            s("float", via_file("v.nrrd", |p| drr::io::nrrd::write(p, &small_volume(), false).unwrap())),
+            s(
+                "gzip-float",
+                via_file("v.nrrd", |p| {
+                    drr::io::nrrd::write(p, &small_volume(), true).unwrap()
+                }),
+            ),
+            s(
+                "float",
+                via_file("v.nrrd", |p| {
+                    drr::io::nrrd::write(p, &small_volume(), false).unwrap()
+                }),
+            ),
             s(
                 "text-spacings",
                 nrrd(
@@ -199,15 +246,29 @@ fn seeds_of(target: &str) -> Vec<(String, Vec<u8>)> {
                     &[0, 0, 0, 1, 0, 2, 0, 3, 0, 4, 0, 5, 0, 6],
                 ),
             ),
-            s("bad-kinds", nrrd(&[("kinds", Some("vector domain domain"))], &shorts())),
+            s(
+                "bad-kinds",
+                nrrd(&[("kinds", Some("vector domain domain"))], &shorts()),
+            ),
         ],
         "detached" => vec![
-            s("mhd-raw", detached(0, mha(&[("ElementDataFile", Some("data.raw"))]).as_bytes(), &shorts())),
+            s(
+                "mhd-raw",
+                detached(
+                    0,
+                    mha(&[("ElementDataFile", Some("data.raw"))]).as_bytes(),
+                    &shorts(),
+                ),
+            ),
             s(
                 "mhd-header-size",
                 detached(
                     0,
-                    mha(&[("HeaderSize", Some("4")), ("ElementDataFile", Some("data.raw"))]).as_bytes(),
+                    mha(&[
+                        ("HeaderSize", Some("4")),
+                        ("ElementDataFile", Some("data.raw")),
+                    ])
+                    .as_bytes(),
                     &[vec![9; 4], shorts()].concat(),
                 ),
             ),
@@ -215,7 +276,11 @@ fn seeds_of(target: &str) -> Vec<(String, Vec<u8>)> {
                 "mhd-zlib",
                 detached(
                     0,
-                    mha(&[("CompressedData", Some("True")), ("ElementDataFile", Some("data.raw"))]).as_bytes(),
+                    mha(&[
+                        ("CompressedData", Some("True")),
+                        ("ElementDataFile", Some("data.raw")),
+                    ])
+                    .as_bytes(),
                     &zlib(&shorts()),
                 ),
             ),
@@ -223,7 +288,10 @@ fn seeds_of(target: &str) -> Vec<(String, Vec<u8>)> {
                 "nhdr-raw-at-end",
                 detached(
                     1,
-                    &nrrd(&[("data file", Some("data.raw")), ("byte skip", Some("-1"))], &[]),
+                    &nrrd(
+                        &[("data file", Some("data.raw")), ("byte skip", Some("-1"))],
+                        &[],
+                    ),
                     &[vec![7; 5], shorts()].concat(),
                 ),
             ),
@@ -231,16 +299,25 @@ fn seeds_of(target: &str) -> Vec<(String, Vec<u8>)> {
                 "nhdr-gzip",
                 detached(
                     1,
-                    &nrrd(&[("data file", Some("data.raw")), ("encoding", Some("gzip"))], &[]),
+                    &nrrd(
+                        &[("data file", Some("data.raw")), ("encoding", Some("gzip"))],
+                        &[],
+                    ),
                     &gzip(&shorts()),
                 ),
             ),
         ],
         "nifti" => {
-            let values: Vec<u8> = (0..8).flat_map(|v| (v as f32 * 0.5 - 1.0).to_le_bytes()).collect();
+            let values: Vec<u8> = (0..8)
+                .flat_map(|v| (v as f32 * 0.5 - 1.0).to_le_bytes())
+                .collect();
             let mut sform = nii([2, 2, 2], 16, 32);
             sform.sform_code = 1;
-            sform.srow = [[-0.8, 0.0, 0.1, 10.0], [0.0, 0.9, 0.0, -5.0], [0.0, 0.0, 2.0, 3.0]];
+            sform.srow = [
+                [-0.8, 0.0, 0.1, 10.0],
+                [0.0, 0.9, 0.0, -5.0],
+                [0.0, 0.0, 2.0, 3.0],
+            ];
             let mut qform = nii([3, 2, 1], 4, 16);
             qform.qform_code = 1;
             qform.quatern = [0.0, 0.0, 0.70710677];
@@ -254,7 +331,8 @@ fn seeds_of(target: &str) -> Vec<(String, Vec<u8>)> {
             four_d.xyzt_units = 1;
             let gz_file = {
                 use std::io::Write;
-                let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::default());
+                let mut gz =
+                    flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::default());
                 gz.write_all(&four_d.bytes(&[1, 2, 3, 4])).unwrap();
                 gz.finish().unwrap()
             };
@@ -284,17 +362,29 @@ fn seeds_of(target: &str) -> Vec<(String, Vec<u8>)> {
             s("legacy-multiframe", {
                 let sl = Slice::new("1.1", 0, [0.0; 3]);
                 let mut o = sl.build_frames(3);
-                o.put(DataElement::new(tags::SPACING_BETWEEN_SLICES, VR::DS, PrimitiveValue::from("1.5")));
-                o.put(DataElement::new(tags::NUMBER_OF_FRAMES, VR::IS, PrimitiveValue::from("3")));
+                o.put(DataElement::new(
+                    tags::SPACING_BETWEEN_SLICES,
+                    VR::DS,
+                    PrimitiveValue::from("1.5"),
+                ));
+                o.put(DataElement::new(
+                    tags::NUMBER_OF_FRAMES,
+                    VR::IS,
+                    PrimitiveValue::from("3"),
+                ));
                 dicom_bytes(o, sl.ts)
             }),
             s("enhanced-multiframe", enhanced_multiframe()),
         ],
         "dicom_dir" => {
             let slices = |uid: &str, n: usize, tilt: f64| -> Vec<Vec<u8>> {
-                (0..n).map(|k| Slice::new(uid, k, [0.0, tilt * k as f64, 2.0 * k as f64]).bytes()).collect()
+                (0..n)
+                    .map(|k| Slice::new(uid, k, [0.0, tilt * k as f64, 2.0 * k as f64]).bytes())
+                    .collect()
             };
-            let join = |files: &[Vec<u8>]| harness::join_files(&files.iter().map(Vec::as_slice).collect::<Vec<_>>());
+            let join = |files: &[Vec<u8>]| {
+                harness::join_files(&files.iter().map(Vec::as_slice).collect::<Vec<_>>())
+            };
             let mut shuffled = slices("1.2", 4, 0.0);
             shuffled.swap(0, 3);
             let mixed = [slices("1.1", 2, 0.0), slices("2.2", 1, 0.0)].concat();
@@ -313,7 +403,10 @@ fn seeds_of(target: &str) -> Vec<(String, Vec<u8>)> {
                 s("shuffled-4", join(&shuffled)),
                 s("bad-mixed-series", join(&mixed)),
                 s("bad-gap", join(&gap)),
-                s("junk-and-slices", join(&[vec![b"not dicom".to_vec()], slices("1.1", 2, 0.0)].concat())),
+                s(
+                    "junk-and-slices",
+                    join(&[vec![b"not dicom".to_vec()], slices("1.1", 2, 0.0)].concat()),
+                ),
             ]
         }
         other => panic!("no seeds for {other}"),
@@ -323,7 +416,15 @@ fn seeds_of(target: &str) -> Vec<(String, Vec<u8>)> {
 fn small_volume() -> Volume {
     let direction = [[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]];
     let data = (0..12).map(|v| v as f32 * 0.25 - 1.0).collect();
-    Volume::new([3, 2, 2], [0.5, 1.0, 2.0], [-1.0, 2.0, 3.5], direction, Units::Hounsfield, data).unwrap()
+    Volume::new(
+        [3, 2, 2],
+        [0.5, 1.0, 2.0],
+        [-1.0, 2.0, 3.5],
+        direction,
+        Units::Hounsfield,
+        data,
+    )
+    .unwrap()
 }
 
 /// The bytes a writer puts in a file.
@@ -350,11 +451,15 @@ fn gzip(bytes: &[u8]) -> Vec<u8> {
 
 /// 8 little-endian int16 voxels (a 2x2x2 volume).
 fn shorts() -> Vec<u8> {
-    (0..8i16).flat_map(|v| (v * 100 - 300).to_le_bytes()).collect()
+    (0..8i16)
+        .flat_map(|v| (v * 100 - 300).to_le_bytes())
+        .collect()
 }
 
 fn doubles() -> Vec<u8> {
-    (0..8).flat_map(|v| (v as f64 * 1.5).to_le_bytes()).collect()
+    (0..8)
+        .flat_map(|v| (v as f64 * 1.5).to_le_bytes())
+        .collect()
 }
 
 fn mha_fields(fields: &[(&str, &str)]) -> String {
@@ -393,11 +498,24 @@ fn nrrd(edits: &[(&str, Option<&str>)], data: &[u8]) -> Vec<u8> {
         ("space origin", "(-3,2.5,10)"),
     ];
     let header = edited(&base, edits, |k, v| format!("{k}: {v}\n"));
-    [b"NRRD0004\n# seed\n".to_vec(), header.into_bytes(), b"\n".to_vec(), data.to_vec()].concat()
+    [
+        b"NRRD0004\n# seed\n".to_vec(),
+        header.into_bytes(),
+        b"\n".to_vec(),
+        data.to_vec(),
+    ]
+    .concat()
 }
 
-fn edited(base: &[(&str, &str)], edits: &[(&str, Option<&str>)], line: impl Fn(&str, &str) -> String) -> String {
-    let mut fields: Vec<(String, String)> = base.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect();
+fn edited(
+    base: &[(&str, &str)],
+    edits: &[(&str, Option<&str>)],
+    line: impl Fn(&str, &str) -> String,
+) -> String {
+    let mut fields: Vec<(String, String)> = base
+        .iter()
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .collect();
     for (key, value) in edits {
         match (fields.iter().position(|(k, _)| k == key), value) {
             (Some(i), Some(v)) => fields[i].1 = v.to_string(),
@@ -475,27 +593,64 @@ impl Slice {
     }
 
     fn build_frames(&self, frames: usize) -> InMemDicomObject {
-        let ds = |v: &[f64]| PrimitiveValue::Strs(v.iter().map(|x| format!("{x}")).collect::<Vec<_>>().into());
+        let ds = |v: &[f64]| {
+            PrimitiveValue::Strs(v.iter().map(|x| format!("{x}")).collect::<Vec<_>>().into())
+        };
         let mut o = InMemDicomObject::new_empty();
         let put = |o: &mut InMemDicomObject, tag: Tag, vr: VR, v: PrimitiveValue| {
             o.put(DataElement::new(tag, vr, v));
         };
-        put(&mut o, tags::SOP_CLASS_UID, VR::UI, uids::CT_IMAGE_STORAGE.into());
-        put(&mut o, tags::SOP_INSTANCE_UID, VR::UI, format!("2.25.{}", self.instance + 1000).into());
+        put(
+            &mut o,
+            tags::SOP_CLASS_UID,
+            VR::UI,
+            uids::CT_IMAGE_STORAGE.into(),
+        );
+        put(
+            &mut o,
+            tags::SOP_INSTANCE_UID,
+            VR::UI,
+            format!("2.25.{}", self.instance + 1000).into(),
+        );
         put(&mut o, tags::MODALITY, VR::CS, "CT".into());
-        put(&mut o, tags::SERIES_INSTANCE_UID, VR::UI, self.series.as_str().into());
+        put(
+            &mut o,
+            tags::SERIES_INSTANCE_UID,
+            VR::UI,
+            self.series.as_str().into(),
+        );
         put(&mut o, tags::SLICE_THICKNESS, VR::DS, "2".into());
-        put(&mut o, tags::IMAGE_POSITION_PATIENT, VR::DS, ds(&self.position));
-        put(&mut o, tags::IMAGE_ORIENTATION_PATIENT, VR::DS, ds(&self.orientation));
+        put(
+            &mut o,
+            tags::IMAGE_POSITION_PATIENT,
+            VR::DS,
+            ds(&self.position),
+        );
+        put(
+            &mut o,
+            tags::IMAGE_ORIENTATION_PATIENT,
+            VR::DS,
+            ds(&self.orientation),
+        );
         put(&mut o, tags::SAMPLES_PER_PIXEL, VR::US, 1u16.into());
-        put(&mut o, tags::PHOTOMETRIC_INTERPRETATION, VR::CS, "MONOCHROME2".into());
+        put(
+            &mut o,
+            tags::PHOTOMETRIC_INTERPRETATION,
+            VR::CS,
+            "MONOCHROME2".into(),
+        );
         put(&mut o, tags::ROWS, VR::US, 3u16.into());
         put(&mut o, tags::COLUMNS, VR::US, 2u16.into());
         put(&mut o, tags::PIXEL_SPACING, VR::DS, ds(&[0.7, 0.9]));
         put(&mut o, tags::BITS_ALLOCATED, VR::US, self.bits.0.into());
         put(&mut o, tags::BITS_STORED, VR::US, self.bits.1.into());
         put(&mut o, tags::HIGH_BIT, VR::US, (self.bits.1 - 1).into());
-        put(&mut o, tags::PIXEL_REPRESENTATION, VR::US, (self.signed as u16).into());
+        put(
+            &mut o,
+            tags::PIXEL_REPRESENTATION,
+            VR::US,
+            (self.signed as u16).into(),
+        );
         put(&mut o, tags::RESCALE_INTERCEPT, VR::DS, ds(&[-1024.0]));
         put(&mut o, tags::RESCALE_SLOPE, VR::DS, ds(&[1.0]));
         let n = 6 * frames;
@@ -523,18 +678,26 @@ impl Slice {
 
 fn dicom_bytes(obj: InMemDicomObject, ts: &str) -> Vec<u8> {
     via_file("x.dcm", |p| {
-        obj.with_meta(FileMetaTableBuilder::new().transfer_syntax(ts)).unwrap().write_to_file(p).unwrap()
+        obj.with_meta(FileMetaTableBuilder::new().transfer_syntax(ts))
+            .unwrap()
+            .write_to_file(p)
+            .unwrap()
     })
 }
 
 /// Two frames with shared orientation and spacing and per-frame positions and rescale.
 fn enhanced_multiframe() -> Vec<u8> {
-    let ds = |v: &[f64]| PrimitiveValue::Strs(v.iter().map(|x| format!("{x}")).collect::<Vec<_>>().into());
+    let ds = |v: &[f64]| {
+        PrimitiveValue::Strs(v.iter().map(|x| format!("{x}")).collect::<Vec<_>>().into())
+    };
     let item = |tag: Tag, e: DataElement<InMemDicomObject>| {
         DataElement::new(
             tag,
             VR::SQ,
-            DataSetSequence::new(vec![InMemDicomObject::from_element_iter([e])], Length::UNDEFINED),
+            DataSetSequence::new(
+                vec![InMemDicomObject::from_element_iter([e])],
+                Length::UNDEFINED,
+            ),
         )
     };
     let sl = Slice::new("7.7", 0, [0.0; 3]);
@@ -551,9 +714,16 @@ fn enhanced_multiframe() -> Vec<u8> {
     let shared = InMemDicomObject::from_element_iter([
         item(
             tags::PLANE_ORIENTATION_SEQUENCE,
-            DataElement::new(tags::IMAGE_ORIENTATION_PATIENT, VR::DS, ds(&[0.0, 1.0, 0.0, 0.0, 0.0, -1.0])),
+            DataElement::new(
+                tags::IMAGE_ORIENTATION_PATIENT,
+                VR::DS,
+                ds(&[0.0, 1.0, 0.0, 0.0, 0.0, -1.0]),
+            ),
         ),
-        item(tags::PIXEL_MEASURES_SEQUENCE, DataElement::new(tags::PIXEL_SPACING, VR::DS, ds(&[0.6, 0.8]))),
+        item(
+            tags::PIXEL_MEASURES_SEQUENCE,
+            DataElement::new(tags::PIXEL_SPACING, VR::DS, ds(&[0.6, 0.8])),
+        ),
     ]);
     o.put(DataElement::new(
         tags::SHARED_FUNCTIONAL_GROUPS_SEQUENCE,
@@ -564,11 +734,19 @@ fn enhanced_multiframe() -> Vec<u8> {
         .map(|f| {
             let pos = item(
                 tags::PLANE_POSITION_SEQUENCE,
-                DataElement::new(tags::IMAGE_POSITION_PATIENT, VR::DS, ds(&[-2.0 * f as f64, 4.0, 5.0])),
+                DataElement::new(
+                    tags::IMAGE_POSITION_PATIENT,
+                    VR::DS,
+                    ds(&[-2.0 * f as f64, 4.0, 5.0]),
+                ),
             );
             let mut tr = InMemDicomObject::new_empty();
             tr.put(DataElement::new(tags::RESCALE_SLOPE, VR::DS, ds(&[1.0])));
-            tr.put(DataElement::new(tags::RESCALE_INTERCEPT, VR::DS, ds(&[f as f64 * 10.0])));
+            tr.put(DataElement::new(
+                tags::RESCALE_INTERCEPT,
+                VR::DS,
+                ds(&[f as f64 * 10.0]),
+            ));
             let tr = DataElement::new(
                 tags::PIXEL_VALUE_TRANSFORMATION_SEQUENCE,
                 VR::SQ,
@@ -582,6 +760,10 @@ fn enhanced_multiframe() -> Vec<u8> {
         VR::SQ,
         DataSetSequence::new(frames, Length::UNDEFINED),
     ));
-    o.put(DataElement::new(tags::NUMBER_OF_FRAMES, VR::IS, PrimitiveValue::from("2")));
+    o.put(DataElement::new(
+        tags::NUMBER_OF_FRAMES,
+        VR::IS,
+        PrimitiveValue::from("2"),
+    ));
     dicom_bytes(o, sl.ts)
 }

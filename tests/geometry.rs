@@ -33,8 +33,14 @@ fn conventions_match_plastimatch() {
     let p0 = ConeBeam::default().projection();
     assert_eq!(p0.source, Source::Point([1000.0, 0.0, 0.0]));
     assert!(p0.col_step_in_world[1] > 0.0 && p0.row_step_in_world[2] < 0.0);
-    let p90 = ConeBeam { gantry_angle_deg: 90.0, ..ConeBeam::default() }.projection();
-    let Source::Point(s) = p90.source else { panic!() };
+    let p90 = ConeBeam {
+        gantry_angle_deg: 90.0,
+        ..ConeBeam::default()
+    }
+    .projection();
+    let Source::Point(s) = p90.source else {
+        panic!()
+    };
     assert!((s[0]).abs() < 1e-9 && (s[1] + 1000.0).abs() < 1e-9);
     assert!(p90.col_step_in_world[0] > 0.0);
     // The detector centre is SID from the source; the default image centre is the middle pixel.
@@ -78,12 +84,17 @@ fn a_point_marker_lands_where_the_geometry_predicts_at_every_angle() {
         // Every pixel sees exactly the chord of its ray through the marker's cell, so the lit
         // pixels are exactly those whose rays cross it.
         let vol = r.volume().clone();
-        let chords = drr::reference::box_chords(&p, &vol, world.map(|v| v - 0.5), world.map(|v| v + 0.5));
+        let chords =
+            drr::reference::box_chords(&p, &vol, world.map(|v| v - 0.5), world.map(|v| v + 0.5));
         assert!(chords.iter().filter(|&&c| c > 0.0).count() >= 4);
         // (Within 1e-4 of the 1 mm cell: rays that clip an edge of the cell see its faces at a
         // shallow angle, which multiplies float rounding; see tests/exact.rs.)
         for (v, c) in img.data.iter().zip(&chords) {
-            assert!((*v as f64 - c).abs() < 1e-4, "angle {}: pixel {v}, chord {c}", i * 10);
+            assert!(
+                (*v as f64 - c).abs() < 1e-4,
+                "angle {}: pixel {v}, chord {c}",
+                i * 10
+            );
         }
         // The blob is the 1 mm cell magnified ~1.7x onto 0.5 mm pixels (about 3 across): its
         // centroid is that of the pixels it covers, within half a pixel of the projected centre.
@@ -94,8 +105,9 @@ fn a_point_marker_lands_where_the_geometry_predicts_at_every_angle() {
         );
         // And the sidecar's 3x4 matrix predicts the same pixel.
         let m = p.matrix().unwrap();
-        let h: Vec<f64> =
-            (0..3).map(|k| m[k][0] * world[0] + m[k][1] * world[1] + m[k][2] * world[2] + m[k][3]).collect();
+        let h: Vec<f64> = (0..3)
+            .map(|k| m[k][0] * world[0] + m[k][1] * world[1] + m[k][2] * world[2] + m[k][3])
+            .collect();
         assert!((h[0] / h[2] - pc).abs() < 1e-9 && (h[1] / h[2] - pr).abs() < 1e-9);
     }
 }
@@ -104,13 +116,29 @@ fn a_point_marker_lands_where_the_geometry_predicts_at_every_angle() {
 fn a_distant_source_tends_to_the_parallel_beam() {
     // Off the pixel lattice, so no ray runs inside a plane of cell faces (where a ray's cell is
     // a matter of rounding and a nearly parallel ray's crossing is ill-conditioned).
-    let vol = volume([15, 11, 9], [1.2, 1.0, 1.5], [-8.0, -5.07, -6.13], |x, y, z| {
-        ((x + 2 * y + 3 * z) % 7) as f32 * 0.05 + 0.1
-    });
+    let vol = volume(
+        [15, 11, 9],
+        [1.2, 1.0, 1.5],
+        [-8.0, -5.07, -6.13],
+        |x, y, z| ((x + 2 * y + 3 * z) % 7) as f32 * 0.05 + 0.1,
+    );
     let exec = sim(1);
-    let base =
-        ConeBeam { dim: [20, 24], detector_size_mm: [30.0, 36.0], gantry_angle_deg: 25.0, ..ConeBeam::default() };
-    let parallel = render(&exec, &exact(), &vol, &ConeBeam { parallel: true, ..base.clone() }.projection());
+    let base = ConeBeam {
+        dim: [20, 24],
+        detector_size_mm: [30.0, 36.0],
+        gantry_angle_deg: 25.0,
+        ..ConeBeam::default()
+    };
+    let parallel = render(
+        &exec,
+        &exact(),
+        &vol,
+        &ConeBeam {
+            parallel: true,
+            ..base.clone()
+        }
+        .projection(),
+    );
     let mut last = f32::INFINITY;
     for sad in [1e3, 1e4, 1e5, 1e6] {
         // Keep the magnification at 1: the detector right behind the volume.
@@ -125,7 +153,10 @@ fn a_distant_source_tends_to_the_parallel_beam() {
         assert!(d < last, "SAD {sad}: difference {d} did not shrink");
         last = d;
     }
-    assert!(last < 1e-3 * parallel.max(), "at SAD 1e6 the cone beam differs from parallel by {last}");
+    assert!(
+        last < 1e-3 * parallel.max(),
+        "at SAD 1e6 the cone beam differs from parallel by {last}"
+    );
 }
 
 #[test]
@@ -149,7 +180,11 @@ fn a_camera_and_a_matrix_describe_the_same_view_as_the_cone_beam() {
     let r = [u, v, z];
     let t = [0, 1, 2].map(|k| -drr::geometry::dot(r[k], c));
     let (ps_c, ps_r) = (200.0 / 40.0, 150.0 / 30.0);
-    let k = [[1100.0 / ps_c, 0.0, 21.5], [0.0, 1100.0 / ps_r, 14.0], [0.0, 0.0, 1.0]];
+    let k = [
+        [1100.0 / ps_c, 0.0, 21.5],
+        [0.0, 1100.0 / ps_r, 14.0],
+        [0.0, 0.0, 1.0],
+    ];
     let cam = Projection::from_camera(k, r, t, 30, 40, 1100.0).unwrap();
     let close = |a: [f64; 3], b: [f64; 3]| norm(sub(a, b)) < 1e-9;
     assert!(
@@ -160,9 +195,11 @@ fn a_camera_and_a_matrix_describe_the_same_view_as_the_cone_beam() {
     // The 3x4 matrix, also negated, gives the view back.
     let m = p.matrix().unwrap();
     for sign in [1.0, -1.0] {
-        let q = Projection::from_matrix(m.map(|row| row.map(|x| x * sign)), 30, 40, 1100.0).unwrap();
+        let q =
+            Projection::from_matrix(m.map(|row| row.map(|x| x * sign)), 30, 40, 1100.0).unwrap();
         assert!(
-            close(q.pixel00_in_world, p.pixel00_in_world) && close(q.col_step_in_world, p.col_step_in_world),
+            close(q.pixel00_in_world, p.pixel00_in_world)
+                && close(q.col_step_in_world, p.col_step_in_world),
             "sign {sign}"
         );
     }
@@ -186,14 +223,25 @@ fn twin(v: &Volume) -> Volume {
     let origin = w.apply([(nx - 1) as f64, 0.0, 0.0]);
     // Columns: world directions of the twin's index axes.
     let direction = [[-1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0]];
-    Volume::new(dims, [v.spacing_mm[0], v.spacing_mm[2], v.spacing_mm[1]], origin, direction, v.units, data).unwrap()
+    Volume::new(
+        dims,
+        [v.spacing_mm[0], v.spacing_mm[2], v.spacing_mm[1]],
+        origin,
+        direction,
+        v.units,
+        data,
+    )
+    .unwrap()
 }
 
 #[test]
 fn a_volume_with_direction_cosines_renders_like_its_identity_twin() {
-    let v = volume([17, 13, 11], [1.1, 0.8, 1.7], [-9.0, -4.0, -8.0], |x, y, z| {
-        ((x * 5 + y * 3 + z * 7) % 9) as f32 * 0.03 + 0.01
-    });
+    let v = volume(
+        [17, 13, 11],
+        [1.1, 0.8, 1.7],
+        [-9.0, -4.0, -8.0],
+        |x, y, z| ((x * 5 + y * 3 + z * 7) % 9) as f32 * 0.03 + 0.01,
+    );
     let t = Arc::new(twin(&v));
     // The twin really is the same object: voxel (3, 4, 5) of v sits at twin (13, 5, 4).
     let p_world = v.world_from_index().apply([3.0, 4.0, 5.0]);
@@ -214,16 +262,23 @@ fn a_volume_with_direction_cosines_renders_like_its_identity_twin() {
             let a = render(&exec, &g, &v, &p);
             let b = render(&exec, &g, &t, &p);
             assert!(a.max() > 0.1, "the view must see the volume");
-            assert!(max_abs_diff(&a, &b) <= 1e-5 * a.max(), "angle {angle}: difference {}", max_abs_diff(&a, &b));
+            assert!(
+                max_abs_diff(&a, &b) <= 1e-5 * a.max(),
+                "angle {angle}: difference {}",
+                max_abs_diff(&a, &b)
+            );
         }
     }
 }
 
 #[test]
 fn a_pose_moves_the_volume_not_the_bricks() {
-    let v = volume([17, 13, 11], [1.1, 0.8, 1.7], [-9.0, -4.0, -8.0], |x, y, z| {
-        ((x * 5 + y * 3 + z * 7) % 9) as f32 * 0.03 + 0.01
-    });
+    let v = volume(
+        [17, 13, 11],
+        [1.1, 0.8, 1.7],
+        [-9.0, -4.0, -8.0],
+        |x, y, z| ((x * 5 + y * 3 + z * 7) % 9) as f32 * 0.03 + 0.01,
+    );
     let exec = sim(1);
     let p = ConeBeam {
         sad_mm: 200.0,
@@ -234,17 +289,41 @@ fn a_pose_moves_the_volume_not_the_bricks() {
         ..ConeBeam::default()
     }
     .projection();
-    let mut r =
-        Renderer::new(&exec, Arc::new(drr::parse_graph("exact", &exact()).unwrap()), v.clone(), [24, 28]).unwrap();
+    let mut r = Renderer::new(
+        &exec,
+        Arc::new(drr::parse_graph("exact", &exact()).unwrap()),
+        v.clone(),
+        [24, 28],
+    )
+    .unwrap();
     let uploads = r.session().setup_records.len();
     // A translation equals a volume whose origin moved.
     let shift = [3.0, -2.5, 1.25];
-    let posed = r.render_posed(&p, &Pose { translation_mm: shift, ..Pose::default() }).unwrap();
-    let moved = Arc::new(Volume { origin_mm: [0, 1, 2].map(|k| v.origin_mm[k] + shift[k]), ..(*v).clone() });
+    let posed = r
+        .render_posed(
+            &p,
+            &Pose {
+                translation_mm: shift,
+                ..Pose::default()
+            },
+        )
+        .unwrap();
+    let moved = Arc::new(Volume {
+        origin_mm: [0, 1, 2].map(|k| v.origin_mm[k] + shift[k]),
+        ..(*v).clone()
+    });
     let expected = render(&exec, &exact(), &moved, &p);
     assert!(max_abs_diff(&posed, &expected) <= 1e-5 * expected.max());
     // A rotation by 90 degrees about x (about the volume centre) equals the rotated twin.
-    let rot = r.render_posed(&p, &Pose { rotation_deg: [90.0, 0.0, 0.0], ..Pose::default() }).unwrap();
+    let rot = r
+        .render_posed(
+            &p,
+            &Pose {
+                rotation_deg: [90.0, 0.0, 0.0],
+                ..Pose::default()
+            },
+        )
+        .unwrap();
     let c = v.centre_mm();
     let w = v.world_from_index();
     // Rx(90): (x, y, z) -> (x, -z, y) about c: the index axes turn with the volume.
@@ -257,10 +336,24 @@ fn a_pose_moves_the_volume_not_the_bricks() {
         [cols[0][1], cols[1][1], cols[2][1]],
         [cols[0][2], cols[1][2], cols[2][2]],
     ];
-    let rotated = Arc::new(Volume::new(v.dims, v.spacing_mm, origin, direction, v.units, (*v.data).clone()).unwrap());
+    let rotated = Arc::new(
+        Volume::new(
+            v.dims,
+            v.spacing_mm,
+            origin,
+            direction,
+            v.units,
+            (*v.data).clone(),
+        )
+        .unwrap(),
+    );
     let expected = render(&exec, &exact(), &rotated, &p);
     assert!(expected.max() > 0.1);
-    assert!(max_abs_diff(&rot, &expected) <= 1e-5 * expected.max(), "difference {}", max_abs_diff(&rot, &expected));
+    assert!(
+        max_abs_diff(&rot, &expected) <= 1e-5 * expected.max(),
+        "difference {}",
+        max_abs_diff(&rot, &expected)
+    );
     // Neither pose re-ran the setup (the uploads).
     assert_eq!(r.session().setup_records.len(), uploads);
 }
@@ -269,15 +362,43 @@ fn a_pose_moves_the_volume_not_the_bricks() {
 fn degenerate_views_are_refused() {
     let exec = sim(1);
     let (vol, _) = marker();
-    let mut r = Renderer::new(&exec, Arc::new(drr::parse_graph("exact", &exact()).unwrap()), vol, [8, 8]).unwrap();
-    let mut p = ConeBeam { dim: [8, 8], ..ConeBeam::default() }.projection();
+    let mut r = Renderer::new(
+        &exec,
+        Arc::new(drr::parse_graph("exact", &exact()).unwrap()),
+        vol,
+        [8, 8],
+    )
+    .unwrap();
+    let mut p = ConeBeam {
+        dim: [8, 8],
+        ..ConeBeam::default()
+    }
+    .projection();
     p.col_step_in_world = p.row_step_in_world;
     assert!(r.render(&p).is_err());
-    let p = ConeBeam { dim: [8, 8], ..ConeBeam::default() }.projection();
+    let p = ConeBeam {
+        dim: [8, 8],
+        ..ConeBeam::default()
+    }
+    .projection();
     let mut q = p;
     q.pixel00_in_world[0] = f64::NAN;
     assert!(r.render(&q).is_err());
-    assert!(ConeBeam { vup: [1.0, 0.0, 0.0], ..ConeBeam::default() }.validate().is_err());
-    assert!(ConeBeam { sad_mm: 0.0, ..ConeBeam::default() }.validate().is_err());
+    assert!(
+        ConeBeam {
+            vup: [1.0, 0.0, 0.0],
+            ..ConeBeam::default()
+        }
+        .validate()
+        .is_err()
+    );
+    assert!(
+        ConeBeam {
+            sad_mm: 0.0,
+            ..ConeBeam::default()
+        }
+        .validate()
+        .is_err()
+    );
     assert!(Projection::from_matrix([[0.0; 4]; 3], 4, 4, 100.0).is_err());
 }

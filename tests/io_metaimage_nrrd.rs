@@ -44,7 +44,10 @@ fn read_err(path: &Path, needles: &[&str]) -> String {
         Err(e) => e.to_string(),
     };
     let name = path.file_name().unwrap().to_str().unwrap();
-    assert!(message.contains(name), "error does not name {name}: {message}");
+    assert!(
+        message.contains(name),
+        "error does not name {name}: {message}"
+    );
     for n in needles {
         assert!(message.contains(n), "error lacks `{n}`: {message}");
     }
@@ -53,7 +56,10 @@ fn read_err(path: &Path, needles: &[&str]) -> String {
 
 fn assert_close(a: [f64; 3], b: [f64; 3], tol: f64, what: &str) {
     for k in 0..3 {
-        assert!((a[k] - b[k]).abs() <= tol, "{what}: {a:?} != {b:?} (component {k})");
+        assert!(
+            (a[k] - b[k]).abs() <= tol,
+            "{what}: {a:?} != {b:?} (component {k})"
+        );
     }
 }
 
@@ -79,7 +85,16 @@ enum Ty {
     F64,
 }
 
-const TYPES: [Ty; 8] = [Ty::I8, Ty::U8, Ty::I16, Ty::U16, Ty::I32, Ty::U32, Ty::F32, Ty::F64];
+const TYPES: [Ty; 8] = [
+    Ty::I8,
+    Ty::U8,
+    Ty::I16,
+    Ty::U16,
+    Ty::I32,
+    Ty::U32,
+    Ty::F32,
+    Ty::F64,
+];
 
 impl Ty {
     fn values(self) -> [f64; 4] {
@@ -113,8 +128,21 @@ impl Ty {
         match self {
             Ty::I8 => &["signed char", "int8", "int8_t"],
             Ty::U8 => &["uchar", "unsigned char", "uint8", "uint8_t"],
-            Ty::I16 => &["short", "short int", "signed short", "signed short int", "int16", "int16_t"],
-            Ty::U16 => &["ushort", "unsigned short", "unsigned short int", "uint16", "uint16_t"],
+            Ty::I16 => &[
+                "short",
+                "short int",
+                "signed short",
+                "signed short int",
+                "int16",
+                "int16_t",
+            ],
+            Ty::U16 => &[
+                "ushort",
+                "unsigned short",
+                "unsigned short int",
+                "uint16",
+                "uint16_t",
+            ],
             Ty::I32 => &["int", "signed int", "int32", "int32_t"],
             Ty::U32 => &["uint", "unsigned int", "uint32", "uint32_t"],
             Ty::F32 => &["float"],
@@ -128,7 +156,11 @@ impl Ty {
             ($t:ty) => {
                 for v in self.values() {
                     let x = v as $t;
-                    out.extend_from_slice(&if big { x.to_be_bytes() } else { x.to_le_bytes() });
+                    out.extend_from_slice(&if big {
+                        x.to_be_bytes()
+                    } else {
+                        x.to_le_bytes()
+                    });
                 }
             };
         }
@@ -222,7 +254,9 @@ fn itk_mha(edits: &[(&str, Option<&str>)]) -> String {
 
 /// 8 little-endian int16 voxels: 16 bytes, what `itk_mha(&[])` needs.
 fn shorts() -> Vec<u8> {
-    (0..8i16).flat_map(|v| (v * 100 - 300).to_le_bytes()).collect()
+    (0..8i16)
+        .flat_map(|v| (v * 100 - 300).to_le_bytes())
+        .collect()
 }
 
 /// An attached NRRD: magic, the field lines, a blank line, then `data`.
@@ -303,7 +337,10 @@ fn oblique_volume() -> Volume {
 fn assert_same(a: &Volume, b: &Volume) {
     assert_eq!(a.dims, b.dims);
     for k in 0..3 {
-        assert!((a.spacing_mm[k] - b.spacing_mm[k]).abs() < 1e-12, "spacing {k}");
+        assert!(
+            (a.spacing_mm[k] - b.spacing_mm[k]).abs() < 1e-12,
+            "spacing {k}"
+        );
         assert_close(column(a, k), column(b, k), 1e-9, "direction column");
     }
     assert_close(a.origin_mm, b.origin_mm, 1e-9, "origin");
@@ -342,10 +379,15 @@ fn round_trips_keep_geometry_and_every_voxel() {
         assert_same(&v, &read(&path));
     }
     // Only the four volumes remain: no temporary files are left behind.
-    let mut names: Vec<String> =
-        std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    let mut names: Vec<String> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
     names.sort();
-    assert_eq!(names, ["plain.mha", "plain.nrrd", "zipped.mha", "zipped.nrrd"]);
+    assert_eq!(
+        names,
+        ["plain.mha", "plain.nrrd", "zipped.mha", "zipped.nrrd"]
+    );
 }
 
 #[test]
@@ -364,7 +406,10 @@ fn written_metaimage_follows_itk_transform_matrix_layout() {
     let path = dir.path().join("axes.mha");
     metaimage::write(&path, &v, false).unwrap();
     let text = String::from_utf8_lossy(&std::fs::read(&path).unwrap()).into_owned();
-    assert!(text.contains("TransformMatrix = 0 1 0 -1 0 0 0 0 1\n"), "{text}");
+    assert!(
+        text.contains("TransformMatrix = 0 1 0 -1 0 0 0 0 1\n"),
+        "{text}"
+    );
     assert!(text.contains("AnatomicalOrientation = ALI\n"), "{text}");
 }
 
@@ -413,7 +458,11 @@ fn progress_counts_payload_bytes() {
         let calls = rec.calls.into_inner();
         assert_eq!(calls.first(), Some(&("start", bytes)), "{calls:?}");
         assert_eq!(calls.last(), Some(&("finish", 0)), "{calls:?}");
-        let advances: Vec<u64> = calls.iter().filter(|(k, _)| *k == "advance").map(|(_, d)| *d).collect();
+        let advances: Vec<u64> = calls
+            .iter()
+            .filter(|(k, _)| *k == "advance")
+            .map(|(_, d)| *d)
+            .collect();
         assert_eq!(advances.last(), Some(&bytes), "{calls:?}");
         assert!(advances.windows(2).all(|w| w[0] <= w[1]));
     }
@@ -431,7 +480,11 @@ fn metaimage_every_voxel_type_both_byte_orders_local_detached_and_zlib() {
             let msb = if big { "True" } else { "False" };
             let tag = format!("{}_{}", ty.met(), if big { "be" } else { "le" });
             // ITK writes BinaryDataByteOrderMSB; older MetaIO files say ElementByteOrderMSB.
-            let order_key = if big { "ElementByteOrderMSB" } else { "BinaryDataByteOrderMSB" };
+            let order_key = if big {
+                "ElementByteOrderMSB"
+            } else {
+                "BinaryDataByteOrderMSB"
+            };
             let fields = |data_file: &str, compressed: Option<usize>| {
                 let mut f = vec![
                     ("ObjectType", "Image".to_string()),
@@ -464,7 +517,11 @@ fn metaimage_every_voxel_type_both_byte_orders_local_detached_and_zlib() {
             let a = read(&put(dir.path(), &format!("{tag}.mha"), &local));
 
             put(dir.path(), &format!("{tag}.raw"), &data);
-            let b = read(&put(dir.path(), &format!("{tag}.mhd"), fields(&format!("{tag}.raw"), None).as_bytes()));
+            let b = read(&put(
+                dir.path(),
+                &format!("{tag}.mhd"),
+                fields(&format!("{tag}.raw"), None).as_bytes(),
+            ));
 
             let z = zlib(&data);
             let zipped = [fields("LOCAL", Some(z.len())).into_bytes(), z].concat();
@@ -503,15 +560,29 @@ fn metaimage_itk_header_with_rotation_lands_voxels_where_itk_does() {
     ]);
     let values: Vec<i16> = (0..12).map(|v| v * 10 - 1000).collect();
     let data: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
-    let v = read(&put(dir.path(), "ct.mha", &[header.as_bytes(), &data].concat()));
+    let v = read(&put(
+        dir.path(),
+        "ct.mha",
+        &[header.as_bytes(), &data].concat(),
+    ));
     assert_eq!(v.dims, [3, 2, 2]);
     assert_eq!(v.spacing_mm, [0.5, 0.75, 2.0]);
     assert_close(column(&v, 0), [0.0, 1.0, 0.0], 1e-12, "i");
     assert_close(column(&v, 1), [-1.0, 0.0, 0.0], 1e-12, "j");
     assert_close(column(&v, 2), [0.0, 0.0, 1.0], 1e-12, "k");
     // (2,1,1): origin + 2*0.5*(0,1,0) + 1*0.75*(-1,0,0) + 1*2*(0,0,1).
-    assert_close(world(&v, 2, 1, 1), [-10.75, 21.5, -28.0], 1e-9, "voxel (2,1,1)");
-    assert_close(world(&v, 0, 0, 0), [-10.0, 20.5, -30.0], 1e-12, "voxel (0,0,0)");
+    assert_close(
+        world(&v, 2, 1, 1),
+        [-10.75, 21.5, -28.0],
+        1e-9,
+        "voxel (2,1,1)",
+    );
+    assert_close(
+        world(&v, 0, 0, 0),
+        [-10.0, 20.5, -30.0],
+        1e-12,
+        "voxel (0,0,0)",
+    );
     assert_eq!(v.at(2, 1, 1), f32::from(values[2 + 3 * (1 + 2)]));
     assert_eq!(v.at(0, 0, 0), -1000.0);
 }
@@ -525,7 +596,11 @@ fn metaimage_crlf_header_and_aliases() {
                   ElementSize = 0.25 3 4\r\nPosition = 1 2 3\r\n\
                   Orientation = -1 0 0 0 -1 0 0 0 1\r\nElementType = MET_UCHAR\r\n\
                   ElementDataFile = LOCAL\r\n";
-    let v = read(&put(dir.path(), "alias.mha", &[header.as_bytes(), &[7, 9]].concat()));
+    let v = read(&put(
+        dir.path(),
+        "alias.mha",
+        &[header.as_bytes(), &[7, 9]].concat(),
+    ));
     assert_eq!(*v.data, [7.0, 9.0]);
     assert_eq!(v.spacing_mm, [0.25, 3.0, 4.0]);
     assert_close(world(&v, 1, 0, 0), [0.75, 2.0, 3.0], 1e-12, "voxel (1,0,0)");
@@ -557,12 +632,25 @@ fn metaimage_mhd_raw_pairs_with_header_size_and_subdirectory() {
     put(dir.path(), "ct.raw", &[b"ignored".as_slice(), &be].concat());
     let a = read(&put(dir.path(), "ct.mhd", header("ct.raw", "7").as_bytes()));
     // HeaderSize = -1: the voxels are the last bytes of the file, whatever precedes them.
-    put(dir.path(), "data/tail.raw", &[b"13 bytes junk".as_slice(), &be].concat());
-    let b = read(&put(dir.path(), "tail.mhd", header("data/tail.raw", "-1").as_bytes()));
+    put(
+        dir.path(),
+        "data/tail.raw",
+        &[b"13 bytes junk".as_slice(), &be].concat(),
+    );
+    let b = read(&put(
+        dir.path(),
+        "tail.mhd",
+        header("data/tail.raw", "-1").as_bytes(),
+    ));
     for v in [&a, &b] {
         assert_eq!(*v.data, expected);
         assert_eq!(v.spacing_mm, [1.5, 1.5, 3.0]);
-        assert_close(world(v, 1, 1, 1), [-3.5, -3.5, 13.0], 1e-12, "voxel (1,1,1)");
+        assert_close(
+            world(v, 1, 1, 1),
+            [-3.5, -3.5, 13.0],
+            1e-12,
+            "voxel (1,1,1)",
+        );
     }
 }
 
@@ -598,7 +686,12 @@ fn metaimage_plastimatch_zlib_with_and_without_compressed_size() {
         let v = read(&put(dir.path(), name, &bytes));
         let expected: Vec<f32> = values.iter().map(|&v| f32::from(v)).collect();
         assert_eq!(*v.data, expected, "{name}");
-        assert_close(world(&v, 1, 1, 1), [-248.53515625, -455.53515625, -187.5], 1e-12, name);
+        assert_close(
+            world(&v, 1, 1, 1),
+            [-248.53515625, -455.53515625, -187.5],
+            1e-12,
+            name,
+        );
     }
 }
 
@@ -617,8 +710,14 @@ fn metaimage_two_dimensional_is_one_slice() {
         ("ElementType", "MET_FLOAT"),
         ("ElementDataFile", "LOCAL"),
     ]);
-    let data: Vec<u8> = (0..6).flat_map(|v| (v as f32 * 0.5).to_le_bytes()).collect();
-    let v = read(&put(dir.path(), "slice.mha", &[header.as_bytes(), &data].concat()));
+    let data: Vec<u8> = (0..6)
+        .flat_map(|v| (v as f32 * 0.5).to_le_bytes())
+        .collect();
+    let v = read(&put(
+        dir.path(),
+        "slice.mha",
+        &[header.as_bytes(), &data].concat(),
+    ));
     assert_eq!(v.dims, [3, 2, 1]);
     assert_close(column(&v, 0), [0.0, 1.0, 0.0], 1e-12, "i");
     assert_close(column(&v, 1), [1.0, 0.0, 0.0], 1e-12, "j");
@@ -650,7 +749,13 @@ fn nrrd_every_type_spelling_both_endians_raw_gzip_and_text() {
                     let endian_line = format!("endian: {endian}");
                     let encoding_line = format!("encoding: {encoding}");
                     let bytes = nrrd_file(
-                        &[&type_line, "dimension: 3", "sizes: 2 2 1", &endian_line, &encoding_line],
+                        &[
+                            &type_line,
+                            "dimension: 3",
+                            "sizes: 2 2 1",
+                            &endian_line,
+                            &encoding_line,
+                        ],
                         &payload,
                     );
                     n += 1;
@@ -699,7 +804,12 @@ fn nrrd_from_slicer_gzip_lps() {
     }
     assert_close(column(&v, 0), [0.0, 1.0, 0.0], 1e-12, "i");
     assert_close(column(&v, 1), [-1.0, 0.0, 0.0], 1e-12, "j");
-    assert_close(world(&v, 2, 1, 1), [-10.75, 21.5, -28.0], 1e-9, "voxel (2,1,1)");
+    assert_close(
+        world(&v, 2, 1, 1),
+        [-10.75, 21.5, -28.0],
+        1e-9,
+        "voxel (2,1,1)",
+    );
     assert_eq!(v.at(2, 1, 1), f32::from(values[2 + 3 * (1 + 2)]));
 }
 
@@ -727,15 +837,39 @@ fn nrrd_ras_and_las_are_converted_to_lps() {
     };
     // Voxel (2,1,3) in the file's space: (10,-20,30) + 2*(0,1.2,0) + (-0.9,0,0) + 3*(0,0,2.5)
     // = (9.1, -17.6, 37.5). RAS -> LPS negates x and y; LAS -> LPS negates y.
-    let ras = read(&put(dir.path(), "ras.nrrd", &file("right-anterior-superior")));
-    assert_close(world(&ras, 2, 1, 3), [-9.1, 17.6, 37.5], 1e-9, "RAS voxel (2,1,3)");
-    assert_close(world(&ras, 0, 0, 0), [-10.0, 20.0, 30.0], 1e-12, "RAS origin");
+    let ras = read(&put(
+        dir.path(),
+        "ras.nrrd",
+        &file("right-anterior-superior"),
+    ));
+    assert_close(
+        world(&ras, 2, 1, 3),
+        [-9.1, 17.6, 37.5],
+        1e-9,
+        "RAS voxel (2,1,3)",
+    );
+    assert_close(
+        world(&ras, 0, 0, 0),
+        [-10.0, 20.0, 30.0],
+        1e-12,
+        "RAS origin",
+    );
     assert_close(column(&ras, 0), [0.0, -1.0, 0.0], 1e-12, "RAS i");
     assert_eq!(ras.at(2, 1, 3), values[2 + 3 * (1 + 2 * 3)]);
     let las = read(&put(dir.path(), "las.nrrd", &file("LAS")));
-    assert_close(world(&las, 2, 1, 3), [9.1, 17.6, 37.5], 1e-9, "LAS voxel (2,1,3)");
+    assert_close(
+        world(&las, 2, 1, 3),
+        [9.1, 17.6, 37.5],
+        1e-9,
+        "LAS voxel (2,1,3)",
+    );
     let lps = read(&put(dir.path(), "lps.nrrd", &file("LPS")));
-    assert_close(world(&lps, 2, 1, 3), [9.1, -17.6, 37.5], 1e-9, "LPS voxel (2,1,3)");
+    assert_close(
+        world(&lps, 2, 1, 3),
+        [9.1, -17.6, 37.5],
+        1e-9,
+        "LPS voxel (2,1,3)",
+    );
     for space in ["scanner-xyz", "3D-right-handed"] {
         let v = read(&put(dir.path(), "frame.nrrd", &file(space)));
         assert_close(world(&v, 2, 1, 3), [9.1, -17.6, 37.5], 1e-9, space);
@@ -765,21 +899,39 @@ fn nhdr_with_detached_raw_line_and_byte_skips() {
         lines.join("\n") + "\n"
     };
     // Two lines, then three bytes, then the voxels.
-    put(dir.path(), "ct.raw", &[b"line one\nline two\nXYZ".as_slice(), &be].concat());
+    put(
+        dir.path(),
+        "ct.raw",
+        &[b"line one\nline two\nXYZ".as_slice(), &be].concat(),
+    );
     let a = read(&put(
         dir.path(),
         "ct.nhdr",
-        header(&["encoding: raw", "line skip: 2", "byte skip: 3", "data file: ct.raw"]).as_bytes(),
+        header(&[
+            "encoding: raw",
+            "line skip: 2",
+            "byte skip: 3",
+            "data file: ct.raw",
+        ])
+        .as_bytes(),
     ));
     // byte skip -1: the voxels end the file.
-    put(dir.path(), "sub/end.raw", &[b"seventeen bytes!!".as_slice(), &be].concat());
+    put(
+        dir.path(),
+        "sub/end.raw",
+        &[b"seventeen bytes!!".as_slice(), &be].concat(),
+    );
     let b = read(&put(
         dir.path(),
         "end.nhdr",
         header(&["encoding: raw", "byte skip: -1", "datafile: sub/end.raw"]).as_bytes(),
     ));
     // gzip: byte skip counts decompressed bytes.
-    put(dir.path(), "ct.raw.gz", &gzip(&[b"skip".as_slice(), &be].concat()));
+    put(
+        dir.path(),
+        "ct.raw.gz",
+        &gzip(&[b"skip".as_slice(), &be].concat()),
+    );
     let c = read(&put(
         dir.path(),
         "gz.nhdr",
@@ -787,7 +939,12 @@ fn nhdr_with_detached_raw_line_and_byte_skips() {
     ));
     for v in [&a, &b, &c] {
         assert_eq!(*v.data, expected);
-        assert_close(world(v, 1, 1, 1), [-3.5, -3.5, 13.0], 1e-12, "voxel (1,1,1)");
+        assert_close(
+            world(v, 1, 1, 1),
+            [-3.5, -3.5, 13.0],
+            1e-12,
+            "voxel (1,1,1)",
+        );
     }
 }
 
@@ -813,8 +970,17 @@ fn nrrd_spacings_axis_mins_centers_and_two_dimensions() {
     assert_close(v.origin_mm, [1.25, 2.5, 3.0], 1e-12, "origin");
 
     let bytes = nrrd_file(
-        &["type: float", "dimension: 2", "sizes: 3 2", "spacings: 0.5 0.25", "endian: little", "encoding: raw"],
-        &(0..6).flat_map(|v| (v as f32).to_le_bytes()).collect::<Vec<_>>(),
+        &[
+            "type: float",
+            "dimension: 2",
+            "sizes: 3 2",
+            "spacings: 0.5 0.25",
+            "endian: little",
+            "encoding: raw",
+        ],
+        &(0..6)
+            .flat_map(|v| (v as f32).to_le_bytes())
+            .collect::<Vec<_>>(),
     );
     let v = read(&put(dir.path(), "flat.nrrd", &bytes));
     assert_eq!(v.dims, [3, 2, 1]);
@@ -833,7 +999,9 @@ fn nrrd_spacings_axis_mins_centers_and_two_dimensions() {
             "endian: little",
             "encoding: raw",
         ],
-        &(0..6).flat_map(|v| (v as f32).to_le_bytes()).collect::<Vec<_>>(),
+        &(0..6)
+            .flat_map(|v| (v as f32).to_le_bytes())
+            .collect::<Vec<_>>(),
     );
     let v = read(&put(dir.path(), "plane.nrrd", &bytes));
     assert_eq!(v.spacing_mm, [2.0, 1.0, 1.0]);
@@ -847,18 +1015,30 @@ fn nrrd_spacings_axis_mins_centers_and_two_dimensions() {
 #[test]
 fn metaimage_truncated_data_says_expected_and_found() {
     let dir = tempfile::tempdir().unwrap();
-    let p = put(dir.path(), "short.mha", &[itk_mha(&[]).into_bytes(), vec![0; 10]].concat());
+    let p = put(
+        dir.path(),
+        "short.mha",
+        &[itk_mha(&[]).into_bytes(), vec![0; 10]].concat(),
+    );
     read_err(&p, &["truncated", "expected 16 bytes", "found 10"]);
 
     put(dir.path(), "short.raw", &[0; 5]);
-    let p = put(dir.path(), "short.mhd", itk_mha(&[("ElementDataFile", Some("short.raw"))]).as_bytes());
+    let p = put(
+        dir.path(),
+        "short.mhd",
+        itk_mha(&[("ElementDataFile", Some("short.raw"))]).as_bytes(),
+    );
     let m = read_err(&p, &["short.raw", "expected 16 bytes", "found 5"]);
     assert!(m.contains("short.mhd"), "{m}");
 
     let p = put(
         dir.path(),
         "end.mhd",
-        itk_mha(&[("ElementDataFile", Some("short.raw")), ("HeaderSize", Some("-1"))]).as_bytes(),
+        itk_mha(&[
+            ("ElementDataFile", Some("short.raw")),
+            ("HeaderSize", Some("-1")),
+        ])
+        .as_bytes(),
     );
     read_err(&p, &["short.raw", "expected 16 bytes", "found 5"]);
 
@@ -867,20 +1047,35 @@ fn metaimage_truncated_data_says_expected_and_found() {
     let p = put(
         dir.path(),
         "cut.mha",
-        &[itk_mha(&[("CompressedData", Some("True"))]).into_bytes(), z[..z.len() / 2].to_vec()].concat(),
+        &[
+            itk_mha(&[("CompressedData", Some("True"))]).into_bytes(),
+            z[..z.len() / 2].to_vec(),
+        ]
+        .concat(),
     );
     read_err(&p, &["zlib", "of 16 expected bytes"]);
     let p = put(
         dir.path(),
         "few.mha",
-        &[itk_mha(&[("CompressedData", Some("True"))]).into_bytes(), zlib(&shorts()[..8])].concat(),
+        &[
+            itk_mha(&[("CompressedData", Some("True"))]).into_bytes(),
+            zlib(&shorts()[..8]),
+        ]
+        .concat(),
     );
     read_err(&p, &["truncated", "expected 16 bytes, found 8"]);
     let p = put(
         dir.path(),
         "size.mha",
-        &[itk_mha(&[("CompressedData", Some("True")), ("CompressedDataSize", Some("5000"))]).into_bytes(), z.clone()]
-            .concat(),
+        &[
+            itk_mha(&[
+                ("CompressedData", Some("True")),
+                ("CompressedDataSize", Some("5000")),
+            ])
+            .into_bytes(),
+            z.clone(),
+        ]
+        .concat(),
     );
     read_err(&p, &["CompressedDataSize", "expected 5000 bytes"]);
 }
@@ -889,43 +1084,162 @@ fn metaimage_truncated_data_says_expected_and_found() {
 fn metaimage_header_errors_name_field_and_value() {
     let dir = tempfile::tempdir().unwrap();
     let cases: Vec<Case> = vec![
-        ("no_dims.mha", vec![("DimSize", None)], vec!["DimSize", "missing"]),
-        ("no_type.mha", vec![("ElementType", None)], vec!["ElementType", "missing"]),
-        ("no_ndims.mha", vec![("NDims", None)], vec!["NDims", "missing"]),
-        ("two.mha", vec![("DimSize", Some("2 3"))], vec!["DimSize", "`2 3`", "2 numbers", "NDims = 3"]),
-        ("sp2.mha", vec![("ElementSpacing", Some("1 1"))], vec!["ElementSpacing", "`1 1`"]),
-        ("tm.mha", vec![("TransformMatrix", Some("1 0 0 1"))], vec!["TransformMatrix", "4 numbers"]),
-        ("long.mha", vec![("ElementType", Some("MET_LONG"))], vec!["ElementType", "MET_LONG"]),
-        ("ulong.mha", vec![("ElementType", Some("MET_ULONG"))], vec!["ElementType", "MET_ULONG"]),
-        ("ll.mha", vec![("ElementType", Some("MET_LONG_LONG"))], vec!["ElementType", "MET_LONG_LONG"]),
-        ("arr.mha", vec![("ElementType", Some("MET_FLOAT_ARRAY"))], vec!["ElementType", "MET_FLOAT_ARRAY"]),
-        ("chan.mha", vec![("ElementNumberOfChannels", Some("3"))], vec!["ElementNumberOfChannels", "3 channels"]),
-        ("ovf.mha", vec![("DimSize", Some("4294967296 4294967296 4294967296"))], vec!["DimSize", "overflow"]),
         (
-            "ovfb.mha",
-            vec![("DimSize", Some("2147483648 2147483648 2")), ("ElementType", Some("MET_DOUBLE"))],
+            "no_dims.mha",
+            vec![("DimSize", None)],
+            vec!["DimSize", "missing"],
+        ),
+        (
+            "no_type.mha",
+            vec![("ElementType", None)],
+            vec!["ElementType", "missing"],
+        ),
+        (
+            "no_ndims.mha",
+            vec![("NDims", None)],
+            vec!["NDims", "missing"],
+        ),
+        (
+            "two.mha",
+            vec![("DimSize", Some("2 3"))],
+            vec!["DimSize", "`2 3`", "2 numbers", "NDims = 3"],
+        ),
+        (
+            "sp2.mha",
+            vec![("ElementSpacing", Some("1 1"))],
+            vec!["ElementSpacing", "`1 1`"],
+        ),
+        (
+            "tm.mha",
+            vec![("TransformMatrix", Some("1 0 0 1"))],
+            vec!["TransformMatrix", "4 numbers"],
+        ),
+        (
+            "long.mha",
+            vec![("ElementType", Some("MET_LONG"))],
+            vec!["ElementType", "MET_LONG"],
+        ),
+        (
+            "ulong.mha",
+            vec![("ElementType", Some("MET_ULONG"))],
+            vec!["ElementType", "MET_ULONG"],
+        ),
+        (
+            "ll.mha",
+            vec![("ElementType", Some("MET_LONG_LONG"))],
+            vec!["ElementType", "MET_LONG_LONG"],
+        ),
+        (
+            "arr.mha",
+            vec![("ElementType", Some("MET_FLOAT_ARRAY"))],
+            vec!["ElementType", "MET_FLOAT_ARRAY"],
+        ),
+        (
+            "chan.mha",
+            vec![("ElementNumberOfChannels", Some("3"))],
+            vec!["ElementNumberOfChannels", "3 channels"],
+        ),
+        (
+            "ovf.mha",
+            vec![("DimSize", Some("4294967296 4294967296 4294967296"))],
             vec!["DimSize", "overflow"],
         ),
-        ("zero.mha", vec![("DimSize", Some("0 2 2"))], vec!["DimSize", "`0`"]),
-        ("neg.mha", vec![("DimSize", Some("-2 2 2"))], vec!["DimSize", "`-2`"]),
-        ("sp0.mha", vec![("ElementSpacing", Some("1 0 1"))], vec!["ElementSpacing", "spacing 0"]),
-        ("spn.mha", vec![("ElementSpacing", Some("1 1 -2.5"))], vec!["ElementSpacing", "-2.5"]),
-        ("spnan.mha", vec![("ElementSpacing", Some("nan 1 1"))], vec!["ElementSpacing", "`nan`"]),
-        ("esz.mha", vec![("ElementSpacing", None), ("ElementSize", Some("1 0 1"))], vec!["ElementSize", "spacing 0"]),
-        ("sing.mha", vec![("TransformMatrix", Some("1 0 0 1 0 0 0 0 1"))], vec!["TransformMatrix", "singular"]),
-        ("zcol.mha", vec![("TransformMatrix", Some("0 0 0 0 1 0 0 0 1"))], vec!["TransformMatrix", "axis 0"]),
-        ("off.mha", vec![("Offset", Some("1 2 x"))], vec!["Offset", "`x`"]),
+        (
+            "ovfb.mha",
+            vec![
+                ("DimSize", Some("2147483648 2147483648 2")),
+                ("ElementType", Some("MET_DOUBLE")),
+            ],
+            vec!["DimSize", "overflow"],
+        ),
+        (
+            "zero.mha",
+            vec![("DimSize", Some("0 2 2"))],
+            vec!["DimSize", "`0`"],
+        ),
+        (
+            "neg.mha",
+            vec![("DimSize", Some("-2 2 2"))],
+            vec!["DimSize", "`-2`"],
+        ),
+        (
+            "sp0.mha",
+            vec![("ElementSpacing", Some("1 0 1"))],
+            vec!["ElementSpacing", "spacing 0"],
+        ),
+        (
+            "spn.mha",
+            vec![("ElementSpacing", Some("1 1 -2.5"))],
+            vec!["ElementSpacing", "-2.5"],
+        ),
+        (
+            "spnan.mha",
+            vec![("ElementSpacing", Some("nan 1 1"))],
+            vec!["ElementSpacing", "`nan`"],
+        ),
+        (
+            "esz.mha",
+            vec![("ElementSpacing", None), ("ElementSize", Some("1 0 1"))],
+            vec!["ElementSize", "spacing 0"],
+        ),
+        (
+            "sing.mha",
+            vec![("TransformMatrix", Some("1 0 0 1 0 0 0 0 1"))],
+            vec!["TransformMatrix", "singular"],
+        ),
+        (
+            "zcol.mha",
+            vec![("TransformMatrix", Some("0 0 0 0 1 0 0 0 1"))],
+            vec!["TransformMatrix", "axis 0"],
+        ),
+        (
+            "off.mha",
+            vec![("Offset", Some("1 2 x"))],
+            vec!["Offset", "`x`"],
+        ),
         ("nd4.mha", vec![("NDims", Some("4"))], vec!["NDims", "`4`"]),
-        ("hs.mha", vec![("HeaderSize", Some("-2"))], vec!["HeaderSize", "-2"]),
-        ("list.mha", vec![("ElementDataFile", Some("LIST"))], vec!["ElementDataFile", "LIST"]),
-        ("pat.mha", vec![("ElementDataFile", Some("slice%03d.raw 1 10 1"))], vec!["ElementDataFile", "slice%03d.raw"]),
-        ("gone.mha", vec![("ElementDataFile", Some("nothere.raw"))], vec!["ElementDataFile", "nothere.raw"]),
-        ("ascii.mha", vec![("BinaryData", Some("False"))], vec!["BinaryData", "False"]),
-        ("obj.mha", vec![("ObjectType", Some("Tube"))], vec!["ObjectType", "Tube"]),
-        ("bool.mha", vec![("CompressedData", Some("Maybe"))], vec!["CompressedData", "Maybe"]),
+        (
+            "hs.mha",
+            vec![("HeaderSize", Some("-2"))],
+            vec!["HeaderSize", "-2"],
+        ),
+        (
+            "list.mha",
+            vec![("ElementDataFile", Some("LIST"))],
+            vec!["ElementDataFile", "LIST"],
+        ),
+        (
+            "pat.mha",
+            vec![("ElementDataFile", Some("slice%03d.raw 1 10 1"))],
+            vec!["ElementDataFile", "slice%03d.raw"],
+        ),
+        (
+            "gone.mha",
+            vec![("ElementDataFile", Some("nothere.raw"))],
+            vec!["ElementDataFile", "nothere.raw"],
+        ),
+        (
+            "ascii.mha",
+            vec![("BinaryData", Some("False"))],
+            vec!["BinaryData", "False"],
+        ),
+        (
+            "obj.mha",
+            vec![("ObjectType", Some("Tube"))],
+            vec!["ObjectType", "Tube"],
+        ),
+        (
+            "bool.mha",
+            vec![("CompressedData", Some("Maybe"))],
+            vec!["CompressedData", "Maybe"],
+        ),
     ];
     for (name, edits, needles) in cases {
-        let p = put(dir.path(), name, &[itk_mha(&edits).into_bytes(), shorts()].concat());
+        let p = put(
+            dir.path(),
+            name,
+            &[itk_mha(&edits).into_bytes(), shorts()].concat(),
+        );
         read_err(&p, &needles);
     }
 }
@@ -933,15 +1247,30 @@ fn metaimage_header_errors_name_field_and_value() {
 #[test]
 fn metaimage_non_finite_voxels_and_non_headers_are_rejected() {
     let dir = tempfile::tempdir().unwrap();
-    for (name, bad, needle) in [("nan.mha", f32::NAN, "NaN"), ("inf.mha", f32::INFINITY, "inf")] {
+    for (name, bad, needle) in [
+        ("nan.mha", f32::NAN, "NaN"),
+        ("inf.mha", f32::INFINITY, "inf"),
+    ] {
         let mut data = [1.0f32; 8];
         data[1] = bad;
         let bytes: Vec<u8> = data.iter().flat_map(|v| v.to_le_bytes()).collect();
-        let p = put(dir.path(), name, &[itk_mha(&[("ElementType", Some("MET_FLOAT"))]).into_bytes(), bytes].concat());
+        let p = put(
+            dir.path(),
+            name,
+            &[
+                itk_mha(&[("ElementType", Some("MET_FLOAT"))]).into_bytes(),
+                bytes,
+            ]
+            .concat(),
+        );
         read_err(&p, &["data", "(1, 0, 0)", needle, "not finite"]);
     }
     // Without ElementDataFile the header never ends.
-    let p = put(dir.path(), "no_file.mha", itk_mha(&[("ElementDataFile", None)]).as_bytes());
+    let p = put(
+        dir.path(),
+        "no_file.mha",
+        itk_mha(&[("ElementDataFile", None)]).as_bytes(),
+    );
     read_err(&p, &["ElementDataFile", "missing"]);
     let p = put(dir.path(), "junk.mha", &[0u8, 159, 146, 150, 255, 0, 1, 2]);
     read_err(&p, &["not"]);
@@ -963,24 +1292,58 @@ fn nrrd_truncated_data_says_expected_and_found() {
     read_err(&p, &["truncated", "expected 16 bytes", "found 10"]);
 
     put(dir.path(), "short.raw", &[0; 5]);
-    let p = put(dir.path(), "short.nhdr", &nrrd_edit(&[("data file", Some("short.raw"))], &[]));
+    let p = put(
+        dir.path(),
+        "short.nhdr",
+        &nrrd_edit(&[("data file", Some("short.raw"))], &[]),
+    );
     read_err(&p, &["short.raw", "expected 16 bytes", "found 5"]);
-    let p =
-        put(dir.path(), "end.nhdr", &nrrd_edit(&[("data file", Some("short.raw")), ("byte skip", Some("-1"))], &[]));
+    let p = put(
+        dir.path(),
+        "end.nhdr",
+        &nrrd_edit(
+            &[("data file", Some("short.raw")), ("byte skip", Some("-1"))],
+            &[],
+        ),
+    );
     read_err(&p, &["short.raw", "expected 16 bytes", "found 5"]);
 
     let z = gzip(&shorts());
-    let p = put(dir.path(), "cut.nrrd", &nrrd_edit(&[("encoding", Some("gzip"))], &z[..z.len() / 2]));
+    let p = put(
+        dir.path(),
+        "cut.nrrd",
+        &nrrd_edit(&[("encoding", Some("gzip"))], &z[..z.len() / 2]),
+    );
     read_err(&p, &["gzip", "of 16 expected bytes"]);
-    let p = put(dir.path(), "few.nrrd", &nrrd_edit(&[("encoding", Some("gzip"))], &gzip(&shorts()[..6])));
+    let p = put(
+        dir.path(),
+        "few.nrrd",
+        &nrrd_edit(&[("encoding", Some("gzip"))], &gzip(&shorts()[..6])),
+    );
     read_err(&p, &["truncated", "expected 16 bytes, found 6"]);
-    let p = put(dir.path(), "few.txt.nrrd", &nrrd_edit(&[("encoding", Some("text"))], b"1 2 3"));
+    let p = put(
+        dir.path(),
+        "few.txt.nrrd",
+        &nrrd_edit(&[("encoding", Some("text"))], b"1 2 3"),
+    );
     read_err(&p, &["truncated", "expected 8 values, found 3"]);
-    let p = put(dir.path(), "word.nrrd", &nrrd_edit(&[("encoding", Some("text"))], b"1 2 x3 4 5 6 7 8"));
+    let p = put(
+        dir.path(),
+        "word.nrrd",
+        &nrrd_edit(&[("encoding", Some("text"))], b"1 2 x3 4 5 6 7 8"),
+    );
     read_err(&p, &["text", "`x3`"]);
-    let p = put(dir.path(), "range.nrrd", &nrrd_edit(&[("encoding", Some("text"))], b"1 2 3 4 5 6 7 40000"));
+    let p = put(
+        dir.path(),
+        "range.nrrd",
+        &nrrd_edit(&[("encoding", Some("text"))], b"1 2 3 4 5 6 7 40000"),
+    );
     read_err(&p, &["text", "`40000`"]);
-    let p = put(dir.path(), "lines.nrrd", &nrrd_edit(&[("line skip", Some("3"))], b"one line\n"));
+    let p = put(
+        dir.path(),
+        "lines.nrrd",
+        &nrrd_edit(&[("line skip", Some("3"))], b"one line\n"),
+    );
     read_err(&p, &["line skip 3"]);
 }
 
@@ -988,18 +1351,66 @@ fn nrrd_truncated_data_says_expected_and_found() {
 fn nrrd_header_errors_name_field_and_value() {
     let dir = tempfile::tempdir().unwrap();
     let cases: Vec<Case> = vec![
-        ("no_sizes.nrrd", vec![("sizes", None)], vec!["sizes", "missing"]),
-        ("no_type.nrrd", vec![("type", None)], vec!["type", "missing"]),
-        ("no_enc.nrrd", vec![("encoding", None)], vec!["encoding", "missing"]),
-        ("no_dim.nrrd", vec![("dimension", None)], vec!["dimension", "missing"]),
-        ("no_endian.nrrd", vec![("endian", None)], vec!["endian", "missing"]),
-        ("sizes.nrrd", vec![("sizes", Some("2 2"))], vec!["sizes", "`2 2`", "2 entries"]),
-        ("i64.nrrd", vec![("type", Some("int64"))], vec!["type", "int64"]),
-        ("ll.nrrd", vec![("type", Some("long long"))], vec!["type", "long long"]),
-        ("block.nrrd", vec![("type", Some("block"))], vec!["type", "block"]),
-        ("bz.nrrd", vec![("encoding", Some("bzip2"))], vec!["encoding", "bzip2"]),
-        ("hex.nrrd", vec![("encoding", Some("hex"))], vec!["encoding", "hex"]),
-        ("endian.nrrd", vec![("endian", Some("middle"))], vec!["endian", "middle"]),
+        (
+            "no_sizes.nrrd",
+            vec![("sizes", None)],
+            vec!["sizes", "missing"],
+        ),
+        (
+            "no_type.nrrd",
+            vec![("type", None)],
+            vec!["type", "missing"],
+        ),
+        (
+            "no_enc.nrrd",
+            vec![("encoding", None)],
+            vec!["encoding", "missing"],
+        ),
+        (
+            "no_dim.nrrd",
+            vec![("dimension", None)],
+            vec!["dimension", "missing"],
+        ),
+        (
+            "no_endian.nrrd",
+            vec![("endian", None)],
+            vec!["endian", "missing"],
+        ),
+        (
+            "sizes.nrrd",
+            vec![("sizes", Some("2 2"))],
+            vec!["sizes", "`2 2`", "2 entries"],
+        ),
+        (
+            "i64.nrrd",
+            vec![("type", Some("int64"))],
+            vec!["type", "int64"],
+        ),
+        (
+            "ll.nrrd",
+            vec![("type", Some("long long"))],
+            vec!["type", "long long"],
+        ),
+        (
+            "block.nrrd",
+            vec![("type", Some("block"))],
+            vec!["type", "block"],
+        ),
+        (
+            "bz.nrrd",
+            vec![("encoding", Some("bzip2"))],
+            vec!["encoding", "bzip2"],
+        ),
+        (
+            "hex.nrrd",
+            vec![("encoding", Some("hex"))],
+            vec!["encoding", "hex"],
+        ),
+        (
+            "endian.nrrd",
+            vec![("endian", Some("middle"))],
+            vec!["endian", "middle"],
+        ),
         (
             "vector.nrrd",
             vec![
@@ -1010,11 +1421,23 @@ fn nrrd_header_errors_name_field_and_value() {
             ],
             vec!["kinds", "axis 0", "`vector`", "not spatial"],
         ),
-        ("rgb.nrrd", vec![("kinds", Some("domain domain RGB-color"))], vec!["kinds", "axis 2", "RGB-color"]),
-        ("kinds2.nrrd", vec![("kinds", Some("domain domain"))], vec!["kinds", "2 entries"]),
+        (
+            "rgb.nrrd",
+            vec![("kinds", Some("domain domain RGB-color"))],
+            vec!["kinds", "axis 2", "RGB-color"],
+        ),
+        (
+            "kinds2.nrrd",
+            vec![("kinds", Some("domain domain"))],
+            vec!["kinds", "2 entries"],
+        ),
         (
             "dim4.nrrd",
-            vec![("dimension", Some("4")), ("sizes", Some("2 2 2 2")), ("kinds", None)],
+            vec![
+                ("dimension", Some("4")),
+                ("sizes", Some("2 2 2 2")),
+                ("kinds", None),
+            ],
             vec!["dimension", "4"],
         ),
         (
@@ -1022,39 +1445,99 @@ fn nrrd_header_errors_name_field_and_value() {
             vec![("space directions", Some("(1,0,0) none (0,0,1)"))],
             vec!["space directions", "axis 1", "none"],
         ),
-        ("dirs2.nrrd", vec![("space directions", Some("(1,0,0) (0,1,0)"))], vec!["space directions", "2 entries"]),
+        (
+            "dirs2.nrrd",
+            vec![("space directions", Some("(1,0,0) (0,1,0)"))],
+            vec!["space directions", "2 entries"],
+        ),
         (
             "comp.nrrd",
             vec![("space directions", Some("(1,0) (0,1,0) (0,0,1)"))],
             vec!["space directions", "2 components"],
         ),
-        ("nanv.nrrd", vec![("space directions", Some("(nan,0,0) (0,1,0) (0,0,1)"))], vec!["space directions", "`nan`"]),
-        ("zerov.nrrd", vec![("space directions", Some("(0,0,0) (0,1,0) (0,0,1)"))], vec!["space directions", "axis 0"]),
+        (
+            "nanv.nrrd",
+            vec![("space directions", Some("(nan,0,0) (0,1,0) (0,0,1)"))],
+            vec!["space directions", "`nan`"],
+        ),
+        (
+            "zerov.nrrd",
+            vec![("space directions", Some("(0,0,0) (0,1,0) (0,0,1)"))],
+            vec!["space directions", "axis 0"],
+        ),
         (
             "sing.nrrd",
             vec![("space directions", Some("(1,0,0) (2,0,0) (0,0,1)"))],
             vec!["space directions", "singular"],
         ),
-        ("ovf.nrrd", vec![("sizes", Some("4294967296 4294967296 4294967296"))], vec!["sizes", "overflow"]),
-        ("zero.nrrd", vec![("sizes", Some("2 0 2"))], vec!["sizes", "`0`"]),
+        (
+            "ovf.nrrd",
+            vec![("sizes", Some("4294967296 4294967296 4294967296"))],
+            vec!["sizes", "overflow"],
+        ),
+        (
+            "zero.nrrd",
+            vec![("sizes", Some("2 0 2"))],
+            vec!["sizes", "`0`"],
+        ),
         (
             "sp0.nrrd",
-            vec![("space directions", None), ("space", None), ("spacings", Some("1 0 1"))],
+            vec![
+                ("space directions", None),
+                ("space", None),
+                ("spacings", Some("1 0 1")),
+            ],
             vec!["spacings", "spacing 0"],
         ),
         (
             "spnan.nrrd",
-            vec![("space directions", None), ("space", None), ("spacings", Some("nan 1 1"))],
+            vec![
+                ("space directions", None),
+                ("space", None),
+                ("spacings", Some("nan 1 1")),
+            ],
             vec!["spacings", "NaN"],
         ),
-        ("origin.nrrd", vec![("space origin", Some("(0,0)"))], vec!["space origin", "2 components"]),
-        ("space.nrrd", vec![("space", Some("3D-left-handed"))], vec!["space", "3D-left-handed"]),
-        ("units.nrrd", vec![("space units", Some("\"cm\" \"cm\" \"cm\""))], vec!["space units", "cm"]),
-        ("gone.nrrd", vec![("data file", Some("missing.raw"))], vec!["data file", "missing.raw"]),
-        ("list.nrrd", vec![("data file", Some("LIST"))], vec!["data file", "LIST"]),
-        ("pat.nrrd", vec![("data file", Some("slice%03d.raw 1 8 1"))], vec!["data file", "slice%03d.raw"]),
-        ("bskip.nrrd", vec![("encoding", Some("gzip")), ("byte skip", Some("-1"))], vec!["byte skip", "-1"]),
-        ("lskip.nrrd", vec![("line skip", Some("-1"))], vec!["line skip", "-1"]),
+        (
+            "origin.nrrd",
+            vec![("space origin", Some("(0,0)"))],
+            vec!["space origin", "2 components"],
+        ),
+        (
+            "space.nrrd",
+            vec![("space", Some("3D-left-handed"))],
+            vec!["space", "3D-left-handed"],
+        ),
+        (
+            "units.nrrd",
+            vec![("space units", Some("\"cm\" \"cm\" \"cm\""))],
+            vec!["space units", "cm"],
+        ),
+        (
+            "gone.nrrd",
+            vec![("data file", Some("missing.raw"))],
+            vec!["data file", "missing.raw"],
+        ),
+        (
+            "list.nrrd",
+            vec![("data file", Some("LIST"))],
+            vec!["data file", "LIST"],
+        ),
+        (
+            "pat.nrrd",
+            vec![("data file", Some("slice%03d.raw 1 8 1"))],
+            vec!["data file", "slice%03d.raw"],
+        ),
+        (
+            "bskip.nrrd",
+            vec![("encoding", Some("gzip")), ("byte skip", Some("-1"))],
+            vec!["byte skip", "-1"],
+        ),
+        (
+            "lskip.nrrd",
+            vec![("line skip", Some("-1"))],
+            vec!["line skip", "-1"],
+        ),
     ];
     for (name, edits, needles) in cases {
         let p = put(dir.path(), name, &nrrd_edit(&edits, &shorts()));
@@ -1068,7 +1551,11 @@ fn nrrd_non_finite_voxels_and_non_headers_are_rejected() {
     let mut data = [1.0f32; 8];
     data[6] = f32::NAN;
     let bytes: Vec<u8> = data.iter().flat_map(|v| v.to_le_bytes()).collect();
-    let p = put(dir.path(), "nan.nrrd", &nrrd_edit(&[("type", Some("float"))], &bytes));
+    let p = put(
+        dir.path(),
+        "nan.nrrd",
+        &nrrd_edit(&[("type", Some("float"))], &bytes),
+    );
     read_err(&p, &["data", "(0, 1, 1)", "NaN", "not finite"]);
     let p = put(dir.path(), "magic.nrrd", b"NRRX0004\ntype: short\n\n");
     read_err(&p, &["not a NRRD file", "NRRX0004"]);

@@ -41,7 +41,9 @@ struct Recorder {
 }
 impl Progress for Recorder {
     fn start(&self, what: &str, total: u64) {
-        self.events.borrow_mut().push((format!("start {what}"), total));
+        self.events
+            .borrow_mut()
+            .push((format!("start {what}"), total));
     }
     fn advance(&self, done: u64) {
         self.events.borrow_mut().push(("advance".into(), done));
@@ -63,8 +65,10 @@ impl Nii {
         let path = dir.join(name);
         let bytes = self.bytes(data);
         if name.ends_with(".gz") {
-            let mut gz =
-                flate2::write::GzEncoder::new(std::fs::File::create(&path).unwrap(), flate2::Compression::default());
+            let mut gz = flate2::write::GzEncoder::new(
+                std::fs::File::create(&path).unwrap(),
+                flate2::Compression::default(),
+            );
             gz.write_all(&bytes).unwrap();
             gz.finish().unwrap();
         } else {
@@ -80,7 +84,10 @@ fn f32_bytes(v: &[f32]) -> Vec<u8> {
 
 /// RAS affine rows applied to an index, then to LPS by negating x and y.
 fn lps_from_ras(srow: &[[f64; 4]; 3], ijk: [f64; 3]) -> Vec3 {
-    let ras: Vec<f64> = srow.iter().map(|r| r[0] * ijk[0] + r[1] * ijk[1] + r[2] * ijk[2] + r[3]).collect();
+    let ras: Vec<f64> = srow
+        .iter()
+        .map(|r| r[0] * ijk[0] + r[1] * ijk[1] + r[2] * ijk[2] + r[3])
+        .collect();
     [-ras[0], -ras[1], ras[2]]
 }
 
@@ -91,17 +98,31 @@ fn nifti_float32_sform_values_and_order() {
     let values: Vec<f32> = (0..12).map(|v| v as f32 * 1.5 - 3.0).collect();
     let mut h = Nii::new(dims, 16, 32);
     h.sform_code = 1;
-    h.srow = [[0.5, 0.0, 0.0, 10.0], [0.0, 0.75, 0.0, -20.0], [0.0, 0.0, 2.0, 30.0]];
+    h.srow = [
+        [0.5, 0.0, 0.0, 10.0],
+        [0.0, 0.75, 0.0, -20.0],
+        [0.0, 0.0, 2.0, 30.0],
+    ];
     let path = h.write(dir.path(), "f.nii", &f32_bytes(&values));
     let rec = Recorder::default();
     let v = read_volume(&path, &rec).unwrap();
     assert_eq!(v.dims, [3, 2, 2]);
     assert_eq!(v.units, Units::Hounsfield);
-    assert_eq!(v.data.as_slice(), values.as_slice(), "x fastest, as in the file");
+    assert_eq!(
+        v.data.as_slice(),
+        values.as_slice(),
+        "x fastest, as in the file"
+    );
     assert_eq!(v.spacing_mm, [0.5, 0.75, 2.0]);
     assert_close(v.origin_mm, [-10.0, 20.0, 30.0]);
-    assert_eq!(v.direction, [[-1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]]);
-    assert_close(v.world_from_index().apply([2.0, 1.0, 1.0]), [-11.0, 19.25, 32.0]);
+    assert_eq!(
+        v.direction,
+        [[-1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]]
+    );
+    assert_close(
+        v.world_from_index().apply([2.0, 1.0, 1.0]),
+        [-11.0, 19.25, 32.0],
+    );
 
     let events = rec.events.borrow();
     assert_eq!(events[0].0, "start reading NIfTI");
@@ -141,17 +162,28 @@ fn nifti_every_supported_datatype() {
         (2, 8, &vals, |v| vec![v as u8]),
         (256, 8, &signed, |v| (v as i8).to_le_bytes().to_vec()),
         (4, 16, &signed, |v| (v as i16).to_le_bytes().to_vec()),
-        (512, 16, &vals, |v| ((v as u16) + 60000).to_le_bytes().to_vec()),
-        (8, 32, &signed, |v| ((v as i32) * 100000).to_le_bytes().to_vec()),
-        (768, 32, &vals, |v| ((v as u32) + 4_000_000_000).to_le_bytes().to_vec()),
-        (16, 32, &signed, |v| (v as f32 + 0.25).to_le_bytes().to_vec()),
+        (512, 16, &vals, |v| {
+            ((v as u16) + 60000).to_le_bytes().to_vec()
+        }),
+        (8, 32, &signed, |v| {
+            ((v as i32) * 100000).to_le_bytes().to_vec()
+        }),
+        (768, 32, &vals, |v| {
+            ((v as u32) + 4_000_000_000).to_le_bytes().to_vec()
+        }),
+        (16, 32, &signed, |v| {
+            (v as f32 + 0.25).to_le_bytes().to_vec()
+        }),
         (64, 64, &signed, |v| (v + 0.125).to_le_bytes().to_vec()),
     ];
     for (code, bitpix, input, enc) in cases {
         let bytes: Vec<u8> = input.iter().flat_map(|&v| enc(v)).collect();
         let h = Nii::new([2, 2, 1], code, bitpix);
-        let v = read_volume(&h.write(dir.path(), &format!("t{code}.nii"), &bytes), &Quiet)
-            .unwrap_or_else(|e| panic!("datatype {code}: {e}"));
+        let v = read_volume(
+            &h.write(dir.path(), &format!("t{code}.nii"), &bytes),
+            &Quiet,
+        )
+        .unwrap_or_else(|e| panic!("datatype {code}: {e}"));
         let want: Vec<f32> = input
             .iter()
             .map(|&x| match code {
@@ -180,11 +212,18 @@ fn nifti_qform_with_qfac_minus_one() {
     let path = h.write(dir.path(), "q.nii", &f32_bytes(&[0.0; 24]));
     let v = read_volume(&path, &Quiet).unwrap();
     // RAS = R diag(2, 3, -4) [i j k] + t = (-3j + 10, 2i + 20, -4k + 30).
-    let ras = [[0.0, -3.0, 0.0, 10.0], [2.0, 0.0, 0.0, 20.0], [0.0, 0.0, -4.0, 30.0]];
+    let ras = [
+        [0.0, -3.0, 0.0, 10.0],
+        [2.0, 0.0, 0.0, 20.0],
+        [0.0, 0.0, -4.0, 30.0],
+    ];
     for ijk in [[0.0, 0.0, 0.0], [1.0, 2.0, 3.0], [1.0, 0.0, 2.0]] {
         assert_close(v.world_from_index().apply(ijk), lps_from_ras(&ras, ijk));
     }
-    assert_eq!(v.spacing_mm.map(|s| (s * 1e6).round() / 1e6), [2.0, 3.0, 4.0]);
+    assert_eq!(
+        v.spacing_mm.map(|s| (s * 1e6).round() / 1e6),
+        [2.0, 3.0, 4.0]
+    );
     // RAS->LPS keeps handedness; qfac = -1 makes the index grid left-handed.
     assert!((v.world_from_index().determinant() + 24.0).abs() < 1e-4);
 }
@@ -199,12 +238,18 @@ fn nifti_pixdim_only_in_metres() {
     let s = v.spacing_mm.map(|s| (s * 1e6).round() / 1e6);
     assert_eq!(s, [1.5, 2.0, 2.5]);
     assert_close(v.origin_mm, [0.0; 3]);
-    assert_close(v.world_from_index().apply([1.0, 1.0, 1.0]), [-1.5, -2.0, 2.5]);
+    assert_close(
+        v.world_from_index().apply([1.0, 1.0, 1.0]),
+        [-1.5, -2.0, 2.5],
+    );
 
     h.xyzt_units = 3; // micrometres
     h.pixdim = [1.0, 500.0, 500.0, 1000.0, 0.0, 0.0, 0.0, 0.0];
     let v = read_volume(&h.write(dir.path(), "u.nii", &f32_bytes(&[0.0; 8])), &Quiet).unwrap();
-    assert_eq!(v.spacing_mm.map(|s| (s * 1e6).round() / 1e6), [0.5, 0.5, 1.0]);
+    assert_eq!(
+        v.spacing_mm.map(|s| (s * 1e6).round() / 1e6),
+        [0.5, 0.5, 1.0]
+    );
 }
 
 #[test]
@@ -215,13 +260,28 @@ fn nifti_flipped_sheared_sform_places_every_voxel() {
     let mut h = Nii::new(dims, 16, 32);
     h.sform_code = 2;
     // x flipped, y and z axes swapped with z flipped, plus a shear: far from identity.
-    let srow = [[-2.0, 0.0, 0.0, 50.0], [0.0, 0.0, 3.0, -20.0], [0.0, -1.5, 0.5, 10.0]];
+    let srow = [
+        [-2.0, 0.0, 0.0, 50.0],
+        [0.0, 0.0, 3.0, -20.0],
+        [0.0, -1.5, 0.5, 10.0],
+    ];
     h.srow = srow.map(|r| r.map(|v| v as f32));
     // A qform that disagrees: the sform must win.
     h.qform_code = 1;
     h.qoffset = [999.0, 999.0, 999.0];
-    let v = read_volume(&h.write(dir.path(), "flip.nii", &f32_bytes(&values)), &Quiet).unwrap();
-    for (i, j, k) in [(0, 0, 0), (2, 0, 0), (0, 3, 0), (0, 0, 1), (2, 3, 1), (1, 2, 1)] {
+    let v = read_volume(
+        &h.write(dir.path(), "flip.nii", &f32_bytes(&values)),
+        &Quiet,
+    )
+    .unwrap();
+    for (i, j, k) in [
+        (0, 0, 0),
+        (2, 0, 0),
+        (0, 3, 0),
+        (0, 0, 1),
+        (2, 3, 1),
+        (1, 2, 1),
+    ] {
         let ijk = [i as f64, j as f64, k as f64];
         assert_close(v.world_from_index().apply(ijk), lps_from_ras(&srow, ijk));
         assert_eq!(v.at(i, j, k), (i + 3 * (j + 4 * k)) as f32);
@@ -235,14 +295,22 @@ fn nifti_gz_and_4d_single_volume() {
     let mut h = Nii::new([2, 2, 2], 16, 32);
     h.pixdim[1] = 0.8;
     let plain = read_volume(&h.write(dir.path(), "a.nii", &f32_bytes(&values)), &Quiet).unwrap();
-    let gz = read_volume(&h.write(dir.path(), "a.nii.gz", &f32_bytes(&values)), &Quiet).unwrap();
+    let gz = read_volume(
+        &h.write(dir.path(), "a.nii.gz", &f32_bytes(&values)),
+        &Quiet,
+    )
+    .unwrap();
     assert_eq!(gz.data, plain.data);
     assert_eq!(gz.spacing_mm, plain.spacing_mm);
     assert_eq!(gz.spacing_mm[0], 0.800000011920929);
 
     h.dim[0] = 4;
     h.dim[4] = 1;
-    let v = read_volume(&h.write(dir.path(), "t.nii.gz", &f32_bytes(&values)), &Quiet).unwrap();
+    let v = read_volume(
+        &h.write(dir.path(), "t.nii.gz", &f32_bytes(&values)),
+        &Quiet,
+    )
+    .unwrap();
     assert_eq!(v.dims, [2, 2, 2]);
     assert_eq!(v.data, plain.data);
 }
@@ -252,35 +320,65 @@ fn nifti_errors() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let h = Nii::new([2, 2, 2], 1024, 64);
-    let e =
-        assert_err(read_volume(&h.write(d, "i64.nii", &[0; 64]), &Quiet), &["i64.nii", "datatype", "1024", "int64"]);
+    let e = assert_err(
+        read_volume(&h.write(d, "i64.nii", &[0; 64]), &Quiet),
+        &["i64.nii", "datatype", "1024", "int64"],
+    );
     assert!(e.contains("not supported"));
 
     let mut h = Nii::new([2, 2, 2], 16, 32);
     h.dim[0] = 4;
     h.dim[4] = 2;
-    assert_err(read_volume(&h.write(d, "two.nii", &[0; 64]), &Quiet), &["two.nii", "dim", "2 volumes"]);
+    assert_err(
+        read_volume(&h.write(d, "two.nii", &[0; 64]), &Quiet),
+        &["two.nii", "dim", "2 volumes"],
+    );
 
     let h = Nii::new([2, 2, 2], 16, 32);
-    assert_err(read_volume(&h.write(d, "short.nii", &[0; 20]), &Quiet), &["short.nii", "truncated", "20 of 32 bytes"]);
-    assert_err(read_volume(&h.write(d, "short.nii.gz", &[0; 20]), &Quiet), &["short.nii.gz", "truncated"]);
+    assert_err(
+        read_volume(&h.write(d, "short.nii", &[0; 20]), &Quiet),
+        &["short.nii", "truncated", "20 of 32 bytes"],
+    );
+    assert_err(
+        read_volume(&h.write(d, "short.nii.gz", &[0; 20]), &Quiet),
+        &["short.nii.gz", "truncated"],
+    );
     std::fs::write(d.join("hdr.nii"), &h.bytes(&[])[..200]).unwrap();
-    assert_err(read_volume(&d.join("hdr.nii"), &Quiet), &["hdr.nii", "header", "200 of 348"]);
+    assert_err(
+        read_volume(&d.join("hdr.nii"), &Quiet),
+        &["hdr.nii", "header", "200 of 348"],
+    );
     let mut bad = h.bytes(&[0; 32]);
     bad[344..348].copy_from_slice(b"xyz\0");
     std::fs::write(d.join("magic.nii"), bad).unwrap();
-    assert_err(read_volume(&d.join("magic.nii"), &Quiet), &["magic.nii", "magic"]);
+    assert_err(
+        read_volume(&d.join("magic.nii"), &Quiet),
+        &["magic.nii", "magic"],
+    );
 
     let mut h = Nii::new([2, 2, 2], 16, 32);
     h.pixdim[2] = 0.0;
-    assert_err(read_volume(&h.write(d, "zero.nii", &[0; 32]), &Quiet), &["zero.nii", "pixdim[2]", "0"]);
+    assert_err(
+        read_volume(&h.write(d, "zero.nii", &[0; 32]), &Quiet),
+        &["zero.nii", "pixdim[2]", "0"],
+    );
     let mut h = Nii::new([2, 2, 2], 16, 32);
     h.sform_code = 1;
-    h.srow = [[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]];
-    assert_err(read_volume(&h.write(d, "sing.nii", &[0; 32]), &Quiet), &["sing.nii", "sform", "axis 1"]);
+    h.srow = [
+        [1.0, 0.0, 0.0, 0.0],
+        [0.0, 0.0, 0.0, 0.0],
+        [0.0, 0.0, 1.0, 0.0],
+    ];
+    assert_err(
+        read_volume(&h.write(d, "sing.nii", &[0; 32]), &Quiet),
+        &["sing.nii", "sform", "axis 1"],
+    );
     let h = Nii::new([2, 2, 2], 16, 32);
     let nan = f32_bytes(&[0.0, 0.0, f32::NAN, 0.0, 0.0, 0.0, 0.0, 0.0]);
-    assert_err(read_volume(&h.write(d, "nan.nii", &nan), &Quiet), &["nan.nii", "data", "(0, 1, 0)"]);
+    assert_err(
+        read_volume(&h.write(d, "nan.nii", &nan), &Quiet),
+        &["nan.nii", "data", "(0, 1, 0)"],
+    );
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -332,33 +430,111 @@ impl Slice {
     }
 
     fn build(&self) -> InMemDicomObject {
-        let ds = |v: &[f64]| PrimitiveValue::Strs(v.iter().map(|x| format!("{x}")).collect::<Vec<_>>().into());
+        let ds = |v: &[f64]| {
+            PrimitiveValue::Strs(v.iter().map(|x| format!("{x}")).collect::<Vec<_>>().into())
+        };
         let mut o = InMemDicomObject::new_empty();
         let uid = format!("2.25.{}{}", self.series.len(), self.instance + 1000);
-        o.put(DataElement::new(tags::SOP_CLASS_UID, VR::UI, PrimitiveValue::from(uids::CT_IMAGE_STORAGE)));
-        o.put(DataElement::new(tags::SOP_INSTANCE_UID, VR::UI, PrimitiveValue::from(uid)));
-        o.put(DataElement::new(tags::MODALITY, VR::CS, PrimitiveValue::from("CT")));
-        o.put(DataElement::new(tags::SERIES_INSTANCE_UID, VR::UI, PrimitiveValue::from(self.series.as_str())));
+        o.put(DataElement::new(
+            tags::SOP_CLASS_UID,
+            VR::UI,
+            PrimitiveValue::from(uids::CT_IMAGE_STORAGE),
+        ));
+        o.put(DataElement::new(
+            tags::SOP_INSTANCE_UID,
+            VR::UI,
+            PrimitiveValue::from(uid),
+        ));
+        o.put(DataElement::new(
+            tags::MODALITY,
+            VR::CS,
+            PrimitiveValue::from("CT"),
+        ));
+        o.put(DataElement::new(
+            tags::SERIES_INSTANCE_UID,
+            VR::UI,
+            PrimitiveValue::from(self.series.as_str()),
+        ));
         o.put(DataElement::new(
             tags::SERIES_DESCRIPTION,
             VR::LO,
             PrimitiveValue::from(format!("desc {}", self.series)),
         ));
-        o.put(DataElement::new(tags::INSTANCE_NUMBER, VR::IS, PrimitiveValue::from(self.instance.to_string())));
-        o.put(DataElement::new(tags::SLICE_THICKNESS, VR::DS, PrimitiveValue::from("2.5")));
-        o.put(DataElement::new(tags::IMAGE_POSITION_PATIENT, VR::DS, ds(&self.position)));
-        o.put(DataElement::new(tags::IMAGE_ORIENTATION_PATIENT, VR::DS, ds(&self.orientation)));
-        o.put(DataElement::new(tags::SAMPLES_PER_PIXEL, VR::US, PrimitiveValue::from(1u16)));
-        o.put(DataElement::new(tags::PHOTOMETRIC_INTERPRETATION, VR::CS, PrimitiveValue::from("MONOCHROME2")));
-        o.put(DataElement::new(tags::ROWS, VR::US, PrimitiveValue::from(self.rows)));
-        o.put(DataElement::new(tags::COLUMNS, VR::US, PrimitiveValue::from(self.cols)));
-        o.put(DataElement::new(tags::PIXEL_SPACING, VR::DS, ds(&self.spacing)));
-        o.put(DataElement::new(tags::BITS_ALLOCATED, VR::US, PrimitiveValue::from(self.bits_allocated)));
-        o.put(DataElement::new(tags::BITS_STORED, VR::US, PrimitiveValue::from(self.bits_stored)));
-        o.put(DataElement::new(tags::HIGH_BIT, VR::US, PrimitiveValue::from(self.bits_stored - 1)));
-        o.put(DataElement::new(tags::PIXEL_REPRESENTATION, VR::US, PrimitiveValue::from(self.signed as u16)));
-        o.put(DataElement::new(tags::RESCALE_INTERCEPT, VR::DS, ds(&[self.intercept])));
-        o.put(DataElement::new(tags::RESCALE_SLOPE, VR::DS, ds(&[self.slope])));
+        o.put(DataElement::new(
+            tags::INSTANCE_NUMBER,
+            VR::IS,
+            PrimitiveValue::from(self.instance.to_string()),
+        ));
+        o.put(DataElement::new(
+            tags::SLICE_THICKNESS,
+            VR::DS,
+            PrimitiveValue::from("2.5"),
+        ));
+        o.put(DataElement::new(
+            tags::IMAGE_POSITION_PATIENT,
+            VR::DS,
+            ds(&self.position),
+        ));
+        o.put(DataElement::new(
+            tags::IMAGE_ORIENTATION_PATIENT,
+            VR::DS,
+            ds(&self.orientation),
+        ));
+        o.put(DataElement::new(
+            tags::SAMPLES_PER_PIXEL,
+            VR::US,
+            PrimitiveValue::from(1u16),
+        ));
+        o.put(DataElement::new(
+            tags::PHOTOMETRIC_INTERPRETATION,
+            VR::CS,
+            PrimitiveValue::from("MONOCHROME2"),
+        ));
+        o.put(DataElement::new(
+            tags::ROWS,
+            VR::US,
+            PrimitiveValue::from(self.rows),
+        ));
+        o.put(DataElement::new(
+            tags::COLUMNS,
+            VR::US,
+            PrimitiveValue::from(self.cols),
+        ));
+        o.put(DataElement::new(
+            tags::PIXEL_SPACING,
+            VR::DS,
+            ds(&self.spacing),
+        ));
+        o.put(DataElement::new(
+            tags::BITS_ALLOCATED,
+            VR::US,
+            PrimitiveValue::from(self.bits_allocated),
+        ));
+        o.put(DataElement::new(
+            tags::BITS_STORED,
+            VR::US,
+            PrimitiveValue::from(self.bits_stored),
+        ));
+        o.put(DataElement::new(
+            tags::HIGH_BIT,
+            VR::US,
+            PrimitiveValue::from(self.bits_stored - 1),
+        ));
+        o.put(DataElement::new(
+            tags::PIXEL_REPRESENTATION,
+            VR::US,
+            PrimitiveValue::from(self.signed as u16),
+        ));
+        o.put(DataElement::new(
+            tags::RESCALE_INTERCEPT,
+            VR::DS,
+            ds(&[self.intercept]),
+        ));
+        o.put(DataElement::new(
+            tags::RESCALE_SLOPE,
+            VR::DS,
+            ds(&[self.slope]),
+        ));
         let pixel_data = match self.bits_allocated {
             8 => DataElement::new(
                 tags::PIXEL_DATA,
@@ -386,7 +562,10 @@ impl Slice {
 }
 
 fn write_dicom(obj: InMemDicomObject, ts: &str, path: &Path) -> PathBuf {
-    obj.with_meta(FileMetaTableBuilder::new().transfer_syntax(ts)).unwrap().write_to_file(path).unwrap();
+    obj.with_meta(FileMetaTableBuilder::new().transfer_syntax(ts))
+        .unwrap()
+        .write_to_file(path)
+        .unwrap();
     path.to_path_buf()
 }
 
@@ -403,7 +582,9 @@ fn stored(i: usize, j: usize, k: usize) -> u32 {
 }
 
 fn pixels(k: usize) -> Vec<u32> {
-    (0..4).flat_map(|j| (0..6).map(move |i| stored(i, j, k))).collect()
+    (0..4)
+        .flat_map(|j| (0..6).map(move |i| stored(i, j, k)))
+        .collect()
 }
 
 #[test]
@@ -417,7 +598,12 @@ fn dicom_oblique_series_shuffled_with_rescale() {
     // File names deliberately out of position order.
     let names = ["c.dcm", "e.dcm", "a.dcm", "d.dcm", "b.dcm"];
     for (k, name) in names.iter().enumerate() {
-        let mut s = Slice::new("1.2.3.4", 10 - k, add(p0, mul(normal, 2.5 * k as f64)), pixels(k));
+        let mut s = Slice::new(
+            "1.2.3.4",
+            10 - k,
+            add(p0, mul(normal, 2.5 * k as f64)),
+            pixels(k),
+        );
         s.orientation = [row[0], row[1], row[2], col[0], col[1], col[2]];
         s.spacing = [0.7, 1.3];
         s.slope = 1.0 + 0.5 * k as f64;
@@ -431,11 +617,20 @@ fn dicom_oblique_series_shuffled_with_rescale() {
     assert_close(v.spacing_mm, [1.3, 0.7, 2.5]);
     assert_close(v.origin_mm, p0);
     for c in 0..3 {
-        assert_close([v.direction[0][c], v.direction[1][c], v.direction[2][c]], [row, col, normal][c]);
+        assert_close(
+            [v.direction[0][c], v.direction[1][c], v.direction[2][c]],
+            [row, col, normal][c],
+        );
     }
     for (i, j, k) in [(0, 0, 0), (5, 0, 0), (0, 3, 0), (5, 3, 4), (2, 1, 3)] {
-        let want = add(add(add(p0, mul(row, 1.3 * i as f64)), mul(col, 0.7 * j as f64)), mul(normal, 2.5 * k as f64));
-        assert_close(v.world_from_index().apply([i as f64, j as f64, k as f64]), want);
+        let want = add(
+            add(add(p0, mul(row, 1.3 * i as f64)), mul(col, 0.7 * j as f64)),
+            mul(normal, 2.5 * k as f64),
+        );
+        assert_close(
+            v.world_from_index().apply([i as f64, j as f64, k as f64]),
+            want,
+        );
         let hu = stored(i, j, k) as f64 * (1.0 + 0.5 * k as f64) - 1024.0 + k as f64;
         assert_eq!(v.at(i, j, k), hu as f32, "voxel ({i}, {j}, {k})");
     }
@@ -476,8 +671,13 @@ fn dicom_pixel_formats_and_transfer_syntaxes() {
                 s.intercept = -3.0;
                 s.write(dir.path(), &format!("{k}.dcm"));
             }
-            let v = read_volume(dir.path(), &Quiet).unwrap_or_else(|e| panic!("case {n} with {ts}: {e}"));
-            assert_eq!(v.at(1, 1, 1) as f64, (want * 2.0 - 3.0) as f32 as f64, "case {n} with {ts}");
+            let v = read_volume(dir.path(), &Quiet)
+                .unwrap_or_else(|e| panic!("case {n} with {ts}: {e}"));
+            assert_eq!(
+                v.at(1, 1, 1) as f64,
+                (want * 2.0 - 3.0) as f32 as f64,
+                "case {n} with {ts}"
+            );
             assert_eq!(v.at(0, 0, 0), -3.0);
         }
     }
@@ -497,12 +697,18 @@ fn dicom_gantry_tilt_is_a_sheared_grid() {
     let v = read_volume(dir.path(), &Quiet).unwrap();
     let len = (0.36f64 + 4.0).sqrt();
     assert_close(v.spacing_mm, [0.9, 0.5, len]);
-    assert_close([v.direction[0][2], v.direction[1][2], v.direction[2][2]], mul(step, 1.0 / len));
+    assert_close(
+        [v.direction[0][2], v.direction[1][2], v.direction[2][2]],
+        mul(step, 1.0 / len),
+    );
     for (i, j, k) in [(0, 0, 0), (5, 3, 3), (1, 2, 2), (4, 0, 1)] {
         // DICOM: each slice's pixel (i, j) is at its own IPP + i * 0.9 x + j * 0.5 y.
         let ipp = add(p0, mul(step, k as f64));
         let want = add(ipp, [0.9 * i as f64, 0.5 * j as f64, 0.0]);
-        assert_close(v.world_from_index().apply([i as f64, j as f64, k as f64]), want);
+        assert_close(
+            v.world_from_index().apply([i as f64, j as f64, k as f64]),
+            want,
+        );
         assert_eq!(v.at(i, j, k), stored(i, j, k) as f32);
     }
 }
@@ -524,10 +730,15 @@ fn dicom_single_file_and_multiframe() {
         DataElement::new(
             tag,
             VR::SQ,
-            DataSetSequence::new(vec![InMemDicomObject::from_element_iter([e])], Length::UNDEFINED),
+            DataSetSequence::new(
+                vec![InMemDicomObject::from_element_iter([e])],
+                Length::UNDEFINED,
+            ),
         )
     };
-    let ds = |v: &[f64]| PrimitiveValue::Strs(v.iter().map(|x| format!("{x}")).collect::<Vec<_>>().into());
+    let ds = |v: &[f64]| {
+        PrimitiveValue::Strs(v.iter().map(|x| format!("{x}")).collect::<Vec<_>>().into())
+    };
     let mut o = Slice::new("6.6", 1, [0.0; 3], vec![]).build();
     for tag in [
         tags::IMAGE_POSITION_PATIENT,
@@ -541,9 +752,16 @@ fn dicom_single_file_and_multiframe() {
     let shared = InMemDicomObject::from_element_iter([
         item(
             tags::PLANE_ORIENTATION_SEQUENCE,
-            DataElement::new(tags::IMAGE_ORIENTATION_PATIENT, VR::DS, ds(&[0.0, 1.0, 0.0, 0.0, 0.0, -1.0])),
+            DataElement::new(
+                tags::IMAGE_ORIENTATION_PATIENT,
+                VR::DS,
+                ds(&[0.0, 1.0, 0.0, 0.0, 0.0, -1.0]),
+            ),
         ),
-        item(tags::PIXEL_MEASURES_SEQUENCE, DataElement::new(tags::PIXEL_SPACING, VR::DS, ds(&[0.6, 0.8]))),
+        item(
+            tags::PIXEL_MEASURES_SEQUENCE,
+            DataElement::new(tags::PIXEL_SPACING, VR::DS, ds(&[0.6, 0.8])),
+        ),
     ]);
     o.put(DataElement::new(
         tags::SHARED_FUNCTIONAL_GROUPS_SEQUENCE,
@@ -560,7 +778,11 @@ fn dicom_single_file_and_multiframe() {
             );
             let mut tr = InMemDicomObject::new_empty();
             tr.put(DataElement::new(tags::RESCALE_SLOPE, VR::DS, ds(&[1.0])));
-            tr.put(DataElement::new(tags::RESCALE_INTERCEPT, VR::DS, ds(&[f as f64 * 10.0])));
+            tr.put(DataElement::new(
+                tags::RESCALE_INTERCEPT,
+                VR::DS,
+                ds(&[f as f64 * 10.0]),
+            ));
             let tr = DataElement::new(
                 tags::PIXEL_VALUE_TRANSFORMATION_SEQUENCE,
                 VR::SQ,
@@ -574,15 +796,28 @@ fn dicom_single_file_and_multiframe() {
         VR::SQ,
         DataSetSequence::new(frames, Length::UNDEFINED),
     ));
-    o.put(DataElement::new(tags::NUMBER_OF_FRAMES, VR::IS, PrimitiveValue::from("3")));
-    let px: Vec<u16> = (0..3).flat_map(|f| pixels(f).into_iter().map(|p| p as u16)).collect();
-    o.put(DataElement::new(tags::PIXEL_DATA, VR::OW, PrimitiveValue::U16(px.into())));
+    o.put(DataElement::new(
+        tags::NUMBER_OF_FRAMES,
+        VR::IS,
+        PrimitiveValue::from("3"),
+    ));
+    let px: Vec<u16> = (0..3)
+        .flat_map(|f| pixels(f).into_iter().map(|p| p as u16))
+        .collect();
+    o.put(DataElement::new(
+        tags::PIXEL_DATA,
+        VR::OW,
+        PrimitiveValue::U16(px.into()),
+    ));
     let path = write_dicom(o, EXPLICIT_LE, &dir.path().join("multi.dcm"));
     let v = read_volume(&path, &Quiet).unwrap();
     assert_eq!(v.dims, [6, 4, 3]);
     assert_close(v.spacing_mm, [0.8, 0.6, 2.0]);
     assert_close(v.origin_mm, [0.0, 4.0, 5.0]);
-    assert_close(v.world_from_index().apply([1.0, 1.0, 2.0]), [-4.0, 4.8, 4.4]);
+    assert_close(
+        v.world_from_index().apply([1.0, 1.0, 2.0]),
+        [-4.0, 4.8, 4.4],
+    );
     // Slice k = 0 is the last frame stored (f = 2, intercept 20).
     assert_eq!(v.at(3, 2, 0), stored(3, 2, 2) as f32 + 20.0);
     assert_eq!(v.at(3, 2, 2), stored(3, 2, 0) as f32);
@@ -591,7 +826,8 @@ fn dicom_single_file_and_multiframe() {
 /// A valid 3-slice series in `dir`, axial, 2 mm apart.
 fn series(dir: &Path, uid: &str, prefix: &str, n: usize) {
     for k in 0..n {
-        Slice::new(uid, k, [0.0, 0.0, 2.0 * k as f64], pixels(k)).write(dir, &format!("{prefix}{k}.dcm"));
+        Slice::new(uid, k, [0.0, 0.0, 2.0 * k as f64], pixels(k))
+            .write(dir, &format!("{prefix}{k}.dcm"));
     }
 }
 
@@ -604,7 +840,11 @@ fn dicom_skips_junk_files() {
     std::fs::create_dir(dir.path().join("subdir")).unwrap();
     // A DICOM object without an image (say a structured report) is skipped too.
     let mut sr = InMemDicomObject::new_empty();
-    sr.put(DataElement::new(tags::SERIES_INSTANCE_UID, VR::UI, PrimitiveValue::from("3.3")));
+    sr.put(DataElement::new(
+        tags::SERIES_INSTANCE_UID,
+        VR::UI,
+        PrimitiveValue::from("3.3"),
+    ));
     write_dicom(sr, EXPLICIT_LE, &dir.path().join("sr.dcm"));
     let v = read_volume(dir.path(), &Quiet).unwrap();
     assert_eq!(v.dims, [6, 4, 3]);
@@ -616,7 +856,10 @@ fn dicom_series_errors() {
     let dir = tempfile::tempdir().unwrap();
     assert_err(read_volume(dir.path(), &Quiet), &["empty directory"]);
     std::fs::write(dir.path().join("junk.bin"), [1u8; 300]).unwrap();
-    assert_err(read_volume(dir.path(), &Quiet), &["no DICOM image files", "1 not DICOM"]);
+    assert_err(
+        read_volume(dir.path(), &Quiet),
+        &["no DICOM image files", "1 not DICOM"],
+    );
 
     // A missing slice: positions 0, 2, 6, 8 mm.
     let dir = tempfile::tempdir().unwrap();
@@ -625,7 +868,14 @@ fn dicom_series_errors() {
     }
     assert_err(
         read_volume(dir.path(), &Quiet),
-        &["ImagePositionPatient", "gap", "1 missing", "[0.0, 0.0, 2.0]", "[0.0, 0.0, 6.0]", "2.dcm"],
+        &[
+            "ImagePositionPatient",
+            "gap",
+            "1 missing",
+            "[0.0, 0.0, 2.0]",
+            "[0.0, 0.0, 6.0]",
+            "2.dcm",
+        ],
     );
 
     // Uneven spacing, and a duplicate position.
@@ -633,12 +883,18 @@ fn dicom_series_errors() {
     for (k, z) in [0.0, 2.0, 4.0, 5.2, 7.2].iter().enumerate() {
         Slice::new("1.1", k, [0.0, 0.0, *z], pixels(k)).write(dir.path(), &format!("{k}.dcm"));
     }
-    assert_err(read_volume(dir.path(), &Quiet), &["uneven spacing", "1.2000 mm"]);
+    assert_err(
+        read_volume(dir.path(), &Quiet),
+        &["uneven spacing", "1.2000 mm"],
+    );
     let dir = tempfile::tempdir().unwrap();
     for (k, z) in [0.0, 2.0, 2.0, 4.0].iter().enumerate() {
         Slice::new("1.1", k, [0.0, 0.0, *z], pixels(k)).write(dir.path(), &format!("{k}.dcm"));
     }
-    assert_err(read_volume(dir.path(), &Quiet), &["duplicate slice position", "1.dcm", "2.dcm"]);
+    assert_err(
+        read_volume(dir.path(), &Quiet),
+        &["duplicate slice position", "1.dcm", "2.dcm"],
+    );
 
     // Two series in one directory.
     let dir = tempfile::tempdir().unwrap();
@@ -655,9 +911,13 @@ fn dicom_series_errors() {
     );
 
     // A missing required tag, naming the file.
-    for tag in
-        [tags::IMAGE_POSITION_PATIENT, tags::PIXEL_SPACING, tags::ROWS, tags::BITS_ALLOCATED, tags::SERIES_INSTANCE_UID]
-    {
+    for tag in [
+        tags::IMAGE_POSITION_PATIENT,
+        tags::PIXEL_SPACING,
+        tags::ROWS,
+        tags::BITS_ALLOCATED,
+        tags::SERIES_INSTANCE_UID,
+    ] {
         let dir = tempfile::tempdir().unwrap();
         series(dir.path(), "1.1", "s", 2);
         let mut o = Slice::new("1.1", 9, [0.0, 0.0, 4.0], pixels(2)).build();
@@ -692,13 +952,30 @@ fn dicom_content_errors() {
     assert_err(r, &["x.dcm", "PhotometricInterpretation", "RGB"]);
     let (_d, r) = write_one(&|_, o| put(o, tags::SAMPLES_PER_PIXEL, VR::US, 3u16.into()));
     assert_err(r, &["x.dcm", "SamplesPerPixel", "3"]);
-    let (_d, r) = write_one(&|_, o| put(o, tags::PIXEL_DATA, VR::OW, PrimitiveValue::U16(vec![0u16; 20].into())));
-    assert_err(r, &["x.dcm", "PixelData", "truncated", "40 bytes, expected 48"]);
+    let (_d, r) = write_one(&|_, o| {
+        put(
+            o,
+            tags::PIXEL_DATA,
+            VR::OW,
+            PrimitiveValue::U16(vec![0u16; 20].into()),
+        )
+    });
+    assert_err(
+        r,
+        &["x.dcm", "PixelData", "truncated", "40 bytes, expected 48"],
+    );
     let (_d, r) = write_one(&|_, o| put(o, tags::PIXEL_SPACING, VR::DS, "0\\1".into()));
     assert_err(r, &["x.dcm", "PixelSpacing", "positive"]);
     let (_d, r) = write_one(&|_, o| put(o, tags::BITS_ALLOCATED, VR::US, 12u16.into()));
     assert_err(r, &["x.dcm", "BitsAllocated", "12"]);
-    let (_d, r) = write_one(&|_, o| put(o, tags::IMAGE_ORIENTATION_PATIENT, VR::DS, "1\\0\\0\\1\\0\\0".into()));
+    let (_d, r) = write_one(&|_, o| {
+        put(
+            o,
+            tags::IMAGE_ORIENTATION_PATIENT,
+            VR::DS,
+            "1\\0\\0\\1\\0\\0".into(),
+        )
+    });
     assert_err(r, &["x.dcm", "ImageOrientationPatient", "orthogonal"]);
     let (_d, r) = write_one(&|_, o| put(o, tags::IMAGE_POSITION_PATIENT, VR::DS, "1\\2".into()));
     assert_err(r, &["x.dcm", "ImagePositionPatient", "expected 3"]);
@@ -709,10 +986,21 @@ fn dicom_content_errors() {
         o.put(DataElement::new(
             tags::PIXEL_DATA,
             VR::OB,
-            Value::PixelSequence(PixelFragmentSequence::new(vec![], vec![vec![0xFFu8, 0xD8, 0xFF, 0xD9]])),
+            Value::PixelSequence(PixelFragmentSequence::new(
+                vec![],
+                vec![vec![0xFFu8, 0xD8, 0xFF, 0xD9]],
+            )),
         ));
     });
-    assert_err(r, &["x.dcm", "TransferSyntaxUID", "1.2.840.10008.1.2.4.50", "JPEG Baseline"]);
+    assert_err(
+        r,
+        &[
+            "x.dcm",
+            "TransferSyntaxUID",
+            "1.2.840.10008.1.2.4.50",
+            "JPEG Baseline",
+        ],
+    );
 
     // Mismatched pixel spacing inside a series.
     let dir = tempfile::tempdir().unwrap();
@@ -720,10 +1008,16 @@ fn dicom_content_errors() {
     let mut s = Slice::new("1.1", 5, [0.0, 0.0, 4.0], pixels(2));
     s.spacing = [1.0, 1.1];
     s.write(dir.path(), "odd.dcm");
-    assert_err(read_volume(dir.path(), &Quiet), &["odd.dcm", "PixelSpacing", "differs"]);
+    assert_err(
+        read_volume(dir.path(), &Quiet),
+        &["odd.dcm", "PixelSpacing", "differs"],
+    );
 
     // A lone non-DICOM file named .dcm.
     let dir = tempfile::tempdir().unwrap();
     std::fs::write(dir.path().join("fake.dcm"), b"hello").unwrap();
-    assert_err(read_volume(&dir.path().join("fake.dcm"), &Quiet), &["fake.dcm", "not a DICOM file"]);
+    assert_err(
+        read_volume(&dir.path().join("fake.dcm"), &Quiet),
+        &["fake.dcm", "not a DICOM file"],
+    );
 }

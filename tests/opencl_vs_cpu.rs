@@ -34,14 +34,27 @@ fn kernels_match_their_cpu_references() {
     let Some(cl) = opencl_one() else { return };
     let cpu = sim(1);
     let vol = std::sync::Arc::new(drr::phantom::thorax([36, 32, 28]));
-    let p = ConeBeam { dim: [40, 44], gantry_angle_deg: 30.0, ..ConeBeam::default() }.projection();
+    let p = ConeBeam {
+        dim: [40, 44],
+        gantry_angle_deg: 30.0,
+        ..ConeBeam::default()
+    }
+    .projection();
     for sampler in ["Buffer", "Image"] {
         for model in ["Trilinear", "Nearest", "Exact"] {
             // Line integral path: every kernel but exp and the window.
-            let g = ops_graph(sampler, model, "GainOffset(gain: 2.0, offset: -0.1), Invert");
+            let g = ops_graph(
+                sampler,
+                model,
+                "GainOffset(gain: 2.0, offset: -0.1), Invert",
+            );
             let (a, b) = (render(&cl, &g, &vol, &p), render(&cpu, &g, &vol, &p));
             let tol = if sampler == "Buffer" { 1e-6 } else { 1e-5 };
-            assert!(rel_diff(&a, &b) <= tol, "{sampler} {model}: relative difference {}", rel_diff(&a, &b));
+            assert!(
+                rel_diff(&a, &b) <= tol,
+                "{sampler} {model}: relative difference {}",
+                rel_diff(&a, &b)
+            );
             // Beer-Lambert and the automatic 16-bit window.
             let g = ops_graph(sampler, model, "BeerLambert, Window16Auto");
             let (a, b) = (render(&cl, &g, &vol, &p), render(&cpu, &g, &vol, &p));

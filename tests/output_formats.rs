@@ -10,34 +10,60 @@ use drr::{Image, ImageKind};
 
 /// Distinct, exactly representable values, so a transposed or flipped image cannot pass.
 fn image(rows: usize, cols: usize, offset: f32) -> Image {
-    let data = (0..rows * cols).map(|i| offset + (i / cols) as f32 * 10.0 + (i % cols) as f32 + 0.25).collect();
-    Image { rows, cols, kind: ImageKind::LineIntegral, window: None, data }
+    let data = (0..rows * cols)
+        .map(|i| offset + (i / cols) as f32 * 10.0 + (i % cols) as f32 + 0.25)
+        .collect();
+    Image {
+        rows,
+        cols,
+        kind: ImageKind::LineIntegral,
+        window: None,
+        data,
+    }
 }
 
 fn names(dir: &Path) -> Vec<String> {
-    let mut v: Vec<String> =
-        std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    let mut v: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
     v.sort();
     v
 }
 
 fn f32s_le(bytes: &[u8]) -> Vec<f32> {
-    bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+    bytes
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
 }
 
 fn decode_png(bytes: &[u8]) -> (usize, usize, Vec<u16>, HashMap<String, String>) {
-    let mut reader = png::Decoder::new(std::io::Cursor::new(bytes)).read_info().unwrap();
-    let text = reader.info().uncompressed_latin1_text.iter().map(|t| (t.keyword.clone(), t.text.clone())).collect();
+    let mut reader = png::Decoder::new(std::io::Cursor::new(bytes))
+        .read_info()
+        .unwrap();
+    let text = reader
+        .info()
+        .uncompressed_latin1_text
+        .iter()
+        .map(|t| (t.keyword.clone(), t.text.clone()))
+        .collect();
     let mut buf = vec![0; reader.output_buffer_size().unwrap()];
     let info = reader.next_frame(&mut buf).unwrap();
     assert_eq!(info.color_type, png::ColorType::Grayscale);
     assert_eq!(info.bit_depth, png::BitDepth::Sixteen);
-    let px = buf[..info.buffer_size()].chunks_exact(2).map(|c| u16::from_be_bytes([c[0], c[1]])).collect();
+    let px = buf[..info.buffer_size()]
+        .chunks_exact(2)
+        .map(|c| u16::from_be_bytes([c[0], c[1]]))
+        .collect();
     (info.height as usize, info.width as usize, px, text)
 }
 
 fn png_expected(img: &Image, (lo, hi): (f32, f32)) -> Vec<u16> {
-    img.data.iter().map(|&v| (((v - lo) / (hi - lo)).clamp(0.0, 1.0) * 65535.0).round() as u16).collect()
+    img.data
+        .iter()
+        .map(|&v| (((v - lo) / (hi - lo)).clamp(0.0, 1.0) * 65535.0).round() as u16)
+        .collect()
 }
 
 #[test]
@@ -52,7 +78,11 @@ fn png_keeps_orientation_and_states_its_window() {
     assert_eq!(px, png_expected(&img, (img.min(), img.max())));
     // Top-left is the minimum, bottom-right the maximum.
     assert_eq!((px[0], px[14]), (0, 65535));
-    assert_eq!(text["drr:window"], format!("{} {}", img.min(), img.max()), "the window is stated");
+    assert_eq!(
+        text["drr:window"],
+        format!("{} {}", img.min(), img.max()),
+        "the window is stated"
+    );
     assert_eq!(text["drr:kind"], "LineIntegral");
 }
 
@@ -64,7 +94,9 @@ fn tiff_is_float32_one_page_top_row_first() {
         let path = dir.path().join(format!("a.{ext}"));
         let what = output::write_image(&path, &img).unwrap();
         assert!(what.contains("TIFF"), "{what}");
-        let mut dec = tiff::decoder::Decoder::new(std::io::Cursor::new(std::fs::read(&path).unwrap())).unwrap();
+        let mut dec =
+            tiff::decoder::Decoder::new(std::io::Cursor::new(std::fs::read(&path).unwrap()))
+                .unwrap();
         assert_eq!(dec.dimensions().unwrap(), (7, 4), "(width, height)");
         assert_eq!(dec.colortype().unwrap(), tiff::ColorType::Gray(32));
         match dec.read_image().unwrap() {
@@ -113,7 +145,10 @@ fn npy_single_and_batch() {
     let path = dir.path().join("a.npy");
     output::write_image(&path, &img).unwrap();
     let (header, data) = parse_npy(&std::fs::read(&path).unwrap());
-    assert_eq!(header, "{'descr': '<f4', 'fortran_order': False, 'shape': (3, 5), }");
+    assert_eq!(
+        header,
+        "{'descr': '<f4', 'fortran_order': False, 'shape': (3, 5), }"
+    );
     assert_eq!(data, img.data, "C order, row 0 first");
 
     let views = [image(3, 5, 0.0), image(3, 5, 100.0)];
@@ -122,8 +157,15 @@ fn npy_single_and_batch() {
     assert!(what.contains("(2, 3, 5)"), "{what}");
     let (header, data) = parse_npy(&std::fs::read(&path).unwrap());
     assert!(header.contains("'shape': (2, 3, 5)"), "{header}");
-    assert_eq!(data, [views[0].data.clone(), views[1].data.clone()].concat());
-    assert_eq!(names(dir.path()), ["a.npy", "views.npy"], "one file per batch");
+    assert_eq!(
+        data,
+        [views[0].data.clone(), views[1].data.clone()].concat()
+    );
+    assert_eq!(
+        names(dir.path()),
+        ["a.npy", "views.npy"],
+        "one file per batch"
+    );
 
     // Views of different shapes cannot share one array.
     let err = output::write_batch(
@@ -147,7 +189,9 @@ fn raw_with_metaimage_header() {
     let dir = tempfile::tempdir().unwrap();
     let img = image(3, 5, 2.0);
     let path = dir.path().join("film.raw");
-    let opts = OutputOptions { pixel_pitch_mm: Some([0.5, 0.25]) };
+    let opts = OutputOptions {
+        pixel_pitch_mm: Some([0.5, 0.25]),
+    };
     let what = output::write_image_with(&path, &img, &opts).unwrap();
     assert!(what.contains("film.mhd"), "{what}");
     assert_eq!(names(dir.path()), ["film.mhd", "film.raw"]);
@@ -161,7 +205,10 @@ fn raw_with_metaimage_header() {
     assert_eq!(h["ElementSpacing"], "0.25 0.5", "column pitch first");
     assert_eq!(h["BinaryDataByteOrderMSB"], "False");
     assert_eq!(h["ElementDataFile"], "film.raw");
-    assert!(text.trim_end().ends_with("ElementDataFile = film.raw"), "ElementDataFile comes last");
+    assert!(
+        text.trim_end().ends_with("ElementDataFile = film.raw"),
+        "ElementDataFile comes last"
+    );
 
     // Without a pitch there is no spacing line.
     output::write_image(&dir.path().join("b.raw"), &img).unwrap();
@@ -180,7 +227,8 @@ fn batches_name_one_file_per_view() {
     // One window across the views: view 0 holds the minimum, view 2 the maximum.
     let window = (views[0].min(), views[2].max());
     for (k, v) in views.iter().enumerate() {
-        let (_, _, px, _) = decode_png(&std::fs::read(dir.path().join(format!("drr{k:04}.png"))).unwrap());
+        let (_, _, px, _) =
+            decode_png(&std::fs::read(dir.path().join(format!("drr{k:04}.png"))).unwrap());
         assert_eq!(px, png_expected(v, window), "view {k}");
     }
 
@@ -189,7 +237,10 @@ fn batches_name_one_file_per_view() {
     output::write_batch(&dir.path().join("r.raw"), &views, &opts).unwrap();
     let h = parse_mhd(&std::fs::read_to_string(dir.path().join("r0002.mhd")).unwrap());
     assert_eq!(h["ElementDataFile"], "r0002.raw");
-    assert_eq!(f32s_le(&std::fs::read(dir.path().join("r0001.raw")).unwrap()), views[1].data);
+    assert_eq!(
+        f32s_le(&std::fs::read(dir.path().join("r0001.raw")).unwrap()),
+        views[1].data
+    );
     let mut expected: Vec<String> = ["drr", "f", "t", "r"]
         .iter()
         .zip(["png", "pfm", "tif", "raw"])
@@ -198,7 +249,10 @@ fn batches_name_one_file_per_view() {
         .collect();
     expected.sort();
     assert_eq!(names(dir.path()), expected);
-    assert_eq!(output::batch_path(Path::new("out/drr.png"), 12), Path::new("out/drr0012.png"));
+    assert_eq!(
+        output::batch_path(Path::new("out/drr.png"), 12),
+        Path::new("out/drr0012.png")
+    );
 }
 
 #[test]
@@ -244,7 +298,10 @@ fn writes_are_atomic() {
         output::write_image(&path, &image(3, 4, 7.0)).unwrap();
     }
     let left = names(dir.path());
-    assert!(left.iter().all(|n| !n.starts_with('.')), "temporary files left behind: {left:?}");
+    assert!(
+        left.iter().all(|n| !n.starts_with('.')),
+        "temporary files left behind: {left:?}"
+    );
     assert_eq!(left.len(), output::SUPPORTED.len() + 1, "{left:?}");
 
     // A missing directory: the error names the path and nothing is created.
@@ -252,8 +309,12 @@ fn writes_are_atomic() {
     for ext in output::SUPPORTED {
         let path = missing.join(format!("x.{ext}"));
         let err = output::write_image(&path, &img).unwrap_err();
-        assert!(err.to_string().contains(&path.display().to_string()), "{err}");
-        output::write_batch(&path, std::slice::from_ref(&img), &OutputOptions::default()).unwrap_err();
+        assert!(
+            err.to_string().contains(&path.display().to_string()),
+            "{err}"
+        );
+        output::write_batch(&path, std::slice::from_ref(&img), &OutputOptions::default())
+            .unwrap_err();
     }
     assert!(!dir.path().join("no").exists());
     assert_eq!(names(dir.path()), left);

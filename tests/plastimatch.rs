@@ -16,7 +16,10 @@ use std::sync::Arc;
 use drr::geometry::ConeBeam;
 
 fn plastimatch_available() -> bool {
-    Command::new("plastimatch").arg("--version").output().is_ok_and(|o| o.status.success())
+    Command::new("plastimatch")
+        .arg("--version")
+        .output()
+        .is_ok_and(|o| o.status.success())
 }
 
 fn read_pfm_top_first(path: &std::path::Path) -> (usize, usize, Vec<f32>) {
@@ -33,7 +36,13 @@ fn read_pfm_top_first(path: &std::path::Path) -> (usize, usize, Vec<f32>) {
         }
     }
     let header = std::str::from_utf8(&bytes[..header_end]).unwrap();
-    let dims: Vec<usize> = header.lines().nth(1).unwrap().split_whitespace().map(|v| v.parse().unwrap()).collect();
+    let dims: Vec<usize> = header
+        .lines()
+        .nth(1)
+        .unwrap()
+        .split_whitespace()
+        .map(|v| v.parse().unwrap())
+        .collect();
     let (cols, rows) = (dims[0], dims[1]);
     let data: Vec<f32> = bytes[header_end..header_end + 4 * rows * cols]
         .chunks(4)
@@ -52,13 +61,24 @@ fn exact_mode_matches_plastimatch_exact() {
     // Attenuation in 1/mm with structure in every direction, inside a border of zeros. Spacing
     // and origin are exact in f32 (plastimatch parses them as floats).
     let dims = [34, 28, 22];
-    let vol = volume(dims, [1.25, 0.75, 2.0], [-20.625, -10.125, -21.0], |x, y, z| {
-        if x == 0 || y == 0 || z == 0 || x == dims[0] - 1 || y == dims[1] - 1 || z == dims[2] - 1 {
-            0.0
-        } else {
-            0.01 + 0.002 * ((x * 7 + y * 5 + z * 3) % 11) as f32
-        }
-    });
+    let vol = volume(
+        dims,
+        [1.25, 0.75, 2.0],
+        [-20.625, -10.125, -21.0],
+        |x, y, z| {
+            if x == 0
+                || y == 0
+                || z == 0
+                || x == dims[0] - 1
+                || y == dims[1] - 1
+                || z == dims[2] - 1
+            {
+                0.0
+            } else {
+                0.01 + 0.002 * ((x * 7 + y * 5 + z * 3) % 11) as f32
+            }
+        },
+    );
     let mha = dir.path().join("vol.mha");
     drr::io::metaimage::write(&mha, &vol, false).unwrap();
     let exec = sim(1);
@@ -67,12 +87,34 @@ fn exact_mode_matches_plastimatch_exact() {
     for (i, &angle_rad) in [0.0f32, 0.5, 2.0, -1.25].iter().enumerate() {
         let prefix = dir.path().join(format!("p{i}_"));
         let out = Command::new("plastimatch")
-            .args(["drr", "-A", "cpu", "-i", "exact", "-P", "none", "-t", "pfm", "--sad", "700", "--sid", "1100"])
-            .args(["-r", &format!("{cols} {rows}"), "-z", "90 74", "-c", "22.5 17.25", "-o", "1.5 -2 3"])
-            .args(["-y", &angle_rad.to_string(), "-O", prefix.to_str().unwrap(), mha.to_str().unwrap()])
+            .args([
+                "drr", "-A", "cpu", "-i", "exact", "-P", "none", "-t", "pfm", "--sad", "700",
+                "--sid", "1100",
+            ])
+            .args([
+                "-r",
+                &format!("{cols} {rows}"),
+                "-z",
+                "90 74",
+                "-c",
+                "22.5 17.25",
+                "-o",
+                "1.5 -2 3",
+            ])
+            .args([
+                "-y",
+                &angle_rad.to_string(),
+                "-O",
+                prefix.to_str().unwrap(),
+                mha.to_str().unwrap(),
+            ])
             .output()
             .unwrap();
-        assert!(out.status.success(), "plastimatch failed: {}", String::from_utf8_lossy(&out.stderr));
+        assert!(
+            out.status.success(),
+            "plastimatch failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         let (r, c, theirs) = read_pfm_top_first(&dir.path().join(format!("p{i}_0000.pfm")));
         assert_eq!((r, c), (rows, cols));
         let view = ConeBeam {
@@ -102,6 +144,8 @@ fn exact_mode_matches_plastimatch_exact() {
                 10.0 * b
             );
         }
-        eprintln!("angle {angle_rad} rad: max |drr - plastimatch| = {worst:.2e} (image max {max:.3})");
+        eprintln!(
+            "angle {angle_rad} rad: max |drr - plastimatch| = {worst:.2e} (image max {max:.3})"
+        );
     }
 }

@@ -25,7 +25,10 @@ fn graph(dir: &Path, name: &str, decompose: &str) -> String {
 fn read_npy(path: &Path) -> Vec<f32> {
     let b = std::fs::read(path).unwrap();
     let header_len = u16::from_le_bytes([b[8], b[9]]) as usize;
-    b[10 + header_len..].chunks(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+    b[10 + header_len..]
+        .chunks(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
 }
 
 /// Renders with `env`; returns the image and what drr printed.
@@ -51,13 +54,16 @@ fn run(dir: &Path, env: &[(&str, &str)], graph: &str, out: &str) -> (Vec<f32>, S
     let stdout = String::from_utf8_lossy(&o.stdout).to_string();
     if !o.status.success() {
         let err = String::from_utf8_lossy(&o.stderr);
-        if err.contains("no OpenCL platform") && std::env::var("DRR_SKIP_OPENCL").as_deref() == Ok("1") {
+        if err.contains("no OpenCL platform")
+            && std::env::var("DRR_SKIP_OPENCL").as_deref() == Ok("1")
+        {
             return (Vec::new(), String::new());
         }
         panic!("drr failed with {env:?}: {err}");
     }
     assert!(
-        !stdout.contains("CPU reference: no OpenCL") || std::env::var("DRR_SKIP_OPENCL").as_deref() == Ok("1"),
+        !stdout.contains("CPU reference: no OpenCL")
+            || std::env::var("DRR_SKIP_OPENCL").as_deref() == Ok("1"),
         "OpenCL is required: {stdout}"
     );
     (read_npy(&dir.join(out)), stdout)
@@ -80,23 +86,53 @@ fn every_pocl_device_mix_renders_the_same_image() {
     assert!(max > 1.0);
     type Case<'a> = (&'a str, &'a [(&'a str, &'a str)], &'a str);
     let cases: [Case; 3] = [
-        ("two devices, load-balanced", &[("POCL_DEVICES", "pthread pthread")], &auto),
+        (
+            "two devices, load-balanced",
+            &[("POCL_DEVICES", "pthread pthread")],
+            &auto,
+        ),
         (
             "two devices, 1 GiB each, streamed",
-            &[("POCL_DEVICES", "pthread pthread"), ("POCL_MEMORY_LIMIT", "1")],
+            &[
+                ("POCL_DEVICES", "pthread pthread"),
+                ("POCL_MEMORY_LIMIT", "1"),
+            ],
             &tight,
         ),
-        ("two devices of one thread", &[("POCL_DEVICES", "pthread pthread"), ("POCL_MAX_PTHREAD_COUNT", "1")], &auto),
+        (
+            "two devices of one thread",
+            &[
+                ("POCL_DEVICES", "pthread pthread"),
+                ("POCL_MAX_PTHREAD_COUNT", "1"),
+            ],
+            &auto,
+        ),
     ];
     for (i, (what, env, g)) in cases.iter().enumerate() {
         let (img, stdout) = run(d, env, g, &format!("c{i}.npy"));
-        let bricks = stdout.lines().filter(|l| l.trim_start().starts_with("part ")).count();
-        assert!(bricks >= 2, "{what}: expected bricks on two devices: {stdout}");
+        let bricks = stdout
+            .lines()
+            .filter(|l| l.trim_start().starts_with("part "))
+            .count();
+        assert!(
+            bricks >= 2,
+            "{what}: expected bricks on two devices: {stdout}"
+        );
         if what.contains("streamed") {
-            assert!(stdout.contains("streamed: 2 slot(s) per device"), "{what}: {stdout}");
+            assert!(
+                stdout.contains("streamed: 2 slot(s) per device"),
+                "{what}: {stdout}"
+            );
         }
-        let diff = img.iter().zip(&base).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        let diff = img
+            .iter()
+            .zip(&base)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
         let tol = 4.0 * bricks as f32 * f32::EPSILON * max;
-        assert!(diff <= tol, "{what}: differs from one device by {diff} (tolerance {tol})");
+        assert!(
+            diff <= tol,
+            "{what}: differs from one device by {diff} (tolerance {tol})"
+        );
     }
 }

@@ -12,7 +12,13 @@ use drr::phantom::{analytic_projection, shepp_logan_3d, voxelize};
 
 fn psnr(img: &drr::Image, truth: &[f64]) -> f64 {
     let max = truth.iter().copied().fold(0.0, f64::max);
-    let mse = img.data.iter().zip(truth).map(|(&v, &t)| (v as f64 - t).powi(2)).sum::<f64>() / truth.len() as f64;
+    let mse = img
+        .data
+        .iter()
+        .zip(truth)
+        .map(|(&v, &t)| (v as f64 - t).powi(2))
+        .sum::<f64>()
+        / truth.len() as f64;
     20.0 * (max / mse.sqrt()).log10()
 }
 
@@ -55,7 +61,10 @@ fn renders_approach_the_analytic_line_integrals() {
         // Measured (worst view): 25.1 dB exact and 25.7 dB trilinear at 40^3; 30.9 and 32.1 dB
         // at 80^3. Each halving of the voxel gains about 6 dB: the error is the voxelisation.
         let floor = if n == 40 { 24.0 } else { 29.5 };
-        assert!(db >= floor, "{model} at {n}^3: PSNR {db:.1} dB below {floor}");
+        assert!(
+            db >= floor,
+            "{model} at {n}^3: PSNR {db:.1} dB below {floor}"
+        );
     }
     for model in ["Exact", "Trilinear"] {
         let at = |n| results.iter().find(|r| r.0 == n && r.1 == model).unwrap().2;
@@ -78,7 +87,15 @@ fn analytic_chords_are_right() {
         axes: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
         density: 0.5,
     };
-    let p = parallel([1.0, 0.0, 0.0], [50.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0], 1, 3, 6.0);
+    let p = parallel(
+        [1.0, 0.0, 0.0],
+        [50.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0],
+        [0.0, 0.0, -1.0],
+        1,
+        3,
+        6.0,
+    );
     let v = analytic_projection(&[s], &p);
     assert!((v[1] - 10.0).abs() < 1e-12);
     assert!((v[0] - 0.5 * 2.0 * 64f64.sqrt()).abs() < 1e-12 && (v[2] - v[0]).abs() < 1e-12);

@@ -36,7 +36,13 @@ fn page_bytes() -> u64 {
     static PAGE: std::sync::OnceLock<u64> = std::sync::OnceLock::new();
     *PAGE.get_or_init(|| {
         let smaps = std::fs::read_to_string("/proc/self/smaps").unwrap_or_default();
-        let kb = smaps.lines().find_map(|l| l.strip_prefix("KernelPageSize:")?.split_whitespace().next()?.parse().ok());
+        let kb = smaps.lines().find_map(|l| {
+            l.strip_prefix("KernelPageSize:")?
+                .split_whitespace()
+                .next()?
+                .parse()
+                .ok()
+        });
         kb.map_or(4096, |kb: u64| kb * 1024)
     })
 }
@@ -44,17 +50,30 @@ fn page_bytes() -> u64 {
 fn pose(k: usize) -> Pose {
     let a = k as f64;
     Pose {
-        rotation_deg: [(a * 7.3) % 40.0 - 20.0, (a * 11.9) % 360.0, (a * 3.1) % 10.0 - 5.0],
-        translation_mm: [(a * 0.37) % 3.0 - 1.5, (a * 0.53) % 2.0 - 1.0, (a * 0.29) % 2.5 - 1.25],
+        rotation_deg: [
+            (a * 7.3) % 40.0 - 20.0,
+            (a * 11.9) % 360.0,
+            (a * 3.1) % 10.0 - 5.0,
+        ],
+        translation_mm: [
+            (a * 0.37) % 3.0 - 1.5,
+            (a * 0.53) % 2.0 - 1.0,
+            (a * 0.29) % 2.5 - 1.25,
+        ],
         centre_mm: None,
     }
 }
 
 /// Renders FRAMES frames; `objects` reports the backend's live objects (compared after the
 /// warm-up and at the end).
-fn soak<B: Backend, O: PartialEq + std::fmt::Debug>(exec: &Executor<B>, name: &str, objects: impl Fn() -> O) {
-    let vol: Arc<Volume> =
-        volume([6, 5, 4], [1.0, 1.2, 0.9], [-2.5, -3.0, -1.4], |x, y, z| 0.01 * (1 + x + 2 * y + 3 * z) as f32);
+fn soak<B: Backend, O: PartialEq + std::fmt::Debug>(
+    exec: &Executor<B>,
+    name: &str,
+    objects: impl Fn() -> O,
+) {
+    let vol: Arc<Volume> = volume([6, 5, 4], [1.0, 1.2, 0.9], [-2.5, -3.0, -1.4], |x, y, z| {
+        0.01 * (1 + x + 2 * y + 3 * z) as f32
+    });
     let view = ConeBeam {
         sad_mm: 100.0,
         sid_mm: 150.0,
@@ -64,21 +83,30 @@ fn soak<B: Backend, O: PartialEq + std::fmt::Debug>(exec: &Executor<B>, name: &s
         ..ConeBeam::default()
     }
     .projection();
-    let graph = Arc::new(drr::parse_graph("soak", &march_graph("Exact", 1.0, 2, "Buffer")).unwrap());
+    let graph =
+        Arc::new(drr::parse_graph("soak", &march_graph("Exact", 1.0, 2, "Buffer")).unwrap());
     let mut r = Renderer::new(exec, graph, vol.clone(), [view.rows, view.cols]).unwrap();
     let mut first: Vec<Option<Vec<f32>>> = vec![None; POSES];
     let (mut rss0, mut objects0) = (0, None);
     let mut rss = Vec::new();
     for frame in 0..FRAMES {
         let k = frame * 7 % POSES;
-        let img = r.render_posed(&view, &pose(k)).unwrap_or_else(|e| panic!("{name} frame {frame}: {e}"));
+        let img = r
+            .render_posed(&view, &pose(k))
+            .unwrap_or_else(|e| panic!("{name} frame {frame}: {e}"));
         match &first[k] {
             None => {
-                assert!(img.data.iter().any(|&v| v > 0.0), "{name} pose {k}: the volume must be in view");
+                assert!(
+                    img.data.iter().any(|&v| v > 0.0),
+                    "{name} pose {k}: the volume must be in view"
+                );
                 first[k] = Some(img.data);
             }
             Some(want) => {
-                assert!(img.data == *want, "{name} frame {frame}: pose {k} changed its image");
+                assert!(
+                    img.data == *want,
+                    "{name} frame {frame}: pose {k} changed its image"
+                );
             }
         }
         if frame + 1 == WARMUP {
@@ -91,9 +119,19 @@ fn soak<B: Backend, O: PartialEq + std::fmt::Debug>(exec: &Executor<B>, name: &s
     }
     assert!(first.iter().all(Option::is_some));
     let grown = resident_bytes().saturating_sub(rss0);
-    eprintln!("{name}: resident KiB every 1000 frames {rss:?}; objects {:?}", objects());
-    assert!(grown <= RSS_SLACK_BYTES, "{name}: resident set grew {grown} B after the warm-up: {rss:?} KiB");
-    assert_eq!(objects(), objects0.unwrap(), "{name}: device objects leaked");
+    eprintln!(
+        "{name}: resident KiB every 1000 frames {rss:?}; objects {:?}",
+        objects()
+    );
+    assert!(
+        grown <= RSS_SLACK_BYTES,
+        "{name}: resident set grew {grown} B after the warm-up: {rss:?} KiB"
+    );
+    assert_eq!(
+        objects(),
+        objects0.unwrap(),
+        "{name}: device objects leaked"
+    );
 }
 
 #[test]
@@ -106,10 +144,21 @@ fn ten_thousand_frames_flat_memory_no_leaks_same_images() {
     // The counts see objects: a buffer holds its context until dropped.
     let counts = || exec.backend().reference_counts();
     let before = counts();
-    let buf = exec.backend().alloc(drr::engine::DeviceId(0), &drr::engine::MemDesc::buffer_f32(16), "probe").unwrap();
+    let buf = exec
+        .backend()
+        .alloc(
+            drr::engine::DeviceId(0),
+            &drr::engine::MemDesc::buffer_f32(16),
+            "probe",
+        )
+        .unwrap();
     let held = counts();
     drop(buf);
-    assert_eq!(held[0][0], before[0][0] + 1, "a buffer must hold its context: {before:?} then {held:?}");
+    assert_eq!(
+        held[0][0],
+        before[0][0] + 1,
+        "a buffer must hold its context: {before:?} then {held:?}"
+    );
     assert_eq!(counts(), before);
     soak(&exec, "opencl", counts);
 }

@@ -14,13 +14,23 @@ use std::sync::Arc;
 use drr::ConeBeam;
 
 fn graph(model: &str, storage: &str, sampler: &str) -> String {
-    march_graph(model, 0.5, 2, sampler).replace("RayMarch(", &format!("RayMarch(storage: {storage}, "))
+    march_graph(model, 0.5, 2, sampler)
+        .replace("RayMarch(", &format!("RayMarch(storage: {storage}, "))
 }
 
 fn vol() -> Arc<drr::Volume> {
-    volume([30, 26, 22], [1.2, 1.0, 1.5], [-18.0, -13.0, -16.0], |x, y, z| {
-        if (x + y + z) % 9 == 0 { 0.0 } else { 0.008 + 0.0017 * ((x * 7 + y * 3 + z * 5) % 17) as f32 }
-    })
+    volume(
+        [30, 26, 22],
+        [1.2, 1.0, 1.5],
+        [-18.0, -13.0, -16.0],
+        |x, y, z| {
+            if (x + y + z) % 9 == 0 {
+                0.0
+            } else {
+                0.008 + 0.0017 * ((x * 7 + y * 3 + z * 5) % 17) as f32
+            }
+        },
+    )
 }
 
 fn check<B: drr::engine::Backend>(exec: &drr::engine::Executor<B>, samplers: &[&str]) {
@@ -81,11 +91,18 @@ fn opencl_storage_matches_the_cpu_mirror() {
     }
     .projection();
     for model in ["Exact", "Trilinear"] {
-        for (storage, sampler, tol) in [("I16", "Buffer", 1e-6), ("F16", "Buffer", 1e-6), ("I16", "Image", 1e-5)] {
+        for (storage, sampler, tol) in [
+            ("I16", "Buffer", 1e-6),
+            ("F16", "Buffer", 1e-6),
+            ("I16", "Image", 1e-5),
+        ] {
             let g = graph(model, storage, sampler);
             let (a, b) = (render(&cl, &g, &v, &p), render(&cpu, &g, &v, &p));
             let rel = max_abs_diff(&a, &b) / b.max();
-            assert!(rel <= tol, "{model} {storage} {sampler}: relative difference {rel}");
+            assert!(
+                rel <= tol,
+                "{model} {storage} {sampler}: relative difference {rel}"
+            );
         }
     }
 }

@@ -32,14 +32,23 @@ const GRAPH: &str = r#"(version: 1, nodes: {
 }, edges: [("split", "mu"), ("mu", "march"), ("march", "sum"), ("sum", "film")])"#;
 
 fn view(angle: f64) -> drr::Projection {
-    ConeBeam { dim: [24, 28], gantry_angle_deg: angle, ..ConeBeam::default() }.projection()
+    ConeBeam {
+        dim: [24, 28],
+        gantry_angle_deg: angle,
+        ..ConeBeam::default()
+    }
+    .projection()
 }
 
 fn renderer<B: Backend>(exec: &drr::engine::Executor<B>, graph: &str) -> Renderer<B> {
     let _env = env_lock();
     // Equal ranks: every device gets a brick whatever the calibration says of their speeds.
     let weights = vec![1.0; exec.devices().len()];
-    let setup = drr::Setup { max_detector: [24, 28], weights: Some(weights), ..drr::Setup::default() };
+    let setup = drr::Setup {
+        max_detector: [24, 28],
+        weights: Some(weights),
+        ..drr::Setup::default()
+    };
     Renderer::with(
         exec,
         Arc::new(drr::parse_graph("trace", graph).unwrap()),
@@ -50,15 +59,25 @@ fn renderer<B: Backend>(exec: &drr::engine::Executor<B>, graph: &str) -> Rendere
 }
 
 fn two_contexts() -> drr::engine::Executor<drr::engine::backend::sim::SimBackend> {
-    drr::open_simulated(vec![SimDevice::gpu("sim gpu").context(0), SimDevice::cpu("sim cpu").context(1)])
+    drr::open_simulated(vec![
+        SimDevice::gpu("sim gpu").context(0),
+        SimDevice::cpu("sim cpu").context(1),
+    ])
 }
 
 fn frames<B: Backend>(r: &mut Renderer<B>, n: usize) -> Vec<Frame> {
-    (0..n).map(|k| r.render_frame(&view(30.0 * k as f64)).unwrap().1).collect()
+    (0..n)
+        .map(|k| r.render_frame(&view(30.0 * k as f64)).unwrap().1)
+        .collect()
 }
 
 fn events_with<'a>(json: &'a Value, ph: &str) -> Vec<&'a Value> {
-    json["traceEvents"].as_array().unwrap().iter().filter(|e| e["ph"] == ph).collect()
+    json["traceEvents"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|e| e["ph"] == ph)
+        .collect()
 }
 
 fn meta_names(json: &Value, what: &str) -> BTreeMap<(u64, u64), String> {
@@ -112,26 +131,48 @@ fn chrome_trace_describes_every_command_wait_and_frame() {
 
     // One complete event per command, named by its instance label.
     let complete = events_with(&json, "X");
-    let (marks, commands): (Vec<&Value>, Vec<&Value>) = complete.iter().partition(|e| e["cat"] == "frame");
+    let (marks, commands): (Vec<&Value>, Vec<&Value>) =
+        complete.iter().partition(|e| e["cat"] == "frame");
     let records: Vec<_> = frames.iter().flat_map(|f| &f.records).collect();
     assert_eq!(commands.len(), records.len());
-    let mut a: Vec<String> = commands.iter().map(|e| e["name"].as_str().unwrap().to_string()).collect();
+    let mut a: Vec<String> = commands
+        .iter()
+        .map(|e| e["name"].as_str().unwrap().to_string())
+        .collect();
     let mut b: Vec<String> = records.iter().map(|r| r.label.clone()).collect();
     a.sort();
     b.sort();
     assert_eq!(a, b);
     for e in &commands {
         let args = &e["args"];
-        for key in ["frame", "step", "bytes", "what", "host_enqueue_ns", "host_done_ns"] {
+        for key in [
+            "frame",
+            "step",
+            "bytes",
+            "what",
+            "host_enqueue_ns",
+            "host_done_ns",
+        ] {
             assert!(!args[key].is_null(), "{key} missing in {e}");
         }
         if e["pid"] != 1 {
-            for key in ["queued_ns", "submit_ns", "start_ns", "end_ns", "clock_offset_ns"] {
+            for key in [
+                "queued_ns",
+                "submit_ns",
+                "start_ns",
+                "end_ns",
+                "clock_offset_ns",
+            ] {
                 assert!(args[key].is_u64() || args[key].is_i64(), "{key} in {e}");
             }
         }
     }
-    assert!(commands.iter().any(|e| e["name"] == "march[0]" && e["args"]["kernel"].is_string()), "kernels are named");
+    assert!(
+        commands
+            .iter()
+            .any(|e| e["name"] == "march[0]" && e["args"]["kernel"].is_string()),
+        "kernels are named"
+    );
 
     // Frame markers: a span per frame on the host's frames thread.
     assert_eq!(marks.len(), frames.len());
@@ -146,7 +187,10 @@ fn chrome_trace_describes_every_command_wait_and_frame() {
         .iter()
         .map(|e| {
             (
-                (e["args"]["frame"].as_u64().unwrap(), e["args"]["step"].as_u64().unwrap()),
+                (
+                    e["args"]["frame"].as_u64().unwrap(),
+                    e["args"]["step"].as_u64().unwrap(),
+                ),
                 (e["pid"].as_u64().unwrap(), e["tid"].as_u64().unwrap()),
             )
         })
@@ -170,21 +214,29 @@ fn chrome_trace_describes_every_command_wait_and_frame() {
     for (k, f) in frames.iter().enumerate() {
         for r in &f.records {
             for w in &r.waits {
-                expected.push((thread_of[&(k as u64, w.step() as u64)], thread_of[&(k as u64, r.step as u64)]));
+                expected.push((
+                    thread_of[&(k as u64, w.step() as u64)],
+                    thread_of[&(k as u64, r.step as u64)],
+                ));
             }
         }
     }
     flows.sort();
     expected.sort();
     assert_eq!(flows, expected);
-    assert!(flows.iter().all(|(a, b)| a != b), "every wait crosses queues");
+    assert!(
+        flows.iter().all(|(a, b)| a != b),
+        "every wait crosses queues"
+    );
     // Staging through the host: an upload on the GPU waits (blocking) for the CPU's download.
     let first = &frames[0].records;
     let on = |j: usize, dev: usize| matches!(first[j].queue, Queue::Device(d, _) if d.0 == dev);
     assert!(
         first.iter().any(|r| {
             matches!(r.queue, Queue::Device(d, Lane::Transfer) if d.0 == 0)
-                && r.waits.iter().any(|w| matches!(w, Wait::Host(j) if on(*j, 1)))
+                && r.waits
+                    .iter()
+                    .any(|w| matches!(w, Wait::Host(j) if on(*j, 1)))
         }),
         "no cross-context staging in the plan"
     );
@@ -212,9 +264,20 @@ fn chrome_trace_describes_every_command_wait_and_frame() {
     let other = &json["otherData"];
     assert_eq!(other["backend"], "simulated");
     assert_eq!(other["device_clock"], "Virtual");
-    assert!(other["device_clock_note"].as_str().unwrap().contains("virtual"));
+    assert!(
+        other["device_clock_note"]
+            .as_str()
+            .unwrap()
+            .contains("virtual")
+    );
     assert!(other["clock_alignment"]["method"].is_string());
-    assert_eq!(other["clock_alignment"]["offsets"].as_array().unwrap().len(), frames.len() * 2);
+    assert_eq!(
+        other["clock_alignment"]["offsets"]
+            .as_array()
+            .unwrap()
+            .len(),
+        frames.len() * 2
+    );
 }
 
 #[test]
@@ -234,14 +297,30 @@ fn typed_events_describe_once_and_refer_by_id() {
     for e in trace.events() {
         match e {
             TraceEvent::Queue { id, queue, .. } => {
-                assert!(queues.insert(*id, *queue).is_none(), "queue described twice");
+                assert!(
+                    queues.insert(*id, *queue).is_none(),
+                    "queue described twice"
+                );
             }
-            TraceEvent::Instance { id, label, node, .. } => {
+            TraceEvent::Instance {
+                id, label, node, ..
+            } => {
                 assert!(instances.insert(*id, label.clone()).is_none());
-                let part_index = node.split('[').skip(1).any(|s| s.starts_with(|c: char| c.is_ascii_digit()));
+                let part_index = node
+                    .split('[')
+                    .skip(1)
+                    .any(|s| s.starts_with(|c: char| c.is_ascii_digit()));
                 assert!(!part_index, "{node} keeps a part index");
             }
-            TraceEvent::Command { frame, step, instance, queue, start_ns, end_ns, .. } => {
+            TraceEvent::Command {
+                frame,
+                step,
+                instance,
+                queue,
+                start_ns,
+                end_ns,
+                ..
+            } => {
                 let rec = &frames[*frame as usize].records[*step];
                 assert_eq!(instances[instance], rec.label, "described before use");
                 assert_eq!(queues[queue], rec.queue, "described before use");
@@ -251,7 +330,10 @@ fn typed_events_describe_once_and_refer_by_id() {
             _ => {}
         }
     }
-    assert_eq!(commands, frames.iter().map(|f| f.records.len()).sum::<usize>());
+    assert_eq!(
+        commands,
+        frames.iter().map(|f| f.records.len()).sum::<usize>()
+    );
     assert_eq!(instances.len(), r.plan().instances.len());
     assert_eq!(queues.len(), 1 + 2 * 2, "host + two lanes per device");
     // The typed events serialise too.
@@ -269,8 +351,17 @@ fn profile_shares_sum_to_one_per_device() {
     let devices: BTreeSet<&str> = p.rows.iter().map(|r| r.device.as_str()).collect();
     assert_eq!(devices, BTreeSet::from(["cpu1", "gpu0", "host"]));
     for d in &p.devices {
-        let sum: f64 = p.rows.iter().filter(|r| r.placement == d.placement).map(|r| r.share).sum();
-        assert!((sum - 1.0).abs() <= 1e-9, "{}: shares sum to {sum}", d.device);
+        let sum: f64 = p
+            .rows
+            .iter()
+            .filter(|r| r.placement == d.placement)
+            .map(|r| r.share)
+            .sum();
+        assert!(
+            (sum - 1.0).abs() <= 1e-9,
+            "{}: shares sum to {sum}",
+            d.device
+        );
         assert!(d.busy_ns <= d.work_ns);
     }
     // Parts are grouped: one march row per device, three commands each (one per frame).
@@ -280,7 +371,10 @@ fn profile_shares_sum_to_one_per_device() {
     assert!(p.critical_path_ns > 0.0);
     assert!(p.critical_path.last().is_some_and(|l| l == "film"), "{p}");
     let table = p.to_string();
-    assert!(table.contains("march") && table.contains("share"), "{table}");
+    assert!(
+        table.contains("march") && table.contains("share"),
+        "{table}"
+    );
 }
 
 #[test]
@@ -293,13 +387,21 @@ fn drr_trace_env_writes_every_frame() {
         let _env = env_lock();
         // SAFETY: every test of this binary that reads the environment holds the lock.
         unsafe { std::env::set_var("DRR_TRACE", &path) };
-        let r = Renderer::new(&exec, graph, Arc::new(drr::phantom::thorax([24, 24, 20])), [24, 28]);
+        let r = Renderer::new(
+            &exec,
+            graph,
+            Arc::new(drr::phantom::thorax([24, 24, 20])),
+            [24, 28],
+        );
         unsafe { std::env::remove_var("DRR_TRACE") };
         r.unwrap()
     };
     let count = |path: &std::path::Path| {
         let json: Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
-        events_with(&json, "X").iter().filter(|e| e["cat"] == "frame").count()
+        events_with(&json, "X")
+            .iter()
+            .filter(|e| e["cat"] == "frame")
+            .count()
     };
     frames(&mut r, 2);
     assert_eq!(r.flush_trace().unwrap().as_deref(), Some(path.as_path()));
@@ -335,9 +437,18 @@ fn opencl_device_times_are_aligned_to_the_host_clock() {
             TraceEvent::ClockOffset(o) => {
                 let wall = frames[o.frame as usize].wall_ns;
                 let bound = o.error_bound_ns.expect("consistent bounds on a real clock");
-                assert!(bound <= wall, "offset uncertain by {bound} ns in a {wall} ns frame");
+                assert!(
+                    bound <= wall,
+                    "offset uncertain by {bound} ns in a {wall} ns frame"
+                );
             }
-            TraceEvent::Command { frame, start_ns, end_ns, device: Some(_), .. } => {
+            TraceEvent::Command {
+                frame,
+                start_ns,
+                end_ns,
+                device: Some(_),
+                ..
+            } => {
                 let f = &frames[*frame as usize];
                 // `started_ns` is read just before the frame's stopwatch starts: allow that gap.
                 let (lo, hi) = (f.started_ns, f.started_ns + f.wall_ns + 50_000);

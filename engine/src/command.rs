@@ -20,7 +20,11 @@ pub struct HostBytes {
 impl HostBytes {
     pub fn new(data: Arc<dyn AsRef<[u8]> + Send + Sync>) -> HostBytes {
         let len = (*data).as_ref().len();
-        HostBytes { data, offset: 0, len }
+        HostBytes {
+            data,
+            offset: 0,
+            len,
+        }
     }
     pub fn from_vec(v: Vec<u8>) -> HostBytes {
         HostBytes::new(Arc::new(v))

@@ -27,18 +27,30 @@ use crate::schedule::{Schedule, ScheduleError, Wait, schedule};
 #[derive(Clone, Debug, thiserror::Error)]
 pub enum RunError {
     #[error("{label} on {device}: {source}")]
-    Device { label: String, device: String, source: BackendError },
+    Device {
+        label: String,
+        device: String,
+        source: BackendError,
+    },
     #[error("{label} on host: {message}")]
     Host { label: String, message: String },
     #[error("{label} cancelled because {cause} failed")]
     Cancelled { label: String, cause: String },
     #[error("allocating {label} on {device}: {source}")]
-    Alloc { label: String, device: String, source: BackendError },
+    Alloc {
+        label: String,
+        device: String,
+        source: BackendError,
+    },
     #[error("recording {label}: {source}")]
     Record { label: String, source: NodeError },
     /// A node's check of what the frame produced failed (see [`Node::after_frame`]).
     #[error("{label} on {device}: {message}")]
-    Check { label: String, device: String, message: String },
+    Check {
+        label: String,
+        device: String,
+        message: String,
+    },
     #[error(transparent)]
     Schedule(#[from] ScheduleError),
 }
@@ -83,8 +95,15 @@ enum Backing<B: Backend> {
 
 enum Slot<E> {
     Pending,
-    Submitted { event: E, at_ns: u64 },
-    Done { event: Option<E>, at_ns: u64, done_ns: u64 },
+    Submitted {
+        event: E,
+        at_ns: u64,
+    },
+    Done {
+        event: Option<E>,
+        at_ns: u64,
+        done_ns: u64,
+    },
     Failed(RunError),
 }
 
@@ -114,7 +133,10 @@ impl<B: Backend> Job<B> {
             RunError::Cancelled { cause, .. } => cause.clone(),
             _ => self.commands_label_of_failure(cause),
         };
-        let e = RunError::Cancelled { label: self.commands[i].label.clone(), cause: root };
+        let e = RunError::Cancelled {
+            label: self.commands[i].label.clone(),
+            cause: root,
+        };
         self.set(i, Slot::Failed(e.clone()));
         e
     }
@@ -158,7 +180,11 @@ impl<B: Backend> Job<B> {
         let out = match result {
             Ok(()) => {
                 if matches!(slots[j], Slot::Submitted { .. }) {
-                    slots[j] = Slot::Done { event: Some(event), at_ns, done_ns: self.now() };
+                    slots[j] = Slot::Done {
+                        event: Some(event),
+                        at_ns,
+                        done_ns: self.now(),
+                    };
                 }
                 Ok(())
             }
@@ -177,7 +203,11 @@ impl<B: Backend> Job<B> {
             Queue::Device(d, _) => self.device_labels[d.0].clone(),
             Queue::Host => "host".into(),
         };
-        RunError::Device { label: self.commands[j].label.clone(), device, source }
+        RunError::Device {
+            label: self.commands[j].label.clone(),
+            device,
+            source,
+        }
     }
 
     fn device_mem(&self, r: ResourceId) -> Result<(&B::Mem, MemDesc), String> {
@@ -208,22 +238,40 @@ impl<B: Backend> Job<B> {
             let op = match &cmd.op {
                 Op::Upload { dst, data } => {
                     let (m, desc) = self.device_mem(*dst).map_err(bad)?;
-                    DeviceOp::Upload { dst: m, dst_desc: desc, src: data.as_slice().as_ptr(), len: data.len() }
+                    DeviceOp::Upload {
+                        dst: m,
+                        dst_desc: desc,
+                        src: data.as_slice().as_ptr(),
+                        len: data.len(),
+                    }
                 }
                 Op::Copy { src, dst, bytes } => match (&self.mems[src.0], &self.mems[dst.0]) {
                     (Backing::Device(s, _), Backing::Host(h)) => {
                         // The host buffer never reallocates; nothing touches it until this
                         // download completes (the schedule orders every other access after it).
                         let ptr = h.lock().bytes_mut().as_mut_ptr();
-                        DeviceOp::Download { src: s, dst: ptr, len: *bytes }
+                        DeviceOp::Download {
+                            src: s,
+                            dst: ptr,
+                            len: *bytes,
+                        }
                     }
                     (Backing::Host(h), Backing::Device(t, td)) => {
                         let ptr = h.lock().bytes().as_ptr();
-                        DeviceOp::Upload { dst: t, dst_desc: *td, src: ptr, len: *bytes }
+                        DeviceOp::Upload {
+                            dst: t,
+                            dst_desc: *td,
+                            src: ptr,
+                            len: *bytes,
+                        }
                     }
-                    (Backing::Device(s, sd), Backing::Device(t, td)) => {
-                        DeviceOp::Copy { src: s, src_desc: *sd, dst: t, dst_desc: *td, bytes: *bytes }
-                    }
+                    (Backing::Device(s, sd), Backing::Device(t, td)) => DeviceOp::Copy {
+                        src: s,
+                        src_desc: *sd,
+                        dst: t,
+                        dst_desc: *td,
+                        bytes: *bytes,
+                    },
                     (Backing::Host(_), Backing::Host(_)) => {
                         return Err(bad("host-to-host copy on a device queue".into()));
                     }
@@ -244,7 +292,13 @@ impl<B: Backend> Job<B> {
                             Arg::I32x4(v) => DeviceArg::I32x4(*v),
                         });
                     }
-                    DeviceOp::Launch { kernel: l.kernel, defines: &l.defines, args, global: l.global, local: l.local }
+                    DeviceOp::Launch {
+                        kernel: l.kernel,
+                        defines: &l.defines,
+                        args,
+                        global: l.global,
+                        local: l.local,
+                    }
                 }
             };
             // SAFETY: host memory referenced by `op` (the job's command data and host buffers)
@@ -300,15 +354,22 @@ impl<B: Backend> Job<B> {
                     for a in &l.args {
                         if let Some(r) = a.resource() {
                             if ids.contains(&r) {
-                                return Err(format!("{}: the same buffer is passed twice", l.kernel.entry));
+                                return Err(format!(
+                                    "{}: the same buffer is passed twice",
+                                    l.kernel.entry
+                                ));
                             }
                             ids.push(r);
                         }
                     }
-                    let mut guards = ids.iter().map(|r| host(r).map(|h| h.lock())).collect::<Result<Vec<_>, _>>()?;
+                    let mut guards = ids
+                        .iter()
+                        .map(|r| host(r).map(|h| h.lock()))
+                        .collect::<Result<Vec<_>, _>>()?;
                     // Host resources are plain buffers; their sizes, read before borrowing.
                     let sizes: Vec<usize> = guards.iter().map(|g| g.len()).collect();
-                    let mut slices: Vec<Option<&mut [u8]>> = guards.iter_mut().map(|g| Some(g.bytes_mut())).collect();
+                    let mut slices: Vec<Option<&mut [u8]>> =
+                        guards.iter_mut().map(|g| Some(g.bytes_mut())).collect();
                     let mut k = 0;
                     let args = l
                         .args
@@ -317,7 +378,9 @@ impl<B: Backend> Job<B> {
                             Arg::Read(_) | Arg::Write(_) | Arg::ReadWrite(_) => {
                                 k += 1;
                                 CpuArg::Mem {
-                                    desc: MemDesc::Buffer { bytes: sizes[k - 1] },
+                                    desc: MemDesc::Buffer {
+                                        bytes: sizes[k - 1],
+                                    },
                                     bytes: slices[k - 1].take(),
                                 }
                             }
@@ -334,8 +397,21 @@ impl<B: Backend> Job<B> {
             Ok(())
         })();
         match result {
-            Ok(()) => self.set(i, Slot::Done { event: None, at_ns, done_ns: self.now() }),
-            Err(message) => self.set(i, Slot::Failed(RunError::Host { label: cmd.label.clone(), message })),
+            Ok(()) => self.set(
+                i,
+                Slot::Done {
+                    event: None,
+                    at_ns,
+                    done_ns: self.now(),
+                },
+            ),
+            Err(message) => self.set(
+                i,
+                Slot::Failed(RunError::Host {
+                    label: cmd.label.clone(),
+                    message,
+                }),
+            ),
         }
     }
 }
@@ -392,7 +468,9 @@ pub struct Executor<B: Backend> {
 
 impl<B: Backend> Clone for Executor<B> {
     fn clone(&self) -> Self {
-        Executor { inner: self.inner.clone() }
+        Executor {
+            inner: self.inner.clone(),
+        }
     }
 }
 
@@ -403,13 +481,28 @@ impl<B: Backend> Executor<B> {
         let mut spawn = |name: String| {
             let (tx, rx) = unbounded::<Work>();
             threads.push(
-                std::thread::Builder::new().name(name).spawn(move || worker(rx)).expect("spawning a worker thread"),
+                std::thread::Builder::new()
+                    .name(name)
+                    .spawn(move || worker(rx))
+                    .expect("spawning a worker thread"),
             );
             tx
         };
-        let device_tx = backend.devices().iter().map(|d| spawn(format!("drr-{}", d.label()))).collect();
+        let device_tx = backend
+            .devices()
+            .iter()
+            .map(|d| spawn(format!("drr-{}", d.label())))
+            .collect();
         let host_tx = Some(spawn("drr-host".into()));
-        Executor { inner: Arc::new(Inner { backend, device_tx, host_tx, threads, epoch: Instant::now() }) }
+        Executor {
+            inner: Arc::new(Inner {
+                backend,
+                device_tx,
+                host_tx,
+                threads,
+                epoch: Instant::now(),
+            }),
+        }
     }
 
     pub fn backend(&self) -> &B {
@@ -435,7 +528,10 @@ impl<B: Backend> Executor<B> {
         progress: &dyn Fn(usize, usize),
     ) -> Result<Vec<CommandRecord>, RunError> {
         let home = |r: ResourceId| plan.placement_of(r);
-        let ctx = |d: DeviceId| plan.device(d).map_or(crate::device::ContextId(usize::MAX), |i| i.context);
+        let ctx = |d: DeviceId| {
+            plan.device(d)
+                .map_or(crate::device::ContextId(usize::MAX), |i| i.context)
+        };
         let schedule = schedule(&commands, &home, &ctx)?;
         debug_assert_eq!(schedule.verify(&commands), Ok(()));
         let n = commands.len();
@@ -463,9 +559,16 @@ impl<B: Backend> Executor<B> {
             if steps.is_empty() {
                 continue;
             }
-            let tx =
-                if w == n_dev { self.inner.host_tx.as_ref().expect("host worker") } else { &self.inner.device_tx[w] };
-            tx.send(Work { job: job.clone(), steps }).expect("worker thread alive");
+            let tx = if w == n_dev {
+                self.inner.host_tx.as_ref().expect("host worker")
+            } else {
+                &self.inner.device_tx[w]
+            };
+            tx.send(Work {
+                job: job.clone(),
+                steps,
+            })
+            .expect("worker thread alive");
         }
         // Wait for every step, so no command still uses this job's memory when we return.
         let mut first_error: Option<RunError> = None;
@@ -475,7 +578,9 @@ impl<B: Backend> Executor<B> {
             if let Err(e) = r {
                 match &first_error {
                     None => first_error = Some(e),
-                    Some(prev) if prev.is_cancellation() && !e.is_cancellation() => first_error = Some(e),
+                    Some(prev) if prev.is_cancellation() && !e.is_cancellation() => {
+                        first_error = Some(e)
+                    }
                     _ => {}
                 }
             }
@@ -489,7 +594,11 @@ impl<B: Backend> Executor<B> {
                 let cmd = &job.commands[i];
                 let step = &job.schedule.steps[i];
                 let (event, at_ns, done_ns) = match &slots[i] {
-                    Slot::Done { event, at_ns, done_ns } => (event.as_ref(), *at_ns, *done_ns),
+                    Slot::Done {
+                        event,
+                        at_ns,
+                        done_ns,
+                    } => (event.as_ref(), *at_ns, *done_ns),
                     _ => (None, 0, 0),
                 };
                 CommandRecord {
@@ -534,7 +643,12 @@ pub struct Session<B: Backend, N: Node> {
 }
 
 impl<B: Backend, N: Node> Session<B, N> {
-    pub fn new(exec: &Executor<B>, graph: Arc<Graph<N>>, plan: Plan, scene: Arc<Scene>) -> Result<Self, RunError> {
+    pub fn new(
+        exec: &Executor<B>,
+        graph: Arc<Graph<N>>,
+        plan: Plan,
+        scene: Arc<Scene>,
+    ) -> Result<Self, RunError> {
         Session::with_progress(exec, graph, plan, scene, &|_, _| {})
     }
 
@@ -552,11 +666,14 @@ impl<B: Backend, N: Node> Session<B, N> {
             mems.push(match r.placement {
                 Placement::Host => Backing::Host(Mutex::new(HostBuf::zeroed(r.desc.bytes()))),
                 Placement::Device(d) => {
-                    let m = exec.backend().alloc(d, &r.desc, &r.label).map_err(|source| RunError::Alloc {
-                        label: r.label.clone(),
-                        device: plan.device(d).map_or("?".into(), |i| i.label()),
-                        source,
-                    })?;
+                    let m = exec
+                        .backend()
+                        .alloc(d, &r.desc, &r.label)
+                        .map_err(|source| RunError::Alloc {
+                            label: r.label.clone(),
+                            device: plan.device(d).map_or("?".into(), |i| i.label()),
+                            source,
+                        })?;
                     Backing::Device(m, r.desc)
                 }
             });
@@ -567,8 +684,9 @@ impl<B: Backend, N: Node> Session<B, N> {
             // Streamed parts are set up inside every frame.
             (Meta::default(), Vec::new())
         } else {
-            let (commands, meta) = record(&graph, &plan, Pass::Setup, &*scene, none, &Meta::default())
-                .map_err(|(label, source)| RunError::Record { label, source })?;
+            let (commands, meta) =
+                record(&graph, &plan, Pass::Setup, &*scene, none, &Meta::default())
+                    .map_err(|(label, source)| RunError::Record { label, source })?;
             (meta, exec.run(&plan, &mems, commands, progress)?)
         };
         if plan.stream_slots.is_none() {
@@ -579,12 +697,18 @@ impl<B: Backend, N: Node> Session<B, N> {
             };
             for (i, inst) in plan.instances.iter().enumerate() {
                 if let Some(n) = inst.node_index() {
-                    let mut ctx = AfterSetupCtx { plan: &plan, instance: i, read: &read, meta: &mut setup_meta };
-                    graph
-                        .node(n)
-                        .node
-                        .after_setup(&mut ctx)
-                        .map_err(|source| RunError::Record { label: inst.label.clone(), source })?;
+                    let mut ctx = AfterSetupCtx {
+                        plan: &plan,
+                        instance: i,
+                        read: &read,
+                        meta: &mut setup_meta,
+                    };
+                    graph.node(n).node.after_setup(&mut ctx).map_err(|source| {
+                        RunError::Record {
+                            label: inst.label.clone(),
+                            source,
+                        }
+                    })?;
                 }
             }
             // Free what only setup needed (the job that used it is gone, so nobody else holds it).
@@ -635,10 +759,23 @@ impl<B: Backend, N: Node> Session<B, N> {
     pub fn render(&mut self, view: &Scene) -> Result<Frame, RunError> {
         let started_ns = self.exec.now_ns();
         let t0 = Instant::now();
-        let pass = if self.plan.stream_slots.is_some() { Pass::Streamed } else { Pass::Frame };
-        let (commands, meta) = record(&self.graph, &self.plan, pass, &*self.scene, view, &self.setup_meta)
-            .map_err(|(label, source)| RunError::Record { label, source })?;
-        let records = self.exec.run(&self.plan, &self.mems, commands, &|_, _| {})?;
+        let pass = if self.plan.stream_slots.is_some() {
+            Pass::Streamed
+        } else {
+            Pass::Frame
+        };
+        let (commands, meta) = record(
+            &self.graph,
+            &self.plan,
+            pass,
+            &*self.scene,
+            view,
+            &self.setup_meta,
+        )
+        .map_err(|(label, source)| RunError::Record { label, source })?;
+        let records = self
+            .exec
+            .run(&self.plan, &self.mems, commands, &|_, _| {})?;
         // What the frame produced, checked on the host by the nodes that know what to expect.
         let mems = &self.mems;
         let read = |r: ResourceId, f: &mut dyn FnMut(&[u8])| match &mems[r.0] {
@@ -650,15 +787,26 @@ impl<B: Backend, N: Node> Session<B, N> {
         };
         for (i, inst) in self.plan.instances.iter().enumerate() {
             let Some(n) = inst.node_index() else { continue };
-            let ctx = AfterFrameCtx { plan: &self.plan, instance: i, read: &read, meta: &meta };
-            self.graph.node(n).node.after_frame(&ctx).map_err(|e| RunError::Check {
-                label: inst.label.clone(),
-                device: match inst.placement {
-                    Placement::Host => "host".into(),
-                    Placement::Device(d) => self.plan.device(d).map_or("?".into(), |i| i.label()),
-                },
-                message: e.0,
-            })?;
+            let ctx = AfterFrameCtx {
+                plan: &self.plan,
+                instance: i,
+                read: &read,
+                meta: &meta,
+            };
+            self.graph
+                .node(n)
+                .node
+                .after_frame(&ctx)
+                .map_err(|e| RunError::Check {
+                    label: inst.label.clone(),
+                    device: match inst.placement {
+                        Placement::Host => "host".into(),
+                        Placement::Device(d) => {
+                            self.plan.device(d).map_or("?".into(), |i| i.label())
+                        }
+                    },
+                    message: e.0,
+                })?;
         }
         let out = self.plan.output;
         let output = match &self.mems[out.0] {
@@ -666,6 +814,12 @@ impl<B: Backend, N: Node> Session<B, N> {
             _ => unreachable!("the plan puts the output on the host"),
         };
         let output_meta = meta.get(out).and_then(|m| m.value.clone());
-        Ok(Frame { output, output_meta, records, wall_ns: t0.elapsed().as_nanos() as u64, started_ns })
+        Ok(Frame {
+            output,
+            output_meta,
+            records,
+            wall_ns: t0.elapsed().as_nanos() as u64,
+            started_ns,
+        })
     }
 }

@@ -28,7 +28,11 @@ pub struct Problem {
 
 impl Problem {
     fn at(pos: Option<Position>, message: impl Into<String>) -> Problem {
-        Problem { pos, message: message.into(), help: None }
+        Problem {
+            pos,
+            message: message.into(),
+            help: None,
+        }
     }
     fn help(mut self, help: Option<String>) -> Problem {
         self.help = help;
@@ -39,9 +43,15 @@ impl Problem {
 #[derive(Debug, thiserror::Error)]
 pub enum GraphError {
     #[error("{file}: {source}")]
-    Io { file: String, source: std::io::Error },
+    Io {
+        file: String,
+        source: std::io::Error,
+    },
     #[error("{}", render_problems(.file, .problems))]
-    Invalid { file: String, problems: Vec<Problem> },
+    Invalid {
+        file: String,
+        problems: Vec<Problem>,
+    },
 }
 
 impl GraphError {
@@ -74,10 +84,18 @@ fn render_problems(file: &str, problems: &[Problem]) -> String {
 }
 
 /// The closest candidate to `word`, if it is close enough to be a likely typo.
-pub fn did_you_mean<'a>(word: &str, candidates: impl IntoIterator<Item = &'a str>) -> Option<String> {
+pub fn did_you_mean<'a>(
+    word: &str,
+    candidates: impl IntoIterator<Item = &'a str>,
+) -> Option<String> {
     candidates
         .into_iter()
-        .map(|c| (strsim::jaro_winkler(&word.to_lowercase(), &c.to_lowercase()), c))
+        .map(|c| {
+            (
+                strsim::jaro_winkler(&word.to_lowercase(), &c.to_lowercase()),
+                c,
+            )
+        })
         .filter(|(score, _)| *score > 0.8)
         .max_by(|a, b| a.0.total_cmp(&b.0))
         .map(|(_, c)| format!("did you mean `{c}`?"))
@@ -172,13 +190,19 @@ pub struct Graph<N> {
 impl<N: Node + DeserializeOwned> Graph<N> {
     pub fn load(path: &std::path::Path) -> Result<Graph<N>, GraphError> {
         let file = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| GraphError::Io { file: file.clone(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| GraphError::Io {
+            file: file.clone(),
+            source,
+        })?;
         Graph::parse(&file, &text)
     }
 
     /// Parses and validates `text`, naming it `file` in messages.
     pub fn parse(file: &str, text: &str) -> Result<Graph<N>, GraphError> {
-        let invalid = |problems: Vec<Problem>| GraphError::Invalid { file: file.to_string(), problems };
+        let invalid = |problems: Vec<Problem>| GraphError::Invalid {
+            file: file.to_string(),
+            problems,
+        };
         let map = SourceMap::new(text);
         let opts = ron_options();
 
@@ -188,12 +212,17 @@ impl<N: Node + DeserializeOwned> Graph<N> {
             Ok(VersionProbe { version: None }) => {
                 return Err(invalid(vec![Problem::at(
                     Some(Position { line: 1, col: 1 }),
-                    format!("missing `version:` field; this drr reads graph files of version {GRAPH_VERSION}"),
+                    format!(
+                        "missing `version:` field; this drr reads graph files of version {GRAPH_VERSION}"
+                    ),
                 )]));
             }
             Ok(_) => {}
         }
-        let version = opts.from_str::<VersionOnly>(text).ok().and_then(|v| v.version);
+        let version = opts
+            .from_str::<VersionOnly>(text)
+            .ok()
+            .and_then(|v| v.version);
         if version != Some(GRAPH_VERSION as i64) {
             let found = version.map_or_else(|| "not an integer".to_string(), |v| v.to_string());
             return Err(invalid(vec![Problem::at(
@@ -203,7 +232,9 @@ impl<N: Node + DeserializeOwned> Graph<N> {
         }
 
         // 2. Strict schema.
-        let parsed: GraphFile<N> = opts.from_str(text).map_err(|e| invalid(vec![ron_problem(&e)]))?;
+        let parsed: GraphFile<N> = opts
+            .from_str(text)
+            .map_err(|e| invalid(vec![ron_problem(&e)]))?;
 
         // 3. Semantics, every problem at once.
         let mut problems = Vec::new();
@@ -212,17 +243,26 @@ impl<N: Node + DeserializeOwned> Graph<N> {
         for (name, node) in parsed.nodes.0 {
             let pos = map.node(&name);
             for p in node.check() {
-                problems
-                    .push(Problem::at(map.node_field(&name, p.field), format!("{name}.{}: {}", p.field, p.message)));
+                problems.push(Problem::at(
+                    map.node_field(&name, p.field),
+                    format!("{name}.{}: {}", p.field, p.message),
+                ));
             }
             if by_name.contains_key(&name) {
                 problems.push(Problem::at(pos, format!("node `{name}` is declared twice")));
                 continue;
             }
             if name.is_empty() || name.contains('.') {
-                problems.push(Problem::at(pos, format!("node name `{name}` must be non-empty and contain no `.`")));
+                problems.push(Problem::at(
+                    pos,
+                    format!("node name `{name}` must be non-empty and contain no `.`"),
+                ));
             }
-            let idx = graph.add_node(GraphNode { name: name.clone(), node, pos });
+            let idx = graph.add_node(GraphNode {
+                name: name.clone(),
+                node,
+                pos,
+            });
             by_name.insert(name, idx);
         }
         if graph.node_count() == 0 {
@@ -232,7 +272,9 @@ impl<N: Node + DeserializeOwned> Graph<N> {
         let names: Vec<String> = by_name.keys().cloned().collect();
         let mut fed_by: HashMap<(NodeIndex, usize), String> = HashMap::new();
         for (i, (from, to)) in parsed.edges.iter().enumerate() {
-            let (from_pos, to_pos) = map.edge(i).map_or((None, None), |(a, b)| (Some(a), Some(b)));
+            let (from_pos, to_pos) = map
+                .edge(i)
+                .map_or((None, None), |(a, b)| (Some(a), Some(b)));
             let src = resolve_end(&graph, &by_name, &names, from, from_pos, true);
             let dst = resolve_end(&graph, &by_name, &names, to, to_pos, false);
             let (Ok((a, ap)), Ok((b, bp))) = (&src, &dst) else {
@@ -249,7 +291,12 @@ impl<N: Node + DeserializeOwned> Graph<N> {
                     from_pos,
                     format!(
                         "edge {an}.{} -> {bn}.{}: {an}.{} is a {} but {bn}.{} takes a {}",
-                        out_port.name, in_port.name, out_port.name, out_port.kind, in_port.name, in_port.kind
+                        out_port.name,
+                        in_port.name,
+                        out_port.name,
+                        out_port.kind,
+                        in_port.name,
+                        in_port.kind
                     ),
                 ));
                 continue;
@@ -258,12 +305,22 @@ impl<N: Node + DeserializeOwned> Graph<N> {
             if let Some(prev) = fed_by.get(&(b, bp)) {
                 problems.push(Problem::at(
                     to_pos,
-                    format!("input {bn}.{} is fed twice: by {prev} and by {label}", in_port.name),
+                    format!(
+                        "input {bn}.{} is fed twice: by {prev} and by {label}",
+                        in_port.name
+                    ),
                 ));
                 continue;
             }
             fed_by.insert((b, bp), label);
-            graph.add_edge(a, b, Link { from_port: ap, to_port: bp });
+            graph.add_edge(
+                a,
+                b,
+                Link {
+                    from_port: ap,
+                    to_port: bp,
+                },
+            );
         }
 
         // Unconnected inputs.
@@ -283,8 +340,11 @@ impl<N: Node + DeserializeOwned> Graph<N> {
                         )
                     });
                     problems.push(
-                        Problem::at(n.pos, format!("input {}.{} ({}) is not connected", n.name, p.name, p.kind))
-                            .help(hint),
+                        Problem::at(
+                            n.pos,
+                            format!("input {}.{} ({}) is not connected", n.name, p.name, p.kind),
+                        )
+                        .help(hint),
                     );
                 }
             }
@@ -293,7 +353,10 @@ impl<N: Node + DeserializeOwned> Graph<N> {
             let list: Vec<_> = splits.iter().map(|&i| graph[i].name.as_str()).collect();
             problems.push(Problem::at(
                 graph[splits[1]].pos,
-                format!("only one node may split the volume, found: {}", list.join(", ")),
+                format!(
+                    "only one node may split the volume, found: {}",
+                    list.join(", ")
+                ),
             ));
         }
 
@@ -306,7 +369,10 @@ impl<N: Node + DeserializeOwned> Graph<N> {
                 let path = cycle_path(&graph, &scc);
                 let first = path.iter().filter_map(|&i| graph[i].pos).min();
                 let names: Vec<&str> = path.iter().map(|&i| graph[i].name.as_str()).collect();
-                problems.push(Problem::at(first, format!("cycle: {} -> {}", names.join(" -> "), names[0])));
+                problems.push(Problem::at(
+                    first,
+                    format!("cycle: {} -> {}", names.join(" -> "), names[0]),
+                ));
             }
         }
 
@@ -350,7 +416,8 @@ impl<N: Node + DeserializeOwned> Graph<N> {
         if !problems.is_empty() {
             return Err(invalid(problems));
         }
-        let order = toposort(&graph, None).map_err(|_| invalid(vec![Problem::at(None, "cycle")]))?;
+        let order =
+            toposort(&graph, None).map_err(|_| invalid(vec![Problem::at(None, "cycle")]))?;
         // Stable, file-ordered topological order: Kahn's algorithm with the smallest index first.
         let order = stable_topo(&graph, order.len());
         Ok(Graph {
@@ -383,7 +450,9 @@ impl<N: Node> Graph<N> {
     }
 
     pub fn find(&self, name: &str) -> Option<NodeIndex> {
-        self.graph.node_indices().find(|&i| self.graph[i].name == name)
+        self.graph
+            .node_indices()
+            .find(|&i| self.graph[i].name == name)
     }
 
     pub fn node_mut(&mut self, idx: NodeIndex) -> &mut N {
@@ -398,11 +467,25 @@ impl<N: Node> Graph<N> {
     /// Inserts `node` on output port `port` of `after`: it takes that output as its single
     /// input and feeds everything the output fed (or becomes the graph's output). The new node
     /// must have one input and one output of the port's kind.
-    pub fn splice_after(&mut self, after: NodeIndex, port: usize, name: &str, node: N) -> Result<NodeIndex, String> {
-        let kind = self.graph[after].node.outputs().get(port).ok_or("no such output port")?.kind;
+    pub fn splice_after(
+        &mut self,
+        after: NodeIndex,
+        port: usize,
+        name: &str,
+        node: N,
+    ) -> Result<NodeIndex, String> {
+        let kind = self.graph[after]
+            .node
+            .outputs()
+            .get(port)
+            .ok_or("no such output port")?
+            .kind;
         let (ins, outs) = (node.inputs(), node.outputs());
         if ins.len() != 1 || outs.len() != 1 || ins[0].kind != kind || outs[0].kind != kind {
-            return Err(format!("{} cannot be inserted on a {kind} edge", node.kind()));
+            return Err(format!(
+                "{} cannot be inserted on a {kind} edge",
+                node.kind()
+            ));
         }
         if self.find(name).is_some() {
             return Err(format!("a node named `{name}` already exists"));
@@ -417,10 +500,28 @@ impl<N: Node> Graph<N> {
         for (id, _, _) in &fed {
             self.graph.remove_edge(*id);
         }
-        let new = self.graph.add_node(GraphNode { name: name.to_string(), node, pos: None });
-        self.graph.add_edge(after, new, Link { from_port: port, to_port: 0 });
+        let new = self.graph.add_node(GraphNode {
+            name: name.to_string(),
+            node,
+            pos: None,
+        });
+        self.graph.add_edge(
+            after,
+            new,
+            Link {
+                from_port: port,
+                to_port: 0,
+            },
+        );
         for (_, target, to_port) in fed {
-            self.graph.add_edge(new, target, Link { from_port: 0, to_port });
+            self.graph.add_edge(
+                new,
+                target,
+                Link {
+                    from_port: 0,
+                    to_port,
+                },
+            );
         }
         if after == self.output && was_open {
             self.output = new;
@@ -443,14 +544,31 @@ impl<N: Node> fmt::Display for Graph<N> {
                     let p = n.node.inputs()[k];
                     match self.source_of(idx, k) {
                         Some((s, sp)) => {
-                            format!("{} <- {}.{}", p.name, self.graph[s].name, self.graph[s].node.outputs()[sp].name)
+                            format!(
+                                "{} <- {}.{}",
+                                p.name,
+                                self.graph[s].name,
+                                self.graph[s].node.outputs()[sp].name
+                            )
                         }
                         None => format!("{} <- ?", p.name),
                     }
                 })
                 .collect();
-            let noop = if n.node.is_noop() { "  (no-op: pruned)" } else { "" };
-            writeln!(f, "  {:<10} {:<13} {:?}  {}{}", n.name, n.node.kind(), self.role(idx), ins.join(", "), noop)?;
+            let noop = if n.node.is_noop() {
+                "  (no-op: pruned)"
+            } else {
+                ""
+            };
+            writeln!(
+                f,
+                "  {:<10} {:<13} {:?}  {}{}",
+                n.name,
+                n.node.kind(),
+                self.role(idx),
+                ins.join(", "),
+                noop
+            )?;
         }
         write!(f, "  output: {}", self.graph[self.output].name)
     }
@@ -461,8 +579,11 @@ fn stable_topo<N>(graph: &StableDiGraph<GraphNode<N>, Link>, n: usize) -> Vec<No
     for e in graph.edge_references() {
         *indeg.get_mut(&e.target()).expect("node") += 1;
     }
-    let mut ready: std::collections::BTreeSet<NodeIndex> =
-        indeg.iter().filter(|(_, d)| **d == 0).map(|(i, _)| *i).collect();
+    let mut ready: std::collections::BTreeSet<NodeIndex> = indeg
+        .iter()
+        .filter(|(_, d)| **d == 0)
+        .map(|(i, _)| *i)
+        .collect();
     let mut order = Vec::with_capacity(n);
     while let Some(i) = ready.pop_first() {
         order.push(i);
@@ -525,36 +646,68 @@ fn resolve_end<N: Node>(
         None => (end, None),
     };
     let Some(&idx) = by_name.get(node_name) else {
-        return Err(Problem::at(pos, format!("edge names unknown node `{node_name}`"))
-            .help(did_you_mean(node_name, names.iter().map(String::as_str))));
+        return Err(
+            Problem::at(pos, format!("edge names unknown node `{node_name}`"))
+                .help(did_you_mean(node_name, names.iter().map(String::as_str))),
+        );
     };
     let node = &graph[idx].node;
-    let ports: &[Port] = if outgoing { node.outputs() } else { node.inputs() };
-    let list = || ports.iter().map(|p| format!("{node_name}.{}", p.name)).collect::<Vec<_>>().join(", ");
+    let ports: &[Port] = if outgoing {
+        node.outputs()
+    } else {
+        node.inputs()
+    };
+    let list = || {
+        ports
+            .iter()
+            .map(|p| format!("{node_name}.{}", p.name))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
     match port_name {
         Some(p) => match ports.iter().position(|q| q.name == p) {
             Some(k) => Ok((idx, k)),
-            None if ports.is_empty() => Err(Problem::at(pos, format!("{node_name} ({}) has no {side}s", node.kind()))),
+            None if ports.is_empty() => Err(Problem::at(
+                pos,
+                format!("{node_name} ({}) has no {side}s", node.kind()),
+            )),
             None => Err(Problem::at(
                 pos,
-                format!("{node_name} ({}) has no {side} `{p}`; its {side}s: {}", node.kind(), list()),
+                format!(
+                    "{node_name} ({}) has no {side} `{p}`; its {side}s: {}",
+                    node.kind(),
+                    list()
+                ),
             )
             .help(did_you_mean(p, ports.iter().map(|q| q.name)))),
         },
         None => match ports.len() {
             1 => Ok((idx, 0)),
-            0 => Err(Problem::at(pos, format!("{node_name} ({}) has no {side}s", node.kind()))),
-            _ => Err(Problem::at(pos, format!("{node_name} has several {side}s ({}); name one", list()))),
+            0 => Err(Problem::at(
+                pos,
+                format!("{node_name} ({}) has no {side}s", node.kind()),
+            )),
+            _ => Err(Problem::at(
+                pos,
+                format!("{node_name} has several {side}s ({}); name one", list()),
+            )),
         },
     }
 }
 
 /// A ron error as a problem, with a suggestion for misspelled variants and fields.
 fn ron_problem(e: &ron::error::SpannedError) -> Problem {
-    let pos = Some(Position { line: e.span.start.line, col: e.span.start.col });
+    let pos = Some(Position {
+        line: e.span.start.line,
+        col: e.span.start.col,
+    });
     let help = match &e.code {
-        ron::Error::NoSuchEnumVariant { expected, found, .. } => did_you_mean(found, expected.iter().copied()),
-        ron::Error::NoSuchStructField { expected, found, .. } => did_you_mean(found, expected.iter().copied()),
+        ron::Error::NoSuchEnumVariant {
+            expected, found, ..
+        } => did_you_mean(found, expected.iter().copied()),
+        ron::Error::NoSuchStructField {
+            expected, found, ..
+        } => did_you_mean(found, expected.iter().copied()),
         _ => None,
     };
     Problem::at(pos, e.code.to_string()).help(help)

@@ -94,7 +94,10 @@ pub struct CpuLaunch<'a> {
 }
 
 pub enum CpuArg<'a> {
-    Mem { desc: MemDesc, bytes: Option<&'a mut [u8]> },
+    Mem {
+        desc: MemDesc,
+        bytes: Option<&'a mut [u8]>,
+    },
     U32(u32),
     I32(i32),
     F32(f32),
@@ -103,8 +106,17 @@ pub enum CpuArg<'a> {
 }
 
 impl<'a> CpuLaunch<'a> {
-    pub fn new(global: [usize; 3], defines: &'a [(&'static str, String)], args: Vec<CpuArg<'a>>) -> Self {
-        CpuLaunch { global, defines, args, work: std::sync::atomic::AtomicU64::new(0) }
+    pub fn new(
+        global: [usize; 3],
+        defines: &'a [(&'static str, String)],
+        args: Vec<CpuArg<'a>>,
+    ) -> Self {
+        CpuLaunch {
+            global,
+            defines,
+            args,
+            work: std::sync::atomic::AtomicU64::new(0),
+        }
     }
 
     /// Reports `n` more units of work (thread-safe).
@@ -113,7 +125,10 @@ impl<'a> CpuLaunch<'a> {
     }
 
     pub fn define(&self, name: &str) -> Option<&str> {
-        self.defines.iter().find(|(k, _)| *k == name).map(|(_, v)| v.as_str())
+        self.defines
+            .iter()
+            .find(|(k, _)| *k == name)
+            .map(|(_, v)| v.as_str())
     }
 
     pub fn define_or(&self, name: &str, default: &str) -> String {
@@ -121,7 +136,9 @@ impl<'a> CpuLaunch<'a> {
     }
 
     fn arg(&self, i: usize) -> Result<&CpuArg<'a>, String> {
-        self.args.get(i).ok_or_else(|| format!("kernel argument {i} missing"))
+        self.args
+            .get(i)
+            .ok_or_else(|| format!("kernel argument {i} missing"))
     }
 
     pub fn u32(&self, i: usize) -> Result<u32, String> {
@@ -164,7 +181,9 @@ impl<'a> CpuLaunch<'a> {
     /// Takes memory argument `i` out of the launch, so several can be borrowed at once.
     pub fn take(&mut self, i: usize) -> Result<&'a mut [u8], String> {
         match self.args.get_mut(i) {
-            Some(CpuArg::Mem { bytes, .. }) => bytes.take().ok_or_else(|| format!("kernel argument {i} taken twice")),
+            Some(CpuArg::Mem { bytes, .. }) => bytes
+                .take()
+                .ok_or_else(|| format!("kernel argument {i} taken twice")),
             _ => Err(format!("kernel argument {i} is not memory")),
         }
     }

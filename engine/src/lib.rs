@@ -27,7 +27,8 @@ pub use graph::{Graph, GraphError, Problem};
 pub use kernel::{Arg, CpuLaunch, KernelDef, ProgramSource};
 pub use mem::{HostBuf, ImageFormat, MemDesc, ResourceId};
 pub use node::{
-    Describe, DeviceSelector, Node, NodeError, ParamProblem, Part, PlacementRequest, Port, PortKind, Role, Stage, port,
+    Describe, DeviceSelector, Node, NodeError, ParamProblem, Part, PlacementRequest, Port,
+    PortKind, Role, Stage, port,
 };
 pub use plan::{DescribeCtx, Plan, PlanError, SharedSplit, SplitCtx};
 pub use record::RecordCtx;

@@ -81,7 +81,10 @@ pub struct HostBuf {
 
 impl HostBuf {
     pub fn zeroed(len: usize) -> HostBuf {
-        HostBuf { words: vec![0; len.div_ceil(8)], len }
+        HostBuf {
+            words: vec![0; len.div_ceil(8)],
+            len,
+        }
     }
 
     pub fn from_bytes(bytes: &[u8]) -> HostBuf {

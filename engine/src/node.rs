@@ -203,7 +203,10 @@ pub trait Node: Send + Sync + 'static {
 
     /// Split nodes decide the parts.
     fn split(&self, _ctx: &SplitCtx<'_>) -> Result<Split, NodeError> {
-        Err(NodeError::new(format!("{} is not a split node", self.kind())))
+        Err(NodeError::new(format!(
+            "{} is not a split node",
+            self.kind()
+        )))
     }
 
     /// Sizes the outputs (and scratch) of one instance.

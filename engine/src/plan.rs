@@ -20,7 +20,10 @@ pub type Scene = dyn Any + Send + Sync;
 
 fn downcast<'a, T: 'static>(v: &'a Scene, what: &str) -> Result<&'a T, NodeError> {
     v.downcast_ref::<T>().ok_or_else(|| {
-        NodeError::new(format!("{what} has the wrong type for this node (expected {})", std::any::type_name::<T>()))
+        NodeError::new(format!(
+            "{what} has the wrong type for this node (expected {})",
+            std::any::type_name::<T>()
+        ))
     })
 }
 
@@ -61,12 +64,15 @@ impl DescribeCtx<'_> {
         downcast(self.scene, "scene")
     }
     pub fn part_info<T: 'static>(&self) -> Result<&T, NodeError> {
-        let part = self.part.ok_or_else(|| NodeError::new(format!("{} is not a per-part instance", self.label)))?;
+        let part = self
+            .part
+            .ok_or_else(|| NodeError::new(format!("{} is not a per-part instance", self.label)))?;
         let info: &(dyn Any + Send + Sync) = match self.view {
             Some(v) => &*v.0,
             None => &*part.info,
         };
-        info.downcast_ref::<T>().ok_or_else(|| NodeError::new("part info has the wrong type"))
+        info.downcast_ref::<T>()
+            .ok_or_else(|| NodeError::new("part info has the wrong type"))
     }
     pub fn input(&self, port: usize) -> Result<MemDesc, NodeError> {
         self.inputs
@@ -118,7 +124,10 @@ pub struct PlanError {
 }
 
 fn plan_err(label: &str, message: impl fmt::Display) -> PlanError {
-    PlanError { label: label.to_string(), message: message.to_string() }
+    PlanError {
+        label: label.to_string(),
+        message: message.to_string(),
+    }
 }
 
 /// Node instances, resources and transfers for one graph on one set of devices.
@@ -161,12 +170,29 @@ struct Builder<'a> {
 
 impl Builder<'_> {
     fn context(&self, p: Placement) -> Option<crate::device::ContextId> {
-        p.device().map(|d| self.devices.iter().find(|i| i.id == d).expect("planned device").context)
+        p.device().map(|d| {
+            self.devices
+                .iter()
+                .find(|i| i.id == d)
+                .expect("planned device")
+                .context
+        })
     }
 
-    fn add_resource(&mut self, label: String, placement: Placement, desc: MemDesc, stage: Stage) -> ResourceId {
+    fn add_resource(
+        &mut self,
+        label: String,
+        placement: Placement,
+        desc: MemDesc,
+        stage: Stage,
+    ) -> ResourceId {
         let id = ResourceId(self.resources.len());
-        self.resources.push(ResourceDecl { id, label, placement, desc });
+        self.resources.push(ResourceDecl {
+            id,
+            label,
+            placement,
+            desc,
+        });
         self.written_in.push(stage);
         id
     }
@@ -188,7 +214,10 @@ impl Builder<'_> {
                 }
                 (a, b) if a == b => {}
                 _ => {
-                    return Err(plan_err(&label, "streamed parts in one slot need equal 3D images"));
+                    return Err(plan_err(
+                        &label,
+                        "streamed parts in one slot need equal 3D images",
+                    ));
                 }
             }
             return Ok(r);
@@ -216,16 +245,26 @@ impl Builder<'_> {
         let desc = self.resources[res.0].desc;
         let label = self.resources[res.0].label.clone();
         if desc.is_image() {
-            return Err(plan_err(&label, "a 3D image cannot be staged between contexts"));
+            return Err(plan_err(
+                &label,
+                "a 3D image cannot be staged between contexts",
+            ));
         }
         let stage = self.written_in[res.0];
         let out = match (home, at) {
             // Device to host: a download on the producing device's transfer queue.
-            (Placement::Device(d), Placement::Host) => {
-                self.stage(res, Placement::Device(d), Placement::Host, &label, desc, stage)
-            }
+            (Placement::Device(d), Placement::Host) => self.stage(
+                res,
+                Placement::Device(d),
+                Placement::Host,
+                &label,
+                desc,
+                stage,
+            ),
             // Host to device: an upload on the consuming device.
-            (Placement::Host, Placement::Device(d)) => self.stage(res, Placement::Device(d), at, &label, desc, stage),
+            (Placement::Host, Placement::Device(d)) => {
+                self.stage(res, Placement::Device(d), at, &label, desc, stage)
+            }
             // Across contexts: down to the host, then up, both visible in the plan.
             (Placement::Device(_), Placement::Device(_)) => {
                 let host = self.reach(res, Placement::Host)?;
@@ -248,7 +287,11 @@ impl Builder<'_> {
     ) -> ResourceId {
         let where_to = match dst_at {
             Placement::Host => "host".to_string(),
-            Placement::Device(d) => self.devices.iter().find(|i| i.id == d).map_or("?".into(), |i| i.label()),
+            Placement::Device(d) => self
+                .devices
+                .iter()
+                .find(|i| i.id == d)
+                .map_or("?".into(), |i| i.label()),
         };
         let inst_label = format!("stage[{label}->{where_to}]");
         let dst = self.add_resource(format!("{inst_label}.out"), dst_at, desc, stage);
@@ -345,10 +388,22 @@ impl Plan {
         // Nodes in three groups: whole nodes before any per-part node, the per-part nodes,
         // and the rest; per-part nodes are instantiated part by part.
         let is_per_part = |idx: NodeIndex| matches!(graph.role(idx), Role::Split | Role::PerPart);
-        let first_part = graph.order.iter().position(|&i| is_per_part(i)).unwrap_or(graph.order.len());
+        let first_part = graph
+            .order
+            .iter()
+            .position(|&i| is_per_part(i))
+            .unwrap_or(graph.order.len());
         let prefix: Vec<NodeIndex> = graph.order[..first_part].to_vec();
-        let per_part: Vec<NodeIndex> = graph.order[first_part..].iter().copied().filter(|&i| is_per_part(i)).collect();
-        let suffix: Vec<NodeIndex> = graph.order[first_part..].iter().copied().filter(|&i| !is_per_part(i)).collect();
+        let per_part: Vec<NodeIndex> = graph.order[first_part..]
+            .iter()
+            .copied()
+            .filter(|&i| is_per_part(i))
+            .collect();
+        let suffix: Vec<NodeIndex> = graph.order[first_part..]
+            .iter()
+            .copied()
+            .filter(|&i| !is_per_part(i))
+            .collect();
 
         // Instantiates one node (for `part`, or whole), wiring, staging and describing it.
         let mut views: HashMap<ResourceId, PartView> = HashMap::new();
@@ -368,7 +423,9 @@ impl Plan {
                 && node.outputs().len() == 1
                 && node.inputs()[0].kind == node.outputs()[0].kind
             {
-                let (src, sp) = graph.source_of(idx, 0).ok_or_else(|| plan_err(&gn.name, "no input"))?;
+                let (src, sp) = graph
+                    .source_of(idx, 0)
+                    .ok_or_else(|| plan_err(&gn.name, "no input"))?;
                 let w = match (&wires[&(src, sp)], part) {
                     (Wire::Whole(r), _) => Wire::Whole(*r),
                     (Wire::Parts(v), Some(p)) => Wire::Parts(vec![v[p]]),
@@ -384,7 +441,8 @@ impl Plan {
             }
             let placement = match part {
                 Some(p) => Placement::Device(parts[p].device),
-                None => resolve_placement(&node.placement(), devices).map_err(|e| plan_err(&gn.name, e))?,
+                None => resolve_placement(&node.placement(), devices)
+                    .map_err(|e| plan_err(&gn.name, e))?,
             };
             let label = match part {
                 Some(p) => format!("{}[{p}]", gn.name),
@@ -394,8 +452,9 @@ impl Plan {
             let mut inputs = Vec::new();
             let mut raw_inputs = Vec::new();
             for k in 0..node.inputs().len() {
-                let (src, sp) =
-                    graph.source_of(idx, k).ok_or_else(|| plan_err(&label, format!("input {k} not connected")))?;
+                let (src, sp) = graph
+                    .source_of(idx, k)
+                    .ok_or_else(|| plan_err(&label, format!("input {k} not connected")))?;
                 let raw: Vec<ResourceId> = match (&wires[&(src, sp)], part) {
                     (Wire::Whole(r), _) => vec![*r],
                     (Wire::Parts(v), Some(p)) => vec![v[p]],
@@ -408,27 +467,40 @@ impl Plan {
                 raw_inputs.push(raw);
                 inputs.push(staged);
             }
-            let device = placement.device().map(|d| devices.iter().find(|i| i.id == d).expect("device"));
+            let device = placement
+                .device()
+                .map(|d| devices.iter().find(|i| i.id == d).expect("device"));
             // The part as the first upstream node that changed it left it.
-            let view: Option<PartView> = inputs.iter().flatten().find_map(|r| views.get(r).cloned());
+            let view: Option<PartView> =
+                inputs.iter().flatten().find_map(|r| views.get(r).cloned());
             let ctx = DescribeCtx {
                 label: &label,
                 device,
                 part: part.map(|p| &parts[p]),
                 view: view.as_ref(),
                 scene,
-                inputs: inputs.iter().map(|v| v.iter().map(|r| b.resources[r.0].desc).collect()).collect(),
+                inputs: inputs
+                    .iter()
+                    .map(|v| v.iter().map(|r| b.resources[r.0].desc).collect())
+                    .collect(),
                 streaming: stream.is_some(),
             };
             let d = node.describe(&ctx).map_err(|e| plan_err(&label, e))?;
             if d.outputs.len() != node.outputs().len() {
-                return Err(plan_err(&label, "describe returned the wrong number of outputs"));
+                return Err(plan_err(
+                    &label,
+                    "describe returned the wrong number of outputs",
+                ));
             }
             // The slot of a streamed part: its rank among the parts on its device.
             let slot = match (stream, part) {
-                (Some(s), Some(p)) => {
-                    Some(parts[..p].iter().filter(|q| q.device == parts[p].device).count() % s.max(1))
-                }
+                (Some(s), Some(p)) => Some(
+                    parts[..p]
+                        .iter()
+                        .filter(|q| q.device == parts[p].device)
+                        .count()
+                        % s.max(1),
+                ),
                 _ => None,
             };
             let mut outputs = Vec::new();
@@ -439,17 +511,28 @@ impl Plan {
                 let in_place = d.in_place.filter(|_| k == 0).and_then(|port| {
                     let r = *inputs.get(port)?.first()?;
                     let (src, sp) = graph.source_of(idx, port)?;
-                    let consumers =
-                        graph.graph.edges(src).filter(|e| petgraph::visit::EdgeRef::weight(e).from_port == sp).count();
+                    let consumers = graph
+                        .graph
+                        .edges(src)
+                        .filter(|e| petgraph::visit::EdgeRef::weight(e).from_port == sp)
+                        .count();
                     let single = consumers == 1 && raw_inputs[port].first() == Some(&r);
-                    (single && b.written_in[r.0] == *stage && b.resources[r.0].desc.bytes() >= desc.bytes())
-                        .then_some(r)
+                    (single
+                        && b.written_in[r.0] == *stage
+                        && b.resources[r.0].desc.bytes() >= desc.bytes())
+                    .then_some(r)
                 });
                 let r = match (in_place, slot, stage) {
                     (Some(r), _, _) => r,
                     (None, Some(s), Stage::Setup) => {
                         let dev = placement.device().expect("parts are on devices");
-                        b.slot_resource((idx.index(), format!("out{k}"), dev, s), name, placement, *desc, *stage)?
+                        b.slot_resource(
+                            (idx.index(), format!("out{k}"), dev, s),
+                            name,
+                            placement,
+                            *desc,
+                            *stage,
+                        )?
                     }
                     _ => b.add_resource(name, placement, *desc, *stage),
                 };
@@ -475,12 +558,22 @@ impl Plan {
             let host_scratch = d
                 .host_scratch
                 .iter()
-                .map(|(name, desc)| b.add_resource(format!("{label}.{name}"), Placement::Host, *desc, Stage::Setup))
+                .map(|(name, desc)| {
+                    b.add_resource(
+                        format!("{label}.{name}"),
+                        Placement::Host,
+                        *desc,
+                        Stage::Setup,
+                    )
+                })
                 .collect();
             let instance = b.instances.len();
             for (port, v) in inputs.iter().enumerate() {
                 for &r in v {
-                    uses.entry(r).or_default().push(Use { instance, setup_only: d.setup_only_inputs.contains(&port) });
+                    uses.entry(r).or_default().push(Use {
+                        instance,
+                        setup_only: d.setup_only_inputs.contains(&port),
+                    });
                 }
             }
             let out_view = d.part_view.clone().or_else(|| view.clone());
@@ -502,7 +595,10 @@ impl Plan {
             });
             for (k, r) in outputs.into_iter().enumerate() {
                 match part {
-                    Some(_) => match wires.entry((idx, k)).or_insert_with(|| Wire::Parts(Vec::new())) {
+                    Some(_) => match wires
+                        .entry((idx, k))
+                        .or_insert_with(|| Wire::Parts(Vec::new()))
+                    {
                         Wire::Parts(v) => v.push(r),
                         Wire::Whole(_) => unreachable!("per-part outputs are parts"),
                     },
@@ -522,15 +618,33 @@ impl Plan {
             if devices.is_empty() {
                 return Err(plan_err(&gn.name, "no devices to place parts on"));
             }
-            let halo = per_part.iter().map(|&i| graph.node(i).node.halo()).max().unwrap_or(0);
-            let alignment = per_part.iter().map(|&i| graph.node(i).node.alignment().max(1)).fold(1, lcm);
+            let halo = per_part
+                .iter()
+                .map(|&i| graph.node(i).node.halo())
+                .max()
+                .unwrap_or(0);
+            let alignment = per_part
+                .iter()
+                .map(|&i| graph.node(i).node.alignment().max(1))
+                .fold(1, lcm);
             let (split_devices, split_weights) = match shared {
                 Some(sh) => {
                     if sh.local.len() != sh.devices.len() || sh.weights.len() != sh.devices.len() {
-                        return Err(plan_err(&gn.name, "a shared split needs a weight and a mapping per device"));
+                        return Err(plan_err(
+                            &gn.name,
+                            "a shared split needs a weight and a mapping per device",
+                        ));
                     }
-                    if let Some(d) = sh.local.iter().flatten().find(|d| !devices.iter().any(|i| i.id == **d)) {
-                        return Err(plan_err(&gn.name, format!("shared split maps to unknown device {d:?}")));
+                    if let Some(d) = sh
+                        .local
+                        .iter()
+                        .flatten()
+                        .find(|d| !devices.iter().any(|i| i.id == **d))
+                    {
+                        return Err(plan_err(
+                            &gn.name,
+                            format!("shared split maps to unknown device {d:?}"),
+                        ));
                     }
                     (&sh.devices[..], &sh.weights[..])
                 }
@@ -538,13 +652,26 @@ impl Plan {
             };
             let s = gn
                 .node
-                .split(&SplitCtx { devices: split_devices, weights: split_weights, scene, halo, alignment })
+                .split(&SplitCtx {
+                    devices: split_devices,
+                    weights: split_weights,
+                    scene,
+                    halo,
+                    alignment,
+                })
                 .map_err(|e| plan_err(&gn.name, e))?;
             if s.parts.is_empty() {
                 return Err(plan_err(&gn.name, "the split produced no parts"));
             }
-            if let Some(p) = s.parts.iter().find(|p| !split_devices.iter().any(|d| d.id == p.device)) {
-                return Err(plan_err(&gn.name, format!("part placed on unknown device {:?}", p.device)));
+            if let Some(p) = s
+                .parts
+                .iter()
+                .find(|p| !split_devices.iter().any(|d| d.id == p.device))
+            {
+                return Err(plan_err(
+                    &gn.name,
+                    format!("part placed on unknown device {:?}", p.device),
+                ));
             }
             parts = match shared {
                 // Ours only, moved onto the local device standing for the shared one.
@@ -570,12 +697,28 @@ impl Plan {
             }
             for p in 0..parts.len() {
                 for &idx in &per_part {
-                    instantiate(&mut b, &mut wires, &mut uses, &parts, stream_slots, idx, Some(p))?;
+                    instantiate(
+                        &mut b,
+                        &mut wires,
+                        &mut uses,
+                        &parts,
+                        stream_slots,
+                        idx,
+                        Some(p),
+                    )?;
                 }
             }
         }
         for &idx in &suffix {
-            instantiate(&mut b, &mut wires, &mut uses, &parts, stream_slots, idx, None)?;
+            instantiate(
+                &mut b,
+                &mut wires,
+                &mut uses,
+                &parts,
+                stream_slots,
+                idx,
+                None,
+            )?;
         }
         for &idx in per_part.iter().chain(&suffix).chain(&prefix) {
             let n = &graph.node(idx).node;
@@ -587,7 +730,10 @@ impl Plan {
         let out = match wires.get(&(graph.output, open_output_port(graph))) {
             Some(Wire::Whole(r)) => *r,
             _ => {
-                return Err(plan_err(&graph.node(graph.output).name, "the output is not a whole image"));
+                return Err(plan_err(
+                    &graph.node(graph.output).name,
+                    "the output is not a whole image",
+                ));
             }
         };
         let output = b.reach(out, Placement::Host)?;
@@ -598,12 +744,18 @@ impl Plan {
             for (r, us) in &uses {
                 let only = us.iter().all(|u| {
                     u.setup_only
-                        || (b.instances[u.instance].kind == InstanceKind::Stage && b.written_in[r.0] == Stage::Setup)
+                        || (b.instances[u.instance].kind == InstanceKind::Stage
+                            && b.written_in[r.0] == Stage::Setup)
                 });
-                let read_by_stage_in_frames = us
-                    .iter()
-                    .any(|u| b.instances[u.instance].kind == InstanceKind::Stage && b.written_in[r.0] == Stage::Frame);
-                if b.written_in[r.0] == Stage::Setup && only && !read_by_stage_in_frames && *r != output {
+                let read_by_stage_in_frames = us.iter().any(|u| {
+                    b.instances[u.instance].kind == InstanceKind::Stage
+                        && b.written_in[r.0] == Stage::Frame
+                });
+                if b.written_in[r.0] == Stage::Setup
+                    && only
+                    && !read_by_stage_in_frames
+                    && *r != output
+                {
                     setup_only.push(*r);
                 }
             }
@@ -655,7 +807,9 @@ impl Plan {
                 let b = self
                     .resources
                     .iter()
-                    .filter(|r| r.placement == Placement::Device(d.id) && !self.setup_only.contains(&r.id))
+                    .filter(|r| {
+                        r.placement == Placement::Device(d.id) && !self.setup_only.contains(&r.id)
+                    })
                     .map(|r| r.desc.bytes() as u64)
                     .sum();
                 (d.id, b)
@@ -674,11 +828,20 @@ fn lcm(a: usize, b: usize) -> usize {
 
 fn open_output_port<N: Node>(graph: &Graph<N>) -> usize {
     let idx = graph.output;
-    let used: Vec<usize> = graph.graph.edges(idx).map(|e| e.weight().from_port).collect();
-    (0..graph.node(idx).node.outputs().len()).find(|k| !used.contains(k)).unwrap_or(0)
+    let used: Vec<usize> = graph
+        .graph
+        .edges(idx)
+        .map(|e| e.weight().from_port)
+        .collect();
+    (0..graph.node(idx).node.outputs().len())
+        .find(|k| !used.contains(k))
+        .unwrap_or(0)
 }
 
-pub fn resolve_placement(req: &PlacementRequest, devices: &[DeviceInfo]) -> Result<Placement, String> {
+pub fn resolve_placement(
+    req: &PlacementRequest,
+    devices: &[DeviceInfo],
+) -> Result<Placement, String> {
     match req {
         PlacementRequest::Host => Ok(Placement::Host),
         PlacementRequest::Device(sel) => select_devices(sel, devices)
@@ -695,7 +858,9 @@ pub fn select_devices<'a>(sel: &DeviceSelector, devices: &'a [DeviceInfo]) -> Ve
         .filter(|d| match sel {
             DeviceSelector::Index(i) => d.id.0 == *i,
             DeviceSelector::Kind(k) => d.kind == *k,
-            DeviceSelector::Name(n) => d.name.to_lowercase().contains(&n.to_lowercase()) || d.label() == *n,
+            DeviceSelector::Name(n) => {
+                d.name.to_lowercase().contains(&n.to_lowercase()) || d.label() == *n
+            }
         })
         .collect()
 }
@@ -721,8 +886,19 @@ impl fmt::Display for Plan {
                 Placement::Host => "host".to_string(),
                 Placement::Device(d) => self.device(d).map_or("?".into(), |d| d.label()),
             };
-            let ins: Vec<String> = inst.inputs.iter().flatten().map(|r| self.resources[r.0].label.clone()).collect();
-            writeln!(f, "  {:<28} on {:<6} <- [{}]", inst.label, at, ins.join(", "))?;
+            let ins: Vec<String> = inst
+                .inputs
+                .iter()
+                .flatten()
+                .map(|r| self.resources[r.0].label.clone())
+                .collect();
+            writeln!(
+                f,
+                "  {:<28} on {:<6} <- [{}]",
+                inst.label,
+                at,
+                ins.join(", ")
+            )?;
         }
         if let Some(s) = self.stream_slots {
             writeln!(f, "  streamed: {s} slot(s) per device, setup every frame")?;
@@ -734,7 +910,12 @@ impl fmt::Display for Plan {
         for ((d, bytes), (_, kept)) in self.memory_by_device().into_iter().zip(resident) {
             let label = self.device(d).map_or("?".into(), |d| d.label());
             let mib = |b: u64| b as f64 / (1 << 20) as f64;
-            writeln!(f, "  memory on {label}: {:.1} MiB during setup, {:.1} MiB resident", mib(bytes), mib(kept))?;
+            writeln!(
+                f,
+                "  memory on {label}: {:.1} MiB during setup, {:.1} MiB resident",
+                mib(bytes),
+                mib(kept)
+            )?;
         }
         write!(f, "  output: {}", self.resources[self.output.0].label)
     }

@@ -52,7 +52,10 @@ impl<'a> RecordCtx<'a> {
         self.inst().placement
     }
     pub fn device(&self) -> Option<&'a DeviceInfo> {
-        self.inst().placement.device().and_then(|d| self.plan.device(d))
+        self.inst()
+            .placement
+            .device()
+            .and_then(|d| self.plan.device(d))
     }
     pub fn part_index(&self) -> Option<usize> {
         self.inst().part
@@ -61,10 +64,14 @@ impl<'a> RecordCtx<'a> {
         part_info(self.plan, self.instance)
     }
     pub fn scene<T: 'static>(&self) -> Result<&'a T, NodeError> {
-        self.scene.downcast_ref::<T>().ok_or_else(|| NodeError::new("scene has the wrong type"))
+        self.scene
+            .downcast_ref::<T>()
+            .ok_or_else(|| NodeError::new("scene has the wrong type"))
     }
     pub fn view<T: 'static>(&self) -> Result<&'a T, NodeError> {
-        self.view.downcast_ref::<T>().ok_or_else(|| NodeError::new("view has the wrong type"))
+        self.view
+            .downcast_ref::<T>()
+            .ok_or_else(|| NodeError::new("view has the wrong type"))
     }
     pub fn input(&self, port: usize) -> ResourceId {
         self.inst().inputs[port][0]
@@ -96,7 +103,12 @@ impl<'a> RecordCtx<'a> {
     fn push(&mut self, op: Op) {
         let label = self.label().to_string();
         let placement = self.placement();
-        self.commands.push(Command { label, instance: self.instance, placement, op });
+        self.commands.push(Command {
+            label,
+            instance: self.instance,
+            placement,
+            op,
+        });
     }
 
     pub fn launch(
@@ -107,7 +119,13 @@ impl<'a> RecordCtx<'a> {
         global: [usize; 3],
         local: Option<[usize; 3]>,
     ) {
-        self.push(Op::Launch(Launch { kernel, defines, args, global, local }));
+        self.push(Op::Launch(Launch {
+            kernel,
+            defines,
+            args,
+            global,
+            local,
+        }));
     }
     pub fn upload(&mut self, dst: ResourceId, data: HostBytes) {
         self.push(Op::Upload { dst, data });
@@ -119,26 +137,38 @@ impl<'a> RecordCtx<'a> {
     /// Says what `r` holds this frame: how many leading bytes are valid (0: nothing, so
     /// transfers and consumers skip it) and a value downstream nodes can read.
     pub fn set_meta<T: Any + Send + Sync>(&mut self, r: ResourceId, valid_bytes: usize, value: T) {
-        self.meta.map.insert(r, ResMeta { valid_bytes, value: Some(Arc::new(value)) });
+        self.meta.map.insert(
+            r,
+            ResMeta {
+                valid_bytes,
+                value: Some(Arc::new(value)),
+            },
+        );
     }
     pub fn meta<T: 'static>(&self, r: ResourceId) -> Option<&T> {
         self.meta.map.get(&r)?.value.as_ref()?.downcast_ref::<T>()
     }
     /// Valid bytes of `r`: as set by its producer, else the whole resource.
     pub fn valid_bytes(&self, r: ResourceId) -> usize {
-        self.meta.map.get(&r).map_or_else(|| self.desc(r).bytes(), |m| m.valid_bytes)
+        self.meta
+            .map
+            .get(&r)
+            .map_or_else(|| self.desc(r).bytes(), |m| m.valid_bytes)
     }
 }
 
 /// The part as instance `i` sees it: an upstream node's view of it, else the split's.
 fn part_info<T: 'static>(plan: &Plan, i: usize) -> Result<&T, NodeError> {
     let inst = &plan.instances[i];
-    let p = inst.part.ok_or_else(|| NodeError::new(format!("{} is not per-part", inst.label)))?;
+    let p = inst
+        .part
+        .ok_or_else(|| NodeError::new(format!("{} is not per-part", inst.label)))?;
     let info: &(dyn Any + Send + Sync) = match &inst.view {
         Some(v) => &*v.0,
         None => &*plan.parts[p].info,
     };
-    info.downcast_ref::<T>().ok_or_else(|| NodeError::new("part info has the wrong type"))
+    info.downcast_ref::<T>()
+        .ok_or_else(|| NodeError::new("part info has the wrong type"))
 }
 
 /// Which commands to record.
@@ -172,8 +202,14 @@ pub fn record<N: Node>(
             match inst.kind {
                 InstanceKind::Node(n) => {
                     let node = &graph.node(petgraph::stable_graph::NodeIndex::new(n)).node;
-                    let mut ctx =
-                        RecordCtx { plan, instance: i, scene, view, commands: &mut commands, meta: &mut meta };
+                    let mut ctx = RecordCtx {
+                        plan,
+                        instance: i,
+                        scene,
+                        view,
+                        commands: &mut commands,
+                        meta: &mut meta,
+                    };
                     let r = match stage {
                         Stage::Setup => node.record_setup(&mut ctx),
                         Stage::Frame => node.record_frame(&mut ctx),
@@ -186,7 +222,9 @@ pub fn record<N: Node>(
                         continue;
                     }
                     let src_meta = meta.map.get(&src).cloned();
-                    let bytes = src_meta.as_ref().map_or(plan.resources[src.0].desc.bytes(), |m| m.valid_bytes);
+                    let bytes = src_meta
+                        .as_ref()
+                        .map_or(plan.resources[src.0].desc.bytes(), |m| m.valid_bytes);
                     if bytes > 0 {
                         commands.push(Command {
                             label: inst.label.clone(),
@@ -236,10 +274,21 @@ impl AfterSetupCtx<'_> {
     /// The bytes setup left in host scratch `i`.
     pub fn read_host_scratch(&self, i: usize) -> Result<Vec<u8>, NodeError> {
         let r = self.inst().host_scratch[i];
-        (self.read)(r).ok_or_else(|| NodeError::new(format!("{}: host scratch {i} is not readable", self.label())))
+        (self.read)(r).ok_or_else(|| {
+            NodeError::new(format!(
+                "{}: host scratch {i} is not readable",
+                self.label()
+            ))
+        })
     }
     pub fn set_meta<T: Any + Send + Sync>(&mut self, r: ResourceId, valid_bytes: usize, value: T) {
-        self.meta.map.insert(r, ResMeta { valid_bytes, value: Some(Arc::new(value)) });
+        self.meta.map.insert(
+            r,
+            ResMeta {
+                valid_bytes,
+                value: Some(Arc::new(value)),
+            },
+        );
     }
 }
 
@@ -263,7 +312,10 @@ impl AfterFrameCtx<'_> {
         &self.inst().label
     }
     pub fn device(&self) -> Option<&DeviceInfo> {
-        self.inst().placement.device().and_then(|d| self.plan.device(d))
+        self.inst()
+            .placement
+            .device()
+            .and_then(|d| self.plan.device(d))
     }
     pub fn part_info<T: 'static>(&self) -> Result<&T, NodeError> {
         part_info(self.plan, self.instance)
@@ -286,19 +338,19 @@ impl AfterFrameCtx<'_> {
         self.meta.map.get(&r)?.value.as_ref()?.downcast_ref::<T>()
     }
     pub fn valid_bytes(&self, r: ResourceId) -> usize {
-        self.meta.map.get(&r).map_or_else(|| self.plan.resources[r.0].desc.bytes(), |m| m.valid_bytes)
+        self.meta
+            .map
+            .get(&r)
+            .map_or_else(|| self.plan.resources[r.0].desc.bytes(), |m| m.valid_bytes)
     }
 
     /// Calls `f` with this frame's host copy of `r` as this instance wrote it: when the plan
     /// stages `r` to the host, no other instance writes `r` (a node working in place would),
     /// and the frame copied it. None otherwise.
     pub fn host_copy<T>(&self, r: ResourceId, f: impl FnOnce(&[u8]) -> T) -> Option<T> {
-        let written_by_others = self
-            .plan
-            .instances
-            .iter()
-            .enumerate()
-            .any(|(i, inst)| i != self.instance && inst.kind != InstanceKind::Stage && inst.outputs.contains(&r));
+        let written_by_others = self.plan.instances.iter().enumerate().any(|(i, inst)| {
+            i != self.instance && inst.kind != InstanceKind::Stage && inst.outputs.contains(&r)
+        });
         if written_by_others || self.valid_bytes(r) == 0 {
             return None;
         }

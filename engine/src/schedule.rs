@@ -53,7 +53,11 @@ pub enum ScheduleError {
     #[error(
         "{label}: resource {resource:?} lives where {placement:?} cannot reach it (the plan must stage it through the host)"
     )]
-    Unreachable { label: String, resource: ResourceId, placement: Placement },
+    Unreachable {
+        label: String,
+        resource: ResourceId,
+        placement: Placement,
+    },
 }
 
 /// The queue a command runs on: host commands on the host; transfers between host and device
@@ -64,7 +68,9 @@ pub fn queue_of(cmd: &Command, home: &dyn Fn(ResourceId) -> Placement) -> Queue 
         Placement::Device(d) => {
             let lane = match &cmd.op {
                 Op::Upload { .. } => Lane::Transfer,
-                Op::Copy { src, dst, .. } if home(*src) == Placement::Host || home(*dst) == Placement::Host => {
+                Op::Copy { src, dst, .. }
+                    if home(*src) == Placement::Host || home(*dst) == Placement::Host =>
+                {
                     Lane::Transfer
                 }
                 _ => Lane::Compute,
@@ -132,14 +138,21 @@ pub fn schedule(
             if other == queue {
                 continue; // in-order queue
             }
-            let same_context =
-                matches!((queue, other), (Queue::Device(a, _), Queue::Device(b, _)) if context(a) == context(b));
-            waits.push(if same_context { Wait::Event(j) } else { Wait::Host(j) });
+            let same_context = matches!((queue, other), (Queue::Device(a, _), Queue::Device(b, _)) if context(a) == context(b));
+            waits.push(if same_context {
+                Wait::Event(j)
+            } else {
+                Wait::Host(j)
+            });
         }
         for w in &waits {
             steps[w.step()].flush = true;
         }
-        steps.push(Step { queue, waits, flush: false });
+        steps.push(Step {
+            queue,
+            waits,
+            flush: false,
+        });
     }
     Ok(Schedule { steps })
 }
@@ -179,7 +192,10 @@ impl Schedule {
         for i in 0..n {
             for j in 0..i {
                 let conflict = cmds[i].accesses().iter().any(|(r, a)| {
-                    cmds[j].accesses().iter().any(|(r2, a2)| r == r2 && (*a != Access::Read || *a2 != Access::Read))
+                    cmds[j]
+                        .accesses()
+                        .iter()
+                        .any(|(r2, a2)| r == r2 && (*a != Access::Read || *a2 != Access::Read))
                 });
                 if conflict && !before[i].contains(&j) {
                     return Err(format!(
@@ -204,7 +220,13 @@ impl fmt::Display for Schedule {
                     Wait::Host(j) => format!("host {j}"),
                 })
                 .collect();
-            writeln!(f, "{i:>4} {:?} waits [{}]{}", s.queue, waits.join(", "), if s.flush { " flush" } else { "" })?;
+            writeln!(
+                f,
+                "{i:>4} {:?} waits [{}]{}",
+                s.queue,
+                waits.join(", "),
+                if s.flush { " flush" } else { "" }
+            )?;
         }
         Ok(())
     }
@@ -217,11 +239,18 @@ mod tests {
     use crate::kernel::{Arg, CpuLaunch, KernelDef, ProgramSource};
     use proptest::prelude::*;
 
-    static SRC: ProgramSource = ProgramSource { file: "test.cl", text: "" };
+    static SRC: ProgramSource = ProgramSource {
+        file: "test.cl",
+        text: "",
+    };
     fn nop(_: &mut CpuLaunch<'_>) -> Result<(), String> {
         Ok(())
     }
-    static K: KernelDef = KernelDef { program: &SRC, entry: "k", cpu: nop };
+    static K: KernelDef = KernelDef {
+        program: &SRC,
+        entry: "k",
+        cpu: nop,
+    };
 
     /// A random world: resources homed on the host or on devices of two contexts, and commands
     /// that only touch what they may reach (as a plan guarantees).
@@ -229,20 +258,35 @@ mod tests {
         // devices 0,1 in context 0; device 2 in context 1.
         let homes = prop::collection::vec(0usize..4, 1..8).prop_map(|v| {
             v.into_iter()
-                .map(|h| if h == 3 { Placement::Host } else { Placement::Device(DeviceId(h)) })
+                .map(|h| {
+                    if h == 3 {
+                        Placement::Host
+                    } else {
+                        Placement::Device(DeviceId(h))
+                    }
+                })
                 .collect::<Vec<_>>()
         });
         homes
             .prop_flat_map(|homes| {
                 let n = homes.len();
-                let cmd = (0usize..4, prop::collection::vec((0..n, 0u8..3), 1..4), 0..n, 0..n);
+                let cmd = (
+                    0usize..4,
+                    prop::collection::vec((0..n, 0u8..3), 1..4),
+                    0..n,
+                    0..n,
+                );
                 (Just(homes), prop::collection::vec(cmd, 1..40))
             })
             .prop_map(|(homes, raw)| {
                 let ctx = |p: Placement| p.device().map(|d| if d.0 == 2 { 1 } else { 0 });
                 let mut cmds = Vec::new();
                 for (k, (dev, args, a, b)) in raw.into_iter().enumerate() {
-                    let placement = if dev == 3 { Placement::Host } else { Placement::Device(DeviceId(dev)) };
+                    let placement = if dev == 3 {
+                        Placement::Host
+                    } else {
+                        Placement::Device(DeviceId(dev))
+                    };
                     let reach = |r: usize| {
                         homes[r] == placement
                             || (placement != Placement::Host
@@ -255,9 +299,16 @@ mod tests {
                         && (reach(b) || homes[b] == Placement::Host)
                         && placement != Placement::Host
                     {
-                        Op::Copy { src: ResourceId(a), dst: ResourceId(b), bytes: 4 }
+                        Op::Copy {
+                            src: ResourceId(a),
+                            dst: ResourceId(b),
+                            bytes: 4,
+                        }
                     } else if k % 5 == 0 && reach(a) {
-                        Op::Upload { dst: ResourceId(a), data: HostBytes::from_vec(vec![0; 4]) }
+                        Op::Upload {
+                            dst: ResourceId(a),
+                            data: HostBytes::from_vec(vec![0; 4]),
+                        }
                     } else {
                         let mut seen = BTreeSet::new();
                         let args: Vec<Arg> = args
@@ -277,7 +328,12 @@ mod tests {
                             local: None,
                         })
                     };
-                    cmds.push(Command { label: format!("c{k}"), instance: k, placement, op });
+                    cmds.push(Command {
+                        label: format!("c{k}"),
+                        instance: k,
+                        placement,
+                        op,
+                    });
                 }
                 (homes, cmds)
             })
@@ -318,7 +374,10 @@ mod tests {
 
     #[test]
     fn unstaged_cross_context_access_is_rejected() {
-        let homes = [Placement::Device(DeviceId(0)), Placement::Device(DeviceId(2))];
+        let homes = [
+            Placement::Device(DeviceId(0)),
+            Placement::Device(DeviceId(2)),
+        ];
         let cmds = vec![Command {
             label: "bad".into(),
             instance: 0,
@@ -332,7 +391,10 @@ mod tests {
             }),
         }];
         let home = |r: ResourceId| homes[r.0];
-        assert!(matches!(schedule(&cmds, &home, &ctx), Err(ScheduleError::Unreachable { .. })));
+        assert!(matches!(
+            schedule(&cmds, &home, &ctx),
+            Err(ScheduleError::Unreachable { .. })
+        ));
     }
 
     #[test]

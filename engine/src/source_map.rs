@@ -98,10 +98,19 @@ impl SourceMap {
                         let hex: String = if chars[i] == 'x' {
                             chars[i + 1..].iter().take(2).collect()
                         } else {
-                            chars[i + 1..].iter().skip(1).take_while(|c| **c != '}').collect()
+                            chars[i + 1..]
+                                .iter()
+                                .skip(1)
+                                .take_while(|c| **c != '}')
+                                .collect()
                         };
-                        let len = if chars[i] == 'x' { hex.chars().count() } else { hex.chars().count() + 2 };
-                        if let Some(c) = u32::from_str_radix(&hex, 16).ok().and_then(char::from_u32) {
+                        let len = if chars[i] == 'x' {
+                            hex.chars().count()
+                        } else {
+                            hex.chars().count() + 2
+                        };
+                        if let Some(c) = u32::from_str_radix(&hex, 16).ok().and_then(char::from_u32)
+                        {
                             s.push(c);
                         }
                         for _ in 0..=len {
@@ -116,7 +125,10 @@ impl SourceMap {
                     step(&mut i, &mut line, &mut col);
                 }
                 toks.push((Tok::Str(s), pos));
-            } else if c == 'r' && chars.get(i + 1) == Some(&'#') && chars.get(i + 2).is_some_and(|c| is_ident(*c)) {
+            } else if c == 'r'
+                && chars.get(i + 1) == Some(&'#')
+                && chars.get(i + 2).is_some_and(|c| is_ident(*c))
+            {
                 // Raw identifier r#name: the name.
                 step(&mut i, &mut line, &mut col);
                 step(&mut i, &mut line, &mut col);
@@ -158,7 +170,10 @@ impl SourceMap {
                 toks.push((Tok::Punct(c), pos));
                 step(&mut i, &mut line, &mut col);
             } else {
-                while i < chars.len() && !chars[i].is_whitespace() && !"()[]{}:,\"".contains(chars[i]) {
+                while i < chars.len()
+                    && !chars[i].is_whitespace()
+                    && !"()[]{}:,\"".contains(chars[i])
+                {
                     step(&mut i, &mut line, &mut col);
                 }
                 toks.push((Tok::Other, pos));
@@ -175,7 +190,9 @@ impl SourceMap {
                 Tok::Punct('(' | '[' | '{') => depth += 1,
                 Tok::Punct(')' | ']' | '}') => depth -= 1,
                 Tok::Ident(name)
-                    if depth == 1 && name == field && self.toks.get(k + 1).map(|t| &t.0) == Some(&Tok::Punct(':')) =>
+                    if depth == 1
+                        && name == field
+                        && self.toks.get(k + 1).map(|t| &t.0) == Some(&Tok::Punct(':')) =>
                 {
                     return Some(k + 3);
                 }
@@ -206,7 +223,10 @@ impl SourceMap {
                     }
                     depth -= 1
                 }
-                Tok::Str(s) if depth == 0 && self.toks.get(k + 1).map(|t| &t.0) == Some(&Tok::Punct(':')) => {
+                Tok::Str(s)
+                    if depth == 0
+                        && self.toks.get(k + 1).map(|t| &t.0) == Some(&Tok::Punct(':')) =>
+                {
                     out.push((k, s.clone(), self.toks[k].1));
                 }
                 _ => {}
@@ -217,7 +237,10 @@ impl SourceMap {
 
     /// Position of node `name`'s key in the nodes map.
     pub fn node(&self, name: &str) -> Option<Position> {
-        self.node_keys().into_iter().find(|(_, n, _)| n == name).map(|(_, _, p)| p)
+        self.node_keys()
+            .into_iter()
+            .find(|(_, n, _)| n == name)
+            .map(|(_, _, p)| p)
     }
 
     /// Position of `field:` inside the declaration of node `name` (first match, any depth).
@@ -281,7 +304,10 @@ mod tests {
         assert_eq!(m.node("fake"), None);
         assert_eq!(m.node_field("a", "y"), Some(Position { line: 5, col: 34 }));
         assert_eq!(m.node_field("b", "y"), Some(Position { line: 7, col: 20 }));
-        assert_eq!(m.edge(0), Some((Position { line: 9, col: 14 }, Position { line: 9, col: 23 })));
+        assert_eq!(
+            m.edge(0),
+            Some((Position { line: 9, col: 14 }, Position { line: 9, col: 23 }))
+        );
         assert_eq!(m.edge(1).unwrap().1, Position { line: 9, col: 38 });
         assert_eq!(m.edge(2), None);
     }
@@ -290,14 +316,25 @@ mod tests {
     fn decodes_escapes_and_raw_identifiers() {
         let m = SourceMap::new("(nodes: {\n \"a\\u{62}\\n\\\"\": X(r#field: 1),\n \"c\": Y(),\n})");
         assert_eq!(m.node("ab\n\""), Some(Position { line: 2, col: 2 }));
-        assert_eq!(m.node_field("ab\n\"", "field"), Some(Position { line: 2, col: 19 }));
+        assert_eq!(
+            m.node_field("ab\n\"", "field"),
+            Some(Position { line: 2, col: 19 })
+        );
         assert_eq!(m.node("c"), Some(Position { line: 3, col: 2 }));
     }
 
     #[test]
     fn unterminated_text_ends_the_tokens() {
         // Found by fuzzing: a raw string opened at the very end indexed past the text.
-        for text in ["r#", "r##", "(x: r#\"open", "\"abc\\", "/* open /* nested", "\"\\u{", "\"\\x4"] {
+        for text in [
+            "r#",
+            "r##",
+            "(x: r#\"open",
+            "\"abc\\",
+            "/* open /* nested",
+            "\"\\u{",
+            "\"\\x4",
+        ] {
             SourceMap::new(text);
         }
     }

@@ -40,7 +40,11 @@ pub enum DeviceClock {
 impl DeviceClock {
     /// The clock of a backend, from its [`Backend::name`].
     pub fn of_backend(name: &str) -> DeviceClock {
-        if name == "simulated" { DeviceClock::Virtual } else { DeviceClock::Profiling }
+        if name == "simulated" {
+            DeviceClock::Virtual
+        } else {
+            DeviceClock::Profiling
+        }
     }
 }
 
@@ -158,7 +162,10 @@ pub enum TraceEvent {
 #[derive(Debug, thiserror::Error)]
 pub enum TraceError {
     #[error("{path}: {source}")]
-    Io { path: String, source: std::io::Error },
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
     #[error("encoding the trace: {0}")]
     Json(#[from] serde_json::Error),
 }
@@ -186,7 +193,11 @@ pub fn node_name(label: &str) -> String {
 /// The kernel a record launched (`CommandRecord::what` is the entry point for launches and
 /// `upload N B`/`copy N B` for transfers, as `Command::what` writes it).
 pub fn kernel_name(what: &str) -> Option<&str> {
-    if what.starts_with("upload ") || what.starts_with("copy ") { None } else { Some(what) }
+    if what.starts_with("upload ") || what.starts_with("copy ") {
+        None
+    } else {
+        Some(what)
+    }
 }
 
 /// Each device's clock offset in one frame (see [`ClockOffset`]).
@@ -256,7 +267,10 @@ impl Trace {
     /// A trace of `plan` run on a backend named `backend` ([`Backend::name`]).
     pub fn new(plan: &Plan, backend: &str) -> Trace {
         let mut t = Trace {
-            events: vec![TraceEvent::Begin { backend: backend.to_string(), clock: DeviceClock::of_backend(backend) }],
+            events: vec![TraceEvent::Begin {
+                backend: backend.to_string(),
+                clock: DeviceClock::of_backend(backend),
+            }],
             queues: Vec::new(),
             instances: plan.instances.len(),
             frames: 0,
@@ -297,7 +311,11 @@ impl Trace {
         }
         let id = QueueId(self.queues.len());
         self.queues.push(q);
-        self.events.push(TraceEvent::Queue { id, queue: q, name: queue_name(q) });
+        self.events.push(TraceEvent::Queue {
+            id,
+            queue: q,
+            name: queue_name(q),
+        });
         id
     }
 
@@ -307,12 +325,23 @@ impl Trace {
     }
 
     /// Appends a frame given its records and host start and wall time.
-    pub fn push_records(&mut self, records: &[CommandRecord], started_ns: u64, wall_ns: u64) -> u64 {
+    pub fn push_records(
+        &mut self,
+        records: &[CommandRecord],
+        started_ns: u64,
+        wall_ns: u64,
+    ) -> u64 {
         let frame = self.frames;
         self.frames += 1;
-        self.events.push(TraceEvent::Frame { frame, start_ns: started_ns, wall_ns, commands: records.len() });
+        self.events.push(TraceEvent::Frame {
+            frame,
+            start_ns: started_ns,
+            wall_ns,
+            commands: records.len(),
+        });
         let offsets = clock_offsets(frame, records);
-        self.events.extend(offsets.iter().copied().map(TraceEvent::ClockOffset));
+        self.events
+            .extend(offsets.iter().copied().map(TraceEvent::ClockOffset));
         for r in records {
             let queue = self.queue_id(r.queue);
             let (start_ns, end_ns) = host_span(r, &offsets);
@@ -336,7 +365,12 @@ impl Trace {
                     Wait::Event(_) => DependencyKind::Event,
                     Wait::Host(_) => DependencyKind::Host,
                 };
-                self.events.push(TraceEvent::Dependency { frame, from_step: w.step(), to_step: r.step, kind });
+                self.events.push(TraceEvent::Dependency {
+                    frame,
+                    from_step: w.step(),
+                    to_step: r.step,
+                    kind,
+                });
             }
         }
         frame
@@ -404,10 +438,30 @@ pub fn chrome_json(events: &[TraceEvent]) -> Value {
     let mut frame_offsets: HashMap<(u64, DeviceId), i64> = HashMap::new();
     let mut next_flow = 0u64;
 
-    out.push(meta("process_name", HOST_PID, None, json!({"name": "host"})));
-    out.push(meta("process_sort_index", HOST_PID, None, json!({"sort_index": 0})));
-    out.push(meta("thread_name", HOST_PID, Some(FRAMES_TID), json!({"name": "frames"})));
-    out.push(meta("thread_sort_index", HOST_PID, Some(FRAMES_TID), json!({"sort_index": 0})));
+    out.push(meta(
+        "process_name",
+        HOST_PID,
+        None,
+        json!({"name": "host"}),
+    ));
+    out.push(meta(
+        "process_sort_index",
+        HOST_PID,
+        None,
+        json!({"sort_index": 0}),
+    ));
+    out.push(meta(
+        "thread_name",
+        HOST_PID,
+        Some(FRAMES_TID),
+        json!({"name": "frames"}),
+    ));
+    out.push(meta(
+        "thread_sort_index",
+        HOST_PID,
+        Some(FRAMES_TID),
+        json!({"sort_index": 0}),
+    ));
 
     for e in events {
         match e {
@@ -427,21 +481,49 @@ pub fn chrome_json(events: &[TraceEvent]) -> Value {
                 other.insert("device_clock_note".into(), json!(note));
                 other.insert("host_clock".into(), json!("ns since the executor started"));
             }
-            TraceEvent::Device { device, label, name, platform, .. } => {
+            TraceEvent::Device {
+                device,
+                label,
+                name,
+                platform,
+                ..
+            } => {
                 let pid = 2 + device.0 as u64;
-                out.push(meta("process_name", pid, None, json!({"name": format!("{label}: {name} ({platform})")})));
-                out.push(meta("process_sort_index", pid, None, json!({"sort_index": 1 + device.0})));
+                out.push(meta(
+                    "process_name",
+                    pid,
+                    None,
+                    json!({"name": format!("{label}: {name} ({platform})")}),
+                ));
+                out.push(meta(
+                    "process_sort_index",
+                    pid,
+                    None,
+                    json!({"sort_index": 1 + device.0}),
+                ));
             }
             TraceEvent::Queue { id, queue, name } => {
                 let (pid, tid) = (pid_of(*queue), id.0 as u64 + 2);
                 queues.insert(*id, (pid, tid, *queue));
                 out.push(meta("thread_name", pid, Some(tid), json!({"name": name})));
-                out.push(meta("thread_sort_index", pid, Some(tid), json!({"sort_index": tid})));
+                out.push(meta(
+                    "thread_sort_index",
+                    pid,
+                    Some(tid),
+                    json!({"sort_index": tid}),
+                ));
             }
-            TraceEvent::Instance { id, label, node, .. } => {
+            TraceEvent::Instance {
+                id, label, node, ..
+            } => {
                 instances.insert(*id, (label.as_str(), node.as_str()));
             }
-            TraceEvent::Frame { frame, start_ns, wall_ns, commands } => out.push(json!({
+            TraceEvent::Frame {
+                frame,
+                start_ns,
+                wall_ns,
+                commands,
+            } => out.push(json!({
                 "ph": "X", "cat": "frame", "name": format!("frame {frame}"),
                 "pid": HOST_PID, "tid": FRAMES_TID, "ts": us(*start_ns), "dur": us(*wall_ns),
                 "args": {"frame": frame, "commands": commands, "wall_ns": wall_ns},
@@ -504,12 +586,19 @@ pub fn chrome_json(events: &[TraceEvent]) -> Value {
     // Flows after every command, so both ends are known. Each end sits at the middle of its
     // slice, where Perfetto binds it unambiguously even to back-to-back slices.
     for e in events {
-        let TraceEvent::Dependency { frame, from_step, to_step, kind } = e else {
+        let TraceEvent::Dependency {
+            frame,
+            from_step,
+            to_step,
+            kind,
+        } = e
+        else {
             continue;
         };
-        let (Some(&(fp, ft, fts)), Some(&(tp, tt, tts))) =
-            (commands.get(&(*frame, *from_step)), commands.get(&(*frame, *to_step)))
-        else {
+        let (Some(&(fp, ft, fts)), Some(&(tp, tt, tts))) = (
+            commands.get(&(*frame, *from_step)),
+            commands.get(&(*frame, *to_step)),
+        ) else {
             continue;
         };
         let (name, cat) = match kind {
@@ -520,10 +609,15 @@ pub fn chrome_json(events: &[TraceEvent]) -> Value {
         next_flow += 1;
         out.push(json!({"ph": "s", "id": id, "name": name, "cat": cat,
             "pid": fp, "tid": ft, "ts": fts}));
-        out.push(json!({"ph": "f", "bp": "e", "id": id, "name": name, "cat": cat,
-            "pid": tp, "tid": tt, "ts": tts}));
+        out.push(
+            json!({"ph": "f", "bp": "e", "id": id, "name": name, "cat": cat,
+            "pid": tp, "tid": tt, "ts": tts}),
+        );
     }
-    other.insert("clock_alignment".into(), json!({"method": ALIGNMENT_METHOD, "offsets": offsets}));
+    other.insert(
+        "clock_alignment".into(),
+        json!({"method": ALIGNMENT_METHOD, "offsets": offsets}),
+    );
     json!({
         "traceEvents": out,
         "displayTimeUnit": "ns",
@@ -571,7 +665,8 @@ pub fn merge_chrome(parts: &[(String, i64, Value)]) -> Value {
             }
             out.push(e);
         }
-        other_parts.push(json!({"label": label, "shift_ns": shift_ns, "otherData": trace["otherData"]}));
+        other_parts
+            .push(json!({"label": label, "shift_ns": shift_ns, "otherData": trace["otherData"]}));
     }
     json!({
         "traceEvents": out,
@@ -583,10 +678,20 @@ pub fn merge_chrome(parts: &[(String, i64, Value)]) -> Value {
 /// Writes `bytes` to `path` through a temporary file in the same directory and a rename.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TraceError> {
     static NEXT: AtomicU64 = AtomicU64::new(0);
-    let io = |source| TraceError::Io { path: path.display().to_string(), source };
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let name =
-        path.file_name().ok_or_else(|| io(std::io::Error::new(std::io::ErrorKind::InvalidInput, "not a file name")))?;
+    let io = |source| TraceError::Io {
+        path: path.display().to_string(),
+        source,
+    };
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let name = path.file_name().ok_or_else(|| {
+        io(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            "not a file name",
+        ))
+    })?;
     let tmp = dir.join(format!(
         ".{}.tmp{}-{}",
         name.to_string_lossy(),
@@ -614,7 +719,10 @@ pub struct FrameRecords<'a> {
 
 impl<'a> From<&'a Frame> for FrameRecords<'a> {
     fn from(f: &'a Frame) -> Self {
-        FrameRecords { records: &f.records, wall_ns: f.wall_ns }
+        FrameRecords {
+            records: &f.records,
+            wall_ns: f.wall_ns,
+        }
     }
 }
 
@@ -665,13 +773,19 @@ pub struct Profile {
 fn device_label(plan: &Plan, p: Placement) -> String {
     match p {
         Placement::Host => "host".into(),
-        Placement::Device(d) => plan.device(d).map_or_else(|| format!("device{}", d.0), |i| i.label()),
+        Placement::Device(d) => plan
+            .device(d)
+            .map_or_else(|| format!("device{}", d.0), |i| i.label()),
     }
 }
 
 /// Critical path of one frame: (length, steps along it).
 fn critical_path(records: &[CommandRecord], durations: &[u64]) -> (u64, Vec<usize>) {
-    let index: HashMap<usize, usize> = records.iter().enumerate().map(|(i, r)| (r.step, i)).collect();
+    let index: HashMap<usize, usize> = records
+        .iter()
+        .enumerate()
+        .map(|(i, r)| (r.step, i))
+        .collect();
     let mut best = vec![0u64; records.len()];
     let mut via: Vec<Option<usize>> = vec![None; records.len()];
     let mut last_on_queue: HashMap<Queue, usize> = HashMap::new();
@@ -738,7 +852,10 @@ pub fn profile(plan: &Plan, frames: &[FrameRecords<'_>]) -> Profile {
             spans.entry(placement).or_default().push((s, e));
             durations.push(e - s);
             let node = node_name(&r.label);
-            match rows.iter_mut().find(|row| row.placement == placement && row.node == node) {
+            match rows
+                .iter_mut()
+                .find(|row| row.placement == placement && row.node == node)
+            {
                 Some(row) => {
                     row.commands += 1;
                     row.time_ns += e - s;
@@ -756,7 +873,10 @@ pub fn profile(plan: &Plan, frames: &[FrameRecords<'_>]) -> Profile {
         let (length, path) = critical_path(f.records, &durations);
         paths_ns += length;
         if length >= longest.0 {
-            let mut labels: Vec<String> = path.into_iter().map(|i| f.records[i].label.clone()).collect();
+            let mut labels: Vec<String> = path
+                .into_iter()
+                .map(|i| f.records[i].label.clone())
+                .collect();
             // An instance's consecutive commands (a filter's ops) read as one step.
             labels.dedup();
             longest = (length, labels);
@@ -772,7 +892,11 @@ pub fn profile(plan: &Plan, frames: &[FrameRecords<'_>]) -> Profile {
         let work_ns: u64 = mine.iter().map(|r| r.time_ns).sum();
         let n = mine.len();
         for r in mine {
-            r.share = if work_ns > 0 { r.time_ns as f64 / work_ns as f64 } else { 1.0 / n as f64 };
+            r.share = if work_ns > 0 {
+                r.time_ns as f64 / work_ns as f64
+            } else {
+                1.0 / n as f64
+            };
         }
         let busy_ns = union_ns(spans.remove(&p).unwrap_or_default());
         devices.push(DeviceProfile {
@@ -780,7 +904,11 @@ pub fn profile(plan: &Plan, frames: &[FrameRecords<'_>]) -> Profile {
             placement: p,
             work_ns,
             busy_ns,
-            busy_fraction: if wall_ns > 0 { busy_ns as f64 / wall_ns as f64 } else { 0.0 },
+            busy_fraction: if wall_ns > 0 {
+                busy_ns as f64 / wall_ns as f64
+            } else {
+                0.0
+            },
         });
     }
     Profile {
@@ -788,7 +916,11 @@ pub fn profile(plan: &Plan, frames: &[FrameRecords<'_>]) -> Profile {
         wall_ns,
         rows,
         devices,
-        critical_path_ns: if frames.is_empty() { 0.0 } else { paths_ns as f64 / frames.len() as f64 },
+        critical_path_ns: if frames.is_empty() {
+            0.0
+        } else {
+            paths_ns as f64 / frames.len() as f64
+        },
         critical_path: longest.1,
     }
 }
@@ -804,7 +936,11 @@ impl fmt::Display for Profile {
             ms(self.wall_ns),
             self.critical_path_ns / 1e6
         )?;
-        writeln!(f, "  {:<8} {:<36} {:>8} {:>12} {:>7}", "device", "node", "commands", "ms/frame", "share")?;
+        writeln!(
+            f,
+            "  {:<8} {:<36} {:>8} {:>12} {:>7}",
+            "device", "node", "commands", "ms/frame", "share"
+        )?;
         for r in &self.rows {
             writeln!(
                 f,
@@ -816,7 +952,11 @@ impl fmt::Display for Profile {
                 r.share * 100.0
             )?;
         }
-        writeln!(f, "  {:<8} {:>12} {:>12} {:>9}", "device", "busy ms", "work ms", "of frame")?;
+        writeln!(
+            f,
+            "  {:<8} {:>12} {:>12} {:>9}",
+            "device", "busy ms", "work ms", "of frame"
+        )?;
         for d in &self.devices {
             writeln!(
                 f,
@@ -839,7 +979,10 @@ mod tests {
     fn node_names_drop_part_indices() {
         assert_eq!(node_name("march[2]"), "march");
         assert_eq!(node_name("sum"), "sum");
-        assert_eq!(node_name("stage[march[10].tile->host]"), "stage[march.tile->host]");
+        assert_eq!(
+            node_name("stage[march[10].tile->host]"),
+            "stage[march.tile->host]"
+        );
         assert_eq!(node_name("odd[x]"), "odd[x]");
         assert_eq!(node_name("open[3"), "open[3");
     }
@@ -862,7 +1005,12 @@ mod tests {
             waits: Vec::new(),
             host_enqueue_ns: h.0,
             host_done_ns: h.1,
-            device: dev.map(|(s, e)| DeviceTiming { queued_ns: s - 5, submit_ns: s - 2, start_ns: s, end_ns: e }),
+            device: dev.map(|(s, e)| DeviceTiming {
+                queued_ns: s - 5,
+                submit_ns: s - 2,
+                start_ns: s,
+                end_ns: e,
+            }),
         }
     }
 

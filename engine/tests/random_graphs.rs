@@ -10,15 +10,19 @@ use std::sync::Arc;
 use drr_engine::backend::sim::{Fault, SimBackend, SimDevice};
 use drr_engine::node::{DeviceSelector, PlacementRequest, Split};
 use drr_engine::{
-    Arg, CpuLaunch, Describe, DescribeCtx, Executor, Graph, HostBytes, KernelDef, MemDesc, Node, NodeError, Part, Plan,
-    Port, PortKind, ProgramSource, RecordCtx, RunError, Session, SplitCtx, Stage, port,
+    Arg, CpuLaunch, Describe, DescribeCtx, Executor, Graph, HostBytes, KernelDef, MemDesc, Node,
+    NodeError, Part, Plan, Port, PortKind, ProgramSource, RecordCtx, RunError, Session, SplitCtx,
+    Stage, port,
 };
 use proptest::prelude::*;
 use serde::Deserialize;
 
 const N: usize = 16; // values per part
 
-static SRC: ProgramSource = ProgramSource { file: "toy.cl", text: "" };
+static SRC: ProgramSource = ProgramSource {
+    file: "toy.cl",
+    text: "",
+};
 fn add_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     let k = l.f32(1)?;
     l.take_f32(0)?.iter_mut().for_each(|v| *v += k);
@@ -40,10 +44,26 @@ fn zero_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     l.take_f32(0)?.iter_mut().for_each(|v| *v = 0.0);
     Ok(())
 }
-static ADD: KernelDef = KernelDef { program: &SRC, entry: "add", cpu: add_cpu };
-static SCALE: KernelDef = KernelDef { program: &SRC, entry: "scale", cpu: scale_cpu };
-static ACC: KernelDef = KernelDef { program: &SRC, entry: "accumulate", cpu: accumulate_cpu };
-static ZERO: KernelDef = KernelDef { program: &SRC, entry: "zero", cpu: zero_cpu };
+static ADD: KernelDef = KernelDef {
+    program: &SRC,
+    entry: "add",
+    cpu: add_cpu,
+};
+static SCALE: KernelDef = KernelDef {
+    program: &SRC,
+    entry: "scale",
+    cpu: scale_cpu,
+};
+static ACC: KernelDef = KernelDef {
+    program: &SRC,
+    entry: "accumulate",
+    cpu: accumulate_cpu,
+};
+static ZERO: KernelDef = KernelDef {
+    program: &SRC,
+    entry: "zero",
+    cpu: zero_cpu,
+};
 
 #[derive(Deserialize)]
 enum Toy {
@@ -99,29 +119,51 @@ impl Node for Toy {
         }
     }
     fn split(&self, ctx: &SplitCtx<'_>) -> Result<Split, NodeError> {
-        let Toy::Split { per_device } = self else { unreachable!() };
+        let Toy::Split { per_device } = self else {
+            unreachable!()
+        };
         let parts = (0..ctx.devices.len() * per_device)
-            .map(|i| Part { device: ctx.devices[i / per_device].id, info: Arc::new(i), summary: format!("part {i}") })
+            .map(|i| Part {
+                device: ctx.devices[i / per_device].id,
+                info: Arc::new(i),
+                summary: format!("part {i}"),
+            })
             .collect();
-        Ok(Split { parts, stream_slots: None, fallback: None })
+        Ok(Split {
+            parts,
+            stream_slots: None,
+            fallback: None,
+        })
     }
     fn describe(&self, _ctx: &DescribeCtx<'_>) -> Result<Describe, NodeError> {
         let stage = match self {
             Toy::Split { .. } | Toy::Add { .. } => Stage::Setup,
             _ => Stage::Frame,
         };
-        Ok(Describe { outputs: vec![(MemDesc::buffer_f32(N), stage)], ..Describe::default() })
+        Ok(Describe {
+            outputs: vec![(MemDesc::buffer_f32(N), stage)],
+            ..Describe::default()
+        })
     }
     fn record_setup(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
         match self {
             Toy::Split { .. } => {
                 let i: &usize = ctx.part_info()?;
                 let v = vec![(*i + 1) as f32; N];
-                ctx.upload(ctx.output(0), HostBytes::from_vec(bytemuck::cast_slice(&v).to_vec()));
+                ctx.upload(
+                    ctx.output(0),
+                    HostBytes::from_vec(bytemuck::cast_slice(&v).to_vec()),
+                );
             }
             Toy::Add { k } => {
                 ctx.copy(ctx.input(0), ctx.output(0), N * 4);
-                ctx.launch(&ADD, vec![], vec![Arg::ReadWrite(ctx.output(0)), Arg::F32(*k)], [N, 1, 1], None);
+                ctx.launch(
+                    &ADD,
+                    vec![],
+                    vec![Arg::ReadWrite(ctx.output(0)), Arg::F32(*k)],
+                    [N, 1, 1],
+                    None,
+                );
             }
             _ => {}
         }
@@ -134,13 +176,25 @@ impl Node for Toy {
                 let out = ctx.output(0);
                 ctx.launch(&ZERO, vec![], vec![Arg::Write(out)], [N, 1, 1], None);
                 for &t in ctx.inputs(0) {
-                    ctx.launch(&ACC, vec![], vec![Arg::ReadWrite(out), Arg::Read(t)], [N, 1, 1], None);
+                    ctx.launch(
+                        &ACC,
+                        vec![],
+                        vec![Arg::ReadWrite(out), Arg::Read(t)],
+                        [N, 1, 1],
+                        None,
+                    );
                 }
                 ctx.set_meta(out, N * 4, ());
             }
             Toy::Scale { s, .. } => {
                 ctx.copy(ctx.input(0), ctx.output(0), N * 4);
-                ctx.launch(&SCALE, vec![], vec![Arg::ReadWrite(ctx.output(0)), Arg::F32(*s)], [N, 1, 1], None);
+                ctx.launch(
+                    &SCALE,
+                    vec![],
+                    vec![Arg::ReadWrite(ctx.output(0)), Arg::F32(*s)],
+                    [N, 1, 1],
+                    None,
+                );
             }
             _ => {}
         }
@@ -164,7 +218,8 @@ fn case() -> impl Strategy<Value = Case> {
         (
             Just(contexts),
             Just(per_device),
-            prop::collection::vec(-3i32..4, 0..4).prop_map(|v| v.into_iter().map(|k| k as f32).collect()),
+            prop::collection::vec(-3i32..4, 0..4)
+                .prop_map(|v| v.into_iter().map(|k| k as f32).collect()),
             place.clone(),
             prop::collection::vec(((1i32..4).prop_map(|s| s as f32), place), 0..3),
         )
@@ -198,7 +253,11 @@ fn graph_text(c: &Case) -> String {
         edges.push(format!("(\"{prev}\", \"scale{i}\")"));
         prev = format!("scale{i}");
     }
-    format!("(version: 1, nodes: {{ {} }}, edges: [{}])", nodes.join(", "), edges.join(", "))
+    format!(
+        "(version: 1, nodes: {{ {} }}, edges: [{}])",
+        nodes.join(", "),
+        edges.join(", ")
+    )
 }
 
 fn backend(c: &Case) -> SimBackend {
@@ -207,16 +266,22 @@ fn backend(c: &Case) -> SimBackend {
             .iter()
             .enumerate()
             .map(|(i, &ctx)| {
-                if i % 2 == 0 { SimDevice::gpu(&format!("g{i}")) } else { SimDevice::cpu(&format!("c{i}")) }
-                    .context(ctx)
+                if i % 2 == 0 {
+                    SimDevice::gpu(&format!("g{i}"))
+                } else {
+                    SimDevice::cpu(&format!("c{i}"))
+                }
+                .context(ctx)
             })
             .collect(),
     )
 }
 
 fn session(exec: &Executor<SimBackend>, c: &Case) -> Result<Session<SimBackend, Toy>, RunError> {
-    let graph =
-        Arc::new(Graph::<Toy>::parse("random", &graph_text(c)).unwrap_or_else(|e| panic!("{e}\n{}", graph_text(c))));
+    let graph = Arc::new(
+        Graph::<Toy>::parse("random", &graph_text(c))
+            .unwrap_or_else(|e| panic!("{e}\n{}", graph_text(c))),
+    );
     let devices = exec.devices().to_vec();
     let plan = Plan::build(&graph, &devices, &vec![1.0; devices.len()], &()).unwrap();
     Session::new(exec, graph, plan, Arc::new(()))
@@ -251,7 +316,13 @@ proptest! {
 }
 
 fn faulty_case() -> Case {
-    Case { contexts: vec![0, 0, 1], per_device: 2, adds: vec![1.0], gather_on: None, scales: vec![(2.0, Some(2))] }
+    Case {
+        contexts: vec![0, 0, 1],
+        per_device: 2,
+        adds: vec![1.0],
+        gather_on: None,
+        scales: vec![(2.0, Some(2))],
+    }
 }
 
 #[test]
@@ -259,13 +330,23 @@ fn a_failing_kernel_cancels_its_successors_and_names_instance_and_device() {
     for late in [false, true] {
         let c = faulty_case();
         let b = backend(&c);
-        b.inject(Fault::KernelFails { device: 2, entry: "scale".into(), late });
+        b.inject(Fault::KernelFails {
+            device: 2,
+            entry: "scale".into(),
+            late,
+        });
         let exec = Executor::new(b);
         let mut s = session(&exec, &c).unwrap();
         let err = s.render(&()).err().expect("the frame must fail");
         let msg = err.to_string();
-        assert!(msg.contains("scale0") && msg.contains("gpu2"), "late = {late}: {msg}");
-        assert!(!err.is_cancellation(), "the root cause is reported, not a cancellation: {msg}");
+        assert!(
+            msg.contains("scale0") && msg.contains("gpu2"),
+            "late = {late}: {msg}"
+        );
+        assert!(
+            !err.is_cancellation(),
+            "the root cause is reported, not a cancellation: {msg}"
+        );
     }
 }
 
@@ -273,9 +354,16 @@ fn a_failing_kernel_cancels_its_successors_and_names_instance_and_device() {
 fn a_failing_setup_kernel_fails_the_session() {
     let c = faulty_case();
     let b = backend(&c);
-    b.inject(Fault::KernelFails { device: 1, entry: "add".into(), late: false });
+    b.inject(Fault::KernelFails {
+        device: 1,
+        entry: "add".into(),
+        late: false,
+    });
     let exec = Executor::new(b);
-    let msg = session(&exec, &c).err().expect("setup must fail").to_string();
+    let msg = session(&exec, &c)
+        .err()
+        .expect("setup must fail")
+        .to_string();
     assert!(msg.contains("add0[") && msg.contains("cpu1"), "{msg}");
 }
 
@@ -283,7 +371,10 @@ fn a_failing_setup_kernel_fails_the_session() {
 fn a_lost_device_is_reported() {
     let c = faulty_case();
     let b = backend(&c);
-    b.inject(Fault::DeviceLost { device: 0, after: 3 });
+    b.inject(Fault::DeviceLost {
+        device: 0,
+        after: 3,
+    });
     let exec = Executor::new(b);
     let msg = match session(&exec, &c) {
         Err(e) => e.to_string(),
@@ -294,8 +385,20 @@ fn a_lost_device_is_reported() {
 
 #[test]
 fn out_of_memory_names_the_resource() {
-    let c = Case { contexts: vec![0], per_device: 1, adds: vec![], gather_on: None, scales: vec![] };
+    let c = Case {
+        contexts: vec![0],
+        per_device: 1,
+        adds: vec![],
+        gather_on: None,
+        scales: vec![],
+    };
     let exec = Executor::new(SimBackend::new(vec![SimDevice::gpu("small").memory(32)]));
-    let msg = session(&exec, &c).err().expect("64 bytes do not fit in 32").to_string();
-    assert!(msg.contains("split[0].out") && msg.contains("out of memory"), "{msg}");
+    let msg = session(&exec, &c)
+        .err()
+        .expect("64 bytes do not fit in 32")
+        .to_string();
+    assert!(
+        msg.contains("split[0].out") && msg.contains("out of memory"),
+        "{msg}"
+    );
 }

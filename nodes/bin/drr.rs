@@ -14,7 +14,11 @@ use drr::{ConeBeam, DrrError, Renderer, output, phantom};
 mod drr_mpi;
 
 #[derive(Parser)]
-#[command(name = "drr", version, about = "Digitally reconstructed radiographs on every OpenCL device at once")]
+#[command(
+    name = "drr",
+    version,
+    about = "Digitally reconstructed radiographs on every OpenCL device at once"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -281,18 +285,31 @@ struct ProfilingArgs {
 // negative number reaches its parser, whose message names the flag, instead of clap taking it
 // for an unknown option.
 fn numbers<T: std::str::FromStr>(s: &str, n: usize, what: &str) -> Result<Vec<T>, String> {
-    let parts: Vec<&str> =
-        s.split(|c: char| c.is_whitespace() || c == ',' || c == 'x').filter(|p| !p.is_empty()).collect();
+    let parts: Vec<&str> = s
+        .split(|c: char| c.is_whitespace() || c == ',' || c == 'x')
+        .filter(|p| !p.is_empty())
+        .collect();
     if parts.len() != n {
-        return Err(format!("expected {n} numbers \"{what}\", got {} in \"{s}\"", parts.len()));
+        return Err(format!(
+            "expected {n} numbers \"{what}\", got {} in \"{s}\"",
+            parts.len()
+        ));
     }
-    parts.iter().map(|p| p.parse::<T>().map_err(|_| format!("`{p}` is not a valid number in \"{s}\""))).collect()
+    parts
+        .iter()
+        .map(|p| {
+            p.parse::<T>()
+                .map_err(|_| format!("`{p}` is not a valid number in \"{s}\""))
+        })
+        .collect()
 }
 
 fn parse_dims2(s: &str) -> Result<[usize; 2], String> {
     let v: Vec<usize> = numbers(s, 2, "ROWS COLS")?;
     if v.contains(&0) {
-        return Err(format!("\"{s}\": a detector needs at least one pixel in each direction"));
+        return Err(format!(
+            "\"{s}\": a detector needs at least one pixel in each direction"
+        ));
     }
     Ok([v[0], v[1]])
 }
@@ -305,7 +322,11 @@ fn parse_dims3(s: &str) -> Result<[usize; 3], String> {
 }
 
 fn finite(v: &[f64], s: &str) -> Result<(), String> {
-    if v.iter().all(|x| x.is_finite()) { Ok(()) } else { Err(format!("\"{s}\": values must be finite")) }
+    if v.iter().all(|x| x.is_finite()) {
+        Ok(())
+    } else {
+        Err(format!("\"{s}\": values must be finite"))
+    }
 }
 
 fn parse_f2(s: &str) -> Result<[f64; 2], String> {
@@ -327,24 +348,42 @@ fn parse_f6(s: &str) -> Result<[f64; 6], String> {
 }
 
 fn parse_finite(s: &str) -> Result<f64, String> {
-    let v: f64 = s.trim().parse().map_err(|_| format!("`{s}` is not a number"))?;
+    let v: f64 = s
+        .trim()
+        .parse()
+        .map_err(|_| format!("`{s}` is not a number"))?;
     finite(&[v], s)?;
     Ok(v)
 }
 
 fn parse_positive(s: &str) -> Result<f64, String> {
     let v = parse_finite(s)?;
-    if v > 0.0 { Ok(v) } else { Err(format!("`{s}` must be greater than 0")) }
+    if v > 0.0 {
+        Ok(v)
+    } else {
+        Err(format!("`{s}` must be greater than 0"))
+    }
 }
 
 fn parse_positive_f32(s: &str) -> Result<f32, String> {
     let v = parse_positive(s)?;
-    if v as f32 > 0.0 && (v as f32).is_finite() { Ok(v as f32) } else { Err(format!("`{s}` is out of range")) }
+    if v as f32 > 0.0 && (v as f32).is_finite() {
+        Ok(v as f32)
+    } else {
+        Err(format!("`{s}` is out of range"))
+    }
 }
 
 fn parse_count(s: &str) -> Result<usize, String> {
-    let v: usize = s.trim().parse().map_err(|_| format!("`{s}` is not a whole number"))?;
-    if (1..=100_000).contains(&v) { Ok(v) } else { Err(format!("`{s}` must be between 1 and 100000")) }
+    let v: usize = s
+        .trim()
+        .parse()
+        .map_err(|_| format!("`{s}` is not a whole number"))?;
+    if (1..=100_000).contains(&v) {
+        Ok(v)
+    } else {
+        Err(format!("`{s}` must be between 1 and 100000"))
+    }
 }
 
 /// A parsed `--devices` list (a newtype, so clap takes it as one value): one list, or one per
@@ -368,7 +407,10 @@ fn parse_labels(s: &str) -> Result<Labels, String> {
 }
 
 fn parse_devices(s: &str) -> Result<Devices, String> {
-    s.split(';').map(parse_device_list).collect::<Result<Vec<_>, _>>().map(Devices)
+    s.split(';')
+        .map(parse_device_list)
+        .collect::<Result<Vec<_>, _>>()
+        .map(Devices)
 }
 
 fn parse_device_list(s: &str) -> Result<Vec<drr::engine::DeviceSelector>, String> {
@@ -381,10 +423,16 @@ fn parse_device_list(s: &str) -> Result<Vec<drr::engine::DeviceSelector>, String
             "gpu" => DeviceSelector::Kind(DeviceKind::Gpu),
             "cpu" => DeviceSelector::Kind(DeviceKind::Cpu),
             "accelerator" => DeviceSelector::Kind(DeviceKind::Accelerator),
-            other => other.parse::<usize>().map_or(DeviceSelector::Name(p.to_string()), DeviceSelector::Index),
+            other => other
+                .parse::<usize>()
+                .map_or(DeviceSelector::Name(p.to_string()), DeviceSelector::Index),
         })
         .collect();
-    if v.is_empty() { Err(format!("\"{s}\" names no device")) } else { Ok(v) }
+    if v.is_empty() {
+        Err(format!("\"{s}\" names no device"))
+    } else {
+        Ok(v)
+    }
 }
 
 fn parse_size2(s: &str) -> Result<[f64; 2], String> {
@@ -404,14 +452,18 @@ fn fmt_bytes(b: u64) -> String {
 }
 
 fn devices() -> Result<(), DrrError> {
-    let list = drr::engine::backend::opencl::probe().map_err(|e| DrrError::Devices(e.to_string()))?;
+    let list =
+        drr::engine::backend::opencl::probe().map_err(|e| DrrError::Devices(e.to_string()))?;
     println!(
         "{:<4} {:<6} {:<34} {:<28} {:>4} {:>6} {:>10} {:>10}  3D image max",
         "idx", "type", "device", "platform", "CUs", "MHz", "memory", "max alloc"
     );
     for d in &list {
         let img = if d.image_support {
-            format!("{}x{}x{}", d.image3d_max[0], d.image3d_max[1], d.image3d_max[2])
+            format!(
+                "{}x{}x{}",
+                d.image3d_max[0], d.image3d_max[1], d.image3d_max[2]
+            )
         } else {
             "none".into()
         };
@@ -450,7 +502,11 @@ fn devices() -> Result<(), DrrError> {
 }
 
 fn truncate(s: &str, n: usize) -> String {
-    if s.chars().count() <= n { s.to_string() } else { s.chars().take(n - 1).collect::<String>() + "…" }
+    if s.chars().count() <= n {
+        s.to_string()
+    } else {
+        s.chars().take(n - 1).collect::<String>() + "…"
+    }
 }
 
 fn validate(path: &std::path::Path) -> Result<(), DrrError> {
@@ -461,10 +517,15 @@ fn validate(path: &std::path::Path) -> Result<(), DrrError> {
         Ok(d) => d,
         Err(e) => {
             eprintln!("note: {e}; planning on the CPU reference");
-            drr::open_simulated(vec![SimDevice::cpu("CPU reference")]).devices().to_vec()
+            drr::open_simulated(vec![SimDevice::cpu("CPU reference")])
+                .devices()
+                .to_vec()
         }
     };
-    let scene = drr::vocab::Scene { volume: Arc::new(phantom::thorax([64, 64, 40])), detector: [512, 512] };
+    let scene = drr::vocab::Scene {
+        volume: Arc::new(phantom::thorax([64, 64, 40])),
+        detector: [512, 512],
+    };
     let plan = drr::engine::Plan::build(&graph, &devices, &vec![1.0; devices.len()], &scene)?;
     println!("{plan}");
     println!("ok: {} is valid", path.display());
@@ -482,7 +543,8 @@ impl Bar {
 
 impl drr::io::Progress for Bar {
     fn start(&self, what: &str, total: u64) {
-        self.0.set_draw_target(indicatif::ProgressDrawTarget::stderr());
+        self.0
+            .set_draw_target(indicatif::ProgressDrawTarget::stderr());
         self.0.set_length(total);
         self.0.set_position(0);
         self.0.set_style(
@@ -527,14 +589,20 @@ impl Job {
     ) -> Result<(drr::io::PartRead, String), DrrError> {
         let read = |path: &std::path::Path| -> Result<drr::io::PartRead, DrrError> {
             let r = match region {
-                None => drr::io::read_volume(path, bar).map(|volume| drr::io::PartRead { volume, whole: true }),
+                None => drr::io::read_volume(path, bar).map(|volume| drr::io::PartRead {
+                    volume,
+                    whole: true,
+                }),
                 Some(r) => drr::io::read_volume_region(path, bar, r),
             };
             r.map_err(|e| DrrError::Invalid(e.to_string()))
         };
         let (mut part, desc) = match &self.source {
             VolumeSource::Phantom(dims) => (
-                drr::io::PartRead { volume: phantom::thorax(*dims), whole: true },
+                drr::io::PartRead {
+                    volume: phantom::thorax(*dims),
+                    whole: true,
+                },
                 format!("{}x{}x{} phantom", dims[0], dims[1], dims[2]),
             ),
             VolumeSource::File(path) => {
@@ -558,18 +626,28 @@ fn usage(m: impl Into<String>) -> DrrError {
 }
 
 fn resolve(args: &RenderArgs) -> Result<Job, DrrError> {
-    let scene = args.scene.as_deref().map(drr::scene::SceneFile::load).transpose()?;
+    let scene = args
+        .scene
+        .as_deref()
+        .map(drr::scene::SceneFile::load)
+        .transpose()?;
     let p = &args.physics;
     // Physics: flags win over the scene file.
     let mu_water = p.mu_water.unwrap_or(drr::scene::MU_WATER_PER_MM);
     let hu = match p.hu_conversion {
-        Some(HuArg::Linear) => Some(drr::scene::HuConversion::Linear { mu_water_per_mm: mu_water }),
+        Some(HuArg::Linear) => Some(drr::scene::HuConversion::Linear {
+            mu_water_per_mm: mu_water,
+        }),
         Some(HuArg::None) => Some(drr::scene::HuConversion::None),
-        None if p.mu_water.is_some() => Some(drr::scene::HuConversion::Linear { mu_water_per_mm: mu_water }),
+        None if p.mu_water.is_some() => Some(drr::scene::HuConversion::Linear {
+            mu_water_per_mm: mu_water,
+        }),
         None => scene.as_ref().and_then(|s| s.hu_conversion),
     };
     if p.mu_water.is_some() && matches!(hu, Some(drr::scene::HuConversion::None)) {
-        return Err(usage("--mu-water applies to --hu-conversion linear, not none"));
+        return Err(usage(
+            "--mu-water applies to --hu-conversion linear, not none",
+        ));
     }
     let options = drr::scene::RenderOptions {
         model: p.algorithm.map(|a| match a {
@@ -590,15 +668,28 @@ fn resolve(args: &RenderArgs) -> Result<Job, DrrError> {
         (None, Some(path)) => VolumeSource::File(path.clone()),
         (None, None) => VolumeSource::Phantom(args.phantom.unwrap_or([256, 256, 160])),
     };
-    let air = hu.unwrap_or(drr::scene::HuConversion::Linear { mu_water_per_mm: mu_water }).air_value();
+    let air = hu
+        .unwrap_or(drr::scene::HuConversion::Linear {
+            mu_water_per_mm: mu_water,
+        })
+        .air_value();
     let mask = match (&scene, &p.mask, &p.labels) {
         (_, Some(path), Some(labels)) => Some((path.clone(), labels.0.clone(), air)),
-        (Some(s), None, None) => s.mask.as_ref().map(|m| (m.path.clone(), m.labels.clone(), air)),
+        (Some(s), None, None) => s
+            .mask
+            .as_ref()
+            .map(|m| (m.path.clone(), m.labels.clone(), air)),
         _ => None,
     };
 
     let (views, pose) = match &scene {
-        Some(s) => (s.views.iter().map(|v| v.projection()).collect::<Result<Vec<_>, _>>()?, s.pose.unwrap_or_default()),
+        Some(s) => (
+            s.views
+                .iter()
+                .map(|v| v.projection())
+                .collect::<Result<Vec<_>, _>>()?,
+            s.pose.unwrap_or_default(),
+        ),
         None => {
             let g = &args.geometry;
             let base = ConeBeam {
@@ -614,30 +705,51 @@ fn resolve(args: &RenderArgs) -> Result<Job, DrrError> {
                 parallel: g.parallel,
             };
             base.validate().map_err(|e| usage(e.to_string()))?;
-            let n = if g.nrm.is_some() { 1 } else { g.num_angles.unwrap_or(1) };
+            let n = if g.nrm.is_some() {
+                1
+            } else {
+                g.num_angles.unwrap_or(1)
+            };
             if g.nrm.is_some() && g.num_angles.is_some_and(|n| n > 1) {
-                eprintln!("note: --nrm fixes the view, so --num-angles gives one image (as in plastimatch)");
+                eprintln!(
+                    "note: --nrm fixes the view, so --num-angles gives one image (as in plastimatch)"
+                );
             }
             let spacing = g.gantry_angle_spacing.unwrap_or(360.0 / n as f64);
             let views = (0..n)
                 .map(|i| {
-                    ConeBeam { gantry_angle_deg: base.gantry_angle_deg + i as f64 * spacing, ..base.clone() }
-                        .projection()
+                    ConeBeam {
+                        gantry_angle_deg: base.gantry_angle_deg + i as f64 * spacing,
+                        ..base.clone()
+                    }
+                    .projection()
                 })
                 .collect();
-            let pose = g.pose.map_or_else(drr::geometry::Pose::default, |v| drr::geometry::Pose {
-                rotation_deg: [v[0], v[1], v[2]],
-                translation_mm: [v[3], v[4], v[5]],
-                centre_mm: None,
-            });
+            let pose = g
+                .pose
+                .map_or_else(drr::geometry::Pose::default, |v| drr::geometry::Pose {
+                    rotation_deg: [v[0], v[1], v[2]],
+                    translation_mm: [v[3], v[4], v[5]],
+                    centre_mm: None,
+                });
             (views, pose)
         }
     };
-    Ok(Job { source, mask, views, pose, options })
+    Ok(Job {
+        source,
+        mask,
+        views,
+        pose,
+        options,
+    })
 }
 
 /// The graph to render: the file's or the built-in one, with the flags' options applied.
-fn job_graph(args: &RenderArgs, job: &Job, notes: &mut Vec<String>) -> Result<drr::DrrGraph, DrrError> {
+fn job_graph(
+    args: &RenderArgs,
+    job: &Job,
+    notes: &mut Vec<String>,
+) -> Result<drr::DrrGraph, DrrError> {
     let mut graph = match &args.graph {
         Some(path) => drr::load_graph(path)?,
         None => drr::parse_graph("graphs/default.ron", drr::DEFAULT_GRAPH)?,
@@ -648,13 +760,23 @@ fn job_graph(args: &RenderArgs, job: &Job, notes: &mut Vec<String>) -> Result<dr
 
 /// Writes the images (and geometry sidecars); returns what was written.
 /// The image files (and geometry sidecars) of a render, encoded but not yet written.
-fn encode_images(args: &RenderArgs, job: &Job, images: &[drr::Image]) -> Result<(output::Files, String), DrrError> {
+fn encode_images(
+    args: &RenderArgs,
+    job: &Job,
+    images: &[drr::Image],
+) -> Result<(output::Files, String), DrrError> {
     let first = &job.views[0];
     let pitch = [0, 1].map(|k| {
-        let step = if k == 0 { first.row_step_in_world } else { first.col_step_in_world };
+        let step = if k == 0 {
+            first.row_step_in_world
+        } else {
+            first.col_step_in_world
+        };
         drr::geometry::norm(step)
     });
-    let opts = output::OutputOptions { pixel_pitch_mm: Some(pitch) };
+    let opts = output::OutputOptions {
+        pixel_pitch_mm: Some(pitch),
+    };
     let (mut files, what) = if images.len() == 1 {
         output::encode_image(&args.output, &images[0], &opts)?
     } else {
@@ -662,8 +784,11 @@ fn encode_images(args: &RenderArgs, job: &Job, images: &[drr::Image]) -> Result<
     };
     if args.geometry_sidecar {
         for (i, p) in job.views.iter().enumerate() {
-            let image_path =
-                if job.views.len() == 1 { args.output.clone() } else { output::batch_path(&args.output, i) };
+            let image_path = if job.views.len() == 1 {
+                args.output.clone()
+            } else {
+                output::batch_path(&args.output, i)
+            };
             let json = serde_json::to_vec_pretty(&p.sidecar()).map_err(|e| usage(e.to_string()))?;
             files.push((image_path.with_extension("json"), json));
         }
@@ -680,10 +805,18 @@ fn write_images(args: &RenderArgs, job: &Job, images: &[drr::Image]) -> Result<S
 }
 
 fn max_detector(job: &Job) -> [usize; 2] {
-    [job.views.iter().map(|v| v.rows).max().unwrap_or(1), job.views.iter().map(|v| v.cols).max().unwrap_or(1)]
+    [
+        job.views.iter().map(|v| v.rows).max().unwrap_or(1),
+        job.views.iter().map(|v| v.cols).max().unwrap_or(1),
+    ]
 }
 
-fn render_with<B: Backend>(exec: &Executor<B>, args: &RenderArgs, job: Job, fallback: bool) -> Result<(), DrrError> {
+fn render_with<B: Backend>(
+    exec: &Executor<B>,
+    args: &RenderArgs,
+    job: Job,
+    fallback: bool,
+) -> Result<(), DrrError> {
     let mut notes = Vec::new();
     let graph = job_graph(args, &job, &mut notes);
     for note in notes {
@@ -716,8 +849,12 @@ fn render_with<B: Backend>(exec: &Executor<B>, args: &RenderArgs, job: Job, fall
         ),
         None => None,
     };
-    let setup =
-        drr::Setup { max_detector, progress: Some(&upload), devices: chosen.as_deref(), ..drr::Setup::default() };
+    let setup = drr::Setup {
+        max_detector,
+        progress: Some(&upload),
+        devices: chosen.as_deref(),
+        ..drr::Setup::default()
+    };
     let mut renderer = Renderer::with(exec, graph, volume.clone(), setup)?;
     for w in renderer.take_warnings() {
         eprintln!("warning: {w}");
@@ -726,7 +863,10 @@ fn render_with<B: Backend>(exec: &Executor<B>, args: &RenderArgs, job: Job, fall
         println!("{}", renderer.plan());
     }
     let pose = job.pose.world_from_volume(volume.centre_mm());
-    let view = |p: &drr::Projection| drr::vocab::View { projection: *p, world_from_volume: pose };
+    let view = |p: &drr::Projection| drr::vocab::View {
+        projection: *p,
+        world_from_volume: pose,
+    };
     // One warm-up frame builds the kernels; the frames after it are the ones we time.
     let (_, warm_up) = renderer.render_view_frame(&view(&job.views[0]))?;
     let mut images = Vec::with_capacity(job.views.len());
@@ -748,14 +888,20 @@ fn render_with<B: Backend>(exec: &Executor<B>, args: &RenderArgs, job: Job, fall
         for f in &frames {
             trace.push_frame(f);
         }
-        let json = serde_json::to_vec(&trace.to_chrome_json())
-            .map_err(|e| DrrError::Io { path: path.display().to_string(), message: e.to_string() })?;
+        let json = serde_json::to_vec(&trace.to_chrome_json()).map_err(|e| DrrError::Io {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        })?;
         files.push((path.clone(), json));
     }
     output::write_atomic_all(&files)?;
     report_frames(&args.profiling, &renderer, &frames);
-    let devices: Vec<String> =
-        renderer.plan().devices.iter().map(|d: &DeviceInfo| format!("{} ({})", d.label(), d.name)).collect();
+    let devices: Vec<String> = renderer
+        .plan()
+        .devices
+        .iter()
+        .map(|d: &DeviceInfo| format!("{} ({})", d.label(), d.name))
+        .collect();
     // What the ranking chose, and each device's share of the render time.
     let total_w: f64 = renderer.weights().iter().sum();
     let mut time_by_device = vec![0u64; exec.devices().len()];
@@ -799,7 +945,11 @@ fn render_with<B: Backend>(exec: &Executor<B>, args: &RenderArgs, job: Job, fall
         images[0].cols,
         volume_desc,
         devices.join(", "),
-        if fallback { " [CPU reference: no OpenCL]" } else { "" },
+        if fallback {
+            " [CPU reference: no OpenCL]"
+        } else {
+            ""
+        },
         renderer.plan().parts.len(),
         ms[ms.len() / 2],
         if ms.len() > 1 { " median" } else { "" },
@@ -844,7 +994,9 @@ fn render(args: &RenderArgs) -> Result<(), DrrError> {
         Ok(exec) => render_with(&exec, args, job, false),
         Err(e @ DrrError::Invalid(_)) => Err(e),
         Err(e) => {
-            eprintln!("warning: {e}\nwarning: rendering with drr's CPU reference kernels instead (slow)");
+            eprintln!(
+                "warning: {e}\nwarning: rendering with drr's CPU reference kernels instead (slow)"
+            );
             let exec = drr::open_simulated(vec![SimDevice::cpu("CPU reference")]);
             render_with(&exec, args, job, true)
         }
@@ -855,11 +1007,13 @@ fn bench(args: &BenchArgs) -> Result<(), DrrError> {
     let wants = |s: BenchSection| args.only.is_empty() || args.only.contains(&s);
     let default = drr::bench::BenchOptions::default();
     let opts = drr::bench::BenchOptions {
-        sizes: args
-            .sizes
-            .clone()
-            .map(|s| s.0)
-            .unwrap_or_else(|| if args.quick { vec![[256, 256, 256]] } else { default.sizes.clone() }),
+        sizes: args.sizes.clone().map(|s| s.0).unwrap_or_else(|| {
+            if args.quick {
+                vec![[256, 256, 256]]
+            } else {
+                default.sizes.clone()
+            }
+        }),
         angles: args.angles,
         throughput: wants(BenchSection::Throughput),
         accuracy: wants(BenchSection::Accuracy),
@@ -905,9 +1059,12 @@ fn bench(args: &BenchArgs) -> Result<(), DrrError> {
 }
 
 fn write_report(path: &std::path::Path, report: &drr::bench::BenchReport) -> Result<(), DrrError> {
-    let text = serde_json::to_string_pretty(report).map_err(|e| DrrError::Invalid(e.to_string()))?;
-    drr::output::write_atomic(path, text.as_bytes())
-        .map_err(|e| DrrError::Io { path: path.display().to_string(), message: e.to_string() })?;
+    let text =
+        serde_json::to_string_pretty(report).map_err(|e| DrrError::Invalid(e.to_string()))?;
+    drr::output::write_atomic(path, text.as_bytes()).map_err(|e| DrrError::Io {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    })?;
     println!("drr: results -> {}", path.display());
     Ok(())
 }
@@ -927,7 +1084,9 @@ fn main() -> ExitCode {
             // Bad input (flags, graph, scene or volume files) exits 2, as clap does for
             // malformed flags; failures while running exit 1.
             match e {
-                DrrError::Graph(_) | DrrError::Invalid(_) | DrrError::Volume(_) => ExitCode::from(2),
+                DrrError::Graph(_) | DrrError::Invalid(_) | DrrError::Volume(_) => {
+                    ExitCode::from(2)
+                }
                 _ => ExitCode::FAILURE,
             }
         }

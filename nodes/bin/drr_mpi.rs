@@ -5,14 +5,16 @@
 use std::cell::RefCell;
 use std::time::{Duration, Instant};
 
-use drr::cluster::{ClusterError, ClusterRenderer, ClusterSetup, ClusterVolume, Comm, Compositing, Fault, Transport};
+use drr::cluster::{
+    ClusterError, ClusterRenderer, ClusterSetup, ClusterVolume, Comm, Compositing, Fault, Transport,
+};
 use drr::engine::backend::sim::SimDevice;
 use drr::engine::{Backend, Executor, profile};
 use drr::io::{PartRead, Region};
 
 use super::{
-    Bar, BenchArgs, CompositingArg, DrrError, Job, MpiArgs, RenderArgs, job_graph, max_detector, resolve, usage,
-    write_images, write_report,
+    Bar, BenchArgs, CompositingArg, DrrError, Job, MpiArgs, RenderArgs, job_graph, max_detector,
+    resolve, usage, write_images, write_report,
 };
 
 /// The test hook that makes one rank fail, hang or exit (see [`Fault::parse`]).
@@ -27,7 +29,10 @@ pub(crate) fn bench_mpi(args: &BenchArgs, opts: &drr::bench::BenchOptions) -> Re
     ranks(&args.mpi, |comm| match drr::open_opencl(&|_| true) {
         Ok(exec) => bench_on(&exec, args, opts, comm),
         Err(e) => {
-            say(&format!("warning: drr rank {}: {e}; benchmarking drr's CPU reference kernels (slow)", comm.rank()));
+            say(&format!(
+                "warning: drr rank {}: {e}; benchmarking drr's CPU reference kernels (slow)",
+                comm.rank()
+            ));
             let exec = drr::open_simulated(vec![SimDevice::cpu("CPU reference")]);
             bench_on(&exec, args, opts, comm)
         }
@@ -46,7 +51,14 @@ fn bench_on<B: Backend, T: Transport>(
     };
     let devices = comm.agree(devices, "choosing devices")?;
     let mut print = |line: &str| println!("{line}");
-    let report = drr::bench::run_cluster(exec, &devices, opts, compositing(&args.mpi), comm, &mut print)?;
+    let report = drr::bench::run_cluster(
+        exec,
+        &devices,
+        opts,
+        compositing(&args.mpi),
+        comm,
+        &mut print,
+    )?;
     if let (Some(report), Some(path)) = (report, &args.json) {
         write_report(path, &report)?;
     }
@@ -80,14 +92,18 @@ fn ranks(
             say(&format!("error: drr rank {rank} of {size}: {e}"));
             if e.is_timeout() {
                 // The missing rank would keep the others waiting in MPI_Finalize.
-                say(&format!("error: drr rank {rank} of {size}: ending the MPI job"));
+                say(&format!(
+                    "error: drr rank {rank} of {size}: ending the MPI job"
+                ));
                 drr::mpi::abort(3);
             }
             // Every rank reports the failure at the same step: let all of them say so before
             // the first exit ends the job.
             drr::mpi::barrier(Duration::from_secs(10));
             let code = match e {
-                ClusterError::Local(DrrError::Graph(_) | DrrError::Invalid(_) | DrrError::Volume(_))
+                ClusterError::Local(
+                    DrrError::Graph(_) | DrrError::Invalid(_) | DrrError::Volume(_),
+                )
                 | ClusterError::Mismatch(_) => 2,
                 _ => 1,
             };
@@ -110,7 +126,10 @@ fn run<T: Transport>(args: &RenderArgs, mut comm: Comm<T>) -> Result<(), Cluster
     match opened {
         Ok(exec) => render_cluster(&exec, args, job, fallback, comm),
         Err(e) => {
-            say(&format!("warning: drr rank {}: {e}; rendering with drr's CPU reference kernels (slow)", comm.rank()));
+            say(&format!(
+                "warning: drr rank {}: {e}; rendering with drr's CPU reference kernels (slow)",
+                comm.rank()
+            ));
             let exec = drr::open_simulated(vec![SimDevice::cpu("CPU reference")]);
             render_cluster(&exec, args, job, fallback, comm)
         }
@@ -138,11 +157,16 @@ fn render_cluster<B: Backend, T: Transport>(
     let prepared = (|| {
         let graph = job_graph(args, &job, &mut notes)?;
         let devices = match &args.devices {
-            Some(sel) => Some(drr::render::select_devices(exec.devices(), sel.for_rank(rank))?),
+            Some(sel) => Some(drr::render::select_devices(
+                exec.devices(),
+                sel.for_rank(rank),
+            )?),
             None => None,
         };
         let fault = match std::env::var(FAULT_ENV) {
-            Ok(s) if !s.is_empty() => Some(Fault::parse(&s).map_err(|e| usage(format!("{FAULT_ENV}: {e}")))?),
+            Ok(s) if !s.is_empty() => {
+                Some(Fault::parse(&s).map_err(|e| usage(format!("{FAULT_ENV}: {e}")))?)
+            }
             _ => None,
         };
         Ok((graph, devices, fault))
@@ -187,7 +211,13 @@ fn render_cluster<B: Backend, T: Transport>(
     }
     if args.plan && rank == 0 {
         for r in cluster.ranks() {
-            println!("rank {} ({}, pid {}): {}", r.rank, r.host, r.pid, r.devices.join(", "));
+            println!(
+                "rank {} ({}, pid {}): {}",
+                r.rank,
+                r.host,
+                r.pid,
+                r.devices.join(", ")
+            );
             for p in &r.parts {
                 println!("  {p}");
             }
@@ -196,7 +226,10 @@ fn render_cluster<B: Backend, T: Transport>(
     }
     let volume = cluster.renderer().volume().clone();
     let pose = job.pose.world_from_volume(volume.centre_mm());
-    let view = |p: &drr::Projection| drr::vocab::View { projection: *p, world_from_volume: pose };
+    let view = |p: &drr::Projection| drr::vocab::View {
+        projection: *p,
+        world_from_volume: pose,
+    };
     // One warm-up frame builds the kernels; the frames after it are the ones we time.
     cluster.render_view(&view(&job.views[0]))?;
     let mut images = Vec::with_capacity(job.views.len());
@@ -225,7 +258,9 @@ fn render_cluster<B: Backend, T: Transport>(
         let recs: Vec<_> = frames.iter().map(|f| f.into()).collect();
         let text = profile(cluster.renderer().plan(), &recs).to_string();
         let t = cluster.comm().timeout;
-        let all = cluster.comm().all_gather(text.into_bytes(), t, "collecting profiles")?;
+        let all = cluster
+            .comm()
+            .all_gather(text.into_bytes(), t, "collecting profiles")?;
         if rank == 0 {
             for (r, text) in all.iter().enumerate() {
                 println!("rank {r}:\n{}", String::from_utf8_lossy(text));
@@ -240,7 +275,13 @@ fn render_cluster<B: Backend, T: Transport>(
     let share = cluster.share().clone();
     let total_w: f64 = share.weights.iter().sum();
     let n = stats.len().max(1) as f64;
-    let rank_of = |g: usize| cluster.device_ranges().iter().position(|r| r.contains(&g)).unwrap_or(0);
+    let rank_of = |g: usize| {
+        cluster
+            .device_ranges()
+            .iter()
+            .position(|r| r.contains(&g))
+            .unwrap_or(0)
+    };
     let mut march = vec![0u64; share.devices.len()];
     for s in &stats {
         for (g, t) in s.march_ns.iter().enumerate() {
@@ -272,11 +313,20 @@ fn render_cluster<B: Backend, T: Transport>(
         .map(|r| {
             let read = match r.read {
                 Some(reg) => {
-                    format!(", read {:.0}% of the voxels", 100.0 * reg.voxels() as f64 / volume.voxel_count() as f64)
+                    format!(
+                        ", read {:.0}% of the voxels",
+                        100.0 * reg.voxels() as f64 / volume.voxel_count() as f64
+                    )
                 }
                 None => String::new(),
             };
-            format!("rank {} ({}): {}, {} bricks{read}", r.rank, r.host, r.devices.join(", "), r.parts.len())
+            format!(
+                "rank {} ({}): {}, {} bricks{read}",
+                r.rank,
+                r.host,
+                r.devices.join(", "),
+                r.parts.len()
+            )
         })
         .collect();
     let rebalanced = match cluster.rebalances() {
@@ -285,7 +335,8 @@ fn render_cluster<B: Backend, T: Transport>(
     };
     println!("drr: mpi: {}{rebalanced}", ranks.join("; "));
     let scheme = stats.first().map_or(Compositing::Gather, |s| s.scheme);
-    let med = |f: &dyn Fn(&drr::cluster::CompositeStats) -> u64| median(stats.iter().map(f).collect());
+    let med =
+        |f: &dyn Fn(&drr::cluster::CompositeStats) -> u64| median(stats.iter().map(f).collect());
     println!(
         "drr: compositing ({scheme:?}) {:.3} ms/frame median on the critical path (last partial image ready -> sum \
          on rank 0; rank 0: exchange {:.3} ms incl. waiting, add {:.3} ms, collect {:.3} ms; {:.1} KiB in), \
@@ -301,9 +352,17 @@ fn render_cluster<B: Backend, T: Transport>(
     let out = if images.len() == 1 {
         args.output.display().to_string()
     } else {
-        drr::output::batch_path(&args.output, 0).display().to_string() + ", ..."
+        drr::output::batch_path(&args.output, 0)
+            .display()
+            .to_string()
+            + ", ..."
     };
-    let setup_ms = cluster.ranks().iter().map(|r| r.setup_ns).max().unwrap_or(0);
+    let setup_ms = cluster
+        .ranks()
+        .iter()
+        .map(|r| r.setup_ns)
+        .max()
+        .unwrap_or(0);
     println!(
         "drr: {} view{} of {}x{} from the {} on {size} MPI ranks ({} devices){}, {} bricks, frame {:.1} ms{} \
          (setup {:.0} ms) -> {out} ({what})",
@@ -313,7 +372,11 @@ fn render_cluster<B: Backend, T: Transport>(
         images.first().map_or(0, |i| i.cols),
         desc.borrow(),
         share.devices.len(),
-        if fallback { " [CPU reference: no OpenCL]" } else { "" },
+        if fallback {
+            " [CPU reference: no OpenCL]"
+        } else {
+            ""
+        },
         cluster.ranks().iter().map(|r| r.parts.len()).sum::<usize>(),
         ms(median(wall.clone())),
         if wall.len() > 1 { " median" } else { "" },

@@ -44,7 +44,11 @@ const STEP_TOLERANCE: f64 = 0.01;
 const GEOMETRY_TOLERANCE: f64 = 1.0e-4;
 
 pub fn read(path: &Path, progress: &dyn Progress) -> Result<Volume, ReadError> {
-    let (files, single) = if path.is_dir() { (list_dir(path)?, false) } else { (vec![path.to_path_buf()], true) };
+    let (files, single) = if path.is_dir() {
+        (list_dir(path)?, false)
+    } else {
+        (vec![path.to_path_buf()], true)
+    };
 
     // Pass 1: headers.
     progress.start("reading DICOM headers", files.len() as u64);
@@ -80,12 +84,22 @@ pub fn read(path: &Path, progress: &dyn Progress) -> Result<Volume, ReadError> {
     progress.finish();
     let data = data?;
 
-    Volume::new(geometry.dims, geometry.spacing_mm, geometry.origin_mm, geometry.direction, Units::Hounsfield, data)
-        .map_err(|e| volume_error(path, e))
+    Volume::new(
+        geometry.dims,
+        geometry.spacing_mm,
+        geometry.origin_mm,
+        geometry.direction,
+        Units::Hounsfield,
+        data,
+    )
+    .map_err(|e| volume_error(path, e))
 }
 
 /// The image headers of `files`, and the counts of non-DICOM and non-image files skipped.
-fn read_headers(files: &[PathBuf], progress: &dyn Progress) -> Result<(Vec<ImageFile>, usize, usize), ReadError> {
+fn read_headers(
+    files: &[PathBuf],
+    progress: &dyn Progress,
+) -> Result<(Vec<ImageFile>, usize, usize), ReadError> {
     let mut images = Vec::new();
     let (mut not_dicom, mut not_image) = (0usize, 0usize);
     for (n, file) in files.iter().enumerate() {
@@ -100,7 +114,11 @@ fn read_headers(files: &[PathBuf], progress: &dyn Progress) -> Result<(Vec<Image
 }
 
 /// HU of every voxel: each file's frames rescaled and put at their sorted slice index.
-fn read_slices(series: &[ImageFile], geometry: &Geometry, progress: &dyn Progress) -> Result<Vec<f32>, ReadError> {
+fn read_slices(
+    series: &[ImageFile],
+    geometry: &Geometry,
+    progress: &dyn Progress,
+) -> Result<Vec<f32>, ReadError> {
     let [cols, rows, _] = geometry.dims;
     let slice_voxels = rows * cols;
     let mut slots: Vec<Vec<(usize, usize)>> = vec![Vec::new(); series.len()];
@@ -216,7 +234,10 @@ fn check_declared_lengths(path: &Path) -> Result<(), ReadError> {
     let mut cur = 0u64;
     // The bytes at `pos`, if the file holds them all.
     let mut at = |pos: u64, buf: &mut [u8]| -> bool {
-        if pos.checked_add(buf.len() as u64).is_none_or(|end| end > size) {
+        if pos
+            .checked_add(buf.len() as u64)
+            .is_none_or(|end| end > size)
+        {
             return false;
         }
         let moved = match i64::try_from(pos as i128 - cur as i128) {
@@ -228,10 +249,19 @@ fn check_declared_lengths(path: &Path) -> Result<(), ReadError> {
         cur = if ok { pos + buf.len() as u64 } else { u64::MAX };
         ok
     };
-    let u16_of =
-        |b: &[u8], big: bool| if big { u16::from_be_bytes([b[0], b[1]]) } else { u16::from_le_bytes([b[0], b[1]]) };
+    let u16_of = |b: &[u8], big: bool| {
+        if big {
+            u16::from_be_bytes([b[0], b[1]])
+        } else {
+            u16::from_le_bytes([b[0], b[1]])
+        }
+    };
     let u32_of = |b: &[u8], big: bool| {
-        if big { u32::from_be_bytes([b[0], b[1], b[2], b[3]]) } else { u32::from_le_bytes([b[0], b[1], b[2], b[3]]) }
+        if big {
+            u32::from_be_bytes([b[0], b[1], b[2], b[3]])
+        } else {
+            u32::from_le_bytes([b[0], b[1], b[2], b[3]])
+        }
     };
     let too_long = |what: String, len: u32, value: u64, limit: u64, within: &str| {
         ReadError::field(
@@ -244,7 +274,11 @@ fn check_declared_lengths(path: &Path) -> Result<(), ReadError> {
         )
     };
     let mut magic = [0u8; 4];
-    let mut pos = if at(128, &mut magic) && &magic == b"DICM" { 132 } else { 4 };
+    let mut pos = if at(128, &mut magic) && &magic == b"DICM" {
+        132
+    } else {
+        4
+    };
     let mut signed_pixels: Option<bool> = None;
 
     // One element header as dicom-rs's decoders read it: tag, VR, length, header bytes.
@@ -279,7 +313,26 @@ fn check_declared_lengths(path: &Path) -> Result<(), ReadError> {
             use VR::*;
             if matches!(
                 vr,
-                AE | AS | AT | CS | DA | DS | DT | FL | FD | IS | LO | LT | PN | SH | SL | SS | ST | TM | UI | UL | US
+                AE | AS
+                    | AT
+                    | CS
+                    | DA
+                    | DS
+                    | DT
+                    | FL
+                    | FD
+                    | IS
+                    | LO
+                    | LT
+                    | PN
+                    | SH
+                    | SL
+                    | SS
+                    | ST
+                    | TM
+                    | UI
+                    | UL
+                    | US
             ) {
                 (vr, u16_of(&head[6..], big) as u32, 8)
             } else {
@@ -291,13 +344,19 @@ fn check_declared_lengths(path: &Path) -> Result<(), ReadError> {
             }
         };
         // The parser reads US-or-SS elements as SS once PixelRepresentation says signed.
-        let vr = if signed == Some(true) && entry.is_some_and(|e| e.vr() == VirtualVr::Xs) { VR::SS } else { vr };
+        let vr = if signed == Some(true) && entry.is_some_and(|e| e.vr() == VirtualVr::Xs) {
+            VR::SS
+        } else {
+            vr
+        };
         Some((tag, vr, len, header))
     };
 
     // The file meta group: explicit VR little endian, (0002,0000) first, then elements until
     // the group length is reached (whatever their group), as dicom-object reads it.
-    let Some((tag, _, 4, header)) = element_header(&mut at, pos, true, false, None) else { return Ok(()) };
+    let Some((tag, _, 4, header)) = element_header(&mut at, pos, true, false, None) else {
+        return Ok(());
+    };
     let mut group_length = [0u8; 4];
     if tag != Tag(0x0002, 0x0000) || !at(pos + header, &mut group_length) {
         return Ok(());
@@ -307,7 +366,9 @@ fn check_declared_lengths(path: &Path) -> Result<(), ReadError> {
     let (mut explicit, mut big) = (true, false);
     let mut meta_read = 0u32;
     while meta_read < group_length {
-        let Some((tag, _, len, header)) = element_header(&mut at, pos, true, false, None) else { return Ok(()) };
+        let Some((tag, _, len, header)) = element_header(&mut at, pos, true, false, None) else {
+            return Ok(());
+        };
         let value = pos + header;
         if len == u32::MAX {
             return Ok(());
@@ -318,7 +379,9 @@ fn check_declared_lengths(path: &Path) -> Result<(), ReadError> {
         if tag == tags::TRANSFER_SYNTAX_UID && len <= 64 {
             let mut uid = vec![0u8; len as usize];
             if at(value, &mut uid) {
-                match String::from_utf8_lossy(&uid).trim_end_matches(|c: char| c.is_whitespace() || c == '\0') {
+                match String::from_utf8_lossy(&uid)
+                    .trim_end_matches(|c: char| c.is_whitespace() || c == '\0')
+                {
                     IMPLICIT_VR_LE => (explicit, big) = (false, false),
                     EXPLICIT_VR_BE => (explicit, big) = (true, true),
                     uids::DEFLATED_EXPLICIT_VR_LITTLE_ENDIAN
@@ -345,7 +408,14 @@ fn check_declared_lengths(path: &Path) -> Result<(), ReadError> {
     loop {
         // What is left: the file, or the innermost enclosing sequence or item of defined length.
         let (limit, within) = match open.iter().filter_map(|o| o.end.map(|e| (e, o.item))).min() {
-            Some((end, item)) if end < size => (end, if item { "enclosing item" } else { "enclosing sequence" }),
+            Some((end, item)) if end < size => (
+                end,
+                if item {
+                    "enclosing item"
+                } else {
+                    "enclosing sequence"
+                },
+            ),
             _ => (size, "file"),
         };
         if check_ends {
@@ -363,23 +433,36 @@ fn check_declared_lengths(path: &Path) -> Result<(), ReadError> {
         if in_sequence || pixel_sequence_next {
             // An item header (or a delimiter).
             if pixel_sequence_next {
-                open.push(Open { item: false, pixel_data: true, end: None });
+                open.push(Open {
+                    item: false,
+                    pixel_data: true,
+                    end: None,
+                });
             }
             let mut head = [0u8; 8];
             if !at(pos, &mut head) {
                 return Ok(());
             }
-            let (tag, len) = (Tag(u16_of(&head[0..], big), u16_of(&head[2..], big)), u32_of(&head[4..], big));
+            let (tag, len) = (
+                Tag(u16_of(&head[0..], big), u16_of(&head[2..], big)),
+                u32_of(&head[4..], big),
+            );
             pos += 8;
             let first_fragment = std::mem::take(&mut pixel_sequence_next);
             match (tag.1, tag.0 == 0xFFFE) {
                 (0xE000, true) => {
-                    let Some(pixel_data) = open.last().map(|o| o.pixel_data) else { return Ok(()) };
+                    let Some(pixel_data) = open.last().map(|o| o.pixel_data) else {
+                        return Ok(());
+                    };
                     if defined(len).is_some_and(|len| len > limit.saturating_sub(pos)) {
                         return Err(too_long("an item".into(), len, pos, limit, within));
                     }
                     in_sequence = false;
-                    open.push(Open { item: true, pixel_data, end: defined(len).map(|len| pos + len) });
+                    open.push(Open {
+                        item: true,
+                        pixel_data,
+                        end: defined(len).map(|len| pos + len),
+                    });
                     check_ends |= len == 0;
                 }
                 (0xE00D, true) if !first_fragment && len == 0 => {
@@ -396,24 +479,37 @@ fn check_declared_lengths(path: &Path) -> Result<(), ReadError> {
             }
             continue;
         }
-        if let Some(Open { item: true, pixel_data: true, end }) = open.last() {
+        if let Some(Open {
+            item: true,
+            pixel_data: true,
+            end,
+        }) = open.last()
+        {
             // A pixel data fragment (or the offset table): bytes, read whole.
             let Some(end) = *end else { return Ok(()) };
             pos = end;
             check_ends = true;
             continue;
         }
-        let Some((tag, vr, len, header)) = element_header(&mut at, pos, explicit, big, signed_pixels) else {
+        let Some((tag, vr, len, header)) =
+            element_header(&mut at, pos, explicit, big, signed_pixels)
+        else {
             return Ok(());
         };
         let value = pos + header;
         pos = value;
-        if vr == VR::SQ || (len == u32::MAX && tag != tags::PIXEL_DATA && tag != Tag(0xFFFE, 0xE00D)) {
+        if vr == VR::SQ
+            || (len == u32::MAX && tag != tags::PIXEL_DATA && tag != Tag(0xFFFE, 0xE00D))
+        {
             if defined(len).is_some_and(|len| len > limit.saturating_sub(value)) {
                 return Err(too_long(tag_label(tag), len, value, limit, within));
             }
             in_sequence = true;
-            open.push(Open { item: false, pixel_data: false, end: defined(len).map(|len| value + len) });
+            open.push(Open {
+                item: false,
+                pixel_data: false,
+                end: defined(len).map(|len| value + len),
+            });
             check_ends |= len == 0;
             continue;
         }
@@ -439,13 +535,28 @@ fn check_declared_lengths(path: &Path) -> Result<(), ReadError> {
             VR::FD | VR::OD | VR::SV | VR::UV | VR::OV => 8,
             _ => 1,
         };
-        let width = if StandardDataDictionary.by_tag(tag).is_some_and(|e| e.vr() == VirtualVr::Xs) { 2 } else { width };
-        let what = || if tag.0 == 0xFFFE { "an item".to_string() } else { tag_label(tag) };
+        let width = if StandardDataDictionary
+            .by_tag(tag)
+            .is_some_and(|e| e.vr() == VirtualVr::Xs)
+        {
+            2
+        } else {
+            width
+        };
+        let what = || {
+            if tag.0 == 0xFFFE {
+                "an item".to_string()
+            } else {
+                tag_label(tag)
+            }
+        };
         if len % width != 0 {
             return Err(ReadError::field(
                 path,
                 what(),
-                format!("a value length of {len} bytes is not a multiple of {width} ({vr}, at byte {value})"),
+                format!(
+                    "a value length of {len} bytes is not a multiple of {width} ({vr}, at byte {value})"
+                ),
             ));
         }
         if len as u64 > limit.saturating_sub(value) {
@@ -467,10 +578,15 @@ fn read_header(path: &Path) -> Result<Header, ReadError> {
         return Ok(Header::NotDicom);
     }
     check_declared_lengths(path)?;
-    let obj = OpenFileOptions::new().read_until(tags::PIXEL_DATA).open_file(path).map_err(|e| {
-        let ts = transfer_syntax_of(path).map(|ts| format!(" (transfer syntax {})", ts_label(&ts))).unwrap_or_default();
-        ReadError::format(path, format!("cannot parse DICOM file{ts}: {e}"))
-    })?;
+    let obj = OpenFileOptions::new()
+        .read_until(tags::PIXEL_DATA)
+        .open_file(path)
+        .map_err(|e| {
+            let ts = transfer_syntax_of(path)
+                .map(|ts| format!(" (transfer syntax {})", ts_label(&ts)))
+                .unwrap_or_default();
+            ReadError::format(path, format!("cannot parse DICOM file{ts}: {e}"))
+        })?;
     if obj.get(tags::ROWS).is_none() {
         return Ok(Header::NotImage);
     }
@@ -494,15 +610,21 @@ fn read_header(path: &Path) -> Result<Header, ReadError> {
 
     let modality = f.opt_str(tags::MODALITY)?.unwrap_or_default();
     if !modality.is_empty() && modality != "CT" {
-        return Err(f.err(tags::MODALITY, format!("{modality:?}: only CT is supported")));
+        return Err(f.err(
+            tags::MODALITY,
+            format!("{modality:?}: only CT is supported"),
+        ));
     }
     let samples = f.opt_uint(tags::SAMPLES_PER_PIXEL)?.unwrap_or(1);
     if samples != 1 {
-        return Err(
-            f.err(tags::SAMPLES_PER_PIXEL, format!("{samples}: only single-sample (grey) images are supported"))
-        );
+        return Err(f.err(
+            tags::SAMPLES_PER_PIXEL,
+            format!("{samples}: only single-sample (grey) images are supported"),
+        ));
     }
-    let photometric = f.opt_str(tags::PHOTOMETRIC_INTERPRETATION)?.unwrap_or_else(|| "MONOCHROME2".into());
+    let photometric = f
+        .opt_str(tags::PHOTOMETRIC_INTERPRETATION)?
+        .unwrap_or_else(|| "MONOCHROME2".into());
     if photometric != "MONOCHROME2" && photometric != "MONOCHROME1" {
         return Err(f.err(
             tags::PHOTOMETRIC_INTERPRETATION,
@@ -525,26 +647,41 @@ fn read_header(path: &Path) -> Result<Header, ReadError> {
     }
     let bits_allocated = f.uint(tags::BITS_ALLOCATED)?;
     if ![8, 16, 32].contains(&bits_allocated) {
-        return Err(f.err(tags::BITS_ALLOCATED, format!("{bits_allocated} (only 8, 16 and 32 are supported)")));
+        return Err(f.err(
+            tags::BITS_ALLOCATED,
+            format!("{bits_allocated} (only 8, 16 and 32 are supported)"),
+        ));
     }
     let bits_stored = f.opt_uint(tags::BITS_STORED)?.unwrap_or(bits_allocated);
     if bits_stored == 0 || bits_stored > bits_allocated {
-        return Err(f.err(tags::BITS_STORED, format!("{bits_stored} with BitsAllocated {bits_allocated}")));
+        return Err(f.err(
+            tags::BITS_STORED,
+            format!("{bits_stored} with BitsAllocated {bits_allocated}"),
+        ));
     }
     let high_bit = f.opt_uint(tags::HIGH_BIT)?.unwrap_or(bits_stored - 1);
     if high_bit >= bits_allocated || high_bit + 1 < bits_stored {
-        return Err(
-            f.err(tags::HIGH_BIT, format!("{high_bit} with BitsStored {bits_stored}, BitsAllocated {bits_allocated}"))
-        );
+        return Err(f.err(
+            tags::HIGH_BIT,
+            format!("{high_bit} with BitsStored {bits_stored}, BitsAllocated {bits_allocated}"),
+        ));
     }
     let signed = match f.uint(tags::PIXEL_REPRESENTATION)? {
         0 => false,
         1 => true,
         v => {
-            return Err(f.err(tags::PIXEL_REPRESENTATION, format!("{v} (0 unsigned or 1 signed)")));
+            return Err(f.err(
+                tags::PIXEL_REPRESENTATION,
+                format!("{v} (0 unsigned or 1 signed)"),
+            ));
         }
     };
-    let format = PixelFormat { bits_allocated, bits_stored, high_bit, signed };
+    let format = PixelFormat {
+        bits_allocated,
+        bits_stored,
+        high_bit,
+        signed,
+    };
 
     let frame_count = match f.opt_str(tags::NUMBER_OF_FRAMES)? {
         None => 1,
@@ -555,9 +692,15 @@ fn read_header(path: &Path) -> Result<Header, ReadError> {
     };
     // The frames must fit in the file: checked before anything is sized by the frame count
     // (a lone frame's size is checked against its PixelData).
-    let file_bytes = std::fs::metadata(path).map_err(|e| ReadError::io(path, e))?.len();
+    let file_bytes = std::fs::metadata(path)
+        .map_err(|e| ReadError::io(path, e))?
+        .len();
     let image_bytes = (rows as u64) * (cols as u64) * u64::from(bits_allocated / 8);
-    if frame_count > 1 && image_bytes.checked_mul(frame_count as u64).is_none_or(|n| n > file_bytes) {
+    if frame_count > 1
+        && image_bytes
+            .checked_mul(frame_count as u64)
+            .is_none_or(|n| n > file_bytes)
+    {
         return Err(f.err(
             tags::NUMBER_OF_FRAMES,
             format!(
@@ -566,41 +709,70 @@ fn read_header(path: &Path) -> Result<Header, ReadError> {
             ),
         ));
     }
-    let slice_step_mm = [tags::SPACING_BETWEEN_SLICES, tags::SLICE_THICKNESS].into_iter().find_map(|tag| {
-        f.find(tag, tags::PIXEL_MEASURES_SEQUENCE, 0)
-            .and_then(|e| e.to_float64().ok())
-            .filter(|v| v.is_finite() && *v > 0.0)
-    });
-    let per_frame_positions =
-        obj.get(tags::PER_FRAME_FUNCTIONAL_GROUPS_SEQUENCE).and_then(|e| e.items()).is_some_and(|items| {
-            items.len() == frame_count && items.iter().all(|i| i.get(tags::PLANE_POSITION_SEQUENCE).is_some())
+    let slice_step_mm = [tags::SPACING_BETWEEN_SLICES, tags::SLICE_THICKNESS]
+        .into_iter()
+        .find_map(|tag| {
+            f.find(tag, tags::PIXEL_MEASURES_SEQUENCE, 0)
+                .and_then(|e| e.to_float64().ok())
+                .filter(|v| v.is_finite() && *v > 0.0)
+        });
+    let per_frame_positions = obj
+        .get(tags::PER_FRAME_FUNCTIONAL_GROUPS_SEQUENCE)
+        .and_then(|e| e.items())
+        .is_some_and(|items| {
+            items.len() == frame_count
+                && items
+                    .iter()
+                    .all(|i| i.get(tags::PLANE_POSITION_SEQUENCE).is_some())
         });
 
     let mut frames = Vec::with_capacity(frame_count);
     for frame in 0..frame_count {
-        let orientation = f.floats(tags::IMAGE_ORIENTATION_PATIENT, tags::PLANE_ORIENTATION_SEQUENCE, frame, 6)?;
+        let orientation = f.floats(
+            tags::IMAGE_ORIENTATION_PATIENT,
+            tags::PLANE_ORIENTATION_SEQUENCE,
+            frame,
+            6,
+        )?;
         let row_dir = [orientation[0], orientation[1], orientation[2]];
         let col_dir = [orientation[3], orientation[4], orientation[5]];
         let (nr, nc) = (norm(row_dir), norm(col_dir));
-        if !(nr > 0.5 && nc > 0.5 && nr < 1.5 && nc < 1.5) || dot(row_dir, col_dir).abs() > 0.01 * nr * nc {
+        if !(nr > 0.5 && nc > 0.5 && nr < 1.5 && nc < 1.5)
+            || dot(row_dir, col_dir).abs() > 0.01 * nr * nc
+        {
             return Err(f.err(
                 tags::IMAGE_ORIENTATION_PATIENT,
-                format!("{orientation:?}: the row and column directions must be orthogonal unit vectors"),
+                format!(
+                    "{orientation:?}: the row and column directions must be orthogonal unit vectors"
+                ),
             ));
         }
         let orientation = [scale(row_dir, 1.0 / nr), scale(col_dir, 1.0 / nc)];
 
         let spacing = f.floats(tags::PIXEL_SPACING, tags::PIXEL_MEASURES_SEQUENCE, frame, 2)?;
         if spacing.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
-            return Err(f.err(tags::PIXEL_SPACING, format!("{spacing:?}: spacing must be positive")));
+            return Err(f.err(
+                tags::PIXEL_SPACING,
+                format!("{spacing:?}: spacing must be positive"),
+            ));
         }
 
         let position_mm = if per_frame_positions || frame_count == 1 {
-            let p = f.floats(tags::IMAGE_POSITION_PATIENT, tags::PLANE_POSITION_SEQUENCE, frame, 3)?;
+            let p = f.floats(
+                tags::IMAGE_POSITION_PATIENT,
+                tags::PLANE_POSITION_SEQUENCE,
+                frame,
+                3,
+            )?;
             [p[0], p[1], p[2]]
         } else {
             // A legacy multi-frame file: frames stacked along the normal from one position.
-            let p = f.floats(tags::IMAGE_POSITION_PATIENT, tags::PLANE_POSITION_SEQUENCE, 0, 3)?;
+            let p = f.floats(
+                tags::IMAGE_POSITION_PATIENT,
+                tags::PLANE_POSITION_SEQUENCE,
+                0,
+                3,
+            )?;
             let step = slice_step_mm.ok_or_else(|| {
                 f.err(
                     tags::PER_FRAME_FUNCTIONAL_GROUPS_SEQUENCE,
@@ -618,7 +790,13 @@ fn read_header(path: &Path) -> Result<Header, ReadError> {
         if slope == 0.0 {
             return Err(f.err(tags::RESCALE_SLOPE, "0 would erase the image"));
         }
-        frames.push(Frame { position_mm, orientation, pixel_spacing_mm: [spacing[0], spacing[1]], slope, intercept });
+        frames.push(Frame {
+            position_mm,
+            orientation,
+            pixel_spacing_mm: [spacing[0], spacing[1]],
+            slope,
+            intercept,
+        });
     }
 
     Ok(Header::Image(ImageFile {
@@ -639,7 +817,10 @@ fn read_header(path: &Path) -> Result<Header, ReadError> {
 fn single_series(dir: &Path, images: Vec<ImageFile>) -> Result<Vec<ImageFile>, ReadError> {
     let mut by_uid: BTreeMap<String, Vec<ImageFile>> = BTreeMap::new();
     for image in images {
-        by_uid.entry(image.series_uid.clone()).or_default().push(image);
+        by_uid
+            .entry(image.series_uid.clone())
+            .or_default()
+            .push(image);
     }
     if by_uid.len() == 1 {
         if let Some((_, files)) = by_uid.pop_first() {
@@ -651,13 +832,20 @@ fn single_series(dir: &Path, images: Vec<ImageFile>) -> Result<Vec<ImageFile>, R
         .map(|(uid, files)| {
             let first = &files[0];
             let slices: usize = files.iter().map(|f| f.frames.len()).sum();
-            format!("{uid} ({:?}, {}, {slices} slices)", first.series_description, first.modality)
+            format!(
+                "{uid} ({:?}, {}, {slices} slices)",
+                first.series_description, first.modality
+            )
         })
         .collect();
     Err(ReadError::field(
         dir,
         "SeriesInstanceUID (0020,000E)",
-        format!("{} image series in one directory; put one series per directory: {}", list.len(), list.join("; ")),
+        format!(
+            "{} image series in one directory; put one series per directory: {}",
+            list.len(),
+            list.join("; ")
+        ),
     ))
 }
 
@@ -697,7 +885,11 @@ fn geometry(dir: &Path, series: &[ImageFile]) -> Result<Geometry, ReadError> {
             ));
         }
         for (frame, f) in image.frames.iter().enumerate() {
-            let off = |a: &[f64], b: &[f64]| a.iter().zip(b).any(|(x, y)| (x - y).abs() > GEOMETRY_TOLERANCE);
+            let off = |a: &[f64], b: &[f64]| {
+                a.iter()
+                    .zip(b)
+                    .any(|(x, y)| (x - y).abs() > GEOMETRY_TOLERANCE)
+            };
             if off(&f.orientation.concat(), &reference.orientation.concat()) {
                 return Err(ReadError::field(
                     &image.path,
@@ -733,7 +925,11 @@ fn geometry(dir: &Path, series: &[ImageFile]) -> Result<Geometry, ReadError> {
     let depth = |s: &SliceRef| dot(position(s), normal);
     let describe = |s: &SliceRef| {
         let image = &series[s.file];
-        let frame = if image.frames.len() > 1 { format!(" frame {}", s.frame + 1) } else { String::new() };
+        let frame = if image.frames.len() > 1 {
+            format!(" frame {}", s.frame + 1)
+        } else {
+            String::new()
+        };
         format!("{}{frame} at {:?} mm", image.path.display(), position(s))
     };
     slices.sort_by(|a, b| depth(a).total_cmp(&depth(b)));
@@ -742,7 +938,10 @@ fn geometry(dir: &Path, series: &[ImageFile]) -> Result<Geometry, ReadError> {
     let step_mm: Vec3 = if n == 1 {
         scale(normal, first.slice_step_mm.unwrap_or(1.0))
     } else {
-        let steps: Vec<f64> = slices.windows(2).map(|w| depth(&w[1]) - depth(&w[0])).collect();
+        let steps: Vec<f64> = slices
+            .windows(2)
+            .map(|w| depth(&w[1]) - depth(&w[0]))
+            .collect();
         let mut sorted = steps.clone();
         sorted.sort_by(f64::total_cmp);
         let median = sorted[sorted.len() / 2];
@@ -779,7 +978,10 @@ fn geometry(dir: &Path, series: &[ImageFile]) -> Result<Geometry, ReadError> {
         }
         // The mean step; every actual step must match it in 3D, not only along the normal,
         // or the slices do not form a (possibly sheared) regular grid.
-        let mean = scale(sub(position(&slices[n - 1]), position(&slices[0])), 1.0 / (n - 1) as f64);
+        let mean = scale(
+            sub(position(&slices[n - 1]), position(&slices[0])),
+            1.0 / (n - 1) as f64,
+        );
         for w in slices.windows(2) {
             let step = sub(position(&w[1]), position(&w[0]));
             if norm(sub(step, mean)) > STEP_TOLERANCE * norm(mean) {
@@ -802,7 +1004,9 @@ fn geometry(dir: &Path, series: &[ImageFile]) -> Result<Geometry, ReadError> {
     let voxel_count = dims
         .iter()
         .try_fold(1usize, |a, &d| a.checked_mul(d))
-        .ok_or_else(|| ReadError::field(dir, "Rows/Columns/slices", format!("{dims:?} overflows")))?;
+        .ok_or_else(|| {
+            ReadError::field(dir, "Rows/Columns/slices", format!("{dims:?} overflows"))
+        })?;
     let mut direction = [[0.0; 3]; 3];
     for r in 0..3 {
         direction[r] = [row_dir[r], col_dir[r], step_dir[r]];
@@ -825,29 +1029,42 @@ fn read_pixels(image: &ImageFile) -> Result<Vec<i64>, ReadError> {
         .open_file(path)
         .map_err(|e| ReadError::format(path, format!("cannot parse DICOM file: {e}")))?;
     let label = tag_label(tags::PIXEL_DATA);
-    let element =
-        obj.get(tags::PIXEL_DATA).ok_or_else(|| ReadError::field(path, label.clone(), "missing (required)"))?;
+    let element = obj
+        .get(tags::PIXEL_DATA)
+        .ok_or_else(|| ReadError::field(path, label.clone(), "missing (required)"))?;
     let be = image.big_endian;
     // Rebuild the bytes in file order: the parser decodes OW into native u16 words.
     let bytes: Vec<u8> = match element.value() {
         Value::Primitive(PrimitiveValue::U8(v)) => v.to_vec(),
-        Value::Primitive(PrimitiveValue::U16(v)) => {
-            words(v.iter().map(|x| if be { x.to_be_bytes() } else { x.to_le_bytes() }))
-        }
-        Value::Primitive(PrimitiveValue::I16(v)) => {
-            words(v.iter().map(|x| if be { x.to_be_bytes() } else { x.to_le_bytes() }))
-        }
-        Value::Primitive(PrimitiveValue::U32(v)) => {
-            words(v.iter().map(|x| if be { x.to_be_bytes() } else { x.to_le_bytes() }))
-        }
-        Value::Primitive(PrimitiveValue::I32(v)) => {
-            words(v.iter().map(|x| if be { x.to_be_bytes() } else { x.to_le_bytes() }))
-        }
+        Value::Primitive(PrimitiveValue::U16(v)) => words(
+            v.iter()
+                .map(|x| if be { x.to_be_bytes() } else { x.to_le_bytes() }),
+        ),
+        Value::Primitive(PrimitiveValue::I16(v)) => words(
+            v.iter()
+                .map(|x| if be { x.to_be_bytes() } else { x.to_le_bytes() }),
+        ),
+        Value::Primitive(PrimitiveValue::U32(v)) => words(
+            v.iter()
+                .map(|x| if be { x.to_be_bytes() } else { x.to_le_bytes() }),
+        ),
+        Value::Primitive(PrimitiveValue::I32(v)) => words(
+            v.iter()
+                .map(|x| if be { x.to_be_bytes() } else { x.to_le_bytes() }),
+        ),
         Value::PixelSequence(_) => {
-            return Err(ReadError::field(path, label, "encapsulated (compressed) pixel data is not supported"));
+            return Err(ReadError::field(
+                path,
+                label,
+                "encapsulated (compressed) pixel data is not supported",
+            ));
         }
         other => {
-            return Err(ReadError::field(path, label, format!("unexpected value type {:?}", other.value_type())));
+            return Err(ReadError::field(
+                path,
+                label,
+                format!("unexpected value type {:?}", other.value_type()),
+            ));
         }
     };
 
@@ -858,7 +1075,9 @@ fn read_pixels(image: &ImageFile) -> Result<Vec<i64>, ReadError> {
         .checked_mul(image.cols)
         .and_then(|v| v.checked_mul(image.frames.len()))
         .and_then(|v| v.checked_mul(sample_bytes))
-        .ok_or_else(|| ReadError::field(path, "Rows/Columns/NumberOfFrames", "image size overflows"))?;
+        .ok_or_else(|| {
+            ReadError::field(path, "Rows/Columns/NumberOfFrames", "image size overflows")
+        })?;
     if bytes.len() < expected {
         return Err(ReadError::field(
             path,
@@ -889,7 +1108,11 @@ fn read_pixels(image: &ImageFile) -> Result<Vec<i64>, ReadError> {
             // Bits outside BitsStored (overlays, padding) are dropped; signed values are
             // sign-extended from bit BitsStored - 1.
             let v = (container >> shift) & mask;
-            if format.signed && v & sign_bit != 0 { v as i64 - (1i64 << format.bits_stored) } else { v as i64 }
+            if format.signed && v & sign_bit != 0 {
+                v as i64 - (1i64 << format.bits_stored)
+            } else {
+                v as i64
+            }
         })
         .collect();
     Ok(values)
@@ -916,8 +1139,16 @@ impl<'a> Fields<'a> {
     }
 
     fn find(&self, tag: Tag, group: Tag, frame: usize) -> Option<&'a InMemElement> {
-        let in_group =
-            |seq: Tag, item: usize| self.obj.get(seq)?.items()?.get(item)?.get(group)?.items()?.first()?.get(tag);
+        let in_group = |seq: Tag, item: usize| {
+            self.obj
+                .get(seq)?
+                .items()?
+                .get(item)?
+                .get(group)?
+                .items()?
+                .first()?
+                .get(tag)
+        };
         in_group(tags::PER_FRAME_FUNCTIONAL_GROUPS_SEQUENCE, frame)
             .or_else(|| in_group(tags::SHARED_FUNCTIONAL_GROUPS_SEQUENCE, 0))
             .or_else(|| self.obj.get(tag))
@@ -927,7 +1158,9 @@ impl<'a> Fields<'a> {
         match self.obj.get(tag) {
             None => Ok(None),
             Some(e) => {
-                let s = e.to_str().map_err(|err| self.err(tag, format!("not text: {err}")))?;
+                let s = e
+                    .to_str()
+                    .map_err(|err| self.err(tag, format!("not text: {err}")))?;
                 let s = s.trim_matches(|c: char| c.is_whitespace() || c == '\0');
                 Ok((!s.is_empty()).then(|| s.to_string()))
             }
@@ -943,7 +1176,13 @@ impl<'a> Fields<'a> {
             None => Ok(None),
             Some(e) if e.value().multiplicity() == 0 => Ok(None),
             Some(e) => e.to_int::<u32>().map(Some).map_err(|err| {
-                self.err(tag, format!("{:?} is not an unsigned integer: {err}", e.to_str().unwrap_or_default()))
+                self.err(
+                    tag,
+                    format!(
+                        "{:?} is not an unsigned integer: {err}",
+                        e.to_str().unwrap_or_default()
+                    ),
+                )
             }),
         }
     }
@@ -961,17 +1200,36 @@ impl<'a> Fields<'a> {
         }
         match e.to_float64() {
             Ok(v) if v.is_finite() => Ok(Some(v)),
-            _ => Err(self.err(tag, format!("{:?} is not a finite number", e.to_str().unwrap_or_default()))),
+            _ => Err(self.err(
+                tag,
+                format!(
+                    "{:?} is not a finite number",
+                    e.to_str().unwrap_or_default()
+                ),
+            )),
         }
     }
 
     /// Exactly `count` finite numbers.
-    fn floats(&self, tag: Tag, group: Tag, frame: usize, count: usize) -> Result<Vec<f64>, ReadError> {
-        let e = self.find(tag, group, frame).ok_or_else(|| self.missing(tag))?;
+    fn floats(
+        &self,
+        tag: Tag,
+        group: Tag,
+        frame: usize,
+        count: usize,
+    ) -> Result<Vec<f64>, ReadError> {
+        let e = self
+            .find(tag, group, frame)
+            .ok_or_else(|| self.missing(tag))?;
         let text = || e.to_str().map(|s| s.into_owned()).unwrap_or_default();
-        let values = e.to_multi_float64().map_err(|_| self.err(tag, format!("{:?} is not numeric", text())))?;
+        let values = e
+            .to_multi_float64()
+            .map_err(|_| self.err(tag, format!("{:?} is not numeric", text())))?;
         if values.len() != count || values.iter().any(|v| !v.is_finite()) {
-            return Err(self.err(tag, format!("{:?}: expected {count} finite numbers", text())));
+            return Err(self.err(
+                tag,
+                format!("{:?}: expected {count} finite numbers", text()),
+            ));
         }
         Ok(values)
     }

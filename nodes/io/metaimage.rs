@@ -35,7 +35,10 @@ impl Header<'_> {
     /// spells it, and its value.
     fn get(&self, names: &[&str]) -> Option<(&str, &str)> {
         names.iter().find_map(|n| {
-            self.fields.iter().find(|(k, _)| k.eq_ignore_ascii_case(n)).map(|(k, v)| (k.as_str(), v.as_str()))
+            self.fields
+                .iter()
+                .find(|(k, _)| k.eq_ignore_ascii_case(n))
+                .map(|(k, v)| (k.as_str(), v.as_str()))
         })
     }
 
@@ -54,7 +57,13 @@ impl Header<'_> {
                 t.parse::<f64>()
                     .ok()
                     .filter(|v| v.is_finite())
-                    .ok_or_else(|| ReadError::field(self.path, key, format!("`{value}`: `{t}` is not a finite number")))
+                    .ok_or_else(|| {
+                        ReadError::field(
+                            self.path,
+                            key,
+                            format!("`{value}`: `{t}` is not a finite number"),
+                        )
+                    })
             })
             .collect::<Result<Vec<_>, _>>()?;
         if numbers.len() != n {
@@ -74,7 +83,11 @@ impl Header<'_> {
         match value.to_ascii_lowercase().as_str() {
             "true" | "t" | "1" => Ok(Some(true)),
             "false" | "f" | "0" => Ok(Some(false)),
-            _ => Err(ReadError::field(self.path, key, format!("`{value}` is not True or False"))),
+            _ => Err(ReadError::field(
+                self.path,
+                key,
+                format!("`{value}` is not True or False"),
+            )),
         }
     }
 
@@ -90,12 +103,19 @@ impl Header<'_> {
 }
 
 fn read_header<'a>(path: &'a Path, reader: &mut BufReader<File>) -> Result<Header<'a>, ReadError> {
-    let mut header = Header { path, fields: Vec::new(), end: 0 };
+    let mut header = Header {
+        path,
+        fields: Vec::new(),
+        end: 0,
+    };
     let mut number = 0usize;
     while let Some(line) = raw::read_line(path, reader, MAX_LINE_BYTES, &mut header.end)? {
         number += 1;
         let text = std::str::from_utf8(&line).map_err(|_| {
-            ReadError::format(path, format!("header line {number} is not text (not a MetaImage file?)"))
+            ReadError::format(
+                path,
+                format!("header line {number} is not text (not a MetaImage file?)"),
+            )
         })?;
         if text.trim().is_empty() {
             continue;
@@ -103,7 +123,9 @@ fn read_header<'a>(path: &'a Path, reader: &mut BufReader<File>) -> Result<Heade
         let Some((key, value)) = text.split_once('=') else {
             return Err(ReadError::format(
                 path,
-                format!("header line {number} `{text}` is not `Key = Value` (not a MetaImage file?)"),
+                format!(
+                    "header line {number} `{text}` is not `Key = Value` (not a MetaImage file?)"
+                ),
             ));
         };
         let key = key.trim().to_string();
@@ -117,7 +139,11 @@ fn read_header<'a>(path: &'a Path, reader: &mut BufReader<File>) -> Result<Heade
     if header.fields.is_empty() {
         return Err(ReadError::format(path, "empty file (not a MetaImage file)"));
     }
-    Err(ReadError::field(path, "ElementDataFile", "missing (required; it ends the header)"))
+    Err(ReadError::field(
+        path,
+        "ElementDataFile",
+        "missing (required; it ends the header)",
+    ))
 }
 
 fn element_type(path: &Path, key: &str, value: &str) -> Result<Sample, ReadError> {
@@ -168,7 +194,11 @@ pub fn read_region(
 
     if let Some((key, value)) = h.get(&["ObjectType"]) {
         if !value.eq_ignore_ascii_case("Image") {
-            return Err(ReadError::field(path, key, format!("`{value}`: drr reads Image objects only")));
+            return Err(ReadError::field(
+                path,
+                key,
+                format!("`{value}`: drr reads Image objects only"),
+            ));
         }
     }
     let (key, value) = h.required(&["NDims"])?;
@@ -200,7 +230,12 @@ pub fn read_region(
     };
     let (matrix_key, matrix) = match h.get(&["TransformMatrix", "Rotation", "Orientation"]) {
         Some((key, value)) => (key, h.numbers(key, value, ndims * ndims)?),
-        None => ("TransformMatrix", (0..ndims * ndims).map(|i| if i % (ndims + 1) == 0 { 1.0 } else { 0.0 }).collect()),
+        None => (
+            "TransformMatrix",
+            (0..ndims * ndims)
+                .map(|i| if i % (ndims + 1) == 0 { 1.0 } else { 0.0 })
+                .collect(),
+        ),
     };
 
     let (key, value) = h.required(&["ElementType"])?;
@@ -215,13 +250,22 @@ pub fn read_region(
         }
     }
     if h.boolean(&["BinaryData"])? == Some(false) {
-        return Err(ReadError::field(path, "BinaryData", "`False` (ASCII voxel data) is not supported"));
+        return Err(ReadError::field(
+            path,
+            "BinaryData",
+            "`False` (ASCII voxel data) is not supported",
+        ));
     }
-    let msb = h.boolean(&["ElementByteOrderMSB", "BinaryDataByteOrderMSB"])?.unwrap_or(false);
+    let msb = h
+        .boolean(&["ElementByteOrderMSB", "BinaryDataByteOrderMSB"])?
+        .unwrap_or(false);
     let endian = if msb { Endian::Big } else { Endian::Little };
     let compressed = h.boolean(&["CompressedData"])?.unwrap_or(false);
     let compressed_size = match h.integer(&["CompressedDataSize"])? {
-        Some((key, n)) => Some(u64::try_from(n).map_err(|_| ReadError::field(path, key, format!("{n} is negative")))?),
+        Some((key, n)) => Some(
+            u64::try_from(n)
+                .map_err(|_| ReadError::field(path, key, format!("{n} is negative")))?,
+        ),
         None => None,
     };
     let header_size = h.integer(&["HeaderSize"])?;
@@ -230,7 +274,9 @@ pub fn read_region(
             return Err(ReadError::field(
                 path,
                 key,
-                format!("{n}: expected a byte count, or -1 (data at the end) for uncompressed data"),
+                format!(
+                    "{n}: expected a byte count, or -1 (data at the end) for uncompressed data"
+                ),
             ));
         }
     }
@@ -241,7 +287,9 @@ pub fn read_region(
         return Err(ReadError::field(
             path,
             data_key,
-            format!("`{value}`: slice lists and file patterns are not supported (one data file only)"),
+            format!(
+                "`{value}`: slice lists and file patterns are not supported (one data file only)"
+            ),
         ));
     } else {
         let p = Path::new(value);
@@ -265,7 +313,11 @@ pub fn read_region(
             [dims[0], dims[1], 1],
             [spacing_mm[0], spacing_mm[1], 1.0],
             [origin_mm[0], origin_mm[1], 0.0],
-            [[matrix[0], matrix[1], 0.0], [matrix[2], matrix[3], 0.0], [0.0, 0.0, 1.0]],
+            [
+                [matrix[0], matrix[1], 0.0],
+                [matrix[2], matrix[3], 0.0],
+                [0.0, 0.0, 1.0],
+            ],
         )
     };
     let (direction, lengths) = raw::split_columns(path, matrix_key, columns)?;
@@ -293,30 +345,47 @@ pub fn read_region(
     let data = match data_file {
         DataFile::Local => payload.read(path, reader, file_len, h.end, progress)?,
         DataFile::Detached(data_path) => {
-            let file = File::open(&data_path)
-                .map_err(|e| ReadError::field(path, data_key, format!("data file {}: {e}", data_path.display())))?;
-            let len = file.metadata().map_err(|e| ReadError::io(&data_path, e))?.len();
+            let file = File::open(&data_path).map_err(|e| {
+                ReadError::field(
+                    path,
+                    data_key,
+                    format!("data file {}: {e}", data_path.display()),
+                )
+            })?;
+            let len = file
+                .metadata()
+                .map_err(|e| ReadError::io(&data_path, e))?
+                .len();
             payload.read(&data_path, BufReader::new(file), len, 0, progress)?
         }
     };
-    Ok((raw::volume(path, dims3, spacing3, origin3, direction, data)?, region.is_none()))
+    Ok((
+        raw::volume(path, dims3, spacing3, origin3, direction, data)?,
+        region.is_none(),
+    ))
 }
 
 fn parse_dims(path: &Path, key: &str, value: &str, ndims: usize) -> Result<Vec<usize>, ReadError> {
     let dims = value
         .split_whitespace()
         .map(|t| {
-            t.parse::<usize>()
-                .ok()
-                .filter(|&d| d > 0)
-                .ok_or_else(|| ReadError::field(path, key, format!("`{value}`: `{t}` is not a positive integer")))
+            t.parse::<usize>().ok().filter(|&d| d > 0).ok_or_else(|| {
+                ReadError::field(
+                    path,
+                    key,
+                    format!("`{value}`: `{t}` is not a positive integer"),
+                )
+            })
         })
         .collect::<Result<Vec<_>, _>>()?;
     if dims.len() != ndims {
         return Err(ReadError::field(
             path,
             key,
-            format!("`{value}` has {} numbers; NDims = {ndims} needs {ndims}", dims.len()),
+            format!(
+                "`{value}` has {} numbers; NDims = {ndims} needs {ndims}",
+                dims.len()
+            ),
         ));
     }
     Ok(dims)
@@ -358,19 +427,25 @@ impl Payload<'_> {
             };
             ReadError::format(
                 source,
-                format!("{what} truncated{of}: expected {expected} bytes from byte {from}, found {found}"),
+                format!(
+                    "{what} truncated{of}: expected {expected} bytes from byte {from}, found {found}"
+                ),
             )
         };
         // As MetaIO: a positive HeaderSize is an absolute offset, -1 puts the data at the end.
         let from = match self.header_size {
-            Some(-1) => len.checked_sub(total).ok_or_else(|| truncated(0, "voxel data", total))?,
+            Some(-1) => len
+                .checked_sub(total)
+                .ok_or_else(|| truncated(0, "voxel data", total))?,
             Some(n) if n > 0 => n.unsigned_abs(),
             _ => start,
         };
         if from > len {
             return Err(truncated(from, "voxel data", total));
         }
-        reader.seek(SeekFrom::Start(from)).map_err(|e| ReadError::io(source, e))?;
+        reader
+            .seek(SeekFrom::Start(from))
+            .map_err(|e| ReadError::io(source, e))?;
         let available = len - from;
         if !self.compressed {
             if available < total {
@@ -408,7 +483,8 @@ impl Payload<'_> {
             Some(n) => n,
             None => available,
         };
-        let mut inflate = raw::inflater(reader.take(limit)).map_err(|e| ReadError::io(source, e))?;
+        let mut inflate =
+            raw::inflater(reader.take(limit)).map_err(|e| ReadError::io(source, e))?;
         raw::read_samples(
             source,
             "zlib voxel data",
@@ -443,7 +519,11 @@ fn orientation_letters(columns: &[[f64; 3]; 3]) -> String {
 }
 
 fn join(values: impl IntoIterator<Item = impl ToString>) -> String {
-    values.into_iter().map(|v| v.to_string()).collect::<Vec<_>>().join(" ")
+    values
+        .into_iter()
+        .map(|v| v.to_string())
+        .collect::<Vec<_>>()
+        .join(" ")
 }
 
 /// Writes `volume` as a `.mha` (`ElementDataFile = LOCAL`, `MET_FLOAT`, little-endian),
@@ -469,7 +549,10 @@ pub fn write(path: &Path, volume: &Volume, compress: bool) -> Result<(), ReadErr
     header += &format!("TransformMatrix = {}\n", join(columns.iter().flatten()));
     header += &format!("Offset = {}\n", join(volume.origin_mm));
     header += "CenterOfRotation = 0 0 0\n";
-    header += &format!("AnatomicalOrientation = {}\n", orientation_letters(&columns));
+    header += &format!(
+        "AnatomicalOrientation = {}\n",
+        orientation_letters(&columns)
+    );
     header += &format!("ElementSpacing = {}\n", join(volume.spacing_mm));
     header += &format!("DimSize = {}\n", join(volume.dims));
     header += "ElementType = MET_FLOAT\nElementDataFile = LOCAL\n";

@@ -19,20 +19,34 @@ pub enum ReadError {
     #[error("{path}: {message}")]
     Io { path: PathBuf, message: String },
     #[error("{path}: field `{field}`: {message}")]
-    Field { path: PathBuf, field: String, message: String },
+    Field {
+        path: PathBuf,
+        field: String,
+        message: String,
+    },
     #[error("{path}: {message}")]
     Format { path: PathBuf, message: String },
 }
 
 impl ReadError {
     pub fn io(path: &Path, e: impl std::fmt::Display) -> ReadError {
-        ReadError::Io { path: path.to_path_buf(), message: e.to_string() }
+        ReadError::Io {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        }
     }
     pub fn field(path: &Path, field: impl Into<String>, message: impl Into<String>) -> ReadError {
-        ReadError::Field { path: path.to_path_buf(), field: field.into(), message: message.into() }
+        ReadError::Field {
+            path: path.to_path_buf(),
+            field: field.into(),
+            message: message.into(),
+        }
     }
     pub fn format(path: &Path, message: impl Into<String>) -> ReadError {
-        ReadError::Format { path: path.to_path_buf(), message: message.into() }
+        ReadError::Format {
+            path: path.to_path_buf(),
+            message: message.into(),
+        }
     }
 }
 
@@ -61,7 +75,10 @@ pub fn format_of(path: &Path) -> Result<Format, ReadError> {
     if path.is_dir() {
         return Ok(Format::Dicom);
     }
-    let name = path.file_name().map(|n| n.to_string_lossy().to_ascii_lowercase()).unwrap_or_default();
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().to_ascii_lowercase())
+        .unwrap_or_default();
     if name.ends_with(".nii") || name.ends_with(".nii.gz") {
         Ok(Format::Nifti)
     } else if name.ends_with(".mha") || name.ends_with(".mhd") {
@@ -100,11 +117,17 @@ pub struct Region {
 
 impl Region {
     /// No voxels.
-    pub const EMPTY: Region = Region { start: [0; 3], end: [0; 3] };
+    pub const EMPTY: Region = Region {
+        start: [0; 3],
+        end: [0; 3],
+    };
 
     /// Every voxel of a grid of `dims`.
     pub fn all(dims: [usize; 3]) -> Region {
-        Region { start: [0; 3], end: dims }
+        Region {
+            start: [0; 3],
+            end: dims,
+        }
     }
 
     pub fn is_empty(&self) -> bool {
@@ -112,7 +135,11 @@ impl Region {
     }
 
     pub fn voxels(&self) -> usize {
-        if self.is_empty() { 0 } else { (0..3).map(|a| self.end[a] - self.start[a]).product() }
+        if self.is_empty() {
+            0
+        } else {
+            (0..3).map(|a| self.end[a] - self.start[a]).product()
+        }
     }
 
     /// The smallest box holding both.
@@ -149,7 +176,11 @@ pub struct PartRead {
 /// Reads `region` of the volume at `path` (see [`PartRead`]). With [`Region::EMPTY`] a
 /// seekable format reads only its header: the grid, with every voxel 0 (the zeroed memory is
 /// not touched, so it costs no resident memory until written).
-pub fn read_volume_region(path: &Path, progress: &dyn Progress, region: &Region) -> Result<PartRead, ReadError> {
+pub fn read_volume_region(
+    path: &Path,
+    progress: &dyn Progress,
+    region: &Region,
+) -> Result<PartRead, ReadError> {
     if !path.exists() {
         return Err(ReadError::io(path, "no such file or directory"));
     }
@@ -158,5 +189,8 @@ pub fn read_volume_region(path: &Path, progress: &dyn Progress, region: &Region)
         Format::Nrrd => nrrd::read_region(path, progress, Some(region))?,
         Format::Nifti | Format::Dicom => (read_volume(path, progress)?, true),
     };
-    Ok(PartRead { volume: part.0, whole: part.1 })
+    Ok(PartRead {
+        volume: part.0,
+        whole: part.1,
+    })
 }

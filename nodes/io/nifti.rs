@@ -43,8 +43,14 @@ pub fn read(path: &Path, progress: &dyn Progress) -> Result<Volume, ReadError> {
     let file = File::open(path).map_err(|e| ReadError::io(path, e))?;
     let file_bytes = file.metadata().map_err(|e| ReadError::io(path, e))?.len();
     progress.start("reading NIfTI", file_bytes);
-    let counting = BufReader::new(Counting { inner: file, done: 0, progress });
-    let gz = path.file_name().is_some_and(|n| n.to_string_lossy().to_ascii_lowercase().ends_with(".gz"));
+    let counting = BufReader::new(Counting {
+        inner: file,
+        done: 0,
+        progress,
+    });
+    let gz = path
+        .file_name()
+        .is_some_and(|n| n.to_string_lossy().to_ascii_lowercase().ends_with(".gz"));
     let result = if gz {
         read_from(path, GzDecoder::new(counting), Stored::Gzip(file_bytes))
     } else {
@@ -72,7 +78,10 @@ fn read_from(path: &Path, mut source: impl Read, stored: Stored) -> Result<Volum
         return Err(ReadError::field(
             path,
             "bitpix",
-            format!("{} contradicts datatype {} ({datatype:?}, {bits} bits)", header.bitpix, header.datatype),
+            format!(
+                "{} contradicts datatype {} ({datatype:?}, {bits} bits)",
+                header.bitpix, header.datatype
+            ),
         ));
     }
 
@@ -86,7 +95,8 @@ fn read_from(path: &Path, mut source: impl Read, stored: Stored) -> Result<Volum
         ));
     }
     let skip_bytes = vox_offset as u64 - HEADER_BYTES as u64;
-    let skipped = io::copy(&mut (&mut source).take(skip_bytes), &mut io::sink()).map_err(|e| ReadError::io(path, e))?;
+    let skipped = io::copy(&mut (&mut source).take(skip_bytes), &mut io::sink())
+        .map_err(|e| ReadError::io(path, e))?;
     if skipped != skip_bytes {
         return Err(ReadError::field(
             path,
@@ -126,12 +136,21 @@ fn read_from(path: &Path, mut source: impl Read, stored: Stored) -> Result<Volum
     let mut bytes = Vec::new();
     bytes
         .try_reserve_exact(data_bytes.min(usize::try_from(at_most).unwrap_or(usize::MAX)))
-        .map_err(|e| ReadError::format(path, format!("cannot allocate {data_bytes} bytes of voxels: {e}")))?;
-    let got = source.take(data_bytes as u64).read_to_end(&mut bytes).map_err(|e| ReadError::io(path, e))?;
+        .map_err(|e| {
+            ReadError::format(
+                path,
+                format!("cannot allocate {data_bytes} bytes of voxels: {e}"),
+            )
+        })?;
+    let got = source
+        .take(data_bytes as u64)
+        .read_to_end(&mut bytes)
+        .map_err(|e| ReadError::io(path, e))?;
     if got < data_bytes {
         return Err(truncated(got as u64));
     }
-    let volume = InMemNiftiVolume::from_raw_data(&header, bytes).map_err(|e| nifti_error(path, e))?;
+    let volume =
+        InMemNiftiVolume::from_raw_data(&header, bytes).map_err(|e| nifti_error(path, e))?;
 
     let raw = match datatype {
         NiftiType::Uint8 => widen::<u8>(path, volume, |v| v as f64)?,
@@ -145,16 +164,30 @@ fn read_from(path: &Path, mut source: impl Read, stored: Stored) -> Result<Volum
     };
     // The standard: slope 0 means unscaled; nifti1_io also treats non-finite values as absent.
     let slope = header.scl_slope as f64;
-    let inter = if header.scl_inter.is_finite() { header.scl_inter as f64 } else { 0.0 };
+    let inter = if header.scl_inter.is_finite() {
+        header.scl_inter as f64
+    } else {
+        0.0
+    };
     let data: Vec<f32> = if slope != 0.0 && slope.is_finite() {
-        raw.into_iter().map(|v| (v * slope + inter) as f32).collect()
+        raw.into_iter()
+            .map(|v| (v * slope + inter) as f32)
+            .collect()
     } else {
         raw.into_iter().map(|v| v as f32).collect()
     };
 
     let ras_mm = scale_affine(affine_ras(path, &header)?, spatial_unit_mm);
     let (spacing_mm, direction, origin_mm) = decompose_lps(path, &ras_mm)?;
-    Volume::new(dims, spacing_mm, origin_mm, direction, Units::Hounsfield, data).map_err(|e| volume_error(path, e))
+    Volume::new(
+        dims,
+        spacing_mm,
+        origin_mm,
+        direction,
+        Units::Hounsfield,
+        data,
+    )
+    .map_err(|e| volume_error(path, e))
 }
 
 fn read_header(path: &Path, source: &mut impl Read) -> Result<NiftiHeader, ReadError> {
@@ -169,7 +202,9 @@ fn read_header(path: &Path, source: &mut impl Read) -> Result<NiftiHeader, ReadE
         }
     }
     let sizeof_hdr = i32::from_le_bytes([bytes[0], bytes[1], bytes[2], bytes[3]]);
-    if got >= 4 && (sizeof_hdr == NIFTI2_HEADER_BYTES || sizeof_hdr.swap_bytes() == NIFTI2_HEADER_BYTES) {
+    if got >= 4
+        && (sizeof_hdr == NIFTI2_HEADER_BYTES || sizeof_hdr.swap_bytes() == NIFTI2_HEADER_BYTES)
+    {
         return Err(ReadError::field(
             path,
             "sizeof_hdr",
@@ -177,18 +212,28 @@ fn read_header(path: &Path, source: &mut impl Read) -> Result<NiftiHeader, ReadE
         ));
     }
     if got < HEADER_BYTES {
-        return Err(ReadError::format(path, format!("truncated NIfTI header: {got} of {HEADER_BYTES} bytes")));
+        return Err(ReadError::format(
+            path,
+            format!("truncated NIfTI header: {got} of {HEADER_BYTES} bytes"),
+        ));
     }
     let header = NiftiHeader::from_reader(&bytes[..]).map_err(|e| match e {
         NiftiError::InvalidFormat => ReadError::field(
             path,
             "magic",
-            format!("{:?} is not a NIfTI-1 magic (\"n+1\" or \"ni1\")", String::from_utf8_lossy(&bytes[344..348])),
+            format!(
+                "{:?} is not a NIfTI-1 magic (\"n+1\" or \"ni1\")",
+                String::from_utf8_lossy(&bytes[344..348])
+            ),
         ),
         e => nifti_error(path, e),
     })?;
     if header.sizeof_hdr != HEADER_BYTES as i32 {
-        return Err(ReadError::field(path, "sizeof_hdr", format!("{} (expected {HEADER_BYTES})", header.sizeof_hdr)));
+        return Err(ReadError::field(
+            path,
+            "sizeof_hdr",
+            format!("{} (expected {HEADER_BYTES})", header.sizeof_hdr),
+        ));
     }
     if &header.magic == nifti::header::MAGIC_CODE_NI1 {
         return Err(ReadError::field(
@@ -206,12 +251,20 @@ fn dims_of(path: &Path, header: &NiftiHeader) -> Result<[usize; 3], ReadError> {
     let dim: Vec<i64> = header.dim.iter().map(|&d| d as i16 as i64).collect();
     let rank = dim[0];
     if !(1..=7).contains(&rank) {
-        return Err(ReadError::field(path, "dim[0]", format!("{rank} dimensions (must be 1 to 7)")));
+        return Err(ReadError::field(
+            path,
+            "dim[0]",
+            format!("{rank} dimensions (must be 1 to 7)"),
+        ));
     }
     let rank = rank as usize;
     for (k, &d) in dim.iter().enumerate().take(rank + 1).skip(1) {
         if d < 1 {
-            return Err(ReadError::field(path, format!("dim[{k}]"), format!("{d} (must be positive)")));
+            return Err(ReadError::field(
+                path,
+                format!("dim[{k}]"),
+                format!("{d} (must be positive)"),
+            ));
         }
     }
     if rank > 3 {
@@ -220,7 +273,10 @@ fn dims_of(path: &Path, header: &NiftiHeader) -> Result<[usize; 3], ReadError> {
             return Err(ReadError::field(
                 path,
                 "dim",
-                format!("{:?}: {rank}D with {extra} volumes; only a single 3D volume is supported", &dim[..=rank]),
+                format!(
+                    "{:?}: {rank}D with {extra} volumes; only a single 3D volume is supported",
+                    &dim[..=rank]
+                ),
             ));
         }
     }
@@ -254,7 +310,9 @@ fn supported_datatype(path: &Path, code: i16) -> Result<NiftiType, ReadError> {
             return Err(ReadError::field(
                 path,
                 "datatype",
-                format!("{code} ({name}) is not supported (int8/16/32, uint8/16/32, float32/64 are)"),
+                format!(
+                    "{code} ({name}) is not supported (int8/16/32, uint8/16/32, float32/64 are)"
+                ),
             ));
         }
     };
@@ -281,7 +339,11 @@ fn affine_ras(path: &Path, h: &NiftiHeader) -> Result<[[f64; 4]; 3], ReadError> 
     if h.sform_code > 0 {
         let a = [h.srow_x, h.srow_y, h.srow_z].map(|row| row.map(f));
         if a.iter().flatten().any(|v| !v.is_finite()) {
-            return Err(ReadError::field(path, "srow_x/srow_y/srow_z", format!("{a:?} is not finite")));
+            return Err(ReadError::field(
+                path,
+                "srow_x/srow_y/srow_z",
+                format!("{a:?} is not finite"),
+            ));
         }
         return Ok(a);
     }
@@ -290,7 +352,11 @@ fn affine_ras(path: &Path, h: &NiftiHeader) -> Result<[[f64; 4]; 3], ReadError> 
         if d.is_finite() && d > 0.0 {
             Ok(d)
         } else {
-            Err(ReadError::field(path, format!("pixdim[{k}]"), format!("{d} (voxel size must be positive and finite)")))
+            Err(ReadError::field(
+                path,
+                format!("pixdim[{k}]"),
+                format!("{d} (voxel size must be positive and finite)"),
+            ))
         }
     };
     let (dx, dy, dz) = (pixdim(1)?, pixdim(2)?, pixdim(3)?);
@@ -301,7 +367,10 @@ fn affine_ras(path: &Path, h: &NiftiHeader) -> Result<[[f64; 4]; 3], ReadError> 
             return Err(ReadError::field(
                 path,
                 "quatern_b/c/d, qoffset_x/y/z",
-                format!("{:?} is not finite", [b, c, d, offset[0], offset[1], offset[2]]),
+                format!(
+                    "{:?} is not finite",
+                    [b, c, d, offset[0], offset[1], offset[2]]
+                ),
             ));
         }
         // As nifti1_io: a = sqrt(1 - b^2 - c^2 - d^2); if that is (nearly) imaginary the
@@ -309,14 +378,30 @@ fn affine_ras(path: &Path, h: &NiftiHeader) -> Result<[[f64; 4]; 3], ReadError> 
         let a2 = 1.0 - (b * b + c * c + d * d);
         let (a, b, c, d) = if a2 < 1.0e-7 {
             let n = (b * b + c * c + d * d).sqrt();
-            if n == 0.0 { (1.0, 0.0, 0.0, 0.0) } else { (0.0, b / n, c / n, d / n) }
+            if n == 0.0 {
+                (1.0, 0.0, 0.0, 0.0)
+            } else {
+                (0.0, b / n, c / n, d / n)
+            }
         } else {
             (a2.sqrt(), b, c, d)
         };
         let r = [
-            [a * a + b * b - c * c - d * d, 2.0 * (b * c - a * d), 2.0 * (b * d + a * c)],
-            [2.0 * (b * c + a * d), a * a + c * c - b * b - d * d, 2.0 * (c * d - a * b)],
-            [2.0 * (b * d - a * c), 2.0 * (c * d + a * b), a * a + d * d - c * c - b * b],
+            [
+                a * a + b * b - c * c - d * d,
+                2.0 * (b * c - a * d),
+                2.0 * (b * d + a * c),
+            ],
+            [
+                2.0 * (b * c + a * d),
+                a * a + c * c - b * b - d * d,
+                2.0 * (c * d - a * b),
+            ],
+            [
+                2.0 * (b * d - a * c),
+                2.0 * (c * d + a * b),
+                a * a + d * d - c * c - b * b,
+            ],
         ];
         // qfac = pixdim[0]: -1 flips the third axis; the standard treats anything else as 1.
         let qfac = if h.pixdim[0] < 0.0 { -1.0 } else { 1.0 };
@@ -331,7 +416,11 @@ fn affine_ras(path: &Path, h: &NiftiHeader) -> Result<[[f64; 4]; 3], ReadError> 
         return Ok(a);
     }
     // Method 1: pixdim scaling only.
-    Ok([[dx, 0.0, 0.0, 0.0], [0.0, dy, 0.0, 0.0], [0.0, 0.0, dz, 0.0]])
+    Ok([
+        [dx, 0.0, 0.0, 0.0],
+        [0.0, dy, 0.0, 0.0],
+        [0.0, 0.0, dz, 0.0],
+    ])
 }
 
 fn scale_affine(a: [[f64; 4]; 3], s: f64) -> [[f64; 4]; 3] {
@@ -340,7 +429,10 @@ fn scale_affine(a: [[f64; 4]; 3], s: f64) -> [[f64; 4]; 3] {
 
 /// Spacing (column norms), direction (normalised columns) and origin in LPS from a RAS affine.
 #[allow(clippy::type_complexity)]
-fn decompose_lps(path: &Path, ras: &[[f64; 4]; 3]) -> Result<([f64; 3], [[f64; 3]; 3], Vec3), ReadError> {
+fn decompose_lps(
+    path: &Path,
+    ras: &[[f64; 4]; 3],
+) -> Result<([f64; 3], [[f64; 3]; 3], Vec3), ReadError> {
     let lps_sign = [-1.0, -1.0, 1.0];
     let mut spacing_mm = [0.0; 3];
     let mut direction = [[0.0; 3]; 3];
@@ -368,7 +460,12 @@ fn widen<T: DataElement>(
     volume: InMemNiftiVolume,
     to_f64: impl Fn(T) -> f64,
 ) -> Result<Vec<f64>, ReadError> {
-    Ok(volume.into_nifti_typed_data::<T>().map_err(|e| nifti_error(path, e))?.into_iter().map(to_f64).collect())
+    Ok(volume
+        .into_nifti_typed_data::<T>()
+        .map_err(|e| nifti_error(path, e))?
+        .into_iter()
+        .map(to_f64)
+        .collect())
 }
 
 fn nifti_error(path: &Path, e: NiftiError) -> ReadError {
@@ -377,13 +474,17 @@ fn nifti_error(path: &Path, e: NiftiError) -> ReadError {
         NiftiError::InconsistentDim(k, v) => {
             ReadError::field(path, format!("dim[{k}]"), format!("{v} is inconsistent"))
         }
-        NiftiError::InvalidCode(field, code) => ReadError::field(path, field, format!("invalid code {code}")),
+        NiftiError::InvalidCode(field, code) => {
+            ReadError::field(path, field, format!("invalid code {code}"))
+        }
         e => ReadError::format(path, e.to_string()),
     }
 }
 
 fn volume_error(path: &Path, e: crate::volume::VolumeError) -> ReadError {
     match e {
-        crate::volume::VolumeError::Field { field, message } => ReadError::field(path, field, message),
+        crate::volume::VolumeError::Field { field, message } => {
+            ReadError::field(path, field, message)
+        }
     }
 }

@@ -24,7 +24,10 @@ const MAX_LINE_BYTES: u64 = 1 << 20;
 /// Field names compare with case and spaces ignored, so `data file` and `datafile` (older
 /// NRRD) are one field.
 fn normalise(key: &str) -> String {
-    key.chars().filter(|c| !c.is_whitespace()).flat_map(char::to_lowercase).collect()
+    key.chars()
+        .filter(|c| !c.is_whitespace())
+        .flat_map(char::to_lowercase)
+        .collect()
 }
 
 struct Header<'a> {
@@ -38,11 +41,17 @@ struct Header<'a> {
 impl Header<'_> {
     /// The field (name as written, value); `names` are normalised.
     fn get(&self, names: &[&str]) -> Option<(&str, &str)> {
-        names.iter().find_map(|n| self.fields.iter().find(|(k, _, _)| k == n).map(|(_, k, v)| (k.as_str(), v.as_str())))
+        names.iter().find_map(|n| {
+            self.fields
+                .iter()
+                .find(|(k, _, _)| k == n)
+                .map(|(_, k, v)| (k.as_str(), v.as_str()))
+        })
     }
 
     fn required(&self, name: &str) -> Result<(&str, &str), ReadError> {
-        self.get(&[&normalise(name)]).ok_or_else(|| ReadError::field(self.path, name, "missing (required)"))
+        self.get(&[&normalise(name)])
+            .ok_or_else(|| ReadError::field(self.path, name, "missing (required)"))
     }
 
     fn error(&self, field: &str, message: impl Into<String>) -> ReadError {
@@ -53,7 +62,13 @@ impl Header<'_> {
     fn words<'v>(&self, key: &str, value: &'v str, n: usize) -> Result<Vec<&'v str>, ReadError> {
         let words: Vec<&str> = value.split_whitespace().collect();
         if words.len() != n {
-            return Err(self.error(key, format!("`{value}` has {} entries; dimension {n} needs {n}", words.len())));
+            return Err(self.error(
+                key,
+                format!(
+                    "`{value}` has {} entries; dimension {n} needs {n}",
+                    words.len()
+                ),
+            ));
         }
         Ok(words)
     }
@@ -70,12 +85,21 @@ impl Header<'_> {
 }
 
 fn read_header<'a>(path: &'a Path, reader: &mut BufReader<File>) -> Result<Header<'a>, ReadError> {
-    let mut header = Header { path, fields: Vec::new(), end: 0 };
+    let mut header = Header {
+        path,
+        fields: Vec::new(),
+        end: 0,
+    };
     let magic = raw::read_line(path, reader, MAX_LINE_BYTES, &mut header.end)?.unwrap_or_default();
-    let is_magic = magic.len() == 8 && magic.starts_with(b"NRRD000") && magic.last().is_some_and(u8::is_ascii_digit);
+    let is_magic = magic.len() == 8
+        && magic.starts_with(b"NRRD000")
+        && magic.last().is_some_and(u8::is_ascii_digit);
     if !is_magic {
         let shown: String = String::from_utf8_lossy(&magic).chars().take(40).collect();
-        return Err(ReadError::format(path, format!("not a NRRD file: first line `{shown}` is not `NRRD000X`")));
+        return Err(ReadError::format(
+            path,
+            format!("not a NRRD file: first line `{shown}` is not `NRRD000X`"),
+        ));
     }
     let mut number = 1usize;
     while let Some(line) = raw::read_line(path, reader, MAX_LINE_BYTES, &mut header.end)? {
@@ -90,13 +114,20 @@ fn read_header<'a>(path: &'a Path, reader: &mut BufReader<File>) -> Result<Heade
             continue;
         }
         let Some((key, value)) = text.split_once(':') else {
-            return Err(ReadError::format(path, format!("header line {number} `{text}` is not `field: value`")));
+            return Err(ReadError::format(
+                path,
+                format!("header line {number} `{text}` is not `field: value`"),
+            ));
         };
         // `key:=value` pairs carry tool metadata that does not change the geometry.
         if value.starts_with('=') {
             continue;
         }
-        header.fields.push((normalise(key), key.trim().to_string(), value.trim().to_string()));
+        header.fields.push((
+            normalise(key),
+            key.trim().to_string(),
+            value.trim().to_string(),
+        ));
     }
     Ok(header)
 }
@@ -106,7 +137,9 @@ fn sample_type(h: &Header, key: &str, value: &str) -> Result<Sample, ReadError> 
     Ok(match spelled.as_str() {
         "signed char" | "int8" | "int8_t" => Sample::I8,
         "uchar" | "unsigned char" | "uint8" | "uint8_t" => Sample::U8,
-        "short" | "short int" | "signed short" | "signed short int" | "int16" | "int16_t" => Sample::I16,
+        "short" | "short int" | "signed short" | "signed short int" | "int16" | "int16_t" => {
+            Sample::I16
+        }
         "ushort" | "unsigned short" | "unsigned short int" | "uint16" | "uint16_t" => Sample::U16,
         "int" | "signed int" | "int32" | "int32_t" => Sample::I32,
         "uint" | "unsigned int" | "uint32" | "uint32_t" => Sample::U32,
@@ -156,7 +189,9 @@ fn vectors(h: &Header, key: &str, value: &str) -> Result<Vec<Option<Vec<f64>>>, 
     let mut rest = value.trim_start();
     while !rest.is_empty() {
         if let Some(inner) = rest.strip_prefix('(') {
-            let (inside, after) = inner.split_once(')').ok_or_else(|| bad("a vector is missing its `)`"))?;
+            let (inside, after) = inner
+                .split_once(')')
+                .ok_or_else(|| bad("a vector is missing its `)`"))?;
             let v = inside
                 .split(',')
                 .map(|t| {
@@ -184,7 +219,10 @@ fn vectors(h: &Header, key: &str, value: &str) -> Result<Vec<Option<Vec<f64>>>, 
 fn vec3(h: &Header, key: &str, v: &[f64]) -> Result<Vec3, ReadError> {
     match v {
         [x, y, z] => Ok([*x, *y, *z]),
-        _ => Err(h.error(key, format!("vector {v:?} has {} components; the space has 3", v.len()))),
+        _ => Err(h.error(
+            key,
+            format!("vector {v:?} has {} components; the space has 3", v.len()),
+        )),
     }
 }
 
@@ -216,10 +254,12 @@ pub fn read_region(
         .words(sizes_key, value, dimension)?
         .into_iter()
         .map(|t| {
-            t.parse::<usize>()
-                .ok()
-                .filter(|&s| s > 0)
-                .ok_or_else(|| h.error(sizes_key, format!("`{value}`: `{t}` is not a positive integer")))
+            t.parse::<usize>().ok().filter(|&s| s > 0).ok_or_else(|| {
+                h.error(
+                    sizes_key,
+                    format!("`{value}`: `{t}` is not a positive integer"),
+                )
+            })
         })
         .collect::<Result<Vec<_>, _>>()?;
     // Kinds first: a leading vector or colour axis deserves that reason, not "dimension 4".
@@ -237,7 +277,10 @@ pub fn read_region(
         }
     }
     if !(2..=3).contains(&dimension) {
-        return Err(h.error("dimension", format!("{dimension}: drr reads 3-D scalar volumes (or 2-D, as one slice)")));
+        return Err(h.error(
+            "dimension",
+            format!("{dimension}: drr reads 3-D scalar volumes (or 2-D, as one slice)"),
+        ));
     }
 
     let (key, value) = h.required("type")?;
@@ -248,7 +291,10 @@ pub fn read_region(
         "gzip" | "gz" => Encoding::Gzip,
         "text" | "txt" | "ascii" => Encoding::Text,
         _ => {
-            return Err(h.error(encoding_key, format!("`{value}` is not supported (drr reads raw, gzip and text)")));
+            return Err(h.error(
+                encoding_key,
+                format!("`{value}` is not supported (drr reads raw, gzip and text)"),
+            ));
         }
     };
     let endian = match h.get(&["endian"]) {
@@ -279,7 +325,10 @@ pub fn read_region(
     if let Some((key, value)) = h.get(&["spaceunits"]) {
         let units = value.split_whitespace().map(|u| u.trim_matches('"'));
         if let Some(u) = units.into_iter().find(|u| !u.is_empty() && *u != "mm") {
-            return Err(h.error(key, format!("`{value}`: unit `{u}` is not supported (mm only)")));
+            return Err(h.error(
+                key,
+                format!("`{value}`: unit `{u}` is not supported (mm only)"),
+            ));
         }
     }
 
@@ -291,13 +340,19 @@ pub fn read_region(
             if axes.len() != dimension {
                 return Err(h.error(
                     key,
-                    format!("`{value}` has {} entries; dimension {dimension} needs {dimension}", axes.len()),
+                    format!(
+                        "`{value}` has {} entries; dimension {dimension} needs {dimension}",
+                        axes.len()
+                    ),
                 ));
             }
             let mut columns = [[0.0; 3]; 3];
             for (k, axis) in axes.iter().enumerate() {
                 let v = axis.as_ref().ok_or_else(|| {
-                    h.error(key, format!("axis {k} is `none`, not spatial: drr reads scalar volumes"))
+                    h.error(
+                        key,
+                        format!("axis {k} is `none`, not spatial: drr reads scalar volumes"),
+                    )
                 })?;
                 columns[k] = to_lps(vec3(&h, key, v)?);
             }
@@ -314,15 +369,18 @@ pub fn read_region(
             let mut spacing = [1.0; 3];
             if let Some((key, value)) = h.get(&["spacings"]) {
                 for (k, t) in h.words(key, value, dimension)?.into_iter().enumerate() {
-                    spacing[k] =
-                        t.parse::<f64>().map_err(|_| h.error(key, format!("`{value}`: `{t}` is not a number")))?;
+                    spacing[k] = t
+                        .parse::<f64>()
+                        .map_err(|_| h.error(key, format!("`{value}`: `{t}` is not a number")))?;
                 }
                 raw::check_spacing(path, key, &spacing)?;
             }
             let mut min = [0.0; 3];
             if let Some((key, value)) = h.get(&["axismins"]) {
                 for (k, t) in h.words(key, value, dimension)?.into_iter().enumerate() {
-                    let m = t.parse::<f64>().map_err(|_| h.error(key, format!("`{value}`: `{t}` is not a number")))?;
+                    let m = t
+                        .parse::<f64>()
+                        .map_err(|_| h.error(key, format!("`{value}`: `{t}` is not a number")))?;
                     min[k] = if m.is_finite() { m } else { 0.0 };
                 }
             }
@@ -346,36 +404,58 @@ pub fn read_region(
     };
     let byte_skip = match h.integer("byte skip")? {
         Some((key, n)) if n < -1 || (n == -1 && encoding != Encoding::Raw) => {
-            return Err(h.error(key, format!("{n}: expected a byte count, or -1 (data at the end) with raw encoding")));
+            return Err(h.error(
+                key,
+                format!("{n}: expected a byte count, or -1 (data at the end) with raw encoding"),
+            ));
         }
         Some((_, n)) => n,
         None => 0,
     };
     // Only raw data can be sought: other encodings are read whole.
     let region = region.filter(|r| encoding == Encoding::Raw && **r != super::Region::all(dims));
-    let payload =
-        Payload { header_path: path, encoding, line_skip, byte_skip, total, count, sample, endian, dims, region };
+    let payload = Payload {
+        header_path: path,
+        encoding,
+        line_skip,
+        byte_skip,
+        total,
+        count,
+        sample,
+        endian,
+        dims,
+        region,
+    };
     let data = match h.get(&["datafile"]) {
         None => payload.read(path, reader, file_len, h.end, progress)?,
         Some((key, value)) => {
             let words: Vec<&str> = value.split_whitespace().collect();
             if value.starts_with("LIST") || value.contains('%') || words.len() != 1 {
-                return Err(
-                    h.error(key, format!("`{value}`: file lists and patterns are not supported (one data file only)"))
-                );
+                return Err(h.error(
+                    key,
+                    format!(
+                        "`{value}`: file lists and patterns are not supported (one data file only)"
+                    ),
+                ));
             }
             let p = Path::new(value);
             let data_path: PathBuf = match path.parent() {
                 Some(dir) if p.is_relative() => dir.join(p),
                 _ => p.to_path_buf(),
             };
-            let file =
-                File::open(&data_path).map_err(|e| h.error(key, format!("data file {}: {e}", data_path.display())))?;
-            let len = file.metadata().map_err(|e| ReadError::io(&data_path, e))?.len();
+            let file = File::open(&data_path)
+                .map_err(|e| h.error(key, format!("data file {}: {e}", data_path.display())))?;
+            let len = file
+                .metadata()
+                .map_err(|e| ReadError::io(&data_path, e))?
+                .len();
             payload.read(&data_path, BufReader::new(file), len, 0, progress)?
         }
     };
-    Ok((raw::volume(path, dims, spacing_mm, origin_mm, direction, data)?, region.is_none()))
+    Ok((
+        raw::volume(path, dims, spacing_mm, origin_mm, direction, data)?,
+        region.is_none(),
+    ))
 }
 
 /// How the voxels are stored.
@@ -419,7 +499,9 @@ impl Payload<'_> {
             let from = len.checked_sub(total).ok_or_else(|| {
                 self.truncated(
                     source,
-                    format!("voxel data truncated: expected {total} bytes (byte skip -1), found {len}"),
+                    format!(
+                        "voxel data truncated: expected {total} bytes (byte skip -1), found {len}"
+                    ),
                 )
             })?;
             reader.seek(SeekFrom::Start(from)).map_err(io)?;
@@ -430,9 +512,13 @@ impl Payload<'_> {
         for line in 0..self.line_skip {
             let n = reader.skip_until(b'\n').map_err(io)?;
             if n == 0 {
-                return Err(
-                    self.truncated(source, format!("line skip {}: the data ends after {line} lines", self.line_skip))
-                );
+                return Err(self.truncated(
+                    source,
+                    format!(
+                        "line skip {}: the data ends after {line} lines",
+                        self.line_skip
+                    ),
+                ));
             }
             at += n as u64;
         }
@@ -458,7 +544,9 @@ impl Payload<'_> {
                 if skipped < skip {
                     return Err(self.truncated(
                         source,
-                        format!("gzip voxel data truncated: byte skip {skip}, found {skipped} bytes"),
+                        format!(
+                            "gzip voxel data truncated: byte skip {skip}, found {skipped} bytes"
+                        ),
                     ));
                 }
                 let bound = raw::inflated_bound(len.saturating_sub(at)).saturating_sub(skip);
@@ -489,7 +577,17 @@ impl Payload<'_> {
         match self.region {
             Some(r) => {
                 let (dims, sample, endian) = (self.dims, self.sample, self.endian);
-                raw::read_region_samples(source, "voxel data", reader, from, dims, r, sample, endian, progress)
+                raw::read_region_samples(
+                    source,
+                    "voxel data",
+                    reader,
+                    from,
+                    dims,
+                    r,
+                    sample,
+                    endian,
+                    progress,
+                )
             }
             None => self.samples(source, "voxel data", reader, at_most, progress),
         }
@@ -503,18 +601,33 @@ impl Payload<'_> {
         at_most: u64,
         progress: &dyn Progress,
     ) -> Result<Vec<f32>, ReadError> {
-        raw::read_samples(source, what, reader, self.count, at_most, self.sample, self.endian, progress)
+        raw::read_samples(
+            source,
+            what,
+            reader,
+            self.count,
+            at_most,
+            self.sample,
+            self.endian,
+            progress,
+        )
     }
 
     /// Text data: numbers separated by whitespace (or commas).
     fn parse_text(&self, source: &Path, text: &str) -> Result<Vec<f32>, ReadError> {
         let mut out = Vec::with_capacity(self.count.min(text.len()));
-        let tokens = text.split(|c: char| c.is_whitespace() || c == ',').filter(|t| !t.is_empty());
+        let tokens = text
+            .split(|c: char| c.is_whitespace() || c == ',')
+            .filter(|t| !t.is_empty());
         for token in tokens.take(self.count) {
             let bad = || {
                 ReadError::format(
                     source,
-                    format!("text voxel data: value {} `{token}` is not a {:?} number", out.len(), self.sample),
+                    format!(
+                        "text voxel data: value {} `{token}` is not a {:?} number",
+                        out.len(),
+                        self.sample
+                    ),
                 )
             };
             let v = match (self.sample, self.sample.int_range()) {
@@ -533,7 +646,11 @@ impl Payload<'_> {
         if out.len() < self.count {
             return Err(self.truncated(
                 source,
-                format!("text voxel data truncated: expected {} values, found {}", self.count, out.len()),
+                format!(
+                    "text voxel data truncated: expected {} values, found {}",
+                    self.count,
+                    out.len()
+                ),
             ));
         }
         Ok(out)
@@ -549,7 +666,11 @@ fn vector(v: Vec3) -> String {
 /// when `compress`, atomically.
 pub fn write(path: &Path, volume: &Volume, compress: bool) -> Result<(), ReadError> {
     let columns = raw::columns_of(&volume.direction);
-    let steps: Vec<String> = columns.iter().zip(volume.spacing_mm).map(|(c, s)| vector(c.map(|v| v * s))).collect();
+    let steps: Vec<String> = columns
+        .iter()
+        .zip(volume.spacing_mm)
+        .map(|(c, s)| vector(c.map(|v| v * s)))
+        .collect();
     let [x, y, z] = volume.dims;
     let header = format!(
         "NRRD0004\n\

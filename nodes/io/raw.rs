@@ -87,9 +87,18 @@ fn convert(bytes: &[u8], sample: Sample, endian: Endian, out: &mut Vec<f32>) {
 const CHUNK_BYTES: usize = 1 << 20;
 
 /// `count * sample size`, or an error naming the field that gave the sizes.
-pub(crate) fn payload_bytes(path: &Path, field: &str, count: usize, sample: Sample) -> Result<usize, ReadError> {
+pub(crate) fn payload_bytes(
+    path: &Path,
+    field: &str,
+    count: usize,
+    sample: Sample,
+) -> Result<usize, ReadError> {
     count.checked_mul(sample.size_bytes()).ok_or_else(|| {
-        ReadError::field(path, field, format!("{count} voxels of {} bytes overflow", sample.size_bytes()))
+        ReadError::field(
+            path,
+            field,
+            format!("{count} voxels of {} bytes overflow", sample.size_bytes()),
+        )
     })
 }
 
@@ -118,8 +127,11 @@ pub(crate) fn read_samples(
 ) -> Result<Vec<f32>, ReadError> {
     let total = payload_bytes(source, "dims", count, sample)?;
     progress.start(&format!("reading {}", source.display()), total as u64);
-    let upfront = count.min(usize::try_from(at_most / sample.size_bytes() as u64).unwrap_or(usize::MAX));
-    let result = read_samples_inner(source, what, reader, count, upfront, total, sample, endian, progress);
+    let upfront =
+        count.min(usize::try_from(at_most / sample.size_bytes() as u64).unwrap_or(usize::MAX));
+    let result = read_samples_inner(
+        source, what, reader, count, upfront, total, sample, endian, progress,
+    );
     progress.finish();
     result
 }
@@ -147,15 +159,25 @@ fn read_samples_inner(
     while done < total {
         let want = (total - done).min(buf.len());
         // Beyond the upfront reservation, memory grows with the data that actually arrives.
-        out.try_reserve(want / sample.size_bytes()).map_err(cannot)?;
+        out.try_reserve(want / sample.size_bytes())
+            .map_err(cannot)?;
         let chunk = &mut buf[..want]; // want <= buf.len()
         let got = fill(reader, chunk).map_err(|e| {
-            ReadError::format(source, format!("{what}: {e} after {} of {total} expected bytes", done + e.filled))
+            ReadError::format(
+                source,
+                format!(
+                    "{what}: {e} after {} of {total} expected bytes",
+                    done + e.filled
+                ),
+            )
         })?;
         if got < want {
             return Err(ReadError::format(
                 source,
-                format!("{what} truncated: expected {total} bytes, found {}", done + got),
+                format!(
+                    "{what} truncated: expected {total} bytes, found {}",
+                    done + got
+                ),
             ));
         }
         convert(chunk, sample, endian, &mut out);
@@ -211,7 +233,10 @@ pub(crate) fn read_region_samples<R: Read + Seek>(
         }
     }
     let total: usize = runs.iter().map(|r| r.1 * size).sum();
-    progress.start(&format!("reading {} (part)", source.display()), total as u64);
+    progress.start(
+        &format!("reading {} (part)", source.display()),
+        total as u64,
+    );
     let mut buf = vec![0u8; CHUNK_BYTES.min(total)];
     let mut converted = Vec::with_capacity(buf.len() / size);
     let mut done = 0usize;
@@ -225,17 +250,26 @@ pub(crate) fn read_region_samples<R: Read + Seek>(
                 skip_bytes(reader, offset - pos).map_err(|e| ReadError::io(source, e))?;
             }
             _ => {
-                reader.seek(SeekFrom::Start(offset)).map_err(|e| ReadError::io(source, e))?;
+                reader
+                    .seek(SeekFrom::Start(offset))
+                    .map_err(|e| ReadError::io(source, e))?;
             }
         }
         let mut k = 0;
         while k < n {
             let m = (n - k).min(buf.len() / size);
             let chunk = &mut buf[..m * size];
-            let got = fill(reader, chunk)
-                .map_err(|e| ReadError::format(source, format!("{what}: {e} at byte {offset} + {}", k * size)))?;
+            let got = fill(reader, chunk).map_err(|e| {
+                ReadError::format(
+                    source,
+                    format!("{what}: {e} at byte {offset} + {}", k * size),
+                )
+            })?;
             if got < chunk.len() {
-                return Err(ReadError::format(source, format!("{what} truncated at byte {}", offset + got as u64)));
+                return Err(ReadError::format(
+                    source,
+                    format!("{what} truncated at byte {}", offset + got as u64),
+                ));
             }
             converted.clear();
             convert(chunk, sample, endian, &mut converted);
@@ -299,13 +333,20 @@ pub(crate) fn read_line(
     consumed: &mut u64,
 ) -> Result<Option<Vec<u8>>, ReadError> {
     let mut line = Vec::new();
-    let n = reader.by_ref().take(max).read_until(b'\n', &mut line).map_err(|e| ReadError::io(path, e))?;
+    let n = reader
+        .by_ref()
+        .take(max)
+        .read_until(b'\n', &mut line)
+        .map_err(|e| ReadError::io(path, e))?;
     if n == 0 {
         return Ok(None);
     }
     *consumed += n as u64;
     if line.last() != Some(&b'\n') && n as u64 == max {
-        return Err(ReadError::format(path, format!("header line longer than {max} bytes (not a header?)")));
+        return Err(ReadError::format(
+            path,
+            format!("header line longer than {max} bytes (not a header?)"),
+        ));
     }
     while matches!(line.last(), Some(b'\n' | b'\r')) {
         line.pop();
@@ -317,7 +358,11 @@ pub(crate) fn read_line(
 pub(crate) fn check_spacing(path: &Path, field: &str, spacing_mm: &[f64]) -> Result<(), ReadError> {
     for (axis, s) in spacing_mm.iter().enumerate() {
         if !(s.is_finite() && *s > 0.0) {
-            return Err(ReadError::field(path, field, format!("axis {axis} spacing {s} must be positive and finite")));
+            return Err(ReadError::field(
+                path,
+                field,
+                format!("axis {axis} spacing {s} must be positive and finite"),
+            ));
         }
     }
     Ok(())
@@ -327,16 +372,23 @@ pub(crate) fn check_spacing(path: &Path, field: &str, spacing_mm: &[f64]) -> Res
 pub(crate) fn voxel_count(path: &Path, field: &str, dims: &[usize]) -> Result<usize, ReadError> {
     dims.iter()
         .try_fold(1usize, |a, &d| a.checked_mul(d))
-        .ok_or_else(|| ReadError::field(path, field, format!("{dims:?}: the voxel count overflows")))
+        .ok_or_else(|| {
+            ReadError::field(path, field, format!("{dims:?}: the voxel count overflows"))
+        })
 }
 
 fn det(c: &[Vec3; 3]) -> f64 {
-    c[0][0] * (c[1][1] * c[2][2] - c[1][2] * c[2][1]) - c[1][0] * (c[0][1] * c[2][2] - c[0][2] * c[2][1])
+    c[0][0] * (c[1][1] * c[2][2] - c[1][2] * c[2][1])
+        - c[1][0] * (c[0][1] * c[2][2] - c[0][2] * c[2][1])
         + c[2][0] * (c[0][1] * c[1][2] - c[0][2] * c[1][1])
 }
 
 pub(crate) fn cross(a: Vec3, b: Vec3) -> Vec3 {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
 }
 
 /// Splits index-axis vectors (world steps, `columns[k]` for axis k) into unit directions, as
@@ -352,7 +404,11 @@ pub(crate) fn split_columns(
     for (k, c) in columns.iter().enumerate() {
         let n = c.iter().map(|v| v * v).sum::<f64>().sqrt();
         if !(n.is_finite() && n > 0.0) {
-            return Err(ReadError::field(path, field, format!("axis {k} direction {c:?} has no usable length")));
+            return Err(ReadError::field(
+                path,
+                field,
+                format!("axis {k} direction {c:?} has no usable length"),
+            ));
         }
         length[k] = n;
         unit[k] = c.map(|v| v / n);
@@ -393,7 +449,15 @@ pub(crate) fn volume(
     direction: [[f64; 3]; 3],
     data: Vec<f32>,
 ) -> Result<Volume, ReadError> {
-    Volume::new(dims, spacing_mm, origin_mm, direction, Units::Hounsfield, data).map_err(|e| {
+    Volume::new(
+        dims,
+        spacing_mm,
+        origin_mm,
+        direction,
+        Units::Hounsfield,
+        data,
+    )
+    .map_err(|e| {
         let VolumeError::Field { field, message } = e;
         ReadError::field(path, field, message)
     })
@@ -422,7 +486,11 @@ pub(crate) fn write_atomically(
         Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
         _ => PathBuf::from("."),
     };
-    let name = path.file_name().ok_or_else(|| ReadError::io(path, "not a file name"))?.to_string_lossy().into_owned();
+    let name = path
+        .file_name()
+        .ok_or_else(|| ReadError::io(path, "not a file name"))?
+        .to_string_lossy()
+        .into_owned();
     let (temp, file) = loop {
         let n = TEMP_COUNTER.fetch_add(1, Ordering::Relaxed);
         let temp = dir.join(format!(".{name}.{}-{n}.tmp", std::process::id()));
@@ -430,7 +498,10 @@ pub(crate) fn write_atomically(
             Ok(f) => break (temp, f),
             Err(e) if e.kind() == io::ErrorKind::AlreadyExists => continue,
             Err(e) => {
-                return Err(ReadError::io(path, format!("creating {}: {e}", temp.display())));
+                return Err(ReadError::io(
+                    path,
+                    format!("creating {}: {e}", temp.display()),
+                ));
             }
         }
     };

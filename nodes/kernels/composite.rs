@@ -14,9 +14,16 @@ pub(crate) fn accumulate_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     let cols = l.u32(3)? as usize;
     let image = l.take_f32(0)?;
     let tile = l.take_f32(1)?;
-    let (r0, c0, h, w) = (rect[0] as usize, rect[1] as usize, rect[2] as usize, rect[3] as usize);
+    let (r0, c0, h, w) = (
+        rect[0] as usize,
+        rect[1] as usize,
+        rect[2] as usize,
+        rect[3] as usize,
+    );
     if (r0 + h) * cols > image.len() || c0 + w > cols || h * w > tile.len() {
-        return Err(format!("tile {rect:?} does not fit an image of {cols} columns"));
+        return Err(format!(
+            "tile {rect:?} does not fit an image of {cols} columns"
+        ));
     }
     for r in 0..h {
         let dst = &mut image[(r0 + r) * cols + c0..(r0 + r) * cols + c0 + w];

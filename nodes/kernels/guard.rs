@@ -38,6 +38,11 @@ pub(crate) fn block_min_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     if vol.len() < dims[0] * dims[1] * dims[2] || out.len() < n {
         return Err("block_min: buffers smaller than their dims".into());
     }
-    out[..n].copy_from_slice(&block_min(vol, [dims[0], dims[1], dims[2]], nb, blocks[3] as u32));
+    out[..n].copy_from_slice(&block_min(
+        vol,
+        [dims[0], dims[1], dims[2]],
+        nb,
+        blocks[3] as u32,
+    ));
     Ok(())
 }

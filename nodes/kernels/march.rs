@@ -122,7 +122,11 @@ impl Acc {
         }
     }
     fn result(&self, scale: f32) -> f32 {
-        if self.double { (self.acc * scale as f64) as f32 } else { self.sum * scale }
+        if self.double {
+            (self.acc * scale as f64) as f32
+        } else {
+            self.sum * scale
+        }
     }
 }
 
@@ -140,7 +144,11 @@ fn kahan_add(sum: f32, v: f32, comp: &mut f32) -> f32 {
 fn reanchor(ox: f32, oy: f32, oz: f32, dx: f32, dy: f32, dz: f32, far2: f32) -> f32 {
     let dd = dx * dx + dy * dy + dz * dz;
     let far = ox * ox + oy * oy + oz * oz > far2;
-    if far && dd > 0.0 && dd < f32::INFINITY { -(ox * dx + oy * dy + oz * dz) / dd } else { 0.0 }
+    if far && dd > 0.0 && dd < f32::INFINITY {
+        -(ox * dx + oy * dy + oz * dz) / dd
+    } else {
+        0.0
+    }
 }
 
 fn first_cell(x: f32, centre: f32, lo: i32, hi: i32) -> i32 {
@@ -167,7 +175,11 @@ fn leave(o: f32, d: f32, lo: f32, hi: f32) -> f32 {
 
 fn block_of(a: &MarchArgs, x: i32, y: i32, z: i32) -> (i32, i32, i32) {
     let s = a.blocks[3];
-    (x.clamp(0, a.dims[0] - 1) >> s, y.clamp(0, a.dims[1] - 1) >> s, z.clamp(0, a.dims[2] - 1) >> s)
+    (
+        x.clamp(0, a.dims[0] - 1) >> s,
+        y.clamp(0, a.dims[1] - 1) >> s,
+        z.clamp(0, a.dims[2] - 1) >> s,
+    )
 }
 
 /// The box (relative coordinates, per axis) of the empty blocks a ray in empty block `b` may
@@ -221,7 +233,10 @@ pub fn march_pixel_counted(
     slab(oy, dy, a.lo[1], a.hi[1], &mut t0, &mut t1);
     slab(oz, dz, a.lo[2], a.hi[2], &mut t0, &mut t1);
     let ctr = a.centre;
-    let mut acc = Acc { double: opts.acc_double, ..Acc::default() };
+    let mut acc = Acc {
+        double: opts.acc_double,
+        ..Acc::default()
+    };
     if model == MarchModel::Exact {
         if t0 < t1 {
             // As march.cl: faces base + k * step, branch-free steps.
@@ -236,8 +251,11 @@ pub fn march_pixel_counted(
             let mut ix = first_cell(ox + t * dx, ctr[0], lo[0], hi[0]);
             let mut iy = first_cell(oy + t * dy, ctr[1], lo[1], hi[1]);
             let mut iz = first_cell(oz + t * dz, ctr[2], lo[2], hi[2]);
-            let (mut fx, mut fy, mut fz) =
-                (face(ox, dx, rx, ix, ctr[0]), face(oy, dy, ry, iy, ctr[1]), face(oz, dz, rz, iz, ctr[2]));
+            let (mut fx, mut fy, mut fz) = (
+                face(ox, dx, rx, ix, ctr[0]),
+                face(oy, dy, ry, iy, ctr[1]),
+                face(oz, dz, rz, iz, ctr[2]),
+            );
             let (mut kx, mut ky, mut kz) = (0f32, 0f32, 0f32);
             let mut checked = -1i32;
             let steps = (hi[0] - lo[0]) + (hi[1] - lo[1]) + (hi[2] - lo[2]) + 3;
@@ -247,7 +265,8 @@ pub fn march_pixel_counted(
                 if b != checked {
                     let o = occ[b as usize];
                     if o <= 0.0 {
-                        let (lo_f, hi_f) = skip_cube(a, [lx >> shift, ly >> shift, lz >> shift], o, 0.5);
+                        let (lo_f, hi_f) =
+                            skip_cube(a, [lx >> shift, ly >> shift, lz >> shift], o, 0.5);
                         let tb = leave(ox, dx, lo_f[0], hi_f[0])
                             .min(leave(oy, dy, lo_f[1], hi_f[1]))
                             .min(leave(oz, dz, lo_f[2], hi_f[2]));
@@ -271,7 +290,9 @@ pub fn march_pixel_counted(
                 }
                 let (nx, ny, nz) = (fx + kx * gx, fy + ky * gy, fz + kz * gz);
                 let te = nx.min(ny).min(nz.min(t1));
-                let mut v = vol[((lz as usize) * a.dims[1] as usize + ly as usize) * a.dims[0] as usize + lx as usize];
+                let mut v = vol[((lz as usize) * a.dims[1] as usize + ly as usize)
+                    * a.dims[0] as usize
+                    + lx as usize];
                 if let Some(q) = vscale {
                     v *= q;
                 }
@@ -288,7 +309,13 @@ pub fn march_pixel_counted(
                 kx += mx as f32;
                 ky += my as f32;
                 kz += mz as f32;
-                if ix < lo[0] || ix >= hi[0] || iy < lo[1] || iy >= hi[1] || iz < lo[2] || iz >= hi[2] {
+                if ix < lo[0]
+                    || ix >= hi[0]
+                    || iy < lo[1]
+                    || iy >= hi[1]
+                    || iz < lo[2]
+                    || iz >= hi[2]
+                {
                     break;
                 }
             }
@@ -303,9 +330,16 @@ pub fn march_pixel_counted(
         let mut k = k0;
         while k < k1 {
             let t = (k as f32 + 0.5) * dt;
-            let (px, py, pz) = ((ox + t * dx) + ctr[0], (oy + t * dy) + ctr[1], (oz + t * dz) + ctr[2]);
-            let (lx, ly, lz) =
-                (px.floor() as i32 - a.origin[0], py.floor() as i32 - a.origin[1], pz.floor() as i32 - a.origin[2]);
+            let (px, py, pz) = (
+                (ox + t * dx) + ctr[0],
+                (oy + t * dy) + ctr[1],
+                (oz + t * dz) + ctr[2],
+            );
+            let (lx, ly, lz) = (
+                px.floor() as i32 - a.origin[0],
+                py.floor() as i32 - a.origin[1],
+                pz.floor() as i32 - a.origin[2],
+            );
             let (cx, cy, cz) = block_of(a, lx, ly, lz);
             let o = occ[((cz * a.blocks[1] + cy) * a.blocks[0] + cx) as usize];
             if o <= 0.0 {
@@ -314,7 +348,11 @@ pub fn march_pixel_counted(
                 let tb = leave(ox, dx, lo_f[0], hi_f[0])
                     .min(leave(oy, dy, lo_f[1], hi_f[1]))
                     .min(leave(oz, dz, lo_f[2], hi_f[2]));
-                let kn = if tb < t1 { (tb / dt - 0.5).ceil() as i32 } else { k1 };
+                let kn = if tb < t1 {
+                    (tb / dt - 0.5).ceil() as i32
+                } else {
+                    k1
+                };
                 k = kn.max(k + 1);
                 continue;
             }
@@ -331,7 +369,14 @@ pub fn march_pixel_counted(
 }
 
 /// One pixel of the march kernel: the line integral of this brick along the pixel's ray.
-pub fn march_pixel(vol: &[f32], occ: &[f32], a: &MarchArgs, model: MarchModel, r: i32, c: i32) -> f32 {
+pub fn march_pixel(
+    vol: &[f32],
+    occ: &[f32],
+    a: &MarchArgs,
+    model: MarchModel,
+    r: i32,
+    c: i32,
+) -> f32 {
     march_pixel_counted(vol, occ, a, model, r, c, PixelOpts::default()).0
 }
 
@@ -371,7 +416,10 @@ pub(crate) fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     // value / 32767 (snorm) from an image; half exactly widened.
     let decoded: Vec<f32>;
     let (vol, vscale): (&[f32], Option<f32>) = match storage {
-        0 => (bytemuck::try_cast_slice(raw).map_err(|e| format!("brick: {e}"))?, None),
+        0 => (
+            bytemuck::try_cast_slice(raw).map_err(|e| format!("brick: {e}"))?,
+            None,
+        ),
         1 => {
             let q: &[i16] = bytemuck::try_cast_slice(raw).map_err(|e| format!("brick: {e}"))?;
             decoded = if image {
@@ -379,11 +427,17 @@ pub(crate) fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
             } else {
                 q.iter().map(|&v| v as f32).collect()
             };
-            (&decoded, Some(if image { qscale } else { qscale / 32767.0 }))
+            (
+                &decoded,
+                Some(if image { qscale } else { qscale / 32767.0 }),
+            )
         }
         2 => {
             let h: &[u16] = bytemuck::try_cast_slice(raw).map_err(|e| format!("brick: {e}"))?;
-            decoded = h.iter().map(|&b| half::f16::from_bits(b).to_f32()).collect();
+            decoded = h
+                .iter()
+                .map(|&b| half::f16::from_bits(b).to_f32())
+                .collect();
             (&decoded, None)
         }
         s => return Err(format!("STORAGE={s} is not a storage")),
@@ -392,23 +446,36 @@ pub(crate) fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     let occ: &[f32] = l.take_f32(19)?;
     let nblocks: usize = a.blocks[..3].iter().map(|&b| b.max(0) as usize).product();
     if occ.len() < nblocks {
-        return Err(format!("occupancy holds {} blocks, {nblocks} needed", occ.len()));
+        return Err(format!(
+            "occupancy holds {} blocks, {nblocks} needed",
+            occ.len()
+        ));
     }
     let tile = l.take_f32(1)?;
     let (rows, cols) = (a.rect[2].max(0) as usize, a.rect[3].max(0) as usize);
     if tile.len() < rows * cols {
-        return Err(format!("tile holds {} values, rect needs {}", tile.len(), rows * cols));
+        return Err(format!(
+            "tile holds {} values, rect needs {}",
+            tile.len(),
+            rows * cols
+        ));
     }
-    let need = (a.dims[0].max(0) as usize) * (a.dims[1].max(0) as usize) * (a.dims[2].max(0) as usize);
+    let need =
+        (a.dims[0].max(0) as usize) * (a.dims[1].max(0) as usize) * (a.dims[2].max(0) as usize);
     if vol.len() < need {
-        return Err(format!("brick holds {} voxels, dims need {need}", vol.len()));
+        return Err(format!(
+            "brick holds {} voxels, dims need {need}",
+            vol.len()
+        ));
     }
     if rows == 0 || cols == 0 {
         return Ok(());
     }
     // Rows in parallel: the host queue and the simulated backend use this for whole images.
     let work = &l.work;
-    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(rows);
+    let threads = std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .min(rows);
     let rows_per = rows.div_ceil(threads);
     std::thread::scope(|s| {
         for (chunk_i, chunk) in tile[..rows * cols].chunks_mut(rows_per * cols).enumerate() {
@@ -417,7 +484,8 @@ pub(crate) fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
                 let mut samples = 0u64;
                 for (k, out) in chunk.iter_mut().enumerate() {
                     let r = (chunk_i * rows_per + k / cols) as i32;
-                    let (v, n) = march_pixel_counted(vol, occ, a, model, r, (k % cols) as i32, opts);
+                    let (v, n) =
+                        march_pixel_counted(vol, occ, a, model, r, (k % cols) as i32, opts);
                     *out = v;
                     samples += n;
                 }
@@ -434,8 +502,16 @@ pub(crate) fn occupancy_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     let blocks = l.i32x4(3)?;
     let vol: &[f32] = l.take_f32(0)?;
     let occ = l.take_f32(2)?;
-    let (nx, ny, nz) = (dims[0].max(0) as usize, dims[1].max(0) as usize, dims[2].max(0) as usize);
-    let (bx, by, bz) = (blocks[0].max(0) as usize, blocks[1].max(0) as usize, blocks[2].max(0) as usize);
+    let (nx, ny, nz) = (
+        dims[0].max(0) as usize,
+        dims[1].max(0) as usize,
+        dims[2].max(0) as usize,
+    );
+    let (bx, by, bz) = (
+        blocks[0].max(0) as usize,
+        blocks[1].max(0) as usize,
+        blocks[2].max(0) as usize,
+    );
     if vol.len() < nx * ny * nz || occ.len() < bx * by * bz {
         return Err("occupancy: buffers smaller than their dims".into());
     }
@@ -483,7 +559,11 @@ pub(crate) fn occ_distance_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
                 let mut best = FAR_BLOCKS;
                 for q in 0..n3[a] {
                     let v = src[base + q * stride];
-                    let d = if pass == 0 { if v > 0.0 { 0.0 } else { FAR_BLOCKS } } else { v };
+                    let d = if pass == 0 {
+                        if v > 0.0 { 0.0 } else { FAR_BLOCKS }
+                    } else {
+                        v
+                    };
                     best = best.min((p as f32 - q as f32).abs().max(d));
                 }
                 if pass != 2 {
@@ -520,7 +600,11 @@ pub(crate) fn quantize_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
         1 => {
             let d: &mut [i16] = bytemuck::try_cast_slice_mut(dst).map_err(|e| e.to_string())?;
             for (d, &v) in d.iter_mut().zip(&src[..n]) {
-                *d = if m > 0.0 { (v / m * 32767.0).round_ties_even().clamp(-32767.0, 32767.0) as i16 } else { 0 };
+                *d = if m > 0.0 {
+                    (v / m * 32767.0).round_ties_even().clamp(-32767.0, 32767.0) as i16
+                } else {
+                    0
+                };
             }
         }
         2 => {
@@ -546,8 +630,14 @@ mod tests {
     fn pass(src: &mut [f32], dst: &mut [f32], blocks: [i32; 4], axis: i32) {
         let n = src.len();
         let args = vec![
-            CpuArg::Mem { desc: MemDesc::buffer_f32(n), bytes: Some(bytemuck::cast_slice_mut(src)) },
-            CpuArg::Mem { desc: MemDesc::buffer_f32(n), bytes: Some(bytemuck::cast_slice_mut(dst)) },
+            CpuArg::Mem {
+                desc: MemDesc::buffer_f32(n),
+                bytes: Some(bytemuck::cast_slice_mut(src)),
+            },
+            CpuArg::Mem {
+                desc: MemDesc::buffer_f32(n),
+                bytes: Some(bytemuck::cast_slice_mut(dst)),
+            },
             CpuArg::I32x4(blocks),
             CpuArg::I32(axis),
             CpuArg::I32(axis),
@@ -573,7 +663,11 @@ mod tests {
         for _ in 0..10_000 {
             acc.add(1e-8);
         }
-        assert!((acc.result(1.0) as f64 - 1.0001).abs() < 1e-7, "{}", acc.result(1.0));
+        assert!(
+            (acc.result(1.0) as f64 - 1.0001).abs() < 1e-7,
+            "{}",
+            acc.result(1.0)
+        );
     }
 
     /// The three separable passes give every empty block minus its Chebyshev distance to the
@@ -583,7 +677,9 @@ mod tests {
         let b = [7usize, 5, 4];
         let n = b[0] * b[1] * b[2];
         let occupied = |i: usize| i % 11 == 3 || i == 17;
-        let mut occ: Vec<f32> = (0..n).map(|i| if occupied(i) { 1.0 + i as f32 } else { 0.0 }).collect();
+        let mut occ: Vec<f32> = (0..n)
+            .map(|i| if occupied(i) { 1.0 + i as f32 } else { 0.0 })
+            .collect();
         let orig = occ.clone();
         let (mut dx, mut dxy) = (vec![0f32; n], vec![0f32; n]);
         let blocks = [b[0] as i32, b[1] as i32, b[2] as i32, 0];

@@ -12,49 +12,139 @@ pub use march::{MarchArgs, MarchModel, march_pixel};
 
 use drr_engine::{CpuLaunch, KernelDef, ProgramSource};
 
-pub static MARCH_CL: ProgramSource = ProgramSource { file: "march.cl", text: include_str!("../../kernels/march.cl") };
-pub static FILTERS_CL: ProgramSource =
-    ProgramSource { file: "filters.cl", text: include_str!("../../kernels/filters.cl") };
-pub static SMOOTH_CL: ProgramSource =
-    ProgramSource { file: "smooth.cl", text: include_str!("../../kernels/smooth.cl") };
-pub static COMPOSITE_CL: ProgramSource =
-    ProgramSource { file: "composite.cl", text: include_str!("../../kernels/composite.cl") };
-pub static GUARD_CL: ProgramSource = ProgramSource { file: "guard.cl", text: include_str!("../../kernels/guard.cl") };
+pub static MARCH_CL: ProgramSource = ProgramSource {
+    file: "march.cl",
+    text: include_str!("../../kernels/march.cl"),
+};
+pub static FILTERS_CL: ProgramSource = ProgramSource {
+    file: "filters.cl",
+    text: include_str!("../../kernels/filters.cl"),
+};
+pub static SMOOTH_CL: ProgramSource = ProgramSource {
+    file: "smooth.cl",
+    text: include_str!("../../kernels/smooth.cl"),
+};
+pub static COMPOSITE_CL: ProgramSource = ProgramSource {
+    file: "composite.cl",
+    text: include_str!("../../kernels/composite.cl"),
+};
+pub static GUARD_CL: ProgramSource = ProgramSource {
+    file: "guard.cl",
+    text: include_str!("../../kernels/guard.cl"),
+};
 
-pub static MARCH: KernelDef = KernelDef { program: &MARCH_CL, entry: "march", cpu: march::march_cpu };
+pub static MARCH: KernelDef = KernelDef {
+    program: &MARCH_CL,
+    entry: "march",
+    cpu: march::march_cpu,
+};
 /// `march` in eight SIMD lanes (CPU devices with doubles; SAMPLER=0, ACC_DOUBLE=1): the same
 /// result per pixel, one work item per eight columns.
-pub static MARCH_LANES: KernelDef = KernelDef { program: &MARCH_CL, entry: "march_lanes", cpu: march::march_cpu };
-pub static OCCUPANCY: KernelDef = KernelDef { program: &MARCH_CL, entry: "occupancy", cpu: march::occupancy_cpu };
-pub static OCC_DISTANCE: KernelDef =
-    KernelDef { program: &MARCH_CL, entry: "occ_distance", cpu: march::occ_distance_cpu };
-pub static ABS_MAX: KernelDef = KernelDef { program: &MARCH_CL, entry: "abs_max", cpu: march::abs_max_cpu };
-pub static QUANTIZE: KernelDef = KernelDef { program: &MARCH_CL, entry: "quantize", cpu: march::quantize_cpu };
-pub static HU_TO_MU: KernelDef = KernelDef { program: &FILTERS_CL, entry: "hu_to_mu", cpu: filters::hu_to_mu_cpu };
-pub static GAIN_OFFSET: KernelDef =
-    KernelDef { program: &FILTERS_CL, entry: "gain_offset", cpu: filters::gain_offset_cpu };
-pub static BEER_LAMBERT: KernelDef =
-    KernelDef { program: &FILTERS_CL, entry: "beer_lambert", cpu: filters::beer_lambert_cpu };
-pub static INVERT: KernelDef = KernelDef { program: &FILTERS_CL, entry: "invert", cpu: filters::invert_cpu };
-pub static WINDOW16: KernelDef = KernelDef { program: &FILTERS_CL, entry: "window16", cpu: filters::window16_cpu };
-pub static MIN_MAX: KernelDef = KernelDef { program: &FILTERS_CL, entry: "min_max", cpu: filters::min_max_cpu };
-pub static THRESHOLD: KernelDef = KernelDef { program: &FILTERS_CL, entry: "threshold", cpu: filters::threshold_cpu };
-pub static CLAMP_RANGE: KernelDef =
-    KernelDef { program: &FILTERS_CL, entry: "clamp_range", cpu: filters::clamp_range_cpu };
-pub static UNIT_WINDOW: KernelDef =
-    KernelDef { program: &FILTERS_CL, entry: "unit_window", cpu: filters::unit_window_cpu };
-pub static GAMMA_CURVE: KernelDef =
-    KernelDef { program: &FILTERS_CL, entry: "gamma_curve", cpu: filters::gamma_curve_cpu };
-pub static GAUSS3D_PASS: KernelDef =
-    KernelDef { program: &SMOOTH_CL, entry: "gauss3d_pass", cpu: smooth::gauss3d_pass_cpu };
-pub static DOWNSAMPLE3D: KernelDef =
-    KernelDef { program: &SMOOTH_CL, entry: "downsample3d", cpu: smooth::downsample3d_cpu };
-pub static GAUSS2D_PASS: KernelDef =
-    KernelDef { program: &SMOOTH_CL, entry: "gauss2d_pass", cpu: smooth::gauss2d_pass_cpu };
-pub static BLOCK_MIN: KernelDef = KernelDef { program: &GUARD_CL, entry: "block_min", cpu: guard::block_min_cpu };
-pub static ZERO: KernelDef = KernelDef { program: &COMPOSITE_CL, entry: "zero", cpu: composite::zero_cpu };
-pub static ACCUMULATE: KernelDef =
-    KernelDef { program: &COMPOSITE_CL, entry: "accumulate", cpu: composite::accumulate_cpu };
+pub static MARCH_LANES: KernelDef = KernelDef {
+    program: &MARCH_CL,
+    entry: "march_lanes",
+    cpu: march::march_cpu,
+};
+pub static OCCUPANCY: KernelDef = KernelDef {
+    program: &MARCH_CL,
+    entry: "occupancy",
+    cpu: march::occupancy_cpu,
+};
+pub static OCC_DISTANCE: KernelDef = KernelDef {
+    program: &MARCH_CL,
+    entry: "occ_distance",
+    cpu: march::occ_distance_cpu,
+};
+pub static ABS_MAX: KernelDef = KernelDef {
+    program: &MARCH_CL,
+    entry: "abs_max",
+    cpu: march::abs_max_cpu,
+};
+pub static QUANTIZE: KernelDef = KernelDef {
+    program: &MARCH_CL,
+    entry: "quantize",
+    cpu: march::quantize_cpu,
+};
+pub static HU_TO_MU: KernelDef = KernelDef {
+    program: &FILTERS_CL,
+    entry: "hu_to_mu",
+    cpu: filters::hu_to_mu_cpu,
+};
+pub static GAIN_OFFSET: KernelDef = KernelDef {
+    program: &FILTERS_CL,
+    entry: "gain_offset",
+    cpu: filters::gain_offset_cpu,
+};
+pub static BEER_LAMBERT: KernelDef = KernelDef {
+    program: &FILTERS_CL,
+    entry: "beer_lambert",
+    cpu: filters::beer_lambert_cpu,
+};
+pub static INVERT: KernelDef = KernelDef {
+    program: &FILTERS_CL,
+    entry: "invert",
+    cpu: filters::invert_cpu,
+};
+pub static WINDOW16: KernelDef = KernelDef {
+    program: &FILTERS_CL,
+    entry: "window16",
+    cpu: filters::window16_cpu,
+};
+pub static MIN_MAX: KernelDef = KernelDef {
+    program: &FILTERS_CL,
+    entry: "min_max",
+    cpu: filters::min_max_cpu,
+};
+pub static THRESHOLD: KernelDef = KernelDef {
+    program: &FILTERS_CL,
+    entry: "threshold",
+    cpu: filters::threshold_cpu,
+};
+pub static CLAMP_RANGE: KernelDef = KernelDef {
+    program: &FILTERS_CL,
+    entry: "clamp_range",
+    cpu: filters::clamp_range_cpu,
+};
+pub static UNIT_WINDOW: KernelDef = KernelDef {
+    program: &FILTERS_CL,
+    entry: "unit_window",
+    cpu: filters::unit_window_cpu,
+};
+pub static GAMMA_CURVE: KernelDef = KernelDef {
+    program: &FILTERS_CL,
+    entry: "gamma_curve",
+    cpu: filters::gamma_curve_cpu,
+};
+pub static GAUSS3D_PASS: KernelDef = KernelDef {
+    program: &SMOOTH_CL,
+    entry: "gauss3d_pass",
+    cpu: smooth::gauss3d_pass_cpu,
+};
+pub static DOWNSAMPLE3D: KernelDef = KernelDef {
+    program: &SMOOTH_CL,
+    entry: "downsample3d",
+    cpu: smooth::downsample3d_cpu,
+};
+pub static GAUSS2D_PASS: KernelDef = KernelDef {
+    program: &SMOOTH_CL,
+    entry: "gauss2d_pass",
+    cpu: smooth::gauss2d_pass_cpu,
+};
+pub static BLOCK_MIN: KernelDef = KernelDef {
+    program: &GUARD_CL,
+    entry: "block_min",
+    cpu: guard::block_min_cpu,
+};
+pub static ZERO: KernelDef = KernelDef {
+    program: &COMPOSITE_CL,
+    entry: "zero",
+    cpu: composite::zero_cpu,
+};
+pub static ACCUMULATE: KernelDef = KernelDef {
+    program: &COMPOSITE_CL,
+    entry: "accumulate",
+    cpu: composite::accumulate_cpu,
+};
 
 /// Every kernel, for build checks.
 pub static ALL: &[&KernelDef] = &[
@@ -84,6 +174,8 @@ pub static ALL: &[&KernelDef] = &[
 pub(crate) fn define_int(l: &CpuLaunch<'_>, name: &str, default: i64) -> Result<i64, String> {
     match l.define(name) {
         None => Ok(default),
-        Some(v) => v.parse().map_err(|_| format!("define {name}={v} is not an integer")),
+        Some(v) => v
+            .parse()
+            .map_err(|_| format!("define {name}={v} is not an integer")),
     }
 }

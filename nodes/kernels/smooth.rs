@@ -12,7 +12,9 @@ pub fn gaussian_radius(sigma: f32) -> usize {
 pub fn gaussian_taps(sigma: f32) -> Vec<f32> {
     let r = gaussian_radius(sigma) as i64;
     let s = sigma as f64;
-    let w: Vec<f64> = (-r..=r).map(|k| (-((k * k) as f64) / (2.0 * s * s)).exp()).collect();
+    let w: Vec<f64> = (-r..=r)
+        .map(|k| (-((k * k) as f64) / (2.0 * s * s)).exp())
+        .collect();
     let sum: f64 = w.iter().sum();
     w.iter().map(|x| (x / sum) as f32).collect()
 }
@@ -31,7 +33,8 @@ fn taps(w: &[f32], w0: i32, radius: i32) -> Result<&[f32], String> {
     let (Ok(w0), Ok(r)) = (w0, r) else {
         return Err("negative tap offset or radius".into());
     };
-    w.get(w0..w0 + 2 * r + 1).ok_or_else(|| format!("{} weights for taps {w0}..{}", w.len(), w0 + 2 * r + 1))
+    w.get(w0..w0 + 2 * r + 1)
+        .ok_or_else(|| format!("{} weights for taps {w0}..{}", w.len(), w0 + 2 * r + 1))
 }
 
 pub(crate) fn gauss3d_pass_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
@@ -44,7 +47,11 @@ pub(crate) fn gauss3d_pass_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     let w = taps(l.take_f32(3)?, w0, radius)?;
     let n: usize = d.iter().product();
     if src.len() < n || dst.len() < n {
-        return Err(format!("buffers of {}/{} values for dims {d:?}", src.len(), dst.len()));
+        return Err(format!(
+            "buffers of {}/{} values for dims {d:?}",
+            src.len(),
+            dst.len()
+        ));
     }
     let (len, stride) = match axis {
         0 => (d[0], 1),
@@ -83,7 +90,11 @@ pub(crate) fn downsample3d_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     let src = l.take_f32(0)?;
     let dst = l.take_f32(1)?;
     if src.len() < s.iter().product() || dst.len() < d.iter().product() {
-        return Err(format!("buffers of {}/{} values for dims {s:?} -> {d:?}", src.len(), dst.len()));
+        return Err(format!(
+            "buffers of {}/{} values for dims {s:?} -> {d:?}",
+            src.len(),
+            dst.len()
+        ));
     }
     let div = (f * f * f) as f32;
     for cz in 0..d[2] {

@@ -2,7 +2,9 @@
 //! bricks' tiles is the whole volume's image. Tiles are added in part order, starting as soon as
 //! the first arrives, so the result is the same bit for bit whatever finishes first.
 
-use drr_engine::{Arg, Describe, DescribeCtx, MemDesc, Node, NodeError, PlacementRequest, Port, RecordCtx, Stage};
+use drr_engine::{
+    Arg, Describe, DescribeCtx, MemDesc, Node, NodeError, PlacementRequest, Port, RecordCtx, Stage,
+};
 use serde::{Deserialize, Serialize};
 
 use super::{IMAGE_OUT, ImageKind, ImageMeta, On, TILES_IN, TileRect, View, linear_global};
@@ -31,7 +33,10 @@ impl Node for Composite {
     fn describe(&self, ctx: &DescribeCtx<'_>) -> Result<Describe, NodeError> {
         let scene: &super::Scene = ctx.scene()?;
         let [rows, cols] = scene.detector;
-        Ok(Describe { outputs: vec![(MemDesc::buffer_f32(rows * cols), Stage::Frame)], ..Describe::default() })
+        Ok(Describe {
+            outputs: vec![(MemDesc::buffer_f32(rows * cols), Stage::Frame)],
+            ..Describe::default()
+        })
     }
     fn record_frame(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
         let view: &View = ctx.view()?;
@@ -52,16 +57,35 @@ impl Node for Composite {
             if rect.is_empty() || ctx.valid_bytes(tile) == 0 {
                 continue;
             }
-            let r = [rect.row0 as i32, rect.col0 as i32, rect.rows as i32, rect.cols as i32];
+            let r = [
+                rect.row0 as i32,
+                rect.col0 as i32,
+                rect.rows as i32,
+                rect.cols as i32,
+            ];
             ctx.launch(
                 &kernels::ACCUMULATE,
                 vec![],
-                vec![Arg::ReadWrite(image), Arg::Read(tile), Arg::I32x4(r), Arg::U32(cols as u32)],
+                vec![
+                    Arg::ReadWrite(image),
+                    Arg::Read(tile),
+                    Arg::I32x4(r),
+                    Arg::U32(cols as u32),
+                ],
                 [rect.cols, rect.rows, 1],
                 Some([16, 16, 1]),
             );
         }
-        ctx.set_meta(image, n * 4, ImageMeta { rows, cols, kind: ImageKind::LineIntegral, window: None });
+        ctx.set_meta(
+            image,
+            n * 4,
+            ImageMeta {
+                rows,
+                cols,
+                kind: ImageKind::LineIntegral,
+                window: None,
+            },
+        );
         Ok(())
     }
 }

@@ -10,8 +10,8 @@ use std::sync::Arc;
 
 use drr_engine::node::Split;
 use drr_engine::{
-    Describe, DescribeCtx, DeviceInfo, DeviceKind, HostBytes, MemDesc, Node, NodeError, ParamProblem, Part, Port,
-    RecordCtx, SplitCtx, Stage,
+    Describe, DescribeCtx, DeviceInfo, DeviceKind, HostBytes, MemDesc, Node, NodeError,
+    ParamProblem, Part, Port, RecordCtx, SplitCtx, Stage,
 };
 use serde::{Deserialize, Serialize};
 
@@ -93,17 +93,29 @@ impl Default for Decompose {
 /// Device bytes a stored voxel costs at the peak of setup: the f32 brick, plus its 3D image on
 /// devices that sample images (the brick buffer is freed once the image is filled).
 pub fn bytes_per_voxel(d: &DeviceInfo) -> u64 {
-    if d.kind == DeviceKind::Gpu && d.image_support { 8 } else { 4 }
+    if d.kind == DeviceKind::Gpu && d.image_support {
+        8
+    } else {
+        4
+    }
 }
 
 /// Bytes the bricks may use on a device, and the largest single allocation.
 fn budget(d: &DeviceInfo, fraction: f32) -> (u64, u64) {
-    ((d.global_mem_bytes as f64 * fraction as f64) as u64, d.max_alloc_bytes.max(1))
+    (
+        (d.global_mem_bytes as f64 * fraction as f64) as u64,
+        d.max_alloc_bytes.max(1),
+    )
 }
 
 /// Why a set of bricks does not fit, if it does not. Every brick also has a tile the size of
 /// the detector (`tile_bytes`) on its device.
-fn misfit(bricks: &[(Brick, usize)], devices: &[DeviceInfo], fraction: f32, tile_bytes: u64) -> Option<String> {
+fn misfit(
+    bricks: &[(Brick, usize)],
+    devices: &[DeviceInfo],
+    fraction: f32,
+    tile_bytes: u64,
+) -> Option<String> {
     let mut used = vec![0u64; devices.len()];
     for (b, d) in bricks {
         let dev = &devices[*d];
@@ -121,7 +133,11 @@ fn misfit(bricks: &[(Brick, usize)], devices: &[DeviceInfo], fraction: f32, tile
     for (k, dev) in devices.iter().enumerate() {
         let (total, _) = budget(dev, fraction);
         if used[k] > total {
-            return Some(format!("{} would hold {} B of bricks; its budget is {total} B", dev.label(), used[k]));
+            return Some(format!(
+                "{} would hold {} B of bricks; its budget is {total} B",
+                dev.label(),
+                used[k]
+            ));
         }
     }
     None
@@ -132,7 +148,8 @@ type Layout = (Vec<(Brick, usize)>, Option<usize>, String);
 
 impl Decompose {
     pub fn rebalances(&self) -> Option<(f32, u32)> {
-        (self.policy == Policy::Dynamic).then_some((self.rebalance_threshold, self.rebalance_frames))
+        (self.policy == Policy::Dynamic)
+            .then_some((self.rebalance_threshold, self.rebalance_frames))
     }
 
     /// Bricks for `weights` (one per brick, in device order), each with its device index.
@@ -167,8 +184,11 @@ impl Decompose {
         halo: usize,
         align: usize,
     ) -> Result<Vec<(Brick, usize)>, String> {
-        let weights: Vec<(f64, usize)> =
-            share.iter().enumerate().flat_map(|(d, &s)| std::iter::repeat_n((s / per as f64, d), per)).collect();
+        let weights: Vec<(f64, usize)> = share
+            .iter()
+            .enumerate()
+            .flat_map(|(d, &s)| std::iter::repeat_n((s / per as f64, d), per))
+            .collect();
         self.bricks(dims, &weights, halo, align)
     }
 
@@ -180,10 +200,19 @@ impl Decompose {
         let n = devices.len();
         let (halo, align) = (ctx.halo.max(1), ctx.alignment.max(1));
         let per = self.bricks_per_device.max(1) as usize;
-        let ranks: Vec<f64> =
-            (0..n).map(|k| ctx.weights.get(k).copied().filter(|w| w.is_finite() && *w > 0.0).unwrap_or(1.0)).collect();
-        let memory: Vec<f64> =
-            devices.iter().map(|d| (budget(d, self.memory_fraction).0 / bytes_per_voxel(d)) as f64).collect();
+        let ranks: Vec<f64> = (0..n)
+            .map(|k| {
+                ctx.weights
+                    .get(k)
+                    .copied()
+                    .filter(|w| w.is_finite() && *w > 0.0)
+                    .unwrap_or(1.0)
+            })
+            .collect();
+        let memory: Vec<f64> = devices
+            .iter()
+            .map(|d| (budget(d, self.memory_fraction).0 / bytes_per_voxel(d)) as f64)
+            .collect();
         let equal = vec![1.0; n];
         let share = match self.policy {
             Policy::Equal => &equal,
@@ -195,7 +224,10 @@ impl Decompose {
             return Ok((first, None, format!("{:?}", self.policy)));
         };
         if self.policy != Policy::Auto {
-            return Err(format!("{:?} bricks do not fit: {why}; use policy Auto to fall back", self.policy));
+            return Err(format!(
+                "{:?} bricks do not fit: {why}; use policy Auto to fall back",
+                self.policy
+            ));
         }
         // Memory-balanced, with more and smaller bricks for allocation limits.
         let mut per_m = per;
@@ -230,7 +262,9 @@ impl Decompose {
                 for (k, c) in credit.iter_mut().enumerate() {
                     *c += ranks[k] / total;
                 }
-                let k = (0..n).max_by(|&a, &b| credit[a].total_cmp(&credit[b])).expect("devices");
+                let k = (0..n)
+                    .max_by(|&a, &b| credit[a].total_cmp(&credit[b]))
+                    .expect("devices");
                 credit[k] -= 1.0;
                 owner.push(k);
             }
@@ -240,23 +274,42 @@ impl Decompose {
             let fits = (0..n).all(|k| {
                 let dev = &devices[k];
                 let (total, max_alloc) = budget(dev, self.memory_fraction);
-                let mine: Vec<&Brick> = bricks.iter().filter(|(_, d)| *d == k).map(|(b, _)| b).collect();
-                let largest = mine.iter().map(|b| b.stored_voxels() as u64).max().unwrap_or(0);
+                let mine: Vec<&Brick> = bricks
+                    .iter()
+                    .filter(|(_, d)| *d == k)
+                    .map(|(b, _)| b)
+                    .collect();
+                let largest = mine
+                    .iter()
+                    .map(|b| b.stored_voxels() as u64)
+                    .max()
+                    .unwrap_or(0);
                 largest * 4 <= max_alloc
-                    && largest * bytes_per_voxel(dev) * slots as u64 + mine.len() as u64 * tile_bytes <= total
+                    && largest * bytes_per_voxel(dev) * slots as u64
+                        + mine.len() as u64 * tile_bytes
+                        <= total
             });
             if fits {
-                return Ok((bricks, Some(slots), format!("streamed in {count} bricks ({why})")));
+                return Ok((
+                    bricks,
+                    Some(slots),
+                    format!("streamed in {count} bricks ({why})"),
+                ));
             }
             // More bricks only add tiles once bricks are small: stop when the tiles alone would
             // not fit.
-            let tiles_fit = (0..n)
-                .all(|k| (count as u64 / n as u64 + 1) * tile_bytes <= budget(&devices[k], self.memory_fraction).0);
+            let tiles_fit = (0..n).all(|k| {
+                (count as u64 / n as u64 + 1) * tile_bytes
+                    <= budget(&devices[k], self.memory_fraction).0
+            });
             if count > 1 << 16 || !tiles_fit {
                 return Err(format!(
                     "the volume does not fit even streamed in {count} bricks, each with a {tile_bytes} B tile \
                      (the device budgets are {:?} B); without streaming: {why}",
-                    devices.iter().map(|d| budget(d, self.memory_fraction).0).collect::<Vec<_>>()
+                    devices
+                        .iter()
+                        .map(|d| budget(d, self.memory_fraction).0)
+                        .collect::<Vec<_>>()
                 ));
             }
             count *= 2;
@@ -278,13 +331,22 @@ impl Node for Decompose {
     fn check(&self) -> Vec<ParamProblem> {
         let mut out = Vec::new();
         if self.bricks_per_device == 0 || self.bricks_per_device > 4096 {
-            out.push(problem("bricks_per_device", format!("{} must be between 1 and 4096", self.bricks_per_device)));
+            out.push(problem(
+                "bricks_per_device",
+                format!("{} must be between 1 and 4096", self.bricks_per_device),
+            ));
         }
         if !(self.memory_fraction > 0.0 && self.memory_fraction <= 1.0) {
-            out.push(problem("memory_fraction", format!("{} must be in (0, 1]", self.memory_fraction)));
+            out.push(problem(
+                "memory_fraction",
+                format!("{} must be in (0, 1]", self.memory_fraction),
+            ));
         }
         if !(self.rebalance_threshold.is_finite() && self.rebalance_threshold > 0.0) {
-            out.push(problem("rebalance_threshold", format!("{} must be greater than 0", self.rebalance_threshold)));
+            out.push(problem(
+                "rebalance_threshold",
+                format!("{} must be greater than 0", self.rebalance_threshold),
+            ));
         }
         if self.rebalance_frames == 0 {
             out.push(problem("rebalance_frames", "must be at least 1"));
@@ -312,15 +374,26 @@ impl Node for Decompose {
                     dims[2],
                     (b.stored_voxels() * 4) as f64 / (1 << 20) as f64
                 );
-                Part { device: ctx.devices[d].id, info: Arc::new(BrickPart { brick: b, grid }), summary }
+                Part {
+                    device: ctx.devices[d].id,
+                    info: Arc::new(BrickPart { brick: b, grid }),
+                    summary,
+                }
             })
             .collect();
-        Ok(Split { parts, stream_slots, fallback })
+        Ok(Split {
+            parts,
+            stream_slots,
+            fallback,
+        })
     }
 
     fn describe(&self, ctx: &DescribeCtx<'_>) -> Result<Describe, NodeError> {
         let b = &ctx.part_info::<BrickPart>()?.brick;
-        Ok(Describe { outputs: vec![(MemDesc::buffer_f32(b.stored_voxels()), Stage::Setup)], ..Describe::default() })
+        Ok(Describe {
+            outputs: vec![(MemDesc::buffer_f32(b.stored_voxels()), Stage::Setup)],
+            ..Describe::default()
+        })
     }
 
     fn record_setup(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {

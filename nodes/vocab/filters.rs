@@ -6,14 +6,14 @@ use std::sync::Arc;
 
 use drr_engine::plan::PartView;
 use drr_engine::{
-    Arg, Describe, DescribeCtx, HostBytes, MemDesc, Node, NodeError, ParamProblem, PlacementRequest, Port, RecordCtx,
-    ResourceId, Stage,
+    Arg, Describe, DescribeCtx, HostBytes, MemDesc, Node, NodeError, ParamProblem,
+    PlacementRequest, Port, RecordCtx, ResourceId, Stage,
 };
 use serde::{Deserialize, Serialize};
 
 use super::{
-    BRICK_IN, BRICK_OUT, IMAGE_IN, IMAGE_OUT, ImageKind, ImageMeta, On, TILE_IN, TILE_OUT, TileRect, View, finite,
-    linear_global, problem,
+    BRICK_IN, BRICK_OUT, IMAGE_IN, IMAGE_OUT, ImageKind, ImageMeta, On, TILE_IN, TILE_OUT,
+    TileRect, View, finite, linear_global, problem,
 };
 use crate::brick::BrickPart;
 use crate::kernels::{self, smooth};
@@ -123,7 +123,10 @@ const MAX_FACTOR: u32 = 16;
 
 fn check_sigma(field: &'static str, sigma: f32, out: &mut Vec<ParamProblem>) {
     if !(sigma.is_finite() && sigma > 0.0 && sigma <= MAX_SIGMA) {
-        out.push(problem(field, format!("{sigma} must be greater than 0 and at most {MAX_SIGMA}")));
+        out.push(problem(
+            field,
+            format!("{sigma} must be greater than 0 and at most {MAX_SIGMA}"),
+        ));
     }
 }
 
@@ -131,7 +134,10 @@ fn check_range(low: f32, high: f32, out: &mut Vec<ParamProblem>) {
     finite("low", low, out);
     finite("high", high, out);
     if low.is_finite() && high.is_finite() && high < low {
-        out.push(problem("high", format!("{high} must not be below low {low}")));
+        out.push(problem(
+            "high",
+            format!("{high} must not be below low {low}"),
+        ));
     }
 }
 
@@ -150,7 +156,12 @@ fn gain_offset(ctx: &mut RecordCtx<'_>, buf: ResourceId, n: usize, gain: f32, of
     ctx.launch(
         &kernels::GAIN_OFFSET,
         vec![],
-        vec![Arg::ReadWrite(buf), Arg::U32(n as u32), Arg::F32(gain), Arg::F32(offset)],
+        vec![
+            Arg::ReadWrite(buf),
+            Arg::U32(n as u32),
+            Arg::F32(gain),
+            Arg::F32(offset),
+        ],
         linear_global(n),
         WG,
     );
@@ -168,7 +179,10 @@ fn tap_table(sigmas: impl IntoIterator<Item = f32>) -> (Vec<f32>, Vec<Taps>) {
     let (mut all, mut at) = (Vec::new(), Vec::new());
     for s in sigmas {
         let w = smooth::gaussian_taps(s);
-        at.push(Taps { offset: all.len(), radius: w.len() / 2 });
+        at.push(Taps {
+            offset: all.len(),
+            radius: w.len() / 2,
+        });
         all.extend(w);
     }
     (all, at)
@@ -216,7 +230,9 @@ fn gaussian2d(
             tall.rows, tall.cols
         )));
     }
-    for (axis, (src, dst), (from, to)) in [(0, (buf, tmp), (rect, wide)), (1, (tmp, buf), (wide, tall))] {
+    for (axis, (src, dst), (from, to)) in
+        [(0, (buf, tmp), (rect, wide)), (1, (tmp, buf), (wide, tall))]
+    {
         ctx.launch(
             &kernels::GAUSS2D_PASS,
             vec![],
@@ -346,10 +362,12 @@ impl PreFilter {
             if not != Buf::Output && bytes <= out_bytes {
                 return Buf::Output;
             }
-            let k = (0..works.len()).find(|&k| not != Buf::Work(k)).unwrap_or_else(|| {
-                works.push(0);
-                works.len() - 1
-            });
+            let k = (0..works.len())
+                .find(|&k| not != Buf::Work(k))
+                .unwrap_or_else(|| {
+                    works.push(0);
+                    works.len() - 1
+                });
             works[k] = works[k].max(bytes);
             Buf::Work(k)
         };
@@ -359,21 +377,41 @@ impl PreFilter {
         for op in &self.ops {
             let voxels = p.brick.stored_voxels();
             match op {
-                PreOp::HuToMu { .. } | PreOp::GainOffset { .. } | PreOp::Threshold { .. } | PreOp::Clamp { .. } => {
+                PreOp::HuToMu { .. }
+                | PreOp::GainOffset { .. }
+                | PreOp::Threshold { .. }
+                | PreOp::Clamp { .. } => {
                     if cur == Buf::Input {
                         let dst = other(cur, voxels * 4);
-                        steps.push(Step::Copy { src: cur, dst, bytes: voxels * 4 });
+                        steps.push(Step::Copy {
+                            src: cur,
+                            dst,
+                            bytes: voxels * 4,
+                        });
                         cur = dst;
                     }
-                    steps.push(Step::Map { op, buf: cur, voxels });
+                    steps.push(Step::Map {
+                        op,
+                        buf: cur,
+                        voxels,
+                    });
                 }
                 PreOp::Gaussian { sigma_voxels } => {
                     let w = smooth::gaussian_taps(*sigma_voxels);
-                    let t = Taps { offset: taps.len(), radius: w.len() / 2 };
+                    let t = Taps {
+                        offset: taps.len(),
+                        radius: w.len() / 2,
+                    };
                     taps.extend(w);
                     for axis in 0..3 {
                         let dst = other(cur, voxels * 4);
-                        steps.push(Step::Pass { src: cur, dst, dims: p.brick.stored_dims(), axis, taps: t });
+                        steps.push(Step::Pass {
+                            src: cur,
+                            dst,
+                            dims: p.brick.stored_dims(),
+                            axis,
+                            taps: t,
+                        });
                         cur = dst;
                     }
                 }
@@ -397,12 +435,24 @@ impl PreFilter {
             }
         }
         if cur != Buf::Output {
-            steps.push(Step::Copy { src: cur, dst: Buf::Output, bytes: out_bytes });
+            steps.push(Step::Copy {
+                src: cur,
+                dst: Buf::Output,
+                bytes: out_bytes,
+            });
         }
         if works.len() > WORK.len() {
-            return Err(NodeError::new(format!("needs {} work buffers", works.len())));
+            return Err(NodeError::new(format!(
+                "needs {} work buffers",
+                works.len()
+            )));
         }
-        Ok(Chain { steps, works, taps, part: p })
+        Ok(Chain {
+            steps,
+            works,
+            taps,
+            part: p,
+        })
     }
 }
 
@@ -434,10 +484,15 @@ impl Node for PreFilter {
                 }
                 PreOp::Threshold { below } => finite("below", *below, &mut out),
                 PreOp::Clamp { low, high } => check_range(*low, *high, &mut out),
-                PreOp::Gaussian { sigma_voxels } => check_sigma("sigma_voxels", *sigma_voxels, &mut out),
+                PreOp::Gaussian { sigma_voxels } => {
+                    check_sigma("sigma_voxels", *sigma_voxels, &mut out)
+                }
                 PreOp::Downsample { factor } => {
                     if *factor == 0 || *factor > MAX_FACTOR {
-                        out.push(problem("factor", format!("{factor} must be between 1 and {MAX_FACTOR}")));
+                        out.push(problem(
+                            "factor",
+                            format!("{factor} must be between 1 and {MAX_FACTOR}"),
+                        ));
                     }
                 }
             }
@@ -469,11 +524,19 @@ impl Node for PreFilter {
         if !chain.taps.is_empty() {
             scratch.push(("taps", MemDesc::buffer_f32(chain.taps.len())));
         }
-        scratch.extend(WORK.iter().zip(works).map(|(&name, bytes)| (name, MemDesc::Buffer { bytes })));
+        scratch.extend(
+            WORK.iter()
+                .zip(works)
+                .map(|(&name, bytes)| (name, MemDesc::Buffer { bytes })),
+        );
         let coarse = self.downsamples();
         Ok(Describe {
             outputs: vec![(
-                if coarse { MemDesc::buffer_f32(chain.part.brick.stored_voxels()) } else { ctx.input(0)? },
+                if coarse {
+                    MemDesc::buffer_f32(chain.part.brick.stored_voxels())
+                } else {
+                    ctx.input(0)?
+                },
                 Stage::Setup,
             )],
             scratch,
@@ -502,15 +565,22 @@ impl Node for PreFilter {
         let mut launches = Vec::new();
         for step in &chain.steps {
             match step {
-                Step::Copy { src, dst, bytes } => launches.push(Cmd::Copy(res(*src), res(*dst), *bytes)),
+                Step::Copy { src, dst, bytes } => {
+                    launches.push(Cmd::Copy(res(*src), res(*dst), *bytes))
+                }
                 Step::Map { op, buf, voxels } => {
                     let (kernel, mut args) = match op {
-                        PreOp::HuToMu { mu_water_per_mm } => (&kernels::HU_TO_MU, vec![Arg::F32(*mu_water_per_mm)]),
-                        PreOp::GainOffset { gain, offset } => {
-                            (&kernels::GAIN_OFFSET, vec![Arg::F32(*gain), Arg::F32(*offset)])
+                        PreOp::HuToMu { mu_water_per_mm } => {
+                            (&kernels::HU_TO_MU, vec![Arg::F32(*mu_water_per_mm)])
                         }
+                        PreOp::GainOffset { gain, offset } => (
+                            &kernels::GAIN_OFFSET,
+                            vec![Arg::F32(*gain), Arg::F32(*offset)],
+                        ),
                         PreOp::Threshold { below } => (&kernels::THRESHOLD, vec![Arg::F32(*below)]),
-                        PreOp::Clamp { low, high } => (&kernels::CLAMP_RANGE, vec![Arg::F32(*low), Arg::F32(*high)]),
+                        PreOp::Clamp { low, high } => {
+                            (&kernels::CLAMP_RANGE, vec![Arg::F32(*low), Arg::F32(*high)])
+                        }
                         PreOp::Gaussian { .. } | PreOp::Downsample { .. } => {
                             return Err(NodeError::new("not an element-wise op"));
                         }
@@ -519,7 +589,13 @@ impl Node for PreFilter {
                     full.append(&mut args);
                     launches.push(Cmd::Launch(kernel, full, linear_global(*voxels), WG));
                 }
-                Step::Pass { src, dst, dims, axis, taps: t } => {
+                Step::Pass {
+                    src,
+                    dst,
+                    dims,
+                    axis,
+                    taps: t,
+                } => {
                     let taps = taps.ok_or_else(|| NodeError::new("taps missing"))?;
                     launches.push(Cmd::Launch(
                         &kernels::GAUSS3D_PASS,
@@ -535,7 +611,14 @@ impl Node for PreFilter {
                         None,
                     ));
                 }
-                Step::Down { src, dst, fine_dims, coarse_dims, base, factor } => launches.push(Cmd::Launch(
+                Step::Down {
+                    src,
+                    dst,
+                    fine_dims,
+                    coarse_dims,
+                    base,
+                    factor,
+                } => launches.push(Cmd::Launch(
                     &kernels::DOWNSAMPLE3D,
                     vec![
                         Arg::Read(res(*src)),
@@ -552,7 +635,9 @@ impl Node for PreFilter {
         for c in launches {
             match c {
                 Cmd::Copy(src, dst, bytes) => ctx.copy(src, dst, bytes),
-                Cmd::Launch(kernel, args, global, local) => ctx.launch(kernel, vec![], args, global, local),
+                Cmd::Launch(kernel, args, global, local) => {
+                    ctx.launch(kernel, vec![], args, global, local)
+                }
             }
         }
         Ok(())
@@ -562,7 +647,12 @@ impl Node for PreFilter {
 /// A command resolved to resources, before it is recorded.
 enum Cmd {
     Copy(ResourceId, ResourceId, usize),
-    Launch(&'static drr_engine::KernelDef, Vec<Arg>, [usize; 3], Option<[usize; 3]>),
+    Launch(
+        &'static drr_engine::KernelDef,
+        Vec<Arg>,
+        [usize; 3],
+        Option<[usize; 3]>,
+    ),
 }
 
 impl PostFilter {
@@ -624,7 +714,9 @@ impl Node for PostFilter {
     }
     fn record_frame(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
         let src = ctx.input(0);
-        let mut rect = *ctx.meta::<TileRect>(src).ok_or_else(|| NodeError::new("tile without a rectangle"))?;
+        let mut rect = *ctx
+            .meta::<TileRect>(src)
+            .ok_or_else(|| NodeError::new("tile without a rectangle"))?;
         let bytes = ctx.valid_bytes(src);
         let dst = working(ctx, bytes);
         if bytes / 4 == 0 || rect.is_empty() {
@@ -637,9 +729,13 @@ impl Node for PostFilter {
         let mut gaussians = at.into_iter();
         for op in &self.ops {
             match op {
-                PostOp::GainOffset { gain, offset } => gain_offset(ctx, dst, rect.pixels(), *gain, *offset),
+                PostOp::GainOffset { gain, offset } => {
+                    gain_offset(ctx, dst, rect.pixels(), *gain, *offset)
+                }
                 PostOp::Gaussian2D { .. } => {
-                    let t = gaussians.next().ok_or_else(|| NodeError::new("taps missing"))?;
+                    let t = gaussians
+                        .next()
+                        .ok_or_else(|| NodeError::new("taps missing"))?;
                     let bufs = (dst, ctx.scratch(1), ctx.scratch(0));
                     rect = gaussian2d(ctx, bufs, rect, t, detector)?;
                 }
@@ -681,12 +777,18 @@ impl Node for GlobalFilter {
                     finite("low", *low, &mut out);
                     finite("high", *high, &mut out);
                     if high.partial_cmp(low) != Some(std::cmp::Ordering::Greater) {
-                        out.push(problem("high", format!("window high {high} must be above low {low}")));
+                        out.push(problem(
+                            "high",
+                            format!("window high {high} must be above low {low}"),
+                        ));
                     }
                 }
                 GlobalOp::WindowLevel { window, level } => {
                     if !(window.is_finite() && *window > 0.0) {
-                        out.push(problem("window", format!("{window} must be greater than 0")));
+                        out.push(problem(
+                            "window",
+                            format!("{window} must be greater than 0"),
+                        ));
                     }
                     finite("level", *level, &mut out);
                 }
@@ -696,7 +798,10 @@ impl Node for GlobalFilter {
                     }
                 }
                 GlobalOp::Gaussian2D { sigma_px } => check_sigma("sigma_px", *sigma_px, &mut out),
-                GlobalOp::BeerLambert | GlobalOp::Invert | GlobalOp::Window16Auto | GlobalOp::Normalise => {}
+                GlobalOp::BeerLambert
+                | GlobalOp::Invert
+                | GlobalOp::Window16Auto
+                | GlobalOp::Normalise => {}
             }
         }
         out
@@ -715,7 +820,12 @@ impl Node for GlobalFilter {
             scratch.push(("taps", MemDesc::buffer_f32(taps.len())));
             scratch.push(("blur", image));
         }
-        Ok(Describe { outputs: vec![(image, Stage::Frame)], scratch, in_place: Some(0), ..Describe::default() })
+        Ok(Describe {
+            outputs: vec![(image, Stage::Frame)],
+            scratch,
+            in_place: Some(0),
+            ..Describe::default()
+        })
     }
     fn record_setup(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
         let (taps, _) = tap_table(self.sigmas());
@@ -726,7 +836,9 @@ impl Node for GlobalFilter {
     }
     fn record_frame(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
         let (src, limits) = (ctx.input(0), ctx.scratch(0));
-        let mut meta = *ctx.meta::<ImageMeta>(src).ok_or_else(|| NodeError::new("image without a shape"))?;
+        let mut meta = *ctx
+            .meta::<ImageMeta>(src)
+            .ok_or_else(|| NodeError::new("image without a shape"))?;
         let n = meta.rows * meta.cols;
         let dst = working(ctx, n * 4);
         let (_, at) = tap_table(self.sigmas());
@@ -753,36 +865,63 @@ impl Node for GlobalFilter {
                 }
                 GlobalOp::GainOffset { gain, offset } => {
                     meta.kind = ImageKind::Other;
-                    (&kernels::GAIN_OFFSET, vec![Arg::F32(*gain), Arg::F32(*offset)], vec![])
+                    (
+                        &kernels::GAIN_OFFSET,
+                        vec![Arg::F32(*gain), Arg::F32(*offset)],
+                        vec![],
+                    )
                 }
                 GlobalOp::Window16 { low, high } => {
                     meta.kind = ImageKind::Display16;
                     meta.window = Some((*low, *high));
-                    (&kernels::WINDOW16, vec![Arg::F32(*low), Arg::F32(*high), Arg::Read(limits)], vec![])
+                    (
+                        &kernels::WINDOW16,
+                        vec![Arg::F32(*low), Arg::F32(*high), Arg::Read(limits)],
+                        vec![],
+                    )
                 }
                 GlobalOp::Window16Auto => {
                     min_max(ctx);
                     meta.kind = ImageKind::Display16;
                     meta.window = None;
-                    (&kernels::WINDOW16, vec![Arg::F32(0.0), Arg::F32(1.0), Arg::Read(limits)], auto())
+                    (
+                        &kernels::WINDOW16,
+                        vec![Arg::F32(0.0), Arg::F32(1.0), Arg::Read(limits)],
+                        auto(),
+                    )
                 }
                 GlobalOp::WindowLevel { window, level } => {
                     meta.kind = ImageKind::Other;
                     let low = level - 0.5 * window;
-                    (&kernels::UNIT_WINDOW, vec![Arg::F32(low), Arg::F32(*window), Arg::Read(limits)], vec![])
+                    (
+                        &kernels::UNIT_WINDOW,
+                        vec![Arg::F32(low), Arg::F32(*window), Arg::Read(limits)],
+                        vec![],
+                    )
                 }
                 GlobalOp::Normalise => {
                     min_max(ctx);
                     meta.kind = ImageKind::Other;
-                    (&kernels::UNIT_WINDOW, vec![Arg::F32(0.0), Arg::F32(1.0), Arg::Read(limits)], auto())
+                    (
+                        &kernels::UNIT_WINDOW,
+                        vec![Arg::F32(0.0), Arg::F32(1.0), Arg::Read(limits)],
+                        auto(),
+                    )
                 }
                 GlobalOp::Gamma { gamma } => {
                     meta.kind = ImageKind::Other;
                     (&kernels::GAMMA_CURVE, vec![Arg::F32(*gamma)], vec![])
                 }
                 GlobalOp::Gaussian2D { .. } => {
-                    let t = gaussians.next().ok_or_else(|| NodeError::new("taps missing"))?;
-                    let whole = TileRect { row0: 0, col0: 0, rows: meta.rows, cols: meta.cols };
+                    let t = gaussians
+                        .next()
+                        .ok_or_else(|| NodeError::new("taps missing"))?;
+                    let whole = TileRect {
+                        row0: 0,
+                        col0: 0,
+                        rows: meta.rows,
+                        cols: meta.cols,
+                    };
                     let bufs = (dst, ctx.scratch(2), ctx.scratch(1));
                     gaussian2d(ctx, bufs, whole, t, [meta.rows, meta.cols])?;
                     meta.kind = ImageKind::Other;

@@ -44,7 +44,12 @@ impl Solid {
     /// The solid blocks of a brick from its per-block minima (`block_min` in guard.cl) and
     /// occupancy maxima; None when the brick has a negative (or NaN) voxel, where values along
     /// a ray may cancel. `storage` sets how small a value survives as nonzero.
-    pub fn find(block_min: &[f32], occupancy: &[f32], blocks: [usize; 3], storage: Storage) -> Option<Solid> {
+    pub fn find(
+        block_min: &[f32],
+        occupancy: &[f32],
+        blocks: [usize; 3],
+        storage: Storage,
+    ) -> Option<Solid> {
         let n: usize = blocks.iter().product();
         let (mins, occ) = (block_min.get(..n)?, occupancy.get(..n)?);
         if mins.iter().any(|v| v.is_nan() || *v < 0.0) {
@@ -59,9 +64,21 @@ impl Solid {
         };
         let solid: Vec<([usize; 3], f32)> = (0..n)
             .filter(|&i| mins[i] > floor && mins[i].is_finite())
-            .map(|i| ([i % blocks[0], i / blocks[0] % blocks[1], i / (blocks[0] * blocks[1])], mins[i]))
+            .map(|i| {
+                (
+                    [
+                        i % blocks[0],
+                        i / blocks[0] % blocks[1],
+                        i / (blocks[0] * blocks[1]),
+                    ],
+                    mins[i],
+                )
+            })
             .collect();
-        (!solid.is_empty()).then_some(Solid { blocks: solid, max_value: largest })
+        (!solid.is_empty()).then_some(Solid {
+            blocks: solid,
+            max_value: largest,
+        })
     }
 }
 
@@ -89,7 +106,9 @@ pub fn witnesses(
 ) -> Vec<Witness> {
     let (grid, brick, shift) = (&part.grid, &part.brick, OCC_SHIFT);
     let mut out: Vec<Witness> = Vec::new();
-    let Some((world, to_index)) = view.grid_transforms(grid) else { return out };
+    let Some((world, to_index)) = view.grid_transforms(grid) else {
+        return out;
+    };
     let proj = &view.projection;
     let (lo, hi) = brick.region(model);
     let step_mm = (step_voxels as f64 * grid.min_spacing_mm()) as f32 as f64;
@@ -103,7 +122,8 @@ pub fn witnesses(
         let mut e_hi = [0f64; 3];
         for a in 0..3 {
             let g0 = (brick.stored_start[a] + (b[a] << shift)) as f64;
-            let g1 = (brick.stored_start[a] + (b[a] << shift) + (1 << shift)).min(brick.stored_end[a] - 1) as f64;
+            let g1 = (brick.stored_start[a] + (b[a] << shift) + (1 << shift))
+                .min(brick.stored_end[a] - 1) as f64;
             e_lo[a] = g0.max(lo[a] as f64) + MARGIN_VOXELS;
             e_hi[a] = g1.min(hi[a] as f64) - MARGIN_VOXELS;
         }
@@ -111,7 +131,9 @@ pub fn witnesses(
             continue;
         }
         let centre = [0, 1, 2].map(|a| (e_lo[a] + e_hi[a]) / 2.0);
-        let Some((r, c)) = proj.project(world.apply(centre)) else { continue };
+        let Some((r, c)) = proj.project(world.apply(centre)) else {
+            continue;
+        };
         let (r, c) = (r.round(), c.round());
         let inside = r >= rect.row0 as f64
             && c >= rect.col0 as f64
@@ -149,7 +171,13 @@ pub fn witnesses(
             Model::Trilinear | Model::Nearest => chord_mm > step_mm * 1.01 + 1e-9,
         };
         if enough {
-            out.push(Witness { row: r as usize, col: c as usize, block: b, min_value, chord_mm });
+            out.push(Witness {
+                row: r as usize,
+                col: c as usize,
+                block: b,
+                min_value,
+                chord_mm,
+            });
         }
     }
     out
@@ -189,7 +217,10 @@ impl TileWitnesses {
         let pixels = &tile[..rect.pixels().min(tile.len())];
         // An infinite bound (a brick whose largest line integral overflows f32) lets inf through:
         // later steps refuse it or take exp(-inf) = 0.
-        if let Some(i) = pixels.iter().position(|v| v.is_nan() || v.abs() > self.bound) {
+        if let Some(i) = pixels
+            .iter()
+            .position(|v| v.is_nan() || v.abs() > self.bound)
+        {
             return Err(format!(
                 "implausible tile: pixel (row {}, col {}) of brick {}'s tile is {:e}, beyond the largest line \
                  integral through the brick ({:e}: its largest value over its diagonal). The march did not run \
@@ -202,7 +233,11 @@ impl TileWitnesses {
             ));
         }
         let at = |w: &Witness| (w.row - rect.row0) * rect.cols + (w.col - rect.col0);
-        let Some(w) = self.witnesses.iter().find(|w| tile.get(at(w)).is_some_and(|v| *v == 0.0)) else {
+        let Some(w) = self
+            .witnesses
+            .iter()
+            .find(|w| tile.get(at(w)).is_some_and(|v| *v == 0.0))
+        else {
             return Ok(());
         };
         let zeros = pixels.iter().filter(|v| **v == 0.0).count();
@@ -224,9 +259,25 @@ mod tests {
     use super::*;
 
     fn tiles(bound: f32) -> TileWitnesses {
-        let rect = TileRect { row0: 10, col0: 20, rows: 2, cols: 3 };
-        let witnesses = vec![Witness { row: 11, col: 21, block: [0; 3], min_value: 1.0, chord_mm: 2.0 }];
-        TileWitnesses { brick: 0, rect, witnesses, bound }
+        let rect = TileRect {
+            row0: 10,
+            col0: 20,
+            rows: 2,
+            cols: 3,
+        };
+        let witnesses = vec![Witness {
+            row: 11,
+            col: 21,
+            block: [0; 3],
+            min_value: 1.0,
+            chord_mm: 2.0,
+        }];
+        TileWitnesses {
+            brick: 0,
+            rect,
+            witnesses,
+            bound,
+        }
     }
 
     #[test]
@@ -236,9 +287,16 @@ mod tests {
         let e = t.check(&[0.0, 0.0, 0.0, 0.0, 0.0, 1.0]).unwrap_err();
         assert!(e.starts_with("silent zeros: pixel (row 11, col 21)"), "{e}");
         let e = t.check(&[0.0, 0.0, 5.1, 0.0, 1.0, 0.0]).unwrap_err();
-        assert!(e.starts_with("implausible tile: pixel (row 10, col 22)"), "{e}");
+        assert!(
+            e.starts_with("implausible tile: pixel (row 10, col 22)"),
+            "{e}"
+        );
         for bad in [f32::NAN, f32::INFINITY, -6.0] {
-            assert!(t.check(&[0.0, 0.0, 0.0, bad, 1.0, 0.0]).unwrap_err().starts_with("implausible"));
+            assert!(
+                t.check(&[0.0, 0.0, 0.0, bad, 1.0, 0.0])
+                    .unwrap_err()
+                    .starts_with("implausible")
+            );
         }
         // A brick whose line integrals overflow: inf is what it renders, NaN never.
         let t = tiles(f32::INFINITY);

@@ -6,8 +6,8 @@
 
 use drr_engine::record::AfterSetupCtx;
 use drr_engine::{
-    Arg, Describe, DescribeCtx, DeviceInfo, DeviceKind, ImageFormat, MemDesc, Node, NodeError, ParamProblem, Port,
-    RecordCtx, Stage,
+    Arg, Describe, DescribeCtx, DeviceInfo, DeviceKind, ImageFormat, MemDesc, Node, NodeError,
+    ParamProblem, Port, RecordCtx, Stage,
 };
 use serde::{Deserialize, Serialize};
 
@@ -137,7 +137,13 @@ pub fn march_args(
             let m = (dot(sub(centre_w, s), normal) / along).max(1e-6);
             let a00_w = add(s, scale(sub(p00, s), m));
             let d00 = to_index.linear(sub(a00_w, s));
-            (f4(d00, 1.0), a00_w, scale(proj.col_step_in_world, m), scale(proj.row_step_in_world, m), 1.0 / m - 1.0)
+            (
+                f4(d00, 1.0),
+                a00_w,
+                scale(proj.col_step_in_world, m),
+                scale(proj.row_step_in_world, m),
+                1.0 / m - 1.0,
+            )
         }
         Source::Direction(u) => {
             let across = dot(u, normal);
@@ -174,11 +180,21 @@ pub fn march_args(
         mx: f4(world.m[0], 0.0),
         my: f4(world.m[1], 0.0),
         mz: f4(world.m[2], 0.0),
-        rect: [rect.row0 as i32, rect.col0 as i32, rect.rows as i32, rect.cols as i32],
+        rect: [
+            rect.row0 as i32,
+            rect.col0 as i32,
+            rect.rows as i32,
+            rect.cols as i32,
+        ],
         step_mm: (step_voxels as f64 * grid.min_spacing_mm()) as f32,
         centre: f4(centre, 0.0),
         // Anchors farther from the centre than the volume's diagonal move nearer (reanchor).
-        trange: [-1.0, t_det as f32, vd.iter().map(|&n| (n * n) as f32).sum(), 0.0],
+        trange: [
+            -1.0,
+            t_det as f32,
+            vd.iter().map(|&n| (n * n) as f32).sum(),
+            0.0,
+        ],
         core_lo: i4(cs, 0),
         core_hi: i4(ce, 0),
         blocks: i4(nb, OCC_SHIFT as i32),
@@ -190,12 +206,28 @@ pub fn march_args(
 /// front of the source. None when the brick projects off the detector.
 pub fn tile_rect(grid: &Grid, brick: &Brick, model: Model, view: &View) -> Option<TileRect> {
     let proj = &view.projection;
-    let full = TileRect { row0: 0, col0: 0, rows: proj.rows, cols: proj.cols };
+    let full = TileRect {
+        row0: 0,
+        col0: 0,
+        rows: proj.rows,
+        cols: proj.cols,
+    };
     let (lo, hi) = brick.region(model);
     let (world, _) = view.grid_transforms(grid)?;
-    let (mut rmin, mut rmax, mut cmin, mut cmax) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+    let (mut rmin, mut rmax, mut cmin, mut cmax) = (
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+    );
     for corner in 0..8 {
-        let p = [0, 1, 2].map(|a| if corner >> a & 1 == 1 { hi[a] as f64 } else { lo[a] as f64 });
+        let p = [0, 1, 2].map(|a| {
+            if corner >> a & 1 == 1 {
+                hi[a] as f64
+            } else {
+                lo[a] as f64
+            }
+        });
         match proj.project(world.apply(p)) {
             Some((r, c)) if r.is_finite() && c.is_finite() => {
                 rmin = rmin.min(r);
@@ -213,7 +245,12 @@ pub fn tile_rect(grid: &Grid, brick: &Brick, model: Model, view: &View) -> Optio
     if r1 < r0 || c1 < c0 {
         return None;
     }
-    Some(TileRect { row0: r0 as usize, col0: c0 as usize, rows: (r1 - r0) as usize + 1, cols: (c1 - c0) as usize + 1 })
+    Some(TileRect {
+        row0: r0 as usize,
+        col0: c0 as usize,
+        rows: (r1 - r0) as usize + 1,
+        cols: (c1 - c0) as usize + 1,
+    })
 }
 
 /// Scratch descriptions, and the indices of the converted brick and of the image.
@@ -222,18 +259,24 @@ type ScratchLayout = (Vec<(&'static str, MemDesc)>, Option<usize>, Option<usize>
 impl RayMarch {
     /// Image sampling where the device has hardware for it; buffers otherwise (and always when
     /// streaming, where slots are reused by bricks of different sizes).
-    pub fn use_image(&self, device: Option<&DeviceInfo>, brick: &Brick, streaming: bool) -> Result<bool, NodeError> {
+    pub fn use_image(
+        &self,
+        device: Option<&DeviceInfo>,
+        brick: &Brick,
+        streaming: bool,
+    ) -> Result<bool, NodeError> {
         let Some(d) = device else { return Ok(false) };
         let dims = brick.stored_dims();
         // PoCL 3.1 reads garbage from one-channel half images.
-        let pocl_half = self.storage == Storage::F16 && d.platform.contains("Portable Computing Language");
+        let pocl_half =
+            self.storage == Storage::F16 && d.platform.contains("Portable Computing Language");
         let fits = d.image_support && (0..3).all(|a| dims[a] <= d.image3d_max[a]) && !pocl_half;
         match self.sampler {
             Sampler::Buffer => Ok(false),
             Sampler::Auto => Ok(fits && d.kind == DeviceKind::Gpu && !streaming),
-            Sampler::Image if streaming => {
-                Err(NodeError::new("sampler Image cannot be used while streaming bricks; use Auto or Buffer"))
-            }
+            Sampler::Image if streaming => Err(NodeError::new(
+                "sampler Image cannot be used while streaming bricks; use Auto or Buffer",
+            )),
             Sampler::Image if fits => Ok(true),
             Sampler::Image => Err(NodeError::new(format!(
                 "sampler Image: {} cannot hold a {dims:?} 3D image (max {:?}, image support {})",
@@ -246,7 +289,12 @@ impl RayMarch {
 
     /// Scratch resources: occupancy, the int16 scale, then (if used) the converted brick and the
     /// image, with their indices.
-    fn scratch(&self, device: Option<&DeviceInfo>, b: &Brick, streaming: bool) -> Result<ScratchLayout, NodeError> {
+    fn scratch(
+        &self,
+        device: Option<&DeviceInfo>,
+        b: &Brick,
+        streaming: bool,
+    ) -> Result<ScratchLayout, NodeError> {
         let nb = blocks(b.stored_dims());
         let n: usize = nb.iter().product();
         let mut v = vec![
@@ -261,11 +309,22 @@ impl RayMarch {
             v.push(("block_min", MemDesc::buffer_f32(n)));
         }
         let stored = (self.storage != Storage::F32).then(|| {
-            v.push(("stored", MemDesc::Buffer { bytes: b.stored_voxels() * self.storage.bytes() }));
+            v.push((
+                "stored",
+                MemDesc::Buffer {
+                    bytes: b.stored_voxels() * self.storage.bytes(),
+                },
+            ));
             v.len() - 1
         });
         let image = self.use_image(device, b, streaming)?.then(|| {
-            v.push(("volume", MemDesc::Image3d { dims: b.stored_dims(), format: self.storage.image_format() }));
+            v.push((
+                "volume",
+                MemDesc::Image3d {
+                    dims: b.stored_dims(),
+                    format: self.storage.image_format(),
+                },
+            ));
             v.len() - 1
         });
         Ok((v, stored, image))
@@ -294,11 +353,17 @@ impl Node for RayMarch {
     fn check(&self) -> Vec<ParamProblem> {
         let mut out = Vec::new();
         if !(self.step_voxels.is_finite() && self.step_voxels > 0.0) {
-            out.push(problem("step_voxels", format!("{} must be greater than 0", self.step_voxels)));
+            out.push(problem(
+                "step_voxels",
+                format!("{} must be greater than 0", self.step_voxels),
+            ));
         } else if self.step_voxels > 100.0 {
             out.push(problem(
                 "step_voxels",
-                format!("{} voxels skips nearly everything; use at most 100", self.step_voxels),
+                format!(
+                    "{} voxels skips nearly everything; use at most 100",
+                    self.step_voxels
+                ),
             ));
         }
         out
@@ -317,7 +382,11 @@ impl Node for RayMarch {
         Ok(Describe {
             outputs: vec![(MemDesc::buffer_f32(rows * cols), Stage::Frame)],
             scratch,
-            host_scratch: if ctx.streaming { vec![] } else { vec![("occupancy", occ), ("block_min", occ)] },
+            host_scratch: if ctx.streaming {
+                vec![]
+            } else {
+                vec![("occupancy", occ), ("block_min", occ)]
+            },
             setup_only_inputs: if converted { vec![0] } else { vec![] },
             ..Describe::default()
         })
@@ -347,7 +416,13 @@ impl Node for RayMarch {
             ctx.launch(
                 &kernels::OCC_DISTANCE,
                 vec![],
-                vec![Arg::Read(src), Arg::Write(dst), Arg::I32x4(i4(nb, 0)), Arg::I32(axis), Arg::I32(axis)],
+                vec![
+                    Arg::Read(src),
+                    Arg::Write(dst),
+                    Arg::I32x4(i4(nb, 0)),
+                    Arg::I32(axis),
+                    Arg::I32(axis),
+                ],
                 nb,
                 None,
             );
@@ -378,14 +453,23 @@ impl Node for RayMarch {
             ctx.launch(
                 &kernels::ABS_MAX,
                 vec![],
-                vec![Arg::Read(ctx.scratch(0)), Arg::U32(nblocks as u32), Arg::Write(q)],
+                vec![
+                    Arg::Read(ctx.scratch(0)),
+                    Arg::U32(nblocks as u32),
+                    Arg::Write(q),
+                ],
                 [1, 1, 1],
                 None,
             );
             ctx.launch(
                 &kernels::QUANTIZE,
                 vec![("STORAGE", self.storage.define().to_string())],
-                vec![Arg::Read(src), Arg::Write(dst), Arg::U32(n as u32), Arg::Read(q)],
+                vec![
+                    Arg::Read(src),
+                    Arg::Write(dst),
+                    Arg::U32(n as u32),
+                    Arg::Read(q),
+                ],
                 [n.max(1), 1, 1],
                 Some([256, 1, 1]),
             );
@@ -399,11 +483,16 @@ impl Node for RayMarch {
 
     fn after_setup(&self, ctx: &mut AfterSetupCtx<'_>) -> Result<(), NodeError> {
         let bytes = ctx.read_host_scratch(0)?;
-        let occ: &[f32] = bytemuck::try_cast_slice(&bytes).map_err(|e| NodeError::new(e.to_string()))?;
-        let o = Occupancy { occupied_blocks: occ.iter().filter(|&&v| v > 0.0).count(), blocks: occ.len() };
+        let occ: &[f32] =
+            bytemuck::try_cast_slice(&bytes).map_err(|e| NodeError::new(e.to_string()))?;
+        let o = Occupancy {
+            occupied_blocks: occ.iter().filter(|&&v| v > 0.0).count(),
+            blocks: occ.len(),
+        };
         ctx.set_meta(ctx.scratch(0), 0, o);
         let mins = ctx.read_host_scratch(1)?;
-        let mins: &[f32] = bytemuck::try_cast_slice(&mins).map_err(|e| NodeError::new(e.to_string()))?;
+        let mins: &[f32] =
+            bytemuck::try_cast_slice(&mins).map_err(|e| NodeError::new(e.to_string()))?;
         let nb = blocks(ctx.part_info::<BrickPart>()?.brick.stored_dims());
         if let Some(solid) = Solid::find(mins, occ, nb, self.storage) {
             ctx.set_meta(ctx.scratch(4), 0, solid);
@@ -415,10 +504,14 @@ impl Node for RayMarch {
         if ctx.streaming() {
             return Ok(());
         }
-        let Some(w) = ctx.meta::<TileWitnesses>(ctx.host_scratch(1)) else { return Ok(()) };
-        let checked = ctx.host_copy(ctx.output(0), |bytes| match bytemuck::try_cast_slice::<u8, f32>(bytes) {
-            Ok(tile) => w.check(tile),
-            Err(e) => Err(e.to_string()),
+        let Some(w) = ctx.meta::<TileWitnesses>(ctx.host_scratch(1)) else {
+            return Ok(());
+        };
+        let checked = ctx.host_copy(ctx.output(0), |bytes| {
+            match bytemuck::try_cast_slice::<u8, f32>(bytes) {
+                Ok(tile) => w.check(tile),
+                Err(e) => Err(e.to_string()),
+            }
         });
         checked.unwrap_or(Ok(())).map_err(NodeError::new)
     }
@@ -437,8 +530,14 @@ impl Node for RayMarch {
             )));
         }
         // Nothing to draw: an empty brick, or one the view misses.
-        let empty = ctx.meta::<Occupancy>(ctx.scratch(0)).is_some_and(|o| o.empty());
-        let args = if empty { None } else { march_args(&part.grid, b, self.model, self.step_voxels, view) };
+        let empty = ctx
+            .meta::<Occupancy>(ctx.scratch(0))
+            .is_some_and(|o| o.empty());
+        let args = if empty {
+            None
+        } else {
+            march_args(&part.grid, b, self.model, self.step_voxels, view)
+        };
         let Some(a) = args else {
             ctx.set_meta(tile, 0, TileRect::EMPTY);
             return Ok(());
@@ -458,14 +557,31 @@ impl Node for RayMarch {
         // CPUs accumulate in double: one dependent add per sample instead of Kahan's four; they
         // march eight pixels in SIMD lanes. DRR_MARCH_ACC=kahan gives them the GPUs' path, so
         // that PoCL can test it (tests/extremes.rs).
-        let acc_double = ctx.device().is_some_and(|d| d.kind == DeviceKind::Cpu && d.fp64) && !kahan_forced();
+        let acc_double = ctx
+            .device()
+            .is_some_and(|d| d.kind == DeviceKind::Cpu && d.fp64)
+            && !kahan_forced();
         let lanes = acc_double && !image;
         let (kernel, global, local) = if lanes {
-            (&kernels::MARCH_LANES, [rect.cols.div_ceil(8), rect.rows, 1], Some([4, 8, 1]))
+            (
+                &kernels::MARCH_LANES,
+                [rect.cols.div_ceil(8), rect.rows, 1],
+                Some([4, 8, 1]),
+            )
         } else {
-            (&kernels::MARCH, [rect.cols, rect.rows, 1], Some([16, 16, 1]))
+            (
+                &kernels::MARCH,
+                [rect.cols, rect.rows, 1],
+                Some([16, 16, 1]),
+            )
         };
-        let idx64 = a.dims.iter().take(3).map(|&d| d.max(0) as u64).product::<u64>() >= 1 << 31;
+        let idx64 = a
+            .dims
+            .iter()
+            .take(3)
+            .map(|&d| d.max(0) as u64)
+            .product::<u64>()
+            >= 1 << 31;
         ctx.launch(
             kernel,
             vec![
@@ -504,12 +620,29 @@ impl Node for RayMarch {
         );
         ctx.set_meta(tile, rect.pixels() * 4, rect);
         // Pixels that cannot be zero, checked once the frame is done (see guard.rs).
-        let solid = if ctx.streaming() { None } else { ctx.meta::<Solid>(ctx.scratch(4)) };
+        let solid = if ctx.streaming() {
+            None
+        } else {
+            ctx.meta::<Solid>(ctx.scratch(4))
+        };
         if let Some(solid) = solid {
             let w = witnesses(part, self.model, self.step_voxels, view, rect, solid);
-            let step = if self.model == Model::Exact { 0.0 } else { self.step_voxels };
+            let step = if self.model == Model::Exact {
+                0.0
+            } else {
+                self.step_voxels
+            };
             let bound = tile_bound(part, solid.max_value, step);
-            ctx.set_meta(ctx.host_scratch(1), 0, TileWitnesses { brick: b.index, rect, witnesses: w, bound });
+            ctx.set_meta(
+                ctx.host_scratch(1),
+                0,
+                TileWitnesses {
+                    brick: b.index,
+                    rect,
+                    witnesses: w,
+                    bound,
+                },
+            );
         }
         Ok(())
     }

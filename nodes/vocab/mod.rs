@@ -15,7 +15,8 @@ use std::sync::Arc;
 use drr_engine::node::{DeviceSelector, PlacementRequest, Split};
 use drr_engine::record::AfterSetupCtx;
 use drr_engine::{
-    Describe, DescribeCtx, DeviceKind, Node, NodeError, ParamProblem, Port, PortKind, RecordCtx, SplitCtx, port,
+    Describe, DescribeCtx, DeviceKind, Node, NodeError, ParamProblem, Port, PortKind, RecordCtx,
+    SplitCtx, port,
 };
 use serde::{Deserialize, Serialize};
 
@@ -44,7 +45,10 @@ pub struct View {
 
 impl View {
     pub fn new(projection: Projection) -> View {
-        View { projection, world_from_volume: Affine::IDENTITY }
+        View {
+            projection,
+            world_from_volume: Affine::IDENTITY,
+        }
     }
 
     /// Voxel index -> world for this view's pose, and its inverse.
@@ -69,7 +73,12 @@ pub struct TileRect {
 }
 
 impl TileRect {
-    pub const EMPTY: TileRect = TileRect { row0: 0, col0: 0, rows: 0, cols: 0 };
+    pub const EMPTY: TileRect = TileRect {
+        row0: 0,
+        col0: 0,
+        rows: 0,
+        cols: 0,
+    };
     pub fn is_empty(&self) -> bool {
         self.rows == 0 || self.cols == 0
     }
@@ -206,7 +215,10 @@ pub(crate) const IMAGE_IN: &[Port] = &[port("image", PortKind::Image)];
 pub(crate) const IMAGE_OUT: &[Port] = &[port("image", PortKind::Image)];
 
 pub(crate) fn problem(field: &'static str, message: impl Into<String>) -> ParamProblem {
-    ParamProblem { field, message: message.into() }
+    ParamProblem {
+        field,
+        message: message.into(),
+    }
 }
 
 pub(crate) fn finite(field: &'static str, v: f32, out: &mut Vec<ParamProblem>) {
@@ -222,5 +234,6 @@ pub(crate) fn linear_global(n: usize) -> [usize; 3] {
 
 /// The scene of a DRR session, or a clear error.
 pub(crate) fn scene(v: &drr_engine::plan::Scene) -> Result<&Scene, NodeError> {
-    v.downcast_ref::<Scene>().ok_or_else(|| NodeError::new("the scene is not a DRR scene"))
+    v.downcast_ref::<Scene>()
+        .ok_or_else(|| NodeError::new("the scene is not a DRR scene"))
 }

@@ -24,11 +24,26 @@ pub fn volume(
             }
         }
     }
-    Arc::new(Volume::new(dims, spacing_mm, origin_mm, Volume::identity_direction(), Units::MuPerMm, data).unwrap())
+    Arc::new(
+        Volume::new(
+            dims,
+            spacing_mm,
+            origin_mm,
+            Volume::identity_direction(),
+            Units::MuPerMm,
+            data,
+        )
+        .unwrap(),
+    )
 }
 
 /// Graph text for a plain march: `bricks` bricks per device, no filters.
-pub fn march_graph(model: &str, step_voxels: f32, bricks_per_device: usize, sampler: &str) -> String {
+pub fn march_graph(
+    model: &str,
+    step_voxels: f32,
+    bricks_per_device: usize,
+    sampler: &str,
+) -> String {
     format!(
         r#"(version: 1, nodes: {{
             "split": Decompose(bricks_per_device: {bricks_per_device}),
@@ -38,14 +53,23 @@ pub fn march_graph(model: &str, step_voxels: f32, bricks_per_device: usize, samp
     )
 }
 
-pub fn render<B: Backend>(exec: &Executor<B>, graph: &str, volume: &Arc<Volume>, proj: &Projection) -> Image {
+pub fn render<B: Backend>(
+    exec: &Executor<B>,
+    graph: &str,
+    volume: &Arc<Volume>,
+    proj: &Projection,
+) -> Image {
     let graph = Arc::new(drr::parse_graph("test", graph).unwrap());
     let mut r = Renderer::new(exec, graph, volume.clone(), [proj.rows, proj.cols]).unwrap();
     r.render(proj).unwrap()
 }
 
 pub fn sim(n: usize) -> Executor<SimBackend> {
-    drr::open_simulated((0..n).map(|i| SimDevice::cpu(&format!("sim{i}")).context(0)).collect())
+    drr::open_simulated(
+        (0..n)
+            .map(|i| SimDevice::cpu(&format!("sim{i}")).context(0))
+            .collect(),
+    )
 }
 
 /// The OpenCL devices of this machine. A missing platform fails the test, unless
@@ -57,19 +81,31 @@ pub fn opencl() -> Option<Executor<OpenClBackend>> {
             eprintln!("skipped (DRR_SKIP_OPENCL=1): {e}");
             None
         }
-        Err(e) => panic!("no OpenCL device ({e}); install pocl-opencl-icd, or set DRR_SKIP_OPENCL=1 to skip"),
+        Err(e) => panic!(
+            "no OpenCL device ({e}); install pocl-opencl-icd, or set DRR_SKIP_OPENCL=1 to skip"
+        ),
     }
 }
 
 /// The first OpenCL device only.
 pub fn opencl_one() -> Option<Executor<OpenClBackend>> {
     opencl()?;
-    Some(Executor::new(OpenClBackend::open(&|d| d.id.0 == 0).unwrap()))
+    Some(Executor::new(
+        OpenClBackend::open(&|d| d.id.0 == 0).unwrap(),
+    ))
 }
 
 /// Parallel rays along `dir` onto a detector of rows x cols pixels of `pitch_mm`, centred at
 /// `centre` and spanned by unit vectors `u` (columns) and `v` (rows).
-pub fn parallel(dir: Vec3, centre: Vec3, u: Vec3, v: Vec3, rows: usize, cols: usize, pitch_mm: f64) -> Projection {
+pub fn parallel(
+    dir: Vec3,
+    centre: Vec3,
+    u: Vec3,
+    v: Vec3,
+    rows: usize,
+    cols: usize,
+    pitch_mm: f64,
+) -> Projection {
     let cu = (cols as f64 - 1.0) / 2.0;
     let cv = (rows as f64 - 1.0) / 2.0;
     let p00 = [0, 1, 2].map(|k| centre[k] - cu * pitch_mm * u[k] - cv * pitch_mm * v[k]);
@@ -86,5 +122,9 @@ pub fn parallel(dir: Vec3, centre: Vec3, u: Vec3, v: Vec3, rows: usize, cols: us
 /// Largest absolute difference between two images of the same shape.
 pub fn max_abs_diff(a: &Image, b: &Image) -> f32 {
     assert_eq!((a.rows, a.cols), (b.rows, b.cols));
-    a.data.iter().zip(&b.data).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    a.data
+        .iter()
+        .zip(&b.data)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
 }

@@ -20,7 +20,16 @@ pub struct Nii {
 impl Nii {
     pub fn new(dims: [usize; 3], datatype: i16, bitpix: i16) -> Nii {
         Nii {
-            dim: [3, dims[0] as i16, dims[1] as i16, dims[2] as i16, 1, 1, 1, 1],
+            dim: [
+                3,
+                dims[0] as i16,
+                dims[1] as i16,
+                dims[2] as i16,
+                1,
+                1,
+                1,
+                1,
+            ],
             datatype,
             bitpix,
             pixdim: [1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0],

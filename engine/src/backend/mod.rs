@@ -27,7 +27,11 @@ pub enum BackendError {
     #[error("device {device} lost: {detail}")]
     DeviceLost { device: String, detail: String },
     #[error("kernel {file} failed to build on {device}:\n{log}")]
-    Build { file: String, device: String, log: String },
+    Build {
+        file: String,
+        device: String,
+        log: String,
+    },
     #[error("{0}")]
     Other(String),
 }
@@ -43,11 +47,26 @@ pub enum DeviceArg<'a, M> {
 
 pub enum DeviceOp<'a, M> {
     /// `len` bytes from host memory into the start of `dst` (a whole image for images).
-    Upload { dst: &'a M, dst_desc: MemDesc, src: *const u8, len: usize },
+    Upload {
+        dst: &'a M,
+        dst_desc: MemDesc,
+        src: *const u8,
+        len: usize,
+    },
     /// The first `len` bytes of `src` into host memory.
-    Download { src: &'a M, dst: *mut u8, len: usize },
+    Download {
+        src: &'a M,
+        dst: *mut u8,
+        len: usize,
+    },
     /// Device-side copy: buffer to buffer (first `bytes`), or a buffer filling a 3D image.
-    Copy { src: &'a M, src_desc: MemDesc, dst: &'a M, dst_desc: MemDesc, bytes: usize },
+    Copy {
+        src: &'a M,
+        src_desc: MemDesc,
+        dst: &'a M,
+        dst_desc: MemDesc,
+        bytes: usize,
+    },
     Launch {
         kernel: &'static KernelDef,
         defines: &'a [(&'static str, String)],
@@ -63,7 +82,12 @@ pub trait Backend: Send + Sync + 'static {
 
     fn name(&self) -> &'static str;
     fn devices(&self) -> &[DeviceInfo];
-    fn alloc(&self, device: DeviceId, desc: &MemDesc, label: &str) -> Result<Self::Mem, BackendError>;
+    fn alloc(
+        &self,
+        device: DeviceId,
+        desc: &MemDesc,
+        label: &str,
+    ) -> Result<Self::Mem, BackendError>;
 
     /// Enqueues `op` on `device`'s `lane` after `wait` (events of the same context).
     ///
@@ -89,7 +113,9 @@ pub trait Backend: Send + Sync + 'static {
 /// Whether an injected fault naming kernel `name` applies to entry point `entry`: the entry
 /// itself and its variants `name_*` (a march runs as `march` or, on CPUs, `march_lanes`).
 pub fn fault_names_entry(name: &str, entry: &str) -> bool {
-    entry.strip_prefix(name).is_some_and(|rest| rest.is_empty() || rest.starts_with('_'))
+    entry
+        .strip_prefix(name)
+        .is_some_and(|rest| rest.is_empty() || rest.starts_with('_'))
 }
 
 /// Runs a kernel's CPU reference over memory the caller has locked, returning the work it

@@ -19,8 +19,8 @@ use opencl3::device::{
 use opencl3::event::Event;
 use opencl3::kernel::Kernel;
 use opencl3::memory::{
-    Buffer, CL_FLOAT, CL_HALF_FLOAT, CL_MEM_OBJECT_IMAGE3D, CL_MEM_READ_WRITE, CL_R, CL_RGBA, CL_SNORM_INT16,
-    CL_UNORM_INT16, ClMem, Image,
+    Buffer, CL_FLOAT, CL_HALF_FLOAT, CL_MEM_OBJECT_IMAGE3D, CL_MEM_READ_WRITE, CL_R, CL_RGBA,
+    CL_SNORM_INT16, CL_UNORM_INT16, ClMem, Image,
 };
 use opencl3::program::Program;
 use opencl3::types::{CL_NON_BLOCKING, cl_event, cl_image_desc, cl_image_format, cl_mem};
@@ -134,15 +134,21 @@ const FAULT_KEYS: &[&str] = &["device", "kernel", "after", "skip", "lost", "oom"
 impl InjectedFault {
     /// Parses `DRR_FAULT`'s syntax; the error names the bad entry.
     pub fn parse_list(text: &str) -> Result<Vec<InjectedFault>, String> {
-        text.split(';').map(str::trim).filter(|f| !f.is_empty()).map(InjectedFault::parse).collect()
+        text.split(';')
+            .map(str::trim)
+            .filter(|f| !f.is_empty())
+            .map(InjectedFault::parse)
+            .collect()
     }
 
     fn parse(text: &str) -> Result<InjectedFault, String> {
         let bad = |m: String| format!("{FAULT_ENV} fault `{text}`: {m}");
         let number = |k: &str, v: Option<&str>| {
-            v.and_then(|v| v.trim().parse::<u64>().ok()).ok_or_else(|| bad(format!("`{k}` needs a whole number")))
+            v.and_then(|v| v.trim().parse::<u64>().ok())
+                .ok_or_else(|| bad(format!("`{k}` needs a whole number")))
         };
-        let (mut device, mut kernel, mut after, mut skip, mut lost, mut oom) = (None, None, 0, false, false, None);
+        let (mut device, mut kernel, mut after, mut skip, mut lost, mut oom) =
+            (None, None, 0, false, false, None);
         for item in text.split(',').map(str::trim).filter(|i| !i.is_empty()) {
             let (k, v) = match item.split_once('=') {
                 Some((k, v)) => (k.trim(), Some(v.trim())),
@@ -151,24 +157,46 @@ impl InjectedFault {
             match k {
                 "device" => device = Some(number(k, v)? as usize),
                 "kernel" => {
-                    kernel = Some(v.filter(|v| !v.is_empty()).ok_or_else(|| bad("`kernel` needs a name".into()))?)
+                    kernel = Some(
+                        v.filter(|v| !v.is_empty())
+                            .ok_or_else(|| bad("`kernel` needs a name".into()))?,
+                    )
                 }
                 "after" => after = number(k, v)? as usize,
                 "skip" => skip = true,
                 "lost" => lost = true,
                 "oom" => oom = Some(number(k, v)?),
-                _ => return Err(bad(format!("unknown key `{k}`; keys: {}", FAULT_KEYS.join(", ")))),
+                _ => {
+                    return Err(bad(format!(
+                        "unknown key `{k}`; keys: {}",
+                        FAULT_KEYS.join(", ")
+                    )));
+                }
             }
         }
         let device = device.ok_or_else(|| bad("`device` is missing".into()))?;
         let kind = match (kernel, skip, lost, oom) {
-            (_, _, true, None) if !skip => FaultKind::Lost { entry: kernel.map(str::to_string) },
+            (_, _, true, None) if !skip => FaultKind::Lost {
+                entry: kernel.map(str::to_string),
+            },
             (None, false, false, Some(limit_bytes)) => FaultKind::OutOfMemory { limit_bytes },
-            (Some(e), true, false, None) => FaultKind::KernelSkips { entry: e.to_string() },
-            (Some(e), false, false, None) => FaultKind::KernelFails { entry: e.to_string() },
-            _ => return Err(bad("give one of `kernel=E` (with `skip` or not), `lost` or `oom=BYTES`".into())),
+            (Some(e), true, false, None) => FaultKind::KernelSkips {
+                entry: e.to_string(),
+            },
+            (Some(e), false, false, None) => FaultKind::KernelFails {
+                entry: e.to_string(),
+            },
+            _ => {
+                return Err(bad(
+                    "give one of `kernel=E` (with `skip` or not), `lost` or `oom=BYTES`".into(),
+                ));
+            }
         };
-        Ok(InjectedFault { device, kind, after })
+        Ok(InjectedFault {
+            device,
+            kind,
+            after,
+        })
     }
 }
 
@@ -183,11 +211,15 @@ fn classify(device: &str, what: &str, code: i32, text: String) -> BackendError {
     match code {
         // CL_MEM_OBJECT_ALLOCATION_FAILURE, CL_OUT_OF_RESOURCES, CL_OUT_OF_HOST_MEMORY,
         // CL_INVALID_BUFFER_SIZE, CL_INVALID_IMAGE_SIZE
-        -4 | -5 | -6 | -61 | -40 => {
-            BackendError::OutOfMemory { device: device.into(), detail: format!("{what}: {text}") }
-        }
+        -4 | -5 | -6 | -61 | -40 => BackendError::OutOfMemory {
+            device: device.into(),
+            detail: format!("{what}: {text}"),
+        },
         // CL_DEVICE_NOT_AVAILABLE
-        -2 => BackendError::DeviceLost { device: device.into(), detail: format!("{what}: {text}") },
+        -2 => BackendError::DeviceLost {
+            device: device.into(),
+            detail: format!("{what}: {text}"),
+        },
         _ => BackendError::Other(format!("{what} on {device}: {text}")),
     }
 }
@@ -274,7 +306,8 @@ impl OpenClBackend {
         faults: Vec<InjectedFault>,
     ) -> Result<OpenClBackend, BackendError> {
         let all = probe()?;
-        let platforms = opencl3::platform::get_platforms().map_err(|_| BackendError::Other(NO_RUNTIME.into()))?;
+        let platforms = opencl3::platform::get_platforms()
+            .map_err(|_| BackendError::Other(NO_RUNTIME.into()))?;
         let mut devices = Vec::new();
         let mut next_ctx = 0;
         // Probe order is platform-major, so walking the platforms again visits `all` in order.
@@ -293,8 +326,9 @@ impl OpenClBackend {
                 continue;
             }
             let context = Arc::new(
-                Context::from_devices(&selected, &[], None, ptr::null_mut())
-                    .map_err(|e| BackendError::Other(format!("creating a context on {pname}: {}", cl_error(e))))?,
+                Context::from_devices(&selected, &[], None, ptr::null_mut()).map_err(|e| {
+                    BackendError::Other(format!("creating a context on {pname}: {}", cl_error(e)))
+                })?,
             );
             let ctx_id = ContextId(next_ctx);
             next_ctx += 1;
@@ -302,15 +336,22 @@ impl OpenClBackend {
                 let device = Device::new(id);
                 let info = describe(DeviceId(devices.len()), ctx_id, &pname, &device);
                 let label = info.label();
-                let compute = make_queue(&context, &device)
-                    .map_err(|e| BackendError::Other(format!("creating a queue on {label}: {e}")))?;
-                let transfer = make_queue(&context, &device)
-                    .map_err(|e| BackendError::Other(format!("creating a queue on {label}: {e}")))?;
+                let compute = make_queue(&context, &device).map_err(|e| {
+                    BackendError::Other(format!("creating a queue on {label}: {e}"))
+                })?;
+                let transfer = make_queue(&context, &device).map_err(|e| {
+                    BackendError::Other(format!("creating a queue on {label}: {e}"))
+                })?;
                 // Correctly rounded division and square root (and no contraction, set in each
                 // kernel) make buffer kernels agree with their Rust mirrors to the last bit.
-                let strict = device.single_fp_config().unwrap_or(0) & CL_FP_CORRECTLY_ROUNDED_DIVIDE_SQRT != 0;
-                let base_options =
-                    if strict { " -cl-fp32-correctly-rounded-divide-sqrt".to_string() } else { String::new() };
+                let strict = device.single_fp_config().unwrap_or(0)
+                    & CL_FP_CORRECTLY_ROUNDED_DIVIDE_SQRT
+                    != 0;
+                let base_options = if strict {
+                    " -cl-fp32-correctly-rounded-divide-sqrt".to_string()
+                } else {
+                    String::new()
+                };
                 devices.push(ClDevice {
                     info,
                     base_options,
@@ -326,7 +367,9 @@ impl OpenClBackend {
             }
         }
         if devices.is_empty() {
-            return Err(BackendError::Other("no OpenCL device matched the selection".into()));
+            return Err(BackendError::Other(
+                "no OpenCL device matched the selection".into(),
+            ));
         }
         if let Some(f) = faults.iter().find(|f| f.device >= devices.len()) {
             return Err(BackendError::Other(format!(
@@ -336,8 +379,15 @@ impl OpenClBackend {
             )));
         }
         let infos = devices.iter().map(|d| d.info.clone()).collect();
-        let faults = faults.into_iter().map(|f| (f, AtomicUsize::new(0))).collect();
-        Ok(OpenClBackend { devices, infos, faults })
+        let faults = faults
+            .into_iter()
+            .map(|f| (f, AtomicUsize::new(0)))
+            .collect();
+        Ok(OpenClBackend {
+            devices,
+            infos,
+            faults,
+        })
     }
 
     /// Builds `kernel` with `defines` on `device` (as a launch would, cached), so build errors
@@ -382,7 +432,9 @@ impl OpenClBackend {
                         )));
                     }
                 }
-                FaultKind::KernelSkips { entry: e } => skip |= fires(&Some(e.clone())) == Some(true),
+                FaultKind::KernelSkips { entry: e } => {
+                    skip |= fires(&Some(e.clone())) == Some(true)
+                }
                 FaultKind::OutOfMemory { .. } => {}
             }
         }
@@ -426,15 +478,24 @@ impl OpenClBackend {
                 Some(p) => p.clone(),
                 None => {
                     let label = dev.info.label();
-                    let mut p = Program::create_from_source(&dev.context, &def.program.labelled()).map_err(|e| {
-                        BackendError::Other(format!("creating program {}: {}", def.program.file, cl_error(e)))
-                    })?;
+                    let mut p = Program::create_from_source(&dev.context, &def.program.labelled())
+                        .map_err(|e| {
+                            BackendError::Other(format!(
+                                "creating program {}: {}",
+                                def.program.file,
+                                cl_error(e)
+                            ))
+                        })?;
                     if let Err(e) = p.build(&[dev.device.id()], &options) {
                         let log = p.get_build_log(dev.device.id()).unwrap_or_default();
                         return Err(BackendError::Build {
                             file: def.program.file.to_string(),
                             device: format!("{label} ({})", dev.info.name),
-                            log: if log.trim().is_empty() { cl_error(e) } else { log.trim().to_string() },
+                            log: if log.trim().is_empty() {
+                                cl_error(e)
+                            } else {
+                                log.trim().to_string()
+                            },
                         });
                     }
                     let p = Arc::new(p);
@@ -443,9 +504,16 @@ impl OpenClBackend {
                 }
             }
         };
-        let k = Arc::new(Mutex::new(Kernel::create(&program, def.entry).map_err(|e| {
-            BackendError::Other(format!("kernel {} in {}: {}", def.entry, def.program.file, cl_error(e)))
-        })?));
+        let k = Arc::new(Mutex::new(Kernel::create(&program, def.entry).map_err(
+            |e| {
+                BackendError::Other(format!(
+                    "kernel {} in {}: {}",
+                    def.entry,
+                    def.program.file,
+                    cl_error(e)
+                ))
+            },
+        )?));
         dev.kernels.lock().insert(key, k.clone());
         Ok(k)
     }
@@ -476,7 +544,10 @@ fn image_format(f: ImageFormat) -> cl_image_format {
         ImageFormat::Rgba16F => (CL_RGBA, CL_HALF_FLOAT),
         ImageFormat::R16F => (CL_R, CL_HALF_FLOAT),
     };
-    cl_image_format { image_channel_order: order, image_channel_data_type: ty }
+    cl_image_format {
+        image_channel_order: order,
+        image_channel_data_type: ty,
+    }
 }
 
 fn events(wait: &[Arc<Event>]) -> Vec<cl_event> {
@@ -516,7 +587,12 @@ impl Backend for OpenClBackend {
         &self.infos
     }
 
-    fn alloc(&self, device: DeviceId, desc: &MemDesc, label: &str) -> Result<Self::Mem, BackendError> {
+    fn alloc(
+        &self,
+        device: DeviceId,
+        desc: &MemDesc,
+        label: &str,
+    ) -> Result<Self::Mem, BackendError> {
         let dev = &self.devices[device.0];
         let dlabel = dev.info.label();
         let what = format!("allocating {label} ({} B)", desc.bytes());
@@ -525,7 +601,10 @@ impl Backend for OpenClBackend {
         }
         let bytes = desc.bytes() as u64;
         let in_use = dev.in_use.fetch_add(bytes, Ordering::Relaxed);
-        let held = Held { bytes, in_use: dev.in_use.clone() };
+        let held = Held {
+            bytes,
+            in_use: dev.in_use.clone(),
+        };
         for (f, _) in self.faults.iter().filter(|(f, _)| f.device == device.0) {
             if let FaultKind::OutOfMemory { limit_bytes } = f.kind {
                 if in_use + bytes > limit_bytes {
@@ -539,8 +618,15 @@ impl Backend for OpenClBackend {
         match *desc {
             MemDesc::Buffer { bytes } => {
                 // SAFETY: no host pointer is passed.
-                let b = unsafe { Buffer::<u8>::create(&dev.context, CL_MEM_READ_WRITE, bytes.max(1), ptr::null_mut()) }
-                    .map_err(|e| classify(&dlabel, &what, e.0, cl_error(e)))?;
+                let b = unsafe {
+                    Buffer::<u8>::create(
+                        &dev.context,
+                        CL_MEM_READ_WRITE,
+                        bytes.max(1),
+                        ptr::null_mut(),
+                    )
+                }
+                .map_err(|e| classify(&dlabel, &what, e.0, cl_error(e)))?;
                 Ok(ClMemory::Buffer(b, held))
             }
             MemDesc::Image3d { dims, format } => {
@@ -559,8 +645,16 @@ impl Backend for OpenClBackend {
                     buffer: ptr::null_mut(),
                 };
                 // SAFETY: format and descriptor outlive the call; no host pointer.
-                let i = unsafe { Image::create(&dev.context, CL_MEM_READ_WRITE, &fmt, &desc, ptr::null_mut()) }
-                    .map_err(|e| classify(&dlabel, &what, e.0, cl_error(e)))?;
+                let i = unsafe {
+                    Image::create(
+                        &dev.context,
+                        CL_MEM_READ_WRITE,
+                        &fmt,
+                        &desc,
+                        ptr::null_mut(),
+                    )
+                }
+                .map_err(|e| classify(&dlabel, &what, e.0, cl_error(e)))?;
                 if alloc_dims != dims {
                     // The padding must read as the border does (0): uploads write only `dims`.
                     let zero = [0f32; 4];
@@ -578,10 +672,20 @@ impl Backend for OpenClBackend {
                         )
                     }
                     .map_err(|c| {
-                        classify(&dlabel, "clearing an image's padding", c, cl_error(opencl3::error_codes::ClError(c)))
+                        classify(
+                            &dlabel,
+                            "clearing an image's padding",
+                            c,
+                            cl_error(opencl3::error_codes::ClError(c)),
+                        )
                     })?;
                     opencl3::event::wait_for_events(&[ev]).map_err(|c| {
-                        classify(&dlabel, "clearing an image's padding", c, cl_error(opencl3::error_codes::ClError(c)))
+                        classify(
+                            &dlabel,
+                            "clearing an image's padding",
+                            c,
+                            cl_error(opencl3::error_codes::ClError(c)),
+                        )
                     })?;
                     // SAFETY: `ev` came from the enqueue above and is released once.
                     unsafe { opencl3::event::release_event(ev) }.ok();
@@ -601,11 +705,21 @@ impl Backend for OpenClBackend {
         let q = self.queue(device, lane);
         let dlabel = self.devices[device.0].info.label();
         let w = events(wait);
-        let wl = if w.is_empty() { ptr::null() } else { w.as_ptr() };
+        let wl = if w.is_empty() {
+            ptr::null()
+        } else {
+            w.as_ptr()
+        };
         let nw = w.len() as u32;
         let qr = q.get();
-        let cl_err =
-            |what: &str, code: i32| classify(&dlabel, what, code, opencl3::error_codes::ClError(code).to_string());
+        let cl_err = |what: &str, code: i32| {
+            classify(
+                &dlabel,
+                what,
+                code,
+                opencl3::error_codes::ClError(code).to_string(),
+            )
+        };
         let entry = match &op {
             DeviceOp::Launch { kernel, .. } => Some(kernel.entry),
             _ => None,
@@ -613,7 +727,8 @@ impl Backend for OpenClBackend {
         if !self.faults.is_empty() && self.inject(device, entry)? {
             // An injected skip: a marker stands in for the kernel, which never runs.
             // SAFETY: the wait list holds live events of this context.
-            let ev = unsafe { cq::enqueue_marker_with_wait_list(qr, nw, wl) }.map_err(|c| cl_err("marker", c))?;
+            let ev = unsafe { cq::enqueue_marker_with_wait_list(qr, nw, wl) }
+                .map_err(|c| cl_err("marker", c))?;
             return Ok(Arc::new(Event::new(ev)));
         }
         // SAFETY (all arms): memory objects are alive for the call; host pointers stay valid
@@ -621,11 +736,23 @@ impl Backend for OpenClBackend {
         // the safe wrappers want `&mut` to objects the API itself treats as shared handles.
         let ev: cl_event = unsafe {
             match op {
-                DeviceOp::Upload { dst, dst_desc, src, len } => match (dst, dst_desc) {
-                    (ClMemory::Buffer(..), _) => {
-                        cq::enqueue_write_buffer(qr, dst.raw(), CL_NON_BLOCKING, 0, len, src as *const c_void, nw, wl)
-                            .map_err(|c| cl_err("upload", c))?
-                    }
+                DeviceOp::Upload {
+                    dst,
+                    dst_desc,
+                    src,
+                    len,
+                } => match (dst, dst_desc) {
+                    (ClMemory::Buffer(..), _) => cq::enqueue_write_buffer(
+                        qr,
+                        dst.raw(),
+                        CL_NON_BLOCKING,
+                        0,
+                        len,
+                        src as *const c_void,
+                        nw,
+                        wl,
+                    )
+                    .map_err(|c| cl_err("upload", c))?,
                     (ClMemory::Image(..), MemDesc::Image3d { dims, .. }) => {
                         let origin = [0usize; 3];
                         cq::enqueue_write_image(
@@ -643,26 +770,45 @@ impl Backend for OpenClBackend {
                         .map_err(|c| cl_err("image upload", c))?
                     }
                     _ => {
-                        return Err(BackendError::Other("upload: image without image description".into()));
+                        return Err(BackendError::Other(
+                            "upload: image without image description".into(),
+                        ));
                     }
                 },
                 DeviceOp::Download { src, dst, len } => match src {
-                    ClMemory::Buffer(..) => {
-                        cq::enqueue_read_buffer(qr, src.raw(), CL_NON_BLOCKING, 0, len, dst as *mut c_void, nw, wl)
-                            .map_err(|c| cl_err("download", c))?
-                    }
+                    ClMemory::Buffer(..) => cq::enqueue_read_buffer(
+                        qr,
+                        src.raw(),
+                        CL_NON_BLOCKING,
+                        0,
+                        len,
+                        dst as *mut c_void,
+                        nw,
+                        wl,
+                    )
+                    .map_err(|c| cl_err("download", c))?,
                     ClMemory::Image(..) => {
-                        return Err(BackendError::Other("downloading a 3D image is not supported".into()));
+                        return Err(BackendError::Other(
+                            "downloading a 3D image is not supported".into(),
+                        ));
                     }
                 },
-                DeviceOp::Copy { src, dst, dst_desc, bytes, .. } => match (src, dst) {
+                DeviceOp::Copy {
+                    src,
+                    dst,
+                    dst_desc,
+                    bytes,
+                    ..
+                } => match (src, dst) {
                     (ClMemory::Buffer(..), ClMemory::Buffer(..)) => {
                         cq::enqueue_copy_buffer(qr, src.raw(), dst.raw(), 0, 0, bytes, nw, wl)
                             .map_err(|c| cl_err("copy", c))?
                     }
                     (ClMemory::Buffer(..), ClMemory::Image(..)) => {
                         let MemDesc::Image3d { dims, .. } = dst_desc else {
-                            return Err(BackendError::Other("copy into an image without image description".into()));
+                            return Err(BackendError::Other(
+                                "copy into an image without image description".into(),
+                            ));
                         };
                         let origin = [0usize; 3];
                         cq::enqueue_copy_buffer_to_image(
@@ -678,10 +824,18 @@ impl Backend for OpenClBackend {
                         .map_err(|c| cl_err("buffer to image copy", c))?
                     }
                     _ => {
-                        return Err(BackendError::Other("unsupported copy between images".into()));
+                        return Err(BackendError::Other(
+                            "unsupported copy between images".into(),
+                        ));
                     }
                 },
-                DeviceOp::Launch { kernel, defines, args, global, local } => {
+                DeviceOp::Launch {
+                    kernel,
+                    defines,
+                    args,
+                    global,
+                    local,
+                } => {
                     let k = self.kernel(device, kernel, defines)?;
                     // Arguments and launch under one lock: clSetKernelArg is not thread-safe.
                     let k = k.lock();
@@ -695,7 +849,13 @@ impl Backend for OpenClBackend {
                             DeviceArg::F32x4(v) => k.set_arg(i, v),
                             DeviceArg::I32x4(v) => k.set_arg(i, v),
                         };
-                        r.map_err(|e| BackendError::Other(format!("{} argument {i}: {}", kernel.entry, cl_error(e))))?;
+                        r.map_err(|e| {
+                            BackendError::Other(format!(
+                                "{} argument {i}: {}",
+                                kernel.entry,
+                                cl_error(e)
+                            ))
+                        })?;
                     }
                     let dims = if global[2] > 1 {
                         3
@@ -704,7 +864,9 @@ impl Backend for OpenClBackend {
                     } else {
                         1
                     };
-                    let max_wg = k.get_work_group_size(self.devices[device.0].device.id()).unwrap_or(1);
+                    let max_wg = k
+                        .get_work_group_size(self.devices[device.0].device.id())
+                        .unwrap_or(1);
                     let local = local.filter(|l| l.iter().product::<usize>() <= max_wg);
                     let mut g = global;
                     if let Some(l) = local {
@@ -713,8 +875,17 @@ impl Backend for OpenClBackend {
                         }
                     }
                     let lp = local.as_ref().map_or(ptr::null(), |l| l.as_ptr());
-                    cq::enqueue_nd_range_kernel(qr, k.get(), dims, ptr::null(), g.as_ptr(), lp, nw, wl)
-                        .map_err(|c| cl_err(kernel.entry, c))?
+                    cq::enqueue_nd_range_kernel(
+                        qr,
+                        k.get(),
+                        dims,
+                        ptr::null(),
+                        g.as_ptr(),
+                        lp,
+                        nw,
+                        wl,
+                    )
+                    .map_err(|c| cl_err(kernel.entry, c))?
                 }
             }
         };
@@ -722,7 +893,9 @@ impl Backend for OpenClBackend {
     }
 
     fn flush(&self, device: DeviceId, lane: Lane) -> Result<(), BackendError> {
-        self.queue(device, lane).flush().map_err(|e| BackendError::Other(format!("flush: {}", cl_error(e))))
+        self.queue(device, lane)
+            .flush()
+            .map_err(|e| BackendError::Other(format!("flush: {}", cl_error(e))))
     }
 
     fn wait(&self, events: &[Self::Event]) -> Result<(), BackendError> {
@@ -734,7 +907,12 @@ impl Backend for OpenClBackend {
         for e in events {
             let status = e.command_execution_status().map(|s| s.0).unwrap_or(-1);
             if status < 0 {
-                return Err(classify("device", "command", status, format!("execution status {status}")));
+                return Err(classify(
+                    "device",
+                    "command",
+                    status,
+                    format!("execution status {status}"),
+                ));
             }
         }
         r.map_err(|e| BackendError::Other(format!("waiting for events: {}", cl_error(e))))

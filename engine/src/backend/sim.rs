@@ -65,7 +65,11 @@ impl SimDevice {
 #[derive(Clone, Debug, PartialEq)]
 pub enum Fault {
     /// Kernel `entry` on `device` fails; `late` makes the failure surface at wait, not enqueue.
-    KernelFails { device: usize, entry: String, late: bool },
+    KernelFails {
+        device: usize,
+        entry: String,
+        late: bool,
+    },
     /// The device disappears after `after` more commands.
     DeviceLost { device: usize, after: usize },
     /// Kernel `entry` on `device` leaves its outputs untouched (zeros): a silent wrong result.
@@ -143,7 +147,11 @@ impl SimBackend {
             specs,
             infos,
             faults: Mutex::new(Vec::new()),
-            state: Mutex::new(State { clocks: vec![[0; 2]; n], lost: vec![false; n], commands_left: vec![None; n] }),
+            state: Mutex::new(State {
+                clocks: vec![[0; 2]; n],
+                lost: vec![false; n],
+                commands_left: vec![None; n],
+            }),
             allocated: Arc::new(Mutex::new(vec![0; n])),
         }
     }
@@ -197,14 +205,25 @@ impl Backend for SimBackend {
         &self.infos
     }
 
-    fn alloc(&self, device: DeviceId, desc: &MemDesc, label: &str) -> Result<Self::Mem, BackendError> {
+    fn alloc(
+        &self,
+        device: DeviceId,
+        desc: &MemDesc,
+        label: &str,
+    ) -> Result<Self::Mem, BackendError> {
         let d = device.0;
         let bytes = desc.bytes() as u64;
         if self.state.lock().lost[d] {
-            return Err(BackendError::DeviceLost { device: self.label(d), detail: "lost before allocation".into() });
+            return Err(BackendError::DeviceLost {
+                device: self.label(d),
+                detail: "lost before allocation".into(),
+            });
         }
         let limit = self.faults.lock().iter().fold(u64::MAX, |m, f| match f {
-            Fault::OutOfMemory { device, limit_bytes } if *device == d => m.min(*limit_bytes),
+            Fault::OutOfMemory {
+                device,
+                limit_bytes,
+            } if *device == d => m.min(*limit_bytes),
             _ => m,
         });
         let mut allocated = self.allocated.lock();
@@ -245,7 +264,10 @@ impl Backend for SimBackend {
                 st.commands_left[d] = Some(left.saturating_sub(1));
             }
             if st.lost[d] {
-                return Err(BackendError::DeviceLost { device: self.label(d), detail: "simulated loss".into() });
+                return Err(BackendError::DeviceLost {
+                    device: self.label(d),
+                    detail: "simulated loss".into(),
+                });
             }
         }
         let spec = &self.specs[d];
@@ -267,7 +289,9 @@ impl Backend for SimBackend {
                 unsafe { std::ptr::copy_nonoverlapping(g.bytes().as_ptr(), dst, n) };
                 len as f64 / spec.bytes_per_ns
             }
-            DeviceOp::Copy { src, dst, bytes, .. } => {
+            DeviceOp::Copy {
+                src, dst, bytes, ..
+            } => {
                 if Arc::ptr_eq(src, dst) {
                     return Err(BackendError::Other("copy onto itself".into()));
                 }
@@ -277,13 +301,21 @@ impl Backend for SimBackend {
                 t.bytes_mut()[..n].copy_from_slice(&s.bytes()[..n]);
                 bytes as f64 / spec.bytes_per_ns
             }
-            DeviceOp::Launch { kernel, defines, args, global, local } => {
+            DeviceOp::Launch {
+                kernel,
+                defines,
+                args,
+                global,
+                local,
+            } => {
                 let faults = self.faults.lock().clone();
                 for f in &faults {
                     match f {
-                        Fault::KernelFails { device, entry, late }
-                            if *device == d && super::fault_names_entry(entry, kernel.entry) =>
-                        {
+                        Fault::KernelFails {
+                            device,
+                            entry,
+                            late,
+                        } if *device == d && super::fault_names_entry(entry, kernel.entry) => {
                             let e = BackendError::Other(format!(
                                 "simulated failure of kernel {entry} on {}",
                                 self.label(d)
@@ -323,14 +355,18 @@ impl Backend for SimBackend {
                         }
                     }
                     let mut guards: Vec<_> = mems.iter().map(|m| m.data.lock()).collect();
-                    let mut slices: Vec<Option<&mut [u8]>> = guards.iter_mut().map(|g| Some(g.bytes_mut())).collect();
+                    let mut slices: Vec<Option<&mut [u8]>> =
+                        guards.iter_mut().map(|g| Some(g.bytes_mut())).collect();
                     let mut k = 0;
                     let cpu_args = args
                         .iter()
                         .map(|a| match a {
                             DeviceArg::Mem(_, desc) => {
                                 k += 1;
-                                CpuArg::Mem { desc: *desc, bytes: slices[k - 1].take() }
+                                CpuArg::Mem {
+                                    desc: *desc,
+                                    bytes: slices[k - 1].take(),
+                                }
                             }
                             DeviceArg::U32(v) => CpuArg::U32(*v),
                             DeviceArg::I32(v) => CpuArg::I32(*v),
@@ -340,8 +376,14 @@ impl Backend for SimBackend {
                         })
                         .collect();
                     let _ = local;
-                    work = super::run_cpu_kernel(kernel, defines, global, cpu_args)
-                        .map_err(|e| BackendError::Other(format!("{} on {}: {e}", kernel.entry, self.label(d))))?;
+                    work =
+                        super::run_cpu_kernel(kernel, defines, global, cpu_args).map_err(|e| {
+                            BackendError::Other(format!(
+                                "{} on {}: {e}",
+                                kernel.entry,
+                                self.label(d)
+                            ))
+                        })?;
                 }
                 // A kernel costs its work items, or the work it reports when that is more
                 // (a ray march: its samples).
@@ -355,7 +397,12 @@ impl Backend for SimBackend {
         let end = start + cost_ns.max(1.0).round() as u64;
         *lane_clock = end;
         Ok(Arc::new(SimEvent {
-            timing: DeviceTiming { queued_ns: start, submit_ns: start, start_ns: start, end_ns: end },
+            timing: DeviceTiming {
+                queued_ns: start,
+                submit_ns: start,
+                start_ns: start,
+                end_ns: end,
+            },
             error: late_error,
         }))
     }

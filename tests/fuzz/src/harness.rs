@@ -38,14 +38,33 @@ pub fn join_files(files: &[&[u8]]) -> Vec<u8> {
 fn check_read(dir: &Path, result: Result<Volume, ReadError>) {
     match result {
         Ok(v) => {
-            assert_eq!(v.data.len(), v.dims.iter().product::<usize>(), "data does not match dims {:?}", v.dims);
-            assert!(v.data.iter().all(|x| x.is_finite()), "a non-finite voxel was accepted");
-            assert!(v.spacing_mm.iter().all(|s| s.is_finite() && *s > 0.0), "spacing {:?}", v.spacing_mm);
-            assert!(v.origin_mm.iter().all(|o| o.is_finite()), "origin {:?}", v.origin_mm);
+            assert_eq!(
+                v.data.len(),
+                v.dims.iter().product::<usize>(),
+                "data does not match dims {:?}",
+                v.dims
+            );
+            assert!(
+                v.data.iter().all(|x| x.is_finite()),
+                "a non-finite voxel was accepted"
+            );
+            assert!(
+                v.spacing_mm.iter().all(|s| s.is_finite() && *s > 0.0),
+                "spacing {:?}",
+                v.spacing_mm
+            );
+            assert!(
+                v.origin_mm.iter().all(|o| o.is_finite()),
+                "origin {:?}",
+                v.origin_mm
+            );
         }
         Err(e) => {
             let message = e.to_string();
-            assert!(message.contains(&dir.display().to_string()), "the error names no file: {message}");
+            assert!(
+                message.contains(&dir.display().to_string()),
+                "the error names no file: {message}"
+            );
         }
     }
 }
@@ -67,7 +86,9 @@ fn clear(dir: &Path) {
 /// `graph`: a RON pipeline graph, parsed and validated; a valid one is printed and planned on
 /// two simulated devices for a small volume.
 pub fn graph(data: &[u8]) {
-    let Ok(text) = std::str::from_utf8(data) else { return };
+    let Ok(text) = std::str::from_utf8(data) else {
+        return;
+    };
     match drr::parse_graph("fuzz.ron", text) {
         Ok(graph) => {
             let _ = graph.to_string();
@@ -78,11 +99,19 @@ pub fn graph(data: &[u8]) {
         }
         Err(drr::DrrError::Graph(e)) => {
             let message = e.to_string();
-            assert!(!e.problems().is_empty(), "an invalid graph with no problem listed: {message}");
+            assert!(
+                !e.problems().is_empty(),
+                "an invalid graph with no problem listed: {message}"
+            );
             let lines = text.lines().count().max(1) + 1;
             for p in e.problems() {
-                let pos = p.pos.unwrap_or_else(|| panic!("a problem without line:col: {message}"));
-                assert!(pos.line >= 1 && pos.line <= lines && pos.col >= 1, "{pos} is outside the file: {message}");
+                let pos = p
+                    .pos
+                    .unwrap_or_else(|| panic!("a problem without line:col: {message}"));
+                assert!(
+                    pos.line >= 1 && pos.line <= lines && pos.col >= 1,
+                    "{pos} is outside the file: {message}"
+                );
                 assert!(message.contains(&format!("fuzz.ron:{pos}: ")), "{message}");
             }
         }
@@ -90,16 +119,23 @@ pub fn graph(data: &[u8]) {
     }
 }
 
-fn plan_inputs() -> (&'static [drr::engine::DeviceInfo], &'static drr::vocab::Scene) {
+fn plan_inputs() -> (
+    &'static [drr::engine::DeviceInfo],
+    &'static drr::vocab::Scene,
+) {
     use std::sync::OnceLock;
     static DEVICES: OnceLock<Vec<drr::engine::DeviceInfo>> = OnceLock::new();
     static SCENE: OnceLock<drr::vocab::Scene> = OnceLock::new();
     let devices = DEVICES.get_or_init(|| {
         use drr::engine::backend::sim::SimDevice;
-        drr::open_simulated(vec![SimDevice::gpu("sim gpu"), SimDevice::cpu("sim cpu")]).devices().to_vec()
+        drr::open_simulated(vec![SimDevice::gpu("sim gpu"), SimDevice::cpu("sim cpu")])
+            .devices()
+            .to_vec()
     });
-    let scene = SCENE
-        .get_or_init(|| drr::vocab::Scene { volume: Arc::new(drr::phantom::thorax([12, 10, 8])), detector: [16, 16] });
+    let scene = SCENE.get_or_init(|| drr::vocab::Scene {
+        volume: Arc::new(drr::phantom::thorax([12, 10, 8])),
+        detector: [16, 16],
+    });
     (devices, scene)
 }
 
@@ -134,7 +170,8 @@ pub fn read(target: &str, dir: &Path, data: &[u8]) -> Option<Result<Volume, Read
             let path = match mode % 3 {
                 0 => put(dir, "fuzz.nii", rest),
                 1 => {
-                    let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+                    let mut gz =
+                        flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
                     gz.write_all(rest).expect("gzip in memory");
                     put(dir, "fuzz.nii.gz", &gz.finish().expect("gzip in memory"))
                 }
@@ -157,7 +194,15 @@ pub fn read(target: &str, dir: &Path, data: &[u8]) -> Option<Result<Volume, Read
 }
 
 /// Every target by name, for the replay test.
-pub const TARGETS: &[&str] = &["graph", "metaimage", "nrrd", "detached", "nifti", "dicom", "dicom_dir"];
+pub const TARGETS: &[&str] = &[
+    "graph",
+    "metaimage",
+    "nrrd",
+    "detached",
+    "nifti",
+    "dicom",
+    "dicom_dir",
+];
 
 /// Runs target `name` on `data`, with `dir` as its scratch directory, and checks the outcome.
 pub fn run(name: &str, dir: &Path, data: &[u8]) {
