@@ -19,7 +19,8 @@ struct Guard;
 fn guard(size: usize) {
     if size > MAX_ALLOC_BYTES {
         // No formatting here: it could allocate.
-        let _ = std::io::stderr().write_all(b"\n==drr-fuzz== allocation of more than 256 MiB requested\n");
+        let _ = std::io::stderr()
+            .write_all(b"\n==drr-fuzz== allocation of more than 256 MiB requested\n");
         std::process::abort();
     }
 }
@@ -49,7 +50,11 @@ static GUARD: Guard = Guard;
 /// A scratch directory for target `name`, unique to this process (in /dev/shm when there is
 /// one, so writing each input costs no disk I/O). Left behind at exit; it holds a few KiB.
 pub fn scratch(name: &str) -> PathBuf {
-    let base = if std::path::Path::new("/dev/shm").is_dir() { PathBuf::from("/dev/shm") } else { std::env::temp_dir() };
+    let base = if std::path::Path::new("/dev/shm").is_dir() {
+        PathBuf::from("/dev/shm")
+    } else {
+        std::env::temp_dir()
+    };
     let dir = base.join(format!("drr-fuzz-{name}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("create the scratch directory");
     dir
