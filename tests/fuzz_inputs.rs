@@ -26,38 +26,8 @@ use drr::volume::{Units, Volume};
 
 const MAX_ALLOC_BYTES: usize = 256 << 20;
 
-struct Peak;
-
-thread_local! {
-    static PEAK_BYTES: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
-}
-
-fn note(size: usize) {
-    // try_with: the slot may be gone while a thread exits.
-    let _ = PEAK_BYTES.try_with(|p| p.set(p.get().max(size)));
-}
-
-// SAFETY: forwards to the system allocator unchanged; the bookkeeping never allocates.
-unsafe impl std::alloc::GlobalAlloc for Peak {
-    unsafe fn alloc(&self, layout: std::alloc::Layout) -> *mut u8 {
-        note(layout.size());
-        unsafe { std::alloc::System.alloc(layout) }
-    }
-    unsafe fn alloc_zeroed(&self, layout: std::alloc::Layout) -> *mut u8 {
-        note(layout.size());
-        unsafe { std::alloc::System.alloc_zeroed(layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: std::alloc::Layout, new_size: usize) -> *mut u8 {
-        note(new_size);
-        unsafe { std::alloc::System.realloc(ptr, layout, new_size) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: std::alloc::Layout) {
-        unsafe { std::alloc::System.dealloc(ptr, layout) }
-    }
-}
-
-#[global_allocator]
-static PEAK: Peak = Peak;
+#[path = "common/peak.rs"]
+mod peak;
 
 fn fuzz_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fuzz")
@@ -88,14 +58,14 @@ fn every_seed_and_regression_passes_its_target() {
         for path in seeds.iter().chain(&inputs("regressions", target)) {
             let scratch = tempfile::tempdir().unwrap();
             let data = std::fs::read(path).unwrap();
-            PEAK_BYTES.with(|p| p.set(0));
-            let run = std::panic::catch_unwind(|| harness::run(target, scratch.path(), &data));
+            let (run, peak) = peak::peak_of(|| {
+                std::panic::catch_unwind(|| harness::run(target, scratch.path(), &data))
+            });
             assert!(
                 run.is_ok(),
                 "{target}: {} fails (replay: cargo fuzz run {target} {0})",
                 path.display()
             );
-            let peak = PEAK_BYTES.with(|p| p.get());
             assert!(
                 peak <= MAX_ALLOC_BYTES,
                 "{target}: {} allocates {peak} bytes at once",
