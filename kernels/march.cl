@@ -427,8 +427,15 @@ typedef long8 xv;
 typedef int8 xv;
 #define TO_X(v) (v)
 #endif
-#define GATHER8(p, i) ((fv)(LD(p, (i).s0), LD(p, (i).s1), LD(p, (i).s2), LD(p, (i).s3), \
-                            LD(p, (i).s4), LD(p, (i).s5), LD(p, (i).s6), LD(p, (i).s7)))
+// Indices are never negative (dead lanes read voxel 0): 32-bit ones are gathered unsigned, so
+// each lane's index moves to a scalar register without a sign extension.
+#if IDX64
+#define GI(x) (x)
+#else
+#define GI(x) ((uint)(x))
+#endif
+#define GATHER8(p, i) ((fv)(LD(p, GI((i).s0)), LD(p, GI((i).s1)), LD(p, GI((i).s2)), LD(p, GI((i).s3)), \
+                            LD(p, GI((i).s4)), LD(p, GI((i).s5)), LD(p, GI((i).s6)), LD(p, GI((i).s7))))
 
 inline fv face8(fv o, fv d, fv r, iv i, float centre) {
     fv b = (convert_float8(i) - centre) + select((fv)(-0.5f), (fv)(0.5f), d > 0.0f);
@@ -446,11 +453,13 @@ inline fv leave8(fv o, fv d, fv lo, fv hi) {
     return select(select((fv)INFINITY, (lo - o) / d, d < 0.0f), (hi - o) / d, d > 0.0f);
 }
 
-// any() as an OR tree: PoCL's any() branches lane by lane.
+// any() as an OR tree of the sign bits, which LLVM turns into one movmsk and a test; PoCL's
+// any() branches lane by lane.
 inline int any8(iv m) {
-    int4 a = m.lo | m.hi;
+    iv s = m >> 31;
+    int4 a = s.lo | s.hi;
     int2 b = a.lo | a.hi;
-    return (b.x | b.y) < 0;
+    return (b.x | b.y) != 0;
 }
 
 inline iv first_cell8(fv x, float centre, int lo, int hi) {
