@@ -16,6 +16,7 @@
 //   SAMPLER  0 buffer (CPU devices: software image sampling is slow), 1 image3d (GPUs)
 //   STORAGE  0 float; 1 int16, each brick normalised by its largest |value| (qscale[0]);
 //            2 half
+//   GROUP    image path: samples read per occupancy look-up (1: one each, as the mirror)
 //
 // Rust mirror: nodes/kernels/march.rs (march_pixel). Keep the arithmetic in the same order: with
 // FP_CONTRACT off and correctly rounded division the two agree to the last bit.
@@ -32,6 +33,9 @@
 #endif
 #ifndef STORAGE
 #define STORAGE 0
+#endif
+#ifndef GROUP
+#define GROUP 1
 #endif
 
 // Buffer voxels as float: raw values (int16 ones are scaled after sampling, see vscale).
@@ -399,6 +403,27 @@ __kernel void march(
                 continue;
             }
             checked = b;
+#if SAMPLER == 1 && GROUP > 1
+            // GPUs: one occupancy look-up per GROUP samples, whose texture reads are issued
+            // together (a look-up per sample serialises the loop on it, leaving one read in
+            // flight per ray). Samples of the group past an occupied block may lie in empty
+            // ones: they read zeros, which cost only time. The group is summed before the
+            // compensated add.
+            if (k + GROUP <= k1) {
+                float g = 0.0f;
+#pragma unroll
+                for (int j = 0; j < GROUP; ++j) {
+                    float tj = ((float)(k + j) + 0.5f) * dt;
+                    g += sample(vol, origin, dims, (ox + tj * dx) + centre.x, (oy + tj * dy) + centre.y, (oz + tj * dz) + centre.z);
+                }
+#if STORAGE == 1
+                g = g * vscale;
+#endif
+                ACCUMULATE(g);
+                k += GROUP;
+                continue;
+            }
+#endif
             float v = sample(vol, origin, dims, px, py, pz);
 #if STORAGE == 1
             v = v * vscale;
@@ -533,6 +558,7 @@ __kernel void march_lanes(
     int steps = (core_hi.x - core_lo.x) + (core_hi.y - core_lo.y) + (core_hi.z - core_lo.z) + 3;
     for (int n = 0; n < steps && ((n & 3) || any8(live)); ++n) {
         fv v = GATHER8(vol, select((xv)0, i, TO_X(live)));
+
         iv cell_step = live;
         // Occupancy is looked up only where a cell reads zero: a cell of an empty block does,
         // and skipping it loses nothing, so this takes the jumps `march` takes.

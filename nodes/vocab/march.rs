@@ -590,6 +590,7 @@ impl Node for RayMarch {
                 ("STORAGE", self.storage.define().to_string()),
                 ("ACC_DOUBLE", if acc_double { "1" } else { "0" }.to_string()),
                 ("IDX64", if idx64 { "1" } else { "0" }.to_string()),
+                ("GROUP", if image { march_group() } else { 1 }.to_string()),
             ],
             vec![
                 Arg::Read(volume),
@@ -649,6 +650,19 @@ impl Node for RayMarch {
 }
 
 /// DRR_MARCH_ACC=kahan: Kahan-compensated float accumulation on every device (read once).
+/// Samples the image path reads per occupancy look-up (march.cl's GROUP): 8, or
+/// DRR_MARCH_GROUP (1 to 64) to compare.
+fn march_group() -> u32 {
+    static GROUP: std::sync::OnceLock<u32> = std::sync::OnceLock::new();
+    *GROUP.get_or_init(|| {
+        std::env::var("DRR_MARCH_GROUP")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .filter(|g| (1..=64).contains(g))
+            .unwrap_or(8)
+    })
+}
+
 fn kahan_forced() -> bool {
     static FORCED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *FORCED.get_or_init(|| std::env::var("DRR_MARCH_ACC").is_ok_and(|v| v == "kahan"))
