@@ -383,6 +383,7 @@ pub fn run<B: Backend>(
     for d in &report.devices {
         out(&format!("  {d}"));
     }
+    make_trace_dir(opts)?;
     if opts.throughput {
         throughput(exec, devices, opts, &mut report, out)?;
     }
@@ -585,6 +586,18 @@ fn policies(devices: usize) -> &'static [&'static str] {
 
 /// The views a set renders within the time budget, its warm-up frame having taken `first_s`:
 /// every `stride`-th of the sweep.
+/// Creates `--trace-dir` before anything runs, so that a bad path fails at once rather than
+/// after the sweep it was to record.
+fn make_trace_dir(opts: &BenchOptions) -> Result<(), DrrError> {
+    match &opts.trace_dir {
+        Some(d) => std::fs::create_dir_all(d).map_err(|e| DrrError::Io {
+            path: d.display().to_string(),
+            message: format!("--trace-dir: {e}"),
+        }),
+        None => Ok(()),
+    }
+}
+
 fn budget_stride(first_s: f64, views: usize, opts: &BenchOptions) -> usize {
     let budget_views = ((opts.max_config_s / first_s.max(1e-6)) as usize).clamp(1, views);
     views.div_ceil(budget_views)
@@ -624,10 +637,15 @@ fn throughput_one<B: Backend>(
     };
     let mut r = Renderer::with(exec, graph, volume.clone(), setup)?;
     let upload_s = t.elapsed().as_secs_f64();
-    // Warm-up: kernels build on first use.
+    // Warm-up: kernels build on first use, so the budget goes by a second frame.
     let (_, first) = r.render_frame(&views[0])?;
+    let warm = if frame_ms(&first) / 1e3 < opts.max_config_s / 4.0 {
+        r.render_frame(&views[0])?.1
+    } else {
+        first
+    };
     // Slow sets render an even subset of the sweep within the time budget.
-    let stride = budget_stride(frame_ms(&first) / 1e3, views.len(), opts);
+    let stride = budget_stride(frame_ms(&warm) / 1e3, views.len(), opts);
     let chosen: Vec<&Projection> = views.iter().step_by(stride).collect();
     let mut frames = Vec::with_capacity(chosen.len());
     let mut times = Vec::with_capacity(chosen.len());
@@ -774,6 +792,9 @@ pub fn run_cluster<B: Backend, T: Transport>(
     }
     if !opts.throughput {
         return Ok((me == 0).then_some(report));
+    }
+    if me == 0 {
+        make_trace_dir(opts)?;
     }
     throughput_header(opts, &mut say);
     let views = sweep(opts.detector, opts.angles.max(1));

@@ -519,23 +519,6 @@ impl OpenClBackend {
     }
 }
 
-/// Allocation size of a 3D image: widths and heights that are multiples of 256 texels are
-/// padded by 32, so that rows and slices of the GPU's tiled layout do not fall at power-of-two
-/// strides, which made rays along some axes ~4x slower on an H100 (2048^2 x 1024: 15 ms
-/// against 3.6 ms at 90 degrees). `DRR_IMAGE_PAD=0` turns it off, to measure that.
-fn padded_image_dims(dims: [usize; 3], max: [usize; 3]) -> [usize; 3] {
-    if std::env::var("DRR_IMAGE_PAD").is_ok_and(|v| v == "0") {
-        return dims;
-    }
-    let mut out = dims;
-    for a in 0..2 {
-        if dims[a] >= 256 && dims[a] % 256 == 0 && dims[a] + 32 <= max[a] {
-            out[a] = dims[a] + 32;
-        }
-    }
-    out
-}
-
 fn image_format(f: ImageFormat) -> cl_image_format {
     let (order, ty) = match f {
         ImageFormat::R32F => (CL_R, CL_FLOAT),
@@ -631,12 +614,11 @@ impl Backend for OpenClBackend {
             }
             MemDesc::Image3d { dims, format } => {
                 let fmt = image_format(format);
-                let alloc_dims = padded_image_dims(dims, dev.info.image3d_max);
                 let desc = cl_image_desc {
                     image_type: CL_MEM_OBJECT_IMAGE3D,
-                    image_width: alloc_dims[0],
-                    image_height: alloc_dims[1],
-                    image_depth: alloc_dims[2],
+                    image_width: dims[0],
+                    image_height: dims[1],
+                    image_depth: dims[2],
                     image_array_size: 1,
                     image_row_pitch: 0,
                     image_slice_pitch: 0,
@@ -655,41 +637,6 @@ impl Backend for OpenClBackend {
                     )
                 }
                 .map_err(|e| classify(&dlabel, &what, e.0, cl_error(e)))?;
-                if alloc_dims != dims {
-                    // The padding must read as the border does (0): uploads write only `dims`.
-                    let zero = [0f32; 4];
-                    let origin = [0usize; 3];
-                    // SAFETY: the image, colour and region outlive the blocking wait below.
-                    let ev = unsafe {
-                        cq::enqueue_fill_image(
-                            dev.transfer.get(),
-                            i.get(),
-                            zero.as_ptr() as *const c_void,
-                            origin.as_ptr(),
-                            alloc_dims.as_ptr(),
-                            0,
-                            ptr::null(),
-                        )
-                    }
-                    .map_err(|c| {
-                        classify(
-                            &dlabel,
-                            "clearing an image's padding",
-                            c,
-                            cl_error(opencl3::error_codes::ClError(c)),
-                        )
-                    })?;
-                    opencl3::event::wait_for_events(&[ev]).map_err(|c| {
-                        classify(
-                            &dlabel,
-                            "clearing an image's padding",
-                            c,
-                            cl_error(opencl3::error_codes::ClError(c)),
-                        )
-                    })?;
-                    // SAFETY: `ev` came from the enqueue above and is released once.
-                    unsafe { opencl3::event::release_event(ev) }.ok();
-                }
                 Ok(ClMemory::Image(i, held))
             }
         }
