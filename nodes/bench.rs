@@ -68,6 +68,8 @@ pub struct BenchOptions {
     /// Throughput pre-filter: average this many voxels per axis into one (a speed mode matched
     /// to a detector coarser than the voxels); 1: none.
     pub downsample: u32,
+    /// Throughput bricks per device (the graph's `Decompose(bricks_per_device)`).
+    pub bricks_per_device: usize,
 }
 
 impl Default for BenchOptions {
@@ -88,6 +90,7 @@ impl Default for BenchOptions {
             max_config_s: 60.0,
             trace_dir: None,
             downsample: 1,
+            bricks_per_device: 1,
         }
     }
 }
@@ -292,10 +295,11 @@ fn sweep(detector: [usize; 2], angles: usize) -> Vec<Projection> {
 
 /// The benchmark pipeline: HU -> mu once per brick, one march, host composite.
 pub fn graph_text(policy: &str, model: &str, step_voxels: f32, storage: &str, hu: bool) -> String {
-    graph_text_with(policy, model, step_voxels, storage, hu, 1)
+    graph_text_with(policy, model, step_voxels, storage, hu, 1, 1)
 }
 
-/// As [`graph_text`], optionally averaging `downsample`³ voxels into one first.
+/// As [`graph_text`], optionally averaging `downsample`³ voxels into one first, with
+/// `bricks_per_device` bricks on each device.
 pub fn graph_text_with(
     policy: &str,
     model: &str,
@@ -303,6 +307,7 @@ pub fn graph_text_with(
     storage: &str,
     hu: bool,
     downsample: u32,
+    bricks_per_device: usize,
 ) -> String {
     let down = if downsample > 1 {
         format!("Downsample(factor: {downsample})")
@@ -331,7 +336,7 @@ pub fn graph_text_with(
     };
     format!(
         r#"(version: 1, nodes: {{
-            "split": Decompose(policy: {policy}, bricks_per_device: 1),
+            "split": Decompose(policy: {policy}, bricks_per_device: {bricks_per_device}),
             {mu}
             "march": RayMarch(model: {model}, step_voxels: {step_voxels:?}, storage: {storage}),
             "sum": Composite(on: Host),
@@ -458,10 +463,15 @@ fn throughput<B: Backend>(
 
 fn throughput_header(opts: &BenchOptions, out: &mut dyn FnMut(&str)) {
     out(&format!(
-        "\n1. Throughput: body phantom (HU), {} march step {} voxel(s), {} bricks{}, {}x{} detector, {} views over 360 deg",
+        "\n1. Throughput: body phantom (HU), {} march step {} voxel(s), {} bricks{}{}, {}x{} detector, {} views over 360 deg",
         opts.model,
         opts.step_voxels,
         opts.storage,
+        if opts.bricks_per_device > 1 {
+            format!(", {} per device", opts.bricks_per_device)
+        } else {
+            String::new()
+        },
         if opts.downsample > 1 {
             format!(", downsampled {}x", opts.downsample)
         } else {
@@ -627,6 +637,7 @@ fn throughput_one<B: Backend>(
         opts.storage,
         true,
         opts.downsample,
+        opts.bricks_per_device,
     );
     let graph = Arc::new(crate::parse_graph("bench", &text)?);
     let t = Instant::now();
@@ -651,8 +662,11 @@ fn throughput_one<B: Backend>(
     let mut times = Vec::with_capacity(chosen.len());
     for p in &chosen {
         let t = Instant::now();
-        let (_, f) = r.render_frame(p)?;
+        let (_, mut f) = r.render_frame(p)?;
         times.push(t.elapsed().as_secs_f64());
+        // Only the records are kept: holding every frame's image would make each next frame
+        // allocate (and page-fault) fresh memory, which an app's loop does not.
+        f.output = drr_engine::HostBuf::zeroed(0);
         frames.push(f);
     }
     if let Some(path) = trace {
@@ -896,6 +910,7 @@ fn throughput_ranks<B: Backend, T: Transport>(
         opts.storage,
         true,
         opts.downsample,
+        opts.bricks_per_device,
     );
     let graph = crate::parse_graph("bench", &text)?;
     let t = Instant::now();
@@ -927,7 +942,9 @@ fn throughput_ranks<B: Backend, T: Transport>(
         let t = Instant::now();
         let f = c.render_view(&View::new(**p))?;
         times.push(t.elapsed().as_secs_f64());
-        frames.push(f.local);
+        let mut local = f.local;
+        local.output = drr_engine::HostBuf::zeroed(0);
+        frames.push(local);
         stats.extend(f.stats);
     }
     if let Some(path) = trace {
@@ -1228,7 +1245,7 @@ fn accuracy<B: Backend>(
             };
             for &step in steps {
                 for storage in &storages {
-                    let text = graph_text_with("Auto", model, step, storage, false, down);
+                    let text = graph_text_with("Auto", model, step, storage, false, down, 1);
                     let g = Arc::new(crate::parse_graph("bench", &text)?);
                     let setup = Setup {
                         max_detector: detector,

@@ -844,7 +844,7 @@ impl<B: Backend> Renderer<B> {
             .ok_or_else(|| DrrError::Invalid("the graph's output carries no image shape".into()))?;
         let n = meta.rows * meta.cols;
         let data: Vec<f32> = bytemuck::cast_slice(&frame.output.bytes()[..n * 4]).to_vec();
-        if let Some(i) = data.iter().position(|v| !v.is_finite()) {
+        if let Some(i) = crate::vocab::guard::first_failing(&data, f32::is_finite) {
             return Err(DrrError::Invalid(format!(
                 "pixel ({}, {}) is {} (not finite)",
                 i / meta.cols,

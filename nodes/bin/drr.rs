@@ -61,6 +61,9 @@ struct BenchArgs {
     /// Throughput speed mode: average F³ voxels into one before marching (1: off).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=16))]
     downsample: u32,
+    /// Throughput: bricks per device (several smaller 3D images instead of one).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=64))]
+    bricks_per_device: u64,
     /// Poses in the embedded loop.
     #[arg(long, default_value_t = 1000, value_parser = parse_count)]
     poses: usize,
@@ -1025,6 +1028,7 @@ fn bench(args: &BenchArgs) -> Result<(), DrrError> {
         max_config_s: args.max_config_seconds,
         trace_dir: args.trace_dir.clone(),
         downsample: args.downsample,
+        bricks_per_device: args.bricks_per_device as usize,
         ..default
     };
     #[cfg(feature = "mpi")]

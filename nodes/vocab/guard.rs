@@ -217,10 +217,8 @@ impl TileWitnesses {
         let pixels = &tile[..rect.pixels().min(tile.len())];
         // An infinite bound (a brick whose largest line integral overflows f32) lets inf through:
         // later steps refuse it or take exp(-inf) = 0.
-        if let Some(i) = pixels
-            .iter()
-            .position(|v| v.is_nan() || v.abs() > self.bound)
-        {
+        let bound = self.bound;
+        if let Some(i) = first_failing(pixels, |v| v.abs() <= bound) {
             return Err(format!(
                 "implausible tile: pixel (row {}, col {}) of brick {}'s tile is {:e}, beyond the largest line \
                  integral through the brick ({:e}: its largest value over its diagonal). The march did not run \
@@ -252,6 +250,23 @@ impl TileWitnesses {
             w.row, w.col, self.brick, w.chord_mm, w.block, w.min_value
         ))
     }
+}
+
+/// Index of the first value that fails `ok` (NaN fails any comparison), scanning in chunks
+/// whose test has no early exit, so that it vectorises: the per-frame checks of a 512² image
+/// cost microseconds instead of a branch per pixel.
+pub fn first_failing(values: &[f32], ok: impl Fn(f32) -> bool + Copy) -> Option<usize> {
+    const CHUNK: usize = 256;
+    values
+        .chunks(CHUNK)
+        .position(|c| !c.iter().fold(true, |all, &v| all & ok(v)))
+        .and_then(|k| {
+            let start = k * CHUNK;
+            values[start..]
+                .iter()
+                .position(|&v| !ok(v))
+                .map(|i| start + i)
+        })
 }
 
 #[cfg(test)]
@@ -302,5 +317,24 @@ mod tests {
         let t = tiles(f32::INFINITY);
         assert!(t.check(&[0.0, 0.0, 0.0, f32::INFINITY, 1.0, 0.0]).is_ok());
         assert!(t.check(&[0.0, 0.0, 0.0, f32::NAN, 1.0, 0.0]).is_err());
+    }
+
+    #[test]
+    fn first_failing_finds_the_first_bad_value_in_any_chunk() {
+        let finite = |v: f32| v.is_finite();
+        let mut v = vec![1.0f32; 1000];
+        assert_eq!(first_failing(&v, finite), None);
+        assert_eq!(first_failing(&[], finite), None);
+        v[999] = f32::INFINITY;
+        assert_eq!(first_failing(&v, finite), Some(999));
+        v[300] = f32::NAN;
+        v[700] = f32::NAN;
+        assert_eq!(first_failing(&v, finite), Some(300));
+        v[0] = f32::NEG_INFINITY;
+        assert_eq!(first_failing(&v, finite), Some(0));
+        // NaN fails a bound too.
+        let bounded = |x: f32| x.abs() <= 2.0;
+        assert_eq!(first_failing(&[1.0, -2.0, f32::NAN, 3.0], bounded), Some(2));
+        assert_eq!(first_failing(&[1.0, -2.5], bounded), Some(1));
     }
 }

@@ -649,8 +649,7 @@ impl Node for RayMarch {
     }
 }
 
-/// DRR_MARCH_ACC=kahan: Kahan-compensated float accumulation on every device (read once).
-/// Samples the image path reads per occupancy look-up (march.cl's GROUP): 8, or
+/// Samples the image path reads per occupancy look-up (march.cl's GROUP): 16, or
 /// DRR_MARCH_GROUP (1 to 64) to compare.
 fn march_group() -> u32 {
     static GROUP: std::sync::OnceLock<u32> = std::sync::OnceLock::new();
@@ -659,10 +658,11 @@ fn march_group() -> u32 {
             .ok()
             .and_then(|v| v.parse().ok())
             .filter(|g| (1..=64).contains(g))
-            .unwrap_or(8)
+            .unwrap_or(16)
     })
 }
 
+/// DRR_MARCH_ACC=kahan: Kahan-compensated float accumulation on every device (read once).
 fn kahan_forced() -> bool {
     static FORCED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *FORCED.get_or_init(|| std::env::var("DRR_MARCH_ACC").is_ok_and(|v| v == "kahan"))
