@@ -653,12 +653,15 @@ impl Node for RayMarch {
 /// DRR_MARCH_GROUP (1 to 64) to compare.
 fn march_group() -> u32 {
     static GROUP: std::sync::OnceLock<u32> = std::sync::OnceLock::new();
-    *GROUP.get_or_init(|| {
-        std::env::var("DRR_MARCH_GROUP")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .filter(|g| (1..=64).contains(g))
-            .unwrap_or(16)
+    *GROUP.get_or_init(|| match std::env::var("DRR_MARCH_GROUP") {
+        Err(_) => 16,
+        Ok(v) => match v.parse() {
+            Ok(g) if (1..=64).contains(&g) => g,
+            _ => {
+                eprintln!("drr: warning: DRR_MARCH_GROUP={v:?} is not 1 to 64; using 16");
+                16
+            }
+        },
     })
 }
 
