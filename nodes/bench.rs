@@ -594,8 +594,6 @@ fn policies(devices: usize) -> &'static [&'static str] {
     }
 }
 
-/// The views a set renders within the time budget, its warm-up frame having taken `first_s`:
-/// every `stride`-th of the sweep.
 /// Creates `--trace-dir` before anything runs, so that a bad path fails at once rather than
 /// after the sweep it was to record.
 fn make_trace_dir(opts: &BenchOptions) -> Result<(), DrrError> {
@@ -608,6 +606,8 @@ fn make_trace_dir(opts: &BenchOptions) -> Result<(), DrrError> {
     }
 }
 
+/// The views a set renders within the time budget, a warm frame having taken `first_s`:
+/// every `stride`-th of the sweep.
 fn budget_stride(first_s: f64, views: usize, opts: &BenchOptions) -> usize {
     let budget_views = ((opts.max_config_s / first_s.max(1e-6)) as usize).clamp(1, views);
     views.div_ceil(budget_views)

@@ -116,3 +116,70 @@ fn render_needs_no_graph_file() {
     );
     assert!(dir.path().join("d.png").exists());
 }
+
+#[test]
+fn bench_creates_its_trace_dir_and_splits_bricks_per_device() {
+    let dir = tempfile::tempdir().unwrap();
+    let args = [
+        "bench",
+        "--quick",
+        "--only",
+        "throughput",
+        "--sizes",
+        "24x20x16",
+        "--angles",
+        "2",
+        "--bricks-per-device",
+        "2",
+        "--trace-dir",
+        "traces/new",
+        "--json",
+        "b.json",
+    ];
+    let out = drr(dir.path(), &args);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{}\n{stdout}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("2 per device"), "{stdout}");
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("b.json")).unwrap()).unwrap();
+    for row in json["throughput"].as_array().unwrap() {
+        let devices = row["devices"].as_str().unwrap().split('+').count();
+        assert_eq!(row["bricks"], 2 * devices, "{row}");
+    }
+    let traces: Vec<_> = std::fs::read_dir(dir.path().join("traces/new"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert!(!traces.is_empty(), "one trace per device set");
+    for t in &traces {
+        let v: serde_json::Value = serde_json::from_slice(&std::fs::read(t).unwrap()).unwrap();
+        assert!(
+            v["traceEvents"].as_array().is_some_and(|e| !e.is_empty()),
+            "{t:?}"
+        );
+    }
+    // A trace dir that cannot be made fails before anything runs, naming the flag.
+    std::fs::write(dir.path().join("file"), b"x").unwrap();
+    let out = drr(
+        dir.path(),
+        &[
+            "bench",
+            "--quick",
+            "--only",
+            "throughput",
+            "--trace-dir",
+            "file/sub",
+            "--json",
+            "c.json",
+        ],
+    );
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--trace-dir"), "{err}");
+    assert!(!String::from_utf8_lossy(&out.stdout).contains("1. Throughput"));
+    assert!(!dir.path().join("c.json").exists());
+}
