@@ -16,7 +16,7 @@
 //   SAMPLER  0 buffer (CPU devices: software image sampling is slow), 1 image3d (GPUs)
 //   STORAGE  0 float; 1 int16, each brick normalised by its largest |value| (qscale[0]);
 //            2 half
-//   GROUP    image path: samples read per occupancy look-up (1: one each, as the mirror)
+//   GROUP    image path: samples read per occupancy look-up (1: one at a time)
 //
 // Rust mirror: nodes/kernels/march.rs (march_pixel). Keep the arithmetic in the same order: with
 // FP_CONTRACT off and correctly rounded division the two agree to the last bit.
@@ -558,7 +558,6 @@ __kernel void march_lanes(
     int steps = (core_hi.x - core_lo.x) + (core_hi.y - core_lo.y) + (core_hi.z - core_lo.z) + 3;
     for (int n = 0; n < steps && ((n & 3) || any8(live)); ++n) {
         fv v = GATHER8(vol, select((xv)0, i, TO_X(live)));
-
         iv cell_step = live;
         // Occupancy is looked up only where a cell reads zero: a cell of an empty block does,
         // and skipping it loses nothing, so this takes the jumps `march` takes.
