@@ -344,6 +344,19 @@ pub fn graph_text_with(
     )
 }
 
+/// The throughput section's pipeline under `policy`, as the options set it.
+fn throughput_graph(policy: &str, opts: &BenchOptions) -> String {
+    graph_text_with(
+        policy,
+        opts.model,
+        opts.step_voxels,
+        opts.storage,
+        true,
+        opts.downsample,
+        opts.bricks_per_device,
+    )
+}
+
 fn frame_ms(f: &Frame) -> f64 {
     f.wall_ns as f64 / 1e6
 }
@@ -630,15 +643,7 @@ fn throughput_one<B: Backend>(
     opts: &BenchOptions,
     trace: Option<&Path>,
 ) -> Result<ThroughputRow, DrrError> {
-    let text = graph_text_with(
-        policy,
-        opts.model,
-        opts.step_voxels,
-        opts.storage,
-        true,
-        opts.downsample,
-        opts.bricks_per_device,
-    );
+    let text = throughput_graph(policy, opts);
     let graph = Arc::new(crate::parse_graph("bench", &text)?);
     let t = Instant::now();
     let setup = Setup {
@@ -903,15 +908,7 @@ fn throughput_ranks<B: Backend, T: Transport>(
     trace: Option<&Path>,
     comm: Comm<T>,
 ) -> Result<(Option<ThroughputRow>, Comm<T>), ClusterError> {
-    let text = graph_text_with(
-        policy,
-        opts.model,
-        opts.step_voxels,
-        opts.storage,
-        true,
-        opts.downsample,
-        opts.bricks_per_device,
-    );
+    let text = throughput_graph(policy, opts);
     let graph = crate::parse_graph("bench", &text)?;
     let t = Instant::now();
     let setup = ClusterSetup {
