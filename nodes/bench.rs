@@ -172,6 +172,9 @@ pub struct ThroughputRow {
     pub views: usize,
     pub fps: Stats,
     pub frame_ms: Stats,
+    /// The same views through `Renderer::render_views` (two frames in flight): views over
+    /// the sweep's wall time. None where it was not measured (MPI rows).
+    pub overlapped_fps: Option<f64>,
     pub upload_s: f64,
     /// Resident bytes per device after setup.
     pub memory_bytes: Vec<(String, u64)>,
@@ -495,7 +498,7 @@ fn throughput_header(opts: &BenchOptions, out: &mut dyn FnMut(&str)) {
         opts.angles
     ));
     out(&format!(
-        "{:<16} {:<18} {:<15} {:>5} {:>9} {:>9} {:>9} {:>8}  {}",
+        "{:<16} {:<18} {:<15} {:>5} {:>9} {:>9} {:>9} {:>11} {:>8}  {}",
         "volume",
         "devices",
         "policy",
@@ -503,6 +506,7 @@ fn throughput_header(opts: &BenchOptions, out: &mut dyn FnMut(&str)) {
         "fps med",
         "min",
         "max",
+        "2 in flight",
         "upload s",
         "memory per device; time per node"
     ));
@@ -580,7 +584,7 @@ fn print_row(row: &ThroughputRow, out: &mut dyn FnMut(&str)) {
         )
     });
     out(&format!(
-        "{:<16} {:<18} {:<15} {:>5} {:>9.1} {:>9.1} {:>9.1} {:>8.2}  {mem}; render time {shares}; {nodes}; {:.2} G samples/s{mpi}{}",
+        "{:<16} {:<18} {:<15} {:>5} {:>9.1} {:>9.1} {:>9.1} {:>11} {:>8.2}  {mem}; render time {shares}; {nodes}; {:.2} G samples/s{mpi}{}",
         size_name(row.size),
         row.devices,
         row.policy,
@@ -588,6 +592,8 @@ fn print_row(row: &ThroughputRow, out: &mut dyn FnMut(&str)) {
         row.fps.median,
         row.fps.min,
         row.fps.max,
+        row.overlapped_fps
+            .map_or("-".to_string(), |f| format!("{f:.1}")),
         row.upload_s,
         row.gsamples_per_s,
         if row.note.is_empty() {
@@ -674,15 +680,29 @@ fn throughput_one<B: Backend>(
         f.output = drr_engine::HostBuf::zeroed(0);
         frames.push(f);
     }
+    // The same views with two frames in flight: the sweep's throughput.
+    let posed: Vec<View> = chosen.iter().map(|p| View::new(**p)).collect();
+    let mut overlapped = Vec::with_capacity(posed.len());
+    let t = Instant::now();
+    r.render_views(&posed, |_, _, mut f| {
+        f.output = drr_engine::HostBuf::zeroed(0);
+        overlapped.push(f);
+        Ok(())
+    })?;
+    let overlapped_fps = posed.len() as f64 / t.elapsed().as_secs_f64();
     if let Some(path) = trace {
-        let mut t = drr_engine::Trace::for_session(r.session());
-        for f in &frames {
-            t.push_frame(f);
-        }
-        t.write_chrome(path).map_err(|e| DrrError::Io {
-            path: path.display().to_string(),
-            message: e.to_string(),
-        })?;
+        let write = |path: &Path, frames: &[Frame]| {
+            let mut t = drr_engine::Trace::for_session(r.session());
+            for f in frames {
+                t.push_frame(f);
+            }
+            t.write_chrome(path).map_err(|e| DrrError::Io {
+                path: path.display().to_string(),
+                message: e.to_string(),
+            })
+        };
+        write(path, &frames)?;
+        write(&path.with_extension("overlapped.json"), &overlapped)?;
     }
     let fps: Vec<f64> = times.iter().map(|s| 1.0 / s).collect();
     let records: Vec<_> = frames.iter().map(|f| f.into()).collect();
@@ -731,6 +751,7 @@ fn throughput_one<B: Backend>(
         views: chosen.len(),
         fps: Stats::of(&fps),
         frame_ms: Stats::of(&times.iter().map(|s| s * 1e3).collect::<Vec<_>>()),
+        overlapped_fps: Some(overlapped_fps),
         upload_s,
         memory_bytes,
         nodes,
@@ -1050,6 +1071,7 @@ fn throughput_ranks<B: Backend, T: Transport>(
         views: chosen.len(),
         fps: Stats::of(&times.iter().map(|s| 1.0 / s).collect::<Vec<_>>()),
         frame_ms: Stats::of(&times.iter().map(|s| s * 1e3).collect::<Vec<_>>()),
+        overlapped_fps: None,
         upload_s,
         memory_bytes: parts.iter().flat_map(|p| p.memory.clone()).collect(),
         nodes: parts.iter().flat_map(|p| p.nodes.clone()).collect(),

@@ -808,34 +808,118 @@ impl<B: Backend> Renderer<B> {
 
     /// Renders a view (projection and volume pose) with every command's record.
     pub fn render_view_frame(&mut self, view: &View) -> Result<(Image, Frame), DrrError> {
+        self.check_view(view)?;
+        let frame = self.render_recovering(view)?;
+        self.trace.push(&frame);
+        if let Some(w) = self.observe(&frame) {
+            // Re-split: plan the new bricks and upload them; this frame's image stands.
+            self.resplit(w)?;
+        }
+        let image = self.take_image(&frame)?;
+        Ok((image, frame))
+    }
+
+    /// Renders `views` in order and hands each image to `each(index, image, frame)` as it is
+    /// done. Two frames are in flight, so the devices march the next view while the host
+    /// takes the last one's tiles, adds them and checks the result: a sweep's or a batch of
+    /// poses' throughput, where [`Renderer::render_view_frame`] gives one view's latency. The
+    /// images are those of rendering the views one by one. A frame that fails is rendered
+    /// again alone, with the recovery that path has (a lost device is planned out).
+    pub fn render_views(
+        &mut self,
+        views: &[View],
+        mut each: impl FnMut(usize, Image, Frame) -> Result<(), DrrError>,
+    ) -> Result<(), DrrError> {
+        for v in views {
+            self.check_view(v)?;
+        }
+        let r = self.render_views_queued(views, &mut each);
+        // Nothing is left queued for a later call, whatever happened.
+        while self.session.finish().is_some() {}
+        r
+    }
+
+    fn render_views_queued(
+        &mut self,
+        views: &[View],
+        each: &mut dyn FnMut(usize, Image, Frame) -> Result<(), DrrError>,
+    ) -> Result<(), DrrError> {
+        const IN_FLIGHT: usize = 2;
+        // `done` views are delivered, `next` - `done` are in flight.
+        let (mut done, mut next) = (0, 0);
+        while done < views.len() {
+            while next < views.len() && next < done + IN_FLIGHT {
+                if self.session.submit(&views[next]).is_err() {
+                    break;
+                }
+                next += 1;
+            }
+            let frame = match (next > done).then(|| self.session.finish()).flatten() {
+                Some(Ok(frame)) => frame,
+                // A frame that could not be recorded or failed: drop the rest in flight and
+                // take this view alone, where a device fault is recovered from.
+                _ => {
+                    while self.session.finish().is_some() {}
+                    let (image, frame) = self.render_view_frame(&views[done])?;
+                    each(done, image, frame)?;
+                    done += 1;
+                    next = done;
+                    continue;
+                }
+            };
+            self.trace.push(&frame);
+            let resplit = self.observe(&frame);
+            let image = self.take_image(&frame)?;
+            each(done, image, frame)?;
+            done += 1;
+            if let Some(w) = resplit {
+                // The frames in flight march the old bricks: render them again on the new.
+                while self.session.finish().is_some() {}
+                next = done;
+                self.resplit(w)?;
+            }
+        }
+        Ok(())
+    }
+
+    fn check_view(&self, view: &View) -> Result<(), DrrError> {
         view.projection
             .validate()
             .map_err(|e| DrrError::Invalid(e.to_string()))?;
         if view.index_transforms(self.volume()).is_none() {
             return Err(DrrError::Invalid("the volume pose is singular".into()));
         }
-        let frame = self.render_recovering(view)?;
-        self.trace.push(&frame);
-        if let Some(b) = &mut self.balancer {
-            let devices = self.session.plan().devices.clone();
-            if let Some(w) = b.observe(&self.weights, &devices, &frame) {
-                // Re-split: plan the new bricks and upload them; this frame's image stands.
-                let total: f64 = w.iter().sum();
-                let w: Vec<f64> = w.iter().map(|x| x / total).collect();
-                let scene = self.session.scene_arc();
-                let exec = self.session.executor().clone();
-                let graph = self.session.graph_arc();
-                let r = Recovery {
-                    devices,
-                    weights: w,
-                    failures: Vec::new(),
-                    warnings: &mut self.warnings,
-                    cut: None,
-                };
-                (self.session, self.weights) =
-                    Renderer::<B>::open_session(&exec, graph, scene, None, r)?;
-            }
-        }
+        Ok(())
+    }
+
+    /// New weights when the Dynamic policy wants the bricks re-split after `frame`.
+    fn observe(&mut self, frame: &Frame) -> Option<Vec<f64>> {
+        let b = self.balancer.as_mut()?;
+        let devices = self.session.plan().devices.clone();
+        let w = b.observe(&self.weights, &devices, frame)?;
+        let total: f64 = w.iter().sum();
+        Some(w.iter().map(|x| x / total).collect())
+    }
+
+    /// Plans bricks sized by `weights` and uploads them.
+    fn resplit(&mut self, weights: Vec<f64>) -> Result<(), DrrError> {
+        let devices = self.session.plan().devices.clone();
+        let scene = self.session.scene_arc();
+        let exec = self.session.executor().clone();
+        let graph = self.session.graph_arc();
+        let r = Recovery {
+            devices,
+            weights,
+            failures: Vec::new(),
+            warnings: &mut self.warnings,
+            cut: None,
+        };
+        (self.session, self.weights) = Renderer::<B>::open_session(&exec, graph, scene, None, r)?;
+        Ok(())
+    }
+
+    /// The frame's image, refused if a pixel is not finite.
+    fn take_image(&mut self, frame: &Frame) -> Result<Image, DrrError> {
         let meta = frame
             .output_meta
             .as_ref()
@@ -856,16 +940,13 @@ impl<B: Backend> Renderer<B> {
             wall_ns: frame.wall_ns,
             commands: frame.records.len(),
         });
-        Ok((
-            Image {
-                rows: meta.rows,
-                cols: meta.cols,
-                kind: meta.kind,
-                window: meta.window,
-                data,
-            },
-            frame,
-        ))
+        Ok(Image {
+            rows: meta.rows,
+            cols: meta.cols,
+            kind: meta.kind,
+            window: meta.window,
+            data,
+        })
     }
 
     pub fn render(&mut self, projection: &Projection) -> Result<Image, DrrError> {

@@ -4,17 +4,23 @@
 mod common;
 use common::*;
 
-use std::sync::{Arc, Once};
+use std::sync::{Arc, OnceLock};
 
 use drr::engine::Executor;
 use drr::engine::backend::opencl::OpenClBackend;
 use drr::{ConeBeam, Renderer};
 
 fn two_devices() -> Option<Executor<OpenClBackend>> {
-    static ENV: Once = Once::new();
-    // SAFETY: set before any thread of this process touches OpenCL or the environment.
-    ENV.call_once(|| unsafe { std::env::set_var("POCL_DEVICES", "pthread pthread") });
-    let exec = opencl()?;
+    // One platform for every test of this binary: PoCL's is opened once, before any test
+    // thread touches OpenCL.
+    static EXEC: OnceLock<Option<Executor<OpenClBackend>>> = OnceLock::new();
+    let exec = EXEC
+        .get_or_init(|| {
+            // SAFETY: set before any thread of this process touches OpenCL or the environment.
+            unsafe { std::env::set_var("POCL_DEVICES", "pthread pthread") };
+            opencl()
+        })
+        .clone()?;
     assert!(
         exec.devices().len() >= 2,
         "POCL_DEVICES=\"pthread pthread\" should give two devices, got {}",
@@ -81,4 +87,47 @@ fn two_devices_render_what_one_renders() {
         max_abs_diff(&a, &c) <= 1.0,
         "display values differ by more than one unit"
     );
+}
+
+#[test]
+fn frames_in_flight_on_two_devices_give_the_images_of_frames_one_by_one() {
+    let Some(exec) = two_devices() else { return };
+    let vol = Arc::new(drr::phantom::thorax([40, 36, 30]));
+    let devices = exec.devices().to_vec();
+    let views: Vec<drr::vocab::View> = (0..5)
+        .map(|k| {
+            drr::vocab::View::new(
+                ConeBeam {
+                    dim: [40, 48],
+                    gantry_angle_deg: 72.0 * k as f64,
+                    ..ConeBeam::default()
+                }
+                .projection(),
+            )
+        })
+        .collect();
+    for model in ["Trilinear", "Exact"] {
+        let text = drr::DEFAULT_GRAPH.replace("model: Trilinear", &format!("model: {model}"));
+        let graph = Arc::new(drr::parse_graph("mix", &text).unwrap());
+        let setup = || drr::Setup {
+            max_detector: [40, 48],
+            devices: Some(&devices[..2]),
+            weights: Some(vec![1.0, 1.0]),
+            ..drr::Setup::default()
+        };
+        let mut r = Renderer::with(&exec, graph.clone(), vol.clone(), setup()).unwrap();
+        let mut images = Vec::new();
+        r.render_views(&views, |_, image, frame| {
+            assert_eq!(frame.overlapped, !images.is_empty());
+            images.push(image);
+            Ok(())
+        })
+        .unwrap();
+        let mut lone = Renderer::with(&exec, graph, vol.clone(), setup()).unwrap();
+        for (k, v) in views.iter().enumerate() {
+            let (expected, _) = lone.render_view_frame(v).unwrap();
+            assert!(expected.max() > 0.0);
+            assert_eq!(images[k].data, expected.data, "{model}, view {k}");
+        }
+    }
 }

@@ -117,6 +117,24 @@ impl Command {
         }
     }
 
+    /// The same command on other resources (`f` maps each one it touches).
+    pub fn map_resources(&mut self, f: &dyn Fn(ResourceId) -> ResourceId) {
+        match &mut self.op {
+            Op::Upload { dst, .. } => *dst = f(*dst),
+            Op::Copy { src, dst, .. } => {
+                *src = f(*src);
+                *dst = f(*dst);
+            }
+            Op::Launch(l) => {
+                for a in &mut l.args {
+                    if let Arg::Read(r) | Arg::Write(r) | Arg::ReadWrite(r) = a {
+                        *r = f(*r);
+                    }
+                }
+            }
+        }
+    }
+
     /// Short description for traces: kernel name or transfer kind.
     pub fn what(&self) -> String {
         match &self.op {

@@ -5,6 +5,7 @@
 //! cancels its successors and the error names the instance and device.
 
 use std::any::Any;
+use std::collections::{HashMap, HashSet, VecDeque};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::Instant;
@@ -93,6 +94,34 @@ enum Backing<B: Backend> {
     Released,
 }
 
+/// Every resource of a session: the plan's, then the second copies of what frames write (for
+/// a frame in flight beside another, see [`Session::submit`]), ids running on past the plan's.
+struct Memory<B: Backend> {
+    plan: Arc<Vec<Backing<B>>>,
+    twins: Option<Arc<Vec<Backing<B>>>>,
+}
+
+impl<B: Backend> Clone for Memory<B> {
+    fn clone(&self) -> Self {
+        Memory {
+            plan: self.plan.clone(),
+            twins: self.twins.clone(),
+        }
+    }
+}
+
+impl<B: Backend> std::ops::Index<usize> for Memory<B> {
+    type Output = Backing<B>;
+    fn index(&self, i: usize) -> &Backing<B> {
+        match self.plan.get(i) {
+            Some(b) => b,
+            None => {
+                &self.twins.as_ref().expect("a twin resource without twins")[i - self.plan.len()]
+            }
+        }
+    }
+}
+
 enum Slot<E> {
     Pending,
     Submitted {
@@ -111,7 +140,7 @@ struct Job<B: Backend> {
     backend: Arc<B>,
     commands: Vec<Command>,
     schedule: Schedule,
-    mems: Arc<Vec<Backing<B>>>,
+    mems: Memory<B>,
     slots: Mutex<Vec<Slot<B::Event>>>,
     changed: Condvar,
     epoch: Instant,
@@ -527,12 +556,28 @@ impl<B: Backend> Executor<B> {
         commands: Vec<Command>,
         progress: &dyn Fn(usize, usize),
     ) -> Result<Vec<CommandRecord>, RunError> {
+        let mems = Memory {
+            plan: mems.clone(),
+            twins: None,
+        };
         let home = |r: ResourceId| plan.placement_of(r);
+        self.submit(plan, &home, mems, commands)?.wait(progress)
+    }
+
+    /// Schedules `commands` and hands them to the workers; [`Running::wait`] collects them.
+    /// `home` says where each resource lives (the plan's and any twins).
+    fn submit(
+        &self,
+        plan: &Plan,
+        home: &dyn Fn(ResourceId) -> Placement,
+        mems: Memory<B>,
+        commands: Vec<Command>,
+    ) -> Result<Running<B>, RunError> {
         let ctx = |d: DeviceId| {
             plan.device(d)
                 .map_or(crate::device::ContextId(usize::MAX), |i| i.context)
         };
-        let schedule = schedule(&commands, &home, &ctx)?;
+        let schedule = schedule(&commands, home, &ctx)?;
         debug_assert_eq!(schedule.verify(&commands), Ok(()));
         let n = commands.len();
         let device_labels = self.devices().iter().map(|d| d.label()).collect();
@@ -540,7 +585,7 @@ impl<B: Backend> Executor<B> {
             backend: self.inner.backend.clone(),
             commands,
             schedule,
-            mems: mems.clone(),
+            mems,
             slots: Mutex::new((0..n).map(|_| Slot::Pending).collect()),
             changed: Condvar::new(),
             epoch: self.inner.epoch,
@@ -570,7 +615,23 @@ impl<B: Backend> Executor<B> {
             })
             .expect("worker thread alive");
         }
-        // Wait for every step, so no command still uses this job's memory when we return.
+        Ok(Running { job, waited: false })
+    }
+}
+
+/// A job handed to the workers. Dropping it waits for every command, as they may still use
+/// its memory.
+struct Running<B: Backend> {
+    job: Arc<Job<B>>,
+    waited: bool,
+}
+
+impl<B: Backend> Running<B> {
+    /// Blocks until every command has completed and returns their records, or the first
+    /// failure (a root cause before the cancellations it caused).
+    fn wait(mut self, progress: &dyn Fn(usize, usize)) -> Result<Vec<CommandRecord>, RunError> {
+        let job = self.job.clone();
+        let n = job.commands.len();
         let mut first_error: Option<RunError> = None;
         for i in 0..n {
             let r = job.complete(i);
@@ -585,6 +646,7 @@ impl<B: Backend> Executor<B> {
                 }
             }
         }
+        self.waited = true;
         if let Some(e) = first_error {
             return Err(e);
         }
@@ -611,10 +673,20 @@ impl<B: Backend> Executor<B> {
                     waits: step.waits.clone(),
                     host_enqueue_ns: at_ns,
                     host_done_ns: done_ns,
-                    device: event.and_then(|e| self.inner.backend.timing(e)),
+                    device: event.and_then(|e| job.backend.timing(e)),
                 }
             })
             .collect())
+    }
+}
+
+impl<B: Backend> Drop for Running<B> {
+    fn drop(&mut self) {
+        if !self.waited {
+            for i in 0..self.job.commands.len() {
+                let _ = self.job.complete(i);
+            }
+        }
     }
 }
 
@@ -627,6 +699,9 @@ pub struct Frame {
     /// Host wall time from the start of recording to the output being ready.
     pub wall_ns: u64,
     pub started_ns: u64,
+    /// Ran beside the frame submitted before it, on second copies of what frames write (see
+    /// [`Session::submit`]).
+    pub overlapped: bool,
 }
 
 /// A graph planned on devices with its scene loaded: resources allocated and setup done, so
@@ -640,6 +715,70 @@ pub struct Session<B: Backend, N: Node> {
     setup_meta: Meta,
     pub setup_records: Vec<CommandRecord>,
     pub setup_wall_ns: u64,
+    twins: Twins<B>,
+    /// Frames submitted and not yet taken, oldest first.
+    flights: VecDeque<Flight<B>>,
+}
+
+/// Second copies of the resources frames write, so that a frame can run while the one before
+/// it is still downloading, compositing or being checked. Made when first needed.
+enum Twins<B: Backend> {
+    Untried,
+    Ready {
+        mems: Arc<Vec<Backing<B>>>,
+        /// Plan resource -> its twin's id (past the plan's ids).
+        of: HashMap<ResourceId, ResourceId>,
+        placement: Vec<Placement>,
+    },
+    /// Frames run one at a time (why, for [`Session::overlap`]).
+    Unavailable(String),
+}
+
+/// Above this many bytes of twins on one device (or the host) frames do not overlap.
+const TWIN_BUDGET_BYTES: u64 = 256 << 20;
+
+/// The resources a frame's commands touch: what they write, and whether each one's first
+/// access writes it whole (so the frame does not read what an earlier frame left there).
+#[derive(Default)]
+struct Footprint {
+    touched: HashSet<ResourceId>,
+    written: HashSet<ResourceId>,
+    first_written: HashSet<ResourceId>,
+}
+
+impl Footprint {
+    fn of(commands: &[Command]) -> Footprint {
+        let mut f = Footprint::default();
+        for c in commands {
+            for (r, acc) in c.accesses() {
+                if f.touched.insert(r) && acc == crate::command::Access::Write {
+                    f.first_written.insert(r);
+                }
+                if acc != crate::command::Access::Read {
+                    f.written.insert(r);
+                }
+            }
+        }
+        f
+    }
+}
+
+struct Flight<B: Backend> {
+    /// 0: the plan's resources; 1: their twins.
+    slot: usize,
+    beside: bool,
+    footprint: Footprint,
+    state: FlightState<B>,
+}
+
+enum FlightState<B: Backend> {
+    Running {
+        run: Running<B>,
+        meta: Meta,
+        started_ns: u64,
+        t0: Instant,
+    },
+    Done(Result<Frame, RunError>),
 }
 
 impl<B: Backend, N: Node> Session<B, N> {
@@ -727,6 +866,8 @@ impl<B: Backend, N: Node> Session<B, N> {
             setup_meta,
             setup_records,
             setup_wall_ns: t0.elapsed().as_nanos() as u64,
+            twins: Twins::Untried,
+            flights: VecDeque::new(),
         })
     }
 
@@ -755,8 +896,20 @@ impl<B: Backend, N: Node> Session<B, N> {
         &self.exec
     }
 
-    /// Records, schedules and runs one frame for `view`, and returns the output.
+    /// Records, schedules and runs one frame for `view`, and returns the output. Frames
+    /// submitted before it and not yet taken stay queued for [`Session::finish`].
     pub fn render(&mut self, view: &Scene) -> Result<Frame, RunError> {
+        self.submit(view)?;
+        let flight = self.flights.pop_back().expect("the frame just submitted");
+        self.settle(flight)
+    }
+
+    /// Records one frame for `view` and starts it; [`Session::finish`] takes the frames in
+    /// the order they were submitted. A frame runs beside the one before it (on second copies
+    /// of what frames write) when neither touches what the other writes and it reads nothing
+    /// an earlier frame left behind; otherwise it waits for the earlier one. So a sweep keeps
+    /// the devices marching while the host downloads, composites and checks the last view.
+    pub fn submit(&mut self, view: &Scene) -> Result<(), RunError> {
         let started_ns = self.exec.now_ns();
         let t0 = Instant::now();
         let pass = if self.plan.stream_slots.is_some() {
@@ -764,7 +917,7 @@ impl<B: Backend, N: Node> Session<B, N> {
         } else {
             Pass::Frame
         };
-        let (commands, meta) = record(
+        let (mut commands, meta) = record(
             &self.graph,
             &self.plan,
             pass,
@@ -773,12 +926,210 @@ impl<B: Backend, N: Node> Session<B, N> {
             &self.setup_meta,
         )
         .map_err(|(label, source)| RunError::Record { label, source })?;
-        let records = self
-            .exec
-            .run(&self.plan, &self.mems, commands, &|_, _| {})?;
+        let footprint = Footprint::of(&commands);
+        let running: Vec<usize> = (0..self.flights.len())
+            .filter(|&i| matches!(self.flights[i].state, FlightState::Running { .. }))
+            .collect();
+        // The slot the latest running frame does not hold, if this frame may run beside every
+        // running frame; else slot 0 once they are done.
+        let (slot, beside) = match running.last() {
+            Some(&last) if self.may_overlap(&footprint, &running) => {
+                (1 - self.flights[last].slot, true)
+            }
+            _ => (0, false),
+        };
+        for i in running {
+            if !beside || self.flights[i].slot == slot {
+                self.settle_at(i);
+            }
+        }
+        let mems = Memory {
+            plan: self.mems.clone(),
+            twins: match &self.twins {
+                Twins::Ready { mems, .. } => Some(mems.clone()),
+                _ => None,
+            },
+        };
+        let plan = &self.plan;
+        let home = |r: ResourceId| match plan.resources.get(r.0) {
+            Some(d) => d.placement,
+            None => match &self.twins {
+                Twins::Ready { placement, .. } => placement[r.0 - plan.resources.len()],
+                _ => Placement::Host,
+            },
+        };
+        if slot == 1 {
+            let Twins::Ready { of, .. } = &self.twins else {
+                unreachable!("slot 1 is only chosen with twins");
+            };
+            for c in &mut commands {
+                c.map_resources(&|r| of.get(&r).copied().unwrap_or(r));
+            }
+        }
+        let run = self.exec.submit(plan, &home, mems, commands)?;
+        self.flights.push_back(Flight {
+            slot,
+            beside,
+            footprint,
+            state: FlightState::Running {
+                run,
+                meta,
+                started_ns,
+                t0,
+            },
+        });
+        Ok(())
+    }
+
+    /// The oldest submitted frame, once it is done (None when none is queued).
+    pub fn finish(&mut self) -> Option<Result<Frame, RunError>> {
+        let flight = self.flights.pop_front()?;
+        Some(self.settle(flight))
+    }
+
+    /// Frames submitted and not yet taken.
+    pub fn in_flight(&self) -> usize {
+        self.flights.len()
+    }
+
+    /// Why frames of this session do not overlap, if they do not (None while they may, or
+    /// before a second frame has been submitted beside a first).
+    pub fn overlap(&self) -> Option<&str> {
+        match &self.twins {
+            Twins::Unavailable(why) => Some(why),
+            _ => None,
+        }
+    }
+
+    /// Whether a frame of `footprint` may run beside the `running` frames: every resource one
+    /// writes and the other touches has twins, and the new frame writes each twinned resource
+    /// it touches before reading it. The first such frame makes the twins.
+    fn may_overlap(&mut self, footprint: &Footprint, running: &[usize]) -> bool {
+        if self.plan.stream_slots.is_some() {
+            return false;
+        }
+        if matches!(self.twins, Twins::Untried) {
+            self.twins = self.make_twins(footprint);
+        }
+        let Twins::Ready { of, .. } = &self.twins else {
+            return false;
+        };
+        let fresh = |r: &ResourceId| !of.contains_key(r) || footprint.first_written.contains(r);
+        if !footprint.touched.iter().all(fresh) {
+            return false;
+        }
+        running.iter().all(|&i| {
+            let other = &self.flights[i].footprint;
+            let shared = |a: &HashSet<ResourceId>, b: &HashSet<ResourceId>| {
+                a.iter().all(|r| !b.contains(r) || of.contains_key(r))
+            };
+            shared(&footprint.written, &other.touched) && shared(&other.written, &footprint.touched)
+        })
+    }
+
+    /// Second copies of every resource the frame writes, within [`TWIN_BUDGET_BYTES`] per
+    /// device and on the host.
+    fn make_twins(&self, footprint: &Footprint) -> Twins<B> {
+        let mut written: Vec<ResourceId> = footprint.written.iter().copied().collect();
+        written.sort();
+        if let Some(r) = written
+            .iter()
+            .find(|r| !footprint.first_written.contains(r))
+        {
+            let label = self
+                .plan
+                .resources
+                .get(r.0)
+                .map_or("?", |d| d.label.as_str());
+            return Twins::Unavailable(format!(
+                "frames read {label} before writing it (state carried from frame to frame)"
+            ));
+        }
+        let mut bytes: HashMap<Placement, u64> = HashMap::new();
+        for r in &written {
+            let Some(d) = self.plan.resources.get(r.0) else {
+                return Twins::Unavailable(format!("resource {r:?} is not the plan's"));
+            };
+            *bytes.entry(d.placement).or_default() += d.desc.bytes() as u64;
+        }
+        if let Some((p, b)) = bytes.iter().find(|(_, b)| **b > TWIN_BUDGET_BYTES) {
+            return Twins::Unavailable(format!(
+                "a second copy of what frames write would take {b} bytes on {p:?}"
+            ));
+        }
+        let base = self.plan.resources.len();
+        let (mut mems, mut of, mut placement) = (Vec::new(), HashMap::new(), Vec::new());
+        for r in written {
+            let d = &self.plan.resources[r.0];
+            let backing = match d.placement {
+                Placement::Host => Backing::Host(Mutex::new(HostBuf::zeroed(d.desc.bytes()))),
+                Placement::Device(dev) => {
+                    let label = format!("{} (twin)", d.label);
+                    match self.exec.backend().alloc(dev, &d.desc, &label) {
+                        Ok(m) => Backing::Device(m, d.desc),
+                        Err(e) => return Twins::Unavailable(format!("allocating {label}: {e}")),
+                    }
+                }
+            };
+            of.insert(r, ResourceId(base + mems.len()));
+            mems.push(backing);
+            placement.push(d.placement);
+        }
+        Twins::Ready {
+            mems: Arc::new(mems),
+            of,
+            placement,
+        }
+    }
+
+    /// Waits for the running frame at `i` in the queue and reads its output, so its slot is
+    /// free for the next frame.
+    fn settle_at(&mut self, i: usize) {
+        let slot = self.flights[i].slot;
+        let state = std::mem::replace(
+            &mut self.flights[i].state,
+            FlightState::Done(Err(RunError::Host {
+                label: "frame".into(),
+                message: "settled twice".into(),
+            })),
+        );
+        let done = self.conclude(slot, self.flights[i].beside, state);
+        self.flights[i].state = FlightState::Done(done);
+    }
+
+    fn settle(&mut self, flight: Flight<B>) -> Result<Frame, RunError> {
+        self.conclude(flight.slot, flight.beside, flight.state)
+    }
+
+    /// The frame of a finished run: every node's check of what it produced, then its output.
+    fn conclude(
+        &self,
+        slot: usize,
+        overlapped: bool,
+        state: FlightState<B>,
+    ) -> Result<Frame, RunError> {
+        let (run, meta, started_ns, t0) = match state {
+            FlightState::Done(r) => return r,
+            FlightState::Running {
+                run,
+                meta,
+                started_ns,
+                t0,
+            } => (run, meta, started_ns, t0),
+        };
+        let records = run.wait(&|_, _| {})?;
+        // A resource as this frame's slot holds it.
+        let at = |r: ResourceId| -> &Backing<B> {
+            match (&self.twins, slot) {
+                (Twins::Ready { mems, of, .. }, 1) => match of.get(&r) {
+                    Some(t) => &mems[t.0 - self.plan.resources.len()],
+                    None => &self.mems[r.0],
+                },
+                _ => &self.mems[r.0],
+            }
+        };
         // What the frame produced, checked on the host by the nodes that know what to expect.
-        let mems = &self.mems;
-        let read = |r: ResourceId, f: &mut dyn FnMut(&[u8])| match &mems[r.0] {
+        let read = |r: ResourceId, f: &mut dyn FnMut(&[u8])| match at(r) {
             Backing::Host(h) => {
                 f(h.lock().bytes());
                 true
@@ -809,7 +1160,7 @@ impl<B: Backend, N: Node> Session<B, N> {
                 })?;
         }
         let out = self.plan.output;
-        let output = match &self.mems[out.0] {
+        let output = match at(out) {
             Backing::Host(h) => h.lock().clone(),
             _ => unreachable!("the plan puts the output on the host"),
         };
@@ -820,6 +1171,7 @@ impl<B: Backend, N: Node> Session<B, N> {
             records,
             wall_ns: t0.elapsed().as_nanos() as u64,
             started_ns,
+            overlapped,
         })
     }
 }

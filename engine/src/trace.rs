@@ -715,6 +715,9 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TraceError> {
 pub struct FrameRecords<'a> {
     pub records: &'a [CommandRecord],
     pub wall_ns: u64,
+    /// Host clock at the frame's start: frames in flight together overlap in wall time,
+    /// which the profile counts once.
+    pub started_ns: u64,
 }
 
 impl<'a> From<&'a Frame> for FrameRecords<'a> {
@@ -722,6 +725,7 @@ impl<'a> From<&'a Frame> for FrameRecords<'a> {
         FrameRecords {
             records: &f.records,
             wall_ns: f.wall_ns,
+            started_ns: f.started_ns,
         }
     }
 }
@@ -839,11 +843,11 @@ fn union_ns(mut spans: Vec<(u64, u64)>) -> u64 {
 pub fn profile(plan: &Plan, frames: &[FrameRecords<'_>]) -> Profile {
     let mut rows: Vec<ProfileRow> = Vec::new();
     let mut spans: HashMap<Placement, Vec<(u64, u64)>> = HashMap::new();
-    let mut wall_ns = 0;
     let mut paths_ns = 0u64;
     let mut longest: (u64, Vec<String>) = (0, Vec::new());
+    let mut walls = Vec::with_capacity(frames.len());
     for (k, f) in frames.iter().enumerate() {
-        wall_ns += f.wall_ns;
+        walls.push((f.started_ns, f.started_ns + f.wall_ns));
         let offsets = clock_offsets(k as u64, f.records);
         let mut durations = Vec::with_capacity(f.records.len());
         for r in f.records {
@@ -882,6 +886,7 @@ pub fn profile(plan: &Plan, frames: &[FrameRecords<'_>]) -> Profile {
             longest = (length, labels);
         }
     }
+    let wall_ns = union_ns(walls);
     // Host first, then devices in id order; within a device, first appearance.
     rows.sort_by_key(|r| r.placement);
     let mut devices: Vec<DeviceProfile> = Vec::new();

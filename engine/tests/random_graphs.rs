@@ -67,11 +67,22 @@ static ZERO: KernelDef = KernelDef {
 
 #[derive(Deserialize)]
 enum Toy {
-    Split { per_device: usize },
-    Add { k: f32 },
+    Split {
+        per_device: usize,
+    },
+    Add {
+        k: f32,
+    },
     ToTile,
-    Gather { on: Option<usize> },
-    Scale { s: f32, on: Option<usize> },
+    Gather {
+        on: Option<usize>,
+    },
+    Scale {
+        s: f32,
+        on: Option<usize>,
+    },
+    /// The sum of its input over every frame so far: state carried from frame to frame.
+    Running,
 }
 
 fn on(o: &Option<usize>) -> PlacementRequest {
@@ -89,6 +100,7 @@ impl Node for Toy {
             Toy::ToTile => "ToTile",
             Toy::Gather { .. } => "Gather",
             Toy::Scale { .. } => "Scale",
+            Toy::Running => "Running",
         }
     }
     fn inputs(&self) -> &'static [Port] {
@@ -99,7 +111,7 @@ impl Node for Toy {
             Toy::Split { .. } => &[],
             Toy::Add { .. } | Toy::ToTile => B,
             Toy::Gather { .. } => T,
-            Toy::Scale { .. } => I,
+            Toy::Scale { .. } | Toy::Running => I,
         }
     }
     fn outputs(&self) -> &'static [Port] {
@@ -109,7 +121,7 @@ impl Node for Toy {
         match self {
             Toy::Split { .. } | Toy::Add { .. } => B,
             Toy::ToTile => T,
-            Toy::Gather { .. } | Toy::Scale { .. } => I,
+            Toy::Gather { .. } | Toy::Scale { .. } | Toy::Running => I,
         }
     }
     fn placement(&self) -> PlacementRequest {
@@ -184,6 +196,17 @@ impl Node for Toy {
                         None,
                     );
                 }
+                ctx.set_meta(out, N * 4, ());
+            }
+            Toy::Running => {
+                let out = ctx.output(0);
+                ctx.launch(
+                    &ACC,
+                    vec![],
+                    vec![Arg::ReadWrite(out), Arg::Read(ctx.input(0))],
+                    [N, 1, 1],
+                    None,
+                );
                 ctx.set_meta(out, N * 4, ());
             }
             Toy::Scale { s, .. } => {
@@ -312,7 +335,57 @@ proptest! {
             let v: &[f32] = bytemuck::cast_slice(&f.output.bytes()[..N * 4]);
             prop_assert!(v.iter().all(|x| *x == expected), "got {:?}, expected {expected}", &v[..4]);
         }
+        // Three frames in flight (each beside the one before it, on second copies of what
+        // frames write), taken in order: each the sequential result.
+        for _ in 0..3 {
+            s.submit(&()).unwrap();
+        }
+        prop_assert_eq!(s.in_flight(), 3);
+        for k in 0..3 {
+            let f = s.finish().unwrap().unwrap();
+            prop_assert_eq!(f.overlapped, k > 0);
+            let v: &[f32] = bytemuck::cast_slice(&f.output.bytes()[..N * 4]);
+            prop_assert!(v.iter().all(|x| *x == expected), "frame {k} in flight: got {:?}, expected {expected}", &v[..4]);
+        }
+        prop_assert!(s.finish().is_none());
+        prop_assert_eq!(s.overlap(), None);
     }
+}
+
+#[test]
+fn frames_that_carry_state_do_not_overlap() {
+    let c = Case {
+        contexts: vec![0, 1],
+        per_device: 2,
+        adds: vec![],
+        gather_on: Some(0),
+        scales: vec![],
+    };
+    let text = graph_text(&c).replace(
+        "}, edges: [",
+        ", \"total\": Running }, edges: [(\"gather\", \"total\"), ",
+    );
+    let graph = Arc::new(Graph::<Toy>::parse("state", &text).unwrap());
+    let exec = Executor::new(backend(&c));
+    let devices = exec.devices().to_vec();
+    let plan = Plan::build(&graph, &devices, &[1.0, 1.0], &()).unwrap();
+    let mut s = Session::new(&exec, graph, plan, Arc::new(())).unwrap();
+    // Parts hold 1..=4: a frame's gather is 10, the running total after k frames 10 k.
+    for _ in 0..3 {
+        s.submit(&()).unwrap();
+    }
+    for k in 1..=3 {
+        let f = s.finish().unwrap().unwrap();
+        assert!(!f.overlapped);
+        let v: &[f32] = bytemuck::cast_slice(&f.output.bytes()[..N * 4]);
+        assert!(
+            v.iter().all(|x| *x == 10.0 * k as f32),
+            "frame {k}: {:?}",
+            &v[..4]
+        );
+    }
+    let why = s.overlap().expect("a reason not to overlap");
+    assert!(why.contains("before writing it"), "{why}");
 }
 
 fn faulty_case() -> Case {

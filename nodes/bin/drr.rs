@@ -874,11 +874,15 @@ fn render_with<B: Backend>(
     let (_, warm_up) = renderer.render_view_frame(&view(&job.views[0]))?;
     let mut images = Vec::with_capacity(job.views.len());
     let mut frames = Vec::with_capacity(job.views.len());
-    for p in &job.views {
-        let (image, frame) = renderer.render_view_frame(&view(p))?;
+    // Several views: two frames in flight, the next marching while the last is finished.
+    let views: Vec<drr::vocab::View> = job.views.iter().map(view).collect();
+    let batch = std::time::Instant::now();
+    renderer.render_views(&views, |_, image, frame| {
         images.push(image);
         frames.push(frame);
-    }
+        Ok(())
+    })?;
+    let batch_s = batch.elapsed().as_secs_f64();
     // Devices lost or out of memory in a frame: the frames were rendered again without them.
     for w in renderer.take_warnings() {
         eprintln!("warning: {w}");
@@ -941,7 +945,7 @@ fn render_with<B: Backend>(
         output::batch_path(&args.output, 0).display().to_string() + ", ..."
     };
     println!(
-        "drr: {} view{} of {}x{} from the {} on {}{}, {} bricks, frame {:.1} ms{} (setup {:.0} ms) -> {out} ({what})",
+        "drr: {} view{} of {}x{} from the {} on {}{}, {} bricks, frame {:.1} ms{}{} (setup {:.0} ms) -> {out} ({what})",
         images.len(),
         if images.len() == 1 { "" } else { "s" },
         images[0].rows,
@@ -956,6 +960,11 @@ fn render_with<B: Backend>(
         renderer.plan().parts.len(),
         ms[ms.len() / 2],
         if ms.len() > 1 { " median" } else { "" },
+        if ms.len() > 1 {
+            format!(", {:.1} views/s", images.len() as f64 / batch_s)
+        } else {
+            String::new()
+        },
         renderer.session().setup_wall_ns as f64 / 1e6,
     );
     Ok(())
