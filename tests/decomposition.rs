@@ -85,3 +85,50 @@ fn bricks_add_up_to_the_whole_opencl_images() {
         check(&exec, "Image");
     }
 }
+
+#[test]
+fn a_share_larger_than_max_brick_voxels_is_split_into_bricks_under_it() {
+    use std::sync::Arc;
+    let exec = sim(2);
+    let vol = random_volume(); // 29 x 23 x 19 = 12673 voxels
+    let devices = exec.devices().to_vec();
+    let text = |cap: u64| {
+        march_graph("Trilinear", 0.5, 1, "Buffer").replace(
+            "Decompose(",
+            &format!("Decompose(max_brick_voxels: {cap}, "),
+        )
+    };
+    let p = &views()[1];
+    let one = render(
+        &sim(1),
+        &march_graph("Trilinear", 0.5, 1, "Buffer"),
+        &vol,
+        p,
+    );
+    // One device: 12673 / 4000 -> 4 bricks. Two equal devices: 6337 each -> 2 bricks each.
+    for (on, cap, bricks) in [(1, 4000, 4), (2, 4000, 4), (1, 20000, 1), (2, 7000, 2)] {
+        let graph = Arc::new(drr::parse_graph("cap", &text(cap)).unwrap());
+        let setup = drr::Setup {
+            max_detector: [p.rows, p.cols],
+            devices: Some(&devices[..on]),
+            weights: Some(vec![1.0; on]),
+            ..drr::Setup::default()
+        };
+        let mut r = drr::Renderer::with(&exec, graph, vol.clone(), setup).unwrap();
+        let parts = &r.plan().parts;
+        assert_eq!(parts.len(), bricks, "{on} device(s), cap {cap}");
+        for part in parts {
+            let b = &part
+                .info
+                .downcast_ref::<drr::brick::BrickPart>()
+                .unwrap()
+                .brick;
+            assert!(b.core_voxels() as u64 <= cap, "{} > {cap}", b.core_voxels());
+        }
+        let many = r.render(p).unwrap();
+        let tol = 4.0 * bricks as f32 * f32::EPSILON * one.max();
+        assert!(max_abs_diff(&one, &many) <= tol);
+    }
+    let bad = drr::parse_graph("cap", &text(0)).unwrap_err().to_string();
+    assert!(bad.contains("max_brick_voxels"), "{bad}");
+}

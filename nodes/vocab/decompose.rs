@@ -55,6 +55,10 @@ fn threshold() -> f32 {
 fn three() -> u32 {
     3
 }
+/// 2^31: see [`Decompose::max_brick_voxels`].
+fn max_brick_voxels() -> u64 {
+    1 << 31
+}
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -75,6 +79,11 @@ pub struct Decompose {
     /// ... for this many frames in a row.
     #[serde(default = "three")]
     pub rebalance_frames: u32,
+    /// A device's share goes into more bricks where one would hold more voxels than this.
+    /// NVIDIA's OpenCL samples one 3D image of 2^32 texels at 0.6x the rate of two of 2^31
+    /// (H200, 2048x2048x1024 int16), and CPU walks index bricks below 2^31 voxels in 32 bits.
+    #[serde(default = "max_brick_voxels")]
+    pub max_brick_voxels: u64,
 }
 
 impl Default for Decompose {
@@ -86,6 +95,7 @@ impl Default for Decompose {
             memory_fraction: memory_fraction(),
             rebalance_threshold: threshold(),
             rebalance_frames: three(),
+            max_brick_voxels: max_brick_voxels(),
         }
     }
 }
@@ -175,7 +185,8 @@ impl Decompose {
             .collect())
     }
 
-    /// `per` bricks per device, each device's share proportional to `share`.
+    /// `per` bricks per device (more where a brick would exceed `max_brick_voxels`), each
+    /// device's share proportional to `share`.
     fn layout(
         &self,
         dims: [usize; 3],
@@ -184,10 +195,17 @@ impl Decompose {
         halo: usize,
         align: usize,
     ) -> Result<Vec<(Brick, usize)>, String> {
+        let voxels = dims.iter().map(|&d| d as f64).product::<f64>();
+        let total: f64 = share.iter().sum();
+        let cap = self.max_brick_voxels.max(1) as f64;
         let weights: Vec<(f64, usize)> = share
             .iter()
             .enumerate()
-            .flat_map(|(d, &s)| std::iter::repeat_n((s / per as f64, d), per))
+            .flat_map(|(d, &s)| {
+                let mine = if total > 0.0 { voxels * s / total } else { 0.0 };
+                let n = per.max((mine / cap).ceil().min(4096.0) as usize);
+                std::iter::repeat_n((s / n as f64, d), n)
+            })
             .collect();
         self.bricks(dims, &weights, halo, align)
     }
@@ -350,6 +368,9 @@ impl Node for Decompose {
         }
         if self.rebalance_frames == 0 {
             out.push(problem("rebalance_frames", "must be at least 1"));
+        }
+        if self.max_brick_voxels == 0 {
+            out.push(problem("max_brick_voxels", "must be at least 1"));
         }
         out
     }
