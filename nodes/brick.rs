@@ -149,19 +149,33 @@ impl Brick {
         })
     }
 
-    /// Copies the stored voxels out of the volume (x fastest).
+    /// Copies the stored voxels out of the volume (x fastest), slices spread over the cores:
+    /// bricks of the paper's largest volume are gigabytes each, and one thread copying them
+    /// (and faulting in their pages) made setup take four times as long as a whole volume.
     pub fn extract(&self, volume: &Volume) -> Vec<f32> {
         let [nx, ny, _] = volume.dims;
         let d = self.stored_dims();
-        let mut out = Vec::with_capacity(self.stored_voxels());
-        for z in self.stored_start[2]..self.stored_end[2] {
-            for y in self.stored_start[1]..self.stored_end[1] {
-                let row = (z * ny + y) * nx;
-                out.extend_from_slice(
-                    &volume.data[row + self.stored_start[0]..row + self.stored_start[0] + d[0]],
-                );
+        let slice = d[0] * d[1];
+        let mut out: Vec<f32> = Vec::with_capacity(self.stored_voxels());
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let per = d[2].div_ceil(threads).max(1);
+        std::thread::scope(|s| {
+            let chunks = out.spare_capacity_mut()[..d[2] * slice].chunks_mut(per * slice);
+            for (k, chunk) in chunks.enumerate() {
+                s.spawn(move || {
+                    for (j, dst) in chunk.chunks_mut(d[0]).enumerate() {
+                        let (z, y) = (k * per + j / d[1], j % d[1]);
+                        let row = ((self.stored_start[2] + z) * ny + self.stored_start[1] + y) * nx
+                            + self.stored_start[0];
+                        for (o, v) in dst.iter_mut().zip(&volume.data[row..row + d[0]]) {
+                            o.write(*v);
+                        }
+                    }
+                });
             }
-        }
+        });
+        // SAFETY: the chunks cover the first stored_voxels() elements, each written above.
+        unsafe { out.set_len(d[2] * slice) };
         out
     }
 }
@@ -322,6 +336,31 @@ mod tests {
                 assert!(b.core_end[0] > b.core_start[0]);
             }
             assert!(covered.iter().all(|&c| c == 1), "n = {n}: {covered:?}");
+        }
+    }
+
+    #[test]
+    fn extract_copies_each_bricks_stored_voxels() {
+        let dims = [13, 7, 11];
+        let data: Vec<f32> = (0..dims.iter().product::<usize>())
+            .map(|i| i as f32)
+            .collect();
+        let identity = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+        let units = crate::volume::Units::MuPerMm;
+        let v = Volume::new(dims, [1.0; 3], [0.0; 3], identity, units, data).unwrap();
+        for axis in 0..3 {
+            for b in split_axis(dims, axis, &[1.0, 2.0, 1.0]).unwrap() {
+                let got = b.extract(&v);
+                let mut want = Vec::new();
+                for z in b.stored_start[2]..b.stored_end[2] {
+                    for y in b.stored_start[1]..b.stored_end[1] {
+                        for x in b.stored_start[0]..b.stored_end[0] {
+                            want.push(v.data[(z * dims[1] + y) * dims[0] + x]);
+                        }
+                    }
+                }
+                assert_eq!(got, want, "axis {axis}, brick {}", b.index);
+            }
         }
     }
 
