@@ -255,3 +255,47 @@ fn an_error_in_the_callback_stops_the_sweep_and_leaves_nothing_queued() {
     );
     assert_eq!(seen, 0);
 }
+
+#[test]
+fn streamed_bricks_render_one_frame_at_a_time_and_say_why() {
+    // 60 kB per device really (they report more), a 173 kB volume: only streaming fits.
+    let exec = drr::open_simulated(
+        (0..2)
+            .map(|i| {
+                SimDevice::cpu(&format!("sim{i}"))
+                    .memory(1 << 30)
+                    .context(0)
+            })
+            .collect(),
+    );
+    for device in 0..2 {
+        exec.backend().inject(Fault::OutOfMemory {
+            device,
+            limit_bytes: 60_000,
+        });
+    }
+    let vol = volume([40, 36, 30], [1.0; 3], [-20.0, -18.0, -15.0], |x, y, z| {
+        0.01 + 0.001 * ((x * 3 + y * 5 + z * 7) % 13) as f32
+    });
+    let text = r#"(version: 1, nodes: {
+        "split": Decompose(policy: Auto),
+        "march": RayMarch(model: Trilinear, step_voxels: 0.7),
+        "sum": Composite(),
+    }, edges: [("split", "march"), ("march", "sum")])"#;
+    let graph = Arc::new(drr::parse_graph("streamed", text).unwrap());
+    let setup = || Setup {
+        max_detector: [16, 18],
+        weights: Some(vec![1.0, 1.0]),
+        ..Setup::default()
+    };
+    let mut r = Renderer::with(&exec, graph.clone(), vol.clone(), setup()).unwrap();
+    assert_eq!(r.plan().stream_slots, Some(2), "{}", r.plan());
+    let views = sweep(3, [16, 18]);
+    let (images, overlapped) = pipelined(&mut r, &views);
+    assert!(overlapped.iter().all(|&o| !o));
+    let why = r.session().overlap().expect("a reason");
+    assert!(why.contains("streamed"), "{why}");
+    drop(r); // the devices hold one renderer's slots
+    let mut lone = Renderer::with(&exec, graph, vol, setup()).unwrap();
+    assert_eq!(images, one_by_one(&mut lone, &views));
+}

@@ -1006,6 +1006,9 @@ impl<B: Backend, N: Node> Session<B, N> {
     /// it touches before reading it. The first such frame makes the twins.
     fn may_overlap(&mut self, footprint: &Footprint, running: &[usize]) -> bool {
         if self.plan.stream_slots.is_some() {
+            self.twins = Twins::Unavailable(
+                "the bricks are streamed: each frame uploads them into shared slots".into(),
+            );
             return false;
         }
         if matches!(self.twins, Twins::Untried) {
