@@ -81,7 +81,7 @@ pub struct Decompose {
     pub rebalance_frames: u32,
     /// A device's share goes into more bricks where one would hold more voxels than this.
     /// NVIDIA's OpenCL samples one 3D image of 2^32 texels at 0.6x the rate of two of 2^31
-    /// (H200, 2048x2048x1024 int16), and CPU walks index bricks below 2^31 voxels in 32 bits.
+    /// (H200, 2048x2048x1024 int16).
     #[serde(default = "max_brick_voxels")]
     pub max_brick_voxels: u64,
 }
