@@ -728,7 +728,8 @@ enum Twins<B: Backend> {
         mems: Arc<Vec<Backing<B>>>,
         /// Plan resource -> its twin's id (past the plan's ids).
         of: HashMap<ResourceId, ResourceId>,
-        placement: Vec<Placement>,
+        /// Twin (id minus the plan's count) -> the plan resource it copies.
+        origin: Vec<ResourceId>,
     },
     /// Frames run one at a time (why, for [`Session::overlap`]).
     Unavailable(String),
@@ -954,7 +955,9 @@ impl<B: Backend, N: Node> Session<B, N> {
         let home = |r: ResourceId| match plan.resources.get(r.0) {
             Some(d) => d.placement,
             None => match &self.twins {
-                Twins::Ready { placement, .. } => placement[r.0 - plan.resources.len()],
+                Twins::Ready { origin, .. } => {
+                    plan.resources[origin[r.0 - plan.resources.len()].0].placement
+                }
                 _ => Placement::Host,
             },
         };
@@ -1061,7 +1064,7 @@ impl<B: Backend, N: Node> Session<B, N> {
             ));
         }
         let base = self.plan.resources.len();
-        let (mut mems, mut of, mut placement) = (Vec::new(), HashMap::new(), Vec::new());
+        let (mut mems, mut of, mut origin) = (Vec::new(), HashMap::new(), Vec::new());
         for r in written {
             let d = &self.plan.resources[r.0];
             let backing = match d.placement {
@@ -1076,12 +1079,12 @@ impl<B: Backend, N: Node> Session<B, N> {
             };
             of.insert(r, ResourceId(base + mems.len()));
             mems.push(backing);
-            placement.push(d.placement);
+            origin.push(r);
         }
         Twins::Ready {
             mems: Arc::new(mems),
             of,
-            placement,
+            origin,
         }
     }
 
