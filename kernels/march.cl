@@ -17,9 +17,12 @@
 //   STORAGE  0 float; 1 int16, each brick normalised by its largest |value| (qscale[0]);
 //            2 half
 //   GROUP    image path: samples read per occupancy look-up (1: one at a time)
+//   SEGMENTS sampled models: work items per ray (the work group's third axis), each taking an
+//            equal share of the ray's samples; the shares are added in order in local memory
 //
 // Rust mirror: nodes/kernels/march.rs (march_pixel). Keep the arithmetic in the same order: with
-// FP_CONTRACT off and correctly rounded division the two agree to the last bit.
+// FP_CONTRACT off and correctly rounded division the two agree to the last bit (on the buffer
+// path; the image path's interpolation, and its segments' sums, agree to rounding).
 #pragma OPENCL FP_CONTRACT OFF
 #if ACC_DOUBLE
 #pragma OPENCL EXTENSION cl_khr_fp64 : enable
@@ -36,6 +39,12 @@
 #endif
 #ifndef GROUP
 #define GROUP 1
+#endif
+#ifndef SEGMENTS
+#define SEGMENTS 1
+#endif
+#if SEGMENTS > 1 && MODEL == 2
+#error "the exact walk takes a ray whole (SEGMENTS 1)"
 #endif
 
 // Buffer voxels as float: raw values (int16 ones are scaled after sampling, see vscale).
@@ -281,7 +290,11 @@ __kernel void march(
     float vscale = qscale[0] / 32767.0f;
 #endif
     int c = get_global_id(0), r = get_global_id(1);
-    if (c >= rect.w || r >= rect.z) return;
+    // Out-of-tile items of a segmented ray still meet the barrier below.
+    int inside = c < rect.w && r < rect.z;
+#if SEGMENTS == 1
+    if (!inside) return;
+#endif
     float cc = (float)(rect.y + c), rr = (float)(rect.x + r);
     float ox = a00.x + cc * dcol.x + rr * drow.x;
     float oy = a00.y + cc * dcol.y + rr * drow.y;
@@ -305,6 +318,7 @@ __kernel void march(
     slab(ox, dx, lo.x, hi.x, &t0, &t1);
     slab(oy, dy, lo.y, hi.y, &t0, &t1);
     slab(oz, dz, lo.z, hi.z, &t0, &t1);
+    if (!inside) t1 = t0;  // no samples
 
     // Rays of thousands of samples stay accurate: a double accumulator where the device has
     // fast doubles (CPUs), Kahan-compensated floats elsewhere.
@@ -383,6 +397,15 @@ __kernel void march(
     if (t0 < t1 && dt > 0.0f) {
         int k0 = (int)ceil(t0 / dt - 0.5f);
         int k1 = (int)ceil(t1 / dt - 0.5f);
+#if SEGMENTS > 1
+        // A long ray is a long chain of dependent reads: its work items each take an equal
+        // share of its samples, so the longest rays do not set the march's time alone.
+        {
+            long n = (long)k1 - (long)k0, s = (long)get_local_id(2);
+            k1 = k0 + (int)(n * (s + 1) / SEGMENTS);
+            k0 = k0 + (int)(n * s / SEGMENTS);
+        }
+#endif
         int checked = -1;  // the block last found occupied
         for (int k = k0; k < k1;) {
             float t = ((float)k + 0.5f) * dt;
@@ -432,7 +455,20 @@ __kernel void march(
             ++k;
         }
     }
+#if SEGMENTS > 1
+    __local float share[256];
+    int plane = get_local_size(0) * get_local_size(1);
+    int me = get_local_id(1) * get_local_size(0) + get_local_id(0);
+    share[get_local_id(2) * plane + me] = RESULT(step_mm);
+    barrier(CLK_LOCAL_MEM_FENCE);
+    if (get_local_id(2) == 0 && inside) {
+        float total = share[me];
+        for (int s = 1; s < SEGMENTS; ++s) total += share[s * plane + me];
+        tile[r * rect.w + c] = total;
+    }
+#else
     tile[r * rect.w + c] = RESULT(step_mm);
+#endif
 #endif
 }
 

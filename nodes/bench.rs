@@ -175,6 +175,9 @@ pub struct ThroughputRow {
     /// The same views through `Renderer::render_views` (two frames in flight): views over
     /// the sweep's wall time. None where it was not measured (MPI rows).
     pub overlapped_fps: Option<f64>,
+    /// The same sweep view by view: 1 / the time from one view's image to the next (the first
+    /// from the sweep's start), median, min and max.
+    pub overlapped_view_fps: Option<Stats>,
     pub upload_s: f64,
     /// Resident bytes per device after setup.
     pub memory_bytes: Vec<(String, u64)>,
@@ -498,7 +501,7 @@ fn throughput_header(opts: &BenchOptions, out: &mut dyn FnMut(&str)) {
         opts.angles
     ));
     out(&format!(
-        "{:<16} {:<18} {:<15} {:>5} {:>9} {:>9} {:>9} {:>11} {:>8}  {}",
+        "{:<16} {:<18} {:<15} {:>5} {:>9} {:>9} {:>9} {:>11} {:>9} {:>8}  {}",
         "volume",
         "devices",
         "policy",
@@ -507,6 +510,7 @@ fn throughput_header(opts: &BenchOptions, out: &mut dyn FnMut(&str)) {
         "min",
         "max",
         "2 in flight",
+        "(med)",
         "upload s",
         "memory per device; time per node"
     ));
@@ -584,7 +588,7 @@ fn print_row(row: &ThroughputRow, out: &mut dyn FnMut(&str)) {
         )
     });
     out(&format!(
-        "{:<16} {:<18} {:<15} {:>5} {:>9.1} {:>9.1} {:>9.1} {:>11} {:>8.2}  {mem}; render time {shares}; {nodes}; {:.2} G samples/s{mpi}{}",
+        "{:<16} {:<18} {:<15} {:>5} {:>9.1} {:>9.1} {:>9.1} {:>11} {:>9} {:>8.2}  {mem}; render time {shares}; {nodes}; {:.2} G samples/s{mpi}{}",
         size_name(row.size),
         row.devices,
         row.policy,
@@ -594,6 +598,8 @@ fn print_row(row: &ThroughputRow, out: &mut dyn FnMut(&str)) {
         row.fps.max,
         row.overlapped_fps
             .map_or("-".to_string(), |f| format!("{f:.1}")),
+        row.overlapped_view_fps
+            .map_or("-".to_string(), |f| format!("{:.1}", f.median)),
         row.upload_s,
         row.gsamples_per_s,
         if row.note.is_empty() {
@@ -684,12 +690,18 @@ fn throughput_one<B: Backend>(
     let posed: Vec<View> = chosen.iter().map(|p| View::new(**p)).collect();
     let mut overlapped = Vec::with_capacity(posed.len());
     let t = Instant::now();
+    let mut last = t;
+    let mut view_fps = Vec::with_capacity(posed.len());
     r.render_views(&posed, |_, _, mut f| {
+        let now = Instant::now();
+        view_fps.push(1.0 / (now - last).as_secs_f64().max(1e-9));
+        last = now;
         f.output = drr_engine::HostBuf::zeroed(0);
         overlapped.push(f);
         Ok(())
     })?;
     let overlapped_fps = posed.len() as f64 / t.elapsed().as_secs_f64();
+    let overlapped_view_fps = Stats::of(&view_fps);
     if let Some(path) = trace {
         let write = |path: &Path, frames: &[Frame]| {
             let mut t = drr_engine::Trace::for_session(r.session());
@@ -752,6 +764,7 @@ fn throughput_one<B: Backend>(
         fps: Stats::of(&fps),
         frame_ms: Stats::of(&times.iter().map(|s| s * 1e3).collect::<Vec<_>>()),
         overlapped_fps: Some(overlapped_fps),
+        overlapped_view_fps: Some(overlapped_view_fps),
         upload_s,
         memory_bytes,
         nodes,
@@ -1072,6 +1085,7 @@ fn throughput_ranks<B: Backend, T: Transport>(
         fps: Stats::of(&times.iter().map(|s| 1.0 / s).collect::<Vec<_>>()),
         frame_ms: Stats::of(&times.iter().map(|s| s * 1e3).collect::<Vec<_>>()),
         overlapped_fps: None,
+        overlapped_view_fps: None,
         upload_s,
         memory_bytes: parts.iter().flat_map(|p| p.memory.clone()).collect(),
         nodes: parts.iter().flat_map(|p| p.nodes.clone()).collect(),

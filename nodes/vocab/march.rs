@@ -562,6 +562,12 @@ impl Node for RayMarch {
             .is_some_and(|d| d.kind == DeviceKind::Cpu && d.fp64)
             && !kahan_forced();
         let lanes = acc_double && !image;
+        // Work items per ray: GPUs (the image path) split each sampled ray eight ways.
+        let segments = if image && self.model != Model::Exact {
+            march_segments()
+        } else {
+            1
+        };
         let (kernel, global, local) = if lanes {
             (
                 &kernels::MARCH_LANES,
@@ -569,10 +575,11 @@ impl Node for RayMarch {
                 Some([4, 8, 1]),
             )
         } else {
+            let s = segments;
             (
                 &kernels::MARCH,
-                [rect.cols, rect.rows, 1],
-                Some([16, 16, 1]),
+                [rect.cols, rect.rows, s],
+                Some([16, 16 / s, s]),
             )
         };
         let idx64 = a
@@ -591,6 +598,7 @@ impl Node for RayMarch {
                 ("ACC_DOUBLE", if acc_double { "1" } else { "0" }.to_string()),
                 ("IDX64", if idx64 { "1" } else { "0" }.to_string()),
                 ("GROUP", if image { march_group() } else { 1 }.to_string()),
+                ("SEGMENTS", segments.to_string()),
             ],
             vec![
                 Arg::Read(volume),
@@ -660,6 +668,24 @@ fn march_group() -> u32 {
             _ => {
                 eprintln!("drr: warning: DRR_MARCH_GROUP={v:?} is not 1 to 64; using 16");
                 16
+            }
+        },
+    })
+}
+
+/// Work items per sampled ray on the image path (march.cl's SEGMENTS): 8, or DRR_MARCH_SEGMENTS
+/// (1, 2, 4, 8 or 16) to compare.
+fn march_segments() -> usize {
+    static SEGMENTS: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *SEGMENTS.get_or_init(|| match std::env::var("DRR_MARCH_SEGMENTS") {
+        Err(_) => 8,
+        Ok(v) => match v.parse() {
+            Ok(s @ (1 | 2 | 4 | 8 | 16)) => s,
+            _ => {
+                eprintln!(
+                    "drr: warning: DRR_MARCH_SEGMENTS={v:?} is not 1, 2, 4, 8 or 16; using 8"
+                );
+                8
             }
         },
     })

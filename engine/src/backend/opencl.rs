@@ -89,6 +89,15 @@ pub struct OpenClBackend {
     faults: Vec<(InjectedFault, AtomicUsize)>,
 }
 
+/// Longest a wait on GPU commands polls before it blocks (see `Backend::wait`).
+const POLL: std::time::Duration = std::time::Duration::from_millis(2);
+
+/// DRR_POLL=0 turns the polling off, to compare (read once).
+fn poll_gpus() -> bool {
+    static POLL_GPUS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *POLL_GPUS.get_or_init(|| std::env::var("DRR_POLL").map_or(true, |v| v != "0"))
+}
+
 /// The environment variable [`OpenClBackend::open`] reads faults from (see [`InjectedFault`]).
 pub const FAULT_ENV: &str = "DRR_FAULT";
 
@@ -442,6 +451,16 @@ impl OpenClBackend {
             return Err(self.lost_error(d));
         }
         Ok(skip)
+    }
+
+    /// Whether `e` is a command of a device other than a CPU.
+    fn on_gpu(&self, e: &Event) -> bool {
+        let Ok(q) = e.command_queue() else {
+            return false;
+        };
+        self.devices.iter().any(|d| {
+            d.info.kind != DeviceKind::Cpu && (d.compute.get() == q || d.transfer.get() == q)
+        })
     }
 
     fn lost_error(&self, d: DeviceId) -> BackendError {
@@ -849,6 +868,20 @@ impl Backend for OpenClBackend {
         let raw: Vec<cl_event> = events.iter().map(|e| e.get()).collect();
         if raw.is_empty() {
             return Ok(());
+        }
+        // Commands of GPUs are polled (yielding) for up to POLL before the blocking wait: on
+        // NVIDIA's OpenCL a blocking wait returns about 0.2 ms after the command ends, and each
+        // frame waits so for its tiles. CPU devices are not polled: that would take a core
+        // from the device itself.
+        if poll_gpus() && events.iter().all(|e| self.on_gpu(e)) {
+            let t = std::time::Instant::now();
+            while t.elapsed() < POLL
+                && events
+                    .iter()
+                    .any(|e| e.command_execution_status().is_ok_and(|s| s.0 > 0))
+            {
+                std::thread::yield_now();
+            }
         }
         let r = opencl3::event::wait_for_events(&raw);
         for e in events {
