@@ -867,6 +867,14 @@ impl<B: Backend> Renderer<B> {
                     continue;
                 }
             };
+            // The frame has left the session: start the next one before the host takes this
+            // one's image, so the devices are not kept waiting for it.
+            while next < views.len() && next < done + 1 + IN_FLIGHT {
+                if self.session.submit(&views[next]).is_err() {
+                    break;
+                }
+                next += 1;
+            }
             self.trace.push(&frame);
             let resplit = self.observe(&frame);
             let image = self.take_image(&frame)?;
