@@ -453,14 +453,14 @@ impl OpenClBackend {
         Ok(skip)
     }
 
-    /// Whether `e` is a command of a device other than a CPU.
-    fn on_gpu(&self, e: &Event) -> bool {
-        let Ok(q) = e.command_queue() else {
-            return false;
-        };
-        self.devices.iter().any(|d| {
-            d.info.kind != DeviceKind::Cpu && (d.compute.get() == q || d.transfer.get() == q)
-        })
+    /// The queue of `e` where that is a queue of a device other than a CPU.
+    fn gpu_queue(&self, e: &Event) -> Option<&CommandQueue> {
+        let q = e.command_queue().ok()?;
+        self.devices
+            .iter()
+            .filter(|d| d.info.kind != DeviceKind::Cpu)
+            .flat_map(|d| [&d.compute, &d.transfer])
+            .find(|c| c.get() == q)
     }
 
     fn lost_error(&self, d: DeviceId) -> BackendError {
@@ -869,11 +869,19 @@ impl Backend for OpenClBackend {
         if raw.is_empty() {
             return Ok(());
         }
-        // Commands of GPUs are polled (yielding) for up to POLL before the blocking wait: on
-        // NVIDIA's OpenCL a blocking wait returns about 0.2 ms after the command ends, and each
-        // frame waits so for its tiles. CPU devices are not polled: that would take a core
-        // from the device itself.
-        if poll_gpus() && events.iter().all(|e| self.on_gpu(e)) {
+        // Commands of GPUs are polled (yielding) for up to POLL before the blocking wait: in
+        // H100 traces the host sum of a tile started about 0.2 ms after the tile's download
+        // had ended, twice a frame. CPU devices are not polled: that would take a core from
+        // the device itself.
+        let queues: Option<Vec<&CommandQueue>> = poll_gpus()
+            .then(|| events.iter().map(|e| self.gpu_queue(e)).collect())
+            .flatten();
+        if let Some(queues) = queues {
+            // A command nobody else waits on may not be flushed yet (the blocking wait would);
+            // what fails here, the wait below reports.
+            for q in queues {
+                let _ = q.flush();
+            }
             let t = std::time::Instant::now();
             while t.elapsed() < POLL
                 && events
