@@ -847,13 +847,15 @@ impl<B: Backend> Renderer<B> {
         const IN_FLIGHT: usize = 2;
         // `done` views are delivered, `next` - `done` are in flight.
         let (mut done, mut next) = (0, 0);
-        while done < views.len() {
-            while next < views.len() && next < done + IN_FLIGHT {
-                if self.session.submit(&views[next]).is_err() {
-                    break;
-                }
-                next += 1;
+        // Submits views until `limit` of them have been (a view that cannot be recorded stops
+        // it there; taking the frames then reaches it and renders it alone).
+        let fill = |session: &mut Session<B, DrrNode>, next: &mut usize, limit: usize| {
+            while *next < views.len().min(limit) && session.submit(&views[*next]).is_ok() {
+                *next += 1;
             }
+        };
+        while done < views.len() {
+            fill(&mut self.session, &mut next, done + IN_FLIGHT);
             let frame = match (next > done).then(|| self.session.finish()).flatten() {
                 Some(Ok(frame)) => frame,
                 // A frame that could not be recorded or failed: drop the rest in flight and
@@ -869,12 +871,7 @@ impl<B: Backend> Renderer<B> {
             };
             // The frame has left the session: start the next one before the host takes this
             // one's image, so the devices are not kept waiting for it.
-            while next < views.len() && next < done + 1 + IN_FLIGHT {
-                if self.session.submit(&views[next]).is_err() {
-                    break;
-                }
-                next += 1;
-            }
+            fill(&mut self.session, &mut next, done + 1 + IN_FLIGHT);
             self.trace.push(&frame);
             let resplit = self.observe(&frame);
             let image = self.take_image(&frame)?;
