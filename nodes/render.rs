@@ -806,16 +806,17 @@ impl<B: Backend> Renderer<B> {
         self.render_view_frame(&view).map(|(i, _)| i)
     }
 
-    /// Renders a view (projection and volume pose) with every command's record.
+    /// Renders a view (projection and volume pose) with every command's record (the output
+    /// bytes are the image's: the frame's `output` is empty).
     pub fn render_view_frame(&mut self, view: &View) -> Result<(Image, Frame), DrrError> {
         self.check_view(view)?;
-        let frame = self.render_recovering(view)?;
+        let mut frame = self.render_recovering(view)?;
         self.trace.push(&frame);
         if let Some(w) = self.observe(&frame) {
             // Re-split: plan the new bricks and upload them; this frame's image stands.
             self.resplit(w)?;
         }
-        let image = self.take_image(&frame)?;
+        let image = self.take_image(&mut frame)?;
         Ok((image, frame))
     }
 
@@ -856,7 +857,7 @@ impl<B: Backend> Renderer<B> {
         };
         while done < views.len() {
             fill(&mut self.session, &mut next, done + IN_FLIGHT);
-            let frame = match (next > done).then(|| self.session.finish()).flatten() {
+            let mut frame = match (next > done).then(|| self.session.finish()).flatten() {
                 Some(Ok(frame)) => frame,
                 // A frame that could not be recorded or failed: drop the rest in flight and
                 // take this view alone, where a device fault is recovered from.
@@ -874,7 +875,7 @@ impl<B: Backend> Renderer<B> {
             fill(&mut self.session, &mut next, done + 1 + IN_FLIGHT);
             self.trace.push(&frame);
             let resplit = self.observe(&frame);
-            let image = self.take_image(&frame)?;
+            let image = self.take_image(&mut frame)?;
             each(done, image, frame)?;
             done += 1;
             if let Some(w) = resplit {
@@ -923,8 +924,9 @@ impl<B: Backend> Renderer<B> {
         Ok(())
     }
 
-    /// The frame's image, refused if a pixel is not finite.
-    fn take_image(&mut self, frame: &Frame) -> Result<Image, DrrError> {
+    /// The frame's image, refused if a pixel is not finite. The output bytes go back to the
+    /// session (`frame.output` is left empty), so the next frame's need not be copied.
+    fn take_image(&mut self, frame: &mut Frame) -> Result<Image, DrrError> {
         let meta = frame
             .output_meta
             .as_ref()
@@ -933,6 +935,7 @@ impl<B: Backend> Renderer<B> {
             .ok_or_else(|| DrrError::Invalid("the graph's output carries no image shape".into()))?;
         let n = meta.rows * meta.cols;
         let data: Vec<f32> = bytemuck::cast_slice(&frame.output.bytes()[..n * 4]).to_vec();
+        self.session.recycle(std::mem::take(&mut frame.output));
         if let Some(i) = crate::vocab::guard::first_failing(&data, f32::is_finite) {
             return Err(DrrError::Invalid(format!(
                 "pixel ({}, {}) is {} (not finite)",

@@ -648,10 +648,12 @@ impl<B: Backend> Running<B> {
         }
         self.waited = true;
         if let Some(e) = first_error {
+            drop(job);
+            self.release();
             return Err(e);
         }
         let slots = job.slots.lock();
-        Ok((0..n)
+        let records = (0..n)
             .map(|i| {
                 let cmd = &job.commands[i];
                 let step = &job.schedule.steps[i];
@@ -676,7 +678,21 @@ impl<B: Backend> Running<B> {
                     device: event.and_then(|e| job.backend.timing(e)),
                 }
             })
-            .collect())
+            .collect();
+        drop(slots);
+        drop(job);
+        self.release();
+        Ok(records)
+    }
+
+    /// Waits, briefly, for the workers to let go of the job once its commands are done, so
+    /// that its memory is freed when the frame is taken and not a moment later on a worker
+    /// thread (a session dropped and made again at once would find it still held).
+    fn release(&self) {
+        let deadline = Instant::now() + std::time::Duration::from_millis(100);
+        while Arc::strong_count(&self.job) > 1 && Instant::now() < deadline {
+            std::thread::yield_now();
+        }
     }
 }
 
@@ -686,6 +702,7 @@ impl<B: Backend> Drop for Running<B> {
             for i in 0..self.job.commands.len() {
                 let _ = self.job.complete(i);
             }
+            self.release();
         }
     }
 }
@@ -718,6 +735,9 @@ pub struct Session<B: Backend, N: Node> {
     twins: Twins<B>,
     /// Frames submitted and not yet taken, oldest first.
     flights: VecDeque<Flight<B>>,
+    /// Output buffers handed back (see [`Session::recycle`]), swapped in for a frame's output
+    /// instead of copying it out.
+    spare: Mutex<Vec<HostBuf>>,
 }
 
 /// Second copies of the resources frames write, so that a frame can run while the one before
@@ -748,6 +768,10 @@ struct Footprint {
 }
 
 impl Footprint {
+    fn writes_first(&self, r: ResourceId) -> bool {
+        self.first_written.contains(&r)
+    }
+
     fn of(commands: &[Command]) -> Footprint {
         let mut f = Footprint::default();
         for c in commands {
@@ -869,6 +893,7 @@ impl<B: Backend, N: Node> Session<B, N> {
             setup_wall_ns: t0.elapsed().as_nanos() as u64,
             twins: Twins::Untried,
             flights: VecDeque::new(),
+            spare: Mutex::new(Vec::new()),
         })
     }
 
@@ -990,6 +1015,15 @@ impl<B: Backend, N: Node> Session<B, N> {
         Some(self.settle(flight))
     }
 
+    /// Hands back a frame's output bytes once read, so that a later frame's output moves into
+    /// its [`Frame`] instead of being copied there.
+    pub fn recycle(&self, output: HostBuf) {
+        let mut spare = self.spare.lock();
+        if spare.len() < 2 && !output.is_empty() {
+            spare.push(output);
+        }
+    }
+
     /// Frames submitted and not yet taken.
     pub fn in_flight(&self) -> usize {
         self.flights.len()
@@ -1099,12 +1133,14 @@ impl<B: Backend, N: Node> Session<B, N> {
                 message: "settled twice".into(),
             })),
         );
-        let done = self.conclude(slot, self.flights[i].beside, state);
+        let fresh = self.flights[i].footprint.writes_first(self.plan.output);
+        let done = self.conclude(slot, self.flights[i].beside, fresh, state);
         self.flights[i].state = FlightState::Done(done);
     }
 
     fn settle(&mut self, flight: Flight<B>) -> Result<Frame, RunError> {
-        self.conclude(flight.slot, flight.beside, flight.state)
+        let fresh = flight.footprint.writes_first(self.plan.output);
+        self.conclude(flight.slot, flight.beside, fresh, flight.state)
     }
 
     /// The frame of a finished run: every node's check of what it produced, then its output.
@@ -1112,6 +1148,7 @@ impl<B: Backend, N: Node> Session<B, N> {
         &self,
         slot: usize,
         overlapped: bool,
+        fresh_output: bool,
         state: FlightState<B>,
     ) -> Result<Frame, RunError> {
         let (run, meta, started_ns, t0) = match state {
@@ -1167,7 +1204,16 @@ impl<B: Backend, N: Node> Session<B, N> {
         }
         let out = self.plan.output;
         let output = match at(out) {
-            Backing::Host(h) => h.lock().clone(),
+            Backing::Host(h) => {
+                let mut h = h.lock();
+                // A frame that writes its output whole before reading it does not see what was
+                // there: a spare buffer can take its place, and the frame keeps these bytes.
+                let spare = fresh_output.then(|| self.spare.lock().pop()).flatten();
+                match spare {
+                    Some(s) if s.len() == h.len() => std::mem::replace(&mut *h, s),
+                    _ => h.clone(),
+                }
+            }
             _ => unreachable!("the plan puts the output on the host"),
         };
         let output_meta = meta.get(out).and_then(|m| m.value.clone());
