@@ -70,6 +70,8 @@ pub struct BenchOptions {
     pub downsample: u32,
     /// Throughput bricks per device (the graph's `Decompose(bricks_per_device)`).
     pub bricks_per_device: usize,
+    /// Where the throughput pipeline adds its tiles (`Composite(on: ..)`): `Auto` or `Host`.
+    pub composite: &'static str,
 }
 
 impl Default for BenchOptions {
@@ -91,6 +93,7 @@ impl Default for BenchOptions {
             trace_dir: None,
             downsample: 1,
             bricks_per_device: 1,
+            composite: "Auto",
         }
     }
 }
@@ -299,22 +302,46 @@ fn sweep(detector: [usize; 2], angles: usize) -> Vec<Projection> {
         .collect()
 }
 
-/// The benchmark pipeline: HU -> mu once per brick, one march, host composite.
+/// The benchmark pipeline: HU -> mu once per brick, one march, tiles added where they are.
 pub fn graph_text(policy: &str, model: &str, step_voxels: f32, storage: &str, hu: bool) -> String {
-    graph_text_with(policy, model, step_voxels, storage, hu, 1, 1)
+    graph_text_with(policy, model, step_voxels, storage, hu, Layout::default())
 }
 
-/// As [`graph_text`], optionally averaging `downsample`³ voxels into one first, with
-/// `bricks_per_device` bricks on each device.
+/// How the throughput pipeline spreads its work, past the march itself.
+#[derive(Clone, Copy, Debug)]
+pub struct Layout {
+    /// Average this many voxels per axis into one first (1: none).
+    pub downsample: u32,
+    /// Bricks on each device.
+    pub bricks_per_device: usize,
+    /// Where the tiles are added (`Composite(on: ..)`, RON).
+    pub composite: &'static str,
+}
+
+impl Default for Layout {
+    fn default() -> Self {
+        Layout {
+            downsample: 1,
+            bricks_per_device: 1,
+            composite: "Auto",
+        }
+    }
+}
+
+/// As [`graph_text`], laid out as `layout` says.
 pub fn graph_text_with(
     policy: &str,
     model: &str,
     step_voxels: f32,
     storage: &str,
     hu: bool,
-    downsample: u32,
-    bricks_per_device: usize,
+    layout: Layout,
 ) -> String {
+    let Layout {
+        downsample,
+        bricks_per_device,
+        composite,
+    } = layout;
     let down = if downsample > 1 {
         format!("Downsample(factor: {downsample})")
     } else {
@@ -345,7 +372,7 @@ pub fn graph_text_with(
             "split": Decompose(policy: {policy}, bricks_per_device: {bricks_per_device}),
             {mu}
             "march": RayMarch(model: {model}, step_voxels: {step_voxels:?}, storage: {storage}),
-            "sum": Composite(on: Host),
+            "sum": Composite(on: {composite}),
         }}, edges: [{edges} ("march", "sum")])"#
     )
 }
@@ -358,8 +385,11 @@ fn throughput_graph(policy: &str, opts: &BenchOptions) -> String {
         opts.step_voxels,
         opts.storage,
         true,
-        opts.downsample,
-        opts.bricks_per_device,
+        Layout {
+            downsample: opts.downsample,
+            bricks_per_device: opts.bricks_per_device,
+            composite: opts.composite,
+        },
     )
 }
 
@@ -482,7 +512,7 @@ fn throughput<B: Backend>(
 
 fn throughput_header(opts: &BenchOptions, out: &mut dyn FnMut(&str)) {
     out(&format!(
-        "\n1. Throughput: body phantom (HU), {} march step {} voxel(s), {} bricks{}{}, {}x{} detector, {} views over 360 deg",
+        "\n1. Throughput: body phantom (HU), {} march step {} voxel(s), {} bricks{}{}, composite {}, {}x{} detector, {} views over 360 deg",
         opts.model,
         opts.step_voxels,
         opts.storage,
@@ -496,6 +526,7 @@ fn throughput_header(opts: &BenchOptions, out: &mut dyn FnMut(&str)) {
         } else {
             String::new()
         },
+        opts.composite,
         opts.detector[0],
         opts.detector[1],
         opts.angles
@@ -679,11 +710,11 @@ fn throughput_one<B: Backend>(
     let mut times = Vec::with_capacity(chosen.len());
     for p in &chosen {
         let t = Instant::now();
-        let (_, mut f) = r.render_frame(p)?;
+        // Only the records are kept (the renderer hands the output bytes back to its session):
+        // holding every frame's image would make each next frame allocate (and page-fault)
+        // fresh memory, which an app's loop does not.
+        let (_, f) = r.render_frame(p)?;
         times.push(t.elapsed().as_secs_f64());
-        // Only the records are kept: holding every frame's image would make each next frame
-        // allocate (and page-fault) fresh memory, which an app's loop does not.
-        f.output = drr_engine::HostBuf::zeroed(0);
         frames.push(f);
     }
     // The same views with two frames in flight: the sweep's throughput.
@@ -692,11 +723,10 @@ fn throughput_one<B: Backend>(
     let t = Instant::now();
     let mut last = t;
     let mut view_fps = Vec::with_capacity(posed.len());
-    r.render_views(&posed, |_, _, mut f| {
+    r.render_views(&posed, |_, _, f| {
         let now = Instant::now();
         view_fps.push(1.0 / (now - last).as_secs_f64().max(1e-9));
         last = now;
-        f.output = drr_engine::HostBuf::zeroed(0);
         overlapped.push(f);
         Ok(())
     })?;
@@ -1278,7 +1308,17 @@ fn accuracy<B: Backend>(
             };
             for &step in steps {
                 for storage in &storages {
-                    let text = graph_text_with("Auto", model, step, storage, false, down, 1);
+                    let text = graph_text_with(
+                        "Auto",
+                        model,
+                        step,
+                        storage,
+                        false,
+                        Layout {
+                            downsample: down,
+                            ..Layout::default()
+                        },
+                    );
                     let g = Arc::new(crate::parse_graph("bench", &text)?);
                     let setup = Setup {
                         max_detector: detector,

@@ -6,8 +6,8 @@ use common::*;
 
 use std::sync::{Arc, OnceLock};
 
-use drr::engine::Executor;
 use drr::engine::backend::opencl::OpenClBackend;
+use drr::engine::{Executor, Placement};
 use drr::{ConeBeam, Renderer};
 
 fn two_devices() -> Option<Executor<OpenClBackend>> {
@@ -71,6 +71,17 @@ fn two_devices_render_what_one_renders() {
     );
     let mut single =
         Renderer::on_devices(&exec, graph(2), vol.clone(), view.dim, &devices[..1]).unwrap();
+    // `Composite(on: Auto)` adds two devices' tiles on the host and one device's tiles on
+    // that device: the same sums in the same order either way.
+    let sum_at = |r: &Renderer<_>| {
+        r.plan()
+            .instances
+            .iter()
+            .find(|i| i.label == "sum")
+            .map(|i| i.placement)
+    };
+    assert_eq!(sum_at(&both), Some(Placement::Host));
+    assert_eq!(sum_at(&single), Some(Placement::Device(devices[0].id)));
     let a = both.render(&p).unwrap();
     let b = single.render(&p).unwrap();
     assert!(a.max() > 0.0);

@@ -82,6 +82,10 @@ pub enum Stage {
 pub enum PlacementRequest {
     Host,
     Device(DeviceSelector),
+    /// Where the inputs are: on the device that holds every input, else on the host. A node
+    /// that only combines what one device made then runs there, and one result crosses to
+    /// the host instead of every input.
+    WithInputs,
 }
 
 /// Chooses a device by index in the device list, by type, or by a substring of its name.

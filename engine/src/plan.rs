@@ -439,32 +439,44 @@ impl Plan {
                 }
                 return Ok(());
             }
-            let placement = match part {
-                Some(p) => Placement::Device(parts[p].device),
-                None => resolve_placement(&node.placement(), devices)
-                    .map_err(|e| plan_err(&gn.name, e))?,
-            };
             let label = match part {
                 Some(p) => format!("{}[{p}]", gn.name),
                 None => gn.name.clone(),
             };
-            // Inputs, staged to where this instance runs.
-            let mut inputs = Vec::new();
             let mut raw_inputs = Vec::new();
             for k in 0..node.inputs().len() {
                 let (src, sp) = graph
                     .source_of(idx, k)
                     .ok_or_else(|| plan_err(&label, format!("input {k} not connected")))?;
-                let raw: Vec<ResourceId> = match (&wires[&(src, sp)], part) {
+                raw_inputs.push(match (&wires[&(src, sp)], part) {
                     (Wire::Whole(r), _) => vec![*r],
                     (Wire::Parts(v), Some(p)) => vec![v[p]],
                     (Wire::Parts(v), None) => v.clone(),
-                };
+                });
+            }
+            let placement = match part {
+                Some(p) => Placement::Device(parts[p].device),
+                None => match node.placement() {
+                    PlacementRequest::WithInputs => {
+                        let mut at = raw_inputs
+                            .iter()
+                            .flatten()
+                            .map(|r| b.resources[r.0].placement);
+                        match at.next() {
+                            Some(first) if at.all(|p| p == first) => first,
+                            _ => Placement::Host,
+                        }
+                    }
+                    req => resolve_placement(&req, devices).map_err(|e| plan_err(&gn.name, e))?,
+                },
+            };
+            // Inputs, staged to where this instance runs.
+            let mut inputs = Vec::new();
+            for raw in &raw_inputs {
                 let mut staged = Vec::new();
-                for &r in &raw {
+                for &r in raw {
                     staged.push(b.reach(r, placement)?);
                 }
-                raw_inputs.push(raw);
                 inputs.push(staged);
             }
             let device = placement
@@ -843,7 +855,8 @@ pub fn resolve_placement(
     devices: &[DeviceInfo],
 ) -> Result<Placement, String> {
     match req {
-        PlacementRequest::Host => Ok(Placement::Host),
+        // Without the inputs at hand: the host, where any input can reach.
+        PlacementRequest::Host | PlacementRequest::WithInputs => Ok(Placement::Host),
         PlacementRequest::Device(sel) => select_devices(sel, devices)
             .first()
             .map(|d| Placement::Device(d.id))

@@ -64,6 +64,10 @@ struct BenchArgs {
     /// Throughput: bricks per device (several smaller 3D images instead of one).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=64))]
     bricks_per_device: u64,
+    /// Throughput: where the tiles are added: `auto` (on the device that made them all, else
+    /// the host) or `host` (always, as the paper).
+    #[arg(long, value_enum, default_value_t = CompositeOn::Auto)]
+    composite: CompositeOn,
     /// Poses in the embedded loop.
     #[arg(long, default_value_t = 1000, value_parser = parse_count)]
     poses: usize,
@@ -92,6 +96,12 @@ struct Sizes(Vec<[usize; 3]>);
 
 fn parse_sizes(s: &str) -> Result<Sizes, String> {
     drr::bench::parse_sizes(s).map(Sizes)
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum CompositeOn {
+    Auto,
+    Host,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -1038,6 +1048,10 @@ fn bench(args: &BenchArgs) -> Result<(), DrrError> {
         trace_dir: args.trace_dir.clone(),
         downsample: args.downsample,
         bricks_per_device: args.bricks_per_device as usize,
+        composite: match args.composite {
+            CompositeOn::Auto => "Auto",
+            CompositeOn::Host => "Host",
+        },
         ..default
     };
     #[cfg(feature = "mpi")]

@@ -10,11 +10,21 @@ use serde::{Deserialize, Serialize};
 use super::{IMAGE_OUT, ImageKind, ImageMeta, On, TILES_IN, TileRect, View, linear_global};
 use crate::kernels;
 
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Composite {
-    #[serde(default)]
+    #[serde(default = "with_tiles")]
     pub on: On,
+}
+
+fn with_tiles() -> On {
+    On::Auto
+}
+
+impl Default for Composite {
+    fn default() -> Self {
+        Composite { on: with_tiles() }
+    }
 }
 
 impl Node for Composite {

@@ -115,6 +115,9 @@ pub enum On {
     /// The host, with the Rust reference kernels (the paper composites on the CPU).
     #[default]
     Host,
+    /// With its inputs: on the device that made them all, else on the host. (Composite's
+    /// default: one device's tiles are added there and only the image crosses to the host.)
+    Auto,
     /// The first device of this type (`Gpu`, `Cpu`).
     Kind(DeviceKind),
     /// The device with this index in `drr devices`.
@@ -126,6 +129,7 @@ pub enum On {
 impl On {
     pub(crate) fn request(&self) -> PlacementRequest {
         match self {
+            On::Auto => PlacementRequest::WithInputs,
             On::Host => PlacementRequest::Host,
             On::Kind(k) => PlacementRequest::Device(DeviceSelector::Kind(*k)),
             On::Index(i) => PlacementRequest::Device(DeviceSelector::Index(*i)),
