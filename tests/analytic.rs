@@ -53,6 +53,73 @@ fn unit_impulse_integrates_to_one_opencl() {
     }
 }
 
+/// Unit impulses in air, each the only one on its rows, columns and slices, set where the
+/// occupied blocks (8 voxels, with a one-voxel apron on the high side) begin and end. Rays go
+/// only where a brick's occupied blocks are: cutting one voxel, or half a cell, too many loses
+/// an impulse. Along each axis through each impulse the line integral is one voxel.
+const EDGE_IMPULSES: [[usize; 3]; 5] = [
+    [9, 10, 11],
+    [15, 17, 9],
+    [16, 25, 23],
+    [23, 9, 17],
+    [31, 31, 25],
+];
+
+fn check_edge_impulses<B: drr::engine::Backend>(
+    exec: &drr::engine::Executor<B>,
+    sampler: &str,
+    bricks: &[usize],
+) {
+    let vol = volume([40, 36, 30], [1.0; 3], [0.0; 3], |x, y, z| {
+        if EDGE_IMPULSES.contains(&[x, y, z]) {
+            1.0
+        } else {
+            0.0
+        }
+    });
+    let axes = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    for model in ["Exact", "Trilinear", "Nearest"] {
+        // Nearest: the cell holds 1000 +- 1 samples of 1 um (see check_impulse).
+        let (step, tol) = match model {
+            "Exact" => (1.0, 1e-5),
+            "Trilinear" => (0.001, 2e-5),
+            _ => (0.001, 1.1e-3),
+        };
+        for &per in bricks {
+            let graph = std::sync::Arc::new(
+                drr::parse_graph("edges", &march_graph(model, step, per, sampler)).unwrap(),
+            );
+            let mut r = drr::Renderer::new(exec, graph, vol.clone(), [1, 1]).unwrap();
+            for at in EDGE_IMPULSES {
+                for (a, dir) in axes.iter().enumerate() {
+                    let (u, v) = (axes[(a + 1) % 3], axes[(a + 2) % 3]);
+                    let mut centre = at.map(|i| i as f64);
+                    centre[a] = 100.0;
+                    let p = parallel(*dir, centre, u, v, 1, 1, 1.0);
+                    let got = r.render(&p).unwrap().at(0, 0);
+                    assert!(
+                        (got - 1.0).abs() < tol,
+                        "{model} {sampler}, {per} bricks: the impulse at {at:?} along axis {a} integrates to {got}"
+                    );
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn impulses_at_occupied_block_edges_integrate_to_one_cpu_reference() {
+    check_edge_impulses(&sim(1), "Buffer", &[1, 2, 3]);
+}
+
+#[test]
+fn impulses_at_occupied_block_edges_integrate_to_one_opencl() {
+    if let Some(exec) = opencl() {
+        check_edge_impulses(&exec, "Buffer", &[2]);
+        check_edge_impulses(&exec, "Image", &[2]);
+    }
+}
+
 /// The impulse's whole projection: summed over a fine parallel detector, times pixel area,
 /// it is the voxel's volume integral (1 mm^3 x 1/mm = 1 mm^2). The 2D midpoint rule on the
 /// separable tent errs by well under 1e-3 at 0.1 mm pixels.

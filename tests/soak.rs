@@ -64,8 +64,10 @@ fn pose(k: usize) -> Pose {
     }
 }
 
-/// Renders FRAMES frames; `objects` reports the backend's live objects (compared after the
-/// warm-up and at the end).
+/// Renders FRAMES frames; `objects` reports the backend's live objects, compared after the
+/// warm-up's last frame and after the last frame of the same pose (a frame's commands, which
+/// hold their queue until the next frame, depend on the pose: a brick that misses the view
+/// launches nothing).
 fn soak<B: Backend, O: PartialEq + std::fmt::Debug>(
     exec: &Executor<B>,
     name: &str,
@@ -87,7 +89,7 @@ fn soak<B: Backend, O: PartialEq + std::fmt::Debug>(
         Arc::new(drr::parse_graph("soak", &march_graph("Exact", 1.0, 2, "Buffer")).unwrap());
     let mut r = Renderer::new(exec, graph, vol.clone(), [view.rows, view.cols]).unwrap();
     let mut first: Vec<Option<Vec<f32>>> = vec![None; POSES];
-    let (mut rss0, mut objects0) = (0, None);
+    let (mut rss0, mut objects0, mut objects1) = (0, None, None);
     let mut rss = Vec::new();
     for frame in 0..FRAMES {
         let k = frame * 7 % POSES;
@@ -112,6 +114,8 @@ fn soak<B: Backend, O: PartialEq + std::fmt::Debug>(
         if frame + 1 == WARMUP {
             rss0 = resident_bytes();
             objects0 = Some(objects());
+        } else if frame + 1 > WARMUP && frame % POSES == (WARMUP - 1) % POSES {
+            objects1 = Some(objects());
         }
         if (frame + 1) % 1000 == 0 {
             rss.push(resident_bytes() / 1024);
@@ -128,7 +132,7 @@ fn soak<B: Backend, O: PartialEq + std::fmt::Debug>(
         "{name}: resident set grew {grown} B after the warm-up: {rss:?} KiB"
     );
     assert_eq!(
-        objects(),
+        objects1.unwrap(),
         objects0.unwrap(),
         "{name}: device objects leaked"
     );

@@ -92,11 +92,61 @@ pub struct RayMarch {
 pub struct Occupancy {
     pub occupied_blocks: usize,
     pub blocks: usize,
+    /// The bounding box of the occupied blocks, [lo, hi) in blocks of the stored brick.
+    pub occupied_lo: [usize; 3],
+    pub occupied_hi: [usize; 3],
 }
 
 impl Occupancy {
+    /// Reads an occupancy grid (blocks > 0 are occupied) of `nb` blocks per axis.
+    pub fn of_grid(occ: &[f32], nb: [usize; 3]) -> Occupancy {
+        let (mut lo, mut hi) = ([usize::MAX; 3], [0; 3]);
+        let mut occupied_blocks = 0;
+        for (i, _) in occ.iter().enumerate().filter(|(_, v)| **v > 0.0) {
+            let b = [i % nb[0], i / nb[0] % nb[1], i / (nb[0] * nb[1])];
+            for a in 0..3 {
+                lo[a] = lo[a].min(b[a]);
+                hi[a] = hi[a].max(b[a] + 1);
+            }
+            occupied_blocks += 1;
+        }
+        if occupied_blocks == 0 {
+            lo = [0; 3];
+        }
+        Occupancy {
+            occupied_blocks,
+            blocks: occ.len(),
+            occupied_lo: lo,
+            occupied_hi: hi,
+        }
+    }
+
     pub fn empty(&self) -> bool {
         self.occupied_blocks == 0
+    }
+
+    /// The brick's region (global index coordinates, see [`Brick::region`]) cut to where its
+    /// occupied blocks are: every sample or cell outside reads zeros, so rays need not go
+    /// there, nor their pixels be launched. None when nothing is left.
+    pub fn occupied_region(&self, brick: &Brick, model: Model) -> Option<([f32; 3], [f32; 3])> {
+        let (mut lo, mut hi) = brick.region(model);
+        let nb = blocks(brick.stored_dims());
+        // A sample belongs to the block of its lower corner voxel, clamped into the brick (as
+        // march.cl looks it up); a cell of the exact walk spans [i - 1/2, i + 1/2).
+        let shift = if model == Model::Exact { 0.5 } else { 0.0 };
+        for a in 0..3 {
+            let start = brick.stored_start[a] as f32 - shift;
+            if self.occupied_lo[a] > 0 {
+                lo[a] = lo[a].max(start + (self.occupied_lo[a] << OCC_SHIFT) as f32);
+            }
+            if self.occupied_hi[a] < nb[a] {
+                hi[a] = hi[a].min(start + (self.occupied_hi[a] << OCC_SHIFT) as f32);
+            }
+            if lo[a] >= hi[a] {
+                return None;
+            }
+        }
+        Some((lo, hi))
     }
 }
 
@@ -104,20 +154,21 @@ fn blocks(dims: [usize; 3]) -> [usize; 3] {
     dims.map(|d| d.div_ceil(1 << OCC_SHIFT))
 }
 
-/// The march kernel's arguments for one brick and view, and the detector rectangle the brick
-/// can reach (None: it misses the detector). Computed in f64: positions relative to the grid
+/// The march kernel's arguments for one brick's `region` (global index coordinates: the
+/// brick's [`Brick::region`] or less) and view, and the detector rectangle the region can
+/// reach (None: it misses the detector). Computed in f64: positions relative to the grid
 /// centre, each ray anchored where it crosses a virtual detector through the centre (see
 /// kernels/march.cl).
 pub fn march_args(
     grid: &Grid,
     brick: &Brick,
-    model: Model,
+    (lo, hi): ([f32; 3], [f32; 3]),
     step_voxels: f32,
     view: &View,
 ) -> Option<kernels::MarchArgs> {
     let proj = &view.projection;
     let (world, to_index) = view.grid_transforms(grid)?;
-    let rect = tile_rect(grid, brick, model, view)?;
+    let rect = region_rect(grid, (lo, hi), view)?;
     let vd = grid.dims;
     let centre = [0, 1, 2].map(|k| (vd[k] as f64 - 1.0) / 2.0);
     let centre_w = world.apply(centre);
@@ -162,7 +213,6 @@ pub fn march_args(
             )
         }
     };
-    let (lo, hi) = brick.region(model);
     let st = brick.stored_start;
     let sd = brick.stored_dims();
     let (cs, ce) = (brick.core_start, brick.core_end);
@@ -205,6 +255,11 @@ pub fn march_args(
 /// projected corners, one pixel wider for rounding; the whole detector when a corner is not in
 /// front of the source. None when the brick projects off the detector.
 pub fn tile_rect(grid: &Grid, brick: &Brick, model: Model, view: &View) -> Option<TileRect> {
+    region_rect(grid, brick.region(model), view)
+}
+
+/// As [`tile_rect`], for the region [lo, hi) (global index coordinates).
+fn region_rect(grid: &Grid, (lo, hi): ([f32; 3], [f32; 3]), view: &View) -> Option<TileRect> {
     let proj = &view.projection;
     let full = TileRect {
         row0: 0,
@@ -212,7 +267,6 @@ pub fn tile_rect(grid: &Grid, brick: &Brick, model: Model, view: &View) -> Optio
         rows: proj.rows,
         cols: proj.cols,
     };
-    let (lo, hi) = brick.region(model);
     let (world, _) = view.grid_transforms(grid)?;
     let (mut rmin, mut rmax, mut cmin, mut cmax) = (
         f64::INFINITY,
@@ -485,15 +539,11 @@ impl Node for RayMarch {
         let bytes = ctx.read_host_scratch(0)?;
         let occ: &[f32] =
             bytemuck::try_cast_slice(&bytes).map_err(|e| NodeError::new(e.to_string()))?;
-        let o = Occupancy {
-            occupied_blocks: occ.iter().filter(|&&v| v > 0.0).count(),
-            blocks: occ.len(),
-        };
-        ctx.set_meta(ctx.scratch(0), 0, o);
+        let nb = blocks(ctx.part_info::<BrickPart>()?.brick.stored_dims());
+        ctx.set_meta(ctx.scratch(0), 0, Occupancy::of_grid(occ, nb));
         let mins = ctx.read_host_scratch(1)?;
         let mins: &[f32] =
             bytemuck::try_cast_slice(&mins).map_err(|e| NodeError::new(e.to_string()))?;
-        let nb = blocks(ctx.part_info::<BrickPart>()?.brick.stored_dims());
         if let Some(solid) = Solid::find(mins, occ, nb, self.storage) {
             ctx.set_meta(ctx.scratch(4), 0, solid);
         }
@@ -529,15 +579,15 @@ impl Node for RayMarch {
                 p.rows, p.cols, scene.detector[0], scene.detector[1]
             )));
         }
-        // Nothing to draw: an empty brick, or one the view misses.
-        let empty = ctx
-            .meta::<Occupancy>(ctx.scratch(0))
-            .is_some_and(|o| o.empty());
-        let args = if empty {
-            None
-        } else {
-            march_args(&part.grid, b, self.model, self.step_voxels, view)
+        // Nothing to draw: an empty brick, or one the view misses. Rays go only where the
+        // brick's occupied blocks are.
+        let region = match ctx.meta::<Occupancy>(ctx.scratch(0)) {
+            Some(o) if o.empty() => None,
+            Some(o) => o.occupied_region(b, self.model),
+            None => Some(b.region(self.model)),
         };
+        let args =
+            region.and_then(|region| march_args(&part.grid, b, region, self.step_voxels, view));
         let Some(a) = args else {
             ctx.set_meta(tile, 0, TileRect::EMPTY);
             return Ok(());
