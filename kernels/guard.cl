@@ -17,3 +17,12 @@ __kernel void block_min(__global const float* vol, int4 dims, __global float* ou
                 m = fmin(m, vol[((size_t)z * (size_t)dims.y + (size_t)y) * (size_t)dims.x + (size_t)x]);
     out[(bz * blocks.y + by) * blocks.x + bx] = m;
 }
+
+// Copies up to four pixels of a tile (index < 0: none), the witnesses of a tile that stays on
+// its device (added there, so the host never sees it whole). One work item per pixel.
+__kernel void pick(__global const float* tile, int4 at, __global float* out) {
+    int i = get_global_id(0);
+    if (i >= 4) return;
+    int k = i == 0 ? at.x : i == 1 ? at.y : i == 2 ? at.z : at.w;
+    out[i] = k >= 0 ? tile[k] : 0.0f;
+}

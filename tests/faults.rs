@@ -508,6 +508,58 @@ fn a_march_that_silently_does_nothing_is_an_error_not_an_image() {
 }
 
 #[test]
+fn a_march_that_does_nothing_is_caught_when_its_tiles_are_added_on_the_device() {
+    // One device, two bricks: the tiles are added there and only the image reaches the host,
+    // so the witnesses' pixels come back on their own.
+    for model in ["Trilinear", "Exact"] {
+        let exec = devices(&[1 << 30]);
+        let mut r = Renderer::with(
+            &exec,
+            graph("policy: Equal, bricks_per_device: 2", model),
+            vol(),
+            setup(&[1.0]),
+        )
+        .unwrap();
+        let sum = r.plan().instances.iter().find(|i| i.label == "sum");
+        assert_eq!(
+            sum.map(|i| i.placement),
+            Some(drr::engine::Placement::Device(drr::engine::DeviceId(0))),
+            "{}",
+            r.plan()
+        );
+        // Fine first: the witnesses of a correct render are not zero.
+        let image = r.render(&view()).unwrap();
+        if model == "Trilinear" {
+            same(&image, &reference(), 2);
+        }
+        drop(r);
+        exec.backend().inject(Fault::KernelSkips {
+            device: 0,
+            entry: "march".into(),
+        });
+        // (A fresh renderer's tiles hold zeros; the old one's would hold the last frame.)
+        let mut fresh = Renderer::with(
+            &exec,
+            graph("policy: Equal, bricks_per_device: 2", model),
+            vol(),
+            setup(&[1.0]),
+        )
+        .unwrap();
+        let e = fresh.render(&view()).err().unwrap();
+        assert!(
+            matches!(run_error(&e), drr::engine::RunError::Check { .. }),
+            "{e}"
+        );
+        let msg = e.to_string();
+        assert!(
+            msg.starts_with("march[0] on cpu0: silent zeros:")
+                && msg.contains("the tile stayed on its device"),
+            "{model}: {msg}"
+        );
+    }
+}
+
+#[test]
 fn zero_tiles_the_view_cannot_see_into_are_not_errors() {
     // A dense box in a corner of the upper brick (z 15..30; it holds whole occupancy blocks,
     // so they are solid), the rest of that brick air, and a slab in the lower brick. A narrow

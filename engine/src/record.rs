@@ -127,6 +127,15 @@ impl<'a> RecordCtx<'a> {
             local,
         }));
     }
+    /// Whether [`AfterFrameCtx::host_copy`] will see `r` as this instance wrote it: the plan
+    /// copies it to the host and no other instance writes it.
+    pub fn has_host_copy(&self, r: ResourceId) -> bool {
+        !written_by_others(self.plan, self.instance, r) && host_stage(self.plan, r).is_some()
+    }
+    /// Whether an instance other than this one writes `r` (in place, after it).
+    pub fn written_by_others(&self, r: ResourceId) -> bool {
+        written_by_others(self.plan, self.instance, r)
+    }
     pub fn upload(&mut self, dst: ResourceId, data: HostBytes) {
         self.push(Op::Upload { dst, data });
     }
@@ -292,6 +301,23 @@ impl AfterSetupCtx<'_> {
     }
 }
 
+/// Whether an instance other than `me` (a stage aside) writes `r`.
+fn written_by_others(plan: &Plan, me: usize, r: ResourceId) -> bool {
+    plan.instances
+        .iter()
+        .enumerate()
+        .any(|(i, inst)| i != me && inst.kind != InstanceKind::Stage && inst.outputs.contains(&r))
+}
+
+/// The stage instance that copies `r` to the host each frame, if the plan has one.
+fn host_stage(plan: &Plan, r: ResourceId) -> Option<&crate::plan::Instance> {
+    plan.instances.iter().find(|inst| {
+        inst.kind == InstanceKind::Stage
+            && inst.inputs[0][0] == r
+            && plan.placement_of(inst.outputs[0]) == Placement::Host
+    })
+}
+
 /// Calls the closure with the bytes of a host resource; false when it is not on the host.
 pub(crate) type ReadHost<'a> = dyn Fn(ResourceId, &mut dyn FnMut(&[u8])) -> bool + 'a;
 
@@ -333,6 +359,18 @@ impl AfterFrameCtx<'_> {
     pub fn streaming(&self) -> bool {
         self.plan.stream_slots.is_some()
     }
+    /// Calls `f` with the bytes of host resource `r` (this instance's host scratch, say) as
+    /// the frame left them; None when `r` is not on the host.
+    pub fn read_host<T>(&self, r: ResourceId, f: impl FnOnce(&[u8]) -> T) -> Option<T> {
+        let mut f = Some(f);
+        let mut out = None;
+        (self.read)(r, &mut |bytes| {
+            if let Some(f) = f.take() {
+                out = Some(f(bytes));
+            }
+        });
+        out
+    }
     /// What the frame's recording said about `r`.
     pub fn meta<T: 'static>(&self, r: ResourceId) -> Option<&T> {
         self.meta.map.get(&r)?.value.as_ref()?.downcast_ref::<T>()
@@ -348,24 +386,10 @@ impl AfterFrameCtx<'_> {
     /// stages `r` to the host, no other instance writes `r` (a node working in place would),
     /// and the frame copied it. None otherwise.
     pub fn host_copy<T>(&self, r: ResourceId, f: impl FnOnce(&[u8]) -> T) -> Option<T> {
-        let written_by_others = self.plan.instances.iter().enumerate().any(|(i, inst)| {
-            i != self.instance && inst.kind != InstanceKind::Stage && inst.outputs.contains(&r)
-        });
-        if written_by_others || self.valid_bytes(r) == 0 {
+        if written_by_others(self.plan, self.instance, r) || self.valid_bytes(r) == 0 {
             return None;
         }
-        let copy = self.plan.instances.iter().find(|inst| {
-            inst.kind == InstanceKind::Stage
-                && inst.inputs[0][0] == r
-                && self.plan.placement_of(inst.outputs[0]) == Placement::Host
-        })?;
-        let mut f = Some(f);
-        let mut out = None;
-        (self.read)(copy.outputs[0], &mut |bytes| {
-            if let Some(f) = f.take() {
-                out = Some(f(bytes));
-            }
-        });
-        out
+        let copy = host_stage(self.plan, r)?;
+        self.read_host(copy.outputs[0], f)
     }
 }

@@ -46,3 +46,22 @@ pub(crate) fn block_min_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     ));
     Ok(())
 }
+
+/// CPU mirror of `pick` in guard.cl.
+pub(crate) fn pick_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
+    let at = l.i32x4(1)?;
+    let tile: &[f32] = l.take_f32(0)?;
+    let out = l.take_f32(2)?;
+    if out.len() < 4 {
+        return Err("pick: the output holds fewer than 4 values".into());
+    }
+    for (o, &k) in out.iter_mut().zip(&at) {
+        *o = match usize::try_from(k) {
+            Ok(k) => *tile
+                .get(k)
+                .ok_or_else(|| format!("pick: pixel {k} is past the tile's {}", tile.len()))?,
+            Err(_) => 0.0,
+        };
+    }
+    Ok(())
+}

@@ -135,6 +135,11 @@ pub static BLOCK_MIN: KernelDef = KernelDef {
     entry: "block_min",
     cpu: guard::block_min_cpu,
 };
+pub static PICK: KernelDef = KernelDef {
+    program: &GUARD_CL,
+    entry: "pick",
+    cpu: guard::pick_cpu,
+};
 pub static ZERO: KernelDef = KernelDef {
     program: &COMPOSITE_CL,
     entry: "zero",
@@ -169,6 +174,7 @@ pub static ALL: &[&KernelDef] = &[
     &DOWNSAMPLE3D,
     &GAUSS2D_PASS,
     &BLOCK_MIN,
+    &PICK,
 ];
 
 pub(crate) fn define_int(l: &CpuLaunch<'_>, name: &str, default: i64) -> Result<i64, String> {

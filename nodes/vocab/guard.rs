@@ -207,6 +207,8 @@ pub struct TileWitnesses {
     pub witnesses: Vec<Witness>,
     /// No pixel can exceed this (`tile_bound`): more means the tile holds garbage.
     pub bound: f32,
+    /// The tile stays on its device: only the witnesses' values come back (`pick`), in order.
+    pub picked: bool,
 }
 
 impl TileWitnesses {
@@ -244,11 +246,34 @@ impl TileWitnesses {
         } else {
             format!("{zeros} of its {} pixels are 0", pixels.len())
         };
-        Err(format!(
+        Err(self.silent_zero(w, &extent))
+    }
+
+    /// As [`TileWitnesses::check`], for the witnesses' values alone (`values[i]` of
+    /// `witnesses[i]`): a tile added up on its device.
+    pub fn check_picked(&self, values: &[f32]) -> Result<(), String> {
+        for (w, &v) in self.witnesses.iter().zip(values) {
+            if v.is_nan() || v.abs() > self.bound {
+                return Err(format!(
+                    "implausible tile: pixel (row {}, col {}) of brick {}'s tile is {v:e}, beyond the largest \
+                     line integral through the brick ({:e}: its largest value over its diagonal). The march \
+                     did not run or wrote garbage",
+                    w.row, w.col, self.brick, self.bound
+                ));
+            }
+            if v == 0.0 {
+                return Err(self.silent_zero(w, "the tile stayed on its device"));
+            }
+        }
+        Ok(())
+    }
+
+    fn silent_zero(&self, w: &Witness, extent: &str) -> String {
+        format!(
             "silent zeros: pixel (row {}, col {}) of brick {}'s tile is 0, but its ray crosses {:.3} mm of \
              block {:?}, whose voxels are all at least {:e}; {extent}. The march did not run or read no data",
             w.row, w.col, self.brick, w.chord_mm, w.block, w.min_value
-        ))
+        )
     }
 }
 
@@ -292,7 +317,31 @@ mod tests {
             rect,
             witnesses,
             bound,
+            picked: false,
         }
+    }
+
+    #[test]
+    fn picked_witness_values_fail_as_the_whole_tile_would() {
+        let t = tiles(5.0);
+        // One witness: the values past it are the pick's padding.
+        assert!(t.check_picked(&[1.0, 0.0, 0.0, 0.0]).is_ok());
+        assert!(t.check_picked(&[5.0, 0.0, 0.0, 0.0]).is_ok());
+        let e = t.check_picked(&[0.0, 1.0, 1.0, 1.0]).unwrap_err();
+        assert!(
+            e.starts_with("silent zeros: pixel (row 11, col 21)")
+                && e.contains("the tile stayed on its device"),
+            "{e}"
+        );
+        for bad in [f32::NAN, f32::INFINITY, -6.0, 5.1] {
+            let e = t.check_picked(&[bad, 0.0, 0.0, 0.0]).unwrap_err();
+            assert!(
+                e.starts_with("implausible tile: pixel (row 11, col 21)"),
+                "{e}"
+            );
+        }
+        assert!(tiles(f32::INFINITY).check_picked(&[f32::INFINITY]).is_ok());
+        assert!(tiles(f32::INFINITY).check_picked(&[f32::NAN]).is_err());
     }
 
     #[test]

@@ -11,7 +11,10 @@ use drr_engine::{
 };
 use serde::{Deserialize, Serialize};
 
-use super::guard::{Solid, TileWitnesses, tile_bound, witnesses};
+use super::guard::{Solid, TileWitnesses, WITNESSES_PER_TILE, tile_bound, witnesses};
+
+// `pick` (guard.cl) takes a tile's witness pixels as one int4.
+const _: () = assert!(WITNESSES_PER_TILE == 4);
 use super::{BRICK_IN, TILE_OUT, TileRect, View, problem};
 use crate::brick::{Brick, BrickPart, Model};
 use crate::geometry::{Source, Vec3, add, dot, scale, sub};
@@ -359,8 +362,10 @@ impl RayMarch {
             ("distance_xy", MemDesc::buffer_f32(n)),
         ];
         if !streaming {
-            // Scratch 4: each block's smallest value, for the guard against silent zeros.
+            // Scratch 4: each block's smallest value, for the guard against silent zeros; 5:
+            // the witness pixels of a tile that is not copied to the host.
             v.push(("block_min", MemDesc::buffer_f32(n)));
+            v.push(("witness_values", MemDesc::buffer_f32(WITNESSES_PER_TILE)));
         }
         let stored = (self.storage != Storage::F32).then(|| {
             v.push((
@@ -439,7 +444,11 @@ impl Node for RayMarch {
             host_scratch: if ctx.streaming {
                 vec![]
             } else {
-                vec![("occupancy", occ), ("block_min", occ)]
+                vec![
+                    ("occupancy", occ),
+                    ("block_min", occ),
+                    ("witness_values", MemDesc::buffer_f32(WITNESSES_PER_TILE)),
+                ]
             },
             setup_only_inputs: if converted { vec![0] } else { vec![] },
             ..Describe::default()
@@ -557,12 +566,16 @@ impl Node for RayMarch {
         let Some(w) = ctx.meta::<TileWitnesses>(ctx.host_scratch(1)) else {
             return Ok(());
         };
-        let checked = ctx.host_copy(ctx.output(0), |bytes| {
-            match bytemuck::try_cast_slice::<u8, f32>(bytes) {
-                Ok(tile) => w.check(tile),
-                Err(e) => Err(e.to_string()),
-            }
-        });
+        let check = |bytes: &[u8], f: &dyn Fn(&[f32]) -> Result<(), String>| {
+            bytemuck::try_cast_slice::<u8, f32>(bytes)
+                .map_err(|e| e.to_string())
+                .and_then(f)
+        };
+        let checked = if w.picked {
+            ctx.read_host(ctx.host_scratch(2), |b| check(b, &|v| w.check_picked(v)))
+        } else {
+            ctx.host_copy(ctx.output(0), |b| check(b, &|tile| w.check(tile)))
+        };
         checked.unwrap_or(Ok(())).map_err(NodeError::new)
     }
 
@@ -692,12 +705,36 @@ impl Node for RayMarch {
                 self.step_voxels
             };
             let bound = tile_bound(part, solid.max_value, step);
+            // A tile the host will not see whole (added up on its device) sends back its
+            // witnesses; one changed in place by a later node is not checked.
+            let picked = !ctx.has_host_copy(tile) && !ctx.written_by_others(tile);
+            if picked && !w.is_empty() {
+                let at = |i: usize| {
+                    w.get(i).map_or(-1, |w| {
+                        ((w.row - rect.row0) * rect.cols + (w.col - rect.col0)) as i32
+                    })
+                };
+                let (values, host) = (ctx.scratch(5), ctx.host_scratch(2));
+                ctx.launch(
+                    &kernels::PICK,
+                    vec![],
+                    vec![
+                        Arg::Read(tile),
+                        Arg::I32x4([at(0), at(1), at(2), at(3)]),
+                        Arg::Write(values),
+                    ],
+                    [WITNESSES_PER_TILE, 1, 1],
+                    None,
+                );
+                ctx.copy(values, host, WITNESSES_PER_TILE * 4);
+            }
             ctx.set_meta(
                 ctx.host_scratch(1),
                 0,
                 TileWitnesses {
                     brick: b.index,
                     rect,
+                    picked: picked && !w.is_empty(),
                     witnesses: w,
                     bound,
                 },
