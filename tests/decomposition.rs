@@ -132,3 +132,51 @@ fn a_share_larger_than_max_brick_voxels_is_split_into_bricks_under_it() {
     let bad = drr::parse_graph("cap", &text(0)).unwrap_err().to_string();
     assert!(bad.contains("max_brick_voxels"), "{bad}");
 }
+
+#[test]
+fn tiles_are_added_where_most_of_them_are_and_give_the_hosts_sum() {
+    use std::sync::Arc;
+    let exec = sim(2);
+    let vol = random_volume(); // 12673 voxels
+    let devices = exec.devices().to_vec();
+    let p = &views()[1];
+    let text = |on: &str| {
+        march_graph("Trilinear", 0.5, 1, "Buffer")
+            .replace("Decompose(", "Decompose(max_brick_voxels: 4000, ")
+            .replace("Composite()", &format!("Composite(on: {on})"))
+    };
+    // (weights, where Auto adds the tiles): 3:1 gives sim0 three bricks and sim1 one, so the
+    // tiles are added on sim0 and sim1's is staged there; 1:1, two each: on the host.
+    for (weights, auto) in [
+        (
+            vec![3.0, 1.0],
+            drr::engine::Placement::Device(devices[0].id),
+        ),
+        (vec![1.0, 1.0], drr::engine::Placement::Host),
+    ] {
+        let renderer = |on: &str| {
+            let setup = drr::Setup {
+                max_detector: [p.rows, p.cols],
+                devices: Some(&devices),
+                weights: Some(weights.clone()),
+                ..drr::Setup::default()
+            };
+            let graph = Arc::new(drr::parse_graph("on", &text(on)).unwrap());
+            drr::Renderer::with(&exec, graph, vol.clone(), setup).unwrap()
+        };
+        let (mut auto_r, mut host_r) = (renderer("Auto"), renderer("Host"));
+        let sum = |r: &drr::Renderer<_>| {
+            r.plan()
+                .instances
+                .iter()
+                .find(|i| i.label == "sum")
+                .map(|i| i.placement)
+        };
+        assert_eq!(sum(&auto_r), Some(auto), "{}", auto_r.plan());
+        assert_eq!(sum(&host_r), Some(drr::engine::Placement::Host));
+        let (a, h) = (auto_r.render(p).unwrap(), host_r.render(p).unwrap());
+        assert!(h.max() > 0.1);
+        // The same tiles added in the same order, wherever: bit for bit.
+        assert_eq!(a.data, h.data, "weights {weights:?}");
+    }
+}

@@ -82,9 +82,9 @@ pub enum Stage {
 pub enum PlacementRequest {
     Host,
     Device(DeviceSelector),
-    /// Where the inputs are: on the device that holds every input, else on the host. A node
-    /// that only combines what one device made then runs there, and one result crosses to
-    /// the host instead of every input.
+    /// Where the inputs are: on the device that holds more of them than anywhere else (the
+    /// others are staged to it), else on the host. A node that combines what the devices made
+    /// then runs where most of it is, and one result crosses to the host instead of every input.
     WithInputs,
 }
 

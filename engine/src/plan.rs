@@ -457,16 +457,12 @@ impl Plan {
             let placement = match part {
                 Some(p) => Placement::Device(parts[p].device),
                 None => match node.placement() {
-                    PlacementRequest::WithInputs => {
-                        let mut at = raw_inputs
+                    PlacementRequest::WithInputs => with_inputs(
+                        raw_inputs
                             .iter()
                             .flatten()
-                            .map(|r| b.resources[r.0].placement);
-                        match at.next() {
-                            Some(first) if at.all(|p| p == first) => first,
-                            _ => Placement::Host,
-                        }
-                    }
+                            .map(|r| b.resources[r.0].placement),
+                    ),
                     req => resolve_placement(&req, devices).map_err(|e| plan_err(&gn.name, e))?,
                 },
             };
@@ -848,6 +844,22 @@ fn open_output_port<N: Node>(graph: &Graph<N>) -> usize {
     (0..graph.node(idx).node.outputs().len())
         .find(|k| !used.contains(k))
         .unwrap_or(0)
+}
+
+/// Where a [`PlacementRequest::WithInputs`] node runs: where most of its inputs are, if that
+/// is one device holding more of them than anywhere else (the rest are staged to it); on the
+/// host otherwise.
+fn with_inputs(inputs: impl Iterator<Item = Placement>) -> Placement {
+    let mut count: HashMap<Placement, usize> = HashMap::new();
+    for p in inputs {
+        *count.entry(p).or_default() += 1;
+    }
+    let most = count.values().copied().max().unwrap_or(0);
+    let mut top = count.iter().filter(|(_, n)| **n == most).map(|(p, _)| *p);
+    match (top.next(), top.next()) {
+        (Some(p @ Placement::Device(_)), None) => p,
+        _ => Placement::Host,
+    }
 }
 
 pub fn resolve_placement(

@@ -115,8 +115,9 @@ pub enum On {
     /// The host, with the Rust reference kernels (the paper composites on the CPU).
     #[default]
     Host,
-    /// With its inputs: on the device that made them all, else on the host. (Composite's
-    /// default: one device's tiles are added there and only the image crosses to the host.)
+    /// With its inputs: on the device that made more of them than any other place (the rest
+    /// are staged to it), else on the host. (Composite's default: the tiles are added where
+    /// most are made and only the image crosses to the host.)
     Auto,
     /// The first device of this type (`Gpu`, `Cpu`).
     Kind(DeviceKind),
