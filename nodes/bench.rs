@@ -65,13 +65,9 @@ pub struct BenchOptions {
     pub max_config_s: f64,
     /// Writes a Chrome trace of each device set's sweep of the last size here.
     pub trace_dir: Option<std::path::PathBuf>,
-    /// Throughput pre-filter: average this many voxels per axis into one (a speed mode matched
-    /// to a detector coarser than the voxels); 1: none.
-    pub downsample: u32,
-    /// Throughput bricks per device (the graph's `Decompose(bricks_per_device)`).
-    pub bricks_per_device: usize,
-    /// Where the throughput pipeline adds its tiles (`Composite(on: ..)`): `Auto` or `Host`.
-    pub composite: &'static str,
+    /// The throughput pipeline's downsampling (a speed mode matched to a detector coarser than
+    /// the voxels), bricks per device and composite placement.
+    pub layout: Layout,
 }
 
 impl Default for BenchOptions {
@@ -91,9 +87,7 @@ impl Default for BenchOptions {
             poses: 1000,
             max_config_s: 60.0,
             trace_dir: None,
-            downsample: 1,
-            bricks_per_device: 1,
-            composite: "Auto",
+            layout: Layout::default(),
         }
     }
 }
@@ -385,11 +379,7 @@ fn throughput_graph(policy: &str, opts: &BenchOptions) -> String {
         opts.step_voxels,
         opts.storage,
         true,
-        Layout {
-            downsample: opts.downsample,
-            bricks_per_device: opts.bricks_per_device,
-            composite: opts.composite,
-        },
+        opts.layout,
     )
 }
 
@@ -516,17 +506,17 @@ fn throughput_header(opts: &BenchOptions, out: &mut dyn FnMut(&str)) {
         opts.model,
         opts.step_voxels,
         opts.storage,
-        if opts.bricks_per_device > 1 {
-            format!(", {} per device", opts.bricks_per_device)
+        if opts.layout.bricks_per_device > 1 {
+            format!(", {} per device", opts.layout.bricks_per_device)
         } else {
             String::new()
         },
-        if opts.downsample > 1 {
-            format!(", downsampled {}x", opts.downsample)
+        if opts.layout.downsample > 1 {
+            format!(", downsampled {}x", opts.layout.downsample)
         } else {
             String::new()
         },
-        opts.composite,
+        opts.layout.composite,
         opts.detector[0],
         opts.detector[1],
         opts.angles
@@ -575,7 +565,11 @@ fn build_phantom(
 ) -> (Arc<Volume>, f64) {
     let t = Instant::now();
     let volume = Arc::new(phantom::body(size));
-    let samples = estimate_samples(&volume, view, opts.step_voxels * opts.downsample as f32);
+    let samples = estimate_samples(
+        &volume,
+        view,
+        opts.step_voxels * opts.layout.downsample as f32,
+    );
     out(&format!(
         "{:<16} (phantom built in {:.1} s; about {:.0} M samples per frame at the first angle)",
         size_name(size),

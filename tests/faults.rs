@@ -513,13 +513,16 @@ fn a_march_that_does_nothing_is_caught_when_its_tiles_are_added_on_the_device() 
     // so the witnesses' pixels come back on their own.
     for model in ["Trilinear", "Exact"] {
         let exec = devices(&[1 << 30]);
-        let mut r = Renderer::with(
-            &exec,
-            graph("policy: Equal, bricks_per_device: 2", model),
-            vol(),
-            setup(&[1.0]),
-        )
-        .unwrap();
+        let renderer = || {
+            Renderer::with(
+                &exec,
+                graph("policy: Equal, bricks_per_device: 2", model),
+                vol(),
+                setup(&[1.0]),
+            )
+            .unwrap()
+        };
+        let mut r = renderer();
         let sum = r.plan().instances.iter().find(|i| i.label == "sum");
         assert_eq!(
             sum.map(|i| i.placement),
@@ -538,13 +541,7 @@ fn a_march_that_does_nothing_is_caught_when_its_tiles_are_added_on_the_device() 
             entry: "march".into(),
         });
         // (A fresh renderer's tiles hold zeros; the old one's would hold the last frame.)
-        let mut fresh = Renderer::with(
-            &exec,
-            graph("policy: Equal, bricks_per_device: 2", model),
-            vol(),
-            setup(&[1.0]),
-        )
-        .unwrap();
+        let mut fresh = renderer();
         let e = fresh.render(&view()).err().unwrap();
         assert!(
             matches!(run_error(&e), drr::engine::RunError::Check { .. }),

@@ -1046,11 +1046,13 @@ fn bench(args: &BenchArgs) -> Result<(), DrrError> {
         poses: args.poses,
         max_config_s: args.max_config_seconds,
         trace_dir: args.trace_dir.clone(),
-        downsample: args.downsample,
-        bricks_per_device: args.bricks_per_device as usize,
-        composite: match args.composite {
-            CompositeOn::Auto => "Auto",
-            CompositeOn::Host => "Host",
+        layout: drr::bench::Layout {
+            downsample: args.downsample,
+            bricks_per_device: args.bricks_per_device as usize,
+            composite: match args.composite {
+                CompositeOn::Auto => "Auto",
+                CompositeOn::Host => "Host",
+            },
         },
         ..default
     };
