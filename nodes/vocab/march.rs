@@ -12,14 +12,14 @@ use drr_engine::{
 use serde::{Deserialize, Serialize};
 
 use super::guard::{Solid, TileWitnesses, WITNESSES_PER_TILE, tile_bound, witnesses};
-
-// `pick` (guard.cl) takes a tile's witness pixels as one int4.
-const _: () = assert!(WITNESSES_PER_TILE == 4);
 use super::{BRICK_IN, TILE_OUT, TileRect, View, problem};
 use crate::brick::{Brick, BrickPart, Model};
 use crate::geometry::{Source, Vec3, add, dot, scale, sub};
 use crate::kernels;
 use crate::volume::Grid;
+
+// `pick` (guard.cl) takes a tile's witness pixels as one int4.
+const _: () = assert!(WITNESSES_PER_TILE == 4);
 
 /// Occupancy blocks are 2^OCC_SHIFT voxels on a side.
 pub const OCC_SHIFT: u32 = 3;
