@@ -713,6 +713,11 @@ fn throughput_one<B: Backend>(
     }
     // The same views with two frames in flight: the sweep's throughput.
     let posed: Vec<View> = chosen.iter().map(|p| View::new(**p)).collect();
+    // Warm-up, as for one view at a time: the first frame beside another allocates the second
+    // copies of what frames write, which the sweep's steady state does not pay.
+    if frame_ms(&warm) / 1e3 < opts.max_config_s / 8.0 {
+        r.render_views(&posed[..posed.len().min(3)], |_, _, _| Ok(()))?;
+    }
     let mut overlapped = Vec::with_capacity(posed.len());
     let t = Instant::now();
     let mut last = t;
