@@ -494,6 +494,7 @@ struct DeviceSummary {
     image_support: bool,
     image3d_max: [usize; 3],
     fp64: bool,
+    compute_queues: u8,
     /// Measured rays per second (calibration), if measured.
     rays_per_s: Option<f64>,
     nominal: f64,
@@ -516,6 +517,7 @@ impl DeviceSummary {
             image_support: d.image_support,
             image3d_max: d.image3d_max,
             fp64: d.fp64,
+            compute_queues: d.compute_queues,
             rays_per_s,
             nominal: d.nominal_rate(),
         }
@@ -538,6 +540,7 @@ impl DeviceSummary {
             image_support: self.image_support,
             image3d_max: self.image3d_max,
             fp64: self.fp64,
+            compute_queues: self.compute_queues,
         }
     }
 }

@@ -180,3 +180,53 @@ fn tiles_are_added_where_most_of_them_are_and_give_the_hosts_sum() {
         assert_eq!(a.data, h.data, "weights {weights:?}");
     }
 }
+
+#[test]
+fn a_devices_bricks_march_side_by_side_on_its_compute_queues() {
+    use drr::engine::backend::sim::SimDevice;
+    use drr::engine::{Lane, Queue};
+    use std::sync::Arc;
+    let vol = random_volume();
+    let p = &views()[1];
+    let graph =
+        Arc::new(drr::parse_graph("q", &march_graph("Trilinear", 0.5, 2, "Buffer")).unwrap());
+    // (image, (queue, start, end) of each brick's march kernel)
+    let run = |queues: u8| {
+        let exec = drr::open_simulated(vec![SimDevice::gpu("sim0").queues(queues)]);
+        let mut r =
+            drr::Renderer::new(&exec, graph.clone(), vol.clone(), [p.rows, p.cols]).unwrap();
+        // The second frame: setup left the queues' virtual clocks apart.
+        r.render_frame(p).unwrap();
+        let (image, frame) = r.render_frame(p).unwrap();
+        let marches: Vec<(Queue, u64, u64)> = frame
+            .records
+            .iter()
+            .filter(|c| c.label.starts_with("march[") && c.what.starts_with("march"))
+            .map(|c| {
+                let t = c.device.expect("a device command");
+                (c.queue, t.start_ns, t.end_ns)
+            })
+            .collect();
+        assert_eq!(marches.len(), 2, "{}", r.plan());
+        (image, marches)
+    };
+    let (one, m1) = run(1);
+    let (two, m2) = run(2);
+    assert!(one.max() > 0.1);
+    // The same tiles added in the same order: bit for bit.
+    assert_eq!(one.data, two.data);
+    let d = drr::engine::DeviceId(0);
+    assert!(m1.iter().all(|m| m.0 == Queue::Device(d, Lane::Compute(0))));
+    assert!(m1[1].1 >= m1[0].2, "one queue runs them in turn: {m1:?}");
+    assert_eq!(
+        [m2[0].0, m2[1].0],
+        [
+            Queue::Device(d, Lane::Compute(0)),
+            Queue::Device(d, Lane::Compute(1))
+        ]
+    );
+    assert!(
+        m2[0].1 < m2[1].2 && m2[1].1 < m2[0].2,
+        "two queues overlap them: {m2:?}"
+    );
+}

@@ -359,4 +359,11 @@ fn drr_fault_reaches_the_command_line() {
     let (code, err, _) = drr_render(d, &typo, "typo.npy");
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("unknown key `kernal`"), "{err}");
+    let (code, err, _) = drr_render(d, &[("DRR_COMPUTE_QUEUES", "7")], "queues.npy");
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("DRR_COMPUTE_QUEUES=\"7\": expected a number of compute queues from 1 to 4"),
+        "{err}"
+    );
+    assert!(!d.join("queues.npy").exists());
 }

@@ -1,6 +1,7 @@
 //! Placement invariance on real OpenCL: one PoCL device, two (`POCL_DEVICES="pthread pthread"`),
 //! two with limited memory (`POCL_MEMORY_LIMIT=1` with a small brick budget, forcing the
-//! streamed path), and two with one thread each (`POCL_MAX_PTHREAD_COUNT=1`): every run renders
+//! streamed path), two with one thread each (`POCL_MAX_PTHREAD_COUNT=1`), and two with two
+//! compute queues each (`DRR_COMPUTE_QUEUES=2`, several bricks a device): every run renders
 //! the image of one device holding one brick, within 4 n ulp of the image maximum for n bricks
 //! (summation order; see tests/decomposition.rs). Each run is its own process, as PoCL reads the
 //! environment once.
@@ -77,6 +78,7 @@ fn every_pocl_device_mix_renders_the_same_image() {
     let auto = graph(d, "auto.ron", "policy: Auto");
     // 0.03% of a 1 GiB limit: 322 kB per device, 644 kB together, less than the 786 kB volume.
     let tight = graph(d, "tight.ron", "policy: Auto, memory_fraction: 0.0003");
+    let three = graph(d, "three.ron", "policy: Auto, bricks_per_device: 3");
     let (base, _) = run(d, &[("POCL_DEVICES", "pthread")], &one, "base.npy");
     if base.is_empty() {
         eprintln!("skipped (DRR_SKIP_OPENCL=1): no OpenCL platform");
@@ -85,7 +87,7 @@ fn every_pocl_device_mix_renders_the_same_image() {
     let max = base.iter().copied().fold(0f32, f32::max);
     assert!(max > 1.0);
     type Case<'a> = (&'a str, &'a [(&'a str, &'a str)], &'a str);
-    let cases: [Case; 3] = [
+    let cases: [Case; 5] = [
         (
             "two devices, load-balanced",
             &[("POCL_DEVICES", "pthread pthread")],
@@ -107,6 +109,23 @@ fn every_pocl_device_mix_renders_the_same_image() {
             ],
             &auto,
         ),
+        (
+            "two devices, three bricks each on two compute queues",
+            &[
+                ("POCL_DEVICES", "pthread pthread"),
+                ("DRR_COMPUTE_QUEUES", "2"),
+            ],
+            &three,
+        ),
+        (
+            "two devices, 1 GiB each, streamed on two compute queues",
+            &[
+                ("POCL_DEVICES", "pthread pthread"),
+                ("POCL_MEMORY_LIMIT", "1"),
+                ("DRR_COMPUTE_QUEUES", "2"),
+            ],
+            &tight,
+        ),
     ];
     for (i, (what, env, g)) in cases.iter().enumerate() {
         let (img, stdout) = run(d, env, g, &format!("c{i}.npy"));
@@ -118,6 +137,13 @@ fn every_pocl_device_mix_renders_the_same_image() {
             bricks >= 2,
             "{what}: expected bricks on two devices: {stdout}"
         );
+        if what.contains("compute queues") {
+            // Every device's second part marches on its second queue.
+            assert!(
+                stdout.contains("on cpu0 q1") && stdout.contains("on cpu1 q1"),
+                "{what}: {stdout}"
+            );
+        }
         if what.contains("streamed") {
             assert!(
                 stdout.contains("streamed: 2 slot(s) per device"),

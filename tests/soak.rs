@@ -64,6 +64,22 @@ fn pose(k: usize) -> Pose {
     }
 }
 
+/// `objects()` once two readings 5 ms apart agree: PoCL lets go of a finished command's queue
+/// on its own threads, a moment after the frame (more often with two compute queues), so a
+/// single reading can catch one still held. A leak reads the same every time.
+fn settled<O: PartialEq>(objects: &impl Fn() -> O) -> O {
+    let mut last = objects();
+    for _ in 0..20 {
+        std::thread::sleep(std::time::Duration::from_millis(5));
+        let now = objects();
+        if now == last {
+            break;
+        }
+        last = now;
+    }
+    last
+}
+
 /// Renders FRAMES frames; `objects` reports the backend's live objects, compared after the
 /// warm-up's last frame and after the last frame of the same pose (a frame's commands, which
 /// hold their queue until the next frame, depend on the pose: a brick that misses the view
@@ -113,9 +129,9 @@ fn soak<B: Backend, O: PartialEq + std::fmt::Debug>(
         }
         if frame + 1 == WARMUP {
             rss0 = resident_bytes();
-            objects0 = Some(objects());
+            objects0 = Some(settled(&objects));
         } else if frame + 1 > WARMUP && frame % POSES == (WARMUP - 1) % POSES {
-            objects1 = Some(objects());
+            objects1 = Some(settled(&objects));
         }
         if (frame + 1) % 1000 == 0 {
             rss.push(resident_bytes() / 1024);

@@ -83,6 +83,9 @@ pub struct Command {
     /// Index of the plan instance that recorded this command.
     pub instance: usize,
     pub placement: Placement,
+    /// Which of its device's compute queues a kernel or device copy runs on (the instance's
+    /// `compute_lane`); transfers between host and device ignore it.
+    pub lane: u8,
     pub op: Op,
 }
 

@@ -49,6 +49,10 @@ pub struct DeviceInfo {
     pub image3d_max: [usize; 3],
     /// Double precision arithmetic is available.
     pub fp64: bool,
+    /// In-order compute queues the device gets (at least 1). A device's parts take them in
+    /// turn, so the kernels of two bricks may overlap: a GPU then fills the last wave of one
+    /// brick's march with the other's.
+    pub compute_queues: u8,
 }
 
 impl DeviceInfo {
@@ -85,11 +89,11 @@ impl Placement {
     }
 }
 
-/// Each device has an in-order compute queue and an in-order transfer queue, so uploads and
-/// downloads overlap with kernels.
+/// Each device has in-order compute queues (`DeviceInfo::compute_queues`, numbered from 0)
+/// and an in-order transfer queue, so uploads and downloads overlap with kernels.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
 pub enum Lane {
-    Compute,
+    Compute(u8),
     Transfer,
 }
 

@@ -102,6 +102,9 @@ pub struct Instance {
     pub outputs: Vec<ResourceId>,
     pub scratch: Vec<ResourceId>,
     pub host_scratch: Vec<ResourceId>,
+    /// The compute queue of its device it runs on: per-part instances take the device's
+    /// queues in turn by part, so one part's chain stays on one queue; all else runs on 0.
+    pub compute_lane: u8,
     /// The part as this instance sees it, when an upstream node changed it.
     #[serde(skip)]
     pub view: Option<PartView>,
@@ -304,6 +307,7 @@ impl Builder<'_> {
             outputs: vec![dst],
             scratch: Vec::new(),
             host_scratch: Vec::new(),
+            compute_lane: 0,
             view: None,
         });
         dst
@@ -599,6 +603,7 @@ impl Plan {
                 outputs: outputs.clone(),
                 scratch,
                 host_scratch,
+                compute_lane: 0,
                 view,
             });
             for (k, r) in outputs.into_iter().enumerate() {
@@ -769,6 +774,23 @@ impl Plan {
             }
             setup_only.sort();
         }
+        // The parts of each device take its compute queues in turn (in part order).
+        let mut ordinal = vec![0usize; parts.len()];
+        let mut seen: HashMap<DeviceId, usize> = HashMap::new();
+        for (p, part) in parts.iter().enumerate() {
+            let k = seen.entry(part.device).or_insert(0);
+            ordinal[p] = *k;
+            *k += 1;
+        }
+        for inst in &mut b.instances {
+            if let (Some(p), Placement::Device(d)) = (inst.part, inst.placement) {
+                let queues = devices
+                    .iter()
+                    .find(|i| i.id == d)
+                    .map_or(1, |i| i.compute_queues.max(1));
+                inst.compute_lane = (ordinal.get(p).copied().unwrap_or(0) % queues as usize) as u8;
+            }
+        }
         Ok(Plan {
             devices: devices.to_vec(),
             parts,
@@ -909,7 +931,13 @@ impl fmt::Display for Plan {
         for inst in &self.instances {
             let at = match inst.placement {
                 Placement::Host => "host".to_string(),
-                Placement::Device(d) => self.device(d).map_or("?".into(), |d| d.label()),
+                Placement::Device(d) => {
+                    let dev = self.device(d).map_or("?".into(), |d| d.label());
+                    match inst.compute_lane {
+                        0 => dev,
+                        k => format!("{dev} q{k}"),
+                    }
+                }
             };
             let ins: Vec<String> = inst
                 .inputs

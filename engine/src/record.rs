@@ -103,10 +103,12 @@ impl<'a> RecordCtx<'a> {
     fn push(&mut self, op: Op) {
         let label = self.label().to_string();
         let placement = self.placement();
+        let lane = self.inst().compute_lane;
         self.commands.push(Command {
             label,
             instance: self.instance,
             placement,
+            lane,
             op,
         });
     }
@@ -239,6 +241,7 @@ pub fn record<N: Node>(
                             label: inst.label.clone(),
                             instance: i,
                             placement: inst.placement,
+                            lane: inst.compute_lane,
                             op: Op::Copy { src, dst, bytes },
                         });
                     }

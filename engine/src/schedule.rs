@@ -61,7 +61,8 @@ pub enum ScheduleError {
 }
 
 /// The queue a command runs on: host commands on the host; transfers between host and device
-/// on the device's transfer queue; kernels and device-side copies on its compute queue.
+/// on the device's transfer queue; kernels and device-side copies on the compute queue its
+/// instance was given.
 pub fn queue_of(cmd: &Command, home: &dyn Fn(ResourceId) -> Placement) -> Queue {
     match cmd.placement {
         Placement::Host => Queue::Host,
@@ -73,7 +74,7 @@ pub fn queue_of(cmd: &Command, home: &dyn Fn(ResourceId) -> Placement) -> Queue 
                 {
                     Lane::Transfer
                 }
-                _ => Lane::Compute,
+                _ => Lane::Compute(cmd.lane),
             };
             Queue::Device(d, lane)
         }
@@ -332,6 +333,8 @@ mod tests {
                         label: format!("c{k}"),
                         instance: k,
                         placement,
+                        // Two compute queues per device: hazards between them need waits too.
+                        lane: (k / 2 % 2) as u8,
                         op,
                     });
                 }
@@ -382,6 +385,7 @@ mod tests {
             label: "bad".into(),
             instance: 0,
             placement: Placement::Device(DeviceId(0)),
+            lane: 0,
             op: Op::Launch(crate::command::Launch {
                 kernel: &K,
                 defines: vec![],
@@ -414,12 +418,14 @@ mod tests {
                 label: "w".into(),
                 instance: 0,
                 placement: Placement::Device(DeviceId(0)),
+                lane: 0,
                 op: launch(Arg::Write(ResourceId(0))),
             },
             Command {
                 label: "r".into(),
                 instance: 1,
                 placement: Placement::Device(DeviceId(1)),
+                lane: 0,
                 op: launch(Arg::Read(ResourceId(0))),
             },
         ];

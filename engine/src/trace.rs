@@ -249,7 +249,8 @@ fn host_span(r: &CommandRecord, offsets: &[ClockOffset]) -> (u64, u64) {
 fn queue_name(q: Queue) -> String {
     match q {
         Queue::Host => "host".into(),
-        Queue::Device(_, Lane::Compute) => "compute".into(),
+        Queue::Device(_, Lane::Compute(0)) => "compute".into(),
+        Queue::Device(_, Lane::Compute(k)) => format!("compute{k}"),
         Queue::Device(_, Lane::Transfer) => "transfer".into(),
     }
 }
@@ -284,7 +285,9 @@ impl Trace {
                 platform: d.platform.clone(),
                 context: d.context,
             });
-            t.queue_id(Queue::Device(d.id, Lane::Compute));
+            for k in 0..d.compute_queues.max(1) {
+                t.queue_id(Queue::Device(d.id, Lane::Compute(k)));
+            }
             t.queue_id(Queue::Device(d.id, Lane::Transfer));
         }
         for (id, inst) in plan.instances.iter().enumerate() {
@@ -1023,7 +1026,7 @@ mod tests {
     fn offsets_bracket_the_true_offset() {
         // Device clock = host clock + 10000; the driver stamps `queued` 3 ns (first command)
         // and 7 ns (second) after the host's stamp; completion is seen 20 and 4 ns after `end`.
-        let q = Queue::Device(DeviceId(0), Lane::Compute);
+        let q = Queue::Device(DeviceId(0), Lane::Compute(0));
         let a = rec(0, q, (100, 170), Some((10_108, 10_150)));
         let b = rec(1, q, (200, 264), Some((10_212, 10_260)));
         let o = clock_offsets(0, &[a, b.clone()]);
@@ -1037,7 +1040,7 @@ mod tests {
 
     #[test]
     fn critical_path_follows_waits_and_queues() {
-        let c = Queue::Device(DeviceId(0), Lane::Compute);
+        let c = Queue::Device(DeviceId(0), Lane::Compute(0));
         let t = Queue::Device(DeviceId(0), Lane::Transfer);
         let mut r = vec![
             rec(0, c, (0, 0), Some((10, 20))),

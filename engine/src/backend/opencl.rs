@@ -71,7 +71,8 @@ struct ClDevice {
     base_options: String,
     device: Device,
     context: Arc<Context>,
-    compute: CommandQueue,
+    /// `info.compute_queues` of them.
+    compute: Vec<CommandQueue>,
     transfer: CommandQueue,
     /// Programs by (file, build options); kernels by (file, options, entry).
     programs: Mutex<HashMap<(&'static str, String), Arc<Program>>>,
@@ -96,6 +97,31 @@ const POLL: std::time::Duration = std::time::Duration::from_millis(2);
 fn poll_gpus() -> bool {
     static POLL_GPUS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *POLL_GPUS.get_or_init(|| std::env::var("DRR_POLL").map_or(true, |v| v != "0"))
+}
+
+/// Compute queues per device: `DRR_COMPUTE_QUEUES=N` (1 to 4) for every device; unset, 2 for
+/// GPUs, whose bricks' marches then overlap, and 1 for CPUs (PoCL's devices run every queue's
+/// kernels on one thread pool, so a second queue would only interleave them).
+pub const QUEUES_ENV: &str = "DRR_COMPUTE_QUEUES";
+
+/// `DRR_COMPUTE_QUEUES` read and checked (None when unset).
+pub fn compute_queues_setting() -> Result<Option<u8>, String> {
+    match std::env::var(QUEUES_ENV) {
+        Ok(v) => match v.trim().parse::<u8>() {
+            Ok(n @ 1..=4) => Ok(Some(n)),
+            _ => Err(format!(
+                "{QUEUES_ENV}={v:?}: expected a number of compute queues from 1 to 4"
+            )),
+        },
+        Err(_) => Ok(None),
+    }
+}
+
+fn compute_queues(kind: DeviceKind) -> Result<u8, BackendError> {
+    let default = if kind == DeviceKind::Gpu { 2 } else { 1 };
+    Ok(compute_queues_setting()
+        .map_err(BackendError::Other)?
+        .unwrap_or(default))
 }
 
 /// The environment variable [`OpenClBackend::open`] reads faults from (see [`InjectedFault`]).
@@ -265,6 +291,7 @@ fn describe(id: DeviceId, context: ContextId, platform: &str, d: &Device) -> Dev
             d.image3d_max_depth().unwrap_or(0),
         ],
         fp64: d.double_fp_config().unwrap_or(0) != 0,
+        compute_queues: 1,
     }
 }
 
@@ -343,11 +370,16 @@ impl OpenClBackend {
             next_ctx += 1;
             for id in selected {
                 let device = Device::new(id);
-                let info = describe(DeviceId(devices.len()), ctx_id, &pname, &device);
+                let mut info = describe(DeviceId(devices.len()), ctx_id, &pname, &device);
+                info.compute_queues = compute_queues(info.kind)?;
                 let label = info.label();
-                let compute = make_queue(&context, &device).map_err(|e| {
-                    BackendError::Other(format!("creating a queue on {label}: {e}"))
-                })?;
+                let compute = (0..info.compute_queues)
+                    .map(|_| {
+                        make_queue(&context, &device).map_err(|e| {
+                            BackendError::Other(format!("creating a queue on {label}: {e}"))
+                        })
+                    })
+                    .collect::<Result<Vec<_>, _>>()?;
                 let transfer = make_queue(&context, &device).map_err(|e| {
                     BackendError::Other(format!("creating a queue on {label}: {e}"))
                 })?;
@@ -459,7 +491,7 @@ impl OpenClBackend {
         self.devices
             .iter()
             .filter(|d| d.info.kind != DeviceKind::Cpu)
-            .flat_map(|d| [&d.compute, &d.transfer])
+            .flat_map(|d| d.compute.iter().chain([&d.transfer]))
             .find(|c| c.get() == q)
     }
 
@@ -473,7 +505,8 @@ impl OpenClBackend {
     fn queue(&self, d: DeviceId, lane: Lane) -> &CommandQueue {
         let dev = &self.devices[d.0];
         match lane {
-            Lane::Compute => &dev.compute,
+            // The schedule only names queues the plan gave out (fewer than compute_queues).
+            Lane::Compute(k) => &dev.compute[k as usize % dev.compute.len()],
             Lane::Transfer => &dev.transfer,
         }
     }
@@ -558,8 +591,8 @@ fn events(wait: &[Arc<Event>]) -> Vec<cl_event> {
 
 /// Leak checks for long-running embedders (tests/soak.rs).
 impl OpenClBackend {
-    /// Per device, the OpenCL reference counts of its context and of its compute and transfer
-    /// queues. Memory objects, programs and queues hold their context, and commands in flight
+    /// Per device, the OpenCL reference counts of its context, of its compute queues (summed)
+    /// and of its transfer queue. Memory objects, programs and queues hold their context, and commands in flight
     /// hold their queue, so counts that stay put over many frames mean no object leaks. (The
     /// counts are for debugging only: another thread may change them as they are read.)
     pub fn reference_counts(&self) -> Vec<[u32; 3]> {
@@ -569,7 +602,7 @@ impl OpenClBackend {
             .map(|d| {
                 [
                     count(d.context.reference_count()),
-                    count(d.compute.reference_count()),
+                    d.compute.iter().map(|q| count(q.reference_count())).sum(),
                     count(d.transfer.reference_count()),
                 ]
             })

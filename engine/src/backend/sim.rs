@@ -24,6 +24,9 @@ pub struct SimDevice {
     pub items_per_ns: f64,
     /// Bytes per virtual nanosecond for transfers.
     pub bytes_per_ns: f64,
+    /// Compute queues; each runs at full speed beside the others (the simulation orders
+    /// commands, it does not share a device's units between its queues).
+    pub compute_queues: u8,
 }
 
 impl SimDevice {
@@ -35,6 +38,7 @@ impl SimDevice {
             memory_bytes: 8 << 30,
             items_per_ns: 10.0,
             bytes_per_ns: 10.0,
+            compute_queues: 1,
         }
     }
     pub fn cpu(name: &str) -> SimDevice {
@@ -45,6 +49,7 @@ impl SimDevice {
             memory_bytes: 16 << 30,
             items_per_ns: 1.0,
             bytes_per_ns: 20.0,
+            compute_queues: 1,
         }
     }
     pub fn speed(mut self, items_per_ns: f64) -> SimDevice {
@@ -53,6 +58,10 @@ impl SimDevice {
     }
     pub fn context(mut self, c: usize) -> SimDevice {
         self.context = c;
+        self
+    }
+    pub fn queues(mut self, compute_queues: u8) -> SimDevice {
+        self.compute_queues = compute_queues.max(1);
         self
     }
     pub fn memory(mut self, bytes: u64) -> SimDevice {
@@ -106,8 +115,8 @@ pub struct SimEvent {
 }
 
 struct State {
-    /// Virtual time at which each (device, lane) is next free.
-    clocks: Vec<[u64; 2]>,
+    /// Virtual time at which each (device, lane) is next free (see `lane_index`).
+    clocks: Vec<Vec<u64>>,
     lost: Vec<bool>,
     commands_left: Vec<Option<usize>>,
 }
@@ -140,15 +149,20 @@ impl SimBackend {
                 image_support: true,
                 image3d_max: [2048, 2048, 2048],
                 fp64: true,
+                compute_queues: s.compute_queues,
             })
             .collect();
         let n = specs.len();
+        let clocks = specs
+            .iter()
+            .map(|s| vec![0; 1 + s.compute_queues.max(1) as usize])
+            .collect();
         SimBackend {
             specs,
             infos,
             faults: Mutex::new(Vec::new()),
             state: Mutex::new(State {
-                clocks: vec![[0; 2]; n],
+                clocks,
                 lost: vec![false; n],
                 commands_left: vec![None; n],
             }),
@@ -178,7 +192,7 @@ impl SimBackend {
     /// Virtual time at which each device is idle again.
     pub fn clock_ns(&self, device: usize) -> u64 {
         let st = self.state.lock();
-        st.clocks[device][0].max(st.clocks[device][1])
+        st.clocks[device].iter().copied().max().unwrap_or(0)
     }
 
     fn label(&self, d: usize) -> String {
@@ -188,8 +202,8 @@ impl SimBackend {
 
 fn lane_index(l: Lane) -> usize {
     match l {
-        Lane::Compute => 0,
-        Lane::Transfer => 1,
+        Lane::Transfer => 0,
+        Lane::Compute(k) => 1 + k as usize,
     }
 }
 
@@ -392,7 +406,9 @@ impl Backend for SimBackend {
         };
         let mut st = self.state.lock();
         let ready = wait.iter().map(|e| e.timing.end_ns).max().unwrap_or(0);
-        let lane_clock = &mut st.clocks[d][lane_index(lane)];
+        let clocks = &mut st.clocks[d];
+        let last = clocks.len() - 1;
+        let lane_clock = &mut clocks[lane_index(lane).min(last)];
         let start = (*lane_clock).max(ready);
         let end = start + cost_ns.max(1.0).round() as u64;
         *lane_clock = end;
