@@ -6,9 +6,7 @@ machine beside `drr bench --only throughput --devices gpu --sizes ...`, in the s
     python3 tests/peers/nanodrr_bench.py 512x512x512 1024x1024x1024
 
 nanodrr, roma and platformdirs must be importable (a folder `py` beside this file is put on
-the path first, for wheels unpacked there). The phantom is a simplified copy of drr's body
-phantom (body, fat, lungs, spine): nanodrr samples every voxel whatever it holds, so its time
-does not depend on the content."""
+the path first, for wheels unpacked there). The phantom is body.py's."""
 import math, os, sys, time, types
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "py"))
@@ -21,39 +19,14 @@ from nanodrr.data import Subject
 from nanodrr.drr import DRR
 from nanodrr.camera import make_rt_inv
 from nanodrr.drr.backends import fused_supported
+from body import phantom, world_from_index
 
 dev = "cuda"
 print("device:", torch.cuda.get_device_name(0), "torch", torch.__version__)
-MU_WATER = 0.0192
-
-
-def phantom(X, Y, Z, dtype):
-    ext = (500.0, 500.0, 400.0)
-    sp = [e / n for e, n in zip(ext, (X, Y, Z))]
-    vol = torch.empty((Z, Y, X), dtype=dtype, device=dev)
-    x = (torch.arange(X, device=dev) - (X - 1) / 2) * sp[0]
-    y = (torch.arange(Y, device=dev) - (Y - 1) / 2) * sp[1]
-    yy, xx = torch.meshgrid(y, x, indexing="ij")
-    body = (xx / 170) ** 2 + (yy / 120) ** 2
-    for k in range(Z):
-        z = (k - (Z - 1) / 2) * sp[2]
-        hu = torch.full_like(xx, 40.0)
-        hu[body > 0.85] = -100.0
-        for cx in (-75.0, 75.0):
-            hu[((xx - cx) / 62) ** 2 + ((yy - 5) / 80) ** 2 + ((z - 10) / 135) ** 2 < 1] = -850.0
-        rv = torch.sqrt(xx ** 2 + ((yy - 78) / 0.85) ** 2)
-        hu[rv < 20] = 250.0
-        hu[(rv < 20) & (rv > 17)] = 1100.0
-        hu[(body > 1) | (abs(z) > 160)] = -1000.0
-        vol[k] = (MU_WATER * (1 + hu / 1000)).clamp_min(0).to(dtype)
-    return vol, sp
 
 
 def subject(vol, sp):
-    Z, Y, X = vol.shape
-    v2w = torch.eye(4, dtype=torch.float64)
-    v2w[0, 0], v2w[1, 1], v2w[2, 2] = sp
-    v2w[:3, 3] = torch.tensor([-(X - 1) / 2 * sp[0], -(Y - 1) / 2 * sp[1], -(Z - 1) / 2 * sp[2]], dtype=torch.float64)
+    v2w = world_from_index(vol.shape, sp)
     img = vol[None, None]
     return Subject(img, torch.zeros(1, device=dev), v2w.float().to(dev), v2w.inverse().float().to(dev),
                    Subject._make_voxel_to_grid(img.shape).to(dev), torch.zeros(3, device=dev),
@@ -73,7 +46,7 @@ def bench(sizes, dtypes, angles=36):
                 print(f"{name}: skipped, the fused kernel indexes in int32 (needs < 2^31 voxels)")
                 continue
             t = time.time()
-            vol, sp = phantom(X, Y, Z, dtype)
+            vol, sp = phantom(X, Y, Z, dtype, dev)
             sub = subject(vol, sp)
             assert fused_supported(sub, 1, 512 * 512)
             torch.cuda.synchronize()
