@@ -64,7 +64,7 @@ struct BenchArgs {
     /// Throughput: bricks per device (several smaller 3D images instead of one).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=64))]
     bricks_per_device: u64,
-    /// Throughput: where the tiles are added: `auto` (on the device that made them all, else
+    /// Throughput: where the tiles are added: `auto` (on the device that made most of them, else
     /// the host) or `host` (always, as the paper).
     #[arg(long, value_enum, default_value_t = CompositeOn::Auto)]
     composite: CompositeOn,
