@@ -99,9 +99,9 @@ fn poll_gpus() -> bool {
     *POLL_GPUS.get_or_init(|| std::env::var("DRR_POLL").map_or(true, |v| v != "0"))
 }
 
-/// Compute queues per device: `DRR_COMPUTE_QUEUES=N` (1 to 4) for every device; unset, 2 for
-/// GPUs, whose bricks' marches then overlap, and 1 for CPUs (PoCL's devices run every queue's
-/// kernels on one thread pool, so a second queue would only interleave them).
+/// Compute queues per device: `DRR_COMPUTE_QUEUES=N` (1 to 4) for every device, so that the
+/// marches of a GPU's bricks overlap; unset, GPUs get `GPU_QUEUES` and CPUs 1 (PoCL's devices
+/// run every queue's kernels on one thread pool, so a second queue would only interleave them).
 pub const QUEUES_ENV: &str = "DRR_COMPUTE_QUEUES";
 
 /// `DRR_COMPUTE_QUEUES` read and checked (None when unset).
@@ -117,8 +117,11 @@ pub fn compute_queues_setting() -> Result<Option<u8>, String> {
     }
 }
 
+/// One until a second is measured faster on a GPU (README, "Benchmarks").
+const GPU_QUEUES: u8 = 1;
+
 fn compute_queues(kind: DeviceKind) -> Result<u8, BackendError> {
-    let default = if kind == DeviceKind::Gpu { 2 } else { 1 };
+    let default = if kind == DeviceKind::Gpu { GPU_QUEUES } else { 1 };
     Ok(compute_queues_setting()
         .map_err(BackendError::Other)?
         .unwrap_or(default))
