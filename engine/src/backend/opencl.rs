@@ -117,11 +117,16 @@ pub fn compute_queues_setting() -> Result<Option<u8>, String> {
     }
 }
 
-/// One until a second is measured faster on a GPU (README, "Benchmarks").
+/// One: with two, the sweep of the README's "Benchmarks" ran 8% slower on an H100 (not
+/// profiled; the march there is bound by memory, which two marches at once only share).
 const GPU_QUEUES: u8 = 1;
 
 fn compute_queues(kind: DeviceKind) -> Result<u8, BackendError> {
-    let default = if kind == DeviceKind::Gpu { GPU_QUEUES } else { 1 };
+    let default = if kind == DeviceKind::Gpu {
+        GPU_QUEUES
+    } else {
+        1
+    };
     Ok(compute_queues_setting()
         .map_err(BackendError::Other)?
         .unwrap_or(default))
