@@ -50,8 +50,7 @@ pub struct DeviceInfo {
     /// Double precision arithmetic is available.
     pub fp64: bool,
     /// In-order compute queues the device gets (at least 1). A device's parts take them in
-    /// turn, so the kernels of two bricks may overlap: a GPU then fills the last wave of one
-    /// brick's march with the other's.
+    /// turn, so the kernels of two bricks may run side by side.
     pub compute_queues: u8,
 }
 

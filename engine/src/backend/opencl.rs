@@ -600,9 +600,10 @@ fn events(wait: &[Arc<Event>]) -> Vec<cl_event> {
 /// Leak checks for long-running embedders (tests/soak.rs).
 impl OpenClBackend {
     /// Per device, the OpenCL reference counts of its context, of its compute queues (summed)
-    /// and of its transfer queue. Memory objects, programs and queues hold their context, and commands in flight
-    /// hold their queue, so counts that stay put over many frames mean no object leaks. (The
-    /// counts are for debugging only: another thread may change them as they are read.)
+    /// and of its transfer queue. Memory objects, programs and queues hold their context, and
+    /// commands in flight hold their queue, so counts that stay put over many frames mean no
+    /// object leaks. (The counts are for debugging only: another thread may change them as
+    /// they are read.)
     pub fn reference_counts(&self) -> Vec<[u32; 3]> {
         let count = |r: opencl3::Result<u32>| r.unwrap_or(0);
         self.devices
