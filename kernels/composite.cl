@@ -1,5 +1,5 @@
 // Sort-last compositing: line integrals are additive, so the image is the sum of the tiles.
-// Rust mirror: nodes/kernels.rs.
+// Rust mirror: nodes/kernels/composite.rs.
 #pragma OPENCL FP_CONTRACT OFF
 
 __kernel void zero(__global float* dst, uint n) {

@@ -1,4 +1,4 @@
-//! Every OpenCL kernel against its CPU reference (nodes/kernels.rs), through graphs that put
+//! Every OpenCL kernel against its CPU reference (nodes/kernels/), through graphs that put
 //! each operation on the OpenCL device and the same graphs on the simulated backend, which runs
 //! the references.
 //!

@@ -117,8 +117,9 @@ pub fn compute_queues_setting() -> Result<Option<u8>, String> {
     }
 }
 
-/// One: with two, the sweep of the README's "Benchmarks" ran 8% slower on an H100 (not
-/// profiled; the march there is bound by memory, which two marches at once only share).
+/// One: with two, a 2048x2048x1024 sweep on an H100 ran 8% slower (947.7 against 1030.7 views/s
+/// in flight, 2026-12-14; not profiled: the march there is bound by memory, which two marches at
+/// once only share).
 const GPU_QUEUES: u8 = 1;
 
 fn compute_queues(kind: DeviceKind) -> Result<u8, BackendError> {
