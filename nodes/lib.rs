@@ -26,6 +26,7 @@ pub mod kernels;
 pub mod mpi;
 pub mod output;
 pub mod phantom;
+pub mod physics;
 pub mod rank;
 pub mod reference;
 pub mod render;
