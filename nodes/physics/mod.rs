@@ -72,8 +72,12 @@
 
 pub mod attenuation;
 pub mod error;
+pub mod integrals;
+pub mod materials;
 pub mod spectrum;
 mod table;
 pub use attenuation::{Material, MuTable};
 pub use error::PhysicsError;
+pub use integrals::{LineModel, line_integrals};
+pub use materials::{DensityModel, LabelEntry, MaterialVolume};
 pub use spectrum::Spectrum;
