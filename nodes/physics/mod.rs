@@ -79,6 +79,10 @@ pub mod scatter;
 pub mod spectrum;
 mod table;
 pub mod transmission;
+
+#[cfg(test)]
+mod tests;
+
 pub use attenuation::{Material, MuTable};
 pub use error::PhysicsError;
 pub use integrals::{LineModel, line_integrals};
