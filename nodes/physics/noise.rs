@@ -34,11 +34,11 @@ impl Noise {
                 format!("{} must be positive", self.photons_per_pixel),
             ));
         }
-        // rand_distr's Poisson takes λ below 2^64.
-        if self.photons_per_pixel > 1e18 {
+        // rand_distr's Poisson takes λ below 2^64; intensities are clamped at 1e3 below.
+        if self.photons_per_pixel > 1e15 {
             return Err(PhysicsError::field(
                 "photons_per_pixel",
-                format!("{} is beyond 1e18", self.photons_per_pixel),
+                format!("{} is beyond 1e15", self.photons_per_pixel),
             ));
         }
         if !(self.electronic_sigma_photons.is_finite() && self.electronic_sigma_photons >= 0.0) {
@@ -73,9 +73,10 @@ impl Noise {
             for v in row {
                 let lambda = n0 * (*v as f64).clamp(0.0, 1e3);
                 let mut k = if lambda > 0.0 {
-                    Poisson::new(lambda)
-                        .expect("λ checked positive and finite")
-                        .sample(&mut rng)
+                    let poisson = Poisson::new(lambda).map_err(|e| {
+                        PhysicsError::field("photons_per_pixel", format!("λ = {lambda}: {e}"))
+                    })?;
+                    poisson.sample(&mut rng)
                 } else {
                     0.0
                 };
@@ -194,6 +195,14 @@ mod tests {
             n(1.0, -1.0).apply(&mut img, 3).unwrap_err().to_string(),
             "`electronic_sigma_photons`: -1 must be >= 0"
         );
+        assert_eq!(
+            n(1e16, 0.0).apply(&mut img, 3).unwrap_err().to_string(),
+            "`photons_per_pixel`: 10000000000000000 is beyond 1e15"
+        );
+        // The largest count and a bright pixel (scatter may exceed the open field) still draw.
+        let mut bright = [1e9f32, 0.5];
+        n(1e15, 0.0).apply(&mut bright, 2).unwrap();
+        assert!((bright[0] / 1e3 - 1.0).abs() < 1e-6, "{}", bright[0]);
         assert_eq!(
             n(1.0, 0.0).apply(&mut img, 4).unwrap_err().to_string(),
             "`cols`: 4 does not divide the image's 6 pixels"

@@ -70,7 +70,14 @@ pub struct Detector2d {
 }
 
 impl Scatter {
-    pub fn check(&self, d: &Detector2d) -> Result<(), PhysicsError> {
+    /// The options, and an image of `pixels` that fills the detector.
+    pub fn check(&self, d: &Detector2d, pixels: usize) -> Result<(), PhysicsError> {
+        if pixels != d.rows * d.cols || pixels == 0 {
+            return Err(PhysicsError::field(
+                "rows",
+                format!("{pixels} pixels for {} x {}", d.rows, d.cols),
+            ));
+        }
         if !(self.spr.is_finite() && self.spr >= 0.0) {
             return Err(PhysicsError::field(
                 "spr",
@@ -114,14 +121,8 @@ impl Scatter {
 
     /// The scatter image S for the primary P (I/I0, row-major), by FFT convolution.
     pub fn estimate(&self, primary: &[f32], d: &Detector2d) -> Result<Vec<f32>, PhysicsError> {
-        self.check(d)?;
+        self.check(d, primary.len())?;
         let (rows, cols) = (d.rows, d.cols);
-        if primary.len() != rows * cols || rows == 0 {
-            return Err(PhysicsError::field(
-                "rows",
-                format!("{} pixels for {rows} x {cols}", primary.len()),
-            ));
-        }
         let [hr, hc] = self.half(d);
         // Linear (not circular) convolution: the padding exceeds the kernel's reach.
         let (nr, nc) = (rows + hr, cols + hc);
@@ -199,7 +200,7 @@ impl Scatter {
         primary: &[f32],
         d: &Detector2d,
     ) -> Result<Vec<f32>, PhysicsError> {
-        self.check(d)?;
+        self.check(d, primary.len())?;
         let [hr, hc] = self.half(d);
         let (rows, cols) = (d.rows as i64, d.cols as i64);
         let mut out = Vec::with_capacity(primary.len());
@@ -337,5 +338,14 @@ mod tests {
         );
         let wrong = Detector2d { rows: 5, ..D };
         assert_eq!(err(ok, &wrong), "`rows`: 744 pixels for 5 x 31");
+        let empty = Detector2d {
+            rows: 3,
+            cols: 0,
+            ..D
+        };
+        assert_eq!(
+            ok.estimate(&[], &empty).unwrap_err().to_string(),
+            "`rows`: 0 pixels for 3 x 0"
+        );
     }
 }
