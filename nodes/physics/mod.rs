@@ -47,9 +47,11 @@
 //! - `Polychromatic` is a GlobalFilter op on the composited M-channel image: the host builds
 //!   `Bins` once per (spectrum, detector, materials, bins) and uploads two constant arrays
 //!   (B weights, B float4 coefficients); the kernel is `BinTable::line_integral` per pixel
-//!   (2 B float4 dot products and B exp), a few microseconds per 512² frame on a GPU. Its output
-//!   is 1 channel, so everything downstream (window, PNG, f32 raw) is unchanged. Option
-//!   checks name fields (`bins`, `spectrum`), the CLI maps them to flags.
+//!   (2 B float4 dot products and B exp): for 512² x 64 bins about 17 M exp per frame, an
+//!   estimate of tens of microseconds on a current GPU, small beside the march (to be measured
+//!   by the benchmark below). Its output is 1 channel, so everything downstream (window, PNG,
+//!   f32 raw) is unchanged. Option checks name fields (`bins`, `spectrum`), the CLI maps them
+//!   to flags.
 //! - `Scatter` and `Noise` are GlobalFilter ops on the intensity, first on the host (FFT and
 //!   ChaCha as here), later as kernels: noise with a counter-based generator (Philox keyed by
 //!   seed, pixel) in place of ChaCha's stream per row, which changes the draws, so its pinned
