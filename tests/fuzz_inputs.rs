@@ -8,7 +8,7 @@
 
 #[path = "fuzz/src/harness.rs"]
 mod harness;
-#[path = "common/nifti.rs"]
+#[path = "it/common/nifti.rs"]
 mod nifti;
 use nifti::Nii;
 
@@ -26,7 +26,7 @@ use drr::volume::{Units, Volume};
 
 const MAX_ALLOC_BYTES: usize = 256 << 20;
 
-#[path = "common/peak.rs"]
+#[path = "it/common/peak.rs"]
 mod peak;
 
 fn fuzz_dir() -> PathBuf {

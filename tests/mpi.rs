@@ -8,7 +8,7 @@
 //! process. Equal and MemoryBalanced layouts depend only on the devices, so the images are
 //! equal bit for bit; the other policies size bricks by calibration renders, whose timings
 //! differ from run to run, which moves the cuts and regroups the sums: within 4 n ulp of the
-//! image maximum for n bricks (float summation order, as in tests/pocl_envs.rs).
+//! image maximum for n bricks (float summation order, as in tests/it/pocl_envs.rs).
 #![cfg(feature = "mpi")]
 
 use std::path::{Path, PathBuf};

@@ -4,7 +4,7 @@
 //! and exit code 2; volume headers that claim more than their file holds are refused before
 //! anything is allocated for them; and no output file is ever left in part.
 //!
-//! Readers' field-by-field errors are in tests/io_metaimage_nrrd.rs and tests/io_nifti_dicom.rs;
+//! Readers' field-by-field errors are in tests/it/io_metaimage_nrrd.rs and tests/it/io_nifti_dicom.rs;
 //! inputs fuzzing found are replayed by tests/fuzz_inputs.rs.
 
 use std::path::Path;
@@ -17,9 +17,7 @@ use drr::io::{Quiet, read_volume};
 // The largest single allocation each test thread makes, so a test can show that a header's
 // claim was refused before memory was sized by it.
 
-#[path = "common/peak.rs"]
-mod peak;
-use peak::peak_of;
+use crate::common::peak::peak_of;
 
 // ---------------------------------------------------------------------------------------------
 // RON graphs

@@ -12,7 +12,7 @@
 //! - Exact: 1e-5 of each value, or of `v x` the box's smallest extent for shorter ones. The
 //!   walk runs in f32 relative to the volume centre, so positions carry about 1e-7 of the
 //!   volume's extent; a ray leaving through a face at a shallow angle moves its exit by that
-//!   over the slope, which is why short grazing chords are held to the extent (tests/exact.rs).
+//!   over the slope, which is why short grazing chords are held to the extent (tests/it/exact.rs).
 //! - Nearest: the exact path of the piecewise-constant voxels, sampled: each sample reads the
 //!   cell holding it, so each jump of the value along the ray (entering and leaving a box) and
 //!   each end of the ray inside the volume (a source inside it, a detector through it) costs at
@@ -27,8 +27,7 @@
 //!   its reference changes when the ray moves 4 ulp of the volume's diagonal along any axis
 //!   (none for the rays placed exactly on faces, corners and seams).
 
-mod common;
-use common::*;
+use crate::common::*;
 
 use std::sync::{Arc, OnceLock};
 

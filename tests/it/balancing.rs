@@ -1,10 +1,9 @@
 //! Ranked devices, load- and memory-balanced bricks, streaming, culling and dynamic
 //! rebalancing, on simulated devices of unequal speed and memory (virtual clock: a march costs
 //! its samples), each compared with the image of one device holding one brick. Tolerances as
-//! in tests/decomposition.rs: summation order only, 4 n ulp of the image maximum.
+//! in tests/it/decomposition.rs: summation order only, 4 n ulp of the image maximum.
 
-mod common;
-use common::*;
+use crate::common::*;
 
 use std::sync::Arc;
 

@@ -7,8 +7,7 @@
 //! `-y` is in radians; pixels hold sum(length x mu) / 10; PFM rows are written top first; and
 //! the exact tracer drops the last voxel of every ray, so the volume gets a zero border.
 
-mod common;
-use common::*;
+use crate::common::*;
 
 use std::process::Command;
 use std::sync::Arc;
@@ -134,7 +133,7 @@ fn exact_mode_matches_plastimatch_exact() {
         for (k, (&a, &b)) in ours.data.iter().zip(&theirs).enumerate() {
             let d = (a - 10.0 * b).abs();
             worst = worst.max(d);
-            // plastimatch traces in double; we trace in f32 (see tests/exact.rs). 1e-5 of the
+            // plastimatch traces in double; we trace in f32 (see tests/it/exact.rs). 1e-5 of the
             // image's range, as the exact-mode box tests.
             assert!(
                 d <= 1e-5 * max,

@@ -1,6 +1,9 @@
 //! Shared helpers for the integration tests.
 #![allow(dead_code)]
 
+pub mod nifti;
+pub mod peak;
+
 use std::sync::Arc;
 
 use drr::engine::backend::opencl::OpenClBackend;

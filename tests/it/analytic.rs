@@ -2,8 +2,7 @@
 //! exact chord length, and the march converges to it as the step shrinks. Run on the CPU
 //! reference (simulated backend) and on every OpenCL device.
 
-mod common;
-use common::*;
+use crate::common::*;
 
 use drr::geometry::{Projection, Source};
 

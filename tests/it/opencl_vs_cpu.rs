@@ -7,8 +7,7 @@
 //! PoCL's image sampler interpolates in float too (1e-5). exp() may differ by the 3 ulp
 //! OpenCL allows, and a 16-bit window rounds, so windowed images may differ by one unit.
 
-mod common;
-use common::*;
+use crate::common::*;
 
 use drr::ConeBeam;
 

@@ -1,7 +1,6 @@
 //! Physics: HU to attenuation, raw attenuation, Beer-Lambert, masks, and HU extremes.
 
-mod common;
-use common::*;
+use crate::common::*;
 
 use std::sync::Arc;
 

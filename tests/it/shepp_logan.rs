@@ -2,8 +2,7 @@
 //! of the continuous ellipsoids. The gap is the voxelisation (partial volumes at the edges),
 //! so it must shrink as the grid refines; the ray models add little on top.
 
-mod common;
-use common::*;
+use crate::common::*;
 
 use std::sync::Arc;
 

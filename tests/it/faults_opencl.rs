@@ -5,8 +5,7 @@
 //! syntax, also tested through the `drr` binary). Recovered images are compared with what the
 //! surviving device renders on its own.
 
-mod common;
-use common::*;
+use crate::common::*;
 
 use std::path::Path;
 use std::process::Command;
@@ -183,7 +182,7 @@ fn memory_that_runs_out_in_setup_moves_bricks_to_the_other_device() {
     let one = exec.devices()[..1].to_vec();
     let expected = renderer(&exec, &one).unwrap().render(&view()).unwrap();
     // Re-planned bricks change the summation order only: 4 n ulp of the maximum for n bricks
-    // (tests/decomposition.rs).
+    // (tests/it/decomposition.rs).
     let tol = 4.0 * 2.0 * f32::EPSILON * expected.max();
     assert!(
         max_abs_diff(&img, &expected) <= tol,

@@ -6,8 +6,7 @@
 //! errs by at most L max|v| / 65534; half rounds each value by 2^-11 of itself, so by at most
 //! 2^-11 of the line integral (plus the model's own interpolation of those errors).
 
-mod common;
-use common::*;
+use crate::common::*;
 
 use std::sync::Arc;
 

@@ -7,8 +7,7 @@
 //! within 2 ulp of exact and the compositor adds n partial sums, so pixels agree within
 //! (n + 2) ulp of the largest pixel. We allow 4 n ulp.
 
-mod common;
-use common::*;
+use crate::common::*;
 
 use drr::ConeBeam;
 

@@ -3,8 +3,7 @@
 //! (linearity), global filters against their formulas, OpenCL against the CPU mirrors, and
 //! parameter checks.
 
-mod common;
-use common::*;
+use crate::common::*;
 
 use std::sync::Arc;
 
@@ -119,7 +118,7 @@ const CHAINS: &[&str] = &[
 /// Bricks store the halo each chain needs (Gaussian radius, times the downsampling factor), so
 /// every voxel a brick's march reads is filtered from the same voxels, with the same float
 /// operations, as on the unsplit volume: bit for bit. What is left is the march's summation
-/// order, as in tests/decomposition.rs: within (n + 2) ulp of the image maximum for n bricks;
+/// order, as in tests/it/decomposition.rs: within (n + 2) ulp of the image maximum for n bricks;
 /// we allow 4 n ulp.
 #[test]
 fn pre_filters_on_bricks_match_the_whole_volume() {
@@ -382,7 +381,7 @@ fn check_formula(img: &Image, expected: impl Fn(usize, usize) -> f64, tol: f64, 
     }
 }
 
-/// The line integrals carry 1e-5 relative error (tests/exact.rs), which a window of width 0.4
+/// The line integrals carry 1e-5 relative error (tests/it/exact.rs), which a window of width 0.4
 /// amplifies 2.5 times and gamma 2.2 about 2.2 times; 1e-4 is ample for values in [0, 1].
 #[test]
 fn global_filters_give_their_formulas() {
@@ -451,7 +450,7 @@ fn global_filters_give_their_formulas() {
 /// Every new kernel on OpenCL against its CPU mirror. The 3D and 2D passes, the downsample and
 /// the element-wise kernels use the same f32 operations in the same order with contraction
 /// off (and the same host-computed taps), so images agree to the line integrals' few ulp
-/// (1e-6 relative, as tests/opencl_vs_cpu.rs); pow may differ by the 16 ulp OpenCL allows.
+/// (1e-6 relative, as tests/it/opencl_vs_cpu.rs); pow may differ by the 16 ulp OpenCL allows.
 #[test]
 fn new_kernels_match_their_cpu_mirrors_on_opencl() {
     let Some(cl) = opencl_one() else { return };
@@ -459,7 +458,7 @@ fn new_kernels_match_their_cpu_mirrors_on_opencl() {
     let vol = speckled();
     let ps = views([30, 36], [60.0, 72.0]);
     // (pre, post, global, sampler, tolerance). PoCL's image sampler interpolates in its own
-    // float order (1e-5, as tests/opencl_vs_cpu.rs).
+    // float order (1e-5, as tests/it/opencl_vs_cpu.rs).
     let cases = [
         (
             "Threshold(below: 0.015), Clamp(low: 0.0, high: 0.03), Gaussian(sigma_voxels: 1.1)",

@@ -6,8 +6,7 @@
 //!
 //! One test, so that no other test of this binary runs beside it and moves the resident set.
 
-mod common;
-use common::*;
+use crate::common::*;
 
 use std::sync::Arc;
 

@@ -1,7 +1,6 @@
 //! Every file in graphs/ parses, validates, plans and renders a non-empty image.
 
-mod common;
-use common::*;
+use crate::common::*;
 
 use std::sync::Arc;
 

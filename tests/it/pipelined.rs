@@ -3,8 +3,7 @@
 //! one gives, bit for bit; with filters that work in place and on scratch buffers; and when a
 //! device is lost in the middle of a sweep.
 
-mod common;
-use common::*;
+use crate::common::*;
 
 use std::sync::Arc;
 

@@ -1,8 +1,7 @@
 //! Device mix: two PoCL devices (POCL_DEVICES="pthread pthread") render the image one device
 //! renders. This binary sets POCL_DEVICES before OpenCL loads, so it runs in its own process.
 
-mod common;
-use common::*;
+use crate::common::*;
 
 use std::sync::{Arc, OnceLock};
 

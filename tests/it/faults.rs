@@ -1,11 +1,10 @@
 //! Faults on simulated devices: memory that runs out while bricks are set up, devices lost in
 //! the middle of a run, failing kernels, and kernels that silently do nothing. Each recovery is
 //! compared with the image the surviving devices render on their own; each error is checked
-//! for the instance and device it names. Tolerances as in tests/decomposition.rs: re-planned
+//! for the instance and device it names. Tolerances as in tests/it/decomposition.rs: re-planned
 //! bricks change only the summation order, 4 n ulp of the image maximum for n bricks.
 
-mod common;
-use common::*;
+use crate::common::*;
 
 use std::sync::Arc;
 

@@ -1,6 +1,6 @@
 //! The largest single allocation each test thread makes (a global allocator that records it),
 //! so a test can show that a header's claim was refused before memory was sized by it
-//! (tests/bad_input.rs, tests/fuzz_inputs.rs).
+//! (tests/it/bad_input.rs, tests/fuzz_inputs.rs).
 
 use std::cell::Cell;
 

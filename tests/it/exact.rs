@@ -9,8 +9,7 @@
 //! leaves through a face at a shallow angle: there the exit point moves by the rounding divided
 //! by the slope, so short grazing chords are held to 1e-5 of the box's smallest extent.
 
-mod common;
-use common::*;
+use crate::common::*;
 
 use std::sync::Arc;
 

@@ -1,4 +1,4 @@
-//! A NIfTI-1 file writer for tests (tests/io_nifti_dicom.rs, tests/fuzz_inputs.rs).
+//! A NIfTI-1 file writer for tests (tests/it/io_nifti_dicom.rs, tests/fuzz_inputs.rs).
 
 /// The NIfTI-1 header fields the tests vary; written little-endian at their standard offsets.
 #[derive(Clone)]

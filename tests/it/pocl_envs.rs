@@ -3,7 +3,7 @@
 //! streamed path), two with one thread each (`POCL_MAX_PTHREAD_COUNT=1`), and two with two
 //! compute queues each (`DRR_COMPUTE_QUEUES=2`, several bricks a device): every run renders
 //! the image of one device holding one brick, within 4 n ulp of the image maximum for n bricks
-//! (summation order; see tests/decomposition.rs). Each run is its own process, as PoCL reads the
+//! (summation order; see tests/it/decomposition.rs). Each run is its own process, as PoCL reads the
 //! environment once.
 
 use std::path::Path;

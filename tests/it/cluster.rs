@@ -5,10 +5,9 @@
 //! Tolerances: with one brick per rank the cluster adds the same tiles in the same order as one
 //! process, so the images are equal bit for bit; with several bricks on a rank the sums are
 //! grouped differently, within 4 n ulp of the image maximum for n bricks (as in
-//! tests/balancing.rs).
+//! tests/it/balancing.rs).
 
-mod common;
-use common::*;
+use crate::common::*;
 
 use std::sync::Arc;
 use std::time::Duration;

@@ -2,7 +2,7 @@
 //! different contexts (so tiles are staged through the host), the typed events behind it, the
 //! per-node profile, `DRR_TRACE`, and device clocks aligned to the host's on real OpenCL.
 
-mod common;
+use crate::common;
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::sync::{Arc, Mutex, MutexGuard};

@@ -56,9 +56,7 @@ impl Progress for Recorder {
 // ---------------------------------------------------------------------------------------------
 // NIfTI
 
-#[path = "common/nifti.rs"]
-mod nifti;
-use nifti::Nii;
+use crate::common::nifti::Nii;
 
 impl Nii {
     fn write(&self, dir: &Path, name: &str, data: &[u8]) -> PathBuf {

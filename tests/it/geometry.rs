@@ -2,8 +2,7 @@
 //! at every angle of a sweep, the parallel limit, cameras and 3x4 matrices, volume poses, and
 //! direction cosines (a rotated or flipped grid renders exactly like its identity twin).
 
-mod common;
-use common::*;
+use crate::common::*;
 
 use std::sync::Arc;
 
@@ -88,7 +87,7 @@ fn a_point_marker_lands_where_the_geometry_predicts_at_every_angle() {
             drr::reference::box_chords(&p, &vol, world.map(|v| v - 0.5), world.map(|v| v + 0.5));
         assert!(chords.iter().filter(|&&c| c > 0.0).count() >= 4);
         // (Within 1e-4 of the 1 mm cell: rays that clip an edge of the cell see its faces at a
-        // shallow angle, which multiplies float rounding; see tests/exact.rs.)
+        // shallow angle, which multiplies float rounding; see tests/it/exact.rs.)
         for (v, c) in img.data.iter().zip(&chords) {
             assert!(
                 (*v as f64 - c).abs() < 1e-4,

@@ -1,0 +1,36 @@
+//! The integration tests of the `drr` package, in one binary: one link instead of one a file,
+//! a module a topic, the shared fixtures in `common/`. `cargo test --release --test it FILTER`
+//! runs a part (`FILTER` is a module path such as `io_nifti_dicom::` or a test's name).
+//!
+//! Separate binaries: tests/fuzz_inputs.rs (its allocation limit),
+//! tests/mpi.rs (`--features mpi`), engine/tests/random_graphs.rs (the engine crate).
+
+mod common;
+
+mod analytic;
+mod bad_input;
+mod balancing;
+mod bench_cmd;
+mod cli;
+mod cluster;
+mod decomposition;
+mod device_mix;
+mod exact;
+mod extremes;
+mod faults;
+mod faults_opencl;
+mod filters;
+mod geometry;
+mod graphs;
+mod io_metaimage_nrrd;
+mod io_nifti_dicom;
+mod opencl_vs_cpu;
+mod output_formats;
+mod physics;
+mod pipelined;
+mod plastimatch;
+mod pocl_envs;
+mod shepp_logan;
+mod soak;
+mod storage;
+mod trace;
