@@ -1,25 +1,18 @@
 //! Device mix: two PoCL devices (POCL_DEVICES="pthread pthread") render the image one device
-//! renders. This binary sets POCL_DEVICES before OpenCL loads, so it runs in its own process.
+//! renders. PoCL reads POCL_DEVICES once, so each test runs in a process of its own
+//! (common::child).
 
 use crate::common::*;
 
-use std::sync::{Arc, OnceLock};
+use std::sync::Arc;
 
 use drr::engine::backend::opencl::OpenClBackend;
 use drr::engine::{Executor, Placement};
 use drr::{ConeBeam, Renderer};
 
+/// Both PoCL devices; in a test that began with `in_child!(TWO_POCL_DEVICES)`.
 fn two_devices() -> Option<Executor<OpenClBackend>> {
-    // One platform for every test of this binary: PoCL's is opened once, before any test
-    // thread touches OpenCL.
-    static EXEC: OnceLock<Option<Executor<OpenClBackend>>> = OnceLock::new();
-    let exec = EXEC
-        .get_or_init(|| {
-            // SAFETY: set before any thread of this process touches OpenCL or the environment.
-            unsafe { std::env::set_var("POCL_DEVICES", "pthread pthread") };
-            opencl()
-        })
-        .clone()?;
+    let exec = opencl()?;
     assert!(
         exec.devices().len() >= 2,
         "POCL_DEVICES=\"pthread pthread\" should give two devices, got {}",
@@ -30,6 +23,9 @@ fn two_devices() -> Option<Executor<OpenClBackend>> {
 
 #[test]
 fn two_devices_render_what_one_renders() {
+    if !in_child!(TWO_POCL_DEVICES) {
+        return;
+    }
     let Some(exec) = two_devices() else { return };
     let vol = Arc::new(drr::phantom::thorax([40, 36, 30]));
     let graph = |per: usize| {
@@ -101,6 +97,9 @@ fn two_devices_render_what_one_renders() {
 
 #[test]
 fn frames_in_flight_on_two_devices_give_the_images_of_frames_one_by_one() {
+    if !in_child!(TWO_POCL_DEVICES) {
+        return;
+    }
     let Some(exec) = two_devices() else { return };
     let vol = Arc::new(drr::phantom::thorax([40, 36, 30]));
     let devices = exec.devices().to_vec();

@@ -1422,41 +1422,15 @@ fn volumes_of_one_voxel_and_one_row() {
 // --- The GPUs' accumulator in the OpenCL kernel --------------------------------------------------
 
 /// PoCL runs march.cl with a double accumulator (a CPU device with fp64); the GPUs' path,
-/// Kahan-compensated floats, is tested on it by running this binary again with
-/// DRR_MARCH_ACC=kahan (read once per process) for `kahan_child`: long rays within 1e-6 of
+/// Kahan-compensated floats, is tested on it in a process started with DRR_MARCH_ACC=kahan
+/// (nodes/vocab/march.rs reads it once per process; common::child): long rays within 1e-6 of
 /// float64, dense paths to 0 and overflow refused as inf (not NaN).
 #[test]
 fn kahan_accumulation_in_the_opencl_kernel() {
-    if cl().is_none() {
+    if !in_child!(&[("DRR_MARCH_ACC", "kahan")]) {
         return;
     }
-    let out = std::process::Command::new(std::env::current_exe().unwrap())
-        .args([
-            "--exact",
-            "kahan_child",
-            "--include-ignored",
-            "--test-threads",
-            "1",
-        ])
-        .env("DRR_MARCH_ACC", "kahan")
-        .output()
-        .unwrap();
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    assert!(out.status.success() && text.contains("1 passed"), "{text}");
-}
-
-#[test]
-#[ignore = "run by kahan_accumulation_in_the_opencl_kernel, with DRR_MARCH_ACC=kahan"]
-fn kahan_child() {
-    if std::env::var("DRR_MARCH_ACC").as_deref() != Ok("kahan") {
-        eprintln!("skipped: needs DRR_MARCH_ACC=kahan");
-        return;
-    }
-    let exec = cl().expect("an OpenCL device");
+    let Some(exec) = cl() else { return };
     long_rays_on(exec, "opencl kahan");
     dense_on(exec, "opencl kahan");
 }

@@ -1,5 +1,5 @@
-//! Faults on real OpenCL devices: two PoCL devices (POCL_DEVICES="pthread pthread", set before
-//! OpenCL loads, so this binary runs in its own process). A kernel that does not build names
+//! Faults on real OpenCL devices: two PoCL devices (POCL_DEVICES="pthread pthread", which PoCL
+//! reads once, so each test that opens OpenCL runs in a process of its own: common::child). A kernel that does not build names
 //! its file, line and device; lost devices, memory that runs out, failing kernels and kernels
 //! that silently do nothing are injected through the backend's fault hook (the `DRR_FAULT`
 //! syntax, also tested through the `drr` binary). Recovered images are compared with what the
@@ -9,7 +9,7 @@ use crate::common::*;
 
 use std::path::Path;
 use std::process::Command;
-use std::sync::{Arc, Mutex, Once};
+use std::sync::{Arc, Mutex};
 
 use drr::engine::backend::opencl::{FaultKind, InjectedFault, OpenClBackend};
 use drr::engine::{Backend, BackendError, DeviceId, Executor, KernelDef, ProgramSource};
@@ -19,11 +19,9 @@ fn skip_opencl() -> bool {
     std::env::var("DRR_SKIP_OPENCL").as_deref() == Ok("1")
 }
 
-/// Both PoCL devices, with `faults` injected.
+/// Both PoCL devices, with `faults` injected; in a test that began with
+/// `in_child!(TWO_POCL_DEVICES)`.
 fn two_devices(faults: &[&str]) -> Option<Executor<OpenClBackend>> {
-    static ENV: Once = Once::new();
-    // SAFETY: set before any thread of this process touches OpenCL or the environment.
-    ENV.call_once(|| unsafe { std::env::set_var("POCL_DEVICES", "pthread pthread") });
     let faults = faults
         .iter()
         .flat_map(|f| InjectedFault::parse_list(f).unwrap())
@@ -107,6 +105,9 @@ static BROKEN: KernelDef = KernelDef {
 
 #[test]
 fn a_kernel_that_fails_to_build_names_its_file_line_and_device() {
+    if !in_child!(TWO_POCL_DEVICES) {
+        return;
+    }
     let Some(exec) = two_devices(&[]) else { return };
     let e = exec
         .backend()
@@ -139,6 +140,9 @@ fn a_kernel_that_fails_to_build_names_its_file_line_and_device() {
 
 #[test]
 fn a_device_lost_mid_run_is_planned_around_and_the_frame_rendered_again() {
+    if !in_child!(TWO_POCL_DEVICES) {
+        return;
+    }
     // cpu1 is lost at its second march launch: in the second frame.
     let Some(exec) = two_devices(&["device=1,lost,kernel=march,after=1"]) else {
         return;
@@ -163,6 +167,9 @@ fn a_device_lost_mid_run_is_planned_around_and_the_frame_rendered_again() {
 
 #[test]
 fn memory_that_runs_out_in_setup_moves_bricks_to_the_other_device() {
+    if !in_child!(TWO_POCL_DEVICES) {
+        return;
+    }
     // Each device says it has 400 kB; cpu1 really gives 80 kB, less than half the 173 kB volume.
     let Some(exec) = two_devices(&["device=1,oom=80000"]) else {
         return;
@@ -193,6 +200,9 @@ fn memory_that_runs_out_in_setup_moves_bricks_to_the_other_device() {
 
 #[test]
 fn memory_that_fits_nowhere_is_an_error_naming_devices_and_bytes() {
+    if !in_child!(TWO_POCL_DEVICES) {
+        return;
+    }
     let Some(exec) = two_devices(&["device=0,oom=2000; device=1,oom=2000"]) else {
         return;
     };
@@ -213,6 +223,9 @@ fn memory_that_fits_nowhere_is_an_error_naming_devices_and_bytes() {
 
 #[test]
 fn a_march_that_silently_does_nothing_is_an_error() {
+    if !in_child!(TWO_POCL_DEVICES) {
+        return;
+    }
     let Some(exec) = two_devices(&["device=1,kernel=march,skip"]) else {
         return;
     };
@@ -229,6 +242,9 @@ fn a_march_that_silently_does_nothing_is_an_error() {
 
 #[test]
 fn a_failing_march_names_its_instance_and_device() {
+    if !in_child!(TWO_POCL_DEVICES) {
+        return;
+    }
     let Some(exec) = two_devices(&["device=1,kernel=march,after=1"]) else {
         return;
     };
@@ -332,6 +348,9 @@ fn drr_render(dir: &Path, env: &[(&str, &str)], out: &str) -> (i32, String, Vec<
 
 #[test]
 fn drr_fault_reaches_the_command_line() {
+    if !in_child!(TWO_POCL_DEVICES) {
+        return;
+    }
     if two_devices(&[]).is_none() {
         return;
     }

@@ -2,6 +2,8 @@
 //! a module a topic, the shared fixtures in `common/`. `cargo test --release --test it FILTER`
 //! runs a part (`FILTER` is a module path such as `io_nifti_dicom::` or a test's name).
 //!
+//! The tests share this process. Those that need one of their own (an environment that PoCL
+//! or a cache reads once, the process's resident memory) run in a child: see `common::child`.
 //! Separate binaries: tests/fuzz_inputs.rs (its allocation limit),
 //! tests/mpi.rs (`--features mpi`), engine/tests/random_graphs.rs (the engine crate).
 

@@ -4,7 +4,8 @@
 //! context and queue, which every memory object, program and command in flight holds), and
 //! the same pose gives the same image, bit for bit, at any point of the loop.
 //!
-//! One test, so that no other test of this binary runs beside it and moves the resident set.
+//! The test runs in a process of its own (common::child), so that no other test moves the
+//! resident set.
 
 use crate::common::*;
 
@@ -155,6 +156,9 @@ fn soak<B: Backend, O: PartialEq + std::fmt::Debug>(
 
 #[test]
 fn ten_thousand_frames_flat_memory_no_leaks_same_images() {
+    if !in_child!(&[]) {
+        return;
+    }
     let exec = sim(1);
     soak(&exec, "sim", || exec.backend().allocated_bytes(0));
     drop(exec);

@@ -2,24 +2,16 @@
 //! different contexts (so tiles are staged through the host), the typed events behind it, the
 //! per-node profile, `DRR_TRACE`, and device clocks aligned to the host's on real OpenCL.
 
-use crate::common;
+use crate::common::*;
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
-use std::sync::{Arc, Mutex, MutexGuard};
+use std::sync::Arc;
 
 use drr::engine::backend::sim::SimDevice;
 use drr::engine::trace::{FrameRecords, QueueId};
 use drr::engine::{Backend, Frame, Lane, Queue, Trace, TraceEvent, Wait, profile};
 use drr::{ConeBeam, Renderer};
 use serde_json::Value;
-
-/// Renderers read DRR_TRACE when built: tests that build one, or touch the environment,
-/// hold this so the DRR_TRACE test's setting reaches no other renderer.
-static ENV: Mutex<()> = Mutex::new(());
-
-fn env_lock() -> MutexGuard<'static, ()> {
-    ENV.lock().unwrap_or_else(|e| e.into_inner())
-}
 
 /// Composite on the GPU: the CPU's tile crosses contexts (down to the host, up to the GPU);
 /// the window runs on the host.
@@ -41,7 +33,6 @@ fn view(angle: f64) -> drr::Projection {
 }
 
 fn renderer<B: Backend>(exec: &drr::engine::Executor<B>, graph: &str) -> Renderer<B> {
-    let _env = env_lock();
     // Equal ranks: every device gets a brick whatever the calibration says of their speeds.
     let weights = vec![1.0; exec.devices().len()];
     let setup = drr::Setup {
@@ -382,13 +373,17 @@ fn profile_shares_sum_to_one_per_device() {
 
 #[test]
 fn drr_trace_env_writes_every_frame() {
+    // Renderers read DRR_TRACE when built: set here, it would reach the renderers of the tests
+    // beside this one, so this one runs alone in a process of its own.
+    if !in_child!(&[]) {
+        return;
+    }
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("env.json");
     let exec = two_contexts();
     let graph = Arc::new(drr::parse_graph("trace", GRAPH).unwrap());
     let mut r = {
-        let _env = env_lock();
-        // SAFETY: every test of this binary that reads the environment holds the lock.
+        // SAFETY: this process runs this test alone, and no other thread reads the environment.
         unsafe { std::env::set_var("DRR_TRACE", &path) };
         let r = Renderer::new(
             &exec,
@@ -420,11 +415,7 @@ fn drr_trace_env_writes_every_frame() {
 
 #[test]
 fn opencl_device_times_are_aligned_to_the_host_clock() {
-    let exec = {
-        let _env = env_lock();
-        common::opencl()
-    };
-    let Some(exec) = exec else { return };
+    let Some(exec) = opencl() else { return };
     let mut r = renderer(&exec, drr::DEFAULT_GRAPH);
     let frames = frames(&mut r, 3);
     let mut trace = Trace::for_session(r.session());

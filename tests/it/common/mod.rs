@@ -1,10 +1,13 @@
 //! Shared helpers for the integration tests.
 #![allow(dead_code)]
 
+pub mod child;
 pub mod nifti;
 pub mod peak;
 
-use std::sync::Arc;
+pub(crate) use child::in_child;
+
+use std::sync::{Arc, Mutex};
 
 use drr::engine::backend::opencl::OpenClBackend;
 use drr::engine::backend::sim::{SimBackend, SimDevice};
@@ -78,7 +81,7 @@ pub fn sim(n: usize) -> Executor<SimBackend> {
 /// The OpenCL devices of this machine. A missing platform fails the test, unless
 /// DRR_SKIP_OPENCL=1 says to skip it (printed).
 pub fn opencl() -> Option<Executor<OpenClBackend>> {
-    match OpenClBackend::open(&|_| true) {
+    match open_opencl(&|_| true) {
         Ok(b) => Some(Executor::new(b)),
         Err(e) if std::env::var("DRR_SKIP_OPENCL").as_deref() == Ok("1") => {
             eprintln!("skipped (DRR_SKIP_OPENCL=1): {e}");
@@ -90,12 +93,24 @@ pub fn opencl() -> Option<Executor<OpenClBackend>> {
     }
 }
 
+/// The environment of a test that needs two PoCL devices, for [`in_child!`]: PoCL reads it
+/// once per process.
+pub const TWO_POCL_DEVICES: &[(&str, &str)] = &[("POCL_DEVICES", "pthread pthread")];
+
 /// The first OpenCL device only.
 pub fn opencl_one() -> Option<Executor<OpenClBackend>> {
     opencl()?;
-    Some(Executor::new(
-        OpenClBackend::open(&|d| d.id.0 == 0).unwrap(),
-    ))
+    Some(Executor::new(open_opencl(&|d| d.id.0 == 0).unwrap()))
+}
+
+/// One open at a time: the tests of this binary open OpenCL side by side, and concurrent
+/// first calls into the ICD loader can miss PoCL's devices (see faults_opencl.rs).
+fn open_opencl(
+    keep: &dyn Fn(&drr::engine::DeviceInfo) -> bool,
+) -> Result<OpenClBackend, drr::engine::BackendError> {
+    static OPEN: Mutex<()> = Mutex::new(());
+    let _one = OPEN.lock().unwrap_or_else(|e| e.into_inner());
+    OpenClBackend::open(keep)
 }
 
 /// Parallel rays along `dir` onto a detector of rows x cols pixels of `pitch_mm`, centred at

@@ -1,6 +1,8 @@
 //! The largest single allocation each test thread makes (a global allocator that records it),
 //! so a test can show that a header's claim was refused before memory was sized by it
-//! (tests/it/bad_input.rs, tests/fuzz_inputs.rs).
+//! (tests/it/bad_input.rs, tests/fuzz_inputs.rs). It is the allocator of every test in the
+//! binary that holds it; the record is per thread, so tests running beside each other do not
+//! see each other's allocations.
 
 use std::cell::Cell;
 
