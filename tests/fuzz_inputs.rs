@@ -6,10 +6,16 @@
 //! `cargo test --release --test fuzz_inputs -- --ignored` rewrites the hand-made seeds (the
 //! named files; the hash-named ones are the minimised corpora fuzzing grew from them).
 
+#[path = "it/common/compress.rs"]
+mod compress;
 #[path = "fuzz/src/harness.rs"]
 mod harness;
+#[path = "it/common/header.rs"]
+mod header;
 #[path = "it/common/nifti.rs"]
 mod nifti;
+use compress::{gzip, zlib};
+use header::{edited, mha_text, shorts};
 use nifti::Nii;
 
 use std::path::{Path, PathBuf};
@@ -129,7 +135,7 @@ fn seeds_of(target: &str) -> Vec<(String, Vec<u8>)> {
             s(
                 "msb-uchar-2d",
                 [
-                    mha_fields(&[
+                    mha_text(&[
                         ("NDims", "2"),
                         ("DimSize", "3 2"),
                         ("ElementSpacing", "0.5 2"),
@@ -299,13 +305,7 @@ fn seeds_of(target: &str) -> Vec<(String, Vec<u8>)> {
             let mut four_d = nii([2, 1, 2], 2, 8);
             four_d.dim[0] = 4;
             four_d.xyzt_units = 1;
-            let gz_file = {
-                use std::io::Write;
-                let mut gz =
-                    flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::default());
-                gz.write_all(&four_d.bytes(&[1, 2, 3, 4])).unwrap();
-                gz.finish().unwrap()
-            };
+            let gz_file = gzip(&four_d.bytes(&[1, 2, 3, 4]));
             vec![
                 s("sform-float", [vec![0], sform.bytes(&values)].concat()),
                 s("qform-short-gz", [vec![1], qform.bytes(&shorts6)].concat()),
@@ -405,35 +405,10 @@ fn via_file(name: &str, write: impl FnOnce(&Path)) -> Vec<u8> {
     std::fs::read(p).unwrap()
 }
 
-fn zlib(bytes: &[u8]) -> Vec<u8> {
-    use std::io::Write;
-    let mut z = flate2::write::ZlibEncoder::new(Vec::new(), flate2::Compression::default());
-    z.write_all(bytes).unwrap();
-    z.finish().unwrap()
-}
-
-fn gzip(bytes: &[u8]) -> Vec<u8> {
-    use std::io::Write;
-    let mut z = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::default());
-    z.write_all(bytes).unwrap();
-    z.finish().unwrap()
-}
-
-/// 8 little-endian int16 voxels (a 2x2x2 volume).
-fn shorts() -> Vec<u8> {
-    (0..8i16)
-        .flat_map(|v| (v * 100 - 300).to_le_bytes())
-        .collect()
-}
-
 fn doubles() -> Vec<u8> {
     (0..8)
         .flat_map(|v| (v as f64 * 1.5).to_le_bytes())
         .collect()
-}
-
-fn mha_fields(fields: &[(&str, &str)]) -> String {
-    fields.iter().map(|(k, v)| format!("{k} = {v}\n")).collect()
 }
 
 /// A 2x2x2 MET_SHORT `.mha` header as ITK writes it, edited (`None` removes a field).
@@ -451,7 +426,7 @@ fn mha(edits: &[(&str, Option<&str>)]) -> String {
         ("ElementType", "MET_SHORT"),
         ("ElementDataFile", "LOCAL"),
     ];
-    edited(&base, edits, |k, v| format!("{k} = {v}\n"))
+    mha_text(&edited(&base, edits))
 }
 
 /// A 2x2x2 little-endian short NRRD, edited, with `data` attached.
@@ -467,7 +442,10 @@ fn nrrd(edits: &[(&str, Option<&str>)], data: &[u8]) -> Vec<u8> {
         ("encoding", "raw"),
         ("space origin", "(-3,2.5,10)"),
     ];
-    let header = edited(&base, edits, |k, v| format!("{k}: {v}\n"));
+    let header: String = edited(&base, edits)
+        .iter()
+        .map(|(k, v)| format!("{k}: {v}\n"))
+        .collect();
     [
         b"NRRD0004\n# seed\n".to_vec(),
         header.into_bytes(),
@@ -475,33 +453,6 @@ fn nrrd(edits: &[(&str, Option<&str>)], data: &[u8]) -> Vec<u8> {
         data.to_vec(),
     ]
     .concat()
-}
-
-fn edited(
-    base: &[(&str, &str)],
-    edits: &[(&str, Option<&str>)],
-    line: impl Fn(&str, &str) -> String,
-) -> String {
-    let mut fields: Vec<(String, String)> = base
-        .iter()
-        .map(|(k, v)| (k.to_string(), v.to_string()))
-        .collect();
-    for (key, value) in edits {
-        match (fields.iter().position(|(k, _)| k == key), value) {
-            (Some(i), Some(v)) => fields[i].1 = v.to_string(),
-            (Some(i), None) => {
-                fields.remove(i);
-            }
-            (None, Some(v)) => fields.push((key.to_string(), v.to_string())),
-            (None, None) => {}
-        }
-    }
-    // MetaImage's ElementDataFile must stay last.
-    if let Some(i) = fields.iter().position(|(k, _)| k == "ElementDataFile") {
-        let f = fields.remove(i);
-        fields.push(f);
-    }
-    fields.iter().map(|(k, v)| line(k, v)).collect()
 }
 
 fn detached(mode: u8, header: &[u8], data: &[u8]) -> Vec<u8> {

@@ -16,6 +16,12 @@ use std::process::{Command, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
+// The integration tests' helpers for drr's files (a module of this binary too).
+#[path = "it/common/binary.rs"]
+#[allow(dead_code)]
+mod binary;
+use binary::read_npy;
+
 /// One mpirun at a time: they share two cores.
 static SERIAL: Mutex<()> = Mutex::new(());
 
@@ -100,15 +106,6 @@ fn single(devices: usize, args: &[&str]) -> Command {
     c.env("POCL_DEVICES", vec!["pthread"; devices].join(" "))
         .args(args);
     c
-}
-
-fn read_npy(path: &Path) -> Vec<f32> {
-    let b = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let header_len = u16::from_le_bytes([b[8], b[9]]) as usize;
-    b[10 + header_len..]
-        .chunks(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect()
 }
 
 fn graph(dir: &Path, name: &str, decompose: &str) -> String {

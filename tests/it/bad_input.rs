@@ -4,19 +4,19 @@
 //! and exit code 2; volume headers that claim more than their file holds are refused before
 //! anything is allocated for them; and no output file is ever left in part.
 //!
-//! Readers' field-by-field errors are in tests/it/io_metaimage_nrrd.rs and tests/it/io_nifti_dicom.rs;
-//! inputs fuzzing found are replayed by tests/fuzz_inputs.rs.
+//! Readers' field-by-field errors are in tests/it/io_metaimage_nrrd.rs and
+//! tests/it/io_nifti_dicom.rs; inputs fuzzing found are replayed by tests/fuzz_inputs.rs.
 
 use std::path::Path;
-use std::process::{Command, Output};
 
 use drr::engine::Problem;
 use drr::io::{Quiet, read_volume};
 
-// ---------------------------------------------------------------------------------------------
+use crate::common::binary::{assert_success, drr, files_in};
+use crate::common::compress::{gzip, zlib};
+use crate::common::nifti::Nii;
 // The largest single allocation each test thread makes, so a test can show that a header's
 // claim was refused before memory was sized by it.
-
 use crate::common::peak::peak_of;
 
 // ---------------------------------------------------------------------------------------------
@@ -359,23 +359,6 @@ fn graph_parameter_ranges() {
     }
 }
 
-fn drr(dir: &Path, args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_drr"))
-        .current_dir(dir)
-        .args(args)
-        .output()
-        .expect("run drr")
-}
-
-fn files_in(dir: &Path) -> Vec<String> {
-    let mut v: Vec<String> = std::fs::read_dir(dir)
-        .unwrap()
-        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-        .collect();
-    v.sort();
-    v
-}
-
 #[test]
 fn validate_reports_every_problem_and_exits_2() {
     let dir = tempfile::tempdir().unwrap();
@@ -524,11 +507,7 @@ fn negative_values_reach_the_flags_that_take_them() {
         "-5 0 0 -2 0 0",
     ];
     let out = drr(dir.path(), &args);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_success(&out);
     let out = drr(
         dir.path(),
         &[
@@ -543,11 +522,7 @@ fn negative_values_reach_the_flags_that_take_them() {
             "-1 0 0",
         ],
     );
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_success(&out);
     assert_eq!(files_in(dir.path()), ["v.pfm", "w.pfm"]);
 }
 
@@ -684,20 +659,6 @@ fn write_batch_is_all_or_nothing() {
 /// Allocations these reads may make: far below what the headers claim (gigabytes).
 const SMALL_BYTES: usize = 64 << 20;
 
-fn zlib(bytes: &[u8]) -> Vec<u8> {
-    use std::io::Write;
-    let mut z = flate2::write::ZlibEncoder::new(Vec::new(), flate2::Compression::default());
-    z.write_all(bytes).unwrap();
-    z.finish().unwrap()
-}
-
-fn gzip(bytes: &[u8]) -> Vec<u8> {
-    use std::io::Write;
-    let mut z = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::default());
-    z.write_all(bytes).unwrap();
-    z.finish().unwrap()
-}
-
 #[track_caller]
 fn refused_small(path: &Path, needles: &[&str]) {
     let (r, peak) = peak_of(|| read_volume(path, &Quiet));
@@ -775,34 +736,12 @@ fn metaimage_and_nrrd_claims_beyond_the_file_allocate_nothing_for_them() {
     refused_small(&d.join("txt.nrrd"), &["txt.nrrd", "truncated", "found 3"]);
 }
 
-/// A NIfTI-1 header: `dims` of `datatype` with `bitpix`, voxels from byte 352.
-fn nifti(dims: [i16; 3], datatype: i16, bitpix: i16) -> Vec<u8> {
-    let mut h = vec![0u8; 352];
-    let put = |h: &mut Vec<u8>, at: usize, b: &[u8]| h[at..at + b.len()].copy_from_slice(b);
-    put(&mut h, 0, &348i32.to_le_bytes());
-    for (k, d) in [3, dims[0], dims[1], dims[2], 1, 1, 1, 1]
-        .iter()
-        .enumerate()
-    {
-        put(&mut h, 40 + 2 * k, &d.to_le_bytes());
-    }
-    put(&mut h, 70, &datatype.to_le_bytes());
-    put(&mut h, 72, &bitpix.to_le_bytes());
-    for k in 0..4 {
-        put(&mut h, 76 + 4 * k, &1f32.to_le_bytes());
-    }
-    put(&mut h, 108, &352f32.to_le_bytes());
-    h[123] = 2;
-    put(&mut h, 344, b"n+1\0");
-    h
-}
-
 #[test]
 fn nifti_claims_beyond_the_file_allocate_nothing_for_them() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     // 32767^3 float64 voxels: 281 TB claimed.
-    let big = [nifti([32767; 3], 64, 64), vec![0; 64]].concat();
+    let big = Nii::new([32767; 3], 64, 64).bytes(&[0; 64]);
     std::fs::write(d.join("big.nii"), &big).unwrap();
     refused_small(
         &d.join("big.nii"),
@@ -814,7 +753,7 @@ fn nifti_claims_beyond_the_file_allocate_nothing_for_them() {
         &["big.nii.gz", "dim", "truncated voxel data: 64 of"],
     );
     // 1000^3 bytes (1 GB) in a gzip stream of a few KiB: memory follows the data that is there.
-    let claim = [nifti([1000; 3], 2, 8), vec![0; 100_000]].concat();
+    let claim = Nii::new([1000; 3], 2, 8).bytes(&[0; 100_000]);
     std::fs::write(d.join("claim.nii.gz"), gzip(&claim)).unwrap();
     refused_small(
         &d.join("claim.nii.gz"),
@@ -830,11 +769,7 @@ fn nifti_bitpix_must_agree_with_datatype() {
     let dir = tempfile::tempdir().unwrap();
     for (datatype, bitpix) in [(16, 8), (4, 32), (2, 0), (64, -64)] {
         let path = dir.path().join(format!("b{datatype}_{bitpix}.nii"));
-        std::fs::write(
-            &path,
-            [nifti([2, 2, 2], datatype, bitpix), vec![0; 64]].concat(),
-        )
-        .unwrap();
+        std::fs::write(&path, Nii::new([2, 2, 2], datatype, bitpix).bytes(&[0; 64])).unwrap();
         let e = read_volume(&path, &Quiet).unwrap_err().to_string();
         assert!(
             e.contains("bitpix")
@@ -911,12 +846,12 @@ fn dicom_frame_counts_beyond_the_file_allocate_nothing_for_them() {
 fn rescaling_that_makes_a_voxel_infinite_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     // int16 voxels of 30000 with scl_slope 1e38: 3e42 does not fit a float32.
-    let mut h = nifti([2, 2, 2], 4, 16);
-    h[112..116].copy_from_slice(&1e38f32.to_le_bytes());
+    let mut h = Nii::new([2, 2, 2], 4, 16);
+    h.scl_slope = 1e38;
     let mut voxels = vec![0u8; 16];
     voxels[6..8].copy_from_slice(&30000i16.to_le_bytes());
     let path = dir.path().join("scaled.nii");
-    std::fs::write(&path, [h, voxels].concat()).unwrap();
+    std::fs::write(&path, h.bytes(&voxels)).unwrap();
     let e = read_volume(&path, &Quiet).unwrap_err().to_string();
     assert!(
         e.contains("scaled.nii")

@@ -1,16 +1,7 @@
 //! `drr bench` end to end on a tiny scene (what it reports, not how fast), and `drr render`
 //! with no graph argument from a directory that has no graphs/ (the default graph is built in).
 
-use std::path::Path;
-use std::process::{Command, Output};
-
-fn drr(dir: &Path, args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_drr"))
-        .current_dir(dir)
-        .args(args)
-        .output()
-        .expect("run drr")
-}
+use crate::common::binary::{assert_success, drr};
 
 #[test]
 fn bench_reports_every_row_it_ran_and_writes_json() {
@@ -109,11 +100,7 @@ fn render_needs_no_graph_file() {
             "16 16",
         ],
     );
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_success(&out);
     assert!(dir.path().join("d.png").exists());
 }
 

@@ -1,16 +1,7 @@
 //! The `drr` command line end to end: outputs, batches, sidecars, files in, and bad input (a
 //! clear message naming the flag or file, exit code 2, no output file).
 
-use std::path::Path;
-use std::process::{Command, Output};
-
-fn drr(dir: &Path, args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_drr"))
-        .current_dir(dir)
-        .args(args)
-        .output()
-        .expect("run drr")
-}
+use crate::common::binary::{assert_success, drr};
 
 fn small() -> Vec<&'static str> {
     vec![
@@ -34,11 +25,7 @@ fn renders_a_png_and_reports_what_it_did() {
     let mut args = vec!["render", g.as_str(), "-o", "a.png", "--gantry-angle", "90"];
     args.extend(small());
     let out = drr(dir.path(), &args);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_success(&out);
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
         stdout.contains("1 view of 20x24") && stdout.contains("window"),
@@ -69,11 +56,7 @@ fn batches_get_indexed_names_and_sidecars() {
     ];
     args.extend(small());
     let out = drr(dir.path(), &args);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_success(&out);
     for i in 0..3 {
         assert!(dir.path().join(format!("s{i:04}.tif")).exists());
         let json: serde_json::Value = serde_json::from_slice(
@@ -122,11 +105,7 @@ fn reads_a_volume_file_with_physics_options() {
         "v.pfm",
     ];
     let out = drr(dir.path(), &args);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_success(&out);
     assert!(String::from_utf8_lossy(&out.stdout).contains("12x10x8 volume"));
     assert!(dir.path().join("v.pfm").exists());
 }
@@ -212,11 +191,7 @@ fn a_scene_file_gives_volume_views_and_pose() {
         dir.path(),
         &["render", g.as_str(), "--scene", "s.ron", "-o", "v.png"],
     );
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_success(&out);
     assert!(dir.path().join("v0000.png").exists() && dir.path().join("v0001.png").exists());
     // Geometry flags and a scene conflict.
     let out = drr(

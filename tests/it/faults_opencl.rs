@@ -1,14 +1,14 @@
 //! Faults on real OpenCL devices: two PoCL devices (POCL_DEVICES="pthread pthread", which PoCL
-//! reads once, so each test that opens OpenCL runs in a process of its own: common::child). A kernel that does not build names
-//! its file, line and device; lost devices, memory that runs out, failing kernels and kernels
-//! that silently do nothing are injected through the backend's fault hook (the `DRR_FAULT`
-//! syntax, also tested through the `drr` binary). Recovered images are compared with what the
-//! surviving device renders on its own.
+//! reads once, so each test that opens OpenCL runs in a process of its own: common::child). A
+//! kernel that does not build names its file, line and device; lost devices, memory that runs
+//! out, failing kernels and kernels that silently do nothing are injected through the
+//! backend's fault hook (the `DRR_FAULT` syntax, also tested through the `drr` binary).
+//! Recovered images are compared with what the surviving device renders on its own.
 
+use crate::common::binary::{drr_command, read_npy};
 use crate::common::*;
 
 use std::path::Path;
-use std::process::Command;
 use std::sync::{Arc, Mutex};
 
 use drr::engine::backend::opencl::{FaultKind, InjectedFault, OpenClBackend};
@@ -309,33 +309,23 @@ fn drr_fault_parses_what_the_readme_shows_and_names_what_it_does_not() {
     }
 }
 
-fn read_npy(path: &Path) -> Vec<f32> {
-    let b = std::fs::read(path).unwrap();
-    let header_len = u16::from_le_bytes([b[8], b[9]]) as usize;
-    b[10 + header_len..]
-        .chunks(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect()
-}
-
 /// `drr render` of a small phantom with `env`: (exit code, stderr, image).
 fn drr_render(dir: &Path, env: &[(&str, &str)], out: &str) -> (i32, String, Vec<f32>) {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_drr"));
-    c.current_dir(dir).args([
-        "render",
-        "-o",
-        out,
-        "--phantom",
-        "40 36 30",
-        "--dim",
-        "48 56",
-        "--gantry-angle",
-        "60",
-    ]);
-    c.env_remove("DRR_FAULT");
-    for (k, v) in env {
-        c.env(k, v);
-    }
+    let mut c = drr_command(
+        dir,
+        &[
+            "render",
+            "-o",
+            out,
+            "--phantom",
+            "40 36 30",
+            "--dim",
+            "48 56",
+            "--gantry-angle",
+            "60",
+        ],
+    );
+    c.env_remove("DRR_FAULT").envs(env.iter().copied());
     let o = c.output().unwrap();
     let stderr = String::from_utf8_lossy(&o.stderr).to_string();
     let img = if o.status.success() {

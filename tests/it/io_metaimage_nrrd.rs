@@ -3,11 +3,13 @@
 //! promise (each must name the file and the field or value at fault).
 
 use std::cell::RefCell;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use drr::io::{Progress, Quiet, metaimage, nrrd, read_volume};
 use drr::{Units, Volume};
+
+use crate::common::compress::{gzip, zlib};
+use crate::common::header::{edited, mha_text, shorts};
 
 // ---------------------------------------------------------------------------------------------
 // Helpers
@@ -19,18 +21,6 @@ fn put(dir: &Path, name: &str, bytes: &[u8]) -> PathBuf {
     }
     std::fs::write(&p, bytes).unwrap();
     p
-}
-
-fn zlib(bytes: &[u8]) -> Vec<u8> {
-    let mut z = flate2::write::ZlibEncoder::new(Vec::new(), flate2::Compression::default());
-    z.write_all(bytes).unwrap();
-    z.finish().unwrap()
-}
-
-fn gzip(bytes: &[u8]) -> Vec<u8> {
-    let mut z = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::default());
-    z.write_all(bytes).unwrap();
-    z.finish().unwrap()
 }
 
 fn read(path: &Path) -> Volume {
@@ -210,15 +200,10 @@ impl Ty {
 /// An error case: file name, header edits, what the message must contain.
 type Case<'a> = (&'a str, Vec<(&'a str, Option<&'a str>)>, Vec<&'a str>);
 
-/// A MetaImage header from `Key = Value` pairs.
-fn mha_header(fields: &[(&str, &str)]) -> String {
-    fields.iter().map(|(k, v)| format!("{k} = {v}\n")).collect()
-}
-
-/// The header ITK writes for a 2x2x2 MET_SHORT volume, edited: `Some` replaces a value (or
-/// adds the field before ElementDataFile), `None` removes the field.
+/// The header ITK writes for a 2x2x2 MET_SHORT volume (data: [`shorts`]), edited as
+/// [`edited`] says.
 fn itk_mha(edits: &[(&str, Option<&str>)]) -> String {
-    let mut fields: Vec<(String, String)> = [
+    let base = [
         ("ObjectType", "Image"),
         ("NDims", "3"),
         ("BinaryData", "True"),
@@ -232,31 +217,8 @@ fn itk_mha(edits: &[(&str, Option<&str>)]) -> String {
         ("DimSize", "2 2 2"),
         ("ElementType", "MET_SHORT"),
         ("ElementDataFile", "LOCAL"),
-    ]
-    .iter()
-    .map(|(k, v)| (k.to_string(), v.to_string()))
-    .collect();
-    for (key, value) in edits {
-        match (fields.iter().position(|(k, _)| k == key), value) {
-            (Some(i), Some(v)) => fields[i].1 = v.to_string(),
-            (Some(i), None) => {
-                fields.remove(i);
-            }
-            (None, Some(v)) => {
-                let at = fields.len().saturating_sub(1);
-                fields.insert(at, (key.to_string(), v.to_string()));
-            }
-            (None, None) => {}
-        }
-    }
-    fields.iter().map(|(k, v)| format!("{k} = {v}\n")).collect()
-}
-
-/// 8 little-endian int16 voxels: 16 bytes, what `itk_mha(&[])` needs.
-fn shorts() -> Vec<u8> {
-    (0..8i16)
-        .flat_map(|v| (v * 100 - 300).to_le_bytes())
-        .collect()
+    ];
+    mha_text(&edited(&base, edits))
 }
 
 /// An attached NRRD: magic, the field lines, a blank line, then `data`.
@@ -273,7 +235,7 @@ fn nrrd_file(fields: &[&str], data: &[u8]) -> Vec<u8> {
 
 /// A 2x2x2 int16 NRRD header with every required field, edited like [`itk_mha`].
 fn nrrd_fields(edits: &[(&str, Option<&str>)]) -> Vec<String> {
-    let mut fields: Vec<(String, String)> = [
+    let base = [
         ("type", "short"),
         ("dimension", "3"),
         ("space", "left-posterior-superior"),
@@ -283,21 +245,11 @@ fn nrrd_fields(edits: &[(&str, Option<&str>)]) -> Vec<String> {
         ("endian", "little"),
         ("encoding", "raw"),
         ("space origin", "(0,0,0)"),
-    ]
-    .iter()
-    .map(|(k, v)| (k.to_string(), v.to_string()))
-    .collect();
-    for (key, value) in edits {
-        match (fields.iter().position(|(k, _)| k == key), value) {
-            (Some(i), Some(v)) => fields[i].1 = v.to_string(),
-            (Some(i), None) => {
-                fields.remove(i);
-            }
-            (None, Some(v)) => fields.push((key.to_string(), v.to_string())),
-            (None, None) => {}
-        }
-    }
-    fields.iter().map(|(k, v)| format!("{k}: {v}")).collect()
+    ];
+    edited(&base, edits)
+        .iter()
+        .map(|(k, v)| format!("{k}: {v}"))
+        .collect()
 }
 
 fn nrrd_edit(edits: &[(&str, Option<&str>)], data: &[u8]) -> Vec<u8> {
@@ -510,7 +462,7 @@ fn metaimage_every_voxel_type_both_byte_orders_local_detached_and_zlib() {
                     ("ElementDataFile", data_file.to_string()),
                 ]);
                 let refs: Vec<(&str, &str)> = f.iter().map(|(k, v)| (*k, v.as_str())).collect();
-                mha_header(&refs)
+                mha_text(&refs)
             };
 
             let local = [fields("LOCAL", None).into_bytes(), data.clone()].concat();
@@ -543,7 +495,7 @@ fn metaimage_itk_header_with_rotation_lands_voxels_where_itk_does() {
     // As ITK writes it (CenterOfRotation and AnatomicalOrientation are informational). The
     // TransformMatrix is axis by axis: i runs along world +y, j along world -x, k along +z.
     let dir = tempfile::tempdir().unwrap();
-    let header = mha_header(&[
+    let header = mha_text(&[
         ("ObjectType", "Image"),
         ("NDims", "3"),
         ("BinaryData", "True"),
@@ -613,7 +565,7 @@ fn metaimage_mhd_raw_pairs_with_header_size_and_subdirectory() {
     let be: Vec<u8> = values.iter().flat_map(|v| v.to_be_bytes()).collect();
     let expected: Vec<f32> = values.iter().map(|&v| f32::from(v)).collect();
     let header = |data_file: &str, header_size: &str| {
-        mha_header(&[
+        mha_text(&[
             ("ObjectType", "Image"),
             ("NDims", "3"),
             ("BinaryData", "True"),
@@ -682,7 +634,7 @@ fn metaimage_plastimatch_zlib_with_and_without_compressed_size() {
             ("ElementType", "MET_SHORT"),
             ("ElementDataFile", "LOCAL"),
         ]);
-        let bytes = [mha_header(&fields).into_bytes(), z.clone()].concat();
+        let bytes = [mha_text(&fields).into_bytes(), z.clone()].concat();
         let v = read(&put(dir.path(), name, &bytes));
         let expected: Vec<f32> = values.iter().map(|&v| f32::from(v)).collect();
         assert_eq!(*v.data, expected, "{name}");
@@ -698,7 +650,7 @@ fn metaimage_plastimatch_zlib_with_and_without_compressed_size() {
 #[test]
 fn metaimage_two_dimensional_is_one_slice() {
     let dir = tempfile::tempdir().unwrap();
-    let header = mha_header(&[
+    let header = mha_text(&[
         ("ObjectType", "Image"),
         ("NDims", "2"),
         ("BinaryData", "True"),

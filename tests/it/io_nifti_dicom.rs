@@ -2,7 +2,6 @@
 //! every field is under the test's control), DICOM files through dicom-object's in-memory API.
 
 use std::cell::RefCell;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use dicom_core::value::{DataSetSequence, PixelFragmentSequence, PrimitiveValue, Value};
@@ -56,22 +55,15 @@ impl Progress for Recorder {
 // ---------------------------------------------------------------------------------------------
 // NIfTI
 
+use crate::common::compress::gzip;
 use crate::common::nifti::Nii;
 
 impl Nii {
     fn write(&self, dir: &Path, name: &str, data: &[u8]) -> PathBuf {
         let path = dir.join(name);
         let bytes = self.bytes(data);
-        if name.ends_with(".gz") {
-            let mut gz = flate2::write::GzEncoder::new(
-                std::fs::File::create(&path).unwrap(),
-                flate2::Compression::default(),
-            );
-            gz.write_all(&bytes).unwrap();
-            gz.finish().unwrap();
-        } else {
-            std::fs::write(&path, bytes).unwrap();
-        }
+        let gz = name.ends_with(".gz");
+        std::fs::write(&path, if gz { gzip(&bytes) } else { bytes }).unwrap();
         path
     }
 }

@@ -2,6 +2,7 @@
 //! of `Image::data` is the image's top row and the first row stored (PFM: the last, as its
 //! standard says). Batches, refusals and atomic writes.
 
+use crate::common::binary::{f32s_le, files_in};
 use std::collections::HashMap;
 use std::path::Path;
 
@@ -20,22 +21,6 @@ fn image(rows: usize, cols: usize, offset: f32) -> Image {
         window: None,
         data,
     }
-}
-
-fn names(dir: &Path) -> Vec<String> {
-    let mut v: Vec<String> = std::fs::read_dir(dir)
-        .unwrap()
-        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-        .collect();
-    v.sort();
-    v
-}
-
-fn f32s_le(bytes: &[u8]) -> Vec<f32> {
-    bytes
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect()
 }
 
 fn decode_png(bytes: &[u8]) -> (usize, usize, Vec<u16>, HashMap<String, String>) {
@@ -162,7 +147,7 @@ fn npy_single_and_batch() {
         [views[0].data.clone(), views[1].data.clone()].concat()
     );
     assert_eq!(
-        names(dir.path()),
+        files_in(dir.path()),
         ["a.npy", "views.npy"],
         "one file per batch"
     );
@@ -194,7 +179,7 @@ fn raw_with_metaimage_header() {
     };
     let what = output::write_image_with(&path, &img, &opts).unwrap();
     assert!(what.contains("film.mhd"), "{what}");
-    assert_eq!(names(dir.path()), ["film.mhd", "film.raw"]);
+    assert_eq!(files_in(dir.path()), ["film.mhd", "film.raw"]);
     assert_eq!(f32s_le(&std::fs::read(&path).unwrap()), img.data);
     let text = std::fs::read_to_string(dir.path().join("film.mhd")).unwrap();
     let h = parse_mhd(&text);
@@ -248,7 +233,7 @@ fn batches_name_one_file_per_view() {
         .chain((0..3).map(|k| format!("r{k:04}.mhd")))
         .collect();
     expected.sort();
-    assert_eq!(names(dir.path()), expected);
+    assert_eq!(files_in(dir.path()), expected);
     assert_eq!(
         output::batch_path(Path::new("out/drr.png"), 12),
         Path::new("out/drr0012.png")
@@ -266,7 +251,7 @@ fn unknown_extensions_list_the_supported_ones() {
         }
         assert!(msg.contains(name), "{msg} names the file");
     }
-    assert!(names(dir.path()).is_empty());
+    assert!(files_in(dir.path()).is_empty());
 }
 
 #[test]
@@ -284,7 +269,11 @@ fn non_finite_images_are_never_written() {
             output::write_batch(&path, &views, &OutputOptions::default()).unwrap_err();
         }
     }
-    assert!(names(dir.path()).is_empty(), "{:?}", names(dir.path()));
+    assert!(
+        files_in(dir.path()).is_empty(),
+        "{:?}",
+        files_in(dir.path())
+    );
 }
 
 #[test]
@@ -297,7 +286,7 @@ fn writes_are_atomic() {
         // Overwriting replaces the file whole.
         output::write_image(&path, &image(3, 4, 7.0)).unwrap();
     }
-    let left = names(dir.path());
+    let left = files_in(dir.path());
     assert!(
         left.iter().all(|n| !n.starts_with('.')),
         "temporary files left behind: {left:?}"
@@ -317,5 +306,5 @@ fn writes_are_atomic() {
             .unwrap_err();
     }
     assert!(!dir.path().join("no").exists());
-    assert_eq!(names(dir.path()), left);
+    assert_eq!(files_in(dir.path()), left);
 }

@@ -7,6 +7,7 @@
 //! `-y` is in radians; pixels hold sum(length x mu) / 10; PFM rows are written top first; and
 //! the exact tracer drops the last voxel of every ray, so the volume gets a zero border.
 
+use crate::common::binary::f32s_le;
 use crate::common::*;
 
 use std::process::Command;
@@ -43,10 +44,7 @@ fn read_pfm_top_first(path: &std::path::Path) -> (usize, usize, Vec<f32>) {
         .map(|v| v.parse().unwrap())
         .collect();
     let (cols, rows) = (dims[0], dims[1]);
-    let data: Vec<f32> = bytes[header_end..header_end + 4 * rows * cols]
-        .chunks(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect();
+    let data = f32s_le(&bytes[header_end..header_end + 4 * rows * cols]);
     (rows, cols, data)
 }
 

@@ -6,8 +6,8 @@
 //! (summation order; see tests/it/decomposition.rs). Each run is its own process, as PoCL reads the
 //! environment once.
 
+use crate::common::binary::{drr_command, read_npy};
 use std::path::Path;
-use std::process::Command;
 
 fn graph(dir: &Path, name: &str, decompose: &str) -> String {
     let text = format!(
@@ -23,34 +23,25 @@ fn graph(dir: &Path, name: &str, decompose: &str) -> String {
     p.display().to_string()
 }
 
-fn read_npy(path: &Path) -> Vec<f32> {
-    let b = std::fs::read(path).unwrap();
-    let header_len = u16::from_le_bytes([b[8], b[9]]) as usize;
-    b[10 + header_len..]
-        .chunks(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect()
-}
-
 /// Renders with `env`; returns the image and what drr printed.
 fn run(dir: &Path, env: &[(&str, &str)], graph: &str, out: &str) -> (Vec<f32>, String) {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_drr"));
-    c.current_dir(dir).args([
-        "render",
-        graph,
-        "--plan",
-        "-o",
-        out,
-        "--phantom",
-        "64 64 48",
-        "--dim",
-        "48 56",
-        "--gantry-angle",
-        "50",
-    ]);
-    for (k, v) in env {
-        c.env(k, v);
-    }
+    let mut c = drr_command(
+        dir,
+        &[
+            "render",
+            graph,
+            "--plan",
+            "-o",
+            out,
+            "--phantom",
+            "64 64 48",
+            "--dim",
+            "48 56",
+            "--gantry-angle",
+            "50",
+        ],
+    );
+    c.envs(env.iter().copied());
     let o = c.output().unwrap();
     let stdout = String::from_utf8_lossy(&o.stdout).to_string();
     if !o.status.success() {

@@ -1,7 +1,10 @@
 //! Shared helpers for the integration tests.
 #![allow(dead_code)]
 
+pub mod binary;
 pub mod child;
+pub mod compress;
+pub mod header;
 pub mod nifti;
 pub mod peak;
 
