@@ -8,6 +8,8 @@
 
 #[path = "it/common/compress.rs"]
 mod compress;
+#[path = "it/common/dicom.rs"]
+mod dicom;
 #[path = "fuzz/src/harness.rs"]
 mod harness;
 #[path = "it/common/header.rs"]
@@ -15,15 +17,16 @@ mod header;
 #[path = "it/common/nifti.rs"]
 mod nifti;
 use compress::{gzip, zlib};
+use dicom::{ds, put};
 use header::{edited, mha_text, shorts};
 use nifti::Nii;
 
 use std::path::{Path, PathBuf};
 
-use dicom_core::value::{DataSetSequence, PrimitiveValue};
-use dicom_core::{DataElement, Length, Tag, VR};
+use dicom_core::VR;
+use dicom_core::value::PrimitiveValue;
 use dicom_dictionary_std::{tags, uids};
-use dicom_object::{FileMetaTableBuilder, InMemDicomObject};
+use dicom_object::InMemDicomObject;
 use drr::volume::{Units, Volume};
 
 // The largest single allocation each test thread makes: the fuzz targets abort on one over
@@ -332,16 +335,8 @@ fn seeds_of(target: &str) -> Vec<(String, Vec<u8>)> {
             s("legacy-multiframe", {
                 let sl = Slice::new("1.1", 0, [0.0; 3]);
                 let mut o = sl.build_frames(3);
-                o.put(DataElement::new(
-                    tags::SPACING_BETWEEN_SLICES,
-                    VR::DS,
-                    PrimitiveValue::from("1.5"),
-                ));
-                o.put(DataElement::new(
-                    tags::NUMBER_OF_FRAMES,
-                    VR::IS,
-                    PrimitiveValue::from("3"),
-                ));
+                put(&mut o, tags::SPACING_BETWEEN_SLICES, VR::DS, "1.5");
+                put(&mut o, tags::NUMBER_OF_FRAMES, VR::IS, "3");
                 dicom_bytes(o, sl.ts)
             }),
             s("enhanced-multiframe", enhanced_multiframe()),
@@ -514,33 +509,22 @@ impl Slice {
     }
 
     fn build_frames(&self, frames: usize) -> InMemDicomObject {
-        let ds = |v: &[f64]| {
-            PrimitiveValue::Strs(v.iter().map(|x| format!("{x}")).collect::<Vec<_>>().into())
-        };
         let mut o = InMemDicomObject::new_empty();
-        let put = |o: &mut InMemDicomObject, tag: Tag, vr: VR, v: PrimitiveValue| {
-            o.put(DataElement::new(tag, vr, v));
-        };
-        put(
-            &mut o,
-            tags::SOP_CLASS_UID,
-            VR::UI,
-            uids::CT_IMAGE_STORAGE.into(),
-        );
+        put(&mut o, tags::SOP_CLASS_UID, VR::UI, uids::CT_IMAGE_STORAGE);
         put(
             &mut o,
             tags::SOP_INSTANCE_UID,
             VR::UI,
-            format!("2.25.{}", self.instance + 1000).into(),
+            format!("2.25.{}", self.instance + 1000),
         );
-        put(&mut o, tags::MODALITY, VR::CS, "CT".into());
+        put(&mut o, tags::MODALITY, VR::CS, "CT");
         put(
             &mut o,
             tags::SERIES_INSTANCE_UID,
             VR::UI,
-            self.series.as_str().into(),
+            self.series.as_str(),
         );
-        put(&mut o, tags::SLICE_THICKNESS, VR::DS, "2".into());
+        put(&mut o, tags::SLICE_THICKNESS, VR::DS, "2");
         put(
             &mut o,
             tags::IMAGE_POSITION_PATIENT,
@@ -553,24 +537,24 @@ impl Slice {
             VR::DS,
             ds(&self.orientation),
         );
-        put(&mut o, tags::SAMPLES_PER_PIXEL, VR::US, 1u16.into());
+        put(&mut o, tags::SAMPLES_PER_PIXEL, VR::US, 1u16);
         put(
             &mut o,
             tags::PHOTOMETRIC_INTERPRETATION,
             VR::CS,
-            "MONOCHROME2".into(),
+            "MONOCHROME2",
         );
-        put(&mut o, tags::ROWS, VR::US, 3u16.into());
-        put(&mut o, tags::COLUMNS, VR::US, 2u16.into());
+        put(&mut o, tags::ROWS, VR::US, 3u16);
+        put(&mut o, tags::COLUMNS, VR::US, 2u16);
         put(&mut o, tags::PIXEL_SPACING, VR::DS, ds(&[0.7, 0.9]));
-        put(&mut o, tags::BITS_ALLOCATED, VR::US, self.bits.0.into());
-        put(&mut o, tags::BITS_STORED, VR::US, self.bits.1.into());
-        put(&mut o, tags::HIGH_BIT, VR::US, (self.bits.1 - 1).into());
+        put(&mut o, tags::BITS_ALLOCATED, VR::US, self.bits.0);
+        put(&mut o, tags::BITS_STORED, VR::US, self.bits.1);
+        put(&mut o, tags::HIGH_BIT, VR::US, self.bits.1 - 1);
         put(
             &mut o,
             tags::PIXEL_REPRESENTATION,
             VR::US,
-            (self.signed as u16).into(),
+            self.signed as u16,
         );
         put(&mut o, tags::RESCALE_INTERCEPT, VR::DS, ds(&[-1024.0]));
         put(&mut o, tags::RESCALE_SLOPE, VR::DS, ds(&[1.0]));
@@ -599,92 +583,17 @@ impl Slice {
 
 fn dicom_bytes(obj: InMemDicomObject, ts: &str) -> Vec<u8> {
     via_file("x.dcm", |p| {
-        obj.with_meta(FileMetaTableBuilder::new().transfer_syntax(ts))
-            .unwrap()
-            .write_to_file(p)
-            .unwrap()
+        dicom::write(obj, ts, p);
     })
 }
 
 /// Two frames with shared orientation and spacing and per-frame positions and rescale.
 fn enhanced_multiframe() -> Vec<u8> {
-    let ds = |v: &[f64]| {
-        PrimitiveValue::Strs(v.iter().map(|x| format!("{x}")).collect::<Vec<_>>().into())
-    };
-    let item = |tag: Tag, e: DataElement<InMemDicomObject>| {
-        DataElement::new(
-            tag,
-            VR::SQ,
-            DataSetSequence::new(
-                vec![InMemDicomObject::from_element_iter([e])],
-                Length::UNDEFINED,
-            ),
-        )
-    };
     let sl = Slice::new("7.7", 0, [0.0; 3]);
     let mut o = sl.build_frames(2);
-    for tag in [
-        tags::IMAGE_POSITION_PATIENT,
-        tags::IMAGE_ORIENTATION_PATIENT,
-        tags::PIXEL_SPACING,
-        tags::RESCALE_SLOPE,
-        tags::RESCALE_INTERCEPT,
-    ] {
-        o.remove_element(tag);
-    }
-    let shared = InMemDicomObject::from_element_iter([
-        item(
-            tags::PLANE_ORIENTATION_SEQUENCE,
-            DataElement::new(
-                tags::IMAGE_ORIENTATION_PATIENT,
-                VR::DS,
-                ds(&[0.0, 1.0, 0.0, 0.0, 0.0, -1.0]),
-            ),
-        ),
-        item(
-            tags::PIXEL_MEASURES_SEQUENCE,
-            DataElement::new(tags::PIXEL_SPACING, VR::DS, ds(&[0.6, 0.8])),
-        ),
-    ]);
-    o.put(DataElement::new(
-        tags::SHARED_FUNCTIONAL_GROUPS_SEQUENCE,
-        VR::SQ,
-        DataSetSequence::new(vec![shared], Length::UNDEFINED),
-    ));
-    let frames: Vec<InMemDicomObject> = (0..2)
-        .map(|f| {
-            let pos = item(
-                tags::PLANE_POSITION_SEQUENCE,
-                DataElement::new(
-                    tags::IMAGE_POSITION_PATIENT,
-                    VR::DS,
-                    ds(&[-2.0 * f as f64, 4.0, 5.0]),
-                ),
-            );
-            let mut tr = InMemDicomObject::new_empty();
-            tr.put(DataElement::new(tags::RESCALE_SLOPE, VR::DS, ds(&[1.0])));
-            tr.put(DataElement::new(
-                tags::RESCALE_INTERCEPT,
-                VR::DS,
-                ds(&[f as f64 * 10.0]),
-            ));
-            let tr = DataElement::new(
-                tags::PIXEL_VALUE_TRANSFORMATION_SEQUENCE,
-                VR::SQ,
-                DataSetSequence::new(vec![tr], Length::UNDEFINED),
-            );
-            InMemDicomObject::from_element_iter([pos, tr])
-        })
+    let frames: Vec<([f64; 3], f64)> = (0..2)
+        .map(|f| ([-2.0 * f as f64, 4.0, 5.0], f as f64 * 10.0))
         .collect();
-    o.put(DataElement::new(
-        tags::PER_FRAME_FUNCTIONAL_GROUPS_SEQUENCE,
-        VR::SQ,
-        DataSetSequence::new(frames, Length::UNDEFINED),
-    ));
-    o.put(DataElement::new(
-        tags::NUMBER_OF_FRAMES,
-        VR::IS,
-        PrimitiveValue::from("2"),
-    ));
+    dicom::make_enhanced(&mut o, [0.0, 1.0, 0.0, 0.0, 0.0, -1.0], [0.6, 0.8], &frames);
     dicom_bytes(o, sl.ts)
 }

@@ -9,11 +9,16 @@
 
 use std::path::Path;
 
+use dicom_core::VR;
+use dicom_core::value::PrimitiveValue;
+use dicom_dictionary_std::{tags, uids};
+use dicom_object::InMemDicomObject;
 use drr::engine::Problem;
 use drr::io::{Quiet, read_volume};
 
 use crate::common::binary::{assert_success, drr, files_in};
 use crate::common::compress::{gzip, zlib};
+use crate::common::dicom::{self, put};
 use crate::common::nifti::Nii;
 // The largest single allocation each test thread makes, so a test can show that a header's
 // claim was refused before memory was sized by it.
@@ -779,57 +784,47 @@ fn nifti_bitpix_must_agree_with_datatype() {
     }
 }
 
+/// A 2x2 CT slice of 16-bit `pixels` with the tags the DICOM tests here share; each adds
+/// its own.
+fn ct_2x2(pixels: Vec<u16>) -> InMemDicomObject {
+    let mut o = InMemDicomObject::new_empty();
+    put(&mut o, tags::SOP_CLASS_UID, VR::UI, uids::CT_IMAGE_STORAGE);
+    put(&mut o, tags::SOP_INSTANCE_UID, VR::UI, "2.25.1");
+    put(&mut o, tags::MODALITY, VR::CS, "CT");
+    put(&mut o, tags::SERIES_INSTANCE_UID, VR::UI, "2.25.2");
+    put(&mut o, tags::IMAGE_POSITION_PATIENT, VR::DS, "0\\0\\0");
+    put(
+        &mut o,
+        tags::IMAGE_ORIENTATION_PATIENT,
+        VR::DS,
+        "1\\0\\0\\0\\1\\0",
+    );
+    put(&mut o, tags::ROWS, VR::US, 2u16);
+    put(&mut o, tags::COLUMNS, VR::US, 2u16);
+    put(&mut o, tags::PIXEL_SPACING, VR::DS, "1\\1");
+    put(&mut o, tags::BITS_ALLOCATED, VR::US, 16u16);
+    put(&mut o, tags::PIXEL_REPRESENTATION, VR::US, 0u16);
+    put(
+        &mut o,
+        tags::PIXEL_DATA,
+        VR::OW,
+        PrimitiveValue::U16(pixels.into()),
+    );
+    o
+}
+
 #[test]
 fn dicom_frame_counts_beyond_the_file_allocate_nothing_for_them() {
-    use dicom_core::value::PrimitiveValue;
-    use dicom_core::{DataElement, VR};
-    use dicom_dictionary_std::{tags, uids};
-    use dicom_object::{FileMetaTableBuilder, InMemDicomObject};
     let dir = tempfile::tempdir().unwrap();
     for frames in ["1000000000", "99999999999999"] {
-        let mut o = InMemDicomObject::new_empty();
-        let put = |o: &mut InMemDicomObject, tag, vr, v: PrimitiveValue| {
-            o.put(DataElement::new(tag, vr, v));
-        };
-        put(
-            &mut o,
-            tags::SOP_CLASS_UID,
-            VR::UI,
-            uids::CT_IMAGE_STORAGE.into(),
+        let mut o = ct_2x2(vec![0; 4]);
+        put(&mut o, tags::SPACING_BETWEEN_SLICES, VR::DS, "1");
+        put(&mut o, tags::NUMBER_OF_FRAMES, VR::IS, frames);
+        let path = dicom::write(
+            o,
+            uids::EXPLICIT_VR_LITTLE_ENDIAN,
+            &dir.path().join("multi.dcm"),
         );
-        put(&mut o, tags::SOP_INSTANCE_UID, VR::UI, "2.25.1".into());
-        put(&mut o, tags::MODALITY, VR::CS, "CT".into());
-        put(&mut o, tags::SERIES_INSTANCE_UID, VR::UI, "2.25.2".into());
-        put(
-            &mut o,
-            tags::IMAGE_POSITION_PATIENT,
-            VR::DS,
-            "0\\0\\0".into(),
-        );
-        put(
-            &mut o,
-            tags::IMAGE_ORIENTATION_PATIENT,
-            VR::DS,
-            "1\\0\\0\\0\\1\\0".into(),
-        );
-        put(&mut o, tags::SPACING_BETWEEN_SLICES, VR::DS, "1".into());
-        put(&mut o, tags::ROWS, VR::US, 2u16.into());
-        put(&mut o, tags::COLUMNS, VR::US, 2u16.into());
-        put(&mut o, tags::PIXEL_SPACING, VR::DS, "1\\1".into());
-        put(&mut o, tags::BITS_ALLOCATED, VR::US, 16u16.into());
-        put(&mut o, tags::PIXEL_REPRESENTATION, VR::US, 0u16.into());
-        put(&mut o, tags::NUMBER_OF_FRAMES, VR::IS, frames.into());
-        put(
-            &mut o,
-            tags::PIXEL_DATA,
-            VR::OW,
-            PrimitiveValue::U16(vec![0u16; 4].into()),
-        );
-        let path = dir.path().join("multi.dcm");
-        o.with_meta(FileMetaTableBuilder::new().transfer_syntax(uids::EXPLICIT_VR_LITTLE_ENDIAN))
-            .unwrap()
-            .write_to_file(&path)
-            .unwrap();
         refused_small(
             &path,
             &[
@@ -862,55 +857,16 @@ fn rescaling_that_makes_a_voxel_infinite_is_refused() {
     );
 
     // The same through DICOM's RescaleSlope.
-    use dicom_core::value::PrimitiveValue;
-    use dicom_core::{DataElement, VR};
-    use dicom_dictionary_std::{tags, uids};
-    use dicom_object::{FileMetaTableBuilder, InMemDicomObject};
-    let mut o = InMemDicomObject::new_empty();
-    let put = |o: &mut InMemDicomObject, tag, vr, v: PrimitiveValue| {
-        o.put(DataElement::new(tag, vr, v));
-    };
-    put(
-        &mut o,
-        tags::SOP_CLASS_UID,
-        VR::UI,
-        uids::CT_IMAGE_STORAGE.into(),
+    let mut o = ct_2x2(vec![0, 0, 0, 7]);
+    put(&mut o, tags::SLICE_THICKNESS, VR::DS, "1");
+    put(&mut o, tags::BITS_STORED, VR::US, 16u16);
+    put(&mut o, tags::RESCALE_SLOPE, VR::DS, "1e300");
+    put(&mut o, tags::RESCALE_INTERCEPT, VR::DS, "0");
+    let path = dicom::write(
+        o,
+        uids::EXPLICIT_VR_LITTLE_ENDIAN,
+        &dir.path().join("scaled.dcm"),
     );
-    put(&mut o, tags::SOP_INSTANCE_UID, VR::UI, "2.25.1".into());
-    put(&mut o, tags::MODALITY, VR::CS, "CT".into());
-    put(&mut o, tags::SERIES_INSTANCE_UID, VR::UI, "2.25.2".into());
-    put(
-        &mut o,
-        tags::IMAGE_POSITION_PATIENT,
-        VR::DS,
-        "0\\0\\0".into(),
-    );
-    put(
-        &mut o,
-        tags::IMAGE_ORIENTATION_PATIENT,
-        VR::DS,
-        "1\\0\\0\\0\\1\\0".into(),
-    );
-    put(&mut o, tags::ROWS, VR::US, 2u16.into());
-    put(&mut o, tags::COLUMNS, VR::US, 2u16.into());
-    put(&mut o, tags::PIXEL_SPACING, VR::DS, "1\\1".into());
-    put(&mut o, tags::SLICE_THICKNESS, VR::DS, "1".into());
-    put(&mut o, tags::BITS_ALLOCATED, VR::US, 16u16.into());
-    put(&mut o, tags::BITS_STORED, VR::US, 16u16.into());
-    put(&mut o, tags::PIXEL_REPRESENTATION, VR::US, 0u16.into());
-    put(&mut o, tags::RESCALE_SLOPE, VR::DS, "1e300".into());
-    put(&mut o, tags::RESCALE_INTERCEPT, VR::DS, "0".into());
-    put(
-        &mut o,
-        tags::PIXEL_DATA,
-        VR::OW,
-        PrimitiveValue::U16(vec![0, 0, 0, 7].into()),
-    );
-    let path = dir.path().join("scaled.dcm");
-    o.with_meta(FileMetaTableBuilder::new().transfer_syntax(uids::EXPLICIT_VR_LITTLE_ENDIAN))
-        .unwrap()
-        .write_to_file(&path)
-        .unwrap();
     let e = read_volume(&path, &Quiet).unwrap_err().to_string();
     assert!(
         e.contains("scaled.dcm") && e.contains("(1, 1, 0)") && e.contains("not finite"),
@@ -967,30 +923,13 @@ fn a_bad_volume_file_exits_2_naming_file_and_field_and_writes_nothing() {
 
 #[test]
 fn dicom_value_lengths_beyond_the_file_allocate_nothing_for_them() {
-    use dicom_core::value::PrimitiveValue;
-    use dicom_core::{DataElement, VR};
-    use dicom_dictionary_std::{tags, uids};
-    use dicom_object::{FileMetaTableBuilder, InMemDicomObject};
     let dir = tempfile::tempdir().unwrap();
     let mut o = InMemDicomObject::new_empty();
-    let put = |o: &mut InMemDicomObject, tag, vr, v: PrimitiveValue| {
-        o.put(DataElement::new(tag, vr, v));
-    };
-    put(
-        &mut o,
-        tags::SOP_CLASS_UID,
-        VR::UI,
-        uids::CT_IMAGE_STORAGE.into(),
-    );
-    put(&mut o, tags::SOP_INSTANCE_UID, VR::UI, "2.25.1".into());
-    put(
-        &mut o,
-        tags::IMAGE_POSITION_PATIENT,
-        VR::DS,
-        "0\\0\\0".into(),
-    );
-    put(&mut o, tags::ROWS, VR::US, 2u16.into());
-    put(&mut o, tags::COLUMNS, VR::US, 2u16.into());
+    put(&mut o, tags::SOP_CLASS_UID, VR::UI, uids::CT_IMAGE_STORAGE);
+    put(&mut o, tags::SOP_INSTANCE_UID, VR::UI, "2.25.1");
+    put(&mut o, tags::IMAGE_POSITION_PATIENT, VR::DS, "0\\0\\0");
+    put(&mut o, tags::ROWS, VR::US, 2u16);
+    put(&mut o, tags::COLUMNS, VR::US, 2u16);
     put(
         &mut o,
         tags::PIXEL_DATA,
@@ -1001,12 +940,7 @@ fn dicom_value_lengths_beyond_the_file_allocate_nothing_for_them() {
         (uids::EXPLICIT_VR_LITTLE_ENDIAN, "le"),
         (uids::IMPLICIT_VR_LITTLE_ENDIAN, "implicit"),
     ] {
-        let path = dir.path().join(format!("{name}.dcm"));
-        o.clone()
-            .with_meta(FileMetaTableBuilder::new().transfer_syntax(ts))
-            .unwrap()
-            .write_to_file(&path)
-            .unwrap();
+        let path = dicom::write(o.clone(), ts, &dir.path().join(format!("{name}.dcm")));
         let bytes = std::fs::read(&path).unwrap();
         // PixelData (7FE0,0010) declaring 4,026,531,840 bytes; the file has 8.
         let pixel = bytes

@@ -4,10 +4,10 @@
 use std::cell::RefCell;
 use std::path::{Path, PathBuf};
 
-use dicom_core::value::{DataSetSequence, PixelFragmentSequence, PrimitiveValue, Value};
-use dicom_core::{DataElement, Length, Tag, VR};
+use dicom_core::value::{PixelFragmentSequence, PrimitiveValue, Value};
+use dicom_core::{DataElement, VR};
 use dicom_dictionary_std::{tags, uids};
-use dicom_object::{FileMetaTableBuilder, InMemDicomObject};
+use dicom_object::InMemDicomObject;
 use drr::geometry::Vec3;
 use drr::io::{Progress, Quiet, ReadError, read_volume};
 use drr::volume::{Units, Volume};
@@ -56,6 +56,7 @@ impl Progress for Recorder {
 // NIfTI
 
 use crate::common::compress::gzip;
+use crate::common::dicom::{self, ds, put};
 use crate::common::nifti::Nii;
 
 impl Nii {
@@ -420,143 +421,91 @@ impl Slice {
     }
 
     fn build(&self) -> InMemDicomObject {
-        let ds = |v: &[f64]| {
-            PrimitiveValue::Strs(v.iter().map(|x| format!("{x}")).collect::<Vec<_>>().into())
-        };
         let mut o = InMemDicomObject::new_empty();
         let uid = format!("2.25.{}{}", self.series.len(), self.instance + 1000);
-        o.put(DataElement::new(
-            tags::SOP_CLASS_UID,
-            VR::UI,
-            PrimitiveValue::from(uids::CT_IMAGE_STORAGE),
-        ));
-        o.put(DataElement::new(
-            tags::SOP_INSTANCE_UID,
-            VR::UI,
-            PrimitiveValue::from(uid),
-        ));
-        o.put(DataElement::new(
-            tags::MODALITY,
-            VR::CS,
-            PrimitiveValue::from("CT"),
-        ));
-        o.put(DataElement::new(
+        put(&mut o, tags::SOP_CLASS_UID, VR::UI, uids::CT_IMAGE_STORAGE);
+        put(&mut o, tags::SOP_INSTANCE_UID, VR::UI, uid);
+        put(&mut o, tags::MODALITY, VR::CS, "CT");
+        put(
+            &mut o,
             tags::SERIES_INSTANCE_UID,
             VR::UI,
-            PrimitiveValue::from(self.series.as_str()),
-        ));
-        o.put(DataElement::new(
-            tags::SERIES_DESCRIPTION,
-            VR::LO,
-            PrimitiveValue::from(format!("desc {}", self.series)),
-        ));
-        o.put(DataElement::new(
+            self.series.as_str(),
+        );
+        let description = format!("desc {}", self.series);
+        put(&mut o, tags::SERIES_DESCRIPTION, VR::LO, description);
+        put(
+            &mut o,
             tags::INSTANCE_NUMBER,
             VR::IS,
-            PrimitiveValue::from(self.instance.to_string()),
-        ));
-        o.put(DataElement::new(
-            tags::SLICE_THICKNESS,
-            VR::DS,
-            PrimitiveValue::from("2.5"),
-        ));
-        o.put(DataElement::new(
+            self.instance.to_string(),
+        );
+        put(&mut o, tags::SLICE_THICKNESS, VR::DS, "2.5");
+        put(
+            &mut o,
             tags::IMAGE_POSITION_PATIENT,
             VR::DS,
             ds(&self.position),
-        ));
-        o.put(DataElement::new(
+        );
+        put(
+            &mut o,
             tags::IMAGE_ORIENTATION_PATIENT,
             VR::DS,
             ds(&self.orientation),
-        ));
-        o.put(DataElement::new(
-            tags::SAMPLES_PER_PIXEL,
-            VR::US,
-            PrimitiveValue::from(1u16),
-        ));
-        o.put(DataElement::new(
+        );
+        put(&mut o, tags::SAMPLES_PER_PIXEL, VR::US, 1u16);
+        put(
+            &mut o,
             tags::PHOTOMETRIC_INTERPRETATION,
             VR::CS,
-            PrimitiveValue::from("MONOCHROME2"),
-        ));
-        o.put(DataElement::new(
-            tags::ROWS,
-            VR::US,
-            PrimitiveValue::from(self.rows),
-        ));
-        o.put(DataElement::new(
-            tags::COLUMNS,
-            VR::US,
-            PrimitiveValue::from(self.cols),
-        ));
-        o.put(DataElement::new(
-            tags::PIXEL_SPACING,
-            VR::DS,
-            ds(&self.spacing),
-        ));
-        o.put(DataElement::new(
-            tags::BITS_ALLOCATED,
-            VR::US,
-            PrimitiveValue::from(self.bits_allocated),
-        ));
-        o.put(DataElement::new(
-            tags::BITS_STORED,
-            VR::US,
-            PrimitiveValue::from(self.bits_stored),
-        ));
-        o.put(DataElement::new(
-            tags::HIGH_BIT,
-            VR::US,
-            PrimitiveValue::from(self.bits_stored - 1),
-        ));
-        o.put(DataElement::new(
+            "MONOCHROME2",
+        );
+        put(&mut o, tags::ROWS, VR::US, self.rows);
+        put(&mut o, tags::COLUMNS, VR::US, self.cols);
+        put(&mut o, tags::PIXEL_SPACING, VR::DS, ds(&self.spacing));
+        put(&mut o, tags::BITS_ALLOCATED, VR::US, self.bits_allocated);
+        put(&mut o, tags::BITS_STORED, VR::US, self.bits_stored);
+        put(&mut o, tags::HIGH_BIT, VR::US, self.bits_stored - 1);
+        put(
+            &mut o,
             tags::PIXEL_REPRESENTATION,
             VR::US,
-            PrimitiveValue::from(self.signed as u16),
-        ));
-        o.put(DataElement::new(
+            self.signed as u16,
+        );
+        put(
+            &mut o,
             tags::RESCALE_INTERCEPT,
             VR::DS,
             ds(&[self.intercept]),
-        ));
-        o.put(DataElement::new(
-            tags::RESCALE_SLOPE,
-            VR::DS,
-            ds(&[self.slope]),
-        ));
-        let pixel_data = match self.bits_allocated {
-            8 => DataElement::new(
+        );
+        put(&mut o, tags::RESCALE_SLOPE, VR::DS, ds(&[self.slope]));
+        let pixels = &self.pixels;
+        match self.bits_allocated {
+            8 => put(
+                &mut o,
                 tags::PIXEL_DATA,
                 VR::OB,
-                PrimitiveValue::U8(self.pixels.iter().map(|&p| p as u8).collect()),
+                PrimitiveValue::U8(pixels.iter().map(|&p| p as u8).collect()),
             ),
-            16 => DataElement::new(
+            16 => put(
+                &mut o,
                 tags::PIXEL_DATA,
                 VR::OW,
-                PrimitiveValue::U16(self.pixels.iter().map(|&p| p as u16).collect()),
+                PrimitiveValue::U16(pixels.iter().map(|&p| p as u16).collect()),
             ),
-            _ => DataElement::new(
+            _ => put(
+                &mut o,
                 tags::PIXEL_DATA,
                 VR::OB,
-                PrimitiveValue::U8(self.pixels.iter().flat_map(|p| p.to_le_bytes()).collect()),
+                PrimitiveValue::U8(pixels.iter().flat_map(|p| p.to_le_bytes()).collect()),
             ),
-        };
-        o.put(pixel_data);
+        }
         o
     }
 
     fn write(&self, dir: &Path, name: &str) -> PathBuf {
-        write_dicom(self.build(), self.ts, &dir.join(name))
+        dicom::write(self.build(), self.ts, &dir.join(name))
     }
-}
-
-fn write_dicom(obj: InMemDicomObject, ts: &str, path: &Path) -> PathBuf {
-    obj.with_meta(FileMetaTableBuilder::new().transfer_syntax(ts))
-        .unwrap()
-        .write_to_file(path)
-        .unwrap();
-    path.to_path_buf()
 }
 
 fn add(a: Vec3, b: Vec3) -> Vec3 {
@@ -716,90 +665,22 @@ fn dicom_single_file_and_multiframe() {
 
     // An enhanced multi-frame file: shared orientation and spacing, per-frame positions and
     // rescale, frames stored in descending position order.
-    let item = |tag: Tag, e: DataElement<InMemDicomObject>| {
-        DataElement::new(
-            tag,
-            VR::SQ,
-            DataSetSequence::new(
-                vec![InMemDicomObject::from_element_iter([e])],
-                Length::UNDEFINED,
-            ),
-        )
-    };
-    let ds = |v: &[f64]| {
-        PrimitiveValue::Strs(v.iter().map(|x| format!("{x}")).collect::<Vec<_>>().into())
-    };
     let mut o = Slice::new("6.6", 1, [0.0; 3], vec![]).build();
-    for tag in [
-        tags::IMAGE_POSITION_PATIENT,
-        tags::IMAGE_ORIENTATION_PATIENT,
-        tags::PIXEL_SPACING,
-        tags::RESCALE_SLOPE,
-        tags::RESCALE_INTERCEPT,
-    ] {
-        o.remove_element(tag);
-    }
-    let shared = InMemDicomObject::from_element_iter([
-        item(
-            tags::PLANE_ORIENTATION_SEQUENCE,
-            DataElement::new(
-                tags::IMAGE_ORIENTATION_PATIENT,
-                VR::DS,
-                ds(&[0.0, 1.0, 0.0, 0.0, 0.0, -1.0]),
-            ),
-        ),
-        item(
-            tags::PIXEL_MEASURES_SEQUENCE,
-            DataElement::new(tags::PIXEL_SPACING, VR::DS, ds(&[0.6, 0.8])),
-        ),
-    ]);
-    o.put(DataElement::new(
-        tags::SHARED_FUNCTIONAL_GROUPS_SEQUENCE,
-        VR::SQ,
-        DataSetSequence::new(vec![shared], Length::UNDEFINED),
-    ));
     // Normal of row (0,1,0) x column (0,0,-1) is (-1, 0, 0): frame f at x = -2f, stored reversed.
-    let frames: Vec<InMemDicomObject> = (0..3)
-        .map(|f| {
-            let x = -2.0 * (2 - f) as f64;
-            let pos = item(
-                tags::PLANE_POSITION_SEQUENCE,
-                DataElement::new(tags::IMAGE_POSITION_PATIENT, VR::DS, ds(&[x, 4.0, 5.0])),
-            );
-            let mut tr = InMemDicomObject::new_empty();
-            tr.put(DataElement::new(tags::RESCALE_SLOPE, VR::DS, ds(&[1.0])));
-            tr.put(DataElement::new(
-                tags::RESCALE_INTERCEPT,
-                VR::DS,
-                ds(&[f as f64 * 10.0]),
-            ));
-            let tr = DataElement::new(
-                tags::PIXEL_VALUE_TRANSFORMATION_SEQUENCE,
-                VR::SQ,
-                DataSetSequence::new(vec![tr], Length::UNDEFINED),
-            );
-            InMemDicomObject::from_element_iter([pos, tr])
-        })
+    let frames: Vec<([f64; 3], f64)> = (0..3)
+        .map(|f| ([-2.0 * (2 - f) as f64, 4.0, 5.0], f as f64 * 10.0))
         .collect();
-    o.put(DataElement::new(
-        tags::PER_FRAME_FUNCTIONAL_GROUPS_SEQUENCE,
-        VR::SQ,
-        DataSetSequence::new(frames, Length::UNDEFINED),
-    ));
-    o.put(DataElement::new(
-        tags::NUMBER_OF_FRAMES,
-        VR::IS,
-        PrimitiveValue::from("3"),
-    ));
+    dicom::make_enhanced(&mut o, [0.0, 1.0, 0.0, 0.0, 0.0, -1.0], [0.6, 0.8], &frames);
     let px: Vec<u16> = (0..3)
         .flat_map(|f| pixels(f).into_iter().map(|p| p as u16))
         .collect();
-    o.put(DataElement::new(
+    put(
+        &mut o,
         tags::PIXEL_DATA,
         VR::OW,
         PrimitiveValue::U16(px.into()),
-    ));
-    let path = write_dicom(o, EXPLICIT_LE, &dir.path().join("multi.dcm"));
+    );
+    let path = dicom::write(o, EXPLICIT_LE, &dir.path().join("multi.dcm"));
     let v = read_volume(&path, &Quiet).unwrap();
     assert_eq!(v.dims, [6, 4, 3]);
     assert_close(v.spacing_mm, [0.8, 0.6, 2.0]);
@@ -830,12 +711,8 @@ fn dicom_skips_junk_files() {
     std::fs::create_dir(dir.path().join("subdir")).unwrap();
     // A DICOM object without an image (say a structured report) is skipped too.
     let mut sr = InMemDicomObject::new_empty();
-    sr.put(DataElement::new(
-        tags::SERIES_INSTANCE_UID,
-        VR::UI,
-        PrimitiveValue::from("3.3"),
-    ));
-    write_dicom(sr, EXPLICIT_LE, &dir.path().join("sr.dcm"));
+    put(&mut sr, tags::SERIES_INSTANCE_UID, VR::UI, "3.3");
+    dicom::write(sr, EXPLICIT_LE, &dir.path().join("sr.dcm"));
     let v = read_volume(dir.path(), &Quiet).unwrap();
     assert_eq!(v.dims, [6, 4, 3]);
 }
@@ -912,7 +789,7 @@ fn dicom_series_errors() {
         series(dir.path(), "1.1", "s", 2);
         let mut o = Slice::new("1.1", 9, [0.0, 0.0, 4.0], pixels(2)).build();
         o.remove_element(tag);
-        write_dicom(o, EXPLICIT_LE, &dir.path().join("bad.dcm"));
+        dicom::write(o, EXPLICIT_LE, &dir.path().join("bad.dcm"));
         let r = read_volume(dir.path(), &Quiet);
         if tag == tags::ROWS {
             // Without Rows the file is no image: skipped, and the rest still reads.
@@ -930,17 +807,14 @@ fn dicom_content_errors() {
         let mut s = Slice::new("1.1", 0, [0.0; 3], pixels(0));
         let mut o = s.build();
         edit(&mut s, &mut o);
-        let path = write_dicom(o, s.ts, &dir.path().join("x.dcm"));
+        let path = dicom::write(o, s.ts, &dir.path().join("x.dcm"));
         (dir, read_volume(&path, &Quiet))
     };
-    let put = |o: &mut InMemDicomObject, tag, vr, v: PrimitiveValue| {
-        o.put(DataElement::new(tag, vr, v));
-    };
-    let (_d, r) = write_one(&|_, o| put(o, tags::MODALITY, VR::CS, "MR".into()));
+    let (_d, r) = write_one(&|_, o| put(o, tags::MODALITY, VR::CS, "MR"));
     assert_err(r, &["x.dcm", "Modality", "MR", "only CT"]);
-    let (_d, r) = write_one(&|_, o| put(o, tags::PHOTOMETRIC_INTERPRETATION, VR::CS, "RGB".into()));
+    let (_d, r) = write_one(&|_, o| put(o, tags::PHOTOMETRIC_INTERPRETATION, VR::CS, "RGB"));
     assert_err(r, &["x.dcm", "PhotometricInterpretation", "RGB"]);
-    let (_d, r) = write_one(&|_, o| put(o, tags::SAMPLES_PER_PIXEL, VR::US, 3u16.into()));
+    let (_d, r) = write_one(&|_, o| put(o, tags::SAMPLES_PER_PIXEL, VR::US, 3u16));
     assert_err(r, &["x.dcm", "SamplesPerPixel", "3"]);
     let (_d, r) = write_one(&|_, o| {
         put(
@@ -954,20 +828,20 @@ fn dicom_content_errors() {
         r,
         &["x.dcm", "PixelData", "truncated", "40 bytes, expected 48"],
     );
-    let (_d, r) = write_one(&|_, o| put(o, tags::PIXEL_SPACING, VR::DS, "0\\1".into()));
+    let (_d, r) = write_one(&|_, o| put(o, tags::PIXEL_SPACING, VR::DS, "0\\1"));
     assert_err(r, &["x.dcm", "PixelSpacing", "positive"]);
-    let (_d, r) = write_one(&|_, o| put(o, tags::BITS_ALLOCATED, VR::US, 12u16.into()));
+    let (_d, r) = write_one(&|_, o| put(o, tags::BITS_ALLOCATED, VR::US, 12u16));
     assert_err(r, &["x.dcm", "BitsAllocated", "12"]);
     let (_d, r) = write_one(&|_, o| {
         put(
             o,
             tags::IMAGE_ORIENTATION_PATIENT,
             VR::DS,
-            "1\\0\\0\\1\\0\\0".into(),
+            "1\\0\\0\\1\\0\\0",
         )
     });
     assert_err(r, &["x.dcm", "ImageOrientationPatient", "orthogonal"]);
-    let (_d, r) = write_one(&|_, o| put(o, tags::IMAGE_POSITION_PATIENT, VR::DS, "1\\2".into()));
+    let (_d, r) = write_one(&|_, o| put(o, tags::IMAGE_POSITION_PATIENT, VR::DS, "1\\2"));
     assert_err(r, &["x.dcm", "ImagePositionPatient", "expected 3"]);
 
     // A compressed transfer syntax is refused by name.

@@ -4,6 +4,7 @@
 pub mod binary;
 pub mod child;
 pub mod compress;
+pub mod dicom;
 pub mod header;
 pub mod nifti;
 pub mod peak;
