@@ -3,75 +3,16 @@
 //! its samples), each compared with the image of one device holding one brick. Tolerances as
 //! in tests/it/decomposition.rs: summation order only, 4 n ulp of the image maximum.
 
+use crate::common::dense::{
+    DETECTOR, VOLUME_BYTES, graph, reference, reference_of, same, setup, sim_devices, view,
+    view_on, vol,
+};
 use crate::common::*;
 
 use std::sync::Arc;
 
-use drr::engine::Executor;
-use drr::engine::backend::sim::{SimBackend, SimDevice};
+use drr::engine::backend::sim::SimBackend;
 use drr::{ConeBeam, Renderer, Setup};
-
-fn devices(specs: &[(f64, u64)]) -> Executor<SimBackend> {
-    drr::open_simulated(
-        specs
-            .iter()
-            .enumerate()
-            .map(|(i, &(speed, mem))| {
-                SimDevice::cpu(&format!("sim{i}"))
-                    .speed(speed)
-                    .memory(mem)
-                    .context(0)
-            })
-            .collect(),
-    )
-}
-
-fn graph(decompose: &str) -> Arc<drr::DrrGraph> {
-    let text = format!(
-        r#"(version: 1, nodes: {{
-            "split": Decompose({decompose}),
-            "march": RayMarch(model: Trilinear, step_voxels: 0.7),
-            "sum": Composite(),
-        }}, edges: [("split", "march"), ("march", "sum")])"#
-    );
-    Arc::new(drr::parse_graph("balancing", &text).unwrap())
-}
-
-fn vol() -> Arc<drr::Volume> {
-    volume([40, 36, 30], [1.0; 3], [-20.0, -18.0, -15.0], |x, y, z| {
-        0.01 + 0.001 * ((x * 3 + y * 5 + z * 7) % 13) as f32
-    })
-}
-
-fn view() -> drr::Projection {
-    ConeBeam {
-        sad_mm: 300.0,
-        sid_mm: 500.0,
-        dim: [40, 44],
-        detector_size_mm: [120.0, 130.0],
-        gantry_angle_deg: 35.0,
-        ..ConeBeam::default()
-    }
-    .projection()
-}
-
-fn reference() -> drr::Image {
-    render(
-        &sim(1),
-        &march_graph("Trilinear", 0.7, 1, "Buffer"),
-        &vol(),
-        &view(),
-    )
-}
-
-fn same(a: &drr::Image, b: &drr::Image, bricks: usize) {
-    let tol = 4.0 * bricks.max(1) as f32 * f32::EPSILON * b.max();
-    assert!(
-        max_abs_diff(a, b) <= tol,
-        "difference {} > {tol}",
-        max_abs_diff(a, b)
-    );
-}
 
 fn shares(r: &Renderer<SimBackend>) -> Vec<f64> {
     let plan = r.plan();
@@ -90,15 +31,12 @@ fn shares(r: &Renderer<SimBackend>) -> Vec<f64> {
 
 #[test]
 fn load_balanced_bricks_follow_measured_ranks() {
-    let exec = devices(&[(1.0, 1 << 30), (3.0, 1 << 30)]);
+    let exec = sim_devices(&[(1.0, 1 << 30), (3.0, 1 << 30)]);
     let mut r = Renderer::with(
         &exec,
-        graph("policy: LoadBalanced"),
+        graph("policy: LoadBalanced", "Trilinear"),
         vol(),
-        Setup {
-            max_detector: [40, 44],
-            ..Setup::default()
-        },
+        setup(),
     )
     .unwrap();
     // Calibration measured the simulated speeds: 1 : 3.
@@ -111,19 +49,10 @@ fn load_balanced_bricks_follow_measured_ranks() {
 
 #[test]
 fn auto_falls_back_to_memory_balance_then_streams() {
-    let bytes = (40 * 36 * 30 * 4) as u64;
+    let bytes = VOLUME_BYTES;
     // Load-balanced by speed would put 3/4 on the small device, which cannot hold it.
-    let exec = devices(&[(3.0, bytes / 2), (1.0, 4 * bytes)]);
-    let mut r = Renderer::with(
-        &exec,
-        graph("policy: Auto"),
-        vol(),
-        Setup {
-            max_detector: [40, 44],
-            ..Setup::default()
-        },
-    )
-    .unwrap();
+    let exec = sim_devices(&[(3.0, bytes / 2), (1.0, 4 * bytes)]);
+    let mut r = Renderer::with(&exec, graph("policy: Auto", "Trilinear"), vol(), setup()).unwrap();
     assert!(
         r.plan().parts[0].summary.contains("memory-balanced"),
         "{}",
@@ -140,25 +69,12 @@ fn auto_falls_back_to_memory_balance_then_streams() {
     // Both together smaller than the volume: streamed through two slots per device.
     // (A small detector: every streamed brick keeps a tile of it.)
     let budget = 100_000; // 80 kB usable each: 160 kB together, less than the 173 kB volume
-    let exec = devices(&[(1.0, budget), (1.0, budget)]);
-    let small = ConeBeam {
-        sad_mm: 300.0,
-        sid_mm: 500.0,
-        dim: [16, 18],
-        detector_size_mm: [120.0, 130.0],
-        gantry_angle_deg: 35.0,
-        ..ConeBeam::default()
-    }
-    .projection();
-    let expected = render(
-        &sim(1),
-        &march_graph("Trilinear", 0.7, 1, "Buffer"),
-        &vol(),
-        &small,
-    );
+    let exec = sim_devices(&[(1.0, budget), (1.0, budget)]);
+    let small = view_on([16, 18]);
+    let expected = reference_of(&small);
     let mut r = Renderer::with(
         &exec,
-        graph("policy: Auto"),
+        graph("policy: Auto", "Trilinear"),
         vol(),
         Setup {
             max_detector: [16, 18],
@@ -185,15 +101,12 @@ fn auto_falls_back_to_memory_balance_then_streams() {
 
 #[test]
 fn fixed_policies_that_do_not_fit_say_so() {
-    let exec = devices(&[(1.0, 100_000), (1.0, 100_000)]);
+    let exec = sim_devices(&[(1.0, 100_000), (1.0, 100_000)]);
     let e = Renderer::with(
         &exec,
-        graph("policy: LoadBalanced"),
+        graph("policy: LoadBalanced", "Trilinear"),
         vol(),
-        Setup {
-            max_detector: [40, 44],
-            ..Setup::default()
-        },
+        setup(),
     )
     .err()
     .unwrap()
@@ -224,7 +137,7 @@ fn empty_bricks_and_bricks_out_of_view_are_not_rendered() {
     .projection();
     let mut r = Renderer::with(
         &exec,
-        graph("policy: Equal, bricks_per_device: 4, axis: Z"),
+        graph("policy: Equal, bricks_per_device: 4, axis: Z", "Trilinear"),
         v.clone(),
         Setup {
             max_detector: [40, 40],
@@ -282,16 +195,19 @@ fn empty_bricks_and_bricks_out_of_view_are_not_rendered() {
 
 #[test]
 fn dynamic_rebalancing_converges_to_equal_finish_times() {
-    let exec = devices(&[(1.0, 1 << 30), (3.0, 1 << 30)]);
+    let exec = sim_devices(&[(1.0, 1 << 30), (3.0, 1 << 30)]);
     // Start from equal weights, so the fast device idles.
     let setup = Setup {
-        max_detector: [40, 44],
+        max_detector: DETECTOR,
         weights: Some(vec![1.0, 1.0]),
         ..Setup::default()
     };
     let mut r = Renderer::with(
         &exec,
-        graph("policy: Dynamic, rebalance_threshold: 0.1, rebalance_frames: 2"),
+        graph(
+            "policy: Dynamic, rebalance_threshold: 0.1, rebalance_frames: 2",
+            "Trilinear",
+        ),
         vol(),
         setup,
     )
@@ -320,21 +236,12 @@ fn dynamic_rebalancing_converges_to_equal_finish_times() {
 
 #[test]
 fn placement_chooses_the_devices() {
-    let exec = devices(&[(1.0, 1 << 30), (1.0, 1 << 30), (1.0, 1 << 30)]);
+    let exec = sim_devices(&[(1.0, 1 << 30), (1.0, 1 << 30), (1.0, 1 << 30)]);
     let text = r#"(version: 1, placement: (devices: [Index(2), Index(0)]), nodes: {
         "split": Decompose(policy: Equal), "march": RayMarch(), "sum": Composite(),
     }, edges: [("split", "march"), ("march", "sum")])"#;
     let g = Arc::new(drr::parse_graph("placed", text).unwrap());
-    let r = Renderer::with(
-        &exec,
-        g,
-        vol(),
-        Setup {
-            max_detector: [40, 44],
-            ..Setup::default()
-        },
-    )
-    .unwrap();
+    let r = Renderer::with(&exec, g, vol(), setup()).unwrap();
     let used: Vec<usize> = r.plan().parts.iter().map(|p| p.device.0).collect();
     assert_eq!(used, vec![0, 2]);
     let bad = r#"(version: 1, placement: (devices: [Kind(Gpu)]), nodes: { "split": Decompose(), "march": RayMarch(), "sum": Composite() }, edges: [("split", "march"), ("march", "sum")])"#;

@@ -9,36 +9,13 @@
 
 use crate::common::*;
 
-use drr::ConeBeam;
-
+/// 29 x 23 x 19 = 12673 voxels.
 fn random_volume() -> std::sync::Arc<drr::Volume> {
-    // A smooth positive field plus speckle, so errors at seams would show.
-    volume(
-        [29, 23, 19],
-        [1.1, 0.9, 1.7],
-        [-15.0, -9.0, -16.0],
-        |x, y, z| {
-            let h = ((x * 7 + y * 13 + z * 29) % 17) as f32 / 17.0;
-            0.01 + 0.02 * h + 0.005 * ((x as f32 * 0.3).sin() + (z as f32 * 0.2).cos())
-        },
-    )
+    speckled([29, 23, 19], [1.1, 0.9, 1.7], [-15.0, -9.0, -16.0])
 }
 
 fn views() -> Vec<drr::Projection> {
-    [0.0, 37.0, 90.0, 211.0]
-        .iter()
-        .map(|&a| {
-            ConeBeam {
-                dim: [40, 48],
-                detector_size_mm: [120.0, 144.0],
-                gantry_angle_deg: a,
-                sad_mm: 300.0,
-                sid_mm: 500.0,
-                ..ConeBeam::default()
-            }
-            .projection()
-        })
-        .collect()
+    cone_views(&[0.0, 37.0, 90.0, 211.0], [40, 48], [120.0, 144.0])
 }
 
 fn check<B: drr::engine::Backend>(exec: &drr::engine::Executor<B>, sampler: &str) {

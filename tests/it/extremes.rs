@@ -1212,6 +1212,24 @@ fn along_axis(vol: &Volume, axis: usize, centre: Vec3, pitch_mm: f64) -> Project
     parallel(dir, c, u, v, 5, 5, pitch_mm)
 }
 
+/// `base` at each (gantry angle, nrm), named after `what` and the turn.
+fn turned(base: &ConeBeam, what: &str, turns: &[(f64, Option<Vec3>)]) -> Vec<(String, Projection)> {
+    turns
+        .iter()
+        .map(|&(angle, nrm)| {
+            let view = ConeBeam {
+                gantry_angle_deg: angle,
+                nrm,
+                ..base.clone()
+            };
+            (
+                format!("{what} angle {angle} nrm {nrm:?}"),
+                view.projection(),
+            )
+        })
+        .collect()
+}
+
 fn tiny_volumes_on<B: Backend>(exec: &Executor<B>, backend: &str) {
     // One voxel of 2/mm, 0.5 x 0.7 x 0.9 mm: along each axis the rays through it see 2 x its
     // extent along that axis (the unit impulse), the others nothing. Lattice pitch 0.3 x the
@@ -1279,25 +1297,19 @@ fn tiny_volumes_on<B: Backend>(exec: &Executor<B>, backend: &str) {
         }
     }
     // Oblique views of the single voxel: against its exact chords.
-    let oblique: Vec<(String, Projection)> = [(30.0, None), (200.0, Some([0.3, 0.9, 0.2]))]
-        .into_iter()
-        .map(|(angle, nrm)| {
-            let view = ConeBeam {
-                sad_mm: 50.0,
-                sid_mm: 80.0,
-                dim: [9, 11],
-                detector_size_mm: [3.0, 3.2],
-                isocenter_mm: c,
-                gantry_angle_deg: angle,
-                nrm,
-                ..ConeBeam::default()
-            };
-            (
-                format!("1x1x1 angle {angle} nrm {nrm:?}"),
-                view.projection(),
-            )
-        })
-        .collect();
+    let base = ConeBeam {
+        sad_mm: 50.0,
+        sid_mm: 80.0,
+        dim: [9, 11],
+        detector_size_mm: [3.0, 3.2],
+        isocenter_mm: c,
+        ..ConeBeam::default()
+    };
+    let oblique = turned(
+        &base,
+        "1x1x1",
+        &[(30.0, None), (200.0, Some([0.3, 0.9, 0.2]))],
+    );
     let lo = [0.75, 1.65, 2.55];
     let hi = [1.25, 2.35, 3.45];
     for (name, p) in &oblique {
@@ -1384,25 +1396,20 @@ fn tiny_volumes_on<B: Backend>(exec: &Executor<B>, backend: &str) {
         }
     }
     // And oblique cone beams through the row, whole and in three bricks, all models.
-    let views: Vec<(String, Projection)> = [(10.0, None), (95.0, Some([0.2, 0.95, 0.3]))]
-        .into_iter()
-        .map(|(angle, nrm)| {
-            let view = ConeBeam {
-                sad_mm: 200.0,
-                sid_mm: 300.0,
-                dim: [7, 31],
-                detector_size_mm: [9.0, 70.0],
-                isocenter_mm: c,
-                gantry_angle_deg: angle,
-                nrm,
-                ..ConeBeam::default()
-            };
-            (
-                format!("1x{n}x1 angle {angle} nrm {nrm:?}"),
-                view.projection(),
-            )
-        })
-        .collect();
+    let base = ConeBeam {
+        sad_mm: 200.0,
+        sid_mm: 300.0,
+        dim: [7, 31],
+        detector_size_mm: [9.0, 70.0],
+        isocenter_mm: c,
+        ..ConeBeam::default()
+    };
+    let what = format!("1x{n}x1");
+    let views = turned(
+        &base,
+        &what,
+        &[(10.0, None), (95.0, Some([0.2, 0.95, 0.3]))],
+    );
     // Values jump by 0.01 between neighbours (of at most 0.46): n such jumps count as
     // n x 0.01 / 0.46 full ones, plus the two ends. Trilinear kinks in the thinnest voxels.
     let v_max = 0.1 + 0.01 * (n - 1) as f64;

@@ -4,6 +4,9 @@
 //! for the instance and device it names. Tolerances as in tests/it/decomposition.rs: re-planned
 //! bricks change only the summation order, 4 n ulp of the image maximum for n bricks.
 
+use crate::common::dense::{
+    self, VOLUME_BYTES, graph, reference, reference_of, same, sim_devices, view, view_on, vol,
+};
 use crate::common::*;
 
 use std::sync::Arc;
@@ -17,72 +20,23 @@ use drr::{ConeBeam, DrrError, Renderer, Setup, Warning};
 use proptest::prelude::*;
 
 fn devices(memory: &[u64]) -> Executor<SimBackend> {
-    drr::open_simulated(
-        memory
-            .iter()
-            .enumerate()
-            .map(|(i, &m)| SimDevice::cpu(&format!("sim{i}")).memory(m).context(0))
-            .collect(),
-    )
-}
-
-fn graph(decompose: &str, model: &str) -> Arc<drr::DrrGraph> {
-    let text = format!(
-        r#"(version: 1, nodes: {{
-            "split": Decompose({decompose}),
-            "march": RayMarch(model: {model}, step_voxels: 0.7),
-            "sum": Composite(),
-        }}, edges: [("split", "march"), ("march", "sum")])"#
-    );
-    Arc::new(drr::parse_graph("faults", &text).unwrap())
-}
-
-/// Dense and positive everywhere: every block is solid.
-fn vol() -> Arc<drr::Volume> {
-    volume([40, 36, 30], [1.0; 3], [-20.0, -18.0, -15.0], |x, y, z| {
-        0.01 + 0.001 * ((x * 3 + y * 5 + z * 7) % 13) as f32
-    })
-}
-
-const VOLUME_BYTES: u64 = 40 * 36 * 30 * 4;
-
-fn view() -> drr::Projection {
-    ConeBeam {
-        sad_mm: 300.0,
-        sid_mm: 500.0,
-        dim: [40, 44],
-        detector_size_mm: [120.0, 130.0],
-        gantry_angle_deg: 35.0,
-        ..ConeBeam::default()
-    }
-    .projection()
+    sim_devices(&memory.iter().map(|&m| (1.0, m)).collect::<Vec<_>>())
 }
 
 fn setup(weights: &[f64]) -> Setup<'static> {
     Setup {
-        max_detector: [40, 44],
         weights: Some(weights.to_vec()),
-        ..Setup::default()
+        ..dense::setup()
     }
 }
 
-fn reference() -> drr::Image {
-    render(
-        &sim(1),
-        &march_graph("Trilinear", 0.7, 1, "Buffer"),
-        &vol(),
-        &view(),
-    )
-}
-
-fn same(a: &drr::Image, b: &drr::Image, bricks: usize) {
-    assert!(b.max() > 0.0);
-    let tol = 4.0 * bricks.max(1) as f32 * f32::EPSILON * b.max();
-    assert!(
-        max_abs_diff(a, b) <= tol,
-        "difference {} > {tol}",
-        max_abs_diff(a, b)
-    );
+/// The trilinear march split by `decompose` over the devices, ranked by `weights`.
+fn renderer(
+    exec: &Executor<SimBackend>,
+    decompose: &str,
+    weights: &[f64],
+) -> Result<Renderer<SimBackend>, DrrError> {
+    Renderer::with(exec, graph(decompose, "Trilinear"), vol(), setup(weights))
 }
 
 fn devices_of(r: &Renderer<SimBackend>) -> Vec<usize> {
@@ -108,13 +62,7 @@ fn memory_that_runs_out_in_setup_moves_bricks_to_the_other_device() {
         device: 0,
         limit_bytes: limit,
     });
-    let mut r = Renderer::with(
-        &exec,
-        graph("policy: Auto", "Trilinear"),
-        vol(),
-        setup(&[1.0, 1.0]),
-    )
-    .unwrap();
+    let mut r = renderer(&exec, "policy: Auto", &[1.0, 1.0]).unwrap();
     let oom: Vec<&Warning> = r
         .warnings()
         .iter()
@@ -175,15 +123,7 @@ fn memory_that_runs_out_on_every_device_streams_the_bricks() {
             limit_bytes: limit,
         });
     }
-    let p = ConeBeam {
-        sad_mm: 300.0,
-        sid_mm: 500.0,
-        dim: [16, 18],
-        detector_size_mm: [120.0, 130.0],
-        gantry_angle_deg: 35.0,
-        ..ConeBeam::default()
-    }
-    .projection();
+    let p = view_on([16, 18]);
     let s = Setup {
         max_detector: [16, 18],
         weights: Some(vec![1.0, 1.0]),
@@ -200,12 +140,7 @@ fn memory_that_runs_out_on_every_device_streams_the_bricks() {
         "{:?}",
         r.warnings()
     );
-    let expected = render(
-        &sim(1),
-        &march_graph("Trilinear", 0.7, 1, "Buffer"),
-        &vol(),
-        &p,
-    );
+    let expected = reference_of(&p);
     same(&r.render(&p).unwrap(), &expected, r.plan().parts.len());
     for d in 0..2 {
         assert!(exec.backend().allocated_bytes(d) <= limit);
@@ -219,13 +154,7 @@ fn a_fixed_policy_that_no_longer_fits_leaves_the_device_out() {
         device: 0,
         limit_bytes: 30_000,
     });
-    let mut r = Renderer::with(
-        &exec,
-        graph("policy: Equal", "Trilinear"),
-        vol(),
-        setup(&[1.0, 1.0]),
-    )
-    .unwrap();
+    let mut r = renderer(&exec, "policy: Equal", &[1.0, 1.0]).unwrap();
     assert!(
         r.warnings().iter().any(
             |w| matches!(w, Warning::DeviceDropped { device, remaining, .. }
@@ -258,14 +187,7 @@ fn nothing_fits_names_every_device_and_the_bytes_needed() {
             limit_bytes: 2_000,
         });
     }
-    let e = Renderer::with(
-        &exec,
-        graph("policy: Auto", "Trilinear"),
-        vol(),
-        setup(&[1.0, 1.0]),
-    )
-    .err()
-    .unwrap();
+    let e = renderer(&exec, "policy: Auto", &[1.0, 1.0]).err().unwrap();
     let DrrError::NoDeviceLeft(failures) = &e else {
         panic!("{e}")
     };
@@ -294,13 +216,7 @@ fn a_plan_time_fallback_is_a_warning() {
             .context(0),
         SimDevice::cpu("large").memory(4 * VOLUME_BYTES).context(0),
     ]);
-    let r = Renderer::with(
-        &exec,
-        graph("policy: Auto", "Trilinear"),
-        vol(),
-        setup(&[3.0, 1.0]),
-    )
-    .unwrap();
+    let r = renderer(&exec, "policy: Auto", &[3.0, 1.0]).unwrap();
     let w = r.warnings();
     assert!(
         matches!(w, [Warning::PlanFallback { how }] if how.contains("memory-balanced")),
@@ -315,13 +231,7 @@ fn a_plan_time_fallback_is_a_warning() {
     );
     // A layout that fits as asked says nothing.
     let exec = devices(&[1 << 30, 1 << 30]);
-    let r = Renderer::with(
-        &exec,
-        graph("policy: Auto", "Trilinear"),
-        vol(),
-        setup(&[3.0, 1.0]),
-    )
-    .unwrap();
+    let r = renderer(&exec, "policy: Auto", &[3.0, 1.0]).unwrap();
     assert!(r.warnings().is_empty(), "{:?}", r.warnings());
 }
 
@@ -383,13 +293,7 @@ fn a_device_lost_during_setup_is_left_out() {
         device: 0,
         after: 2,
     });
-    let mut r = Renderer::with(
-        &exec,
-        graph("policy: Auto", "Trilinear"),
-        vol(),
-        setup(&[1.0, 1.0]),
-    )
-    .unwrap();
+    let mut r = renderer(&exec, "policy: Auto", &[1.0, 1.0]).unwrap();
     assert_eq!(devices_of(&r), vec![1]);
     assert!(
         r.warnings()
@@ -402,13 +306,7 @@ fn a_device_lost_during_setup_is_left_out() {
 #[test]
 fn losing_every_device_is_an_error_that_says_so() {
     let exec = devices(&[1 << 30, 1 << 30]);
-    let mut r = Renderer::with(
-        &exec,
-        graph("policy: Auto", "Trilinear"),
-        vol(),
-        setup(&[1.0, 1.0]),
-    )
-    .unwrap();
+    let mut r = renderer(&exec, "policy: Auto", &[1.0, 1.0]).unwrap();
     exec.backend().inject(Fault::DeviceLost {
         device: 0,
         after: 0,
@@ -430,13 +328,7 @@ fn losing_every_device_is_an_error_that_says_so() {
 fn a_failing_march_names_its_instance_and_device_and_is_not_planned_around() {
     for late in [false, true] {
         let exec = devices(&[1 << 30, 1 << 30]);
-        let mut r = Renderer::with(
-            &exec,
-            graph("policy: Equal", "Trilinear"),
-            vol(),
-            setup(&[1.0, 1.0]),
-        )
-        .unwrap();
+        let mut r = renderer(&exec, "policy: Equal", &[1.0, 1.0]).unwrap();
         exec.backend().inject(Fault::KernelFails {
             device: 1,
             entry: "march".into(),

@@ -9,38 +9,16 @@ use std::sync::Arc;
 
 use drr::brick::BrickPart;
 use drr::engine::{Backend, Executor};
-use drr::{ConeBeam, Image, Projection, Renderer, Volume};
+use drr::{Image, Projection, Renderer, Volume};
 
 const EPS: f32 = f32::EPSILON;
 
-/// A smooth positive field plus speckle (so seams and halos would show), in 1/mm.
 fn speckled() -> Arc<Volume> {
-    volume(
-        [24, 20, 18],
-        [1.1, 0.9, 1.3],
-        [-12.0, -8.5, -11.0],
-        |x, y, z| {
-            let h = ((x * 7 + y * 13 + z * 29) % 17) as f32 / 17.0;
-            0.01 + 0.02 * h + 0.005 * ((x as f32 * 0.3).sin() + (z as f32 * 0.2).cos())
-        },
-    )
+    crate::common::speckled([24, 20, 18], [1.1, 0.9, 1.3], [-12.0, -8.5, -11.0])
 }
 
 fn views(dim: [usize; 2], size_mm: [f64; 2]) -> Vec<Projection> {
-    [20.0, 90.0, 211.0]
-        .iter()
-        .map(|&a| {
-            ConeBeam {
-                dim,
-                detector_size_mm: size_mm,
-                gantry_angle_deg: a,
-                sad_mm: 300.0,
-                sid_mm: 500.0,
-                ..ConeBeam::default()
-            }
-            .projection()
-        })
-        .collect()
+    cone_views(&[20.0, 90.0, 211.0], dim, size_mm)
 }
 
 /// A graph: Decompose, optional pre-filter ops, a trilinear march, optional post-filter ops,

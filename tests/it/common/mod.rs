@@ -4,6 +4,7 @@
 pub mod binary;
 pub mod child;
 pub mod compress;
+pub mod dense;
 pub mod dicom;
 pub mod header;
 pub mod nifti;
@@ -45,6 +46,36 @@ pub fn volume(
         )
         .unwrap(),
     )
+}
+
+/// A smooth positive field plus speckle (so errors at seams and halos would show), in 1/mm.
+pub fn speckled(dims: [usize; 3], spacing_mm: [f64; 3], origin_mm: Vec3) -> Arc<Volume> {
+    volume(dims, spacing_mm, origin_mm, |x, y, z| {
+        let h = ((x * 7 + y * 13 + z * 29) % 17) as f32 / 17.0;
+        0.01 + 0.02 * h + 0.005 * ((x as f32 * 0.3).sin() + (z as f32 * 0.2).cos())
+    })
+}
+
+/// Cone-beam views at `angles_deg` (source 300 mm, detector 500 mm from the source).
+pub fn cone_views(
+    angles_deg: &[f64],
+    dim: [usize; 2],
+    detector_size_mm: [f64; 2],
+) -> Vec<Projection> {
+    angles_deg
+        .iter()
+        .map(|&a| {
+            drr::ConeBeam {
+                dim,
+                detector_size_mm,
+                gantry_angle_deg: a,
+                sad_mm: 300.0,
+                sid_mm: 500.0,
+                ..drr::ConeBeam::default()
+            }
+            .projection()
+        })
+        .collect()
 }
 
 /// Graph text for a plain march: `bricks` bricks per device, no filters.
