@@ -688,57 +688,43 @@ fn metaimage_and_nrrd_claims_beyond_the_file_allocate_nothing_for_them() {
             "ObjectType = Image\nNDims = 3\nDimSize = 1000 1000 1000\nElementType = MET_FLOAT\n{extra}ElementDataFile = LOCAL\n"
         )
     };
-    std::fs::write(
-        d.join("raw.mha"),
-        [mha("").into_bytes(), vec![0; 16]].concat(),
-    )
-    .unwrap();
-    refused_small(
-        &d.join("raw.mha"),
-        &["raw.mha", "truncated", "expected 4000000000 bytes"],
-    );
-    std::fs::write(
-        d.join("z.mha"),
-        [mha("CompressedData = True\n").into_bytes(), zlib(&[0; 16])].concat(),
-    )
-    .unwrap();
-    refused_small(
-        &d.join("z.mha"),
-        &["z.mha", "truncated", "expected 4000000000 bytes, found 16"],
-    );
     let nrrd = |encoding: &str| {
         format!(
             "NRRD0004\ntype: float\ndimension: 3\nsizes: 1000 1000 1000\nendian: little\nencoding: {encoding}\n\n"
         )
     };
-    std::fs::write(
-        d.join("raw.nrrd"),
-        [nrrd("raw").into_bytes(), vec![0; 16]].concat(),
-    )
-    .unwrap();
-    refused_small(
-        &d.join("raw.nrrd"),
-        &["raw.nrrd", "truncated", "expected 4000000000 bytes"],
-    );
-    std::fs::write(
-        d.join("gz.nrrd"),
-        [nrrd("gzip").into_bytes(), gzip(&[0; 16])].concat(),
-    )
-    .unwrap();
-    refused_small(
-        &d.join("gz.nrrd"),
-        &[
+    let cases: [(&str, Vec<u8>, &[&str]); 5] = [
+        (
+            "raw.mha",
+            [mha("").into_bytes(), vec![0; 16]].concat(),
+            &["truncated", "expected 4000000000 bytes"],
+        ),
+        (
+            "z.mha",
+            [mha("CompressedData = True\n").into_bytes(), zlib(&[0; 16])].concat(),
+            &["truncated", "expected 4000000000 bytes, found 16"],
+        ),
+        (
+            "raw.nrrd",
+            [nrrd("raw").into_bytes(), vec![0; 16]].concat(),
+            &["truncated", "expected 4000000000 bytes"],
+        ),
+        (
             "gz.nrrd",
-            "truncated",
-            "expected 4000000000 bytes, found 16",
-        ],
-    );
-    std::fs::write(
-        d.join("txt.nrrd"),
-        [nrrd("text").into_bytes(), b"1 2 3".to_vec()].concat(),
-    )
-    .unwrap();
-    refused_small(&d.join("txt.nrrd"), &["txt.nrrd", "truncated", "found 3"]);
+            [nrrd("gzip").into_bytes(), gzip(&[0; 16])].concat(),
+            &["truncated", "expected 4000000000 bytes, found 16"],
+        ),
+        (
+            "txt.nrrd",
+            [nrrd("text").into_bytes(), b"1 2 3".to_vec()].concat(),
+            &["truncated", "found 3"],
+        ),
+    ];
+    for (name, bytes, needles) in cases {
+        let path = d.join(name);
+        std::fs::write(&path, bytes).unwrap();
+        refused_small(&path, &[&[name], needles].concat());
+    }
 }
 
 #[test]
