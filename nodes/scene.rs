@@ -2,8 +2,6 @@
 //! graph, masks, and the RON scene file (volume, physics, pose and views in one place).
 
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
-
 use serde::{Deserialize, Serialize};
 
 use crate::brick::Model;
@@ -165,7 +163,7 @@ pub fn apply_mask(
         data.push(if labels.contains(&(m as i64)) { v } else { air });
     }
     Ok(Volume {
-        data: Arc::new(data),
+        data: data.into(),
         ..volume.clone()
     })
 }

@@ -1,8 +1,88 @@
 //! CT volumes: voxels on a grid placed in the world (LPS, mm) by an affine map.
 
+use std::any::Any;
 use std::sync::Arc;
 
 use crate::geometry::{Affine, Vec3};
+
+/// Voxel values, shared by every clone: a `Vec` drr owns, or memory an embedder lends (the
+/// Python package's NumPy arrays), so that a volume made from an array is not copied.
+#[derive(Clone)]
+pub struct Voxels {
+    /// Keeps the memory at `ptr` alive and unchanged (never read: held for its drop).
+    _owner: Arc<dyn Any + Send + Sync>,
+    ptr: *const f32,
+    len: usize,
+}
+
+// SAFETY: the voxels are read only, and `owner` (Send + Sync) keeps them alive.
+unsafe impl Send for Voxels {}
+unsafe impl Sync for Voxels {}
+
+impl Voxels {
+    /// Voxels in memory that `owner` keeps alive: `len` floats at `ptr`, voxel (x, y, z) at
+    /// `x + dims[0] * (y + dims[1] * z)`.
+    ///
+    /// # Safety
+    /// The memory must stay valid, aligned and unwritten for as long as `owner` lives.
+    pub unsafe fn lent(owner: Arc<dyn Any + Send + Sync>, ptr: *const f32, len: usize) -> Voxels {
+        Voxels {
+            _owner: owner,
+            ptr,
+            len,
+        }
+    }
+
+    pub fn as_slice(&self) -> &[f32] {
+        if self.len == 0 {
+            return &[];
+        }
+        // SAFETY: `owner` keeps `len` floats at `ptr` alive and unwritten (see `lent`).
+        unsafe { std::slice::from_raw_parts(self.ptr, self.len) }
+    }
+
+    /// Whether both share the same memory (a clone, or a volume made from another's voxels).
+    pub fn same_memory(&self, other: &Voxels) -> bool {
+        std::ptr::eq(self.ptr, other.ptr) && self.len == other.len
+    }
+}
+
+impl From<Vec<f32>> for Voxels {
+    fn from(v: Vec<f32>) -> Voxels {
+        // The Vec's heap buffer does not move while the Arc holds it.
+        let (ptr, len) = (v.as_ptr(), v.len());
+        Voxels {
+            _owner: Arc::new(v),
+            ptr,
+            len,
+        }
+    }
+}
+
+impl std::ops::Deref for Voxels {
+    type Target = [f32];
+    fn deref(&self) -> &[f32] {
+        self.as_slice()
+    }
+}
+
+impl AsRef<[f32]> for Voxels {
+    fn as_ref(&self) -> &[f32] {
+        self.as_slice()
+    }
+}
+
+impl PartialEq for Voxels {
+    fn eq(&self, other: &Voxels) -> bool {
+        self.as_slice() == other.as_slice()
+    }
+}
+
+impl std::fmt::Debug for Voxels {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.as_slice().fmt(f)
+    }
+}
 
 /// What voxel values mean.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -100,7 +180,7 @@ pub struct Volume {
     /// Columns are the world directions of the index axes (unit vectors).
     pub direction: [[f64; 3]; 3],
     pub units: Units,
-    pub data: Arc<Vec<f32>>,
+    pub data: Voxels,
 }
 
 impl Volume {
@@ -113,6 +193,18 @@ impl Volume {
         direction: [[f64; 3]; 3],
         units: Units,
         data: Vec<f32>,
+    ) -> Result<Volume, VolumeError> {
+        Volume::with_voxels(dims, spacing_mm, origin_mm, direction, units, data.into())
+    }
+
+    /// As [`Volume::new`], over voxels that may be lent (see [`Voxels::lent`]).
+    pub fn with_voxels(
+        dims: [usize; 3],
+        spacing_mm: [f64; 3],
+        origin_mm: Vec3,
+        direction: [[f64; 3]; 3],
+        units: Units,
+        data: Voxels,
     ) -> Result<Volume, VolumeError> {
         if dims.contains(&0) {
             return Err(field("dims", format!("{dims:?} has a zero size")));
@@ -144,7 +236,7 @@ impl Volume {
             origin_mm,
             direction,
             units,
-            data: Arc::new(data),
+            data,
         };
         if v.world_from_index().inverse().is_none() {
             return Err(field("direction", format!("{direction:?} is singular")));
@@ -169,13 +261,13 @@ impl Volume {
 
     /// The volume converted from HU to attenuation: mu = mu_water (1 + HU / 1000), clamped at 0.
     pub fn mu_from_hu(&self, mu_water_per_mm: f32) -> Volume {
-        let data = self
+        let data: Vec<f32> = self
             .data
             .iter()
             .map(|&h| 0f32.max(mu_water_per_mm * (1.0 + h / 1000.0)))
             .collect();
         Volume {
-            data: Arc::new(data),
+            data: data.into(),
             units: Units::MuPerMm,
             ..self.clone()
         }

@@ -425,7 +425,7 @@ impl Node for Decompose {
         let bytes = if b.stored_voxels() == sc.volume.data.len() {
             HostBytes::new(Arc::new(F32Bytes(sc.volume.data.clone())))
         } else {
-            HostBytes::new(Arc::new(F32Bytes(Arc::new(b.extract(&sc.volume)))))
+            HostBytes::new(Arc::new(F32Bytes(b.extract(&sc.volume).into())))
         };
         ctx.upload(ctx.output(0), bytes);
         Ok(())
@@ -433,7 +433,7 @@ impl Node for Decompose {
 }
 
 /// f32 voxels seen as the bytes an upload sends.
-struct F32Bytes(Arc<Vec<f32>>);
+struct F32Bytes(crate::volume::Voxels);
 
 impl AsRef<[u8]> for F32Bytes {
     fn as_ref(&self) -> &[u8] {

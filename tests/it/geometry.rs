@@ -342,7 +342,7 @@ fn a_pose_moves_the_volume_not_the_bricks() {
             origin,
             direction,
             v.units,
-            (*v.data).clone(),
+            v.data.to_vec(),
         )
         .unwrap(),
     );
