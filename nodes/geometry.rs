@@ -241,6 +241,20 @@ impl Default for ConeBeam {
 }
 
 impl ConeBeam {
+    /// `n` views at gantry angles `gantry_angle_deg + i * spacing_deg` (default spacing: 360 / n),
+    /// as `drr render --num-angles n --gantry-angle-spacing s` renders them. A view with a fixed
+    /// `nrm` does not turn: it is one view.
+    pub fn sweep(&self, n: usize, spacing_deg: Option<f64>) -> Vec<ConeBeam> {
+        let n = if self.nrm.is_some() { n.min(1) } else { n };
+        let spacing = spacing_deg.unwrap_or(360.0 / n.max(1) as f64);
+        (0..n)
+            .map(|i| ConeBeam {
+                gantry_angle_deg: self.gantry_angle_deg + i as f64 * spacing,
+                ..self.clone()
+            })
+            .collect()
+    }
+
     /// Unit vector from the isocentre towards the source.
     pub fn source_direction(&self) -> Vec3 {
         match self.nrm {

@@ -251,6 +251,36 @@ impl From<RunError> for DrrError {
     }
 }
 
+/// One word of a device list: `gpu`, `cpu` or `accelerator` (a type, any case), a number (an
+/// index), anything else a part of a name.
+pub fn device_selector(word: &str) -> drr_engine::DeviceSelector {
+    use drr_engine::{DeviceKind, DeviceSelector};
+    let word = word.trim();
+    match word.to_ascii_lowercase().as_str() {
+        "gpu" => DeviceSelector::Kind(DeviceKind::Gpu),
+        "cpu" => DeviceSelector::Kind(DeviceKind::Cpu),
+        "accelerator" => DeviceSelector::Kind(DeviceKind::Accelerator),
+        other => other
+            .parse::<usize>()
+            .map_or(DeviceSelector::Name(word.to_string()), DeviceSelector::Index),
+    }
+}
+
+/// A comma-separated device list (`"0,2"`, `"gpu,cpu"`), as `drr render --devices` takes it.
+pub fn parse_device_list(s: &str) -> Result<Vec<drr_engine::DeviceSelector>, String> {
+    let v: Vec<_> = s
+        .split(',')
+        .map(str::trim)
+        .filter(|p| !p.is_empty())
+        .map(device_selector)
+        .collect();
+    if v.is_empty() {
+        Err(format!("\"{s}\" names no device"))
+    } else {
+        Ok(v)
+    }
+}
+
 /// The devices `selectors` name (by index, type or name; all when empty), in device order.
 pub fn select_devices(
     all: &[DeviceInfo],
