@@ -46,6 +46,8 @@ struct Inner {
     r: AnyRenderer,
     /// The frames of the last render call, for `trace()` and `profile()`.
     last: Vec<Frame>,
+    /// Seconds the last `render` spent in the Rust API (for the overhead benchmark).
+    last_rust_s: f64,
 }
 
 /// Why a call inside the released GIL failed.
@@ -308,6 +310,7 @@ impl PyRenderer {
             inner: Mutex::new(Some(Inner {
                 r,
                 last: Vec::new(),
+                last_rust_s: 0.0,
             })),
             volume: volume.unbind(),
             max_detector,
@@ -331,7 +334,10 @@ impl PyRenderer {
         let image = self.with_renderer(py, |inner| {
             let (image, frame) = on!(&mut inner.r, r => {
                 let v = view_of(r, projection, &pose);
-                r.render_view_frame(&v)
+                let t = std::time::Instant::now();
+                let out = r.render_view_frame(&v);
+                inner.last_rust_s = t.elapsed().as_secs_f64();
+                out
             })?;
             inner.last.clear();
             inner.last.push(frame);
@@ -497,6 +503,14 @@ impl PyRenderer {
                 Ok(seconds)
             })
         })
+    }
+
+    /// For the overhead benchmark: the seconds the last render() spent in the Rust API
+    /// (`Renderer::render_view_frame`), so a Python call's time minus this is what the
+    /// binding added to it.
+    #[getter]
+    fn _last_rust_s(&self, py: Python<'_>) -> PyResult<f64> {
+        self.with_renderer(py, |inner| Ok(inner.last_rust_s))
     }
 
     fn __repr__(&self, py: Python<'_>) -> String {
