@@ -133,3 +133,16 @@ def test_devices():
     assert listed[0].memory_bytes > 0 and listed[0].rays_per_s is None
     ranked = drr.devices()
     assert all(d.rays_per_s and d.rays_per_s > 0 for d in ranked)
+
+
+def test_the_example_renders_a_sweep(tmp_path):
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    script = ROOT / "nodes" / "python" / "examples" / "render_sweep.py"
+    p = subprocess.run([sys.executable, str(script), "--views", "2", "--dim", "32", "-o", str(tmp_path / "s.png")],
+                       capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert (tmp_path / "s0000.png").is_file() and (tmp_path / "s0001.png").is_file()
