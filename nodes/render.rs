@@ -260,9 +260,10 @@ pub fn device_selector(word: &str) -> drr_engine::DeviceSelector {
         "gpu" => DeviceSelector::Kind(DeviceKind::Gpu),
         "cpu" => DeviceSelector::Kind(DeviceKind::Cpu),
         "accelerator" => DeviceSelector::Kind(DeviceKind::Accelerator),
-        other => other
-            .parse::<usize>()
-            .map_or(DeviceSelector::Name(word.to_string()), DeviceSelector::Index),
+        other => other.parse::<usize>().map_or(
+            DeviceSelector::Name(word.to_string()),
+            DeviceSelector::Index,
+        ),
     }
 }
 

@@ -2,6 +2,7 @@
 //! graph, masks, and the RON scene file (volume, physics, pose and views in one place).
 
 use std::path::{Path, PathBuf};
+
 use serde::{Deserialize, Serialize};
 
 use crate::brick::Model;

@@ -83,7 +83,12 @@ mod tests {
         // Trilinear: the sum of channels is the trilinear integral of the total density, since
         // interpolation is linear in the voxel values.
         let total = Volume {
-            data: mv.data.iter().map(|v| v.iter().sum()).collect::<Vec<f32>>().into(),
+            data: mv
+                .data
+                .iter()
+                .map(|v| v.iter().sum())
+                .collect::<Vec<f32>>()
+                .into(),
             ..mv.channel(0)
         };
         let tri = line_integrals(&mv, &p, LineModel::Trilinear);

@@ -4,10 +4,10 @@
 //! engine is built around): opened by the first renderer or `devices()` call, kept until
 //! exit. Each renderer picks its devices from it.
 
+use drr::DrrError;
 use drr::engine::backend::opencl::OpenClBackend;
 use drr::engine::backend::sim::{SimBackend, SimDevice};
 use drr::engine::{DeviceInfo, DeviceSelector, Executor};
-use drr::DrrError;
 use parking_lot::Mutex;
 use pyo3::prelude::*;
 use pyo3::types::PyString;
@@ -56,7 +56,11 @@ pub fn choice(obj: &Bound<'_, PyAny>) -> PyResult<Choice> {
                 .map_err(|e| value_error(format!("devices: {e}"))),
         };
     }
-    let bad = || value_error("devices: expected \"all\", \"reference\", \"0,2\", \"gpu\" or a list of indices and names");
+    let bad = || {
+        value_error(
+            "devices: expected \"all\", \"reference\", \"0,2\", \"gpu\" or a list of indices and names",
+        )
+    };
     let mut out = Vec::new();
     for item in obj.try_iter().map_err(|_| bad())? {
         let item = item?;

@@ -101,7 +101,13 @@ fn graph_error(py: Python<'_>, e: &EngineGraphError) -> PyErr {
     let first = problems.first().and_then(|p| p.pos);
     let list: Vec<(Option<usize>, Option<usize>, String)> = problems
         .iter()
-        .map(|p| (p.pos.map(|x| x.line), p.pos.map(|x| x.col), p.message.clone()))
+        .map(|p| {
+            (
+                p.pos.map(|x| x.line),
+                p.pos.map(|x| x.col),
+                p.message.clone(),
+            )
+        })
         .collect();
     // Setting attributes on a fresh exception instance cannot fail but for memory.
     let _ = value.setattr("path", file);

@@ -171,7 +171,9 @@ fn batch_of(
     }
     let at = |k: usize, len: usize| if len == 1 { 0 } else { k };
     Ok((
-        (0..n).map(|k| projections[at(k, projections.len())]).collect(),
+        (0..n)
+            .map(|k| projections[at(k, projections.len())])
+            .collect(),
         (0..n).map(|k| poses[at(k, poses.len())]).collect(),
     ))
 }
@@ -233,7 +235,9 @@ fn view_of<B: Backend>(r: &drr::Renderer<B>, projection: Projection, pose: &Pose
 impl PyRenderer {
     #[new]
     #[pyo3(signature = (volume, graph=None, devices=None, algorithm=None, step=None, exponential=false, max_detector=(512, 512)))]
-    #[pyo3(text_signature = "(volume, graph=None, devices=\"all\", algorithm=None, step=None, exponential=False, max_detector=(512, 512))")]
+    #[pyo3(
+        text_signature = "(volume, graph=None, devices=\"all\", algorithm=None, step=None, exponential=False, max_detector=(512, 512))"
+    )]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -276,8 +280,9 @@ impl PyRenderer {
             match choice {
                 Choice::Reference => on_reference(graph),
                 Choice::Default => match devices::opencl() {
-                    Ok(exec) => open(&exec, graph, vol.clone(), max_detector, None)
-                        .map(AnyRenderer::OpenCl),
+                    Ok(exec) => {
+                        open(&exec, graph, vol.clone(), max_detector, None).map(AnyRenderer::OpenCl)
+                    }
                     // A mistyped DRR_FAULT is bad input, not a missing runtime.
                     Err(e @ DrrError::Invalid(_)) => Err(e),
                     Err(e) => {

@@ -3,8 +3,8 @@
 //! each becoming the library's `Projection` once, when made.
 
 use drr::Projection;
-use numpy::{PyArray2, ToPyArray};
 use numpy::ndarray::Array2;
+use numpy::{PyArray2, ToPyArray};
 use pyo3::exceptions::PyTypeError;
 use pyo3::prelude::*;
 
@@ -144,7 +144,10 @@ impl PyConeBeam {
     }
     #[getter]
     fn detector_size_mm(&self) -> (f64, f64) {
-        (self.inner.detector_size_mm[0], self.inner.detector_size_mm[1])
+        (
+            self.inner.detector_size_mm[0],
+            self.inner.detector_size_mm[1],
+        )
     }
     #[getter]
     fn isocenter_mm(&self) -> (f64, f64, f64) {
@@ -255,10 +258,8 @@ impl PyMatrix {
     fn new(p: &Bound<'_, PyAny>, dim: (usize, usize), sid_mm: f64) -> PyResult<PyMatrix> {
         let dim = dim_of(dim)?;
         let bad = || value_error("P: expected a 3x4 matrix (3 rows of 4 numbers)");
-        let rows: Vec<Bound<'_, PyAny>> = p
-            .try_iter()
-            .map_err(|_| bad())?
-            .collect::<PyResult<_>>()?;
+        let rows: Vec<Bound<'_, PyAny>> =
+            p.try_iter().map_err(|_| bad())?.collect::<PyResult<_>>()?;
         if rows.len() != 3 {
             return Err(bad());
         }

@@ -12,9 +12,7 @@ use std::sync::Arc;
 
 use drr::volume::{Units, Voxels};
 use numpy::ndarray::ArrayView3;
-use numpy::{
-    PyArray3, PyArrayDescrMethods, PyArrayMethods, PyUntypedArray, PyUntypedArrayMethods,
-};
+use numpy::{PyArray3, PyArrayDescrMethods, PyArrayMethods, PyUntypedArray, PyUntypedArrayMethods};
 use pyo3::exceptions::PyTypeError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -49,7 +47,11 @@ pub fn matrix3(obj: &Bound<'_, PyAny>, field: &str) -> PyResult<[[f64; 3]; 3]> {
             [flat[6], flat[7], flat[8]],
         ]);
     }
-    let bad = || value_error(format!("{field}: expected a 3x3 matrix (3 rows or 9 numbers)"));
+    let bad = || {
+        value_error(format!(
+            "{field}: expected a 3x3 matrix (3 rows or 9 numbers)"
+        ))
+    };
     let rows: Vec<Bound<'_, PyAny>> = obj
         .try_iter()
         .map_err(|_| bad())?
@@ -146,7 +148,10 @@ impl PyVolume {
         let arr = array.cast::<PyUntypedArray>().map_err(|_| {
             PyTypeError::new_err(format!(
                 "array: expected a numpy.ndarray, got {}",
-                array.get_type().name().map_or("?".into(), |n| n.to_string())
+                array
+                    .get_type()
+                    .name()
+                    .map_or("?".into(), |n| n.to_string())
             ))
         })?;
         if arr.ndim() != 3 {
