@@ -179,8 +179,21 @@ fn batch_of(
 }
 
 /// Renders DRRs of one volume through a pipeline graph on OpenCL devices (or drr's CPU
-/// reference kernels). Images are float32 (rows, cols): line integrals of attenuation
-/// (dimensionless), or transmitted fractions with `exponential=True`.
+/// reference kernels). Images are float32 (rows, cols), row 0 the detector's top row: line
+/// integrals of attenuation (dimensionless), or transmitted fractions with `exponential=True`.
+///
+/// - `graph`: None (the built-in pipeline, graphs/default.ron), a path, or RON text (a str
+///   containing "(").
+/// - `devices`: "all" (as `drr render` without --devices: the graph's placement, else every
+///   OpenCL device; with no OpenCL runtime, the CPU reference kernels, with a warning),
+///   "reference" (the CPU reference kernels), a list as --devices takes it ("0,2",
+///   "gpu,cpu"), or a sequence of indices and names.
+/// - `algorithm` ("exact", "trilinear", "nearest"), `step` (voxels) and `exponential` edit the
+///   graph as the CLI's flags do; a volume in 1/mm (units "mu") skips the HU conversion.
+/// - `max_detector`: the largest (rows, cols) of the views it will render.
+///
+/// Several Python threads may call one renderer: the calls run one at a time. Use it as a
+/// context manager (or call close()) to free the devices' memory at a known point.
 #[pyclass(name = "Renderer", module = "drr", frozen)]
 pub struct PyRenderer {
     inner: Mutex<Option<Inner>>,

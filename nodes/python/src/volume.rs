@@ -93,7 +93,8 @@ fn accepted(kind: u8, size: usize) -> bool {
 }
 
 /// A CT volume: voxel values on a grid placed in the world (DICOM patient coordinates, LPS,
-/// millimetres). Immutable; shared (not copied) by every renderer made from it.
+/// millimetres). Immutable; shared (not copied) by every renderer made from it. Arrays in and
+/// out are indexed [z, y, x] (`shape`); `dims`, `spacing_mm` and `origin_mm` are (x, y, z).
 #[pyclass(name = "Volume", module = "drr", frozen)]
 pub struct PyVolume {
     pub inner: Arc<drr::Volume>,
@@ -121,7 +122,21 @@ impl PyVolume {
         Ok(PyVolume { inner: Arc::new(v) })
     }
 
-    /// A volume over a NumPy array (see the class docs for axis order and copies).
+    /// A volume over a 3-D NumPy array.
+    ///
+    /// - `array` is indexed [z, y, x] (C order, SimpleITK's GetArrayFromImage), or [x, y, z]
+    ///   with axis_order="xyz" (nibabel's get_fdata(); the same as passing `array.T`).
+    /// - `spacing_mm` and `origin_mm` are (x, y, z); `origin_mm` is the world (LPS) position of
+    ///   the centre of voxel (0, 0, 0). `direction`: the 3x3 whose columns are the world
+    ///   directions of the x, y, z index axes, as 3 rows or 9 numbers in row order
+    ///   (SimpleITK's GetDirection); default identity.
+    /// - `units`: "hu" (Hounsfield units) or "mu" (attenuation, 1/mm, rendered as it is).
+    /// - dtypes: int8..int64, uint8..uint64, float32, float64; drr stores float32.
+    ///
+    /// Copies: a float32 array whose [z, y, x] view is C-contiguous is lent to drr, not copied
+    /// (the Volume keeps the array alive; writing into it afterwards changes the volume: pass
+    /// copy=True for a private copy). Any other dtype or layout is converted by NumPy into one
+    /// new float32 array, the one copy.
     #[staticmethod]
     #[pyo3(signature = (array, spacing_mm, origin_mm=None, direction=None, units="hu", axis_order="zyx", copy=false))]
     #[allow(clippy::too_many_arguments)]
