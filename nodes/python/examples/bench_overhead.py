@@ -76,6 +76,9 @@ def main():
     for d in drr.devices(calibrate=False):
         print(f"  device {d.label}: {d.name} ({d.platform})")
     measure("small", (32, 32, 24), (64, 64), a.calls, a.rounds, a.devices)
+    # A 512^2 image of a tiny volume: the image's size without a long render (which leaves the
+    # interpreter's code and data out of the caches when the call returns).
+    measure("512^2, tiny volume", (8, 8, 8), (512, 512), a.calls, a.rounds, a.devices)
     measure("512^2", (128, 128, 96), (512, 512), max(10, a.calls // 20), a.rounds, a.devices)
     print(f"load {os.getloadavg()[0]:.2f} (1 min) at the end")
 
