@@ -144,3 +144,25 @@ def test_run_failures_are_render_errors():
 def test_register_is_a_clear_not_implemented():
     with pytest.raises(NotImplementedError, match="issue 19"):
         drr.register()
+
+
+def test_what_rendering_works_around_is_a_runtime_warning():
+    # Device 0 is lost after 12 ray marches (the calibration's and the first frames'): the
+    # bricks are re-planned on device 1 and rendering goes on, with a warning.
+    code = """
+import warnings, numpy as np, drr
+view = drr.ConeBeam(dim=(16, 16))
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    r = drr.Renderer(drr.Volume.phantom((32, 32, 24)), max_detector=(16, 16))
+    images = [r.render(view) for _ in range(12)]
+lost = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
+assert any("cpu0 was lost" in m and "re-planned on cpu1" in m for m in lost), lost
+assert r.devices == ["cpu1"], r.devices
+assert all(np.allclose(i, images[-1], rtol=1e-5, atol=1e-5) for i in images)
+assert images[-1].max() > 1.0
+print("ok")
+"""
+    env = dict(os.environ, POCL_DEVICES="pthread pthread", DRR_FAULT="device=0,lost,kernel=march,after=12")
+    p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert p.returncode == 0 and p.stdout.strip() == "ok", p.stdout + p.stderr
