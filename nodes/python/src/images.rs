@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use drr::{Image, ImageKind};
-use numpy::{PyArrayDescrMethods, PyArrayDyn, PyArrayMethods, PyUntypedArrayMethods};
+use numpy::{PyArrayDyn, PyArrayMethods, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
@@ -21,11 +21,11 @@ pub fn write_image(py: Python<'_>, path: PathBuf, image: &Bound<'_, PyAny>) -> P
     kw.set_item("dtype", "float32")?;
     let a = np.call_method("ascontiguousarray", (image,), Some(&kw))?;
     let a = a.cast::<PyArrayDyn<f32>>()?;
-    if !a.dtype().is_equiv_to(&numpy::dtype::<f32>(py)) {
-        return Err(value_error("image: expected float32 values"));
-    }
     let shape = a.shape().to_vec();
-    let data = a.to_vec().map_err(|e| value_error(format!("image: {e}")))?;
+    let ro = a.readonly();
+    let data = ro
+        .as_slice()
+        .map_err(|e| value_error(format!("image: {e}")))?;
     let image = |k: usize, rows: usize, cols: usize| Image {
         rows,
         cols,

@@ -256,7 +256,8 @@ class Renderer:
     def trace(self, path: _Path) -> None:
         """Writes a Chrome/Perfetto trace (JSON) of the setup and the last render call's frames."""
     def profile(self) -> str:
-        """Each node's share of every device's time in the last render call's frames."""
+        """Each node's share of every device's time in the last render call's frames (the
+        table `drr render --profile` prints); ValueError before anything is rendered."""
     @property
     def plan(self) -> str:
         """The plan (bricks, devices, queues), as `drr render --plan` prints it."""
