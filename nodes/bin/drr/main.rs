@@ -10,8 +10,7 @@ use drr::engine::{Backend, DeviceInfo, Executor, Frame, Trace, profile};
 use drr::{ConeBeam, DrrError, Renderer, output, phantom};
 
 #[cfg(feature = "mpi")]
-#[path = "drr_mpi.rs"]
-mod drr_mpi;
+mod mpi;
 
 #[derive(Parser)]
 #[command(
@@ -1009,7 +1008,7 @@ fn render(args: &RenderArgs) -> Result<(), DrrError> {
     check_outputs(args)?;
     #[cfg(feature = "mpi")]
     if drr::mpi::launched() {
-        return drr_mpi::render_mpi(args);
+        return mpi::render_mpi(args);
     }
     let job = resolve(args)?;
     match drr::open_opencl(&|_| true) {
@@ -1058,7 +1057,7 @@ fn bench(args: &BenchArgs) -> Result<(), DrrError> {
     };
     #[cfg(feature = "mpi")]
     if drr::mpi::launched() {
-        return drr_mpi::bench_mpi(args, &opts);
+        return mpi::bench_mpi(args, &opts);
     }
     let mut print = |line: &str| println!("{line}");
     let report = match drr::open_opencl(&|_| true) {
