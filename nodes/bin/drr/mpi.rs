@@ -1,5 +1,5 @@
 //! `mpirun -np N drr render ...`: the render command across MPI ranks (feature `mpi`; see
-//! `nodes/cluster.rs` for the design). Every rank runs this with the same arguments; rank 0
+//! `drr::cluster` for the design). Every rank runs this with the same arguments; rank 0
 //! writes the images, the trace and the summary.
 
 use std::cell::RefCell;
@@ -12,20 +12,24 @@ use drr::engine::backend::sim::SimDevice;
 use drr::engine::{Backend, Executor, profile};
 use drr::io::{PartRead, Region};
 
-use super::{
-    Bar, BenchArgs, CompositingArg, DrrError, Job, MpiArgs, RenderArgs, job_graph, max_detector,
-    resolve, usage, write_images, write_report,
-};
+use drr::DrrError;
+
+use crate::args::{BenchArgs, CompositingArg, MpiArgs, RenderArgs};
+use crate::bench::write_report;
+use crate::job::{Job, job_graph, max_detector, resolve};
+use crate::progress::Bar;
+use crate::render::write_images;
+use crate::usage;
 
 /// The test hook that makes one rank fail, hang or exit (see [`Fault::parse`]).
 const FAULT_ENV: &str = "DRR_MPI_FAULT";
 
-pub(crate) fn render_mpi(args: &RenderArgs) -> Result<(), DrrError> {
+pub fn render_mpi(args: &RenderArgs) -> Result<(), DrrError> {
     ranks(&args.mpi, |comm| run(args, comm))
 }
 
 /// `mpirun -np N drr bench`: throughput across the ranks (`drr::bench::run_cluster`).
-pub(crate) fn bench_mpi(args: &BenchArgs, opts: &drr::bench::BenchOptions) -> Result<(), DrrError> {
+pub fn bench_mpi(args: &BenchArgs, opts: &drr::bench::BenchOptions) -> Result<(), DrrError> {
     ranks(&args.mpi, |comm| match drr::open_opencl(&|_| true) {
         Ok(exec) => bench_on(&exec, args, opts, comm),
         Err(e) => {

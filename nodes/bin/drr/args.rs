@@ -1,0 +1,449 @@
+//! The command line's types (clap) and the parsers of its values.
+
+use std::path::PathBuf;
+
+use clap::{Args, Parser, Subcommand};
+use drr::phantom;
+
+#[derive(Parser)]
+#[command(
+    name = "drr",
+    version,
+    about = "Digitally reconstructed radiographs on every OpenCL device at once"
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand)]
+pub enum Command {
+    /// Render a DRR of the built-in thorax phantom through a pipeline graph.
+    Render(Box<RenderArgs>),
+    /// List every OpenCL platform and device.
+    Devices,
+    /// Benchmark: throughput over volume sizes and device sets, speed against accuracy per ray
+    /// model, an embedded registration loop, and plastimatch on the same scene.
+    Bench(BenchArgs),
+    /// Check a graph file and print its plan.
+    Validate {
+        /// Graph file (RON).
+        graph: PathBuf,
+    },
+}
+
+#[derive(Args)]
+pub struct BenchArgs {
+    /// Volume sizes: `paper` (the paper's six, 512^3 to 2048x2048x1024), or a list such as
+    /// `512^3,1024x512x512`.
+    #[arg(long, value_parser = parse_sizes)]
+    pub sizes: Option<Sizes>,
+    /// Small scenes and the smallest size only: a first look in a minute.
+    #[arg(long)]
+    pub quick: bool,
+    /// Sections to run (default all): throughput, accuracy, loop, peer.
+    #[arg(long, value_delimiter = ',')]
+    pub only: Vec<BenchSection>,
+    /// Views in the sweep, evenly over 360 degrees.
+    #[arg(long, default_value_t = 36, value_parser = parse_count)]
+    pub angles: usize,
+    /// Throughput march: trilinear step in voxels.
+    #[arg(long, default_value_t = 1.0, value_parser = parse_step)]
+    pub step: f32,
+    /// Throughput speed mode: average F³ voxels into one before marching (1: off).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=16))]
+    pub downsample: u32,
+    /// Throughput: bricks per device (several smaller 3D images instead of one).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=64))]
+    pub bricks_per_device: u64,
+    /// Throughput: where the tiles are added: `auto` (on the device that made most of them, else
+    /// the host) or `host` (always, as the paper).
+    #[arg(long, value_enum, default_value_t = CompositeOn::Auto)]
+    pub composite: CompositeOn,
+    /// Poses in the embedded loop.
+    #[arg(long, default_value_t = 1000, value_parser = parse_count)]
+    pub poses: usize,
+    /// A device set slower than this (seconds) for the sweep renders fewer views.
+    #[arg(long, default_value_t = 60.0, value_parser = parse_seconds)]
+    pub max_config_seconds: f64,
+    /// Devices to benchmark (as for render); default every device. Under mpirun, lists
+    /// separated by ';' are per rank, as for render.
+    #[arg(long, value_parser = parse_devices)]
+    pub devices: Option<Devices>,
+    #[cfg(feature = "mpi")]
+    #[command(flatten)]
+    pub mpi: MpiArgs,
+    /// Also write the results as JSON.
+    #[arg(long, value_name = "PATH")]
+    pub json: Option<PathBuf>,
+    /// Write a Chrome/Perfetto trace of each device set's sweep of the last size into this
+    /// folder.
+    #[arg(long, value_name = "DIR")]
+    pub trace_dir: Option<PathBuf>,
+}
+
+/// A parsed `--sizes` list (a newtype, so clap takes it as one value).
+#[derive(Clone, Debug)]
+pub struct Sizes(pub Vec<[usize; 3]>);
+
+fn parse_sizes(s: &str) -> Result<Sizes, String> {
+    drr::bench::parse_sizes(s).map(Sizes)
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum CompositeOn {
+    Auto,
+    Host,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum BenchSection {
+    Throughput,
+    Accuracy,
+    Loop,
+    Peer,
+}
+
+fn parse_step(s: &str) -> Result<f32, String> {
+    match s.trim().parse::<f32>() {
+        Ok(v) if v.is_finite() && v > 0.0 && v <= 100.0 => Ok(v),
+        _ => Err(format!("`{s}` must be a number of voxels in (0, 100]")),
+    }
+}
+
+fn parse_seconds(s: &str) -> Result<f64, String> {
+    match s.trim().parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
+        _ => Err(format!("`{s}` must be a positive number of seconds")),
+    }
+}
+
+#[derive(Args)]
+pub struct RenderArgs {
+    /// Pipeline graph (RON). Default: the built-in sort-last pipeline (graphs/default.ron).
+    pub graph: Option<PathBuf>,
+    /// Output image; the format follows the extension: .png (16-bit, windowed), .tif/.tiff,
+    /// .pfm, .npy, .raw (float32). Several views get a four-digit index (drr0000.png).
+    #[arg(short, long, default_value = "drr.png")]
+    pub output: PathBuf,
+    /// A scene file (RON) giving the volume, physics, pose and views.
+    #[arg(long, value_name = "FILE", conflicts_with_all = ["geometry", "input", "phantom"])]
+    pub scene: Option<PathBuf>,
+    /// Input volume: NIfTI (.nii, .nii.gz), a DICOM series directory, MetaImage (.mha, .mhd) or
+    /// NRRD (.nrrd, .nhdr). Default: the built-in thorax phantom.
+    #[arg(short = 'I', long, value_name = "PATH", conflicts_with = "phantom")]
+    pub input: Option<PathBuf>,
+    /// Built-in phantom grid "X Y Z" in voxels [default: 256 256 160].
+    #[arg(long, value_name = "\"X Y Z\"", value_parser = parse_dims3, allow_hyphen_values = true)]
+    pub phantom: Option<[usize; 3]>,
+    #[command(flatten)]
+    pub geometry: GeometryArgs,
+    #[command(flatten)]
+    pub physics: PhysicsArgs,
+    /// Write each view's geometry (source, detector, 3x4 matrix) as JSON beside the image.
+    #[arg(long)]
+    pub geometry_sidecar: bool,
+    /// Devices to render on: indices, types (gpu, cpu, accelerator) or parts of names,
+    /// comma-separated, e.g. "0,2" or "gpu,cpu" [default: the graph's placement, else all].
+    /// Under mpirun, lists separated by ';' are per rank: "gpu;cpu" gives rank 0 the GPUs and
+    /// rank 1 the CPUs (rank r takes list r modulo their number).
+    #[arg(long, value_parser = parse_devices)]
+    pub devices: Option<Devices>,
+    #[cfg(feature = "mpi")]
+    #[command(flatten)]
+    pub mpi: MpiArgs,
+    /// Print the plan before rendering.
+    #[arg(long)]
+    pub plan: bool,
+    #[command(flatten)]
+    pub profiling: ProfilingArgs,
+}
+
+/// Geometry, with plastimatch `drr`'s option names and meanings (see README: Geometry).
+#[derive(Args)]
+#[group(id = "geometry", multiple = true)]
+pub struct GeometryArgs {
+    /// Source to axis (isocentre) distance, mm [default: 1000].
+    #[arg(long, value_parser = parse_positive, allow_hyphen_values = true)]
+    pub sad: Option<f64>,
+    /// Source to image (detector) distance, mm [default: 1500].
+    #[arg(long, value_parser = parse_positive, allow_hyphen_values = true)]
+    pub sid: Option<f64>,
+    /// Detector pixels "ROWS COLS" [default: 512 512; plastimatch: 128 128].
+    #[arg(long, value_name = "\"ROWS COLS\"", value_parser = parse_dims2, allow_hyphen_values = true)]
+    pub dim: Option<[usize; 2]>,
+    /// Detector size "ROWS COLS", mm [default: 600 600].
+    #[arg(long, value_name = "\"ROWS COLS\"", value_parser = parse_size2, allow_hyphen_values = true)]
+    pub detector_size: Option<[f64; 2]>,
+    /// Pixel "ROW COL" the central ray hits [default: the detector centre].
+    #[arg(long, value_name = "\"ROW COL\"", value_parser = parse_f2, allow_hyphen_values = true)]
+    pub image_center: Option<[f64; 2]>,
+    /// Isocentre "X Y Z", world (LPS) mm [default: 0 0 0].
+    #[arg(long, value_name = "\"X Y Z\"", value_parser = parse_f3, allow_hyphen_values = true)]
+    pub isocenter: Option<[f64; 3]>,
+    /// Detector normal "X Y Z", from the isocentre towards the source; overrides the gantry
+    /// angle and gives a single view.
+    #[arg(long, value_name = "\"X Y Z\"", value_parser = parse_f3, allow_hyphen_values = true)]
+    pub nrm: Option<[f64; 3]>,
+    /// Direction of the detector's top row "X Y Z" [default: 0 0 1].
+    #[arg(long, value_name = "\"X Y Z\"", value_parser = parse_f3, allow_hyphen_values = true)]
+    pub vup: Option<[f64; 3]>,
+    /// Gantry angle of the first view, degrees: 0 puts the source on the patient's left (+x),
+    /// 90 anterior (-y) [default: 0].
+    #[arg(long, value_parser = parse_finite, allow_hyphen_values = true)]
+    pub gantry_angle: Option<f64>,
+    /// Number of views, at equal gantry spacing [default: 1].
+    #[arg(long, value_parser = parse_count, allow_hyphen_values = true)]
+    pub num_angles: Option<usize>,
+    /// Gantry angle between views, degrees [default: 360 / num-angles].
+    #[arg(long, value_parser = parse_finite, allow_hyphen_values = true)]
+    pub gantry_angle_spacing: Option<f64>,
+    /// Parallel beam: the source at infinity, rays along the central axis.
+    #[arg(long)]
+    pub parallel: bool,
+    /// Pose of the volume "RX RY RZ TX TY TZ": rotations about world x, y, z in degrees (x
+    /// first) about the volume centre, then a translation in mm.
+    #[arg(long, value_name = "\"RX RY RZ TX TY TZ\"", value_parser = parse_f6, allow_hyphen_values = true)]
+    pub pose: Option<[f64; 6]>,
+}
+
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum Algorithm {
+    /// Radiological path through piecewise-constant voxels (Siddon/Jacobs).
+    Exact,
+    /// Trilinear samples every --step voxels.
+    Trilinear,
+    /// Nearest-voxel samples every --step voxels.
+    Nearest,
+}
+
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum HuArg {
+    /// mu = mu_water (1 + HU/1000), clamped at 0.
+    Linear,
+    /// Voxel values are attenuation in 1/mm already.
+    None,
+}
+
+/// Physics and the ray model.
+#[derive(Args)]
+pub struct PhysicsArgs {
+    /// Ray model [default: the graph's].
+    #[arg(long, value_enum)]
+    pub algorithm: Option<Algorithm>,
+    /// Sample spacing of the marching models, in voxels (of the smallest spacing).
+    #[arg(long, value_parser = parse_positive_f32, allow_hyphen_values = true)]
+    pub step: Option<f32>,
+    /// Output the transmitted fraction exp(-line integral) instead of the line integral.
+    #[arg(long, short = 'e')]
+    pub exponential: bool,
+    /// How voxel values become attenuation [default: the graph's; the default graph: linear].
+    #[arg(long, value_enum)]
+    pub hu_conversion: Option<HuArg>,
+    /// Attenuation of water, 1/mm, for --hu-conversion linear [default: 0.0194, about 70 keV].
+    #[arg(long, value_parser = parse_positive_f32, allow_hyphen_values = true)]
+    pub mu_water: Option<f32>,
+    /// Label volume on the same grid; only voxels with --labels contribute.
+    #[arg(long, value_name = "PATH", requires = "labels")]
+    pub mask: Option<PathBuf>,
+    /// Labels to render, e.g. 1,3,7.
+    #[arg(long, value_parser = parse_labels, requires = "mask", allow_hyphen_values = true)]
+    pub labels: Option<Labels>,
+}
+
+/// Rendering across MPI ranks (`mpirun -np N drr render ...`).
+#[cfg(feature = "mpi")]
+#[derive(Args)]
+pub struct MpiArgs {
+    /// Under mpirun: seconds a rank waits for another in a frame before naming it and ending
+    /// the job (setup steps wait at least 600 s).
+    #[arg(long, value_name = "SECS", default_value_t = 60.0, value_parser = parse_positive)]
+    pub mpi_timeout: f64,
+    /// Under mpirun: how partial images are summed across ranks.
+    #[arg(long, value_enum, default_value_t = CompositingArg::Auto)]
+    pub compositing: CompositingArg,
+}
+
+#[cfg(feature = "mpi")]
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum CompositingArg {
+    /// direct-send for more than two ranks and 512 x 512 pixels or more, else gather.
+    Auto,
+    /// Every rank sends its partial image to rank 0, which adds them.
+    Gather,
+    /// One band of rows per rank: ranks add their band in parallel, then send it to rank 0.
+    DirectSend,
+}
+
+/// Traces and profiles of the rendered frames.
+#[derive(Args)]
+pub struct ProfilingArgs {
+    /// Write a Chrome/Perfetto trace of the rendered frames (warm-up and timed) to this file.
+    #[arg(long, value_name = "PATH")]
+    pub trace: Option<PathBuf>,
+    /// Print each node's share of every device's time in the timed frame.
+    #[arg(long)]
+    pub profile: bool,
+}
+
+// Every flag that takes numbers allows values starting with `-` (`--isocenter "-10 0 5"`), so a
+// negative number reaches its parser, whose message names the flag, instead of clap taking it
+// for an unknown option.
+fn numbers<T: std::str::FromStr>(s: &str, n: usize, what: &str) -> Result<Vec<T>, String> {
+    let parts: Vec<&str> = s
+        .split(|c: char| c.is_whitespace() || c == ',' || c == 'x')
+        .filter(|p| !p.is_empty())
+        .collect();
+    if parts.len() != n {
+        return Err(format!(
+            "expected {n} numbers \"{what}\", got {} in \"{s}\"",
+            parts.len()
+        ));
+    }
+    parts
+        .iter()
+        .map(|p| {
+            p.parse::<T>()
+                .map_err(|_| format!("`{p}` is not a valid number in \"{s}\""))
+        })
+        .collect()
+}
+
+fn parse_dims2(s: &str) -> Result<[usize; 2], String> {
+    let v: Vec<usize> = numbers(s, 2, "ROWS COLS")?;
+    if v.contains(&0) {
+        return Err(format!(
+            "\"{s}\": a detector needs at least one pixel in each direction"
+        ));
+    }
+    Ok([v[0], v[1]])
+}
+
+fn parse_dims3(s: &str) -> Result<[usize; 3], String> {
+    let v: Vec<usize> = numbers(s, 3, "X Y Z")?;
+    let dims = [v[0], v[1], v[2]];
+    phantom::check_dims(dims).map_err(|e| format!("\"{s}\": {e}"))?;
+    Ok(dims)
+}
+
+fn finite(v: &[f64], s: &str) -> Result<(), String> {
+    if v.iter().all(|x| x.is_finite()) {
+        Ok(())
+    } else {
+        Err(format!("\"{s}\": values must be finite"))
+    }
+}
+
+fn parse_f2(s: &str) -> Result<[f64; 2], String> {
+    let v: Vec<f64> = numbers(s, 2, "ROW COL")?;
+    finite(&v, s)?;
+    Ok([v[0], v[1]])
+}
+
+fn parse_f3(s: &str) -> Result<[f64; 3], String> {
+    let v: Vec<f64> = numbers(s, 3, "X Y Z")?;
+    finite(&v, s)?;
+    Ok([v[0], v[1], v[2]])
+}
+
+fn parse_f6(s: &str) -> Result<[f64; 6], String> {
+    let v: Vec<f64> = numbers(s, 6, "RX RY RZ TX TY TZ")?;
+    finite(&v, s)?;
+    Ok([v[0], v[1], v[2], v[3], v[4], v[5]])
+}
+
+fn parse_finite(s: &str) -> Result<f64, String> {
+    let v: f64 = s
+        .trim()
+        .parse()
+        .map_err(|_| format!("`{s}` is not a number"))?;
+    finite(&[v], s)?;
+    Ok(v)
+}
+
+fn parse_positive(s: &str) -> Result<f64, String> {
+    let v = parse_finite(s)?;
+    if v > 0.0 {
+        Ok(v)
+    } else {
+        Err(format!("`{s}` must be greater than 0"))
+    }
+}
+
+fn parse_positive_f32(s: &str) -> Result<f32, String> {
+    let v = parse_positive(s)?;
+    if v as f32 > 0.0 && (v as f32).is_finite() {
+        Ok(v as f32)
+    } else {
+        Err(format!("`{s}` is out of range"))
+    }
+}
+
+fn parse_count(s: &str) -> Result<usize, String> {
+    let v: usize = s
+        .trim()
+        .parse()
+        .map_err(|_| format!("`{s}` is not a whole number"))?;
+    if (1..=100_000).contains(&v) {
+        Ok(v)
+    } else {
+        Err(format!("`{s}` must be between 1 and 100000"))
+    }
+}
+
+/// A parsed `--devices` list (a newtype, so clap takes it as one value): one list, or one per
+/// MPI rank.
+#[derive(Clone, Debug)]
+pub struct Devices(pub Vec<Vec<drr::engine::DeviceSelector>>);
+
+impl Devices {
+    /// The list of rank `rank` (the only one outside MPI).
+    pub fn for_rank(&self, rank: usize) -> &[drr::engine::DeviceSelector] {
+        &self.0[rank % self.0.len()]
+    }
+}
+
+/// A parsed `--labels` list.
+#[derive(Clone, Debug)]
+pub struct Labels(pub Vec<i64>);
+
+fn parse_labels(s: &str) -> Result<Labels, String> {
+    drr::scene::parse_labels(s).map(Labels)
+}
+
+fn parse_devices(s: &str) -> Result<Devices, String> {
+    s.split(';')
+        .map(parse_device_list)
+        .collect::<Result<Vec<_>, _>>()
+        .map(Devices)
+}
+
+fn parse_device_list(s: &str) -> Result<Vec<drr::engine::DeviceSelector>, String> {
+    use drr::engine::{DeviceKind, DeviceSelector};
+    let v: Vec<DeviceSelector> = s
+        .split(',')
+        .map(str::trim)
+        .filter(|p| !p.is_empty())
+        .map(|p| match p.to_ascii_lowercase().as_str() {
+            "gpu" => DeviceSelector::Kind(DeviceKind::Gpu),
+            "cpu" => DeviceSelector::Kind(DeviceKind::Cpu),
+            "accelerator" => DeviceSelector::Kind(DeviceKind::Accelerator),
+            other => other
+                .parse::<usize>()
+                .map_or(DeviceSelector::Name(p.to_string()), DeviceSelector::Index),
+        })
+        .collect();
+    if v.is_empty() {
+        Err(format!("\"{s}\" names no device"))
+    } else {
+        Ok(v)
+    }
+}
+
+fn parse_size2(s: &str) -> Result<[f64; 2], String> {
+    let v: Vec<f64> = numbers(s, 2, "ROWS COLS")?;
+    if v.iter().any(|x| !(x.is_finite() && *x > 0.0)) {
+        return Err(format!("\"{s}\": sizes must be positive and finite"));
+    }
+    Ok([v[0], v[1]])
+}
