@@ -16,7 +16,6 @@
 //! # Ok::<(), drr::DrrError>(())
 //! ```
 
-pub mod bench;
 pub mod brick;
 pub mod cluster;
 pub mod geometry;

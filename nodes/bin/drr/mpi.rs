@@ -28,8 +28,11 @@ pub fn render_mpi(args: &RenderArgs) -> Result<(), DrrError> {
     ranks(&args.mpi, |comm| run(args, comm))
 }
 
-/// `mpirun -np N drr bench`: throughput across the ranks (`drr::bench::run_cluster`).
-pub fn bench_mpi(args: &BenchArgs, opts: &drr::bench::BenchOptions) -> Result<(), DrrError> {
+/// `mpirun -np N drr bench`: throughput across the ranks (`crate::bench::sections::run_cluster`).
+pub fn bench_mpi(
+    args: &BenchArgs,
+    opts: &crate::bench::sections::BenchOptions,
+) -> Result<(), DrrError> {
     ranks(&args.mpi, |comm| match drr::open_opencl(&|_| true) {
         Ok(exec) => bench_on(&exec, args, opts, comm),
         Err(e) => {
@@ -46,7 +49,7 @@ pub fn bench_mpi(args: &BenchArgs, opts: &drr::bench::BenchOptions) -> Result<()
 fn bench_on<B: Backend, T: Transport>(
     exec: &Executor<B>,
     args: &BenchArgs,
-    opts: &drr::bench::BenchOptions,
+    opts: &crate::bench::sections::BenchOptions,
     mut comm: Comm<T>,
 ) -> Result<(), ClusterError> {
     let devices = match &args.devices {
@@ -55,7 +58,7 @@ fn bench_on<B: Backend, T: Transport>(
     };
     let devices = comm.agree(devices, "choosing devices")?;
     let mut print = |line: &str| println!("{line}");
-    let report = drr::bench::run_cluster(
+    let report = crate::bench::sections::run_cluster(
         exec,
         &devices,
         opts,

@@ -1,4 +1,6 @@
-//! `drr bench`: the benchmark (see [`drr::bench`]).
+//! `drr bench`: the command (the benchmark itself is in `sections.rs`).
+
+pub mod sections;
 
 use drr::DrrError;
 use drr::engine::backend::sim::SimDevice;
@@ -8,8 +10,8 @@ use crate::usage;
 
 pub fn bench(args: &BenchArgs) -> Result<(), DrrError> {
     let wants = |s: BenchSection| args.only.is_empty() || args.only.contains(&s);
-    let default = drr::bench::BenchOptions::default();
-    let opts = drr::bench::BenchOptions {
+    let default = sections::BenchOptions::default();
+    let opts = sections::BenchOptions {
         sizes: args.sizes.clone().map(|s| s.0).unwrap_or_else(|| {
             if args.quick {
                 vec![[256, 256, 256]]
@@ -27,7 +29,7 @@ pub fn bench(args: &BenchArgs) -> Result<(), DrrError> {
         poses: args.poses,
         max_config_s: args.max_config_seconds,
         trace_dir: args.trace_dir.clone(),
-        layout: drr::bench::Layout {
+        layout: sections::Layout {
             downsample: args.downsample,
             bricks_per_device: args.bricks_per_device as usize,
             composite: match args.composite {
@@ -53,13 +55,13 @@ pub fn bench(args: &BenchArgs) -> Result<(), DrrError> {
                 Some(sel) => drr::render::select_devices(exec.devices(), sel.for_rank(0))?,
                 None => exec.devices().to_vec(),
             };
-            drr::bench::run(&exec, &devices, &opts, &mut print)?
+            sections::run(&exec, &devices, &opts, &mut print)?
         }
         Err(e) => {
             eprintln!("warning: {e}\nwarning: benchmarking drr's CPU reference kernels instead");
             let exec = drr::open_simulated(vec![SimDevice::cpu("CPU reference")]);
             let devices = exec.devices().to_vec();
-            drr::bench::run(&exec, &devices, &opts, &mut print)?
+            sections::run(&exec, &devices, &opts, &mut print)?
         }
     };
     if let Some(path) = &args.json {
@@ -70,7 +72,7 @@ pub fn bench(args: &BenchArgs) -> Result<(), DrrError> {
 
 pub fn write_report(
     path: &std::path::Path,
-    report: &drr::bench::BenchReport,
+    report: &sections::BenchReport,
 ) -> Result<(), DrrError> {
     let text =
         serde_json::to_string_pretty(report).map_err(|e| DrrError::Invalid(e.to_string()))?;

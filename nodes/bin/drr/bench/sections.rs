@@ -18,17 +18,17 @@ use std::process::{Command, Stdio};
 use std::sync::Arc;
 use std::time::Instant;
 
-use drr_engine::{Backend, DeviceInfo, DeviceKind, Executor, Frame, profile};
+use drr::engine::{Backend, DeviceInfo, DeviceKind, Executor, Frame, profile};
 use serde::{Deserialize, Serialize};
 
-use crate::cluster::{
+use drr::cluster::{
     ClusterError, ClusterRenderer, ClusterSetup, ClusterVolume, Comm, Compositing, Transport,
 };
-use crate::geometry::{ConeBeam, Pose, Projection};
-use crate::render::{DrrError, Renderer, Setup};
-use crate::vocab::View;
-use crate::volume::Volume;
-use crate::{phantom, reference};
+use drr::geometry::{ConeBeam, Pose, Projection};
+use drr::render::{DrrError, Renderer, Setup};
+use drr::vocab::View;
+use drr::volume::Volume;
+use drr::{phantom, reference};
 
 /// The paper's volume sizes (x, y, z voxels).
 pub const PAPER_SIZES: [[usize; 3]; 6] = [
@@ -681,7 +681,7 @@ fn throughput_one<B: Backend>(
     trace: Option<&Path>,
 ) -> Result<ThroughputRow, DrrError> {
     let text = throughput_graph(policy, opts);
-    let graph = Arc::new(crate::parse_graph("bench", &text)?);
+    let graph = Arc::new(drr::parse_graph("bench", &text)?);
     let t = Instant::now();
     let setup = Setup {
         max_detector: opts.detector,
@@ -733,7 +733,7 @@ fn throughput_one<B: Backend>(
     let overlapped_view_fps = Stats::of(&view_fps);
     if let Some(path) = trace {
         let write = |path: &Path, frames: &[Frame]| {
-            let mut t = drr_engine::Trace::for_session(r.session());
+            let mut t = drr::engine::Trace::for_session(r.session());
             for f in frames {
                 t.push_frame(f);
             }
@@ -824,7 +824,7 @@ pub fn run_cluster<B: Backend, T: Transport>(
             out(line)
         }
     };
-    let slow = comm.timeout.max(crate::cluster::SETUP_TIMEOUT);
+    let slow = comm.timeout.max(drr::cluster::SETUP_TIMEOUT);
     let host = comm.host().to_string();
     let mine: Vec<(String, String)> = devices
         .iter()
@@ -972,7 +972,7 @@ fn throughput_ranks<B: Backend, T: Transport>(
     comm: Comm<T>,
 ) -> Result<(Option<ThroughputRow>, Comm<T>), ClusterError> {
     let text = throughput_graph(policy, opts);
-    let graph = crate::parse_graph("bench", &text)?;
+    let graph = drr::parse_graph("bench", &text)?;
     let t = Instant::now();
     let setup = ClusterSetup {
         max_detector: opts.detector,
@@ -990,7 +990,7 @@ fn throughput_ranks<B: Backend, T: Transport>(
     )?;
     let upload_s = t.elapsed().as_secs_f64();
     let me = c.rank();
-    let slow = c.comm().timeout.max(crate::cluster::SETUP_TIMEOUT);
+    let slow = c.comm().timeout.max(drr::cluster::SETUP_TIMEOUT);
     let t = Instant::now();
     c.render_view(&View::new(views[0]))?;
     // Rank 0's warm-up frame sets the budget for every rank.
@@ -1003,7 +1003,7 @@ fn throughput_ranks<B: Backend, T: Transport>(
         let f = c.render_view(&View::new(**p))?;
         times.push(t.elapsed().as_secs_f64());
         let mut local = f.local;
-        local.output = drr_engine::HostBuf::zeroed(0);
+        local.output = drr::engine::HostBuf::zeroed(0);
         frames.push(local);
         stats.extend(f.stats);
     }
@@ -1077,7 +1077,7 @@ fn throughput_ranks<B: Backend, T: Transport>(
     }
     let busy: Vec<(String, u64)> = parts.iter().flat_map(|p| p.busy.clone()).collect();
     let all_busy: f64 = busy.iter().map(|(_, b)| *b as f64).sum();
-    let ms = |f: &dyn Fn(&crate::cluster::CompositeStats) -> u64| {
+    let ms = |f: &dyn Fn(&drr::cluster::CompositeStats) -> u64| {
         Stats::of(&stats.iter().map(|s| f(s) as f64 / 1e6).collect::<Vec<_>>())
     };
     let mut note = budget_note(chosen.len(), views.len(), opts);
@@ -1152,7 +1152,7 @@ pub fn estimate_samples(volume: &Volume, p: &Projection, step_voxels: f32) -> f6
             for x in 0..d[0] {
                 // HU above air, or any attenuation once converted.
                 let v = volume.data[(z * d[1] + y) * d[0] + x];
-                let air = if volume.units == crate::volume::Units::Hounsfield {
+                let air = if volume.units == drr::volume::Units::Hounsfield {
                     -1000.0
                 } else {
                     0.0
@@ -1173,7 +1173,7 @@ pub fn estimate_samples(volume: &Volume, p: &Projection, step_voxels: f32) -> f6
             let (o_w, d_w, t_end) = reference::pixel_ray(p, r, c, volume);
             let o = to_index.apply(o_w);
             let dir = to_index.linear(d_w);
-            let len_mm = crate::geometry::norm(world.linear(dir));
+            let len_mm = drr::geometry::norm(world.linear(dir));
             let dt = step_mm / len_mm;
             let mut t = 0.5 * dt;
             while t < t_end {
@@ -1227,9 +1227,9 @@ fn exact_reference(volume: &Volume, p: &Projection) -> Vec<f64> {
         for (k, chunk) in out.chunks_mut(rows_per * p.cols).enumerate() {
             s.spawn(move || {
                 let r0 = (k * rows_per) as f64;
-                let pixel00_in_world = crate::geometry::add(
+                let pixel00_in_world = drr::geometry::add(
                     p.pixel00_in_world,
-                    crate::geometry::scale(p.row_step_in_world, r0),
+                    drr::geometry::scale(p.row_step_in_world, r0),
                 );
                 let sub = Projection {
                     rows: chunk.len() / p.cols,
@@ -1318,7 +1318,7 @@ fn accuracy<B: Backend>(
                             ..Layout::default()
                         },
                     );
-                    let g = Arc::new(crate::parse_graph("bench", &text)?);
+                    let g = Arc::new(drr::parse_graph("bench", &text)?);
                     let setup = Setup {
                         max_detector: detector,
                         devices: Some(&set),
@@ -1415,7 +1415,7 @@ fn embedded<B: Backend>(
         det[1]
     ));
     let volume = Arc::new(phantom::body([n, n, n * 2 / 5]));
-    let g = Arc::new(crate::parse_graph(
+    let g = Arc::new(drr::parse_graph(
         "bench",
         &graph_text("Auto", opts.model, opts.step_voxels, opts.storage, true),
     )?);
@@ -1460,7 +1460,7 @@ fn embedded<B: Backend>(
             centre_mm: None,
         };
         let t = Instant::now();
-        let v = crate::vocab::View {
+        let v = drr::vocab::View {
             projection: view,
             world_from_volume: pose.world_from_volume(r.volume().centre_mm()),
         };
@@ -1501,7 +1501,7 @@ fn embedded<B: Backend>(
 fn busiest_device_ms(frame: &Frame) -> f64 {
     let mut by: std::collections::HashMap<usize, u64> = std::collections::HashMap::new();
     for r in &frame.records {
-        if let (drr_engine::Queue::Device(d, _), Some(t)) = (r.queue, &r.device) {
+        if let (drr::engine::Queue::Device(d, _), Some(t)) = (r.queue, &r.device) {
             *by.entry(d.0).or_default() += t.end_ns.saturating_sub(t.start_ns);
         }
     }
@@ -1682,7 +1682,7 @@ fn peer<B: Backend>(
     let volume = Arc::new(phantom::body(dims).mu_from_hu(MU_WATER as f32));
     let dir = tempfile_dir()?;
     let path = dir.join("body.mha");
-    crate::io::metaimage::write(&path, &volume, false).map_err(|e| DrrError::Io {
+    drr::io::metaimage::write(&path, &volume, false).map_err(|e| DrrError::Io {
         path: path.display().to_string(),
         message: e.to_string(),
     })?;
@@ -1711,7 +1711,7 @@ fn peer<B: Backend>(
                     continue;
                 }
             };
-        let g = Arc::new(crate::parse_graph(
+        let g = Arc::new(drr::parse_graph(
             "bench",
             &graph_text("Auto", model, step, "F32", false),
         )?);
