@@ -19,6 +19,7 @@
 pub mod brick;
 pub mod cluster;
 pub mod geometry;
+pub mod graph_builder;
 pub mod io;
 pub mod kernels;
 #[cfg(feature = "mpi")]

@@ -87,7 +87,7 @@ pub struct BenchArgs {
 pub struct Sizes(pub Vec<[usize; 3]>);
 
 fn parse_sizes(s: &str) -> Result<Sizes, String> {
-    crate::bench::sections::parse_sizes(s).map(Sizes)
+    crate::bench::options::parse_sizes(s).map(Sizes)
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]

@@ -28,10 +28,10 @@ pub fn render_mpi(args: &RenderArgs) -> Result<(), DrrError> {
     ranks(&args.mpi, |comm| run(args, comm))
 }
 
-/// `mpirun -np N drr bench`: throughput across the ranks (`crate::bench::sections::run_cluster`).
+/// `mpirun -np N drr bench`: throughput across the ranks (`crate::bench::cluster::run_cluster`).
 pub fn bench_mpi(
     args: &BenchArgs,
-    opts: &crate::bench::sections::BenchOptions,
+    opts: &crate::bench::options::BenchOptions,
 ) -> Result<(), DrrError> {
     ranks(&args.mpi, |comm| match drr::open_opencl(&|_| true) {
         Ok(exec) => bench_on(&exec, args, opts, comm),
@@ -49,7 +49,7 @@ pub fn bench_mpi(
 fn bench_on<B: Backend, T: Transport>(
     exec: &Executor<B>,
     args: &BenchArgs,
-    opts: &crate::bench::sections::BenchOptions,
+    opts: &crate::bench::options::BenchOptions,
     mut comm: Comm<T>,
 ) -> Result<(), ClusterError> {
     let devices = match &args.devices {
@@ -58,7 +58,7 @@ fn bench_on<B: Backend, T: Transport>(
     };
     let devices = comm.agree(devices, "choosing devices")?;
     let mut print = |line: &str| println!("{line}");
-    let report = crate::bench::sections::run_cluster(
+    let report = crate::bench::cluster::run_cluster(
         exec,
         &devices,
         opts,

@@ -1,0 +1,121 @@
+//! What a benchmark run measures: sizes, views, sections and the throughput pipeline's layout.
+
+use drr::brick::Model;
+use drr::vocab::{On, Storage};
+
+/// The paper's volume sizes (x, y, z voxels).
+pub const PAPER_SIZES: [[usize; 3]; 6] = [
+    [512, 512, 512],
+    [1024, 512, 512],
+    [1024, 1024, 512],
+    [1024, 1024, 1024],
+    [2048, 1024, 1024],
+    [2048, 2048, 1024],
+];
+
+/// Attenuation of water used throughout (1/mm at 70 keV, as the default graph).
+pub const MU_WATER: f64 = 0.0194;
+
+/// What to run, and on what scenes.
+#[derive(Clone, Debug)]
+pub struct BenchOptions {
+    pub sizes: Vec<[usize; 3]>,
+    /// Views in the gantry sweep (evenly over 360 degrees).
+    pub angles: usize,
+    pub detector: [usize; 2],
+    pub throughput: bool,
+    pub accuracy: bool,
+    pub embedded: bool,
+    pub peer: bool,
+    /// Smaller scenes everywhere (a first look in seconds rather than minutes).
+    pub quick: bool,
+    /// The throughput pipeline's march.
+    pub model: Model,
+    pub step_voxels: f32,
+    pub storage: Storage,
+    /// Poses in the embedded loop.
+    pub poses: usize,
+    /// A device set that would take longer than this for the sweep renders fewer views.
+    pub max_config_s: f64,
+    /// Writes a Chrome trace of each device set's sweep of the last size here.
+    pub trace_dir: Option<std::path::PathBuf>,
+    /// The throughput pipeline's downsampling (a speed mode matched to a detector coarser than
+    /// the voxels), bricks per device and composite placement.
+    pub layout: Layout,
+}
+
+impl Default for BenchOptions {
+    fn default() -> Self {
+        BenchOptions {
+            sizes: PAPER_SIZES.to_vec(),
+            angles: 36,
+            detector: [512, 512],
+            throughput: true,
+            accuracy: true,
+            embedded: true,
+            peer: true,
+            quick: false,
+            model: Model::Trilinear,
+            step_voxels: 1.0,
+            storage: Storage::I16,
+            poses: 1000,
+            max_config_s: 60.0,
+            trace_dir: None,
+            layout: Layout::default(),
+        }
+    }
+}
+
+/// Parses `512^3`, `1024x512x512` or `paper`.
+pub fn parse_sizes(s: &str) -> Result<Vec<[usize; 3]>, String> {
+    let mut out = Vec::new();
+    for part in s.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+        if part == "paper" {
+            out.extend(PAPER_SIZES);
+            continue;
+        }
+        let dims: Vec<usize> = if let Some(n) = part.strip_suffix("^3") {
+            let n = n
+                .parse::<usize>()
+                .map_err(|_| format!("\"{part}\": expected N^3 or XxYxZ"))?;
+            vec![n; 3]
+        } else {
+            part.split('x')
+                .map(|v| {
+                    v.parse::<usize>()
+                        .map_err(|_| format!("\"{part}\": expected N^3 or XxYxZ"))
+                })
+                .collect::<Result<_, _>>()?
+        };
+        if dims.len() != 3 || dims.iter().any(|&d| d == 0 || d > 65536) {
+            return Err(format!("\"{part}\": three sizes from 1 to 65536 voxels"));
+        }
+        out.push([dims[0], dims[1], dims[2]]);
+    }
+    if out.is_empty() {
+        Err(format!("\"{s}\" names no size"))
+    } else {
+        Ok(out)
+    }
+}
+
+/// How the throughput pipeline spreads its work, past the march itself.
+#[derive(Clone, Debug)]
+pub struct Layout {
+    /// Average this many voxels per axis into one first (1: none).
+    pub downsample: u32,
+    /// Bricks on each device.
+    pub bricks_per_device: u32,
+    /// Where the tiles are added.
+    pub composite: On,
+}
+
+impl Default for Layout {
+    fn default() -> Self {
+        Layout {
+            downsample: 1,
+            bricks_per_device: 1,
+            composite: On::Auto,
+        }
+    }
+}
