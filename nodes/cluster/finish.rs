@@ -1,0 +1,213 @@
+//! Rank 0's global filters on the summed image: a session of its own with a source node
+//! holding the sum.
+
+use std::sync::Arc;
+
+use drr_engine::{
+    Backend, Describe, DescribeCtx, DeviceInfo, Executor, Frame, Graph, HostBytes, MemDesc, Node,
+    NodeError, ParamProblem, PlacementRequest, Port, RecordCtx, Session, Stage,
+};
+use serde::{Deserialize, Serialize};
+
+use super::codec::{f32_bytes, f32s};
+use super::layout::placeable;
+use crate::render::{DrrError, Image};
+use crate::vocab::{GlobalFilter, IMAGE_OUT, ImageKind, ImageMeta, On};
+
+/// The image rank 0 filters: a source node with the summed image.
+#[derive(Clone, Debug, Default, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(super) struct Summed {}
+
+/// Nodes of rank 0's filter graph: the summed image, then the graph's global filters.
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+pub(super) enum FinishNode {
+    Summed(Summed),
+    GlobalFilter(GlobalFilter),
+}
+
+pub(super) struct FinishScene {
+    pub(super) detector: [usize; 2],
+}
+
+/// Bytes of the summed image, shared with the upload.
+pub(super) struct ImageBytes(Vec<u8>);
+impl AsRef<[u8]> for ImageBytes {
+    fn as_ref(&self) -> &[u8] {
+        &self.0
+    }
+}
+
+pub(super) struct FinishView {
+    pub(super) rows: usize,
+    pub(super) cols: usize,
+    pub(super) data: Arc<ImageBytes>,
+}
+
+impl Node for Summed {
+    fn kind(&self) -> &'static str {
+        "Summed"
+    }
+    fn inputs(&self) -> &'static [Port] {
+        &[]
+    }
+    fn outputs(&self) -> &'static [Port] {
+        IMAGE_OUT
+    }
+    fn describe(&self, ctx: &DescribeCtx<'_>) -> Result<Describe, NodeError> {
+        let s: &FinishScene = ctx.scene()?;
+        Ok(Describe {
+            outputs: vec![(
+                MemDesc::buffer_f32(s.detector[0] * s.detector[1]),
+                Stage::Frame,
+            )],
+            ..Describe::default()
+        })
+    }
+    fn record_frame(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+        let v: &FinishView = ctx.view()?;
+        let out = ctx.output(0);
+        let (rows, cols) = (v.rows, v.cols);
+        ctx.upload(out, HostBytes::new(v.data.clone()));
+        ctx.set_meta(
+            out,
+            rows * cols * 4,
+            ImageMeta {
+                rows,
+                cols,
+                kind: ImageKind::LineIntegral,
+                window: None,
+            },
+        );
+        Ok(())
+    }
+}
+
+impl FinishNode {
+    fn inner(&self) -> &dyn Node {
+        match self {
+            FinishNode::Summed(n) => n,
+            FinishNode::GlobalFilter(n) => n,
+        }
+    }
+}
+
+impl Node for FinishNode {
+    fn kind(&self) -> &'static str {
+        self.inner().kind()
+    }
+    fn inputs(&self) -> &'static [Port] {
+        self.inner().inputs()
+    }
+    fn outputs(&self) -> &'static [Port] {
+        self.inner().outputs()
+    }
+    fn check(&self) -> Vec<ParamProblem> {
+        self.inner().check()
+    }
+    fn is_noop(&self) -> bool {
+        self.inner().is_noop()
+    }
+    fn placement(&self) -> PlacementRequest {
+        self.inner().placement()
+    }
+    fn describe(&self, ctx: &DescribeCtx<'_>) -> Result<Describe, NodeError> {
+        self.inner().describe(ctx)
+    }
+    fn record_setup(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+        self.inner().record_setup(ctx)
+    }
+    fn record_frame(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+        self.inner().record_frame(ctx)
+    }
+}
+
+/// Rank 0's global filters, as a session of their own on rank 0's devices (the same kernels,
+/// on the same placement, as in one process).
+pub(super) struct Finish<B: Backend> {
+    pub(super) session: Session<B, FinishNode>,
+}
+
+impl<B: Backend> Finish<B> {
+    pub(super) fn new(
+        exec: &Executor<B>,
+        filters: &[(String, GlobalFilter)],
+        devices: &[DeviceInfo],
+        detector: [usize; 2],
+        notes: &mut Vec<String>,
+    ) -> Result<Option<Finish<B>>, DrrError> {
+        if filters.is_empty() {
+            return Ok(None);
+        }
+        let mut nodes = String::from("\"summed!\": Summed(),\n");
+        let mut edges = String::new();
+        let mut prev = "summed!".to_string();
+        for (name, f) in filters {
+            let mut on = f.on.clone();
+            if !placeable(&on, devices) {
+                notes.push(format!(
+                    "{name}: no {on:?} device on rank 0; filtering on the host"
+                ));
+                on = On::Host;
+            }
+            nodes.push_str(&format!(
+                "{name:?}: GlobalFilter(ops: {}, on: {}),\n",
+                ron(&f.ops)?,
+                ron(&on)?
+            ));
+            edges.push_str(&format!("({prev:?}, {name:?}),\n"));
+            prev = name.clone();
+        }
+        let text = format!("(version: 1, nodes: {{\n{nodes}}}, edges: [\n{edges}])");
+        let graph = Arc::new(Graph::<FinishNode>::parse("rank 0 global filters", &text)?);
+        let scene = Arc::new(FinishScene { detector });
+        let plan = drr_engine::Plan::build(&graph, devices, &vec![1.0; devices.len()], &*scene)?;
+        let session = Session::new(exec, graph, plan, scene)?;
+        Ok(Some(Finish { session }))
+    }
+
+    pub(super) fn run(
+        &mut self,
+        rows: usize,
+        cols: usize,
+        data: Vec<f32>,
+    ) -> Result<(Image, Frame), DrrError> {
+        let view = FinishView {
+            rows,
+            cols,
+            data: Arc::new(ImageBytes(f32_bytes(&data))),
+        };
+        let frame = self.session.render(&view)?;
+        let meta = frame
+            .output_meta
+            .as_ref()
+            .and_then(|m| m.downcast_ref::<ImageMeta>())
+            .copied()
+            .ok_or_else(|| DrrError::Invalid("the global filters left no image shape".into()))?;
+        let n = meta.rows * meta.cols;
+        let data = f32s(&frame.output.bytes()[..n * 4]);
+        if let Some(i) = data.iter().position(|v| !v.is_finite()) {
+            return Err(DrrError::Invalid(format!(
+                "pixel ({}, {}) is {} (not finite)",
+                i / cols,
+                i % cols,
+                data[i]
+            )));
+        }
+        Ok((
+            Image {
+                rows: meta.rows,
+                cols: meta.cols,
+                kind: meta.kind,
+                window: meta.window,
+                data,
+            },
+            frame,
+        ))
+    }
+}
+
+/// RON text of a value, for the filter graph's text.
+pub(super) fn ron<T: Serialize>(v: &T) -> Result<String, DrrError> {
+    ron::to_string(v).map_err(|e| DrrError::Invalid(format!("rank 0 filter graph: {e}")))
+}
