@@ -1,5 +1,6 @@
 //! How a cluster step fails.
 
+use super::fault::FaultKind;
 use crate::render::DrrError;
 
 #[derive(Debug, thiserror::Error)]
@@ -24,6 +25,10 @@ pub enum ClusterError {
     Mismatch(String),
     #[error("cluster message: {0}")]
     Protocol(String),
+    /// The test hook stops this rank ([`FaultKind::Hang`] or [`FaultKind::Exit`]) at `frame`,
+    /// before it sends anything: the caller acts it out (the CLI hangs or exits).
+    #[error("fault injected at frame {frame}: this rank stops ({kind:?})")]
+    Injected { kind: FaultKind, frame: u64 },
 }
 
 impl ClusterError {

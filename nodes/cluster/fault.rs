@@ -1,4 +1,5 @@
-//! A test hook: one rank fails, hangs or exits at a frame.
+//! A test hook: one rank fails, hangs or exits at a frame. The library acts out only the
+//! failure; hanging and exiting are the caller's (the library never ends the process).
 
 /// A test hook (`DRR_MPI_FAULT` in the CLI): this rank fails, hangs or exits at a frame.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -13,9 +14,12 @@ pub struct Fault {
 pub enum FaultKind {
     /// Reports an error (the others report the rank's failure).
     Fail,
-    /// Stops answering (the others time out naming it).
+    /// Stops answering (the others time out naming it): `render_view` returns
+    /// [`ClusterError::Injected`](super::ClusterError::Injected) and the caller stops.
     Hang,
-    /// Exits at once, without a word (under MPI, mpirun ends the job and names it).
+    /// Exits at once, without a word (under MPI, mpirun ends the job and names it):
+    /// `render_view` returns [`ClusterError::Injected`](super::ClusterError::Injected) and the
+    /// caller exits.
     Exit,
 }
 

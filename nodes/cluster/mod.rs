@@ -33,7 +33,8 @@
 //! | `finish.rs` | rank 0's global filters on the summed image |
 //! | `bands.rs` | compositing in bands of rows, and what a frame cost ([`CompositeStats`]) |
 //! | `fault.rs` | the test hook that makes a rank fail, hang or exit ([`Fault`]) |
-//! | `renderer.rs` | [`ClusterRenderer`]: the setup, and a frame step by step |
+//! | `renderer.rs` | [`ClusterRenderer`]: the setup over every rank |
+//! | `frame.rs` | a frame across the ranks, step by step |
 //! | `trace.rs` | one Perfetto trace of every rank |
 
 mod bands;
@@ -42,6 +43,7 @@ mod comm;
 mod error;
 mod fault;
 mod finish;
+mod frame;
 mod layout;
 mod renderer;
 mod trace;
