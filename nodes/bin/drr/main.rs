@@ -24,26 +24,65 @@ pub fn usage(m: impl Into<String>) -> DrrError {
     DrrError::Invalid(m.into())
 }
 
+/// Why a subcommand failed; [`exit_status`] maps it to the exit status.
+pub enum Failure {
+    /// Printed by `main` as `error: ...`.
+    Drr(DrrError),
+    /// Under mpirun: every rank has reported it already (`error: drr rank R of N: ...`).
+    #[cfg(feature = "mpi")]
+    Ranks(drr::cluster::ClusterError),
+}
+
+impl From<DrrError> for Failure {
+    fn from(e: DrrError) -> Self {
+        Failure::Drr(e)
+    }
+}
+
+/// The one place errors become exit statuses: bad input (flags, graph, scene or volume files,
+/// ranks given different arguments) exits 2, as clap does for malformed flags; failures while
+/// running exit 1. (Under mpirun a rank that stops answering ends the whole job with
+/// `MPI_Abort`, status 3: see `mpi.rs`.)
+fn exit_status(failure: &Failure) -> ExitCode {
+    let bad_input = |e: &DrrError| {
+        matches!(
+            e,
+            DrrError::Graph(_) | DrrError::Invalid(_) | DrrError::Volume(_)
+        )
+    };
+    let bad = match failure {
+        Failure::Drr(e) => bad_input(e),
+        #[cfg(feature = "mpi")]
+        Failure::Ranks(e) => match e {
+            drr::cluster::ClusterError::Local(e) => bad_input(e),
+            drr::cluster::ClusterError::Mismatch(_) => true,
+            _ => false,
+        },
+    };
+    if bad {
+        ExitCode::from(2)
+    } else {
+        ExitCode::FAILURE
+    }
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Render(a) => render::render(a),
-        Command::Devices => devices::devices(),
+        Command::Devices => devices::devices().map_err(Failure::from),
         Command::Bench(a) => bench::bench(a),
-        Command::Validate { graph } => validate::validate(graph),
+        Command::Validate { graph } => validate::validate(graph).map_err(Failure::from),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: {e}");
-            // Bad input (flags, graph, scene or volume files) exits 2, as clap does for
-            // malformed flags; failures while running exit 1.
-            match e {
-                DrrError::Graph(_) | DrrError::Invalid(_) | DrrError::Volume(_) => {
-                    ExitCode::from(2)
-                }
-                _ => ExitCode::FAILURE,
+        Err(failure) => {
+            match &failure {
+                Failure::Drr(e) => eprintln!("error: {e}"),
+                #[cfg(feature = "mpi")]
+                Failure::Ranks(_) => {}
             }
+            exit_status(&failure)
         }
     }
 }

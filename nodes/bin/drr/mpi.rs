@@ -6,7 +6,8 @@ use std::cell::RefCell;
 use std::time::{Duration, Instant};
 
 use drr::cluster::{
-    ClusterError, ClusterRenderer, ClusterSetup, ClusterVolume, Comm, Compositing, Fault, Transport,
+    ClusterError, ClusterRenderer, ClusterSetup, ClusterVolume, Comm, Compositing, Fault,
+    FaultKind, Transport,
 };
 use drr::engine::backend::sim::SimDevice;
 use drr::engine::{Backend, Executor, profile};
@@ -19,12 +20,12 @@ use crate::bench::write_report;
 use crate::job::{Job, job_graph, max_detector, resolve};
 use crate::progress::Bar;
 use crate::render::write_images;
-use crate::usage;
+use crate::{Failure, usage};
 
 /// The test hook that makes one rank fail, hang or exit (see [`Fault::parse`]).
 const FAULT_ENV: &str = "DRR_MPI_FAULT";
 
-pub fn render_mpi(args: &RenderArgs) -> Result<(), DrrError> {
+pub fn render_mpi(args: &RenderArgs) -> Result<(), Failure> {
     ranks(&args.mpi, |comm| run(args, comm))
 }
 
@@ -32,7 +33,7 @@ pub fn render_mpi(args: &RenderArgs) -> Result<(), DrrError> {
 pub fn bench_mpi(
     args: &BenchArgs,
     opts: &crate::bench::options::BenchOptions,
-) -> Result<(), DrrError> {
+) -> Result<(), Failure> {
     ranks(&args.mpi, |comm| match drr::open_opencl(&|_| true) {
         Ok(exec) => bench_on(&exec, args, opts, comm),
         Err(e) => {
@@ -85,7 +86,7 @@ fn compositing(args: &MpiArgs) -> Compositing {
 fn ranks(
     args: &MpiArgs,
     body: impl FnOnce(Comm<drr::mpi::MpiTransport>) -> Result<(), ClusterError>,
-) -> Result<(), DrrError> {
+) -> Result<(), Failure> {
     let (universe, transport) = drr::mpi::init().map_err(DrrError::Devices)?;
     let (rank, size) = (transport.rank(), transport.size());
     let comm = Comm::new(transport, Duration::from_secs_f64(args.mpi_timeout));
@@ -95,6 +96,7 @@ fn ranks(
             drop(universe);
             Ok(())
         }
+        Err(ClusterError::Injected { kind, .. }) => act_out(kind),
         Err(e) => {
             say(&format!("error: drr rank {rank} of {size}: {e}"));
             if e.is_timeout() {
@@ -107,16 +109,21 @@ fn ranks(
             // Every rank reports the failure at the same step: let all of them say so before
             // the first exit ends the job.
             drr::mpi::barrier(Duration::from_secs(10));
-            let code = match e {
-                ClusterError::Local(
-                    DrrError::Graph(_) | DrrError::Invalid(_) | DrrError::Volume(_),
-                )
-                | ClusterError::Mismatch(_) => 2,
-                _ => 1,
-            };
             drop(universe);
-            std::process::exit(code)
+            Err(Failure::Ranks(e))
         }
+    }
+}
+
+/// Acts out the test hook's fault ([`FAULT_ENV`]) that the cluster renderer handed back: this
+/// rank stops answering, or exits at once without a word (and without `MPI_Finalize`, which
+/// would wait for the others), as a rank that dies would.
+fn act_out(kind: FaultKind) -> ! {
+    match kind {
+        FaultKind::Exit => std::process::exit(3),
+        FaultKind::Hang | FaultKind::Fail => loop {
+            std::thread::sleep(Duration::from_secs(3600));
+        },
     }
 }
 

@@ -10,7 +10,7 @@ use drr::{DrrError, Renderer, output};
 use crate::args::{ProfilingArgs, RenderArgs};
 use crate::job::{Job, job_graph, max_detector, resolve};
 use crate::progress::Bar;
-use crate::usage;
+use crate::{Failure, usage};
 
 /// The image files (and geometry sidecars) of a render, encoded but not yet written.
 fn encode_images(
@@ -242,14 +242,14 @@ fn check_outputs(args: &RenderArgs) -> Result<(), DrrError> {
     Ok(())
 }
 
-pub fn render(args: &RenderArgs) -> Result<(), DrrError> {
+pub fn render(args: &RenderArgs) -> Result<(), Failure> {
     check_outputs(args)?;
     #[cfg(feature = "mpi")]
     if drr::mpi::launched() {
         return crate::mpi::render_mpi(args);
     }
     let job = resolve(args)?;
-    match drr::open_opencl(&|_| true) {
+    let rendered = match drr::open_opencl(&|_| true) {
         Ok(exec) => render_with(&exec, args, job, false),
         Err(e @ DrrError::Invalid(_)) => Err(e),
         Err(e) => {
@@ -259,5 +259,6 @@ pub fn render(args: &RenderArgs) -> Result<(), DrrError> {
             let exec = drr::open_simulated(vec![SimDevice::cpu("CPU reference")]);
             render_with(&exec, args, job, true)
         }
-    }
+    };
+    Ok(rendered?)
 }

@@ -31,13 +31,13 @@ use drr::engine::{Backend, DeviceInfo, Executor};
 use drr::vocab::On;
 
 use crate::args::{BenchArgs, BenchSection, CompositeOn};
-use crate::usage;
+use crate::{Failure, usage};
 use options::{BenchOptions, Layout};
 use report::BenchReport;
 
 /// `drr bench`: the options from the flags, then the sections on this machine's devices (or,
 /// under mpirun, across the ranks).
-pub fn bench(args: &BenchArgs) -> Result<(), DrrError> {
+pub fn bench(args: &BenchArgs) -> Result<(), Failure> {
     let opts = options(args);
     #[cfg(feature = "mpi")]
     if drr::mpi::launched() {
@@ -50,7 +50,8 @@ pub fn bench(args: &BenchArgs) -> Result<(), DrrError> {
                 Some(sel) if sel.0.len() > 1 => {
                     return Err(usage(
                         "--devices: per-rank lists (separated by ';') are for mpirun (a drr built with --features mpi)",
-                    ));
+                    )
+                    .into());
                 }
                 Some(sel) => drr::render::select_devices(exec.devices(), sel.for_rank(0))?,
                 None => exec.devices().to_vec(),
