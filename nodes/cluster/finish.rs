@@ -4,23 +4,24 @@
 use std::sync::Arc;
 
 use drr_engine::{
-    Backend, Describe, DescribeCtx, DeviceInfo, Executor, Frame, Graph, HostBytes, MemDesc, Node,
+    Backend, Describe, DescribeCtx, DeviceInfo, Executor, Frame, HostBytes, MemDesc, Node,
     NodeError, ParamProblem, PlacementRequest, Port, RecordCtx, Session, Stage,
 };
 use serde::{Deserialize, Serialize};
 
 use super::codec::{f32_bytes, f32s};
 use super::layout::placeable;
+use crate::graph_builder::GraphBuilder;
 use crate::render::{DrrError, Image};
 use crate::vocab::{GlobalFilter, IMAGE_OUT, ImageKind, ImageMeta, On};
 
 /// The image rank 0 filters: a source node with the summed image.
-#[derive(Clone, Debug, Default, PartialEq, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub(super) struct Summed {}
 
 /// Nodes of rank 0's filter graph: the summed image, then the graph's global filters.
-#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub(super) enum FinishNode {
     Summed(Summed),
     GlobalFilter(GlobalFilter),
@@ -139,9 +140,8 @@ impl<B: Backend> Finish<B> {
         if filters.is_empty() {
             return Ok(None);
         }
-        let mut nodes = String::from("\"summed!\": Summed(),\n");
-        let mut edges = String::new();
-        let mut prev = "summed!".to_string();
+        let mut g = GraphBuilder::new();
+        let mut prev = g.node("summed!", FinishNode::Summed(Summed {}));
         for (name, f) in filters {
             let mut on = f.on.clone();
             if !placeable(&on, devices) {
@@ -150,16 +150,13 @@ impl<B: Backend> Finish<B> {
                 ));
                 on = On::Host;
             }
-            nodes.push_str(&format!(
-                "{name:?}: GlobalFilter(ops: {}, on: {}),\n",
-                ron(&f.ops)?,
-                ron(&on)?
-            ));
-            edges.push_str(&format!("({prev:?}, {name:?}),\n"));
-            prev = name.clone();
+            let filter = GlobalFilter {
+                ops: f.ops.clone(),
+                on,
+            };
+            prev = g.after(prev, name.clone(), FinishNode::GlobalFilter(filter));
         }
-        let text = format!("(version: 1, nodes: {{\n{nodes}}}, edges: [\n{edges}])");
-        let graph = Arc::new(Graph::<FinishNode>::parse("rank 0 global filters", &text)?);
+        let graph = Arc::new(g.build("rank 0 global filters")?);
         let scene = Arc::new(FinishScene { detector });
         let plan = drr_engine::Plan::build(&graph, devices, &vec![1.0; devices.len()], &*scene)?;
         let session = Session::new(exec, graph, plan, scene)?;
@@ -205,9 +202,4 @@ impl<B: Backend> Finish<B> {
             frame,
         ))
     }
-}
-
-/// RON text of a value, for the filter graph's text.
-pub(super) fn ron<T: Serialize>(v: &T) -> Result<String, DrrError> {
-    ron::to_string(v).map_err(|e| DrrError::Invalid(format!("rank 0 filter graph: {e}")))
 }
