@@ -17,6 +17,7 @@
 //! ```
 
 pub mod brick;
+pub mod calibration;
 pub mod cluster;
 pub mod geometry;
 pub mod graph_builder;
@@ -26,7 +27,6 @@ pub mod kernels;
 pub mod mpi;
 pub mod output;
 pub mod phantom;
-pub mod rank;
 pub mod reference;
 pub mod render;
 pub mod scene;

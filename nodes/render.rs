@@ -414,7 +414,7 @@ impl Balancer {
         devices: &[DeviceInfo],
         frame: &Frame,
     ) -> Option<Vec<f64>> {
-        let times = crate::rank::march_time_by_device(frame);
+        let times = crate::calibration::march_time_by_device(frame);
         let time_of = |d: &DeviceInfo| times.iter().find(|(k, _)| *k == d.id.0).map(|t| t.1 as f64);
         let t: Vec<Option<f64>> = devices.iter().map(time_of).collect();
         self.observe_times(weights, &t)
@@ -519,7 +519,7 @@ impl<B: Backend> Renderer<B> {
                     .as_ref()
                     .is_some_and(|d| !matches!(d.policy, Policy::Equal | Policy::MemoryBalanced));
                 if balances && devices.len() > 1 {
-                    crate::rank::weights(&crate::rank::calibrate(exec, &devices))
+                    crate::calibration::weights(&crate::calibration::calibrate(exec, &devices))
                 } else {
                     vec![1.0; devices.len()]
                 }

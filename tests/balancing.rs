@@ -237,7 +237,7 @@ fn empty_bricks_and_bricks_out_of_view_are_not_rendered() {
     let marched: Vec<&str> = frame
         .records
         .iter()
-        .filter(|c| drr::rank::is_march(&c.what))
+        .filter(|c| drr::calibration::is_march(&c.what))
         .map(|c| c.label.as_str())
         .collect();
     assert_eq!(
@@ -266,7 +266,7 @@ fn empty_bricks_and_bricks_out_of_view_are_not_rendered() {
     let marched = frame
         .records
         .iter()
-        .filter(|c| drr::rank::is_march(&c.what))
+        .filter(|c| drr::calibration::is_march(&c.what))
         .count();
     assert_eq!(marched, 1, "the view sees one brick");
     same(
@@ -302,7 +302,7 @@ fn dynamic_rebalancing_converges_to_equal_finish_times() {
     for _ in 0..12 {
         let (img, frame) = r.render_frame(&view()).unwrap();
         same(&img, &reference, 2);
-        let t = drr::rank::march_time_by_device(&frame);
+        let t = drr::calibration::march_time_by_device(&frame);
         let (a, b) = (t[0].1 as f64, t[1].1 as f64);
         imbalance.push((a - b).abs() / a.max(b));
     }

@@ -589,7 +589,7 @@ fn zero_tiles_the_view_cannot_see_into_are_not_errors() {
         frame
             .records
             .iter()
-            .any(|c| c.label == "march[1]" && drr::rank::is_march(&c.what)),
+            .any(|c| c.label == "march[1]" && drr::calibration::is_march(&c.what)),
         "the upper brick is marched"
     );
     assert!(img.max() > 0.0, "the slab is seen");

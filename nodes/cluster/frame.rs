@@ -198,7 +198,7 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
         }
         let times = frame
             .as_ref()
-            .map(crate::rank::march_time_by_device)
+            .map(crate::calibration::march_time_by_device)
             .unwrap_or_default();
         let march_ns = self
             .renderer

@@ -160,7 +160,7 @@ fn render_with<B: Backend>(
     let total_w: f64 = renderer.weights().iter().sum();
     let mut time_by_device = vec![0u64; exec.devices().len()];
     for f in &frames {
-        for (d, ns) in drr::rank::march_time_by_device(f) {
+        for (d, ns) in drr::calibration::march_time_by_device(f) {
             time_by_device[d] += ns;
         }
     }
