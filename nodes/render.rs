@@ -10,6 +10,7 @@ use drr_engine::{
     Plan, PlanError, RunError, Session, SharedSplit,
 };
 
+use crate::calibration::DeviceSpeed;
 use crate::geometry::{ConeBeam, Pose, Projection};
 use crate::vocab::{DrrNode, ImageKind, ImageMeta, Policy, Scene, View};
 use crate::volume::{Volume, VolumeError};
@@ -298,6 +299,24 @@ pub fn open_opencl(
         .map_err(|e| DrrError::Devices(e.to_string()))
 }
 
+/// How fast each of `devices` renders: the calibration probe ([`crate::calibration`]) rendered
+/// on each alone.
+pub fn calibrate<B: Backend>(exec: &Executor<B>, devices: &[DeviceInfo]) -> Vec<DeviceSpeed> {
+    crate::calibration::calibrate(devices, |probe, device| {
+        let setup = Setup {
+            max_detector: probe.detector(),
+            devices: Some(std::slice::from_ref(device)),
+            weights: Some(vec![1.0]),
+            ..Setup::default()
+        };
+        let mut r = Renderer::with(exec, probe.graph.clone(), probe.volume.clone(), setup)?;
+        r.render(&probe.projection)?;
+        (0..probe.frames)
+            .map(|_| r.render_frame(&probe.projection).map(|(_, f)| f))
+            .collect::<Result<Vec<_>, DrrError>>()
+    })
+}
+
 /// A simulated workstation for tests and examples: CPU reference kernels, virtual clock.
 pub fn open_simulated(devices: Vec<SimDevice>) -> Executor<SimBackend> {
     Executor::new(SimBackend::new(devices))
@@ -519,7 +538,7 @@ impl<B: Backend> Renderer<B> {
                     .as_ref()
                     .is_some_and(|d| !matches!(d.policy, Policy::Equal | Policy::MemoryBalanced));
                 if balances && devices.len() > 1 {
-                    crate::calibration::weights(&crate::calibration::calibrate(exec, &devices))
+                    crate::calibration::weights(&calibrate(exec, &devices))
                 } else {
                     vec![1.0; devices.len()]
                 }

@@ -12,10 +12,7 @@ use crate::render::{DrrError, DrrGraph};
 use crate::vocab::{DrrNode, GlobalFilter, GlobalOp, PreFilter, PreOp};
 use crate::volume::Volume;
 
-/// Attenuation of water at an effective energy of about 70 keV, 1/mm: NIST XCOM gives 0.2059
-/// cm^2/g at 60 keV and 0.1837 at 80 keV; log-log interpolation gives 0.194 at 70 keV.
-/// (plastimatch uses 0.022 /mm, water at 50 keV.)
-pub const MU_WATER_PER_MM: f32 = 0.0194;
+pub use crate::volume::MU_WATER_PER_MM;
 
 /// How voxel values become attenuation.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]

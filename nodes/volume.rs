@@ -4,6 +4,12 @@ use std::sync::Arc;
 
 use crate::geometry::{Affine, Vec3};
 
+/// Attenuation of water at an effective energy of about 70 keV, 1/mm: NIST XCOM gives 0.2059
+/// cm^2/g at 60 keV and 0.1837 at 80 keV; log-log interpolation gives 0.194 at 70 keV.
+/// (plastimatch uses 0.022 /mm, water at 50 keV.) The default of [`Volume::mu_from_hu`]'s
+/// callers.
+pub const MU_WATER_PER_MM: f32 = 0.0194;
+
 /// What voxel values mean.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub enum Units {

@@ -121,7 +121,7 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
                 None => crate::render::select_devices(exec.devices(), &graph.placement.devices)?,
             };
             let rates: Vec<Option<f64>> = if balances && (n > 1 || devices.len() > 1) {
-                crate::calibration::calibrate(exec, &devices)
+                crate::render::calibrate(exec, &devices)
                     .into_iter()
                     .map(|r| r.rays_per_s)
                     .collect()

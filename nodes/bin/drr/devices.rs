@@ -44,7 +44,7 @@ pub fn devices() -> Result<(), DrrError> {
         println!(
             "\nranks (calibration: 64x64 rays through a 64x64x40 phantom; nominal = compute units x clock x lanes):"
         );
-        for r in drr::calibration::calibrate(&exec, exec.devices()) {
+        for r in drr::render::calibrate(&exec, exec.devices()) {
             let measured = r.rays_per_s.map_or_else(
                 || format!("failed: {}", r.note.clone().unwrap_or_default()),
                 |v| format!("{v:.3e} rays/s"),
