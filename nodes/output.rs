@@ -1,5 +1,6 @@
 //! Writing images. Every file is written to a temporary name beside the target and renamed
-//! into place, so a failure never leaves a partial output.
+//! into place, so a failure never leaves a partial output: [`write_atomic`] and its kin
+//! (`output/atomic.rs`) are the one atomic writer of the crate, for images, volumes and traces.
 //!
 //! The format follows the extension:
 //!
@@ -14,12 +15,23 @@
 //! In every format but PFM (whose standard fixes the other order) the first stored row is row 0
 //! of [`Image::data`], the detector's top row.
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
 
 use crate::render::{DrrError, Image};
 use crate::vocab::ImageKind;
+
+mod atomic;
+
+pub use atomic::{AtomicFiles, WriteError, write_atomic, write_atomic_all, write_atomic_with};
+
+impl From<WriteError> for DrrError {
+    fn from(e: WriteError) -> Self {
+        DrrError::Io {
+            path: e.path.display().to_string(),
+            message: e.source.to_string(),
+        }
+    }
+}
 
 /// Extensions [`write_image`] and [`write_batch`] understand.
 pub const SUPPORTED: &[&str] = &["png", "tif", "tiff", "pfm", "npy", "raw"];
@@ -29,75 +41,6 @@ fn io_err(path: &Path, e: impl std::fmt::Display) -> DrrError {
         path: path.display().to_string(),
         message: e.to_string(),
     }
-}
-
-/// A temporary name beside `path`, unique within this process (pid + counter) so concurrent
-/// writers of the same target do not share one.
-fn temp_path(path: &Path) -> Result<PathBuf, DrrError> {
-    static NEXT: AtomicU64 = AtomicU64::new(0);
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    let name = path
-        .file_name()
-        .ok_or_else(|| io_err(path, "not a file name"))?;
-    Ok(dir.join(format!(
-        ".{}.tmp{}-{}",
-        name.to_string_lossy(),
-        std::process::id(),
-        NEXT.fetch_add(1, Ordering::Relaxed)
-    )))
-}
-
-/// Writes `bytes` to `path` atomically.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DrrError> {
-    write_atomic_all(&[(path.to_path_buf(), bytes.to_vec())])
-}
-
-/// Writes several files, each atomically: every temporary file is written and synced before
-/// the first rename, so a failure while writing leaves none of them (nor, should a rename
-/// fail, those renamed before it). The renames happen in order (for a `.raw` pair the data
-/// first, so a reader that finds the header finds its data).
-pub fn write_atomic_all(files: &[(PathBuf, Vec<u8>)]) -> Result<(), DrrError> {
-    let mut temps: Vec<PathBuf> = Vec::with_capacity(files.len());
-    let cleanup = |temps: &[PathBuf]| {
-        for t in temps {
-            let _ = std::fs::remove_file(t);
-        }
-    };
-    for (path, bytes) in files {
-        let tmp = match temp_path(path) {
-            Ok(t) => t,
-            Err(e) => {
-                cleanup(&temps);
-                return Err(e);
-            }
-        };
-        let result = (|| -> std::io::Result<()> {
-            let mut f = std::fs::File::create(&tmp)?;
-            f.write_all(bytes)?;
-            f.sync_all()
-        })();
-        // Created (perhaps partly written) temporaries are removed on failure.
-        temps.push(tmp);
-        if let Err(e) = result {
-            cleanup(&temps);
-            return Err(io_err(path, e));
-        }
-    }
-    for (k, ((path, _), tmp)) in files.iter().zip(&temps).enumerate() {
-        if let Err(e) = std::fs::rename(tmp, path) {
-            // The files already renamed go too, so a set (a batch, a .raw and its .mhd)
-            // is never left in part.
-            cleanup(&temps[k..]);
-            for (done, _) in &files[..k] {
-                let _ = std::fs::remove_file(done);
-            }
-            return Err(io_err(path, e));
-        }
-    }
-    Ok(())
 }
 
 /// Options for the float formats.

@@ -556,11 +556,12 @@ pub fn write(path: &Path, volume: &Volume, compress: bool) -> Result<(), ReadErr
     header += &format!("ElementSpacing = {}\n", join(volume.spacing_mm));
     header += &format!("DimSize = {}\n", join(volume.dims));
     header += "ElementType = MET_FLOAT\nElementDataFile = LOCAL\n";
-    raw::write_atomically(path, |w: &mut dyn Write| {
+    crate::output::write_atomic_with(path, |w: &mut dyn Write| {
         w.write_all(header.as_bytes())?;
         match &compressed {
             Some(z) => w.write_all(z),
             None => raw::write_f32_le(w, &volume.data),
         }
     })
+    .map_err(|e| ReadError::io(path, e.source))
 }

@@ -689,7 +689,7 @@ pub fn write(path: &Path, volume: &Volume, compress: bool) -> Result<(), ReadErr
         if compress { "gzip" } else { "raw" },
         vector(volume.origin_mm),
     );
-    raw::write_atomically(path, |w: &mut dyn Write| {
+    crate::output::write_atomic_with(path, |w: &mut dyn Write| {
         w.write_all(header.as_bytes())?;
         if compress {
             let mut gz = GzEncoder::new(w, Compression::default());
@@ -699,4 +699,5 @@ pub fn write(path: &Path, volume: &Volume, compress: bool) -> Result<(), ReadErr
             raw::write_f32_le(w, &volume.data)
         }
     })
+    .map_err(|e| ReadError::io(path, e.source))
 }

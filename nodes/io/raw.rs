@@ -2,10 +2,9 @@
 //! (bytes to `f32` in one pass, chunk by chunk, so the raw payload is never held whole),
 //! geometry checks, and atomic writes.
 
-use std::fs::{File, OpenOptions};
-use std::io::{self, BufRead, BufReader, BufWriter, Read, Seek, SeekFrom, Write};
-use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::fs::File;
+use std::io::{self, BufRead, BufReader, Read, Seek, SeekFrom, Write};
+use std::path::Path;
 
 use super::{Progress, ReadError};
 use crate::geometry::Vec3;
@@ -472,49 +471,4 @@ pub(crate) fn write_f32_le(w: &mut dyn Write, data: &[f32]) -> io::Result<()> {
         w.write_all(&buf)?;
     }
     Ok(())
-}
-
-static TEMP_COUNTER: AtomicU64 = AtomicU64::new(0);
-
-/// Writes `path` through a temporary file in the same directory, renamed into place once
-/// complete, so readers never see a half-written volume.
-pub(crate) fn write_atomically(
-    path: &Path,
-    body: impl FnOnce(&mut dyn Write) -> io::Result<()>,
-) -> Result<(), ReadError> {
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    let name = path
-        .file_name()
-        .ok_or_else(|| ReadError::io(path, "not a file name"))?
-        .to_string_lossy()
-        .into_owned();
-    let (temp, file) = loop {
-        let n = TEMP_COUNTER.fetch_add(1, Ordering::Relaxed);
-        let temp = dir.join(format!(".{name}.{}-{n}.tmp", std::process::id()));
-        match OpenOptions::new().write(true).create_new(true).open(&temp) {
-            Ok(f) => break (temp, f),
-            Err(e) if e.kind() == io::ErrorKind::AlreadyExists => continue,
-            Err(e) => {
-                return Err(ReadError::io(
-                    path,
-                    format!("creating {}: {e}", temp.display()),
-                ));
-            }
-        }
-    };
-    let written = (|| {
-        let mut w = BufWriter::new(file);
-        body(&mut w)?;
-        let file = w.into_inner().map_err(|e| e.into_error())?;
-        file.sync_all()?;
-        drop(file);
-        std::fs::rename(&temp, path)
-    })();
-    written.map_err(|e| {
-        let _ = std::fs::remove_file(&temp);
-        ReadError::io(path, e)
-    })
 }

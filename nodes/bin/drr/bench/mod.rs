@@ -143,10 +143,7 @@ pub fn run<B: Backend>(
 pub fn write_report(path: &std::path::Path, report: &BenchReport) -> Result<(), DrrError> {
     let text =
         serde_json::to_string_pretty(report).map_err(|e| DrrError::Invalid(e.to_string()))?;
-    drr::output::write_atomic(path, text.as_bytes()).map_err(|e| DrrError::Io {
-        path: path.display().to_string(),
-        message: e.to_string(),
-    })?;
+    drr::output::write_atomic(path, text.as_bytes())?;
     println!("drr: results -> {}", path.display());
     Ok(())
 }

@@ -257,10 +257,9 @@ fn throughput_one<B: Backend>(
             for f in frames {
                 t.push_frame(f);
             }
-            t.write_chrome(path).map_err(|e| DrrError::Io {
-                path: path.display().to_string(),
-                message: e.to_string(),
-            })
+            let json = serde_json::to_vec(&t.to_chrome_json())
+                .map_err(|e| DrrError::Invalid(format!("trace: {e}")))?;
+            drr::output::write_atomic(path, &json).map_err(DrrError::from)
         };
         write(path, &frames)?;
         write(&path.with_extension("overlapped.json"), &overlapped)?;
