@@ -3,7 +3,7 @@
 //!
 //! Every rank opens and ranks its own devices; the ranks exchange a summary of them, and each
 //! computes the same brick layout over all ranks' devices (the graph's policy, now across
-//! hosts: a [`SharedSplit`]). A rank plans, reads and uploads only its own bricks, which stay
+//! hosts: a [`SharedSplit`](drr_engine::SharedSplit)). A rank plans, reads and uploads only its own bricks, which stay
 //! resident across frames. Each frame it renders the partial image of its bricks (its tiles
 //! composited, without the global filter); the partial images are summed across ranks and rank
 //! 0 runs the global filter on the sum.

@@ -110,37 +110,15 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
             _ => None,
         });
         let balances = policy.is_some_and(|p| !matches!(p, Policy::Equal | Policy::MemoryBalanced));
-        let local: Result<(Vec<DeviceInfo>, Hello), DrrError> = (|| {
-            if max_detector.contains(&0) {
-                return Err(DrrError::Invalid(format!(
-                    "detector {max_detector:?} has no pixels"
-                )));
-            }
-            let devices = match setup.devices {
-                Some(d) => d.to_vec(),
-                None => crate::render::select_devices(exec.devices(), &graph.placement.devices)?,
-            };
-            let rates: Vec<Option<f64>> = if balances && (n > 1 || devices.len() > 1) {
-                crate::render::calibrate(exec, &devices)
-                    .into_iter()
-                    .map(|r| r.rays_per_s)
-                    .collect()
-            } else {
-                vec![None; devices.len()]
-            };
-            let summaries = devices
-                .iter()
-                .zip(rates)
-                .map(|(d, r)| DeviceSummary::of(d, r))
-                .collect();
-            let hello = Hello {
-                host: comm.host().to_string(),
-                pid: std::process::id(),
-                digest: digest(graph, max_detector),
-                devices: summaries,
-            };
-            Ok((devices, hello))
-        })();
+        let local = hello(
+            exec,
+            graph,
+            setup.devices,
+            max_detector,
+            balances,
+            n,
+            comm.host(),
+        );
         let (local, mut local_err) = match local {
             Ok(v) => (Some(v), None),
             Err(e) => (None, Some(e)),
@@ -176,30 +154,16 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
         let graphs = rank_graphs(graph, &devices);
         let mut notes = graphs.notes.clone();
         let partial = Arc::new(graphs.partial);
-        let dynamic = policy == Some(Policy::Dynamic);
         let setup_local = (|| -> Result<LocalSetup<B>, DrrError> {
-            let (vol, read) = match volume {
-                ClusterVolume::Whole(v) => (v, None),
-                ClusterVolume::Read(read) => {
-                    let probe = read(&Region::EMPTY)?;
-                    if probe.whole {
-                        (Arc::new(probe.volume), None)
-                    } else if dynamic {
-                        // Re-splits move bricks anywhere: every rank needs every voxel.
-                        notes.push("policy Dynamic: each rank reads the whole volume".into());
-                        (
-                            Arc::new(read(&Region::all(probe.volume.dims))?.volume),
-                            None,
-                        )
-                    } else {
-                        let probe = Arc::new(probe.volume);
-                        let region =
-                            bricks_region(&partial, &devices, &share, &probe, max_detector)?;
-                        let part = read(&region)?;
-                        (Arc::new(part.volume), (!part.whole).then_some(region))
-                    }
-                }
-            };
+            let (vol, read) = read_volume(
+                volume,
+                &partial,
+                &devices,
+                &share,
+                max_detector,
+                policy == Some(Policy::Dynamic),
+                &mut notes,
+            )?;
             let s = Setup {
                 max_detector,
                 devices: Some(&devices),
@@ -312,4 +276,79 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
     pub fn into_comm(self) -> Comm<T> {
         self.comm
     }
+}
+
+/// Setup step 1: this rank's devices, measured when the policy balances load, as it tells the
+/// other ranks.
+fn hello<B: Backend>(
+    exec: &Executor<B>,
+    graph: &DrrGraph,
+    devices: Option<&[DeviceInfo]>,
+    max_detector: [usize; 2],
+    balances: bool,
+    ranks: usize,
+    host: &str,
+) -> Result<(Vec<DeviceInfo>, Hello), DrrError> {
+    if max_detector.contains(&0) {
+        return Err(DrrError::Invalid(format!(
+            "detector {max_detector:?} has no pixels"
+        )));
+    }
+    let devices = match devices {
+        Some(d) => d.to_vec(),
+        None => crate::render::select_devices(exec.devices(), &graph.placement.devices)?,
+    };
+    let rates: Vec<Option<f64>> = if balances && (ranks > 1 || devices.len() > 1) {
+        crate::render::calibrate(exec, &devices)
+            .into_iter()
+            .map(|r| r.rays_per_s)
+            .collect()
+    } else {
+        vec![None; devices.len()]
+    };
+    let summaries = devices
+        .iter()
+        .zip(rates)
+        .map(|(d, r)| DeviceSummary::of(d, r))
+        .collect();
+    let hello = Hello {
+        host: host.to_string(),
+        pid: std::process::id(),
+        digest: digest(graph, max_detector),
+        devices: summaries,
+    };
+    Ok((devices, hello))
+}
+
+/// Setup step 3: the volume this rank's bricks are cut from, and the region it read when it
+/// did not read every voxel (a format that reads parts reads only the bricks' boxes; under the
+/// Dynamic policy every rank reads everything, as re-splits move bricks anywhere).
+fn read_volume(
+    volume: ClusterVolume<'_>,
+    partial: &DrrGraph,
+    devices: &[DeviceInfo],
+    share: &SharedSplit,
+    max_detector: [usize; 2],
+    dynamic: bool,
+    notes: &mut Vec<String>,
+) -> Result<(Arc<Volume>, Option<Region>), DrrError> {
+    let read = match volume {
+        ClusterVolume::Whole(v) => return Ok((v, None)),
+        ClusterVolume::Read(read) => read,
+    };
+    let probe = read(&Region::EMPTY)?;
+    if probe.whole {
+        return Ok((Arc::new(probe.volume), None));
+    }
+    if dynamic {
+        notes.push("policy Dynamic: each rank reads the whole volume".into());
+        return Ok((
+            Arc::new(read(&Region::all(probe.volume.dims))?.volume),
+            None,
+        ));
+    }
+    let probe = Arc::new(probe.volume);
+    let region = bricks_region(partial, devices, share, &probe, max_detector)?;
+    let part = read(&region)?;
+    Ok((Arc::new(part.volume), (!part.whole).then_some(region)))
 }
