@@ -128,7 +128,8 @@ pub(super) fn shared_split(
             summaries.push(s);
         }
     }
-    // Measured rays/s when every device was measured, else nominal rates (as `calibration::weights`).
+    // Measured rays/s when every device was measured, else nominal rates (as
+    // `calibration::weights`).
     let weights = if !balances || devices.len() < 2 {
         vec![1.0; devices.len()]
     } else if summaries.iter().all(|s| s.rays_per_s.is_some()) {

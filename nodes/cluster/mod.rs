@@ -1,12 +1,12 @@
 //! Sort-last rendering across processes: several workstations, each an MPI rank (`mpi.rs`), or
 //! threads in one process for tests ([`local_group`]).
 //!
-//! Every rank opens and ranks its own devices; the ranks exchange a summary of them, and each
-//! computes the same brick layout over all ranks' devices (the graph's policy, now across
-//! hosts: a [`SharedSplit`](drr_engine::SharedSplit)). A rank plans, reads and uploads only its own bricks, which stay
-//! resident across frames. Each frame it renders the partial image of its bricks (its tiles
-//! composited, without the global filter); the partial images are summed across ranks and rank
-//! 0 runs the global filter on the sum.
+//! Every rank opens and calibrates its own devices; the ranks exchange a summary of them, and
+//! each computes the same brick layout over all ranks' devices (the graph's policy, now across
+//! hosts: a [`SharedSplit`](drr_engine::SharedSplit)). A rank plans, reads and uploads only its
+//! own bricks, which stay resident across frames. Each frame it renders the partial image of
+//! its bricks (its tiles composited, without the global filter); the partial images are summed
+//! across ranks and rank 0 runs the global filter on the sum.
 //!
 //! Compositing is a sum over the image's rows cut into bands, each band owned by a rank:
 //! [`Compositing::DirectSend`] gives every rank a band, [`Compositing::Gather`] gives rank 0 the
