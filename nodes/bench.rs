@@ -737,10 +737,11 @@ fn throughput_one<B: Backend>(
             for f in frames {
                 t.push_frame(f);
             }
-            t.write_chrome(path).map_err(|e| DrrError::Io {
+            let bytes = t.to_chrome_bytes().map_err(|e| DrrError::Io {
                 path: path.display().to_string(),
                 message: e.to_string(),
-            })
+            })?;
+            crate::output::write_atomic(path, &bytes)
         };
         write(path, &frames)?;
         write(&path.with_extension("overlapped.json"), &overlapped)?;

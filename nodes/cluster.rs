@@ -1740,10 +1740,7 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
             "Cristian: ping-pong from rank 0 at setup; offset from the shortest of 5 round trips, error within half of it"
         );
         let out = serde_json::to_vec(&merged).map_err(|e| ClusterError::Protocol(e.to_string()))?;
-        drr_engine::trace::write_atomic(path, &out).map_err(|e| DrrError::Io {
-            path: path.display().to_string(),
-            message: e.to_string(),
-        })?;
+        crate::output::write_atomic(path, &out)?;
         Ok(Some(path.to_path_buf()))
     }
 

@@ -37,10 +37,11 @@ impl TraceHook {
         let Some((path, trace)) = &self.sink else {
             return Ok(None);
         };
-        trace.write_chrome(path).map_err(|e| DrrError::Io {
+        let bytes = trace.to_chrome_bytes().map_err(|e| DrrError::Io {
             path: path.display().to_string(),
             message: e.to_string(),
         })?;
+        crate::output::write_atomic(path, &bytes)?;
         Ok(Some(path.clone()))
     }
 }

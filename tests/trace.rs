@@ -104,7 +104,7 @@ fn chrome_trace_describes_every_command_wait_and_frame() {
     }
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("out.json");
-    trace.write_chrome(&path).unwrap();
+    drr::output::write_atomic(&path, &trace.to_chrome_bytes().unwrap()).unwrap();
     let names: Vec<_> = std::fs::read_dir(dir.path()).unwrap().collect();
     assert_eq!(names.len(), 1, "no temporary file left behind");
     let json: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();

@@ -2,14 +2,12 @@
 //! each queue, each node instance) and later events refer to it by id, as in timely-dataflow's
 //! logging. [`Trace`] collects them from frames' [`CommandRecord`]s.
 
-use std::path::Path;
-
 use serde::Serialize;
 use serde_json::Value;
 
+use super::TraceError;
 use super::chrome::chrome_json;
 use super::clock::{ClockOffset, DeviceClock, clock_offsets, host_span};
-use super::{TraceError, write_atomic};
 use crate::backend::{Backend, DeviceTiming};
 use crate::device::{ContextId, DeviceId, Lane, Placement, Queue};
 use crate::exec::{CommandRecord, Frame, Session};
@@ -278,11 +276,9 @@ impl Trace {
         chrome_json(&self.events)
     }
 
-    /// Writes [`Trace::to_chrome_json`] to `path` atomically (a temporary file beside it, then a
-    /// rename).
-    pub fn write_chrome(&self, path: &Path) -> Result<(), TraceError> {
-        let bytes = serde_json::to_vec(&self.to_chrome_json())?;
-        write_atomic(path, &bytes)
+    /// [`Trace::to_chrome_json`] encoded, for the caller to write where it likes.
+    pub fn to_chrome_bytes(&self) -> Result<Vec<u8>, TraceError> {
+        Ok(serde_json::to_vec(&self.to_chrome_json())?)
     }
 }
 
