@@ -483,7 +483,10 @@ typedef float8 fv;
 typedef int8 iv;
 #if IDX64
 typedef long8 xv;
-#define TO_X(v) convert_long8(v)
+// Sign-extending scalar casts, not convert_long8 (see DOUBLE8 below for why). Masks (-1 or 0
+// per lane) select indices with `&`, not `select`, for the same reason.
+#define TO_X(v) ((xv)((long)(v).s0, (long)(v).s1, (long)(v).s2, (long)(v).s3, \
+                      (long)(v).s4, (long)(v).s5, (long)(v).s6, (long)(v).s7))
 #else
 typedef int8 xv;
 #define TO_X(v) (v)
@@ -498,6 +501,14 @@ typedef int8 xv;
 #define GATHER8(p, i) ((fv)(LD(p, GI((i).s0)), LD(p, GI((i).s1)), LD(p, GI((i).s2)), LD(p, GI((i).s3)), \
                             LD(p, GI((i).s4)), LD(p, GI((i).s5)), LD(p, GI((i).s6)), LD(p, GI((i).s7))))
 
+// float8 <-> double8 lane by lane, with scalar casts. The convert_*8 builtins take or return a
+// double8 by value, and such a call makes clang warn that the ABI changes on a CPU without
+// AVX-512 (PoCL then prints "N warnings generated."); the casts round as they do (a float
+// widens exactly; a double narrows to the nearest float, ties to even).
+#define DOUBLE8(x) ((double8)((double)(x).s0, (double)(x).s1, (double)(x).s2, (double)(x).s3, \
+                              (double)(x).s4, (double)(x).s5, (double)(x).s6, (double)(x).s7))
+#define FLOAT8(x) ((fv)((float)(x).s0, (float)(x).s1, (float)(x).s2, (float)(x).s3, \
+                        (float)(x).s4, (float)(x).s5, (float)(x).s6, (float)(x).s7))
 inline fv face8(fv o, fv d, fv r, iv i, float centre) {
     fv b = (convert_float8(i) - centre) + select((fv)(-0.5f), (fv)(0.5f), d > 0.0f);
     return select((b - o) * r, (fv)INFINITY, d == 0.0f);
@@ -593,7 +604,7 @@ __kernel void march_lanes(
     xv ex = TO_X(sx), ey = TO_X(sy) * dims.x, ez = TO_X(sz) * dims.x * dims.y;
     int steps = (core_hi.x - core_lo.x) + (core_hi.y - core_lo.y) + (core_hi.z - core_lo.z) + 3;
     for (int n = 0; n < steps && ((n & 3) || any8(live)); ++n) {
-        fv v = GATHER8(vol, select((xv)0, i, TO_X(live)));
+        fv v = GATHER8(vol, i & TO_X(live));
         iv cell_step = live;
         // Occupancy is looked up only where a cell reads zero: a cell of an empty block does,
         // and skipping it loses nothing, so this takes the jumps `march` takes.
@@ -633,7 +644,8 @@ __kernel void march_lanes(
                 qy = select(qy, select(iy - core_lo.y, core_hi.y - 1 - iy, py), jump);
                 qz = select(qz, select(iz - core_lo.z, core_hi.z - 1 - iz, pz), jump);
                 xv at = (TO_X(iz - origin.z) * dims.y + TO_X(iy - origin.y)) * dims.x + TO_X(ix - origin.x);
-                i = select(i, at, TO_X(jump));
+                xv m = TO_X(jump);
+                i = (at & m) | (i & ~m);
                 cell_step = live & ~jump;
             }
         }
@@ -643,7 +655,7 @@ __kernel void march_lanes(
         v = v * vscale;
 #endif
         fv add = as_float8(as_int8(v * max(te - t, 0.0f)) & cell_step);
-        acc += convert_double8(add);
+        acc += DOUBLE8(add);
         t = select(t, max(t, te), cell_step);
         iv end = cell_step & (te >= t1);
         iv go = cell_step & ~end;
@@ -654,7 +666,8 @@ __kernel void march_lanes(
         iv out = (qx | qy | qz) < 0;
         live &= ~end & ~(go & out);
     }
-    fv res = convert_float8(acc * convert_double8(len_mm));
+    double8 scaled = acc * DOUBLE8(len_mm);
+    fv res = FLOAT8(scaled);
 #else
     // Samples k at t_k = (k + 0.5) dt for t_k in [t0, t1), as `march`.
     fv dt = step_mm / len_mm;
@@ -671,7 +684,7 @@ __kernel void march_lanes(
         iv nx = convert_int8(floor(px + 0.5f)) - origin.x, ny = convert_int8(floor(py + 0.5f)) - origin.y;
         iv nz = convert_int8(floor(pz + 0.5f)) - origin.z;
         iv in = live & (nx >= 0) & (ny >= 0) & (nz >= 0) & (nx < dims.x) & (ny < dims.y) & (nz < dims.z);
-        xv at = select((xv)0, (TO_X(nz) * dims.y + TO_X(ny)) * dims.x + TO_X(nx), TO_X(in));
+        xv at = ((TO_X(nz) * dims.y + TO_X(ny)) * dims.x + TO_X(nx)) & TO_X(in);
         fv v = as_float8(as_int8(GATHER8(vol, at)) & in);
 #else
         // The 2x2x2 footprint, zero outside the stored brick (as `voxel`).
@@ -683,13 +696,13 @@ __kernel void march_lanes(
         fv v0, v1, v2, v3, v4, v5, v6, v7;
         if (!any8(live & ~(x0 & x1 & y0 & y1 & z0 & z1))) {
             // Every live lane's footprint is stored: no masks (dead lanes read voxel 0).
-            xv at = select((xv)0, base, TO_X(live));
+            xv at = base & TO_X(live);
             v0 = GATHER8(vol, at); v1 = GATHER8(vol, at + 1);
             v2 = GATHER8(vol, at + sy); v3 = GATHER8(vol, at + sy + 1);
             v4 = GATHER8(vol, at + sz); v5 = GATHER8(vol, at + sz + 1);
             v6 = GATHER8(vol, at + sz + sy); v7 = GATHER8(vol, at + sz + sy + 1);
         } else {
-#define CORNER(m, off) as_float8(as_int8(GATHER8(vol, select((xv)0, base + (off), TO_X(m)))) & (m))
+#define CORNER(m, off) as_float8(as_int8(GATHER8(vol, (base + (off)) & TO_X(m))) & (m))
             v0 = CORNER(x0 & y0 & z0, 0); v1 = CORNER(x1 & y0 & z0, 1);
             v2 = CORNER(x0 & y1 & z0, sy); v3 = CORNER(x1 & y1 & z0, sy + 1);
             v4 = CORNER(x0 & y0 & z1, sz); v5 = CORNER(x1 & y0 & z1, sz + 1);
@@ -728,11 +741,13 @@ __kernel void march_lanes(
         v = v * vscale;
 #endif
         iv take = live & ~jump;
-        acc += convert_double8(as_float8(as_int8(v) & take));
+        fv taken = as_float8(as_int8(v) & take);
+        acc += DOUBLE8(taken);
         k -= take;  // masks are -1
         live &= k < k1;
     }
-    fv res = convert_float8(acc * (double)step_mm);
+    double8 scaled = acc * (double)step_mm;
+    fv res = FLOAT8(scaled);
 #endif
     __global float* row = tile + r * rect.w;
     if (c0 + 8 <= rect.w) {
