@@ -1,8 +1,8 @@
 //! `DRR_TRACE=path`: a [`Renderer`](crate::Renderer) appends every frame it renders to a trace
-//! and writes it (Chrome trace-event JSON, atomically) when dropped or on
-//! [`Renderer::flush_trace`](crate::Renderer::flush_trace), so embedding apps get a Perfetto
-//! trace without code changes. Every renderer rewrites the whole file: with several renderers
-//! alive, the last one written wins.
+//! that starts with the session's setup, and writes it (Chrome trace-event JSON, atomically)
+//! when dropped or on [`Renderer::flush_trace`](crate::Renderer::flush_trace), with the kernel
+//! builds seen by then, so embedding apps get a Perfetto trace without code changes. Every
+//! renderer rewrites the whole file: with several renderers alive, the last one written wins.
 
 use std::path::PathBuf;
 
@@ -12,9 +12,16 @@ use crate::render::DrrError;
 
 pub const TRACE_ENV: &str = "DRR_TRACE";
 
+struct Sink {
+    path: PathBuf,
+    trace: Trace,
+    /// Adds the programs built since the trace began (kernels are built when they first run).
+    push_builds: Box<dyn Fn(&mut Trace) + Send + Sync>,
+}
+
 #[derive(Default)]
 pub(crate) struct TraceHook {
-    sink: Option<(PathBuf, Trace)>,
+    sink: Option<Sink>,
 }
 
 impl TraceHook {
@@ -22,27 +29,36 @@ impl TraceHook {
     pub(crate) fn from_env<B: Backend, N: Node>(session: &Session<B, N>) -> TraceHook {
         let sink = std::env::var_os(TRACE_ENV)
             .filter(|p| !p.is_empty())
-            .map(|p| (PathBuf::from(p), Trace::for_session(session)));
+            .map(|p| {
+                let exec = session.executor().clone();
+                Sink {
+                    path: PathBuf::from(p),
+                    trace: Trace::with_setup(session),
+                    push_builds: Box::new(move |t| t.push_builds(&exec)),
+                }
+            });
         TraceHook { sink }
     }
 
     pub(crate) fn push(&mut self, frame: &Frame) {
-        if let Some((_, trace)) = &mut self.sink {
-            trace.push_frame(frame);
+        if let Some(s) = &mut self.sink {
+            s.trace.push_frame(frame);
         }
     }
 
     /// Writes the trace so far; returns the path written, if tracing.
     pub(crate) fn flush(&self) -> Result<Option<PathBuf>, DrrError> {
-        let Some((path, trace)) = &self.sink else {
+        let Some(s) = &self.sink else {
             return Ok(None);
         };
+        let mut trace = s.trace.clone();
+        (s.push_builds)(&mut trace);
         let bytes = trace.to_chrome_bytes().map_err(|e| DrrError::Io {
-            path: path.display().to_string(),
+            path: s.path.display().to_string(),
             message: e.to_string(),
         })?;
-        crate::output::write_atomic(path, &bytes)?;
-        Ok(Some(path.clone()))
+        crate::output::write_atomic(&s.path, &bytes)?;
+        Ok(Some(s.path.clone()))
     }
 }
 

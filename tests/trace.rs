@@ -468,3 +468,192 @@ fn opencl_device_times_are_aligned_to_the_host_clock() {
     let json = trace.to_chrome_json();
     assert_eq!(json["otherData"]["device_clock"], "Profiling");
 }
+
+/// The setup's spans: (instance label, node kind) of every command the Chrome trace puts in
+/// the setup, each on a device's compute or transfer thread or the host's.
+fn setup_spans(json: &Value) -> Vec<(String, String)> {
+    let threads = meta_names(json, "thread_name");
+    events_with(json, "X")
+        .into_iter()
+        .filter(|e| e["args"]["phase"] == "setup")
+        .map(|e| {
+            let at = (e["pid"].as_u64().unwrap(), e["tid"].as_u64().unwrap());
+            let thread = threads[&at].as_str();
+            assert!(
+                ["compute", "transfer", "host"].contains(&thread),
+                "{e} on {thread}"
+            );
+            assert!(
+                e["args"]["setup"].is_u64() && e["args"]["frame"].is_null(),
+                "{e}"
+            );
+            let kind = e["args"]["kind"].as_str().unwrap().to_string();
+            (e["name"].as_str().unwrap().to_string(), kind)
+        })
+        .collect()
+}
+
+/// The setup as a trace and a profile show it: a span before the first frame on the host's
+/// frames thread, then its commands on the queues they ran on, each span naming its node kind.
+fn check_setup<B: Backend>(r: &Renderer<B>, frames: &[Frame], json: &Value) {
+    let session = r.session();
+    assert!(!session.setup_records.is_empty());
+    let marks: Vec<&Value> = events_with(json, "X")
+        .into_iter()
+        .filter(|e| e["cat"] == "setup")
+        .collect();
+    assert_eq!(marks.len(), 1);
+    let (ts, dur) = (
+        marks[0]["ts"].as_f64().unwrap(),
+        marks[0]["dur"].as_f64().unwrap(),
+    );
+    assert_eq!(
+        (marks[0]["pid"].as_u64(), marks[0]["tid"].as_u64()),
+        (Some(1), Some(1))
+    );
+    assert!(
+        ts + dur <= frames[0].started_ns as f64 / 1e3 + 1e-6,
+        "setup before frame 0"
+    );
+    let spans = setup_spans(json);
+    assert_eq!(spans.len(), session.setup_records.len());
+    let kind_of = |label: &str| {
+        let i = r
+            .plan()
+            .instances
+            .iter()
+            .find(|i| i.label == label)
+            .unwrap();
+        i.node_kind
+    };
+    for (label, kind) in &spans {
+        assert_eq!(kind, kind_of(label), "{label}");
+    }
+    // The brick uploads and the HU conversion are setup work.
+    let kinds: BTreeSet<&str> = spans.iter().map(|(_, k)| k.as_str()).collect();
+    assert!(
+        kinds.contains("Decompose") && kinds.contains("PreFilter"),
+        "{kinds:?}"
+    );
+    // Frame spans name their node kind too.
+    let sum = events_with(json, "X")
+        .into_iter()
+        .find(|e| e["name"] == "sum" && e["args"]["frame"] == 0)
+        .expect("the composite in frame 0");
+    assert_eq!(sum["args"]["kind"], "Composite");
+
+    // The profile has the setup: every command, each device's shares summing to one.
+    let list: Vec<FrameRecords> = frames.iter().map(FrameRecords::from).collect();
+    let p = profile(r.plan(), &list).with_setup(r.plan(), FrameRecords::setup_of(session));
+    let setup = p.setup.as_ref().unwrap();
+    assert_eq!(setup.commands, session.setup_records.len());
+    assert_eq!(setup.wall_ns, session.setup_wall_ns);
+    let counted: usize = setup.rows.iter().map(|r| r.commands).sum();
+    assert_eq!(counted, setup.commands);
+    for d in setup.rows.iter().map(|r| &r.device) {
+        let sum: f64 = setup
+            .rows
+            .iter()
+            .filter(|r| &r.device == d)
+            .map(|r| r.share)
+            .sum();
+        assert!((sum - 1.0).abs() <= 1e-9, "{d}: {sum}");
+    }
+    assert!(setup.rows.iter().any(|r| r.node == "mu"), "{p}");
+    let table = p.to_string();
+    assert!(
+        table.contains("\nsetup: ") && table.contains(" mu "),
+        "{table}"
+    );
+}
+
+#[test]
+fn a_trace_of_a_render_starts_with_its_setup() {
+    let exec = two_contexts();
+    let mut r = renderer(&exec, GRAPH);
+    let frames = frames(&mut r, 2);
+    let mut trace = Trace::with_setup(r.session());
+    for f in &frames {
+        trace.push_frame(f);
+    }
+    let setups = trace
+        .events()
+        .iter()
+        .filter(|e| matches!(e, TraceEvent::Setup { .. }))
+        .count();
+    assert_eq!(setups, 1);
+    for e in trace.events() {
+        if let TraceEvent::Instance { id, kind, .. } = e {
+            assert_eq!(kind, r.plan().instances[*id].node_kind);
+        }
+    }
+    let json = trace.to_chrome_json();
+    check_setup(&r, &frames, &json);
+    // The simulated backend compiles nothing.
+    assert!(events_with(&json, "X").iter().all(|e| e["cat"] != "build"));
+}
+
+#[test]
+fn an_opencl_trace_has_the_setup_and_the_kernel_builds() {
+    let exec = {
+        let _env = env_lock();
+        common::opencl()
+    };
+    let Some(exec) = exec else { return };
+    let mut r = renderer(&exec, drr::DEFAULT_GRAPH);
+    let frames = frames(&mut r, 2);
+    let json = {
+        let mut trace = Trace::with_setup(r.session());
+        for f in &frames {
+            trace.push_frame(f);
+        }
+        trace.to_chrome_json()
+    };
+    check_setup(&r, &frames, &json);
+    // Every program this backend built, on its device's builds thread.
+    let builds = exec.backend().builds();
+    let spans: Vec<&Value> = events_with(&json, "X")
+        .into_iter()
+        .filter(|e| e["cat"] == "build")
+        .collect();
+    assert_eq!(spans.len(), builds.len());
+    let threads = meta_names(&json, "thread_name");
+    let programs: BTreeSet<&str> = spans
+        .iter()
+        .map(|e| {
+            let at = (e["pid"].as_u64().unwrap(), e["tid"].as_u64().unwrap());
+            assert_eq!(threads[&at], "builds");
+            e["args"]["program"].as_str().unwrap()
+        })
+        .collect();
+    assert!(
+        programs.contains("filters.cl") && programs.contains("march.cl"),
+        "{programs:?}"
+    );
+}
+
+/// `drr render --profile -v` prints the setup's rows and what each kernel build took.
+#[test]
+fn the_command_line_profiles_the_setup_and_says_what_it_built() {
+    if common::opencl().is_none() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_drr"))
+        .current_dir(dir.path())
+        .env_remove("DRR_TRACE")
+        .args(["render", "--phantom", "32 32 24", "--dim", "16 20"])
+        .args(["-o", "v.npy", "--profile", "--verbose", "--trace", "t.json"])
+        .output()
+        .unwrap();
+    let (out, err) = (
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr),
+    );
+    assert!(o.status.success(), "{err}");
+    assert!(out.contains("\nsetup: ") && out.contains(" mu "), "{out}");
+    assert!(err.contains("drr: built march.cl on "), "{err}");
+    let json: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("t.json")).unwrap()).unwrap();
+    assert!(!setup_spans(&json).is_empty());
+}

@@ -6,6 +6,7 @@ use std::sync::Arc;
 
 use clap::{Args, Parser, Subcommand};
 use drr::engine::backend::sim::SimDevice;
+use drr::engine::trace::FrameRecords;
 use drr::engine::{Backend, DeviceInfo, Executor, Frame, Trace, profile};
 use drr::{ConeBeam, DrrError, Renderer, output, phantom};
 
@@ -286,12 +287,16 @@ enum CompositingArg {
 /// Traces and profiles of the rendered frames.
 #[derive(Args)]
 struct ProfilingArgs {
-    /// Write a Chrome/Perfetto trace of the rendered frames (warm-up and timed) to this file.
+    /// Write a Chrome/Perfetto trace of the setup (uploads, pre-filters, kernel builds) and the
+    /// rendered frames (warm-up and timed) to this file.
     #[arg(long, value_name = "PATH")]
     trace: Option<PathBuf>,
-    /// Print each node's share of every device's time in the timed frame.
+    /// Print each node's share of every device's time in the timed frame, and in the setup.
     #[arg(long)]
     profile: bool,
+    /// Print what the OpenCL compiler said building each kernel program (its warnings).
+    #[arg(long, short)]
+    verbose: bool,
 }
 
 // Every flag that takes numbers allows values starting with `-` (`--isocenter "-10 0 5"`), so a
@@ -900,7 +905,7 @@ fn render_with<B: Backend>(
     // Images, sidecars and trace are written together: all of them or, on a failure, none.
     let (mut files, what) = encode_images(args, &job, &images)?;
     if let Some(path) = &args.profiling.trace {
-        let mut trace = Trace::for_session(renderer.session());
+        let mut trace = Trace::with_setup(renderer.session());
         trace.push_frame(&warm_up);
         for f in &frames {
             trace.push_frame(f);
@@ -984,14 +989,32 @@ fn render_with<B: Backend>(
 fn report_frames<B: Backend>(opts: &ProfilingArgs, renderer: &Renderer<B>, timed: &[Frame]) {
     if let Some(path) = &opts.trace {
         println!(
-            "drr: trace of {} frames (0: warm-up) -> {} (open in ui.perfetto.dev)",
+            "drr: trace of the setup and {} frames (0: warm-up) -> {} (open in ui.perfetto.dev)",
             timed.len() + 1,
             path.display()
         );
     }
     if opts.profile {
         let frames: Vec<_> = timed.iter().map(|f| f.into()).collect();
-        println!("{}", profile(renderer.plan(), &frames));
+        let setup = FrameRecords::setup_of(renderer.session());
+        let p = profile(renderer.plan(), &frames).with_setup(renderer.plan(), setup);
+        println!("{p}");
+    }
+    if opts.verbose {
+        for b in renderer.session().executor().backend().builds() {
+            let device = renderer
+                .plan()
+                .device(b.device)
+                .map_or_else(|| format!("device {}", b.device.0), |d| d.label());
+            let ms = b.wall_ns as f64 / 1e6;
+            match b.log.as_str() {
+                "" => eprintln!("drr: built {} on {device} in {ms:.1} ms", b.program),
+                log => eprintln!(
+                    "drr: built {} on {device} in {ms:.1} ms; the compiler said:\n{log}",
+                    b.program
+                ),
+            }
+        }
     }
 }
 

@@ -36,6 +36,20 @@ pub enum BackendError {
     Other(String),
 }
 
+/// A program a backend built for a device: when and for how long (host clock), for traces,
+/// and what the compiler said, for `--verbose`.
+#[derive(Clone, Debug)]
+pub struct BuildRecord {
+    pub device: DeviceId,
+    /// The program's file (`march.cl`).
+    pub program: &'static str,
+    pub options: String,
+    pub started: std::time::Instant,
+    pub wall_ns: u64,
+    /// The compiler's build log (its warnings), trimmed; empty when it said nothing.
+    pub log: String,
+}
+
 pub enum DeviceArg<'a, M> {
     Mem(&'a M, MemDesc),
     U32(u32),
@@ -108,6 +122,12 @@ pub trait Backend: Send + Sync + 'static {
     fn wait(&self, events: &[Self::Event]) -> Result<(), BackendError>;
 
     fn timing(&self, event: &Self::Event) -> Option<DeviceTiming>;
+
+    /// Every program built so far, in the order the builds finished. A backend that compiles
+    /// nothing (the simulated one) has none.
+    fn builds(&self) -> Vec<BuildRecord> {
+        Vec::new()
+    }
 }
 
 /// Whether an injected fault naming kernel `name` applies to entry point `entry`: the entry

@@ -26,7 +26,7 @@ use opencl3::program::Program;
 use opencl3::types::{CL_NON_BLOCKING, cl_event, cl_image_desc, cl_image_format, cl_mem};
 use parking_lot::Mutex;
 
-use super::{Backend, BackendError, DeviceArg, DeviceOp, DeviceTiming};
+use super::{Backend, BackendError, BuildRecord, DeviceArg, DeviceOp, DeviceTiming};
 use crate::device::{ContextId, DeviceId, DeviceInfo, DeviceKind, Lane};
 use crate::kernel::{KernelDef, build_options};
 use crate::mem::{ImageFormat, MemDesc};
@@ -88,6 +88,8 @@ pub struct OpenClBackend {
     infos: Vec<DeviceInfo>,
     /// Injected faults, each with how many matching commands it has seen.
     faults: Vec<(InjectedFault, AtomicUsize)>,
+    /// Every program built, with its time and log (see [`Backend::builds`]).
+    builds: Mutex<Vec<BuildRecord>>,
 }
 
 /// Longest a wait on GPU commands polls before it blocks (see `Backend::wait`).
@@ -436,6 +438,7 @@ impl OpenClBackend {
             devices,
             infos,
             faults,
+            builds: Mutex::new(Vec::new()),
         })
     }
 
@@ -546,8 +549,11 @@ impl OpenClBackend {
                                 cl_error(e)
                             ))
                         })?;
-                    if let Err(e) = p.build(&[dev.device.id()], &options) {
-                        let log = p.get_build_log(dev.device.id()).unwrap_or_default();
+                    let started = std::time::Instant::now();
+                    let built = p.build(&[dev.device.id()], &options);
+                    let wall_ns = started.elapsed().as_nanos() as u64;
+                    let log = p.get_build_log(dev.device.id()).unwrap_or_default();
+                    if let Err(e) = built {
                         return Err(BackendError::Build {
                             file: def.program.file.to_string(),
                             device: format!("{label} ({})", dev.info.name),
@@ -558,6 +564,14 @@ impl OpenClBackend {
                             },
                         });
                     }
+                    self.builds.lock().push(BuildRecord {
+                        device: d,
+                        program: def.program.file,
+                        options: options.trim().to_string(),
+                        started,
+                        wall_ns,
+                        log: log.trim().to_string(),
+                    });
                     let p = Arc::new(p);
                     programs.insert((def.program.file, options.clone()), p.clone());
                     p
@@ -955,5 +969,9 @@ impl Backend for OpenClBackend {
             start_ns: e.profiling_command_start().ok()?,
             end_ns: e.profiling_command_end().ok()?,
         })
+    }
+
+    fn builds(&self) -> Vec<BuildRecord> {
+        self.builds.lock().clone()
     }
 }

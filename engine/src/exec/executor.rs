@@ -480,6 +480,11 @@ impl<B: Backend> Executor<B> {
         self.inner.epoch.elapsed().as_nanos() as u64
     }
 
+    /// The host clock of [`CommandRecord`]s at `at` (0 before the executor started).
+    pub fn host_ns(&self, at: Instant) -> u64 {
+        at.saturating_duration_since(self.inner.epoch).as_nanos() as u64
+    }
+
     /// Schedules and runs `commands` to completion, calling `progress(done, total)` as they
     /// complete (in order).
     pub(super) fn run(

@@ -28,7 +28,10 @@ pub struct Session<B: Backend, N: Node> {
     mems: Arc<Vec<Backing<B>>>,
     scene: Arc<Scene>,
     setup_meta: Meta,
+    /// The setup's commands (uploads, pre-filters; none when streamed: frames set up then).
     pub setup_records: Vec<CommandRecord>,
+    /// Host clock of the executor when setup began (allocations included), and its wall time.
+    pub setup_started_ns: u64,
     pub setup_wall_ns: u64,
     twins: Twins<B>,
     /// Frames submitted and not yet taken, oldest first.
@@ -122,6 +125,7 @@ impl<B: Backend, N: Node> Session<B, N> {
         scene: Arc<Scene>,
         progress: &dyn Fn(usize, usize),
     ) -> Result<Self, RunError> {
+        let setup_started_ns = exec.now_ns();
         let t0 = Instant::now();
         let mut mems = Vec::with_capacity(plan.resources.len());
         for r in &plan.resources {
@@ -188,6 +192,7 @@ impl<B: Backend, N: Node> Session<B, N> {
             scene,
             setup_meta,
             setup_records,
+            setup_started_ns,
             setup_wall_ns: t0.elapsed().as_nanos() as u64,
             twins: Twins::Untried,
             flights: VecDeque::new(),

@@ -135,6 +135,7 @@ impl Builder<'_> {
         self.instances.push(Instance {
             label,
             kind: InstanceKind::Node(idx.index()),
+            node_kind: node.kind(),
             part,
             placement,
             inputs,

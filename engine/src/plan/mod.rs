@@ -126,6 +126,8 @@ pub struct Instance {
     /// `name` for whole nodes, `name[part]` for per-part ones, `stage[...]` for transfers.
     pub label: String,
     pub kind: InstanceKind,
+    /// The node's kind as written in RON (`Composite`), or `Stage` for a transfer.
+    pub node_kind: &'static str,
     pub part: Option<usize>,
     pub placement: Placement,
     pub inputs: Vec<Vec<ResourceId>>,

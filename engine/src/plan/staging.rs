@@ -83,6 +83,7 @@ impl Builder<'_> {
         self.instances.push(Instance {
             label: inst_label,
             kind: InstanceKind::Stage,
+            node_kind: "Stage",
             part: None,
             placement: runs_on,
             inputs: vec![vec![src]],

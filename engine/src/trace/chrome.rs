@@ -6,12 +6,18 @@ use std::collections::HashMap;
 
 use serde_json::{Value, json};
 
+use std::collections::HashSet;
+
+use super::Phase;
 use super::clock::{ALIGNMENT_METHOD, DeviceClock};
 use super::events::{DependencyKind, QueueId, TraceEvent, kernel_name};
 use crate::device::{DeviceId, Queue};
 
 const HOST_PID: u64 = 1;
+/// The host's thread of setup and frame spans.
 const FRAMES_TID: u64 = 1;
+/// Device `d`'s thread of program builds is this plus `d` (queues take 2, 3, ...).
+const BUILDS_TID: u64 = 1 << 20;
 
 fn pid_of(q: Queue) -> u64 {
     match q {
@@ -33,16 +39,18 @@ fn meta(name: &str, pid: u64, tid: Option<u64>, args: Value) -> Value {
     e
 }
 
-/// Chrome trace-event JSON from typed events; the inverse view of [`Trace::push_records`].
+/// Chrome trace-event JSON from typed events; the inverse view of
+/// [`Trace::push_records`](super::Trace::push_records).
 pub fn chrome_json(events: &[TraceEvent]) -> Value {
     let mut out: Vec<Value> = Vec::new();
     let mut other = serde_json::Map::new();
     let mut offsets: Vec<Value> = Vec::new();
     // Chrome thread ids are global: the frames thread is 1, queue k is k + 2.
     let mut queues: HashMap<QueueId, (u64, u64, Queue)> = HashMap::new();
-    let mut instances: HashMap<usize, (&str, &str)> = HashMap::new();
-    let mut commands: HashMap<(u64, usize), (u64, u64, f64)> = HashMap::new();
-    let mut frame_offsets: HashMap<(u64, DeviceId), i64> = HashMap::new();
+    let mut instances: HashMap<usize, (&str, &str, &str)> = HashMap::new();
+    let mut commands: HashMap<(Phase, u64, usize), (u64, u64, f64)> = HashMap::new();
+    let mut frame_offsets: HashMap<(Phase, u64, DeviceId), i64> = HashMap::new();
+    let mut build_threads: HashSet<DeviceId> = HashSet::new();
     let mut next_flow = 0u64;
 
     out.push(meta(
@@ -121,9 +129,54 @@ pub fn chrome_json(events: &[TraceEvent]) -> Value {
                 ));
             }
             TraceEvent::Instance {
-                id, label, node, ..
+                id,
+                label,
+                node,
+                kind,
+                ..
             } => {
-                instances.insert(*id, (label.as_str(), node.as_str()));
+                instances.insert(*id, (label.as_str(), node.as_str(), kind.as_str()));
+            }
+            TraceEvent::Setup {
+                setup,
+                start_ns,
+                wall_ns,
+                commands,
+            } => out.push(json!({
+                "ph": "X", "cat": "setup",
+                "name": if *setup == 0 { "setup".to_string() } else { format!("setup {setup}") },
+                "pid": HOST_PID, "tid": FRAMES_TID, "ts": us(*start_ns), "dur": us(*wall_ns),
+                "args": {"setup": setup, "commands": commands, "wall_ns": wall_ns},
+            })),
+            TraceEvent::Build {
+                device,
+                program,
+                options,
+                start_ns,
+                wall_ns,
+                log,
+            } => {
+                let (pid, tid) = (2 + device.0 as u64, BUILDS_TID + device.0 as u64);
+                if build_threads.insert(*device) {
+                    out.push(meta(
+                        "thread_name",
+                        pid,
+                        Some(tid),
+                        json!({"name": "builds"}),
+                    ));
+                    out.push(meta(
+                        "thread_sort_index",
+                        pid,
+                        Some(tid),
+                        json!({"sort_index": tid}),
+                    ));
+                }
+                out.push(json!({
+                    "ph": "X", "cat": "build", "name": format!("build {program}"),
+                    "pid": pid, "tid": tid, "ts": us(*start_ns), "dur": us(*wall_ns),
+                    "args": {"program": program, "options": options, "wall_ns": wall_ns,
+                        "log": log},
+                }));
             }
             TraceEvent::Frame {
                 frame,
@@ -136,10 +189,11 @@ pub fn chrome_json(events: &[TraceEvent]) -> Value {
                 "args": {"frame": frame, "commands": commands, "wall_ns": wall_ns},
             })),
             TraceEvent::ClockOffset(o) => {
-                frame_offsets.insert((o.frame, o.device), o.offset_ns);
+                frame_offsets.insert((o.phase, o.frame, o.device), o.offset_ns);
                 offsets.push(json!(o));
             }
             TraceEvent::Command {
+                phase,
                 frame,
                 step,
                 instance,
@@ -153,7 +207,8 @@ pub fn chrome_json(events: &[TraceEvent]) -> Value {
                 device,
             } => {
                 let (pid, tid, q) = queues.get(queue).copied().unwrap_or((0, 0, Queue::Host));
-                let (label, node) = instances.get(instance).copied().unwrap_or(("?", "?"));
+                let (label, node, kind) =
+                    instances.get(instance).copied().unwrap_or(("?", "?", "?"));
                 let kernel = kernel_name(what);
                 let cat = match (pid, kernel) {
                     (HOST_PID, _) => "host",
@@ -161,10 +216,17 @@ pub fn chrome_json(events: &[TraceEvent]) -> Value {
                     (_, None) => "transfer",
                 };
                 let mut args = json!({
-                    "frame": frame, "step": step, "instance": instance, "node": node,
+                    "step": step, "instance": instance, "node": node, "kind": kind,
                     "what": what, "bytes": bytes,
                     "host_enqueue_ns": host_enqueue_ns, "host_done_ns": host_done_ns,
                 });
+                match phase {
+                    Phase::Frame => args["frame"] = json!(frame),
+                    Phase::Setup => {
+                        args["phase"] = json!("setup");
+                        args["setup"] = json!(frame);
+                    }
+                }
                 if let Some(k) = kernel {
                     args["kernel"] = json!(k);
                 }
@@ -174,14 +236,14 @@ pub fn chrome_json(events: &[TraceEvent]) -> Value {
                     args["start_ns"] = json!(t.start_ns);
                     args["end_ns"] = json!(t.end_ns);
                     if let Queue::Device(d, _) = q {
-                        if let Some(o) = frame_offsets.get(&(*frame, d)) {
+                        if let Some(o) = frame_offsets.get(&(*phase, *frame, d)) {
                             args["clock_offset_ns"] = json!(o);
                         }
                     }
                 }
                 let ts = us(*start_ns);
                 let dur = us(end_ns - start_ns);
-                commands.insert((*frame, *step), (pid, tid, ts + dur / 2.0));
+                commands.insert((*phase, *frame, *step), (pid, tid, ts + dur / 2.0));
                 out.push(json!({
                     "ph": "X", "cat": cat, "name": label, "pid": pid, "tid": tid,
                     "ts": ts, "dur": dur, "args": args,
@@ -194,6 +256,7 @@ pub fn chrome_json(events: &[TraceEvent]) -> Value {
     // slice, where Perfetto binds it unambiguously even to back-to-back slices.
     for e in events {
         let TraceEvent::Dependency {
+            phase,
             frame,
             from_step,
             to_step,
@@ -203,8 +266,8 @@ pub fn chrome_json(events: &[TraceEvent]) -> Value {
             continue;
         };
         let (Some(&(fp, ft, fts)), Some(&(tp, tt, tts))) = (
-            commands.get(&(*frame, *from_step)),
-            commands.get(&(*frame, *to_step)),
+            commands.get(&(*phase, *frame, *from_step)),
+            commands.get(&(*phase, *frame, *to_step)),
         ) else {
             continue;
         };

@@ -3,6 +3,7 @@
 
 use serde::Serialize;
 
+use super::Phase;
 #[cfg(test)]
 use crate::backend::DeviceTiming;
 use crate::device::{DeviceId, Queue};
@@ -46,6 +47,8 @@ impl DeviceClock {
 /// looser bound.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 pub struct ClockOffset {
+    pub phase: Phase,
+    /// The frame's number, or the setup's.
     pub frame: u64,
     pub device: DeviceId,
     pub offset_ns: i64,
@@ -61,7 +64,8 @@ pub const ALIGNMENT_METHOD: &str = "per frame and device, offset = max over comm
 during the enqueue call the host stamped just before; error bound = min(host_done_ns - end_ns) \
 - offset, since the host sees completion after `end`";
 
-pub fn clock_offsets(frame: u64, records: &[CommandRecord]) -> Vec<ClockOffset> {
+/// Each device's clock offset in one frame or setup (see [`ClockOffset`]).
+pub fn clock_offsets(phase: Phase, frame: u64, records: &[CommandRecord]) -> Vec<ClockOffset> {
     let mut by_device: Vec<(DeviceId, i128, i128, usize)> = Vec::new();
     for r in records {
         let (Queue::Device(d, _), Some(t)) = (r.queue, r.device) else {
@@ -82,6 +86,7 @@ pub fn clock_offsets(frame: u64, records: &[CommandRecord]) -> Vec<ClockOffset> 
     by_device
         .into_iter()
         .map(|(device, lower, upper, samples)| ClockOffset {
+            phase,
             frame,
             device,
             offset_ns: lower.clamp(i64::MIN as i128, i64::MAX as i128) as i64,
@@ -147,7 +152,7 @@ mod tests {
         let q = Queue::Device(DeviceId(0), Lane::Compute(0));
         let a = rec(0, q, (100, 170), Some((10_108, 10_150)));
         let b = rec(1, q, (200, 264), Some((10_212, 10_260)));
-        let o = clock_offsets(0, &[a, b.clone()]);
+        let o = clock_offsets(Phase::Frame, 0, &[a, b.clone()]);
         assert_eq!(o.len(), 1);
         assert_eq!(o[0].offset_ns, -10_000 - 3, "the tightest lower bound");
         assert_eq!(o[0].error_bound_ns, Some(4 + 3));

@@ -5,12 +5,12 @@
 use serde::Serialize;
 use serde_json::Value;
 
-use super::TraceError;
 use super::chrome::chrome_json;
 use super::clock::{ClockOffset, DeviceClock, clock_offsets, host_span};
+use super::{Phase, TraceError};
 use crate::backend::{Backend, DeviceTiming};
 use crate::device::{ContextId, DeviceId, Lane, Placement, Queue};
-use crate::exec::{CommandRecord, Frame, Session};
+use crate::exec::{CommandRecord, Executor, Frame, Session};
 use crate::node::Node;
 use crate::plan::Plan;
 use crate::schedule::Wait;
@@ -28,6 +28,7 @@ pub enum DependencyKind {
     Host,
 }
 
+/// A trace event. Descriptions (`Begin`, `Device`, `Queue`, `Instance`) come before the events
 /// that refer to them by id.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 #[serde(tag = "event", rename_all = "snake_case")]
@@ -57,8 +58,29 @@ pub enum TraceEvent {
         label: String,
         /// The label without part indices: `march[2]` -> `march`.
         node: String,
+        /// The node's kind as written in RON (`RayMarch`), `Stage` for a transfer.
+        kind: String,
         part: Option<usize>,
         placement: Placement,
+    },
+    /// A session's setup (allocations, uploads, pre-filters), host clock. Its commands carry
+    /// `phase: Setup` and `frame: setup`.
+    Setup {
+        setup: u64,
+        start_ns: u64,
+        wall_ns: u64,
+        commands: usize,
+    },
+    /// A program the backend built (compiled) for a device, host clock: kernel builds are setup
+    /// work, though a kernel is built when it first runs.
+    Build {
+        device: DeviceId,
+        program: String,
+        options: String,
+        start_ns: u64,
+        wall_ns: u64,
+        /// The compiler's log (its warnings); empty when it said nothing.
+        log: String,
     },
     /// A frame, host clock.
     Frame {
@@ -72,6 +94,8 @@ pub enum TraceEvent {
     /// device's profiling timestamps plus the frame's offset, or the host span for host
     /// commands and commands without device timing.
     Command {
+        phase: Phase,
+        /// The frame's number, or the setup's (`phase: Setup`).
         frame: u64,
         step: usize,
         instance: usize,
@@ -87,6 +111,7 @@ pub enum TraceEvent {
     },
     /// Step `to_step` waited for `from_step` on another queue.
     Dependency {
+        phase: Phase,
         frame: u64,
         from_step: usize,
         to_step: usize,
@@ -133,13 +158,49 @@ pub(super) fn queue_name(q: Queue) -> String {
     }
 }
 
-/// Typed events of the frames pushed so far, for one plan.
+/// One frame's records and host wall time (or a session's setup's), as [`Trace::push_setup`]
+/// and [`profile`](super::profile) read them.
+#[derive(Clone, Copy, Debug)]
+pub struct FrameRecords<'a> {
+    pub records: &'a [CommandRecord],
+    pub wall_ns: u64,
+    /// Host clock at the frame's start: frames in flight together overlap in wall time,
+    /// which the profile counts once.
+    pub started_ns: u64,
+}
+
+impl<'a> From<&'a Frame> for FrameRecords<'a> {
+    fn from(f: &'a Frame) -> Self {
+        FrameRecords {
+            records: &f.records,
+            wall_ns: f.wall_ns,
+            started_ns: f.started_ns,
+        }
+    }
+}
+
+impl<'a> FrameRecords<'a> {
+    /// A session's setup: its commands (none when streamed: frames set up then), start and
+    /// wall time, allocations included.
+    pub fn setup_of<B: Backend, N: Node>(session: &'a Session<B, N>) -> FrameRecords<'a> {
+        FrameRecords {
+            records: &session.setup_records,
+            wall_ns: session.setup_wall_ns,
+            started_ns: session.setup_started_ns,
+        }
+    }
+}
+
+/// Typed events of the setups, builds and frames pushed so far, for one plan.
 #[derive(Clone, Debug)]
 pub struct Trace {
     events: Vec<TraceEvent>,
     queues: Vec<Queue>,
     instances: usize,
     frames: u64,
+    setups: u64,
+    /// Builds of the executor already pushed (see [`Trace::push_builds`]).
+    builds: usize,
 }
 
 impl Trace {
@@ -153,6 +214,8 @@ impl Trace {
             queues: Vec::new(),
             instances: plan.instances.len(),
             frames: 0,
+            setups: 0,
+            builds: 0,
         };
         t.queue_id(Queue::Host);
         for d in &plan.devices {
@@ -173,6 +236,7 @@ impl Trace {
                 id,
                 label: inst.label.clone(),
                 node: node_name(&inst.label),
+                kind: inst.node_kind.to_string(),
                 part: inst.part,
                 placement: inst.placement,
             });
@@ -180,9 +244,17 @@ impl Trace {
         t
     }
 
-    /// A trace of a session's plan and backend.
+    /// A trace of a session's plan and backend, for its frames.
     pub fn for_session<B: Backend, N: Node>(session: &Session<B, N>) -> Trace {
         Trace::new(session.plan(), session.executor().backend().name())
+    }
+
+    /// A trace of a session that starts with its setup and the programs built so far.
+    pub fn with_setup<B: Backend, N: Node>(session: &Session<B, N>) -> Trace {
+        let mut t = Trace::for_session(session);
+        t.push_setup(FrameRecords::setup_of(session));
+        t.push_builds(session.executor());
+        t
     }
 
     /// The id of queue `q`, describing it first if it is new.
@@ -220,13 +292,50 @@ impl Trace {
             wall_ns,
             commands: records.len(),
         });
-        let offsets = clock_offsets(frame, records);
+        self.push_commands(Phase::Frame, frame, records);
+        frame
+    }
+
+    /// Appends a session's setup (see [`FrameRecords::setup_of`]); returns its number.
+    pub fn push_setup(&mut self, setup: FrameRecords<'_>) -> u64 {
+        let number = self.setups;
+        self.setups += 1;
+        self.events.push(TraceEvent::Setup {
+            setup: number,
+            start_ns: setup.started_ns,
+            wall_ns: setup.wall_ns,
+            commands: setup.records.len(),
+        });
+        self.push_commands(Phase::Setup, number, setup.records);
+        number
+    }
+
+    /// Appends the programs `exec`'s backend has built since the last call.
+    pub fn push_builds<B: Backend>(&mut self, exec: &Executor<B>) {
+        let builds = exec.backend().builds();
+        for b in builds.iter().skip(self.builds) {
+            self.events.push(TraceEvent::Build {
+                device: b.device,
+                program: b.program.to_string(),
+                options: b.options.clone(),
+                start_ns: exec.host_ns(b.started),
+                wall_ns: b.wall_ns,
+                log: b.log.clone(),
+            });
+        }
+        self.builds = self.builds.max(builds.len());
+    }
+
+    /// Clock offsets, commands and dependencies of one setup or frame.
+    fn push_commands(&mut self, phase: Phase, frame: u64, records: &[CommandRecord]) {
+        let offsets = clock_offsets(phase, frame, records);
         self.events
             .extend(offsets.iter().copied().map(TraceEvent::ClockOffset));
         for r in records {
             let queue = self.queue_id(r.queue);
             let (start_ns, end_ns) = host_span(r, &offsets);
             self.events.push(TraceEvent::Command {
+                phase,
                 frame,
                 step: r.step,
                 instance: r.instance,
@@ -247,6 +356,7 @@ impl Trace {
                     Wait::Host(_) => DependencyKind::Host,
                 };
                 self.events.push(TraceEvent::Dependency {
+                    phase,
                     frame,
                     from_step: w.step(),
                     to_step: r.step,
@@ -254,7 +364,6 @@ impl Trace {
                 });
             }
         }
-        frame
     }
 
     pub fn events(&self) -> &[TraceEvent] {

@@ -2,6 +2,7 @@
 
 use serde_json::{Value, json};
 
+/// Process ids of part `k` of a merged trace start here.
 const MERGE_PID_STRIDE: u64 = 1000;
 
 /// Merges Chrome traces of several processes (for example MPI ranks) into one: part `k`'s

@@ -6,7 +6,9 @@
 //! trace repeats no labels. [`Trace::to_chrome_json`] writes the Chrome trace-event format,
 //! which Perfetto (ui.perfetto.dev) and chrome://tracing open: one process per device plus one
 //! for the host, one thread per command queue, one complete event per command, flow arrows for
-//! cross-queue waits, and a span per frame.
+//! cross-queue waits, and a span per frame. A session's setup (its uploads and pre-filters,
+//! [`Trace::push_setup`]) and the programs the backend built ([`Trace::push_builds`]) go in the
+//! same layout, before the frames.
 //!
 //! [`profile`] sums the same records per node and device, for a table of where frame time goes.
 //!
@@ -21,9 +23,19 @@ mod profile;
 
 pub use chrome::chrome_json;
 pub use clock::{ALIGNMENT_METHOD, ClockOffset, DeviceClock, clock_offsets};
-pub use events::{DependencyKind, QueueId, Trace, TraceEvent, kernel_name, node_name};
+pub use events::{
+    DependencyKind, FrameRecords, QueueId, Trace, TraceEvent, kernel_name, node_name,
+};
 pub use merge::merge_chrome;
-pub use profile::{DeviceProfile, FrameRecords, Profile, ProfileRow, profile};
+pub use profile::{DeviceProfile, Profile, ProfileRow, SetupProfile, profile};
+
+/// What a command ran for: a session's setup (once, or every frame when streamed, then as part
+/// of the frame) or a frame.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize)]
+pub enum Phase {
+    Setup,
+    Frame,
+}
 
 /// Why a trace could not be encoded.
 #[derive(Debug, thiserror::Error)]

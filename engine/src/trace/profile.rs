@@ -1,35 +1,18 @@
 //! Where frame time goes: command durations summed per node and device, busy time per device,
-//! and the critical path through the dependencies.
+//! and the critical path through the dependencies; and, with [`Profile::with_setup`], where
+//! the setup's time went.
 
 use std::collections::HashMap;
 use std::fmt;
 
 use serde::Serialize;
 
+use super::Phase;
 use super::clock::{clock_offsets, host_span};
-use super::events::node_name;
+use super::events::{FrameRecords, node_name};
 use crate::device::{Placement, Queue};
-use crate::exec::{CommandRecord, Frame};
+use crate::exec::CommandRecord;
 use crate::plan::Plan;
-
-#[derive(Clone, Copy, Debug)]
-pub struct FrameRecords<'a> {
-    pub records: &'a [CommandRecord],
-    pub wall_ns: u64,
-    /// Host clock at the frame's start: frames in flight together overlap in wall time,
-    /// which the profile counts once.
-    pub started_ns: u64,
-}
-
-impl<'a> From<&'a Frame> for FrameRecords<'a> {
-    fn from(f: &'a Frame) -> Self {
-        FrameRecords {
-            records: &f.records,
-            wall_ns: f.wall_ns,
-            started_ns: f.started_ns,
-        }
-    }
-}
 
 /// One node on one device.
 #[derive(Clone, Debug, Serialize)]
@@ -73,6 +56,18 @@ pub struct Profile {
     pub critical_path_ns: f64,
     /// The instance labels along the longest frame's critical path.
     pub critical_path: Vec<String>,
+    /// The session's setup, when given (see [`Profile::with_setup`]).
+    pub setup: Option<SetupProfile>,
+}
+
+/// Where the setup's time went (uploads, pre-filters), per node and device.
+#[derive(Clone, Debug, Serialize)]
+pub struct SetupProfile {
+    /// Host wall time of the setup, allocations included.
+    pub wall_ns: u64,
+    pub commands: usize,
+    /// As [`Profile::rows`], over the setup's commands.
+    pub rows: Vec<ProfileRow>,
 }
 
 fn device_label(plan: &Plan, p: Placement) -> String {
@@ -149,32 +144,14 @@ pub fn profile(plan: &Plan, frames: &[FrameRecords<'_>]) -> Profile {
     let mut walls = Vec::with_capacity(frames.len());
     for (k, f) in frames.iter().enumerate() {
         walls.push((f.started_ns, f.started_ns + f.wall_ns));
-        let offsets = clock_offsets(k as u64, f.records);
-        let mut durations = Vec::with_capacity(f.records.len());
-        for r in f.records {
-            let (s, e) = host_span(r, &offsets);
-            let placement = r.queue.placement();
-            spans.entry(placement).or_default().push((s, e));
-            durations.push(e - s);
-            let node = node_name(&r.label);
-            match rows
-                .iter_mut()
-                .find(|row| row.placement == placement && row.node == node)
-            {
-                Some(row) => {
-                    row.commands += 1;
-                    row.time_ns += e - s;
-                }
-                None => rows.push(ProfileRow {
-                    device: device_label(plan, placement),
-                    placement,
-                    node,
-                    commands: 1,
-                    time_ns: e - s,
-                    share: 0.0,
-                }),
-            }
-        }
+        let durations = add_rows(
+            plan,
+            &mut rows,
+            &mut spans,
+            Phase::Frame,
+            k as u64,
+            f.records,
+        );
         let (length, path) = critical_path(f.records, &durations);
         paths_ns += length;
         if length >= longest.0 {
@@ -188,35 +165,23 @@ pub fn profile(plan: &Plan, frames: &[FrameRecords<'_>]) -> Profile {
         }
     }
     let wall_ns = union_ns(walls);
-    // Host first, then devices in id order; within a device, first appearance.
-    rows.sort_by_key(|r| r.placement);
-    let mut devices: Vec<DeviceProfile> = Vec::new();
-    let mut placements: Vec<Placement> = spans.keys().copied().collect();
-    placements.sort();
-    for p in placements {
-        let mine: Vec<&mut ProfileRow> = rows.iter_mut().filter(|r| r.placement == p).collect();
-        let work_ns: u64 = mine.iter().map(|r| r.time_ns).sum();
-        let n = mine.len();
-        for r in mine {
-            r.share = if work_ns > 0 {
-                r.time_ns as f64 / work_ns as f64
-            } else {
-                1.0 / n as f64
-            };
-        }
-        let busy_ns = union_ns(spans.remove(&p).unwrap_or_default());
-        devices.push(DeviceProfile {
-            device: device_label(plan, p),
-            placement: p,
-            work_ns,
-            busy_ns,
-            busy_fraction: if wall_ns > 0 {
-                busy_ns as f64 / wall_ns as f64
-            } else {
-                0.0
-            },
-        });
-    }
+    let devices = share_rows(&mut rows)
+        .into_iter()
+        .map(|(p, work_ns)| {
+            let busy_ns = union_ns(spans.remove(&p).unwrap_or_default());
+            DeviceProfile {
+                device: device_label(plan, p),
+                placement: p,
+                work_ns,
+                busy_ns,
+                busy_fraction: if wall_ns > 0 {
+                    busy_ns as f64 / wall_ns as f64
+                } else {
+                    0.0
+                },
+            }
+        })
+        .collect();
     Profile {
         frames: frames.len(),
         wall_ns,
@@ -228,7 +193,93 @@ pub fn profile(plan: &Plan, frames: &[FrameRecords<'_>]) -> Profile {
             paths_ns as f64 / frames.len() as f64
         },
         critical_path: longest.1,
+        setup: None,
     }
+}
+
+impl Profile {
+    /// The profile with the session's setup (see [`FrameRecords::setup_of`]).
+    pub fn with_setup(mut self, plan: &Plan, setup: FrameRecords<'_>) -> Profile {
+        let mut rows = Vec::new();
+        add_rows(
+            plan,
+            &mut rows,
+            &mut HashMap::new(),
+            Phase::Setup,
+            0,
+            setup.records,
+        );
+        share_rows(&mut rows);
+        self.setup = Some(SetupProfile {
+            wall_ns: setup.wall_ns,
+            commands: setup.records.len(),
+            rows,
+        });
+        self
+    }
+}
+
+/// Adds each of one frame's (or setup's) records to its node's row on its device and its span
+/// to `spans`; returns the records' durations.
+fn add_rows(
+    plan: &Plan,
+    rows: &mut Vec<ProfileRow>,
+    spans: &mut HashMap<Placement, Vec<(u64, u64)>>,
+    phase: Phase,
+    frame: u64,
+    records: &[CommandRecord],
+) -> Vec<u64> {
+    let offsets = clock_offsets(phase, frame, records);
+    let mut durations = Vec::with_capacity(records.len());
+    for r in records {
+        let (s, e) = host_span(r, &offsets);
+        let placement = r.queue.placement();
+        spans.entry(placement).or_default().push((s, e));
+        durations.push(e - s);
+        let node = node_name(&r.label);
+        match rows
+            .iter_mut()
+            .find(|row| row.placement == placement && row.node == node)
+        {
+            Some(row) => {
+                row.commands += 1;
+                row.time_ns += e - s;
+            }
+            None => rows.push(ProfileRow {
+                device: device_label(plan, placement),
+                placement,
+                node,
+                commands: 1,
+                time_ns: e - s,
+                share: 0.0,
+            }),
+        }
+    }
+    durations
+}
+
+/// Orders the rows host first, then devices in id order (within a device, first appearance),
+/// and sets each row's share of its device's time; returns each placement's summed time.
+fn share_rows(rows: &mut [ProfileRow]) -> Vec<(Placement, u64)> {
+    rows.sort_by_key(|r| r.placement);
+    let mut placements: Vec<Placement> = rows.iter().map(|r| r.placement).collect();
+    placements.dedup();
+    placements
+        .into_iter()
+        .map(|p| {
+            let mine: Vec<&mut ProfileRow> = rows.iter_mut().filter(|r| r.placement == p).collect();
+            let work_ns: u64 = mine.iter().map(|r| r.time_ns).sum();
+            let n = mine.len();
+            for r in mine {
+                r.share = if work_ns > 0 {
+                    r.time_ns as f64 / work_ns as f64
+                } else {
+                    1.0 / n as f64
+                };
+            }
+            (p, work_ns)
+        })
+        .collect()
 }
 
 impl fmt::Display for Profile {
@@ -273,7 +324,33 @@ impl fmt::Display for Profile {
                 d.busy_fraction * 100.0
             )?;
         }
-        write!(f, "  critical path: {}", self.critical_path.join(" -> "))
+        write!(f, "  critical path: {}", self.critical_path.join(" -> "))?;
+        if let Some(s) = &self.setup {
+            let ms = |ns: u64| ns as f64 / 1e6;
+            write!(
+                f,
+                "\nsetup: {:.3} ms, {} command(s)\n  {:<8} {:<36} {:>8} {:>12} {:>7}",
+                ms(s.wall_ns),
+                s.commands,
+                "device",
+                "node",
+                "commands",
+                "ms",
+                "share"
+            )?;
+            for r in &s.rows {
+                write!(
+                    f,
+                    "\n  {:<8} {:<36} {:>8} {:>12.3} {:>6.1}%",
+                    r.device,
+                    r.node,
+                    r.commands,
+                    ms(r.time_ns),
+                    r.share * 100.0
+                )?;
+            }
+        }
+        Ok(())
     }
 }
 
