@@ -288,14 +288,14 @@ pub fn select_devices(
 pub fn open_opencl(
     keep: &dyn Fn(&DeviceInfo) -> bool,
 ) -> Result<Executor<OpenClBackend>, DrrError> {
-    // A mistyped DRR_FAULT or DRR_COMPUTE_QUEUES is bad input, not a missing OpenCL runtime.
-    if let Ok(text) = std::env::var(drr_engine::backend::opencl::FAULT_ENV) {
-        drr_engine::backend::opencl::InjectedFault::parse_list(&text).map_err(DrrError::Invalid)?;
-    }
-    drr_engine::backend::opencl::compute_queues_setting().map_err(DrrError::Invalid)?;
+    use drr_engine::backend::opencl::OpenError;
     OpenClBackend::open(keep)
         .map(Executor::new)
-        .map_err(|e| DrrError::Devices(e.to_string()))
+        .map_err(|e| match e {
+            // A mistyped DRR_FAULT is bad input, not a missing OpenCL runtime.
+            OpenError::Fault(message) => DrrError::Invalid(message),
+            OpenError::Backend(e) => DrrError::Devices(e.to_string()),
+        })
 }
 
 /// A simulated workstation for tests and examples: CPU reference kernels, virtual clock.

@@ -361,6 +361,27 @@ fn graph_parameter_ranges() {
     }
 }
 
+#[test]
+fn graph_placement_compute_queues_are_checked() {
+    let text = |n: &str| {
+        format!(
+            "(\n  version: 1,\n  placement: (compute_queues: {n}),\n  nodes: {{ \"n\": RayMarch() }},\n  edges: [],\n)"
+        )
+    };
+    let (all, message) = problems(&text("7"));
+    let p = find(
+        &all,
+        &message,
+        "placement.compute_queues: 7 is not a number of compute queues from 1 to 4",
+    );
+    at(p, 3, 15);
+    let (all, message) = problems(&text("0"));
+    find(&all, &message, "placement.compute_queues: 0 is not");
+    // Not a count at all: ron's own message, with its position.
+    let (all, message) = problems(&text("-1"));
+    assert!(all.iter().all(|p| p.pos.is_some()), "{message}");
+}
+
 fn drr(dir: &Path, args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_drr"))
         .current_dir(dir)

@@ -359,11 +359,13 @@ fn drr_fault_reaches_the_command_line() {
     let (code, err, _) = drr_render(d, &typo, "typo.npy");
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("unknown key `kernal`"), "{err}");
-    let (code, err, _) = drr_render(d, &[("DRR_COMPUTE_QUEUES", "7")], "queues.npy");
+    assert!(!d.join("typo.npy").exists());
+    // A fault on a device that was not opened is bad input too.
+    let absent = [("POCL_DEVICES", "pthread"), ("DRR_FAULT", "device=1,lost")];
+    let (code, err, _) = drr_render(d, &absent, "absent.npy");
     assert_eq!(code, 2, "{err}");
     assert!(
-        err.contains("DRR_COMPUTE_QUEUES=\"7\": expected a number of compute queues from 1 to 4"),
+        err.contains("DRR_FAULT: device 1 does not exist (1 opened)"),
         "{err}"
     );
-    assert!(!d.join("queues.npy").exists());
 }

@@ -1,7 +1,7 @@
 //! Placement invariance on real OpenCL: one PoCL device, two (`POCL_DEVICES="pthread pthread"`),
 //! two with limited memory (`POCL_MEMORY_LIMIT=1` with a small brick budget, forcing the
 //! streamed path), two with one thread each (`POCL_MAX_PTHREAD_COUNT=1`), and two with two
-//! compute queues each (`DRR_COMPUTE_QUEUES=2`, several bricks a device): every run renders
+//! compute queues each (`placement: (compute_queues: 2)`, several bricks a device): every run renders
 //! the image of one device holding one brick, within 4 n ulp of the image maximum for n bricks
 //! (summation order; see tests/decomposition.rs). Each run is its own process, as PoCL reads the
 //! environment once.
@@ -21,6 +21,18 @@ fn graph(dir: &Path, name: &str, decompose: &str) -> String {
     let p = dir.join(name);
     std::fs::write(&p, text).unwrap();
     p.display().to_string()
+}
+
+/// As `graph`, with two compute queues per device.
+fn graph_two_queues(dir: &Path, name: &str, decompose: &str) -> String {
+    let p = graph(dir, name, decompose);
+    let text = std::fs::read_to_string(&p).unwrap().replacen(
+        "(version: 1,",
+        "(version: 1, placement: (compute_queues: 2),",
+        1,
+    );
+    std::fs::write(&p, text).unwrap();
+    p
 }
 
 fn read_npy(path: &Path) -> Vec<f32> {
@@ -78,7 +90,8 @@ fn every_pocl_device_mix_renders_the_same_image() {
     let auto = graph(d, "auto.ron", "policy: Auto");
     // 0.03% of a 1 GiB limit: 322 kB per device, 644 kB together, less than the 786 kB volume.
     let tight = graph(d, "tight.ron", "policy: Auto, memory_fraction: 0.0003");
-    let three = graph(d, "three.ron", "policy: Auto, bricks_per_device: 3");
+    let three = graph_two_queues(d, "three.ron", "policy: Auto, bricks_per_device: 3");
+    let tight_two = graph_two_queues(d, "tight2.ron", "policy: Auto, memory_fraction: 0.0003");
     let (base, _) = run(d, &[("POCL_DEVICES", "pthread")], &one, "base.npy");
     if base.is_empty() {
         eprintln!("skipped (DRR_SKIP_OPENCL=1): no OpenCL platform");
@@ -111,10 +124,7 @@ fn every_pocl_device_mix_renders_the_same_image() {
         ),
         (
             "two devices, three bricks each on two compute queues",
-            &[
-                ("POCL_DEVICES", "pthread pthread"),
-                ("DRR_COMPUTE_QUEUES", "2"),
-            ],
+            &[("POCL_DEVICES", "pthread pthread")],
             &three,
         ),
         (
@@ -122,9 +132,8 @@ fn every_pocl_device_mix_renders_the_same_image() {
             &[
                 ("POCL_DEVICES", "pthread pthread"),
                 ("POCL_MEMORY_LIMIT", "1"),
-                ("DRR_COMPUTE_QUEUES", "2"),
             ],
-            &tight,
+            &tight_two,
         ),
     ];
     for (i, (what, env, g)) in cases.iter().enumerate() {
@@ -141,6 +150,10 @@ fn every_pocl_device_mix_renders_the_same_image() {
             // Every device's second part marches on its second queue.
             assert!(
                 stdout.contains("on cpu0 q1") && stdout.contains("on cpu1 q1"),
+                "{what}: {stdout}"
+            );
+            assert!(
+                stdout.contains("compute queues: 2 per device (placement)"),
                 "{what}: {stdout}"
             );
         }

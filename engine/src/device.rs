@@ -88,6 +88,10 @@ impl Placement {
     }
 }
 
+/// The most compute queues a plan gives one device (see
+/// [`PlacementSpec::compute_queues`](crate::graph::PlacementSpec::compute_queues)).
+pub const MAX_COMPUTE_QUEUES: u8 = 4;
+
 /// Each device has in-order compute queues (`DeviceInfo::compute_queues`, numbered from 0)
 /// and an in-order transfer queue, so uploads and downloads overlap with kernels.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]

@@ -207,6 +207,34 @@ impl SourceMap {
         self.section(field).map(|k| self.toks[k - 3].1)
     }
 
+    /// Position of `field:` directly inside top-level field `section`'s value, e.g.
+    /// `compute_queues` in `placement: (compute_queues: 9)`; else of `section` itself.
+    pub fn section_field(&self, section: &str, field: &str) -> Option<Position> {
+        let mut k = self.section(section)?;
+        // `placement: PlacementSpec(...)`: the bracket comes after the struct's name.
+        if self.toks.get(k).map(|t| &t.0) == Some(&Tok::Punct('(')) {
+            k += 1;
+        }
+        let mut depth = 0i32;
+        while let Some((t, pos)) = self.toks.get(k) {
+            match t {
+                Tok::Punct('(' | '[' | '{') => depth += 1,
+                Tok::Punct(')' | ']' | '}') if depth == 0 => break,
+                Tok::Punct(')' | ']' | '}') => depth -= 1,
+                Tok::Ident(name)
+                    if depth == 0
+                        && name == field
+                        && self.toks.get(k + 1).map(|t| &t.0) == Some(&Tok::Punct(':')) =>
+                {
+                    return Some(*pos);
+                }
+                _ => {}
+            }
+            k += 1;
+        }
+        self.field(section)
+    }
+
     /// Keys of the `nodes: { "name": ... }` map, with positions, in file order.
     fn node_keys(&self) -> Vec<(usize, String, Position)> {
         let Some(start) = self.section("nodes") else {
@@ -310,6 +338,20 @@ mod tests {
         );
         assert_eq!(m.edge(1).unwrap().1, Position { line: 9, col: 38 });
         assert_eq!(m.edge(2), None);
+    }
+
+    #[test]
+    fn finds_a_field_of_a_section() {
+        let text = "(version: 1,\n placement: (devices: [Kind(Gpu)], compute_queues: 9),\n)";
+        let m = SourceMap::new(text);
+        let at = |line, col| Some(Position { line, col });
+        assert_eq!(m.section_field("placement", "compute_queues"), at(2, 36));
+        assert_eq!(m.section_field("placement", "other"), at(2, 2));
+        let named = SourceMap::new("(placement: PlacementSpec(compute_queues: 0))");
+        assert_eq!(
+            named.section_field("placement", "compute_queues"),
+            at(1, 27)
+        );
     }
 
     #[test]

@@ -1,14 +1,14 @@
 //! The OpenCL backend: the only code in drr that touches `opencl3`.
 //!
-//! One context per platform (so devices of one platform share memory and events), two
-//! in-order profiling queues per device (compute and transfer), and programs built once per
-//! device and build options, then cached.
+//! One context per platform (so devices of one platform share memory and events), in-order
+//! profiling queues per device (compute ones, made as the plan asks for them, and a transfer
+//! one), and programs built once per device and build options, then cached.
 
 use std::collections::HashMap;
 use std::ffi::c_void;
 use std::ptr;
-use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, OnceLock};
 
 use opencl3::command_queue::{self as cq, CL_QUEUE_PROFILING_ENABLE, CommandQueue};
 use opencl3::context::Context;
@@ -27,7 +27,7 @@ use opencl3::types::{CL_NON_BLOCKING, cl_event, cl_image_desc, cl_image_format, 
 use parking_lot::Mutex;
 
 use super::{Backend, BackendError, BuildRecord, DeviceArg, DeviceOp, DeviceTiming};
-use crate::device::{ContextId, DeviceId, DeviceInfo, DeviceKind, Lane};
+use crate::device::{ContextId, DeviceId, DeviceInfo, DeviceKind, Lane, MAX_COMPUTE_QUEUES};
 use crate::kernel::{KernelDef, build_options};
 use crate::mem::{ImageFormat, MemDesc};
 
@@ -71,8 +71,9 @@ struct ClDevice {
     base_options: String,
     device: Device,
     context: Arc<Context>,
-    /// `info.compute_queues` of them.
-    compute: Vec<CommandQueue>,
+    /// [`MAX_COMPUTE_QUEUES`] of them: `info.compute_queues` made when opened, the others
+    /// when a plan that asks for more first uses them.
+    compute: Vec<OnceLock<CommandQueue>>,
     transfer: CommandQueue,
     /// Programs by (file, build options); kernels by (file, options, entry).
     programs: Mutex<HashMap<(&'static str, String), Arc<Program>>>,
@@ -95,43 +96,21 @@ pub struct OpenClBackend {
 /// Longest a wait on GPU commands polls before it blocks (see `Backend::wait`).
 const POLL: std::time::Duration = std::time::Duration::from_millis(2);
 
-/// DRR_POLL=0 turns the polling off, to compare (read once).
-fn poll_gpus() -> bool {
-    static POLL_GPUS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *POLL_GPUS.get_or_init(|| std::env::var("DRR_POLL").map_or(true, |v| v != "0"))
-}
+/// Compute queues a device gets unless the plan asks for more (a graph's
+/// `placement: (compute_queues: N)`): one. Two ran the README's sweep 8% slower on an H100
+/// (not profiled; the march there is bound by memory, which two marches at once only share),
+/// and PoCL's devices run every queue's kernels on one thread pool.
+const DEFAULT_COMPUTE_QUEUES: u8 = 1;
 
-/// Compute queues per device: `DRR_COMPUTE_QUEUES=N` (1 to 4) for every device, so that the
-/// marches of a GPU's bricks overlap; unset, GPUs get `GPU_QUEUES` and CPUs 1 (PoCL's devices
-/// run every queue's kernels on one thread pool, so a second queue would only interleave them).
-pub const QUEUES_ENV: &str = "DRR_COMPUTE_QUEUES";
-
-/// `DRR_COMPUTE_QUEUES` read and checked (None when unset).
-pub fn compute_queues_setting() -> Result<Option<u8>, String> {
-    match std::env::var(QUEUES_ENV) {
-        Ok(v) => match v.trim().parse::<u8>() {
-            Ok(n @ 1..=4) => Ok(Some(n)),
-            _ => Err(format!(
-                "{QUEUES_ENV}={v:?}: expected a number of compute queues from 1 to 4"
-            )),
-        },
-        Err(_) => Ok(None),
-    }
-}
-
-/// One: with two, the sweep of the README's "Benchmarks" ran 8% slower on an H100 (not
-/// profiled; the march there is bound by memory, which two marches at once only share).
-const GPU_QUEUES: u8 = 1;
-
-fn compute_queues(kind: DeviceKind) -> Result<u8, BackendError> {
-    let default = if kind == DeviceKind::Gpu {
-        GPU_QUEUES
-    } else {
-        1
-    };
-    Ok(compute_queues_setting()
-        .map_err(BackendError::Other)?
-        .unwrap_or(default))
+/// Why [`OpenClBackend::open`] failed.
+#[derive(Debug, thiserror::Error)]
+pub enum OpenError {
+    /// `DRR_FAULT` does not parse, or names a device that was not opened: bad input.
+    #[error("{0}")]
+    Fault(String),
+    /// No runtime, no device, or a context or queue that could not be made.
+    #[error(transparent)]
+    Backend(#[from] BackendError),
 }
 
 /// The environment variable [`OpenClBackend::open`] reads faults from (see [`InjectedFault`]).
@@ -338,9 +317,9 @@ impl OpenClBackend {
     /// Opens the devices `keep` selects (by their index in [`probe`]'s list); device ids in
     /// the backend are renumbered from 0 in that order. Faults listed in `DRR_FAULT` are
     /// injected (see [`InjectedFault`]).
-    pub fn open(keep: &dyn Fn(&DeviceInfo) -> bool) -> Result<OpenClBackend, BackendError> {
+    pub fn open(keep: &dyn Fn(&DeviceInfo) -> bool) -> Result<OpenClBackend, OpenError> {
         let faults = match std::env::var(FAULT_ENV) {
-            Ok(text) => InjectedFault::parse_list(&text).map_err(BackendError::Other)?,
+            Ok(text) => InjectedFault::parse_list(&text).map_err(OpenError::Fault)?,
             Err(_) => Vec::new(),
         };
         OpenClBackend::open_with_faults(keep, faults)
@@ -350,7 +329,7 @@ impl OpenClBackend {
     pub fn open_with_faults(
         keep: &dyn Fn(&DeviceInfo) -> bool,
         faults: Vec<InjectedFault>,
-    ) -> Result<OpenClBackend, BackendError> {
+    ) -> Result<OpenClBackend, OpenError> {
         let all = probe()?;
         let platforms = opencl3::platform::get_platforms()
             .map_err(|_| BackendError::Other(NO_RUNTIME.into()))?;
@@ -381,15 +360,16 @@ impl OpenClBackend {
             for id in selected {
                 let device = Device::new(id);
                 let mut info = describe(DeviceId(devices.len()), ctx_id, &pname, &device);
-                info.compute_queues = compute_queues(info.kind)?;
+                info.compute_queues = DEFAULT_COMPUTE_QUEUES;
                 let label = info.label();
-                let compute = (0..info.compute_queues)
-                    .map(|_| {
-                        make_queue(&context, &device).map_err(|e| {
-                            BackendError::Other(format!("creating a queue on {label}: {e}"))
-                        })
-                    })
-                    .collect::<Result<Vec<_>, _>>()?;
+                let compute: Vec<OnceLock<CommandQueue>> =
+                    (0..MAX_COMPUTE_QUEUES).map(|_| OnceLock::new()).collect();
+                for q in &compute[..info.compute_queues as usize] {
+                    let made = make_queue(&context, &device).map_err(|e| {
+                        BackendError::Other(format!("creating a queue on {label}: {e}"))
+                    })?;
+                    let _ = q.set(made);
+                }
                 let transfer = make_queue(&context, &device).map_err(|e| {
                     BackendError::Other(format!("creating a queue on {label}: {e}"))
                 })?;
@@ -418,12 +398,12 @@ impl OpenClBackend {
             }
         }
         if devices.is_empty() {
-            return Err(BackendError::Other(
-                "no OpenCL device matched the selection".into(),
-            ));
+            return Err(
+                BackendError::Other("no OpenCL device matched the selection".into()).into(),
+            );
         }
         if let Some(f) = faults.iter().find(|f| f.device >= devices.len()) {
-            return Err(BackendError::Other(format!(
+            return Err(OpenError::Fault(format!(
                 "{FAULT_ENV}: device {} does not exist ({} opened)",
                 f.device,
                 devices.len()
@@ -502,7 +482,12 @@ impl OpenClBackend {
         self.devices
             .iter()
             .filter(|d| d.info.kind != DeviceKind::Cpu)
-            .flat_map(|d| d.compute.iter().chain([&d.transfer]))
+            .flat_map(|d| {
+                d.compute
+                    .iter()
+                    .filter_map(OnceLock::get)
+                    .chain([&d.transfer])
+            })
             .find(|c| c.get() == q)
     }
 
@@ -513,13 +498,28 @@ impl OpenClBackend {
         }
     }
 
-    fn queue(&self, d: DeviceId, lane: Lane) -> &CommandQueue {
+    /// The queue of `lane` on device `d`, made on first use for a compute lane the plan gives
+    /// out beyond the device's default.
+    fn queue(&self, d: DeviceId, lane: Lane) -> Result<&CommandQueue, BackendError> {
         let dev = &self.devices[d.0];
-        match lane {
-            // The schedule only names queues the plan gave out (fewer than compute_queues).
-            Lane::Compute(k) => &dev.compute[k as usize % dev.compute.len()],
-            Lane::Transfer => &dev.transfer,
+        let slot = match lane {
+            Lane::Compute(k) => dev.compute.get(k as usize).ok_or_else(|| {
+                BackendError::Other(format!(
+                    "compute queue {k} of {}: a device has at most {MAX_COMPUTE_QUEUES}",
+                    dev.info.label()
+                ))
+            })?,
+            Lane::Transfer => return Ok(&dev.transfer),
+        };
+        if let Some(q) = slot.get() {
+            return Ok(q);
         }
+        let made = make_queue(&dev.context, &dev.device).map_err(|e| {
+            BackendError::Other(format!("creating a queue on {}: {e}", dev.info.label()))
+        })?;
+        // Only the device's worker enqueues on it; were another to win, its queue serves.
+        let _ = slot.set(made);
+        Ok(slot.get().expect("set just now"))
     }
 
     /// The kernel for `def` built with `defines` on device `d`, built on first use.
@@ -625,7 +625,11 @@ impl OpenClBackend {
             .map(|d| {
                 [
                     count(d.context.reference_count()),
-                    d.compute.iter().map(|q| count(q.reference_count())).sum(),
+                    d.compute
+                        .iter()
+                        .filter_map(OnceLock::get)
+                        .map(|q| count(q.reference_count()))
+                        .sum(),
                     count(d.transfer.reference_count()),
                 ]
             })
@@ -724,7 +728,7 @@ impl Backend for OpenClBackend {
         op: DeviceOp<'_, Self::Mem>,
         wait: &[Self::Event],
     ) -> Result<Self::Event, BackendError> {
-        let q = self.queue(device, lane);
+        let q = self.queue(device, lane)?;
         let dlabel = self.devices[device.0].info.label();
         let w = events(wait);
         let wl = if w.is_empty() {
@@ -915,7 +919,7 @@ impl Backend for OpenClBackend {
     }
 
     fn flush(&self, device: DeviceId, lane: Lane) -> Result<(), BackendError> {
-        self.queue(device, lane)
+        self.queue(device, lane)?
             .flush()
             .map_err(|e| BackendError::Other(format!("flush: {}", cl_error(e))))
     }
@@ -929,9 +933,7 @@ impl Backend for OpenClBackend {
         // H100 traces the host sum of a tile started about 0.2 ms after the tile's download
         // had ended, twice a frame. CPU devices are not polled: that would take a core from
         // the device itself.
-        let queues: Option<Vec<&CommandQueue>> = poll_gpus()
-            .then(|| events.iter().map(|e| self.gpu_queue(e)).collect())
-            .flatten();
+        let queues: Option<Vec<&CommandQueue>> = events.iter().map(|e| self.gpu_queue(e)).collect();
         if let Some(queues) = queues {
             // A command nobody else waits on may not be flushed yet (the blocking wait would);
             // what fails here, the wait below reports.

@@ -8,7 +8,7 @@ use std::sync::Arc;
 use parking_lot::Mutex;
 
 use super::{Backend, BackendError, DeviceArg, DeviceOp, DeviceTiming};
-use crate::device::{ContextId, DeviceId, DeviceInfo, DeviceKind, Lane};
+use crate::device::{ContextId, DeviceId, DeviceInfo, DeviceKind, Lane, MAX_COMPUTE_QUEUES};
 use crate::kernel::CpuArg;
 use crate::mem::{HostBuf, MemDesc};
 
@@ -153,9 +153,10 @@ impl SimBackend {
             })
             .collect();
         let n = specs.len();
+        // A lane for every compute queue a plan may give out (see `MAX_COMPUTE_QUEUES`).
         let clocks = specs
             .iter()
-            .map(|s| vec![0; 1 + s.compute_queues.max(1) as usize])
+            .map(|s| vec![0; 1 + s.compute_queues.max(MAX_COMPUTE_QUEUES) as usize])
             .collect();
         SimBackend {
             specs,

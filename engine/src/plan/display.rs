@@ -53,6 +53,9 @@ impl fmt::Display for Plan {
         if let Some(why) = &self.fallback {
             writeln!(f, "  fallback: {why}")?;
         }
+        if let Some(n) = self.compute_queues {
+            writeln!(f, "  compute queues: {n} per device (placement)")?;
+        }
         let resident = self.resident_by_device();
         for ((d, bytes), (_, kept)) in self.memory_by_device().into_iter().zip(resident) {
             let label = self.device(d).map_or("?".into(), |d| d.label());

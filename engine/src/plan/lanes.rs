@@ -8,6 +8,21 @@ use super::Instance;
 use crate::device::{DeviceId, DeviceInfo, Placement};
 use crate::node::Part;
 
+/// The devices as the plan sees them: with `compute_queues` each (the graph's placement asks
+/// for them), else as the backend gave them.
+pub(super) fn with_compute_queues(
+    devices: &[DeviceInfo],
+    compute_queues: Option<u8>,
+) -> Vec<DeviceInfo> {
+    devices
+        .iter()
+        .map(|d| DeviceInfo {
+            compute_queues: compute_queues.unwrap_or(d.compute_queues),
+            ..d.clone()
+        })
+        .collect()
+}
+
 /// Each part's rank among the parts on its device.
 fn ordinals(parts: &[Part]) -> Vec<usize> {
     let mut seen: HashMap<DeviceId, usize> = HashMap::new();

@@ -186,6 +186,8 @@ pub struct Plan {
     pub fallback: Option<String>,
     /// Resources only setup reads: freed once setup is done.
     pub setup_only: Vec<ResourceId>,
+    /// Compute queues per device, when the graph's placement sets them (`devices` say so too).
+    pub compute_queues: Option<u8>,
 }
 
 /// A split shared by several processes (for example MPI ranks, each with its own devices): the
@@ -241,6 +243,8 @@ impl Plan {
         scene: &Scene,
         shared: Option<&SharedSplit>,
     ) -> Result<Plan, PlanError> {
+        let compute_queues = graph.placement.compute_queues;
+        let devices = &lanes::with_compute_queues(devices, compute_queues);
         let groups = NodeGroups::of(graph);
         let mut b = Builder::new(devices);
         for &idx in &groups.prefix {
@@ -293,6 +297,7 @@ impl Plan {
             stream_slots: b.stream_slots,
             fallback,
             setup_only,
+            compute_queues,
         })
     }
 
