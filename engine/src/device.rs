@@ -49,8 +49,9 @@ pub struct DeviceInfo {
     pub image3d_max: [usize; 3],
     /// Double precision arithmetic is available.
     pub fp64: bool,
-    /// In-order compute queues the device gets (at least 1). A device's parts take them in
-    /// turn, so the kernels of two bricks may run side by side.
+    /// In-order compute queues the device gets (at least 1): the backend's default, or in a
+    /// plan's devices what the graph's `placement: (compute_queues: N)` asks for. A device's
+    /// parts take them in turn, so the kernels of two bricks may run side by side.
     pub compute_queues: u8,
 }
 
