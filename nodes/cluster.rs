@@ -1300,7 +1300,7 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
         )?;
         let (renderer, finish, _) =
             setup_local.ok_or_else(|| ClusterError::Protocol("setup failed silently".into()))?;
-        let trace = setup.trace.then(|| Trace::for_session(renderer.session()));
+        let trace = setup.trace.then(|| Trace::with_setup(renderer.session()));
         Ok(ClusterRenderer {
             comm,
             renderer,
