@@ -1300,7 +1300,7 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
         )?;
         let (renderer, finish, _) =
             setup_local.ok_or_else(|| ClusterError::Protocol("setup failed silently".into()))?;
-        let trace = setup.trace.then(|| Trace::for_session(renderer.session()));
+        let trace = setup.trace.then(|| Trace::with_setup(renderer.session()));
         Ok(ClusterRenderer {
             comm,
             renderer,
@@ -1740,10 +1740,7 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
             "Cristian: ping-pong from rank 0 at setup; offset from the shortest of 5 round trips, error within half of it"
         );
         let out = serde_json::to_vec(&merged).map_err(|e| ClusterError::Protocol(e.to_string()))?;
-        drr_engine::trace::write_atomic(path, &out).map_err(|e| DrrError::Io {
-            path: path.display().to_string(),
-            message: e.to_string(),
-        })?;
+        crate::output::write_atomic(path, &out)?;
         Ok(Some(path.to_path_buf()))
     }
 
