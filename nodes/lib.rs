@@ -28,6 +28,7 @@ pub mod output;
 pub mod phantom;
 pub mod rank;
 pub mod reference;
+pub mod register;
 pub mod render;
 pub mod scene;
 mod trace_hook;

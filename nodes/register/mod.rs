@@ -1,0 +1,3 @@
+//! 2D/3D registration: find the pose of the CT that makes its DRRs match X-rays.
+
+pub mod metric;
