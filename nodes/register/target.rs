@@ -1,0 +1,253 @@
+//! A target: an X-ray image, the view it was taken from, and an optional mask; and the
+//! detector pyramid (coarser targets for the early stages).
+//!
+//! Intensity convention: a target is bright where attenuation is high, as a DRR's line integral
+//! is (log domain: -ln(I / I0)). Gain and offset do not matter to any metric, so a log image
+//! of any scale works as it is; an image bright where the beam got through is inverted, and a
+//! linear detector signal is taken to the log, when it is read (see `image2d::Intensity`).
+
+use super::error::RegisterError;
+use super::metric::{Metric, Prepared};
+use crate::geometry::{Projection, add, scale};
+use crate::render::Image;
+
+#[derive(Clone, Debug)]
+pub struct Target {
+    /// Row-major, row 0 at the detector's top row (as [`Image`]).
+    pub image: Image,
+    /// The view: the image's pixel (r, c) is the projection's pixel (r, c).
+    pub projection: Projection,
+    /// Per-pixel weights in [0, 1] (0: ignore the pixel), None: every pixel counts.
+    pub mask: Option<Vec<f32>>,
+}
+
+impl Target {
+    pub fn new(image: Image, projection: Projection) -> Target {
+        Target {
+            image,
+            projection,
+            mask: None,
+        }
+    }
+
+    /// Weights in [0, 1], one per pixel.
+    pub fn with_mask(mut self, weights: Vec<f32>) -> Target {
+        self.mask = Some(weights);
+        self
+    }
+
+    /// Keeps the pixels where `keep` is true.
+    pub fn with_bool_mask(self, keep: &[bool]) -> Target {
+        let w = keep.iter().map(|&k| k as u8 as f32).collect();
+        self.with_mask(w)
+    }
+
+    /// Checks the target as `targets[index]` and sets `metric` up for it.
+    pub fn prepare(&self, index: usize, metric: Metric) -> Result<Prepared, RegisterError> {
+        let p = &self.projection;
+        p.validate().map_err(|e| RegisterError::Projection {
+            index,
+            message: e.to_string(),
+        })?;
+        let size = |field, rows, cols| RegisterError::TargetSize {
+            index,
+            field,
+            rows,
+            cols,
+            detector_rows: p.rows,
+            detector_cols: p.cols,
+        };
+        let (rows, cols) = (self.image.rows, self.image.cols);
+        if (rows, cols) != (p.rows, p.cols) || self.image.data.len() != rows * cols {
+            let (r, c) = if self.image.data.len() == rows * cols {
+                (rows, cols)
+            } else {
+                (self.image.data.len() / cols.max(1), cols)
+            };
+            return Err(size("image", r, c));
+        }
+        if let Some(m) = &self.mask {
+            if m.len() != rows * cols {
+                return Err(RegisterError::Target {
+                    index,
+                    field: "mask",
+                    source: super::metric::MetricError::Shape {
+                        what: "mask",
+                        len: m.len(),
+                        rows,
+                        cols,
+                    },
+                });
+            }
+        }
+        Prepared::new(metric, &self.image.data, rows, cols, self.mask.as_deref()).map_err(
+            |source| {
+                let field = match source {
+                    super::metric::MetricError::BadWeight { .. }
+                    | super::metric::MetricError::TooFewPixels { .. } => "mask",
+                    super::metric::MetricError::Parameter { .. } => "metric",
+                    _ => "image",
+                };
+                RegisterError::Target {
+                    index,
+                    field,
+                    source,
+                }
+            },
+        )
+    }
+
+    /// The target on a detector `factor` times coarser: each pixel the mean of a factor x
+    /// factor block (the mask's weights averaged alike), rows and columns that do not fill a
+    /// block dropped, and the projection's pixel lattice scaled to match (a view change: the
+    /// volume is not touched).
+    pub fn coarsened(&self, factor: usize) -> Target {
+        let f = factor.max(1);
+        if f == 1 {
+            return self.clone();
+        }
+        let (rows, cols) = (self.image.rows / f, self.image.cols / f);
+        let src = self.image.cols;
+        let block = |data: &[f32]| -> Vec<f32> {
+            let mut out = Vec::with_capacity(rows * cols);
+            for r in 0..rows {
+                for c in 0..cols {
+                    let mut s = 0.0f64;
+                    for dr in 0..f {
+                        for dc in 0..f {
+                            s += data[(r * f + dr) * src + c * f + dc] as f64;
+                        }
+                    }
+                    out.push((s / (f * f) as f64) as f32);
+                }
+            }
+            out
+        };
+        Target {
+            image: Image {
+                rows,
+                cols,
+                data: block(&self.image.data),
+                ..self.image.clone()
+            },
+            projection: coarsened_projection(&self.projection, f),
+            mask: self.mask.as_deref().map(block),
+        }
+    }
+}
+
+/// The projection whose pixel (r, c) is the block of `factor` x `factor` pixels starting at
+/// (factor r, factor c): the pitch grows by `factor`, and pixel 0's centre moves to the
+/// block's centre.
+pub fn coarsened_projection(p: &Projection, factor: usize) -> Projection {
+    let f = factor.max(1) as f64;
+    let half = (f - 1.0) / 2.0;
+    Projection {
+        rows: p.rows / factor.max(1),
+        cols: p.cols / factor.max(1),
+        pixel00_in_world: add(
+            p.pixel00_in_world,
+            add(
+                scale(p.col_step_in_world, half),
+                scale(p.row_step_in_world, half),
+            ),
+        ),
+        col_step_in_world: scale(p.col_step_in_world, f),
+        row_step_in_world: scale(p.row_step_in_world, f),
+        source: p.source,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ImageKind;
+    use crate::geometry::ConeBeam;
+
+    fn image(rows: usize, cols: usize) -> Image {
+        Image {
+            rows,
+            cols,
+            kind: ImageKind::LineIntegral,
+            window: None,
+            data: (0..rows * cols)
+                .map(|i| (i % 7) as f32 + (i / 5) as f32)
+                .collect(),
+        }
+    }
+
+    #[test]
+    fn a_coarse_pixel_is_its_block_and_sees_the_blocks_centre() {
+        let view = ConeBeam {
+            dim: [9, 8],
+            detector_size_mm: [90.0, 80.0],
+            ..ConeBeam::default()
+        };
+        let p = view.projection();
+        let t = Target::new(image(9, 8), p).with_mask(vec![1.0; 72]);
+        let c = t.coarsened(2);
+        assert_eq!((c.image.rows, c.image.cols), (4, 4));
+        let want =
+            (t.image.at(2, 4) + t.image.at(2, 5) + t.image.at(3, 4) + t.image.at(3, 5)) / 4.0;
+        assert_eq!(c.image.at(1, 2), want);
+        assert_eq!(c.mask.as_ref().unwrap(), &vec![1.0; 16]);
+        // Coarse pixel (1, 2) is centred between fine pixels (2..4, 4..6).
+        let q = c.projection;
+        let fine = p.pixel_centre(2.5, 4.5);
+        let coarse = q.pixel_centre(1.0, 2.0);
+        assert!((0..3).all(|k| (fine[k] - coarse[k]).abs() < 1e-9));
+        assert_eq!((q.rows, q.cols), (4, 4));
+        assert!(c.prepare(0, Metric::Ncc).is_ok());
+    }
+
+    #[test]
+    fn bad_targets_name_their_field() {
+        let p = ConeBeam {
+            dim: [8, 8],
+            ..ConeBeam::default()
+        }
+        .projection();
+        let err = Target::new(image(8, 6), p)
+            .prepare(2, Metric::Ncc)
+            .unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "targets[2].image is 8x6 pixels but its projection's detector is 8x8"
+        );
+        let err = Target::new(image(8, 8), p)
+            .with_mask(vec![1.0; 10])
+            .prepare(0, Metric::Ncc)
+            .unwrap_err();
+        assert!(
+            err.to_string()
+                .starts_with("targets[0].mask: mask holds 10 values"),
+            "{err}"
+        );
+        let mut nan = image(8, 8);
+        nan.data[9] = f32::NAN;
+        let err = Target::new(nan, p).prepare(1, Metric::Ncc).unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "targets[1].image: target pixel (1, 1) is NaN (not finite)"
+        );
+        let mut flat = image(8, 8);
+        flat.data.fill(3.0);
+        let err = Target::new(flat, p)
+            .prepare(0, Metric::GradNcc)
+            .unwrap_err();
+        assert!(
+            err.to_string()
+                .starts_with("targets[0].image: target is constant"),
+            "{err}"
+        );
+        let mut bad = p;
+        bad.col_step_in_world = [0.0; 3];
+        let err = Target::new(image(8, 8), bad)
+            .prepare(0, Metric::Ncc)
+            .unwrap_err();
+        assert!(
+            err.to_string().starts_with("targets[0].projection: "),
+            "{err}"
+        );
+    }
+}
