@@ -35,9 +35,11 @@
 //! let graph = Arc::new(drr::parse_graph("default", drr::DEFAULT_GRAPH)?);
 //! let view = drr::ConeBeam { dim: [128, 128], ..drr::ConeBeam::default() }.projection();
 //! let mut renderer = drr::Renderer::new(&exec, graph, volume, [128, 128])?;
-//! let xray = drr::render::Image { rows: 128, cols: 128, kind: drr::ImageKind::Other, window: None, data: vec![0.0; 128 * 128] };
-
-//! let registration = Registration::new(vec![Target::new(xray, view)], Metric::GradNcc)?;
+//! let xray = drr::register::image2d::read(
+//!     std::path::Path::new("ap.png"),
+//!     drr::register::image2d::Intensity::Auto,
+//! )?;
+//! let registration = Registration::new(vec![Target::new(xray.image, view)], Metric::GradNcc)?;
 //! let result = registration.run(&mut [&mut renderer])?;
 //! println!("{:?} (converged: {}, {})", result.pose_array(), result.converged, result.stop);
 //! # Ok::<(), Box<dyn std::error::Error>>(())

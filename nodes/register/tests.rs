@@ -531,3 +531,49 @@ fn no_overlap_with_the_real_renderer() {
         Err(RegisterError::NoOverlap { index: 0 })
     ));
 }
+
+/// The OpenCL devices (PoCL here); a missing platform fails the test unless DRR_SKIP_OPENCL=1
+/// (as the integration tests do).
+fn opencl() -> Option<crate::engine::Executor<crate::engine::backend::opencl::OpenClBackend>> {
+    match crate::open_opencl(&|_| true) {
+        Ok(e) => Some(e),
+        Err(e) if std::env::var("DRR_SKIP_OPENCL").as_deref() == Ok("1") => {
+            eprintln!("skipped (DRR_SKIP_OPENCL=1): {e}");
+            None
+        }
+        Err(e) => {
+            panic!("no OpenCL device ({e}); install pocl-opencl-icd, or set DRR_SKIP_OPENCL=1")
+        }
+    }
+}
+
+#[test]
+fn registers_two_views_on_opencl() {
+    let Some(exec) = opencl() else { return };
+    let volume = phantom();
+    let mut fine =
+        Renderer::new(&exec, graph("Trilinear", 1.0, 1), volume.clone(), [64, 64]).unwrap();
+    let mut coarse =
+        Renderer::new(&exec, graph("Trilinear", 1.0, 2), volume.clone(), [64, 64]).unwrap();
+    let t = targets(&exec, &volume, &[AP, LATERAL], &truth());
+    let reg = Registration::new(t, Metric::GradNcc)
+        .unwrap()
+        .scale(body_scale(&volume))
+        .stages(schedule());
+    let clock = Instant::now();
+    let res = reg.run(&mut [&mut fine, &mut coarse]).unwrap();
+    let f = assess(
+        "two views, gradncc, OpenCL",
+        &res,
+        &volume,
+        clock.elapsed().as_secs_f64(),
+    );
+    assert!(res.converged, "{}", res.stop);
+    assert!(
+        max_abs(&f.rot_err) < 0.5 && max_abs(&f.trans_err) < 1.0,
+        "{:?} {:?}",
+        f.rot_err,
+        f.trans_err
+    );
+    assert!(f.mtre_3d < 1.0, "{}", f.mtre_3d);
+}
