@@ -74,13 +74,13 @@ pub fn symmetric_eigen(a: &Mat) -> (Vec<f64>, Mat) {
                 let t = theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt());
                 let c = 1.0 / (t * t + 1.0).sqrt();
                 let s = t * c;
-                for k in 0..n {
-                    let (akp, akq) = (a[k][p], a[k][q]);
-                    a[k][p] = c * akp - s * akq;
-                    a[k][q] = s * akp + c * akq;
+                for row in a.iter_mut() {
+                    let (akp, akq) = (row[p], row[q]);
+                    row[p] = c * akp - s * akq;
+                    row[q] = s * akp + c * akq;
                 }
-                for k in 0..n {
-                    let (apk, aqk) = (a[p][k], a[q][k]);
+                let (rp, rq) = (a[p].clone(), a[q].clone());
+                for (k, (apk, aqk)) in rp.iter().zip(&rq).enumerate() {
                     a[p][k] = c * apk - s * aqk;
                     a[q][k] = s * apk + c * aqk;
                 }
@@ -216,11 +216,10 @@ pub fn minimize<E>(
         }
         sigma *= ((cs / damps) * (ps_norm / chi_n - 1.0)).exp();
         // Re-decompose (cheap at n = 6), keeping C exactly symmetric.
-        for i in 0..n {
-            for j in 0..i {
-                let s = 0.5 * (c[i][j] + c[j][i]);
-                c[i][j] = s;
-                c[j][i] = s;
+        let transposed = c.clone();
+        for (i, row) in c.iter_mut().enumerate() {
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = 0.5 * (*v + transposed[j][i]);
             }
         }
         let (values_c, vectors) = symmetric_eigen(&c);

@@ -950,7 +950,7 @@ mod tests {
             VR::CS,
             PrimitiveValue::from("MONOCHROME2"),
         );
-        write_dx(dx(2, 3, &pixels, &[mono2.clone()]), &path);
+        write_dx(dx(2, 3, &pixels, std::slice::from_ref(&mono2)), &path);
         let got = read(&path, Intensity::Auto).unwrap();
         let want: Vec<f32> = [100.0, 200.0, 4095.0, 7.0, 50.0, 60.0]
             .iter()
@@ -965,7 +965,7 @@ mod tests {
             VR::CS,
             PrimitiveValue::from("MONOCHROME1"),
         );
-        write_dx(dx(2, 3, &pixels, &[mono1.clone()]), &path);
+        write_dx(dx(2, 3, &pixels, std::slice::from_ref(&mono1)), &path);
         let got = read(&path, Intensity::Auto).unwrap();
         assert_eq!(got.image.data, want.iter().map(|v| -v).collect::<Vec<_>>());
         // The intensity relationship outranks the display: LIN with sign +1 is a detector
@@ -1017,7 +1017,7 @@ mod tests {
         write_dx(dx(2, 3, &pixels, &[mono2.clone(), frames]), &path);
         let e = read(&path, Intensity::Auto).unwrap_err().to_string();
         assert!(e.contains("NumberOfFrames (0028,0008)`: 2"), "{e}");
-        write_dx(dx(2, 3, &pixels[..4], &[mono2.clone()]), &path);
+        write_dx(dx(2, 3, &pixels[..4], std::slice::from_ref(&mono2)), &path);
         let e = read(&path, Intensity::Auto).unwrap_err().to_string();
         assert!(e.contains("truncated: 8 bytes"), "{e}");
         write_dx(dx(2, 3, &pixels, &[]), &path);

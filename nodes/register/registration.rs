@@ -179,6 +179,41 @@ impl RegistrationResult {
         let (r, t) = (self.pose.rotation_deg, self.pose.translation_mm);
         [r[0], r[1], r[2], t[0], t[1], t[2]]
     }
+
+    /// The result as `drr register -o result.json` will write it.
+    pub fn to_json(&self) -> serde_json::Value {
+        let stages: Vec<serde_json::Value> = self
+            .stages
+            .iter()
+            .map(|s| {
+                serde_json::json!({
+                    "optimizer": s.optimizer,
+                    "detector_factor": s.detector_factor,
+                    "level": s.level,
+                    "evaluations": s.evaluations,
+                    "iterations": s.iterations,
+                    "seconds": s.seconds,
+                    "metric": s.metric,
+                    "converged": s.converged,
+                    "stop": s.stop.to_string(),
+                })
+            })
+            .collect();
+        serde_json::json!({
+            "format": "drr registration 1",
+            "pose": self.pose_array(),
+            "pose_units": "rx ry rz: degrees about the volume centre, applied x first; tx ty tz: mm",
+            "metric": self.metric,
+            "initial_metric": self.initial_metric,
+            "evaluations": self.evaluations,
+            "renders": self.renders,
+            "seconds": self.seconds,
+            "converged": self.converged,
+            "stop": self.stop.to_string(),
+            "stages": stages,
+            "history": self.history,
+        })
+    }
 }
 
 /// Where a running registration is, for a progress bar.

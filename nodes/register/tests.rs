@@ -366,6 +366,14 @@ fn populations_are_batches_and_a_spent_budget_is_not_convergence() {
     assert_eq!(seen, vec![13, 25, 37]);
     assert_eq!(res.stages[0].iterations, 3);
     assert_eq!(res.history.len(), 3);
+    let json = res.to_json();
+    assert_eq!(json["converged"], false);
+    assert_eq!(json["evaluations"], 37);
+    assert_eq!(json["pose"].as_array().unwrap().len(), 6);
+    assert_eq!(
+        json["stages"][0]["stop"],
+        "not converged: the evaluation budget ran out"
+    );
 
     // Given the budget, CMA-ES then Nelder-Mead converge onto the truth.
     batches.borrow_mut().clear();
