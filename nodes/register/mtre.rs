@@ -11,23 +11,34 @@ use crate::volume::Volume;
 /// air or lung), drawn at random with `seed`, jittered within their voxel. Fewer if the body
 /// has fewer voxels; none if nothing is above the threshold.
 pub fn body_points(volume: &Volume, count: usize, threshold: f32, seed: u64) -> Vec<Vec3> {
-    let inside: Vec<usize> = (0..volume.data.len())
-        .filter(|&i| volume.data[i] > threshold)
-        .collect();
-    if inside.is_empty() {
+    // Two passes, so a clinical CT (tens of millions of voxels) needs no index list: count the
+    // body's voxels, draw ranks among them, then walk the volume once to find those ranks.
+    let inside = volume.data.iter().filter(|v| **v > threshold).count();
+    if inside == 0 {
         return Vec::new();
     }
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut ranks: Vec<usize> = (0..count.min(inside))
+        .map(|_| rng.random_range(0..inside))
+        .collect();
+    ranks.sort_unstable();
     let [nx, ny, _] = volume.dims;
     let w = volume.world_from_index();
-    (0..count.min(inside.len()))
-        .map(|_| {
-            let i = inside[rng.random_range(0..inside.len())];
+    let mut points = Vec::with_capacity(ranks.len());
+    let mut next = ranks.iter().peekable();
+    let body = (0..volume.data.len()).filter(|&i| volume.data[i] > threshold);
+    for (rank, i) in body.enumerate() {
+        while next.peek() == Some(&&rank) {
+            next.next();
             let idx = [i % nx, i / nx % ny, i / (nx * ny)];
             let jitter: [f64; 3] = std::array::from_fn(|_| rng.random::<f64>() - 0.5);
-            w.apply([0, 1, 2].map(|k| idx[k] as f64 + jitter[k]))
-        })
-        .collect()
+            points.push(w.apply([0, 1, 2].map(|k| idx[k] as f64 + jitter[k])));
+        }
+        if next.peek().is_none() {
+            break;
+        }
+    }
+    points
 }
 
 /// Mean 3D distance (mm) between the points moved by `truth` and by `found` (rotations about

@@ -58,13 +58,8 @@ impl Target {
             detector_cols: p.cols,
         };
         let (rows, cols) = (self.image.rows, self.image.cols);
-        if (rows, cols) != (p.rows, p.cols) || self.image.data.len() != rows * cols {
-            let (r, c) = if self.image.data.len() == rows * cols {
-                (rows, cols)
-            } else {
-                (self.image.data.len() / cols.max(1), cols)
-            };
-            return Err(size("image", r, c));
+        if (rows, cols) != (p.rows, p.cols) {
+            return Err(size("image", rows, cols));
         }
         if let Some(m) = &self.mask {
             if m.len() != rows * cols {
