@@ -96,11 +96,8 @@ pub fn symmetric_eigen(a: &Mat) -> (Vec<f64>, Mat) {
 }
 
 fn standard_normal(rng: &mut ChaCha8Rng) -> f64 {
-    // Box-Muller; u1 in (0, 1] so the logarithm is finite.
     use rand::Rng;
-    let u1: f64 = 1.0 - rng.random::<f64>();
-    let u2: f64 = rng.random();
-    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+    rng.sample(rand_distr::StandardNormal)
 }
 
 /// Minimises `f` from `x0`; each generation is one call of `f` with the whole population.

@@ -70,38 +70,37 @@ fn truth() -> Pose {
 const PHOTONS: f64 = 2e4;
 
 /// Targets as an X-ray would be: rendered with the exact march at `pose`, blurred by the
-/// detector (a Gaussian of 0.7 px), with quantum noise (`PHOTONS` in the open beam; Poisson
-/// counts approximated by a Gaussian of the same mean and variance, exact enough at the
-/// hundreds of photons the thickest paths leave), and taken back to the log domain.
+/// detector (a Gaussian of 0.7 px), with Poisson quantum noise (`PHOTONS` in the open beam,
+/// drr::physics's sampler), and taken back to the log domain.
 fn targets<B: crate::engine::Backend>(
     exec: &crate::engine::Executor<B>,
     volume: &Arc<Volume>,
     gantries: &[f64],
     pose: &Pose,
 ) -> Vec<Target> {
-    use rand::SeedableRng;
     let g = graph_with("Exact", 1.0, 1, "Gaussian2D(sigma_px: 0.7)");
     let mut exact = Renderer::new(exec, g, volume.clone(), [64, 64]).unwrap();
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
     gantries
         .iter()
-        .map(|&g| {
+        .enumerate()
+        .map(|(k, &g)| {
             let p = view(g);
             let mut image = exact.render_posed(&p, pose).unwrap();
-            for v in image.data.iter_mut() {
-                let mean = PHOTONS * (-(*v as f64)).exp();
-                let counts = mean + mean.sqrt() * standard_normal(&mut rng);
-                *v = -(counts.max(1.0) / PHOTONS).ln() as f32;
+            let mut intensity: Vec<f32> = image.data.iter().map(|v| (-v).exp()).collect();
+            let noise = crate::physics::noise::Noise {
+                photons_per_pixel: PHOTONS,
+                electronic_sigma_photons: 0.0,
+                seed: 5 + k as u64,
+            };
+            noise.apply(&mut intensity, p.cols).unwrap();
+            // A pixel that counted nothing reads as one photon (the log stays finite).
+            let floor = (1.0 / PHOTONS) as f32;
+            for (v, i) in image.data.iter_mut().zip(&intensity) {
+                *v = -i.max(floor).ln();
             }
             Target::new(image, p)
         })
         .collect()
-}
-
-fn standard_normal(rng: &mut rand_chacha::ChaCha8Rng) -> f64 {
-    use rand::Rng;
-    let (u1, u2): (f64, f64) = (1.0 - rng.random::<f64>(), rng.random());
-    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
 }
 
 fn errors(found: &Pose, truth: &Pose) -> ([f64; 3], [f64; 3]) {
