@@ -29,6 +29,7 @@ pub mod phantom;
 pub mod physics;
 pub mod rank;
 pub mod reference;
+pub mod register;
 pub mod render;
 pub mod scene;
 mod trace_hook;
