@@ -49,8 +49,9 @@ pub struct DeviceInfo {
     pub image3d_max: [usize; 3],
     /// Double precision arithmetic is available.
     pub fp64: bool,
-    /// In-order compute queues the device gets (at least 1). A device's parts take them in
-    /// turn, so the kernels of two bricks may run side by side.
+    /// In-order compute queues the device gets (at least 1): the backend's default, or in a
+    /// plan's devices what the graph's `placement: (compute_queues: N)` asks for. A device's
+    /// parts take them in turn, so the kernels of two bricks may run side by side.
     pub compute_queues: u8,
 }
 
@@ -87,6 +88,10 @@ impl Placement {
         }
     }
 }
+
+/// The most compute queues a plan gives one device (see
+/// [`PlacementSpec::compute_queues`](crate::graph::PlacementSpec::compute_queues)).
+pub const MAX_COMPUTE_QUEUES: u8 = 4;
 
 /// Each device has in-order compute queues (`DeviceInfo::compute_queues`, numbered from 0)
 /// and an in-order transfer queue, so uploads and downloads overlap with kernels.

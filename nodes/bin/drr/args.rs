@@ -278,12 +278,16 @@ pub enum CompositingArg {
 /// Traces and profiles of the rendered frames.
 #[derive(Args)]
 pub struct ProfilingArgs {
-    /// Write a Chrome/Perfetto trace of the rendered frames (warm-up and timed) to this file.
+    /// Write a Chrome/Perfetto trace of the setup (uploads, pre-filters, kernel builds) and the
+    /// rendered frames (warm-up and timed) to this file.
     #[arg(long, value_name = "PATH")]
     pub trace: Option<PathBuf>,
-    /// Print each node's share of every device's time in the timed frame.
+    /// Print each node's share of every device's time in the timed frame, and in the setup.
     #[arg(long)]
     pub profile: bool,
+    /// Print what the OpenCL compiler said building each kernel program (its warnings).
+    #[arg(long, short)]
+    pub verbose: bool,
 }
 
 // Every flag that takes numbers allows values starting with `-` (`--isocenter "-10 0 5"`), so a

@@ -4,6 +4,7 @@
 use std::sync::Arc;
 
 use drr::engine::backend::sim::SimDevice;
+use drr::engine::trace::FrameRecords;
 use drr::engine::{Backend, DeviceInfo, Executor, Frame, Trace, profile};
 use drr::{DrrError, Renderer, output};
 
@@ -137,7 +138,7 @@ fn render_with<B: Backend>(
     // Images, sidecars and trace are written together: all of them or, on a failure, none.
     let (mut files, what) = encode_images(args, &job, &images)?;
     if let Some(path) = &args.profiling.trace {
-        let mut trace = Trace::for_session(renderer.session());
+        let mut trace = Trace::with_setup(renderer.session());
         trace.push_frame(&warm_up);
         for f in &frames {
             trace.push_frame(f);
@@ -221,14 +222,32 @@ fn render_with<B: Backend>(
 fn report_frames<B: Backend>(opts: &ProfilingArgs, renderer: &Renderer<B>, timed: &[Frame]) {
     if let Some(path) = &opts.trace {
         println!(
-            "drr: trace of {} frames (0: warm-up) -> {} (open in ui.perfetto.dev)",
+            "drr: trace of the setup and {} frames (0: warm-up) -> {} (open in ui.perfetto.dev)",
             timed.len() + 1,
             path.display()
         );
     }
     if opts.profile {
         let frames: Vec<_> = timed.iter().map(|f| f.into()).collect();
-        println!("{}", profile(renderer.plan(), &frames));
+        let setup = FrameRecords::setup_of(renderer.session());
+        let p = profile(renderer.plan(), &frames).with_setup(renderer.plan(), setup);
+        println!("{p}");
+    }
+    if opts.verbose {
+        for b in renderer.session().executor().backend().builds() {
+            let device = renderer
+                .plan()
+                .device(b.device)
+                .map_or_else(|| format!("device {}", b.device.0), |d| d.label());
+            let ms = b.wall_ns as f64 / 1e6;
+            match b.log.as_str() {
+                "" => eprintln!("drr: built {} on {device} in {ms:.1} ms", b.program),
+                log => eprintln!(
+                    "drr: built {} on {device} in {ms:.1} ms; the compiler said:\n{log}",
+                    b.program
+                ),
+            }
+        }
     }
 }
 

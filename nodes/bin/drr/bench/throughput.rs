@@ -252,14 +252,16 @@ fn throughput_one<B: Backend>(
     let overlapped_fps = posed.len() as f64 / t.elapsed().as_secs_f64();
     let overlapped_view_fps = Stats::of(&view_fps);
     if let Some(path) = trace {
-        let write = |path: &Path, frames: &[Frame]| {
+        let write = |path: &Path, frames: &[Frame]| -> Result<(), DrrError> {
             let mut t = drr::engine::Trace::for_session(r.session());
             for f in frames {
                 t.push_frame(f);
             }
-            let json = serde_json::to_vec(&t.to_chrome_json())
-                .map_err(|e| DrrError::Invalid(format!("trace: {e}")))?;
-            drr::output::write_atomic(path, &json).map_err(DrrError::from)
+            let bytes = t.to_chrome_bytes().map_err(|e| DrrError::Io {
+                path: path.display().to_string(),
+                message: e.to_string(),
+            })?;
+            Ok(drr::output::write_atomic(path, &bytes)?)
         };
         write(path, &frames)?;
         write(&path.with_extension("overlapped.json"), &overlapped)?;
