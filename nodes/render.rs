@@ -366,7 +366,7 @@ pub struct Setup<'a> {
     pub weights: Option<Vec<f64>>,
     /// Called with (commands done, total) while bricks are uploaded and pre-filtered.
     pub progress: Option<&'a dyn Fn(usize, usize)>,
-    /// Bricks laid out over several processes' devices (MPI ranks, see `cluster.rs`): the split
+    /// Bricks laid out over several processes' devices (MPI ranks, see `nodes/cluster/`): the split
     /// sees every process's devices and weights, and this renderer keeps the bricks of its own
     /// (`devices` are then this process's devices; `weights` are ignored and nothing is
     /// calibrated or rebalanced here).

@@ -1,4 +1,4 @@
-//! Sort-last rendering across ranks (nodes/cluster.rs) without MPI: the ranks are threads
+//! Sort-last rendering across ranks (nodes/cluster/) without MPI: the ranks are threads
 //! joined by `cluster::local_group`, each with simulated devices of its own, and every image is
 //! compared with one process holding all of those devices.
 //!
