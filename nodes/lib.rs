@@ -16,10 +16,11 @@
 //! # Ok::<(), drr::DrrError>(())
 //! ```
 
-pub mod bench;
 pub mod brick;
+pub mod calibration;
 pub mod cluster;
 pub mod geometry;
+pub mod graph_builder;
 pub mod io;
 pub mod kernels;
 #[cfg(feature = "mpi")]
@@ -27,7 +28,6 @@ pub mod mpi;
 pub mod output;
 pub mod phantom;
 pub mod physics;
-pub mod rank;
 pub mod reference;
 pub mod register;
 pub mod render;

@@ -10,6 +10,7 @@ use drr_engine::{
     Plan, PlanError, RunError, Session, SharedSplit,
 };
 
+use crate::calibration::DeviceSpeed;
 use crate::geometry::{ConeBeam, Pose, Projection};
 use crate::vocab::{DrrNode, ImageKind, ImageMeta, Policy, Scene, View};
 use crate::volume::{Volume, VolumeError};
@@ -298,6 +299,24 @@ pub fn open_opencl(
         })
 }
 
+/// How fast each of `devices` renders: the calibration probe ([`crate::calibration`]) rendered
+/// on each alone.
+pub fn calibrate<B: Backend>(exec: &Executor<B>, devices: &[DeviceInfo]) -> Vec<DeviceSpeed> {
+    crate::calibration::calibrate(devices, |probe, device| {
+        let setup = Setup {
+            max_detector: probe.detector(),
+            devices: Some(std::slice::from_ref(device)),
+            weights: Some(vec![1.0]),
+            ..Setup::default()
+        };
+        let mut r = Renderer::with(exec, probe.graph.clone(), probe.volume.clone(), setup)?;
+        r.render(&probe.projection)?;
+        (0..probe.frames)
+            .map(|_| r.render_frame(&probe.projection).map(|(_, f)| f))
+            .collect::<Result<Vec<_>, DrrError>>()
+    })
+}
+
 /// A simulated workstation for tests and examples: CPU reference kernels, virtual clock.
 pub fn open_simulated(devices: Vec<SimDevice>) -> Executor<SimBackend> {
     Executor::new(SimBackend::new(devices))
@@ -347,7 +366,7 @@ pub struct Setup<'a> {
     pub weights: Option<Vec<f64>>,
     /// Called with (commands done, total) while bricks are uploaded and pre-filtered.
     pub progress: Option<&'a dyn Fn(usize, usize)>,
-    /// Bricks laid out over several processes' devices (MPI ranks, see `cluster.rs`): the split
+    /// Bricks laid out over several processes' devices (MPI ranks, see `nodes/cluster/`): the split
     /// sees every process's devices and weights, and this renderer keeps the bricks of its own
     /// (`devices` are then this process's devices; `weights` are ignored and nothing is
     /// calibrated or rebalanced here).
@@ -414,7 +433,7 @@ impl Balancer {
         devices: &[DeviceInfo],
         frame: &Frame,
     ) -> Option<Vec<f64>> {
-        let times = crate::rank::march_time_by_device(frame);
+        let times = crate::calibration::march_time_by_device(frame);
         let time_of = |d: &DeviceInfo| times.iter().find(|(k, _)| *k == d.id.0).map(|t| t.1 as f64);
         let t: Vec<Option<f64>> = devices.iter().map(time_of).collect();
         self.observe_times(weights, &t)
@@ -519,7 +538,7 @@ impl<B: Backend> Renderer<B> {
                     .as_ref()
                     .is_some_and(|d| !matches!(d.policy, Policy::Equal | Policy::MemoryBalanced));
                 if balances && devices.len() > 1 {
-                    crate::rank::weights(&crate::rank::calibrate(exec, &devices))
+                    crate::calibration::weights(&calibrate(exec, &devices))
                 } else {
                     vec![1.0; devices.len()]
                 }

@@ -1,0 +1,88 @@
+//! The `drr` command line: render, devices, validate, bench (and under mpirun, render and
+//! bench across the ranks). One module per subcommand; this file dispatches and turns errors
+//! into exit statuses.
+
+use std::process::ExitCode;
+
+use clap::Parser;
+use drr::DrrError;
+
+mod args;
+mod bench;
+mod devices;
+mod job;
+#[cfg(feature = "mpi")]
+mod mpi;
+mod progress;
+mod render;
+mod validate;
+
+use args::{Cli, Command};
+
+/// Bad input: a flag, file or value the user can fix (exit status 2).
+pub fn usage(m: impl Into<String>) -> DrrError {
+    DrrError::Invalid(m.into())
+}
+
+/// Why a subcommand failed; [`exit_status`] maps it to the exit status.
+pub enum Failure {
+    /// Printed by `main` as `error: ...`.
+    Drr(DrrError),
+    /// Under mpirun: every rank has reported it already (`error: drr rank R of N: ...`).
+    #[cfg(feature = "mpi")]
+    Ranks(drr::cluster::ClusterError),
+}
+
+impl From<DrrError> for Failure {
+    fn from(e: DrrError) -> Self {
+        Failure::Drr(e)
+    }
+}
+
+/// The one place errors become exit statuses: bad input (flags, graph, scene or volume files,
+/// ranks given different arguments) exits 2, as clap does for malformed flags; failures while
+/// running exit 1. (Under mpirun a rank that stops answering ends the whole job with
+/// `MPI_Abort`, status 3: see `mpi.rs`.)
+fn exit_status(failure: &Failure) -> ExitCode {
+    let bad_input = |e: &DrrError| {
+        matches!(
+            e,
+            DrrError::Graph(_) | DrrError::Invalid(_) | DrrError::Volume(_)
+        )
+    };
+    let bad = match failure {
+        Failure::Drr(e) => bad_input(e),
+        #[cfg(feature = "mpi")]
+        Failure::Ranks(e) => match e {
+            drr::cluster::ClusterError::Local(e) => bad_input(e),
+            drr::cluster::ClusterError::Mismatch(_) => true,
+            _ => false,
+        },
+    };
+    if bad {
+        ExitCode::from(2)
+    } else {
+        ExitCode::FAILURE
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match &cli.command {
+        Command::Render(a) => render::render(a),
+        Command::Devices => devices::devices().map_err(Failure::from),
+        Command::Bench(a) => bench::bench(a),
+        Command::Validate { graph } => validate::validate(graph).map_err(Failure::from),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(failure) => {
+            match &failure {
+                Failure::Drr(e) => eprintln!("error: {e}"),
+                #[cfg(feature = "mpi")]
+                Failure::Ranks(_) => {}
+            }
+            exit_status(&failure)
+        }
+    }
+}
