@@ -30,6 +30,44 @@ pub enum Command {
         /// Graph file (RON).
         graph: PathBuf,
     },
+    /// Serve a local web page that shows the DRR and turns it with the mouse.
+    View(Box<ViewArgs>),
+}
+
+/// `drr view`: the volume and geometry flags of `render`, and where the page is served.
+#[derive(Args)]
+pub struct ViewArgs {
+    /// Pipeline graph (RON). Default: the built-in sort-last pipeline (graphs/default.ron).
+    pub graph: Option<PathBuf>,
+    /// A scene file (RON) to start from: its volume, physics, pose and first (cone-beam) view.
+    #[arg(long, value_name = "FILE", conflicts_with_all = ["geometry", "input", "phantom"])]
+    pub scene: Option<PathBuf>,
+    /// Input volume (as for render). Default: the built-in thorax phantom.
+    #[arg(short = 'I', long, value_name = "PATH", conflicts_with = "phantom")]
+    pub input: Option<PathBuf>,
+    /// Built-in phantom grid "X Y Z" in voxels [default: 256 256 160].
+    #[arg(long, value_name = "\"X Y Z\"", value_parser = parse_dims3, allow_hyphen_values = true)]
+    pub phantom: Option<[usize; 3]>,
+    #[command(flatten)]
+    pub geometry: GeometryArgs,
+    #[command(flatten)]
+    pub physics: PhysicsArgs,
+    /// Devices to start on (as for render); the page changes them.
+    #[arg(long, value_parser = parse_devices)]
+    pub devices: Option<Devices>,
+    /// Address to listen on. Anything but a loopback address lets other machines drive the
+    /// renderer and write into --save-dir.
+    #[arg(long, value_name = "ADDR", default_value = "127.0.0.1")]
+    pub bind: std::net::IpAddr,
+    /// Port to listen on (0: a free one).
+    #[arg(long, default_value_t = 0)]
+    pub port: u16,
+    /// Open the page in the default browser.
+    #[arg(long)]
+    pub open: bool,
+    /// Folder the page's save buttons write images and scene files into.
+    #[arg(long, value_name = "DIR", default_value = ".")]
+    pub save_dir: PathBuf,
 }
 
 #[derive(Args)]
@@ -160,7 +198,7 @@ pub struct RenderArgs {
 }
 
 /// Geometry, with plastimatch `drr`'s option names and meanings (see README: Geometry).
-#[derive(Args)]
+#[derive(Args, Clone)]
 #[group(id = "geometry", multiple = true)]
 pub struct GeometryArgs {
     /// Source to axis (isocentre) distance, mm [default: 1000].
@@ -226,7 +264,7 @@ pub enum HuArg {
 }
 
 /// Physics and the ray model.
-#[derive(Args)]
+#[derive(Args, Clone)]
 pub struct PhysicsArgs {
     /// Ray model [default: the graph's].
     #[arg(long, value_enum)]

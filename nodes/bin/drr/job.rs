@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use drr::{ConeBeam, DrrError, phantom};
 
-use crate::args::{Algorithm, HuArg, RenderArgs};
+use crate::args::{Algorithm, GeometryArgs, HuArg, RenderArgs};
 use crate::usage;
 
 /// Everything `render` needs, resolved from the scene file or the flags (the volume is read
@@ -134,19 +134,7 @@ pub fn resolve(args: &RenderArgs) -> Result<Job, DrrError> {
         ),
         None => {
             let g = &args.geometry;
-            let base = ConeBeam {
-                sad_mm: g.sad.unwrap_or(1000.0),
-                sid_mm: g.sid.unwrap_or(1500.0),
-                dim: g.dim.unwrap_or([512, 512]),
-                detector_size_mm: g.detector_size.unwrap_or([600.0, 600.0]),
-                image_center_px: g.image_center,
-                isocenter_mm: g.isocenter.unwrap_or([0.0; 3]),
-                gantry_angle_deg: g.gantry_angle.unwrap_or(0.0),
-                nrm: g.nrm,
-                vup: g.vup.unwrap_or([0.0, 0.0, 1.0]),
-                parallel: g.parallel,
-            };
-            base.validate().map_err(|e| usage(e.to_string()))?;
+            let base = cone_beam(g)?;
             let n = if g.nrm.is_some() {
                 1
             } else {
@@ -198,6 +186,24 @@ pub fn job_graph(
     };
     notes.extend(drr::scene::apply_options(&mut graph, &job.options)?);
     Ok(graph)
+}
+
+/// The first view the geometry flags describe (with plastimatch's defaults), checked.
+pub fn cone_beam(g: &GeometryArgs) -> Result<ConeBeam, DrrError> {
+    let base = ConeBeam {
+        sad_mm: g.sad.unwrap_or(1000.0),
+        sid_mm: g.sid.unwrap_or(1500.0),
+        dim: g.dim.unwrap_or([512, 512]),
+        detector_size_mm: g.detector_size.unwrap_or([600.0, 600.0]),
+        image_center_px: g.image_center,
+        isocenter_mm: g.isocenter.unwrap_or([0.0; 3]),
+        gantry_angle_deg: g.gantry_angle.unwrap_or(0.0),
+        nrm: g.nrm,
+        vup: g.vup.unwrap_or([0.0, 0.0, 1.0]),
+        parallel: g.parallel,
+    };
+    base.validate().map_err(|e| usage(e.to_string()))?;
+    Ok(base)
 }
 
 pub fn max_detector(job: &Job) -> [usize; 2] {

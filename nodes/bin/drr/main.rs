@@ -1,4 +1,4 @@
-//! The `drr` command line: render, devices, validate, bench (and under mpirun, render and
+//! The `drr` command line: render, devices, validate, bench, view (and under mpirun, render and
 //! bench across the ranks). One module per subcommand; this file dispatches and turns errors
 //! into exit statuses.
 
@@ -16,6 +16,7 @@ mod mpi;
 mod progress;
 mod render;
 mod validate;
+mod view;
 
 use args::{Cli, Command};
 
@@ -31,6 +32,7 @@ fn main() -> ExitCode {
         Command::Devices => devices::devices(),
         Command::Bench(a) => bench::bench(a),
         Command::Validate { graph } => validate::validate(graph),
+        Command::View(a) => view::view(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
