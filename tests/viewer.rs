@@ -482,6 +482,34 @@ async fn save_scene(c: &Client, dir: &Path) {
     );
 }
 
+/// Another ray model, and exponential, rebuild the renderer (said on the page) and change
+/// the image; exponential values lie in (0, 1].
+async fn rebuilds(c: &Client) {
+    let (_, _, _, before) = canvas(c).await;
+    let model = c.find(Locator::Id("model")).await.unwrap();
+    model.select_by_value("Exact").await.unwrap();
+    let ready = format!(
+        "return {}.textContent.startsWith('ready: Exact') && drrView.header !== null",
+        el("status")
+    );
+    wait_js(c, "the exact model's renderer", &ready).await;
+    let plan = text(c, "plan").await;
+    assert!(
+        plan.starts_with("Exact"),
+        "the plan readout after the rebuild: {plan}"
+    );
+    let n = frames(c).await;
+    click(c, "exponential").await;
+    let exp = format!(
+        "return drrView.frames > {n} && drrView.header.range[1] <= 1 && \
+         drrView.header.range[0] > 0 && {}.textContent.includes('exponential on')",
+        el("status")
+    );
+    wait_js(c, "an exponential frame", &exp).await;
+    let (_, _, _, after) = canvas(c).await;
+    assert_ne!(after, before);
+}
+
 /// Malformed and absurd requests get an error on the page, and the next frame still comes.
 async fn bad_requests(c: &Client) {
     js(c, "drrView.socket.send('{not json'); return true").await;
@@ -560,6 +588,7 @@ fn viewer_in_a_browser() {
         save_png(&c).await;
         save_scene(&c, dir.path()).await;
         bad_requests(&c).await;
+        rebuilds(&c).await;
         let mut errors = second_tab(&c, &viewer.url).await;
         errors.extend(console_errors(&c).await);
         assert!(errors.is_empty(), "console errors: {errors:#?}");

@@ -284,7 +284,10 @@
     const list = $("plan");
     const items = [`${m.config}`, ...m.parts.map((p, i) => `brick ${i} on ${p.device}: ${p.summary}`)];
     if (m.weights.length > 1) {
-      items.push(`weights: ${m.devices.map((d, i) => `${d} ${m.weights[i].toFixed(2)}`).join(", ")}`);
+      // The bricks are sized by these (measured speeds, or memory): each device's share.
+      const total = m.weights.reduce((a, b) => a + b, 0);
+      const shares = m.devices.map((d, i) => `${d} ${((100 * m.weights[i]) / total).toFixed(0)}%`);
+      items.push(`brick sizes by weight: ${shares.join(", ")}`);
     }
     list.replaceChildren(
       ...items.map((text) => {

@@ -248,7 +248,9 @@ pub enum Notice {
     /// The renderer in use: its devices, bricks and weights.
     Plan {
         config: String,
+        /// Labels of the devices in the plan, in plan order.
         devices: Vec<String>,
+        /// What the bricks were sized by, per device (relative).
         weights: Vec<f64>,
         parts: Vec<PartEntry>,
     },

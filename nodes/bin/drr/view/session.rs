@@ -438,11 +438,7 @@ impl<B: Backend> Loop<B> {
             .collect();
         self.hub.broadcast(&Notice::Plan {
             config: what.clone(),
-            devices: plan
-                .devices
-                .iter()
-                .map(|d| format!("{} ({})", d.label(), d.name))
-                .collect(),
+            devices: plan.devices.iter().map(|d| d.label()).collect(),
             weights: renderer.weights().to_vec(),
             parts,
         });
