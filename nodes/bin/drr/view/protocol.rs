@@ -307,7 +307,8 @@ pub struct FrameHeader {
     pub range: [f32; 2],
     /// The engine's wall time for the frame.
     pub frame_ms: f64,
-    /// The render loop's time for the request: frame, read-back and encoding.
+    /// The render loop's time for the request: a rebuild if it needed one, the frame, the
+    /// read-back and the profile.
     pub render_ms: f64,
     pub gantry_deg: f64,
     pub tilt_deg: f64,
