@@ -643,13 +643,15 @@ async fn measure(c: &Client, url: &str) -> String {
     format!(
         "  load average before {load_before}, after {}\n  \
          drag (180 moves in {secs:.1} s): {n} frames, {:.1} fps; input -> its frame ms {}; \
-         oldest input a frame answers -> frame ms {}; engine frame ms {}\n  \
+         oldest input a frame answers -> frame ms {}; engine frame ms {}; \
+         input event -> the page's handler ms {}\n  \
          spin: {} fps over the last second; request -> frame ms {}; engine frame ms {}",
         load(),
         n as f64 / secs,
         ms(&dragged["latency_ms"]),
         ms(&dragged["lag_ms"]),
         ms(&dragged["frame_ms"]),
+        ms(&dragged["handled_ms"]),
         spun["fps"],
         ms(&spun["latency_ms"]),
         ms(&spun["frame_ms"]),

@@ -31,6 +31,7 @@
   const latencies = []; // input -> its frame drawn (ms)
   const lags = []; // oldest input a frame answers -> the frame drawn (ms)
   const frameMs = []; // the engine's frame time (ms)
+  const handled = []; // input event -> this page's handler sending its request (ms)
   let spinning = false;
   let dragging = null; // {x, y} of the last pointer event while a button is down
   let fixedWindow = null; // [lo, hi] in image units, when not automatic
@@ -67,7 +68,11 @@
       return;
     }
     const id = nextId++;
-    pending.set(id, inputTime === undefined ? performance.now() : inputTime);
+    const now = performance.now();
+    pending.set(id, inputTime === undefined ? now : inputTime);
+    if (inputTime !== undefined) {
+      push(handled, now - inputTime);
+    }
     send({ type: "view", id, state });
   }
 
@@ -510,10 +515,11 @@
         latency_ms: summary(latencies),
         lag_ms: summary(lags),
         frame_ms: summary(frameMs),
+        handled_ms: summary(handled),
       };
     },
     resetStats() {
-      for (const list of [arrivals, latencies, lags, frameMs]) {
+      for (const list of [arrivals, latencies, lags, frameMs, handled]) {
         list.length = 0;
       }
     },
