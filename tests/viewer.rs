@@ -624,7 +624,7 @@ async fn measure(c: &Client, url: &str) -> String {
     let first = "return window.drrView !== undefined && drrView.frames >= 1";
     wait_js(c, "the first frame", first).await;
     let load_before = load();
-    // A 3 s drag: 180 moves of 2 px, 16 ms each (about 60 mouse events a second).
+    // A drag of 180 moves of 2 px asked 16 ms apart (chromedriver may deliver them slower).
     js(c, "drrView.resetStats(); return true").await;
     let n0 = frames(c).await;
     let t0 = Instant::now();
