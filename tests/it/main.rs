@@ -36,3 +36,4 @@ mod shepp_logan;
 mod soak;
 mod storage;
 mod trace;
+mod viewer;

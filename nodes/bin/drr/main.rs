@@ -1,4 +1,4 @@
-//! The `drr` command line: render, devices, validate, bench (and under mpirun, render and
+//! The `drr` command line: render, devices, validate, bench, view (and under mpirun, render and
 //! bench across the ranks). One module per subcommand; this file dispatches and turns errors
 //! into exit statuses.
 
@@ -16,6 +16,7 @@ mod mpi;
 mod progress;
 mod render;
 mod validate;
+mod view;
 
 use args::{Cli, Command};
 
@@ -73,6 +74,7 @@ fn main() -> ExitCode {
         Command::Devices => devices::devices().map_err(Failure::from),
         Command::Bench(a) => bench::bench(a),
         Command::Validate { graph } => validate::validate(graph).map_err(Failure::from),
+        Command::View(a) => view::view(a).map_err(Failure::from),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
