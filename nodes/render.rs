@@ -10,6 +10,7 @@ use drr_engine::{
     Plan, PlanError, RunError, Session, SharedSplit,
 };
 
+use crate::calibration::DeviceSpeed;
 use crate::geometry::{ConeBeam, Pose, Projection};
 use crate::vocab::{DrrNode, ImageKind, ImageMeta, Policy, Scene, View};
 use crate::volume::{Volume, VolumeError};
@@ -319,14 +320,32 @@ pub fn select_devices(
 pub fn open_opencl(
     keep: &dyn Fn(&DeviceInfo) -> bool,
 ) -> Result<Executor<OpenClBackend>, DrrError> {
-    // A mistyped DRR_FAULT or DRR_COMPUTE_QUEUES is bad input, not a missing OpenCL runtime.
-    if let Ok(text) = std::env::var(drr_engine::backend::opencl::FAULT_ENV) {
-        drr_engine::backend::opencl::InjectedFault::parse_list(&text).map_err(DrrError::Invalid)?;
-    }
-    drr_engine::backend::opencl::compute_queues_setting().map_err(DrrError::Invalid)?;
+    use drr_engine::backend::opencl::OpenError;
     OpenClBackend::open(keep)
         .map(Executor::new)
-        .map_err(|e| DrrError::Devices(e.to_string()))
+        .map_err(|e| match e {
+            // A mistyped DRR_FAULT is bad input, not a missing OpenCL runtime.
+            OpenError::Fault(message) => DrrError::Invalid(message),
+            OpenError::Backend(e) => DrrError::Devices(e.to_string()),
+        })
+}
+
+/// How fast each of `devices` renders: the calibration probe ([`crate::calibration`]) rendered
+/// on each alone.
+pub fn calibrate<B: Backend>(exec: &Executor<B>, devices: &[DeviceInfo]) -> Vec<DeviceSpeed> {
+    crate::calibration::calibrate(devices, |probe, device| {
+        let setup = Setup {
+            max_detector: probe.detector(),
+            devices: Some(std::slice::from_ref(device)),
+            weights: Some(vec![1.0]),
+            ..Setup::default()
+        };
+        let mut r = Renderer::with(exec, probe.graph.clone(), probe.volume.clone(), setup)?;
+        r.render(&probe.projection)?;
+        (0..probe.frames)
+            .map(|_| r.render_frame(&probe.projection).map(|(_, f)| f))
+            .collect::<Result<Vec<_>, DrrError>>()
+    })
 }
 
 /// A simulated workstation for tests and examples: CPU reference kernels, virtual clock.
@@ -378,7 +397,7 @@ pub struct Setup<'a> {
     pub weights: Option<Vec<f64>>,
     /// Called with (commands done, total) while bricks are uploaded and pre-filtered.
     pub progress: Option<&'a dyn Fn(usize, usize)>,
-    /// Bricks laid out over several processes' devices (MPI ranks, see `cluster.rs`): the split
+    /// Bricks laid out over several processes' devices (MPI ranks, see `nodes/cluster/`): the split
     /// sees every process's devices and weights, and this renderer keeps the bricks of its own
     /// (`devices` are then this process's devices; `weights` are ignored and nothing is
     /// calibrated or rebalanced here).
@@ -445,7 +464,7 @@ impl Balancer {
         devices: &[DeviceInfo],
         frame: &Frame,
     ) -> Option<Vec<f64>> {
-        let times = crate::rank::march_time_by_device(frame);
+        let times = crate::calibration::march_time_by_device(frame);
         let time_of = |d: &DeviceInfo| times.iter().find(|(k, _)| *k == d.id.0).map(|t| t.1 as f64);
         let t: Vec<Option<f64>> = devices.iter().map(time_of).collect();
         self.observe_times(weights, &t)
@@ -550,7 +569,7 @@ impl<B: Backend> Renderer<B> {
                     .as_ref()
                     .is_some_and(|d| !matches!(d.policy, Policy::Equal | Policy::MemoryBalanced));
                 if balances && devices.len() > 1 {
-                    crate::rank::weights(&crate::rank::calibrate(exec, &devices))
+                    crate::calibration::weights(&calibrate(exec, &devices))
                 } else {
                     vec![1.0; devices.len()]
                 }

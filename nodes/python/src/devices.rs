@@ -140,7 +140,7 @@ pub fn devices(py: Python<'_>, calibrate: bool) -> PyResult<Vec<PyDevice>> {
         if !calibrate {
             return Ok(exec.devices().iter().map(|d| device(d, None)).collect());
         }
-        Ok(drr::rank::calibrate(&exec, exec.devices())
+        Ok(drr::render::calibrate(&exec, exec.devices())
             .iter()
             .map(|r| device(&r.device, r.rays_per_s))
             .collect())

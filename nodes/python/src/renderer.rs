@@ -428,7 +428,7 @@ impl PyRenderer {
                 path: path.display().to_string(),
                 message: e.to_string(),
             })?;
-            drr::output::write_atomic(&path, &json)
+            Ok(drr::output::write_atomic(&path, &json)?)
         })
     }
 

@@ -142,7 +142,7 @@ pub fn opencl_one() -> Option<Executor<OpenClBackend>> {
 /// first calls into the ICD loader can miss PoCL's devices (see faults_opencl.rs).
 fn open_opencl(
     keep: &dyn Fn(&drr::engine::DeviceInfo) -> bool,
-) -> Result<OpenClBackend, drr::engine::BackendError> {
+) -> Result<OpenClBackend, drr::engine::backend::opencl::OpenError> {
     static OPEN: Mutex<()> = Mutex::new(());
     let _one = OPEN.lock().unwrap_or_else(|e| e.into_inner());
     OpenClBackend::open(keep)

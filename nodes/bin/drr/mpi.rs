@@ -1,31 +1,39 @@
 //! `mpirun -np N drr render ...`: the render command across MPI ranks (feature `mpi`; see
-//! `nodes/cluster.rs` for the design). Every rank runs this with the same arguments; rank 0
+//! `drr::cluster` for the design). Every rank runs this with the same arguments; rank 0
 //! writes the images, the trace and the summary.
 
 use std::cell::RefCell;
 use std::time::{Duration, Instant};
 
 use drr::cluster::{
-    ClusterError, ClusterRenderer, ClusterSetup, ClusterVolume, Comm, Compositing, Fault, Transport,
+    ClusterError, ClusterRenderer, ClusterSetup, ClusterVolume, Comm, Compositing, Fault,
+    FaultKind, Transport,
 };
 use drr::engine::backend::sim::SimDevice;
 use drr::engine::{Backend, Executor, profile};
 use drr::io::{PartRead, Region};
 
-use super::{
-    Bar, BenchArgs, CompositingArg, DrrError, Job, MpiArgs, RenderArgs, job_graph, max_detector,
-    resolve, usage, write_images, write_report,
-};
+use drr::DrrError;
+
+use crate::args::{BenchArgs, CompositingArg, MpiArgs, RenderArgs};
+use crate::bench::write_report;
+use crate::job::{Job, job_graph, max_detector, resolve};
+use crate::progress::Bar;
+use crate::render::write_images;
+use crate::{Failure, usage};
 
 /// The test hook that makes one rank fail, hang or exit (see [`Fault::parse`]).
 const FAULT_ENV: &str = "DRR_MPI_FAULT";
 
-pub(crate) fn render_mpi(args: &RenderArgs) -> Result<(), DrrError> {
+pub fn render_mpi(args: &RenderArgs) -> Result<(), Failure> {
     ranks(&args.mpi, |comm| run(args, comm))
 }
 
-/// `mpirun -np N drr bench`: throughput across the ranks (`drr::bench::run_cluster`).
-pub(crate) fn bench_mpi(args: &BenchArgs, opts: &drr::bench::BenchOptions) -> Result<(), DrrError> {
+/// `mpirun -np N drr bench`: throughput across the ranks (`crate::bench::cluster::run_cluster`).
+pub fn bench_mpi(
+    args: &BenchArgs,
+    opts: &crate::bench::options::BenchOptions,
+) -> Result<(), Failure> {
     ranks(&args.mpi, |comm| match drr::open_opencl(&|_| true) {
         Ok(exec) => bench_on(&exec, args, opts, comm),
         Err(e) => {
@@ -42,7 +50,7 @@ pub(crate) fn bench_mpi(args: &BenchArgs, opts: &drr::bench::BenchOptions) -> Re
 fn bench_on<B: Backend, T: Transport>(
     exec: &Executor<B>,
     args: &BenchArgs,
-    opts: &drr::bench::BenchOptions,
+    opts: &crate::bench::options::BenchOptions,
     mut comm: Comm<T>,
 ) -> Result<(), ClusterError> {
     let devices = match &args.devices {
@@ -51,7 +59,7 @@ fn bench_on<B: Backend, T: Transport>(
     };
     let devices = comm.agree(devices, "choosing devices")?;
     let mut print = |line: &str| println!("{line}");
-    let report = drr::bench::run_cluster(
+    let report = crate::bench::cluster::run_cluster(
         exec,
         &devices,
         opts,
@@ -78,7 +86,7 @@ fn compositing(args: &MpiArgs) -> Compositing {
 fn ranks(
     args: &MpiArgs,
     body: impl FnOnce(Comm<drr::mpi::MpiTransport>) -> Result<(), ClusterError>,
-) -> Result<(), DrrError> {
+) -> Result<(), Failure> {
     let (universe, transport) = drr::mpi::init().map_err(DrrError::Devices)?;
     let (rank, size) = (transport.rank(), transport.size());
     let comm = Comm::new(transport, Duration::from_secs_f64(args.mpi_timeout));
@@ -88,6 +96,7 @@ fn ranks(
             drop(universe);
             Ok(())
         }
+        Err(ClusterError::Injected { kind, .. }) => act_out(kind),
         Err(e) => {
             say(&format!("error: drr rank {rank} of {size}: {e}"));
             if e.is_timeout() {
@@ -100,16 +109,21 @@ fn ranks(
             // Every rank reports the failure at the same step: let all of them say so before
             // the first exit ends the job.
             drr::mpi::barrier(Duration::from_secs(10));
-            let code = match e {
-                ClusterError::Local(
-                    DrrError::Graph(_) | DrrError::Invalid(_) | DrrError::Volume(_),
-                )
-                | ClusterError::Mismatch(_) => 2,
-                _ => 1,
-            };
             drop(universe);
-            std::process::exit(code)
+            Err(Failure::Ranks(e))
         }
+    }
+}
+
+/// Acts out the test hook's fault ([`FAULT_ENV`]) that the cluster renderer handed back: this
+/// rank stops answering, or exits at once without a word (and without `MPI_Finalize`, which
+/// would wait for the others), as a rank that dies would.
+fn act_out(kind: FaultKind) -> ! {
+    match kind {
+        FaultKind::Exit => std::process::exit(3),
+        FaultKind::Hang | FaultKind::Fail => loop {
+            std::thread::sleep(Duration::from_secs(3600));
+        },
     }
 }
 
