@@ -55,10 +55,11 @@ def test_threads_share_one_renderer(renderer):
 
 
 def test_gil_is_released_while_rendering(phantom):
-    # The CPU reference backend is slow: a batch takes long enough to watch Python run beside it.
+    # The CPU reference backend is slow: a batch of 48 views takes about 0.2 s here, long enough
+    # to watch Python run beside it.
     with drr.Renderer(phantom, devices="reference", max_detector=(64, 64)) as r:
         assert r.backend == "reference"
-        views = drr.ConeBeam(dim=(64, 64)).sweep(12)
+        views = drr.ConeBeam(dim=(64, 64)).sweep(48)
         ticks = 0
         done = threading.Event()
 
