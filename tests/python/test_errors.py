@@ -141,11 +141,6 @@ def test_run_failures_are_render_errors():
     assert "ValueError: DRR_FAULT fault `bogus`" in p.stdout, p.stdout + p.stderr
 
 
-def test_register_is_a_clear_not_implemented():
-    with pytest.raises(NotImplementedError, match="issue 19"):
-        drr.register()
-
-
 def test_what_rendering_works_around_is_a_runtime_warning():
     # Device 0 is lost after 12 ray marches (the calibration's and the first frames'): the
     # bricks are re-planned on device 1 and rendering goes on, with a warning.

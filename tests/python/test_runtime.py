@@ -147,3 +147,4 @@ def test_the_example_renders_a_sweep(tmp_path):
                        capture_output=True, text=True)
     assert p.returncode == 0, p.stderr
     assert (tmp_path / "s0000.png").is_file() and (tmp_path / "s0001.png").is_file()
+    assert "registered in" in p.stdout and "converged" in p.stdout, p.stdout

@@ -1,11 +1,13 @@
-"""Reads a CT, renders a sweep of DRRs around it, saves them as PNGs.
+"""Reads a CT, renders a sweep of DRRs around it, saves them as PNGs, and registers a view.
 
-    python nodes/python/examples/render_sweep.py [CT] [-o sweep.png] [--views 8]
+    python nodes/python/examples/render_sweep.py [CT] [-o sweep.png] [--views 8] [--xray AP.png]
 
 CT: any volume drr reads (NIfTI .nii/.nii.gz, a DICOM series directory, MetaImage .mha/.mhd,
 NRRD .nrrd/.nhdr); without one, the built-in thorax phantom. The views circle the volume's
 centre at plastimatch's default geometry (SAD 1000 mm, SID 1500 mm, a 400 mm detector); the
-PNGs are 16-bit, sharing one window (drr's writer: no Pillow needed).
+PNGs are 16-bit, sharing one window (drr's writer: no Pillow needed). Registration finds the
+volume's pose in the second view: against --xray (an X-ray taken from that view, any format
+drr.register reads), else against a DRR rendered at a known pose, which it then recovers.
 """
 import argparse
 import time
@@ -19,6 +21,7 @@ def main():
     ap.add_argument("-o", "--output", default="sweep.png", help="PNG name; views get 0000, 0001, ...")
     ap.add_argument("--views", type=int, default=8)
     ap.add_argument("--dim", type=int, default=256, help="detector pixels per side")
+    ap.add_argument("--xray", help="an X-ray from the second view to register (default: simulated)")
     a = ap.parse_args()
 
     vol = drr.Volume.read(a.ct) if a.ct else drr.Volume.phantom((128, 128, 96))
@@ -34,11 +37,15 @@ def main():
         print(f"{len(views)} views of {a.dim}x{a.dim} on {r.backend} {r.devices} in {took:.2f} s")
         print(drr.write_image(a.output, images))
 
-        # Registration (issue 19) slots in here once drr.register lands, e.g.
-        #   result = drr.register(r, target=images[1], view=views[1], init_pose=(2, 0, 0, 5, 0, 0))
-        #   print(result.pose, result.metric)
-        # Meanwhile a set of candidate poses renders as one batch:
-        #   r.render_batch(views[1], [(rx, 0, 0, 0, 0, 0) for rx in (-2, -1, 0, 1, 2)])
+        # Registration: the pose of the volume that makes the second view's DRR match.
+        view = views[1 % len(views)]
+        truth = (2.0, -1.0, 3.0, 5.0, -4.0, 2.0)  # degrees, then mm
+        target = a.xray or r.render(view, pose=truth)
+        t = time.perf_counter()
+        res = drr.register(r, target, view, metric="gradncc")
+        print(f"registered in {time.perf_counter() - t:.1f} s: {res}")
+        if not a.xray:
+            print(f"  the truth was {truth}; {res.stop}")
 
 
 if __name__ == "__main__":

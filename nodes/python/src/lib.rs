@@ -7,24 +7,12 @@
 mod devices;
 mod errors;
 mod images;
+mod register;
 mod renderer;
 mod views;
 mod volume;
 
 use pyo3::prelude::*;
-
-/// 2D/3D registration (issue 19) has its slot here: `drr.register(renderer, targets, ...)`
-/// once `drr::register` lands in the library. Until then it says so.
-#[pyfunction]
-#[pyo3(signature = (*_args, **_kwargs))]
-fn register(
-    _args: &Bound<'_, pyo3::types::PyTuple>,
-    _kwargs: Option<&Bound<'_, pyo3::types::PyDict>>,
-) -> PyResult<()> {
-    Err(pyo3::exceptions::PyNotImplementedError::new_err(
-        "drr.register: 2D/3D registration (issue 19) is not in this build of the Python package yet; render candidate poses with Renderer.render_batch(view, poses) meanwhile",
-    ))
-}
 
 #[pymodule]
 #[pyo3(name = "_drr")]
@@ -36,7 +24,7 @@ mod drr_module {
     #[pymodule_export]
     use super::images::write_image;
     #[pymodule_export]
-    use super::register;
+    use super::register::{PyRegistrationResult, register};
     #[pymodule_export]
     use super::renderer::PyRenderer;
     #[pymodule_export]

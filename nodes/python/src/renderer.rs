@@ -11,6 +11,7 @@ use drr::engine::backend::opencl::OpenClBackend;
 use drr::engine::backend::sim::SimBackend;
 use drr::engine::{Backend, Executor, Frame, Trace};
 use drr::geometry::Pose;
+use drr::register::{PoseRenderer, PoseView};
 use drr::scene::{HuConversion, RenderOptions};
 use drr::vocab::View;
 use drr::{DrrError, DrrGraph, Projection, Setup};
@@ -27,7 +28,7 @@ use crate::views::projection_of;
 use crate::volume::{PyVolume, floats};
 
 /// The Rust renderer on whichever backend it was opened.
-enum AnyRenderer {
+pub(crate) enum AnyRenderer {
     OpenCl(drr::Renderer<OpenClBackend>),
     Reference(drr::Renderer<SimBackend>),
 }
@@ -40,6 +41,12 @@ macro_rules! on {
             AnyRenderer::Reference($r) => $e,
         }
     };
+}
+
+impl PoseRenderer for AnyRenderer {
+    fn render_batch(&mut self, views: &[PoseView]) -> Result<Vec<drr::Image>, DrrError> {
+        on!(self, r => PoseRenderer::render_batch(r, views))
+    }
 }
 
 struct Inner {
@@ -71,7 +78,7 @@ fn call_err(py: Python<'_>, e: CallError) -> PyErr {
 
 /// A pose (rx, ry, rz, tx, ty, tz): rotations about the world x, y, z axes in degrees (x
 /// first) about the volume's centre, then a translation in mm, as `drr render --pose`.
-fn pose_of(obj: Option<&Bound<'_, PyAny>>) -> PyResult<Pose> {
+pub(crate) fn pose_of(obj: Option<&Bound<'_, PyAny>>) -> PyResult<Pose> {
     let Some(o) = obj.filter(|o| !o.is_none()) else {
         return Ok(Pose::default());
     };
@@ -203,6 +210,10 @@ pub struct PyRenderer {
 }
 
 impl PyRenderer {
+    pub(crate) fn max_detector_px(&self) -> [usize; 2] {
+        self.max_detector
+    }
+
     fn check_detector(&self, p: &Projection) -> PyResult<()> {
         let [rows, cols] = self.max_detector;
         if p.rows > rows || p.cols > cols {
@@ -235,6 +246,49 @@ impl PyRenderer {
         warn_all(py, &warnings)?;
         result.map_err(|e| call_err(py, e))
     }
+}
+
+/// Runs `f` on the Rust renderers of `renderers` (distinct) with the GIL released, each locked
+/// (in address order, so that two calls naming the same renderers in another order cannot
+/// deadlock); emits their warnings. Their last frames are dropped: `trace()` and `profile()`
+/// describe render calls only.
+pub(crate) fn with_renderers<T: Send>(
+    py: Python<'_>,
+    renderers: &[&PyRenderer],
+    f: impl FnOnce(&mut [&mut AnyRenderer]) -> T + Send,
+) -> PyResult<T> {
+    let (result, warnings) = py.detach(|| {
+        let mut order: Vec<usize> = (0..renderers.len()).collect();
+        order.sort_by_key(|&k| std::ptr::from_ref(renderers[k]) as usize);
+        let mut guards: Vec<_> = (0..renderers.len()).map(|_| None).collect();
+        for k in order {
+            guards[k] = Some(renderers[k].inner.lock());
+        }
+        let mut inners = Vec::with_capacity(guards.len());
+        for g in guards.iter_mut() {
+            match g.as_mut().and_then(|g| g.as_mut()) {
+                Some(inner) => inners.push(inner),
+                None => return (Err(CallError::Closed), Vec::new()),
+            }
+        }
+        let mut rs: Vec<&mut AnyRenderer> = Vec::with_capacity(inners.len());
+        let mut warnings = Vec::new();
+        for inner in inners {
+            inner.last.clear();
+            rs.push(&mut inner.r);
+        }
+        let result = f(&mut rs);
+        for r in rs {
+            warnings.extend(
+                on!(r, r => r.take_warnings())
+                    .iter()
+                    .map(|w| format!("drr: {w}")),
+            );
+        }
+        (Ok(result), warnings)
+    });
+    warn_all(py, &warnings)?;
+    result.map_err(|e| call_err(py, e))
 }
 
 fn view_of<B: Backend>(r: &drr::Renderer<B>, projection: Projection, pose: &Pose) -> View {

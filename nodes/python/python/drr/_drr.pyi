@@ -287,5 +287,67 @@ def write_image(path: _Path, image: npt.ArrayLike) -> str:
     by extension: .png (16-bit, windowed to [min, max]), .tif/.tiff, .pfm, .npy, .raw (+ .mhd).
     A stack is one .npy, or numbered files (drr0000.png, ...). Atomic. Returns what it wrote."""
 
-def register(*args: Any, **kwargs: Any) -> Any:
-    """2D/3D registration (issue 19): not in this build yet; raises NotImplementedError."""
+class RegistrationResult:
+    """How a registration ended: the pose found and how the search went."""
+
+    @property
+    def pose(self) -> Tuple[float, float, float, float, float, float]:
+        """(rx, ry, rz, tx, ty, tz): degrees about the volume's centre (x first), then mm, as
+        Renderer.render(view, pose=...) takes it."""
+    @property
+    def metric(self) -> float:
+        """The similarity at `pose`, the mean over the targets (higher is more similar)."""
+    @property
+    def initial_metric(self) -> float:
+        """The similarity at the initial pose, at the first stage's detector size."""
+    @property
+    def history(self) -> list[float]:
+        """The best similarity after each iteration of every stage."""
+    @property
+    def evaluations(self) -> int:
+        """Poses evaluated (each renders one image per target)."""
+    @property
+    def renders(self) -> int:
+        """Images rendered: poses x targets."""
+    @property
+    def seconds(self) -> float: ...
+    @property
+    def converged(self) -> bool:
+        """Whether the last stage (the one that decides the pose) converged."""
+    @property
+    def stop(self) -> str:
+        """Why the last stage stopped, in words."""
+    @property
+    def stages(self) -> list[dict[str, Any]]:
+        """Each stage: optimizer, detector_factor, level, evaluations, iterations, seconds,
+        metric, converged, stop."""
+    def to_json(self) -> str:
+        """The result as JSON text ("format": "drr registration 1")."""
+
+_Image = Union[npt.ArrayLike, _Path]
+
+def register(
+    renderer: Union[Renderer, Sequence[Renderer]],
+    targets: Union[_Image, Sequence[_Image]],
+    views: Union[_View, Sequence[_View]],
+    *,
+    masks: Optional[Union[npt.ArrayLike, Sequence[Optional[npt.ArrayLike]]]] = None,
+    metric: Literal["gradncc", "ncc", "mncc", "mi", "nmi"] = "gradncc",
+    initial_pose: Optional[_Pose] = None,
+    stages: Optional[Sequence[dict[str, Any]]] = None,
+    radius_mm: float = 100.0,
+    intensity: Literal["auto", "as-stored", "inverted", "linear-transmission"] = "auto",
+) -> RegistrationResult:
+    """2D/3D registration: the volume pose whose DRRs best match `targets`, each seen from its
+    view; several views (AP and lateral) are registered jointly (the mean of their
+    similarities). Targets are (rows, cols) arrays, bright where attenuation is high (a DRR's
+    line integral, a log X-ray), or image files (PNG, TIFF, PFM, NPY, DICOM) converted as
+    `intensity` says; a (N, rows, cols) array is N targets. `masks` weigh pixels in [0, 1]
+    (bools allowed). `stages`: None (CMA-ES on a half-size detector, then Nelder-Mead at full
+    size) or dicts with `optimizer` ("cmaes" | "nelder-mead"), `detector_factor`, `level` (which
+    of several renderers: the volume pyramid) and the optimizer's options (cmaes: population,
+    sigma, max_evaluations, tol_x, tol_f, seed; nelder-mead: step, max_evaluations, tol_x,
+    tol_f), in units of 1 degree = the arc at `radius_mm` about the volume centre. Bad input
+    raises ValueError naming the keyword (`views[1]`, `masks[0]`, `stages[0].level`); a
+    missing file FileNotFoundError; failed renders RenderError. The GIL is released while it
+    runs; the renderers are held for the whole run."""
