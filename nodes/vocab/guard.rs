@@ -18,7 +18,7 @@
 
 use serde::Serialize;
 
-use super::march::{OCC_SHIFT, Storage};
+use super::occupancy::{OCC_SHIFT, Solid};
 use super::{TileRect, View};
 use crate::brick::{BrickPart, Model};
 use crate::geometry::{Source, Vec3, norm, scale, sub};
@@ -30,57 +30,6 @@ const CANDIDATES_PER_FRAME: usize = 64;
 /// How far inside a solid block (and the brick's region) a witness ray must pass, in voxels:
 /// a margin for the kernel's f32 ray against this f64 one.
 const MARGIN_VOXELS: f64 = 0.25;
-
-/// What setup found: the blocks every ray that crosses them must see.
-#[derive(Clone, Debug, PartialEq, Serialize)]
-pub struct Solid {
-    /// Block index and the block's smallest voxel value, spread over the brick.
-    pub blocks: Vec<([usize; 3], f32)>,
-    /// The brick's largest voxel value (with the apron), for the upper bound on its pixels.
-    pub max_value: f32,
-}
-
-impl Solid {
-    /// The solid blocks of a brick from its per-block minima (`block_min` in guard.cl) and
-    /// occupancy maxima; None when the brick has a negative (or NaN) voxel, where values along
-    /// a ray may cancel. `storage` sets how small a value survives as nonzero.
-    pub fn find(
-        block_min: &[f32],
-        occupancy: &[f32],
-        blocks: [usize; 3],
-        storage: Storage,
-    ) -> Option<Solid> {
-        let n: usize = blocks.iter().product();
-        let (mins, occ) = (block_min.get(..n)?, occupancy.get(..n)?);
-        if mins.iter().any(|v| v.is_nan() || *v < 0.0) {
-            return None;
-        }
-        let largest = occ.iter().copied().fold(0f32, f32::max);
-        // The smallest value that is still nonzero as stored, with a margin.
-        let floor = match storage {
-            Storage::F32 => 1e-30,
-            Storage::I16 => largest / 32767.0 * 1.01,
-            Storage::F16 => 6.2e-5,
-        };
-        let solid: Vec<([usize; 3], f32)> = (0..n)
-            .filter(|&i| mins[i] > floor && mins[i].is_finite())
-            .map(|i| {
-                (
-                    [
-                        i % blocks[0],
-                        i / blocks[0] % blocks[1],
-                        i / (blocks[0] * blocks[1]),
-                    ],
-                    mins[i],
-                )
-            })
-            .collect();
-        (!solid.is_empty()).then_some(Solid {
-            blocks: solid,
-            max_value: largest,
-        })
-    }
-}
 
 /// A pixel of a tile that cannot be zero, and why.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]

@@ -6,12 +6,14 @@
 
 use drr_engine::record::AfterSetupCtx;
 use drr_engine::{
-    Arg, Describe, DescribeCtx, DeviceInfo, DeviceKind, ImageFormat, MemDesc, Node, NodeError,
-    ParamProblem, Port, RecordCtx, Stage,
+    Arg, Describe, DescribeCtx, DeviceInfo, DeviceKind, MemDesc, Node, NodeError, ParamProblem,
+    Port, RecordCtx, Stage,
 };
 use serde::{Deserialize, Serialize};
 
-use super::guard::{Solid, TileWitnesses, WITNESSES_PER_TILE, tile_bound, witnesses};
+use super::guard::{TileWitnesses, WITNESSES_PER_TILE, tile_bound, witnesses};
+use super::occupancy::{OCC_SHIFT, Occupancy, Solid, blocks};
+use super::storage::Storage;
 use super::{BRICK_IN, TILE_OUT, TileRect, View, problem};
 use crate::brick::{Brick, BrickPart, Model};
 use crate::geometry::{Source, Vec3, add, dot, scale, sub};
@@ -21,9 +23,6 @@ use crate::volume::Grid;
 // `pick` (guard.cl) takes a tile's witness pixels as one int4.
 const _: () = assert!(WITNESSES_PER_TILE == 4);
 
-/// Occupancy blocks are 2^OCC_SHIFT voxels on a side.
-pub const OCC_SHIFT: u32 = 3;
-
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub enum Sampler {
     /// 3D images on GPUs, buffers on CPUs (whose image sampling is emulated in software).
@@ -31,41 +30,6 @@ pub enum Sampler {
     Auto,
     Buffer,
     Image,
-}
-
-/// How a brick's voxels are stored on the device (memory against precision).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-pub enum Storage {
-    /// 32-bit floats.
-    #[default]
-    F32,
-    /// 16-bit integers scaled to the brick's largest |value| (relative error 1/65534 of it).
-    I16,
-    /// 16-bit floats (relative error 1/2048 of each value).
-    F16,
-}
-
-impl Storage {
-    fn define(self) -> &'static str {
-        match self {
-            Storage::F32 => "0",
-            Storage::I16 => "1",
-            Storage::F16 => "2",
-        }
-    }
-    pub fn bytes(self) -> usize {
-        match self {
-            Storage::F32 => 4,
-            _ => 2,
-        }
-    }
-    fn image_format(self) -> ImageFormat {
-        match self {
-            Storage::F32 => ImageFormat::R32F,
-            Storage::I16 => ImageFormat::R16Snorm,
-            Storage::F16 => ImageFormat::R16F,
-        }
-    }
 }
 
 fn half() -> f32 {
@@ -88,73 +52,6 @@ pub struct RayMarch {
     pub sampler: Sampler,
     #[serde(default)]
     pub storage: Storage,
-}
-
-/// What setup learnt about a brick's contents (metadata of its occupancy grid).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
-pub struct Occupancy {
-    pub occupied_blocks: usize,
-    pub blocks: usize,
-    /// The bounding box of the occupied blocks, [lo, hi) in blocks of the stored brick.
-    pub occupied_lo: [usize; 3],
-    pub occupied_hi: [usize; 3],
-}
-
-impl Occupancy {
-    /// Reads an occupancy grid (blocks > 0 are occupied) of `nb` blocks per axis.
-    pub fn of_grid(occ: &[f32], nb: [usize; 3]) -> Occupancy {
-        let (mut lo, mut hi) = ([usize::MAX; 3], [0; 3]);
-        let mut occupied_blocks = 0;
-        for (i, _) in occ.iter().enumerate().filter(|(_, v)| **v > 0.0) {
-            let b = [i % nb[0], i / nb[0] % nb[1], i / (nb[0] * nb[1])];
-            for a in 0..3 {
-                lo[a] = lo[a].min(b[a]);
-                hi[a] = hi[a].max(b[a] + 1);
-            }
-            occupied_blocks += 1;
-        }
-        if occupied_blocks == 0 {
-            lo = [0; 3];
-        }
-        Occupancy {
-            occupied_blocks,
-            blocks: occ.len(),
-            occupied_lo: lo,
-            occupied_hi: hi,
-        }
-    }
-
-    pub fn empty(&self) -> bool {
-        self.occupied_blocks == 0
-    }
-
-    /// The brick's region (global index coordinates, see [`Brick::region`]) cut to where its
-    /// occupied blocks are: every sample or cell outside reads zeros, so rays need not go
-    /// there, nor their pixels be launched. None when nothing is left.
-    pub fn occupied_region(&self, brick: &Brick, model: Model) -> Option<([f32; 3], [f32; 3])> {
-        let (mut lo, mut hi) = brick.region(model);
-        let nb = blocks(brick.stored_dims());
-        // A sample belongs to the block of its lower corner voxel, clamped into the brick (as
-        // march.cl looks it up); a cell of the exact walk spans [i - 1/2, i + 1/2).
-        let shift = if model == Model::Exact { 0.5 } else { 0.0 };
-        for a in 0..3 {
-            let start = brick.stored_start[a] as f32 - shift;
-            if self.occupied_lo[a] > 0 {
-                lo[a] = lo[a].max(start + (self.occupied_lo[a] << OCC_SHIFT) as f32);
-            }
-            if self.occupied_hi[a] < nb[a] {
-                hi[a] = hi[a].min(start + (self.occupied_hi[a] << OCC_SHIFT) as f32);
-            }
-            if lo[a] >= hi[a] {
-                return None;
-            }
-        }
-        Some((lo, hi))
-    }
-}
-
-fn blocks(dims: [usize; 3]) -> [usize; 3] {
-    dims.map(|d| d.div_ceil(1 << OCC_SHIFT))
 }
 
 /// The march kernel's arguments for one brick's `region` (global index coordinates: the

@@ -9,6 +9,8 @@ mod decompose;
 mod filters;
 pub mod guard;
 mod march;
+mod occupancy;
+mod storage;
 
 use std::sync::Arc;
 
@@ -23,7 +25,9 @@ use serde::{Deserialize, Serialize};
 pub use composite::Composite;
 pub use decompose::{Axis, Decompose, Policy};
 pub use filters::{GlobalFilter, GlobalOp, PostFilter, PostOp, PreFilter, PreOp};
-pub use march::{Occupancy, RayMarch, Sampler, Storage, march_args, tile_rect};
+pub use march::{RayMarch, Sampler, march_args, tile_rect};
+pub use occupancy::{OCC_SHIFT, Occupancy, Solid};
+pub use storage::Storage;
 
 use crate::geometry::{Affine, Projection};
 use crate::volume::{Grid, Volume};
