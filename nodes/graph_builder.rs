@@ -133,6 +133,7 @@ mod tests {
             step_voxels: 0.7,
             sampler: Sampler::Buffer,
             storage: Storage::F16,
+            ..RayMarch::default()
         });
         let sum = DrrNode::Composite(Composite { on: On::Host });
         let mut b = GraphBuilder::new();
@@ -166,6 +167,7 @@ mod tests {
             step_voxels: -1.0,
             sampler: Sampler::Auto,
             storage: Storage::F32,
+            ..RayMarch::default()
         });
         let mut b = GraphBuilder::new();
         let a = b.node("a", march.clone());

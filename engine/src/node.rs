@@ -148,6 +148,9 @@ pub struct Describe {
     /// What this part looks like to the nodes downstream, when this node changes it (for
     /// example a brick resampled onto a coarser grid).
     pub part_view: Option<PartView>,
+    /// How this instance departs from its node's defaults (settings a user chose), printed
+    /// beside it in the plan.
+    pub note: Option<String>,
 }
 
 /// Description of a part as a node downstream sees it.

@@ -32,6 +32,19 @@ pub enum Sampler {
     Image,
 }
 
+/// How a ray adds up its samples (march.cl's ACC_DOUBLE).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Accumulator {
+    /// `Double` on CPU devices with fp64 (one dependent add per sample instead of Kahan's four;
+    /// on the buffer path they march eight pixels in SIMD lanes), `Kahan` elsewhere.
+    #[default]
+    Auto,
+    /// Float64 sums; the device must support fp64.
+    Double,
+    /// Kahan-compensated float32 sums (the GPUs' path; on a CPU, to test it there).
+    Kahan,
+}
+
 fn half() -> f32 {
     0.5
 }
@@ -40,6 +53,27 @@ fn trilinear() -> Model {
     Model::Trilinear
 }
 
+const SAMPLES_PER_LOOKUP: u32 = 16;
+const SEGMENTS: u32 = 8;
+
+fn samples_per_lookup() -> u32 {
+    SAMPLES_PER_LOOKUP
+}
+
+fn segments() -> u32 {
+    SEGMENTS
+}
+
+/// Renders a brick into its tile each frame. In RON, every field may be left out:
+///
+/// ```ron
+/// RayMarch(model: Trilinear, step_voxels: 0.5, sampler: Auto, storage: F32,
+///          accumulator: Auto, samples_per_lookup: 16, segments: 8)
+/// ```
+///
+/// `accumulator`, `samples_per_lookup` and `segments` tune the kernel (the last two only on the
+/// image path, where GPUs sample 3D images); a plan prints those set to other than their
+/// defaults beside each march instance.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RayMarch {
@@ -52,6 +86,31 @@ pub struct RayMarch {
     pub sampler: Sampler,
     #[serde(default)]
     pub storage: Storage,
+    /// How a ray adds up its samples.
+    #[serde(default)]
+    pub accumulator: Accumulator,
+    /// Image path: samples read per occupancy look-up (march.cl's GROUP), 1 to 64; the reads of
+    /// a group are issued together.
+    #[serde(default = "samples_per_lookup")]
+    pub samples_per_lookup: u32,
+    /// Image path, sampled models: work items per ray (march.cl's SEGMENTS), 1, 2, 4, 8 or 16,
+    /// each taking a stretch of the ray. The exact walk takes a ray whole.
+    #[serde(default = "segments")]
+    pub segments: u32,
+}
+
+impl Default for RayMarch {
+    fn default() -> RayMarch {
+        RayMarch {
+            model: trilinear(),
+            step_voxels: half(),
+            sampler: Sampler::default(),
+            storage: Storage::default(),
+            accumulator: Accumulator::default(),
+            samples_per_lookup: SAMPLES_PER_LOOKUP,
+            segments: SEGMENTS,
+        }
+    }
 }
 
 /// The march kernel's arguments for one brick's `region` (global index coordinates: the
@@ -286,6 +345,35 @@ impl RayMarch {
         Ok((v, stored, image))
     }
 
+    /// Whether this march sums in float64 on `device` (see [`Accumulator`]).
+    fn double_accumulator(&self, device: Option<&DeviceInfo>) -> Result<bool, NodeError> {
+        let fp64 = device.is_some_and(|d| d.fp64);
+        match self.accumulator {
+            Accumulator::Auto => Ok(fp64 && device.is_some_and(|d| d.kind == DeviceKind::Cpu)),
+            Accumulator::Kahan => Ok(false),
+            Accumulator::Double if fp64 => Ok(true),
+            Accumulator::Double => Err(NodeError::new(format!(
+                "accumulator Double needs fp64, which {} lacks; use Auto or Kahan",
+                device.map_or("the host".into(), |d| d.label())
+            ))),
+        }
+    }
+
+    /// The kernel settings that depart from their defaults, for the printed plan.
+    fn settings_note(&self) -> Option<String> {
+        let mut set = Vec::new();
+        if self.accumulator != Accumulator::Auto {
+            set.push(format!("accumulator: {:?}", self.accumulator));
+        }
+        if self.samples_per_lookup != SAMPLES_PER_LOOKUP {
+            set.push(format!("samples_per_lookup: {}", self.samples_per_lookup));
+        }
+        if self.segments != SEGMENTS {
+            set.push(format!("segments: {}", self.segments));
+        }
+        (!set.is_empty()).then(|| set.join(", "))
+    }
+
     fn model_define(&self) -> &'static str {
         match self.model {
             Model::Nearest => "0",
@@ -322,6 +410,18 @@ impl Node for RayMarch {
                 ),
             ));
         }
+        if !(1..=64).contains(&self.samples_per_lookup) {
+            out.push(problem(
+                "samples_per_lookup",
+                format!("{} must be 1 to 64", self.samples_per_lookup),
+            ));
+        }
+        if ![1, 2, 4, 8, 16].contains(&self.segments) {
+            out.push(problem(
+                "segments",
+                format!("{} must be 1, 2, 4, 8 or 16", self.segments),
+            ));
+        }
         out
     }
 
@@ -332,6 +432,7 @@ impl Node for RayMarch {
         let nb = blocks(b.stored_dims());
         let occ = MemDesc::buffer_f32(nb.iter().product());
         let (scratch, stored, image) = self.scratch(ctx.device, b, ctx.streaming)?;
+        self.double_accumulator(ctx.device)?;
         let image = image.is_some();
         // With an image or a converted copy, the float brick is only read during setup.
         let converted = image || stored.is_some();
@@ -348,6 +449,7 @@ impl Node for RayMarch {
                 ]
             },
             setup_only_inputs: if converted { vec![0] } else { vec![] },
+            note: self.settings_note(),
             ..Describe::default()
         })
     }
@@ -514,17 +616,12 @@ impl Node for RayMarch {
             (Some(k), _) | (None, Some(k)) => ctx.scratch(k),
             (None, None) => ctx.input(0),
         };
-        // CPUs accumulate in double: one dependent add per sample instead of Kahan's four; they
-        // march eight pixels in SIMD lanes. DRR_MARCH_ACC=kahan gives them the GPUs' path, so
-        // that PoCL can test it (tests/extremes.rs).
-        let acc_double = ctx
-            .device()
-            .is_some_and(|d| d.kind == DeviceKind::Cpu && d.fp64)
-            && !kahan_forced();
+        let acc_double = self.double_accumulator(ctx.device())?;
+        // Double sums on the buffer path march eight pixels in SIMD lanes (CPUs).
         let lanes = acc_double && !image;
-        // Work items per ray: GPUs (the image path) split each sampled ray eight ways.
+        // Work items per ray: GPUs (the image path) split each sampled ray `segments` ways.
         let segments = if image && self.model != Model::Exact {
-            march_segments()
+            self.segments as usize
         } else {
             1
         };
@@ -557,7 +654,10 @@ impl Node for RayMarch {
                 ("STORAGE", self.storage.define().to_string()),
                 ("ACC_DOUBLE", if acc_double { "1" } else { "0" }.to_string()),
                 ("IDX64", if idx64 { "1" } else { "0" }.to_string()),
-                ("GROUP", if image { march_group() } else { 1 }.to_string()),
+                (
+                    "GROUP",
+                    if image { self.samples_per_lookup } else { 1 }.to_string(),
+                ),
                 ("SEGMENTS", segments.to_string()),
             ],
             vec![
@@ -639,44 +739,4 @@ impl Node for RayMarch {
         }
         Ok(())
     }
-}
-
-/// Samples the image path reads per occupancy look-up (march.cl's GROUP): 16, or
-/// DRR_MARCH_GROUP (1 to 64) to compare.
-fn march_group() -> u32 {
-    static GROUP: std::sync::OnceLock<u32> = std::sync::OnceLock::new();
-    *GROUP.get_or_init(|| match std::env::var("DRR_MARCH_GROUP") {
-        Err(_) => 16,
-        Ok(v) => match v.parse() {
-            Ok(g) if (1..=64).contains(&g) => g,
-            _ => {
-                eprintln!("drr: warning: DRR_MARCH_GROUP={v:?} is not 1 to 64; using 16");
-                16
-            }
-        },
-    })
-}
-
-/// Work items per sampled ray on the image path (march.cl's SEGMENTS): 8, or DRR_MARCH_SEGMENTS
-/// (1, 2, 4, 8 or 16) to compare.
-fn march_segments() -> usize {
-    static SEGMENTS: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
-    *SEGMENTS.get_or_init(|| match std::env::var("DRR_MARCH_SEGMENTS") {
-        Err(_) => 8,
-        Ok(v) => match v.parse() {
-            Ok(s @ (1 | 2 | 4 | 8 | 16)) => s,
-            _ => {
-                eprintln!(
-                    "drr: warning: DRR_MARCH_SEGMENTS={v:?} is not 1, 2, 4, 8 or 16; using 8"
-                );
-                8
-            }
-        },
-    })
-}
-
-/// DRR_MARCH_ACC=kahan: Kahan-compensated float accumulation on every device (read once).
-fn kahan_forced() -> bool {
-    static FORCED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *FORCED.get_or_init(|| std::env::var("DRR_MARCH_ACC").is_ok_and(|v| v == "kahan"))
 }

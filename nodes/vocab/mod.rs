@@ -25,7 +25,7 @@ use serde::{Deserialize, Serialize};
 pub use composite::Composite;
 pub use decompose::{Axis, Decompose, Policy};
 pub use filters::{GlobalFilter, GlobalOp, PostFilter, PostOp, PreFilter, PreOp};
-pub use march::{RayMarch, Sampler, march_args, tile_rect};
+pub use march::{Accumulator, RayMarch, Sampler, march_args, tile_rect};
 pub use occupancy::{OCC_SHIFT, Occupancy, Solid};
 pub use storage::Storage;
 

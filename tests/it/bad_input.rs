@@ -334,6 +334,14 @@ fn graph_parameter_ranges() {
             "step_voxels: 500 voxels skips nearly everything",
         ),
         (
+            "RayMarch(samples_per_lookup: 0)",
+            "samples_per_lookup: 0 must be 1 to 64",
+        ),
+        (
+            "RayMarch(segments: 3)",
+            "segments: 3 must be 1, 2, 4, 8 or 16",
+        ),
+        (
             "Decompose(memory_fraction: 1.5)",
             "memory_fraction: 1.5 must be in (0, 1]",
         ),

@@ -35,6 +35,7 @@ use drr::engine::backend::opencl::OpenClBackend;
 use drr::engine::backend::sim::SimDevice;
 use drr::engine::{Backend, Executor};
 use drr::geometry::{ConeBeam, Projection, Source, Vec3, add, normalize, scale, sub};
+use drr::vocab::Accumulator;
 use drr::{Image, Renderer, Volume, reference};
 
 /// One OpenCL executor for every test of this file: each kernel variant builds once.
@@ -89,6 +90,11 @@ impl Model {
 fn graph(model: Model, step_voxels: f32, bricks: usize, axis: &str, sampler: &str) -> String {
     march_graph(model.name(), step_voxels, bricks, sampler)
         .replace("Decompose(", &format!("Decompose(axis: {axis}, "))
+}
+
+/// `graph` with every march summing with `acc`.
+fn with_accumulator(graph: String, acc: Accumulator) -> String {
+    graph.replace("RayMarch(", &format!("RayMarch(accumulator: {acc:?}, "))
 }
 
 /// Renders, refusing nothing: a non-finite pixel is an error of the renderer, so it fails here.
@@ -875,6 +881,11 @@ fn rough(i: usize) -> f32 {
 }
 
 fn long_rays_on<B: Backend>(exec: &Executor<B>, backend: &str) {
+    long_rays(exec, backend, Accumulator::Auto);
+}
+
+/// As `long_rays_on`, every march summing with `acc`.
+fn long_rays<B: Backend>(exec: &Executor<B>, backend: &str, acc: Accumulator) {
     // Nearest, half-voxel steps: two samples in every cell, none on a cell face, so the f64
     // answer is exactly 2 x step x the sum of the voxels, whatever their values. 16384 samples.
     let (vol, p) = long_rod(rough);
@@ -897,7 +908,7 @@ fn long_rays_on<B: Backend>(exec: &Executor<B>, backend: &str) {
         let what = format!("{backend} Nearest, 16384 samples, {bricks} bricks");
         let v = render_ok(
             exec,
-            &graph(Model::Nearest, 0.5, bricks, "Y", "Buffer"),
+            &with_accumulator(graph(Model::Nearest, 0.5, bricks, "Y", "Buffer"), acc),
             &vol,
             &p,
             &what,
@@ -922,7 +933,7 @@ fn long_rays_on<B: Backend>(exec: &Executor<B>, backend: &str) {
             );
             let v = render_ok(
                 exec,
-                &graph(model, step, bricks, "Y", "Buffer"),
+                &with_accumulator(graph(model, step, bricks, "Y", "Buffer"), acc),
                 &vol,
                 &p,
                 &what,
@@ -942,7 +953,7 @@ fn long_rays_on<B: Backend>(exec: &Executor<B>, backend: &str) {
     let what = format!("{backend} Exact rough, 8192 voxels");
     let v = render_ok(
         exec,
-        &graph(Model::Exact, 1.0, 1, "Y", "Buffer"),
+        &with_accumulator(graph(Model::Exact, 1.0, 1, "Y", "Buffer"), acc),
         &vol,
         &p,
         &what,
@@ -978,6 +989,11 @@ fn dense(mu: f32) -> (Arc<Volume>, Projection) {
 }
 
 fn dense_on<B: Backend>(exec: &Executor<B>, backend: &str) {
+    dense_with(exec, backend, Accumulator::Auto);
+}
+
+/// As `dense_on`, every march summing with `acc`.
+fn dense_with<B: Backend>(exec: &Executor<B>, backend: &str, acc: Accumulator) {
     // Optical depths from where exp(-x) leaves the normal floats (87) through the subnormals
     // (to 103.9) to far past them. Float accumulators sum the samples before scaling by the
     // step (here 1/2 mm), so the largest line integral kept finite everywhere is f32::MAX x the
@@ -987,7 +1003,13 @@ fn dense_on<B: Backend>(exec: &Executor<B>, backend: &str) {
         let x = 20.0 * mu as f64;
         for model in MODELS {
             let what = format!("{backend} {} mu {mu:e}", model.name());
-            let img = render_ok(exec, &pipeline(model, 0.5, 2, false, None), &vol, &p, &what);
+            let img = render_ok(
+                exec,
+                &with_accumulator(pipeline(model, 0.5, 2, false, None), acc),
+                &vol,
+                &p,
+                &what,
+            );
             assert!(
                 img.data.iter().all(|&v| (v as f64 - x).abs() <= 1e-5 * x),
                 "{what}: {:?}, expected {x}",
@@ -998,7 +1020,7 @@ fn dense_on<B: Backend>(exec: &Executor<B>, backend: &str) {
                 let what = format!("{what}, Beer-Lambert on {on}");
                 let img = render_ok(
                     exec,
-                    &pipeline(model, 0.5, 2, false, Some(on)),
+                    &with_accumulator(pipeline(model, 0.5, 2, false, Some(on)), acc),
                     &vol,
                     &p,
                     &what,
@@ -1019,7 +1041,13 @@ fn dense_on<B: Backend>(exec: &Executor<B>, backend: &str) {
     let (vol, p) = dense(3e37);
     for model in MODELS {
         let what = format!("{backend} {} overflow", model.name());
-        let g = Arc::new(drr::parse_graph("x", &pipeline(model, 0.5, 1, false, None)).unwrap());
+        let g = Arc::new(
+            drr::parse_graph(
+                "x",
+                &with_accumulator(pipeline(model, 0.5, 1, false, None), acc),
+            )
+            .unwrap(),
+        );
         let err = Renderer::new(exec, g, vol.clone(), [p.rows, p.cols])
             .unwrap()
             .render(&p)
@@ -1031,7 +1059,7 @@ fn dense_on<B: Backend>(exec: &Executor<B>, backend: &str) {
         );
         let img = render_ok(
             exec,
-            &pipeline(model, 0.5, 1, false, Some("Host")),
+            &with_accumulator(pipeline(model, 0.5, 1, false, Some("Host")), acc),
             &vol,
             &p,
             &what,
@@ -1429,15 +1457,32 @@ fn volumes_of_one_voxel_and_one_row() {
 // --- The GPUs' accumulator in the OpenCL kernel --------------------------------------------------
 
 /// PoCL runs march.cl with a double accumulator (a CPU device with fp64); the GPUs' path,
-/// Kahan-compensated floats, is tested on it in a process started with DRR_MARCH_ACC=kahan
-/// (nodes/vocab/march.rs reads it once per process; common::child): long rays within 1e-6 of
-/// float64, dense paths to 0 and overflow refused as inf (not NaN).
+/// Kahan-compensated floats, is tested on it with `RayMarch(accumulator: Kahan)`: long rays
+/// within 1e-6 of float64, dense paths to 0 and overflow refused as inf (not NaN).
 #[test]
 fn kahan_accumulation_in_the_opencl_kernel() {
-    if !in_child!(&[("DRR_MARCH_ACC", "kahan")]) {
-        return;
-    }
     let Some(exec) = cl() else { return };
-    long_rays_on(exec, "opencl kahan");
-    dense_on(exec, "opencl kahan");
+    // The field reaches the kernel: double sums march in SIMD lanes, Kahan's in `march`, and
+    // the plan says which was asked for.
+    let (vol, p) = dense(1.0);
+    for (acc, kernel) in [
+        (Accumulator::Auto, "march_lanes"),
+        (Accumulator::Kahan, "march"),
+    ] {
+        let g = with_accumulator(graph(Model::Nearest, 0.5, 1, "Y", "Buffer"), acc);
+        let g = Arc::new(drr::parse_graph("kahan", &g).unwrap());
+        let mut r = Renderer::new(exec, g, vol.clone(), [p.rows, p.cols]).unwrap();
+        let (_, frame) = r.render_frame(&p).unwrap();
+        let kernels: Vec<&str> = frame
+            .records
+            .iter()
+            .map(|c| c.what.as_str())
+            .filter(|w| w.starts_with("march"))
+            .collect();
+        assert_eq!(kernels, [kernel], "{acc:?}");
+        let noted = r.plan().to_string().contains("(accumulator: Kahan)");
+        assert_eq!(noted, acc == Accumulator::Kahan, "{acc:?}:\n{}", r.plan());
+    }
+    long_rays(exec, "opencl kahan", Accumulator::Kahan);
+    dense_with(exec, "opencl kahan", Accumulator::Kahan);
 }

@@ -39,9 +39,13 @@ impl fmt::Display for Plan {
                 .flatten()
                 .map(|r| self.resources[r.0].label.clone())
                 .collect();
+            let note = inst
+                .note
+                .as_ref()
+                .map_or(String::new(), |n| format!("  ({n})"));
             writeln!(
                 f,
-                "  {:<28} on {:<6} <- [{}]",
+                "  {:<28} on {:<6} <- [{}]{note}",
                 inst.label,
                 at,
                 ins.join(", ")

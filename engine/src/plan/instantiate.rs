@@ -144,6 +144,7 @@ impl Builder<'_> {
             host_scratch,
             compute_lane: 0,
             view,
+            note: d.note,
         });
         for (k, r) in outputs.into_iter().enumerate() {
             match part {

@@ -140,6 +140,9 @@ pub struct Instance {
     /// The part as this instance sees it, when an upstream node changed it.
     #[serde(skip)]
     pub view: Option<PartView>,
+    /// What the node said about how it was set up (see [`crate::node::Describe::note`]).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub note: Option<String>,
 }
 
 impl Instance {

@@ -92,6 +92,7 @@ impl Builder<'_> {
             host_scratch: Vec::new(),
             compute_lane: 0,
             view: None,
+            note: None,
         });
         dst
     }

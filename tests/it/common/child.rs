@@ -1,8 +1,8 @@
 //! Tests that need a process of their own, run as a child of this test binary.
 //!
 //! The integration tests share one process, but some state belongs to the process: PoCL reads
-//! `POCL_DEVICES` once, when OpenCL is first opened; nodes/vocab/march.rs reads
-//! `DRR_MARCH_ACC` once; renderers read `DRR_TRACE` when they are built, so a test that set it
+//! `POCL_DEVICES` once, when OpenCL is first opened; renderers read `DRR_TRACE` when they are
+//! built, so a test that set it
 //! would reach the renderers of tests beside it (and `set_var` while other threads read the
 //! environment is undefined behaviour); the resident set counts every test's memory. Such a
 //! test starts with [`in_child!`]: in the shared process that runs the same test again, alone,

@@ -80,6 +80,7 @@ impl Pipeline {
                 step_voxels: self.step_voxels,
                 sampler: Sampler::Auto,
                 storage: self.storage,
+                ..RayMarch::default()
             }),
         );
         g.after(
