@@ -12,7 +12,7 @@ use drr_engine::{
 
 use crate::calibration::DeviceSpeed;
 use crate::geometry::{ConeBeam, Pose, Projection};
-use crate::vocab::{DrrNode, ImageKind, ImageMeta, Policy, Scene, View};
+use crate::vocab::{DrrNode, ImageKind, ImageMeta, Policy, Subject, View};
 use crate::volume::{Volume, VolumeError};
 
 pub type DrrGraph = Graph<DrrNode>;
@@ -550,7 +550,7 @@ impl<B: Backend> Renderer<B> {
         } else {
             Balancer::of_graph(&graph)
         };
-        let scene: Arc<drr_engine::plan::Scene> = Arc::new(Scene {
+        let subject = Arc::new(Subject {
             volume,
             detector: max_detector,
         });
@@ -564,7 +564,7 @@ impl<B: Backend> Renderer<B> {
                     graph,
                     &devices,
                     &weights,
-                    scene,
+                    subject,
                     setup.progress,
                     Some(sh),
                 )?;
@@ -578,7 +578,7 @@ impl<B: Backend> Renderer<B> {
                     warnings: &mut warnings,
                     cut: None,
                 };
-                Renderer::<B>::open_session(exec, graph, scene, setup.progress, recovery)?
+                Renderer::<B>::open_session(exec, graph, subject, setup.progress, recovery)?
             }
         };
         Ok(Renderer {
@@ -598,17 +598,17 @@ impl<B: Backend> Renderer<B> {
         graph: Arc<DrrGraph>,
         devices: &[DeviceInfo],
         weights: &[f64],
-        scene: Arc<drr_engine::plan::Scene>,
+        subject: Arc<Subject>,
         progress: Option<&dyn Fn(usize, usize)>,
         share: Option<&SharedSplit>,
     ) -> Result<Session<B, DrrNode>, DrrError> {
-        let plan = Plan::build_shared(&graph, devices, weights, &*scene, share)?;
+        let plan = Plan::build_shared(&graph, devices, weights, &*subject, share)?;
         let none = |_: usize, _: usize| {};
         Ok(Session::with_progress(
             exec,
             graph,
             plan,
-            scene,
+            subject,
             progress.unwrap_or(&none),
         )?)
     }
@@ -621,7 +621,7 @@ impl<B: Backend> Renderer<B> {
     fn open_session(
         exec: &Executor<B>,
         graph: Arc<DrrGraph>,
-        scene: Arc<drr_engine::plan::Scene>,
+        subject: Arc<Subject>,
         progress: Option<&dyn Fn(usize, usize)>,
         mut r: Recovery<'_>,
     ) -> Result<(Session<B, DrrNode>, Vec<f64>), DrrError> {
@@ -631,7 +631,7 @@ impl<B: Backend> Renderer<B> {
             if r.devices.is_empty() {
                 break;
             }
-            let plan = match Plan::build(&graph, &r.devices, &r.weights, &*scene) {
+            let plan = match Plan::build(&graph, &r.devices, &r.weights, &*subject) {
                 Ok(p) => p,
                 Err(e) => match r.cut.take() {
                     Some((d, why)) => {
@@ -670,7 +670,7 @@ impl<B: Backend> Renderer<B> {
                 exec,
                 graph.clone(),
                 plan,
-                scene.clone(),
+                subject.clone(),
                 progress.unwrap_or(&none),
             ) {
                 Ok(session) => return Ok((session, r.weights)),
@@ -731,13 +731,13 @@ impl<B: Backend> Renderer<B> {
                 cut: None,
             };
             r.absorb(fault, &needed, None);
-            let (exec, graph, scene) = (
+            let (exec, graph, subject) = (
                 self.session.executor().clone(),
                 self.session.graph_arc(),
-                self.session.scene_arc(),
+                self.session.subject_arc(),
             );
             failures = r.failures.clone();
-            let (session, weights) = Renderer::<B>::open_session(&exec, graph, scene, None, r)?;
+            let (session, weights) = Renderer::<B>::open_session(&exec, graph, subject, None, r)?;
             self.session = session;
             self.weights = weights;
         }
@@ -773,12 +773,19 @@ impl<B: Backend> Renderer<B> {
             ..share.clone()
         };
         let devices = self.session.plan().devices.clone();
-        let scene = self.session.scene_arc();
+        let subject = self.session.subject_arc();
         let exec = self.session.executor().clone();
         let graph = self.session.graph_arc();
         let local = share.local_weights(&devices);
-        self.session =
-            Renderer::<B>::new_session(&exec, graph, &devices, &local, scene, None, Some(&share))?;
+        self.session = Renderer::<B>::new_session(
+            &exec,
+            graph,
+            &devices,
+            &local,
+            subject,
+            None,
+            Some(&share),
+        )?;
         self.weights = local;
         self.share = Some(share);
         Ok(())
@@ -799,12 +806,7 @@ impl<B: Backend> Renderer<B> {
 
     /// The volume this renderer's bricks hold.
     pub fn volume(&self) -> &Arc<Volume> {
-        let scene: &Scene = self
-            .session
-            .scene()
-            .downcast_ref()
-            .expect("a DRR session's scene");
-        &scene.volume
+        &self.session.subject().volume
     }
 
     /// Renders one view and returns the image with every command's record.
@@ -930,7 +932,7 @@ impl<B: Backend> Renderer<B> {
     /// Plans bricks sized by `weights` and uploads them.
     fn resplit(&mut self, weights: Vec<f64>) -> Result<(), DrrError> {
         let devices = self.session.plan().devices.clone();
-        let scene = self.session.scene_arc();
+        let subject = self.session.subject_arc();
         let exec = self.session.executor().clone();
         let graph = self.session.graph_arc();
         let r = Recovery {
@@ -940,7 +942,7 @@ impl<B: Backend> Renderer<B> {
             warnings: &mut self.warnings,
             cut: None,
         };
-        (self.session, self.weights) = Renderer::<B>::open_session(&exec, graph, scene, None, r)?;
+        (self.session, self.weights) = Renderer::<B>::open_session(&exec, graph, subject, None, r)?;
         Ok(())
     }
 

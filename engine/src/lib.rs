@@ -28,7 +28,7 @@ pub use kernel::{Arg, CpuLaunch, KernelDef, ProgramSource};
 pub use mem::{HostBuf, ImageFormat, MemDesc, ResourceId};
 pub use node::{
     Describe, DeviceSelector, Node, NodeError, ParamProblem, Part, PlacementRequest, Port,
-    PortKind, Role, Stage, port,
+    PortKind, RevisedPart, Role, Stage, SubjectOf, ViewOf, Vocabulary, port,
 };
 pub use plan::{DescribeCtx, Plan, PlanError, SharedSplit, SplitCtx};
 pub use record::RecordCtx;

@@ -1,6 +1,10 @@
 //! The node trait: what a pipeline vocabulary implements. Small on purpose (see Bevy's
 //! render graph): typed ports, parameter checks, a plan-time `describe`, and `record` steps that
 //! state commands. Deciding dependencies and queues is the engine's job, never the node's.
+//!
+//! A [`Vocabulary`] names the types its nodes share with the caller (as wgpu-hal's `Api` names
+//! a backend's types): the engine carries them from the caller to the nodes without looking
+//! inside, so it stays generic and the nodes read concrete types.
 
 use std::any::Any;
 use std::fmt;
@@ -69,7 +73,7 @@ pub fn role_of(inputs: &[Port], outputs: &[Port]) -> Role {
     }
 }
 
-/// When a resource is written: once when the scene is loaded (resident across frames) or
+/// When a resource is written: once when the subject is loaded (resident across frames) or
 /// every frame.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize)]
 pub enum Stage {
@@ -147,19 +151,20 @@ pub struct Describe {
     pub setup_only_inputs: Vec<usize>,
     /// What this part looks like to the nodes downstream, when this node changes it (for
     /// example a brick resampled onto a coarser grid).
-    pub part_view: Option<PartView>,
+    pub revised_part: Option<RevisedPart>,
     /// How this instance departs from its node's defaults (settings a user chose), printed
     /// beside it in the plan.
     pub note: Option<String>,
 }
 
-/// Description of a part as a node downstream sees it.
+/// A part as the nodes downstream of the node that changed it see it: replaces
+/// [`Part::info`] for them (for example a brick resampled onto a coarser grid).
 #[derive(Clone)]
-pub struct PartView(pub Arc<dyn Any + Send + Sync>);
+pub struct RevisedPart(pub Arc<dyn Any + Send + Sync>);
 
-impl fmt::Debug for PartView {
+impl fmt::Debug for RevisedPart {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str("PartView")
+        f.write_str("RevisedPart")
     }
 }
 
@@ -175,7 +180,31 @@ pub struct Split {
     pub fallback: Option<String>,
 }
 
+/// The types a family of nodes shares with the code that runs them.
+pub trait Vocabulary: 'static {
+    /// What a session is loaded with, fixed for its life: every instance reads it while the
+    /// plan is built and while it records (for a DRR, the volume and the largest detector).
+    type Subject: Send + Sync + 'static;
+    /// What one frame is rendered for, handed to that frame's recording (for a DRR, the
+    /// projection and the volume's pose). Setup has none.
+    type View: Send + Sync + 'static;
+}
+
+/// A vocabulary with nothing to share (tests, nodes that need no subject or view).
+impl Vocabulary for () {
+    type Subject = ();
+    type View = ();
+}
+
+/// The subject of node `N`'s vocabulary.
+pub type SubjectOf<N> = <<N as Node>::V as Vocabulary>::Subject;
+/// The view of node `N`'s vocabulary.
+pub type ViewOf<N> = <<N as Node>::V as Vocabulary>::View;
+
 pub trait Node: Send + Sync + 'static {
+    /// The vocabulary this node belongs to: what its subject and views are.
+    type V: Vocabulary;
+
     /// The node's kind as written in RON, e.g. `RayMarch`.
     fn kind(&self) -> &'static str;
     fn inputs(&self) -> &'static [Port];
@@ -209,7 +238,7 @@ pub trait Node: Send + Sync + 'static {
     }
 
     /// Split nodes decide the parts.
-    fn split(&self, _ctx: &SplitCtx<'_>) -> Result<Split, NodeError> {
+    fn split(&self, _ctx: &SplitCtx<'_, Self::V>) -> Result<Split, NodeError> {
         Err(NodeError::new(format!(
             "{} is not a split node",
             self.kind()
@@ -217,15 +246,15 @@ pub trait Node: Send + Sync + 'static {
     }
 
     /// Sizes the outputs (and scratch) of one instance.
-    fn describe(&self, ctx: &DescribeCtx<'_>) -> Result<Describe, NodeError>;
+    fn describe(&self, ctx: &DescribeCtx<'_, Self::V>) -> Result<Describe, NodeError>;
 
-    /// Commands run once when the scene is loaded (uploads, pre-filters).
-    fn record_setup(&self, _ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+    /// Commands run once when the subject is loaded (uploads, pre-filters).
+    fn record_setup(&self, _ctx: &mut RecordCtx<'_, Self::V>) -> Result<(), NodeError> {
         Ok(())
     }
 
     /// Commands run every frame.
-    fn record_frame(&self, _ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+    fn record_frame(&self, _ctx: &mut RecordCtx<'_, Self::V>) -> Result<(), NodeError> {
         Ok(())
     }
 

@@ -11,8 +11,8 @@ use crate::device::{DeviceInfo, Placement};
 use crate::graph::Graph;
 use crate::kernel::{Arg, Defines, KernelDef};
 use crate::mem::{MemDesc, ResourceId};
-use crate::node::{Node, NodeError, Stage};
-use crate::plan::{InstanceKind, Plan, Scene};
+use crate::node::{Node, NodeError, Stage, SubjectOf, ViewOf, Vocabulary};
+use crate::plan::{InstanceKind, Plan};
 
 #[derive(Clone)]
 pub struct ResMeta {
@@ -32,16 +32,17 @@ impl Meta {
     }
 }
 
-pub struct RecordCtx<'a> {
+pub struct RecordCtx<'a, V: Vocabulary> {
     plan: &'a Plan,
     instance: usize,
-    scene: &'a Scene,
-    view: &'a Scene,
+    subject: &'a V::Subject,
+    /// None while recording setup.
+    view: Option<&'a V::View>,
     commands: &'a mut Vec<Command>,
     meta: &'a mut Meta,
 }
 
-impl<'a> RecordCtx<'a> {
+impl<'a, V: Vocabulary> RecordCtx<'a, V> {
     fn inst(&self) -> &'a crate::plan::Instance {
         &self.plan.instances[self.instance]
     }
@@ -63,15 +64,18 @@ impl<'a> RecordCtx<'a> {
     pub fn part_info<T: 'static>(&self) -> Result<&'a T, NodeError> {
         part_info(self.plan, self.instance)
     }
-    pub fn scene<T: 'static>(&self) -> Result<&'a T, NodeError> {
-        self.scene
-            .downcast_ref::<T>()
-            .ok_or_else(|| NodeError::new("scene has the wrong type"))
+    /// What the session was loaded with.
+    pub fn subject(&self) -> &'a V::Subject {
+        self.subject
     }
-    pub fn view<T: 'static>(&self) -> Result<&'a T, NodeError> {
-        self.view
-            .downcast_ref::<T>()
-            .ok_or_else(|| NodeError::new("view has the wrong type"))
+    /// The view this frame renders; an error while recording setup, which has none.
+    pub fn view(&self) -> Result<&'a V::View, NodeError> {
+        self.view.ok_or_else(|| {
+            NodeError::new(format!(
+                "{}: setup has no view (only frames do)",
+                self.label()
+            ))
+        })
     }
     pub fn input(&self, port: usize) -> ResourceId {
         self.inst().inputs[port][0]
@@ -174,7 +178,7 @@ fn part_info<T: 'static>(plan: &Plan, i: usize) -> Result<&T, NodeError> {
     let p = inst
         .part
         .ok_or_else(|| NodeError::new(format!("{} is not per-part", inst.label)))?;
-    let info: &(dyn Any + Send + Sync) = match &inst.view {
+    let info: &(dyn Any + Send + Sync) = match &inst.revised_part {
         Some(v) => &*v.0,
         None => &*plan.parts[p].info,
     };
@@ -197,8 +201,8 @@ pub fn record<N: Node>(
     graph: &Graph<N>,
     plan: &Plan,
     pass: Pass,
-    scene: &Scene,
-    view: &Scene,
+    subject: &SubjectOf<N>,
+    view: Option<&ViewOf<N>>,
     base: &Meta,
 ) -> Result<(Vec<Command>, Meta), (String, NodeError)> {
     let mut commands = Vec::new();
@@ -213,10 +217,10 @@ pub fn record<N: Node>(
             match inst.kind {
                 InstanceKind::Node(n) => {
                     let node = &graph.node(petgraph::stable_graph::NodeIndex::new(n)).node;
-                    let mut ctx = RecordCtx {
+                    let mut ctx = RecordCtx::<N::V> {
                         plan,
                         instance: i,
-                        scene,
+                        subject,
                         view,
                         commands: &mut commands,
                         meta: &mut meta,

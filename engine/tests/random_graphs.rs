@@ -93,6 +93,8 @@ fn on(o: &Option<usize>) -> PlacementRequest {
 }
 
 impl Node for Toy {
+    type V = ();
+
     fn kind(&self) -> &'static str {
         match self {
             Toy::Split { .. } => "Split",
@@ -130,7 +132,7 @@ impl Node for Toy {
             _ => PlacementRequest::Host,
         }
     }
-    fn split(&self, ctx: &SplitCtx<'_>) -> Result<Split, NodeError> {
+    fn split(&self, ctx: &SplitCtx<'_, ()>) -> Result<Split, NodeError> {
         let Toy::Split { per_device } = self else {
             unreachable!()
         };
@@ -147,7 +149,7 @@ impl Node for Toy {
             fallback: None,
         })
     }
-    fn describe(&self, _ctx: &DescribeCtx<'_>) -> Result<Describe, NodeError> {
+    fn describe(&self, _ctx: &DescribeCtx<'_, ()>) -> Result<Describe, NodeError> {
         let stage = match self {
             Toy::Split { .. } | Toy::Add { .. } => Stage::Setup,
             _ => Stage::Frame,
@@ -157,7 +159,7 @@ impl Node for Toy {
             ..Describe::default()
         })
     }
-    fn record_setup(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+    fn record_setup(&self, ctx: &mut RecordCtx<'_, ()>) -> Result<(), NodeError> {
         match self {
             Toy::Split { .. } => {
                 let i: &usize = ctx.part_info()?;
@@ -181,7 +183,7 @@ impl Node for Toy {
         }
         Ok(())
     }
-    fn record_frame(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+    fn record_frame(&self, ctx: &mut RecordCtx<'_, ()>) -> Result<(), NodeError> {
         match self {
             Toy::ToTile => ctx.copy(ctx.input(0), ctx.output(0), N * 4),
             Toy::Gather { .. } => {

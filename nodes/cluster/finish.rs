@@ -5,7 +5,7 @@ use std::sync::Arc;
 
 use drr_engine::{
     Backend, Describe, DescribeCtx, DeviceInfo, Executor, Frame, HostBytes, MemDesc, Node,
-    NodeError, ParamProblem, PlacementRequest, Port, RecordCtx, Session, Stage,
+    NodeError, ParamProblem, PlacementRequest, Port, RecordCtx, Session, Stage, Vocabulary,
 };
 use serde::{Deserialize, Serialize};
 
@@ -27,7 +27,16 @@ pub(super) enum FinishNode {
     GlobalFilter(GlobalFilter),
 }
 
-pub(super) struct FinishScene {
+/// The types of rank 0's filter graph: its subject is the image size, its view the summed
+/// image of one frame.
+pub(super) struct FinishVocabulary;
+
+impl Vocabulary for FinishVocabulary {
+    type Subject = FinishSubject;
+    type View = FinishView;
+}
+
+pub(super) struct FinishSubject {
     pub(super) detector: [usize; 2],
 }
 
@@ -46,6 +55,8 @@ pub(super) struct FinishView {
 }
 
 impl Node for Summed {
+    type V = FinishVocabulary;
+
     fn kind(&self) -> &'static str {
         "Summed"
     }
@@ -55,8 +66,8 @@ impl Node for Summed {
     fn outputs(&self) -> &'static [Port] {
         IMAGE_OUT
     }
-    fn describe(&self, ctx: &DescribeCtx<'_>) -> Result<Describe, NodeError> {
-        let s: &FinishScene = ctx.scene()?;
+    fn describe(&self, ctx: &DescribeCtx<'_, FinishVocabulary>) -> Result<Describe, NodeError> {
+        let s = ctx.subject;
         Ok(Describe {
             outputs: vec![(
                 MemDesc::buffer_f32(s.detector[0] * s.detector[1]),
@@ -65,8 +76,8 @@ impl Node for Summed {
             ..Describe::default()
         })
     }
-    fn record_frame(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
-        let v: &FinishView = ctx.view()?;
+    fn record_frame(&self, ctx: &mut RecordCtx<'_, FinishVocabulary>) -> Result<(), NodeError> {
+        let v = ctx.view()?;
         let out = ctx.output(0);
         let (rows, cols) = (v.rows, v.cols);
         ctx.upload(out, HostBytes::new(v.data.clone()));
@@ -84,42 +95,64 @@ impl Node for Summed {
     }
 }
 
-impl FinishNode {
-    fn inner(&self) -> &dyn Node {
+// GlobalFilter belongs to the DRR vocabulary; its kernels, which read neither subject nor
+// view, are recorded here through its vocabulary-free methods.
+impl Node for FinishNode {
+    type V = FinishVocabulary;
+
+    fn kind(&self) -> &'static str {
         match self {
-            FinishNode::Summed(n) => n,
-            FinishNode::GlobalFilter(n) => n,
+            FinishNode::Summed(n) => n.kind(),
+            FinishNode::GlobalFilter(n) => n.kind(),
         }
     }
-}
-
-impl Node for FinishNode {
-    fn kind(&self) -> &'static str {
-        self.inner().kind()
-    }
     fn inputs(&self) -> &'static [Port] {
-        self.inner().inputs()
+        match self {
+            FinishNode::Summed(n) => n.inputs(),
+            FinishNode::GlobalFilter(n) => n.inputs(),
+        }
     }
     fn outputs(&self) -> &'static [Port] {
-        self.inner().outputs()
+        match self {
+            FinishNode::Summed(n) => n.outputs(),
+            FinishNode::GlobalFilter(n) => n.outputs(),
+        }
     }
     fn check(&self) -> Vec<ParamProblem> {
-        self.inner().check()
+        match self {
+            FinishNode::Summed(n) => n.check(),
+            FinishNode::GlobalFilter(n) => n.check(),
+        }
     }
     fn is_noop(&self) -> bool {
-        self.inner().is_noop()
+        match self {
+            FinishNode::Summed(n) => n.is_noop(),
+            FinishNode::GlobalFilter(n) => n.is_noop(),
+        }
     }
     fn placement(&self) -> PlacementRequest {
-        self.inner().placement()
+        match self {
+            FinishNode::Summed(n) => n.placement(),
+            FinishNode::GlobalFilter(n) => n.placement(),
+        }
     }
-    fn describe(&self, ctx: &DescribeCtx<'_>) -> Result<Describe, NodeError> {
-        self.inner().describe(ctx)
+    fn describe(&self, ctx: &DescribeCtx<'_, FinishVocabulary>) -> Result<Describe, NodeError> {
+        match self {
+            FinishNode::Summed(n) => n.describe(ctx),
+            FinishNode::GlobalFilter(n) => n.describe_in(ctx),
+        }
     }
-    fn record_setup(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
-        self.inner().record_setup(ctx)
+    fn record_setup(&self, ctx: &mut RecordCtx<'_, FinishVocabulary>) -> Result<(), NodeError> {
+        match self {
+            FinishNode::Summed(n) => n.record_setup(ctx),
+            FinishNode::GlobalFilter(n) => n.record_setup_in(ctx),
+        }
     }
-    fn record_frame(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
-        self.inner().record_frame(ctx)
+    fn record_frame(&self, ctx: &mut RecordCtx<'_, FinishVocabulary>) -> Result<(), NodeError> {
+        match self {
+            FinishNode::Summed(n) => n.record_frame(ctx),
+            FinishNode::GlobalFilter(n) => n.record_frame_in(ctx),
+        }
     }
 }
 
@@ -157,9 +190,9 @@ impl<B: Backend> Finish<B> {
             prev = g.after(prev, name.clone(), FinishNode::GlobalFilter(filter));
         }
         let graph = Arc::new(g.build("rank 0 global filters")?);
-        let scene = Arc::new(FinishScene { detector });
-        let plan = drr_engine::Plan::build(&graph, devices, &vec![1.0; devices.len()], &*scene)?;
-        let session = Session::new(exec, graph, plan, scene)?;
+        let subject = Arc::new(FinishSubject { detector });
+        let plan = drr_engine::Plan::build(&graph, devices, &vec![1.0; devices.len()], &*subject)?;
+        let session = Session::new(exec, graph, plan, subject)?;
         Ok(Some(Finish { session }))
     }
 

@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 use crate::brick::BrickPart;
 use crate::io::Region;
 use crate::render::{DrrError, DrrGraph};
-use crate::vocab::{DrrNode, GlobalFilter, On, Scene};
+use crate::vocab::{DrrNode, GlobalFilter, On, Subject};
 use crate::volume::Volume;
 
 /// What a rank tells the others about one of its devices.
@@ -228,7 +228,7 @@ pub(super) fn bricks_region(
     probe: &Arc<Volume>,
     detector: [usize; 2],
 ) -> Result<Region, DrrError> {
-    let scene = Scene {
+    let subject = Subject {
         volume: probe.clone(),
         detector,
     };
@@ -236,7 +236,7 @@ pub(super) fn bricks_region(
         graph,
         devices,
         &share.local_weights(devices),
-        &scene,
+        &subject,
         Some(share),
     )?;
     Ok(plan

@@ -7,7 +7,7 @@ use drr_engine::{
 };
 use serde::{Deserialize, Serialize};
 
-use super::{IMAGE_OUT, ImageKind, ImageMeta, On, TILES_IN, TileRect, View, linear_global};
+use super::{Drr, IMAGE_OUT, ImageKind, ImageMeta, On, TILES_IN, TileRect, View, linear_global};
 use crate::kernels;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -28,6 +28,8 @@ impl Default for Composite {
 }
 
 impl Node for Composite {
+    type V = Drr;
+
     fn kind(&self) -> &'static str {
         "Composite"
     }
@@ -40,15 +42,14 @@ impl Node for Composite {
     fn placement(&self) -> PlacementRequest {
         self.on.request()
     }
-    fn describe(&self, ctx: &DescribeCtx<'_>) -> Result<Describe, NodeError> {
-        let scene: &super::Scene = ctx.scene()?;
-        let [rows, cols] = scene.detector;
+    fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe, NodeError> {
+        let [rows, cols] = ctx.subject.detector;
         Ok(Describe {
             outputs: vec![(MemDesc::buffer_f32(rows * cols), Stage::Frame)],
             ..Describe::default()
         })
     }
-    fn record_frame(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+    fn record_frame(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
         let view: &View = ctx.view()?;
         let (rows, cols) = (view.projection.rows, view.projection.cols);
         let image = ctx.output(0);

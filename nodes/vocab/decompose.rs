@@ -15,7 +15,7 @@ use drr_engine::{
 };
 use serde::{Deserialize, Serialize};
 
-use super::{BRICKS_OUT, problem, scene};
+use super::{BRICKS_OUT, Drr, problem};
 use crate::brick::{Brick, BrickPart, split_axis_aligned, split_kd};
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -210,8 +210,8 @@ impl Decompose {
         self.bricks(dims, &weights, halo, align)
     }
 
-    fn split_bricks(&self, ctx: &SplitCtx<'_>) -> Result<Layout, String> {
-        let sc = scene(ctx.scene).map_err(|e| e.to_string())?;
+    fn split_bricks(&self, ctx: &SplitCtx<'_, Drr>) -> Result<Layout, String> {
+        let sc = ctx.subject;
         let dims = sc.volume.dims;
         let tile_bytes = (sc.detector[0] * sc.detector[1] * 4) as u64;
         let devices = ctx.devices;
@@ -336,6 +336,8 @@ impl Decompose {
 }
 
 impl Node for Decompose {
+    type V = Drr;
+
     fn kind(&self) -> &'static str {
         "Decompose"
     }
@@ -375,11 +377,11 @@ impl Node for Decompose {
         out
     }
 
-    fn split(&self, ctx: &SplitCtx<'_>) -> Result<Split, NodeError> {
+    fn split(&self, ctx: &SplitCtx<'_, Drr>) -> Result<Split, NodeError> {
         let (bricks, stream_slots, how) = self.split_bricks(ctx).map_err(NodeError::new)?;
         // Anything but the policy's own layout is a fallback the app should hear about.
         let fallback = (how != format!("{:?}", self.policy)).then(|| format!("bricks {how}"));
-        let grid = scene(ctx.scene)?.volume.grid();
+        let grid = ctx.subject.volume.grid();
         let dims = grid.dims;
         let parts = bricks
             .into_iter()
@@ -409,7 +411,7 @@ impl Node for Decompose {
         })
     }
 
-    fn describe(&self, ctx: &DescribeCtx<'_>) -> Result<Describe, NodeError> {
+    fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe, NodeError> {
         let b = &ctx.part_info::<BrickPart>()?.brick;
         Ok(Describe {
             outputs: vec![(MemDesc::buffer_f32(b.stored_voxels()), Stage::Setup)],
@@ -417,8 +419,8 @@ impl Node for Decompose {
         })
     }
 
-    fn record_setup(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
-        let sc: &super::Scene = ctx.scene()?;
+    fn record_setup(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
+        let sc = ctx.subject();
         let b = &ctx.part_info::<BrickPart>()?.brick;
         // No copies beyond the brick's own: a brick that stores the whole volume uploads it
         // straight from the volume's memory (gigabytes, for the paper's largest sizes).

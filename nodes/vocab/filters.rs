@@ -4,16 +4,15 @@
 
 use std::sync::Arc;
 
-use drr_engine::plan::PartView;
 use drr_engine::{
     Arg, Describe, DescribeCtx, HostBytes, MemDesc, Node, NodeError, ParamProblem,
-    PlacementRequest, Port, RecordCtx, ResourceId, Stage,
+    PlacementRequest, Port, RecordCtx, ResourceId, RevisedPart, Stage, Vocabulary,
 };
 use serde::{Deserialize, Serialize};
 
 use super::{
-    BRICK_IN, BRICK_OUT, IMAGE_IN, IMAGE_OUT, ImageKind, ImageMeta, On, TILE_IN, TILE_OUT,
-    TileRect, View, finite, linear_global, problem,
+    BRICK_IN, BRICK_OUT, Drr, IMAGE_IN, IMAGE_OUT, ImageKind, ImageMeta, On, TILE_IN, TILE_OUT,
+    TileRect, finite, linear_global, problem,
 };
 use crate::brick::BrickPart;
 use crate::kernels::{self, smooth};
@@ -144,7 +143,7 @@ fn check_range(low: f32, high: f32, out: &mut Vec<ParamProblem>) {
 const WG: Option<[usize; 3]> = Some([256, 1, 1]);
 
 /// Copies `src` to `dst` unless the node works in place; returns the buffer to work on.
-fn working(ctx: &mut RecordCtx<'_>, bytes: usize) -> ResourceId {
+fn working<V: Vocabulary>(ctx: &mut RecordCtx<'_, V>, bytes: usize) -> ResourceId {
     let (src, dst) = (ctx.input(0), ctx.output(0));
     if !ctx.in_place(0) && bytes > 0 {
         ctx.copy(src, dst, bytes);
@@ -152,7 +151,13 @@ fn working(ctx: &mut RecordCtx<'_>, bytes: usize) -> ResourceId {
     dst
 }
 
-fn gain_offset(ctx: &mut RecordCtx<'_>, buf: ResourceId, n: usize, gain: f32, offset: f32) {
+fn gain_offset<V: Vocabulary>(
+    ctx: &mut RecordCtx<'_, V>,
+    buf: ResourceId,
+    n: usize,
+    gain: f32,
+    offset: f32,
+) {
     ctx.launch(
         &kernels::GAIN_OFFSET,
         vec![],
@@ -188,7 +193,7 @@ fn tap_table(sigmas: impl IntoIterator<Item = f32>) -> (Vec<f32>, Vec<Taps>) {
     (all, at)
 }
 
-fn upload_taps(ctx: &mut RecordCtx<'_>, r: ResourceId, taps: &[f32]) {
+fn upload_taps<V: Vocabulary>(ctx: &mut RecordCtx<'_, V>, r: ResourceId, taps: &[f32]) {
     ctx.upload(r, HostBytes::from_vec(bytemuck::cast_slice(taps).to_vec()));
 }
 
@@ -214,8 +219,8 @@ fn grow(r: TileRect, radius: usize, axis: usize, [rows, cols]: [usize; 2]) -> Ti
 
 /// A separable 2D Gaussian: `buf` (covering `rect`) through `tmp` and back into `buf`, grown
 /// by the radius (clamped to `detector`); returns the grown rectangle.
-fn gaussian2d(
-    ctx: &mut RecordCtx<'_>,
+fn gaussian2d<V: Vocabulary>(
+    ctx: &mut RecordCtx<'_, V>,
     (buf, tmp, weights): (ResourceId, ResourceId, ResourceId),
     rect: TileRect,
     taps: Taps,
@@ -457,6 +462,8 @@ impl PreFilter {
 }
 
 impl Node for PreFilter {
+    type V = Drr;
+
     fn kind(&self) -> &'static str {
         "PreFilter"
     }
@@ -508,7 +515,7 @@ impl Node for PreFilter {
     fn alignment(&self) -> usize {
         self.factors().fold(1usize, usize::saturating_mul)
     }
-    fn describe(&self, ctx: &DescribeCtx<'_>) -> Result<Describe, NodeError> {
+    fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe, NodeError> {
         let part = ctx.part_info::<BrickPart>()?;
         let mut scratch = Vec::new();
         let chain = self.chain(part, false)?;
@@ -543,11 +550,11 @@ impl Node for PreFilter {
             // A coarse brick is smaller: written beside the fine one, which is then freed.
             in_place: (!coarse).then_some(0),
             setup_only_inputs: vec![0],
-            part_view: coarse.then(|| PartView(Arc::new(chain.part.clone()))),
+            revised_part: coarse.then(|| RevisedPart(Arc::new(chain.part.clone()))),
             ..Describe::default()
         })
     }
-    fn record_setup(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+    fn record_setup(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
         let part = ctx.part_info::<BrickPart>()?;
         let chain = self.chain(part, ctx.in_place(0))?;
         // Scratch: the taps (when there is a Gaussian), then the work buffers.
@@ -665,6 +672,8 @@ impl PostFilter {
 }
 
 impl Node for PostFilter {
+    type V = Drr;
+
     fn kind(&self) -> &'static str {
         "PostFilter"
     }
@@ -690,7 +699,7 @@ impl Node for PostFilter {
     fn is_noop(&self) -> bool {
         self.ops.is_empty()
     }
-    fn describe(&self, ctx: &DescribeCtx<'_>) -> Result<Describe, NodeError> {
+    fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe, NodeError> {
         let tile = ctx.input(0)?;
         let (taps, _) = tap_table(self.sigmas());
         Ok(Describe {
@@ -705,14 +714,14 @@ impl Node for PostFilter {
             ..Describe::default()
         })
     }
-    fn record_setup(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+    fn record_setup(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
         let (taps, _) = tap_table(self.sigmas());
         if !taps.is_empty() {
             upload_taps(ctx, ctx.scratch(0), &taps);
         }
         Ok(())
     }
-    fn record_frame(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+    fn record_frame(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
         let src = ctx.input(0);
         let mut rect = *ctx
             .meta::<TileRect>(src)
@@ -723,7 +732,7 @@ impl Node for PostFilter {
             ctx.set_meta(dst, bytes, rect);
             return Ok(());
         }
-        let p = &ctx.view::<View>()?.projection;
+        let p = &ctx.view()?.projection;
         let detector = [p.rows, p.cols];
         let (_, at) = tap_table(self.sigmas());
         let mut gaussians = at.into_iter();
@@ -756,6 +765,8 @@ impl GlobalFilter {
 }
 
 impl Node for GlobalFilter {
+    type V = Drr;
+
     fn kind(&self) -> &'static str {
         "GlobalFilter"
     }
@@ -812,7 +823,24 @@ impl Node for GlobalFilter {
     fn placement(&self) -> PlacementRequest {
         self.on.request()
     }
-    fn describe(&self, ctx: &DescribeCtx<'_>) -> Result<Describe, NodeError> {
+    fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe, NodeError> {
+        self.describe_in(ctx)
+    }
+    fn record_setup(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
+        self.record_setup_in(ctx)
+    }
+    fn record_frame(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
+        self.record_frame_in(ctx)
+    }
+}
+
+// The global filters read neither subject nor view, so other vocabularies use them too (rank
+// 0's filters of the summed image, nodes/cluster/finish.rs).
+impl GlobalFilter {
+    pub(crate) fn describe_in<V: Vocabulary>(
+        &self,
+        ctx: &DescribeCtx<'_, V>,
+    ) -> Result<Describe, NodeError> {
         let image = ctx.input(0)?;
         let mut scratch = vec![("limits", MemDesc::buffer_f32(2))];
         let (taps, _) = tap_table(self.sigmas());
@@ -827,14 +855,20 @@ impl Node for GlobalFilter {
             ..Describe::default()
         })
     }
-    fn record_setup(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+    pub(crate) fn record_setup_in<V: Vocabulary>(
+        &self,
+        ctx: &mut RecordCtx<'_, V>,
+    ) -> Result<(), NodeError> {
         let (taps, _) = tap_table(self.sigmas());
         if !taps.is_empty() {
             upload_taps(ctx, ctx.scratch(1), &taps);
         }
         Ok(())
     }
-    fn record_frame(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+    pub(crate) fn record_frame_in<V: Vocabulary>(
+        &self,
+        ctx: &mut RecordCtx<'_, V>,
+    ) -> Result<(), NodeError> {
         let (src, limits) = (ctx.input(0), ctx.scratch(0));
         let mut meta = *ctx
             .meta::<ImageMeta>(src)
@@ -843,7 +877,7 @@ impl Node for GlobalFilter {
         let dst = working(ctx, n * 4);
         let (_, at) = tap_table(self.sigmas());
         let mut gaussians = at.into_iter();
-        let min_max = |ctx: &mut RecordCtx<'_>| {
+        let min_max = |ctx: &mut RecordCtx<'_, V>| {
             ctx.launch(
                 &kernels::MIN_MAX,
                 vec![("WG", "256".to_string())],

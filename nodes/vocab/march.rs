@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 use super::guard::{TileWitnesses, WITNESSES_PER_TILE, tile_bound, witnesses};
 use super::occupancy::{OCC_SHIFT, Occupancy, Solid, blocks};
 use super::storage::Storage;
-use super::{BRICK_IN, TILE_OUT, TileRect, View, problem};
+use super::{BRICK_IN, Drr, TILE_OUT, TileRect, View, problem};
 use crate::brick::{Brick, BrickPart, Model};
 use crate::geometry::{Source, Vec3, add, dot, scale, sub};
 use crate::kernels;
@@ -384,6 +384,8 @@ impl RayMarch {
 }
 
 impl Node for RayMarch {
+    type V = Drr;
+
     fn kind(&self) -> &'static str {
         "RayMarch"
     }
@@ -425,9 +427,8 @@ impl Node for RayMarch {
         out
     }
 
-    fn describe(&self, ctx: &DescribeCtx<'_>) -> Result<Describe, NodeError> {
-        let scene: &super::Scene = ctx.scene()?;
-        let [rows, cols] = scene.detector;
+    fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe, NodeError> {
+        let [rows, cols] = ctx.subject.detector;
         let b = &ctx.part_info::<BrickPart>()?.brick;
         let nb = blocks(b.stored_dims());
         let occ = MemDesc::buffer_f32(nb.iter().product());
@@ -454,7 +455,7 @@ impl Node for RayMarch {
         })
     }
 
-    fn record_setup(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+    fn record_setup(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
         let b = &ctx.part_info::<BrickPart>()?.brick;
         let src = ctx.input(0);
         let dims = b.stored_dims();
@@ -578,9 +579,9 @@ impl Node for RayMarch {
         checked.unwrap_or(Ok(())).map_err(NodeError::new)
     }
 
-    fn record_frame(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
-        let scene: &super::Scene = ctx.scene()?;
-        let view: &View = ctx.view()?;
+    fn record_frame(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
+        let scene = ctx.subject();
+        let view = ctx.view()?;
         let part = ctx.part_info::<BrickPart>()?;
         let b = &part.brick;
         let tile = ctx.output(0);

@@ -18,7 +18,7 @@ use drr_engine::node::{DeviceSelector, PlacementRequest, Split};
 use drr_engine::record::AfterSetupCtx;
 use drr_engine::{
     Describe, DescribeCtx, DeviceKind, Node, NodeError, ParamProblem, Port, PortKind, RecordCtx,
-    SplitCtx, port,
+    SplitCtx, Vocabulary, port,
 };
 use serde::{Deserialize, Serialize};
 
@@ -32,14 +32,27 @@ pub use storage::Storage;
 use crate::geometry::{Affine, Projection};
 use crate::volume::{Grid, Volume};
 
-/// What a session renders: the volume, and the largest detector its frames will use.
-pub struct Scene {
+/// The DRR vocabulary's types (see [`drr_engine::Vocabulary`]): sessions are loaded with a
+/// [`Subject`] and render a [`View`] each frame.
+pub struct Drr;
+
+impl Vocabulary for Drr {
+    type Subject = Subject;
+    type View = View;
+}
+
+/// What a session renders, fixed for its life: the volume, and the largest detector its frames
+/// will use. (A scene file, [`crate::scene`], says what to render in a user's terms; its
+/// volume and views become a subject and views.)
+pub struct Subject {
     pub volume: Arc<Volume>,
     /// Detector (rows, cols) that tiles and images are sized for.
     pub detector: [usize; 2],
 }
 
-/// What changes per frame: the detector and source, and where the volume is in the world.
+/// What one frame is rendered for: the detector and source, and where the volume is in the
+/// world. (Only this is a view; a part as a node downstream sees it is a
+/// [`drr_engine::RevisedPart`].)
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct View {
     pub projection: Projection,
@@ -155,7 +168,7 @@ pub enum DrrNode {
 }
 
 impl DrrNode {
-    fn inner(&self) -> &dyn Node {
+    fn inner(&self) -> &dyn Node<V = Drr> {
         match self {
             DrrNode::Decompose(n) => n,
             DrrNode::PreFilter(n) => n,
@@ -169,6 +182,8 @@ impl DrrNode {
 
 // Every method delegates: the engine sees one node type, each kind keeps its own code.
 impl Node for DrrNode {
+    type V = Drr;
+
     fn kind(&self) -> &'static str {
         self.inner().kind()
     }
@@ -193,16 +208,16 @@ impl Node for DrrNode {
     fn alignment(&self) -> usize {
         self.inner().alignment()
     }
-    fn split(&self, ctx: &SplitCtx<'_>) -> Result<Split, NodeError> {
+    fn split(&self, ctx: &SplitCtx<'_, Drr>) -> Result<Split, NodeError> {
         self.inner().split(ctx)
     }
-    fn describe(&self, ctx: &DescribeCtx<'_>) -> Result<Describe, NodeError> {
+    fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe, NodeError> {
         self.inner().describe(ctx)
     }
-    fn record_setup(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+    fn record_setup(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
         self.inner().record_setup(ctx)
     }
-    fn record_frame(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+    fn record_frame(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
         self.inner().record_frame(ctx)
     }
     fn after_setup(&self, ctx: &mut AfterSetupCtx<'_>) -> Result<(), NodeError> {
@@ -239,10 +254,4 @@ pub(crate) fn finite(field: &'static str, v: f32, out: &mut Vec<ParamProblem>) {
 /// Launch size for element-wise kernels.
 pub(crate) fn linear_global(n: usize) -> [usize; 3] {
     [n.max(1), 1, 1]
-}
-
-/// The scene of a DRR session, or a clear error.
-pub(crate) fn scene(v: &drr_engine::plan::Scene) -> Result<&Scene, NodeError> {
-    v.downcast_ref::<Scene>()
-        .ok_or_else(|| NodeError::new("the scene is not a DRR scene"))
 }

@@ -270,7 +270,10 @@ fn downsampling_a_smooth_volume_is_a_close_speed_mode() {
         .iter()
         .filter(|i| i.label.starts_with("march["))
     {
-        let part = inst.view.as_ref().expect("a coarse view of the brick");
+        let part = inst
+            .revised_part
+            .as_ref()
+            .expect("the brick revised onto the coarse grid");
         let bp = part.0.downcast_ref::<BrickPart>().expect("a BrickPart");
         let fine = plan.parts[inst.part.unwrap()]
             .info

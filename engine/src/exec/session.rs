@@ -1,4 +1,4 @@
-//! A session: a graph planned on devices with its scene loaded (resources allocated, setup
+//! A session: a graph planned on devices with its subject loaded (resources allocated, setup
 //! run), then frames, one at a time or two in flight on second copies ("twins") of what frames
 //! write, their output buffers recycled.
 
@@ -15,18 +15,18 @@ use crate::command::Command;
 use crate::device::Placement;
 use crate::graph::Graph;
 use crate::mem::{HostBuf, ResourceId};
-use crate::node::Node;
-use crate::plan::{Plan, Scene};
+use crate::node::{Node, SubjectOf, ViewOf};
+use crate::plan::Plan;
 use crate::record::{AfterFrameCtx, AfterSetupCtx, Meta, Pass, record};
 
-/// A graph planned on devices with its scene loaded: resources allocated and setup done, so
+/// A graph planned on devices with its subject loaded: resources allocated and setup done, so
 /// frames only run the per-frame commands (the paper's render slot).
 pub struct Session<B: Backend, N: Node> {
     exec: Executor<B>,
     graph: Arc<Graph<N>>,
     plan: Arc<Plan>,
     mems: Arc<Vec<Backing<B>>>,
-    scene: Arc<Scene>,
+    subject: Arc<SubjectOf<N>>,
     setup_meta: Meta,
     /// The setup's commands (uploads, pre-filters; none when streamed: frames set up then).
     pub setup_records: Vec<CommandRecord>,
@@ -112,9 +112,9 @@ impl<B: Backend, N: Node> Session<B, N> {
         exec: &Executor<B>,
         graph: Arc<Graph<N>>,
         plan: Plan,
-        scene: Arc<Scene>,
+        subject: Arc<SubjectOf<N>>,
     ) -> Result<Self, RunError> {
-        Session::with_progress(exec, graph, plan, scene, &|_, _| {})
+        Session::with_progress(exec, graph, plan, subject, &|_, _| {})
     }
 
     /// As [`Session::new`], reporting setup commands (uploads, pre-filters) as they complete.
@@ -122,7 +122,7 @@ impl<B: Backend, N: Node> Session<B, N> {
         exec: &Executor<B>,
         graph: Arc<Graph<N>>,
         plan: Plan,
-        scene: Arc<Scene>,
+        subject: Arc<SubjectOf<N>>,
         progress: &dyn Fn(usize, usize),
     ) -> Result<Self, RunError> {
         let setup_started_ns = exec.now_ns();
@@ -145,14 +145,19 @@ impl<B: Backend, N: Node> Session<B, N> {
             });
         }
         let mut mems = Arc::new(mems);
-        let none: &Scene = &();
         let (mut setup_meta, setup_records) = if plan.stream_slots.is_some() {
             // Streamed parts are set up inside every frame.
             (Meta::default(), Vec::new())
         } else {
-            let (commands, meta) =
-                record(&graph, &plan, Pass::Setup, &*scene, none, &Meta::default())
-                    .map_err(|(label, source)| RunError::Record { label, source })?;
+            let (commands, meta) = record(
+                &graph,
+                &plan,
+                Pass::Setup,
+                &*subject,
+                None,
+                &Meta::default(),
+            )
+            .map_err(|(label, source)| RunError::Record { label, source })?;
             (meta, exec.run(&plan, &mems, commands, progress)?)
         };
         if plan.stream_slots.is_none() {
@@ -189,7 +194,7 @@ impl<B: Backend, N: Node> Session<B, N> {
             graph,
             plan: Arc::new(plan),
             mems,
-            scene,
+            subject,
             setup_meta,
             setup_records,
             setup_started_ns,
@@ -204,13 +209,13 @@ impl<B: Backend, N: Node> Session<B, N> {
         &self.plan
     }
 
-    /// The scene the session was loaded with.
-    pub fn scene(&self) -> &Scene {
-        &*self.scene
+    /// What the session was loaded with.
+    pub fn subject(&self) -> &SubjectOf<N> {
+        &self.subject
     }
 
-    pub fn scene_arc(&self) -> Arc<Scene> {
-        self.scene.clone()
+    pub fn subject_arc(&self) -> Arc<SubjectOf<N>> {
+        self.subject.clone()
     }
 
     pub fn graph_arc(&self) -> Arc<Graph<N>> {
@@ -227,7 +232,7 @@ impl<B: Backend, N: Node> Session<B, N> {
 
     /// Records, schedules and runs one frame for `view`, and returns the output. Frames
     /// submitted before it and not yet taken stay queued for [`Session::finish`].
-    pub fn render(&mut self, view: &Scene) -> Result<Frame, RunError> {
+    pub fn render(&mut self, view: &ViewOf<N>) -> Result<Frame, RunError> {
         self.submit(view)?;
         let flight = self.flights.pop_back().expect("the frame just submitted");
         self.settle(flight)
@@ -238,7 +243,7 @@ impl<B: Backend, N: Node> Session<B, N> {
     /// of what frames write) when neither touches what the other writes and it reads nothing
     /// an earlier frame left behind; otherwise it waits for the earlier one. So a sweep keeps
     /// the devices marching while the host downloads, composites and checks the last view.
-    pub fn submit(&mut self, view: &Scene) -> Result<(), RunError> {
+    pub fn submit(&mut self, view: &ViewOf<N>) -> Result<(), RunError> {
         let started_ns = self.exec.now_ns();
         let t0 = Instant::now();
         let pass = if self.plan.stream_slots.is_some() {
@@ -250,8 +255,8 @@ impl<B: Backend, N: Node> Session<B, N> {
             &self.graph,
             &self.plan,
             pass,
-            &*self.scene,
-            view,
+            &*self.subject,
+            Some(view),
             &self.setup_meta,
         )
         .map_err(|(label, source)| RunError::Record { label, source })?;

@@ -12,7 +12,7 @@ use super::{Instance, PlanError, plan_err};
 use crate::device::{ContextId, DeviceId, DeviceInfo, Placement};
 use crate::graph::Graph;
 use crate::mem::{MemDesc, ResourceDecl, ResourceId};
-use crate::node::{Node, Part, PartView, Stage};
+use crate::node::{Node, Part, RevisedPart, Stage};
 
 /// What one node output carries: a resource, or one per part (for per-part nodes, in part
 /// order; empty where this process holds no parts).
@@ -37,7 +37,7 @@ pub(super) struct Builder<'a> {
     /// Who reads each resource.
     pub uses: HashMap<ResourceId, Vec<Use>>,
     /// The part as the node that last changed it left it, by the resources that node wrote.
-    pub views: HashMap<ResourceId, PartView>,
+    pub revised_parts: HashMap<ResourceId, RevisedPart>,
     /// Decided by the split; empty before it (and for whole nodes before it).
     pub parts: Vec<Part>,
     /// Streaming: resident slots per device.
@@ -55,7 +55,7 @@ impl<'a> Builder<'a> {
             slots: HashMap::new(),
             wires: HashMap::new(),
             uses: HashMap::new(),
-            views: HashMap::new(),
+            revised_parts: HashMap::new(),
             parts: Vec::new(),
             stream_slots: None,
         }

@@ -7,7 +7,7 @@ use crate::node::{Describe, Node};
 /// `node.describe(ctx)`, checked to describe every output port.
 pub(super) fn describe_instance<N: Node>(
     node: &N,
-    ctx: &DescribeCtx<'_>,
+    ctx: &DescribeCtx<'_, N::V>,
 ) -> Result<Describe, PlanError> {
     let d = node.describe(ctx).map_err(|e| plan_err(ctx.label, e))?;
     if d.outputs.len() != node.outputs().len() {

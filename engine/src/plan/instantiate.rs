@@ -9,18 +9,18 @@ use super::describe::describe_instance;
 use super::lifetimes::Use;
 use super::placement::place_instance;
 use super::slots::slot_of;
-use super::{DescribeCtx, Instance, InstanceKind, PlanError, Scene, plan_err};
+use super::{DescribeCtx, Instance, InstanceKind, PlanError, plan_err};
 use crate::device::Placement;
 use crate::graph::Graph;
 use crate::mem::ResourceId;
-use crate::node::{Describe, Node, PartView, Stage};
+use crate::node::{Describe, Node, RevisedPart, Stage, SubjectOf};
 
 impl Builder<'_> {
     /// Instantiates node `idx` for `part` (or whole): wiring, staging and describing it.
     pub fn instantiate<N: Node>(
         &mut self,
         graph: &Graph<N>,
-        scene: &Scene,
+        subject: &SubjectOf<N>,
         idx: NodeIndex,
         part: Option<usize>,
     ) -> Result<(), PlanError> {
@@ -54,18 +54,18 @@ impl Builder<'_> {
             inputs.push(staged);
         }
         // The part as the first upstream node that changed it left it.
-        let view: Option<PartView> = inputs
+        let revised: Option<RevisedPart> = inputs
             .iter()
             .flatten()
-            .find_map(|r| self.views.get(r).cloned());
+            .find_map(|r| self.revised_parts.get(r).cloned());
         let d = describe_instance(
             node,
             &DescribeCtx {
                 label: &label,
                 device: placement.device().map(|d| self.device(d)),
                 part: part.map(|p| &self.parts[p]),
-                view: view.as_ref(),
-                scene,
+                revised_part: revised.as_ref(),
+                subject,
                 inputs: inputs
                     .iter()
                     .map(|v| v.iter().map(|r| self.resources[r.0].desc).collect())
@@ -126,10 +126,10 @@ impl Builder<'_> {
                 });
             }
         }
-        let out_view = d.part_view.clone().or_else(|| view.clone());
-        if let Some(v) = &out_view {
+        let out_revised = d.revised_part.clone().or_else(|| revised.clone());
+        if let Some(v) = &out_revised {
             for &r in &outputs {
-                self.views.insert(r, v.clone());
+                self.revised_parts.insert(r, v.clone());
             }
         }
         self.instances.push(Instance {
@@ -143,7 +143,7 @@ impl Builder<'_> {
             scratch,
             host_scratch,
             compute_lane: 0,
-            view,
+            revised_part: revised,
             note: d.note,
         });
         for (k, r) in outputs.into_iter().enumerate() {

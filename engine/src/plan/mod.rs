@@ -38,66 +38,46 @@ use serde::Serialize;
 use crate::device::{DeviceId, DeviceInfo, Placement};
 use crate::graph::Graph;
 use crate::mem::{MemDesc, ResourceDecl, ResourceId};
-use crate::node::{Node, NodeError, Part, Stage};
+use crate::node::{Node, NodeError, Part, Stage, SubjectOf, Vocabulary};
 
 use builder::Builder;
 use groups::NodeGroups;
 
-pub use crate::node::{PartView, Split};
+pub use crate::node::{RevisedPart, Split};
 pub use placement::{resolve_placement, select_devices};
 
-pub type Scene = dyn Any + Send + Sync;
-
-fn downcast<'a, T: 'static>(v: &'a Scene, what: &str) -> Result<&'a T, NodeError> {
-    v.downcast_ref::<T>().ok_or_else(|| {
-        NodeError::new(format!(
-            "{what} has the wrong type for this node (expected {})",
-            std::any::type_name::<T>()
-        ))
-    })
-}
-
 /// What a split node sees when it decides the parts.
-pub struct SplitCtx<'a> {
+pub struct SplitCtx<'a, V: Vocabulary> {
     pub devices: &'a [DeviceInfo],
     /// Relative speed of each device (same order), used to size parts.
     pub weights: &'a [f64],
-    pub scene: &'a Scene,
+    pub subject: &'a V::Subject,
     /// The largest halo any per-part node downstream reads.
     pub halo: usize,
     /// Part boundaries must be multiples of this.
     pub alignment: usize,
 }
 
-impl SplitCtx<'_> {
-    pub fn scene<T: 'static>(&self) -> Result<&T, NodeError> {
-        downcast(self.scene, "scene")
-    }
-}
-
 /// What a node sees when it sizes one instance's outputs.
-pub struct DescribeCtx<'a> {
+pub struct DescribeCtx<'a, V: Vocabulary> {
     pub label: &'a str,
     pub device: Option<&'a DeviceInfo>,
     pub part: Option<&'a Part>,
-    /// The part as upstream nodes left it (see [`crate::node::Describe::part_view`]).
-    pub view: Option<&'a PartView>,
-    pub scene: &'a Scene,
+    /// The part as upstream nodes left it (see [`crate::node::Describe::revised_part`]).
+    pub revised_part: Option<&'a RevisedPart>,
+    pub subject: &'a V::Subject,
     /// Descriptions of the resources on each input port (several for a gather port).
     pub inputs: Vec<Vec<MemDesc>>,
     /// The plan streams the parts through a few resident slots per device.
     pub streaming: bool,
 }
 
-impl DescribeCtx<'_> {
-    pub fn scene<T: 'static>(&self) -> Result<&T, NodeError> {
-        downcast(self.scene, "scene")
-    }
+impl<V: Vocabulary> DescribeCtx<'_, V> {
     pub fn part_info<T: 'static>(&self) -> Result<&T, NodeError> {
         let part = self
             .part
             .ok_or_else(|| NodeError::new(format!("{} is not a per-part instance", self.label)))?;
-        let info: &(dyn Any + Send + Sync) = match self.view {
+        let info: &(dyn Any + Send + Sync) = match self.revised_part {
             Some(v) => &*v.0,
             None => &*part.info,
         };
@@ -139,7 +119,7 @@ pub struct Instance {
     pub compute_lane: u8,
     /// The part as this instance sees it, when an upstream node changed it.
     #[serde(skip)]
-    pub view: Option<PartView>,
+    pub revised_part: Option<RevisedPart>,
     /// What the node said about how it was set up (see [`crate::node::Describe::note`]).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub note: Option<String>,
@@ -231,9 +211,9 @@ impl Plan {
         graph: &Graph<N>,
         devices: &[DeviceInfo],
         weights: &[f64],
-        scene: &Scene,
+        subject: &SubjectOf<N>,
     ) -> Result<Plan, PlanError> {
-        Plan::build_shared(graph, devices, weights, scene, None)
+        Plan::build_shared(graph, devices, weights, subject, None)
     }
 
     /// As [`Plan::build`]; with `shared`, the split is sized over `shared.devices` and only the
@@ -243,7 +223,7 @@ impl Plan {
         graph: &Graph<N>,
         devices: &[DeviceInfo],
         weights: &[f64],
-        scene: &Scene,
+        subject: &SubjectOf<N>,
         shared: Option<&SharedSplit>,
     ) -> Result<Plan, PlanError> {
         let compute_queues = graph.placement.compute_queues;
@@ -251,7 +231,7 @@ impl Plan {
         let groups = NodeGroups::of(graph);
         let mut b = Builder::new(devices);
         for &idx in &groups.prefix {
-            b.instantiate(graph, scene, idx, None)?;
+            b.instantiate(graph, subject, idx, None)?;
         }
         let mut fallback = None;
         if let Some(&split) = groups.per_part.first() {
@@ -261,7 +241,7 @@ impl Plan {
                 &groups.per_part,
                 devices,
                 weights,
-                scene,
+                subject,
                 shared,
             )?;
             b.parts = chosen.parts;
@@ -274,12 +254,12 @@ impl Plan {
             // Part by part, so a streamed slot is reused in order.
             for p in 0..b.parts.len() {
                 for &idx in &groups.per_part {
-                    b.instantiate(graph, scene, idx, Some(p))?;
+                    b.instantiate(graph, subject, idx, Some(p))?;
                 }
             }
         }
         for &idx in &groups.suffix {
-            b.instantiate(graph, scene, idx, None)?;
+            b.instantiate(graph, subject, idx, None)?;
         }
         let pruned = groups.pruned(graph);
         let output = b.output_on_host(graph)?;

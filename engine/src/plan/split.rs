@@ -4,10 +4,10 @@
 
 use petgraph::stable_graph::NodeIndex;
 
-use super::{PlanError, Scene, SharedSplit, SplitCtx, plan_err};
+use super::{PlanError, SharedSplit, SplitCtx, plan_err};
 use crate::device::DeviceInfo;
 use crate::graph::Graph;
-use crate::node::{Node, Part};
+use crate::node::{Node, Part, SubjectOf};
 
 /// What the split decided for this process.
 #[derive(Debug)]
@@ -25,7 +25,7 @@ pub(super) fn choose_parts<N: Node>(
     per_part: &[NodeIndex],
     devices: &[DeviceInfo],
     weights: &[f64],
-    scene: &Scene,
+    subject: &SubjectOf<N>,
     shared: Option<&SharedSplit>,
 ) -> Result<ChosenParts, PlanError> {
     let gn = graph.node(split);
@@ -69,7 +69,7 @@ pub(super) fn choose_parts<N: Node>(
         .split(&SplitCtx {
             devices: split_devices,
             weights: split_weights,
-            scene,
+            subject,
             halo,
             alignment,
         })

@@ -91,7 +91,7 @@ impl Builder<'_> {
             scratch: Vec::new(),
             host_scratch: Vec::new(),
             compute_lane: 0,
-            view: None,
+            revised_part: None,
             note: None,
         });
         dst

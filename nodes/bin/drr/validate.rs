@@ -18,11 +18,11 @@ pub fn validate(path: &std::path::Path) -> Result<(), DrrError> {
                 .to_vec()
         }
     };
-    let scene = drr::vocab::Scene {
+    let subject = drr::vocab::Subject {
         volume: Arc::new(phantom::thorax([64, 64, 40])),
         detector: [512, 512],
     };
-    let plan = drr::engine::Plan::build(&graph, &devices, &vec![1.0; devices.len()], &scene)?;
+    let plan = drr::engine::Plan::build(&graph, &devices, &vec![1.0; devices.len()], &subject)?;
     println!("{plan}");
     println!("ok: {} is valid", path.display());
     Ok(())

@@ -92,8 +92,8 @@ pub fn graph(data: &[u8]) {
     match drr::parse_graph("fuzz.ron", text) {
         Ok(graph) => {
             let _ = graph.to_string();
-            let (devices, scene) = plan_inputs();
-            if let Ok(plan) = drr::engine::Plan::build(&graph, devices, &[1.0, 1.0], scene) {
+            let (devices, subject) = plan_inputs();
+            if let Ok(plan) = drr::engine::Plan::build(&graph, devices, &[1.0, 1.0], subject) {
                 let _ = plan.to_string();
             }
         }
@@ -121,22 +121,22 @@ pub fn graph(data: &[u8]) {
 
 fn plan_inputs() -> (
     &'static [drr::engine::DeviceInfo],
-    &'static drr::vocab::Scene,
+    &'static drr::vocab::Subject,
 ) {
     use std::sync::OnceLock;
     static DEVICES: OnceLock<Vec<drr::engine::DeviceInfo>> = OnceLock::new();
-    static SCENE: OnceLock<drr::vocab::Scene> = OnceLock::new();
+    static SUBJECT: OnceLock<drr::vocab::Subject> = OnceLock::new();
     let devices = DEVICES.get_or_init(|| {
         use drr::engine::backend::sim::SimDevice;
         drr::open_simulated(vec![SimDevice::gpu("sim gpu"), SimDevice::cpu("sim cpu")])
             .devices()
             .to_vec()
     });
-    let scene = SCENE.get_or_init(|| drr::vocab::Scene {
+    let subject = SUBJECT.get_or_init(|| drr::vocab::Subject {
         volume: Arc::new(drr::phantom::thorax([12, 10, 8])),
         detector: [16, 16],
     });
-    (devices, scene)
+    (devices, subject)
 }
 
 /// Reads the input of reader target `target` (every target but `graph`), with `dir` as its
