@@ -343,17 +343,93 @@ impl Pose {
     }
 }
 
-/// Why a view's geometry cannot be used.
+/// Why a view's geometry cannot be used. `field` names the value as the library spells it
+/// (`sad_mm`, `detector_size_mm[0]`, `p`): [`GeometryError::message_as`] puts an app's own
+/// name for it (a flag) in its place.
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]
-#[error("geometry: {0}")]
-pub struct GeometryError(pub String);
+pub enum GeometryError {
+    #[error("geometry: {field} {value} must be positive and finite")]
+    NotPositive { field: &'static str, value: f64 },
+    #[error("geometry: {field}: {value} is not finite")]
+    NotFinite { field: &'static str, value: f64 },
+    #[error("geometry: {field} {rows}x{cols} has no pixels")]
+    NoPixels {
+        field: &'static str,
+        rows: usize,
+        cols: usize,
+    },
+    #[error("geometry: {field} must not be the zero vector")]
+    ZeroVector { field: &'static str },
+    #[error("geometry: {field} {vup:?} is parallel to the detector normal {normal:?}")]
+    UpAlongNormal {
+        field: &'static str,
+        vup: Vec3,
+        normal: Vec3,
+    },
+    #[error("geometry: the projection matrix's left 3x3 is singular")]
+    SingularMatrix,
+    #[error("geometry: detector rows and columns are parallel or zero")]
+    FlatDetector,
+    #[error("geometry: parallel rays run along the detector plane")]
+    RaysAlongDetector,
+    #[error("geometry: the volume pose is singular")]
+    SingularPose,
+}
 
-fn finite_all(name: &str, v: &[f64]) -> Result<(), GeometryError> {
+impl GeometryError {
+    /// The field holding the bad value, if one does.
+    pub fn field(&self) -> Option<&'static str> {
+        match self {
+            GeometryError::NotPositive { field, .. }
+            | GeometryError::NotFinite { field, .. }
+            | GeometryError::NoPixels { field, .. }
+            | GeometryError::ZeroVector { field }
+            | GeometryError::UpAlongNormal { field, .. } => Some(field),
+            _ => None,
+        }
+    }
+
+    /// The message with `name` in the field's place, without the `geometry:` prefix.
+    pub fn message_as(&self, name: &str) -> String {
+        match self {
+            GeometryError::NotPositive { value, .. } => {
+                format!("{name} {value} must be positive and finite")
+            }
+            GeometryError::NotFinite { value, .. } => {
+                format!("{name}: {value} is not finite")
+            }
+            GeometryError::NoPixels { rows, cols, .. } => {
+                format!("{name} {rows}x{cols} has no pixels")
+            }
+            GeometryError::ZeroVector { .. } => format!("{name} must not be the zero vector"),
+            GeometryError::UpAlongNormal { vup, normal, .. } => {
+                format!("{name} {vup:?} is parallel to the detector normal {normal:?}")
+            }
+            other => {
+                let text = other.to_string();
+                text.strip_prefix("geometry: ").unwrap_or(&text).to_string()
+            }
+        }
+    }
+
+    /// The message naming the field itself, without the `geometry:` prefix.
+    pub fn message(&self) -> String {
+        self.message_as(self.field().unwrap_or(""))
+    }
+}
+
+fn finite_all(field: &'static str, v: &[f64]) -> Result<(), GeometryError> {
     match v.iter().find(|x| !x.is_finite()) {
-        Some(x) => Err(GeometryError(format!(
-            "{name} contains {x}, which is not finite"
-        ))),
+        Some(&value) => Err(GeometryError::NotFinite { field, value }),
         None => Ok(()),
+    }
+}
+
+fn positive(field: &'static str, value: f64) -> Result<(), GeometryError> {
+    if value.is_finite() && value > 0.0 {
+        Ok(())
+    } else {
+        Err(GeometryError::NotPositive { field, value })
     }
 }
 
@@ -369,6 +445,9 @@ impl Projection {
         cols: usize,
         sid_mm: f64,
     ) -> Result<Projection, GeometryError> {
+        finite_all("k", &k.concat())?;
+        finite_all("r", &r.concat())?;
+        finite_all("t", &t)?;
         let kr = Affine { m: k, t: [0.0; 3] };
         let ra = Affine { m: r, t };
         let m = ra.then(&kr); // x ~ K R X + K t
@@ -388,15 +467,15 @@ impl Projection {
         cols: usize,
         sid_mm: f64,
     ) -> Result<Projection, GeometryError> {
-        finite_all("the projection matrix", &p.concat())?;
+        finite_all("p", &p.concat())?;
         if rows == 0 || cols == 0 {
-            return Err(GeometryError(format!(
-                "detector {rows}x{cols} has no pixels"
-            )));
+            return Err(GeometryError::NoPixels {
+                field: "dim",
+                rows,
+                cols,
+            });
         }
-        if !(sid_mm.is_finite() && sid_mm > 0.0) {
-            return Err(GeometryError(format!("sid_mm {sid_mm} must be positive")));
-        }
+        positive("sid_mm", sid_mm)?;
         let mut m = Affine {
             m: [
                 [p[0][0], p[0][1], p[0][2]],
@@ -410,9 +489,7 @@ impl Projection {
             m.m = m.m.map(|row| row.map(|v| -v));
             m.t = scale(m.t, -1.0);
         }
-        let inv = m
-            .inverse()
-            .ok_or_else(|| GeometryError("the projection matrix's left 3x3 is singular".into()))?;
+        let inv = m.inverse().ok_or(GeometryError::SingularMatrix)?;
         let centre = scale(inv.linear(m.t), -1.0);
         // Points X = C + w M^-1 (c, r, 1) have depth w / |m3| along the principal axis.
         let w = sid_mm * norm(m.m[2]);
@@ -429,34 +506,25 @@ impl Projection {
     /// Checks that the view can be rendered: finite, non-degenerate, with pixels.
     pub fn validate(&self) -> Result<(), GeometryError> {
         if self.rows == 0 || self.cols == 0 {
-            return Err(GeometryError(format!(
-                "detector {}x{} has no pixels",
-                self.rows, self.cols
-            )));
+            return Err(GeometryError::NoPixels {
+                field: "rows x cols",
+                rows: self.rows,
+                cols: self.cols,
+            });
         }
-        let s = match self.source {
-            Source::Point(s) | Source::Direction(s) => s,
-        };
-        finite_all("the source", &s)?;
-        finite_all(
-            "the detector",
-            &[
-                self.pixel00_in_world,
-                self.col_step_in_world,
-                self.row_step_in_world,
-            ]
-            .concat(),
-        )?;
+        match self.source {
+            Source::Point(s) => finite_all("source (point)", &s)?,
+            Source::Direction(d) => finite_all("source (direction)", &d)?,
+        }
+        finite_all("pixel00_in_world", &self.pixel00_in_world)?;
+        finite_all("col_step_in_world", &self.col_step_in_world)?;
+        finite_all("row_step_in_world", &self.row_step_in_world)?;
         if norm(cross(self.col_step_in_world, self.row_step_in_world)) < 1e-12 {
-            return Err(GeometryError(
-                "detector rows and columns are parallel or zero".into(),
-            ));
+            return Err(GeometryError::FlatDetector);
         }
         if let Source::Direction(d) = self.source {
             if norm(d) < 1e-12 || dot(normalize(d), self.normal()).abs() < 1e-9 {
-                return Err(GeometryError(
-                    "parallel rays run along the detector plane".into(),
-                ));
+                return Err(GeometryError::RaysAlongDetector);
             }
         }
         Ok(())
@@ -494,47 +562,38 @@ impl Projection {
 }
 
 impl ConeBeam {
-    /// Checks the parameters a user can get wrong, naming the option.
+    /// Checks the parameters a user can get wrong, naming the field (`sad_mm`).
     pub fn validate(&self) -> Result<(), GeometryError> {
-        let positive = |name: &str, v: f64| {
-            if v.is_finite() && v > 0.0 {
-                Ok(())
-            } else {
-                Err(GeometryError(format!(
-                    "{name} {v} must be positive and finite"
-                )))
-            }
-        };
-        positive("--sad", self.sad_mm)?;
-        positive("--sid", self.sid_mm)?;
-        positive("--detector-size rows", self.detector_size_mm[0])?;
-        positive("--detector-size cols", self.detector_size_mm[1])?;
+        positive("sad_mm", self.sad_mm)?;
+        positive("sid_mm", self.sid_mm)?;
+        positive("detector_size_mm[0]", self.detector_size_mm[0])?;
+        positive("detector_size_mm[1]", self.detector_size_mm[1])?;
         if self.dim.contains(&0) {
-            return Err(GeometryError(format!("--dim {:?} has no pixels", self.dim)));
+            return Err(GeometryError::NoPixels {
+                field: "dim",
+                rows: self.dim[0],
+                cols: self.dim[1],
+            });
         }
-        finite_all("--isocenter", &self.isocenter_mm)?;
-        finite_all("--vup", &self.vup)?;
-        if !self.gantry_angle_deg.is_finite() {
-            return Err(GeometryError(format!(
-                "--gantry-angle {} is not finite",
-                self.gantry_angle_deg
-            )));
-        }
+        finite_all("isocenter_mm", &self.isocenter_mm)?;
+        finite_all("vup", &self.vup)?;
+        finite_all("gantry_angle_deg", &[self.gantry_angle_deg])?;
         if let Some(ic) = self.image_center_px {
-            finite_all("--image-center", &ic)?;
+            finite_all("image_center_px", &ic)?;
         }
         if let Some(n) = self.nrm {
-            finite_all("--nrm", &n)?;
+            finite_all("nrm", &n)?;
             if norm(n) == 0.0 {
-                return Err(GeometryError("--nrm must not be the zero vector".into()));
+                return Err(GeometryError::ZeroVector { field: "nrm" });
             }
         }
         let n = self.source_direction();
         if norm(sub(self.vup, scale(n, dot(self.vup, n)))) < 1e-9 {
-            return Err(GeometryError(format!(
-                "--vup {:?} is parallel to the detector normal {n:?}",
-                self.vup
-            )));
+            return Err(GeometryError::UpAlongNormal {
+                field: "vup",
+                vup: self.vup,
+                normal: n,
+            });
         }
         Ok(())
     }

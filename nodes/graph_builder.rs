@@ -95,11 +95,7 @@ impl<N: Node + Serialize + DeserializeOwned> GraphBuilder<N> {
     pub fn build(&self, file: &str) -> Result<Graph<N>, GraphError> {
         let text = self.to_ron().map_err(|e| GraphError::Invalid {
             file: file.to_string(),
-            problems: vec![Problem {
-                pos: None,
-                message: format!("cannot write the graph: {e}"),
-                help: None,
-            }],
+            problems: vec![Problem::at(None, format!("cannot write the graph: {e}"))],
         })?;
         Graph::parse(file, &text)
     }

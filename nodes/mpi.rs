@@ -34,9 +34,9 @@ pub struct MpiTransport {
 
 /// Initialises MPI (the returned universe finalises it when dropped: keep it until the end,
 /// and end with [`abort`] instead when a rank is missing).
-pub fn init() -> Result<(Universe, MpiTransport), String> {
+pub fn init() -> Result<(Universe, MpiTransport), crate::DrrError> {
     let (universe, _) = mpi::initialize_with_threading(mpi::Threading::Funneled)
-        .ok_or_else(|| "MPI is already initialised in this process".to_string())?;
+        .ok_or(crate::DrrError::MpiInitialised)?;
     let world = universe.world();
     let host = mpi::environment::processor_name().unwrap_or_else(|_| "?".into());
     Ok((universe, MpiTransport { world, host }))

@@ -17,31 +17,17 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::render::{DrrError, Image};
+use crate::render::Image;
 use crate::vocab::ImageKind;
 
 mod atomic;
+mod error;
 
 pub use atomic::{AtomicFiles, WriteError, write_atomic, write_atomic_all, write_atomic_with};
-
-impl From<WriteError> for DrrError {
-    fn from(e: WriteError) -> Self {
-        DrrError::Io {
-            path: e.path.display().to_string(),
-            message: e.source.to_string(),
-        }
-    }
-}
+pub use error::OutputError;
 
 /// Extensions [`write_image`] and [`write_batch`] understand.
 pub const SUPPORTED: &[&str] = &["png", "tif", "tiff", "pfm", "npy", "raw"];
-
-fn io_err(path: &Path, e: impl std::fmt::Display) -> DrrError {
-    DrrError::Io {
-        path: path.display().to_string(),
-        message: e.to_string(),
-    }
-}
 
 /// Options for the float formats.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -59,7 +45,7 @@ pub fn png_window(image: &Image) -> (f32, f32) {
 }
 
 /// 16-bit grayscale PNG; values are mapped through `png_window`, stated in a text chunk.
-pub fn encode_png16(image: &Image) -> Result<(Vec<u8>, (f32, f32)), String> {
+pub fn encode_png16(image: &Image) -> Result<(Vec<u8>, (f32, f32)), png::EncodingError> {
     encode_png16_window(image, png_window(image))
 }
 
@@ -67,7 +53,7 @@ pub fn encode_png16(image: &Image) -> Result<(Vec<u8>, (f32, f32)), String> {
 pub fn encode_png16_window(
     image: &Image,
     (lo, hi): (f32, f32),
-) -> Result<(Vec<u8>, (f32, f32)), String> {
+) -> Result<(Vec<u8>, (f32, f32)), png::EncodingError> {
     let span = if hi > lo { hi - lo } else { 1.0 };
     let mut px = Vec::with_capacity(image.data.len() * 2);
     for &v in &image.data {
@@ -83,32 +69,26 @@ pub fn encode_png16_window(
             (ImageKind::Display16, Some(w)) => w,
             _ => (lo, hi),
         };
-        enc.add_text_chunk("drr:window".into(), format!("{wlo} {whi}"))
-            .map_err(|e| e.to_string())?;
-        enc.add_text_chunk("drr:kind".into(), format!("{:?}", image.kind))
-            .map_err(|e| e.to_string())?;
-        let mut w = enc.write_header().map_err(|e| e.to_string())?;
-        w.write_image_data(&px).map_err(|e| e.to_string())?;
+        enc.add_text_chunk("drr:window".into(), format!("{wlo} {whi}"))?;
+        enc.add_text_chunk("drr:kind".into(), format!("{:?}", image.kind))?;
+        let mut w = enc.write_header()?;
+        w.write_image_data(&px)?;
     }
     Ok((out, (lo, hi)))
 }
 
 /// Float32 grayscale TIFF, one page, uncompressed; the image kind goes in ImageDescription.
-pub fn encode_tiff(image: &Image) -> Result<Vec<u8>, String> {
+pub fn encode_tiff(image: &Image) -> Result<Vec<u8>, tiff::TiffError> {
     use tiff::encoder::{TiffEncoder, colortype::Gray32Float};
     let mut cursor = std::io::Cursor::new(Vec::new());
     {
-        let mut enc = TiffEncoder::new(&mut cursor).map_err(|e| e.to_string())?;
-        let mut page = enc
-            .new_image::<Gray32Float>(image.cols as u32, image.rows as u32)
-            .map_err(|e| e.to_string())?;
-        page.encoder()
-            .write_tag(
-                tiff::tags::Tag::ImageDescription,
-                format!("drr {:?}", image.kind).as_str(),
-            )
-            .map_err(|e| e.to_string())?;
-        page.write_data(&image.data).map_err(|e| e.to_string())?;
+        let mut enc = TiffEncoder::new(&mut cursor)?;
+        let mut page = enc.new_image::<Gray32Float>(image.cols as u32, image.rows as u32)?;
+        page.encoder().write_tag(
+            tiff::tags::Tag::ImageDescription,
+            format!("drr {:?}", image.kind).as_str(),
+        )?;
+        page.write_data(&image.data)?;
     }
     Ok(cursor.into_inner())
 }
@@ -174,7 +154,7 @@ pub fn mhd_header(image: &Image, data_file: &str, opts: &OutputOptions) -> Strin
     h
 }
 
-fn extension(path: &Path) -> Result<String, DrrError> {
+fn extension(path: &Path) -> Result<String, OutputError> {
     let ext = path
         .extension()
         .and_then(|e| e.to_str())
@@ -183,41 +163,29 @@ fn extension(path: &Path) -> Result<String, DrrError> {
     if SUPPORTED.contains(&ext.as_str()) {
         return Ok(ext);
     }
-    let list: Vec<String> = SUPPORTED.iter().map(|e| format!(".{e}")).collect();
-    let what = if ext.is_empty() {
-        "no extension".to_string()
-    } else {
-        format!("unsupported output format `.{ext}`")
-    };
-    Err(io_err(
-        path,
-        format!("{what} (supported: {})", list.join(", ")),
-    ))
+    Err(OutputError::Format {
+        path: path.to_path_buf(),
+        extension: (!ext.is_empty()).then_some(ext),
+    })
 }
 
 /// Refuses images whose data does not match their shape or holds NaN or infinity.
-fn check(path: &Path, image: &Image) -> Result<(), DrrError> {
+fn check(path: &Path, image: &Image) -> Result<(), OutputError> {
     if image.rows == 0 || image.cols == 0 || image.data.len() != image.rows * image.cols {
-        return Err(io_err(
-            path,
-            format!(
-                "image of {}x{} pixels holds {} values; not written",
-                image.rows,
-                image.cols,
-                image.data.len()
-            ),
-        ));
+        return Err(OutputError::Shape {
+            path: path.to_path_buf(),
+            rows: image.rows,
+            cols: image.cols,
+            values: image.data.len(),
+        });
     }
     if let Some(i) = image.data.iter().position(|v| !v.is_finite()) {
-        return Err(io_err(
-            path,
-            format!(
-                "pixel ({}, {}) is {} (not finite); not written",
-                i / image.cols,
-                i % image.cols,
-                image.data[i]
-            ),
-        ));
+        return Err(OutputError::NonFinite {
+            path: path.to_path_buf(),
+            row: i / image.cols,
+            col: i % image.cols,
+            value: image.data[i],
+        });
     }
     Ok(())
 }
@@ -232,22 +200,22 @@ pub type Files = Vec<(PathBuf, Vec<u8>)>;
 
 /// Checks, before anything is rendered, that `path` can take an image: a supported extension
 /// and an existing directory. (Whether the disk has room is only known when writing.)
-pub fn check_target(path: &Path) -> Result<(), DrrError> {
+pub fn check_target(path: &Path) -> Result<(), OutputError> {
     extension(path)?;
     check_dir(path)
 }
 
 /// Checks that the directory `path` is to be written in exists.
-pub fn check_dir(path: &Path) -> Result<(), DrrError> {
+pub fn check_dir(path: &Path) -> Result<(), OutputError> {
     let dir = path
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
         .unwrap_or(Path::new("."));
     if !dir.is_dir() {
-        return Err(io_err(
-            path,
-            format!("directory {} does not exist", dir.display()),
-        ));
+        return Err(OutputError::NoDirectory {
+            path: path.to_path_buf(),
+            dir: dir.to_path_buf(),
+        });
     }
     Ok(())
 }
@@ -259,20 +227,27 @@ fn encode_one(
     image: &Image,
     png_window: (f32, f32),
     opts: &OutputOptions,
-) -> Result<(Files, String), DrrError> {
+) -> Result<(Files, String), OutputError> {
     let p = path.to_path_buf();
+    let encode = |format: &'static str, source: Box<dyn std::error::Error + Send + Sync>| {
+        OutputError::Encode {
+            path: path.to_path_buf(),
+            format,
+            source,
+        }
+    };
     let float = |what: &str| format!("{what} (values as rendered, {:?}; no window)", image.kind);
     Ok(match ext {
         "png" => {
             let (bytes, (lo, hi)) =
-                encode_png16_window(image, png_window).map_err(|e| io_err(path, e))?;
+                encode_png16_window(image, png_window).map_err(|e| encode("PNG", e.into()))?;
             (
                 vec![(p, bytes)],
                 format!("16-bit PNG, window [{lo}, {hi}] -> [0, 65535]"),
             )
         }
         "tif" | "tiff" => {
-            let bytes = encode_tiff(image).map_err(|e| io_err(path, e))?;
+            let bytes = encode_tiff(image).map_err(|e| encode("TIFF", e.into()))?;
             (vec![(p, bytes)], float("float32 TIFF"))
         }
         "pfm" => (
@@ -289,7 +264,9 @@ fn encode_one(
         "raw" => {
             let data_file = path
                 .file_name()
-                .ok_or_else(|| io_err(path, "not a file name"))?
+                .ok_or_else(|| OutputError::NotAFileName {
+                    path: path.to_path_buf(),
+                })?
                 .to_string_lossy()
                 .into_owned();
             let mhd = mhd_path(path);
@@ -301,16 +278,16 @@ fn encode_one(
             )
         }
         other => {
-            return Err(io_err(
-                path,
-                format!("unsupported output format `.{other}`"),
-            ));
+            return Err(OutputError::Format {
+                path: path.to_path_buf(),
+                extension: Some(other.to_string()),
+            });
         }
     })
 }
 
 /// Writes the image to `path`; the format follows the extension.
-pub fn write_image(path: &Path, image: &Image) -> Result<String, DrrError> {
+pub fn write_image(path: &Path, image: &Image) -> Result<String, OutputError> {
     write_image_with(path, image, &OutputOptions::default())
 }
 
@@ -319,7 +296,7 @@ pub fn write_image_with(
     path: &Path,
     image: &Image,
     opts: &OutputOptions,
-) -> Result<String, DrrError> {
+) -> Result<String, OutputError> {
     let (files, what) = encode_image(path, image, opts)?;
     write_atomic_all(&files)?;
     Ok(what)
@@ -332,7 +309,7 @@ pub fn encode_image(
     path: &Path,
     image: &Image,
     opts: &OutputOptions,
-) -> Result<(Files, String), DrrError> {
+) -> Result<(Files, String), OutputError> {
     let ext = extension(path)?;
     check(path, image)?;
     encode_one(path, &ext, image, png_window(image), opts)
@@ -357,7 +334,7 @@ pub fn write_batch(
     path: &Path,
     images: &[Image],
     opts: &OutputOptions,
-) -> Result<String, DrrError> {
+) -> Result<String, OutputError> {
     let (files, what) = encode_batch(path, images, opts)?;
     write_atomic_all(&files)?;
     Ok(what)
@@ -368,11 +345,11 @@ pub fn encode_batch(
     path: &Path,
     images: &[Image],
     opts: &OutputOptions,
-) -> Result<(Files, String), DrrError> {
+) -> Result<(Files, String), OutputError> {
     let ext = extension(path)?;
-    let first = images
-        .first()
-        .ok_or_else(|| io_err(path, "no images to write"))?;
+    let first = images.first().ok_or_else(|| OutputError::NoImages {
+        path: path.to_path_buf(),
+    })?;
     for (k, image) in images.iter().enumerate() {
         let at = if ext == "npy" {
             path.to_path_buf()
@@ -386,13 +363,14 @@ pub fn encode_batch(
             .iter()
             .position(|i| (i.rows, i.cols) != (first.rows, first.cols))
         {
-            return Err(io_err(
-                path,
-                format!(
-                    "view {k} is {}x{}, view 0 is {}x{}: one .npy needs one shape",
-                    images[k].rows, images[k].cols, first.rows, first.cols
-                ),
-            ));
+            return Err(OutputError::ShapeMismatch {
+                path: path.to_path_buf(),
+                index: k,
+                rows: images[k].rows,
+                cols: images[k].cols,
+                first_rows: first.rows,
+                first_cols: first.cols,
+            });
         }
         let shape = [images.len(), first.rows, first.cols];
         let bytes = encode_npy(&shape, images.iter().flat_map(|i| i.data.iter().copied()));

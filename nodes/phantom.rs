@@ -84,16 +84,20 @@ pub const MAX_VOXELS: usize = 1 << 31;
 
 /// Checks a phantom grid: every size at least 1, at most [`MAX_VOXELS`] in all (the phantom
 /// functions panic on an empty grid and would abort allocating a huge one).
-pub fn check_dims(dims: [usize; 3]) -> Result<(), String> {
+pub fn check_dims(dims: [usize; 3]) -> Result<(), crate::volume::VolumeError> {
+    let bad = |message: String| crate::volume::VolumeError::Field {
+        field: "dims",
+        message,
+    };
     if dims.contains(&0) {
-        return Err(format!("{dims:?}: every size must be at least 1"));
+        return Err(bad(format!("{dims:?}: every size must be at least 1")));
     }
     if dims
         .iter()
         .try_fold(1usize, |a, &d| a.checked_mul(d))
         .is_none_or(|n| n > MAX_VOXELS)
     {
-        return Err(format!("{dims:?}: at most {MAX_VOXELS} voxels"));
+        return Err(bad(format!("{dims:?}: at most {MAX_VOXELS} voxels")));
     }
     Ok(())
 }

@@ -6,38 +6,19 @@ use std::sync::Arc;
 use drr_engine::backend::opencl::OpenClBackend;
 use drr_engine::backend::sim::{SimBackend, SimDevice};
 use drr_engine::{
-    Backend, BackendError, DeviceId, DeviceInfo, Executor, Frame, Graph, GraphError, Placement,
-    Plan, PlanError, RunError, Session, SharedSplit,
+    Backend, BackendError, DeviceId, DeviceInfo, Executor, Frame, Graph, Placement, Plan, RunError,
+    Session, SharedSplit,
 };
 
 use crate::calibration::DeviceSpeed;
-use crate::geometry::{ConeBeam, Pose, Projection};
+use crate::geometry::{ConeBeam, GeometryError, Pose, Projection};
 use crate::vocab::{DrrNode, ImageKind, ImageMeta, Policy, Scene, View};
-use crate::volume::{Volume, VolumeError};
+use crate::volume::Volume;
+
+mod error;
+pub use error::{DrrError, Report, SetupError};
 
 pub type DrrGraph = Graph<DrrNode>;
-
-#[derive(Debug, thiserror::Error)]
-pub enum DrrError {
-    #[error(transparent)]
-    Graph(#[from] GraphError),
-    #[error(transparent)]
-    Plan(#[from] PlanError),
-    #[error(transparent)]
-    Run(Box<RunError>),
-    #[error(transparent)]
-    Volume(#[from] VolumeError),
-    #[error("{0}")]
-    Devices(String),
-    #[error("{0}")]
-    Invalid(String),
-    #[error("{path}: {message}")]
-    Io { path: String, message: String },
-    /// Every device ran out of memory or was lost: what happened on each, with the bytes the
-    /// plans needed.
-    #[error("no device left to render on: {}", .0.join("; "))]
-    NoDeviceLeft(Vec<String>),
-}
 
 /// Something the renderer worked around; apps can show it ([`Renderer::warnings`]).
 #[derive(Clone, Debug, PartialEq)]
@@ -246,12 +227,6 @@ impl Recovery<'_> {
     }
 }
 
-impl From<RunError> for DrrError {
-    fn from(e: RunError) -> Self {
-        DrrError::Run(Box::new(e))
-    }
-}
-
 /// The devices `selectors` name (by index, type or name; all when empty), in device order.
 pub fn select_devices(
     all: &[DeviceInfo],
@@ -268,10 +243,11 @@ pub fn select_devices(
                 .iter()
                 .map(|d| format!("{} ({})", d.label(), d.name))
                 .collect();
-            return Err(DrrError::Invalid(format!(
-                "no device matches {s:?}; devices: {}",
-                have.join(", ")
-            )));
+            return Err(SetupError::NoDevice {
+                selector: format!("{s:?}"),
+                devices: have,
+            }
+            .into());
         }
         for d in found {
             keep[all.iter().position(|x| x.id == d.id).expect("listed")] = true;
@@ -294,8 +270,8 @@ pub fn open_opencl(
         .map(Executor::new)
         .map_err(|e| match e {
             // A mistyped DRR_FAULT is bad input, not a missing OpenCL runtime.
-            OpenError::Fault(message) => DrrError::Invalid(message),
-            OpenError::Backend(e) => DrrError::Devices(e.to_string()),
+            OpenError::Fault(message) => DrrError::FaultSpec(message),
+            OpenError::Backend(e) => DrrError::Devices(e),
         })
 }
 
@@ -511,9 +487,11 @@ impl<B: Backend> Renderer<B> {
     ) -> Result<Self, DrrError> {
         let max_detector = setup.max_detector;
         if max_detector.contains(&0) {
-            return Err(DrrError::Invalid(format!(
-                "detector {max_detector:?} has no pixels"
-            )));
+            return Err(SetupError::NoPixels {
+                rows: max_detector[0],
+                cols: max_detector[1],
+            }
+            .into());
         }
         let devices: Vec<DeviceInfo> = match setup.devices {
             Some(d) => d.to_vec(),
@@ -527,11 +505,11 @@ impl<B: Backend> Renderer<B> {
             (Some(share), _) => share.local_weights(&devices),
             (None, Some(w)) if w.len() == devices.len() => w,
             (None, Some(w)) => {
-                return Err(DrrError::Invalid(format!(
-                    "{} weights for {} devices",
-                    w.len(),
-                    devices.len()
-                )));
+                return Err(SetupError::Weights {
+                    weights: w.len(),
+                    devices: devices.len(),
+                }
+                .into());
             }
             (None, None) => {
                 let balances = decompose
@@ -757,16 +735,14 @@ impl<B: Backend> Renderer<B> {
     /// do the same): plans the bricks again and uploads this process's.
     pub fn reshare(&mut self, weights: Vec<f64>) -> Result<(), DrrError> {
         let Some(share) = &self.share else {
-            return Err(DrrError::Invalid(
-                "reshare: the bricks are not shared".into(),
-            ));
+            return Err(SetupError::NotShared.into());
         };
         if weights.len() != share.devices.len() {
-            return Err(DrrError::Invalid(format!(
-                "{} weights for {} devices",
-                weights.len(),
-                share.devices.len()
-            )));
+            return Err(SetupError::Weights {
+                weights: weights.len(),
+                devices: share.devices.len(),
+            }
+            .into());
         }
         let share = SharedSplit {
             weights,
@@ -909,11 +885,9 @@ impl<B: Backend> Renderer<B> {
     }
 
     fn check_view(&self, view: &View) -> Result<(), DrrError> {
-        view.projection
-            .validate()
-            .map_err(|e| DrrError::Invalid(e.to_string()))?;
+        view.projection.validate()?;
         if view.index_transforms(self.volume()).is_none() {
-            return Err(DrrError::Invalid("the volume pose is singular".into()));
+            return Err(GeometryError::SingularPose.into());
         }
         Ok(())
     }
@@ -952,17 +926,16 @@ impl<B: Backend> Renderer<B> {
             .as_ref()
             .and_then(|m| m.downcast_ref::<ImageMeta>())
             .copied()
-            .ok_or_else(|| DrrError::Invalid("the graph's output carries no image shape".into()))?;
+            .ok_or(DrrError::NoImage)?;
         let n = meta.rows * meta.cols;
         let data: Vec<f32> = bytemuck::cast_slice(&frame.output.bytes()[..n * 4]).to_vec();
         self.session.recycle(std::mem::take(&mut frame.output));
         if let Some(i) = crate::vocab::guard::first_failing(&data, f32::is_finite) {
-            return Err(DrrError::Invalid(format!(
-                "pixel ({}, {}) is {} (not finite)",
-                i / meta.cols,
-                i % meta.cols,
-                data[i]
-            )));
+            return Err(DrrError::NonFinitePixel {
+                row: i / meta.cols,
+                col: i % meta.cols,
+                value: data[i],
+            });
         }
         self.last_frame = Some(FrameStats {
             wall_ns: frame.wall_ns,

@@ -6,11 +6,14 @@ use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
+use drr_engine::Position;
+
 use crate::brick::Model;
-use crate::geometry::{ConeBeam, Pose, Projection, Vec3};
+use crate::geometry::{ConeBeam, GeometryError, Pose, Projection, Vec3};
 use crate::render::{DrrError, DrrGraph};
 use crate::vocab::{DrrNode, GlobalFilter, GlobalOp, PreFilter, PreOp};
 use crate::volume::Volume;
+use crate::volume::VolumeError;
 
 pub use crate::volume::MU_WATER_PER_MM;
 
@@ -33,6 +36,83 @@ impl HuConversion {
     }
 }
 
+/// Why [`RenderOptions`] cannot be applied to a graph. Fields as [`RenderOptions`] names them.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum OptionsError {
+    #[error("step_voxels {value}: must be greater than 0 and at most 100 voxels")]
+    Step { value: f32 },
+    #[error("hu_conversion: the graph has no Decompose node to insert a HU->mu pre-filter after")]
+    NoDecompose,
+    /// The graph would not take the node an option inserts (`node`: its name).
+    #[error("cannot insert `{node}`: {source}")]
+    Insert {
+        node: &'static str,
+        source: drr_engine::graph::SpliceError,
+    },
+}
+
+impl OptionsError {
+    pub fn field(&self) -> Option<&'static str> {
+        match self {
+            OptionsError::Step { .. } => Some("step_voxels"),
+            OptionsError::NoDecompose => Some("hu_conversion"),
+            OptionsError::Insert { .. } => None,
+        }
+    }
+
+    /// The message with `name` in the field's place.
+    pub fn message_as(&self, name: &str) -> String {
+        match self {
+            OptionsError::Step { value } => {
+                format!("{name} {value}: must be greater than 0 and at most 100 voxels")
+            }
+            OptionsError::NoDecompose => format!(
+                "{name}: the graph has no Decompose node to insert a HU->mu pre-filter after"
+            ),
+            e => format!("{name}: {e}"),
+        }
+    }
+}
+
+/// Why a label mask cannot be applied.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum MaskError {
+    #[error("labels: none given")]
+    NoLabels,
+    #[error("mask: its dims {mask:?} differ from the volume's {volume:?}")]
+    Dims {
+        mask: [usize; 3],
+        volume: [usize; 3],
+    },
+    #[error(
+        "mask: its grid (origin {mask_origin_mm:?}, spacing {mask_spacing_mm:?}) differs from the volume's (origin {origin_mm:?}, spacing {spacing_mm:?})"
+    )]
+    Grid {
+        mask_origin_mm: Vec3,
+        mask_spacing_mm: [f64; 3],
+        origin_mm: Vec3,
+        spacing_mm: [f64; 3],
+    },
+    #[error("mask: voxel {voxel} has label {value}, not an integer")]
+    NotInteger { voxel: usize, value: f32 },
+}
+
+impl MaskError {
+    pub fn field(&self) -> &'static str {
+        match self {
+            MaskError::NoLabels => "labels",
+            _ => "mask",
+        }
+    }
+
+    /// The message with `name` in the field's place.
+    pub fn message_as(&self, name: &str) -> String {
+        let text = self.to_string();
+        let rest = text.split_once(": ").map_or(text.as_str(), |(_, r)| r);
+        format!("{name}: {rest}")
+    }
+}
+
 /// Physics and ray-model choices that override a graph's own (the `render` flags).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct RenderOptions {
@@ -48,12 +128,9 @@ pub struct RenderOptions {
 /// what was changed, for the user.
 pub fn apply_options(graph: &mut DrrGraph, opts: &RenderOptions) -> Result<Vec<String>, DrrError> {
     let mut notes = Vec::new();
-    let invalid = |m: String| DrrError::Invalid(m);
     if let Some(step) = opts.step_voxels {
         if !(step.is_finite() && step > 0.0 && step <= 100.0) {
-            return Err(invalid(format!(
-                "--step {step}: must be greater than 0 and at most 100 voxels"
-            )));
+            return Err(OptionsError::Step { value: step }.into());
         }
     }
     let ids: Vec<_> = graph.nodes().map(|(i, _)| i).collect();
@@ -96,13 +173,16 @@ pub fn apply_options(graph: &mut DrrGraph, opts: &RenderOptions) -> Result<Vec<S
     }
     if let (Some(HuConversion::Linear { mu_water_per_mm }), false) = (opts.hu_conversion, converted)
     {
-        let split = split.ok_or_else(|| invalid("the graph has no Decompose node".into()))?;
+        let split = split.ok_or(OptionsError::NoDecompose)?;
         let node = DrrNode::PreFilter(PreFilter {
             ops: vec![PreOp::HuToMu { mu_water_per_mm }],
         });
         graph
             .splice_after(split, 0, "hu_to_mu", node)
-            .map_err(invalid)?;
+            .map_err(|source| OptionsError::Insert {
+                node: "hu_to_mu",
+                source,
+            })?;
         notes.push("--hu-conversion linear: inserted a HU->mu pre-filter".into());
     }
     if opts.exponential {
@@ -118,7 +198,10 @@ pub fn apply_options(graph: &mut DrrGraph, opts: &RenderOptions) -> Result<Vec<S
                     });
                     graph
                         .splice_after(out, 0, "exponential", node)
-                        .map_err(invalid)?;
+                        .map_err(|source| OptionsError::Insert {
+                            node: "exponential",
+                            source,
+                        })?;
                 }
             }
         }
@@ -134,30 +217,33 @@ pub fn apply_mask(
     labels: &[i64],
     air: f32,
 ) -> Result<Volume, DrrError> {
-    let bad = |m: String| DrrError::Invalid(format!("--mask: {m}"));
     if labels.is_empty() {
-        return Err(bad("--labels lists no labels".into()));
+        return Err(MaskError::NoLabels.into());
     }
     if mask.dims != volume.dims {
-        return Err(bad(format!(
-            "mask dims {:?} differ from the volume's {:?}",
-            mask.dims, volume.dims
-        )));
+        return Err(MaskError::Dims {
+            mask: mask.dims,
+            volume: volume.dims,
+        }
+        .into());
     }
     let (a, b) = (mask.world_from_index(), volume.world_from_index());
     let far = (0..3).any(|r| {
         (a.t[r] - b.t[r]).abs() > 1e-3 || (0..3).any(|c| (a.m[r][c] - b.m[r][c]).abs() > 1e-6)
     });
     if far {
-        return Err(bad(format!(
-            "mask grid (origin {:?}, spacing {:?}) differs from the volume's (origin {:?}, spacing {:?})",
-            mask.origin_mm, mask.spacing_mm, volume.origin_mm, volume.spacing_mm
-        )));
+        return Err(MaskError::Grid {
+            mask_origin_mm: mask.origin_mm,
+            mask_spacing_mm: mask.spacing_mm,
+            origin_mm: volume.origin_mm,
+            spacing_mm: volume.spacing_mm,
+        }
+        .into());
     }
     let mut data = Vec::with_capacity(volume.voxel_count());
     for (i, (&v, &m)) in volume.data.iter().zip(mask.data.iter()).enumerate() {
         if m.fract() != 0.0 {
-            return Err(bad(format!("voxel {i} has label {m}, not an integer")));
+            return Err(MaskError::NotInteger { voxel: i, value: m }.into());
         }
         data.push(if labels.contains(&(m as i64)) { v } else { air });
     }
@@ -225,11 +311,10 @@ pub enum ViewSpec {
 }
 
 impl ViewSpec {
-    pub fn projection(&self) -> Result<Projection, DrrError> {
-        let invalid = |e: crate::geometry::GeometryError| DrrError::Invalid(e.to_string());
+    pub fn projection(&self) -> Result<Projection, GeometryError> {
         match self {
             ViewSpec::ConeBeam(c) => {
-                c.validate().map_err(invalid)?;
+                c.validate()?;
                 Ok(c.projection())
             }
             ViewSpec::Camera {
@@ -238,9 +323,9 @@ impl ViewSpec {
                 t,
                 dim,
                 sid_mm,
-            } => Projection::from_camera(*k, *r, *t, dim[0], dim[1], *sid_mm).map_err(invalid),
+            } => Projection::from_camera(*k, *r, *t, dim[0], dim[1], *sid_mm),
             ViewSpec::Matrix { p, dim, sid_mm } => {
-                Projection::from_matrix(*p, dim[0], dim[1], *sid_mm).map_err(invalid)
+                Projection::from_matrix(*p, dim[0], dim[1], *sid_mm)
             }
         }
     }
@@ -262,16 +347,103 @@ pub struct SceneFile {
     pub views: Vec<ViewSpec>,
 }
 
+/// Why a scene file cannot be used: always `file:line:col` of the offending field (where the
+/// file spells it), and the field as the file names it (`views[0].sad_mm`).
+#[derive(Debug, thiserror::Error)]
+pub enum SceneError {
+    #[error("{}: {source}", .file.display())]
+    Io {
+        file: PathBuf,
+        source: std::io::Error,
+    },
+    /// Not RON, or not the schema (ron's message, with the valid alternatives).
+    #[error("{file}{}: {message}{}", at(.pos), help_line(.help))]
+    Parse {
+        file: String,
+        pos: Option<Position>,
+        message: String,
+        help: Option<String>,
+    },
+    #[error("{file}{}: unknown scene version {found}; this drr reads version {SCENE_VERSION}", at(.pos))]
+    Version {
+        file: String,
+        pos: Option<Position>,
+        found: u32,
+    },
+    #[error("{file}{}: the scene has no views", at(.pos))]
+    NoViews { file: String, pos: Option<Position> },
+    /// A view's geometry: `views[index]` and its field.
+    #[error("{file}{}: views[{index}]{}", at(.pos), view_message(.source))]
+    View {
+        file: String,
+        pos: Option<Position>,
+        index: usize,
+        source: GeometryError,
+    },
+    #[error("{file}{}: volume: Phantom(dims: ...): {}", at(.pos), phantom_message(.source))]
+    Phantom {
+        file: String,
+        pos: Option<Position>,
+        source: VolumeError,
+    },
+    /// Any other field (`mask.labels`): its path in the file, and what is wrong.
+    #[error("{file}{}: {field}: {message}", at(.pos))]
+    Field {
+        file: String,
+        pos: Option<Position>,
+        field: String,
+        message: String,
+    },
+}
+
+fn at(pos: &Option<Position>) -> String {
+    pos.map_or(String::new(), |p| format!(":{p}"))
+}
+
+fn help_line(help: &Option<String>) -> String {
+    help.as_ref()
+        .map_or(String::new(), |h| format!("\n  help: {h}"))
+}
+
+/// `.sad_mm -1 must be positive and finite`, or `: the projection matrix's ...` for a problem
+/// of no one field.
+fn view_message(e: &GeometryError) -> String {
+    match e.field() {
+        Some(field) => format!(".{}", e.message_as(field)),
+        None => format!(": {}", e.message()),
+    }
+}
+
+fn phantom_message(e: &VolumeError) -> String {
+    match e {
+        VolumeError::Field { message, .. } => message.clone(),
+    }
+}
+
+impl SceneError {
+    /// Where in the file, when known.
+    pub fn pos(&self) -> Option<Position> {
+        match self {
+            SceneError::Io { .. } => None,
+            SceneError::Parse { pos, .. }
+            | SceneError::Version { pos, .. }
+            | SceneError::NoViews { pos, .. }
+            | SceneError::View { pos, .. }
+            | SceneError::Phantom { pos, .. }
+            | SceneError::Field { pos, .. } => *pos,
+        }
+    }
+}
+
 impl SceneFile {
     /// Reads a scene file; problems are reported with file:line:col; relative paths are
     /// resolved against the file's directory.
-    pub fn load(path: &Path) -> Result<SceneFile, DrrError> {
-        let file = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|e| DrrError::Io {
-            path: file.clone(),
-            message: e.to_string(),
+    pub fn load(path: &Path) -> Result<SceneFile, SceneError> {
+        let text = std::fs::read_to_string(path).map_err(|source| SceneError::Io {
+            file: path.to_path_buf(),
+            source,
         })?;
-        let mut scene = SceneFile::parse(&file, &text)?;
+        let mut scene = SceneFile::parse(&path.display().to_string(), &text)?;
         let dir = path.parent().unwrap_or(Path::new("."));
         if let VolumeSource::File(p) = &mut scene.volume {
             if p.is_relative() {
@@ -286,26 +458,57 @@ impl SceneFile {
         Ok(scene)
     }
 
-    pub fn parse(file: &str, text: &str) -> Result<SceneFile, DrrError> {
-        let at = |p: drr_engine::Problem| {
-            let pos = p.pos.map_or(String::new(), |pos| format!(":{pos}"));
-            let help = p.help.map_or(String::new(), |h| format!("\n  help: {h}"));
-            DrrError::Invalid(format!("{file}{pos}: {}{help}", p.message))
-        };
-        let scene: SceneFile = drr_engine::graph::from_ron(text).map_err(at)?;
+    /// Parses and checks a scene: every view's geometry, the phantom's size, the mask's labels.
+    pub fn parse(file: &str, text: &str) -> Result<SceneFile, SceneError> {
+        let file = file.to_string();
+        let scene: SceneFile =
+            drr_engine::graph::from_ron(text).map_err(|p| SceneError::Parse {
+                file: file.clone(),
+                pos: p.pos,
+                message: p.message,
+                help: p.help,
+            })?;
+        let map = drr_engine::source_map::SourceMap::new(text);
         if scene.version != SCENE_VERSION {
-            return Err(DrrError::Invalid(format!(
-                "{file}: unknown scene version {}; this drr reads version {SCENE_VERSION}",
-                scene.version
-            )));
+            return Err(SceneError::Version {
+                file,
+                pos: map.field("version"),
+                found: scene.version,
+            });
         }
         if scene.views.is_empty() {
-            return Err(DrrError::Invalid(format!("{file}: the scene has no views")));
+            return Err(SceneError::NoViews {
+                file,
+                pos: map.field("views"),
+            });
+        }
+        for (index, view) in scene.views.iter().enumerate() {
+            if let Err(source) = view.projection() {
+                // `detector_size_mm[0]` is spelt `detector_size_mm` in the file.
+                let field = source.field().unwrap_or("");
+                let name = field.split('[').next().unwrap_or(field);
+                return Err(SceneError::View {
+                    pos: map.list_item_field("views", index, name),
+                    file,
+                    index,
+                    source,
+                });
+            }
         }
         if let VolumeSource::Phantom { dims } = scene.volume {
-            crate::phantom::check_dims(dims).map_err(|e| {
-                DrrError::Invalid(format!("{file}: volume: Phantom(dims: ...): {e}"))
+            crate::phantom::check_dims(dims).map_err(|source| SceneError::Phantom {
+                file: file.clone(),
+                pos: map.section_field("volume", "dims"),
+                source,
             })?;
+        }
+        if scene.mask.as_ref().is_some_and(|m| m.labels.is_empty()) {
+            return Err(SceneError::Field {
+                file,
+                pos: map.section_field("mask", "labels"),
+                field: "mask.labels".into(),
+                message: "none given".into(),
+            });
         }
         Ok(scene)
     }

@@ -53,10 +53,13 @@ impl TraceHook {
         };
         let mut trace = s.trace.clone();
         (s.push_builds)(&mut trace);
-        let bytes = trace.to_chrome_bytes().map_err(|e| DrrError::Io {
-            path: s.path.display().to_string(),
-            message: e.to_string(),
-        })?;
+        let bytes = trace
+            .to_chrome_bytes()
+            .map_err(|e| crate::output::OutputError::Encode {
+                path: s.path.clone(),
+                format: "Chrome trace JSON",
+                source: Box::new(e),
+            })?;
         crate::output::write_atomic(&s.path, &bytes)?;
         Ok(Some(s.path.clone()))
     }

@@ -25,20 +25,42 @@ pub struct Problem {
     pub pos: Option<Position>,
     pub message: String,
     pub help: Option<String>,
+    /// A knock-on problem: it follows from this one (`the edge at 21:19`), and goes away when
+    /// that is fixed. None for a root cause; root causes are listed first.
+    pub follows_from: Option<String>,
 }
 
 impl Problem {
-    fn at(pos: Option<Position>, message: impl Into<String>) -> Problem {
+    pub fn at(pos: Option<Position>, message: impl Into<String>) -> Problem {
         Problem {
             pos,
             message: message.into(),
             help: None,
+            follows_from: None,
         }
     }
     fn help(mut self, help: Option<String>) -> Problem {
         self.help = help;
         self
     }
+    fn follows_from(mut self, cause: Option<String>) -> Problem {
+        self.follows_from = cause;
+        self
+    }
+}
+
+/// Why [`Graph::splice_after`] could not insert a node.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum SpliceError {
+    #[error("the node has no output port {port}")]
+    NoPort { port: usize },
+    #[error("{kind} cannot be inserted on a {edge} edge")]
+    Kind {
+        kind: String,
+        edge: crate::node::PortKind,
+    },
+    #[error("a node named `{0}` already exists")]
+    NameTaken(String),
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -77,9 +99,23 @@ fn render_problems(file: &str, problems: &[Problem]) -> String {
         if let Some(h) = &p.help {
             s.push_str(&format!("\n  help: {h}"));
         }
+        if let Some(cause) = &p.follows_from {
+            s.push_str(&format!("\n  note: follows from {cause}"));
+        }
     }
     if problems.len() > 1 {
         s.push_str(&format!("\n{} problems in {file}", problems.len()));
+        let knock_on = problems.iter().filter(|p| p.follows_from.is_some()).count();
+        if knock_on > 0 {
+            s.push_str(&format!(
+                ", {knock_on} of them following from the {} before them",
+                if problems.len() - knock_on == 1 {
+                    "one"
+                } else {
+                    "ones"
+                }
+            ));
+        }
     }
     s
 }
@@ -89,6 +125,10 @@ pub fn did_you_mean<'a>(
     word: &str,
     candidates: impl IntoIterator<Item = &'a str>,
 ) -> Option<String> {
+    closest(word, candidates).map(|c| format!("did you mean `{c}`?"))
+}
+
+fn closest<'a>(word: &str, candidates: impl IntoIterator<Item = &'a str>) -> Option<&'a str> {
     candidates
         .into_iter()
         .map(|c| {
@@ -99,7 +139,7 @@ pub fn did_you_mean<'a>(
         })
         .filter(|(score, _)| *score > 0.8)
         .max_by(|a, b| a.0.total_cmp(&b.0))
-        .map(|(_, c)| format!("did you mean `{c}`?"))
+        .map(|(_, c)| c)
 }
 
 /// The `nodes: { "name": Kind(...), ... }` map, kept in file order with duplicates visible.
@@ -288,15 +328,36 @@ impl<N: Node + DeserializeOwned> Graph<N> {
 
         let names: Vec<String> = by_name.keys().cloned().collect();
         let mut fed_by: HashMap<(NodeIndex, usize), String> = HashMap::new();
+        // Nodes an edge meant to connect but could not (by name, or by the name an unknown one
+        // was likely meant to be), and the edge: their open ports are knock-on problems.
+        let mut knocked: HashMap<NodeIndex, String> = HashMap::new();
+        let mut first_broken: Option<String> = None;
         for (i, (from, to)) in parsed.edges.iter().enumerate() {
             let (from_pos, to_pos) = map
                 .edge(i)
                 .map_or((None, None), |(a, b)| (Some(a), Some(b)));
+            let knock = |knocked: &mut HashMap<NodeIndex, String>, first: &mut Option<String>| {
+                let cause = from_pos.map_or_else(
+                    || format!("edge {i} ({from} -> {to})"),
+                    |p| format!("the edge at {p} ({from} -> {to})"),
+                );
+                first.get_or_insert_with(|| cause.clone());
+                for end in [from, to] {
+                    let name = end.split_once('.').map_or(end.as_str(), |(n, _)| n);
+                    let meant = by_name.get(name).or_else(|| {
+                        closest(name, names.iter().map(String::as_str)).and_then(|c| by_name.get(c))
+                    });
+                    if let Some(&idx) = meant {
+                        knocked.entry(idx).or_insert_with(|| cause.clone());
+                    }
+                }
+            };
             let src = resolve_end(&graph, &by_name, &names, from, from_pos, true);
             let dst = resolve_end(&graph, &by_name, &names, to, to_pos, false);
             let (Ok((a, ap)), Ok((b, bp))) = (&src, &dst) else {
                 problems.extend(src.err());
                 problems.extend(dst.err());
+                knock(&mut knocked, &mut first_broken);
                 continue;
             };
             let (a, ap, b, bp) = (*a, *ap, *b, *bp);
@@ -316,6 +377,7 @@ impl<N: Node + DeserializeOwned> Graph<N> {
                         in_port.kind
                     ),
                 ));
+                knock(&mut knocked, &mut first_broken);
                 continue;
             }
             let label = format!("{an}.{}", out_port.name);
@@ -327,6 +389,7 @@ impl<N: Node + DeserializeOwned> Graph<N> {
                         in_port.name
                     ),
                 ));
+                knock(&mut knocked, &mut first_broken);
                 continue;
             }
             fed_by.insert((b, bp), label);
@@ -361,7 +424,8 @@ impl<N: Node + DeserializeOwned> Graph<N> {
                             n.pos,
                             format!("input {}.{} ({}) is not connected", n.name, p.name, p.kind),
                         )
-                        .help(hint),
+                        .help(hint)
+                        .follows_from(knocked.get(&idx).cloned()),
                     );
                 }
             }
@@ -413,23 +477,40 @@ impl<N: Node + DeserializeOwned> Graph<N> {
                 None
             }
             _ => {
+                // The outputs left open once the broken edges are made: if they are the one
+                // image, every open output is a knock-on of those edges.
+                let left: Vec<_> = open_outputs
+                    .iter()
+                    .filter(|(idx, _)| !knocked.contains_key(idx))
+                    .collect();
+                let fine_without =
+                    matches!(left.as_slice(), [(_, p)] if p.kind == crate::node::PortKind::Image);
                 for (idx, p) in &open_outputs {
                     let n = &graph[*idx];
                     if p.kind != crate::node::PortKind::Image || open_outputs.len() > 1 {
-                        problems.push(Problem::at(
-                            n.pos,
-                            format!(
-                                "output {}.{} ({}) is not connected; a graph ends in exactly one unconnected Image output",
-                                n.name, p.name, p.kind
-                            ),
-                        ));
+                        let cause = match knocked.get(idx) {
+                            Some(c) => Some(c.clone()),
+                            None if fine_without => first_broken.clone(),
+                            None => None,
+                        };
+                        problems.push(
+                            Problem::at(
+                                n.pos,
+                                format!(
+                                    "output {}.{} ({}) is not connected; a graph ends in exactly one unconnected Image output",
+                                    n.name, p.name, p.kind
+                                ),
+                            )
+                            .follows_from(cause),
+                        );
                     }
                 }
                 None
             }
         };
 
-        problems.sort_by_key(|p| p.pos);
+        // Root causes first, then what follows from them; each in file order.
+        problems.sort_by_key(|p| (p.follows_from.is_some(), p.pos));
         if !problems.is_empty() {
             return Err(invalid(problems));
         }
@@ -490,22 +571,22 @@ impl<N: Node> Graph<N> {
         port: usize,
         name: &str,
         node: N,
-    ) -> Result<NodeIndex, String> {
+    ) -> Result<NodeIndex, SpliceError> {
         let kind = self.graph[after]
             .node
             .outputs()
             .get(port)
-            .ok_or("no such output port")?
+            .ok_or(SpliceError::NoPort { port })?
             .kind;
         let (ins, outs) = (node.inputs(), node.outputs());
         if ins.len() != 1 || outs.len() != 1 || ins[0].kind != kind || outs[0].kind != kind {
-            return Err(format!(
-                "{} cannot be inserted on a {kind} edge",
-                node.kind()
-            ));
+            return Err(SpliceError::Kind {
+                kind: node.kind().to_string(),
+                edge: kind,
+            });
         }
         if self.find(name).is_some() {
-            return Err(format!("a node named `{name}` already exists"));
+            return Err(SpliceError::NameTaken(name.to_string()));
         }
         let fed: Vec<_> = self
             .graph

@@ -235,6 +235,44 @@ impl SourceMap {
         self.field(section)
     }
 
+    /// Position of `field:` inside element `index` of the top-level list `section` (first
+    /// match, any depth), e.g. `sad_mm` in `views: [ConeBeam(..), ConeBeam(sad_mm: -1)]`; else
+    /// of the element; else of `section` itself.
+    pub fn list_item_field(&self, section: &str, index: usize, field: &str) -> Option<Position> {
+        let start = self.section(section)?;
+        // Token ranges of the elements, split at depth-0 commas.
+        let mut items = Vec::new();
+        let mut from = start;
+        let mut depth = 0i32;
+        let mut k = start;
+        while let Some((t, _)) = self.toks.get(k) {
+            match t {
+                Tok::Punct('(' | '[' | '{') => depth += 1,
+                Tok::Punct(')' | ']' | '}') if depth == 0 => break,
+                Tok::Punct(')' | ']' | '}') => depth -= 1,
+                Tok::Punct(',') if depth == 0 => {
+                    items.push(from..k);
+                    from = k + 1;
+                }
+                _ => {}
+            }
+            k += 1;
+        }
+        if from < k {
+            items.push(from..k);
+        }
+        let Some(item) = items.get(index) else {
+            return self.field(section);
+        };
+        item.clone()
+            .find(|&k| {
+                self.toks[k].0 == Tok::Ident(field.to_string())
+                    && self.toks.get(k + 1).map(|t| &t.0) == Some(&Tok::Punct(':'))
+            })
+            .or(Some(item.start))
+            .map(|k| self.toks[k].1)
+    }
+
     /// Keys of the `nodes: { "name": ... }` map, with positions, in file order.
     fn node_keys(&self) -> Vec<(usize, String, Position)> {
         let Some(start) = self.section("nodes") else {
@@ -352,6 +390,18 @@ mod tests {
             named.section_field("placement", "compute_queues"),
             at(1, 27)
         );
+    }
+
+    #[test]
+    fn finds_a_field_of_a_list_element() {
+        let text = "(version: 1,\n views: [\n  ConeBeam(dim: (8, 8)),\n  ConeBeam(dim: (8, 8), sad_mm: -1),\n ],\n)";
+        let m = SourceMap::new(text);
+        let at = |line, col| Some(Position { line, col });
+        assert_eq!(m.list_item_field("views", 1, "sad_mm"), at(4, 25));
+        assert_eq!(m.list_item_field("views", 0, "dim"), at(3, 12));
+        // A field the element does not spell: the element; no such element: the list.
+        assert_eq!(m.list_item_field("views", 0, "sad_mm"), at(3, 3));
+        assert_eq!(m.list_item_field("views", 2, "sad_mm"), at(2, 2));
     }
 
     #[test]

@@ -180,16 +180,15 @@ impl<B: Backend> Finish<B> {
             .as_ref()
             .and_then(|m| m.downcast_ref::<ImageMeta>())
             .copied()
-            .ok_or_else(|| DrrError::Invalid("the global filters left no image shape".into()))?;
+            .ok_or(DrrError::NoImage)?;
         let n = meta.rows * meta.cols;
         let data = f32s(&frame.output.bytes()[..n * 4]);
         if let Some(i) = data.iter().position(|v| !v.is_finite()) {
-            return Err(DrrError::Invalid(format!(
-                "pixel ({}, {}) is {} (not finite)",
-                i / cols,
-                i % cols,
-                data[i]
-            )));
+            return Err(DrrError::NonFinitePixel {
+                row: i / cols,
+                col: i % cols,
+                value: data[i],
+            });
         }
         Ok((
             Image {

@@ -170,9 +170,7 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
         let me = self.comm.rank();
         match self.fault.filter(|f| f.rank == me && f.frame == no) {
             None => Ok(None),
-            Some(f) if f.kind == FaultKind::Fail => Ok(Some(DrrError::Invalid(format!(
-                "fault injected at frame {no} (DRR_MPI_FAULT)"
-            )))),
+            Some(f) if f.kind == FaultKind::Fail => Ok(Some(DrrError::InjectedFault { frame: no })),
             Some(f) => Err(ClusterError::Injected {
                 kind: f.kind,
                 frame: no,

@@ -290,9 +290,11 @@ fn hello<B: Backend>(
     host: &str,
 ) -> Result<(Vec<DeviceInfo>, Hello), DrrError> {
     if max_detector.contains(&0) {
-        return Err(DrrError::Invalid(format!(
-            "detector {max_detector:?} has no pixels"
-        )));
+        return Err(crate::render::SetupError::NoPixels {
+            rows: max_detector[0],
+            cols: max_detector[1],
+        }
+        .into());
     }
     let devices = match devices {
         Some(d) => d.to_vec(),

@@ -17,6 +17,7 @@ use flate2::write::ZlibEncoder;
 
 use super::raw::{self, Endian, Sample};
 use super::{Progress, ReadError};
+use crate::output::WriteError;
 use crate::volume::Volume;
 
 /// Header lines are short; a longer one means the file is not a MetaImage header.
@@ -528,14 +529,17 @@ fn join(values: impl IntoIterator<Item = impl ToString>) -> String {
 
 /// Writes `volume` as a `.mha` (`ElementDataFile = LOCAL`, `MET_FLOAT`, little-endian),
 /// zlib-compressed when `compress`, atomically.
-pub fn write(path: &Path, volume: &Volume, compress: bool) -> Result<(), ReadError> {
+pub fn write(path: &Path, volume: &Volume, compress: bool) -> Result<(), WriteError> {
     let columns = raw::columns_of(&volume.direction);
     let compressed = if compress {
         let mut z = ZlibEncoder::new(Vec::new(), Compression::default());
         raw::write_f32_le(&mut z, &volume.data)
             .and_then(|()| z.finish())
             .map(Some)
-            .map_err(|e| ReadError::io(path, e))?
+            .map_err(|source| WriteError {
+                path: path.to_path_buf(),
+                source,
+            })?
     } else {
         None
     };
@@ -563,5 +567,4 @@ pub fn write(path: &Path, volume: &Volume, compress: bool) -> Result<(), ReadErr
             None => raw::write_f32_le(w, &volume.data),
         }
     })
-    .map_err(|e| ReadError::io(path, e.source))
 }

@@ -7,32 +7,46 @@ pub mod metaimage;
 pub mod nifti;
 pub mod nrrd;
 mod raw;
+mod sniff;
+
+pub use sniff::Content;
 
 use std::path::{Path, PathBuf};
 
 use crate::volume::Volume;
 
 /// Why a volume could not be read: always names the file and, where it applies, the header
-/// field and the value found.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+/// field and the value found, or what the file looks like.
+#[derive(Debug, thiserror::Error)]
 pub enum ReadError {
-    #[error("{path}: {message}")]
-    Io { path: PathBuf, message: String },
-    #[error("{path}: field `{field}`: {message}")]
+    #[error("{}: {source}", .path.display())]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{}: field `{field}`: {message}", .path.display())]
     Field {
         path: PathBuf,
         field: String,
         message: String,
     },
-    #[error("{path}: {message}")]
+    #[error("{}: {message}", .path.display())]
     Format { path: PathBuf, message: String },
+    /// The file's content is not what its name says (or not a volume at all).
+    #[error("{} is not {expected}: {found}", .path.display())]
+    Content {
+        path: PathBuf,
+        /// What the name promised: `gzip-compressed`, `a NIfTI-1 file`, ...
+        expected: String,
+        found: Content,
+    },
 }
 
 impl ReadError {
-    pub fn io(path: &Path, e: impl std::fmt::Display) -> ReadError {
+    pub fn io(path: &Path, source: std::io::Error) -> ReadError {
         ReadError::Io {
             path: path.to_path_buf(),
-            message: e.to_string(),
+            source,
         }
     }
     pub fn field(path: &Path, field: impl Into<String>, message: impl Into<String>) -> ReadError {
@@ -46,6 +60,15 @@ impl ReadError {
         ReadError::Format {
             path: path.to_path_buf(),
             message: message.into(),
+        }
+    }
+    /// The file this error is about.
+    pub fn path(&self) -> &Path {
+        match self {
+            ReadError::Io { path, .. }
+            | ReadError::Field { path, .. }
+            | ReadError::Format { path, .. }
+            | ReadError::Content { path, .. } => path,
         }
     }
 }
@@ -95,12 +118,73 @@ pub fn format_of(path: &Path) -> Result<Format, ReadError> {
     }
 }
 
-/// Reads a volume, choosing the reader by [`format_of`].
-pub fn read_volume(path: &Path, progress: &dyn Progress) -> Result<Volume, ReadError> {
+/// The format to read `path` as: by its extension ([`format_of`]), checked against its first
+/// bytes ([`Content`]); a file whose extension drr does not know is read by its content. A file
+/// whose content is clearly not what its name says is refused, saying what it looks like.
+/// Content that is merely malformed (binary where a NIfTI header should be, text that is not a
+/// header) is left to the reader, which names the field or line.
+pub fn detect_format(path: &Path) -> Result<Format, ReadError> {
     if !path.exists() {
-        return Err(ReadError::io(path, "no such file or directory"));
+        return Err(ReadError::io(
+            path,
+            std::io::Error::from(std::io::ErrorKind::NotFound),
+        ));
     }
-    match format_of(path)? {
+    if path.is_dir() {
+        return Ok(Format::Dicom);
+    }
+    let content = Content::of_file(path)?;
+    let by_name = match format_of(path) {
+        Ok(f) => f,
+        Err(e) => {
+            // An extension drr does not know: the content decides.
+            if let Some(f) = content.format() {
+                return Ok(f);
+            }
+            if content == Content::Gzip && nifti::is_gzipped_nifti(path) {
+                return Ok(Format::Nifti);
+            }
+            let ReadError::Format { path, message } = e else {
+                return Err(e);
+            };
+            return Err(ReadError::Format {
+                message: format!("{message}; {content}"),
+                path,
+            });
+        }
+    };
+    let gz = path
+        .file_name()
+        .is_some_and(|n| n.to_string_lossy().to_ascii_lowercase().ends_with(".gz"));
+    let unknown = matches!(content, Content::Binary { .. });
+    let text = matches!(content, Content::Text { .. });
+    let (fits, expected) = match by_name {
+        Format::Nifti if gz => (content == Content::Gzip, "gzip-compressed"),
+        Format::Nifti => (
+            matches!(content, Content::Nifti1 | Content::Nifti2) || unknown,
+            "a NIfTI-1 file",
+        ),
+        Format::MetaImage => (
+            matches!(content, Content::MetaImage { .. }) || text,
+            "a MetaImage file",
+        ),
+        Format::Nrrd => (content == Content::Nrrd || text, "a NRRD file"),
+        Format::Dicom => (content == Content::Dicom, "a DICOM file"),
+    };
+    if fits {
+        Ok(by_name)
+    } else {
+        Err(ReadError::Content {
+            path: path.to_path_buf(),
+            expected: expected.to_string(),
+            found: content,
+        })
+    }
+}
+
+/// Reads a volume, choosing the reader by [`detect_format`].
+pub fn read_volume(path: &Path, progress: &dyn Progress) -> Result<Volume, ReadError> {
+    match detect_format(path)? {
         Format::Nifti => nifti::read(path, progress),
         Format::Dicom => dicom::read(path, progress),
         Format::MetaImage => metaimage::read(path, progress),
@@ -181,10 +265,7 @@ pub fn read_volume_region(
     progress: &dyn Progress,
     region: &Region,
 ) -> Result<PartRead, ReadError> {
-    if !path.exists() {
-        return Err(ReadError::io(path, "no such file or directory"));
-    }
-    let part = match format_of(path)? {
+    let part = match detect_format(path)? {
         Format::MetaImage => metaimage::read_region(path, progress, Some(region))?,
         Format::Nrrd => nrrd::read_region(path, progress, Some(region))?,
         Format::Nifti | Format::Dicom => (read_volume(path, progress)?, true),

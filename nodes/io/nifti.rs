@@ -8,7 +8,7 @@
 //! normalised columns (a sheared sform stays sheared), origin its translation.
 
 use std::fs::File;
-use std::io::{self, BufReader, Read};
+use std::io::{self, BufRead, BufReader, Read};
 use std::path::Path;
 
 use flate2::read::GzDecoder;
@@ -43,14 +43,16 @@ pub fn read(path: &Path, progress: &dyn Progress) -> Result<Volume, ReadError> {
     let file = File::open(path).map_err(|e| ReadError::io(path, e))?;
     let file_bytes = file.metadata().map_err(|e| ReadError::io(path, e))?.len();
     progress.start("reading NIfTI", file_bytes);
-    let counting = BufReader::new(Counting {
+    let mut counting = BufReader::new(Counting {
         inner: file,
         done: 0,
         progress,
     });
-    let gz = path
-        .file_name()
-        .is_some_and(|n| n.to_string_lossy().to_ascii_lowercase().ends_with(".gz"));
+    // By content: `read_volume` has checked it against the name.
+    let gz = counting
+        .fill_buf()
+        .map_err(|e| ReadError::io(path, e))?
+        .starts_with(&[0x1f, 0x8b]);
     let result = if gz {
         read_from(path, GzDecoder::new(counting), Stored::Gzip(file_bytes))
     } else {
@@ -58,6 +60,18 @@ pub fn read(path: &Path, progress: &dyn Progress) -> Result<Volume, ReadError> {
     };
     progress.finish();
     result
+}
+
+/// Whether the gzip file at `path` inflates to a NIfTI header (for a name drr does not know).
+pub(crate) fn is_gzipped_nifti(path: &Path) -> bool {
+    let Ok(file) = File::open(path) else {
+        return false;
+    };
+    let mut head = Vec::with_capacity(super::sniff::SNIFF_BYTES);
+    let read = GzDecoder::new(BufReader::new(file))
+        .take(super::sniff::SNIFF_BYTES as u64)
+        .read_to_end(&mut head);
+    read.is_ok() && matches!(super::Content::of(&head), super::Content::Nifti1)
 }
 
 /// How the file stores the header and voxels, and its length in bytes.

@@ -16,6 +16,7 @@ use flate2::write::GzEncoder;
 use super::raw::{self, Endian, Sample};
 use super::{Progress, ReadError};
 use crate::geometry::Vec3;
+use crate::output::WriteError;
 use crate::volume::Volume;
 
 /// Header lines are short; a longer one means the file is not a NRRD header.
@@ -664,7 +665,7 @@ fn vector(v: Vec3) -> String {
 
 /// Writes `volume` as a `.nrrd` (attached, `type: float`, little-endian, LPS), gzip-compressed
 /// when `compress`, atomically.
-pub fn write(path: &Path, volume: &Volume, compress: bool) -> Result<(), ReadError> {
+pub fn write(path: &Path, volume: &Volume, compress: bool) -> Result<(), WriteError> {
     let columns = raw::columns_of(&volume.direction);
     let steps: Vec<String> = columns
         .iter()
@@ -699,5 +700,4 @@ pub fn write(path: &Path, volume: &Volume, compress: bool) -> Result<(), ReadErr
             raw::write_f32_le(w, &volume.data)
         }
     })
-    .map_err(|e| ReadError::io(path, e.source))
 }

@@ -49,7 +49,7 @@ impl<B: Backend> PoseRenderer for Renderer<B> {
         })?;
         out.into_iter()
             .enumerate()
-            .map(|(i, v)| v.ok_or_else(|| DrrError::Invalid(format!("view {i} was not rendered"))))
+            .map(|(i, v)| v.ok_or_else(|| DrrError::other(format!("view {i} was not rendered"))))
             .collect()
     }
 }

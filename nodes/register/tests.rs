@@ -512,7 +512,7 @@ fn bad_input_is_refused_naming_the_field() {
 
     // A renderer that fails, or hands back the wrong images, stops the run with its error.
     let mut failing = |_: &[PoseView]| -> Result<Vec<Image>, crate::DrrError> {
-        Err(crate::DrrError::Invalid("device lost".into()))
+        Err(crate::DrrError::other("device lost"))
     };
     let e = err(reg.run(&mut [&mut failing]));
     assert_eq!(e, "rendering failed: device lost");

@@ -299,8 +299,7 @@ fn each_rank_reads_only_its_part_of_a_raw_volume() {
     let (expected, bricks) = single(&g, &[1, 1, 1], &vs);
     let p = path.clone();
     let read = move |r: &Region| {
-        drr::io::read_volume_region(&p, &drr::io::Quiet, r)
-            .map_err(|e| drr::DrrError::Invalid(e.to_string()))
+        drr::io::read_volume_region(&p, &drr::io::Quiet, r).map_err(drr::DrrError::from)
     };
     let read: &'static (dyn Fn(&Region) -> Result<drr::io::PartRead, drr::DrrError> + Sync) =
         Box::leak(Box::new(read));

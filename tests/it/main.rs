@@ -17,6 +17,7 @@ mod cli;
 mod cluster;
 mod decomposition;
 mod device_mix;
+mod error_reports;
 mod exact;
 mod extremes;
 mod faults;

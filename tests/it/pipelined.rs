@@ -232,7 +232,7 @@ fn an_error_in_the_callback_stops_the_sweep_and_leaves_nothing_queued() {
         .render_views(&views, |i, _, _| {
             seen += 1;
             if i == 2 {
-                Err(drr::DrrError::Invalid("enough".into()))
+                Err(drr::DrrError::other("enough"))
             } else {
                 Ok(())
             }

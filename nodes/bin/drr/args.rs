@@ -364,7 +364,8 @@ fn parse_dims2(s: &str) -> Result<[usize; 2], String> {
 fn parse_dims3(s: &str) -> Result<[usize; 3], String> {
     let v: Vec<usize> = numbers(s, 3, "X Y Z")?;
     let dims = [v[0], v[1], v[2]];
-    phantom::check_dims(dims).map_err(|e| format!("\"{s}\": {e}"))?;
+    phantom::check_dims(dims)
+        .map_err(|e| drr::DrrError::from(e).message_as(&format!("\"{s}\"")))?;
     Ok(dims)
 }
 

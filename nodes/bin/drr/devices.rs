@@ -11,8 +11,7 @@ fn fmt_bytes(b: u64) -> String {
 }
 
 pub fn devices() -> Result<(), DrrError> {
-    let list =
-        drr::engine::backend::opencl::probe().map_err(|e| DrrError::Devices(e.to_string()))?;
+    let list = drr::engine::backend::opencl::probe().map_err(DrrError::Devices)?;
     println!(
         "{:<4} {:<6} {:<34} {:<28} {:>4} {:>6} {:>10} {:>10}  3D image max",
         "idx", "type", "device", "platform", "CUs", "MHz", "memory", "max alloc"

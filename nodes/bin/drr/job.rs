@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use drr::{ConeBeam, DrrError, phantom};
 
 use crate::args::{Algorithm, GeometryArgs, HuArg, RenderArgs};
+use crate::errors::for_flags;
 use crate::usage;
 
 /// Everything `render` needs, resolved from the scene file or the flags (the volume is read
@@ -41,7 +42,7 @@ impl Job {
                 }),
                 Some(r) => drr::io::read_volume_region(path, bar, r),
             };
-            r.map_err(|e| DrrError::Invalid(e.to_string()))
+            Ok(r?)
         };
         let (mut part, desc) = match &self.source {
             VolumeSource::Phantom(dims) => (
@@ -184,7 +185,8 @@ pub fn job_graph(
         Some(path) => drr::load_graph(path)?,
         None => drr::parse_graph("graphs/default.ron", drr::DEFAULT_GRAPH)?,
     };
-    notes.extend(drr::scene::apply_options(&mut graph, &job.options)?);
+    // The options come from the flags (and the scene's physics): name the flags.
+    notes.extend(drr::scene::apply_options(&mut graph, &job.options).map_err(for_flags)?);
     Ok(graph)
 }
 
@@ -202,7 +204,7 @@ pub fn cone_beam(g: &GeometryArgs) -> Result<ConeBeam, DrrError> {
         vup: g.vup.unwrap_or([0.0, 0.0, 1.0]),
         parallel: g.parallel,
     };
-    base.validate().map_err(|e| usage(e.to_string()))?;
+    base.validate().map_err(|e| for_flags(e.into()))?;
     Ok(base)
 }
 

@@ -10,6 +10,7 @@ use drr::DrrError;
 mod args;
 mod bench;
 mod devices;
+mod errors;
 mod job;
 #[cfg(feature = "mpi")]
 mod mpi;
@@ -20,9 +21,9 @@ mod view;
 
 use args::{Cli, Command};
 
-/// Bad input: a flag, file or value the user can fix (exit status 2).
+/// Bad input in a flag (exit status 2); the message names the flag.
 pub fn usage(m: impl Into<String>) -> DrrError {
-    DrrError::Invalid(m.into())
+    DrrError::usage(m)
 }
 
 /// Why a subcommand failed; [`exit_status`] maps it to the exit status.
@@ -41,23 +42,21 @@ impl From<DrrError> for Failure {
 }
 
 /// The one place errors become exit statuses: bad input (flags, graph, scene or volume files,
-/// ranks given different arguments) exits 2, as clap does for malformed flags; failures while
-/// running exit 1. (Under mpirun a rank that stops answering ends the whole job with
-/// `MPI_Abort`, status 3: see `mpi.rs`.)
+/// ranks given different arguments: [`DrrError::is_bad_input`]) exits 2, as clap does for
+/// malformed flags; failures while running (a device, a disk, a non-finite image) exit 1.
+/// (Under mpirun a rank that stops answering ends the whole job with `MPI_Abort`, status 3:
+/// see `mpi.rs`.)
 fn exit_status(failure: &Failure) -> ExitCode {
-    let bad_input = |e: &DrrError| {
-        matches!(
-            e,
-            DrrError::Graph(_) | DrrError::Invalid(_) | DrrError::Volume(_)
-        )
-    };
     let bad = match failure {
-        Failure::Drr(e) => bad_input(e),
+        Failure::Drr(e) => e.is_bad_input(),
         #[cfg(feature = "mpi")]
         Failure::Ranks(e) => match e {
-            drr::cluster::ClusterError::Local(e) => bad_input(e),
+            drr::cluster::ClusterError::Local(e) => e.is_bad_input(),
             drr::cluster::ClusterError::Mismatch(_) => true,
-            _ => false,
+            drr::cluster::ClusterError::Timeout { .. }
+            | drr::cluster::ClusterError::Peer { .. }
+            | drr::cluster::ClusterError::Protocol(_)
+            | drr::cluster::ClusterError::Injected { .. } => false,
         },
     };
     if bad {
@@ -80,7 +79,7 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(failure) => {
             match &failure {
-                Failure::Drr(e) => eprintln!("error: {e}"),
+                Failure::Drr(e) => eprintln!("error: {}", drr::render::Report(e)),
                 #[cfg(feature = "mpi")]
                 Failure::Ranks(_) => {}
             }

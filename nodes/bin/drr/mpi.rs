@@ -87,7 +87,7 @@ fn ranks(
     args: &MpiArgs,
     body: impl FnOnce(Comm<drr::mpi::MpiTransport>) -> Result<(), ClusterError>,
 ) -> Result<(), Failure> {
-    let (universe, transport) = drr::mpi::init().map_err(DrrError::Devices)?;
+    let (universe, transport) = drr::mpi::init()?;
     let (rank, size) = (transport.rank(), transport.size());
     let comm = Comm::new(transport, Duration::from_secs_f64(args.mpi_timeout));
     let result = body(comm);

@@ -43,7 +43,13 @@ fn encode_images(
             } else {
                 output::batch_path(&args.output, i)
             };
-            let json = serde_json::to_vec_pretty(&p.sidecar()).map_err(|e| usage(e.to_string()))?;
+            let json = serde_json::to_vec_pretty(&p.sidecar()).map_err(|e| {
+                output::OutputError::Encode {
+                    path: image_path.with_extension("json"),
+                    format: "geometry JSON",
+                    source: Box::new(e),
+                }
+            })?;
             files.push((image_path.with_extension("json"), json));
         }
     }
@@ -96,7 +102,7 @@ fn render_with<B: Backend>(
         }
         Some(sel) => Some(
             drr::render::select_devices(exec.devices(), sel.for_rank(0))
-                .map_err(|e| usage(format!("--devices: {e}")))?,
+                .map_err(crate::errors::for_flags)?,
         ),
         None => None,
     };
@@ -143,9 +149,12 @@ fn render_with<B: Backend>(
         for f in &frames {
             trace.push_frame(f);
         }
-        let json = serde_json::to_vec(&trace.to_chrome_json()).map_err(|e| DrrError::Io {
-            path: path.display().to_string(),
-            message: e.to_string(),
+        let json = serde_json::to_vec(&trace.to_chrome_json()).map_err(|e| {
+            output::OutputError::Encode {
+                path: path.clone(),
+                format: "Chrome trace JSON",
+                source: Box::new(e),
+            }
         })?;
         files.push((path.clone(), json));
     }
@@ -270,7 +279,8 @@ pub fn render(args: &RenderArgs) -> Result<(), Failure> {
     let job = resolve(args)?;
     let rendered = match drr::open_opencl(&|_| true) {
         Ok(exec) => render_with(&exec, args, job, false),
-        Err(e @ DrrError::Invalid(_)) => Err(e),
+        // A mistyped DRR_FAULT is bad input, not a missing OpenCL runtime.
+        Err(e @ DrrError::FaultSpec(_)) => Err(e),
         Err(e) => {
             eprintln!(
                 "warning: {e}\nwarning: rendering with drr's CPU reference kernels instead (slow)"

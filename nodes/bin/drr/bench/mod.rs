@@ -142,7 +142,11 @@ pub fn run<B: Backend>(
 /// Writes the report as JSON.
 pub fn write_report(path: &std::path::Path, report: &BenchReport) -> Result<(), DrrError> {
     let text =
-        serde_json::to_string_pretty(report).map_err(|e| DrrError::Invalid(e.to_string()))?;
+        serde_json::to_string_pretty(report).map_err(|e| drr::output::OutputError::Encode {
+            path: path.to_path_buf(),
+            format: "report JSON",
+            source: Box::new(e),
+        })?;
     drr::output::write_atomic(path, text.as_bytes())?;
     println!("drr: results -> {}", path.display());
     Ok(())

@@ -193,10 +193,7 @@ pub fn peer<B: Backend>(
     let volume = Arc::new(phantom::body(dims).mu_from_hu(MU_WATER as f32));
     let dir = tempfile_dir()?;
     let path = dir.join("body.mha");
-    drr::io::metaimage::write(&path, &volume, false).map_err(|e| DrrError::Io {
-        path: path.display().to_string(),
-        message: e.to_string(),
-    })?;
+    drr::io::metaimage::write(&path, &volume, false)?;
     let views = sweep(opts.detector, angles);
     // The CPU devices: plastimatch runs on the CPU, so the comparison is CPU against CPU.
     let cpus: Vec<DeviceInfo> = devices
@@ -276,9 +273,9 @@ pub fn peer<B: Backend>(
 
 fn tempfile_dir() -> Result<std::path::PathBuf, DrrError> {
     let dir = std::env::temp_dir().join(format!("drr-bench-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).map_err(|e| DrrError::Io {
-        path: dir.display().to_string(),
-        message: e.to_string(),
+    std::fs::create_dir_all(&dir).map_err(|source| DrrError::Io {
+        path: dir.clone(),
+        source,
     })?;
     Ok(dir)
 }

@@ -169,10 +169,9 @@ pub fn policies(devices: usize) -> &'static [Policy] {
 /// after the sweep it was to record.
 pub fn make_trace_dir(opts: &BenchOptions) -> Result<(), DrrError> {
     match &opts.trace_dir {
-        Some(d) => std::fs::create_dir_all(d).map_err(|e| DrrError::Io {
-            path: d.display().to_string(),
-            message: format!("--trace-dir: {e}"),
-        }),
+        // A path the user gave that cannot be a folder: bad input.
+        Some(d) => std::fs::create_dir_all(d)
+            .map_err(|e| DrrError::usage(format!("--trace-dir {}: {e}", d.display()))),
         None => Ok(()),
     }
 }
@@ -257,10 +256,13 @@ fn throughput_one<B: Backend>(
             for f in frames {
                 t.push_frame(f);
             }
-            let bytes = t.to_chrome_bytes().map_err(|e| DrrError::Io {
-                path: path.display().to_string(),
-                message: e.to_string(),
-            })?;
+            let bytes = t
+                .to_chrome_bytes()
+                .map_err(|e| drr::output::OutputError::Encode {
+                    path: path.to_path_buf(),
+                    format: "Chrome trace JSON",
+                    source: Box::new(e),
+                })?;
             Ok(drr::output::write_atomic(path, &bytes)?)
         };
         write(path, &frames)?;

@@ -198,7 +198,7 @@ fn first_cone(a: &ViewArgs) -> Result<ConeBeam, DrrError> {
     let scene = drr::scene::SceneFile::load(path)?;
     match scene.views.first() {
         Some(drr::scene::ViewSpec::ConeBeam(c)) => {
-            c.validate().map_err(|e| usage(e.to_string()))?;
+            c.validate()?;
             Ok(c.clone())
         }
         _ => Err(usage(format!(
@@ -233,9 +233,9 @@ pub fn view(a: &ViewArgs) -> Result<(), DrrError> {
 
     // Bind before the volume is read: a port in use is found at once.
     let addr = SocketAddr::new(a.bind, a.port);
-    let listener = std::net::TcpListener::bind(addr).map_err(|e| DrrError::Io {
-        path: format!("--bind {} --port {}", a.bind, a.port),
-        message: e.to_string(),
+    let listener = std::net::TcpListener::bind(addr).map_err(|source| DrrError::System {
+        what: format!("--bind {} --port {}", a.bind, a.port),
+        source,
     })?;
     let port = listener.local_addr().map_or(a.port, |l| l.port());
     if !a.bind.is_loopback() {
@@ -265,10 +265,13 @@ pub fn view(a: &ViewArgs) -> Result<(), DrrError> {
     std::thread::Builder::new()
         .name("drr-view-render".into())
         .spawn(move || session::run(s, h, ready_tx))
-        .map_err(|e| DrrError::Devices(format!("cannot start the render thread: {e}")))?;
-    let ready = ready_rx.recv().map_err(|_| {
-        DrrError::Devices("the render thread ended before its first renderer".into())
-    })??;
+        .map_err(|source| DrrError::System {
+            what: "cannot start the render thread".into(),
+            source,
+        })?;
+    let ready = ready_rx
+        .recv()
+        .map_err(|_| DrrError::other("the render thread ended before its first renderer"))??;
 
     let shown = match a.bind {
         IpAddr::V4(v4) if v4.is_unspecified() => IpAddr::V4(Ipv4Addr::LOCALHOST),
@@ -298,13 +301,13 @@ pub fn view(a: &ViewArgs) -> Result<(), DrrError> {
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
-        .map_err(|e| DrrError::Devices(format!("cannot start the server: {e}")))?;
+        .map_err(|source| DrrError::System {
+            what: "cannot start the server".into(),
+            source,
+        })?;
     runtime
         .block_on(server::serve(listener, app))
-        .map_err(|e| DrrError::Io {
-            path: url,
-            message: e.to_string(),
-        })
+        .map_err(|source| DrrError::System { what: url, source })
 }
 
 /// Opens `url` with the platform's opener; a failure only warns (the URL is printed).

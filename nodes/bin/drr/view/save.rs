@@ -24,8 +24,13 @@ pub fn save(subject: &Subject, save: &Save, shown: &Shown) -> Result<(PathBuf, S
             let window = window.map_or((image.min(), image.max()), |[lo, hi]| {
                 (lo as f32, hi as f32)
             });
-            let (bytes, (lo, hi)) = output::encode_png16_window(image, window)
-                .map_err(|e| DrrError::Invalid(format!("PNG: {e}")))?;
+            let (bytes, (lo, hi)) = output::encode_png16_window(image, window).map_err(|e| {
+                output::OutputError::Encode {
+                    path: subject.save_dir.clone(),
+                    format: "PNG",
+                    source: Box::new(e),
+                }
+            })?;
             let what = format!(
                 "{} x {} 16-bit PNG, window [{lo}, {hi}]",
                 image.rows, image.cols
@@ -113,7 +118,13 @@ pub fn scene_text(subject: &Subject, shown: &Shown) -> Result<String, DrrError> 
 fn scene_ron(scene: &SceneFile) -> Result<String, DrrError> {
     drr::engine::graph::ron_options()
         .to_string_pretty(scene, ron::ser::PrettyConfig::default())
-        .map_err(|e| DrrError::Invalid(format!("scene file: {e}")))
+        .map_err(|e| {
+            DrrError::from(drr::output::OutputError::Encode {
+                path: "scene.ron".into(),
+                format: "scene RON",
+                source: Box::new(e),
+            })
+        })
 }
 
 #[cfg(test)]

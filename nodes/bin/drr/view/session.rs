@@ -249,7 +249,8 @@ pub fn run(
 ) {
     match drr::open_opencl(&|_| true) {
         Ok(exec) => Loop::start(exec, "OpenCL", subject, hub, ready),
-        Err(e @ DrrError::Invalid(_)) => {
+        // A mistyped DRR_FAULT is bad input, not a missing OpenCL runtime.
+        Err(e @ DrrError::FaultSpec(_)) => {
             let _ = ready.send(Err(e));
         }
         Err(e) => {
@@ -478,7 +479,7 @@ impl<B: Backend> Loop<B> {
                 let shown = shown.ok_or_else(|| {
                     (
                         None,
-                        DrrError::Invalid("nothing to save yet: no frame was shown".into()),
+                        DrrError::usage("nothing to save yet: no frame was shown"),
                     )
                 })?;
                 let (path, what) =
@@ -499,8 +500,7 @@ impl<B: Backend> Loop<B> {
         let started = Instant::now();
         self.ensure(&state)?;
         let cone = super::cone_for(&self.subject.base_cone, &state);
-        cone.validate()
-            .map_err(|e| DrrError::Invalid(e.to_string()))?;
+        cone.validate()?;
         let pose = Pose {
             rotation_deg: [state.pose[0], state.pose[1], state.pose[2]],
             translation_mm: [state.pose[3], state.pose[4], state.pose[5]],
@@ -516,7 +516,7 @@ impl<B: Backend> Loop<B> {
             Ok(r) => r,
             Err(e) => {
                 // A failure on the devices leaves the renderer in doubt: build it afresh.
-                if !matches!(e, DrrError::Invalid(_)) {
+                if !e.is_bad_input() {
                     self.current = None;
                 }
                 return Err(e);
