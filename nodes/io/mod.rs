@@ -124,13 +124,9 @@ pub fn format_of(path: &Path) -> Result<Format, ReadError> {
 /// Content that is merely malformed (binary where a NIfTI header should be, text that is not a
 /// header) is left to the reader, which names the field or line.
 pub fn detect_format(path: &Path) -> Result<Format, ReadError> {
-    if !path.exists() {
-        return Err(ReadError::io(
-            path,
-            std::io::Error::from(std::io::ErrorKind::NotFound),
-        ));
-    }
-    if path.is_dir() {
+    // The operating system's own error (not found, permission denied), kept as the source.
+    let meta = std::fs::metadata(path).map_err(|e| ReadError::io(path, e))?;
+    if meta.is_dir() {
         return Ok(Format::Dicom);
     }
     let content = Content::of_file(path)?;

@@ -274,7 +274,7 @@ fn graph_root_causes_come_before_their_knock_on_problems() {
             .any(|p| p.message.contains("march") && p.message.contains("not connected")),
         "{message}"
     );
-    let (line, col) = line_col(text, "(\"split\", \"mrch\")");
+    let (line, col) = line_col(text, "\"split\", \"mrch\"");
     assert!(
         message.contains(&format!("note: follows from the edge at {line}:{col}")),
         "{message}"

@@ -1231,7 +1231,7 @@ fn metaimage_non_finite_voxels_and_non_headers_are_rejected() {
     let p = put(dir.path(), "empty.mha", b"");
     read_err(&p, &["empty"]);
     let p = dir.path().join("absent.mha");
-    read_err(&p, &["no such file"]);
+    read_err(&p, &["No such file"]);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1516,5 +1516,5 @@ fn nrrd_non_finite_voxels_and_non_headers_are_rejected() {
     let p = put(dir.path(), "colon.nrrd", b"NRRD0004\ntype short\n\n");
     read_err(&p, &["line 2", "field: value"]);
     let p = dir.path().join("absent.nhdr");
-    read_err(&p, &["no such file"]);
+    read_err(&p, &["No such file"]);
 }
