@@ -3,18 +3,19 @@
 //! | Rust | Python |
 //! |---|---|
 //! | a graph file's problems (`GraphError::Invalid`) | `drr.GraphError` (a `ValueError`) with `.path`, `.line`, `.column`, `.problems` |
-//! | bad values (`DrrError::Invalid`, `VolumeError`, `GeometryError`, a header field) | `ValueError` naming the field |
-//! | files that cannot be read or written | `OSError` (`FileNotFoundError` for a missing one) with `.filename` |
-//! | failures while planning or running (`Plan`, `Run`, `Devices`, `NoDeviceLeft`) | `drr.RenderError` (a `RuntimeError`) |
+//! | files that cannot be read or written (`Read`, `Io`, `Output(Write)`, `System`) | `OSError` (`FileNotFoundError` for a missing one) with `.filename` |
+//! | other bad input (`DrrError::is_bad_input`: values, options, registrations) | `ValueError` naming the field |
+//! | failures while planning or running (the rest) | `drr.RenderError` (a `RuntimeError`) |
 //!
-//! The messages are the CLI's. The split follows the CLI's exit statuses: what `drr` exits 2
-//! for (bad input) is a `ValueError` or `OSError`, what it exits 1 for is a `RenderError`.
-
-use std::path::Path;
+//! The messages are the library's, which name fields as the Python keywords do (`sad_mm`).
+//! The split is the CLI's: `DrrError::is_bad_input` (what `drr` exits 2 for) is a
+//! `ValueError` (or an `OSError` for a file), the rest, what it exits 1 for, a `RenderError`.
 
 use drr::DrrError;
 use drr::engine::GraphError as EngineGraphError;
 use drr::io::ReadError;
+use drr::output::OutputError;
+use drr::register::RegisterError;
 use pyo3::exceptions::{PyOSError, PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 
@@ -44,32 +45,8 @@ pub fn init(m: &Bound<'_, PyModule>) -> PyResult<()> {
     Ok(())
 }
 
-/// The library's messages name the CLI's flags (`--sad`); Python's keywords are the Rust
-/// field names (`sad_mm`). Until the library's errors carry the field, the flags are renamed
-/// here.
-const FLAG_TO_KEYWORD: &[(&str, &str)] = &[
-    ("--sad", "sad_mm"),
-    ("--sid", "sid_mm"),
-    ("--detector-size", "detector_size_mm"),
-    ("--dim", "dim"),
-    ("--isocenter", "isocenter_mm"),
-    ("--vup", "vup"),
-    ("--nrm", "nrm"),
-    ("--gantry-angle", "gantry_angle_deg"),
-    ("--image-center", "image_center"),
-    ("--step", "step"),
-];
-
-fn keywords(message: &str) -> String {
-    let mut m = message.to_string();
-    for (flag, kw) in FLAG_TO_KEYWORD {
-        m = m.replace(flag, kw);
-    }
-    m
-}
-
 pub fn value_error(message: impl AsRef<str>) -> PyErr {
-    PyValueError::new_err(keywords(message.as_ref()))
+    PyValueError::new_err(message.as_ref().to_string())
 }
 
 /// An `OSError(errno, message, filename)`: Python picks the subclass from errno
@@ -82,12 +59,6 @@ fn os_error(errno: Option<i32>, message: String, path: &str) -> PyErr {
 }
 
 const ENOENT: i32 = 2;
-
-/// A missing file is ENOENT whatever the message says (the readers check before reading).
-fn missing_or(path: &Path, message: String) -> PyErr {
-    let errno = (!path.exists()).then_some(ENOENT);
-    os_error(errno, message, &path.display().to_string())
-}
 
 fn graph_error(py: Python<'_>, e: &EngineGraphError) -> PyErr {
     let (file, problems) = match e {
@@ -119,22 +90,48 @@ fn graph_error(py: Python<'_>, e: &EngineGraphError) -> PyErr {
 
 /// The Python exception for a library error.
 pub fn to_py(py: Python<'_>, e: DrrError) -> PyErr {
+    // A registration's failed render is that render's error.
+    let e = match e {
+        DrrError::Register(r) => match *r {
+            RegisterError::Render(inner) => return to_py(py, inner),
+            r => DrrError::Register(Box::new(r)),
+        },
+        e => e,
+    };
     match &e {
         DrrError::Graph(g) => graph_error(py, g),
-        DrrError::Invalid(_) | DrrError::Volume(_) => value_error(e.to_string()),
-        DrrError::Io { path, message } => missing_or(Path::new(path), message.clone()),
-        DrrError::Plan(_) | DrrError::Run(_) | DrrError::Devices(_) | DrrError::NoDeviceLeft(_) => {
-            RenderError::new_err(e.to_string())
+        DrrError::Read(r) => read_error_ref(r),
+        DrrError::Io { path, source } => os_error(
+            source.raw_os_error(),
+            e.to_string(),
+            &path.display().to_string(),
+        ),
+        DrrError::Output(OutputError::Write(w)) => os_error(
+            w.source.raw_os_error(),
+            e.to_string(),
+            &w.path.display().to_string(),
+        ),
+        DrrError::System { source, .. } => {
+            PyOSError::new_err((source.raw_os_error().unwrap_or(0), e.to_string()))
         }
+        _ if e.is_bad_input() => value_error(e.to_string()),
+        _ => RenderError::new_err(e.to_string()),
     }
 }
 
-/// The Python exception for a volume that could not be read.
-pub fn read_error(e: ReadError) -> PyErr {
-    match &e {
-        ReadError::Io { path, message } => missing_or(path, message.clone()),
-        ReadError::Field { .. } | ReadError::Format { .. } => value_error(e.to_string()),
+fn read_error_ref(e: &ReadError) -> PyErr {
+    match e {
+        ReadError::Io { path, source } => {
+            let errno = source.raw_os_error().or((!path.exists()).then_some(ENOENT));
+            os_error(errno, e.to_string(), &path.display().to_string())
+        }
+        _ => value_error(e.to_string()),
     }
+}
+
+/// The Python exception for a volume or image that could not be read.
+pub fn read_error(e: ReadError) -> PyErr {
+    read_error_ref(&e)
 }
 
 pub fn geometry_error(e: drr::geometry::GeometryError) -> PyErr {

@@ -48,5 +48,5 @@ pub fn write_image(py: Python<'_>, path: PathBuf, image: &Bound<'_, PyAny>) -> P
             )));
         }
     };
-    r.map_err(|e| to_py(py, e))
+    r.map_err(|e| to_py(py, e.into()))
 }

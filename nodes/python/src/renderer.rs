@@ -351,7 +351,7 @@ impl PyRenderer {
                         open(&exec, graph, vol.clone(), max_detector, None).map(AnyRenderer::OpenCl)
                     }
                     // A mistyped DRR_FAULT is bad input, not a missing runtime.
-                    Err(e @ DrrError::Invalid(_)) => Err(e),
+                    Err(e) if e.is_bad_input() => Err(e),
                     Err(e) => {
                         notes.push(format!(
                             "drr: {e}; rendering with drr's CPU reference kernels instead (slow)"
@@ -478,10 +478,7 @@ impl PyRenderer {
             for f in &inner.last {
                 trace.push_frame(f);
             }
-            let json = serde_json::to_vec(&trace.to_chrome_json()).map_err(|e| DrrError::Io {
-                path: path.display().to_string(),
-                message: e.to_string(),
-            })?;
+            let json = serde_json::to_vec(&trace.to_chrome_json()).map_err(DrrError::other)?;
             Ok(drr::output::write_atomic(&path, &json)?)
         })
     }
@@ -491,8 +488,8 @@ impl PyRenderer {
     fn profile(&self, py: Python<'_>) -> PyResult<String> {
         self.with_renderer(py, |inner| {
             if inner.last.is_empty() {
-                return Err(DrrError::Invalid(
-                    "profile: nothing rendered yet (call render() or render_batch() first)".into(),
+                return Err(DrrError::usage(
+                    "profile: nothing rendered yet (call render() or render_batch() first)",
                 ));
             }
             let frames: Vec<_> = inner.last.iter().map(|f| f.into()).collect();

@@ -244,20 +244,22 @@ impl PyVolume {
     #[pyo3(signature = (path, compress=false))]
     fn write(&self, py: Python<'_>, path: PathBuf, compress: bool) -> PyResult<()> {
         let v = self.inner.clone();
+        let name = path.to_string_lossy().to_ascii_lowercase();
+        let nrrd = name.ends_with(".nrrd") || name.ends_with(".nhdr");
+        if !(nrrd || name.ends_with(".mha") || name.ends_with(".mhd")) {
+            return Err(value_error(format!(
+                "{}: Volume.write takes .mha, .mhd, .nrrd or .nhdr",
+                path.display()
+            )));
+        }
         py.detach(|| {
-            let name = path.to_string_lossy().to_ascii_lowercase();
-            if name.ends_with(".nrrd") || name.ends_with(".nhdr") {
+            if nrrd {
                 drr::io::nrrd::write(&path, &v, compress)
-            } else if name.ends_with(".mha") || name.ends_with(".mhd") {
-                drr::io::metaimage::write(&path, &v, compress)
             } else {
-                Err(drr::io::ReadError::format(
-                    &path,
-                    "Volume.write takes .mha, .mhd, .nrrd or .nhdr",
-                ))
+                drr::io::metaimage::write(&path, &v, compress)
             }
         })
-        .map_err(read_error)
+        .map_err(|e| to_py(py, e.into()))
     }
 
     /// (z, y, x): the shape of `to_numpy()`.
