@@ -1,8 +1,11 @@
 //! The Python package `drr`: a thin module over the Rust facade (volumes, views, renderer,
-//! devices, image writing). NumPy arrays in and out; the GIL released while devices work;
+//! devices, image writing, registration). NumPy arrays in and out; the GIL released while devices work;
 //! Rust errors mapped to Python exceptions once (errors.rs). Conventions: world coordinates
 //! are DICOM patient coordinates (LPS, mm); volume arrays are indexed [z, y, x] (C order, as
 //! SimpleITK's GetArrayFromImage); images are (rows, cols) with row 0 the detector's top row.
+
+// `drr::DrrError` is the library's error, passed through as it is: its size is the library's.
+#![allow(clippy::result_large_err)]
 
 mod devices;
 mod errors;
