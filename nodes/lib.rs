@@ -19,6 +19,7 @@
 pub mod brick;
 pub mod calibration;
 pub mod cluster;
+pub mod framing;
 pub mod geometry;
 pub mod graph_builder;
 pub mod io;
