@@ -19,7 +19,7 @@ pub mod schedule;
 pub mod source_map;
 pub mod trace;
 
-pub use backend::{Backend, BackendError, BuildRecord, DeviceTiming};
+pub use backend::{Backend, BackendError, BuildObserver, BuildRecord, DeviceTiming};
 pub use command::{Command, HostBytes, Op};
 pub use device::{ContextId, DeviceId, DeviceInfo, DeviceKind, Lane, Placement, Queue};
 pub use exec::{CommandRecord, Executor, Frame, RunError, Session};

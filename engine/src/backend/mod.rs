@@ -5,6 +5,8 @@
 pub mod opencl;
 pub mod sim;
 
+use std::sync::Arc;
+
 use serde::Serialize;
 
 use crate::device::{DeviceId, DeviceInfo, Lane};
@@ -48,6 +50,13 @@ pub struct BuildRecord {
     pub wall_ns: u64,
     /// The compiler's build log (its warnings), trimmed; empty when it said nothing.
     pub log: String,
+}
+
+/// Told when a backend starts and ends building a program, so an app can say why its first run
+/// waits (a cold compiler cache takes seconds); called on the thread that builds.
+pub trait BuildObserver: Send + Sync {
+    fn started(&self, device: DeviceId, program: &'static str);
+    fn finished(&self, device: DeviceId, program: &'static str);
 }
 
 pub enum DeviceArg<'a, M> {
@@ -128,6 +137,10 @@ pub trait Backend: Send + Sync + 'static {
     fn builds(&self) -> Vec<BuildRecord> {
         Vec::new()
     }
+
+    /// Sets the observer of later program builds (None: none). A backend that compiles nothing
+    /// never calls it.
+    fn observe_builds(&self, _observer: Option<Arc<dyn BuildObserver>>) {}
 }
 
 /// Whether an injected fault naming kernel `name` applies to entry point `entry`: the entry

@@ -26,7 +26,7 @@ use opencl3::program::Program;
 use opencl3::types::{CL_NON_BLOCKING, cl_event, cl_image_desc, cl_image_format, cl_mem};
 use parking_lot::Mutex;
 
-use super::{Backend, BackendError, BuildRecord, DeviceArg, DeviceOp, DeviceTiming};
+use super::{Backend, BackendError, BuildObserver, BuildRecord, DeviceArg, DeviceOp, DeviceTiming};
 use crate::device::{ContextId, DeviceId, DeviceInfo, DeviceKind, Lane, MAX_COMPUTE_QUEUES};
 use crate::kernel::{KernelDef, build_options};
 use crate::mem::{ImageFormat, MemDesc};
@@ -91,6 +91,7 @@ pub struct OpenClBackend {
     faults: Vec<(InjectedFault, AtomicUsize)>,
     /// Every program built, with its time and log (see [`Backend::builds`]).
     builds: Mutex<Vec<BuildRecord>>,
+    build_observer: Mutex<Option<Arc<dyn BuildObserver>>>,
 }
 
 /// Longest a wait on GPU commands polls before it blocks (see `Backend::wait`).
@@ -419,6 +420,7 @@ impl OpenClBackend {
             infos,
             faults,
             builds: Mutex::new(Vec::new()),
+            build_observer: Mutex::new(None),
         })
     }
 
@@ -549,9 +551,16 @@ impl OpenClBackend {
                                 cl_error(e)
                             ))
                         })?;
+                    let observer = self.build_observer.lock().clone();
+                    if let Some(o) = &observer {
+                        o.started(d, def.program.file);
+                    }
                     let started = std::time::Instant::now();
                     let built = p.build(&[dev.device.id()], &options);
                     let wall_ns = started.elapsed().as_nanos() as u64;
+                    if let Some(o) = &observer {
+                        o.finished(d, def.program.file);
+                    }
                     let log = p.get_build_log(dev.device.id()).unwrap_or_default();
                     if let Err(e) = built {
                         return Err(BackendError::Build {
@@ -975,5 +984,9 @@ impl Backend for OpenClBackend {
 
     fn builds(&self) -> Vec<BuildRecord> {
         self.builds.lock().clone()
+    }
+
+    fn observe_builds(&self, observer: Option<Arc<dyn BuildObserver>>) {
+        *self.build_observer.lock() = observer;
     }
 }
