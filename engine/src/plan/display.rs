@@ -8,12 +8,16 @@ use crate::device::Placement;
 
 impl fmt::Display for Plan {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let count = |n: usize, what: &str| match n {
+            1 => format!("1 {what}"),
+            n => format!("{n} {what}s"),
+        };
         writeln!(
             f,
-            "plan: {} parts, {} instances, {} resources",
-            self.parts.len(),
-            self.instances.len(),
-            self.resources.len()
+            "plan: {}, {}, {}",
+            count(self.parts.len(), "part"),
+            count(self.instances.len(), "instance"),
+            count(self.resources.len(), "resource")
         )?;
         for (i, p) in self.parts.iter().enumerate() {
             let dev = self.device(p.device).map_or("?".into(), |d| d.label());
