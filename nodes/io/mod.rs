@@ -53,6 +53,10 @@ impl ReadError {
 /// Reports progress of long reads (bytes or slices done out of a total).
 pub trait Progress {
     fn start(&self, _what: &str, _total: u64) {}
+    /// As [`Progress::start`], counting bytes (a bar can show MiB).
+    fn start_bytes(&self, what: &str, total_bytes: u64) {
+        self.start(what, total_bytes)
+    }
     fn advance(&self, _done: u64) {}
     fn finish(&self) {}
 }

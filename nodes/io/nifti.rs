@@ -42,7 +42,8 @@ impl<R: Read> Read for Counting<'_, R> {
 pub fn read(path: &Path, progress: &dyn Progress) -> Result<Volume, ReadError> {
     let file = File::open(path).map_err(|e| ReadError::io(path, e))?;
     let file_bytes = file.metadata().map_err(|e| ReadError::io(path, e))?.len();
-    progress.start("reading NIfTI", file_bytes);
+    let name = path.file_name().unwrap_or_default().to_string_lossy();
+    progress.start_bytes(&format!("reading {name}"), file_bytes);
     let counting = BufReader::new(Counting {
         inner: file,
         done: 0,

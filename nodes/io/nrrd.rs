@@ -554,7 +554,8 @@ impl Payload<'_> {
             }
             Encoding::Text => {
                 raw::skip_bytes(&mut reader, skip).map_err(io)?;
-                progress.start(&format!("reading {}", source.display()), len);
+                let name = source.file_name().unwrap_or_default().to_string_lossy();
+                progress.start_bytes(&format!("reading {name}"), len);
                 let mut text = String::new();
                 let read = reader.read_to_string(&mut text);
                 progress.advance(len);

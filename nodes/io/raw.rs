@@ -125,7 +125,8 @@ pub(crate) fn read_samples(
     progress: &dyn Progress,
 ) -> Result<Vec<f32>, ReadError> {
     let total = payload_bytes(source, "dims", count, sample)?;
-    progress.start(&format!("reading {}", source.display()), total as u64);
+    let name = source.file_name().unwrap_or_default().to_string_lossy();
+    progress.start_bytes(&format!("reading {name}"), total as u64);
     let upfront =
         count.min(usize::try_from(at_most / sample.size_bytes() as u64).unwrap_or(usize::MAX));
     let result = read_samples_inner(
@@ -232,10 +233,8 @@ pub(crate) fn read_region_samples<R: Read + Seek>(
         }
     }
     let total: usize = runs.iter().map(|r| r.1 * size).sum();
-    progress.start(
-        &format!("reading {} (part)", source.display()),
-        total as u64,
-    );
+    let name = source.file_name().unwrap_or_default().to_string_lossy();
+    progress.start_bytes(&format!("reading {name} (part)"), total as u64);
     let mut buf = vec![0u8; CHUNK_BYTES.min(total)];
     let mut converted = Vec::with_capacity(buf.len() / size);
     let mut done = 0usize;
