@@ -7,6 +7,8 @@
 //! | extension | contents |
 //! |---|---|
 //! | `.png` | 16-bit grayscale, windowed; the window is stated in a `drr:window` text chunk |
+//! | `.pgm` | 16-bit binary PGM (`P5`, maxval 65535), windowed as PNG; the window in a comment |
+//! | `.dcm` | DICOM RT Image, 16-bit with Rescale Slope/Intercept, the geometry in its tags (`output/dicom.rs`) |
 //! | `.tif`, `.tiff` | float32 grayscale, one page, uncompressed |
 //! | `.pfm` | float32 Portable Float Map (`Pf`), little-endian, rows bottom to top |
 //! | `.npy` | NumPy float32 `<f4`, C order, shape `(rows, cols)`; a batch is `(views, rows, cols)` |
@@ -21,6 +23,7 @@ use crate::render::{DrrError, Image};
 use crate::vocab::ImageKind;
 
 mod atomic;
+pub mod dicom;
 
 pub use atomic::{AtomicFiles, WriteError, write_atomic, write_atomic_all, write_atomic_with};
 
@@ -34,7 +37,7 @@ impl From<WriteError> for DrrError {
 }
 
 /// Extensions [`write_image`] and [`write_batch`] understand.
-pub const SUPPORTED: &[&str] = &["png", "tif", "tiff", "pfm", "npy", "raw"];
+pub const SUPPORTED: &[&str] = &["png", "pgm", "dcm", "tif", "tiff", "pfm", "npy", "raw"];
 
 fn io_err(path: &Path, e: impl std::fmt::Display) -> DrrError {
     DrrError::Io {
@@ -43,11 +46,14 @@ fn io_err(path: &Path, e: impl std::fmt::Display) -> DrrError {
     }
 }
 
-/// Options for the float formats.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+/// What the formats state beside the pixels.
+#[derive(Clone, Debug, Default, PartialEq)]
 pub struct OutputOptions {
     /// Detector pixel pitch (row, column) in mm; written as the MetaImage `ElementSpacing`.
     pub pixel_pitch_mm: Option<[f64; 2]>,
+    /// Each view's geometry for DICOM's tags (view k takes entry k; missing entries state only
+    /// `pixel_pitch_mm`).
+    pub dicom: Vec<dicom::RtImageGeometry>,
 }
 
 /// The window a PNG uses: the image's own for display images, else its [min, max].
@@ -91,6 +97,27 @@ pub fn encode_png16_window(
         w.write_image_data(&px).map_err(|e| e.to_string())?;
     }
     Ok((out, (lo, hi)))
+}
+
+/// 16-bit binary PGM (`P5`, maxval 65535, big-endian as the format says) with `window` mapped
+/// to [0, 65535], as [`encode_png16_window`]; the window is stated in a `# drr:window` comment.
+pub fn encode_pgm16_window(image: &Image, (lo, hi): (f32, f32)) -> Vec<u8> {
+    let span = if hi > lo { hi - lo } else { 1.0 };
+    let (wlo, whi) = match (image.kind, image.window) {
+        (ImageKind::Display16, Some(w)) => w,
+        _ => (lo, hi),
+    };
+    let mut out = format!(
+        "P5\n# drr:window {wlo} {whi}\n# drr:kind {:?}\n{} {}\n65535\n",
+        image.kind, image.cols, image.rows
+    )
+    .into_bytes();
+    out.reserve(image.data.len() * 2);
+    for &v in &image.data {
+        let x = ((v - lo) / span).clamp(0.0, 1.0);
+        out.extend_from_slice(&((x * 65535.0).round() as u16).to_be_bytes());
+    }
+    out
 }
 
 /// Float32 grayscale TIFF, one page, uncompressed; the image kind goes in ImageDescription.
@@ -256,9 +283,10 @@ pub fn check_dir(path: &Path) -> Result<(), DrrError> {
 fn encode_one(
     path: &Path,
     ext: &str,
-    image: &Image,
+    (image, index): (&Image, usize),
     png_window: (f32, f32),
     opts: &OutputOptions,
+    series: &dicom::Series,
 ) -> Result<(Files, String), DrrError> {
     let p = path.to_path_buf();
     let float = |what: &str| format!("{what} (values as rendered, {:?}; no window)", image.kind);
@@ -269,6 +297,31 @@ fn encode_one(
             (
                 vec![(p, bytes)],
                 format!("16-bit PNG, window [{lo}, {hi}] -> [0, 65535]"),
+            )
+        }
+        "pgm" => {
+            let (lo, hi) = png_window;
+            (
+                vec![(p, encode_pgm16_window(image, png_window))],
+                format!("16-bit PGM, window [{lo}, {hi}] -> [0, 65535]"),
+            )
+        }
+        "dcm" => {
+            let geometry = opts.dicom.get(index).cloned().unwrap_or_else(|| {
+                let pitch = opts.pixel_pitch_mm.unwrap_or([1.0, 1.0]);
+                dicom::RtImageGeometry {
+                    pixel_spacing_mm: pitch,
+                    ..Default::default()
+                }
+            });
+            let bytes = dicom::encode_rt_image(image, png_window, &geometry, series, index)
+                .map_err(|e| io_err(path, e))?;
+            let (slope, intercept) = dicom::rescale_of(image);
+            (
+                vec![(p, bytes)],
+                format!(
+                    "DICOM RT Image, 16-bit, value = {slope:e} x stored + {intercept} (rescale)"
+                ),
             )
         }
         "tif" | "tiff" => {
@@ -335,7 +388,8 @@ pub fn encode_image(
 ) -> Result<(Files, String), DrrError> {
     let ext = extension(path)?;
     check(path, image)?;
-    encode_one(path, &ext, image, png_window(image), opts)
+    let series = dicom::Series::new();
+    encode_one(path, &ext, (image, 0), png_window(image), opts, &series)
 }
 
 /// `dir/stem0003.ext` for view 3 of `dir/stem.ext`.
@@ -350,7 +404,8 @@ pub fn batch_path(path: &Path, index: usize) -> PathBuf {
 
 /// Writes several views: `.npy` as one `(views, rows, cols)` file; the other formats as one
 /// file per view, named by [`batch_path`] (`drr.png` -> `drr0000.png`, `drr0001.png`, ...).
-/// PNG views share one window (the union of their own) so they compare visually. Every image
+/// PNG, PGM and DICOM views share one window (the union of their own) so they compare
+/// visually; DICOM views share a study and a series. Every image
 /// is checked and encoded, and every file written under a temporary name, before the first
 /// is renamed into place: a failure leaves none of the views.
 pub fn write_batch(
@@ -397,7 +452,7 @@ pub fn encode_batch(
         let shape = [images.len(), first.rows, first.cols];
         let bytes = encode_npy(&shape, images.iter().flat_map(|i| i.data.iter().copied()));
         let what = format!(
-            "float32 NPY ({}, {}, {}) (values as rendered; no window)",
+            "float32 NPY, shape ({}, {}, {}), values as rendered (no window)",
             shape[0], shape[1], shape[2]
         );
         return Ok((vec![(path.to_path_buf(), bytes)], what));
@@ -409,9 +464,10 @@ pub fn encode_batch(
         .unwrap_or((0.0, 1.0));
     let mut what = String::new();
     let mut all = Files::new();
+    let series = dicom::Series::new();
     for (k, image) in images.iter().enumerate() {
         let at = batch_path(path, k);
-        let (files, w) = encode_one(&at, &ext, image, window, opts)?;
+        let (files, w) = encode_one(&at, &ext, (image, k), window, opts, &series)?;
         all.extend(files);
         if k == 0 {
             what = w;

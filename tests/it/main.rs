@@ -14,6 +14,8 @@ mod bad_input;
 mod balancing;
 mod bench_cmd;
 mod cli;
+mod cli_framing;
+mod cli_outputs;
 mod cluster;
 mod decomposition;
 mod device_mix;

@@ -176,6 +176,7 @@ fn raw_with_metaimage_header() {
     let path = dir.path().join("film.raw");
     let opts = OutputOptions {
         pixel_pitch_mm: Some([0.5, 0.25]),
+        ..OutputOptions::default()
     };
     let what = output::write_image_with(&path, &img, &opts).unwrap();
     assert!(what.contains("film.mhd"), "{what}");

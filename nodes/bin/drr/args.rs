@@ -18,7 +18,8 @@ pub struct Cli {
 
 #[derive(Subcommand)]
 pub enum Command {
-    /// Render a DRR of the built-in thorax phantom through a pipeline graph.
+    /// Render DRRs of a CT volume (-I: NIfTI, DICOM, MetaImage, NRRD) or of the built-in
+    /// thorax phantom through a pipeline graph.
     Render(Box<RenderArgs>),
     /// List every OpenCL platform and device.
     Devices,
@@ -160,8 +161,10 @@ fn parse_seconds(s: &str) -> Result<f64, String> {
 pub struct RenderArgs {
     /// Pipeline graph (RON). Default: the built-in sort-last pipeline (graphs/default.ron).
     pub graph: Option<PathBuf>,
-    /// Output image; the format follows the extension: .png (16-bit, windowed), .tif/.tiff,
-    /// .pfm, .npy, .raw (float32). Several views get a four-digit index (drr0000.png).
+    /// Output image; the format follows the extension: .png and .pgm (16-bit, windowed),
+    /// .dcm (DICOM RT Image, 16-bit with rescale slope and intercept, the geometry in its tags),
+    /// .tif/.tiff, .pfm, .npy, .raw (float32). Several views get a four-digit index
+    /// (drr0000.png), except .npy, which stacks them in one file.
     #[arg(short, long, default_value = "drr.png")]
     pub output: PathBuf,
     /// A scene file (RON) giving the volume, physics, pose and views.
@@ -195,6 +198,8 @@ pub struct RenderArgs {
     pub plan: bool,
     #[command(flatten)]
     pub profiling: ProfilingArgs,
+    #[command(flatten)]
+    pub image: ImageArgs,
 }
 
 /// Geometry, with plastimatch `drr`'s option names and meanings (see README: Geometry).
@@ -216,9 +221,10 @@ pub struct GeometryArgs {
     /// Pixel "ROW COL" the central ray hits [default: the detector centre].
     #[arg(long, value_name = "\"ROW COL\"", value_parser = parse_f2, allow_hyphen_values = true)]
     pub image_center: Option<[f64; 2]>,
-    /// Isocentre "X Y Z", world (LPS) mm [default: 0 0 0].
-    #[arg(long, value_name = "\"X Y Z\"", value_parser = parse_f3, allow_hyphen_values = true)]
-    pub isocenter: Option<[f64; 3]>,
+    /// Isocentre "X Y Z", world (LPS) mm, or `center`: the volume's centre [default: center].
+    /// plastimatch's default is the world origin: `--isocenter "0 0 0"` gives its views.
+    #[arg(long, value_name = "\"X Y Z\"|center", value_parser = parse_isocenter, allow_hyphen_values = true)]
+    pub isocenter: Option<Isocenter>,
     /// Detector normal "X Y Z", from the isocentre towards the source; overrides the gantry
     /// angle and gives a single view.
     #[arg(long, value_name = "\"X Y Z\"", value_parser = parse_f3, allow_hyphen_values = true)]
@@ -266,10 +272,12 @@ pub enum HuArg {
 /// Physics and the ray model.
 #[derive(Args, Clone)]
 pub struct PhysicsArgs {
-    /// Ray model [default: the graph's].
+    /// Ray model [default: the graph's; with the built-in graph, `render` takes exact where
+    /// only CPUs render (faster there, as accurate)].
     #[arg(long, value_enum)]
     pub algorithm: Option<Algorithm>,
-    /// Sample spacing of the marching models, in voxels (of the smallest spacing).
+    /// Sample spacing of the marching models (trilinear, nearest), in voxels of the smallest
+    /// spacing [default: the graph's; the built-in graph: 0.5].
     #[arg(long, value_parser = parse_positive_f32, allow_hyphen_values = true)]
     pub step: Option<f32>,
     /// Output the transmitted fraction exp(-line integral) instead of the line integral.
@@ -326,6 +334,80 @@ pub struct ProfilingArgs {
     /// Print what the OpenCL compiler said building each kernel program (its warnings).
     #[arg(long, short)]
     pub verbose: bool,
+}
+
+/// The isocentre flag: a point, or the volume's centre (known once the volume is read).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Isocenter {
+    Centre,
+    At([f64; 3]),
+}
+
+fn parse_isocenter(s: &str) -> Result<Isocenter, String> {
+    match s.trim().to_ascii_lowercase().as_str() {
+        "center" | "centre" => Ok(Isocenter::Centre),
+        _ => parse_f3(s)
+            .map(Isocenter::At)
+            .map_err(|e| format!("{e}, or `center`")),
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// What is done with the rendered images (plastimatch's flags), and --strict (issue 18).
+
+/// What becomes of the images: plastimatch `drr`'s --subwindow, --intensity-scale,
+/// --autoscale and --geometry-only, and how strictly the geometry and flags are checked.
+#[derive(Args, Clone, Default)]
+pub struct ImageArgs {
+    /// Render only detector rows R1..=R2 and columns C1..=C2 (plastimatch's order and meaning):
+    /// a smaller image, pixel for pixel the same as that part of the full detector's.
+    #[arg(long, value_name = "\"R1 R2 C1 C2\"", value_parser = parse_window, allow_hyphen_values = true)]
+    pub subwindow: Option<[usize; 4]>,
+    /// Multiply the output values by this factor (after --exponential) [default: 1].
+    #[arg(long, value_name = "FACTOR", value_parser = parse_finite_f32, allow_hyphen_values = true)]
+    pub intensity_scale: Option<f32>,
+    /// Map each image's values linearly so its minimum and maximum become --autoscale-range.
+    #[arg(long)]
+    pub autoscale: bool,
+    /// The range of --autoscale "MIN MAX" [default: 0 255].
+    #[arg(long, value_name = "\"MIN MAX\"", value_parser = parse_range, allow_hyphen_values = true, requires = "autoscale")]
+    pub autoscale_range: Option<[f32; 2]>,
+    /// Write each view's geometry (JSON: source, detector, 3x4 matrix, as --geometry-sidecar
+    /// names them) and render nothing.
+    #[arg(long)]
+    pub geometry_only: bool,
+    /// Refuse what would otherwise be a warning: a view that hits nothing, a source inside the
+    /// volume, a detector that cuts it or lies between source and volume, and flags that are
+    /// ignored or contradict each other. (A volume only partly on the detector stays a warning.)
+    #[arg(long)]
+    pub strict: bool,
+}
+
+fn parse_window(s: &str) -> Result<[usize; 4], String> {
+    let v: Vec<usize> = numbers(s, 4, "R1 R2 C1 C2")?;
+    if v[0] > v[1] || v[2] > v[3] {
+        return Err(format!(
+            "\"{s}\": rows R1..=R2 and columns C1..=C2 need R1 <= R2 and C1 <= C2"
+        ));
+    }
+    Ok([v[0], v[1], v[2], v[3]])
+}
+
+fn parse_finite_f32(s: &str) -> Result<f32, String> {
+    let v = parse_finite(s)?;
+    if (v as f32).is_finite() {
+        Ok(v as f32)
+    } else {
+        Err(format!("`{s}` is out of range"))
+    }
+}
+
+fn parse_range(s: &str) -> Result<[f32; 2], String> {
+    let v: Vec<f32> = numbers(s, 2, "MIN MAX")?;
+    if !(v[0].is_finite() && v[1].is_finite() && v[0] < v[1]) {
+        return Err(format!("\"{s}\": MIN must be less than MAX, both finite"));
+    }
+    Ok([v[0], v[1]])
 }
 
 // Every flag that takes numbers allows values starting with `-` (`--isocenter "-10 0 5"`), so a

@@ -19,7 +19,7 @@ use crate::args::{BenchArgs, CompositingArg, MpiArgs, RenderArgs};
 use crate::bench::write_report;
 use crate::job::{Job, job_graph, max_detector, resolve};
 use crate::progress::Bar;
-use crate::render::write_images;
+use crate::render::{framing_warnings, plural, write_images};
 use crate::{Failure, usage};
 
 /// The test hook that makes one rank fail, hang or exit (see [`Fault::parse`]).
@@ -134,7 +134,18 @@ fn say(line: &str) {
 }
 
 fn run<T: Transport>(args: &RenderArgs, mut comm: Comm<T>) -> Result<(), ClusterError> {
-    let job = comm.agree(resolve(args), "reading the arguments")?;
+    let job = comm.agree(
+        resolve(args).and_then(|job| {
+            crate::render::flag_warnings(&job, args.image.strict)?;
+            Ok(job)
+        }),
+        "reading the arguments",
+    )?;
+    if comm.rank() == 0 {
+        for w in &job.flag_warnings {
+            say(&format!("warning: {w}"));
+        }
+    }
     let opened = drr::open_opencl(&|_| true);
     let fallback = opened.is_err();
     match opened {
@@ -162,7 +173,7 @@ fn median(mut v: Vec<u64>) -> u64 {
 fn render_cluster<B: Backend, T: Transport>(
     exec: &Executor<B>,
     args: &RenderArgs,
-    job: Job,
+    mut job: Job,
     fallback: bool,
     mut comm: Comm<T>,
 ) -> Result<(), ClusterError> {
@@ -239,18 +250,27 @@ fn render_cluster<B: Backend, T: Transport>(
         println!("rank 0's {}", cluster.renderer().plan());
     }
     let volume = cluster.renderer().volume().clone();
+    // The same on every rank: under --strict all of them refuse the views.
+    job.frame(&volume.grid());
+    let framing = framing_warnings(&job, &volume.grid(), args.image.strict)?;
+    if rank == 0 {
+        for line in framing {
+            say(&line);
+        }
+    }
     let pose = job.pose.world_from_volume(volume.centre_mm());
     let view = |p: &drr::Projection| drr::vocab::View {
         projection: *p,
         world_from_volume: pose,
     };
     // One warm-up frame builds the kernels; the frames after it are the ones we time.
-    cluster.render_view(&view(&job.views[0]))?;
+    let projections = job.projections();
+    cluster.render_view(&view(&projections[0]))?;
     let mut images = Vec::with_capacity(job.views.len());
     let mut frames = Vec::with_capacity(job.views.len());
     let mut stats = Vec::with_capacity(job.views.len());
     let mut wall = Vec::with_capacity(job.views.len());
-    for p in &job.views {
+    for p in &projections {
         let t = Instant::now();
         let f = cluster.render_view(&view(p))?;
         wall.push(t.elapsed().as_nanos() as u64);
@@ -285,7 +305,7 @@ fn render_cluster<B: Backend, T: Transport>(
         return Ok(());
     }
 
-    let what = write_images(args, &job, &images)?;
+    let what = write_images(args, &job, &mut images)?;
     let share = cluster.share().clone();
     let total_w: f64 = share.weights.iter().sum();
     let n = stats.len().max(1) as f64;
@@ -363,14 +383,6 @@ fn render_cluster<B: Backend, T: Transport>(
         ms(med(&|s| s.filter_ns)),
         ms(med(&|s| s.render_ns.iter().copied().max().unwrap_or(0))),
     );
-    let out = if images.len() == 1 {
-        args.output.display().to_string()
-    } else {
-        drr::output::batch_path(&args.output, 0)
-            .display()
-            .to_string()
-            + ", ..."
-    };
     let setup_ms = cluster
         .ranks()
         .iter()
@@ -378,22 +390,28 @@ fn render_cluster<B: Backend, T: Transport>(
         .max()
         .unwrap_or(0);
     println!(
-        "drr: {} view{} of {}x{} from the {} on {size} MPI ranks ({} devices){}, {} bricks, frame {:.1} ms{} \
-         (setup {:.0} ms) -> {out} ({what})",
-        images.len(),
-        if images.len() == 1 { "" } else { "s" },
+        "drr: {} of {}x{} from the {} on {size} MPI ranks ({}){}, {}, latency {:.1} ms{} \
+         (setup {:.0} ms) -> {what}",
+        plural(images.len(), "view"),
         images.first().map_or(0, |i| i.rows),
         images.first().map_or(0, |i| i.cols),
         desc.borrow(),
-        share.devices.len(),
+        plural(share.devices.len(), "device"),
         if fallback {
             " [CPU reference: no OpenCL]"
         } else {
             ""
         },
-        cluster.ranks().iter().map(|r| r.parts.len()).sum::<usize>(),
+        plural(
+            cluster.ranks().iter().map(|r| r.parts.len()).sum::<usize>(),
+            "brick"
+        ),
         ms(median(wall.clone())),
-        if wall.len() > 1 { " median" } else { "" },
+        if wall.len() > 1 {
+            " per view (median)"
+        } else {
+            ""
+        },
         ms(setup_ms),
     );
     Ok(())

@@ -9,45 +9,115 @@ use drr::engine::{Backend, DeviceInfo, Executor, Frame, Trace, profile};
 use drr::{DrrError, Renderer, output};
 
 use crate::args::{ProfilingArgs, RenderArgs};
-use crate::job::{Job, job_graph, max_detector, resolve};
-use crate::progress::Bar;
+use crate::job::{Job, default_model, job_graph_with, max_detector, model_of, resolve};
+use crate::progress::{Bar, BuildNotice};
 use crate::{Failure, usage};
 
-/// The image files (and geometry sidecars) of a render, encoded but not yet written.
+/// Output options for the job's views as rendered: the pixel pitch and the DICOM geometry.
+fn output_options(job: &Job) -> output::OutputOptions {
+    let projections = job.projections();
+    let first = &projections[0];
+    let pitch = [first.row_step_in_world, first.col_step_in_world].map(drr::geometry::norm);
+    output::OutputOptions {
+        pixel_pitch_mm: Some(pitch),
+        dicom: projections
+            .iter()
+            .zip(job.cones())
+            .map(|(p, c)| output::dicom::RtImageGeometry::of_view(p, c.as_ref()))
+            .collect(),
+    }
+}
+
+/// Where view `i`'s geometry sidecar goes.
+fn sidecar_path(args: &RenderArgs, job: &Job, i: usize) -> std::path::PathBuf {
+    let image_path = if job.views.len() == 1 {
+        args.output.clone()
+    } else {
+        output::batch_path(&args.output, i)
+    };
+    image_path.with_extension("json")
+}
+
+/// Each view's geometry as JSON, for `--geometry-sidecar` and `--geometry-only`.
+fn sidecars(args: &RenderArgs, job: &Job) -> Result<output::Files, DrrError> {
+    job.projections()
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let json = serde_json::to_vec_pretty(&p.sidecar()).map_err(|e| usage(e.to_string()))?;
+            Ok((sidecar_path(args, job, i), json))
+        })
+        .collect()
+}
+
+/// "a.png" for one file, "s0000.png .. s0035.png (36 files)" for several.
+fn file_names(files: &[(std::path::PathBuf, Vec<u8>)]) -> String {
+    match files {
+        [] => String::new(),
+        [one] => one.0.display().to_string(),
+        [first, .., last] => format!(
+            "{} .. {} ({} files)",
+            first.0.display(),
+            last.0.display(),
+            files.len()
+        ),
+    }
+}
+
+/// The image files (and geometry sidecars) of a render, encoded but not yet written, with a
+/// line saying what they are.
 fn encode_images(
     args: &RenderArgs,
     job: &Job,
     images: &[drr::Image],
 ) -> Result<(output::Files, String), DrrError> {
-    let first = &job.views[0];
-    let pitch = [0, 1].map(|k| {
-        let step = if k == 0 {
-            first.row_step_in_world
-        } else {
-            first.col_step_in_world
-        };
-        drr::geometry::norm(step)
-    });
-    let opts = output::OutputOptions {
-        pixel_pitch_mm: Some(pitch),
-    };
+    let opts = output_options(job);
     let (mut files, what) = if images.len() == 1 {
         output::encode_image(&args.output, &images[0], &opts)?
     } else {
         output::encode_batch(&args.output, images, &opts)?
     };
+    // The images proper: a .raw's .mhd header goes with it, unnamed.
+    let images_only: Vec<_> = files
+        .iter()
+        .filter(|(p, _)| p.extension().is_none_or(|e| e != "mhd"))
+        .map(|(p, _)| (p.clone(), Vec::<u8>::new()))
+        .collect();
+    // A batch of files names them itself ("36 views s0000.png .. s0035.png: ...").
+    let what = match images_only.as_slice() {
+        [one] => format!("{}: {what}", one.0.display()),
+        _ => what,
+    };
     if args.geometry_sidecar {
-        for (i, p) in job.views.iter().enumerate() {
-            let image_path = if job.views.len() == 1 {
-                args.output.clone()
-            } else {
-                output::batch_path(&args.output, i)
-            };
-            let json = serde_json::to_vec_pretty(&p.sidecar()).map_err(|e| usage(e.to_string()))?;
-            files.push((image_path.with_extension("json"), json));
-        }
+        files.extend(sidecars(args, job)?);
     }
     Ok((files, what))
+}
+
+/// `--intensity-scale` and `--autoscale`, in plastimatch's order: scale, then map each image's
+/// range onto the autoscale range.
+fn postprocess(args: &RenderArgs, images: &mut [drr::Image]) {
+    let im = &args.image;
+    if let Some(s) = im.intensity_scale {
+        for image in images.iter_mut() {
+            image.data.iter_mut().for_each(|v| *v *= s);
+        }
+    }
+    if im.autoscale {
+        let [lo, hi] = im.autoscale_range.unwrap_or([0.0, 255.0]);
+        for image in images.iter_mut() {
+            let (min, max) = (image.min(), image.max());
+            let scale = if max > min {
+                (hi - lo) / (max - min)
+            } else {
+                0.0
+            };
+            image
+                .data
+                .iter_mut()
+                .for_each(|v| *v = lo + (*v - min) * scale);
+        }
+    }
 }
 
 /// Encodes and writes a render's images and sidecars: all of them or, on a failure, none.
@@ -55,39 +125,102 @@ fn encode_images(
 pub fn write_images(
     args: &RenderArgs,
     job: &Job,
-    images: &[drr::Image],
+    images: &mut [drr::Image],
 ) -> Result<String, DrrError> {
+    postprocess(args, images);
     let (files, what) = encode_images(args, job, images)?;
     output::write_atomic_all(&files)?;
     Ok(what)
 }
 
+/// Under --strict, the first warning about flags as an error.
+pub fn flag_warnings(job: &Job, strict: bool) -> Result<(), DrrError> {
+    match job.flag_warnings.first() {
+        Some(w) if strict => Err(usage(format!("{w} (--strict)"))),
+        _ => Ok(()),
+    }
+}
+
+/// Prints the warnings about flags; under --strict they are errors.
+pub fn report_flags(job: &Job, strict: bool) -> Result<(), DrrError> {
+    flag_warnings(job, strict)?;
+    for w in &job.flag_warnings {
+        eprintln!("warning: {w}");
+    }
+    Ok(())
+}
+
+/// How the views frame the volume on `grid`, one warning line each; under --strict a view that
+/// hits nothing, a source inside the volume or a detector cutting it is an error instead.
+pub fn framing_warnings(
+    job: &Job,
+    grid: &drr::volume::Grid,
+    strict: bool,
+) -> Result<Vec<String>, DrrError> {
+    let found = job.framing(grid);
+    let n = job.views.len();
+    if strict {
+        if let Some(f) = found.iter().find(|f| f.serious) {
+            return Err(usage(format!("{} (--strict)", f.line(n))));
+        }
+    }
+    Ok(found
+        .iter()
+        .map(|f| format!("warning: {}", f.line(n)))
+        .collect())
+}
+
+/// Prints [`framing_warnings`].
+fn report_framing(job: &Job, grid: &drr::volume::Grid, strict: bool) -> Result<(), DrrError> {
+    for line in framing_warnings(job, grid, strict)? {
+        eprintln!("{line}");
+    }
+    Ok(())
+}
+
+/// `--geometry-only`: the views' geometry as JSON, no render. The volume's header is read for
+/// its centre (the default isocentre) and the framing checks.
+fn geometry_only(args: &RenderArgs, mut job: Job) -> Result<(), DrrError> {
+    let bar = Bar::new();
+    let (part, volume_desc) = job.load(Some(&drr::io::Region::EMPTY), &bar)?;
+    let grid = part.volume.grid();
+    job.frame(&grid);
+    report_framing(&job, &grid, args.image.strict)?;
+    let files = sidecars(args, &job)?;
+    output::write_atomic_all(&files)?;
+    println!(
+        "drr: geometry of {} of the {volume_desc}, nothing rendered -> {}",
+        plural(job.views.len(), "view"),
+        file_names(&files)
+    );
+    Ok(())
+}
+
+/// "1 view", "36 views".
+pub fn plural(n: usize, what: &str) -> String {
+    if n == 1 {
+        format!("1 {what}")
+    } else {
+        format!("{n} {what}s")
+    }
+}
+
+/// Milliseconds under 10 s, seconds above.
+fn duration(ms: f64) -> String {
+    if ms < 10_000.0 {
+        format!("{ms:.1} ms")
+    } else {
+        format!("{:.1} s", ms / 1e3)
+    }
+}
+
 fn render_with<B: Backend>(
     exec: &Executor<B>,
     args: &RenderArgs,
-    job: Job,
+    mut job: Job,
     fallback: bool,
 ) -> Result<(), DrrError> {
-    let mut notes = Vec::new();
-    let graph = job_graph(args, &job, &mut notes);
-    for note in notes {
-        eprintln!("note: {note}");
-    }
-    let graph = Arc::new(graph?);
-    let max_detector = max_detector(&job);
-    let bar = Bar::new();
-    let (part, volume_desc) = job.load(None, &bar)?;
-    let volume = Arc::new(part.volume);
-    let bytes = volume.voxel_count() * 4;
-    let upload = |done: usize, total: usize| {
-        if done == 1 {
-            drr::io::Progress::start(&bar, &format!("setup {} MiB", bytes >> 20), total as u64);
-        }
-        drr::io::Progress::advance(&bar, done as u64);
-        if done == total {
-            drr::io::Progress::finish(&bar);
-        }
-    };
+    let strict = args.image.strict;
     let chosen = match &args.devices {
         Some(sel) if sel.0.len() > 1 => {
             return Err(usage(
@@ -100,13 +233,71 @@ fn render_with<B: Backend>(
         ),
         None => None,
     };
+    let device_set = chosen.clone().unwrap_or_else(|| exec.devices().to_vec());
+    let (options, model_why) = default_model(args, &job, &device_set);
+    let mut notes = Vec::new();
+    let graph = job_graph_with(args, &options, &mut notes);
+    for note in notes {
+        eprintln!("note: {note}");
+    }
+    let graph = graph?;
+    let mut graph_warnings = Vec::new();
+    if let (Some(step), None) = (args.physics.step, args.physics.algorithm) {
+        if model_of(&graph) == "exact" {
+            graph_warnings.push(format!(
+                "--step {step} is ignored: the graph's march is exact, with no step \
+                 (--algorithm trilinear samples every --step voxels)"
+            ));
+        }
+    }
+    if strict {
+        if let Some(w) = graph_warnings.first() {
+            return Err(usage(format!("{w} (--strict)")));
+        }
+    }
+    for w in &graph_warnings {
+        eprintln!("warning: {w}");
+    }
+    let model = model_of(&graph);
+    let graph = Arc::new(graph);
+    let max_detector = max_detector(&job);
+    let bar = Bar::new();
+    let (part, volume_desc) = job.load(None, &bar)?;
+    let volume = Arc::new(part.volume);
+    job.frame(&volume.grid());
+    report_framing(&job, &volume.grid(), strict)?;
+    let bytes = volume.voxel_count() * 4;
+    let upload = |done: usize, total: usize| {
+        if done == 1 {
+            drr::io::Progress::start(
+                &bar,
+                &format!("setup: upload {} MiB, pre-filter", bytes >> 20),
+                total as u64,
+            );
+        }
+        drr::io::Progress::advance(&bar, done as u64);
+        if done == total {
+            drr::io::Progress::finish(&bar);
+        }
+    };
     let setup = drr::Setup {
         max_detector,
         progress: Some(&upload),
         devices: chosen.as_deref(),
         ..drr::Setup::default()
     };
-    let mut renderer = Renderer::with(exec, graph, volume.clone(), setup)?;
+    // Builds that take longer than cached ones are announced (a cold compiler cache).
+    let labels = exec.devices().iter().map(DeviceInfo::label).collect();
+    let notice = BuildNotice::new(labels, bar.clone());
+    exec.backend().observe_builds(Some(notice.clone()));
+    let renderer = Renderer::with(exec, graph, volume.clone(), setup);
+    let mut renderer = match renderer {
+        Ok(r) => r,
+        Err(e) => {
+            exec.backend().observe_builds(None);
+            return Err(e);
+        }
+    };
     for w in renderer.take_warnings() {
         eprintln!("warning: {w}");
     }
@@ -118,23 +309,37 @@ fn render_with<B: Backend>(
         projection: *p,
         world_from_volume: pose,
     };
+    let projections = job.projections();
     // One warm-up frame builds the kernels; the frames after it are the ones we time.
-    let (_, warm_up) = renderer.render_view_frame(&view(&job.views[0]))?;
-    let mut images = Vec::with_capacity(job.views.len());
-    let mut frames = Vec::with_capacity(job.views.len());
+    let warm = renderer.render_view_frame(&view(&projections[0]));
+    exec.backend().observe_builds(None);
+    let (_, warm_up) = warm?;
+    let mut images = Vec::with_capacity(projections.len());
+    let mut frames = Vec::with_capacity(projections.len());
     // Several views: two frames in flight, the next marching while the last is finished.
-    let views: Vec<drr::vocab::View> = job.views.iter().map(view).collect();
+    let views: Vec<drr::vocab::View> = projections.iter().map(view).collect();
+    if views.len() > 1 {
+        drr::io::Progress::start(
+            &bar,
+            &format!("rendering {} views", views.len()),
+            views.len() as u64,
+        );
+    }
     let batch = std::time::Instant::now();
-    renderer.render_views(&views, |_, image, frame| {
+    let rendered = renderer.render_views(&views, |i, image, frame| {
         images.push(image);
         frames.push(frame);
+        drr::io::Progress::advance(&bar, i as u64 + 1);
         Ok(())
-    })?;
+    });
+    drr::io::Progress::finish(&bar);
+    rendered?;
     let batch_s = batch.elapsed().as_secs_f64();
     // Devices lost or out of memory in a frame: the frames were rendered again without them.
     for w in renderer.take_warnings() {
         eprintln!("warning: {w}");
     }
+    postprocess(args, &mut images);
     // Images, sidecars and trace are written together: all of them or, on a failure, none.
     let (mut files, what) = encode_images(args, &job, &images)?;
     if let Some(path) = &args.profiling.trace {
@@ -187,34 +392,50 @@ fn render_with<B: Backend>(
     }
     let mut ms: Vec<f64> = frames.iter().map(|f| f.wall_ns as f64 / 1e6).collect();
     ms.sort_by(f64::total_cmp);
-    let out = if images.len() == 1 {
-        args.output.display().to_string()
-    } else {
-        output::batch_path(&args.output, 0).display().to_string() + ", ..."
-    };
+    let bricks = renderer.plan().parts.len();
     println!(
-        "drr: {} view{} of {}x{} from the {} on {}{}, {} bricks, frame {:.1} ms{}{} (setup {:.0} ms) -> {out} ({what})",
-        images.len(),
-        if images.len() == 1 { "" } else { "s" },
+        "drr: {} of {}x{} from the {volume_desc} on {}{}, {}",
+        plural(images.len(), "view"),
         images[0].rows,
         images[0].cols,
-        volume_desc,
         devices.join(", "),
         if fallback {
             " [CPU reference: no OpenCL]"
         } else {
             ""
         },
-        renderer.plan().parts.len(),
-        ms[ms.len() / 2],
-        if ms.len() > 1 { " median" } else { "" },
-        if ms.len() > 1 {
-            format!(", {:.1} views/s", images.len() as f64 / batch_s)
-        } else {
-            String::new()
-        },
-        renderer.session().setup_wall_ns as f64 / 1e6,
+        plural(bricks, "brick"),
     );
+    println!(
+        "drr: ray model {model}{}",
+        model_why.map_or(String::new(), |w| format!(" ({w})"))
+    );
+    let setup_ms = renderer.session().setup_wall_ns as f64 / 1e6;
+    if images.len() > 1 {
+        println!(
+            "drr: latency {} per view (median of {}, each from its start to its image); \
+             throughput {:.1} views/s (two views in flight); setup {}",
+            duration(ms[ms.len() / 2]),
+            ms.len(),
+            images.len() as f64 / batch_s,
+            duration(setup_ms),
+        );
+    } else {
+        println!(
+            "drr: latency {} for the view; setup {}",
+            duration(ms[0]),
+            duration(setup_ms)
+        );
+    }
+    let compiler_said = exec
+        .backend()
+        .builds()
+        .iter()
+        .any(|b| !b.log.trim().is_empty());
+    if notice.announced() > 0 && compiler_said && !args.profiling.verbose {
+        eprintln!("note: -v prints what the OpenCL compiler said");
+    }
+    println!("drr: -> {what}");
     Ok(())
 }
 
@@ -268,6 +489,10 @@ pub fn render(args: &RenderArgs) -> Result<(), Failure> {
         return crate::mpi::render_mpi(args);
     }
     let job = resolve(args)?;
+    report_flags(&job, args.image.strict)?;
+    if args.image.geometry_only {
+        return Ok(geometry_only(args, job)?);
+    }
     let rendered = match drr::open_opencl(&|_| true) {
         Ok(exec) => render_with(&exec, args, job, false),
         Err(e @ DrrError::Invalid(_)) => Err(e),

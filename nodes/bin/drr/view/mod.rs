@@ -187,6 +187,7 @@ fn render_args(a: &ViewArgs) -> RenderArgs {
             profile: false,
             verbose: false,
         },
+        image: crate::args::ImageArgs::default(),
     }
 }
 
@@ -249,6 +250,11 @@ pub fn view(a: &ViewArgs) -> Result<(), DrrError> {
 
     let bar = Bar::new();
     let (part, volume_desc) = job.load(None, &bar)?;
+    // The flags' default isocentre is the volume's centre, as in `drr render`.
+    let mut base_cone = base_cone;
+    if job.isocenter_at_centre {
+        base_cone.isocenter_mm = part.volume.grid().centre_mm();
+    }
     let subject = Arc::new(Subject {
         args,
         job,
