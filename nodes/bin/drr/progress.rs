@@ -8,59 +8,65 @@ use std::time::Duration;
 
 use drr::engine::{BuildObserver, DeviceId};
 
-/// Progress bars on stderr (hidden when stderr is not a terminal). Clones draw the same bar.
+/// Progress bars on stderr (none when stderr is not a terminal), one at a time: each start
+/// draws a new bar, since a finished one draws no more. Clones share the bar.
 #[derive(Clone)]
-pub struct Bar(indicatif::ProgressBar);
+pub struct Bar(Arc<Mutex<indicatif::ProgressBar>>);
 
 impl Bar {
     pub fn new() -> Bar {
-        Bar(indicatif::ProgressBar::hidden())
+        Bar(Arc::new(Mutex::new(indicatif::ProgressBar::hidden())))
+    }
+
+    fn with(&self, f: impl FnOnce(&indicatif::ProgressBar)) {
+        if let Ok(bar) = self.0.lock() {
+            f(&bar)
+        }
     }
 
     fn begin(&self, what: &str, total: u64, template: &str) {
         if !std::io::stderr().is_terminal() {
             return;
         }
-        self.0
-            .set_draw_target(indicatif::ProgressDrawTarget::stderr());
-        self.0.set_length(total);
-        self.0.set_position(0);
-        self.0.set_style(
-            indicatif::ProgressStyle::with_template(template)
-                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
-                .progress_chars("=> "),
-        );
-        self.0.set_message(what.to_string());
+        let style = indicatif::ProgressStyle::with_template(template)
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+            .progress_chars("=> ");
+        // Styled before it is drawn: a bar drawn first shows indicatif's default style.
+        let bar = indicatif::ProgressBar::with_draw_target(
+            Some(total),
+            indicatif::ProgressDrawTarget::hidden(),
+        )
+        .with_style(style)
+        .with_message(what.to_string());
+        bar.set_draw_target(indicatif::ProgressDrawTarget::stderr());
+        if let Ok(mut current) = self.0.lock() {
+            current.finish_and_clear();
+            *current = bar;
+        }
     }
 
     /// A line on stderr that does not tear the bar.
     pub fn note(&self, line: &str) {
-        self.0.suspend(|| eprintln!("{line}"));
+        self.with(|bar| bar.suspend(|| eprintln!("{line}")));
     }
 }
 
 impl drr::io::Progress for Bar {
     fn start(&self, what: &str, total: u64) {
-        self.begin(
-            what,
-            total,
-            "{msg:>12} [{bar:40}] {pos}/{len} {percent:>3}% {eta}",
-        );
+        self.begin(what, total, "{msg} [{bar:40}] {pos}/{len} {eta}");
     }
     fn start_bytes(&self, what: &str, total_bytes: u64) {
         self.begin(
             what,
             total_bytes,
-            "{msg:>12} [{bar:40}] {binary_bytes}/{binary_total_bytes} {eta}",
+            "{msg} [{bar:40}] {binary_bytes}/{binary_total_bytes} {eta}",
         );
     }
     fn advance(&self, done: u64) {
-        self.0.set_position(done);
+        self.with(|bar| bar.set_position(done));
     }
     fn finish(&self) {
-        self.0.finish_and_clear();
-        self.0
-            .set_draw_target(indicatif::ProgressDrawTarget::hidden());
+        self.with(|bar| bar.finish_and_clear());
     }
 }
 
