@@ -6,13 +6,15 @@
 
 use drr_engine::record::AfterSetupCtx;
 use drr_engine::{
-    Arg, Describe, DescribeCtx, DeviceInfo, DeviceKind, ImageFormat, MemDesc, Node, NodeError,
-    ParamProblem, Port, RecordCtx, Stage,
+    Arg, Describe, DescribeCtx, DeviceInfo, DeviceKind, MemDesc, Node, NodeError, ParamProblem,
+    Port, RecordCtx, Stage,
 };
 use serde::{Deserialize, Serialize};
 
-use super::guard::{Solid, TileWitnesses, WITNESSES_PER_TILE, tile_bound, witnesses};
-use super::{BRICK_IN, TILE_OUT, TileRect, View, problem};
+use super::guard::{TileWitnesses, WITNESSES_PER_TILE, tile_bound, witnesses};
+use super::occupancy::{OCC_SHIFT, Occupancy, Solid, blocks};
+use super::storage::Storage;
+use super::{BRICK_IN, Drr, TILE_OUT, TileRect, View, problem};
 use crate::brick::{Brick, BrickPart, Model};
 use crate::geometry::{Source, Vec3, add, dot, scale, sub};
 use crate::kernels;
@@ -20,9 +22,6 @@ use crate::volume::Grid;
 
 // `pick` (guard.cl) takes a tile's witness pixels as one int4.
 const _: () = assert!(WITNESSES_PER_TILE == 4);
-
-/// Occupancy blocks are 2^OCC_SHIFT voxels on a side.
-pub const OCC_SHIFT: u32 = 3;
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub enum Sampler {
@@ -33,39 +32,17 @@ pub enum Sampler {
     Image,
 }
 
-/// How a brick's voxels are stored on the device (memory against precision).
+/// How a ray adds up its samples (march.cl's ACC_DOUBLE).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-pub enum Storage {
-    /// 32-bit floats.
+pub enum Accumulator {
+    /// `Double` on CPU devices with fp64 (one dependent add per sample instead of Kahan's four;
+    /// on the buffer path they march eight pixels in SIMD lanes), `Kahan` elsewhere.
     #[default]
-    F32,
-    /// 16-bit integers scaled to the brick's largest |value| (relative error 1/65534 of it).
-    I16,
-    /// 16-bit floats (relative error 1/2048 of each value).
-    F16,
-}
-
-impl Storage {
-    fn define(self) -> &'static str {
-        match self {
-            Storage::F32 => "0",
-            Storage::I16 => "1",
-            Storage::F16 => "2",
-        }
-    }
-    pub fn bytes(self) -> usize {
-        match self {
-            Storage::F32 => 4,
-            _ => 2,
-        }
-    }
-    fn image_format(self) -> ImageFormat {
-        match self {
-            Storage::F32 => ImageFormat::R32F,
-            Storage::I16 => ImageFormat::R16Snorm,
-            Storage::F16 => ImageFormat::R16F,
-        }
-    }
+    Auto,
+    /// Float64 sums; the device must support fp64.
+    Double,
+    /// Kahan-compensated float32 sums (the GPUs' path; on a CPU, to test it there).
+    Kahan,
 }
 
 fn half() -> f32 {
@@ -76,6 +53,27 @@ fn trilinear() -> Model {
     Model::Trilinear
 }
 
+const SAMPLES_PER_LOOKUP: u32 = 16;
+const SEGMENTS: u32 = 8;
+
+fn samples_per_lookup() -> u32 {
+    SAMPLES_PER_LOOKUP
+}
+
+fn segments() -> u32 {
+    SEGMENTS
+}
+
+/// Renders a brick into its tile each frame. In RON, every field may be left out:
+///
+/// ```ron
+/// RayMarch(model: Trilinear, step_voxels: 0.5, sampler: Auto, storage: F32,
+///          accumulator: Auto, samples_per_lookup: 16, segments: 8)
+/// ```
+///
+/// `accumulator`, `samples_per_lookup` and `segments` tune the kernel (the last two only on the
+/// image path, where GPUs sample 3D images); a plan prints those set to other than their
+/// defaults beside each march instance.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RayMarch {
@@ -88,73 +86,31 @@ pub struct RayMarch {
     pub sampler: Sampler,
     #[serde(default)]
     pub storage: Storage,
+    /// How a ray adds up its samples.
+    #[serde(default)]
+    pub accumulator: Accumulator,
+    /// Image path: samples read per occupancy look-up (march.cl's GROUP), 1 to 64; the reads of
+    /// a group are issued together.
+    #[serde(default = "samples_per_lookup")]
+    pub samples_per_lookup: u32,
+    /// Image path, sampled models: work items per ray (march.cl's SEGMENTS), 1, 2, 4, 8 or 16,
+    /// each taking a stretch of the ray. The exact walk takes a ray whole.
+    #[serde(default = "segments")]
+    pub segments: u32,
 }
 
-/// What setup learnt about a brick's contents (metadata of its occupancy grid).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
-pub struct Occupancy {
-    pub occupied_blocks: usize,
-    pub blocks: usize,
-    /// The bounding box of the occupied blocks, [lo, hi) in blocks of the stored brick.
-    pub occupied_lo: [usize; 3],
-    pub occupied_hi: [usize; 3],
-}
-
-impl Occupancy {
-    /// Reads an occupancy grid (blocks > 0 are occupied) of `nb` blocks per axis.
-    pub fn of_grid(occ: &[f32], nb: [usize; 3]) -> Occupancy {
-        let (mut lo, mut hi) = ([usize::MAX; 3], [0; 3]);
-        let mut occupied_blocks = 0;
-        for (i, _) in occ.iter().enumerate().filter(|(_, v)| **v > 0.0) {
-            let b = [i % nb[0], i / nb[0] % nb[1], i / (nb[0] * nb[1])];
-            for a in 0..3 {
-                lo[a] = lo[a].min(b[a]);
-                hi[a] = hi[a].max(b[a] + 1);
-            }
-            occupied_blocks += 1;
-        }
-        if occupied_blocks == 0 {
-            lo = [0; 3];
-        }
-        Occupancy {
-            occupied_blocks,
-            blocks: occ.len(),
-            occupied_lo: lo,
-            occupied_hi: hi,
+impl Default for RayMarch {
+    fn default() -> RayMarch {
+        RayMarch {
+            model: trilinear(),
+            step_voxels: half(),
+            sampler: Sampler::default(),
+            storage: Storage::default(),
+            accumulator: Accumulator::default(),
+            samples_per_lookup: SAMPLES_PER_LOOKUP,
+            segments: SEGMENTS,
         }
     }
-
-    pub fn empty(&self) -> bool {
-        self.occupied_blocks == 0
-    }
-
-    /// The brick's region (global index coordinates, see [`Brick::region`]) cut to where its
-    /// occupied blocks are: every sample or cell outside reads zeros, so rays need not go
-    /// there, nor their pixels be launched. None when nothing is left.
-    pub fn occupied_region(&self, brick: &Brick, model: Model) -> Option<([f32; 3], [f32; 3])> {
-        let (mut lo, mut hi) = brick.region(model);
-        let nb = blocks(brick.stored_dims());
-        // A sample belongs to the block of its lower corner voxel, clamped into the brick (as
-        // march.cl looks it up); a cell of the exact walk spans [i - 1/2, i + 1/2).
-        let shift = if model == Model::Exact { 0.5 } else { 0.0 };
-        for a in 0..3 {
-            let start = brick.stored_start[a] as f32 - shift;
-            if self.occupied_lo[a] > 0 {
-                lo[a] = lo[a].max(start + (self.occupied_lo[a] << OCC_SHIFT) as f32);
-            }
-            if self.occupied_hi[a] < nb[a] {
-                hi[a] = hi[a].min(start + (self.occupied_hi[a] << OCC_SHIFT) as f32);
-            }
-            if lo[a] >= hi[a] {
-                return None;
-            }
-        }
-        Some((lo, hi))
-    }
-}
-
-fn blocks(dims: [usize; 3]) -> [usize; 3] {
-    dims.map(|d| d.div_ceil(1 << OCC_SHIFT))
 }
 
 /// The march kernel's arguments for one brick's `region` (global index coordinates: the
@@ -389,6 +345,35 @@ impl RayMarch {
         Ok((v, stored, image))
     }
 
+    /// Whether this march sums in float64 on `device` (see [`Accumulator`]).
+    fn double_accumulator(&self, device: Option<&DeviceInfo>) -> Result<bool, NodeError> {
+        let fp64 = device.is_some_and(|d| d.fp64);
+        match self.accumulator {
+            Accumulator::Auto => Ok(fp64 && device.is_some_and(|d| d.kind == DeviceKind::Cpu)),
+            Accumulator::Kahan => Ok(false),
+            Accumulator::Double if fp64 => Ok(true),
+            Accumulator::Double => Err(NodeError::new(format!(
+                "accumulator Double needs fp64, which {} lacks; use Auto or Kahan",
+                device.map_or("the host".into(), |d| d.label())
+            ))),
+        }
+    }
+
+    /// The kernel settings that depart from their defaults, for the printed plan.
+    fn settings_note(&self) -> Option<String> {
+        let mut set = Vec::new();
+        if self.accumulator != Accumulator::Auto {
+            set.push(format!("accumulator: {:?}", self.accumulator));
+        }
+        if self.samples_per_lookup != SAMPLES_PER_LOOKUP {
+            set.push(format!("samples_per_lookup: {}", self.samples_per_lookup));
+        }
+        if self.segments != SEGMENTS {
+            set.push(format!("segments: {}", self.segments));
+        }
+        (!set.is_empty()).then(|| set.join(", "))
+    }
+
     fn model_define(&self) -> &'static str {
         match self.model {
             Model::Nearest => "0",
@@ -399,6 +384,8 @@ impl RayMarch {
 }
 
 impl Node for RayMarch {
+    type V = Drr;
+
     fn kind(&self) -> &'static str {
         "RayMarch"
     }
@@ -425,16 +412,28 @@ impl Node for RayMarch {
                 ),
             ));
         }
+        if !(1..=64).contains(&self.samples_per_lookup) {
+            out.push(problem(
+                "samples_per_lookup",
+                format!("{} must be 1 to 64", self.samples_per_lookup),
+            ));
+        }
+        if ![1, 2, 4, 8, 16].contains(&self.segments) {
+            out.push(problem(
+                "segments",
+                format!("{} must be 1, 2, 4, 8 or 16", self.segments),
+            ));
+        }
         out
     }
 
-    fn describe(&self, ctx: &DescribeCtx<'_>) -> Result<Describe, NodeError> {
-        let scene: &super::Scene = ctx.scene()?;
-        let [rows, cols] = scene.detector;
+    fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe, NodeError> {
+        let [rows, cols] = ctx.subject.detector;
         let b = &ctx.part_info::<BrickPart>()?.brick;
         let nb = blocks(b.stored_dims());
         let occ = MemDesc::buffer_f32(nb.iter().product());
         let (scratch, stored, image) = self.scratch(ctx.device, b, ctx.streaming)?;
+        self.double_accumulator(ctx.device)?;
         let image = image.is_some();
         // With an image or a converted copy, the float brick is only read during setup.
         let converted = image || stored.is_some();
@@ -451,11 +450,12 @@ impl Node for RayMarch {
                 ]
             },
             setup_only_inputs: if converted { vec![0] } else { vec![] },
+            note: self.settings_note(),
             ..Describe::default()
         })
     }
 
-    fn record_setup(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+    fn record_setup(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
         let b = &ctx.part_info::<BrickPart>()?.brick;
         let src = ctx.input(0);
         let dims = b.stored_dims();
@@ -579,9 +579,9 @@ impl Node for RayMarch {
         checked.unwrap_or(Ok(())).map_err(NodeError::new)
     }
 
-    fn record_frame(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
-        let scene: &super::Scene = ctx.scene()?;
-        let view: &View = ctx.view()?;
+    fn record_frame(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
+        let scene = ctx.subject();
+        let view = ctx.view()?;
         let part = ctx.part_info::<BrickPart>()?;
         let b = &part.brick;
         let tile = ctx.output(0);
@@ -617,17 +617,12 @@ impl Node for RayMarch {
             (Some(k), _) | (None, Some(k)) => ctx.scratch(k),
             (None, None) => ctx.input(0),
         };
-        // CPUs accumulate in double: one dependent add per sample instead of Kahan's four; they
-        // march eight pixels in SIMD lanes. DRR_MARCH_ACC=kahan gives them the GPUs' path, so
-        // that PoCL can test it (tests/extremes.rs).
-        let acc_double = ctx
-            .device()
-            .is_some_and(|d| d.kind == DeviceKind::Cpu && d.fp64)
-            && !kahan_forced();
+        let acc_double = self.double_accumulator(ctx.device())?;
+        // Double sums on the buffer path march eight pixels in SIMD lanes (CPUs).
         let lanes = acc_double && !image;
-        // Work items per ray: GPUs (the image path) split each sampled ray eight ways.
+        // Work items per ray: GPUs (the image path) split each sampled ray `segments` ways.
         let segments = if image && self.model != Model::Exact {
-            march_segments()
+            self.segments as usize
         } else {
             1
         };
@@ -660,7 +655,10 @@ impl Node for RayMarch {
                 ("STORAGE", self.storage.define().to_string()),
                 ("ACC_DOUBLE", if acc_double { "1" } else { "0" }.to_string()),
                 ("IDX64", if idx64 { "1" } else { "0" }.to_string()),
-                ("GROUP", if image { march_group() } else { 1 }.to_string()),
+                (
+                    "GROUP",
+                    if image { self.samples_per_lookup } else { 1 }.to_string(),
+                ),
                 ("SEGMENTS", segments.to_string()),
             ],
             vec![
@@ -742,44 +740,4 @@ impl Node for RayMarch {
         }
         Ok(())
     }
-}
-
-/// Samples the image path reads per occupancy look-up (march.cl's GROUP): 16, or
-/// DRR_MARCH_GROUP (1 to 64) to compare.
-fn march_group() -> u32 {
-    static GROUP: std::sync::OnceLock<u32> = std::sync::OnceLock::new();
-    *GROUP.get_or_init(|| match std::env::var("DRR_MARCH_GROUP") {
-        Err(_) => 16,
-        Ok(v) => match v.parse() {
-            Ok(g) if (1..=64).contains(&g) => g,
-            _ => {
-                eprintln!("drr: warning: DRR_MARCH_GROUP={v:?} is not 1 to 64; using 16");
-                16
-            }
-        },
-    })
-}
-
-/// Work items per sampled ray on the image path (march.cl's SEGMENTS): 8, or DRR_MARCH_SEGMENTS
-/// (1, 2, 4, 8 or 16) to compare.
-fn march_segments() -> usize {
-    static SEGMENTS: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
-    *SEGMENTS.get_or_init(|| match std::env::var("DRR_MARCH_SEGMENTS") {
-        Err(_) => 8,
-        Ok(v) => match v.parse() {
-            Ok(s @ (1 | 2 | 4 | 8 | 16)) => s,
-            _ => {
-                eprintln!(
-                    "drr: warning: DRR_MARCH_SEGMENTS={v:?} is not 1, 2, 4, 8 or 16; using 8"
-                );
-                8
-            }
-        },
-    })
-}
-
-/// DRR_MARCH_ACC=kahan: Kahan-compensated float accumulation on every device (read once).
-fn kahan_forced() -> bool {
-    static FORCED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *FORCED.get_or_init(|| std::env::var("DRR_MARCH_ACC").is_ok_and(|v| v == "kahan"))
 }

@@ -19,6 +19,7 @@ mod cli_outputs;
 mod cluster;
 mod decomposition;
 mod device_mix;
+mod error_reports;
 mod exact;
 mod extremes;
 mod faults;
