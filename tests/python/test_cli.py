@@ -13,7 +13,9 @@ def same_bits(a, b):
 
 def test_one_view_equals_cli(tmp_path, run_cli, phantom, renderer):
     out = tmp_path / "x.npy"
-    run_cli("render", "--phantom", "32 32 24", "--dim", "24 40", "--gantry-angle", "30", "-o", out)
+    # The CLI's own default on CPUs is exact; the package's is the graph's trilinear march.
+    run_cli("render", "--phantom", "32 32 24", "--dim", "24 40", "--gantry-angle", "30",
+            "--algorithm", "trilinear", "-o", out)
     cli = np.load(out)
     img = renderer.render(drr.ConeBeam(gantry_angle_deg=30, dim=(24, 40)))
     assert img.max() > 1.0, "the phantom is in view"
@@ -61,6 +63,8 @@ def test_file_volume_equals_cli(tmp_path, run_cli):
     vol = drr.Volume.from_numpy(arr, spacing_mm=(2.0, 2.5, 3.0), origin_mm=(-13, -14, -15))
     vol.write(path)
     out = tmp_path / "v.npy"
-    run_cli("render", "-I", path, "--dim", "12 12", "--detector-size", "120 120", "-o", out)
+    # The CLI's isocentre defaults to the volume's centre, the package's view to the origin.
+    run_cli("render", "-I", path, "--dim", "12 12", "--detector-size", "120 120",
+            "--isocenter", "0 0 0", "--algorithm", "trilinear", "-o", out)
     with drr.Renderer(drr.Volume.read(path)) as r:
         same_bits(r.render(drr.ConeBeam(dim=(12, 12), detector_size_mm=(120, 120))), np.load(out))
