@@ -1,30 +1,21 @@
 //! The Python package `drr`: a thin module over the Rust facade (volumes, views, renderer,
-//! devices, image writing). NumPy arrays in and out; the GIL released while devices work;
+//! devices, image writing, registration). NumPy arrays in and out; the GIL released while devices work;
 //! Rust errors mapped to Python exceptions once (errors.rs). Conventions: world coordinates
 //! are DICOM patient coordinates (LPS, mm); volume arrays are indexed [z, y, x] (C order, as
 //! SimpleITK's GetArrayFromImage); images are (rows, cols) with row 0 the detector's top row.
 
+// `drr::DrrError` is the library's error, passed through as it is: its size is the library's.
+#![allow(clippy::result_large_err)]
+
 mod devices;
 mod errors;
 mod images;
+mod register;
 mod renderer;
 mod views;
 mod volume;
 
 use pyo3::prelude::*;
-
-/// 2D/3D registration (issue 19) has its slot here: `drr.register(renderer, targets, ...)`
-/// once `drr::register` lands in the library. Until then it says so.
-#[pyfunction]
-#[pyo3(signature = (*_args, **_kwargs))]
-fn register(
-    _args: &Bound<'_, pyo3::types::PyTuple>,
-    _kwargs: Option<&Bound<'_, pyo3::types::PyDict>>,
-) -> PyResult<()> {
-    Err(pyo3::exceptions::PyNotImplementedError::new_err(
-        "drr.register: 2D/3D registration (issue 19) is not in this build of the Python package yet; render candidate poses with Renderer.render_batch(view, poses) meanwhile",
-    ))
-}
 
 #[pymodule]
 #[pyo3(name = "_drr")]
@@ -36,7 +27,7 @@ mod drr_module {
     #[pymodule_export]
     use super::images::write_image;
     #[pymodule_export]
-    use super::register;
+    use super::register::{PyRegistrationResult, register};
     #[pymodule_export]
     use super::renderer::PyRenderer;
     #[pymodule_export]
