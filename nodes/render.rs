@@ -829,6 +829,15 @@ impl<B: Backend> Renderer<B> {
     /// Renders a view (projection and volume pose) with every command's record (the output
     /// bytes are the image's: the frame's `output` is empty).
     pub fn render_view_frame(&mut self, view: &View) -> Result<(Image, Frame), DrrError> {
+        self.render_view_with(view, Renderer::take_image)
+    }
+
+    /// As [`Renderer::render_view_frame`], the frame's output taken by `take`.
+    fn render_view_with<T>(
+        &mut self,
+        view: &View,
+        take: fn(&mut Self, &mut Frame) -> Result<T, DrrError>,
+    ) -> Result<(T, Frame), DrrError> {
         self.check_view(view)?;
         let mut frame = self.render_recovering(view)?;
         self.trace.push(&frame);
@@ -836,8 +845,8 @@ impl<B: Backend> Renderer<B> {
             // Re-split: plan the new bricks and upload them; this frame's image stands.
             self.resplit(w)?;
         }
-        let image = self.take_image(&mut frame)?;
-        Ok((image, frame))
+        let out = take(self, &mut frame)?;
+        Ok((out, frame))
     }
 
     /// Renders `views` in order and hands each image to `each(index, image, frame)` as it is
@@ -851,19 +860,40 @@ impl<B: Backend> Renderer<B> {
         views: &[View],
         mut each: impl FnMut(usize, Image, Frame) -> Result<(), DrrError>,
     ) -> Result<(), DrrError> {
+        self.render_views_with(views, Renderer::take_image, &mut each)
+    }
+
+    /// As [`Renderer::render_views`] for a graph whose output is not an image (a registration
+    /// graph ending in `Similarity`): each frame is handed over with its output bytes and
+    /// metadata in it. Hand the bytes back with `session().recycle(frame.output)` once read.
+    pub fn render_frames(
+        &mut self,
+        views: &[View],
+        mut each: impl FnMut(usize, Frame) -> Result<(), DrrError>,
+    ) -> Result<(), DrrError> {
+        self.render_views_with(views, |_, _| Ok(()), &mut |i, (), frame| each(i, frame))
+    }
+
+    fn render_views_with<T>(
+        &mut self,
+        views: &[View],
+        take: fn(&mut Self, &mut Frame) -> Result<T, DrrError>,
+        each: &mut dyn FnMut(usize, T, Frame) -> Result<(), DrrError>,
+    ) -> Result<(), DrrError> {
         for v in views {
             self.check_view(v)?;
         }
-        let r = self.render_views_queued(views, &mut each);
+        let r = self.render_views_queued(views, take, each);
         // Nothing is left queued for a later call, whatever happened.
         while self.session.finish().is_some() {}
         r
     }
 
-    fn render_views_queued(
+    fn render_views_queued<T>(
         &mut self,
         views: &[View],
-        each: &mut dyn FnMut(usize, Image, Frame) -> Result<(), DrrError>,
+        take: fn(&mut Self, &mut Frame) -> Result<T, DrrError>,
+        each: &mut dyn FnMut(usize, T, Frame) -> Result<(), DrrError>,
     ) -> Result<(), DrrError> {
         const IN_FLIGHT: usize = 2;
         // `done` views are delivered, `next` - `done` are in flight.
@@ -883,8 +913,8 @@ impl<B: Backend> Renderer<B> {
                 // take this view alone, where a device fault is recovered from.
                 _ => {
                     while self.session.finish().is_some() {}
-                    let (image, frame) = self.render_view_frame(&views[done])?;
-                    each(done, image, frame)?;
+                    let (out, frame) = self.render_view_with(&views[done], take)?;
+                    each(done, out, frame)?;
                     done += 1;
                     next = done;
                     continue;
@@ -895,8 +925,8 @@ impl<B: Backend> Renderer<B> {
             fill(&mut self.session, &mut next, done + 1 + IN_FLIGHT);
             self.trace.push(&frame);
             let resplit = self.observe(&frame);
-            let image = self.take_image(&mut frame)?;
-            each(done, image, frame)?;
+            let out = take(self, &mut frame)?;
+            each(done, out, frame)?;
             done += 1;
             if let Some(w) = resplit {
                 // The frames in flight march the old bricks: render them again on the new.

@@ -6,6 +6,7 @@ pub mod composite;
 pub mod filters;
 pub mod guard;
 pub mod march;
+pub mod similarity;
 pub mod smooth;
 
 pub use march::{MarchArgs, MarchModel, march_pixel};
@@ -31,6 +32,10 @@ pub static COMPOSITE_CL: ProgramSource = ProgramSource {
 pub static GUARD_CL: ProgramSource = ProgramSource {
     file: "guard.cl",
     text: include_str!("../../kernels/guard.cl"),
+};
+pub static SIMILARITY_CL: ProgramSource = ProgramSource {
+    file: "similarity.cl",
+    text: include_str!("../../kernels/similarity.cl"),
 };
 
 pub static MARCH: KernelDef = KernelDef {
@@ -150,6 +155,41 @@ pub static ACCUMULATE: KernelDef = KernelDef {
     entry: "accumulate",
     cpu: composite::accumulate_cpu,
 };
+pub static MOMENTS: KernelDef = KernelDef {
+    program: &SIMILARITY_CL,
+    entry: "moments",
+    cpu: similarity::moments_cpu,
+};
+pub static SOBEL: KernelDef = KernelDef {
+    program: &SIMILARITY_CL,
+    entry: "sobel",
+    cpu: similarity::sobel_cpu,
+};
+pub static PATCH_NCC: KernelDef = KernelDef {
+    program: &SIMILARITY_CL,
+    entry: "patch_ncc",
+    cpu: similarity::patch_ncc_cpu,
+};
+pub static MASKED_RANGE: KernelDef = KernelDef {
+    program: &SIMILARITY_CL,
+    entry: "masked_range",
+    cpu: similarity::masked_range_cpu,
+};
+pub static JOINT_HISTOGRAM: KernelDef = KernelDef {
+    program: &SIMILARITY_CL,
+    entry: "joint_histogram",
+    cpu: similarity::joint_histogram_cpu,
+};
+pub static HIST_REDUCE: KernelDef = KernelDef {
+    program: &SIMILARITY_CL,
+    entry: "hist_reduce",
+    cpu: similarity::hist_reduce_cpu,
+};
+pub static RESIDUAL: KernelDef = KernelDef {
+    program: &SIMILARITY_CL,
+    entry: "residual",
+    cpu: similarity::residual_cpu,
+};
 
 /// Every kernel, for build checks.
 pub static ALL: &[&KernelDef] = &[
@@ -175,6 +215,13 @@ pub static ALL: &[&KernelDef] = &[
     &GAUSS2D_PASS,
     &BLOCK_MIN,
     &PICK,
+    &MOMENTS,
+    &SOBEL,
+    &PATCH_NCC,
+    &MASKED_RANGE,
+    &JOINT_HISTOGRAM,
+    &HIST_REDUCE,
+    &RESIDUAL,
 ];
 
 pub(crate) fn define_int(l: &CpuLaunch<'_>, name: &str, default: i64) -> Result<i64, String> {

@@ -1,434 +1,466 @@
-//! `kernels/similarity.cl` on a device: its kernels, their CPU references (which the simulated
-//! backend runs), and a host driver over any [`Backend`] that uploads a DRR and a target,
-//! reduces the six moments per work-group and adds the groups on the host in f64.
-//!
-//! This is the device half of the later `Similarity` graph node (see the design note in the
-//! registration report): the node will record the same two launches on the frame's image, so
-//! only the moments of each candidate cross to the host. Today's registration scores on the
-//! host (`metric.rs`); the tests here hold the kernels to those references.
+//! The device evaluator: candidate poses rendered through a registration graph (a render graph
+//! whose output feeds `Similarity`), each scored where it was rendered, so only the
+//! similarity's sums cross to the host (a few hundred floats instead of the image). The host
+//! evaluator ([`super::PoseRenderer`] over a [`Renderer`], scored by `metric.rs`) is the
+//! reference it is tested against.
 
-use drr_engine::backend::{DeviceArg, DeviceOp};
-use drr_engine::{
-    Backend, BackendError, CpuLaunch, DeviceId, KernelDef, Lane, MemDesc, ProgramSource,
-};
+use std::sync::Arc;
 
-pub static SIMILARITY_CL: ProgramSource = ProgramSource {
-    file: "similarity.cl",
-    text: include_str!("../../kernels/similarity.cl"),
-};
-pub static MOMENTS: KernelDef = KernelDef {
-    program: &SIMILARITY_CL,
-    entry: "moments",
-    cpu: moments_cpu,
-};
-pub static SOBEL: KernelDef = KernelDef {
-    program: &SIMILARITY_CL,
-    entry: "sobel",
-    cpu: sobel_cpu,
-};
+use drr_engine::{Backend, Executor};
 
-/// Work-group size of `moments` (its `WG` define).
-pub const WG: usize = 128;
-/// Pixels each work-item takes, about: sets the number of groups.
-const PIXELS_PER_ITEM: usize = 4;
+use super::error::RegisterError;
+use super::metric::Metric;
+use super::registration::{PoseScorer, PoseView, Registration};
+use crate::render::{DrrError, DrrGraph, Renderer, Setup};
+use crate::vocab::similarity::{self, Score, SimilarityMeta, Targets};
+use crate::vocab::{DrrNode, Similarity, View};
+use crate::volume::Volume;
 
-/// The six weighted sums over the pixels, with a = moving - a0 and b = target - b0.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct Moments {
-    pub w: f64,
-    pub a: f64,
-    pub b: f64,
-    pub aa: f64,
-    pub bb: f64,
-    pub ab: f64,
-}
-
-impl Moments {
-    /// Adds the work-groups' partial sums (6 floats each) in f64.
-    pub fn from_partials(partials: &[f32]) -> Moments {
-        let mut s = [0f64; 6];
-        for group in partials.chunks_exact(6) {
-            for k in 0..6 {
-                s[k] += group[k] as f64;
-            }
-        }
-        Moments {
-            w: s[0],
-            a: s[1],
-            b: s[2],
-            aa: s[3],
-            bb: s[4],
-            ab: s[5],
+/// `graph` with a `Similarity(metric)` node on its output, unless it ends in one already (then
+/// that node's metric becomes `metric`): a render graph made a registration graph.
+pub fn registration_graph(mut graph: DrrGraph, metric: Metric) -> Result<DrrGraph, DrrError> {
+    let out = graph.output;
+    match graph.node_mut(out) {
+        DrrNode::Similarity(s) => s.metric = metric,
+        _ => {
+            let node = DrrNode::Similarity(Similarity::new(metric));
+            graph
+                .splice_after(out, 0, "similarity", node)
+                .map_err(DrrError::Invalid)?;
         }
     }
+    Ok(graph)
+}
 
-    /// The weighted NCC (shift-invariant); None when either image is constant.
-    pub fn ncc(&self) -> Option<f64> {
-        if self.w <= 0.0 {
-            return None;
+/// Renders and scores candidates on the devices of a [`Renderer`] over a registration graph
+/// whose `Similarity` holds every target of a [`Registration`].
+pub struct DeviceScorer<B: Backend> {
+    renderer: Renderer<B>,
+}
+
+impl<B: Backend> DeviceScorer<B> {
+    /// Plans `graph` (made a registration graph for `registration`'s metric, its targets set
+    /// from `registration`'s stages) over all of `exec`'s devices and uploads `volume`.
+    pub fn new(
+        exec: &Executor<B>,
+        graph: DrrGraph,
+        volume: Arc<Volume>,
+        registration: &Registration,
+    ) -> Result<Self, RegisterError> {
+        DeviceScorer::with(exec, graph, volume, registration, Setup::default())
+    }
+
+    /// As [`DeviceScorer::new`] with a renderer set up as `setup` says (its detector is the
+    /// largest target's).
+    pub fn with(
+        exec: &Executor<B>,
+        graph: DrrGraph,
+        volume: Arc<Volume>,
+        registration: &Registration,
+        setup: Setup<'_>,
+    ) -> Result<Self, RegisterError> {
+        let mut graph = registration_graph(graph, registration.metric())?;
+        let targets = registration.similarity_targets();
+        let max_detector = [
+            targets.iter().map(|t| t.projection.rows).max().unwrap_or(1),
+            targets.iter().map(|t| t.projection.cols).max().unwrap_or(1),
+        ];
+        let out = graph.output;
+        if let DrrNode::Similarity(s) = graph.node_mut(out) {
+            s.targets = Targets::new(targets);
         }
-        let cov = self.ab - self.a * self.b / self.w;
-        let va = self.aa - self.a * self.a / self.w;
-        let vb = self.bb - self.b * self.b / self.w;
-        (va > 0.0 && vb > 0.0).then(|| (cov / (va * vb).sqrt()).clamp(-1.0, 1.0))
+        let setup = Setup {
+            max_detector,
+            ..setup
+        };
+        let renderer = Renderer::with(exec, Arc::new(graph), volume, setup)?;
+        Ok(DeviceScorer { renderer })
     }
-}
 
-fn defined_wg(l: &CpuLaunch<'_>) -> Result<usize, String> {
-    let wg: usize = l
-        .define_or("WG", "128")
-        .parse()
-        .map_err(|e| format!("WG: {e}"))?;
-    if wg == 0 || l.global[0] % wg != 0 {
-        return Err(format!(
-            "global size {} is not a multiple of WG {wg}",
-            l.global[0]
-        ));
+    pub fn renderer(&self) -> &Renderer<B> {
+        &self.renderer
     }
-    Ok(wg)
-}
 
-/// CPU reference of `moments`: the same pixels per group (grid-stride), summed in f64.
-fn moments_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
-    let wg = defined_wg(l)?;
-    let (n, a0, b0) = (l.u32(3)? as usize, l.f32(4)?, l.f32(5)?);
-    let stride = l.global[0];
-    let moving = l.take_f32(0)?;
-    let target = l.take_f32(1)?;
-    let weight = l.take_f32(2)?;
-    let partials = l.take_f32(6)?;
-    let groups = stride / wg;
-    if partials.len() < groups * 6 || moving.len() < n || target.len() < n || weight.len() < n {
-        return Err("moments: a buffer is smaller than its launch".into());
+    /// The residual images (z(DRR) - z(target) on the mask) of `views`, when the graph's
+    /// `Similarity` has `residual: true` (None otherwise).
+    pub fn residuals(
+        &mut self,
+        views: &[PoseView],
+    ) -> Result<Vec<Option<crate::render::Image>>, DrrError> {
+        let mut out = vec![None; views.len()];
+        self.frames(views, |i, meta, floats| {
+            out[i] = similarity::residual(meta, floats);
+            Ok(())
+        })?;
+        Ok(out)
     }
-    for g in 0..groups {
-        let mut s = [0f64; 6];
-        for lid in 0..wg {
-            let mut i = g * wg + lid;
-            while i < n {
-                let (w, a, b) = (
-                    weight[i] as f64,
-                    (moving[i] - a0) as f64,
-                    (target[i] - b0) as f64,
-                );
-                let m = [w, w * a, w * b, w * a * a, w * b * b, w * a * b];
-                for k in 0..6 {
-                    s[k] += m[k];
-                }
-                i += stride;
-            }
+
+    /// Renders `views` (two frames in flight), handing each frame's similarity output over.
+    fn frames(
+        &mut self,
+        views: &[PoseView],
+        mut each: impl FnMut(usize, &SimilarityMeta, &[f32]) -> Result<(), DrrError>,
+    ) -> Result<(), DrrError> {
+        let centre = self.renderer.volume().centre_mm();
+        let views: Vec<View> = views
+            .iter()
+            .map(|v| View {
+                projection: v.projection,
+                world_from_volume: v.pose.world_from_volume(centre),
+            })
+            .collect();
+        let session_recycle = |r: &Renderer<B>, output| r.session().recycle(output);
+        let mut frames = Vec::with_capacity(views.len());
+        self.renderer.render_frames(&views, |i, frame| {
+            frames.push((i, frame));
+            Ok(())
+        })?;
+        for (i, mut frame) in frames {
+            let meta = frame
+                .output_meta
+                .as_ref()
+                .and_then(|m| m.downcast_ref::<SimilarityMeta>())
+                .copied()
+                .ok_or_else(|| {
+                    DrrError::Invalid("the registration graph's output is not a Similarity".into())
+                })?;
+            let floats: &[f32] = bytemuck::try_cast_slice(frame.output.bytes())
+                .map_err(|e| DrrError::Invalid(format!("similarity output: {e}")))?;
+            each(i, &meta, floats)?;
+            session_recycle(&self.renderer, std::mem::take(&mut frame.output));
         }
-        for k in 0..6 {
-            partials[g * 6 + k] = s[k] as f32;
-        }
+        Ok(())
     }
-    l.add_work(n as u64);
-    Ok(())
 }
 
-/// CPU reference of `sobel` (the order of additions of `metric::sobel`, in f32).
-fn sobel_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
-    let (rows, cols) = (l.u32(1)? as usize, l.u32(2)? as usize);
-    let image = l.take_f32(0)?;
-    let gx = l.take_f32(3)?;
-    let gy = l.take_f32(4)?;
-    let n = rows * cols;
-    if image.len() < n || gx.len() < n || gy.len() < n {
-        return Err("sobel: a buffer is smaller than the image".into());
+impl<B: Backend> PoseScorer for DeviceScorer<B> {
+    fn score_batch(&mut self, views: &[PoseView]) -> Result<Vec<Score>, DrrError> {
+        let mut scores = vec![None; views.len()];
+        self.frames(views, |i, meta, floats| {
+            let s = similarity::score(meta, floats).map_err(DrrError::Invalid)?;
+            scores[i] = Some(s);
+            Ok(())
+        })?;
+        scores
+            .into_iter()
+            .enumerate()
+            .map(|(i, s)| s.ok_or_else(|| DrrError::Invalid(format!("view {i} was not scored"))))
+            .collect()
     }
-    let at = |r: usize, c: usize| image[r * cols + c];
-    for r in 0..rows {
-        for c in 0..cols {
-            let i = r * cols + c;
-            if r == 0 || c == 0 || r + 1 == rows || c + 1 == cols {
-                gx[i] = 0.0;
-                gy[i] = 0.0;
-                continue;
-            }
-            gx[i] = (at(r - 1, c + 1) + 2.0 * at(r, c + 1) + at(r + 1, c + 1))
-                - (at(r - 1, c - 1) + 2.0 * at(r, c - 1) + at(r + 1, c - 1));
-            gy[i] = (at(r + 1, c - 1) + 2.0 * at(r + 1, c) + at(r + 1, c + 1))
-                - (at(r - 1, c - 1) + 2.0 * at(r - 1, c) + at(r - 1, c + 1));
-        }
-    }
-    l.add_work(n as u64);
-    Ok(())
-}
-
-fn upload<B: Backend>(
-    backend: &B,
-    device: DeviceId,
-    data: &[f32],
-    label: &str,
-) -> Result<(B::Mem, B::Event), BackendError> {
-    let desc = MemDesc::buffer_f32(data.len().max(1));
-    let mem = backend.alloc(device, &desc, label)?;
-    // SAFETY: `data` outlives the event: every caller waits on it before returning.
-    let ev = unsafe {
-        backend.enqueue(
-            device,
-            Lane::Compute(0),
-            DeviceOp::Upload {
-                dst: &mem,
-                dst_desc: desc,
-                src: data.as_ptr().cast(),
-                len: std::mem::size_of_val(data),
-            },
-            &[],
-        )?
-    };
-    Ok((mem, ev))
-}
-
-fn download<B: Backend>(
-    backend: &B,
-    device: DeviceId,
-    mem: &B::Mem,
-    out: &mut [f32],
-    after: &[B::Event],
-) -> Result<(), BackendError> {
-    // SAFETY: `out` is borrowed until the wait below returns.
-    let ev = unsafe {
-        backend.enqueue(
-            device,
-            Lane::Compute(0),
-            DeviceOp::Download {
-                src: mem,
-                dst: out.as_mut_ptr().cast(),
-                len: std::mem::size_of_val(out),
-            },
-            after,
-        )?
-    };
-    backend.flush(device, Lane::Compute(0))?;
-    backend.wait(&[ev])
-}
-
-/// The moments of `moving` against `target` under `weight` on `device`, and the groups'
-/// partial sums as the device left them.
-pub fn moments_on<B: Backend>(
-    backend: &B,
-    device: DeviceId,
-    moving: &[f32],
-    target: &[f32],
-    weight: &[f32],
-    (a0, b0): (f32, f32),
-) -> Result<(Moments, Vec<f32>), BackendError> {
-    let n = moving.len();
-    if target.len() != n || weight.len() != n || n == 0 {
-        return Err(BackendError::Other(format!(
-            "moments: {n} moving, {} target and {} weight values",
-            target.len(),
-            weight.len()
-        )));
-    }
-    let groups = n.div_ceil(WG * PIXELS_PER_ITEM).clamp(1, 1024);
-    let (m, e0) = upload(backend, device, moving, "similarity.moving")?;
-    let (t, e1) = upload(backend, device, target, "similarity.target")?;
-    let (w, e2) = upload(backend, device, weight, "similarity.weight")?;
-    let out_desc = MemDesc::buffer_f32(groups * 6);
-    let out = backend.alloc(device, &out_desc, "similarity.partials")?;
-    let defines = [("WG", WG.to_string())];
-    // SAFETY: no host pointers in a launch.
-    let launch = unsafe {
-        backend.enqueue(
-            device,
-            Lane::Compute(0),
-            DeviceOp::Launch {
-                kernel: &MOMENTS,
-                defines: &defines,
-                args: vec![
-                    DeviceArg::Mem(&m, MemDesc::buffer_f32(n)),
-                    DeviceArg::Mem(&t, MemDesc::buffer_f32(n)),
-                    DeviceArg::Mem(&w, MemDesc::buffer_f32(n)),
-                    DeviceArg::U32(n as u32),
-                    DeviceArg::F32(a0),
-                    DeviceArg::F32(b0),
-                    DeviceArg::Mem(&out, out_desc),
-                ],
-                global: [groups * WG, 1, 1],
-                local: Some([WG, 1, 1]),
-            },
-            &[e0, e1, e2],
-        )?
-    };
-    let mut partials = vec![0f32; groups * 6];
-    download(backend, device, &out, &mut partials, &[launch])?;
-    Ok((Moments::from_partials(&partials), partials))
-}
-
-/// The Sobel gradients (x, y) of a `rows` x `cols` image on `device`.
-pub fn sobel_on<B: Backend>(
-    backend: &B,
-    device: DeviceId,
-    image: &[f32],
-    rows: usize,
-    cols: usize,
-) -> Result<(Vec<f32>, Vec<f32>), BackendError> {
-    let n = rows * cols;
-    if image.len() != n || n == 0 {
-        return Err(BackendError::Other(format!(
-            "sobel: {} values for {rows}x{cols} pixels",
-            image.len()
-        )));
-    }
-    let desc = MemDesc::buffer_f32(n);
-    let (src, e0) = upload(backend, device, image, "similarity.image")?;
-    let gx = backend.alloc(device, &desc, "similarity.gx")?;
-    let gy = backend.alloc(device, &desc, "similarity.gy")?;
-    // SAFETY: no host pointers in a launch.
-    let launch = unsafe {
-        backend.enqueue(
-            device,
-            Lane::Compute(0),
-            DeviceOp::Launch {
-                kernel: &SOBEL,
-                defines: &[],
-                args: vec![
-                    DeviceArg::Mem(&src, desc),
-                    DeviceArg::U32(rows as u32),
-                    DeviceArg::U32(cols as u32),
-                    DeviceArg::Mem(&gx, desc),
-                    DeviceArg::Mem(&gy, desc),
-                ],
-                global: [cols, rows, 1],
-                local: None,
-            },
-            &[e0],
-        )?
-    };
-    let (mut x, mut y) = (vec![0f32; n], vec![0f32; n]);
-    download(backend, device, &gx, &mut x, std::slice::from_ref(&launch))?;
-    download(backend, device, &gy, &mut y, &[launch])?;
-    Ok((x, y))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::engine::backend::opencl::OpenClBackend;
-    use crate::engine::backend::sim::{SimBackend, SimDevice};
-    use crate::register::metric::{self, Metric, Prepared};
+    use crate::engine::backend::sim::SimDevice;
+    use crate::geometry::{ConeBeam, Pose, Projection};
+    use crate::register::metric::Prepared;
+    use crate::register::{Stage, Target};
+    use crate::vocab::On;
 
-    // Not multiples of the work-group: the grid-stride tails are exercised.
-    const R: usize = 61;
-    const C: usize = 67;
+    // Not multiples of the work-group or of 8: the grid-stride tails and the histogram's
+    // last chunk are exercised.
+    const R: usize = 41;
+    const C: usize = 47;
 
-    fn images() -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-        let target: Vec<f32> = (0..R * C)
-            .map(|i| {
-                let (r, c) = ((i / C) as f32, (i % C) as f32);
-                // A DRR-like level (line integrals of a few units) with structure.
-                3.0 + (r * 0.21).sin() * (c * 0.13).cos()
-                    + if (c - 20.0).abs() < 4.0 { 1.5 } else { 0.0 }
-            })
-            .collect();
-        let moving: Vec<f32> = target
-            .iter()
-            .enumerate()
-            .map(|(i, v)| 0.8 * v + 0.3 * ((i % 13) as f32 / 13.0) + 1.0)
-            .collect();
-        let weight: Vec<f32> = (0..R * C)
-            .map(|i| {
-                if i % C < 5 || (i / C) > R - 4 {
-                    0.0
-                } else {
-                    1.0
-                }
-            })
-            .collect();
-        (moving, target, weight)
-    }
-
-    fn f64s(v: &[f32]) -> Vec<f64> {
-        v.iter().map(|&x| x as f64).collect()
-    }
-
-    /// The checks every backend must pass; returns the partial sums for comparing backends.
-    fn conformance<B: Backend>(backend: &B, tolerance: f64) -> Vec<f32> {
-        let d = DeviceId(0);
-        let (moving, target, weight) = images();
-        let want = metric::ncc(&f64s(&moving), &f64s(&target), &f64s(&weight)).unwrap();
-        // The shifts: the target's mean, and a rough guess of the DRR's (its first pixel).
-        let (m, partials) =
-            moments_on(backend, d, &moving, &target, &weight, (moving[0], 3.0)).unwrap();
-        let got = m.ncc().unwrap();
-        assert!((got - want).abs() < tolerance, "NCC {got} vs {want}");
-        assert_eq!(m.w, weight.iter().map(|&w| w as f64).sum::<f64>());
-        // Gradient NCC: the device's Sobel images, correlated under the eroded weights.
-        let (gx, gy) = sobel_on(backend, d, &moving, R, C).unwrap();
-        let (hx, hy) = metric::sobel(&f64s(&moving), R, C);
-        let scale = hx.iter().chain(&hy).fold(0f64, |a, v| a.max(v.abs()));
-        for (a, b) in gx.iter().chain(&gy).zip(hx.iter().chain(&hy)) {
-            assert!((*a as f64 - b).abs() <= 1e-6 * scale, "{a} vs {b}");
+    fn projection() -> Projection {
+        ConeBeam {
+            dim: [R, C],
+            detector_size_mm: [420.0, 480.0],
+            gantry_angle_deg: 90.0,
+            ..ConeBeam::default()
         }
-        let (tx, ty) = sobel_on(backend, d, &target, R, C).unwrap();
-        let eroded: Vec<f32> = metric::erode3(&f64s(&weight), R, C)
+        .projection()
+    }
+
+    fn graph(global: &str) -> DrrGraph {
+        let text = format!(
+            r#"(version: 1, nodes: {{
+                "split": Decompose(),
+                "mu": PreFilter(ops: [HuToMu(mu_water_per_mm: 0.0194)]),
+                "march": RayMarch(model: Trilinear, step_voxels: 1.0),
+                "sum": Composite(),
+                "film": GlobalFilter(ops: [{global}]),
+            }}, edges: [("split", "mu"), ("mu", "march"), ("march", "sum"), ("sum", "film")])"#
+        );
+        crate::parse_graph("similarity-test", &text).unwrap()
+    }
+
+    fn volume() -> Arc<Volume> {
+        Arc::new(crate::phantom::thorax([40, 40, 32]))
+    }
+
+    /// A collimator border of 2 px and a "text" box, masked out.
+    fn mask() -> Vec<f32> {
+        (0..R * C)
+            .map(|i| {
+                let (r, c) = (i / C, i % C);
+                let border = r < 2 || c < 2 || r >= R - 2 || c >= C - 2;
+                let text = (4..9).contains(&r) && (25..40).contains(&c);
+                if border || text { 0.0 } else { 0.8 }
+            })
+            .collect()
+    }
+
+    const TRUTH: Pose = Pose {
+        rotation_deg: [1.0, -2.0, 3.0],
+        translation_mm: [4.0, -6.0, 5.0],
+        centre_mm: None,
+    };
+    const MOVED: Pose = Pose {
+        rotation_deg: [0.0, 0.0, 0.0],
+        translation_mm: [0.0, 0.0, 0.0],
+        centre_mm: None,
+    };
+
+    fn metrics() -> [Metric; 5] {
+        [
+            Metric::Ncc,
+            Metric::GradNcc,
+            Metric::Mncc {
+                patch_px: 9,
+                stride_px: 2,
+                global_weight: 0.4,
+            },
+            Metric::MI,
+            Metric::Mi {
+                bins: 16,
+                normalized: true,
+            },
+        ]
+    }
+
+    /// A registration whose one target is the DRR at TRUTH (masked), for `metric`.
+    fn registration<B: Backend>(exec: &Executor<B>, metric: Metric) -> Registration {
+        let mut r = Renderer::new(exec, Arc::new(graph("")), volume(), [R, C]).unwrap();
+        let target = r.render_posed(&projection(), &TRUTH).unwrap();
+        Registration::new(
+            vec![Target::new(target, projection()).with_mask(mask())],
+            metric,
+        )
+        .unwrap()
+        .stages(vec![Stage::default_schedule()[1]])
+    }
+
+    fn views(poses: &[Pose]) -> Vec<PoseView> {
+        poses
             .iter()
-            .map(|&w| w as f32)
+            .map(|&pose| PoseView {
+                projection: projection(),
+                pose,
+            })
+            .collect()
+    }
+
+    const POSES: [Pose; 3] = [
+        TRUTH,
+        MOVED,
+        Pose {
+            rotation_deg: [0.0, 4.0, -2.0],
+            translation_mm: [-3.0, 2.0, 8.0],
+            centre_mm: None,
+        },
+    ];
+
+    /// The device's score of every metric at every pose against the host's f64 reference on
+    /// the image the same backend renders; returns the largest difference per metric.
+    fn conformance<B: Backend>(exec: &Executor<B>) -> Vec<f64> {
+        let mut host = Renderer::new(exec, Arc::new(graph("")), volume(), [R, C]).unwrap();
+        let images: Vec<Vec<f32>> = POSES
+            .iter()
+            .map(|p| host.render_posed(&projection(), p).unwrap().data)
             .collect();
-        let x = moments_on(backend, d, &gx, &tx, &eroded, (0.0, 0.0))
-            .unwrap()
-            .0;
-        let y = moments_on(backend, d, &gy, &ty, &eroded, (0.0, 0.0))
-            .unwrap()
-            .0;
-        let grad = 0.5 * (x.ncc().unwrap() + y.ncc().unwrap());
-        let host = Prepared::new(Metric::GradNcc, &target, R, C, Some(&weight))
-            .unwrap()
-            .score(&moving)
-            .unwrap();
-        assert!(
-            (grad - host).abs() < tolerance,
-            "gradient NCC {grad} vs {host}"
-        );
-        partials
+        let mut worst = Vec::new();
+        for metric in metrics() {
+            let reg = registration(exec, metric);
+            let t = &reg.targets()[0];
+            let prepared = Prepared::new(metric, &t.image.data, R, C, t.mask.as_deref()).unwrap();
+            let mut scorer = DeviceScorer::new(exec, graph(""), volume(), &reg).unwrap();
+            let got = scorer.score_batch(&views(&POSES)).unwrap();
+            let mut w = 0f64;
+            for (k, (s, image)) in got.iter().zip(&images).enumerate() {
+                let want = prepared.score(image).unwrap();
+                assert!(s.overlaps, "{} pose {k}", metric.name());
+                w = w.max((s.similarity - want).abs());
+                eprintln!(
+                    "{} pose {k}: device {:.9} host {want:.9}",
+                    metric.name(),
+                    s.similarity
+                );
+            }
+            // The aligned pose scores best.
+            assert!(
+                got[0].similarity > got[1].similarity && got[0].similarity > got[2].similarity,
+                "{}: {got:?}",
+                metric.name()
+            );
+            worst.push(w);
+        }
+        worst
     }
 
-    #[test]
-    fn similarity_kernels_match_the_host_metrics_on_the_simulated_backend() {
-        let sim = SimBackend::new(vec![SimDevice::cpu("sim0")]);
-        // The CPU reference sums each group in f64; the f32 store of the partial sums and the
-        // raw-moment formula leave 1e-8 (measured).
-        conformance(&sim, 1e-7);
-        let short = moments_on(
-            &sim,
-            DeviceId(0),
-            &[1.0, 2.0],
-            &[1.0],
-            &[1.0, 1.0],
-            (0.0, 0.0),
-        );
-        assert!(
-            short
-                .unwrap_err()
-                .to_string()
-                .contains("2 moving, 1 target")
-        );
-    }
+    /// Tolerances per metric (Ncc, GradNcc, Mncc, MI, NMI), each a few times what PoCL and the
+    /// CPU mirrors measured: f32 partial sums against f64 (moments: ~1e-7; patches: each
+    /// patch's two-pass f32 sums over 81 pixels; the histogram: f32 B-spline weights).
+    const TOLERANCE: [f64; 5] = [1e-6, 1e-6, 1e-5, 1e-4, 1e-4];
 
     #[test]
-    fn similarity_kernels_on_opencl_match_their_cpu_reference() {
-        let backend = match OpenClBackend::open(&|d| d.id.0 == 0) {
-            Ok(b) => b,
+    fn device_scores_match_the_host_references_on_the_simulated_backend() {
+        let exec = crate::open_simulated(vec![SimDevice::cpu("sim0")]);
+        let worst = conformance(&exec);
+        for (m, (w, tol)) in metrics().iter().zip(worst.iter().zip(TOLERANCE)) {
+            assert!(*w < tol, "{}: {w} over {tol}", m.name());
+        }
+    }
+
+    fn opencl() -> Option<Executor<crate::engine::backend::opencl::OpenClBackend>> {
+        match crate::open_opencl(&|d| d.id.0 == 0) {
+            Ok(e) => Some(e),
             Err(e) if std::env::var("DRR_SKIP_OPENCL").as_deref() == Ok("1") => {
                 eprintln!("skipped (DRR_SKIP_OPENCL=1): {e}");
-                return;
+                None
             }
             Err(e) => panic!("no OpenCL device ({e}); set DRR_SKIP_OPENCL=1 to skip"),
-        };
-        // The device sums in f32 (about 4 pixels per item, then a tree of 128 per group): with
-        // the shifts, NCC and gradient NCC agree with the host's f64 to 1e-8 on PoCL
-        // (measured); 1e-6 leaves room for other devices' summation orders.
-        let device = conformance(&backend, 1e-6);
-        let sim = SimBackend::new(vec![SimDevice::cpu("sim0")]);
-        let reference = conformance(&sim, 1e-7);
-        assert_eq!(device.len(), reference.len());
-        for (k, (a, b)) in device.iter().zip(&reference).enumerate() {
-            assert!(
-                (a - b).abs() <= 1e-5 * b.abs().max(1.0),
-                "partial {k}: {a} vs {b}"
-            );
         }
+    }
+
+    #[test]
+    fn device_scores_on_opencl_match_the_host_references_and_the_cpu_mirrors() {
+        let Some(exec) = opencl() else { return };
+        let worst = conformance(&exec);
+        for (m, (w, tol)) in metrics().iter().zip(worst.iter().zip(TOLERANCE)) {
+            assert!(*w < tol, "{}: {w} over {tol}", m.name());
+        }
+        // The kernels on the device against their CPU mirrors on the host, on the same image
+        // (the march on the device in both): the node's whole output, float by float.
+        for metric in metrics() {
+            let reg = registration(&exec, metric);
+            let outputs = |on: On| {
+                let mut g = registration_graph(graph(""), metric).unwrap();
+                let out = g.output;
+                if let DrrNode::Similarity(s) = g.node_mut(out) {
+                    s.on = on;
+                    s.residual = true;
+                }
+                let mut scorer = DeviceScorer::new(&exec, g, volume(), &reg).unwrap();
+                let mut all = Vec::new();
+                scorer
+                    .frames(&views(&POSES), |_, meta, floats| {
+                        all.push(floats[..meta.layout.len].to_vec());
+                        Ok(())
+                    })
+                    .unwrap();
+                all
+            };
+            let (device, mirror) = (outputs(On::Auto), outputs(On::Host));
+            for (a, b) in device.iter().flatten().zip(mirror.iter().flatten()) {
+                // Sums of up to ~500 f32 terms in the same order; OpenCL's sqrt and division
+                // may differ from Rust's by an ulp or two.
+                assert!(
+                    (a - b).abs() <= 1e-5 * b.abs().max(1.0),
+                    "{}: {a} vs {b}",
+                    metric.name()
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn device_metrics_keep_their_invariances() {
+        let exec = crate::open_simulated(vec![SimDevice::cpu("sim0")]);
+        let score = |metric: Metric, global: &str| -> Vec<f64> {
+            let reg = registration(&exec, metric);
+            let mut s = DeviceScorer::new(&exec, graph(global), volume(), &reg).unwrap();
+            s.score_batch(&views(&POSES))
+                .unwrap()
+                .iter()
+                .map(|s| s.similarity)
+                .collect()
+        };
+        for metric in metrics() {
+            let base = score(metric, "");
+            // Gain and offset of the DRR: every metric is invariant (to f32 rounding of the
+            // transformed image).
+            let scaled = score(metric, "GainOffset(gain: 3.5, offset: 20.0)");
+            for (a, b) in base.iter().zip(&scaled) {
+                assert!((a - b).abs() < 1e-4, "{}: {a} vs {b}", metric.name());
+            }
+        }
+        // MI against a monotone map (exp(-x), the transmission): its bins are linear in
+        // intensity, so they move and MI drops somewhat (measured: 8-13% here), but the
+        // aligned pose still scores best.
+        let base = score(Metric::MI, "");
+        let mapped = score(Metric::MI, "BeerLambert");
+        for (a, b) in base.iter().zip(&mapped) {
+            assert!((a - b).abs() < 0.15 * a, "MI {a} vs {b}");
+        }
+        assert!(mapped[0] > mapped[1] && mapped[0] > mapped[2], "{mapped:?}");
+        // NCC is not invariant to it: the transmission is darker where the DRR is bright, so
+        // the aligned pose anti-correlates (measured: -0.89).
+        let ncc = score(Metric::Ncc, "BeerLambert");
+        assert!(ncc[0] < -0.8, "{ncc:?}");
+    }
+
+    #[test]
+    fn the_residual_is_zero_where_aligned_and_shows_the_misalignment() {
+        let exec = crate::open_simulated(vec![SimDevice::cpu("sim0")]);
+        let reg = registration(&exec, Metric::GradNcc);
+        let mut g = registration_graph(graph(""), Metric::GradNcc).unwrap();
+        let out = g.output;
+        if let DrrNode::Similarity(s) = g.node_mut(out) {
+            s.residual = true;
+        }
+        let mut scorer = DeviceScorer::new(&exec, g, volume(), &reg).unwrap();
+        let res = scorer.residuals(&views(&POSES[..2])).unwrap();
+        let (aligned, moved) = (res[0].as_ref().unwrap(), res[1].as_ref().unwrap());
+        let rms = |i: &crate::render::Image| {
+            (i.data.iter().map(|v| (*v as f64).powi(2)).sum::<f64>() / i.data.len() as f64).sqrt()
+        };
+        assert!(rms(aligned) < 1e-4, "{}", rms(aligned));
+        assert!(rms(moved) > 0.1, "{}", rms(moved));
+        // Off the mask it is 0; on it, z(DRR) - z(target) as the host computes it.
+        let m = mask();
+        let mut host = Renderer::new(&exec, Arc::new(graph("")), volume(), [R, C]).unwrap();
+        let a = host.render_posed(&projection(), &MOVED).unwrap().data;
+        let b = &reg.targets()[0].image.data;
+        let z = |x: &[f32]| -> Vec<f64> {
+            let total: f64 = m.iter().map(|&w| w as f64).sum();
+            let mean = x
+                .iter()
+                .zip(&m)
+                .map(|(v, w)| *v as f64 * *w as f64)
+                .sum::<f64>()
+                / total;
+            let var = x
+                .iter()
+                .zip(&m)
+                .map(|(v, w)| *w as f64 * (*v as f64 - mean).powi(2))
+                .sum::<f64>()
+                / total;
+            x.iter().map(|v| (*v as f64 - mean) / var.sqrt()).collect()
+        };
+        let (za, zb) = (z(&a), z(b));
+        for i in 0..R * C {
+            let want = if m[i] > 0.0 { za[i] - zb[i] } else { 0.0 };
+            assert!((moved.data[i] as f64 - want).abs() < 1e-4, "pixel {i}");
+        }
+    }
+
+    #[test]
+    fn a_frame_of_no_targets_view_and_a_graph_without_targets_are_refused() {
+        let exec = crate::open_simulated(vec![SimDevice::cpu("sim0")]);
+        let reg = registration(&exec, Metric::Ncc);
+        let mut scorer = DeviceScorer::new(&exec, graph(""), volume(), &reg).unwrap();
+        let mut other = views(&[TRUTH]);
+        other[0].projection.source = crate::geometry::Source::Point([900.0, 0.0, 0.0]);
+        let err = scorer.score_batch(&other).unwrap_err().to_string();
+        assert!(err.contains("none of the 1 targets' views"), "{err}");
+        // Planned without targets (as `drr render` would a registration graph).
+        let g = registration_graph(graph(""), Metric::Ncc).unwrap();
+        let err = Renderer::new(&exec, Arc::new(g), volume(), [R, C])
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(err.contains("Similarity has no targets"), "{err}");
     }
 }

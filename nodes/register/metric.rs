@@ -493,6 +493,21 @@ impl PatchTable {
     }
 }
 
+/// Top-left corners (row, col) of the `size` x `size` patches, `stride` apart, that keep at
+/// least half their area under the weights `w`: the patches multiscale NCC averages over.
+pub fn patch_corners(
+    w: &[f64],
+    rows: usize,
+    cols: usize,
+    size: usize,
+    stride: usize,
+) -> Vec<(usize, usize)> {
+    let zeros = vec![0.0; w.len()];
+    PatchTable::new(&zeros, &zeros, w, rows, cols)
+        .patches(size, stride)
+        .collect()
+}
+
 /// Weighted variance of `a` over all of `w`.
 fn variance(a: &[f64], w: &[f64]) -> f64 {
     let total: f64 = w.iter().sum();

@@ -4,8 +4,11 @@
 //! targets (image + projection + mask) --Registration::new--> checked for the metric
 //!   --run(renderers)--> for each stage (coarse to fine):
 //!        optimizer proposes a batch of poses (CMA-ES: its population; Nelder-Mead: a simplex)
-//!        --PoseRenderer::render_batch--> one DRR per pose and target view
-//!        --Prepared::score--> similarity per view, mean over views --> loss = -similarity
+//!        host:   --PoseRenderer::render_batch--> one DRR per pose and target view
+//!                --Prepared::score--> similarity per view (f64, the reference)
+//!        device: --PoseScorer::score_batch--> the registration graph renders each view and its
+//!                `Similarity` node scores it there; only its sums reach the host
+//!        mean over views --> loss = -similarity
 //!   --> RegistrationResult (pose, metric, history, evaluations, seconds per stage, converged)
 //! ```
 //!
@@ -20,7 +23,7 @@
 //! | `scale.rs` | pose parameters in comparable units (1 unit = 1 degree = the arc at the body's radius) |
 //! | `registration.rs` | stages, the loop, results; `PoseRenderer` over `Renderer` or a closure |
 //! | `mtre.rs` | target registration error, 3D and projected |
-//! | `device.rs` | `kernels/similarity.cl`: moment reductions and Sobel, with their CPU references |
+//! | `device.rs` | the device evaluator: `DeviceScorer` over a registration graph (render graph + `Similarity`) |
 //!
 //! Poses are `drr::geometry::Pose`: rotations about the volume centre, x first, degrees, then a
 //! translation in mm, as `drr render --pose` takes them. Several targets (e.g. AP and lateral,
@@ -58,12 +61,13 @@ pub mod simplex;
 mod target;
 
 pub use cmaes::CmaesOptions;
+pub use device::{DeviceScorer, registration_graph};
 pub use error::RegisterError;
 pub use metric::{Metric, MetricError, Prepared};
 pub use optim::{Outcome, Stop};
 pub use registration::{
-    Optimizer, PoseRenderer, PoseView, Progress, Registration, RegistrationResult, Stage,
-    StageReport,
+    Optimizer, PoseRenderer, PoseScorer, PoseView, Progress, Registration, RegistrationResult,
+    Stage, StageReport,
 };
 pub use scale::ParamScale;
 pub use simplex::NelderMeadOptions;

@@ -15,6 +15,7 @@ use super::target::Target;
 use crate::geometry::{Pose, Projection};
 use crate::render::{DrrError, Image, Renderer};
 use crate::vocab::View;
+use crate::vocab::similarity::{Score, SimilarityTarget};
 use drr_engine::Backend;
 
 /// One image to render: a view, and the volume's pose in it.
@@ -52,6 +53,14 @@ impl<B: Backend> PoseRenderer for Renderer<B> {
             .map(|(i, v)| v.ok_or_else(|| DrrError::Invalid(format!("view {i} was not rendered"))))
             .collect()
     }
+}
+
+/// Renders a batch of posed views and scores each against its target where it was rendered
+/// (a registration graph ending in `Similarity`: see [`super::DeviceScorer`]), so only the
+/// scores reach the host.
+pub trait PoseScorer {
+    /// One score per view, in order; each view's projection is one of its targets'.
+    fn score_batch(&mut self, views: &[PoseView]) -> Result<Vec<Score>, DrrError>;
 }
 
 /// Any closure over a batch is a renderer too (a custom or simulated renderer).
@@ -275,8 +284,41 @@ impl Registration {
         &self.targets
     }
 
+    /// Every target of every stage (the detector pyramid's coarse ones included), each with
+    /// its projection and the metric at its scale: what a device scorer's `Similarity` node
+    /// compares the frames with. A view shared by stages appears once.
+    pub fn similarity_targets(&self) -> Vec<SimilarityTarget> {
+        let mut out: Vec<SimilarityTarget> = Vec::new();
+        for stage in &self.stages {
+            let f = stage.detector_factor.max(1);
+            let metric = self.metric.at_detector_factor(f);
+            for t in &self.targets {
+                let coarse = t.coarsened(f);
+                if out.iter().any(|o| o.projection == coarse.projection) {
+                    continue;
+                }
+                out.push(SimilarityTarget {
+                    projection: coarse.projection,
+                    image: coarse.image.data,
+                    mask: coarse.mask,
+                    metric,
+                });
+            }
+        }
+        out
+    }
+
+    pub fn metric(&self) -> Metric {
+        self.metric
+    }
+
+    pub fn stage_list(&self) -> &[Stage] {
+        &self.stages
+    }
+
     /// Runs the stages in order, each from the last one's pose. `renderers[stage.level]`
-    /// renders a stage (one renderer for a plain schedule).
+    /// renders a stage (one renderer for a plain schedule) and the host scores its images
+    /// (the f64 references of `metric.rs`).
     pub fn run(
         &self,
         renderers: &mut [&mut dyn PoseRenderer],
@@ -290,6 +332,40 @@ impl Registration {
         renderers: &mut [&mut dyn PoseRenderer],
         observe: &mut dyn FnMut(&Progress),
     ) -> Result<RegistrationResult, RegisterError> {
+        let levels = renderers
+            .iter_mut()
+            .map(|r| Level::Host(&mut **r))
+            .collect();
+        self.run_levels(levels, observe)
+    }
+
+    /// As [`Registration::run`], each candidate scored where it is rendered:
+    /// `scorers[stage.level]` renders and scores a stage.
+    pub fn run_on_device(
+        &self,
+        scorers: &mut [&mut dyn PoseScorer],
+    ) -> Result<RegistrationResult, RegisterError> {
+        self.run_on_device_observed(scorers, &mut |_| {})
+    }
+
+    /// As [`Registration::run_on_device`], telling `observe` after every batch.
+    pub fn run_on_device_observed(
+        &self,
+        scorers: &mut [&mut dyn PoseScorer],
+        observe: &mut dyn FnMut(&Progress),
+    ) -> Result<RegistrationResult, RegisterError> {
+        let levels = scorers
+            .iter_mut()
+            .map(|r| Level::Device(&mut **r))
+            .collect();
+        self.run_levels(levels, observe)
+    }
+
+    fn run_levels(
+        &self,
+        mut renderers: Vec<Level<'_>>,
+        observe: &mut dyn FnMut(&Progress),
+    ) -> Result<RegistrationResult, RegisterError> {
         let started = Instant::now();
         self.check(renderers.len())?;
         let setups = self.prepare_stages()?;
@@ -301,7 +377,7 @@ impl Registration {
         for (s, (stage, views)) in self.stages.iter().zip(&setups).enumerate() {
             let stage_started = Instant::now();
             let mut ev = Evaluator {
-                renderer: &mut *renderers[stage.level],
+                renderer: renderers[stage.level].reborrow(),
                 views,
                 scale: self.scale,
                 initial: self.initial_pose,
@@ -451,9 +527,24 @@ impl Registration {
     }
 }
 
+/// What draws a stage: a renderer whose images the host scores, or a device scorer.
+enum Level<'r> {
+    Host(&'r mut dyn PoseRenderer),
+    Device(&'r mut dyn PoseScorer),
+}
+
+impl Level<'_> {
+    fn reborrow(&mut self) -> Level<'_> {
+        match self {
+            Level::Host(r) => Level::Host(&mut **r),
+            Level::Device(r) => Level::Device(&mut **r),
+        }
+    }
+}
+
 /// Renders and scores batches of candidates for one stage.
 struct Evaluator<'r> {
-    renderer: &'r mut dyn PoseRenderer,
+    renderer: Level<'r>,
     views: &'r [(Projection, Prepared)],
     scale: ParamScale,
     initial: Pose,
@@ -464,8 +555,13 @@ struct Evaluator<'r> {
 }
 
 impl Evaluator<'_> {
-    /// Every candidate's image for every view, candidate-major.
-    fn images(&mut self, xs: &[Vec<f64>]) -> Result<Vec<Image>, RegisterError> {
+    /// Every candidate's score for every view, candidate-major. `overlaps` is only measured
+    /// on the host when `check_overlap` (the device measures it anyway).
+    fn view_scores(
+        &mut self,
+        xs: &[Vec<f64>],
+        check_overlap: bool,
+    ) -> Result<Vec<Score>, RegisterError> {
         let requests: Vec<PoseView> = xs
             .iter()
             .flat_map(|x| {
@@ -476,70 +572,85 @@ impl Evaluator<'_> {
                 })
             })
             .collect();
-        let images = self.renderer.render_batch(&requests)?;
-        if images.len() != requests.len() {
-            return Err(RegisterError::Renderer {
-                stage: self.stage,
-                message: format!("{} images for {} views", images.len(), requests.len()),
-            });
-        }
-        for (k, (image, want)) in images.iter().zip(&requests).enumerate() {
-            let p = &want.projection;
-            if (image.rows, image.cols) != (p.rows, p.cols) || image.data.len() != p.rows * p.cols {
-                return Err(RegisterError::Renderer {
-                    stage: self.stage,
-                    message: format!(
-                        "image {k} is {}x{} for a {}x{} detector",
-                        image.rows, image.cols, p.rows, p.cols
-                    ),
-                });
+        let stage = self.stage;
+        let renderer_error = |message: String| RegisterError::Renderer { stage, message };
+        let scores = match &mut self.renderer {
+            Level::Host(r) => {
+                let images = r.render_batch(&requests)?;
+                if images.len() != requests.len() {
+                    return Err(renderer_error(format!(
+                        "{} images for {} views",
+                        images.len(),
+                        requests.len()
+                    )));
+                }
+                let v = self.views.len();
+                let mut scores = Vec::with_capacity(images.len());
+                for (k, (image, want)) in images.iter().zip(&requests).enumerate() {
+                    let p = &want.projection;
+                    if (image.rows, image.cols) != (p.rows, p.cols)
+                        || image.data.len() != p.rows * p.cols
+                    {
+                        return Err(renderer_error(format!(
+                            "image {k} is {}x{} for a {}x{} detector",
+                            image.rows, image.cols, p.rows, p.cols
+                        )));
+                    }
+                    let prepared = &self.views[k % v].1;
+                    let similarity = prepared.score(&image.data).map_err(|e| {
+                        renderer_error(format!("the DRR of targets[{}]: {e}", k % v))
+                    })?;
+                    scores.push(Score {
+                        similarity,
+                        overlaps: !check_overlap || prepared.overlaps(&image.data),
+                    });
+                }
+                scores
             }
-        }
+            Level::Device(r) => {
+                let scores = r.score_batch(&requests)?;
+                if scores.len() != requests.len() {
+                    return Err(renderer_error(format!(
+                        "{} scores for {} views",
+                        scores.len(),
+                        requests.len()
+                    )));
+                }
+                scores
+            }
+        };
         self.evaluations += xs.len();
         self.renders += requests.len();
-        Ok(images)
+        Ok(scores)
     }
 
-    /// The mean similarity over the views of each candidate in `images`.
-    fn scores(&self, images: &[Image]) -> Result<Vec<f64>, RegisterError> {
+    /// The mean similarity over the views of each candidate.
+    fn means(&self, scores: &[Score]) -> Vec<f64> {
         let v = self.views.len();
-        images
+        scores
             .chunks(v)
-            .map(|per_view| {
-                let mut sum = 0.0;
-                for (i, (image, (_, prepared))) in per_view.iter().zip(self.views).enumerate() {
-                    sum += prepared
-                        .score(&image.data)
-                        .map_err(|e| RegisterError::Renderer {
-                            stage: self.stage,
-                            message: format!("the DRR of targets[{i}]: {e}"),
-                        })?;
-                }
-                Ok(sum / v as f64)
-            })
+            .map(|per_view| per_view.iter().map(|s| s.similarity).sum::<f64>() / v as f64)
             .collect()
     }
 
     /// Losses (negated mean similarity) for the optimizers.
     fn losses(&mut self, xs: &[Vec<f64>]) -> Result<Vec<f64>, RegisterError> {
-        let images = self.images(xs)?;
-        let scores = self.scores(&images)?;
-        for s in &scores {
+        let scores = self.view_scores(xs, false)?;
+        let means = self.means(&scores);
+        for s in &means {
             self.best = self.best.max(*s);
         }
-        Ok(scores.into_iter().map(|s| -s).collect())
+        Ok(means.into_iter().map(|s| -s).collect())
     }
 
     /// Renders `x` and refuses it when a view's DRR is empty on its target's mask; returns
     /// the similarity there.
     fn check_overlap(&mut self, x: &[f64]) -> Result<f64, RegisterError> {
-        let images = self.images(&[x.to_vec()])?;
-        for (index, (image, (_, prepared))) in images.iter().zip(self.views).enumerate() {
-            if !prepared.overlaps(&image.data) {
-                return Err(RegisterError::NoOverlap { index });
-            }
+        let scores = self.view_scores(&[x.to_vec()], true)?;
+        if let Some(index) = scores.iter().position(|s| !s.overlaps) {
+            return Err(RegisterError::NoOverlap { index });
         }
-        let s = self.scores(&images)?[0];
+        let s = self.means(&scores)[0];
         self.best = s;
         Ok(s)
     }

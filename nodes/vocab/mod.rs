@@ -3,12 +3,14 @@
 //! `Decompose` splits the volume into bricks, `PreFilter` runs per brick once per volume,
 //! `RayMarch` renders a brick into its tile each frame, `PostFilter` runs per tile,
 //! `Composite` adds the tiles (line integrals are sums) and `GlobalFilter` finishes the image.
+//! A registration graph ends in `Similarity`, which compares the image with a target X-ray.
 
 mod composite;
 mod decompose;
 mod filters;
 pub mod guard;
 mod march;
+pub mod similarity;
 
 use std::sync::Arc;
 
@@ -24,6 +26,7 @@ pub use composite::Composite;
 pub use decompose::{Axis, Decompose, Policy};
 pub use filters::{GlobalFilter, GlobalOp, PostFilter, PostOp, PreFilter, PreOp};
 pub use march::{Occupancy, RayMarch, Sampler, Storage, march_args, tile_rect};
+pub use similarity::{Similarity, SimilarityTarget};
 
 use crate::geometry::{Affine, Projection};
 use crate::volume::{Grid, Volume};
@@ -148,6 +151,7 @@ pub enum DrrNode {
     PostFilter(PostFilter),
     Composite(Composite),
     GlobalFilter(GlobalFilter),
+    Similarity(Similarity),
 }
 
 impl DrrNode {
@@ -159,6 +163,7 @@ impl DrrNode {
             DrrNode::PostFilter(n) => n,
             DrrNode::Composite(n) => n,
             DrrNode::GlobalFilter(n) => n,
+            DrrNode::Similarity(n) => n,
         }
     }
 }
