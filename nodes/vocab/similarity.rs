@@ -2,7 +2,7 @@
 //! (kernels/similarity.cl), so only a few hundred floats cross to the host per candidate pose.
 //!
 //! A registration graph is a render graph with this node last (after `GlobalFilter`, or after
-//! `Composite` when that is pruned); see graphs/register.ron:
+//! `Composite` when that is pruned):
 //!
 //! ```ron
 //! "score": Similarity(metric: GradNcc),

@@ -32,6 +32,131 @@ pub enum Command {
     },
     /// Serve a local web page that shows the DRR and turns it with the mouse.
     View(Box<ViewArgs>),
+    /// Find the volume's pose from one or more X-rays (2D/3D registration).
+    Register(Box<RegisterArgs>),
+}
+
+/// `drr register`: the volume, geometry and physics flags of `render`, the targets, and the
+/// search (see register.rs).
+#[derive(Args)]
+pub struct RegisterArgs {
+    /// Pipeline graph (RON): a render graph (the similarity node is added at its output) or one
+    /// ending in `Similarity`. Default: the built-in sort-last pipeline (graphs/default.ron).
+    pub graph: Option<PathBuf>,
+    /// Target X-ray, bright where attenuation is high (see --intensity): PNG (8/16-bit), TIFF,
+    /// PFM, NPY or single-frame DICOM. Repeat for several views: target i is compared with
+    /// view i of the geometry (--num-angles / --gantry-angle-spacing) or of the scene file.
+    #[arg(long = "target", value_name = "PATH", required = true)]
+    pub targets: Vec<PathBuf>,
+    /// How the targets' stored values become attenuation-bright: auto (DICOM: from its tags;
+    /// others: as stored), as-stored, inverted (negated), linear-transmission (-ln(v / max)).
+    #[arg(long, value_enum, default_value_t = IntensityArg::Auto)]
+    pub intensity: IntensityArg,
+    /// A scene file (RON): the volume, physics, initial pose and one view per target.
+    #[arg(long, value_name = "FILE", conflicts_with_all = ["geometry", "input", "phantom"])]
+    pub scene: Option<PathBuf>,
+    /// Input volume (as for render). Default: the built-in thorax phantom.
+    #[arg(short = 'I', long, value_name = "PATH", conflicts_with = "phantom")]
+    pub input: Option<PathBuf>,
+    /// Built-in phantom grid "X Y Z" in voxels [default: 256 256 160].
+    #[arg(long, value_name = "\"X Y Z\"", value_parser = parse_dims3, allow_hyphen_values = true)]
+    pub phantom: Option<[usize; 3]>,
+    #[command(flatten)]
+    pub geometry: GeometryArgs,
+    #[command(flatten)]
+    pub physics: PhysicsArgs,
+    /// Pose to start from "RX RY RZ TX TY TZ" (as --pose) [default: the scene's, else 0].
+    #[arg(long, value_name = "\"RX RY RZ TX TY TZ\"", value_parser = parse_f6, allow_hyphen_values = true)]
+    pub init_pose: Option<[f64; 6]>,
+    /// The true pose, where known (a synthetic target): the result gains the mTRE, 3D and
+    /// projected through each view, over 1000 points inside the body.
+    #[arg(long, value_name = "\"RX RY RZ TX TY TZ\"", value_parser = parse_f6, allow_hyphen_values = true)]
+    pub true_pose: Option<[f64; 6]>,
+    /// Similarity: ncc, gradncc (Sobel gradients), mncc (global + 13 px patches, as DiffPose),
+    /// mi (mutual information, 32 bins), nmi (normalised MI).
+    #[arg(long, value_enum, default_value_t = MetricArg::Mncc)]
+    pub metric: MetricArg,
+    /// Stages in order, comma-separated: `cmaes` (global) or `nelder-mead` (local), each with
+    /// `@F` to run on a detector F times coarser.
+    #[arg(long, default_value = "cmaes@2,nelder-mead", value_parser = parse_stages)]
+    pub stages: StageList,
+    /// Poses each stage may evaluate [default: CMA-ES 600, Nelder-Mead 400].
+    #[arg(long, value_parser = parse_count)]
+    pub max_evaluations: Option<usize>,
+    /// CMA-ES initial step, in units of 1 degree / the arc of 1 degree at the body's radius
+    /// [default: 3].
+    #[arg(long, value_parser = parse_positive)]
+    pub sigma: Option<f64>,
+    /// CMA-ES random seed.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Where candidates are scored: `device` (the Similarity node, beside the render) or
+    /// `host` (the f64 reference, each DRR read back).
+    #[arg(long, value_enum, default_value_t = ScoreOn::Device)]
+    pub score_on: ScoreOn,
+    /// Write the result as JSON (pose, metric, evaluations, seconds, stages, mTRE).
+    #[arg(short, long, value_name = "PATH")]
+    pub output: Option<PathBuf>,
+    /// Write each target with the final DRR's edges in red (PNG; several targets get a
+    /// four-digit index).
+    #[arg(long, value_name = "PATH")]
+    pub overlay: Option<PathBuf>,
+    /// Devices to render on (as for render).
+    #[arg(long, value_parser = parse_devices)]
+    pub devices: Option<Devices>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum IntensityArg {
+    Auto,
+    AsStored,
+    Inverted,
+    LinearTransmission,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum MetricArg {
+    Ncc,
+    Gradncc,
+    Mncc,
+    Mi,
+    Nmi,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ScoreOn {
+    Device,
+    Host,
+}
+
+/// A parsed `--stages` list: (optimizer is CMA-ES, detector factor) per stage.
+#[derive(Clone, Debug)]
+pub struct StageList(pub Vec<(bool, usize)>);
+
+fn parse_stages(s: &str) -> Result<StageList, String> {
+    let stages = s
+        .split(',')
+        .map(str::trim)
+        .filter(|p| !p.is_empty())
+        .map(|p| {
+            let (name, factor) = match p.split_once('@') {
+                Some((n, f)) => match f.trim().parse::<usize>() {
+                    Ok(f) if (1..=64).contains(&f) => (n.trim(), f),
+                    _ => return Err(format!("`{p}`: the detector factor must be 1 to 64")),
+                },
+                None => (p, 1),
+            };
+            match name {
+                "cmaes" => Ok((true, factor)),
+                "nelder-mead" => Ok((false, factor)),
+                other => Err(format!("`{other}` is no optimizer (cmaes or nelder-mead)")),
+            }
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    if stages.is_empty() {
+        return Err(format!("\"{s}\" names no stage"));
+    }
+    Ok(StageList(stages))
 }
 
 /// `drr view`: the volume and geometry flags of `render`, and where the page is served.

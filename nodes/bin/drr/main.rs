@@ -1,4 +1,4 @@
-//! The `drr` command line: render, devices, validate, bench, view (and under mpirun, render and
+//! The `drr` command line: render, devices, validate, bench, view, register (and under mpirun, render and
 //! bench across the ranks). One module per subcommand; this file dispatches and turns errors
 //! into exit statuses.
 
@@ -14,6 +14,7 @@ mod job;
 #[cfg(feature = "mpi")]
 mod mpi;
 mod progress;
+mod register;
 mod render;
 mod validate;
 mod view;
@@ -32,6 +33,8 @@ pub enum Failure {
     /// Under mpirun: every rank has reported it already (`error: drr rank R of N: ...`).
     #[cfg(feature = "mpi")]
     Ranks(drr::cluster::ClusterError),
+    /// `drr register` stopped without converging; it has said so (exit status 3).
+    NotConverged,
 }
 
 impl From<DrrError> for Failure {
@@ -42,8 +45,9 @@ impl From<DrrError> for Failure {
 
 /// The one place errors become exit statuses: bad input (flags, graph, scene or volume files,
 /// ranks given different arguments) exits 2, as clap does for malformed flags; failures while
-/// running exit 1. (Under mpirun a rank that stops answering ends the whole job with
-/// `MPI_Abort`, status 3: see `mpi.rs`.)
+/// running exit 1; a registration that did not converge exits 3 (its result is written). (Under
+/// mpirun a rank that stops answering ends the whole job with `MPI_Abort`, status 3: see
+/// `mpi.rs`.)
 fn exit_status(failure: &Failure) -> ExitCode {
     let bad_input = |e: &DrrError| {
         matches!(
@@ -52,6 +56,7 @@ fn exit_status(failure: &Failure) -> ExitCode {
         )
     };
     let bad = match failure {
+        Failure::NotConverged => return ExitCode::from(3),
         Failure::Drr(e) => bad_input(e),
         #[cfg(feature = "mpi")]
         Failure::Ranks(e) => match e {
@@ -75,6 +80,7 @@ fn main() -> ExitCode {
         Command::Bench(a) => bench::bench(a),
         Command::Validate { graph } => validate::validate(graph).map_err(Failure::from),
         Command::View(a) => view::view(a).map_err(Failure::from),
+        Command::Register(a) => register::register(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -83,6 +89,7 @@ fn main() -> ExitCode {
                 Failure::Drr(e) => eprintln!("error: {e}"),
                 #[cfg(feature = "mpi")]
                 Failure::Ranks(_) => {}
+                Failure::NotConverged => {}
             }
             exit_status(&failure)
         }
