@@ -32,6 +32,7 @@ mod physics;
 mod pipelined;
 mod plastimatch;
 mod pocl_envs;
+mod register;
 mod shepp_logan;
 mod soak;
 mod storage;
