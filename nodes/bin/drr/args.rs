@@ -204,9 +204,12 @@ pub struct BenchArgs {
     /// Small scenes and the smallest size only: a first look in a minute.
     #[arg(long)]
     pub quick: bool,
-    /// Sections to run (default all): throughput, accuracy, loop, peer.
+    /// Sections to run (default all but register): throughput, accuracy, loop, peer, register.
     #[arg(long, value_delimiter = ',')]
     pub only: Vec<BenchSection>,
+    /// Register: trials per case [default: 100; with --quick 5].
+    #[arg(long, value_parser = parse_count)]
+    pub trials: Option<usize>,
     /// Views in the sweep, evenly over 360 degrees.
     #[arg(long, default_value_t = 36, value_parser = parse_count)]
     pub angles: usize,
@@ -265,6 +268,8 @@ pub enum BenchSection {
     Accuracy,
     Loop,
     Peer,
+    /// 2D/3D registrations from random starts (minutes; only when named).
+    Register,
 }
 
 fn parse_step(s: &str) -> Result<f32, String> {

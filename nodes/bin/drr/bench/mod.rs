@@ -6,7 +6,8 @@
 //!    (exact voxel paths on the phantom, analytic line integrals of ellipsoids; `accuracy.rs`);
 //! 3. a registration-style loop through the library: poses change, bricks stay resident
 //!    (`poses.rs`);
-//! 4. `plastimatch drr` on the same volume and geometry, in the same run (`peer.rs`).
+//! 4. `plastimatch drr` on the same volume and geometry, in the same run (`peer.rs`);
+//! 5. with `--only register`: registrations from random starts (`register.rs`).
 //!
 //! Under mpirun (`cluster.rs`) section 1 spans every rank's devices; the others are skipped.
 //!
@@ -21,6 +22,7 @@ mod peer;
 mod pipeline;
 mod poses;
 mod print;
+mod register;
 pub mod report;
 mod samples;
 mod throughput;
@@ -93,6 +95,11 @@ fn options(args: &BenchArgs) -> BenchOptions {
         poses: args.poses,
         max_config_s: args.max_config_seconds,
         trace_dir: args.trace_dir.clone(),
+        register_trials: if args.only.contains(&BenchSection::Register) {
+            args.trials.unwrap_or(if args.quick { 5 } else { 100 })
+        } else {
+            0
+        },
         layout: Layout {
             downsample: args.downsample,
             bricks_per_device: args.bricks_per_device as u32,
@@ -135,6 +142,10 @@ pub fn run<B: Backend>(
     }
     if opts.peer {
         peer::peer(exec, devices, opts, &mut report, out)?;
+    }
+    if opts.register_trials > 0 {
+        let rows = register::register(exec, devices, opts, opts.register_trials, out)?;
+        report.register = Some(rows);
     }
     Ok(report)
 }

@@ -42,6 +42,8 @@ pub struct BenchOptions {
     /// The throughput pipeline's downsampling (a speed mode matched to a detector coarser than
     /// the voxels), bricks per device and composite placement.
     pub layout: Layout,
+    /// Registration trials per case (0: the section is not run).
+    pub register_trials: usize,
 }
 
 impl Default for BenchOptions {
@@ -62,6 +64,7 @@ impl Default for BenchOptions {
             max_config_s: 60.0,
             trace_dir: None,
             layout: Layout::default(),
+            register_trials: 0,
         }
     }
 }

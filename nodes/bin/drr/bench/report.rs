@@ -160,6 +160,8 @@ pub struct BenchReport {
     pub embedded: Option<LoopReport>,
     pub peer: Vec<PeerRow>,
     pub peer_skipped: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub register: Option<Vec<super::register::RegisterRow>>,
     /// Sections asked for but not run, and why (under mpirun).
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub not_run: Vec<String>,
