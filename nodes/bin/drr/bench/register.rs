@@ -62,7 +62,7 @@ fn graph(model: &str, post: &str) -> Result<drr::DrrGraph, DrrError> {
             "sum": Composite(),
         }}, edges: [("split", "mu"), ("mu", "march"), ("march", "post"), ("post", "sum")])"#
     );
-    Ok(drr::parse_graph(&format!("bench-register-{model}"), &text)?)
+    drr::parse_graph(&format!("bench-register-{model}"), &text)
 }
 
 fn view(gantry_deg: f64, detector: [usize; 2]) -> Projection {
