@@ -39,7 +39,7 @@ use drr_engine::{
 };
 use serde::{Deserialize, Serialize};
 
-use super::{IMAGE_IN, IMAGE_OUT, ImageKind, ImageMeta, On, View, problem};
+use super::{Drr, IMAGE_IN, IMAGE_OUT, ImageKind, ImageMeta, On, View, problem};
 use crate::geometry::Projection;
 use crate::kernels;
 use crate::register::metric::{self, Metric, MetricError, Prepared};
@@ -388,6 +388,8 @@ impl TargetData {
 }
 
 impl Node for Similarity {
+    type V = Drr;
+
     fn kind(&self) -> &'static str {
         "Similarity"
     }
@@ -436,7 +438,7 @@ impl Node for Similarity {
     fn placement(&self) -> PlacementRequest {
         self.on.request()
     }
-    fn describe(&self, ctx: &DescribeCtx<'_>) -> Result<Describe, NodeError> {
+    fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe, NodeError> {
         let image = ctx.input(0)?;
         if self.targets.list().is_empty() {
             return Err(NodeError::new(
@@ -489,7 +491,7 @@ impl Node for Similarity {
             ..Describe::default()
         })
     }
-    fn record_setup(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+    fn record_setup(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
         let device = self.targets.device()?;
         ctx.upload(
             ctx.scratch(0),
@@ -503,7 +505,7 @@ impl Node for Similarity {
         }
         Ok(())
     }
-    fn record_frame(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+    fn record_frame(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
         let view: &View = ctx.view()?;
         let device = self.targets.device()?;
         let k = self.targets.find(&view.projection).ok_or_else(|| {
@@ -530,25 +532,26 @@ impl Node for Similarity {
         let n = t.rows * t.cols;
         let g = layout.moment_groups;
         let wg = vec![("WG", WG.to_string())];
-        let moments = |ctx: &mut RecordCtx<'_>, moving, target_at, weight_at, shift, b0, at| {
-            ctx.launch(
-                &kernels::MOMENTS,
-                wg.clone(),
-                vec![
-                    Arg::Read(moving),
-                    Arg::Read(data),
-                    Arg::U32(target_at as u32),
-                    Arg::U32(weight_at as u32),
-                    Arg::U32(n as u32),
-                    Arg::U32(shift),
-                    Arg::F32(b0),
-                    Arg::ReadWrite(out),
-                    Arg::U32(at as u32),
-                ],
-                [g * WG, 1, 1],
-                Some([WG, 1, 1]),
-            )
-        };
+        let moments =
+            |ctx: &mut RecordCtx<'_, Drr>, moving, target_at, weight_at, shift, b0, at| {
+                ctx.launch(
+                    &kernels::MOMENTS,
+                    wg.clone(),
+                    vec![
+                        Arg::Read(moving),
+                        Arg::Read(data),
+                        Arg::U32(target_at as u32),
+                        Arg::U32(weight_at as u32),
+                        Arg::U32(n as u32),
+                        Arg::U32(shift),
+                        Arg::F32(b0),
+                        Arg::ReadWrite(out),
+                        Arg::U32(at as u32),
+                    ],
+                    [g * WG, 1, 1],
+                    Some([WG, 1, 1]),
+                )
+            };
         match t.metric {
             Metric::Ncc => moments(ctx, src, t.target_at, t.weight_at, 1, t.b0, 0),
             Metric::GradNcc => {
