@@ -35,6 +35,7 @@ mod physics;
 mod pipelined;
 mod plastimatch;
 mod pocl_envs;
+mod register;
 mod shepp_logan;
 mod soak;
 mod storage;
