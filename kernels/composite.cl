@@ -8,9 +8,12 @@ __kernel void zero(__global float* dst, uint n) {
 }
 
 // Adds a tile covering rows [rect.x, rect.x + rect.z) and columns [rect.y, rect.y + rect.w)
-// into an image with `cols` columns.
-__kernel void accumulate(__global float* image, __global const float* tile, int4 rect, uint cols) {
+// into an image with `cols` columns. A batch (global size z: its views) adds tile v, the v-th
+// rectangle of the tile buffer, into image v, `pixels` floats after image v - 1.
+__kernel void accumulate(__global float* image, __global const float* tile, int4 rect, uint cols, uint pixels) {
     int c = get_global_id(0), r = get_global_id(1);
+    size_t v = get_global_id(2);
     if (c >= rect.w || r >= rect.z) return;
-    image[(size_t)(rect.x + r) * cols + (size_t)(rect.y + c)] += tile[r * rect.w + c];
+    image[v * pixels + (size_t)(rect.x + r) * cols + (size_t)(rect.y + c)] +=
+        tile[(v * (size_t)rect.z + (size_t)r) * (size_t)rect.w + (size_t)c];
 }

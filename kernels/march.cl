@@ -256,6 +256,32 @@ __kernel void occ_distance(__global const float* src, __global float* dst, int4 
     }
 }
 
+// Per-view ray parameters: VIEW_F4 float4s per view in the `views` buffer, in this order.
+#define VIEW_D00 0     // ray vector of pixel (0, 0): anchor minus source (cone beam, w = 1; it
+                       //   then steps with the anchor) or the common ray vector (parallel, w = 0)
+#define VIEW_A00 1     // anchor of pixel (row 0, col 0) on the virtual detector
+#define VIEW_DCOL 2    // anchor step to the next column
+#define VIEW_DROW 3    // anchor step to the next row
+#define VIEW_MX 4      // rows of the linear part of world_from_index, to turn a direction in
+#define VIEW_MY 5      //   index units into millimetres
+#define VIEW_MZ 6
+#define VIEW_TRANGE 7  // ray parameter at the ray's start (x) and at the detector (y); z: anchors
+                       //   farther than sqrt(z) voxels from the centre move (see reanchor)
+#define VIEW_F4 8
+
+// A batch of views marches in one launch. Work items take columns in blocks of MARCH_COLS (the
+// work group's width), and the views of one block follow each other in the launch order, so the
+// rays of every view through the same part of the detector run together and share the volume's
+// cache lines (nearby poses cross nearby voxels). Returns (view, column).
+#define MARCH_COLS 16
+inline int2 view_and_col(int gx, int block, int nviews) {
+    int b = gx / block;
+    return (int2)(b % nviews, (b / nviews) * block + gx % block);
+}
+
+// The kernel's launch: global size (nviews * round_up(rect.w, MARCH_COLS), rect.z, SEGMENTS),
+// work groups (MARCH_COLS, 16 / SEGMENTS, SEGMENTS). The tile holds one rect.z x rect.w tile per
+// view, view after view.
 __kernel void march(
     VOLUME_ARG,
     __global float* tile,
@@ -263,19 +289,11 @@ __kernel void march(
     int4 dims,          // stored voxels per axis
     float4 lo,          // brick region, relative to the centre
     float4 hi,
-    float4 d00,         // ray vector of pixel (0, 0): anchor minus source (cone beam, w = 1; it
-                        //   then steps with the anchor) or the common ray vector (parallel, w = 0)
-    float4 a00,         // anchor of pixel (row 0, col 0) on the virtual detector
-    float4 dcol,        // anchor step to the next column
-    float4 drow,        // anchor step to the next row
-    float4 mx,          // rows of the linear part of world_from_index, to turn a
-    float4 my,          //   direction in index units into millimetres
-    float4 mz,
-    int4 rect,          // (first row, first col, rows, cols) of this tile on the detector
+    __global const float4* views,  // VIEW_F4 float4s per view (see VIEW_D00 ...)
+    int nviews,
+    int4 rect,          // (first row, first col, rows, cols) of every view's tile on the detector
     float step_mm,
     float4 centre,      // centre of the whole volume in global index coordinates; .x, .y, .z
-    float4 trange,      // ray parameter at the ray's start (x) and at the detector (y); z: anchors
-                        //   farther than sqrt(z) voxels from the centre move (see reanchor)
     int4 core_lo,       // voxels this brick owns (exact model): [core_lo, core_hi)
     int4 core_hi,
     __global const float* occ,  // occupancy blocks (see occupancy)
@@ -289,7 +307,12 @@ __kernel void march(
 #elif STORAGE == 1
     float vscale = qscale[0] / 32767.0f;
 #endif
-    int c = get_global_id(0), r = get_global_id(1);
+    int2 vc = view_and_col(get_global_id(0), MARCH_COLS, nviews);
+    int c = vc.y, r = get_global_id(1);
+    __global const float4* view = views + vc.x * VIEW_F4;
+    float4 d00 = view[VIEW_D00], a00 = view[VIEW_A00], dcol = view[VIEW_DCOL], drow = view[VIEW_DROW];
+    float4 mx = view[VIEW_MX], my = view[VIEW_MY], mz = view[VIEW_MZ], trange = view[VIEW_TRANGE];
+    __global float* out = tile + (size_t)vc.x * (size_t)rect.z * (size_t)rect.w;
     // Out-of-tile items of a segmented ray still meet the barrier below.
     int inside = c < rect.w && r < rect.z;
 #if SEGMENTS == 1
@@ -391,7 +414,7 @@ __kernel void march(
             if (ix < core_lo.x || ix >= core_hi.x || iy < core_lo.y || iy >= core_hi.y || iz < core_lo.z || iz >= core_hi.z) break;
         }
     }
-    tile[r * rect.w + c] = RESULT(len_mm);
+    out[r * rect.w + c] = RESULT(len_mm);
 #else
     float dt = step_mm / len_mm;
     if (t0 < t1 && dt > 0.0f) {
@@ -464,10 +487,10 @@ __kernel void march(
     if (get_local_id(2) == 0 && inside) {
         float total = share[me];
         for (int s = 1; s < SEGMENTS; ++s) total += share[s * plane + me];
-        tile[r * rect.w + c] = total;
+        out[r * rect.w + c] = total;
     }
 #else
-    tile[r * rect.w + c] = RESULT(step_mm);
+    out[r * rect.w + c] = RESULT(step_mm);
 #endif
 #endif
 }
@@ -538,17 +561,23 @@ inline iv first_cell8(fv x, float centre, int lo, int hi) {
     return clamp(convert_int8(floor(x + centre + 0.5f)), lo, hi - 1);
 }
 
+// Launch: global size (nviews * round_up(ceil(rect.w / 8), LANE_GROUPS), rect.z), work groups
+// (LANE_GROUPS, 8); the views of a block of columns follow each other, as in `march`.
+#define LANE_GROUPS 4
 __kernel void march_lanes(
-    VOLUME_ARG, __global float* tile, int4 origin, int4 dims, float4 lo, float4 hi, float4 d00,
-    float4 a00, float4 dcol, float4 drow, float4 mx, float4 my, float4 mz, int4 rect, float step_mm,
-    float4 centre, float4 trange, int4 core_lo, int4 core_hi, __global const float* occ, int4 blocks,
-    __global const float* qscale)
+    VOLUME_ARG, __global float* tile, int4 origin, int4 dims, float4 lo, float4 hi,
+    __global const float4* views, int nviews, int4 rect, float step_mm, float4 centre,
+    int4 core_lo, int4 core_hi, __global const float* occ, int4 blocks, __global const float* qscale)
 {
 #if STORAGE == 1
     float vscale = qscale[0] / 32767.0f;
 #endif
-    int c0 = get_global_id(0) * 8, r = get_global_id(1);
+    int2 vc = view_and_col(get_global_id(0), LANE_GROUPS, nviews);
+    int c0 = vc.y * 8, r = get_global_id(1);
     if (c0 >= rect.w || r >= rect.z) return;
+    __global const float4* view = views + vc.x * VIEW_F4;
+    float4 d00 = view[VIEW_D00], a00 = view[VIEW_A00], dcol = view[VIEW_DCOL], drow = view[VIEW_DROW];
+    float4 mx = view[VIEW_MX], my = view[VIEW_MY], mz = view[VIEW_MZ], trange = view[VIEW_TRANGE];
     iv col = c0 + (iv)(0, 1, 2, 3, 4, 5, 6, 7);
     fv cc = convert_float8(rect.y + col), rr = (fv)((float)(rect.x + r));
     fv ox = a00.x + cc * dcol.x + rr * drow.x;
@@ -749,7 +778,7 @@ __kernel void march_lanes(
     double8 scaled = acc * (double)step_mm;
     fv res = FLOAT8(scaled);
 #endif
-    __global float* row = tile + r * rect.w;
+    __global float* row = tile + ((size_t)vc.x * (size_t)rect.z + (size_t)r) * (size_t)rect.w;
     if (c0 + 8 <= rect.w) {
         vstore8(res, 0, row + c0);
     } else {

@@ -12,7 +12,7 @@ use drr_engine::{
 
 use crate::calibration::DeviceSpeed;
 use crate::geometry::{ConeBeam, Pose, Projection};
-use crate::vocab::{DrrNode, ImageKind, ImageMeta, Policy, Scene, View};
+use crate::vocab::{DrrNode, ImageKind, ImageMeta, Policy, Scene, View, ViewBatch};
 use crate::volume::{Volume, VolumeError};
 
 pub type DrrGraph = Graph<DrrNode>;
@@ -366,6 +366,10 @@ pub struct Setup<'a> {
     pub weights: Option<Vec<f64>>,
     /// Called with (commands done, total) while bricks are uploaded and pre-filtered.
     pub progress: Option<&'a dyn Fn(usize, usize)>,
+    /// The most views a frame renders ([`Renderer::render_batch`]): tiles and images are sized
+    /// for this many. 1 (the default) renders one view a frame. A graph whose filters look at a
+    /// whole image (blurs, automatic windows) renders one view a frame whatever this says.
+    pub max_batch: usize,
     /// Bricks laid out over several processes' devices (MPI ranks, see `nodes/cluster/`): the split
     /// sees every process's devices and weights, and this renderer keeps the bricks of its own
     /// (`devices` are then this process's devices; `weights` are ignored and nothing is
@@ -380,6 +384,7 @@ impl Default for Setup<'_> {
             devices: None,
             weights: None,
             progress: None,
+            max_batch: 1,
             share: None,
         }
     }
@@ -550,9 +555,14 @@ impl<B: Backend> Renderer<B> {
         } else {
             Balancer::of_graph(&graph)
         };
+        if setup.max_batch == 0 {
+            return Err(DrrError::Invalid("a batch of 0 views per frame".into()));
+        }
+        let batches = graph.nodes().all(|(_, n)| n.node.batches());
         let scene: Arc<drr_engine::plan::Scene> = Arc::new(Scene {
             volume,
             detector: max_detector,
+            batch: if batches { setup.max_batch } else { 1 },
         });
         let mut warnings = Vec::new();
         let share = setup.share;
@@ -706,9 +716,10 @@ impl<B: Backend> Renderer<B> {
         std::mem::take(&mut self.warnings)
     }
 
-    /// Runs a frame; when a device is lost (or runs out of memory) in it, re-plans the bricks
-    /// without it (or with less of it), uploads them again and renders the frame again.
-    fn render_recovering(&mut self, view: &View) -> Result<Frame, DrrError> {
+    /// Runs a frame (of a [`View`] or a [`ViewBatch`]); when a device is lost (or runs out of
+    /// memory) in it, re-plans the bricks without it (or with less of it), uploads them again
+    /// and renders the frame again.
+    fn render_recovering(&mut self, view: &drr_engine::plan::Scene) -> Result<Frame, DrrError> {
         let mut failures = Vec::new();
         loop {
             let e = match self.session.render(view) {
@@ -797,14 +808,16 @@ impl<B: Backend> Renderer<B> {
         &self.session
     }
 
-    /// The volume this renderer's bricks hold.
-    pub fn volume(&self) -> &Arc<Volume> {
-        let scene: &Scene = self
-            .session
+    fn scene(&self) -> &Scene {
+        self.session
             .scene()
             .downcast_ref()
-            .expect("a DRR session's scene");
-        &scene.volume
+            .expect("a DRR session's scene")
+    }
+
+    /// The volume this renderer's bricks hold.
+    pub fn volume(&self) -> &Arc<Volume> {
+        &self.scene().volume
     }
 
     /// Renders one view and returns the image with every command's record.
@@ -854,49 +867,143 @@ impl<B: Backend> Renderer<B> {
         for v in views {
             self.check_view(v)?;
         }
-        let r = self.render_views_queued(views, &mut each);
+        let batches: Vec<&[View]> = views.chunks(1).collect();
+        let r = self.render_queued(&batches, &mut |i, mut images, frame| {
+            let image = images.pop().expect("one image a view");
+            each(i, image, frame)
+        });
         // Nothing is left queued for a later call, whatever happened.
         while self.session.finish().is_some() {}
         r
     }
 
-    fn render_views_queued(
+    /// The most views one frame renders (see [`Setup::max_batch`]).
+    pub fn max_batch(&self) -> usize {
+        self.scene().batch
+    }
+
+    /// Renders `views` (of one detector size) in one frame when they fit
+    /// [`Renderer::max_batch`]: each brick marches them all in one launch, so nearby poses (a
+    /// registration's population, a training set's augmentations) share the volume's reads and
+    /// the frame's fixed costs. More views are rendered in batches of that many. The images
+    /// are those of rendering the views one by one, in order.
+    pub fn render_batch(&mut self, views: &[View]) -> Result<Vec<Image>, DrrError> {
+        let mut out = Vec::with_capacity(views.len());
+        self.render_batches(views, |_, images, _| {
+            out.extend(images);
+            Ok(())
+        })?;
+        Ok(out)
+    }
+
+    /// One batch of at most [`Renderer::max_batch`] views in one frame: the images and the
+    /// frame's records.
+    pub fn render_batch_frame(&mut self, views: &[View]) -> Result<(Vec<Image>, Frame), DrrError> {
+        self.check_batch(views)?;
+        if views.len() > self.max_batch() {
+            return Err(DrrError::Invalid(format!(
+                "a batch of {} views; this renderer takes at most {} a frame (Setup::max_batch)",
+                views.len(),
+                self.max_batch()
+            )));
+        }
+        let mut frame = match views {
+            [one] => self.render_recovering(one)?,
+            _ => self.render_recovering(&ViewBatch {
+                views: views.to_vec(),
+            })?,
+        };
+        self.trace.push(&frame);
+        if let Some(w) = self.observe(&frame) {
+            self.resplit(w)?;
+        }
+        let images = self.take_images(&mut frame, views.len())?;
+        Ok((images, frame))
+    }
+
+    /// Renders `views` in batches of [`Renderer::max_batch`], two frames in flight (as
+    /// [`Renderer::render_views`]), and hands each batch's images to `each(index of its first
+    /// view, images, frame)`.
+    pub fn render_batches(
         &mut self,
         views: &[View],
-        each: &mut dyn FnMut(usize, Image, Frame) -> Result<(), DrrError>,
+        mut each: impl FnMut(usize, Vec<Image>, Frame) -> Result<(), DrrError>,
+    ) -> Result<(), DrrError> {
+        self.check_batch(views)?;
+        let size = self.max_batch();
+        let batches: Vec<&[View]> = views.chunks(size).collect();
+        let r = self.render_queued(&batches, &mut |i, images, frame| {
+            each(i * size, images, frame)
+        });
+        while self.session.finish().is_some() {}
+        r
+    }
+
+    fn check_batch(&self, views: &[View]) -> Result<(), DrrError> {
+        for v in views {
+            self.check_view(v)?;
+        }
+        let sizes = |v: &View| (v.projection.rows, v.projection.cols);
+        if views.windows(2).any(|w| sizes(&w[0]) != sizes(&w[1])) {
+            return Err(DrrError::Invalid(
+                "the views of a batch must share one detector size".into(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Submits a frame of `views` (one: the view itself; more: a batch).
+    fn submit_views(session: &mut Session<B, DrrNode>, views: &[View]) -> Result<(), RunError> {
+        match views {
+            [one] => session.submit(one),
+            _ => session.submit(&ViewBatch {
+                views: views.to_vec(),
+            }),
+        }
+    }
+
+    /// Renders `batches` in order, a frame each, two in flight, and hands each one's images to
+    /// `each(batch index, images, frame)`. A frame that fails is rendered again alone, with
+    /// the recovery that path has (a lost device is planned out).
+    fn render_queued(
+        &mut self,
+        batches: &[&[View]],
+        each: &mut dyn FnMut(usize, Vec<Image>, Frame) -> Result<(), DrrError>,
     ) -> Result<(), DrrError> {
         const IN_FLIGHT: usize = 2;
-        // `done` views are delivered, `next` - `done` are in flight.
+        // `done` batches are delivered, `next` - `done` are in flight.
         let (mut done, mut next) = (0, 0);
-        // Submits views until `limit` of them have been (a view that cannot be recorded stops
+        // Submits batches until `limit` of them have been (one that cannot be recorded stops
         // it there; taking the frames then reaches it and renders it alone).
         let fill = |session: &mut Session<B, DrrNode>, next: &mut usize, limit: usize| {
-            while *next < views.len().min(limit) && session.submit(&views[*next]).is_ok() {
+            while *next < batches.len().min(limit)
+                && Self::submit_views(session, batches[*next]).is_ok()
+            {
                 *next += 1;
             }
         };
-        while done < views.len() {
+        while done < batches.len() {
             fill(&mut self.session, &mut next, done + IN_FLIGHT);
             let mut frame = match (next > done).then(|| self.session.finish()).flatten() {
                 Some(Ok(frame)) => frame,
                 // A frame that could not be recorded or failed: drop the rest in flight and
-                // take this view alone, where a device fault is recovered from.
+                // take this batch alone, where a device fault is recovered from.
                 _ => {
                     while self.session.finish().is_some() {}
-                    let (image, frame) = self.render_view_frame(&views[done])?;
-                    each(done, image, frame)?;
+                    let (images, frame) = self.render_batch_frame(batches[done])?;
+                    each(done, images, frame)?;
                     done += 1;
                     next = done;
                     continue;
                 }
             };
             // The frame has left the session: start the next one before the host takes this
-            // one's image, so the devices are not kept waiting for it.
+            // one's images, so the devices are not kept waiting for it.
             fill(&mut self.session, &mut next, done + 1 + IN_FLIGHT);
             self.trace.push(&frame);
             let resplit = self.observe(&frame);
-            let image = self.take_image(&mut frame)?;
-            each(done, image, frame)?;
+            let images = self.take_images(&mut frame, batches[done].len())?;
+            each(done, images, frame)?;
             done += 1;
             if let Some(w) = resplit {
                 // The frames in flight march the old bricks: render them again on the new.
@@ -947,6 +1054,13 @@ impl<B: Backend> Renderer<B> {
     /// The frame's image, refused if a pixel is not finite. The output bytes go back to the
     /// session (`frame.output` is left empty), so the next frame's need not be copied.
     fn take_image(&mut self, frame: &mut Frame) -> Result<Image, DrrError> {
+        let mut images = self.take_images(frame, 1)?;
+        Ok(images.pop().expect("one image"))
+    }
+
+    /// The `views` images of a frame, one after the other in its output, as
+    /// [`Renderer::take_image`].
+    fn take_images(&mut self, frame: &mut Frame, views: usize) -> Result<Vec<Image>, DrrError> {
         let meta = frame
             .output_meta
             .as_ref()
@@ -954,27 +1068,37 @@ impl<B: Backend> Renderer<B> {
             .copied()
             .ok_or_else(|| DrrError::Invalid("the graph's output carries no image shape".into()))?;
         let n = meta.rows * meta.cols;
-        let data: Vec<f32> = bytemuck::cast_slice(&frame.output.bytes()[..n * 4]).to_vec();
-        self.session.recycle(std::mem::take(&mut frame.output));
-        if let Some(i) = crate::vocab::guard::first_failing(&data, f32::is_finite) {
+        let all: &[f32] = bytemuck::cast_slice(&frame.output.bytes()[..n * views * 4]);
+        if let Some(i) = crate::vocab::guard::first_failing(all, f32::is_finite) {
+            let (v, p) = (i / n.max(1), i % n.max(1));
+            let which = if views > 1 {
+                format!(" of view {v} of the batch")
+            } else {
+                String::new()
+            };
             return Err(DrrError::Invalid(format!(
-                "pixel ({}, {}) is {} (not finite)",
-                i / meta.cols,
-                i % meta.cols,
-                data[i]
+                "pixel ({}, {}){which} is {} (not finite)",
+                p / meta.cols,
+                p % meta.cols,
+                all[i]
             )));
         }
+        let images = all
+            .chunks_exact(n)
+            .map(|data| Image {
+                rows: meta.rows,
+                cols: meta.cols,
+                kind: meta.kind,
+                window: meta.window,
+                data: data.to_vec(),
+            })
+            .collect();
+        self.session.recycle(std::mem::take(&mut frame.output));
         self.last_frame = Some(FrameStats {
             wall_ns: frame.wall_ns,
             commands: frame.records.len(),
         });
-        Ok(Image {
-            rows: meta.rows,
-            cols: meta.cols,
-            kind: meta.kind,
-            window: meta.window,
-            data,
-        })
+        Ok(images)
     }
 
     pub fn render(&mut self, projection: &Projection) -> Result<Image, DrrError> {

@@ -231,6 +231,7 @@ pub(super) fn bricks_region(
     let scene = Scene {
         volume: probe.clone(),
         detector,
+        batch: 1,
     };
     let plan = drr_engine::Plan::build_shared(
         graph,

@@ -12,6 +12,8 @@ pub(crate) fn zero_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
 pub(crate) fn accumulate_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     let rect = l.i32x4(2)?;
     let cols = l.u32(3)? as usize;
+    let pixels = l.u32(4)? as usize;
+    let views = l.global[2].max(1);
     let image = l.take_f32(0)?;
     let tile = l.take_f32(1)?;
     let (r0, c0, h, w) = (
@@ -20,15 +22,22 @@ pub(crate) fn accumulate_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
         rect[2] as usize,
         rect[3] as usize,
     );
-    if (r0 + h) * cols > image.len() || c0 + w > cols || h * w > tile.len() {
+    if (r0 + h) * cols > pixels
+        || c0 + w > cols
+        || views * pixels > image.len()
+        || views * h * w > tile.len()
+    {
         return Err(format!(
-            "tile {rect:?} does not fit an image of {cols} columns"
+            "{views} tiles {rect:?} do not fit {views} images of {pixels} pixels, {cols} columns"
         ));
     }
-    for r in 0..h {
-        let dst = &mut image[(r0 + r) * cols + c0..(r0 + r) * cols + c0 + w];
-        for (d, s) in dst.iter_mut().zip(&tile[r * w..r * w + w]) {
-            *d += *s;
+    for v in 0..views {
+        let (image, tile) = (&mut image[v * pixels..], &tile[v * h * w..]);
+        for r in 0..h {
+            let dst = &mut image[(r0 + r) * cols + c0..(r0 + r) * cols + c0 + w];
+            for (d, s) in dst.iter_mut().zip(&tile[r * w..r * w + w]) {
+                *d += *s;
+            }
         }
     }
     Ok(())

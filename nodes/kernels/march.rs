@@ -28,6 +28,123 @@ pub struct MarchArgs {
     pub blocks: [i32; 4],
 }
 
+/// One view's rays, as march.cl's `views` buffer holds them (`VIEW_F4` float4s, in this order).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MarchView {
+    pub d00: [f32; 4],
+    pub a00: [f32; 4],
+    pub dcol: [f32; 4],
+    pub drow: [f32; 4],
+    pub mx: [f32; 4],
+    pub my: [f32; 4],
+    pub mz: [f32; 4],
+    pub trange: [f32; 4],
+}
+
+impl MarchView {
+    /// Floats per view in the `views` buffer (march.cl's VIEW_F4 float4s).
+    pub const FLOATS: usize = 32;
+
+    /// A view whose rays all miss (a brick this view does not see, in a batch that marches it
+    /// for others): a parallel beam whose rays end before they start, so every pixel is 0.
+    pub const MISS: MarchView = MarchView {
+        d00: [1.0, 0.0, 0.0, 0.0],
+        a00: [0.0; 4],
+        dcol: [0.0; 4],
+        drow: [0.0; 4],
+        mx: [1.0, 0.0, 0.0, 0.0],
+        my: [0.0, 1.0, 0.0, 0.0],
+        mz: [0.0, 0.0, 1.0, 0.0],
+        trange: [1.0, 0.0, f32::INFINITY, 0.0],
+    };
+
+    pub fn floats(&self) -> [f32; Self::FLOATS] {
+        let mut out = [0f32; Self::FLOATS];
+        let parts = [
+            self.d00,
+            self.a00,
+            self.dcol,
+            self.drow,
+            self.mx,
+            self.my,
+            self.mz,
+            self.trange,
+        ];
+        for (k, p) in parts.iter().enumerate() {
+            out[4 * k..4 * k + 4].copy_from_slice(p);
+        }
+        out
+    }
+
+    fn from_floats(f: &[f32]) -> MarchView {
+        let at = |k: usize| [f[4 * k], f[4 * k + 1], f[4 * k + 2], f[4 * k + 3]];
+        MarchView {
+            d00: at(0),
+            a00: at(1),
+            dcol: at(2),
+            drow: at(3),
+            mx: at(4),
+            my: at(5),
+            mz: at(6),
+            trange: at(7),
+        }
+    }
+}
+
+impl MarchArgs {
+    /// The per-view part of the arguments.
+    pub fn view(&self) -> MarchView {
+        MarchView {
+            d00: self.d00,
+            a00: self.a00,
+            dcol: self.dcol,
+            drow: self.drow,
+            mx: self.mx,
+            my: self.my,
+            mz: self.mz,
+            trange: self.trange,
+        }
+    }
+
+    fn from_view(v: &MarchView) -> MarchArgs {
+        MarchArgs {
+            origin: [0; 4],
+            dims: [0; 4],
+            lo: [0.0; 4],
+            hi: [0.0; 4],
+            rect: [0; 4],
+            step_mm: 0.0,
+            centre: [0.0; 4],
+            core_lo: [0; 4],
+            core_hi: [0; 4],
+            blocks: [0; 4],
+            d00: v.d00,
+            a00: v.a00,
+            dcol: v.dcol,
+            drow: v.drow,
+            mx: v.mx,
+            my: v.my,
+            mz: v.mz,
+            trange: v.trange,
+        }
+    }
+
+    /// These arguments with another view's rays.
+    pub fn with_view(&self, v: &MarchView) -> MarchArgs {
+        MarchArgs {
+            d00: v.d00,
+            a00: v.a00,
+            dcol: v.dcol,
+            drow: v.drow,
+            mx: v.mx,
+            my: v.my,
+            mz: v.mz,
+            trange: v.trange,
+            ..*self
+        }
+    }
+}
+
 /// The `MODEL` define of march.cl.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum MarchModel {
@@ -387,30 +504,39 @@ pub(crate) fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
         2 => MarchModel::Exact,
         m => return Err(format!("MODEL={m} is not a march model")),
     };
+    // The brick's arguments; each view's rays replace the zeros below (see MarchView).
     let a = MarchArgs {
         origin: l.i32x4(2)?,
         dims: l.i32x4(3)?,
         lo: l.f32x4(4)?,
         hi: l.f32x4(5)?,
-        d00: l.f32x4(6)?,
-        a00: l.f32x4(7)?,
-        dcol: l.f32x4(8)?,
-        drow: l.f32x4(9)?,
-        mx: l.f32x4(10)?,
-        my: l.f32x4(11)?,
-        mz: l.f32x4(12)?,
-        rect: l.i32x4(13)?,
-        step_mm: l.f32(14)?,
-        centre: l.f32x4(15)?,
-        trange: l.f32x4(16)?,
-        core_lo: l.i32x4(17)?,
-        core_hi: l.i32x4(18)?,
-        blocks: l.i32x4(20)?,
+        rect: l.i32x4(8)?,
+        step_mm: l.f32(9)?,
+        centre: l.f32x4(10)?,
+        core_lo: l.i32x4(11)?,
+        core_hi: l.i32x4(12)?,
+        blocks: l.i32x4(14)?,
+        ..MarchArgs::from_view(&MarchView::MISS)
+    };
+    let nviews = l.i32(7)?.max(0) as usize;
+    let views: Vec<MarchArgs> = {
+        let f: &[f32] = l.take_f32(6)?;
+        if f.len() < nviews * MarchView::FLOATS {
+            return Err(format!(
+                "views holds {} floats, {nviews} views need {}",
+                f.len(),
+                nviews * MarchView::FLOATS
+            ));
+        }
+        f.chunks_exact(MarchView::FLOATS)
+            .take(nviews)
+            .map(|v| a.with_view(&MarchView::from_floats(v)))
+            .collect()
     };
     let storage = define_int(l, "STORAGE", 0)?;
     let image = define_int(l, "SAMPLER", 0)? == 1;
     let acc_double = define_int(l, "ACC_DOUBLE", 0)? != 0;
-    let qscale = l.take_f32(21)?.first().copied().unwrap_or(0.0);
+    let qscale = l.take_f32(15)?.first().copied().unwrap_or(0.0);
     let raw = l.take(0)?;
     // The voxels as the kernel sees them before scaling: int16 as integers from a buffer, as
     // value / 32767 (snorm) from an image; half exactly widened.
@@ -443,7 +569,7 @@ pub(crate) fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
         s => return Err(format!("STORAGE={s} is not a storage")),
     };
     let opts = PixelOpts { vscale, acc_double };
-    let occ: &[f32] = l.take_f32(19)?;
+    let occ: &[f32] = l.take_f32(13)?;
     let nblocks: usize = a.blocks[..3].iter().map(|&b| b.max(0) as usize).product();
     if occ.len() < nblocks {
         return Err(format!(
@@ -453,11 +579,11 @@ pub(crate) fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     }
     let tile = l.take_f32(1)?;
     let (rows, cols) = (a.rect[2].max(0) as usize, a.rect[3].max(0) as usize);
-    if tile.len() < rows * cols {
+    if tile.len() < nviews * rows * cols {
         return Err(format!(
-            "tile holds {} values, rect needs {}",
+            "tile holds {} values, {nviews} views of rect need {}",
             tile.len(),
-            rows * cols
+            nviews * rows * cols
         ));
     }
     let need =
@@ -468,25 +594,31 @@ pub(crate) fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
             vol.len()
         ));
     }
-    if rows == 0 || cols == 0 {
+    if rows == 0 || cols == 0 || nviews == 0 {
         return Ok(());
     }
-    // Rows in parallel: the host queue and the simulated backend use this for whole images.
+    // Rows (of every view's tile, view after view) in parallel: the host queue and the
+    // simulated backend use this for whole images.
     let work = &l.work;
+    let all_rows = nviews * rows;
     let threads = std::thread::available_parallelism()
         .map_or(1, |n| n.get())
-        .min(rows);
-    let rows_per = rows.div_ceil(threads);
+        .min(all_rows);
+    let rows_per = all_rows.div_ceil(threads);
     std::thread::scope(|s| {
-        for (chunk_i, chunk) in tile[..rows * cols].chunks_mut(rows_per * cols).enumerate() {
-            let a = &a;
+        for (chunk_i, chunk) in tile[..all_rows * cols]
+            .chunks_mut(rows_per * cols)
+            .enumerate()
+        {
+            let views = &views;
             s.spawn(move || {
                 let mut samples = 0u64;
                 for (k, out) in chunk.iter_mut().enumerate() {
-                    let r = (chunk_i * rows_per + k / cols) as i32;
-                    let (v, n) =
-                        march_pixel_counted(vol, occ, a, model, r, (k % cols) as i32, opts);
-                    *out = v;
+                    let row = chunk_i * rows_per + k / cols;
+                    let (v, r) = (row / rows, (row % rows) as i32);
+                    let (value, n) =
+                        march_pixel_counted(vol, occ, &views[v], model, r, (k % cols) as i32, opts);
+                    *out = value;
                     samples += n;
                 }
                 work.fetch_add(samples, std::sync::atomic::Ordering::Relaxed);

@@ -8,7 +8,7 @@ pub mod guard;
 pub mod march;
 pub mod smooth;
 
-pub use march::{MarchArgs, MarchModel, march_pixel};
+pub use march::{MarchArgs, MarchModel, MarchView, march_pixel};
 
 use drr_engine::{CpuLaunch, KernelDef, ProgramSource};
 

@@ -7,7 +7,7 @@ use drr_engine::{
 };
 use serde::{Deserialize, Serialize};
 
-use super::{IMAGE_OUT, ImageKind, ImageMeta, On, TILES_IN, TileRect, View, linear_global};
+use super::{IMAGE_OUT, ImageKind, ImageMeta, On, TILES_IN, TileRect, frame_views, linear_global};
 use crate::kernels;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -44,20 +44,23 @@ impl Node for Composite {
         let scene: &super::Scene = ctx.scene()?;
         let [rows, cols] = scene.detector;
         Ok(Describe {
-            outputs: vec![(MemDesc::buffer_f32(rows * cols), Stage::Frame)],
+            outputs: vec![(MemDesc::buffer_f32(rows * cols * scene.batch), Stage::Frame)],
             ..Describe::default()
         })
     }
     fn record_frame(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
-        let view: &View = ctx.view()?;
-        let (rows, cols) = (view.projection.rows, view.projection.cols);
+        let views = frame_views(ctx)?;
+        let p = &views[0].projection;
+        let (rows, cols) = (p.rows, p.cols);
         let image = ctx.output(0);
+        // A batch's images one after the other; each tile holds one rectangle per view.
         let n = rows * cols;
+        let all = n * views.len();
         ctx.launch(
             &kernels::ZERO,
             vec![],
-            vec![Arg::Write(image), Arg::U32(n as u32)],
-            linear_global(n),
+            vec![Arg::Write(image), Arg::U32(all as u32)],
+            linear_global(all),
             Some([256, 1, 1]),
         );
         for &tile in ctx.inputs(0) {
@@ -81,14 +84,15 @@ impl Node for Composite {
                     Arg::Read(tile),
                     Arg::I32x4(r),
                     Arg::U32(cols as u32),
+                    Arg::U32(n as u32),
                 ],
-                [rect.cols, rect.rows, 1],
+                [rect.cols, rect.rows, views.len()],
                 Some([16, 16, 1]),
             );
         }
         ctx.set_meta(
             image,
-            n * 4,
+            all * 4,
             ImageMeta {
                 rows,
                 cols,

@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 
 use super::{
     BRICK_IN, BRICK_OUT, IMAGE_IN, IMAGE_OUT, ImageKind, ImageMeta, On, TILE_IN, TILE_OUT,
-    TileRect, View, finite, linear_global, problem,
+    TileRect, finite, frame_views, linear_global, problem,
 };
 use crate::brick::BrickPart;
 use crate::kernels::{self, smooth};
@@ -656,6 +656,11 @@ enum Cmd {
 }
 
 impl PostFilter {
+    /// Blurs spread a tile across its rectangle, one view's at a time.
+    pub(crate) fn batches(&self) -> bool {
+        self.sigmas().next().is_none()
+    }
+
     fn sigmas(&self) -> impl Iterator<Item = f32> + '_ {
         self.ops.iter().filter_map(|op| match op {
             PostOp::Gaussian2D { sigma_px } => Some(*sigma_px),
@@ -723,14 +728,22 @@ impl Node for PostFilter {
             ctx.set_meta(dst, bytes, rect);
             return Ok(());
         }
-        let p = &ctx.view::<View>()?.projection;
+        let views = frame_views(ctx)?;
+        if views.len() > 1 && !self.batches() {
+            return Err(NodeError::new(
+                "Gaussian2D takes one view a frame, not a batch",
+            ));
+        }
+        let p = &views[0].projection;
         let detector = [p.rows, p.cols];
+        // A batch's tiles lie one after the other, each of the rectangle.
+        let pixels = rect.pixels() * views.len();
         let (_, at) = tap_table(self.sigmas());
         let mut gaussians = at.into_iter();
         for op in &self.ops {
             match op {
                 PostOp::GainOffset { gain, offset } => {
-                    gain_offset(ctx, dst, rect.pixels(), *gain, *offset)
+                    gain_offset(ctx, dst, pixels, *gain, *offset)
                 }
                 PostOp::Gaussian2D { .. } => {
                     let t = gaussians
@@ -741,12 +754,22 @@ impl Node for PostFilter {
                 }
             }
         }
-        ctx.set_meta(dst, rect.pixels() * 4, rect);
+        ctx.set_meta(dst, rect.pixels() * views.len() * 4, rect);
         Ok(())
     }
 }
 
 impl GlobalFilter {
+    /// Blurs and windows set by an image's own range look at one image whole.
+    pub(crate) fn batches(&self) -> bool {
+        !self.ops.iter().any(|op| {
+            matches!(
+                op,
+                GlobalOp::Gaussian2D { .. } | GlobalOp::Window16Auto | GlobalOp::Normalise
+            )
+        })
+    }
+
     fn sigmas(&self) -> impl Iterator<Item = f32> + '_ {
         self.ops.iter().filter_map(|op| match op {
             GlobalOp::Gaussian2D { sigma_px } => Some(*sigma_px),
@@ -839,7 +862,14 @@ impl Node for GlobalFilter {
         let mut meta = *ctx
             .meta::<ImageMeta>(src)
             .ok_or_else(|| NodeError::new("image without a shape"))?;
-        let n = meta.rows * meta.cols;
+        // A batch's images lie one after the other.
+        let views = frame_views(ctx)?.len();
+        if views > 1 && !self.batches() {
+            return Err(NodeError::new(
+                "Gaussian2D, Window16Auto and Normalise take one view a frame, not a batch",
+            ));
+        }
+        let n = meta.rows * meta.cols * views;
         let dst = working(ctx, n * 4);
         let (_, at) = tap_table(self.sigmas());
         let mut gaussians = at.into_iter();

@@ -85,6 +85,8 @@ impl Solid {
 /// A pixel of a tile that cannot be zero, and why.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct Witness {
+    /// The view of a batch (0 for a single view) and the pixel.
+    pub view: usize,
     pub row: usize,
     pub col: usize,
     /// The solid block its ray crosses (stored-brick block index) and its smallest value.
@@ -94,8 +96,9 @@ pub struct Witness {
     pub chord_mm: f64,
 }
 
-/// The witnesses of a brick's tile for this view: pixels of `rect` whose rays cross a solid
-/// block's inner part over more than one sample step (exact walk: over a hundredth of a voxel).
+/// The witnesses of a brick's tile for this view (`view_index` in its batch): pixels of `rect`
+/// whose rays cross a solid block's inner part over more than one sample step (exact walk: over
+/// a hundredth of a voxel).
 pub fn witnesses(
     part: &BrickPart,
     model: Model,
@@ -103,6 +106,7 @@ pub fn witnesses(
     view: &View,
     rect: TileRect,
     solid: &Solid,
+    view_index: usize,
 ) -> Vec<Witness> {
     let (grid, brick, shift) = (&part.grid, &part.brick, OCC_SHIFT);
     let mut out: Vec<Witness> = Vec::new();
@@ -172,6 +176,7 @@ pub fn witnesses(
         };
         if enough {
             out.push(Witness {
+                view: view_index,
                 row: r as usize,
                 col: c as usize,
                 block: b,
@@ -204,6 +209,8 @@ pub fn tile_bound(part: &BrickPart, max_value: f32, step_voxels: f32) -> f32 {
 pub struct TileWitnesses {
     pub brick: usize,
     pub rect: TileRect,
+    /// Views in the frame: the tile holds one `rect` per view, one after the other.
+    pub views: usize,
     pub witnesses: Vec<Witness>,
     /// No pixel can exceed this (`tile_bound`): more means the tile holds garbage.
     pub bound: f32,
@@ -216,11 +223,12 @@ impl TileWitnesses {
     /// NaN or beyond the bound (memory the march never wrote).
     pub fn check(&self, tile: &[f32]) -> Result<(), String> {
         let rect = self.rect;
-        let pixels = &tile[..rect.pixels().min(tile.len())];
+        let pixels = &tile[..(rect.pixels() * self.views.max(1)).min(tile.len())];
         // An infinite bound (a brick whose largest line integral overflows f32) lets inf through:
         // later steps refuse it or take exp(-inf) = 0.
         let bound = self.bound;
-        if let Some(i) = first_failing(pixels, |v| v.abs() <= bound) {
+        if let Some(j) = first_failing(pixels, |v| v.abs() <= bound) {
+            let i = j % rect.pixels().max(1);
             return Err(format!(
                 "implausible tile: pixel (row {}, col {}) of brick {}'s tile is {:e}, beyond the largest line \
                  integral through the brick ({:e}: its largest value over its diagonal). The march did not run \
@@ -228,11 +236,13 @@ impl TileWitnesses {
                 rect.row0 + i / rect.cols.max(1),
                 rect.col0 + i % rect.cols.max(1),
                 self.brick,
-                pixels[i],
+                pixels[j],
                 self.bound
             ));
         }
-        let at = |w: &Witness| (w.row - rect.row0) * rect.cols + (w.col - rect.col0);
+        let at = |w: &Witness| {
+            w.view * rect.pixels() + (w.row - rect.row0) * rect.cols + (w.col - rect.col0)
+        };
         let Some(w) = self
             .witnesses
             .iter()
@@ -306,6 +316,7 @@ mod tests {
             cols: 3,
         };
         let witnesses = vec![Witness {
+            view: 0,
             row: 11,
             col: 21,
             block: [0; 3],
@@ -315,10 +326,34 @@ mod tests {
         TileWitnesses {
             brick: 0,
             rect,
+            views: 1,
             witnesses,
             bound,
             picked: false,
         }
+    }
+
+    /// A batch's tile holds one rectangle per view: a witness of view 1 is read in the second,
+    /// and the bound holds over all of them.
+    #[test]
+    fn batch_witnesses_are_read_in_their_view_s_tile() {
+        let mut t = tiles(5.0);
+        t.views = 2;
+        t.witnesses[0].view = 1;
+        let mut tile = [0f32; 12];
+        tile[6 + 4] = 1.0;
+        assert!(t.check(&tile).is_ok());
+        tile[4] = 1.0;
+        tile[6 + 4] = 0.0;
+        let e = t.check(&tile).unwrap_err();
+        assert!(e.starts_with("silent zeros: pixel (row 11, col 21)"), "{e}");
+        tile[6 + 4] = 1.0;
+        tile[6 + 2] = 9.0;
+        let e = t.check(&tile).unwrap_err();
+        assert!(
+            e.starts_with("implausible tile: pixel (row 10, col 22) of brick 0's tile is 9e0"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -6,16 +6,16 @@
 
 use drr_engine::record::AfterSetupCtx;
 use drr_engine::{
-    Arg, Describe, DescribeCtx, DeviceInfo, DeviceKind, ImageFormat, MemDesc, Node, NodeError,
-    ParamProblem, Port, RecordCtx, Stage,
+    Arg, Describe, DescribeCtx, DeviceInfo, DeviceKind, HostBytes, ImageFormat, MemDesc, Node,
+    NodeError, ParamProblem, Port, RecordCtx, Stage,
 };
 use serde::{Deserialize, Serialize};
 
 use super::guard::{Solid, TileWitnesses, WITNESSES_PER_TILE, tile_bound, witnesses};
-use super::{BRICK_IN, TILE_OUT, TileRect, View, problem};
+use super::{BRICK_IN, TILE_OUT, TileRect, View, frame_views, problem};
 use crate::brick::{Brick, BrickPart, Model};
 use crate::geometry::{Source, Vec3, add, dot, scale, sub};
-use crate::kernels;
+use crate::kernels::{self, MarchView};
 use crate::volume::Grid;
 
 // `pick` (guard.cl) takes a tile's witness pixels as one int4.
@@ -310,8 +310,22 @@ fn region_rect(grid: &Grid, (lo, hi): ([f32; 3], [f32; 3]), view: &View) -> Opti
     })
 }
 
-/// Scratch descriptions, and the indices of the converted brick and of the image.
-type ScratchLayout = (Vec<(&'static str, MemDesc)>, Option<usize>, Option<usize>);
+/// A march instance's scratch resources, and where the optional ones are.
+struct ScratchLayout {
+    descs: Vec<(&'static str, MemDesc)>,
+    /// The converted (16-bit) brick and the 3D image, when used.
+    stored: Option<usize>,
+    image: Option<usize>,
+}
+
+// Scratch indices (see `RayMarch::scratch`): the occupancy grid, the int16 scale, the distance
+// passes' intermediates, the frame's rays; then, when not streaming, each block's smallest value
+// and a tile's witness values.
+const OCC: usize = 0;
+const QSCALE: usize = 1;
+const VIEWS: usize = 4;
+const BLOCK_MIN: usize = 5;
+const WITNESS_VALUES: usize = 6;
 
 impl RayMarch {
     /// Image sampling where the device has hardware for it; buffers otherwise (and always when
@@ -351,6 +365,7 @@ impl RayMarch {
         device: Option<&DeviceInfo>,
         b: &Brick,
         streaming: bool,
+        batch: usize,
     ) -> Result<ScratchLayout, NodeError> {
         let nb = blocks(b.stored_dims());
         let n: usize = nb.iter().product();
@@ -360,10 +375,15 @@ impl RayMarch {
             // The distance passes' intermediates (see occ_distance in march.cl).
             ("distance_x", MemDesc::buffer_f32(n)),
             ("distance_xy", MemDesc::buffer_f32(n)),
+            // Each view's rays (march.cl's `views`), uploaded every frame.
+            (
+                "views",
+                MemDesc::buffer_f32(batch.max(1) * MarchView::FLOATS),
+            ),
         ];
         if !streaming {
-            // Scratch 4: each block's smallest value, for the guard against silent zeros; 5:
-            // the witness pixels of a tile that is not copied to the host.
+            // Each block's smallest value, for the guard against silent zeros; the witness
+            // pixels of a tile that is not copied to the host.
             v.push(("block_min", MemDesc::buffer_f32(n)));
             v.push(("witness_values", MemDesc::buffer_f32(WITNESSES_PER_TILE)));
         }
@@ -386,7 +406,11 @@ impl RayMarch {
             ));
             v.len() - 1
         });
-        Ok((v, stored, image))
+        Ok(ScratchLayout {
+            descs: v,
+            stored,
+            image,
+        })
     }
 
     fn model_define(&self) -> &'static str {
@@ -434,13 +458,16 @@ impl Node for RayMarch {
         let b = &ctx.part_info::<BrickPart>()?.brick;
         let nb = blocks(b.stored_dims());
         let occ = MemDesc::buffer_f32(nb.iter().product());
-        let (scratch, stored, image) = self.scratch(ctx.device, b, ctx.streaming)?;
-        let image = image.is_some();
+        let layout = self.scratch(ctx.device, b, ctx.streaming, scene.batch)?;
         // With an image or a converted copy, the float brick is only read during setup.
-        let converted = image || stored.is_some();
+        let converted = layout.image.is_some() || layout.stored.is_some();
         Ok(Describe {
-            outputs: vec![(MemDesc::buffer_f32(rows * cols), Stage::Frame)],
-            scratch,
+            // A batch's tiles one after the other.
+            outputs: vec![(
+                MemDesc::buffer_f32(rows * cols * scene.batch.max(1)),
+                Stage::Frame,
+            )],
+            scratch: layout.descs,
             host_scratch: if ctx.streaming {
                 vec![]
             } else {
@@ -467,14 +494,14 @@ impl Node for RayMarch {
             vec![
                 Arg::Read(src),
                 Arg::I32x4(i4(dims, 0)),
-                Arg::Write(ctx.scratch(0)),
+                Arg::Write(ctx.scratch(OCC)),
                 Arg::I32x4(i4(nb, OCC_SHIFT as i32)),
             ],
             nb,
             None,
         );
         // Empty blocks learn how far the empty space around them reaches: one jump skips it.
-        let (occ, dx, dxy) = (ctx.scratch(0), ctx.scratch(2), ctx.scratch(3));
+        let (occ, dx, dxy) = (ctx.scratch(OCC), ctx.scratch(2), ctx.scratch(3));
         for (axis, src, dst) in [(0, occ, dx), (1, dx, dxy), (2, dxy, occ)] {
             ctx.launch(
                 &kernels::OCC_DISTANCE,
@@ -492,32 +519,34 @@ impl Node for RayMarch {
         }
         let nblocks: usize = nb.iter().product();
         if !ctx.streaming() {
-            ctx.copy(ctx.scratch(0), ctx.host_scratch(0), nblocks * 4);
+            ctx.copy(ctx.scratch(OCC), ctx.host_scratch(0), nblocks * 4);
             ctx.launch(
                 &kernels::BLOCK_MIN,
                 vec![],
                 vec![
                     Arg::Read(src),
                     Arg::I32x4(i4(dims, 0)),
-                    Arg::Write(ctx.scratch(4)),
+                    Arg::Write(ctx.scratch(BLOCK_MIN)),
                     Arg::I32x4(i4(nb, OCC_SHIFT as i32)),
                 ],
                 nb,
                 None,
             );
-            ctx.copy(ctx.scratch(4), ctx.host_scratch(1), nblocks * 4);
+            ctx.copy(ctx.scratch(BLOCK_MIN), ctx.host_scratch(1), nblocks * 4);
         }
-        let (_, stored, image) = self.scratch(ctx.device(), b, ctx.streaming())?;
+        let batch = ctx.scene::<super::Scene>()?.batch;
+        let ScratchLayout { stored, image, .. } =
+            self.scratch(ctx.device(), b, ctx.streaming(), batch)?;
         let n = b.stored_voxels();
         let mut voxels = src;
         if let Some(k) = stored {
             // 16-bit copy: int16 needs the brick's largest |value|, which the occupancy holds.
-            let (q, dst) = (ctx.scratch(1), ctx.scratch(k));
+            let (q, dst) = (ctx.scratch(QSCALE), ctx.scratch(k));
             ctx.launch(
                 &kernels::ABS_MAX,
                 vec![],
                 vec![
-                    Arg::Read(ctx.scratch(0)),
+                    Arg::Read(ctx.scratch(OCC)),
                     Arg::U32(nblocks as u32),
                     Arg::Write(q),
                 ],
@@ -549,12 +578,12 @@ impl Node for RayMarch {
         let occ: &[f32] =
             bytemuck::try_cast_slice(&bytes).map_err(|e| NodeError::new(e.to_string()))?;
         let nb = blocks(ctx.part_info::<BrickPart>()?.brick.stored_dims());
-        ctx.set_meta(ctx.scratch(0), 0, Occupancy::of_grid(occ, nb));
+        ctx.set_meta(ctx.scratch(OCC), 0, Occupancy::of_grid(occ, nb));
         let mins = ctx.read_host_scratch(1)?;
         let mins: &[f32] =
             bytemuck::try_cast_slice(&mins).map_err(|e| NodeError::new(e.to_string()))?;
         if let Some(solid) = Solid::find(mins, occ, nb, self.storage) {
-            ctx.set_meta(ctx.scratch(4), 0, solid);
+            ctx.set_meta(ctx.scratch(BLOCK_MIN), 0, solid);
         }
         Ok(())
     }
@@ -581,39 +610,66 @@ impl Node for RayMarch {
 
     fn record_frame(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
         let scene: &super::Scene = ctx.scene()?;
-        let view: &View = ctx.view()?;
+        let views = frame_views(ctx)?;
         let part = ctx.part_info::<BrickPart>()?;
         let b = &part.brick;
         let tile = ctx.output(0);
-        let p = &view.projection;
+        let p = &views[0].projection;
         if p.rows * p.cols > scene.detector[0] * scene.detector[1] || p.cols > scene.detector[1] {
             return Err(NodeError::new(format!(
                 "view detector {}x{} is larger than the session's {}x{}",
                 p.rows, p.cols, scene.detector[0], scene.detector[1]
             )));
         }
-        // Nothing to draw: an empty brick, or one the view misses. Rays go only where the
+        // Nothing to draw: an empty brick, or one the views miss. Rays go only where the
         // brick's occupied blocks are.
-        let region = match ctx.meta::<Occupancy>(ctx.scratch(0)) {
+        let region = match ctx.meta::<Occupancy>(ctx.scratch(OCC)) {
             Some(o) if o.empty() => None,
             Some(o) => o.occupied_region(b, self.model),
             None => Some(b.region(self.model)),
         };
-        let args =
-            region.and_then(|region| march_args(&part.grid, b, region, self.step_voxels, view));
-        let Some(a) = args else {
+        let args: Vec<Option<kernels::MarchArgs>> = views
+            .iter()
+            .map(|v| {
+                region.and_then(|region| march_args(&part.grid, b, region, self.step_voxels, v))
+            })
+            .collect();
+        // One rectangle for the batch: the union of the views' (a view's pixels outside its
+        // own rectangle have rays that miss the brick, and march to 0).
+        let Some(rect) = args.iter().flatten().map(|a| a.rect).reduce(|u, r| {
+            let (r0, c0) = (u[0].min(r[0]), u[1].min(r[1]));
+            let (r1, c1) = (
+                (u[0] + u[2]).max(r[0] + r[2]),
+                (u[1] + u[3]).max(r[1] + r[3]),
+            );
+            [r0, c0, r1 - r0, c1 - c0]
+        }) else {
             ctx.set_meta(tile, 0, TileRect::EMPTY);
             return Ok(());
         };
+        let a = args
+            .iter()
+            .flatten()
+            .next()
+            .expect("a view with a rectangle");
+        let mut rays = Vec::with_capacity(views.len() * MarchView::FLOATS);
+        for a in &args {
+            rays.extend(a.map_or(MarchView::MISS, |a| a.view()).floats());
+        }
+        let rays_at = ctx.scratch(VIEWS);
+        ctx.upload(
+            rays_at,
+            HostBytes::from_vec(bytemuck::cast_slice(&rays).to_vec()),
+        );
         let rect = TileRect {
-            row0: a.rect[0] as usize,
-            col0: a.rect[1] as usize,
-            rows: a.rect[2] as usize,
-            cols: a.rect[3] as usize,
+            row0: rect[0] as usize,
+            col0: rect[1] as usize,
+            rows: rect[2] as usize,
+            cols: rect[3] as usize,
         };
-        let (_, stored, image_at) = self.scratch(ctx.device(), b, ctx.streaming())?;
-        let image = image_at.is_some();
-        let volume = match (image_at, stored) {
+        let layout = self.scratch(ctx.device(), b, ctx.streaming(), scene.batch)?;
+        let image = layout.image.is_some();
+        let volume = match (layout.image, layout.stored) {
             (Some(k), _) | (None, Some(k)) => ctx.scratch(k),
             (None, None) => ctx.input(0),
         };
@@ -631,17 +687,19 @@ impl Node for RayMarch {
         } else {
             1
         };
+        // The views of a block of columns follow each other (march.cl's view_and_col).
+        let n = views.len();
         let (kernel, global, local) = if lanes {
             (
                 &kernels::MARCH_LANES,
-                [rect.cols.div_ceil(8), rect.rows, 1],
+                [n * rect.cols.div_ceil(8).next_multiple_of(4), rect.rows, 1],
                 Some([4, 8, 1]),
             )
         } else {
             let s = segments;
             (
                 &kernels::MARCH,
-                [rect.cols, rect.rows, s],
+                [n * rect.cols.next_multiple_of(16), rect.rows, s],
                 Some([16, 16 / s, s]),
             )
         };
@@ -652,6 +710,12 @@ impl Node for RayMarch {
             .map(|&d| d.max(0) as u64)
             .product::<u64>()
             >= 1 << 31;
+        let r = [
+            rect.row0 as i32,
+            rect.col0 as i32,
+            rect.rows as i32,
+            rect.cols as i32,
+        ];
         ctx.launch(
             kernel,
             vec![
@@ -670,35 +734,29 @@ impl Node for RayMarch {
                 Arg::I32x4(a.dims),
                 Arg::F32x4(a.lo),
                 Arg::F32x4(a.hi),
-                Arg::F32x4(a.d00),
-                Arg::F32x4(a.a00),
-                Arg::F32x4(a.dcol),
-                Arg::F32x4(a.drow),
-                Arg::F32x4(a.mx),
-                Arg::F32x4(a.my),
-                Arg::F32x4(a.mz),
-                Arg::I32x4(a.rect),
+                Arg::Read(rays_at),
+                Arg::I32(n as i32),
+                Arg::I32x4(r),
                 Arg::F32(a.step_mm),
                 Arg::F32x4(a.centre),
-                Arg::F32x4(a.trange),
                 Arg::I32x4(a.core_lo),
                 Arg::I32x4(a.core_hi),
-                Arg::Read(ctx.scratch(0)),
+                Arg::Read(ctx.scratch(OCC)),
                 Arg::I32x4(a.blocks),
-                Arg::Read(ctx.scratch(1)),
+                Arg::Read(ctx.scratch(QSCALE)),
             ],
             global,
             local,
         );
-        ctx.set_meta(tile, rect.pixels() * 4, rect);
+        ctx.set_meta(tile, rect.pixels() * n * 4, rect);
         // Pixels that cannot be zero, checked once the frame is done (see guard.rs).
         let solid = if ctx.streaming() {
             None
         } else {
-            ctx.meta::<Solid>(ctx.scratch(4))
+            ctx.meta::<Solid>(ctx.scratch(BLOCK_MIN))
         };
         if let Some(solid) = solid {
-            let w = witnesses(part, self.model, self.step_voxels, view, rect, solid);
+            let w = batch_witnesses(part, self.model, self.step_voxels, views, rect, solid);
             let step = if self.model == Model::Exact {
                 0.0
             } else {
@@ -711,10 +769,12 @@ impl Node for RayMarch {
             if picked && !w.is_empty() {
                 let at = |i: usize| {
                     w.get(i).map_or(-1, |w| {
-                        ((w.row - rect.row0) * rect.cols + (w.col - rect.col0)) as i32
+                        (w.view * rect.pixels()
+                            + (w.row - rect.row0) * rect.cols
+                            + (w.col - rect.col0)) as i32
                     })
                 };
-                let (values, host) = (ctx.scratch(5), ctx.host_scratch(2));
+                let (values, host) = (ctx.scratch(WITNESS_VALUES), ctx.host_scratch(2));
                 ctx.launch(
                     &kernels::PICK,
                     vec![],
@@ -734,6 +794,7 @@ impl Node for RayMarch {
                 TileWitnesses {
                     brick: b.index,
                     rect,
+                    views: n,
                     picked: picked && !w.is_empty(),
                     witnesses: w,
                     bound,
@@ -742,6 +803,33 @@ impl Node for RayMarch {
         }
         Ok(())
     }
+}
+
+/// Witnesses for a batch's tile: up to [`WITNESSES_PER_TILE`], one a view from views spread
+/// over the batch (its first, last and those between), so that a launch that skipped some views
+/// is caught as one that did not run.
+fn batch_witnesses(
+    part: &BrickPart,
+    model: Model,
+    step_voxels: f32,
+    views: &[View],
+    rect: TileRect,
+    solid: &Solid,
+) -> Vec<super::guard::Witness> {
+    let n = views.len();
+    if n == 1 {
+        return witnesses(part, model, step_voxels, &views[0], rect, solid, 0);
+    }
+    let mut picks: Vec<usize> = (0..WITNESSES_PER_TILE)
+        .map(|i| i * (n - 1) / (WITNESSES_PER_TILE - 1))
+        .collect();
+    picks.dedup();
+    let mut out = Vec::with_capacity(WITNESSES_PER_TILE);
+    for k in picks {
+        let w = witnesses(part, model, step_voxels, &views[k], rect, solid, k);
+        out.extend(w.into_iter().next());
+    }
+    out
 }
 
 /// Samples the image path reads per occupancy look-up (march.cl's GROUP): 16, or

@@ -28,11 +28,13 @@ pub use march::{Occupancy, RayMarch, Sampler, Storage, march_args, tile_rect};
 use crate::geometry::{Affine, Projection};
 use crate::volume::{Grid, Volume};
 
-/// What a session renders: the volume, and the largest detector its frames will use.
+/// What a session renders: the volume, and the largest detector and batch its frames will use.
 pub struct Scene {
     pub volume: Arc<Volume>,
     /// Detector (rows, cols) that tiles and images are sized for.
     pub detector: [usize; 2],
+    /// The most views one frame renders ([`ViewBatch`]); tiles and images hold that many.
+    pub batch: usize,
 }
 
 /// What changes per frame: the detector and source, and where the volume is in the world.
@@ -61,6 +63,48 @@ impl View {
         let world = grid.world_from_index().then(&self.world_from_volume);
         Some((world, world.inverse()?))
     }
+}
+
+/// Several views rendered in one frame: each brick marches them all in one launch (nearby
+/// poses then share the volume's cache lines), and the frame's output holds their images one
+/// after the other. Every view has the same detector size. A frame's view is a [`View`] or this.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ViewBatch {
+    pub views: Vec<View>,
+}
+
+/// The views a frame renders: its [`View`], or the views of its [`ViewBatch`] (at least one,
+/// all of one detector size, at most the scene's batch).
+pub(crate) fn frame_views<'a>(ctx: &RecordCtx<'a>) -> Result<&'a [View], NodeError> {
+    let views = match ctx.view::<View>() {
+        Ok(v) => std::slice::from_ref(v),
+        Err(_) => ctx
+            .view::<ViewBatch>()
+            .map_err(|_| NodeError::new("the frame's view is not a DRR view or batch"))?
+            .views
+            .as_slice(),
+    };
+    let scene: &Scene = ctx.scene()?;
+    let Some(first) = views.first() else {
+        return Err(NodeError::new("a batch of no views"));
+    };
+    let size = (first.projection.rows, first.projection.cols);
+    if views
+        .iter()
+        .any(|v| (v.projection.rows, v.projection.cols) != size)
+    {
+        return Err(NodeError::new(
+            "the views of a batch must share one detector size",
+        ));
+    }
+    if views.len() > scene.batch {
+        return Err(NodeError::new(format!(
+            "a batch of {} views; the session holds {} per frame",
+            views.len(),
+            scene.batch
+        )));
+    }
+    Ok(views)
 }
 
 /// The part of the detector a tile covers.
@@ -151,6 +195,16 @@ pub enum DrrNode {
 }
 
 impl DrrNode {
+    /// Whether this node renders a [`ViewBatch`] in one frame. Filters that look at an image or
+    /// tile as a whole (blurs, windows set by the image's own range) take one view a frame.
+    pub fn batches(&self) -> bool {
+        match self {
+            DrrNode::PostFilter(f) => f.batches(),
+            DrrNode::GlobalFilter(f) => f.batches(),
+            _ => true,
+        }
+    }
+
     fn inner(&self) -> &dyn Node {
         match self {
             DrrNode::Decompose(n) => n,

@@ -338,11 +338,13 @@ fn a_failing_march_names_its_instance_and_device_and_is_not_planned_around() {
         let e = r.render(&view()).err().unwrap();
         if !late {
             // The march failed to enqueue, and its successor on cpu1 (the download of its tile)
-            // was cancelled: nothing ran there. cpu0's march did.
-            assert_eq!(
-                exec.backend().clock_ns(1),
-                clocks[1],
-                "a successor of the failed march ran"
+            // was cancelled: only its predecessor ran there, the upload of the frame's rays
+            // (128 bytes: a few simulated ns, where the tile's download takes hundreds). cpu0's
+            // march did.
+            let ran_ns = exec.backend().clock_ns(1) - clocks[1];
+            assert!(
+                ran_ns <= 16,
+                "a successor of the failed march ran: cpu1 busy {ran_ns} ns"
             );
             assert!(exec.backend().clock_ns(0) > clocks[0]);
         }
@@ -488,7 +490,18 @@ fn zero_tiles_the_view_cannot_see_into_are_not_errors() {
     let part = r.plan().parts[1].info.downcast_ref::<BrickPart>().unwrap();
     let solid = solid_of(&v, part, Storage::F32).expect("the cube is solid");
     let rect = tile_rect(&part.grid, &part.brick, Model::Trilinear, &View::new(band)).unwrap();
-    assert!(witnesses(part, Model::Trilinear, 0.7, &View::new(band), rect, &solid).is_empty());
+    assert!(
+        witnesses(
+            part,
+            Model::Trilinear,
+            0.7,
+            &View::new(band),
+            rect,
+            &solid,
+            0
+        )
+        .is_empty()
+    );
 
     let exec = devices(&[1 << 30, 1 << 30]);
     exec.backend().inject(Fault::KernelSkips {
@@ -596,7 +609,7 @@ proptest! {
         let solid = solid_of(&v, part, storage);
         let rect = tile_rect(&part.grid, &part.brick, model, &view);
         if let (Some(solid), Some(rect)) = (solid, rect) {
-            let w = witnesses(part, model, step, &view, rect, &solid);
+            let w = witnesses(part, model, step, &view, rect, &solid, 0);
             for w in &w {
                 prop_assert!(img.at(w.row, w.col) > 0.0, "{w:?} is zero");
             }

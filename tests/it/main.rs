@@ -12,6 +12,7 @@ mod common;
 mod analytic;
 mod bad_input;
 mod balancing;
+mod batch;
 mod bench_cmd;
 mod cli;
 mod cluster;

@@ -21,6 +21,7 @@ pub fn validate(path: &std::path::Path) -> Result<(), DrrError> {
     let scene = drr::vocab::Scene {
         volume: Arc::new(phantom::thorax([64, 64, 40])),
         detector: [512, 512],
+        batch: 1,
     };
     let plan = drr::engine::Plan::build(&graph, &devices, &vec![1.0; devices.len()], &scene)?;
     println!("{plan}");

@@ -135,6 +135,7 @@ fn plan_inputs() -> (
     let scene = SCENE.get_or_init(|| drr::vocab::Scene {
         volume: Arc::new(drr::phantom::thorax([12, 10, 8])),
         detector: [16, 16],
+        batch: 1,
     });
     (devices, scene)
 }
