@@ -60,14 +60,22 @@ pub enum ScheduleError {
     },
 }
 
+/// Uploads of at most this many bytes are a kernel's parameters (a frame's rays): they ride the
+/// compute queue, in order before the launch that reads them, so that neither waits on the
+/// other queue (nor on a download queued there before them).
+pub const PARAM_UPLOAD_BYTES: usize = 16 << 10;
+
 /// The queue a command runs on: host commands on the host; transfers between host and device
-/// on the device's transfer queue; kernels and device-side copies on the compute queue its
-/// instance was given.
+/// on the device's transfer queue, but for small uploads (see [`PARAM_UPLOAD_BYTES`]); kernels
+/// and device-side copies on the compute queue its instance was given.
 pub fn queue_of(cmd: &Command, home: &dyn Fn(ResourceId) -> Placement) -> Queue {
     match cmd.placement {
         Placement::Host => Queue::Host,
         Placement::Device(d) => {
             let lane = match &cmd.op {
+                Op::Upload { data, .. } if data.len() <= PARAM_UPLOAD_BYTES => {
+                    Lane::Compute(cmd.lane)
+                }
                 Op::Upload { .. } => Lane::Transfer,
                 Op::Copy { src, dst, .. }
                     if home(*src) == Placement::Host || home(*dst) == Placement::Host =>

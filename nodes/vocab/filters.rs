@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 
 use super::{
     BRICK_IN, BRICK_OUT, IMAGE_IN, IMAGE_OUT, ImageKind, ImageMeta, On, TILE_IN, TILE_OUT,
-    TileRect, finite, frame_views, linear_global, problem,
+    TileRect, finite, frame_view_count, frame_views, linear_global, problem,
 };
 use crate::brick::BrickPart;
 use crate::kernels::{self, smooth};
@@ -863,7 +863,7 @@ impl Node for GlobalFilter {
             .meta::<ImageMeta>(src)
             .ok_or_else(|| NodeError::new("image without a shape"))?;
         // A batch's images lie one after the other.
-        let views = frame_views(ctx)?.len();
+        let views = frame_view_count(ctx);
         if views > 1 && !self.batches() {
             return Err(NodeError::new(
                 "Gaussian2D, Window16Auto and Normalise take one view a frame, not a batch",

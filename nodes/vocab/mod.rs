@@ -73,6 +73,12 @@ pub struct ViewBatch {
     pub views: Vec<View>,
 }
 
+/// How many images a frame's buffers hold: a [`ViewBatch`]'s views, else 1 (a [`View`], or
+/// the view of a session that only finishes images, as a cluster's rank 0 does).
+pub(crate) fn frame_view_count(ctx: &RecordCtx<'_>) -> usize {
+    ctx.view::<ViewBatch>().map_or(1, |b| b.views.len())
+}
+
 /// The views a frame renders: its [`View`], or the views of its [`ViewBatch`] (at least one,
 /// all of one detector size, at most the scene's batch).
 pub(crate) fn frame_views<'a>(ctx: &RecordCtx<'a>) -> Result<&'a [View], NodeError> {

@@ -355,13 +355,14 @@ fn profile_shares_sum_to_one_per_device() {
         );
         assert!(d.busy_ns <= d.work_ns);
     }
-    // Parts are grouped: one march row per device, one march per frame; gpu0's tile is added
-    // on gpu0, so its march also picks its witness pixels and reads them back (guard.rs).
+    // Parts are grouped: one march row per device, each frame's rays uploaded and one march;
+    // gpu0's tile is added on gpu0, so its march also picks its witness pixels and reads them
+    // back (guard.rs).
     let march: Vec<_> = p.rows.iter().filter(|r| r.node == "march").collect();
     assert_eq!(march.len(), 2, "{p}");
     let commands = |d: &str| march.iter().find(|r| r.device == d).map(|r| r.commands);
-    assert_eq!(commands("cpu1"), Some(3), "{p}");
-    assert_eq!(commands("gpu0"), Some(3 * 3), "{p}");
+    assert_eq!(commands("cpu1"), Some(3 * 2), "{p}");
+    assert_eq!(commands("gpu0"), Some(3 * 4), "{p}");
     assert!(p.critical_path_ns > 0.0);
     assert!(p.critical_path.last().is_some_and(|l| l == "film"), "{p}");
     let table = p.to_string();
