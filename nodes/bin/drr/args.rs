@@ -79,7 +79,7 @@ pub struct BenchArgs {
     /// Small scenes and the smallest size only: a first look in a minute.
     #[arg(long)]
     pub quick: bool,
-    /// Sections to run (default all): throughput, accuracy, loop, peer.
+    /// Sections to run (default all): throughput, accuracy, loop, peer, registration.
     #[arg(long, value_delimiter = ',')]
     pub only: Vec<BenchSection>,
     /// Views in the sweep, evenly over 360 degrees.
@@ -101,6 +101,17 @@ pub struct BenchArgs {
     /// Poses in the embedded loop.
     #[arg(long, default_value_t = 1000, value_parser = parse_count)]
     pub poses: usize,
+    /// Registration section: detector sizes, `N` (N x N) or `ROWSxCOLS`, comma separated
+    /// [default: 128,200,256,512; --quick: 128,200].
+    #[arg(long, value_parser = parse_detectors)]
+    pub detector: Option<Detectors>,
+    /// Registration section: the CT-like volume's grid "XxYxZ" [default: 512x512x133;
+    /// --quick: 128x128x34].
+    #[arg(long, value_name = "XxYxZ", value_parser = parse_ct_size)]
+    pub ct_size: Option<[usize; 3]>,
+    /// Registration section: views a batch frame marches in one launch per brick.
+    #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u64).range(1..=1024))]
+    pub batch: u64,
     /// A device set slower than this (seconds) for the sweep renders fewer views.
     #[arg(long, default_value_t = 60.0, value_parser = parse_seconds)]
     pub max_config_seconds: f64,
@@ -128,6 +139,21 @@ fn parse_sizes(s: &str) -> Result<Sizes, String> {
     crate::bench::options::parse_sizes(s).map(Sizes)
 }
 
+/// A parsed `--detector` list.
+#[derive(Clone, Debug)]
+pub struct Detectors(pub Vec<[usize; 2]>);
+
+fn parse_detectors(s: &str) -> Result<Detectors, String> {
+    crate::bench::options::parse_detectors(s).map(Detectors)
+}
+
+fn parse_ct_size(s: &str) -> Result<[usize; 3], String> {
+    match crate::bench::options::parse_sizes(s)?[..] {
+        [one] => Ok(one),
+        _ => Err(format!("\"{s}\": one size")),
+    }
+}
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum CompositeOn {
     Auto,
@@ -140,6 +166,7 @@ pub enum BenchSection {
     Accuracy,
     Loop,
     Peer,
+    Registration,
 }
 
 fn parse_step(s: &str) -> Result<f32, String> {

@@ -102,6 +102,7 @@ fn render_with<B: Backend>(
     };
     let setup = drr::Setup {
         max_detector,
+        max_batch: sweep_batch(&job.views),
         progress: Some(&upload),
         devices: chosen.as_deref(),
         ..drr::Setup::default()
@@ -122,11 +123,12 @@ fn render_with<B: Backend>(
     let (_, warm_up) = renderer.render_view_frame(&view(&job.views[0]))?;
     let mut images = Vec::with_capacity(job.views.len());
     let mut frames = Vec::with_capacity(job.views.len());
-    // Several views: two frames in flight, the next marching while the last is finished.
+    // Several views: batches marched in one launch per brick, two frames in flight, the next
+    // marching while the last is finished.
     let views: Vec<drr::vocab::View> = job.views.iter().map(view).collect();
     let batch = std::time::Instant::now();
-    renderer.render_views(&views, |_, image, frame| {
-        images.push(image);
+    renderer.render_batches(&views, |_, batch, frame| {
+        images.extend(batch);
         frames.push(frame);
         Ok(())
     })?;
@@ -177,7 +179,7 @@ fn render_with<B: Backend>(
                 "{} bricks {:.0}%, march {:.2} ms/frame ({:.0}% of render time)",
                 d.label(),
                 100.0 * w / total_w,
-                t as f64 / 1e6 / frames.len() as f64,
+                t as f64 / 1e6 / images.len() as f64,
                 100.0 * t as f64 / total_t.max(1) as f64
             )
         })
@@ -193,7 +195,7 @@ fn render_with<B: Backend>(
         output::batch_path(&args.output, 0).display().to_string() + ", ..."
     };
     println!(
-        "drr: {} view{} of {}x{} from the {} on {}{}, {} bricks, frame {:.1} ms{}{} (setup {:.0} ms) -> {out} ({what})",
+        "drr: {} view{} of {}x{} from the {} on {}{}, {} bricks, frame {:.1} ms{}{}{} (setup {:.0} ms) -> {out} ({what})",
         images.len(),
         if images.len() == 1 { "" } else { "s" },
         images[0].rows,
@@ -208,7 +210,12 @@ fn render_with<B: Backend>(
         renderer.plan().parts.len(),
         ms[ms.len() / 2],
         if ms.len() > 1 { " median" } else { "" },
-        if ms.len() > 1 {
+        if frames.len() < images.len() {
+            format!(" (batches of up to {} views)", renderer.max_batch())
+        } else {
+            String::new()
+        },
+        if images.len() > 1 {
             format!(", {:.1} views/s", images.len() as f64 / batch_s)
         } else {
             String::new()
@@ -216,6 +223,17 @@ fn render_with<B: Backend>(
         renderer.session().setup_wall_ns as f64 / 1e6,
     );
     Ok(())
+}
+
+/// Views a sweep's frame marches in one launch per brick: all of one detector size, at most
+/// 16, and at most 64 MiB of tile a brick (a batch's tiles and image hold every view's).
+fn sweep_batch(views: &[drr::Projection]) -> usize {
+    let size = |p: &drr::Projection| (p.rows, p.cols);
+    if views.windows(2).any(|w| size(&w[0]) != size(&w[1])) {
+        return 1;
+    }
+    let bytes = views.first().map_or(1, |p| p.rows * p.cols * 4).max(1);
+    ((64 << 20) / bytes).clamp(1, 16).min(views.len().max(1))
 }
 
 /// What `--trace` wrote, and `--profile`.

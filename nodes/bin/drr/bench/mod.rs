@@ -6,7 +6,9 @@
 //!    (exact voxel paths on the phantom, analytic line integrals of ellipsoids; `accuracy.rs`);
 //! 3. a registration-style loop through the library: poses change, bricks stay resident
 //!    (`poses.rs`);
-//! 4. `plastimatch drr` on the same volume and geometry, in the same run (`peer.rs`).
+//! 4. `plastimatch drr` on the same volume and geometry, in the same run (`peer.rs`);
+//! 5. registration sizes: small detectors on a CT-like volume, one view at a time, the fixed
+//!    cost per frame, and batches of views marched in one launch per brick (`registration.rs`).
 //!
 //! Under mpirun (`cluster.rs`) section 1 spans every rank's devices; the others are skipped.
 //!
@@ -21,6 +23,7 @@ mod peer;
 mod pipeline;
 mod poses;
 mod print;
+mod registration;
 pub mod report;
 mod samples;
 mod throughput;
@@ -88,6 +91,25 @@ fn options(args: &BenchArgs) -> BenchOptions {
         accuracy: wants(BenchSection::Accuracy),
         embedded: wants(BenchSection::Loop),
         peer: wants(BenchSection::Peer),
+        registration: wants(BenchSection::Registration),
+        detectors: args.detector.clone().map(|d| d.0).unwrap_or_else(|| {
+            if args.quick {
+                vec![[128, 128], [200, 200]]
+            } else {
+                default.detectors.clone()
+            }
+        }),
+        ct_size: args.ct_size.unwrap_or(if args.quick {
+            [128, 128, 34]
+        } else {
+            default.ct_size
+        }),
+        registration_views: if args.quick {
+            32
+        } else {
+            default.registration_views
+        },
+        batch: args.batch as usize,
         quick: args.quick,
         step_voxels: args.step,
         poses: args.poses,
@@ -135,6 +157,9 @@ pub fn run<B: Backend>(
     }
     if opts.peer {
         peer::peer(exec, devices, opts, &mut report, out)?;
+    }
+    if opts.registration {
+        report.registration = registration::registration(exec, devices, opts, out)?;
     }
     Ok(report)
 }

@@ -27,6 +27,13 @@ pub struct BenchOptions {
     pub accuracy: bool,
     pub embedded: bool,
     pub peer: bool,
+    /// Section 5, registration sizes (registration.rs).
+    pub registration: bool,
+    /// Its detectors, CT-like volume, poses and views per batch frame.
+    pub detectors: Vec<[usize; 2]>,
+    pub ct_size: [usize; 3],
+    pub registration_views: usize,
+    pub batch: usize,
     /// Smaller scenes everywhere (a first look in seconds rather than minutes).
     pub quick: bool,
     /// The throughput pipeline's march.
@@ -54,6 +61,11 @@ impl Default for BenchOptions {
             accuracy: true,
             embedded: true,
             peer: true,
+            registration: true,
+            detectors: vec![[128, 128], [200, 200], [256, 256], [512, 512]],
+            ct_size: [512, 512, 133],
+            registration_views: 256,
+            batch: 16,
             quick: false,
             model: Model::Trilinear,
             step_voxels: 1.0,
@@ -117,5 +129,33 @@ impl Default for Layout {
             bricks_per_device: 1,
             composite: On::Auto,
         }
+    }
+}
+
+/// Parses detector sizes: `128,200x150,512` (N is N x N; rows x columns).
+pub fn parse_detectors(s: &str) -> Result<Vec<[usize; 2]>, String> {
+    let mut out = Vec::new();
+    for part in s.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+        let dims: Vec<usize> = part
+            .split('x')
+            .map(|v| {
+                v.parse::<usize>()
+                    .map_err(|_| format!("\"{part}\": expected N or ROWSxCOLS pixels"))
+            })
+            .collect::<Result<_, _>>()?;
+        let d = match dims[..] {
+            [n] => [n, n],
+            [r, c] => [r, c],
+            _ => return Err(format!("\"{part}\": expected N or ROWSxCOLS pixels")),
+        };
+        if d.iter().any(|&n| n == 0 || n > 16384) {
+            return Err(format!("\"{part}\": 1 to 16384 pixels a side"));
+        }
+        out.push(d);
+    }
+    if out.is_empty() {
+        Err(format!("\"{s}\" names no detector size"))
+    } else {
+        Ok(out)
     }
 }

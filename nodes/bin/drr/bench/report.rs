@@ -160,6 +160,7 @@ pub struct BenchReport {
     pub embedded: Option<LoopReport>,
     pub peer: Vec<PeerRow>,
     pub peer_skipped: Option<String>,
+    pub registration: Vec<super::registration::RegistrationRow>,
     /// Sections asked for but not run, and why (under mpirun).
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub not_run: Vec<String>,
