@@ -6,38 +6,19 @@ use std::sync::Arc;
 use drr_engine::backend::opencl::OpenClBackend;
 use drr_engine::backend::sim::{SimBackend, SimDevice};
 use drr_engine::{
-    Backend, BackendError, DeviceId, DeviceInfo, Executor, Frame, Graph, GraphError, Placement,
-    Plan, PlanError, RunError, Session, SharedSplit,
+    Backend, BackendError, DeviceId, DeviceInfo, Executor, Frame, Graph, Placement, Plan, RunError,
+    Session, SharedSplit,
 };
 
 use crate::calibration::DeviceSpeed;
-use crate::geometry::{ConeBeam, Pose, Projection};
-use crate::vocab::{DrrNode, ImageKind, ImageMeta, Policy, Scene, View, ViewBatch};
-use crate::volume::{Volume, VolumeError};
+use crate::geometry::{ConeBeam, GeometryError, Pose, Projection};
+use crate::vocab::{DrrNode, ImageKind, ImageMeta, Policy, Subject, View, ViewBatch};
+use crate::volume::Volume;
+
+mod error;
+pub use error::{DrrError, Report, SetupError};
 
 pub type DrrGraph = Graph<DrrNode>;
-
-#[derive(Debug, thiserror::Error)]
-pub enum DrrError {
-    #[error(transparent)]
-    Graph(#[from] GraphError),
-    #[error(transparent)]
-    Plan(#[from] PlanError),
-    #[error(transparent)]
-    Run(Box<RunError>),
-    #[error(transparent)]
-    Volume(#[from] VolumeError),
-    #[error("{0}")]
-    Devices(String),
-    #[error("{0}")]
-    Invalid(String),
-    #[error("{path}: {message}")]
-    Io { path: String, message: String },
-    /// Every device ran out of memory or was lost: what happened on each, with the bytes the
-    /// plans needed.
-    #[error("no device left to render on: {}", .0.join("; "))]
-    NoDeviceLeft(Vec<String>),
-}
 
 /// Something the renderer worked around; apps can show it ([`Renderer::warnings`]).
 #[derive(Clone, Debug, PartialEq)]
@@ -246,9 +227,34 @@ impl Recovery<'_> {
     }
 }
 
-impl From<RunError> for DrrError {
-    fn from(e: RunError) -> Self {
-        DrrError::Run(Box::new(e))
+/// One word of a device list: `gpu`, `cpu` or `accelerator` (a type, any case), a number (an
+/// index), anything else a part of a name.
+pub fn device_selector(word: &str) -> drr_engine::DeviceSelector {
+    use drr_engine::{DeviceKind, DeviceSelector};
+    let word = word.trim();
+    match word.to_ascii_lowercase().as_str() {
+        "gpu" => DeviceSelector::Kind(DeviceKind::Gpu),
+        "cpu" => DeviceSelector::Kind(DeviceKind::Cpu),
+        "accelerator" => DeviceSelector::Kind(DeviceKind::Accelerator),
+        other => other.parse::<usize>().map_or(
+            DeviceSelector::Name(word.to_string()),
+            DeviceSelector::Index,
+        ),
+    }
+}
+
+/// A comma-separated device list (`"0,2"`, `"gpu,cpu"`), as `drr render --devices` takes it.
+pub fn parse_device_list(s: &str) -> Result<Vec<drr_engine::DeviceSelector>, String> {
+    let v: Vec<_> = s
+        .split(',')
+        .map(str::trim)
+        .filter(|p| !p.is_empty())
+        .map(device_selector)
+        .collect();
+    if v.is_empty() {
+        Err(format!("\"{s}\" names no device"))
+    } else {
+        Ok(v)
     }
 }
 
@@ -268,10 +274,11 @@ pub fn select_devices(
                 .iter()
                 .map(|d| format!("{} ({})", d.label(), d.name))
                 .collect();
-            return Err(DrrError::Invalid(format!(
-                "no device matches {s:?}; devices: {}",
-                have.join(", ")
-            )));
+            return Err(SetupError::NoDevice {
+                selector: format!("{s:?}"),
+                devices: have,
+            }
+            .into());
         }
         for d in found {
             keep[all.iter().position(|x| x.id == d.id).expect("listed")] = true;
@@ -294,8 +301,8 @@ pub fn open_opencl(
         .map(Executor::new)
         .map_err(|e| match e {
             // A mistyped DRR_FAULT is bad input, not a missing OpenCL runtime.
-            OpenError::Fault(message) => DrrError::Invalid(message),
-            OpenError::Backend(e) => DrrError::Devices(e.to_string()),
+            OpenError::Fault(message) => DrrError::FaultSpec(message),
+            OpenError::Backend(e) => DrrError::Devices(e),
         })
 }
 
@@ -516,9 +523,11 @@ impl<B: Backend> Renderer<B> {
     ) -> Result<Self, DrrError> {
         let max_detector = setup.max_detector;
         if max_detector.contains(&0) {
-            return Err(DrrError::Invalid(format!(
-                "detector {max_detector:?} has no pixels"
-            )));
+            return Err(SetupError::NoPixels {
+                rows: max_detector[0],
+                cols: max_detector[1],
+            }
+            .into());
         }
         let devices: Vec<DeviceInfo> = match setup.devices {
             Some(d) => d.to_vec(),
@@ -532,11 +541,11 @@ impl<B: Backend> Renderer<B> {
             (Some(share), _) => share.local_weights(&devices),
             (None, Some(w)) if w.len() == devices.len() => w,
             (None, Some(w)) => {
-                return Err(DrrError::Invalid(format!(
-                    "{} weights for {} devices",
-                    w.len(),
-                    devices.len()
-                )));
+                return Err(SetupError::Weights {
+                    weights: w.len(),
+                    devices: devices.len(),
+                }
+                .into());
             }
             (None, None) => {
                 let balances = decompose
@@ -556,10 +565,10 @@ impl<B: Backend> Renderer<B> {
             Balancer::of_graph(&graph)
         };
         if setup.max_batch == 0 {
-            return Err(DrrError::Invalid("a batch of 0 views per frame".into()));
+            return Err(SetupError::NoBatch.into());
         }
         let batches = graph.nodes().all(|(_, n)| n.node.batches());
-        let scene: Arc<drr_engine::plan::Scene> = Arc::new(Scene {
+        let subject = Arc::new(Subject {
             volume,
             detector: max_detector,
             batch: if batches { setup.max_batch } else { 1 },
@@ -574,7 +583,7 @@ impl<B: Backend> Renderer<B> {
                     graph,
                     &devices,
                     &weights,
-                    scene,
+                    subject,
                     setup.progress,
                     Some(sh),
                 )?;
@@ -588,7 +597,7 @@ impl<B: Backend> Renderer<B> {
                     warnings: &mut warnings,
                     cut: None,
                 };
-                Renderer::<B>::open_session(exec, graph, scene, setup.progress, recovery)?
+                Renderer::<B>::open_session(exec, graph, subject, setup.progress, recovery)?
             }
         };
         Ok(Renderer {
@@ -608,17 +617,17 @@ impl<B: Backend> Renderer<B> {
         graph: Arc<DrrGraph>,
         devices: &[DeviceInfo],
         weights: &[f64],
-        scene: Arc<drr_engine::plan::Scene>,
+        subject: Arc<Subject>,
         progress: Option<&dyn Fn(usize, usize)>,
         share: Option<&SharedSplit>,
     ) -> Result<Session<B, DrrNode>, DrrError> {
-        let plan = Plan::build_shared(&graph, devices, weights, &*scene, share)?;
+        let plan = Plan::build_shared(&graph, devices, weights, &*subject, share)?;
         let none = |_: usize, _: usize| {};
         Ok(Session::with_progress(
             exec,
             graph,
             plan,
-            scene,
+            subject,
             progress.unwrap_or(&none),
         )?)
     }
@@ -631,7 +640,7 @@ impl<B: Backend> Renderer<B> {
     fn open_session(
         exec: &Executor<B>,
         graph: Arc<DrrGraph>,
-        scene: Arc<drr_engine::plan::Scene>,
+        subject: Arc<Subject>,
         progress: Option<&dyn Fn(usize, usize)>,
         mut r: Recovery<'_>,
     ) -> Result<(Session<B, DrrNode>, Vec<f64>), DrrError> {
@@ -641,7 +650,7 @@ impl<B: Backend> Renderer<B> {
             if r.devices.is_empty() {
                 break;
             }
-            let plan = match Plan::build(&graph, &r.devices, &r.weights, &*scene) {
+            let plan = match Plan::build(&graph, &r.devices, &r.weights, &*subject) {
                 Ok(p) => p,
                 Err(e) => match r.cut.take() {
                     Some((d, why)) => {
@@ -680,7 +689,7 @@ impl<B: Backend> Renderer<B> {
                 exec,
                 graph.clone(),
                 plan,
-                scene.clone(),
+                subject.clone(),
                 progress.unwrap_or(&none),
             ) {
                 Ok(session) => return Ok((session, r.weights)),
@@ -719,7 +728,7 @@ impl<B: Backend> Renderer<B> {
     /// Runs a frame (of a [`View`] or a [`ViewBatch`]); when a device is lost (or runs out of
     /// memory) in it, re-plans the bricks without it (or with less of it), uploads them again
     /// and renders the frame again.
-    fn render_recovering(&mut self, view: &drr_engine::plan::Scene) -> Result<Frame, DrrError> {
+    fn render_recovering(&mut self, view: &ViewBatch) -> Result<Frame, DrrError> {
         let mut failures = Vec::new();
         loop {
             let e = match self.session.render(view) {
@@ -742,13 +751,13 @@ impl<B: Backend> Renderer<B> {
                 cut: None,
             };
             r.absorb(fault, &needed, None);
-            let (exec, graph, scene) = (
+            let (exec, graph, subject) = (
                 self.session.executor().clone(),
                 self.session.graph_arc(),
-                self.session.scene_arc(),
+                self.session.subject_arc(),
             );
             failures = r.failures.clone();
-            let (session, weights) = Renderer::<B>::open_session(&exec, graph, scene, None, r)?;
+            let (session, weights) = Renderer::<B>::open_session(&exec, graph, subject, None, r)?;
             self.session = session;
             self.weights = weights;
         }
@@ -768,28 +777,33 @@ impl<B: Backend> Renderer<B> {
     /// do the same): plans the bricks again and uploads this process's.
     pub fn reshare(&mut self, weights: Vec<f64>) -> Result<(), DrrError> {
         let Some(share) = &self.share else {
-            return Err(DrrError::Invalid(
-                "reshare: the bricks are not shared".into(),
-            ));
+            return Err(SetupError::NotShared.into());
         };
         if weights.len() != share.devices.len() {
-            return Err(DrrError::Invalid(format!(
-                "{} weights for {} devices",
-                weights.len(),
-                share.devices.len()
-            )));
+            return Err(SetupError::Weights {
+                weights: weights.len(),
+                devices: share.devices.len(),
+            }
+            .into());
         }
         let share = SharedSplit {
             weights,
             ..share.clone()
         };
         let devices = self.session.plan().devices.clone();
-        let scene = self.session.scene_arc();
+        let subject = self.session.subject_arc();
         let exec = self.session.executor().clone();
         let graph = self.session.graph_arc();
         let local = share.local_weights(&devices);
-        self.session =
-            Renderer::<B>::new_session(&exec, graph, &devices, &local, scene, None, Some(&share))?;
+        self.session = Renderer::<B>::new_session(
+            &exec,
+            graph,
+            &devices,
+            &local,
+            subject,
+            None,
+            Some(&share),
+        )?;
         self.weights = local;
         self.share = Some(share);
         Ok(())
@@ -808,16 +822,9 @@ impl<B: Backend> Renderer<B> {
         &self.session
     }
 
-    fn scene(&self) -> &Scene {
-        self.session
-            .scene()
-            .downcast_ref()
-            .expect("a DRR session's scene")
-    }
-
     /// The volume this renderer's bricks hold.
     pub fn volume(&self) -> &Arc<Volume> {
-        &self.scene().volume
+        &self.session.subject().volume
     }
 
     /// Renders one view and returns the image with every command's record.
@@ -843,7 +850,7 @@ impl<B: Backend> Renderer<B> {
     /// bytes are the image's: the frame's `output` is empty).
     pub fn render_view_frame(&mut self, view: &View) -> Result<(Image, Frame), DrrError> {
         self.check_view(view)?;
-        let mut frame = self.render_recovering(view)?;
+        let mut frame = self.render_recovering(&ViewBatch::from(*view))?;
         self.trace.push(&frame);
         if let Some(w) = self.observe(&frame) {
             // Re-split: plan the new bricks and upload them; this frame's image stands.
@@ -879,7 +886,7 @@ impl<B: Backend> Renderer<B> {
 
     /// The most views one frame renders (see [`Setup::max_batch`]).
     pub fn max_batch(&self) -> usize {
-        self.scene().batch
+        self.session.subject().batch
     }
 
     /// Renders `views` (of one detector size) in one frame when they fit
@@ -901,18 +908,16 @@ impl<B: Backend> Renderer<B> {
     pub fn render_batch_frame(&mut self, views: &[View]) -> Result<(Vec<Image>, Frame), DrrError> {
         self.check_batch(views)?;
         if views.len() > self.max_batch() {
-            return Err(DrrError::Invalid(format!(
+            return Err(SetupError::Batch(format!(
                 "a batch of {} views; this renderer takes at most {} a frame (Setup::max_batch)",
                 views.len(),
                 self.max_batch()
-            )));
+            ))
+            .into());
         }
-        let mut frame = match views {
-            [one] => self.render_recovering(one)?,
-            _ => self.render_recovering(&ViewBatch {
-                views: views.to_vec(),
-            })?,
-        };
+        let mut frame = self.render_recovering(&ViewBatch {
+            views: views.to_vec(),
+        })?;
         self.trace.push(&frame);
         if let Some(w) = self.observe(&frame) {
             self.resplit(w)?;
@@ -945,21 +950,19 @@ impl<B: Backend> Renderer<B> {
         }
         let sizes = |v: &View| (v.projection.rows, v.projection.cols);
         if views.windows(2).any(|w| sizes(&w[0]) != sizes(&w[1])) {
-            return Err(DrrError::Invalid(
+            return Err(SetupError::Batch(
                 "the views of a batch must share one detector size".into(),
-            ));
+            )
+            .into());
         }
         Ok(())
     }
 
-    /// Submits a frame of `views` (one: the view itself; more: a batch).
+    /// Submits a frame of `views`.
     fn submit_views(session: &mut Session<B, DrrNode>, views: &[View]) -> Result<(), RunError> {
-        match views {
-            [one] => session.submit(one),
-            _ => session.submit(&ViewBatch {
-                views: views.to_vec(),
-            }),
-        }
+        session.submit(&ViewBatch {
+            views: views.to_vec(),
+        })
     }
 
     /// Renders `batches` in order, a frame each, two in flight, and hands each one's images to
@@ -1016,11 +1019,9 @@ impl<B: Backend> Renderer<B> {
     }
 
     fn check_view(&self, view: &View) -> Result<(), DrrError> {
-        view.projection
-            .validate()
-            .map_err(|e| DrrError::Invalid(e.to_string()))?;
+        view.projection.validate()?;
         if view.index_transforms(self.volume()).is_none() {
-            return Err(DrrError::Invalid("the volume pose is singular".into()));
+            return Err(GeometryError::SingularPose.into());
         }
         Ok(())
     }
@@ -1037,7 +1038,7 @@ impl<B: Backend> Renderer<B> {
     /// Plans bricks sized by `weights` and uploads them.
     fn resplit(&mut self, weights: Vec<f64>) -> Result<(), DrrError> {
         let devices = self.session.plan().devices.clone();
-        let scene = self.session.scene_arc();
+        let subject = self.session.subject_arc();
         let exec = self.session.executor().clone();
         let graph = self.session.graph_arc();
         let r = Recovery {
@@ -1047,7 +1048,7 @@ impl<B: Backend> Renderer<B> {
             warnings: &mut self.warnings,
             cut: None,
         };
-        (self.session, self.weights) = Renderer::<B>::open_session(&exec, graph, scene, None, r)?;
+        (self.session, self.weights) = Renderer::<B>::open_session(&exec, graph, subject, None, r)?;
         Ok(())
     }
 
@@ -1066,22 +1067,17 @@ impl<B: Backend> Renderer<B> {
             .as_ref()
             .and_then(|m| m.downcast_ref::<ImageMeta>())
             .copied()
-            .ok_or_else(|| DrrError::Invalid("the graph's output carries no image shape".into()))?;
+            .ok_or(DrrError::NoImage)?;
         let n = meta.rows * meta.cols;
         let all: &[f32] = bytemuck::cast_slice(&frame.output.bytes()[..n * views * 4]);
         if let Some(i) = crate::vocab::guard::first_failing(all, f32::is_finite) {
-            let (v, p) = (i / n.max(1), i % n.max(1));
-            let which = if views > 1 {
-                format!(" of view {v} of the batch")
-            } else {
-                String::new()
-            };
-            return Err(DrrError::Invalid(format!(
-                "pixel ({}, {}){which} is {} (not finite)",
-                p / meta.cols,
-                p % meta.cols,
-                all[i]
-            )));
+            // A batch's images lie one after the other: the pixel of its view's image.
+            let p = i % n.max(1);
+            return Err(DrrError::NonFinitePixel {
+                row: p / meta.cols,
+                col: p % meta.cols,
+                value: all[i],
+            });
         }
         let images = all
             .chunks_exact(n)

@@ -7,7 +7,9 @@ use drr_engine::{
 };
 use serde::{Deserialize, Serialize};
 
-use super::{IMAGE_OUT, ImageKind, ImageMeta, On, TILES_IN, TileRect, frame_views, linear_global};
+use super::{
+    Drr, IMAGE_OUT, ImageKind, ImageMeta, On, TILES_IN, TileRect, frame_views, linear_global,
+};
 use crate::kernels;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -28,6 +30,8 @@ impl Default for Composite {
 }
 
 impl Node for Composite {
+    type V = Drr;
+
     fn kind(&self) -> &'static str {
         "Composite"
     }
@@ -40,15 +44,17 @@ impl Node for Composite {
     fn placement(&self) -> PlacementRequest {
         self.on.request()
     }
-    fn describe(&self, ctx: &DescribeCtx<'_>) -> Result<Describe, NodeError> {
-        let scene: &super::Scene = ctx.scene()?;
-        let [rows, cols] = scene.detector;
+    fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe, NodeError> {
+        let [rows, cols] = ctx.subject.detector;
         Ok(Describe {
-            outputs: vec![(MemDesc::buffer_f32(rows * cols * scene.batch), Stage::Frame)],
+            outputs: vec![(
+                MemDesc::buffer_f32(rows * cols * ctx.subject.batch),
+                Stage::Frame,
+            )],
             ..Describe::default()
         })
     }
-    fn record_frame(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+    fn record_frame(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
         let views = frame_views(ctx)?;
         let p = &views[0].projection;
         let (rows, cols) = (p.rows, p.cols);

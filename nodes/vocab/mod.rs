@@ -9,6 +9,8 @@ mod decompose;
 mod filters;
 pub mod guard;
 mod march;
+mod occupancy;
+mod storage;
 
 use std::sync::Arc;
 
@@ -16,20 +18,33 @@ use drr_engine::node::{DeviceSelector, PlacementRequest, Split};
 use drr_engine::record::AfterSetupCtx;
 use drr_engine::{
     Describe, DescribeCtx, DeviceKind, Node, NodeError, ParamProblem, Port, PortKind, RecordCtx,
-    SplitCtx, port,
+    SplitCtx, Vocabulary, port,
 };
 use serde::{Deserialize, Serialize};
 
 pub use composite::Composite;
 pub use decompose::{Axis, Decompose, Policy};
 pub use filters::{GlobalFilter, GlobalOp, PostFilter, PostOp, PreFilter, PreOp};
-pub use march::{Occupancy, RayMarch, Sampler, Storage, march_args, tile_rect};
+pub use march::{Accumulator, RayMarch, Sampler, march_args, tile_rect};
+pub use occupancy::{OCC_SHIFT, Occupancy, Solid};
+pub use storage::Storage;
 
 use crate::geometry::{Affine, Projection};
 use crate::volume::{Grid, Volume};
 
-/// What a session renders: the volume, and the largest detector and batch its frames will use.
-pub struct Scene {
+/// The DRR vocabulary's types (see [`drr_engine::Vocabulary`]): sessions are loaded with a
+/// [`Subject`] and render a [`ViewBatch`] each frame (one view, or several marched together).
+pub struct Drr;
+
+impl Vocabulary for Drr {
+    type Subject = Subject;
+    type View = ViewBatch;
+}
+
+/// What a session renders, fixed for its life: the volume, and the largest detector and batch
+/// its frames will use. (A scene file, [`crate::scene`], says what to render in a user's terms;
+/// its volume and views become a subject and views.)
+pub struct Subject {
     pub volume: Arc<Volume>,
     /// Detector (rows, cols) that tiles and images are sized for.
     pub detector: [usize; 2],
@@ -37,7 +52,9 @@ pub struct Scene {
     pub batch: usize,
 }
 
-/// What changes per frame: the detector and source, and where the volume is in the world.
+/// What one frame is rendered for: the detector and source, and where the volume is in the
+/// world. (Only this is a view; a part as a node downstream sees it is a
+/// [`drr_engine::RevisedPart`].)
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct View {
     pub projection: Projection,
@@ -65,32 +82,25 @@ impl View {
     }
 }
 
-/// Several views rendered in one frame: each brick marches them all in one launch (nearby
-/// poses then share the volume's cache lines), and the frame's output holds their images one
-/// after the other. Every view has the same detector size. A frame's view is a [`View`] or this.
+/// The views one frame renders: each brick marches them all in one launch (nearby poses then
+/// share the volume's cache lines), and the frame's output holds their images one after the
+/// other. Every view has the same detector size; a single view is a batch of one.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ViewBatch {
     pub views: Vec<View>,
 }
 
-/// How many images a frame's buffers hold: a [`ViewBatch`]'s views, else 1 (a [`View`], or
-/// the view of a session that only finishes images, as a cluster's rank 0 does).
-pub(crate) fn frame_view_count(ctx: &RecordCtx<'_>) -> usize {
-    ctx.view::<ViewBatch>().map_or(1, |b| b.views.len())
+impl From<View> for ViewBatch {
+    fn from(v: View) -> ViewBatch {
+        ViewBatch { views: vec![v] }
+    }
 }
 
-/// The views a frame renders: its [`View`], or the views of its [`ViewBatch`] (at least one,
-/// all of one detector size, at most the scene's batch).
-pub(crate) fn frame_views<'a>(ctx: &RecordCtx<'a>) -> Result<&'a [View], NodeError> {
-    let views = match ctx.view::<View>() {
-        Ok(v) => std::slice::from_ref(v),
-        Err(_) => ctx
-            .view::<ViewBatch>()
-            .map_err(|_| NodeError::new("the frame's view is not a DRR view or batch"))?
-            .views
-            .as_slice(),
-    };
-    let scene: &Scene = ctx.scene()?;
+/// The views a frame renders (at least one, all of one detector size, at most the subject's
+/// batch).
+pub(crate) fn frame_views<'a>(ctx: &RecordCtx<'a, Drr>) -> Result<&'a [View], NodeError> {
+    let views = ctx.view()?.views.as_slice();
+    let subject = ctx.subject();
     let Some(first) = views.first() else {
         return Err(NodeError::new("a batch of no views"));
     };
@@ -103,11 +113,11 @@ pub(crate) fn frame_views<'a>(ctx: &RecordCtx<'a>) -> Result<&'a [View], NodeErr
             "the views of a batch must share one detector size",
         ));
     }
-    if views.len() > scene.batch {
+    if views.len() > subject.batch {
         return Err(NodeError::new(format!(
             "a batch of {} views; the session holds {} per frame",
             views.len(),
-            scene.batch
+            subject.batch
         )));
     }
     Ok(views)
@@ -211,7 +221,7 @@ impl DrrNode {
         }
     }
 
-    fn inner(&self) -> &dyn Node {
+    fn inner(&self) -> &dyn Node<V = Drr> {
         match self {
             DrrNode::Decompose(n) => n,
             DrrNode::PreFilter(n) => n,
@@ -225,6 +235,8 @@ impl DrrNode {
 
 // Every method delegates: the engine sees one node type, each kind keeps its own code.
 impl Node for DrrNode {
+    type V = Drr;
+
     fn kind(&self) -> &'static str {
         self.inner().kind()
     }
@@ -249,16 +261,16 @@ impl Node for DrrNode {
     fn alignment(&self) -> usize {
         self.inner().alignment()
     }
-    fn split(&self, ctx: &SplitCtx<'_>) -> Result<Split, NodeError> {
+    fn split(&self, ctx: &SplitCtx<'_, Drr>) -> Result<Split, NodeError> {
         self.inner().split(ctx)
     }
-    fn describe(&self, ctx: &DescribeCtx<'_>) -> Result<Describe, NodeError> {
+    fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe, NodeError> {
         self.inner().describe(ctx)
     }
-    fn record_setup(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+    fn record_setup(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
         self.inner().record_setup(ctx)
     }
-    fn record_frame(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+    fn record_frame(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
         self.inner().record_frame(ctx)
     }
     fn after_setup(&self, ctx: &mut AfterSetupCtx<'_>) -> Result<(), NodeError> {
@@ -295,10 +307,4 @@ pub(crate) fn finite(field: &'static str, v: f32, out: &mut Vec<ParamProblem>) {
 /// Launch size for element-wise kernels.
 pub(crate) fn linear_global(n: usize) -> [usize; 3] {
     [n.max(1), 1, 1]
-}
-
-/// The scene of a DRR session, or a clear error.
-pub(crate) fn scene(v: &drr_engine::plan::Scene) -> Result<&Scene, NodeError> {
-    v.downcast_ref::<Scene>()
-        .ok_or_else(|| NodeError::new("the scene is not a DRR scene"))
 }

@@ -50,12 +50,17 @@ pub struct RegistrationRow {
 pub fn ct_like(dims: [usize; 3]) -> Volume {
     let mut v = drr::phantom::thorax_in(dims, [340.0, 340.0, 2.5 * dims[2] as f64]);
     let mut seed = 0x2545_f491_4f6c_dd1du64;
-    for x in Arc::make_mut(&mut v.data).iter_mut() {
-        seed ^= seed << 13;
-        seed ^= seed >> 7;
-        seed ^= seed << 17;
-        *x += ((seed >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 30.0;
-    }
+    let noisy: Vec<f32> = v
+        .data
+        .iter()
+        .map(|&x| {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            x + ((seed >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 30.0
+        })
+        .collect();
+    v.data = noisy.into();
     v
 }
 
