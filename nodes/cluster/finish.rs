@@ -151,7 +151,7 @@ impl Node for FinishNode {
     fn record_frame(&self, ctx: &mut RecordCtx<'_, FinishVocabulary>) -> Result<(), NodeError> {
         match self {
             FinishNode::Summed(n) => n.record_frame(ctx),
-            FinishNode::GlobalFilter(n) => n.record_frame_in(ctx),
+            FinishNode::GlobalFilter(n) => n.record_frame_in(ctx, 1),
         }
     }
 }

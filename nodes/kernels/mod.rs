@@ -9,7 +9,7 @@ pub mod march;
 pub mod similarity;
 pub mod smooth;
 
-pub use march::{MarchArgs, MarchModel, march_pixel};
+pub use march::{MarchArgs, MarchModel, MarchView, march_pixel};
 
 use drr_engine::{CpuLaunch, KernelDef, ProgramSource};
 

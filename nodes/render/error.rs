@@ -147,6 +147,11 @@ pub enum SetupError {
     },
     #[error("reshare: the bricks are not shared")]
     NotShared,
+    #[error("max_batch: a batch of 0 views per frame")]
+    NoBatch,
+    /// A batch of views the renderer cannot take in one call or frame.
+    #[error("views: {0}")]
+    Batch(String),
 }
 
 impl SetupError {
@@ -156,6 +161,8 @@ impl SetupError {
             SetupError::Weights { .. } => "weights",
             SetupError::NoDevice { .. } => "devices",
             SetupError::NotShared => "share",
+            SetupError::NoBatch => "max_batch",
+            SetupError::Batch(_) => "views",
         }
     }
 }

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use super::{
     BRICK_IN, BRICK_OUT, Drr, IMAGE_IN, IMAGE_OUT, ImageKind, ImageMeta, On, TILE_IN, TILE_OUT,
-    TileRect, finite, linear_global, problem,
+    TileRect, finite, frame_views, linear_global, problem,
 };
 use crate::brick::BrickPart;
 use crate::kernels::{self, smooth};
@@ -663,6 +663,11 @@ enum Cmd {
 }
 
 impl PostFilter {
+    /// Blurs spread a tile across its rectangle, one view's at a time.
+    pub(crate) fn batches(&self) -> bool {
+        self.sigmas().next().is_none()
+    }
+
     fn sigmas(&self) -> impl Iterator<Item = f32> + '_ {
         self.ops.iter().filter_map(|op| match op {
             PostOp::Gaussian2D { sigma_px } => Some(*sigma_px),
@@ -732,14 +737,22 @@ impl Node for PostFilter {
             ctx.set_meta(dst, bytes, rect);
             return Ok(());
         }
-        let p = &ctx.view()?.projection;
+        let views = frame_views(ctx)?;
+        if views.len() > 1 && !self.batches() {
+            return Err(NodeError::new(
+                "Gaussian2D takes one view a frame, not a batch",
+            ));
+        }
+        let p = &views[0].projection;
         let detector = [p.rows, p.cols];
+        // A batch's tiles lie one after the other, each of the rectangle.
+        let pixels = rect.pixels() * views.len();
         let (_, at) = tap_table(self.sigmas());
         let mut gaussians = at.into_iter();
         for op in &self.ops {
             match op {
                 PostOp::GainOffset { gain, offset } => {
-                    gain_offset(ctx, dst, rect.pixels(), *gain, *offset)
+                    gain_offset(ctx, dst, pixels, *gain, *offset)
                 }
                 PostOp::Gaussian2D { .. } => {
                     let t = gaussians
@@ -750,12 +763,22 @@ impl Node for PostFilter {
                 }
             }
         }
-        ctx.set_meta(dst, rect.pixels() * 4, rect);
+        ctx.set_meta(dst, rect.pixels() * views.len() * 4, rect);
         Ok(())
     }
 }
 
 impl GlobalFilter {
+    /// Blurs and windows set by an image's own range look at one image whole.
+    pub(crate) fn batches(&self) -> bool {
+        !self.ops.iter().any(|op| {
+            matches!(
+                op,
+                GlobalOp::Gaussian2D { .. } | GlobalOp::Window16Auto | GlobalOp::Normalise
+            )
+        })
+    }
+
     fn sigmas(&self) -> impl Iterator<Item = f32> + '_ {
         self.ops.iter().filter_map(|op| match op {
             GlobalOp::Gaussian2D { sigma_px } => Some(*sigma_px),
@@ -830,7 +853,8 @@ impl Node for GlobalFilter {
         self.record_setup_in(ctx)
     }
     fn record_frame(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
-        self.record_frame_in(ctx)
+        let views = frame_views(ctx)?.len();
+        self.record_frame_in(ctx, views)
     }
 }
 
@@ -865,15 +889,23 @@ impl GlobalFilter {
         }
         Ok(())
     }
+    /// Records the filter over `views` images one after the other (a batch's; 1 otherwise).
     pub(crate) fn record_frame_in<V: Vocabulary>(
         &self,
         ctx: &mut RecordCtx<'_, V>,
+        views: usize,
     ) -> Result<(), NodeError> {
         let (src, limits) = (ctx.input(0), ctx.scratch(0));
         let mut meta = *ctx
             .meta::<ImageMeta>(src)
             .ok_or_else(|| NodeError::new("image without a shape"))?;
-        let n = meta.rows * meta.cols;
+        // A batch's images lie one after the other.
+        if views > 1 && !self.batches() {
+            return Err(NodeError::new(
+                "Gaussian2D, Window16Auto and Normalise take one view a frame, not a batch",
+            ));
+        }
+        let n = meta.rows * meta.cols * views;
         let dst = working(ctx, n * 4);
         let (_, at) = tap_table(self.sigmas());
         let mut gaussians = at.into_iter();

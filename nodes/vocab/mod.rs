@@ -36,21 +36,23 @@ use crate::geometry::{Affine, Projection};
 use crate::volume::{Grid, Volume};
 
 /// The DRR vocabulary's types (see [`drr_engine::Vocabulary`]): sessions are loaded with a
-/// [`Subject`] and render a [`View`] each frame.
+/// [`Subject`] and render a [`ViewBatch`] each frame (one view, or several marched together).
 pub struct Drr;
 
 impl Vocabulary for Drr {
     type Subject = Subject;
-    type View = View;
+    type View = ViewBatch;
 }
 
-/// What a session renders, fixed for its life: the volume, and the largest detector its frames
-/// will use. (A scene file, [`crate::scene`], says what to render in a user's terms; its
-/// volume and views become a subject and views.)
+/// What a session renders, fixed for its life: the volume, and the largest detector and batch
+/// its frames will use. (A scene file, [`crate::scene`], says what to render in a user's terms;
+/// its volume and views become a subject and views.)
 pub struct Subject {
     pub volume: Arc<Volume>,
     /// Detector (rows, cols) that tiles and images are sized for.
     pub detector: [usize; 2],
+    /// The most views one frame renders ([`ViewBatch`]); tiles and images hold that many.
+    pub batch: usize,
 }
 
 /// What one frame is rendered for: the detector and source, and where the volume is in the
@@ -81,6 +83,47 @@ impl View {
         let world = grid.world_from_index().then(&self.world_from_volume);
         Some((world, world.inverse()?))
     }
+}
+
+/// The views one frame renders: each brick marches them all in one launch (nearby poses then
+/// share the volume's cache lines), and the frame's output holds their images one after the
+/// other. Every view has the same detector size; a single view is a batch of one.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ViewBatch {
+    pub views: Vec<View>,
+}
+
+impl From<View> for ViewBatch {
+    fn from(v: View) -> ViewBatch {
+        ViewBatch { views: vec![v] }
+    }
+}
+
+/// The views a frame renders (at least one, all of one detector size, at most the subject's
+/// batch).
+pub(crate) fn frame_views<'a>(ctx: &RecordCtx<'a, Drr>) -> Result<&'a [View], NodeError> {
+    let views = ctx.view()?.views.as_slice();
+    let subject = ctx.subject();
+    let Some(first) = views.first() else {
+        return Err(NodeError::new("a batch of no views"));
+    };
+    let size = (first.projection.rows, first.projection.cols);
+    if views
+        .iter()
+        .any(|v| (v.projection.rows, v.projection.cols) != size)
+    {
+        return Err(NodeError::new(
+            "the views of a batch must share one detector size",
+        ));
+    }
+    if views.len() > subject.batch {
+        return Err(NodeError::new(format!(
+            "a batch of {} views; the session holds {} per frame",
+            views.len(),
+            subject.batch
+        )));
+    }
+    Ok(views)
 }
 
 /// The part of the detector a tile covers.
@@ -172,6 +215,16 @@ pub enum DrrNode {
 }
 
 impl DrrNode {
+    /// Whether this node renders a [`ViewBatch`] in one frame. Filters that look at an image or
+    /// tile as a whole (blurs, windows set by the image's own range) take one view a frame.
+    pub fn batches(&self) -> bool {
+        match self {
+            DrrNode::PostFilter(f) => f.batches(),
+            DrrNode::GlobalFilter(f) => f.batches(),
+            _ => true,
+        }
+    }
+
     fn inner(&self) -> &dyn Node<V = Drr> {
         match self {
             DrrNode::Decompose(n) => n,

@@ -289,6 +289,7 @@ fn render_with<B: Backend>(
     };
     let setup = drr::Setup {
         max_detector,
+        max_batch: sweep_batch(&job.views),
         progress: Some(&upload),
         devices: chosen.as_deref(),
         ..drr::Setup::default()
@@ -323,7 +324,8 @@ fn render_with<B: Backend>(
     let (_, warm_up) = warm?;
     let mut images = Vec::with_capacity(projections.len());
     let mut frames = Vec::with_capacity(projections.len());
-    // Several views: two frames in flight, the next marching while the last is finished.
+    // Several views: batches marched in one launch per brick, two frames in flight, the next
+    // marching while the last is finished.
     let views: Vec<drr::vocab::View> = projections.iter().map(view).collect();
     if views.len() > 1 {
         drr::io::Progress::start(
@@ -333,10 +335,11 @@ fn render_with<B: Backend>(
         );
     }
     let batch = std::time::Instant::now();
-    let rendered = renderer.render_views(&views, |i, image, frame| {
-        images.push(image);
+    let rendered = renderer.render_batches(&views, |first, batch, frame| {
+        let n = batch.len();
+        images.extend(batch);
         frames.push(frame);
-        drr::io::Progress::advance(&bar, i as u64 + 1);
+        drr::io::Progress::advance(&bar, (first + n) as u64);
         Ok(())
     });
     drr::io::Progress::finish(&bar);
@@ -392,7 +395,7 @@ fn render_with<B: Backend>(
                 "{} bricks {:.0}%, march {:.2} ms/frame ({:.0}% of render time)",
                 d.label(),
                 100.0 * w / total_w,
-                t as f64 / 1e6 / frames.len() as f64,
+                t as f64 / 1e6 / images.len() as f64,
                 100.0 * t as f64 / total_t.max(1) as f64
             )
         })
@@ -423,9 +426,14 @@ fn render_with<B: Backend>(
     let setup_ms = renderer.session().setup_wall_ns as f64 / 1e6;
     if images.len() > 1 {
         println!(
-            "drr: latency {} per view (median of {}, each from its start to its image); \
-             throughput {:.1} views/s (two views in flight); setup {}",
+            "drr: latency {} per {} (median of {}, each from its start to its images); \
+             throughput {:.1} views/s (two frames in flight); setup {}",
             duration(ms[ms.len() / 2]),
+            if frames.len() < images.len() {
+                format!("frame of up to {} views", renderer.max_batch())
+            } else {
+                "view".to_string()
+            },
             ms.len(),
             images.len() as f64 / batch_s,
             duration(setup_ms),
@@ -447,6 +455,17 @@ fn render_with<B: Backend>(
     }
     println!("drr: -> {what}");
     Ok(())
+}
+
+/// Views a sweep's frame marches in one launch per brick: all of one detector size, at most
+/// 16, and at most 64 MiB of tile a brick (a batch's tiles and image hold every view's).
+fn sweep_batch(views: &[drr::Projection]) -> usize {
+    let size = |p: &drr::Projection| (p.rows, p.cols);
+    if views.windows(2).any(|w| size(&w[0]) != size(&w[1])) {
+        return 1;
+    }
+    let bytes = views.first().map_or(1, |p| p.rows * p.cols * 4).max(1);
+    ((64 << 20) / bytes).clamp(1, 16).min(views.len().max(1))
 }
 
 /// What `--trace` wrote, and `--profile`.

@@ -135,6 +135,7 @@ fn plan_inputs() -> (
     let subject = SUBJECT.get_or_init(|| drr::vocab::Subject {
         volume: Arc::new(drr::phantom::thorax([12, 10, 8])),
         detector: [16, 16],
+        batch: 1,
     });
     (devices, subject)
 }

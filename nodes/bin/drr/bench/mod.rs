@@ -7,7 +7,9 @@
 //! 3. a registration-style loop through the library: poses change, bricks stay resident
 //!    (`poses.rs`);
 //! 4. `plastimatch drr` on the same volume and geometry, in the same run (`peer.rs`);
-//! 5. with `--only register`: registrations from random starts (`register.rs`).
+//! 5. registration sizes: small detectors on a CT-like volume, one view at a time, the fixed
+//!    cost per frame, and batches of views marched in one launch per brick (`registration.rs`).
+//! 6. with `--only register`: registrations from random starts (`register.rs`).
 //!
 //! Under mpirun (`cluster.rs`) section 1 spans every rank's devices; the others are skipped.
 //!
@@ -23,6 +25,7 @@ mod pipeline;
 mod poses;
 mod print;
 mod register;
+mod registration;
 pub mod report;
 mod samples;
 mod throughput;
@@ -90,6 +93,25 @@ fn options(args: &BenchArgs) -> BenchOptions {
         accuracy: wants(BenchSection::Accuracy),
         embedded: wants(BenchSection::Loop),
         peer: wants(BenchSection::Peer),
+        registration: wants(BenchSection::Registration),
+        detectors: args.detector.clone().map(|d| d.0).unwrap_or_else(|| {
+            if args.quick {
+                vec![[128, 128], [200, 200]]
+            } else {
+                default.detectors.clone()
+            }
+        }),
+        ct_size: args.ct_size.unwrap_or(if args.quick {
+            [128, 128, 34]
+        } else {
+            default.ct_size
+        }),
+        registration_views: if args.quick {
+            32
+        } else {
+            default.registration_views
+        },
+        batch: args.batch as usize,
         quick: args.quick,
         step_voxels: args.step,
         poses: args.poses,
@@ -142,6 +164,9 @@ pub fn run<B: Backend>(
     }
     if opts.peer {
         peer::peer(exec, devices, opts, &mut report, out)?;
+    }
+    if opts.registration {
+        report.registration = registration::registration(exec, devices, opts, out)?;
     }
     if opts.register_trials > 0 {
         let rows = register::register(exec, devices, opts, opts.register_trials, out)?;

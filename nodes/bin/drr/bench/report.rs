@@ -160,6 +160,7 @@ pub struct BenchReport {
     pub embedded: Option<LoopReport>,
     pub peer: Vec<PeerRow>,
     pub peer_skipped: Option<String>,
+    pub registration: Vec<super::registration::RegistrationRow>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub register: Option<Vec<super::register::RegisterRow>>,
     /// Sections asked for but not run, and why (under mpirun).
