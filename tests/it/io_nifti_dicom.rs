@@ -116,7 +116,7 @@ fn nifti_float32_sform_values_and_order() {
     );
 
     let events = rec.events.borrow();
-    assert_eq!(events[0].0, "start reading NIfTI");
+    assert_eq!(events[0].0, "start reading f.nii");
     let total = events[0].1;
     assert_eq!(total, std::fs::metadata(&path).unwrap().len());
     let last_advance = events.iter().rev().find(|e| e.0 == "advance").unwrap().1;

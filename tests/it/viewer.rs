@@ -455,7 +455,8 @@ async fn save_scene(c: &Client, dir: &Path) {
     let out = Command::new(env!("CARGO_BIN_EXE_drr"))
         .args(["render", "--scene"])
         .arg(&ron)
-        .arg("-o")
+        // The viewer marches as the graph says; `render` alone takes exact on CPUs.
+        .args(["--algorithm", "trilinear", "-o"])
         .arg(&again)
         .output()
         .unwrap();
