@@ -3,6 +3,7 @@
 //! `Decompose` splits the volume into bricks, `PreFilter` runs per brick once per volume,
 //! `RayMarch` renders a brick into its tile each frame, `PostFilter` runs per tile,
 //! `Composite` adds the tiles (line integrals are sums) and `GlobalFilter` finishes the image.
+//! A registration graph ends in `Similarity`, which compares the image with a target X-ray.
 
 mod composite;
 mod decompose;
@@ -10,6 +11,7 @@ mod filters;
 pub mod guard;
 mod march;
 mod occupancy;
+pub mod similarity;
 mod storage;
 
 use std::sync::Arc;
@@ -27,6 +29,7 @@ pub use decompose::{Axis, Decompose, Policy};
 pub use filters::{GlobalFilter, GlobalOp, PostFilter, PostOp, PreFilter, PreOp};
 pub use march::{Accumulator, RayMarch, Sampler, march_args, tile_rect};
 pub use occupancy::{OCC_SHIFT, Occupancy, Solid};
+pub use similarity::{Similarity, SimilarityTarget};
 pub use storage::Storage;
 
 use crate::geometry::{Affine, Projection};
@@ -165,6 +168,7 @@ pub enum DrrNode {
     PostFilter(PostFilter),
     Composite(Composite),
     GlobalFilter(GlobalFilter),
+    Similarity(Similarity),
 }
 
 impl DrrNode {
@@ -176,6 +180,7 @@ impl DrrNode {
             DrrNode::PostFilter(n) => n,
             DrrNode::Composite(n) => n,
             DrrNode::GlobalFilter(n) => n,
+            DrrNode::Similarity(n) => n,
         }
     }
 }
