@@ -852,7 +852,8 @@ impl<B: Backend> Renderer<B> {
     /// Renders a view (projection and volume pose) with every command's record (the output
     /// bytes are the image's: the frame's `output` is empty).
     pub fn render_view_frame(&mut self, view: &View) -> Result<(Image, Frame), DrrError> {
-        let (mut images, frame) = self.render_batch_frame_with(std::slice::from_ref(view), Self::take_images)?;
+        let (mut images, frame) =
+            self.render_batch_frame_with(std::slice::from_ref(view), Self::take_images)?;
         Ok((images.pop().expect("one image a view"), frame))
     }
 
@@ -1078,15 +1079,9 @@ impl<B: Backend> Renderer<B> {
         Ok(())
     }
 
-    /// The frame's image, refused if a pixel is not finite. The output bytes go back to the
-    /// session (`frame.output` is left empty), so the next frame's need not be copied.
-    fn take_image(&mut self, frame: &mut Frame) -> Result<Image, DrrError> {
-        let mut images = self.take_images(frame, 1)?;
-        Ok(images.pop().expect("one image"))
-    }
-
-    /// The `views` images of a frame, one after the other in its output, as
-    /// [`Renderer::take_image`].
+    /// The `views` images of a frame, one after the other in its output, each refused if a
+    /// pixel is not finite. The output bytes go back to the session (`frame.output` is left
+    /// empty), so the next frame's need not be copied.
     fn take_images(&mut self, frame: &mut Frame, views: usize) -> Result<Vec<Image>, DrrError> {
         let meta = frame
             .output_meta

@@ -26,7 +26,10 @@ pub fn registration_graph(mut graph: DrrGraph, metric: Metric) -> Result<DrrGrap
             let node = DrrNode::Similarity(Similarity::new(metric));
             graph
                 .splice_after(out, 0, "similarity", node)
-                .map_err(DrrError::Invalid)?;
+                .map_err(|source| crate::scene::OptionsError::Insert {
+                    node: "similarity",
+                    source,
+                })?;
         }
     }
     Ok(graph)
@@ -122,10 +125,10 @@ impl<B: Backend> DeviceScorer<B> {
                 .and_then(|m| m.downcast_ref::<SimilarityMeta>())
                 .copied()
                 .ok_or_else(|| {
-                    DrrError::Invalid("the registration graph's output is not a Similarity".into())
+                    DrrError::other("the registration graph's output is not a Similarity")
                 })?;
             let floats: &[f32] = bytemuck::try_cast_slice(frame.output.bytes())
-                .map_err(|e| DrrError::Invalid(format!("similarity output: {e}")))?;
+                .map_err(|e| DrrError::other(format!("similarity output: {e}")))?;
             each(i, &meta, floats)?;
             session_recycle(&self.renderer, std::mem::take(&mut frame.output));
         }
@@ -137,14 +140,14 @@ impl<B: Backend> PoseScorer for DeviceScorer<B> {
     fn score_batch(&mut self, views: &[PoseView]) -> Result<Vec<Score>, DrrError> {
         let mut scores = vec![None; views.len()];
         self.frames(views, |i, meta, floats| {
-            let s = similarity::score(meta, floats).map_err(DrrError::Invalid)?;
+            let s = similarity::score(meta, floats).map_err(DrrError::other)?;
             scores[i] = Some(s);
             Ok(())
         })?;
         scores
             .into_iter()
             .enumerate()
-            .map(|(i, s)| s.ok_or_else(|| DrrError::Invalid(format!("view {i} was not scored"))))
+            .map(|(i, s)| s.ok_or_else(|| DrrError::other(format!("view {i} was not scored"))))
             .collect()
     }
 }

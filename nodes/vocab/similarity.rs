@@ -506,7 +506,16 @@ impl Node for Similarity {
         Ok(())
     }
     fn record_frame(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
-        let view: &View = ctx.view()?;
+        // One view a frame: a batch's images would need a target and a score each.
+        let view: &View = match super::frame_views(ctx)? {
+            [v] => v,
+            vs => {
+                return Err(NodeError::new(format!(
+                    "Similarity: a frame of {} views; it scores one view a frame",
+                    vs.len()
+                )));
+            }
+        };
         let device = self.targets.device()?;
         let k = self.targets.find(&view.projection).ok_or_else(|| {
             NodeError::new(format!(

@@ -109,6 +109,7 @@ fn resolve_job(args: &RegisterArgs) -> Result<(Job, RenderArgs), DrrError> {
         phantom: args.phantom,
         geometry: args.geometry.clone(),
         physics: args.physics.clone(),
+        image: Default::default(),
         geometry_sidecar: false,
         devices: None,
         #[cfg(feature = "mpi")]
@@ -146,7 +147,7 @@ fn failure(e: RegisterError, targets: &[PathBuf]) -> DrrError {
     };
     match e {
         RegisterError::Render(d) => d,
-        RegisterError::Renderer { .. } => DrrError::Devices(e.to_string()),
+        RegisterError::Renderer { .. } => e.into(),
         RegisterError::NoOverlap { index } => usage(format!(
             "--init-pose: the DRR for --target {} is empty where the target is: the volume is \
              not in that view at the initial pose; check --init-pose and the geometry",
@@ -188,8 +189,8 @@ pub fn register(args: &RegisterArgs) -> Result<(), Failure> {
     }
     let targets: Vec<Target> = read
         .iter()
-        .zip(&job.views)
-        .map(|(r, v)| Target::new(r.image.clone(), *v))
+        .zip(job.projections())
+        .map(|(r, p)| Target::new(r.image.clone(), p))
         .collect();
     let registration = Registration::new(targets, metric_of(args.metric))
         .map_err(|e| failure(e, &args.targets))?
@@ -206,7 +207,7 @@ pub fn register(args: &RegisterArgs) -> Result<(), Failure> {
             &conventions,
             false,
         ),
-        Err(e @ DrrError::Invalid(_)) => Err(e),
+        Err(e) if e.is_bad_input() => Err(e),
         Err(e) => {
             eprintln!(
                 "warning: {e}\nwarning: registering with drr's CPU reference kernels instead (slow)"
@@ -254,8 +255,8 @@ fn run_with<B: Backend>(
         None => None,
     };
     let max_detector = [
-        job.views.iter().map(|v| v.rows).max().unwrap_or(1),
-        job.views.iter().map(|v| v.cols).max().unwrap_or(1),
+        job.projections().iter().map(|p| p.rows).max().unwrap_or(1),
+        job.projections().iter().map(|p| p.cols).max().unwrap_or(1),
     ];
     let setup = || drr::Setup {
         max_detector,
@@ -306,9 +307,9 @@ fn run_with<B: Backend>(
             "points": points.len(),
             "mtre_3d_mm": mtre::mtre_3d(&points, &truth, &result.pose, c),
             "mtre_projected_mm": job
-                .views
+                .projections()
                 .iter()
-                .map(|v| mtre::mtre_projected(&points, &truth, &result.pose, c, v))
+                .map(|p| mtre::mtre_projected(&points, &truth, &result.pose, c, p))
                 .collect::<Vec<_>>(),
         })
     });
@@ -335,9 +336,10 @@ fn run_with<B: Backend>(
         if let Some(m) = &mtre {
             json["mtre"] = m.clone();
         }
-        let bytes = serde_json::to_vec_pretty(&json).map_err(|e| DrrError::Io {
-            path: path.display().to_string(),
-            message: e.to_string(),
+        let bytes = serde_json::to_vec_pretty(&json).map_err(|e| output::OutputError::Encode {
+            path: path.clone(),
+            format: "registration JSON",
+            source: Box::new(e),
         })?;
         files.push((path.clone(), bytes));
     }
@@ -482,9 +484,10 @@ fn overlay_png(target: &drr::Image, drr: &drr::Image) -> Result<Vec<u8>, DrrErro
     let mut enc = png::Encoder::new(&mut bytes, cols as u32, rows as u32);
     enc.set_color(png::ColorType::Rgb);
     enc.set_depth(png::BitDepth::Eight);
-    let io = |e: png::EncodingError| DrrError::Io {
+    let io = |e: png::EncodingError| output::OutputError::Encode {
         path: "overlay".into(),
-        message: e.to_string(),
+        format: "PNG",
+        source: Box::new(e),
     };
     let mut w = enc.write_header().map_err(io)?;
     w.write_image_data(&rgb).map_err(io)?;

@@ -289,7 +289,7 @@ fn render_with<B: Backend>(
     };
     let setup = drr::Setup {
         max_detector,
-        max_batch: sweep_batch(&job.views),
+        max_batch: sweep_batch(&job.projections()),
         progress: Some(&upload),
         devices: chosen.as_deref(),
         ..drr::Setup::default()

@@ -102,7 +102,7 @@ fn targets<B: Backend>(
         };
         noise
             .apply(&mut intensity, p.cols)
-            .map_err(|e| DrrError::Invalid(e.to_string()))?;
+            .map_err(DrrError::from)?;
         let floor = (1.0 / PHOTONS) as f32;
         for (v, i) in image.data.iter_mut().zip(&intensity) {
             *v = -i.max(floor).ln();
@@ -194,7 +194,7 @@ pub fn register<B: Backend>(
                     let start = uniform_pose(&mut rng, deg, mm, &truth);
                     let t = targets(&mut exact, &views, &truth, trial as u64)?;
                     let reg = Registration::new(t, metric)
-                        .map_err(|e| DrrError::Invalid(e.to_string()))?
+                        .map_err(DrrError::from)?
                         .scale(scale)
                         .initial_pose(start);
                     let clock = std::time::Instant::now();
@@ -205,7 +205,7 @@ pub fn register<B: Backend>(
                         &reg,
                         setup(),
                     )
-                    .map_err(|e| DrrError::Invalid(e.to_string()))?;
+                    .map_err(DrrError::from)?;
                     setups.push(clock.elapsed().as_secs_f64());
                     let res = match reg.run_on_device(&mut [&mut scorer]) {
                         Ok(r) => r,
@@ -215,7 +215,7 @@ pub fn register<B: Backend>(
                             m3.push(f64::INFINITY);
                             continue;
                         }
-                        Err(e) => return Err(DrrError::Invalid(e.to_string())),
+                        Err(e) => return Err(e.into()),
                     };
                     let c = volume.centre_mm();
                     let projected = mtre::mtre_projected(&points, &truth, &res.pose, c, &views[0])
