@@ -73,6 +73,78 @@ impl DensityModel {
         let (a, b) = (p[k - 1], p[k]);
         (a.1 + (hu - a.0) * (b.1 - a.1) / (b.0 - a.0)).max(0.0)
     }
+
+    /// The points as the kernel takes them, in f32: (HU, g/cm³, slope to the next point, 0);
+    /// the last point's slope repeats the one before (it extends that segment).
+    pub fn kernel_points(&self) -> Vec<[f32; 4]> {
+        let p = &self.points;
+        let slope = |k: usize| ((p[k + 1].1 - p[k].1) / (p[k + 1].0 - p[k].0)) as f32;
+        (0..p.len())
+            .map(|k| {
+                let s = slope(k.min(p.len() - 2));
+                [p[k].0 as f32, p[k].1 as f32, s, 0.0]
+            })
+            .collect()
+    }
+}
+
+/// g/cm³ at `hu` from [`DensityModel::kernel_points`], in the kernel's f32 steps
+/// (kernels/physics.cl `density_at`).
+pub fn density_at(points: &[[f32; 4]], hu: f32) -> f32 {
+    let mut k = 1;
+    while k < points.len() - 1 && points[k][0] <= hu {
+        k += 1;
+    }
+    let a = points[k - 1];
+    (a[1] + (hu - a[0]) * a[2]).max(0.0)
+}
+
+/// One voxel by thresholds: material k for HU <= `upper_hu[k]` (ascending), the last above
+/// every bound; its density in that channel (kernels/physics.cl `materials_thresholds`).
+pub fn threshold_voxel(hu: f32, upper_hu: &[f32], points: &[[f32; 4]]) -> [f32; 4] {
+    let mut m = 0;
+    for &t in upper_hu {
+        m += usize::from(t < hu);
+    }
+    let mut v = [0f32; 4];
+    v[m] = density_at(points, hu);
+    v
+}
+
+/// A label table as the kernel takes it: (label, material, density g/cm³ or NaN for "from
+/// HU", 0) per entry.
+pub fn kernel_labels(table: &[LabelEntry]) -> Vec<[f32; 4]> {
+    table
+        .iter()
+        .map(|e| {
+            [
+                e.label as f32,
+                e.material as f32,
+                e.density_g_cm3.map_or(f32::NAN, |d| d as f32),
+                0.0,
+            ]
+        })
+        .collect()
+}
+
+/// One voxel by label (kernels/physics.cl `materials_labels`): the first entry whose label
+/// equals the voxel's value, its material holding the entry's density or the HU's; `None`
+/// where no entry matches.
+pub fn label_voxel(
+    label: f32,
+    hu: f32,
+    entries: &[[f32; 4]],
+    points: &[[f32; 4]],
+) -> Option<[f32; 4]> {
+    let e = entries.iter().find(|e| e[0] == label)?;
+    let rho = if e[2].is_nan() {
+        density_at(points, hu)
+    } else {
+        e[2]
+    };
+    let mut v = [0f32; 4];
+    v[e[1] as usize] = rho;
+    Some(v)
 }
 
 /// One label of a label volume.
@@ -154,21 +226,34 @@ pub fn from_thresholds(
             format!("{upper_hu:?} must be finite and ascending"),
         ));
     }
+    let points = density.kernel_points();
     let data = hu
         .data
         .iter()
-        .map(|&h| {
-            let m = upper_hu.partition_point(|&t| t < h);
-            let mut v = [0f32; 4];
-            v[m] = density.density(h as f64) as f32;
-            v
-        })
+        .map(|&h| threshold_voxel(h, upper_hu, &points))
         .collect();
     Ok(MaterialVolume {
         grid: hu.grid(),
         channels,
         data,
     })
+}
+
+/// Every voxel of `labels` holds a label of the table (an integer value, equal as a float to
+/// an entry's label), or the first that does not is named.
+pub fn check_labels_listed(labels: &Volume, table: &[LabelEntry]) -> Result<(), PhysicsError> {
+    let dims = labels.dims;
+    let known: Vec<f32> = table.iter().map(|e| e.label as f32).collect();
+    for (i, &l) in labels.data.iter().enumerate() {
+        if !known.contains(&l) {
+            let (x, y, z) = (i % dims[0], i / dims[0] % dims[1], i / (dims[0] * dims[1]));
+            return Err(PhysicsError::field(
+                "labels",
+                format!("voxel ({x}, {y}, {z}) holds label {l}, not in the table"),
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// Materials from a label volume on the CT's grid. `hu` is needed where an entry takes its
@@ -229,29 +314,17 @@ pub fn from_labels(
             "an entry takes its density from HU, and no CT was given",
         ));
     }
-    let dims = labels.dims;
-    let mut data = Vec::with_capacity(labels.data.len());
-    for (i, &l) in labels.data.iter().enumerate() {
-        let label = l.round() as i32;
-        let entry = table
-            .iter()
-            .find(|e| e.label == label && l == label as f32)
-            .ok_or_else(|| {
-                let (x, y, z) = (i % dims[0], i / dims[0] % dims[1], i / (dims[0] * dims[1]));
-                PhysicsError::field(
-                    "labels",
-                    format!("voxel ({x}, {y}, {z}) holds label {l}, not in the table"),
-                )
-            })?;
-        let rho = match (entry.density_g_cm3, hu) {
-            (Some(d), _) => d,
-            (None, Some(h)) => density.density(h.data[i] as f64),
-            (None, None) => unreachable!("checked above"),
-        };
-        let mut v = [0f32; 4];
-        v[entry.material] = rho as f32;
-        data.push(v);
-    }
+    check_labels_listed(labels, table)?;
+    let (entries, points) = (kernel_labels(table), density.kernel_points());
+    let data = labels
+        .data
+        .iter()
+        .enumerate()
+        .map(|(i, &l)| {
+            let h = hu.map_or(0.0, |h| h.data[i]);
+            label_voxel(l, h, &entries, &points).expect("every label was found in the table")
+        })
+        .collect();
     Ok(MaterialVolume {
         grid: labels.grid(),
         channels,
@@ -309,7 +382,10 @@ mod tests {
         let got: Vec<usize> = (0..7).map(|i| mv.voxel(i).unwrap().0).collect();
         assert_eq!(got, vec![0, 0, 1, 1, 1, 2, 2]);
         for (i, &h) in hu.data.iter().enumerate() {
-            assert_eq!(mv.voxel(i).unwrap().1, d.density(h as f64) as f32);
+            // The kernel's f32 steps, within a few ulp of the f64 model.
+            let rho = mv.voxel(i).unwrap().1;
+            assert_eq!(rho, density_at(&d.kernel_points(), h));
+            assert!((rho as f64 - d.density(h as f64)).abs() < 1e-6, "{h}: {rho}");
         }
     }
 
