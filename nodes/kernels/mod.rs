@@ -6,6 +6,7 @@ pub mod composite;
 pub mod filters;
 pub mod guard;
 pub mod march;
+pub mod physics;
 pub mod smooth;
 
 pub use march::{MarchArgs, MarchModel, march_pixel};
@@ -175,6 +176,12 @@ pub static ALL: &[&KernelDef] = &[
     &GAUSS2D_PASS,
     &BLOCK_MIN,
     &PICK,
+    &physics::MATERIAL_DENSITY,
+    &physics::POLYCHROMATIC,
+    &physics::SCATTER_SOURCE,
+    &physics::SCATTER_ADD,
+    &physics::LINE_INTEGRAL_OF,
+    &physics::NOISE,
 ];
 
 pub(crate) fn define_int(l: &CpuLaunch<'_>, name: &str, default: i64) -> Result<i64, String> {

@@ -385,7 +385,10 @@ mod tests {
             // The kernel's f32 steps, within a few ulp of the f64 model.
             let rho = mv.voxel(i).unwrap().1;
             assert_eq!(rho, density_at(&d.kernel_points(), h));
-            assert!((rho as f64 - d.density(h as f64)).abs() < 1e-6, "{h}: {rho}");
+            assert!(
+                (rho as f64 - d.density(h as f64)).abs() < 1e-6,
+                "{h}: {rho}"
+            );
         }
     }
 

@@ -74,6 +74,7 @@
 
 pub mod attenuation;
 pub mod error;
+pub mod graph;
 pub mod integrals;
 pub mod materials;
 pub mod noise;
@@ -83,10 +84,13 @@ mod table;
 pub mod transmission;
 
 #[cfg(test)]
+mod render_tests;
+#[cfg(test)]
 mod tests;
 
 pub use attenuation::{Material, MuTable};
 pub use error::PhysicsError;
+pub use graph::{NoiseOptions, PhysicsOptions, ScatterOptions, SpectralOptions, apply_physics};
 pub use integrals::{LineModel, line_integrals};
 pub use materials::{DensityModel, LabelEntry, MaterialVolume};
 pub use noise::Noise;

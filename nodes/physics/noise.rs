@@ -212,8 +212,7 @@ fn log_gamma(x: f64) -> f64 {
         gl0 *= x2;
         gl0 += A[k];
     }
-    let mut gl =
-        gl0 / x0 + 0.5 * std::f64::consts::TAU.ln() + (x0 - 0.5) * x0.ln() - x0;
+    let mut gl = gl0 / x0 + 0.5 * std::f64::consts::TAU.ln() + (x0 - 0.5) * x0.ln() - x0;
     for _ in 0..n {
         gl -= (x0 - 1.0).ln();
         x0 -= 1.0;
@@ -378,9 +377,8 @@ mod tests {
                 chi2 += (observed - expected).powi(2) / expected;
                 cells += 1;
             };
-            let below: (f64, f64) = (0..lo).fold((0.0, 0.0), |a, k| {
-                (a.0 + hist[k] as f64, a.1 + pmf[k] * n)
-            });
+            let below: (f64, f64) =
+                (0..lo).fold((0.0, 0.0), |a, k| (a.0 + hist[k] as f64, a.1 + pmf[k] * n));
             let above_p: f64 = 1.0 - pmf[..=hi].iter().sum::<f64>();
             let above: f64 = hist[hi + 1..].iter().sum::<usize>() as f64;
             if below.1 > 0.0 {
@@ -393,7 +391,10 @@ mod tests {
             let dof = (cells - 1) as f64;
             let z = 3.09; // the 0.999 normal quantile
             let q = dof * (1.0 - 2.0 / (9.0 * dof) + z * (2.0 / (9.0 * dof)).sqrt()).powi(3);
-            assert!(chi2 < q, "λ {lambda}: χ² {chi2:.1} over {dof} dof, bound {q:.1}");
+            assert!(
+                chi2 < q,
+                "λ {lambda}: χ² {chi2:.1} over {dof} dof, bound {q:.1}"
+            );
         }
     }
 

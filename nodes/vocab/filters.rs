@@ -11,12 +11,13 @@ use drr_engine::{
 };
 use serde::{Deserialize, Serialize};
 
+use super::physics::{DensityCurve, ScatterFrom, check_density, check_noise, material_args};
 use super::{
     BRICK_IN, BRICK_OUT, IMAGE_IN, IMAGE_OUT, ImageKind, ImageMeta, On, TILE_IN, TILE_OUT,
     TileRect, View, finite, linear_global, problem,
 };
 use crate::brick::BrickPart;
-use crate::kernels::{self, smooth};
+use crate::kernels::{self, physics as phys, smooth};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub enum PreOp {
@@ -45,6 +46,15 @@ pub enum PreOp {
     /// grid `factor` times coarser, a speed mode. Later ops see the coarse brick.
     Downsample {
         factor: u32,
+    },
+    /// HU -> the density (g/cm³) of material `index` where the voxel is that material, else 0:
+    /// material k holds HU <= `upper_hu[k]` (ascending), the last one everything above. One
+    /// per-material branch of a polychromatic graph (see `physics::graph`).
+    Material {
+        index: u32,
+        upper_hu: Vec<f32>,
+        #[serde(default)]
+        density: DensityCurve,
     },
 }
 
@@ -104,6 +114,28 @@ pub enum GlobalOp {
     /// 2D Gaussian smoothing of the whole image, truncated at ceil(3 sigma), zero outside it.
     Gaussian2D {
         sigma_px: f32,
+    },
+    /// Adds a scatter estimate to an intensity image (I/I0): S = spr (q ⊗ g) / (1 ⊗ g), g a
+    /// Gaussian of `sigma_px` truncated at ceil(3 sigma), q the primary or p ln(1/p)
+    /// (`physics::scatter` states the model and its limits).
+    Scatter {
+        spr: f32,
+        sigma_px: f32,
+        #[serde(default)]
+        source: ScatterFrom,
+    },
+    /// Poisson photon counts at `photons_per_pixel` in the open field plus Gaussian electronic
+    /// noise (σ in photons) on an intensity image, from Philox keyed by `seed` per pixel.
+    Noise {
+        photons_per_pixel: f64,
+        #[serde(default)]
+        electronic_sigma: f64,
+        #[serde(default)]
+        seed: u64,
+    },
+    /// -ln(max(x, floor)): an intensity back to a line integral.
+    LineIntegral {
+        floor: f32,
     },
 }
 
@@ -380,7 +412,8 @@ impl PreFilter {
                 PreOp::HuToMu { .. }
                 | PreOp::GainOffset { .. }
                 | PreOp::Threshold { .. }
-                | PreOp::Clamp { .. } => {
+                | PreOp::Clamp { .. }
+                | PreOp::Material { .. } => {
                     if cur == Buf::Input {
                         let dst = other(cur, voxels * 4);
                         steps.push(Step::Copy {
@@ -495,6 +528,9 @@ impl Node for PreFilter {
                         ));
                     }
                 }
+                PreOp::Material {
+                    index, upper_hu, ..
+                } => check_density(*index, upper_hu, &mut out),
             }
         }
         out
@@ -581,6 +617,14 @@ impl Node for PreFilter {
                         PreOp::Clamp { low, high } => {
                             (&kernels::CLAMP_RANGE, vec![Arg::F32(*low), Arg::F32(*high)])
                         }
+                        PreOp::Material {
+                            index,
+                            upper_hu,
+                            density,
+                        } => (
+                            &phys::MATERIAL_DENSITY,
+                            material_args(*index, upper_hu, *density),
+                        ),
                         PreOp::Gaussian { .. } | PreOp::Downsample { .. } => {
                             return Err(NodeError::new("not an element-wise op"));
                         }
@@ -747,13 +791,25 @@ impl Node for PostFilter {
 }
 
 impl GlobalFilter {
+    /// The Gaussians' sigmas, in op order (Gaussian2D and Scatter), for one tap table.
     fn sigmas(&self) -> impl Iterator<Item = f32> + '_ {
         self.ops.iter().filter_map(|op| match op {
-            GlobalOp::Gaussian2D { sigma_px } => Some(*sigma_px),
+            GlobalOp::Gaussian2D { sigma_px } | GlobalOp::Scatter { sigma_px, .. } => {
+                Some(*sigma_px)
+            }
             _ => None,
         })
     }
+
+    fn scatters(&self) -> bool {
+        self.ops
+            .iter()
+            .any(|op| matches!(op, GlobalOp::Scatter { .. }))
+    }
 }
+
+/// Largest scatter kernel sigma, pixels: beyond it the separable passes cost more than a frame.
+const MAX_SCATTER_SIGMA: f32 = 200.0;
 
 impl Node for GlobalFilter {
     fn kind(&self) -> &'static str {
@@ -798,6 +854,30 @@ impl Node for GlobalFilter {
                     }
                 }
                 GlobalOp::Gaussian2D { sigma_px } => check_sigma("sigma_px", *sigma_px, &mut out),
+                GlobalOp::Scatter { spr, sigma_px, .. } => {
+                    if !(spr.is_finite() && *spr >= 0.0) {
+                        out.push(problem("spr", format!("{spr} must be 0 or more")));
+                    }
+                    if !(sigma_px.is_finite() && *sigma_px > 0.0 && *sigma_px <= MAX_SCATTER_SIGMA)
+                    {
+                        out.push(problem(
+                            "sigma_px",
+                            format!(
+                                "{sigma_px} must be greater than 0 and at most {MAX_SCATTER_SIGMA}"
+                            ),
+                        ));
+                    }
+                }
+                GlobalOp::Noise {
+                    photons_per_pixel,
+                    electronic_sigma,
+                    seed,
+                } => check_noise(*photons_per_pixel, *electronic_sigma, *seed, &mut out),
+                GlobalOp::LineIntegral { floor } => {
+                    if !(floor.is_finite() && *floor > 0.0) {
+                        out.push(problem("floor", format!("{floor} must be greater than 0")));
+                    }
+                }
                 GlobalOp::BeerLambert
                 | GlobalOp::Invert
                 | GlobalOp::Window16Auto
@@ -819,6 +899,10 @@ impl Node for GlobalFilter {
         if !taps.is_empty() {
             scratch.push(("taps", MemDesc::buffer_f32(taps.len())));
             scratch.push(("blur", image));
+        }
+        if self.scatters() {
+            scratch.push(("scatter", image));
+            scratch.push(("scatter_norm", image));
         }
         Ok(Describe {
             outputs: vec![(image, Stage::Frame)],
@@ -926,6 +1010,58 @@ impl Node for GlobalFilter {
                     gaussian2d(ctx, bufs, whole, t, [meta.rows, meta.cols])?;
                     meta.kind = ImageKind::Other;
                     continue;
+                }
+                GlobalOp::Scatter { spr, source, .. } => {
+                    let t = gaussians
+                        .next()
+                        .ok_or_else(|| NodeError::new("taps missing"))?;
+                    let whole = TileRect {
+                        row0: 0,
+                        col0: 0,
+                        rows: meta.rows,
+                        cols: meta.cols,
+                    };
+                    let (q, norm) = (ctx.scratch(3), ctx.scratch(4));
+                    ctx.launch(
+                        &phys::SCATTER_SOURCE,
+                        vec![],
+                        vec![
+                            Arg::Read(dst),
+                            Arg::Write(q),
+                            Arg::Write(norm),
+                            Arg::U32(n as u32),
+                            Arg::I32(i32::from(*source == ScatterFrom::SingleScatter)),
+                        ],
+                        linear_global(n),
+                        WG,
+                    );
+                    for buf in [q, norm] {
+                        let bufs = (buf, ctx.scratch(2), ctx.scratch(1));
+                        gaussian2d(ctx, bufs, whole, t, [meta.rows, meta.cols])?;
+                    }
+                    (
+                        &phys::SCATTER_ADD,
+                        vec![Arg::Read(q), Arg::Read(norm), Arg::F32(*spr)],
+                        vec![],
+                    )
+                }
+                GlobalOp::Noise {
+                    photons_per_pixel,
+                    electronic_sigma,
+                    seed,
+                } => {
+                    let [s0, s1] = phys::words(*seed);
+                    let [n0, n1] = phys::words(photons_per_pixel.to_bits());
+                    let [e0, e1] = phys::words(electronic_sigma.to_bits());
+                    (
+                        &phys::NOISE,
+                        vec![Arg::I32x4([s0, s1, 0, 0]), Arg::I32x4([n0, n1, e0, e1])],
+                        vec![],
+                    )
+                }
+                GlobalOp::LineIntegral { floor } => {
+                    meta.kind = ImageKind::LineIntegral;
+                    (&phys::LINE_INTEGRAL_OF, vec![Arg::F32(*floor)], vec![])
                 }
             };
             let mut full = vec![Arg::ReadWrite(dst), Arg::U32(n as u32)];

@@ -9,6 +9,7 @@ mod decompose;
 mod filters;
 pub mod guard;
 mod march;
+mod physics;
 
 use std::sync::Arc;
 
@@ -24,6 +25,7 @@ pub use composite::Composite;
 pub use decompose::{Axis, Decompose, Policy};
 pub use filters::{GlobalFilter, GlobalOp, PostFilter, PostOp, PreFilter, PreOp};
 pub use march::{Occupancy, RayMarch, Sampler, Storage, march_args, tile_rect};
+pub use physics::{DensityCurve, DetectorResponse, PolyOutput, Polychromatic, ScatterFrom};
 
 use crate::geometry::{Affine, Projection};
 use crate::volume::{Grid, Volume};
@@ -148,6 +150,7 @@ pub enum DrrNode {
     PostFilter(PostFilter),
     Composite(Composite),
     GlobalFilter(GlobalFilter),
+    Polychromatic(Polychromatic),
 }
 
 impl DrrNode {
@@ -159,6 +162,7 @@ impl DrrNode {
             DrrNode::PostFilter(n) => n,
             DrrNode::Composite(n) => n,
             DrrNode::GlobalFilter(n) => n,
+            DrrNode::Polychromatic(n) => n,
         }
     }
 }

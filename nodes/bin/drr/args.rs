@@ -79,7 +79,7 @@ pub struct BenchArgs {
     /// Small scenes and the smallest size only: a first look in a minute.
     #[arg(long)]
     pub quick: bool,
-    /// Sections to run (default all): throughput, accuracy, loop, peer.
+    /// Sections to run (default all but physics): throughput, accuracy, loop, peer, physics.
     #[arg(long, value_delimiter = ',')]
     pub only: Vec<BenchSection>,
     /// Views in the sweep, evenly over 360 degrees.
@@ -140,6 +140,8 @@ pub enum BenchSection {
     Accuracy,
     Loop,
     Peer,
+    /// Each physics stage against the plain DRR (only when named).
+    Physics,
 }
 
 fn parse_step(s: &str) -> Result<f32, String> {
@@ -178,6 +180,8 @@ pub struct RenderArgs {
     pub geometry: GeometryArgs,
     #[command(flatten)]
     pub physics: PhysicsArgs,
+    #[command(flatten)]
+    pub xray: crate::physics::XrayArgs,
     /// Write each view's geometry (source, detector, 3x4 matrix) as JSON beside the image.
     #[arg(long)]
     pub geometry_sidecar: bool,

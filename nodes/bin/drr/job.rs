@@ -185,6 +185,10 @@ pub fn job_graph(
         None => drr::parse_graph("graphs/default.ron", drr::DEFAULT_GRAPH)?,
     };
     notes.extend(drr::scene::apply_options(&mut graph, &job.options)?);
+    let physics = args.xray.options();
+    if !physics.is_empty() {
+        graph = drr::physics::apply_physics(&graph, &physics)?;
+    }
     Ok(graph)
 }
 

@@ -13,6 +13,7 @@ mod devices;
 mod job;
 #[cfg(feature = "mpi")]
 mod mpi;
+mod physics;
 mod progress;
 mod render;
 mod validate;

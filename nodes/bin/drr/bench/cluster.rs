@@ -75,6 +75,7 @@ pub fn run_cluster<B: Backend, T: Transport>(
         (opts.accuracy, "accuracy"),
         (opts.embedded, "loop"),
         (opts.peer, "peer"),
+        (opts.physics, "physics"),
     ] {
         if wanted {
             let why = format!(

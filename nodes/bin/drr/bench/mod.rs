@@ -6,7 +6,8 @@
 //!    (exact voxel paths on the phantom, analytic line integrals of ellipsoids; `accuracy.rs`);
 //! 3. a registration-style loop through the library: poses change, bricks stay resident
 //!    (`poses.rs`);
-//! 4. `plastimatch drr` on the same volume and geometry, in the same run (`peer.rs`).
+//! 4. `plastimatch drr` on the same volume and geometry, in the same run (`peer.rs`);
+//! 5. on request (`--only physics`), each physics stage against the plain DRR (`physics.rs`).
 //!
 //! Under mpirun (`cluster.rs`) section 1 spans every rank's devices; the others are skipped.
 //!
@@ -18,6 +19,7 @@ mod accuracy;
 pub mod cluster;
 pub mod options;
 mod peer;
+mod physics;
 mod pipeline;
 mod poses;
 mod print;
@@ -88,6 +90,8 @@ fn options(args: &BenchArgs) -> BenchOptions {
         accuracy: wants(BenchSection::Accuracy),
         embedded: wants(BenchSection::Loop),
         peer: wants(BenchSection::Peer),
+        // Only on request: it renders every size five times over.
+        physics: args.only.contains(&BenchSection::Physics),
         quick: args.quick,
         step_voxels: args.step,
         poses: args.poses,
@@ -135,6 +139,9 @@ pub fn run<B: Backend>(
     }
     if opts.peer {
         peer::peer(exec, devices, opts, &mut report, out)?;
+    }
+    if opts.physics {
+        physics::physics(exec, devices, opts, &mut report, out)?;
     }
     Ok(report)
 }

@@ -27,6 +27,8 @@ pub struct BenchOptions {
     pub accuracy: bool,
     pub embedded: bool,
     pub peer: bool,
+    /// Section 5 (only with `--only physics`).
+    pub physics: bool,
     /// Smaller scenes everywhere (a first look in seconds rather than minutes).
     pub quick: bool,
     /// The throughput pipeline's march.
@@ -54,6 +56,7 @@ impl Default for BenchOptions {
             accuracy: true,
             embedded: true,
             peer: true,
+            physics: false,
             quick: false,
             model: Model::Trilinear,
             step_voxels: 1.0,

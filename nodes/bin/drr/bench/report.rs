@@ -163,6 +163,18 @@ pub struct BenchReport {
     /// Sections asked for but not run, and why (under mpirun).
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub not_run: Vec<String>,
+    /// Section 5: each physics stage's frame time against the plain DRR.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub physics: Vec<PhysicsRow>,
+}
+
+/// One physics stage over one volume size (section 5).
+#[derive(Clone, Debug, Serialize)]
+pub struct PhysicsRow {
+    pub size: [usize; 3],
+    pub stage: String,
+    pub ms: Stats,
+    pub ratio_to_plain: f64,
 }
 
 impl BenchReport {

@@ -174,6 +174,8 @@ fn render_args(a: &ViewArgs) -> RenderArgs {
         phantom: a.phantom,
         geometry: a.geometry.clone(),
         physics: a.physics.clone(),
+        // The viewer renders no physics (it turns the plain DRR).
+        xray: Default::default(),
         geometry_sidecar: false,
         devices: a.devices.clone(),
         #[cfg(feature = "mpi")]

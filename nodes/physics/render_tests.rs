@@ -1,0 +1,353 @@
+//! The physics graph rendered: analytic slabs, the monochromatic limit, noise statistics, the
+//! scatter of a uniform field, and every physics kernel on OpenCL against its CPU reference.
+
+use std::sync::Arc;
+
+use super::graph::{NoiseOptions, PhysicsOptions, ScatterOptions, SpectralOptions, apply_physics};
+use super::{Bins, Detector, DetectorKind, Material, Spectrum};
+use crate::geometry::{Projection, Source};
+use crate::render::{DrrGraph, Image, Renderer, open_opencl, open_simulated, parse_graph};
+use crate::vocab::{DensityCurve, DrrNode, ScatterFrom};
+use crate::volume::{Units, Volume};
+use drr_engine::backend::sim::SimDevice;
+
+/// A 20 mm cube (1 mm voxels) of `hu`, centred on the origin.
+fn cube(hu: f32) -> Arc<Volume> {
+    Arc::new(
+        Volume::new(
+            [20, 20, 20],
+            [1.0; 3],
+            [-9.5; 3],
+            Volume::identity_direction(),
+            Units::Hounsfield,
+            vec![hu; 8000],
+        )
+        .unwrap(),
+    )
+}
+
+/// Parallel rays along +x through the cube: `n` x `n` pixels within its middle 16 mm.
+fn through(n: usize) -> Projection {
+    let step = 16.0 / n as f64;
+    let h = 0.5 * step * (n as f64 - 1.0);
+    Projection {
+        rows: n,
+        cols: n,
+        source: Source::Direction([1.0, 0.0, 0.0]),
+        pixel00_in_world: [40.0, -h, h],
+        col_step_in_world: [0.0, step, 0.0],
+        row_step_in_world: [0.0, 0.0, -step],
+    }
+}
+
+fn exact_graph() -> DrrGraph {
+    let text = crate::DEFAULT_GRAPH.replace("model: Trilinear", "model: Exact");
+    parse_graph("default", &text).unwrap()
+}
+
+fn sim(n: usize) -> drr_engine::Executor<drr_engine::backend::sim::SimBackend> {
+    open_simulated(
+        (0..n)
+            .map(|i| SimDevice::cpu(&format!("sim{i}")).context(0))
+            .collect(),
+    )
+}
+
+fn render_on<B: drr_engine::Backend>(
+    exec: &drr_engine::Executor<B>,
+    g: DrrGraph,
+    v: &Arc<Volume>,
+    p: &Projection,
+) -> Image {
+    let mut r = Renderer::new(exec, Arc::new(g), v.clone(), [p.rows, p.cols]).unwrap();
+    r.render(p).unwrap()
+}
+
+fn render(g: DrrGraph, v: &Arc<Volume>, p: &Projection) -> Image {
+    render_on(&sim(1), g, v, p)
+}
+
+/// One material, one energy: a spectrum file of one line.
+fn mono(dir: &std::path::Path, e_kev: f64, material: &str) -> SpectralOptions {
+    let path = dir.join(format!("mono{e_kev}.csv"));
+    std::fs::write(&path, format!("energy_keV,photons\n{e_kev},1\n")).unwrap();
+    SpectralOptions {
+        spectrum: path.display().to_string(),
+        bins: 1,
+        materials: vec![material.to_string()],
+        upper_hu: vec![],
+        density: DensityCurve::Linear,
+        detector: crate::vocab::DetectorResponse::EnergyIntegrating,
+    }
+}
+
+fn spectral(s: SpectralOptions) -> PhysicsOptions {
+    PhysicsOptions {
+        spectral: Some(s),
+        ..PhysicsOptions::default()
+    }
+}
+
+/// Beer-Lambert through 20 mm of water at 60 keV: -ln(I/I0) = (μ/ρ) ρ x with NIST's μ/ρ of
+/// water at 60 keV, 0.2059 cm²/g (XCOM, with coherent scattering), ρ = 1 g/cm³ at 0 HU.
+#[test]
+fn water_slab_at_60_kev_is_beer_lambert() {
+    let dir = tempfile::tempdir().unwrap();
+    let g = apply_physics(&exact_graph(), &spectral(mono(dir.path(), 60.0, "water"))).unwrap();
+    let img = render(g, &cube(0.0), &through(4));
+    let expected = 0.2059 * 1.0 * 2.0; // cm²/g * g/cm³ * cm
+    for &v in &img.data {
+        assert!(
+            (v as f64 - expected).abs() < 2e-3 * expected,
+            "{v} vs {expected}"
+        );
+    }
+}
+
+/// The monochromatic limit: one bin, one material of μ/ρ(E0) and linear density gives today's
+/// HuToMu render with μ_water = 0.1 (μ/ρ)(E0) 1/mm, on a CT-like phantom.
+#[test]
+fn one_bin_one_material_is_todays_render() {
+    let dir = tempfile::tempdir().unwrap();
+    let e0 = 70.0;
+    let mu_rho = Material::builtin("water").unwrap().mu_rho.at(e0).unwrap();
+    let vol = Arc::new(crate::phantom::thorax([24, 22, 20]));
+    let p = crate::ConeBeam {
+        dim: [20, 24],
+        ..crate::ConeBeam::default()
+    }
+    .projection();
+    let g = apply_physics(&exact_graph(), &spectral(mono(dir.path(), e0, "water"))).unwrap();
+    let poly = render(g, &vol, &p);
+    let mu = (0.1 * mu_rho) as f32;
+    let text = crate::DEFAULT_GRAPH
+        .replace("model: Trilinear", "model: Exact")
+        .replace("mu_water_per_mm: 0.0194", &format!("mu_water_per_mm: {mu}"));
+    let plain = render(parse_graph("plain", &text).unwrap(), &vol, &p);
+    assert!(
+        plain.max() > 1.0,
+        "the phantom must attenuate: {}",
+        plain.max()
+    );
+    for (a, b) in poly.data.iter().zip(&plain.data) {
+        assert!((a - b).abs() <= 1e-5 * b.max(1.0), "{a} vs {b}");
+    }
+}
+
+/// Beam hardening through the cube at 120 kVp, 3 materials (0 HU is soft tissue at Schneider's
+/// 1.03 g/cm³): the 64-bin f32 render against the float64 sum over every spectrum line.
+#[test]
+fn soft_tissue_slab_at_120_kvp_matches_the_f64_sum() {
+    let g = apply_physics(
+        &exact_graph(),
+        &spectral(SpectralOptions::deepdrr("120kVp", 64)),
+    )
+    .unwrap();
+    let marches = g
+        .nodes()
+        .filter(|(_, n)| matches!(n.node, DrrNode::RayMarch(_)))
+        .count();
+    assert_eq!(marches, 3, "one march per material");
+    let img = render(g, &cube(0.0), &through(2));
+    let tissue = Material::builtin("soft_tissue").unwrap();
+    let exact = Bins::exact(
+        &Spectrum::builtin("120kVp").unwrap(),
+        &Detector::ideal(DetectorKind::EnergyIntegrating),
+        &[
+            &Material::builtin("air").unwrap().mu_rho,
+            &tissue.mu_rho,
+            &Material::builtin("bone_cortical").unwrap().mu_rho,
+        ],
+    )
+    .unwrap();
+    let expected = exact.line_integral(&[0.0, 1.03 * 20.0, 0.0, 0.0]);
+    for &v in &img.data {
+        assert!(
+            (v as f64 - expected).abs() < 5e-4 * expected,
+            "{v} vs {expected}"
+        );
+    }
+    // Beam hardening: less than the spectrum's mean attenuation would give.
+    let mean_e = Spectrum::builtin("120kVp").unwrap().mean_energy_kev();
+    let naive = 0.1 * tissue.mu_rho.at(mean_e).unwrap() * 1.03 * 20.0;
+    assert!(expected < naive * 1.2, "{expected} vs {naive}");
+}
+
+fn noise_only(photons: f64, seed: u64) -> PhysicsOptions {
+    PhysicsOptions {
+        noise: Some(NoiseOptions {
+            photons_per_pixel: photons,
+            electronic_sigma: 0.0,
+            seed,
+        }),
+        ..PhysicsOptions::default()
+    }
+}
+
+/// Intensity output (the tail's BeerLambert), noise on I/I0 = exp(-μ x).
+fn exponential(mut g: DrrGraph) -> DrrGraph {
+    if let DrrNode::GlobalFilter(f) = g.node_mut(g.output) {
+        f.ops.insert(0, crate::vocab::GlobalOp::BeerLambert);
+    }
+    g
+}
+
+/// Counts behind the water cube: per-pixel mean and variance of k against Poisson(N0 I/I0)
+/// over 4096 pixels; the same seed gives the same image on one or two devices, another seed
+/// another image.
+#[test]
+fn noise_counts_are_poisson_and_seeded() {
+    let n0 = 2000.0;
+    let (vol, p) = (cube(0.0), through(64));
+    let plain = render(exponential(exact_graph()), &vol, &p);
+    let i = plain.data[0] as f64;
+    let g = apply_physics(&exponential(exact_graph()), &noise_only(n0, 7)).unwrap();
+    let img = render(g, &vol, &p);
+    let k: Vec<f64> = img.data.iter().map(|&v| v as f64 * n0).collect();
+    let lambda = n0 * i;
+    let mean = k.iter().sum::<f64>() / k.len() as f64;
+    let var = k.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (k.len() - 1) as f64;
+    let se = (lambda / k.len() as f64).sqrt();
+    assert!(
+        (mean - lambda).abs() < 4.0 * se,
+        "mean {mean} vs λ {lambda}"
+    );
+    // The variance's standard error is about λ sqrt(2 / n).
+    assert!(
+        (var - lambda).abs() < 4.0 * lambda * (2.0 / k.len() as f64).sqrt(),
+        "variance {var} vs λ {lambda}"
+    );
+    assert!(
+        k.iter().all(|x| (x - x.round()).abs() < 1e-3 * x.max(1.0)),
+        "whole counts"
+    );
+    let two = render_on(
+        &sim(2),
+        apply_physics(&exponential(exact_graph()), &noise_only(n0, 7)).unwrap(),
+        &vol,
+        &p,
+    );
+    assert_eq!(two.data, img.data, "the device split changes no draw");
+    let other = render(
+        apply_physics(&exponential(exact_graph()), &noise_only(n0, 8)).unwrap(),
+        &vol,
+        &p,
+    );
+    assert_ne!(other.data, img.data);
+}
+
+/// A uniform field (every pixel behind the same 20 mm): the normalised kernel gives
+/// S = spr P everywhere, up to the detector's edges.
+#[test]
+fn scatter_of_a_uniform_field_is_spr_times_the_primary() {
+    let (vol, p) = (cube(200.0), through(24));
+    let plain = render(exponential(exact_graph()), &vol, &p);
+    let opts = PhysicsOptions {
+        scatter: Some(ScatterOptions {
+            spr: 0.4,
+            sigma_px: 5.0,
+            source: ScatterFrom::Primary,
+        }),
+        ..PhysicsOptions::default()
+    };
+    let img = render(
+        apply_physics(&exponential(exact_graph()), &opts).unwrap(),
+        &vol,
+        &p,
+    );
+    for (a, b) in img.data.iter().zip(&plain.data) {
+        assert!((a - 1.4 * b).abs() < 1e-5, "{a} vs 1.4 x {b}");
+    }
+}
+
+/// Every physics kernel on OpenCL against its CPU reference: 3 materials at 80 kVp, scatter
+/// and noise on the thorax phantom, line integrals out.
+#[test]
+fn physics_kernels_match_their_cpu_references() {
+    let cl = match open_opencl(&|d| d.id.0 == 0) {
+        Ok(cl) => cl,
+        Err(e) if std::env::var("DRR_SKIP_OPENCL").as_deref() == Ok("1") => {
+            eprintln!("skipped (DRR_SKIP_OPENCL=1): {e}");
+            return;
+        }
+        Err(e) => panic!("no OpenCL device ({e}); set DRR_SKIP_OPENCL=1 to skip"),
+    };
+    let vol = Arc::new(crate::phantom::thorax([30, 28, 24]));
+    let p = crate::ConeBeam {
+        dim: [32, 36],
+        gantry_angle_deg: 30.0,
+        ..crate::ConeBeam::default()
+    }
+    .projection();
+    let opts = PhysicsOptions {
+        spectral: Some(SpectralOptions::deepdrr("80kVp", 32)),
+        scatter: Some(ScatterOptions {
+            spr: 0.3,
+            sigma_px: 4.0,
+            source: ScatterFrom::SingleScatter,
+        }),
+        noise: Some(NoiseOptions {
+            photons_per_pixel: 1e4,
+            electronic_sigma: 3.0,
+            seed: 11,
+        }),
+    };
+    let graph = || {
+        apply_physics(
+            &parse_graph("default", crate::DEFAULT_GRAPH).unwrap(),
+            &opts,
+        )
+        .unwrap()
+    };
+    let (a, b) = (render_on(&cl, graph(), &vol, &p), render(graph(), &vol, &p));
+    assert!(b.max() > 0.5, "the phantom must attenuate: {}", b.max());
+    // exp and log may differ by the few ulp OpenCL allows; a count that flips on such a
+    // difference (its uniform within 1e-6 of a CDF step) is rare.
+    let far: Vec<_> = a
+        .data
+        .iter()
+        .zip(&b.data)
+        .filter(|(x, y)| (*x - *y).abs() > 1e-4 * y.abs().max(1.0))
+        .collect();
+    assert!(
+        far.len() * 1000 <= a.data.len(),
+        "{} of {} pixels differ: {far:?}",
+        far.len(),
+        a.data.len()
+    );
+    // Without noise, the whole image agrees closely.
+    let quiet = PhysicsOptions {
+        noise: None,
+        ..opts.clone()
+    };
+    let g = || {
+        apply_physics(
+            &parse_graph("default", crate::DEFAULT_GRAPH).unwrap(),
+            &quiet,
+        )
+        .unwrap()
+    };
+    let (a, b) = (render_on(&cl, g(), &vol, &p), render(g(), &vol, &p));
+    for (x, y) in a.data.iter().zip(&b.data) {
+        assert!((x - y).abs() <= 2e-5 * y.abs().max(1.0), "{x} vs {y}");
+    }
+}
+
+/// No physics asked for: the graph is not touched (no Material, Polychromatic or detector
+/// node); noise alone adds one GlobalFilter and keeps one march.
+#[test]
+fn physics_nodes_appear_only_when_asked_for() {
+    assert!(PhysicsOptions::default().is_empty());
+    let g = apply_physics(&exact_graph(), &noise_only(100.0, 1)).unwrap();
+    let kinds: Vec<&str> = g
+        .nodes()
+        .map(|(_, n)| drr_engine::Node::kind(&n.node))
+        .collect();
+    assert_eq!(
+        kinds.iter().filter(|k| **k == "RayMarch").count(),
+        1,
+        "{kinds:?}"
+    );
+    assert!(!kinds.contains(&"Polychromatic"), "{kinds:?}");
+    assert!(g.nodes().any(|(_, n)| n.name == "detector"));
+}
