@@ -174,7 +174,9 @@ impl Text {
             text.push_str(&format!("  ({a:?}, {b:?}),\n"));
         }
         text.push_str(&format!("], placement: {})", ron(&g.placement)?));
-        Graph::parse(&g.file, &text).map_err(|e| invalid(e.to_string()))
+        // Named apart from the file: its line:col are the rewritten graph's.
+        let name = format!("{} with physics", g.file);
+        Graph::parse(&name, &text).map_err(|e| invalid(e.to_string()))
     }
 }
 

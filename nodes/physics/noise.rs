@@ -322,7 +322,7 @@ mod tests {
                 zeros += (v[0] == 0.0) as usize;
             }
             let kf = k as f64;
-            for (i, &l) in lambdas.iter().enumerate() {
+            for i in 0..lambdas.len() {
                 // The image holds λ / N0 in f32.
                 let l = image[i] as f64 * n0;
                 let mean = sum[i] / kf;

@@ -301,18 +301,25 @@ fn physics_kernels_match_their_cpu_references() {
     };
     let (a, b) = (render_on(&cl, graph(), &vol, &p), render(graph(), &vol, &p));
     assert!(b.max() > 0.5, "the phantom must attenuate: {}", b.max());
-    // exp and log may differ by the few ulp OpenCL allows; a count that flips on such a
-    // difference (its uniform within 1e-6 of a CDF step) is rare.
-    let far: Vec<_> = a
-        .data
-        .iter()
-        .zip(&b.data)
-        .filter(|(x, y)| (*x - *y).abs() > 1e-4 * y.abs().max(1.0))
-        .collect();
+    // The march, exp and log may differ in their last bits between devices, which moves λ by
+    // about 1e-6 λ: a count on the edge of a step of its sampler then flips by one. So: the
+    // same reading, or one photon apart (1/N0 in I/I0), in few pixels.
+    let n0 = 1e4f32;
+    let mut flipped = 0;
+    for (x, y) in a.data.iter().zip(&b.data) {
+        let (ix, iy) = ((-x).exp(), (-y).exp());
+        if (ix - iy).abs() > 1e-5 * iy.abs().max(1.0 / n0) {
+            flipped += 1;
+            assert!((ix - iy).abs() <= 1.01 / n0, "I/I0 {ix} vs {iy}");
+        }
+    }
     assert!(
-        far.len() * 1000 <= a.data.len(),
-        "{} of {} pixels differ: {far:?}",
-        far.len(),
+        flipped * 20 <= a.data.len(),
+        "{flipped} of {} pixels differ",
+        a.data.len()
+    );
+    eprintln!(
+        "{flipped} of {} noisy pixels one photon apart",
         a.data.len()
     );
     // Without noise, the whole image agrees closely.

@@ -29,6 +29,7 @@ mod io_nifti_dicom;
 mod opencl_vs_cpu;
 mod output_formats;
 mod physics;
+mod physics_cli;
 mod pipelined;
 mod plastimatch;
 mod pocl_envs;

@@ -86,6 +86,13 @@ fn parse_materials(s: &str) -> Result<MaterialsArg, String> {
     Ok(MaterialsArg { names, upper_hu })
 }
 
+/// A spectrum that loads: a built-in name or a readable, valid CSV file.
+fn parse_spectrum(s: &str) -> Result<String, String> {
+    drr::physics::Spectrum::named_or_file(s)
+        .map(|_| s.to_string())
+        .map_err(|e| e.to_string())
+}
+
 fn parse_bins(s: &str) -> Result<u32, String> {
     match s.trim().parse::<u32>() {
         Ok(v) if (1..=1024).contains(&v) => Ok(v),
@@ -127,10 +134,10 @@ fn parse_sigma_px(s: &str) -> Result<f32, String> {
 pub struct XrayArgs {
     /// Polychromatic: a built-in tungsten spectrum (60kVp, 80kVp, 100kVp, 120kVp) or a CSV
     /// file of `energy_kev,photons`; the volume's HU become materials (--materials).
-    #[arg(long, value_name = "NAME|FILE")]
+    #[arg(long, value_name = "NAME|FILE", value_parser = parse_spectrum)]
     pub spectrum: Option<String>,
     /// Energy bins the spectrum is reduced to [default: 64].
-    #[arg(long, value_parser = parse_bins, requires = "spectrum")]
+    #[arg(long, value_parser = parse_bins, requires = "spectrum", allow_hyphen_values = true)]
     pub bins: Option<u32>,
     /// Materials (built-in μ/ρ tables: air, water, soft_tissue, bone_cortical, aluminium,
     /// iodine, csi) and the HU bounds between them
@@ -144,19 +151,19 @@ pub struct XrayArgs {
     #[arg(long, value_enum, requires = "spectrum")]
     pub detector: Option<DetectorArg>,
     /// Scatter: a kernel estimate at this scatter-to-primary ratio, added before noise.
-    #[arg(long, value_name = "SPR", value_parser = parse_spr)]
+    #[arg(long, value_name = "SPR", value_parser = parse_spr, allow_hyphen_values = true)]
     pub scatter: Option<f32>,
     /// Width (sigma) of the scatter kernel, detector pixels [default: 30].
-    #[arg(long, value_name = "PX", value_parser = parse_sigma_px, requires = "scatter")]
+    #[arg(long, value_name = "PX", value_parser = parse_sigma_px, requires = "scatter", allow_hyphen_values = true)]
     pub scatter_sigma: Option<f32>,
     /// What the scatter kernel spreads [default: single].
     #[arg(long, value_enum, requires = "scatter")]
     pub scatter_source: Option<ScatterSourceArg>,
     /// Poisson noise: photons per pixel in the open field.
-    #[arg(long, value_name = "N", value_parser = parse_photons)]
+    #[arg(long, value_name = "N", value_parser = parse_photons, allow_hyphen_values = true)]
     pub photons: Option<f64>,
     /// Gaussian electronic noise, standard deviation in photons [default: 0].
-    #[arg(long, value_name = "SIGMA", value_parser = parse_sigma, requires = "photons")]
+    #[arg(long, value_name = "SIGMA", value_parser = parse_sigma, requires = "photons", allow_hyphen_values = true)]
     pub electronic_sigma: Option<f64>,
     /// Seed of the noise: the same seed gives the same image on any devices [default: 0].
     #[arg(long, requires = "photons")]
