@@ -100,17 +100,15 @@ pub(crate) fn polychromatic_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
         for (m, x) in lines.iter().enumerate() {
             v[m] = x[i];
         }
-        let att = |b: usize| {
-            let k = &c[4 * b..4 * b + 4];
-            k[0] * v[0] + k[1] * v[1] + k[2] * v[2] + k[3] * v[3]
-        };
+        let att = |k: &[f32]| k[0] * v[0] + k[1] * v[1] + k[2] * v[2] + k[3] * v[3];
+        let bins_c = c[..4 * bins].chunks_exact(4);
         let mut a_min = f32::INFINITY;
-        for b in 0..bins {
-            a_min = a_min.min(att(b));
+        for k in bins_c.clone() {
+            a_min = a_min.min(att(k));
         }
         let mut s = 0f32;
-        for b in 0..bins {
-            s += w[b] * (a_min - att(b)).exp();
+        for (wb, k) in w[..bins].iter().zip(bins_c) {
+            s += wb * (a_min - att(k)).exp();
         }
         let li = a_min - (s / total).ln();
         *o = if intensity { (-li).exp() } else { li };
