@@ -95,11 +95,7 @@ impl<N: Node + Serialize + DeserializeOwned> GraphBuilder<N> {
     pub fn build(&self, file: &str) -> Result<Graph<N>, GraphError> {
         let text = self.to_ron().map_err(|e| GraphError::Invalid {
             file: file.to_string(),
-            problems: vec![Problem {
-                pos: None,
-                message: format!("cannot write the graph: {e}"),
-                help: None,
-            }],
+            problems: vec![Problem::at(None, format!("cannot write the graph: {e}"))],
         })?;
         Graph::parse(file, &text)
     }
@@ -133,6 +129,7 @@ mod tests {
             step_voxels: 0.7,
             sampler: Sampler::Buffer,
             storage: Storage::F16,
+            ..RayMarch::default()
         });
         let sum = DrrNode::Composite(Composite { on: On::Host });
         let mut b = GraphBuilder::new();
@@ -166,6 +163,7 @@ mod tests {
             step_voxels: -1.0,
             sampler: Sampler::Auto,
             storage: Storage::F32,
+            ..RayMarch::default()
         });
         let mut b = GraphBuilder::new();
         let a = b.node("a", march.clone());

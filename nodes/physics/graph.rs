@@ -92,7 +92,7 @@ struct Chain {
 }
 
 fn invalid(m: impl Into<String>) -> DrrError {
-    DrrError::Invalid(m.into())
+    DrrError::Physics(super::PhysicsError::Graph(m.into()))
 }
 
 fn chain_of(g: &DrrGraph) -> Result<Chain, DrrError> {
@@ -176,7 +176,7 @@ impl Text {
         text.push_str(&format!("], placement: {})", ron(&g.placement)?));
         // Named apart from the file: its line:col are the rewritten graph's.
         let name = format!("{} with physics", g.file);
-        Graph::parse(&name, &text).map_err(|e| invalid(e.to_string()))
+        Ok(Graph::parse(&name, &text)?)
     }
 }
 

@@ -8,7 +8,7 @@ use drr_engine::{
 };
 use serde::{Deserialize, Serialize};
 
-use super::{ImageKind, ImageMeta, On, linear_global, problem};
+use super::{Drr, ImageKind, ImageMeta, On, linear_global, problem};
 use crate::kernels::physics as phys;
 use crate::physics::materials::{DensityModel, MAX_MATERIALS};
 use crate::physics::{BinTable, Bins, Detector, DetectorKind, Material, Noise, Spectrum};
@@ -200,6 +200,8 @@ impl Polychromatic {
 }
 
 impl Node for Polychromatic {
+    type V = Drr;
+
     fn kind(&self) -> &'static str {
         "Polychromatic"
     }
@@ -240,7 +242,7 @@ impl Node for Polychromatic {
     fn placement(&self) -> PlacementRequest {
         self.on.request()
     }
-    fn describe(&self, ctx: &DescribeCtx<'_>) -> Result<Describe, NodeError> {
+    fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe, NodeError> {
         let image = ctx.input(0)?;
         let bins = self.table_or_err()?.weights.len();
         Ok(Describe {
@@ -256,7 +258,7 @@ impl Node for Polychromatic {
             ..Describe::default()
         })
     }
-    fn record_setup(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+    fn record_setup(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
         let t = self.table_or_err()?;
         let coeffs: Vec<f32> = t.coeffs.iter().flatten().copied().collect();
         ctx.upload(
@@ -269,7 +271,7 @@ impl Node for Polychromatic {
         );
         Ok(())
     }
-    fn record_frame(&self, ctx: &mut RecordCtx<'_>) -> Result<(), NodeError> {
+    fn record_frame(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
         let mut meta = *ctx
             .meta::<ImageMeta>(ctx.input(0))
             .ok_or_else(|| NodeError::new("image without a shape"))?;
