@@ -20,6 +20,9 @@ pub enum PhysicsError {
         field: &'static str,
         message: String,
     },
+    /// A graph that physics cannot be added to (see `graph::apply_physics`).
+    #[error("{0}")]
+    Graph(String),
 }
 
 impl PhysicsError {

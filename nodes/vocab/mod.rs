@@ -11,6 +11,7 @@ mod filters;
 pub mod guard;
 mod march;
 mod occupancy;
+mod physics;
 pub mod similarity;
 mod storage;
 
@@ -29,6 +30,7 @@ pub use decompose::{Axis, Decompose, Policy};
 pub use filters::{GlobalFilter, GlobalOp, PostFilter, PostOp, PreFilter, PreOp};
 pub use march::{Accumulator, RayMarch, Sampler, march_args, tile_rect};
 pub use occupancy::{OCC_SHIFT, Occupancy, Solid};
+pub use physics::{DensityCurve, DetectorResponse, PolyOutput, Polychromatic, ScatterFrom};
 pub use similarity::{Similarity, SimilarityTarget};
 pub use storage::Storage;
 
@@ -212,6 +214,7 @@ pub enum DrrNode {
     Composite(Composite),
     GlobalFilter(GlobalFilter),
     Similarity(Similarity),
+    Polychromatic(Polychromatic),
 }
 
 impl DrrNode {
@@ -221,6 +224,8 @@ impl DrrNode {
         match self {
             DrrNode::PostFilter(f) => f.batches(),
             DrrNode::GlobalFilter(f) => f.batches(),
+            // One score a frame; the polychromatic sum is checked one image at a time.
+            DrrNode::Similarity(_) | DrrNode::Polychromatic(_) => false,
             _ => true,
         }
     }
@@ -234,6 +239,7 @@ impl DrrNode {
             DrrNode::Composite(n) => n,
             DrrNode::GlobalFilter(n) => n,
             DrrNode::Similarity(n) => n,
+            DrrNode::Polychromatic(n) => n,
         }
     }
 }

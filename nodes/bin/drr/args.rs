@@ -205,8 +205,9 @@ pub struct BenchArgs {
     /// Small scenes and the smallest size only: a first look in a minute.
     #[arg(long)]
     pub quick: bool,
-    /// Sections to run (default all but register): throughput, accuracy, loop, peer,
-    /// registration (small detectors, batches), register (registrations from random starts).
+    /// Sections to run (default all but register and physics): throughput, accuracy, loop,
+    /// peer, registration (small detectors, batches), register (registrations from random
+    /// starts), physics (each physics stage against the plain DRR).
     #[arg(long, value_delimiter = ',')]
     pub only: Vec<BenchSection>,
     /// Register: trials per case [default: 100; with --quick 5].
@@ -299,6 +300,8 @@ pub enum BenchSection {
     /// 2D/3D registrations from random starts (minutes; only when named).
     Register,
     Registration,
+    /// Each physics stage against the plain DRR (only when named).
+    Physics,
 }
 
 fn parse_step(s: &str) -> Result<f32, String> {
@@ -339,6 +342,8 @@ pub struct RenderArgs {
     pub geometry: GeometryArgs,
     #[command(flatten)]
     pub physics: PhysicsArgs,
+    #[command(flatten)]
+    pub xray: crate::physics::XrayArgs,
     /// Write each view's geometry (source, detector, 3x4 matrix) as JSON beside the image.
     #[arg(long)]
     pub geometry_sidecar: bool,

@@ -475,6 +475,10 @@ pub fn job_graph_with(
     };
     // The options come from the flags (and the scene's physics): name the flags.
     notes.extend(drr::scene::apply_options(&mut graph, options).map_err(for_flags)?);
+    let physics = args.xray.options();
+    if !physics.is_empty() {
+        graph = drr::physics::apply_physics(&graph, &physics)?;
+    }
     Ok(graph)
 }
 

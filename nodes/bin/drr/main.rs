@@ -14,6 +14,7 @@ mod errors;
 mod job;
 #[cfg(feature = "mpi")]
 mod mpi;
+mod physics;
 mod progress;
 mod register;
 mod render;

@@ -110,6 +110,7 @@ fn resolve_job(args: &RegisterArgs) -> Result<(Job, RenderArgs), DrrError> {
         geometry: args.geometry.clone(),
         physics: args.physics.clone(),
         image: Default::default(),
+        xray: Default::default(),
         geometry_sidecar: false,
         devices: None,
         #[cfg(feature = "mpi")]

@@ -10,6 +10,7 @@
 //! 5. registration sizes: small detectors on a CT-like volume, one view at a time, the fixed
 //!    cost per frame, and batches of views marched in one launch per brick (`registration.rs`).
 //! 6. with `--only register`: registrations from random starts (`register.rs`).
+//! 7. with `--only physics`: each physics stage against the plain DRR (`physics.rs`).
 //!
 //! Under mpirun (`cluster.rs`) section 1 spans every rank's devices; the others are skipped.
 //!
@@ -21,6 +22,7 @@ mod accuracy;
 pub mod cluster;
 pub mod options;
 mod peer;
+mod physics;
 mod pipeline;
 mod poses;
 mod print;
@@ -112,6 +114,8 @@ fn options(args: &BenchArgs) -> BenchOptions {
             default.registration_views
         },
         batch: args.batch as usize,
+        // Only on request: it renders every size five times over.
+        physics: args.only.contains(&BenchSection::Physics),
         quick: args.quick,
         step_voxels: args.step,
         poses: args.poses,
@@ -171,6 +175,9 @@ pub fn run<B: Backend>(
     if opts.register_trials > 0 {
         let rows = register::register(exec, devices, opts, opts.register_trials, out)?;
         report.register = Some(rows);
+    }
+    if opts.physics {
+        physics::physics(exec, devices, opts, &mut report, out)?;
     }
     Ok(report)
 }

@@ -34,6 +34,8 @@ pub struct BenchOptions {
     pub ct_size: [usize; 3],
     pub registration_views: usize,
     pub batch: usize,
+    /// Section 7 (only with `--only physics`).
+    pub physics: bool,
     /// Smaller scenes everywhere (a first look in seconds rather than minutes).
     pub quick: bool,
     /// The throughput pipeline's march.
@@ -68,6 +70,7 @@ impl Default for BenchOptions {
             ct_size: [512, 512, 133],
             registration_views: 256,
             batch: 16,
+            physics: false,
             quick: false,
             model: Model::Trilinear,
             step_voxels: 1.0,
