@@ -290,7 +290,10 @@ fn summaries_name_the_files_count_in_the_plural_and_say_latency_and_throughput()
     );
     assert!(!text.contains("s0000"), "{text}");
     assert!(
-        text.contains("latency ") && text.contains("per view") && text.contains("views/s"),
+        // The three views are one batch frame: its latency is the frame's.
+        text.contains("latency ")
+            && text.contains("per frame of up to 3 views")
+            && text.contains("views/s"),
         "{text}"
     );
     assert_eq!(files_in(dir.path()), ["ct.mha", "s.npy"]);
