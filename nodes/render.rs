@@ -985,10 +985,15 @@ impl<B: Backend> Renderer<B> {
     }
 
     /// Submits a frame of `views`.
-    fn submit_views(session: &mut Session<B, DrrNode>, views: &[View]) -> Result<(), RunError> {
-        session.submit(&ViewBatch {
-            views: views.to_vec(),
-        })
+    fn submit_views(
+        session: &mut Session<B, DrrNode>,
+        views: &[View],
+    ) -> Result<(), Box<RunError>> {
+        session
+            .submit(&ViewBatch {
+                views: views.to_vec(),
+            })
+            .map_err(Box::new)
     }
 
     /// Renders `batches` in order, a frame each, two in flight, and hands each one's images to

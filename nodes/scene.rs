@@ -377,7 +377,7 @@ pub enum SceneError {
         file: String,
         pos: Option<Position>,
         index: usize,
-        source: GeometryError,
+        source: Box<GeometryError>,
     },
     #[error("{file}{}: volume: Phantom(dims: ...): {}", at(.pos), phantom_message(.source))]
     Phantom {
@@ -490,7 +490,7 @@ impl SceneFile {
                     pos: map.list_item_field("views", index, name),
                     file,
                     index,
-                    source,
+                    source: Box::new(source),
                 });
             }
         }

@@ -242,7 +242,7 @@ mod tests {
 
     #[test]
     fn magic_numbers_and_headers_are_recognised() {
-        let mut dicom = vec![0u8; 200];
+        let mut dicom = [0u8; 200];
         dicom[128..132].copy_from_slice(b"DICM");
         let mut nifti2 = vec![0u8; 540];
         nifti2[..4].copy_from_slice(&540i32.to_le_bytes());

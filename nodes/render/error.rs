@@ -34,15 +34,16 @@ pub enum DrrError {
     /// A view's geometry.
     #[error(transparent)]
     Geometry(#[from] GeometryError),
-    /// A scene file (each problem at `file:line:col`).
+    /// A scene file (each problem at `file:line:col`). Boxed, as [`DrrError::Mask`]: the two
+    /// largest errors would make every `Result<_, DrrError>` carry their size.
     #[error(transparent)]
-    Scene(#[from] SceneError),
+    Scene(Box<SceneError>),
     /// Render options that override a graph's (`step_voxels`, ...).
     #[error(transparent)]
     Options(#[from] OptionsError),
     /// A label mask.
     #[error(transparent)]
-    Mask(#[from] MaskError),
+    Mask(Box<MaskError>),
     /// What [`crate::Setup`] or the renderer's callers asked for.
     #[error(transparent)]
     Setup(#[from] SetupError),
@@ -111,6 +112,18 @@ pub enum DrrError {
     /// [`crate::Renderer::render_views`] callback, say): [`DrrError::other`].
     #[error(transparent)]
     Other(Box<dyn Error + Send + Sync>),
+}
+
+impl From<SceneError> for DrrError {
+    fn from(e: SceneError) -> Self {
+        DrrError::Scene(Box::new(e))
+    }
+}
+
+impl From<MaskError> for DrrError {
+    fn from(e: MaskError) -> Self {
+        DrrError::Mask(Box::new(e))
+    }
 }
 
 impl From<RunError> for DrrError {

@@ -16,6 +16,8 @@ pub struct Cli {
     pub command: Command,
 }
 
+// Parsed once per process: the render variant's size costs nothing worth a Box.
+#[allow(clippy::large_enum_variant)]
 #[derive(Subcommand)]
 pub enum Command {
     /// Render DRRs of a CT volume (-I: NIfTI, DICOM, MetaImage, NRRD) or of the built-in
