@@ -703,31 +703,9 @@ fn parse_labels(s: &str) -> Result<Labels, String> {
 
 fn parse_devices(s: &str) -> Result<Devices, String> {
     s.split(';')
-        .map(parse_device_list)
+        .map(drr::render::parse_device_list)
         .collect::<Result<Vec<_>, _>>()
         .map(Devices)
-}
-
-fn parse_device_list(s: &str) -> Result<Vec<drr::engine::DeviceSelector>, String> {
-    use drr::engine::{DeviceKind, DeviceSelector};
-    let v: Vec<DeviceSelector> = s
-        .split(',')
-        .map(str::trim)
-        .filter(|p| !p.is_empty())
-        .map(|p| match p.to_ascii_lowercase().as_str() {
-            "gpu" => DeviceSelector::Kind(DeviceKind::Gpu),
-            "cpu" => DeviceSelector::Kind(DeviceKind::Cpu),
-            "accelerator" => DeviceSelector::Kind(DeviceKind::Accelerator),
-            other => other
-                .parse::<usize>()
-                .map_or(DeviceSelector::Name(p.to_string()), DeviceSelector::Index),
-        })
-        .collect();
-    if v.is_empty() {
-        Err(format!("\"{s}\" names no device"))
-    } else {
-        Ok(v)
-    }
 }
 
 fn parse_size2(s: &str) -> Result<[f64; 2], String> {
