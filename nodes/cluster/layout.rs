@@ -186,6 +186,24 @@ pub(super) fn placeable(on: &On, devices: &[DeviceInfo]) -> bool {
     }
 }
 
+/// Refuses graphs whose image is not the sum of the ranks' images: the cluster adds partial
+/// images before rank 0's global filters, and a `Polychromatic` node (exp of per-material
+/// sums, added over energies) on each rank's partial line integrals would give another image.
+pub fn check_linear(graph: &DrrGraph) -> Result<(), DrrError> {
+    match graph
+        .nodes()
+        .find(|(_, n)| matches!(n.node, DrrNode::Polychromatic(_)))
+    {
+        Some((_, n)) => Err(crate::physics::PhysicsError::Graph(format!(
+            "{}: a Polychromatic node is not a sum of partial images, so it cannot render \
+             across MPI ranks; render physics (--spectrum) on one host",
+            n.name
+        ))
+        .into()),
+        None => Ok(()),
+    }
+}
+
 /// Splits `graph` for a rank with `devices` (see [`RankGraphs`]).
 pub fn rank_graphs(graph: &DrrGraph, devices: &[DeviceInfo]) -> RankGraphs {
     let mut partial = clone_graph(graph);

@@ -53,6 +53,6 @@ pub use bands::{CompositeStats, Compositing};
 pub use comm::{Comm, SETUP_TIMEOUT};
 pub use error::ClusterError;
 pub use fault::{Fault, FaultKind};
-pub use layout::{RankGraphs, RankInfo, rank_graphs};
+pub use layout::{RankGraphs, RankInfo, check_linear, rank_graphs};
 pub use renderer::{ClusterFrame, ClusterRenderer, ClusterSetup, ClusterVolume};
 pub use transport::{LocalTransport, Missing, Transport, local_group};

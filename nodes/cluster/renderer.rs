@@ -99,6 +99,8 @@ impl<B: Backend, T: Transport> ClusterRenderer<B, T> {
         setup: ClusterSetup<'_>,
         mut comm: Comm<T>,
     ) -> Result<Self, ClusterError> {
+        // Every rank has the same graph, so every rank refuses it here, before talking.
+        super::layout::check_linear(graph)?;
         let t0 = std::time::Instant::now();
         let (me, n) = (comm.rank(), comm.size());
         let max_detector = setup.max_detector;

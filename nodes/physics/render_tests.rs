@@ -358,3 +358,17 @@ fn physics_nodes_appear_only_when_asked_for() {
     assert!(!kinds.contains(&"Polychromatic"), "{kinds:?}");
     assert!(g.nodes().any(|(_, n)| n.name == "detector"));
 }
+
+/// A polychromatic graph is refused across MPI ranks (partial sums would be exponentiated
+/// apart); the plain and the noise-only graphs are sums and pass.
+#[test]
+fn polychromatic_graphs_are_refused_across_ranks() {
+    let dir = tempfile::tempdir().unwrap();
+    let poly = apply_physics(&exact_graph(), &spectral(mono(dir.path(), 60.0, "water"))).unwrap();
+    let e = crate::cluster::check_linear(&poly).unwrap_err();
+    assert!(e.to_string().contains("MPI ranks"), "{e}");
+    assert!(e.is_bad_input(), "{e}");
+    crate::cluster::check_linear(&exact_graph()).unwrap();
+    let noisy = apply_physics(&exact_graph(), &noise_only(1e4, 1)).unwrap();
+    crate::cluster::check_linear(&noisy).unwrap();
+}
