@@ -209,6 +209,33 @@ fn every_policy_on_two_and_three_ranks_renders_the_single_process_batch() {
 }
 
 #[test]
+fn ranks_of_cpus_alone_take_the_exact_default_as_one_process_does() {
+    let _one = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let limit = Duration::from_secs(120);
+    // No graph and no --algorithm: the built-in graph, whose model the devices decide.
+    let plain = |out: &'static str| {
+        let mut v = vec!["render", "-o", out];
+        v.extend_from_slice(SMALL);
+        v
+    };
+    let o = run(single(2, &plain("s.npy")), d, limit);
+    check(&o, "one process");
+    assert!(o.stdout.contains("ray model exact"), "{}", o.stdout);
+    let o = run(mpirun(2, &[], &plain("m.npy")), d, limit);
+    check(&o, "mpirun -np 2");
+    assert!(o.stdout.contains("drr: ray model exact"), "{}", o.stdout);
+    compare(
+        &read_npy(&d.join("m.npy")),
+        &read_npy(&d.join("s.npy")),
+        2,
+        false,
+        "default model",
+    );
+}
+
+#[test]
 fn both_compositing_schemes_and_the_global_filter_agree_with_one_process() {
     let _one = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let dir = tempfile::tempdir().unwrap();

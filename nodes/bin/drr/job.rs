@@ -507,17 +507,18 @@ pub fn model_of(graph: &drr::DrrGraph) -> String {
 /// set of CPUs only (there trilinear sampling at half a voxel costs several times more for
 /// errors of the same order: README, Ray models), the graph's trilinear march elsewhere.
 /// Returns the options to render with and why, for the summary.
+/// `cpu_only`: every device that renders is a CPU (under mpirun, on every rank).
 pub fn default_model(
     args: &RenderArgs,
     job: &Job,
-    devices: &[DeviceInfo],
+    cpu_only: bool,
 ) -> (drr::scene::RenderOptions, Option<String>) {
     let p = &args.physics;
     let mut options = job.options.clone();
     if args.graph.is_some() || p.algorithm.is_some() || p.step.is_some() {
         return (options, None);
     }
-    if !devices.is_empty() && devices.iter().all(|d| d.kind == DeviceKind::Cpu) {
+    if cpu_only {
         options.model = Some(drr::brick::Model::Exact);
         return (
             options,
@@ -532,6 +533,11 @@ pub fn default_model(
         options,
         Some("the built-in graph's, the default where a GPU renders".into()),
     )
+}
+
+/// Whether `devices` are all CPUs (none: no device chose, so not).
+pub fn cpu_only(devices: &[DeviceInfo]) -> bool {
+    !devices.is_empty() && devices.iter().all(|d| d.kind == DeviceKind::Cpu)
 }
 
 /// The first view the geometry flags describe (with plastimatch's defaults, the isocentre at

@@ -17,7 +17,7 @@ use drr::DrrError;
 
 use crate::args::{BenchArgs, CompositingArg, MpiArgs, RenderArgs};
 use crate::bench::write_report;
-use crate::job::{Job, job_graph, max_detector, resolve};
+use crate::job::{Job, cpu_only, default_model, job_graph_with, max_detector, model_of, resolve};
 use crate::progress::Bar;
 use crate::render::{framing_warnings, plural, write_images};
 use crate::{Failure, usage};
@@ -179,8 +179,7 @@ fn render_cluster<B: Backend, T: Transport>(
 ) -> Result<(), ClusterError> {
     let (rank, size) = (comm.rank(), comm.size());
     let mut notes = Vec::new();
-    let prepared = (|| {
-        let graph = job_graph(args, &job, &mut notes)?;
+    let chosen = (|| {
         let devices = match &args.devices {
             Some(sel) => Some(drr::render::select_devices(
                 exec.devices(),
@@ -194,9 +193,19 @@ fn render_cluster<B: Backend, T: Transport>(
             }
             _ => None,
         };
-        Ok((graph, devices, fault))
+        Ok((devices, fault))
     })();
-    let (graph, devices, fault) = comm.agree(prepared, "reading the graph")?;
+    let (devices, fault) = comm.agree(chosen, "choosing devices")?;
+    // The default ray model must be the same on every rank (the tiles are summed): exact
+    // only where every rank renders on CPUs alone.
+    let mine = cpu_only(devices.as_deref().unwrap_or(exec.devices()));
+    let timeout = comm.timeout;
+    let all = comm.all_gather(vec![mine as u8], timeout, "choosing the ray model")?;
+    let (options, model_why) = default_model(args, &job, all.iter().all(|b| b == &[1]));
+    let graph = comm.agree(
+        job_graph_with(args, &options, &mut notes),
+        "reading the graph",
+    )?;
     if rank == 0 {
         for note in notes {
             say(&format!("note: {note}"));
@@ -341,6 +350,11 @@ fn render_cluster<B: Backend, T: Transport>(
         })
         .collect();
     println!("drr: {}", shares.join("; "));
+    println!(
+        "drr: ray model {}{}",
+        model_of(&graph),
+        model_why.map_or(String::new(), |w| format!(" ({w})"))
+    );
     let ranks: Vec<String> = cluster
         .ranks()
         .iter()

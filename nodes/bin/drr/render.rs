@@ -9,7 +9,7 @@ use drr::engine::{Backend, DeviceInfo, Executor, Frame, Trace, profile};
 use drr::{DrrError, Renderer, output};
 
 use crate::args::{ProfilingArgs, RenderArgs};
-use crate::job::{Job, default_model, job_graph_with, max_detector, model_of, resolve};
+use crate::job::{Job, cpu_only, default_model, job_graph_with, max_detector, model_of, resolve};
 use crate::progress::{Bar, BuildNotice};
 use crate::{Failure, usage};
 
@@ -241,7 +241,7 @@ fn render_with<B: Backend>(
         None => None,
     };
     let device_set = chosen.clone().unwrap_or_else(|| exec.devices().to_vec());
-    let (options, model_why) = default_model(args, &job, &device_set);
+    let (options, model_why) = default_model(args, &job, cpu_only(&device_set));
     let mut notes = Vec::new();
     let graph = job_graph_with(args, &options, &mut notes);
     for note in notes {
