@@ -126,6 +126,13 @@ pub trait Backend: Send + Sync + 'static {
 
     fn flush(&self, device: DeviceId, lane: Lane) -> Result<(), BackendError>;
 
+    /// Whether [`Backend::enqueue`] returns before the command completes (a real queue), so
+    /// that a caller may enqueue a frame itself without waiting for it. The simulated backend
+    /// runs each command inside `enqueue`.
+    fn enqueues_asynchronously(&self) -> bool {
+        false
+    }
+
     /// Blocks until the events complete; errors that surface late (a kernel that faulted) are
     /// reported here.
     fn wait(&self, events: &[Self::Event]) -> Result<(), BackendError>;

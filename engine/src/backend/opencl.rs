@@ -927,6 +927,10 @@ impl Backend for OpenClBackend {
         Ok(Arc::new(Event::new(ev)))
     }
 
+    fn enqueues_asynchronously(&self) -> bool {
+        true
+    }
+
     fn flush(&self, device: DeviceId, lane: Lane) -> Result<(), BackendError> {
         self.queue(device, lane)?
             .flush()

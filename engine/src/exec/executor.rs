@@ -538,6 +538,18 @@ impl<B: Backend> Executor<B> {
             };
             per_worker[w].push(i);
         }
+        // A job on one device queue alone (a frame on one GPU) is enqueued from this thread:
+        // its steps wait only on each other's events, so nothing blocks, and the hand-over to
+        // the device's worker (a thread wake-up, tens of microseconds) is saved.
+        let busy: Vec<usize> = (0..=n_dev).filter(|&w| !per_worker[w].is_empty()).collect();
+        if let [w] = busy[..] {
+            if w < n_dev && self.inner.backend.enqueues_asynchronously() {
+                for &i in &per_worker[w] {
+                    job.run_step(i);
+                }
+                return Ok(Running { job, waited: false });
+            }
+        }
         for (w, steps) in per_worker.into_iter().enumerate() {
             if steps.is_empty() {
                 continue;
