@@ -499,7 +499,7 @@ impl<B: Backend> Executor<B> {
             twins: None,
         };
         let home = |r: ResourceId| plan.placement_of(r);
-        self.submit(plan, &home, mems, commands)?.wait(progress)
+        self.submit(plan, &home, mems, commands)?.wait(Some(progress))
     }
 
     /// Schedules `commands` and hands them to the workers; [`Running::wait`] collects them.
@@ -578,13 +578,20 @@ pub(super) struct Running<B: Backend> {
 
 impl<B: Backend> Running<B> {
     /// Blocks until every command has completed and returns their records, or the first
-    /// failure (a root cause before the cancellations it caused).
+    /// failure (a root cause before the cancellations it caused). With `progress`, commands
+    /// are waited for in order and counted as they complete; without, the last first (on
+    /// in-order queues one blocking wait instead of one per command: a frame).
     pub(super) fn wait(
         mut self,
-        progress: &dyn Fn(usize, usize),
+        progress: Option<&dyn Fn(usize, usize)>,
     ) -> Result<Vec<CommandRecord>, RunError> {
         let job = self.job.clone();
         let n = job.commands.len();
+        if progress.is_none() && n > 0 {
+            // Its error, if any, comes back in the loop below, which orders the causes.
+            let _ = job.complete(n - 1);
+        }
+        let progress = progress.unwrap_or(&|_, _| {});
         let mut first_error: Option<RunError> = None;
         for i in 0..n {
             let r = job.complete(i);

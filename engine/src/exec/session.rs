@@ -468,7 +468,7 @@ impl<B: Backend, N: Node> Session<B, N> {
                 t0,
             } => (run, meta, started_ns, t0),
         };
-        let records = run.wait(&|_, _| {})?;
+        let records = run.wait(None)?;
         // A resource as this frame's slot holds it.
         let at = |r: ResourceId| -> &Backing<B> {
             match (&self.twins, slot) {
