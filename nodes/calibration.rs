@@ -12,7 +12,7 @@ use std::sync::Arc;
 use drr_engine::{DeviceInfo, Frame, Graph, Queue};
 
 use crate::geometry::{ConeBeam, Projection};
-use crate::vocab::DrrNode;
+use crate::vocab::{Drr, DrrNode};
 use crate::volume::Volume;
 
 /// How fast a device renders.
@@ -32,7 +32,7 @@ pub fn is_march(what: &str) -> bool {
 }
 
 /// Device time (ns) of each device's ray marching in a frame.
-pub fn march_time_by_device(frame: &Frame) -> Vec<(usize, u64)> {
+pub fn march_time_by_device(frame: &Frame<Drr>) -> Vec<(usize, u64)> {
     let mut out: Vec<(usize, u64)> = Vec::new();
     for r in &frame.records {
         let (Queue::Device(d, _), Some(t)) = (r.queue, r.device) else {
@@ -92,7 +92,7 @@ impl Probe {
     }
 
     /// Rays per second of the median timed frame (its march time on the device).
-    fn rays_per_s(&self, frames: &[Frame]) -> f64 {
+    fn rays_per_s(&self, frames: &[Frame<Drr>]) -> f64 {
         let mut ns: Vec<u64> = frames
             .iter()
             .map(|f| {
@@ -114,7 +114,7 @@ impl Probe {
 /// frames. A device whose render fails keeps only its nominal rate, the error as its note.
 pub fn calibrate<E: Display>(
     devices: &[DeviceInfo],
-    mut render: impl FnMut(&Probe, &DeviceInfo) -> Result<Vec<Frame>, E>,
+    mut render: impl FnMut(&Probe, &DeviceInfo) -> Result<Vec<Frame<Drr>>, E>,
 ) -> Vec<DeviceSpeed> {
     let probe = Probe::new();
     devices

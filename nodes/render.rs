@@ -12,7 +12,7 @@ use drr_engine::{
 
 use crate::calibration::DeviceSpeed;
 use crate::geometry::{ConeBeam, GeometryError, Pose, Projection};
-use crate::vocab::{DrrNode, ImageKind, ImageMeta, Policy, Subject, View, ViewBatch};
+use crate::vocab::{Drr, DrrNode, ImageKind, Meta, Policy, Subject, View, ViewBatch};
 use crate::volume::Volume;
 
 mod error;
@@ -21,7 +21,7 @@ pub use error::{DrrError, Report, SetupError};
 pub type DrrGraph = Graph<DrrNode>;
 
 /// What a frame's output becomes: `take(renderer, frame, views in the frame)`.
-type Take<R, T> = fn(&mut R, &mut Frame, usize) -> Result<T, DrrError>;
+type Take<R, T> = fn(&mut R, &mut Frame<Drr>, usize) -> Result<T, DrrError>;
 
 /// Something the renderer worked around; apps can show it ([`Renderer::warnings`]).
 #[derive(Clone, Debug, PartialEq)]
@@ -446,7 +446,7 @@ impl Balancer {
         &mut self,
         weights: &[f64],
         devices: &[DeviceInfo],
-        frame: &Frame,
+        frame: &Frame<Drr>,
     ) -> Option<Vec<f64>> {
         let times = crate::calibration::march_time_by_device(frame);
         let time_of = |d: &DeviceInfo| times.iter().find(|(k, _)| *k == d.id.0).map(|t| t.1 as f64);
@@ -731,7 +731,7 @@ impl<B: Backend> Renderer<B> {
     /// Runs a frame (of a [`View`] or a [`ViewBatch`]); when a device is lost (or runs out of
     /// memory) in it, re-plans the bricks without it (or with less of it), uploads them again
     /// and renders the frame again.
-    fn render_recovering(&mut self, view: &ViewBatch) -> Result<Frame, DrrError> {
+    fn render_recovering(&mut self, view: &ViewBatch) -> Result<Frame<Drr>, DrrError> {
         let mut failures = Vec::new();
         loop {
             let e = match self.session.render(view) {
@@ -817,7 +817,7 @@ impl<B: Backend> Renderer<B> {
         self.balancer.as_ref().map_or(0, |b| b.rebalances)
     }
 
-    pub fn plan(&self) -> &Plan {
+    pub fn plan(&self) -> &Plan<Drr> {
         self.session.plan()
     }
 
@@ -831,7 +831,10 @@ impl<B: Backend> Renderer<B> {
     }
 
     /// Renders one view and returns the image with every command's record.
-    pub fn render_frame(&mut self, projection: &Projection) -> Result<(Image, Frame), DrrError> {
+    pub fn render_frame(
+        &mut self,
+        projection: &Projection,
+    ) -> Result<(Image, Frame<Drr>), DrrError> {
         self.render_view_frame(&View::new(*projection))
     }
 
@@ -851,7 +854,7 @@ impl<B: Backend> Renderer<B> {
 
     /// Renders a view (projection and volume pose) with every command's record (the output
     /// bytes are the image's: the frame's `output` is empty).
-    pub fn render_view_frame(&mut self, view: &View) -> Result<(Image, Frame), DrrError> {
+    pub fn render_view_frame(&mut self, view: &View) -> Result<(Image, Frame<Drr>), DrrError> {
         let (mut images, frame) =
             self.render_batch_frame_with(std::slice::from_ref(view), Self::take_images)?;
         Ok((images.pop().expect("one image a view"), frame))
@@ -866,7 +869,7 @@ impl<B: Backend> Renderer<B> {
     pub fn render_views(
         &mut self,
         views: &[View],
-        mut each: impl FnMut(usize, Image, Frame) -> Result<(), DrrError>,
+        mut each: impl FnMut(usize, Image, Frame<Drr>) -> Result<(), DrrError>,
     ) -> Result<(), DrrError> {
         self.render_one_by_one(views, Self::take_images, &mut |i, mut images, frame| {
             each(i, images.pop().expect("one image a view"), frame)
@@ -879,7 +882,7 @@ impl<B: Backend> Renderer<B> {
     pub fn render_frames(
         &mut self,
         views: &[View],
-        mut each: impl FnMut(usize, Frame) -> Result<(), DrrError>,
+        mut each: impl FnMut(usize, Frame<Drr>) -> Result<(), DrrError>,
     ) -> Result<(), DrrError> {
         self.render_one_by_one(views, |_, _, _| Ok(()), &mut |i, (), frame| each(i, frame))
     }
@@ -889,7 +892,7 @@ impl<B: Backend> Renderer<B> {
         &mut self,
         views: &[View],
         take: Take<Self, T>,
-        each: &mut dyn FnMut(usize, T, Frame) -> Result<(), DrrError>,
+        each: &mut dyn FnMut(usize, T, Frame<Drr>) -> Result<(), DrrError>,
     ) -> Result<(), DrrError> {
         for v in views {
             self.check_view(v)?;
@@ -922,7 +925,10 @@ impl<B: Backend> Renderer<B> {
 
     /// One batch of at most [`Renderer::max_batch`] views in one frame: the images and the
     /// frame's records.
-    pub fn render_batch_frame(&mut self, views: &[View]) -> Result<(Vec<Image>, Frame), DrrError> {
+    pub fn render_batch_frame(
+        &mut self,
+        views: &[View],
+    ) -> Result<(Vec<Image>, Frame<Drr>), DrrError> {
         self.render_batch_frame_with(views, Self::take_images)
     }
 
@@ -931,7 +937,7 @@ impl<B: Backend> Renderer<B> {
         &mut self,
         views: &[View],
         take: Take<Self, T>,
-    ) -> Result<(T, Frame), DrrError> {
+    ) -> Result<(T, Frame<Drr>), DrrError> {
         self.check_batch(views)?;
         if views.len() > self.max_batch() {
             return Err(SetupError::Batch(format!(
@@ -958,7 +964,7 @@ impl<B: Backend> Renderer<B> {
     pub fn render_batches(
         &mut self,
         views: &[View],
-        mut each: impl FnMut(usize, Vec<Image>, Frame) -> Result<(), DrrError>,
+        mut each: impl FnMut(usize, Vec<Image>, Frame<Drr>) -> Result<(), DrrError>,
     ) -> Result<(), DrrError> {
         self.check_batch(views)?;
         let size = self.max_batch();
@@ -1003,7 +1009,7 @@ impl<B: Backend> Renderer<B> {
         &mut self,
         batches: &[&[View]],
         take: Take<Self, T>,
-        each: &mut dyn FnMut(usize, T, Frame) -> Result<(), DrrError>,
+        each: &mut dyn FnMut(usize, T, Frame<Drr>) -> Result<(), DrrError>,
     ) -> Result<(), DrrError> {
         const IN_FLIGHT: usize = 2;
         // `done` batches are delivered, `next` - `done` are in flight.
@@ -1059,7 +1065,7 @@ impl<B: Backend> Renderer<B> {
     }
 
     /// New weights when the Dynamic policy wants the bricks re-split after `frame`.
-    fn observe(&mut self, frame: &Frame) -> Option<Vec<f64>> {
+    fn observe(&mut self, frame: &Frame<Drr>) -> Option<Vec<f64>> {
         let b = self.balancer.as_mut()?;
         let devices = self.session.plan().devices.clone();
         let w = b.observe(&self.weights, &devices, frame)?;
@@ -1087,11 +1093,15 @@ impl<B: Backend> Renderer<B> {
     /// The `views` images of a frame, one after the other in its output, each refused if a
     /// pixel is not finite. The output bytes go back to the session (`frame.output` is left
     /// empty), so the next frame's need not be copied.
-    fn take_images(&mut self, frame: &mut Frame, views: usize) -> Result<Vec<Image>, DrrError> {
+    fn take_images(
+        &mut self,
+        frame: &mut Frame<Drr>,
+        views: usize,
+    ) -> Result<Vec<Image>, DrrError> {
         let meta = frame
             .output_meta
-            .as_ref()
-            .and_then(|m| m.downcast_ref::<ImageMeta>())
+            .as_deref()
+            .and_then(Meta::image)
             .copied()
             .ok_or(DrrError::NoImage)?;
         let n = meta.rows * meta.cols;

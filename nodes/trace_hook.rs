@@ -9,6 +9,7 @@ use std::path::PathBuf;
 use drr_engine::{Backend, Frame, Node, Session, Trace};
 
 use crate::render::DrrError;
+use crate::vocab::Drr;
 
 pub const TRACE_ENV: &str = "DRR_TRACE";
 
@@ -40,7 +41,7 @@ impl TraceHook {
         TraceHook { sink }
     }
 
-    pub(crate) fn push(&mut self, frame: &Frame) {
+    pub(crate) fn push(&mut self, frame: &Frame<Drr>) {
         if let Some(s) = &mut self.sink {
             s.trace.push_frame(frame);
         }

@@ -4,6 +4,10 @@
 //! The chain, each stage a plain value you can print and test:
 //! RON file -> [`Graph`] (validated) -> [`Plan`] (instances per part, transfers) ->
 //! [`Schedule`] (commands with wait lists; pure) -> [`Executor`]/[`Session`] run -> [`Frame`].
+//!
+//! What the nodes share with the caller and with each other (subject, view, part, metadata) is
+//! typed by their [`Vocabulary`]; the types that carry it are generic over it (`Plan<V>`,
+//! `Frame<V>`), so nothing is downcast at the boundary.
 
 pub mod backend;
 pub mod command;
@@ -27,8 +31,9 @@ pub use graph::{Graph, GraphError, Problem};
 pub use kernel::{Arg, CpuLaunch, KernelDef, ProgramSource};
 pub use mem::{HostBuf, ImageFormat, MemDesc, ResourceId};
 pub use node::{
-    Describe, DeviceSelector, Node, NodeError, ParamProblem, Part, PlacementRequest, Port,
-    PortKind, RevisedPart, Role, Stage, SubjectOf, ViewOf, Vocabulary, port,
+    Describe, DeviceSelector, MetaOf, Node, NodeError, ParamProblem, Part, PartOf,
+    PlacementRequest, Port, PortKind, RevisedPart, Role, Stage, SubjectOf, ViewOf, Vocabulary,
+    port,
 };
 pub use plan::{DescribeCtx, Plan, PlanError, SharedSplit, SplitCtx};
 pub use record::RecordCtx;

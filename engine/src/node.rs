@@ -2,13 +2,12 @@
 //! render graph): typed ports, parameter checks, a plan-time `describe`, and `record` steps that
 //! state commands. Deciding dependencies and queues is the engine's job, never the node's.
 //!
-//! A [`Vocabulary`] names the types its nodes share with the caller (as wgpu-hal's `Api` names
-//! a backend's types): the engine carries them from the caller to the nodes without looking
-//! inside, so it stays generic and the nodes read concrete types.
+//! A [`Vocabulary`] names the types its nodes share with the caller and with each other (as
+//! wgpu-hal's `Api` names a backend's types): the subject, the view, what a part carries and
+//! what a node says about a resource it wrote. The engine carries them without looking inside,
+//! so it stays generic and the nodes read concrete types, with no downcasts.
 
-use std::any::Any;
 use std::fmt;
-use std::sync::Arc;
 
 use serde::Serialize;
 
@@ -121,14 +120,14 @@ impl NodeError {
 /// One part chosen by a split node: the device it lives on and what the vocabulary needs to
 /// know about it (for a DRR, the brick's voxel range).
 #[derive(Clone)]
-pub struct Part {
+pub struct Part<V: Vocabulary> {
     pub device: crate::device::DeviceId,
-    pub info: Arc<dyn Any + Send + Sync>,
+    pub info: V::Part,
     /// Human-readable summary for plans and traces.
     pub summary: String,
 }
 
-impl fmt::Debug for Part {
+impl<V: Vocabulary> fmt::Debug for Part<V> {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(f, "Part({:?}, {})", self.device, self.summary)
     }
@@ -136,8 +135,8 @@ impl fmt::Debug for Part {
 
 /// What `describe` returns: a memory description for each output port, and private scratch
 /// resources the node needs (for example a 3D image copy of a brick).
-#[derive(Clone, Debug, Default)]
-pub struct Describe {
+#[derive(Clone, Debug)]
+pub struct Describe<V: Vocabulary> {
     pub outputs: Vec<(MemDesc, Stage)>,
     /// Scratch on the instance's device, written during setup.
     pub scratch: Vec<(&'static str, MemDesc)>,
@@ -151,55 +150,80 @@ pub struct Describe {
     pub setup_only_inputs: Vec<usize>,
     /// What this part looks like to the nodes downstream, when this node changes it (for
     /// example a brick resampled onto a coarser grid).
-    pub revised_part: Option<RevisedPart>,
+    pub revised_part: Option<RevisedPart<V>>,
     /// How this instance departs from its node's defaults (settings a user chose), printed
     /// beside it in the plan.
     pub note: Option<String>,
 }
 
-/// A part as the nodes downstream of the node that changed it see it: replaces
-/// [`Part::info`] for them (for example a brick resampled onto a coarser grid).
-#[derive(Clone)]
-pub struct RevisedPart(pub Arc<dyn Any + Send + Sync>);
-
-impl fmt::Debug for RevisedPart {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str("RevisedPart")
+// By hand: a derived Default would ask `V: Default` of the vocabulary.
+impl<V: Vocabulary> Default for Describe<V> {
+    fn default() -> Self {
+        Describe {
+            outputs: Vec::new(),
+            scratch: Vec::new(),
+            host_scratch: Vec::new(),
+            in_place: None,
+            setup_only_inputs: Vec::new(),
+            revised_part: None,
+            note: None,
+        }
     }
 }
+
+/// A part as the nodes downstream of the node that changed it see it: replaces
+/// [`Part::info`] for them (for example a brick resampled onto a coarser grid).
+#[derive(Clone, Debug)]
+pub struct RevisedPart<V: Vocabulary>(pub V::Part);
 
 /// What a split node decides: the parts, and whether the volume is streamed (each device
 /// holding `slots` parts at a time, uploading, rendering and releasing them in turn each frame)
 /// because it does not fit.
 #[derive(Clone, Debug)]
-pub struct Split {
-    pub parts: Vec<Part>,
+pub struct Split<V: Vocabulary> {
+    pub parts: Vec<Part<V>>,
     pub stream_slots: Option<usize>,
     /// Why the parts depart from the layout the node was asked for (for example bricks that
     /// did not fit and fell back to another layout), so the app can be warned.
     pub fallback: Option<String>,
 }
 
-/// The types a family of nodes shares with the code that runs them.
-pub trait Vocabulary: 'static {
+/// The types a family of nodes shares with the code that runs them. The vocabulary itself is
+/// a marker (`struct Drr;`); it is `Clone + Debug` only so that the engine's types generic over
+/// it (`Plan<V>`, `Part<V>`) can derive theirs, as wgpu-hal asks of its `Api`.
+pub trait Vocabulary: Clone + fmt::Debug + Send + Sync + 'static {
     /// What a session is loaded with, fixed for its life: every instance reads it while the
     /// plan is built and while it records (for a DRR, the volume and the largest detector).
     type Subject: Send + Sync + 'static;
     /// What one frame is rendered for, handed to that frame's recording (for a DRR, the
     /// projection and the volume's pose). Setup has none.
     type View: Send + Sync + 'static;
+    /// What a split node says about each part it decides, and what per-part instances read
+    /// back (for a DRR, the brick and its grid). A node may revise it for the nodes downstream
+    /// ([`Describe::revised_part`]).
+    type Part: Clone + fmt::Debug + Send + Sync + 'static;
+    /// What a node says about a resource it wrote, read by the nodes downstream and, for the
+    /// output, by the caller in [`Frame::output_meta`](crate::Frame::output_meta) (for a DRR,
+    /// an enum: an image's shape, a tile's rectangle...). Shared, not copied, frame to frame.
+    type Meta: Send + Sync + 'static;
 }
 
 /// A vocabulary with nothing to share (tests, nodes that need no subject or view).
 impl Vocabulary for () {
     type Subject = ();
     type View = ();
+    type Part = ();
+    type Meta = ();
 }
 
 /// The subject of node `N`'s vocabulary.
 pub type SubjectOf<N> = <<N as Node>::V as Vocabulary>::Subject;
 /// The view of node `N`'s vocabulary.
 pub type ViewOf<N> = <<N as Node>::V as Vocabulary>::View;
+/// What a part carries in node `N`'s vocabulary.
+pub type PartOf<N> = <<N as Node>::V as Vocabulary>::Part;
+/// The resource metadata of node `N`'s vocabulary.
+pub type MetaOf<N> = <<N as Node>::V as Vocabulary>::Meta;
 
 pub trait Node: Send + Sync + 'static {
     /// The vocabulary this node belongs to: what its subject and views are.
@@ -238,7 +262,7 @@ pub trait Node: Send + Sync + 'static {
     }
 
     /// Split nodes decide the parts.
-    fn split(&self, _ctx: &SplitCtx<'_, Self::V>) -> Result<Split, NodeError> {
+    fn split(&self, _ctx: &SplitCtx<'_, Self::V>) -> Result<Split<Self::V>, NodeError> {
         Err(NodeError::new(format!(
             "{} is not a split node",
             self.kind()
@@ -246,7 +270,7 @@ pub trait Node: Send + Sync + 'static {
     }
 
     /// Sizes the outputs (and scratch) of one instance.
-    fn describe(&self, ctx: &DescribeCtx<'_, Self::V>) -> Result<Describe, NodeError>;
+    fn describe(&self, ctx: &DescribeCtx<'_, Self::V>) -> Result<Describe<Self::V>, NodeError>;
 
     /// Commands run once when the subject is loaded (uploads, pre-filters).
     fn record_setup(&self, _ctx: &mut RecordCtx<'_, Self::V>) -> Result<(), NodeError> {
@@ -261,13 +285,19 @@ pub trait Node: Send + Sync + 'static {
     /// Runs on the host once setup has completed, with the node's host scratch readable: the
     /// place to learn what setup found (for example that a brick is empty) and say it as
     /// metadata for the frames.
-    fn after_setup(&self, _ctx: &mut crate::record::AfterSetupCtx<'_>) -> Result<(), NodeError> {
+    fn after_setup(
+        &self,
+        _ctx: &mut crate::record::AfterSetupCtx<'_, Self::V>,
+    ) -> Result<(), NodeError> {
         Ok(())
     }
 
     /// Runs on the host once a frame has completed: the place to check what the frame produced
     /// (for example that a tile is not silently zero). An error fails the frame.
-    fn after_frame(&self, _ctx: &crate::record::AfterFrameCtx<'_>) -> Result<(), NodeError> {
+    fn after_frame(
+        &self,
+        _ctx: &crate::record::AfterFrameCtx<'_, Self::V>,
+    ) -> Result<(), NodeError> {
         Ok(())
     }
 }

@@ -1,8 +1,8 @@
 //! Recording: each instance states its commands for a stage. Per-frame metadata (how many
-//! bytes of a resource are valid, and what they mean, such as a tile's detector rectangle)
-//! flows along with the resources so transfers move only what was written.
+//! bytes of a resource are valid, and what they mean: a value of the vocabulary's
+//! [`Vocabulary::Meta`], such as a tile's detector rectangle) flows along with the resources so
+//! transfers move only what was written.
 
-use std::any::Any;
 use std::collections::HashMap;
 use std::sync::Arc;
 
@@ -14,36 +14,68 @@ use crate::mem::{MemDesc, ResourceId};
 use crate::node::{Node, NodeError, Stage, SubjectOf, ViewOf, Vocabulary};
 use crate::plan::{InstanceKind, Plan};
 
-#[derive(Clone)]
-pub struct ResMeta {
+/// What a recording said about one resource.
+pub struct ResMeta<V: Vocabulary> {
     pub valid_bytes: usize,
-    pub value: Option<Arc<dyn Any + Send + Sync>>,
+    pub value: Option<Arc<V::Meta>>,
+}
+
+// By hand: derived, they would ask `V::Meta: Clone`; the value is shared.
+impl<V: Vocabulary> Clone for ResMeta<V> {
+    fn clone(&self) -> Self {
+        ResMeta {
+            valid_bytes: self.valid_bytes,
+            value: self.value.clone(),
+        }
+    }
 }
 
 /// Metadata per resource for one recording; setup metadata carries into every frame.
-#[derive(Clone, Default)]
-pub struct Meta {
-    map: HashMap<ResourceId, ResMeta>,
+pub struct MetaMap<V: Vocabulary> {
+    map: HashMap<ResourceId, ResMeta<V>>,
 }
 
-impl Meta {
-    pub fn get(&self, r: ResourceId) -> Option<&ResMeta> {
+impl<V: Vocabulary> Clone for MetaMap<V> {
+    fn clone(&self) -> Self {
+        MetaMap {
+            map: self.map.clone(),
+        }
+    }
+}
+
+impl<V: Vocabulary> Default for MetaMap<V> {
+    fn default() -> Self {
+        MetaMap {
+            map: HashMap::new(),
+        }
+    }
+}
+
+impl<V: Vocabulary> MetaMap<V> {
+    pub fn get(&self, r: ResourceId) -> Option<&ResMeta<V>> {
         self.map.get(&r)
+    }
+    fn set(&mut self, r: ResourceId, valid_bytes: usize, value: V::Meta) {
+        let value = Some(Arc::new(value));
+        self.map.insert(r, ResMeta { valid_bytes, value });
+    }
+    fn value(&self, r: ResourceId) -> Option<&V::Meta> {
+        self.map.get(&r)?.value.as_deref()
     }
 }
 
 pub struct RecordCtx<'a, V: Vocabulary> {
-    plan: &'a Plan,
+    plan: &'a Plan<V>,
     instance: usize,
     subject: &'a V::Subject,
     /// None while recording setup.
     view: Option<&'a V::View>,
     commands: &'a mut Vec<Command>,
-    meta: &'a mut Meta,
+    meta: &'a mut MetaMap<V>,
 }
 
 impl<'a, V: Vocabulary> RecordCtx<'a, V> {
-    fn inst(&self) -> &'a crate::plan::Instance {
+    fn inst(&self) -> &'a crate::plan::Instance<V> {
         &self.plan.instances[self.instance]
     }
     pub fn label(&self) -> &'a str {
@@ -61,7 +93,8 @@ impl<'a, V: Vocabulary> RecordCtx<'a, V> {
     pub fn part_index(&self) -> Option<usize> {
         self.inst().part
     }
-    pub fn part_info<T: 'static>(&self) -> Result<&'a T, NodeError> {
+    /// The part as this instance sees it (see [`crate::plan::DescribeCtx::part_info`]).
+    pub fn part_info(&self) -> Result<&'a V::Part, NodeError> {
         part_info(self.plan, self.instance)
     }
     /// What the session was loaded with.
@@ -151,17 +184,12 @@ impl<'a, V: Vocabulary> RecordCtx<'a, V> {
 
     /// Says what `r` holds this frame: how many leading bytes are valid (0: nothing, so
     /// transfers and consumers skip it) and a value downstream nodes can read.
-    pub fn set_meta<T: Any + Send + Sync>(&mut self, r: ResourceId, valid_bytes: usize, value: T) {
-        self.meta.map.insert(
-            r,
-            ResMeta {
-                valid_bytes,
-                value: Some(Arc::new(value)),
-            },
-        );
+    pub fn set_meta(&mut self, r: ResourceId, valid_bytes: usize, value: impl Into<V::Meta>) {
+        self.meta.set(r, valid_bytes, value.into());
     }
-    pub fn meta<T: 'static>(&self, r: ResourceId) -> Option<&T> {
-        self.meta.map.get(&r)?.value.as_ref()?.downcast_ref::<T>()
+    /// What the recording said about `r` so far (its producer, upstream of this instance).
+    pub fn meta(&self, r: ResourceId) -> Option<&V::Meta> {
+        self.meta.value(r)
     }
     /// Valid bytes of `r`: as set by its producer, else the whole resource.
     pub fn valid_bytes(&self, r: ResourceId) -> usize {
@@ -172,18 +200,16 @@ impl<'a, V: Vocabulary> RecordCtx<'a, V> {
     }
 }
 
-/// The part as instance `i` sees it: an upstream node's view of it, else the split's.
-fn part_info<T: 'static>(plan: &Plan, i: usize) -> Result<&T, NodeError> {
+/// The part as instance `i` sees it: as an upstream node revised it, else the split's.
+fn part_info<V: Vocabulary>(plan: &Plan<V>, i: usize) -> Result<&V::Part, NodeError> {
     let inst = &plan.instances[i];
     let p = inst
         .part
         .ok_or_else(|| NodeError::new(format!("{} is not per-part", inst.label)))?;
-    let info: &(dyn Any + Send + Sync) = match &inst.revised_part {
-        Some(v) => &*v.0,
-        None => &*plan.parts[p].info,
-    };
-    info.downcast_ref::<T>()
-        .ok_or_else(|| NodeError::new("part info has the wrong type"))
+    Ok(match &inst.revised_part {
+        Some(v) => &v.0,
+        None => &plan.parts[p].info,
+    })
 }
 
 /// Which commands to record.
@@ -199,12 +225,12 @@ pub enum Pass {
 /// Records every instance's commands for `pass`, in plan order (a topological order).
 pub fn record<N: Node>(
     graph: &Graph<N>,
-    plan: &Plan,
+    plan: &Plan<N::V>,
     pass: Pass,
     subject: &SubjectOf<N>,
     view: Option<&ViewOf<N>>,
-    base: &Meta,
-) -> Result<(Vec<Command>, Meta), (String, NodeError)> {
+    base: &MetaMap<N::V>,
+) -> Result<(Vec<Command>, MetaMap<N::V>), (String, NodeError)> {
     let mut commands = Vec::new();
     let mut meta = base.clone();
     let stages: &[Stage] = match pass {
@@ -261,21 +287,21 @@ pub fn record<N: Node>(
 
 /// What a node sees in [`Node::after_setup`]: its instance, the host resources setup wrote,
 /// and the setup metadata it may extend.
-pub struct AfterSetupCtx<'a> {
-    pub(crate) plan: &'a Plan,
+pub struct AfterSetupCtx<'a, V: Vocabulary> {
+    pub(crate) plan: &'a Plan<V>,
     pub(crate) instance: usize,
     pub(crate) read: &'a dyn Fn(ResourceId) -> Option<Vec<u8>>,
-    pub(crate) meta: &'a mut Meta,
+    pub(crate) meta: &'a mut MetaMap<V>,
 }
 
-impl AfterSetupCtx<'_> {
-    fn inst(&self) -> &crate::plan::Instance {
+impl<V: Vocabulary> AfterSetupCtx<'_, V> {
+    fn inst(&self) -> &crate::plan::Instance<V> {
         &self.plan.instances[self.instance]
     }
     pub fn label(&self) -> &str {
         &self.inst().label
     }
-    pub fn part_info<T: 'static>(&self) -> Result<&T, NodeError> {
+    pub fn part_info(&self) -> Result<&V::Part, NodeError> {
         part_info(self.plan, self.instance)
     }
     pub fn input(&self, port: usize) -> ResourceId {
@@ -297,19 +323,14 @@ impl AfterSetupCtx<'_> {
             ))
         })
     }
-    pub fn set_meta<T: Any + Send + Sync>(&mut self, r: ResourceId, valid_bytes: usize, value: T) {
-        self.meta.map.insert(
-            r,
-            ResMeta {
-                valid_bytes,
-                value: Some(Arc::new(value)),
-            },
-        );
+    /// As [`RecordCtx::set_meta`], for every frame.
+    pub fn set_meta(&mut self, r: ResourceId, valid_bytes: usize, value: impl Into<V::Meta>) {
+        self.meta.set(r, valid_bytes, value.into());
     }
 }
 
 /// Whether an instance other than `me` (a stage aside) writes `r`.
-fn written_by_others(plan: &Plan, me: usize, r: ResourceId) -> bool {
+fn written_by_others<V: Vocabulary>(plan: &Plan<V>, me: usize, r: ResourceId) -> bool {
     plan.instances
         .iter()
         .enumerate()
@@ -317,7 +338,7 @@ fn written_by_others(plan: &Plan, me: usize, r: ResourceId) -> bool {
 }
 
 /// The stage instance that copies `r` to the host each frame, if the plan has one.
-fn host_stage(plan: &Plan, r: ResourceId) -> Option<&crate::plan::Instance> {
+fn host_stage<V: Vocabulary>(plan: &Plan<V>, r: ResourceId) -> Option<&crate::plan::Instance<V>> {
     plan.instances.iter().find(|inst| {
         inst.kind == InstanceKind::Stage
             && inst.inputs[0][0] == r
@@ -330,15 +351,15 @@ pub(crate) type ReadHost<'a> = dyn Fn(ResourceId, &mut dyn FnMut(&[u8])) -> bool
 
 /// What a node sees in [`Node::after_frame`]: its instance, the frame's metadata, and the host
 /// memory the frame wrote.
-pub struct AfterFrameCtx<'a> {
-    pub(crate) plan: &'a Plan,
+pub struct AfterFrameCtx<'a, V: Vocabulary> {
+    pub(crate) plan: &'a Plan<V>,
     pub(crate) instance: usize,
     pub(crate) read: &'a ReadHost<'a>,
-    pub(crate) meta: &'a Meta,
+    pub(crate) meta: &'a MetaMap<V>,
 }
 
-impl AfterFrameCtx<'_> {
-    fn inst(&self) -> &crate::plan::Instance {
+impl<V: Vocabulary> AfterFrameCtx<'_, V> {
+    fn inst(&self) -> &crate::plan::Instance<V> {
         &self.plan.instances[self.instance]
     }
     pub fn label(&self) -> &str {
@@ -350,7 +371,7 @@ impl AfterFrameCtx<'_> {
             .device()
             .and_then(|d| self.plan.device(d))
     }
-    pub fn part_info<T: 'static>(&self) -> Result<&T, NodeError> {
+    pub fn part_info(&self) -> Result<&V::Part, NodeError> {
         part_info(self.plan, self.instance)
     }
     pub fn output(&self, port: usize) -> ResourceId {
@@ -379,8 +400,8 @@ impl AfterFrameCtx<'_> {
         out
     }
     /// What the frame's recording said about `r`.
-    pub fn meta<T: 'static>(&self, r: ResourceId) -> Option<&T> {
-        self.meta.map.get(&r)?.value.as_ref()?.downcast_ref::<T>()
+    pub fn meta(&self, r: ResourceId) -> Option<&V::Meta> {
+        self.meta.value(r)
     }
     pub fn valid_bytes(&self, r: ResourceId) -> usize {
         self.meta

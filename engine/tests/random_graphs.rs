@@ -132,14 +132,14 @@ impl Node for Toy {
             _ => PlacementRequest::Host,
         }
     }
-    fn split(&self, ctx: &SplitCtx<'_, ()>) -> Result<Split, NodeError> {
+    fn split(&self, ctx: &SplitCtx<'_, ()>) -> Result<Split<()>, NodeError> {
         let Toy::Split { per_device } = self else {
             unreachable!()
         };
         let parts = (0..ctx.devices.len() * per_device)
             .map(|i| Part {
                 device: ctx.devices[i / per_device].id,
-                info: Arc::new(i),
+                info: (),
                 summary: format!("part {i}"),
             })
             .collect();
@@ -149,7 +149,7 @@ impl Node for Toy {
             fallback: None,
         })
     }
-    fn describe(&self, _ctx: &DescribeCtx<'_, ()>) -> Result<Describe, NodeError> {
+    fn describe(&self, _ctx: &DescribeCtx<'_, ()>) -> Result<Describe<()>, NodeError> {
         let stage = match self {
             Toy::Split { .. } | Toy::Add { .. } => Stage::Setup,
             _ => Stage::Frame,
@@ -162,8 +162,8 @@ impl Node for Toy {
     fn record_setup(&self, ctx: &mut RecordCtx<'_, ()>) -> Result<(), NodeError> {
         match self {
             Toy::Split { .. } => {
-                let i: &usize = ctx.part_info()?;
-                let v = vec![(*i + 1) as f32; N];
+                let i = ctx.part_index().expect("a split instance has a part");
+                let v = vec![(i + 1) as f32; N];
                 ctx.upload(
                     ctx.output(0),
                     HostBytes::from_vec(bytemuck::cast_slice(&v).to_vec()),

@@ -13,7 +13,7 @@ use super::codec::{f32_bytes, f32s};
 use super::layout::placeable;
 use crate::graph_builder::GraphBuilder;
 use crate::render::{DrrError, Image};
-use crate::vocab::{GlobalFilter, IMAGE_OUT, ImageKind, ImageMeta, On};
+use crate::vocab::{GlobalFilter, IMAGE_OUT, ImageKind, ImageMeta, Meta, On};
 
 /// The image rank 0 filters: a source node with the summed image.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -28,12 +28,16 @@ pub(super) enum FinishNode {
 }
 
 /// The types of rank 0's filter graph: its subject is the image size, its view the summed
-/// image of one frame.
+/// image of one frame; it has no parts, and its metadata is the DRR vocabulary's (the global
+/// filters read and write an [`ImageMeta`]).
+#[derive(Clone, Copy, Debug)]
 pub(super) struct FinishVocabulary;
 
 impl Vocabulary for FinishVocabulary {
     type Subject = FinishSubject;
     type View = FinishView;
+    type Part = ();
+    type Meta = Meta;
 }
 
 pub(super) struct FinishSubject {
@@ -66,7 +70,10 @@ impl Node for Summed {
     fn outputs(&self) -> &'static [Port] {
         IMAGE_OUT
     }
-    fn describe(&self, ctx: &DescribeCtx<'_, FinishVocabulary>) -> Result<Describe, NodeError> {
+    fn describe(
+        &self,
+        ctx: &DescribeCtx<'_, FinishVocabulary>,
+    ) -> Result<Describe<FinishVocabulary>, NodeError> {
         let s = ctx.subject;
         Ok(Describe {
             outputs: vec![(
@@ -136,7 +143,10 @@ impl Node for FinishNode {
             FinishNode::GlobalFilter(n) => n.placement(),
         }
     }
-    fn describe(&self, ctx: &DescribeCtx<'_, FinishVocabulary>) -> Result<Describe, NodeError> {
+    fn describe(
+        &self,
+        ctx: &DescribeCtx<'_, FinishVocabulary>,
+    ) -> Result<Describe<FinishVocabulary>, NodeError> {
         match self {
             FinishNode::Summed(n) => n.describe(ctx),
             FinishNode::GlobalFilter(n) => n.describe_in(ctx),
@@ -201,7 +211,7 @@ impl<B: Backend> Finish<B> {
         rows: usize,
         cols: usize,
         data: Vec<f32>,
-    ) -> Result<(Image, Frame), DrrError> {
+    ) -> Result<(Image, Frame<FinishVocabulary>), DrrError> {
         let view = FinishView {
             rows,
             cols,
@@ -210,8 +220,8 @@ impl<B: Backend> Finish<B> {
         let frame = self.session.render(&view)?;
         let meta = frame
             .output_meta
-            .as_ref()
-            .and_then(|m| m.downcast_ref::<ImageMeta>())
+            .as_deref()
+            .and_then(Meta::image)
             .copied()
             .ok_or(DrrError::NoImage)?;
         let n = meta.rows * meta.cols;

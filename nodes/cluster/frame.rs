@@ -14,7 +14,7 @@ use super::fault::FaultKind;
 use super::renderer::{ClusterFrame, ClusterRenderer};
 use super::transport::Transport;
 use crate::render::{DrrError, Image};
-use crate::vocab::{ImageKind, View};
+use crate::vocab::{Drr, ImageKind, View};
 
 /// A frame's image and how it is composited.
 struct Shape {
@@ -39,7 +39,7 @@ impl Shape {
 /// This rank's partial image, or why it has none.
 struct Partial {
     image: Option<Image>,
-    frame: Option<Frame>,
+    frame: Option<Frame<Drr>>,
     /// This rank's own error, handed back as it was when the frame fails for it.
     error: Option<DrrError>,
     /// The error as the other ranks hear of it.

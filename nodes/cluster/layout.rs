@@ -8,7 +8,6 @@ use drr_engine::{
 };
 use serde::{Deserialize, Serialize};
 
-use crate::brick::BrickPart;
 use crate::io::Region;
 use crate::render::{DrrError, DrrGraph};
 use crate::vocab::{DrrNode, GlobalFilter, On, Subject};
@@ -261,10 +260,9 @@ pub(super) fn bricks_region(
     Ok(plan
         .parts
         .iter()
-        .filter_map(|p| p.info.downcast_ref::<BrickPart>())
-        .map(|b| Region {
-            start: b.brick.stored_start,
-            end: b.brick.stored_end,
+        .map(|p| Region {
+            start: p.info.brick.stored_start,
+            end: p.info.brick.stored_end,
         })
         .fold(Region::EMPTY, |a, b| a.union(&b)))
 }

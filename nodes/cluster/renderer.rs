@@ -16,7 +16,7 @@ use super::trace::Span;
 use super::transport::Transport;
 use crate::io::Region;
 use crate::render::{Balancer, DrrError, DrrGraph, Image, Renderer, Setup};
-use crate::vocab::{DrrNode, Policy};
+use crate::vocab::{Drr, DrrNode, Policy};
 use crate::volume::Volume;
 
 /// Where the ranks get the volume.
@@ -61,7 +61,7 @@ pub struct ClusterFrame {
     /// The finished image (rank 0 only).
     pub image: Option<Image>,
     /// This rank's partial render.
-    pub local: Frame,
+    pub local: Frame<Drr>,
     /// Where the frame's time went (rank 0 only).
     pub stats: Option<CompositeStats>,
 }

@@ -13,7 +13,7 @@ use super::metric::Metric;
 use super::registration::{PoseScorer, PoseView, Registration};
 use crate::render::{DrrError, DrrGraph, Renderer, Setup};
 use crate::vocab::similarity::{self, Score, SimilarityMeta, Targets};
-use crate::vocab::{DrrNode, Similarity, View};
+use crate::vocab::{DrrNode, Meta, Similarity, View};
 use crate::volume::Volume;
 
 /// `graph` with a `Similarity(metric)` node on its output, unless it ends in one already (then
@@ -121,8 +121,8 @@ impl<B: Backend> DeviceScorer<B> {
         for (i, mut frame) in frames {
             let meta = frame
                 .output_meta
-                .as_ref()
-                .and_then(|m| m.downcast_ref::<SimilarityMeta>())
+                .as_deref()
+                .and_then(Meta::similarity)
                 .copied()
                 .ok_or_else(|| {
                     DrrError::other("the registration graph's output is not a Similarity")

@@ -7,9 +7,7 @@ use drr_engine::{
 };
 use serde::{Deserialize, Serialize};
 
-use super::{
-    Drr, IMAGE_OUT, ImageKind, ImageMeta, On, TILES_IN, TileRect, frame_views, linear_global,
-};
+use super::{Drr, IMAGE_OUT, ImageKind, ImageMeta, Meta, On, TILES_IN, frame_views, linear_global};
 use crate::kernels;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -44,7 +42,7 @@ impl Node for Composite {
     fn placement(&self) -> PlacementRequest {
         self.on.request()
     }
-    fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe, NodeError> {
+    fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe<Drr>, NodeError> {
         let [rows, cols] = ctx.subject.detector;
         Ok(Describe {
             outputs: vec![(
@@ -70,7 +68,7 @@ impl Node for Composite {
             Some([256, 1, 1]),
         );
         for &tile in ctx.inputs(0) {
-            let Some(rect) = ctx.meta::<TileRect>(tile).copied() else {
+            let Some(rect) = ctx.meta(tile).and_then(Meta::tile_rect).copied() else {
                 continue;
             };
             if rect.is_empty() || ctx.valid_bytes(tile) == 0 {

@@ -377,7 +377,7 @@ impl Node for Decompose {
         out
     }
 
-    fn split(&self, ctx: &SplitCtx<'_, Drr>) -> Result<Split, NodeError> {
+    fn split(&self, ctx: &SplitCtx<'_, Drr>) -> Result<Split<Drr>, NodeError> {
         let (bricks, stream_slots, how) = self.split_bricks(ctx).map_err(NodeError::new)?;
         // Anything but the policy's own layout is a fallback the app should hear about.
         let fallback = (how != format!("{:?}", self.policy)).then(|| format!("bricks {how}"));
@@ -399,7 +399,7 @@ impl Node for Decompose {
                 );
                 Part {
                     device: ctx.devices[d].id,
-                    info: Arc::new(BrickPart { brick: b, grid }),
+                    info: BrickPart { brick: b, grid },
                     summary,
                 }
             })
@@ -411,8 +411,8 @@ impl Node for Decompose {
         })
     }
 
-    fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe, NodeError> {
-        let b = &ctx.part_info::<BrickPart>()?.brick;
+    fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe<Drr>, NodeError> {
+        let b = &ctx.part_info()?.brick;
         Ok(Describe {
             outputs: vec![(MemDesc::buffer_f32(b.stored_voxels()), Stage::Setup)],
             ..Describe::default()
@@ -421,7 +421,7 @@ impl Node for Decompose {
 
     fn record_setup(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
         let sc = ctx.subject();
-        let b = &ctx.part_info::<BrickPart>()?.brick;
+        let b = &ctx.part_info()?.brick;
         // No copies beyond the brick's own: a brick that stores the whole volume uploads it
         // straight from the volume's memory (gigabytes, for the paper's largest sizes).
         let bytes = if b.stored_voxels() == sc.volume.data.len() {

@@ -2,8 +2,6 @@
 //! the composite (every frame). Each runs its operations in order, in place on its input when
 //! nothing else reads it (otherwise on a copy).
 
-use std::sync::Arc;
-
 use drr_engine::{
     Arg, Describe, DescribeCtx, HostBytes, MemDesc, Node, NodeError, ParamProblem,
     PlacementRequest, Port, RecordCtx, ResourceId, RevisedPart, Stage, Vocabulary,
@@ -12,7 +10,7 @@ use serde::{Deserialize, Serialize};
 
 use super::physics::{DensityCurve, ScatterFrom, check_density, check_noise, material_args};
 use super::{
-    BRICK_IN, BRICK_OUT, Drr, IMAGE_IN, IMAGE_OUT, ImageKind, ImageMeta, On, TILE_IN, TILE_OUT,
+    BRICK_IN, BRICK_OUT, Drr, IMAGE_IN, IMAGE_OUT, ImageKind, Meta, On, TILE_IN, TILE_OUT,
     TileRect, finite, frame_views, linear_global, problem,
 };
 use crate::brick::BrickPart;
@@ -551,8 +549,8 @@ impl Node for PreFilter {
     fn alignment(&self) -> usize {
         self.factors().fold(1usize, usize::saturating_mul)
     }
-    fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe, NodeError> {
-        let part = ctx.part_info::<BrickPart>()?;
+    fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe<Drr>, NodeError> {
+        let part = ctx.part_info()?;
         let mut scratch = Vec::new();
         let chain = self.chain(part, false)?;
         let mut works = chain.works.clone();
@@ -586,12 +584,12 @@ impl Node for PreFilter {
             // A coarse brick is smaller: written beside the fine one, which is then freed.
             in_place: (!coarse).then_some(0),
             setup_only_inputs: vec![0],
-            revised_part: coarse.then(|| RevisedPart(Arc::new(chain.part.clone()))),
+            revised_part: coarse.then(|| RevisedPart(chain.part.clone())),
             ..Describe::default()
         })
     }
     fn record_setup(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
-        let part = ctx.part_info::<BrickPart>()?;
+        let part = ctx.part_info()?;
         let chain = self.chain(part, ctx.in_place(0))?;
         // Scratch: the taps (when there is a Gaussian), then the work buffers.
         let taps = (!chain.taps.is_empty()).then(|| ctx.scratch(0));
@@ -748,7 +746,7 @@ impl Node for PostFilter {
     fn is_noop(&self) -> bool {
         self.ops.is_empty()
     }
-    fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe, NodeError> {
+    fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe<Drr>, NodeError> {
         let tile = ctx.input(0)?;
         let (taps, _) = tap_table(self.sigmas());
         Ok(Describe {
@@ -773,7 +771,8 @@ impl Node for PostFilter {
     fn record_frame(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
         let src = ctx.input(0);
         let mut rect = *ctx
-            .meta::<TileRect>(src)
+            .meta(src)
+            .and_then(Meta::tile_rect)
             .ok_or_else(|| NodeError::new("tile without a rectangle"))?;
         let bytes = ctx.valid_bytes(src);
         let dst = working(ctx, bytes);
@@ -931,7 +930,7 @@ impl Node for GlobalFilter {
     fn placement(&self) -> PlacementRequest {
         self.on.request()
     }
-    fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe, NodeError> {
+    fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe<Drr>, NodeError> {
         self.describe_in(ctx)
     }
     fn record_setup(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
@@ -946,10 +945,10 @@ impl Node for GlobalFilter {
 // The global filters read neither subject nor view, so other vocabularies use them too (rank
 // 0's filters of the summed image, nodes/cluster/finish.rs).
 impl GlobalFilter {
-    pub(crate) fn describe_in<V: Vocabulary>(
+    pub(crate) fn describe_in<V: Vocabulary<Meta = Meta>>(
         &self,
         ctx: &DescribeCtx<'_, V>,
-    ) -> Result<Describe, NodeError> {
+    ) -> Result<Describe<V>, NodeError> {
         let image = ctx.input(0)?;
         let mut scratch = vec![("limits", MemDesc::buffer_f32(2))];
         let (taps, _) = tap_table(self.sigmas());
@@ -968,7 +967,7 @@ impl GlobalFilter {
             ..Describe::default()
         })
     }
-    pub(crate) fn record_setup_in<V: Vocabulary>(
+    pub(crate) fn record_setup_in<V: Vocabulary<Meta = Meta>>(
         &self,
         ctx: &mut RecordCtx<'_, V>,
     ) -> Result<(), NodeError> {
@@ -979,14 +978,15 @@ impl GlobalFilter {
         Ok(())
     }
     /// Records the filter over `views` images one after the other (a batch's; 1 otherwise).
-    pub(crate) fn record_frame_in<V: Vocabulary>(
+    pub(crate) fn record_frame_in<V: Vocabulary<Meta = Meta>>(
         &self,
         ctx: &mut RecordCtx<'_, V>,
         views: usize,
     ) -> Result<(), NodeError> {
         let (src, limits) = (ctx.input(0), ctx.scratch(0));
         let mut meta = *ctx
-            .meta::<ImageMeta>(src)
+            .meta(src)
+            .and_then(Meta::image)
             .ok_or_else(|| NodeError::new("image without a shape"))?;
         // A batch's images lie one after the other.
         if views > 1 && !self.batches() {

@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 use super::guard::{TileWitnesses, WITNESSES_PER_TILE, tile_bound, witnesses};
 use super::occupancy::{OCC_SHIFT, Occupancy, Solid, blocks};
 use super::storage::Storage;
-use super::{BRICK_IN, Drr, TILE_OUT, TileRect, View, frame_views, problem};
+use super::{BRICK_IN, Drr, Meta, TILE_OUT, TileRect, View, frame_views, problem};
 use crate::brick::{Brick, BrickPart, Model};
 use crate::geometry::{Source, Vec3, add, dot, scale, sub};
 use crate::kernels::{self, MarchView};
@@ -451,9 +451,9 @@ impl Node for RayMarch {
         out
     }
 
-    fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe, NodeError> {
+    fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe<Drr>, NodeError> {
         let [rows, cols] = ctx.subject.detector;
-        let b = &ctx.part_info::<BrickPart>()?.brick;
+        let b = &ctx.part_info()?.brick;
         let nb = blocks(b.stored_dims());
         let occ = MemDesc::buffer_f32(nb.iter().product());
         let layout = self.scratch(ctx.device, b, ctx.streaming, ctx.subject.batch)?;
@@ -483,7 +483,7 @@ impl Node for RayMarch {
     }
 
     fn record_setup(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
-        let b = &ctx.part_info::<BrickPart>()?.brick;
+        let b = &ctx.part_info()?.brick;
         let src = ctx.input(0);
         let dims = b.stored_dims();
         let nb = blocks(dims);
@@ -573,11 +573,11 @@ impl Node for RayMarch {
         Ok(())
     }
 
-    fn after_setup(&self, ctx: &mut AfterSetupCtx<'_>) -> Result<(), NodeError> {
+    fn after_setup(&self, ctx: &mut AfterSetupCtx<'_, Drr>) -> Result<(), NodeError> {
         let bytes = ctx.read_host_scratch(0)?;
         let occ: &[f32] =
             bytemuck::try_cast_slice(&bytes).map_err(|e| NodeError::new(e.to_string()))?;
-        let nb = blocks(ctx.part_info::<BrickPart>()?.brick.stored_dims());
+        let nb = blocks(ctx.part_info()?.brick.stored_dims());
         ctx.set_meta(ctx.scratch(OCC), 0, Occupancy::of_grid(occ, nb));
         let mins = ctx.read_host_scratch(1)?;
         let mins: &[f32] =
@@ -588,11 +588,14 @@ impl Node for RayMarch {
         Ok(())
     }
 
-    fn after_frame(&self, ctx: &drr_engine::record::AfterFrameCtx<'_>) -> Result<(), NodeError> {
+    fn after_frame(
+        &self,
+        ctx: &drr_engine::record::AfterFrameCtx<'_, Drr>,
+    ) -> Result<(), NodeError> {
         if ctx.streaming() {
             return Ok(());
         }
-        let Some(w) = ctx.meta::<TileWitnesses>(ctx.host_scratch(1)) else {
+        let Some(w) = ctx.meta(ctx.host_scratch(1)).and_then(Meta::witnesses) else {
             return Ok(());
         };
         let check = |bytes: &[u8], f: &dyn Fn(&[f32]) -> Result<(), String>| {
@@ -611,7 +614,7 @@ impl Node for RayMarch {
     fn record_frame(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
         let scene = ctx.subject();
         let views = frame_views(ctx)?;
-        let part = ctx.part_info::<BrickPart>()?;
+        let part = ctx.part_info()?;
         let b = &part.brick;
         let tile = ctx.output(0);
         let p = &views[0].projection;
@@ -623,7 +626,7 @@ impl Node for RayMarch {
         }
         // Nothing to draw: an empty brick, or one the views miss. Rays go only where the
         // brick's occupied blocks are.
-        let region = match ctx.meta::<Occupancy>(ctx.scratch(OCC)) {
+        let region = match ctx.meta(ctx.scratch(OCC)).and_then(Meta::occupancy) {
             Some(o) if o.empty() => None,
             Some(o) => o.occupied_region(b, self.model),
             None => Some(b.region(self.model)),
@@ -751,7 +754,7 @@ impl Node for RayMarch {
         let solid = if ctx.streaming() {
             None
         } else {
-            ctx.meta::<Solid>(ctx.scratch(BLOCK_MIN))
+            ctx.meta(ctx.scratch(BLOCK_MIN)).and_then(Meta::solid)
         };
         if let Some(solid) = solid {
             let w = batch_witnesses(part, self.model, self.step_voxels, views, rect, solid);

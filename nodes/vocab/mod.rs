@@ -4,12 +4,17 @@
 //! `RayMarch` renders a brick into its tile each frame, `PostFilter` runs per tile,
 //! `Composite` adds the tiles (line integrals are sums) and `GlobalFilter` finishes the image.
 //! A registration graph ends in `Similarity`, which compares the image with a target X-ray.
+//!
+//! [`Drr`] names the vocabulary's types for the engine: each part is a [`BrickPart`], and what
+//! a node says about a resource it wrote (a tile's rectangle, an image's shape...) is a
+//! [`Meta`].
 
 mod composite;
 mod decompose;
 mod filters;
 pub mod guard;
 mod march;
+mod meta;
 mod occupancy;
 mod physics;
 pub mod similarity;
@@ -18,7 +23,7 @@ mod storage;
 use std::sync::Arc;
 
 use drr_engine::node::{DeviceSelector, PlacementRequest, Split};
-use drr_engine::record::AfterSetupCtx;
+use drr_engine::record::{AfterFrameCtx, AfterSetupCtx};
 use drr_engine::{
     Describe, DescribeCtx, DeviceKind, Node, NodeError, ParamProblem, Port, PortKind, RecordCtx,
     SplitCtx, Vocabulary, port,
@@ -29,21 +34,27 @@ pub use composite::Composite;
 pub use decompose::{Axis, Decompose, Policy};
 pub use filters::{GlobalFilter, GlobalOp, PostFilter, PostOp, PreFilter, PreOp};
 pub use march::{Accumulator, RayMarch, Sampler, march_args, tile_rect};
+pub use meta::Meta;
 pub use occupancy::{OCC_SHIFT, Occupancy, Solid};
 pub use physics::{DensityCurve, DetectorResponse, PolyOutput, Polychromatic, ScatterFrom};
 pub use similarity::{Similarity, SimilarityTarget};
 pub use storage::Storage;
 
+use crate::brick::BrickPart;
 use crate::geometry::{Affine, Projection};
 use crate::volume::{Grid, Volume};
 
 /// The DRR vocabulary's types (see [`drr_engine::Vocabulary`]): sessions are loaded with a
-/// [`Subject`] and render a [`ViewBatch`] each frame (one view, or several marched together).
+/// [`Subject`] and render a [`ViewBatch`] each frame (one view, or several marched together);
+/// each part is a brick ([`BrickPart`]), and nodes describe what they wrote with a [`Meta`].
+#[derive(Clone, Copy, Debug)]
 pub struct Drr;
 
 impl Vocabulary for Drr {
     type Subject = Subject;
     type View = ViewBatch;
+    type Part = BrickPart;
+    type Meta = Meta;
 }
 
 /// What a session renders, fixed for its life: the volume, and the largest detector and batch
@@ -59,7 +70,7 @@ pub struct Subject {
 
 /// What one frame is rendered for: the detector and source, and where the volume is in the
 /// world. (Only this is a view; a part as a node downstream sees it is a
-/// [`drr_engine::RevisedPart`].)
+/// [`drr_engine::RevisedPart`] of a [`BrickPart`].)
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct View {
     pub projection: Projection,
@@ -272,10 +283,10 @@ impl Node for DrrNode {
     fn alignment(&self) -> usize {
         self.inner().alignment()
     }
-    fn split(&self, ctx: &SplitCtx<'_, Drr>) -> Result<Split, NodeError> {
+    fn split(&self, ctx: &SplitCtx<'_, Drr>) -> Result<Split<Drr>, NodeError> {
         self.inner().split(ctx)
     }
-    fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe, NodeError> {
+    fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe<Drr>, NodeError> {
         self.inner().describe(ctx)
     }
     fn record_setup(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
@@ -284,10 +295,10 @@ impl Node for DrrNode {
     fn record_frame(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
         self.inner().record_frame(ctx)
     }
-    fn after_setup(&self, ctx: &mut AfterSetupCtx<'_>) -> Result<(), NodeError> {
+    fn after_setup(&self, ctx: &mut AfterSetupCtx<'_, Drr>) -> Result<(), NodeError> {
         self.inner().after_setup(ctx)
     }
-    fn after_frame(&self, ctx: &drr_engine::record::AfterFrameCtx<'_>) -> Result<(), NodeError> {
+    fn after_frame(&self, ctx: &AfterFrameCtx<'_, Drr>) -> Result<(), NodeError> {
         self.inner().after_frame(ctx)
     }
 }

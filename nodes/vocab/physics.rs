@@ -8,7 +8,7 @@ use drr_engine::{
 };
 use serde::{Deserialize, Serialize};
 
-use super::{Drr, ImageKind, ImageMeta, On, linear_global, problem};
+use super::{Drr, ImageKind, Meta, On, linear_global, problem};
 use crate::kernels::physics as phys;
 use crate::physics::materials::{DensityModel, MAX_MATERIALS};
 use crate::physics::{BinTable, Bins, Detector, DetectorKind, Material, Noise, Spectrum};
@@ -242,7 +242,7 @@ impl Node for Polychromatic {
     fn placement(&self) -> PlacementRequest {
         self.on.request()
     }
-    fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe, NodeError> {
+    fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe<Drr>, NodeError> {
         let image = ctx.input(0)?;
         let bins = self.table_or_err()?.weights.len();
         Ok(Describe {
@@ -273,7 +273,8 @@ impl Node for Polychromatic {
     }
     fn record_frame(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
         let mut meta = *ctx
-            .meta::<ImageMeta>(ctx.input(0))
+            .meta(ctx.input(0))
+            .and_then(Meta::image)
             .ok_or_else(|| NodeError::new("image without a shape"))?;
         let n = meta.rows * meta.cols;
         let t = self.table_or_err()?;

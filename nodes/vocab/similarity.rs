@@ -39,7 +39,7 @@ use drr_engine::{
 };
 use serde::{Deserialize, Serialize};
 
-use super::{Drr, IMAGE_IN, IMAGE_OUT, ImageKind, ImageMeta, On, View, problem};
+use super::{Drr, IMAGE_IN, IMAGE_OUT, ImageKind, Meta, On, View, problem};
 use crate::geometry::Projection;
 use crate::kernels;
 use crate::register::metric::{self, Metric, MetricError, Prepared};
@@ -438,7 +438,7 @@ impl Node for Similarity {
     fn placement(&self) -> PlacementRequest {
         self.on.request()
     }
-    fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe, NodeError> {
+    fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe<Drr>, NodeError> {
         let image = ctx.input(0)?;
         if self.targets.list().is_empty() {
             return Err(NodeError::new(
@@ -528,7 +528,8 @@ impl Node for Similarity {
         let t = &device.targets[k];
         let src = ctx.input(0);
         let meta = *ctx
-            .meta::<ImageMeta>(src)
+            .meta(src)
+            .and_then(Meta::image)
             .ok_or_else(|| NodeError::new("Similarity: its input carries no image shape"))?;
         if (meta.rows, meta.cols) != (t.rows, t.cols) {
             return Err(NodeError::new(format!(

@@ -18,11 +18,7 @@ fn shares(r: &Renderer<SimBackend>) -> Vec<f64> {
     let plan = r.plan();
     let mut v = vec![0.0; plan.devices.len()];
     for p in &plan.parts {
-        let b = &p
-            .info
-            .downcast_ref::<drr::brick::BrickPart>()
-            .unwrap()
-            .brick;
+        let b = &p.info.brick;
         v[p.device.0] += b.core_voxels() as f64;
     }
     let t: f64 = v.iter().sum();

@@ -94,11 +94,7 @@ fn a_share_larger_than_max_brick_voxels_is_split_into_bricks_under_it() {
         let parts = &r.plan().parts;
         assert_eq!(parts.len(), bricks, "{on} device(s), cap {cap}");
         for part in parts {
-            let b = &part
-                .info
-                .downcast_ref::<drr::brick::BrickPart>()
-                .unwrap()
-                .brick;
+            let b = &part.info.brick;
             assert!(b.core_voxels() as u64 <= cap, "{} > {cap}", b.core_voxels());
         }
         let many = r.render(p).unwrap();

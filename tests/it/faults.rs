@@ -488,7 +488,7 @@ fn zero_tiles_the_view_cannot_see_into_are_not_errors() {
     );
     assert!(img.max() > 0.0, "the slab is seen");
     // Its tile has no witness: the cube projects off this detector.
-    let part = r.plan().parts[1].info.downcast_ref::<BrickPart>().unwrap();
+    let part = &r.plan().parts[1].info;
     let solid = solid_of(&v, part, Storage::F32).expect("the cube is solid");
     let rect = tile_rect(&part.grid, &part.brick, Model::Trilinear, &View::new(band)).unwrap();
     assert!(
@@ -540,7 +540,7 @@ fn bricks_that_may_legitimately_sum_to_zero_are_not_guarded() {
             [8, 8],
         )
         .unwrap();
-        let part = r.plan().parts[0].info.downcast_ref::<BrickPart>().unwrap();
+        let part = &r.plan().parts[0].info;
         assert_eq!(solid_of(&v, part, Storage::F32), None);
     }
 }
@@ -605,7 +605,7 @@ proptest! {
         let mut r = Renderer::new(&exec, g, v.clone(), [24, 28]).unwrap();
         // The renderer checks its own witnesses: a false alarm fails here.
         let img = r.render(&p).unwrap();
-        let part = r.plan().parts[0].info.downcast_ref::<BrickPart>().unwrap();
+        let part = &r.plan().parts[0].info;
         let view = View::new(p);
         let solid = solid_of(&v, part, storage);
         let rect = tile_rect(&part.grid, &part.brick, model, &view);

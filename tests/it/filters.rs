@@ -7,7 +7,6 @@ use crate::common::*;
 
 use std::sync::Arc;
 
-use drr::brick::BrickPart;
 use drr::engine::{Backend, Executor};
 use drr::{Image, Projection, Renderer, Volume};
 
@@ -274,11 +273,8 @@ fn downsampling_a_smooth_volume_is_a_close_speed_mode() {
             .revised_part
             .as_ref()
             .expect("the brick revised onto the coarse grid");
-        let bp = part.0.downcast_ref::<BrickPart>().expect("a BrickPart");
-        let fine = plan.parts[inst.part.unwrap()]
-            .info
-            .downcast_ref::<BrickPart>()
-            .unwrap();
+        let bp = &part.0;
+        let fine = &plan.parts[inst.part.unwrap()].info;
         assert_eq!(bp.grid.dims, [18, 17, 16]);
         assert_eq!(bp.grid.spacing_mm, [2.0, 2.0, 2.0]);
         assert!(bp.brick.stored_voxels() * 6 < fine.brick.stored_voxels());

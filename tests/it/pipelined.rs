@@ -179,7 +179,7 @@ fn a_device_lost_mid_sweep_leaves_no_view_out() {
     })
     .unwrap();
     assert_eq!(images.len(), views.len());
-    let on_sim1 = |f: &drr::engine::Frame| {
+    let on_sim1 = |f: &drr::engine::Frame<drr::vocab::Drr>| {
         f.records
             .iter()
             .any(|c| c.queue.placement() == Placement::Device(drr::engine::DeviceId(1)))

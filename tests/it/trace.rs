@@ -10,6 +10,7 @@ use std::sync::Arc;
 use drr::engine::backend::sim::SimDevice;
 use drr::engine::trace::{FrameRecords, QueueId};
 use drr::engine::{Backend, Frame, Lane, Queue, Trace, TraceEvent, Wait, profile};
+use drr::vocab::Drr;
 use drr::{ConeBeam, Renderer};
 use serde_json::Value;
 
@@ -56,7 +57,7 @@ fn two_contexts() -> drr::engine::Executor<drr::engine::backend::sim::SimBackend
     ])
 }
 
-fn frames<B: Backend>(r: &mut Renderer<B>, n: usize) -> Vec<Frame> {
+fn frames<B: Backend>(r: &mut Renderer<B>, n: usize) -> Vec<Frame<Drr>> {
     (0..n)
         .map(|k| r.render_frame(&view(30.0 * k as f64)).unwrap().1)
         .collect()
@@ -487,7 +488,7 @@ fn setup_spans(json: &Value) -> Vec<(String, String)> {
 
 /// The setup as a trace and a profile show it: a span before the first frame on the host's
 /// frames thread, then its commands on the queues they ran on, each span naming its node kind.
-fn check_setup<B: Backend>(r: &Renderer<B>, frames: &[Frame], json: &Value) {
+fn check_setup<B: Backend>(r: &Renderer<B>, frames: &[Frame<Drr>], json: &Value) {
     let session = r.session();
     assert!(!session.setup_records.is_empty());
     let marks: Vec<&Value> = events_with(json, "X")

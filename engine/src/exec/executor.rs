@@ -17,6 +17,7 @@ use crate::command::{Command, Op};
 use crate::device::{DeviceId, DeviceInfo, Placement, Queue};
 use crate::kernel::{Arg, CpuArg};
 use crate::mem::{HostBuf, MemDesc, ResourceId};
+use crate::node::Vocabulary;
 use crate::plan::Plan;
 use crate::schedule::{Schedule, Wait, schedule};
 
@@ -487,9 +488,9 @@ impl<B: Backend> Executor<B> {
 
     /// Schedules and runs `commands` to completion, calling `progress(done, total)` as they
     /// complete (in order).
-    pub(super) fn run(
+    pub(super) fn run<V: Vocabulary>(
         &self,
-        plan: &Plan,
+        plan: &Plan<V>,
         mems: &Arc<Vec<Backing<B>>>,
         commands: Vec<Command>,
         progress: &dyn Fn(usize, usize),
@@ -504,9 +505,9 @@ impl<B: Backend> Executor<B> {
 
     /// Schedules `commands` and hands them to the workers; [`Running::wait`] collects them.
     /// `home` says where each resource lives (the plan's and any twins).
-    pub(super) fn submit(
+    pub(super) fn submit<V: Vocabulary>(
         &self,
-        plan: &Plan,
+        plan: &Plan<V>,
         home: &dyn Fn(ResourceId) -> Placement,
         mems: Memory<B>,
         commands: Vec<Command>,

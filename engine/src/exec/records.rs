@@ -1,7 +1,6 @@
 //! What a run reports: each command's record (for traces and profiles), the frame a run
 //! produced, and why a run failed.
 
-use std::any::Any;
 use std::sync::Arc;
 
 use serde::Serialize;
@@ -9,7 +8,7 @@ use serde::Serialize;
 use crate::backend::{BackendError, DeviceTiming};
 use crate::device::Queue;
 use crate::mem::HostBuf;
-use crate::node::NodeError;
+use crate::node::{NodeError, Vocabulary};
 use crate::schedule::{ScheduleError, Wait};
 
 #[derive(Clone, Debug, thiserror::Error)]
@@ -74,11 +73,12 @@ pub struct CommandRecord {
     pub device: Option<DeviceTiming>,
 }
 
-/// One rendered frame: the output bytes and what every command did.
-pub struct Frame {
+/// One rendered frame: the output bytes, what its producer said about them, and what every
+/// command did.
+pub struct Frame<V: Vocabulary> {
     pub output: HostBuf,
-    /// Metadata the producer attached to the output (for a DRR, its shape).
-    pub output_meta: Option<Arc<dyn Any + Send + Sync>>,
+    /// Metadata the producer attached to the output (for a DRR, the image's shape).
+    pub output_meta: Option<Arc<V::Meta>>,
     pub records: Vec<CommandRecord>,
     /// Host wall time from the start of recording to the output being ready.
     pub wall_ns: u64,

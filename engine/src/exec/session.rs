@@ -15,19 +15,19 @@ use crate::command::Command;
 use crate::device::Placement;
 use crate::graph::Graph;
 use crate::mem::{HostBuf, ResourceId};
-use crate::node::{Node, SubjectOf, ViewOf};
+use crate::node::{Node, SubjectOf, ViewOf, Vocabulary};
 use crate::plan::Plan;
-use crate::record::{AfterFrameCtx, AfterSetupCtx, Meta, Pass, record};
+use crate::record::{AfterFrameCtx, AfterSetupCtx, MetaMap, Pass, record};
 
 /// A graph planned on devices with its subject loaded: resources allocated and setup done, so
 /// frames only run the per-frame commands (the paper's render slot).
 pub struct Session<B: Backend, N: Node> {
     exec: Executor<B>,
     graph: Arc<Graph<N>>,
-    plan: Arc<Plan>,
+    plan: Arc<Plan<N::V>>,
     mems: Arc<Vec<Backing<B>>>,
     subject: Arc<SubjectOf<N>>,
-    setup_meta: Meta,
+    setup_meta: MetaMap<N::V>,
     /// The setup's commands (uploads, pre-filters; none when streamed: frames set up then).
     pub setup_records: Vec<CommandRecord>,
     /// Host clock of the executor when setup began (allocations included), and its wall time.
@@ -35,7 +35,7 @@ pub struct Session<B: Backend, N: Node> {
     pub setup_wall_ns: u64,
     twins: Twins<B>,
     /// Frames submitted and not yet taken, oldest first.
-    flights: VecDeque<Flight<B>>,
+    flights: VecDeque<Flight<B, N::V>>,
     /// Output buffers handed back (see [`Session::recycle`]), swapped in for a frame's output
     /// instead of copying it out.
     spare: Mutex<Vec<HostBuf>>,
@@ -89,29 +89,29 @@ impl Footprint {
     }
 }
 
-struct Flight<B: Backend> {
+struct Flight<B: Backend, V: Vocabulary> {
     /// 0: the plan's resources; 1: their twins.
     slot: usize,
     beside: bool,
     footprint: Footprint,
-    state: FlightState<B>,
+    state: FlightState<B, V>,
 }
 
-enum FlightState<B: Backend> {
+enum FlightState<B: Backend, V: Vocabulary> {
     Running {
         run: Running<B>,
-        meta: Meta,
+        meta: MetaMap<V>,
         started_ns: u64,
         t0: Instant,
     },
-    Done(Result<Frame, RunError>),
+    Done(Result<Frame<V>, RunError>),
 }
 
 impl<B: Backend, N: Node> Session<B, N> {
     pub fn new(
         exec: &Executor<B>,
         graph: Arc<Graph<N>>,
-        plan: Plan,
+        plan: Plan<N::V>,
         subject: Arc<SubjectOf<N>>,
     ) -> Result<Self, RunError> {
         Session::with_progress(exec, graph, plan, subject, &|_, _| {})
@@ -121,7 +121,7 @@ impl<B: Backend, N: Node> Session<B, N> {
     pub fn with_progress(
         exec: &Executor<B>,
         graph: Arc<Graph<N>>,
-        plan: Plan,
+        plan: Plan<N::V>,
         subject: Arc<SubjectOf<N>>,
         progress: &dyn Fn(usize, usize),
     ) -> Result<Self, RunError> {
@@ -147,7 +147,7 @@ impl<B: Backend, N: Node> Session<B, N> {
         let mut mems = Arc::new(mems);
         let (mut setup_meta, setup_records) = if plan.stream_slots.is_some() {
             // Streamed parts are set up inside every frame.
-            (Meta::default(), Vec::new())
+            (MetaMap::default(), Vec::new())
         } else {
             let (commands, meta) = record(
                 &graph,
@@ -155,7 +155,7 @@ impl<B: Backend, N: Node> Session<B, N> {
                 Pass::Setup,
                 &*subject,
                 None,
-                &Meta::default(),
+                &MetaMap::default(),
             )
             .map_err(|(label, source)| RunError::Record { label, source })?;
             (meta, exec.run(&plan, &mems, commands, progress)?)
@@ -205,7 +205,7 @@ impl<B: Backend, N: Node> Session<B, N> {
         })
     }
 
-    pub fn plan(&self) -> &Plan {
+    pub fn plan(&self) -> &Plan<N::V> {
         &self.plan
     }
 
@@ -232,7 +232,7 @@ impl<B: Backend, N: Node> Session<B, N> {
 
     /// Records, schedules and runs one frame for `view`, and returns the output. Frames
     /// submitted before it and not yet taken stay queued for [`Session::finish`].
-    pub fn render(&mut self, view: &ViewOf<N>) -> Result<Frame, RunError> {
+    pub fn render(&mut self, view: &ViewOf<N>) -> Result<Frame<N::V>, RunError> {
         self.submit(view)?;
         let flight = self.flights.pop_back().expect("the frame just submitted");
         self.settle(flight)
@@ -318,7 +318,7 @@ impl<B: Backend, N: Node> Session<B, N> {
     }
 
     /// The oldest submitted frame, once it is done (None when none is queued).
-    pub fn finish(&mut self) -> Option<Result<Frame, RunError>> {
+    pub fn finish(&mut self) -> Option<Result<Frame<N::V>, RunError>> {
         let flight = self.flights.pop_front()?;
         Some(self.settle(flight))
     }
@@ -446,7 +446,7 @@ impl<B: Backend, N: Node> Session<B, N> {
         self.flights[i].state = FlightState::Done(done);
     }
 
-    fn settle(&mut self, flight: Flight<B>) -> Result<Frame, RunError> {
+    fn settle(&mut self, flight: Flight<B, N::V>) -> Result<Frame<N::V>, RunError> {
         let fresh = flight.footprint.writes_first(self.plan.output);
         self.conclude(flight.slot, flight.beside, fresh, flight.state)
     }
@@ -457,8 +457,8 @@ impl<B: Backend, N: Node> Session<B, N> {
         slot: usize,
         overlapped: bool,
         fresh_output: bool,
-        state: FlightState<B>,
-    ) -> Result<Frame, RunError> {
+        state: FlightState<B, N::V>,
+    ) -> Result<Frame<N::V>, RunError> {
         let (run, meta, started_ns, t0) = match state {
             FlightState::Done(r) => return r,
             FlightState::Running {

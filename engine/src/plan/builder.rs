@@ -12,7 +12,7 @@ use super::{Instance, PlanError, plan_err};
 use crate::device::{ContextId, DeviceId, DeviceInfo, Placement};
 use crate::graph::Graph;
 use crate::mem::{MemDesc, ResourceDecl, ResourceId};
-use crate::node::{Node, Part, RevisedPart, Stage};
+use crate::node::{Node, Part, RevisedPart, Stage, Vocabulary};
 
 /// What one node output carries: a resource, or one per part (for per-part nodes, in part
 /// order; empty where this process holds no parts).
@@ -22,9 +22,9 @@ pub(super) enum Wire {
     Parts(Vec<ResourceId>),
 }
 
-pub(super) struct Builder<'a> {
+pub(super) struct Builder<'a, V: Vocabulary> {
     pub devices: &'a [DeviceInfo],
-    pub instances: Vec<Instance>,
+    pub instances: Vec<Instance<V>>,
     pub resources: Vec<ResourceDecl>,
     /// Which stage writes each resource (indexed by resource id).
     pub written_in: Vec<Stage>,
@@ -37,15 +37,15 @@ pub(super) struct Builder<'a> {
     /// Who reads each resource.
     pub uses: HashMap<ResourceId, Vec<Use>>,
     /// The part as the node that last changed it left it, by the resources that node wrote.
-    pub revised_parts: HashMap<ResourceId, RevisedPart>,
+    pub revised_parts: HashMap<ResourceId, RevisedPart<V>>,
     /// Decided by the split; empty before it (and for whole nodes before it).
-    pub parts: Vec<Part>,
+    pub parts: Vec<Part<V>>,
     /// Streaming: resident slots per device.
     pub stream_slots: Option<usize>,
 }
 
-impl<'a> Builder<'a> {
-    pub fn new(devices: &'a [DeviceInfo]) -> Builder<'a> {
+impl<'a, V: Vocabulary> Builder<'a, V> {
+    pub fn new(devices: &'a [DeviceInfo]) -> Builder<'a, V> {
         Builder {
             devices,
             instances: Vec::new(),
@@ -91,7 +91,7 @@ impl<'a> Builder<'a> {
     }
 
     /// With no parts in this process, every per-part output is an empty list of parts.
-    pub fn wire_no_parts<N: Node>(&mut self, graph: &Graph<N>, per_part: &[NodeIndex]) {
+    pub fn wire_no_parts<N: Node<V = V>>(&mut self, graph: &Graph<N>, per_part: &[NodeIndex]) {
         for &idx in per_part {
             for k in 0..graph.node(idx).node.outputs().len() {
                 self.wires.insert((idx, k), Wire::Parts(Vec::new()));
@@ -100,7 +100,10 @@ impl<'a> Builder<'a> {
     }
 
     /// The frame: the graph's open output, which must be a whole image, staged to the host.
-    pub fn output_on_host<N: Node>(&mut self, graph: &Graph<N>) -> Result<ResourceId, PlanError> {
+    pub fn output_on_host<N: Node<V = V>>(
+        &mut self,
+        graph: &Graph<N>,
+    ) -> Result<ResourceId, PlanError> {
         let out = match self.wires.get(&(graph.output, open_output_port(graph))) {
             Some(Wire::Whole(r)) => *r,
             _ => {

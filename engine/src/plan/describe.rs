@@ -8,7 +8,7 @@ use crate::node::{Describe, Node};
 pub(super) fn describe_instance<N: Node>(
     node: &N,
     ctx: &DescribeCtx<'_, N::V>,
-) -> Result<Describe, PlanError> {
+) -> Result<Describe<N::V>, PlanError> {
     let d = node.describe(ctx).map_err(|e| plan_err(ctx.label, e))?;
     if d.outputs.len() != node.outputs().len() {
         return Err(plan_err(

@@ -5,8 +5,9 @@ use std::fmt;
 
 use super::Plan;
 use crate::device::Placement;
+use crate::node::Vocabulary;
 
-impl fmt::Display for Plan {
+impl<V: Vocabulary> fmt::Display for Plan<V> {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         let count = |n: usize, what: &str| match n {
             1 => format!("1 {what}"),

@@ -13,14 +13,14 @@ use super::{DescribeCtx, Instance, InstanceKind, PlanError, plan_err};
 use crate::device::Placement;
 use crate::graph::Graph;
 use crate::mem::ResourceId;
-use crate::node::{Describe, Node, RevisedPart, Stage, SubjectOf};
+use crate::node::{Describe, Node, RevisedPart, Stage, Vocabulary};
 
-impl Builder<'_> {
+impl<V: Vocabulary> Builder<'_, V> {
     /// Instantiates node `idx` for `part` (or whole): wiring, staging and describing it.
-    pub fn instantiate<N: Node>(
+    pub fn instantiate<N: Node<V = V>>(
         &mut self,
         graph: &Graph<N>,
-        subject: &SubjectOf<N>,
+        subject: &V::Subject,
         idx: NodeIndex,
         part: Option<usize>,
     ) -> Result<(), PlanError> {
@@ -54,7 +54,7 @@ impl Builder<'_> {
             inputs.push(staged);
         }
         // The part as the first upstream node that changed it left it.
-        let revised: Option<RevisedPart> = inputs
+        let revised: Option<RevisedPart<V>> = inputs
             .iter()
             .flatten()
             .find_map(|r| self.revised_parts.get(r).cloned());
@@ -166,7 +166,7 @@ impl Builder<'_> {
 
     /// A pruned no-op (one input and one output of the same kind) passes its input through:
     /// its output wire carries what its input does. Returns whether `idx` is one.
-    fn pass_through<N: Node>(
+    fn pass_through<N: Node<V = V>>(
         &mut self,
         graph: &Graph<N>,
         idx: NodeIndex,
@@ -197,7 +197,7 @@ impl Builder<'_> {
 
     /// What arrives on each input port of `idx`, before staging: a whole resource, this part's
     /// resource, or (for a gather) every part's.
-    fn upstream<N: Node>(
+    fn upstream<N: Node<V = V>>(
         &self,
         graph: &Graph<N>,
         idx: NodeIndex,
@@ -221,14 +221,14 @@ impl Builder<'_> {
     /// The resource each output port writes: an input's own resource when the node works in
     /// place and may, the streaming slot's for setup outputs of a streamed part, else new.
     #[allow(clippy::too_many_arguments)]
-    fn outputs<N: Node>(
+    fn outputs<N: Node<V = V>>(
         &mut self,
         graph: &Graph<N>,
         idx: NodeIndex,
         label: &str,
         placement: Placement,
         slot: Option<usize>,
-        d: &Describe,
+        d: &Describe<V>,
         raw_inputs: &[Vec<ResourceId>],
         inputs: &[Vec<ResourceId>],
     ) -> Result<Vec<ResourceId>, PlanError> {

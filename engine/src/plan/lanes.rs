@@ -6,7 +6,7 @@ use std::collections::HashMap;
 
 use super::Instance;
 use crate::device::{DeviceId, DeviceInfo, Placement};
-use crate::node::Part;
+use crate::node::{Part, Vocabulary};
 
 /// The devices as the plan sees them: with `compute_queues` each (the graph's placement asks
 /// for them), else as the backend gave them.
@@ -24,7 +24,7 @@ pub(super) fn with_compute_queues(
 }
 
 /// Each part's rank among the parts on its device.
-fn ordinals(parts: &[Part]) -> Vec<usize> {
+fn ordinals<V: Vocabulary>(parts: &[Part<V>]) -> Vec<usize> {
     let mut seen: HashMap<DeviceId, usize> = HashMap::new();
     parts
         .iter()
@@ -38,10 +38,10 @@ fn ordinals(parts: &[Part]) -> Vec<usize> {
 
 /// Sets `compute_lane` of every per-part instance on a device: its part's rank modulo the
 /// device's compute queues.
-pub(super) fn assign_compute_lanes(
-    parts: &[Part],
+pub(super) fn assign_compute_lanes<V: Vocabulary>(
+    parts: &[Part<V>],
     devices: &[DeviceInfo],
-    instances: &mut [Instance],
+    instances: &mut [Instance<V>],
 ) {
     let ordinal = ordinals(parts);
     for inst in instances {
@@ -57,17 +57,15 @@ pub(super) fn assign_compute_lanes(
 
 #[cfg(test)]
 mod tests {
-    use std::sync::Arc;
-
     use super::*;
 
     #[test]
     fn parts_count_per_device() {
-        let parts: Vec<Part> = [0, 1, 0, 1, 0]
+        let parts: Vec<Part<()>> = [0, 1, 0, 1, 0]
             .into_iter()
             .map(|d| Part {
                 device: DeviceId(d),
-                info: Arc::new(()),
+                info: (),
                 summary: String::new(),
             })
             .collect();

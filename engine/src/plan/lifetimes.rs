@@ -5,7 +5,7 @@ use std::collections::HashMap;
 
 use super::{Instance, InstanceKind};
 use crate::mem::ResourceId;
-use crate::node::Stage;
+use crate::node::{Stage, Vocabulary};
 
 /// One read of a resource: by which instance, and whether that node reads it only during
 /// setup (see [`crate::node::Describe::setup_only_inputs`]).
@@ -18,9 +18,9 @@ pub(super) struct Use {
 /// The resources written in setup that every reader reads only during setup (a staging copy of
 /// setup data counts as such), except the frame's `output`; sorted. Only for plans whose setup
 /// runs once (not streamed).
-pub(super) fn setup_only(
+pub(super) fn setup_only<V: Vocabulary>(
     uses: &HashMap<ResourceId, Vec<Use>>,
-    instances: &[Instance],
+    instances: &[Instance<V>],
     written_in: &[Stage],
     output: ResourceId,
 ) -> Vec<ResourceId> {

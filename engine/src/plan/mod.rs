@@ -29,7 +29,6 @@ mod slots;
 mod split;
 mod staging;
 
-use std::any::Any;
 use std::fmt;
 
 use petgraph::stable_graph::NodeIndex;
@@ -38,7 +37,7 @@ use serde::Serialize;
 use crate::device::{DeviceId, DeviceInfo, Placement};
 use crate::graph::Graph;
 use crate::mem::{MemDesc, ResourceDecl, ResourceId};
-use crate::node::{Node, NodeError, Part, Stage, SubjectOf, Vocabulary};
+use crate::node::{Node, NodeError, Part, Stage, Vocabulary};
 
 use builder::Builder;
 use groups::NodeGroups;
@@ -62,9 +61,9 @@ pub struct SplitCtx<'a, V: Vocabulary> {
 pub struct DescribeCtx<'a, V: Vocabulary> {
     pub label: &'a str,
     pub device: Option<&'a DeviceInfo>,
-    pub part: Option<&'a Part>,
+    pub part: Option<&'a Part<V>>,
     /// The part as upstream nodes left it (see [`crate::node::Describe::revised_part`]).
-    pub revised_part: Option<&'a RevisedPart>,
+    pub revised_part: Option<&'a RevisedPart<V>>,
     pub subject: &'a V::Subject,
     /// Descriptions of the resources on each input port (several for a gather port).
     pub inputs: Vec<Vec<MemDesc>>,
@@ -72,17 +71,16 @@ pub struct DescribeCtx<'a, V: Vocabulary> {
     pub streaming: bool,
 }
 
-impl<V: Vocabulary> DescribeCtx<'_, V> {
-    pub fn part_info<T: 'static>(&self) -> Result<&T, NodeError> {
+impl<'a, V: Vocabulary> DescribeCtx<'a, V> {
+    /// The part as this instance sees it: as upstream nodes revised it, else the split's.
+    pub fn part_info(&self) -> Result<&'a V::Part, NodeError> {
         let part = self
             .part
             .ok_or_else(|| NodeError::new(format!("{} is not a per-part instance", self.label)))?;
-        let info: &(dyn Any + Send + Sync) = match self.revised_part {
-            Some(v) => &*v.0,
-            None => &*part.info,
-        };
-        info.downcast_ref::<T>()
-            .ok_or_else(|| NodeError::new("part info has the wrong type"))
+        Ok(match self.revised_part {
+            Some(v) => &v.0,
+            None => &part.info,
+        })
     }
     pub fn input(&self, port: usize) -> Result<MemDesc, NodeError> {
         self.inputs
@@ -102,7 +100,7 @@ pub enum InstanceKind {
 }
 
 #[derive(Clone, Debug, Serialize)]
-pub struct Instance {
+pub struct Instance<V: Vocabulary> {
     /// `name` for whole nodes, `name[part]` for per-part ones, `stage[...]` for transfers.
     pub label: String,
     pub kind: InstanceKind,
@@ -119,13 +117,13 @@ pub struct Instance {
     pub compute_lane: u8,
     /// The part as this instance sees it, when an upstream node changed it.
     #[serde(skip)]
-    pub revised_part: Option<RevisedPart>,
+    pub revised_part: Option<RevisedPart<V>>,
     /// What the node said about how it was set up (see [`crate::node::Describe::note`]).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub note: Option<String>,
 }
 
-impl Instance {
+impl<V: Vocabulary> Instance<V> {
     pub fn node_index(&self) -> Option<NodeIndex> {
         match self.kind {
             InstanceKind::Node(i) => Some(NodeIndex::new(i)),
@@ -148,14 +146,15 @@ fn plan_err(label: &str, message: impl fmt::Display) -> PlanError {
     }
 }
 
-/// Node instances, resources and transfers for one graph on one set of devices.
+/// Node instances, resources and transfers for one graph on one set of devices, with the parts
+/// in vocabulary `V`'s terms.
 #[derive(Debug)]
-pub struct Plan {
+pub struct Plan<V: Vocabulary> {
     pub devices: Vec<DeviceInfo>,
-    pub parts: Vec<Part>,
+    pub parts: Vec<Part<V>>,
     /// Instances in recording order: whole nodes before the split, then every part's chain of
     /// per-part instances (part by part, so a streamed slot is reused in order), then the rest.
-    pub instances: Vec<Instance>,
+    pub instances: Vec<Instance<V>>,
     pub resources: Vec<ResourceDecl>,
     /// Which stage writes each resource (indexed by resource id).
     pub written_in: Vec<Stage>,
@@ -204,28 +203,28 @@ impl SharedSplit {
     }
 }
 
-impl Plan {
+impl<V: Vocabulary> Plan<V> {
     /// Plans `graph` on `devices` (all of them may receive parts), with `weights` the relative
     /// speed of each device.
-    pub fn build<N: Node>(
+    pub fn build<N: Node<V = V>>(
         graph: &Graph<N>,
         devices: &[DeviceInfo],
         weights: &[f64],
-        subject: &SubjectOf<N>,
-    ) -> Result<Plan, PlanError> {
+        subject: &V::Subject,
+    ) -> Result<Plan<V>, PlanError> {
         Plan::build_shared(graph, devices, weights, subject, None)
     }
 
     /// As [`Plan::build`]; with `shared`, the split is sized over `shared.devices` and only the
     /// parts on devices that map to ours are planned (possibly none: the gather nodes then
     /// see no parts).
-    pub fn build_shared<N: Node>(
+    pub fn build_shared<N: Node<V = V>>(
         graph: &Graph<N>,
         devices: &[DeviceInfo],
         weights: &[f64],
-        subject: &SubjectOf<N>,
+        subject: &V::Subject,
         shared: Option<&SharedSplit>,
-    ) -> Result<Plan, PlanError> {
+    ) -> Result<Plan<V>, PlanError> {
         let compute_queues = graph.placement.compute_queues;
         let devices = &lanes::with_compute_queues(devices, compute_queues);
         let groups = NodeGroups::of(graph);

@@ -6,14 +6,14 @@ use super::builder::Builder;
 use super::{PlanError, plan_err};
 use crate::device::{DeviceId, Placement};
 use crate::mem::{MemDesc, ResourceId};
-use crate::node::{Part, Stage};
+use crate::node::{Part, Stage, Vocabulary};
 
 /// A resource shared by the parts of one slot: (node index, output `out{k}` or
 /// `scratch.{name}`, device, slot).
 pub(super) type SlotKey = (usize, String, DeviceId, usize);
 
 /// The slot part `p` takes: its rank among the parts on its device, modulo the slots.
-pub(super) fn slot_of(parts: &[Part], p: usize, slots: usize) -> usize {
+pub(super) fn slot_of<V: Vocabulary>(parts: &[Part<V>], p: usize, slots: usize) -> usize {
     parts[..p]
         .iter()
         .filter(|q| q.device == parts[p].device)
@@ -21,7 +21,7 @@ pub(super) fn slot_of(parts: &[Part], p: usize, slots: usize) -> usize {
         % slots.max(1)
 }
 
-impl Builder<'_> {
+impl<V: Vocabulary> Builder<'_, V> {
     /// A resource for a streamed part: the slot's, grown to fit, or a new one.
     pub fn slot_resource(
         &mut self,
@@ -55,22 +55,20 @@ impl Builder<'_> {
 
 #[cfg(test)]
 mod tests {
-    use std::sync::Arc;
-
     use super::*;
     use crate::device::DeviceInfo;
 
-    fn part(device: usize) -> Part {
+    fn part(device: usize) -> Part<()> {
         Part {
             device: DeviceId(device),
-            info: Arc::new(()),
+            info: (),
             summary: String::new(),
         }
     }
 
     #[test]
     fn a_devices_parts_take_its_slots_in_turn() {
-        let parts: Vec<Part> = [0, 1, 0, 0, 1, 0].into_iter().map(part).collect();
+        let parts: Vec<Part<()>> = [0, 1, 0, 0, 1, 0].into_iter().map(part).collect();
         let slots: Vec<usize> = (0..parts.len()).map(|p| slot_of(&parts, p, 2)).collect();
         assert_eq!(slots, [0, 0, 1, 0, 1, 1]);
         assert_eq!(slot_of(&parts, 5, 0), 0, "no slots counts as one");
@@ -79,7 +77,7 @@ mod tests {
     #[test]
     fn a_slot_grows_to_its_largest_buffer() {
         let devices: Vec<DeviceInfo> = Vec::new();
-        let mut b = Builder::new(&devices);
+        let mut b = Builder::<()>::new(&devices);
         let at = Placement::Device(DeviceId(0));
         let key = |slot| (3, "out0".to_string(), DeviceId(0), slot);
         let buf = |bytes| MemDesc::Buffer { bytes };

@@ -7,13 +7,13 @@ use petgraph::stable_graph::NodeIndex;
 use super::{PlanError, SharedSplit, SplitCtx, plan_err};
 use crate::device::DeviceInfo;
 use crate::graph::Graph;
-use crate::node::{Node, Part, SubjectOf};
+use crate::node::{Node, Part, SubjectOf, Vocabulary};
 
 /// What the split decided for this process.
 #[derive(Debug)]
-pub(super) struct ChosenParts {
+pub(super) struct ChosenParts<V: Vocabulary> {
     /// This process's parts, on its own devices.
-    pub parts: Vec<Part>,
+    pub parts: Vec<Part<V>>,
     pub stream_slots: Option<usize>,
     pub fallback: Option<String>,
 }
@@ -27,7 +27,7 @@ pub(super) fn choose_parts<N: Node>(
     weights: &[f64],
     subject: &SubjectOf<N>,
     shared: Option<&SharedSplit>,
-) -> Result<ChosenParts, PlanError> {
+) -> Result<ChosenParts<N::V>, PlanError> {
     let gn = graph.node(split);
     if devices.is_empty() {
         return Err(plan_err(&gn.name, "no devices to place parts on"));

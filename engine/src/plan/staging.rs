@@ -7,9 +7,9 @@ use super::builder::Builder;
 use super::{Instance, InstanceKind, PlanError, plan_err};
 use crate::device::Placement;
 use crate::mem::{MemDesc, ResourceId};
-use crate::node::Stage;
+use crate::node::{Stage, Vocabulary};
 
-impl Builder<'_> {
+impl<V: Vocabulary> Builder<'_, V> {
     /// A resource with `res`'s contents that commands at `at` can access, staging through the
     /// host when `res` lives elsewhere. Memoised so a fan-out stages once.
     pub fn reach(&mut self, res: ResourceId, at: Placement) -> Result<ResourceId, PlanError> {

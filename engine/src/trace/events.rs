@@ -11,7 +11,7 @@ use super::{Phase, TraceError};
 use crate::backend::{Backend, DeviceTiming};
 use crate::device::{ContextId, DeviceId, Lane, Placement, Queue};
 use crate::exec::{CommandRecord, Executor, Frame, Session};
-use crate::node::Node;
+use crate::node::{Node, Vocabulary};
 use crate::plan::Plan;
 use crate::schedule::Wait;
 
@@ -169,8 +169,8 @@ pub struct FrameRecords<'a> {
     pub started_ns: u64,
 }
 
-impl<'a> From<&'a Frame> for FrameRecords<'a> {
-    fn from(f: &'a Frame) -> Self {
+impl<'a, V: Vocabulary> From<&'a Frame<V>> for FrameRecords<'a> {
+    fn from(f: &'a Frame<V>) -> Self {
         FrameRecords {
             records: &f.records,
             wall_ns: f.wall_ns,
@@ -205,7 +205,7 @@ pub struct Trace {
 
 impl Trace {
     /// A trace of `plan` run on a backend named `backend` ([`Backend::name`]).
-    pub fn new(plan: &Plan, backend: &str) -> Trace {
+    pub fn new<V: Vocabulary>(plan: &Plan<V>, backend: &str) -> Trace {
         let mut t = Trace {
             events: vec![TraceEvent::Begin {
                 backend: backend.to_string(),
@@ -273,7 +273,7 @@ impl Trace {
     }
 
     /// Appends a frame; returns its number (0, 1, ...).
-    pub fn push_frame(&mut self, frame: &Frame) -> u64 {
+    pub fn push_frame<V: Vocabulary>(&mut self, frame: &Frame<V>) -> u64 {
         self.push_records(&frame.records, frame.started_ns, frame.wall_ns)
     }
 

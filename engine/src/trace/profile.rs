@@ -12,6 +12,7 @@ use super::clock::{clock_offsets, host_span};
 use super::events::{FrameRecords, node_name};
 use crate::device::{Placement, Queue};
 use crate::exec::CommandRecord;
+use crate::node::Vocabulary;
 use crate::plan::Plan;
 
 /// One node on one device.
@@ -70,7 +71,7 @@ pub struct SetupProfile {
     pub rows: Vec<ProfileRow>,
 }
 
-fn device_label(plan: &Plan, p: Placement) -> String {
+fn device_label<V: Vocabulary>(plan: &Plan<V>, p: Placement) -> String {
     match p {
         Placement::Host => "host".into(),
         Placement::Device(d) => plan
@@ -136,7 +137,7 @@ fn union_ns(mut spans: Vec<(u64, u64)>) -> u64 {
 /// path. Nodes are grouped by [`node_name`], so the parts of a per-part node on one device
 /// form one row. A command's duration is device `end - start` where the backend gave
 /// timestamps, else its host span.
-pub fn profile(plan: &Plan, frames: &[FrameRecords<'_>]) -> Profile {
+pub fn profile<V: Vocabulary>(plan: &Plan<V>, frames: &[FrameRecords<'_>]) -> Profile {
     let mut rows: Vec<ProfileRow> = Vec::new();
     let mut spans: HashMap<Placement, Vec<(u64, u64)>> = HashMap::new();
     let mut paths_ns = 0u64;
@@ -199,7 +200,7 @@ pub fn profile(plan: &Plan, frames: &[FrameRecords<'_>]) -> Profile {
 
 impl Profile {
     /// The profile with the session's setup (see [`FrameRecords::setup_of`]).
-    pub fn with_setup(mut self, plan: &Plan, setup: FrameRecords<'_>) -> Profile {
+    pub fn with_setup<V: Vocabulary>(mut self, plan: &Plan<V>, setup: FrameRecords<'_>) -> Profile {
         let mut rows = Vec::new();
         add_rows(
             plan,
@@ -221,8 +222,8 @@ impl Profile {
 
 /// Adds each of one frame's (or setup's) records to its node's row on its device and its span
 /// to `spans`; returns the records' durations.
-fn add_rows(
-    plan: &Plan,
+fn add_rows<V: Vocabulary>(
+    plan: &Plan<V>,
     rows: &mut Vec<ProfileRow>,
     spans: &mut HashMap<Placement, Vec<(u64, u64)>>,
     phase: Phase,

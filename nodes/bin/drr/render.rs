@@ -6,6 +6,7 @@ use std::sync::Arc;
 use drr::engine::backend::sim::SimDevice;
 use drr::engine::trace::FrameRecords;
 use drr::engine::{Backend, DeviceInfo, Executor, Frame, Trace, profile};
+use drr::vocab::Drr;
 use drr::{DrrError, Renderer, output};
 
 use crate::args::{ProfilingArgs, RenderArgs};
@@ -469,7 +470,7 @@ fn sweep_batch(views: &[drr::Projection]) -> usize {
 }
 
 /// What `--trace` wrote, and `--profile`.
-fn report_frames<B: Backend>(opts: &ProfilingArgs, renderer: &Renderer<B>, timed: &[Frame]) {
+fn report_frames<B: Backend>(opts: &ProfilingArgs, renderer: &Renderer<B>, timed: &[Frame<Drr>]) {
     if let Some(path) = &opts.trace {
         println!(
             "drr: trace of the setup and {} frames (0: warm-up) -> {} (open in ui.perfetto.dev)",

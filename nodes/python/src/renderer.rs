@@ -13,7 +13,7 @@ use drr::engine::{Backend, Executor, Frame, Trace};
 use drr::geometry::Pose;
 use drr::register::{PoseRenderer, PoseView};
 use drr::scene::{HuConversion, RenderOptions};
-use drr::vocab::View;
+use drr::vocab::{Drr, View};
 use drr::{DrrError, DrrGraph, Projection, Setup};
 use numpy::ndarray::{Array2, Array3};
 use numpy::{PyArray2, PyArray3};
@@ -52,7 +52,7 @@ impl PoseRenderer for AnyRenderer {
 struct Inner {
     r: AnyRenderer,
     /// The frames of the last render call, for `trace()` and `profile()`.
-    last: Vec<Frame>,
+    last: Vec<Frame<Drr>>,
     /// Seconds the last `render` spent in the Rust API (for the overhead benchmark).
     last_rust_s: f64,
 }

@@ -8,7 +8,7 @@ use drr::engine::{Backend, DeviceInfo, DeviceKind, Executor, Frame};
 use drr::geometry::{ConeBeam, Pose};
 use drr::phantom;
 use drr::render::{DrrError, Renderer, Setup};
-use drr::vocab::View;
+use drr::vocab::{Drr, View};
 
 use super::options::BenchOptions;
 use super::pipeline::Pipeline;
@@ -140,7 +140,7 @@ pub fn embedded<B: Backend>(
 }
 
 /// The busiest device's summed command time in a frame (ms).
-fn busiest_device_ms(frame: &Frame) -> f64 {
+fn busiest_device_ms(frame: &Frame<Drr>) -> f64 {
     let mut by: std::collections::HashMap<usize, u64> = std::collections::HashMap::new();
     for r in &frame.records {
         if let (drr::engine::Queue::Device(d, _), Some(t)) = (r.queue, &r.device) {

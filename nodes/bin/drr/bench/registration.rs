@@ -11,7 +11,7 @@ use std::time::Instant;
 use drr::engine::{Backend, DeviceInfo, DeviceKind, Executor, Frame};
 use drr::geometry::{ConeBeam, Pose};
 use drr::render::{DrrError, Renderer, Setup};
-use drr::vocab::View;
+use drr::vocab::{Drr, View};
 use drr::volume::Volume;
 use serde::Serialize;
 
@@ -96,7 +96,7 @@ fn population(n: usize, det: [usize; 2], volume: &Volume) -> Vec<View> {
 }
 
 /// The busiest device's march kernel time in a frame (us).
-fn march_us(frame: &Frame) -> f64 {
+fn march_us(frame: &Frame<Drr>) -> f64 {
     drr::calibration::march_time_by_device(frame)
         .iter()
         .map(|x| x.1)

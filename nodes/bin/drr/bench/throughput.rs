@@ -10,7 +10,7 @@ use drr::engine::{Backend, DeviceInfo, Executor, Frame, profile};
 use drr::geometry::{ConeBeam, Projection};
 use drr::phantom;
 use drr::render::{DrrError, Renderer, Setup};
-use drr::vocab::{Policy, View};
+use drr::vocab::{Drr, Policy, View};
 use drr::volume::Volume;
 
 use super::options::BenchOptions;
@@ -33,7 +33,7 @@ pub fn sweep(detector: [usize; 2], angles: usize) -> Vec<Projection> {
         .collect()
 }
 
-fn frame_ms(f: &Frame) -> f64 {
+fn frame_ms(f: &Frame<Drr>) -> f64 {
     f.wall_ns as f64 / 1e6
 }
 
@@ -251,7 +251,7 @@ fn throughput_one<B: Backend>(
     let overlapped_fps = posed.len() as f64 / t.elapsed().as_secs_f64();
     let overlapped_view_fps = Stats::of(&view_fps);
     if let Some(path) = trace {
-        let write = |path: &Path, frames: &[Frame]| -> Result<(), DrrError> {
+        let write = |path: &Path, frames: &[Frame<Drr>]| -> Result<(), DrrError> {
             let mut t = drr::engine::Trace::for_session(r.session());
             for f in frames {
                 t.push_frame(f);
