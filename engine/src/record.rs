@@ -222,6 +222,9 @@ pub enum Pass {
     Streamed,
 }
 
+/// What a pass recorded: its commands, and the metadata they leave.
+pub type Recorded<V> = (Vec<Command>, MetaMap<V>);
+
 /// Records every instance's commands for `pass`, in plan order (a topological order).
 pub fn record<N: Node>(
     graph: &Graph<N>,
@@ -230,7 +233,7 @@ pub fn record<N: Node>(
     subject: &SubjectOf<N>,
     view: Option<&ViewOf<N>>,
     base: &MetaMap<N::V>,
-) -> Result<(Vec<Command>, MetaMap<N::V>), (String, NodeError)> {
+) -> Result<Recorded<N::V>, (String, NodeError)> {
     let mut commands = Vec::new();
     let mut meta = base.clone();
     let stages: &[Stage] = match pass {
