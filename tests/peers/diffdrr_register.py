@@ -1,154 +1,203 @@
-"""DiffDRR's registration on drr bench's register case, for the README's comparison: body.py's
-phantom, a cone beam (SAD 1000, SID 1500) with a PIXELS^2 detector over 450 mm, one AP view;
-targets rendered with Siddon at a random true pose (within 5 degrees and 10 mm), blurred
-(Gaussian, 0.7 px) and given Poisson noise (1e4 photons a pixel), registered from the true pose
-plus an offset uniform within +-DEG per rotation and +-MM per translation, as DiffDRR's docs
-and DiffPose's scripts do it: `Registration`'s parameters over a trilinear DRR (the volume's
-pose, turned into DiffDRR's camera pose by `ap_pose`), Adam on multiscale NCC
-(global + 13 px patches, weights 0.5 / 0.5), rotations and translations at their own rates,
-stopping when the loss has not improved by 1e-4 for 20 iterations or after 500. Prints the
-success rate (projected mTRE < 1 mm), median mTRE and median / 95th percentile wall time per
-registration. Not a test: run it on a CUDA machine beside `drr bench --only register`.
+"""DiffDRR's registration on drr bench's register case (`drr bench --only register`, its first
+row: nodes/bin/drr/bench/register.rs), for the README's comparison. The same case: drr's thorax
+phantom at 128x128x96 (drr.Volume.phantom, HU -> 1/mm as drr's HuToMu), one AP view (gantry
+90, SAD 1000, SID 1500) with a DET^2 detector over 450 mm, true poses within +-5 deg and
++-10 mm, starts offset uniformly within +-DEG per rotation and +-MM per translation, targets
+rendered with the exact ray model (DiffDRR's Siddon), blurred (Gaussian, sigma 0.7 px) and
+given Poisson noise (1e4 photons a pixel), success when the projected mTRE (DiffPose's, as
+nodes/register/mtre.rs computes it: 1000 body points above -300 HU) is under 1 mm.
 
-    python3 tests/peers/diffdrr_register.py [TRIALS] [PIXELS] [DEG] [MM]
+DiffDRR is set up as its docs and DiffPose's registration script (experiments/*/register.py)
+do it: `Registration(drr, rotation, translation, "euler_angles", "ZYX")` over a trilinear DRR
+(step <= 1 voxel, as drr's optimizer renders), Adam with maximize=True at 7.5e-3 rad and
+7.5 mm per step with StepLR(25, 0.9), on MultiscaleNormalizedCrossCorrelation2d([None, 9],
+[0.5, 0.5]), 500 iterations. Its camera is drr's view (peer_env.diffdrr_camera); a volume
+pose W is the camera pose W^-1 C0. Reported per trial: the projected and 3-D mTRE at the end,
+the wall time of the 500 iterations and of the iterations until the mTRE first fell under
+1 mm (timed as DiffPose does: each iteration, without the evaluation).
 
-diffdrr (and fastcore, einops, timm) must be importable; a folder `py` beside this file is put
-on the path first. torchio is stubbed as in diffdrr_bench.py."""
-import math, os, sys, time, types
+    python3 tests/peers/diffdrr_register.py [--trials 20] [--detector 128] [--deg 10] [--mm 20]
+        [--iterations 500] [--device auto|cuda|cpu] [--volume 128x128x96] [--json out.json]
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "py"))
-tio = types.ModuleType("torchio")
-tio.Subject = tio.LabelMap = tio.ScalarImage = type("Image", (), {})
-sys.modules["torchio"] = tio
-import torch
-from diffdrr.drr import DRR
-from diffdrr.metrics import MultiscaleNormalizedCrossCorrelation2d
-from diffdrr.pose import convert
-from diffdrr.registration import Registration
-from body import phantom, world_from_index
+Needs torch, drr (for the volume and the view), diffdrr, fastcore, einops; see peer_env.py
+for the stand-ins of what DiffDRR imports and does not use here."""
+import argparse
+import json
+import math
+import sys
+import time
+import types
 
-dev = "cuda" if torch.cuda.is_available() else "cpu"
-TRIALS = int(sys.argv[1]) if len(sys.argv) > 1 else 100
-PIXELS = int(sys.argv[2]) if len(sys.argv) > 2 else 256
-DEG = float(sys.argv[3]) if len(sys.argv) > 3 else 10.0
-MM = float(sys.argv[4]) if len(sys.argv) > 4 else 20.0
-SAD_MM, SID_MM, DETECTOR_MM = 1000.0, 1500.0, 450.0
+import peer_env  # noqa: F401 (the import path)
+from peer_env import (device_name, diffdrr_camera, hu_to_mu, pick_device, stub_unused, thorax,
+                      unit_step_samples, world_from_index, world_from_volume)
+
+import numpy as np
+
 PHOTONS, BLUR_PX = 1e4, 0.7
-MAX_ITERS, PATIENCE, MIN_GAIN = 500, 20, 1e-4
-LR_ROT, LR_TRANS = 1e-2, 1e0  # radians, mm per step (DiffPose's order of magnitude)
-print("device:", torch.cuda.get_device_name(0) if dev == "cuda" else "cpu", "torch", torch.__version__, flush=True)
+TRUTH_DEG, TRUTH_MM = 5.0, 10.0
+DETECTOR_MM = 450.0
 
 
-def subject(vol, sp):
-    ns = types.SimpleNamespace
-    return ns(
-        density=ns(data=vol.permute(2, 1, 0)),
-        volume=ns(affine=world_from_index(vol.shape, sp).float()),
-        mask=None,
-        reorient=torch.eye(4)[None],
-    )
+def body_points(hu, spacing, origin, count=1000, threshold=-300.0, seed=7):
+    """mtre.rs body_points: `count` voxels above `threshold` drawn at random (with repeats),
+    each jittered within its voxel, in world mm."""
+    rng = np.random.default_rng(seed)
+    z, y, x = np.nonzero(hu > threshold)
+    pick = rng.integers(0, len(x), count)
+    idx = np.stack([x[pick], y[pick], z[pick]], 1) + rng.random((count, 3)) - 0.5
+    return idx * np.asarray(spacing) + np.asarray(origin)
 
 
-def ap_pose(rot, trans):
-    """Camera-to-world of the AP view (source anterior, -y) moved by the volume's pose: DiffDRR
-    moves the camera, so the camera gets the inverse of the volume's motion."""
-    base = torch.zeros(1, 4, 4, device=dev)
-    w = torch.tensor([0.0, -1.0, 0.0], device=dev)  # from the isocentre towards the source
-    u = torch.tensor([0.0, 0.0, 1.0], device=dev)
-    base[0, :3, 0], base[0, :3, 1], base[0, :3, 2] = u, torch.linalg.cross(w, u), w
-    base[0, :3, 3] = -SAD_MM * w
-    base[0, 3, 3] = 1.0
-    moved = convert(rot, trans, parameterization="euler_angles", convention="ZYX")
-    return moved.inverse().matrix @ base
+def apply(m, pts):
+    return pts @ m[:3, :3].T + m[:3, 3]
 
 
-def blur_and_noise(img, seed):
-    k = torch.arange(-3, 4, device=dev, dtype=torch.float32)
-    g = torch.exp(-k ** 2 / (2 * BLUR_PX ** 2))
-    g = (g / g.sum()).view(1, 1, 1, -1)
-    img = torch.nn.functional.conv2d(img, g, padding=(0, 3))
-    img = torch.nn.functional.conv2d(img, g.transpose(-1, -2), padding=(3, 0))
-    gen = torch.Generator(device=dev).manual_seed(seed)
+def mtre(points, truth, found, centre, g):
+    """(projected, 3-D) mTRE in mm, as mtre.rs: the points moved by each pose; projected
+    through the view, their mean distance on the detector over the magnification at the
+    isocentre (the volume centre under the true pose)."""
+    a, b = apply(truth, points), apply(found, points)
+    d3 = float(np.linalg.norm(a - b, axis=1).mean())
+    p = np.array(g["projection_matrix"]["rows"])
+    s, p00 = np.array(g["source_mm"]), np.array(g["detector_origin_mm"])
+    u, v, n = np.array(g["u_mm"]), np.array(g["v_mm"]), np.array(g["detector_normal"])
+    iso = apply(truth, np.asarray(centre, dtype=float)[None])[0]
+    magnification = np.dot(s - p00, n) / np.dot(s - iso, n)
+
+    def project(q):
+        h = np.c_[q, np.ones(len(q))] @ p.T
+        return h[:, 0] / h[:, 2], h[:, 1] / h[:, 2]
+
+    (c0, r0), (c1, r1) = project(a), project(b)
+    on_detector = np.outer(c1 - c0, u) + np.outer(r1 - r0, v)
+    return float(np.linalg.norm(on_detector, axis=1).mean() / magnification), d3
+
+
+def blur_and_noise(torch, img, seed):
+    """drr bench's targets: Gaussian blur (sigma BLUR_PX, 3 sigma each side), Poisson counts of
+    PHOTONS exp(-line integral), back to the log domain with a floor of one photon."""
+    r = math.ceil(3 * BLUR_PX)
+    k = torch.arange(-r, r + 1, device=img.device, dtype=img.dtype)
+    w = torch.exp(-k ** 2 / (2 * BLUR_PX ** 2))
+    w = (w / w.sum()).view(1, 1, 1, -1)
+    img = torch.nn.functional.conv2d(torch.nn.functional.pad(img, (r, r, 0, 0), mode="replicate"), w)
+    img = torch.nn.functional.conv2d(torch.nn.functional.pad(img, (0, 0, r, r), mode="replicate"),
+                                     w.transpose(-1, -2))
+    gen = torch.Generator(device=img.device).manual_seed(seed)
     counts = torch.poisson(PHOTONS * torch.exp(-img), generator=gen)
     return -torch.log(counts.clamp_min(1.0) / PHOTONS)
 
 
-def mtre_projected(points, truth, found):
-    """Points moved into the camera frame by each pose, projected (pinhole at SID_MM), mean
-    distance on the detector scaled to the isocentre plane (DiffPose's projected mTRE)."""
-    def project(m):
-        cam = (torch.linalg.inv(m[0]) @ points.T).T[:, :3]
-        return SID_MM * cam[:, :2] / cam[:, 2:3]
-    d = (project(truth) - project(found)).norm(dim=-1).mean().item()
-    return d * SAD_MM / SID_MM
-
-
 def main():
-    torch.manual_seed(0)
-    vol, sp = phantom(128, 128, 96, torch.float32, dev)
-    sub = subject(vol, sp)
-    render = lambda r: DRR(sub, sdd=SID_MM, height=PIXELS, delx=DETECTOR_MM / PIXELS,
-                           renderer=r, reverse_x_axis=False).to(dev)
-    siddon, trilinear = render("siddon"), render("trilinear")
-    loss_fn = MultiscaleNormalizedCrossCorrelation2d([None, 13], [0.5, 0.5])
-    idx = (vol > 0.0194 * 0.7).nonzero()[:, [2, 1, 0]].double()  # (x, y, z) indices of the body
-    idx = idx[torch.randperm(len(idx), device=dev)[:1000]]
-    w = world_from_index(vol.shape, sp).to(dev)
-    points = torch.cat([idx, torch.ones(len(idx), 1, device=dev, dtype=torch.float64)], 1) @ w.T
-    points = points.float()
-    ok, mtres, secs, iters = 0, [], [], []
-    for trial in range(TRIALS):
-        rnd = lambda s: (torch.rand(1, 3, device=dev) * 2 - 1) * s
-        rot_t, trans_t = rnd(math.radians(5)), rnd(10.0)
-        rot_0, trans_0 = rot_t + rnd(math.radians(DEG)), trans_t + rnd(MM)
-        truth = ap_pose(rot_t, trans_t)
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--trials", type=int, default=20)
+    ap.add_argument("--detector", type=int, default=128)
+    ap.add_argument("--deg", type=float, default=10.0)
+    ap.add_argument("--mm", type=float, default=20.0)
+    ap.add_argument("--iterations", type=int, default=500)
+    ap.add_argument("--volume", default="128x128x96")
+    ap.add_argument("--device", default="auto", choices=["auto", "cuda", "cpu"])
+    ap.add_argument("--json")
+    args = ap.parse_args()
+    stubbed = stub_unused()
+    import torch
+    import drr
+    from diffdrr.drr import DRR
+    from diffdrr.metrics import MultiscaleNormalizedCrossCorrelation2d
+    from diffdrr.pose import RigidTransform
+    from diffdrr.registration import Registration
+
+    dev = pick_device(args.device)
+    dims = tuple(int(v) for v in args.volume.split("x"))
+    hu, sp, origin, centre = thorax(dims)
+    mu = hu_to_mu(hu)
+    det = args.detector
+    view = drr.ConeBeam(gantry_angle_deg=90.0, dim=(det, det), detector_size_mm=(DETECTOR_MM, DETECTOR_MM))
+    g = view.geometry
+    c0, kw = diffdrr_camera(g)
+    ns = types.SimpleNamespace
+    sub = ns(density=ns(data=torch.from_numpy(mu).permute(2, 1, 0)),
+             volume=ns(affine=torch.from_numpy(world_from_index(sp, origin)).float()),
+             mask=None, reorient=torch.eye(4)[None])
+    make = lambda renderer: DRR(sub, sdd=kw["sdd"], height=det, width=det, delx=kw["delx"],  # noqa: E731
+                                dely=kw["dely"], x0=kw["x0"], y0=kw["y0"],
+                                reverse_x_axis=kw["reverse_x_axis"], renderer=renderer).to(dev)
+    siddon, trilinear = make("siddon"), make("trilinear")
+    n_points = unit_step_samples(g, sp, dims)
+    criterion = MultiscaleNormalizedCrossCorrelation2d([None, 9], [0.5, 0.5])
+    points = body_points(hu, sp, origin)
+    camera = lambda w: torch.from_numpy(np.linalg.inv(w) @ c0).float()[None].to(dev)  # noqa: E731
+    print(f"device {device_name(dev)}, torch {torch.__version__}; DiffDRR registration, {args.volume} thorax, "
+          f"{det}^2, offsets {args.deg:g} deg / {args.mm:g} mm, {args.iterations} iterations, "
+          f"trilinear n_points {n_points}; stand-ins for {stubbed or 'nothing'}", flush=True)
+    rng = np.random.default_rng(1001)
+    uniform = lambda d, m: np.r_[rng.uniform(-d, d, 3), rng.uniform(-m, m, 3)]  # noqa: E731
+    trials = []
+    for trial in range(args.trials):
+        truth_pose = uniform(TRUTH_DEG, TRUTH_MM)
+        start_pose = truth_pose + uniform(args.deg, args.mm)
+        truth, start = world_from_volume(truth_pose, centre), world_from_volume(start_pose, centre)
         with torch.no_grad():
-            target = blur_and_noise(siddon_pose(siddon, truth), trial)
-        reg = Registration(trilinear, rot_0.clone(), trans_0.clone(), parameterization="euler_angles", convention="ZYX")
-        opt = torch.optim.Adam([{"params": [reg._rotation], "lr": LR_ROT},
-                                {"params": [reg._translation], "lr": LR_TRANS}])
-        if dev == "cuda":
-            torch.cuda.synchronize()
-        t0, best, stale, it = time.perf_counter(), -math.inf, 0, 0
-        for it in range(1, MAX_ITERS + 1):
+            target = blur_and_noise(torch, siddon(RigidTransform(camera(truth))), trial)
+        rot, trans = RigidTransform(camera(start)).convert("euler_angles", "ZYX")
+        reg = Registration(trilinear, rot.clone(), trans.clone(), parameterization="euler_angles", convention="ZYX")
+        opt = torch.optim.Adam([{"params": [reg.rotation], "lr": 7.5e-3},
+                                {"params": [reg.translation], "lr": 7.5e0}], maximize=True)
+        sched = torch.optim.lr_scheduler.StepLR(opt, step_size=25, gamma=0.9)
+
+        def volume_pose():
+            with torch.no_grad():
+                c = reg.pose.matrix[0].double().cpu().numpy()
+            return c0 @ np.linalg.inv(c)  # W = C0 C^-1
+
+        spent, first_under = 0.0, None
+        for it in range(1, args.iterations + 1):
+            if dev == "cuda":
+                torch.cuda.synchronize()
+            t0 = time.perf_counter()
             opt.zero_grad()
-            moving = trilinear(pose_of(reg))
-            score = loss_fn(target, moving).mean()
-            (-score).backward()
+            loss = criterion(reg(n_points=n_points), target).mean()
+            loss.backward()
             opt.step()
-            s = score.item()
-            if s > best + MIN_GAIN:
-                best, stale = s, 0
-            else:
-                stale += 1
-                if stale >= PATIENCE:
-                    break
-        if dev == "cuda":
-            torch.cuda.synchronize()
-        secs.append(time.perf_counter() - t0)
-        iters.append(it)
-        with torch.no_grad():
-            found = ap_pose(reg._rotation, reg._translation)
-            m = mtre_projected(points, truth, found)
-        mtres.append(m)
-        ok += m < 1.0
-        print(f"trial {trial}: projected mTRE {m:.3f} mm, {it} iterations, {secs[-1]:.2f} s", flush=True)
-    s, m = sorted(secs), sorted(mtres)
-    print(f"DiffDRR registration, {PIXELS}^2, 1 view, offsets {DEG:.0f} deg / {MM:.0f} mm, {TRIALS} trials: "
-          f"success {100 * ok / TRIALS:.0f}%, median projected mTRE {m[len(m) // 2]:.3f} mm, "
-          f"median {s[len(s) // 2]:.2f} s, p95 {s[min(len(s) - 1, math.ceil(0.95 * len(s)) - 1)]:.2f} s, "
-          f"median iterations {sorted(iters)[len(iters) // 2]}", flush=True)
+            sched.step()
+            if dev == "cuda":
+                torch.cuda.synchronize()
+            spent += time.perf_counter() - t0
+            if first_under is None and mtre(points, truth, volume_pose(), centre, g)[0] < 1.0:
+                first_under = (it, spent)
+        m2, m3 = mtre(points, truth, volume_pose(), centre, g)
+        m2_start, _ = mtre(points, truth, start, centre, g)
+        row = dict(trial=trial, mtre_projected_mm=m2, mtre_3d_mm=m3, start_mtre_projected_mm=m2_start,
+                   success=m2 < 1.0, seconds=spent, iterations=args.iterations, final_ncc=loss.item(),
+                   first_under_1mm=None if first_under is None else dict(iteration=first_under[0],
+                                                                          seconds=first_under[1]))
+        trials.append(row)
+        fu = "never" if first_under is None else f"at iteration {first_under[0]} ({first_under[1]:.2f} s)"
+        print(f"trial {trial}: projected mTRE {m2_start:.2f} -> {m2:.3f} mm (3-D {m3:.2f}), {spent:.2f} s; "
+              f"under 1 mm {fu}", flush=True)
+    ok = sum(r["success"] for r in trials)
+    med = lambda xs: float(np.median(xs)) if xs else None  # noqa: E731
+    secs = [r["seconds"] for r in trials]
+    to_1mm = [r["first_under_1mm"]["seconds"] for r in trials if r["first_under_1mm"]]
+    summary = dict(success_rate=ok / max(1, len(trials)), successes=ok, trials=len(trials),
+                   median_mtre_projected_mm=med([r["mtre_projected_mm"] for r in trials]),
+                   median_mtre_3d_mm=med([r["mtre_3d_mm"] for r in trials]),
+                   median_seconds=med(secs), p95_seconds=float(np.percentile(secs, 95)) if secs else None,
+                   median_seconds_to_1mm=med(to_1mm), ms_per_iteration=1e3 * sum(secs) / max(1, len(trials) * args.iterations))
+    s = summary
+    to = "-" if s["median_seconds_to_1mm"] is None else f"{s['median_seconds_to_1mm']:.2f} s"
+    print(f"DiffDRR registration, {det}^2, 1 view, offsets {args.deg:g} deg / {args.mm:g} mm, {len(trials)} trials: "
+          f"success {100 * s['success_rate']:.0f}%, median projected mTRE {s['median_mtre_projected_mm']:.3f} mm, "
+          f"median {s['median_seconds']:.2f} s (p95 {s['p95_seconds']:.2f} s) for {args.iterations} iterations, "
+          f"{s['ms_per_iteration']:.1f} ms/iteration; median time to < 1 mm {to}", flush=True)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(dict(device=device_name(dev), torch=torch.__version__, python=sys.version.split()[0],
+                           volume=list(dims), detector=det, offset_deg=args.deg, offset_mm=args.mm,
+                           n_points=n_points, stand_ins=stubbed, summary=summary, trials=trials), f, indent=1)
+        print(f"wrote {args.json}")
 
 
-def siddon_pose(drr, matrix):
-    from diffdrr.pose import RigidTransform
-    return drr(RigidTransform(matrix))
-
-
-def pose_of(reg):
-    """The camera pose of the registration's volume-pose parameters (as ap_pose)."""
-    from diffdrr.pose import RigidTransform
-    return RigidTransform(ap_pose(reg._rotation, reg._translation))
-
-
-main()
+if __name__ == "__main__":
+    main()

@@ -1,232 +1,282 @@
-"""drr's Python package beside DiffDRR and nanodrr, from Python, on the same card and the same
-scene as drr bench's throughput section and the other peer scripts (nanodrr_bench.py,
-diffdrr_bench.py): body.py's phantom (attenuation in 1/mm), cone beam SAD 1000 mm, SID 1500 mm,
-512^2 pixels over 600 mm, gantry angles evenly over 360 degrees. Not a test: the lead runs it
-on the GPU machine.
+"""drr's Python package beside DiffDRR and nanodrr, from Python, on one card and one scene:
+drr bench's registration-section volume (peer_env.ct_like: the thorax phantom at 512x512x133
+over 340 x 340 x 332 mm, HU noise, attenuation in 1/mm), an AP cone beam (SAD 1000, SID 1500,
+600 mm detector) at DET^2 pixels, and a population of nearby volume poses (+-5 deg, +-10 mm),
+as a registration renders them. Not a test: the lead runs it on the GPU machine
+(.dev/peers/run_python_peers.sh); here it runs on the CPU at small sizes as a smoke test.
 
-    python3 tests/peers/python_peers.py 256x256x256 512x512x512 [--views 36] [--peers drr,nanodrr,diffdrr]
+    python3 tests/peers/python_peers.py [--volume 512x512x133] [--detectors 200,512]
+        [--batch 64] [--views 20] [--peers drr,nanodrr,diffdrr] [--device auto|cuda|cpu]
+        [--drr-devices gpu] [--json out.json]
+    python3 tests/peers/python_peers.py --overhead [--drr-devices gpu] [--json out.json]
 
-Each renderer: the median ms per view of one render call after warm-up (what a registration
-loop sees from Python), and where it batches, ms per view of one call rendering every view;
-the mean line integral checks that all see the same body in the same geometry. drr's times
-are wall clock around the Python call (the image is in a NumPy array when it returns: the
-download from the card is included); the CUDA peers' are CUDA events around the call (the
-image stays on the card). drr renders through OpenCL on the card (`--devices gpu`); its
-buffers cannot become CUDA tensors, so nothing is shared between the renderers.
+Every renderer traces the same rays: the peers' cameras are drr's view geometry turned into
+their own conventions (peer_env.py), and `agreement` (largest pixel difference over the
+largest pixel, pose 0) checks it against drr's image of the same ray model (DiffDRR's Siddon
+against drr's exact; the trilinear ones against drr's trilinear). Ray models: drr trilinear
+step 1 voxel (of the smallest spacing) and exact; nanodrr's trilinear with as many samples as
+keep the step at or under that on the longest chord; DiffDRR's Siddon, and its trilinear with
+n_points chosen the same way over its common alpha interval.
 
-Needs torch (body.py builds the phantom with it), drr's wheel (pip install ./nodes/python), and
-for the peers diffdrr, fastcore, einops, nanodrr, roma, platformdirs; a folder `py` beside
-this file is put on the path first, for wheels unpacked there. A peer that does not import is
-reported and skipped.
-"""
+Per renderer and detector: `one`: the median ms of one call rendering one pose, after
+warm-up, wall clock with the device synchronised (what a registration loop sees from Python);
+`batched`: ms per view of one call rendering all `--batch` poses. drr's images are in NumPy
+arrays when its calls return (the download is included; OpenCL buffers cannot become CUDA
+tensors); the CUDA peers' stay on the card, and their CUDA-event times are recorded too.
+
+A peer that does not import or fails is reported (why) and skipped; the rest go on.
+`--overhead` runs nodes/python/examples/bench_overhead.py: the binding's per-call overhead
+against the Rust API on the same renderer."""
 import argparse
+import json
 import math
 import os
 import statistics
 import sys
 import time
-import types
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, os.path.join(HERE, "py"))
-sys.path.insert(1, HERE)
-# torchio only reads files (and needs SimpleITK); the peers' subjects are built from tensors.
-tio = types.ModuleType("torchio")
-tio.Subject = tio.LabelMap = tio.ScalarImage = type("Image", (), {})
-sys.modules.setdefault("torchio", tio)
+import peer_env  # noqa: F401 (puts the py/ folder on the path)
+from peer_env import (agreement, ct_like, device_name, diffdrr_camera, nanodrr_camera, pick_device,
+                      population, stub_unused, unit_step_samples, world_from_index, world_from_volume)
 
-import torch  # noqa: E402
+import numpy as np
 
-from body import phantom, world_from_index  # noqa: E402
-
-SAD_MM, SID_MM, PIXELS, DETECTOR_MM = 1000.0, 1500.0, 512, 600.0
-CUDA = torch.cuda.is_available()
-DEV = "cuda" if CUDA else "cpu"
+BUDGET_S = float(os.environ.get("PEERS_BUDGET_S", "20"))  # per renderer and detector, one-at-a-time
 
 
-def timed_cuda(fn):
-    """ms of one call: CUDA events on a CUDA machine, else the wall clock (a smoke test)."""
-    if CUDA:
-        e0, e1 = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-        e0.record()
+class Sync:
+    """Wall clock with the device synchronised; CUDA events too on a CUDA device."""
+
+    def __init__(self, dev):
+        import torch
+
+        self.torch, self.cuda = torch, dev == "cuda"
+
+    def __call__(self, fn):
+        t = self.torch
+        if self.cuda:
+            t.cuda.synchronize()
+            e0, e1 = t.cuda.Event(enable_timing=True), t.cuda.Event(enable_timing=True)
+            w = time.perf_counter()
+            e0.record()
+            out = fn()
+            e1.record()
+            t.cuda.synchronize()
+            return (time.perf_counter() - w) * 1e3, e0.elapsed_time(e1), out
+        w = time.perf_counter()
         out = fn()
-        e1.record()
-        torch.cuda.synchronize()
-        return e0.elapsed_time(e1), out
-    t = time.perf_counter()
-    out = fn()
-    return (time.perf_counter() - t) * 1e3, out
+        return (time.perf_counter() - w) * 1e3, None, out
 
 
-def run_drr(vol, sp, views, devices, algorithm):
+def one_at_a_time(call, n, timer, warm=3):
+    """Median wall (and event) ms of call(k) for k < n within BUDGET_S, and image 0."""
+    for _ in range(warm):
+        call(0)
+    walls, events, first, start = [], [], None, time.perf_counter()
+    for k in range(n):
+        wall, ev, out = timer(lambda: call(k))
+        walls.append(wall)
+        if ev is not None:
+            events.append(ev)
+        if k == 0:
+            first = out
+        if time.perf_counter() - start > BUDGET_S:
+            break
+    return (statistics.median(walls), statistics.median(events) if events else None, len(walls), first)
+
+
+def run_drr(scene, model, args, timer):
     import drr
 
-    a = vol.detach().cpu().contiguous().numpy()  # (Z, Y, X) float32: lent to drr, not copied
-    Z, Y, X = a.shape
-    origin = [-(n - 1) / 2 * s for n, s in zip((X, Y, Z), sp)]
-    v = drr.Volume.from_numpy(a, spacing_mm=sp, origin_mm=origin, units="mu")
+    mu, sp, origin, view, poses = scene["mu"], scene["spacing"], scene["origin"], scene["view"], scene["poses"]
+    det = view.dim
     t = time.perf_counter()
-    r = drr.Renderer(v, devices=devices, algorithm=algorithm, step=1.0 if algorithm == "trilinear" else None,
-                     max_detector=(PIXELS, PIXELS))
+    vol = drr.Volume.from_numpy(mu, spacing_mm=sp, origin_mm=origin, units="mu")
+    r = drr.Renderer(vol, devices=args.drr_devices, algorithm=model,
+                     step=1.0 if model == "trilinear" else None, max_detector=det)
     setup = time.perf_counter() - t
-    cones = drr.ConeBeam(sad_mm=SAD_MM, sid_mm=SID_MM, dim=(PIXELS, PIXELS),
-                         detector_size_mm=(DETECTOR_MM, DETECTOR_MM)).sweep(views)
-    for _ in range(3):
-        r.render(cones[0])
-    ms, means = [], []
-    for c in cones:
-        t = time.perf_counter()
-        img = r.render(c)
-        ms.append((time.perf_counter() - t) * 1e3)
-        means.append(float(img.mean()))
-    t = time.perf_counter()
-    r.render_batch(cones)
-    batched = (time.perf_counter() - t) * 1e3 / len(cones)
-    label = f"drr {algorithm}{' step 1' if algorithm == 'trilinear' else ''} on {','.join(r.devices)}"
-    r.close()
-    return label, statistics.median(ms), batched, sum(means) / len(means), setup
+    with r:
+        wall, _, n, img0 = one_at_a_time(lambda k: r.render(view, poses[k]), min(args.views, len(poses)), timer)
+        r.render_batch(view, poses[:2])
+        bwall, _, batch = timer(lambda: r.render_batch(view, poses))
+        label = f"drr {model}{' step 1' if model == 'trilinear' else ''} on {','.join(r.devices)} ({r.backend})"
+    return dict(renderer=label, model=model, one_ms=wall, one_events_ms=None, views_one=n,
+                batched_ms_per_view=bwall / len(poses), batched_events_ms_per_view=None,
+                mean_line_integral=float(batch.mean()), setup_s=setup), img0
 
 
-def run_nanodrr(vol, sp, views):
-    from nanodrr.camera import make_rt_inv
+def run_nanodrr(scene, args, timer, dev):
+    import torch
     from nanodrr.data import Subject
     from nanodrr.drr import DRR
 
-    X, Y, Z = vol.shape[2], vol.shape[1], vol.shape[0]
+    mu, sp, origin, view, cams = scene["mu"], scene["spacing"], scene["origin"], scene["view"], scene["cams"]
     t = time.perf_counter()
-    v2w = world_from_index(vol.shape, sp)
-    img = vol[None, None].to(DEV)
-    sub = Subject(img, torch.zeros(1, device=DEV), v2w.float().to(DEV), v2w.inverse().float().to(DEV),
-                  Subject._make_voxel_to_grid(img.shape).to(DEV), torch.zeros(3, device=DEV),
+    c0, kw = nanodrr_camera(view.geometry)
+    d = DRR.from_carm_intrinsics(kw["sdd"], kw["delx"], kw["dely"], kw["x0"], kw["y0"], kw["height"],
+                                 kw["width"], device=dev)
+    img = torch.from_numpy(mu)[None, None].to(dev)
+    v2w = torch.from_numpy(world_from_index(sp, origin))
+    sub = Subject(img, torch.zeros(1, device=dev), v2w.float().to(dev), v2w.inverse().float().to(dev),
+                  Subject._make_voxel_to_grid(img.shape).to(dev), torch.zeros(3, device=dev),
                   max_label=0, convert_to_mu=False)
-    px = DETECTOR_MM / PIXELS
-    d = DRR.from_carm_intrinsics(SID_MM, px, px, 0.0, 0.0, PIXELS, PIXELS, device=DEV)
-    rot = torch.zeros(views, 3, device=DEV)
-    rot[:, 0] = torch.arange(views, device=DEV) * 360.0 / views
-    trans = torch.tensor([[0.0, SAD_MM, 0.0]], device=DEV).expand(views, 3)
-    rt = make_rt_inv(rot, trans, orientation="AP")
+    rt = torch.from_numpy(np.stack([np.linalg.inv(w) @ c0 for w in cams])).float().to(dev)
+    n = unit_step_samples(view.geometry, sp, mu.shape[::-1])
+    backend = "triton" if dev == "cuda" else "torch"
+    if dev == "cuda":
+        torch.cuda.synchronize()
     setup = time.perf_counter() - t
-    n = max(X, Y, Z)  # samples per ray: one per voxel along the longest axis
-    if not CUDA:
-        raise RuntimeError("nanodrr's fused kernel needs CUDA")
-    backend = "triton"
-    for _ in range(3):
-        d(sub, rt[:1], n_samples=n, backend=backend)
-    ms, means = [], []
-    for a in range(views):
-        dt, out = timed_cuda(lambda: d(sub, rt[a:a + 1], n_samples=n, backend=backend))
-        ms.append(dt)
-        means.append(out.float().mean().item())
-    dt, _ = timed_cuda(lambda: d(sub, rt, n_samples=n, backend=backend))
-    return f"nanodrr {backend} n_samples {n}", statistics.median(ms), dt / views, sum(means) / len(means), setup
+    with torch.no_grad():
+        call = lambda k: d(sub, rt[k:k + 1], n_samples=n, backend=backend)  # noqa: E731
+        wall, ev, nv, img0 = one_at_a_time(call, min(args.views, len(rt)), timer)
+        d(sub, rt[:2], n_samples=n, backend=backend)
+        bwall, bev, batch = timer(lambda: d(sub, rt, n_samples=n, backend=backend))
+    return dict(renderer=f"nanodrr {backend} n_samples {n}", model="trilinear", one_ms=wall, one_events_ms=ev,
+                views_one=nv, batched_ms_per_view=bwall / len(rt),
+                batched_events_ms_per_view=None if bev is None else bev / len(rt),
+                mean_line_integral=batch.float().mean().item(), setup_s=setup), img0[0, 0].float().cpu().numpy()
 
 
-def diffdrr_poses(views):
-    """Camera-to-world transforms: the source on a circle of SAD_MM about z (diffdrr_bench.py's)."""
-    m = torch.zeros(views, 4, 4)
-    for a in range(views):
-        th = 2 * math.pi * a / views
-        w = torch.tensor([math.sin(th), math.cos(th), 0.0])
-        u = torch.tensor([0.0, 0.0, 1.0])
-        v = torch.linalg.cross(w, u)
-        m[a, :3, 0], m[a, :3, 1], m[a, :3, 2] = u, v, w
-        m[a, :3, 3] = -SAD_MM * w
-        m[a, 3, 3] = 1.0
-    return m.to(DEV)
-
-
-def points_for_unit_step(d, pose):
-    """Trilinear points per ray so that the longest ray steps at most one voxel (index units):
-    DiffDRR spaces them over the sweep's common alpha interval (diffdrr_bench.py's)."""
+def diffdrr_points(d, pose, spacing):
+    """Trilinear points per ray so that the longest ray steps at most the smallest spacing
+    (mm): DiffDRR spreads them over the batch's common alpha interval (diffdrr/renderers.py)."""
+    import torch
     from diffdrr.pose import RigidTransform
     from diffdrr.renderers import _get_alpha_minmax
 
-    n = 2
-    for i in range(len(pose)):
-        source, target = d.detector(RigidTransform(pose[i:i + 1]), None)
-        s, t = d.affine_inverse(source), d.affine_inverse(target)
-        lo, hi = _get_alpha_minmax(s, t, torch.tensor(d.density.shape).to(s), 0.5, 1e-8)
-        span = (hi.max() - lo.min()).item()
-        n = max(n, math.ceil(span * (t - s).norm(dim=-1).max().item()) + 1)
-    return n
+    source, target = d.detector(RigidTransform(pose), None)
+    length_mm = (target - source).norm(dim=-1).max().item()
+    s, t = d.affine_inverse(source), d.affine_inverse(target)
+    lo, hi = _get_alpha_minmax(s, t, torch.tensor(d.density.shape).to(s), 0.5, 1e-8)
+    return max(2, math.ceil((hi.max() - lo.min()).item() * length_mm / min(spacing)) + 1)
 
 
-def run_diffdrr(vol, sp, views, renderer):
+def run_diffdrr(scene, renderer, args, timer, dev):
+    import torch
+    import types
     from diffdrr.drr import DRR
     from diffdrr.pose import RigidTransform
 
+    mu, sp, origin, view, cams = scene["mu"], scene["spacing"], scene["origin"], scene["view"], scene["cams"]
     ns = types.SimpleNamespace
     t = time.perf_counter()
-    sub = ns(density=ns(data=vol.to(DEV).permute(2, 1, 0)), volume=ns(affine=world_from_index(vol.shape, sp).float()),
+    c0, kw = diffdrr_camera(view.geometry)
+    # What DRR reads of a torchio Subject: density indexed [x, y, z], its affine, no mask.
+    sub = ns(density=ns(data=torch.from_numpy(mu).permute(2, 1, 0)),
+             volume=ns(affine=torch.from_numpy(world_from_index(sp, origin)).float()),
              mask=None, reorient=torch.eye(4)[None])
-    patch = 512 if vol.numel() <= 2 ** 27 else 128
-    d = DRR(sub, sdd=SID_MM, height=PIXELS, delx=DETECTOR_MM / PIXELS, renderer=renderer, patch_size=patch,
-            reverse_x_axis=False).to(DEV)
-    pose = diffdrr_poses(views)
+    det = kw["height"] * kw["width"]
+    patch = None if det * len(cams) <= 64 * 256 * 256 else 256
+    d = DRR(sub, sdd=kw["sdd"], height=kw["height"], width=kw["width"], delx=kw["delx"], dely=kw["dely"],
+            x0=kw["x0"], y0=kw["y0"], reverse_x_axis=kw["reverse_x_axis"], renderer=renderer,
+            patch_size=patch).to(dev)
+    pose = torch.from_numpy(np.stack([np.linalg.inv(w) @ c0 for w in cams])).float().to(dev)
+    rkw = {"n_points": diffdrr_points(d, pose, sp)} if renderer == "trilinear" else {}
+    if dev == "cuda":
+        torch.cuda.synchronize()
     setup = time.perf_counter() - t
-    kw = {"n_points": points_for_unit_step(d, pose)} if renderer == "trilinear" else {}
-    ms, means = [], []
     with torch.no_grad():
-        for _ in range(2):
-            d(RigidTransform(pose[:1]), **kw)
-        for a in range(views):
-            dt, out = timed_cuda(lambda: d(RigidTransform(pose[a:a + 1]), **kw))
-            ms.append(dt)
-            means.append(out.float().mean().item())
-    extra = f" n_points {kw['n_points']}" if kw else ""
-    return f"DiffDRR {renderer} (patch {patch}{extra})", statistics.median(ms), None, sum(means) / len(means), setup
+        call = lambda k: d(RigidTransform(pose[k:k + 1]), **rkw)  # noqa: E731
+        wall, ev, nv, img0 = one_at_a_time(call, min(args.views, len(pose)), timer, warm=2)
+        bwall, bev, batch = timer(lambda: d(RigidTransform(pose), **rkw))
+    extra = f", n_points {rkw['n_points']}" if rkw else ""
+    return dict(renderer=f"DiffDRR {renderer} (patch {patch}{extra})",
+                model="exact" if renderer == "siddon" else "trilinear", one_ms=wall, one_events_ms=ev,
+                views_one=nv, batched_ms_per_view=bwall / len(pose),
+                batched_events_ms_per_view=None if bev is None else bev / len(pose),
+                mean_line_integral=batch.float().mean().item(), setup_s=setup), img0[0, 0].float().cpu().numpy()
+
+
+def overhead(args):
+    """nodes/python/examples/bench_overhead.py, on --drr-devices, its JSON to --json."""
+    import importlib.util
+
+    path = os.path.join(peer_env.HERE, "..", "..", "nodes", "python", "examples", "bench_overhead.py")
+    spec = importlib.util.spec_from_file_location("bench_overhead", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    argv = ["--devices", args.drr_devices] + (["--json", args.json] if args.json else [])
+    mod.main(argv)
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("sizes", nargs="*", default=["256x256x256", "512x512x512"])
-    ap.add_argument("--views", type=int, default=36)
+    ap.add_argument("--volume", default="512x512x133", help="XxYxZ voxels")
+    ap.add_argument("--detectors", default="200,512", help="DET,... (DET x DET pixels)")
+    ap.add_argument("--batch", type=int, default=64, help="poses per batched call")
+    ap.add_argument("--views", type=int, default=20, help="poses rendered one call each (within the budget)")
     ap.add_argument("--peers", default="drr,nanodrr,diffdrr")
-    ap.add_argument("--devices", default="gpu", help="drr's devices (as drr render --devices)")
-    a = ap.parse_args()
-    peers = a.peers.split(",")
-    print(f"device: {torch.cuda.get_device_name(0) if CUDA else 'cpu (no CUDA: a smoke test)'}, "
-          f"torch {torch.__version__}, Python {sys.version.split()[0]}", flush=True)
-    try:
-        import drr
-        print(f"drr {drr.__version__}: {[f'{d.label} {d.name}' for d in drr.devices(calibrate=False)]}", flush=True)
-    except Exception as e:  # noqa: BLE001 (reported)
-        print(f"drr: not importable or no OpenCL ({e}); skipped", flush=True)
-        peers = [p for p in peers if p != "drr"]
-    rows = []
-    for size in a.sizes:
-        X, Y, Z = (int(v) for v in size.split("x"))
-        vol, sp = phantom(X, Y, Z, torch.float32, "cpu")
+    ap.add_argument("--device", default="auto", choices=["auto", "cuda", "cpu"], help="the torch peers' device")
+    ap.add_argument("--drr-devices", default="all", help="drr's devices (as drr render --devices: gpu, cpu, 0,1)")
+    ap.add_argument("--json", help="write the rows here")
+    ap.add_argument("--overhead", action="store_true", help="the binding's per-call overhead instead")
+    args = ap.parse_args()
+    if args.overhead:
+        return overhead(args)
+    peers = args.peers.split(",")
+    stubbed = stub_unused()
+    import torch
+
+    dev = pick_device(args.device)
+    timer = Sync(dev)
+    import drr
+
+    dims = tuple(int(v) for v in args.volume.split("x"))
+    info = dict(device=device_name(dev), torch=torch.__version__, python=sys.version.split()[0],
+                drr=drr.__version__, drr_devices=[f"{d.label} {d.name}" for d in drr.devices(calibrate=False)],
+                volume=list(dims), stand_ins=stubbed, rows=[], skipped=[])
+    print(f"device {info['device']}, torch {info['torch']}, Python {info['python']}; drr {info['drr']} "
+          f"{info['drr_devices']}; stand-ins for {stubbed or 'nothing'}", flush=True)
+    t = time.perf_counter()
+    mu, sp, origin = ct_like(dims)
+    print(f"volume {args.volume} spacing {tuple(round(s, 3) for s in sp)} mm ({time.perf_counter() - t:.1f} s)",
+          flush=True)
+    poses = population(max(args.batch, args.views))
+    for det in (int(v) for v in args.detectors.split(",")):
+        view = drr.ConeBeam(gantry_angle_deg=90.0, dim=(det, det))
+        k = args.batch
+        scene = dict(mu=mu, spacing=sp, origin=origin, view=view, poses=poses[:k],
+                     cams=[world_from_volume(p, (0.0, 0.0, 0.0)) for p in poses[:k]])
+        refs = {}
         runs = []
         if "drr" in peers:
-            runs += [lambda: run_drr(vol, sp, a.views, a.devices, "trilinear"),
-                     lambda: run_drr(vol, sp, a.views, a.devices, "exact")]
+            runs += [("drr", m, lambda m=m: run_drr(scene, m, args, timer)) for m in ("trilinear", "exact")]
         if "nanodrr" in peers:
-            runs.append(lambda: run_nanodrr(vol, sp, a.views))
+            runs.append(("nanodrr", "trilinear", lambda: run_nanodrr(scene, args, timer, dev)))
         if "diffdrr" in peers:
-            runs += [lambda: run_diffdrr(vol, sp, a.views, "siddon"),
-                     lambda: run_diffdrr(vol, sp, a.views, "trilinear")]
-        for run in runs:
+            runs += [("DiffDRR", m, lambda r=r: run_diffdrr(scene, r, args, timer, dev))
+                     for m, r in (("exact", "siddon"), ("trilinear", "trilinear"))]
+        for who, model, run in runs:
             try:
-                label, med, batched, mean, setup = run()
-            except ImportError as e:
-                print(f"{size}: a peer does not import ({e}); skipped", flush=True)
-                continue
-            except Exception as e:  # noqa: BLE001 (out of memory and the like: reported, go on)
-                print(f"{size}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}", flush=True)
-                if CUDA:
+                row, img0 = run()
+            except Exception as e:  # noqa: BLE001 (a peer's failure is reported; the others go on)
+                why = f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+                print(f"{det}^2 {who} {model}: skipped ({why})", flush=True)
+                info["skipped"].append(dict(detector=det, renderer=who, model=model, why=why))
+                if dev == "cuda":
                     torch.cuda.empty_cache()
                 continue
-            b = f"{batched:8.2f}" if batched is not None else "       -"
-            rows.append((size, label, med, batched, mean))
-            print(f"{size:>14}  {label:<44} median {med:8.2f} ms/view ({1000 / med:7.1f} fps), batched {b} "
-                  f"ms/view; mean line integral {mean:.3f}; setup {setup:.1f} s", flush=True)
-            if CUDA:
+            if who == "drr":
+                refs[model] = img0
+            row["agreement_vs_drr"] = agreement(img0, refs[model]) if who != "drr" and model in refs else None
+            row.update(detector=det, batch=k)
+            info["rows"].append(row)
+            ev = f" (events {row['one_events_ms']:.2f})" if row["one_events_ms"] is not None else ""
+            agr = f"; agreement {row['agreement_vs_drr']:.1e}" if row["agreement_vs_drr"] is not None else ""
+            print(f"{det}^2 {row['renderer']:<46} one {row['one_ms']:8.2f} ms{ev} over {row['views_one']} views, "
+                  f"batched {row['batched_ms_per_view']:8.2f} ms/view (K={k}); mean {row['mean_line_integral']:.3f}"
+                  f"{agr}; setup {row['setup_s']:.1f} s", flush=True)
+            if dev == "cuda":
                 torch.cuda.empty_cache()
-    print("\n| volume | renderer | ms/view (one call each) | ms/view (batched) | mean line integral |")
+    print(f"\n| detector | renderer | ms/view, one per call | ms/view, {args.batch} per call | agreement |")
     print("|---|---|---:|---:|---:|")
-    for size, label, med, batched, mean in rows:
-        print(f"| {size} | {label} | {med:.2f} | {'-' if batched is None else f'{batched:.2f}'} | {mean:.3f} |")
+    for r in info["rows"]:
+        a = "-" if r["agreement_vs_drr"] is None else f"{r['agreement_vs_drr']:.1e}"
+        print(f"| {r['detector']}² | {r['renderer']} | {r['one_ms']:.2f} | {r['batched_ms_per_view']:.2f} | {a} |")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(info, f, indent=1)
+        print(f"wrote {args.json}")
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ What is compared, two ways:
 Goal (issue 20): <= 20 us per call, and <= 5% of a 512^2 render.
 """
 import argparse
+import json
 import os
 import platform
 import statistics
@@ -61,26 +62,35 @@ def measure(name, volume_dims, dim, calls, rounds, devices):
         print(f"  loops:  Rust median {rm * 1e6:.1f} us/call (min {min(rust) * 1e6:.1f}), Python median "
               f"{pm * 1e6:.1f} (min {min(py) * 1e6:.1f}): difference {(pm - rm) * 1e6:.1f} us "
               f"({100 * (pm - rm) / rm:+.2f}%)")
-        return am, rm, pm
+        return dict(case=name, volume=list(volume_dims), detector=list(dim), backend=r.backend,
+                    devices=r.devices, calls=rounds * calls, added_us_median=am * 1e6,
+                    added_us_p10=q[0] * 1e6, added_us_p90=q[-1] * 1e6, added_percent=100 * am / pm,
+                    rust_us_median=rm * 1e6, python_us_median=pm * 1e6)
 
 
-def main():
+def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--calls", type=int, default=200)
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--devices", default="all")
-    a = ap.parse_args()
+    ap.add_argument("--json", help="write the results here")
+    a = ap.parse_args(argv)
     print(f"drr {drr.__version__}, Python {platform.python_version()}, {platform.machine()}, "
           f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f} (1 min) at start, "
           f"{time.strftime('%Y-%m-%d %H:%M')}")
     for d in drr.devices(calibrate=False):
         print(f"  device {d.label}: {d.name} ({d.platform})")
-    measure("small", (32, 32, 24), (64, 64), a.calls, a.rounds, a.devices)
-    # A 512^2 image of a tiny volume: the image's size without a long render (which leaves the
-    # interpreter's code and data out of the caches when the call returns).
-    measure("512^2, tiny volume", (8, 8, 8), (512, 512), a.calls, a.rounds, a.devices)
-    measure("512^2", (128, 128, 96), (512, 512), max(10, a.calls // 20), a.rounds, a.devices)
+    load = os.getloadavg()[0]
+    rows = [measure("small", (32, 32, 24), (64, 64), a.calls, a.rounds, a.devices),
+            # A 512^2 image of a tiny volume: the image's size without a long render (which
+            # leaves the interpreter's code and data out of the caches when the call returns).
+            measure("512^2, tiny volume", (8, 8, 8), (512, 512), a.calls, a.rounds, a.devices),
+            measure("512^2", (128, 128, 96), (512, 512), max(10, a.calls // 20), a.rounds, a.devices)]
     print(f"load {os.getloadavg()[0]:.2f} (1 min) at the end")
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(dict(drr=drr.__version__, python=platform.python_version(), cpus=os.cpu_count(),
+                           load_1min=[load, os.getloadavg()[0]], rows=rows), f, indent=1)
 
 
 if __name__ == "__main__":
