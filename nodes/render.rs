@@ -20,8 +20,9 @@ pub use error::{DrrError, Report, SetupError};
 
 pub type DrrGraph = Graph<DrrNode>;
 
-/// What a frame's output becomes: `take(renderer, frame, views in the frame)`.
-type Take<R, T> = fn(&mut R, &mut Frame, usize) -> Result<T, DrrError>;
+/// What a frame's output becomes: `take(renderer, frame, views in the frame)`, called once per
+/// frame in the order of the views.
+type Take<'a, R, T> = &'a mut dyn FnMut(&mut R, &mut Frame, usize) -> Result<T, DrrError>;
 
 /// Something the renderer worked around; apps can show it ([`Renderer::warnings`]).
 #[derive(Clone, Debug, PartialEq)]
@@ -853,7 +854,7 @@ impl<B: Backend> Renderer<B> {
     /// bytes are the image's: the frame's `output` is empty).
     pub fn render_view_frame(&mut self, view: &View) -> Result<(Image, Frame), DrrError> {
         let (mut images, frame) =
-            self.render_batch_frame_with(std::slice::from_ref(view), Self::take_images)?;
+            self.render_batch_frame_with(std::slice::from_ref(view), &mut Self::take_images)?;
         Ok((images.pop().expect("one image a view"), frame))
     }
 
@@ -868,9 +869,11 @@ impl<B: Backend> Renderer<B> {
         views: &[View],
         mut each: impl FnMut(usize, Image, Frame) -> Result<(), DrrError>,
     ) -> Result<(), DrrError> {
-        self.render_one_by_one(views, Self::take_images, &mut |i, mut images, frame| {
-            each(i, images.pop().expect("one image a view"), frame)
-        })
+        self.render_one_by_one(
+            views,
+            &mut Self::take_images,
+            &mut |i, mut images, frame| each(i, images.pop().expect("one image a view"), frame),
+        )
     }
 
     /// As [`Renderer::render_views`] for a graph whose output is not an image (a registration
@@ -881,14 +884,63 @@ impl<B: Backend> Renderer<B> {
         views: &[View],
         mut each: impl FnMut(usize, Frame) -> Result<(), DrrError>,
     ) -> Result<(), DrrError> {
-        self.render_one_by_one(views, |_, _, _| Ok(()), &mut |i, (), frame| each(i, frame))
+        self.render_one_by_one(views, &mut |_, _, _| Ok(()), &mut |i, (), frame| {
+            each(i, frame)
+        })
+    }
+
+    /// Renders `views` (of one detector size) in frames of [`Renderer::max_batch`] views, two
+    /// in flight (as [`Renderer::render_batches`]), each frame's images copied from its output
+    /// straight into their slots of `out` (the views' images one after the other, rows x cols
+    /// pixels each: a NumPy stack), the output handed back to the session for a later frame;
+    /// `each(index of the frame's first view, frame)` gets the records. Each pixel is copied
+    /// once: a frame's images are added up in the session's output buffer, which the frame
+    /// after next reuses, so they cannot stay there.
+    pub fn render_views_into(
+        &mut self,
+        views: &[View],
+        out: &mut [f32],
+        mut each: impl FnMut(usize, Frame) -> Result<(), DrrError>,
+    ) -> Result<(), DrrError> {
+        self.check_batch(views)?;
+        let n = views
+            .first()
+            .map_or(0, |v| v.projection.rows * v.projection.cols);
+        if out.len() != n * views.len() {
+            return Err(SetupError::Batch(format!(
+                "{} views of {n} pixels need {} floats, the output has {}",
+                views.len(),
+                n * views.len(),
+                out.len()
+            ))
+            .into());
+        }
+        let size = self.max_batch();
+        let batches: Vec<&[View]> = views.chunks(size).collect();
+        let mut rest = out;
+        let mut copy = |r: &mut Self, frame: &mut Frame, k: usize| {
+            let pixels = Self::frame_pixels(frame, k)?;
+            if pixels.len() > rest.len() {
+                return Err(DrrError::NoImage);
+            }
+            let (slots, tail) = std::mem::take(&mut rest).split_at_mut(pixels.len());
+            slots.copy_from_slice(pixels);
+            rest = tail;
+            r.finish_take(frame);
+            Ok(())
+        };
+        let r = self.render_queued(&batches, &mut copy, &mut |i, (), frame| {
+            each(i * size, frame)
+        });
+        while self.session.finish().is_some() {}
+        r
     }
 
     /// A frame a view, two in flight, each frame's output taken by `take`.
     fn render_one_by_one<T>(
         &mut self,
         views: &[View],
-        take: Take<Self, T>,
+        take: Take<'_, Self, T>,
         each: &mut dyn FnMut(usize, T, Frame) -> Result<(), DrrError>,
     ) -> Result<(), DrrError> {
         for v in views {
@@ -923,14 +975,14 @@ impl<B: Backend> Renderer<B> {
     /// One batch of at most [`Renderer::max_batch`] views in one frame: the images and the
     /// frame's records.
     pub fn render_batch_frame(&mut self, views: &[View]) -> Result<(Vec<Image>, Frame), DrrError> {
-        self.render_batch_frame_with(views, Self::take_images)
+        self.render_batch_frame_with(views, &mut Self::take_images)
     }
 
     /// As [`Renderer::render_batch_frame`], the frame's output taken by `take`.
     fn render_batch_frame_with<T>(
         &mut self,
         views: &[View],
-        take: Take<Self, T>,
+        take: Take<'_, Self, T>,
     ) -> Result<(T, Frame), DrrError> {
         self.check_batch(views)?;
         if views.len() > self.max_batch() {
@@ -963,7 +1015,7 @@ impl<B: Backend> Renderer<B> {
         self.check_batch(views)?;
         let size = self.max_batch();
         let batches: Vec<&[View]> = views.chunks(size).collect();
-        let r = self.render_queued(&batches, Self::take_images, &mut |i, images, frame| {
+        let r = self.render_queued(&batches, &mut Self::take_images, &mut |i, images, frame| {
             each(i * size, images, frame)
         });
         while self.session.finish().is_some() {}
@@ -1002,7 +1054,7 @@ impl<B: Backend> Renderer<B> {
     fn render_queued<T>(
         &mut self,
         batches: &[&[View]],
-        take: Take<Self, T>,
+        take: Take<'_, Self, T>,
         each: &mut dyn FnMut(usize, T, Frame) -> Result<(), DrrError>,
     ) -> Result<(), DrrError> {
         const IN_FLIGHT: usize = 2;
@@ -1025,7 +1077,7 @@ impl<B: Backend> Renderer<B> {
                 // take this batch alone, where a device fault is recovered from.
                 _ => {
                     while self.session.finish().is_some() {}
-                    let (out, frame) = self.render_batch_frame_with(batches[done], take)?;
+                    let (out, frame) = self.render_batch_frame_with(batches[done], &mut *take)?;
                     each(done, out, frame)?;
                     done += 1;
                     next = done;
@@ -1088,12 +1140,34 @@ impl<B: Backend> Renderer<B> {
     /// pixel is not finite. The output bytes go back to the session (`frame.output` is left
     /// empty), so the next frame's need not be copied.
     fn take_images(&mut self, frame: &mut Frame, views: usize) -> Result<Vec<Image>, DrrError> {
-        let meta = frame
+        let meta = Self::image_meta(frame)?;
+        let images = Self::frame_pixels(frame, views)?
+            .chunks_exact(meta.rows * meta.cols)
+            .map(|data| Image {
+                rows: meta.rows,
+                cols: meta.cols,
+                kind: meta.kind,
+                window: meta.window,
+                data: data.to_vec(),
+            })
+            .collect();
+        self.finish_take(frame);
+        Ok(images)
+    }
+
+    fn image_meta(frame: &Frame) -> Result<ImageMeta, DrrError> {
+        frame
             .output_meta
             .as_ref()
             .and_then(|m| m.downcast_ref::<ImageMeta>())
             .copied()
-            .ok_or(DrrError::NoImage)?;
+            .ok_or(DrrError::NoImage)
+    }
+
+    /// The pixels of a frame's `views` images, one image after the other, each refused if a
+    /// pixel is not finite.
+    fn frame_pixels(frame: &Frame, views: usize) -> Result<&[f32], DrrError> {
+        let meta = Self::image_meta(frame)?;
         let n = meta.rows * meta.cols;
         let all: &[f32] = bytemuck::cast_slice(&frame.output.bytes()[..n * views * 4]);
         if let Some(i) = crate::vocab::guard::first_failing(all, f32::is_finite) {
@@ -1105,22 +1179,17 @@ impl<B: Backend> Renderer<B> {
                 value: all[i],
             });
         }
-        let images = all
-            .chunks_exact(n)
-            .map(|data| Image {
-                rows: meta.rows,
-                cols: meta.cols,
-                kind: meta.kind,
-                window: meta.window,
-                data: data.to_vec(),
-            })
-            .collect();
+        Ok(all)
+    }
+
+    /// The output bytes go back to the session (`frame.output` is left empty), so the next
+    /// frame's need not be allocated.
+    fn finish_take(&mut self, frame: &mut Frame) {
         self.session.recycle(std::mem::take(&mut frame.output));
         self.last_frame = Some(FrameStats {
             wall_ns: frame.wall_ns,
             commands: frame.records.len(),
         });
-        Ok(images)
     }
 
     pub fn render(&mut self, projection: &Projection) -> Result<Image, DrrError> {

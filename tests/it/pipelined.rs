@@ -298,3 +298,33 @@ fn streamed_bricks_render_one_frame_at_a_time_and_say_why() {
     let mut lone = Renderer::with(&exec, graph, vol, setup()).unwrap();
     assert_eq!(images, one_by_one(&mut lone, &views));
 }
+
+#[test]
+fn render_views_into_fills_a_stack_with_the_images_render_views_gives() {
+    let exec = sim(2);
+    let vol = Arc::new(drr::phantom::thorax([30, 28, 24]));
+    let graph = Arc::new(drr::parse_graph("f", FILTERED).unwrap());
+    let mut r = Renderer::new(&exec, graph, vol, [20, 24]).unwrap();
+    let views = sweep(5, [20, 24]);
+    let (images, _) = pipelined(&mut r, &views);
+    let mut stack = vec![f32::NAN; 5 * 20 * 24];
+    let mut order = Vec::new();
+    r.render_views_into(&views, &mut stack, |i, frame| {
+        assert!(
+            frame.output.is_empty(),
+            "the output went back to the session"
+        );
+        order.push(i);
+        Ok(())
+    })
+    .unwrap();
+    assert_eq!(order, [0, 1, 2, 3, 4]);
+    for (k, image) in images.iter().enumerate() {
+        assert!(peak(image) > 0.0);
+        assert_eq!(&stack[k * 480..(k + 1) * 480], &image.data[..], "view {k}");
+    }
+    let err = r
+        .render_views_into(&views, &mut stack[..480], |_, _| Ok(()))
+        .unwrap_err();
+    assert!(err.to_string().contains("need 2400 floats"), "{err}");
+}

@@ -5,15 +5,25 @@ test: run it on a CUDA machine beside `drr bench --only physics --devices gpu`, 
 command, and report what happened (DeepDRR needs CuPy or PyCUDA; when it does not import or
 run, this prints why and exits 3).
 
-    python3 tests/peers/deepdrr_bench.py 256x256x256 512x512x512
+    python3 tests/peers/deepdrr_bench.py [256x256x256 512x512x512] [--device auto|cuda|cpu]
+
+DeepDRR runs on CUDA only (CuPy kernels): with `--device cpu`, or without a CUDA device, it
+says so and exits 3, as when it does not import.
 
 deepdrr must be importable (a folder `py` beside this file is put on the path first, for wheels
 unpacked there). DeepDRR's C-arm geometry is its own (MobileCArm: source-to-detector 1020 mm);
 the detector is set to 512^2 pixels, the rest is its default. Times are wall clock around
 `projector()` with the device synchronised, so they include its host-side work per view."""
-import os, sys, time
+import argparse, os, sys, time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "py"))
+ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+ap.add_argument("sizes", nargs="*", default=["256x256x256", "512x512x512"])
+ap.add_argument("--device", default="auto", choices=["auto", "cuda", "cpu"])
+args = ap.parse_args()
+if args.device == "cpu":
+    print("deepdrr: runs on CUDA only (CuPy kernels); nothing to run with --device cpu", flush=True)
+    sys.exit(3)
 try:
     import numpy as np
     import torch
@@ -75,5 +85,7 @@ def bench(sizes):
               flush=True)
 
 
-sizes = [tuple(int(v) for v in s.split("x")) for s in (sys.argv[1:] or ["256x256x256", "512x512x512"])]
-bench(sizes)
+if not torch.cuda.is_available():
+    print("deepdrr: torch sees no CUDA device; DeepDRR runs on CUDA only", flush=True)
+    sys.exit(3)
+bench([tuple(int(v) for v in s.split("x")) for s in args.sizes])

@@ -24,6 +24,7 @@ for the stand-ins of what DiffDRR imports and does not use here."""
 import argparse
 import json
 import math
+import os
 import sys
 import time
 import types
@@ -173,6 +174,7 @@ def main():
                    first_under_1mm=None if first_under is None else dict(iteration=first_under[0],
                                                                           seconds=first_under[1]))
         trials.append(row)
+        save(args.json, dict(device=device_name(dev), partial=True, trials=trials))
         fu = "never" if first_under is None else f"at iteration {first_under[0]} ({first_under[1]:.2f} s)"
         print(f"trial {trial}: projected mTRE {m2_start:.2f} -> {m2:.3f} mm (3-D {m3:.2f}), {spent:.2f} s; "
               f"under 1 mm {fu}", flush=True)
@@ -192,11 +194,18 @@ def main():
           f"median {s['median_seconds']:.2f} s (p95 {s['p95_seconds']:.2f} s) for {args.iterations} iterations, "
           f"{s['ms_per_iteration']:.1f} ms/iteration; median time to < 1 mm {to}", flush=True)
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(dict(device=device_name(dev), torch=torch.__version__, python=sys.version.split()[0],
+        save(args.json, dict(device=device_name(dev), torch=torch.__version__, python=sys.version.split()[0],
                            volume=list(dims), detector=det, offset_deg=args.deg, offset_mm=args.mm,
-                           n_points=n_points, stand_ins=stubbed, summary=summary, trials=trials), f, indent=1)
+                           n_points=n_points, stand_ins=stubbed, summary=summary, trials=trials))
         print(f"wrote {args.json}")
+
+
+def save(path, doc):
+    """Writes `doc` as JSON (after each trial too: a run cut short keeps what it had)."""
+    if path:
+        with open(path + ".part", "w") as f:
+            json.dump(doc, f, indent=1)
+        os.replace(path + ".part", path)
 
 
 if __name__ == "__main__":

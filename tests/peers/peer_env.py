@@ -39,10 +39,14 @@ def _stub(name, **attrs):
 
 
 def _missing(name):
+    """True when `name` does not import (a torchvision built for another torch raises more
+    than ImportError)."""
     try:
         importlib.import_module(name)
         return False
-    except ImportError:
+    except Exception:  # noqa: BLE001
+        for m in [m for m in sys.modules if m == name or m.startswith(name + ".")]:
+            del sys.modules[m]
         return True
 
 
@@ -102,11 +106,11 @@ def ct_like(dims, seed=0):
     Returns (mu [z, y, x] float32 in 1/mm, spacing_mm (x, y, z), origin_mm (x, y, z))."""
     import drr
 
-    hu = drr.Volume.phantom(tuple(dims)).to_numpy().astype(np.float32)
+    v = drr.Volume.phantom(tuple(dims), extent_mm=(340.0, 340.0, 2.5 * dims[2]))
+    hu = np.array(v.to_numpy(), dtype=np.float32)
     rng = np.random.default_rng(seed)
     hu += rng.uniform(-15.0, 15.0, size=hu.shape).astype(np.float32)
-    spacing = (340.0 / dims[0], 340.0 / dims[1], 2.5)
-    return hu_to_mu(hu), spacing, centred_origin(dims, spacing)
+    return hu_to_mu(hu), tuple(v.spacing_mm), tuple(v.origin_mm)
 
 
 def thorax(dims):
@@ -120,10 +124,6 @@ def thorax(dims):
 
 def hu_to_mu(hu):
     return np.maximum(0.0, MU_WATER_PER_MM * (1.0 + hu / 1000.0)).astype(np.float32)
-
-
-def centred_origin(dims, spacing):
-    return tuple(-(n - 1) / 2 * s for n, s in zip(dims, spacing))
 
 
 def world_from_index(spacing, origin):

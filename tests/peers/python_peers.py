@@ -20,7 +20,9 @@ n_points chosen the same way over its common alpha interval.
 
 Per renderer and detector: `one`: the median ms of one call rendering one pose, after
 warm-up, wall clock with the device synchronised (what a registration loop sees from Python);
-`batched`: ms per view of one call rendering all `--batch` poses. drr's images are in NumPy
+`batched`: ms per view of one call rendering all `--batch` poses (drr: `render_batch` on a
+renderer with max_batch = --batch, one march launch per brick for them all; its
+`in_flight_ms_per_view` is the same call with a view a frame, two frames in flight). drr's images are in NumPy
 arrays when its calls return (the download is included; OpenCL buffers cannot become CUDA
 tensors); the CUDA peers' stay on the card, and their CUDA-event times are recorded too.
 
@@ -85,6 +87,20 @@ def one_at_a_time(call, n, timer, warm=3):
     return (statistics.median(walls), statistics.median(events) if events else None, len(walls), first)
 
 
+def batched(timer, fn, views, dev):
+    """(ms per view, event ms per view, the images) of one call rendering `views` poses, or
+    Nones and why when it fails (a batch too large for the card's memory)."""
+    try:
+        wall, ev, out = timer(fn)
+        return wall / views, None if ev is None else ev / views, out, None
+    except Exception as e:  # noqa: BLE001 (reported in the row)
+        if dev == "cuda":
+            import torch
+
+            torch.cuda.empty_cache()
+        return None, None, None, f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+
+
 def run_drr(scene, model, args, timer):
     import drr
 
@@ -98,11 +114,17 @@ def run_drr(scene, model, args, timer):
     with r:
         wall, _, n, img0 = one_at_a_time(lambda k: r.render(view, poses[k]), min(args.views, len(poses)), timer)
         r.render_batch(view, poses[:2])
-        bwall, _, batch = timer(lambda: r.render_batch(view, poses))
+        fwall, _, _ = timer(lambda: r.render_batch(view, poses))  # a view a frame, 2 in flight
         label = f"drr {model}{' step 1' if model == 'trilinear' else ''} on {','.join(r.devices)} ({r.backend})"
+    # The batched march: every pose of the call in one frame, one launch per brick.
+    with drr.Renderer(vol, devices=args.drr_devices, algorithm=model, step=1.0 if model == "trilinear" else None,
+                      max_detector=det, max_batch=len(poses)) as rb:
+        rb.render_batch(view, poses)
+        bms, _, batch, why = batched(timer, lambda: rb.render_batch(view, poses), len(poses), "opencl")
     return dict(renderer=label, model=model, one_ms=wall, one_events_ms=None, views_one=n,
-                batched_ms_per_view=bwall / len(poses), batched_events_ms_per_view=None,
-                mean_line_integral=float(batch.mean()), setup_s=setup), img0
+                batched_ms_per_view=bms, batched_events_ms_per_view=None, batched_error=why,
+                in_flight_ms_per_view=fwall / len(poses),
+                mean_line_integral=float(img0.mean() if batch is None else batch.mean()), setup_s=setup), img0
 
 
 def run_nanodrr(scene, args, timer, dev):
@@ -130,11 +152,11 @@ def run_nanodrr(scene, args, timer, dev):
         call = lambda k: d(sub, rt[k:k + 1], n_samples=n, backend=backend)  # noqa: E731
         wall, ev, nv, img0 = one_at_a_time(call, min(args.views, len(rt)), timer)
         d(sub, rt[:2], n_samples=n, backend=backend)
-        bwall, bev, batch = timer(lambda: d(sub, rt, n_samples=n, backend=backend))
+        bms, bev, batch, why = batched(timer, lambda: d(sub, rt, n_samples=n, backend=backend), len(rt), dev)
+    mean = (img0 if batch is None else batch).float().mean().item()
     return dict(renderer=f"nanodrr {backend} n_samples {n}", model="trilinear", one_ms=wall, one_events_ms=ev,
-                views_one=nv, batched_ms_per_view=bwall / len(rt),
-                batched_events_ms_per_view=None if bev is None else bev / len(rt),
-                mean_line_integral=batch.float().mean().item(), setup_s=setup), img0[0, 0].float().cpu().numpy()
+                views_one=nv, batched_ms_per_view=bms, batched_events_ms_per_view=bev, batched_error=why,
+                mean_line_integral=mean, setup_s=setup), img0[0, 0].float().cpu().numpy()
 
 
 def diffdrr_points(d, pose, spacing):
@@ -178,13 +200,13 @@ def run_diffdrr(scene, renderer, args, timer, dev):
     with torch.no_grad():
         call = lambda k: d(RigidTransform(pose[k:k + 1]), **rkw)  # noqa: E731
         wall, ev, nv, img0 = one_at_a_time(call, min(args.views, len(pose)), timer, warm=2)
-        bwall, bev, batch = timer(lambda: d(RigidTransform(pose), **rkw))
+        bms, bev, batch, why = batched(timer, lambda: d(RigidTransform(pose), **rkw), len(pose), dev)
     extra = f", n_points {rkw['n_points']}" if rkw else ""
+    mean = (img0 if batch is None else batch).float().mean().item()
     return dict(renderer=f"DiffDRR {renderer} (patch {patch}{extra})",
                 model="exact" if renderer == "siddon" else "trilinear", one_ms=wall, one_events_ms=ev,
-                views_one=nv, batched_ms_per_view=bwall / len(pose),
-                batched_events_ms_per_view=None if bev is None else bev / len(pose),
-                mean_line_integral=batch.float().mean().item(), setup_s=setup), img0[0, 0].float().cpu().numpy()
+                views_one=nv, batched_ms_per_view=bms, batched_events_ms_per_view=bev, batched_error=why,
+                mean_line_integral=mean, setup_s=setup), img0[0, 0].float().cpu().numpy()
 
 
 def overhead(args):
@@ -253,6 +275,7 @@ def main():
                 why = f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
                 print(f"{det}^2 {who} {model}: skipped ({why})", flush=True)
                 info["skipped"].append(dict(detector=det, renderer=who, model=model, why=why))
+                save(args.json, info)
                 if dev == "cuda":
                     torch.cuda.empty_cache()
                 continue
@@ -263,20 +286,30 @@ def main():
             info["rows"].append(row)
             ev = f" (events {row['one_events_ms']:.2f})" if row["one_events_ms"] is not None else ""
             agr = f"; agreement {row['agreement_vs_drr']:.1e}" if row["agreement_vs_drr"] is not None else ""
+            b = (f"{row['batched_ms_per_view']:8.2f} ms/view" if row["batched_ms_per_view"] is not None
+                 else f"failed ({row['batched_error']})")
             print(f"{det}^2 {row['renderer']:<46} one {row['one_ms']:8.2f} ms{ev} over {row['views_one']} views, "
-                  f"batched {row['batched_ms_per_view']:8.2f} ms/view (K={k}); mean {row['mean_line_integral']:.3f}"
-                  f"{agr}; setup {row['setup_s']:.1f} s", flush=True)
+                  f"batched {b} (K={k}); mean {row['mean_line_integral']:.3f}{agr}; setup {row['setup_s']:.1f} s",
+                  flush=True)
+            save(args.json, info)  # after each row: a run cut short by `timeout` keeps what it had
             if dev == "cuda":
                 torch.cuda.empty_cache()
     print(f"\n| detector | renderer | ms/view, one per call | ms/view, {args.batch} per call | agreement |")
     print("|---|---|---:|---:|---:|")
     for r in info["rows"]:
         a = "-" if r["agreement_vs_drr"] is None else f"{r['agreement_vs_drr']:.1e}"
-        print(f"| {r['detector']}² | {r['renderer']} | {r['one_ms']:.2f} | {r['batched_ms_per_view']:.2f} | {a} |")
+        b = "-" if r["batched_ms_per_view"] is None else f"{r['batched_ms_per_view']:.2f}"
+        print(f"| {r['detector']}² | {r['renderer']} | {r['one_ms']:.2f} | {b} | {a} |")
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(info, f, indent=1)
+        save(args.json, info)
         print(f"wrote {args.json}")
+
+
+def save(path, info):
+    if path:
+        with open(path + ".part", "w") as f:
+            json.dump(info, f, indent=1)
+        os.replace(path + ".part", path)
 
 
 if __name__ == "__main__":

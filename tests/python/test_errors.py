@@ -79,6 +79,8 @@ def test_unreadable_files_are_os_or_value_errors(tmp_path):
     (lambda: drr.Volume.from_numpy(np.zeros((2, 2, 2)), (1, 1, 1), units="kev"), "units"),
     (lambda: drr.Volume.from_numpy(np.zeros((2, 2, 2)), (1, 1, 1), axis_order="yxz"), "axis_order"),
     (lambda: drr.Volume.phantom((0, 4, 4)), "dims"),
+    (lambda: drr.Volume.phantom((4, 4, 4), extent_mm=(100, -1, 100)), r"extent_mm\[1\]"),
+    (lambda: drr.Volume.phantom((4, 4, 4), extent_mm=(100, 100)), "extent_mm"),
 ])
 def test_bad_values_are_value_errors_naming_the_field(make, field):
     with pytest.raises(ValueError, match=field):
@@ -88,7 +90,7 @@ def test_bad_values_are_value_errors_naming_the_field(make, field):
 def test_bad_renderer_arguments(phantom, renderer):
     for kw, field in [(dict(algorithm="siddon"), "algorithm"), (dict(step=0.0), "step"),
                       (dict(devices="no-such-device"), "no-such-device"),
-                      (dict(max_detector=(0, 8)), "max_detector")]:
+                      (dict(max_detector=(0, 8)), "max_detector"), (dict(max_batch=0), "max_batch")]:
         with pytest.raises(ValueError, match=field):
             drr.Renderer(phantom, **kw)
     view = drr.ConeBeam(dim=(8, 8))

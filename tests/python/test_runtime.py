@@ -104,6 +104,18 @@ def test_render_batch_broadcasts_a_view_over_poses(renderer):
     assert not np.array_equal(batch[0], batch[1])
 
 
+def test_render_batch_in_frames_of_max_batch_views_gives_the_renders_one_by_one(phantom):
+    view = drr.ConeBeam(dim=(16, 20))
+    poses = [(0, 0, a, 0, b, 0) for a, b in ((0, 0), (3, 1), (6, -2), (9, 0), (12, 4), (15, 1), (18, 0))]
+    with drr.Renderer(phantom, max_batch=3) as r:
+        assert r.max_batch == 3
+        batch = r.render_batch(view, poses)  # frames of 3, 3 and 1 views
+        assert "3 frame(s)" in r.profile(), "7 views in 3 frames"
+        for k, pose in enumerate(poses):
+            assert np.array_equal(batch[k], r.render(view, pose=pose)), f"pose {k}"
+    assert not np.array_equal(batch[0], batch[1])
+
+
 def test_trace_and_profile(tmp_path, renderer):
     renderer.render_batch(drr.ConeBeam(dim=(16, 16)).sweep(3))
     renderer.trace(tmp_path / "t.json")

@@ -120,3 +120,14 @@ def test_phantom():
     assert np.allclose(v.centre_mm, 0.0, atol=1e-9)
     a = v.to_numpy()
     assert a.min() == -1000.0 and a.max() > 500.0, "air around, bone inside"
+
+
+def test_phantom_in_a_larger_field_keeps_the_anatomy_in_mm():
+    small = drr.Volume.phantom((40, 40, 33))
+    big = drr.Volume.phantom((50, 50, 41), extent_mm=(500, 500, 410))  # the same voxel centres
+    assert np.allclose(small.spacing_mm, (10, 10, 10)) and np.allclose(big.spacing_mm, (10, 10, 10))
+    assert np.allclose(big.centre_mm, 0.0, atol=1e-9)
+    # The same 10 mm voxels of the same body: the larger field adds only air around it.
+    body = lambda v: int((v.to_numpy() > -500).sum())  # noqa: E731
+    assert body(big) == body(small) > 1000
+    assert (big.to_numpy() == -1000).mean() > (small.to_numpy() == -1000).mean()

@@ -132,10 +132,12 @@ fn open<B: Backend>(
     graph: Arc<DrrGraph>,
     volume: Arc<drr::Volume>,
     max_detector: [usize; 2],
+    max_batch: usize,
     devices: Option<&[drr::engine::DeviceInfo]>,
 ) -> Result<drr::Renderer<B>, DrrError> {
     let setup = Setup {
         max_detector,
+        max_batch,
         devices,
         ..Setup::default()
     };
@@ -198,6 +200,10 @@ fn batch_of(
 /// - `algorithm` ("exact", "trilinear", "nearest"), `step` (voxels) and `exponential` edit the
 ///   graph as the CLI's flags do; a volume in 1/mm (units "mu") skips the HU conversion.
 /// - `max_detector`: the largest (rows, cols) of the views it will render.
+/// - `max_batch`: the most views one frame renders in `render_batch` (each brick marches them
+///   in one launch: a registration population's poses share the volume's reads and the
+///   frame's fixed costs); device memory for images and tiles grows with it. 1: a view a
+///   frame, two frames in flight. A graph with whole-image filters renders a view a frame.
 ///
 /// Several Python threads may call one renderer: the calls run one at a time. Use it as a
 /// context manager (or call close()) to free the devices' memory at a known point.
@@ -301,9 +307,9 @@ fn view_of<B: Backend>(r: &drr::Renderer<B>, projection: Projection, pose: &Pose
 #[pymethods]
 impl PyRenderer {
     #[new]
-    #[pyo3(signature = (volume, graph=None, devices=None, algorithm=None, step=None, exponential=false, max_detector=(512, 512)))]
+    #[pyo3(signature = (volume, graph=None, devices=None, algorithm=None, step=None, exponential=false, max_detector=(512, 512), max_batch=1))]
     #[pyo3(
-        text_signature = "(volume, graph=None, devices=\"all\", algorithm=None, step=None, exponential=False, max_detector=(512, 512))"
+        text_signature = "(volume, graph=None, devices=\"all\", algorithm=None, step=None, exponential=False, max_detector=(512, 512), max_batch=1)"
     )]
     #[allow(clippy::too_many_arguments)]
     fn new(
@@ -315,12 +321,16 @@ impl PyRenderer {
         step: Option<f32>,
         exponential: bool,
         max_detector: (usize, usize),
+        max_batch: usize,
     ) -> PyResult<PyRenderer> {
         let max_detector = [max_detector.0, max_detector.1];
         if max_detector.contains(&0) {
             return Err(value_error(format!(
                 "max_detector: {max_detector:?} has no pixels"
             )));
+        }
+        if max_batch == 0 {
+            return Err(value_error("max_batch: 0 views a frame; give 1 or more"));
         }
         let choice = match devices.filter(|d| !d.is_none()) {
             None => Choice::Default,
@@ -342,14 +352,14 @@ impl PyRenderer {
         let opened = py.detach(|| -> Result<AnyRenderer, DrrError> {
             let on_reference = |graph| {
                 let exec = devices::reference();
-                open(&exec, graph, vol.clone(), max_detector, None).map(AnyRenderer::Reference)
+                open(&exec, graph, vol.clone(), max_detector, max_batch, None)
+                    .map(AnyRenderer::Reference)
             };
             match choice {
                 Choice::Reference => on_reference(graph),
                 Choice::Default => match devices::opencl() {
-                    Ok(exec) => {
-                        open(&exec, graph, vol.clone(), max_detector, None).map(AnyRenderer::OpenCl)
-                    }
+                    Ok(exec) => open(&exec, graph, vol.clone(), max_detector, max_batch, None)
+                        .map(AnyRenderer::OpenCl),
                     // A mistyped DRR_FAULT is bad input, not a missing runtime.
                     Err(e) if e.is_bad_input() => Err(e),
                     Err(e) => {
@@ -362,8 +372,15 @@ impl PyRenderer {
                 Choice::Some(selectors) => {
                     let exec = devices::opencl()?;
                     let chosen = drr::render::select_devices(exec.devices(), &selectors)?;
-                    open(&exec, graph, vol.clone(), max_detector, Some(&chosen))
-                        .map(AnyRenderer::OpenCl)
+                    open(
+                        &exec,
+                        graph,
+                        vol.clone(),
+                        max_detector,
+                        max_batch,
+                        Some(&chosen),
+                    )
+                    .map(AnyRenderer::OpenCl)
                 }
             }
         });
@@ -423,8 +440,9 @@ impl PyRenderer {
     }
 
     /// Several DRRs as one float32 (N, rows, cols) array: `views` (a sequence, or one view for
-    /// every pose) with `poses` (a sequence of (rx, ry, rz, tx, ty, tz), or None). Two frames
-    /// are in flight: the devices march the next view while the host adds up the last one.
+    /// every pose) with `poses` (a sequence of (rx, ry, rz, tx, ty, tz), or None). Frames of
+    /// `max_batch` views, two in flight: the devices march the next frame while the host adds
+    /// up the last one, whose pixels are copied once, from drr's output buffer into the array.
     /// Every view needs the same `dim`.
     #[pyo3(signature = (views, poses=None))]
     fn render_batch<'py>(
@@ -454,9 +472,8 @@ impl PyRenderer {
                     .zip(&poses)
                     .map(|(p, pose)| view_of(r, *p, pose))
                     .collect();
-                r.render_views(&views, |k, image, frame| {
-                    // The one copy: each image into its slot of the stack.
-                    stack[k * rows * cols..(k + 1) * rows * cols].copy_from_slice(&image.data);
+                // Each pixel is copied once, from its frame's output into the stack.
+                r.render_views_into(&views, &mut stack, |_, frame| {
                     frames.push(frame);
                     Ok(())
                 })
@@ -527,6 +544,13 @@ impl PyRenderer {
     #[getter]
     fn max_detector(&self) -> (usize, usize) {
         (self.max_detector[0], self.max_detector[1])
+    }
+
+    /// The most views one frame of `render_batch` renders (1 for a graph with whole-image
+    /// filters, whatever `max_batch` asked).
+    #[getter]
+    fn max_batch(&self, py: Python<'_>) -> PyResult<usize> {
+        self.with_renderer(py, |inner| Ok(on!(&inner.r, r => r.max_batch())))
     }
 
     /// Frees the devices' memory now; later calls raise drr.RenderError.

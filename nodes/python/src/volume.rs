@@ -112,13 +112,36 @@ impl PyVolume {
         Ok(PyVolume { inner: Arc::new(v) })
     }
 
-    /// The built-in thorax phantom (HU) on a grid of `dims` = (x, y, z) voxels, centred on the
-    /// world origin.
+    /// The built-in thorax phantom (HU) on a grid of `dims` = (x, y, z) voxels covering
+    /// `extent_mm` = (x, y, z) mm (default 400 x 400 x 330), centred on the world origin. The
+    /// anatomy keeps its size in mm: a larger field holds more air around it (drr bench's
+    /// throughput scene is (500, 500, 400)).
     #[staticmethod]
-    fn phantom(py: Python<'_>, dims: (usize, usize, usize)) -> PyResult<PyVolume> {
+    #[pyo3(signature = (dims, extent_mm=None))]
+    fn phantom(
+        py: Python<'_>,
+        dims: (usize, usize, usize),
+        extent_mm: Option<&Bound<'_, PyAny>>,
+    ) -> PyResult<PyVolume> {
         let dims = [dims.0, dims.1, dims.2];
         drr::phantom::check_dims(dims).map_err(|e| value_error(format!("dims: {e}")))?;
-        let v = py.detach(|| drr::phantom::thorax(dims));
+        let extent = match extent_mm.filter(|e| !e.is_none()) {
+            None => None,
+            Some(e) => {
+                let e = floats::<3>(e, "extent_mm (x, y, z)")?;
+                if let Some(k) = e.iter().position(|v| !(v.is_finite() && *v > 0.0)) {
+                    return Err(value_error(format!(
+                        "extent_mm[{k}]: {} must be positive and finite",
+                        e[k]
+                    )));
+                }
+                Some(e)
+            }
+        };
+        let v = py.detach(|| match extent {
+            Some(e) => drr::phantom::thorax_in(dims, e),
+            None => drr::phantom::thorax(dims),
+        });
         Ok(PyVolume { inner: Arc::new(v) })
     }
 

@@ -102,9 +102,11 @@ class Volume:
         it must. NaN or infinite voxels raise ValueError."""
 
     @staticmethod
-    def phantom(dims: Tuple[int, int, int]) -> Volume:
-        """The built-in thorax phantom (HU) on a grid of dims = (x, y, z) voxels, centred on
-        the world origin, 400 x 400 x 330 mm."""
+    def phantom(dims: Tuple[int, int, int],
+                extent_mm: Optional[Tuple[float, float, float]] = None) -> Volume:
+        """The built-in thorax phantom (HU) on a grid of dims = (x, y, z) voxels covering
+        extent_mm (x, y, z; default 400 x 400 x 330 mm), centred on the world origin. The
+        anatomy keeps its size in mm: a larger field holds more air around it."""
 
     def to_numpy(self) -> npt.NDArray[np.float32]:
         """The voxels as a read-only float32 array [z, y, x], sharing drr's memory (no copy)."""
@@ -229,6 +231,9 @@ class Renderer:
     - `algorithm` ("exact", "trilinear", "nearest"), `step` (voxels) and `exponential`
       (transmitted fraction exp(-line integral)) edit the graph as the CLI's flags do.
     - `max_detector`: the largest (rows, cols) of the views it will render.
+    - `max_batch`: the most views one frame of render_batch renders, each brick marching
+      them in one launch (device memory for images and tiles grows with it); 1: a view a
+      frame, two frames in flight.
 
     Memory fallbacks and lost devices are RuntimeWarnings; failures are RenderError."""
 
@@ -241,6 +246,7 @@ class Renderer:
         step: Optional[float] = None,
         exponential: bool = False,
         max_detector: Tuple[int, int] = (512, 512),
+        max_batch: int = 1,
     ) -> None: ...
     def render(self, view: _View, pose: Optional[_Pose] = None) -> npt.NDArray[np.float32]:
         """One DRR, float32 (rows, cols), a new array (torch.from_numpy shares it). `pose` =
@@ -252,7 +258,8 @@ class Renderer:
         poses: Optional[Union[Sequence[_Pose], npt.NDArray[np.floating[Any]]]] = None,
     ) -> npt.NDArray[np.float32]:
         """DRRs as one float32 (N, rows, cols) array: views with poses (as many of each, or
-        one of either), two frames in flight. Every view needs the same dim."""
+        one of either), in frames of max_batch views, two in flight; each pixel is copied
+        once, from drr's output buffer into the array. Every view needs the same dim."""
     def trace(self, path: _Path) -> None:
         """Writes a Chrome/Perfetto trace (JSON) of the setup and the last render call's frames."""
     def profile(self) -> str:
@@ -270,6 +277,9 @@ class Renderer:
     def volume(self) -> Volume: ...
     @property
     def max_detector(self) -> Tuple[int, int]: ...
+    @property
+    def max_batch(self) -> int:
+        """Views a frame of render_batch renders (1 for graphs with whole-image filters)."""
     def close(self) -> None:
         """Frees the devices' memory now; later calls raise RenderError."""
     def __enter__(self) -> Renderer: ...
