@@ -81,16 +81,19 @@ def main(argv=None):
     for d in drr.devices(calibrate=False):
         print(f"  device {d.label}: {d.name} ({d.platform})")
     load = os.getloadavg()[0]
-    rows = [measure("small", (32, 32, 24), (64, 64), a.calls, a.rounds, a.devices),
-            # A 512^2 image of a tiny volume: the image's size without a long render (which
-            # leaves the interpreter's code and data out of the caches when the call returns).
-            measure("512^2, tiny volume", (8, 8, 8), (512, 512), a.calls, a.rounds, a.devices),
-            measure("512^2", (128, 128, 96), (512, 512), max(10, a.calls // 20), a.rounds, a.devices)]
+    cases = [("small", (32, 32, 24), (64, 64), a.calls),
+             # A 512^2 image of a tiny volume: the image's size without a long render (which
+             # leaves the interpreter's code and data out of the caches when the call returns).
+             ("512^2, tiny volume", (8, 8, 8), (512, 512), a.calls),
+             ("512^2", (128, 128, 96), (512, 512), max(10, a.calls // 20))]
+    rows = []
+    for name, dims, dim, calls in cases:
+        rows.append(measure(name, dims, dim, calls, a.rounds, a.devices))
+        if a.json:  # after each case: a run cut short keeps what it had
+            with open(a.json, "w") as f:
+                json.dump(dict(drr=drr.__version__, python=platform.python_version(), cpus=os.cpu_count(),
+                               load_1min=[load, os.getloadavg()[0]], rows=rows), f, indent=1)
     print(f"load {os.getloadavg()[0]:.2f} (1 min) at the end")
-    if a.json:
-        with open(a.json, "w") as f:
-            json.dump(dict(drr=drr.__version__, python=platform.python_version(), cpus=os.cpu_count(),
-                           load_1min=[load, os.getloadavg()[0]], rows=rows), f, indent=1)
 
 
 if __name__ == "__main__":
