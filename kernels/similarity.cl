@@ -19,6 +19,10 @@
 //   hist_reduce    the work-groups' histograms added
 //   residual       z(moving) - z(target) on the mask, 0 elsewhere
 //
+// A frame of several views (a batch of candidate poses) holds their images one after the other:
+// `moving_at` (and sobel's `image_at` / `gradient_at`, the histogram's `partials_at`) is where
+// this launch's view starts, in floats; the node launches the kernels once per view.
+//
 // Defines: WG, the work-group size of the reductions (a power of two); BINS, the histogram's
 // bins (its work-group size).
 #pragma OPENCL FP_CONTRACT OFF
@@ -65,8 +69,9 @@ void global_moments(__global const float* out, uint at, uint groups, __local flo
 __kernel __attribute__((reqd_work_group_size(WG, 1, 1)))
 void moments(__global const float* moving, __global const float* data, uint target_at,
              uint weight_at, uint n, uint shift_moving, float b0, __global float* out,
-             uint out_at) {
+             uint out_at, uint moving_at) {
     __local float scratch[MOMENTS * WG];
+    moving += moving_at;
     const uint lid = get_local_id(0);
     const uint stride = get_global_size(0);
     const float a0 = shift_moving ? shift_of(moving, n) : 0.0f;
@@ -107,7 +112,10 @@ void moments(__global const float* moving, __global const float* data, uint targ
 
 // Launched over (cols, rows).
 __kernel void sobel(__global const float* image, uint rows, uint cols, __global float* gx,
-                    __global float* gy) {
+                    __global float* gy, uint image_at, uint gradient_at) {
+    image += image_at;
+    gx += gradient_at;
+    gy += gradient_at;
     const uint c = get_global_id(0);
     const uint r = get_global_id(1);
     if (r >= rows || c >= cols) {
@@ -136,8 +144,9 @@ __kernel __attribute__((reqd_work_group_size(WG, 1, 1)))
 void patch_ncc(__global const float* moving, __global const float* data, uint target_at,
                uint weight_at, uint cols, uint size, __global const uint* corners,
                uint corners_at, uint patches, float eps_rel, float eps_b, uint moments_at, uint moment_groups,
-               __global float* out, uint patch_at) {
+               __global float* out, uint patch_at, uint moving_at) {
     __local float m[MOMENTS];
+    moving += moving_at;
     __local float scratch[WG];
     const uint lid = get_local_id(0);
     global_moments(out, moments_at, moment_groups, m);
@@ -190,8 +199,9 @@ void patch_ncc(__global const float* moving, __global const float* data, uint ta
 // out[range_at + 2 group]. Launched over groups * WG items (grid-stride).
 __kernel __attribute__((reqd_work_group_size(WG, 1, 1)))
 void masked_range(__global const float* moving, __global const float* data, uint weight_at,
-                  uint n, __global float* out, uint range_at) {
+                  uint n, __global float* out, uint range_at, uint moving_at) {
     __local float lo[WG];
+    moving += moving_at;
     __local float hi[WG];
     const uint lid = get_local_id(0);
     float a = INFINITY, b = -INFINITY;
@@ -243,8 +253,11 @@ int first_bin(float t) {
 __kernel __attribute__((reqd_work_group_size(BINS, 1, 1)))
 void joint_histogram(__global const float* moving, __global const float* data, uint tbin_at,
                      uint weight_at, uint n, uint chunk, __global const float* out,
-                     uint range_at, uint range_groups, __global float* partials) {
+                     uint range_at, uint range_groups, __global float* partials,
+                     uint moving_at, uint partials_at) {
     __local float h[BINS * BINS];
+    moving += moving_at;
+    partials += partials_at;
     __local float range[2];
     const uint p = get_local_id(0);
     for (uint k = p; k < BINS * BINS; k += BINS) {
@@ -291,7 +304,8 @@ void joint_histogram(__global const float* moving, __global const float* data, u
 
 // The groups' histograms added, into out[hist_at ...]. Launched over `cells` items.
 __kernel void hist_reduce(__global const float* partials, uint groups, uint cells,
-                          __global float* out, uint hist_at) {
+                          __global float* out, uint hist_at, uint partials_at) {
+    partials += partials_at;
     const uint k = get_global_id(0);
     if (k >= cells) {
         return;
@@ -309,8 +323,9 @@ __kernel void hist_reduce(__global const float* partials, uint groups, uint cell
 __kernel __attribute__((reqd_work_group_size(WG, 1, 1)))
 void residual(__global const float* moving, __global const float* data, uint target_at,
               uint weight_at, uint n, float b0, uint moments_at, uint moment_groups,
-              __global float* out, uint residual_at) {
+              __global float* out, uint residual_at, uint moving_at) {
     __local float m[MOMENTS];
+    moving += moving_at;
     global_moments(out, moments_at, moment_groups, m);
     const uint i = get_global_id(0);
     if (i >= n) {

@@ -873,15 +873,24 @@ impl<B: Backend> Renderer<B> {
         })
     }
 
-    /// As [`Renderer::render_views`] for a graph whose output is not an image (a registration
-    /// graph ending in `Similarity`): each frame is handed over with its output bytes and
-    /// metadata in it. Hand the bytes back with `session().recycle(frame.output)` once read.
+    /// As [`Renderer::render_batches`] for a graph whose output is not an image (a
+    /// registration graph ending in `Similarity`): `views` (of one detector size) in frames of
+    /// [`Renderer::max_batch`], two in flight, each frame handed over as `each(index of its
+    /// first view, frame)` with its output bytes and metadata in it. Hand the bytes back with
+    /// `session().recycle(frame.output)` once read.
     pub fn render_frames(
         &mut self,
         views: &[View],
         mut each: impl FnMut(usize, Frame) -> Result<(), DrrError>,
     ) -> Result<(), DrrError> {
-        self.render_one_by_one(views, |_, _, _| Ok(()), &mut |i, (), frame| each(i, frame))
+        self.check_batch(views)?;
+        let size = self.max_batch();
+        let batches: Vec<&[View]> = views.chunks(size).collect();
+        let r = self.render_queued(&batches, |_, _, _| Ok(()), &mut |i, (), frame| {
+            each(i * size, frame)
+        });
+        while self.session.finish().is_some() {}
+        r
     }
 
     /// A frame a view, two in flight, each frame's output taken by `take`.

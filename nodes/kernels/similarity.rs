@@ -63,6 +63,14 @@ fn tree(values: &mut [f32], op: impl Fn(f32, f32) -> f32) -> f32 {
     values[0]
 }
 
+/// `buffer[at..]`: a view's part of a batch's buffer (the kernels' `moving += moving_at`).
+fn from<'a>(what: &str, buffer: &'a mut [f32], at: usize) -> Result<&'a mut [f32], String> {
+    let len = buffer.len();
+    buffer
+        .get_mut(at..)
+        .ok_or_else(|| format!("{what}: offset {at} past its {len} values"))
+}
+
 fn check_len(what: &str, have: usize, need: usize) -> Result<(), String> {
     if have < need {
         return Err(format!(
@@ -72,13 +80,14 @@ fn check_len(what: &str, have: usize, need: usize) -> Result<(), String> {
     Ok(())
 }
 
-/// `moments(moving, data, target_at, weight_at, n, shift_moving, b0, out, out_at)`.
+/// `moments(moving, data, target_at, weight_at, n, shift_moving, b0, out, out_at, moving_at)`.
 pub(crate) fn moments_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     let wg = work_group(l)?;
     let (target_at, weight_at, n) = (l.u32(2)? as usize, l.u32(3)? as usize, l.u32(4)? as usize);
     let (shift, b0, out_at) = (l.u32(5)? != 0, l.f32(6)?, l.u32(8)? as usize);
+    let moving_at = l.u32(9)? as usize;
     let stride = l.global[0];
-    let moving = l.take_f32(0)?;
+    let moving = from("moments: moving", l.take_f32(0)?, moving_at)?;
     let data = l.take_f32(1)?;
     let out = l.take_f32(7)?;
     let groups = stride / wg;
@@ -114,12 +123,14 @@ pub(crate) fn moments_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     Ok(())
 }
 
-/// `sobel(image, rows, cols, gx, gy)` (the order of additions of `metric::sobel`, in f32).
+/// `sobel(image, rows, cols, gx, gy, image_at, gradient_at)` (the order of additions of
+/// `metric::sobel`, in f32).
 pub(crate) fn sobel_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     let (rows, cols) = (l.u32(1)? as usize, l.u32(2)? as usize);
-    let image = l.take_f32(0)?;
-    let gx = l.take_f32(3)?;
-    let gy = l.take_f32(4)?;
+    let (image_at, gradient_at) = (l.u32(5)? as usize, l.u32(6)? as usize);
+    let image = from("sobel: image", l.take_f32(0)?, image_at)?;
+    let gx = from("sobel: gx", l.take_f32(3)?, gradient_at)?;
+    let gy = from("sobel: gy", l.take_f32(4)?, gradient_at)?;
     let n = rows * cols;
     check_len("sobel: image", image.len(), n)?;
     check_len("sobel: gradients", gx.len().min(gy.len()), n)?;
@@ -143,7 +154,7 @@ pub(crate) fn sobel_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
 }
 
 /// `patch_ncc(moving, data, target_at, weight_at, cols, size, corners, corners_at, patches,
-/// eps_rel, eps_b, moments_at, moment_groups, out, patch_at)`.
+/// eps_rel, eps_b, moments_at, moment_groups, out, patch_at, moving_at)`.
 pub(crate) fn patch_ncc_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     let wg = work_group(l)?;
     let (target_at, weight_at) = (l.u32(2)? as usize, l.u32(3)? as usize);
@@ -151,10 +162,10 @@ pub(crate) fn patch_ncc_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     let (corners_at, patches) = (l.u32(7)? as usize, l.u32(8)? as usize);
     let (eps_rel, eps_b) = (l.f32(9)?, l.f32(10)?);
     let (moments_at, moment_groups) = (l.u32(11)? as usize, l.u32(12)? as usize);
-    let patch_at = l.u32(14)? as usize;
+    let (patch_at, moving_at) = (l.u32(14)? as usize, l.u32(15)? as usize);
     let stride = l.global[0];
     let groups = stride / wg;
-    let moving = l.take_f32(0)?;
+    let moving = from("patch_ncc: moving", l.take_f32(0)?, moving_at)?;
     let data = l.take_f32(1)?;
     let corners: &[u32] =
         bytemuck::try_cast_slice(l.take(6)?).map_err(|e| format!("patch_ncc: corners: {e}"))?;
@@ -223,13 +234,14 @@ pub(crate) fn patch_ncc_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     Ok(())
 }
 
-/// `masked_range(moving, data, weight_at, n, out, range_at)`.
+/// `masked_range(moving, data, weight_at, n, out, range_at, moving_at)`.
 pub(crate) fn masked_range_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     let wg = work_group(l)?;
     let (weight_at, n, range_at) = (l.u32(2)? as usize, l.u32(3)? as usize, l.u32(5)? as usize);
+    let moving_at = l.u32(6)? as usize;
     let stride = l.global[0];
     let groups = stride / wg;
-    let moving = l.take_f32(0)?;
+    let moving = from("masked_range: moving", l.take_f32(0)?, moving_at)?;
     let data = l.take_f32(1)?;
     let out = l.take_f32(4)?;
     check_len("masked_range: moving", moving.len(), n)?;
@@ -275,7 +287,8 @@ fn first_bin(t: f32, bins: usize) -> usize {
 }
 
 /// `joint_histogram(moving, data, tbin_at, weight_at, n, chunk, out, range_at, range_groups,
-/// partials)`: one group per `chunk` pixels, BINS items each owning a histogram row.
+/// partials, moving_at, partials_at)`: one group per `chunk` pixels, BINS items each owning a
+/// histogram row.
 pub(crate) fn joint_histogram_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     let bins = define(l, "BINS", "32")?;
     if bins < 4 || l.global[0] % bins != 0 {
@@ -287,11 +300,12 @@ pub(crate) fn joint_histogram_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     let (tbin_at, weight_at) = (l.u32(2)? as usize, l.u32(3)? as usize);
     let (n, chunk) = (l.u32(4)? as usize, l.u32(5)? as usize);
     let (range_at, range_groups) = (l.u32(7)? as usize, l.u32(8)? as usize);
+    let (moving_at, partials_at) = (l.u32(10)? as usize, l.u32(11)? as usize);
     let groups = l.global[0] / bins;
-    let moving = l.take_f32(0)?;
+    let moving = from("joint_histogram: moving", l.take_f32(0)?, moving_at)?;
     let data = l.take_f32(1)?;
     let out = l.take_f32(6)?;
-    let partials = l.take_f32(9)?;
+    let partials = from("joint_histogram: partials", l.take_f32(9)?, partials_at)?;
     let cells = bins * bins;
     check_len("joint_histogram: moving", moving.len(), n)?;
     check_len(
@@ -341,10 +355,11 @@ pub(crate) fn joint_histogram_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     Ok(())
 }
 
-/// `hist_reduce(partials, groups, cells, out, hist_at)`.
+/// `hist_reduce(partials, groups, cells, out, hist_at, partials_at)`.
 pub(crate) fn hist_reduce_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     let (groups, cells, hist_at) = (l.u32(1)? as usize, l.u32(2)? as usize, l.u32(4)? as usize);
-    let partials = l.take_f32(0)?;
+    let partials_at = l.u32(5)? as usize;
+    let partials = from("hist_reduce: partials", l.take_f32(0)?, partials_at)?;
     let out = l.take_f32(3)?;
     check_len("hist_reduce: partials", partials.len(), groups * cells)?;
     check_len("hist_reduce: out", out.len(), hist_at + cells)?;
@@ -360,13 +375,13 @@ pub(crate) fn hist_reduce_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
 }
 
 /// `residual(moving, data, target_at, weight_at, n, b0, moments_at, moment_groups, out,
-/// residual_at)`.
+/// residual_at, moving_at)`.
 pub(crate) fn residual_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     let (target_at, weight_at, n) = (l.u32(2)? as usize, l.u32(3)? as usize, l.u32(4)? as usize);
     let b0 = l.f32(5)?;
     let (moments_at, moment_groups) = (l.u32(6)? as usize, l.u32(7)? as usize);
-    let residual_at = l.u32(9)? as usize;
-    let moving = l.take_f32(0)?;
+    let (residual_at, moving_at) = (l.u32(9)? as usize, l.u32(10)? as usize);
+    let moving = from("residual: moving", l.take_f32(0)?, moving_at)?;
     let data = l.take_f32(1)?;
     let out = l.take_f32(8)?;
     check_len("residual: moving", moving.len(), n)?;

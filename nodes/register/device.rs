@@ -1,6 +1,8 @@
 //! The device evaluator: candidate poses rendered through a registration graph (a render graph
 //! whose output feeds `Similarity`), each scored where it was rendered, so only the
-//! similarity's sums cross to the host (a few hundred floats instead of the image). The host
+//! similarity's sums cross to the host (a few hundred floats instead of the image). An
+//! optimizer step's candidates (times each target's view) are one frame: the batched march
+//! renders them in one launch per brick and `Similarity` scores each against its target. The host
 //! evaluator ([`super::PoseRenderer`] over a [`Renderer`], scored by `metric.rs`) is the
 //! reference it is tested against.
 
@@ -12,7 +14,7 @@ use super::error::RegisterError;
 use super::metric::Metric;
 use super::registration::{PoseScorer, PoseView, Registration};
 use crate::render::{DrrError, DrrGraph, Renderer, Setup};
-use crate::vocab::similarity::{self, Score, SimilarityMeta, Targets};
+use crate::vocab::similarity::{self, Score, ScoredView, SimilarityMeta, Targets};
 use crate::vocab::{DrrNode, Similarity, View};
 use crate::volume::Volume;
 
@@ -43,18 +45,23 @@ pub struct DeviceScorer<B: Backend> {
 
 impl<B: Backend> DeviceScorer<B> {
     /// Plans `graph` (made a registration graph for `registration`'s metric, its targets set
-    /// from `registration`'s stages) over all of `exec`'s devices and uploads `volume`.
+    /// from `registration`'s stages) over all of `exec`'s devices and uploads `volume`; a frame
+    /// holds an optimizer step's candidates ([`Registration::batch_views`]).
     pub fn new(
         exec: &Executor<B>,
         graph: DrrGraph,
         volume: Arc<Volume>,
         registration: &Registration,
     ) -> Result<Self, RegisterError> {
-        DeviceScorer::with(exec, graph, volume, registration, Setup::default())
+        let setup = Setup {
+            max_batch: registration.batch_views(),
+            ..Setup::default()
+        };
+        DeviceScorer::with(exec, graph, volume, registration, setup)
     }
 
     /// As [`DeviceScorer::new`] with a renderer set up as `setup` says (its detector is the
-    /// largest target's).
+    /// largest target's; `setup.max_batch` views a frame, 1: each candidate its own frame).
     pub fn with(
         exec: &Executor<B>,
         graph: DrrGraph,
@@ -91,46 +98,68 @@ impl<B: Backend> DeviceScorer<B> {
         views: &[PoseView],
     ) -> Result<Vec<Option<crate::render::Image>>, DrrError> {
         let mut out = vec![None; views.len()];
-        self.frames(views, |i, meta, floats| {
-            out[i] = similarity::residual(meta, floats);
+        self.frames(views, |i, view, floats| {
+            out[i] = similarity::residual(view, floats);
             Ok(())
         })?;
         Ok(out)
     }
 
-    /// Renders `views` (two frames in flight), handing each frame's similarity output over.
+    /// Renders `views` in frames of up to the renderer's batch (views of one detector size
+    /// together; two frames in flight) and hands each view's similarity output over:
+    /// `each(index into views, its results' layout, the frame's floats)`.
     fn frames(
         &mut self,
         views: &[PoseView],
-        mut each: impl FnMut(usize, &SimilarityMeta, &[f32]) -> Result<(), DrrError>,
+        mut each: impl FnMut(usize, &ScoredView, &[f32]) -> Result<(), DrrError>,
     ) -> Result<(), DrrError> {
         let centre = self.renderer.volume().centre_mm();
-        let views: Vec<View> = views
-            .iter()
-            .map(|v| View {
-                projection: v.projection,
-                world_from_volume: v.pose.world_from_volume(centre),
-            })
-            .collect();
-        let session_recycle = |r: &Renderer<B>, output| r.session().recycle(output);
-        let mut frames = Vec::with_capacity(views.len());
-        self.renderer.render_frames(&views, |i, frame| {
-            frames.push((i, frame));
-            Ok(())
-        })?;
-        for (i, mut frame) in frames {
-            let meta = frame
-                .output_meta
-                .as_ref()
-                .and_then(|m| m.downcast_ref::<SimilarityMeta>())
-                .copied()
-                .ok_or_else(|| {
-                    DrrError::other("the registration graph's output is not a Similarity")
-                })?;
-            let floats: &[f32] = bytemuck::try_cast_slice(frame.output.bytes())
-                .map_err(|e| DrrError::other(format!("similarity output: {e}")))?;
-            each(i, &meta, floats)?;
-            session_recycle(&self.renderer, std::mem::take(&mut frame.output));
+        let size = |v: &PoseView| (v.projection.rows, v.projection.cols);
+        let mut sizes: Vec<(usize, usize)> = Vec::new();
+        for v in views {
+            if !sizes.contains(&size(v)) {
+                sizes.push(size(v));
+            }
+        }
+        for s in sizes {
+            let index: Vec<usize> = (0..views.len()).filter(|&i| size(&views[i]) == s).collect();
+            let group: Vec<View> = index
+                .iter()
+                .map(|&i| View {
+                    projection: views[i].projection,
+                    world_from_volume: views[i].pose.world_from_volume(centre),
+                })
+                .collect();
+            let mut frames = Vec::new();
+            self.renderer.render_frames(&group, |first, frame| {
+                frames.push((first, frame));
+                Ok(())
+            })?;
+            for (first, mut frame) in frames {
+                let meta = frame
+                    .output_meta
+                    .as_ref()
+                    .and_then(|m| m.downcast_ref::<SimilarityMeta>())
+                    .cloned()
+                    .ok_or_else(|| {
+                        DrrError::other("the registration graph's output is not a Similarity")
+                    })?;
+                let floats: &[f32] = bytemuck::try_cast_slice(frame.output.bytes())
+                    .map_err(|e| DrrError::other(format!("similarity output: {e}")))?;
+                for (j, view) in meta.views.iter().enumerate() {
+                    let i = index.get(first + j).ok_or_else(|| {
+                        DrrError::other(format!(
+                            "a frame of {} scores from view {first}, of {} views",
+                            meta.views.len(),
+                            index.len()
+                        ))
+                    })?;
+                    each(*i, view, floats)?;
+                }
+                self.renderer
+                    .session()
+                    .recycle(std::mem::take(&mut frame.output));
+            }
         }
         Ok(())
     }
@@ -139,8 +168,8 @@ impl<B: Backend> DeviceScorer<B> {
 impl<B: Backend> PoseScorer for DeviceScorer<B> {
     fn score_batch(&mut self, views: &[PoseView]) -> Result<Vec<Score>, DrrError> {
         let mut scores = vec![None; views.len()];
-        self.frames(views, |i, meta, floats| {
-            let s = similarity::score(meta, floats).map_err(DrrError::other)?;
+        self.frames(views, |i, view, floats| {
+            let s = similarity::score(view, floats).map_err(DrrError::other)?;
             scores[i] = Some(s);
             Ok(())
         })?;
@@ -348,8 +377,8 @@ mod tests {
                 let mut scorer = DeviceScorer::new(&exec, g, volume(), &reg).unwrap();
                 let mut all = Vec::new();
                 scorer
-                    .frames(&views(&POSES), |_, meta, floats| {
-                        all.push(floats[..meta.layout.len].to_vec());
+                    .frames(&views(&POSES), |_, view, floats| {
+                        all.push(floats[view.at..view.at + view.layout.len].to_vec());
                         Ok(())
                     })
                     .unwrap();
@@ -366,6 +395,111 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// AP (gantry 90) and lateral (gantry 0) of one size: a biplanar frame's two targets.
+    fn biplanar() -> [Projection; 2] {
+        let lateral = ConeBeam {
+            dim: [R, C],
+            detector_size_mm: [420.0, 480.0],
+            gantry_angle_deg: 0.0,
+            ..ConeBeam::default()
+        }
+        .projection();
+        [projection(), lateral]
+    }
+
+    /// Every metric's scores (and residuals) of POSES x both biplanar views, rendered as one
+    /// batch frame and one view a frame: they must agree (the same march and the same sums,
+    /// at other offsets). Returns the largest difference.
+    fn batched_equals_single<B: Backend>(exec: &Executor<B>) -> f64 {
+        let mut host = Renderer::new(exec, Arc::new(graph("")), volume(), [R, C]).unwrap();
+        let [ap, lateral] = biplanar();
+        let targets: Vec<Target> = [ap, lateral]
+            .iter()
+            .map(|p| Target::new(host.render_posed(p, &TRUTH).unwrap(), *p).with_mask(mask()))
+            .collect();
+        // Candidate-major, as the registration asks: each pose in both views.
+        let requests: Vec<PoseView> = POSES
+            .iter()
+            .flat_map(|&pose| {
+                [ap, lateral].map(|projection| PoseView { projection, pose })
+            })
+            .collect();
+        let mut worst = 0f64;
+        for metric in metrics() {
+            let reg = Registration::new(targets.clone(), metric)
+                .unwrap()
+                .stages(vec![Stage::default_schedule()[1]]);
+            let scorer = |max_batch: usize| {
+                let mut g = registration_graph(graph(""), metric).unwrap();
+                let out = g.output;
+                if let DrrNode::Similarity(s) = g.node_mut(out) {
+                    s.residual = true;
+                }
+                let setup = Setup {
+                    max_batch,
+                    ..Setup::default()
+                };
+                DeviceScorer::with(exec, g, volume(), &reg, setup).unwrap()
+            };
+            let (mut batched, mut single) = (scorer(requests.len()), scorer(1));
+            assert_eq!(batched.renderer().max_batch(), requests.len());
+            assert_eq!(single.renderer().max_batch(), 1);
+            let (a, b) = (
+                batched.score_batch(&requests).unwrap(),
+                single.score_batch(&requests).unwrap(),
+            );
+            for (k, (x, y)) in a.iter().zip(&b).enumerate() {
+                assert_eq!(x.overlaps, y.overlaps, "{} view {k}", metric.name());
+                worst = worst.max((x.similarity - y.similarity).abs());
+            }
+            // The aligned pose scores best in both views.
+            for v in 0..2 {
+                assert!(
+                    a[v].similarity > a[2 + v].similarity && a[v].similarity > a[4 + v].similarity,
+                    "{}: {a:?}",
+                    metric.name()
+                );
+            }
+            let (ra, rb) = (
+                batched.residuals(&requests).unwrap(),
+                single.residuals(&requests).unwrap(),
+            );
+            for (x, y) in ra.iter().zip(&rb) {
+                let (x, y) = (x.as_ref().unwrap(), y.as_ref().unwrap());
+                for (p, q) in x.data.iter().zip(&y.data) {
+                    worst = worst.max((p - q).abs() as f64);
+                }
+            }
+        }
+        eprintln!("batch frame against single frames: largest difference {worst:e}");
+        worst
+    }
+
+    #[test]
+    fn a_batch_frame_scores_every_candidate_and_view_as_single_frames_do_on_the_sim_backend() {
+        let exec = crate::open_simulated(vec![SimDevice::cpu("sim0"), SimDevice::cpu("sim1")]);
+        let worst = batched_equals_single(&exec);
+        assert!(worst < 1e-6, "{worst}");
+    }
+
+    #[test]
+    fn a_batch_frame_scores_every_candidate_and_view_as_single_frames_do_on_opencl() {
+        // Every OpenCL device (POCL_DEVICES="pthread pthread": the bricks on two).
+        let exec = match crate::open_opencl(&|_| true) {
+            Ok(e) => e,
+            Err(e) if std::env::var("DRR_SKIP_OPENCL").as_deref() == Ok("1") => {
+                eprintln!("skipped (DRR_SKIP_OPENCL=1): {e}");
+                return;
+            }
+            Err(e) => panic!("no OpenCL device ({e}); set DRR_SKIP_OPENCL=1 to skip"),
+        };
+        eprintln!("{} OpenCL device(s)", exec.devices().len());
+        let worst = batched_equals_single(&exec);
+        // Measured: 0 on one PoCL device; 7e-7 on two (the tiles of two devices' bricks are
+        // added in the batch frame's order; residual values near 1 have an f32 ulp of 1.2e-7).
+        assert!(worst < 1e-5, "{worst}");
     }
 
     #[test]

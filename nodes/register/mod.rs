@@ -6,8 +6,10 @@
 //!        optimizer proposes a batch of poses (CMA-ES: its population; Nelder-Mead: a simplex)
 //!        host:   --PoseRenderer::render_batch--> one DRR per pose and target view
 //!                --Prepared::score--> similarity per view (f64, the reference)
-//!        device: --PoseScorer::score_batch--> the registration graph renders each view and its
-//!                `Similarity` node scores it there; only its sums reach the host
+//!        device: --PoseScorer::score_batch--> the registration graph renders the batch (every
+//!                candidate x every view) as one frame, the batched march in one launch per
+//!                brick, and its `Similarity` node scores each view against its target there;
+//!                only their sums reach the host
 //!        mean over views --> loss = -similarity
 //!   --> RegistrationResult (pose, metric, history, evaluations, seconds per stage, converged)
 //! ```
@@ -23,7 +25,8 @@
 //! | `scale.rs` | pose parameters in comparable units (1 unit = 1 degree = the arc at the body's radius) |
 //! | `registration.rs` | stages, the loop, results; `PoseRenderer` over `Renderer` or a closure |
 //! | `mtre.rs` | target registration error, 3D and projected |
-//! | `device.rs` | the device evaluator: `DeviceScorer` over a registration graph (render graph + `Similarity`) |
+//! | `device.rs` | the device evaluator: `DeviceScorer` over a registration graph (render graph + `Similarity`); an optimizer step's candidates x views are one batch frame |
+//! | `pyramid.rs` | the volume pyramid: a level's graph with `Downsample` (coarse stages march a smaller volume) |
 //!
 //! Poses are `drr::geometry::Pose`: rotations about the volume centre, x first, degrees, then a
 //! translation in mm, as `drr render --pose` takes them. Several targets (e.g. AP and lateral,
@@ -55,6 +58,7 @@ pub mod image2d;
 pub mod metric;
 pub mod mtre;
 pub mod optim;
+pub mod pyramid;
 mod registration;
 mod scale;
 pub mod simplex;
@@ -65,6 +69,7 @@ pub use device::{DeviceScorer, registration_graph};
 pub use error::RegisterError;
 pub use metric::{Metric, MetricError, Prepared};
 pub use optim::{Outcome, Stop};
+pub use pyramid::downsampled;
 pub use registration::{
     Optimizer, PoseRenderer, PoseScorer, PoseView, Progress, Registration, RegistrationResult,
     Stage, StageReport,

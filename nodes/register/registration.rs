@@ -312,6 +312,24 @@ impl Registration {
         self.metric
     }
 
+    /// The most views one optimizer step asks for at once: the largest batch of poses (a
+    /// CMA-ES population; a simplex's n + 1 starting vertices) times the targets. A device
+    /// scorer renders that many in one frame.
+    pub fn batch_views(&self) -> usize {
+        let poses = self
+            .stages
+            .iter()
+            .map(|s| match s.optimizer {
+                // 6 pose parameters; CMA-ES's default population is 4 + 3 ln 6 = 9.
+                Optimizer::Cmaes(o) if o.population >= 2 => o.population,
+                Optimizer::Cmaes(_) => 9,
+                Optimizer::NelderMead(_) => 7,
+            })
+            .max()
+            .unwrap_or(1);
+        (poses * self.targets.len()).max(1)
+    }
+
     pub fn stage_list(&self) -> &[Stage] {
         &self.stages
     }

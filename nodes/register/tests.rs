@@ -584,3 +584,47 @@ fn registers_two_views_on_opencl() {
     );
     assert!(f.mtre_3d < 1.0, "{}", f.mtre_3d);
 }
+
+/// Two views registered through device scorers whose frames hold a whole CMA-ES population
+/// times both views (the batched march and `Similarity` scoring each view): the coarse level
+/// a volume pyramid's (`pyramid::downsampled`), the fine one the full volume.
+fn registers_in_batch_frames<B: crate::engine::Backend>(
+    exec: &crate::engine::Executor<B>,
+    label: &str,
+) {
+    let volume = phantom();
+    let t = targets(exec, &volume, &[AP, LATERAL], &truth());
+    let reg = Registration::new(t, Metric::MNCC)
+        .unwrap()
+        .scale(body_scale(&volume))
+        .stages(schedule());
+    let plain = || Arc::into_inner(graph("Trilinear", 1.0, 1)).unwrap();
+    let mut fine = DeviceScorer::new(exec, plain(), volume.clone(), &reg).unwrap();
+    let coarse_graph = super::pyramid::downsampled(plain(), 2).unwrap();
+    let mut coarse = DeviceScorer::new(exec, coarse_graph, volume.clone(), &reg).unwrap();
+    // The default schedule's population of 12, in both views.
+    assert_eq!(fine.renderer().max_batch(), 24);
+    let clock = Instant::now();
+    let res = reg.run_on_device(&mut [&mut fine, &mut coarse]).unwrap();
+    let f = assess(label, &res, &volume, clock.elapsed().as_secs_f64());
+    assert!(res.converged, "{}", res.stop);
+    assert!(
+        max_abs(&f.rot_err) < 0.5 && max_abs(&f.trans_err) < 1.0,
+        "{:?} {:?}",
+        f.rot_err,
+        f.trans_err
+    );
+    assert!(f.mtre_3d < 1.0, "{}", f.mtre_3d);
+    assert_eq!(res.renders, 2 * res.evaluations);
+}
+
+#[test]
+fn registers_two_views_in_batch_frames_on_the_simulated_backend() {
+    registers_in_batch_frames(&sim(), "two views, mNCC, batch frames, sim");
+}
+
+#[test]
+fn registers_two_views_in_batch_frames_on_opencl() {
+    let Some(exec) = opencl() else { return };
+    registers_in_batch_frames(&exec, "two views, mNCC, batch frames, OpenCL");
+}

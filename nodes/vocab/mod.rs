@@ -224,8 +224,8 @@ impl DrrNode {
         match self {
             DrrNode::PostFilter(f) => f.batches(),
             DrrNode::GlobalFilter(f) => f.batches(),
-            // One score a frame; the polychromatic sum is checked one image at a time.
-            DrrNode::Similarity(_) | DrrNode::Polychromatic(_) => false,
+            // The polychromatic sum is checked one image at a time.
+            DrrNode::Polychromatic(_) => false,
             _ => true,
         }
     }

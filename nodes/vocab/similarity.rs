@@ -12,9 +12,14 @@
 //! filled by `drr::register::DeviceScorer` from its `Registration`), one per view its frames
 //! render, each with the view's projection, its mask and its metric at its detector's scale
 //! (the detector pyramid's coarse targets are targets too). Setup uploads all of them once;
-//! each frame picks the target whose projection is the frame's.
+//! each view of a frame picks the target whose projection is the view's.
 //!
-//! What the node yields per frame ([`SimilarityMeta`] says where in its output):
+//! A frame may hold a batch of views (a CMA-ES population, times each target's view: the
+//! batched march renders them in one launch per brick, their images one after the other). The
+//! node scores every view against its own target and writes the views' results one after the
+//! other, `stride` floats apart; only those sums are downloaded.
+//!
+//! What the node yields per view ([`SimilarityMeta`] says where in its output):
 //!
 //! | metric | output | the host finishes ([`score`]) |
 //! |---|---|---|
@@ -39,7 +44,7 @@ use drr_engine::{
 };
 use serde::{Deserialize, Serialize};
 
-use super::{Drr, IMAGE_IN, IMAGE_OUT, ImageKind, ImageMeta, On, View, problem};
+use super::{Drr, IMAGE_IN, IMAGE_OUT, ImageKind, ImageMeta, On, problem};
 use crate::geometry::Projection;
 use crate::kernels;
 use crate::register::metric::{self, Metric, MetricError, Prepared};
@@ -169,13 +174,24 @@ pub struct OutputLayout {
     pub len: usize,
 }
 
-/// What a frame's output holds: the target it was compared with and where each result is.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+/// What a frame's output holds: per view of the frame (in the batch's order), the target it
+/// was compared with and where its results are.
+#[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct SimilarityMeta {
+    /// Floats from one view's results to the next.
+    pub stride: usize,
+    pub views: Vec<ScoredView>,
+}
+
+/// One view's results in a frame's output.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct ScoredView {
     /// Index into the node's targets.
     pub target: usize,
     pub rows: usize,
     pub cols: usize,
+    /// Where its results start in the output (floats); the layout's offsets count from here.
+    pub at: usize,
     pub layout: OutputLayout,
 }
 
@@ -328,6 +344,17 @@ impl DeviceData {
     }
 }
 
+impl DeviceData {
+    /// Floats between two views' results in a batch frame's output: the longest layout.
+    fn stride(&self, residual: bool) -> usize {
+        self.targets
+            .iter()
+            .map(|t| t.layout(residual).len)
+            .max()
+            .unwrap_or(1)
+    }
+}
+
 impl TargetData {
     fn layout(&self, residual: bool) -> OutputLayout {
         let n = self.rows * self.cols;
@@ -379,6 +406,14 @@ impl TargetData {
             l.len += n;
         }
         l
+    }
+
+    /// MI's histogram bins (0 for the other metrics).
+    fn bins(&self) -> usize {
+        match self.metric {
+            Metric::Mi { bins, .. } => bins * bins,
+            _ => 0,
+        }
     }
 
     fn histogram_groups(&self) -> usize {
@@ -447,40 +482,32 @@ impl Node for Similarity {
             ));
         }
         let device = self.targets.device()?;
+        // A frame of `batch` views: their images one after the other, their results too.
+        let batch = ctx.subject.batch.max(1);
         let pixels = image.bytes() / 4;
         for (k, t) in device.targets.iter().enumerate() {
-            if t.rows * t.cols > pixels {
+            if t.rows * t.cols * batch > pixels {
                 return Err(NodeError::new(format!(
-                    "Similarity: targets[{k}] is {}x{} pixels, larger than the {pixels} pixels \
-                     of the image reaching it",
+                    "Similarity: {batch} views of targets[{k}] are {}x{} pixels each, more than \
+                     the {pixels} pixels of the image reaching it",
                     t.rows, t.cols
                 )));
             }
         }
-        let len = device
-            .targets
-            .iter()
-            .map(|t| t.layout(self.residual).len)
-            .max()
-            .unwrap_or(1);
-        let gradients = device
-            .targets
-            .iter()
-            .filter(|t| t.metric == Metric::GradNcc)
-            .map(|t| t.rows * t.cols)
-            .max()
-            .unwrap_or(1);
-        let histograms = device
-            .targets
-            .iter()
-            .map(|t| match t.metric {
-                Metric::Mi { bins, .. } => t.histogram_groups() * bins * bins,
-                _ => 1,
-            })
-            .max()
-            .unwrap_or(1);
+        let stride = device.stride(self.residual);
+        let per_view = |f: &dyn Fn(&TargetData) -> usize| {
+            device.targets.iter().map(f).max().unwrap_or(1).max(1) * batch
+        };
+        let gradients = per_view(&|t| match t.metric {
+            Metric::GradNcc => t.rows * t.cols,
+            _ => 1,
+        });
+        let histograms = per_view(&|t| match t.metric {
+            Metric::Mi { bins, .. } => t.histogram_groups() * bins * bins,
+            _ => 1,
+        });
         Ok(Describe {
-            outputs: vec![(MemDesc::buffer_f32(len), Stage::Frame)],
+            outputs: vec![(MemDesc::buffer_f32(stride * batch), Stage::Frame)],
             scratch: vec![
                 ("targets", MemDesc::buffer_f32(device.data.len().max(1))),
                 ("corners", MemDesc::buffer_f32(device.corners.len().max(1))),
@@ -506,192 +533,238 @@ impl Node for Similarity {
         Ok(())
     }
     fn record_frame(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
-        // One view a frame: a batch's images would need a target and a score each.
-        let view: &View = match super::frame_views(ctx)? {
-            [v] => v,
-            vs => {
-                return Err(NodeError::new(format!(
-                    "Similarity: a frame of {} views; it scores one view a frame",
-                    vs.len()
-                )));
-            }
-        };
+        let views = super::frame_views(ctx)?;
         let device = self.targets.device()?;
-        let k = self.targets.find(&view.projection).ok_or_else(|| {
-            NodeError::new(format!(
-                "Similarity: the frame's view ({}x{} pixels) is none of the {} targets' views",
-                view.projection.rows,
-                view.projection.cols,
-                device.targets.len()
-            ))
-        })?;
-        let t = &device.targets[k];
         let src = ctx.input(0);
         let meta = *ctx
             .meta::<ImageMeta>(src)
             .ok_or_else(|| NodeError::new("Similarity: its input carries no image shape"))?;
-        if (meta.rows, meta.cols) != (t.rows, t.cols) {
-            return Err(NodeError::new(format!(
-                "Similarity: the image is {}x{} pixels, targets[{k}] {}x{}",
-                meta.rows, meta.cols, t.rows, t.cols
-            )));
-        }
-        let layout = t.layout(self.residual);
-        let (data, out) = (ctx.scratch(0), ctx.output(0));
-        let n = t.rows * t.cols;
-        let g = layout.moment_groups;
-        let wg = vec![("WG", WG.to_string())];
-        let moments =
-            |ctx: &mut RecordCtx<'_, Drr>, moving, target_at, weight_at, shift, b0, at| {
-                ctx.launch(
-                    &kernels::MOMENTS,
-                    wg.clone(),
-                    vec![
-                        Arg::Read(moving),
-                        Arg::Read(data),
-                        Arg::U32(target_at as u32),
-                        Arg::U32(weight_at as u32),
-                        Arg::U32(n as u32),
-                        Arg::U32(shift),
-                        Arg::F32(b0),
-                        Arg::ReadWrite(out),
-                        Arg::U32(at as u32),
-                    ],
-                    [g * WG, 1, 1],
-                    Some([WG, 1, 1]),
-                )
+        let stride = device.stride(self.residual);
+        let mut scored = Vec::with_capacity(views.len());
+        for (v, view) in views.iter().enumerate() {
+            let k = self.targets.find(&view.projection).ok_or_else(|| {
+                NodeError::new(format!(
+                    "Similarity: the frame's view {v} ({}x{} pixels) is none of the {} targets' \
+                     views",
+                    view.projection.rows,
+                    view.projection.cols,
+                    device.targets.len()
+                ))
+            })?;
+            let t = &device.targets[k];
+            if (meta.rows, meta.cols) != (t.rows, t.cols) {
+                return Err(NodeError::new(format!(
+                    "Similarity: the image is {}x{} pixels, targets[{k}] {}x{}",
+                    meta.rows, meta.cols, t.rows, t.cols
+                )));
+            }
+            let at = Offsets {
+                image: v * t.rows * t.cols,
+                out: v * stride,
+                gradients: v * t.rows * t.cols,
+                histograms: v * t.histogram_groups() * t.bins(),
             };
-        match t.metric {
-            Metric::Ncc => moments(ctx, src, t.target_at, t.weight_at, 1, t.b0, 0),
-            Metric::GradNcc => {
-                let (gx, gy) = (ctx.scratch(2), ctx.scratch(3));
-                ctx.launch(
-                    &kernels::SOBEL,
-                    vec![],
-                    vec![
-                        Arg::Read(src),
-                        Arg::U32(t.rows as u32),
-                        Arg::U32(t.cols as u32),
-                        Arg::Write(gx),
-                        Arg::Write(gy),
-                    ],
-                    [t.cols, t.rows, 1],
-                    None,
-                );
-                moments(ctx, gx, t.gx_at, t.eroded_at, 0, 0.0, 0);
-                moments(ctx, gy, t.gy_at, t.eroded_at, 0, 0.0, 6 * g);
-            }
-            Metric::Mncc { patch_px, .. } => {
-                moments(ctx, src, t.target_at, t.weight_at, 1, t.b0, 0);
-                ctx.launch(
-                    &kernels::PATCH_NCC,
-                    wg.clone(),
-                    vec![
-                        Arg::Read(src),
-                        Arg::Read(data),
-                        Arg::U32(t.target_at as u32),
-                        Arg::U32(t.weight_at as u32),
-                        Arg::U32(t.cols as u32),
-                        Arg::U32(patch_px as u32),
-                        Arg::Read(ctx.scratch(1)),
-                        Arg::U32(t.corners_at as u32),
-                        Arg::U32(t.patches as u32),
-                        Arg::F32(metric::PATCH_EPSILON as f32),
-                        Arg::F32(t.eps_b),
-                        Arg::U32(0),
-                        Arg::U32(g as u32),
-                        Arg::ReadWrite(out),
-                        Arg::U32(layout.patch_at as u32),
-                    ],
-                    [layout.patch_groups * WG, 1, 1],
-                    Some([WG, 1, 1]),
-                );
-            }
-            Metric::Mi { bins, .. } => {
-                ctx.launch(
-                    &kernels::MASKED_RANGE,
-                    wg.clone(),
-                    vec![
-                        Arg::Read(src),
-                        Arg::Read(data),
-                        Arg::U32(t.weight_at as u32),
-                        Arg::U32(n as u32),
-                        Arg::ReadWrite(out),
-                        Arg::U32(0),
-                    ],
-                    [g * WG, 1, 1],
-                    Some([WG, 1, 1]),
-                );
-                let partials = ctx.scratch(4);
-                let groups = t.histogram_groups();
-                ctx.launch(
-                    &kernels::JOINT_HISTOGRAM,
-                    vec![("BINS", bins.to_string())],
-                    vec![
-                        Arg::Read(src),
-                        Arg::Read(data),
-                        Arg::U32(t.tbin_at as u32),
-                        Arg::U32(t.weight_at as u32),
-                        Arg::U32(n as u32),
-                        Arg::U32(histogram_chunk(n) as u32),
-                        Arg::Read(out),
-                        Arg::U32(0),
-                        Arg::U32(g as u32),
-                        Arg::Write(partials),
-                    ],
-                    [groups * bins, 1, 1],
-                    Some([bins, 1, 1]),
-                );
-                let cells = bins * bins;
-                ctx.launch(
-                    &kernels::HIST_REDUCE,
-                    vec![],
-                    vec![
-                        Arg::Read(partials),
-                        Arg::U32(groups as u32),
-                        Arg::U32(cells as u32),
-                        Arg::ReadWrite(out),
-                        Arg::U32(layout.hist_at as u32),
-                    ],
-                    [cells, 1, 1],
-                    None,
-                );
-            }
+            let layout = t.layout(self.residual);
+            record_view(ctx, t, &layout, at);
+            scored.push(ScoredView {
+                target: k,
+                rows: t.rows,
+                cols: t.cols,
+                at: at.out,
+                layout,
+            });
         }
-        if let (Some(m_at), Some(r_at)) = (layout.residual_moments_at, layout.residual_at) {
-            if m_at != 0 {
-                moments(ctx, src, t.target_at, t.weight_at, 1, t.b0, m_at);
-            }
+        let out = ctx.output(0);
+        ctx.set_meta(
+            out,
+            stride * views.len() * 4,
+            SimilarityMeta {
+                stride,
+                views: scored,
+            },
+        );
+        Ok(())
+    }
+}
+
+/// Where one view of a batch frame starts, in floats: its image (in the input), its results
+/// (in the output) and its part of the gradient and histogram scratch.
+#[derive(Clone, Copy)]
+struct Offsets {
+    image: usize,
+    out: usize,
+    gradients: usize,
+    histograms: usize,
+}
+
+/// Launches one view's kernels: its image at `at.image`, its results at `at.out`.
+fn record_view(
+    ctx: &mut RecordCtx<'_, Drr>,
+    t: &TargetData,
+    layout: &OutputLayout,
+    at: Offsets,
+) {
+    let src = ctx.input(0);
+    let (data, out) = (ctx.scratch(0), ctx.output(0));
+    let n = t.rows * t.cols;
+    let g = layout.moment_groups;
+    let base = at.out;
+    let wg = vec![("WG", WG.to_string())];
+    let u = |v: usize| Arg::U32(v as u32);
+    let moments = |ctx: &mut RecordCtx<'_, Drr>,
+                   moving,
+                   moving_at: usize,
+                   target_at: usize,
+                   weight_at: usize,
+                   shift: u32,
+                   b0: f32,
+                   out_at: usize| {
+        ctx.launch(
+            &kernels::MOMENTS,
+            wg.clone(),
+            vec![
+                Arg::Read(moving),
+                Arg::Read(data),
+                u(target_at),
+                u(weight_at),
+                u(n),
+                Arg::U32(shift),
+                Arg::F32(b0),
+                Arg::ReadWrite(out),
+                u(base + out_at),
+                u(moving_at),
+            ],
+            [g * WG, 1, 1],
+            Some([WG, 1, 1]),
+        )
+    };
+    match t.metric {
+        Metric::Ncc => moments(ctx, src, at.image, t.target_at, t.weight_at, 1, t.b0, 0),
+        Metric::GradNcc => {
+            let (gx, gy) = (ctx.scratch(2), ctx.scratch(3));
             ctx.launch(
-                &kernels::RESIDUAL,
+                &kernels::SOBEL,
+                vec![],
+                vec![
+                    Arg::Read(src),
+                    u(t.rows),
+                    u(t.cols),
+                    Arg::Write(gx),
+                    Arg::Write(gy),
+                    u(at.image),
+                    u(at.gradients),
+                ],
+                [t.cols, t.rows, 1],
+                None,
+            );
+            moments(ctx, gx, at.gradients, t.gx_at, t.eroded_at, 0, 0.0, 0);
+            moments(ctx, gy, at.gradients, t.gy_at, t.eroded_at, 0, 0.0, 6 * g);
+        }
+        Metric::Mncc { patch_px, .. } => {
+            moments(ctx, src, at.image, t.target_at, t.weight_at, 1, t.b0, 0);
+            ctx.launch(
+                &kernels::PATCH_NCC,
                 wg.clone(),
                 vec![
                     Arg::Read(src),
                     Arg::Read(data),
-                    Arg::U32(t.target_at as u32),
-                    Arg::U32(t.weight_at as u32),
-                    Arg::U32(n as u32),
-                    Arg::F32(t.b0),
-                    Arg::U32(m_at as u32),
-                    Arg::U32(g as u32),
+                    u(t.target_at),
+                    u(t.weight_at),
+                    u(t.cols),
+                    u(patch_px),
+                    Arg::Read(ctx.scratch(1)),
+                    u(t.corners_at),
+                    u(t.patches),
+                    Arg::F32(metric::PATCH_EPSILON as f32),
+                    Arg::F32(t.eps_b),
+                    u(base),
+                    u(g),
                     Arg::ReadWrite(out),
-                    Arg::U32(r_at as u32),
+                    u(base + layout.patch_at),
+                    u(at.image),
                 ],
-                [n.div_ceil(WG) * WG, 1, 1],
+                [layout.patch_groups * WG, 1, 1],
                 Some([WG, 1, 1]),
             );
         }
-        ctx.set_meta(
-            out,
-            layout.len * 4,
-            SimilarityMeta {
-                target: k,
-                rows: t.rows,
-                cols: t.cols,
-                layout,
-            },
+        Metric::Mi { bins, .. } => {
+            ctx.launch(
+                &kernels::MASKED_RANGE,
+                wg.clone(),
+                vec![
+                    Arg::Read(src),
+                    Arg::Read(data),
+                    u(t.weight_at),
+                    u(n),
+                    Arg::ReadWrite(out),
+                    u(base),
+                    u(at.image),
+                ],
+                [g * WG, 1, 1],
+                Some([WG, 1, 1]),
+            );
+            let partials = ctx.scratch(4);
+            let groups = t.histogram_groups();
+            ctx.launch(
+                &kernels::JOINT_HISTOGRAM,
+                vec![("BINS", bins.to_string())],
+                vec![
+                    Arg::Read(src),
+                    Arg::Read(data),
+                    u(t.tbin_at),
+                    u(t.weight_at),
+                    u(n),
+                    u(histogram_chunk(n)),
+                    Arg::Read(out),
+                    u(base),
+                    u(g),
+                    Arg::Write(partials),
+                    u(at.image),
+                    u(at.histograms),
+                ],
+                [groups * bins, 1, 1],
+                Some([bins, 1, 1]),
+            );
+            let cells = bins * bins;
+            ctx.launch(
+                &kernels::HIST_REDUCE,
+                vec![],
+                vec![
+                    Arg::Read(partials),
+                    u(groups),
+                    u(cells),
+                    Arg::ReadWrite(out),
+                    u(base + layout.hist_at),
+                    u(at.histograms),
+                ],
+                [cells, 1, 1],
+                None,
+            );
+        }
+    }
+    if let (Some(m_at), Some(r_at)) = (layout.residual_moments_at, layout.residual_at) {
+        if m_at != 0 {
+            moments(ctx, src, at.image, t.target_at, t.weight_at, 1, t.b0, m_at);
+        }
+        ctx.launch(
+            &kernels::RESIDUAL,
+            wg.clone(),
+            vec![
+                Arg::Read(src),
+                Arg::Read(data),
+                u(t.target_at),
+                u(t.weight_at),
+                u(n),
+                Arg::F32(t.b0),
+                u(base + m_at),
+                u(g),
+                Arg::ReadWrite(out),
+                u(base + r_at),
+                u(at.image),
+            ],
+            [n.div_ceil(WG) * WG, 1, 1],
+            Some([WG, 1, 1]),
         );
-        Ok(())
     }
 }
 
@@ -761,16 +834,18 @@ impl Moments {
     }
 }
 
-/// The similarity a frame's output holds (`out`: its floats, as [`SimilarityMeta`] lays them).
-pub fn score(meta: &SimilarityMeta, out: &[f32]) -> Result<Score, String> {
-    let l = &meta.layout;
-    if out.len() < l.len {
+/// The similarity of one view of a frame (`out`: the frame's floats, as [`SimilarityMeta`]
+/// lays them).
+pub fn score(view: &ScoredView, out: &[f32]) -> Result<Score, String> {
+    let l = &view.layout;
+    let Some(out) = out.get(view.at..view.at + l.len) else {
         return Err(format!(
-            "the similarity output holds {} floats, its layout {}",
+            "the similarity output holds {} floats, its view's layout {} from {}",
             out.len(),
-            l.len
+            l.len,
+            view.at
         ));
-    }
+    };
     let g = l.moment_groups;
     let used = match (l.residual_moments_at, l.residual_at) {
         (_, Some(r)) => r,
@@ -851,13 +926,13 @@ pub fn score(meta: &SimilarityMeta, out: &[f32]) -> Result<Score, String> {
     })
 }
 
-/// The residual image a frame's output holds, when the node was asked for it.
-pub fn residual(meta: &SimilarityMeta, out: &[f32]) -> Option<crate::render::Image> {
-    let at = meta.layout.residual_at?;
-    let n = meta.rows * meta.cols;
+/// The residual image of one view of a frame, when the node was asked for it.
+pub fn residual(view: &ScoredView, out: &[f32]) -> Option<crate::render::Image> {
+    let at = view.at + view.layout.residual_at?;
+    let n = view.rows * view.cols;
     Some(crate::render::Image {
-        rows: meta.rows,
-        cols: meta.cols,
+        rows: view.rows,
+        cols: view.cols,
         kind: ImageKind::Other,
         window: None,
         data: out.get(at..at + n)?.to_vec(),

@@ -51,6 +51,15 @@ pub struct RegisterArgs {
     /// view i of the geometry (--num-angles / --gantry-angle-spacing) or of the scene file.
     #[arg(long = "target", value_name = "PATH", required = true)]
     pub targets: Vec<PathBuf>,
+    /// Mask of a target (any --target format, the target's size): pixels of 0 are ignored by
+    /// the metric (collimator edges, burnt-in text), others count with weight value / max (white:
+    /// 1). Give one per target, in --target's order.
+    #[arg(long = "target-mask", value_name = "PATH")]
+    pub target_masks: Vec<PathBuf>,
+    /// Ignore this many pixels along each edge of every target (a collimator's border); combines
+    /// with --target-mask.
+    #[arg(long, value_name = "PX", default_value_t = 0)]
+    pub mask_border: usize,
     /// How the targets' stored values become attenuation-bright: auto (DICOM: from its tags;
     /// others: as stored), as-stored, inverted (negated), linear-transmission (-ln(v / max)).
     #[arg(long, value_enum, default_value_t = IntensityArg::Auto)]
@@ -83,6 +92,11 @@ pub struct RegisterArgs {
     /// `@F` to run on a detector F times coarser.
     #[arg(long, default_value = "cmaes@2,nelder-mead", value_parser = parse_stages)]
     pub stages: StageList,
+    /// The volume pyramid: per stage of --stages, how many voxels along each axis are averaged
+    /// into one (the Downsample pre-filter) before that stage marches the volume, e.g. "2,1":
+    /// CMA-ES on the volume halved, Nelder-Mead on the full one [default: 1 for every stage].
+    #[arg(long, value_name = "F,F,...", value_parser = parse_pyramid)]
+    pub pyramid: Option<Pyramid>,
     /// Poses each stage may evaluate [default: CMA-ES 600, Nelder-Mead 400].
     #[arg(long, value_parser = parse_count)]
     pub max_evaluations: Option<usize>,
@@ -162,6 +176,27 @@ fn parse_stages(s: &str) -> Result<StageList, String> {
     Ok(StageList(stages))
 }
 
+/// A parsed `--pyramid` list: the volume factor of each stage.
+#[derive(Clone, Debug)]
+pub struct Pyramid(pub Vec<u32>);
+
+fn parse_pyramid(s: &str) -> Result<Pyramid, String> {
+    let max = drr::register::pyramid::MAX_VOLUME_FACTOR;
+    let factors = s
+        .split(',')
+        .map(str::trim)
+        .filter(|p| !p.is_empty())
+        .map(|p| match p.parse::<u32>() {
+            Ok(f) if (1..=max).contains(&f) => Ok(f),
+            _ => Err(format!("`{p}`: a volume factor is 1 to {max}")),
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    if factors.is_empty() {
+        return Err(format!("\"{s}\" names no factor"));
+    }
+    Ok(Pyramid(factors))
+}
+
 /// `drr view`: the volume and geometry flags of `render`, and where the page is served.
 #[derive(Args)]
 pub struct ViewArgs {
@@ -215,6 +250,10 @@ pub struct BenchArgs {
     /// Register: trials per case [default: 100; with --quick 5].
     #[arg(long, value_parser = parse_count)]
     pub trials: Option<usize>,
+    /// Register: the cases, comma-separated: phantom (thorax phantom), ct (the CT-like volume of
+    /// --ct-size at a 256² detector) [default: phantom,ct; with --quick: phantom].
+    #[arg(long, value_delimiter = ',', value_enum)]
+    pub register_cases: Vec<crate::bench::options::RegisterCase>,
     /// Views in the sweep, evenly over 360 degrees.
     #[arg(long, default_value_t = 36, value_parser = parse_count)]
     pub angles: usize,

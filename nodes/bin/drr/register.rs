@@ -12,14 +12,14 @@ use drr::engine::{Backend, Executor};
 use drr::geometry::Pose;
 use drr::register::image2d::{self, Intensity};
 use drr::register::{
-    CmaesOptions, DeviceScorer, Metric, NelderMeadOptions, Optimizer, ParamScale, Progress,
-    RegisterError, Registration, RegistrationResult, Stage, Target, mtre,
+    CmaesOptions, DeviceScorer, Metric, NelderMeadOptions, Optimizer, ParamScale, PoseRenderer,
+    PoseScorer, Progress, RegisterError, Registration, RegistrationResult, Stage, Target, mtre,
 };
 use drr::vocab::DrrNode;
 use drr::{DrrError, Renderer, Volume, output};
 
 use crate::args::{
-    IntensityArg, MetricArg, ProfilingArgs, RegisterArgs, RenderArgs, ScoreOn, StageList,
+    IntensityArg, MetricArg, ProfilingArgs, Pyramid, RegisterArgs, RenderArgs, ScoreOn, StageList,
 };
 use crate::job::{Job, job_graph, resolve};
 use crate::progress::Bar;
@@ -82,16 +82,108 @@ fn stages(args: &RegisterArgs) -> Vec<Stage> {
     }
     cmaes.seed = args.seed;
     let StageList(list) = &args.stages;
+    let levels = volume_levels(args);
     list.iter()
-        .map(|&(global, factor)| {
+        .enumerate()
+        .map(|(i, &(global, factor))| {
             let optimizer = if global {
                 Optimizer::Cmaes(cmaes)
             } else {
                 Optimizer::NelderMead(nm)
             };
-            Stage::new(optimizer).detector_factor(factor)
+            let level = match &args.pyramid {
+                Some(Pyramid(f)) => levels.iter().position(|l| *l == f[i]).unwrap_or(0),
+                None => 0,
+            };
+            Stage::new(optimizer).detector_factor(factor).level(level)
         })
         .collect()
+}
+
+/// The volume pyramid's distinct factors, in the order the stages first use them: renderer
+/// `k` (a stage's `level`) marches the volume downsampled `levels[k]` times.
+fn volume_levels(args: &RegisterArgs) -> Vec<u32> {
+    let mut levels = Vec::new();
+    for &f in args.pyramid.as_ref().map_or(&[1][..], |Pyramid(f)| f) {
+        if !levels.contains(&f) {
+            levels.push(f);
+        }
+    }
+    levels
+}
+
+fn check_pyramid(args: &RegisterArgs) -> Result<(), DrrError> {
+    if let Some(Pyramid(f)) = &args.pyramid {
+        let stages = args.stages.0.len();
+        if f.len() != stages {
+            return Err(usage(format!(
+                "--pyramid: {} factor(s) for {stages} stage(s) of --stages; give one per stage",
+                f.len()
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// Each target's weights: its --target-mask (value / max, 0 ignored) times the --mask-border
+/// frame; None where neither is given.
+fn masks(args: &RegisterArgs, targets: &[drr::Image]) -> Result<Vec<Option<Vec<f32>>>, DrrError> {
+    let m = args.target_masks.len();
+    if m != 0 && m != targets.len() {
+        return Err(usage(format!(
+            "--target-mask: {m} mask(s) for {} target(s); give one per target, in --target's order",
+            targets.len()
+        )));
+    }
+    let mut out = Vec::with_capacity(targets.len());
+    for (i, t) in targets.iter().enumerate() {
+        let mut w: Option<Vec<f32>> = None;
+        if let Some(path) = args.target_masks.get(i) {
+            let mask = image2d::read(path, Intensity::AsStored)
+                .map_err(|e| usage(format!("--target-mask: {e}")))?
+                .image;
+            if (mask.rows, mask.cols) != (t.rows, t.cols) {
+                return Err(usage(format!(
+                    "--target-mask {}: {}x{} pixels, its target {} is {}x{}",
+                    path.display(),
+                    mask.rows,
+                    mask.cols,
+                    args.targets[i].display(),
+                    t.rows,
+                    t.cols
+                )));
+            }
+            let max = mask.data.iter().copied().fold(0f32, f32::max);
+            if mask.data.iter().any(|v| !v.is_finite()) || max <= 0.0 {
+                return Err(usage(format!(
+                    "--target-mask {}: needs finite values and some above 0 (pixels of 0 are \
+                     ignored, so it would ignore every pixel)",
+                    path.display()
+                )));
+            }
+            w = Some(mask.data.iter().map(|v| (v / max).clamp(0.0, 1.0)).collect());
+        }
+        let b = args.mask_border;
+        if b > 0 {
+            if 2 * b >= t.rows.min(t.cols) {
+                return Err(usage(format!(
+                    "--mask-border {b}: leaves no pixel of the {}x{} target {}",
+                    t.rows,
+                    t.cols,
+                    args.targets[i].display()
+                )));
+            }
+            let weights = w.get_or_insert_with(|| vec![1.0; t.rows * t.cols]);
+            for (k, v) in weights.iter_mut().enumerate() {
+                let (r, c) = (k / t.cols, k % t.cols);
+                if r < b || c < b || r >= t.rows - b || c >= t.cols - b {
+                    *v = 0.0;
+                }
+            }
+        }
+        out.push(w);
+    }
+    Ok(out)
 }
 
 /// The volume, views and physics as `render` resolves them from the same flags.
@@ -181,6 +273,7 @@ fn check_outputs(args: &RegisterArgs) -> Result<(), DrrError> {
 
 pub fn register(args: &RegisterArgs) -> Result<(), Failure> {
     check_outputs(args)?;
+    check_pyramid(args)?;
     let (job, render) = resolve_job(args)?;
     let mut read = Vec::with_capacity(args.targets.len());
     for path in &args.targets {
@@ -188,10 +281,19 @@ pub fn register(args: &RegisterArgs) -> Result<(), Failure> {
             .map_err(|e| usage(format!("--target: {e}")))?;
         read.push(image);
     }
-    let targets: Vec<Target> = read
-        .iter()
+    let images: Vec<drr::Image> = read.iter().map(|r| r.image.clone()).collect();
+    let weights = masks(args, &images)?;
+    let targets: Vec<Target> = images
+        .into_iter()
         .zip(job.projections())
-        .map(|(r, p)| Target::new(r.image.clone(), p))
+        .zip(weights)
+        .map(|((image, p), w)| {
+            let t = Target::new(image, p);
+            match w {
+                Some(w) => t.with_mask(w),
+                None => t,
+            }
+        })
         .collect();
     let registration = Registration::new(targets, metric_of(args.metric))
         .map_err(|e| failure(e, &args.targets))?
@@ -239,7 +341,7 @@ fn run_with<B: Backend>(
     for note in notes {
         eprintln!("note: {note}");
     }
-    let graph = graph?;
+    drop(graph?);
     let bar = Bar::new();
     let (part, volume_desc) = job.load(None, &bar)?;
     let volume = Arc::new(part.volume);
@@ -264,6 +366,9 @@ fn run_with<B: Backend>(
         devices: chosen.as_deref(),
         ..drr::Setup::default()
     };
+    let levels = volume_levels(args);
+    // Level k's graph: the job's, its volume downsampled levels[k] times.
+    let level_graph = |k: usize, g: drr::DrrGraph| drr::register::downsampled(g, levels[k]);
     // The render graph alone (for the host scorer and the overlay's final DRRs): the graph
     // again (it is not Clone), refused where it is a registration graph already.
     let render_graph = || -> Result<drr::DrrGraph, DrrError> {
@@ -284,18 +389,37 @@ fn run_with<B: Backend>(
     let fail = |e| failure(e, &args.targets);
     let result = match args.score_on {
         ScoreOn::Device => {
-            let mut scorer =
-                DeviceScorer::with(exec, graph, volume.clone(), &registration, setup())
-                    .map_err(fail)?;
+            // A frame holds an optimizer step's candidates x views (one launch per brick).
+            let batched = || drr::Setup {
+                max_batch: registration.batch_views(),
+                ..setup()
+            };
+            let mut scorers = Vec::with_capacity(levels.len());
+            for k in 0..levels.len() {
+                let graph = level_graph(k, job_graph(render, job, &mut Vec::new())?)?;
+                scorers.push(
+                    DeviceScorer::with(exec, graph, volume.clone(), &registration, batched())
+                        .map_err(fail)?,
+                );
+            }
+            let mut list: Vec<&mut dyn PoseScorer> =
+                scorers.iter_mut().map(|s| s as &mut dyn PoseScorer).collect();
             registration
-                .run_on_device_observed(&mut [&mut scorer], &mut observe)
+                .run_on_device_observed(&mut list, &mut observe)
                 .map_err(fail)?
         }
         ScoreOn::Host => {
-            let mut renderer =
-                Renderer::with(exec, Arc::new(render_graph()?), volume.clone(), setup())?;
+            let mut renderers = Vec::with_capacity(levels.len());
+            for k in 0..levels.len() {
+                let graph = level_graph(k, render_graph()?)?;
+                renderers.push(Renderer::with(exec, Arc::new(graph), volume.clone(), setup())?);
+            }
+            let mut list: Vec<&mut dyn PoseRenderer> = renderers
+                .iter_mut()
+                .map(|r| r as &mut dyn PoseRenderer)
+                .collect();
             registration
-                .run_observed(&mut [&mut renderer], &mut observe)
+                .run_observed(&mut list, &mut observe)
                 .map_err(fail)?
         }
     };

@@ -126,6 +126,13 @@ fn options(args: &BenchArgs) -> BenchOptions {
         } else {
             0
         },
+        register_cases: if !args.register_cases.is_empty() {
+            args.register_cases.clone()
+        } else if args.quick {
+            vec![options::RegisterCase::Phantom]
+        } else {
+            default.register_cases.clone()
+        },
         layout: Layout {
             downsample: args.downsample,
             bricks_per_device: args.bricks_per_device as u32,

@@ -53,6 +53,17 @@ pub struct BenchOptions {
     pub layout: Layout,
     /// Registration trials per case (0: the section is not run).
     pub register_trials: usize,
+    /// Its cases.
+    pub register_cases: Vec<RegisterCase>,
+}
+
+/// A case of the registration trials (`--register-cases`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum RegisterCase {
+    /// The thorax phantom (128x128x96 at a 128² detector; --quick: 64x64x48 at 64²).
+    Phantom,
+    /// The CT-like volume of --ct-size at a 256² detector (--quick: 128x128x34 at 64²).
+    Ct,
 }
 
 impl Default for BenchOptions {
@@ -80,6 +91,7 @@ impl Default for BenchOptions {
             trace_dir: None,
             layout: Layout::default(),
             register_trials: 0,
+            register_cases: vec![RegisterCase::Phantom, RegisterCase::Ct],
         }
     }
 }

@@ -5,18 +5,26 @@
 //! so the optimizer never sees its own image; then registers from the true pose plus an offset
 //! uniform within +-deg per rotation and +-mm per translation. Success is the issue's: projected
 //! mTRE < 1 mm for one view (DiffPose's), 3D mTRE < 1 mm for two.
+//!
+//! Cases (`--register-cases`): `phantom`, the thorax phantom (128x128x96 at a 128² detector;
+//! `--quick`: 64x64x48 at 64²), and `ct`, the CT-like volume of `--ct-size` (512x512x133 at
+//! 256², the GPU case; `--quick`: 128x128x34 at 64²). Each case also measures what a
+//! candidate costs when a CMA-ES population (x views) is one batch frame against one frame a
+//! candidate.
 
 use std::sync::Arc;
 
 use drr::engine::{Backend, DeviceInfo, Executor};
 use drr::geometry::{ConeBeam, Pose, Projection};
-use drr::register::{DeviceScorer, Metric, ParamScale, Registration, Target, mtre};
+use drr::register::{
+    DeviceScorer, Metric, ParamScale, PoseScorer, PoseView, Registration, Target, mtre,
+};
 use drr::render::{DrrError, Renderer, Setup};
 use drr::{Volume, phantom};
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
 
-use super::options::BenchOptions;
+use super::options::{BenchOptions, RegisterCase};
 use super::report::Stats;
 
 /// Photons per detector pixel in the open beam (a low-dose radiograph at these pixels).
@@ -50,6 +58,12 @@ pub struct RegisterRow {
     pub setup_s: Stats,
     pub evaluations: Stats,
     pub ms_per_evaluation: f64,
+    /// Views a frame held (a CMA-ES population times the views).
+    pub batch_views: usize,
+    /// One population's render and score per candidate (all its views): as one batch frame,
+    /// and one frame a view (median of a few repeats), ms.
+    pub candidate_ms_batched: f64,
+    pub candidate_ms_one_a_frame: f64,
 }
 
 fn graph(model: &str, post: &str) -> Result<drr::DrrGraph, DrrError> {
@@ -120,22 +134,28 @@ pub fn register<B: Backend>(
     trials: usize,
     out: &mut dyn FnMut(&str),
 ) -> Result<Vec<RegisterRow>, DrrError> {
-    let (dims, detector) = if opts.quick {
-        ([64, 64, 48], [64, 64])
-    } else {
-        ([128, 128, 96], [128, 128])
-    };
-    let volumes: Vec<(String, Volume)> = if opts.quick {
-        vec![(format!("thorax {dims:?}"), phantom::thorax(dims))]
-    } else {
-        vec![
-            (format!("thorax {dims:?}"), phantom::thorax(dims)),
-            (
-                format!("body in a clinical field {dims:?}"),
-                phantom::body(dims),
-            ),
-        ]
-    };
+    let mut volumes: Vec<(String, Volume, [usize; 2])> = Vec::new();
+    for case in &opts.register_cases {
+        match case {
+            RegisterCase::Phantom => {
+                let (dims, detector) = if opts.quick {
+                    ([64, 64, 48], [64, 64])
+                } else {
+                    ([128, 128, 96], [128, 128])
+                };
+                volumes.push((format!("thorax {dims:?}"), phantom::thorax(dims), detector));
+            }
+            RegisterCase::Ct => {
+                let detector = if opts.quick { [64, 64] } else { [256, 256] };
+                let d = opts.ct_size;
+                volumes.push((
+                    format!("CT-like {}x{}x{}", d[0], d[1], d[2]),
+                    super::registration::ct_like(d),
+                    detector,
+                ));
+            }
+        }
+    }
     let ranges: &[(f64, f64)] = if opts.quick {
         &[(10.0, 20.0)]
     } else {
@@ -150,7 +170,7 @@ pub fn register<B: Backend>(
         metric.name()
     ));
     out(&format!(
-        "  {:<34} {:>5} {:>9} {:>8} {:>10} {:>10} {:>8} {:>8} {:>7} {:>7}",
+        "  {:<30} {:>5} {:>9} {:>8} {:>10} {:>10} {:>8} {:>8} {:>7} {:>7} {:>15}",
         "volume, detector",
         "views",
         "offset",
@@ -160,15 +180,17 @@ pub fn register<B: Backend>(
         "median s",
         "p95 s",
         "evals",
-        "ms/eval"
+        "ms/eval",
+        "ms/cand b/1"
     ));
-    let setup = || Setup {
-        max_detector: detector,
-        devices: Some(devices),
-        ..Setup::default()
-    };
     let mut rows = Vec::new();
-    for (name, volume) in volumes {
+    for (name, volume, detector) in volumes {
+        let setup = |max_batch: usize| Setup {
+            max_detector: detector,
+            devices: Some(devices),
+            max_batch,
+            ..Setup::default()
+        };
         let volume = Arc::new(volume);
         let points = mtre::body_points(&volume, 1000, -300.0, 7);
         let scale = ParamScale::for_points(&points, volume.centre_mm());
@@ -177,13 +199,14 @@ pub fn register<B: Backend>(
             exec,
             Arc::new(graph("Exact", &blur)?),
             volume.clone(),
-            setup(),
+            setup(1),
         )?;
         for n_views in [1, 2] {
             let views: Vec<Projection> = [AP, LATERAL][..n_views]
                 .iter()
                 .map(|&g| view(g, detector))
                 .collect();
+            let mut cost = None;
             for &(deg, mm) in ranges {
                 let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1000 + n_views as u64);
                 let (mut m2, mut m3, mut secs, mut setups, mut evals) =
@@ -203,10 +226,21 @@ pub fn register<B: Backend>(
                         graph("Trilinear", "")?,
                         volume.clone(),
                         &reg,
-                        setup(),
+                        setup(reg.batch_views()),
                     )
                     .map_err(DrrError::from)?;
                     setups.push(clock.elapsed().as_secs_f64());
+                    if cost.is_none() {
+                        let mut single = DeviceScorer::with(
+                            exec,
+                            graph("Trilinear", "")?,
+                            volume.clone(),
+                            &reg,
+                            setup(1),
+                        )
+                        .map_err(DrrError::from)?;
+                        cost = Some(candidate_cost(&reg, &start, &mut scorer, &mut single)?);
+                    }
                     let res = match reg.run_on_device(&mut [&mut scorer]) {
                         Ok(r) => r,
                         // A start that left the view counts as a failure.
@@ -240,6 +274,7 @@ pub fn register<B: Backend>(
                     .copied()
                     .unwrap_or(f64::NAN);
                 let total_evals: f64 = evals.iter().sum();
+                let (batch_views, batched_ms, single_ms) = cost.unwrap_or((0, f64::NAN, f64::NAN));
                 let row = RegisterRow {
                     volume: name.clone(),
                     detector,
@@ -257,9 +292,12 @@ pub fn register<B: Backend>(
                     setup_s: Stats::of(&setups),
                     evaluations: Stats::of(&evals),
                     ms_per_evaluation: 1e3 * secs.iter().sum::<f64>() / total_evals.max(1.0),
+                    batch_views,
+                    candidate_ms_batched: batched_ms,
+                    candidate_ms_one_a_frame: single_ms,
                 };
                 out(&format!(
-                    "  {:<34} {:>5} {:>9} {:>7.0}% {:>10.3} {:>10.3} {:>8.2} {:>8.2} {:>7.0} {:>7.2}",
+                    "  {:<30} {:>5} {:>9} {:>7.0}% {:>10.3} {:>10.3} {:>8.2} {:>8.2} {:>7.0} {:>7.2} {:>15}",
                     format!("{name}, {}x{}", detector[0], detector[1]),
                     n_views,
                     format!("{deg:.0}°/{mm:.0}mm"),
@@ -270,10 +308,53 @@ pub fn register<B: Backend>(
                     row.seconds_p95,
                     row.evaluations.median,
                     row.ms_per_evaluation,
+                    format!("{batched_ms:.3}/{single_ms:.3}"),
                 ));
                 rows.push(row);
             }
         }
     }
     Ok(rows)
+}
+
+/// Repeats of the population timing (the median is kept).
+const COST_REPEATS: usize = 5;
+
+/// One CMA-ES population (x every target's view) around `start`, rendered and scored as one
+/// batch frame by `batched` and one view a frame by `single`: (views a frame, ms per candidate
+/// batched, ms per candidate one a frame), medians of a few repeats after a warm-up.
+fn candidate_cost(
+    reg: &Registration,
+    start: &Pose,
+    batched: &mut dyn PoseScorer,
+    single: &mut dyn PoseScorer,
+) -> Result<(usize, f64, f64), DrrError> {
+    let views = reg.targets().len();
+    let candidates = reg.batch_views() / views.max(1);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(77);
+    let requests: Vec<PoseView> = (0..candidates)
+        .flat_map(|_| {
+            let pose = uniform_pose(&mut rng, 3.0, 5.0, start);
+            reg.targets()
+                .iter()
+                .map(move |t| PoseView {
+                    projection: t.projection,
+                    pose,
+                })
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    let mut time = |scorer: &mut dyn PoseScorer| -> Result<f64, DrrError> {
+        scorer.score_batch(&requests)?;
+        let mut t = Vec::with_capacity(COST_REPEATS);
+        for _ in 0..COST_REPEATS {
+            let clock = std::time::Instant::now();
+            scorer.score_batch(&requests)?;
+            t.push(clock.elapsed().as_secs_f64() * 1e3 / candidates as f64);
+        }
+        Ok(Stats::of(&t).median)
+    };
+    let b = time(batched)?;
+    let s = time(single)?;
+    Ok((requests.len(), b, s))
 }
