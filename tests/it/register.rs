@@ -132,6 +132,7 @@ fn bad_registration_input_exits_2_naming_the_flag() {
     targets(dir.path());
     pfm(&dir.path().join("flat.pfm"), 1.5, false);
     pfm(&dir.path().join("nan.pfm"), 1.5, true);
+    write_pfm(&dir.path().join("small.pfm"), 8, &[1.0; 64]);
     let two = ["--target", "t0000.pfm", "--target", "t0001.pfm"];
     let cases: Vec<(&str, Vec<&str>, &str)> = vec![
         (
@@ -216,6 +217,49 @@ fn bad_registration_input_exits_2_naming_the_flag() {
             vec!["--target", "t0000.pfm", "--overlay", "o.tif"],
             "--overlay o.tif: the overlay is a PNG",
         ),
+        (
+            "a pyramid of another length than the stages",
+            vec!["--target", "t0000.pfm", "--pyramid", "2"],
+            "--pyramid: 1 factor(s) for 2 stage(s) of --stages",
+        ),
+        (
+            "a pyramid factor out of range",
+            vec!["--target", "t0000.pfm", "--pyramid", "2,0"],
+            "`0`: a volume factor is 1 to 16",
+        ),
+        (
+            "one mask for two targets",
+            [&two[..], &VIEWS[..], &["--target-mask", "flat.pfm"]].concat(),
+            "--target-mask: 1 mask(s) for 2 target(s)",
+        ),
+        (
+            "a mask of another size than its target",
+            vec![
+                "--target",
+                "t0000.pfm",
+                "--phantom",
+                "64 64 48",
+                "--dim",
+                "64 64",
+                "--target-mask",
+                "small.pfm",
+            ],
+            "--target-mask small.pfm: 8x8 pixels, its target t0000.pfm is 64x64",
+        ),
+        (
+            "a border that leaves nothing",
+            vec![
+                "--target",
+                "t0000.pfm",
+                "--phantom",
+                "64 64 48",
+                "--dim",
+                "64 64",
+                "--mask-border",
+                "32",
+            ],
+            "--mask-border 32: leaves no pixel of the 64x64 target t0000.pfm",
+        ),
     ];
     for (what, extra, message) in cases {
         let mut args = vec!["register"];
@@ -226,4 +270,122 @@ fn bad_registration_input_exits_2_naming_the_flag() {
         assert!(stderr.contains(message), "{what}: {stderr}");
         assert!(!stderr.contains("panicked"), "{what}: {stderr}");
     }
+}
+
+/// Writes a `side` x `side` PFM of `values` (in the file's order).
+fn write_pfm(path: &Path, side: usize, values: &[f32]) {
+    let mut bytes = format!("Pf\n{side} {side}\n-1.0\n").into_bytes();
+    for v in values {
+        bytes.extend_from_slice(&v.to_le_bytes());
+    }
+    std::fs::write(path, bytes).unwrap();
+}
+
+/// A 64 x 64 PFM's values (after its 3-line header).
+fn read_pfm(path: &Path) -> Vec<f32> {
+    let bytes = std::fs::read(path).unwrap();
+    let header = b"Pf\n64 64\n-1.0\n".len();
+    bytes[header..]
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
+}
+
+/// Whether the file's pixel `i` lies in the "burnt-in text" box or the 3-pixel border.
+fn in_box(i: usize) -> bool {
+    let (r, c) = (i / 64, i % 64);
+    (5..15).contains(&r) && (8..40).contains(&c)
+}
+fn on_border(i: usize) -> bool {
+    let (r, c) = (i / 64, i % 64);
+    r < 3 || c < 3 || r >= 61 || c >= 61
+}
+
+/// The pose a short, deterministic search ends at (a spent budget exits 3 with the result).
+fn short_search(dir: &Path, target: &str, extra: &[&str]) -> Vec<f64> {
+    let mut args = vec!["register", "--target", target];
+    args.extend_from_slice(&VIEWS[..8]);
+    args.extend_from_slice(&[
+        "--stages",
+        "nelder-mead@2",
+        "--max-evaluations",
+        "40",
+        "-o",
+        "short.json",
+    ]);
+    args.extend_from_slice(extra);
+    let out = drr(dir, &args);
+    let code = out.status.code();
+    assert!(
+        code == Some(0) || code == Some(3),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_value(json(&dir.join("short.json"))["pose"].clone()).unwrap()
+}
+
+#[test]
+fn masked_pixels_change_no_metric_and_the_border_is_ignored() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    targets(d);
+    // The AP target with burnt-in text (a bright box) and a hot border, and a mask of the box.
+    let clean = read_pfm(&d.join("t0000.pfm"));
+    let max = clean.iter().copied().fold(0f32, f32::max);
+    let marked: Vec<f32> = (0..64 * 64)
+        .map(|i| {
+            if in_box(i) || on_border(i) {
+                3.0 * max
+            } else {
+                clean[i]
+            }
+        })
+        .collect();
+    write_pfm(&d.join("marked.pfm"), 64, &marked);
+    let mask: Vec<f32> = (0..64 * 64).map(|i| if in_box(i) { 0.0 } else { 1.0 }).collect();
+    write_pfm(&d.join("mask.pfm"), 64, &mask);
+    for metric in ["ncc", "gradncc", "mncc", "mi", "nmi"] {
+        let with = |target| {
+            short_search(
+                d,
+                target,
+                &[
+                    "--metric",
+                    metric,
+                    "--target-mask",
+                    "mask.pfm",
+                    "--mask-border",
+                    "3",
+                ],
+            )
+        };
+        // The masked pixels take no part: the search is the same step for step.
+        assert_eq!(with("t0000.pfm"), with("marked.pfm"), "{metric}");
+    }
+    // Without the mask the marks move the search (the comparison above could fail).
+    let plain = short_search(d, "t0000.pfm", &["--metric", "ncc"]);
+    let marked = short_search(d, "marked.pfm", &["--metric", "ncc"]);
+    assert_ne!(plain, marked);
+}
+
+#[test]
+fn a_volume_pyramid_registers_two_views() {
+    let dir = tempfile::tempdir().unwrap();
+    targets(dir.path());
+    let out = register(
+        dir.path(),
+        &["--pyramid", "2,1", "--true-pose", TRUTH, "-o", "r.json"],
+    );
+    assert_success(&out);
+    let r = json(&dir.path().join("r.json"));
+    let levels: Vec<u64> = r["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["level"].as_u64().unwrap())
+        .collect();
+    // CMA-ES on the volume halved (renderer 1), Nelder-Mead on the full one (renderer 0).
+    assert_eq!(levels, vec![1, 0]);
+    let mtre_3d = r["mtre"]["mtre_3d_mm"].as_f64().unwrap();
+    assert!(mtre_3d < 1.0, "{mtre_3d}");
 }

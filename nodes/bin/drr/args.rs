@@ -64,19 +64,10 @@ pub struct RegisterArgs {
     /// others: as stored), as-stored, inverted (negated), linear-transmission (-ln(v / max)).
     #[arg(long, value_enum, default_value_t = IntensityArg::Auto)]
     pub intensity: IntensityArg,
-    /// A scene file (RON): the volume, physics, initial pose and one view per target.
-    #[arg(long, value_name = "FILE", conflicts_with_all = ["geometry", "input", "phantom"])]
-    pub scene: Option<PathBuf>,
-    /// Input volume (as for render). Default: the built-in thorax phantom.
-    #[arg(short = 'I', long, value_name = "PATH", conflicts_with = "phantom")]
-    pub input: Option<PathBuf>,
-    /// Built-in phantom grid "X Y Z" in voxels [default: 256 256 160].
-    #[arg(long, value_name = "\"X Y Z\"", value_parser = parse_dims3, allow_hyphen_values = true)]
-    pub phantom: Option<[usize; 3]>,
+    /// The volume, geometry and physics, as for render (a scene file gives one view per
+    /// target and the initial pose).
     #[command(flatten)]
-    pub geometry: GeometryArgs,
-    #[command(flatten)]
-    pub physics: PhysicsArgs,
+    pub volume: VolumeArgs,
     /// Pose to start from "RX RY RZ TX TY TZ" (as --pose) [default: the scene's, else 0].
     #[arg(long, value_name = "\"RX RY RZ TX TY TZ\"", value_parser = parse_f6, allow_hyphen_values = true)]
     pub init_pose: Option<[f64; 6]>,
@@ -202,19 +193,10 @@ fn parse_pyramid(s: &str) -> Result<Pyramid, String> {
 pub struct ViewArgs {
     /// Pipeline graph (RON). Default: the built-in sort-last pipeline (graphs/default.ron).
     pub graph: Option<PathBuf>,
-    /// A scene file (RON) to start from: its volume, physics, pose and first (cone-beam) view.
-    #[arg(long, value_name = "FILE", conflicts_with_all = ["geometry", "input", "phantom"])]
-    pub scene: Option<PathBuf>,
-    /// Input volume (as for render). Default: the built-in thorax phantom.
-    #[arg(short = 'I', long, value_name = "PATH", conflicts_with = "phantom")]
-    pub input: Option<PathBuf>,
-    /// Built-in phantom grid "X Y Z" in voxels [default: 256 256 160].
-    #[arg(long, value_name = "\"X Y Z\"", value_parser = parse_dims3, allow_hyphen_values = true)]
-    pub phantom: Option<[usize; 3]>,
+    /// The volume, geometry and physics, as for render (the viewer starts from a scene file's
+    /// first cone-beam view).
     #[command(flatten)]
-    pub geometry: GeometryArgs,
-    #[command(flatten)]
-    pub physics: PhysicsArgs,
+    pub volume: VolumeArgs,
     /// Devices to start on (as for render); the page changes them.
     #[arg(long, value_parser = parse_devices)]
     pub devices: Option<Devices>,
@@ -369,20 +351,8 @@ pub struct RenderArgs {
     /// (drr0000.png), except .npy, which stacks them in one file.
     #[arg(short, long, default_value = "drr.png")]
     pub output: PathBuf,
-    /// A scene file (RON) giving the volume, physics, pose and views.
-    #[arg(long, value_name = "FILE", conflicts_with_all = ["geometry", "input", "phantom"])]
-    pub scene: Option<PathBuf>,
-    /// Input volume: NIfTI (.nii, .nii.gz), a DICOM series directory, MetaImage (.mha, .mhd) or
-    /// NRRD (.nrrd, .nhdr). Default: the built-in thorax phantom.
-    #[arg(short = 'I', long, value_name = "PATH", conflicts_with = "phantom")]
-    pub input: Option<PathBuf>,
-    /// Built-in phantom grid "X Y Z" in voxels [default: 256 256 160].
-    #[arg(long, value_name = "\"X Y Z\"", value_parser = parse_dims3, allow_hyphen_values = true)]
-    pub phantom: Option<[usize; 3]>,
     #[command(flatten)]
-    pub geometry: GeometryArgs,
-    #[command(flatten)]
-    pub physics: PhysicsArgs,
+    pub volume: VolumeArgs,
     #[command(flatten)]
     pub xray: crate::physics::XrayArgs,
     /// Write each view's geometry (source, detector, 3x4 matrix) as JSON beside the image.
@@ -404,6 +374,53 @@ pub struct RenderArgs {
     pub profiling: ProfilingArgs,
     #[command(flatten)]
     pub image: ImageArgs,
+}
+
+/// The volume and its views, shared by render, register and view: a scene file, or a volume
+/// file (or the phantom) with the geometry and physics flags.
+#[derive(Args, Clone)]
+pub struct VolumeArgs {
+    /// A scene file (RON) giving the volume, physics, pose and views.
+    #[arg(long, value_name = "FILE", conflicts_with_all = ["geometry", "input", "phantom"])]
+    pub scene: Option<PathBuf>,
+    /// Input volume: NIfTI (.nii, .nii.gz), a DICOM series directory, MetaImage (.mha, .mhd) or
+    /// NRRD (.nrrd, .nhdr). Default: the built-in thorax phantom.
+    #[arg(short = 'I', long, value_name = "PATH", conflicts_with = "phantom")]
+    pub input: Option<PathBuf>,
+    /// Built-in phantom grid "X Y Z" in voxels [default: 256 256 160].
+    #[arg(long, value_name = "\"X Y Z\"", value_parser = parse_dims3, allow_hyphen_values = true)]
+    pub phantom: Option<[usize; 3]>,
+    #[command(flatten)]
+    pub geometry: GeometryArgs,
+    #[command(flatten)]
+    pub physics: PhysicsArgs,
+}
+
+impl RenderArgs {
+    /// `render`'s arguments for `graph` and `volume` with every other flag at its default: how
+    /// register and view resolve their job and graph as render would.
+    pub fn of(graph: Option<PathBuf>, volume: VolumeArgs) -> RenderArgs {
+        RenderArgs {
+            graph,
+            output: PathBuf::from("drr.png"),
+            volume,
+            xray: Default::default(),
+            geometry_sidecar: false,
+            devices: None,
+            #[cfg(feature = "mpi")]
+            mpi: MpiArgs {
+                mpi_timeout: 60.0,
+                compositing: CompositingArg::Auto,
+            },
+            plan: false,
+            profiling: ProfilingArgs {
+                trace: None,
+                profile: false,
+                verbose: false,
+            },
+            image: ImageArgs::default(),
+        }
+    }
 }
 
 /// Geometry, with plastimatch `drr`'s option names and meanings (see README: Geometry).

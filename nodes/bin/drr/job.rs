@@ -253,11 +253,12 @@ pub fn subwindow(p: &Projection, [r1, r2, c1, c2]: [usize; 4]) -> Projection {
 
 pub fn resolve(args: &RenderArgs) -> Result<Job, DrrError> {
     let scene = args
+        .volume
         .scene
         .as_deref()
         .map(drr::scene::SceneFile::load)
         .transpose()?;
-    let p = &args.physics;
+    let p = &args.volume.physics;
     // Physics: flags win over the scene file.
     let mu_water = p.mu_water.unwrap_or(drr::scene::MU_WATER_PER_MM);
     let hu = match p.hu_conversion {
@@ -286,13 +287,13 @@ pub fn resolve(args: &RenderArgs) -> Result<Job, DrrError> {
         exponential: p.exponential || scene.as_ref().is_some_and(|s| s.exponential),
     };
 
-    let source = match (&scene, &args.input) {
+    let source = match (&scene, &args.volume.input) {
         (Some(s), _) => match &s.volume {
             drr::scene::VolumeSource::Phantom { dims } => VolumeSource::Phantom(*dims),
             drr::scene::VolumeSource::File(path) => VolumeSource::File(path.clone()),
         },
         (None, Some(path)) => VolumeSource::File(path.clone()),
-        (None, None) => VolumeSource::Phantom(args.phantom.unwrap_or([256, 256, 160])),
+        (None, None) => VolumeSource::Phantom(args.volume.phantom.unwrap_or([256, 256, 160])),
     };
     let air = hu
         .unwrap_or(drr::scene::HuConversion::Linear {
@@ -326,7 +327,7 @@ pub fn resolve(args: &RenderArgs) -> Result<Job, DrrError> {
             (views, s.pose.unwrap_or_default(), false)
         }
         None => {
-            let g = &args.geometry;
+            let g = &args.volume.geometry;
             let base = cone_beam(g)?;
             let n = if g.nrm.is_some() {
                 1
@@ -385,8 +386,8 @@ pub fn resolve(args: &RenderArgs) -> Result<Job, DrrError> {
 
 /// Flags that are ignored or contradict each other, worded for the user.
 fn flag_warnings(args: &RenderArgs) -> Vec<String> {
-    let g = &args.geometry;
-    let p = &args.physics;
+    let g = &args.volume.geometry;
+    let p = &args.volume.physics;
     let im = &args.image;
     let mut w = Vec::new();
     if let (Some(Algorithm::Exact), Some(step)) = (p.algorithm, p.step) {
@@ -512,7 +513,7 @@ pub fn default_model(
     job: &Job,
     devices: &[DeviceInfo],
 ) -> (drr::scene::RenderOptions, Option<String>) {
-    let p = &args.physics;
+    let p = &args.volume.physics;
     let mut options = job.options.clone();
     if args.graph.is_some() || p.algorithm.is_some() || p.step.is_some() {
         return (options, None);

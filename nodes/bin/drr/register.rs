@@ -19,7 +19,7 @@ use drr::vocab::DrrNode;
 use drr::{DrrError, Renderer, Volume, output};
 
 use crate::args::{
-    IntensityArg, MetricArg, ProfilingArgs, Pyramid, RegisterArgs, RenderArgs, ScoreOn, StageList,
+    IntensityArg, MetricArg, Pyramid, RegisterArgs, RenderArgs, ScoreOn, StageList,
 };
 use crate::job::{Job, job_graph, resolve};
 use crate::progress::Bar;
@@ -100,15 +100,12 @@ fn stages(args: &RegisterArgs) -> Vec<Stage> {
         .collect()
 }
 
-/// The volume pyramid's distinct factors, in the order the stages first use them: renderer
-/// `k` (a stage's `level`) marches the volume downsampled `levels[k]` times.
+/// The volume pyramid's distinct factors, finest first: renderer `k` (a stage's `level`)
+/// marches the volume downsampled `levels[k]` times (level 0: the finest the stages use).
 fn volume_levels(args: &RegisterArgs) -> Vec<u32> {
-    let mut levels = Vec::new();
-    for &f in args.pyramid.as_ref().map_or(&[1][..], |Pyramid(f)| f) {
-        if !levels.contains(&f) {
-            levels.push(f);
-        }
-    }
+    let mut levels = args.pyramid.as_ref().map_or(vec![1], |Pyramid(f)| f.clone());
+    levels.sort_unstable();
+    levels.dedup();
     levels
 }
 
@@ -188,35 +185,12 @@ fn masks(args: &RegisterArgs, targets: &[drr::Image]) -> Result<Vec<Option<Vec<f
 
 /// The volume, views and physics as `render` resolves them from the same flags.
 fn resolve_job(args: &RegisterArgs) -> Result<(Job, RenderArgs), DrrError> {
-    if args.geometry.pose.is_some() {
+    if args.volume.geometry.pose.is_some() {
         return Err(usage(
             "--pose: drr register starts from --init-pose (and finds the pose)",
         ));
     }
-    let render = RenderArgs {
-        graph: args.graph.clone(),
-        output: PathBuf::from("drr.png"),
-        scene: args.scene.clone(),
-        input: args.input.clone(),
-        phantom: args.phantom,
-        geometry: args.geometry.clone(),
-        physics: args.physics.clone(),
-        image: Default::default(),
-        xray: Default::default(),
-        geometry_sidecar: false,
-        devices: None,
-        #[cfg(feature = "mpi")]
-        mpi: crate::args::MpiArgs {
-            mpi_timeout: 60.0,
-            compositing: crate::args::CompositingArg::Auto,
-        },
-        plan: false,
-        profiling: ProfilingArgs {
-            trace: None,
-            profile: false,
-            verbose: false,
-        },
-    };
+    let render = RenderArgs::of(args.graph.clone(), args.volume.clone());
     let mut job = resolve(&render)?;
     if let Some(p) = args.init_pose {
         job.pose = pose_of(p);

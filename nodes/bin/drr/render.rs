@@ -249,7 +249,7 @@ fn render_with<B: Backend>(
     }
     let graph = graph?;
     let mut graph_warnings = Vec::new();
-    if let (Some(step), None) = (args.physics.step, args.physics.algorithm) {
+    if let (Some(step), None) = (args.volume.physics.step, args.volume.physics.algorithm) {
         if model_of(&graph) == "exact" {
             graph_warnings.push(format!(
                 "--step {step} is ignored: the graph's march is exact, with no step \

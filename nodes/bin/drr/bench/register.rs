@@ -344,7 +344,7 @@ fn candidate_cost(
                 .collect::<Vec<_>>()
         })
         .collect();
-    let mut time = |scorer: &mut dyn PoseScorer| -> Result<f64, DrrError> {
+    let time = |scorer: &mut dyn PoseScorer| -> Result<f64, DrrError> {
         scorer.score_batch(&requests)?;
         let mut t = Vec::with_capacity(COST_REPEATS);
         for _ in 0..COST_REPEATS {

@@ -31,7 +31,7 @@ use drr::geometry::ConeBeam;
 use drr::vocab::{DrrNode, GlobalOp, Policy};
 use drr::{DrrError, DrrGraph, Volume};
 
-use crate::args::{ProfilingArgs, RenderArgs, ViewArgs};
+use crate::args::{RenderArgs, ViewArgs};
 use crate::job::{Job, cone_beam, job_graph, resolve};
 use crate::progress::Bar;
 use crate::usage;
@@ -164,39 +164,19 @@ fn cone_for(base: &ConeBeam, s: &protocol::ViewState) -> ConeBeam {
     }
 }
 
-/// The flags of `view` as `render` takes them, so the job and graph resolve the same way.
+/// The flags of `view` as `render` takes them, so the job and graph resolve the same way (the
+/// viewer renders no physics: it turns the plain DRR).
 fn render_args(a: &ViewArgs) -> RenderArgs {
     RenderArgs {
-        graph: a.graph.clone(),
-        output: PathBuf::from("drr.png"),
-        scene: a.scene.clone(),
-        input: a.input.clone(),
-        phantom: a.phantom,
-        geometry: a.geometry.clone(),
-        physics: a.physics.clone(),
-        // The viewer renders no physics (it turns the plain DRR).
-        xray: Default::default(),
-        geometry_sidecar: false,
         devices: a.devices.clone(),
-        #[cfg(feature = "mpi")]
-        mpi: crate::args::MpiArgs {
-            mpi_timeout: 60.0,
-            compositing: crate::args::CompositingArg::Auto,
-        },
-        plan: false,
-        profiling: ProfilingArgs {
-            trace: None,
-            profile: false,
-            verbose: false,
-        },
-        image: crate::args::ImageArgs::default(),
+        ..RenderArgs::of(a.graph.clone(), a.volume.clone())
     }
 }
 
 /// The first view: the scene file's (cone-beam) or the geometry flags'.
 fn first_cone(a: &ViewArgs) -> Result<ConeBeam, DrrError> {
-    let Some(path) = &a.scene else {
-        return cone_beam(&a.geometry);
+    let Some(path) = &a.volume.scene else {
+        return cone_beam(&a.volume.geometry);
     };
     let scene = drr::scene::SceneFile::load(path)?;
     match scene.views.first() {
