@@ -422,9 +422,7 @@ mod tests {
         // Candidate-major, as the registration asks: each pose in both views.
         let requests: Vec<PoseView> = POSES
             .iter()
-            .flat_map(|&pose| {
-                [ap, lateral].map(|projection| PoseView { projection, pose })
-            })
+            .flat_map(|&pose| [ap, lateral].map(|projection| PoseView { projection, pose }))
             .collect();
         let mut worst = 0f64;
         for metric in metrics() {

@@ -2,7 +2,7 @@
 //!
 //! An objective takes a batch of points and returns one value per point (lower is better): a
 //! CMA-ES population, a simplex's vertices or a shrink step are one batch, so a renderer can
-//! keep several frames in flight (today) or march all the poses in one submission (later).
+//! march all the poses in one frame (`DeviceScorer`) or keep several frames in flight.
 
 use serde::Serialize;
 

@@ -26,8 +26,8 @@ pub struct PoseView {
 }
 
 /// Renders a batch of posed views: all the candidates of an optimizer step, times every
-/// target's view. A [`Renderer`] renders them with two frames in flight; the later batched
-/// march renders them in one submission behind the same call.
+/// target's view. A [`Renderer`] renders them one view a frame, two frames in flight (the
+/// host scores every image; [`super::DeviceScorer`] renders a batch as one frame).
 pub trait PoseRenderer {
     /// One image per view, in order.
     fn render_batch(&mut self, views: &[PoseView]) -> Result<Vec<Image>, DrrError>;
@@ -95,7 +95,8 @@ pub struct Stage {
     /// rendered on the matching coarser detector: the detector pyramid.
     pub detector_factor: usize,
     /// Which of [`Registration::run`]'s renderers draws this stage: the volume pyramid (e.g. 0
-    /// the full volume, 1 a renderer whose graph has `Downsample(factor: 2)`).
+    /// the full volume, 1 a renderer whose graph has `Downsample(factor: 2)`, as
+    /// [`super::downsampled`] makes it; `drr register --pyramid`).
     pub level: usize,
 }
 

@@ -93,7 +93,8 @@ impl Target {
     }
 
     /// The target on a detector `factor` times coarser: each pixel the mean of a factor x
-    /// factor block (the mask's weights averaged alike), rows and columns that do not fill a
+    /// factor block, its weight the block's least (a block with a masked pixel is masked, so
+    /// no masked value reaches a metric through a mean), rows and columns that do not fill a
     /// block dropped, and the projection's pixel lattice scaled to match (a view change: the
     /// volume is not touched).
     pub fn coarsened(&self, factor: usize) -> Target {
@@ -103,30 +104,29 @@ impl Target {
         }
         let (rows, cols) = (self.image.rows / f, self.image.cols / f);
         let src = self.image.cols;
-        let block = |data: &[f32]| -> Vec<f32> {
+        let blocks = |data: &[f32], reduce: &dyn Fn(&mut dyn Iterator<Item = f32>) -> f32| {
             let mut out = Vec::with_capacity(rows * cols);
             for r in 0..rows {
                 for c in 0..cols {
-                    let mut s = 0.0f64;
-                    for dr in 0..f {
-                        for dc in 0..f {
-                            s += data[(r * f + dr) * src + c * f + dc] as f64;
-                        }
-                    }
-                    out.push((s / (f * f) as f64) as f32);
+                    let mut block = (0..f * f).map(|k| data[(r * f + k / f) * src + c * f + k % f]);
+                    out.push(reduce(&mut block));
                 }
             }
             out
         };
+        let mean = |b: &mut dyn Iterator<Item = f32>| {
+            (b.map(|v| v as f64).sum::<f64>() / (f * f) as f64) as f32
+        };
+        let least = |b: &mut dyn Iterator<Item = f32>| b.fold(f32::INFINITY, f32::min);
         Target {
             image: Image {
                 rows,
                 cols,
-                data: block(&self.image.data),
+                data: blocks(&self.image.data, &mean),
                 ..self.image.clone()
             },
             projection: coarsened_projection(&self.projection, f),
-            mask: self.mask.as_deref().map(block),
+            mask: self.mask.as_deref().map(|m| blocks(m, &least)),
         }
     }
 }
@@ -186,6 +186,13 @@ mod tests {
             (t.image.at(2, 4) + t.image.at(2, 5) + t.image.at(3, 4) + t.image.at(3, 5)) / 4.0;
         assert_eq!(c.image.at(1, 2), want);
         assert_eq!(c.mask.as_ref().unwrap(), &vec![1.0; 16]);
+        // One masked fine pixel masks its block (its value reaches no metric through the mean).
+        let mut m = vec![1.0; 72];
+        m[3 * 8 + 5] = 0.0;
+        let c = Target::new(image(9, 8), p).with_mask(m).coarsened(2);
+        let w = c.mask.unwrap();
+        assert_eq!(w[4 + 2], 0.0);
+        assert_eq!(w.iter().filter(|&&v| v == 1.0).count(), 15);
         // Coarse pixel (1, 2) is centred between fine pixels (2..4, 4..6).
         let q = c.projection;
         let fine = p.pixel_centre(2.5, 4.5);

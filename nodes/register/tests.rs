@@ -569,12 +569,13 @@ fn registers_two_views_on_opencl() {
         .stages(schedule());
     let clock = Instant::now();
     let res = reg.run(&mut [&mut fine, &mut coarse]).unwrap();
-    let f = assess(
-        "two views, gradncc, OpenCL",
-        &res,
-        &volume,
-        clock.elapsed().as_secs_f64(),
-    );
+    let seconds = clock.elapsed().as_secs_f64();
+    assert_recovered("two views, gradncc, OpenCL", &res, &volume, seconds);
+}
+
+/// A two-view run converged to the true pose: within 0.5 degree and 1 mm, 3D mTRE < 1 mm.
+fn assert_recovered(label: &str, res: &RegistrationResult, volume: &Volume, seconds: f64) {
+    let f = assess(label, res, volume, seconds);
     assert!(res.converged, "{}", res.stop);
     assert!(
         max_abs(&f.rot_err) < 0.5 && max_abs(&f.trans_err) < 1.0,
@@ -606,15 +607,7 @@ fn registers_in_batch_frames<B: crate::engine::Backend>(
     assert_eq!(fine.renderer().max_batch(), 24);
     let clock = Instant::now();
     let res = reg.run_on_device(&mut [&mut fine, &mut coarse]).unwrap();
-    let f = assess(label, &res, &volume, clock.elapsed().as_secs_f64());
-    assert!(res.converged, "{}", res.stop);
-    assert!(
-        max_abs(&f.rot_err) < 0.5 && max_abs(&f.trans_err) < 1.0,
-        "{:?} {:?}",
-        f.rot_err,
-        f.trans_err
-    );
-    assert!(f.mtre_3d < 1.0, "{}", f.mtre_3d);
+    assert_recovered(label, &res, &volume, clock.elapsed().as_secs_f64());
     assert_eq!(res.renders, 2 * res.evaluations);
 }
 

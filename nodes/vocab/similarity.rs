@@ -598,12 +598,7 @@ struct Offsets {
 }
 
 /// Launches one view's kernels: its image at `at.image`, its results at `at.out`.
-fn record_view(
-    ctx: &mut RecordCtx<'_, Drr>,
-    t: &TargetData,
-    layout: &OutputLayout,
-    at: Offsets,
-) {
+fn record_view(ctx: &mut RecordCtx<'_, Drr>, t: &TargetData, layout: &OutputLayout, at: Offsets) {
     let src = ctx.input(0);
     let (data, out) = (ctx.scratch(0), ctx.output(0));
     let n = t.rows * t.cols;

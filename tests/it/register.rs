@@ -134,6 +134,14 @@ fn bad_registration_input_exits_2_naming_the_flag() {
     pfm(&dir.path().join("nan.pfm"), 1.5, true);
     write_pfm(&dir.path().join("small.pfm"), 8, &[1.0; 64]);
     let two = ["--target", "t0000.pfm", "--target", "t0001.pfm"];
+    let ap = [
+        "--target",
+        "t0000.pfm",
+        "--phantom",
+        "64 64 48",
+        "--dim",
+        "64 64",
+    ];
     let cases: Vec<(&str, Vec<&str>, &str)> = vec![
         (
             "the detector is not the target's size",
@@ -234,30 +242,12 @@ fn bad_registration_input_exits_2_naming_the_flag() {
         ),
         (
             "a mask of another size than its target",
-            vec![
-                "--target",
-                "t0000.pfm",
-                "--phantom",
-                "64 64 48",
-                "--dim",
-                "64 64",
-                "--target-mask",
-                "small.pfm",
-            ],
+            [&ap[..], &["--target-mask", "small.pfm"]].concat(),
             "--target-mask small.pfm: 8x8 pixels, its target t0000.pfm is 64x64",
         ),
         (
             "a border that leaves nothing",
-            vec![
-                "--target",
-                "t0000.pfm",
-                "--phantom",
-                "64 64 48",
-                "--dim",
-                "64 64",
-                "--mask-border",
-                "32",
-            ],
+            [&ap[..], &["--mask-border", "32"]].concat(),
             "--mask-border 32: leaves no pixel of the 64x64 target t0000.pfm",
         ),
     ];
@@ -342,7 +332,9 @@ fn masked_pixels_change_no_metric_and_the_border_is_ignored() {
         })
         .collect();
     write_pfm(&d.join("marked.pfm"), 64, &marked);
-    let mask: Vec<f32> = (0..64 * 64).map(|i| if in_box(i) { 0.0 } else { 1.0 }).collect();
+    let mask: Vec<f32> = (0..64 * 64)
+        .map(|i| if in_box(i) { 0.0 } else { 1.0 })
+        .collect();
     write_pfm(&d.join("mask.pfm"), 64, &mask);
     for metric in ["ncc", "gradncc", "mncc", "mi", "nmi"] {
         let with = |target| {

@@ -18,9 +18,7 @@ use drr::register::{
 use drr::vocab::DrrNode;
 use drr::{DrrError, Renderer, Volume, output};
 
-use crate::args::{
-    IntensityArg, MetricArg, Pyramid, RegisterArgs, RenderArgs, ScoreOn, StageList,
-};
+use crate::args::{IntensityArg, MetricArg, Pyramid, RegisterArgs, RenderArgs, ScoreOn, StageList};
 use crate::job::{Job, job_graph, resolve};
 use crate::progress::Bar;
 use crate::{Failure, usage};
@@ -103,7 +101,10 @@ fn stages(args: &RegisterArgs) -> Vec<Stage> {
 /// The volume pyramid's distinct factors, finest first: renderer `k` (a stage's `level`)
 /// marches the volume downsampled `levels[k]` times (level 0: the finest the stages use).
 fn volume_levels(args: &RegisterArgs) -> Vec<u32> {
-    let mut levels = args.pyramid.as_ref().map_or(vec![1], |Pyramid(f)| f.clone());
+    let mut levels = args
+        .pyramid
+        .as_ref()
+        .map_or(vec![1], |Pyramid(f)| f.clone());
     levels.sort_unstable();
     levels.dedup();
     levels
@@ -158,7 +159,12 @@ fn masks(args: &RegisterArgs, targets: &[drr::Image]) -> Result<Vec<Option<Vec<f
                     path.display()
                 )));
             }
-            w = Some(mask.data.iter().map(|v| (v / max).clamp(0.0, 1.0)).collect());
+            w = Some(
+                mask.data
+                    .iter()
+                    .map(|v| (v / max).clamp(0.0, 1.0))
+                    .collect(),
+            );
         }
         let b = args.mask_border;
         if b > 0 {
@@ -376,8 +382,10 @@ fn run_with<B: Backend>(
                         .map_err(fail)?,
                 );
             }
-            let mut list: Vec<&mut dyn PoseScorer> =
-                scorers.iter_mut().map(|s| s as &mut dyn PoseScorer).collect();
+            let mut list: Vec<&mut dyn PoseScorer> = scorers
+                .iter_mut()
+                .map(|s| s as &mut dyn PoseScorer)
+                .collect();
             registration
                 .run_on_device_observed(&mut list, &mut observe)
                 .map_err(fail)?
@@ -386,7 +394,12 @@ fn run_with<B: Backend>(
             let mut renderers = Vec::with_capacity(levels.len());
             for k in 0..levels.len() {
                 let graph = level_graph(k, render_graph()?)?;
-                renderers.push(Renderer::with(exec, Arc::new(graph), volume.clone(), setup())?);
+                renderers.push(Renderer::with(
+                    exec,
+                    Arc::new(graph),
+                    volume.clone(),
+                    setup(),
+                )?);
             }
             let mut list: Vec<&mut dyn PoseRenderer> = renderers
                 .iter_mut()
