@@ -189,8 +189,8 @@ mod tests {
         // One masked fine pixel masks its block (its value reaches no metric through the mean).
         let mut m = vec![1.0; 72];
         m[3 * 8 + 5] = 0.0;
-        let c = Target::new(image(9, 8), p).with_mask(m).coarsened(2);
-        let w = c.mask.unwrap();
+        let masked = Target::new(image(9, 8), p).with_mask(m).coarsened(2);
+        let w = masked.mask.unwrap();
         assert_eq!(w[4 + 2], 0.0);
         assert_eq!(w.iter().filter(|&&v| v == 1.0).count(), 15);
         // Coarse pixel (1, 2) is centred between fine pixels (2..4, 4..6).
