@@ -26,8 +26,8 @@ pub struct PoseView {
 }
 
 /// Renders a batch of posed views: all the candidates of an optimizer step, times every
-/// target's view. A [`Renderer`] renders them with two frames in flight; the later batched
-/// march renders them in one submission behind the same call.
+/// target's view. A [`Renderer`] renders them one view a frame, two frames in flight (the
+/// host scores every image; [`super::DeviceScorer`] renders a batch as one frame).
 pub trait PoseRenderer {
     /// One image per view, in order.
     fn render_batch(&mut self, views: &[PoseView]) -> Result<Vec<Image>, DrrError>;
@@ -95,7 +95,8 @@ pub struct Stage {
     /// rendered on the matching coarser detector: the detector pyramid.
     pub detector_factor: usize,
     /// Which of [`Registration::run`]'s renderers draws this stage: the volume pyramid (e.g. 0
-    /// the full volume, 1 a renderer whose graph has `Downsample(factor: 2)`).
+    /// the full volume, 1 a renderer whose graph has `Downsample(factor: 2)`, as
+    /// [`super::downsampled`] makes it; `drr register --pyramid`).
     pub level: usize,
 }
 
@@ -310,6 +311,24 @@ impl Registration {
 
     pub fn metric(&self) -> Metric {
         self.metric
+    }
+
+    /// The most views one optimizer step asks for at once: the largest batch of poses (a
+    /// CMA-ES population; a simplex's n + 1 starting vertices) times the targets. A device
+    /// scorer renders that many in one frame.
+    pub fn batch_views(&self) -> usize {
+        let poses = self
+            .stages
+            .iter()
+            .map(|s| match s.optimizer {
+                // 6 pose parameters; CMA-ES's default population is 4 + 3 ln 6 = 9.
+                Optimizer::Cmaes(o) if o.population >= 2 => o.population,
+                Optimizer::Cmaes(_) => 9,
+                Optimizer::NelderMead(_) => 7,
+            })
+            .max()
+            .unwrap_or(1);
+        (poses * self.targets.len()).max(1)
     }
 
     pub fn stage_list(&self) -> &[Stage] {

@@ -51,23 +51,23 @@ pub struct RegisterArgs {
     /// view i of the geometry (--num-angles / --gantry-angle-spacing) or of the scene file.
     #[arg(long = "target", value_name = "PATH", required = true)]
     pub targets: Vec<PathBuf>,
+    /// Mask of a target (any --target format, the target's size): pixels of 0 are ignored by
+    /// the metric (collimator edges, burnt-in text), others count with weight value / max (white:
+    /// 1). Give one per target, in --target's order.
+    #[arg(long = "target-mask", value_name = "PATH")]
+    pub target_masks: Vec<PathBuf>,
+    /// Ignore this many pixels along each edge of every target (a collimator's border); combines
+    /// with --target-mask.
+    #[arg(long, value_name = "PX", default_value_t = 0)]
+    pub mask_border: usize,
     /// How the targets' stored values become attenuation-bright: auto (DICOM: from its tags;
     /// others: as stored), as-stored, inverted (negated), linear-transmission (-ln(v / max)).
     #[arg(long, value_enum, default_value_t = IntensityArg::Auto)]
     pub intensity: IntensityArg,
-    /// A scene file (RON): the volume, physics, initial pose and one view per target.
-    #[arg(long, value_name = "FILE", conflicts_with_all = ["geometry", "input", "phantom"])]
-    pub scene: Option<PathBuf>,
-    /// Input volume (as for render). Default: the built-in thorax phantom.
-    #[arg(short = 'I', long, value_name = "PATH", conflicts_with = "phantom")]
-    pub input: Option<PathBuf>,
-    /// Built-in phantom grid "X Y Z" in voxels [default: 256 256 160].
-    #[arg(long, value_name = "\"X Y Z\"", value_parser = parse_dims3, allow_hyphen_values = true)]
-    pub phantom: Option<[usize; 3]>,
+    /// The volume, geometry and physics, as for render (a scene file gives one view per
+    /// target and the initial pose).
     #[command(flatten)]
-    pub geometry: GeometryArgs,
-    #[command(flatten)]
-    pub physics: PhysicsArgs,
+    pub volume: VolumeArgs,
     /// Pose to start from "RX RY RZ TX TY TZ" (as --pose) [default: the scene's, else 0].
     #[arg(long, value_name = "\"RX RY RZ TX TY TZ\"", value_parser = parse_f6, allow_hyphen_values = true)]
     pub init_pose: Option<[f64; 6]>,
@@ -83,6 +83,11 @@ pub struct RegisterArgs {
     /// `@F` to run on a detector F times coarser.
     #[arg(long, default_value = "cmaes@2,nelder-mead", value_parser = parse_stages)]
     pub stages: StageList,
+    /// The volume pyramid: per stage of --stages, how many voxels along each axis are averaged
+    /// into one (the Downsample pre-filter) before that stage marches the volume, e.g. "2,1":
+    /// CMA-ES on the volume halved, Nelder-Mead on the full one [default: 1 for every stage].
+    #[arg(long, value_name = "F,F,...", value_parser = parse_pyramid)]
+    pub pyramid: Option<Pyramid>,
     /// Poses each stage may evaluate [default: CMA-ES 600, Nelder-Mead 400].
     #[arg(long, value_parser = parse_count)]
     pub max_evaluations: Option<usize>,
@@ -162,24 +167,36 @@ fn parse_stages(s: &str) -> Result<StageList, String> {
     Ok(StageList(stages))
 }
 
+/// A parsed `--pyramid` list: the volume factor of each stage.
+#[derive(Clone, Debug)]
+pub struct Pyramid(pub Vec<u32>);
+
+fn parse_pyramid(s: &str) -> Result<Pyramid, String> {
+    let max = drr::register::pyramid::MAX_VOLUME_FACTOR;
+    let factors = s
+        .split(',')
+        .map(str::trim)
+        .filter(|p| !p.is_empty())
+        .map(|p| match p.parse::<u32>() {
+            Ok(f) if (1..=max).contains(&f) => Ok(f),
+            _ => Err(format!("`{p}`: a volume factor is 1 to {max}")),
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    if factors.is_empty() {
+        return Err(format!("\"{s}\" names no factor"));
+    }
+    Ok(Pyramid(factors))
+}
+
 /// `drr view`: the volume and geometry flags of `render`, and where the page is served.
 #[derive(Args)]
 pub struct ViewArgs {
     /// Pipeline graph (RON). Default: the built-in sort-last pipeline (graphs/default.ron).
     pub graph: Option<PathBuf>,
-    /// A scene file (RON) to start from: its volume, physics, pose and first (cone-beam) view.
-    #[arg(long, value_name = "FILE", conflicts_with_all = ["geometry", "input", "phantom"])]
-    pub scene: Option<PathBuf>,
-    /// Input volume (as for render). Default: the built-in thorax phantom.
-    #[arg(short = 'I', long, value_name = "PATH", conflicts_with = "phantom")]
-    pub input: Option<PathBuf>,
-    /// Built-in phantom grid "X Y Z" in voxels [default: 256 256 160].
-    #[arg(long, value_name = "\"X Y Z\"", value_parser = parse_dims3, allow_hyphen_values = true)]
-    pub phantom: Option<[usize; 3]>,
+    /// The volume, geometry and physics, as for render (the viewer starts from a scene file's
+    /// first cone-beam view).
     #[command(flatten)]
-    pub geometry: GeometryArgs,
-    #[command(flatten)]
-    pub physics: PhysicsArgs,
+    pub volume: VolumeArgs,
     /// Devices to start on (as for render); the page changes them.
     #[arg(long, value_parser = parse_devices)]
     pub devices: Option<Devices>,
@@ -215,6 +232,10 @@ pub struct BenchArgs {
     /// Register: trials per case [default: 100; with --quick 5].
     #[arg(long, value_parser = parse_count)]
     pub trials: Option<usize>,
+    /// Register: the cases, comma-separated: phantom (thorax phantom), ct (the CT-like volume of
+    /// --ct-size at a 256² detector) [default: phantom,ct; with --quick: phantom].
+    #[arg(long, value_delimiter = ',', value_enum)]
+    pub register_cases: Vec<crate::bench::options::RegisterCase>,
     /// Views in the sweep, evenly over 360 degrees.
     #[arg(long, default_value_t = 36, value_parser = parse_count)]
     pub angles: usize,
@@ -330,20 +351,8 @@ pub struct RenderArgs {
     /// (drr0000.png), except .npy, which stacks them in one file.
     #[arg(short, long, default_value = "drr.png")]
     pub output: PathBuf,
-    /// A scene file (RON) giving the volume, physics, pose and views.
-    #[arg(long, value_name = "FILE", conflicts_with_all = ["geometry", "input", "phantom"])]
-    pub scene: Option<PathBuf>,
-    /// Input volume: NIfTI (.nii, .nii.gz), a DICOM series directory, MetaImage (.mha, .mhd) or
-    /// NRRD (.nrrd, .nhdr). Default: the built-in thorax phantom.
-    #[arg(short = 'I', long, value_name = "PATH", conflicts_with = "phantom")]
-    pub input: Option<PathBuf>,
-    /// Built-in phantom grid "X Y Z" in voxels [default: 256 256 160].
-    #[arg(long, value_name = "\"X Y Z\"", value_parser = parse_dims3, allow_hyphen_values = true)]
-    pub phantom: Option<[usize; 3]>,
     #[command(flatten)]
-    pub geometry: GeometryArgs,
-    #[command(flatten)]
-    pub physics: PhysicsArgs,
+    pub volume: VolumeArgs,
     #[command(flatten)]
     pub xray: crate::physics::XrayArgs,
     /// Write each view's geometry (source, detector, 3x4 matrix) as JSON beside the image.
@@ -365,6 +374,53 @@ pub struct RenderArgs {
     pub profiling: ProfilingArgs,
     #[command(flatten)]
     pub image: ImageArgs,
+}
+
+/// The volume and its views, shared by render, register and view: a scene file, or a volume
+/// file (or the phantom) with the geometry and physics flags.
+#[derive(Args, Clone)]
+pub struct VolumeArgs {
+    /// A scene file (RON) giving the volume, physics, pose and views.
+    #[arg(long, value_name = "FILE", conflicts_with_all = ["geometry", "input", "phantom"])]
+    pub scene: Option<PathBuf>,
+    /// Input volume: NIfTI (.nii, .nii.gz), a DICOM series directory, MetaImage (.mha, .mhd) or
+    /// NRRD (.nrrd, .nhdr). Default: the built-in thorax phantom.
+    #[arg(short = 'I', long, value_name = "PATH", conflicts_with = "phantom")]
+    pub input: Option<PathBuf>,
+    /// Built-in phantom grid "X Y Z" in voxels [default: 256 256 160].
+    #[arg(long, value_name = "\"X Y Z\"", value_parser = parse_dims3, allow_hyphen_values = true)]
+    pub phantom: Option<[usize; 3]>,
+    #[command(flatten)]
+    pub geometry: GeometryArgs,
+    #[command(flatten)]
+    pub physics: PhysicsArgs,
+}
+
+impl RenderArgs {
+    /// `render`'s arguments for `graph` and `volume` with every other flag at its default: how
+    /// register and view resolve their job and graph as render would.
+    pub fn of(graph: Option<PathBuf>, volume: VolumeArgs) -> RenderArgs {
+        RenderArgs {
+            graph,
+            output: PathBuf::from("drr.png"),
+            volume,
+            xray: Default::default(),
+            geometry_sidecar: false,
+            devices: None,
+            #[cfg(feature = "mpi")]
+            mpi: MpiArgs {
+                mpi_timeout: 60.0,
+                compositing: CompositingArg::Auto,
+            },
+            plan: false,
+            profiling: ProfilingArgs {
+                trace: None,
+                profile: false,
+                verbose: false,
+            },
+            image: ImageArgs::default(),
+        }
+    }
 }
 
 /// Geometry, with plastimatch `drr`'s option names and meanings (see README: Geometry).
