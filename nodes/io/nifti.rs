@@ -164,19 +164,6 @@ fn read_from(path: &Path, mut source: impl Read, stored: Stored) -> Result<Volum
     if got < data_bytes {
         return Err(truncated(got as u64));
     }
-    let volume =
-        InMemNiftiVolume::from_raw_data(&header, bytes).map_err(|e| nifti_error(path, e))?;
-
-    let raw = match datatype {
-        NiftiType::Uint8 => widen::<u8>(path, volume, |v| v as f64)?,
-        NiftiType::Int8 => widen::<i8>(path, volume, |v| v as f64)?,
-        NiftiType::Int16 => widen::<i16>(path, volume, |v| v as f64)?,
-        NiftiType::Uint16 => widen::<u16>(path, volume, |v| v as f64)?,
-        NiftiType::Int32 => widen::<i32>(path, volume, |v| v as f64)?,
-        NiftiType::Uint32 => widen::<u32>(path, volume, |v| v as f64)?,
-        NiftiType::Float32 => widen::<f32>(path, volume, |v| v as f64)?,
-        _ => widen::<f64>(path, volume, |v| v)?,
-    };
     // The standard: slope 0 means unscaled; nifti1_io also treats non-finite values as absent.
     let slope = header.scl_slope as f64;
     let inter = if header.scl_inter.is_finite() {
@@ -184,12 +171,35 @@ fn read_from(path: &Path, mut source: impl Read, stored: Stored) -> Result<Volum
     } else {
         0.0
     };
-    let data: Vec<f32> = if slope != 0.0 && slope.is_finite() {
-        raw.into_iter()
-            .map(|v| (v * slope + inter) as f32)
-            .collect()
-    } else {
-        raw.into_iter().map(|v| v as f32).collect()
+    let scaled = slope != 0.0 && slope.is_finite();
+    let data: Vec<f32> = match exact_in_f32(datatype) {
+        // Samples that f32 holds exactly: converted straight from the bytes on every core, with
+        // no copy per step (a 2048x2048x1024 int16 CT is 8 GiB as read, 16 GiB as f32).
+        Some(sample) => {
+            let endian = match header.endianness {
+                nifti::Endianness::Little => super::raw::Endian::Little,
+                nifti::Endianness::Big => super::raw::Endian::Big,
+            };
+            let mut data = Vec::new();
+            super::raw::convert(&bytes, sample, endian, &mut data);
+            drop(bytes);
+            if scaled {
+                super::raw::for_each_chunk(&mut data, |v| *v = (*v as f64 * slope + inter) as f32);
+            }
+            data
+        }
+        None => {
+            let volume = InMemNiftiVolume::from_raw_data(&header, bytes)
+                .map_err(|e| nifti_error(path, e))?;
+            let raw = wide(path, datatype, volume)?;
+            if scaled {
+                raw.into_iter()
+                    .map(|v| (v * slope + inter) as f32)
+                    .collect()
+            } else {
+                raw.into_iter().map(|v| v as f32).collect()
+            }
+        }
     };
 
     let ras_mm = scale_affine(affine_ras(path, &header)?, spatial_unit_mm);
@@ -468,6 +478,28 @@ fn decompose_lps(
     }
     let origin_mm = [0, 1, 2].map(|row| ras[row][3] * lps_sign[row]);
     Ok((spacing_mm, direction, origin_mm))
+}
+
+/// The samples of datatypes whose values f32 holds exactly, read as such.
+fn exact_in_f32(datatype: NiftiType) -> Option<super::raw::Sample> {
+    use super::raw::Sample;
+    Some(match datatype {
+        NiftiType::Uint8 => Sample::U8,
+        NiftiType::Int8 => Sample::I8,
+        NiftiType::Int16 => Sample::I16,
+        NiftiType::Uint16 => Sample::U16,
+        NiftiType::Float32 => Sample::F32,
+        _ => return None,
+    })
+}
+
+/// The voxels of other datatypes, as f64.
+fn wide(path: &Path, datatype: NiftiType, volume: InMemNiftiVolume) -> Result<Vec<f64>, ReadError> {
+    match datatype {
+        NiftiType::Int32 => widen::<i32>(path, volume, |v| v as f64),
+        NiftiType::Uint32 => widen::<u32>(path, volume, |v| v as f64),
+        _ => widen::<f64>(path, volume, |v| v),
+    }
 }
 
 fn widen<T: DataElement>(

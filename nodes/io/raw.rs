@@ -53,8 +53,43 @@ pub(crate) enum Endian {
     Big,
 }
 
-/// Appends the samples in `bytes` (a whole number of them) to `out` as `f32`.
-fn convert(bytes: &[u8], sample: Sample, endian: Endian, out: &mut Vec<f32>) {
+/// Appends the samples in `bytes` (a whole number of them) to `out` as `f32`, in slices of
+/// [`CHUNK_BYTES`] on as many threads as there are cores: a gigabyte-sized CT converts at the
+/// speed it is read, not at one core's.
+pub(crate) fn convert(bytes: &[u8], sample: Sample, endian: Endian, out: &mut Vec<f32>) {
+    let n = sample.size_bytes();
+    let from = out.len();
+    out.resize(from + bytes.len() / n, 0.0);
+    let dst = &mut out[from..];
+    if bytes.len() <= CHUNK_BYTES {
+        convert_into(bytes, sample, endian, dst);
+        return;
+    }
+    std::thread::scope(|s| {
+        for (b, d) in bytes
+            .chunks(CHUNK_BYTES)
+            .zip(dst.chunks_mut(CHUNK_BYTES / n))
+        {
+            s.spawn(move || convert_into(b, sample, endian, d));
+        }
+    });
+}
+
+/// Applies `f` to every value, in slices of [`CHUNK_BYTES`] on as many threads as there are
+/// cores.
+pub(crate) fn for_each_chunk(data: &mut [f32], f: impl Fn(&mut f32) + Sync) {
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let per = data.len().div_ceil(threads).max(CHUNK_BYTES / 4);
+    std::thread::scope(|s| {
+        for part in data.chunks_mut(per) {
+            let f = &f;
+            s.spawn(move || part.iter_mut().for_each(f));
+        }
+    });
+}
+
+/// The samples in `bytes` as `f32` into `out` (one a sample).
+fn convert_into(bytes: &[u8], sample: Sample, endian: Endian, out: &mut [f32]) {
     macro_rules! wide {
         ($t:ty, $n:literal) => {{
             let chunks = bytes.chunks_exact($n);
@@ -65,14 +100,23 @@ fn convert(bytes: &[u8], sample: Sample, endian: Endian, out: &mut Vec<f32>) {
                 a
             };
             match endian {
-                Endian::Little => out.extend(chunks.map(|c| <$t>::from_le_bytes(word(c)) as f32)),
-                Endian::Big => out.extend(chunks.map(|c| <$t>::from_be_bytes(word(c)) as f32)),
+                Endian::Little => out
+                    .iter_mut()
+                    .zip(chunks)
+                    .for_each(|(o, c)| *o = <$t>::from_le_bytes(word(c)) as f32),
+                Endian::Big => out
+                    .iter_mut()
+                    .zip(chunks)
+                    .for_each(|(o, c)| *o = <$t>::from_be_bytes(word(c)) as f32),
             }
         }};
     }
     match sample {
-        Sample::I8 => out.extend(bytes.iter().map(|&b| b as i8 as f32)),
-        Sample::U8 => out.extend(bytes.iter().map(|&b| b as f32)),
+        Sample::I8 => out
+            .iter_mut()
+            .zip(bytes)
+            .for_each(|(o, &b)| *o = b as i8 as f32),
+        Sample::U8 => out.iter_mut().zip(bytes).for_each(|(o, &b)| *o = b as f32),
         Sample::I16 => wide!(i16, 2),
         Sample::U16 => wide!(u16, 2),
         Sample::I32 => wide!(i32, 4),
@@ -82,8 +126,14 @@ fn convert(bytes: &[u8], sample: Sample, endian: Endian, out: &mut Vec<f32>) {
     }
 }
 
-/// Bytes converted per step: a multiple of every sample size, small enough to stay in cache.
+/// Bytes converted per step (and per thread): a multiple of every sample size, small enough to
+/// stay in cache.
 const CHUNK_BYTES: usize = 1 << 20;
+
+/// Bytes read per step: a slice of [`CHUNK_BYTES`] for each core to convert.
+fn read_bytes_per_step() -> usize {
+    CHUNK_BYTES * std::thread::available_parallelism().map_or(1, |n| n.get().min(32))
+}
 
 /// `count * sample size`, or an error naming the field that gave the sizes.
 pub(crate) fn payload_bytes(
@@ -154,7 +204,7 @@ fn read_samples_inner(
         ReadError::format(source, format!("cannot allocate {count} voxels: {e}"))
     };
     out.try_reserve_exact(upfront).map_err(cannot)?;
-    let mut buf = vec![0u8; CHUNK_BYTES.min(total)];
+    let mut buf = vec![0u8; read_bytes_per_step().min(total)];
     let mut done = 0usize;
     while done < total {
         let want = (total - done).min(buf.len());
@@ -235,7 +285,7 @@ pub(crate) fn read_region_samples<R: Read + Seek>(
     let total: usize = runs.iter().map(|r| r.1 * size).sum();
     let name = source.file_name().unwrap_or_default().to_string_lossy();
     progress.start_bytes(&format!("reading {name} (part)"), total as u64);
-    let mut buf = vec![0u8; CHUNK_BYTES.min(total)];
+    let mut buf = vec![0u8; read_bytes_per_step().min(total)];
     let mut converted = Vec::with_capacity(buf.len() / size);
     let mut done = 0usize;
     let mut at: Option<u64> = None;

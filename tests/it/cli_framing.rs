@@ -290,9 +290,9 @@ fn summaries_name_the_files_count_in_the_plural_and_say_latency_and_throughput()
     );
     assert!(!text.contains("s0000"), "{text}");
     assert!(
-        // The three views are one batch frame: its latency is the frame's.
+        // CPUs render one view a frame (batches are slower there): the latency is a view's.
         text.contains("latency ")
-            && text.contains("per frame of up to 3 views")
+            && text.contains("per view (median of 2")
             && text.contains("views/s"),
         "{text}"
     );
@@ -328,7 +328,7 @@ fn the_default_ray_model_on_cpus_is_exact_and_the_summary_says_which_ran() {
     let out = run(dir.path(), &["--algorithm", "exact", "-o", "x.npy"]);
     assert_success(&out);
     assert!(
-        stdout(&out).contains("ray model exact\n"),
+        stdout(&out).contains("ray model exact; voxels as int16\n"),
         "{}",
         stdout(&out)
     );
@@ -340,7 +340,7 @@ fn the_default_ray_model_on_cpus_is_exact_and_the_summary_says_which_ran() {
     let out = run(dir.path(), &["--algorithm", "trilinear", "-o", "t.npy"]);
     assert_success(&out);
     assert!(
-        stdout(&out).contains("ray model trilinear, step 0.5 voxels\n"),
+        stdout(&out).contains("ray model trilinear, step 0.5 voxels; voxels as int16\n"),
         "{}",
         stdout(&out)
     );

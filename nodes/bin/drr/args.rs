@@ -242,6 +242,10 @@ pub struct BenchArgs {
     /// --quick: 128x128x34].
     #[arg(long, value_name = "XxYxZ", value_parser = parse_ct_size)]
     pub ct_size: Option<[usize; 3]>,
+    /// Peer section: also time `drr render` and `plastimatch drr` whole (reading, converting,
+    /// building, rendering and writing 20 views) on this CT, exact and trilinear at step 1.
+    #[arg(long, value_name = "PATH")]
+    pub ct: Option<PathBuf>,
     /// Registration section: views a batch frame marches in one launch per brick.
     #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u64).range(1..=1024))]
     pub batch: u64,
@@ -401,7 +405,8 @@ pub struct GeometryArgs {
     /// 90 anterior (-y) [default: 0].
     #[arg(long, value_parser = parse_finite, allow_hyphen_values = true)]
     pub gantry_angle: Option<f64>,
-    /// Number of views, at equal gantry spacing [default: 1].
+    /// Number of views, at equal gantry spacing [default: 1]. GPUs march up to 16 views of a
+    /// sweep in one launch; where a CPU renders, one view a frame (faster there).
     #[arg(long, value_parser = parse_count, allow_hyphen_values = true)]
     pub num_angles: Option<usize>,
     /// Gantry angle between views, degrees [default: 360 / num-angles].
@@ -496,7 +501,8 @@ pub struct ProfilingArgs {
     /// Print each node's share of every device's time in the timed frame, and in the setup.
     #[arg(long)]
     pub profile: bool,
-    /// Print what the OpenCL compiler said building each kernel program (its warnings).
+    /// Print what the OpenCL compiler said building each kernel program (its warnings), and
+    /// the process's peak host memory.
     #[arg(long, short)]
     pub verbose: bool,
 }

@@ -5,7 +5,7 @@ use std::sync::Arc;
 
 use drr::engine::backend::sim::SimDevice;
 use drr::engine::trace::FrameRecords;
-use drr::engine::{Backend, DeviceInfo, Executor, Frame, Trace, profile};
+use drr::engine::{Backend, DeviceInfo, DeviceKind, Executor, Frame, Trace, profile};
 use drr::{DrrError, Renderer, output};
 
 use crate::args::{ProfilingArgs, RenderArgs};
@@ -265,6 +265,11 @@ fn render_with<B: Backend>(
     for w in &graph_warnings {
         eprintln!("warning: {w}");
     }
+    let mut graph = graph;
+    let cpu_int16 = args.graph.is_none()
+        && args.xray.options().is_empty()
+        && cpus_only(&device_set)
+        && store_int16(&mut graph);
     let model = model_of(&graph);
     let graph = Arc::new(graph);
     let max_detector = max_detector(&job);
@@ -289,7 +294,7 @@ fn render_with<B: Backend>(
     };
     let setup = drr::Setup {
         max_detector,
-        max_batch: sweep_batch(&job.projections()),
+        max_batch: sweep_batch(&job.projections(), &device_set),
         progress: Some(&upload),
         devices: chosen.as_deref(),
         ..drr::Setup::default()
@@ -321,25 +326,31 @@ fn render_with<B: Backend>(
     // One warm-up frame builds the kernels; the frames after it are the ones we time.
     let warm = renderer.render_view_frame(&view(&projections[0]));
     exec.backend().observe_builds(None);
-    let (_, warm_up) = warm?;
+    let (first_image, warm_up) = warm?;
     let mut images = Vec::with_capacity(projections.len());
     let mut frames = Vec::with_capacity(projections.len());
     // Several views: batches marched in one launch per brick, two frames in flight, the next
-    // marching while the last is finished.
+    // marching while the last is finished. The warm-up frame rendered the first view: a sweep
+    // keeps its image (one view's march less); one view is rendered again, to be timed warm.
     let views: Vec<drr::vocab::View> = projections.iter().map(view).collect();
-    if views.len() > 1 {
+    let done = if views.len() > 1 {
         drr::io::Progress::start(
             &bar,
             &format!("rendering {} views", views.len()),
             views.len() as u64,
         );
-    }
+        images.push(first_image);
+        drr::io::Progress::advance(&bar, 1);
+        1
+    } else {
+        0
+    };
     let batch = std::time::Instant::now();
-    let rendered = renderer.render_batches(&views, |first, batch, frame| {
+    let rendered = renderer.render_batches(&views[done..], |first, batch, frame| {
         let n = batch.len();
         images.extend(batch);
         frames.push(frame);
-        drr::io::Progress::advance(&bar, (first + n) as u64);
+        drr::io::Progress::advance(&bar, (done + first + n) as u64);
         Ok(())
     });
     drr::io::Progress::finish(&bar);
@@ -395,7 +406,7 @@ fn render_with<B: Backend>(
                 "{} bricks {:.0}%, march {:.2} ms/frame ({:.0}% of render time)",
                 d.label(),
                 100.0 * w / total_w,
-                t as f64 / 1e6 / images.len() as f64,
+                t as f64 / 1e6 / (images.len() - done).max(1) as f64,
                 100.0 * t as f64 / total_t.max(1) as f64
             )
         })
@@ -420,8 +431,9 @@ fn render_with<B: Backend>(
         plural(bricks, "brick"),
     );
     println!(
-        "drr: ray model {model}{}",
-        model_why.map_or(String::new(), |w| format!(" ({w})"))
+        "drr: ray model {model}{}{}",
+        model_why.map_or(String::new(), |w| format!(" ({w})")),
+        if cpu_int16 { "; voxels as int16" } else { "" }
     );
     let setup_ms = renderer.session().setup_wall_ns as f64 / 1e6;
     if images.len() > 1 {
@@ -429,13 +441,13 @@ fn render_with<B: Backend>(
             "drr: latency {} per {} (median of {}, each from its start to its images); \
              throughput {:.1} views/s (two frames in flight); setup {}",
             duration(ms[ms.len() / 2]),
-            if frames.len() < images.len() {
+            if frames.len() < images.len() - done {
                 format!("frame of up to {} views", renderer.max_batch())
             } else {
                 "view".to_string()
             },
             ms.len(),
-            images.len() as f64 / batch_s,
+            (images.len() - done) as f64 / batch_s,
             duration(setup_ms),
         );
     } else {
@@ -453,15 +465,24 @@ fn render_with<B: Backend>(
     if notice.announced() > 0 && compiler_said && !args.profiling.verbose {
         eprintln!("note: -v prints what the OpenCL compiler said");
     }
+    if args.profiling.verbose {
+        if let Some(kib) = peak_rss_kib() {
+            println!("drr: peak host memory {} MiB", kib >> 10);
+        }
+    }
     println!("drr: -> {what}");
     Ok(())
 }
 
 /// Views a sweep's frame marches in one launch per brick: all of one detector size, at most
-/// 16, and at most 64 MiB of tile a brick (a batch's tiles and image hold every view's).
-fn sweep_batch(views: &[drr::Projection]) -> usize {
+/// 16, and at most 64 MiB of tile a brick (a batch's tiles and image hold every view's). Where a
+/// CPU renders, one view a frame: there a batch is slower than single views (`drr bench --only
+/// registration`: 0.4-0.9x on PoCL), the caches being too small for the views to share reads.
+fn sweep_batch(views: &[drr::Projection], devices: &[DeviceInfo]) -> usize {
     let size = |p: &drr::Projection| (p.rows, p.cols);
-    if views.windows(2).any(|w| size(&w[0]) != size(&w[1])) {
+    if views.windows(2).any(|w| size(&w[0]) != size(&w[1]))
+        || devices.iter().any(|d| d.kind == DeviceKind::Cpu)
+    {
         return 1;
     }
     let bytes = views.first().map_or(1, |p| p.rows * p.cols * 4).max(1);
@@ -535,4 +556,32 @@ pub fn render(args: &RenderArgs) -> Result<(), Failure> {
         }
     };
     Ok(rendered?)
+}
+
+fn cpus_only(devices: &[DeviceInfo]) -> bool {
+    !devices.is_empty() && devices.iter().all(|d| d.kind == DeviceKind::Cpu)
+}
+
+/// The built-in graph on CPUs only stores the volume as int16 (each brick scaled to its largest
+/// |value|): a quarter less time for exact and trilinear on a real CT, half the bytes read,
+/// images within 1e-5 of the peak of float32's. Returns whether a march was changed.
+fn store_int16(graph: &mut drr::DrrGraph) -> bool {
+    let ids: Vec<_> = graph.nodes().map(|(i, _)| i).collect();
+    let mut changed = false;
+    for i in ids {
+        if let drr::DrrNode::RayMarch(r) = graph.node_mut(i) {
+            if r.storage == drr::vocab::Storage::F32 {
+                r.storage = drr::vocab::Storage::I16;
+                changed = true;
+            }
+        }
+    }
+    changed
+}
+
+/// The process's peak resident memory so far, KiB (Linux's VmHWM).
+fn peak_rss_kib() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    line.split_whitespace().nth(1)?.parse().ok()
 }

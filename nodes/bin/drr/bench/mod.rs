@@ -22,6 +22,7 @@ mod accuracy;
 pub mod cluster;
 pub mod options;
 mod peer;
+mod peer_ct;
 mod physics;
 mod pipeline;
 mod poses;
@@ -95,6 +96,7 @@ fn options(args: &BenchArgs) -> BenchOptions {
         accuracy: wants(BenchSection::Accuracy),
         embedded: wants(BenchSection::Loop),
         peer: wants(BenchSection::Peer),
+        ct: args.ct.clone(),
         registration: wants(BenchSection::Registration),
         detectors: args.detector.clone().map(|d| d.0).unwrap_or_else(|| {
             if args.quick {

@@ -27,6 +27,8 @@ pub struct BenchOptions {
     pub accuracy: bool,
     pub embedded: bool,
     pub peer: bool,
+    /// Section 4 also runs both programs whole on this CT (`--ct`).
+    pub ct: Option<std::path::PathBuf>,
     /// Section 5, registration sizes (registration.rs).
     pub registration: bool,
     /// Its detectors, CT-like volume, poses and views per batch frame.
@@ -65,6 +67,7 @@ impl Default for BenchOptions {
             accuracy: true,
             embedded: true,
             peer: true,
+            ct: None,
             registration: true,
             detectors: vec![[128, 128], [200, 200], [256, 256], [512, 512]],
             ct_size: [512, 512, 133],

@@ -267,6 +267,9 @@ pub fn peer<B: Backend>(
         ));
         report.peer.push(row);
     }
+    if let Some(ct) = &opts.ct {
+        report.peer_ct = super::peer_ct::peer_ct(ct, &dir, opts, out)?;
+    }
     let _ = std::fs::remove_dir_all(&dir);
     Ok(())
 }

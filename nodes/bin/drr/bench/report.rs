@@ -160,6 +160,9 @@ pub struct BenchReport {
     pub embedded: Option<LoopReport>,
     pub peer: Vec<PeerRow>,
     pub peer_skipped: Option<String>,
+    /// Section 4 with `--ct`: whole processes on a real CT.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub peer_ct: Vec<super::peer_ct::PeerCtRow>,
     pub registration: Vec<super::registration::RegistrationRow>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub register: Option<Vec<super::register::RegisterRow>>,
