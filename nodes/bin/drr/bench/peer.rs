@@ -219,7 +219,8 @@ pub fn peer<B: Backend>(
                     continue;
                 }
             };
-        let g = Arc::new(Pipeline::march(model, step, Storage::F32, false).graph()?);
+        // int16 voxels, as `drr render` stores them where only CPUs render.
+        let g = Arc::new(Pipeline::march(model, step, Storage::I16, false).graph()?);
         let setup = Setup {
             max_detector: opts.detector,
             devices: Some(&set),
