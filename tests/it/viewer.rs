@@ -476,9 +476,10 @@ async fn save_scene(c: &Client, dir: &Path) {
         .zip(&rendered)
         .map(|(a, b)| (a - b).abs())
         .fold(0f32, f32::max);
-    // The same kernels on the same device: at most the order of the tiles' sums differs.
+    // The same device; `drr render` stores int16 voxels where only CPUs render (each voxel
+    // within 1/65534 of the brick's largest value), the viewer float32: 3e-5 of the peak here.
     assert!(
-        worst <= 1e-5 * peak,
+        worst <= 1e-4 * peak,
         "the scene file renders another image: max |diff| {worst} of {peak}"
     );
 }
