@@ -984,7 +984,10 @@ impl<B: Backend> Renderer<B> {
 
     /// One batch of at most [`Renderer::max_batch`] views in one frame: the images and the
     /// frame's records.
-    pub fn render_batch_frame(&mut self, views: &[View]) -> Result<(Vec<Image>, Frame<Drr>), DrrError> {
+    pub fn render_batch_frame(
+        &mut self,
+        views: &[View],
+    ) -> Result<(Vec<Image>, Frame<Drr>), DrrError> {
         self.render_batch_frame_with(views, &mut Self::take_images)
     }
 
@@ -1149,7 +1152,11 @@ impl<B: Backend> Renderer<B> {
     /// The `views` images of a frame, one after the other in its output, each refused if a
     /// pixel is not finite. The output bytes go back to the session (`frame.output` is left
     /// empty), so the next frame's need not be copied.
-    fn take_images(&mut self, frame: &mut Frame<Drr>, views: usize) -> Result<Vec<Image>, DrrError> {
+    fn take_images(
+        &mut self,
+        frame: &mut Frame<Drr>,
+        views: usize,
+    ) -> Result<Vec<Image>, DrrError> {
         let meta = Self::image_meta(frame)?;
         let images = Self::frame_pixels(frame, views)?
             .chunks_exact(meta.rows * meta.cols)

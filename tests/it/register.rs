@@ -237,7 +237,7 @@ fn bad_registration_input_exits_2_naming_the_flag() {
         ),
         (
             "one mask for two targets",
-            [&two[..], &VIEWS[..], &["--target-mask", "flat.pfm"]].concat(),
+            [&two[..], VIEWS, &["--target-mask", "flat.pfm"]].concat(),
             "--target-mask: 1 mask(s) for 2 target(s)",
         ),
         (

@@ -500,7 +500,8 @@ impl<B: Backend> Executor<B> {
             twins: None,
         };
         let home = |r: ResourceId| plan.placement_of(r);
-        self.submit(plan, &home, mems, commands)?.wait(Some(progress))
+        self.submit(plan, &home, mems, commands)?
+            .wait(Some(progress))
     }
 
     /// Schedules `commands` and hands them to the workers; [`Running::wait`] collects them.
