@@ -226,12 +226,19 @@ fn ranks_of_cpus_alone_take_the_exact_default_as_one_process_does() {
     let o = run(mpirun(2, &[], &plain("m.npy")), d, limit);
     check(&o, "mpirun -np 2");
     assert!(o.stdout.contains("drr: ray model exact"), "{}", o.stdout);
-    compare(
-        &read_npy(&d.join("m.npy")),
-        &read_npy(&d.join("s.npy")),
-        2,
-        false,
-        "default model",
+    // Both store int16 bricks, each scaled to its own largest value, and the calibrated cuts
+    // differ from run to run: within the quantisation (1e-4 of the peak), far below trilinear's
+    // departure from exact (1e-2).
+    let (m, s) = (read_npy(&d.join("m.npy")), read_npy(&d.join("s.npy")));
+    let max = s.iter().copied().fold(0f32, f32::max);
+    let diff = m
+        .iter()
+        .zip(&s)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(
+        max > 0.1 && diff <= 1e-4 * max,
+        "differs by {diff} of {max}"
     );
 }
 

@@ -536,6 +536,23 @@ pub fn default_model(
     )
 }
 
+/// The built-in graph on CPUs only stores the volume as int16 (each brick scaled to its largest
+/// |value|): a quarter less time for exact and trilinear on a real CT, half the bytes read,
+/// images within 1e-5 of the peak of float32's. Returns whether a march was changed.
+pub fn store_int16(graph: &mut drr::DrrGraph) -> bool {
+    let ids: Vec<_> = graph.nodes().map(|(i, _)| i).collect();
+    let mut changed = false;
+    for i in ids {
+        if let drr::DrrNode::RayMarch(r) = graph.node_mut(i) {
+            if r.storage == drr::vocab::Storage::F32 {
+                r.storage = drr::vocab::Storage::I16;
+                changed = true;
+            }
+        }
+    }
+    changed
+}
+
 /// Whether `devices` are all CPUs (none: no device chose, so not).
 pub fn cpu_only(devices: &[DeviceInfo]) -> bool {
     !devices.is_empty() && devices.iter().all(|d| d.kind == DeviceKind::Cpu)

@@ -17,7 +17,9 @@ use drr::DrrError;
 
 use crate::args::{BenchArgs, CompositingArg, MpiArgs, RenderArgs};
 use crate::bench::write_report;
-use crate::job::{Job, cpu_only, default_model, job_graph_with, max_detector, model_of, resolve};
+use crate::job::{
+    Job, cpu_only, default_model, job_graph_with, max_detector, model_of, resolve, store_int16,
+};
 use crate::progress::Bar;
 use crate::render::{framing_warnings, plural, write_images};
 use crate::{Failure, usage};
@@ -201,11 +203,16 @@ fn render_cluster<B: Backend, T: Transport>(
     let mine = cpu_only(devices.as_deref().unwrap_or(exec.devices()));
     let timeout = comm.timeout;
     let all = comm.all_gather(vec![mine as u8], timeout, "choosing the ray model")?;
-    let (options, model_why) = default_model(args, &job, all.iter().all(|b| b == &[1]));
-    let graph = comm.agree(
+    let everywhere = all.iter().all(|b| b == &[1]);
+    let (options, model_why) = default_model(args, &job, everywhere);
+    let mut graph = comm.agree(
         job_graph_with(args, &options, &mut notes),
         "reading the graph",
     )?;
+    // As in one process: the built-in graph stores int16 bricks where only CPUs render.
+    if args.graph.is_none() && args.xray.options().is_empty() && everywhere {
+        store_int16(&mut graph);
+    }
     if rank == 0 {
         for note in notes {
             say(&format!("note: {note}"));

@@ -10,7 +10,9 @@ use drr::vocab::Drr;
 use drr::{DrrError, Renderer, output};
 
 use crate::args::{ProfilingArgs, RenderArgs};
-use crate::job::{Job, cpu_only, default_model, job_graph_with, max_detector, model_of, resolve};
+use crate::job::{
+    Job, cpu_only, default_model, job_graph_with, max_detector, model_of, resolve, store_int16,
+};
 use crate::progress::{Bar, BuildNotice};
 use crate::{Failure, usage};
 
@@ -269,7 +271,7 @@ fn render_with<B: Backend>(
     let mut graph = graph;
     let cpu_int16 = args.graph.is_none()
         && args.xray.options().is_empty()
-        && cpus_only(&device_set)
+        && cpu_only(&device_set)
         && store_int16(&mut graph);
     let model = model_of(&graph);
     let graph = Arc::new(graph);
@@ -557,27 +559,6 @@ pub fn render(args: &RenderArgs) -> Result<(), Failure> {
         }
     };
     Ok(rendered?)
-}
-
-fn cpus_only(devices: &[DeviceInfo]) -> bool {
-    !devices.is_empty() && devices.iter().all(|d| d.kind == DeviceKind::Cpu)
-}
-
-/// The built-in graph on CPUs only stores the volume as int16 (each brick scaled to its largest
-/// |value|): a quarter less time for exact and trilinear on a real CT, half the bytes read,
-/// images within 1e-5 of the peak of float32's. Returns whether a march was changed.
-fn store_int16(graph: &mut drr::DrrGraph) -> bool {
-    let ids: Vec<_> = graph.nodes().map(|(i, _)| i).collect();
-    let mut changed = false;
-    for i in ids {
-        if let drr::DrrNode::RayMarch(r) = graph.node_mut(i) {
-            if r.storage == drr::vocab::Storage::F32 {
-                r.storage = drr::vocab::Storage::I16;
-                changed = true;
-            }
-        }
-    }
-    changed
 }
 
 /// The process's peak resident memory so far, KiB (Linux's VmHWM).
