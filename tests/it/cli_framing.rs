@@ -325,22 +325,36 @@ fn the_default_ray_model_on_cpus_is_exact_and_the_summary_says_which_ran() {
         "{}",
         stdout(&out)
     );
-    let out = run(dir.path(), &["--algorithm", "exact", "-o", "x.npy"]);
-    assert_success(&out);
     assert!(
-        stdout(&out).contains("ray model exact; voxels as int16\n"),
+        stdout(&out).contains("; voxels as int16\n"),
         "{}",
         stdout(&out)
     );
-    // The default is the exact model: the same image as asking for it.
-    assert_eq!(
-        read_npy(&dir.path().join("e.npy")),
-        read_npy(&dir.path().join("x.npy"))
+    // Naming the model keeps the graph's float32 storage (as the library does).
+    let out = run(dir.path(), &["--algorithm", "exact", "-o", "x.npy"]);
+    assert_success(&out);
+    assert!(
+        stdout(&out).contains("ray model exact\n"),
+        "{}",
+        stdout(&out)
     );
+    // The default is the exact model: asking for it gives the image within int16's
+    // quantisation (trilinear departs from it by far more).
+    let (e, x) = (
+        read_npy(&dir.path().join("e.npy")),
+        read_npy(&dir.path().join("x.npy")),
+    );
+    let max = x.iter().copied().fold(0f32, f32::max);
+    let diff = e
+        .iter()
+        .zip(&x)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(max > 0.1 && diff <= 1e-4 * max, "{diff} of {max}");
     let out = run(dir.path(), &["--algorithm", "trilinear", "-o", "t.npy"]);
     assert_success(&out);
     assert!(
-        stdout(&out).contains("ray model trilinear, step 0.5 voxels; voxels as int16\n"),
+        stdout(&out).contains("ray model trilinear, step 0.5 voxels\n"),
         "{}",
         stdout(&out)
     );

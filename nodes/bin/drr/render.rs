@@ -269,7 +269,9 @@ fn render_with<B: Backend>(
         eprintln!("warning: {w}");
     }
     let mut graph = graph;
-    let cpu_int16 = args.graph.is_none()
+    // With the default model only: flags that name a model keep the graph's storage (as the
+    // library and the Python package do).
+    let cpu_int16 = model_why.is_some()
         && args.xray.options().is_empty()
         && cpu_only(&device_set)
         && store_int16(&mut graph);
