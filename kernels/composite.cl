@@ -17,3 +17,17 @@ __kernel void accumulate(__global float* image, __global const float* tile, int4
     image[v * pixels + (size_t)(rect.x + r) * cols + (size_t)(rect.y + c)] +=
         tile[(v * (size_t)rect.z + (size_t)r) * (size_t)rect.w + (size_t)c];
 }
+
+// One tile alone: writes the whole image, the tile inside its rectangle and 0 outside, as zero
+// and accumulate would (0 + x, so -0 and NaN come out as they would), in one launch instead of
+// two. Global size: cols, rows, views.
+__kernel void place(__global float* image, __global const float* tile, int4 rect, uint cols, uint pixels) {
+    int c = get_global_id(0), r = get_global_id(1);
+    size_t v = get_global_id(2);
+    if (c >= (int)cols || (size_t)r * cols >= pixels) return;
+    int tr = r - rect.x, tc = c - rect.y;
+    float x = 0.0f;
+    if (tr >= 0 && tr < rect.z && tc >= 0 && tc < rect.w)
+        x += tile[(v * (size_t)rect.z + (size_t)tr) * (size_t)rect.w + (size_t)tc];
+    image[v * pixels + (size_t)r * cols + (size_t)c] = x;
+}

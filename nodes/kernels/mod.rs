@@ -156,6 +156,11 @@ pub static ACCUMULATE: KernelDef = KernelDef {
     entry: "accumulate",
     cpu: composite::accumulate_cpu,
 };
+pub static PLACE: KernelDef = KernelDef {
+    program: &COMPOSITE_CL,
+    entry: "place",
+    cpu: composite::place_cpu,
+};
 pub static MOMENTS: KernelDef = KernelDef {
     program: &SIMILARITY_CL,
     entry: "moments",
@@ -207,6 +212,7 @@ pub static ALL: &[&KernelDef] = &[
     &MIN_MAX,
     &ZERO,
     &ACCUMULATE,
+    &PLACE,
     &THRESHOLD,
     &CLAMP_RANGE,
     &UNIT_WINDOW,

@@ -3,7 +3,8 @@
 //! the first arrives, so the result is the same bit for bit whatever finishes first.
 
 use drr_engine::{
-    Arg, Describe, DescribeCtx, MemDesc, Node, NodeError, PlacementRequest, Port, RecordCtx, Stage,
+    Arg, Describe, DescribeCtx, MemDesc, Node, NodeError, PlacementRequest, Port, RecordCtx,
+    ResourceId, Stage,
 };
 use serde::{Deserialize, Serialize};
 
@@ -60,39 +61,58 @@ impl Node for Composite {
         // A batch's images one after the other; each tile holds one rectangle per view.
         let n = rows * cols;
         let all = n * views.len();
-        ctx.launch(
-            &kernels::ZERO,
-            vec![],
-            vec![Arg::Write(image), Arg::U32(all as u32)],
-            linear_global(all),
-            Some([256, 1, 1]),
-        );
-        for &tile in ctx.inputs(0) {
-            let Some(rect) = ctx.meta(tile).and_then(Meta::tile_rect).copied() else {
-                continue;
-            };
-            if rect.is_empty() || ctx.valid_bytes(tile) == 0 {
-                continue;
-            }
-            let r = [
-                rect.row0 as i32,
-                rect.col0 as i32,
-                rect.rows as i32,
-                rect.cols as i32,
-            ];
+        let tiles: Vec<(ResourceId, [i32; 4])> = ctx
+            .inputs(0)
+            .iter()
+            .filter_map(|&tile| {
+                let rect = *ctx.meta(tile).and_then(Meta::tile_rect)?;
+                (!rect.is_empty() && ctx.valid_bytes(tile) > 0).then_some((
+                    tile,
+                    [
+                        rect.row0 as i32,
+                        rect.col0 as i32,
+                        rect.rows as i32,
+                        rect.cols as i32,
+                    ],
+                ))
+            })
+            .collect();
+        let sum = |image: Arg, tile: ResourceId, r: [i32; 4]| {
+            vec![
+                image,
+                Arg::Read(tile),
+                Arg::I32x4(r),
+                Arg::U32(cols as u32),
+                Arg::U32(n as u32),
+            ]
+        };
+        if let [(tile, r)] = tiles[..] {
+            // One tile (one brick, one device): one launch writes the whole image. A frame's
+            // every command costs a GPU driver a few microseconds, more than this one's work.
             ctx.launch(
-                &kernels::ACCUMULATE,
+                &kernels::PLACE,
                 vec![],
-                vec![
-                    Arg::ReadWrite(image),
-                    Arg::Read(tile),
-                    Arg::I32x4(r),
-                    Arg::U32(cols as u32),
-                    Arg::U32(n as u32),
-                ],
-                [rect.cols, rect.rows, views.len()],
+                sum(Arg::Write(image), tile, r),
+                [cols, rows, views.len()],
                 Some([16, 16, 1]),
             );
+        } else {
+            ctx.launch(
+                &kernels::ZERO,
+                vec![],
+                vec![Arg::Write(image), Arg::U32(all as u32)],
+                linear_global(all),
+                Some([256, 1, 1]),
+            );
+            for (tile, r) in tiles {
+                ctx.launch(
+                    &kernels::ACCUMULATE,
+                    vec![],
+                    sum(Arg::ReadWrite(image), tile, r),
+                    [r[3] as usize, r[2] as usize, views.len()],
+                    Some([16, 16, 1]),
+                );
+            }
         }
         ctx.set_meta(
             image,
