@@ -113,6 +113,36 @@ pub fn body(dims: [usize; 3]) -> Volume {
     thorax_in(dims, [500.0, 500.0, 400.0])
 }
 
+/// drr bench's CT-like volume (HU) of `dims`, for its registration and register sections
+/// (and the Python peers: `drr.Volume.ct_like`): the thorax over a 340 x 340 mm field (the
+/// body fills most of it) and `dims[2]` slices of 2.5 mm, with +-15 HU of deterministic noise
+/// (splitmix64 of the voxel index, so threads may take slabs of it: 2048x2048x1024 builds in
+/// seconds).
+pub fn ct_like(dims: [usize; 3]) -> Volume {
+    let v = thorax_in(dims, [340.0, 340.0, 2.5 * dims[2] as f64]);
+    let clean = v.data.as_slice();
+    let mut noisy = vec![0f32; clean.len()];
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let chunk = clean.len().div_ceil(threads).max(1);
+    std::thread::scope(|s| {
+        for (ci, (dst, src)) in noisy.chunks_mut(chunk).zip(clean.chunks(chunk)).enumerate() {
+            s.spawn(move || {
+                for (k, (d, &x)) in dst.iter_mut().zip(src).enumerate() {
+                    // splitmix64 of the index.
+                    let mut z = ((ci * chunk + k) as u64).wrapping_add(0x9e37_79b9_7f4a_7c15);
+                    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+                    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+                    z ^= z >> 31;
+                    *d = x + ((z >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 30.0;
+                }
+            });
+        }
+    });
+    let mut v = v;
+    v.data = noisy.into();
+    v
+}
+
 /// The thorax sampled on a `dims` grid covering `extent` mm, centred on the origin.
 pub fn thorax_in(dims: [usize; 3], extent: [f64; 3]) -> Volume {
     let spacing = [

@@ -69,14 +69,14 @@ pub use device::{DeviceScorer, registration_graph};
 pub use error::RegisterError;
 pub use metric::{Metric, MetricError, Prepared};
 pub use optim::{Outcome, Stop};
-pub use pyramid::downsampled;
+pub use pyramid::{PyramidError, assign_levels, downsampled};
 pub use registration::{
     Optimizer, PoseRenderer, PoseScorer, PoseView, Progress, Registration, RegistrationResult,
     Stage, StageReport,
 };
 pub use scale::ParamScale;
 pub use simplex::NelderMeadOptions;
-pub use target::{Target, coarsened_projection};
+pub use target::{MaskError, Target, coarsened_projection, mask_weights};
 
 #[cfg(test)]
 mod tests;

@@ -3,6 +3,7 @@
 //! each candidate's rays take `factor` times fewer steps. [`super::Stage::level`] picks the
 //! renderer (or device scorer) a stage draws with; this makes the graph of each level.
 
+use super::registration::Stage;
 use crate::render::{DrrError, DrrGraph};
 use crate::scene::OptionsError;
 use crate::vocab::{DrrNode, PreFilter, PreOp};
@@ -51,6 +52,41 @@ pub fn downsampled(mut graph: DrrGraph, factor: u32) -> Result<DrrGraph, DrrErro
     Ok(graph)
 }
 
+/// Why a volume pyramid does not fit its schedule.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum PyramidError {
+    #[error("{factors} factor(s) for {stages} stage(s); give one per stage")]
+    Count { factors: usize, stages: usize },
+    #[error("{factor}: a volume factor is 1 to {MAX_VOLUME_FACTOR}")]
+    Factor { factor: u32 },
+}
+
+/// The volume pyramid given per stage (stage i marches the volume averaged `factors[i]`³ into
+/// one, as `drr register --pyramid` and `drr.register(pyramid=)` take it): sets each stage's
+/// level and returns the distinct factors finest first (the renderer of level k marches the
+/// volume downsampled `levels[k]` times).
+pub fn assign_levels(factors: &[u32], stages: &mut [Stage]) -> Result<Vec<u32>, PyramidError> {
+    if factors.len() != stages.len() {
+        return Err(PyramidError::Count {
+            factors: factors.len(),
+            stages: stages.len(),
+        });
+    }
+    if let Some(&factor) = factors
+        .iter()
+        .find(|f| !(1..=MAX_VOLUME_FACTOR).contains(*f))
+    {
+        return Err(PyramidError::Factor { factor });
+    }
+    let mut levels = factors.to_vec();
+    levels.sort_unstable();
+    levels.dedup();
+    for (stage, f) in stages.iter_mut().zip(factors) {
+        stage.level = levels.iter().position(|l| l == f).unwrap_or(0);
+    }
+    Ok(levels)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -63,6 +99,23 @@ mod tests {
                 _ => None,
             })
             .collect()
+    }
+
+    #[test]
+    fn each_stage_gets_the_level_of_its_factor() {
+        let mut stages = super::super::Stage::default_schedule();
+        stages.push(stages[1]);
+        assert_eq!(assign_levels(&[4, 1, 2], &mut stages), Ok(vec![1, 2, 4]));
+        let levels: Vec<usize> = stages.iter().map(|s| s.level).collect();
+        assert_eq!(levels, vec![2, 0, 1]);
+        assert_eq!(
+            assign_levels(&[2], &mut stages).unwrap_err().to_string(),
+            "1 factor(s) for 3 stage(s); give one per stage"
+        );
+        assert_eq!(
+            assign_levels(&[2, 0, 1], &mut stages),
+            Err(PyramidError::Factor { factor: 0 })
+        );
     }
 
     #[test]

@@ -131,6 +131,80 @@ impl Target {
     }
 }
 
+/// Why a mask cannot weight its target (the caller names the mask and the target).
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum MaskError {
+    #[error("{}x{} pixels, its target{} is {}x{}", mask[0], mask[1], named(target_name), target[0], target[1])]
+    Shape {
+        mask: [usize; 2],
+        target: [usize; 2],
+        target_name: String,
+    },
+    #[error(
+        "needs finite values and some above 0 (pixels of 0 are ignored, so it would ignore every pixel)"
+    )]
+    Empty,
+    #[error("leaves no pixel of the {}x{} target{}", target[0], target[1], named(target_name))]
+    Border {
+        target: [usize; 2],
+        target_name: String,
+    },
+}
+
+fn named(name: &str) -> String {
+    if name.is_empty() {
+        String::new()
+    } else {
+        format!(" {name}")
+    }
+}
+
+/// A target's weights, as `drr register --target-mask --mask-border` and `drr.register(masks=,
+/// mask_border=)` make them: each mask value over the mask's largest (0 ignores the pixel, the
+/// largest counts fully, negatives count as 0), then `border_px` pixels along each edge
+/// ignored (a collimator's frame). `mask` is (values, rows, cols); `target` (rows, cols) and
+/// `target_name` (for the messages). None where there is neither a mask nor a border.
+pub fn mask_weights(
+    mask: Option<(&[f32], usize, usize)>,
+    target: [usize; 2],
+    target_name: &str,
+    border_px: usize,
+) -> Result<Option<Vec<f32>>, MaskError> {
+    let [rows, cols] = target;
+    let mut weights = None;
+    if let Some((values, mask_rows, mask_cols)) = mask {
+        if [mask_rows, mask_cols] != target || values.len() != rows * cols {
+            return Err(MaskError::Shape {
+                mask: [mask_rows, mask_cols],
+                target,
+                target_name: target_name.into(),
+            });
+        }
+        let max = values.iter().copied().fold(0f32, f32::max);
+        if values.iter().any(|v| !v.is_finite()) || max <= 0.0 {
+            return Err(MaskError::Empty);
+        }
+        weights = Some(values.iter().map(|v| (v / max).clamp(0.0, 1.0)).collect());
+    }
+    let b = border_px;
+    if b > 0 {
+        if 2 * b >= rows.min(cols) {
+            return Err(MaskError::Border {
+                target,
+                target_name: target_name.into(),
+            });
+        }
+        let w = weights.get_or_insert_with(|| vec![1.0; rows * cols]);
+        for (k, v) in w.iter_mut().enumerate() {
+            let (r, c) = (k / cols, k % cols);
+            if r < b || c < b || r >= rows - b || c >= cols - b {
+                *v = 0.0;
+            }
+        }
+    }
+    Ok(weights)
+}
+
 /// The projection whose pixel (r, c) is the block of `factor` x `factor` pixels starting at
 /// (factor r, factor c): the pitch grows by `factor`, and pixel 0's centre moves to the
 /// block's centre.
@@ -200,6 +274,40 @@ mod tests {
         assert!((0..3).all(|k| (fine[k] - coarse[k]).abs() < 1e-9));
         assert_eq!((q.rows, q.cols), (4, 4));
         assert!(c.prepare(0, Metric::Ncc).is_ok());
+    }
+
+    #[test]
+    fn a_mask_is_scaled_by_its_largest_value_and_the_border_is_dropped() {
+        let mask: Vec<f32> = (0..20).map(|k| if k == 7 { 0.0 } else { 255.0 }).collect();
+        let w = mask_weights(Some((&mask, 4, 5)), [4, 5], "t", 0)
+            .unwrap()
+            .unwrap();
+        assert_eq!(w.iter().filter(|&&v| v == 1.0).count(), 19);
+        assert_eq!(w[7], 0.0);
+        // A 1 px border of a 4x5 target keeps its inner 2x3 pixels.
+        let w = mask_weights(None, [4, 5], "t", 1).unwrap().unwrap();
+        let kept: Vec<usize> = (0..20).filter(|&k| w[k] == 1.0).collect();
+        assert_eq!(kept, vec![6, 7, 8, 11, 12, 13]);
+        assert_eq!(w.iter().sum::<f32>(), 6.0);
+        let both = mask_weights(Some((&mask, 4, 5)), [4, 5], "t", 1)
+            .unwrap()
+            .unwrap();
+        assert_eq!(both.iter().sum::<f32>(), 5.0);
+        assert_eq!(mask_weights(None, [4, 5], "t", 0), Ok(None));
+    }
+
+    #[test]
+    fn bad_masks_say_why() {
+        let err = mask_weights(Some((&[1.0; 6], 2, 3)), [4, 5], "ap.png", 0).unwrap_err();
+        assert_eq!(err.to_string(), "2x3 pixels, its target ap.png is 4x5");
+        let err = mask_weights(Some((&[0.0; 20], 4, 5)), [4, 5], "", 0).unwrap_err();
+        assert_eq!(err, MaskError::Empty);
+        let mut nan = vec![1.0; 20];
+        nan[3] = f32::NAN;
+        let err = mask_weights(Some((&nan, 4, 5)), [4, 5], "", 0).unwrap_err();
+        assert_eq!(err, MaskError::Empty);
+        let err = mask_weights(None, [4, 5], "ap.png", 2).unwrap_err();
+        assert_eq!(err.to_string(), "leaves no pixel of the 4x5 target ap.png");
     }
 
     #[test]

@@ -1,11 +1,15 @@
-"""DiffDRR's registration on drr bench's register case (`drr bench --only register`, its first
-row: nodes/bin/drr/bench/register.rs), for the README's comparison. The same case: drr's thorax
-phantom at 128x128x96 (drr.Volume.phantom, HU -> 1/mm as drr's HuToMu), one AP view (gantry
-90, SAD 1000, SID 1500) with a DET^2 detector over 450 mm, true poses within +-5 deg and
-+-10 mm, starts offset uniformly within +-DEG per rotation and +-MM per translation, targets
-rendered with the exact ray model (DiffDRR's Siddon), blurred (Gaussian, sigma 0.7 px) and
-given Poisson noise (1e4 photons a pixel), success when the projected mTRE (DiffPose's, as
-nodes/register/mtre.rs computes it: 1000 body points above -300 HU) is under 1 mm.
+"""DiffDRR's registration on drr bench's register cases (`drr bench --only register
+--register-cases phantom,ct`: nodes/bin/drr/bench/register.rs, its one-view rows), for the
+README's comparison. The same cases: `--case phantom`, drr's thorax phantom at 128x128x96
+(drr.Volume.phantom) at a 128^2 detector; `--case ct`, drr bench's CT-like volume at 512x512x133
+(peer_env.ct_like_hu: drr.Volume.ct_like, checked voxel for voxel against its NumPy rebuild) at
+256^2. Both: HU -> 1/mm as drr's HuToMu, one AP view (gantry 90, SAD 1000, SID 1500) with the
+detector over 450 mm, true poses within +-5 deg and +-10 mm, starts offset uniformly within
++-DEG per rotation and +-MM per translation, targets rendered with the exact ray model
+(DiffDRR's Siddon), blurred (Gaussian, sigma 0.7 px) and given Poisson noise (1e4 photons a
+pixel), success when the projected mTRE (DiffPose's, as nodes/register/mtre.rs computes it:
+1000 body points above -300 HU) is under 1 mm. (The draws of poses, noise and points are
+NumPy's and torch's, not drr's ChaCha: the same distributions, other samples.)
 
 DiffDRR is set up as its docs and DiffPose's registration script (experiments/*/register.py)
 do it: `Registration(drr, rotation, translation, "euler_angles", "ZYX")` over a trilinear DRR
@@ -16,8 +20,13 @@ pose W is the camera pose W^-1 C0. Reported per trial: the projected and 3-D mTR
 the wall time of the 500 iterations and of the iterations until the mTRE first fell under
 1 mm (timed as DiffPose does: each iteration, without the evaluation).
 
-    python3 tests/peers/diffdrr_register.py [--trials 20] [--detector 128] [--deg 10] [--mm 20]
-        [--iterations 500] [--device auto|cuda|cpu] [--volume 128x128x96] [--json out.json]
+    python3 tests/peers/diffdrr_register.py [--case phantom|ct] [--trials 20] [--deg 10] [--mm 20]
+        [--iterations 500] [--device auto|cuda|cpu] [--volume XxYxZ] [--detector N]
+        [--budget-s S] [--json out.json]
+
+`--volume` and `--detector` default to the case's (phantom: 128x128x96, 128; ct: 512x512x133,
+256). `--budget-s`: no trial starts once the next would likely end past S seconds (the last
+trial's wall time is the guess); the trials done are reported.
 
 Needs torch, drr (for the volume and the view), diffdrr, fastcore, einops; see peer_env.py
 for the stand-ins of what DiffDRR imports and does not use here."""
@@ -30,14 +39,16 @@ import time
 import types
 
 import peer_env  # noqa: F401 (the import path)
-from peer_env import (device_name, diffdrr_camera, hu_to_mu, pick_device, stub_unused, thorax,
-                      unit_step_samples, world_from_index, world_from_volume)
+from peer_env import (ct_like_hu, device_name, diffdrr_camera, hu_to_mu, pick_device, stub_unused,
+                      thorax, unit_step_samples, world_from_index, world_from_volume)
 
 import numpy as np
 
 PHOTONS, BLUR_PX = 1e4, 0.7
 TRUTH_DEG, TRUTH_MM = 5.0, 10.0
 DETECTOR_MM = 450.0
+# drr bench's register cases: (volume, detector) each.
+CASES = {"phantom": ("128x128x96", 128), "ct": ("512x512x133", 256)}
 
 
 def body_points(hu, spacing, origin, count=1000, threshold=-300.0, seed=7):
@@ -92,15 +103,19 @@ def blur_and_noise(torch, img, seed):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--case", default="phantom", choices=sorted(CASES))
     ap.add_argument("--trials", type=int, default=20)
-    ap.add_argument("--detector", type=int, default=128)
+    ap.add_argument("--detector", type=int)
     ap.add_argument("--deg", type=float, default=10.0)
     ap.add_argument("--mm", type=float, default=20.0)
     ap.add_argument("--iterations", type=int, default=500)
-    ap.add_argument("--volume", default="128x128x96")
+    ap.add_argument("--volume")
+    ap.add_argument("--budget-s", type=float)
     ap.add_argument("--device", default="auto", choices=["auto", "cuda", "cpu"])
     ap.add_argument("--json")
     args = ap.parse_args()
+    args.volume = args.volume or CASES[args.case][0]
+    args.detector = args.detector or CASES[args.case][1]
     stubbed = stub_unused()
     import torch
     import drr
@@ -111,7 +126,14 @@ def main():
 
     dev = pick_device(args.device)
     dims = tuple(int(v) for v in args.volume.split("x"))
-    hu, sp, origin, centre = thorax(dims)
+    clock = time.perf_counter()
+    if args.case == "ct":
+        hu, sp, origin, centre, source = ct_like_hu(dims)
+        name = f"CT-like {args.volume}"
+    else:
+        hu, sp, origin, centre = thorax(dims)
+        source, name = "drr.Volume.phantom", f"thorax {args.volume}"
+    print(f"volume: {name}: {source}, {time.perf_counter() - clock:.1f} s", flush=True)
     mu = hu_to_mu(hu)
     det = args.detector
     view = drr.ConeBeam(gantry_angle_deg=90.0, dim=(det, det), detector_size_mm=(DETECTOR_MM, DETECTOR_MM))
@@ -129,13 +151,20 @@ def main():
     criterion = MultiscaleNormalizedCrossCorrelation2d([None, 9], [0.5, 0.5])
     points = body_points(hu, sp, origin)
     camera = lambda w: torch.from_numpy(np.linalg.inv(w) @ c0).float()[None].to(dev)  # noqa: E731
-    print(f"device {device_name(dev)}, torch {torch.__version__}; DiffDRR registration, {args.volume} thorax, "
+    print(f"device {device_name(dev)}, torch {torch.__version__}; DiffDRR registration, {name}, "
           f"{det}^2, offsets {args.deg:g} deg / {args.mm:g} mm, {args.iterations} iterations, "
           f"trilinear n_points {n_points}; stand-ins for {stubbed or 'nothing'}", flush=True)
     rng = np.random.default_rng(1001)
     uniform = lambda d, m: np.r_[rng.uniform(-d, d, 3), rng.uniform(-m, m, 3)]  # noqa: E731
     trials = []
+    started, last_wall = time.perf_counter(), 0.0
     for trial in range(args.trials):
+        if args.budget_s is not None and trial > 0 and \
+                time.perf_counter() - started + last_wall > args.budget_s:
+            print(f"budget: {args.budget_s:g} s would run out in trial {trial}; stopping after {trial} trials",
+                  flush=True)
+            break
+        wall = time.perf_counter()
         truth_pose = uniform(TRUTH_DEG, TRUTH_MM)
         start_pose = truth_pose + uniform(args.deg, args.mm)
         truth, start = world_from_volume(truth_pose, centre), world_from_volume(start_pose, centre)
@@ -174,7 +203,8 @@ def main():
                    first_under_1mm=None if first_under is None else dict(iteration=first_under[0],
                                                                           seconds=first_under[1]))
         trials.append(row)
-        save(args.json, dict(device=device_name(dev), partial=True, trials=trials))
+        last_wall = time.perf_counter() - wall
+        save(args.json, dict(device=device_name(dev), case=args.case, partial=True, trials=trials))
         fu = "never" if first_under is None else f"at iteration {first_under[0]} ({first_under[1]:.2f} s)"
         print(f"trial {trial}: projected mTRE {m2_start:.2f} -> {m2:.3f} mm (3-D {m3:.2f}), {spent:.2f} s; "
               f"under 1 mm {fu}", flush=True)
@@ -189,13 +219,13 @@ def main():
                    median_seconds_to_1mm=med(to_1mm), ms_per_iteration=1e3 * sum(secs) / max(1, len(trials) * args.iterations))
     s = summary
     to = "-" if s["median_seconds_to_1mm"] is None else f"{s['median_seconds_to_1mm']:.2f} s"
-    print(f"DiffDRR registration, {det}^2, 1 view, offsets {args.deg:g} deg / {args.mm:g} mm, {len(trials)} trials: "
+    print(f"DiffDRR registration, {name}, {det}^2, 1 view, offsets {args.deg:g} deg / {args.mm:g} mm, {len(trials)} trials: "
           f"success {100 * s['success_rate']:.0f}%, median projected mTRE {s['median_mtre_projected_mm']:.3f} mm, "
           f"median {s['median_seconds']:.2f} s (p95 {s['p95_seconds']:.2f} s) for {args.iterations} iterations, "
           f"{s['ms_per_iteration']:.1f} ms/iteration; median time to < 1 mm {to}", flush=True)
     if args.json:
         save(args.json, dict(device=device_name(dev), torch=torch.__version__, python=sys.version.split()[0],
-                           volume=list(dims), detector=det, offset_deg=args.deg, offset_mm=args.mm,
+                           case=args.case, volume=list(dims), volume_source=source, detector=det, offset_deg=args.deg, offset_mm=args.mm,
                            n_points=n_points, stand_ins=stubbed, summary=summary, trials=trials))
         print(f"wrote {args.json}")
 

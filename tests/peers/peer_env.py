@@ -99,18 +99,52 @@ def device_name(dev):
 # ---------------------------------------------------------------------------------- scenes
 
 
-def ct_like(dims, seed=0):
-    """drr bench's registration-section volume (nodes/bin/drr/bench/registration.rs `ct_like`):
-    drr's thorax phantom at `dims` (x, y, z) over a 340 x 340 mm field with 2.5 mm slices and
-    +-15 HU of noise (NumPy's generator here, the same spread), centred on the world origin.
-    Returns (mu [z, y, x] float32 in 1/mm, spacing_mm (x, y, z), origin_mm (x, y, z))."""
+def splitmix_noise_hu(n):
+    """drr's CT-like noise (nodes/phantom.rs `ct_like`) of voxel indices 0..n (x fastest, as
+    a [z, y, x] array flattens): splitmix64 of the index, its top 24 bits as a uniform in
+    [-0.5, 0.5) times 30 HU, in float32 as drr computes it (so the sum is bit for bit drr's)."""
+    out = np.empty(n, dtype=np.float32)
+    step = 1 << 22
+    with np.errstate(over="ignore"):
+        for a in range(0, n, step):
+            z = np.arange(a, min(n, a + step), dtype=np.uint64) + np.uint64(0x9E3779B97F4A7C15)
+            z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+            z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+            z ^= z >> np.uint64(31)
+            u = (z >> np.uint64(40)).astype(np.float32) / np.float32(1 << 24) - np.float32(0.5)
+            out[a:a + len(z)] = u * np.float32(30.0)
+    return out
+
+
+def ct_like_hu(dims):
+    """drr bench's CT-like volume (`drr bench --only register --register-cases ct`, and the
+    registration section): drr's thorax phantom at `dims` (x, y, z) over a 340 x 340 mm field
+    with 2.5 mm slices, centred on the world origin, plus drr's +-15 HU of hashed noise. Taken
+    from `drr.Volume.ct_like` where this drr has it, and then checked voxel for voxel against
+    this module's rebuild of it (the phantom from drr, the noise in NumPy), which older drr
+    builds get instead. Returns (hu [z, y, x] float32, spacing_mm, origin_mm, centre_mm,
+    how: "drr.Volume.ct_like, rebuilt equal" or "rebuilt ...")."""
     import drr
 
     v = drr.Volume.phantom(tuple(dims), extent_mm=(340.0, 340.0, 2.5 * dims[2]))
     hu = np.array(v.to_numpy(), dtype=np.float32)
-    rng = np.random.default_rng(seed)
-    hu += rng.uniform(-15.0, 15.0, size=hu.shape).astype(np.float32)
-    return hu_to_mu(hu), tuple(v.spacing_mm), tuple(v.origin_mm)
+    hu += splitmix_noise_hu(hu.size).reshape(hu.shape)
+    how = "rebuilt in NumPy (this drr has no Volume.ct_like to check it against)"
+    if hasattr(drr.Volume, "ct_like"):
+        theirs = drr.Volume.ct_like(tuple(dims))
+        same = np.array_equal(theirs.to_numpy(), hu) and tuple(theirs.spacing_mm) == tuple(v.spacing_mm) \
+            and tuple(theirs.origin_mm) == tuple(v.origin_mm)
+        if not same:
+            raise SystemExit(f"peer_env.ct_like_hu{tuple(dims)}: the NumPy rebuild differs from drr.Volume.ct_like")
+        hu = np.array(theirs.to_numpy(), dtype=np.float32)
+        how = "drr.Volume.ct_like (the NumPy rebuild equal voxel for voxel)"
+    return hu, tuple(v.spacing_mm), tuple(v.origin_mm), tuple(v.centre_mm), how
+
+
+def ct_like(dims):
+    """ct_like_hu as attenuation: (mu [z, y, x] float32 in 1/mm, spacing_mm, origin_mm)."""
+    hu, sp, origin, _, _ = ct_like_hu(dims)
+    return hu_to_mu(hu), sp, origin
 
 
 def thorax(dims):

@@ -12,8 +12,9 @@ use drr::engine::{Backend, Executor};
 use drr::geometry::Pose;
 use drr::register::image2d::{self, Intensity};
 use drr::register::{
-    CmaesOptions, DeviceScorer, Metric, NelderMeadOptions, Optimizer, ParamScale, PoseRenderer,
-    PoseScorer, Progress, RegisterError, Registration, RegistrationResult, Stage, Target, mtre,
+    CmaesOptions, DeviceScorer, MaskError, Metric, NelderMeadOptions, Optimizer, ParamScale,
+    PoseRenderer, PoseScorer, Progress, RegisterError, Registration, RegistrationResult, Stage,
+    Target, assign_levels, mask_weights, mtre,
 };
 use drr::vocab::DrrNode;
 use drr::{DrrError, Renderer, Volume, output};
@@ -62,7 +63,7 @@ fn intensity_of(i: IntensityArg) -> Intensity {
 
 /// The schedule `--stages` names, with the library's default options and the flags' budget,
 /// step and seed.
-fn stages(args: &RegisterArgs) -> Vec<Stage> {
+fn stages(args: &RegisterArgs) -> Result<Vec<Stage>, DrrError> {
     let defaults = Stage::default_schedule();
     let (mut cmaes, mut nm) = (CmaesOptions::default(), NelderMeadOptions::default());
     for s in &defaults {
@@ -80,22 +81,22 @@ fn stages(args: &RegisterArgs) -> Vec<Stage> {
     }
     cmaes.seed = args.seed;
     let StageList(list) = &args.stages;
-    let levels = volume_levels(args);
-    list.iter()
-        .enumerate()
-        .map(|(i, &(global, factor))| {
+    let mut list: Vec<Stage> = list
+        .iter()
+        .map(|&(global, factor)| {
             let optimizer = if global {
                 Optimizer::Cmaes(cmaes)
             } else {
                 Optimizer::NelderMead(nm)
             };
-            let level = match &args.pyramid {
-                Some(Pyramid(f)) => levels.iter().position(|l| *l == f[i]).unwrap_or(0),
-                None => 0,
-            };
-            Stage::new(optimizer).detector_factor(factor).level(level)
+            Stage::new(optimizer).detector_factor(factor)
         })
-        .collect()
+        .collect();
+    if let Some(Pyramid(f)) = &args.pyramid {
+        // check_pyramid has matched the counts; the factors were parsed within bounds.
+        assign_levels(f, &mut list).map_err(|e| usage(format!("--pyramid: {e}")))?;
+    }
+    Ok(list)
 }
 
 /// The volume pyramid's distinct factors, finest first: renderer `k` (a stage's `level`)
@@ -135,56 +136,29 @@ fn masks(args: &RegisterArgs, targets: &[drr::Image]) -> Result<Vec<Option<Vec<f
     }
     let mut out = Vec::with_capacity(targets.len());
     for (i, t) in targets.iter().enumerate() {
-        let mut w: Option<Vec<f32>> = None;
-        if let Some(path) = args.target_masks.get(i) {
-            let mask = image2d::read(path, Intensity::AsStored)
-                .map_err(|e| usage(format!("--target-mask: {e}")))?
-                .image;
-            if (mask.rows, mask.cols) != (t.rows, t.cols) {
-                return Err(usage(format!(
-                    "--target-mask {}: {}x{} pixels, its target {} is {}x{}",
-                    path.display(),
-                    mask.rows,
-                    mask.cols,
-                    args.targets[i].display(),
-                    t.rows,
-                    t.cols
-                )));
-            }
-            let max = mask.data.iter().copied().fold(0f32, f32::max);
-            if mask.data.iter().any(|v| !v.is_finite()) || max <= 0.0 {
-                return Err(usage(format!(
-                    "--target-mask {}: needs finite values and some above 0 (pixels of 0 are \
-                     ignored, so it would ignore every pixel)",
-                    path.display()
-                )));
-            }
-            w = Some(
-                mask.data
-                    .iter()
-                    .map(|v| (v / max).clamp(0.0, 1.0))
-                    .collect(),
-            );
-        }
-        let b = args.mask_border;
-        if b > 0 {
-            if 2 * b >= t.rows.min(t.cols) {
-                return Err(usage(format!(
-                    "--mask-border {b}: leaves no pixel of the {}x{} target {}",
-                    t.rows,
-                    t.cols,
-                    args.targets[i].display()
-                )));
-            }
-            let weights = w.get_or_insert_with(|| vec![1.0; t.rows * t.cols]);
-            for (k, v) in weights.iter_mut().enumerate() {
-                let (r, c) = (k / t.cols, k % t.cols);
-                if r < b || c < b || r >= t.rows - b || c >= t.cols - b {
-                    *v = 0.0;
-                }
-            }
-        }
-        out.push(w);
+        let name = args.targets[i].display().to_string();
+        let mask = match args.target_masks.get(i) {
+            Some(path) => Some(
+                image2d::read(path, Intensity::AsStored)
+                    .map_err(|e| usage(format!("--target-mask: {e}")))?
+                    .image,
+            ),
+            None => None,
+        };
+        let weights = mask_weights(
+            mask.as_ref().map(|m| (&m.data[..], m.rows, m.cols)),
+            [t.rows, t.cols],
+            &name,
+            args.mask_border,
+        )
+        .map_err(|e| match e {
+            MaskError::Border { .. } => usage(format!("--mask-border {}: {e}", args.mask_border)),
+            e => usage(format!(
+                "--target-mask {}: {e}",
+                args.target_masks[i].display()
+            )),
+        })?;
+        out.push(weights);
     }
     Ok(out)
 }
@@ -278,7 +252,7 @@ pub fn register(args: &RegisterArgs) -> Result<(), Failure> {
     let registration = Registration::new(targets, metric_of(args.metric))
         .map_err(|e| failure(e, &args.targets))?
         .initial_pose(job.pose)
-        .stages(stages(args));
+        .stages(stages(args)?);
     let conventions: Vec<String> = read.iter().map(|r| r.convention.clone()).collect();
     let converged = match drr::open_opencl(&|_| true) {
         Ok(exec) => run_with(

@@ -34,6 +34,7 @@ pub fn reference() -> Executor<SimBackend> {
 }
 
 /// What a renderer's `devices=` asks for.
+#[derive(Clone)]
 pub enum Choice {
     /// "all": as `drr render` without --devices (the graph's placement, else every device).
     Default,

@@ -6,8 +6,9 @@ use std::path::PathBuf;
 
 use drr::register::image2d::{self, Intensity};
 use drr::register::{
-    CmaesOptions, Metric, NelderMeadOptions, Optimizer, ParamScale, PoseRenderer, RegisterError,
-    Registration, RegistrationResult, Stage, Target,
+    CmaesOptions, MaskError, Metric, NelderMeadOptions, Optimizer, ParamScale, PoseRenderer,
+    PyramidError, RegisterError, Registration, RegistrationResult, Stage, Target, assign_levels,
+    mask_weights,
 };
 use drr::{Image, ImageKind, Projection};
 use numpy::{PyArray2, PyArrayMethods, PyUntypedArrayMethods};
@@ -122,13 +123,14 @@ fn image_of(
 
 /// A stage from a dict: `optimizer` ("cmaes" or "nelder-mead"), `detector_factor`, `level`,
 /// and the optimizer's own options (CmaesOptions' or NelderMeadOptions' fields).
-fn stage_of(py: Python<'_>, obj: &Bound<'_, PyAny>, s: usize) -> PyResult<Stage> {
+/// Also whether the dict named a `level`.
+fn stage_of(py: Python<'_>, obj: &Bound<'_, PyAny>, s: usize) -> PyResult<(Stage, bool)> {
     let field = |f: &str| format!("stages[{s}].{f}");
     let d = obj
         .cast::<PyDict>()
         .map_err(|_| value_error(format!("stages[{s}]: expected a dict")))?;
     let mut options = serde_json::Map::new();
-    let (mut optimizer, mut factor, mut level) = (None, 1usize, 0usize);
+    let (mut optimizer, mut factor, mut level) = (None, 1usize, None);
     for (k, v) in d.iter() {
         let key: String = k
             .extract()
@@ -142,7 +144,7 @@ fn stage_of(py: Python<'_>, obj: &Bound<'_, PyAny>, s: usize) -> PyResult<Stage>
         match key.as_str() {
             "optimizer" => optimizer = Some(v.extract::<String>().map_err(bad)?),
             "detector_factor" => factor = v.extract().map_err(bad)?,
-            "level" => level = v.extract().map_err(bad)?,
+            "level" => level = Some(v.extract().map_err(bad)?),
             _ => {
                 let json = py.import("json")?.call_method1("dumps", (&v,))?;
                 let value = serde_json::from_str(&json.extract::<String>()?)
@@ -168,7 +170,36 @@ fn stage_of(py: Python<'_>, obj: &Bound<'_, PyAny>, s: usize) -> PyResult<Stage>
         }
         None => return Err(value_error(format!("{}: missing", field("optimizer")))),
     };
-    Ok(Stage::new(optimizer).detector_factor(factor).level(level))
+    let stage = Stage::new(optimizer)
+        .detector_factor(factor)
+        .level(level.unwrap_or(0));
+    Ok((stage, level.is_some()))
+}
+
+/// `pyramid=`: a sequence of ints or the CLI's "F,F" text, one volume factor per stage.
+fn pyramid_of(obj: &Bound<'_, PyAny>) -> PyResult<Vec<u32>> {
+    let bad = || {
+        value_error(format!(
+            "pyramid: {obj} is not a sequence of whole numbers (e.g. [4, 2]) nor \"4,2\""
+        ))
+    };
+    let factors: Vec<u32> = if let Ok(s) = obj.cast::<PyString>() {
+        s.to_cow()?
+            .split(',')
+            .map(str::trim)
+            .filter(|p| !p.is_empty())
+            .map(|p| p.parse::<u32>().map_err(|_| bad()))
+            .collect::<PyResult<_>>()?
+    } else {
+        obj.try_iter()
+            .map_err(|_| bad())?
+            .map(|f| f.and_then(|f| f.extract::<u32>()).map_err(|_| bad()))
+            .collect::<PyResult<_>>()?
+    };
+    if factors.is_empty() {
+        return Err(value_error("pyramid: names no factor; give one per stage"));
+    }
+    Ok(factors)
 }
 
 /// The library names the parts of `targets[k]`; Python passes them as separate arguments.
@@ -287,8 +318,11 @@ impl PyRegistrationResult {
 ///   sequence of them (a (N, rows, cols) array is N targets); bright where attenuation is high,
 ///   as a DRR's line integral (files are converted as `intensity` says).
 /// - `views`: a view per target (or one view for one target), each of the target's size.
-/// - `masks`: None, or per target None or a (rows, cols) array of weights in [0, 1] (bools
-///   allowed; 0 ignores the pixel).
+/// - `masks`: None, or per target None or a (rows, cols) array of the target's shape (bool,
+///   uint8, float: as `drr register --target-mask`, each pixel weighs value / max, so pixels of
+///   0 or False are ignored: collimator edges, burnt-in text).
+/// - `mask_border`: pixels ignored along each edge of every target (`--mask-border`; default
+///   0), combined with `masks`.
 /// - `metric`: "gradncc" (default), "ncc", "mncc" (DiffPose's multiscale NCC), "mi", "nmi".
 /// - `initial_pose`: (rx, ry, rz, tx, ty, tz) to start from, degrees and mm.
 /// - `stages`: None (CMA-ES on a half-size detector, then Nelder-Mead at full size), or a list
@@ -296,8 +330,13 @@ impl PyRegistrationResult {
 ///   optimizer's options (cmaes: population, sigma, max_evaluations, tol_x, tol_f, seed;
 ///   nelder-mead: step, max_evaluations, tol_x, tol_f), in units of 1 degree = the arc of
 ///   `radius_mm` (the body's radius about the volume centre, default 100 mm).
+/// - `pyramid`: None (every stage marches the full volume), or one volume factor per stage
+///   (`[2, 1]` or `"2,1"`, as `drr register --pyramid`; 1 to 16): a stage with factor F
+///   marches the volume averaged F x F x F voxels into one (renderers for the distinct factors
+///   are made from `renderer`, on its devices, for this call). With a pyramid, pass one
+///   renderer and no stage `level`.
 #[pyfunction]
-#[pyo3(signature = (renderer, targets, views, *, masks=None, metric="gradncc", initial_pose=None, stages=None, radius_mm=100.0, intensity="auto"))]
+#[pyo3(signature = (renderer, targets, views, *, masks=None, mask_border=0, metric="gradncc", initial_pose=None, stages=None, pyramid=None, radius_mm=100.0, intensity="auto"))]
 #[allow(clippy::too_many_arguments)]
 pub fn register(
     py: Python<'_>,
@@ -305,9 +344,11 @@ pub fn register(
     targets: &Bound<'_, PyAny>,
     views: &Bound<'_, PyAny>,
     masks: Option<&Bound<'_, PyAny>>,
+    mask_border: usize,
     metric: &str,
     initial_pose: Option<&Bound<'_, PyAny>>,
     stages: Option<&Bound<'_, PyAny>>,
+    pyramid: Option<&Bound<'_, PyAny>>,
     radius_mm: f64,
     intensity: &str,
 ) -> PyResult<PyRegistrationResult> {
@@ -361,6 +402,7 @@ pub fn register(
         .zip(projections)
         .map(|(i, p)| Target::new(i, p))
         .collect();
+    let mut given: Vec<Option<(usize, usize, Vec<f32>)>> = vec![None; list.len()];
     if let Some(m) = masks.filter(|m| !m.is_none()) {
         let ms = items(m, |o| ndim(o) == Some(2));
         if ms.len() != list.len() {
@@ -370,11 +412,24 @@ pub fn register(
                 list.len()
             )));
         }
-        for (k, (t, m)) in list.iter_mut().zip(ms).enumerate() {
+        for (k, m) in ms.iter().enumerate() {
             if !m.is_none() {
-                t.mask = Some(array2(py, &m, &format!("masks[{k}]"))?.2);
+                given[k] = Some(array2(py, m, &format!("masks[{k}]"))?);
             }
         }
+    }
+    for (k, (t, m)) in list.iter_mut().zip(&given).enumerate() {
+        let shape = [t.image.rows, t.image.cols];
+        let mask = m.as_ref().map(|(r, c, v)| (&v[..], *r, *c));
+        t.mask =
+            mask_weights(mask, shape, &format!("targets[{k}]"), mask_border).map_err(
+                |e| match e {
+                    MaskError::Border { .. } => {
+                        value_error(format!("mask_border: {mask_border} {e}"))
+                    }
+                    e => value_error(format!("masks[{k}]: {e}")),
+                },
+            )?;
     }
     for (k, t) in list.iter().enumerate() {
         for (i, r) in renderers.iter().enumerate() {
@@ -394,15 +449,44 @@ pub fn register(
             value_error(e.value(py).to_string().replacen("pose", "initial_pose", 1))
         })?)
         .scale(ParamScale::for_radius(radius_mm));
-    if let Some(s) = stages.filter(|s| !s.is_none()) {
-        let list: Vec<Stage> = items(s, |o| o.cast::<PyDict>().is_ok())
-            .iter()
-            .enumerate()
-            .map(|(k, d)| stage_of(py, d, k))
-            .collect::<PyResult<_>>()?;
-        registration = registration.stages(list);
+    let (mut schedule, levels_given) = match stages.filter(|s| !s.is_none()) {
+        Some(s) => {
+            let list: Vec<(Stage, bool)> = items(s, |o| o.cast::<PyDict>().is_ok())
+                .iter()
+                .enumerate()
+                .map(|(k, d)| stage_of(py, d, k))
+                .collect::<PyResult<_>>()?;
+            let given = list.iter().any(|(_, l)| *l);
+            (list.into_iter().map(|(s, _)| s).collect(), given)
+        }
+        None => (Stage::default_schedule(), false),
+    };
+    // The volume pyramid: a renderer per distinct factor, made as `renderer` was.
+    let mut levels: Vec<PyRenderer> = Vec::new();
+    if let Some(p) = pyramid.filter(|p| !p.is_none()) {
+        if renderers.len() > 1 || levels_given {
+            return Err(value_error(
+                "pyramid: makes the levels from one renderer; pass one renderer and no stage \
+                 `level`, or several renderers and each stage's `level` instead",
+            ));
+        }
+        let factors = pyramid_of(p)?;
+        let distinct = assign_levels(&factors, &mut schedule).map_err(|e| match e {
+            PyramidError::Count { .. } if stages.is_none_or(|s| s.is_none()) => value_error(
+                format!("pyramid: {e} (the default schedule has 2: CMA-ES, then Nelder-Mead)"),
+            ),
+            e => value_error(format!("pyramid: {e}")),
+        })?;
+        for f in distinct {
+            levels.push(renderers[0].get().downsampled(py, f)?);
+        }
     }
-    let inners: Vec<&PyRenderer> = renderers.iter().map(|r| r.get()).collect();
+    registration = registration.stages(schedule);
+    let inners: Vec<&PyRenderer> = if levels.is_empty() {
+        renderers.iter().map(|r| r.get()).collect()
+    } else {
+        levels.iter().collect()
+    };
     let result = crate::renderer::with_renderers(py, &inners, |rs| {
         let mut dyns: Vec<&mut dyn PoseRenderer> = rs
             .iter_mut()

@@ -106,16 +106,48 @@ fn model_of(s: &str) -> PyResult<drr::brick::Model> {
 }
 
 /// The graph `graph=` names: None (the built-in pipeline), RON text (a str holding "("), or a
-/// path (str or os.PathLike).
-fn graph_of(py: Python<'_>, graph: Option<&Bound<'_, PyAny>>) -> PyResult<DrrGraph> {
-    let g = match graph.filter(|g| !g.is_none()) {
-        None => drr::parse_graph("graphs/default.ron", drr::DEFAULT_GRAPH),
-        Some(g) => match g.cast::<PyString>().map(|s| s.to_cow()) {
-            Ok(Ok(text)) if text.contains('(') => drr::parse_graph("<graph text>", &text),
-            _ => drr::load_graph(&g.extract::<PathBuf>()?),
-        },
-    };
-    g.map_err(|e| to_py(py, e))
+/// path (str or os.PathLike), kept so that a pyramid level can parse it again (a graph is not
+/// Clone).
+#[derive(Clone)]
+enum GraphSource {
+    Default,
+    Text(String),
+    Path(PathBuf),
+}
+
+impl GraphSource {
+    fn of(graph: Option<&Bound<'_, PyAny>>) -> PyResult<GraphSource> {
+        Ok(match graph.filter(|g| !g.is_none()) {
+            None => GraphSource::Default,
+            Some(g) => match g.cast::<PyString>().map(|s| s.to_cow()) {
+                Ok(Ok(text)) if text.contains('(') => GraphSource::Text(text.into_owned()),
+                _ => {
+                    let p = g.extract::<PathBuf>()?;
+                    GraphSource::Path(std::path::absolute(&p).unwrap_or(p))
+                }
+            },
+        })
+    }
+
+    fn parse(&self, py: Python<'_>) -> PyResult<DrrGraph> {
+        match self {
+            GraphSource::Default => drr::parse_graph("graphs/default.ron", drr::DEFAULT_GRAPH),
+            GraphSource::Text(text) => drr::parse_graph("<graph text>", text),
+            GraphSource::Path(p) => drr::load_graph(p),
+        }
+        .map_err(|e| to_py(py, e))
+    }
+}
+
+/// How a renderer was made: its volume pyramid's levels (`drr.register(pyramid=)`) are made
+/// the same way, on the same devices.
+#[derive(Clone)]
+struct Recipe {
+    graph: GraphSource,
+    options: RenderOptions,
+    choice: Choice,
+    max_detector: [usize; 2],
+    max_batch: usize,
 }
 
 fn warn_all(py: Python<'_>, lines: &[String]) -> PyResult<()> {
@@ -213,11 +245,94 @@ pub struct PyRenderer {
     volume: Py<PyVolume>,
     max_detector: [usize; 2],
     backend: &'static str,
+    recipe: Recipe,
 }
 
 impl PyRenderer {
     pub(crate) fn max_detector_px(&self) -> [usize; 2] {
         self.max_detector
+    }
+
+    /// A renderer made as this one was, its volume averaged `factor`³ voxels into one before
+    /// the march (a volume pyramid level, `drr::register::downsampled`), on the same devices
+    /// (the CPU reference kernels where this one fell back to them).
+    pub(crate) fn downsampled(&self, py: Python<'_>, factor: u32) -> PyResult<PyRenderer> {
+        let mut recipe = self.recipe.clone();
+        if self.backend == "reference" {
+            recipe.choice = Choice::Reference;
+        }
+        PyRenderer::build(py, self.volume.bind(py).clone(), recipe, factor)
+    }
+
+    fn build(
+        py: Python<'_>,
+        volume: Bound<'_, PyVolume>,
+        recipe: Recipe,
+        factor: u32,
+    ) -> PyResult<PyRenderer> {
+        let mut graph = recipe.graph.parse(py)?;
+        let vol = volume.get().inner.clone();
+        drr::scene::apply_options(&mut graph, &recipe.options).map_err(|e| to_py(py, e))?;
+        let graph = Arc::new(drr::register::downsampled(graph, factor).map_err(|e| to_py(py, e))?);
+        let (max_detector, max_batch) = (recipe.max_detector, recipe.max_batch);
+        let mut notes = Vec::new();
+        let opened = py.detach(|| -> Result<AnyRenderer, DrrError> {
+            let on_reference = |graph| {
+                let exec = devices::reference();
+                open(&exec, graph, vol.clone(), max_detector, max_batch, None)
+                    .map(AnyRenderer::Reference)
+            };
+            match &recipe.choice {
+                Choice::Reference => on_reference(graph),
+                Choice::Default => match devices::opencl() {
+                    Ok(exec) => open(&exec, graph, vol.clone(), max_detector, max_batch, None)
+                        .map(AnyRenderer::OpenCl),
+                    // A mistyped DRR_FAULT is bad input, not a missing runtime.
+                    Err(e) if e.is_bad_input() => Err(e),
+                    Err(e) => {
+                        notes.push(format!(
+                            "drr: {e}; rendering with drr's CPU reference kernels instead (slow)"
+                        ));
+                        on_reference(graph)
+                    }
+                },
+                Choice::Some(selectors) => {
+                    let exec = devices::opencl()?;
+                    let chosen = drr::render::select_devices(exec.devices(), selectors)?;
+                    open(
+                        &exec,
+                        graph,
+                        vol.clone(),
+                        max_detector,
+                        max_batch,
+                        Some(&chosen),
+                    )
+                    .map(AnyRenderer::OpenCl)
+                }
+            }
+        });
+        let mut r = opened.map_err(|e| to_py(py, e))?;
+        notes.extend(
+            on!(&mut r, r => r.take_warnings())
+                .iter()
+                .map(|w| format!("drr: {w}")),
+        );
+        warn_all(py, &notes)?;
+        let backend = match r {
+            AnyRenderer::OpenCl(_) => "opencl",
+            AnyRenderer::Reference(_) => "reference",
+        };
+        Ok(PyRenderer {
+            inner: Mutex::new(Some(Inner {
+                r,
+                last: Vec::new(),
+                last_rust_s: 0.0,
+            })),
+            volume: volume.unbind(),
+            max_detector,
+            backend,
+            recipe,
+        })
     }
 
     fn check_detector(&self, p: &Projection) -> PyResult<()> {
@@ -336,7 +451,6 @@ impl PyRenderer {
             None => Choice::Default,
             Some(d) => devices::choice(d)?,
         };
-        let mut graph = graph_of(py, graph)?;
         let vol = volume.get().inner.clone();
         // The flags' edits, as `drr render --algorithm --step --exponential`; a volume in 1/mm
         // is not converted from HU (`--hu-conversion none`).
@@ -346,65 +460,14 @@ impl PyRenderer {
             hu_conversion: (vol.units == drr::Units::MuPerMm).then_some(HuConversion::None),
             exponential,
         };
-        drr::scene::apply_options(&mut graph, &options).map_err(|e| to_py(py, e))?;
-        let graph = Arc::new(graph);
-        let mut notes = Vec::new();
-        let opened = py.detach(|| -> Result<AnyRenderer, DrrError> {
-            let on_reference = |graph| {
-                let exec = devices::reference();
-                open(&exec, graph, vol.clone(), max_detector, max_batch, None)
-                    .map(AnyRenderer::Reference)
-            };
-            match choice {
-                Choice::Reference => on_reference(graph),
-                Choice::Default => match devices::opencl() {
-                    Ok(exec) => open(&exec, graph, vol.clone(), max_detector, max_batch, None)
-                        .map(AnyRenderer::OpenCl),
-                    // A mistyped DRR_FAULT is bad input, not a missing runtime.
-                    Err(e) if e.is_bad_input() => Err(e),
-                    Err(e) => {
-                        notes.push(format!(
-                            "drr: {e}; rendering with drr's CPU reference kernels instead (slow)"
-                        ));
-                        on_reference(graph)
-                    }
-                },
-                Choice::Some(selectors) => {
-                    let exec = devices::opencl()?;
-                    let chosen = drr::render::select_devices(exec.devices(), &selectors)?;
-                    open(
-                        &exec,
-                        graph,
-                        vol.clone(),
-                        max_detector,
-                        max_batch,
-                        Some(&chosen),
-                    )
-                    .map(AnyRenderer::OpenCl)
-                }
-            }
-        });
-        let mut r = opened.map_err(|e| to_py(py, e))?;
-        notes.extend(
-            on!(&mut r, r => r.take_warnings())
-                .iter()
-                .map(|w| format!("drr: {w}")),
-        );
-        warn_all(py, &notes)?;
-        let backend = match r {
-            AnyRenderer::OpenCl(_) => "opencl",
-            AnyRenderer::Reference(_) => "reference",
-        };
-        Ok(PyRenderer {
-            inner: Mutex::new(Some(Inner {
-                r,
-                last: Vec::new(),
-                last_rust_s: 0.0,
-            })),
-            volume: volume.unbind(),
+        let recipe = Recipe {
+            graph: GraphSource::of(graph)?,
+            options,
+            choice,
             max_detector,
-            backend,
-        })
+            max_batch,
+        };
+        PyRenderer::build(py, volume, recipe, 1)
     }
 
     /// One DRR: float32 (rows, cols), row 0 the detector's top row. `pose` = (rx, ry, rz, tx,

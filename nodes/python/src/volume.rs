@@ -145,6 +145,18 @@ impl PyVolume {
         Ok(PyVolume { inner: Arc::new(v) })
     }
 
+    /// drr bench's CT-like volume (HU) on a grid of `dims` = (x, y, z) voxels: the thorax
+    /// phantom over a 340 x 340 mm field with `dims[2]` slices of 2.5 mm, plus +-15 HU of
+    /// deterministic noise (a hash of the voxel index), as `drr bench --only register
+    /// --register-cases ct` registers it (512 x 512 x 133 there).
+    #[staticmethod]
+    fn ct_like(py: Python<'_>, dims: (usize, usize, usize)) -> PyResult<PyVolume> {
+        let dims = [dims.0, dims.1, dims.2];
+        drr::phantom::check_dims(dims).map_err(|e| value_error(format!("dims: {e}")))?;
+        let v = py.detach(|| drr::phantom::ct_like(dims));
+        Ok(PyVolume { inner: Arc::new(v) })
+    }
+
     /// A volume over a 3-D NumPy array.
     ///
     /// - `array` is indexed [z, y, x] (C order, SimpleITK's GetArrayFromImage), or [x, y, z]

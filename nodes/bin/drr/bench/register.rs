@@ -150,7 +150,7 @@ pub fn register<B: Backend>(
                 let d = opts.ct_size;
                 volumes.push((
                     format!("CT-like {}x{}x{}", d[0], d[1], d[2]),
-                    super::registration::ct_like(d),
+                    phantom::ct_like(d),
                     detector,
                 ));
             }

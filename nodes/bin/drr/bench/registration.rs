@@ -45,34 +45,6 @@ pub struct RegistrationRow {
     pub batch_fixed_us_per_view: Stats,
 }
 
-/// The CT-like volume (HU) of `dims`: the thorax over a 340 x 340 mm field (the body fills
-/// most of it) and `dims[2]` slices of 2.5 mm, with +-15 HU of deterministic noise (a hash of
-/// the voxel index, so threads may take slabs of it: 2048x2048x1024 builds in seconds).
-pub fn ct_like(dims: [usize; 3]) -> Volume {
-    let v = drr::phantom::thorax_in(dims, [340.0, 340.0, 2.5 * dims[2] as f64]);
-    let clean = v.data.as_slice();
-    let mut noisy = vec![0f32; clean.len()];
-    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let chunk = clean.len().div_ceil(threads).max(1);
-    std::thread::scope(|s| {
-        for (ci, (dst, src)) in noisy.chunks_mut(chunk).zip(clean.chunks(chunk)).enumerate() {
-            s.spawn(move || {
-                for (k, (d, &x)) in dst.iter_mut().zip(src).enumerate() {
-                    // splitmix64 of the index.
-                    let mut z = ((ci * chunk + k) as u64).wrapping_add(0x9e37_79b9_7f4a_7c15);
-                    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-                    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-                    z ^= z >> 31;
-                    *d = x + ((z >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 30.0;
-                }
-            });
-        }
-    });
-    let mut v = v;
-    v.data = noisy.into();
-    v
-}
-
 /// `n` poses of a registration population: rotations within +-5 degrees and translations
 /// within +-10 mm of the start, deterministic.
 fn population(n: usize, det: [usize; 2], volume: &Volume) -> Vec<View> {
@@ -135,7 +107,7 @@ pub fn registration<B: Backend>(
     };
     let dims = opts.ct_size;
     let t = Instant::now();
-    let volume = Arc::new(ct_like(dims));
+    let volume = Arc::new(drr::phantom::ct_like(dims));
     out(&format!(
         "\n5. Registration sizes: CT-like {}x{}x{} (HU, built in {:.1} s), {:?} step {} voxel(s), {:?}, on {}; poses within +-5 deg, +-10 mm",
         dims[0],

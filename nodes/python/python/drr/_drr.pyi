@@ -108,6 +108,12 @@ class Volume:
         extent_mm (x, y, z; default 400 x 400 x 330 mm), centred on the world origin. The
         anatomy keeps its size in mm: a larger field holds more air around it."""
 
+    @staticmethod
+    def ct_like(dims: Tuple[int, int, int]) -> Volume:
+        """drr bench's CT-like volume (HU) of dims = (x, y, z): the thorax phantom over a
+        340 x 340 mm field with dims[2] slices of 2.5 mm and +-15 HU of deterministic noise,
+        as `drr bench --only register --register-cases ct` registers it (512 x 512 x 133)."""
+
     def to_numpy(self) -> npt.NDArray[np.float32]:
         """The voxels as a read-only float32 array [z, y, x], sharing drr's memory (no copy)."""
 
@@ -342,9 +348,11 @@ def register(
     views: Union[_View, Sequence[_View]],
     *,
     masks: Optional[Union[npt.ArrayLike, Sequence[Optional[npt.ArrayLike]]]] = None,
+    mask_border: int = 0,
     metric: Literal["gradncc", "ncc", "mncc", "mi", "nmi"] = "gradncc",
     initial_pose: Optional[_Pose] = None,
     stages: Optional[Sequence[dict[str, Any]]] = None,
+    pyramid: Optional[Union[str, Sequence[int]]] = None,
     radius_mm: float = 100.0,
     intensity: Literal["auto", "as-stored", "inverted", "linear-transmission"] = "auto",
 ) -> RegistrationResult:
@@ -352,12 +360,17 @@ def register(
     view; several views (AP and lateral) are registered jointly (the mean of their
     similarities). Targets are (rows, cols) arrays, bright where attenuation is high (a DRR's
     line integral, a log X-ray), or image files (PNG, TIFF, PFM, NPY, DICOM) converted as
-    `intensity` says; a (N, rows, cols) array is N targets. `masks` weigh pixels in [0, 1]
-    (bools allowed). `stages`: None (CMA-ES on a half-size detector, then Nelder-Mead at full
-    size) or dicts with `optimizer` ("cmaes" | "nelder-mead"), `detector_factor`, `level` (which
-    of several renderers: the volume pyramid) and the optimizer's options (cmaes: population,
-    sigma, max_evaluations, tol_x, tol_f, seed; nelder-mead: step, max_evaluations, tol_x,
-    tol_f), in units of 1 degree = the arc at `radius_mm` about the volume centre. Bad input
-    raises ValueError naming the keyword (`views[1]`, `masks[0]`, `stages[0].level`); a
+    `intensity` says; a (N, rows, cols) array is N targets. `masks`: one per target (None for
+    none), the target's shape, bool/uint8/float: a pixel weighs value / the mask's largest, so
+    0 (False) drops it (burnt-in text, collimator edges), as `drr register --target-mask`;
+    `mask_border` drops that many pixels along each edge (`--mask-border`). `stages`: None
+    (CMA-ES on a half-size detector, then Nelder-Mead at full size) or dicts with `optimizer`
+    ("cmaes" | "nelder-mead"), `detector_factor`, `level` (which of several renderers) and the
+    optimizer's options (cmaes: population, sigma, max_evaluations, tol_x, tol_f, seed;
+    nelder-mead: step, max_evaluations, tol_x, tol_f), in units of 1 degree = the arc at
+    `radius_mm` about the volume centre. `pyramid`: one volume factor per stage ([2, 1] or
+    "2,1", as `--pyramid`): that stage marches the volume averaged F³ voxels into one, on
+    renderers made from `renderer` for the call. Bad input
+    raises ValueError naming the keyword (`views[1]`, `masks[0]`, `pyramid`); a
     missing file FileNotFoundError; failed renders RenderError. The GIL is released while it
     runs; the renderers are held for the whole run."""
