@@ -607,6 +607,30 @@ fn record_view(ctx: &mut RecordCtx<'_, Drr>, t: &TargetData, layout: &OutputLayo
     let base = at.out;
     let wg = vec![("WG", WG.to_string())];
     let u = |v: usize| Arg::U32(v as u32);
+    // A kernel over the image `moving` beside the target and weights at `target_at` and
+    // `weight_at` of `data` (its first four arguments), `groups` work-groups of WG.
+    let pixelwise = |ctx: &mut RecordCtx<'_, Drr>,
+                     kernel,
+                     moving,
+                     target_at: usize,
+                     weight_at: usize,
+                     rest: Vec<Arg>,
+                     groups: usize| {
+        let mut args = vec![
+            Arg::Read(moving),
+            Arg::Read(data),
+            u(target_at),
+            u(weight_at),
+        ];
+        args.extend(rest);
+        ctx.launch(
+            kernel,
+            wg.clone(),
+            args,
+            [groups * WG, 1, 1],
+            Some([WG, 1, 1]),
+        )
+    };
     let moments = |ctx: &mut RecordCtx<'_, Drr>,
                    moving,
                    moving_at: usize,
@@ -615,23 +639,22 @@ fn record_view(ctx: &mut RecordCtx<'_, Drr>, t: &TargetData, layout: &OutputLayo
                    shift: u32,
                    b0: f32,
                    out_at: usize| {
-        ctx.launch(
+        let rest = vec![
+            u(n),
+            Arg::U32(shift),
+            Arg::F32(b0),
+            Arg::ReadWrite(out),
+            u(base + out_at),
+            u(moving_at),
+        ];
+        pixelwise(
+            ctx,
             &kernels::MOMENTS,
-            wg.clone(),
-            vec![
-                Arg::Read(moving),
-                Arg::Read(data),
-                u(target_at),
-                u(weight_at),
-                u(n),
-                Arg::U32(shift),
-                Arg::F32(b0),
-                Arg::ReadWrite(out),
-                u(base + out_at),
-                u(moving_at),
-            ],
-            [g * WG, 1, 1],
-            Some([WG, 1, 1]),
+            moving,
+            target_at,
+            weight_at,
+            rest,
+            g,
         )
     };
     match t.metric {
@@ -658,29 +681,29 @@ fn record_view(ctx: &mut RecordCtx<'_, Drr>, t: &TargetData, layout: &OutputLayo
         }
         Metric::Mncc { patch_px, .. } => {
             moments(ctx, src, at.image, t.target_at, t.weight_at, 1, t.b0, 0);
-            ctx.launch(
+            let corners = ctx.scratch(1);
+            let rest = vec![
+                u(t.cols),
+                u(patch_px),
+                Arg::Read(corners),
+                u(t.corners_at),
+                u(t.patches),
+                Arg::F32(metric::PATCH_EPSILON as f32),
+                Arg::F32(t.eps_b),
+                u(base),
+                u(g),
+                Arg::ReadWrite(out),
+                u(base + layout.patch_at),
+                u(at.image),
+            ];
+            pixelwise(
+                ctx,
                 &kernels::PATCH_NCC,
-                wg.clone(),
-                vec![
-                    Arg::Read(src),
-                    Arg::Read(data),
-                    u(t.target_at),
-                    u(t.weight_at),
-                    u(t.cols),
-                    u(patch_px),
-                    Arg::Read(ctx.scratch(1)),
-                    u(t.corners_at),
-                    u(t.patches),
-                    Arg::F32(metric::PATCH_EPSILON as f32),
-                    Arg::F32(t.eps_b),
-                    u(base),
-                    u(g),
-                    Arg::ReadWrite(out),
-                    u(base + layout.patch_at),
-                    u(at.image),
-                ],
-                [layout.patch_groups * WG, 1, 1],
-                Some([WG, 1, 1]),
+                src,
+                t.target_at,
+                t.weight_at,
+                rest,
+                layout.patch_groups,
             );
         }
         Metric::Mi { bins, .. } => {
@@ -742,24 +765,24 @@ fn record_view(ctx: &mut RecordCtx<'_, Drr>, t: &TargetData, layout: &OutputLayo
         if m_at != 0 {
             moments(ctx, src, at.image, t.target_at, t.weight_at, 1, t.b0, m_at);
         }
-        ctx.launch(
+        let rest = vec![
+            u(n),
+            Arg::F32(t.b0),
+            u(base + m_at),
+            u(g),
+            Arg::ReadWrite(out),
+            u(base + r_at),
+            u(at.image),
+        ];
+        let groups = n.div_ceil(WG);
+        pixelwise(
+            ctx,
             &kernels::RESIDUAL,
-            wg.clone(),
-            vec![
-                Arg::Read(src),
-                Arg::Read(data),
-                u(t.target_at),
-                u(t.weight_at),
-                u(n),
-                Arg::F32(t.b0),
-                u(base + m_at),
-                u(g),
-                Arg::ReadWrite(out),
-                u(base + r_at),
-                u(at.image),
-            ],
-            [n.div_ceil(WG) * WG, 1, 1],
-            Some([WG, 1, 1]),
+            src,
+            t.target_at,
+            t.weight_at,
+            rest,
+            groups,
         );
     }
 }
