@@ -204,5 +204,5 @@ def test_the_peers_ct_like_volume_is_drr_benchs():
     noise = ours.to_numpy() - clean
     assert 14.0 < np.abs(noise).max() <= 15.0 and abs(noise.mean()) < 0.5
     assert ours.spacing_mm == pytest.approx((8.5, 340.0 / 36, 2.5))
-    hu, _, _, centre, how = peer_env.ct_like_hu(dims)
+    hu, _, _, _, how = peer_env.ct_like_hu(dims)
     assert how.startswith("drr.Volume.ct_like") and np.array_equal(hu, rebuilt)
