@@ -30,6 +30,18 @@ __kernel void material_density(__global float* v, uint n, int4 shape, float4 upp
     v[i] = m == shape.x ? density_at(hu, shape.z, ph, pr, ps) : 0.0f;
 }
 
+// The density of material `m` in a voxel coded from a label volume, 0 where it is another
+// material: material k of density rho is stored as rho 2^(40k - 60), so the binary exponent
+// names k (nodes/physics/labels.rs, the same integer steps).
+__kernel void coded_density(__global float* v, uint n, int m) {
+    uint i = get_global_id(0);
+    if (i >= n) return;
+    float x = v[i];
+    int k = -1;
+    if (x > 0.0f) k = ((int)((as_uint(x) >> 23) & 0xffu) - 127 + 80) / 40;
+    v[i] = k == m ? x * as_float((uint)(60 - 40 * m + 127) << 23) : 0.0f;
+}
+
 // ---- Polychromatic transmission (the Polychromatic node) -----------------------------------
 
 // -ln(I/I0) from CHANNELS line integrals of density (g/cm^3 mm), over `bins` bins of weight

@@ -224,6 +224,7 @@ pub static ALL: &[&KernelDef] = &[
     &HIST_REDUCE,
     &RESIDUAL,
     &physics::MATERIAL_DENSITY,
+    &physics::CODED_DENSITY,
     &physics::POLYCHROMATIC,
     &physics::SCATTER_SOURCE,
     &physics::SCATTER_ADD,

@@ -5,6 +5,7 @@
 use drr_engine::{CpuLaunch, KernelDef, ProgramSource};
 
 use super::define_int;
+use crate::physics::labels::coded_density;
 use crate::physics::materials::density_at;
 use crate::physics::noise::noisy_pixel;
 
@@ -17,6 +18,11 @@ pub static MATERIAL_DENSITY: KernelDef = KernelDef {
     program: &PHYSICS_CL,
     entry: "material_density",
     cpu: material_density_cpu,
+};
+pub static CODED_DENSITY: KernelDef = KernelDef {
+    program: &PHYSICS_CL,
+    entry: "coded_density",
+    cpu: coded_density_cpu,
 };
 pub static POLYCHROMATIC: KernelDef = KernelDef {
     program: &PHYSICS_CL,
@@ -58,6 +64,16 @@ pub(crate) fn points_of(np: i32, ph: [f32; 4], pr: [f32; 4], ps: [f32; 4]) -> Ve
     (0..np.clamp(2, 4) as usize)
         .map(|k| [ph[k], pr[k], ps[k], 0.0])
         .collect()
+}
+
+pub(crate) fn coded_density_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
+    let m = l.i32(2)?;
+    let v = l.take_f32(0)?;
+    let n = n_of(l, v.len())?;
+    for x in &mut v[..n] {
+        *x = coded_density(*x, m);
+    }
+    Ok(())
 }
 
 pub(crate) fn material_density_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {

@@ -30,10 +30,23 @@ pub struct SpectralOptions {
     pub bins: u32,
     /// Built-in μ/ρ table names, one per material (at most 4).
     pub materials: Vec<String>,
-    /// HU upper bounds of every material but the last, ascending.
+    /// HU upper bounds of every material but the last, ascending (with `Thresholds`).
     pub upper_hu: Vec<f32>,
     pub density: DensityCurve,
     pub detector: DetectorResponse,
+    pub source: MaterialSource,
+}
+
+/// Where each voxel's material comes from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum MaterialSource {
+    /// The voxel's HU against `upper_hu`; the density from HU by `density`.
+    #[default]
+    Thresholds,
+    /// A label volume: the volume rendered is the CT coded by its labels
+    /// (`labels::code_labels`, which applies the densities), read by `LabelMaterial` ops.
+    /// The per-material marches only.
+    Labels,
 }
 
 impl SpectralOptions {
@@ -46,6 +59,7 @@ impl SpectralOptions {
             upper_hu: DEEPDRR_THRESHOLDS_HU.to_vec(),
             density: DensityCurve::Schneider,
             detector: DetectorResponse::EnergyIntegrating,
+            source: MaterialSource::Thresholds,
         }
     }
 }
@@ -53,8 +67,75 @@ impl SpectralOptions {
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ScatterOptions {
     pub spr: f32,
-    pub sigma_px: f32,
+    pub width: ScatterWidth,
     pub source: ScatterFrom,
+}
+
+/// The width (σ) of the scatter kernel.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum ScatterWidth {
+    /// In detector pixels.
+    Pixels(f32),
+    /// In mm at the detector plane, converted with the detector's pixel pitch (rows, columns;
+    /// mm). The kernel is one Gaussian in pixels: the pixels must be square.
+    DetectorMm {
+        sigma_mm: f32,
+        pixel_pitch_mm: [f64; 2],
+    },
+}
+
+/// Largest scatter width in pixels (the `Scatter` op's bound).
+const MAX_SCATTER_SIGMA_PX: f64 = 200.0;
+
+impl ScatterOptions {
+    /// The kernel's width in detector pixels, checked (0 to 200 pixels).
+    pub fn sigma_px(&self) -> Result<f32, super::PhysicsError> {
+        let bad = |field, m: String| Err(super::PhysicsError::field(field, m));
+        let px = match self.width {
+            ScatterWidth::Pixels(px) => px as f64,
+            ScatterWidth::DetectorMm {
+                sigma_mm,
+                pixel_pitch_mm: [pr, pc],
+            } => {
+                if !(pr.is_finite() && pc.is_finite() && pr > 0.0 && pc > 0.0) {
+                    return bad("pixel_pitch_mm", format!("{pr} x {pc} mm must be positive"));
+                }
+                if (pr - pc).abs() > 1e-6 * pr.max(pc) {
+                    return bad(
+                        "scatter_sigma_mm",
+                        format!(
+                            "needs square pixels (these are {pr} x {pc} mm): the kernel is one \
+                             Gaussian in pixels; give its width in pixels instead"
+                        ),
+                    );
+                }
+                if !(sigma_mm.is_finite() && sigma_mm > 0.0) {
+                    return bad(
+                        "scatter_sigma_mm",
+                        format!("{sigma_mm} mm must be greater than 0"),
+                    );
+                }
+                let px = sigma_mm as f64 / pr;
+                if px > MAX_SCATTER_SIGMA_PX {
+                    return bad(
+                        "scatter_sigma_mm",
+                        format!(
+                            "{sigma_mm} mm is {px:.1} pixels of {pr} mm; at most \
+                             {MAX_SCATTER_SIGMA_PX} pixels"
+                        ),
+                    );
+                }
+                px
+            }
+        };
+        if !(px.is_finite() && px > 0.0 && px <= MAX_SCATTER_SIGMA_PX) {
+            return bad(
+                "scatter_sigma",
+                format!("{px} pixels must be greater than 0 and at most {MAX_SCATTER_SIGMA_PX}"),
+            );
+        }
+        Ok(px as f32)
+    }
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -115,7 +196,7 @@ fn chain_of(g: &DrrGraph) -> Result<Chain, DrrError> {
                 for op in &p.ops {
                     match op {
                         PreOp::HuToMu { .. } => hu_to_mu = true,
-                        PreOp::Material { .. } => {
+                        PreOp::Material { .. } | PreOp::LabelMaterial { .. } => {
                             return Err(not_chain("it already has Material ops"));
                         }
                         op if hu_to_mu => pre_mu.push(op.clone()),
@@ -219,6 +300,13 @@ pub fn apply_physics(graph: &DrrGraph, opts: &PhysicsOptions) -> Result<DrrGraph
                  which a polychromatic render does not have"
             )));
         }
+        let labels = s.source == MaterialSource::Labels;
+        if let (true, Some(op)) = (labels, c.pre_hu.first()) {
+            return Err(invalid(format!(
+                "--label-volume: the graph's pre-filter op {op:?} acts on HU before the \
+                 materials, and label materials are coded from the volume's own HU"
+            )));
+        }
         let poly = Polychromatic {
             spectrum: s.spectrum.clone(),
             materials: s.materials.clone(),
@@ -234,10 +322,14 @@ pub fn apply_physics(graph: &DrrGraph, opts: &PhysicsOptions) -> Result<DrrGraph
         let mut ends = Vec::new();
         for m in 0..s.materials.len() {
             let mut ops = c.pre_hu.clone();
-            ops.push(PreOp::Material {
-                index: m as u32,
-                upper_hu: s.upper_hu.clone(),
-                density: s.density,
+            ops.push(if labels {
+                PreOp::LabelMaterial { index: m as u32 }
+            } else {
+                PreOp::Material {
+                    index: m as u32,
+                    upper_hu: s.upper_hu.clone(),
+                    density: s.density,
+                }
             });
             ops.extend(c.pre_mu.iter().cloned());
             let pre = DrrNode::PreFilter(PreFilter { ops });
@@ -282,7 +374,7 @@ pub fn apply_physics(graph: &DrrGraph, opts: &PhysicsOptions) -> Result<DrrGraph
         if let Some(s) = opts.scatter {
             ops.push(GlobalOp::Scatter {
                 spr: s.spr,
-                sigma_px: s.sigma_px,
+                sigma_px: s.sigma_px()?,
                 source: s.source,
             });
         }

@@ -56,6 +56,7 @@ pub mod attenuation;
 pub mod error;
 pub mod graph;
 pub mod integrals;
+pub mod labels;
 pub mod materials;
 pub mod noise;
 pub mod scatter;
@@ -70,8 +71,12 @@ mod tests;
 
 pub use attenuation::{Material, MuTable};
 pub use error::PhysicsError;
-pub use graph::{NoiseOptions, PhysicsOptions, ScatterOptions, SpectralOptions, apply_physics};
+pub use graph::{
+    MaterialSource, NoiseOptions, PhysicsOptions, ScatterOptions, ScatterWidth, SpectralOptions,
+    apply_physics,
+};
 pub use integrals::{LineModel, line_integrals};
+pub use labels::LabelMaterials;
 pub use materials::{DensityModel, LabelEntry, MaterialVolume};
 pub use noise::Noise;
 pub use scatter::{Scatter, ScatterKernel, ScatterSource};

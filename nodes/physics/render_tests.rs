@@ -3,7 +3,9 @@
 
 use std::sync::Arc;
 
-use super::graph::{NoiseOptions, PhysicsOptions, ScatterOptions, SpectralOptions, apply_physics};
+use super::graph::{
+    NoiseOptions, PhysicsOptions, ScatterOptions, ScatterWidth, SpectralOptions, apply_physics,
+};
 use super::{Bins, Detector, DetectorKind, Material, Spectrum};
 use crate::geometry::{Projection, Source};
 use crate::render::{DrrGraph, Image, Renderer, open_opencl, open_simulated, parse_graph};
@@ -78,6 +80,7 @@ fn mono(dir: &std::path::Path, e_kev: f64, material: &str) -> SpectralOptions {
         upper_hu: vec![],
         density: DensityCurve::Linear,
         detector: crate::vocab::DetectorResponse::EnergyIntegrating,
+        source: super::graph::MaterialSource::Thresholds,
     }
 }
 
@@ -245,7 +248,7 @@ fn scatter_of_a_uniform_field_is_spr_times_the_primary() {
     let opts = PhysicsOptions {
         scatter: Some(ScatterOptions {
             spr: 0.4,
-            sigma_px: 5.0,
+            width: ScatterWidth::Pixels(5.0),
             source: ScatterFrom::Primary,
         }),
         ..PhysicsOptions::default()
@@ -283,7 +286,7 @@ fn physics_kernels_match_their_cpu_references() {
         spectral: Some(SpectralOptions::deepdrr("80kVp", 32)),
         scatter: Some(ScatterOptions {
             spr: 0.3,
-            sigma_px: 4.0,
+            width: ScatterWidth::Pixels(4.0),
             source: ScatterFrom::SingleScatter,
         }),
         noise: Some(NoiseOptions {
@@ -371,4 +374,58 @@ fn polychromatic_graphs_are_refused_across_ranks() {
     crate::cluster::check_linear(&exact_graph()).unwrap();
     let noisy = apply_physics(&exact_graph(), &noise_only(1e4, 1)).unwrap();
     crate::cluster::check_linear(&noisy).unwrap();
+}
+
+/// The thorax coded by labels drawn from its own thresholds renders the thresholds' image, on
+/// the CPU mirror and on OpenCL alike (`coded_density` decodes the threshold densities bit
+/// for bit), with the trilinear march and two bricks.
+#[test]
+fn label_graphs_render_the_threshold_image_on_every_backend() {
+    use super::labels::{LabelMaterials, code_labels};
+    let vol = crate::phantom::thorax([30, 28, 24]);
+    let bounds = super::materials::DEEPDRR_THRESHOLDS_HU;
+    let labels = Volume {
+        data: vol
+            .data
+            .iter()
+            .map(|&h| bounds.iter().filter(|&&t| t < h).count() as f32)
+            .collect::<Vec<f32>>()
+            .into(),
+        ..vol.clone()
+    };
+    let map = LabelMaterials::parse("0=air,1=soft_tissue,2=bone_cortical").unwrap();
+    let points = DensityCurve::Schneider.model().kernel_points();
+    let coded = Arc::new(code_labels(&vol, &labels, &map, &points).unwrap());
+    let p = crate::ConeBeam {
+        dim: [24, 28],
+        gantry_angle_deg: 70.0,
+        ..crate::ConeBeam::default()
+    }
+    .projection();
+    let graph = |source| {
+        let mut s = SpectralOptions::deepdrr("100kVp", 16);
+        s.source = source;
+        let text = crate::DEFAULT_GRAPH.replace("bricks_per_device: 1", "bricks_per_device: 2");
+        apply_physics(&parse_graph("default", &text).unwrap(), &spectral(s)).unwrap()
+    };
+    let by_hu = render(graph(super::MaterialSource::Thresholds), &Arc::new(vol), &p);
+    let by_label = render(graph(super::MaterialSource::Labels), &coded, &p);
+    assert!(
+        by_hu.max() > 0.5,
+        "the phantom must attenuate: {}",
+        by_hu.max()
+    );
+    assert_eq!(by_label.data, by_hu.data);
+    match open_opencl(&|d| d.id.0 == 0) {
+        Ok(cl) => {
+            let on_cl = render_on(&cl, graph(super::MaterialSource::Labels), &coded, &p);
+            for (x, y) in on_cl.data.iter().zip(&by_label.data) {
+                assert!((x - y).abs() <= 2e-5 * y.abs().max(1.0), "{x} vs {y}");
+            }
+        }
+        Err(e) if std::env::var("DRR_SKIP_OPENCL").as_deref() == Ok("1") => {
+            eprintln!("OpenCL skipped (DRR_SKIP_OPENCL=1): {e}")
+        }
+        Err(e) => panic!("no OpenCL device ({e}); set DRR_SKIP_OPENCL=1 to skip"),
+    }
 }

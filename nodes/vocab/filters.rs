@@ -53,6 +53,12 @@ pub enum PreOp {
         #[serde(default)]
         density: DensityCurve,
     },
+    /// A CT coded by a label volume (`physics::labels::code_labels`, on the host) -> the
+    /// density (g/cm³) of material `index` where the voxel is that material, else 0. Reads
+    /// only coded voxels: `drr render --label-volume` (see `physics::graph`) makes them.
+    LabelMaterial {
+        index: u32,
+    },
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -416,7 +422,8 @@ impl PreFilter {
                 | PreOp::GainOffset { .. }
                 | PreOp::Threshold { .. }
                 | PreOp::Clamp { .. }
-                | PreOp::Material { .. } => {
+                | PreOp::Material { .. }
+                | PreOp::LabelMaterial { .. } => {
                     if cur == Buf::Input {
                         let dst = other(cur, voxels * 4);
                         steps.push(Step::Copy {
@@ -536,6 +543,17 @@ impl Node for PreFilter {
                 PreOp::Material {
                     index, upper_hu, ..
                 } => check_density(*index, upper_hu, &mut out),
+                PreOp::LabelMaterial { index } => {
+                    if *index as usize >= crate::physics::materials::MAX_MATERIALS {
+                        out.push(problem(
+                            "index",
+                            format!(
+                                "{index}: materials 0 to {}",
+                                crate::physics::materials::MAX_MATERIALS - 1
+                            ),
+                        ));
+                    }
+                }
             }
         }
         out
@@ -630,6 +648,9 @@ impl Node for PreFilter {
                             &phys::MATERIAL_DENSITY,
                             material_args(*index, upper_hu, *density),
                         ),
+                        PreOp::LabelMaterial { index } => {
+                            (&phys::CODED_DENSITY, vec![Arg::I32(*index as i32)])
+                        }
                         PreOp::Gaussian { .. } | PreOp::Downsample { .. } => {
                             return Err(NodeError::new("not an element-wise op"));
                         }

@@ -34,6 +34,7 @@ mod opencl_vs_cpu;
 mod output_formats;
 mod physics;
 mod physics_cli;
+mod physics_labels;
 mod pipelined;
 mod plastimatch;
 mod pocl_envs;

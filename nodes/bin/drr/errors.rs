@@ -20,6 +20,10 @@ const FLAGS: &[(&str, &str)] = &[
     ("labels", "--labels"),
     ("mask", "--mask"),
     ("devices", "--devices"),
+    ("label_volume", "--label-volume"),
+    ("label_materials", "--label-materials"),
+    ("scatter_sigma", "--scatter-sigma"),
+    ("scatter_sigma_mm", "--scatter-sigma-mm"),
 ];
 
 /// The flag that sets `field`, if one does.

@@ -19,6 +19,8 @@ pub struct Job {
     pub source: VolumeSource,
     /// Mask file, labels, and the value that voxels outside the labels become.
     pub mask: Option<(PathBuf, Vec<i64>, f32)>,
+    /// Label volume and its materials (`--label-volume`): the volume is coded by its labels.
+    pub labels: Option<LabelSource>,
     /// The views on the whole detector; with the isocentre at the volume's centre once
     /// [`Job::frame`] has seen the volume.
     pub views: Vec<JobView>,
@@ -44,6 +46,13 @@ pub struct JobView {
 pub enum VolumeSource {
     Phantom([usize; 3]),
     File(PathBuf),
+}
+
+/// A label volume, what its labels are, and the density curve for labels without a density.
+pub struct LabelSource {
+    pub path: PathBuf,
+    pub materials: drr::physics::LabelMaterials,
+    pub density: drr::vocab::DensityCurve,
 }
 
 impl Job {
@@ -84,6 +93,14 @@ impl Job {
             let m = read(path)?;
             part.whole &= m.whole;
             part.volume = drr::scene::apply_mask(&part.volume, &m.volume, labels, *air)?;
+        }
+        if let Some(l) = &self.labels {
+            let m = read(&l.path)?;
+            part.whole &= m.whole;
+            let points = l.density.model().kernel_points();
+            part.volume =
+                drr::physics::labels::code_labels(&part.volume, &m.volume, &l.materials, &points)
+                    .map_err(|e| for_flags(e.into()))?;
         }
         Ok((part, desc))
     }
@@ -372,9 +389,22 @@ pub fn resolve(args: &RenderArgs) -> Result<Job, DrrError> {
             }
         }
     }
+    let x = &args.xray;
+    let labels = match (&x.label_volume, &x.label_materials) {
+        (Some(path), Some(materials)) => Some(LabelSource {
+            path: path.clone(),
+            materials: materials.clone(),
+            density: match x.density {
+                Some(crate::physics::DensityArg::Linear) => drr::vocab::DensityCurve::Linear,
+                _ => drr::vocab::DensityCurve::Schneider,
+            },
+        }),
+        _ => None,
+    };
     Ok(Job {
         source,
         mask,
+        labels,
         views,
         isocenter_at_centre,
         subwindow,
@@ -476,11 +506,36 @@ pub fn job_graph_with(
     };
     // The options come from the flags (and the scene's physics): name the flags.
     notes.extend(drr::scene::apply_options(&mut graph, options).map_err(for_flags)?);
-    let physics = args.xray.options();
-    if !physics.is_empty() {
-        graph = drr::physics::apply_physics(&graph, &physics)?;
+    if !args.xray.is_empty() {
+        // A scatter width in mm needs the views' pixel pitch.
+        let pitch = match args.xray.scatter_sigma_mm {
+            Some(_) => pixel_pitch_mm(&resolve(args)?.projections())?,
+            None => [1.0; 2],
+        };
+        let physics = args.xray.options(pitch);
+        graph = drr::physics::apply_physics(&graph, &physics).map_err(for_flags)?;
     }
     Ok(graph)
+}
+
+/// The detector's pixel pitch (rows, columns; mm at the detector plane), which every view
+/// must share.
+fn pixel_pitch_mm(views: &[Projection]) -> Result<[f64; 2], DrrError> {
+    let pitch =
+        |p: &Projection| [p.row_step_in_world, p.col_step_in_world].map(|v| drr::geometry::norm(v));
+    let first = views.first().map(pitch).unwrap_or([1.0; 2]);
+    if let Some(p) = views
+        .iter()
+        .map(pitch)
+        .find(|&p| (0..2).any(|k| (p[k] - first[k]).abs() > 1e-9 * first[k].max(p[k])))
+    {
+        return Err(usage(format!(
+            "--scatter-sigma-mm: the views' pixels differ ({} x {} mm and {} x {} mm); give \
+             --scatter-sigma in pixels",
+            first[0], first[1], p[0], p[1]
+        )));
+    }
+    Ok(first)
 }
 
 /// The ray model of a graph's marches, for the summary: "exact" or "trilinear, step 0.5".

@@ -210,7 +210,7 @@ fn render_cluster<B: Backend, T: Transport>(
         "reading the graph",
     )?;
     // As in one process: the built-in graph stores int16 bricks where only CPUs render.
-    if model_why.is_some() && args.xray.options().is_empty() && everywhere {
+    if model_why.is_some() && args.xray.is_empty() && everywhere {
         store_int16(&mut graph);
     }
     if rank == 0 {

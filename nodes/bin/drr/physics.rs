@@ -1,8 +1,13 @@
 //! The physics flags of `render` (issue 22): a spectrum and materials, scatter, noise. None of
 //! them: the graph is rendered as it is, with no physics node in its plan.
 
+use std::path::PathBuf;
+
 use clap::Args;
-use drr::physics::{NoiseOptions, PhysicsOptions, ScatterOptions, SpectralOptions};
+use drr::physics::{
+    LabelMaterials, MaterialSource, NoiseOptions, PhysicsOptions, ScatterOptions, ScatterWidth,
+    SpectralOptions,
+};
 use drr::vocab::{DensityCurve, DetectorResponse, ScatterFrom};
 
 #[derive(Clone, Copy, Debug, clap::ValueEnum)]
@@ -128,6 +133,17 @@ fn parse_sigma_px(s: &str) -> Result<f32, String> {
     parse_number(s, 1e-3, 200.0, "a kernel width from above 0 to 200 pixels").map(|v| v as f32)
 }
 
+fn parse_sigma_mm(s: &str) -> Result<f32, String> {
+    parse_number(s, 1e-3, 1e4, "a kernel width from above 0 to 10000 mm").map(|v| v as f32)
+}
+
+fn parse_label_materials(s: &str) -> Result<LabelMaterials, String> {
+    LabelMaterials::parse(s).map_err(|e| match e {
+        drr::physics::PhysicsError::Field { message, .. } => message,
+        e => e.to_string(),
+    })
+}
+
 /// X-ray physics on request (README: Physics). Without these flags the render is the
 /// monochromatic line integral.
 #[derive(Args, Clone, Debug, Default)]
@@ -144,6 +160,15 @@ pub struct XrayArgs {
     /// [default: air,soft_tissue,bone_cortical:-800,350].
     #[arg(long, value_name = "NAMES[:HU,...]", value_parser = parse_materials, requires = "spectrum", allow_hyphen_values = true)]
     pub materials: Option<MaterialsArg>,
+    /// Materials from a label volume on the CT's grid (integer voxels, any format `-I` reads)
+    /// instead of HU bounds; each label's material from --label-materials.
+    #[arg(long, value_name = "PATH", requires_all = ["spectrum", "label_materials"])]
+    pub label_volume: Option<PathBuf>,
+    /// What each label is: `0=air,1=soft_tissue,2=bone_cortical,3=bone_cortical:1.92` (a
+    /// density in g/cm³ after a colon, otherwise from the voxel's HU by --density). Every label
+    /// in the volume must be listed.
+    #[arg(long, value_name = "LABEL=MATERIAL[:G_CM3],...", value_parser = parse_label_materials, requires = "label_volume", conflicts_with = "materials", allow_hyphen_values = true)]
+    pub label_materials: Option<LabelMaterials>,
     /// Density from HU [default: schneider].
     #[arg(long, value_enum, requires = "spectrum")]
     pub density: Option<DensityArg>,
@@ -156,6 +181,10 @@ pub struct XrayArgs {
     /// Width (sigma) of the scatter kernel, detector pixels [default: 30].
     #[arg(long, value_name = "PX", value_parser = parse_sigma_px, requires = "scatter", allow_hyphen_values = true)]
     pub scatter_sigma: Option<f32>,
+    /// Width (sigma) of the scatter kernel in mm at the detector plane (converted with the
+    /// pixel pitch, --detector-size / --dim), instead of --scatter-sigma.
+    #[arg(long, value_name = "MM", value_parser = parse_sigma_mm, requires = "scatter", conflicts_with = "scatter_sigma", allow_hyphen_values = true)]
+    pub scatter_sigma_mm: Option<f32>,
     /// What the scatter kernel spreads [default: single].
     #[arg(long, value_enum, requires = "scatter")]
     pub scatter_source: Option<ScatterSourceArg>,
@@ -171,13 +200,23 @@ pub struct XrayArgs {
 }
 
 impl XrayArgs {
-    pub fn options(&self) -> PhysicsOptions {
+    /// No physics asked for: the graph renders as it is.
+    pub fn is_empty(&self) -> bool {
+        self.spectrum.is_none() && self.scatter.is_none() && self.photons.is_none()
+    }
+
+    /// The options, a scatter width in mm converted with `pixel_pitch_mm` (rows, columns).
+    pub fn options(&self, pixel_pitch_mm: [f64; 2]) -> PhysicsOptions {
         PhysicsOptions {
             spectral: self.spectrum.as_ref().map(|s| {
                 let mut o = SpectralOptions::deepdrr(s, self.bins.unwrap_or(64));
                 if let Some(m) = &self.materials {
                     o.materials = m.names.clone();
                     o.upper_hu = m.upper_hu.clone();
+                }
+                if let Some(l) = &self.label_materials {
+                    o.materials = l.materials.clone();
+                    o.source = MaterialSource::Labels;
                 }
                 o.density = match self.density {
                     Some(DensityArg::Linear) => DensityCurve::Linear,
@@ -191,7 +230,13 @@ impl XrayArgs {
             }),
             scatter: self.scatter.map(|spr| ScatterOptions {
                 spr,
-                sigma_px: self.scatter_sigma.unwrap_or(30.0),
+                width: match self.scatter_sigma_mm {
+                    Some(sigma_mm) => ScatterWidth::DetectorMm {
+                        sigma_mm,
+                        pixel_pitch_mm,
+                    },
+                    None => ScatterWidth::Pixels(self.scatter_sigma.unwrap_or(30.0)),
+                },
                 source: match self.scatter_source {
                     Some(ScatterSourceArg::Primary) => ScatterFrom::Primary,
                     _ => ScatterFrom::SingleScatter,

@@ -272,7 +272,7 @@ fn render_with<B: Backend>(
     // With the default model only: flags that name a model keep the graph's storage (as the
     // library and the Python package do).
     let cpu_int16 = model_why.is_some()
-        && args.xray.options().is_empty()
+        && args.xray.is_empty()
         && cpu_only(&device_set)
         && store_int16(&mut graph);
     let model = model_of(&graph);

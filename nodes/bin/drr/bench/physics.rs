@@ -6,7 +6,7 @@
 use std::sync::Arc;
 
 use drr::engine::{Backend, DeviceInfo, Executor};
-use drr::physics::{NoiseOptions, PhysicsOptions, ScatterOptions, SpectralOptions};
+use drr::physics::{NoiseOptions, PhysicsOptions, ScatterOptions, ScatterWidth, SpectralOptions};
 use drr::render::{DrrError, Renderer, Setup};
 use drr::vocab::{Policy, ScatterFrom, View};
 
@@ -25,7 +25,7 @@ fn stages() -> Vec<(&'static str, PhysicsOptions)> {
     };
     let scatter = ScatterOptions {
         spr: 0.5,
-        sigma_px: 30.0,
+        width: ScatterWidth::Pixels(30.0),
         source: ScatterFrom::SingleScatter,
     };
     let spectral = SpectralOptions::deepdrr("120kVp", 64);
