@@ -288,6 +288,38 @@ pub struct MaskSpec {
     pub labels: Vec<i64>,
 }
 
+/// Materials from a label volume (rendered with `--spectrum`): the file, on the CT's grid, and
+/// what each label is.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LabelMaterialsSpec {
+    pub path: PathBuf,
+    pub labels: Vec<LabelSpec>,
+}
+
+/// One label: a built-in material, its density fixed (g/cm³) or, without one, from HU.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LabelSpec {
+    pub label: i64,
+    pub material: String,
+    #[serde(default)]
+    pub density_g_cm3: Option<f64>,
+}
+
+impl LabelMaterialsSpec {
+    pub fn materials(
+        &self,
+    ) -> Result<crate::physics::LabelMaterials, crate::physics::PhysicsError> {
+        let labels: Vec<(i64, String, Option<f64>)> = self
+            .labels
+            .iter()
+            .map(|l| (l.label, l.material.clone(), l.density_g_cm3))
+            .collect();
+        crate::physics::LabelMaterials::new(&labels)
+    }
+}
+
 /// One view of a scene.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub enum ViewSpec {
@@ -339,6 +371,8 @@ pub struct SceneFile {
     pub hu_conversion: Option<HuConversion>,
     #[serde(default)]
     pub mask: Option<MaskSpec>,
+    #[serde(default)]
+    pub label_materials: Option<LabelMaterialsSpec>,
     #[serde(default)]
     pub pose: Option<Pose>,
     #[serde(default)]
@@ -454,6 +488,11 @@ impl SceneFile {
                 m.path = dir.join(&m.path);
             }
         }
+        if let Some(l) = &mut scene.label_materials {
+            if l.path.is_relative() {
+                l.path = dir.join(&l.path);
+            }
+        }
         Ok(scene)
     }
 
@@ -500,6 +539,18 @@ impl SceneFile {
                 pos: map.section_field("volume", "dims"),
                 source,
             })?;
+        }
+        if let Some(Err(e)) = scene.label_materials.as_ref().map(|l| l.materials()) {
+            let message = match e {
+                crate::physics::PhysicsError::Field { message, .. } => message,
+                e => e.to_string(),
+            };
+            return Err(SceneError::Field {
+                file,
+                pos: map.section_field("label_materials", "labels"),
+                field: "label_materials.labels".into(),
+                message,
+            });
         }
         if scene.mask.as_ref().is_some_and(|m| m.labels.is_empty()) {
             return Err(SceneError::Field {

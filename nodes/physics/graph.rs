@@ -67,75 +67,8 @@ impl SpectralOptions {
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ScatterOptions {
     pub spr: f32,
-    pub width: ScatterWidth,
+    pub width: super::scatter::ScatterWidth,
     pub source: ScatterFrom,
-}
-
-/// The width (σ) of the scatter kernel.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub enum ScatterWidth {
-    /// In detector pixels.
-    Pixels(f32),
-    /// In mm at the detector plane, converted with the detector's pixel pitch (rows, columns;
-    /// mm). The kernel is one Gaussian in pixels: the pixels must be square.
-    DetectorMm {
-        sigma_mm: f32,
-        pixel_pitch_mm: [f64; 2],
-    },
-}
-
-/// Largest scatter width in pixels (the `Scatter` op's bound).
-const MAX_SCATTER_SIGMA_PX: f64 = 200.0;
-
-impl ScatterOptions {
-    /// The kernel's width in detector pixels, checked (0 to 200 pixels).
-    pub fn sigma_px(&self) -> Result<f32, super::PhysicsError> {
-        let bad = |field, m: String| Err(super::PhysicsError::field(field, m));
-        let px = match self.width {
-            ScatterWidth::Pixels(px) => px as f64,
-            ScatterWidth::DetectorMm {
-                sigma_mm,
-                pixel_pitch_mm: [pr, pc],
-            } => {
-                if !(pr.is_finite() && pc.is_finite() && pr > 0.0 && pc > 0.0) {
-                    return bad("pixel_pitch_mm", format!("{pr} x {pc} mm must be positive"));
-                }
-                if (pr - pc).abs() > 1e-6 * pr.max(pc) {
-                    return bad(
-                        "scatter_sigma_mm",
-                        format!(
-                            "needs square pixels (these are {pr} x {pc} mm): the kernel is one \
-                             Gaussian in pixels; give its width in pixels instead"
-                        ),
-                    );
-                }
-                if !(sigma_mm.is_finite() && sigma_mm > 0.0) {
-                    return bad(
-                        "scatter_sigma_mm",
-                        format!("{sigma_mm} mm must be greater than 0"),
-                    );
-                }
-                let px = sigma_mm as f64 / pr;
-                if px > MAX_SCATTER_SIGMA_PX {
-                    return bad(
-                        "scatter_sigma_mm",
-                        format!(
-                            "{sigma_mm} mm is {px:.1} pixels of {pr} mm; at most \
-                             {MAX_SCATTER_SIGMA_PX} pixels"
-                        ),
-                    );
-                }
-                px
-            }
-        };
-        if !(px.is_finite() && px > 0.0 && px <= MAX_SCATTER_SIGMA_PX) {
-            return bad(
-                "scatter_sigma",
-                format!("{px} pixels must be greater than 0 and at most {MAX_SCATTER_SIGMA_PX}"),
-            );
-        }
-        Ok(px as f32)
-    }
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -374,7 +307,7 @@ pub fn apply_physics(graph: &DrrGraph, opts: &PhysicsOptions) -> Result<DrrGraph
         if let Some(s) = opts.scatter {
             ops.push(GlobalOp::Scatter {
                 spr: s.spr,
-                sigma_px: s.sigma_px()?,
+                sigma_px: s.width.pixels()?,
                 source: s.source,
             });
         }

@@ -182,7 +182,7 @@ pub fn check_grid(labels: &Grid, ct: &Grid) -> Result<(), PhysicsError> {
         worst = worst.max((0..3).map(|k| (p[k] - q[k]).powi(2)).sum::<f64>().sqrt());
     }
     let tolerance = GRID_TOLERANCE_VOXELS * ct.min_spacing_mm();
-    if !(worst <= tolerance) {
+    if worst.is_nan() || worst > tolerance {
         return Err(differ(format!(
             "voxel centres up to {worst:.3} mm apart, beyond {tolerance:.3} mm"
         )));
@@ -251,7 +251,7 @@ pub fn code_voxel(material: usize, rho_g_cm3: f32) -> f32 {
 /// The density of material `m` in a coded voxel, 0 where the voxel is another material
 /// (kernels/physics.cl `coded_density`, the same integer steps).
 pub fn coded_density(v: f32, m: i32) -> f32 {
-    if !(v > 0.0) {
+    if v.is_nan() || v <= 0.0 {
         return 0.0;
     }
     let exponent = ((v.to_bits() >> 23) & 0xff) as i32 - 127;
@@ -281,6 +281,7 @@ pub fn code_labels(
                 Some(d) => d as f32,
                 None => density_at(points, h),
             };
+            // HU beyond 1.7e6 would pass 1000 g/cm³: kept within the coding's bands.
             code_voxel(e.material, rho.min(MAX_LABEL_DENSITY_G_CM3 as f32))
         })
         .collect();

@@ -5,6 +5,7 @@
 //! | file | job |
 //! |---|---|
 //! | `materials.rs` | HU thresholds or a label volume -> M <= 4 materials with densities (g/cm³), a float4 brick |
+//! | `labels.rs` | label volumes: the label -> material mapping, grid and label checks, the CT coded by its labels |
 //! | `integrals.rs` | float64 reference of the M-channel march: per pixel, M line integrals of density (g/cm³·mm) |
 //! | `attenuation.rs` | μ/ρ(E) tables (NIST, shipped in `data/mu_rho/`), log-log interpolation, edges |
 //! | `spectrum.rs` | tungsten spectra 60-120 kVp (SpekPy 2.5.4, `data/spectra/`) and user CSV spectra |
@@ -43,12 +44,17 @@
 //!   materials) would make it one pass; the `Polychromatic` node would then take one input.
 //! - `Polychromatic` uploads `Bins::to_f32` once (B weights, B float4 coefficients) and runs
 //!   `BinTable::line_integral` per pixel (`polychromatic`).
+//! - `Scatter` takes its width in pixels; `ScatterWidth::DetectorMm` is converted with the
+//!   detector's pixel pitch before the graph is built (square pixels: one σ in pixels).
 //! - `Scatter` is the Gaussian case of `scatter.rs` as separable passes (truncated at 3σ, not
 //!   the FFT reference's 4σ; the normalisation by 1 ⊗ g makes a uniform field exact either
 //!   way); `Noise` is `noise::noisy_pixel` per pixel index (`noise`, in doubles: a device
 //!   without cl_khr_fp64 has no noise kernel).
-//! - Label volumes (`materials::from_labels`) are not yet wired into the graph: a second volume
-//!   decomposed beside the CT would be needed.
+//! - Label volumes: the host codes the CT by its labels (`labels::code_labels`: each voxel's
+//!   material in the binary exponent of its density, exact), and each branch's
+//!   `LabelMaterial(index)` op (kernels/physics.cl `coded_density`) takes its material's
+//!   density from that one volume, so the graph still decomposes one volume. The per-material
+//!   marches take label volumes; pre-filter ops on HU before the materials are refused there.
 //! - Under MPI the cluster sums partial images across ranks; `Polychromatic` is not linear, so
 //!   a physics graph must render on one process.
 
@@ -72,13 +78,12 @@ mod tests;
 pub use attenuation::{Material, MuTable};
 pub use error::PhysicsError;
 pub use graph::{
-    MaterialSource, NoiseOptions, PhysicsOptions, ScatterOptions, ScatterWidth, SpectralOptions,
-    apply_physics,
+    MaterialSource, NoiseOptions, PhysicsOptions, ScatterOptions, SpectralOptions, apply_physics,
 };
 pub use integrals::{LineModel, line_integrals};
 pub use labels::LabelMaterials;
 pub use materials::{DensityModel, LabelEntry, MaterialVolume};
 pub use noise::Noise;
-pub use scatter::{Scatter, ScatterKernel, ScatterSource};
+pub use scatter::{Scatter, ScatterKernel, ScatterSource, ScatterWidth};
 pub use spectrum::Spectrum;
 pub use transmission::{BinTable, Bins, Detector, DetectorKind, Efficiency, Output};

@@ -3,9 +3,8 @@
 
 use std::sync::Arc;
 
-use super::graph::{
-    NoiseOptions, PhysicsOptions, ScatterOptions, ScatterWidth, SpectralOptions, apply_physics,
-};
+use super::graph::{NoiseOptions, PhysicsOptions, ScatterOptions, SpectralOptions, apply_physics};
+use super::scatter::ScatterWidth;
 use super::{Bins, Detector, DetectorKind, Material, Spectrum};
 use crate::geometry::{Projection, Source};
 use crate::render::{DrrGraph, Image, Renderer, open_opencl, open_simulated, parse_graph};

@@ -10,6 +10,11 @@
 //! dividing by 1 ⊗ k keeps a uniform field's ratio exact up to the detector's edges (where the
 //! kernel would otherwise fall off the image).
 //!
+//! The width is a length on the detector plane (`sigma_mm`; `drr render --scatter-sigma-mm`,
+//! converted with the pixel pitch, or `--scatter-sigma` in pixels): one calibrated width gives
+//! the same veil at any detector resolution (tested), but it belongs to one geometry, since the
+//! spread of scattered photons on the detector grows with the air gap.
+//!
 //! Limits, plainly: one kernel for the whole image (no dependence on object thickness, energy,
 //! air gap or field size beyond what q carries), no anti-scatter grid, no scatter from outside
 //! the detector's footprint; `spr` must be calibrated (Monte Carlo or a measurement) for the
@@ -20,6 +25,73 @@ use rustfft::FftPlanner;
 use rustfft::num_complex::Complex;
 
 use super::error::PhysicsError;
+
+/// The width (σ) of the scatter kernel.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum ScatterWidth {
+    /// In detector pixels.
+    Pixels(f32),
+    /// In mm at the detector plane, converted with the detector's pixel pitch (rows, columns;
+    /// mm). The kernel is one Gaussian in pixels: the pixels must be square.
+    DetectorMm {
+        sigma_mm: f32,
+        pixel_pitch_mm: [f64; 2],
+    },
+}
+
+/// Largest scatter width in pixels (the `Scatter` op's bound).
+const MAX_SCATTER_SIGMA_PX: f64 = 200.0;
+
+impl ScatterWidth {
+    /// The kernel's width in detector pixels, checked (0 to 200 pixels).
+    pub fn pixels(&self) -> Result<f32, PhysicsError> {
+        let bad = |field, m: String| Err(PhysicsError::field(field, m));
+        let px = match *self {
+            ScatterWidth::Pixels(px) => px as f64,
+            ScatterWidth::DetectorMm {
+                sigma_mm,
+                pixel_pitch_mm: [pr, pc],
+            } => {
+                if !(pr.is_finite() && pc.is_finite() && pr > 0.0 && pc > 0.0) {
+                    return bad("pixel_pitch_mm", format!("{pr} x {pc} mm must be positive"));
+                }
+                if (pr - pc).abs() > 1e-6 * pr.max(pc) {
+                    return bad(
+                        "scatter_sigma_mm",
+                        format!(
+                            "needs square pixels (these are {pr} x {pc} mm): the kernel is one \
+                             Gaussian in pixels; give its width in pixels instead"
+                        ),
+                    );
+                }
+                if !(sigma_mm.is_finite() && sigma_mm > 0.0) {
+                    return bad(
+                        "scatter_sigma_mm",
+                        format!("{sigma_mm} mm must be greater than 0"),
+                    );
+                }
+                let px = sigma_mm as f64 / pr;
+                if px > MAX_SCATTER_SIGMA_PX {
+                    return bad(
+                        "scatter_sigma_mm",
+                        format!(
+                            "{sigma_mm} mm is {px:.1} pixels of {pr} mm; at most \
+                             {MAX_SCATTER_SIGMA_PX} pixels"
+                        ),
+                    );
+                }
+                px
+            }
+        };
+        if !(px.is_finite() && px > 0.0 && px <= MAX_SCATTER_SIGMA_PX) {
+            return bad(
+                "scatter_sigma",
+                format!("{px} pixels must be greater than 0 and at most {MAX_SCATTER_SIGMA_PX}"),
+            );
+        }
+        Ok(px as f32)
+    }
+}
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum ScatterKernel {
@@ -315,6 +387,32 @@ mod tests {
             let total: f64 = s.iter().map(|&v| v as f64).sum();
             assert!((total - 0.8).abs() < 1e-5, "{k:?}: {total}");
         }
+    }
+
+    /// A width in mm is that many pixels of the pitch; pixels must be square and the kernel at
+    /// most 200 pixels wide.
+    #[test]
+    fn widths_in_mm_become_pixels() {
+        let mm = |sigma_mm, pixel_pitch_mm| ScatterWidth::DetectorMm {
+            sigma_mm,
+            pixel_pitch_mm,
+        };
+        assert_eq!(mm(40.0, [12.5, 12.5]).pixels(), Ok(3.2));
+        assert_eq!(ScatterWidth::Pixels(3.2).pixels(), Ok(3.2));
+        let e = |w: ScatterWidth| w.pixels().unwrap_err().to_string();
+        assert_eq!(
+            e(mm(40.0, [0.5, 0.6])),
+            "`scatter_sigma_mm`: needs square pixels (these are 0.5 x 0.6 mm): the kernel is one \
+             Gaussian in pixels; give its width in pixels instead"
+        );
+        assert_eq!(
+            e(mm(300.0, [1.0, 1.0])),
+            "`scatter_sigma_mm`: 300 mm is 300.0 pixels of 1 mm; at most 200 pixels"
+        );
+        assert_eq!(
+            e(ScatterWidth::Pixels(0.0)),
+            "`scatter_sigma`: 0 pixels must be greater than 0 and at most 200"
+        );
     }
 
     #[test]

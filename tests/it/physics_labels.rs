@@ -424,3 +424,92 @@ fn bad_scatter_widths_exit_2() {
         assert!(err.contains(needle), "{extra:?}: {err}");
     }
 }
+
+/// A scene file's `label_materials` (path relative to the scene) renders what the flags do;
+/// a bad entry is named with its line and column.
+#[test]
+fn a_scene_names_the_label_volume_and_its_materials() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    std::fs::create_dir(&data).unwrap();
+    let dims = [12, 12, 10];
+    let n: usize = dims.iter().product();
+    let hu: Vec<f64> = (0..n).map(|i| [-900.0, 40.0, 900.0][i % 7 % 3]).collect();
+    let labels: Vec<f64> = (0..n).map(|i| (i % 5 % 3) as f64).collect();
+    nifti(&data.join("ct.nii"), dims, [2.0; 3], INT16, &hu);
+    nifti(&data.join("seg.nii"), dims, [2.0; 3], UINT8, &labels);
+    let scene = |labels: &str| {
+        format!(
+            "(\n version: 1,\n volume: File(\"ct.nii\"),\n label_materials: (\n  path: \"seg.nii\",\n  \
+             labels: [{labels}],\n ),\n views: [ConeBeam(dim: (10, 12), detector_size_mm: (60, 72), \
+             isocenter_mm: (11, 11, 9))],\n)\n"
+        )
+    };
+    let good = "(label: 0, material: \"air\"), (label: 1, material: \"water\"), \
+                (label: 2, material: \"bone_cortical\", density_g_cm3: 1.92)";
+    std::fs::write(data.join("s.ron"), scene(good)).unwrap();
+    let spectrum = ["--spectrum", "100kVp", "--bins", "8"];
+    let by_scene = image(
+        dir.path(),
+        &[
+            &["render", "--scene", "data/s.ron", "-o", "a.raw"][..],
+            &spectrum,
+        ]
+        .concat(),
+    );
+    let by_flags = image(
+        dir.path(),
+        &[
+            &[
+                "render",
+                "-I",
+                "data/ct.nii",
+                "--dim",
+                "10 12",
+                "--detector-size",
+                "60 72",
+            ][..],
+            &[
+                "--isocenter",
+                "11 11 9",
+                "-o",
+                "b.raw",
+                "--label-volume",
+                "data/seg.nii",
+            ],
+            &["--label-materials", "0=air,1=water,2=bone_cortical:1.92"],
+            &spectrum,
+        ]
+        .concat(),
+    );
+    assert!(by_flags.iter().any(|&v| v > 0.1), "{by_flags:?}");
+    assert_eq!(by_scene, by_flags);
+    std::fs::write(
+        data.join("bad.ron"),
+        scene("(label: 0, material: \"air\"), (label: 0, material: \"water\")"),
+    )
+    .unwrap();
+    let out = drr(
+        dir.path(),
+        &[
+            &["render", "--scene", "data/bad.ron", "-o", "c.raw"][..],
+            &spectrum,
+        ]
+        .concat(),
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("bad.ron:6:")
+            && err.contains("label_materials.labels: label 0 is listed twice"),
+        "{err}"
+    );
+    // Without a spectrum the scene's labels have nothing to do.
+    let out = drr(
+        dir.path(),
+        &["render", "--scene", "data/s.ron", "-o", "d.raw"],
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("label_materials need --spectrum"), "{err}");
+}

@@ -390,15 +390,39 @@ pub fn resolve(args: &RenderArgs) -> Result<Job, DrrError> {
         }
     }
     let x = &args.xray;
-    let labels = match (&x.label_volume, &x.label_materials) {
-        (Some(path), Some(materials)) => Some(LabelSource {
+    let density = match x.density {
+        Some(crate::physics::DensityArg::Linear) => drr::vocab::DensityCurve::Linear,
+        _ => drr::vocab::DensityCurve::Schneider,
+    };
+    // The flags' label volume, else the scene's.
+    let labels = match (&x.label_volume, &x.label_materials, &scene) {
+        (Some(path), Some(materials), _) => Some(LabelSource {
             path: path.clone(),
             materials: materials.clone(),
-            density: match x.density {
-                Some(crate::physics::DensityArg::Linear) => drr::vocab::DensityCurve::Linear,
-                _ => drr::vocab::DensityCurve::Schneider,
-            },
+            density,
         }),
+        (None, _, Some(s)) => match &s.label_materials {
+            Some(l) => {
+                if x.spectrum.is_none() {
+                    return Err(usage(
+                        "the scene's label_materials need --spectrum (materials are a \
+                         polychromatic render's)",
+                    ));
+                }
+                if x.materials.is_some() {
+                    return Err(usage(
+                        "--materials sets HU bounds; the scene's label_materials set the \
+                         materials from labels: give one",
+                    ));
+                }
+                Some(LabelSource {
+                    path: l.path.clone(),
+                    materials: l.materials()?,
+                    density,
+                })
+            }
+            None => None,
+        },
         _ => None,
     };
     Ok(Job {
@@ -507,12 +531,18 @@ pub fn job_graph_with(
     // The options come from the flags (and the scene's physics): name the flags.
     notes.extend(drr::scene::apply_options(&mut graph, options).map_err(for_flags)?);
     if !args.xray.is_empty() {
-        // A scatter width in mm needs the views' pixel pitch.
+        // The views (a scatter width in mm needs their pixel pitch) and the label volume, from
+        // the flags or the scene.
+        let job = resolve(args)?;
         let pitch = match args.xray.scatter_sigma_mm {
-            Some(_) => pixel_pitch_mm(&resolve(args)?.projections())?,
+            Some(_) => pixel_pitch_mm(&job.projections())?,
             None => [1.0; 2],
         };
-        let physics = args.xray.options(pitch);
+        let mut physics = args.xray.options(pitch);
+        if let (Some(s), Some(l)) = (&mut physics.spectral, &job.labels) {
+            s.materials = l.materials.materials.clone();
+            s.source = drr::physics::MaterialSource::Labels;
+        }
         graph = drr::physics::apply_physics(&graph, &physics).map_err(for_flags)?;
     }
     Ok(graph)
@@ -522,7 +552,7 @@ pub fn job_graph_with(
 /// must share.
 fn pixel_pitch_mm(views: &[Projection]) -> Result<[f64; 2], DrrError> {
     let pitch =
-        |p: &Projection| [p.row_step_in_world, p.col_step_in_world].map(|v| drr::geometry::norm(v));
+        |p: &Projection| [p.row_step_in_world, p.col_step_in_world].map(drr::geometry::norm);
     let first = views.first().map(pitch).unwrap_or([1.0; 2]);
     if let Some(p) = views
         .iter()

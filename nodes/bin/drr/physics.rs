@@ -5,8 +5,7 @@ use std::path::PathBuf;
 
 use clap::Args;
 use drr::physics::{
-    LabelMaterials, MaterialSource, NoiseOptions, PhysicsOptions, ScatterOptions, ScatterWidth,
-    SpectralOptions,
+    LabelMaterials, NoiseOptions, PhysicsOptions, ScatterOptions, ScatterWidth, SpectralOptions,
 };
 use drr::vocab::{DensityCurve, DetectorResponse, ScatterFrom};
 
@@ -205,7 +204,8 @@ impl XrayArgs {
         self.spectrum.is_none() && self.scatter.is_none() && self.photons.is_none()
     }
 
-    /// The options, a scatter width in mm converted with `pixel_pitch_mm` (rows, columns).
+    /// The options, a scatter width in mm converted with `pixel_pitch_mm` (rows, columns); the
+    /// materials from HU bounds (`job_graph_with` sets a label volume's).
     pub fn options(&self, pixel_pitch_mm: [f64; 2]) -> PhysicsOptions {
         PhysicsOptions {
             spectral: self.spectrum.as_ref().map(|s| {
@@ -214,10 +214,7 @@ impl XrayArgs {
                     o.materials = m.names.clone();
                     o.upper_hu = m.upper_hu.clone();
                 }
-                if let Some(l) = &self.label_materials {
-                    o.materials = l.materials.clone();
-                    o.source = MaterialSource::Labels;
-                }
+
                 o.density = match self.density {
                     Some(DensityArg::Linear) => DensityCurve::Linear,
                     _ => DensityCurve::Schneider,

@@ -88,6 +88,7 @@ pub fn scene_text(subject: &Subject, shown: &Shown) -> Result<String, DrrError> 
         volume,
         hu_conversion: job.options.hu_conversion,
         mask,
+        label_materials: None,
         pose: Some(shown.pose),
         exponential: shown.state.exponential,
         views: vec![ViewSpec::ConeBeam(shown.cone.clone())],
@@ -145,6 +146,7 @@ mod tests {
                 path: "/data/labels.nii.gz".into(),
                 labels: vec![1, 3],
             }),
+            label_materials: None,
             pose: Some(Pose {
                 rotation_deg: [1.0, -2.0, 3.5],
                 translation_mm: [0.0, 10.0, -4.0],
