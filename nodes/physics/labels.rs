@@ -427,12 +427,8 @@ mod tests {
         let coded = code_labels(&hu, &labels, &map, &points).unwrap();
         for (i, &h) in hu_values.iter().enumerate() {
             let want = crate::physics::materials::threshold_voxel(h, &bounds, &points);
-            for m in 0..3 {
-                let w = if want[m] < SMALLEST_CODED_G_CM3 {
-                    0.0
-                } else {
-                    want[m]
-                };
+            for (m, &rho) in want.iter().enumerate().take(3) {
+                let w = if rho < SMALLEST_CODED_G_CM3 { 0.0 } else { rho };
                 assert_eq!(
                     coded_density(coded.data[i], m as i32),
                     w,
