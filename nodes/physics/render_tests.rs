@@ -376,8 +376,8 @@ fn polychromatic_graphs_are_refused_across_ranks() {
 }
 
 /// The thorax coded by labels drawn from its own thresholds renders the thresholds' image, on
-/// the CPU mirror and on OpenCL alike (`coded_density` decodes the threshold densities bit
-/// for bit), with the trilinear march and two bricks.
+/// the CPU mirror and on OpenCL alike (`coded_density` decodes the threshold densities bit for
+/// bit), with the trilinear march and two bricks.
 #[test]
 fn label_graphs_render_the_threshold_image_on_every_backend() {
     use super::labels::{LabelMaterials, code_labels};
@@ -407,6 +407,12 @@ fn label_graphs_render_the_threshold_image_on_every_backend() {
         let text = crate::DEFAULT_GRAPH.replace("bricks_per_device: 1", "bricks_per_device: 2");
         apply_physics(&parse_graph("default", &text).unwrap(), &spectral(s)).unwrap()
     };
+    // The coded volume is not HU: labels march per material, whatever thresholds do.
+    let marches = graph(super::MaterialSource::Labels)
+        .nodes()
+        .filter(|(_, n)| matches!(n.node, DrrNode::RayMarch(_)))
+        .count();
+    assert_eq!(marches, 3, "one march per material");
     let by_hu = render(graph(super::MaterialSource::Thresholds), &Arc::new(vol), &p);
     let by_label = render(graph(super::MaterialSource::Labels), &coded, &p);
     assert!(
@@ -414,7 +420,11 @@ fn label_graphs_render_the_threshold_image_on_every_backend() {
         "the phantom must attenuate: {}",
         by_hu.max()
     );
-    assert_eq!(by_label.data, by_hu.data);
+    // Bit for bit where both march per material; a one-pass march of the thresholds adds the
+    // same densities in another order (within 2e-5).
+    for (x, y) in by_label.data.iter().zip(&by_hu.data) {
+        assert!((x - y).abs() <= 2e-5 * y.abs().max(1.0), "{x} vs {y}");
+    }
     match open_opencl(&|d| d.id.0 == 0) {
         Ok(cl) => {
             let on_cl = render_on(&cl, graph(super::MaterialSource::Labels), &coded, &p);

@@ -31,9 +31,8 @@ fn image(dir: &Path, args: &[&str]) -> Vec<f32> {
     f32s_le(&std::fs::read(dir.join(name)).unwrap())
 }
 
-/// A label volume drawn from the CT's own HU thresholds renders the threshold path's image bit
-/// for bit (the densities come from the same HU by the same f32 steps), with either density
-/// curve.
+/// A label volume drawn from the CT's own HU thresholds renders the threshold path's image (the
+/// densities come from the same HU by the same f32 steps), with either density curve.
 #[test]
 fn labels_equal_thresholds_where_the_two_coincide() {
     let dir = tempfile::tempdir().unwrap();
@@ -97,7 +96,14 @@ fn labels_equal_thresholds_where_the_two_coincide() {
             .concat(),
         );
         assert!(by_hu.iter().any(|&v| v > 0.5), "{by_hu:?}");
-        assert_eq!(by_label, by_hu, "{density}");
+        // Bit for bit where both march per material; a one-pass march of the thresholds adds
+        // the same densities in another order (within 2e-5, tests/it/onepass.rs).
+        for (i, (l, h)) in by_label.iter().zip(&by_hu).enumerate() {
+            assert!(
+                (l - h).abs() <= 2e-5 * h.abs().max(1.0),
+                "{density} pixel {i}: {l} vs {h}"
+            );
+        }
     }
 }
 
