@@ -19,10 +19,14 @@ __kernel void block_min(__global const float* vol, int4 dims, __global float* ou
 }
 
 // Copies up to four pixels of a tile (index < 0: none), the witnesses of a tile that stays on
-// its device (added there, so the host never sees it whole). One work item per pixel.
-__kernel void pick(__global const float* tile, int4 at, __global float* out) {
+// its device (added there, so the host never sees it whole): each the sum of its `planes`
+// planes, `plane` floats apart (a material march's tile; 1 plane otherwise). One work item per
+// pixel.
+__kernel void pick(__global const float* tile, int4 at, __global float* out, uint plane, int planes) {
     int i = get_global_id(0);
     if (i >= 4) return;
     int k = i == 0 ? at.x : i == 1 ? at.y : i == 2 ? at.z : at.w;
-    out[i] = k >= 0 ? tile[k] : 0.0f;
+    float v = 0.0f;
+    for (int m = 0; m < planes && k >= 0; ++m) v += tile[(size_t)k + (size_t)m * plane];
+    out[i] = v;
 }

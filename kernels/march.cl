@@ -19,6 +19,16 @@
 //   GROUP    image path: samples read per occupancy look-up (1: one at a time)
 //   SEGMENTS sampled models: work items per ray (the work group's third axis), each taking an
 //            equal share of the ray's samples; the shares are added in order in local memory
+//   MATERIALS 0: the brick's values are integrated as they are. M in 1..4: they are HU less
+//            `base_hu` (the volume's smallest HU, so that its air reads 0 and its blocks are
+//            empty); each sample (or cell) turns its HU into a density and a material (HU
+//            thresholds `mat_upper`, the density curve's knots, nodes/physics/materials.rs) and
+//            adds the density into that material's sum; the tile holds M planes (plane c of
+//            view v at (c * nviews + v) * rows * cols). A skipped empty stretch adds base_hu's
+//            density for its length. The exact and nearest models classify voxels, so they
+//            equal one march per material; trilinear interpolates the HU and then classifies
+//            (beyond the volume's faces the HU is base_hu), which differs from interpolating
+//            each material's density at material boundaries.
 //
 // Rust mirror: nodes/kernels/march.rs (march_pixel). Keep the arithmetic in the same order: with
 // FP_CONTRACT off and correctly rounded division the two agree to the last bit (on the buffer
@@ -45,6 +55,46 @@
 #endif
 #if SEGMENTS > 1 && MODEL == 2
 #error "the exact walk takes a ray whole (SEGMENTS 1)"
+#endif
+#ifndef MATERIALS
+#define MATERIALS 0
+#endif
+#if MATERIALS > 4
+#error "at most 4 materials"
+#endif
+
+#if MATERIALS
+// The march's extra arguments: HU bounds of materials 0 to M - 2 (upper, inclusive) and the
+// density curve's knots (HU, g/cm^3, slope to the next; shape.x knots, 2 to 4). base_hu is
+// qscale[1], set at setup.
+#define MATERIAL_ARGS , float4 mat_upper, float4 mat_hu, float4 mat_rho, float4 mat_slope, int4 mat_shape
+
+// g/cm^3 at hu: piecewise linear through the knots, end segments extended, clamped at 0
+// (nodes/physics/materials.rs density_at, in the same f32 steps).
+inline float mat_density(float hu, float4 h, float4 r, float4 s, int np) {
+    float h0 = h.x, r0 = r.x, s0 = s.x;
+    if (np > 2 && h.y <= hu) { h0 = h.y; r0 = r.y; s0 = s.y; }
+    if (np > 3 && h.z <= hu) { h0 = h.z; r0 = r.z; s0 = s.z; }
+    return fmax(0.0f, r0 + (hu - h0) * s0);
+}
+
+// The material of hu: k for hu <= upper[k], the last above every bound.
+inline int mat_index(float hu, float4 u) {
+    int m = 0;
+#if MATERIALS > 1
+    m += u.x < hu ? 1 : 0;
+#endif
+#if MATERIALS > 2
+    m += u.y < hu ? 1 : 0;
+#endif
+#if MATERIALS > 3
+    m += u.z < hu ? 1 : 0;
+#endif
+    return m;
+}
+#define MAT_DENSITY(hu) mat_density((hu), mat_hu, mat_rho, mat_slope, mat_shape.x)
+#else
+#define MATERIAL_ARGS
 #endif
 
 // Buffer voxels as float: raw values (int16 ones are scaled after sampling, see vscale).
@@ -182,24 +232,27 @@ __kernel void abs_max(__global const float* occ, uint n, __global float* qscale)
     qscale[0] = m;
 }
 
-// Stores a float brick as int16 (round(v / max|v| * 32767)) or half (round to nearest even).
-__kernel void quantize(__global const float* src, __global VOXEL_T* dst, uint n, __global const float* qscale) {
+// Stores a float brick less `offset` (a material march's base_hu, else 0) as int16
+// (round(v / max|v| * 32767)), half (round to nearest even) or float.
+__kernel void quantize(__global const float* src, __global VOXEL_T* dst, uint n, __global const float* qscale, float offset) {
     uint i = get_global_id(0);
     if (i >= n) return;
+    float v = src[i] - offset;
 #if STORAGE == 1
     float m = qscale[0];
-    dst[i] = m > 0.0f ? (short)clamp(rint(src[i] / m * 32767.0f), -32767.0f, 32767.0f) : (short)0;
+    dst[i] = m > 0.0f ? (short)clamp(rint(v / m * 32767.0f), -32767.0f, 32767.0f) : (short)0;
 #elif STORAGE == 2
-    vstore_half_rte(src[i], i, dst);
+    vstore_half_rte(v, i, dst);
 #else
-    dst[i] = src[i];
+    dst[i] = v;
 #endif
 }
 
-// Largest |value| of each block of 2^blocks.w voxels per side, with the one-voxel apron on the
-// high side that interpolation reads: a block of 0 means every sample whose lower corner voxel
-// lies in it reads only zeros. One work item per block.
-__kernel void occupancy(__global const float* vol, int4 dims, __global float* occ, int4 blocks) {
+// Largest |value - offset| (offset: a material march's base_hu, else 0) of each block of
+// 2^blocks.w voxels per side, with the one-voxel apron on the high side that interpolation
+// reads: a block of 0 means every sample whose lower corner voxel lies in it reads only zeros.
+// One work item per block.
+__kernel void occupancy(__global const float* vol, int4 dims, __global float* occ, int4 blocks, float offset) {
     int bx = get_global_id(0), by = get_global_id(1), bz = get_global_id(2);
     if (bx >= blocks.x || by >= blocks.y || bz >= blocks.z) return;
     int s = 1 << blocks.w;
@@ -207,7 +260,7 @@ __kernel void occupancy(__global const float* vol, int4 dims, __global float* oc
     for (int z = bz * s; z < min(bz * s + s + 1, dims.z); ++z)
         for (int y = by * s; y < min(by * s + s + 1, dims.y); ++y)
             for (int x = bx * s; x < min(bx * s + s + 1, dims.x); ++x)
-                m = fmax(m, fabs(vol[((size_t)z * (size_t)dims.y + (size_t)y) * (size_t)dims.x + (size_t)x]));
+                m = fmax(m, fabs(vol[((size_t)z * (size_t)dims.y + (size_t)y) * (size_t)dims.x + (size_t)x] - offset));
     occ[(bz * blocks.y + by) * blocks.x + bx] = m;
 }
 
@@ -298,7 +351,8 @@ __kernel void march(
     int4 core_hi,
     __global const float* occ,  // occupancy blocks (see occupancy)
     int4 blocks,        // blocks per axis; w = log2 of the block size
-    __global const float* qscale)  // STORAGE 1: the brick's largest |value|
+    __global const float* qscale  // STORAGE 1: the brick's largest |value|
+    MATERIAL_ARGS)
 {
     // What a raw sample is multiplied by: int16 buffers hold value / max * 32767, int16 images
     // read back as value / max (snorm).
@@ -354,6 +408,27 @@ __kernel void march(
 #define ACCUMULATE(x) (sum = kahan_add(sum, (x), &comp))
 #define RESULT(scale) (sum * (scale))
 #endif
+#if MATERIALS
+    // One sum per material, as `acc` or `sum` above.
+#if ACC_DOUBLE
+    double acc0 = 0.0, acc1 = 0.0, acc2 = 0.0, acc3 = 0.0;
+#define ACC_K(k, x) (acc##k += (double)(x))
+#define RESULT_K(k, scale) ((float)(acc##k * (double)(scale)))
+#else
+    float sum0 = 0.0f, sum1 = 0.0f, sum2 = 0.0f, sum3 = 0.0f;
+    float comp0 = 0.0f, comp1 = 0.0f, comp2 = 0.0f, comp3 = 0.0f;
+#define ACC_K(k, x) (sum##k = kahan_add(sum##k, (x), &comp##k))
+#define RESULT_K(k, scale) (sum##k * (scale))
+#endif
+#define ADD_TO(m, x) do { \
+        if ((m) == 0) ACC_K(0, x); else if ((m) == 1) ACC_K(1, x); \
+        else if ((m) == 2) ACC_K(2, x); else ACC_K(3, x); \
+    } while (0)
+    // What a stretch read as 0 (HU base_hu: empty blocks, and beyond the volume) adds.
+    float base_hu = qscale[1];
+    float rho_base = MAT_DENSITY(base_hu);
+    int m_base = mat_index(base_hu, mat_upper);
+#endif
 #if MODEL == 2
     if (t0 < t1) {
         // Along each axis the next face is base + k * step after k crossings (no drift, no
@@ -382,7 +457,15 @@ __kernel void march(
                     float4 blo, bhi;
                     skip_cube(origin, centre, blocks, (int4)(lx >> blocks.w, ly >> blocks.w, lz >> blocks.w, 0), o, 0.5f, &blo, &bhi);
                     float tb = fmin(fmin(leave(ox, dx, blo.x, bhi.x), leave(oy, dy, blo.y, bhi.y)), leave(oz, dz, blo.z, bhi.z));
+#if MATERIALS
+                    if (tb >= t1) {
+                        ADD_TO(m_base, rho_base * fmax(t1 - t, 0.0f));
+                        break;
+                    }
+                    if (tb > t) ADD_TO(m_base, rho_base * (tb - t));
+#else
                     if (tb >= t1) break;
+#endif
                     if (tb > t) {
                         t = tb;
                         ix = first_cell(ox + t * dx, centre.x, core_lo.x, core_hi.x);
@@ -404,7 +487,14 @@ __kernel void march(
 #if STORAGE == 1
             v = v * vscale;
 #endif
+#if MATERIALS
+            {
+                float hu = v + base_hu;
+                ADD_TO(mat_index(hu, mat_upper), MAT_DENSITY(hu) * fmax(te - t, 0.0f));
+            }
+#else
             ACCUMULATE(v * fmax(te - t, 0.0f));
+#endif
             t = fmax(t, te);
             if (te >= t1) break;
             // Advance every axis whose face is reached here (a corner crosses two or three).
@@ -414,7 +504,23 @@ __kernel void march(
             if (ix < core_lo.x || ix >= core_hi.x || iy < core_lo.y || iy >= core_hi.y || iz < core_lo.z || iz >= core_hi.z) break;
         }
     }
+#if MATERIALS
+    {
+        size_t plane = (size_t)nviews * (size_t)rect.z * (size_t)rect.w;
+        out[r * rect.w + c] = RESULT_K(0, len_mm);
+#if MATERIALS > 1
+        out[plane + r * rect.w + c] = RESULT_K(1, len_mm);
+#endif
+#if MATERIALS > 2
+        out[2 * plane + r * rect.w + c] = RESULT_K(2, len_mm);
+#endif
+#if MATERIALS > 3
+        out[3 * plane + r * rect.w + c] = RESULT_K(3, len_mm);
+#endif
+    }
+#else
     out[r * rect.w + c] = RESULT(len_mm);
+#endif
 #else
     float dt = step_mm / len_mm;
     if (t0 < t1 && dt > 0.0f) {
@@ -445,6 +551,9 @@ __kernel void march(
                 skip_cube(origin, centre, blocks, (int4)(cx, cy, cz, 0), o, 0.0f, &blo, &bhi);
                 float tb = fmin(fmin(leave(ox, dx, blo.x, bhi.x), leave(oy, dy, blo.y, bhi.y)), leave(oz, dz, blo.z, bhi.z));
                 int kn = tb < t1 ? (int)ceil(tb / dt - 0.5f) : k1;  // (a far jump would overflow)
+#if MATERIALS
+                ADD_TO(m_base, (float)(min(max(kn, k + 1), k1) - k) * rho_base);
+#endif
                 k = max(kn, k + 1);
                 continue;
             }
@@ -456,6 +565,35 @@ __kernel void march(
             // ones: they read zeros, which cost only time. The group is summed before the
             // compensated add.
             if (k + GROUP <= k1) {
+#if MATERIALS
+                // Each sample classified on its own; the group's sums per material.
+                float g0 = 0.0f, g1 = 0.0f, g2 = 0.0f, g3 = 0.0f;
+#pragma unroll
+                for (int j = 0; j < GROUP; ++j) {
+                    float tj = ((float)(k + j) + 0.5f) * dt;
+                    float v = sample(vol, origin, dims, (ox + tj * dx) + centre.x, (oy + tj * dy) + centre.y, (oz + tj * dz) + centre.z);
+#if STORAGE == 1
+                    v = v * vscale;
+#endif
+                    float hu = v + base_hu;
+                    float rho = MAT_DENSITY(hu);
+                    int m = mat_index(hu, mat_upper);
+                    g0 += m == 0 ? rho : 0.0f;
+                    g1 += m == 1 ? rho : 0.0f;
+                    g2 += m == 2 ? rho : 0.0f;
+                    g3 += m == 3 ? rho : 0.0f;
+                }
+                ACC_K(0, g0);
+#if MATERIALS > 1
+                ACC_K(1, g1);
+#endif
+#if MATERIALS > 2
+                ACC_K(2, g2);
+#endif
+#if MATERIALS > 3
+                ACC_K(3, g3);
+#endif
+#else
                 float g = 0.0f;
 #pragma unroll
                 for (int j = 0; j < GROUP; ++j) {
@@ -466,6 +604,7 @@ __kernel void march(
                 g = g * vscale;
 #endif
                 ACCUMULATE(g);
+#endif
                 k += GROUP;
                 continue;
             }
@@ -474,23 +613,42 @@ __kernel void march(
 #if STORAGE == 1
             v = v * vscale;
 #endif
+#if MATERIALS
+            {
+                float hu = v + base_hu;
+                ADD_TO(mat_index(hu, mat_upper), MAT_DENSITY(hu));
+            }
+#else
             ACCUMULATE(v);
+#endif
             ++k;
         }
     }
+#if MATERIALS
+    // Material m's sum goes to plane m (see MATERIALS at the top).
+    float res[4] = {RESULT_K(0, step_mm), RESULT_K(1, step_mm), RESULT_K(2, step_mm), RESULT_K(3, step_mm)};
+#define PLANES MATERIALS
+#define PLANE_VALUE(m) res[m]
+#else
+#define PLANES 1
+#define PLANE_VALUE(m) RESULT(step_mm)
+#endif
+    size_t tile_plane = (size_t)nviews * (size_t)rect.z * (size_t)rect.w;
 #if SEGMENTS > 1
-    __local float share[256];
+    __local float share[256 * PLANES];
     int plane = get_local_size(0) * get_local_size(1);
     int me = get_local_id(1) * get_local_size(0) + get_local_id(0);
-    share[get_local_id(2) * plane + me] = RESULT(step_mm);
+    for (int m = 0; m < PLANES; ++m) share[(m * SEGMENTS + get_local_id(2)) * plane + me] = PLANE_VALUE(m);
     barrier(CLK_LOCAL_MEM_FENCE);
     if (get_local_id(2) == 0 && inside) {
-        float total = share[me];
-        for (int s = 1; s < SEGMENTS; ++s) total += share[s * plane + me];
-        out[r * rect.w + c] = total;
+        for (int m = 0; m < PLANES; ++m) {
+            float total = share[m * SEGMENTS * plane + me];
+            for (int s = 1; s < SEGMENTS; ++s) total += share[(m * SEGMENTS + s) * plane + me];
+            out[m * tile_plane + r * rect.w + c] = total;
+        }
     }
 #else
-    out[r * rect.w + c] = RESULT(step_mm);
+    for (int m = 0; m < PLANES; ++m) out[m * tile_plane + r * rect.w + c] = PLANE_VALUE(m);
 #endif
 #endif
 }
@@ -561,16 +719,74 @@ inline iv first_cell8(fv x, float centre, int lo, int hi) {
     return clamp(convert_int8(floor(x + centre + 0.5f)), lo, hi - 1);
 }
 
+#if MATERIALS
+// mat_density and mat_index lane by lane (the same f32 steps).
+inline fv mat_density8(fv hu, float4 h, float4 r, float4 s, int np) {
+    iv up1 = (np > 2 ? (iv)(-1) : (iv)0) & (hu >= h.y);
+    iv up2 = (np > 3 ? (iv)(-1) : (iv)0) & (hu >= h.z);
+    fv h0 = select(select((fv)h.x, (fv)h.y, up1), (fv)h.z, up2);
+    fv r0 = select(select((fv)r.x, (fv)r.y, up1), (fv)r.z, up2);
+    fv s0 = select(select((fv)s.x, (fv)s.y, up1), (fv)s.z, up2);
+    return fmax(r0 + (hu - h0) * s0, 0.0f);
+}
+
+inline iv mat_index8(fv hu, float4 u) {
+    iv m = (iv)0;  // comparisons are -1 where true
+#if MATERIALS > 1
+    m -= hu > u.x;
+#endif
+#if MATERIALS > 2
+    m -= hu > u.y;
+#endif
+#if MATERIALS > 3
+    m -= hu > u.z;
+#endif
+    return m;
+}
+#endif
+
+// Eight results into a row's columns c0.. (those before w).
+inline void store_row8(__global float* row, int c0, int w, fv res) {
+    if (c0 + 8 <= w) {
+        vstore8(res, 0, row + c0);
+    } else {
+        float out[8];
+        vstore8(res, 0, out);
+        for (int k = 0; c0 + k < w; ++k) row[c0 + k] = out[k];
+    }
+}
+
 // Launch: global size (nviews * round_up(ceil(rect.w / 8), LANE_GROUPS), rect.z), work groups
 // (LANE_GROUPS, 8); the views of a block of columns follow each other, as in `march`.
 #define LANE_GROUPS 4
 __kernel void march_lanes(
     VOLUME_ARG, __global float* tile, int4 origin, int4 dims, float4 lo, float4 hi,
     __global const float4* views, int nviews, int4 rect, float step_mm, float4 centre,
-    int4 core_lo, int4 core_hi, __global const float* occ, int4 blocks, __global const float* qscale)
+    int4 core_lo, int4 core_hi, __global const float* occ, int4 blocks, __global const float* qscale
+    MATERIAL_ARGS)
 {
 #if STORAGE == 1
     float vscale = qscale[0] / 32767.0f;
+#endif
+#if MATERIALS
+    // One sum per material (`acc` below), as `march`.
+    double8 acc0 = 0.0, acc1 = 0.0, acc2 = 0.0, acc3 = 0.0;
+#define ADD8_TO(m, x) do { \
+        if ((m) == 0) acc0 += DOUBLE8(x); else if ((m) == 1) acc1 += DOUBLE8(x); \
+        else if ((m) == 2) acc2 += DOUBLE8(x); else acc3 += DOUBLE8(x); \
+    } while (0)
+    // Each lane's density into its material's sum, where `mask`.
+#define ADD8_CLASSIFIED(hu, w, mask) do { \
+        iv mi = mat_index8((hu), mat_upper); \
+        fv wv = (w); \
+        acc0 += DOUBLE8(as_float8(as_int8(wv) & ((mask) & (mi == 0)))); \
+        if (MATERIALS > 1) acc1 += DOUBLE8(as_float8(as_int8(wv) & ((mask) & (mi == 1)))); \
+        if (MATERIALS > 2) acc2 += DOUBLE8(as_float8(as_int8(wv) & ((mask) & (mi == 2)))); \
+        if (MATERIALS > 3) acc3 += DOUBLE8(as_float8(as_int8(wv) & ((mask) & (mi == 3)))); \
+    } while (0)
+    float base_hu = qscale[1];
+    float rho_base = MAT_DENSITY(base_hu);
+    int m_base = mat_index(base_hu, mat_upper);
 #endif
     int2 vc = view_and_col(get_global_id(0), LANE_GROUPS, nviews);
     int c0 = vc.y * 8, r = get_global_id(1);
@@ -658,6 +874,11 @@ __kernel void march_lanes(
                 fv tb = fmin(fmin(leave8(ox, dx, bx0, bx1), leave8(oy, dy, by0, by1)), leave8(oz, dz, bz0, bz1));
                 iv past = empty & (tb >= t1);
                 iv jump = empty & ~past & (tb > t);
+#if MATERIALS
+                // The skipped stretch of base_hu, to the exit or to tb.
+                fv skipped = select(select((fv)0.0f, tb - t, jump), max(t1 - t, 0.0f), past);
+                ADD8_TO(m_base, rho_base * skipped);
+#endif
                 live &= ~past;
                 t = select(t, tb, jump);
                 ix = select(ix, first_cell8(ox + t * dx, centre.x, core_lo.x, core_hi.x), jump);
@@ -683,8 +904,15 @@ __kernel void march_lanes(
 #if STORAGE == 1
         v = v * vscale;
 #endif
+#if MATERIALS
+        {
+            fv hu = v + base_hu;
+            ADD8_CLASSIFIED(hu, mat_density8(hu, mat_hu, mat_rho, mat_slope, mat_shape.x) * max(te - t, 0.0f), cell_step);
+        }
+#else
         fv add = as_float8(as_int8(v * max(te - t, 0.0f)) & cell_step);
         acc += DOUBLE8(add);
+#endif
         t = select(t, max(t, te), cell_step);
         iv end = cell_step & (te >= t1);
         iv go = cell_step & ~end;
@@ -695,8 +923,13 @@ __kernel void march_lanes(
         iv out = (qx | qy | qz) < 0;
         live &= ~end & ~(go & out);
     }
+#if MATERIALS
+    fv res0 = FLOAT8(acc0 * DOUBLE8(len_mm)), res1 = FLOAT8(acc1 * DOUBLE8(len_mm));
+    fv res2 = FLOAT8(acc2 * DOUBLE8(len_mm)), res3 = FLOAT8(acc3 * DOUBLE8(len_mm));
+#else
     double8 scaled = acc * DOUBLE8(len_mm);
     fv res = FLOAT8(scaled);
+#endif
 #else
     // Samples k at t_k = (k + 0.5) dt for t_k in [t0, t1), as `march`.
     fv dt = step_mm / len_mm;
@@ -763,6 +996,11 @@ __kernel void march_lanes(
                 fv bz1 = convert_float8(origin.z + (cz + h + 1) * bs) - centre.z - 0.0f;
                 fv tb = fmin(fmin(leave8(ox, dx, bx0, bx1), leave8(oy, dy, by0, by1)), leave8(oz, dz, bz0, bz1));
                 iv kn = select(k1, convert_int8(ceil(tb / dt - 0.5f)), tb < t1);
+#if MATERIALS
+                // The skipped samples, each base_hu.
+                fv skipped = convert_float8(select((iv)0, min(max(kn, k + 1), k1) - k, jump));
+                ADD8_TO(m_base, skipped * rho_base);
+#endif
                 k = select(k, max(kn, k + 1), jump);
             }
         }
@@ -770,21 +1008,41 @@ __kernel void march_lanes(
         v = v * vscale;
 #endif
         iv take = live & ~jump;
+#if MATERIALS
+        {
+            fv hu = v + base_hu;
+            ADD8_CLASSIFIED(hu, mat_density8(hu, mat_hu, mat_rho, mat_slope, mat_shape.x), take);
+        }
+#else
         fv taken = as_float8(as_int8(v) & take);
         acc += DOUBLE8(taken);
+#endif
         k -= take;  // masks are -1
         live &= k < k1;
     }
+#if MATERIALS
+    fv res0 = FLOAT8(acc0 * (double)step_mm), res1 = FLOAT8(acc1 * (double)step_mm);
+    fv res2 = FLOAT8(acc2 * (double)step_mm), res3 = FLOAT8(acc3 * (double)step_mm);
+#else
     double8 scaled = acc * (double)step_mm;
     fv res = FLOAT8(scaled);
 #endif
+#endif
     __global float* row = tile + ((size_t)vc.x * (size_t)rect.z + (size_t)r) * (size_t)rect.w;
-    if (c0 + 8 <= rect.w) {
-        vstore8(res, 0, row + c0);
-    } else {
-        float out[8];
-        vstore8(res, 0, out);
-        for (int k = 0; c0 + k < rect.w; ++k) row[c0 + k] = out[k];
-    }
+#if MATERIALS
+    size_t plane = (size_t)nviews * (size_t)rect.z * (size_t)rect.w;
+    store_row8(row, c0, rect.w, res0);
+#if MATERIALS > 1
+    store_row8(row + plane, c0, rect.w, res1);
+#endif
+#if MATERIALS > 2
+    store_row8(row + 2 * plane, c0, rect.w, res2);
+#endif
+#if MATERIALS > 3
+    store_row8(row + 3 * plane, c0, rect.w, res3);
+#endif
+#else
+    store_row8(row, c0, rect.w, res);
+#endif
 }
 #endif

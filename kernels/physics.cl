@@ -35,7 +35,8 @@ __kernel void material_density(__global float* v, uint n, int4 shape, float4 upp
 // -ln(I/I0) from CHANNELS line integrals of density (g/cm^3 mm), over `bins` bins of weight
 // w[b] and coefficients c[b] (1/mm per g/cm^3), factored by the least attenuated bin so that
 // nothing underflows (nodes/physics/transmission.rs BinTable::line_integral). With
-// OUTPUT_INTENSITY, I/I0 instead.
+// OUTPUT_INTENSITY, I/I0 instead. PACKED: l0 holds the CHANNELS planes, n floats apart (a
+// material march's image); l1 to l3 are unused.
 __kernel void polychromatic(__global float* out, __global const float* l0,
                             __global const float* l1, __global const float* l2,
                             __global const float* l3, uint n, uint bins,
@@ -43,14 +44,19 @@ __kernel void polychromatic(__global float* out, __global const float* l0,
     uint i = get_global_id(0);
     if (i >= n) return;
     float4 l = (float4)(l0[i], 0.0f, 0.0f, 0.0f);
+#if PACKED
+#define PLANE(k, lk) (l0[(size_t)(k) * n + i])
+#else
+#define PLANE(k, lk) ((lk)[i])
+#endif
 #if CHANNELS > 1
-    l.y = l1[i];
+    l.y = PLANE(1, l1);
 #endif
 #if CHANNELS > 2
-    l.z = l2[i];
+    l.z = PLANE(2, l2);
 #endif
 #if CHANNELS > 3
-    l.w = l3[i];
+    l.w = PLANE(3, l3);
 #endif
     float a_min = INFINITY;
     for (uint b = 0; b < bins; b++) {

@@ -50,6 +50,7 @@ pub(crate) fn block_min_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
 /// CPU mirror of `pick` in guard.cl.
 pub(crate) fn pick_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     let at = l.i32x4(1)?;
+    let (plane, planes) = (l.u32(3)? as usize, l.i32(4)?.max(0) as usize);
     let tile: &[f32] = l.take_f32(0)?;
     let out = l.take_f32(2)?;
     if out.len() < 4 {
@@ -57,9 +58,15 @@ pub(crate) fn pick_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     }
     for (o, &k) in out.iter_mut().zip(&at) {
         *o = match usize::try_from(k) {
-            Ok(k) => *tile
-                .get(k)
-                .ok_or_else(|| format!("pick: pixel {k} is past the tile's {}", tile.len()))?,
+            Ok(k) => {
+                let mut v = 0f32;
+                for m in 0..planes {
+                    v += *tile.get(k + m * plane).ok_or_else(|| {
+                        format!("pick: pixel {k} is past the tile's {}", tile.len())
+                    })?;
+                }
+                v
+            }
             Err(_) => 0.0,
         };
     }

@@ -213,37 +213,107 @@ fn slab(o: f32, d: f32, lo: f32, hi: f32, t0: &mut f32, t1: &mut f32) {
     *t1 = t1.min(a.max(b));
 }
 
-/// Options of one launch beyond its arguments: the int16 scale and the accumulator.
+/// Options of one launch beyond its arguments: the int16 scale, the accumulator and the
+/// materials.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct PixelOpts {
     pub vscale: Option<f32>,
     /// ACC_DOUBLE: accumulate in f64 instead of Kahan-compensated f32.
     pub acc_double: bool,
+    /// MATERIALS: the voxels are HU less `base_hu`, summed as densities per material.
+    pub materials: Option<MarchMaterialArgs>,
 }
 
-/// The ray's sum, as march.cl's ACCUMULATE/RESULT.
+/// march.cl's MATERIALS arguments: M materials, HU bounds of the first M - 1 (upper,
+/// inclusive), the density curve's knots, and the HU the voxels are stored relative to.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MarchMaterialArgs {
+    pub channels: usize,
+    pub upper_hu: [f32; 4],
+    /// Knots: HU, g/cm³, slope to the next (`knots` of them, 2 to 4).
+    pub knot_hu: [f32; 4],
+    pub knot_rho: [f32; 4],
+    pub knot_slope: [f32; 4],
+    pub knots: i32,
+    pub base_hu: f32,
+}
+
+impl MarchMaterialArgs {
+    /// g/cm³ at `hu`, as march.cl's `mat_density`.
+    pub fn density(&self, hu: f32) -> f32 {
+        let (h, r, s) = (self.knot_hu, self.knot_rho, self.knot_slope);
+        let mut k = 0;
+        if self.knots > 2 && h[1] <= hu {
+            k = 1;
+        }
+        if self.knots > 3 && h[2] <= hu {
+            k = 2;
+        }
+        (r[k] + (hu - h[k]) * s[k]).max(0.0)
+    }
+
+    /// The material of `hu`, as march.cl's `mat_index`.
+    pub fn material(&self, hu: f32) -> usize {
+        let bounds = self.channels.clamp(1, 4) - 1;
+        self.upper_hu[..bounds].iter().filter(|&&u| u < hu).count()
+    }
+}
+
+/// The ray's sums, as march.cl's ACCUMULATE/RESULT (one per material with MATERIALS).
 #[derive(Default)]
 struct Acc {
     double: bool,
-    acc: f64,
-    sum: f32,
-    comp: f32,
+    acc: [f64; 4],
+    sum: [f32; 4],
+    comp: [f32; 4],
+    materials: Option<MarchMaterialArgs>,
 }
 
 impl Acc {
-    fn add(&mut self, x: f32) {
+    fn add_to(&mut self, m: usize, x: f32) {
         if self.double {
-            self.acc += x as f64;
+            self.acc[m] += x as f64;
         } else {
-            self.sum = kahan_add(self.sum, x, &mut self.comp);
+            self.sum[m] = kahan_add(self.sum[m], x, &mut self.comp[m]);
         }
     }
-    fn result(&self, scale: f32) -> f32 {
-        if self.double {
-            (self.acc * scale as f64) as f32
-        } else {
-            self.sum * scale
+    #[cfg(test)]
+    fn add(&mut self, x: f32) {
+        self.add_to(0, x);
+    }
+    /// A sample's (stored) value v times `w` (the exact walk's length; 1 for a sample).
+    fn add_value(&mut self, v: f32, w: Option<f32>) {
+        match self.materials {
+            None => self.add_to(0, w.map_or(v, |w| v * w)),
+            Some(m) => {
+                let hu = v + m.base_hu;
+                let rho = m.density(hu);
+                self.add_to(m.material(hu), w.map_or(rho, |w| rho * w));
+            }
         }
+    }
+    /// A skipped empty stretch of `n` samples or `n` of the ray's parameter: base_hu's density
+    /// for it (nothing without materials).
+    fn add_empty(&mut self, n: f32, samples: bool) {
+        if let Some(m) = self.materials {
+            let rho = m.density(m.base_hu);
+            let x = if samples { n * rho } else { rho * n };
+            self.add_to(m.material(m.base_hu), x);
+        }
+    }
+    fn result_of(&self, m: usize, scale: f32) -> f32 {
+        if self.double {
+            (self.acc[m] * scale as f64) as f32
+        } else {
+            self.sum[m] * scale
+        }
+    }
+    #[cfg(test)]
+    fn result(&self, scale: f32) -> f32 {
+        self.result_of(0, scale)
+    }
+    fn results(&self, scale: f32) -> [f32; 4] {
+        [0, 1, 2, 3].map(|m| self.result_of(m, scale))
     }
 }
 
@@ -320,6 +390,21 @@ pub fn march_pixel_counted(
     c: i32,
     opts: PixelOpts,
 ) -> (f32, u64) {
+    let (v, n) = march_pixel_planes(vol, occ, a, model, r, c, opts);
+    (v[0], n)
+}
+
+/// One pixel of the march kernel, each material's sum (without materials, the first), and the
+/// samples (or cells) it visited.
+pub fn march_pixel_planes(
+    vol: &[f32],
+    occ: &[f32],
+    a: &MarchArgs,
+    model: MarchModel,
+    r: i32,
+    c: i32,
+    opts: PixelOpts,
+) -> ([f32; 4], u64) {
     let vscale = opts.vscale;
     let mut steps_taken = 0u64;
     let (cc, rr) = ((a.rect[1] + c) as f32, (a.rect[0] + r) as f32);
@@ -352,6 +437,7 @@ pub fn march_pixel_counted(
     let ctr = a.centre;
     let mut acc = Acc {
         double: opts.acc_double,
+        materials: opts.materials,
         ..Acc::default()
     };
     if model == MarchModel::Exact {
@@ -388,9 +474,11 @@ pub fn march_pixel_counted(
                             .min(leave(oy, dy, lo_f[1], hi_f[1]))
                             .min(leave(oz, dz, lo_f[2], hi_f[2]));
                         if tb >= t1 {
+                            acc.add_empty((t1 - t).max(0.0), false);
                             break;
                         }
                         if tb > t {
+                            acc.add_empty(tb - t, false);
                             t = tb;
                             ix = first_cell(ox + t * dx, ctr[0], lo[0], hi[0]);
                             iy = first_cell(oy + t * dy, ctr[1], lo[1], hi[1]);
@@ -413,7 +501,7 @@ pub fn march_pixel_counted(
                 if let Some(q) = vscale {
                     v *= q;
                 }
-                acc.add(v * (te - t).max(0.0));
+                acc.add_value(v, Some((te - t).max(0.0)));
                 steps_taken += 1;
                 t = t.max(te);
                 if te >= t1 {
@@ -437,7 +525,7 @@ pub fn march_pixel_counted(
                 }
             }
         }
-        return (acc.result(len_mm), steps_taken);
+        return (acc.results(len_mm), steps_taken);
     }
     let trilinear = model == MarchModel::Trilinear;
     let dt = a.step_mm / len_mm;
@@ -470,6 +558,7 @@ pub fn march_pixel_counted(
                 } else {
                     k1
                 };
+                acc.add_empty((kn.max(k + 1).min(k1) - k) as f32, true);
                 k = kn.max(k + 1);
                 continue;
             }
@@ -477,12 +566,12 @@ pub fn march_pixel_counted(
             if let Some(q) = vscale {
                 v *= q;
             }
-            acc.add(v);
+            acc.add_value(v, None);
             steps_taken += 1;
             k += 1;
         }
     }
-    (acc.result(a.step_mm), steps_taken)
+    (acc.results(a.step_mm), steps_taken)
 }
 
 /// One pixel of the march kernel: the line integral of this brick along the pixel's ray.
@@ -536,7 +625,10 @@ pub(crate) fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     let storage = define_int(l, "STORAGE", 0)?;
     let image = define_int(l, "SAMPLER", 0)? == 1;
     let acc_double = define_int(l, "ACC_DOUBLE", 0)? != 0;
-    let qscale = l.take_f32(15)?.first().copied().unwrap_or(0.0);
+    // [0]: the int16 scale; [1]: a material march's base_hu.
+    let qscale_buf: &[f32] = l.take_f32(15)?;
+    let qscale = qscale_buf.first().copied().unwrap_or(0.0);
+    let base_hu = qscale_buf.get(1).copied().unwrap_or(0.0);
     let raw = l.take(0)?;
     // The voxels as the kernel sees them before scaling: int16 as integers from a buffer, as
     // value / 32767 (snorm) from an image; half exactly widened.
@@ -568,7 +660,25 @@ pub(crate) fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
         }
         s => return Err(format!("STORAGE={s} is not a storage")),
     };
-    let opts = PixelOpts { vscale, acc_double };
+    let materials = match define_int(l, "MATERIALS", 0)? {
+        0 => None,
+        m @ 1..=4 => Some(MarchMaterialArgs {
+            channels: m as usize,
+            upper_hu: l.f32x4(16)?,
+            knot_hu: l.f32x4(17)?,
+            knot_rho: l.f32x4(18)?,
+            knot_slope: l.f32x4(19)?,
+            knots: l.i32x4(20)?[0],
+            base_hu,
+        }),
+        m => return Err(format!("MATERIALS={m}: 0 to 4")),
+    };
+    let planes = materials.map_or(1, |m| m.channels);
+    let opts = PixelOpts {
+        vscale,
+        acc_double,
+        materials,
+    };
     let occ: &[f32] = l.take_f32(13)?;
     let nblocks: usize = a.blocks[..3].iter().map(|&b| b.max(0) as usize).product();
     if occ.len() < nblocks {
@@ -579,11 +689,12 @@ pub(crate) fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     }
     let tile = l.take_f32(1)?;
     let (rows, cols) = (a.rect[2].max(0) as usize, a.rect[3].max(0) as usize);
-    if tile.len() < nviews * rows * cols {
+    let plane = nviews * rows * cols;
+    if tile.len() < plane * planes {
         return Err(format!(
-            "tile holds {} values, {nviews} views of rect need {}",
+            "tile holds {} values, {planes} planes of {nviews} views of rect need {}",
             tile.len(),
-            nviews * rows * cols
+            plane * planes
         ));
     }
     let need =
@@ -605,11 +716,10 @@ pub(crate) fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
         .map_or(1, |n| n.get())
         .min(all_rows);
     let rows_per = all_rows.div_ceil(threads);
+    // Each pixel's planes, then scattered into the tile's planes (plane m at m * plane).
+    let mut values = vec![[0f32; 4]; all_rows * cols];
     std::thread::scope(|s| {
-        for (chunk_i, chunk) in tile[..all_rows * cols]
-            .chunks_mut(rows_per * cols)
-            .enumerate()
-        {
+        for (chunk_i, chunk) in values.chunks_mut(rows_per * cols).enumerate() {
             let views = &views;
             s.spawn(move || {
                 let mut samples = 0u64;
@@ -617,7 +727,7 @@ pub(crate) fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
                     let row = chunk_i * rows_per + k / cols;
                     let (v, r) = (row / rows, (row % rows) as i32);
                     let (value, n) =
-                        march_pixel_counted(vol, occ, &views[v], model, r, (k % cols) as i32, opts);
+                        march_pixel_planes(vol, occ, &views[v], model, r, (k % cols) as i32, opts);
                     *out = value;
                     samples += n;
                 }
@@ -625,6 +735,11 @@ pub(crate) fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
             });
         }
     });
+    for (m, dst) in tile[..plane * planes].chunks_exact_mut(plane).enumerate() {
+        for (d, v) in dst.iter_mut().zip(&values) {
+            *d = v[m];
+        }
+    }
     Ok(())
 }
 
@@ -632,6 +747,7 @@ pub(crate) fn march_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
 pub(crate) fn occupancy_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     let dims = l.i32x4(1)?;
     let blocks = l.i32x4(3)?;
+    let offset = l.f32(4)?;
     let vol: &[f32] = l.take_f32(0)?;
     let occ = l.take_f32(2)?;
     let (nx, ny, nz) = (
@@ -656,7 +772,7 @@ pub(crate) fn occupancy_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
                     for y in j * s..(j * s + s + 1).min(ny) {
                         let row = (z * ny + y) * nx;
                         for &v in &vol[row + i * s..row + (i * s + s + 1).min(nx)] {
-                            m = m.max(v.abs());
+                            m = m.max((v - offset).abs());
                         }
                     }
                 }
@@ -722,9 +838,12 @@ pub(crate) fn abs_max_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
 pub(crate) fn quantize_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     let storage = define_int(l, "STORAGE", 0)?;
     let n = l.u32(2)? as usize;
+    let offset = l.f32(4)?;
     let src: &[f32] = l.take_f32(0)?;
     let dst = l.take(1)?;
     let m = l.take_f32(3)?.first().copied().unwrap_or(0.0);
+    let shifted: Vec<f32> = src[..n.min(src.len())].iter().map(|v| v - offset).collect();
+    let src = shifted.as_slice();
     if src.len() < n {
         return Err(format!("quantize: {} values for n = {n}", src.len()));
     }

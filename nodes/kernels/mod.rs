@@ -10,7 +10,7 @@ pub mod physics;
 pub mod similarity;
 pub mod smooth;
 
-pub use march::{MarchArgs, MarchModel, MarchView, march_pixel};
+pub use march::{MarchArgs, MarchMaterialArgs, MarchModel, MarchView, march_pixel};
 
 use drr_engine::{CpuLaunch, KernelDef, ProgramSource};
 

@@ -87,8 +87,16 @@ pub(crate) fn polychromatic_cpu(l: &mut CpuLaunch<'_>) -> Result<(), String> {
     let total = l.f32(9)?;
     let out = l.take_f32(0)?;
     let mut lines: Vec<&[f32]> = Vec::new();
-    for m in 0..channels {
-        lines.push(l.take_f32(1 + m)?);
+    if define_int(l, "PACKED", 0)? != 0 {
+        // One input of `channels` planes, n floats apart.
+        let all: &[f32] = l.take_f32(1)?;
+        for m in 0..channels {
+            lines.push(all.get(m * n..).unwrap_or(&[]));
+        }
+    } else {
+        for m in 0..channels {
+            lines.push(l.take_f32(1 + m)?);
+        }
     }
     let w = l.take_f32(7)?;
     let c = l.take_f32(8)?;

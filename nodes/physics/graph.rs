@@ -1,10 +1,12 @@
 //! The graph a physics request renders with, built from a plain graph (a chain Decompose ->
 //! PreFilter* -> RayMarch -> PostFilter* -> Composite -> GlobalFilter*):
 //!
-//! - a spectrum: one branch per material after the split (`Material` replaces `HuToMu`, then
-//!   the graph's march, post-filters and composite), the M line-integral images into one
-//!   `Polychromatic` node. M marches: the march kernel has one channel today, so the cost grows
-//!   with M (a float4 march would make it one pass);
+//! - a spectrum: the HU (`HuToMu` dropped) into the graph's march with `materials`, which
+//!   integrates all M materials' densities in one pass into M planes, its composite's M-plane
+//!   image into a `packed` `Polychromatic` node. A graph with post-filters (which act on
+//!   one-plane tiles) marches once per material instead: one branch per material after the
+//!   split (`Material` replaces `HuToMu`, then the march, post-filters and composite), the M
+//!   images into `Polychromatic`'s inputs;
 //! - scatter or noise: a `GlobalFilter` "detector" on the intensity (after `BeerLambert` when
 //!   monochromatic), then `LineIntegral` back to -ln(I/I0) unless the output is exponential;
 //! - the graph's own global filters after all that.
@@ -16,8 +18,8 @@ use drr_engine::graph::ron_options;
 
 use crate::render::{DrrError, DrrGraph};
 use crate::vocab::{
-    DensityCurve, DetectorResponse, DrrNode, GlobalFilter, GlobalOp, On, PolyOutput, Polychromatic,
-    PreFilter, PreOp, ScatterFrom,
+    DensityCurve, DetectorResponse, DrrNode, GlobalFilter, GlobalOp, MarchMaterials, On,
+    PolyOutput, Polychromatic, PreFilter, PreOp, ScatterFrom,
 };
 
 use super::materials::{DEEPDRR_MATERIALS, DEEPDRR_THRESHOLDS_HU};
@@ -190,6 +192,23 @@ fn ron<T: serde::Serialize>(v: &T) -> Result<String, DrrError> {
 /// `graph` with the requested physics (see the module doc). A graph already ending in
 /// `BeerLambert` keeps intensities: no `LineIntegral` is added and that `BeerLambert` goes.
 pub fn apply_physics(graph: &DrrGraph, opts: &PhysicsOptions) -> Result<DrrGraph, DrrError> {
+    build(graph, opts, true)
+}
+
+/// As [`apply_physics`], a spectrum always marched once per material (what a graph with
+/// post-filters gets): `drr bench --only physics` times it beside the one-pass march.
+pub fn apply_physics_per_material(
+    graph: &DrrGraph,
+    opts: &PhysicsOptions,
+) -> Result<DrrGraph, DrrError> {
+    build(graph, opts, false)
+}
+
+fn build(
+    graph: &DrrGraph,
+    opts: &PhysicsOptions,
+    one_pass_allowed: bool,
+) -> Result<DrrGraph, DrrError> {
     let mut c = chain_of(graph)?;
     // The tail's leading BeerLambert (--exponential) means "output intensities".
     let mut exponential = false;
@@ -219,7 +238,7 @@ pub fn apply_physics(graph: &DrrGraph, opts: &PhysicsOptions) -> Result<DrrGraph
                  which a polychromatic render does not have"
             )));
         }
-        let poly = Polychromatic {
+        let mut poly = Polychromatic {
             spectrum: s.spectrum.clone(),
             materials: s.materials.clone(),
             bins: s.bins,
@@ -230,9 +249,33 @@ pub fn apply_physics(graph: &DrrGraph, opts: &PhysicsOptions) -> Result<DrrGraph
                 PolyOutput::LineIntegral
             },
             on: On::Auto,
+            packed: false,
         };
+        // Empty post-filters are pruned anyway.
+        let busy = |n: &DrrNode| !matches!(n, DrrNode::PostFilter(p) if p.ops.is_empty());
+        let one_pass = one_pass_allowed && !c.posts.iter().any(|(_, n)| busy(n));
         let mut ends = Vec::new();
-        for m in 0..s.materials.len() {
+        if one_pass {
+            // One march for every material (at least as fast as one per material on PoCL and
+            // the GPUs: `drr bench --only physics`): it classifies the HU, after the graph's
+            // smoothing or downsampling, which then act on HU.
+            let mut at = split.clone();
+            let ops: Vec<PreOp> = c.pre_hu.iter().chain(&c.pre_mu).cloned().collect();
+            if !ops.is_empty() {
+                at = t.node("hu", DrrNode::PreFilter(PreFilter { ops }), Some(&at));
+            }
+            let DrrNode::RayMarch(mut march) = c.march.1.clone() else {
+                return Err(invalid("the chain's march is not a RayMarch"));
+            };
+            march.materials = Some(MarchMaterials {
+                upper_hu: s.upper_hu.clone(),
+                density: s.density,
+            });
+            at = t.node(&c.march.0, DrrNode::RayMarch(march), Some(&at));
+            ends.push(t.node(&c.sum.0, c.sum.1.clone(), Some(&at)));
+            poly.packed = true;
+        }
+        for m in (0..s.materials.len()).filter(|_| !one_pass) {
             let mut ops = c.pre_hu.clone();
             ops.push(PreOp::Material {
                 index: m as u32,
@@ -251,7 +294,12 @@ pub fn apply_physics(graph: &DrrGraph, opts: &PhysicsOptions) -> Result<DrrGraph
         }
         last = t.node("spectrum", DrrNode::Polychromatic(poly), None);
         for (m, e) in ends.iter().enumerate() {
-            t.edges.push((e.clone(), format!("spectrum.m{m}")));
+            let port = if one_pass {
+                "channels".to_string()
+            } else {
+                format!("m{m}")
+            };
+            t.edges.push((e.clone(), format!("spectrum.{port}")));
         }
     } else {
         let pre = DrrNode::PreFilter(PreFilter {

@@ -70,7 +70,10 @@ mod tests;
 
 pub use attenuation::{Material, MuTable};
 pub use error::PhysicsError;
-pub use graph::{NoiseOptions, PhysicsOptions, ScatterOptions, SpectralOptions, apply_physics};
+pub use graph::{
+    NoiseOptions, PhysicsOptions, ScatterOptions, SpectralOptions, apply_physics,
+    apply_physics_per_material,
+};
 pub use integrals::{LineModel, line_integrals};
 pub use materials::{DensityModel, LabelEntry, MaterialVolume};
 pub use noise::Noise;

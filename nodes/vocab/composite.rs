@@ -7,6 +7,7 @@ use drr_engine::{
 };
 use serde::{Deserialize, Serialize};
 
+use super::march_materials::planes_of;
 use super::{Drr, IMAGE_OUT, ImageKind, ImageMeta, Meta, On, TILES_IN, frame_views, linear_global};
 use crate::kernels;
 
@@ -44,9 +45,22 @@ impl Node for Composite {
     }
     fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe<Drr>, NodeError> {
         let [rows, cols] = ctx.subject.detector;
+        let plane = rows * cols * ctx.subject.batch.max(1);
+        // A material march's tiles hold one plane per material: so does the image.
+        let mut channels = None;
+        for tile in ctx.inputs.first().into_iter().flatten() {
+            let m = planes_of(tile.bytes(), plane, "a tile").map_err(NodeError::new)?;
+            if channels.is_some_and(|c| c != m) {
+                return Err(NodeError::new(format!(
+                    "tiles of {m} and {} planes: every march must have the same materials",
+                    channels.unwrap_or(1)
+                )));
+            }
+            channels = Some(m);
+        }
         Ok(Describe {
             outputs: vec![(
-                MemDesc::buffer_f32(rows * cols * ctx.subject.batch),
+                MemDesc::buffer_f32(plane * channels.unwrap_or(1)),
                 Stage::Frame,
             )],
             ..Describe::default()
@@ -57,9 +71,17 @@ impl Node for Composite {
         let p = &views[0].projection;
         let (rows, cols) = (p.rows, p.cols);
         let image = ctx.output(0);
-        // A batch's images one after the other; each tile holds one rectangle per view.
+        // A batch's images one after the other; each tile holds one rectangle per view. A
+        // material march's planes follow each other the same way (plane c * views + v).
         let n = rows * cols;
-        let all = n * views.len();
+        let channels = planes_of(
+            ctx.desc(image).bytes(),
+            n * ctx.subject().batch.max(1),
+            "the image",
+        )
+        .map_err(NodeError::new)?;
+        let planes = views.len() * channels;
+        let all = n * planes;
         ctx.launch(
             &kernels::ZERO,
             vec![],
@@ -90,7 +112,7 @@ impl Node for Composite {
                     Arg::U32(cols as u32),
                     Arg::U32(n as u32),
                 ],
-                [rect.cols, rect.rows, views.len()],
+                [rect.cols, rect.rows, planes],
                 Some([16, 16, 1]),
             );
         }

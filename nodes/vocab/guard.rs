@@ -165,6 +165,9 @@ pub struct TileWitnesses {
     pub bound: f32,
     /// The tile stays on its device: only the witnesses' values come back (`pick`), in order.
     pub picked: bool,
+    /// Planes of a material march (channel after channel, each `views` rects): a witness is
+    /// the sum of its pixel's planes, since the guard knows the total density.
+    pub channels: usize,
 }
 
 impl TileWitnesses {
@@ -172,7 +175,8 @@ impl TileWitnesses {
     /// NaN or beyond the bound (memory the march never wrote).
     pub fn check(&self, tile: &[f32]) -> Result<(), String> {
         let rect = self.rect;
-        let pixels = &tile[..(rect.pixels() * self.views.max(1)).min(tile.len())];
+        let plane = rect.pixels() * self.views.max(1);
+        let pixels = &tile[..(plane * self.channels.max(1)).min(tile.len())];
         // An infinite bound (a brick whose largest line integral overflows f32) lets inf through:
         // later steps refuse it or take exp(-inf) = 0.
         let bound = self.bound;
@@ -192,11 +196,10 @@ impl TileWitnesses {
         let at = |w: &Witness| {
             w.view * rect.pixels() + (w.row - rect.row0) * rect.cols + (w.col - rect.col0)
         };
-        let Some(w) = self
-            .witnesses
-            .iter()
-            .find(|w| tile.get(at(w)).is_some_and(|v| *v == 0.0))
-        else {
+        let Some(w) = self.witnesses.iter().find(|w| {
+            let planes = (0..self.channels.max(1)).map(|c| tile.get(at(w) + c * plane));
+            planes.sum::<Option<f32>>().is_some_and(|v| v == 0.0)
+        }) else {
             return Ok(());
         };
         let zeros = pixels.iter().filter(|v| **v == 0.0).count();
@@ -279,6 +282,7 @@ mod tests {
             witnesses,
             bound,
             picked: false,
+            channels: 1,
         }
     }
 

@@ -12,6 +12,7 @@ use drr_engine::{
 use serde::{Deserialize, Serialize};
 
 use super::guard::{TileWitnesses, WITNESSES_PER_TILE, tile_bound, witnesses};
+use super::march_materials::{self, MarchMaterials};
 use super::occupancy::{OCC_SHIFT, Occupancy, Solid, blocks};
 use super::storage::Storage;
 use super::{BRICK_IN, Drr, Meta, TILE_OUT, TileRect, View, frame_views, problem};
@@ -97,6 +98,10 @@ pub struct RayMarch {
     /// each taking a stretch of the ray. The exact walk takes a ray whole.
     #[serde(default = "segments")]
     pub segments: u32,
+    /// Materials from HU, all integrated in this one march into one plane each (see
+    /// march_materials.rs); None: the brick's values, one plane.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub materials: Option<MarchMaterials>,
 }
 
 impl Default for RayMarch {
@@ -109,6 +114,7 @@ impl Default for RayMarch {
             accumulator: Accumulator::default(),
             samples_per_lookup: SAMPLES_PER_LOOKUP,
             segments: SEGMENTS,
+            materials: None,
         }
     }
 }
@@ -282,6 +288,8 @@ const QSCALE: usize = 1;
 const VIEWS: usize = 4;
 const BLOCK_MIN: usize = 5;
 const WITNESS_VALUES: usize = 6;
+// Host scratch: the qscale buffer as setup left it (a material march's base_hu).
+const HOST_QSCALE: usize = 3;
 
 impl RayMarch {
     /// Image sampling where the device has hardware for it; buffers otherwise (and always when
@@ -327,7 +335,8 @@ impl RayMarch {
         let n: usize = nb.iter().product();
         let mut v = vec![
             ("occupancy", MemDesc::buffer_f32(n)),
-            ("qscale", MemDesc::buffer_f32(1)),
+            // The int16 scale, and a material march's base_hu.
+            ("qscale", MemDesc::buffer_f32(2)),
             // The distance passes' intermediates (see occ_distance in march.cl).
             ("distance_x", MemDesc::buffer_f32(n)),
             ("distance_xy", MemDesc::buffer_f32(n)),
@@ -343,7 +352,8 @@ impl RayMarch {
             v.push(("block_min", MemDesc::buffer_f32(n)));
             v.push(("witness_values", MemDesc::buffer_f32(WITNESSES_PER_TILE)));
         }
-        let stored = (self.storage != Storage::F32).then(|| {
+        // A material march stores its brick less base_hu, in any storage.
+        let stored = (self.storage != Storage::F32 || self.materials.is_some()).then(|| {
             v.push((
                 "stored",
                 MemDesc::Buffer {
@@ -367,6 +377,21 @@ impl RayMarch {
             stored,
             image,
         })
+    }
+
+    /// The tile's planes: one per material, or one.
+    fn channels(&self) -> usize {
+        self.materials.as_ref().map_or(1, MarchMaterials::channels)
+    }
+
+    /// The HU a material march's brick is stored relative to (see march_materials.rs); 0
+    /// without materials.
+    fn base_hu(&self, volume: &crate::volume::Volume) -> f32 {
+        if self.materials.is_some() {
+            march_materials::base_hu(volume)
+        } else {
+            0.0
+        }
     }
 
     /// Whether this march sums in float64 on `device` (see [`Accumulator`]).
@@ -448,6 +473,9 @@ impl Node for RayMarch {
                 format!("{} must be 1, 2, 4, 8 or 16", self.segments),
             ));
         }
+        if let Some(m) = &self.materials {
+            m.check(&mut out);
+        }
         out
     }
 
@@ -463,7 +491,7 @@ impl Node for RayMarch {
         Ok(Describe {
             // A batch's tiles one after the other.
             outputs: vec![(
-                MemDesc::buffer_f32(rows * cols * ctx.subject.batch.max(1)),
+                MemDesc::buffer_f32(rows * cols * ctx.subject.batch.max(1) * self.channels()),
                 Stage::Frame,
             )],
             scratch: layout.descs,
@@ -474,6 +502,7 @@ impl Node for RayMarch {
                     ("occupancy", occ),
                     ("block_min", occ),
                     ("witness_values", MemDesc::buffer_f32(WITNESSES_PER_TILE)),
+                    ("qscale", MemDesc::buffer_f32(2)),
                 ]
             },
             setup_only_inputs: if converted { vec![0] } else { vec![] },
@@ -488,6 +517,20 @@ impl Node for RayMarch {
         let dims = b.stored_dims();
         let nb = blocks(dims);
         let i4 = |v: [usize; 3], w: i32| [v[0] as i32, v[1] as i32, v[2] as i32, w];
+        // A material march's values are HU less base_hu (its air reads 0): the occupancy and
+        // the stored brick are of those; qscale[1] tells the march base_hu.
+        let base_hu = self.base_hu(&ctx.subject().volume);
+        if self.materials.is_some() {
+            let q = [0f32, base_hu];
+            ctx.upload(
+                ctx.scratch(QSCALE),
+                HostBytes::from_vec(bytemuck::cast_slice(&q).to_vec()),
+            );
+            if !ctx.streaming() {
+                // For after_setup (the guard's densities).
+                ctx.copy(ctx.scratch(QSCALE), ctx.host_scratch(HOST_QSCALE), 8);
+            }
+        }
         ctx.launch(
             &kernels::OCCUPANCY,
             vec![],
@@ -496,6 +539,7 @@ impl Node for RayMarch {
                 Arg::I32x4(i4(dims, 0)),
                 Arg::Write(ctx.scratch(OCC)),
                 Arg::I32x4(i4(nb, OCC_SHIFT as i32)),
+                Arg::F32(base_hu),
             ],
             nb,
             None,
@@ -561,6 +605,7 @@ impl Node for RayMarch {
                     Arg::Write(dst),
                     Arg::U32(n as u32),
                     Arg::Read(q),
+                    Arg::F32(base_hu),
                 ],
                 [n.max(1), 1, 1],
                 Some([256, 1, 1]),
@@ -578,11 +623,27 @@ impl Node for RayMarch {
         let occ: &[f32] =
             bytemuck::try_cast_slice(&bytes).map_err(|e| NodeError::new(e.to_string()))?;
         let nb = blocks(ctx.part_info()?.brick.stored_dims());
-        ctx.set_meta(ctx.scratch(OCC), 0, Occupancy::of_grid(occ, nb));
+        let materials = match &self.materials {
+            Some(m) => {
+                let q = ctx.read_host_scratch(HOST_QSCALE)?;
+                let q: &[f32] =
+                    bytemuck::try_cast_slice(&q).map_err(|e| NodeError::new(e.to_string()))?;
+                Some(m.kernel_args(q.get(1).copied().unwrap_or(0.0)))
+            }
+            None => None,
+        };
+        let mut occupancy = Occupancy::of_grid(occ, nb);
+        // Where base_hu has a density, empty blocks add it: rays must cross them all.
+        occupancy.empty_adds = materials.is_some_and(|a| a.density(a.base_hu) != 0.0);
+        ctx.set_meta(ctx.scratch(OCC), 0, occupancy);
         let mins = ctx.read_host_scratch(1)?;
         let mins: &[f32] =
             bytemuck::try_cast_slice(&mins).map_err(|e| NodeError::new(e.to_string()))?;
-        if let Some(solid) = Solid::find(mins, occ, nb, self.storage) {
+        let solid = match &materials {
+            Some(a) => march_materials::solid(a, mins, occ, nb, self.storage),
+            None => Solid::find(mins, occ, nb, self.storage),
+        };
+        if let Some(solid) = solid {
             ctx.set_meta(ctx.scratch(BLOCK_MIN), 0, solid);
         }
         Ok(())
@@ -627,6 +688,7 @@ impl Node for RayMarch {
         // Nothing to draw: an empty brick, or one the views miss. Rays go only where the
         // brick's occupied blocks are.
         let region = match ctx.meta(ctx.scratch(OCC)).and_then(Meta::occupancy) {
+            Some(o) if o.empty_adds => Some(b.region(self.model)),
             Some(o) if o.empty() => None,
             Some(o) => o.occupied_region(b, self.model),
             None => Some(b.region(self.model)),
@@ -714,42 +776,45 @@ impl Node for RayMarch {
             rect.rows as i32,
             rect.cols as i32,
         ];
-        ctx.launch(
-            kernel,
-            vec![
-                ("MODEL", self.model_define().to_string()),
-                ("SAMPLER", if image { "1" } else { "0" }.to_string()),
-                ("STORAGE", self.storage.define().to_string()),
-                ("ACC_DOUBLE", if acc_double { "1" } else { "0" }.to_string()),
-                ("IDX64", if idx64 { "1" } else { "0" }.to_string()),
-                (
-                    "GROUP",
-                    if image { self.samples_per_lookup } else { 1 }.to_string(),
-                ),
-                ("SEGMENTS", segments.to_string()),
-            ],
-            vec![
-                Arg::Read(volume),
-                Arg::Write(tile),
-                Arg::I32x4(a.origin),
-                Arg::I32x4(a.dims),
-                Arg::F32x4(a.lo),
-                Arg::F32x4(a.hi),
-                Arg::Read(rays_at),
-                Arg::I32(n as i32),
-                Arg::I32x4(r),
-                Arg::F32(a.step_mm),
-                Arg::F32x4(a.centre),
-                Arg::I32x4(a.core_lo),
-                Arg::I32x4(a.core_hi),
-                Arg::Read(ctx.scratch(OCC)),
-                Arg::I32x4(a.blocks),
-                Arg::Read(ctx.scratch(QSCALE)),
-            ],
-            global,
-            local,
-        );
-        ctx.set_meta(tile, rect.pixels() * n * 4, rect);
+        let channels = self.channels();
+        let mut defines = vec![
+            ("MODEL", self.model_define().to_string()),
+            ("SAMPLER", if image { "1" } else { "0" }.to_string()),
+            ("STORAGE", self.storage.define().to_string()),
+            ("ACC_DOUBLE", if acc_double { "1" } else { "0" }.to_string()),
+            ("IDX64", if idx64 { "1" } else { "0" }.to_string()),
+            (
+                "GROUP",
+                if image { self.samples_per_lookup } else { 1 }.to_string(),
+            ),
+            ("SEGMENTS", segments.to_string()),
+        ];
+        let mut args = vec![
+            Arg::Read(volume),
+            Arg::Write(tile),
+            Arg::I32x4(a.origin),
+            Arg::I32x4(a.dims),
+            Arg::F32x4(a.lo),
+            Arg::F32x4(a.hi),
+            Arg::Read(rays_at),
+            Arg::I32(n as i32),
+            Arg::I32x4(r),
+            Arg::F32(a.step_mm),
+            Arg::F32x4(a.centre),
+            Arg::I32x4(a.core_lo),
+            Arg::I32x4(a.core_hi),
+            Arg::Read(ctx.scratch(OCC)),
+            Arg::I32x4(a.blocks),
+            Arg::Read(ctx.scratch(QSCALE)),
+        ];
+        if let Some(m) = &self.materials {
+            defines.push(("MATERIALS", channels.to_string()));
+            // base_hu itself is in qscale (set at setup); the classification needs only the
+            // curve and the bounds.
+            args.extend(march_materials::launch_args(&m.kernel_args(0.0)));
+        }
+        ctx.launch(kernel, defines, args, global, local);
+        ctx.set_meta(tile, rect.pixels() * n * 4 * channels, rect);
         // Pixels that cannot be zero, checked once the frame is done (see guard.rs).
         let solid = if ctx.streaming() {
             None
@@ -783,6 +848,8 @@ impl Node for RayMarch {
                         Arg::Read(tile),
                         Arg::I32x4([at(0), at(1), at(2), at(3)]),
                         Arg::Write(values),
+                        Arg::U32((rect.pixels() * n) as u32),
+                        Arg::I32(channels as i32),
                     ],
                     [WITNESSES_PER_TILE, 1, 1],
                     None,
@@ -799,6 +866,7 @@ impl Node for RayMarch {
                     picked: picked && !w.is_empty(),
                     witnesses: w,
                     bound,
+                    channels,
                 },
             );
         }

@@ -18,6 +18,9 @@ pub struct Occupancy {
     /// The bounding box of the occupied blocks, [lo, hi) in blocks of the stored brick.
     pub occupied_lo: [usize; 3],
     pub occupied_hi: [usize; 3],
+    /// Empty blocks add to the rays that cross them (a material march whose base_hu has a
+    /// density): the region is not cut to the occupied blocks.
+    pub empty_adds: bool,
 }
 
 impl Occupancy {
@@ -41,6 +44,7 @@ impl Occupancy {
             blocks: occ.len(),
             occupied_lo: lo,
             occupied_hi: hi,
+            empty_adds: false,
         }
     }
 

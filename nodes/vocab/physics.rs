@@ -159,6 +159,14 @@ pub struct Polychromatic {
     pub output: PolyOutput,
     #[serde(default = "default_on")]
     pub on: On,
+    /// One input, `channels`, holding every material's plane (a `RayMarch` with `materials`,
+    /// one pass); false: one input per material, `m0` to `m3`.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub packed: bool,
+}
+
+fn is_false(b: &bool) -> bool {
+    !*b
 }
 
 /// Most bins accepted: beyond it the per-pixel loop costs more than a march.
@@ -170,6 +178,7 @@ const MATERIAL_INPUTS: &[Port] = &[
     port("m2", PortKind::Image),
     port("m3", PortKind::Image),
 ];
+const PACKED_INPUT: &[Port] = &[port("channels", PortKind::Image)];
 const POLY_OUT: &[Port] = &[port("image", PortKind::Image)];
 
 impl Polychromatic {
@@ -206,7 +215,11 @@ impl Node for Polychromatic {
         "Polychromatic"
     }
     fn inputs(&self) -> &'static [Port] {
-        &MATERIAL_INPUTS[..self.channels()]
+        if self.packed {
+            PACKED_INPUT
+        } else {
+            &MATERIAL_INPUTS[..self.channels()]
+        }
     }
     fn outputs(&self) -> &'static [Port] {
         POLY_OUT
@@ -243,7 +256,24 @@ impl Node for Polychromatic {
         self.on.request()
     }
     fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe<Drr>, NodeError> {
-        let image = ctx.input(0)?;
+        let mut image = ctx.input(0)?;
+        let [rows, cols] = ctx.subject.detector;
+        let plane = rows * cols * ctx.subject.batch.max(1);
+        let planes =
+            super::march_materials::planes_of(image.bytes(), plane, "Polychromatic's input")
+                .map_err(NodeError::new)?;
+        let want = if self.packed { self.channels() } else { 1 };
+        if planes != want {
+            return Err(NodeError::new(format!(
+                "materials: {} listed, packed: {}, but the input image holds {planes} planes \
+                 (a RayMarch with materials writes one a material)",
+                self.materials.len(),
+                self.packed
+            )));
+        }
+        if self.packed {
+            image = MemDesc::buffer_f32(plane);
+        }
         let bins = self.table_or_err()?.weights.len();
         Ok(Describe {
             outputs: vec![(image, Stage::Frame)],
@@ -276,13 +306,14 @@ impl Node for Polychromatic {
             .meta(ctx.input(0))
             .and_then(Meta::image)
             .ok_or_else(|| NodeError::new("image without a shape"))?;
-        let n = meta.rows * meta.cols;
+        // A batch's images one after the other (and, packed, channel after channel).
+        let n = meta.rows * meta.cols * super::frame_views(ctx)?.len();
         let t = self.table_or_err()?;
         let m = self.channels();
         let out = ctx.output(0);
         let mut args = vec![Arg::Write(out)];
         for k in 0..MAX_MATERIALS {
-            args.push(Arg::Read(if k < m {
+            args.push(Arg::Read(if k == 0 || (k < m && !self.packed) {
                 ctx.input(k)
             } else {
                 ctx.scratch(1 + k)
@@ -306,6 +337,7 @@ impl Node for Polychromatic {
             vec![
                 ("CHANNELS", m.to_string()),
                 ("OUTPUT_INTENSITY", u8::from(intensity).to_string()),
+                ("PACKED", u8::from(self.packed).to_string()),
             ],
             args,
             linear_global(n),

@@ -30,6 +30,7 @@ mod geometry;
 mod graphs;
 mod io_metaimage_nrrd;
 mod io_nifti_dicom;
+mod onepass;
 mod opencl_vs_cpu;
 mod output_formats;
 mod physics;

@@ -1,6 +1,7 @@
 //! Section 5, physics: what each physics stage costs against the plain monochromatic DRR, on
 //! the body phantom, the gantry sweep, all devices together: noise alone, scatter alone, the
-//! polychromatic model (3 materials x 64 bins: three marches and the per-pixel bin loop), and
+//! polychromatic model (3 materials x 64 bins: one march of three materials and the per-pixel
+//! bin loop), the same with one march per material (what a graph with post-filters gets), and
 //! all of it. Times are medians over the sweep; the ratio is against the plain row.
 
 use std::sync::Arc;
@@ -15,6 +16,9 @@ use super::pipeline::Pipeline;
 use super::print::size_name;
 use super::report::{BenchReport, PhysicsRow, Stats, label};
 use super::throughput::{build_phantom, host_memory_short, sweep};
+
+/// The stage marched once per material (`apply_physics_per_material`).
+const PER_MATERIAL: &str = "poly per material";
 
 /// The stages compared, by name.
 fn stages() -> Vec<(&'static str, PhysicsOptions)> {
@@ -47,6 +51,13 @@ fn stages() -> Vec<(&'static str, PhysicsOptions)> {
         ),
         (
             "polychromatic 3x64",
+            PhysicsOptions {
+                spectral: Some(spectral.clone()),
+                ..PhysicsOptions::default()
+            },
+        ),
+        (
+            PER_MATERIAL,
             PhysicsOptions {
                 spectral: Some(spectral.clone()),
                 ..PhysicsOptions::default()
@@ -94,6 +105,8 @@ pub fn physics<B: Backend>(
         for (stage, physics) in stages() {
             let graph = if physics.is_empty() {
                 Pipeline::throughput(Policy::Auto, opts).graph()?
+            } else if stage == PER_MATERIAL {
+                drr::physics::apply_physics_per_material(&plain, &physics)?
             } else {
                 drr::physics::apply_physics(&plain, &physics)?
             };
