@@ -12,7 +12,7 @@
 //! | `noise.rs` | seeded Poisson and Gaussian electronic noise |
 //! | `scatter.rs` | scatter-kernel superposition estimate (FFT) |
 //! | `table.rs`, `error.rs` | the CSV reader shared by the tables, errors with file:line |
-//! | `graph.rs` | the physics graph: per-material branches, `Polychromatic`, the detector's ops |
+//! | `graph.rs` | the physics graph: the material march (or per-material branches), `Polychromatic`, the detector's ops |
 //! | `render_tests.rs` | the graph rendered: analytic slabs, noise statistics, OpenCL vs CPU |
 //!
 //! The model per pixel: I/I0 = Σ_b w_b exp(-Σ_m c_bm L_m), L_m = ∫ρ_m dl in g/cm³·mm (what the
@@ -27,20 +27,23 @@
 //! do; with none of them the graph is untouched and no physics node is planned):
 //!
 //! ```ron
-//! "material0": PreFilter(ops: [Material(index: 0, upper_hu: [-800, 350], density: Schneider)]),
-//! "march0":    RayMarch(...),  "sum0": Composite(...),   // and so on for materials 1, 2
+//! "march":     RayMarch(..., materials: (upper_hu: [-800, 350], density: Schneider)),
+//! "sum":       Composite(...),
 //! "spectrum":  Polychromatic(spectrum: "120kVp", materials: ["air", "soft_tissue",
-//!              "bone_cortical"], bins: 64, detector: EnergyIntegrating, output: Intensity),
+//!              "bone_cortical"], bins: 64, detector: EnergyIntegrating, output: Intensity,
+//!              packed: true),
 //! "detector":  GlobalFilter(ops: [Scatter(spr: 0.5, sigma_px: 30, source: SingleScatter),
 //!              Noise(photons_per_pixel: 1e5, electronic_sigma: 5, seed: 1),
 //!              LineIntegral(floor: 5e-6)]),
-//! edges: [("split", "material0"), ..., ("sum0", "spectrum.m0"), ("sum1", "spectrum.m1"), ...]
+//! edges: [("split", "march"), ("march", "sum"), ("sum", "spectrum.channels"), ...]
 //! ```
 //!
-//! - `Material` (kernels/physics.cl `material_density`) turns a HU brick into one material's
-//!   density, 0 elsewhere; each material is marched on its own (the march has one channel), so
-//!   the march costs M times the plain one. A float4 march (`-D CHANNELS`, one fetch for four
-//!   materials) would make it one pass; the `Polychromatic` node would then take one input.
+//! - The march with `materials` (march.cl's MATERIALS, nodes/vocab/march_materials.rs) reads
+//!   each sample's HU once, classifies it and adds its density into one of M planes: one pass,
+//!   the plain march's fast paths kept. A graph with post-filters (one-plane tiles) gets one
+//!   branch per material instead: `Material` (kernels/physics.cl `material_density`) turns the
+//!   HU brick into one material's density, each marched on its own, into inputs `m0`.. of an
+//!   unpacked `Polychromatic`.
 //! - `Polychromatic` uploads `Bins::to_f32` once (B weights, B float4 coefficients) and runs
 //!   `BinTable::line_integral` per pixel (`polychromatic`).
 //! - `Scatter` is the Gaussian case of `scatter.rs` as separable passes (truncated at 3σ, not

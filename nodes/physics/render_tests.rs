@@ -147,7 +147,7 @@ fn soft_tissue_slab_at_120_kvp_matches_the_f64_sum() {
         .nodes()
         .filter(|(_, n)| matches!(n.node, DrrNode::RayMarch(_)))
         .count();
-    assert_eq!(marches, 3, "one march per material");
+    assert_eq!(marches, 1, "one march for the three materials");
     let img = render(g, &cube(0.0), &through(2));
     let tissue = Material::builtin("soft_tissue").unwrap();
     let exact = Bins::exact(

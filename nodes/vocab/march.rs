@@ -3,6 +3,8 @@
 //! At setup it fills a 3D image on devices with texture hardware and builds an occupancy grid:
 //! the largest |value| in each 8^3 block of the brick (with the one-voxel apron interpolation
 //! reads). Rays skip empty blocks, and a brick with no occupied block is not rendered at all.
+//! With `materials` the brick holds HU and the march integrates M materials' densities into M
+//! planes in one pass (see march_materials.rs).
 
 use drr_engine::record::AfterSetupCtx;
 use drr_engine::{
@@ -71,6 +73,9 @@ fn segments() -> u32 {
 /// RayMarch(model: Trilinear, step_voxels: 0.5, sampler: Auto, storage: F32,
 ///          accumulator: Auto, samples_per_lookup: 16, segments: 8)
 /// ```
+///
+/// and `materials: (upper_hu: [-800, 350], density: Schneider)` (none by default) makes it the
+/// one-pass material march of march_materials.rs.
 ///
 /// `accumulator`, `samples_per_lookup` and `segments` tune the kernel (the last two only on the
 /// image path, where GPUs sample 3D images); a plan prints those set to other than their

@@ -364,3 +364,17 @@ fn post_filters_keep_one_march_per_material() {
     let g = drr::parse_graph("default", drr::DEFAULT_GRAPH).unwrap();
     assert_eq!(marches(&apply_physics(&g, &opts).unwrap()), 1);
 }
+
+/// Bad material bounds in a graph file are refused by field name.
+#[test]
+fn bad_march_materials_are_refused_by_name() {
+    let text = drr::DEFAULT_GRAPH.replace(
+        "RayMarch(model: Trilinear, step_voxels: 0.5)",
+        "RayMarch(model: Trilinear, step_voxels: 0.5, materials: (upper_hu: [350, -800]))",
+    );
+    let e = drr::parse_graph("bad", &text).unwrap_err().to_string();
+    assert!(
+        e.contains("materials.upper_hu") && e.contains("ascending"),
+        "{e}"
+    );
+}

@@ -50,8 +50,12 @@ fn physics_flags_add_their_nodes_and_render() {
     let out = render(dir.path(), &flags);
     assert_success(&out);
     let plan = String::from_utf8_lossy(&out.stdout);
-    for node in ["material0", "material2", "march2", "spectrum", "detector"] {
+    for node in ["march[0]", "spectrum", "detector"] {
         assert!(plan.contains(node), "no {node} in the plan:\n{plan}");
+    }
+    // One march for the three materials.
+    for node in ["material0", "march2"] {
+        assert!(!plan.contains(node), "{node} in the plan:\n{plan}");
     }
     let v = f32s_le(&std::fs::read(dir.path().join("poly.raw")).unwrap());
     assert_eq!(v.len(), 256);
