@@ -294,11 +294,10 @@ impl Acc {
     }
     /// A skipped empty stretch of `n` samples or `n` of the ray's parameter: base_hu's density
     /// for it (nothing without materials).
-    fn add_empty(&mut self, n: f32, samples: bool) {
+    fn add_empty(&mut self, n: f32) {
         if let Some(m) = self.materials {
             let rho = m.density(m.base_hu);
-            let x = if samples { n * rho } else { rho * n };
-            self.add_to(m.material(m.base_hu), x);
+            self.add_to(m.material(m.base_hu), rho * n);
         }
     }
     fn result_of(&self, m: usize, scale: f32) -> f32 {
@@ -474,11 +473,11 @@ pub fn march_pixel_planes(
                             .min(leave(oy, dy, lo_f[1], hi_f[1]))
                             .min(leave(oz, dz, lo_f[2], hi_f[2]));
                         if tb >= t1 {
-                            acc.add_empty((t1 - t).max(0.0), false);
+                            acc.add_empty((t1 - t).max(0.0));
                             break;
                         }
                         if tb > t {
-                            acc.add_empty(tb - t, false);
+                            acc.add_empty(tb - t);
                             t = tb;
                             ix = first_cell(ox + t * dx, ctr[0], lo[0], hi[0]);
                             iy = first_cell(oy + t * dy, ctr[1], lo[1], hi[1]);
@@ -558,7 +557,7 @@ pub fn march_pixel_planes(
                 } else {
                     k1
                 };
-                acc.add_empty((kn.max(k + 1).min(k1) - k) as f32, true);
+                acc.add_empty((kn.max(k + 1).min(k1) - k) as f32);
                 k = kn.max(k + 1);
                 continue;
             }
