@@ -74,9 +74,11 @@ impl Node for Composite {
         // A batch's images one after the other; each tile holds one rectangle per view. A
         // material march's planes follow each other the same way (plane c * views + v).
         let n = rows * cols;
+        // The image is sized for the session's detector and batch (this frame's may be less).
+        let [max_rows, max_cols] = ctx.subject().detector;
         let channels = planes_of(
             ctx.desc(image).bytes(),
-            n * ctx.subject().batch.max(1),
+            max_rows * max_cols * ctx.subject().batch.max(1),
             "the image",
         )
         .map_err(NodeError::new)?;

@@ -378,3 +378,28 @@ fn bad_march_materials_are_refused_by_name() {
         "{e}"
     );
 }
+
+/// A frame smaller than the session's detector: the M-plane image is laid out for the frame's
+/// size (planes of rows x cols), as `Polychromatic` reads it.
+#[test]
+fn a_frame_smaller_than_the_session_keeps_its_planes_apart() {
+    let vol = Arc::new(drr::phantom::thorax([30, 28, 24]));
+    let p = view(60.0);
+    let opts = spectral(SpectralOptions::deepdrr("120kVp", 64));
+    let g = plain("Exact", "Buffer", 2, "");
+    let exec = sim(1);
+    let big = [p.rows + 6, p.cols + 8];
+    let a = renderer(&exec, apply_physics(&g, &opts).unwrap(), &vol, big, 2)
+        .render(&p)
+        .unwrap();
+    let b = renderer(
+        &exec,
+        apply_physics_per_material(&g, &opts).unwrap(),
+        &vol,
+        [p.rows, p.cols],
+        1,
+    )
+    .render(&p)
+    .unwrap();
+    close(&a, &b, "one pass in a larger session vs per material");
+}
