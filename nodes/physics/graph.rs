@@ -256,9 +256,9 @@ fn build(
         let one_pass = one_pass_allowed && !c.posts.iter().any(|(_, n)| busy(n));
         let mut ends = Vec::new();
         if one_pass {
-            // One march for every material (at least as fast as one per material on PoCL and
-            // the GPUs: `drr bench --only physics`): it classifies the HU, after the graph's
-            // smoothing or downsampling, which then act on HU.
+            // One march for every material (`drr bench --only physics`, PoCL on 2 cores, 512³ at
+            // 512²: 1.8x the plain DRR, against 5.3x for one march per material): it classifies
+            // the HU, after the graph's smoothing or downsampling, which then act on HU.
             let mut at = split.clone();
             let ops: Vec<PreOp> = c.pre_hu.iter().chain(&c.pre_mu).cloned().collect();
             if !ops.is_empty() {
