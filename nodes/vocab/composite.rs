@@ -8,6 +8,7 @@ use drr_engine::{
 };
 use serde::{Deserialize, Serialize};
 
+use super::march_materials::planes_of;
 use super::{Drr, IMAGE_OUT, ImageKind, ImageMeta, Meta, On, TILES_IN, frame_views, linear_global};
 use crate::kernels;
 
@@ -45,9 +46,22 @@ impl Node for Composite {
     }
     fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe<Drr>, NodeError> {
         let [rows, cols] = ctx.subject.detector;
+        let plane = rows * cols * ctx.subject.batch.max(1);
+        // A material march's tiles hold one plane per material: so does the image.
+        let mut channels = None;
+        for tile in ctx.inputs.first().into_iter().flatten() {
+            let m = planes_of(tile.bytes(), plane, "a tile").map_err(NodeError::new)?;
+            if channels.is_some_and(|c| c != m) {
+                return Err(NodeError::new(format!(
+                    "tiles of {m} and {} planes: every march must have the same materials",
+                    channels.unwrap_or(1)
+                )));
+            }
+            channels = Some(m);
+        }
         Ok(Describe {
             outputs: vec![(
-                MemDesc::buffer_f32(rows * cols * ctx.subject.batch),
+                MemDesc::buffer_f32(plane * channels.unwrap_or(1)),
                 Stage::Frame,
             )],
             ..Describe::default()
@@ -58,9 +72,19 @@ impl Node for Composite {
         let p = &views[0].projection;
         let (rows, cols) = (p.rows, p.cols);
         let image = ctx.output(0);
-        // A batch's images one after the other; each tile holds one rectangle per view.
+        // A batch's images one after the other; each tile holds one rectangle per view. A
+        // material march's planes follow each other the same way (plane c * views + v).
         let n = rows * cols;
-        let all = n * views.len();
+        // The image is sized for the session's detector and batch (this frame's may be less).
+        let [max_rows, max_cols] = ctx.subject().detector;
+        let channels = planes_of(
+            ctx.desc(image).bytes(),
+            max_rows * max_cols * ctx.subject().batch.max(1),
+            "the image",
+        )
+        .map_err(NodeError::new)?;
+        let planes = views.len() * channels;
+        let all = n * planes;
         let tiles: Vec<(ResourceId, [i32; 4])> = ctx
             .inputs(0)
             .iter()
@@ -93,7 +117,7 @@ impl Node for Composite {
                 &kernels::PLACE,
                 vec![],
                 sum(Arg::Write(image), tile, r),
-                [cols, rows, views.len()],
+                [cols, rows, planes],
                 Some([16, 16, 1]),
             );
         } else {
@@ -109,7 +133,7 @@ impl Node for Composite {
                     &kernels::ACCUMULATE,
                     vec![],
                     sum(Arg::ReadWrite(image), tile, r),
-                    [r[3] as usize, r[2] as usize, views.len()],
+                    [r[3] as usize, r[2] as usize, planes],
                     Some([16, 16, 1]),
                 );
             }
