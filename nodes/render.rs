@@ -6,8 +6,8 @@ use std::sync::Arc;
 use drr_engine::backend::opencl::OpenClBackend;
 use drr_engine::backend::sim::{SimBackend, SimDevice};
 use drr_engine::{
-    Backend, BackendError, DeviceId, DeviceInfo, Executor, Frame, Graph, Placement, Plan, RunError,
-    Session, SharedSplit,
+    Backend, BackendError, DeviceId, DeviceInfo, DeviceKind, Executor, Frame, Graph, Placement,
+    Plan, RunError, Session, SharedSplit,
 };
 
 use crate::calibration::DeviceSpeed;
@@ -536,6 +536,13 @@ impl<B: Backend> Renderer<B> {
         let devices: Vec<DeviceInfo> = match setup.devices {
             Some(d) => d.to_vec(),
             None => select_devices(exec.devices(), &graph.placement.devices)?,
+        };
+        // Where only CPUs render, the bricks are converted and stored on the host in one pass
+        // (vocab/stored.rs): the device's memory is the host's, its kernels the same cores.
+        let graph = if devices.iter().all(|d| d.kind == DeviceKind::Cpu) {
+            crate::vocab::convert_on_host(&graph).map_or(graph, Arc::new)
+        } else {
+            graph
         };
         let decompose = graph.nodes().find_map(|(_, n)| match &n.node {
             DrrNode::Decompose(d) => Some(d.clone()),

@@ -222,7 +222,7 @@ pub struct Link {
 }
 
 /// A validated graph: names resolved, ports typed and connected, acyclic, one output.
-#[derive(Debug)]
+#[derive(Clone, Debug)]
 pub struct Graph<N> {
     pub file: String,
     pub description: Option<String>,

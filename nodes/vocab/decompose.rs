@@ -15,7 +15,8 @@ use drr_engine::{
 };
 use serde::{Deserialize, Serialize};
 
-use super::{BRICKS_OUT, Drr, problem};
+use super::stored::{HostConversion, store_brick};
+use super::{BRICKS_OUT, Drr, Meta, problem};
 use crate::brick::{Brick, BrickPart, split_axis_aligned, split_kd};
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -84,6 +85,10 @@ pub struct Decompose {
     /// (H200, 2048x2048x1024 int16).
     #[serde(default = "max_brick_voxels")]
     pub max_brick_voxels: u64,
+    /// Set by [`super::convert_on_host`] (never in a graph file): the bricks are converted and
+    /// stored on the host, as the march stores them.
+    #[serde(skip)]
+    pub host_conversion: Option<HostConversion>,
 }
 
 impl Default for Decompose {
@@ -96,6 +101,7 @@ impl Default for Decompose {
             rebalance_threshold: threshold(),
             rebalance_frames: three(),
             max_brick_voxels: max_brick_voxels(),
+            host_conversion: None,
         }
     }
 }
@@ -413,8 +419,25 @@ impl Node for Decompose {
 
     fn describe(&self, ctx: &DescribeCtx<'_, Drr>) -> Result<Describe<Drr>, NodeError> {
         let b = &ctx.part_info()?.brick;
+        let (bytes, note) = match &self.host_conversion {
+            Some(c) => (
+                c.storage.bytes(),
+                Some(format!(
+                    "stores {:?} converted on the host ({} pre-filter ops)",
+                    c.storage,
+                    c.ops.len()
+                )),
+            ),
+            None => (4, None),
+        };
         Ok(Describe {
-            outputs: vec![(MemDesc::buffer_f32(b.stored_voxels()), Stage::Setup)],
+            outputs: vec![(
+                MemDesc::Buffer {
+                    bytes: b.stored_voxels() * bytes,
+                },
+                Stage::Setup,
+            )],
+            note,
             ..Describe::default()
         })
     }
@@ -422,6 +445,13 @@ impl Node for Decompose {
     fn record_setup(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
         let sc = ctx.subject();
         let b = &ctx.part_info()?.brick;
+        if let Some(c) = &self.host_conversion {
+            let (bytes, stored) = store_brick(&sc.volume, b, c);
+            let n = bytes.len();
+            ctx.upload(ctx.output(0), bytes);
+            ctx.set_meta(ctx.output(0), n, Meta::HostStored(stored));
+            return Ok(());
+        }
         // No copies beyond the brick's own: a brick that stores the whole volume uploads it
         // straight from the volume's memory (gigabytes, for the paper's largest sizes).
         let bytes = if b.stored_voxels() == sc.volume.data.len() {

@@ -97,6 +97,10 @@ pub struct RayMarch {
     /// each taking a stretch of the ray. The exact walk takes a ray whole.
     #[serde(default = "segments")]
     pub segments: u32,
+    /// Set by [`super::convert_on_host`] (never in a graph file): the input brick is stored
+    /// already, its grids arrive with it.
+    #[serde(skip)]
+    pub host_stored: bool,
 }
 
 impl Default for RayMarch {
@@ -109,6 +113,7 @@ impl Default for RayMarch {
             accumulator: Accumulator::default(),
             samples_per_lookup: SAMPLES_PER_LOOKUP,
             segments: SEGMENTS,
+            host_stored: false,
         }
     }
 }
@@ -343,7 +348,7 @@ impl RayMarch {
             v.push(("block_min", MemDesc::buffer_f32(n)));
             v.push(("witness_values", MemDesc::buffer_f32(WITNESSES_PER_TILE)));
         }
-        let stored = (self.storage != Storage::F32).then(|| {
+        let stored = (self.storage != Storage::F32 && !self.host_stored).then(|| {
             v.push((
                 "stored",
                 MemDesc::Buffer {
@@ -367,6 +372,54 @@ impl RayMarch {
             stored,
             image,
         })
+    }
+
+    /// Setup of a brick stored on the host (see stored.rs): its occupancy grid, block minima
+    /// and int16 scale come with it, and only the distance passes (and an image) remain.
+    fn record_setup_host_stored(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
+        let src = ctx.input(0);
+        let stored = ctx
+            .meta(src)
+            .and_then(Meta::host_stored)
+            .cloned()
+            .ok_or_else(|| NodeError::new("the brick came without its host-stored grids"))?;
+        let b = &ctx.part_info()?.brick;
+        let nb = blocks(b.stored_dims());
+        let floats = |v: &[f32]| HostBytes::from_vec(bytemuck::cast_slice(v).to_vec());
+        let (occ, dx, dxy) = (ctx.scratch(OCC), ctx.scratch(2), ctx.scratch(3));
+        ctx.upload(occ, floats(&stored.occupancy));
+        ctx.upload(ctx.scratch(QSCALE), floats(&[stored.scale]));
+        let i4 = |v: [usize; 3]| [v[0] as i32, v[1] as i32, v[2] as i32, 0];
+        for (axis, src, dst) in [(0, occ, dx), (1, dx, dxy), (2, dxy, occ)] {
+            ctx.launch(
+                &kernels::OCC_DISTANCE,
+                vec![],
+                vec![
+                    Arg::Read(src),
+                    Arg::Write(dst),
+                    Arg::I32x4(i4(nb)),
+                    Arg::I32(axis),
+                    Arg::I32(axis),
+                ],
+                nb,
+                None,
+            );
+        }
+        let nblocks: usize = nb.iter().product();
+        if !ctx.streaming() {
+            ctx.copy(occ, ctx.host_scratch(0), nblocks * 4);
+            ctx.upload(ctx.scratch(BLOCK_MIN), floats(&stored.block_min));
+            ctx.copy(ctx.scratch(BLOCK_MIN), ctx.host_scratch(1), nblocks * 4);
+        }
+        let layout = self.scratch(ctx.device(), b, ctx.streaming(), ctx.subject().batch)?;
+        if let Some(k) = layout.image {
+            ctx.copy(
+                src,
+                ctx.scratch(k),
+                b.stored_voxels() * self.storage.bytes(),
+            );
+        }
+        Ok(())
     }
 
     /// Whether this march sums in float64 on `device` (see [`Accumulator`]).
@@ -483,6 +536,9 @@ impl Node for RayMarch {
     }
 
     fn record_setup(&self, ctx: &mut RecordCtx<'_, Drr>) -> Result<(), NodeError> {
+        if self.host_stored {
+            return self.record_setup_host_stored(ctx);
+        }
         let b = &ctx.part_info()?.brick;
         let src = ctx.input(0);
         let dims = b.stored_dims();

@@ -6,6 +6,7 @@
 use super::guard::TileWitnesses;
 use super::occupancy::{Occupancy, Solid};
 use super::similarity::SimilarityMeta;
+use super::stored::HostStored;
 use super::{ImageMeta, TileRect};
 
 /// Declares the enum, an accessor per variant and a `From` per variant's type.
@@ -51,4 +52,6 @@ meta! {
     Witnesses(TileWitnesses) => witnesses,
     /// Where a similarity frame's results are.
     Similarity(SimilarityMeta) => similarity,
+    /// A brick stored on the host, and its grids (see stored.rs).
+    HostStored(HostStored) => host_stored,
 }

@@ -19,6 +19,7 @@ mod occupancy;
 mod physics;
 pub mod similarity;
 mod storage;
+mod stored;
 
 use std::sync::Arc;
 
@@ -39,6 +40,7 @@ pub use occupancy::{OCC_SHIFT, Occupancy, Solid};
 pub use physics::{DensityCurve, DetectorResponse, PolyOutput, Polychromatic, ScatterFrom};
 pub use similarity::{Similarity, SimilarityTarget};
 pub use storage::Storage;
+pub use stored::{HostConversion, HostStored, convert_on_host};
 
 use crate::brick::BrickPart;
 use crate::geometry::{Affine, Projection};

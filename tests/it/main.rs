@@ -28,6 +28,7 @@ mod faults_opencl;
 mod filters;
 mod geometry;
 mod graphs;
+mod host_stored;
 mod io_metaimage_nrrd;
 mod io_nifti_dicom;
 mod opencl_vs_cpu;
