@@ -523,6 +523,22 @@ typedef int8 xv;
 #endif
 #define GATHER8(p, i) ((fv)(LD(p, GI((i).s0)), LD(p, GI((i).s1)), LD(p, GI((i).s2)), LD(p, GI((i).s3)), \
                             LD(p, GI((i).s4)), LD(p, GI((i).s5)), LD(p, GI((i).s6)), LD(p, GI((i).s7))))
+// Voxels i and i + 1 of each lane, one load a lane: the x neighbours of a trilinear footprint.
+// Half the loads of two GATHER8s; on PoCL the trilinear march is bound by its gathers, not by
+// memory (1.4x less CPU time for a real CT's sweep; a 64x smaller volume is hardly faster).
+#if STORAGE == 1
+#define LD2(p, i) convert_float2(vload2(0, (p) + (i)))
+#elif STORAGE == 2
+#define LD2(p, i) vload_half2(0, (p) + (i))
+#else
+#define LD2(p, i) vload2(0, (p) + (i))
+#endif
+#define GATHER8_PAIR(p, i, a, b) do { \
+        float2 q0 = LD2(p, GI((i).s0)), q1 = LD2(p, GI((i).s1)), q2 = LD2(p, GI((i).s2)), q3 = LD2(p, GI((i).s3)); \
+        float2 q4 = LD2(p, GI((i).s4)), q5 = LD2(p, GI((i).s5)), q6 = LD2(p, GI((i).s6)), q7 = LD2(p, GI((i).s7)); \
+        (a) = (fv)(q0.x, q1.x, q2.x, q3.x, q4.x, q5.x, q6.x, q7.x); \
+        (b) = (fv)(q0.y, q1.y, q2.y, q3.y, q4.y, q5.y, q6.y, q7.y); \
+    } while (0)
 
 // float8 <-> double8 lane by lane, with scalar casts. The convert_*8 builtins take or return a
 // double8 by value, and such a call makes clang warn that the ABI changes on a CPU without
@@ -726,10 +742,10 @@ __kernel void march_lanes(
         if (!any8(live & ~(x0 & x1 & y0 & y1 & z0 & z1))) {
             // Every live lane's footprint is stored: no masks (dead lanes read voxel 0).
             xv at = base & TO_X(live);
-            v0 = GATHER8(vol, at); v1 = GATHER8(vol, at + 1);
-            v2 = GATHER8(vol, at + sy); v3 = GATHER8(vol, at + sy + 1);
-            v4 = GATHER8(vol, at + sz); v5 = GATHER8(vol, at + sz + 1);
-            v6 = GATHER8(vol, at + sz + sy); v7 = GATHER8(vol, at + sz + sy + 1);
+            GATHER8_PAIR(vol, at, v0, v1);
+            GATHER8_PAIR(vol, at + sy, v2, v3);
+            GATHER8_PAIR(vol, at + sz, v4, v5);
+            GATHER8_PAIR(vol, at + sz + sy, v6, v7);
         } else {
 #define CORNER(m, off) as_float8(as_int8(GATHER8(vol, (base + (off)) & TO_X(m))) & (m))
             v0 = CORNER(x0 & y0 & z0, 0); v1 = CORNER(x1 & y0 & z0, 1);
