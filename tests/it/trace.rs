@@ -522,10 +522,11 @@ fn check_setup<B: Backend>(r: &Renderer<B>, frames: &[Frame<Drr>], json: &Value)
     for (label, kind) in &spans {
         assert_eq!(kind, kind_of(label), "{label}");
     }
-    // The brick uploads and the HU conversion are setup work.
+    // The brick uploads and the occupancy's distance passes are setup work (where only CPUs
+    // render, the HU conversion runs in the upload: vocab/stored.rs).
     let kinds: BTreeSet<&str> = spans.iter().map(|(_, k)| k.as_str()).collect();
     assert!(
-        kinds.contains("Decompose") && kinds.contains("PreFilter"),
+        kinds.contains("Decompose") && kinds.contains("RayMarch"),
         "{kinds:?}"
     );
     // Frame spans name their node kind too.
@@ -552,10 +553,13 @@ fn check_setup<B: Backend>(r: &Renderer<B>, frames: &[Frame<Drr>], json: &Value)
             .sum();
         assert!((sum - 1.0).abs() <= 1e-9, "{d}: {sum}");
     }
-    assert!(setup.rows.iter().any(|r| r.node == "mu"), "{p}");
+    // The upload (with the HU conversion, on CPUs: vocab/stored.rs) and the march's passes.
+    for node in ["split", "march"] {
+        assert!(setup.rows.iter().any(|r| r.node == node), "{node}: {p}");
+    }
     let table = p.to_string();
     assert!(
-        table.contains("\nsetup: ") && table.contains(" mu "),
+        table.contains("\nsetup: ") && table.contains(" split "),
         "{table}"
     );
 }
@@ -616,7 +620,8 @@ fn an_opencl_trace_has_the_setup_and_the_kernel_builds() {
         })
         .collect();
     assert!(
-        programs.contains("filters.cl") && programs.contains("march.cl"),
+        // (filters.cl is not built: on CPUs the HU conversion runs on the host.)
+        programs.contains("march.cl") && programs.contains("composite.cl"),
         "{programs:?}"
     );
 }
@@ -640,7 +645,10 @@ fn the_command_line_profiles_the_setup_and_says_what_it_built() {
         String::from_utf8_lossy(&o.stderr),
     );
     assert!(o.status.success(), "{err}");
-    assert!(out.contains("\nsetup: ") && out.contains(" mu "), "{out}");
+    assert!(
+        out.contains("\nsetup: ") && out.contains(" split ") && out.contains(" march "),
+        "{out}"
+    );
     assert!(err.contains("drr: built march.cl on "), "{err}");
     let json: Value =
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("t.json")).unwrap()).unwrap();
