@@ -283,7 +283,7 @@ fn render_with<B: Backend>(
     let volume = Arc::new(part.volume);
     job.frame(&volume.grid());
     report_framing(&job, &volume.grid(), strict)?;
-    let bytes = volume.voxel_count() * 4;
+    let bytes = volume.voxel_count() * upload_bytes_per_voxel(&graph, &device_set);
     let upload = |done: usize, total: usize| {
         if done == 1 {
             drr::io::Progress::start(
@@ -477,6 +477,24 @@ fn render_with<B: Backend>(
     }
     println!("drr: -> {what}");
     Ok(())
+}
+
+/// Bytes a voxel crosses to the devices: where only CPUs render the bricks leave the host
+/// already in the march's storage (vocab/stored.rs), else as float32.
+fn upload_bytes_per_voxel(graph: &drr::render::DrrGraph, devices: &[DeviceInfo]) -> usize {
+    let stored = |g: drr::render::DrrGraph| {
+        g.nodes().find_map(|(_, n)| match &n.node {
+            drr::vocab::DrrNode::Decompose(d) => {
+                d.host_conversion.as_ref().map(|c| c.storage.bytes())
+            }
+            _ => None,
+        })
+    };
+    cpu_only(devices)
+        .then(|| drr::vocab::convert_on_host(graph))
+        .flatten()
+        .and_then(stored)
+        .unwrap_or(4)
 }
 
 /// Views a sweep's frame marches in one launch per brick: all of one detector size, at most
