@@ -3,7 +3,10 @@
 
 use std::sync::Arc;
 
-use super::graph::{NoiseOptions, PhysicsOptions, ScatterOptions, SpectralOptions, apply_physics};
+use super::graph::{
+    NoiseOptions, PhysicsOptions, ScatterOptions, SpectralOptions, apply_physics,
+    apply_physics_per_material,
+};
 use super::scatter::ScatterWidth;
 use super::{Bins, Detector, DetectorKind, Material, Spectrum};
 use crate::geometry::{Projection, Source};
@@ -401,29 +404,34 @@ fn label_graphs_render_the_threshold_image_on_every_backend() {
         ..crate::ConeBeam::default()
     }
     .projection();
-    let graph = |source| {
+    let options = |source| {
         let mut s = SpectralOptions::deepdrr("100kVp", 16);
         s.source = source;
-        let text = crate::DEFAULT_GRAPH.replace("bricks_per_device: 1", "bricks_per_device: 2");
-        apply_physics(&parse_graph("default", &text).unwrap(), &spectral(s)).unwrap()
+        spectral(s)
     };
+    let text = crate::DEFAULT_GRAPH.replace("bricks_per_device: 1", "bricks_per_device: 2");
+    let plain = parse_graph("default", &text).unwrap();
+    let graph = |source| apply_physics(&plain, &options(source)).unwrap();
     // The coded volume is not HU: labels march per material, whatever thresholds do.
     let marches = graph(super::MaterialSource::Labels)
         .nodes()
         .filter(|(_, n)| matches!(n.node, DrrNode::RayMarch(_)))
         .count();
     assert_eq!(marches, 3, "one march per material");
-    let by_hu = render(graph(super::MaterialSource::Thresholds), &Arc::new(vol), &p);
+    // The thresholds per material too: their one-pass march interpolates HU before classifying,
+    // which differs where materials meet.
+    let thresholds =
+        apply_physics_per_material(&plain, &options(super::MaterialSource::Thresholds)).unwrap();
+    let by_hu = render(thresholds, &Arc::new(vol), &p);
     let by_label = render(graph(super::MaterialSource::Labels), &coded, &p);
     assert!(
         by_hu.max() > 0.5,
         "the phantom must attenuate: {}",
         by_hu.max()
     );
-    // Bit for bit where both march per material; a one-pass march of the thresholds adds the
-    // same densities in another order (within 2e-5).
+    // Both march per material: bit for bit.
     for (x, y) in by_label.data.iter().zip(&by_hu.data) {
-        assert!((x - y).abs() <= 2e-5 * y.abs().max(1.0), "{x} vs {y}");
+        assert_eq!(x.to_bits(), y.to_bits(), "{x} vs {y}");
     }
     match open_opencl(&|d| d.id.0 == 0) {
         Ok(cl) => {

@@ -386,16 +386,18 @@ mod tests {
         let bl = [nb[0] as i32, nb[1] as i32, nb[2] as i32, OCC_SHIFT as i32];
         let mut occ = vec![0f32; nb.iter().product()];
         let mut mins = occ.clone();
-        for (k, out) in [
-            (&kernels::OCCUPANCY, &mut occ),
-            (&kernels::BLOCK_MIN, &mut mins),
+        // The occupancy of a plain march takes no material base HU away (offset 0).
+        for (k, out, offset) in [
+            (&kernels::OCCUPANCY, &mut occ, Some(0.0)),
+            (&kernels::BLOCK_MIN, &mut mins, None),
         ] {
-            let args = vec![
+            let mut args = vec![
                 mem(bytemuck::cast_slice_mut(&mut x)),
                 CpuArg::I32x4(dims),
                 mem(bytemuck::cast_slice_mut(out)),
                 CpuArg::I32x4(bl),
             ];
+            args.extend(offset.map(CpuArg::F32));
             run(k, &[], args);
         }
         let (mut q, blocks_n) = ([0f32], occ.len() as u32);
@@ -418,6 +420,7 @@ mod tests {
                 mem(&mut stored),
                 CpuArg::U32(n),
                 mem(bytemuck::cast_slice_mut(&mut q)),
+                CpuArg::F32(0.0),
             ],
         );
         (
