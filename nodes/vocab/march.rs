@@ -419,25 +419,10 @@ impl RayMarch {
         let b = &ctx.part_info()?.brick;
         let nb = blocks(b.stored_dims());
         let floats = |v: &[f32]| HostBytes::from_vec(bytemuck::cast_slice(v).to_vec());
-        let (occ, dx, dxy) = (ctx.scratch(OCC), ctx.scratch(2), ctx.scratch(3));
+        let occ = ctx.scratch(OCC);
         ctx.upload(occ, floats(&stored.occupancy));
         ctx.upload(ctx.scratch(QSCALE), floats(&[stored.scale]));
-        let i4 = |v: [usize; 3]| [v[0] as i32, v[1] as i32, v[2] as i32, 0];
-        for (axis, src, dst) in [(0, occ, dx), (1, dx, dxy), (2, dxy, occ)] {
-            ctx.launch(
-                &kernels::OCC_DISTANCE,
-                vec![],
-                vec![
-                    Arg::Read(src),
-                    Arg::Write(dst),
-                    Arg::I32x4(i4(nb)),
-                    Arg::I32(axis),
-                    Arg::I32(axis),
-                ],
-                nb,
-                None,
-            );
-        }
+        occupancy_distances(ctx, nb);
         let nblocks: usize = nb.iter().product();
         if !ctx.streaming() {
             ctx.copy(occ, ctx.host_scratch(0), nblocks * 4);
@@ -608,23 +593,7 @@ impl Node for RayMarch {
             nb,
             None,
         );
-        // Empty blocks learn how far the empty space around them reaches: one jump skips it.
-        let (occ, dx, dxy) = (ctx.scratch(OCC), ctx.scratch(2), ctx.scratch(3));
-        for (axis, src, dst) in [(0, occ, dx), (1, dx, dxy), (2, dxy, occ)] {
-            ctx.launch(
-                &kernels::OCC_DISTANCE,
-                vec![],
-                vec![
-                    Arg::Read(src),
-                    Arg::Write(dst),
-                    Arg::I32x4(i4(nb, 0)),
-                    Arg::I32(axis),
-                    Arg::I32(axis),
-                ],
-                nb,
-                None,
-            );
-        }
+        occupancy_distances(ctx, nb);
         let nblocks: usize = nb.iter().product();
         if !ctx.streaming() {
             ctx.copy(ctx.scratch(OCC), ctx.host_scratch(0), nblocks * 4);
@@ -935,6 +904,28 @@ impl Node for RayMarch {
             );
         }
         Ok(())
+    }
+}
+
+/// Empty blocks learn how far the empty space around them reaches (one jump skips it): three
+/// passes over the occupancy grid of `nb` blocks, one an axis, through scratch 2 and 3.
+fn occupancy_distances(ctx: &mut RecordCtx<'_, Drr>, nb: [usize; 3]) {
+    let (occ, dx, dxy) = (ctx.scratch(OCC), ctx.scratch(2), ctx.scratch(3));
+    let dims = [nb[0] as i32, nb[1] as i32, nb[2] as i32, 0];
+    for (axis, src, dst) in [(0, occ, dx), (1, dx, dxy), (2, dxy, occ)] {
+        ctx.launch(
+            &kernels::OCC_DISTANCE,
+            vec![],
+            vec![
+                Arg::Read(src),
+                Arg::Write(dst),
+                Arg::I32x4(dims),
+                Arg::I32(axis),
+                Arg::I32(axis),
+            ],
+            nb,
+            None,
+        );
     }
 }
 
